@@ -1,0 +1,93 @@
+"""Radial SPH kernels W(r) and their gradients as Taichi functions (DESIGN.md §2).
+
+Each kernel is selected by a compile-time id (``ti.static``), so one kernel body serves all
+three. ``grad_w(r)`` is the gradient with respect to the argument r (r = x_j - x_i); it is
+written as ``sigma / h^(d+2) * g(q) * r`` with g(q) = W'(q)/q finite at q = 0, so that
+coincident nodes give a zero gradient rather than 0/0.
+"""
+
+
+import math
+
+import taichi as ti
+
+WENDLAND_C2, CUBIC_SPLINE, QUINTIC_SPLINE = 0, 1, 2
+KERNEL_IDS = {"wendland_c2": WENDLAND_C2, "cubic_spline": CUBIC_SPLINE, "quintic_spline": QUINTIC_SPLINE}
+SUPPORT = {"wendland_c2": 2.0, "cubic_spline": 2.0, "quintic_spline": 3.0}   # kappa: R = kappa h
+
+_SIGMA = {  # normalisation constants times h^d
+    ("wendland_c2", 2): 7.0 / (4.0 * math.pi),
+    ("wendland_c2", 3): 21.0 / (16.0 * math.pi),
+    ("cubic_spline", 2): 10.0 / (7.0 * math.pi),
+    ("cubic_spline", 3): 1.0 / math.pi,
+    ("quintic_spline", 2): 7.0 / (478.0 * math.pi),
+    ("quintic_spline", 3): 3.0 / (359.0 * math.pi),
+}
+
+
+def kernel_id(name: str) -> int:
+    """Compile-time id of a kernel name; raises ValueError naming the known ones."""
+    if name not in KERNEL_IDS:
+        raise ValueError(f"kernel.name: expected one of {', '.join(KERNEL_IDS)}, got {name!r}")
+    return KERNEL_IDS[name]
+
+
+def sigma(name: str, dim: int) -> float:
+    """Normalisation constant sigma_d of W = sigma_d / h^d f(q)."""
+    return _SIGMA[(name, dim)]
+
+
+@ti.func
+def shape(kid: ti.template(), q):
+    """f(q), the kernel profile without its normalisation (W = sigma/h^d f(q))."""
+    f = 0.0 * q
+    if ti.static(kid == WENDLAND_C2):
+        if q < 2.0:
+            t = 1.0 - 0.5 * q
+            f = t * t * t * t * (2.0 * q + 1.0)
+    elif ti.static(kid == CUBIC_SPLINE):
+        if q < 1.0:
+            f = 1.0 - 1.5 * q * q + 0.75 * q * q * q
+        elif q < 2.0:
+            t = 2.0 - q
+            f = 0.25 * t * t * t
+    else:
+        a, b, c = ti.max(3.0 - q, 0.0), ti.max(2.0 - q, 0.0), ti.max(1.0 - q, 0.0)
+        f = a ** 5 - 6.0 * b ** 5 + 15.0 * c ** 5
+    return f
+
+
+@ti.func
+def shape_dq_over_q(kid: ti.template(), q):
+    """f'(q)/q, finite at q = 0."""
+    g = 0.0 * q
+    if ti.static(kid == WENDLAND_C2):
+        if q < 2.0:
+            t = 1.0 - 0.5 * q
+            g = -5.0 * t * t * t
+    elif ti.static(kid == CUBIC_SPLINE):
+        if q < 1.0:
+            g = -3.0 + 2.25 * q
+        elif q < 2.0:
+            t = 2.0 - q
+            g = -0.75 * t * t / q
+    else:
+        if q < 3.0:
+            a, b, c = ti.max(3.0 - q, 0.0), ti.max(2.0 - q, 0.0), ti.max(1.0 - q, 0.0)
+            if q > 1e-8:
+                g = -5.0 * (a ** 4 - 6.0 * b ** 4 + 15.0 * c ** 4) / q
+            else:
+                g = -120.0 + 0.0 * q   # the limit f''(0): the difference above cancels as q -> 0
+    return g
+
+
+@ti.func
+def w(kid: ti.template(), dim: ti.template(), r, h, sig):
+    """W_h(r) for a displacement vector r; sig is sigma_d (see :func:`sigma`)."""
+    return sig / h ** dim * shape(kid, r.norm() / h)
+
+
+@ti.func
+def grad_w(kid: ti.template(), dim: ti.template(), r, h, sig):
+    """grad W_h(r) with respect to r (radial: grad W(-r) = -grad W(r))."""
+    return (sig / h ** (dim + 2) * shape_dq_over_q(kid, r.norm() / h)) * r

@@ -1,0 +1,177 @@
+"""Point-cloud layouts (DESIGN.md §2 "Clouds"), in NumPy: no Taichi needed.
+
+Interior nodes fill the box domain; ``layers`` layers of the same lattice, extended on every
+side of the domain, are the fixed (boundary) nodes. All volumes are equal, V = prod(dx_a),
+so that the interior volumes sum to |domain| on a full lattice.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+LAYOUTS = ("cartesian", "halton", "jittered", "random", "file")
+
+
+class CloudError(ValueError):
+    """A cloud that cannot be used (bad file, nodes outside the domain, duplicates...)."""
+
+
+@dataclass
+class CloudArrays:
+    """A cloud on the host: positions x (N, d), volumes (N,), fixed flags (N,), its box domain (2, d)."""
+
+    x: np.ndarray
+    volume: np.ndarray
+    fixed: np.ndarray
+    domain: np.ndarray
+    layout: str = "file"
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def dim(self) -> int:
+        return self.x.shape[1]
+
+    @property
+    def n_total(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def n_interior(self) -> int:
+        return int(np.count_nonzero(~self.fixed))
+
+    @property
+    def dx(self) -> float:
+        """Mean spacing of the moving nodes, (mean V)^(1/d) (equals (|domain|/n)^(1/d) for generated clouds)."""
+        return float(np.mean(self.volume[~self.fixed]) ** (1.0 / self.dim))
+
+    def save(self, path: str | Path) -> Path:
+        """Write an .npz that ``layout: file`` loads (x, volume, fixed, domain), atomically."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, x=self.x, volume=self.volume, fixed=self.fixed, domain=self.domain)
+        tmp.replace(path)
+        return path
+
+
+def lattice(domain: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cells per axis m_a = round(L_a/dx) and their sizes dx_a = L_a/m_a, with dx = (|domain|/n)^(1/d)."""
+    lengths = domain[1] - domain[0]
+    dx = (np.prod(lengths) / n) ** (1.0 / len(lengths))
+    m = np.maximum(1, np.rint(lengths / dx)).astype(np.int64)
+    return m, lengths / m
+
+
+def lattice_nodes(domain: np.ndarray, m: np.ndarray, dxa: np.ndarray, layers: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Cell centres (k + 1/2) dx_a for k in [-layers, m_a + layers); returns (x, inside-domain mask)."""
+    axes = [np.arange(-layers, m[a] + layers) for a in range(len(m))]
+    k = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(m))
+    inside = np.all((k >= 0) & (k < m), axis=1)
+    return domain[0] + (k + 0.5) * dxa, inside
+
+
+def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int = 0,
+               scramble: bool = True, jitter: float = 0.5) -> CloudArrays:
+    """Generate a cloud of n interior nodes (cartesian: the nearest full lattice) plus fixed layers."""
+    domain = np.asarray(domain, dtype=np.float64).reshape(2, dim)
+    if n < 1:
+        raise CloudError(f"cloud.n: expected a positive number of interior nodes, got {n}")
+    m, dxa = lattice(domain, n)
+    rng = np.random.default_rng(seed)
+    lo, lengths = domain[0], domain[1] - domain[0]
+    if layout == "cartesian":
+        interior, _ = lattice_nodes(domain, m, dxa)
+    elif layout == "halton":
+        from scipy.stats import qmc
+
+        interior = lo + qmc.Halton(d=dim, scramble=scramble, seed=seed).random(n) * lengths
+    elif layout == "random":
+        interior = lo + rng.random((n, dim)) * lengths
+    elif layout == "jittered":
+        # n lattice sites drawn from the nearest lattice, each moved by up to jitter*dx/2 per axis
+        sites, _ = lattice_nodes(domain, m, dxa)
+        pick = rng.choice(len(sites), size=n, replace=len(sites) < n)
+        interior = sites[pick] + (rng.random((n, dim)) - 0.5) * jitter * dxa
+        interior = np.clip(interior, domain[0], domain[1])
+    else:
+        raise CloudError(f"cloud.layout: expected one of {', '.join(LAYOUTS[:-1])} for a generated cloud, got {layout!r}")
+    boundary, inside = lattice_nodes(domain, m, dxa, layers)
+    boundary = boundary[~inside]
+    x = np.concatenate([interior, boundary])
+    fixed = np.concatenate([np.zeros(len(interior), bool), np.ones(len(boundary), bool)])
+    volume = np.full(len(x), float(np.prod(dxa)))
+    order = spatial_order(x, float(dxa.max()))
+    return CloudArrays(x=x[order], volume=volume[order], fixed=fixed[order], domain=domain, layout=layout,
+                       meta={"layers": layers, "lattice": m.tolist()})
+
+
+def spatial_order(x: np.ndarray, spacing: float) -> np.ndarray:
+    """A permutation that sorts nodes by cells of 2*spacing (row-major): neighbours end up close in memory."""
+    cell = np.floor((x - x.min(axis=0)) / (2.0 * spacing)).astype(np.int64)
+    return np.lexsort(tuple(cell[:, a] for a in range(x.shape[1])))
+
+
+def load_cloud(path: str | Path, dim: int | None = None, domain=None) -> CloudArrays:
+    """Read an .npz with x (N, d), volume (N,), fixed (N,) bool and optionally domain (2, d)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CloudError(f"cloud.path: no such file {str(path)!r}")
+    try:
+        data = np.load(path)
+        x = np.asarray(data["x"], dtype=np.float64)
+        volume = np.asarray(data["volume"], dtype=np.float64)
+        fixed = np.asarray(data["fixed"]).astype(bool)
+        file_domain = data["domain"] if "domain" in data.files else None
+    except KeyError as exc:
+        raise CloudError(f"cloud.path: {path} lacks array {exc.args[0]!r} (expected x, volume, fixed)") from None
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+        raise CloudError(f"cloud.path: cannot read {path} as .npz ({exc})") from None
+    if x.ndim != 2 or x.shape[1] not in (2, 3):
+        raise CloudError(f"cloud.path: x must have shape (N, 2) or (N, 3), got {x.shape}")
+    if dim is not None and x.shape[1] != dim:
+        raise CloudError(f"cloud.path: x has {x.shape[1]} columns but the scene says dim: {dim}")
+    if volume.shape != (len(x),) or fixed.shape != (len(x),):
+        raise CloudError(f"cloud.path: volume and fixed must have shape ({len(x)},), got {volume.shape} and {fixed.shape}")
+    d = x.shape[1]
+    if file_domain is not None:
+        dom = np.asarray(file_domain, dtype=np.float64).reshape(2, d)
+    elif domain is not None:
+        dom = np.asarray(domain, dtype=np.float64).reshape(2, d)
+    else:
+        dom = np.array([np.zeros(d), np.ones(d)])
+    return CloudArrays(x=x, volume=volume, fixed=fixed, domain=dom, layout="file", meta={"path": str(path)})
+
+
+def auto_layers(support: float, h: float, dx: float, gradients: list[str]) -> int:
+    """Layers that cover the support ceil(kappa h/dx - 1/2), or twice it when r1 is used."""
+    reach = support * h * (2.0 if "r1" in gradients else 1.0)
+    return max(1, math.ceil(reach / dx - 0.5))
+
+
+def check_cloud(c: CloudArrays) -> None:
+    """Checks that need the cloud itself: finite values, positive volumes, moving nodes inside the domain, duplicates."""
+    if not np.all(np.isfinite(c.x)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(c.x), axis=1))[0])
+        raise CloudError(f"cloud: node {bad} has a non-finite position {c.x[bad].tolist()}")
+    if not np.all(c.volume > 0) or not np.all(np.isfinite(c.volume)):
+        bad = int(np.flatnonzero(~(c.volume > 0) | ~np.isfinite(c.volume))[0])
+        raise CloudError(f"cloud: node {bad} has volume {c.volume[bad]}, expected a positive finite volume")
+    if c.n_interior == 0:
+        raise CloudError("cloud: no moving (interior) node")
+    moving = ~c.fixed
+    outside = moving & np.any((c.x < c.domain[0]) | (c.x > c.domain[1]), axis=1)
+    if outside.any():
+        bad = int(np.flatnonzero(outside)[0])
+        raise CloudError(f"cloud: moving node {bad} at {c.x[bad].tolist()} is outside the domain "
+                         f"{c.domain.tolist()} ({int(outside.sum())} such nodes)")
+    from scipy.spatial import cKDTree
+
+    tol = 1e-9 * c.dx
+    pairs = cKDTree(c.x).query_pairs(tol, output_type="ndarray")
+    if len(pairs):
+        i, j = (int(v) for v in pairs[0])
+        raise CloudError(f"cloud: nodes {i} and {j} coincide at {c.x[i].tolist()} ({len(pairs)} duplicate pairs); "
+                         "remove duplicates: kernel gradients and eq. 17 are undefined at zero distance")

@@ -1,0 +1,248 @@
+"""Meshless gradients, their duals and the Stokes default (paper eq. 5-10, 19-20).
+
+Coefficients are those of V_i grad_i f = sum_j A_ij f_j (eq. 2); with r = x_j - x_i:
+
+=====  ==========================================  ===============================================
+name   grad_i f                                     grad*_i g
+=====  ==========================================  ===============================================
+class  -sum_j V_j gradW(r) f_j              (eq. 5)  same (self-dual)
+r0     -sum_j V_j gradW(r) (f_j - f_i)      (eq. 6)  -sum_j V_j gradW(r) (g_j + g_i)          (eq. 7)
+r1     -sum_j V_j B_i gradW(r) (f_j - f_i)  (eq. 8)  -sum_j V_j (B_i g_i + B_j g_j) gradW(r)  (eq. 10)
+=====  ==========================================  ===============================================
+
+with B_i^-1 = -sum_j V_j gradW(r) (x) r (eq. 9). Every sum runs over the neighbour list of the
+cloud (all nodes, fixed ones included).
+"""
+
+import numpy as np
+import scipy.sparse as sp
+import taichi as ti
+
+from .cloud import Cloud
+from .kernels import grad_w, w
+from .layouts import CloudError
+
+GRADIENTS = ("class", "r0", "r1")
+CLASS, R0, R1 = 0, 1, 2
+B_TOLERANCE = 1e-8   # |det B^-1| below this times its scale (||B^-1||_F/sqrt(d))^d is called singular
+
+
+class SingularBError(CloudError):
+    """The R1 matrix B_i^-1 of eq. 9 is singular or nearly so at some node."""
+
+    def __init__(self, message: str, node: int):
+        super().__init__(message)
+        self.node = node
+
+
+def gradient_id(name: str) -> int:
+    """Compile-time id of a gradient name."""
+    if name not in GRADIENTS:
+        raise ValueError(f"gradient: expected one of {', '.join(GRADIENTS)}, got {name!r}")
+    return GRADIENTS.index(name)
+
+
+@ti.kernel
+def _b_matrices(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
+                nbr_count: ti.types.ndarray(), b: ti.types.ndarray(), bad: ti.types.ndarray(),
+                h: float, sig: float, tol: float, kid: ti.template(), dim: ti.template()):
+    """B_i = (-sum_j V_j gradW(x_j - x_i) (x) (x_j - x_i))^-1 (eq. 9), guarded: bad = [count, first node]."""
+    for i in range(x.shape[0]):
+        xi = x[i]
+        m = ti.Matrix.zero(float, dim, dim)
+        for k in range(nbr_count[i]):
+            j = nbr[i, k]
+            r = x[j] - xi
+            m -= volume[j] * grad_w(kid, dim, r, h, sig).outer_product(r)
+        scale = (m.norm() / ti.sqrt(float(dim))) ** dim
+        det = m.determinant()
+        if ti.abs(det) > tol * scale and scale > 0:
+            b[i] = m.inverse()
+        else:
+            b[i] = ti.Matrix.zero(float, dim, dim)
+            ti.atomic_add(bad[0], 1)
+            ti.atomic_min(bad[1], i)
+
+
+@ti.kernel
+def _gradient(f: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
+              nbr_count: ti.types.ndarray(), b: ti.types.ndarray(), out: ti.types.ndarray(),
+              h: float, sig: float, gid: ti.template(), kid: ti.template(), dim: ti.template()):
+    """Primal gradient grad_i f (eq. 5, 6, 8)."""
+    for i in range(x.shape[0]):
+        xi, fi = x[i], f[i]
+        acc = ti.Vector.zero(float, dim)
+        for k in range(nbr_count[i]):
+            j = nbr[i, k]
+            df = f[j]
+            if ti.static(gid != CLASS):
+                df -= fi
+            acc -= volume[j] * df * grad_w(kid, dim, x[j] - xi, h, sig)
+        if ti.static(gid == R1):
+            acc = b[i] @ acc
+        out[i] = acc
+
+
+@ti.kernel
+def _dual_gradient(g: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.types.ndarray(),
+                   nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), b: ti.types.ndarray(),
+                   out: ti.types.ndarray(), h: float, sig: float, gid: ti.template(), kid: ti.template(),
+                   dim: ti.template(), unit: ti.template()):
+    """Dual gradient grad*_i g (eq. 5, 7, 10); ``unit`` skips reading g (g = 1: the Stokes default)."""
+    for i in range(x.shape[0]):
+        xi = x[i]
+        gi = 1.0
+        if ti.static(not unit):
+            gi = g[i]
+        acc = ti.Vector.zero(float, dim)
+        for k in range(nbr_count[i]):
+            j = nbr[i, k]
+            gj = 1.0
+            if ti.static(not unit):
+                gj = g[j]
+            gw = grad_w(kid, dim, x[j] - xi, h, sig)
+            if ti.static(gid == CLASS):
+                acc -= volume[j] * gj * gw
+            elif ti.static(gid == R0):
+                acc -= volume[j] * (gj + gi) * gw
+            else:
+                acc -= volume[j] * ((gi * b[i] + gj * b[j]) @ gw)
+        out[i] = acc
+
+
+@ti.kernel
+def _functional(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
+                nbr_count: ti.types.ndarray(), h: float, sig: float, kid: ti.template(), dim: ti.template()) -> float:
+    """V = sum_ij V_i V_j W(x_j - x_i) (eq. 19), the i = j terms included."""
+    total = 0.0
+    for i in range(x.shape[0]):
+        xi = x[i]
+        s = volume[i] * w(kid, dim, xi - xi, h, sig)
+        for k in range(nbr_count[i]):
+            j = nbr[i, k]
+            s += volume[j] * w(kid, dim, x[j] - xi, h, sig)
+        total += volume[i] * s
+    return total
+
+
+@ti.kernel
+def _coefficients(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
+                  nbr_count: ti.types.ndarray(), b: ti.types.ndarray(), offsets: ti.types.ndarray(),
+                  rows: ti.types.ndarray(), cols: ti.types.ndarray(), vals: ti.types.ndarray(),
+                  h: float, sig: float, gid: ti.template(), kid: ti.template(), dim: ti.template()):
+    """COO triplets of A_ij (eq. 2): each row's neighbours, then its diagonal (zero for class)."""
+    for i in range(x.shape[0]):
+        xi, base, vi = x[i], offsets[i], volume[i]
+        diag = ti.Vector.zero(float, dim)
+        for k in range(nbr_count[i]):
+            j = nbr[i, k]
+            a = -vi * volume[j] * grad_w(kid, dim, x[j] - xi, h, sig)
+            if ti.static(gid == R1):
+                a = b[i] @ a
+            rows[base + k], cols[base + k] = i, j
+            vals[base + k] = a
+            diag -= a
+        last = base + nbr_count[i]
+        rows[last], cols[last] = i, i
+        if ti.static(gid == CLASS):
+            diag = ti.Vector.zero(float, dim)
+        vals[last] = diag
+
+
+def stokes_stats(dual_one: np.ndarray, moving: np.ndarray) -> dict:
+    """Mean, RMS and max of s_i = |grad*_i 1| over the moving nodes (DESIGN.md §2)."""
+    s = np.linalg.norm(np.asarray(dual_one, dtype=np.float64)[moving], axis=1)
+    return {"mean": float(s.mean()), "rms": float(np.sqrt(np.mean(s * s))), "max": float(s.max())}
+
+
+class Operators:
+    """The gradients of one cloud; the R1 matrices are computed only when an R1 operator is asked for."""
+
+    def __init__(self, cloud: Cloud, b_tolerance: float = B_TOLERANCE):
+        self.cloud = cloud
+        self.b_tolerance = b_tolerance
+        vec = ti.types.vector(cloud.dim, cloud.ti_real)
+        self.out = ti.ndarray(vec, shape=cloud.n)
+        self._scalar = ti.ndarray(cloud.ti_real, shape=cloud.n)
+        self._b = None
+        self._b_version = -1
+        self._dummy_b = ti.ndarray(ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real), shape=1)
+
+    def _common(self):
+        c = self.cloud
+        return c.x, c.volume, c.nbr, c.nbr_count
+
+    def b_matrices(self):
+        """The R1 matrices B_i (eq. 9) of the current configuration (device ndarray (N, d, d))."""
+        c = self.cloud
+        if self._b is None:
+            self._b = ti.ndarray(ti.types.matrix(c.dim, c.dim, c.ti_real), shape=c.n)
+        if self._b_version != c.version:
+            bad = ti.ndarray(ti.i32, shape=2)
+            bad.from_numpy(np.array([0, c.n], np.int32))
+            _b_matrices(*self._common(), self._b, bad, c.h, c.sigma, self.b_tolerance, c.kid, c.dim)
+            count, first = (int(v) for v in bad.to_numpy())
+            if count:
+                kind = "fixed" if c.arrays.fixed[first] else "moving"
+                raise SingularBError(
+                    f"r1: the matrix B^-1 of eq. 9 is singular or nearly so at {kind} node {first} "
+                    f"(x = {c.positions()[first].tolist()}, {int(c.nbr_count.to_numpy()[first])} neighbours; "
+                    f"{count} such nodes): its neighbours are collinear/coplanar or too few. Use a larger h, "
+                    f"more boundary layers, or another gradient", node=first)
+            self._b_version = c.version
+        return self._b
+
+    def _b_or_dummy(self, gid: int):
+        return self.b_matrices() if gid == R1 else self._dummy_b
+
+    def dual_one(self, gradient: str, out=None):
+        """grad*_i 1 for every node into a device ndarray (N, d): the Stokes default vectors (no host copy)."""
+        gid, c = gradient_id(gradient), self.cloud
+        out = self.out if out is None else out
+        _dual_gradient(self._scalar, *self._common(), self._b_or_dummy(gid), out, c.h, c.sigma, gid, c.kid, c.dim, True)
+        return out
+
+    def stokes_default(self, gradient: str) -> np.ndarray:
+        """grad*_i 1 (N, d) on the host; its norm over moving nodes is the Stokes default."""
+        return self.dual_one(gradient).to_numpy().astype(np.float64)
+
+    def stokes_stats(self, gradient: str) -> dict:
+        """Mean/RMS/max Stokes default over the moving nodes."""
+        return stokes_stats(self.stokes_default(gradient), self.cloud.moving)
+
+    def gradient(self, gradient: str, f: np.ndarray) -> np.ndarray:
+        """Primal gradient (eq. 5, 6, 8) of a nodal field f (N,), returned as (N, d)."""
+        gid, c = gradient_id(gradient), self.cloud
+        self._scalar.from_numpy(np.asarray(f, dtype=c.real))
+        _gradient(self._scalar, *self._common(), self._b_or_dummy(gid), self.out, c.h, c.sigma, gid, c.kid, c.dim)
+        return self.out.to_numpy().astype(np.float64)
+
+    def dual_gradient(self, gradient: str, g: np.ndarray) -> np.ndarray:
+        """Dual gradient (eq. 5, 7, 10) of a nodal field g (N,), returned as (N, d)."""
+        gid, c = gradient_id(gradient), self.cloud
+        self._scalar.from_numpy(np.asarray(g, dtype=c.real))
+        _dual_gradient(self._scalar, *self._common(), self._b_or_dummy(gid), self.out, c.h, c.sigma, gid, c.kid,
+                       c.dim, False)
+        return self.out.to_numpy().astype(np.float64)
+
+    def functional(self) -> float:
+        """The functional V of eq. 19."""
+        c = self.cloud
+        return float(_functional(*self._common(), c.h, c.sigma, c.kid, c.dim))
+
+    def coefficient_matrices(self, gradient: str) -> list[sp.csr_matrix]:
+        """A_a (a = 0..d-1) of V_i grad_i f = sum_j A_ij f_j as SciPy CSR, from COO triplets written in Taichi."""
+        gid, c = gradient_id(gradient), self.cloud
+        counts = c.nbr_count.to_numpy().astype(np.int64) + 1
+        offsets = np.zeros(c.n + 1, np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        nnz = int(offsets[-1])
+        if nnz >= 2**31:
+            raise CloudError(f"cloud: {nnz} coefficients exceed the int32 index range")
+        off = ti.ndarray(ti.i32, shape=c.n + 1)
+        off.from_numpy(offsets.astype(np.int32))
+        rows, cols = ti.ndarray(ti.i32, shape=nnz), ti.ndarray(ti.i32, shape=nnz)
+        vals = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=nnz)
+        _coefficients(*self._common(), self._b_or_dummy(gid), off, rows, cols, vals, c.h, c.sigma, gid, c.kid, c.dim)
+        r, k, v = rows.to_numpy(), cols.to_numpy(), vals.to_numpy().astype(np.float64)
+        return [sp.csr_matrix((v[:, a], (r, k)), shape=(c.n, c.n)) for a in range(c.dim)]

@@ -1,0 +1,75 @@
+"""Explicit Taichi initialisation: arch and precision are chosen here, never at import."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+ARCHS = ("auto", "cpu", "cuda", "vulkan")
+PRECISIONS = ("f32", "f64")
+
+
+@dataclass(frozen=True)
+class Runtime:
+    arch: str        # the backend Taichi actually runs on: "cpu", "cuda", "vulkan"
+    precision: str   # "f32" or "f64"
+
+    @property
+    def real(self) -> type:
+        """NumPy dtype of every real field."""
+        return np.float64 if self.precision == "f64" else np.float32
+
+
+_current: Runtime | None = None
+
+
+def init(arch: str = "auto", precision: str = "f64", seed: int = 0, verbose: bool = False) -> Runtime:
+    """Initialise Taichi once; a later call with other settings resets it (old fields become invalid).
+
+    ``auto`` tries CUDA, then Vulkan, and falls back to the CPU; the arch obtained is returned.
+    """
+    global _current
+    import taichi as ti
+
+    if arch not in ARCHS:
+        raise ValueError(f"arch: expected one of {', '.join(ARCHS)}, got {arch!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if _current is not None and _current.precision == precision and arch in ("auto", _current.arch):
+        return _current
+    if _current is not None:
+        ti.reset()
+    fp = ti.f64 if precision == "f64" else ti.f32
+    wanted = {"cpu": [ti.cpu], "cuda": [ti.cuda], "vulkan": [ti.vulkan], "auto": [ti.cuda, ti.vulkan]}[arch]
+    log = "info" if verbose else "warn"
+    got = None
+    for candidate in wanted:
+        try:
+            ti.init(arch=candidate, default_fp=fp, default_ip=ti.i32, random_seed=seed, log_level=log)
+        except Exception:  # noqa: BLE001 - a backend that cannot start is simply skipped
+            continue
+        got = _arch_name(ti.lang.impl.current_cfg().arch)
+        if got != "cpu" or candidate == ti.cpu:
+            break
+    if got is None or (arch == "auto" and got not in ("cuda", "vulkan")):
+        if arch not in ("auto", "cpu"):
+            raise RuntimeError(f"arch {arch!r} is not available on this machine (use --arch cpu or auto)")
+        ti.init(arch=ti.cpu, default_fp=fp, default_ip=ti.i32, random_seed=seed, log_level=log)
+        got = "cpu"
+    elif arch not in ("auto", got):
+        raise RuntimeError(f"arch {arch!r} is not available on this machine (Taichi fell back to {got})")
+    _current = Runtime(arch=got, precision=precision)
+    return _current
+
+
+def current() -> Runtime:
+    """The runtime set by :func:`init`; raises if Taichi was not initialised."""
+    if _current is None:
+        raise RuntimeError("Taichi is not initialised: call taichi_sph.runtime.init(arch, precision) first")
+    return _current
+
+
+def _arch_name(arch) -> str:
+    name = str(arch).split(".")[-1]
+    return {"x64": "cpu", "arm64": "cpu"}.get(name, name)
