@@ -13,11 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import CloudError
+
 LAYOUTS = ("cartesian", "halton", "jittered", "random", "file")
-
-
-class CloudError(ValueError):
-    """A cloud that cannot be used (bad file, nodes outside the domain, duplicates...)."""
 
 
 @dataclass

@@ -1,0 +1,17 @@
+"""Error classes and the exit codes the command line maps them to (DESIGN.md §4)."""
+
+
+class SceneError(ValueError):
+    """A scene or argument refused before any stage computes (exit 2); the message names the key."""
+
+
+class CloudError(SceneError):
+    """A cloud that cannot be used: bad file, nodes outside the domain, duplicates, no neighbours (exit 2)."""
+
+
+class StabilityError(SceneError):
+    """A fixed step beyond the stability bound of its method, refused before the run (exit 2)."""
+
+
+class RunError(RuntimeError):
+    """A failure while a stage computes: divergence, non-finite values, a solver that broke down (exit 1)."""
