@@ -40,25 +40,19 @@ def init(arch: str = "auto", precision: str = "f64", seed: int = 0, verbose: boo
         return _current
     if _current is not None:
         ti.reset()
+    from taichi.lang.misc import is_arch_supported
+
     fp = ti.f64 if precision == "f64" else ti.f32
-    wanted = {"cpu": [ti.cpu], "cuda": [ti.cuda], "vulkan": [ti.vulkan], "auto": [ti.cuda, ti.vulkan]}[arch]
-    log = "info" if verbose else "warn"
-    got = None
-    for candidate in wanted:
-        try:
-            ti.init(arch=candidate, default_fp=fp, default_ip=ti.i32, random_seed=seed, log_level=log)
-        except Exception:  # noqa: BLE001 - a backend that cannot start is simply skipped
-            continue
-        got = _arch_name(ti.lang.impl.current_cfg().arch)
-        if got != "cpu" or candidate == ti.cpu:
-            break
-    if got is None or (arch == "auto" and got not in ("cuda", "vulkan")):
-        if arch not in ("auto", "cpu"):
-            raise RuntimeError(f"arch {arch!r} is not available on this machine (use --arch cpu or auto)")
-        ti.init(arch=ti.cpu, default_fp=fp, default_ip=ti.i32, random_seed=seed, log_level=log)
-        got = "cpu"
-    elif arch not in ("auto", got):
-        raise RuntimeError(f"arch {arch!r} is not available on this machine (Taichi fell back to {got})")
+    backends = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}
+    if arch == "auto":
+        got = next((name for name in ("cuda", "vulkan") if is_arch_supported(backends[name])), "cpu")
+    elif arch != "cpu" and not is_arch_supported(backends[arch]):
+        raise RuntimeError(f"arch {arch!r} is not available on this machine (use --arch cpu or auto)")
+    else:
+        got = arch
+    ti.init(arch=backends[got], default_fp=fp, default_ip=ti.i32, random_seed=seed,
+            log_level="info" if verbose else "warn")
+    got = _arch_name(ti.lang.impl.current_cfg().arch)
     _current = Runtime(arch=got, precision=precision)
     return _current
 

@@ -1,0 +1,115 @@
+"""Run folders that never leave a half-written result (DESIGN.md §4 "Outputs").
+
+A run writes into ``<DIR>.staging`` beside its folder DIR and renames it over DIR only when it
+has finished. A failed or interrupted run leaves DIR as it was and the staging folder with a
+``metrics.json`` whose status is "failed". Every file is written to a temporary name and then
+renamed, so no reader ever sees a truncated file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _plain(obj: Any):
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
+
+
+def find_non_finite(obj: Any, path: str = "") -> str | None:
+    """Dotted path of the first NaN/inf in a nested structure, or None."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return path or "."
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            hit = find_non_finite(v, f"{path}.{k}" if path else str(k))
+            if hit:
+                return hit
+    if isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            hit = find_non_finite(v, f"{path}[{i}]")
+            if hit:
+                return hit
+    return None
+
+
+def write_atomic(path: Path, data: bytes | str) -> Path:
+    """Write a file through a temporary name in the same folder, then rename it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data.encode() if isinstance(data, str) else data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def write_json(path: Path, obj: Any) -> Path:
+    """Atomic JSON; NaN or inf is refused (never written as a result)."""
+    bad = find_non_finite(obj)
+    if bad:
+        raise ValueError(f"refusing to write a non-finite value at {bad} into {Path(path).name}")
+    return write_atomic(path, json.dumps(obj, indent=2, default=_plain, allow_nan=False) + "\n")
+
+
+def atomic_target(path: Path) -> Path:
+    """A temporary path to hand to a library writer (savefig, imageio, np.savez); rename with os.replace."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path.with_name(f".tmp{os.getpid()}.{path.name}")
+
+
+class RunFolder:
+    """A staging folder that replaces the destination only on :meth:`commit`."""
+
+    def __init__(self, dest: str | Path, resume: bool = False):
+        self.dest = Path(dest)
+        self.staging = self.dest.with_name(self.dest.name + ".staging")
+        if self.staging.exists() and not resume:
+            shutil.rmtree(self.staging)
+        self.staging.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def path(self) -> Path:
+        return self.staging
+
+    def commit(self) -> Path:
+        """Move the finished staging folder over the destination (the old one is removed only afterwards)."""
+        old = None
+        if self.dest.exists():
+            old = self.dest.with_name(self.dest.name + f".old{os.getpid()}")
+            os.replace(self.dest, old)
+        os.replace(self.staging, self.dest)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return self.dest
+
+
+def save_fields(folder: str | Path, **arrays: np.ndarray) -> Path:
+    """Add arrays to ``folder/fields.npz`` (merging with what earlier stages wrote), atomically."""
+    path = Path(folder) / "fields.npz"
+    merged = dict(np.load(path)) if path.is_file() else {}
+    merged.update({k: np.asarray(v) for k, v in arrays.items()})
+    tmp = atomic_target(path)
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **merged)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,216 @@
+"""Run a scene: build the cloud, check it, run the stages it asks for, write the outputs (DESIGN.md §4-6)."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import platform
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from . import __version__
+from .errors import CloudError, RunError, SceneError
+from .output import RunFolder, write_json
+from .scene import STAGES, Scene, expand_sweep, raw_of
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM, turned into an exception so that a run can record its failure."""
+
+
+@dataclass
+class RunContext:
+    """What a stage sees: the scene, the cloud and its operators, the staging folder, finished results."""
+
+    scene: Scene
+    cloud: Any
+    ops: Any
+    folder: Path
+    metrics: dict = field(default_factory=dict)
+    quiet: bool = False
+
+    @property
+    def outputs(self):
+        return self.scene.outputs
+
+    def log(self, msg: str) -> None:
+        if not self.quiet:
+            print(f"[{self.scene.name}] {msg}", file=sys.stderr, flush=True)
+
+    @contextlib.contextmanager
+    def progress(self, total: float, description: str) -> Iterator[Callable[..., None]]:
+        """A progress bar on a terminal (rich), a line every 10% otherwise; yields advance(n=1)."""
+        if self.quiet:
+            yield lambda n=1: None
+            return
+        if sys.stderr.isatty():
+            from rich.progress import Progress
+
+            with Progress(transient=True) as bar:
+                task = bar.add_task(f"[{self.scene.name}] {description}", total=total)
+                yield lambda n=1: bar.advance(task, n)
+            return
+        state = {"done": 0.0, "next": 0.1 * total, "t0": time.perf_counter()}
+
+        def advance(n=1):
+            state["done"] += n
+            if state["done"] >= state["next"]:
+                state["next"] += 0.1 * total
+                self.log(f"{description}: {100 * state['done'] / total:.0f}% "
+                         f"({time.perf_counter() - state['t0']:.1f} s)")
+        yield advance
+
+
+def versions() -> dict:
+    import scipy
+    import taichi
+
+    return {"taichi_sph": __version__, "taichi": ".".join(map(str, taichi.__version__)), "numpy": np.__version__,
+            "scipy": scipy.__version__, "python": platform.python_version()}
+
+
+def build_cloud(scene: Scene):
+    """The host cloud of a scene (generated or loaded); auto layers cover the support of every gradient used."""
+    from .kernels import SUPPORT
+    from .layouts import auto_layers, lattice, load_cloud, make_cloud
+
+    c = scene.cloud
+    domain = c.domain if c.domain is not None else [[0.0] * scene.dim, [1.0] * scene.dim]
+    if c.layout == "file":
+        return load_cloud(c.path, dim=scene.dim, domain=c.domain)
+    n = c.n if c.n is not None else 2500
+    layers = c.boundary_layers
+    if layers == "auto":
+        dom = np.asarray(domain, float)
+        m, dxa = lattice(dom, n)
+        n_int = int(np.prod(m)) if c.layout == "cartesian" else n
+        dx = float((np.prod(dom[1] - dom[0]) / n_int) ** (1.0 / scene.dim))
+        h = scene.kernel.h if scene.kernel.h is not None else scene.kernel.h_factor * dx
+        layers = auto_layers(SUPPORT[scene.kernel.name], h, float(dxa.max()), scene.gradients_used())
+    return make_cloud(c.layout, scene.dim, n, domain, layers=int(layers), seed=scene.runtime.seed,
+                      scramble=c.scramble, jitter=c.jitter)
+
+
+def _stage_module(name: str):
+    return importlib.import_module(f"taichi_sph.stages.{name}")
+
+
+def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
+    """Build the cloud on the device and make every check that needs it, before any stage computes (exit 2)."""
+    from .cloud import Cloud
+    from .layouts import check_cloud
+    from .operators import Operators
+
+    arrays = build_cloud(scene)
+    check_cloud(arrays)
+    cloud = Cloud(arrays, kernel=scene.kernel.name, h=scene.kernel.h, h_factor=scene.kernel.h_factor)
+    cloud.rebuild()
+    ops = Operators(cloud)
+    ctx = RunContext(scene=scene, cloud=cloud, ops=ops, folder=folder, quiet=quiet)
+    if "r1" in scene.gradients_used():
+        ops.b_matrices()   # a singular B is a bad cloud: refuse it now (SingularBError names the node)
+    for name in scene.stages():
+        check = getattr(_stage_module(name), "check", None)
+        if check is not None:
+            check(ctx, getattr(scene, name))
+    return ctx
+
+
+def _cloud_metrics(cloud) -> dict:
+    a = cloud.arrays
+    return {"dim": cloud.dim, "n_total": cloud.n, "n_interior": a.n_interior, "dx": cloud.dx, "h": cloud.h,
+            "kernel": cloud.kernel, "layout": a.layout, "boundary_layers": a.meta.get("layers"),
+            "max_neighbours": cloud.max_neighbours}
+
+
+def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = False) -> dict:
+    """Run one (non-sweep) scene into ``folder``; returns its metrics (status ok) or raises."""
+    metrics: dict[str, Any] = {"name": scene.name, "status": "running", "error": None, **runtime_info,
+                               "scene": scene.model_dump(mode="json"), "timings": {}}
+    t_total = time.perf_counter()
+    try:
+        t0 = time.perf_counter()
+        ctx = prepare(scene, folder, quiet)
+        metrics["timings"]["cloud"] = time.perf_counter() - t0
+        metrics["cloud"] = _cloud_metrics(ctx.cloud)
+        ctx.metrics = metrics
+        for name in scene.stages():
+            ctx.log(f"stage {name}")
+            t0 = time.perf_counter()
+            metrics[name] = _stage_module(name).run(ctx, getattr(scene, name))
+            metrics["timings"][name] = time.perf_counter() - t0
+        metrics["timings"]["total"] = time.perf_counter() - t_total
+        metrics["status"] = "ok"
+        return metrics
+    except BaseException as exc:
+        metrics["status"] = "failed"
+        metrics["error"] = _describe(exc)
+        metrics["timings"]["total"] = time.perf_counter() - t_total
+        _safe_write(folder / "metrics.json", metrics)
+        raise
+
+
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, KeyboardInterrupt):
+        return f"interrupted ({exc.args[0] if exc.args else 'Ctrl-C'})"
+    return f"{type(exc).__name__}: {exc}"
+
+
+def _safe_write(path: Path, metrics: dict) -> None:
+    """Write a failure record even if some result is not serialisable (it is dropped, and said so)."""
+    try:
+        write_json(path, metrics)
+    except (TypeError, ValueError) as exc:
+        keep = {k: metrics[k] for k in ("name", "status", "error", "timings") if k in metrics}
+        keep["error"] = f"{metrics.get('error')} (partial results dropped: {exc})"
+        write_json(path, keep)
+
+
+def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = None, precision: str | None = None,
+              resume: bool = False, quiet: bool = False) -> dict:
+    """Run a scene (or a sweep) into ``out`` (default outputs/<name>/) and return its metrics.
+
+    Raises SceneError (bad scene or cloud: nothing computed), RunError or another exception (failure
+    during the run); in both cases the previous contents of ``out`` are untouched.
+    """
+    from . import runtime
+    from .report import write_report
+
+    dest = Path(out) if out is not None else Path("outputs") / scene.name
+    rt_cfg = scene.runtime
+    rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision, seed=rt_cfg.seed)
+    info = {"versions": versions(), "arch": rt.arch, "precision": rt.precision}
+    run = RunFolder(dest, resume=resume)
+    old_handler = signal.getsignal(signal.SIGTERM)
+
+    def on_term(signum, frame):
+        raise Interrupted("SIGTERM")
+
+    try:
+        signal.signal(signal.SIGTERM, on_term)
+    except ValueError:   # not the main thread: no handler, Ctrl-C still works
+        old_handler = None
+    try:
+        if scene.sweep:
+            from .sweep import run_sweep
+
+            metrics = run_sweep(scene, run.path, info, resume=resume, quiet=quiet)
+        else:
+            metrics = run_single(scene, run.path, info, quiet=quiet)
+        write_report(run.path, metrics)
+        write_json(run.path / "metrics.json", metrics)
+        if metrics["status"] != "ok":
+            raise RunError(metrics.get("error") or "some runs failed")
+        run.commit()
+        metrics["folder"] = str(dest)
+        return metrics
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
+

@@ -1,0 +1,29 @@
+"""Post-processing of sweeps into study tables and plots (convergence, work-precision, gamma-h fits).
+
+A scene names its study with ``study: <name>``; each study is a function (scene, runs, folder) -> dict
+registered in STUDIES.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from .errors import SceneError
+
+STUDIES: dict[str, Callable] = {}
+
+
+def study(name: str):
+    """Register a study function under ``name``."""
+    def deco(fn):
+        STUDIES[name] = fn
+        return fn
+    return deco
+
+
+def run_study(name: str, scene, runs: list[dict], folder: Path) -> dict:
+    """Run the named study on a sweep's gathered runs."""
+    if name not in STUDIES:
+        raise SceneError(f"study: unknown study {name!r}; known: {', '.join(sorted(STUDIES)) or 'none'}")
+    return STUDIES[name](scene, runs, folder)

@@ -1,0 +1,116 @@
+"""Sweeps: run a scene over every combination of its sweep values, gather results, fit exponents (DESIGN.md §5-6).
+
+Each run goes to ``runs/<index>/`` inside the sweep's folder. Finished runs are never lost: with
+``--resume`` a run whose metrics.json says ok for the same parameters is reused, not recomputed.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SceneError
+from .output import write_json
+from .scene import FitConfig, Scene, expand_sweep
+
+
+def lookup(metrics: dict, params: dict, path: str):
+    """A dotted path in a run's params (exact key) or metrics; None if absent."""
+    if path in params:
+        return params[path]
+    node = metrics
+    for part in path.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def fit_power_law(xs: np.ndarray, y: np.ndarray) -> tuple[list[float], float]:
+    """Least squares of log y = sum_k a_k log x_k + c; returns (exponents a, c)."""
+    xs = np.atleast_2d(np.asarray(xs, float))
+    design = np.column_stack([np.log(xs.T), np.ones(xs.shape[1])])
+    coef, *_ = np.linalg.lstsq(design, np.log(np.asarray(y, float)), rcond=None)
+    return [float(a) for a in coef[:-1]], float(coef[-1])
+
+
+def compute_fits(fits: list[FitConfig], runs: list[dict]) -> list[dict]:
+    """Every fit of the scene, one per group of its ``by`` keys (runs with missing or non-positive values skipped)."""
+    out = []
+    for fit in fits:
+        xkeys = [fit.x] if isinstance(fit.x, str) else list(fit.x)
+        groups: dict[tuple, list] = {}
+        for run in runs:
+            if run.get("status") != "ok":
+                continue
+            key = tuple((b, json.dumps(lookup(run, run["params"], b))) for b in fit.by)
+            xv = [lookup(run, run["params"], k) for k in xkeys]
+            yv = lookup(run, run["params"], fit.y)
+            if yv is None or any(v is None for v in xv) or yv <= 0 or any(v <= 0 for v in xv):
+                continue
+            groups.setdefault(key, []).append((xv, yv))
+        for key, rows in groups.items():
+            if len(rows) < len(xkeys) + 1:
+                continue
+            xs = np.array([r[0] for r in rows]).T
+            ys = np.array([r[1] for r in rows])
+            if np.any(np.ptp(xs, axis=1) == 0):
+                continue
+            exps, c = fit_power_law(xs, ys)
+            out.append({"what": fit.name, "y": fit.y, "x": xkeys, "by": {b: json.loads(v) for b, v in key},
+                        "value": exps[0] if len(exps) == 1 else exps, "intercept": c,
+                        "data": {"x": xs.tolist(), "y": ys.tolist()}})
+    return out
+
+
+def _params_match(a: dict, b: dict) -> bool:
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def run_sweep(scene: Scene, folder: Path, info: dict, resume: bool = False, quiet: bool = False) -> dict:
+    """Run every combination into folder/runs/<i>/; a failed run is recorded and the others go on."""
+    from .runner import run_single
+
+    combos = list(expand_sweep(scene))
+    runs, failures = [], []
+    t0 = time.perf_counter()
+    for index, (params, sub) in enumerate(combos):
+        run_dir = folder / "runs" / f"{index:03d}"
+        done = run_dir / "metrics.json"
+        if resume and done.is_file():
+            old = json.loads(done.read_text())
+            if old.get("status") == "ok" and _params_match(old.get("params", {}), params):
+                runs.append(old)
+                continue
+        run_dir.mkdir(parents=True, exist_ok=True)
+        label = ", ".join(f"{k}={v}" for k, v in params.items())
+        if not quiet:
+            print(f"[{scene.name}] run {index + 1}/{len(combos)}: {label}", flush=True)
+        try:
+            m = run_single(sub, run_dir, info, quiet=quiet)
+        except SceneError as exc:
+            m = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
+            m = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        m["params"], m["folder"] = params, str(run_dir.relative_to(folder))
+        write_json(done, m)
+        from .report import write_report
+
+        write_report(run_dir, m)
+        runs.append(m)
+        if m["status"] != "ok":
+            failures.append({"index": index, "params": params, "error": m.get("error")})
+    metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
+               "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
+               "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
+               "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs)}
+    if scene.study:
+        from .studies import run_study
+
+        metrics["study"] = run_study(scene.study, scene, runs, folder)
+    return metrics
