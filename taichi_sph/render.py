@@ -24,29 +24,47 @@ def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
     return path
 
 
-def plot_cloud(x: np.ndarray, fixed: np.ndarray, values: np.ndarray | None, path: str | Path, title: str = "",
+def draw_cloud(ax, fig, x: np.ndarray, fixed: np.ndarray, values: np.ndarray | None, title: str = "",
                label: str = "", cmap: str = "viridis", vmin: float | None = None, vmax: float | None = None,
-               size: float | None = None) -> Path:
-    """Scatter the moving nodes coloured by ``values`` (one per node) and the fixed nodes in grey crosses.
+               size: float | None = None) -> None:
+    """Scatter the moving nodes coloured by ``values`` (one per node) and the fixed nodes as grey crosses.
 
     3D clouds are drawn as their (x, y) projection.
     """
     x = np.asarray(x)
     fixed = np.asarray(fixed, bool)
     moving = ~fixed
-    n = len(x)
-    s = size if size is not None else max(0.5, min(30.0, 12000.0 / max(n, 1)))
-    fig, ax = plt.subplots(figsize=(6.4, 5.6))
-    ax.scatter(x[fixed, 0], x[fixed, 1], s=s * 0.8, c="0.6", marker="x", linewidths=0.6, label="fixed")
+    s = size if size is not None else max(0.5, min(30.0, 12000.0 / max(len(x), 1)))
+    ax.scatter(x[fixed, 0], x[fixed, 1], s=s * 0.8, c="0.6", marker="x", linewidths=0.6)
     if values is None:
-        ax.scatter(x[moving, 0], x[moving, 1], s=s, c="tab:blue", label="moving")
+        ax.scatter(x[moving, 0], x[moving, 1], s=s, c="tab:blue")
     else:
         sc = ax.scatter(x[moving, 0], x[moving, 1], s=s, c=np.asarray(values)[moving], cmap=cmap, vmin=vmin, vmax=vmax)
-        fig.colorbar(sc, ax=ax, label=label)
+        fig.colorbar(sc, ax=ax, label=label, shrink=0.8)
     ax.set_aspect("equal")
-    ax.set_title(title, fontsize=10)
+    ax.set_title(title, fontsize=9)
     ax.set_xlabel("x")
     ax.set_ylabel("y")
+
+
+def plot_cloud(x: np.ndarray, fixed: np.ndarray, values: np.ndarray | None, path: str | Path, title: str = "",
+               **style) -> Path:
+    """One cloud picture (see :func:`draw_cloud` for the style keywords)."""
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    draw_cloud(ax, fig, x, fixed, values, title, **style)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_cloud_panels(x: np.ndarray, fixed: np.ndarray, panels: list[tuple[str, np.ndarray, str]],
+                      path: str | Path, suptitle: str = "") -> Path:
+    """Several colourings of one cloud side by side: panels = [(title, values, colour-bar label), ...]."""
+    k = len(panels)
+    fig, axes = plt.subplots(1, k, figsize=(5.2 * k, 4.8), squeeze=False)
+    for ax, (title, values, label) in zip(axes[0], panels):
+        draw_cloud(ax, fig, x, fixed, values, title, label=label)
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
 

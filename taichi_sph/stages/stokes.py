@@ -7,7 +7,7 @@ import numpy as np
 from ..errors import RunError
 from ..operators import stokes_stats
 from ..output import save_fields
-from ..render import plot_cloud
+from ..render import plot_cloud_panels
 
 
 def run(ctx, cfg) -> dict:
@@ -23,11 +23,11 @@ def run(ctx, cfg) -> dict:
         out[g] = stokes_stats(vec, cloud.moving)
         norm = np.linalg.norm(vec, axis=1)
         fields[f"stokes_{g}"] = norm
-        if ctx.outputs.image:
-            s = out[g]
-            plot_cloud(x, cloud.arrays.fixed, norm, ctx.folder / f"stokes_{g}.png",
-                       title=f"{ctx.scene.name}: |grad*1| ({g}); mean {s['mean']:.3g}, max {s['max']:.3g}",
-                       label=f"|grad*1| ({g})")
+    if ctx.outputs.image:
+        panels = [(f"{g}: mean {out[g]['mean']:.3g}, max {out[g]['max']:.3g}", fields[f"stokes_{g}"], "|grad*1|")
+                  for g in cfg.gradients]
+        plot_cloud_panels(x, cloud.arrays.fixed, panels, ctx.folder / "stokes.png",
+                          suptitle=f"{ctx.scene.name}: Stokes default |grad*1| ({cloud.arrays.n_interior} moving nodes, grey x: fixed)")
     if ctx.outputs.fields:
         save_fields(ctx.folder, x=x, fixed=cloud.arrays.fixed, volume=cloud.arrays.volume, **fields)
     return out

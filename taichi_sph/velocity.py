@@ -1,0 +1,99 @@
+"""Prescribed velocity fields v(x, t) for node advection (paper eq. 22-23), as Taichi functions.
+
+A field is a ``@ti.func`` ``f(x, t, p)`` returning a vector of the cloud's dimension, where ``p`` is a
+4-vector of parameters (``p[0]`` the amplitude U, ``p[1:]`` free for the field). Register one in a few
+lines::
+
+    @register("shear", dims=(2,), max_speed=lambda amplitude: amplitude)
+    @ti.func
+    def shear(x, t, p):
+        return p[0] * ti.Vector([x[1] - 0.5, 0.0])
+
+The advection (``taichi_sph.advect``) multiplies v by -1 after ``reverse_at`` (the time reversal of the
+paper's figures 10-16); fields themselves need not know about it. Coordinates are physical: the
+fields below have zero normal velocity on the walls of the unit box (and of any box with integer
+corners).
+"""
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import taichi as ti
+
+PI = math.pi
+N_PARAMS = 4   # length of the parameter vector p handed to every field
+
+
+@dataclass(frozen=True)
+class VelocityField:
+    """A registered field: its Taichi function, the dimensions it supports and a bound on |v|."""
+
+    name: str
+    func: Callable          # @ti.func f(x, t, p) -> vector
+    dims: tuple             # dimensions the field is defined in
+    max_speed: Callable     # amplitude -> sup |v| over the box (the CFL bound of dt: auto uses it)
+    doc: str
+
+
+FIELDS: dict[str, VelocityField] = {}
+
+
+def register(name: str, dims: tuple = (2,), max_speed: Callable | None = None):
+    """Decorator: add a ``@ti.func f(x, t, p)`` to the registry under ``name``."""
+
+    def wrap(func):
+        FIELDS[name] = VelocityField(name=name, func=func, dims=tuple(dims),
+                                     max_speed=max_speed or (lambda amplitude: abs(amplitude)),
+                                     doc=(getattr(func, "__doc__", None) or "").strip())
+        return func
+
+    return wrap
+
+
+def get(name: str, dim: int) -> VelocityField:
+    """The field called ``name``; ValueError naming the known fields, or the dimensions it supports."""
+    if name not in FIELDS:
+        raise ValueError(f"advect.velocity.name: expected one of {', '.join(sorted(FIELDS))}, got {name!r}")
+    field = FIELDS[name]
+    if dim not in field.dims:
+        raise ValueError(f"advect.velocity.name: {name!r} is defined for dim {list(field.dims)}, the scene has dim {dim}")
+    return field
+
+
+@register("taylor_green", dims=(2,), max_speed=lambda amplitude: abs(amplitude))
+@ti.func
+def taylor_green(x, t, p):
+    """Taylor-Green vortex v = U (sin pi x cos pi y, -cos pi x sin pi y) (paper section 3, figure 10)."""
+    return p[0] * ti.Vector([ti.sin(PI * x[0]) * ti.cos(PI * x[1]), -ti.cos(PI * x[0]) * ti.sin(PI * x[1])])
+
+
+@register("taylor_green_3d", dims=(3,), max_speed=lambda amplitude: 2.0 * abs(amplitude))
+@ti.func
+def taylor_green_3d(x, t, p):
+    """3D Taylor-Green cell U (sin pi x cos pi y cos pi z, cos pi x sin pi y cos pi z, -2 cos pi x cos pi y sin pi z).
+
+    Divergence-free (1 + 1 - 2 = 0) with zero normal velocity on the walls of the unit cube.
+    """
+    sx, sy, sz = ti.sin(PI * x[0]), ti.sin(PI * x[1]), ti.sin(PI * x[2])
+    cx, cy, cz = ti.cos(PI * x[0]), ti.cos(PI * x[1]), ti.cos(PI * x[2])
+    return p[0] * ti.Vector([sx * cy * cz, cx * sy * cz, -2.0 * cx * cy * sz])
+
+
+@register("deformation_3d", dims=(3,), max_speed=lambda amplitude: 2.0 * abs(amplitude))
+@ti.func
+def deformation_3d(x, t, p):
+    """LeVeque's 3D deformation U (2 sin^2 pi x sin 2pi y sin 2pi z, -sin 2pi x sin^2 pi y sin 2pi z, -sin 2pi x sin 2pi y sin^2 pi z).
+
+    Divergence-free, zero normal velocity on the unit cube's walls; strongly stretching.
+    """
+    sx, sy, sz = ti.sin(PI * x[0]), ti.sin(PI * x[1]), ti.sin(PI * x[2])
+    s2x, s2y, s2z = ti.sin(2 * PI * x[0]), ti.sin(2 * PI * x[1]), ti.sin(2 * PI * x[2])
+    return p[0] * ti.Vector([2.0 * sx * sx * s2y * s2z, -s2x * sy * sy * s2z, -s2x * s2y * sz * sz])
+
+
+@register("rotation", dims=(2,), max_speed=lambda amplitude: abs(amplitude) * math.sqrt(0.5))
+@ti.func
+def rotation(x, t, p):
+    """Rigid rotation about (0.5, 0.5) with angular speed U: v = U (-(y - 1/2), x - 1/2) (an exact-return check)."""
+    return p[0] * ti.Vector([-(x[1] - 0.5), x[0] - 0.5])

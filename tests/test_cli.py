@@ -1,0 +1,74 @@
+"""End-to-end: the command line runs a scene, writes metrics.json/report.md/PNG, and maps errors to exit codes."""
+
+import json
+import subprocess
+import sys
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import yaml
+
+from taichi_sph.cli import main
+from taichi_sph.layouts import make_cloud
+from taichi_sph.cloud import Cloud
+from taichi_sph.operators import Operators
+
+SCENE = {"name": "small", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64", "seed": 3},
+         "cloud": {"layout": "halton", "n": 400, "boundary_layers": 2},
+         "kernel": {"name": "wendland_c2", "h_factor": 1.2}, "stokes": {"gradients": ["class", "r0", "r1"]},
+         "outputs": {"image": True, "fields": True}}
+
+
+def write_scene(tmp_path, data, name="scene.yaml"):
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_run_writes_metrics_report_and_a_real_image(tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", str(write_scene(tmp_path, SCENE)), "--out", str(out), "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "ok" and m["error"] is None and m["arch"] == "cpu" and m["precision"] == "f64"
+    assert {"cloud", "stokes", "total"} <= set(m["timings"])
+    assert m["cloud"]["n_interior"] == 400 and m["cloud"]["h"] == pytest.approx(1.2 * 0.05)
+    # the reported Stokes defaults are those of the same cloud recomputed independently of the run
+    arrays = make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=3)
+    ops = Operators(Cloud(arrays))
+    ops.cloud.rebuild()
+    for g in ("class", "r0", "r1"):
+        s = np.linalg.norm(ops.stokes_default(g)[~arrays.fixed], axis=1)
+        assert m["stokes"][g]["mean"] == pytest.approx(s.mean(), rel=1e-12)   # same sums, same order: round-off
+        assert m["stokes"][g]["max"] == pytest.approx(s.max(), rel=1e-12)
+        assert m["stokes"][g]["rms"] == pytest.approx(np.sqrt(np.mean(s**2)), rel=1e-12)
+    # r0* 1 = 2 class* 1 holds through the whole pipeline
+    assert m["stokes"]["r0"]["mean"] == pytest.approx(2 * m["stokes"]["class"]["mean"], rel=1e-12)
+    img = iio.imread(out / "stokes.png")
+    assert img.ndim == 3 and len(np.unique(img.reshape(-1, img.shape[-1]), axis=0)) > 10
+    fields = np.load(out / "fields.npz")
+    assert fields["x"].shape == (arrays.n_total, 2) and fields["stokes_class"].shape == (arrays.n_total,)
+    assert "| class |" in (out / "report.md").read_text()
+    assert not (tmp_path / "run.staging").exists()
+
+
+def test_bad_scene_exits_2_naming_the_key(tmp_path, capsys):
+    bad = dict(SCENE, cloud={"layout": "halton", "nn": 400})
+    assert main(["run", str(write_scene(tmp_path, bad)), "--out", str(tmp_path / "o")]) == 2
+    assert "cloud.nn: unknown key; did you mean cloud.n?" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_validate_runs_without_taichi(tmp_path):
+    path = write_scene(tmp_path, SCENE)
+    code = ("import sys; from taichi_sph.cli import main; rc = main(['validate', sys.argv[1]]); "
+            "assert 'taichi' not in sys.modules, 'validate imported taichi'; sys.exit(rc)")
+    res = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "stages stokes" in res.stdout
+
+
+def test_console_script_exit_codes(tmp_path):
+    bad = write_scene(tmp_path, dict(SCENE, kernel={"name": "gauss"}), "bad.yaml")
+    res = subprocess.run(["taichi-sph", "validate", str(bad)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "kernel.name" in res.stderr
