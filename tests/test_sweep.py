@@ -1,0 +1,81 @@
+"""Sweep expansion (product and zipped keys) and the power-law fits of gathered runs."""
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from taichi_sph.cli import main
+from taichi_sph.errors import SceneError
+from taichi_sph.scene import FitConfig, expand_sweep, parse_scene
+from taichi_sph.sweep import compute_fits, fit_power_law
+
+
+def test_product_and_zipped_keys():
+    scene = parse_scene({"relax": {}, "diffusion": {}, "sweep": {
+        "cloud.n": [100, 400],
+        "relax.threshold": [None, 1.0, 0.3],
+        "relax.gradient,diffusion.gradient": [["class", "class"], ["r1", "r1"]]}})
+    combos = list(expand_sweep(scene))
+    assert len(combos) == 2 * 3 * 2
+    for params, sub in combos:
+        assert sub.cloud.n == params["cloud.n"]
+        assert sub.relax.gradient == sub.diffusion.gradient == params["diffusion.gradient"]
+        assert ("relax" in sub.stages()) == (params["relax.threshold"] is not None)
+    assert len({json.dumps(p, sort_keys=True) for p, _ in combos}) == 12
+
+
+@pytest.mark.parametrize("sweep, needle", [
+    ({"cloud.nx": [1, 2]}, "sweep.cloud.nx: no such scene key; did you mean cloud.n?"),
+    ({"cloud.n": []}, "sweep.cloud.n: expected a non-empty list"),
+    ({"relax.gradient,diffusion.gradient": [["class"]]}, "each value must be a list of 2 values"),
+    ({"cloud.n": [100, -1]}, "cloud.n=-1]: cloud.n: Input should be greater than or equal to 1"),
+])
+def test_bad_sweeps_are_refused_naming_the_key(sweep, needle):
+    with pytest.raises(SceneError) as err:
+        parse_scene({"relax": {}, "diffusion": {}, "sweep": sweep})
+    assert needle in str(err.value)
+
+
+def test_fit_recovers_known_exponents():
+    rng = np.random.default_rng(0)
+    g, h = rng.uniform(1e-3, 0.3, 30), rng.uniform(0.01, 0.1, 30)
+    s = 2.5 * g**-0.65 * h**0.35
+    exps, c = fit_power_law(np.vstack([g, h]), s)
+    assert exps == pytest.approx([-0.65, 0.35], abs=1e-10)   # exact data: least squares is exact to round-off
+    assert c == pytest.approx(np.log(2.5), abs=1e-10)
+
+
+def test_compute_fits_groups_and_skips_unusable_runs():
+    runs = []
+    for grad, order in (("class", 1.0), ("r1", 2.0)):
+        for dx in (0.1, 0.05, 0.025):
+            runs.append({"status": "ok", "params": {"diffusion.gradient": grad}, "cloud": {"dx": dx},
+                         "diffusion": {"error_l2": 3.0 * dx**order}})
+    runs.append({"status": "failed", "params": {"diffusion.gradient": "r1"}})
+    runs.append({"status": "ok", "params": {"diffusion.gradient": "r1"}, "cloud": {"dx": 0.01},
+                 "diffusion": {"error_l2": 0.0}})   # log of 0: skipped, not -inf
+    fits = compute_fits([FitConfig(name="order", y="diffusion.error_l2", x="cloud.dx", by=["diffusion.gradient"])],
+                        runs)
+    got = {f["by"]["diffusion.gradient"]: f["value"] for f in fits}
+    assert got == pytest.approx({"class": 1.0, "r1": 2.0}, abs=1e-10)
+    assert all(len(f["data"]["y"]) == 3 for f in fits)
+
+
+def test_sweep_run_end_to_end(tmp_path):
+    scene = {"name": "sw", "runtime": {"arch": "cpu"}, "cloud": {"layout": "cartesian", "boundary_layers": 2},
+             "stokes": {"gradients": ["class"]}, "outputs": {"image": False, "plots": False},
+             "sweep": {"cloud.layout,cloud.n": [["halton", 100], ["halton", 400], ["halton", 1600]]},
+             "fits": [{"name": "growth", "y": "stokes.class.mean", "x": "cloud.dx"}]}
+    path = tmp_path / "sw.yaml"
+    path.write_text(yaml.safe_dump(scene))
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert [r["params"]["cloud.n"] for r in m["runs"]] == [100, 400, 1600]
+    for r in m["runs"]:
+        sub = json.loads((tmp_path / "out" / r["folder"] / "metrics.json").read_text())
+        assert sub["stokes"] == r["stokes"]
+    # on Halton clouds the class Stokes default grows as dx shrinks (worst case O(1/h), paper §2.4)
+    (fit,) = m["fits"]
+    assert fit["value"] < -0.5
