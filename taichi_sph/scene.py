@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import difflib
 import itertools
+import re
 from pathlib import Path
 from typing import Any, Literal, Optional, Union
 
@@ -23,7 +24,8 @@ STAGES = ("relax", "stokes", "diffusion", "advect")   # the order in which prese
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_default=True)
+    # allow_inf_nan=False: inf/nan are refused for every float key (a NaN must never enter a run)
+    model_config = ConfigDict(extra="forbid", validate_default=True, allow_inf_nan=False)
 
 
 class RuntimeConfig(Section):
@@ -52,12 +54,13 @@ class CloudConfig(Section):
     def _file(self):
         if self.layout == "file":
             if not self.path:
-                raise ValueError("layout: file needs cloud.path (an .npz with x, volume, fixed)")
+                raise ValueError("cloud.path: required for layout: file (an .npz with x, volume, fixed); got none")
             for key in ("n", "boundary_layers"):
                 if key in self.model_fields_set:
-                    raise ValueError(f"cloud.{key} is set by the file for layout: file; remove it")
+                    raise ValueError(f"cloud.{key}: set by the file for layout: file (got {getattr(self, key)!r}); "
+                                     "remove it")
         elif self.path is not None:
-            raise ValueError(f"cloud.path is only used with layout: file (layout is {self.layout})")
+            raise ValueError(f"cloud.path: only used with layout: file (got {self.path!r} with layout: {self.layout})")
         return self
 
 
@@ -166,9 +169,10 @@ class Scene(Section):
             if any(hi <= lo for lo, hi in zip(*dom)):
                 raise ValueError(f"cloud.domain: every upper bound must exceed its lower bound, got {dom}")
         if self.advect is not None and self.dim != 2 and self.advect.velocity.name == "taylor_green":
-            raise ValueError("advect.velocity.name: taylor_green is a 2D field; use a 3D field for dim: 3")
+            raise ValueError(f"advect.velocity.name: taylor_green is a 2D field (got dim: {self.dim}); "
+                             "use a 3D field for dim: 3")
         if not self.sweep and self.fits:
-            raise ValueError("fits need a sweep")
+            raise ValueError(f"fits: need a sweep (got {len(self.fits)} fits and no sweep)")
         return self
 
     def stages(self) -> list[str]:
@@ -214,54 +218,103 @@ def _known_keys(model: type[BaseModel], loc: tuple) -> list[str]:
     return list(model.model_fields) if model is not None else []
 
 
+_TAG = re.compile(r"(literal|list|dict|tuple|set|union|nullable|function-\w+)\[.*\]|int|float|str|bool|none")
+_KEYED = re.compile(r"^[A-Za-z_][\w.\[\]]*: ")   # a message that starts with its own key path
+MAX_SWEEP_RUNS = 10000   # a sweep with more combinations is refused (a typo would otherwise hang validate)
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _dotted(loc: tuple) -> str:
+    out = ""
+    for p in loc:
+        out += f"[{p}]" if isinstance(p, int) and out else (f".{p}" if out else str(p))
+    return out
+
+
 def format_errors(exc: ValidationError, prefix: str = "") -> str:
     """One line per problem: the dotted key, what was given, what was expected."""
-    lines = []
+    grouped: dict[str, list[dict]] = {}
+    lines: list[str] = []
     for err in exc.errors():
-        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and (p.startswith("function-") or
-                                                                          p in ("literal['auto']", "int", "float", "str", "list[str]"))))
-        key = prefix + ".".join(str(p) for p in loc)
+        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and _TAG.fullmatch(p)))
+        key = prefix + _dotted(loc)
         if err["type"] == "extra_forbidden":
             known = _known_keys(Scene, loc)
             near = difflib.get_close_matches(str(loc[-1]), known, n=1, cutoff=0.5)
-            parent = ".".join(str(p) for p in loc[:-1])
+            parent = _dotted(loc[:-1])
             hint = f"; did you mean {prefix}{parent + '.' if parent else ''}{near[0]}?" if near else \
-                f"; known keys: {', '.join(known)}"
+                (f"; known keys: {', '.join(known)}" if known else "")
             lines.append(f"{key}: unknown key{hint}")
-        else:
-            msg = err["msg"].removeprefix("Value error, ")
-            given = f" (got {err['input']!r})" if "input" in err and not isinstance(err["input"], dict) else ""
+            continue
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "value_error" and _KEYED.match(msg):   # a cross-key rule names its own key
+            lines.append(prefix + msg)
+            continue
+        grouped.setdefault(key, []).append(dict(err, msg=msg))
+    for key, errs in grouped.items():
+        msgs = list(dict.fromkeys(e["msg"] for e in errs))
+        if len(msgs) > 1 and all(m.startswith("Input should be ") for m in msgs):   # the branches of a union
+            msgs = ["Input should be " + " or ".join(m.removeprefix("Input should be ") for m in msgs)]
+        err = errs[0]
+        given = f" (got {_short(err['input'])})" if "input" in err and not isinstance(err["input"], dict) else ""
+        for msg in msgs:
             lines.append(f"{key}: {msg}{given}" if key else f"{msg}{given}")
-    seen, out = set(), []
-    for line in lines:
-        if line not in seen:
-            seen.add(line)
-            out.append(line)
-    return "\n".join(out)
+    return "\n".join(dict.fromkeys(lines))
 
 
-def parse_scene(data: Any, name: str = "scene", prefix: str = "") -> Scene:
-    """Validate a scene mapping; raise SceneError naming every bad key."""
+def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
+    """A relative cloud.path is read from the scene file's folder (else the current folder); it must exist."""
+    if scene.cloud.layout != "file" or not scene.cloud.path:
+        return
+    given = Path(scene.cloud.path).expanduser()
+    candidates = [given] if given.is_absolute() else ([base / given] if base is not None else []) + [given]
+    for c in candidates:
+        if c.is_file():
+            scene.cloud.path = str(c)
+            return
+    where = " or ".join(str(c.parent) for c in candidates)
+    raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
+
+
+def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | None = None) -> Scene:
+    """Validate a scene mapping; raise SceneError naming every bad key.
+
+    Validation is strict (a bool is not a number, "5" is not an int, inf/nan are refused); ``base`` is
+    the folder a relative ``cloud.path`` is read from (the scene file's).
+    """
     if not isinstance(data, dict):
-        raise SceneError(f"{prefix or 'scene'}: expected a mapping of sections, got {type(data).__name__}")
+        raise SceneError(f"{prefix or 'scene'}: expected a mapping of sections, got {type(data).__name__} "
+                         f"{_short(data)}")
     data = dict(data)
     for stage in STAGES:   # a section given without a value runs with its defaults
         if stage in data and data[stage] is None:
             data[stage] = {}
     try:
-        scene = Scene.model_validate(data)
+        scene = Scene.model_validate(data, strict=True)
     except ValidationError as exc:
         raise SceneError(format_errors(exc, prefix)) from None
     if scene.name is None:
         scene.name = name
+    _resolve_path(scene, base, prefix)
+    scene._base = base
     if scene.sweep:
+        count = 1
+        for keys, rows in sweep_axes(scene.sweep):
+            count *= len(rows)
+        if count > MAX_SWEEP_RUNS:
+            raise SceneError(f"sweep: {count} combinations (got {len(scene.sweep)} keys); "
+                             f"expected at most {MAX_SWEEP_RUNS} runs")
         for _ in expand_sweep(scene, data):   # every combination must validate too
             pass
     return scene
 
 
 def load_scene(path: str | Path) -> Scene:
-    """Read and validate a YAML scene file."""
+    """Read and validate a YAML scene file (a relative cloud.path is read from the file's folder)."""
     path = Path(path)
     if not path.is_file():
         raise SceneError(f"{path}: no such scene file")
@@ -269,7 +322,9 @@ def load_scene(path: str | Path) -> Scene:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise SceneError(f"{path}: not valid YAML ({exc})") from None
-    scene = parse_scene(data if data is not None else {}, name=path.stem)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read the scene file ({exc})") from None
+    scene = parse_scene(data if data is not None else {}, name=path.stem, base=path.parent)
     scene._raw = data if data is not None else {}
     scene._path = path
     return scene
@@ -348,4 +403,5 @@ def expand_sweep(scene: Scene, raw: dict | None = None):
                 _set_dotted(data, k, v)
         data["name"] = scene.name
         label = ", ".join(f"{k}={v}" for k, v in params.items())
-        yield params, parse_scene(data, name=scene.name, prefix=f"sweep[{label}]: ")
+        yield params, parse_scene(data, name=scene.name, prefix=f"sweep[{label}]: ",
+                                  base=getattr(scene, "_base", None))

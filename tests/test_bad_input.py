@@ -1,0 +1,258 @@
+"""Bad input: every malformed scene is refused with a message naming the key, the value and what was expected.
+
+Static checks (``taichi-sph validate``) never start Taichi; cross-key rules; every shipped scene
+validates; a property-based test throws random malformed scenes at the command line.
+"""
+
+import math
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from taichi_sph.cli import main
+from taichi_sph.errors import SceneError
+from taichi_sph.scene import MAX_SWEEP_RUNS, load_scene, parse_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = sorted((ROOT / "scenes").rglob("*.yaml"))
+
+
+def write(tmp_path, data, name="scene.yaml"):
+    path = Path(tmp_path) / name
+    path.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    return path
+
+
+# (scene, the exact line the user reads): the key path, the value given, what was expected
+CASES = [
+    ({"cloud": {"nn": 3}}, "cloud.nn: unknown key; did you mean cloud.n?"),
+    ({"kernal": {}}, "kernal: unknown key; did you mean kernel?"),
+    ({"advect": {"velocity": {"nam": "x"}}}, "advect.velocity.nam: unknown key; did you mean advect.velocity.name?"),
+    ({"relax": {"zzz": 1}}, "relax.zzz: unknown key; known keys: gradient, threshold"),
+    ({"cloud": {"n": -5}}, "cloud.n: Input should be greater than or equal to 1 (got -5)"),
+    ({"cloud": {"n": "many"}}, "cloud.n: Input should be a valid integer (got 'many')"),
+    ({"cloud": {"n": True}}, "cloud.n: Input should be a valid integer (got True)"),
+    ({"cloud": {"n": 2.5}}, "cloud.n: Input should be a valid integer (got 2.5)"),
+    ({"cloud": {"layout": "hex"}},
+     "cloud.layout: Input should be 'cartesian', 'halton', 'jittered', 'random' or 'file' (got 'hex')"),
+    ({"cloud": {"boundary_layers": -1}},
+     "cloud.boundary_layers: expected a non-negative number of layers or 'auto' (got -1)"),
+    ({"cloud": {"boundary_layers": "lots"}}, "cloud.boundary_layers: Input should be 'auto' or a valid integer (got 'lots')"),
+    ({"cloud": {"jitter": 2}}, "cloud.jitter: Input should be less than or equal to 1 (got 2)"),
+    ({"cloud": {"domain": [[0, 0], [1]]}}, "cloud.domain: expected [[lo x 2], [hi x 2]], got [[0.0, 0.0], [1.0]]"),
+    ({"cloud": {"domain": [[0, 0], [0, 1]]}}, "cloud.domain: every upper bound must exceed its lower bound"),
+    ({"cloud": 5}, "cloud: Input should be a valid dictionary or instance of CloudConfig (got 5)"),
+    ({"dim": 4}, "dim: Input should be 2 or 3 (got 4)"),
+    ({"kernel": {"name": "gauss"}},
+     "kernel.name: Input should be 'wendland_c2', 'cubic_spline' or 'quintic_spline' (got 'gauss')"),
+    ({"kernel": {"h": -1}}, "kernel.h: Input should be greater than 0 (got -1)"),
+    ({"kernel": {"h_factor": math.nan}}, "kernel.h_factor: Input should be a finite number (got nan)"),
+    ({"kernel": {"h_factor": math.inf}}, "kernel.h_factor: Input should be a finite number (got inf)"),
+    ({"runtime": {"precision": "f16"}}, "runtime.precision: Input should be 'f32' or 'f64' (got 'f16')"),
+    ({"runtime": {"arch": "tpu"}}, "runtime.arch: Input should be 'auto', 'cpu', 'cuda' or 'vulkan' (got 'tpu')"),
+    ({"relax": {"step": -1}}, "relax.step: expected 'auto' or a positive number (got -1)"),
+    ({"relax": {"step": "big"}}, "relax.step: Input should be 'auto' or a valid number (got 'big')"),
+    ({"relax": {"gradient": "r2"}}, "relax.gradient: Input should be 'class', 'r0' or 'r1' (got 'r2')"),
+    ({"advect": {"dt": 0}}, "advect.dt: expected 'auto' or a positive number (got 0)"),
+    ({"advect": {"t_end": math.inf}}, "advect.t_end: Input should be a finite number (got inf)"),
+    ({"stokes": {"gradients": []}}, "stokes.gradients: List should have at least 1 item after validation, not 0"),
+    ({"stokes": {"gradients": "class"}}, "stokes.gradients: Input should be a valid list (got 'class')"),
+    ({"stokes": {"gradients": ["class", "r3"]}}, "stokes.gradients[1]: Input should be 'class', 'r0' or 'r1' (got 'r3')"),
+    ({"outputs": {"image": 1}}, "outputs.image: Input should be a valid boolean (got 1)"),
+    ({"outputs": {"vtk": True}}, "outputs.vtk: VTK output is not implemented yet; set outputs.vtk: false (got True)"),
+    ({"name": 5}, "name: Input should be a valid string (got 5)"),
+    # cross-key rules
+    ({"cloud": {"layout": "file"}}, "cloud.path: required for layout: file (an .npz with x, volume, fixed); got none"),
+    ({"cloud": {"layout": "halton", "path": "a.npz"}},
+     "cloud.path: only used with layout: file (got 'a.npz' with layout: halton)"),
+    ({"fits": [{"name": "a", "y": "b", "x": "c"}]}, "fits: need a sweep (got 1 fits and no sweep)"),
+    ({"dim": 3, "advect": {}}, "advect.velocity.name: taylor_green is a 2D field (got dim: 3)"),
+    # sweeps: keys must exist, values must be lists, every combination must validate
+    ({"sweep": {"cloud.nn": [1, 2]}}, "sweep.cloud.nn: no such scene key; did you mean cloud.n?"),
+    ({"sweep": {"cloud.n": 5}}, "sweep.cloud.n: Input should be a valid list (got 5)"),
+    ({"sweep": {"cloud.n": [10, -1]}}, "sweep[cloud.n=-1]: cloud.n: Input should be greater than or equal to 1 (got -1)"),
+    ({"sweep": {"cloud.n.x": [1]}}, "sweep.cloud.n.x: cloud.n has no sub-keys"),
+    ({"sweep": {"outputs.image": [True]}}, "sweep.outputs.image: outputs cannot be swept"),
+    ({"sweep": {"cloud.n,relax.gradient": [[4, "class", 3]]}},
+     "sweep.cloud.n,relax.gradient: each value must be a list of 2 values, got [4, 'class', 3]"),
+    ({"sweep": {k: list(range(1, 12)) for k in ("cloud.n", "kernel.h_factor", "cloud.jitter", "dim", "kernel.h")}},
+     "sweep: 161051 combinations (got 5 keys); expected at most 10000 runs"),
+    ([1, 2], "scene: expected a mapping of sections, got list [1, 2]"),
+]
+
+
+@pytest.mark.parametrize("data, line", CASES, ids=[c[1][:40] for c in CASES])
+def test_each_bad_scene_names_key_value_and_expectation(data, line):
+    with pytest.raises(SceneError) as err:
+        parse_scene(data)
+    assert line in str(err.value).splitlines()[0] or line in str(err.value), str(err.value)
+
+
+def test_sweep_limit_is_the_documented_one():
+    assert MAX_SWEEP_RUNS == 10000
+
+
+def test_cli_validate_prints_every_bad_key_and_exits_2(tmp_path, capsys):
+    path = write(tmp_path, {"cloud": {"nn": 3, "layout": "hex"}, "kernel": {"h": -1}})
+    assert main(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: invalid" in err
+    for line in ("cloud.nn: unknown key; did you mean cloud.n?", "cloud.layout: Input should be 'cartesian'",
+                 "kernel.h: Input should be greater than 0 (got -1)"):
+        assert line in err
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("cloud: {n: 3\n", "not valid YAML"),
+    ("- 1\n- 2\n", "scene: expected a mapping of sections, got list"),
+    ("just a string\n", "scene: expected a mapping of sections, got str"),
+])
+def test_unparseable_files_exit_2(tmp_path, capsys, text, needle):
+    path = write(tmp_path, text)
+    assert main(["validate", str(path)]) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_binary_and_missing_files_exit_2(tmp_path, capsys):
+    binary = tmp_path / "bin.yaml"
+    binary.write_bytes(b"\xff\xfe\x00\x81garbage")
+    assert main(["validate", str(binary)]) == 2
+    assert main(["validate", str(tmp_path / "nope.yaml")]) == 2
+    assert main(["run", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read the scene file" in err or "not valid YAML" in err
+    assert "nope.yaml: no such scene file" in err
+
+
+def test_empty_file_is_the_default_scene(tmp_path, capsys):
+    path = write(tmp_path, "", "empty.yaml")
+    assert main(["validate", str(path)]) == 0
+    assert "empty: stages cloud only" in capsys.readouterr().out
+
+
+def test_relative_cloud_path_is_read_from_the_scene_folder(tmp_path, monkeypatch):
+    sub = tmp_path / "scenes"
+    sub.mkdir()
+    np.savez(sub / "c.npz", x=np.zeros((1, 2)), volume=np.ones(1), fixed=np.zeros(1, bool))
+    path = write(sub, {"cloud": {"layout": "file", "path": "c.npz"}})
+    monkeypatch.chdir(tmp_path)   # the current folder does not hold c.npz: the scene's folder does
+    assert Path(load_scene(path).cloud.path) == sub / "c.npz"
+    bad = write(sub, {"cloud": {"layout": "file", "path": "missing.npz"}}, "bad.yaml")
+    with pytest.raises(SceneError, match=r"cloud.path: no such file \(got 'missing.npz'; looked in .*scenes or \.\)"):
+        load_scene(bad)
+
+
+def test_file_layout_refuses_n_and_boundary_layers(tmp_path):
+    np.savez(tmp_path / "c.npz", x=np.zeros((1, 2)), volume=np.ones(1), fixed=np.zeros(1, bool))
+    for key, value in (("n", 100), ("boundary_layers", 2)):
+        with pytest.raises(SceneError, match=rf"cloud.{key}: set by the file for layout: file \(got {value}\)"):
+            parse_scene({"cloud": {"layout": "file", "path": str(tmp_path / "c.npz"), key: value}})
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[str(p.relative_to(ROOT)) for p in SHIPPED])
+def test_every_shipped_scene_validates(path):
+    scene = load_scene(path)   # raises SceneError naming the key if a shipped scene rots
+    assert scene.name
+
+
+def test_validate_never_imports_taichi():
+    """validate (all shipped scenes plus a bad one) runs the static checks without importing Taichi."""
+    bad = ROOT / "tests" / "_no_such_scene_.yaml"
+    code = ("import sys; from taichi_sph.cli import main; rc = main(['validate', *sys.argv[1:]]); "
+            "bad = [m for m in sys.modules if m == 'taichi' or m.startswith('taichi.')]; "
+            "assert not bad, bad; sys.exit(rc)")
+    res = subprocess.run([sys.executable, "-c", code, *map(str, SHIPPED), str(bad)], capture_output=True,
+                         text=True, timeout=120, cwd=ROOT)
+    assert res.returncode == 2, res.stderr   # 2: the missing file; no AssertionError from the import check
+    assert "AssertionError" not in res.stderr and "Traceback" not in res.stderr
+    assert res.stdout.count(": ok (") == len(SHIPPED)
+
+
+# ---------------------------------------------------------------------------------------------
+# Property-based: random malformed scenes never produce a traceback
+
+KNOWN = {
+    "name": None, "dim": None, "study": None,
+    "runtime": ["arch", "precision", "seed"],
+    "cloud": ["layout", "n", "boundary_layers", "domain", "path", "scramble", "jitter"],
+    "kernel": ["name", "h_factor", "h"],
+    "relax": ["gradient", "threshold", "norm", "max_iterations", "method", "step"],
+    "stokes": ["gradients"],
+    "diffusion": ["gradient", "laplacian", "solution", "solver", "tol"],
+    "advect": ["velocity", "t_end", "gamma", "gradient", "integrator", "dt", "frames_every", "stokes_every"],
+    "outputs": ["image", "plots", "frames", "gif", "fields", "vtk"],
+    "sweep": None, "fits": None,
+}
+words = st.sampled_from(["auto", "class", "r1", "halton", "file", "cartesian", "f32", "max", "rk4", "weak",
+                         "wendland_c2", "taylor_green", "", "nan", "-1", "1e3", "x" * 300])
+scalars = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.integers(),
+                    st.floats(allow_nan=True, allow_infinity=True), words,
+                    st.text(st.characters(codec="utf-8", exclude_categories=("Cs", "Cc")), max_size=8))
+values = st.recursive(scalars, lambda inner: st.lists(inner, max_size=3) |
+                      st.dictionaries(st.one_of(words, st.text(max_size=5), st.integers(0, 9)), inner, max_size=3),
+                      max_leaves=10)
+dotted = st.one_of(
+    st.sampled_from([f"{s}.{k}" for s, ks in KNOWN.items() if ks for k in ks] + list(KNOWN)),
+    st.text("abcdefghijklmnopqrstuvwxyz._,", min_size=0, max_size=12))
+
+
+@st.composite
+def malformed_scenes(draw):
+    scene = {"dim": 2, "cloud": {"layout": "halton", "n": 100}, "stokes": {"gradients": ["class"]}}
+    for _ in range(draw(st.integers(1, 5))):
+        kind = draw(st.sampled_from(["replace", "unknown", "section", "sweep", "nest"]))
+        section = draw(st.sampled_from(list(KNOWN)))
+        if kind == "replace" and KNOWN[section]:
+            sec = scene.setdefault(section, {})
+            if isinstance(sec, dict):
+                sec[draw(st.sampled_from(KNOWN[section]))] = draw(values)
+        elif kind == "unknown":
+            target = scene if draw(st.booleans()) else scene.setdefault(section, {})
+            if isinstance(target, dict):
+                target[draw(st.text("abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=10))] = draw(values)
+        elif kind == "section":
+            scene[section] = draw(values)
+        elif kind == "sweep":
+            scene["sweep"] = draw(st.dictionaries(dotted, st.one_of(st.lists(values, max_size=3), values),
+                                                  max_size=3))
+        else:   # random nesting: wrap a section in a list or a dict
+            if section in scene:
+                scene[section] = draw(st.sampled_from([[scene[section]], {"x": scene[section]}]))
+    return draw(st.one_of(st.just(scene), values)) if draw(st.integers(0, 9)) == 0 else scene
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(malformed_scenes())
+def test_random_malformed_scenes_never_crash(data):
+    # 1. the library: only SceneError, never another exception
+    try:
+        parse_scene(data if data is not None else {})   # an empty file is the default scene
+        valid = True
+    except SceneError as exc:
+        assert str(exc).strip()
+        valid = False
+    # 2. the command line on the YAML file: 0 or 2 and a message, never a traceback
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            text = yaml.safe_dump(data, allow_unicode=True)
+        except yaml.YAMLError:
+            return
+        path = write(tmp, text)
+        import contextlib
+        import io
+
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            rc = main(["validate", str(path)])
+    assert rc in (0, 2)
+    if rc == 2:
+        assert "invalid" in err.getvalue() and len(err.getvalue().splitlines()) >= 2
+    else:
+        assert valid or yaml.safe_load(text) != data   # a YAML round trip may change a value (e.g. -0.0)
