@@ -143,7 +143,10 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
         for name in scene.stages():
             ctx.log(f"stage {name}")
             t0 = time.perf_counter()
-            metrics[name] = _stage_module(name).run(ctx, getattr(scene, name))
+            try:
+                metrics[name] = _stage_module(name).run(ctx, getattr(scene, name))
+            except SceneError as exc:   # refusals belong in check(); once a stage computes, a failure is exit 1
+                raise RunError(f"{name}: {exc}") from exc
             metrics["timings"][name] = time.perf_counter() - t0
         metrics["timings"]["total"] = time.perf_counter() - t_total
         metrics["status"] = "ok"
@@ -184,7 +187,10 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
 
     dest = Path(out) if out is not None else Path("outputs") / scene.name
     rt_cfg = scene.runtime
-    rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision, seed=rt_cfg.seed)
+    try:
+        rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision, seed=rt_cfg.seed)
+    except (RuntimeError, ValueError) as exc:   # an arch this machine lacks is a bad argument: exit 2
+        raise SceneError(f"runtime.arch (or --arch): {exc}") from None
     info = {"versions": versions(), "arch": rt.arch, "precision": rt.precision}
     run = RunFolder(dest, resume=resume)
     old_handler = signal.getsignal(signal.SIGTERM)
@@ -196,6 +202,7 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
         signal.signal(signal.SIGTERM, on_term)
     except ValueError:   # not the main thread: no handler, Ctrl-C still works
         old_handler = None
+    metrics = None
     try:
         if scene.sweep:
             from .sweep import run_sweep
@@ -210,6 +217,12 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
         run.commit()
         metrics["folder"] = str(dest)
         return metrics
+    except BaseException as exc:
+        # run_single / run_sweep record their own failures; a failure after they returned (a result that
+        # cannot be written, e.g. NaN, or a commit that fails) must not leave a staging folder that looks whole
+        if metrics is not None and metrics.get("status") == "ok" and run.path.exists():
+            _safe_write(run.path / "metrics.json", dict(metrics, status="failed", error=_describe(exc)))
+        raise
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)

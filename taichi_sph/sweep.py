@@ -70,13 +70,49 @@ def _params_match(a: dict, b: dict) -> bool:
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
+def _failure_record(done: Path, exc: BaseException) -> dict:
+    """The failure record run_single wrote for a run (what finished, the error), or a minimal one."""
+    error = f"{type(exc).__name__}: {exc}"
+    try:
+        old = json.loads(done.read_text())
+        if old.get("status") == "failed":
+            return dict(old, error=error)
+    except (OSError, ValueError):
+        pass
+    return {"status": "failed", "error": error}
+
+
 def run_sweep(scene: Scene, folder: Path, info: dict, resume: bool = False, quiet: bool = False) -> dict:
     """Run every combination into folder/runs/<i>/; a failed run is recorded and the others go on."""
-    from .runner import run_single
-
     combos = list(expand_sweep(scene))
     runs, failures = [], []
     t0 = time.perf_counter()
+    try:
+        _run_all(scene, combos, folder, info, resume, quiet, runs, failures)
+    except BaseException as exc:   # Ctrl-C, SIGTERM: the staging folder says so and lists what finished
+        from .runner import _describe, _safe_write
+
+        _safe_write(folder / "metrics.json", {
+            "name": scene.name, "status": "failed", "error": f"{_describe(exc)} at run {len(runs) + 1}/{len(combos)}",
+            **info, "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
+            "runs": runs, "failures": failures})
+        raise
+    metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
+               "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
+               "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
+               "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs)}
+    if scene.study:
+        from .studies import run_study
+
+        metrics["study"] = run_study(scene.study, scene, runs, folder)
+    return metrics
+
+
+def _run_all(scene: Scene, combos: list, folder: Path, info: dict, resume: bool, quiet: bool, runs: list,
+             failures: list) -> None:
+    """The loop of :func:`run_sweep`: appends each run's metrics to ``runs`` (failures also to ``failures``)."""
+    from .runner import run_single
+
     for index, (params, sub) in enumerate(combos):
         run_dir = folder / "runs" / f"{index:03d}"
         done = run_dir / "metrics.json"
@@ -91,26 +127,20 @@ def run_sweep(scene: Scene, folder: Path, info: dict, resume: bool = False, quie
             print(f"[{scene.name}] run {index + 1}/{len(combos)}: {label}", flush=True)
         try:
             m = run_single(sub, run_dir, info, quiet=quiet)
-        except SceneError as exc:
-            m = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
         except (KeyboardInterrupt, SystemExit):
             raise
-        except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
-            m = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others (SceneError included)
+            m = _failure_record(done, exc)
         m["params"], m["folder"] = params, str(run_dir.relative_to(folder))
-        write_json(done, m)
+        try:
+            write_json(done, m)
+        except ValueError as exc:   # a non-finite result: that run failed, the sweep goes on
+            m = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "timings": m.get("timings"),
+                 "params": params, "folder": m["folder"]}
+            write_json(done, m)
         from .report import write_report
 
         write_report(run_dir, m)
         runs.append(m)
         if m["status"] != "ok":
             failures.append({"index": index, "params": params, "error": m.get("error")})
-    metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
-               "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
-               "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
-               "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs)}
-    if scene.study:
-        from .studies import run_study
-
-        metrics["study"] = run_study(scene.study, scene, runs, folder)
-    return metrics
