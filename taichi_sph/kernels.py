@@ -21,7 +21,7 @@ _SIGMA = {  # normalisation constants times h^d
     ("cubic_spline", 2): 10.0 / (7.0 * math.pi),
     ("cubic_spline", 3): 1.0 / math.pi,
     ("quintic_spline", 2): 7.0 / (478.0 * math.pi),
-    ("quintic_spline", 3): 3.0 / (359.0 * math.pi),
+    ("quintic_spline", 3): 1.0 / (120.0 * math.pi),   # Morris (1996); the 3/(359 pi) of some books integrates to 1.003
 }
 
 
