@@ -1,0 +1,128 @@
+"""The Taichi cell-list neighbour search (cloud.py) against cKDTree, after moves, on clustered clouds, and its refusals."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from taichi_sph.cloud import Cloud
+from taichi_sph.errors import CloudError
+from taichi_sph.layouts import CloudArrays, make_cloud
+
+
+def pair_sets(cloud: Cloud) -> tuple[set, set, np.ndarray]:
+    """(pairs from the cell list, pairs from cKDTree, positions); pairs within 1e-9 R of the support edge are dropped.
+
+    Both sides decide |x_j - x_i| < R in floating point with different roundings; a pair that close to the
+    edge has W = gradW = 0 to 1e-18 relative, so it may be on either side without changing any sum.
+    """
+    x = cloud.positions()
+    count, nbr = cloud.neighbour_lists()
+    i = np.repeat(np.arange(cloud.n), count)
+    j = np.concatenate([nbr[k, :count[k]] for k in range(cloud.n)]) if cloud.n else np.zeros(0, int)
+    ours = np.stack([i, j], axis=1)
+    tree = cKDTree(x).query_pairs(cloud.radius * (1 + 1e-9), output_type="ndarray")
+    tree = np.concatenate([tree, tree[:, ::-1]])
+
+    def keep(p):
+        d = np.linalg.norm(x[p[:, 1]] - x[p[:, 0]], axis=1)
+        return p[np.abs(d - cloud.radius) > 1e-9 * cloud.radius]
+
+    return set(map(tuple, keep(ours))), set(map(tuple, keep(tree))), x
+
+
+def assert_exact(cloud: Cloud) -> None:
+    count, nbr = cloud.neighbour_lists()
+    assert count.max() <= cloud.capacity
+    for k in range(0, cloud.n, max(1, cloud.n // 50)):     # no node listed twice, never itself
+        row = nbr[k, :count[k]]
+        assert len(set(row.tolist())) == len(row) and k not in row
+    ours, tree, _ = pair_sets(cloud)
+    assert ours == tree, f"{len(ours - tree)} extra, {len(tree - ours)} missing pairs"
+
+
+@pytest.mark.parametrize("dim,n", [(2, 900), (3, 1000)])
+@pytest.mark.parametrize("layout", ["halton", "random"])
+def test_cell_list_matches_kdtree(dim, n, layout):
+    """Every pair within R, and only those, in 2D and 3D."""
+    cloud = Cloud(make_cloud(layout, dim, n, [[0.0] * dim, [1.0] * dim], layers=2, seed=1))
+    cloud.rebuild()
+    assert_exact(cloud)
+    assert cloud.max_neighbours > 10
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_brute_force_small(dim):
+    """A tiny cloud against the O(N^2) distance matrix, with a kernel of larger support (quintic, kappa = 3)."""
+    cloud = Cloud(make_cloud("random", dim, 60, [[0.0] * dim, [1.0] * dim], layers=1, seed=4), kernel="quintic_spline")
+    cloud.rebuild()
+    x = cloud.positions()
+    d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
+    want = (d < cloud.radius) & ~np.eye(cloud.n, dtype=bool)
+    count, nbr = cloud.neighbour_lists()
+    got = np.zeros_like(want)
+    for k in range(cloud.n):
+        got[k, nbr[k, :count[k]]] = True
+    assert np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_rebuild_after_moving(dim):
+    """Move the interior nodes (some beyond the initial bounding box) and rebuild: still exact."""
+    arrays = make_cloud("halton", dim, 700, [[0.0] * dim, [1.0] * dim], layers=2, seed=2)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    version = cloud.version
+    rng = np.random.default_rng(0)
+    x = cloud.positions()
+    moving = cloud.moving
+    x[moving] += rng.normal(scale=0.5 * cloud.dx, size=(moving.sum(), dim))
+    x[np.flatnonzero(moving)[:5]] += 0.2      # well outside the grid built at construction: clamped cells
+    cloud.set_positions(x)
+    assert cloud.version > version
+    assert np.allclose(cloud.positions(), x)
+    assert_exact(cloud)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_clustered_cloud_grows_table(dim):
+    """A dense cluster (hundreds of nodes inside one support) forces the table to grow; the result stays exact."""
+    base = make_cloud("halton", dim, 400 if dim == 2 else 1000, [[0.0] * dim, [1.0] * dim], layers=2)
+    probe = Cloud(base)
+    initial_capacity = probe.capacity
+    rng = np.random.default_rng(7)
+    cluster = 0.5 + rng.uniform(-0.15, 0.15, size=(300, dim)) * probe.radius
+    x = np.concatenate([base.x, cluster])
+    arrays = CloudArrays(x=x, volume=np.full(len(x), base.volume[0]), fixed=np.concatenate([base.fixed, np.zeros(300, bool)]),
+                         domain=base.domain, layout="file")
+    cloud = Cloud(arrays, h=probe.h)
+    cloud.rebuild()
+    assert cloud.max_neighbours >= 300 > initial_capacity      # the cluster alone exceeds the first capacity
+    assert cloud.capacity >= cloud.max_neighbours
+    assert_exact(cloud)
+
+
+def test_too_small_h_names_the_lonely_node():
+    """A node with no neighbour within R is reported with its index (h too small for this cloud)."""
+    base = make_cloud("cartesian", 2, 100, [[0.0, 0.0], [1.0, 1.0]], layers=1)    # lattice spacing 0.1
+    cloud = Cloud(base, h=0.02)                             # R = 0.04: no node has a neighbour
+    with pytest.raises(CloudError, match=r"node 0 .*no neighbour"):
+        cloud.rebuild()
+    lonely = len(base.x)
+    x2 = np.concatenate([base.x, [[0.5, 2.0]]])             # one node far from everything, the rest a lattice
+    arrays2 = CloudArrays(x=x2, volume=np.full(len(x2), base.volume[0]), fixed=np.append(base.fixed, True),
+                          domain=base.domain, layout="file")
+    cloud2 = Cloud(arrays2)
+    with pytest.raises(CloudError, match=rf"node {lonely} ") as err:
+        cloud2.rebuild()
+    assert "(1 such nodes)" in str(err.value) and "h is too small" in str(err.value)
+    cloud2.rebuild(require_neighbours=False)                # the check can be skipped explicitly
+    assert cloud2.lonely == 1
+
+
+def test_too_large_h_refused():
+    """An h whose neighbour table would be O(N^2) in memory is refused at construction, naming h."""
+    arrays = make_cloud("halton", 2, 2500, [[0.0, 0.0], [1.0, 1.0]], layers=2)
+    with pytest.raises(CloudError, match=r"O\(N\^2\)"):
+        Cloud(arrays, h=0.5)
+    with pytest.raises(CloudError, match="h"):
+        Cloud(arrays, h=0.0)
