@@ -87,7 +87,8 @@ def real_stability_boundary(tab: Tableau, upper: float = 10.0, resolution: float
     return lo
 
 
-BETA = {name: real_stability_boundary(tab) for name, tab in TABLEAUX.items()}
+# real_stability_boundary(RK4), (DOPRI5) to 1e-6 (recomputed by the tests; not at import: it is slow)
+BETA = {"rk4": 2.785293, "dopri5": 3.306567}
 
 # ---------------------------------------------------------------- Runge-Kutta-Chebyshev (RKC)
 
