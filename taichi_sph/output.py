@@ -113,3 +113,27 @@ def save_fields(folder: str | Path, **arrays: np.ndarray) -> Path:
         np.savez(fh, **merged)
     os.replace(tmp, path)
     return path
+
+
+def write_vtk(folder: str | Path, x: np.ndarray, fixed: np.ndarray, volume: np.ndarray) -> Path:
+    """``folder/cloud.vtu`` (meshio, vertex cells): positions, fixed, volume and every per-node array of fields.npz."""
+    import meshio
+
+    folder = Path(folder)
+    n = len(x)
+    data = {"fixed": np.asarray(fixed, np.int8), "volume": np.asarray(volume, np.float64)}
+    fields = folder / "fields.npz"
+    if fields.is_file():
+        with np.load(fields) as saved:
+            for k in saved.files:
+                a = saved[k]
+                if k != "x" and a.shape[:1] == (n,):
+                    data[k] = a.astype(np.int8) if a.dtype == bool else a   # VTK has no boolean arrays
+    points = np.zeros((n, 3))
+    points[:, : x.shape[1]] = x
+    mesh = meshio.Mesh(points, [("vertex", np.arange(n).reshape(-1, 1))], point_data=data)
+    path = folder / "cloud.vtu"
+    tmp = atomic_target(path)
+    meshio.write(tmp, mesh, file_format="vtu")
+    os.replace(tmp, path)
+    return path

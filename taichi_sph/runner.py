@@ -148,6 +148,10 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
             except SceneError as exc:   # refusals belong in check(); once a stage computes, a failure is exit 1
                 raise RunError(f"{name}: {exc}") from exc
             metrics["timings"][name] = time.perf_counter() - t0
+        if scene.outputs.vtk:
+            from .output import write_vtk
+
+            write_vtk(folder, ctx.cloud.positions(), ctx.cloud.arrays.fixed, ctx.cloud.arrays.volume)
         metrics["timings"]["total"] = time.perf_counter() - t_total
         metrics["status"] = "ok"
         return metrics

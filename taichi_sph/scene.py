@@ -128,14 +128,7 @@ class OutputsConfig(Section):
     frames: bool = False   # frames/*.png of an advection
     gif: bool = False      # an animated GIF of the frames
     fields: bool = False   # fields.npz: positions and per-node results
-    vtk: bool = False      # reserved: VTK output is not implemented yet (refused if true)
-
-    @field_validator("vtk")
-    @classmethod
-    def _vtk(cls, v):
-        if v:
-            raise ValueError("VTK output is not implemented yet; set outputs.vtk: false")
-        return v
+    vtk: bool = False      # cloud.vtu (meshio): final positions, fixed flags, volumes and the saved per-node fields
 
 
 class FitConfig(Section):

@@ -72,3 +72,16 @@ def test_console_script_exit_codes(tmp_path):
     bad = write_scene(tmp_path, dict(SCENE, kernel={"name": "gauss"}), "bad.yaml")
     res = subprocess.run(["taichi-sph", "validate", str(bad)], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "kernel.name" in res.stderr
+
+
+def test_vtk_output_holds_the_cloud_and_its_fields(tmp_path):
+    import meshio
+
+    out = tmp_path / "vtk"
+    scene = dict(SCENE, outputs={"image": False, "fields": True, "vtk": True})
+    assert main(["run", str(write_scene(tmp_path, scene)), "--out", str(out), "--quiet"]) == 0
+    mesh = meshio.read(out / "cloud.vtu")
+    fields = np.load(out / "fields.npz")
+    assert np.array_equal(mesh.points[:, :2], fields["x"])
+    assert np.array_equal(mesh.point_data["stokes_r1"], fields["stokes_r1"])
+    assert mesh.point_data["fixed"].sum() == fields["fixed"].sum() > 0
