@@ -1,0 +1,218 @@
+"""Gradients, duals, the Stokes default and the functional (eq. 5-10, 19-20): exactness, identities, reference.
+
+Round-off scale: a gradient at a node is a sum of ~20-60 terms of size V |gradW| ~ 1/dx, so f64 round-off is
+~1e-15/dx; tolerances below are 1e-10 or 1e-11 times the natural scale, far below any O(1) modelling error.
+"""
+
+import numpy as np
+import pytest
+
+from taichi_sph import reference
+from taichi_sph.cloud import Cloud
+from taichi_sph.kernels import SUPPORT
+from taichi_sph.layouts import CloudArrays, auto_layers, make_cloud
+from taichi_sph.operators import GRADIENTS, Operators, SingularBError
+
+UNIT = [[0.0, 0.0], [1.0, 1.0]]
+
+
+def build(layout="halton", dim=2, n=400, layers=2, kernel="wendland_c2", seed=0):
+    arrays = make_cloud(layout, dim, n, [[0.0] * dim, [1.0] * dim], layers=layers, seed=seed)
+    cloud = Cloud(arrays, kernel=kernel)
+    cloud.rebuild()
+    return cloud, Operators(cloud)
+
+
+@pytest.fixture(scope="module")
+def halton2d():
+    return build("halton", 2, 900)
+
+
+def test_r0_exact_on_constants(halton2d):
+    """grad^R0 c = 0 at every node, boundary included (the f_j - f_i differences vanish exactly)."""
+    cloud, ops = halton2d
+    g = ops.gradient("r0", np.full(cloud.n, 3.7))
+    assert np.abs(g).max() < 1e-12
+    # the class gradient is not zeroth-order consistent: the same test fails for it (the test can fail)
+    assert np.abs(ops.gradient("class", np.full(cloud.n, 3.7))).max() > 1.0
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_r1_exact_on_linear_fields(dim):
+    """grad^R1 (a.x + b) = a at every node, fixed (one-sided) boundary nodes included."""
+    cloud, ops = build("halton", dim, 600 if dim == 2 else 1000)
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=dim), 0.7
+    f = cloud.positions() @ a + b
+    g = ops.gradient("r1", f)
+    # f_j - f_i carries an absolute error ~eps |f| ~ 1e-16, amplified by |B gradW| V ~ 1/dx (x cond B ~ 10):
+    # ~1e-13 |a|; 1e-10 |a| leaves room and still catches any first-order inconsistency (O(1) errors)
+    assert np.abs(g - a).max() < 1e-10 * np.linalg.norm(a)
+    assert np.abs(ops.gradient("r0", f) - a).max() > 1e-2 * np.linalg.norm(a)   # r0 is not exact: can fail
+
+
+@pytest.mark.parametrize("gradient", GRADIENTS)
+@pytest.mark.parametrize("dim", [2, 3])
+def test_dual_identity(gradient, dim):
+    """(grad f, g) + (f, grad* g) = 0 componentwise for f zero on fixed nodes (eq. 3), grad* from eq. 5, 7, 10."""
+    cloud, ops = build("halton", dim, 500 if dim == 2 else 800, seed=3)
+    rng = np.random.default_rng(11)
+    volume = cloud.arrays.volume
+    for _ in range(2):
+        f = rng.normal(size=cloud.n)
+        f[cloud.arrays.fixed] = 0.0
+        g = rng.normal(size=cloud.n)
+        grad_f = ops.gradient(gradient, f)
+        dual_g = ops.dual_gradient(gradient, g)
+        lhs = (volume * g) @ grad_f + (volume * f) @ dual_g                 # (d,)
+        scale = (volume * np.abs(g)) @ np.abs(grad_f) + (volume * np.abs(f)) @ np.abs(dual_g)
+        # sums of ~N*K terms with cancellation: round-off ~1e-15 * sqrt(N K) of the absolute sum; 1e-11
+        assert np.all(np.abs(lhs) < 1e-11 * scale), (gradient, lhs, scale)
+        # the dual is a different operator from the primal (except class): the identity is not trivial
+        if gradient != "class":
+            assert np.abs(dual_g - grad_f).max() > 1e-3 * np.abs(dual_g).max()
+
+
+def test_dual_is_not_minus_transpose_shortcut(halton2d):
+    """The kernel dual (eq. 7, 10) equals -A^T/V built from the exported primal coefficients (eq. 4)."""
+    cloud, ops = halton2d
+    volume = cloud.arrays.volume
+    g = np.random.default_rng(2).normal(size=cloud.n)
+    for name in GRADIENTS:
+        a = ops.coefficient_matrices(name)
+        dual = ops.dual_gradient(name, g)
+        for k in range(cloud.dim):
+            via_transpose = -(a[k].T @ g) / volume
+            assert np.abs(dual[:, k] - via_transpose).max() < 1e-11 * np.abs(dual).max()
+
+
+def test_r0_dual_of_one_is_twice_class(halton2d):
+    """grad^R0* 1 = 2 grad^CLASS 1 at every node (eq. 7)."""
+    _, ops = halton2d
+    r0 = ops.stokes_default("r0")
+    cls = ops.stokes_default("class")
+    assert np.abs(r0 - 2 * cls).max() < 1e-12 * np.abs(r0).max()
+    assert np.abs(cls).max() > 1.0      # a Halton cloud is far from compatible: the check is not 0 = 0
+
+
+def test_functional_derivative_is_r0_dual_one():
+    """dV/dx_k = V_k grad^R0*_k 1 (eq. 20) against central finite differences of Operators.functional()."""
+    cloud, ops = build("halton", 2, 300, seed=5)
+    x0 = cloud.positions()
+    want = cloud.arrays.volume[:, None] * ops.stokes_default("r0")
+    delta = 1e-4 * cloud.dx
+    nodes = np.flatnonzero(cloud.moving)[[0, 7, 50, 151, 299]]
+    for k in nodes:
+        for a in range(2):
+            x = x0.copy()
+            x[k, a] += delta
+            cloud.set_positions(x)
+            vp = ops.functional()
+            x[k, a] -= 2 * delta
+            cloud.set_positions(x)
+            vm = ops.functional()
+            fd = (vp - vm) / (2 * delta)
+            # truncation (delta/h)^2 ~ 1e-8 relative; round-off of V (~1, summed in parallel) ~1e-15 / delta ~ 1e-10
+            # absolute against derivatives ~V_k/dx ~ 1e-2: 1e-5 relative to the largest component is ample
+            assert abs(fd - want[k, a]) < 1e-5 * np.abs(want[k]).max() + 1e-9, (k, a, fd, want[k, a])
+    cloud.set_positions(x0)
+
+
+def test_functional_against_reference(halton2d):
+    """V of eq. 19 (self terms included) equals the NumPy sum."""
+    cloud, ops = halton2d
+    p = reference.Pairs(cloud.positions(), cloud.arrays.volume, cloud.kernel, cloud.h)
+    assert abs(ops.functional() - reference.functional(p)) < 1e-12 * reference.functional(p)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_cartesian_stokes_default_round_off(dim):
+    """On a lattice whose layers cover the support, class and r0 defaults are round-off at every moving node;
+    r1 needs layers covering twice the support (the B_j of fixed nodes enter eq. 10) and is not round-off with two."""
+    n = 400 if dim == 2 else 1000
+    arrays = make_cloud("cartesian", dim, n, [[0.0] * dim, [1.0] * dim], layers=2)
+    dx = arrays.dx
+    h = 1.2 * dx
+    tiny = 1e-11 / dx                                  # round-off of sums of terms ~1/dx
+    layers_1 = auto_layers(SUPPORT["wendland_c2"], h, dx, ["class", "r0"])
+    layers_2 = auto_layers(SUPPORT["wendland_c2"], h, dx, ["r1"])
+    assert layers_1 == 2 and layers_2 == 5
+    for layers, expect_r1_exact in ((layers_1, False), (layers_2, True)):
+        cloud, ops = build("cartesian", dim, n, layers=layers)
+        for name in ("class", "r0"):
+            s = np.linalg.norm(ops.stokes_default(name)[cloud.moving], axis=1)
+            assert s.max() < tiny, (layers, name, s.max())
+        s = np.linalg.norm(ops.stokes_default("r1")[cloud.moving], axis=1)
+        if expect_r1_exact:
+            assert s.max() < tiny
+        else:
+            assert s.max() > 1e-3 / dx * 1e-2, s.max()    # about 0.8 in 2D, 0.35 in 3D: nowhere near round-off
+    # one layer does not cover the support: even class is off
+    cloud, ops = build("cartesian", dim, n, layers=1)
+    assert ops.stokes_stats("class")["max"] > 0.1
+
+
+@pytest.mark.parametrize("kernel", ["wendland_c2", "cubic_spline", "quintic_spline"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_against_reference(dim, kernel):
+    """gradient, dual gradient, grad* 1 and B of every gradient equal the NumPy/SciPy reference on a random cloud."""
+    cloud, ops = build("random", dim, 250 if dim == 2 else 400, layers=2, kernel=kernel, seed=9)
+    x, volume = cloud.positions(), cloud.arrays.volume
+    p = reference.Pairs(x, volume, kernel, cloud.h)
+    rng = np.random.default_rng(4)
+    f, g = rng.normal(size=cloud.n), rng.normal(size=cloud.n)
+    b_ref = reference.b_matrices(p)
+    b_ours = ops.b_matrices().to_numpy()
+    assert np.abs(b_ours - b_ref).max() < 1e-10 * np.abs(b_ref).max()
+
+    def close(ours, ref, what):
+        # different summation orders of the same terms: agreement to ~1e-14 relative; conditioning of B
+        # (random clouds: up to ~1e3) multiplies it for r1; 1e-10 relative to the field's largest value
+        assert np.abs(ours - ref).max() < 1e-10 * np.abs(ref).max(), what
+
+    for name in GRADIENTS:
+        close(ops.gradient(name, f), reference.gradient(p, name, f, b_ref), f"grad {name}")
+        close(ops.dual_gradient(name, g), reference.dual_gradient(p, name, g, b_ref), f"dual {name}")
+        close(ops.stokes_default(name), reference.dual_one(p, name), f"dual one {name}")
+
+
+def test_reference_dual_one_is_dual_gradient_of_one():
+    """Inside the oracle: the shortcut dual_one equals dual_gradient(1) (so the baseline computes the same sum)."""
+    cloud, _ = build("random", 2, 200, seed=2)
+    p = reference.Pairs(cloud.positions(), cloud.arrays.volume, cloud.kernel, cloud.h)
+    for name in GRADIENTS:
+        assert np.allclose(reference.dual_one(p, name), reference.dual_gradient(p, name, np.ones(cloud.n)),
+                           rtol=0, atol=1e-12 / cloud.dx)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_sparse_coefficients_reproduce_gradient(dim):
+    """A_a f / V equals the kernel-computed gradient, for every gradient (eq. 2)."""
+    cloud, ops = build("halton", dim, 300 if dim == 2 else 500, seed=6)
+    f = np.sin(3 * cloud.positions()).sum(axis=1)
+    volume = cloud.arrays.volume
+    for name in GRADIENTS:
+        a = ops.coefficient_matrices(name)
+        assert len(a) == dim and a[0].shape == (cloud.n, cloud.n)
+        grad = ops.gradient(name, f)
+        via_a = np.stack([a[k] @ f for k in range(dim)], axis=1) / volume[:, None]
+        assert np.abs(via_a - grad).max() < 1e-11 * np.abs(grad).max(), name
+
+
+def test_singular_b_names_the_node():
+    """A node whose neighbours are collinear has a singular B^-1 (eq. 9): SingularBError names it."""
+    base = make_cloud("cartesian", 2, 100, UNIT, layers=2)
+    line = np.stack([0.5 + 0.1 * np.arange(-2, 3), np.full(5, 3.0)], axis=1)   # 5 nodes on y = 3, 0.1 apart
+    x = np.concatenate([base.x, line])
+    arrays = CloudArrays(x=x, volume=np.full(len(x), base.volume[0]), fixed=np.concatenate([base.fixed, np.ones(5, bool)]),
+                         domain=base.domain, layout="file")
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    ops = Operators(cloud)
+    first = len(base.x)
+    with pytest.raises(SingularBError, match=rf"node {first} ") as err:
+        ops.stokes_default("r1")
+    assert err.value.node == first and "collinear" in str(err.value)
+    ops.stokes_default("class")                      # the other gradients do not need B
+    with pytest.raises(ValueError, match=f"node {first}"):     # and the oracle agrees on which node
+        reference.b_matrices(reference.Pairs(x, arrays.volume, "wendland_c2", cloud.h))
