@@ -1,0 +1,285 @@
+"""Advection with the ALE correction (paper eq. 22-24): reversibility, order, stiffness, checks, outputs."""
+
+import math
+
+import numpy as np
+import pytest
+import taichi as ti
+
+from taichi_sph import integrators as itg
+from taichi_sph import reference as ref
+from taichi_sph import velocity as vel
+from taichi_sph.advect import RHO_MARGIN, Advection, AdvectSettings
+from taichi_sph.cloud import Cloud
+from taichi_sph.errors import RunError, StabilityError
+from taichi_sph.layouts import make_cloud
+from taichi_sph.operators import Operators
+
+
+def lattice(n=100, layout="cartesian", dim=2, layers=2, seed=0):
+    arrays = make_cloud(layout, dim, n, [[0.0] * dim, [1.0] * dim], layers=layers, seed=seed)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    return cloud, Operators(cloud)
+
+
+def advect(cloud, ops, **kw):
+    adv = Advection(cloud, ops, AdvectSettings(**kw))
+    return adv, adv.run()
+
+
+# ---------------------------------------------------------------- coefficients
+
+
+def test_stability_boundaries_match_the_stability_polynomials():
+    # BETA is stored (computing it at import is slow); recompute it from the tableaux: rk4 2.7853, dopri5 3.3066
+    for name, tab in itg.TABLEAUX.items():
+        assert itg.real_stability_boundary(tab) == pytest.approx(itg.BETA[name], abs=2e-6)
+
+
+@pytest.mark.parametrize("s", [2, 3, 7, 40])
+def test_rkc_is_second_order_and_stable_on_its_interval(s):
+    co = itg.rkc_coefficients(s)
+
+    def amplification(z):
+        y = [1.0, 1.0 + co.mu_t[1] * z]
+        for j in range(2, s + 1):
+            y.append((1 - co.mu[j] - co.nu[j]) + co.mu[j] * y[-1] + co.nu[j] * y[-2]
+                     + co.mu_t[j] * z * y[-1] + co.gamma_t[j] * z)
+        return y[-1]
+
+    # second order: R(z) - e^z = O(z^3), so halving z divides the defect by 8 (7.5-8.5 allows the z^4 term)
+    d1, d2 = abs(amplification(1e-2) - math.exp(1e-2)), abs(amplification(5e-3) - math.exp(5e-3))
+    assert 7.5 < d1 / d2 < 8.5
+    ys = np.linspace(0.0, co.beta, 4001)
+    assert max(abs(amplification(-y)) for y in ys) <= 1 + 1e-9
+    assert co.beta == pytest.approx(0.653 * s * s, rel=0.25)   # ~0.65 s^2 (s = 2: 1.96)
+
+
+# ---------------------------------------------------------------- velocity fields
+
+
+@ti.kernel
+def _eval_field(x: ti.types.ndarray(), out: ti.types.ndarray(), p: ti.types.ndarray(), field: ti.template()):
+    for i in range(x.shape[0]):
+        out[i] = field(x[i], 0.0, ti.Vector([p[a] for a in ti.static(range(vel.N_PARAMS))]))
+
+
+def _field_values(name, pts):
+    dim = pts.shape[1]
+    x = ti.ndarray(ti.types.vector(dim, ti.f64), shape=len(pts))
+    x.from_numpy(pts)
+    out = ti.ndarray(ti.types.vector(dim, ti.f64), shape=len(pts))
+    p = ti.ndarray(ti.f64, shape=vel.N_PARAMS)
+    p.from_numpy(np.array([1.3, 0, 0, 0], float))
+    _eval_field(x, out, p, vel.get(name, dim).func)
+    return out.to_numpy()
+
+
+@pytest.mark.parametrize("name,dim", [("taylor_green", 2), ("taylor_green_3d", 3), ("deformation_3d", 3)])
+def test_fields_are_divergence_free_with_zero_normal_velocity_on_the_walls(name, dim):
+    rng = np.random.default_rng(1)
+    pts = rng.random((200, dim))
+    eps = 1e-5
+    div = np.zeros(len(pts))
+    for a in range(dim):
+        e = np.zeros(dim)
+        e[a] = eps
+        div += (_field_values(name, pts + e)[:, a] - _field_values(name, pts - e)[:, a]) / (2 * eps)
+    # central differences: error ~ eps^2 |v'''| ~ 1e-10 * pi^3 * 8: far below 1e-6
+    assert np.abs(div).max() < 1e-6
+    for a in range(dim):
+        for wall in (0.0, 1.0):
+            q = pts.copy()
+            q[:, a] = wall
+            assert np.abs(_field_values(name, q)[:, a]).max() < 1e-12
+    speed = np.linalg.norm(_field_values(name, rng.random((2000, dim))), axis=1).max()
+    assert speed <= vel.get(name, dim).max_speed(1.3) + 1e-12
+
+
+def test_registry_takes_a_new_field_in_a_few_lines():
+    @vel.register("test_uniform_shear", dims=(2,), max_speed=lambda u: abs(u))
+    @ti.func
+    def shear(x, t, p):
+        return p[0] * ti.Vector([x[1] - 0.5, 0.0])
+
+    try:
+        cloud, ops = lattice(100)
+        x0 = cloud.positions()
+        _, res = advect(cloud, ops, velocity="test_uniform_shear", amplitude=0.5, reverse_at=None, t_end=0.2,
+                        dt=0.05, stokes_every=0.1)
+        # u = 0.5 (y - 1/2) is constant along each trajectory: x(t) = x0 + 0.5 (y0 - 1/2) t exactly (RK4 is exact)
+        mov = cloud.moving
+        expect = x0.copy()
+        expect[mov, 0] += 0.5 * (x0[mov, 1] - 0.5) * 0.2
+        assert np.abs(cloud.positions() - expect).max() < 1e-13
+        with pytest.raises(ValueError, match="dim"):
+            vel.get("test_uniform_shear", 3)
+    finally:
+        vel.FIELDS.pop("test_uniform_shear", None)
+
+
+# ---------------------------------------------------------------- gamma = 0: Lagrangian motion
+
+
+def test_rk4_forward_then_reversed_returns_every_node_to_its_start():
+    cloud, ops = lattice(400)
+    x0 = cloud.positions()
+    _, res = advect(cloud, ops, t_end=2.0, reverse_at=1.0, dt=0.01, stokes_every=0.5)
+    # RK4's global error at dt = 0.01 over t = 2 is ~1e-10 here (order test below); the backward run retraces
+    # the forward one up to that error, so 1e-6 dx leaves four orders of margin yet fails for a step that
+    # straddles the reversal (first order there: ~1e-4 dx) or a wrong sign
+    assert res.return_error < 1e-6 * cloud.dx
+    assert np.abs(cloud.positions() - x0).max() < 1e-6 * cloud.dx
+    assert res.steps == 200 and res.t_end == 2.0
+    # the motion was real: mid-way the cloud was far from its start, and the Stokes default rose from ~0
+    assert max(m for _, m, _ in res.series["class"]) > 1.0
+    assert res.series["class"][0][1] < 1e-10 and res.series["class"][-1][1] < 1e-4
+
+
+@pytest.mark.parametrize("integrator", ["dopri5", "rkc"])
+def test_adaptive_integrators_land_on_the_reversal(integrator):
+    # the reversal at t = 0.37 falls inside a step unless the integrator lands on it; stepping across it
+    # leaves an O(dt) error in the return (~1e-3 dx here), far above the tolerance-level error
+    cloud, ops = lattice(100)
+    _, res = advect(cloud, ops, t_end=0.74, reverse_at=0.37, integrator=integrator, tol=1e-7, stokes_every=0.37)
+    assert res.return_error < 2e-5 * cloud.dx
+    assert res.t_end == 0.74
+
+
+def test_rk4_converges_at_order_four():
+    errors = []
+    cloud, ops = lattice(100)
+    x_start = cloud.positions()
+    finals = {}
+    for dt in (0.1, 0.05, 0.025, 0.003125):
+        cloud.set_positions(x_start)
+        advect(cloud, ops, t_end=1.0, reverse_at=None, dt=dt, stokes_every=1.0)
+        finals[dt] = cloud.positions()
+    for dt in (0.1, 0.05, 0.025):
+        errors.append(np.abs(finals[dt] - finals[0.003125]).max())
+    ratios = [errors[0] / errors[1], errors[1] / errors[2]]
+    # order 4: each halving divides the error by 2^4 = 16 (measured 15.5, 15.7); 13-19 allows the next term
+    # of the expansion, while order 3 or 5 (8, 32) fails
+    assert all(13 < r < 19 for r in ratios), ratios
+
+
+def test_rk4_order_four_with_the_ale_term():
+    # gamma > 0: every stage rebuilds the neighbours and evaluates grad*1; the right-hand side is smooth
+    # enough (Wendland C2: pairs enter the support with zero force and zero slope) for order 4
+    cloud, ops = lattice(100, layout="halton")
+    x_start = cloud.positions()
+    finals = {}
+    for dt in (0.02, 0.01, 0.005, 0.000625):
+        cloud.set_positions(x_start)
+        advect(cloud, ops, t_end=0.2, reverse_at=None, dt=dt, gamma=0.01, stokes_every=1.0)
+        finals[dt] = cloud.positions()
+    e = [np.abs(finals[dt] - finals[0.000625]).max() for dt in (0.02, 0.01, 0.005)]
+    ratios = [e[0] / e[1], e[1] / e[2]]
+    # measured 18.8, 14.8 (the neighbour changes perturb the asymptotic regime); orders 3 and 5 give 8 and 32
+    assert all(11 < r < 22 for r in ratios), ratios
+
+
+# ---------------------------------------------------------------- the ALE term
+
+
+def test_ale_lowers_the_time_averaged_stokes_default():
+    cloud, ops = lattice(144)
+    x_start = cloud.positions()
+    levels = {}
+    for gamma in (0.0, 0.03):
+        cloud.set_positions(x_start)
+        _, res = advect(cloud, ops, t_end=3.0, reverse_at=None, gamma=gamma, stokes_every=0.1)
+        s = np.array(res.series["class"])
+        window = (s[:, 0] >= 0.3) & (s[:, 0] <= 2.7)
+        levels[gamma] = s[window, 1].mean()
+    # gamma = 0: the advected 144-node lattice averages 4.3 over this window; gamma = 0.03 keeps it at 0.9
+    # (paper figures 16-17: several times lower); a factor 2 leaves margin on both sides
+    assert levels[0.03] < 0.5 * levels[0.0], levels
+
+
+def test_spectral_radius_matches_the_dense_jacobian():
+    cloud, ops = lattice(64, layout="halton")
+    gamma = 0.1
+    adv = Advection(cloud, ops, AdvectSettings(gamma=gamma, velocity="rotation", amplitude=0.0))
+    rho = adv.spectral_radius(60)
+    x, mov = cloud.positions(), np.flatnonzero(cloud.moving)
+    vol = cloud.arrays.volume
+
+    def f(y):
+        return -gamma * ref.dual_one(ref.Pairs(y, vol, "wendland_c2", cloud.h), "class")[mov].ravel()
+
+    eps = 1e-6 * cloud.dx
+    jac = np.zeros((2 * len(mov), 2 * len(mov)))
+    for col, (i, a) in enumerate((i, a) for i in mov for a in range(2)):
+        xp, xm = x.copy(), x.copy()
+        xp[i, a] += eps
+        xm[i, a] -= eps
+        jac[:, col] = (f(xp) - f(xm)) / (2 * eps)
+    exact = np.abs(np.linalg.eigvals(jac)).max()
+    # 60 power iterations on this small spectrum converge to ~1% (they approach from below)
+    assert rho == pytest.approx(exact, rel=0.03)
+    assert np.abs(cloud.positions() - x).max() == 0.0   # the estimate leaves the cloud as it was
+
+
+def test_lattice_spectral_radius_is_about_three_gamma_over_h2():
+    cloud, ops = lattice(400)
+    adv = Advection(cloud, ops, AdvectSettings(gamma=0.2))
+    rho = adv.spectral_radius(40)
+    # Hessian of eq. 19 on the h = 1.2 dx lattice: 2.98 gamma/h^2 (dense check on 144 nodes); + pi U from v
+    assert 2.85 < rho * cloud.h**2 / 0.2 < 3.1
+
+
+def test_fixed_step_beyond_the_bound_is_refused_before_the_run():
+    cloud, ops = lattice(144)
+    x0 = cloud.positions()
+    adv = Advection(cloud, ops, AdvectSettings(gamma=1.0, dt=0.02, t_end=1.0))
+    with pytest.raises(StabilityError) as info:
+        adv.make_plan()
+    bound = itg.BETA["rk4"] / (RHO_MARGIN * adv.rho)
+    assert f"{bound:.4g}" in str(info.value) and "rk4" in str(info.value)
+    assert np.array_equal(cloud.positions(), x0)   # nothing moved
+    # the same step is fine for the stabilised integrator, and auto picks a step below the bound
+    assert Advection(cloud, ops, AdvectSettings(gamma=1.0, dt=0.02, integrator="rkc")).make_plan().fixed_step
+    plan = Advection(cloud, ops, AdvectSettings(gamma=1.0)).make_plan()
+    assert plan.dt <= bound
+
+
+def test_stiff_integrator_stays_bounded_where_rk4_blows_up():
+    # gamma = 1 on 144 nodes: rho ~ 300, RK4 stable for dt < 2.785/rho ~ 0.009; dt = 0.02 is below the
+    # CFL step (0.025) but twice the RK4 bound
+    cloud, ops = lattice(144)
+    x0 = cloud.positions()
+    with pytest.raises(RunError, match=r"step \d+, t = .*node \d+"):
+        advect(cloud, ops, gamma=1.0, dt=0.02, t_end=2.0, reverse_at=None, stability_check=False)
+    cloud.set_positions(x0)
+    _, res = advect(cloud, ops, gamma=1.0, dt=0.02, t_end=2.0, reverse_at=None, integrator="rkc")
+    assert res.steps == 100 and res.stages_max >= 4       # dt rho ~ 6: RKC took more stages than 2
+    x = cloud.positions()
+    assert np.all(np.isfinite(x))
+    inside = (x[cloud.moving] >= 0) & (x[cloud.moving] <= 1)
+    assert inside.all()
+    means = np.array(res.series["class"])[:, 1]
+    # measured max 0.10; gamma = 0 averages 4.3 on this cloud by t = 3, and an RK4-like blow-up saturates far above
+    assert np.all(np.isfinite(means)) and means.max() < 1.0
+
+
+def test_fixed_nodes_never_move():
+    for integrator in ("rk4", "dopri5", "rkc"):
+        cloud, ops = lattice(100, layout="halton")
+        x0 = cloud.positions()
+        _, res = advect(cloud, ops, gamma=0.05, t_end=0.5, reverse_at=0.25, integrator=integrator, tol=1e-4)
+        x = cloud.positions()
+        fixed = cloud.arrays.fixed
+        assert np.array_equal(x[fixed], x0[fixed]), integrator
+        assert np.abs(x[~fixed] - x0[~fixed]).max() > 1e-3   # the moving ones did move
+
+
+def test_three_dimensional_advection_with_ale():
+    cloud, ops = lattice(216, dim=3)
+    x0 = cloud.positions()
+    _, res = advect(cloud, ops, velocity="taylor_green_3d", gamma=0.02, t_end=0.3, reverse_at=0.15,
+                    integrator="dopri5", tol=1e-5, stokes_every=0.1)
+    x = cloud.positions()
+    assert np.array_equal(x[cloud.arrays.fixed], x0[cloud.arrays.fixed])
+    assert np.all(np.isfinite(x)) and res.return_error < 0.5 * cloud.dx
