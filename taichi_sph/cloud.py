@@ -18,6 +18,7 @@ from .kernels import SUPPORT, kernel_id, sigma
 from .layouts import CloudArrays, CloudError
 
 MAX_NEIGHBOUR_BYTES = 4 * 2**30   # refuse a neighbour table bigger than this (h so large it is O(N^2))
+MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per node (expected) than this
 
 
 @ti.func
@@ -110,6 +111,8 @@ class Cloud:
         self.kernel, self.kid = kernel, kernel_id(kernel)
         self.dx = arrays.dx
         self.h = float(h) if h is not None else h_factor * self.dx
+        # how the scene set h, for messages that name the key
+        self._h_key = f"kernel.h = {h:g}" if h is not None else f"kernel.h_factor = {h_factor:g}, h = {self.h:.4g}"
         if not (self.h > 0 and math.isfinite(self.h)):
             raise CloudError(f"kernel.h: expected a positive smoothing length, got {self.h}")
         self.sigma = sigma(kernel, self.dim)
@@ -152,12 +155,13 @@ class Cloud:
 
     def _initial_capacity(self) -> int:
         ball = math.pi * self.radius**2 if self.dim == 2 else 4.0 / 3.0 * math.pi * self.radius**3
-        expected = ball / self.dx**self.dim
+        expected = ball / self.dx**self.dim   # neighbours per node on a uniform cloud (refused before allocation)
         need = expected * self.n * 4
-        if need > MAX_NEIGHBOUR_BYTES or expected > 4096:
+        if need > MAX_NEIGHBOUR_BYTES or expected > MAX_NEIGHBOURS:
             raise CloudError(
-                f"kernel: h = {self.h:.4g} (support {self.radius:.4g}) gives about {expected:.0f} neighbours per node; "
-                f"the neighbour list would need {need / 2**30:.1f} GiB (O(N^2)); use a smaller h or h_factor")
+                f"{self._h_key}: support R = {self.radius:.4g} gives about {expected:.0f} neighbours per node "
+                f"(expected at most {MAX_NEIGHBOURS}); the neighbour table of {self.n} nodes would be O(N^2) "
+                f"({need / 2**30:.2g} GiB); use a smaller kernel.h or kernel.h_factor")
         return max(8, int(1.5 * expected) + 8)
 
     @property
@@ -186,7 +190,8 @@ class Cloud:
         self.version += 1
         if require_neighbours and lonely:
             raise CloudError(f"cloud: node {first} at {self.positions()[first].tolist()} has no neighbour within the "
-                             f"support R = {self.radius:.4g} ({lonely} such nodes): h is too small for this cloud")
+                             f"support R = {self.radius:.4g} ({lonely} such nodes): h is too small for this cloud "
+                             f"({self._h_key}), or the node is isolated")
 
     def positions(self) -> np.ndarray:
         """Positions (N, d) as a NumPy array (a copy)."""

@@ -66,7 +66,7 @@ CASES = [
     ({"stokes": {"gradients": "class"}}, "stokes.gradients: Input should be a valid list (got 'class')"),
     ({"stokes": {"gradients": ["class", "r3"]}}, "stokes.gradients[1]: Input should be 'class', 'r0' or 'r1' (got 'r3')"),
     ({"outputs": {"image": 1}}, "outputs.image: Input should be a valid boolean (got 1)"),
-    ({"outputs": {"vtk": True}}, "outputs.vtk: VTK output is not implemented yet; set outputs.vtk: false (got True)"),
+    ({"outputs": {"vtk": "yes"}}, "outputs.vtk: Input should be a valid boolean (got 'yes')"),
     ({"name": 5}, "name: Input should be a valid string (got 5)"),
     # cross-key rules
     ({"cloud": {"layout": "file"}}, "cloud.path: required for layout: file (an .npz with x, volume, fixed); got none"),
