@@ -297,6 +297,7 @@ class AdvectResult:
     stages_total: int = 0
     return_error: float = 0.0         # max over moving nodes of |x(t_end) - x(0)|
     series: dict = field(default_factory=dict)      # gradient -> [[t, mean, max], ...]
+    snapshots: dict = field(default_factory=dict)   # requested t -> (t, host positions (N, d))
     wall: float = 0.0
 
 
@@ -515,11 +516,13 @@ class Advection:
 
     # ---------------------------------------------------------------- the run
 
-    def run(self, on_frame: Callable | None = None, advance: Callable | None = None) -> AdvectResult:
+    def run(self, on_frame: Callable | None = None, advance: Callable | None = None,
+            snapshots: tuple = ()) -> AdvectResult:
         """Integrate from t = 0 to t_end: ``on_frame(t, x_host)`` at frame times, ``advance(dt)`` for progress.
 
-        Stokes samples every ``stokes_every`` (at the first step end at or after each sample time,
-        with its actual t), and at t = 0 and t_end.
+        Stokes samples every ``stokes_every`` and frames every ``frames_every`` (each at the first step
+        end at or after its time, with its actual t), both also at t = 0 and t_end. ``snapshots``:
+        times whose positions are kept on the host in ``result.snapshots`` {t_requested: (t, x)}.
         """
         s, c = self.s, self.cloud
         t_wall = time.perf_counter()
@@ -532,7 +535,11 @@ class Advection:
         eps_t = 1e-9 * max(s.t_end, 1.0)
         frames_on = s.frames_every > 0 and on_frame is not None
 
+        pending = sorted(float(v) for v in snapshots)
+
         def outputs(t: float, final: bool = False) -> None:
+            while pending and (t >= pending[0] - eps_t or final):
+                res.snapshots[pending.pop(0)] = (float(t), c.positions())
             if t >= state["sample"] - eps_t or final:
                 for g in grads:
                     mean, _, mx = self.stokes_sample(g)

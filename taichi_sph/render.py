@@ -85,3 +85,119 @@ def plot_lines(series: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Pat
         ax.legend(fontsize=8)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+# ------------------------------------------------------------------------------ advection (paper figures 10-20)
+
+
+def _frame_figure(x: np.ndarray, fixed: np.ndarray, colour: np.ndarray, title: str, limits, px: int):
+    """A figure of one advection frame: moving nodes coloured by ``colour`` (initial y), fixed nodes black."""
+    x, fixed = np.asarray(x), np.asarray(fixed, bool)
+    inches = px / 100.0
+    fig = plt.figure(figsize=(inches, inches), dpi=100)
+    ax = fig.add_axes([0.02, 0.02, 0.96, 0.90])
+    s = max(0.3, min(20.0, 0.18 * px * px / max(len(x), 1) / 4.0))
+    ax.scatter(x[fixed, 0], x[fixed, 1], s=s * 0.7, c="black", marker="s", linewidths=0)
+    ax.scatter(x[~fixed, 0], x[~fixed, 1], s=s, c=np.asarray(colour)[~fixed], cmap="jet", vmin=0.0, vmax=1.0,
+               linewidths=0)
+    if limits is not None:
+        ax.set_xlim(limits[0][0], limits[1][0])
+        ax.set_ylim(limits[0][1], limits[1][1])
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize=8)
+    return fig
+
+
+def advect_frame(x: np.ndarray, fixed: np.ndarray, colour: np.ndarray, path: str | Path | None = None,
+                 title: str = "", limits=None, px: int = 480):
+    """One frame (figures 10-14): nodes coloured by their initial y in [0, 1], fixed nodes black squares.
+
+    Writes a PNG when ``path`` is given (returns the path), else returns the RGB image (px, px, 3) uint8.
+    3D clouds are drawn as their (x, y) projection.
+    """
+    fig = _frame_figure(x, fixed, colour, title, limits, px)
+    if path is not None:
+        return save_figure(fig, path, dpi=100)
+    fig.canvas.draw()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return img
+
+
+def write_gif(frames: list[np.ndarray], path: str | Path, fps: float = 12.0) -> Path:
+    """An animated GIF (looping) of RGB frames, written atomically with imageio."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    tmp = atomic_target(path)
+    imageio.mimsave(tmp, frames, format="GIF", duration=1.0 / fps, loop=0)
+    os.replace(tmp, path)
+    return path
+
+
+def plot_stokes_series(series: dict[str, np.ndarray], path: str | Path, title: str = "",
+                       reverse_at: float | None = None, logy: bool = False) -> Path:
+    """Mean (solid) and max (dashed) Stokes default against time (figures 15-17): series {label: [[t, mean, max]]}."""
+    fig, ax = plt.subplots(figsize=(6.8, 4.4))
+    for k, (label, data) in enumerate(series.items()):
+        d = np.asarray(data, float)
+        colour = f"C{k % 10}"
+        ax.plot(d[:, 0], d[:, 1], color=colour, label=f"{label} mean")
+        ax.plot(d[:, 0], d[:, 2], color=colour, ls="--", lw=0.8, label=f"{label} max")
+    if reverse_at is not None:
+        ax.axvline(reverse_at, color="0.5", lw=0.8, ls=":")
+    ax.set_xlabel("t")
+    ax.set_ylabel("|grad* 1|")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_loglog_families(families: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, xlabel: str,
+                         ylabel: str, title: str = "", fits: dict[str, tuple[float, float]] | None = None) -> Path:
+    """Log-log curves, one per family {label: (x, y)}, with optional fitted lines {label: (exponent, log c)}
+    (figures 18-20: averaged Stokes default against h per gamma, or against gamma per N)."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    for k, (label, (xs, ys)) in enumerate(families.items()):
+        xs, ys = np.asarray(xs, float), np.asarray(ys, float)
+        order = np.argsort(xs)
+        ax.plot(xs[order], ys[order], "o-", color=f"C{k % 10}", ms=4, label=label)
+        if fits and label in fits:
+            a, c = fits[label]
+            ax.plot(xs[order], np.exp(c) * xs[order] ** a, ":", color=f"C{k % 10}", lw=1)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def advect_strip(panels: list[tuple[str, np.ndarray]], fixed: np.ndarray, colour: np.ndarray, path: str | Path,
+                 limits=None, suptitle: str = "") -> Path:
+    """Clouds side by side (figures 10-14): panels [(title, x (N, d))], each coloured by ``colour`` (initial y)."""
+    fixed = np.asarray(fixed, bool)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.4), squeeze=False)
+    for ax, (title, x) in zip(axes[0], panels):
+        s = max(0.3, min(20.0, 9000.0 / len(x)))
+        ax.scatter(x[fixed, 0], x[fixed, 1], s=0.7 * s, c="black", marker="s", linewidths=0)
+        ax.scatter(x[~fixed, 0], x[~fixed, 1], s=s, c=np.asarray(colour)[~fixed], cmap="jet", vmin=0, vmax=1,
+                   linewidths=0)
+        if limits is not None:
+            ax.set_xlim(limits[0][0], limits[1][0])
+            ax.set_ylim(limits[0][1], limits[1][1])
+        ax.set_aspect("equal")
+        ax.set_title(title, fontsize=9)
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -99,9 +99,22 @@ class DiffusionConfig(Section):
 
 
 class VelocityConfig(Section):
-    name: str = "taylor_green"
+    name: str = "taylor_green"                      # a field of taichi_sph.velocity.FIELDS (checked at run start)
     amplitude: float = 1.0                          # U
     reverse_at: Optional[float] = Field(50.0, gt=0.0)   # the velocity changes sign after this time; null: never
+
+
+class ReferenceRunConfig(Section):
+    integrator: Literal["rk4", "dopri5", "rkc"] = "rk4"   # the reference run's integrator (same cloud, same t_end)
+    dt: Union[Literal["auto"], float] = "auto"      # its step (rk4/rkc fixed; dopri5 first step); auto: dt auto / 10
+    tol: float = Field(1e-9, gt=0.0)                # its tolerance (adaptive), in units of dx
+
+    @field_validator("dt")
+    @classmethod
+    def _dt(cls, v):
+        if not isinstance(v, str) and not v > 0:
+            raise ValueError("expected 'auto' or a positive number")
+        return v
 
 
 class AdvectConfig(Section):
@@ -109,16 +122,32 @@ class AdvectConfig(Section):
     t_end: float = Field(100.0, gt=0.0)
     gamma: float = Field(0.0, ge=0.0)               # ALE coefficient of eq. 24
     gradient: Gradient = "class"                    # the dual gradient in c = gamma grad*1
-    integrator: Literal["rk4", "dopri5", "rkc"] = "rk4"
-    dt: Union[Literal["auto"], float] = "auto"      # auto: from the CFL and ALE stability bounds
-    frames_every: float = Field(0.5, ge=0.0)        # time between frames; 0 = none
+    integrator: Literal["rk4", "dopri5", "rkc"] = "rk4"   # rk4 fixed step; dopri5 adaptive 5(4); rkc stabilised (stiff)
+    dt: Union[Literal["auto"], float] = "auto"      # auto: from the CFL and ALE stability bounds; rk4/rkc: fixed step
+    cfl: float = Field(0.25, gt=0.0)                # dt auto: dt <= cfl h / max|v|
+    safety: float = Field(0.9, gt=0.0, le=1.0)      # dt auto: this fraction of the integrator's stability bound
+    tol: float = Field(1e-6, gt=0.0)                # dopri5/rkc with dt auto: max local position error per step, in dx
+    stability_check: bool = True                    # refuse a fixed dt beyond the bound (false: run and detect blow-up)
+    stokes_gradients: list[Gradient] = Field(default_factory=list)   # also sample these (figure 19: [r1])
+    frames_every: float = Field(0.5, ge=0.0)        # time between frames (outputs.frames / gif); 0 = none
     stokes_every: float = Field(0.5, gt=0.0)        # time between samples of the Stokes default
+    average_window: list[float] = Field(default_factory=lambda: [0.1, 0.9], min_length=2, max_length=2)
+    #                                                 stokes_time_average over t in [a, b] * t_end
+    gif_fps: float = Field(12.0, gt=0.0)            # frames per second of the GIF
+    reference: Optional[ReferenceRunConfig] = None  # a small-step run of the same cloud: position_error at t_end
 
     @field_validator("dt")
     @classmethod
     def _dt(cls, v):
         if not isinstance(v, str) and not v > 0:
             raise ValueError("expected 'auto' or a positive number")
+        return v
+
+    @field_validator("average_window")
+    @classmethod
+    def _window(cls, v):
+        if not 0.0 <= v[0] < v[1] <= 1.0:
+            raise ValueError("expected [a, b] with 0 <= a < b <= 1 (fractions of t_end)")
         return v
 
 
@@ -188,6 +217,8 @@ class Scene(Section):
             used.append(self.diffusion.gradient)
         if self.advect is not None and self.advect.gamma > 0:
             used.append(self.advect.gradient)
+        if self.advect is not None:
+            used += self.advect.stokes_gradients
         return sorted(set(used))
 
 

@@ -283,3 +283,75 @@ def test_three_dimensional_advection_with_ale():
     x = cloud.positions()
     assert np.array_equal(x[cloud.arrays.fixed], x0[cloud.arrays.fixed])
     assert np.all(np.isfinite(x)) and res.return_error < 0.5 * cloud.dx
+
+
+# ---------------------------------------------------------------- the stage (scene -> files)
+
+
+def _scene(tmp_path, advect, outputs, n=100, name="adv"):
+    import yaml
+
+    data = {"name": name, "dim": 2, "runtime": {"arch": "cpu", "precision": "f64"},
+            "cloud": {"layout": "cartesian", "n": n, "boundary_layers": 2}, "advect": advect, "outputs": outputs}
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_stage_writes_metrics_frames_gif_and_plot(tmp_path):
+    import json
+
+    import imageio.v3 as iio
+
+    from taichi_sph.cli import main
+
+    advect = {"velocity": {"name": "taylor_green", "reverse_at": 0.5}, "t_end": 1.0, "gamma": 0.02,
+              "frames_every": 0.25, "stokes_every": 0.1, "reference": {"dt": 0.005}}
+    path = _scene(tmp_path, advect, {"image": True, "plots": True, "frames": True, "gif": True})
+    out = tmp_path / "run"
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())["advect"]
+    for key in ("integrator", "gamma", "gradient", "dt", "steps", "gradient_evaluations", "t_end", "return_error",
+                "stokes_time_average", "stokes_series", "position_error"):
+        assert key in m, key
+    assert m["t_end"] == 1.0 and m["steps"] > 0 and m["gradient_evaluations"] >= 4 * m["steps"]
+    series = np.array(m["stokes_series"])
+    assert series.shape[1] == 3 and np.all(np.isfinite(series)) and series[0, 0] == 0.0 and series[-1, 0] == 1.0
+    # the average over [0.1, 0.9] t_end lies between the extremes of the sampled curve there
+    inside = series[(series[:, 0] >= 0.1) & (series[:, 0] <= 0.9), 1]
+    assert inside.min() <= m["stokes_time_average"] <= inside.max()
+    # position error against the dt = 0.005 reference: RK4 at the auto step (dt ~ 0.03) is accurate to << dx
+    assert 0 < m["position_error"] < 0.01 * (1.0 / 10)
+    frames = sorted((out / "frames").glob("frame_*.png"))
+    assert len(frames) == 5   # t = 0, 0.25, 0.5, 0.75, 1
+    for f in (frames[0], frames[-1]):
+        img = iio.imread(f)
+        assert img.ndim == 3 and len(np.unique(img.reshape(-1, img.shape[-1]), axis=0)) > 10
+    gif = iio.imread(out / "advect.gif")
+    assert gif.ndim == 4 and gif.shape[0] == 5 and len(np.unique(gif[-1].reshape(-1, gif.shape[-1]), axis=0)) > 10
+    assert (out / "plots" / "stokes_vs_time.png").is_file() and (out / "advect.png").is_file()
+
+
+def test_stage_refuses_a_step_beyond_the_bound_with_exit_2(tmp_path, capsys):
+    from taichi_sph.cli import main
+
+    path = _scene(tmp_path, {"gamma": 1.0, "dt": 0.05, "t_end": 1.0}, {"image": False, "plots": False})
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "advect.dt" in err and "stability bound" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_stage_blow_up_fails_with_a_message_and_no_nan(tmp_path, capsys):
+    import json
+
+    from taichi_sph.cli import main
+
+    advect = {"gamma": 1.0, "dt": 0.05, "t_end": 1.0, "stability_check": False, "velocity": {"reverse_at": None}}
+    path = _scene(tmp_path, advect, {"image": False, "plots": False, "frames": True}, n=144)
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 1
+    assert "blow-up at step" in capsys.readouterr().err
+    staged = tmp_path / "o.staging" / "metrics.json"
+    text = staged.read_text()
+    assert json.loads(text)["status"] == "failed" and "NaN" not in text and "Infinity" not in text
+    assert not (tmp_path / "o").exists()

@@ -1,0 +1,169 @@
+"""The advect stage: Taylor-Green advection with the ALE correction (paper section 3, figures 10-20)."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..errors import RunError, SceneError
+
+
+def settings_of(cfg, seed: int = 0, **override):
+    """AdvectSettings from the scene's AdvectConfig (``override`` replaces fields, e.g. for a reference run)."""
+    from ..advect import AdvectSettings
+
+    kw = dict(velocity=cfg.velocity.name, amplitude=cfg.velocity.amplitude, reverse_at=cfg.velocity.reverse_at,
+              t_end=cfg.t_end, gamma=cfg.gamma, gradient=cfg.gradient, integrator=cfg.integrator,
+              dt=None if cfg.dt == "auto" else float(cfg.dt), cfl=cfg.cfl, safety=cfg.safety, tol=cfg.tol,
+              stokes_every=cfg.stokes_every, frames_every=cfg.frames_every,
+              stokes_gradients=tuple(cfg.stokes_gradients), stability_check=cfg.stability_check, seed=seed)
+    kw.update(override)
+    return AdvectSettings(**kw)
+
+
+def _advection(ctx, cfg, **override):
+    from ..advect import Advection
+
+    try:
+        return Advection(ctx.cloud, ctx.ops, settings_of(cfg, ctx.scene.runtime.seed, **override))
+    except ValueError as exc:   # unknown velocity field, or one not defined in this dimension
+        raise SceneError(str(exc)) from None
+
+
+def check(ctx, cfg) -> None:
+    """Before any stage computes: the field exists, and a fixed dt is within the stability bound (StabilityError)."""
+    adv = _advection(ctx, cfg)
+    if cfg.dt != "auto" and cfg.stability_check:
+        adv.make_plan()   # estimates rho on the initial cloud; raises StabilityError naming the bound
+
+
+def time_average(series: list, t_end: float, window=(0.1, 0.9)) -> float:
+    """Mean of a sampled curve over t in [a, b] t_end (trapezoids on the actual sample times)."""
+    d = np.asarray(series, float)
+    a, b = window[0] * t_end, window[1] * t_end
+    grid = np.linspace(a, b, 2001)
+    return float(np.mean(np.interp(grid, d[:, 0], d[:, 1])))
+
+
+def run(ctx, cfg) -> dict:
+    """Advect the cloud; metrics as DESIGN.md §6 ``advect``, frames/GIF/plots as the outputs ask."""
+    from ..render import advect_frame, advect_strip, plot_stokes_series, write_gif
+
+    cloud, out = ctx.cloud, ctx.outputs
+    x_initial = cloud.positions()
+    fixed = cloud.arrays.fixed
+    colour = x_initial[:, 1].copy()
+    dom = cloud.arrays.domain
+    lo, hi = x_initial.min(axis=0), x_initial.max(axis=0)
+    pad = 0.5 * cloud.dx
+    limits = [(lo - pad)[:2], (hi + pad)[:2]]
+    colour = (colour - dom[0][1]) / (dom[1][1] - dom[0][1])
+
+    result: dict = {}
+    x_ref, ref_info = None, None
+    if cfg.reference is not None:
+        # the reference run first, from the same initial cloud; the main run then leaves the cloud as its result
+        r = cfg.reference
+        ref = _advection(ctx, cfg, integrator=r.integrator, tol=r.tol, stability_check=True,
+                         dt=None if r.dt == "auto" else float(r.dt), stokes_gradients=(), stokes_every=cfg.t_end,
+                         frames_every=0.0)
+        plan = ref.make_plan()
+        if r.dt == "auto" and plan.fixed_step:
+            ref.s.dt = plan.dt / 10.0
+            ref.plan = None
+            ref.make_plan()
+        ctx.log(f"advect: reference run ({r.integrator}, dt {ref.plan.dt:.3g})")
+        with ctx.progress(cfg.t_end, "advect reference") as advance:
+            rres = ref.run(advance=advance)
+        x_ref = cloud.positions()
+        ref_info = {"integrator": r.integrator, "dt": ref.plan.dt if ref.plan.fixed_step else None, "tol": r.tol,
+                    "steps": rres.steps, "wall": rres.wall}
+        cloud.set_positions(x_initial)
+
+    adv = _advection(ctx, cfg)
+    t0 = time.perf_counter()
+    plan = adv.make_plan()
+    t_plan = time.perf_counter() - t0
+    ctx.log(f"advect: {cfg.integrator}, gamma {cfg.gamma:g}, rho {plan.rho:.4g}, dt {plan.dt:.4g} "
+            f"({'fixed' if plan.fixed_step else 'first step'}; CFL {plan.dt_cfl:.3g}, bound {plan.dt_stable:.3g})")
+
+    want_frames = cfg.frames_every > 0 and (out.frames or out.gif)
+    gif_frames: list = []
+    frame_no = [0]
+
+    def on_frame(t, x):
+        title = f"t = {t:.2f}  gamma = {cfg.gamma:g}  ({cloud.arrays.n_interior} nodes, black: fixed)"
+        if out.frames:
+            advect_frame(x, fixed, colour, ctx.folder / "frames" / f"frame_{frame_no[0]:04d}.png", title, limits)
+        if out.gif:
+            gif_frames.append(advect_frame(x, fixed, colour, None, title, limits, px=360))
+        frame_no[0] += 1
+
+    mid = cfg.velocity.reverse_at if (cfg.velocity.reverse_at or 0) < cfg.t_end else 0.5 * cfg.t_end
+    with ctx.progress(cfg.t_end, "advect") as advance:
+        res = adv.run(on_frame=on_frame if want_frames else None, advance=advance,
+                      snapshots=(mid,) if out.image else ())
+    x_final = cloud.positions()
+
+    series = res.series[cfg.gradient]
+    window = tuple(cfg.average_window)
+    avg = {g: time_average(s, cfg.t_end, window) for g, s in res.series.items()}
+    avg_max = {g: float(np.mean([v[2] for v in s if window[0] * cfg.t_end <= v[0] <= window[1] * cfg.t_end]
+                                or [s[-1][2]])) for g, s in res.series.items()}
+    total_grad = (res.evaluations if cfg.gamma > 0 else 0) + res.spectral_evaluations + res.sample_evaluations
+    result.update({
+        "integrator": cfg.integrator, "gamma": cfg.gamma, "gradient": cfg.gradient,
+        "velocity": cfg.velocity.name, "amplitude": cfg.velocity.amplitude, "reverse_at": cfg.velocity.reverse_at,
+        "dt": plan.dt if plan.fixed_step else (cfg.t_end / max(res.steps, 1)),
+        "dt_fixed": plan.fixed_step, "dt_min": res.dt_min, "dt_max": res.dt_max,
+        "dt_cfl": plan.dt_cfl, "dt_stable": plan.dt_stable if math.isfinite(plan.dt_stable) else None,
+        "rho_initial": res.rho_initial, "rho_max": res.rho_max,
+        "rho_h2_over_gamma": res.rho_initial * cloud.h**2 / cfg.gamma if cfg.gamma > 0 else None,
+        "steps": res.steps, "rejected": res.rejected,
+        "rhs_evaluations": res.evaluations, "gradient_evaluations": total_grad,
+        "spectral_evaluations": res.spectral_evaluations, "sample_evaluations": res.sample_evaluations,
+        "rkc_stages_max": res.stages_max if cfg.integrator == "rkc" else None,
+        "rkc_stages_mean": res.stages_total / max(res.steps + res.rejected, 1) if cfg.integrator == "rkc" else None,
+        "t_end": res.t_end, "wall": res.wall, "wall_plan": t_plan,
+        "return_error": res.return_error, "return_error_dx": res.return_error / cloud.dx,
+        "stokes_time_average": avg[cfg.gradient],
+        "stokes_time_average_max": avg_max[cfg.gradient],
+        "ale_speed_time_average": cfg.gamma * avg[cfg.gradient],
+        "average_window": [window[0] * cfg.t_end, window[1] * cfg.t_end],
+        "stokes_series": series,
+    })
+    if len(res.series) > 1:
+        result["stokes_time_average_by_gradient"] = avg
+        result["stokes_series_by_gradient"] = {g: s for g, s in res.series.items() if g != cfg.gradient}
+    if x_ref is not None:
+        d = np.linalg.norm(x_final - x_ref, axis=1)[cloud.moving]
+        result["position_error"] = float(d.max())
+        result["position_error_rms"] = float(np.sqrt(np.mean(d * d)))
+        result["position_error_dx"] = float(d.max() / cloud.dx)
+        result["reference"] = ref_info
+    bad = [k for k, v in result.items() if isinstance(v, float) and not math.isfinite(v)]
+    if bad:
+        raise RunError(f"advect: non-finite results {bad}")
+
+    if out.gif and gif_frames:
+        write_gif(gif_frames, ctx.folder / "advect.gif", fps=cfg.gif_fps)
+    if out.plots:
+        title = (f"{ctx.scene.name}: Stokes default ({cfg.gradient}), gamma = {cfg.gamma:g}, "
+                 f"{cloud.arrays.n_interior} nodes")
+        plot_stokes_series(res.series, ctx.folder / "plots" / "stokes_vs_time.png", title,
+                           reverse_at=cfg.velocity.reverse_at)
+    if out.image:
+        panels = [("t = 0", x_initial)]
+        if res.snapshots:
+            t_mid, x_mid = next(iter(res.snapshots.values()))
+            panels.append((f"t = {t_mid:.3g}", x_mid))
+        panels.append((f"t = {res.t_end:.3g} (return error {res.return_error / cloud.dx:.2g} dx)", x_final))
+        advect_strip(panels, fixed, colour, ctx.folder / "advect.png", limits,
+                     f"{ctx.scene.name}: coloured by initial y, gamma = {cfg.gamma:g}")
+    if out.fields:
+        from ..output import save_fields
+
+        save_fields(ctx.folder, x=x_final, x_initial=x_initial, fixed=fixed, volume=cloud.arrays.volume)
+    return result
