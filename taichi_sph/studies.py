@@ -22,8 +22,19 @@ def study(name: str):
     return deco
 
 
+STUDY_MODULES = ["taichi_sph.advect_study"]   # modules that register studies (imported on first use)
+
+
+def _load_studies() -> None:
+    import importlib
+
+    for mod in STUDY_MODULES:
+        importlib.import_module(mod)
+
+
 def run_study(name: str, scene, runs: list[dict], folder: Path) -> dict:
     """Run the named study on a sweep's gathered runs."""
+    _load_studies()
     if name not in STUDIES:
         raise SceneError(f"study: unknown study {name!r}; known: {', '.join(sorted(STUDIES)) or 'none'}")
     return STUDIES[name](scene, runs, folder)

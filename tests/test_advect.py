@@ -355,3 +355,32 @@ def test_stage_blow_up_fails_with_a_message_and_no_nan(tmp_path, capsys):
     text = staged.read_text()
     assert json.loads(text)["status"] == "failed" and "NaN" not in text and "Infinity" not in text
     assert not (tmp_path / "o").exists()
+
+
+def test_gamma_sweep_study_fits_exponents_and_plots(tmp_path):
+    import json
+
+    import yaml
+
+    from taichi_sph.cli import main
+
+    data = yaml.safe_load(open("scenes/gamma_sweep.yaml"))
+    data["advect"].update({"t_end": 1.0, "velocity": {"name": "taylor_green", "reverse_at": 0.5},
+                           "stokes_every": 0.1, "tol": 1e-2})
+    data["sweep"] = {"advect.gamma": [0.1, 0.01, 0.0], "cloud.n": [64, 144]}
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert len(m["runs"]) == 6 and all(r["status"] == "ok" for r in m["runs"])
+    fits = m["study"]["fits"]
+    # the ALE term lowers the defect more the larger gamma: a < 0, and gamma * s grows slower than gamma
+    assert fits["stokes"]["a_gamma"] < 0 and fits["stokes"]["points"] == 4
+    assert fits["ale_speed"]["a_gamma"] == pytest.approx(fits["stokes"]["a_gamma"] + 1, abs=1e-9)
+    assert "stokes_r1" in fits
+    names = {f["what"] for f in m["fits"]}
+    assert {"stokes_gamma_h", "ale_speed_gamma_h", "r1_stokes_gamma_h", "stokes_h", "stokes_gamma"} <= names
+    for fig in ("fig18_stokes_vs_h.png", "fig19_r1_stokes_vs_h.png", "fig20_stokes_vs_gamma.png"):
+        assert (out / "plots" / fig).is_file()
+    assert "gamma sweep" in (out / "report.md").read_text()
