@@ -1,0 +1,99 @@
+"""Wall time of one RK4 step of the ALE advection (eq. 23-24), Taichi against NumPy/cKDTree, in the same run.
+
+Each RK4 step has four stages; with gamma > 0 every stage rebuilds the neighbour list and evaluates
+grad^CLASS* 1. The baseline does the same step the way a careful NumPy user would: cKDTree pairs
+and vectorised pair sums (``taichi_sph.reference``), Taylor-Green velocity in NumPy. Both start from
+the same jittered lattice; the positions after the step are compared.
+
+    python benchmarks/bench_advect.py [--sizes 1e4 1e5 1e6] [--arch cpu] [--steps 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+
+def numpy_step(x, volume, fixed, h, gamma, dt, kernel="wendland_c2"):
+    """One RK4 step of dx/dt = v(x) - gamma grad*1 with cKDTree pairs at every stage (reference.py)."""
+    from taichi_sph import reference as ref
+
+    def f(y):
+        g = ref.dual_one(ref.Pairs(y, volume, kernel, h), "class")
+        px, py = np.pi * y[:, 0], np.pi * y[:, 1]
+        v = np.stack([np.sin(px) * np.cos(py), -np.cos(px) * np.sin(py)], axis=1)
+        out = v - gamma * g
+        out[fixed] = 0.0
+        return out
+
+    k1 = f(x)
+    k2 = f(x + 0.5 * dt * k1)
+    k3 = f(x + 0.5 * dt * k2)
+    k4 = f(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=float, nargs="+", default=[1e4, 1e5, 1e6])
+    ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--steps", type=int, default=3, help="timed Taichi steps per size (after one warm-up step)")
+    ap.add_argument("--numpy-steps", type=int, default=1)
+    ap.add_argument("--gamma", type=float, default=0.01)
+    args = ap.parse_args(argv)
+
+    from taichi_sph import runtime
+
+    rt = runtime.init(arch=args.arch, precision="f64")
+    from taichi_sph.advect import Advection, AdvectSettings
+    from taichi_sph.cloud import Cloud
+    from taichi_sph.layouts import make_cloud
+    from taichi_sph.operators import Operators
+
+    import taichi as ti
+
+    rows = []
+    for size in args.sizes:
+        n = int(size)
+        arrays = make_cloud("jittered", 2, n, [[0, 0], [1, 1]], layers=2, seed=1, jitter=0.3)
+        cloud = Cloud(arrays)
+        cloud.rebuild()
+        ops = Operators(cloud)
+        dt = 0.2 * cloud.h   # a CFL-like step; the stability check is irrelevant to the timing
+        adv = Advection(cloud, ops, AdvectSettings(gamma=args.gamma, dt=dt, reverse_at=None, t_end=dt,
+                                                    stability_check=False))
+        adv.rho = 1.0
+        from taichi_sph.advect import AdvectResult
+
+        res = AdvectResult()
+        x0 = cloud.positions()
+        adv._rk_step(0.0, dt, 1.0, res, adaptive=False)           # warm-up (compiles every kernel)
+        ti.sync()
+        x_one = cloud.positions()
+        cloud.set_positions(x0)
+        t = time.perf_counter()
+        for _ in range(args.steps):
+            adv._rk_step(0.0, dt, 1.0, res, adaptive=False)
+        ti.sync()
+        t_taichi = (time.perf_counter() - t) / args.steps
+        t = time.perf_counter()
+        for _ in range(args.numpy_steps):
+            x_np = numpy_step(x0, arrays.volume, arrays.fixed, cloud.h, args.gamma, dt)
+        t_numpy = (time.perf_counter() - t) / args.numpy_steps
+        diff = float(np.abs(x_np - x_one).max())
+        rows.append((arrays.n_total, t_taichi, t_numpy, diff))
+        print(f"N = {arrays.n_total:>9d}  taichi {t_taichi * 1e3:10.2f} ms/step  numpy {t_numpy * 1e3:10.2f} ms/step  "
+              f"ratio {t_numpy / t_taichi:6.1f}  |x_taichi - x_numpy| = {diff:.2e}", flush=True)
+    print()
+    print(f"RK4 step with gamma = {args.gamma} (4 rebuilds + 4 grad*1), arch {rt.arch}, f64")
+    print("| nodes (total) | Taichi ms/step | NumPy/cKDTree ms/step | NumPy / Taichi | max position difference |")
+    print("|---:|---:|---:|---:|---:|")
+    for n, a, b, d in rows:
+        print(f"| {n} | {a * 1e3:.1f} | {b * 1e3:.1f} | {b / a:.1f} | {d:.1e} |")
+
+
+if __name__ == "__main__":
+    main()
