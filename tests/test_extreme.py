@@ -6,6 +6,7 @@ accepted cases against an independent oracle (taichi_sph.reference, exact identi
 """
 
 import json
+import re
 import resource
 import subprocess
 import sys
@@ -272,3 +273,44 @@ def test_f32_against_f64_on_the_same_scene(tmp_path, precision):
         assert 0 < rel < 1e-5            # measured 0.5-1.1e-7: f32 round-off, averaged over 2500 nodes
         per_node = np.abs(f32[f"stokes_{g}"] - f64[f"stokes_{g}"])[moving].max() / m64["stokes"][g]["mean"]
         assert 1e-8 < per_node < 1e-3    # measured ~9e-6 of the mean (|grad*1| sums ~100 terms of size ~1/h)
+
+
+# ---------------------------------------------------------------------------------------------
+# stiff cases: a step beyond the stability bound is refused (exit 2) or, once running, stopped (exit 1);
+# never a NaN written
+
+
+def failed_run(name: str, tmp_path: Path, capsys) -> tuple[str, dict]:
+    """A run that starts and is stopped: exit 1, DIR not created, the staging record says failed (strict JSON)."""
+    rc, err, _ = run(name, tmp_path, capsys)
+    assert rc == 1, err
+    assert not (tmp_path / name).exists() and "Traceback" not in err
+
+    def refuse(token):
+        raise AssertionError(f"non-finite {token} written")
+    staged = json.loads((tmp_path / f"{name}.staging" / "metrics.json").read_text(), parse_constant=refuse)
+    assert staged["status"] == "failed" and "advect" not in staged   # no result section from the failed stage
+    return err, staged
+
+
+def test_fixed_advect_step_beyond_the_bound_is_refused_with_the_bound(tmp_path, capsys):
+    err = refused("advect_dt_beyond_bound", tmp_path, capsys)
+    assert "advect.dt: 0.05 is beyond the stability bound dt <= 0.002268 of rk4" in err
+    # the bound is the estimated one: about 2.785 / (1.5 rho) with rho ~ 3 gamma / h^2 (DESIGN.md §2)
+    h = 0.06
+    assert 0.6 * 2.785 / (1.5 * 3.0 / h**2) < 0.002268 < 1.2 * 2.785 / (1.5 * 3.0 / h**2)
+
+
+def test_unchecked_fixed_step_blows_up_and_is_stopped(tmp_path, capsys):
+    err, staged = failed_run("advect_unchecked_blowup", tmp_path, capsys)
+    # the step, the time and the node (measured: step 1, t = 0, node 98 escaping the support of all others)
+    assert re.search(r"error during the run: RunError: advect: blow-up at step \d+, t = [-+.e\d]+.*node \d+ at \[",
+                     err), err
+    assert staged["error"].startswith("RunError: advect: blow-up at step")
+
+
+def test_adaptive_run_that_diverges_is_stopped(tmp_path, capsys):
+    err, staged = failed_run("advect_adaptive_diverges", tmp_path, capsys)
+    # measured: stopped at step 2, t = 0.00183506 (the controller grew dt fivefold), node 98 named
+    assert re.search(r"RunError: advect: blow-up at step \d+, t = [-+.e\d]+.*node \d+ at \[", err), err
+    assert "cloud" in staged and "cloud" in staged["timings"]            # what finished is recorded
