@@ -76,7 +76,13 @@ class RelaxConfig(Section):
     norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
     max_iterations: int = Field(20000, ge=0)
     method: Literal["descent", "fire"] = "descent"  # the paper's gradient descent, or an accelerated method
-    step: Union[Literal["auto"], float] = "auto"    # alpha of x -= alpha h^2 grad*1, or auto
+    step: Union[Literal["auto"], float] = "auto"    # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
+    history_every: int = Field(1, ge=1)             # record the history every this many iterations (and the last)
+    max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx
+    skin: Optional[float] = Field(None, ge=0.0)     # neighbour-list skin in dx (null: max(0.6, 2 max_move); 0: rebuild each step)
+    patience: int = Field(2000, ge=1)               # stop (converged: false) after this many iterations without 1% progress
+    cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
+    cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the working directory)
 
     @field_validator("step")
     @classmethod

@@ -1,0 +1,148 @@
+"""The relax stage (section 2.6): move the moving nodes until the Stokes default is below the threshold.
+
+Writes ``relaxed_cloud.npz`` (loadable with ``cloud: {layout: file, path: ...}``), before/after pictures
+coloured by |grad*1| (``outputs.image``) and the history plot (``outputs.plots``). With ``relax.cache``
+a relaxed cloud is stored under ``relax.cache_dir`` keyed by a hash of the cloud and relax settings
+(:func:`cache_path`), so that a sweep over later stages relaxes each cloud once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import RunError
+
+CLOUD_FILE = "relaxed_cloud.npz"
+CACHE_VERSION = 1   # bump when the algorithm changes what a cached cloud would be
+# settings that do not change the relaxed cloud (left out of the cache key)
+_NOT_IN_KEY = ("history_every", "cache", "cache_dir")
+
+
+def cache_key(scene, cfg) -> str:
+    """A hash of everything that determines the relaxed cloud: dim, cloud, kernel, seed, precision, relax settings."""
+    spec = {
+        "version": CACHE_VERSION,
+        "dim": scene.dim,
+        "cloud": scene.cloud.model_dump(mode="json"),
+        "kernel": scene.kernel.model_dump(mode="json"),
+        "seed": scene.runtime.seed,
+        "precision": scene.runtime.precision,
+        "relax": {k: v for k, v in cfg.model_dump(mode="json").items() if k not in _NOT_IN_KEY},
+    }
+    if scene.cloud.layout == "file":   # the file's content, not its name
+        spec["cloud_file_sha256"] = hashlib.sha256(Path(scene.cloud.path).read_bytes()).hexdigest()
+    text = json.dumps(spec, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def cache_path(scene, cfg, root: str | Path | None = None) -> Path:
+    """Path of the cached relaxed cloud for this cloud + relax settings: <root>/relax-<hash>.npz (may not exist).
+
+    The metrics of that relaxation sit beside it with the suffix .json.
+    """
+    root = Path(root if root is not None else cfg.cache_dir)
+    return root / f"relax-{cache_key(scene, cfg)}.npz"
+
+
+def _load_cached(path: Path, cloud):
+    """The cached positions and metrics if they fit this cloud (same size, same fixed nodes), else None."""
+    meta = path.with_suffix(".json")
+    if not (path.is_file() and meta.is_file()):
+        return None
+    from ..layouts import load_cloud
+
+    try:
+        arrays = load_cloud(path)
+        metrics = json.loads(meta.read_text())
+    except Exception:  # noqa: BLE001 - an unreadable cache entry is recomputed, not fatal
+        return None
+    ref = cloud.arrays
+    if arrays.x.shape != ref.x.shape or not np.array_equal(arrays.fixed, ref.fixed) or \
+            not np.array_equal(arrays.x[ref.fixed], ref.x[ref.fixed]):
+        return None
+    return arrays, metrics
+
+
+def _stokes_norms(ops, gradient: str) -> np.ndarray:
+    vec = ops.stokes_default(gradient)
+    return np.linalg.norm(vec, axis=1)
+
+
+def run(ctx, cfg) -> dict:
+    """Relax ctx.cloud in place (DESIGN.md §6 ``relax`` keys); later stages see the relaxed cloud."""
+    from ..output import write_json
+    from ..relax import relax_cloud
+
+    cloud, ops = ctx.cloud, ctx.ops
+    if cfg.threshold is None:
+        raise RunError("relax: threshold is null; the stage should have been skipped")
+    fixed = cloud.arrays.fixed
+    want_image = ctx.outputs.image
+    before = None
+    if want_image:
+        x_before = cloud.positions()
+        before = _stokes_norms(ops, cfg.gradient)
+
+    cached = None
+    cpath = cache_path(ctx.scene, cfg) if cfg.cache else None
+    if cpath is not None:
+        cached = _load_cached(cpath, cloud)
+    out_file = ctx.folder / CLOUD_FILE
+    if cached is not None:
+        arrays, metrics = cached
+        ctx.log(f"relax: reusing the cached relaxed cloud {cpath}")
+        cloud.set_positions(arrays.x)
+        shutil.copyfile(cpath, out_file)
+        metrics = dict(metrics, cached=True, cache_file=str(cpath))
+        history = metrics.get("history", [])
+    else:
+        with ctx.progress(cfg.max_iterations, f"relax {cfg.gradient} ({cfg.method})") as advance:
+            result = relax_cloud(cloud, ops, cfg.gradient, cfg.threshold, norm=cfg.norm,
+                                 max_iterations=cfg.max_iterations, method=cfg.method, step=cfg.step,
+                                 history_every=cfg.history_every, progress=advance, max_move=cfg.max_move,
+                                 skin=cfg.skin, patience=cfg.patience)
+        ctx.log(f"relax: {result.message} ({result.gradient_evaluations} evaluations, {result.wall_time:.2f} s)")
+        arrays = cloud.to_arrays()
+        arrays.meta = dict(arrays.meta, relaxed=cfg.gradient)
+        arrays.save(out_file)
+        history = result.history
+        metrics = {
+            "gradient": cfg.gradient, "method": cfg.method, "norm": cfg.norm, "threshold": cfg.threshold,
+            "iterations": result.iterations, "gradient_evaluations": result.gradient_evaluations,
+            "converged": result.converged, "message": result.message,
+            "initial": result.initial, "final": result.final,
+            "step": result.step, "stiffness": result.stiffness, "rejected": result.rejected,
+            "functional_evaluations": result.functional_evaluations, "rebuilds": result.rebuilds,
+            "wall_time": result.wall_time, "rebuild_time": result.rebuild_time,
+            "history": history, "cached": False,
+        }
+        if cpath is not None:
+            cpath.parent.mkdir(parents=True, exist_ok=True)
+            arrays.save(cpath)
+            write_json(cpath.with_suffix(".json"), metrics)
+            metrics["cache_file"] = str(cpath)
+    metrics["cloud_file"] = CLOUD_FILE
+
+    if want_image or ctx.outputs.plots:
+        from ..plots_relax import plot_relax_cloud, plot_relax_history
+
+        name = ctx.scene.name
+        if want_image:
+            after = _stokes_norms(ops, cfg.gradient)
+            ini, fin = metrics["initial"], metrics["final"]
+            plot_relax_cloud(x_before, fixed, before, ctx.folder / "relax_before.png",
+                             f"{name}: before relaxation, |grad^{cfg.gradient}* 1| mean {ini['mean']:.3g}, "
+                             f"max {ini['max']:.3g}")
+            plot_relax_cloud(cloud.positions(), fixed, after, ctx.folder / "relax_after.png",
+                             f"{name}: relaxed ({cfg.method}, {metrics['iterations']} it.), "
+                             f"|grad^{cfg.gradient}* 1| mean {fin['mean']:.3g}, max {fin['max']:.3g}")
+        if ctx.outputs.plots and history:
+            (ctx.folder / "plots").mkdir(exist_ok=True)
+            plot_relax_history(history, ctx.folder / "plots" / "relax_history.png",
+                               f"{name}: {cfg.gradient}, {cfg.method}", threshold=cfg.threshold, norm=cfg.norm)
+    return metrics
