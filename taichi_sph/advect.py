@@ -296,7 +296,7 @@ class AdvectResult:
     stages_max: int = 0               # rkc: most stages in one step
     stages_total: int = 0
     return_error: float = 0.0         # max over moving nodes of |x(t_end) - x(0)|
-    series: dict = field(default_factory=dict)      # gradient -> [[t, mean, max], ...]
+    series: dict = field(default_factory=dict)      # gradient -> [[t, mean, max, rms], ...]
     snapshots: dict = field(default_factory=dict)   # requested t -> (t, host positions (N, d))
     wall: float = 0.0
 
@@ -542,8 +542,8 @@ class Advection:
                 res.snapshots[pending.pop(0)] = (float(t), c.positions())
             if t >= state["sample"] - eps_t or final:
                 for g in grads:
-                    mean, _, mx = self.stokes_sample(g)
-                    res.series[g].append([float(t), mean, mx])
+                    mean, rms, mx = self.stokes_sample(g)
+                    res.series[g].append([float(t), mean, mx, rms])
                     if g == s.gradient:
                         self._s_max = max(self._s_max, mx)
                 res.sample_evaluations += len(grads)

@@ -133,7 +133,7 @@ def test_rk4_forward_then_reversed_returns_every_node_to_its_start():
     assert np.abs(cloud.positions() - x0).max() < 1e-6 * cloud.dx
     assert res.steps == 200 and res.t_end == 2.0
     # the motion was real: mid-way the cloud was far from its start, and the Stokes default rose from ~0
-    assert max(m for _, m, _ in res.series["class"]) > 1.0
+    assert max(row[1] for row in res.series["class"]) > 1.0
     assert res.series["class"][0][1] < 1e-10 and res.series["class"][-1][1] < 1e-4
 
 

@@ -107,9 +107,10 @@ def run(ctx, cfg) -> dict:
                       snapshots=(mid,) if out.image else ())
     x_final = cloud.positions()
 
-    series = res.series[cfg.gradient]
+    series = [row[:3] for row in res.series[cfg.gradient]]   # [t, mean, max] (DESIGN.md §6)
     window = tuple(cfg.average_window)
     avg = {g: time_average(s, cfg.t_end, window) for g, s in res.series.items()}
+    avg_rms = time_average([[row[0], row[3]] for row in res.series[cfg.gradient]], cfg.t_end, window)
     avg_max = {g: float(np.mean([v[2] for v in s if window[0] * cfg.t_end <= v[0] <= window[1] * cfg.t_end]
                                 or [s[-1][2]])) for g, s in res.series.items()}
     total_grad = (res.evaluations if cfg.gamma > 0 else 0) + res.spectral_evaluations + res.sample_evaluations
@@ -130,13 +131,15 @@ def run(ctx, cfg) -> dict:
         "return_error": res.return_error, "return_error_dx": res.return_error / cloud.dx,
         "stokes_time_average": avg[cfg.gradient],
         "stokes_time_average_max": avg_max[cfg.gradient],
+        "stokes_time_average_rms": avg_rms,
         "ale_speed_time_average": cfg.gamma * avg[cfg.gradient],
         "average_window": [window[0] * cfg.t_end, window[1] * cfg.t_end],
         "stokes_series": series,
     })
     if len(res.series) > 1:
         result["stokes_time_average_by_gradient"] = avg
-        result["stokes_series_by_gradient"] = {g: s for g, s in res.series.items() if g != cfg.gradient}
+        result["stokes_series_by_gradient"] = {g: [row[:3] for row in s] for g, s in res.series.items()
+                                               if g != cfg.gradient}
     if x_ref is not None:
         d = np.linalg.norm(x_final - x_ref, axis=1)[cloud.moving]
         result["position_error"] = float(d.max())
