@@ -139,22 +139,29 @@ def write_gif(frames: list[np.ndarray], path: str | Path, fps: float = 12.0) -> 
 
 def plot_stokes_series(series: dict[str, np.ndarray], path: str | Path, title: str = "",
                        reverse_at: float | None = None, logy: bool = False) -> Path:
-    """Mean (solid) and max (dashed) Stokes default against time (figures 15-17): series {label: [[t, mean, max]]}."""
-    fig, ax = plt.subplots(figsize=(6.8, 4.4))
+    """Mean (left) and max (right, log scale) Stokes default against time (figures 15-17).
+
+    series {label: [[t, mean, max, ...], ...]}; ``logy`` puts the means on a log scale too.
+    """
+    fig, (ax_mean, ax_max) = plt.subplots(1, 2, figsize=(11.0, 4.2))
     for k, (label, data) in enumerate(series.items()):
         d = np.asarray(data, float)
-        colour = f"C{k % 10}"
-        ax.plot(d[:, 0], d[:, 1], color=colour, label=f"{label} mean")
-        ax.plot(d[:, 0], d[:, 2], color=colour, ls="--", lw=0.8, label=f"{label} max")
-    if reverse_at is not None:
-        ax.axvline(reverse_at, color="0.5", lw=0.8, ls=":")
-    ax.set_xlabel("t")
-    ax.set_ylabel("|grad* 1|")
+        ax_mean.plot(d[:, 0], d[:, 1], color=f"C{k % 10}", label=label)
+        ax_max.plot(d[:, 0], np.maximum(d[:, 2], 1e-300), color=f"C{k % 10}", lw=0.9, label=label)
+    for ax, what in ((ax_mean, "mean"), (ax_max, "max")):
+        if reverse_at is not None:
+            ax.axvline(reverse_at, color="0.5", lw=0.8, ls=":")
+        ax.set_xlabel("t")
+        ax.set_ylabel(f"{what} |grad* 1| over moving nodes")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    ax_max.set_yscale("log")
+    maxima = np.concatenate([np.asarray(d, float)[:, 2] for d in series.values()]) if series else np.ones(1)
+    if np.any(maxima > 0):
+        ax_max.set_ylim(bottom=1e-2 * float(np.median(maxima[maxima > 0])))   # t = 0 on a lattice is ~1e-13
     if logy:
-        ax.set_yscale("log")
-    ax.set_title(title, fontsize=10)
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+        ax_mean.set_yscale("log")
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
 
