@@ -629,7 +629,9 @@ class Advection:
             beta = itg.BETA[self.s.integrator]
             if self.plan.fixed_step and dt * rho > beta:
                 # the power iteration converges from below: dt rho > beta proves an amplified mode
-                raise RunError(f"advect: unstable step at step {step}, t = {t:.6g}: rho grew to {rho:.4g} "
+                node = int(np.argmax(np.linalg.norm(self.v.to_numpy(), axis=1)))   # where the fastest mode lives
+                raise RunError(f"advect: unstable step at step {step}, t = {t:.6g} (fastest mode largest at node "
+                               f"{node}): rho grew to {rho:.4g} "
                                f"({rho * self.cloud.h**2 / self.s.gamma:.2f} gamma/h^2) and dt rho = {dt * rho:.3g} "
                                f"exceeds {self.s.integrator}'s stability boundary {beta:.4g} (bound dt <= "
                                f"{beta / rho:.4g}); use a smaller dt, dt: auto, or integrator: rkc")

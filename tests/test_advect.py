@@ -264,6 +264,14 @@ def test_stiff_integrator_stays_bounded_where_rk4_blows_up():
     assert np.all(np.isfinite(means)) and means.max() < 1.0
 
 
+def test_saturated_instability_is_caught_by_the_spectral_monitor():
+    # dt = 1.2 x the RK4 bound: the unstable mode grows, then saturates (the kernel gradient is bounded), so no
+    # node escapes and nothing overflows; the warm-started power iteration every 100 steps proves dt rho > 2.785
+    cloud, ops = lattice(400)
+    with pytest.raises(RunError, match=r"unstable step at step 100, t = .*node \d+.*exceeds rk4's stability"):
+        advect(cloud, ops, gamma=0.1, dt=0.04, t_end=10.0, reverse_at=None, stability_check=False, stokes_every=1.0)
+
+
 def test_fixed_nodes_never_move():
     for integrator in ("rk4", "dopri5", "rkc"):
         cloud, ops = lattice(100, layout="halton")
