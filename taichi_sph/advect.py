@@ -454,9 +454,8 @@ class Advection:
             dt_stable = beta / rho_m
         fixed_step = s.integrator == "rk4" or (s.integrator == "rkc" and s.dt is not None)
         if s.dt is None:
+            # rk4: the step; dopri5: the first step (then error control); rkc: the first step (stages follow rho)
             dt = min(dt_cfl, s.safety * dt_stable) if s.integrator != "rkc" else dt_cfl
-            if s.integrator == "rk4" and s.reverse_at is None and not math.isfinite(dt):
-                dt = s.t_end / 1000
         else:
             dt = float(s.dt)
             if fixed_step and s.stability_check and dt > dt_stable:
