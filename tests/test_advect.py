@@ -392,3 +392,20 @@ def test_gamma_sweep_study_fits_exponents_and_plots(tmp_path):
     for fig in ("fig18_stokes_vs_h.png", "fig19_r1_stokes_vs_h.png", "fig20_stokes_vs_gamma.png"):
         assert (out / "plots" / fig).is_file()
     assert "gamma sweep" in (out / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_taylor_green_2500_nodes_full_horizon():
+    # figures 10 and 15: t = 0 -> 100, reversed at 50, gamma = 0. An independent NumPy integration (RK4,
+    # dt = 0.01) gave a return error ~2e-7 and a mean Stokes default averaging ~27; here dt = 0.005 (RK4
+    # error ~16x smaller than at 0.01): return within 1e-6 dx, plateau 27.8 (measured; 25-31 allows the
+    # averaging window and sampling)
+    cloud, ops = lattice(2500)
+    _, res = advect(cloud, ops, t_end=100.0, reverse_at=50.0, dt=0.005, stokes_every=0.5)
+    assert res.return_error < 1e-6 * cloud.dx
+    s = np.array(res.series["class"])
+    window = (s[:, 0] >= 10) & (s[:, 0] <= 90)
+    assert 25 < s[window, 1].mean() < 31
+    # time-reversal symmetry of the curve about t = 50 (figure 15): samples at t and 100 - t agree
+    mid = len(s) // 2
+    assert np.allclose(s[1:mid, 1], s[-2:mid:-1, 1], rtol=1e-3)
