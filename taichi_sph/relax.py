@@ -5,9 +5,10 @@ Two methods, both on the device (one host read of a few scalars per iteration):
 ``descent``
     The paper's gradient descent x_i <- x_i - alpha h^2 grad*_i 1 over the moving nodes. For
     ``class`` and ``r0`` it is a descent on the functional V of eq. 19 (dV/dx_k = V_k grad^R0*_k 1,
-    eq. 20): a trial step is accepted only if V does not increase (the change of V is summed pair
-    by pair, free of the cancellation of V_new - V_old), otherwise alpha is halved and the step
-    retried. ``r1`` has no such functional: grad^R1* 1 is a pseudo-gradient, and a step whose RMS
+    eq. 20): a trial step is accepted only if V decreases by at least 0.1 of its first-order
+    prediction (Armijo; the change of V is summed pair by pair, free of the cancellation of
+    V_new - V_old), otherwise alpha is halved and the step retried; after each accepted step alpha
+    grows back by 5% up to its initial value. ``r1`` has no such functional: grad^R1* 1 is a pseudo-gradient, and a step whose RMS
     Stokes default exceeds 1.5 times the previous one is rejected the same way. A step that would
     move some node more than ``max_move`` dx is scaled down (the whole step, so its direction is
     kept).
@@ -56,6 +57,8 @@ FIRE_F_ALPHA = 0.99
 FIRE_DT_START = 0.3     # dt_0 / dt_max
 FIRE_DT_MIN = 0.02      # dt_min / dt_max
 FIRE_DT_MAX = 1.4       # dt_max sqrt(lambda_max): fewest iterations on Halton clouds (0.7, 1.0, 1.9 were slower)
+ARMIJO = 0.1            # descent on V: accept a step if dV <= ARMIJO * (first-order change of V)
+ROUNDOFF = {True: 1e-10, False: 1e-4}   # max |grad*1| h below which descent accepts any step (f64, f32)
 SKIN = 0.6              # default neighbour-list skin, in dx (measured: 0 and 0.2 rebuild too often)
 
 
@@ -63,16 +66,21 @@ SKIN = 0.6              # default neighbour-list skin, in dx (measured: 0 and 0.
 # Kernels
 
 
+# Kernels that give several scalars write them into a small ndarray of the runtime's real type (a vector
+# return type would be fixed at import, before ti.init chooses the precision).
+
+
 @ti.kernel
-def _reduce(g: ti.types.ndarray(), v: ti.types.ndarray(), fixed: ti.types.ndarray(), bad: ti.types.ndarray(),
-            dim: ti.template()) -> ti.types.vector(8, float):
-    """Over moving nodes: [sum |g|, sum |g|^2, max |g|, sum g.v, sum |v|^2, first non-finite node, #B singular, first]."""
+def _reduce(g: ti.types.ndarray(), x: ti.types.ndarray(), v: ti.types.ndarray(), fixed: ti.types.ndarray(),
+            bad: ti.types.ndarray(), out: ti.types.ndarray(), dim: ti.template()):
+    """out = [sum |g|, sum |g|^2, max |g|, sum g.v, sum |v|^2, first node with a non-finite g or x, #B singular,
+    first] over the moving nodes."""
     s1, s2, smax, gv, vv, first = 0.0, 0.0, 0.0, 0.0, 0.0, 1e30
     for i in range(g.shape[0]):
         if fixed[i] == 0:
             gi = g[i]
             q = gi.norm_sqr()
-            if not (q < 1e300):          # NaN or inf (a comparison that fast-math keeps)
+            if not (q < 1e300 and x[i].norm_sqr() < 1e300):   # NaN or inf (a comparison that fast-math keeps)
                 ti.atomic_min(first, float(i))
             else:
                 s = ti.sqrt(q)
@@ -81,7 +89,8 @@ def _reduce(g: ti.types.ndarray(), v: ti.types.ndarray(), fixed: ti.types.ndarra
                 ti.atomic_max(smax, s)
                 gv += gi.dot(v[i])
                 vv += v[i].norm_sqr()
-    return ti.Vector([s1, s2, smax, gv, vv, first, float(bad[0]), float(bad[1])])
+    out[0], out[1], out[2], out[3] = s1, s2, smax, gv
+    out[4], out[5], out[6], out[7] = vv, first, float(bad[0]), float(bad[1])
 
 
 @ti.kernel
@@ -112,17 +121,22 @@ def _clamp(p, box: ti.template(), dim: ti.template()):
 
 @ti.kernel
 def _descent_step(x: ti.types.ndarray(), x_old: ti.types.ndarray(), g: ti.types.ndarray(),
-                  fixed: ti.types.ndarray(), box: ti.types.ndarray(), x_build: ti.types.ndarray(), tau: float,
-                  dim: ti.template()) -> float:
-    """x_old = x; x = clamp(x - tau grad*1) on moving nodes; returns max |x - x_build|^2."""
+                  fixed: ti.types.ndarray(), volume: ti.types.ndarray(), box: ti.types.ndarray(),
+                  x_build: ti.types.ndarray(), tau: float, out: ti.types.ndarray(), dim: ti.template()):
+    """x_old = x; x = clamp(x - tau grad*1) on moving nodes; out = [max |x - x_build|^2, sum V_k g_k.(x_k - x_old_k)].
+
+    The second entry times dV/dx_k / (V_k g_k) (2 for class, 1 for r0, eq. 20) is the first-order change of V.
+    """
     d2 = 0.0
+    lin = 0.0
     for i in range(x.shape[0]):
         if fixed[i] == 0:
             x_old[i] = x[i]
             p = _clamp(x[i] - tau * g[i], box, dim)
+            lin += volume[i] * g[i].dot(p - x_old[i])
             x[i] = p
             ti.atomic_max(d2, (p - x_build[i]).norm_sqr())
-    return d2
+    out[0], out[1] = d2, lin
 
 
 @ti.kernel
@@ -317,10 +331,12 @@ class _State:
         self.v = ti.ndarray(vec, shape=n)
         self.v.fill(0)
         self.x_old = ti.ndarray(vec, shape=n)
+        _copy_all(cloud.x, self.x_old)   # fixed entries are read by the V change and never written again
         self.box = ti.ndarray(cloud.ti_real, shape=(2, cloud.dim))
         self.box.from_numpy(cloud.arrays.domain.astype(cloud.real))
         self._one = ti.ndarray(cloud.ti_real, shape=1)
         self.b = ti.ndarray(ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real), shape=n if self.gid == R1 else 1)
+        self.scalars = ti.ndarray(cloud.ti_real, shape=8)
         self.bad = ti.ndarray(ti.i32, shape=2)
         _reset_flags(self.bad, n)
         self.nl = SkinList(cloud, skin)
@@ -345,7 +361,8 @@ class _State:
         _dual_gradient(self._one, c.x, c.volume, nl.nbr, nl.nbr_count, self.b, out, c.h, c.sigma, self.gid, c.kid,
                        c.dim, True)
         self.evaluations += 1
-        return np.asarray(_reduce(out, self.v, c.fixed, self.bad, c.dim).to_numpy(), dtype=np.float64)
+        _reduce(out, c.x, self.v, c.fixed, self.bad, self.scalars, c.dim)
+        return self.scalars.to_numpy().astype(np.float64)
 
     def stats(self, red: np.ndarray) -> dict:
         m = self.n_moving
@@ -356,7 +373,8 @@ class _State:
         if red[5] < 1e29:
             node = int(red[5])
             x = self.cloud.x.to_numpy()[node].tolist()
-            raise RunError(f"relax: grad*1 is not finite at iteration {iteration}, node {node} (x = {x})")
+            raise RunError(f"relax: non-finite value at iteration {iteration}, node {node} (x = {x}, "
+                           f"grad*1 = {self.g.to_numpy()[node].tolist()})")
         if self.gid == R1 and red[6] > 0:
             node = int(red[7])
             raise RunError(f"relax: the R1 matrix B^-1 (eq. 9) became singular at iteration {iteration}, node {node} "
@@ -494,14 +512,19 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
             tau = alpha * h2
             if tau * gmax > cap:
                 tau = cap / gmax
-            d2 = _descent_step(cloud.x, st.x_old, st.g, cloud.fixed, st.box, st.nl.x_build, tau, cloud.dim)
-            st.ensure_list(d2)
+            _descent_step(cloud.x, st.x_old, st.g, cloud.fixed, cloud.volume, st.box, st.nl.x_build, tau, st.scalars,
+                          cloud.dim)
+            d2, lin = st.scalars.to_numpy()[:2].astype(np.float64)
+            st.ensure_list(float(d2))
             accept = True
             if has_v:
                 dv = st.functional_change()
                 if not math.isfinite(dv):
                     raise RunError(f"relax: the functional V is not finite at iteration {it + 1}")
-                accept = dv <= 0.0
+                # Armijo: V must fall by at least ARMIJO of its first-order prediction (dV/dx_k = c V_k g_k, eq. 20);
+                # at round-off level (|grad*1| ~ 1e-10/h) there is nothing left to decrease: any step is accepted
+                predicted = (2.0 if gid == CLASS else 1.0) * float(lin)
+                accept = dv <= ARMIJO * predicted or gmax * cloud.h < ROUNDOFF[cloud.real == np.float64]
                 if accept:
                     red_new = st.evaluate(st.g_alt)
             else:

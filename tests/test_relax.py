@@ -1,0 +1,229 @@
+"""Compatibility relaxation (section 2.6): descent on V, FIRE, domain and fixed nodes, the relax stage."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from taichi_sph.cloud import Cloud
+from taichi_sph.errors import RunError
+from taichi_sph.kernels import SUPPORT
+from taichi_sph.layouts import CloudArrays, auto_layers, load_cloud, make_cloud
+from taichi_sph.operators import Operators
+from taichi_sph.relax import relax_cloud
+
+UNIT2 = [[0.0, 0.0], [1.0, 1.0]]
+
+
+def _setup(arrays: CloudArrays):
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    return cloud, Operators(cloud)
+
+
+def _halton(n=400, dim=2, layers=2, seed=0):
+    return make_cloud("halton", dim, n, [[0.0] * dim, [1.0] * dim], layers=layers, seed=seed)
+
+
+@pytest.mark.parametrize("gradient", ["class", "r0"])
+def test_descent_never_increases_functional(gradient):
+    """Descent on V (eq. 19-20): V of every accepted iterate is <= the previous one, even from a too-large step."""
+    cloud, ops = _setup(_halton())
+    # step 2.0 is ~4x the linear stability bound 2/(lambda h^2) (lambda h^2 ~ 3.9 class, 7.8 r0): without the
+    # backtracking V would grow; with it some trials must be rejected and V must still never increase
+    res = relax_cloud(cloud, ops, gradient, 0.5, method="descent", step=2.0, history_every=1)
+    assert res.converged, res.message
+    assert res.rejected > 0
+    v = np.array([row[4] for row in res.history])
+    assert len(v) == res.iterations + 1
+    # V ~ 1.3 summed over ~1e4 pairs: its rounding is ~1e-15 V; 1e-13 V leaves room for summation order
+    assert np.all(np.diff(v) <= 1e-13 * v[0]), np.diff(v).max()
+    assert v[-1] < v[0] - 1e-3 * v[0]
+    assert ops.functional() == pytest.approx(v[-1], rel=1e-12)   # the recorded V is that of the final cloud
+
+
+@pytest.mark.parametrize("gradient", ["class", "r0", "r1"])
+def test_stage_reaches_threshold_and_saved_cloud_agrees(gradient, tmp_path):
+    """400 Halton nodes reach max-norm 0.5; metrics.json's final value is the Stokes default of the saved cloud."""
+    from taichi_sph.runner import build_cloud, run_scene
+    from taichi_sph.scene import parse_scene
+
+    scene = parse_scene({"name": "r", "dim": 2, "runtime": {"arch": "cpu"},
+                         "cloud": {"layout": "halton", "n": 400, "boundary_layers": 2},
+                         "relax": {"gradient": gradient, "threshold": 0.5, "method": "descent"},
+                         "outputs": {"image": False, "plots": False}})
+    run_scene(scene, out=tmp_path / "run", quiet=True)
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())["relax"]
+    assert metrics["converged"] and metrics["final"]["max"] <= 0.5
+    assert metrics["initial"]["max"] > 10.0                  # Halton: a real relaxation took place
+    assert metrics["history"][-1][3] == metrics["final"]["max"]
+    path = tmp_path / "run" / metrics["cloud_file"]
+    again = build_cloud(parse_scene({"dim": 2, "cloud": {"layout": "file", "path": str(path)}}))
+    cloud, ops = _setup(again)
+    stats = ops.stokes_stats(gradient)
+    # a fresh neighbour list sums in another order: agreement to rounding (~1e-15 relative), 1e-10 to spare
+    for key in ("mean", "rms", "max"):
+        assert stats[key] == pytest.approx(metrics["final"][key], rel=1e-10)
+
+
+CARTESIAN_CASES = [("class", 2), ("r0", 2), ("r1", "auto")]
+
+
+@pytest.mark.parametrize("method", ["descent", "fire"])
+@pytest.mark.parametrize("gradient,layers", CARTESIAN_CASES)
+def test_cartesian_cloud_is_a_fixed_point(gradient, layers, method):
+    """A lattice is compatible: with threshold 0 and 30 iterations every node moves by round-off only."""
+    n = 400
+    dx = 1.0 / 20
+    if layers == "auto":
+        layers = auto_layers(SUPPORT["wendland_c2"], 1.2 * dx, dx, [gradient])
+    arrays = make_cloud("cartesian", 2, n, UNIT2, layers=layers)
+    cloud, ops = _setup(arrays)
+    x0 = cloud.positions()
+    res = relax_cloud(cloud, ops, gradient, 0.0, method=method, max_iterations=30)
+    assert res.iterations == 30 and not res.converged and "max_iterations" in res.message
+    # grad*1 on the lattice is ~1e-13 (rounding of ~20 terms of size 1/h ~ 17): moves are ~1e-15 dx;
+    # 1e-11 dx is far below any real motion (a Halton node moves ~0.1-1 dx)
+    assert np.abs(cloud.positions() - x0).max() <= 1e-11 * dx
+    assert res.initial["max"] < 1e-11 and res.final["max"] < 1e-11
+
+
+@pytest.mark.parametrize("method", ["descent", "fire"])
+@pytest.mark.parametrize("gradient", ["class", "r1"])
+def test_fixed_nodes_untouched_and_moving_nodes_stay_in_domain(gradient, method):
+    """No boundary layers (nodes are pushed out of the box) and fixed nodes inside: the clamp and the fixed mask."""
+    inner = make_cloud("halton", 2, 400, UNIT2, layers=0, seed=1)
+    extra = 0.1 + 0.8 * make_cloud("halton", 2, 16, UNIT2, layers=0, seed=7).x   # 16 fixed nodes inside
+    x = np.concatenate([inner.x, extra])
+    fixed = np.concatenate([np.zeros(400, bool), np.ones(16, bool)])
+    arrays = CloudArrays(x=x, volume=np.full(len(x), inner.volume[0]), fixed=fixed, domain=np.array(UNIT2))
+    cloud, ops = _setup(arrays)
+    res = relax_cloud(cloud, ops, gradient, 0.0, method=method, max_iterations=150, max_move=0.3)
+    out = cloud.positions()
+    assert np.array_equal(out[fixed].view(np.int64), x[fixed].view(np.int64))    # bit for bit
+    moving = out[~fixed]
+    assert np.all(moving >= 0.0) and np.all(moving <= 1.0)
+    # without layers V pushes edge nodes outwards: some end on the walls (the clamp did act)
+    on_wall = np.any((moving == 0.0) | (moving == 1.0), axis=1)
+    assert on_wall.sum() >= 5
+    assert res.final["mean"] < res.initial["mean"]
+
+
+def _timed(cloud_arrays, gradient, method, threshold, step="auto"):
+    cloud, ops = _setup(cloud_arrays)
+    t0 = time.perf_counter()
+    res = relax_cloud(cloud, ops, gradient, threshold, method=method, step=step, history_every=1000)
+    return res, time.perf_counter() - t0
+
+
+def test_fire_beats_descent_at_its_largest_stable_step():
+    """Same cloud, same threshold: FIRE needs fewer evaluations and less time than descent at 1.9/lambda_max."""
+    arrays = _halton(2500)
+    small = _halton(100)
+    for method in ("descent", "fire"):   # compile every kernel first so that neither timing includes the JIT
+        _timed(small, "class", method, 1.0)
+    fire, t_fire = _timed(arrays, "class", "fire", 0.1)
+    stiffness = fire.stiffness                       # lambda_max h^2 of this cloud (power iteration)
+    # 2/lambda is the linear stability bound of x -= alpha h^2 grad*1; 1.9/lambda is just inside it
+    descent, t_descent = _timed(arrays, "class", "descent", 0.1, step=1.9 / stiffness)
+    assert fire.converged and descent.converged
+    # measured: ~1000 descent iterations against ~250 for FIRE; the factor 2 asked here leaves room for chaos
+    assert 2 * fire.gradient_evaluations < descent.gradient_evaluations
+    assert t_fire < t_descent
+    # and the step is indeed the largest usable one: 1.5 x larger, V rises and trials get rejected
+    beyond, _ = _timed(arrays, "class", "descent", 0.1, step=2.9 / stiffness)
+    assert beyond.rejected > 0
+
+
+@pytest.mark.parametrize("gradient", ["class", "r1"])
+def test_3d_cloud_relaxes(gradient):
+    """512 Halton nodes in the unit cube: max-norm below 0.3 (from 5 / 15), fixed nodes bit for bit."""
+    arrays = _halton(512, dim=3)
+    cloud, ops = _setup(arrays)
+    res = relax_cloud(cloud, ops, gradient, 0.3, method="fire")
+    assert res.converged and res.final["max"] <= 0.3 and res.initial["max"] > 5.0
+    out = cloud.positions()
+    assert np.array_equal(out[arrays.fixed], arrays.x[arrays.fixed])
+    assert np.all((out[~arrays.fixed] >= 0) & (out[~arrays.fixed] <= 1))
+    assert ops.stokes_stats(gradient)["max"] == pytest.approx(res.final["max"], rel=1e-10)
+
+
+def test_non_finite_raises_naming_iteration_and_node():
+    cloud, ops = _setup(_halton())
+    x = cloud.positions()
+    node = int(np.flatnonzero(~cloud.arrays.fixed)[17])
+    x[node] = np.nan
+    cloud.x.from_numpy(x)    # bypass the checks: a NaN that appears during a run
+    with pytest.raises(RunError, match=r"iteration 0, node \d+"):
+        relax_cloud(cloud, ops, "class", 0.5, method="fire")
+
+
+def test_stagnation_stops_with_a_message():
+    """A step too small to make progress ends with converged False after `patience` iterations, not a hang."""
+    cloud, ops = _setup(_halton())
+    res = relax_cloud(cloud, ops, "r1", 0.0, method="descent", step=1e-7, patience=25, max_iterations=100000)
+    assert not res.converged and "stagnated" in res.message and res.iterations <= 30
+
+
+def test_skin_list_is_exact_until_nodes_move_half_the_skin():
+    """Neighbours within R + skin: after moves of up to skin/2 with no rebuild, grad*1 equals that of an exact list."""
+    from taichi_sph.relax import _State
+
+    arrays = _halton()
+    dx = arrays.dx
+    rng = np.random.default_rng(3)
+    step = rng.standard_normal(arrays.x.shape)
+    step *= (0.29 * dx / np.linalg.norm(step, axis=1))[:, None] * (~arrays.fixed)[:, None]   # |move| = 0.29 dx
+    moved = np.clip(arrays.x + step, 0.0, 1.0) * (~arrays.fixed)[:, None] + arrays.x * arrays.fixed[:, None]
+    errors = {}
+    for skin in (0.6, 0.0):                  # skin/2 = 0.3 dx > 0.29 dx, and the exact list as a control
+        cloud, ops = _setup(arrays)
+        st = _State(cloud, "r1", skin * dx)   # list built at the original positions
+        cloud.x.from_numpy(moved)
+        st.evaluate()
+        stale = st.g.to_numpy()
+        cloud.rebuild()
+        exact = ops.stokes_default("r1")
+        errors[skin] = np.abs(stale - exact).max() / np.abs(exact).max()
+    # with the skin only the summation order differs (~1e-15 relative); without it pairs that moved into the
+    # support are missing and the error is O(1e-3) or more
+    assert errors[0.6] < 1e-12
+    assert errors[0.0] > 1e-6
+
+
+def test_bad_arguments():
+    cloud, ops = _setup(_halton(100))
+    with pytest.raises(ValueError, match="threshold"):
+        relax_cloud(cloud, ops, "class", None)
+    with pytest.raises(ValueError, match="method"):
+        relax_cloud(cloud, ops, "class", 1.0, method="newton")
+    with pytest.raises(ValueError, match="gradient"):
+        relax_cloud(cloud, ops, "r2", 1.0)
+    with pytest.raises(ValueError, match="step"):
+        relax_cloud(cloud, ops, "class", 1.0, step=-1.0)
+
+
+def test_cache_reuses_relaxed_cloud(tmp_path):
+    from taichi_sph.runner import run_scene
+    from taichi_sph.scene import parse_scene
+    from taichi_sph.stages.relax import cache_path
+
+    data = {"name": "c", "dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 400},
+            "relax": {"gradient": "class", "threshold": 0.5, "method": "fire", "cache": True,
+                      "cache_dir": str(tmp_path / "cache")},
+            "outputs": {"image": False, "plots": False}}
+    scene = parse_scene(data)
+    path = cache_path(scene, scene.relax)
+    assert path == cache_path(parse_scene(data), parse_scene(data).relax)        # stable
+    other = dict(data, relax=dict(data["relax"], threshold=0.3))
+    assert cache_path(parse_scene(other), parse_scene(other).relax) != path         # settings are in the key
+    hist = dict(data, relax=dict(data["relax"], history_every=5))
+    assert cache_path(parse_scene(hist), parse_scene(hist).relax) == path           # bookkeeping is not
+    first = run_scene(scene, out=tmp_path / "a", quiet=True)["relax"]
+    assert path.is_file() and not first["cached"]
+    second = run_scene(parse_scene(data), out=tmp_path / "b", quiet=True)["relax"]
+    assert second["cached"] and second["final"] == first["final"]
+    xa = load_cloud(tmp_path / "a" / "relaxed_cloud.npz").x
+    xb = load_cloud(tmp_path / "b" / "relaxed_cloud.npz").x
+    assert np.array_equal(xa, xb)
