@@ -190,6 +190,12 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     from .report import write_report
 
     dest = Path(out) if out is not None else Path("outputs") / scene.name
+    if scene.study:   # an unknown study is a bad scene: refuse it now, not after every run of the sweep
+        from .studies import STUDIES, _load_studies
+
+        _load_studies()
+        if scene.study not in STUDIES:
+            raise SceneError(f"study: unknown study {scene.study!r}; known: {', '.join(sorted(STUDIES)) or 'none'}")
     rt_cfg = scene.runtime
     try:
         rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision, seed=rt_cfg.seed)

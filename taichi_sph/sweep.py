@@ -89,22 +89,23 @@ def run_sweep(scene: Scene, folder: Path, info: dict, resume: bool = False, quie
     t0 = time.perf_counter()
     try:
         _run_all(scene, combos, folder, info, resume, quiet, runs, failures)
-    except BaseException as exc:   # Ctrl-C, SIGTERM: the staging folder says so and lists what finished
+        metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
+                   "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
+                   "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
+                   "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs)}
+        if scene.study:
+            from .studies import run_study
+
+            metrics["study"] = run_study(scene.study, scene, runs, folder)
+    except BaseException as exc:   # Ctrl-C, SIGTERM, a failing study: the staging folder says so, lists what finished
         from .runner import _describe, _safe_write
 
+        where = f" at run {len(runs) + 1}/{len(combos)}" if len(runs) < len(combos) else " after the runs"
         _safe_write(folder / "metrics.json", {
-            "name": scene.name, "status": "failed", "error": f"{_describe(exc)} at run {len(runs) + 1}/{len(combos)}",
+            "name": scene.name, "status": "failed", "error": f"{_describe(exc)}{where}",
             **info, "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
             "runs": runs, "failures": failures})
         raise
-    metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
-               "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
-               "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
-               "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs)}
-    if scene.study:
-        from .studies import run_study
-
-        metrics["study"] = run_study(scene.study, scene, runs, folder)
     return metrics
 
 

@@ -256,3 +256,12 @@ def test_random_malformed_scenes_never_crash(data):
         assert "invalid" in err.getvalue() and len(err.getvalue().splitlines()) >= 2
     else:
         assert valid or yaml.safe_load(text) != data   # a YAML round trip may change a value (e.g. -0.0)
+
+
+def test_unknown_study_is_refused_before_any_run(tmp_path, capsys):
+    data = {"runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 100}, "stokes": {"gradients": ["class"]},
+            "study": "nosuch", "sweep": {"cloud.n": [100, 200]}, "outputs": {"image": False, "plots": False}}
+    out = tmp_path / "o"
+    assert main(["run", str(write(tmp_path, data)), "--out", str(out), "--quiet"]) == 2
+    assert "study: unknown study 'nosuch'; known: " in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "o.staging").exists()   # nothing computed

@@ -218,3 +218,21 @@ def test_interrupted_sweep_records_finished_runs_and_resume_reuses_them(tmp_path
     final = strict_json(out / "metrics.json")
     assert final["status"] == "ok" and [r["status"] for r in final["runs"]] == ["ok"] * 3
     assert not staging.exists()
+
+
+def test_a_failing_study_keeps_the_runs_and_records_the_failure(tmp_path, monkeypatch, capsys):
+    from taichi_sph import studies
+
+    def broken(scene, runs, folder):
+        raise RuntimeError("study exploded")
+
+    monkeypatch.setitem(studies.STUDIES, "broken_for_test", broken)
+    out = tmp_path / "out"
+    before = earlier_output(out)
+    scene = dict(sweep_scene(2), study="broken_for_test")
+    assert main(["run", str(write_scene(tmp_path, scene)), "--out", str(out), "--quiet"]) == 1
+    assert "study exploded" in capsys.readouterr().err
+    assert snapshot(out) == before
+    m = strict_json(tmp_path / "out.staging" / "metrics.json")
+    assert m["status"] == "failed" and m["error"] == "RuntimeError: study exploded after the runs"
+    assert [r["status"] for r in m["runs"]] == ["ok", "ok"]
