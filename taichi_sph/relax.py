@@ -437,14 +437,17 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
                 max_iterations: int = 20000, method: str = "fire", step: Union[str, float] = "auto",
                 history_every: int = 1, progress: Optional[Callable[..., None]] = None,
                 max_move: float = 0.1, skin: Optional[float] = None, patience: int = 2000,
-                stiffness_iterations: int = 20) -> RelaxResult:
+                stiffness_iterations: int = 20, track_functional: bool = True,
+                time_limit: Optional[float] = None) -> RelaxResult:
     """Move the moving nodes of ``cloud`` until norm(|grad*_i 1|) <= threshold (section 2.6); returns a RelaxResult.
 
     Updates ``cloud.x`` in place (fixed nodes untouched) and rebuilds the cloud's neighbour list at the end.
     ``max_move``: largest move of a node in one step, in units of dx. ``skin``: neighbour-list skin in units of
     dx (default max(0.6, 2 max_move); 0 rebuilds every iteration). ``patience``: iterations without a 1% improvement of the
     chosen norm (or of the RMS) after which the run stops with converged False. ``progress``: called as
-    progress(n) with the number of iterations done since its last call.
+    progress(n) with the number of iterations done since its last call. ``track_functional``: record V (eq. 19,
+    an extra evaluation per history row) for class/r0; False leaves None in the history (benchmarks).
+    ``time_limit``: seconds after which the run stops with converged False (checked once per iteration).
     """
     _check_args(gradient, threshold, norm, max_iterations, method, step)
     if history_every < 1:
@@ -478,7 +481,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
         if force or it % history_every == 0:
             if history and history[-1][0] == it:
                 return
-            fval = st.functional() if has_v else None
+            fval = st.functional() if has_v and track_functional else None
             history.append([it, stats["mean"], stats["rms"], stats["max"], fval, step_value])
 
     best = {"value": initial[norm], "rms": initial["rms"], "at": 0}
@@ -564,6 +567,10 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
                 message = (f"stagnated: no 1% improvement of the {norm} or RMS Stokes default in {patience} "
                            f"iterations; {norm} = {stats[norm]:.4g} > threshold {threshold:.4g}")
                 break
+            if not converged and time_limit is not None and time.perf_counter() - t_start > time_limit:
+                message = (f"time limit ({time_limit:g} s) reached after {it} iterations: {norm} = {stats[norm]:.4g} "
+                           f"> threshold {threshold:.4g}")
+                break
     else:
         dt_max = (float(step) * cloud.h) if step != "auto" else FIRE_DT_MAX / math.sqrt(lam)
         result.step = dt_max / cloud.h
@@ -610,6 +617,10 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
             if not converged and stagnated(it, stats):
                 message = (f"stagnated: no 1% improvement of the {norm} or RMS Stokes default in {patience} "
                            f"iterations; {norm} = {stats[norm]:.4g} > threshold {threshold:.4g}")
+                break
+            if not converged and time_limit is not None and time.perf_counter() - t_start > time_limit:
+                message = (f"time limit ({time_limit:g} s) reached after {it} iterations: {norm} = {stats[norm]:.4g} "
+                           f"> threshold {threshold:.4g}")
                 break
     record(it, stats, history[-1][5] if history else 0.0, force=True)
     if progress is not None and it > done_reported:

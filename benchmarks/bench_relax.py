@@ -1,0 +1,231 @@
+"""Relaxation cost: gradient evaluations and time to reach max-norm Stokes defaults 1 and 0.3, descent vs FIRE.
+
+2D Halton clouds (two fixed layers, Wendland C2, h = 1.2 dx) of N = 1e3, 1e4, 1e5 interior nodes (1e6 with
+--sizes 1e6). One run per (N, gradient, method) to the smaller threshold; the crossing of the larger one is read
+from the same run's history. Plain descent is capped at --budget seconds per run: where it stops short of a
+threshold, its iterations are extrapolated from the growth with N measured on the smaller clouds (marked ~ and
+"extrapolated"), and its time from that count times its measured time per iteration at that N.
+
+Also prints the cost of one grad*1 evaluation (with its share of neighbour search) against a NumPy/SciPy
+baseline (cKDTree pairs + vectorised sums, rebuilt every call as positions change).
+
+    python benchmarks/bench_relax.py [--sizes 1e3 1e4 1e5] [--gradients class r0 r1] [--budget 900] [--arch cpu]
+        [--json results.json]
+"""
+
+import argparse
+import json
+import math
+import os
+import time
+
+import numpy as np
+
+THRESHOLDS = (1.0, 0.3)
+
+
+def numpy_dual_class(x: np.ndarray, volume: np.ndarray, h: float, sig: float) -> np.ndarray:
+    """grad^CLASS*_i 1 = -sum_j V_j gradW(x_j - x_i) (Wendland C2, 2D) with a cKDTree: the baseline."""
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(x).query_pairs(2.0 * h, output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    r = x[j] - x[i]
+    q = np.linalg.norm(r, axis=1) / h
+    t = np.maximum(1.0 - 0.5 * q, 0.0)
+    gw = (sig / h**4 * (-5.0 * t**3))[:, None] * r          # gradW(r), r = x_j - x_i
+    out = np.zeros_like(x)
+    np.add.at(out, i, -volume[j, None] * gw)
+    np.add.at(out, j, volume[i, None] * gw)                  # gradW(-r) = -gradW(r)
+    return out
+
+
+def time_evaluations(n: int, reps: int) -> dict:
+    """Seconds per grad*1 evaluation: ours (skin list, rebuild share at the measured rate) vs NumPy (class)."""
+    from taichi_sph.cloud import Cloud
+    from taichi_sph.layouts import make_cloud
+    from taichi_sph.relax import _State
+    import taichi as ti
+
+    arrays = make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    out = {}
+    for g in ("class", "r1"):
+        st = _State(cloud, g, 0.6 * cloud.dx)
+        st.evaluate()
+        ti.sync()
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            st.evaluate()
+        out[f"eval_{g}"] = (time.perf_counter() - t0) / reps
+        t0 = time.perf_counter()
+        for _ in range(max(1, reps // 3)):
+            st.nl.build()
+        out["build"] = (time.perf_counter() - t0) / max(1, reps // 3)
+        if g == "class":
+            np_ref = numpy_dual_class(arrays.x, arrays.volume, cloud.h, cloud.sigma)
+            ours = st.g.to_numpy()
+            out["max_diff_vs_numpy"] = float(np.abs(ours - np_ref).max() / np.abs(np_ref).max())
+    t0 = time.perf_counter()
+    k = max(1, reps // 3)
+    for _ in range(k):
+        numpy_dual_class(arrays.x, arrays.volume, cloud.h, cloud.sigma)
+    out["numpy_class"] = (time.perf_counter() - t0) / k
+    return out
+
+
+def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: int) -> dict:
+    """One relaxation to the smallest threshold; the time and evaluation count at each threshold crossing."""
+    from taichi_sph.cloud import Cloud
+    from taichi_sph.layouts import make_cloud
+    from taichi_sph.operators import Operators
+    from taichi_sph.relax import relax_cloud
+
+    arrays = make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    ops = Operators(cloud)
+    stamps = [(0, 0.0, 0.0)]
+    state = {"it": 0, "t0": time.perf_counter(), "c0": time.process_time()}
+
+    def progress(k=1):
+        state["it"] += k
+        stamps.append((state["it"], time.perf_counter() - state["t0"], time.process_time() - state["c0"]))
+
+    res = relax_cloud(cloud, ops, gradient, min(THRESHOLDS), method=method, history_every=1, progress=progress,
+                      max_iterations=max_iterations, track_functional=False, time_limit=budget)
+    wall = np.array([s[1] for s in stamps])
+    cpu = np.array([s[2] for s in stamps])
+    its = np.array([s[0] for s in stamps])
+    overhead = res.gradient_evaluations - res.iterations        # initial evaluation + stiffness estimate
+    hist = np.array([[row[0], row[3]] for row in res.history])
+    out = {"n": n, "gradient": gradient, "method": method, "iterations": res.iterations,
+           "evaluations": res.gradient_evaluations, "wall": res.wall_time, "converged": res.converged,
+           "message": res.message, "initial_max": res.initial["max"], "rebuilds": res.rebuilds,
+           "rebuild_time": res.rebuild_time, "stiffness": res.stiffness, "step": res.step,
+           "time_per_iteration": res.wall_time / max(res.iterations, 1),
+           "cpu_per_iteration": float(cpu[-1]) / max(res.iterations, 1), "crossings": {}}
+    for thr in THRESHOLDS:
+        below = np.flatnonzero(hist[:, 1] <= thr)
+        if len(below):
+            k = int(hist[below[0], 0])
+            idx = int(np.searchsorted(its, k))
+            idx = min(idx, len(wall) - 1)
+            out["crossings"][str(thr)] = {"iterations": k, "evaluations": overhead + k, "wall": float(wall[idx]),
+                                          "cpu": float(cpu[idx]), "measured": True}
+    return out
+
+
+def extrapolate(results: list[dict]) -> list[dict]:
+    """Fill capped crossings from the growth exponent of the measured ones (same gradient, method, threshold)."""
+    fits = []
+    for g in sorted({r["gradient"] for r in results}):
+        for m in sorted({r["method"] for r in results}):
+            rows = sorted([r for r in results if r["gradient"] == g and r["method"] == m], key=lambda r: r["n"])
+            for thr in map(str, THRESHOLDS):
+                meas = [(r["n"], r["crossings"][thr]["evaluations"]) for r in rows
+                        if thr in r["crossings"] and r["crossings"][thr]["measured"]]
+                if len(meas) >= 2:
+                    ns, ev = np.log([p[0] for p in meas]), np.log([p[1] for p in meas])
+                    b, a = np.polyfit(ns, ev, 1)
+                    fits.append({"gradient": g, "method": m, "threshold": float(thr), "exponent": float(b),
+                                 "sizes": [p[0] for p in meas]})
+                else:
+                    b = None
+                for r in rows:
+                    if thr in r["crossings"] or b is None or not meas:
+                        continue
+                    n0, e0 = meas[-1]
+                    est = e0 * (r["n"] / n0) ** b
+                    est = max(est, r["evaluations"])      # it ran this far without reaching the threshold
+                    r["crossings"][thr] = {"iterations": int(est), "evaluations": int(est),
+                                           "wall": float(est * r["time_per_iteration"]),
+                                           "cpu": float(est * r["cpu_per_iteration"]),
+                                           "measured": False, "from": f"N^{b:.2f} fitted on N = {[p[0] for p in meas]}"}
+    return fits
+
+
+def table(results: list[dict], fits: list[dict]) -> str:
+    lines = ["| N | gradient | max-norm threshold | descent evals | descent wall s | descent cpu s | FIRE evals "
+             "| FIRE wall s | FIRE cpu s | evals ratio | cpu ratio |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    keyed = {(r["n"], r["gradient"], r["method"]): r for r in results}
+    for n in sorted({r["n"] for r in results}):
+        for g in ("class", "r0", "r1"):
+            d, f = keyed.get((n, g, "descent")), keyed.get((n, g, "fire"))
+            if d is None and f is None:
+                continue
+            for thr in map(str, THRESHOLDS):
+                cd = d["crossings"].get(thr) if d else None
+                cf = f["crossings"].get(thr) if f else None
+
+                def cell(c):
+                    if c is None:
+                        return "-", "-", "-"
+                    mark = "" if c["measured"] else "~"
+                    return f"{mark}{c['evaluations']}", f"{mark}{c['wall']:.3g}", f"{mark}{c['cpu']:.3g}"
+
+                de, dw, dc = cell(cd)
+                fe, fw, fc = cell(cf)
+                er = f"{cd['evaluations'] / cf['evaluations']:.1f}" if cd and cf else "-"
+                cr = f"{cd['cpu'] / cf['cpu']:.1f}" if cd and cf else "-"
+                lines.append(f"| {n:.0e} | {g} | {thr} | {de} | {dw} | {dc} | {fe} | {fw} | {fc} | {er} | {cr} |")
+    lines += ["", "Growth of the evaluation count with N (least-squares exponent of evals ~ N^b):", "",
+              "| gradient | method | threshold | b | sizes fitted |", "|---|---|---|---|---|"]
+    for fit in fits:
+        lines.append(f"| {fit['gradient']} | {fit['method']} | {fit['threshold']} | {fit['exponent']:.2f} | "
+                     f"{', '.join(f'{s:.0e}' for s in fit['sizes'])} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", nargs="+", type=float, default=[1e3, 1e4, 1e5])
+    ap.add_argument("--gradients", nargs="+", default=["class", "r0", "r1"])
+    ap.add_argument("--methods", nargs="+", default=["descent", "fire"])
+    ap.add_argument("--budget", type=float, default=900.0, help="seconds a descent run may take before its cap")
+    ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--json", default=None, help="write the results here")
+    args = ap.parse_args(argv)
+
+    from taichi_sph import runtime
+
+    rt = runtime.init(arch=args.arch, precision="f64")
+    print(f"arch {rt.arch}, f64, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    for g in args.gradients:      # compile every kernel before timing
+        for m in args.methods:
+            run_one(100, g, m, 60.0, 200)
+    print("wall times under the load average shown; cpu = process CPU time (both threads), less sensitive to it")
+
+    print("\nCost of one grad*1 evaluation (ms), ours vs NumPy/cKDTree (class):\n")
+    print("| N | ours class | ours r1 | skin-list build | NumPy class (tree + sums) | NumPy / ours (class) |")
+    print("|---|---|---|---|---|---|")
+    evals = {}
+    for n in args.sizes:
+        n = int(n)
+        e = time_evaluations(n, reps=max(3, int(2e5 / n)))
+        evals[n] = e
+        print(f"| {n:.0e} | {1e3 * e['eval_class']:.3g} | {1e3 * e['eval_r1']:.3g} | {1e3 * e['build']:.3g} | "
+              f"{1e3 * e['numpy_class']:.3g} | {e['numpy_class'] / e['eval_class']:.1f} |", flush=True)
+
+    results = []
+    for n in args.sizes:
+        n = int(n)
+        for g in args.gradients:
+            for m in args.methods:
+                budget = args.budget if m == "descent" else 20 * args.budget   # FIRE is never capped in practice
+                t0 = time.perf_counter()
+                r = run_one(n, g, m, budget, 10**7)
+                results.append(r)
+                print(f"N={n:.0e} {g} {m}: {r['iterations']} it, {r['evaluations']} evals, {r['wall']:.1f} s, "
+                      f"{r['message']} ({time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f})", flush=True)
+    fits = extrapolate(results)
+    print("\n" + table(results, fits))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"evaluations": {str(k): v for k, v in evals.items()}, "results": results, "fits": fits}, fh,
+                      indent=1)
+
+
+if __name__ == "__main__":
+    main()
