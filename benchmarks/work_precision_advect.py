@@ -1,7 +1,8 @@
 """Work-precision of the advection integrators (DESIGN.md §4 "error against run time").
 
-1. Stiff case: gamma = 0.3, a 10^4-node Cartesian cloud, horizon T (default 1; with gamma > 0 the
-   motion is chaotic, so only short-horizon positions are comparable). Each integrator and setting
+1. Stiff case: gamma = 0.3, a 10^4-node Cartesian cloud, horizon T (default 0.1: with gamma = 0.3 two
+   runs whose positions differ by 1e-9 dx drift apart at rates ~10-60 per unit time (measured on 2500
+   nodes), so only very short horizons compare positions; longer ones compare time-averaged levels). Each integrator and setting
    is run from the same cloud; its position error at T is the largest distance of a moving node to
    a reference run with a much smaller RK4 step (the reference's own error is estimated against a
    run with twice its step). Reported with wall time and right-hand-side evaluations.
@@ -49,7 +50,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10000)
     ap.add_argument("--gamma", type=float, default=0.3)
-    ap.add_argument("--T", type=float, default=1.0)
+    ap.add_argument("--T", type=float, default=0.1, help="horizon; gamma = 0.3 separates nearby runs at rates ~10-60 per unit time")
     ap.add_argument("--ref-dt", type=float, default=5e-5)
     ap.add_argument("--n0", type=int, default=2500, help="cloud of the gamma = 0 return-error study")
     ap.add_argument("--t0", type=float, default=100.0, help="horizon of the gamma = 0 study (reversed at half)")
