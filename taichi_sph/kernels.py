@@ -59,25 +59,20 @@ def shape(kid: ti.template(), q):
 
 @ti.func
 def shape_dq_over_q(kid: ti.template(), q):
-    """f'(q)/q, finite at q = 0."""
+    """f'(q)/q, finite at q = 0; branch-free (clamped powers and selects), so that loops over candidates vectorise."""
     g = 0.0 * q
     if ti.static(kid == WENDLAND_C2):
-        if q < 2.0:
-            t = 1.0 - 0.5 * q
-            g = -5.0 * t * t * t
+        t = ti.max(1.0 - 0.5 * q, 0.0)
+        g = -5.0 * t * t * t
     elif ti.static(kid == CUBIC_SPLINE):
-        if q < 1.0:
-            g = -3.0 + 2.25 * q
-        elif q < 2.0:
-            t = 2.0 - q
-            g = -0.75 * t * t / q
+        t = ti.max(2.0 - q, 0.0)
+        g = ti.select(q < 1.0, -3.0 + 2.25 * q, -0.75 * t * t / ti.max(q, 1.0))
     else:
-        if q < 3.0:
-            a, b, c = ti.max(3.0 - q, 0.0), ti.max(2.0 - q, 0.0), ti.max(1.0 - q, 0.0)
-            if q > 1e-8:
-                g = -5.0 * (a ** 4 - 6.0 * b ** 4 + 15.0 * c ** 4) / q
-            else:
-                g = -120.0 + 0.0 * q   # the limit f''(0): the difference above cancels as q -> 0
+        # q < 1: -5 (a^4 - 6 b^4 + 15 c^4)/q expanded exactly (24q - 24q^3 + 10q^4 over q): no cancellation at q -> 0
+        a, b = ti.max(3.0 - q, 0.0), ti.max(2.0 - q, 0.0)
+        a2, b2 = a * a, b * b
+        g = ti.select(q < 1.0, -120.0 + q * q * (120.0 - 50.0 * q),
+                      -5.0 * (a2 * a2 - 6.0 * b2 * b2) / ti.max(q, 1.0))
     return g
 
 

@@ -18,8 +18,8 @@ import numpy as np
 import scipy.sparse as sp
 import taichi as ti
 
-from .cloud import Cloud
-from .kernels import grad_w, w
+from .cloud import Cloud, _centre, _row
+from .kernels import grad_w, shape_dq_over_q, w
 from .layouts import CloudError
 
 GRADIENTS = ("class", "r0", "r1")
@@ -149,6 +149,96 @@ def _coefficients(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.typ
         vals[last] = diag
 
 
+# ---------------------------------------------------------------------------------------------
+# Stokes default and B straight from the cell list (no neighbour table): see cloud.py, "row walks".
+# Candidates beyond R contribute exactly zero (the kernel profiles vanish there) and so does the node
+# itself (gradW(0) = 0), so the sums equal those over the neighbour table, in another order.
+
+
+@ti.kernel
+def _dual_one_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(), glo: ti.types.ndarray(),
+                   inv_cell: float, gn: ti.types.ndarray(), cell_start: ti.types.ndarray(), r2c: float,
+                   inv_h: float, scale: float, out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(),
+                   reach: ti.template()):
+    """grad*_i 1 = scale * sum_j V_j g(q_ij) (x_j - x_i), scale = -c sigma/h^(d+2) (c = 1 class, eq. 5; 2 r0, eq. 7)."""
+    for i in range(x.shape[0]):
+        g = ti.Vector([glo[a] for a in ti.static(range(dim))])
+        n = ti.Vector([gn[a] for a in ti.static(range(dim))])
+        xi = x[i]
+        p = (xi - g) * inv_cell
+        c, inside = _centre(p, n, dim, reach)
+        acc = ti.Vector.zero(float, dim)
+        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+            first, last = _row(ro, c, p, n, inside, r2c, dim, reach)
+            for k in range(cell_start[first], cell_start[last + 1]):
+                r = ti.Vector([xs[a, k] for a in ti.static(range(dim))]) - xi
+                acc += (vs[k] * shape_dq_over_q(kid, r.norm() * inv_h)) * r
+        out[i] = scale * acc
+
+
+@ti.kernel
+def _b_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(), glo: ti.types.ndarray(),
+            inv_cell: float, gn: ti.types.ndarray(), cell_start: ti.types.ndarray(), r2c: float, inv_h: float,
+            scale: float, b: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float, kid: ti.template(),
+            dim: ti.template(), reach: ti.template()):
+    """B_i of eq. 9 from the cell rows (scale = -sigma/h^(d+2)), guarded as in :func:`_b_matrices`."""
+    for i in range(x.shape[0]):
+        g = ti.Vector([glo[a] for a in ti.static(range(dim))])
+        n = ti.Vector([gn[a] for a in ti.static(range(dim))])
+        xi = x[i]
+        p = (xi - g) * inv_cell
+        c, inside = _centre(p, n, dim, reach)
+        m = ti.Matrix.zero(float, dim, dim)
+        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+            first, last = _row(ro, c, p, n, inside, r2c, dim, reach)
+            for k in range(cell_start[first], cell_start[last + 1]):
+                r = ti.Vector([xs[a, k] for a in ti.static(range(dim))]) - xi
+                m += (vs[k] * shape_dq_over_q(kid, r.norm() * inv_h)) * r.outer_product(r)
+        m = scale * m
+        mscale = (m.norm() / ti.sqrt(float(dim))) ** dim
+        det = m.determinant()
+        if ti.abs(det) > tol * mscale and mscale > 0:
+            b[i] = m.inverse()
+        else:
+            b[i] = ti.Matrix.zero(float, dim, dim)
+            ti.atomic_add(bad[0], 1)
+            ti.atomic_min(bad[1], i)
+
+
+@ti.kernel
+def _gather_b(b: ti.types.ndarray(), sorted_ids: ti.types.ndarray(), bs: ti.types.ndarray(), dim: ti.template()):
+    """bs[a d + c, k] = B_{sorted[k]}[a, c]: the R1 matrices in cell order (SoA)."""
+    for k in range(sorted_ids.shape[0]):
+        m = b[sorted_ids[k]]
+        for a, c in ti.static(ti.ndrange(dim, dim)):
+            bs[a * dim + c, k] = m[a, c]
+
+
+@ti.kernel
+def _dual_one_r1_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(), bs: ti.types.ndarray(),
+                      b: ti.types.ndarray(), glo: ti.types.ndarray(), inv_cell: float, gn: ti.types.ndarray(),
+                      cell_start: ti.types.ndarray(), r2c: float, inv_h: float, scale: float, out: ti.types.ndarray(),
+                      kid: ti.template(), dim: ti.template(), reach: ti.template()):
+    """grad^R1*_i 1 = -sum_j V_j (B_i + B_j) gradW (eq. 10) = scale (B_i sum_j V_j g r + sum_j V_j B_j g r)."""
+    for i in range(x.shape[0]):
+        g = ti.Vector([glo[a] for a in ti.static(range(dim))])
+        n = ti.Vector([gn[a] for a in ti.static(range(dim))])
+        xi = x[i]
+        p = (xi - g) * inv_cell
+        c, inside = _centre(p, n, dim, reach)
+        s1 = ti.Vector.zero(float, dim)
+        s2 = ti.Vector.zero(float, dim)
+        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+            first, last = _row(ro, c, p, n, inside, r2c, dim, reach)
+            for k in range(cell_start[first], cell_start[last + 1]):
+                r = ti.Vector([xs[a, k] for a in ti.static(range(dim))]) - xi
+                gr = (vs[k] * shape_dq_over_q(kid, r.norm() * inv_h)) * r
+                s1 += gr
+                for a, e in ti.static(ti.ndrange(dim, dim)):
+                    s2[a] += bs[a * dim + e, k] * gr[e]
+        out[i] = scale * (b[i] @ s1 + s2)
+
+
 def stokes_stats(dual_one: np.ndarray, moving: np.ndarray) -> dict:
     """Mean, RMS and max of s_i = |grad*_i 1| over the moving nodes (DESIGN.md §2)."""
     s = np.linalg.norm(np.asarray(dual_one, dtype=np.float64)[moving], axis=1)
@@ -167,6 +257,9 @@ class Operators:
         self._b = None
         self._b_version = -1
         self._dummy_b = ti.ndarray(ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real), shape=1)
+        self._bad = ti.ndarray(ti.i32, shape=2)
+        self._bs = None        # B in cell order (SoA), for grad^R1* 1 from the cell rows
+        self._bs_version = -1
 
     def _common(self):
         c = self.cloud
@@ -178,10 +271,10 @@ class Operators:
         if self._b is None:
             self._b = ti.ndarray(ti.types.matrix(c.dim, c.dim, c.ti_real), shape=c.n)
         if self._b_version != c.version:
-            bad = ti.ndarray(ti.i32, shape=2)
-            bad.from_numpy(np.array([0, c.n], np.int32))
-            _b_matrices(*self._common(), self._b, bad, c.h, c.sigma, self.b_tolerance, c.kid, c.dim)
-            count, first = (int(v) for v in bad.to_numpy())
+            self._bad.from_numpy(np.array([0, c.n], np.int32))
+            _b_rows(c.x, c._xs, c._vs, c._glo, 1.0 / c.cell, c._gn, c._cell_start, c._r2c, 1.0 / c.h,
+                    -c.sigma / c.h ** (c.dim + 2), self._b, self._bad, self.b_tolerance, c.kid, c.dim, c.reach)
+            count, first = (int(v) for v in self._bad.to_numpy())
             if count:
                 kind = "fixed" if c.arrays.fixed[first] else "moving"
                 raise SingularBError(
@@ -199,7 +292,18 @@ class Operators:
         """grad*_i 1 for every node into a device ndarray (N, d): the Stokes default vectors (no host copy)."""
         gid, c = gradient_id(gradient), self.cloud
         out = self.out if out is None else out
-        _dual_gradient(self._scalar, *self._common(), self._b_or_dummy(gid), out, c.h, c.sigma, gid, c.kid, c.dim, True)
+        scale = -c.sigma / c.h ** (c.dim + 2)
+        grid = (c._glo, 1.0 / c.cell, c._gn, c._cell_start, c._r2c, 1.0 / c.h)
+        if gid == R1:
+            b = self.b_matrices()
+            if self._bs is None:
+                self._bs = ti.ndarray(c.ti_real, shape=(c.dim * c.dim, c.n))
+            if self._bs_version != c.version:
+                _gather_b(b, c._sorted, self._bs, c.dim)
+                self._bs_version = c.version
+            _dual_one_r1_rows(c.x, c._xs, c._vs, self._bs, b, *grid, scale, out, c.kid, c.dim, c.reach)
+        else:
+            _dual_one_rows(c.x, c._xs, c._vs, *grid, scale * (2.0 if gid == R0 else 1.0), out, c.kid, c.dim, c.reach)
         return out
 
     def stokes_default(self, gradient: str) -> np.ndarray:
