@@ -343,13 +343,32 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
     return scene
 
 
+class SceneLoader(yaml.SafeLoader):
+    """PyYAML's safe loader reading floats as YAML 1.2 does: ``1e6`` and ``1.0e6`` are numbers, not strings."""
+
+
+SceneLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?[0-9][0-9_]*\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                  |[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+
+                  |[-+]?\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                  |[-+]?\.(?:inf|Inf|INF)
+                  |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."))
+
+
+def read_yaml(text: str) -> Any:
+    """Parse scene YAML (safe; YAML 1.2 floats)."""
+    return yaml.load(text, Loader=SceneLoader)
+
+
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a YAML scene file (a relative cloud.path is read from the file's folder)."""
     path = Path(path)
     if not path.is_file():
         raise SceneError(f"{path}: no such scene file")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = read_yaml(path.read_text())
     except yaml.YAMLError as exc:
         raise SceneError(f"{path}: not valid YAML ({exc})") from None
     except (OSError, UnicodeDecodeError) as exc:

@@ -265,3 +265,12 @@ def test_unknown_study_is_refused_before_any_run(tmp_path, capsys):
     assert main(["run", str(write(tmp_path, data)), "--out", str(out), "--quiet"]) == 2
     assert "study: unknown study 'nosuch'; known: " in capsys.readouterr().err
     assert not out.exists() and not (tmp_path / "o.staging").exists()   # nothing computed
+
+
+def test_exponent_floats_are_numbers(tmp_path):
+    """PyYAML (YAML 1.1) reads 1e6 and 1.0e6 as strings; scenes read them as YAML 1.2 numbers."""
+    path = write(tmp_path, "relax: {step: 1e6}\nkernel: {h: 1.0e-3}\nadvect: {t_end: 2.5E1}\n")
+    scene = load_scene(path)
+    assert scene.relax.step == 1e6 and scene.kernel.h == 1e-3 and scene.advect.t_end == 25.0
+    with pytest.raises(SceneError, match=r"cloud.n: Input should be a valid integer \(got 1000.0\)"):
+        load_scene(write(tmp_path, "cloud: {n: 1e3}\n", "n.yaml"))

@@ -314,3 +314,27 @@ def test_adaptive_run_that_diverges_is_stopped(tmp_path, capsys):
     # measured: stopped at step 2, t = 0.00183506 (the controller grew dt fivefold), node 98 named
     assert re.search(r"RunError: advect: blow-up at step \d+, t = [-+.e\d]+.*node \d+ at \[", err), err
     assert "cloud" in staged and "cloud" in staged["timings"]            # what finished is recorded
+
+
+def test_relax_step_far_too_large_is_cut_by_the_step_rule(tmp_path, capsys):
+    rc, err, m = run("relax_step_huge", tmp_path, capsys)
+    assert rc == 0, err
+    r = m["relax"]
+    assert r["step"] == 1e6 and r["converged"] and r["rejected"] > 0     # asked 1e6, backtracked
+    steps = [row[5] for row in r["history"][1:]]
+    assert steps and max(steps) <= 2.0                                    # the steps taken: O(1) h^2, not 1e6 h^2
+    v = [row[4] for row in r["history"]]
+    assert all(b < a for a, b in zip(v, v[1:]))                           # V falls at every accepted step (eq. 19)
+    assert r["final"]["max"] <= 1.0 < r["initial"]["max"]
+    assert m["stokes"]["class"]["max"] == pytest.approx(r["final"]["max"], rel=1e-12)
+
+
+def test_relax_fire_step_far_too_large_stops_with_a_message(tmp_path, capsys):
+    """FIRE cannot adapt from dt_max = 1e6 h: it stops (never loops to max_iterations or writes a NaN)."""
+    rc, err, m = run("relax_fire_step_huge", tmp_path, capsys)
+    if rc == 0:   # measured: stopped after `patience` (50) iterations, converged false, "stagnated: ..."
+        r = m["relax"]
+        assert r["converged"] or (r["message"].startswith("stagnated") and r["iterations"] < 2000)
+        assert all(np.isfinite(v) for v in r["final"].values())
+    else:         # a stricter step rule may refuse it (exit 2) or stop it (exit 1): the message names the step
+        assert rc in (1, 2) and "relax" in err and "Traceback" not in err, err
