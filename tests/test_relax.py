@@ -227,3 +227,23 @@ def test_cache_reuses_relaxed_cloud(tmp_path):
     xa = load_cloud(tmp_path / "a" / "relaxed_cloud.npz").x
     xb = load_cloud(tmp_path / "b" / "relaxed_cloud.npz").x
     assert np.array_equal(xa, xb)
+
+
+@pytest.mark.slow
+def test_halton_2500_scene_three_orders_of_magnitude(tmp_path):
+    """The issue's 'done': every gradient and method of scenes/relax_halton_2500.yaml cuts the mean norm 1000-fold."""
+    from pathlib import Path
+
+    from taichi_sph.runner import run_scene
+    from taichi_sph.scene import load_scene
+
+    scene = load_scene(Path(__file__).parent.parent / "scenes" / "relax_halton_2500.yaml")
+    scene.outputs.image = scene.outputs.plots = False
+    metrics = run_scene(scene, out=tmp_path / "out", arch="cpu", quiet=True)
+    assert len(metrics["runs"]) == 6
+    for run in metrics["runs"]:
+        r = run["relax"]
+        assert r["converged"], run["params"]
+        assert r["initial"]["mean"] / r["final"]["mean"] >= 1000.0, run["params"]
+        # the relaxed gradient's Stokes default reported by the stokes stage is the relax stage's final one
+        assert run["stokes"][r["gradient"]]["mean"] == pytest.approx(r["final"]["mean"], rel=1e-10)
