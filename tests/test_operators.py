@@ -216,3 +216,39 @@ def test_singular_b_names_the_node():
     ops.stokes_default("class")                      # the other gradients do not need B
     with pytest.raises(ValueError, match=f"node {first}"):     # and the oracle agrees on which node
         reference.b_matrices(reference.Pairs(x, arrays.volume, "wendland_c2", cloud.h))
+
+
+@pytest.mark.parametrize("cells_per_radius", [1, 2])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_cell_walk_matches_neighbour_table(dim, cells_per_radius):
+    """dual_one and b_matrices walk the cell rows (no table); they equal the table-based kernels to round-off,
+    also for nodes moved outside the grid built at construction (clamped cells) and with finer cells (reach 2)."""
+    from taichi_sph.operators import _b_matrices
+
+    arrays = make_cloud("halton", dim, 300 if dim == 2 else 500, [[0.0] * dim, [1.0] * dim], layers=2, seed=8)
+    cloud = Cloud(arrays, cells_per_radius=cells_per_radius)
+    x = arrays.x.copy()
+    moving = np.flatnonzero(~arrays.fixed)
+    for centre, shift in ((0.5, 0.9), (0.3, -0.75)):
+        # a clump of 8 nodes moved together beyond the grid built at construction: binned into clamped edge
+        # cells, where rows are not skipped; they stay one another's neighbours
+        clump = moving[np.argsort(np.linalg.norm(x[moving] - centre, axis=1))[:8]]
+        x[clump] += shift
+    cloud.set_positions(x)
+    ops = Operators(cloud)
+    scale = 1.0 / cloud.dx
+    for name in GRADIENTS:
+        walk = ops.stokes_default(name)
+        table = ops.dual_gradient(name, np.ones(cloud.n))       # the table kernel of eq. 5, 7, 10 with g = 1
+        assert np.abs(walk - table).max() < 1e-11 * scale, name
+    b_walk = ops.b_matrices().to_numpy()
+    import taichi as ti
+
+    ti_b = ti.ndarray(ti.types.matrix(dim, dim, cloud.ti_real), shape=cloud.n)
+    bad = ti.ndarray(ti.i32, shape=2)
+    bad.from_numpy(np.array([0, cloud.n], np.int32))
+    _b_matrices(cloud.x, cloud.volume, cloud.nbr, cloud.nbr_count, ti_b, bad, cloud.h, cloud.sigma, 1e-8, cloud.kid, dim)
+    b_table = ti_b.to_numpy()
+    assert np.abs(b_walk - b_table).max() < 1e-11 * np.abs(b_table).max()
+    p = reference.Pairs(x, arrays.volume, cloud.kernel, cloud.h)
+    assert np.abs(ops.stokes_default("r1") - reference.dual_one(p, "r1")).max() < 1e-10 * scale
