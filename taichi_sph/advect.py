@@ -35,19 +35,22 @@ SPECTRAL_EVERY = 25       # steps between warm-started re-estimates of rho (rkc;
 
 
 @ti.func
-def _f(xi, fixed_i, gi, t, sign, gamma, pv, field: ti.template(), use_g: ti.template()):
-    """f_i = sign v(x_i, t) - gamma grad*_i 1 for a moving node (eq. 23-24), 0 for a fixed one."""
-    f = sign * field(xi, t, pv)
+def _f(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template(), use_g: ti.template()):
+    """f_i = sign v(x_i, t) - gamma grad*_i 1 for a moving node (eq. 23-24), 0 for a fixed one.
+
+    v is evaluated at x_i clamped to the domain box (p[N_PARAMS:] = lo, hi): a node pushed past a wall by
+    the ALE term meets the wall's velocity (zero normal component), not the flow of the mirror cell beyond.
+    """
+    pv = ti.Vector([p[a] for a in ti.static(range(vel.N_PARAMS))])
+    xc = xi
+    for a in ti.static(range(xi.n)):
+        xc[a] = ti.min(ti.max(xi[a], p[vel.N_PARAMS + a]), p[vel.N_PARAMS + xi.n + a])
+    f = sign * field(xc, t, pv)
     if ti.static(use_g):
         f -= gamma * gi
     if fixed_i != 0:
         f *= 0.0
     return f
-
-
-@ti.func
-def _params(p: ti.template()):
-    return ti.Vector([p[a] for a in ti.static(range(vel.N_PARAMS))])
 
 
 @ti.kernel
@@ -56,7 +59,7 @@ def _rhs(x: ti.types.ndarray(), fixed: ti.types.ndarray(), g: ti.types.ndarray()
          use_g: ti.template()):
     """k[slot, i] = f_i(x) (eq. 23-24)."""
     for i in range(x.shape[0]):
-        k[slot, i] = _f(x[i], fixed[i], g[i], t, sign, gamma, _params(p), field, use_g)
+        k[slot, i] = _f(x[i], fixed[i], g[i], t, sign, gamma, p, field, use_g)
 
 
 @ti.kernel
@@ -73,7 +76,7 @@ def _rk_stage(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.nda
         if ti.static(first):
             x0[i] = xi
         if ti.static(evaluate):
-            k[slot, i] = _f(xi, fixed[i], g[i], t, sign, gamma, _params(p), field, use_g)
+            k[slot, i] = _f(xi, fixed[i], g[i], t, sign, gamma, p, field, use_g)
         if fixed[i] == 0:
             acc = 0.0 * xi
             for j in range(slot + 1):
@@ -108,7 +111,7 @@ def _rk_finish(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.nd
     err, disp, nbad, fbad, nout, fout = 0.0, 0.0, 0.0, 1e30, 0.0, 1e30
     for i in range(x.shape[0]):
         xi = x[i]
-        k[slot, i] = _f(xi, fixed[i], g[i], t, sign, gamma, _params(p), field, use_g)
+        k[slot, i] = _f(xi, fixed[i], g[i], t, sign, gamma, p, field, use_g)
         if fixed[i] == 0:
             acc = 0.0 * xi
             est = 0.0 * xi
@@ -146,7 +149,7 @@ def _rkc_stage(x: ti.types.ndarray(), x0: ti.types.ndarray(), y2: ti.types.ndarr
         if ti.static(first):
             x0[i] = yj1
         if ti.static(evaluate):
-            k[fj, i] = _f(yj1, fixed[i], g[i], t, sign, gamma, _params(p), field, use_g)
+            k[fj, i] = _f(yj1, fixed[i], g[i], t, sign, gamma, p, field, use_g)
         if fixed[i] == 0:
             yj2 = y2[i]
             if ti.static(first):
@@ -165,7 +168,7 @@ def _rkc_finish(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.n
     err, disp, nbad, fbad, nout, fout = 0.0, 0.0, 0.0, 1e30, 0.0, 1e30
     for i in range(x.shape[0]):
         y = x[i]
-        f = _f(y, fixed[i], g[i], t, sign, gamma, _params(p), field, use_g)
+        f = _f(y, fixed[i], g[i], t, sign, gamma, p, field, use_g)
         k[fj, i] = f
         if fixed[i] == 0:
             finite, outside, d = _check_node(y, x0[i], i, lo, hi, dim)
@@ -346,9 +349,9 @@ class Advection:
             self._b.from_numpy(tab.b.astype(cloud.real))
             self._e = ti.ndarray(real, shape=tab.stages)
             self._e.from_numpy((tab.b - tab.b_hat if tab.b_hat is not None else 0 * tab.b).astype(cloud.real))
-        params = np.zeros(vel.N_PARAMS)
-        params[0] = s.amplitude
-        self._p = ti.ndarray(real, shape=vel.N_PARAMS)
+        dom = cloud.arrays.domain
+        params = np.concatenate([[s.amplitude], np.zeros(vel.N_PARAMS - 1), dom[0], dom[1]])
+        self._p = ti.ndarray(real, shape=len(params))
         self._p.from_numpy(params.astype(cloud.real))
         dom, margin = cloud.arrays.domain, s.escape_margin * cloud.dx
         self._lo = ti.ndarray(real, shape=dim)

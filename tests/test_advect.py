@@ -272,6 +272,21 @@ def test_saturated_instability_is_caught_by_the_spectral_monitor():
         advect(cloud, ops, gamma=0.1, dt=0.04, t_end=10.0, reverse_at=None, stability_check=False, stokes_every=1.0)
 
 
+def test_a_node_pushed_past_a_wall_meets_the_wall_velocity():
+    # below the wall y = 0 and right of x = 1/2, Taylor-Green carries a node further down (the mirror cell):
+    # unclamped, a node that the ALE term pushed 0.3 dx past the wall leaves through the fixed layers. The
+    # field is evaluated at the position clamped to the box, so the node only feels the ALE repulsion of the
+    # fixed layer and comes back
+    cloud, ops = lattice(144)
+    x = cloud.positions()
+    mov = np.flatnonzero(cloud.moving)
+    i = mov[np.argmin(np.abs(x[mov, 0] - 0.8) + np.abs(x[mov, 1]))]   # the moving node nearest (0.8, 0)
+    x[i, 1] = -0.3 * cloud.dx
+    cloud.set_positions(x)
+    advect(cloud, ops, gamma=0.01, t_end=1.0, reverse_at=None, stokes_every=0.5)
+    assert cloud.positions()[i, 1] > -0.3 * cloud.dx
+
+
 def test_fixed_nodes_never_move():
     for integrator in ("rk4", "dopri5", "rkc"):
         cloud, ops = lattice(100, layout="halton")
