@@ -161,6 +161,9 @@ def plot_stokes_series(series: dict[str, np.ndarray], path: str | Path, title: s
         ax_max.set_ylim(bottom=1e-2 * float(np.median(maxima[maxima > 0])))   # t = 0 on a lattice is ~1e-13
     if logy:
         ax_mean.set_yscale("log")
+        medians = [float(np.median(np.asarray(d, float)[:, 1])) for d in series.values() if len(d)]
+        if medians and min(medians) > 0:
+            ax_mean.set_ylim(bottom=0.3 * min(medians))   # the lattice's ~1e-13 at t = 0 would squash the plot
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
