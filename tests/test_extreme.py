@@ -254,19 +254,19 @@ def test_thin_3d_slab(tmp_path, capsys):
     assert a.n_interior == 67 * 67 and ops.stokes_stats("class")["max"] < 1e-11
 
 
-@pytest.mark.parametrize("precision", ["f32"])
-def test_f32_against_f64_on_the_same_scene(tmp_path, precision):
-    """The figure-1 cloud in both precisions (subprocesses: Taichi runs one precision at a time)."""
+def test_f32_against_f64_on_the_same_scene(tmp_path, capsys):
+    """The figure-1 cloud in both precisions: f64 in this process, f32 in a subprocess (one precision per process)."""
     fields = {}
-    for prec in ("f64", precision):
-        out = tmp_path / prec
-        res = subprocess.run([sys.executable, "-m", "taichi_sph", "run", str(EXTREME / "f32_vs_f64.yaml"), "--out",
-                              str(out), "--precision", prec, "--quiet"], capture_output=True, text=True, timeout=300)
-        assert res.returncode == 0, res.stderr
-        m = json.loads((out / "metrics.json").read_text())
-        assert m["precision"] == prec
-        fields[prec] = (m, np.load(out / "fields.npz"))
-    (m64, f64), (m32, f32) = fields["f64"], fields[precision]
+    rc, err, m = run("f32_vs_f64", tmp_path, capsys, "--precision", "f64")
+    assert rc == 0, err
+    fields["f64"] = (m, np.load(tmp_path / "f32_vs_f64" / "fields.npz"))
+    out = tmp_path / "f32"
+    res = subprocess.run([sys.executable, "-m", "taichi_sph", "run", str(EXTREME / "f32_vs_f64.yaml"), "--out",
+                          str(out), "--precision", "f32", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    fields["f32"] = (json.loads((out / "metrics.json").read_text()), np.load(out / "fields.npz"))
+    assert fields["f64"][0]["precision"] == "f64" and fields["f32"][0]["precision"] == "f32"
+    (m64, f64), (m32, f32) = fields["f64"], fields["f32"]
     moving = ~f64["fixed"].astype(bool)
     for g in GRADIENTS:
         rel = abs(m32["stokes"][g]["mean"] - m64["stokes"][g]["mean"]) / m64["stokes"][g]["mean"]
