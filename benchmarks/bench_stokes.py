@@ -74,32 +74,40 @@ def run_case(dim: int, n: int, arch: str, precision: str, repeat: int, baseline_
         warm[g] = time.perf_counter() - t0
 
     rebuild, op = [], {g: [] for g in gradients}
+    cpu = {g: [] for g in gradients}      # process CPU time (all threads) of rebuild + operator
     for _ in range(repeat):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         cloud.rebuild()
         ti.sync()
         rebuild.append(time.perf_counter() - t0)
+        c_rebuild = time.process_time() - c0
         for g in gradients:
+            c0 = time.process_time()
             t0 = time.perf_counter()
             ops.dual_one(g)
             ti.sync()
             op[g].append(time.perf_counter() - t0)
+            cpu[g].append(c_rebuild + time.process_time() - c0)
     ours = {g: ops.stokes_default(g) for g in gradients}
     peak_ours = peak_rss_mib()
 
-    base, diff, defaults = {}, {}, {}
+    base, base_cpu, diff, defaults = {}, {}, {}, {}
     for g in gradients:
-        times = []
+        times, ctimes = [], []
         for _ in range(baseline_repeat):
+            c0 = time.process_time()
             t0 = time.perf_counter()
             ref = reference.stokes_default(arrays.x, arrays.volume, g, "wendland_c2", cloud.h)
             times.append(time.perf_counter() - t0)
+            ctimes.append(time.process_time() - c0)
         base[g] = times
+        base_cpu[g] = ctimes
         diff[g] = float(np.abs(ours[g] - ref).max() / np.abs(ref).max())
         s = np.linalg.norm(ours[g][cloud.moving], axis=1)
         defaults[g] = {"mean": float(s.mean()), "max": float(s.max())}
     return {"dim": dim, "n": n, "n_total": cloud.n, "arch": rt.arch, "precision": rt.precision,
-            "rebuild": rebuild, "op": op, "baseline": base, "warm": warm, "diff": diff, "stokes": defaults,
+            "rebuild": rebuild, "op": op, "cpu": cpu, "baseline": base, "baseline_cpu": base_cpu, "warm": warm, "diff": diff, "stokes": defaults,
             "peak_ours_mib": peak_ours, "peak_all_mib": peak_rss_mib()}
 
 
@@ -115,8 +123,8 @@ def median(v: list[float]) -> float:
 def table(results: list[dict]) -> str:
     """The markdown table: one row per (size, gradient)."""
     lines = ["| dim | N interior | N total | gradient | rebuild ms | operator ms | total ms | baseline ms | ratio "
-             "| warm-up ms | peak RSS MiB (ours / +baseline) | max rel. diff |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| CPU ms ours / baseline | warm-up ms | peak RSS MiB (ours / +baseline) | max rel. diff |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         for g, times in r["op"].items():
             total = [a + b for a, b in zip(r["rebuild"], times)]
@@ -125,6 +133,7 @@ def table(results: list[dict]) -> str:
                 f"| {best(r['rebuild']):.1f} [{median(r['rebuild']):.1f}] | {best(times):.1f} [{median(times):.1f}] "
                 f"| {best(total):.1f} [{median(total):.1f}] | {best(r['baseline'][g]):.0f} [{median(r['baseline'][g]):.0f}] "
                 f"| {min(r['baseline'][g]) / min(total):.1f} "
+                f"| {best(r['cpu'][g]):.0f} / {best(r['baseline_cpu'][g]):.0f} "
                 f"| {1e3 * (r['warm']['rebuild'] + r['warm'][g]):.0f} "
                 f"| {r['peak_ours_mib']:.0f} / {r['peak_all_mib']:.0f} | {r['diff'][g]:.1e} |")
     return "\n".join(lines)
@@ -187,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {before['cpu']}, {before['cores']} cores; load average {before['load']} before, "
           f"{after['load']} after; taichi {'.'.join(map(str, taichi.__version__))}, numpy {numpy.__version__}, scipy {scipy.__version__}")
     print(f"times: best of {args.repeat} (ours) / {args.baseline_repeat} (baseline) runs, median in brackets; "
-          "ratio = best baseline / best total; peak RSS from ru_maxrss\n")
+          "ratio = best baseline / best total (wall); CPU = process time of all threads; peak RSS from ru_maxrss\n")
     print(table(results))
     if args.json:
         args.json.write_text(json.dumps({"machine": before, "machine_after": after, "results": results}, indent=1))
