@@ -23,7 +23,8 @@ def numpy_step(x, volume, fixed, h, gamma, dt, kernel="wendland_c2"):
 
     def f(y):
         g = ref.dual_one(ref.Pairs(y, volume, kernel, h), "class")
-        px, py = np.pi * y[:, 0], np.pi * y[:, 1]
+        yc = np.clip(y, 0.0, 1.0)   # v at the position clamped to the box, as taichi_sph.advect does
+        px, py = np.pi * yc[:, 0], np.pi * yc[:, 1]
         v = np.stack([np.sin(px) * np.cos(py), -np.cos(px) * np.sin(py)], axis=1)
         out = v - gamma * g
         out[fixed] = 0.0
