@@ -211,3 +211,56 @@ def advect_strip(panels: list[tuple[str, np.ndarray]], fixed: np.ndarray, colour
         fig.suptitle(suptitle, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+# ------------------------------------------------------------------------------ diffusion (paper figures 5-9)
+
+
+def plot_solution_error(x: np.ndarray, fixed: np.ndarray, u: np.ndarray, error: np.ndarray, path: str | Path,
+                        title: str = "") -> Path:
+    """Figures 5-6: the computed solution and the signed error u - u* side by side (error on a symmetric scale)."""
+    fig, axes = plt.subplots(1, 2, figsize=(10.8, 4.8))
+    draw_cloud(axes[0], fig, x, fixed, u, "solution u", label="u")
+    e = np.asarray(error, float)[~np.asarray(fixed, bool)]
+    lim = float(np.max(np.abs(e))) if e.size and np.max(np.abs(e)) > 0 else 1.0
+    draw_cloud(axes[1], fig, x, fixed, error, "signed error u - u*", label="u - u*", cmap="RdBu_r", vmin=-lim, vmax=lim)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_convergence(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, xlabel: str, ylabel: str,
+                     title: str = "", orders: dict[str, float] | None = None, slopes: tuple[float, ...] = (1.0, 2.0),
+                     styles: dict[str, str] | None = None) -> Path:
+    """Log-log error curves {label: (x, y)} (figures 7-9: error against dx per Stokes threshold; work-precision),
+    the fitted order in each label, and reference slopes drawn from the lower left corner."""
+    fig, ax = plt.subplots(figsize=(6.8, 4.8))
+    xs_all, ys_all = [], []
+    for k, (label, (xs, ys)) in enumerate(curves.items()):
+        xs, ys = np.asarray(xs, float), np.asarray(ys, float)
+        keep = np.isfinite(xs) & np.isfinite(ys) & (xs > 0) & (ys > 0)
+        xs, ys = xs[keep], ys[keep]
+        if not len(xs):
+            continue
+        order = np.argsort(xs)
+        text = label if not orders or orders.get(label) is None else f"{label} (order {orders[label]:.2f})"
+        style = (styles or {}).get(label, "o-")
+        ax.plot(xs[order], ys[order], style, color=f"C{k % 10}", ms=4, lw=1.2, label=text)
+        xs_all += list(xs)
+        ys_all += list(ys)
+    if xs_all and slopes:
+        x0, x1 = min(xs_all), max(xs_all)
+        y0 = min(ys_all)
+        for p, ls in zip(slopes, (":", "--", "-.")):
+            if x1 > x0:
+                ax.plot([x0, x1], [y0, y0 * (x1 / x0) ** p], ls, color="0.4", lw=0.8, label=f"slope {p:g}")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2 if len(curves) > 6 else 1)
+    fig.tight_layout()
+    return save_figure(fig, path)
