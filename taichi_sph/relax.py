@@ -1,6 +1,6 @@
 """Compatibility relaxation (paper section 2.6): move the moving nodes until |grad*_i 1| is small.
 
-Two methods, both on the device (one host read of a few scalars per iteration):
+Two methods, both on the device (a few scalars read by the host per iteration):
 
 ``descent``
     The paper's gradient descent x_i <- x_i - alpha h^2 grad*_i 1 over the moving nodes. For
@@ -8,27 +8,27 @@ Two methods, both on the device (one host read of a few scalars per iteration):
     eq. 20): a trial step is accepted only if V decreases by at least 0.1 of its first-order
     prediction (Armijo; the change of V is summed pair by pair, free of the cancellation of
     V_new - V_old), otherwise alpha is halved and the step retried; after each accepted step alpha
-    grows back by 5% up to its initial value. ``r1`` has no such functional: grad^R1* 1 is a pseudo-gradient, and a step whose RMS
-    Stokes default exceeds 1.5 times the previous one is rejected the same way. A step that would
-    move some node more than ``max_move`` dx is scaled down (the whole step, so its direction is
-    kept).
+    grows back by 5% up to its initial value. ``r1`` has no such functional: grad^R1* 1 is a
+    pseudo-gradient, and a step whose RMS Stokes default exceeds 1.5 times the previous one is
+    rejected the same way (20 rises in a row also halve alpha). A step that would move some node
+    more than ``max_move`` dx is scaled down as a whole, so that its direction is kept.
 ``fire``
     FIRE 2.0 (Bitzek et al. 2006; Guenole et al. 2020): damped inertial dynamics x'' = -grad*1 with
     semi-implicit Euler, velocity mixing towards the force, an adaptive time step and a restart
     (half step back, velocity zeroed) whenever the power P = F.v turns negative. It only uses the
-    force, so it serves all three gradients, and it needs O(sqrt(kappa)) instead of O(kappa)
-    iterations on an ill-conditioned minimum (kappa grows like N).
+    force, so it serves all three gradients; each node's move per step is cut to ``max_move`` dx.
 
-``step: auto`` estimates the stiffness lambda_max of the Jacobian of grad*1 with respect to the
-positions by a few power iterations on finite-difference products (their evaluations are counted)
-and takes alpha = 1.5 / (lambda_max h^2) for descent (the iteration is stable below 2/lambda_max),
-dt_max = 1.4/sqrt(lambda_max) for FIRE. A number is alpha (descent) or dt_max/h (FIRE).
+``step: auto`` estimates the stiffness lambda of the Jacobian of grad*1 with respect to the
+positions, its spectral radius, by 20 power iterations on finite-difference products (their
+evaluations are counted), and takes alpha = 1.5 / (lambda h^2) for descent (the iteration is
+linearly stable below 2/lambda_max, lambda_max the largest positive eigenvalue <= lambda),
+dt_max = 1.4 / sqrt(lambda) for FIRE. A number is alpha (descent) or dt_max / h (FIRE).
 
 Nodes are kept in the domain by projection: after each step a moving node's coordinates are
 clamped onto the box [lo, hi] (for FIRE its velocity component into the wall is zeroed); the fixed
 nodes are never written. The neighbour list used here has a skin: radius R + skin, rebuilt only
 when some node has moved more than skin/2 since the last build (kernel sums over the extra pairs
-add exact zeros, so the results equal those of an exact list).
+add exact zeros, so the results equal those of an exact list up to summation order).
 """
 
 import math
@@ -59,7 +59,7 @@ FIRE_DT_MIN = 0.02      # dt_min / dt_max
 FIRE_DT_MAX = 1.4       # dt_max sqrt(lambda_max): fewest iterations on Halton clouds (0.7, 1.0, 1.9 were slower)
 ARMIJO = 0.1            # descent on V: accept a step if dV <= ARMIJO * (first-order change of V)
 ROUNDOFF = {True: 1e-10, False: 1e-4}   # max |grad*1| h below which descent accepts any step (f64, f32)
-SKIN = 0.6              # default neighbour-list skin, in dx (measured: 0 and 0.2 rebuild too often)
+SKIN = 0.3              # default neighbour-list skin, in dx (CPU time at N = 1e4: 0.3 <= 0.6 < 1.0 << 0, docs/relax.md)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -443,7 +443,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
 
     Updates ``cloud.x`` in place (fixed nodes untouched) and rebuilds the cloud's neighbour list at the end.
     ``max_move``: largest move of a node in one step, in units of dx. ``skin``: neighbour-list skin in units of
-    dx (default max(0.6, 2 max_move); 0 rebuilds every iteration). ``patience``: iterations without a 1% improvement of the
+    dx (default max(0.3, 2 max_move); 0 rebuilds every iteration). ``patience``: iterations without a 1% improvement of the
     chosen norm (or of the RMS) after which the run stops with converged False. ``progress``: called as
     progress(n) with the number of iterations done since its last call. ``track_functional``: record V (eq. 19,
     an extra evaluation per history row) for class/r0; False leaves None in the history (benchmarks).

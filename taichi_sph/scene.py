@@ -79,7 +79,7 @@ class RelaxConfig(Section):
     step: Union[Literal["auto"], float] = "auto"    # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
     history_every: int = Field(1, ge=1)             # record the history every this many iterations (and the last)
     max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx
-    skin: Optional[float] = Field(None, ge=0.0)     # neighbour-list skin in dx (null: max(0.6, 2 max_move); 0: rebuild each step)
+    skin: Optional[float] = Field(None, ge=0.0)     # neighbour-list skin in dx (null: max(0.3, 2 max_move); 0: rebuild each step)
     patience: int = Field(2000, ge=1)               # stop (converged: false) after this many iterations without 1% progress
     cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
     cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the working directory)
@@ -97,11 +97,21 @@ class StokesConfig(Section):
 
 
 class DiffusionConfig(Section):
-    gradient: Gradient = "r1"
-    laplacian: Literal["weak", "fatehi_manzari", "strong"] = "weak"
-    solution: Literal["linear", "quadratic", "trig"] = "trig"
-    solver: Literal["auto", "direct", "cg", "gmres", "bicgstab"] = "auto"
+    gradient: Gradient = "r1"                       # the gradient of the weak (eq. 16) or strong (eq. 13) Laplacian
+    laplacian: Literal["weak", "fatehi_manzari", "strong"] = "weak"   # fatehi_manzari (eq. 17) uses no gradient
+    solution: Literal["linear", "quadratic", "trig"] = "trig"         # manufactured u* (taichi_sph.solutions)
+    solver: Literal["auto", "direct", "cg", "gmres", "bicgstab"] = "auto"   # auto: direct up to 1e5 unknowns, else
+    #                                                 AMG-preconditioned CG (symmetric) or GMRES (strong)
     tol: float = Field(1e-10, gt=0.0, lt=1.0)       # relative residual of the iterative solvers
+    maxiter: int = Field(2000, ge=1)                # iteration cap of the iterative solvers (not converged: reported)
+    preconditioner: Literal["amg", "none"] = "amg"  # smoothed-aggregation AMG (pyamg), one V-cycle per iteration
+
+    @model_validator(mode="after")
+    def _solver(self):
+        if self.laplacian == "strong" and self.solver == "cg":
+            raise ValueError("diffusion.solver: cg needs a symmetric matrix and the strong Laplacian is not; "
+                             "use gmres, bicgstab, direct or auto")
+        return self
 
 
 class VelocityConfig(Section):

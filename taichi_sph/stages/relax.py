@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import RunError
 
 CLOUD_FILE = "relaxed_cloud.npz"
-CACHE_VERSION = 1   # bump when the algorithm changes what a cached cloud would be
+CACHE_VERSION = 2   # bump when the algorithm changes what a cached cloud would be
 # settings that do not change the relaxed cloud (left out of the cache key)
 _NOT_IN_KEY = ("history_every", "cache", "cache_dir")
 
