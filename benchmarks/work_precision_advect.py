@@ -54,6 +54,10 @@ def main(argv=None):
     ap.add_argument("--ref-dt", type=float, default=5e-5)
     ap.add_argument("--n0", type=int, default=2500, help="cloud of the gamma = 0 return-error study")
     ap.add_argument("--t0", type=float, default=100.0, help="horizon of the gamma = 0 study (reversed at half)")
+    ap.add_argument("--levels", action="store_true",
+                    help="also: time-averaged Stokes level of a longer stiff run (--n-levels nodes, t in [0, --T-levels])")
+    ap.add_argument("--n-levels", type=int, default=2500)
+    ap.add_argument("--T-levels", type=float, default=5.0)
     ap.add_argument("--skip-stiff", action="store_true")
     ap.add_argument("--skip-return", action="store_true")
     ap.add_argument("--out", default="outputs/work_precision")
@@ -67,7 +71,7 @@ def main(argv=None):
     runtime.init(arch=args.arch, precision="f64")
     from taichi_sph.render import plot_lines
 
-    results = {"stiff": [], "return": [], "settings": vars(args)}
+    results = {"stiff": [], "return": [], "levels": [], "settings": vars(args)}
     lines = []
     if not args.skip_stiff:
         cloud, ops = build(args.n)
@@ -159,6 +163,38 @@ def main(argv=None):
             series[integ] = (np.array([p[0] for p in pts]), np.array([p[1] for p in pts]))
         plot_lines(series, out / "return_error.png", "wall time (s)", "return error (dx)",
                    f"gamma = 0 return error, {cloud.n} nodes", logx=True, logy=True, markers=True)
+    if args.levels:
+        # chaotic regime: positions are not comparable, the time-averaged level is (what the gamma sweep measures)
+        cloud, ops = build(args.n_levels)
+        x0 = cloud.positions()
+        T = args.T_levels
+        common = dict(gamma=args.gamma, t_end=T, reverse_at=None, stokes_every=T / 100)
+        from taichi_sph.integrators import BETA
+
+        probe = one_run(cloud, ops, x0, integrator="rk4", t_end=1e-3, gamma=args.gamma, reverse_at=None,
+                        dt=1e-4)[1].rho_initial
+        configs = [("rk4", {"dt": f * BETA["rk4"] / (1.5 * probe)}, f"dt = {f:g} x 2.785/(1.5 rho0)") for f in (0.9, 0.3)]
+        configs += [("dopri5", {"tol": 1e-3}, "tol 0.001 dx"), ("dopri5", {"tol": 1e-6}, "tol 1e-06 dx")]
+        configs += [("rkc", {"tol": tol}, f"tol {tol:g} dx") for tol in (1e-2, 1e-3, 1e-4)]
+        configs += [("rkc", {"dt": dt}, f"dt = {dt:g} fixed") for dt in (0.008, 0.004, 0.002)]
+        for integ, kw, label in configs:
+            x, res, wall = one_run(cloud, ops, x0, integrator=integ, **kw, **common)
+            s = np.array(res.series["class"])
+            w = s[:, 0] >= 0.1 * T
+            row = {"integrator": integ, "setting": label, "steps": res.steps, "rejected": res.rejected,
+                   "evaluations": res.evaluations + res.spectral_evaluations, "wall": wall,
+                   "level": float(s[w, 1].mean()), "level_max": float(s[w, 2].mean()),
+                   "rkc_stages_mean": res.stages_total / max(res.steps + res.rejected, 1)}
+            results["levels"].append(row)
+            print(f"level {integ:7s} {label:28s} steps {res.steps:6d} evals {row['evaluations']:7d} wall {wall:7.1f} s "
+                  f"mean level {row['level']:.4f} (max {row['level_max']:.3f})", flush=True)
+        lines += ["", f"### Stiff case, time-averaged level: gamma = {args.gamma}, {cloud.n} nodes, mean over "
+                  f"t in [{0.1 * T:g}, {T:g}]", "",
+                  "| integrator | setting | steps | RHS evaluations | wall (s) | mean Stokes level | max level |",
+                  "|---|---|---:|---:|---:|---:|---:|"]
+        for r in results["levels"]:
+            lines.append(f"| {r['integrator']} | {r['setting']} | {r['steps']} | {r['evaluations']} | "
+                         f"{r['wall']:.1f} | {r['level']:.4f} | {r['level_max']:.3f} |")
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
