@@ -100,7 +100,7 @@ def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int
     boundary = boundary[~inside]
     x = np.concatenate([interior, boundary])
     fixed = np.concatenate([np.zeros(len(interior), bool), np.ones(len(boundary), bool)])
-    volume = np.full(len(x), float(np.prod(dxa)))
+    volume = np.full(len(x), float(np.prod(lengths)) / len(interior))   # equal volumes: interior ones sum to |domain|
     order = spatial_order(x, float(dxa.max()))
     return CloudArrays(x=x[order], volume=volume[order], fixed=fixed[order], domain=domain, layout=layout,
                        meta={"layers": layers, "lattice": m.tolist()})

@@ -1,0 +1,58 @@
+"""Cloud layouts (DESIGN.md §2 "Clouds"): counts, volumes, lattice, boundary layers, save/load."""
+
+import numpy as np
+import pytest
+
+from taichi_sph.layouts import auto_layers, load_cloud, make_cloud
+
+DOMAINS = {2: [[0.0, 0.0], [2.0, 1.0]], 3: [[0.0, 0.0, 0.0], [1.0, 1.0, 0.5]]}
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("layout", ["cartesian", "halton", "jittered", "random"])
+def test_counts_volumes_and_domain(layout, dim):
+    dom = np.array(DOMAINS[dim])
+    n = 1000 if dim == 2 else 500
+    c = make_cloud(layout, dim, n, dom, layers=2, seed=1)
+    moving = ~c.fixed
+    if layout != "cartesian":
+        assert c.n_interior == n
+    # equal volumes, and the interior ones sum to |domain| (to round-off)
+    assert np.ptp(c.volume) == 0
+    assert c.volume[moving].sum() == pytest.approx(np.prod(dom[1] - dom[0]), rel=1e-12)
+    assert np.all(c.x[moving] >= dom[0]) and np.all(c.x[moving] <= dom[1])
+    # fixed nodes lie outside the domain, within two lattice spacings of it
+    outside = np.any((c.x[c.fixed] < dom[0]) | (c.x[c.fixed] > dom[1]), axis=1)
+    assert outside.all()
+    m = np.rint((dom[1] - dom[0]) / (np.prod(dom[1] - dom[0]) / n) ** (1 / dim)).astype(int)
+    # boundary = (m + 4)^d lattice sites minus the m^d inside
+    assert c.fixed.sum() == np.prod(m + 4) - np.prod(m)
+
+
+def test_cartesian_is_cell_centred():
+    c = make_cloud("cartesian", 2, 100, [[0, 0], [1, 1]], layers=1)
+    xs = np.unique(np.round(c.x[~c.fixed, 0], 12))
+    assert np.allclose(xs, (np.arange(10) + 0.5) / 10)
+    assert np.allclose(np.unique(np.round(c.x[c.fixed, 0], 12)), (np.arange(-1, 11) + 0.5) / 10)
+
+
+def test_halton_is_seeded_and_reproducible():
+    a = make_cloud("halton", 2, 300, [[0, 0], [1, 1]], seed=4)
+    b = make_cloud("halton", 2, 300, [[0, 0], [1, 1]], seed=4)
+    c = make_cloud("halton", 2, 300, [[0, 0], [1, 1]], seed=5)
+    assert np.array_equal(a.x, b.x) and not np.array_equal(a.x, c.x)
+
+
+def test_auto_layers_cover_the_support():
+    # wendland: support 2h = 2.4 dx -> ceil(2.4 - 0.5) = 2 layers; r1 needs twice: ceil(4.8 - 0.5) = 5
+    assert auto_layers(2.0, 1.2, 1.0, ["class"]) == 2
+    assert auto_layers(2.0, 1.2, 1.0, ["class", "r1"]) == 5
+    assert auto_layers(3.0, 1.2, 1.0, ["r0"]) == 4   # quintic: ceil(3.6 - 0.5)
+
+
+def test_save_and_load_round_trip(tmp_path):
+    c = make_cloud("jittered", 3, 200, DOMAINS[3], layers=1, seed=2)
+    path = c.save(tmp_path / "c.npz")
+    d = load_cloud(path)
+    assert np.array_equal(c.x, d.x) and np.array_equal(c.volume, d.volume) and np.array_equal(c.fixed, d.fixed)
+    assert np.array_equal(c.domain, d.domain) and d.dx == pytest.approx(c.dx)
