@@ -55,3 +55,20 @@ def plot_relax_history(history: list, path: str | Path, title: str = "", thresho
         ax.set_title("functional V", fontsize=9)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_relax_panels(panels: list[tuple[np.ndarray, np.ndarray, np.ndarray, str]], path: str | Path,
+                      suptitle: str = "", ncols: int | None = None, dpi: int = 120) -> Path:
+    """Several clouds in a grid, each (x, fixed, |grad*1|, title): the layout of the paper's figures 1-4."""
+    k = len(panels)
+    ncols = ncols or k
+    nrows = -(-k // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 4.2 * nrows), squeeze=False)
+    for ax, (x, fixed, values, title) in zip(axes.flat, panels):
+        draw_cloud(ax, fig, x, fixed, values, title, label="|grad*1|", size=3.0)
+    for ax in list(axes.flat)[k:]:
+        ax.axis("off")
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path, dpi=dpi)

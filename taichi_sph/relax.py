@@ -40,7 +40,7 @@ import numpy as np
 import taichi as ti
 
 from .cloud import MAX_NEIGHBOUR_BYTES, Cloud, _bin, _scan_scatter, _search
-from .errors import RunError
+from .errors import CloudError, RunError
 from .kernels import w
 from .operators import B_TOLERANCE, CLASS, GRADIENTS, R0, R1, Operators, _b_matrices, _dual_gradient, _functional, \
     gradient_id
@@ -498,6 +498,15 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
             best["at"] = it
         return it - best["at"] >= patience
 
+    def stop_reason(it, stats) -> str:
+        """Why the run stops before converging (stagnation, time limit), or ''."""
+        where = f"{norm} = {stats[norm]:.4g} > threshold {threshold:.4g}"
+        if stagnated(it, stats):
+            return f"stagnated: no 1% improvement of the {norm} or RMS Stokes default in {patience} iterations; {where}"
+        if time_limit is not None and time.perf_counter() - t_start > time_limit:
+            return f"time limit ({time_limit:g} s) reached after {it} iterations: {where}"
+        return ""
+
     stats = initial
     it = 0
     done_reported = 0
@@ -563,13 +572,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
             if progress is not None and it % history_every == 0:
                 progress(it - done_reported)
                 done_reported = it
-            if not converged and stagnated(it, stats):
-                message = (f"stagnated: no 1% improvement of the {norm} or RMS Stokes default in {patience} "
-                           f"iterations; {norm} = {stats[norm]:.4g} > threshold {threshold:.4g}")
-                break
-            if not converged and time_limit is not None and time.perf_counter() - t_start > time_limit:
-                message = (f"time limit ({time_limit:g} s) reached after {it} iterations: {norm} = {stats[norm]:.4g} "
-                           f"> threshold {threshold:.4g}")
+            message = "" if converged else stop_reason(it, stats)
+            if message:
                 break
     else:
         dt_max = (float(step) * cloud.h) if step != "auto" else FIRE_DT_MAX / math.sqrt(lam)
@@ -614,13 +618,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
             if progress is not None and it % history_every == 0:
                 progress(it - done_reported)
                 done_reported = it
-            if not converged and stagnated(it, stats):
-                message = (f"stagnated: no 1% improvement of the {norm} or RMS Stokes default in {patience} "
-                           f"iterations; {norm} = {stats[norm]:.4g} > threshold {threshold:.4g}")
-                break
-            if not converged and time_limit is not None and time.perf_counter() - t_start > time_limit:
-                message = (f"time limit ({time_limit:g} s) reached after {it} iterations: {norm} = {stats[norm]:.4g} "
-                           f"> threshold {threshold:.4g}")
+            message = "" if converged else stop_reason(it, stats)
+            if message:
                 break
     record(it, stats, history[-1][5] if history else 0.0, force=True)
     if progress is not None and it > done_reported:
@@ -629,7 +628,10 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
         message = f"converged: {norm} = {stats[norm]:.4g} <= {threshold:.4g} after {it} iterations"
     elif not message:
         message = f"max_iterations ({max_iterations}) reached: {norm} = {stats[norm]:.4g} > threshold {threshold:.4g}"
-    cloud.rebuild()
+    try:
+        cloud.rebuild()
+    except CloudError as exc:   # a relaxed cloud that the later stages cannot use is a failure of the run
+        raise RunError(f"relax: after {it} iterations: {exc}") from None
     result.iterations = it
     result.gradient_evaluations = st.evaluations
     result.functional_evaluations = st.functionals

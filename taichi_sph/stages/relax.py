@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -101,11 +102,13 @@ def run(ctx, cfg) -> dict:
         metrics = dict(metrics, cached=True, cache_file=str(cpath))
         history = metrics.get("history", [])
     else:
+        cpu0 = time.process_time()
         with ctx.progress(cfg.max_iterations, f"relax {cfg.gradient} ({cfg.method})") as advance:
             result = relax_cloud(cloud, ops, cfg.gradient, cfg.threshold, norm=cfg.norm,
                                  max_iterations=cfg.max_iterations, method=cfg.method, step=cfg.step,
                                  history_every=cfg.history_every, progress=advance, max_move=cfg.max_move,
                                  skin=cfg.skin, patience=cfg.patience)
+        cpu = time.process_time() - cpu0
         ctx.log(f"relax: {result.message} ({result.gradient_evaluations} evaluations, {result.wall_time:.2f} s)")
         arrays = cloud.to_arrays()
         arrays.meta = dict(arrays.meta, relaxed=cfg.gradient)
@@ -118,7 +121,7 @@ def run(ctx, cfg) -> dict:
             "initial": result.initial, "final": result.final,
             "step": result.step, "stiffness": result.stiffness, "rejected": result.rejected,
             "functional_evaluations": result.functional_evaluations, "rebuilds": result.rebuilds,
-            "wall_time": result.wall_time, "rebuild_time": result.rebuild_time,
+            "wall_time": result.wall_time, "cpu_time": cpu, "rebuild_time": result.rebuild_time,
             "history": history, "cached": False,
         }
         if cpath is not None:
