@@ -38,8 +38,11 @@ SPECTRAL_EVERY = 25       # steps between warm-started re-estimates of rho (rkc;
 def _f(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template(), use_g: ti.template()):
     """f_i = sign v(x_i, t) - gamma grad*_i 1 for a moving node (eq. 23-24), 0 for a fixed one.
 
-    v is evaluated at x_i clamped to the domain box (p[N_PARAMS:] = lo, hi): a node pushed past a wall by
-    the ALE term meets the wall's velocity (zero normal component), not the flow of the mirror cell beyond.
+    Walls (the domain box, p[N_PARAMS:] = lo, hi): v is evaluated at x_i clamped to the box, and a node
+    outside the box keeps only the components of f that point back in. Inside the box this is eq. 23-24
+    unchanged; a node that the ALE term pushed past a wall meets the wall's velocity (zero normal
+    component) instead of the Taylor-Green mirror cell beyond it, and cannot drift out through the gaps
+    of the fixed layers.
     """
     pv = ti.Vector([p[a] for a in ti.static(range(vel.N_PARAMS))])
     xc = xi
@@ -48,6 +51,11 @@ def _f(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template(), 
     f = sign * field(xc, t, pv)
     if ti.static(use_g):
         f -= gamma * gi
+    for a in ti.static(range(xi.n)):
+        if xi[a] < p[vel.N_PARAMS + a]:
+            f[a] = ti.max(f[a], 0.0)
+        elif xi[a] > p[vel.N_PARAMS + xi.n + a]:
+            f[a] = ti.min(f[a], 0.0)
     if fixed_i != 0:
         f *= 0.0
     return f
