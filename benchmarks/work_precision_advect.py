@@ -124,16 +124,18 @@ def main(argv=None):
                 lines.append(f"| {r['integrator']} | {r['setting']} | {r['steps']} ({r['rejected']}) | "
                              f"{r['evaluations']} | {r['wall']:.1f} | {r['error_dx']:.2e} |")
         lines.append("")
-        series = {}
-        for integ in ("rk4", "dopri5", "rkc"):
-            pts = sorted((r["wall"], r["error_dx"]) for r in results["stiff"]
-                         if r["integrator"] == integ and r.get("error"))
-            if pts:
-                series[integ] = (np.array([p[0] for p in pts]), np.array([p[1] for p in pts]))
-        if series:
-            plot_lines(series, out / "work_precision.png", "wall time (s)", "max position error at T (dx)",
-                       f"work-precision, gamma = {args.gamma}, {cloud.n} nodes, T = {args.T}", logx=True, logy=True,
-                       markers=True)
+        for key, name, xlabel in (("evaluations", "work_precision.png", "right-hand-side evaluations (rebuild + grad*1)"),
+                                  ("wall", "work_precision_wall.png", "wall time (s)")):
+            series = {}
+            for integ in ("rk4", "dopri5", "rkc"):
+                pts = sorted((r[key], r["error_dx"]) for r in results["stiff"]
+                             if r["integrator"] == integ and r.get("error"))
+                if pts:
+                    series[integ] = (np.array([p[0] for p in pts]), np.array([p[1] for p in pts]))
+            if series:
+                plot_lines(series, out / name, xlabel, "max position error at T (dx)",
+                           f"work-precision, gamma = {args.gamma}, {cloud.n} nodes, T = {args.T}", logx=True,
+                           logy=True, markers=True)
     if not args.skip_return:
         cloud, ops = build(args.n0)
         x0 = cloud.positions()
