@@ -371,7 +371,7 @@ def test_stage_blow_up_fails_with_a_message_and_no_nan(tmp_path, capsys):
     from taichi_sph.cli import main
 
     advect = {"gamma": 1.0, "dt": 0.05, "t_end": 1.0, "stability_check": False, "velocity": {"reverse_at": None}}
-    path = _scene(tmp_path, advect, {"image": False, "plots": False, "frames": True}, n=144)
+    path = _scene(tmp_path, advect, {"image": True, "plots": False, "frames": True}, n=144)
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 1
     assert "blow-up at step" in capsys.readouterr().err
     staged = tmp_path / "o.staging" / "metrics.json"
@@ -424,3 +424,12 @@ def test_taylor_green_2500_nodes_full_horizon():
     # time-reversal symmetry of the curve about t = 50 (figure 15): samples at t and 100 - t agree
     mid = len(s) // 2
     assert np.allclose(s[1:mid, 1], s[-2:mid:-1, 1], rtol=1e-3)
+
+
+def test_stage_without_reversal_writes_its_image(tmp_path):
+    from taichi_sph.cli import main
+
+    path = _scene(tmp_path, {"t_end": 0.2, "velocity": {"reverse_at": None}, "stokes_every": 0.1},
+                  {"image": True, "plots": False})
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    assert (tmp_path / "o" / "advect.png").is_file()

@@ -101,7 +101,8 @@ def run(ctx, cfg) -> dict:
             gif_frames.append(advect_frame(x, fixed, colour, None, title, limits, px=360))
         frame_no[0] += 1
 
-    mid = cfg.velocity.reverse_at if (cfg.velocity.reverse_at or 0) < cfg.t_end else 0.5 * cfg.t_end
+    ra = cfg.velocity.reverse_at
+    mid = ra if ra is not None and 0 < ra < cfg.t_end else 0.5 * cfg.t_end   # the middle panel of advect.png
     with ctx.progress(cfg.t_end, "advect") as advance:
         res = adv.run(on_frame=on_frame if want_frames else None, advance=advance,
                       snapshots=(mid,) if out.image else ())
