@@ -7,21 +7,20 @@ nodes, fixed ones included (DESIGN.md §2 "Laplacians"):
 name             matrix                                                  Dirichlet system on I
 ===============  ======================================================  ==============================
 weak (eq. 16)    K = sum_a A_a^T diag(1/V) A_a  (SPD on I)               K_II u_I = V_I s_I - K_IB g_B
-fatehi_manzari   K_ij = -2 V_i V_j gradW(r).r/|r|^2, K_ii = -sum K_ij    K_II u_I = V_I s_I - K_IB g_B
-(eq. 17)         (r = x_j - x_i, SPD on I)
+fatehi_manzari   K_ij = 2 V_i V_j gradW(r).r/|r|^2, K_ii = -sum K_ij     K_II u_I = V_I s_I - K_IB g_B
+(eq. 17)         (r = x_j - x_i; gradW(r).r < 0: an SPD M-matrix on I)
 strong (eq. 13)  (-Δ)_ij = -sum_k A_ik.A_kj / (V_i V_k)  (not symmetric)  (-Δ)_II u_I = s_I - (-Δ)_IB g_B
 ===============  ======================================================  ==============================
 
-The weak system, the one used at large N (about 63-72 nonzeros per row in 2D with Wendland C2 and
-h = 1.2 dx), is assembled by :func:`weak_system` without forming the full K: Taichi kernels
-enumerate each interior row's pattern (the nodes j that share some k with i: k in {i} + N(i),
-j in {k} + N(k)) in cell order, then accumulate K_ij = sum_k A_ki.A_kj / V_k into that CSR row by
-binary search, and move the fixed columns into the right-hand side. The unknowns are numbered in
-cell order (rows and columns sorted, neighbours close in memory). :func:`weak_matrix` is the
-plain SciPy product, kept as the reference the fast path is tested against.
+The weak system, the one used at large N (about 56-72 nonzeros per row in 2D with Wendland C2 and
+h = 1.2 dx), is assembled by :func:`weak_system` without forming the full K: it is Gustavson's
+sparse product run on the coefficient table of the neighbour lists (k in {i} + N(i), j in {k} + N(k)),
+row by row within chunks of consecutive rows that run in parallel, each with its own marker window;
+the fixed columns go straight into the right-hand side. The unknowns are numbered in cell order, so
+that each row's columns lie in a narrow band (columns within a row are in first-seen order, not sorted).
+:func:`weak_matrix` is the plain SciPy product, kept as the reference the fast path is tested against.
 """
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -35,7 +34,6 @@ from .operators import CLASS, Operators, _coefficients, gradient_id
 
 LAPLACIANS = ("weak", "fatehi_manzari", "strong")
 SYMMETRIC = {"weak": True, "fatehi_manzari": True, "strong": False}
-PAD = 1.0 + 1e-9   # the pattern search radius 2R is padded so that rounding never drops a pair at distance ~2R
 
 
 # ---------------------------------------------------------------------------------------------
@@ -43,146 +41,141 @@ PAD = 1.0 + 1e-9   # the pattern search radius 2R is padded so that rounding nev
 
 
 @ti.func
-def _find(indices: ti.template(), lo, hi, key):
-    """Position of ``key`` in the sorted slice indices[lo:hi], or -1 (binary search)."""
-    a, b = lo, hi
-    while a < b:
-        m = (a + b) // 2
-        if indices[m] < key:
-            a = m + 1
-        else:
-            b = m
-    pos = -1
-    if a < hi:
-        if indices[a] == key:
-            pos = a
-    return pos
-
-
-@ti.func
-def _linked(i, j, x: ti.template(), nbr: ti.template(), nbr_count: ti.template(), r2, gid: ti.template()):
-    """Whether some k carries both A_ki and A_kj (k in {i} + N(i), j in {k} + N(k); class: no diagonal)."""
-    found = j == i
-    if ti.static(gid != CLASS):
-        if not found:
-            found = (x[j] - x[i]).norm_sqr() < r2    # the same test as the neighbour search
-    m = 0
-    while not found and m < nbr_count[i]:
-        k = nbr[i, m]
-        if k != j:
-            found = (x[j] - x[k]).norm_sqr() < r2
-        m += 1
-    return found
+def _a_ki(i, k, nbr: ti.template(), nbr_count: ti.template(), a_off: ti.template()):
+    """Slot of A_ki in the coefficient table: the diagonal if k = i, else i's place in k's neighbour list (-1: none)."""
+    slot = a_off[i] + nbr_count[i]
+    if k != i:
+        slot = -1
+        for m in range(nbr_count[k]):
+            if nbr[k, m] == i:
+                slot = a_off[k] + m
+    return slot
 
 
 @ti.kernel
-def _weak_pattern(x: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(),
-                  unknown: ti.types.ndarray(), node: ti.types.ndarray(), cell_of: ti.types.ndarray(),
-                  cell_start: ti.types.ndarray(), sorted_ids: ti.types.ndarray(), gn: ti.types.ndarray(),
-                  indptr: ti.types.ndarray(), out: ti.types.ndarray(), r2: float, r2_far: float,
-                  write: ti.template(), gid: ti.template(), dim: ti.template(), reach: ti.template()):
-    """Pattern of each interior row of K (eq. 16): count (write=False: out = counts) or the sorted column indices."""
+def _weak_window(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), unknown: ti.types.ndarray(),
+                 node: ti.types.ndarray(), lo: ti.types.ndarray(), hi: ti.types.ndarray(), gid: ti.template()):
+    """Smallest and largest column of each interior row of K (j in {k} + N(k), k in {i} + N(i); class: no diagonal)."""
     for r in range(node.shape[0]):
         i = node[r]
-        xi = x[i]
-        cnt = 0
-        base = 0
-        if ti.static(write):
-            base = indptr[r]
-        c0 = cell_of[i, 0]
-        lo0 = ti.max(c0 - reach, 0)
-        hi0 = ti.min(c0 + reach, gn[0] - 1)
-        # axes 1..d-1 with the last one slowest (t = flattened offset), axis 0 as one contiguous run of cells:
-        # the candidates come in ascending cell order, hence ascending unknown number
-        span = 2 * reach + 1
-        for t in range(span ** (dim - 1)):
-            inside = True
-            lin_rest = 0
-            rem = t
-            for q in ti.static(range(dim - 1)):
-                a = dim - 1 - q                      # q = 0 -> axis d-1 (slowest), ..., q = d-2 -> axis 1
-                div = span ** (dim - 2 - q)
-                ca = cell_of[i, a] + rem // div - reach
-                rem = rem % div
-                if ca < 0 or ca >= gn[a]:
-                    inside = False
-                lin_rest = lin_rest * gn[a] + ca
-            if inside:
-                row0 = lin_rest * gn[0]
-                for p in range(cell_start[row0 + lo0], cell_start[row0 + hi0 + 1]):
-                    j = sorted_ids[p]
-                    uj = unknown[j]
-                    if uj >= 0:
-                        if (x[j] - xi).norm_sqr() < r2_far:
-                            if _linked(i, j, x, nbr, nbr_count, r2, gid):
-                                if ti.static(write):
-                                    out[base + cnt] = uj
-                                cnt += 1
-        if ti.static(not write):
-            out[r] = cnt
-
-
-@ti.kernel
-def _weak_values(volume: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(),
-                 a_vals: ti.types.ndarray(), a_off: ti.types.ndarray(), unknown: ti.types.ndarray(),
-                 node: ti.types.ndarray(), s: ti.types.ndarray(), g: ti.types.ndarray(), indptr: ti.types.ndarray(),
-                 indices: ti.types.ndarray(), data: ti.types.ndarray(), rhs: ti.types.ndarray(),
-                 bad: ti.types.ndarray(), gid: ti.template()):
-    """K_ij = sum_k A_ki.A_kj / V_k (eq. 16) into the CSR rows of I; fixed j go to rhs_i = V_i s_i - sum_j K_ij g_j."""
-    for r in range(node.shape[0]):
-        i = node[r]
-        lo, hi = indptr[r], indptr[r + 1]
-        for p in range(lo, hi):
-            data[p] = 0.0
-        acc = 0.0
-        start = -1                     # -1 stands for k = i (the diagonal A_ii)
+        c_lo, c_hi = r, r
+        start = -1                     # -1 stands for the diagonal (k = i, or j = k)
         if ti.static(gid == CLASS):
-            start = 0                  # the class gradient has no diagonal
+            start = 0
         for kk in range(start, nbr_count[i]):
             k = i
-            slot_ki = a_off[i] + nbr_count[i]
             if kk >= 0:
                 k = nbr[i, kk]
-                slot_ki = -1
-                for m in range(nbr_count[k]):
-                    if nbr[k, m] == i:
-                        slot_ki = a_off[k] + m
-                if slot_ki < 0:
-                    ti.atomic_add(bad[0], 1)   # asymmetric neighbour list
-            if slot_ki >= 0:
-                w = a_vals[slot_ki] / volume[k]
+            for mm in range(start, nbr_count[k]):
+                j = k
+                if mm >= 0:
+                    j = nbr[k, mm]
+                uj = unknown[j]
+                if uj >= 0:
+                    c_lo = ti.min(c_lo, uj)
+                    c_hi = ti.max(c_hi, uj)
+        lo[r], hi[r] = c_lo, c_hi
+
+
+@ti.kernel
+def _weak_count(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), unknown: ti.types.ndarray(),
+                node: ti.types.ndarray(), chunk_rows: ti.types.ndarray(), pool_off: ti.types.ndarray(),
+                col_lo: ti.types.ndarray(), mark: ti.types.ndarray(), counts: ti.types.ndarray(), gid: ti.template()):
+    """Number of distinct columns of each interior row of K (Gustavson's symbolic pass; one marker window per chunk)."""
+    for ch in range(chunk_rows.shape[0] - 1):
+        base, lo = pool_off[ch], col_lo[ch]
+        for r in range(chunk_rows[ch], chunk_rows[ch + 1]):   # serial within a chunk: rows in increasing order
+            i = node[r]
+            cnt = 0
+            start = -1
+            if ti.static(gid == CLASS):
+                start = 0
+            for kk in range(start, nbr_count[i]):
+                k = i
+                if kk >= 0:
+                    k = nbr[i, kk]
                 for mm in range(start, nbr_count[k]):
                     j = k
-                    slot_kj = a_off[k] + nbr_count[k]
                     if mm >= 0:
                         j = nbr[k, mm]
-                        slot_kj = a_off[k] + mm
-                    c = w.dot(a_vals[slot_kj])
-                    if c != 0.0:               # exact zeros (pairs beyond the support) add nothing
+                    uj = unknown[j]
+                    if uj >= 0:
+                        w = base + uj - lo
+                        if mark[w] != r:
+                            mark[w] = r
+                            cnt += 1
+            counts[r] = cnt
+
+
+@ti.kernel
+def _weak_fill(volume: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(),
+               a_vals: ti.types.ndarray(), a_off: ti.types.ndarray(), unknown: ti.types.ndarray(),
+               node: ti.types.ndarray(), s: ti.types.ndarray(), g: ti.types.ndarray(),
+               chunk_rows: ti.types.ndarray(), pool_off: ti.types.ndarray(), col_lo: ti.types.ndarray(),
+               mark: ti.types.ndarray(), indptr: ti.types.ndarray(), indices: ti.types.ndarray(),
+               data: ti.types.ndarray(), rhs: ti.types.ndarray(), bad: ti.types.ndarray(), gid: ti.template()):
+    """K_ij = sum_k A_ki.A_kj / V_k (eq. 16) into CSR rows of I, fixed j into rhs_i = V_i s_i - sum_j K_ij g_j.
+
+    Gustavson's numeric pass: mark[] holds the slot of each column seen in the current row (slots of
+    earlier rows of the chunk are below the row's first slot, so no reset is needed).
+    """
+    for ch in range(chunk_rows.shape[0] - 1):
+        base, lo = pool_off[ch], col_lo[ch]
+        for r in range(chunk_rows[ch], chunk_rows[ch + 1]):
+            i = node[r]
+            first = indptr[r]
+            cnt = 0
+            acc = 0.0
+            start = -1
+            if ti.static(gid == CLASS):
+                start = 0
+            for kk in range(start, nbr_count[i]):
+                k = i
+                if kk >= 0:
+                    k = nbr[i, kk]
+                slot_ki = _a_ki(i, k, nbr, nbr_count, a_off)
+                if slot_ki < 0:
+                    ti.atomic_add(bad[0], 1)   # one-sided neighbour pair
+                else:
+                    w = a_vals[slot_ki] / volume[k]
+                    for mm in range(start, nbr_count[k]):
+                        j = k
+                        slot_kj = a_off[k] + nbr_count[k]
+                        if mm >= 0:
+                            j = nbr[k, mm]
+                            slot_kj = a_off[k] + mm
+                        c = w.dot(a_vals[slot_kj])
                         uj = unknown[j]
                         if uj < 0:
                             acc -= c * g[j]
                         else:
-                            pos = _find(indices, lo, hi, uj)
-                            if pos >= 0:
-                                data[pos] = data[pos] + c      # one thread per row: no atomics
+                            m = base + uj - lo
+                            pos = mark[m]
+                            if pos < first:            # first time column uj appears in this row
+                                pos = first + cnt
+                                mark[m] = pos
+                                indices[pos] = uj
+                                data[pos] = c
+                                cnt += 1
                             else:
-                                ti.atomic_add(bad[1], 1)
-        rhs[r] = volume[i] * s[i] + acc
+                                data[pos] = data[pos] + c
+            if cnt != indptr[r + 1] - first:
+                ti.atomic_add(bad[1], 1)
+            rhs[r] = volume[i] * s[i] + acc
 
 
 @ti.kernel
 def _fm_coefficients(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
                      nbr_count: ti.types.ndarray(), offsets: ti.types.ndarray(), cols: ti.types.ndarray(),
                      vals: ti.types.ndarray(), h: float, sig: float, kid: ti.template(), dim: ti.template()):
-    """CSR rows of eq. 17: K_ij = -2 V_i V_j gradW(r).r/|r|^2 (r = x_j - x_i), then K_ii = -sum_j K_ij."""
+    """CSR rows of eq. 17 times V_i: K_ij = 2 V_i V_j gradW(r).r/|r|^2 < 0 (r = x_j - x_i), then K_ii = -sum_j K_ij."""
     for i in range(x.shape[0]):
         xi, base, vi = x[i], offsets[i], volume[i]
         diag = 0.0
         for k in range(nbr_count[i]):
             j = nbr[i, k]
             r = x[j] - xi
-            kij = -2.0 * vi * volume[j] * grad_w(kid, dim, r, h, sig).dot(r) / r.norm_sqr()
+            kij = 2.0 * vi * volume[j] * grad_w(kid, dim, r, h, sig).dot(r) / r.norm_sqr()
             cols[base + k] = j
             vals[base + k] = kij
             diag -= kij
@@ -230,7 +223,12 @@ def weak_matrix(ops: Operators, gradient: str) -> sp.csr_matrix:
 
 
 def fatehi_manzari_matrix(cloud) -> sp.csr_matrix:
-    """The Fatehi-Manzari Laplacian of eq. 17 (positive sign, DESIGN.md §2), N x N CSR from Taichi-written rows."""
+    """V_i times the Fatehi-Manzari Laplacian of eq. 17, N x N CSR from Taichi-written rows.
+
+    The sign is the paper's eq. 17, (-Δ)_ij = 2 V_j gradW(r).r/|r|^2 (negative off the diagonal), which
+    makes K positive definite; DESIGN.md §2 prints an extra minus on K_ij, which would make it negative
+    definite, while its patch-test oracle (K u)_i = -V_i a.grad^R0*_i 1 holds with the paper's sign.
+    """
     offsets = _offsets(cloud)
     nnz = int(offsets[-1])
     off = ti.ndarray(ti.i32, shape=cloud.n + 1)
@@ -308,35 +306,41 @@ def dirichlet(k: sp.csr_matrix, fixed: np.ndarray, rhs: np.ndarray, g: np.ndarra
     return k_ii, b, interior
 
 
-def _cell_grid(xh: np.ndarray, radius: float, far: float):
-    """Host cell list for the pattern search: cells >= R, coarsened if the grid would outnumber the nodes."""
-    n, dim = xh.shape
-    cell = max(radius, 0.5 * far)     # two cells cover the pattern radius
-    lo = xh.min(axis=0)
-    extent = xh.max(axis=0) - lo
+def cell_order(xh: np.ndarray, cell: float) -> np.ndarray:
+    """A permutation sorting nodes by cells of size ``cell`` (last axis slowest): rows of K stay narrow bands."""
+    c = np.floor((xh - xh.min(axis=0)) / cell).astype(np.int64)
+    return np.lexsort(tuple(c[:, a] for a in range(xh.shape[1]))).astype(np.int32)
+
+
+def _chunks(lo: np.ndarray, hi: np.ndarray, max_chunks: int, pool_limit: int):
+    """Split the rows into consecutive chunks; each gets a marker window over its columns [min lo, max hi]."""
+    n = len(lo)
+    chunks = max(1, min(max_chunks, n // 64))
     while True:
-        gn = np.floor(extent / cell).astype(np.int64) + 1
-        if np.prod(gn) <= 8 * n + 65536:
+        rows = np.linspace(0, n, chunks + 1).round().astype(np.int64)
+        rows = np.unique(rows)
+        col_lo = np.minimum.reduceat(lo, rows[:-1])
+        col_hi = np.maximum.reduceat(hi, rows[:-1])
+        width = col_hi - col_lo + 1
+        if chunks == 1 or width.sum() <= pool_limit:
             break
-        cell *= 1.5
-    c = np.minimum(np.floor((xh - lo) / cell).astype(np.int64), gn - 1)
-    lin = c[:, dim - 1].copy()
-    for a in range(dim - 2, -1, -1):
-        lin = lin * gn[a] + c[:, a]
-    order = np.argsort(lin, kind="stable")
-    counts = np.bincount(lin, minlength=int(np.prod(gn)))
-    start = np.zeros(len(counts) + 1, np.int64)
-    np.cumsum(counts, out=start[1:])
-    reach = max(1, math.ceil(far / cell - 1e-12))
-    return c.astype(np.int32), start.astype(np.int32), order.astype(np.int32), gn.astype(np.int32), reach
+        chunks = max(1, chunks // 2)
+    pool_off = np.zeros(len(width) + 1, np.int64)
+    np.cumsum(width, out=pool_off[1:])
+    return rows.astype(np.int32), pool_off, col_lo.astype(np.int32)
 
 
-def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray) -> System:
+def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max_chunks: int | None = None
+                ) -> System:
     """K_II u_I = V_I s_I - K_IB g_B for the weak Laplacian (eq. 16), assembled in Taichi without forming K.
 
     ``s`` (N,) is the source at the nodes (used on the interior ones), ``g`` (N,) the Dirichlet values
-    (used on the fixed ones). Unknowns are numbered in cell order (``System.interior``).
+    (used on the fixed ones). Unknowns are numbered in cell order (``System.interior``); the rows are
+    split into chunks that run in parallel, each one row after the other with its own marker window
+    (Gustavson's sparse product, on the coefficient table of the neighbour lists).
     """
+    from . import runtime
+
     times = {}
     t0 = time.perf_counter()
     c, gid = ops.cloud, gradient_id(gradient)
@@ -345,43 +349,45 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray) -> 
     times["coefficients"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    xh = c.positions()
     fixed = c.arrays.fixed
-    far = 2.0 * c.radius * PAD
-    cell_of, cell_start, order, gn, reach = _cell_grid(xh, c.radius, far)
+    order = cell_order(c.positions(), c.radius)
     interior = order[~fixed[order]]                 # unknowns in cell order
     n_i = len(interior)
     unknown = np.full(c.n, -1, np.int32)
     unknown[interior] = np.arange(n_i, dtype=np.int32)
+    lo, hi = np.empty(n_i, np.int32), np.empty(n_i, np.int32)
+    _weak_window(c.nbr, c.nbr_count, unknown, interior, lo, hi, gid)
+    if max_chunks is None:
+        max_chunks = 256 if runtime.current().arch == "cpu" else 16384
+    chunk_rows, pool_off, col_lo = _chunks(lo, hi, max_chunks, pool_limit=max(4 * n_i, 1 << 22))
+    del lo, hi
+    mark = np.full(int(pool_off[-1]), -1, np.int32)
     counts = np.empty(n_i, np.int32)
-    dummy = np.zeros(1, np.int32)
-    args = (c.x, c.nbr, c.nbr_count, unknown, interior, cell_of, cell_start, order, gn)
-    _weak_pattern(*args, dummy, counts, c.radius**2, far * far, False, gid, c.dim, reach)
+    pool_off32 = pool_off.astype(np.int32)
+    _weak_count(c.nbr, c.nbr_count, unknown, interior, chunk_rows, pool_off32, col_lo, mark, counts, gid)
     indptr = np.zeros(n_i + 1, np.int64)
     np.cumsum(counts, out=indptr[1:])
+    del counts
     nnz = int(indptr[-1])
     if nnz >= 2**31:
         raise CloudError(f"diffusion: the weak Laplacian would have {nnz} nonzeros, beyond the int32 index range")
     indptr = indptr.astype(np.int32)
-    del counts
-    indices = np.empty(nnz, np.int32)
-    _weak_pattern(*args, indptr, indices, c.radius**2, far * far, True, gid, c.dim, reach)
-    ti.sync()
     times["pattern"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    mark.fill(-1)
+    indices = np.empty(nnz, np.int32)
     data = np.empty(nnz, c.real)
     rhs = np.empty(n_i, c.real)
     bad = np.zeros(2, np.int32)
-    _weak_values(c.volume, c.nbr, c.nbr_count, a_vals, a_off, unknown, interior,
-                 np.ascontiguousarray(s, dtype=c.real), np.ascontiguousarray(g, dtype=c.real),
-                 indptr, indices, data, rhs, bad, gid)
+    _weak_fill(c.volume, c.nbr, c.nbr_count, a_vals, a_off, unknown, interior,
+               np.ascontiguousarray(s, dtype=c.real), np.ascontiguousarray(g, dtype=c.real),
+               chunk_rows, pool_off32, col_lo, mark, indptr, indices, data, rhs, bad, gid)
     ti.sync()
     if bad.any():
         raise RuntimeError(f"weak_system: inconsistent neighbour list ({bad[0]} one-sided pairs, "
-                           f"{bad[1]} entries outside the pattern); rebuild the cloud's neighbour list")
+                           f"{bad[1]} rows whose pattern changed); rebuild the cloud's neighbour list")
     k = sp.csr_matrix((data.astype(np.float64, copy=False), indices, indptr), shape=(n_i, n_i))
-    k.has_sorted_indices = True
     times["values"] = time.perf_counter() - t0
     return System(matrix=k, rhs=rhs.astype(np.float64, copy=False), interior=interior.astype(np.int64),
                   symmetric=True, laplacian="weak", gradient=gradient, times=times)

@@ -1,0 +1,337 @@
+"""The diffusion problem (paper 2.3-2.6): manufactured solutions, the three Laplacians, their Dirichlet systems,
+the solvers, the patch-test oracles of DESIGN.md §2 and second-order convergence on relaxed clouds."""
+
+import json
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from taichi_sph import diffusion as D
+from taichi_sph import solutions as U
+from taichi_sph import solvers as S
+from taichi_sph.cloud import Cloud
+from taichi_sph.kernels import SUPPORT
+from taichi_sph.layouts import auto_layers, make_cloud
+from taichi_sph.operators import Operators
+
+UNIT2 = [[0.0, 0.0], [1.0, 1.0]]
+ROUND_OFF = 1e-11   # relative round-off of a K u or a direct solve on these small, well-conditioned (kappa < 1e4) systems
+
+
+def _cloud(layout="halton", n=400, dim=2, layers=2, seed=0):
+    arrays = make_cloud(layout, dim, n, [[0.0] * dim, [1.0] * dim], layers=layers, seed=seed)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    return cloud, Operators(cloud)
+
+
+@pytest.fixture(scope="module")
+def halton():
+    return _cloud("halton", 400)
+
+
+# ------------------------------------------------------------------------------------------ solutions
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("name", U.SOLUTIONS)
+def test_source_is_minus_laplacian(name, dim):
+    """s = -Δu* and the gradient, against central differences (step 1e-3: truncation ~1e-6 |u''''|, tol 1e-4)."""
+    sol = U.solution(name, dim)
+    x = np.random.default_rng(1).random((50, dim)) * 1.4 - 0.2     # also outside the unit box (boundary layers)
+    e = 1e-3
+    lap = np.zeros(len(x))
+    grad = np.zeros_like(x)
+    for a in range(dim):
+        step = np.zeros(dim)
+        step[a] = e
+        up, um = sol.u(x + step), sol.u(x - step)
+        lap += (up - 2 * sol.u(x) + um) / e**2
+        grad[:, a] = (up - um) / (2 * e)
+    scale = 1.0 + np.abs(sol.source(x)).max()
+    assert np.abs(-lap - sol.source(x)).max() <= 1e-4 * scale
+    assert np.abs(grad - sol.gradient(x)).max() <= 1e-4 * (1.0 + np.abs(grad).max())
+
+
+def test_errors_and_fit_order():
+    """The relative norms of DESIGN.md §2 on a hand-made case, and the slope of an exact power law."""
+    volume = np.array([1.0, 1.0, 2.0, 5.0])
+    interior = np.array([True, True, True, False])
+    exact = np.array([1.0, 2.0, 2.0, 100.0])
+    u = exact + np.array([0.1, 0.0, -0.2, 50.0])           # the fixed node's error is ignored
+    err = U.errors(u, exact, volume, interior)
+    assert err["l2"] == pytest.approx(np.sqrt(0.01 + 2 * 0.04) / np.sqrt(1 + 4 + 8), rel=1e-14)
+    assert err["max"] == pytest.approx(0.2 / 2.0, rel=1e-14)
+    dx = np.array([0.1, 0.05, 0.02, 0.01])
+    assert U.fit_order(dx, 3.0 * dx**2.07) == pytest.approx(2.07, abs=1e-12)
+    with pytest.raises(ValueError):
+        U.fit_order([0.1], [1.0])
+
+
+# ------------------------------------------------------------------------------------------ matrices
+
+
+@pytest.mark.parametrize("laplacian,gradient", [("weak", "class"), ("weak", "r0"), ("weak", "r1"),
+                                                ("fatehi_manzari", "r1")])
+def test_symmetric_positive_definite(halton, laplacian, gradient):
+    """K = K^T to round-off and K_II > 0: its smallest eigenvalue is positive, far above round-off."""
+    cloud, ops = halton
+    k = D.laplacian_matrix(ops, laplacian, gradient)
+    assert abs(k - k.T).max() <= 1e-14 * abs(k).max()
+    interior = np.flatnonzero(cloud.moving)
+    k_ii = k[interior][:, interior].toarray()
+    lam = np.linalg.eigvalsh(0.5 * (k_ii + k_ii.T))
+    # round-off in the eigenvalues is ~ n eps lam_max ~ 1e-13 lam_max; the smallest is orders above that
+    assert lam[0] > 1e-6 * lam[-1]
+
+
+def test_fatehi_manzari_is_an_m_matrix(halton):
+    """Eq. 17 with the paper's sign: negative off the diagonal, zero row sums, positive diagonal."""
+    _, ops = halton
+    k = D.fatehi_manzari_matrix(ops.cloud).tocoo()
+    off = k.row != k.col
+    assert np.all(k.data[off] < 0) and np.all(k.data[~off] > 0)
+    assert np.abs(np.asarray(k.sum(axis=1)).ravel()).max() <= 1e-14 * k.data.max()
+
+
+@pytest.mark.parametrize("dim,n", [(2, 400), (3, 512)])
+@pytest.mark.parametrize("gradient", ["class", "r0", "r1"])
+def test_fast_weak_system_matches_scipy_product(dim, n, gradient):
+    """The Taichi assembly of K_II and V_I s_I - K_IB g_B equals the SciPy product sum_a A_a^T V^-1 A_a, eliminated."""
+    cloud, ops = _cloud("halton", n, dim)
+    x = cloud.positions()
+    s, g = np.sin(3 * x[:, 0]), np.cos(x.sum(axis=1))
+    fast = D.weak_system(ops, gradient, s, g)
+    ref, b, _ = D.dirichlet(D.weak_matrix(ops, gradient), cloud.arrays.fixed, cloud.arrays.volume * s, g,
+                            interior=fast.interior)
+    assert sorted(fast.interior.tolist()) == np.flatnonzero(cloud.moving).tolist()
+    assert fast.matrix.nnz == ref.nnz           # the same pattern: no explicit zeros, nothing missing
+    assert abs(fast.matrix - ref).max() <= 1e-13 * abs(ref).max()
+    assert np.abs(fast.rhs - b).max() <= 1e-13 * np.abs(b).max()
+
+
+def test_dirichlet_elimination_matches_dense(halton):
+    """dirichlet() against the dense block formula K_II, rhs_I - K_IB g_B."""
+    cloud, ops = halton
+    k = D.fatehi_manzari_matrix(cloud)
+    rng = np.random.default_rng(0)
+    rhs, g = rng.random(cloud.n), rng.random(cloud.n)
+    k_ii, b, interior = D.dirichlet(k, cloud.arrays.fixed, rhs, g)
+    dense = k.toarray()
+    bnd = np.flatnonzero(cloud.arrays.fixed)
+    assert np.allclose(k_ii.toarray(), dense[np.ix_(interior, interior)], rtol=0, atol=0)
+    assert np.abs(b - (rhs[interior] - dense[np.ix_(interior, bnd)] @ g[bnd])).max() <= 1e-13 * np.abs(b).max()
+
+
+# ------------------------------------------------------------------------------------------ patch tests
+
+
+def _linear_residual(ops, laplacian, gradient):
+    """(K u)_i over the interior rows for u = 1 + a.x, and a."""
+    cloud = ops.cloud
+    sol = U.solution("linear", cloud.dim)
+    k = D.laplacian_matrix(ops, laplacian, gradient)
+    return (k @ sol.u(cloud.positions()))[cloud.moving], U.LINEAR_SLOPE[:cloud.dim]
+
+
+@pytest.mark.parametrize("laplacian,gradient,dual", [("weak", "r1", "r1"), ("fatehi_manzari", "r1", "r0")])
+def test_patch_residual_is_stokes_default(halton, laplacian, gradient, dual):
+    """(K u)_i = -V_i a.grad*_i 1 for linear u on a Halton cloud (|grad*1| up to ~40 here), to round-off."""
+    cloud, ops = halton
+    res, a = _linear_residual(ops, laplacian, gradient)
+    oracle = -(cloud.arrays.volume[:, None] * ops.stokes_default(dual))[cloud.moving] @ a
+    assert np.abs(oracle).max() > 1e-3                      # a non-trivial check: this cloud is far from compatible
+    assert np.abs(res - oracle).max() <= ROUND_OFF * np.abs(oracle).max()
+
+
+def test_strong_r1_annihilates_linear_fields(halton):
+    """First-order consistency makes the strong R1 Laplacian exact on linear fields on any cloud (section 2.3)."""
+    _, ops = halton
+    res, _ = _linear_residual(ops, "strong", "r1")
+    k = D.strong_matrix(ops, "r1")
+    assert np.abs(res).max() <= 1e-12 * abs(k).max()
+
+
+def _solve_linear(ops, laplacian, gradient):
+    cloud = ops.cloud
+    sol = U.solution("linear", cloud.dim)
+    x = cloud.positions()
+    system = D.assemble(ops, laplacian, gradient, sol.source(x), sol.u(x))
+    u, info = S.solve(system.matrix, system.rhs, "direct", symmetric=system.symmetric)
+    assert info["converged"]
+    return U.errors(system.expand(u, sol.u(x)), sol.u(x), cloud.arrays.volume, cloud.moving)
+
+
+@pytest.mark.parametrize("laplacian", ["weak", "fatehi_manzari"])
+def test_patch_test_cartesian_auto_layers(laplacian):
+    """With layers covering twice the support (auto, r1) a lattice is compatible: linear u recovered to round-off."""
+    n, h_factor = 400, 1.2
+    layers = auto_layers(SUPPORT["wendland_c2"], h_factor * 0.05, 0.05, ["r1"])
+    assert layers == 5
+    _, ops = _cloud("cartesian", n, layers=layers)
+    err = _solve_linear(ops, laplacian, "r1")
+    assert err["max"] <= ROUND_OFF and err["l2"] <= ROUND_OFF
+
+
+def test_patch_test_fails_with_two_layers():
+    """With two layers the boundary nodes' B_j lack neighbours: the residual is -V a.grad^R1*1, O(1) next to the
+    boundary (|a.grad^R1*1| up to ~1.8 here) and round-off deep inside, and the patch test fails."""
+    cloud, ops = _cloud("cartesian", 400, layers=2)
+    res, a = _linear_residual(ops, "weak", "r1")
+    dual = ops.stokes_default("r1")[cloud.moving] @ a
+    v = cloud.arrays.volume[cloud.moving]
+    assert np.abs(res + v * dual).max() <= ROUND_OFF * np.abs(v * dual).max()
+    assert 1.0 < np.abs(dual).max() < 5.0
+    x = cloud.positions()[cloud.moving]
+    deep = np.all((x > 3 * cloud.radius) & (x < 1 - 3 * cloud.radius), axis=1)   # B_j complete for all j near i
+    assert deep.any() and np.abs(dual[deep]).max() < 1e-10
+    err = _solve_linear(ops, "weak", "r1")
+    assert err["max"] > 1e-3
+
+
+# ------------------------------------------------------------------------------------------ solvers
+
+
+@pytest.fixture(scope="module")
+def weak_900():
+    cloud, ops = _cloud("halton", 900, seed=3)
+    sol = U.solution("trig", 2)
+    x = cloud.positions()
+    return D.weak_system(ops, "r1", sol.source(x), sol.u(x))
+
+
+def test_amg_cg_agrees_with_direct(weak_900):
+    """||x_cg - x_lu|| / ||x_lu|| <= kappa(K_II) ||r|| / ||b|| (the a-posteriori bound), kappa from the eigenvalues."""
+    k, b = weak_900.matrix, weak_900.rhs
+    x_lu, info_lu = S.solve(k, b, "direct", symmetric=True)
+    x_cg, info = S.solve(k, b, "cg", tol=1e-10, symmetric=True)
+    assert info["converged"] and info["residual"] <= 1e-10 * S.ACCURACY_SLACK and info["iterations"] < 100
+    assert info_lu["residual"] < 1e-13
+    lam = np.linalg.eigvalsh(k.toarray())
+    kappa = lam[-1] / lam[0]
+    bound = kappa * (info["residual"] + info_lu["residual"])
+    assert np.linalg.norm(x_cg - x_lu) / np.linalg.norm(x_lu) <= bound
+    assert bound < 1e-4                      # and the bound itself is tight enough to mean something
+
+
+@pytest.fixture(scope="module")
+def strong_relaxed():
+    """The strong R1 system on 400 Halton nodes relaxed to max |grad^R1*1| <= 0.5 (all eigenvalues in Re > 0)."""
+    from taichi_sph.relax import relax_cloud
+
+    cloud, ops = _cloud("halton", 400)
+    assert relax_cloud(cloud, ops, "r1", 0.5, norm="max", method="fire").converged
+    sol = U.solution("trig", 2)
+    x = cloud.positions()
+    return D.assemble(ops, "strong", "r1", sol.source(x), sol.u(x))
+
+
+@pytest.mark.parametrize("method", ["gmres", "bicgstab"])
+def test_nonsymmetric_solvers_on_strong(strong_relaxed, method):
+    """GMRES and BiCGStab (+AMG) on the strong R1 system agree with LU within kappa * residual."""
+    system = strong_relaxed
+    assert not system.symmetric and not S.is_symmetric(system.matrix)
+    x_lu, _ = S.solve(system.matrix, system.rhs, "direct", symmetric=False)
+    x_it, info = S.solve(system.matrix, system.rhs, method, tol=1e-10, symmetric=False)
+    assert info["converged"], info["note"]
+    kappa = np.linalg.cond(system.matrix.toarray())
+    assert np.linalg.norm(x_it - x_lu) / np.linalg.norm(x_lu) <= kappa * 2 * info["residual"]
+
+
+def test_strong_on_raw_halton_is_indefinite_and_reported(halton):
+    """Section 2.3's warning: on the raw Halton cloud the strong R1 matrix has eigenvalues with Re < 0, GMRES(50)
+    stalls, and the solver says so (converged False, the residual reached) instead of raising."""
+    cloud, ops = halton
+    sol = U.solution("trig", 2)
+    x = cloud.positions()
+    system = D.assemble(ops, "strong", "r1", sol.source(x), sol.u(x))
+    assert np.linalg.eigvals(system.matrix.toarray()).real.min() < 0
+    u, info = S.solve(system.matrix, system.rhs, "gmres", tol=1e-10, symmetric=False, maxiter=300)
+    assert info["converged"] is False and info["residual"] > 1e-10 and info["note"]
+    assert np.all(np.isfinite(u))
+
+
+def test_auto_picks_by_size_and_symmetry():
+    assert S.choose(1000, True) == "direct"
+    assert S.choose(S.DIRECT_LIMIT + 1, True) == "cg"
+    assert S.choose(S.DIRECT_LIMIT + 1, False) == "gmres"
+    with pytest.raises(ValueError, match="symmetric"):
+        S.solve(sp.csr_matrix(np.array([[2.0, 1.0], [0.0, 2.0]])), np.ones(2), "cg", symmetric=False)
+
+
+def test_not_converged_is_reported_not_raised(weak_900):
+    """Two unpreconditioned CG steps cannot reach 1e-10: converged False, with the finite residual reached."""
+    x, info = S.solve(weak_900.matrix, weak_900.rhs, "cg", tol=1e-10, symmetric=True, maxiter=2,
+                      preconditioner="none")
+    assert info["converged"] is False and info["iterations"] == 2
+    assert info["residual"] > 1e-10 and np.isfinite(info["residual"]) and "did not converge" in info["note"]
+    assert np.all(np.isfinite(x))
+
+
+# ------------------------------------------------------------------------------------------ stage and convergence
+
+
+@pytest.mark.parametrize("laplacian,solver", [("weak", "auto"), ("fatehi_manzari", "cg"), ("strong", "gmres")])
+def test_stage_metrics_and_outputs(tmp_path, laplacian, solver):
+    """A tiny relaxed scene through the runner: DESIGN.md §6 keys, JSON-clean, image and fields written."""
+    from taichi_sph.runner import run_scene
+    from taichi_sph.scene import parse_scene
+
+    scene = parse_scene({"name": "d", "cloud": {"layout": "halton", "n": 400},
+                         "relax": {"gradient": "r1", "threshold": 0.5, "method": "fire"},
+                         "diffusion": {"gradient": "r1", "laplacian": laplacian, "solver": solver},
+                         "outputs": {"image": True, "fields": True, "plots": False}})
+    out = tmp_path / "run"
+    run_scene(scene, out, arch="cpu", precision="f64", quiet=True)
+    m = json.loads((out / "metrics.json").read_text())["diffusion"]
+    for key in ("gradient", "laplacian", "solution", "error_l2", "error_max", "solver", "converged", "iterations",
+                "residual", "times"):
+        assert key in m
+    assert set(m["times"]) >= {"assemble", "solve"}
+    assert m["converged"] and 0 < m["error_l2"] < 0.1 and m["laplacian"] == laplacian   # 2-5 % measured
+    assert (out / "diffusion.png").is_file()
+    fields = np.load(out / "fields.npz")
+    assert np.allclose(fields["error"], fields["u"] - fields["u_exact"])
+
+
+def test_scene_refuses_cg_for_strong():
+    from taichi_sph.errors import SceneError
+    from taichi_sph.scene import parse_scene
+
+    with pytest.raises(SceneError, match="cg needs a symmetric"):
+        parse_scene({"diffusion": {"laplacian": "strong", "solver": "cg"}})
+
+
+def _relaxed_errors(ns, threshold, gradient="r1", laplacian="weak"):
+    from taichi_sph.relax import relax_cloud
+
+    sol = U.solution("trig", 2)
+    dx, err = [], []
+    for n in ns:
+        cloud, ops = _cloud("halton", n)
+        result = relax_cloud(cloud, ops, gradient, threshold, norm="max", method="fire")
+        assert result.converged, result.message
+        x = cloud.positions()
+        system = D.assemble(ops, laplacian, gradient, sol.source(x), sol.u(x))
+        u, info = S.solve(system.matrix, system.rhs, "direct", symmetric=system.symmetric)
+        err.append(U.errors(system.expand(u, sol.u(x)), sol.u(x), cloud.arrays.volume, cloud.moving)["l2"])
+        dx.append(cloud.dx)
+    return np.array(dx), np.array(err)
+
+
+def test_second_order_on_relaxed_halton_fast():
+    """Weak R1 on Halton clouds relaxed to max |grad^R1*1| <= 0.5: order >= 1.8 over N = 1600..10000
+    (measured 2.1 here; 2.07 over 1600..22500; the paper's 2.08), and 100 times below the raw cloud's error."""
+    dx, err = _relaxed_errors([1600, 4900, 10000], 0.5)
+    assert U.fit_order(dx, err) >= 1.8
+    assert err[-1] < 3e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("threshold", [1.0, 0.5, 0.3])
+def test_second_order_on_relaxed_halton(threshold):
+    """The paper's three last curves of figure 9 (Stokes default 1, 0.5, 0.3): orders 2.03, 2.08, 2.10 there;
+    2.19, 2.07, 1.97 measured here over N = 1600..22500."""
+    dx, err = _relaxed_errors([1600, 4900, 10000, 22500], threshold)
+    assert U.fit_order(dx, err) >= 1.8
