@@ -264,3 +264,32 @@ def plot_convergence(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str
     ax.legend(fontsize=7, ncol=2 if len(curves) > 6 else 1)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_work_precision(series: dict[tuple, tuple[np.ndarray, np.ndarray]], path: str | Path,
+                        thresholds: list | None = None, title: str = "error against run time (relax + assemble + "
+                        "solve)") -> Path:
+    """Work-precision plot: series {(laplacian, gradient, threshold): (seconds, error)}, colour by threshold,
+    line style by gradient, open markers for the Fatehi-Manzari Laplacian."""
+    thresholds = thresholds if thresholds is not None else sorted({k[2] for k in series}, key=str)
+    colour = {t: f"C{k % 10}" for k, t in enumerate(thresholds)}
+    dash = {"class": ":", "r0": "--", "r1": "-"}
+    fig, ax = plt.subplots(figsize=(7.6, 5.2))
+    for (lap, grad, th), (ts, es) in series.items():
+        ts, es = np.asarray(ts, float), np.asarray(es, float)
+        keep = (ts > 0) & (es > 0) & np.isfinite(ts) & np.isfinite(es)
+        if not keep.any():
+            continue
+        fm = lap == "fatehi_manzari"
+        label = f"{'FM' if fm else lap} {grad}, {'raw' if th is None else f'<= {th:g}'}"
+        ax.plot(ts[keep], es[keep], dash.get(grad, "-"), marker="s" if fm else "o", ms=4,
+                mfc="none" if fm else colour.get(th, "k"), color=colour.get(th, "k"), lw=1.0, label=label)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("run time (s)")
+    ax.set_ylabel("relative L2 error")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=6, ncol=3 if len(series) > 12 else 1, loc="best")
+    fig.tight_layout()
+    return save_figure(fig, path)

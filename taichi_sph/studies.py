@@ -22,7 +22,7 @@ def study(name: str):
     return deco
 
 
-STUDY_MODULES = ["taichi_sph.advect_study"]   # modules that register studies (imported on first use)
+STUDY_MODULES = ["taichi_sph.advect_study", "taichi_sph.diffusion_study"]   # modules that register studies (imported on first use)
 
 
 def _load_studies() -> None:
