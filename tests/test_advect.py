@@ -287,6 +287,20 @@ def test_a_node_pushed_past_a_wall_meets_the_wall_velocity():
     assert cloud.positions()[i, 1] > -0.3 * cloud.dx
 
 
+@pytest.mark.parametrize("gradient", ["class", "r0", "r1"])
+def test_ale_term_alone_relaxes_a_halton_cloud_for_every_gradient(gradient):
+    # amplitude 0: dx/dt = -gamma grad*1, the paper's relaxation as an ODE (a descent on eq. 19 for class/r0,
+    # a pseudo-gradient flow for r1); over t = 1 with gamma/h^2 = 2.8 the mean defect of the 400-node Halton
+    # cloud (class 5.4, r0 10.8, r1 12.5) falls to 0.33-0.40 (measured); a factor 5 leaves margin
+    cloud, ops = lattice(400, layout="halton")
+    _, res = advect(cloud, ops, velocity="taylor_green", amplitude=0.0, gamma=0.01, gradient=gradient, t_end=1.0,
+                    reverse_at=None, integrator="rkc", tol=1e-3, stokes_every=0.5)
+    s = np.array(res.series[gradient])
+    assert s[-1, 1] < 0.2 * s[0, 1], s[:, 1]
+    assert res.stages_max >= 2 and np.array_equal(cloud.positions()[cloud.arrays.fixed],
+                                                  cloud.arrays.x[cloud.arrays.fixed])
+
+
 def test_fixed_nodes_never_move():
     for integrator in ("rk4", "dopri5", "rkc"):
         cloud, ops = lattice(100, layout="halton")
