@@ -107,7 +107,8 @@ def run_case(dim: int, n: int, arch: str, precision: str, repeat: int, baseline_
         s = np.linalg.norm(ours[g][cloud.moving], axis=1)
         defaults[g] = {"mean": float(s.mean()), "max": float(s.max())}
     return {"dim": dim, "n": n, "n_total": cloud.n, "arch": rt.arch, "precision": rt.precision,
-            "rebuild": rebuild, "op": op, "cpu": cpu, "baseline": base, "baseline_cpu": base_cpu, "warm": warm, "diff": diff, "stokes": defaults,
+            "rebuild": rebuild, "op": op, "cpu": cpu, "baseline": base, "baseline_cpu": base_cpu, "warm": warm,
+            "diff": diff, "stokes": defaults,
             "peak_ours_mib": peak_ours, "peak_all_mib": peak_rss_mib()}
 
 
@@ -131,7 +132,8 @@ def table(results: list[dict]) -> str:
             lines.append(
                 f"| {r['dim']}D | {r['n']:.0e} | {r['n_total']} | {g} "
                 f"| {best(r['rebuild']):.1f} [{median(r['rebuild']):.1f}] | {best(times):.1f} [{median(times):.1f}] "
-                f"| {best(total):.1f} [{median(total):.1f}] | {best(r['baseline'][g]):.0f} [{median(r['baseline'][g]):.0f}] "
+                f"| {best(total):.1f} [{median(total):.1f}] "
+                f"| {best(r['baseline'][g]):.0f} [{median(r['baseline'][g]):.0f}] "
                 f"| {min(r['baseline'][g]) / min(total):.1f} "
                 f"| {best(r['cpu'][g]):.0f} / {best(r['baseline_cpu'][g]):.0f} "
                 f"| {1e3 * (r['warm']['rebuild'] + r['warm'][g]):.0f} "
@@ -194,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     r0 = results[0]
     print(f"Stokes default grad*1: taichi_sph ({r0['arch']}, {r0['precision']}) vs NumPy/SciPy reference (f64)")
     print(f"machine: {before['cpu']}, {before['cores']} cores; load average {before['load']} before, "
-          f"{after['load']} after; taichi {'.'.join(map(str, taichi.__version__))}, numpy {numpy.__version__}, scipy {scipy.__version__}")
+          f"{after['load']} after; taichi {'.'.join(map(str, taichi.__version__))}, numpy {numpy.__version__}, "
+          f"scipy {scipy.__version__}")
     print(f"times: best of {args.repeat} (ours) / {args.baseline_repeat} (baseline) runs, median in brackets; "
           "ratio = best baseline / best total (wall); CPU = process time of all threads; peak RSS from ru_maxrss\n")
     print(table(results))

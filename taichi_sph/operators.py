@@ -151,20 +151,22 @@ def _coefficients(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.typ
 
 # ---------------------------------------------------------------------------------------------
 # Stokes default and B straight from the cell list (no neighbour table): see cloud.py, "row walks".
+# They are evaluated at the positions of the last Cloud.rebuild() (its sorted copy), node i included,
+# so a call after moving the nodes without a rebuild gives the old configuration's values, never a mix.
 # Candidates beyond R contribute exactly zero (the kernel profiles vanish there) and so does the node
 # itself (gradW(0) = 0), so the sums equal those over the neighbour table, in another order.
 
 
 @ti.kernel
-def _dual_one_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(), glo: ti.types.ndarray(),
-                   inv_cell: float, gn: ti.types.ndarray(), cell_start: ti.types.ndarray(), r2c: float,
-                   inv_h: float, scale: float, out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(),
+def _dual_one_rows(x: ti.types.ndarray(), rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
+                   glo: ti.types.ndarray(), inv_cell: float, gn: ti.types.ndarray(), cell_start: ti.types.ndarray(),
+                   r2c: float, inv_h: float, scale: float, out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(),
                    reach: ti.template()):
     """grad*_i 1 = scale * sum_j V_j g(q_ij) (x_j - x_i), scale = -c sigma/h^(d+2) (c = 1 class, eq. 5; 2 r0, eq. 7)."""
     for i in range(x.shape[0]):
         g = ti.Vector([glo[a] for a in ti.static(range(dim))])
         n = ti.Vector([gn[a] for a in ti.static(range(dim))])
-        xi = x[i]
+        xi = ti.Vector([xs[a, rank[i]] for a in ti.static(range(dim))])   # the positions of the last rebuild
         p = (xi - g) * inv_cell
         c, inside = _centre(p, n, dim, reach)
         acc = ti.Vector.zero(float, dim)
@@ -177,15 +179,15 @@ def _dual_one_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.n
 
 
 @ti.kernel
-def _b_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(), glo: ti.types.ndarray(),
-            inv_cell: float, gn: ti.types.ndarray(), cell_start: ti.types.ndarray(), r2c: float, inv_h: float,
-            scale: float, b: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float, kid: ti.template(),
+def _b_rows(x: ti.types.ndarray(), rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
+            glo: ti.types.ndarray(), inv_cell: float, gn: ti.types.ndarray(), cell_start: ti.types.ndarray(),
+            r2c: float, inv_h: float, scale: float, b: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float, kid: ti.template(),
             dim: ti.template(), reach: ti.template()):
     """B_i of eq. 9 from the cell rows (scale = -sigma/h^(d+2)), guarded as in :func:`_b_matrices`."""
     for i in range(x.shape[0]):
         g = ti.Vector([glo[a] for a in ti.static(range(dim))])
         n = ti.Vector([gn[a] for a in ti.static(range(dim))])
-        xi = x[i]
+        xi = ti.Vector([xs[a, rank[i]] for a in ti.static(range(dim))])   # the positions of the last rebuild
         p = (xi - g) * inv_cell
         c, inside = _centre(p, n, dim, reach)
         m = ti.Matrix.zero(float, dim, dim)
@@ -215,15 +217,15 @@ def _gather_b(b: ti.types.ndarray(), sorted_ids: ti.types.ndarray(), bs: ti.type
 
 
 @ti.kernel
-def _dual_one_r1_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(), bs: ti.types.ndarray(),
-                      b: ti.types.ndarray(), glo: ti.types.ndarray(), inv_cell: float, gn: ti.types.ndarray(),
-                      cell_start: ti.types.ndarray(), r2c: float, inv_h: float, scale: float, out: ti.types.ndarray(),
+def _dual_one_r1_rows(x: ti.types.ndarray(), rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
+                      bs: ti.types.ndarray(), b: ti.types.ndarray(), glo: ti.types.ndarray(), inv_cell: float,
+                      gn: ti.types.ndarray(), cell_start: ti.types.ndarray(), r2c: float, inv_h: float, scale: float, out: ti.types.ndarray(),
                       kid: ti.template(), dim: ti.template(), reach: ti.template()):
     """grad^R1*_i 1 = -sum_j V_j (B_i + B_j) gradW (eq. 10) = scale (B_i sum_j V_j g r + sum_j V_j B_j g r)."""
     for i in range(x.shape[0]):
         g = ti.Vector([glo[a] for a in ti.static(range(dim))])
         n = ti.Vector([gn[a] for a in ti.static(range(dim))])
-        xi = x[i]
+        xi = ti.Vector([xs[a, rank[i]] for a in ti.static(range(dim))])   # the positions of the last rebuild
         p = (xi - g) * inv_cell
         c, inside = _centre(p, n, dim, reach)
         s1 = ti.Vector.zero(float, dim)
@@ -266,13 +268,13 @@ class Operators:
         return c.x, c.volume, c.nbr, c.nbr_count
 
     def b_matrices(self):
-        """The R1 matrices B_i (eq. 9) of the current configuration (device ndarray (N, d, d))."""
+        """The R1 matrices B_i (eq. 9) at the positions of the last rebuild (device ndarray (N, d, d))."""
         c = self.cloud
         if self._b is None:
             self._b = ti.ndarray(ti.types.matrix(c.dim, c.dim, c.ti_real), shape=c.n)
         if self._b_version != c.version:
             self._bad.from_numpy(np.array([0, c.n], np.int32))
-            _b_rows(c.x, c._xs, c._vs, c._glo, 1.0 / c.cell, c._gn, c._cell_start, c._r2c, 1.0 / c.h,
+            _b_rows(c.x, c._rank, c._xs, c._vs, c._glo, 1.0 / c.cell, c._gn, c._cell_start, c._r2c, 1.0 / c.h,
                     -c.sigma / c.h ** (c.dim + 2), self._b, self._bad, self.b_tolerance, c.kid, c.dim, c.reach)
             count, first = (int(v) for v in self._bad.to_numpy())
             if count:
@@ -289,7 +291,10 @@ class Operators:
         return self.b_matrices() if gid == R1 else self._dummy_b
 
     def dual_one(self, gradient: str, out=None):
-        """grad*_i 1 for every node into a device ndarray (N, d): the Stokes default vectors (no host copy)."""
+        """grad*_i 1 for every node into a device ndarray (N, d): the Stokes default vectors (no host copy).
+
+        Walks the cell list of the last :meth:`Cloud.rebuild` (no neighbour table), at the positions it binned.
+        """
         gid, c = gradient_id(gradient), self.cloud
         out = self.out if out is None else out
         scale = -c.sigma / c.h ** (c.dim + 2)
@@ -301,9 +306,10 @@ class Operators:
             if self._bs_version != c.version:
                 _gather_b(b, c._sorted, self._bs, c.dim)
                 self._bs_version = c.version
-            _dual_one_r1_rows(c.x, c._xs, c._vs, self._bs, b, *grid, scale, out, c.kid, c.dim, c.reach)
+            _dual_one_r1_rows(c.x, c._rank, c._xs, c._vs, self._bs, b, *grid, scale, out, c.kid, c.dim, c.reach)
         else:
-            _dual_one_rows(c.x, c._xs, c._vs, *grid, scale * (2.0 if gid == R0 else 1.0), out, c.kid, c.dim, c.reach)
+            _dual_one_rows(c.x, c._rank, c._xs, c._vs, *grid, scale * (2.0 if gid == R0 else 1.0), out, c.kid, c.dim,
+                           c.reach)
         return out
 
     def stokes_default(self, gradient: str) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The Taichi cell-list neighbour search (cloud.py) against cKDTree, after moves, on clustered clouds, and its refusals."""
+"""The Taichi cell-list neighbour search (cloud.py) against cKDTree: after moves, clustered clouds, refusals."""
 
 import numpy as np
 import pytest
@@ -92,7 +92,8 @@ def test_clustered_cloud_grows_table(dim):
     rng = np.random.default_rng(7)
     cluster = 0.5 + rng.uniform(-0.15, 0.15, size=(300, dim)) * probe.radius
     x = np.concatenate([base.x, cluster])
-    arrays = CloudArrays(x=x, volume=np.full(len(x), base.volume[0]), fixed=np.concatenate([base.fixed, np.zeros(300, bool)]),
+    arrays = CloudArrays(x=x, volume=np.full(len(x), base.volume[0]),
+                         fixed=np.concatenate([base.fixed, np.zeros(300, bool)]),
                          domain=base.domain, layout="file")
     cloud = Cloud(arrays, h=probe.h)
     cloud.rebuild()
@@ -126,3 +127,17 @@ def test_too_large_h_refused():
         Cloud(arrays, h=0.5)
     with pytest.raises(CloudError, match="h"):
         Cloud(arrays, h=0.0)
+
+
+def test_table_follows_rebuilds():
+    """The (N, K) table is built on first use after each rebuild: it always describes the last rebuilt positions."""
+    arrays = make_cloud("halton", 2, 400, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=3)
+    cloud = Cloud(arrays)
+    assert cloud.neighbour_lists()[0].max() == 0            # before any rebuild: an empty table
+    cloud.rebuild()
+    first = cloud.neighbour_lists()
+    x = cloud.positions()
+    x[~arrays.fixed] = x[~arrays.fixed][::-1]                # permute the moving nodes: other neighbourhoods
+    cloud.set_positions(x)
+    assert_exact(cloud)
+    assert not np.array_equal(first[0], cloud.neighbour_lists()[0])

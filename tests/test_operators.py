@@ -204,7 +204,8 @@ def test_singular_b_names_the_node():
     base = make_cloud("cartesian", 2, 100, UNIT, layers=2)
     line = np.stack([0.5 + 0.1 * np.arange(-2, 3), np.full(5, 3.0)], axis=1)   # 5 nodes on y = 3, 0.1 apart
     x = np.concatenate([base.x, line])
-    arrays = CloudArrays(x=x, volume=np.full(len(x), base.volume[0]), fixed=np.concatenate([base.fixed, np.ones(5, bool)]),
+    arrays = CloudArrays(x=x, volume=np.full(len(x), base.volume[0]),
+                         fixed=np.concatenate([base.fixed, np.ones(5, bool)]),
                          domain=base.domain, layout="file")
     cloud = Cloud(arrays)
     cloud.rebuild()
@@ -247,7 +248,8 @@ def test_cell_walk_matches_neighbour_table(dim, cells_per_radius):
     ti_b = ti.ndarray(ti.types.matrix(dim, dim, cloud.ti_real), shape=cloud.n)
     bad = ti.ndarray(ti.i32, shape=2)
     bad.from_numpy(np.array([0, cloud.n], np.int32))
-    _b_matrices(cloud.x, cloud.volume, cloud.nbr, cloud.nbr_count, ti_b, bad, cloud.h, cloud.sigma, 1e-8, cloud.kid, dim)
+    _b_matrices(cloud.x, cloud.volume, cloud.nbr, cloud.nbr_count, ti_b, bad, cloud.h, cloud.sigma, 1e-8,
+                cloud.kid, dim)
     b_table = ti_b.to_numpy()
     assert np.abs(b_walk - b_table).max() < 1e-11 * np.abs(b_table).max()
     p = reference.Pairs(x, arrays.volume, cloud.kernel, cloud.h)
