@@ -90,7 +90,15 @@ def run_case(dim: int, n: int, arch: str, precision: str, repeat: int, baseline_
             op[g].append(time.perf_counter() - t0)
             cpu[g].append(c_rebuild + time.process_time() - c0)
     ours = {g: ops.stokes_default(g) for g in gradients}
-    peak_ours = peak_rss_mib()
+    peak_ours = peak_rss_mib()                 # the grad*1 path only
+    table_times = []       # the (N, K) neighbour table, built on demand (gradient, dual_gradient, A; not grad*1)
+    for _ in range(repeat):
+        cloud.rebuild()
+        ti.sync()
+        t0 = time.perf_counter()
+        _ = cloud.nbr
+        ti.sync()
+        table_times.append(time.perf_counter() - t0)
 
     base, base_cpu, diff, defaults = {}, {}, {}, {}
     for g in gradients:
@@ -108,7 +116,7 @@ def run_case(dim: int, n: int, arch: str, precision: str, repeat: int, baseline_
         defaults[g] = {"mean": float(s.mean()), "max": float(s.max())}
     return {"dim": dim, "n": n, "n_total": cloud.n, "arch": rt.arch, "precision": rt.precision,
             "rebuild": rebuild, "op": op, "cpu": cpu, "baseline": base, "baseline_cpu": base_cpu, "warm": warm,
-            "diff": diff, "stokes": defaults,
+            "table": table_times, "max_neighbours": cloud.max_neighbours, "diff": diff, "stokes": defaults,
             "peak_ours_mib": peak_ours, "peak_all_mib": peak_rss_mib()}
 
 
@@ -201,6 +209,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"times: best of {args.repeat} (ours) / {args.baseline_repeat} (baseline) runs, median in brackets; "
           "ratio = best baseline / best total (wall); CPU = process time of all threads; peak RSS from ru_maxrss\n")
     print(table(results))
+    print("\nneighbour table (N, K), built on first use after a rebuild by gradient / dual_gradient / "
+          "coefficient_matrices (grad*1 does not need it):\n")
+    print("| dim | N total | max neighbours | table ms |\n|---|---|---|---|")
+    for r in results:
+        print(f"| {r['dim']}D | {r['n_total']} | {r['max_neighbours']} | {best(r['table']):.1f} [{median(r['table']):.1f}] |")
     if args.json:
         args.json.write_text(json.dumps({"machine": before, "machine_after": after, "results": results}, indent=1))
     return 0
