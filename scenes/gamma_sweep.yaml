@@ -4,7 +4,7 @@
 # gamma^0.35 h^0.35); figure 19: the R1 defect of the same clouds (advected with the class term).
 # 42 runs to t = 100: hours on a laptop CPU (the stiff corner gamma = 0.3, N = 22500 has
 # rho ~ 14000, which RKC takes with ~9 stages per step); `--resume` keeps finished runs.
-# docs/advect.md reports a reduced version (t_end 20, N <= 4900).
+# docs/advect.md reports the reduced version scenes/gamma_sweep_reduced.yaml (t_end 10, N <= 10000).
 name: gamma_sweep
 dim: 2
 runtime: {arch: auto, precision: f64, seed: 0}
