@@ -280,9 +280,13 @@ def format_errors(exc: ValidationError, prefix: str = "") -> str:
     grouped: dict[str, list[dict]] = {}
     lines: list[str] = []
     for err in exc.errors():
-        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and _TAG.fullmatch(p)))
+        raw_loc = tuple(err["loc"])
+        extra = err["type"] == "extra_forbidden"
+        # drop pydantic's union-branch tags, but never the unknown key itself (a user may call a key "none")
+        loc = tuple(p for p in (raw_loc[:-1] if extra else raw_loc)
+                    if not (isinstance(p, str) and _TAG.fullmatch(p))) + (raw_loc[-1:] if extra else ())
         key = prefix + _dotted(loc)
-        if err["type"] == "extra_forbidden":
+        if extra:
             known = _known_keys(Scene, loc)
             near = difflib.get_close_matches(str(loc[-1]), known, n=1, cutoff=0.5)
             parent = _dotted(loc[:-1])
