@@ -27,6 +27,8 @@ def numpy_step(x, volume, fixed, h, gamma, dt, kernel="wendland_c2"):
         px, py = np.pi * yc[:, 0], np.pi * yc[:, 1]
         v = np.stack([np.sin(px) * np.cos(py), -np.cos(px) * np.sin(py)], axis=1)
         out = v - gamma * g
+        # walls, as taichi_sph.advect: outside the box only the components pointing back in remain
+        out = np.where(y < 0.0, np.maximum(out, 0.0), np.where(y > 1.0, np.minimum(out, 0.0), out))
         out[fixed] = 0.0
         return out
 
@@ -41,8 +43,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=float, nargs="+", default=[1e4, 1e5, 1e6])
     ap.add_argument("--arch", default="cpu")
-    ap.add_argument("--steps", type=int, default=3, help="timed Taichi steps per size (after one warm-up step)")
-    ap.add_argument("--numpy-steps", type=int, default=1)
+    ap.add_argument("--steps", type=int, default=3, help="timed Taichi steps per size (after one warm-up step); the fastest is reported")
+    ap.add_argument("--numpy-steps", type=int, default=2)
     ap.add_argument("--gamma", type=float, default=0.01)
     args = ap.parse_args(argv)
 
@@ -75,15 +77,19 @@ def main(argv=None):
         ti.sync()
         x_one = cloud.positions()
         cloud.set_positions(x0)
-        t = time.perf_counter()
+        times = []   # the fastest of the repeats: the machine may be shared
         for _ in range(args.steps):
+            t = time.perf_counter()
             adv._rk_step(0.0, dt, 1.0, res, adaptive=False)
-        ti.sync()
-        t_taichi = (time.perf_counter() - t) / args.steps
-        t = time.perf_counter()
+            ti.sync()
+            times.append(time.perf_counter() - t)
+        t_taichi = min(times)
+        times = []
         for _ in range(args.numpy_steps):
+            t = time.perf_counter()
             x_np = numpy_step(x0, arrays.volume, arrays.fixed, cloud.h, args.gamma, dt)
-        t_numpy = (time.perf_counter() - t) / args.numpy_steps
+            times.append(time.perf_counter() - t)
+        t_numpy = min(times)
         diff = float(np.abs(x_np - x_one).max())
         rows.append((arrays.n_total, t_taichi, t_numpy, diff))
         print(f"N = {arrays.n_total:>9d}  taichi {t_taichi * 1e3:10.2f} ms/step  numpy {t_numpy * 1e3:10.2f} ms/step  "
