@@ -447,3 +447,12 @@ def test_stage_without_reversal_writes_its_image(tmp_path):
                   {"image": True, "plots": False})
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 0
     assert (tmp_path / "o" / "advect.png").is_file()
+
+
+def test_stage_refuses_an_unknown_velocity_field_with_exit_2(tmp_path, capsys):
+    from taichi_sph.cli import main
+
+    path = _scene(tmp_path, {"t_end": 0.1, "velocity": {"name": "nope"}}, {"image": False, "plots": False})
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "advect.velocity.name" in err and "taylor_green" in err
