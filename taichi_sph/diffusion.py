@@ -17,7 +17,7 @@ h = 1.2 dx), is assembled by :func:`weak_system` without forming the full K: it 
 sparse product run on the coefficient table of the neighbour lists (k in {i} + N(i), j in {k} + N(k)),
 row by row within chunks of consecutive rows that run in parallel, each with its own marker window;
 the fixed columns go straight into the right-hand side. The unknowns are numbered in cell order, so
-that each row's columns lie in a narrow band (columns within a row are in first-seen order, not sorted).
+that each row's columns lie in a narrow band; each row is sorted at the end (canonical CSR).
 :func:`weak_matrix` is the plain SciPy product, kept as the reference the fast path is tested against.
 """
 
@@ -53,24 +53,44 @@ def _a_ki(i, k, nbr: ti.template(), nbr_count: ti.template(), a_off: ti.template
 
 
 @ti.kernel
-def _weak_window(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), unknown: ti.types.ndarray(),
-                 node: ti.types.ndarray(), lo: ti.types.ndarray(), hi: ti.types.ndarray(), gid: ti.template()):
+def _weak_tables(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), a_vals: ti.types.ndarray(),
+                 a_off: ti.types.ndarray(), unknown: ti.types.ndarray(), g: ti.types.ndarray(),
+                 col: ti.types.ndarray(), lift: ti.types.ndarray()):
+    """Per coefficient A_kj: the unknown number of j (-1: fixed); per node k: lift_k = sum_{j fixed} A_kj g_j."""
+    for k in range(nbr_count.shape[0]):
+        base, cnt = a_off[k], nbr_count[k]
+        acc = a_vals[base] * 0.0
+        for m in range(cnt + 1):
+            j = k
+            if m < cnt:
+                j = nbr[k, m]
+            uj = unknown[j]
+            col[base + m] = uj
+            if uj < 0:
+                acc += a_vals[base + m] * g[j]        # the class gradient's A_kk is zero
+        lift[k] = acc
+
+
+@ti.kernel
+def _weak_window(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), a_off: ti.types.ndarray(),
+                 col: ti.types.ndarray(), node: ti.types.ndarray(), lo: ti.types.ndarray(), hi: ti.types.ndarray(),
+                 gid: ti.template()):
     """Smallest and largest column of each interior row of K (j in {k} + N(k), k in {i} + N(i); class: no diagonal)."""
     for r in range(node.shape[0]):
         i = node[r]
         c_lo, c_hi = r, r
-        start = -1                     # -1 stands for the diagonal (k = i, or j = k)
+        start = -1                     # -1 stands for the diagonal k = i
         if ti.static(gid == CLASS):
             start = 0
         for kk in range(start, nbr_count[i]):
             k = i
             if kk >= 0:
                 k = nbr[i, kk]
-            for mm in range(start, nbr_count[k]):
-                j = k
-                if mm >= 0:
-                    j = nbr[k, mm]
-                uj = unknown[j]
+            end = a_off[k + 1]
+            if ti.static(gid == CLASS):
+                end -= 1                # the class gradient has no diagonal A_kk
+            for t in range(a_off[k], end):
+                uj = col[t]
                 if uj >= 0:
                     c_lo = ti.min(c_lo, uj)
                     c_hi = ti.max(c_hi, uj)
@@ -78,9 +98,10 @@ def _weak_window(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), unknown
 
 
 @ti.kernel
-def _weak_count(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), unknown: ti.types.ndarray(),
-                node: ti.types.ndarray(), chunk_rows: ti.types.ndarray(), pool_off: ti.types.ndarray(),
-                col_lo: ti.types.ndarray(), mark: ti.types.ndarray(), counts: ti.types.ndarray(), gid: ti.template()):
+def _weak_count(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), a_off: ti.types.ndarray(),
+                col: ti.types.ndarray(), node: ti.types.ndarray(), chunk_rows: ti.types.ndarray(),
+                pool_off: ti.types.ndarray(), col_lo: ti.types.ndarray(), mark: ti.types.ndarray(),
+                counts: ti.types.ndarray(), gid: ti.template()):
     """Number of distinct columns of each interior row of K (Gustavson's symbolic pass; one marker window per chunk)."""
     for ch in range(chunk_rows.shape[0] - 1):
         base, lo = pool_off[ch], col_lo[ch]
@@ -94,11 +115,11 @@ def _weak_count(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), unknown:
                 k = i
                 if kk >= 0:
                     k = nbr[i, kk]
-                for mm in range(start, nbr_count[k]):
-                    j = k
-                    if mm >= 0:
-                        j = nbr[k, mm]
-                    uj = unknown[j]
+                end = a_off[k + 1]
+                if ti.static(gid == CLASS):
+                    end -= 1
+                for t in range(a_off[k], end):
+                    uj = col[t]
                     if uj >= 0:
                         w = base + uj - lo
                         if mark[w] != r:
@@ -109,15 +130,15 @@ def _weak_count(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), unknown:
 
 @ti.kernel
 def _weak_fill(volume: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(),
-               a_vals: ti.types.ndarray(), a_off: ti.types.ndarray(), unknown: ti.types.ndarray(),
-               node: ti.types.ndarray(), s: ti.types.ndarray(), g: ti.types.ndarray(),
+               a_vals: ti.types.ndarray(), a_off: ti.types.ndarray(), col: ti.types.ndarray(),
+               lift: ti.types.ndarray(), node: ti.types.ndarray(), s: ti.types.ndarray(),
                chunk_rows: ti.types.ndarray(), pool_off: ti.types.ndarray(), col_lo: ti.types.ndarray(),
                mark: ti.types.ndarray(), indptr: ti.types.ndarray(), indices: ti.types.ndarray(),
                data: ti.types.ndarray(), rhs: ti.types.ndarray(), bad: ti.types.ndarray(), gid: ti.template()):
-    """K_ij = sum_k A_ki.A_kj / V_k (eq. 16) into CSR rows of I, fixed j into rhs_i = V_i s_i - sum_j K_ij g_j.
+    """K_ij = sum_k A_ki.A_kj / V_k (eq. 16) into CSR rows of I, and rhs_i = V_i s_i - sum_k A_ki.lift_k / V_k.
 
     Gustavson's numeric pass: mark[] holds the slot of each column seen in the current row (slots of
-    earlier rows of the chunk are below the row's first slot, so no reset is needed).
+    earlier rows of the chunk are below the row's first slot, so no reset is needed); then the row is sorted.
     """
     for ch in range(chunk_rows.shape[0] - 1):
         base, lo = pool_off[ch], col_lo[ch]
@@ -138,17 +159,14 @@ def _weak_fill(volume: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: t
                     ti.atomic_add(bad[0], 1)   # one-sided neighbour pair
                 else:
                     w = a_vals[slot_ki] / volume[k]
-                    for mm in range(start, nbr_count[k]):
-                        j = k
-                        slot_kj = a_off[k] + nbr_count[k]
-                        if mm >= 0:
-                            j = nbr[k, mm]
-                            slot_kj = a_off[k] + mm
-                        c = w.dot(a_vals[slot_kj])
-                        uj = unknown[j]
-                        if uj < 0:
-                            acc -= c * g[j]
-                        else:
+                    acc -= w.dot(lift[k])
+                    end = a_off[k + 1]
+                    if ti.static(gid == CLASS):
+                        end -= 1
+                    for t in range(a_off[k], end):
+                        uj = col[t]
+                        if uj >= 0:
+                            c = w.dot(a_vals[t])
                             m = base + uj - lo
                             pos = mark[m]
                             if pos < first:            # first time column uj appears in this row
@@ -162,6 +180,15 @@ def _weak_fill(volume: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: t
             if cnt != indptr[r + 1] - first:
                 ti.atomic_add(bad[1], 1)
             rhs[r] = volume[i] * s[i] + acc
+            for p in range(first + 1, first + cnt):    # insertion sort of the row by column (canonical CSR)
+                key, val = indices[p], data[p]
+                q = p - 1
+                while q >= first and indices[q] > key:
+                    indices[q + 1] = indices[q]
+                    data[q + 1] = data[q]
+                    q -= 1
+                indices[q + 1] = key
+                data[q + 1] = val
 
 
 @ti.kernel
@@ -355,16 +382,19 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
     n_i = len(interior)
     unknown = np.full(c.n, -1, np.int32)
     unknown[interior] = np.arange(n_i, dtype=np.int32)
+    col = ti.ndarray(ti.i32, shape=a_vals.shape[0])
+    lift = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=c.n)
+    _weak_tables(c.nbr, c.nbr_count, a_vals, a_off, unknown, np.ascontiguousarray(g, dtype=c.real), col, lift)
     lo, hi = np.empty(n_i, np.int32), np.empty(n_i, np.int32)
-    _weak_window(c.nbr, c.nbr_count, unknown, interior, lo, hi, gid)
+    _weak_window(c.nbr, c.nbr_count, a_off, col, interior, lo, hi, gid)
     if max_chunks is None:
         max_chunks = 256 if runtime.current().arch == "cpu" else 16384
     chunk_rows, pool_off, col_lo = _chunks(lo, hi, max_chunks, pool_limit=max(4 * n_i, 1 << 22))
     del lo, hi
+    pool_off = pool_off.astype(np.int32)
     mark = np.full(int(pool_off[-1]), -1, np.int32)
     counts = np.empty(n_i, np.int32)
-    pool_off32 = pool_off.astype(np.int32)
-    _weak_count(c.nbr, c.nbr_count, unknown, interior, chunk_rows, pool_off32, col_lo, mark, counts, gid)
+    _weak_count(c.nbr, c.nbr_count, a_off, col, interior, chunk_rows, pool_off, col_lo, mark, counts, gid)
     indptr = np.zeros(n_i + 1, np.int64)
     np.cumsum(counts, out=indptr[1:])
     del counts
@@ -380,14 +410,15 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
     data = np.empty(nnz, c.real)
     rhs = np.empty(n_i, c.real)
     bad = np.zeros(2, np.int32)
-    _weak_fill(c.volume, c.nbr, c.nbr_count, a_vals, a_off, unknown, interior,
-               np.ascontiguousarray(s, dtype=c.real), np.ascontiguousarray(g, dtype=c.real),
-               chunk_rows, pool_off32, col_lo, mark, indptr, indices, data, rhs, bad, gid)
+    _weak_fill(c.volume, c.nbr, c.nbr_count, a_vals, a_off, col, lift, interior,
+               np.ascontiguousarray(s, dtype=c.real), chunk_rows, pool_off, col_lo, mark, indptr, indices, data,
+               rhs, bad, gid)
     ti.sync()
     if bad.any():
         raise RuntimeError(f"weak_system: inconsistent neighbour list ({bad[0]} one-sided pairs, "
                            f"{bad[1]} rows whose pattern changed); rebuild the cloud's neighbour list")
     k = sp.csr_matrix((data.astype(np.float64, copy=False), indices, indptr), shape=(n_i, n_i))
+    k.has_sorted_indices = True          # rows sorted in _weak_fill, no duplicates
     times["values"] = time.perf_counter() - t0
     return System(matrix=k, rhs=rhs.astype(np.float64, copy=False), interior=interior.astype(np.int64),
                   symmetric=True, laplacian="weak", gradient=gradient, times=times)

@@ -104,7 +104,8 @@ class DiffusionConfig(Section):
     #                                                 AMG-preconditioned CG (symmetric) or GMRES (strong)
     tol: float = Field(1e-10, gt=0.0, lt=1.0)       # relative residual of the iterative solvers
     maxiter: int = Field(2000, ge=1)                # iteration cap of the iterative solvers (not converged: reported)
-    preconditioner: Literal["amg", "none"] = "amg"  # smoothed-aggregation AMG (pyamg), one V-cycle per iteration
+    preconditioner: Literal["amg", "amg64", "none"] = "amg"   # one V-cycle of smoothed-aggregation AMG (pyamg) per
+    #                                                 iteration, hierarchy in float32 (amg64: float64)
 
     @model_validator(mode="after")
     def _solver(self):

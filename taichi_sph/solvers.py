@@ -1,16 +1,20 @@
 """Linear solvers for the diffusion systems: plain functions (matrix, rhs) -> (x, info); no Taichi.
 
-``direct``    SuperLU (scipy.sparse.linalg.splu), for up to about DIRECT_LIMIT unknowns;
-``cg``        conjugate gradients for the symmetric positive definite ones (weak, Fatehi-Manzari);
-``gmres``     restarted GMRES, and ``bicgstab``, for the non-symmetric strong Laplacian;
-``auto``      direct up to DIRECT_LIMIT unknowns, else CG if symmetric, else GMRES.
+``direct``    SuperLU (scipy.sparse.linalg.splu; SPD: minimum degree on A + A^T without pivoting);
+``cg``        preconditioned conjugate gradients for the symmetric positive definite ones (weak, Fatehi-Manzari);
+``gmres``     restarted GMRES(50), and ``bicgstab`` (SciPy), for the non-symmetric strong Laplacian;
+``auto``      direct up to DIRECT_LIMIT unknowns and DIRECT_NNZ_LIMIT nonzeros, else CG if symmetric, else GMRES.
 
-The iterative solvers are preconditioned by one V-cycle of pyamg's smoothed aggregation (symmetric
-Gauss-Seidel smoothing, prolongator smoothing with a local, eigenvalue-free Jacobi weight: the
-default power-iteration estimate of the spectral radius cost 3/4 of the set-up on the weak
-Laplacian for no fewer iterations). A solver that does not converge never raises: ``info`` says
-``converged: False`` with the residual it reached. ``info`` = {method, preconditioner, iterations,
-residual (relative, ||b - A x|| / ||b||, recomputed), converged, time, setup_time, solve_time, note}.
+The iterative solvers are preconditioned by one V-cycle of pyamg's smoothed aggregation (``amg``):
+symmetric Gauss-Seidel smoothing, prolongator smoothing with local (eigenvalue-free) Jacobi weights (the
+default power-iteration estimate of the spectral radius cost 3/4 of the set-up on the weak Laplacian for
+5 fewer iterations in 35), the hierarchy stored in float32 (half the memory traffic of a cycle; CG, its
+residuals and its stopping test stay in float64; ``amg64`` keeps the hierarchy in float64), and the cycle
+run by :class:`VCycle` without the two extra fine residuals of pyamg's ``aspreconditioner``.
+
+A solver that does not converge never raises: ``info`` says ``converged: False`` with the residual it
+reached. ``info`` = {method, preconditioner, iterations, residual (relative, ||b - A x|| / ||b||,
+recomputed in float64), converged, time, setup_time, solve_time, note}.
 """
 
 from __future__ import annotations
@@ -24,36 +28,116 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 METHODS = ("auto", "direct", "cg", "gmres", "bicgstab")
-DIRECT_LIMIT = 100_000      # auto: a direct factorisation up to this many unknowns
-MAX_ITERATIONS = 2000       # default iteration cap of the Krylov solvers
+PRECONDITIONERS = ("amg", "amg64", "none")
+DIRECT_LIMIT = 100_000          # auto: a direct factorisation up to this many unknowns ...
+DIRECT_NNZ_LIMIT = 8_000_000    # ... and nonzeros (2D weak R1 at 1e5: 6.3e6, LU 13 s, 2.4 GB; 3D fills far more)
+MAX_ITERATIONS = 2000           # default iteration cap of the Krylov solvers
 GMRES_RESTART = 50
-ACCURACY_SLACK = 100.0      # an iterative solve is called converged if its true residual is below slack * tol
+ACCURACY_SLACK = 100.0          # an iterative solve is called converged if its true residual is below slack * tol
 
 
 def relative_residual(a, x: np.ndarray, b: np.ndarray) -> float:
     """||b - A x|| / ||b|| (the absolute residual when b = 0)."""
-    r = float(np.linalg.norm(b - a @ x))
-    nb = float(np.linalg.norm(b))
-    return r / nb if nb > 0 else r
+    r = b - a @ x
+    nr, nb = math.sqrt(_dot(r, r)), math.sqrt(_dot(b, b))
+    return nr / nb if nb > 0 else nr
 
 
-def choose(n: int, symmetric: bool, method: str = "auto") -> str:
-    """The method ``auto`` stands for at this size and symmetry."""
+def choose(n: int, symmetric: bool, method: str = "auto", nnz: int = 0) -> str:
+    """The method ``auto`` stands for at this size (unknowns, nonzeros) and symmetry."""
     if method != "auto":
         return method
-    if n <= DIRECT_LIMIT:
+    if n <= DIRECT_LIMIT and nnz <= DIRECT_NNZ_LIMIT:
         return "direct"
     return "cg" if symmetric else "gmres"
 
 
-def amg_preconditioner(a: sp.csr_matrix, symmetric: bool):
-    """One V-cycle of smoothed-aggregation AMG (pyamg) as a LinearOperator, and its hierarchy."""
+def _dot(u: np.ndarray, v: np.ndarray) -> float:
+    """Inner product without BLAS threads (OpenBLAS's threaded ddot crawls when the cores are shared)."""
+    return float(np.einsum("i,i->", u, v))
+
+
+class VCycle:
+    """One V-cycle of a pyamg hierarchy, r -> M^-1 r, run in the hierarchy's precision.
+
+    pyamg's own ``aspreconditioner`` calls ``solve(maxiter=1)``, which also forms the fine residual before
+    and after the cycle: two extra fine-level products per application.
+    """
+
+    def __init__(self, ml, dtype=np.float64):
+        self.ml, self.levels, self.dtype = ml, ml.levels, np.dtype(dtype)
+
+    def _cycle(self, lvl: int, b: np.ndarray) -> np.ndarray:
+        level = self.levels[lvl]
+        a = level.A
+        x = np.zeros_like(b)
+        level.presmoother(a, x, b)
+        coarse_b = level.R @ (b - a @ x)
+        if lvl == len(self.levels) - 2:
+            coarse_x = np.asarray(self.ml.coarse_solver(self.levels[-1].A, coarse_b), dtype=b.dtype)
+        else:
+            coarse_x = self._cycle(lvl + 1, coarse_b)
+        x += level.P @ coarse_x
+        level.postsmoother(a, x, b)
+        return x
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        b = np.ascontiguousarray(r, dtype=self.dtype)
+        if len(self.levels) == 1:
+            x = np.asarray(self.ml.coarse_solver(self.levels[0].A, b))
+        else:
+            x = self._cycle(0, b)
+        return x.astype(np.float64, copy=False)
+
+
+def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32):
+    """Smoothed-aggregation AMG (pyamg) set up on ``a`` stored in ``dtype``: (VCycle, hierarchy).
+
+    Sorts the column indices of ``a`` in place if they are not (the same matrix).
+    """
     import pyamg
 
+    a = a if sp.isspmatrix_csr(a) or isinstance(a, sp.csr_array) else sp.csr_matrix(a)
+    if not a.has_sorted_indices:
+        # the float32 copy shares the index arrays with ``a``: pyamg's in-place sort would scramble ``a``
+        a.sort_indices()
     ml = pyamg.smoothed_aggregation_solver(
-        a, symmetry="hermitian" if symmetric else "nonsymmetric", improve_candidates=None,
-        smooth=("jacobi", {"weighting": "local"}))
-    return ml.aspreconditioner(cycle="V"), ml
+        sp.csr_matrix(a, dtype=dtype), symmetry="hermitian" if symmetric else "nonsymmetric",
+        improve_candidates=None, smooth=("jacobi", {"weighting": "local"}))
+    return VCycle(ml, dtype), ml
+
+
+def pcg(a, b: np.ndarray, m=None, tol: float = 1e-10, maxiter: int = MAX_ITERATIONS,
+        x0: np.ndarray | None = None) -> tuple[np.ndarray, int, int]:
+    """Preconditioned CG until ||b - A x|| <= tol ||b|| (recursive residual): (x, 0 converged / 1 not, iterations).
+
+    Raises ArithmeticError on a breakdown (p.Ap <= 0 or not finite: A or M not positive definite).
+    """
+    b = np.asarray(b, np.float64)
+    x = np.zeros_like(b) if x0 is None else np.array(x0, np.float64)
+    r = b - a @ x if x0 is not None else b.copy()
+    target = tol * math.sqrt(_dot(b, b))
+    if math.sqrt(_dot(r, r)) <= target:
+        return x, 0, 0
+    z = m(r) if m is not None else r.copy()
+    p = z.copy()
+    rz = _dot(r, z)
+    for k in range(1, maxiter + 1):
+        q = a @ p
+        pq = _dot(p, q)
+        if not (pq > 0 and math.isfinite(pq)):
+            raise ArithmeticError(f"p.Ap = {pq:.3g} at iteration {k}: the matrix or preconditioner is not SPD")
+        alpha = rz / pq
+        x += alpha * p
+        r -= alpha * q
+        if math.sqrt(_dot(r, r)) <= target:
+            return x, 0, k
+        z = m(r) if m is not None else r
+        rz_new = _dot(r, z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return x, 1, maxiter
 
 
 def direct(a: sp.spmatrix, b: np.ndarray, symmetric: bool = False) -> tuple[np.ndarray, dict]:
@@ -61,7 +145,11 @@ def direct(a: sp.spmatrix, b: np.ndarray, symmetric: bool = False) -> tuple[np.n
     t0 = time.perf_counter()
     info = {"method": "direct", "preconditioner": None, "iterations": 0, "note": None}
     try:
-        lu = spla.splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A" if symmetric else "COLAMD")
+        if symmetric:   # SPD: no pivoting, minimum degree on A + A^T (10 times faster than with pivoting at 1e4)
+            lu = spla.splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options={"SymmetricMode": True})
+        else:
+            lu = spla.splu(sp.csc_matrix(a), permc_spec="COLAMD")
         t1 = time.perf_counter()
         x = lu.solve(np.asarray(b, np.float64))
         info["factor_nnz"] = int(lu.L.nnz + lu.U.nnz)
@@ -70,7 +158,7 @@ def direct(a: sp.spmatrix, b: np.ndarray, symmetric: bool = False) -> tuple[np.n
         x = np.zeros(len(b))
         info["note"] = f"direct solve failed: {exc}"
     t2 = time.perf_counter()
-    res = relative_residual(a, x, b)
+    res = relative_residual(a, x, b) if np.all(np.isfinite(x)) else math.inf
     info.update(residual=res, converged=info["note"] is None and math.isfinite(res) and res <= 1e-6,
                 setup_time=t1 - t0, solve_time=t2 - t1, time=t2 - t0)
     return x, info
@@ -80,19 +168,21 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
            maxiter: int = MAX_ITERATIONS, preconditioner: str = "amg", x0: np.ndarray | None = None
            ) -> tuple[np.ndarray, dict]:
     """CG, GMRES(50) or BiCGStab to a relative residual ``tol``, AMG-preconditioned (or ``preconditioner: none``)."""
+    if preconditioner not in PRECONDITIONERS:
+        raise ValueError(f"preconditioner: expected one of {', '.join(PRECONDITIONERS)}, got {preconditioner!r}")
     t0 = time.perf_counter()
     info: dict = {"method": method, "preconditioner": preconditioner, "note": None}
     m = None
-    if preconditioner == "amg":
+    if preconditioner != "none":
         try:
-            m, ml = amg_preconditioner(sp.csr_matrix(a), symmetric and method == "cg")
+            dtype = np.float64 if preconditioner == "amg64" else np.float32
+            m, ml = amg_preconditioner(a, symmetric and method == "cg", dtype)
             info["amg_levels"] = len(ml.levels)
             info["amg_operator_complexity"] = float(ml.operator_complexity())
         except Exception as exc:  # noqa: BLE001 - a failed set-up falls back to no preconditioner, and says so
+            m = None
             info["preconditioner"] = "none"
             info["note"] = f"AMG set-up failed ({type(exc).__name__}: {exc}); unpreconditioned"
-    elif preconditioner != "none":
-        raise ValueError(f"preconditioner: expected 'amg' or 'none', got {preconditioner!r}")
     t1 = time.perf_counter()
     count = [0]
 
@@ -100,16 +190,17 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
         count[0] += 1
 
     b = np.asarray(b, np.float64)
+    op = None if m is None else spla.LinearOperator(a.shape, matvec=m, dtype=np.float64)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
             if method == "cg":
-                x, code = spla.cg(a, b, x0=x0, rtol=tol, atol=0.0, maxiter=maxiter, M=m, callback=callback)
+                x, code, count[0] = pcg(a, b, m, tol, maxiter, x0)
             elif method == "bicgstab":
-                x, code = spla.bicgstab(a, b, x0=x0, rtol=tol, atol=0.0, maxiter=maxiter, M=m, callback=callback)
+                x, code = spla.bicgstab(a, b, x0=x0, rtol=tol, atol=0.0, maxiter=maxiter, M=op, callback=callback)
             elif method == "gmres":
                 x, code = spla.gmres(a, b, x0=x0, rtol=tol, atol=0.0, restart=GMRES_RESTART,
-                                     maxiter=max(1, math.ceil(maxiter / GMRES_RESTART)), M=m, callback=callback,
+                                     maxiter=max(1, math.ceil(maxiter / GMRES_RESTART)), M=op, callback=callback,
                                      callback_type="pr_norm")
             else:
                 raise ValueError(f"method: expected cg, gmres or bicgstab, got {method!r}")
@@ -136,7 +227,7 @@ def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-1
         raise ValueError(f"diffusion.solver: expected one of {', '.join(METHODS)}, got {method!r}")
     if symmetric is None:
         symmetric = is_symmetric(a)
-    chosen = choose(a.shape[0], symmetric, method)
+    chosen = choose(a.shape[0], symmetric, method, a.nnz)
     if chosen == "cg" and not symmetric:
         raise ValueError("diffusion.solver: cg needs a symmetric matrix; use gmres, bicgstab or direct")
     if chosen == "direct":

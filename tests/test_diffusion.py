@@ -253,9 +253,10 @@ def test_strong_on_raw_halton_is_indefinite_and_reported(halton):
 
 
 def test_auto_picks_by_size_and_symmetry():
-    assert S.choose(1000, True) == "direct"
+    assert S.choose(1000, True, nnz=70_000) == "direct"
     assert S.choose(S.DIRECT_LIMIT + 1, True) == "cg"
     assert S.choose(S.DIRECT_LIMIT + 1, False) == "gmres"
+    assert S.choose(50_000, True, nnz=S.DIRECT_NNZ_LIMIT + 1) == "cg"      # 3D-like fill: no LU
     with pytest.raises(ValueError, match="symmetric"):
         S.solve(sp.csr_matrix(np.array([[2.0, 1.0], [0.0, 2.0]])), np.ones(2), "cg", symmetric=False)
 
@@ -335,3 +336,33 @@ def test_second_order_on_relaxed_halton(threshold):
     2.19, 2.07, 1.97 measured here over N = 1600..22500."""
     dx, err = _relaxed_errors([1600, 4900, 10000, 22500], threshold)
     assert U.fit_order(dx, err) >= 1.8
+
+
+def test_study_orders_table_and_plots(tmp_path):
+    """The convergence study on synthetic runs: exact power laws give their orders back; files are written."""
+    from taichi_sph.diffusion_study import diffusion_study
+
+    runs = []
+    for grad, th, p in [("r1", None, 0.2), ("r1", 0.5, 2.0), ("class", 1.0, 1.0)]:
+        for n in (400, 1600, 6400):
+            dx = n ** -0.5
+            runs.append({"status": "ok", "params": {"relax.threshold": th, "cloud.n": n}, "folder": f"runs/{n}",
+                         "cloud": {"n_interior": n, "dx": dx, "h": 1.2 * dx},
+                         "relax": None if th is None else {"gradient": grad, "threshold": th, "wall_time": 0.1,
+                                                           "iterations": 10},
+                         "diffusion": {"laplacian": "weak", "gradient": grad, "error_l2": 3 * dx**p,
+                                       "error_max": 5 * dx**p, "times": {"assemble": 0.01, "solve": 0.02},
+                                       "stokes": {"max": 0.4, "mean": 0.1}, "solver": "direct", "iterations": 0,
+                                       "converged": True}})
+    runs.append({"status": "failed", "params": {}, "error": "boom"})          # ignored
+    out = diffusion_study(runs, tmp_path)
+    orders = {(e["gradient"], e["threshold"]): e["order_l2"] for e in out["orders"]}
+    assert orders == pytest.approx({("r1", None): 0.2, ("r1", 0.5): 2.0, ("class", 1.0): 1.0}, abs=1e-10)
+    paper = {(e["gradient"], e["threshold"]): e["paper"] for e in out["orders"]}
+    assert paper[("r1", 0.5)] == 2.08 and paper[("class", 1.0)] is None
+    assert len(out["table"]) == 9 and "| weak | r1 | 0.5 | 3 | 2.00 |" in out["markdown"]
+    for f in out["files"]:
+        assert (tmp_path / f).is_file()
+    assert (tmp_path / "plots" / "diffusion_error_dx_weak_r1.png").is_file()
+    assert (tmp_path / "plots" / "diffusion_work_precision.png").is_file()
+    json.dumps(out)                                                          # JSON-clean for metrics.json

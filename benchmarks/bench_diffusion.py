@@ -1,0 +1,265 @@
+"""Weak R1 diffusion (eq. 16): assembly and solve time and peak memory, ours vs a plain NumPy/SciPy/pyamg pipeline.
+
+    python benchmarks/bench_diffusion.py                       # N = 1e4, 1e5, 1e6 (2D, jittered lattice clouds)
+    python benchmarks/bench_diffusion.py --sizes 1e4,1e5 --markdown out.md
+
+Every measurement runs in its own process (peak RSS is that process's high-water mark, Taichi's runtime
+included). Both pipelines solve the same problem on the same cloud (jittered n = m^2 lattice, two fixed
+layers, Wendland C2, h = 1.2 dx, u* = sin(πx) sin(πy)) to a relative residual of 1e-8 and report the
+relative L2 error (equal to a few digits: the same K up to round-off).
+
+ours      Cloud + Taichi cell list, B (eq. 9), A table and K_II with the Dirichlet lift assembled in Taichi
+          (taichi_sph.diffusion.weak_system), then taichi_sph.solvers: AMG-CG (smoothed aggregation, local
+          prolongator weights) or SuperLU (SPD mode) up to --direct-limit unknowns.
+baseline  scipy cKDTree pairs -> NumPy B and A (COO -> CSR) -> K = sum_a A_a^T V^-1 A_a (SciPy) -> K[I][:, I],
+          lift K[I][:, B] g -> pyamg smoothed_aggregation_solver (defaults) -> pyamg CG.
+
+Wall times on a shared machine move with the load of other processes; the CPU columns (process time of all
+threads) are the steadier ones, and the table prints the load average next to each row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+TOL = 1e-8
+
+
+def _clock():
+    return time.perf_counter(), time.process_time()
+
+
+def _since(t):
+    w, c = _clock()
+    return w - t[0], c - t[1]
+
+
+def _cloud(n: int):
+    from taichi_sph.layouts import make_cloud
+
+    return make_cloud("jittered", 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=0)
+
+
+def _problem(x):
+    from taichi_sph.solutions import solution
+
+    sol = solution("trig", 2)
+    return sol, sol.u(x), sol.source(x)
+
+
+def run_ours(n: int, solver: str) -> dict:
+    from taichi_sph import runtime
+
+    runtime.init("cpu", "f64")
+    from taichi_sph.cloud import Cloud
+    from taichi_sph.diffusion import weak_system
+    from taichi_sph.operators import Operators
+    from taichi_sph.solutions import errors
+    from taichi_sph.solvers import solve
+
+    t = _clock()                      # compile every kernel on a small cloud (Taichi's cache makes this short)
+    warm = Cloud(_cloud(400))
+    warm.rebuild()
+    wops = Operators(warm)
+    weak_system(wops, "r1", np.zeros(warm.n), np.zeros(warm.n))
+    warmup = _since(t)
+
+    out = {"pipeline": "ours", "n": n, "solver": solver, "warmup": warmup[0]}
+    t = _clock()
+    arrays = _cloud(n)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    ops = Operators(cloud)
+    ops.b_matrices()
+    out["cloud"], out["cloud_cpu"] = _since(t)
+    sol, u_exact, s = _problem(arrays.x)
+    t = _clock()
+    system = weak_system(ops, "r1", s, u_exact)
+    out["assemble"], out["assemble_cpu"] = _since(t)
+    out["parts"] = system.times
+    t = _clock()
+    u, info = solve(system.matrix, system.rhs, solver, tol=TOL, symmetric=True)
+    out["solve"], out["solve_cpu"] = _since(t)
+    out["setup"], out["iterate"] = info["setup_time"], info["solve_time"]
+    out.update(iterations=info["iterations"], residual=info["residual"], converged=info["converged"],
+               nnz_per_row=system.matrix.nnz / system.matrix.shape[0], n_unknowns=system.matrix.shape[0])
+    out["error_l2"] = errors(system.expand(u, u_exact), u_exact, arrays.volume, ~arrays.fixed)["l2"]
+    return out
+
+
+def run_baseline(n: int) -> dict:
+    """The plain pipeline (no Taichi): cKDTree pairs, NumPy coefficients, SciPy products, pyamg defaults."""
+    import pyamg
+    import scipy.sparse as sp
+    from scipy.spatial import cKDTree
+
+    from taichi_sph.solutions import errors
+
+    out = {"pipeline": "baseline", "n": n, "solver": "cg"}
+    t = _clock()
+    arrays = _cloud(n)
+    x, vol, fixed = arrays.x, arrays.volume, arrays.fixed
+    nn, d = x.shape
+    dx = arrays.dx
+    h = 1.2 * dx
+    radius = 2.0 * h
+    pairs = cKDTree(x).query_pairs(radius, output_type="ndarray")
+    i = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    del pairs
+    out["cloud"], out["cloud_cpu"] = _since(t)
+
+    t = _clock()
+    r = x[j] - x[i]
+    q = np.sqrt(np.einsum("ij,ij->i", r, r)) / h
+    gw = (7.0 / (4.0 * np.pi) / h**4 * (-5.0) * (1.0 - 0.5 * q) ** 3)[:, None] * r     # Wendland C2 gradient
+    binv = np.empty((nn, d, d))
+    for a in range(d):
+        for b in range(d):
+            binv[:, a, b] = -np.bincount(i, weights=vol[j] * gw[:, a] * r[:, b], minlength=nn)
+    bmat = np.linalg.inv(binv)
+    coef = -(vol[i] * vol[j])[:, None] * np.einsum("kab,kb->ka", bmat[i], gw)        # A_ij (eq. 8)
+    a_mats = []
+    for a in range(d):
+        off = sp.csr_matrix((coef[:, a], (i, j)), shape=(nn, nn))
+        a_mats.append(off - sp.diags(np.asarray(off.sum(axis=1)).ravel()))
+    del r, q, gw, coef, i, j, binv, bmat
+    out["coefficients"], out["coefficients_cpu"] = _since(t)
+
+    t = _clock()
+    inv_v = sp.diags(1.0 / vol)
+    k = a_mats[0].T @ inv_v @ a_mats[0]
+    for a in range(1, d):
+        k = k + a_mats[a].T @ inv_v @ a_mats[a]
+    k = k.tocsr()
+    del a_mats
+    sol_u = np.prod(np.sin(np.pi * x), axis=1)
+    s = d * np.pi**2 * sol_u
+    interior, boundary = np.flatnonzero(~fixed), np.flatnonzero(fixed)
+    k_rows = k[interior]
+    del k
+    rhs = vol[interior] * s[interior] - k_rows[:, boundary] @ sol_u[boundary]
+    k_ii = k_rows[:, interior].tocsr()
+    del k_rows
+    out["matrix"], out["matrix_cpu"] = _since(t)
+    out["assemble"] = out["coefficients"] + out["matrix"]
+    out["assemble_cpu"] = out["coefficients_cpu"] + out["matrix_cpu"]
+
+    t = _clock()
+    ml = pyamg.smoothed_aggregation_solver(k_ii, symmetry="hermitian")
+    out["setup"] = _since(t)[0]
+    res = []
+    t2 = _clock()
+    u_i = ml.solve(rhs, tol=TOL, accel="cg", residuals=res, maxiter=2000)
+    out["iterate"] = _since(t2)[0]
+    out["solve"], out["solve_cpu"] = _since(t)
+    out["iterations"] = len(res) - 1
+    out["residual"] = float(np.linalg.norm(rhs - k_ii @ u_i) / np.linalg.norm(rhs))
+    out["converged"] = out["residual"] <= 100 * TOL
+    out["nnz_per_row"] = k_ii.nnz / k_ii.shape[0]
+    out["n_unknowns"] = k_ii.shape[0]
+    u = sol_u.copy()
+    u[interior] = u_i
+    out["error_l2"] = errors(u, sol_u, vol, ~fixed)["l2"]
+    return out
+
+
+def child(argv) -> None:
+    kind, n = argv[0], int(float(argv[1]))
+    out = run_ours(n, argv[2]) if kind == "ours" else run_baseline(n)
+    out["total"] = out["cloud"] + out["assemble"] + out["solve"]      # the pipeline's work, imports excluded
+    out["total_cpu"] = out["cloud_cpu"] + out["assemble_cpu"] + out["solve_cpu"]
+    out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    out["load"] = os.getloadavg()[0]
+    print("RESULT " + json.dumps(out), flush=True)
+
+
+def measure(kind: str, n: int, solver: str = "cg", timeout: float = 3600) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = [sys.executable, __file__, "--child", kind, str(n), solver]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"pipeline": kind, "n": n, "solver": solver, "failed": f"timeout after {timeout:.0f} s"}
+    for line in p.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[7:])
+    return {"pipeline": kind, "n": n, "solver": solver, "failed": (p.stderr or p.stdout).strip().splitlines()[-1:]}
+
+
+def _f(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def table(results: list[dict]) -> str:
+    head = ("| N | pipeline | solver | cloud (s) | assemble (s) | AMG setup / LU (s) | iterate (s) | iterations | "
+            "total wall (s) | total CPU (s) | peak RSS (GB) | rel. residual | L2 error | nnz/row | load |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in results:
+        if "failed" in r:
+            lines.append(f"| {r['n']} | {r['pipeline']} | {r['solver']} | failed: {r['failed']} |")
+            continue
+        lines.append(
+            f"| {r['n']} | {r['pipeline']} | {r['solver']} | {r['cloud']:.2f} | {r['assemble']:.2f} | "
+            f"{r['setup']:.2f} | {r['iterate']:.2f} | {r['iterations']} | {r['total']:.1f} | {r['total_cpu']:.1f} | "
+            f"{r['peak_rss_gb']:.2f} | {r['residual']:.1e} | {r['error_l2']:.3e} | {r['nnz_per_row']:.1f} | "
+            f"{r['load']:.1f} |")
+    return "\n".join(lines)
+
+
+def ratios(results: list[dict]) -> str:
+    lines = ["| N | baseline / ours (cg): assemble wall | assemble CPU | solve wall | total wall | total CPU | "
+             "peak RSS |", "|---|---|---|---|---|---|---|"]
+    for n in sorted({r["n"] for r in results}):
+        ours = next((r for r in results if r["n"] == n and r["pipeline"] == "ours" and r["solver"] == "cg"
+                     and "failed" not in r), None)
+        base = next((r for r in results if r["n"] == n and r["pipeline"] == "baseline" and "failed" not in r), None)
+        if ours and base:
+            lines.append(f"| {n} | {base['assemble'] / ours['assemble']:.1f} | "
+                         f"{base['assemble_cpu'] / ours['assemble_cpu']:.1f} | {base['solve'] / ours['solve']:.1f} | "
+                         f"{base['total'] / ours['total']:.1f} | {base['total_cpu'] / ours['total_cpu']:.1f} | "
+                         f"{base['peak_rss_gb'] / ours['peak_rss_gb']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "--child":
+        child(argv[1:])
+        return 0
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="1e4,1e5,1e6", help="interior nodes (rounded to a square lattice m^2)")
+    ap.add_argument("--direct-limit", type=float, default=1e5, help="also run the direct solver up to this N")
+    ap.add_argument("--skip-baseline", action="store_true")
+    ap.add_argument("--markdown", help="also write the tables to this file")
+    args = ap.parse_args(argv)
+    results = []
+    for size in args.sizes.split(","):
+        m = int(round(np.sqrt(float(size))))
+        n = m * m                        # a full lattice: the jittered sites are all used once
+        runs = [("ours", "cg")] + ([("ours", "direct")] if n <= args.direct_limit else [])
+        runs += [] if args.skip_baseline else [("baseline", "cg")]
+        for kind, solver in runs:
+            r = measure(kind, n, solver)
+            results.append(r)
+            print(json.dumps({k: v for k, v in r.items() if k != "parts"}), flush=True)
+    text = "## weak R1 diffusion, 2D jittered cloud, relative residual 1e-8\n\n" + table(results) + "\n\n" + \
+        ratios(results) + "\n"
+    print(text)
+    if args.markdown:
+        Path(args.markdown).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
