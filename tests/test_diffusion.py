@@ -261,6 +261,26 @@ def test_auto_picks_by_size_and_symmetry():
         S.solve(sp.csr_matrix(np.array([[2.0, 1.0], [0.0, 2.0]])), np.ones(2), "cg", symmetric=False)
 
 
+def test_float32_hierarchy_leaves_an_unsorted_matrix_intact(weak_900):
+    """The float32 AMG copy shares index arrays with K; pyamg sorts them in place. A K with unsorted rows must
+    come out as the same operator (regression: it was scrambled and CG broke down), and CG still reaches 1e-11
+    (the hierarchy's precision does not limit the float64 residual)."""
+    k = weak_900.matrix.tocsr(copy=True)
+    rng = np.random.default_rng(0)
+    for r in range(k.shape[0]):                       # shuffle each row's (index, value) pairs
+        lo, hi = k.indptr[r], k.indptr[r + 1]
+        perm = lo + rng.permutation(hi - lo)
+        k.indices[lo:hi], k.data[lo:hi] = k.indices[perm], k.data[perm]
+    k.has_sorted_indices = False
+    v = rng.random(k.shape[0])
+    before = k @ v
+    x, info = S.solve(k, weak_900.rhs, "cg", tol=1e-11, symmetric=True, preconditioner="amg")
+    assert np.abs(k @ v - before).max() <= 1e-14 * np.abs(before).max()
+    assert info["converged"] and info["residual"] <= 1e-11 * S.ACCURACY_SLACK
+    x64, info64 = S.solve(k, weak_900.rhs, "cg", tol=1e-11, symmetric=True, preconditioner="amg64")
+    assert info64["converged"] and abs(info64["iterations"] - info["iterations"]) <= 3
+
+
 def test_not_converged_is_reported_not_raised(weak_900):
     """Two unpreconditioned CG steps cannot reach 1e-10: converged False, with the finite residual reached."""
     x, info = S.solve(weak_900.matrix, weak_900.rhs, "cg", tol=1e-10, symmetric=True, maxiter=2,
@@ -294,6 +314,20 @@ def test_stage_metrics_and_outputs(tmp_path, laplacian, solver):
     assert (out / "diffusion.png").is_file()
     fields = np.load(out / "fields.npz")
     assert np.allclose(fields["error"], fields["u"] - fields["u_exact"])
+
+
+def test_stage_3d_slice_image(tmp_path):
+    """A 3D run (512 Halton nodes, weak R1, raw cloud): metrics finite and the mid-plane image written."""
+    from taichi_sph.runner import run_scene
+    from taichi_sph.scene import parse_scene
+
+    scene = parse_scene({"name": "d3", "dim": 3, "cloud": {"layout": "halton", "n": 512},
+                         "diffusion": {"gradient": "r1", "laplacian": "weak", "solution": "quadratic"},
+                         "outputs": {"image": True, "plots": False}})
+    run_scene(scene, tmp_path / "run", arch="cpu", precision="f64", quiet=True)
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())["diffusion"]
+    assert m["converged"] and np.isfinite(m["error_l2"]) and m["n_unknowns"] == 512
+    assert (tmp_path / "run" / "diffusion.png").is_file()
 
 
 def test_scene_refuses_cg_for_strong():
