@@ -100,8 +100,8 @@ class DiffusionConfig(Section):
     gradient: Gradient = "r1"                       # the gradient of the weak (eq. 16) or strong (eq. 13) Laplacian
     laplacian: Literal["weak", "fatehi_manzari", "strong"] = "weak"   # fatehi_manzari (eq. 17) uses no gradient
     solution: Literal["linear", "quadratic", "trig"] = "trig"         # manufactured u* (taichi_sph.solutions)
-    solver: Literal["auto", "direct", "cg", "gmres", "bicgstab"] = "auto"   # auto: direct up to 1e5 unknowns, else
-    #                                                 AMG-preconditioned CG (symmetric) or GMRES (strong)
+    solver: Literal["auto", "direct", "cg", "gmres", "bicgstab"] = "auto"   # auto: direct up to 25000 unknowns
+    #                                                 (strong: 1e5), else AMG-preconditioned CG (or GMRES: strong)
     tol: float = Field(1e-10, gt=0.0, lt=1.0)       # relative residual of the iterative solvers
     maxiter: int = Field(2000, ge=1)                # iteration cap of the iterative solvers (not converged: reported)
     preconditioner: Literal["amg", "amg64", "none"] = "amg"   # one V-cycle of smoothed-aggregation AMG (pyamg) per

@@ -3,7 +3,10 @@
 ``direct``    SuperLU (scipy.sparse.linalg.splu; SPD: minimum degree on A + A^T without pivoting);
 ``cg``        preconditioned conjugate gradients for the symmetric positive definite ones (weak, Fatehi-Manzari);
 ``gmres``     restarted GMRES(50), and ``bicgstab`` (SciPy), for the non-symmetric strong Laplacian;
-``auto``      direct up to DIRECT_LIMIT unknowns and DIRECT_NNZ_LIMIT nonzeros, else CG if symmetric, else GMRES.
+``auto``      symmetric: direct up to DIRECT_LIMIT_SPD unknowns, else CG (AMG-CG is 6 times faster than LU at 4e4
+              on the weak R1 Laplacian); non-symmetric: direct up to DIRECT_LIMIT unknowns (GMRES stalls on the
+              strong Laplacian of poorly compatible clouds, whose spectrum reaches Re < 0), else GMRES; never
+              direct beyond DIRECT_NNZ_LIMIT nonzeros (3D fill-in).
 
 The iterative solvers are preconditioned by one V-cycle of pyamg's smoothed aggregation (``amg``):
 symmetric Gauss-Seidel smoothing, prolongator smoothing with local (eigenvalue-free) Jacobi weights (the
@@ -29,7 +32,8 @@ import scipy.sparse.linalg as spla
 
 METHODS = ("auto", "direct", "cg", "gmres", "bicgstab")
 PRECONDITIONERS = ("amg", "amg64", "none")
-DIRECT_LIMIT = 100_000          # auto: a direct factorisation up to this many unknowns ...
+DIRECT_LIMIT = 100_000          # auto: a direct factorisation up to this many unknowns (non-symmetric) ...
+DIRECT_LIMIT_SPD = 25_000       # ... (symmetric positive definite) ...
 DIRECT_NNZ_LIMIT = 8_000_000    # ... and nonzeros (2D weak R1 at 1e5: 6.3e6, LU 13 s, 2.4 GB; 3D fills far more)
 MAX_ITERATIONS = 2000           # default iteration cap of the Krylov solvers
 GMRES_RESTART = 50
@@ -47,7 +51,7 @@ def choose(n: int, symmetric: bool, method: str = "auto", nnz: int = 0) -> str:
     """The method ``auto`` stands for at this size (unknowns, nonzeros) and symmetry."""
     if method != "auto":
         return method
-    if n <= DIRECT_LIMIT and nnz <= DIRECT_NNZ_LIMIT:
+    if n <= (DIRECT_LIMIT_SPD if symmetric else DIRECT_LIMIT) and nnz <= DIRECT_NNZ_LIMIT:
         return "direct"
     return "cg" if symmetric else "gmres"
 

@@ -254,7 +254,8 @@ def test_strong_on_raw_halton_is_indefinite_and_reported(halton):
 
 def test_auto_picks_by_size_and_symmetry():
     assert S.choose(1000, True, nnz=70_000) == "direct"
-    assert S.choose(S.DIRECT_LIMIT + 1, True) == "cg"
+    assert S.choose(S.DIRECT_LIMIT_SPD + 1, True) == "cg"
+    assert S.choose(S.DIRECT_LIMIT_SPD + 1, False) == "direct"
     assert S.choose(S.DIRECT_LIMIT + 1, False) == "gmres"
     assert S.choose(50_000, True, nnz=S.DIRECT_NNZ_LIMIT + 1) == "cg"      # 3D-like fill: no LU
     with pytest.raises(ValueError, match="symmetric"):
