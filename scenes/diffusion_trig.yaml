@@ -2,7 +2,8 @@
 # solution u* = sin(πx) sin(πy), Dirichlet values u* on the two fixed layers, weak R1 Laplacian
 # (eq. 16) on a 2500-node Halton cloud relaxed until max |grad^R1* 1| <= 0.5 (section 2.6).
 # Writes diffusion.png (solution and signed error) and fields.npz (u, u*, error, source).
-# Set relax.threshold: null to see the raw Halton cloud: the error grows about 20 times.
+# Relative L2 error 1.0e-2 (max 2.5e-2); with relax.threshold: null (the raw Halton cloud, max|grad^R1*1|
+# = 125) it is 0.96: poor compatibility, no accuracy (docs/diffusion.md).
 name: diffusion_trig
 dim: 2
 runtime: {arch: auto, precision: f64, seed: 0}
