@@ -235,7 +235,7 @@ def plot_convergence(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str
                      styles: dict[str, str] | None = None) -> Path:
     """Log-log error curves {label: (x, y)} (figures 7-9: error against dx per Stokes threshold; work-precision),
     the fitted order in each label, and reference slopes drawn from the lower left corner."""
-    fig, ax = plt.subplots(figsize=(6.8, 4.8))
+    fig, ax = plt.subplots(figsize=(8.4 if len(curves) > 4 else 6.8, 4.8))
     xs_all, ys_all = [], []
     for k, (label, (xs, ys)) in enumerate(curves.items()):
         xs, ys = np.asarray(xs, float), np.asarray(ys, float)
@@ -261,7 +261,10 @@ def plot_convergence(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2 if len(curves) > 6 else 1)
+    if len(curves) > 4:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    else:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     return save_figure(fig, path)
 
@@ -269,27 +272,39 @@ def plot_convergence(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str
 def plot_work_precision(series: dict[tuple, tuple[np.ndarray, np.ndarray]], path: str | Path,
                         thresholds: list | None = None, title: str = "error against run time (relax + assemble + "
                         "solve)") -> Path:
-    """Work-precision plot: series {(laplacian, gradient, threshold): (seconds, error)}, colour by threshold,
-    line style by gradient, open markers for the Fatehi-Manzari Laplacian."""
+    """Work-precision plot: series {(laplacian, gradient, threshold): (seconds, error)}, one panel per gradient
+    (shared axes), colour by threshold, filled markers and solid lines for the weak Laplacian, open squares and
+    dashed lines for Fatehi-Manzari."""
+    from matplotlib.lines import Line2D
+
     thresholds = thresholds if thresholds is not None else sorted({k[2] for k in series}, key=str)
-    colour = {t: f"C{k % 10}" for k, t in enumerate(thresholds)}
-    dash = {"class": ":", "r0": "--", "r1": "-"}
-    fig, ax = plt.subplots(figsize=(7.6, 5.2))
-    for (lap, grad, th), (ts, es) in series.items():
-        ts, es = np.asarray(ts, float), np.asarray(es, float)
-        keep = (ts > 0) & (es > 0) & np.isfinite(ts) & np.isfinite(es)
-        if not keep.any():
-            continue
-        fm = lap == "fatehi_manzari"
-        label = f"{'FM' if fm else lap} {grad}, {'raw' if th is None else f'<= {th:g}'}"
-        ax.plot(ts[keep], es[keep], dash.get(grad, "-"), marker="s" if fm else "o", ms=4,
-                mfc="none" if fm else colour.get(th, "k"), color=colour.get(th, "k"), lw=1.0, label=label)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("run time (s)")
-    ax.set_ylabel("relative L2 error")
-    ax.set_title(title, fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=6, ncol=3 if len(series) > 12 else 1, loc="best")
-    fig.tight_layout()
+    colour = {t: plt.cm.viridis(k / max(1, len(thresholds) - 1)) for k, t in enumerate(thresholds)}
+    grads = [g for g in ("class", "r0", "r1") if any(k[1] == g for k in series)] or \
+        sorted({k[1] for k in series})
+    fig, axes = plt.subplots(1, len(grads), figsize=(4.6 * len(grads) + 1.8, 4.6), sharex=True, sharey=True,
+                             squeeze=False)
+    for ax, grad in zip(axes[0], grads):
+        for (lap, g, th), (ts, es) in series.items():
+            if g != grad:
+                continue
+            ts, es = np.asarray(ts, float), np.asarray(es, float)
+            keep = (ts > 0) & (es > 0) & np.isfinite(ts) & np.isfinite(es)
+            if not keep.any():
+                continue
+            fm = lap == "fatehi_manzari"
+            ax.plot(ts[keep], es[keep], "--" if fm else "-", marker="s" if fm else "o", ms=3.5,
+                    mfc="none" if fm else colour.get(th, "k"), color=colour.get(th, "k"), lw=0.9)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("run time (s)")
+        ax.set_title(f"relaxed with {grad}", fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("relative L2 error")
+    handles = [Line2D([], [], color=colour[t], marker="o", lw=1, label="raw cloud" if t is None else f"Stokes <= {t:g}")
+               for t in thresholds]
+    handles += [Line2D([], [], color="k", marker="o", lw=1, label="weak (gradient of the panel)"),
+                Line2D([], [], color="k", marker="s", mfc="none", ls="--", lw=1, label="Fatehi-Manzari")]
+    fig.legend(handles=handles, loc="center right", fontsize=7, frameon=False)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1 - 1.7 / (4.6 * len(grads) + 1.8), 1))
     return save_figure(fig, path)
