@@ -134,15 +134,25 @@ def extrapolate(results: list[dict]) -> list[dict]:
                 else:
                     b = None
                 for r in rows:
-                    if thr in r["crossings"] or b is None or not meas:
+                    if thr in r["crossings"]:
+                        continue
+                    if "stagnated" in r["message"]:   # it stopped making progress: no count to extrapolate
+                        r["crossings"][thr] = {"iterations": r["iterations"], "evaluations": r["evaluations"],
+                                               "wall": r["wall"], "cpu": r["cpu_per_iteration"] * r["iterations"],
+                                               "measured": False, "stalled": True}
+                        continue
+                    if b is None or not meas:
                         continue
                     n0, e0 = meas[-1]
                     est = e0 * (r["n"] / n0) ** b
-                    est = max(est, r["evaluations"])      # it ran this far without reaching the threshold
+                    # it ran this far without reaching the threshold: then the count is only known to exceed that
+                    bound = est <= r["evaluations"]
+                    est = max(est, r["evaluations"])
                     r["crossings"][thr] = {"iterations": int(est), "evaluations": int(est),
                                            "wall": float(est * r["time_per_iteration"]),
                                            "cpu": float(est * r["cpu_per_iteration"]),
-                                           "measured": False, "from": f"N^{b:.2f} fitted on N = {[p[0] for p in meas]}"}
+                                           "measured": False, "lower_bound": bool(bound),
+                                           "from": f"N^{b:.2f} fitted on N = {[p[0] for p in meas]}"}
     return fits
 
 
@@ -162,14 +172,23 @@ def table(results: list[dict], fits: list[dict]) -> str:
                 def cell(c):
                     if c is None:
                         return "-", "-", "-"
-                    mark = "" if c["measured"] else "~"
+                    if c.get("stalled"):
+                        return f"stalled (>{c['evaluations']})", f">{c['wall']:.3g}", f">{c['cpu']:.3g}"
+                    mark = "" if c["measured"] else (">" if c.get("lower_bound") else "~")
                     return f"{mark}{c['evaluations']}", f"{mark}{c['wall']:.3g}", f"{mark}{c['cpu']:.3g}"
 
                 de, dw, dc = cell(cd)
                 fe, fw, fc = cell(cf)
-                er = f"{cd['evaluations'] / cf['evaluations']:.1f}" if cd and cf else "-"
-                cr = f"{cd['cpu'] / cf['cpu']:.1f}" if cd and cf else "-"
+                gt = ">" if cd and (cd.get("lower_bound") or cd.get("stalled")) else ""
+                er = f"{gt}{cd['evaluations'] / cf['evaluations']:.1f}" if cd and cf else "-"
+                cr = f"{gt}{cd['cpu'] / cf['cpu']:.1f}" if cd and cf else "-"
                 lines.append(f"| {n:.0e} | {g} | {thr} | {de} | {dw} | {dc} | {fe} | {fw} | {fc} | {er} | {cr} |")
+    stopped = [r for r in results if not r["converged"]]
+    if stopped:
+        lines += ["", "Runs that stopped short of the smaller threshold (~: extrapolated from the growth with N; "
+                  ">: the extrapolation is below what the run already took, so only a lower bound is known; stalled: the "
+                  "run stopped improving, see its message):", ""]
+        lines += [f"- N = {r['n']:.0e}, {r['gradient']}, {r['method']}: {r['message']}" for r in stopped]
     lines += ["", "Growth of the evaluation count with N (least-squares exponent of evals ~ N^b):", "",
               "| gradient | method | threshold | b | sizes fitted |", "|---|---|---|---|---|"]
     for fit in fits:
@@ -186,7 +205,15 @@ def main(argv=None) -> None:
     ap.add_argument("--budget", type=float, default=900.0, help="seconds a descent run may take before its cap")
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--from-json", default=None, help="only print the tables of a results file written by --json")
     args = ap.parse_args(argv)
+    if args.from_json:
+        with open(args.from_json) as fh:
+            saved = json.load(fh)
+        for r in saved["results"]:   # redo the extrapolation with the current rules
+            r["crossings"] = {k: c for k, c in r["crossings"].items() if c["measured"]}
+        print(table(saved["results"], extrapolate(saved["results"])))
+        return
 
     from taichi_sph import runtime
 

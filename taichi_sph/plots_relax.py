@@ -23,7 +23,7 @@ def plot_relax_cloud(x: np.ndarray, fixed: np.ndarray, stokes: np.ndarray, path:
 
 def plot_relax_history(history: list, path: str | Path, title: str = "", threshold: float | None = None,
                        norm: str = "max") -> Path:
-    """Mean/RMS/max Stokes default against iteration (log scale) and, where recorded, V - min V (eq. 19).
+    """Mean/RMS/max Stokes default against iteration (log scale) and, where recorded, V - V(last iterate) (eq. 19).
 
     ``history`` rows are [iteration, mean, rms, max, V or None, step] (RelaxResult.history).
     """
@@ -50,7 +50,7 @@ def plot_relax_history(history: list, path: str | Path, title: str = "", thresho
         ax.plot(it[keep], dv[keep], lw=1.2, color="tab:purple")
         ax.set_yscale("log")
         ax.set_xlabel("iteration")
-        ax.set_ylabel("V - min V (eq. 19)")
+        ax.set_ylabel("V - V(last iterate) (eq. 19)")
         ax.grid(True, which="both", alpha=0.3)
         ax.set_title("functional V", fontsize=9)
     fig.tight_layout()

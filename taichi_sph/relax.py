@@ -444,7 +444,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
     Updates ``cloud.x`` in place (fixed nodes untouched) and rebuilds the cloud's neighbour list at the end.
     ``max_move``: largest move of a node in one step, in units of dx. ``skin``: neighbour-list skin in units of
     dx (default max(0.3, 2 max_move); 0 rebuilds every iteration). ``patience``: iterations without a 1% improvement of the
-    chosen norm (or of the RMS) after which the run stops with converged False. ``progress``: called as
+    mean, RMS or max after which the run stops with converged False. ``progress``: called as
     progress(n) with the number of iterations done since its last call. ``track_functional``: record V (eq. 19,
     an extra evaluation per history row) for class/r0; False leaves None in the history (benchmarks).
     ``time_limit``: seconds after which the run stops with converged False (checked once per iteration).
@@ -484,25 +484,22 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
             fval = st.functional() if has_v and track_functional else None
             history.append([it, stats["mean"], stats["rms"], stats["max"], fval, step_value])
 
-    best = {"value": initial[norm], "rms": initial["rms"], "at": 0}
+    best = {key: initial[key] for key in NORMS}
+    best["at"] = 0
 
     def stagnated(it, stats) -> bool:
-        improved = False
-        if stats[norm] < 0.99 * best["value"]:
-            best["value"] = stats[norm]
-            improved = True
-        if stats["rms"] < 0.99 * best["rms"]:
-            best["rms"] = stats["rms"]
-            improved = True
-        if improved:
-            best["at"] = it
+        """No 1% improvement of the best mean, RMS or max for `patience` iterations (the max alone jumps about)."""
+        for key in NORMS:
+            if stats[key] < 0.99 * best[key]:
+                best[key] = stats[key]
+                best["at"] = it
         return it - best["at"] >= patience
 
     def stop_reason(it, stats) -> str:
         """Why the run stops before converging (stagnation, time limit), or ''."""
         where = f"{norm} = {stats[norm]:.4g} > threshold {threshold:.4g}"
         if stagnated(it, stats):
-            return f"stagnated: no 1% improvement of the {norm} or RMS Stokes default in {patience} iterations; {where}"
+            return f"stagnated: no 1% improvement of the mean, RMS or max Stokes default in {patience} iterations; {where}"
         if time_limit is not None and time.perf_counter() - t_start > time_limit:
             return f"time limit ({time_limit:g} s) reached after {it} iterations: {where}"
         return ""
