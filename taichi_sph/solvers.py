@@ -11,7 +11,7 @@
 The iterative solvers are preconditioned by one V-cycle of pyamg's smoothed aggregation (``amg``):
 symmetric Gauss-Seidel smoothing, prolongator smoothing with local (eigenvalue-free) Jacobi weights (the
 default power-iteration estimate of the spectral radius cost 3/4 of the set-up on the weak Laplacian for
-5 fewer iterations in 35), the hierarchy stored in float32 (half the memory traffic of a cycle; CG, its
+3-7 fewer iterations in 30-38), the hierarchy stored in float32 (half the memory traffic of a cycle; CG, its
 residuals and its stopping test stay in float64; ``amg64`` keeps the hierarchy in float64), and the cycle
 run by :class:`VCycle` without the two extra fine residuals of pyamg's ``aspreconditioner``.
 
