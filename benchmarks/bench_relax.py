@@ -40,38 +40,41 @@ def numpy_dual_class(x: np.ndarray, volume: np.ndarray, h: float, sig: float) ->
     return out
 
 
+def _best_of(fn, reps: int) -> tuple[float, float]:
+    """(wall, process CPU) seconds of one call: the smallest of `reps` timed calls (the least disturbed)."""
+    import taichi as ti
+
+    walls, cpus = [], []
+    for _ in range(reps):
+        ti.sync()
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        ti.sync()
+        walls.append(time.perf_counter() - w0)
+        cpus.append(time.process_time() - c0)
+    return min(walls), min(cpus)
+
+
 def time_evaluations(n: int, reps: int) -> dict:
-    """Seconds per grad*1 evaluation: ours (skin list, rebuild share at the measured rate) vs NumPy (class)."""
+    """Seconds per grad*1 evaluation: ours (skin list) and one skin-list build vs NumPy/cKDTree (class)."""
     from taichi_sph.cloud import Cloud
     from taichi_sph.layouts import make_cloud
-    from taichi_sph.relax import _State
-    import taichi as ti
+    from taichi_sph.relax import SKIN, _State
 
     arrays = make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2)
     cloud = Cloud(arrays)
     cloud.rebuild()
     out = {}
     for g in ("class", "r1"):
-        st = _State(cloud, g, 0.6 * cloud.dx)
+        st = _State(cloud, g, SKIN * cloud.dx)
         st.evaluate()
-        ti.sync()
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            st.evaluate()
-        out[f"eval_{g}"] = (time.perf_counter() - t0) / reps
-        t0 = time.perf_counter()
-        for _ in range(max(1, reps // 3)):
-            st.nl.build()
-        out["build"] = (time.perf_counter() - t0) / max(1, reps // 3)
+        out[f"eval_{g}"], out[f"eval_{g}_cpu"] = _best_of(st.evaluate, reps)
         if g == "class":
+            out["build"], out["build_cpu"] = _best_of(st.nl.build, max(2, reps // 3))
             np_ref = numpy_dual_class(arrays.x, arrays.volume, cloud.h, cloud.sigma)
-            ours = st.g.to_numpy()
-            out["max_diff_vs_numpy"] = float(np.abs(ours - np_ref).max() / np.abs(np_ref).max())
-    t0 = time.perf_counter()
-    k = max(1, reps // 3)
-    for _ in range(k):
-        numpy_dual_class(arrays.x, arrays.volume, cloud.h, cloud.sigma)
-    out["numpy_class"] = (time.perf_counter() - t0) / k
+            out["max_diff_vs_numpy"] = float(np.abs(st.g.to_numpy() - np_ref).max() / np.abs(np_ref).max())
+    out["numpy_class"], out["numpy_class_cpu"] = _best_of(
+        lambda: numpy_dual_class(arrays.x, arrays.volume, cloud.h, cloud.sigma), max(2, reps // 3))
     return out
 
 
@@ -186,8 +189,8 @@ def table(results: list[dict], fits: list[dict]) -> str:
     stopped = [r for r in results if not r["converged"]]
     if stopped:
         lines += ["", "Runs that stopped short of the smaller threshold (~: extrapolated from the growth with N; "
-                  ">: the extrapolation is below what the run already took, so only a lower bound is known; stalled: the "
-                  "run stopped improving, see its message):", ""]
+                  ">: the extrapolation is below what the run already took, so only a lower bound is known; "
+                  "stalled: the run stopped improving, see its message):", ""]
         lines += [f"- N = {r['n']:.0e}, {r['gradient']}, {r['method']}: {r['message']}" for r in stopped]
     lines += ["", "Growth of the evaluation count with N (least-squares exponent of evals ~ N^b):", "",
               "| gradient | method | threshold | b | sizes fitted |", "|---|---|---|---|---|"]
@@ -205,6 +208,7 @@ def main(argv=None) -> None:
     ap.add_argument("--budget", type=float, default=900.0, help="seconds a descent run may take before its cap")
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--evals-only", action="store_true", help="only the per-evaluation cost table")
     ap.add_argument("--from-json", default=None, help="only print the tables of a results file written by --json")
     args = ap.parse_args(argv)
     if args.from_json:
@@ -224,16 +228,24 @@ def main(argv=None) -> None:
             run_one(100, g, m, 60.0, 200)
     print("wall times under the load average shown; cpu = process CPU time (both threads), less sensitive to it")
 
-    print("\nCost of one grad*1 evaluation (ms), ours vs NumPy/cKDTree (class):\n")
-    print("| N | ours class | ours r1 | skin-list build | NumPy class (tree + sums) | NumPy / ours (class) |")
-    print("|---|---|---|---|---|---|")
+    print("\nCost of one grad*1 evaluation, best of several calls, ms of wall time (process CPU time, both threads),")
+    print("ours vs NumPy/cKDTree (class; the tree is rebuilt each call, as positions change):\n")
+    print("| N | ours class | ours r1 | skin-list build | NumPy class (tree + sums) | NumPy / ours (class, wall) |"
+          " agreement |")
+    print("|---|---|---|---|---|---|---|")
     evals = {}
     for n in args.sizes:
         n = int(n)
-        e = time_evaluations(n, reps=max(3, int(2e5 / n)))
+        e = time_evaluations(n, reps=max(5, int(2e5 / n)))
         evals[n] = e
-        print(f"| {n:.0e} | {1e3 * e['eval_class']:.3g} | {1e3 * e['eval_r1']:.3g} | {1e3 * e['build']:.3g} | "
-              f"{1e3 * e['numpy_class']:.3g} | {e['numpy_class'] / e['eval_class']:.1f} |", flush=True)
+
+        def ms(key):
+            return f"{1e3 * e[key]:.3g} ({1e3 * e[key + '_cpu']:.3g})"
+
+        print(f"| {n:.0e} | {ms('eval_class')} | {ms('eval_r1')} | {ms('build')} | {ms('numpy_class')} | "
+              f"{e['numpy_class'] / e['eval_class']:.1f} | {e['max_diff_vs_numpy']:.1e} |", flush=True)
+    if args.evals_only:
+        return
 
     results = []
     for n in args.sizes:

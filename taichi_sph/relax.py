@@ -442,9 +442,9 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
     """Move the moving nodes of ``cloud`` until norm(|grad*_i 1|) <= threshold (section 2.6); returns a RelaxResult.
 
     Updates ``cloud.x`` in place (fixed nodes untouched) and rebuilds the cloud's neighbour list at the end.
-    ``max_move``: largest move of a node in one step, in units of dx. ``skin``: neighbour-list skin in units of
-    dx (default max(0.3, 2 max_move); 0 rebuilds every iteration). ``patience``: iterations without a 1% improvement of the
-    mean, RMS or max after which the run stops with converged False. ``progress``: called as
+    ``max_move``: largest move of a node in one step, in units of dx. ``skin``: neighbour-list skin in units
+    of dx (default max(0.3, 2 max_move); 0 rebuilds every iteration). ``patience``: it stops (converged False) after
+    max(patience, iterations/4) iterations without a 1% improvement of the mean, RMS or max. ``progress``: called as
     progress(n) with the number of iterations done since its last call. ``track_functional``: record V (eq. 19,
     an extra evaluation per history row) for class/r0; False leaves None in the history (benchmarks).
     ``time_limit``: seconds after which the run stops with converged False (checked once per iteration).
@@ -488,18 +488,23 @@ def relax_cloud(cloud: Cloud, ops: Operators, gradient: str, threshold: float, n
     best["at"] = 0
 
     def stagnated(it, stats) -> bool:
-        """No 1% improvement of the best mean, RMS or max for `patience` iterations (the max alone jumps about)."""
+        """No 1% improvement of the best mean, RMS or max for max(patience, it/4) iterations.
+
+        All three norms count (the max alone jumps about with the rearrangements), and the window grows with
+        the run: late in a long descent 1% takes longer than early on, but it still comes.
+        """
         for key in NORMS:
             if stats[key] < 0.99 * best[key]:
                 best[key] = stats[key]
                 best["at"] = it
-        return it - best["at"] >= patience
+        return it - best["at"] >= max(patience, it // 4)
 
     def stop_reason(it, stats) -> str:
         """Why the run stops before converging (stagnation, time limit), or ''."""
         where = f"{norm} = {stats[norm]:.4g} > threshold {threshold:.4g}"
         if stagnated(it, stats):
-            return f"stagnated: no 1% improvement of the mean, RMS or max Stokes default in {patience} iterations; {where}"
+            return (f"stagnated: no 1% improvement of the mean, RMS or max Stokes default in "
+                    f"{it - best['at']} iterations; {where}")
         if time_limit is not None and time.perf_counter() - t_start > time_limit:
             return f"time limit ({time_limit:g} s) reached after {it} iterations: {where}"
         return ""

@@ -79,10 +79,10 @@ class RelaxConfig(Section):
     step: Union[Literal["auto"], float] = "auto"    # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
     history_every: int = Field(1, ge=1)             # record the history every this many iterations (and the last)
     max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx
-    skin: Optional[float] = Field(None, ge=0.0)     # neighbour-list skin in dx (null: max(0.3, 2 max_move); 0: rebuild each step)
-    patience: int = Field(2000, ge=1)               # stop (converged: false) after this many iterations without 1% progress
+    skin: Optional[float] = Field(None, ge=0.0)     # neighbour-list skin in dx (null: max(0.3, 2 max_move); 0: none)
+    patience: int = Field(2000, ge=1)               # stop after max(patience, iterations/4) iterations, no 1% gain
     cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
-    cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the working directory)
+    cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the cwd)
 
     @field_validator("step")
     @classmethod
