@@ -23,11 +23,11 @@ def numpy_step(x, volume, fixed, h, gamma, dt, kernel="wendland_c2"):
 
     def f(y):
         g = ref.dual_one(ref.Pairs(y, volume, kernel, h), "class")
-        yc = np.clip(y, 0.0, 1.0)   # v at the position clamped to the box, as taichi_sph.advect does
+        yc = np.clip(y, 0.0, 1.0)   # v at the position clamped to the box, as taichi_sph.advect.advection does
         px, py = np.pi * yc[:, 0], np.pi * yc[:, 1]
         v = np.stack([np.sin(px) * np.cos(py), -np.cos(px) * np.sin(py)], axis=1)
         out = v - gamma * g
-        # walls, as taichi_sph.advect: outside the box only the components pointing back in remain
+        # walls, as taichi_sph.advect.advection: outside the box only the components pointing back in remain
         out = np.where(y < 0.0, np.maximum(out, 0.0), np.where(y > 1.0, np.minimum(out, 0.0), out))
         out[fixed] = 0.0
         return out
@@ -51,10 +51,10 @@ def main(argv=None):
     from taichi_sph import runtime
 
     rt = runtime.init(arch=args.arch, precision="f64")
-    from taichi_sph.advect import Advection, AdvectSettings
-    from taichi_sph.cloud import Cloud
-    from taichi_sph.layouts import make_cloud
-    from taichi_sph.operators import Operators
+    from taichi_sph.advect.advection import Advection, AdvectSettings
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.core.layouts import make_cloud
+    from taichi_sph.operators.gradients import Operators
 
     import taichi as ti
 
@@ -69,7 +69,7 @@ def main(argv=None):
         adv = Advection(cloud, ops, AdvectSettings(gamma=args.gamma, dt=dt, reverse_at=None, t_end=dt,
                                                     stability_check=False))
         adv.rho = 1.0
-        from taichi_sph.advect import AdvectResult
+        from taichi_sph.advect.advection import AdvectResult
 
         res = AdvectResult()
         x0 = cloud.positions()

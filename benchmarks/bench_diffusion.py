@@ -9,7 +9,7 @@ layers, Wendland C2, h = 1.2 dx, u* = sin(πx) sin(πy)) to a relative residual 
 relative L2 error (equal to a few digits: the same K up to round-off).
 
 ours      Cloud + Taichi cell list, B (eq. 9), A table and K_II with the Dirichlet lift assembled in Taichi
-          (taichi_sph.diffusion.weak_system), then taichi_sph.solvers: AMG-CG (smoothed aggregation, local
+          (taichi_sph.diffusion.laplacians.weak_system), then taichi_sph.diffusion.solvers: AMG-CG (smoothed aggregation, local
           prolongator weights) or SuperLU (SPD mode) up to --direct-limit unknowns.
 baseline  scipy cKDTree pairs -> NumPy B and A (COO -> CSR) -> K = sum_a A_a^T V^-1 A_a (SciPy) -> K[I][:, I],
           lift K[I][:, B] g -> pyamg smoothed_aggregation_solver (defaults) -> pyamg CG.
@@ -45,13 +45,13 @@ def _since(t):
 
 
 def _cloud(n: int):
-    from taichi_sph.layouts import make_cloud
+    from taichi_sph.core.layouts import make_cloud
 
     return make_cloud("jittered", 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=0)
 
 
 def _problem(x):
-    from taichi_sph.solutions import solution
+    from taichi_sph.diffusion.solutions import solution
 
     sol = solution("trig", 2)
     return sol, sol.u(x), sol.source(x)
@@ -61,11 +61,11 @@ def run_ours(n: int, solver: str) -> dict:
     from taichi_sph import runtime
 
     runtime.init("cpu", "f64")
-    from taichi_sph.cloud import Cloud
-    from taichi_sph.diffusion import weak_system
-    from taichi_sph.operators import Operators
-    from taichi_sph.solutions import errors
-    from taichi_sph.solvers import solve
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.diffusion.laplacians import weak_system
+    from taichi_sph.operators.gradients import Operators
+    from taichi_sph.diffusion.solutions import errors
+    from taichi_sph.diffusion.solvers import solve
 
     t = _clock()                      # compile every kernel on a small cloud (Taichi's cache makes this short)
     warm = Cloud(_cloud(400))
@@ -103,7 +103,7 @@ def run_baseline(n: int) -> dict:
     import scipy.sparse as sp
     from scipy.spatial import cKDTree
 
-    from taichi_sph.solutions import errors
+    from taichi_sph.diffusion.solutions import errors
 
     out = {"pipeline": "baseline", "n": n, "solver": "cg"}
     t = _clock()

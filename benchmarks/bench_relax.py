@@ -57,9 +57,9 @@ def _best_of(fn, reps: int) -> tuple[float, float]:
 
 def time_evaluations(n: int, reps: int) -> dict:
     """Seconds per grad*1 evaluation: ours (skin list) and one skin-list build vs NumPy/cKDTree (class)."""
-    from taichi_sph.cloud import Cloud
-    from taichi_sph.layouts import make_cloud
-    from taichi_sph.relax import SKIN, _State
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.core.layouts import make_cloud
+    from taichi_sph.relax.relaxation import SKIN, _State
 
     arrays = make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2)
     cloud = Cloud(arrays)
@@ -80,10 +80,10 @@ def time_evaluations(n: int, reps: int) -> dict:
 
 def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: int) -> dict:
     """One relaxation to the smallest threshold; the time and evaluation count at each threshold crossing."""
-    from taichi_sph.cloud import Cloud
-    from taichi_sph.layouts import make_cloud
-    from taichi_sph.operators import Operators
-    from taichi_sph.relax import relax_cloud
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.core.layouts import make_cloud
+    from taichi_sph.operators.gradients import Operators
+    from taichi_sph.relax.relaxation import relax_cloud
 
     arrays = make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2)
     cloud = Cloud(arrays)

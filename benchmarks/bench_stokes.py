@@ -52,14 +52,14 @@ def run_case(dim: int, n: int, arch: str, precision: str, repeat: int, baseline_
 
     sys.path.insert(0, str(ROOT))
     from taichi_sph import reference, runtime
-    from taichi_sph.layouts import make_cloud
+    from taichi_sph.core.layouts import make_cloud
 
     arrays = make_cloud("halton", dim, n, [[0.0] * dim, [1.0] * dim], layers=2, seed=0)
     rt = runtime.init(arch=arch, precision=precision)
     import taichi as ti
 
-    from taichi_sph.cloud import Cloud
-    from taichi_sph.operators import Operators
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.operators.gradients import Operators
 
     cloud = Cloud(arrays, kernel="wendland_c2", h_factor=1.2)
     ops = Operators(cloud)

@@ -25,9 +25,9 @@ import numpy as np
 
 
 def build(n, layout="cartesian"):
-    from taichi_sph.cloud import Cloud
-    from taichi_sph.layouts import make_cloud
-    from taichi_sph.operators import Operators
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.core.layouts import make_cloud
+    from taichi_sph.operators.gradients import Operators
 
     cloud = Cloud(make_cloud(layout, 2, n, [[0, 0], [1, 1]], layers=2))
     cloud.rebuild()
@@ -35,7 +35,7 @@ def build(n, layout="cartesian"):
 
 
 def one_run(cloud, ops, x0, **kw):
-    from taichi_sph.advect import Advection, AdvectSettings
+    from taichi_sph.advect.advection import Advection, AdvectSettings
 
     cloud.set_positions(x0)
     kw.setdefault("stokes_every", kw.get("t_end", 1.0))
@@ -69,7 +69,7 @@ def main(argv=None):
     from taichi_sph import runtime
 
     runtime.init(arch=args.arch, precision="f64")
-    from taichi_sph.render import plot_lines
+    from taichi_sph.viz.render import plot_lines
 
     results = {"stiff": [], "return": [], "levels": [], "settings": vars(args)}
     lines = []
@@ -86,8 +86,8 @@ def main(argv=None):
         results["reference"] = {"dt": args.ref_dt, "wall": w_ref, "error_estimate": ref_err, "dx": cloud.dx,
                                 "h": cloud.h, "rho": r_ref.rho_initial, "rho_max": r_ref.rho_max,
                                 "n_total": cloud.n}
-        from taichi_sph.advect import RHO_MARGIN
-        from taichi_sph.integrators import BETA
+        from taichi_sph.advect.advection import RHO_MARGIN
+        from taichi_sph.advect.tableaux import BETA
 
         bound = BETA["rk4"] / r_ref.rho_max
         configs = [("rk4", {"dt": f * bound}, f"dt = {f:g} x 2.785/rho_max") for f in (0.9, 0.6, 0.4)]
@@ -171,7 +171,7 @@ def main(argv=None):
         x0 = cloud.positions()
         T = args.T_levels
         common = dict(gamma=args.gamma, t_end=T, reverse_at=None, stokes_every=T / 100)
-        from taichi_sph.integrators import BETA
+        from taichi_sph.advect.tableaux import BETA
 
         probe = one_run(cloud, ops, x0, integrator="rk4", t_end=1e-3, gamma=args.gamma, reverse_at=None,
                         dt=1e-4)[1].rho_initial

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from taichi_sph import integrators as itg
+from taichi_sph.advect import tableaux as itg
 from taichi_sph import reference as ref
-from taichi_sph import velocity as vel
-from taichi_sph.advect import RHO_MARGIN, Advection, AdvectSettings
-from taichi_sph.cloud import Cloud
+from taichi_sph.advect import velocity as vel
+from taichi_sph.advect.advection import RHO_MARGIN, Advection, AdvectSettings
+from taichi_sph.core.cloud import Cloud
 from taichi_sph.errors import RunError, StabilityError
-from taichi_sph.layouts import make_cloud
-from taichi_sph.operators import Operators
+from taichi_sph.core.layouts import make_cloud
+from taichi_sph.operators.gradients import Operators
 
 
 def lattice(n=100, layout="cartesian", dim=2, layers=2, seed=0):
@@ -340,7 +340,7 @@ def test_stage_writes_metrics_frames_gif_and_plot(tmp_path):
 
     import imageio.v3 as iio
 
-    from taichi_sph.cli import main
+    from taichi_sph.app.cli import main
 
     advect = {"velocity": {"name": "taylor_green", "reverse_at": 0.5}, "t_end": 1.0, "gamma": 0.02,
               "frames_every": 0.25, "stokes_every": 0.1, "reference": {"dt": 0.005}}
@@ -370,7 +370,7 @@ def test_stage_writes_metrics_frames_gif_and_plot(tmp_path):
 
 
 def test_stage_refuses_a_step_beyond_the_bound_with_exit_2(tmp_path, capsys):
-    from taichi_sph.cli import main
+    from taichi_sph.app.cli import main
 
     path = _scene(tmp_path, {"gamma": 1.0, "dt": 0.05, "t_end": 1.0}, {"image": False, "plots": False})
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
@@ -382,7 +382,7 @@ def test_stage_refuses_a_step_beyond_the_bound_with_exit_2(tmp_path, capsys):
 def test_stage_blow_up_fails_with_a_message_and_no_nan(tmp_path, capsys):
     import json
 
-    from taichi_sph.cli import main
+    from taichi_sph.app.cli import main
 
     advect = {"gamma": 1.0, "dt": 0.05, "t_end": 1.0, "stability_check": False, "velocity": {"reverse_at": None}}
     path = _scene(tmp_path, advect, {"image": True, "plots": False, "frames": True}, n=144)
@@ -399,7 +399,7 @@ def test_gamma_sweep_study_fits_exponents_and_plots(tmp_path):
 
     import yaml
 
-    from taichi_sph.cli import main
+    from taichi_sph.app.cli import main
 
     data = yaml.safe_load(open("scenes/gamma_sweep.yaml"))
     data["advect"].update({"t_end": 1.0, "velocity": {"name": "taylor_green", "reverse_at": 0.5},
@@ -441,7 +441,7 @@ def test_taylor_green_2500_nodes_full_horizon():
 
 
 def test_stage_without_reversal_writes_its_image(tmp_path):
-    from taichi_sph.cli import main
+    from taichi_sph.app.cli import main
 
     path = _scene(tmp_path, {"t_end": 0.2, "velocity": {"reverse_at": None}, "stokes_every": 0.1},
                   {"image": True, "plots": False})
@@ -450,7 +450,7 @@ def test_stage_without_reversal_writes_its_image(tmp_path):
 
 
 def test_stage_refuses_an_unknown_velocity_field_with_exit_2(tmp_path, capsys):
-    from taichi_sph.cli import main
+    from taichi_sph.app.cli import main
 
     path = _scene(tmp_path, {"t_end": 0.1, "velocity": {"name": "nope"}}, {"image": False, "plots": False})
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2

@@ -16,9 +16,9 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from taichi_sph.cli import main
+from taichi_sph.app.cli import main
 from taichi_sph.errors import SceneError
-from taichi_sph.scene import MAX_SWEEP_RUNS, load_scene, parse_scene
+from taichi_sph.app.scene import MAX_SWEEP_RUNS, load_scene, parse_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "scenes").rglob("*.yaml"))
@@ -165,7 +165,7 @@ def test_every_shipped_scene_validates(path):
 def test_validate_never_imports_taichi():
     """validate (all shipped scenes plus a bad one) runs the static checks without importing Taichi."""
     bad = ROOT / "tests" / "_no_such_scene_.yaml"
-    code = ("import sys; from taichi_sph.cli import main; rc = main(['validate', *sys.argv[1:]]); "
+    code = ("import sys; from taichi_sph.app.cli import main; rc = main(['validate', *sys.argv[1:]]); "
             "bad = [m for m in sys.modules if m == 'taichi' or m.startswith('taichi.')]; "
             "assert not bad, bad; sys.exit(rc)")
     res = subprocess.run([sys.executable, "-c", code, *map(str, SHIPPED), str(bad)], capture_output=True,

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import yaml
 
-from taichi_sph.cli import main
-from taichi_sph.layouts import make_cloud
-from taichi_sph.cloud import Cloud
-from taichi_sph.operators import Operators
+from taichi_sph.app.cli import main
+from taichi_sph.core.layouts import make_cloud
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.operators.gradients import Operators
 
 SCENE = {"name": "small", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64", "seed": 3},
          "cloud": {"layout": "halton", "n": 400, "boundary_layers": 2},
@@ -61,7 +61,7 @@ def test_bad_scene_exits_2_naming_the_key(tmp_path, capsys):
 
 def test_validate_runs_without_taichi(tmp_path):
     path = write_scene(tmp_path, SCENE)
-    code = ("import sys; from taichi_sph.cli import main; rc = main(['validate', sys.argv[1]]); "
+    code = ("import sys; from taichi_sph.app.cli import main; rc = main(['validate', sys.argv[1]]); "
             "assert 'taichi' not in sys.modules, 'validate imported taichi'; sys.exit(rc)")
     res = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr

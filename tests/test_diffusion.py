@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from taichi_sph import diffusion as D
-from taichi_sph import solutions as U
-from taichi_sph import solvers as S
-from taichi_sph.cloud import Cloud
-from taichi_sph.kernels import SUPPORT
-from taichi_sph.layouts import auto_layers, make_cloud
-from taichi_sph.operators import Operators
+from taichi_sph.diffusion import laplacians as D
+from taichi_sph.diffusion import solutions as U
+from taichi_sph.diffusion import solvers as S
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.kernels import SUPPORT
+from taichi_sph.core.layouts import auto_layers, make_cloud
+from taichi_sph.operators.gradients import Operators
 
 UNIT2 = [[0.0, 0.0], [1.0, 1.0]]
 ROUND_OFF = 1e-11   # relative round-off of a K u or a direct solve on these small, well-conditioned (kappa < 1e4) systems
@@ -218,7 +218,7 @@ def test_amg_cg_agrees_with_direct(weak_900):
 @pytest.fixture(scope="module")
 def strong_relaxed():
     """The strong R1 system on 400 Halton nodes relaxed to max |grad^R1*1| <= 0.5 (all eigenvalues in Re > 0)."""
-    from taichi_sph.relax import relax_cloud
+    from taichi_sph.relax.relaxation import relax_cloud
 
     cloud, ops = _cloud("halton", 400)
     assert relax_cloud(cloud, ops, "r1", 0.5, norm="max", method="fire").converged
@@ -297,8 +297,8 @@ def test_not_converged_is_reported_not_raised(weak_900):
 @pytest.mark.parametrize("laplacian,solver", [("weak", "auto"), ("fatehi_manzari", "cg"), ("strong", "gmres")])
 def test_stage_metrics_and_outputs(tmp_path, laplacian, solver):
     """A tiny relaxed scene through the runner: DESIGN.md §6 keys, JSON-clean, image and fields written."""
-    from taichi_sph.runner import run_scene
-    from taichi_sph.scene import parse_scene
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
 
     scene = parse_scene({"name": "d", "cloud": {"layout": "halton", "n": 400},
                          "relax": {"gradient": "r1", "threshold": 0.5, "method": "fire"},
@@ -319,8 +319,8 @@ def test_stage_metrics_and_outputs(tmp_path, laplacian, solver):
 
 def test_stage_3d_slice_image(tmp_path):
     """A 3D run (512 Halton nodes, weak R1, raw cloud): metrics finite and the mid-plane image written."""
-    from taichi_sph.runner import run_scene
-    from taichi_sph.scene import parse_scene
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
 
     scene = parse_scene({"name": "d3", "dim": 3, "cloud": {"layout": "halton", "n": 512},
                          "diffusion": {"gradient": "r1", "laplacian": "weak", "solution": "quadratic"},
@@ -333,14 +333,14 @@ def test_stage_3d_slice_image(tmp_path):
 
 def test_scene_refuses_cg_for_strong():
     from taichi_sph.errors import SceneError
-    from taichi_sph.scene import parse_scene
+    from taichi_sph.app.scene import parse_scene
 
     with pytest.raises(SceneError, match="cg needs a symmetric"):
         parse_scene({"diffusion": {"laplacian": "strong", "solver": "cg"}})
 
 
 def _relaxed_errors(ns, threshold, gradient="r1", laplacian="weak"):
-    from taichi_sph.relax import relax_cloud
+    from taichi_sph.relax.relaxation import relax_cloud
 
     sol = U.solution("trig", 2)
     dx, err = [], []
@@ -375,7 +375,7 @@ def test_second_order_on_relaxed_halton(threshold):
 
 def test_study_orders_table_and_plots(tmp_path):
     """The convergence study on synthetic runs: exact power laws give their orders back; files are written."""
-    from taichi_sph.diffusion_study import diffusion_study
+    from taichi_sph.studies.diffusion import diffusion_study
 
     runs = []
     for grad, th, p in [("r1", None, 0.2), ("r1", 0.5, 2.0), ("class", 1.0, 1.0)]:

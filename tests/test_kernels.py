@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from taichi_sph import kernels, reference
+from taichi_sph import reference
+from taichi_sph.core import kernels
 
 NAMES = list(kernels.KERNEL_IDS)
 

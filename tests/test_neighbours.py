@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from taichi_sph.cloud import Cloud
+from taichi_sph.core.cloud import Cloud
 from taichi_sph.errors import CloudError
-from taichi_sph.layouts import CloudArrays, make_cloud
+from taichi_sph.core.layouts import CloudArrays, make_cloud
 
 
 def pair_sets(cloud: Cloud) -> tuple[set, set, np.ndarray]:

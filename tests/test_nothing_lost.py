@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from taichi_sph.cli import main
+from taichi_sph.app.cli import main
 
 SCENE = {"name": "lost", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64", "seed": 1},
          "cloud": {"layout": "halton", "n": 100, "boundary_layers": 2}, "stokes": {"gradients": ["class"]},
@@ -32,7 +32,7 @@ SCENE = {"name": "lost", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64"
 DRIVER = r"""
 import os, sys, time
 from pathlib import Path
-import taichi_sph.stages.stokes as stokes
+import taichi_sph.app.stages.stokes as stokes
 orig, calls = stokes.run, [0]
 def slow(ctx, cfg):
     calls[0] += 1
@@ -44,7 +44,7 @@ def slow(ctx, cfg):
         time.sleep(300)
     return orig(ctx, cfg)
 stokes.run = slow
-from taichi_sph.cli import main
+from taichi_sph.app.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -99,7 +99,7 @@ def wait_for(marker: Path, proc: subprocess.Popen, timeout: float = 180.0) -> No
 def test_exception_mid_run_keeps_earlier_output_and_records_the_failure(tmp_path, monkeypatch, capsys):
     out = tmp_path / "out"
     before = earlier_output(out)
-    import taichi_sph.stages.stokes as stokes
+    import taichi_sph.app.stages.stokes as stokes
 
     def boom(ctx, cfg):
         (ctx.folder / "partial.txt").write_text("written before the failure")
@@ -119,7 +119,7 @@ def test_exception_mid_run_keeps_earlier_output_and_records_the_failure(tmp_path
 def test_a_non_finite_result_is_never_written(tmp_path, monkeypatch, capsys):
     out = tmp_path / "out"
     before = earlier_output(out)
-    import taichi_sph.stages.stokes as stokes
+    import taichi_sph.app.stages.stokes as stokes
 
     monkeypatch.setattr(stokes, "run", lambda ctx, cfg: {"class": {"mean": math.nan, "rms": 1.0, "max": 1.0}})
     assert main(["run", str(write_scene(tmp_path, SCENE)), "--out", str(out), "--quiet"]) == 1
@@ -205,7 +205,7 @@ def test_interrupted_sweep_records_finished_runs_and_resume_reuses_them(tmp_path
     finished = {i: (staging / "runs" / f"{i:03d}" / "metrics.json") for i in (0, 1)}
     stamps = {i: (p.stat().st_mtime_ns, p.read_bytes()) for i, p in finished.items()}
 
-    import taichi_sph.runner as runner
+    import taichi_sph.app.runner as runner
 
     calls = []
     real = runner.run_single
@@ -221,7 +221,7 @@ def test_interrupted_sweep_records_finished_runs_and_resume_reuses_them(tmp_path
 
 
 def test_a_failing_study_keeps_the_runs_and_records_the_failure(tmp_path, monkeypatch, capsys):
-    from taichi_sph import studies
+    from taichi_sph.studies import registry as studies
 
     def broken(scene, runs, folder):
         raise RuntimeError("study exploded")

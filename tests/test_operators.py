@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from taichi_sph import reference
-from taichi_sph.cloud import Cloud
-from taichi_sph.kernels import SUPPORT
-from taichi_sph.layouts import CloudArrays, auto_layers, make_cloud
-from taichi_sph.operators import GRADIENTS, Operators, SingularBError
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.kernels import SUPPORT
+from taichi_sph.core.layouts import CloudArrays, auto_layers, make_cloud
+from taichi_sph.operators.gradients import GRADIENTS, Operators, SingularBError
 
 UNIT = [[0.0, 0.0], [1.0, 1.0]]
 
@@ -224,7 +224,7 @@ def test_singular_b_names_the_node():
 def test_cell_walk_matches_neighbour_table(dim, cells_per_radius):
     """dual_one and b_matrices walk the cell rows (no table); they equal the table-based kernels to round-off,
     also for nodes moved outside the grid built at construction (clamped cells) and with finer cells (reach 2)."""
-    from taichi_sph.operators import _b_matrices
+    from taichi_sph.operators.gradients import _b_matrices
 
     arrays = make_cloud("halton", dim, 300 if dim == 2 else 500, [[0.0] * dim, [1.0] * dim], layers=2, seed=8)
     cloud = Cloud(arrays, cells_per_radius=cells_per_radius)

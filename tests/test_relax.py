@@ -6,12 +6,12 @@ import time
 import numpy as np
 import pytest
 
-from taichi_sph.cloud import Cloud
+from taichi_sph.core.cloud import Cloud
 from taichi_sph.errors import RunError
-from taichi_sph.kernels import SUPPORT
-from taichi_sph.layouts import CloudArrays, auto_layers, load_cloud, make_cloud
-from taichi_sph.operators import Operators
-from taichi_sph.relax import relax_cloud
+from taichi_sph.core.kernels import SUPPORT
+from taichi_sph.core.layouts import CloudArrays, auto_layers, load_cloud, make_cloud
+from taichi_sph.operators.gradients import Operators
+from taichi_sph.relax.relaxation import relax_cloud
 
 UNIT2 = [[0.0, 0.0], [1.0, 1.0]]
 
@@ -46,8 +46,8 @@ def test_descent_never_increases_functional(gradient):
 @pytest.mark.parametrize("gradient", ["class", "r0", "r1"])
 def test_stage_reaches_threshold_and_saved_cloud_agrees(gradient, tmp_path):
     """400 Halton nodes reach max-norm 0.5; metrics.json's final value is the Stokes default of the saved cloud."""
-    from taichi_sph.runner import build_cloud, run_scene
-    from taichi_sph.scene import parse_scene
+    from taichi_sph.app.runner import build_cloud, run_scene
+    from taichi_sph.app.scene import parse_scene
 
     scene = parse_scene({"name": "r", "dim": 2, "runtime": {"arch": "cpu"},
                          "cloud": {"layout": "halton", "n": 400, "boundary_layers": 2},
@@ -168,7 +168,7 @@ def test_stagnation_stops_with_a_message():
 
 def test_skin_list_is_exact_until_nodes_move_half_the_skin():
     """Neighbours within R + skin: after moves of up to skin/2 with no rebuild, grad*1 equals that of an exact list."""
-    from taichi_sph.relax import _State
+    from taichi_sph.relax.relaxation import _State
 
     arrays = _halton()
     dx = arrays.dx
@@ -205,9 +205,9 @@ def test_bad_arguments():
 
 
 def test_cache_reuses_relaxed_cloud(tmp_path):
-    from taichi_sph.runner import run_scene
-    from taichi_sph.scene import parse_scene
-    from taichi_sph.stages.relax import cache_path
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+    from taichi_sph.app.stages.relax import cache_path
 
     data = {"name": "c", "dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 400},
             "relax": {"gradient": "class", "threshold": 0.5, "method": "fire", "cache": True,
@@ -234,8 +234,8 @@ def test_halton_2500_scene_three_orders_of_magnitude(tmp_path):
     """The issue's 'done': every gradient and method of scenes/relax_halton_2500.yaml cuts the mean norm 1000-fold."""
     from pathlib import Path
 
-    from taichi_sph.runner import run_scene
-    from taichi_sph.scene import load_scene
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import load_scene
 
     scene = load_scene(Path(__file__).parent.parent / "scenes" / "relax_halton_2500.yaml")
     scene.outputs.image = scene.outputs.plots = False

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import yaml
 
-from taichi_sph.cli import main
+from taichi_sph.app.cli import main
 from taichi_sph.errors import SceneError
-from taichi_sph.scene import FitConfig, expand_sweep, parse_scene
-from taichi_sph.sweep import compute_fits, fit_power_law
+from taichi_sph.app.scene import FitConfig, expand_sweep, parse_scene
+from taichi_sph.app.sweep import compute_fits, fit_power_law
 
 
 def test_product_and_zipped_keys():

@@ -17,7 +17,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
-from taichi_sph.layouts import CloudArrays, make_cloud  # noqa: E402
+from taichi_sph.core.layouts import CloudArrays, make_cloud  # noqa: E402
 
 UNIT = np.array([[0.0, 0.0], [1.0, 1.0]])
 DUPLICATE_OF = 7          # duplicates.npz: a copy of (moving) node 7 appended as the last node

@@ -7,12 +7,12 @@ import time
 
 import numpy as np
 
-from ..errors import RunError, SceneError
+from taichi_sph.errors import RunError, SceneError
 
 
 def settings_of(cfg, seed: int = 0, **override):
     """AdvectSettings from the scene's AdvectConfig (``override`` replaces fields, e.g. for a reference run)."""
-    from ..advect import AdvectSettings
+    from taichi_sph.advect.advection import AdvectSettings
 
     kw = dict(velocity=cfg.velocity.name, amplitude=cfg.velocity.amplitude, reverse_at=cfg.velocity.reverse_at,
               t_end=cfg.t_end, gamma=cfg.gamma, gradient=cfg.gradient, integrator=cfg.integrator,
@@ -24,7 +24,7 @@ def settings_of(cfg, seed: int = 0, **override):
 
 
 def _advection(ctx, cfg, **override):
-    from ..advect import Advection
+    from taichi_sph.advect.advection import Advection
 
     try:
         return Advection(ctx.cloud, ctx.ops, settings_of(cfg, ctx.scene.runtime.seed, **override))
@@ -49,7 +49,7 @@ def time_average(series: list, t_end: float, window=(0.1, 0.9)) -> float:
 
 def run(ctx, cfg) -> dict:
     """Advect the cloud; metrics as DESIGN.md §6 ``advect``, frames/GIF/plots as the outputs ask."""
-    from ..render import advect_frame, advect_strip, plot_stokes_series, write_gif
+    from taichi_sph.viz.render import advect_frame, advect_strip, plot_stokes_series, write_gif
 
     cloud, out = ctx.cloud, ctx.outputs
     x_initial = cloud.positions()
@@ -167,7 +167,7 @@ def run(ctx, cfg) -> dict:
         advect_strip(panels, fixed, colour, ctx.folder / "advect.png", limits,
                      f"{ctx.scene.name}: coloured by initial y, gamma = {cfg.gamma:g}")
     if out.fields:
-        from ..output import save_fields
+        from taichi_sph.app.output import save_fields
 
         save_fields(ctx.folder, x=x_final, x_initial=x_initial, fixed=fixed, volume=cloud.arrays.volume)
     return result

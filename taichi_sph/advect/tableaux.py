@@ -2,7 +2,7 @@
 
 NumPy only (no Taichi): Butcher tableaux of the explicit Runge-Kutta pairs, the real stability
 boundaries that bound the ALE step, and the Runge-Kutta-Chebyshev (RKC) coefficients. The device
-side (stages, rebuilds, grad*1) is in :mod:`taichi_sph.advect`.
+side (stages, rebuilds, grad*1) is in :mod:`taichi_sph.advect.advection`.
 
 The ALE term is stiff: its Jacobian (a multiple of the Hessian of the functional of eq. 19 for
 ``class``) has real negative eigenvalues down to -rho with rho ~ 3.0-3.5 gamma/h^2. An explicit

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from ..errors import RunError
+from taichi_sph.errors import RunError
 
 MID_SLICE = 0.5   # 3D images show the nodes within dx/2 of the mid-plane z = (lo + hi)/2
 
@@ -29,9 +29,9 @@ def _first_bad(values: np.ndarray) -> int:
 
 def run(ctx, cfg) -> dict:
     """Assemble, solve, measure (DESIGN.md §6 ``diffusion``); solution/error image and fields on request."""
-    from ..diffusion import assemble
-    from ..solutions import errors, solution
-    from ..solvers import solve
+    from taichi_sph.diffusion.laplacians import assemble
+    from taichi_sph.diffusion.solutions import errors, solution
+    from taichi_sph.diffusion.solvers import solve
 
     cloud, ops = ctx.cloud, ctx.ops
     arrays = cloud.arrays
@@ -70,7 +70,7 @@ def run(ctx, cfg) -> dict:
             f"{info['iterations']} iterations, residual {info['residual']:.2e}, {info['time']:.2f} s")
 
     if ctx.outputs.image:
-        from ..render import plot_solution_error
+        from taichi_sph.viz.render import plot_solution_error
 
         show = np.ones(len(x), bool)
         if cloud.dim == 3:
@@ -81,7 +81,7 @@ def run(ctx, cfg) -> dict:
                                   f"solution, relative L2 error {err['l2']:.3g}"
                                   + (" (slice z = mid)" if cloud.dim == 3 else ""))
     if ctx.outputs.fields:
-        from ..output import save_fields
+        from taichi_sph.app.output import save_fields
 
         save_fields(ctx.folder, x=x, fixed=fixed, volume=arrays.volume, u=u, u_exact=u_exact, error=u - u_exact,
                     source=source)

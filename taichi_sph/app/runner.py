@@ -14,10 +14,10 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from . import __version__
-from .errors import CloudError, RunError, SceneError
-from .output import RunFolder, write_json
-from .scene import STAGES, Scene, expand_sweep, raw_of
+from taichi_sph import __version__
+from taichi_sph.errors import CloudError, RunError, SceneError
+from taichi_sph.app.output import RunFolder, write_json
+from taichi_sph.app.scene import STAGES, Scene, expand_sweep, raw_of
 
 
 class Interrupted(KeyboardInterrupt):
@@ -77,8 +77,8 @@ def versions() -> dict:
 
 def build_cloud(scene: Scene):
     """The host cloud of a scene (generated or loaded); auto layers cover the support of every gradient used."""
-    from .kernels import SUPPORT
-    from .layouts import auto_layers, lattice, load_cloud, make_cloud
+    from taichi_sph.core.kernels import SUPPORT
+    from taichi_sph.core.layouts import auto_layers, lattice, load_cloud, make_cloud
 
     c = scene.cloud
     domain = c.domain if c.domain is not None else [[0.0] * scene.dim, [1.0] * scene.dim]
@@ -98,14 +98,14 @@ def build_cloud(scene: Scene):
 
 
 def _stage_module(name: str):
-    return importlib.import_module(f"taichi_sph.stages.{name}")
+    return importlib.import_module(f"taichi_sph.app.stages.{name}")
 
 
 def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
     """Build the cloud on the device and make every check that needs it, before any stage computes (exit 2)."""
-    from .cloud import Cloud
-    from .layouts import check_cloud
-    from .operators import Operators
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.core.layouts import check_cloud
+    from taichi_sph.operators.gradients import Operators
 
     arrays = build_cloud(scene)
     check_cloud(arrays)
@@ -149,7 +149,7 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
                 raise RunError(f"{name}: {exc}") from exc
             metrics["timings"][name] = time.perf_counter() - t0
         if scene.outputs.vtk:
-            from .output import write_vtk
+            from taichi_sph.app.output import write_vtk
 
             write_vtk(folder, ctx.cloud.positions(), ctx.cloud.arrays.fixed, ctx.cloud.arrays.volume)
         metrics["timings"]["total"] = time.perf_counter() - t_total
@@ -186,12 +186,12 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     Raises SceneError (bad scene or cloud: nothing computed), RunError or another exception (failure
     during the run); in both cases the previous contents of ``out`` are untouched.
     """
-    from . import runtime
-    from .report import write_report
+    from taichi_sph import runtime
+    from taichi_sph.app.report import write_report
 
     dest = Path(out) if out is not None else Path("outputs") / scene.name
     if scene.study:   # an unknown study is a bad scene: refuse it now, not after every run of the sweep
-        from .studies import STUDIES, _load_studies
+        from taichi_sph.studies.registry import STUDIES, _load_studies
 
         _load_studies()
         if scene.study not in STUDIES:
@@ -215,7 +215,7 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     metrics = None
     try:
         if scene.sweep:
-            from .sweep import run_sweep
+            from taichi_sph.app.sweep import run_sweep
 
             metrics = run_sweep(scene, run.path, info, resume=resume, quiet=quiet)
         else:

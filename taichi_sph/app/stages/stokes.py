@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import RunError
-from ..operators import stokes_stats
-from ..output import save_fields
-from ..render import plot_cloud_panels
+from taichi_sph.errors import RunError
+from taichi_sph.operators.gradients import stokes_stats
+from taichi_sph.app.output import save_fields
+from taichi_sph.viz.render import plot_cloud_panels
 
 
 def run(ctx, cfg) -> dict:

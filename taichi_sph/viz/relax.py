@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .render import draw_cloud, save_figure  # noqa: E402
+from taichi_sph.viz.render import draw_cloud, save_figure  # noqa: E402
 
 
 def plot_relax_cloud(x: np.ndarray, fixed: np.ndarray, stokes: np.ndarray, path: str | Path, title: str) -> Path:

@@ -28,9 +28,9 @@ import numpy as np
 import scipy.sparse as sp
 import taichi as ti
 
-from .errors import CloudError
-from .kernels import grad_w
-from .operators import CLASS, Operators, _coefficients, gradient_id
+from taichi_sph.errors import CloudError
+from taichi_sph.core.kernels import grad_w
+from taichi_sph.operators.gradients import CLASS, Operators, _coefficients, gradient_id
 
 LAPLACIANS = ("weak", "fatehi_manzari", "strong")
 SYMMETRIC = {"weak": True, "fatehi_manzari": True, "strong": False}
@@ -366,7 +366,7 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
     split into chunks that run in parallel, each one row after the other with its own marker window
     (Gustavson's sparse product, on the coefficient table of the neighbour lists).
     """
-    from . import runtime
+    from taichi_sph import runtime
 
     times = {}
     t0 = time.perf_counter()

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from .errors import SceneError
+from taichi_sph.errors import SceneError
 
 STUDIES: dict[str, Callable] = {}
 
@@ -22,7 +22,7 @@ def study(name: str):
     return deco
 
 
-STUDY_MODULES = ["taichi_sph.advect_study", "taichi_sph.diffusion_study"]   # modules that register studies (imported on first use)
+STUDY_MODULES = ["taichi_sph.studies.advect", "taichi_sph.studies.diffusion"]   # modules that register studies (imported on first use)
 
 
 def _load_studies() -> None:

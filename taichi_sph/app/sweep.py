@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError
-from .output import write_json
-from .scene import FitConfig, Scene, expand_sweep
+from taichi_sph.errors import SceneError
+from taichi_sph.app.output import write_json
+from taichi_sph.app.scene import FitConfig, Scene, expand_sweep
 
 
 def lookup(metrics: dict, params: dict, path: str):
@@ -94,11 +94,11 @@ def run_sweep(scene: Scene, folder: Path, info: dict, resume: bool = False, quie
                    "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
                    "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs)}
         if scene.study:
-            from .studies import run_study
+            from taichi_sph.studies.registry import run_study
 
             metrics["study"] = run_study(scene.study, scene, runs, folder)
     except BaseException as exc:   # Ctrl-C, SIGTERM, a failing study: the staging folder says so, lists what finished
-        from .runner import _describe, _safe_write
+        from taichi_sph.app.runner import _describe, _safe_write
 
         where = f" at run {len(runs) + 1}/{len(combos)}" if len(runs) < len(combos) else " after the runs"
         _safe_write(folder / "metrics.json", {
@@ -112,7 +112,7 @@ def run_sweep(scene: Scene, folder: Path, info: dict, resume: bool = False, quie
 def _run_all(scene: Scene, combos: list, folder: Path, info: dict, resume: bool, quiet: bool, runs: list,
              failures: list) -> None:
     """The loop of :func:`run_sweep`: appends each run's metrics to ``runs`` (failures also to ``failures``)."""
-    from .runner import run_single
+    from taichi_sph.app.runner import run_single
 
     for index, (params, sub) in enumerate(combos):
         run_dir = folder / "runs" / f"{index:03d}"
@@ -139,7 +139,7 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, resume: bool,
             m = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "timings": m.get("timings"),
                  "params": params, "folder": m["folder"]}
             write_json(done, m)
-        from .report import write_report
+        from taichi_sph.app.report import write_report
 
         write_report(run_dir, m)
         runs.append(m)

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .solutions import fit_order
-from .studies import study
+from taichi_sph.diffusion.solutions import fit_order
+from taichi_sph.studies.registry import study
 
 PAPER_ORDERS = {("weak", "r1", 1.0): 2.03, ("weak", "r1", 0.5): 2.08, ("weak", "r1", 0.3): 2.10}
 FIGURE = {"class": 7, "r0": 8, "r1": 9}          # the paper's figure for each gradient (weak Laplacian)
@@ -150,7 +150,7 @@ def write_csv(rows: list[dict], path: Path) -> Path:
 
 def plots(rows: list[dict], orders: list[dict], folder: Path) -> list[str]:
     """Error against dx per (Laplacian, gradient), one curve per threshold; the work-precision plot."""
-    from .render import plot_convergence, plot_work_precision
+    from taichi_sph.viz.render import plot_convergence, plot_work_precision
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RunError
+from taichi_sph.errors import RunError
 
 CLOUD_FILE = "relaxed_cloud.npz"
 CACHE_VERSION = 2   # bump when the algorithm changes what a cached cloud would be
@@ -55,7 +55,7 @@ def _load_cached(path: Path, cloud):
     meta = path.with_suffix(".json")
     if not (path.is_file() and meta.is_file()):
         return None
-    from ..layouts import load_cloud
+    from taichi_sph.core.layouts import load_cloud
 
     try:
         arrays = load_cloud(path)
@@ -76,8 +76,8 @@ def _stokes_norms(ops, gradient: str) -> np.ndarray:
 
 def run(ctx, cfg) -> dict:
     """Relax ctx.cloud in place (DESIGN.md §6 ``relax`` keys); later stages see the relaxed cloud."""
-    from ..output import write_json
-    from ..relax import relax_cloud
+    from taichi_sph.app.output import write_json
+    from taichi_sph.relax.relaxation import relax_cloud
 
     cloud, ops = ctx.cloud, ctx.ops
     if cfg.threshold is None:
@@ -132,7 +132,7 @@ def run(ctx, cfg) -> dict:
     metrics["cloud_file"] = CLOUD_FILE
 
     if want_image or ctx.outputs.plots:
-        from ..plots_relax import plot_relax_cloud, plot_relax_history
+        from taichi_sph.viz.relax import plot_relax_cloud, plot_relax_history
 
         name = ctx.scene.name
         if want_image:

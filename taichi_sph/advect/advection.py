@@ -1,12 +1,12 @@
 """Advection of a cloud with the ALE correction: dx_i/dt = v(x_i) - gamma grad*_i 1 (paper eq. 23-24).
 
-Moving nodes follow the prescribed velocity v (``taichi_sph.velocity``) minus the ALE velocity
+Moving nodes follow the prescribed velocity v (``taichi_sph.advect.velocity``) minus the ALE velocity
 c_i = gamma grad*_i 1 of the chosen dual gradient; fixed nodes never move. Every right-hand-side
 evaluation with gamma > 0 rebuilds the neighbour list and evaluates grad*1 in Taichi kernels on
 the device; only scalars (error norms, checks, Stokes statistics) come back to the host per step,
 and positions only for output frames.
 
-Integrators (coefficients in :mod:`taichi_sph.integrators`): ``rk4`` (fixed step), ``dopri5``
+Integrators (coefficients in :mod:`taichi_sph.advect.tableaux`): ``rk4`` (fixed step), ``dopri5``
 (adaptive Dormand-Prince 5(4)), ``rkc`` (stabilised explicit Runge-Kutta-Chebyshev, stages from an
 estimated spectral radius, adaptive or fixed step). The spectral radius rho of the Jacobian of the
 right-hand side is estimated by power iteration on Jacobian-vector products taken by finite
@@ -22,10 +22,10 @@ from typing import Callable, Optional
 import numpy as np
 import taichi as ti
 
-from . import integrators as itg
-from . import velocity as vel
-from .errors import CloudError, RunError, StabilityError
-from .operators import GRADIENTS
+from taichi_sph.advect import tableaux as itg
+from taichi_sph.advect import velocity as vel
+from taichi_sph.errors import CloudError, RunError, StabilityError
+from taichi_sph.operators.gradients import GRADIENTS
 
 RHO_MARGIN = 1.5          # rho grows from ~3.0 gamma/h^2 (lattice) to ~4.2 gamma/h^2 (measured on advected clouds)
 SPECTRAL_EVERY = 25       # steps between warm-started re-estimates of rho (rkc; and the rk4/dopri5 monitor)

@@ -18,9 +18,9 @@ import numpy as np
 import scipy.sparse as sp
 import taichi as ti
 
-from .cloud import Cloud, _centre, _row
-from .kernels import grad_w, shape_dq_over_q, w
-from .layouts import CloudError
+from taichi_sph.core.cloud import Cloud, _centre, _row
+from taichi_sph.core.kernels import grad_w, shape_dq_over_q, w
+from taichi_sph.core.layouts import CloudError
 
 GRADIENTS = ("class", "r0", "r1")
 CLASS, R0, R1 = 0, 1, 2

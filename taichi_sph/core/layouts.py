@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CloudError
+from taichi_sph.errors import CloudError
 
 LAYOUTS = ("cartesian", "halton", "jittered", "random", "file")
 

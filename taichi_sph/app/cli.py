@@ -29,8 +29,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     args = _parser().parse_args(argv)
-    from .errors import SceneError
-    from .scene import load_scene
+    from taichi_sph.errors import SceneError
+    from taichi_sph.app.scene import load_scene
 
     if args.command == "validate":
         status = 0
@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     except SceneError as exc:
         print(f"error: {args.scene}: {exc}", file=sys.stderr)
         return 2
-    from .runner import run_scene
+    from taichi_sph.app.runner import run_scene
 
     try:
         metrics = run_scene(scene, out=args.out, arch=args.arch, precision=args.precision, resume=args.resume,

@@ -15,9 +15,9 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import runtime
-from .kernels import SUPPORT, kernel_id, sigma
-from .layouts import CloudArrays, CloudError
+from taichi_sph import runtime
+from taichi_sph.core.kernels import SUPPORT, kernel_id, sigma
+from taichi_sph.core.layouts import CloudArrays, CloudError
 
 MAX_NEIGHBOUR_BYTES = 4 * 2**30   # refuse a neighbour table bigger than this (h so large it is O(N^2))
 MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per node (expected) than this

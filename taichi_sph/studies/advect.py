@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .studies import study
-from .sweep import fit_power_law
+from taichi_sph.studies.registry import study
+from taichi_sph.app.sweep import fit_power_law
 
 
 def _rows(runs: list[dict]) -> list[dict]:
@@ -56,7 +56,7 @@ def _family_fits(rows, key, group, var):
 @study("gamma_sweep")
 def gamma_sweep(scene, runs: list[dict], folder: Path) -> dict:
     """Figures 18-20: averaged mean Stokes default against h (per gamma) and against gamma (per N), fits."""
-    from .render import plot_loglog_families
+    from taichi_sph.viz.render import plot_loglog_families
 
     rows = _rows(runs)
     out: dict = {"table": rows, "fits": {}}

@@ -1,0 +1,1 @@
+"""The application: scene models, the runner, stages, outputs, reports and the command line."""

@@ -1,0 +1,175 @@
+"""The one defaults tree: every scene section as a typed pydantic model with its defaults (docs/scenes.md).
+
+Methods take their section (``RelaxConfig``, ``AdvectConfig``, ...) as it is; no default is declared
+anywhere else. No Taichi here: ``taichi-sph validate`` and the scene parser import this module alone.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+Gradient = Literal["class", "r0", "r1"]
+STAGES = ("relax", "stokes", "diffusion", "advect")   # the order in which present stages run
+
+
+class Section(BaseModel):
+    # allow_inf_nan=False: inf/nan are refused for every float key (a NaN must never enter a run)
+    model_config = ConfigDict(extra="forbid", validate_default=True, allow_inf_nan=False)
+
+
+class RuntimeConfig(Section):
+    arch: Literal["auto", "cpu", "cuda", "vulkan"] = "auto"   # auto: a GPU if there is one, else the CPU
+    precision: Literal["f32", "f64"] = "f64"                  # real type of every Taichi array
+    seed: int = 0                                             # seeds cloud generation and Taichi's RNG
+
+
+class CloudConfig(Section):
+    layout: Literal["cartesian", "halton", "jittered", "random", "file"] = "halton"
+    n: Optional[int] = Field(None, ge=1)            # interior nodes (cartesian: nearest full lattice); default 2500
+    boundary_layers: Union[Literal["auto"], int] = 2   # fixed lattice layers around the domain, or auto
+    domain: Optional[list[list[float]]] = None      # [[lo...], [hi...]]; default the unit box
+    path: Optional[str] = None                      # layout: file -> .npz with x, volume, fixed (domain optional)
+    scramble: bool = True                           # halton: scrambled (seeded) or the plain sequence
+    jitter: float = Field(0.5, ge=0.0, le=1.0)      # jittered: displacement amplitude, in lattice spacings
+
+    @field_validator("boundary_layers")
+    @classmethod
+    def _layers(cls, v):
+        if isinstance(v, int) and not isinstance(v, bool) and v < 0:
+            raise ValueError("expected a non-negative number of layers or 'auto'")
+        return v
+
+    @model_validator(mode="after")
+    def _file(self):
+        if self.layout == "file":
+            if not self.path:
+                raise ValueError("cloud.path: required for layout: file (an .npz with x, volume, fixed); got none")
+            for key in ("n", "boundary_layers"):
+                if key in self.model_fields_set:
+                    raise ValueError(f"cloud.{key}: set by the file for layout: file (got {getattr(self, key)!r}); "
+                                     "remove it")
+        elif self.path is not None:
+            raise ValueError(f"cloud.path: only used with layout: file (got {self.path!r} with layout: {self.layout})")
+        return self
+
+
+class KernelConfig(Section):
+    name: Literal["wendland_c2", "cubic_spline", "quintic_spline"] = "wendland_c2"
+    h_factor: float = Field(1.2, gt=0.0)            # h = h_factor * dx, dx = (|domain| / n_interior)^(1/d)
+    h: Optional[float] = Field(None, gt=0.0)        # an absolute smoothing length (overrides h_factor)
+
+
+class RelaxConfig(Section):
+    gradient: Gradient = "class"                    # whose dual grad*1 is driven down
+    threshold: Optional[float] = Field(1.0, ge=0.0)   # stop when norm(|grad*1|) <= threshold; null skips the stage
+    norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
+    max_iterations: int = Field(20000, ge=0)
+    method: Literal["descent", "fire"] = "descent"  # the paper's gradient descent, or an accelerated method
+    step: Union[Literal["auto"], float] = "auto"    # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
+    history_every: int = Field(1, ge=1)             # record the history every this many iterations (and the last)
+    max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx
+    skin: Optional[float] = Field(None, ge=0.0)     # neighbour-list skin in dx (null: max(0.3, 2 max_move); 0: none)
+    patience: int = Field(2000, ge=1)               # stop after max(patience, iterations/4) iterations, no 1% gain
+    cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
+    cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the cwd)
+
+    @field_validator("step")
+    @classmethod
+    def _step(cls, v):
+        if not isinstance(v, str) and not v > 0:
+            raise ValueError("expected 'auto' or a positive number")
+        return v
+
+
+class StokesConfig(Section):
+    gradients: list[Gradient] = Field(default_factory=lambda: ["class", "r0", "r1"], min_length=1)
+
+
+class DiffusionConfig(Section):
+    gradient: Gradient = "r1"                       # the gradient of the weak (eq. 16) or strong (eq. 13) Laplacian
+    laplacian: Literal["weak", "fatehi_manzari", "strong"] = "weak"   # fatehi_manzari (eq. 17) uses no gradient
+    solution: Literal["linear", "quadratic", "trig"] = "trig"         # manufactured u* (taichi_sph.diffusion.solutions)
+    solver: Literal["auto", "direct", "cg", "gmres", "bicgstab"] = "auto"   # auto: direct up to 25000 unknowns
+    #                                                 (strong: 1e5), else AMG-preconditioned CG (or GMRES: strong)
+    tol: float = Field(1e-10, gt=0.0, lt=1.0)       # relative residual of the iterative solvers
+    maxiter: int = Field(2000, ge=1)                # iteration cap of the iterative solvers (not converged: reported)
+    preconditioner: Literal["amg", "amg64", "none"] = "amg"   # one V-cycle of smoothed-aggregation AMG (pyamg) per
+    #                                                 iteration, hierarchy in float32 (amg64: float64)
+
+    @model_validator(mode="after")
+    def _solver(self):
+        if self.laplacian == "strong" and self.solver == "cg":
+            raise ValueError("diffusion.solver: cg needs a symmetric matrix and the strong Laplacian is not; "
+                             "use gmres, bicgstab, direct or auto")
+        return self
+
+
+class VelocityConfig(Section):
+    name: str = "taylor_green"                      # a field of taichi_sph.advect.velocity.FIELDS (checked at run start)
+    amplitude: float = 1.0                          # U
+    reverse_at: Optional[float] = Field(50.0, gt=0.0)   # the velocity changes sign after this time; null: never
+
+
+class ReferenceRunConfig(Section):
+    integrator: Literal["rk4", "dopri5", "rkc"] = "rk4"   # the reference run's integrator (same cloud, same t_end)
+    dt: Union[Literal["auto"], float] = "auto"      # its step (rk4/rkc fixed; dopri5 first step); auto: dt auto / 10
+    tol: float = Field(1e-9, gt=0.0)                # its tolerance (adaptive), in units of dx
+
+    @field_validator("dt")
+    @classmethod
+    def _dt(cls, v):
+        if not isinstance(v, str) and not v > 0:
+            raise ValueError("expected 'auto' or a positive number")
+        return v
+
+
+class AdvectConfig(Section):
+    velocity: VelocityConfig = Field(default_factory=VelocityConfig)
+    t_end: float = Field(100.0, gt=0.0)
+    gamma: float = Field(0.0, ge=0.0)               # ALE coefficient of eq. 24
+    gradient: Gradient = "class"                    # the dual gradient in c = gamma grad*1
+    integrator: Literal["rk4", "dopri5", "rkc"] = "rk4"   # rk4 fixed step; dopri5 adaptive 5(4); rkc stabilised (stiff)
+    dt: Union[Literal["auto"], float] = "auto"      # auto: from the CFL and ALE stability bounds; rk4/rkc: fixed step
+    cfl: float = Field(0.25, gt=0.0)                # dt auto: dt <= cfl h / max|v|
+    safety: float = Field(0.9, gt=0.0, le=1.0)      # dt auto: this fraction of the integrator's stability bound
+    tol: float = Field(1e-6, gt=0.0)                # dopri5/rkc with dt auto: max local position error per step, in dx
+    stability_check: bool = True                    # refuse a fixed dt beyond the bound (false: run and detect blow-up)
+    stokes_gradients: list[Gradient] = Field(default_factory=list)   # also sample these (figure 19: [r1])
+    frames_every: float = Field(0.5, ge=0.0)        # time between frames (outputs.frames / gif); 0 = none
+    stokes_every: float = Field(0.5, gt=0.0)        # time between samples of the Stokes default
+    average_window: list[float] = Field(default_factory=lambda: [0.1, 0.9], min_length=2, max_length=2)
+    #                                                 stokes_time_average over t in [a, b] * t_end
+    gif_fps: float = Field(12.0, gt=0.0)            # frames per second of the GIF
+    reference: Optional[ReferenceRunConfig] = None  # a small-step run of the same cloud: position_error at t_end
+
+    @field_validator("dt")
+    @classmethod
+    def _dt(cls, v):
+        if not isinstance(v, str) and not v > 0:
+            raise ValueError("expected 'auto' or a positive number")
+        return v
+
+    @field_validator("average_window")
+    @classmethod
+    def _window(cls, v):
+        if not 0.0 <= v[0] < v[1] <= 1.0:
+            raise ValueError("expected [a, b] with 0 <= a < b <= 1 (fractions of t_end)")
+        return v
+
+
+class OutputsConfig(Section):
+    image: bool = True     # PNG of the cloud coloured by the Stokes default (and each stage's images)
+    plots: bool = True     # plots/*.png (histories, series, studies)
+    frames: bool = False   # frames/*.png of an advection
+    gif: bool = False      # an animated GIF of the frames
+    fields: bool = False   # fields.npz: positions and per-node results
+    vtk: bool = False      # cloud.vtu (meshio): final positions, fixed flags, volumes and the saved per-node fields
+
+
+class FitConfig(Section):
+    name: str                                       # what is fitted, e.g. "order"
+    y: str                                          # dotted path in each run's metrics, e.g. diffusion.error_l2
+    x: Union[str, list[str]]                        # one or several dotted paths (log y = sum_k a_k log x_k + c)
+    by: list[str] = Field(default_factory=list)     # sweep keys that split the runs into groups

@@ -1,0 +1,1 @@
+"""Post-processing of sweeps: power-law fits, the diffusion convergence and the advection gamma-h studies."""

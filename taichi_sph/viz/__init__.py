@@ -1,0 +1,1 @@
+"""Offscreen images, plots and frames (matplotlib Agg, imageio)."""
