@@ -10,6 +10,7 @@ import scipy.sparse as sp
 from taichi_sph.diffusion import laplacians as D
 from taichi_sph.diffusion import solutions as U
 from taichi_sph.diffusion import solvers as S
+from taichi_sph.studies.fits import fit_order
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.kernels import SUPPORT
 from taichi_sph.core.layouts import auto_layers, make_cloud
@@ -64,9 +65,9 @@ def test_errors_and_fit_order():
     assert err["l2"] == pytest.approx(np.sqrt(0.01 + 2 * 0.04) / np.sqrt(1 + 4 + 8), rel=1e-14)
     assert err["max"] == pytest.approx(0.2 / 2.0, rel=1e-14)
     dx = np.array([0.1, 0.05, 0.02, 0.01])
-    assert U.fit_order(dx, 3.0 * dx**2.07) == pytest.approx(2.07, abs=1e-12)
+    assert fit_order(dx, 3.0 * dx**2.07) == pytest.approx(2.07, abs=1e-12)
     with pytest.raises(ValueError):
-        U.fit_order([0.1], [1.0])
+        fit_order([0.1], [1.0])
 
 
 # ------------------------------------------------------------------------------------------ matrices
@@ -360,7 +361,7 @@ def test_second_order_on_relaxed_halton_fast():
     """Weak R1 on Halton clouds relaxed to max |grad^R1*1| <= 0.5: order >= 1.8 over N = 1600..10000
     (measured 2.1 here; 2.07 over 1600..22500; the paper's 2.08), and 100 times below the raw cloud's error."""
     dx, err = _relaxed_errors([1600, 4900, 10000], 0.5)
-    assert U.fit_order(dx, err) >= 1.8
+    assert fit_order(dx, err) >= 1.8
     assert err[-1] < 3e-3
 
 
@@ -370,7 +371,7 @@ def test_second_order_on_relaxed_halton(threshold):
     """The paper's three last curves of figure 9 (Stokes default 1, 0.5, 0.3): orders 2.03, 2.08, 2.10 there;
     2.19, 2.07, 1.97 measured here over N = 1600..22500."""
     dx, err = _relaxed_errors([1600, 4900, 10000, 22500], threshold)
-    assert U.fit_order(dx, err) >= 1.8
+    assert fit_order(dx, err) >= 1.8
 
 
 def test_study_orders_table_and_plots(tmp_path):

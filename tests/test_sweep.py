@@ -9,7 +9,8 @@ import yaml
 from taichi_sph.app.cli import main
 from taichi_sph.errors import SceneError
 from taichi_sph.app.scene import FitConfig, expand_sweep, parse_scene
-from taichi_sph.app.sweep import compute_fits, fit_power_law
+from taichi_sph.app.sweep import compute_fits
+from taichi_sph.studies.fits import fit_power_law
 
 
 def test_product_and_zipped_keys():

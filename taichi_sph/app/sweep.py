@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from taichi_sph.errors import SceneError
+from taichi_sph.studies.fits import fit_power_law
 from taichi_sph.app.output import write_json
 from taichi_sph.app.scene import FitConfig, Scene, expand_sweep
 
@@ -27,14 +28,6 @@ def lookup(metrics: dict, params: dict, path: str):
             return None
         node = node[part]
     return node
-
-
-def fit_power_law(xs: np.ndarray, y: np.ndarray) -> tuple[list[float], float]:
-    """Least squares of log y = sum_k a_k log x_k + c; returns (exponents a, c)."""
-    xs = np.atleast_2d(np.asarray(xs, float))
-    design = np.column_stack([np.log(xs.T), np.ones(xs.shape[1])])
-    coef, *_ = np.linalg.lstsq(design, np.log(np.asarray(y, float)), rcond=None)
-    return [float(a) for a in coef[:-1]], float(coef[-1])
 
 
 def compute_fits(fits: list[FitConfig], runs: list[dict]) -> list[dict]:

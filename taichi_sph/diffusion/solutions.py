@@ -96,13 +96,3 @@ def errors(u: np.ndarray, u_exact: np.ndarray, volume: np.ndarray, interior: np.
     umax = float(np.max(np.abs(ue))) if ue.size else 0.0
     return {"l2": l2_abs / norm if norm > 0 else l2_abs, "max": max_abs / umax if umax > 0 else max_abs,
             "l2_abs": l2_abs, "max_abs": max_abs}
-
-
-def fit_order(dx, err) -> float:
-    """Least-squares slope of log(err) against log(dx): the observed order of convergence."""
-    dx, err = np.asarray(dx, float), np.asarray(err, float)
-    keep = np.isfinite(dx) & np.isfinite(err) & (dx > 0) & (err > 0)
-    if np.count_nonzero(keep) < 2 or np.ptp(dx[keep]) == 0:
-        raise ValueError("fit_order: needs at least two distinct positive spacings with positive errors")
-    slope, _ = np.polyfit(np.log(dx[keep]), np.log(err[keep]), 1)
-    return float(slope)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from taichi_sph.studies.registry import study
-from taichi_sph.app.sweep import fit_power_law
+from taichi_sph.studies.fits import fit_power_law
 
 
 def _rows(runs: list[dict]) -> list[dict]:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_sph.diffusion.solutions import fit_order
+from taichi_sph.studies.fits import fit_order
 from taichi_sph.studies.registry import study
 
 PAPER_ORDERS = {("weak", "r1", 1.0): 2.03, ("weak", "r1", 0.5): 2.08, ("weak", "r1", 0.3): 2.10}
