@@ -1,0 +1,290 @@
+"""Clouds made elsewhere: readers by file extension (docs/domains.md, "Clouds from elsewhere"). NumPy only.
+
+Every reader returns an :class:`ImportedCloud`: positions, and the volumes and fixed flags when the
+file has them. ``.npz`` is either the package's own file (``x, volume, fixed[, domain]``) or PySPH's
+``dump`` (pickled dictionaries: read with :class:`RestrictedUnpickler`, which admits dicts, lists,
+strings, numbers and arrays, nothing else); ``.csv/.txt/.xyz`` are text with a header naming the
+columns; ``.vtu/.vtk/.ply`` go through meshio; ``.hdf5/.h5`` are PySPH's HDF5 dumps (h5py). Any
+file that cannot be read raises CloudError "cannot read PATH as a cloud: expected ...".
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import pickle
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from taichi_sph.errors import CloudError
+
+TRUE_WORDS = {"true", "t", "yes", "y"}
+FALSE_WORDS = {"false", "f", "no", "n"}
+PYSPH_KEYS = {"version", "particles", "solver_data"}   # what PySPH's NumpyOutput writes (version 2)
+OWN_KEYS = {"x", "volume", "fixed"}                    # what CloudArrays.save writes (plus domain)
+
+
+@dataclass
+class ImportedCloud:
+    """A cloud as a file holds it: x (N, d); volume (N,) and fixed (N,) bool when present; domain (2, d) if stored."""
+
+    x: np.ndarray
+    volume: np.ndarray | None = None
+    fixed: np.ndarray | None = None
+    domain: np.ndarray | None = None
+    format: str = ""
+    notes: list[str] = field(default_factory=list)
+
+
+def _refuse(path: Path, expected: str, detail: str = "") -> CloudError:
+    more = f" ({detail})" if detail else ""
+    return CloudError(f"cloud.path: cannot read {path} as a cloud: expected {expected}{more}")
+
+
+# --------------------------------------------------------------------------------------------- .npz
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """Unpickles only what PySPH's .npz dumps hold: containers, strings, numbers and NumPy arrays.
+
+    The arrays themselves arrive through numpy's array reconstructor; every other global is refused,
+    so a crafted file cannot run code.
+    """
+
+    ALLOWED = {
+        ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+        ("numpy", "ndarray"), ("numpy", "dtype"), ("builtins", "dict"), ("builtins", "list"),
+        ("builtins", "tuple"), ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "complex"),
+        ("_codecs", "encode"),
+    }
+
+    def find_class(self, module: str, name: str):
+        if (module, name) in self.ALLOWED:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"refused global {module}.{name}")
+
+
+def _npy_object(raw: bytes):
+    """The object stored in one .npy member whose dtype is object (its payload is a pickle)."""
+    f = io.BytesIO(raw)
+    version = np.lib.format.read_magic(f)
+    shape, _, dtype = (np.lib.format.read_array_header_1_0(f) if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0(f))
+    if dtype != object:
+        f.seek(0)
+        return np.lib.format.read_array(f, allow_pickle=False)
+    value = RestrictedUnpickler(f, encoding="latin1").load()
+    return value
+
+
+def _npz_members(path: Path) -> dict[str, bytes]:
+    with zipfile.ZipFile(path) as z:
+        return {name[:-4] if name.endswith(".npy") else name: z.read(name) for name in z.namelist()}
+
+
+def read_npz(path: Path) -> ImportedCloud:
+    """The package's own .npz (x, volume, fixed[, domain]) or a PySPH dump (version, particles, solver_data)."""
+    try:
+        members = _npz_members(path)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise _refuse(path, "an .npz archive", str(exc)) from None
+    keys = set(members)
+    if PYSPH_KEYS <= keys:
+        return _read_pysph_npz(path, members)
+    if not OWN_KEYS <= keys:
+        raise _refuse(path, "arrays x, volume, fixed (this package's .npz) or a PySPH dump (version, particles, "
+                            "solver_data)", f"found {', '.join(sorted(keys)) or 'nothing'}")
+    try:
+        arrays = {k: np.lib.format.read_array(io.BytesIO(members[k]), allow_pickle=False)
+                  for k in OWN_KEYS | ({"domain"} & keys)}
+    except ValueError as exc:
+        raise _refuse(path, "numeric arrays x, volume, fixed", str(exc).split(";")[0][:80]) from None
+    return ImportedCloud(x=arrays["x"], volume=arrays["volume"], fixed=arrays["fixed"],
+                         domain=arrays.get("domain"), format="npz")
+
+
+def _pysph_fluid(path: Path, particles: dict) -> tuple[str, dict]:
+    """The particle array to read: the only one, or the one named 'fluid'."""
+    if not isinstance(particles, dict) or not particles:
+        raise _refuse(path, "a PySPH dump with at least one particle array")
+    name = "fluid" if "fluid" in particles else sorted(particles)[0]
+    if len(particles) > 1 and name != "fluid":
+        raise _refuse(path, "a PySPH dump with one particle array or one named 'fluid'",
+                      f"found {', '.join(sorted(particles))}")
+    return name, particles[name]
+
+
+def _from_pysph_props(path: Path, props: dict, fmt: str, name: str) -> ImportedCloud:
+    for key in ("x", "y"):
+        if key not in props:
+            raise _refuse(path, "PySPH properties x, y[, z, m, rho]", f"array {name!r} lacks {key!r}")
+    cols = [np.asarray(props[k], dtype=np.float64) for k in ("x", "y", "z") if k in props]
+    x = np.stack(cols, axis=1)
+    notes = [f"PySPH {fmt}: particle array {name!r}, {len(x)} particles"]
+    volume = None
+    if "m" in props and "rho" in props:
+        volume = np.asarray(props["m"], dtype=np.float64) / np.asarray(props["rho"], dtype=np.float64)
+        notes.append("volumes V = m / rho")
+    return ImportedCloud(x=x, volume=volume, format=f"pysph-{fmt}", notes=notes)
+
+
+def _read_pysph_npz(path: Path, members: dict[str, bytes]) -> ImportedCloud:
+    try:
+        particles = _npz_object_dict(members["particles"])
+    except (pickle.UnpicklingError, ValueError, EOFError, TypeError, AttributeError) as exc:
+        raise _refuse(path, "a PySPH dump holding only dictionaries, lists, strings, numbers and arrays",
+                      str(exc)[:100]) from None
+    name, info = _pysph_fluid(path, particles)
+    arrays = info.get("arrays") if isinstance(info, dict) else None
+    if not isinstance(arrays, dict):
+        raise _refuse(path, "a PySPH version-2 dump (particles[name]['arrays'])")
+    return _from_pysph_props(path, arrays, "npz", name)
+
+
+def _npz_object_dict(raw: bytes) -> dict:
+    value = _npy_object(raw)
+    if isinstance(value, np.ndarray) and value.dtype == object and value.size == 1:
+        value = value.reshape(()).item()
+    if not isinstance(value, dict):
+        raise ValueError(f"expected a dictionary, got {type(value).__name__}")
+    return {(k.decode() if isinstance(k, bytes) else k): v for k, v in value.items()}
+
+
+def read_hdf5(path: Path) -> ImportedCloud:
+    """A PySPH HDF5 dump: particles/<name>/arrays/<property> datasets."""
+    try:
+        import h5py
+    except ImportError:  # pragma: no cover - h5py is a dependency
+        raise _refuse(path, "an HDF5 file, which needs h5py (pip install h5py)") from None
+    try:
+        with h5py.File(path, "r") as f:
+            if "particles" not in f:
+                raise _refuse(path, "a PySPH HDF5 dump (group 'particles')", f"found {', '.join(f.keys()) or 'nothing'}")
+            groups = {k: f["particles"][k] for k in f["particles"]}
+            name, grp = _pysph_fluid(path, groups)
+            if "arrays" not in grp:
+                raise _refuse(path, "a PySPH HDF5 dump (particles/<name>/arrays)")
+            props = {k: np.asarray(v) for k, v in grp["arrays"].items() if v.shape and v.shape[0] > 0}
+    except OSError as exc:
+        raise _refuse(path, "an HDF5 file", str(exc)[:100]) from None
+    return _from_pysph_props(path, props, "hdf5", name)
+
+
+# --------------------------------------------------------------------------------------------- text
+
+def _split(line: str) -> list[str]:
+    return [t for t in (line.split(",") if "," in line else line.split()) if t.strip() != ""]
+
+
+def _flags(path: Path, column: np.ndarray) -> np.ndarray:
+    low = np.char.lower(np.char.strip(column))
+    out = np.zeros(len(low), bool)
+    words = np.isin(low, list(TRUE_WORDS | FALSE_WORDS))
+    out[words] = np.isin(low[words], list(TRUE_WORDS))
+    try:
+        num = low[~words].astype(np.float64)
+    except ValueError:
+        raise _refuse(path, "a 'fixed' column of 0/1 or true/false") from None
+    if not np.all((num == 0) | (num == 1)):
+        raise _refuse(path, "a 'fixed' column of 0/1 or true/false", f"found {num[(num != 0) & (num != 1)][0]:g}")
+    out[~words] = num == 1
+    return out
+
+
+def read_text(path: Path) -> ImportedCloud:
+    """Columns named by a header line (``x, y[, z][, volume][, fixed]``, '#' optional), comma or whitespace separated."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise _refuse(path, "a text file with a header line naming the columns", str(exc)[:80]) from None
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    if not lines:
+        raise _refuse(path, "a header line naming the columns (x, y[, z][, volume][, fixed])", "the file is empty")
+    header = [h.strip().lower() for h in _split(lines[0].lstrip().lstrip("#"))]
+    known = {"x", "y", "z", "volume", "fixed"}
+    if not {"x", "y"} <= set(header) or not set(header) <= known | {""} or len(set(header)) != len(header):
+        raise _refuse(path, "a header line naming the columns x, y[, z][, volume][, fixed]",
+                      f"found {', '.join(header)[:80]}")
+    rows = [_split(ln) for ln in lines[1:] if not ln.lstrip().startswith("#")]
+    bad = next((k for k, r in enumerate(rows) if len(r) != len(header)), None)
+    if bad is not None:
+        raise _refuse(path, f"{len(header)} values on every line", f"data line {bad + 1} has {len(rows[bad])}")
+    if not rows:
+        raise _refuse(path, "at least one data line after the header")
+    table = np.array(rows, dtype=str)
+    col = {name: table[:, k] for k, name in enumerate(header)}
+    try:
+        x = np.stack([col[a].astype(np.float64) for a in ("x", "y", "z") if a in col], axis=1)
+        volume = col["volume"].astype(np.float64) if "volume" in col else None
+    except ValueError as exc:
+        raise _refuse(path, "numbers in the x, y, z and volume columns", str(exc)[:80]) from None
+    fixed = _flags(path, col["fixed"]) if "fixed" in col else None
+    return ImportedCloud(x=x, volume=volume, fixed=fixed, format="text")
+
+
+# --------------------------------------------------------------------------------------------- meshio
+
+def read_meshio(path: Path) -> ImportedCloud:
+    """The points of a .vtu/.vtk/.ply file (meshio), with point data 'volume' and 'fixed' when present."""
+    import meshio
+
+    said = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+            mesh = meshio.read(path)
+    except (Exception, SystemExit) as exc:  # noqa: BLE001 - meshio raises many types (and exits) on a bad file
+        raise _refuse(path, f"a {path.suffix} file meshio can read", (str(exc) if str(exc) not in ("", "1")
+                                                                      else said.getvalue().strip())[:100]) from None
+    x = np.asarray(mesh.points, dtype=np.float64)
+    if x.ndim != 2 or len(x) == 0:
+        raise _refuse(path, "points", "the file has none")
+    data = mesh.point_data
+    volume = np.asarray(data["volume"], dtype=np.float64).reshape(-1) if "volume" in data else None
+    fixed = np.asarray(data["fixed"]).reshape(-1) if "fixed" in data else None
+    if fixed is not None:
+        if not np.all((fixed == 0) | (fixed == 1)):
+            raise _refuse(path, "point data 'fixed' of 0/1")
+        fixed = fixed.astype(bool)
+    return ImportedCloud(x=x, volume=volume, fixed=fixed, format=path.suffix.lstrip("."))
+
+
+READERS: dict[str, Callable[[Path], ImportedCloud]] = {
+    ".npz": read_npz, ".csv": read_text, ".txt": read_text, ".xyz": read_text,
+    ".vtu": read_meshio, ".vtk": read_meshio, ".ply": read_meshio, ".hdf5": read_hdf5, ".h5": read_hdf5,
+}
+
+
+def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
+    """Read any supported cloud file (by extension) and check its shapes; a zero z column is dropped for dim 2."""
+    path = Path(path)
+    if not path.is_file():
+        raise CloudError(f"cloud.path: no such file {str(path)!r}")
+    reader = READERS.get(path.suffix.lower())
+    if reader is None:
+        raise CloudError(f"cloud.path: {path.name}: expected one of the extensions {', '.join(sorted(READERS))}")
+    c = reader(path)
+    x = np.asarray(c.x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] not in (2, 3) or len(x) == 0:
+        raise _refuse(path, "positions of shape (N, 2) or (N, 3)", f"got {x.shape}")
+    if dim == 2 and x.shape[1] == 3:
+        if np.any(x[:, 2] != 0.0):
+            raise CloudError(f"cloud.path: {path} holds 3D positions (z not zero) but the scene says dim: 2")
+        x = x[:, :2]
+        c.notes.append("z column of zeros dropped (dim: 2)")
+    if dim is not None and x.shape[1] != dim:
+        raise CloudError(f"cloud.path: {path} holds {x.shape[1]}D positions but the scene says dim: {dim}")
+    n = len(x)
+    for key in ("volume", "fixed"):
+        v = getattr(c, key)
+        if v is not None and np.shape(v) != (n,):
+            raise _refuse(path, f"{key} of shape ({n},)", f"got {np.shape(v)}")
+    c.x = x
+    if c.fixed is not None:
+        c.fixed = np.asarray(c.fixed).astype(bool)
+    if c.domain is not None:
+        c.domain = np.asarray(c.domain, dtype=np.float64).reshape(2, x.shape[1])
+    return c

@@ -1,0 +1,155 @@
+"""Clouds from other codes: every format gives back the same arrays, bad files are refused with CloudError."""
+
+import pickle
+
+import meshio
+import numpy as np
+import pytest
+
+from taichi_sph import reference as ref
+from taichi_sph.core.layouts import make_cloud
+from taichi_sph.core.readers import RestrictedUnpickler, read_cloud
+from taichi_sph.errors import CloudError
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    return make_cloud("halton", 2, 300, [[0, 0], [1, 1]], layers=2, seed=3)
+
+
+def _stokes(x, volume, h):
+    return ref.stokes_default(x, volume, "class", h=h)
+
+
+def _same_cloud(c, got, with_flags=True):
+    np.testing.assert_array_equal(got.x, c.x)
+    if got.volume is not None:
+        np.testing.assert_allclose(got.volume, c.volume, rtol=1e-15)
+    if with_flags:
+        np.testing.assert_array_equal(got.fixed, c.fixed)
+    h = 1.2 * c.dx
+    np.testing.assert_allclose(_stokes(got.x, got.volume if got.volume is not None else c.volume, h),
+                               _stokes(c.x, c.volume, h), rtol=0, atol=1e-12)
+
+
+def test_own_npz(tmp_path, cloud):
+    got = read_cloud(cloud.save(tmp_path / "c.npz"), dim=2)
+    assert got.format == "npz"
+    _same_cloud(cloud, got)
+
+
+@pytest.mark.parametrize("sep,hash_,flag", [(",", "#", "int"), (" ", "", "word"), ("\t", "# ", "float")])
+def test_text(tmp_path, cloud, sep, hash_, flag):
+    words = {"int": ("1", "0"), "word": ("true", "False"), "float": ("1.0", "0e0")}[flag]
+    lines = [f"{hash_}x{sep}y{sep}volume{sep}fixed"]
+    for p, v, f in zip(cloud.x, cloud.volume, cloud.fixed):
+        lines.append(sep.join([repr(float(p[0])), repr(float(p[1])), repr(float(v)), words[0] if f else words[1]]))
+    path = tmp_path / "c.csv"
+    path.write_text("\n".join(lines) + "\n")
+    _same_cloud(cloud, read_cloud(path, dim=2))
+
+
+def test_text_without_volume(tmp_path, cloud):
+    path = tmp_path / "c.xyz"
+    path.write_text("x y\n" + "\n".join(f"{float(p[0])!r} {float(p[1])!r}" for p in cloud.x))
+    got = read_cloud(path)
+    assert got.volume is None and got.fixed is None
+    np.testing.assert_array_equal(got.x, cloud.x)
+
+
+def test_meshio_vtu_3d_zero_z_dropped(tmp_path, cloud):
+    pts = np.column_stack([cloud.x, np.zeros(len(cloud.x))])
+    path = tmp_path / "c.vtu"
+    meshio.write(path, meshio.Mesh(pts, [("vertex", np.arange(len(pts))[:, None])],
+                                   point_data={"volume": cloud.volume, "fixed": cloud.fixed.astype(np.int32)}))
+    got = read_cloud(path, dim=2)
+    assert any("dropped" in n for n in got.notes)
+    _same_cloud(cloud, got)
+
+
+def _pysph_arrays(cloud, rho=1000.0):
+    n = len(cloud.x)
+    return {"x": cloud.x[:, 0].copy(), "y": cloud.x[:, 1].copy(), "z": np.zeros(n),
+            "m": cloud.volume * rho, "rho": np.full(n, rho), "h": np.full(n, 0.1)}
+
+
+def test_pysph_npz(tmp_path, cloud):
+    # the layout of PySPH's NumpyOutput (version 2): pickled dictionaries inside an .npz
+    arrays = _pysph_arrays(cloud)
+    particles = {"fluid": {"arrays": arrays, "properties": {k: {"name": k, "type": "double"} for k in arrays},
+                           "constants": {}, "output_property_arrays": []}}
+    path = tmp_path / "fluid_100.npz"
+    np.savez(path, version=2, particles=particles, solver_data={"t": 0.5, "dt": 1e-3, "count": 100})
+    got = read_cloud(path, dim=2)
+    assert got.format == "pysph-npz" and got.fixed is None
+    _same_cloud(cloud, got, with_flags=False)
+
+
+def test_pysph_hdf5(tmp_path, cloud):
+    h5py = pytest.importorskip("h5py")
+    path = tmp_path / "fluid_100.hdf5"
+    with h5py.File(path, "w") as f:
+        grp = f.create_group("particles").create_group("fluid")
+        grp.create_group("constants")
+        arr = grp.create_group("arrays")
+        for k, v in _pysph_arrays(cloud).items():
+            arr.create_dataset(k, data=v)
+        f.create_group("solver_data").attrs["t"] = 0.5
+    got = read_cloud(path, dim=2)
+    assert got.format == "pysph-hdf5"
+    _same_cloud(cloud, got, with_flags=False)
+
+
+class _Evil:
+    def __reduce__(self):
+        import os
+        return (os.system, ("echo pwned > /dev/null",))
+
+
+def test_malicious_pickle_refused(tmp_path):
+    arr = np.empty((), dtype=object)
+    arr[()] = {"fluid": {"arrays": {"x": _Evil()}}}
+    path = tmp_path / "evil.npz"
+    np.savez(path, version=2, particles=arr, solver_data={})
+    with pytest.raises(CloudError, match="cannot read .* as a cloud: expected a PySPH dump holding only") as e:
+        read_cloud(path)
+    assert "pickle" not in str(e.value).replace(str(path), "")
+    with pytest.raises(pickle.UnpicklingError):
+        import io
+        RestrictedUnpickler(io.BytesIO(pickle.dumps(_Evil()))).load()
+
+
+@pytest.mark.parametrize("name,content,match", [
+    ("c.csv", "a,b\n1,2\n", "header line naming the columns"),
+    ("c.csv", "", "the file is empty"),
+    ("c.csv", "x,y\n1,2\n3\n", "2 values on every line"),
+    ("c.csv", "x,y,fixed\n1,2,maybe\n", "'fixed' column of 0/1"),
+    ("c.csv", "x,y\n1,abc\n", "numbers in the x, y, z"),
+    ("c.npz", "not a zip", "an .npz archive"),
+    ("c.vtu", "<xml>garbage", "meshio can read"),
+    ("c.hdf5", "nope", "an HDF5 file"),
+])
+def test_malformed_files(tmp_path, name, content, match):
+    path = tmp_path / name
+    path.write_text(content)
+    with pytest.raises(CloudError, match=match) as e:
+        read_cloud(path)
+    assert "pickle" not in str(e.value).replace(str(path), "") and str(path) in str(e.value)
+
+
+def test_wrong_keys_and_extension(tmp_path):
+    np.savez(tmp_path / "a.npz", positions=np.zeros((3, 2)))
+    with pytest.raises(CloudError, match="found positions"):
+        read_cloud(tmp_path / "a.npz")
+    (tmp_path / "a.obj").write_text("v 0 0 0")
+    with pytest.raises(CloudError, match="expected one of the extensions"):
+        read_cloud(tmp_path / "a.obj")
+    with pytest.raises(CloudError, match="no such file"):
+        read_cloud(tmp_path / "missing.csv")
+
+
+def test_dim_mismatch(tmp_path):
+    path = tmp_path / "c.csv"
+    path.write_text("x,y,z\n0,0,1\n1,1,0.5\n")
+    with pytest.raises(CloudError, match="3D positions .* dim: 2"):
+        read_cloud(path, dim=2)
