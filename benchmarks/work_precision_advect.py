@@ -1,4 +1,4 @@
-"""Work-precision of the advection integrators (DESIGN.md §4 "error against run time").
+"""Work-precision of the advection integrators (docs/conventions.md §5 "error against run time").
 
 1. Stiff case: gamma = 0.3, a 10^4-node Cartesian cloud, horizon T (default 0.1: with gamma = 0.3 two
    runs whose positions differ by 1e-9 dx drift apart at rates ~10-60 per unit time (measured on 2500
