@@ -1,0 +1,321 @@
+"""Domains as signed distance functions (docs/domains.md): primitives, CSG, their measure, filling and fixed layers.
+
+``phi(x) < 0`` inside, ``> 0`` outside, ``|phi|`` the distance to the boundary (exact for the primitives;
+for CSG the usual min/max combination, exact away from the creases). NumPy only: a domain is built
+once per cloud from the scene's ``cloud.domain`` mapping, e.g. ``{disc: {centre: [0.5, 0.5], radius: 0.5}}``
+or ``{difference: [{box: {min: [0, 0], max: [1, 1]}}, {disc: {centre: [0.5, 0.5], radius: 0.2}}]}``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from taichi_sph.errors import CloudError
+
+QUADRATURE_CELLS = {2: 2048, 3: 192}   # midpoint cells per axis of the bounding box for |Omega| of CSG shapes
+
+
+class Domain:
+    """A region of R^d given by its signed distance; subclasses are the primitives and the CSG nodes."""
+
+    dim: int
+
+    def phi(self, x: np.ndarray) -> np.ndarray:
+        """Signed distance (N,) of points x (N, d)."""
+        raise NotImplementedError
+
+    def bounds(self) -> np.ndarray:
+        """A box (2, d) that contains the domain."""
+        raise NotImplementedError
+
+    def exact_measure(self) -> float | None:
+        """|Omega| in closed form, or None (then :meth:`measure` integrates)."""
+        return None
+
+    def measure(self) -> float:
+        """|Omega|: exact for primitives, midpoint quadrature of the indicator for CSG."""
+        exact = self.exact_measure()
+        return exact if exact is not None else quadrature_measure(self)
+
+    def normal(self, x: np.ndarray, eps: float | None = None) -> np.ndarray:
+        """Outward unit normals grad phi (N, d), by central differences."""
+        x = np.asarray(x, float)
+        eps = eps or 1e-6 * float(np.max(self.bounds()[1] - self.bounds()[0]))
+        g = np.empty_like(x)
+        for a in range(self.dim):
+            e = np.zeros(self.dim)
+            e[a] = eps
+            g[:, a] = (self.phi(x + e) - self.phi(x - e)) / (2 * eps)
+        return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+
+    def project_inside(self, x: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Points moved along -grad phi onto phi = -margin where they lie beyond it (the box clamp's analogue)."""
+        x = np.array(x, float)
+        for _ in range(4):   # a few Newton steps: exact in one for the primitives, close for CSG creases
+            d = self.phi(x) + margin
+            out = d > 0
+            if not out.any():
+                break
+            x[out] -= d[out, None] * self.normal(x[out])
+        return x
+
+    def describe(self) -> dict:
+        """The scene mapping that rebuilds this domain."""
+        raise NotImplementedError
+
+
+@dataclass
+class Box(Domain):
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def __post_init__(self):
+        self.lo, self.hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
+        self.dim = len(self.lo)
+
+    def phi(self, x):
+        c, half = 0.5 * (self.lo + self.hi), 0.5 * (self.hi - self.lo)
+        q = np.abs(np.asarray(x, float) - c) - half
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+    def bounds(self):
+        return np.array([self.lo, self.hi])
+
+    def exact_measure(self):
+        return float(np.prod(self.hi - self.lo))
+
+    def describe(self):
+        return {"box": {"min": self.lo.tolist(), "max": self.hi.tolist()}}
+
+
+@dataclass
+class Ball(Domain):
+    """A disc (2D) or a sphere (3D)."""
+
+    centre: np.ndarray
+    radius: float
+
+    def __post_init__(self):
+        self.centre = np.asarray(self.centre, float)
+        self.dim = len(self.centre)
+
+    def phi(self, x):
+        return np.linalg.norm(np.asarray(x, float) - self.centre, axis=1) - self.radius
+
+    def bounds(self):
+        return np.array([self.centre - self.radius, self.centre + self.radius])
+
+    def exact_measure(self):
+        return math.pi * self.radius**2 if self.dim == 2 else 4.0 / 3.0 * math.pi * self.radius**3
+
+    def describe(self):
+        return {("disc" if self.dim == 2 else "sphere"): {"centre": self.centre.tolist(), "radius": self.radius}}
+
+
+@dataclass
+class Polygon(Domain):
+    """A simple polygon (2D), vertices in order (either orientation)."""
+
+    vertices: np.ndarray
+
+    def __post_init__(self):
+        self.vertices = np.asarray(self.vertices, float)
+        self.dim = 2
+
+    def phi(self, x):
+        x = np.asarray(x, float)
+        v, w = self.vertices, np.roll(self.vertices, -1, axis=0)
+        e = w - v                                                 # (m, 2) edges
+        d = x[:, None, :] - v[None]                               # (N, m, 2)
+        t = np.clip(np.einsum("nmk,mk->nm", d, e) / np.einsum("mk,mk->m", e, e), 0.0, 1.0)
+        dist = np.linalg.norm(d - t[..., None] * e[None], axis=2).min(axis=1)
+        # even-odd rule: a ray towards +x crosses the edges an odd number of times from inside
+        y, vy, wy = x[:, 1:2], v[None, :, 1], w[None, :, 1]
+        crosses = (vy > y) != (wy > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xc = v[None, :, 0] + (y - vy) * (w[None, :, 0] - v[None, :, 0]) / (wy - vy)
+        inside = np.count_nonzero(crosses & (x[:, 0:1] < xc), axis=1) % 2 == 1
+        return np.where(inside, -dist, dist)
+
+    def bounds(self):
+        return np.array([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+
+    def exact_measure(self):
+        x, y = self.vertices[:, 0], self.vertices[:, 1]
+        return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0)
+
+    def describe(self):
+        return {"polygon": {"vertices": self.vertices.tolist()}}
+
+
+@dataclass
+class Csg(Domain):
+    """union (min phi), intersection (max phi) or difference (first minus the rest: max(phi_0, -phi_k))."""
+
+    op: str
+    parts: list
+
+    def __post_init__(self):
+        self.dim = self.parts[0].dim
+        if any(p.dim != self.dim for p in self.parts):
+            raise CloudError(f"cloud.domain.{self.op}: parts of different dimensions")
+
+    def phi(self, x):
+        values = np.stack([p.phi(x) for p in self.parts])
+        if self.op == "union":
+            return values.min(axis=0)
+        if self.op == "intersection":
+            return values.max(axis=0)
+        return np.maximum(values[0], (-values[1:]).max(axis=0))
+
+    def bounds(self):
+        b = np.stack([p.bounds() for p in self.parts])
+        if self.op == "union":
+            return np.array([b[:, 0].min(axis=0), b[:, 1].max(axis=0)])
+        if self.op == "intersection":
+            return np.array([b[:, 0].max(axis=0), b[:, 1].min(axis=0)])
+        return b[0]
+
+    def describe(self):
+        return {self.op: [p.describe() for p in self.parts]}
+
+
+def quadrature_measure(domain: Domain, cells: int | None = None) -> float:
+    """|Omega| by cells of the bounding box, each counted by its inside fraction clip(1/2 - phi/h, 0, 1)
+    (linear across the cell: second order for smooth boundaries), in slabs to bound memory."""
+    b = domain.bounds()
+    d = domain.dim
+    m = cells or QUADRATURE_CELLS[d]
+    h = (b[1] - b[0]) / m
+    axes = [b[0][a] + (np.arange(m) + 0.5) * h[a] for a in range(d)]
+    rest = np.stack(np.meshgrid(*axes[1:], indexing="ij"), axis=-1).reshape(-1, d - 1)
+    cell = float(np.prod(h)) ** (1.0 / d)
+    inside = 0.0
+    for first in axes[0]:
+        pts = np.column_stack([np.full(len(rest), first), rest])
+        inside += float(np.sum(np.clip(0.5 - domain.phi(pts) / cell, 0.0, 1.0)))
+    return inside * float(np.prod(h))
+
+
+# --------------------------------------------------------------------------------------------- scene mapping
+
+def _vec(spec: dict, key: str, where: str, dim: int) -> np.ndarray:
+    if key not in spec:
+        raise CloudError(f"{where}.{key}: required")
+    v = np.asarray(spec[key], float)
+    if v.shape != (dim,) or not np.all(np.isfinite(v)):
+        raise CloudError(f"{where}.{key}: expected {dim} finite numbers, got {spec[key]!r}")
+    return v
+
+
+def _positive(spec: dict, key: str, where: str) -> float:
+    v = spec.get(key)
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not (v > 0 and math.isfinite(v)):
+        raise CloudError(f"{where}.{key}: expected a positive number, got {v!r}")
+    return float(v)
+
+
+def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
+    """A Domain from the scene's mapping (or the legacy box list [[lo...], [hi...]])."""
+    if spec is None:
+        return Box(np.zeros(dim), np.ones(dim))
+    if isinstance(spec, (list, tuple)):
+        b = np.asarray(spec, float)
+        if b.shape != (2, dim) or not np.all(b[1] > b[0]):
+            raise CloudError(f"{where}: expected [[lo...], [hi...]] with hi > lo in {dim}D, got {spec!r}")
+        return Box(b[0], b[1])
+    if not isinstance(spec, dict) or len(spec) != 1:
+        raise CloudError(f"{where}: expected one of box, disc, sphere, polygon, union, intersection, difference")
+    (kind, body), = spec.items()
+    at = f"{where}.{kind}"
+    if kind in ("union", "intersection", "difference"):
+        if not isinstance(body, list) or len(body) < 2:
+            raise CloudError(f"{at}: expected a list of at least two domains")
+        return Csg(kind, [domain_from_spec(p, dim, f"{at}[{k}]") for k, p in enumerate(body)])
+    if not isinstance(body, dict):
+        raise CloudError(f"{at}: expected a mapping of its parameters")
+    if kind == "box":
+        lo, hi = _vec(body, "min", at, dim), _vec(body, "max", at, dim)
+        if not np.all(hi > lo):
+            raise CloudError(f"{at}: expected max > min on every axis")
+        return Box(lo, hi)
+    if kind in ("disc", "sphere"):
+        if (kind == "disc") != (dim == 2):
+            raise CloudError(f"{at}: a {kind} is {'2' if kind == 'disc' else '3'}D but the scene says dim: {dim}")
+        return Ball(_vec(body, "centre", at, dim), _positive(body, "radius", at))
+    if kind == "polygon":
+        if dim != 2:
+            raise CloudError(f"{at}: a polygon is 2D but the scene says dim: {dim}")
+        v = np.asarray(body.get("vertices", []), float)
+        if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3 or not np.all(np.isfinite(v)):
+            raise CloudError(f"{at}.vertices: expected at least 3 points [x, y]")
+        poly = Polygon(v)
+        if poly.exact_measure() <= 0:
+            raise CloudError(f"{at}.vertices: the polygon has zero area")
+        return poly
+    raise CloudError(f"{where}: unknown domain {kind!r}; expected box, disc, sphere, polygon, union, intersection, "
+                     "difference")
+
+
+# --------------------------------------------------------------------------------------------- clouds in a domain
+
+def fill(domain: Domain, layout: str, n: int, rng: np.random.Generator, scramble: bool = True, seed: int = 0,
+         jitter: float = 0.5) -> tuple[np.ndarray, float]:
+    """Interior nodes and the spacing dx = (|Omega|/n)^(1/d): exactly n for halton/random, the lattice's count
+    (nearest to n) for cartesian/jittered."""
+    d = domain.dim
+    b = domain.bounds()
+    dx = (domain.measure() / n) ** (1.0 / d)
+    if layout in ("halton", "random"):
+        out, total = [], 0
+        if layout == "halton":
+            from scipy.stats import qmc
+            sampler = qmc.Halton(d=d, scramble=scramble, seed=seed)
+        while total < n:
+            batch = max(1024, 2 * (n - total))
+            u = sampler.random(batch) if layout == "halton" else rng.random((batch, d))
+            p = b[0] + u * (b[1] - b[0])
+            p = p[domain.phi(p) < 0]
+            out.append(p)
+            total += len(p)
+        return np.concatenate(out)[:n], dx
+    m = np.maximum(1, np.rint((b[1] - b[0]) / dx)).astype(np.int64)
+    axes = [b[0][a] + (np.arange(-1, m[a] + 1) + 0.5) * dx for a in range(d)]
+    p = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
+    p = p[domain.phi(p) < 0]
+    if layout == "jittered":
+        p = domain.project_inside(p + (rng.random(p.shape) - 0.5) * jitter * dx, margin=1e-9 * dx)
+    elif layout != "cartesian":
+        raise CloudError(f"cloud.layout: expected cartesian, halton, jittered or random, got {layout!r}")
+    return p, dx
+
+
+def boundary_layers(domain: Domain, dx: float, layers: int) -> np.ndarray:
+    """Fixed nodes in ``layers`` layers that follow the boundary: lattice nodes of the band 0 < phi <= layers dx,
+    each moved onto the level set phi = (k - 1/2) dx of its layer k, then thinned to a spacing of about dx."""
+    from scipy.spatial import cKDTree
+
+    d = domain.dim
+    b = domain.bounds()
+    pad = (layers + 1) * dx
+    m = np.ceil((b[1] - b[0] + 2 * pad) / dx).astype(np.int64)
+    axes = [b[0][a] - pad + (np.arange(m[a]) + 0.5) * dx for a in range(d)]
+    p = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
+    phi = domain.phi(p)
+    band = (phi > 0) & (phi <= layers * dx)
+    p, phi = p[band], phi[band]
+    k = np.ceil(phi / dx)
+    target = (k - 0.5) * dx
+    for _ in range(3):
+        p = p - (domain.phi(p) - target)[:, None] * domain.normal(p)
+    keep = np.ones(len(p), bool)
+    tree = cKDTree(p)
+    pairs = tree.query_pairs(0.6 * dx, output_type="ndarray")
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs
+    for i, j in pairs:   # greedy thinning in a fixed order, the lower index stays
+        if keep[i] and keep[j]:
+            keep[j] = False
+    return p[keep]
