@@ -1,6 +1,6 @@
 """The gamma-h study of the ALE advection (paper figures 18-20): tables, exponent fits, log-log plots.
 
-Registered as ``study: gamma_sweep``: a sweep over ``advect.gamma`` and ``cloud.n`` whose runs report
+Named ``study: gamma_sweep`` in a scene (taichi_sph.studies.registry): a sweep over ``advect.gamma`` and ``cloud.n`` whose runs report
 ``advect.stokes_time_average`` (and, with ``stokes_gradients: [r1]``, the R1 defect of figure 19).
 No Taichi here.
 """
@@ -11,16 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_sph.studies.registry import study
 from taichi_sph.studies.fits import fit_power_law
+from taichi_sph.studies.runs import finished
 
 
 def _rows(runs: list[dict]) -> list[dict]:
     rows = []
-    for r in runs:
-        a = r.get("advect")
-        if r.get("status") != "ok" or not isinstance(a, dict):
-            continue
+    for r, a in finished(runs, "advect"):
         by = a.get("stokes_time_average_by_gradient") or {}
         rows.append({"gamma": float(a["gamma"]), "n": int(r["cloud"]["n_interior"]), "h": float(r["cloud"]["h"]),
                      "s": float(a["stokes_time_average"]), "s_r1": by.get("r1"),
@@ -53,7 +50,6 @@ def _family_fits(rows, key, group, var):
     return out
 
 
-@study("gamma_sweep")
 def gamma_sweep(scene, runs: list[dict], folder: Path) -> dict:
     """Figures 18-20: averaged mean Stokes default against h (per gamma) and against gamma (per N), fits."""
     from taichi_sph.viz.render import plot_loglog_families

@@ -1,6 +1,6 @@
 """The h-convergence study of the diffusion problem (paper section 2.6, figures 7-9): tables, orders, plots.
 
-Registered as ``study: diffusion_convergence``: a sweep over ``cloud.n``, ``relax.threshold`` (null: the raw
+Named ``study: diffusion_convergence`` in a scene (taichi_sph.studies.registry): a sweep over ``cloud.n``, ``relax.threshold`` (null: the raw
 cloud) and the zipped ``relax.gradient,diffusion.gradient`` (and optionally ``diffusion.laplacian``) whose runs
 report ``diffusion.error_l2``. Produces
 
@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from taichi_sph.studies.fits import fit_order
-from taichi_sph.studies.registry import study
+from taichi_sph.studies.runs import finished
 
 PAPER_ORDERS = {("weak", "r1", 1.0): 2.03, ("weak", "r1", 0.5): 2.08, ("weak", "r1", 0.3): 2.10}
 FIGURE = {"class": 7, "r0": 8, "r1": 9}          # the paper's figure for each gradient (weak Laplacian)
@@ -44,10 +44,7 @@ def _threshold(run: dict):
 def rows_of(runs: list[dict]) -> list[dict]:
     """One table row per finished run that has a diffusion result."""
     rows = []
-    for run in runs:
-        d = run.get("diffusion")
-        if run.get("status") != "ok" or not isinstance(d, dict):
-            continue
+    for run, d in finished(runs, "diffusion"):
         relax = run.get("relax") if isinstance(run.get("relax"), dict) else {}
         times = d.get("times", {})
         relax_time = float(relax.get("wall_time") or 0.0)          # the original cost, also for a cached cloud
@@ -180,7 +177,6 @@ def plots(rows: list[dict], orders: list[dict], folder: Path) -> list[str]:
     return files
 
 
-@study("diffusion_convergence")
 def diffusion_convergence(scene, runs: list[dict], folder: Path) -> dict:
     """Figures 7-9 and the work-precision plot from a sweep's runs (see the module docstring)."""
     return diffusion_study(runs, folder, plots_on=scene.outputs.plots)

@@ -1,7 +1,7 @@
-"""Post-processing of sweeps into study tables and plots (convergence, work-precision, gamma-h fits).
+"""The studies a scene can name with ``study: <name>``: post-processings of a sweep's gathered runs.
 
-A scene names its study with ``study: <name>``; each study is a function (scene, runs, folder) -> dict
-registered in STUDIES.
+Each study is a function (scene, runs, folder) -> dict (its metrics, with a ``markdown`` section for
+report.md). Adding one: write the function in a module of this package and add it to STUDIES.
 """
 
 from __future__ import annotations
@@ -10,31 +10,26 @@ from pathlib import Path
 from typing import Callable
 
 from taichi_sph.errors import SceneError
+from taichi_sph.studies.advect import gamma_sweep
+from taichi_sph.studies.diffusion import diffusion_convergence
 
-STUDIES: dict[str, Callable] = {}
-
-
-def study(name: str):
-    """Register a study function under ``name``."""
-    def deco(fn):
-        STUDIES[name] = fn
-        return fn
-    return deco
+STUDIES: dict[str, Callable] = {
+    "diffusion_convergence": diffusion_convergence,   # paper figures 7-9
+    "gamma_sweep": gamma_sweep,                       # paper figures 18-20
+}
 
 
-STUDY_MODULES = ["taichi_sph.studies.advect", "taichi_sph.studies.diffusion"]   # modules that register studies (imported on first use)
-
-
-def _load_studies() -> None:
-    import importlib
-
-    for mod in STUDY_MODULES:
-        importlib.import_module(mod)
+def check_study(name: str) -> None:
+    """Refuse an unknown study name (SceneError, exit 2) before any run of the sweep computes."""
+    if name not in STUDIES:
+        raise SceneError(f"study: unknown study {name!r}; known: {', '.join(sorted(STUDIES))}")
 
 
 def run_study(name: str, scene, runs: list[dict], folder: Path) -> dict:
     """Run the named study on a sweep's gathered runs."""
-    _load_studies()
-    if name not in STUDIES:
-        raise SceneError(f"study: unknown study {name!r}; known: {', '.join(sorted(STUDIES)) or 'none'}")
+    check_study(name)
     return STUDIES[name](scene, runs, folder)
+
+
+def _load_studies() -> None:
+    """No-op: STUDIES is explicit. Kept only until app/runner.py calls check_study instead."""

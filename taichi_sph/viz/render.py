@@ -69,18 +69,23 @@ def plot_cloud_panels(x: np.ndarray, fixed: np.ndarray, panels: list[tuple[str, 
     return save_figure(fig, path)
 
 
-def plot_lines(series: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, xlabel: str, ylabel: str,
-               title: str = "", logx: bool = False, logy: bool = False, markers: bool = False) -> Path:
-    """One curve per entry of ``series`` {label: (x, y)}."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    for label, (xs, ys) in series.items():
-        ax.plot(xs, ys, marker="o" if markers else None, ms=3, label=label)
+def _axes(ax, xlabel: str, ylabel: str, title: str, logx: bool = True, logy: bool = True) -> None:
+    """Scales, labels, title and grid of a line plot."""
     ax.set_xscale("log" if logx else "linear")
     ax.set_yscale("log" if logy else "linear")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
+
+
+def plot_lines(series: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, xlabel: str, ylabel: str,
+               title: str = "", logx: bool = False, logy: bool = False, markers: bool = False) -> Path:
+    """One curve per entry of ``series`` {label: (x, y)}."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for label, (xs, ys) in series.items():
+        ax.plot(xs, ys, marker="o" if markers else None, ms=3, label=label)
+    _axes(ax, xlabel, ylabel, title, logx, logy)
     if len(series) > 1:
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -90,13 +95,8 @@ def plot_lines(series: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Pat
 # ------------------------------------------------------------------------------ advection (paper figures 10-20)
 
 
-def _frame_figure(x: np.ndarray, fixed: np.ndarray, colour: np.ndarray, title: str, limits, px: int):
-    """A figure of one advection frame: moving nodes coloured by ``colour`` (initial y), fixed nodes black."""
-    x, fixed = np.asarray(x), np.asarray(fixed, bool)
-    inches = px / 100.0
-    fig = plt.figure(figsize=(inches, inches), dpi=100)
-    ax = fig.add_axes([0.02, 0.02, 0.96, 0.90])
-    s = max(0.3, min(20.0, 0.18 * px * px / max(len(x), 1) / 4.0))
+def _draw_frame(ax, x: np.ndarray, fixed: np.ndarray, colour: np.ndarray, s: float, limits) -> None:
+    """Moving nodes coloured by ``colour`` in [0, 1] (jet), fixed nodes as black squares, box limits, equal axes."""
     ax.scatter(x[fixed, 0], x[fixed, 1], s=s * 0.7, c="black", marker="s", linewidths=0)
     ax.scatter(x[~fixed, 0], x[~fixed, 1], s=s, c=np.asarray(colour)[~fixed], cmap="jet", vmin=0.0, vmax=1.0,
                linewidths=0)
@@ -104,6 +104,15 @@ def _frame_figure(x: np.ndarray, fixed: np.ndarray, colour: np.ndarray, title: s
         ax.set_xlim(limits[0][0], limits[1][0])
         ax.set_ylim(limits[0][1], limits[1][1])
     ax.set_aspect("equal")
+
+
+def _frame_figure(x: np.ndarray, fixed: np.ndarray, colour: np.ndarray, title: str, limits, px: int):
+    """A figure of one advection frame: moving nodes coloured by ``colour`` (initial y), fixed nodes black."""
+    x, fixed = np.asarray(x), np.asarray(fixed, bool)
+    inches = px / 100.0
+    fig = plt.figure(figsize=(inches, inches), dpi=100)
+    ax = fig.add_axes([0.02, 0.02, 0.96, 0.90])
+    _draw_frame(ax, x, fixed, colour, max(0.3, min(20.0, 0.18 * px * px / max(len(x), 1) / 4.0)), limits)
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_title(title, fontsize=8)
@@ -181,12 +190,7 @@ def plot_loglog_families(families: dict[str, tuple[np.ndarray, np.ndarray]], pat
         if fits and label in fits:
             a, c = fits[label]
             ax.plot(xs[order], np.exp(c) * xs[order] ** a, ":", color=f"C{k % 10}", lw=1)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
+    _axes(ax, xlabel, ylabel, title)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return save_figure(fig, path)
@@ -198,14 +202,7 @@ def advect_strip(panels: list[tuple[str, np.ndarray]], fixed: np.ndarray, colour
     fixed = np.asarray(fixed, bool)
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.4), squeeze=False)
     for ax, (title, x) in zip(axes[0], panels):
-        s = max(0.3, min(20.0, 9000.0 / len(x)))
-        ax.scatter(x[fixed, 0], x[fixed, 1], s=0.7 * s, c="black", marker="s", linewidths=0)
-        ax.scatter(x[~fixed, 0], x[~fixed, 1], s=s, c=np.asarray(colour)[~fixed], cmap="jet", vmin=0, vmax=1,
-                   linewidths=0)
-        if limits is not None:
-            ax.set_xlim(limits[0][0], limits[1][0])
-            ax.set_ylim(limits[0][1], limits[1][1])
-        ax.set_aspect("equal")
+        _draw_frame(ax, np.asarray(x), fixed, colour, max(0.3, min(20.0, 9000.0 / len(x))), limits)
         ax.set_title(title, fontsize=9)
     if suptitle:
         fig.suptitle(suptitle, fontsize=10)
@@ -255,12 +252,7 @@ def plot_convergence(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str
         for p, ls in zip(slopes, (":", "--", "-.")):
             if x1 > x0:
                 ax.plot([x0, x1], [y0, y0 * (x1 / x0) ** p], ls, color="0.4", lw=0.8, label=f"slope {p:g}")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
+    _axes(ax, xlabel, ylabel, title)
     if len(curves) > 4:
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     else:
