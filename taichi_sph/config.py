@@ -6,11 +6,20 @@ anywhere else. No Taichi here: ``taichi-sph validate`` and the scene parser impo
 
 from __future__ import annotations
 
-from typing import Literal, Optional, Union
+from typing import Annotated, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 Gradient = Literal["class", "r0", "r1"]
+
+
+def _auto_or_positive(v):
+    if not isinstance(v, str) and not v > 0:
+        raise ValueError("expected 'auto' or a positive number")
+    return v
+
+
+AutoOrPositive = Annotated[Union[Literal["auto"], float], AfterValidator(_auto_or_positive)]   # a step: auto or > 0
 STAGES = ("relax", "stokes", "diffusion", "advect")   # the order in which present stages run
 
 
@@ -67,20 +76,13 @@ class RelaxConfig(Section):
     norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
     max_iterations: int = Field(20000, ge=0)
     method: Literal["descent", "fire"] = "descent"  # the paper's gradient descent, or an accelerated method
-    step: Union[Literal["auto"], float] = "auto"    # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
+    step: AutoOrPositive = "auto"                   # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
     history_every: int = Field(1, ge=1)             # record the history every this many iterations (and the last)
     max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx
     skin: Optional[float] = Field(None, ge=0.0)     # neighbour-list skin in dx (null: max(0.3, 2 max_move); 0: none)
     patience: int = Field(2000, ge=1)               # stop after max(patience, iterations/4) iterations, no 1% gain
     cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
     cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the cwd)
-
-    @field_validator("step")
-    @classmethod
-    def _step(cls, v):
-        if not isinstance(v, str) and not v > 0:
-            raise ValueError("expected 'auto' or a positive number")
-        return v
 
 
 class StokesConfig(Section):
@@ -114,15 +116,8 @@ class VelocityConfig(Section):
 
 class ReferenceRunConfig(Section):
     integrator: Literal["rk4", "dopri5", "rkc"] = "rk4"   # the reference run's integrator (same cloud, same t_end)
-    dt: Union[Literal["auto"], float] = "auto"      # its step (rk4/rkc fixed; dopri5 first step); auto: dt auto / 10
+    dt: AutoOrPositive = "auto"                     # its step (rk4/rkc fixed; dopri5 first step); auto: dt auto / 10
     tol: float = Field(1e-9, gt=0.0)                # its tolerance (adaptive), in units of dx
-
-    @field_validator("dt")
-    @classmethod
-    def _dt(cls, v):
-        if not isinstance(v, str) and not v > 0:
-            raise ValueError("expected 'auto' or a positive number")
-        return v
 
 
 class AdvectConfig(Section):
@@ -131,7 +126,7 @@ class AdvectConfig(Section):
     gamma: float = Field(0.0, ge=0.0)               # ALE coefficient of eq. 24
     gradient: Gradient = "class"                    # the dual gradient in c = gamma grad*1
     integrator: Literal["rk4", "dopri5", "rkc"] = "rk4"   # rk4 fixed step; dopri5 adaptive 5(4); rkc stabilised (stiff)
-    dt: Union[Literal["auto"], float] = "auto"      # auto: from the CFL and ALE stability bounds; rk4/rkc: fixed step
+    dt: AutoOrPositive = "auto"                     # auto: from the CFL and ALE stability bounds; rk4/rkc: fixed step
     cfl: float = Field(0.25, gt=0.0)                # dt auto: dt <= cfl h / max|v|
     safety: float = Field(0.9, gt=0.0, le=1.0)      # dt auto: this fraction of the integrator's stability bound
     tol: float = Field(1e-6, gt=0.0)                # dopri5/rkc with dt auto: max local position error per step, in dx
@@ -143,13 +138,6 @@ class AdvectConfig(Section):
     #                                                 stokes_time_average over t in [a, b] * t_end
     gif_fps: float = Field(12.0, gt=0.0)            # frames per second of the GIF
     reference: Optional[ReferenceRunConfig] = None  # a small-step run of the same cloud: position_error at t_end
-
-    @field_validator("dt")
-    @classmethod
-    def _dt(cls, v):
-        if not isinstance(v, str) and not v > 0:
-            raise ValueError("expected 'auto' or a positive number")
-        return v
 
     @field_validator("average_window")
     @classmethod

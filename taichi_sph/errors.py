@@ -1,4 +1,4 @@
-"""Error classes and the exit codes the command line maps them to (DESIGN.md §4)."""
+"""Error classes and the exit codes the command line maps them to (docs/conventions.md §5)."""
 
 
 class SceneError(ValueError):

@@ -296,7 +296,7 @@ def failed_run(name: str, tmp_path: Path, capsys) -> tuple[str, dict]:
 def test_fixed_advect_step_beyond_the_bound_is_refused_with_the_bound(tmp_path, capsys):
     err = refused("advect_dt_beyond_bound", tmp_path, capsys)
     assert "advect.dt: 0.05 is beyond the stability bound dt <= 0.002268 of rk4" in err
-    # the bound is the estimated one: about 2.785 / (1.5 rho) with rho ~ 3 gamma / h^2 (DESIGN.md §2)
+    # the bound is the estimated one: about 2.785 / (1.5 rho) with rho ~ 3 gamma / h^2 (docs/conventions.md §2)
     h = 0.06
     assert 0.6 * 2.785 / (1.5 * 3.0 / h**2) < 0.002268 < 1.2 * 2.785 / (1.5 * 3.0 / h**2)
 

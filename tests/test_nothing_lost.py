@@ -1,4 +1,4 @@
-"""Nothing lost (DESIGN.md §4 "Outputs"): a failed or interrupted run never touches the earlier output folder.
+"""Nothing lost (docs/conventions.md §5 "staged outputs"): a failed or interrupted run never touches the earlier output folder.
 
 A run works in DIR.staging and renames it over DIR only when it has finished. An exception, Ctrl-C
 (SIGINT) or SIGTERM leaves DIR byte for byte as it was and a staging folder whose metrics.json says

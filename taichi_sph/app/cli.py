@@ -1,4 +1,4 @@
-"""The command line: ``taichi-sph run SCENE.yaml`` and ``taichi-sph validate SCENE.yaml`` (DESIGN.md §4).
+"""The command line: ``taichi-sph run SCENE.yaml`` and ``taichi-sph validate SCENE.yaml`` (docs/conventions.md §5).
 
 Exit status: 0 success; 2 anything refused before the first stage computes (bad scene, bad
 arguments, bad cloud, a step beyond its stability bound); 1 a failure during the run.

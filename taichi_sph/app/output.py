@@ -1,4 +1,4 @@
-"""Run folders that never leave a half-written result (DESIGN.md §4 "Outputs").
+"""Run folders that never leave a half-written result (docs/conventions.md §5 "Contracts").
 
 A run writes into ``<DIR>.staging`` beside its folder DIR and renames it over DIR only when it
 has finished. A failed or interrupted run leaves DIR as it was and the staging folder with a
@@ -8,12 +8,13 @@ renamed, so no reader ever sees a truncated file.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -49,17 +50,34 @@ def find_non_finite(obj: Any, path: str = "") -> str | None:
     return None
 
 
-def write_atomic(path: Path, data: bytes | str) -> Path:
-    """Write a file through a temporary name in the same folder, then rename it into place."""
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """The one atomic writer: yields a temporary name beside ``path`` to write (by hand or by a library:
+    savefig, imageio, np.savez, meshio); on success it is renamed into place, on failure removed."""
+    path = Path(path)
+    tmp = atomic_target(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def atomic_target(path: str | Path) -> Path:
+    """The temporary name :func:`atomic_path` writes through (kept for callers that rename it themselves)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
+    return path.with_name(f".tmp{os.getpid()}.{path.name}")
+
+
+def write_atomic(path: Path, data: bytes | str) -> Path:
+    """Write bytes or text through :func:`atomic_path` (flushed to disk before the rename)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         fh.write(data.encode() if isinstance(data, str) else data)
         fh.flush()
         os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    return path
+    return Path(path)
 
 
 def write_json(path: Path, obj: Any) -> Path:
@@ -70,11 +88,21 @@ def write_json(path: Path, obj: Any) -> Path:
     return write_atomic(path, json.dumps(obj, indent=2, default=_plain, allow_nan=False) + "\n")
 
 
-def atomic_target(path: Path) -> Path:
-    """A temporary path to hand to a library writer (savefig, imageio, np.savez); rename with os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return path.with_name(f".tmp{os.getpid()}.{path.name}")
+def describe_failure(exc: BaseException) -> str:
+    """The ``error`` of a failure record: "interrupted (SIGTERM)" or "Type: message"."""
+    if isinstance(exc, KeyboardInterrupt):
+        return f"interrupted ({exc.args[0] if exc.args else 'Ctrl-C'})"
+    return f"{type(exc).__name__}: {exc}"
+
+
+def write_failure(path: Path, metrics: dict) -> None:
+    """Write a failure record even if some result is not serialisable (it is dropped, and said so)."""
+    try:
+        write_json(path, metrics)
+    except (TypeError, ValueError) as exc:
+        keep = {k: metrics[k] for k in ("name", "status", "error", "timings") if k in metrics}
+        keep["error"] = f"{metrics.get('error')} (partial results dropped: {exc})"
+        write_json(path, keep)
 
 
 class RunFolder:
@@ -108,10 +136,8 @@ def save_fields(folder: str | Path, **arrays: np.ndarray) -> Path:
     path = Path(folder) / "fields.npz"
     merged = dict(np.load(path)) if path.is_file() else {}
     merged.update({k: np.asarray(v) for k, v in arrays.items()})
-    tmp = atomic_target(path)
-    with open(tmp, "wb") as fh:
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **merged)
-    os.replace(tmp, path)
     return path
 
 
@@ -133,7 +159,6 @@ def write_vtk(folder: str | Path, x: np.ndarray, fixed: np.ndarray, volume: np.n
     points[:, : x.shape[1]] = x
     mesh = meshio.Mesh(points, [("vertex", np.arange(n).reshape(-1, 1))], point_data=data)
     path = folder / "cloud.vtu"
-    tmp = atomic_target(path)
-    meshio.write(tmp, mesh, file_format="vtu")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        meshio.write(tmp, mesh, file_format="vtu")
     return path

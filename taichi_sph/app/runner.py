@@ -1,23 +1,24 @@
-"""Run a scene: build the cloud, check it, run the stages it asks for, write the outputs (DESIGN.md §4-6)."""
+"""Run a scene: build the cloud, check it, run the stages it asks for, write the outputs (docs/conventions.md §5-7)."""
 
 from __future__ import annotations
 
-import contextlib
-import importlib
 import platform
 import signal
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
 from taichi_sph import __version__
-from taichi_sph.errors import CloudError, RunError, SceneError
-from taichi_sph.app.output import RunFolder, write_json
-from taichi_sph.app.scene import STAGES, Scene, expand_sweep, raw_of
+from taichi_sph.errors import RunError, SceneError
+from taichi_sph.app import console
+from taichi_sph.app.output import RunFolder, describe_failure, write_failure, write_json
+from taichi_sph.app.report import write_report
+from taichi_sph.app.scene import Scene
+from taichi_sph.app.stages import STAGES
+from taichi_sph.app.sweep import run_sweep
 
 
 class Interrupted(KeyboardInterrupt):
@@ -40,31 +41,11 @@ class RunContext:
         return self.scene.outputs
 
     def log(self, msg: str) -> None:
-        if not self.quiet:
-            print(f"[{self.scene.name}] {msg}", file=sys.stderr, flush=True)
+        console.log(self.scene.name, msg, self.quiet)
 
-    @contextlib.contextmanager
-    def progress(self, total: float, description: str) -> Iterator[Callable[..., None]]:
-        """A progress bar on a terminal (rich), a line every 10% otherwise; yields advance(n=1)."""
-        if self.quiet:
-            yield lambda n=1: None
-            return
-        if sys.stderr.isatty():
-            from rich.progress import Progress
-
-            with Progress(transient=True) as bar:
-                task = bar.add_task(f"[{self.scene.name}] {description}", total=total)
-                yield lambda n=1: bar.advance(task, n)
-            return
-        state = {"done": 0.0, "next": 0.1 * total, "t0": time.perf_counter()}
-
-        def advance(n=1):
-            state["done"] += n
-            if state["done"] >= state["next"]:
-                state["next"] += 0.1 * total
-                self.log(f"{description}: {100 * state['done'] / total:.0f}% "
-                         f"({time.perf_counter() - state['t0']:.1f} s)")
-        yield advance
+    def progress(self, total: float, description: str):
+        """A context manager yielding advance(n=1) (taichi_sph.app.console.progress)."""
+        return console.progress(self.scene.name, total, description, self.quiet)
 
 
 def versions() -> dict:
@@ -97,10 +78,6 @@ def build_cloud(scene: Scene):
                       scramble=c.scramble, jitter=c.jitter)
 
 
-def _stage_module(name: str):
-    return importlib.import_module(f"taichi_sph.app.stages.{name}")
-
-
 def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
     """Build the cloud on the device and make every check that needs it, before any stage computes (exit 2)."""
     from taichi_sph.core.cloud import Cloud
@@ -116,7 +93,7 @@ def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
     if "r1" in scene.gradients_used():
         ops.b_matrices()   # a singular B is a bad cloud: refuse it now (SingularBError names the node)
     for name in scene.stages():
-        check = getattr(_stage_module(name), "check", None)
+        check = getattr(STAGES[name], "check", None)
         if check is not None:
             check(ctx, getattr(scene, name))
     return ctx
@@ -144,7 +121,7 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
             ctx.log(f"stage {name}")
             t0 = time.perf_counter()
             try:
-                metrics[name] = _stage_module(name).run(ctx, getattr(scene, name))
+                metrics[name] = STAGES[name].run(ctx, getattr(scene, name))
             except SceneError as exc:   # refusals belong in check(); once a stage computes, a failure is exit 1
                 raise RunError(f"{name}: {exc}") from exc
             metrics["timings"][name] = time.perf_counter() - t0
@@ -157,26 +134,10 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
         return metrics
     except BaseException as exc:
         metrics["status"] = "failed"
-        metrics["error"] = _describe(exc)
+        metrics["error"] = describe_failure(exc)
         metrics["timings"]["total"] = time.perf_counter() - t_total
-        _safe_write(folder / "metrics.json", metrics)
+        write_failure(folder / "metrics.json", metrics)
         raise
-
-
-def _describe(exc: BaseException) -> str:
-    if isinstance(exc, KeyboardInterrupt):
-        return f"interrupted ({exc.args[0] if exc.args else 'Ctrl-C'})"
-    return f"{type(exc).__name__}: {exc}"
-
-
-def _safe_write(path: Path, metrics: dict) -> None:
-    """Write a failure record even if some result is not serialisable (it is dropped, and said so)."""
-    try:
-        write_json(path, metrics)
-    except (TypeError, ValueError) as exc:
-        keep = {k: metrics[k] for k in ("name", "status", "error", "timings") if k in metrics}
-        keep["error"] = f"{metrics.get('error')} (partial results dropped: {exc})"
-        write_json(path, keep)
 
 
 def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = None, precision: str | None = None,
@@ -187,15 +148,11 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     during the run); in both cases the previous contents of ``out`` are untouched.
     """
     from taichi_sph import runtime
-    from taichi_sph.app.report import write_report
+    from taichi_sph.studies.registry import check_study
 
     dest = Path(out) if out is not None else Path("outputs") / scene.name
     if scene.study:   # an unknown study is a bad scene: refuse it now, not after every run of the sweep
-        from taichi_sph.studies.registry import STUDIES, _load_studies
-
-        _load_studies()
-        if scene.study not in STUDIES:
-            raise SceneError(f"study: unknown study {scene.study!r}; known: {', '.join(sorted(STUDIES)) or 'none'}")
+        check_study(scene.study)
     rt_cfg = scene.runtime
     try:
         rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision, seed=rt_cfg.seed)
@@ -215,9 +172,7 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     metrics = None
     try:
         if scene.sweep:
-            from taichi_sph.app.sweep import run_sweep
-
-            metrics = run_sweep(scene, run.path, info, resume=resume, quiet=quiet)
+            metrics = run_sweep(scene, run.path, info, run_single, resume=resume, quiet=quiet)
         else:
             metrics = run_single(scene, run.path, info, quiet=quiet)
         write_report(run.path, metrics)
@@ -231,7 +186,7 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
         # run_single / run_sweep record their own failures; a failure after they returned (a result that
         # cannot be written, e.g. NaN, or a commit that fails) must not leave a staging folder that looks whole
         if metrics is not None and metrics.get("status") == "ok" and run.path.exists():
-            _safe_write(run.path / "metrics.json", dict(metrics, status="failed", error=_describe(exc)))
+            write_failure(run.path / "metrics.json", dict(metrics, status="failed", error=describe_failure(exc)))
         raise
     finally:
         if old_handler is not None:

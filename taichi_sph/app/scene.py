@@ -1,4 +1,4 @@
-"""Scene files: typed defaults, validation with messages naming the key, sweeps (DESIGN.md §5).
+"""Scene files: typed defaults, validation with messages naming the key, sweeps (docs/conventions.md §6).
 
 No Taichi here: ``taichi-sph validate`` runs these checks without starting it. Every model
 refuses unknown keys; :func:`load_scene` turns pydantic's errors into one message per key,
@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Literal, Optional, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, PrivateAttr, ValidationError, model_validator
 
 from taichi_sph.errors import SceneError
 
@@ -39,6 +39,20 @@ class Scene(Section):
     fits: list[FitConfig] = Field(default_factory=list)
     study: Optional[str] = None                     # a post-processing of the sweep (taichi_sph.studies.registry)
     outputs: OutputsConfig = Field(default_factory=OutputsConfig)
+    # where the scene came from (set by parse_scene / load_scene; not scene keys)
+    _raw: Optional[dict] = PrivateAttr(None)     # the mapping as read (sweeps expand it, the scene echo)
+    _path: Optional[Path] = PrivateAttr(None)    # the scene file
+    _base: Optional[Path] = PrivateAttr(None)    # the folder a relative cloud.path is read from
+
+    @property
+    def source(self) -> Path | None:
+        """The scene file this scene was read from (None for a mapping)."""
+        return self._path
+
+    @property
+    def base(self) -> Path | None:
+        """The folder a relative cloud.path is read from (the scene file's)."""
+        return self._base
 
     @model_validator(mode="after")
     def _cross(self):
@@ -237,7 +251,7 @@ def load_scene(path: str | Path) -> Scene:
 
 def raw_of(scene: Scene) -> dict:
     """The mapping a scene was read from (for sweeps and the scene echo)."""
-    return getattr(scene, "_raw", None) or scene.model_dump(exclude_none=True)
+    return scene._raw or scene.model_dump(exclude_none=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,5 +322,4 @@ def expand_sweep(scene: Scene, raw: dict | None = None):
                 _set_dotted(data, k, v)
         data["name"] = scene.name
         label = ", ".join(f"{k}={v}" for k, v in params.items())
-        yield params, parse_scene(data, name=scene.name, prefix=f"sweep[{label}]: ",
-                                  base=getattr(scene, "_base", None))
+        yield params, parse_scene(data, name=scene.name, prefix=f"sweep[{label}]: ", base=scene.base)

@@ -1,4 +1,5 @@
-"""Sweeps: run a scene over every combination of its sweep values, gather results, fit exponents (DESIGN.md §5-6).
+"""Sweeps: run a scene over every combination of its sweep values, gather results, fit exponents
+(docs/conventions.md §6-7).
 
 Each run goes to ``runs/<index>/`` inside the sweep's folder. Finished runs are never lost: with
 ``--resume`` a run whose metrics.json says ok for the same parameters is reused, not recomputed.
@@ -9,12 +10,14 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from taichi_sph.errors import SceneError
 from taichi_sph.studies.fits import fit_power_law
-from taichi_sph.app.output import write_json
+from taichi_sph.app import console
+from taichi_sph.app.output import describe_failure, write_failure, write_json
+from taichi_sph.app.report import write_report
 from taichi_sph.app.scene import FitConfig, Scene, expand_sweep
 
 
@@ -75,38 +78,36 @@ def _failure_record(done: Path, exc: BaseException) -> dict:
     return {"status": "failed", "error": error}
 
 
-def run_sweep(scene: Scene, folder: Path, info: dict, resume: bool = False, quiet: bool = False) -> dict:
-    """Run every combination into folder/runs/<i>/; a failed run is recorded and the others go on."""
+def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume: bool = False,
+              quiet: bool = False) -> dict:
+    """Run every combination into folder/runs/<i>/ with ``run_one(scene, folder, info, quiet)`` (the runner's
+    run_single); a failed run is recorded and the others go on."""
     combos = list(expand_sweep(scene))
     runs, failures = [], []
     t0 = time.perf_counter()
     try:
-        _run_all(scene, combos, folder, info, resume, quiet, runs, failures)
+        _run_all(scene, combos, folder, info, run_one, resume, quiet, runs, failures)
         metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
                    "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
                    "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
                    "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs)}
         if scene.study:
-            from taichi_sph.studies.registry import run_study
+            from taichi_sph.studies.registry import run_study   # the studies pull in matplotlib: only when used
 
             metrics["study"] = run_study(scene.study, scene, runs, folder)
     except BaseException as exc:   # Ctrl-C, SIGTERM, a failing study: the staging folder says so, lists what finished
-        from taichi_sph.app.runner import _describe, _safe_write
-
         where = f" at run {len(runs) + 1}/{len(combos)}" if len(runs) < len(combos) else " after the runs"
-        _safe_write(folder / "metrics.json", {
-            "name": scene.name, "status": "failed", "error": f"{_describe(exc)}{where}",
+        write_failure(folder / "metrics.json", {
+            "name": scene.name, "status": "failed", "error": f"{describe_failure(exc)}{where}",
             **info, "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
             "runs": runs, "failures": failures})
         raise
     return metrics
 
 
-def _run_all(scene: Scene, combos: list, folder: Path, info: dict, resume: bool, quiet: bool, runs: list,
-             failures: list) -> None:
+def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Callable, resume: bool, quiet: bool,
+             runs: list, failures: list) -> None:
     """The loop of :func:`run_sweep`: appends each run's metrics to ``runs`` (failures also to ``failures``)."""
-    from taichi_sph.app.runner import run_single
-
     for index, (params, sub) in enumerate(combos):
         run_dir = folder / "runs" / f"{index:03d}"
         done = run_dir / "metrics.json"
@@ -117,10 +118,9 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, resume: bool,
                 continue
         run_dir.mkdir(parents=True, exist_ok=True)
         label = ", ".join(f"{k}={v}" for k, v in params.items())
-        if not quiet:
-            print(f"[{scene.name}] run {index + 1}/{len(combos)}: {label}", flush=True)
+        console.log(scene.name, f"run {index + 1}/{len(combos)}: {label}", quiet)
         try:
-            m = run_single(sub, run_dir, info, quiet=quiet)
+            m = run_one(sub, run_dir, info, quiet=quiet)
         except (KeyboardInterrupt, SystemExit):
             raise
         except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others (SceneError included)
@@ -132,8 +132,6 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, resume: bool,
             m = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "timings": m.get("timings"),
                  "params": params, "folder": m["folder"]}
             write_json(done, m)
-        from taichi_sph.app.report import write_report
-
         write_report(run_dir, m)
         runs.append(m)
         if m["status"] != "ok":

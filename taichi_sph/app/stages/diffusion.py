@@ -2,7 +2,7 @@
 
 The Laplacian (weak eq. 16, Fatehi-Manzari eq. 17, strong eq. 13) is assembled on the current cloud
 (relaxed, if a relax stage ran), the fixed nodes carry g = u*, and the system on the interior unknowns
-is solved by ``diffusion.solver``. Metrics: DESIGN.md §6 ``diffusion`` keys, plus the size of the system,
+is solved by ``diffusion.solver``. Metrics: docs/conventions.md §7 ``diffusion`` keys, plus the size of the system,
 the solver's note and the Stokes default of the dual gradient that decides the patch test (the weak
 Laplacian's own gradient; r0 for Fatehi-Manzari, whose patch-test residual is -V a.grad^R0*1).
 """
@@ -19,7 +19,7 @@ MID_SLICE = 0.5   # 3D images show the nodes within dx/2 of the mid-plane z = (l
 
 
 def compatibility_gradient(laplacian: str, gradient: str) -> str:
-    """The gradient whose dual grad*1 is the patch-test residual of this Laplacian (DESIGN.md §2)."""
+    """The gradient whose dual grad*1 is the patch-test residual of this Laplacian (docs/conventions.md §3)."""
     return "r0" if laplacian == "fatehi_manzari" else gradient
 
 
@@ -28,7 +28,7 @@ def _first_bad(values: np.ndarray) -> int:
 
 
 def run(ctx, cfg) -> dict:
-    """Assemble, solve, measure (DESIGN.md §6 ``diffusion``); solution/error image and fields on request."""
+    """Assemble, solve, measure (docs/conventions.md §7 ``diffusion``); solution/error image and fields on request."""
     from taichi_sph.diffusion.laplacians import assemble
     from taichi_sph.diffusion.solutions import errors, solution
     from taichi_sph.diffusion.solvers import solve

@@ -11,7 +11,7 @@ from taichi_sph.viz.render import plot_cloud_panels
 
 
 def run(ctx, cfg) -> dict:
-    """Mean/RMS/max Stokes default (DESIGN.md §2) of each requested gradient; images when outputs.image."""
+    """Mean/RMS/max Stokes default (docs/conventions.md §2) of each requested gradient; images when outputs.image."""
     cloud, ops = ctx.cloud, ctx.ops
     out, fields = {}, {}
     x = cloud.positions() if (ctx.outputs.image or ctx.outputs.fields) else None
