@@ -3,7 +3,8 @@
 Each RK4 step has four stages; with gamma > 0 every stage rebuilds the neighbour list and evaluates
 grad^CLASS* 1. The baseline does the same step the way a careful NumPy user would: cKDTree pairs
 and vectorised pair sums (``taichi_sph.reference``), Taylor-Green velocity in NumPy. Both start from
-the same jittered lattice; the positions after the step are compared.
+the same jittered lattice; the positions after the step are compared. Timing, machine line and table:
+benchmarks/harness.py.
 
     python benchmarks/bench_advect.py [--sizes 1e4 1e5 1e6] [--arch cpu] [--steps 3]
 """
@@ -11,10 +12,10 @@ the same jittered lattice; the positions after the step are compared.
 from __future__ import annotations
 
 import argparse
-import math
-import time
 
 import numpy as np
+
+from harness import device_sync, machine, machine_line, markdown_table, measure
 
 
 def numpy_step(x, volume, fixed, h, gamma, dt, kernel="wendland_c2"):
@@ -50,13 +51,12 @@ def main(argv=None):
 
     from taichi_sph import runtime
 
+    before = machine()
     rt = runtime.init(arch=args.arch, precision="f64")
     from taichi_sph.advect.advection import Advection, AdvectSettings
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.layouts import make_cloud
     from taichi_sph.operators.gradients import Operators
-
-    import taichi as ti
 
     rows = []
     for size in args.sizes:
@@ -74,32 +74,29 @@ def main(argv=None):
         res = AdvectResult()
         x0 = cloud.positions()
         adv._rk_step(0.0, dt, 1.0, res, adaptive=False)           # warm-up (compiles every kernel)
-        ti.sync()
+        device_sync()
         x_one = cloud.positions()
         cloud.set_positions(x0)
-        times = []   # the fastest of the repeats: the machine may be shared
-        for _ in range(args.steps):
-            t = time.perf_counter()
-            adv._rk_step(0.0, dt, 1.0, res, adaptive=False)
-            ti.sync()
-            times.append(time.perf_counter() - t)
-        t_taichi = min(times)
-        times = []
-        for _ in range(args.numpy_steps):
-            t = time.perf_counter()
-            x_np = numpy_step(x0, arrays.volume, arrays.fixed, cloud.h, args.gamma, dt)
-            times.append(time.perf_counter() - t)
-        t_numpy = min(times)
+        # the fastest of the repeats: the machine may be shared
+        t_taichi = measure(lambda: adv._rk_step(0.0, dt, 1.0, res, adaptive=False), args.steps).best
+        last = {}
+
+        def baseline():
+            last["x"] = numpy_step(x0, arrays.volume, arrays.fixed, cloud.h, args.gamma, dt)
+
+        t_numpy = measure(baseline, args.numpy_steps, sync=False).best
+        x_np = last["x"]
         diff = float(np.abs(x_np - x_one).max())
         rows.append((arrays.n_total, t_taichi, t_numpy, diff))
         print(f"N = {arrays.n_total:>9d}  taichi {t_taichi * 1e3:10.2f} ms/step  numpy {t_numpy * 1e3:10.2f} ms/step  "
               f"ratio {t_numpy / t_taichi:6.1f}  |x_taichi - x_numpy| = {diff:.2e}", flush=True)
     print()
     print(f"RK4 step with gamma = {args.gamma} (4 rebuilds + 4 grad*1), arch {rt.arch}, f64")
-    print("| nodes (total) | Taichi ms/step | NumPy/cKDTree ms/step | NumPy / Taichi | max position difference |")
-    print("|---:|---:|---:|---:|---:|")
-    for n, a, b, d in rows:
-        print(f"| {n} | {a * 1e3:.1f} | {b * 1e3:.1f} | {b / a:.1f} | {d:.1e} |")
+    print(machine_line(before, machine()))
+    print(markdown_table(["nodes (total)", "Taichi ms/step", "NumPy/cKDTree ms/step", "NumPy / Taichi",
+                          "max position difference"],
+                         [[n, f"{a * 1e3:.1f}", f"{b * 1e3:.1f}", f"{b / a:.1f}", f"{d:.1e}"] for n, a, b, d in rows],
+                         align=["---:"] * 5))
 
 
 if __name__ == "__main__":

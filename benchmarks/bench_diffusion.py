@@ -11,11 +11,12 @@ relative L2 error (equal to a few digits: the same K up to round-off).
 ours      Cloud + Taichi cell list, B (eq. 9), A table and K_II with the Dirichlet lift assembled in Taichi
           (taichi_sph.diffusion.laplacians.weak_system), then taichi_sph.diffusion.solvers: AMG-CG (smoothed aggregation, local
           prolongator weights) or SuperLU (SPD mode) up to --direct-limit unknowns.
-baseline  scipy cKDTree pairs -> NumPy B and A (COO -> CSR) -> K = sum_a A_a^T V^-1 A_a (SciPy) -> K[I][:, I],
-          lift K[I][:, B] g -> pyamg smoothed_aggregation_solver (defaults) -> pyamg CG.
+baseline  cKDTree pairs and B (eq. 9) from taichi_sph.reference -> NumPy A (COO -> CSR) -> K = sum_a A_a^T V^-1 A_a
+          (SciPy) -> K[I][:, I], lift K[I][:, B] g -> pyamg smoothed_aggregation_solver (defaults) -> pyamg CG.
 
 Wall times on a shared machine move with the load of other processes; the CPU columns (process time of all
-threads) are the steadier ones, and the table prints the load average next to each row.
+threads) are the steadier ones, and the table prints the load average next to each row. Timing, cases in
+their own process, machine line and tables: benchmarks/harness.py.
 """
 
 from __future__ import annotations
@@ -23,25 +24,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from harness import clock as _clock, emit_result, machine, machine_line, markdown_table, peak_rss_mib, run_case
+from harness import since as _since
+
 TOL = 1e-8
-
-
-def _clock():
-    return time.perf_counter(), time.process_time()
-
-
-def _since(t):
-    w, c = _clock()
-    return w - t[0], c - t[1]
 
 
 def _cloud(n: int):
@@ -63,7 +54,7 @@ def run_ours(n: int, solver: str) -> dict:
     runtime.init("cpu", "f64")
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.diffusion.laplacians import weak_system
-    from taichi_sph.operators.gradients import Operators
+    from taichi_sph.operators import Operators
     from taichi_sph.diffusion.solutions import errors
     from taichi_sph.diffusion.solvers import solve
 
@@ -98,11 +89,11 @@ def run_ours(n: int, solver: str) -> dict:
 
 
 def run_baseline(n: int) -> dict:
-    """The plain pipeline (no Taichi): cKDTree pairs, NumPy coefficients, SciPy products, pyamg defaults."""
+    """The plain pipeline (no Taichi): reference pairs and B, NumPy coefficients, SciPy products, pyamg defaults."""
     import pyamg
     import scipy.sparse as sp
-    from scipy.spatial import cKDTree
 
+    from taichi_sph import reference
     from taichi_sph.diffusion.solutions import errors
 
     out = {"pipeline": "baseline", "n": n, "solver": "cg"}
@@ -110,30 +101,22 @@ def run_baseline(n: int) -> dict:
     arrays = _cloud(n)
     x, vol, fixed = arrays.x, arrays.volume, arrays.fixed
     nn, d = x.shape
-    dx = arrays.dx
-    h = 1.2 * dx
-    radius = 2.0 * h
-    pairs = cKDTree(x).query_pairs(radius, output_type="ndarray")
-    i = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    j = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    del pairs
+    pairs = reference.Pairs(x, vol, "wendland_c2", 1.2 * arrays.dx)   # each unordered pair once, with gradW(r)
     out["cloud"], out["cloud_cpu"] = _since(t)
 
     t = _clock()
-    r = x[j] - x[i]
-    q = np.sqrt(np.einsum("ij,ij->i", r, r)) / h
-    gw = (7.0 / (4.0 * np.pi) / h**4 * (-5.0) * (1.0 - 0.5 * q) ** 3)[:, None] * r     # Wendland C2 gradient
-    binv = np.empty((nn, d, d))
-    for a in range(d):
-        for b in range(d):
-            binv[:, a, b] = -np.bincount(i, weights=vol[j] * gw[:, a] * r[:, b], minlength=nn)
-    bmat = np.linalg.inv(binv)
-    coef = -(vol[i] * vol[j])[:, None] * np.einsum("kab,kb->ka", bmat[i], gw)        # A_ij (eq. 8)
+    bmat = reference.b_matrices(pairs)
+    i, j, gw = pairs.i, pairs.j, pairs.grad_w.T                      # gw: (P, d), r = x_j - x_i
+    vv = (pairs.vi * pairs.vj)[:, None]
+    # A_ij = -V_i V_j B_i gradW(r) (eq. 8) in row i; row j has -V_j V_i B_j gradW(-r) = +V_i V_j B_j gradW(r)
+    coef = np.concatenate([-vv * np.einsum("kab,kb->ka", bmat[i], gw), vv * np.einsum("kab,kb->ka", bmat[j], gw)])
+    rows, cols = np.concatenate([i, j]), np.concatenate([j, i])
+    del pairs, gw, vv, bmat
     a_mats = []
     for a in range(d):
-        off = sp.csr_matrix((coef[:, a], (i, j)), shape=(nn, nn))
+        off = sp.csr_matrix((coef[:, a], (rows, cols)), shape=(nn, nn))
         a_mats.append(off - sp.diags(np.asarray(off.sum(axis=1)).ravel()))
-    del r, q, gw, coef, i, j, binv, bmat
+    del coef, rows, cols, i, j
     out["coefficients"], out["coefficients_cpu"] = _since(t)
 
     t = _clock()
@@ -179,22 +162,17 @@ def child(argv) -> None:
     out = run_ours(n, argv[2]) if kind == "ours" else run_baseline(n)
     out["total"] = out["cloud"] + out["assemble"] + out["solve"]      # the pipeline's work, imports excluded
     out["total_cpu"] = out["cloud_cpu"] + out["assemble_cpu"] + out["solve_cpu"]
-    out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    out["peak_rss_gb"] = peak_rss_mib() / 1024.0
     out["load"] = os.getloadavg()[0]
-    print("RESULT " + json.dumps(out), flush=True)
+    emit_result(out)
 
 
 def measure(kind: str, n: int, solver: str = "cg", timeout: float = 3600) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [sys.executable, __file__, "--child", kind, str(n), solver]
-    try:
-        p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        return {"pipeline": kind, "n": n, "solver": solver, "failed": f"timeout after {timeout:.0f} s"}
-    for line in p.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return json.loads(line[7:])
-    return {"pipeline": kind, "n": n, "solver": solver, "failed": (p.stderr or p.stdout).strip().splitlines()[-1:]}
+    """One pipeline at one size in its own process (its peak RSS is its own)."""
+    res = run_case(__file__, ["--child", kind, str(n), solver], timeout=timeout)
+    if "failed" in res:
+        return {"pipeline": kind, "n": n, "solver": solver, "failed": res["failed"]}
+    return res
 
 
 def _f(v, spec):
@@ -202,34 +180,31 @@ def _f(v, spec):
 
 
 def table(results: list[dict]) -> str:
-    head = ("| N | pipeline | solver | cloud (s) | assemble (s) | AMG setup / LU (s) | iterate (s) | iterations | "
-            "total wall (s) | total CPU (s) | peak RSS (GB) | rel. residual | L2 error | nnz/row | load |")
-    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    header = ["N", "pipeline", "solver", "cloud (s)", "assemble (s)", "AMG setup / LU (s)", "iterate (s)", "iterations",
+              "total wall (s)", "total CPU (s)", "peak RSS (GB)", "rel. residual", "L2 error", "nnz/row", "load"]
+    rows = []
     for r in results:
         if "failed" in r:
-            lines.append(f"| {r['n']} | {r['pipeline']} | {r['solver']} | failed: {r['failed']} |")
+            rows.append([r["n"], r["pipeline"], r["solver"], f"failed: {r['failed']}"])
             continue
-        lines.append(
-            f"| {r['n']} | {r['pipeline']} | {r['solver']} | {r['cloud']:.2f} | {r['assemble']:.2f} | "
-            f"{r['setup']:.2f} | {r['iterate']:.2f} | {r['iterations']} | {r['total']:.1f} | {r['total_cpu']:.1f} | "
-            f"{r['peak_rss_gb']:.2f} | {r['residual']:.1e} | {r['error_l2']:.3e} | {r['nnz_per_row']:.1f} | "
-            f"{r['load']:.1f} |")
-    return "\n".join(lines)
+        rows.append([r["n"], r["pipeline"], r["solver"], f"{r['cloud']:.2f}", f"{r['assemble']:.2f}",
+                     f"{r['setup']:.2f}", f"{r['iterate']:.2f}", r["iterations"], f"{r['total']:.1f}",
+                     f"{r['total_cpu']:.1f}", f"{r['peak_rss_gb']:.2f}", f"{r['residual']:.1e}", f"{r['error_l2']:.3e}",
+                     f"{r['nnz_per_row']:.1f}", f"{r['load']:.1f}"])
+    return markdown_table(header, rows)
 
 
 def ratios(results: list[dict]) -> str:
-    lines = ["| N | baseline / ours (cg): assemble wall | assemble CPU | solve wall | total wall | total CPU | "
-             "peak RSS |", "|---|---|---|---|---|---|---|"]
+    rows = []
     for n in sorted({r["n"] for r in results}):
         ours = next((r for r in results if r["n"] == n and r["pipeline"] == "ours" and r["solver"] == "cg"
                      and "failed" not in r), None)
         base = next((r for r in results if r["n"] == n and r["pipeline"] == "baseline" and "failed" not in r), None)
         if ours and base:
-            lines.append(f"| {n} | {base['assemble'] / ours['assemble']:.1f} | "
-                         f"{base['assemble_cpu'] / ours['assemble_cpu']:.1f} | {base['solve'] / ours['solve']:.1f} | "
-                         f"{base['total'] / ours['total']:.1f} | {base['total_cpu'] / ours['total_cpu']:.1f} | "
-                         f"{base['peak_rss_gb'] / ours['peak_rss_gb']:.1f} |")
-    return "\n".join(lines)
+            rows.append([n] + [f"{base[k] / ours[k]:.1f}" for k in ("assemble", "assemble_cpu", "solve", "total",
+                                                                     "total_cpu", "peak_rss_gb")])
+    return markdown_table(["N", "baseline / ours (cg): assemble wall", "assemble CPU", "solve wall", "total wall",
+                           "total CPU", "peak RSS"], rows)
 
 
 def main(argv=None) -> int:
@@ -243,6 +218,7 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument("--markdown", help="also write the tables to this file")
     args = ap.parse_args(argv)
+    before = machine()
     results = []
     for size in args.sizes.split(","):
         m = int(round(np.sqrt(float(size))))
@@ -253,8 +229,8 @@ def main(argv=None) -> int:
             r = measure(kind, n, solver)
             results.append(r)
             print(json.dumps({k: v for k, v in r.items() if k != "parts"}), flush=True)
-    text = "## weak R1 diffusion, 2D jittered cloud, relative residual 1e-8\n\n" + table(results) + "\n\n" + \
-        ratios(results) + "\n"
+    text = "## weak R1 diffusion, 2D jittered cloud, relative residual 1e-8\n\n" + machine_line(before, machine()) + \
+        "\n\n" + table(results) + "\n\n" + ratios(results) + "\n"
     print(text)
     if args.markdown:
         Path(args.markdown).write_text(text)

@@ -6,8 +6,9 @@ from the same run's history. Plain descent is capped at --budget seconds per run
 threshold, its iterations are extrapolated from the growth with N measured on the smaller clouds (marked ~ and
 "extrapolated"), and its time from that count times its measured time per iteration at that N.
 
-Also prints the cost of one grad*1 evaluation (with its share of neighbour search) against a NumPy/SciPy
-baseline (cKDTree pairs + vectorised sums, rebuilt every call as positions change).
+Also prints the cost of one grad*1 evaluation (with its share of neighbour search) against the NumPy/SciPy
+baseline taichi_sph.reference.stokes_default (cKDTree pairs + vectorised sums, rebuilt every call as positions
+change). Timing, machine line and tables: benchmarks/harness.py.
 
     python benchmarks/bench_relax.py [--sizes 1e3 1e4 1e5] [--gradients class r0 r1] [--budget 900] [--arch cpu]
         [--json results.json]
@@ -15,44 +16,27 @@ baseline (cKDTree pairs + vectorised sums, rebuilt every call as positions chang
 
 import argparse
 import json
-import math
 import os
 import time
 
 import numpy as np
 
+from harness import machine, machine_line, markdown_header, markdown_row, markdown_table, measure
+
 THRESHOLDS = (1.0, 0.3)
-
-
-def numpy_dual_class(x: np.ndarray, volume: np.ndarray, h: float, sig: float) -> np.ndarray:
-    """grad^CLASS*_i 1 = -sum_j V_j gradW(x_j - x_i) (Wendland C2, 2D) with a cKDTree: the baseline."""
-    from scipy.spatial import cKDTree
-
-    pairs = cKDTree(x).query_pairs(2.0 * h, output_type="ndarray")
-    i, j = pairs[:, 0], pairs[:, 1]
-    r = x[j] - x[i]
-    q = np.linalg.norm(r, axis=1) / h
-    t = np.maximum(1.0 - 0.5 * q, 0.0)
-    gw = (sig / h**4 * (-5.0 * t**3))[:, None] * r          # gradW(r), r = x_j - x_i
-    out = np.zeros_like(x)
-    np.add.at(out, i, -volume[j, None] * gw)
-    np.add.at(out, j, volume[i, None] * gw)                  # gradW(-r) = -gradW(r)
-    return out
 
 
 def _best_of(fn, reps: int) -> tuple[float, float]:
     """(wall, process CPU) seconds of one call: the smallest of `reps` timed calls (the least disturbed)."""
-    import taichi as ti
+    t = measure(fn, reps)
+    return t.best, t.best_cpu
 
-    walls, cpus = [], []
-    for _ in range(reps):
-        ti.sync()
-        w0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        ti.sync()
-        walls.append(time.perf_counter() - w0)
-        cpus.append(time.process_time() - c0)
-    return min(walls), min(cpus)
+
+def numpy_dual_class(x: np.ndarray, volume: np.ndarray, h: float) -> np.ndarray:
+    """The baseline: grad^CLASS*_i 1 from scratch (cKDTree pairs and vectorised sums, taichi_sph.reference)."""
+    from taichi_sph import reference
+
+    return reference.stokes_default(x, volume, "class", "wendland_c2", h)
 
 
 def time_evaluations(n: int, reps: int) -> dict:
@@ -71,10 +55,10 @@ def time_evaluations(n: int, reps: int) -> dict:
         out[f"eval_{g}"], out[f"eval_{g}_cpu"] = _best_of(st.evaluate, reps)
         if g == "class":
             out["build"], out["build_cpu"] = _best_of(st.nl.build, max(2, reps // 3))
-            np_ref = numpy_dual_class(arrays.x, arrays.volume, cloud.h, cloud.sigma)
+            np_ref = numpy_dual_class(arrays.x, arrays.volume, cloud.h)
             out["max_diff_vs_numpy"] = float(np.abs(st.g.to_numpy() - np_ref).max() / np.abs(np_ref).max())
     out["numpy_class"], out["numpy_class_cpu"] = _best_of(
-        lambda: numpy_dual_class(arrays.x, arrays.volume, cloud.h, cloud.sigma), max(2, reps // 3))
+        lambda: numpy_dual_class(arrays.x, arrays.volume, cloud.h), max(2, reps // 3))
     return out
 
 
@@ -160,8 +144,7 @@ def extrapolate(results: list[dict]) -> list[dict]:
 
 
 def table(results: list[dict], fits: list[dict]) -> str:
-    lines = ["| N | gradient | max-norm threshold | descent evals | descent wall s | descent cpu s | FIRE evals "
-             "| FIRE wall s | FIRE cpu s | evals ratio | cpu ratio |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = []
     keyed = {(r["n"], r["gradient"], r["method"]): r for r in results}
     for n in sorted({r["n"] for r in results}):
         for g in ("class", "r0", "r1"):
@@ -185,7 +168,9 @@ def table(results: list[dict], fits: list[dict]) -> str:
                 gt = ">" if cd and (cd.get("lower_bound") or cd.get("stalled")) else ""
                 er = f"{gt}{cd['evaluations'] / cf['evaluations']:.1f}" if cd and cf else "-"
                 cr = f"{gt}{cd['cpu'] / cf['cpu']:.1f}" if cd and cf else "-"
-                lines.append(f"| {n:.0e} | {g} | {thr} | {de} | {dw} | {dc} | {fe} | {fw} | {fc} | {er} | {cr} |")
+                rows.append([f"{n:.0e}", g, thr, de, dw, dc, fe, fw, fc, er, cr])
+    lines = [markdown_table(["N", "gradient", "max-norm threshold", "descent evals", "descent wall s", "descent cpu s",
+                             "FIRE evals", "FIRE wall s", "FIRE cpu s", "evals ratio", "cpu ratio"], rows)]
     stopped = [r for r in results if not r["converged"]]
     if stopped:
         lines += ["", "Runs that stopped short of the smaller threshold (~: extrapolated from the growth with N; "
@@ -193,10 +178,9 @@ def table(results: list[dict], fits: list[dict]) -> str:
                   "stalled: the run stopped improving, see its message):", ""]
         lines += [f"- N = {r['n']:.0e}, {r['gradient']}, {r['method']}: {r['message']}" for r in stopped]
     lines += ["", "Growth of the evaluation count with N (least-squares exponent of evals ~ N^b):", "",
-              "| gradient | method | threshold | b | sizes fitted |", "|---|---|---|---|---|"]
-    for fit in fits:
-        lines.append(f"| {fit['gradient']} | {fit['method']} | {fit['threshold']} | {fit['exponent']:.2f} | "
-                     f"{', '.join(f'{s:.0e}' for s in fit['sizes'])} |")
+              markdown_table(["gradient", "method", "threshold", "b", "sizes fitted"],
+                             [[f["gradient"], f["method"], f["threshold"], f"{f['exponent']:.2f}",
+                               ", ".join(f"{s:.0e}" for s in f["sizes"])] for f in fits])]
     return "\n".join(lines)
 
 
@@ -222,7 +206,7 @@ def main(argv=None) -> None:
     from taichi_sph import runtime
 
     rt = runtime.init(arch=args.arch, precision="f64")
-    print(f"arch {rt.arch}, f64, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    print(f"arch {rt.arch}, f64; {machine_line(machine())}")
     for g in args.gradients:      # compile every kernel before timing
         for m in args.methods:
             run_one(100, g, m, 60.0, 200)
@@ -230,9 +214,8 @@ def main(argv=None) -> None:
 
     print("\nCost of one grad*1 evaluation, best of several calls, ms of wall time (process CPU time, both threads),")
     print("ours vs NumPy/cKDTree (class; the tree is rebuilt each call, as positions change):\n")
-    print("| N | ours class | ours r1 | skin-list build | NumPy class (tree + sums) | NumPy / ours (class, wall) |"
-          " agreement |")
-    print("|---|---|---|---|---|---|---|")
+    print(markdown_header(["N", "ours class", "ours r1", "skin-list build", "NumPy class (tree + sums)",
+                           "NumPy / ours (class, wall)", "agreement"]))
     evals = {}
     for n in args.sizes:
         n = int(n)
@@ -242,8 +225,8 @@ def main(argv=None) -> None:
         def ms(key):
             return f"{1e3 * e[key]:.3g} ({1e3 * e[key + '_cpu']:.3g})"
 
-        print(f"| {n:.0e} | {ms('eval_class')} | {ms('eval_r1')} | {ms('build')} | {ms('numpy_class')} | "
-              f"{e['numpy_class'] / e['eval_class']:.1f} | {e['max_diff_vs_numpy']:.1e} |", flush=True)
+        print(markdown_row([f"{n:.0e}", ms("eval_class"), ms("eval_r1"), ms("build"), ms("numpy_class"),
+                            f"{e['numpy_class'] / e['eval_class']:.1f}", f"{e['max_diff_vs_numpy']:.1e}"]), flush=True)
     if args.evals_only:
         return
 

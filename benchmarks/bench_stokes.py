@@ -16,137 +16,90 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import resource
-import subprocess
 import sys
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from harness import Timing, emit_result, machine, machine_line, markdown_table, measure, peak_rss_mib, run_case
+
 GRADIENTS = ("class", "r0", "r1")
 
 
-def peak_rss_mib() -> float:
-    """Peak resident set size of this process so far, MiB (Linux reports KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def machine() -> dict:
-    """CPU model, cores and load, for the table's caption."""
-    model = platform.processor() or "unknown"
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout.splitlines():
-            if line.lower().startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return {"cpu": model, "cores": os.cpu_count(), "load": [round(v, 2) for v in os.getloadavg()]}
-
-
-def run_case(dim: int, n: int, arch: str, precision: str, repeat: int, baseline_repeat: int,
+def run_size(dim: int, n: int, arch: str, precision: str, repeat: int, baseline_repeat: int,
              gradients: list[str]) -> dict:
     """One size, in this process: our times, the baseline's, the largest difference between the two results."""
     import numpy as np
 
-    sys.path.insert(0, str(ROOT))
     from taichi_sph import reference, runtime
     from taichi_sph.core.layouts import make_cloud
 
     arrays = make_cloud("halton", dim, n, [[0.0] * dim, [1.0] * dim], layers=2, seed=0)
     rt = runtime.init(arch=arch, precision=precision)
-    import taichi as ti
-
     from taichi_sph.core.cloud import Cloud
-    from taichi_sph.operators.gradients import Operators
+    from taichi_sph.operators import Operators
 
     cloud = Cloud(arrays, kernel="wendland_c2", h_factor=1.2)
     ops = Operators(cloud)
-    t0 = time.perf_counter()
-    cloud.rebuild()
-    ti.sync()
-    warm = {"rebuild": time.perf_counter() - t0}
+    warm = {"rebuild": measure(cloud.rebuild, 1).best}          # first calls compile the kernels
     for g in gradients:
-        t0 = time.perf_counter()
-        ops.dual_one(g)
-        ti.sync()
-        warm[g] = time.perf_counter() - t0
+        warm[g] = measure(lambda: ops.dual_one(g), 1).best
 
-    rebuild, op = [], {g: [] for g in gradients}
+    rebuild, op = Timing(), {g: Timing() for g in gradients}
     cpu = {g: [] for g in gradients}      # process CPU time (all threads) of rebuild + operator
     for _ in range(repeat):
-        c0 = time.process_time()
-        t0 = time.perf_counter()
-        cloud.rebuild()
-        ti.sync()
-        rebuild.append(time.perf_counter() - t0)
-        c_rebuild = time.process_time() - c0
+        measure(cloud.rebuild, 1, timing=rebuild)
         for g in gradients:
-            c0 = time.process_time()
-            t0 = time.perf_counter()
-            ops.dual_one(g)
-            ti.sync()
-            op[g].append(time.perf_counter() - t0)
-            cpu[g].append(c_rebuild + time.process_time() - c0)
+            measure(lambda: ops.dual_one(g), 1, timing=op[g])
+            cpu[g].append(rebuild.cpu[-1] + op[g].cpu[-1])
     ours = {g: ops.stokes_default(g) for g in gradients}
     peak_ours = peak_rss_mib()                 # the grad*1 path only
-    table_times = []       # the (N, K) neighbour table, built on demand (gradient, dual_gradient, A; not grad*1)
+    table = Timing()       # the (N, K) neighbour table, built on demand (gradient, dual_gradient, A; not grad*1)
     for _ in range(repeat):
         cloud.rebuild()
-        ti.sync()
-        t0 = time.perf_counter()
-        _ = cloud.nbr
-        ti.sync()
-        table_times.append(time.perf_counter() - t0)
+        measure(lambda: cloud.nbr, 1, timing=table)
 
-    base, base_cpu, diff, defaults = {}, {}, {}, {}
+    base, diff, defaults = {}, {}, {}
+    last = {}
     for g in gradients:
-        times, ctimes = [], []
-        for _ in range(baseline_repeat):
-            c0 = time.process_time()
-            t0 = time.perf_counter()
-            ref = reference.stokes_default(arrays.x, arrays.volume, g, "wendland_c2", cloud.h)
-            times.append(time.perf_counter() - t0)
-            ctimes.append(time.process_time() - c0)
-        base[g] = times
-        base_cpu[g] = ctimes
+        def baseline():
+            last["ref"] = reference.stokes_default(arrays.x, arrays.volume, g, "wendland_c2", cloud.h)
+
+        base[g] = measure(baseline, baseline_repeat, sync=False)
+        ref = last["ref"]
         diff[g] = float(np.abs(ours[g] - ref).max() / np.abs(ref).max())
         s = np.linalg.norm(ours[g][cloud.moving], axis=1)
         defaults[g] = {"mean": float(s.mean()), "max": float(s.max())}
     return {"dim": dim, "n": n, "n_total": cloud.n, "arch": rt.arch, "precision": rt.precision,
-            "rebuild": rebuild, "op": op, "cpu": cpu, "baseline": base, "baseline_cpu": base_cpu, "warm": warm,
-            "table": table_times, "max_neighbours": cloud.max_neighbours, "diff": diff, "stokes": defaults,
-            "peak_ours_mib": peak_ours, "peak_all_mib": peak_rss_mib()}
+            "rebuild": rebuild.wall, "op": {g: t.wall for g, t in op.items()}, "cpu": cpu,
+            "baseline": {g: t.wall for g, t in base.items()}, "baseline_cpu": {g: t.cpu for g, t in base.items()},
+            "warm": warm, "table": table.wall, "max_neighbours": cloud.max_neighbours, "diff": diff,
+            "stokes": defaults, "peak_ours_mib": peak_ours, "peak_all_mib": peak_rss_mib()}
 
 
-def best(v: list[float]) -> float:
-    return 1e3 * min(v)
+def _t(wall: list[float], cpu: list[float] | None = None) -> Timing:
+    return Timing(wall=list(wall), cpu=list(cpu if cpu is not None else wall))
 
 
-def median(v: list[float]) -> float:
-    s = sorted(v)
-    return 1e3 * s[len(s) // 2]
-
-
-def table(results: list[dict]) -> str:
+def stokes_table(results: list[dict]) -> str:
     """The markdown table: one row per (size, gradient)."""
-    lines = ["| dim | N interior | N total | gradient | rebuild ms | operator ms | total ms | baseline ms | ratio "
-             "| CPU ms ours / baseline | warm-up ms | peak RSS MiB (ours / +baseline) | max rel. diff |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    header = ["dim", "N interior", "N total", "gradient", "rebuild ms", "operator ms", "total ms", "baseline ms",
+              "ratio", "CPU ms ours / baseline", "warm-up ms", "peak RSS MiB (ours / +baseline)", "max rel. diff"]
+    rows = []
     for r in results:
+        rebuild = _t(r["rebuild"])
         for g, times in r["op"].items():
-            total = [a + b for a, b in zip(r["rebuild"], times)]
-            lines.append(
-                f"| {r['dim']}D | {r['n']:.0e} | {r['n_total']} | {g} "
-                f"| {best(r['rebuild']):.1f} [{median(r['rebuild']):.1f}] | {best(times):.1f} [{median(times):.1f}] "
-                f"| {best(total):.1f} [{median(total):.1f}] "
-                f"| {best(r['baseline'][g]):.0f} [{median(r['baseline'][g]):.0f}] "
-                f"| {min(r['baseline'][g]) / min(total):.1f} "
-                f"| {best(r['cpu'][g]):.0f} / {best(r['baseline_cpu'][g]):.0f} "
-                f"| {1e3 * (r['warm']['rebuild'] + r['warm'][g]):.0f} "
-                f"| {r['peak_ours_mib']:.0f} / {r['peak_all_mib']:.0f} | {r['diff'][g]:.1e} |")
-    return "\n".join(lines)
+            op, total = _t(times), _t([a + b for a, b in zip(r["rebuild"], times)])
+            base = _t(r["baseline"][g], r["baseline_cpu"][g])
+            rows.append([f"{r['dim']}D", f"{r['n']:.0e}", r["n_total"], g, rebuild.ms(), op.ms(), total.ms(),
+                         base.ms(0), f"{base.best / total.best:.1f}",
+                         f"{1e3 * min(r['cpu'][g]):.0f} / {1e3 * base.best_cpu:.0f}",
+                         f"{1e3 * (r['warm']['rebuild'] + r['warm'][g]):.0f}",
+                         f"{r['peak_ours_mib']:.0f} / {r['peak_all_mib']:.0f}", f"{r['diff'][g]:.1e}"])
+    return markdown_table(header, rows)
+
+
+def neighbour_table(results: list[dict]) -> str:
+    return markdown_table(["dim", "N total", "max neighbours", "table ms"],
+                          [[f"{r['dim']}D", r["n_total"], r["max_neighbours"], _t(r["table"]).ms()] for r in results])
 
 
 def parse_sizes(text: str) -> list[tuple[int, int]]:
@@ -179,41 +132,31 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.case:
         dim, n = parse_sizes(args.case)[0]
-        res = run_case(dim, n, args.arch, args.precision, args.repeat, args.baseline_repeat, gradients)
-        print("RESULT " + json.dumps(res))
+        emit_result(run_size(dim, n, args.arch, args.precision, args.repeat, args.baseline_repeat, gradients))
         return 0
 
     before = machine()
     results = []
     for dim, n in parse_sizes(args.sizes):
-        cmd = [sys.executable, __file__, "--case", f"{dim}:{n}", "--arch", args.arch, "--precision", args.precision,
-               "--repeat", str(args.repeat), "--baseline-repeat", str(args.baseline_repeat),
-               "--gradients", ",".join(gradients)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-        if proc.returncode != 0 or not lines:
-            sys.stderr.write(proc.stdout + proc.stderr)
-            raise SystemExit(f"case {dim}D N = {n} failed (exit {proc.returncode})")
-        results.append(json.loads(lines[-1][len("RESULT "):]))
+        res = run_case(__file__, ["--case", f"{dim}:{n}", "--arch", args.arch, "--precision", args.precision,
+                                  "--repeat", str(args.repeat), "--baseline-repeat", str(args.baseline_repeat),
+                                  "--gradients", ",".join(gradients)])
+        if "failed" in res:
+            raise SystemExit(f"case {dim}D N = {n} failed ({res['failed']})\n{res['output']}")
+        results.append(res)
         print(f"  done {dim}D N = {n:.0e}", file=sys.stderr, flush=True)
     after = machine()
-    import numpy
-    import scipy
-    import taichi
+    import taichi  # noqa: F401 - for the versions in the machine line
 
     r0 = results[0]
     print(f"Stokes default grad*1: taichi_sph ({r0['arch']}, {r0['precision']}) vs NumPy/SciPy reference (f64)")
-    print(f"machine: {before['cpu']}, {before['cores']} cores; load average {before['load']} before, "
-          f"{after['load']} after; taichi {'.'.join(map(str, taichi.__version__))}, numpy {numpy.__version__}, "
-          f"scipy {scipy.__version__}")
+    print(machine_line(before, after))
     print(f"times: best of {args.repeat} (ours) / {args.baseline_repeat} (baseline) runs, median in brackets; "
           "ratio = best baseline / best total (wall); CPU = process time of all threads; peak RSS from ru_maxrss\n")
-    print(table(results))
+    print(stokes_table(results))
     print("\nneighbour table (N, K), built on first use after a rebuild by gradient / dual_gradient / "
           "coefficient_matrices (grad*1 does not need it):\n")
-    print("| dim | N total | max neighbours | table ms |\n|---|---|---|---|")
-    for r in results:
-        print(f"| {r['dim']}D | {r['n_total']} | {r['max_neighbours']} | {best(r['table']):.1f} [{median(r['table']):.1f}] |")
+    print(neighbour_table(results))
     if args.json:
         args.json.write_text(json.dumps({"machine": before, "machine_after": after, "results": results}, indent=1))
     return 0

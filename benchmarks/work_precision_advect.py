@@ -11,17 +11,19 @@
 
     python benchmarks/work_precision_advect.py [--n 10000] [--T 1] [--out outputs/work_precision]
 
-Writes results.json, table.md and plots (work_precision.png, return_error.png) into --out.
+Writes results.json, table.md and plots (work_precision.png, return_error.png) into --out. Timing, machine
+line and tables: benchmarks/harness.py.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
+
+from harness import clock, machine, machine_line, markdown_table, since
 
 
 def build(n, layout="cartesian"):
@@ -39,10 +41,10 @@ def one_run(cloud, ops, x0, **kw):
 
     cloud.set_positions(x0)
     kw.setdefault("stokes_every", kw.get("t_end", 1.0))
-    t = time.perf_counter()
+    t = clock()
     adv = Advection(cloud, ops, AdvectSettings(**kw))
     res = adv.run()
-    wall = time.perf_counter() - t
+    wall = since(t)[0]
     return cloud.positions(), res, wall
 
 
@@ -68,6 +70,7 @@ def main(argv=None):
 
     from taichi_sph import runtime
 
+    before = machine()
     runtime.init(arch=args.arch, precision="f64")
     from taichi_sph.viz.render import plot_lines
 
@@ -114,15 +117,12 @@ def main(argv=None):
         lines += [f"### Stiff case: gamma = {args.gamma}, {cloud.n} nodes ({int(mov.sum())} moving), t in [0, {args.T}]",
                   "", f"rho at t = 0: {r_ref.rho_initial:.4g} ({r_ref.rho_initial * cloud.h**2 / args.gamma:.2f} gamma/h^2), "
                   f"max along the reference run {r_ref.rho_max:.4g}; RK4 bound 2.785/rho_max = {bound:.3g}; "
-                  f"reference RK4 dt = {args.ref_dt:g} ({w_ref:.0f} s), own error ~{ref_err / cloud.dx:.1e} dx", "",
-                  "| integrator | setting | steps (rejected) | RHS evaluations | wall (s) | position error (dx) |",
-                  "|---|---|---:|---:|---:|---:|"]
-        for r in results["stiff"]:
-            if r.get("error") is None:
-                lines.append(f"| {r['integrator']} | {r['setting']} | - | - | - | failed: {r['failure'][:80]} |")
-            else:
-                lines.append(f"| {r['integrator']} | {r['setting']} | {r['steps']} ({r['rejected']}) | "
-                             f"{r['evaluations']} | {r['wall']:.1f} | {r['error_dx']:.2e} |")
+                  f"reference RK4 dt = {args.ref_dt:g} ({w_ref:.0f} s), own error ~{ref_err / cloud.dx:.1e} dx", ""]
+        rows = [[r["integrator"], r["setting"], "-", "-", "-", f"failed: {r['failure'][:80]}"] if r.get("error") is None
+                else [r["integrator"], r["setting"], f"{r['steps']} ({r['rejected']})", r["evaluations"],
+                      f"{r['wall']:.1f}", f"{r['error_dx']:.2e}"] for r in results["stiff"]]
+        lines += [markdown_table(["integrator", "setting", "steps (rejected)", "RHS evaluations", "wall (s)",
+                                  "position error (dx)"], rows, align=["---", "---", "---:", "---:", "---:", "---:"])]
         lines.append("")
         for key, name, xlabel in (("evaluations", "work_precision.png", "right-hand-side evaluations (rebuild + grad*1)"),
                                   ("wall", "work_precision_wall.png", "wall time (s)")):
@@ -154,11 +154,12 @@ def main(argv=None):
             print(f"gamma 0 {integ:7s} {label:14s} steps {res.steps:6d} wall {wall:7.1f} s return error "
                   f"{res.return_error:.2e} ({row['return_error_dx']:.2e} dx)", flush=True)
         lines += [f"### gamma = 0: return error after t = {args.t0:g} (reversed at {args.t0 / 2:g}), {cloud.n} nodes", "",
-                  "| integrator | setting | steps | wall (s) | return error | return error (dx) | mean Stokes avg [0.1, 0.9] T |",
-                  "|---|---|---:|---:|---:|---:|---:|"]
-        for r in results["return"]:
-            lines.append(f"| {r['integrator']} | {r['setting']} | {r['steps']} | {r['wall']:.1f} | "
-                         f"{r['return_error']:.2e} | {r['return_error_dx']:.2e} | {r['stokes_mean_average']:.2f} |")
+                  markdown_table(["integrator", "setting", "steps", "wall (s)", "return error", "return error (dx)",
+                                  "mean Stokes avg [0.1, 0.9] T"],
+                                 [[r["integrator"], r["setting"], r["steps"], f"{r['wall']:.1f}",
+                                   f"{r['return_error']:.2e}", f"{r['return_error_dx']:.2e}",
+                                   f"{r['stokes_mean_average']:.2f}"] for r in results["return"]],
+                                 align=["---", "---"] + ["---:"] * 5)]
         series = {}
         for integ in ("rk4", "dopri5", "rkc"):
             pts = sorted((r["wall"], r["return_error_dx"]) for r in results["return"] if r["integrator"] == integ)
@@ -192,11 +193,12 @@ def main(argv=None):
                   f"mean level {row['level']:.4f} (max {row['level_max']:.3f})", flush=True)
         lines += ["", f"### Stiff case, time-averaged level: gamma = {args.gamma}, {cloud.n} nodes, mean over "
                   f"t in [{0.1 * T:g}, {T:g}]", "",
-                  "| integrator | setting | steps | RHS evaluations | wall (s) | mean Stokes level | max level |",
-                  "|---|---|---:|---:|---:|---:|---:|"]
-        for r in results["levels"]:
-            lines.append(f"| {r['integrator']} | {r['setting']} | {r['steps']} | {r['evaluations']} | "
-                         f"{r['wall']:.1f} | {r['level']:.4f} | {r['level_max']:.3f} |")
+                  markdown_table(["integrator", "setting", "steps", "RHS evaluations", "wall (s)", "mean Stokes level",
+                                  "max level"],
+                                 [[r["integrator"], r["setting"], r["steps"], r["evaluations"], f"{r['wall']:.1f}",
+                                   f"{r['level']:.4f}", f"{r['level_max']:.3f}"] for r in results["levels"]],
+                                 align=["---", "---"] + ["---:"] * 5)]
+    lines += ["", machine_line(before, machine())]
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
