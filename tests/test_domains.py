@@ -98,3 +98,32 @@ def test_boundary_layers_follow_and_cover():
         count = np.count_nonzero(k == layer)
         perimeter = 2 * math.pi * (0.5 + (layer - 0.5) * dx)
         assert 0.8 < count * dx / perimeter < 1.5
+
+
+def test_mesh_domain_matches_the_capsule(tmp_path):
+    pytest.importorskip("trimesh")
+    from pathlib import Path
+
+    from taichi_sph.core.domains import Mesh
+
+    stl = Path(__file__).resolve().parents[1] / "scenes" / "meshes" / "capsule.stl"
+    m = domain_from_spec({"mesh": {"path": str(stl), "cell": 1 / 32}}, 3)
+    assert isinstance(m, Mesh)
+    rng = np.random.default_rng(0)
+    b = m.bounds()
+    p = b[0] + rng.random((4000, 3)) * (b[1] - b[0])
+    z = np.clip(p[:, 2] - 0.5, -0.25, 0.25)
+    exact = np.sqrt((p[:, 0] - 0.5) ** 2 + (p[:, 1] - 0.5) ** 2 + (p[:, 2] - 0.5 - z) ** 2) - 0.25
+    err = np.abs(m.phi(p) - exact)
+    assert err.max() < 0.015                        # faceting (~0.002) plus trilinear interpolation on cells of 1/32
+    assert np.all(np.sign(m.phi(p)) == np.sign(exact)) or np.all(np.abs(exact[np.sign(m.phi(p)) != np.sign(exact)])
+                                                                 < err.max())
+    capsule = math.pi * 0.25**2 * 0.5 + 4 / 3 * math.pi * 0.25**3
+    assert m.measure() == pytest.approx(capsule, rel=0.02)     # the faceted surface encloses slightly less
+    bad = tmp_path / "open.stl"
+    import trimesh
+    trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0]], faces=[[0, 1, 2]]).export(bad)
+    with pytest.raises(CloudError, match="not a closed surface"):
+        domain_from_spec({"mesh": {"path": str(bad)}}, 3)
+    with pytest.raises(CloudError, match="no such file"):
+        domain_from_spec({"mesh": {"path": str(tmp_path / "none.stl")}}, 3)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -183,6 +184,59 @@ class Csg(Domain):
         return {self.op: [p.describe() for p in self.parts]}
 
 
+class Mesh(Domain):
+    """A closed triangulated surface (3D, e.g. an STL read by trimesh), sampled once onto a grid of signed distances.
+
+    The distance is that to the nearest of dense surface samples, its sign that of the offset along the
+    normal of the sample's face; between grid nodes phi is trilinear. ``cell`` is the grid spacing.
+    """
+
+    def __init__(self, path, cell: float | None = None, samples: int = 100_000):
+        import trimesh
+
+        self.path = str(path)
+        try:
+            mesh = trimesh.load_mesh(self.path, force="mesh")
+        except Exception as exc:  # noqa: BLE001 - trimesh raises many types for unreadable files
+            raise CloudError(f"cloud.domain.mesh.path: cannot read {self.path} as a surface mesh ({exc})"[:300]) from None
+        if not mesh.is_watertight:
+            raise CloudError(f"cloud.domain.mesh.path: {self.path} is not a closed surface (not watertight)")
+        self.dim = 3
+        self.tri = np.asarray(mesh.triangles, float)
+        self._volume = float(abs(mesh.volume))
+        lo, hi = mesh.bounds
+        size = float(np.max(hi - lo))
+        self.cell = cell or size / 64
+        pad = 4 * self.cell
+        self.lo = lo - pad
+        m = np.ceil((hi - lo + 2 * pad) / self.cell).astype(int) + 1
+        axes = [self.lo[a] + np.arange(m[a]) * self.cell for a in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        from scipy.spatial import cKDTree
+        surface, face = trimesh.sample.sample_surface(mesh, samples, seed=0)
+        dist, k = cKDTree(surface).query(grid)
+        # sign from the normal of the face the nearest sample lies on (robust away from sharp concave edges)
+        inside = np.einsum("nk,nk->n", grid - surface[k], mesh.face_normals[face[k]]) < 0
+        self._hi = np.array([ax[-1] for ax in axes])
+        from scipy.interpolate import RegularGridInterpolator
+        self._interp = RegularGridInterpolator(axes, np.where(inside, -dist, dist).reshape(tuple(m)))
+
+    def phi(self, x):
+        x = np.asarray(x, float)
+        inside_grid = np.clip(x, self.lo, self._hi)
+        # beyond the grid: the distance to the grid's box added to its value there (an upper bound, positive)
+        return self._interp(inside_grid) + np.linalg.norm(x - inside_grid, axis=1)
+
+    def bounds(self):
+        return np.array([self.lo + 4 * self.cell, self._hi - 4 * self.cell])
+
+    def exact_measure(self):
+        return self._volume
+
+    def describe(self):
+        return {"mesh": {"path": self.path}}
+
+
 def quadrature_measure(domain: Domain, cells: int | None = None) -> float:
     """|Omega| by cells of the bounding box, each counted by its inside fraction clip(1/2 - phi/h, 0, 1)
     (linear across the cell: second order for smooth boundaries), in slabs to bound memory."""
@@ -246,6 +300,15 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
         if (kind == "disc") != (dim == 2):
             raise CloudError(f"{at}: a {kind} is {'2' if kind == 'disc' else '3'}D but the scene says dim: {dim}")
         return Ball(_vec(body, "centre", at, dim), _positive(body, "radius", at))
+    if kind == "mesh":
+        if dim != 3:
+            raise CloudError(f"{at}: a mesh domain is 3D but the scene says dim: {dim}")
+        path = body.get("path")
+        if not isinstance(path, str) or not path:
+            raise CloudError(f"{at}.path: expected the path of a closed surface mesh (.stl, .obj, .ply)")
+        if not Path(path).is_file():
+            raise CloudError(f"{at}.path: no such file {path!r}")
+        return Mesh(path, cell=body.get("cell"))
     if kind == "polygon":
         if dim != 2:
             raise CloudError(f"{at}: a polygon is 2D but the scene says dim: {dim}")
@@ -256,8 +319,8 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
         if poly.exact_measure() <= 0:
             raise CloudError(f"{at}.vertices: the polygon has zero area")
         return poly
-    raise CloudError(f"{where}: unknown domain {kind!r}; expected box, disc, sphere, polygon, union, intersection, "
-                     "difference")
+    raise CloudError(f"{where}: unknown domain {kind!r}; expected box, disc, sphere, polygon, mesh, union, "
+                     "intersection, difference")
 
 
 # --------------------------------------------------------------------------------------------- clouds in a domain
