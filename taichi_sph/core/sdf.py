@@ -1,0 +1,136 @@
+"""Signed distances on the device: any domain sampled once onto a grid, read by (bi/tri)linear interpolation.
+
+Relaxation keeps moving nodes inside with :func:`keep_inside` (projection along grad phi onto
+phi = -margin), advection's wall rule takes the normal from :func:`phi_and_normal`; no Python call
+per node per iteration. The grid covers the domain's bounds plus a few cells; beyond it phi grows
+with the distance to the grid (an upper bound, so a node there is always moved back).
+"""
+
+
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from taichi_sph import runtime
+from taichi_sph.core.domains import Domain
+
+PAD_CELLS = 4          # cells of grid beyond the domain's bounds on every side
+MAX_GRID_NODES = 2**25  # a finer grid is coarsened to this many nodes (memory: 8 bytes a node in f64)
+
+
+@dataclass
+class SdfGrid:
+    """phi sampled at lo + k * cell, k in [0, m) per axis, as a Taichi ndarray of shape m."""
+
+    lo: np.ndarray
+    cell: float
+    shape: tuple
+    values: object          # ti.ndarray (m_0, ..., m_{d-1})
+    origin: object          # ti.ndarray (d,) of lo
+    dims: object            # ti.ndarray (d,) int32 of m
+    dim: int
+
+    @classmethod
+    def sample(cls, domain: Domain, cell: float):
+        """Evaluate phi (NumPy) once on the grid and copy it to the device."""
+        rt = runtime.current()
+        b = domain.bounds()
+        d = domain.dim
+        extent = b[1] - b[0] + 2 * PAD_CELLS * cell
+        cell = max(cell, float((np.prod(extent) / MAX_GRID_NODES) ** (1.0 / d)))
+        lo = b[0] - PAD_CELLS * cell
+        m = np.ceil((b[1] + PAD_CELLS * cell - lo) / cell).astype(np.int64) + 1
+        axes = [lo[a] + np.arange(m[a]) * cell for a in range(d)]
+        values = np.empty(tuple(m))
+        for k, first in enumerate(axes[0]):                # in slabs: bounded host memory
+            rest = np.stack(np.meshgrid(*axes[1:], indexing="ij"), axis=-1).reshape(-1, d - 1)
+            values[k] = domain.phi(np.column_stack([np.full(len(rest), first), rest])).reshape(tuple(m[1:]))
+        real = ti.f64 if rt.precision == "f64" else ti.f32
+        arr = ti.ndarray(real, shape=tuple(int(v) for v in m))
+        arr.from_numpy(values.astype(rt.real))
+        origin = ti.ndarray(real, shape=d)
+        origin.from_numpy(lo.astype(rt.real))
+        dims = ti.ndarray(ti.i32, shape=d)
+        dims.from_numpy(m.astype(np.int32))
+        return cls(lo=lo, cell=float(cell), shape=tuple(int(v) for v in m), values=arr, origin=origin, dims=dims, dim=d)
+
+    def project_inside(self, x, fixed, margin: float) -> int:
+        """Move every moving node with phi > -margin back onto phi = -margin; returns how many were moved."""
+        return int(_project(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, self.dim))
+
+    def evaluate(self, x) -> np.ndarray:
+        """(phi, normal) at the device positions x, on the host: (N,), (N, d)."""
+        n = x.shape[0]
+        out = ti.ndarray(ti.f64, shape=(n, self.dim + 1))
+        _evaluate(x, self.values, self.origin, self.dims, 1.0 / self.cell, out, self.dim)
+        a = out.to_numpy()
+        return a[:, 0], a[:, 1:]
+
+
+@ti.func
+def phi_and_normal(p, values: ti.template(), origin: ti.template(), dims: ti.template(), inv_cell,
+                   dim: ti.template()):
+    """phi at p by multilinear interpolation, and its normalised gradient (the outward normal)."""
+    u = ti.Vector.zero(float, dim)
+    k = ti.Vector.zero(ti.i32, dim)
+    q = p * 0.0
+    for a in ti.static(range(dim)):
+        s = (p[a] - origin[a]) * inv_cell
+        c = ti.min(ti.max(s, 0.0), ti.cast(dims[a] - 1, float))
+        q[a] = (s - c) / inv_cell                                # offset beyond the grid (zero inside it)
+        k[a] = ti.min(ti.cast(ti.floor(c), ti.i32), dims[a] - 2)
+        u[a] = c - k[a]
+    phi = 0.0
+    grad = ti.Vector.zero(float, dim)
+    for corner in ti.static(ti.grouped(ti.ndrange(*([2] * dim)))):
+        wgt = 1.0
+        for a in ti.static(range(dim)):
+            wgt *= u[a] if corner[a] == 1 else 1.0 - u[a]
+        v = 0.0
+        if ti.static(dim == 2):
+            v = values[k[0] + corner[0], k[1] + corner[1]]
+        else:
+            v = values[k[0] + corner[0], k[1] + corner[1], k[2] + corner[2]]
+        phi += wgt * v
+        for b in ti.static(range(dim)):
+            dw = inv_cell
+            for a in ti.static(range(dim)):
+                if ti.static(a == b):
+                    dw *= 1.0 if corner[a] == 1 else -1.0
+                else:
+                    dw *= u[a] if corner[a] == 1 else 1.0 - u[a]
+            grad[b] += dw * v
+    beyond = q.norm()
+    if beyond > 0:
+        phi += beyond
+        grad = q / beyond
+    return phi, grad / ti.max(grad.norm(), 1e-300)
+
+
+@ti.kernel
+def _project(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.ndarray(),
+             origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float, margin: float,
+             dim: ti.template()) -> ti.i32:
+    moved = 0
+    for i in range(x.shape[0]):
+        if fixed[i] == 0:
+            p = x[i]
+            for _ in range(3):                                   # Newton on phi(p) = -margin along the normal
+                phi, nrm = phi_and_normal(p, values, origin, dims, inv_cell, dim)
+                if phi > -margin:
+                    p -= (phi + margin) * nrm
+            if (p - x[i]).norm_sqr() > 0:
+                moved += 1
+            x[i] = p
+    return moved
+
+
+@ti.kernel
+def _evaluate(x: ti.types.ndarray(), values: ti.types.ndarray(), origin: ti.types.ndarray(),
+              dims: ti.types.ndarray(), inv_cell: float, out: ti.types.ndarray(), dim: ti.template()):
+    for i in range(x.shape[0]):
+        phi, nrm = phi_and_normal(x[i], values, origin, dims, inv_cell, dim)
+        out[i, 0] = phi
+        for a in ti.static(range(dim)):
+            out[i, a + 1] = nrm[a]
