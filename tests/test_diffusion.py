@@ -219,10 +219,11 @@ def test_amg_cg_agrees_with_direct(weak_900):
 @pytest.fixture(scope="module")
 def strong_relaxed():
     """The strong R1 system on 400 Halton nodes relaxed to max |grad^R1*1| <= 0.5 (all eigenvalues in Re > 0)."""
-    from taichi_sph.relax.relaxation import relax_cloud
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.relax import relax_cloud
 
     cloud, ops = _cloud("halton", 400)
-    assert relax_cloud(cloud, ops, "r1", 0.5, norm="max", method="fire").converged
+    assert relax_cloud(cloud, ops, RelaxConfig(gradient="r1", threshold=0.5, norm="max", method="fire")).converged
     sol = U.solution("trig", 2)
     x = cloud.positions()
     return D.assemble(ops, "strong", "r1", sol.source(x), sol.u(x))
@@ -341,13 +342,14 @@ def test_scene_refuses_cg_for_strong():
 
 
 def _relaxed_errors(ns, threshold, gradient="r1", laplacian="weak"):
-    from taichi_sph.relax.relaxation import relax_cloud
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.relax import relax_cloud
 
     sol = U.solution("trig", 2)
     dx, err = [], []
     for n in ns:
         cloud, ops = _cloud("halton", n)
-        result = relax_cloud(cloud, ops, gradient, threshold, norm="max", method="fire")
+        result = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=threshold, norm="max", method="fire"))
         assert result.converged, result.message
         x = cloud.positions()
         system = D.assemble(ops, laplacian, gradient, sol.source(x), sol.u(x))

@@ -11,7 +11,8 @@ from taichi_sph.errors import RunError
 from taichi_sph.core.kernels import SUPPORT
 from taichi_sph.core.layouts import CloudArrays, auto_layers, load_cloud, make_cloud
 from taichi_sph.operators.gradients import Operators
-from taichi_sph.relax.relaxation import relax_cloud
+from taichi_sph.config import RelaxConfig
+from taichi_sph.relax import RelaxProblem, relax_cloud
 
 UNIT2 = [[0.0, 0.0], [1.0, 1.0]]
 
@@ -32,7 +33,8 @@ def test_descent_never_increases_functional(gradient):
     cloud, ops = _setup(_halton())
     # step 2.0 is ~4x the linear stability bound 2/(lambda h^2) (lambda h^2 ~ 3.9 class, 7.8 r0): without the
     # backtracking V would grow; with it some trials must be rejected and V must still never increase
-    res = relax_cloud(cloud, ops, gradient, 0.5, method="descent", step=2.0, history_every=1)
+    res = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=0.5, method="descent", step=2.0,
+                                           history_every=1))
     assert res.converged, res.message
     assert res.rejected > 0
     v = np.array([row[4] for row in res.history])
@@ -81,7 +83,7 @@ def test_cartesian_cloud_is_a_fixed_point(gradient, layers, method):
     arrays = make_cloud("cartesian", 2, n, UNIT2, layers=layers)
     cloud, ops = _setup(arrays)
     x0 = cloud.positions()
-    res = relax_cloud(cloud, ops, gradient, 0.0, method=method, max_iterations=30)
+    res = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=0.0, method=method, max_iterations=30))
     assert res.iterations == 30 and not res.converged and "max_iterations" in res.message
     # grad*1 on the lattice is ~1e-13 (rounding of ~20 terms of size 1/h ~ 17): moves are ~1e-15 dx;
     # 1e-11 dx is far below any real motion (a Halton node moves ~0.1-1 dx)
@@ -99,7 +101,8 @@ def test_fixed_nodes_untouched_and_moving_nodes_stay_in_domain(gradient, method)
     fixed = np.concatenate([np.zeros(400, bool), np.ones(16, bool)])
     arrays = CloudArrays(x=x, volume=np.full(len(x), inner.volume[0]), fixed=fixed, domain=np.array(UNIT2))
     cloud, ops = _setup(arrays)
-    res = relax_cloud(cloud, ops, gradient, 0.0, method=method, max_iterations=150, max_move=0.3)
+    res = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=0.0, method=method, max_iterations=150,
+                                           max_move=0.3))
     out = cloud.positions()
     assert np.array_equal(out[fixed].view(np.int64), x[fixed].view(np.int64))    # bit for bit
     moving = out[~fixed]
@@ -113,7 +116,8 @@ def test_fixed_nodes_untouched_and_moving_nodes_stay_in_domain(gradient, method)
 def _timed(cloud_arrays, gradient, method, threshold, step="auto"):
     cloud, ops = _setup(cloud_arrays)
     t0 = time.perf_counter()
-    res = relax_cloud(cloud, ops, gradient, threshold, method=method, step=step, history_every=1000)
+    res = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=threshold, method=method, step=step,
+                                           history_every=1000))
     return res, time.perf_counter() - t0
 
 
@@ -141,7 +145,7 @@ def test_3d_cloud_relaxes(gradient):
     """512 Halton nodes in the unit cube: max-norm below 0.3 (from 5 / 15), fixed nodes bit for bit."""
     arrays = _halton(512, dim=3)
     cloud, ops = _setup(arrays)
-    res = relax_cloud(cloud, ops, gradient, 0.3, method="fire")
+    res = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=0.3, method="fire"))
     assert res.converged and res.final["max"] <= 0.3 and res.initial["max"] > 5.0
     out = cloud.positions()
     assert np.array_equal(out[arrays.fixed], arrays.x[arrays.fixed])
@@ -156,20 +160,19 @@ def test_non_finite_raises_naming_iteration_and_node():
     x[node] = np.nan
     cloud.x.from_numpy(x)    # bypass the checks: a NaN that appears during a run
     with pytest.raises(RunError, match=r"iteration 0, node \d+"):
-        relax_cloud(cloud, ops, "class", 0.5, method="fire")
+        relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=0.5, method="fire"))
 
 
 def test_stagnation_stops_with_a_message():
     """A step too small to make progress ends with converged False after `patience` iterations, not a hang."""
     cloud, ops = _setup(_halton())
-    res = relax_cloud(cloud, ops, "r1", 0.0, method="descent", step=1e-7, patience=25, max_iterations=100000)
+    res = relax_cloud(cloud, ops, RelaxConfig(gradient="r1", threshold=0.0, method="descent", step=1e-7,
+                                           patience=25, max_iterations=100000))
     assert not res.converged and "stagnated" in res.message and res.iterations <= 30
 
 
 def test_skin_list_is_exact_until_nodes_move_half_the_skin():
     """Neighbours within R + skin: after moves of up to skin/2 with no rebuild, grad*1 equals that of an exact list."""
-    from taichi_sph.relax.relaxation import _State
-
     arrays = _halton()
     dx = arrays.dx
     rng = np.random.default_rng(3)
@@ -179,7 +182,7 @@ def test_skin_list_is_exact_until_nodes_move_half_the_skin():
     errors = {}
     for skin in (0.6, 0.0):                  # skin/2 = 0.3 dx > 0.29 dx, and the exact list as a control
         cloud, ops = _setup(arrays)
-        st = _State(cloud, "r1", skin * dx)   # list built at the original positions
+        st = RelaxProblem(cloud, "r1", skin * dx)   # list built at the original positions
         cloud.x.from_numpy(moved)
         st.evaluate()
         stale = st.g.to_numpy()
@@ -195,13 +198,13 @@ def test_skin_list_is_exact_until_nodes_move_half_the_skin():
 def test_bad_arguments():
     cloud, ops = _setup(_halton(100))
     with pytest.raises(ValueError, match="threshold"):
-        relax_cloud(cloud, ops, "class", None)
+        relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=None))
     with pytest.raises(ValueError, match="method"):
-        relax_cloud(cloud, ops, "class", 1.0, method="newton")
+        relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=1.0, method="newton"))
     with pytest.raises(ValueError, match="gradient"):
-        relax_cloud(cloud, ops, "r2", 1.0)
+        relax_cloud(cloud, ops, RelaxConfig(gradient="r2", threshold=1.0))
     with pytest.raises(ValueError, match="step"):
-        relax_cloud(cloud, ops, "class", 1.0, step=-1.0)
+        relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=1.0, step=-1.0))
 
 
 def test_cache_reuses_relaxed_cloud(tmp_path):

@@ -8,6 +8,7 @@ a relaxed cloud is stored under ``relax.cache_dir`` keyed by a hash of the cloud
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import shutil
@@ -74,10 +75,30 @@ def _stokes_norms(ops, gradient: str) -> np.ndarray:
     return np.linalg.norm(vec, axis=1)
 
 
+@contextlib.contextmanager
+def _progress(ctx, cfg):
+    """A rich status line on stderr: iterations and the chosen norm of the Stokes default against the threshold."""
+    if ctx.quiet:
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    columns = (SpinnerColumn(), TextColumn("{task.description}"), TextColumn("{task.fields[status]}"),
+               TimeElapsedColumn())
+    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task(f"[{ctx.scene.name}] relax {cfg.gradient} ({cfg.method})", total=None, status="")
+
+        def report(it: int, stats: dict) -> None:
+            bar.update(task, status=f"iteration {it}: {cfg.norm} {stats[cfg.norm]:.4g} "
+                                    f"(threshold {cfg.threshold:.4g})")
+        yield report
+
+
 def run(ctx, cfg) -> dict:
-    """Relax ctx.cloud in place (DESIGN.md §6 ``relax`` keys); later stages see the relaxed cloud."""
+    """Relax ctx.cloud in place (docs/conventions.md §7 ``relax`` keys); later stages see the relaxed cloud."""
     from taichi_sph.app.output import write_json
-    from taichi_sph.relax.relaxation import relax_cloud
+    from taichi_sph.relax import relax_cloud
 
     cloud, ops = ctx.cloud, ctx.ops
     if cfg.threshold is None:
@@ -103,11 +124,8 @@ def run(ctx, cfg) -> dict:
         history = metrics.get("history", [])
     else:
         cpu0 = time.process_time()
-        with ctx.progress(cfg.max_iterations, f"relax {cfg.gradient} ({cfg.method})") as advance:
-            result = relax_cloud(cloud, ops, cfg.gradient, cfg.threshold, norm=cfg.norm,
-                                 max_iterations=cfg.max_iterations, method=cfg.method, step=cfg.step,
-                                 history_every=cfg.history_every, progress=advance, max_move=cfg.max_move,
-                                 skin=cfg.skin, patience=cfg.patience)
+        with _progress(ctx, cfg) as report:
+            result = relax_cloud(cloud, ops, cfg, progress=report)
         cpu = time.process_time() - cpu0
         ctx.log(f"relax: {result.message} ({result.gradient_evaluations} evaluations, {result.wall_time:.2f} s)")
         arrays = cloud.to_arrays()

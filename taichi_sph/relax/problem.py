@@ -1,0 +1,174 @@
+"""The relaxation problem (section 2.6): grad*_i 1 of the moving nodes on a skin list, its norms, V and checks.
+
+A :class:`RelaxProblem` holds the device buffers of one relaxation and evaluates grad*1 on the
+skin list (radius R + skin, rebuilt only when a node has moved more than skin/2; kernel sums over
+the extra pairs add exact zeros). The methods (``descent``, ``fire``) move ``cloud.x`` and call
+back here; nothing in this module knows which method runs.
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.device import copy, copy_moving, norm_stats, power_iteration, random_unit
+from taichi_sph.core.kernels import w
+from taichi_sph.errors import RunError
+from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, _b_matrices, _dual_gradient, _functional, \
+    gradient_id
+from taichi_sph.relax.skin import SkinList
+
+SKIN = 0.3              # default neighbour-list skin, in dx (CPU time at N = 1e4: 0.3 <= 0.6 < 1.0 << 0, docs/relax.md)
+
+
+# Kernels that give several scalars write them into a small ndarray of the runtime's real type (a vector
+# return type would be fixed at import, before ti.init chooses the precision).
+
+
+@ti.kernel
+def _reduce(g: ti.types.ndarray(), x: ti.types.ndarray(), v: ti.types.ndarray(), fixed: ti.types.ndarray(),
+            bad: ti.types.ndarray(), out: ti.types.ndarray(), dim: ti.template()):
+    """out = [sum |g|, sum |g|^2, max |g|, sum g.v, sum |v|^2, first node with a non-finite g or x, #B singular,
+    first] over the moving nodes (one pass: FIRE's power and mixing need g.v and |v|^2 of the same state)."""
+    s1, s2, smax, gv, vv, first = 0.0, 0.0, 0.0, 0.0, 0.0, 1e30
+    for i in range(g.shape[0]):
+        if fixed[i] == 0:
+            gi = g[i]
+            q = gi.norm_sqr()
+            if not (q < 1e300 and x[i].norm_sqr() < 1e300):   # NaN or inf (a comparison that fast-math keeps)
+                ti.atomic_min(first, float(i))
+            else:
+                s = ti.sqrt(q)
+                s1 += s
+                s2 += q
+                ti.atomic_max(smax, s)
+                gv += gi.dot(v[i])
+                vv += v[i].norm_sqr()
+    out[0], out[1], out[2], out[3] = s1, s2, smax, gv
+    out[4], out[5], out[6], out[7] = vv, first, float(bad[0]), float(bad[1])
+
+
+@ti.kernel
+def _reset_flags(bad: ti.types.ndarray(), n: int):
+    bad[0] = 0
+    bad[1] = n
+
+
+@ti.kernel
+def _functional_change(x_old: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.types.ndarray(),
+                       nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), h: float, sig: float,
+                       kid: ti.template(), dim: ti.template()) -> float:
+    """V(x) - V(x_old) of eq. 19, summed pair by pair (no cancellation of two totals)."""
+    total = 0.0
+    for i in range(x.shape[0]):
+        s = 0.0
+        for k in range(nbr_count[i]):
+            j = nbr[i, k]
+            s += volume[j] * (w(kid, dim, x[j] - x[i], h, sig) - w(kid, dim, x_old[j] - x_old[i], h, sig))
+        total += volume[i] * s
+    return total
+
+
+class RelaxProblem:
+    """Device buffers and evaluation of grad*1 for one relaxation of ``cloud`` (skin in length units).
+
+    ``g`` holds grad*1 at ``cloud.x``; ``g_alt`` a trial point's; ``v`` FIRE's velocity; ``x_old`` the
+    point before the last step; ``box`` the domain [lo, hi] onto which moving nodes are clamped.
+    """
+
+    def __init__(self, cloud: Cloud, gradient: str, skin: float):
+        self.cloud = cloud
+        self.gradient = gradient
+        self.gid = gradient_id(gradient)
+        self.has_functional = self.gid in (CLASS, R0)   # grad*1 is dV/dx (eq. 20) for class and r0
+        vec = ti.types.vector(cloud.dim, cloud.ti_real)
+        n = cloud.n
+        self.g = ti.ndarray(vec, shape=n)
+        self.g_alt = ti.ndarray(vec, shape=n)
+        self.v = ti.ndarray(vec, shape=n)
+        self.v.fill(0)
+        self.x_old = ti.ndarray(vec, shape=n)
+        copy(self.x_old, cloud.x)   # fixed entries are read by the V change and never written again
+        self.box = ti.ndarray(cloud.ti_real, shape=(2, cloud.dim))
+        self.box.from_numpy(cloud.arrays.domain.astype(cloud.real))
+        self._one = ti.ndarray(cloud.ti_real, shape=1)
+        self.b = ti.ndarray(ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real), shape=n if self.gid == R1 else 1)
+        self.scalars = ti.ndarray(cloud.ti_real, shape=8)
+        self.bad = ti.ndarray(ti.i32, shape=2)
+        _reset_flags(self.bad, n)
+        self.nl = SkinList(cloud, skin)
+        self.nl.build()
+        self.evaluations = 0
+        self.functionals = 0
+        self.n_moving = int(cloud.arrays.n_interior)
+
+    def ensure_list(self, d2: float) -> None:
+        """Rebuild the neighbour list if some node moved more than skin/2 since its build."""
+        if d2 > (0.5 * self.nl.skin) ** 2:
+            self.nl.build()
+
+    def evaluate(self, out=None) -> np.ndarray:
+        """grad*_i 1 into ``out`` (default self.g) and the reductions (host vector of 8, see _reduce)."""
+        c, nl = self.cloud, self.nl
+        out = self.g if out is None else out
+        if self.gid == R1:
+            _reset_flags(self.bad, c.n)
+            _b_matrices(c.x, c.volume, nl.nbr, nl.nbr_count, self.b, self.bad, c.h, c.sigma, B_TOLERANCE, c.kid,
+                        c.dim)
+        _dual_gradient(self._one, c.x, c.volume, nl.nbr, nl.nbr_count, self.b, out, c.h, c.sigma, self.gid, c.kid,
+                       c.dim, True)
+        self.evaluations += 1
+        _reduce(out, c.x, self.v, c.fixed, self.bad, self.scalars, c.dim)
+        return self.scalars.to_numpy().astype(np.float64)
+
+    def stats(self, red: np.ndarray) -> dict:
+        """{mean, rms, max} of |grad*_i 1| over the moving nodes from a reduction of :meth:`evaluate`."""
+        return norm_stats(red[0], red[1], red[2], self.n_moving)
+
+    def check(self, red: np.ndarray, iteration: int) -> None:
+        """Raise RunError naming the iteration and node on a non-finite value or a singular R1 matrix."""
+        if red[5] < 1e29:
+            node = int(red[5])
+            x = self.cloud.x.to_numpy()[node].tolist()
+            raise RunError(f"relax: non-finite value at iteration {iteration}, node {node} (x = {x}, "
+                           f"grad*1 = {self.g.to_numpy()[node].tolist()})")
+        if self.gid == R1 and red[6] > 0:
+            node = int(red[7])
+            raise RunError(f"relax: the R1 matrix B^-1 (eq. 9) became singular at iteration {iteration}, node {node} "
+                           f"({int(red[6])} such nodes)")
+
+    def functional(self) -> float:
+        """V of eq. 19 at cloud.x."""
+        c, nl = self.cloud, self.nl
+        self.functionals += 1
+        return float(_functional(c.x, c.volume, nl.nbr, nl.nbr_count, c.h, c.sigma, c.kid, c.dim))
+
+    def functional_change(self) -> float:
+        """V(cloud.x) - V(x_old)."""
+        c, nl = self.cloud, self.nl
+        self.functionals += 1
+        return float(_functional_change(self.x_old, c.x, c.volume, nl.nbr, nl.nbr_count, c.h, c.sigma, c.kid, c.dim))
+
+    def stiffness(self, iterations: int = 20, seed: int = 0) -> float:
+        """lambda_max of d(grad*1)/dx (power iteration on finite differences about x, self.g = grad*1(x) given).
+
+        Leaves x and self.g as they were (x restored bit for bit)."""
+        c = self.cloud
+        x0 = self.x_old
+        copy(x0, c.x)
+        self.v.from_numpy(random_unit(c.n, c.dim, ~c.arrays.fixed, seed, c.real))
+        eps = (1e-7 if c.real == np.float64 else 3e-3) * c.h * math.sqrt(self.n_moving)   # |eps d_i| ~ 1e-7 h
+        est = power_iteration(c.x, x0, self.v, self.g_alt, self.g, c.fixed, eps, lambda: self.evaluate(self.g_alt),
+                              iterations, divide=False)
+        copy_moving(c.x, x0, c.fixed)
+        self.v.fill(0)
+        return est.largest
+
+    def step_stiffness(self, iterations: int = 20) -> float:
+        """:meth:`stiffness`, or the lattice value 3/h^2 (class; 6/h^2 otherwise, docs/conventions.md §2) when the
+        estimate fails."""
+        lam = self.stiffness(iterations)
+        if not (lam > 0 and math.isfinite(lam)):
+            lam = 3.0 / self.cloud.h ** 2 * (2.0 if self.gid != CLASS else 1.0)
+        return lam
