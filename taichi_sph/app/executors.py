@@ -1,0 +1,116 @@
+"""Where the runs of a sweep execute: in this process, in a pool of processes, or on Dask (docs/studies.md).
+
+:func:`map_tasks` runs ``task(item)`` for every item and yields ``(index, result, error)`` as tasks
+finish, whatever the executor; a task that raises is yielded with its error and the others go on.
+Each worker process gets its share of the cores for Taichi's threads (``TI_CPU_MAX_NUM_THREADS``,
+set before Taichi starts in it) and initialises Taichi once, on its first task.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing
+import os
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Iterator
+
+EXECUTORS = ("serial", "processes", "dask")
+
+
+@dataclass(frozen=True)
+class ExecutorPlan:
+    """How a sweep runs: the executor, its worker count and the Taichi threads of each worker."""
+
+    executor: str
+    workers: int
+    threads: int
+    scheduler: str | None = None   # a dask.distributed scheduler address; None: a LocalCluster of our own
+    reason: str = ""
+
+
+def plan(executor: str | None, n_tasks: int, scheduler: str | None = None, cores: int | None = None) -> ExecutorPlan:
+    """The default is ``processes`` with one worker per core, or ``serial`` when there is one core or one task
+    (a single run then keeps every core for its own kernels)."""
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if scheduler is not None:
+        executor = "dask"
+    if executor is None:
+        if cores < 2 or n_tasks < 2:
+            return ExecutorPlan("serial", 1, cores, reason="one core or one run: the run keeps every core")
+        executor = "processes"
+    if executor == "serial":
+        return ExecutorPlan("serial", 1, cores, reason="asked for")
+    workers = max(1, min(cores, n_tasks))
+    threads = max(1, cores // workers)
+    return ExecutorPlan(executor, workers, threads, scheduler,
+                        reason=f"{workers} workers x {threads} Taichi threads on {cores} cores")
+
+
+def _init_worker(threads: int) -> None:
+    os.environ["TI_CPU_MAX_NUM_THREADS"] = str(threads)
+
+
+def _call(task: Callable, item: Any, threads: int):
+    """Run one task in a worker (the thread limit is set before the task first starts Taichi there)."""
+    os.environ.setdefault("TI_CPU_MAX_NUM_THREADS", str(threads))
+    return task(item)
+
+
+def map_tasks(task: Callable, items: Iterable, p: ExecutorPlan, log: Callable[[str], None] | None = None
+              ) -> Iterator[tuple[int, Any, BaseException | None]]:
+    """Yield (index, result, None) or (index, None, error) for each item, in completion order."""
+    items = list(items)
+    if p.executor == "serial":
+        for k, item in enumerate(items):
+            try:
+                yield k, task(item), None
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except Exception as exc:  # noqa: BLE001 - one failed task must not lose the others
+                yield k, None, exc
+        return
+    if p.executor == "processes":
+        ctx = multiprocessing.get_context("spawn")   # a fresh interpreter per worker: no inherited Taichi state
+        with cf.ProcessPoolExecutor(max_workers=p.workers, mp_context=ctx, initializer=_init_worker,
+                                    initargs=(p.threads,)) as pool:
+            futures = {pool.submit(task, item): k for k, item in enumerate(items)}
+            try:
+                for fut in cf.as_completed(futures):
+                    exc = fut.exception()
+                    yield futures[fut], (None if exc else fut.result()), exc
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+        return
+    yield from _map_dask(task, items, p, log)
+
+
+def _map_dask(task, items, p: ExecutorPlan, log):
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise RuntimeError("sweep.executor: dask needs the dask extra: pip install 'taichi_sph[dask]'") from None
+    cluster = None
+    if p.scheduler is None:
+        cluster = LocalCluster(n_workers=p.workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               env={"TI_CPU_MAX_NUM_THREADS": str(p.threads)})
+        client = Client(cluster)
+    else:
+        client = Client(p.scheduler, timeout="20s")
+    try:
+        if log is not None and client.dashboard_link:
+            log(f"dask dashboard: {client.dashboard_link}")
+        futures = {client.submit(_call, task, item, p.threads, pure=False, key=f"run-{k}"): k
+                   for k, item in enumerate(items)}
+        for fut in as_completed(list(futures)):
+            k = futures[fut]
+            if fut.status == "error":
+                yield k, None, fut.exception()
+            else:
+                yield k, fut.result(), None
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()

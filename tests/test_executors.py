@@ -1,0 +1,39 @@
+"""The executors give the same results in any order of completion, and a failed task loses nothing else."""
+
+import math
+
+import pytest
+
+from taichi_sph.app.executors import map_tasks, plan
+
+ITEMS = [5, 3, -1, 10, 0]   # math.factorial(-1) raises ValueError
+
+
+def _collect(p):
+    out = {}
+    for k, result, error in map_tasks(math.factorial, ITEMS, p):
+        out[k] = ("error", type(error).__name__) if error is not None else ("ok", result)
+    return out
+
+
+EXPECTED = {0: ("ok", 120), 1: ("ok", 6), 2: ("error", "ValueError"), 3: ("ok", 3628800), 4: ("ok", 1)}
+
+
+def test_plan_defaults():
+    assert plan(None, 10, cores=1).executor == "serial"
+    assert plan(None, 1, cores=8).executor == "serial"
+    p = plan(None, 10, cores=8)
+    assert (p.executor, p.workers, p.threads) == ("processes", 8, 1)
+    p = plan("dask", 3, cores=8)
+    assert (p.workers, p.threads) == (3, 2)
+    assert plan("processes", 5, scheduler="tcp://127.0.0.1:8786").executor == "dask"
+
+
+@pytest.mark.parametrize("executor", ["serial", "processes"])
+def test_serial_and_processes(executor):
+    assert _collect(plan(executor, len(ITEMS), cores=2)) == EXPECTED
+
+
+def test_dask_local_cluster():
+    pytest.importorskip("dask.distributed")
+    assert _collect(plan("dask", len(ITEMS), cores=2)) == EXPECTED
