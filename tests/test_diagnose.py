@@ -1,0 +1,32 @@
+"""diagnose: the nodes reported apart are those within one support of the cloud's edge."""
+
+import numpy as np
+import pytest
+
+from taichi_sph.app.diagnose import edge_nodes, prepare
+from taichi_sph.core.layouts import make_cloud
+
+
+@pytest.mark.parametrize("layout", ["halton", "jittered", "cartesian"])
+def test_near_edge_is_within_one_support_of_the_box(tmp_path, layout):
+    c = make_cloud(layout, 2, 2500, [[0, 0], [1, 1]], layers=0, seed=2)
+    path = tmp_path / "c.csv"
+    path.write_text("x,y\n" + "\n".join(f"{float(p[0])!r},{float(p[1])!r}" for p in c.x))
+    d = prepare(path, 2, support_radius_factor=2.0, h_factor=1.2, h=None)
+    assert not d.arrays.fixed.any() and any("reported apart" in n for n in d.notes)
+    dx = d.arrays.dx
+    r = 2.0 * 1.2 * dx
+    to_edge = np.minimum(d.arrays.x, 1 - d.arrays.x).min(axis=1)
+    assert d.near_edge[to_edge < r - 1.5 * dx].all()              # every incomplete support is reported apart
+    assert np.mean(d.near_edge[to_edge > r + 1.5 * dx]) < 0.01     # and almost no complete one
+
+
+def test_edge_nodes_of_a_disc():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, (20000, 2))
+    pts = pts[np.linalg.norm(pts, axis=1) < 1][:8000]
+    dx = np.sqrt(np.pi / len(pts))
+    e = edge_nodes(pts, dx)
+    rad = np.linalg.norm(pts, axis=1)
+    assert np.all(rad[e] > 1 - 2.5 * dx)                 # flagged nodes lie at the rim
+    assert np.mean(e[rad > 1 - 0.3 * dx]) > 0.9          # and the rim is flagged
