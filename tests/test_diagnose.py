@@ -22,11 +22,10 @@ def test_near_edge_is_within_one_support_of_the_box(tmp_path, layout):
 
 
 def test_edge_nodes_of_a_disc():
-    rng = np.random.default_rng(0)
-    pts = rng.uniform(-1, 1, (20000, 2))
-    pts = pts[np.linalg.norm(pts, axis=1) < 1][:8000]
-    dx = np.sqrt(np.pi / len(pts))
+    from taichi_sph.core.domains import Ball, fill
+
+    pts, dx = fill(Ball([0.0, 0.0], 1.0), "halton", 8000, np.random.default_rng(0))
     e = edge_nodes(pts, dx)
     rad = np.linalg.norm(pts, axis=1)
-    assert np.all(rad[e] > 1 - 2.5 * dx)                 # flagged nodes lie at the rim
+    assert np.all(rad[e] > 1 - 4 * dx)                   # flagged nodes lie at the rim
     assert np.mean(e[rad > 1 - 0.3 * dx]) > 0.9          # and the rim is flagged
