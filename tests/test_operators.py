@@ -224,7 +224,7 @@ def test_singular_b_names_the_node():
 def test_cell_walk_matches_neighbour_table(dim, cells_per_radius):
     """dual_one and b_matrices walk the cell rows (no table); they equal the table-based kernels to round-off,
     also for nodes moved outside the grid built at construction (clamped cells) and with finer cells (reach 2)."""
-    from taichi_sph.operators.gradients import _b_matrices
+    from taichi_sph.operators.gradients import table_b_matrices
 
     arrays = make_cloud("halton", dim, 300 if dim == 2 else 500, [[0.0] * dim, [1.0] * dim], layers=2, seed=8)
     cloud = Cloud(arrays, cells_per_radius=cells_per_radius)
@@ -248,8 +248,8 @@ def test_cell_walk_matches_neighbour_table(dim, cells_per_radius):
     ti_b = ti.ndarray(ti.types.matrix(dim, dim, cloud.ti_real), shape=cloud.n)
     bad = ti.ndarray(ti.i32, shape=2)
     bad.from_numpy(np.array([0, cloud.n], np.int32))
-    _b_matrices(cloud.x, cloud.volume, cloud.nbr, cloud.nbr_count, ti_b, bad, cloud.h, cloud.sigma, 1e-8,
-                cloud.kid, dim)
+    table_b_matrices(cloud.x, cloud.volume, cloud.nbr, cloud.nbr_count, ti_b, bad, cloud.h, cloud.sigma, 1e-8,
+                     cloud.kid, dim)
     b_table = ti_b.to_numpy()
     assert np.abs(b_walk - b_table).max() < 1e-11 * np.abs(b_table).max()
     p = reference.Pairs(x, arrays.volume, cloud.kernel, cloud.h)

@@ -1,40 +1,56 @@
-"""Radial SPH kernels W(r) and their gradients as Taichi functions (DESIGN.md §2).
+"""Radial SPH kernels W(r) and their gradients as Taichi functions (docs/conventions.md §1).
 
 Each kernel is selected by a compile-time id (``ti.static``), so one kernel body serves all
 three. ``grad_w(r)`` is the gradient with respect to the argument r (r = x_j - x_i); it is
 written as ``sigma / h^(d+2) * g(q) * r`` with g(q) = W'(q)/q finite at q = 0, so that
 coincident nodes give a zero gradient rather than 0/0.
+
+Adding a kernel: an id, a :data:`KERNELS` entry, and its branches in :func:`shape` and :func:`shape_dq_over_q`.
 """
 
 
 import math
+from dataclasses import dataclass
 
 import taichi as ti
 
 WENDLAND_C2, CUBIC_SPLINE, QUINTIC_SPLINE = 0, 1, 2
-KERNEL_IDS = {"wendland_c2": WENDLAND_C2, "cubic_spline": CUBIC_SPLINE, "quintic_spline": QUINTIC_SPLINE}
-SUPPORT = {"wendland_c2": 2.0, "cubic_spline": 2.0, "quintic_spline": 3.0}   # kappa: R = kappa h
 
-_SIGMA = {  # normalisation constants times h^d
-    ("wendland_c2", 2): 7.0 / (4.0 * math.pi),
-    ("wendland_c2", 3): 21.0 / (16.0 * math.pi),
-    ("cubic_spline", 2): 10.0 / (7.0 * math.pi),
-    ("cubic_spline", 3): 1.0 / math.pi,
-    ("quintic_spline", 2): 7.0 / (478.0 * math.pi),
-    ("quintic_spline", 3): 1.0 / (120.0 * math.pi),   # Morris (1996); the 3/(359 pi) of some books integrates to 1.003
+
+@dataclass(frozen=True)
+class KernelSpec:
+    """One kernel: its compile-time id, support kappa (R = kappa h) and sigma_d (d = 2, 3) of W = sigma_d/h^d f(q)."""
+
+    id: int
+    support: float
+    sigma: dict
+
+
+KERNELS = {
+    "wendland_c2": KernelSpec(WENDLAND_C2, 2.0, {2: 7.0 / (4.0 * math.pi), 3: 21.0 / (16.0 * math.pi)}),
+    "cubic_spline": KernelSpec(CUBIC_SPLINE, 2.0, {2: 10.0 / (7.0 * math.pi), 3: 1.0 / math.pi}),
+    # Morris (1996); the 3/(359 pi) of some books integrates to 1.003 in 3D
+    "quintic_spline": KernelSpec(QUINTIC_SPLINE, 3.0, {2: 7.0 / (478.0 * math.pi), 3: 1.0 / (120.0 * math.pi)}),
 }
+KERNEL_IDS = {name: k.id for name, k in KERNELS.items()}
+SUPPORT = {name: k.support for name, k in KERNELS.items()}   # kappa: R = kappa h
+
+
+def spec(name: str) -> KernelSpec:
+    """The table entry of a kernel name; raises ValueError naming the known ones."""
+    if name not in KERNELS:
+        raise ValueError(f"kernel.name: expected one of {', '.join(KERNELS)}, got {name!r}")
+    return KERNELS[name]
 
 
 def kernel_id(name: str) -> int:
     """Compile-time id of a kernel name; raises ValueError naming the known ones."""
-    if name not in KERNEL_IDS:
-        raise ValueError(f"kernel.name: expected one of {', '.join(KERNEL_IDS)}, got {name!r}")
-    return KERNEL_IDS[name]
+    return spec(name).id
 
 
 def sigma(name: str, dim: int) -> float:
     """Normalisation constant sigma_d of W = sigma_d / h^d f(q)."""
-    return _SIGMA[(name, dim)]
+    return spec(name).sigma[dim]
 
 
 @ti.func

@@ -1,7 +1,7 @@
 """Meshless Laplacians as SciPy sparse matrices and the Dirichlet problem on the interior unknowns (paper 2.3-2.5).
 
 With V_i grad_i f = sum_j A_ij f_j (eq. 2; A_a, a < d, the components) and the k-sums over all
-nodes, fixed ones included (DESIGN.md §2 "Laplacians"):
+nodes, fixed ones included (docs/conventions.md §3):
 
 ===============  ======================================================  ==============================
 name             matrix                                                  Dirichlet system on I
@@ -19,10 +19,14 @@ row by row within chunks of consecutive rows that run in parallel, each with its
 the fixed columns go straight into the right-hand side. The unknowns are numbered in cell order, so
 that each row's columns lie in a narrow band; each row is sorted at the end (canonical CSR).
 :func:`weak_matrix` is the plain SciPy product, kept as the reference the fast path is tested against.
+
+The Laplacians are a registry, :data:`LAPLACIANS` (name -> :class:`Laplacian`): adding one is a function that
+returns its N x N matrix and an entry.
 """
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable, Optional
 
 import numpy as np
 import scipy.sparse as sp
@@ -30,14 +34,37 @@ import taichi as ti
 
 from taichi_sph.errors import CloudError
 from taichi_sph.core.kernels import grad_w
-from taichi_sph.operators.gradients import CLASS, Operators, _coefficients, gradient_id
-
-LAPLACIANS = ("weak", "fatehi_manzari", "strong")
-SYMMETRIC = {"weak": True, "fatehi_manzari": True, "strong": False}
-
+from taichi_sph.operators.gradients import CLASS, Operators, gradient_id, row_offsets
 
 # ---------------------------------------------------------------------------------------------
 # Taichi kernels
+
+
+@ti.func
+def _first_term(gid: ti.template()):
+    """First index kk of the terms k of {i} + N(i) (kk = -1 stands for k = i; the class gradient has no A_kk)."""
+    start = -1
+    if ti.static(gid == CLASS):
+        start = 0
+    return start
+
+
+@ti.func
+def _term(i, kk, nbr: ti.template()):
+    """The node k of term kk: i itself for kk = -1, else i's kk-th neighbour."""
+    k = i
+    if kk >= 0:
+        k = nbr[i, kk]
+    return k
+
+
+@ti.func
+def _row_end(k, a_off: ti.template(), gid: ti.template()):
+    """End of row k's coefficients A_kj in the table (j in N(k), then the diagonal, which the class gradient lacks)."""
+    end = a_off[k + 1]
+    if ti.static(gid == CLASS):
+        end -= 1
+    return end
 
 
 @ti.func
@@ -79,17 +106,9 @@ def _weak_window(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), a_off: 
     for r in range(node.shape[0]):
         i = node[r]
         c_lo, c_hi = r, r
-        start = -1                     # -1 stands for the diagonal k = i
-        if ti.static(gid == CLASS):
-            start = 0
-        for kk in range(start, nbr_count[i]):
-            k = i
-            if kk >= 0:
-                k = nbr[i, kk]
-            end = a_off[k + 1]
-            if ti.static(gid == CLASS):
-                end -= 1                # the class gradient has no diagonal A_kk
-            for t in range(a_off[k], end):
+        for kk in range(_first_term(gid), nbr_count[i]):
+            k = _term(i, kk, nbr)
+            for t in range(a_off[k], _row_end(k, a_off, gid)):
                 uj = col[t]
                 if uj >= 0:
                     c_lo = ti.min(c_lo, uj)
@@ -108,17 +127,9 @@ def _weak_count(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), a_off: t
         for r in range(chunk_rows[ch], chunk_rows[ch + 1]):   # serial within a chunk: rows in increasing order
             i = node[r]
             cnt = 0
-            start = -1
-            if ti.static(gid == CLASS):
-                start = 0
-            for kk in range(start, nbr_count[i]):
-                k = i
-                if kk >= 0:
-                    k = nbr[i, kk]
-                end = a_off[k + 1]
-                if ti.static(gid == CLASS):
-                    end -= 1
-                for t in range(a_off[k], end):
+            for kk in range(_first_term(gid), nbr_count[i]):
+                k = _term(i, kk, nbr)
+                for t in range(a_off[k], _row_end(k, a_off, gid)):
                     uj = col[t]
                     if uj >= 0:
                         w = base + uj - lo
@@ -147,23 +158,15 @@ def _weak_fill(volume: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: t
             first = indptr[r]
             cnt = 0
             acc = 0.0
-            start = -1
-            if ti.static(gid == CLASS):
-                start = 0
-            for kk in range(start, nbr_count[i]):
-                k = i
-                if kk >= 0:
-                    k = nbr[i, kk]
+            for kk in range(_first_term(gid), nbr_count[i]):
+                k = _term(i, kk, nbr)
                 slot_ki = _a_ki(i, k, nbr, nbr_count, a_off)
                 if slot_ki < 0:
                     ti.atomic_add(bad[0], 1)   # one-sided neighbour pair
                 else:
                     w = a_vals[slot_ki] / volume[k]
                     acc -= w.dot(lift[k])
-                    end = a_off[k + 1]
-                    if ti.static(gid == CLASS):
-                        end -= 1
-                    for t in range(a_off[k], end):
+                    for t in range(a_off[k], _row_end(k, a_off, gid)):
                         uj = col[t]
                         if uj >= 0:
                             c = w.dot(a_vals[t])
@@ -215,27 +218,9 @@ def _fm_coefficients(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.
 # Matrices
 
 
-def _offsets(cloud) -> np.ndarray:
-    """Row offsets of the neighbour-list CSR layout (each row: its neighbours, then the diagonal)."""
-    counts = cloud.nbr_count.to_numpy().astype(np.int64) + 1
-    offsets = np.zeros(cloud.n + 1, np.int64)
-    np.cumsum(counts, out=offsets[1:])
-    if offsets[-1] >= 2**31:
-        raise CloudError(f"cloud: {offsets[-1]} coefficients exceed the int32 index range")
-    return offsets
-
-
 def coefficient_table(ops: Operators, gradient: str):
     """A_kj (eq. 2) as a device ndarray (nnz, d) in neighbour-list CSR layout, and its row offsets (N + 1,)."""
-    c, gid = ops.cloud, gradient_id(gradient)
-    offsets = _offsets(c)
-    nnz = int(offsets[-1])
-    off = ti.ndarray(ti.i32, shape=c.n + 1)
-    off.from_numpy(offsets.astype(np.int32))
-    rows, cols = ti.ndarray(ti.i32, shape=nnz), ti.ndarray(ti.i32, shape=nnz)
-    vals = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=nnz)
-    _coefficients(*ops._common(), ops._b_or_dummy(gid), off, rows, cols, vals, c.h, c.sigma, gid, c.kid, c.dim)
-    del rows, cols
+    _, _, vals, off, offsets = ops.coefficient_triplets(gradient)
     return vals, off, offsets
 
 
@@ -253,10 +238,10 @@ def fatehi_manzari_matrix(cloud) -> sp.csr_matrix:
     """V_i times the Fatehi-Manzari Laplacian of eq. 17, N x N CSR from Taichi-written rows.
 
     The sign is the paper's eq. 17, (-Δ)_ij = 2 V_j gradW(r).r/|r|^2 (negative off the diagonal), which
-    makes K positive definite; DESIGN.md §2 prints an extra minus on K_ij, which would make it negative
-    definite, while its patch-test oracle (K u)_i = -V_i a.grad^R0*_i 1 holds with the paper's sign.
+    makes K positive definite, and the patch-test oracle (K u)_i = -V_i a.grad^R0*_i 1 holds with it
+    (docs/conventions.md §3).
     """
-    offsets = _offsets(cloud)
+    offsets = row_offsets(cloud)
     nnz = int(offsets[-1])
     off = ti.ndarray(ti.i32, shape=cloud.n + 1)
     off.from_numpy(offsets.astype(np.int32))
@@ -282,13 +267,7 @@ def strong_matrix(ops: Operators, gradient: str) -> sp.csr_matrix:
 
 def laplacian_matrix(ops: Operators, laplacian: str, gradient: str = "r1") -> sp.csr_matrix:
     """The full N x N matrix of one of LAPLACIANS (the weak one by the reference SciPy product)."""
-    if laplacian == "weak":
-        return weak_matrix(ops, gradient)
-    if laplacian == "fatehi_manzari":
-        return fatehi_manzari_matrix(ops.cloud)
-    if laplacian == "strong":
-        return strong_matrix(ops, gradient)
-    raise ValueError(f"diffusion.laplacian: expected one of {', '.join(LAPLACIANS)}, got {laplacian!r}")
+    return _entry(laplacian).matrix(ops, gradient)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -424,16 +403,44 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
                   symmetric=True, laplacian="weak", gradient=gradient, times=times)
 
 
+@dataclass(frozen=True)
+class Laplacian:
+    """A registry entry: the full N x N matrix (ops, gradient) -> CSR; whether it is symmetric; whether it is
+    V_i times the operator (then the Dirichlet right-hand side is V_i s_i); and an optional fast path
+    (ops, gradient, s, g) -> System that :func:`assemble` uses instead of the full matrix."""
+
+    matrix: Callable[[Operators, str], sp.csr_matrix]
+    symmetric: bool
+    volume_weighted: bool
+    system: Optional[Callable[..., System]] = None
+
+
+LAPLACIANS = {
+    "weak": Laplacian(weak_matrix, symmetric=True, volume_weighted=True, system=weak_system),
+    "fatehi_manzari": Laplacian(lambda ops, gradient: fatehi_manzari_matrix(ops.cloud), symmetric=True,
+                                volume_weighted=True),
+    "strong": Laplacian(strong_matrix, symmetric=False, volume_weighted=False),
+}
+
+
+def _entry(laplacian: str) -> Laplacian:
+    if laplacian not in LAPLACIANS:
+        raise ValueError(f"diffusion.laplacian: expected one of {', '.join(LAPLACIANS)}, got {laplacian!r}")
+    return LAPLACIANS[laplacian]
+
+
 def assemble(ops: Operators, laplacian: str, gradient: str, s: np.ndarray, g: np.ndarray) -> System:
-    """The Dirichlet system of one of LAPLACIANS for source s (N,) and boundary values g (N,) (DESIGN.md §2)."""
-    if laplacian == "weak":
-        return weak_system(ops, gradient, s, g)
+    """The Dirichlet system of a registered Laplacian for source s (N,) and boundary values g (N,)
+    (docs/conventions.md §3)."""
+    entry = _entry(laplacian)
+    if entry.system is not None:
+        return entry.system(ops, gradient, s, g)
     t0 = time.perf_counter()
     cloud = ops.cloud
-    k = laplacian_matrix(ops, laplacian, gradient)
+    k = entry.matrix(ops, gradient)
     t1 = time.perf_counter()
     v = cloud.arrays.volume
-    rhs = np.asarray(s, np.float64) * (v if laplacian == "fatehi_manzari" else 1.0)
+    rhs = np.asarray(s, np.float64) * (v if entry.volume_weighted else 1.0)
     k_ii, b, interior = dirichlet(k, cloud.arrays.fixed, rhs, g)
-    return System(matrix=k_ii, rhs=b, interior=interior, symmetric=SYMMETRIC[laplacian], laplacian=laplacian,
+    return System(matrix=k_ii, rhs=b, interior=interior, symmetric=entry.symmetric, laplacian=laplacian,
                   gradient=gradient, times={"matrix": t1 - t0, "dirichlet": time.perf_counter() - t1})

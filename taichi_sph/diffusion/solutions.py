@@ -1,4 +1,5 @@
-"""Manufactured solutions of the Dirichlet problem -Δu = s, u = g on the fixed nodes (paper eq. 11; DESIGN.md §2).
+"""Manufactured solutions of the Dirichlet problem -Δu = s, u = g on the fixed nodes (paper eq. 11;
+docs/conventions.md §3).
 
 NumPy only. Each solution is an exact field u*(x) with its source s = -Δu* in closed form; the
 Dirichlet values are g = u* at the fixed nodes. They are defined on all of R^d, so they also hold

@@ -18,7 +18,8 @@ import numpy as np
 import scipy.sparse as sp
 import taichi as ti
 
-from taichi_sph.core.cloud import Cloud, _centre, _row
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.grid import GridParams, centre, origin, row, sorted_point
 from taichi_sph.core.kernels import grad_w, shape_dq_over_q, w
 from taichi_sph.core.layouts import CloudError
 
@@ -42,8 +43,21 @@ def gradient_id(name: str) -> int:
     return GRADIENTS.index(name)
 
 
+@ti.func
+def _guarded_inverse(m, tol, b: ti.template(), bad: ti.template(), i, dim: ti.template()):
+    """b[i] = m^-1 unless |det m| <= tol (||m||_F/sqrt(d))^d; then b[i] = 0 and node i is counted in bad."""
+    scale = (m.norm() / ti.sqrt(float(dim))) ** dim
+    det = m.determinant()
+    if ti.abs(det) > tol * scale and scale > 0:
+        b[i] = m.inverse()
+    else:
+        b[i] = ti.Matrix.zero(float, dim, dim)
+        ti.atomic_add(bad[0], 1)
+        ti.atomic_min(bad[1], i)
+
+
 @ti.kernel
-def _b_matrices(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
+def table_b_matrices(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
                 nbr_count: ti.types.ndarray(), b: ti.types.ndarray(), bad: ti.types.ndarray(),
                 h: float, sig: float, tol: float, kid: ti.template(), dim: ti.template()):
     """B_i = (-sum_j V_j gradW(x_j - x_i) (x) (x_j - x_i))^-1 (eq. 9), guarded: bad = [count, first node]."""
@@ -54,18 +68,11 @@ def _b_matrices(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types
             j = nbr[i, k]
             r = x[j] - xi
             m -= volume[j] * grad_w(kid, dim, r, h, sig).outer_product(r)
-        scale = (m.norm() / ti.sqrt(float(dim))) ** dim
-        det = m.determinant()
-        if ti.abs(det) > tol * scale and scale > 0:
-            b[i] = m.inverse()
-        else:
-            b[i] = ti.Matrix.zero(float, dim, dim)
-            ti.atomic_add(bad[0], 1)
-            ti.atomic_min(bad[1], i)
+        _guarded_inverse(m, tol, b, bad, i, dim)
 
 
 @ti.kernel
-def _gradient(f: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
+def table_gradient(f: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
               nbr_count: ti.types.ndarray(), b: ti.types.ndarray(), out: ti.types.ndarray(),
               h: float, sig: float, gid: ti.template(), kid: ti.template(), dim: ti.template()):
     """Primal gradient grad_i f (eq. 5, 6, 8)."""
@@ -84,7 +91,7 @@ def _gradient(f: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.types.nda
 
 
 @ti.kernel
-def _dual_gradient(g: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.types.ndarray(),
+def table_dual_gradient(g: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.types.ndarray(),
                    nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), b: ti.types.ndarray(),
                    out: ti.types.ndarray(), h: float, sig: float, gid: ti.template(), kid: ti.template(),
                    dim: ti.template(), unit: ti.template()):
@@ -111,7 +118,7 @@ def _dual_gradient(g: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.type
 
 
 @ti.kernel
-def _functional(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
+def table_functional(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
                 nbr_count: ti.types.ndarray(), h: float, sig: float, kid: ti.template(), dim: ti.template()) -> float:
     """V = sum_ij V_i V_j W(x_j - x_i) (eq. 19), the i = j terms included."""
     total = 0.0
@@ -126,7 +133,7 @@ def _functional(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types
 
 
 @ti.kernel
-def _coefficients(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
+def table_coefficients(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
                   nbr_count: ti.types.ndarray(), b: ti.types.ndarray(), offsets: ti.types.ndarray(),
                   rows: ti.types.ndarray(), cols: ti.types.ndarray(), vals: ti.types.ndarray(),
                   h: float, sig: float, gid: ti.template(), kid: ti.template(), dim: ti.template()):
@@ -150,61 +157,55 @@ def _coefficients(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.typ
 
 
 # ---------------------------------------------------------------------------------------------
-# Stokes default and B straight from the cell list (no neighbour table): see cloud.py, "row walks".
+# Stokes default and B straight from the cell list (no neighbour table): see core/grid.py.
 # They are evaluated at the positions of the last Cloud.rebuild() (its sorted copy), node i included,
 # so a call after moving the nodes without a rebuild gives the old configuration's values, never a mix.
 # Candidates beyond R contribute exactly zero (the kernel profiles vanish there) and so does the node
 # itself (gradW(0) = 0), so the sums equal those over the neighbour table, in another order.
 
 
+@ti.func
+def _walk_start(grid, xs: ti.template(), rank: ti.template(), i, dim: ti.template(), reach: ti.template()):
+    """Node i at the positions of the last rebuild, in world and cell units, and its centre cell."""
+    g, n = origin(grid, dim)
+    xi = sorted_point(xs, rank[i], dim)
+    p = (xi - g) * ti.cast(grid.inv_cell, float)
+    c, inside = centre(p, n, dim, reach)
+    return xi, p, n, c, inside
+
+
 @ti.kernel
-def _dual_one_rows(x: ti.types.ndarray(), rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
-                   glo: ti.types.ndarray(), inv_cell: float, gn: ti.types.ndarray(), cell_start: ti.types.ndarray(),
-                   r2c: float, inv_h: float, scale: float, out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(),
-                   reach: ti.template()):
+def _dual_one_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
+                   cell_start: ti.types.ndarray(), grid: GridParams, inv_h: float, scale: float,
+                   out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(), reach: ti.template()):
     """grad*_i 1 = scale * sum_j V_j g(q_ij) (x_j - x_i), scale = -c sigma/h^(d+2) (c = 1 class, eq. 5; 2 r0, eq. 7)."""
-    for i in range(x.shape[0]):
-        g = ti.Vector([glo[a] for a in ti.static(range(dim))])
-        n = ti.Vector([gn[a] for a in ti.static(range(dim))])
-        xi = ti.Vector([xs[a, rank[i]] for a in ti.static(range(dim))])   # the positions of the last rebuild
-        p = (xi - g) * inv_cell
-        c, inside = _centre(p, n, dim, reach)
+    r2c = ti.cast(grid.r2c, float)
+    for i in range(rank.shape[0]):
+        xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         acc = ti.Vector.zero(float, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            first, last = _row(ro, c, p, n, inside, r2c, dim, reach)
+            first, last = row(ro, c, p, n, inside, r2c, dim, reach)
             for k in range(cell_start[first], cell_start[last + 1]):
-                r = ti.Vector([xs[a, k] for a in ti.static(range(dim))]) - xi
+                r = sorted_point(xs, k, dim) - xi
                 acc += (vs[k] * shape_dq_over_q(kid, r.norm() * inv_h)) * r
         out[i] = scale * acc
 
 
 @ti.kernel
-def _b_rows(x: ti.types.ndarray(), rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
-            glo: ti.types.ndarray(), inv_cell: float, gn: ti.types.ndarray(), cell_start: ti.types.ndarray(),
-            r2c: float, inv_h: float, scale: float, b: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float, kid: ti.template(),
-            dim: ti.template(), reach: ti.template()):
-    """B_i of eq. 9 from the cell rows (scale = -sigma/h^(d+2)), guarded as in :func:`_b_matrices`."""
-    for i in range(x.shape[0]):
-        g = ti.Vector([glo[a] for a in ti.static(range(dim))])
-        n = ti.Vector([gn[a] for a in ti.static(range(dim))])
-        xi = ti.Vector([xs[a, rank[i]] for a in ti.static(range(dim))])   # the positions of the last rebuild
-        p = (xi - g) * inv_cell
-        c, inside = _centre(p, n, dim, reach)
+def _b_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(), cell_start: ti.types.ndarray(),
+            grid: GridParams, inv_h: float, scale: float, b: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float,
+            kid: ti.template(), dim: ti.template(), reach: ti.template()):
+    """B_i of eq. 9 from the cell rows (scale = -sigma/h^(d+2)), guarded as in :func:`b_matrices`."""
+    r2c = ti.cast(grid.r2c, float)
+    for i in range(rank.shape[0]):
+        xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         m = ti.Matrix.zero(float, dim, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            first, last = _row(ro, c, p, n, inside, r2c, dim, reach)
+            first, last = row(ro, c, p, n, inside, r2c, dim, reach)
             for k in range(cell_start[first], cell_start[last + 1]):
-                r = ti.Vector([xs[a, k] for a in ti.static(range(dim))]) - xi
+                r = sorted_point(xs, k, dim) - xi
                 m += (vs[k] * shape_dq_over_q(kid, r.norm() * inv_h)) * r.outer_product(r)
-        m = scale * m
-        mscale = (m.norm() / ti.sqrt(float(dim))) ** dim
-        det = m.determinant()
-        if ti.abs(det) > tol * mscale and mscale > 0:
-            b[i] = m.inverse()
-        else:
-            b[i] = ti.Matrix.zero(float, dim, dim)
-            ti.atomic_add(bad[0], 1)
-            ti.atomic_min(bad[1], i)
+        _guarded_inverse(scale * m, tol, b, bad, i, dim)
 
 
 @ti.kernel
@@ -217,23 +218,20 @@ def _gather_b(b: ti.types.ndarray(), sorted_ids: ti.types.ndarray(), bs: ti.type
 
 
 @ti.kernel
-def _dual_one_r1_rows(x: ti.types.ndarray(), rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
-                      bs: ti.types.ndarray(), b: ti.types.ndarray(), glo: ti.types.ndarray(), inv_cell: float,
-                      gn: ti.types.ndarray(), cell_start: ti.types.ndarray(), r2c: float, inv_h: float, scale: float, out: ti.types.ndarray(),
-                      kid: ti.template(), dim: ti.template(), reach: ti.template()):
+def _dual_one_r1_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
+                      cell_start: ti.types.ndarray(), grid: GridParams, bs: ti.types.ndarray(), b: ti.types.ndarray(),
+                      inv_h: float, scale: float, out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(),
+                      reach: ti.template()):
     """grad^R1*_i 1 = -sum_j V_j (B_i + B_j) gradW (eq. 10) = scale (B_i sum_j V_j g r + sum_j V_j B_j g r)."""
-    for i in range(x.shape[0]):
-        g = ti.Vector([glo[a] for a in ti.static(range(dim))])
-        n = ti.Vector([gn[a] for a in ti.static(range(dim))])
-        xi = ti.Vector([xs[a, rank[i]] for a in ti.static(range(dim))])   # the positions of the last rebuild
-        p = (xi - g) * inv_cell
-        c, inside = _centre(p, n, dim, reach)
+    r2c = ti.cast(grid.r2c, float)
+    for i in range(rank.shape[0]):
+        xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         s1 = ti.Vector.zero(float, dim)
         s2 = ti.Vector.zero(float, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            first, last = _row(ro, c, p, n, inside, r2c, dim, reach)
+            first, last = row(ro, c, p, n, inside, r2c, dim, reach)
             for k in range(cell_start[first], cell_start[last + 1]):
-                r = ti.Vector([xs[a, k] for a in ti.static(range(dim))]) - xi
+                r = sorted_point(xs, k, dim) - xi
                 gr = (vs[k] * shape_dq_over_q(kid, r.norm() * inv_h)) * r
                 s1 += gr
                 for a, e in ti.static(ti.ndrange(dim, dim)):
@@ -241,8 +239,18 @@ def _dual_one_r1_rows(x: ti.types.ndarray(), rank: ti.types.ndarray(), xs: ti.ty
         out[i] = scale * (b[i] @ s1 + s2)
 
 
+def row_offsets(cloud: Cloud) -> np.ndarray:
+    """Row offsets (N + 1,) int64 of the neighbour-list CSR layout (each row: its neighbours, then the diagonal)."""
+    counts = cloud.nbr_count.to_numpy().astype(np.int64) + 1
+    offsets = np.zeros(cloud.n + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    if offsets[-1] >= 2**31:
+        raise CloudError(f"cloud: {offsets[-1]} coefficients exceed the int32 index range")
+    return offsets
+
+
 def stokes_stats(dual_one: np.ndarray, moving: np.ndarray) -> dict:
-    """Mean, RMS and max of s_i = |grad*_i 1| over the moving nodes (DESIGN.md §2)."""
+    """Mean, RMS and max of s_i = |grad*_i 1| over the moving nodes (docs/conventions.md §2)."""
     s = np.linalg.norm(np.asarray(dual_one, dtype=np.float64)[moving], axis=1)
     return {"mean": float(s.mean()), "rms": float(np.sqrt(np.mean(s * s))), "max": float(s.max())}
 
@@ -274,8 +282,9 @@ class Operators:
             self._b = ti.ndarray(ti.types.matrix(c.dim, c.dim, c.ti_real), shape=c.n)
         if self._b_version != c.version:
             self._bad.from_numpy(np.array([0, c.n], np.int32))
-            _b_rows(c.x, c._rank, c._xs, c._vs, c._glo, 1.0 / c.cell, c._gn, c._cell_start, c._r2c, 1.0 / c.h,
-                    -c.sigma / c.h ** (c.dim + 2), self._b, self._bad, self.b_tolerance, c.kid, c.dim, c.reach)
+            gr = c.grid
+            _b_rows(gr.rank, gr.xs, gr.vs, gr.cell_start, gr.params, 1.0 / c.h, -c.sigma / c.h ** (c.dim + 2),
+                    self._b, self._bad, self.b_tolerance, c.kid, c.dim, c.reach)
             count, first = (int(v) for v in self._bad.to_numpy())
             if count:
                 kind = "fixed" if c.arrays.fixed[first] else "moving"
@@ -298,18 +307,18 @@ class Operators:
         gid, c = gradient_id(gradient), self.cloud
         out = self.out if out is None else out
         scale = -c.sigma / c.h ** (c.dim + 2)
-        grid = (c._glo, 1.0 / c.cell, c._gn, c._cell_start, c._r2c, 1.0 / c.h)
+        gr = c.grid
+        walk = (gr.rank, gr.xs, gr.vs, gr.cell_start, gr.params)
         if gid == R1:
             b = self.b_matrices()
             if self._bs is None:
                 self._bs = ti.ndarray(c.ti_real, shape=(c.dim * c.dim, c.n))
             if self._bs_version != c.version:
-                _gather_b(b, c._sorted, self._bs, c.dim)
+                _gather_b(b, gr.sorted, self._bs, c.dim)
                 self._bs_version = c.version
-            _dual_one_r1_rows(c.x, c._rank, c._xs, c._vs, self._bs, b, *grid, scale, out, c.kid, c.dim, c.reach)
+            _dual_one_r1_rows(*walk, self._bs, b, 1.0 / c.h, scale, out, c.kid, c.dim, c.reach)
         else:
-            _dual_one_rows(c.x, c._rank, c._xs, c._vs, *grid, scale * (2.0 if gid == R0 else 1.0), out, c.kid, c.dim,
-                           c.reach)
+            _dual_one_rows(*walk, 1.0 / c.h, scale * (2.0 if gid == R0 else 1.0), out, c.kid, c.dim, c.reach)
         return out
 
     def stokes_default(self, gradient: str) -> np.ndarray:
@@ -324,35 +333,44 @@ class Operators:
         """Primal gradient (eq. 5, 6, 8) of a nodal field f (N,), returned as (N, d)."""
         gid, c = gradient_id(gradient), self.cloud
         self._scalar.from_numpy(np.asarray(f, dtype=c.real))
-        _gradient(self._scalar, *self._common(), self._b_or_dummy(gid), self.out, c.h, c.sigma, gid, c.kid, c.dim)
+        table_gradient(self._scalar, *self._common(), self._b_or_dummy(gid), self.out, c.h, c.sigma, gid, c.kid,
+                       c.dim)
         return self.out.to_numpy().astype(np.float64)
 
     def dual_gradient(self, gradient: str, g: np.ndarray) -> np.ndarray:
         """Dual gradient (eq. 5, 7, 10) of a nodal field g (N,), returned as (N, d)."""
         gid, c = gradient_id(gradient), self.cloud
         self._scalar.from_numpy(np.asarray(g, dtype=c.real))
-        _dual_gradient(self._scalar, *self._common(), self._b_or_dummy(gid), self.out, c.h, c.sigma, gid, c.kid,
-                       c.dim, False)
+        table_dual_gradient(self._scalar, *self._common(), self._b_or_dummy(gid), self.out, c.h, c.sigma, gid,
+                            c.kid, c.dim, False)
         return self.out.to_numpy().astype(np.float64)
 
     def functional(self) -> float:
         """The functional V of eq. 19."""
         c = self.cloud
-        return float(_functional(*self._common(), c.h, c.sigma, c.kid, c.dim))
+        return float(table_functional(*self._common(), c.h, c.sigma, c.kid, c.dim))
 
-    def coefficient_matrices(self, gradient: str) -> list[sp.csr_matrix]:
-        """A_a (a = 0..d-1) of V_i grad_i f = sum_j A_ij f_j as SciPy CSR, from COO triplets written in Taichi."""
+    def coefficient_triplets(self, gradient: str):
+        """A_ij (eq. 2) as device COO triplets in neighbour-list CSR layout (each row: its neighbours, then the
+        diagonal): (rows, cols, vals (nnz, d), row offsets on the device (N + 1,) int32, the same on the host)."""
         gid, c = gradient_id(gradient), self.cloud
-        counts = c.nbr_count.to_numpy().astype(np.int64) + 1
-        offsets = np.zeros(c.n + 1, np.int64)
-        np.cumsum(counts, out=offsets[1:])
+        offsets = row_offsets(c)
         nnz = int(offsets[-1])
-        if nnz >= 2**31:
-            raise CloudError(f"cloud: {nnz} coefficients exceed the int32 index range")
         off = ti.ndarray(ti.i32, shape=c.n + 1)
         off.from_numpy(offsets.astype(np.int32))
         rows, cols = ti.ndarray(ti.i32, shape=nnz), ti.ndarray(ti.i32, shape=nnz)
         vals = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=nnz)
-        _coefficients(*self._common(), self._b_or_dummy(gid), off, rows, cols, vals, c.h, c.sigma, gid, c.kid, c.dim)
+        table_coefficients(*self._common(), self._b_or_dummy(gid), off, rows, cols, vals, c.h, c.sigma, gid, c.kid,
+                           c.dim)
+        return rows, cols, vals, off, offsets
+
+    def coefficient_matrices(self, gradient: str) -> list[sp.csr_matrix]:
+        """A_a (a = 0..d-1) of V_i grad_i f = sum_j A_ij f_j as SciPy CSR, from COO triplets written in Taichi."""
+        c = self.cloud
+        rows, cols, vals, _, _ = self.coefficient_triplets(gradient)
         r, k, v = rows.to_numpy(), cols.to_numpy(), vals.to_numpy().astype(np.float64)
         return [sp.csr_matrix((v[:, a], (r, k)), shape=(c.n, c.n)) for a in range(c.dim)]
+
+
+# the names relax/ used before the kernels were public
+_b_matrices, _dual_gradient, _functional = table_b_matrices, table_dual_gradient, table_functional

@@ -1,0 +1,313 @@
+"""The cell-list grid (docs/conventions.md §4): nodes binned into cells of size >= R / reach, sorted into cell
+order, walked row by row; and the neighbour list with a skin built on such a grid.
+
+After binning, the positions and volumes are copied in cell order into structure-of-arrays buffers
+xs[a, k], vs[k] (k = position in the cell order). The cells of one row (same transverse cell
+coordinates, consecutive x cells) are then one contiguous range of k, so a node visits its
+(2 reach + 1)^(d-1) rows as as many unit-stride loops: loops that LLVM vectorises, with no neighbour
+table written (rows entirely beyond R are skipped).
+
+Kernels take the grid's scalars as one :data:`GridParams` struct (origin, cells per axis, 1/cell, (R/cell)^2,
+R^2) next to its arrays. The struct's reals are f64 and are cast to the working precision inside the kernels,
+so that one struct type serves both precisions (the cast rounds as the launch of a ``float`` argument does).
+"""
+
+import math
+import time
+
+import numpy as np
+import taichi as ti
+
+from taichi_sph.errors import RunError
+
+MAX_NEIGHBOUR_BYTES = 4 * 2**30   # refuse a neighbour table bigger than this (h so large it is O(N^2))
+SLACK = 1e-3   # cells: the row-skip test is widened by this much so that rounding never drops a node within R
+
+# glo: the grid's lower corner, gn: cells per axis (entries beyond the dimension unused)
+GridParams = ti.types.struct(glo=ti.types.vector(3, ti.f64), gn=ti.types.vector(3, ti.i32), inv_cell=ti.f64,
+                             r2c=ti.f64, r2=ti.f64)
+
+
+@ti.func
+def origin(grid, dim: ti.template()):
+    """The grid's lower corner and its cells per axis as d-vectors in the working precision."""
+    g = ti.Vector([ti.cast(grid.glo[a], float) for a in ti.static(range(dim))])
+    n = ti.Vector([grid.gn[a] for a in ti.static(range(dim))])
+    return g, n
+
+
+@ti.func
+def sorted_point(xs: ti.template(), k, dim: ti.template()):
+    """Position of the k-th node in cell order."""
+    return ti.Vector([xs[a, k] for a in ti.static(range(dim))])
+
+
+@ti.func
+def _cell_of(p, glo, inv_cell, gn, dim: ti.template()):
+    """Integer cell coordinates of point p, clamped to the grid."""
+    c = ti.Vector.zero(ti.i32, dim)
+    for a in ti.static(range(dim)):
+        c[a] = ti.min(ti.max(ti.cast(ti.floor((p[a] - glo[a]) * inv_cell), ti.i32), 0), gn[a] - 1)
+    return c
+
+
+@ti.func
+def _linear(c, gn, dim: ti.template()):
+    idx = c[dim - 1]
+    for a in ti.static(range(1, dim)):
+        idx = idx * gn[dim - 1 - a] + c[dim - 1 - a]
+    return idx
+
+
+@ti.func
+def centre(p, n, dim: ti.template(), reach: ti.template()):
+    """Cell of a point p given in cell units, clamped to [reach, n - 1 - reach]; and whether it was inside that range.
+
+    Clamping contracts distances, so a node within R of p is always within reach cells of the clamped cell.
+    """
+    c = ti.Vector.zero(ti.i32, dim)
+    inside = True
+    for a in ti.static(range(dim)):
+        f = ti.cast(ti.floor(p[a]), ti.i32)
+        c[a] = ti.min(ti.max(f, reach), n[a] - 1 - reach)
+        if c[a] != f:
+            inside = False
+    return c, inside
+
+
+@ti.func
+def row(ro: ti.template(), c, p, n, inside, r2c, dim: ti.template(), reach: ti.template()):
+    """Linear indices (first, last) of the 2 reach + 1 cells of transverse row number ro around cell c; first > last
+    when the row lies entirely beyond R of p (p in cell units, r2c = (R / cell)^2)."""
+    w = ti.static(2 * reach + 1)
+    dt2 = 0.0 * p[0]
+    line = 0
+    for a in ti.static(range(dim - 1, 0, -1)):           # slowest axis first: linear = c0 + n0 (c1 + n1 c2)
+        o = ti.static((ro // w ** (a - 1)) % w - reach)
+        ca = c[a] + o
+        line = line * n[a] + ca
+        if ti.static(o > 0):
+            d = ca - p[a]                                  # distance to the near face of the row, in cells
+            dt2 += d * d
+        elif ti.static(o < 0):
+            d = p[a] - (ca + 1)
+            dt2 += d * d
+    lo = c[0] - reach
+    hi = c[0] + reach
+    if inside and dt2 >= r2c + SLACK:                      # the row lies beyond R (a clamped node scans all rows)
+        hi = lo - 1
+    # cutting the row further to the ball's chord makes the loops shorter than LLVM's vector width times its
+    # interleave (16): measured slower, in 2D and 3D, than the whole 2 reach + 1 cells
+    base = line * n[0]
+    return base + lo, base + hi
+
+
+@ti.kernel
+def _bin(x: ti.types.ndarray(), grid: GridParams, cell_of: ti.types.ndarray(), cell_count: ti.types.ndarray(),
+         dim: ti.template()):
+    for i in range(x.shape[0]):
+        g, n = origin(grid, dim)
+        c = _linear(_cell_of(x[i], g, ti.cast(grid.inv_cell, float), n, dim), n, dim)
+        cell_of[i] = c
+        ti.atomic_add(cell_count[c], 1)
+
+
+@ti.kernel
+def _scan_scatter(cell_count: ti.types.ndarray(), cell_start: ti.types.ndarray(), cell_of: ti.types.ndarray(),
+                  sorted_ids: ti.types.ndarray()):
+    # serial on purpose: a deterministic order within each cell makes sums reproducible bit for bit
+    ti.loop_config(serialize=True)
+    for c in range(cell_count.shape[0]):
+        cell_start[c + 1] = cell_start[c] + cell_count[c]
+        cell_count[c] = cell_start[c]          # reused as the write cursor
+    ti.loop_config(serialize=True)
+    for i in range(cell_of.shape[0]):
+        c = cell_of[i]
+        sorted_ids[cell_count[c]] = i
+        cell_count[c] += 1
+
+
+@ti.kernel
+def _gather_sorted(x: ti.types.ndarray(), volume: ti.types.ndarray(), sorted_ids: ti.types.ndarray(),
+                   xs: ti.types.ndarray(), vs: ti.types.ndarray(), rank: ti.types.ndarray(), dim: ti.template()):
+    """xs[a, k] = x[sorted[k]][a], vs[k] = volume[sorted[k]]: positions and volumes in cell order; rank = sorted^-1."""
+    for k in range(sorted_ids.shape[0]):
+        i = sorted_ids[k]
+        for a in ti.static(range(dim)):
+            xs[a, k] = x[i][a]
+        vs[k] = volume[i]
+        rank[i] = k
+
+
+@ti.kernel
+def _lonely(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.ndarray(), rank: ti.types.ndarray(),
+            cell_start: ti.types.ndarray(), grid: GridParams, stats: ti.types.ndarray(), dim: ti.template(),
+            reach: ti.template()):
+    """stats[1] += nodes with no j != i, |x_j - x_i| < R; stats[2] = min such node.
+
+    The nodes just before and after i in cell order (same or next cell) are tried first; only a node
+    that has neither within R walks its rows, and stops at the first neighbour.
+    """
+    last_k = x.shape[0] - 1
+    r2, r2c = ti.cast(grid.r2, float), ti.cast(grid.r2c, float)
+    for i in range(x.shape[0]):
+        xi = x[i]
+        k0 = rank[i]
+        before = sorted_point(xs, ti.max(k0 - 1, 0), dim) - xi
+        after = sorted_point(xs, ti.min(k0 + 1, last_k), dim) - xi
+        found = (k0 > 0 and before.norm_sqr() < r2) or (k0 < last_k and after.norm_sqr() < r2)
+        g, n = origin(grid, dim)
+        p = (xi - g) * ti.cast(grid.inv_cell, float)
+        c, inside = centre(p, n, dim, reach)
+        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+            if not found:
+                first, last = row(ro, c, p, n, inside, r2c, dim, reach)
+                for k in range(cell_start[first], cell_start[last + 1]):
+                    r = sorted_point(xs, k, dim) - xi
+                    if r.norm_sqr() < r2 and sorted_ids[k] != i:
+                        found = True
+                        break
+        if not found:
+            ti.atomic_add(stats[1], 1)
+            ti.atomic_min(stats[2], i)
+
+
+@ti.kernel
+def _search_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.ndarray(),
+                 cell_start: ti.types.ndarray(), grid: GridParams, nbr: ti.types.ndarray(),
+                 nbr_count: ti.types.ndarray(), dim: ti.template(), reach: ti.template()):
+    """Fill nbr[i, :] with every j != i, |x_j - x_i| < R, in cell order (deterministic); counts may exceed the capacity.
+
+    The write is unconditional (to slot min(count, K - 1)) and the count advances only on a hit: no branch
+    to mispredict. A count equal to or above K therefore means the table must grow.
+    """
+    last = nbr.shape[1] - 1
+    r2, r2c = ti.cast(grid.r2, float), ti.cast(grid.r2c, float)
+    for i in range(x.shape[0]):
+        g, n = origin(grid, dim)
+        xi = x[i]
+        p = (xi - g) * ti.cast(grid.inv_cell, float)
+        c, inside = centre(p, n, dim, reach)
+        cnt = 0
+        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+            first, end = row(ro, c, p, n, inside, r2c, dim, reach)
+            for k in range(cell_start[first], cell_start[end + 1]):
+                j = sorted_ids[k]
+                r = sorted_point(xs, k, dim) - xi
+                nbr[i, ti.min(cnt, last)] = j
+                cnt += ti.select((r.norm_sqr() < r2) & (j != i), 1, 0)
+        nbr_count[i] = cnt
+
+
+@ti.kernel
+def _max_count(nbr_count: ti.types.ndarray()) -> ti.i32:
+    most = 0
+    for i in range(nbr_count.shape[0]):
+        ti.atomic_max(most, nbr_count[i])
+    return most
+
+
+class CellGrid:
+    """A cell grid over a cloud's bounding box (domain included) for a search radius R, and the sorted copy.
+
+    Arrays (Taichi ndarrays, allocated once): ``cell_of`` (N,), ``cell_count`` (cells,), ``cell_start``
+    (cells + 1,), ``sorted`` (N,) node ids in cell order, ``xs`` (d, N) and ``vs`` (N,) positions and volumes
+    in cell order, ``rank`` (N,) the position of each node in cell order. ``params`` is the :data:`GridParams`
+    of the kernels. Everything is valid for the positions of the last :meth:`bin`.
+    """
+
+    def __init__(self, x: np.ndarray, domain: np.ndarray, radius: float, ti_real, cells_per_radius: int = 1):
+        n, dim = x.shape
+        real = np.float64 if ti_real == ti.f64 else np.float32
+        self.n, self.dim, self.radius = n, dim, float(radius)
+        lo = np.minimum(x.min(axis=0), domain[0])
+        hi = np.maximum(x.max(axis=0), domain[1])
+        cell = self.radius / cells_per_radius
+        extent = hi - lo + 2 * cell
+        # a grid finer than the nodes would cost memory for nothing: coarsen it (still correct, cells >= R/reach)
+        max_cells = max(8 * n, 1 << 16)
+        cell = max(cell, float((np.prod(extent) / max_cells) ** (1.0 / dim)))
+        self.cell = cell
+        self.reach = max(1, math.ceil(self.radius / cell - 1e-12))
+        self.dims = np.maximum(2 * self.reach + 1, np.ceil(extent / cell).astype(np.int32))   # room for a clamped block
+        self.glo = (lo - cell).astype(real)
+        self.r2c = float((self.radius / cell) ** 2)                       # R^2 in cell units
+        glo3, gn3 = np.zeros(3), np.ones(3, np.int64)
+        glo3[:dim], gn3[:dim] = self.glo, self.dims
+        self.params = GridParams(glo=ti.Vector([float(v) for v in glo3]), gn=ti.Vector([int(v) for v in gn3]),
+                                 inv_cell=1.0 / cell, r2c=self.r2c, r2=self.radius**2)
+        ncells = int(np.prod(self.dims.astype(np.int64)))
+        self.cell_of = ti.ndarray(ti.i32, shape=n)
+        self.cell_count = ti.ndarray(ti.i32, shape=ncells)
+        self.cell_start = ti.ndarray(ti.i32, shape=ncells + 1)
+        self.sorted = ti.ndarray(ti.i32, shape=n)
+        self.xs = ti.ndarray(ti_real, shape=(dim, n))
+        self.vs = ti.ndarray(ti_real, shape=n)
+        self.rank = ti.ndarray(ti.i32, shape=n)
+        self._stats = ti.ndarray(ti.i32, shape=3)
+
+    def bin(self, x, volume) -> None:
+        """Bin the positions x into the cells, sort them into cell order and copy x and volume in that order."""
+        self.cell_count.fill(0)
+        self.cell_start.fill(0)
+        _bin(x, self.params, self.cell_of, self.cell_count, self.dim)
+        _scan_scatter(self.cell_count, self.cell_start, self.cell_of, self.sorted)
+        _gather_sorted(x, volume, self.sorted, self.xs, self.vs, self.rank, self.dim)
+
+    def lonely(self, x) -> tuple[int, int]:
+        """(number of nodes with no other node within R, the first of them or N)."""
+        self._stats.from_numpy(np.array([0, 0, self.n], np.int32))
+        _lonely(x, self.xs, self.sorted, self.rank, self.cell_start, self.params, self._stats, self.dim, self.reach)
+        _, count, first = (int(v) for v in self._stats.to_numpy())
+        return count, first
+
+    def fill_table(self, x, nbr, nbr_count, overflow) -> tuple:
+        """Fill the neighbour table nbr (N, K) / nbr_count (N,) within R, growing nbr until no node overflows it.
+
+        ``overflow(most)`` returns the exception to raise when a table of ``most`` columns would exceed
+        MAX_NEIGHBOUR_BYTES. Returns (the table, possibly reallocated; the largest count).
+        """
+        while True:
+            _search_rows(x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim, self.reach)
+            most = int(_max_count(nbr_count))
+            if most < nbr.shape[1]:        # the last column is the scratch slot of the branch-free writes
+                return nbr, most
+            if (most + 1) * self.n * 4 > MAX_NEIGHBOUR_BYTES:
+                raise overflow(most)
+            nbr = ti.ndarray(ti.i32, shape=(self.n, int(most * 1.25) + 4))
+
+
+class SkinList:
+    """Neighbours within R + skin on a cell grid of its own; valid while every node stays within skin/2 of x_build."""
+
+    def __init__(self, cloud, skin: float):
+        self.cloud, self.skin = cloud, float(skin)
+        self.radius = cloud.radius + self.skin
+        n, dim = cloud.n, cloud.dim
+        # cells >= R + skin, so one ring of cells holds every neighbour
+        self.grid = CellGrid(cloud.arrays.x, cloud.arrays.domain, self.radius, cloud.ti_real)
+        grow = (self.radius / cloud.radius) ** dim
+        self.nbr = ti.ndarray(ti.i32, shape=(n, int(cloud.capacity * grow) + 4))
+        self.nbr_count = ti.ndarray(ti.i32, shape=n)
+        self.x_build = ti.ndarray(ti.types.vector(dim, cloud.ti_real), shape=n)
+        self.builds = 0
+        self.time = 0.0
+
+    def build(self) -> None:
+        """Rebin the current positions and fill the table (grown if some node overflows it)."""
+        t0 = time.perf_counter()
+        c = self.cloud
+        self.grid.bin(c.x, c.volume)
+
+        def overflow(most):
+            return RunError(f"relax: node neighbourhoods hold up to {most} nodes; the neighbour list would need "
+                            f"{most * c.n * 4 / 2**30:.1f} GiB (nodes clustered)")
+
+        self.nbr, _ = self.grid.fill_table(c.x, self.nbr, self.nbr_count, overflow)
+        self.x_build.copy_from(c.x)
+        self.builds += 1
+        self.time += time.perf_counter() - t0
+
+
+__all__ = ["CellGrid", "GridParams", "MAX_NEIGHBOUR_BYTES", "SkinList", "centre", "origin", "row",
+           "sorted_point"]
