@@ -29,7 +29,3 @@ def run_study(name: str, scene, runs: list[dict], folder: Path) -> dict:
     """Run the named study on a sweep's gathered runs."""
     check_study(name)
     return STUDIES[name](scene, runs, folder)
-
-
-def _load_studies() -> None:
-    """No-op: STUDIES is explicit. Kept only until app/runner.py calls check_study instead."""

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import matplotlib
@@ -11,16 +10,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from taichi_sph.app.output import atomic_target  # noqa: E402
+from taichi_sph.app.output import atomic_path  # noqa: E402
 
 
 def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
     """Save a figure atomically and close it."""
     path = Path(path)
-    tmp = atomic_target(path)
-    fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png")
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png")
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -140,9 +140,8 @@ def write_gif(frames: list[np.ndarray], path: str | Path, fps: float = 12.0) -> 
     import imageio.v2 as imageio
 
     path = Path(path)
-    tmp = atomic_target(path)
-    imageio.mimsave(tmp, frames, format="GIF", duration=1.0 / fps, loop=0)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        imageio.mimsave(tmp, frames, format="GIF", duration=1.0 / fps, loop=0)
     return path
 
 
