@@ -9,7 +9,8 @@ import taichi as ti
 from taichi_sph.advect import tableaux as itg
 from taichi_sph import reference as ref
 from taichi_sph.advect import velocity as vel
-from taichi_sph.advect.advection import RHO_MARGIN, Advection, AdvectSettings
+from taichi_sph.advect.advection import RHO_MARGIN, Advection
+from taichi_sph.config import AdvectConfig
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.errors import RunError, StabilityError
 from taichi_sph.core.layouts import make_cloud
@@ -23,8 +24,16 @@ def lattice(n=100, layout="cartesian", dim=2, layers=2, seed=0):
     return cloud, Operators(cloud)
 
 
+def settings(**kw):
+    """The advect section from flat keys (velocity, amplitude and reverse_at go into its velocity section)."""
+    velocity = {key: kw.pop(key) for key in ("amplitude", "reverse_at") if key in kw}
+    if "velocity" in kw:
+        velocity["name"] = kw.pop("velocity")
+    return AdvectConfig(velocity=velocity, **kw)
+
+
 def advect(cloud, ops, **kw):
-    adv = Advection(cloud, ops, AdvectSettings(**kw))
+    adv = Advection(cloud, ops, settings(**kw))
     return adv, adv.run()
 
 
@@ -201,7 +210,7 @@ def test_ale_lowers_the_time_averaged_stokes_default():
 def test_spectral_radius_matches_the_dense_jacobian():
     cloud, ops = lattice(64, layout="halton")
     gamma = 0.1
-    adv = Advection(cloud, ops, AdvectSettings(gamma=gamma, velocity="rotation", amplitude=0.0))
+    adv = Advection(cloud, ops, settings(gamma=gamma, velocity="rotation", amplitude=0.0))
     rho = adv.spectral_radius(60)
     x, mov = cloud.positions(), np.flatnonzero(cloud.moving)
     vol = cloud.arrays.volume
@@ -224,7 +233,7 @@ def test_spectral_radius_matches_the_dense_jacobian():
 
 def test_lattice_spectral_radius_is_about_three_gamma_over_h2():
     cloud, ops = lattice(400)
-    adv = Advection(cloud, ops, AdvectSettings(gamma=0.2))
+    adv = Advection(cloud, ops, settings(gamma=0.2))
     rho = adv.spectral_radius(40)
     # Hessian of eq. 19 on the h = 1.2 dx lattice: 2.98 gamma/h^2 (dense check on 144 nodes); + pi U from v
     assert 2.85 < rho * cloud.h**2 / 0.2 < 3.1
@@ -233,15 +242,15 @@ def test_lattice_spectral_radius_is_about_three_gamma_over_h2():
 def test_fixed_step_beyond_the_bound_is_refused_before_the_run():
     cloud, ops = lattice(144)
     x0 = cloud.positions()
-    adv = Advection(cloud, ops, AdvectSettings(gamma=1.0, dt=0.02, t_end=1.0))
+    adv = Advection(cloud, ops, settings(gamma=1.0, dt=0.02, t_end=1.0))
     with pytest.raises(StabilityError) as info:
         adv.make_plan()
     bound = itg.BETA["rk4"] / (RHO_MARGIN * adv.rho)
     assert f"{bound:.4g}" in str(info.value) and "rk4" in str(info.value)
     assert np.array_equal(cloud.positions(), x0)   # nothing moved
     # the same step is fine for the stabilised integrator, and auto picks a step below the bound
-    assert Advection(cloud, ops, AdvectSettings(gamma=1.0, dt=0.02, integrator="rkc")).make_plan().fixed_step
-    plan = Advection(cloud, ops, AdvectSettings(gamma=1.0)).make_plan()
+    assert Advection(cloud, ops, settings(gamma=1.0, dt=0.02, integrator="rkc")).make_plan().fixed_step
+    plan = Advection(cloud, ops, settings(gamma=1.0)).make_plan()
     assert plan.dt <= bound
 
 

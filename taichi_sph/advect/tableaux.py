@@ -2,7 +2,8 @@
 
 NumPy only (no Taichi): Butcher tableaux of the explicit Runge-Kutta pairs, the real stability
 boundaries that bound the ALE step, and the Runge-Kutta-Chebyshev (RKC) coefficients. The device
-side (stages, rebuilds, grad*1) is in :mod:`taichi_sph.advect.advection`.
+side (stages, rebuilds, grad*1) is in :mod:`taichi_sph.advect.steppers`, whose registry takes each
+tableau of :data:`TABLEAUX`.
 
 The ALE term is stiff: its Jacobian (a multiple of the Hessian of the functional of eq. 19 for
 ``class``) has real negative eigenvalues down to -rho with rho ~ 3.0-3.5 gamma/h^2. An explicit
@@ -69,9 +70,6 @@ DOPRI5 = Tableau(
     c=np.array([0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1, 1]), fsal=True)
 
 TABLEAUX = {"rk4": RK4, "dopri5": DOPRI5}
-INTEGRATORS = ("rk4", "dopri5", "rkc")
-ADAPTIVE = {"rk4": False, "dopri5": True, "rkc": True}
-ORDER = {"rk4": 4, "dopri5": 5, "rkc": 2}
 
 
 def real_stability_boundary(tab: Tableau, upper: float = 10.0, resolution: float = 1e-6) -> float:

@@ -9,7 +9,7 @@ lines::
     def shear(x, t, p):
         return p[0] * ti.Vector([x[1] - 0.5, 0.0])
 
-The advection (``taichi_sph.advect.advection``) multiplies v by -1 after ``reverse_at`` (the time reversal of the
+The right-hand side (``taichi_sph.advect.rhs``) multiplies v by -1 after ``reverse_at`` (the time reversal of the
 paper's figures 10-16); fields themselves need not know about it. Coordinates are physical: the
 fields below have zero normal velocity on the walls of the unit box (and of any box with integer
 corners).

@@ -10,24 +10,11 @@ import numpy as np
 from taichi_sph.errors import RunError, SceneError
 
 
-def settings_of(cfg, seed: int = 0, **override):
-    """AdvectSettings from the scene's AdvectConfig (``override`` replaces fields, e.g. for a reference run)."""
-    from taichi_sph.advect.advection import AdvectSettings
-
-    kw = dict(velocity=cfg.velocity.name, amplitude=cfg.velocity.amplitude, reverse_at=cfg.velocity.reverse_at,
-              t_end=cfg.t_end, gamma=cfg.gamma, gradient=cfg.gradient, integrator=cfg.integrator,
-              dt=None if cfg.dt == "auto" else float(cfg.dt), cfl=cfg.cfl, safety=cfg.safety, tol=cfg.tol,
-              stokes_every=cfg.stokes_every, frames_every=cfg.frames_every,
-              stokes_gradients=tuple(cfg.stokes_gradients), stability_check=cfg.stability_check, seed=seed)
-    kw.update(override)
-    return AdvectSettings(**kw)
-
-
-def _advection(ctx, cfg, **override):
+def _advection(ctx, cfg):
     from taichi_sph.advect.advection import Advection
 
     try:
-        return Advection(ctx.cloud, ctx.ops, settings_of(cfg, ctx.scene.runtime.seed, **override))
+        return Advection(ctx.cloud, ctx.ops, cfg, seed=ctx.scene.runtime.seed)
     except ValueError as exc:   # unknown velocity field, or one not defined in this dimension
         raise SceneError(str(exc)) from None
 
@@ -48,7 +35,7 @@ def time_average(series: list, t_end: float, window=(0.1, 0.9)) -> float:
 
 
 def run(ctx, cfg) -> dict:
-    """Advect the cloud; metrics as DESIGN.md §6 ``advect``, frames/GIF/plots as the outputs ask."""
+    """Advect the cloud; metrics as docs/conventions.md §7 ``advect``, frames/GIF/plots as the outputs ask."""
     from taichi_sph.viz.render import advect_frame, advect_strip, plot_stokes_series, write_gif
 
     cloud, out = ctx.cloud, ctx.outputs
@@ -66,14 +53,12 @@ def run(ctx, cfg) -> dict:
     if cfg.reference is not None:
         # the reference run first, from the same initial cloud; the main run then leaves the cloud as its result
         r = cfg.reference
-        ref = _advection(ctx, cfg, integrator=r.integrator, tol=r.tol, stability_check=True,
-                         dt=None if r.dt == "auto" else float(r.dt), stokes_gradients=(), stokes_every=cfg.t_end,
-                         frames_every=0.0)
+        ref = _advection(ctx, cfg.model_copy(update={
+            "integrator": r.integrator, "tol": r.tol, "dt": r.dt, "stability_check": True, "stokes_gradients": [],
+            "stokes_every": cfg.t_end, "frames_every": 0.0}))
         plan = ref.make_plan()
         if r.dt == "auto" and plan.fixed_step:
-            ref.s.dt = plan.dt / 10.0
-            ref.plan = None
-            ref.make_plan()
+            ref.make_plan(dt=plan.dt / 10.0)
         ctx.log(f"advect: reference run ({r.integrator}, dt {ref.plan.dt:.3g})")
         with ctx.progress(cfg.t_end, "advect reference") as advance:
             rres = ref.run(advance=advance)
@@ -108,7 +93,7 @@ def run(ctx, cfg) -> dict:
                       snapshots=(mid,) if out.image else ())
     x_final = cloud.positions()
 
-    series = [row[:3] for row in res.series[cfg.gradient]]   # [t, mean, max] (DESIGN.md §6)
+    series = [row[:3] for row in res.series[cfg.gradient]]   # [t, mean, max] (docs/conventions.md §7)
     window = tuple(cfg.average_window)
     avg = {g: time_average(s, cfg.t_end, window) for g, s in res.series.items()}
     avg_rms = time_average([[row[0], row[3]] for row in res.series[cfg.gradient]], cfg.t_end, window)

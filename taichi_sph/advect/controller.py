@@ -1,0 +1,156 @@
+"""Step control: the plan (dt auto, the stability refusal) and the steps from 0 to t_end.
+
+Every integrator lands a step exactly on ``reverse_at`` (the velocity changes sign there) and on
+``t_end``: the run is cut into segments at those times. Fixed steps divide each segment evenly;
+adaptive steps follow the stepper's error control (tolerance ``tol`` dx on the local position error)
+and the last step of a segment is cut to end on it.
+"""
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+from taichi_sph.advect import tableaux as itg
+from taichi_sph.advect.spectral import RHO_MARGIN
+from taichi_sph.config import AdvectConfig
+from taichi_sph.errors import RunError, StabilityError
+
+POWER_ITERATIONS = 30     # iterations of the first spectral-radius estimate
+MAX_STEPS = 50_000_000    # steps (accepted + rejected) before giving up with RunError
+
+
+@dataclass
+class Plan:
+    """What ``dt: auto`` and the stability check found on the initial cloud."""
+
+    rho: float                 # estimated spectral radius of the Jacobian of the right-hand side
+    dt_cfl: float              # cfl h / max|v|
+    dt_stable: float           # the integrator's stability bound beta / (RHO_MARGIN rho) (inf for rkc)
+    dt: float                  # the step taken (fixed) or the first step (adaptive)
+    fixed_step: bool
+    evaluations: int           # right-hand-side evaluations spent on the estimate
+
+
+def make_plan(config: AdvectConfig, rhs, spectral, stepper, dt: Optional[float] = None,
+              context: str = "start") -> Plan:
+    """Estimate rho on the current cloud and choose dt (``dt``: a step instead of config.dt); StabilityError for a
+    fixed step beyond the bound."""
+    c, n0 = rhs.cloud, spectral.evaluations
+    spectral.rho = rho = spectral.estimate(POWER_ITERATIONS, 0.0, rhs.sign(0.0), context)
+    vmax = rhs.max_speed()
+    dt_cfl = config.cfl * c.h / vmax if vmax > 0 else math.inf
+    beta = stepper.beta
+    dt_stable = beta / (RHO_MARGIN * rho)
+    if dt is None and config.dt != "auto":
+        dt = float(config.dt)
+    # a stabilised stepper takes any step: a given dt is its fixed step; an embedded pair adapts from its first
+    fixed_step = not stepper.embedded or (stepper.stabilised and dt is not None)
+    if dt is None:
+        # rk4: the step; dopri5: the first step (then error control); rkc: the first step (stages follow rho)
+        dt = dt_cfl if stepper.stabilised else min(dt_cfl, config.safety * dt_stable)
+    elif fixed_step and config.stability_check and dt > dt_stable:
+        name = stepper.name
+        what = (f"{name} with at most {itg.RKC_MAX_STAGES} stages is stable for dt <= {beta:.4g}/rho"
+                if stepper.stabilised else f"{name} is stable for dt <= {beta:.4g}/rho on the negative real axis")
+        raise StabilityError(
+            f"advect.dt: {dt:.4g} is beyond the stability bound dt <= {dt_stable:.4g} of {name}: "
+            f"{what}, and rho = {rho:.4g} (~ {rho * c.h**2 / max(config.gamma, 1e-300):.2f} gamma/h^2) was estimated "
+            f"on the initial cloud by power iteration, times {RHO_MARGIN} for its growth as the cloud is "
+            f"advected. Use dt <= {dt_stable:.4g}, dt: auto, or integrator: rkc (stabilised) / dopri5 (adaptive)")
+    if not math.isfinite(dt) or dt <= 0:
+        dt = config.t_end / 100
+    return Plan(rho=rho, dt_cfl=dt_cfl, dt_stable=dt_stable, dt=dt, fixed_step=fixed_step,
+                evaluations=spectral.evaluations - n0)
+
+
+def segments(t_end: float, reverse_at: Optional[float]) -> list[tuple[float, float]]:
+    """[0, reverse_at], [reverse_at, t_end] (or [0, t_end]): every step lies inside one."""
+    bounds = [0.0]
+    if reverse_at is not None and 0.0 < reverse_at < t_end:
+        bounds.append(float(reverse_at))
+    bounds.append(float(t_end))
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
+class Controller:
+    """Fixed or adaptive steps over the segments; ``on_step(report, step, t_next, dt, final)`` after each
+    accepted step. Counts ``steps``, ``rejected`` and the stepper's stages."""
+
+    def __init__(self, stepper, rhs, plan: Plan, config: AdvectConfig):
+        self.stepper, self.rhs, self.plan = stepper, rhs, plan
+        self.tol, self.t_end = config.tol, config.t_end
+        self.reverse_at = config.velocity.reverse_at
+        self.steps = self.rejected = self.stages_max = self.stages_total = 0
+
+    def _take(self, state, t: float, dt: float):
+        report = self.stepper.step(state, t, dt)
+        if report.stages:
+            self.stages_max = max(self.stages_max, report.stages)
+            self.stages_total += report.stages
+        return report
+
+    def run(self, state, on_step: Callable) -> float:
+        """Step from 0 to t_end; returns the final time."""
+        dt, t = self.plan.dt, 0.0
+        parts = segments(self.t_end, self.reverse_at)
+        for seg, (t0, t1) in enumerate(parts):
+            last_seg = seg == len(parts) - 1
+            state.sign = self.rhs.sign(t0)
+            state.f0_valid = False   # the velocity changed sign: f at the segment's start is new
+            if self.plan.fixed_step:
+                t, dt = self._fixed(state, t0, t1, dt, last_seg, on_step)
+            else:
+                t, dt = self._adaptive(state, t0, t1, dt, last_seg, on_step)
+        return t
+
+    def _fixed(self, state, t0, t1, dt, last_seg, on_step):
+        nsteps = max(1, math.ceil((t1 - t0) / dt - 1e-9))
+        h_step = (t1 - t0) / nsteps
+        t = t0
+        for k in range(nsteps):
+            t = t0 + k * h_step
+            t_next = t1 if k == nsteps - 1 else t0 + (k + 1) * h_step
+            self.steps += 1
+            state.context = f"step {self.steps}, t = {t:.6g}"
+            report = self._take(state, t, t_next - t)
+            if report.refused:
+                raise RunError(f"advect: {state.context}: {report.refused}")
+            self.stepper.accept(state)
+            on_step(report, self.steps, t_next, t_next - t, last_seg and k == nsteps - 1)
+            t = t_next
+        return t, h_step
+
+    def _adaptive(self, state, t0, t1, dt, last_seg, on_step):
+        control, dx, t = self.stepper.control, self.rhs.cloud.dx, t0
+        while t < t1:
+            if self.steps + self.rejected >= MAX_STEPS:
+                raise RunError(f"advect: {MAX_STEPS} steps reached at t = {t:.6g} (dt = {dt:.3g})")
+            last = t + dt >= t1 - 1e-12 * max(1.0, abs(t1))
+            h_try = t1 - t if last else dt
+            state.context = f"step {self.steps + 1}, t = {t:.6g}"
+            report = self._take(state, t, h_try)
+            if report.refused:
+                ok, dt_new = False, report.dt_limit
+            else:
+                ratio = report.error / (self.tol * dx) if report.checks[1] == 0 else math.inf
+                fac = control.factor(ratio)
+                ok = not ratio > 1.0
+                if ok:
+                    self.stepper.accept(state)
+                    dt_new = h_try * min(control.grow, max(control.shrink, fac))
+                else:
+                    self.stepper.reject(state)
+                    dt_new = h_try * min(1.0, max(control.shrink, fac))
+            if not ok:
+                self.rejected += 1
+                dt = dt_new
+                if dt < 1e-12 * max(1.0, self.t_end):
+                    raise RunError(f"advect: the step size collapsed to {dt:.3g} at t = {t:.6g} "
+                                   f"(rho ~ {self.stepper.spectral.rho:.4g})")
+                continue
+            self.steps += 1
+            t_next = t1 if last else t + h_try
+            on_step(report, self.steps, t_next, h_try, last_seg and t_next >= t1)
+            t = t_next
+            dt = dt_new if not last else max(dt, dt_new)
+        return t, dt

@@ -1,0 +1,100 @@
+"""The right-hand side of the node motion: f_i = sign v(x_i, t) - gamma grad*_i 1 (paper eq. 23-24).
+
+Moving nodes follow the prescribed velocity v (:mod:`taichi_sph.advect.velocity`) minus the ALE
+velocity c_i = gamma grad*_i 1 of the chosen dual gradient; fixed nodes never move. With gamma > 0
+every evaluation rebuilds the neighbour list and evaluates grad*1 on the device (:meth:`prepare_point`);
+the steppers then combine f into their stages inside their own kernels through :func:`f_node`.
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from taichi_sph.advect import velocity as vel
+from taichi_sph.config import AdvectConfig
+from taichi_sph.errors import CloudError, RunError
+
+
+@ti.func
+def f_node(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template(), use_g: ti.template()):
+    """f_i = sign v(x_i, t) - gamma grad*_i 1 for a moving node (eq. 23-24), 0 for a fixed one.
+
+    Walls (the domain box, p[N_PARAMS:] = lo, hi): v is evaluated at x_i clamped to the box, and a node
+    outside the box keeps only the components of f that point back in. Inside the box this is eq. 23-24
+    unchanged; a node that the ALE term pushed past a wall meets the wall's velocity (zero normal
+    component) instead of the Taylor-Green mirror cell beyond it, and cannot drift out through the gaps
+    of the fixed layers.
+    """
+    pv = ti.Vector([p[a] for a in ti.static(range(vel.N_PARAMS))])
+    xc = xi
+    for a in ti.static(range(xi.n)):
+        xc[a] = ti.min(ti.max(xi[a], p[vel.N_PARAMS + a]), p[vel.N_PARAMS + xi.n + a])
+    f = sign * field(xc, t, pv)
+    if ti.static(use_g):
+        f -= gamma * gi
+    for a in ti.static(range(xi.n)):
+        if xi[a] < p[vel.N_PARAMS + a]:
+            f[a] = ti.max(f[a], 0.0)
+        elif xi[a] > p[vel.N_PARAMS + xi.n + a]:
+            f[a] = ti.min(f[a], 0.0)
+    if fixed_i != 0:
+        f *= 0.0
+    return f
+
+
+@ti.kernel
+def _rhs(x: ti.types.ndarray(), fixed: ti.types.ndarray(), g: ti.types.ndarray(), out: ti.types.ndarray(),
+         t: float, sign: float, gamma: float, p: ti.types.ndarray(), field: ti.template(), use_g: ti.template()):
+    """out_i = f_i(x) (eq. 23-24)."""
+    for i in range(x.shape[0]):
+        out[i] = f_node(x[i], fixed[i], g[i], t, sign, gamma, p, field, use_g)
+
+
+class RightHandSide:
+    """f of eq. 23-24 for one cloud: the velocity field and its parameters, gamma, and grad*1 into ``g``."""
+
+    def __init__(self, cloud, ops, config: AdvectConfig):
+        self.cloud, self.ops = cloud, ops
+        self.gradient, self.gamma = config.gradient, config.gamma
+        self.amplitude, self.reverse_at = config.velocity.amplitude, config.velocity.reverse_at
+        self.field = vel.get(config.velocity.name, cloud.dim)
+        self.use_g = config.gamma > 0
+        self.g = ti.ndarray(ti.types.vector(cloud.dim, cloud.ti_real), shape=cloud.n)   # grad*1 at cloud.x
+        dom = cloud.arrays.domain
+        params = np.concatenate([[config.velocity.amplitude], np.zeros(vel.N_PARAMS - 1), dom[0], dom[1]])
+        self.p = ti.ndarray(cloud.ti_real, shape=len(params))
+        self.p.from_numpy(params.astype(cloud.real))
+
+    @property
+    def kernel_args(self) -> tuple:
+        """(gamma, p, field, use_g): the arguments every stage kernel passes on to :func:`f_node`."""
+        return self.gamma, self.p, self.field.func, self.use_g
+
+    def max_speed(self) -> float:
+        """sup |v| of the velocity field (before the ALE term)."""
+        return float(self.field.max_speed(self.amplitude))
+
+    def gradient_scale(self) -> float:
+        """A bound of |df/dx| without the ALE term: the velocity's scale (pi U for Taylor-Green)."""
+        return math.pi * self.max_speed()
+
+    def sign(self, t_start: float) -> float:
+        """+1 before the reversal, -1 after it; every step lies on one side (steps land on reverse_at)."""
+        ra = self.reverse_at
+        return -1.0 if (ra is not None and t_start >= ra) else 1.0
+
+    def prepare_point(self, context: str) -> None:
+        """Rebuild the neighbour list and evaluate grad*1 at cloud.x into ``g`` (gamma > 0 only)."""
+        if not self.use_g:
+            return
+        try:
+            self.cloud.rebuild()
+            self.ops.dual_one(self.gradient, out=self.g)
+        except CloudError as exc:   # a node lost its neighbours or R1 went singular mid-run: a blow-up
+            raise RunError(f"advect: blow-up at {context}: {exc}") from None
+
+    def evaluate(self, out, t: float, sign: float, context: str) -> None:
+        """out = f(cloud.x, t)."""
+        self.prepare_point(context)
+        _rhs(self.cloud.x, self.cloud.fixed, self.g, out, t, sign, *self.kernel_args)
