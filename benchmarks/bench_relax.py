@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from harness import machine, machine_line, markdown_header, markdown_row, markdown_table, measure
+from harness import clock, machine, machine_line, markdown_header, markdown_row, markdown_table, measure, since
 
 THRESHOLDS = (1.0, 0.3)
 
@@ -43,14 +43,14 @@ def time_evaluations(n: int, reps: int) -> dict:
     """Seconds per grad*1 evaluation: ours (skin list) and one skin-list build vs NumPy/cKDTree (class)."""
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.layouts import make_cloud
-    from taichi_sph.relax.relaxation import SKIN, _State
+    from taichi_sph.relax import SKIN, RelaxProblem
 
     arrays = make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2)
     cloud = Cloud(arrays)
     cloud.rebuild()
     out = {}
     for g in ("class", "r1"):
-        st = _State(cloud, g, SKIN * cloud.dx)
+        st = RelaxProblem(cloud, g, SKIN * cloud.dx)
         st.evaluate()
         out[f"eval_{g}"], out[f"eval_{g}_cpu"] = _best_of(st.evaluate, reps)
         if g == "class":
@@ -64,24 +64,25 @@ def time_evaluations(n: int, reps: int) -> dict:
 
 def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: int) -> dict:
     """One relaxation to the smallest threshold; the time and evaluation count at each threshold crossing."""
+    from taichi_sph.config import RelaxConfig
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.layouts import make_cloud
-    from taichi_sph.operators.gradients import Operators
-    from taichi_sph.relax.relaxation import relax_cloud
+    from taichi_sph.operators import Operators
+    from taichi_sph.relax import relax_cloud
 
     arrays = make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2)
     cloud = Cloud(arrays)
     cloud.rebuild()
     ops = Operators(cloud)
     stamps = [(0, 0.0, 0.0)]
-    state = {"it": 0, "t0": time.perf_counter(), "c0": time.process_time()}
+    start = clock()
 
-    def progress(k=1):
-        state["it"] += k
-        stamps.append((state["it"], time.perf_counter() - state["t0"], time.process_time() - state["c0"]))
+    def progress(iteration, stats):
+        stamps.append((iteration, *since(start)))
 
-    res = relax_cloud(cloud, ops, gradient, min(THRESHOLDS), method=method, history_every=1, progress=progress,
-                      max_iterations=max_iterations, track_functional=False, time_limit=budget)
+    config = RelaxConfig(gradient=gradient, threshold=min(THRESHOLDS), method=method, history_every=1,
+                         max_iterations=max_iterations)
+    res = relax_cloud(cloud, ops, config, progress=progress, track_functional=False, time_limit=budget)
     wall = np.array([s[1] for s in stamps])
     cpu = np.array([s[2] for s in stamps])
     its = np.array([s[0] for s in stamps])
