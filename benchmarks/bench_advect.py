@@ -15,7 +15,7 @@ import argparse
 
 import numpy as np
 
-from harness import device_sync, machine, machine_line, markdown_table, measure
+from harness import machine, machine_line, markdown_table, measure
 
 
 def numpy_step(x, volume, fixed, h, gamma, dt, kernel="wendland_c2"):
@@ -53,10 +53,11 @@ def main(argv=None):
 
     before = machine()
     rt = runtime.init(arch=args.arch, precision="f64")
-    from taichi_sph.advect.advection import Advection, AdvectSettings
+    from taichi_sph.advect.advection import Advection
+    from taichi_sph.config import AdvectConfig, VelocityConfig
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.layouts import make_cloud
-    from taichi_sph.operators.gradients import Operators
+    from taichi_sph.operators import Operators
 
     rows = []
     for size in args.sizes:
@@ -66,19 +67,20 @@ def main(argv=None):
         cloud.rebuild()
         ops = Operators(cloud)
         dt = 0.2 * cloud.h   # a CFL-like step; the stability check is irrelevant to the timing
-        adv = Advection(cloud, ops, AdvectSettings(gamma=args.gamma, dt=dt, reverse_at=None, t_end=dt,
-                                                    stability_check=False))
-        adv.rho = 1.0
-        from taichi_sph.advect.advection import AdvectResult
+        adv = Advection(cloud, ops, AdvectConfig(integrator="rk4", gamma=args.gamma, dt=dt, t_end=dt,
+                                                 velocity=VelocityConfig(reverse_at=None), stability_check=False))
+        stepper, state = adv.stepper, adv.state
 
-        res = AdvectResult()
+        def step():
+            stepper.step(state, 0.0, dt)
+            stepper.accept(state)
+
         x0 = cloud.positions()
-        adv._rk_step(0.0, dt, 1.0, res, adaptive=False)           # warm-up (compiles every kernel)
-        device_sync()
+        measure(step, 1)                                           # warm-up (compiles every kernel)
         x_one = cloud.positions()
         cloud.set_positions(x0)
         # the fastest of the repeats: the machine may be shared
-        t_taichi = measure(lambda: adv._rk_step(0.0, dt, 1.0, res, adaptive=False), args.steps).best
+        t_taichi = measure(step, args.steps).best
         last = {}
 
         def baseline():

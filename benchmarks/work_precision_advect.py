@@ -29,20 +29,22 @@ from harness import clock, machine, machine_line, markdown_table, since
 def build(n, layout="cartesian"):
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.layouts import make_cloud
-    from taichi_sph.operators.gradients import Operators
+    from taichi_sph.operators import Operators
 
     cloud = Cloud(make_cloud(layout, 2, n, [[0, 0], [1, 1]], layers=2))
     cloud.rebuild()
     return cloud, Operators(cloud)
 
 
-def one_run(cloud, ops, x0, **kw):
-    from taichi_sph.advect.advection import Advection, AdvectSettings
+def one_run(cloud, ops, x0, reverse_at=None, **kw):
+    """One advection from x0 with the AdvectConfig keys ``kw`` (``reverse_at``: the velocity's)."""
+    from taichi_sph.advect.advection import Advection
+    from taichi_sph.config import AdvectConfig, VelocityConfig
 
     cloud.set_positions(x0)
     kw.setdefault("stokes_every", kw.get("t_end", 1.0))
     t = clock()
-    adv = Advection(cloud, ops, AdvectSettings(**kw))
+    adv = Advection(cloud, ops, AdvectConfig(velocity=VelocityConfig(reverse_at=reverse_at), **kw))
     res = adv.run()
     wall = since(t)[0]
     return cloud.positions(), res, wall
@@ -89,7 +91,6 @@ def main(argv=None):
         results["reference"] = {"dt": args.ref_dt, "wall": w_ref, "error_estimate": ref_err, "dx": cloud.dx,
                                 "h": cloud.h, "rho": r_ref.rho_initial, "rho_max": r_ref.rho_max,
                                 "n_total": cloud.n}
-        from taichi_sph.advect.advection import RHO_MARGIN
         from taichi_sph.advect.tableaux import BETA
 
         bound = BETA["rk4"] / r_ref.rho_max
