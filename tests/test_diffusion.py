@@ -1,5 +1,5 @@
 """The diffusion problem (paper 2.3-2.6): manufactured solutions, the three Laplacians, their Dirichlet systems,
-the solvers, the patch-test oracles of DESIGN.md §2 and second-order convergence on relaxed clouds."""
+the solvers, the patch-test oracles of docs/conventions.md §3 and second-order convergence on relaxed clouds."""
 
 import json
 
@@ -56,7 +56,7 @@ def test_source_is_minus_laplacian(name, dim):
 
 
 def test_errors_and_fit_order():
-    """The relative norms of DESIGN.md §2 on a hand-made case, and the slope of an exact power law."""
+    """The relative norms of docs/conventions.md §3 on a hand-made case, and the slope of an exact power law."""
     volume = np.array([1.0, 1.0, 2.0, 5.0])
     interior = np.array([True, True, True, False])
     exact = np.array([1.0, 2.0, 2.0, 100.0])
@@ -284,6 +284,38 @@ def test_float32_hierarchy_leaves_an_unsorted_matrix_intact(weak_900):
     assert info64["converged"] and abs(info64["iterations"] - info["iterations"]) <= 3
 
 
+def test_pcg_agrees_with_scipy_and_pyamg_cg(weak_900):
+    """pcg against SciPy's and pyamg's CG on the same SPD system, unpreconditioned and with the float32 V-cycle:
+    the same solution to the tolerance and about the same number of iterations; pyamg's info codes for a
+    breakdown (-1) and for an iteration cap (maxiter)."""
+    import pyamg
+    import scipy.sparse.linalg as spla
+
+    k, b = weak_900.matrix, weak_900.rhs
+    exact = spla.spsolve(k.tocsc(), b)
+    tol = 1e-10
+    vcycle, _ = S.amg_preconditioner(k, True)
+    for m in (None, vcycle):
+        op = None if m is None else spla.LinearOperator(k.shape, matvec=m, dtype=np.float64)
+        runs = {}
+        for name, cg in (("pcg", lambda cb: S.pcg(k, b, tol=tol, M=m, callback=cb)),
+                         ("scipy", lambda cb: spla.cg(k, b, rtol=tol, atol=0.0, maxiter=S.MAX_ITERATIONS, M=op,
+                                                      callback=cb)),
+                         ("pyamg", lambda cb: pyamg.krylov.cg(k, b, tol=tol, maxiter=S.MAX_ITERATIONS, M=op,
+                                                              callback=cb))):
+            count = [0]
+            x, info = cg(lambda _x: count.__setitem__(0, count[0] + 1))
+            assert info == 0, name
+            assert np.linalg.norm(x - exact) <= 1e3 * tol * np.linalg.norm(exact), name
+            runs[name] = count[0]
+        assert abs(runs["pcg"] - runs["scipy"]) <= max(2, 0.1 * runs["scipy"]), runs
+        assert abs(runs["pcg"] - runs["pyamg"]) <= max(2, 0.1 * runs["pyamg"]), runs
+    x, info = S.pcg(k, b, tol=tol, maxiter=3)
+    assert info == 3 and np.all(np.isfinite(x))
+    x, info = S.pcg(-k, b, tol=tol)
+    assert info == -1
+
+
 def test_not_converged_is_reported_not_raised(weak_900):
     """Two unpreconditioned CG steps cannot reach 1e-10: converged False, with the finite residual reached."""
     x, info = S.solve(weak_900.matrix, weak_900.rhs, "cg", tol=1e-10, symmetric=True, maxiter=2,
@@ -298,7 +330,7 @@ def test_not_converged_is_reported_not_raised(weak_900):
 
 @pytest.mark.parametrize("laplacian,solver", [("weak", "auto"), ("fatehi_manzari", "cg"), ("strong", "gmres")])
 def test_stage_metrics_and_outputs(tmp_path, laplacian, solver):
-    """A tiny relaxed scene through the runner: DESIGN.md §6 keys, JSON-clean, image and fields written."""
+    """A tiny relaxed scene through the runner: docs/conventions.md §7 keys, JSON-clean, image and fields written."""
     from taichi_sph.app.runner import run_scene
     from taichi_sph.app.scene import parse_scene
 

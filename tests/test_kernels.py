@@ -1,4 +1,5 @@
-"""SPH kernels (DESIGN.md §2): normalisation by quadrature, gradients against finite differences, Taichi vs NumPy.
+"""SPH kernels (docs/conventions.md §1): normalisation by quadrature, gradients against finite differences,
+Taichi vs NumPy.
 
 The Taichi functions ``kernels.w`` / ``kernels.grad_w`` are evaluated through a tiny test kernel; the NumPy
 kernels of ``reference.py`` (written independently from the formulas) are checked by the same oracles.

@@ -1,4 +1,4 @@
-"""Cloud layouts (DESIGN.md §2 "Clouds"): counts, volumes, lattice, boundary layers, save/load."""
+"""Cloud layouts (docs/conventions.md §4): counts, volumes, lattice, boundary layers, save/load."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Point-cloud layouts (DESIGN.md §2 "Clouds"), in NumPy: no Taichi needed.
+"""Point-cloud layouts (docs/conventions.md §4), in NumPy: no Taichi needed.
 
 Interior nodes fill the box domain; ``layers`` layers of the same lattice, extended on every
 side of the domain, are the fixed (boundary) nodes. All volumes are equal, V = prod(dx_a),

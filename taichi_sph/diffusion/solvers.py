@@ -1,7 +1,8 @@
 """Linear solvers for the diffusion systems: plain functions (matrix, rhs) -> (x, info); no Taichi.
 
 ``direct``    SuperLU (scipy.sparse.linalg.splu; SPD: minimum degree on A + A^T without pivoting);
-``cg``        preconditioned conjugate gradients for the symmetric positive definite ones (weak, Fatehi-Manzari);
+``cg``        preconditioned conjugate gradients (:func:`pcg`, in pyamg's ``krylov.cg`` convention) for the symmetric
+              positive definite ones (weak, Fatehi-Manzari);
 ``gmres``     restarted GMRES(50), and ``bicgstab`` (SciPy), for the non-symmetric strong Laplacian;
 ``auto``      symmetric: direct up to DIRECT_LIMIT_SPD unknowns, else CG (AMG-CG is 6 times faster than LU at 4e4
               on the weak R1 Laplacian); non-symmetric: direct up to DIRECT_LIMIT unknowns (GMRES stalls on the
@@ -111,37 +112,48 @@ def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32):
     return VCycle(ml, dtype), ml
 
 
-def pcg(a, b: np.ndarray, m=None, tol: float = 1e-10, maxiter: int = MAX_ITERATIONS,
-        x0: np.ndarray | None = None) -> tuple[np.ndarray, int, int]:
-    """Preconditioned CG until ||b - A x|| <= tol ||b|| (recursive residual): (x, 0 converged / 1 not, iterations).
+def pcg(a, b: np.ndarray, x0: np.ndarray | None = None, tol: float = 1e-10, maxiter: int = MAX_ITERATIONS, M=None,
+        callback=None, residuals: list | None = None) -> tuple[np.ndarray, int]:
+    """Preconditioned CG in pyamg's convention (``pyamg.krylov.cg``): (x, info).
 
-    Raises ArithmeticError on a breakdown (p.Ap <= 0 or not finite: A or M not positive definite).
+    Stops when ||b - A x|| <= tol ||b|| (recursive residual). info = 0: converged; info = maxiter: not
+    converged in maxiter iterations; info = -1: breakdown (p.Ap <= 0 or not finite: A or M not positive
+    definite). ``M`` is a callable r -> M^-1 r (a :class:`VCycle`); ``callback(x)`` runs after each
+    iteration; ``residuals``, a list, receives the recursive residual norms (the initial one first).
     """
     b = np.asarray(b, np.float64)
     x = np.zeros_like(b) if x0 is None else np.array(x0, np.float64)
     r = b - a @ x if x0 is not None else b.copy()
     target = tol * math.sqrt(_dot(b, b))
-    if math.sqrt(_dot(r, r)) <= target:
-        return x, 0, 0
-    z = m(r) if m is not None else r.copy()
+    norm_r = math.sqrt(_dot(r, r))
+    if residuals is not None:
+        residuals[:] = [norm_r]
+    if norm_r <= target:
+        return x, 0
+    z = M(r) if M is not None else r.copy()
     p = z.copy()
     rz = _dot(r, z)
-    for k in range(1, maxiter + 1):
+    for _ in range(maxiter):
         q = a @ p
         pq = _dot(p, q)
         if not (pq > 0 and math.isfinite(pq)):
-            raise ArithmeticError(f"p.Ap = {pq:.3g} at iteration {k}: the matrix or preconditioner is not SPD")
+            return x, -1
         alpha = rz / pq
         x += alpha * p
         r -= alpha * q
-        if math.sqrt(_dot(r, r)) <= target:
-            return x, 0, k
-        z = m(r) if m is not None else r
+        norm_r = math.sqrt(_dot(r, r))
+        if residuals is not None:
+            residuals.append(norm_r)
+        if callback is not None:
+            callback(x)
+        if norm_r <= target:
+            return x, 0
+        z = M(r) if M is not None else r
         rz_new = _dot(r, z)
         p *= rz_new / rz
         p += z
         rz = rz_new
-    return x, 1, maxiter
+    return x, maxiter
 
 
 def direct(a: sp.spmatrix, b: np.ndarray, symmetric: bool = False) -> tuple[np.ndarray, dict]:
@@ -199,7 +211,12 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
         warnings.simplefilter("ignore")
         try:
             if method == "cg":
-                x, code, count[0] = pcg(a, b, m, tol, maxiter, x0)
+                x, code = pcg(a, b, x0=x0, tol=tol, maxiter=maxiter, M=m, callback=callback)
+                if code < 0:
+                    x = np.zeros(len(b))
+                    info["note"] = (f"cg broke down at iteration {count[0] + 1}: p.Ap <= 0, the matrix or "
+                                    f"preconditioner is not SPD")
+                    count[0] = 0
             elif method == "bicgstab":
                 x, code = spla.bicgstab(a, b, x0=x0, rtol=tol, atol=0.0, maxiter=maxiter, M=op, callback=callback)
             elif method == "gmres":
@@ -208,7 +225,7 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
                                      callback_type="pr_norm")
             else:
                 raise ValueError(f"method: expected cg, gmres or bicgstab, got {method!r}")
-        except (ArithmeticError, RuntimeError) as exc:   # breakdown
+        except RuntimeError as exc:   # breakdown
             x, code = np.zeros(len(b)), -1
             info["note"] = f"{method} broke down: {exc}"
     t2 = time.perf_counter()
