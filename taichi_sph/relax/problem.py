@@ -15,8 +15,8 @@ from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.device import copy, copy_moving, norm_stats, power_iteration, random_unit
 from taichi_sph.core.kernels import w
 from taichi_sph.errors import RunError
-from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, _b_matrices, _dual_gradient, _functional, \
-    gradient_id
+from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, gradient_id, table_b_matrices, \
+    table_dual_gradient, table_functional
 from taichi_sph.relax.skin import SkinList
 
 SKIN = 0.3              # default neighbour-list skin, in dx (CPU time at N = 1e4: 0.3 <= 0.6 < 1.0 << 0, docs/relax.md)
@@ -114,10 +114,10 @@ class RelaxProblem:
         out = self.g if out is None else out
         if self.gid == R1:
             _reset_flags(self.bad, c.n)
-            _b_matrices(c.x, c.volume, nl.nbr, nl.nbr_count, self.b, self.bad, c.h, c.sigma, B_TOLERANCE, c.kid,
-                        c.dim)
-        _dual_gradient(self._one, c.x, c.volume, nl.nbr, nl.nbr_count, self.b, out, c.h, c.sigma, self.gid, c.kid,
-                       c.dim, True)
+            table_b_matrices(c.x, c.volume, nl.nbr, nl.nbr_count, self.b, self.bad, c.h, c.sigma, B_TOLERANCE,
+                             c.kid, c.dim)
+        table_dual_gradient(self._one, c.x, c.volume, nl.nbr, nl.nbr_count, self.b, out, c.h, c.sigma, self.gid,
+                            c.kid, c.dim, True)
         self.evaluations += 1
         _reduce(out, c.x, self.v, c.fixed, self.bad, self.scalars, c.dim)
         return self.scalars.to_numpy().astype(np.float64)
@@ -142,7 +142,7 @@ class RelaxProblem:
         """V of eq. 19 at cloud.x."""
         c, nl = self.cloud, self.nl
         self.functionals += 1
-        return float(_functional(c.x, c.volume, nl.nbr, nl.nbr_count, c.h, c.sigma, c.kid, c.dim))
+        return float(table_functional(c.x, c.volume, nl.nbr, nl.nbr_count, c.h, c.sigma, c.kid, c.dim))
 
     def functional_change(self) -> float:
         """V(cloud.x) - V(x_old)."""
