@@ -1,4 +1,5 @@
-"""The Taichi cell-list neighbour search (cloud.py) against cKDTree: after moves, clustered clouds, refusals."""
+"""The Taichi cell-list neighbour search (core/grid.py, cloud.py) against cKDTree: after moves, clustered clouds,
+refusals, the skin list."""
 
 import numpy as np
 import pytest
@@ -141,3 +142,38 @@ def test_table_follows_rebuilds():
     cloud.set_positions(x)
     assert_exact(cloud)
     assert not np.array_equal(first[0], cloud.neighbour_lists()[0])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_skin_list_holds_every_pair_within_r_plus_skin(dim):
+    """SkinList (a CellGrid of radius R + skin): its table is the cKDTree pair set within R + skin, also after
+    moves beyond the grid built at construction and a table too small for the first build."""
+    from taichi_sph.core.grid import SkinList
+
+    arrays = make_cloud("halton", dim, 400 if dim == 2 else 600, [[0.0] * dim, [1.0] * dim], layers=2, seed=3)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    skin = SkinList(cloud, 0.6 * cloud.dx)
+    x = arrays.x.copy()
+    moving = np.flatnonzero(~arrays.fixed)
+    capacity = skin.nbr.shape[1]
+    for step in range(2):
+        if step:
+            clump = moving[np.argsort(np.linalg.norm(x[moving] - 0.5, axis=1))[:capacity + 10]]
+            x[clump] = x[clump] * 0.05 + 0.5          # a dense clump: neighbourhoods beyond the table's capacity
+            x[moving[:5]] += 0.8                       # and nodes outside the original grid
+            cloud.x.from_numpy(x)
+            cloud.rebuild(require_neighbours=False)
+        skin.build()
+        count, nbr = skin.nbr_count.to_numpy(), skin.nbr.to_numpy()
+        assert count.max() < nbr.shape[1]
+        xs = cloud.positions()
+        ours = {(i, int(j)) for i in range(cloud.n) for j in nbr[i, :count[i]]}
+        r = skin.radius
+        tree = cKDTree(xs).query_pairs(r * (1 + 1e-9), output_type="ndarray")
+        tree = {(int(a), int(b)) for a, b in np.concatenate([tree, tree[:, ::-1]])
+                if abs(np.linalg.norm(xs[b] - xs[a]) - r) > 1e-9 * r}
+        ours = {p for p in ours if abs(np.linalg.norm(xs[p[1]] - xs[p[0]]) - r) > 1e-9 * r}
+        assert ours == tree, f"{len(ours - tree)} extra, {len(tree - ours)} missing pairs"
+        assert np.array_equal(skin.x_build.to_numpy(), cloud.x.to_numpy())
+    assert skin.builds == 2 and skin.nbr.shape[1] > capacity

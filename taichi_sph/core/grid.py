@@ -18,6 +18,7 @@ import time
 import numpy as np
 import taichi as ti
 
+from taichi_sph.core.device import copy
 from taichi_sph.errors import RunError
 
 MAX_NEIGHBOUR_BYTES = 4 * 2**30   # refuse a neighbour table bigger than this (h so large it is O(N^2))
@@ -304,7 +305,7 @@ class SkinList:
                             f"{most * c.n * 4 / 2**30:.1f} GiB (nodes clustered)")
 
         self.nbr, _ = self.grid.fill_table(c.x, self.nbr, self.nbr_count, overflow)
-        self.x_build.copy_from(c.x)
+        copy(self.x_build, c.x)
         self.builds += 1
         self.time += time.perf_counter() - t0
 
