@@ -31,7 +31,9 @@ class Section(BaseModel):
 class RuntimeConfig(Section):
     arch: Literal["auto", "cpu", "cuda", "vulkan"] = "auto"   # auto: a GPU if there is one, else the CPU
     precision: Literal["f32", "f64"] = "f64"                  # real type of every Taichi array
-    seed: int = 0                                             # seeds cloud generation and Taichi's RNG
+    seed: int = Field(0, ge=0, le=2**31 - 1)                  # seeds cloud generation and Taichi's RNG (an int32)
+    memory_limit: Optional[float] = Field(None, gt=0.0)       # GiB a run may use (estimated before it starts);
+    #                                                           null: the memory the machine has available
 
 
 class CloudConfig(Section):
@@ -137,6 +139,8 @@ class AdvectConfig(Section):
     average_window: list[float] = Field(default_factory=lambda: [0.1, 0.9], min_length=2, max_length=2)
     #                                                 stokes_time_average over t in [a, b] * t_end
     gif_fps: float = Field(12.0, gt=0.0)            # frames per second of the GIF
+    max_steps: int = Field(50_000_000, ge=1)        # steps (accepted + rejected) before giving up; a fixed dt with
+    #                                                 more than this many steps to t_end is refused before the run
     reference: Optional[ReferenceRunConfig] = None  # a small-step run of the same cloud: position_error at t_end
 
     @field_validator("average_window")

@@ -15,3 +15,12 @@ class StabilityError(SceneError):
 
 class RunError(RuntimeError):
     """A failure while a stage computes: divergence, non-finite values, a solver that broke down (exit 1)."""
+
+
+class OutputError(SceneError):
+    """A path the package would replace or remove but does not own (not a run folder, the current folder, an
+    input of the scene), or a target another run is writing: refused before anything is written (exit 2)."""
+
+
+class BudgetError(SceneError):
+    """A scene whose estimated memory or step count exceeds its budget, refused before allocating (exit 2)."""

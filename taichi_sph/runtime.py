@@ -24,7 +24,8 @@ class Runtime:
 _current: Runtime | None = None
 
 
-def init(arch: str = "auto", precision: str = "f64", seed: int = 0, verbose: bool = False) -> Runtime:
+def init(arch: str = "auto", precision: str = "f64", seed: int = 0, verbose: bool = False,
+         quiet: bool = False) -> Runtime:
     """Initialise Taichi once; a later call with other settings resets it (old fields become invalid).
 
     ``auto`` tries CUDA, then Vulkan, and falls back to the CPU; the arch obtained is returned.
@@ -51,7 +52,7 @@ def init(arch: str = "auto", precision: str = "f64", seed: int = 0, verbose: boo
     else:
         got = arch
     ti.init(arch=backends[got], default_fp=fp, default_ip=ti.i32, random_seed=seed,
-            log_level="info" if verbose else "warn")
+            log_level="info" if verbose else ("error" if quiet else "warn"))
     got = _arch_name(ti.lang.impl.current_cfg().arch)
     _current = Runtime(arch=got, precision=precision)
     return _current

@@ -131,10 +131,13 @@ def test_binary_and_missing_files_exit_2(tmp_path, capsys):
     assert "nope.yaml: no such scene file" in err
 
 
-def test_empty_file_is_the_default_scene(tmp_path, capsys):
-    path = write(tmp_path, "", "empty.yaml")
+def test_empty_file_is_refused_and_braces_are_the_default_scene(tmp_path, capsys):
+    path = write(tmp_path, "# nothing but a comment\n", "empty.yaml")
+    assert main(["validate", str(path)]) == 2
+    assert "the scene file is empty" in capsys.readouterr().err
+    path = write(tmp_path, "{}\n", "braces.yaml")
     assert main(["validate", str(path)]) == 0
-    assert "empty: stages cloud only" in capsys.readouterr().out
+    assert "braces: stages cloud only" in capsys.readouterr().out
 
 
 def test_relative_cloud_path_is_read_from_the_scene_folder(tmp_path, monkeypatch):

@@ -130,8 +130,8 @@ def test_a_non_finite_result_is_never_written(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("sig, rc, error", [
-    (signal.SIGINT, 1, "interrupted (Ctrl-C)"),
-    (signal.SIGTERM, 1, "interrupted (SIGTERM)"),
+    (signal.SIGINT, 130, "interrupted (Ctrl-C)"),
+    (signal.SIGTERM, 143, "interrupted (SIGTERM)"),
 ])
 def test_signal_mid_run_keeps_earlier_output_and_records_the_failure(tmp_path, sig, rc, error):
     out = tmp_path / "out"
@@ -195,7 +195,7 @@ def test_interrupted_sweep_records_finished_runs_and_resume_reuses_them(tmp_path
     wait_for(marker, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 1, err
+    assert proc.returncode == 143, err
     staging = tmp_path / "out.staging"
     m = strict_json(staging / "metrics.json")
     assert m["status"] == "failed" and m["error"] == "interrupted (SIGTERM) at run 3/3"

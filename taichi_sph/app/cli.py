@@ -1,69 +1,149 @@
 """The command line: ``taichi-sph run SCENE.yaml`` and ``taichi-sph validate SCENE.yaml`` (docs/conventions.md §5).
 
-Exit status: 0 success; 2 anything refused before the first stage computes (bad scene, bad
-arguments, bad cloud, a step beyond its stability bound); 1 a failure during the run.
+Exit status: 0 success; 2 anything refused before the first stage computes (bad scene, bad arguments,
+bad cloud, an output path the package does not own, a target another run is writing, over the memory
+or step budget, a step beyond its stability bound); 1 a failure during the run; 130 Ctrl-C (SIGINT),
+143 SIGTERM. Results go to stdout; progress, logs, refusals and Taichi's own output go to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 from pathlib import Path
 
+MAX_MESSAGE = 800   # a refusal is cut to this many characters (adversarial scenes make long ones)
+MAX_LINE = 300
+
+RESUME_HELP = ("for a sweep: keep DIR.staging of an interrupted run and reuse each finished run whose whole "
+               "resolved scene (cloud file contents, arch and precision included) hashes the same; every other run "
+               "is recomputed and report.md says why. A single run always starts over (no checkpoints inside a run)")
+FORCE_HELP = ("replace --out even if it is not a run folder of taichi_sph (a folder with other files, a file, a "
+              "symlink); never a folder that contains the current folder, the home folder, the scene file or its "
+              "input files")
+
 
 def _parser() -> argparse.ArgumentParser:
+    from taichi_sph import __version__
+
     p = argparse.ArgumentParser(prog="taichi-sph", description="Meshless (SPH) clouds and operators on Taichi.")
+    p.add_argument("--version", action="version", version=f"taichi-sph {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scene (outputs in outputs/<name>/ unless --out)")
     run.add_argument("scene", type=Path)
-    run.add_argument("--out", type=Path, default=None, help="the run folder itself (DIR/metrics.json)")
+    run.add_argument("--out", type=Path, default=None,
+                     help="the run folder itself (DIR/metrics.json); replaced only if absent, empty or a run folder")
     run.add_argument("--arch", choices=["auto", "cpu", "cuda", "vulkan"], default=None)
     run.add_argument("--precision", choices=["f32", "f64"], default=None)
-    run.add_argument("--resume", action="store_true", help="reuse finished runs / checkpoints of an interrupted run")
-    run.add_argument("--quiet", action="store_true", help="no progress output")
-    val = sub.add_parser("validate", help="static checks of a scene, without starting Taichi")
+    run.add_argument("--resume", action="store_true", help=RESUME_HELP)
+    run.add_argument("--force", action="store_true", help=FORCE_HELP)
+    run.add_argument("--quiet", action="store_true", help="no progress output (and no Taichi banner)")
+    val = sub.add_parser("validate", help="static checks of a scene (keys, cloud file, name, memory and step "
+                                          "budgets), without starting Taichi")
     val.add_argument("scene", type=Path, nargs="+")
     return p
+
+
+def capped(text: str) -> str:
+    """A message cut to a few hundred characters (each line to MAX_LINE)."""
+    lines = [ln if len(ln) <= MAX_LINE else ln[:MAX_LINE - 3] + "..." for ln in str(text).splitlines()]
+    out = "\n".join(lines)
+    return out if len(out) <= MAX_MESSAGE else out[:MAX_MESSAGE - 30].rstrip() + "\n... (message cut)"
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr(quiet: bool):
+    """While a run works, everything written to stdout (Taichi's banner, backend warnings from C++) goes to
+    stderr; under --quiet Taichi's banner is not printed at all."""
+    quiet_env = {"ENABLE_TAICHI_HEADER_PRINT": "False", "TI_LOG_LEVEL": "error"} if quiet else {}
+    saved_env = {k: os.environ.get(k) for k in quiet_env}
+    os.environ.update({k: v for k, v in quiet_env.items() if saved_env[k] is None})
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:   # no file descriptor 1: nothing to redirect
+        saved = None
+    if saved is not None:
+        os.dup2(2, 1)
+    real = sys.stdout
+    sink = open(os.devnull, "w") if quiet else None   # Taichi's Python-level prints ("Starting on arch")
+    sys.stdout = sink or sys.stderr
+    try:
+        yield
+    finally:
+        sys.stderr.flush()
+        sys.stdout = real
+        if sink is not None:
+            sink.close()
+        if saved is not None:
+            os.dup2(saved, 1)
+            os.close(saved)
+        for k, v in saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+
+
+def _validate(paths: list[Path]) -> int:
+    from taichi_sph.errors import SceneError
+    from taichi_sph.app import budget
+    from taichi_sph.app.scene import load_scene
+
+    status = 0
+    for path in paths:
+        try:
+            scene = load_scene(path)
+            est = budget.check_scene(scene)
+        except SceneError as exc:
+            print(f"{path}: invalid\n{capped(exc)}", file=sys.stderr)
+            status = 2
+            continue
+        print(f"{path}: ok ({scene.name}: stages {', '.join(scene.stages()) or 'cloud only'}"
+              f"{', sweep' if scene.sweep else ''}; memory {est.summary()})")
+    return status
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     args = _parser().parse_args(argv)
+    try:
+        if args.command == "validate":
+            return _validate(args.scene)
+        return _run(args)
+    except KeyboardInterrupt as exc:   # before or after the run proper (the run reports its own)
+        sigterm = bool(exc.args) and exc.args[0] == "SIGTERM"
+        print(f"interrupted ({'SIGTERM' if sigterm else 'Ctrl-C'})", file=sys.stderr)
+        return 143 if sigterm else 130
+
+
+def _run(args) -> int:
     from taichi_sph.errors import SceneError
     from taichi_sph.app.scene import load_scene
 
-    if args.command == "validate":
-        status = 0
-        for path in args.scene:
-            try:
-                scene = load_scene(path)
-            except SceneError as exc:
-                print(f"{path}: invalid\n{exc}", file=sys.stderr)
-                status = 2
-                continue
-            print(f"{path}: ok ({scene.name}: stages {', '.join(scene.stages()) or 'cloud only'}"
-                  f"{', sweep' if scene.sweep else ''})")
-        return status
     try:
         scene = load_scene(args.scene)
     except SceneError as exc:
-        print(f"error: {args.scene}: {exc}", file=sys.stderr)
+        print(f"error: {args.scene}: {capped(exc)}", file=sys.stderr)
         return 2
-    from taichi_sph.app.runner import run_scene
+    with _stdout_to_stderr(args.quiet):
+        from taichi_sph.app.runner import run_scene
 
-    try:
-        metrics = run_scene(scene, out=args.out, arch=args.arch, precision=args.precision, resume=args.resume,
-                            quiet=args.quiet)
-    except SceneError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as exc:
-        print(f"interrupted ({exc.args[0] if exc.args else 'Ctrl-C'}): the earlier output folder is untouched; "
-              "the staging folder holds what finished", file=sys.stderr)
-        return 1
-    except Exception as exc:  # noqa: BLE001 - any failure during the run: exit 1 with the reason
-        print(f"error during the run: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+        try:
+            metrics = run_scene(scene, out=args.out, arch=args.arch, precision=args.precision, resume=args.resume,
+                                quiet=args.quiet, force=args.force)
+        except SceneError as exc:
+            print(f"error: {capped(exc)}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt as exc:
+            sigterm = bool(exc.args) and exc.args[0] == "SIGTERM"
+            print(f"interrupted ({'SIGTERM' if sigterm else 'Ctrl-C'}): the earlier output folder is untouched; "
+                  "the staging folder holds what finished", file=sys.stderr)
+            return 143 if sigterm else 130
+        except Exception as exc:  # noqa: BLE001 - any failure during the run: exit 1 with the reason
+            print(f"error during the run: {capped(f'{type(exc).__name__}: {exc}')}\n(the earlier output is untouched; "
+                  "metrics.json in the staging folder records what finished)", file=sys.stderr)
+            return 1
     print(f"{scene.name}: {metrics['status']} in {metrics['timings'].get('total', 0):.2f} s -> {metrics['folder']}")
     return 0
 

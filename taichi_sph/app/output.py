@@ -12,7 +12,6 @@ import contextlib
 import json
 import math
 import os
-import shutil
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -106,28 +105,57 @@ def write_failure(path: Path, metrics: dict) -> None:
 
 
 class RunFolder:
-    """A staging folder that replaces the destination only on :meth:`commit`."""
+    """A staging folder ``DIR.staging`` that replaces the destination DIR only on :meth:`commit`.
 
-    def __init__(self, dest: str | Path, resume: bool = False):
-        self.dest = Path(dest)
+    Both DIR and an existing DIR.staging must be run folders of this package (taichi_sph.app.ownership),
+    unless ``force``; the run holds the target's lock from before the checks to after the rename.
+    """
+
+    def __init__(self, dest: str | Path, protected: list, resume: bool = False, force: bool = False,
+                 scene_hash: str | None = None):
+        from taichi_sph.app import ownership
+
+        self.dest = Path(os.path.abspath(dest))
         self.staging = self.dest.with_name(self.dest.name + ".staging")
-        if self.staging.exists() and not resume:
-            shutil.rmtree(self.staging)
+        self.protected = protected
+        ownership.check_replaceable(self.dest, "--out (or the folder of name:)", protected, force)
+        ownership.check_replaceable(self.staging, "the staging folder", protected, force)
+        self.created = not os.path.lexists(self.staging)
+        if not self.created and not resume:
+            ownership.remove(self.staging, protected)
+            self.created = True
+        elif not self.created and (self.staging.is_symlink() or not self.staging.is_dir()):
+            ownership.remove(self.staging, protected)   # --resume --force over a file: start afresh
+            self.created = True
         self.staging.mkdir(parents=True, exist_ok=True)
+        ownership.write_marker(self.staging, scene_hash)
 
     @property
     def path(self) -> Path:
         return self.staging
 
+    def discard(self) -> None:
+        """Remove a staging folder this run made (a refusal leaves nothing behind)."""
+        from taichi_sph.app import ownership
+
+        if self.created and self.staging.is_dir():
+            ownership.remove(self.staging, self.protected)
+
     def commit(self) -> Path:
         """Move the finished staging folder over the destination (the old one is removed only afterwards)."""
+        from taichi_sph.app import ownership
+
         old = None
-        if self.dest.exists():
+        if os.path.lexists(self.dest):
             old = self.dest.with_name(self.dest.name + f".old{os.getpid()}")
+            k = 0
+            while os.path.lexists(old):   # never over something that is already there
+                k += 1
+                old = self.dest.with_name(self.dest.name + f".old{os.getpid()}.{k}")
             os.replace(self.dest, old)
         os.replace(self.staging, self.dest)
         if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+            ownership.remove(old, self.protected)
         return self.dest
 
 

@@ -63,6 +63,13 @@ def report_markdown(m: dict) -> str:
                         [r.get("status"), "; ".join(res) or r.get("error") or "",
                          (r.get("timings") or {}).get("total", "")])
         lines += ["## runs", ""] + _table(["folder"] + keys + ["status", "results", "time (s)"], rows)
+    if m.get("resume"):
+        res = m["resume"]
+        lines += ["## resume", "", f"reused {len(res['reused'])} finished runs whose scene hash matches"
+                  + (f" ({', '.join(str(i) for i in res['reused'])})" if res["reused"] else ""), ""]
+        if res["recomputed"]:
+            lines += _table(["index", "params", "recomputed because"],
+                            [[r["index"], r["params"], r["reason"]] for r in res["recomputed"]])
     if m.get("failures"):
         lines += ["## failures", ""] + _table(["index", "params", "error"],
                                              [[f["index"], f["params"], f["error"]] for f in m["failures"]])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import signal
 import time
@@ -13,10 +14,10 @@ import numpy as np
 
 from taichi_sph import __version__
 from taichi_sph.errors import RunError, SceneError
-from taichi_sph.app import console
+from taichi_sph.app import budget, console, ownership
 from taichi_sph.app.output import RunFolder, describe_failure, write_failure, write_json
 from taichi_sph.app.report import write_report
-from taichi_sph.app.scene import Scene
+from taichi_sph.app.scene import Scene, expand_sweep, scene_hash
 from taichi_sph.app.stages import STAGES
 from taichi_sph.app.sweep import run_sweep
 
@@ -109,7 +110,9 @@ def _cloud_metrics(cloud) -> dict:
 def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = False) -> dict:
     """Run one (non-sweep) scene into ``folder``; returns its metrics (status ok) or raises."""
     metrics: dict[str, Any] = {"name": scene.name, "status": "running", "error": None, **runtime_info,
-                               "scene": scene.model_dump(mode="json"), "timings": {}}
+                               "scene": scene.model_dump(mode="json"),
+                               "scene_hash": scene_hash(scene, runtime_info["arch"], runtime_info["precision"]),
+                               "timings": {}}
     t_total = time.perf_counter()
     try:
         t0 = time.perf_counter()
@@ -140,12 +143,26 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
         raise
 
 
+def check_outputs(scene: Scene, dest: Path, force: bool = False) -> list:
+    """Every path the run will replace or write must be its own (taichi_sph.app.ownership): DIR, DIR.staging
+    and relax.cache_dir of each run; returns the protected paths (OutputError otherwise, exit 2)."""
+    protected = ownership.protected_paths(scene)
+    ownership.check_replaceable(dest, "--out (or the folder of name:)", protected, force)
+    ownership.check_replaceable(dest.with_name(dest.name + ".staging"), "the staging folder", protected, force)
+    subs = [sub for _, sub in expand_sweep(scene)] if scene.sweep else [scene]
+    for cache_dir in sorted({s.relax.cache_dir for s in subs if s.relax is not None and s.relax.cache}):
+        ownership.check_cache_dir(Path(cache_dir), protected, force)
+    return protected
+
+
 def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = None, precision: str | None = None,
-              resume: bool = False, quiet: bool = False) -> dict:
+              resume: bool = False, quiet: bool = False, force: bool = False) -> dict:
     """Run a scene (or a sweep) into ``out`` (default outputs/<name>/) and return its metrics.
 
-    Raises SceneError (bad scene or cloud: nothing computed), RunError or another exception (failure
-    during the run); in both cases the previous contents of ``out`` are untouched.
+    Raises SceneError (bad scene, cloud or output path, over budget: nothing computed, no staging folder
+    left), RunError or another exception (failure during the run); in every case the previous contents of
+    ``out`` are untouched. ``resume`` keeps the staging folder of an interrupted sweep and reuses each
+    finished run whose scene hash matches; ``force`` replaces an output path that is not a run folder.
     """
     from taichi_sph import runtime
     from taichi_sph.studies.registry import check_study
@@ -153,13 +170,9 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     dest = Path(out) if out is not None else Path("outputs") / scene.name
     if scene.study:   # an unknown study is a bad scene: refuse it now, not after every run of the sweep
         check_study(scene.study)
-    rt_cfg = scene.runtime
-    try:
-        rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision, seed=rt_cfg.seed)
-    except (RuntimeError, ValueError) as exc:   # an arch this machine lacks is a bad argument: exit 2
-        raise SceneError(f"runtime.arch (or --arch): {exc}") from None
-    info = {"versions": versions(), "arch": rt.arch, "precision": rt.precision}
-    run = RunFolder(dest, resume=resume)
+    estimate = budget.check_scene(scene)
+    console.log(scene.name, f"memory estimate {estimate.summary()}", quiet)
+    check_outputs(scene, Path(os.path.abspath(dest)), force)
     old_handler = signal.getsignal(signal.SIGTERM)
 
     def on_term(signum, frame):
@@ -169,6 +182,26 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
         signal.signal(signal.SIGTERM, on_term)
     except ValueError:   # not the main thread: no handler, Ctrl-C still works
         old_handler = None
+    try:
+        with ownership.target_lock(dest):
+            protected = check_outputs(scene, Path(os.path.abspath(dest)), force)   # again, under the lock
+            rt_cfg = scene.runtime
+            try:
+                rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision,
+                                  seed=rt_cfg.seed, quiet=quiet)
+            except (RuntimeError, ValueError) as exc:   # an arch this machine lacks is a bad argument: exit 2
+                raise SceneError(f"runtime.arch (or --arch): {exc}") from None
+            info = {"versions": versions(), "arch": rt.arch, "precision": rt.precision}
+            run = RunFolder(dest, protected, resume=resume, force=force,
+                            scene_hash=scene_hash(scene, rt.arch, rt.precision))
+            return _run_into(scene, run, info, resume, quiet)
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
+
+
+def _run_into(scene: Scene, run: RunFolder, info: dict, resume: bool, quiet: bool) -> dict:
+    """Run the scene into the staging folder and commit it; a refusal removes the staging folder it made."""
     metrics = None
     try:
         if scene.sweep:
@@ -180,15 +213,14 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
         if metrics["status"] != "ok":
             raise RunError(metrics.get("error") or "some runs failed")
         run.commit()
-        metrics["folder"] = str(dest)
+        metrics["folder"] = str(run.dest)
         return metrics
+    except SceneError:   # refused before any stage computed: nothing to keep
+        run.discard()
+        raise
     except BaseException as exc:
         # run_single / run_sweep record their own failures; a failure after they returned (a result that
         # cannot be written, e.g. NaN, or a commit that fails) must not leave a staging folder that looks whole
         if metrics is not None and metrics.get("status") == "ok" and run.path.exists():
             write_failure(run.path / "metrics.json", dict(metrics, status="failed", error=describe_failure(exc)))
         raise
-    finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGTERM, old_handler)
-

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import copy
 import difflib
+import hashlib
 import itertools
+import json
 import re
 from pathlib import Path
 from typing import Any, Literal, Optional, Union
 
 import yaml
-from pydantic import BaseModel, Field, PrivateAttr, ValidationError, model_validator
+from pydantic import BaseModel, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from taichi_sph.errors import SceneError
 
@@ -23,6 +25,22 @@ from taichi_sph.config import (  # noqa: F401 (re-exported)
     Gradient, STAGES, Section, RuntimeConfig, CloudConfig, KernelConfig, RelaxConfig, StokesConfig,
     DiffusionConfig, VelocityConfig, ReferenceRunConfig, AdvectConfig, OutputsConfig, FitConfig,
 )
+
+
+MAX_NAME = 100
+_PLAIN = re.compile(r"[A-Za-z0-9_.-]+")
+
+
+def plain_name(name: str) -> bool:
+    """A name usable as one folder name: letters, digits, -_. only, not . or .., not too long."""
+    return isinstance(name, str) and 0 < len(name) <= MAX_NAME and bool(_PLAIN.fullmatch(name)) \
+        and name not in (".", "..")
+
+
+def name_from_file(stem: str) -> str:
+    """The default name: the scene file's stem, made plain."""
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", stem)[:MAX_NAME]
+    return name if plain_name(name) else "scene"
 
 
 class Scene(Section):
@@ -53,6 +71,14 @@ class Scene(Section):
     def base(self) -> Path | None:
         """The folder a relative cloud.path is read from (the scene file's)."""
         return self._base
+
+    @field_validator("name")
+    @classmethod
+    def _plain_name(cls, v):
+        if v is not None and not plain_name(v):
+            raise ValueError(f"expected a plain folder name (letters, digits, '-', '_', '.'; at most {MAX_NAME} "
+                             "characters; not '.' or '..'; no path separators)")
+        return v
 
     @model_validator(mode="after")
     def _cross(self):
@@ -175,9 +201,46 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     for c in candidates:
         if c.is_file():
             scene.cloud.path = str(c)
+            check_cloud_file(c, prefix)
             return
     where = " or ".join(str(c.parent) for c in candidates)
     raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
+
+
+CLOUD_FILE_FORM = "an .npz file with arrays x (N, 2 or 3), volume (N,) and fixed (N,)"
+
+
+def check_cloud_file(path: Path, prefix: str = "") -> int:
+    """Refuse a cloud file that is not an .npz of numeric x, volume, fixed with matching shapes; returns N."""
+    import numpy as np
+
+    def refuse(why: str):
+        raise SceneError(f"{prefix}cloud.path: cannot read {path} as a cloud: expected {CLOUD_FILE_FORM} ({why})")
+
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception:  # noqa: BLE001 - numpy's own text talks about pickles; the user needs the expected form
+        refuse("it is not an .npz archive")
+    if not hasattr(data, "files"):
+        refuse("it holds a single array")
+    with data:
+        shapes = {}
+        for key in ("x", "volume", "fixed"):
+            if key not in data.files:
+                refuse(f"it lacks array {key!r}; it has {', '.join(data.files[:8]) or 'none'}")
+            try:
+                a = data[key]
+            except Exception:  # noqa: BLE001 - an object or corrupt member
+                refuse(f"array {key!r} cannot be read as numbers")
+            if a.dtype.kind not in "biuf":
+                refuse(f"array {key!r} holds {a.dtype} values, not numbers")
+            shapes[key] = a.shape
+    x = shapes["x"]
+    if len(x) != 2 or x[1] not in (2, 3) or x[0] < 1:
+        refuse(f"x has shape {x}")
+    if shapes["volume"] != x[:1] or shapes["fixed"] != x[:1]:
+        refuse(f"volume {shapes['volume']} and fixed {shapes['fixed']} do not match x {x}")
+    return int(x[0])
 
 
 def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | None = None) -> Scene:
@@ -198,7 +261,7 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
     except ValidationError as exc:
         raise SceneError(format_errors(exc, prefix)) from None
     if scene.name is None:
-        scene.name = name
+        scene.name = name_from_file(name)
     _resolve_path(scene, base, prefix)
     scene._base = base
     if scene.sweep:
@@ -227,8 +290,40 @@ SceneLoader.add_implicit_resolver(
     list("-+0123456789."))
 
 
+def _no_duplicate_keys(loader: SceneLoader, node: yaml.MappingNode, deep: bool = False):
+    """A mapping with a key given twice is refused (PyYAML would keep the last one silently)."""
+    seen: dict = {}
+    for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge" or not isinstance(key_node, yaml.ScalarNode):
+            continue
+        key = key_node.value
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {_short(key, 40)} (first given on line {seen[key] + 1})", key_node.start_mark)
+        seen[key] = key_node.start_mark.line
+    return yaml.SafeLoader.construct_mapping(loader, node, deep=deep)
+
+
+SceneLoader.add_constructor("tag:yaml.org,2002:map", _no_duplicate_keys)
+MAX_VALUES = 100_000   # a scene with more values (after YAML aliases are expanded) is refused
+
+
+def _count_values(data: Any, limit: int = MAX_VALUES) -> int:
+    """Values in a nested structure, aliases counted each time they are used; stops past ``limit``."""
+    count, stack = 0, [data]
+    while stack and count <= limit:
+        node = stack.pop()
+        count += 1
+        if isinstance(node, dict):
+            stack.extend(node.keys())
+            stack.extend(node.values())
+        elif isinstance(node, (list, tuple)):
+            stack.extend(node)
+    return count
+
+
 def read_yaml(text: str) -> Any:
-    """Parse scene YAML (safe; YAML 1.2 floats)."""
+    """Parse scene YAML (safe; YAML 1.2 floats; duplicate keys refused)."""
     return yaml.load(text, Loader=SceneLoader)
 
 
@@ -243,10 +338,44 @@ def load_scene(path: str | Path) -> Scene:
         raise SceneError(f"{path}: not valid YAML ({exc})") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"{path}: cannot read the scene file ({exc})") from None
-    scene = parse_scene(data if data is not None else {}, name=path.stem, base=path.parent)
-    scene._raw = data if data is not None else {}
+    except RecursionError:
+        raise SceneError(f"{path}: nested too deeply to be a scene") from None
+    if data is None:
+        raise SceneError(f"{path}: the scene file is empty; expected a mapping of sections (write {{}} for the "
+                         "default scene, e.g. stokes: {} to run a stage)")
+    if _count_values(data) > MAX_VALUES:
+        raise SceneError(f"{path}: more than {MAX_VALUES} values (YAML aliases expanded); not a scene")
+    try:
+        scene = parse_scene(data, name=path.stem, base=path.parent)
+    except RecursionError:
+        raise SceneError(f"{path}: nested too deeply to be a scene") from None
+    scene._raw = data
     scene._path = path
     return scene
+
+
+# keys that do not change a run's results, left out of :func:`scene_hash` (docs/bad_input.md lists them)
+NOT_IN_HASH = ("name", "relax.cache", "relax.cache_dir", "runtime.memory_limit", "advect.max_steps")
+
+
+def scene_hash(scene: Scene, arch: str, precision: str) -> str:
+    """A hash of everything that decides a run's results: the whole resolved scene, the cloud file's contents
+    (not its name), the arch and precision the run actually uses and the package version."""
+    from taichi_sph import __version__
+
+    data = scene.model_dump(mode="json")
+    for key in NOT_IN_HASH:
+        *parents, last = key.split(".")
+        node = data
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    data["runtime"].update(arch=arch, precision=precision)
+    if scene.cloud.layout == "file":
+        data["cloud"]["path"] = "sha256:" + hashlib.sha256(Path(scene.cloud.path).read_bytes()).hexdigest()
+    data["taichi_sph"] = __version__
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:20]
 
 
 def raw_of(scene: Scene) -> dict:

@@ -2,7 +2,9 @@
 (docs/conventions.md §6-7).
 
 Each run goes to ``runs/<index>/`` inside the sweep's folder. Finished runs are never lost: with
-``--resume`` a run whose metrics.json says ok for the same parameters is reused, not recomputed.
+``--resume`` a run whose metrics.json says ok and whose scene hash (the whole resolved scene, cloud file
+contents, arch and precision: taichi_sph.app.scene.scene_hash) matches is reused; any other is recomputed,
+and metrics.json / report.md say which and why.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from taichi_sph.studies.fits import fit_power_law
 from taichi_sph.app import console
 from taichi_sph.app.output import describe_failure, write_failure, write_json
 from taichi_sph.app.report import write_report
-from taichi_sph.app.scene import FitConfig, Scene, expand_sweep
+from taichi_sph.app.scene import FitConfig, Scene, expand_sweep, scene_hash
 
 
 def lookup(metrics: dict, params: dict, path: str):
@@ -62,8 +64,20 @@ def compute_fits(fits: list[FitConfig], runs: list[dict]) -> list[dict]:
     return out
 
 
-def _params_match(a: dict, b: dict) -> bool:
-    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+def _reusable(done: Path, sub: Scene, info: dict) -> tuple[dict | None, str | None]:
+    """A finished run's metrics if its whole resolved scene has this run's hash, else (None, why not)."""
+    try:
+        old = json.loads(done.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None, "its metrics.json cannot be read"
+    if not isinstance(old, dict) or old.get("status") != "ok":
+        return None, "it had not finished"
+    want = scene_hash(sub, info["arch"], info["precision"])
+    if old.get("scene_hash") is None:
+        return None, "it was written without a scene hash"
+    if old["scene_hash"] != want:
+        return None, f"its scene differs (hash {old['scene_hash']}, this scene {want})"
+    return old, None
 
 
 def _failure_record(done: Path, exc: BaseException) -> dict:
@@ -84,13 +98,20 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
     run_single); a failed run is recorded and the others go on."""
     combos = list(expand_sweep(scene))
     runs, failures = [], []
+    resumed: dict = {"reused": [], "recomputed": []}
     t0 = time.perf_counter()
     try:
-        _run_all(scene, combos, folder, info, run_one, resume, quiet, runs, failures)
+        _run_all(scene, combos, folder, info, run_one, resume, quiet, runs, failures, resumed)
+        if resume:
+            metrics_resume = {"resume": resumed}
+            for r in resumed["recomputed"]:
+                console.log(scene.name, f"resume: run {r['index'] + 1} recomputed: {r['reason']}", quiet)
+        else:
+            metrics_resume = {}
         metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
                    "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
                    "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
-                   "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs)}
+                   "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs), **metrics_resume}
         if scene.study:
             from taichi_sph.studies.registry import run_study   # the studies pull in matplotlib: only when used
 
@@ -106,16 +127,19 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
 
 
 def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Callable, resume: bool, quiet: bool,
-             runs: list, failures: list) -> None:
-    """The loop of :func:`run_sweep`: appends each run's metrics to ``runs`` (failures also to ``failures``)."""
+             runs: list, failures: list, resumed: dict) -> None:
+    """The loop of :func:`run_sweep`: appends each run's metrics to ``runs`` (failures also to ``failures``;
+    with ``resume``, the finished runs reused and the ones recomputed, with the reason, to ``resumed``)."""
     for index, (params, sub) in enumerate(combos):
         run_dir = folder / "runs" / f"{index:03d}"
         done = run_dir / "metrics.json"
         if resume and done.is_file():
-            old = json.loads(done.read_text())
-            if old.get("status") == "ok" and _params_match(old.get("params", {}), params):
+            old, why = _reusable(done, sub, info)
+            if why is None:
                 runs.append(old)
+                resumed["reused"].append(index)
                 continue
+            resumed["recomputed"].append({"index": index, "params": params, "reason": why})
         run_dir.mkdir(parents=True, exist_ok=True)
         label = ", ".join(f"{k}={v}" for k, v in params.items())
         console.log(scene.name, f"run {index + 1}/{len(combos)}: {label}", quiet)

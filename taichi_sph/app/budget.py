@@ -1,0 +1,181 @@
+"""Budgets before work: the memory a scene will need and the steps a fixed dt will take, estimated from the
+scene alone (no Taichi, so ``validate`` runs the same checks) and refused with exit 2 when over budget.
+
+The estimate is a sum of terms: the cloud (nodes including boundary layers, the neighbour table, operator
+arrays) and one term per stage (:data:`STAGE_TERMS`; a new stage that allocates much adds its own). It is
+an upper estimate on uniform clouds: clustered clouds may need more, and the run checks again as it goes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+from taichi_sph.errors import BudgetError
+
+# kappa (R = kappa h) of each kernel, as in taichi_sph.core.kernels (which needs Taichi; a test keeps them equal)
+SUPPORT = {"wendland_c2": 2.0, "cubic_spline": 2.0, "quintic_spline": 3.0}
+BASE_BYTES = 0.5 * 2**30   # Python, NumPy, Taichi and its compiled kernels
+GIB = 2**30
+
+
+@dataclass(frozen=True)
+class Size:
+    """What the terms are computed from."""
+
+    dim: int
+    n_interior: int
+    n_total: int
+    neighbours: float   # expected neighbours per node (uniform cloud)
+
+
+@dataclass
+class Estimate:
+    terms: dict[str, float] = field(default_factory=dict)   # name -> bytes
+
+    @property
+    def total(self) -> float:
+        return BASE_BYTES + sum(self.terms.values())
+
+    def summary(self) -> str:
+        parts = ", ".join(f"{k} {v / GIB:.2g}" for k, v in self.terms.items() if v >= 0.01 * GIB)
+        return f"about {self.total / GIB:.2g} GiB" + (f" ({parts} GiB)" if parts else "")
+
+
+def _ball(dim: int, r: float) -> float:
+    return math.pi * r * r if dim == 2 else 4.0 / 3.0 * math.pi * r**3
+
+
+def size_of(scene) -> Size:
+    """Node counts and neighbours per node of the scene's cloud, without building it."""
+    import numpy as np
+
+    from taichi_sph.core.layouts import auto_layers, lattice
+
+    c, d = scene.cloud, scene.dim
+    kappa = SUPPORT[scene.kernel.name]
+    if c.layout == "file":
+        from taichi_sph.app.scene import check_cloud_file
+
+        n_total = check_cloud_file(c.path)
+        neighbours = _ball(d, kappa * scene.kernel.h_factor)   # h = h_factor dx
+        if scene.kernel.h is not None and c.domain is not None:
+            vol = float(np.prod(np.diff(np.asarray(c.domain, float), axis=0)))
+            neighbours = _ball(d, kappa * scene.kernel.h) * n_total / vol
+        return Size(d, n_total, n_total, neighbours)
+    dom = np.asarray(c.domain if c.domain is not None else [[0.0] * d, [1.0] * d], float)
+    n = c.n if c.n is not None else 2500
+    m, dxa = lattice(dom, n)
+    n_int = int(np.prod(m)) if c.layout == "cartesian" else n
+    dx = float((np.prod(dom[1] - dom[0]) / n_int) ** (1.0 / d))
+    h = scene.kernel.h if scene.kernel.h is not None else scene.kernel.h_factor * dx
+    layers = c.boundary_layers
+    if layers == "auto":
+        layers = auto_layers(kappa, h, float(dxa.max()), scene.gradients_used())
+    n_total = n_int + int(np.prod(m + 2 * layers) - np.prod(m))
+    return Size(d, n_int, n_total, _ball(d, kappa * h) / dx**d)
+
+
+def _cloud(scene, s: Size) -> dict:
+    k = 1.5 * s.neighbours + 8   # columns of the neighbour table (taichi_sph.core.cloud)
+    table = s.n_total * k * 4 * (2 if "r1" in scene.gradients_used() else 1)
+    return {"nodes": s.n_total * (40 * s.dim * 8 + 64), "neighbour table": table}
+
+
+def _relax(scene, cfg, s: Size) -> dict:
+    skin = 1.0 + (cfg.skin if cfg.skin is not None else max(0.3, 2 * cfg.max_move)) / SUPPORT[scene.kernel.name]
+    return {"relax": s.n_total * (1.5 * s.neighbours * skin**s.dim + 8) * 4 + s.n_total * s.dim * 8 * 12}
+
+
+def _stokes(scene, cfg, s: Size) -> dict:
+    return {"stokes": s.n_total * s.dim * 8 * 4 * len(cfg.gradients)}
+
+
+def _diffusion(scene, cfg, s: Size) -> dict:
+    # nonzeros per row: the weak Laplacian couples neighbours of neighbours (radius 2R); 48 bytes per nonzero
+    # cover assembly, the CSR copies, the Dirichlet elimination and the AMG hierarchy
+    per_row = s.neighbours * (2**s.dim if cfg.laplacian == "weak" else 1) + 1
+    return {"sparse matrices": s.n_interior * per_row * 48}
+
+
+def _advect(scene, cfg, s: Size) -> dict:
+    out = {"advect": s.n_total * s.dim * 8 * 16}
+    if cfg.frames_every > 0 and scene.outputs.gif:
+        frames = math.floor(cfg.t_end / cfg.frames_every) + 1
+        out["frames"] = frames * 360 * 360 * 4   # the GIF's frames are kept in memory until it is written
+    return out
+
+
+STAGE_TERMS = {"relax": _relax, "stokes": _stokes, "diffusion": _diffusion, "advect": _advect}
+
+
+def estimate(scene) -> Estimate:
+    """The memory estimate of one (non-sweep) scene."""
+    s = size_of(scene)
+    est = Estimate(_cloud(scene, s))
+    for name in scene.stages():
+        est.terms.update(STAGE_TERMS[name](scene, getattr(scene, name), s))
+    return est
+
+
+def available_bytes() -> float:
+    """Memory the machine has available now (MemAvailable), or its physical memory."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (OSError, ValueError):
+        return math.inf
+
+
+def check_steps(scene, prefix: str = "") -> None:
+    """A fixed dt (rk4, rkc; also of the reference run) with more steps to t_end than advect.max_steps is refused."""
+    a = scene.advect
+    if a is None:
+        return
+    runs = [("advect.dt", a.integrator, a.dt)]
+    if a.reference is not None:
+        runs.append(("advect.reference.dt", a.reference.integrator, a.reference.dt))
+    for key, integrator, dt in runs:
+        if dt == "auto" or integrator == "dopri5":   # adaptive steps: estimated during the run
+            continue
+        steps = math.ceil(a.t_end / dt)
+        if steps > a.max_steps:
+            raise BudgetError(f"{prefix}{key}: {dt:g} takes {steps:.3g} steps to advect.t_end {a.t_end:g}, more than "
+                              f"advect.max_steps {a.max_steps:.3g}; use a larger dt (or auto) or raise "
+                              "advect.max_steps")
+
+
+def check_memory(scene, prefix: str = "", available: float | None = None) -> Estimate:
+    """Refuse a scene whose estimate exceeds runtime.memory_limit (GiB) or the available memory."""
+    est = estimate(scene)
+    limit = scene.runtime.memory_limit
+    budget = limit * GIB if limit is not None else (available if available is not None else available_bytes())
+    if est.total > budget:
+        what = f"runtime.memory_limit {limit:g} GiB" if limit is not None else \
+            f"the {budget / GIB:.3g} GiB this machine has available (runtime.memory_limit sets a budget)"
+        raise BudgetError(f"{prefix}cloud.n: {est.summary()} for {size_of(scene).n_total} nodes exceeds {what}; "
+                          "use fewer nodes")
+    return est
+
+
+def check_scene(scene) -> Estimate:
+    """The static budget checks of a scene (each run of a sweep); returns the largest estimate."""
+    from taichi_sph.app.scene import expand_sweep
+
+    if not scene.sweep:
+        check_steps(scene)
+        return check_memory(scene)
+    worst, available = Estimate(), available_bytes()
+    for params, sub in expand_sweep(scene):
+        label = ", ".join(f"{k}={v}" for k, v in params.items())
+        check_steps(sub, f"sweep[{label}]: ")
+        est = check_memory(sub, f"sweep[{label}]: ", available)
+        worst = est if est.total > worst.total else worst
+    return worst

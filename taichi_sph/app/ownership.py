@@ -1,0 +1,198 @@
+"""Which paths a run may replace or remove (docs/conventions.md §5): its own run folders, nothing else.
+
+A run folder carries :data:`MARKER` (written when its staging folder is made, with the scene hash); a
+folder from before the marker counts as one if it holds a metrics.json and only what a run writes. Any
+other existing path (a folder with other content, a regular file, a symlink) is refused unless the user
+passes --force; a path that contains the current folder, the home folder, the scene file or an input file
+of the scene is never removed, --force or not. One run at a time per target: :func:`target_lock`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import re
+from pathlib import Path
+from typing import Iterator
+
+from taichi_sph.errors import OutputError
+
+MARKER = ".taichi_sph-run"
+LOCK_HEADER = "taichi_sph lock"
+RUN_FILES = {"metrics.json", "report.md", "fields.npz", "cloud.vtu", "relaxed_cloud.npz", "advect.gif",
+             "diffusion_convergence.csv", MARKER}   # what a run writes at the top of its folder (and *.png)
+IMAGE_DIRS = {"plots", "frames"}                    # folders of images a run writes
+FORCE_HINT = "choose another --out (or name:), move it away yourself, or pass --force to replace it"
+
+
+def _abs(path: str | Path) -> Path:
+    return Path(os.path.abspath(os.path.expanduser(str(path))))
+
+
+def _is_tmp(name: str) -> bool:
+    return name.startswith(".tmp")   # taichi_sph.app.output.atomic_target's temporary names
+
+
+def _contains(outer: Path, inner: Path) -> bool:
+    """Whether ``inner`` is ``outer`` or lies under it (lexically and after resolving links)."""
+    for a, b in ((outer, inner), (Path(os.path.realpath(outer)), Path(os.path.realpath(inner)))):
+        if b == a or a in b.parents:
+            return True
+    return False
+
+
+def _legacy_run_folder(path: Path, nested: bool = False) -> bool:
+    """A folder written before the marker existed: a metrics.json of a run and only run outputs."""
+    try:
+        metrics = json.loads((path / "metrics.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    if not isinstance(metrics, dict) or "status" not in metrics:
+        return False
+    for entry in path.iterdir():
+        if entry.is_symlink():
+            return False
+        if entry.is_dir():
+            if entry.name in IMAGE_DIRS:
+                if not all(p.is_file() and not p.is_symlink() and (p.suffix == ".png" or _is_tmp(p.name))
+                           for p in entry.iterdir()):
+                    return False
+            elif entry.name == "runs" and not nested:
+                if not all(p.is_dir() and not p.is_symlink() and _legacy_run_folder(p, True) for p in entry.iterdir()):
+                    return False
+            else:
+                return False
+        elif not (entry.name in RUN_FILES or entry.suffix == ".png" or _is_tmp(entry.name)):
+            return False
+    return True
+
+
+def is_run_folder(path: str | Path) -> bool:
+    """A folder this package wrote: it carries the marker, or it is a legacy run folder."""
+    path = Path(path)
+    if path.is_symlink() or not path.is_dir():
+        return False
+    return (path / MARKER).is_file() or _legacy_run_folder(path)
+
+
+def describe(path: Path, limit: int = 4) -> str:
+    """What a path holds, in a few words: "a regular file (12 bytes)", "a folder with 3 entries: a, b/, ..."."""
+    if path.is_symlink():
+        return f"a symbolic link to {os.readlink(path)}"
+    if path.is_file():
+        return f"a regular file ({path.stat().st_size} bytes)"
+    if not path.is_dir():
+        return "something that is neither a file nor a folder"
+    try:
+        names = sorted(p.name + ("/" if p.is_dir() else "") for p in path.iterdir())
+    except OSError as exc:
+        return f"a folder that cannot be listed ({exc.strerror})"
+    shown = ", ".join(names[:limit]) + (", ..." if len(names) > limit else "")
+    return f"a folder with {len(names)} entries that are not a run's outputs ({shown})"
+
+
+def protected_paths(scene=None) -> list[tuple[Path, str]]:
+    """What no run ever removes: the current folder, the home folder, /, the scene file and its input files."""
+    out = [(_abs(Path.cwd()), "the current folder"), (_abs(Path.home()), "the home folder"),
+           (Path(os.path.abspath(os.sep)), "/")]
+    if scene is not None:
+        if scene.source is not None:
+            out.append((_abs(scene.source), "the scene file"))
+        if scene.cloud.path:
+            out.append((_abs(scene.cloud.path), "an input file of the scene (cloud.path)"))
+    return out
+
+
+def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, str]], force: bool = False) -> None:
+    """Refuse (OutputError) to replace or remove ``path`` unless it is absent, an empty folder or a run folder;
+    --force overrides, except for a path that contains a protected one."""
+    path = _abs(path)
+    if not os.path.lexists(path):
+        return
+    for inner, why in protected:
+        if _contains(path, inner):
+            holds = "is" if inner == path or os.path.realpath(inner) == os.path.realpath(path) else "contains"
+            raise OutputError(f"{what} {path} {holds} {why} ({inner}); taichi_sph never replaces it, --force or "
+                              "not: choose another --out (or name:)")
+    if not path.is_symlink() and path.is_dir() and (not any(path.iterdir()) or is_run_folder(path)):
+        return
+    if not force:
+        raise OutputError(f"{what} {path} is not a run folder of taichi_sph: it is {describe(path)}; {FORCE_HINT}")
+
+
+def remove(path: Path, protected: list[tuple[Path, str]]) -> None:
+    """Remove what :func:`check_replaceable` allowed (a link is unlinked, never followed)."""
+    import shutil
+
+    check_replaceable(path, "refusing to remove", protected, force=True)   # the never-rule, once more
+    if path.is_symlink() or not path.is_dir():
+        path.unlink(missing_ok=True)
+    else:
+        shutil.rmtree(path)
+
+
+def write_marker(folder: Path, scene_hash: str | None) -> None:
+    """Mark ``folder`` as a run folder of this package (the scene hash says which scene made it)."""
+    from taichi_sph import __version__
+    from taichi_sph.app.output import write_atomic
+
+    write_atomic(folder / MARKER, json.dumps({"package": "taichi_sph", "version": __version__,
+                                              "scene_hash": scene_hash}) + "\n")
+
+
+def lock_path(dest: Path) -> Path:
+    return dest.with_name(f".{dest.name}.taichi_sph-lock")
+
+
+@contextlib.contextmanager
+def target_lock(dest: str | Path) -> Iterator[Path]:
+    """Hold an exclusive lock for the run into ``dest`` (its staging folder and the rename); a second run into
+    the same target refuses at once (OutputError). The lock file is removed when the run ends."""
+    dest = _abs(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    path = lock_path(dest)
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode(errors="replace").strip()
+            os.close(fd)
+            raise OutputError(f"{dest} is being written by another run ({holder or 'a taichi_sph run'}); wait for "
+                              "it to finish or choose another --out") from None
+        try:   # the holder before us may have removed the file after we opened it: lock the file that is there
+            same = os.path.samestat(os.fstat(fd), os.stat(path))
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    content = os.pread(fd, 200, 0).decode(errors="replace")
+    if content and not content.startswith(LOCK_HEADER):
+        os.close(fd)
+        raise OutputError(f"{path} exists and is not a lock of taichi_sph (it is {describe(path)}); move it away")
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{LOCK_HEADER}: pid {os.getpid()}\n".encode(), 0)
+    try:
+        yield path
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(path)   # while still holding the lock: a waiter re-checks the inode (above)
+        os.close(fd)
+
+
+CACHE_ENTRY = re.compile(r"relax-[0-9a-f]+\.(npz|json)(\.tmp\.npz)?")   # taichi_sph.app.stages.relax.cache_path
+
+
+def check_cache_dir(path: Path, protected: list[tuple[Path, str]], force: bool = False) -> None:
+    """relax.cache_dir must be absent or a folder holding only cached relaxed clouds (unless --force)."""
+    path = _abs(path)
+    if not os.path.lexists(path) or force:
+        return
+    if path.is_symlink() or not path.is_dir() or any(
+            not (CACHE_ENTRY.fullmatch(p.name) or _is_tmp(p.name)) or not p.is_file() for p in path.iterdir()):
+        raise OutputError(f"relax.cache_dir {path} is not a cache folder of taichi_sph: it is "
+                          f"{describe(path).replace('a run', 'the cache')}; choose another relax.cache_dir or "
+                          "pass --force to write into it")

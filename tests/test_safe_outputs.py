@@ -1,0 +1,357 @@
+"""Never destroy what the user owns (issue 10): output ownership, one run per target, resume by scene hash,
+budgets before work, refusals that speak, exit-code and stream conventions.
+
+Every refusal test asserts the exit code and that every file that existed before is byte-identical
+afterwards (``tree`` snapshots the whole test folder); refusals leave no staging folder and no lock.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from taichi_sph.app.cli import main
+
+SCENE = {"name": "safe", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64", "seed": 1},
+         "cloud": {"layout": "halton", "n": 100, "boundary_layers": 2}, "stokes": {"gradients": ["class"]},
+         "outputs": {"image": False, "plots": False}}
+
+
+def write_scene(folder: Path, data, name: str = "scene.yaml") -> Path:
+    path = folder / name
+    path.write_text(data if isinstance(data, str) else yaml.safe_dump(data))
+    return path
+
+
+def tree(folder: Path) -> dict:
+    """Every file and link under folder: relative path -> bytes (or the link's target)."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        rel = str(p.relative_to(folder))
+        if p.is_symlink():
+            out[rel] = ("link", os.readlink(p))
+        elif p.is_file():
+            out[rel] = p.read_bytes()
+    return out
+
+
+def user_folder(folder: Path) -> Path:
+    """A folder of the user's own files (a thesis, measurements)."""
+    folder.mkdir(parents=True)
+    (folder / "thesis.tex").write_text("\\chapter{Results}")
+    (folder / "data").mkdir()
+    (folder / "data" / "measurements.csv").write_text("t,x\n0,1\n")
+    return folder
+
+
+def refused(capsys, argv: list[str], root: Path, *needles: str) -> str:
+    """Run the command, assert exit 2, nothing changed under root, no staging or lock left, the message."""
+    before, staged = tree(root), sorted(root.rglob("*.staging"))
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert tree(root) == before, "a refusal changed files"
+    assert sorted(root.rglob("*.staging")) == staged and not list(root.rglob("*taichi_sph-lock"))
+    for needle in needles:
+        assert needle in err, err
+    assert "Traceback" not in err and "pickle" not in err and len(err) < 1200
+    return err
+
+
+# ------------------------------------------------------------------ output ownership
+
+
+def test_out_holding_user_files_is_refused_and_force_replaces_it(tmp_path, capsys):
+    scene = write_scene(tmp_path, SCENE)
+    out = user_folder(tmp_path / "mine")
+    err = refused(capsys, ["run", str(scene), "--out", str(out), "--quiet"], tmp_path,
+                  str(out), "not a run folder", "thesis.tex", "--force")
+    assert "a folder with 2 entries" in err
+    assert main(["run", str(scene), "--out", str(out), "--quiet", "--force"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["status"] == "ok" and not (out / "thesis.tex").exists()
+    assert (out / ".taichi_sph-run").is_file()   # now a run folder: the next run replaces it without --force
+    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
+    assert not list(tmp_path.glob("mine.old*")) and not list(tmp_path.glob("*taichi_sph-lock"))
+
+
+@pytest.mark.parametrize("kind", ["file", "symlink", "legacy_with_extra"])
+def test_out_that_is_a_file_a_link_or_a_mixed_folder_is_refused(tmp_path, capsys, kind):
+    scene = write_scene(tmp_path, SCENE)
+    out = tmp_path / "target"
+    if kind == "file":
+        out.write_text("my notes")
+        needle = "a regular file"
+    elif kind == "symlink":
+        outside = user_folder(tmp_path / "elsewhere")
+        out.symlink_to(outside)
+        needle = "a symbolic link to"
+    else:   # an old run folder into which the user put a file of their own
+        out.mkdir()
+        (out / "metrics.json").write_text(json.dumps({"name": "old", "status": "ok"}))
+        (out / "notes.txt").write_text("keep me")
+        needle = "notes.txt"
+    refused(capsys, ["run", str(scene), "--out", str(out), "--quiet"], tmp_path, str(out), needle)
+
+
+def test_cwd_its_parents_and_home_are_never_replaced_even_with_force(tmp_path, capsys, monkeypatch):
+    work = tmp_path / "home" / "work"
+    work.mkdir(parents=True)
+    scene = write_scene(work, SCENE)
+    monkeypatch.chdir(work)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    for out, why in [(".", "the current folder"), (str(work), "the current folder"), ("..", "the current folder"),
+                     (str(tmp_path), "the current folder"), ("/", "the current folder")]:
+        refused(capsys, ["run", str(scene), "--out", out, "--quiet", "--force"], tmp_path, "never replaces it", why)
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    monkeypatch.chdir(other)
+    refused(capsys, ["run", str(scene), "--out", str(tmp_path / "home"), "--quiet", "--force"], tmp_path,
+            "the home folder")
+
+
+def test_a_folder_holding_the_scene_or_its_cloud_file_is_never_replaced(tmp_path, capsys):
+    from taichi_sph.core.layouts import make_cloud
+
+    run_like = tmp_path / "r"
+    run_like.mkdir()
+    (run_like / "metrics.json").write_text(json.dumps({"name": "old", "status": "ok"}))
+    inputs = tmp_path / "inputs"
+    inputs.mkdir()
+    make_cloud("halton", 2, 100, [[0, 0], [1, 1]], layers=2, seed=1).save(inputs / "c.npz")
+    scene = write_scene(run_like, dict(SCENE, cloud={"layout": "file", "path": str(inputs / "c.npz")}))
+    refused(capsys, ["run", str(scene), "--out", str(run_like), "--quiet", "--force"], tmp_path,
+            "the scene file", "never")
+    refused(capsys, ["run", str(scene), "--out", str(inputs), "--quiet", "--force"], tmp_path,
+            "an input file of the scene (cloud.path)")
+
+
+def test_staging_cache_and_old_names_follow_the_same_rule(tmp_path, capsys):
+    scene = write_scene(tmp_path, SCENE)
+    user_folder(tmp_path / "o.staging")
+    refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path,
+            "the staging folder", "o.staging", "thesis.tex")
+    cache = user_folder(tmp_path / "cache")
+    relax = write_scene(tmp_path, dict(SCENE, relax={"threshold": 1.0, "cache": True, "cache_dir": str(cache)}),
+                        "relax.yaml")
+    refused(capsys, ["run", str(relax), "--out", str(tmp_path / "p"), "--quiet"], tmp_path,
+            "relax.cache_dir", "not a cache folder")
+    # DIR.old<pid> (the name the old run folder is renamed to) already taken: it is left alone
+    out = tmp_path / "q"
+    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
+    taken = user_folder(tmp_path / f"q.old{os.getpid()}")
+    before = tree(taken)
+    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
+    assert tree(taken) == before and not list(tmp_path.glob("q.old*.*"))
+
+
+@pytest.mark.parametrize("name", ["../x", "/tmp/abs", "", ".", "..", "a/b", "sp ace", "x" * 101])
+def test_name_must_be_a_plain_name(tmp_path, capsys, name):
+    scene = write_scene(tmp_path, dict(SCENE, name=name))
+    refused(capsys, ["validate", str(scene)], tmp_path, "name: expected a plain folder name")
+
+
+# ------------------------------------------------------------------ one run at a time
+
+SLOW = r"""
+import os, sys, time
+from pathlib import Path
+import taichi_sph.app.stages.stokes as stokes
+orig = stokes.run
+def slow(ctx, cfg):
+    Path(os.environ["MARKER"]).write_text("started")
+    time.sleep(10)
+    return orig(ctx, cfg)
+stokes.run = slow
+from taichi_sph.app.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_second_run_into_the_same_target_refuses_at_once(tmp_path):
+    scene = write_scene(tmp_path, SCENE)
+    out, marker = tmp_path / "out", tmp_path / "marker"
+    env = dict(os.environ, MARKER=str(marker))
+    first = subprocess.Popen([sys.executable, "-c", SLOW, "run", str(scene), "--out", str(out), "--quiet"], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not marker.exists():
+        assert first.poll() is None, first.communicate()
+        assert time.monotonic() - t0 < 120
+        time.sleep(0.05)
+    before = tree(tmp_path)
+    t1 = time.monotonic()
+    second = subprocess.run([sys.executable, "-m", "taichi_sph", "run", str(scene), "--out", str(out), "--quiet"],
+                            capture_output=True, text=True, timeout=60)
+    assert second.returncode == 2 and "being written by another run" in second.stderr, second.stderr
+    assert time.monotonic() - t1 < 30 and first.poll() is None   # at once, while the first still works
+    assert tree(tmp_path) == before
+    _, err = first.communicate(timeout=120)
+    assert first.returncode == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "ok" and m["stokes"]["class"]["max"] > 0
+    assert not list(tmp_path.glob("*.staging")) and not list(tmp_path.glob("*taichi_sph-lock"))
+
+
+# ------------------------------------------------------------------ resume that cannot mix
+
+
+def test_scene_hash_covers_what_changes_results_only(tmp_path):
+    from taichi_sph.app.scene import load_scene, scene_hash
+    from taichi_sph.core.layouts import make_cloud
+
+    make_cloud("halton", 2, 50, [[0, 0], [1, 1]], layers=2, seed=1).save(tmp_path / "c.npz")
+    base = dict(SCENE, cloud={"layout": "file", "path": "c.npz"})
+
+    def h(data, arch="cpu", precision="f64"):
+        return scene_hash(load_scene(write_scene(tmp_path, data, "h.yaml")), arch, precision)
+
+    ref = h(base)
+    assert h(dict(base, name="other")) == ref                                    # bookkeeping: not in the hash
+    assert h(dict(base, runtime=dict(SCENE["runtime"], memory_limit=4.0))) == ref
+    assert h(dict(base, kernel={"h_factor": 1.3})) != ref
+    assert h(base, precision="f32") != ref and h(base, arch="cuda") != ref
+    make_cloud("halton", 2, 50, [[0, 0], [1, 1]], layers=2, seed=2).save(tmp_path / "c.npz")
+    assert h(base) != ref                                                        # same name, other contents
+
+
+def test_resume_recomputes_a_run_whose_scene_changed_and_says_so(tmp_path, monkeypatch, capsys):
+    import taichi_sph.app.stages.stokes as stokes
+
+    orig, calls, failing = stokes.run, [], [True]
+
+    def fail_second(ctx, cfg):
+        calls.append(ctx.folder.name)
+        if failing[0] and ctx.folder.name == "001":
+            raise RuntimeError("boom")
+        return orig(ctx, cfg)
+
+    monkeypatch.setattr(stokes, "run", fail_second)
+    data = dict(SCENE, name="sw", sweep={"kernel.h_factor": [1.2, 1.3]})
+    scene = write_scene(tmp_path, data)
+    out = tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 1
+    staging = tmp_path / "out.staging"
+    assert [r["status"] for r in json.loads((staging / "metrics.json").read_text())["runs"]] == ["ok", "failed"]
+    # cloud.n edited (not swept): the finished run 0 is recomputed, and report.md says why
+    write_scene(tmp_path, dict(data, cloud=dict(SCENE["cloud"], n=120)))
+    calls.clear()
+    failing[0] = False
+    assert main(["run", str(scene), "--out", str(out), "--quiet", "--resume"]) == 0
+    assert calls == ["000", "001"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["resume"]["reused"] == [] and [r["index"] for r in m["resume"]["recomputed"]] == [0, 1]
+    assert "its scene differs" in m["resume"]["recomputed"][0]["reason"]
+    assert all(r["cloud"]["n_interior"] == 120 for r in m["runs"])   # no run of the other scene mixed in
+    assert "recomputed because" in (out / "report.md").read_text()
+
+
+def test_help_says_what_resume_does(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "hashes the same" in text and "single run always starts over" in text and "--force" in text
+
+
+# ------------------------------------------------------------------ budgets before work
+
+
+@pytest.mark.parametrize("change, needles", ids=["n_1e9", "memory_limit", "dt_1e-9", "max_steps"], argvalues=[
+    ({"cloud": {"layout": "halton", "n": 1_000_000_000}}, ["cloud.n", "GiB", "available"]),
+    ({"runtime": {"arch": "cpu", "memory_limit": 0.001}}, ["runtime.memory_limit 0.001 GiB", "cloud.n"]),
+    ({"advect": {"dt": 1e-9, "t_end": 100.0}}, ["advect.dt", "1e+11 steps", "advect.max_steps"]),
+    ({"advect": {"dt": 0.01, "t_end": 1.0, "max_steps": 10}}, ["advect.max_steps 10"]),
+])
+def test_budgets_are_refused_before_work_by_run_and_validate(tmp_path, capsys, change, needles):
+    scene = write_scene(tmp_path, dict(SCENE, **change))
+    refused(capsys, ["validate", str(scene)], tmp_path, *needles)
+    refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path, *needles)
+
+
+def test_budget_kernel_supports_match_the_kernel_table():
+    from taichi_sph.app.budget import SUPPORT
+    from taichi_sph.core.kernels import SUPPORT as KERNEL_SUPPORT
+
+    assert SUPPORT == KERNEL_SUPPORT
+
+
+# ------------------------------------------------------------------ every refusal speaks
+
+BOMB = "a: &a [1,1,1,1,1,1,1,1,1]\n" + "".join(
+    f"{c}: &{c} [{', '.join(['*' + p] * 9)}]\n" for p, c in zip("abcdef", "bcdefg")) + "stokes: {gradients: *g}\n"
+
+
+@pytest.mark.parametrize("text, needles", ids=["seed_negative", "seed_huge", "duplicate_section", "duplicate_key",
+                                                 "empty", "alias_bomb", "deep", "many_keys", "long_name"], argvalues=[
+    ("runtime: {seed: -1}\n", ["runtime.seed", "greater than or equal to 0"]),
+    ("runtime: {seed: 1099511627776}\n", ["runtime.seed", "less than or equal to 2147483647"]),
+    ("stokes: {}\nstokes: {gradients: [r1]}\n", ["duplicate key 'stokes'", "line 1"]),
+    ("cloud: {n: 100, n: 200}\n", ["duplicate key 'n'"]),
+    ("", ["the scene file is empty"]),
+    (BOMB, ["more than 100000 values"]),
+    ("a: " + "[" * 1200 + "]" * 1200 + "\n", ["nested too deeply"]),
+    ("cloud: {" + ", ".join(f"k{i}: {i}" for i in range(3000)) + "}\n", ["unknown key", "message cut"]),
+    ("name: " + "x" * 5000 + "\n", ["name: expected a plain folder name"]),
+])
+def test_hostile_scene_files_are_refused_with_a_short_message(tmp_path, capsys, text, needles):
+    scene = write_scene(tmp_path, text)
+    refused(capsys, ["validate", str(scene)], tmp_path, *needles)
+    if len(text) < 200:   # run reads the scene the same way (the long ones are slow to parse twice)
+        refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path, *needles)
+
+
+@pytest.mark.parametrize("content, why", [
+    (b"x,y,volume\n0.1,0.2,0.01\n", "not an .npz archive"),
+    (b"PK\x03\x04 truncated zip", "not an .npz archive"),
+    ("object", "cannot be read as numbers"),
+    ("missing", "lacks array 'volume'"),
+    ("shape", "x has shape (5,)"),
+    ("npy", "holds a single array"),
+])
+def test_unreadable_cloud_files_are_refused_as_clouds(tmp_path, capsys, content, why):
+    path = tmp_path / "cloud.npz"
+    if content == "object":
+        np.savez(path, x=np.array([{"a": 1}], dtype=object), volume=np.ones(1), fixed=np.zeros(1, bool))
+    elif content == "missing":
+        np.savez(path, x=np.zeros((3, 2)))
+    elif content == "shape":
+        np.savez(path, x=np.zeros(5), volume=np.ones(5), fixed=np.zeros(5, bool))
+    elif content == "npy":
+        with open(path, "wb") as fh:
+            np.save(fh, np.zeros((3, 2)))
+    else:
+        path.write_bytes(content)
+    scene = write_scene(tmp_path, dict(SCENE, cloud={"layout": "file", "path": "cloud.npz"}))
+    for argv in (["validate", str(scene)], ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]):
+        refused(capsys, argv, tmp_path, f"cannot read {path} as a cloud: expected an .npz file with arrays x", why)
+
+
+def test_a_cloud_refused_after_taichi_started_leaves_no_staging_folder(tmp_path, capsys):
+    x = np.array([[0.5, 0.5], [0.5, 0.5], [0.2, 0.2]])   # two coincident nodes
+    np.savez(tmp_path / "dup.npz", x=x, volume=np.full(3, 0.1), fixed=np.zeros(3, bool))
+    scene = write_scene(tmp_path, dict(SCENE, cloud={"layout": "file", "path": "dup.npz"}))
+    refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path, "error:")
+
+
+# ------------------------------------------------------------------ conventions
+
+
+def test_version_and_results_alone_on_stdout(tmp_path):
+    res = subprocess.run(["taichi-sph", "--version"], capture_output=True, text=True, timeout=60)
+    from taichi_sph import __version__
+
+    assert res.returncode == 0 and res.stdout.strip() == f"taichi-sph {__version__}"
+    scene = write_scene(tmp_path, SCENE)
+    res = subprocess.run([sys.executable, "-m", "taichi_sph", "run", str(scene), "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.splitlines() == [res.stdout.strip()] and res.stdout.startswith("safe: ok in ")
+    assert "[Taichi]" in res.stderr and "[safe] stage stokes" in res.stderr   # the banner and progress: stderr
+    res = subprocess.run([sys.executable, "-m", "taichi_sph", "run", str(scene), "--out", str(tmp_path / "o"),
+                          "--quiet"], capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0 and res.stdout.startswith("safe: ok in ") and res.stderr == ""   # --quiet: silent
