@@ -85,6 +85,7 @@ class RelaxConfig(Section):
     patience: int = Field(2000, ge=1)               # stop after max(patience, iterations/4) iterations, no 1% gain
     cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
     cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the cwd)
+    checkpoint_every: Optional[int] = Field(None, ge=1)   # iterations between checkpoints (--resume); null: none
 
 
 class StokesConfig(Section):
@@ -142,6 +143,7 @@ class AdvectConfig(Section):
     max_steps: int = Field(50_000_000, ge=1)        # steps (accepted + rejected) before giving up; a fixed dt with
     #                                                 more than this many steps to t_end is refused before the run
     reference: Optional[ReferenceRunConfig] = None  # a small-step run of the same cloud: position_error at t_end
+    checkpoint_every: Optional[float] = Field(None, gt=0.0)   # time between checkpoints (--resume); null: none
 
     @field_validator("average_window")
     @classmethod

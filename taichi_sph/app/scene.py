@@ -61,6 +61,7 @@ class Scene(Section):
     _raw: Optional[dict] = PrivateAttr(None)     # the mapping as read (sweeps expand it, the scene echo)
     _path: Optional[Path] = PrivateAttr(None)    # the scene file
     _base: Optional[Path] = PrivateAttr(None)    # the folder a relative cloud.path is read from
+    _executor: Optional[str] = PrivateAttr(None)   # sweep.executor (a reserved key of sweep:, not a swept path)
 
     @property
     def source(self) -> Path | None:
@@ -71,6 +72,11 @@ class Scene(Section):
     def base(self) -> Path | None:
         """The folder a relative cloud.path is read from (the scene file's)."""
         return self._base
+
+    @property
+    def executor(self) -> str | None:
+        """``sweep.executor``: where the runs of a sweep execute (taichi_sph.app.executors); None: not set."""
+        return self._executor
 
     @field_validator("name")
     @classmethod
@@ -243,6 +249,24 @@ def check_cloud_file(path: Path, prefix: str = "") -> int:
     return int(x[0])
 
 
+def _pop_executor(data: dict, prefix: str) -> str | None:
+    """Take the reserved scalar ``sweep.executor`` out of ``data`` (a copy of its sweep mapping); None if absent."""
+    from taichi_sph.app.executors import EXECUTORS
+
+    sweep = data.get("sweep")
+    if not isinstance(sweep, dict) or "executor" not in sweep:
+        return None
+    sweep = dict(sweep)
+    executor = sweep.pop("executor")
+    if not isinstance(executor, str) or executor not in EXECUTORS:
+        raise SceneError(f"{prefix}sweep.executor: expected one of {', '.join(EXECUTORS)} (where the runs "
+                         f"execute; not a swept key), got {_short(executor)}")
+    if not sweep:
+        raise SceneError(f"{prefix}sweep: only executor: {executor} is given; a sweep needs a swept key")
+    data["sweep"] = sweep
+    return executor
+
+
 def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | None = None) -> Scene:
     """Validate a scene mapping; raise SceneError naming every bad key.
 
@@ -256,10 +280,12 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
     for stage in STAGES:   # a section given without a value runs with its defaults
         if stage in data and data[stage] is None:
             data[stage] = {}
+    executor = _pop_executor(data, prefix)
     try:
         scene = Scene.model_validate(data, strict=True)
     except ValidationError as exc:
         raise SceneError(format_errors(exc, prefix)) from None
+    scene._executor = executor
     if scene.name is None:
         scene.name = name_from_file(name)
     _resolve_path(scene, base, prefix)
@@ -355,7 +381,8 @@ def load_scene(path: str | Path) -> Scene:
 
 
 # keys that do not change a run's results, left out of :func:`scene_hash` (docs/bad_input.md lists them)
-NOT_IN_HASH = ("name", "relax.cache", "relax.cache_dir", "runtime.memory_limit", "advect.max_steps")
+NOT_IN_HASH = ("name", "relax.cache", "relax.cache_dir", "runtime.memory_limit", "advect.max_steps",
+               "relax.checkpoint_every", "advect.checkpoint_every")
 
 
 def scene_hash(scene: Scene, arch: str, precision: str) -> str:
