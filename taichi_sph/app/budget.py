@@ -107,6 +107,12 @@ def _advect(scene, cfg, s: Size) -> dict:
     return out
 
 
+# the key that drives each term, and what to do about it (the refusal names the largest term's key)
+TERM_KEYS = {
+    "nodes": ("cloud.n", "use fewer nodes"),
+    "neighbour table": ("kernel.h_factor (or kernel.h)", "use a smaller smoothing length or fewer nodes"),
+    "frames": ("advect.frames_every", "keep fewer frames (a larger frames_every) or turn outputs.gif off"),
+}
 STAGE_TERMS = {"relax": _relax, "stokes": _stokes, "diffusion": _diffusion, "advect": _advect}
 
 
@@ -145,8 +151,8 @@ def check_steps(scene, prefix: str = "") -> None:
     for key, integrator, dt in runs:
         if dt == "auto" or integrator == "dopri5":   # adaptive steps: estimated during the run
             continue
-        steps = math.ceil(a.t_end / dt)
-        if steps > a.max_steps:
+        steps = a.t_end / dt   # may overflow to inf: still more than max_steps
+        if not steps <= a.max_steps:
             raise BudgetError(f"{prefix}{key}: {dt:g} takes {steps:.3g} steps to advect.t_end {a.t_end:g}, more than "
                               f"advect.max_steps {a.max_steps:.3g}; use a larger dt (or auto) or raise "
                               "advect.max_steps")
@@ -157,11 +163,13 @@ def check_memory(scene, prefix: str = "", available: float | None = None) -> Est
     est = estimate(scene)
     limit = scene.runtime.memory_limit
     budget = limit * GIB if limit is not None else (available if available is not None else available_bytes())
-    if est.total > budget:
+    if not est.total <= budget:   # nan (an overflowing size) is over budget too
         what = f"runtime.memory_limit {limit:g} GiB" if limit is not None else \
             f"the {budget / GIB:.3g} GiB this machine has available (runtime.memory_limit sets a budget)"
-        raise BudgetError(f"{prefix}cloud.n: {est.summary()} for {size_of(scene).n_total} nodes exceeds {what}; "
-                          "use fewer nodes")
+        term = max(est.terms, key=lambda k: est.terms[k] if math.isfinite(est.terms[k]) else math.inf)
+        key, fix = TERM_KEYS.get(term, TERM_KEYS["nodes"])
+        raise BudgetError(f"{prefix}{key}: the run needs {est.summary()} for {size_of(scene).n_total} nodes, more than "
+                          f"{what}; {fix}")
     return est
 
 

@@ -40,8 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", action="store_true", help=RESUME_HELP)
     run.add_argument("--force", action="store_true", help=FORCE_HELP)
     run.add_argument("--quiet", action="store_true", help="no progress output (and no Taichi banner)")
-    val = sub.add_parser("validate", help="static checks of a scene (keys, cloud file, name, memory and step "
-                                          "budgets), without starting Taichi")
+    val = sub.add_parser("validate", help="static checks of a scene (keys, cloud file, name, relax.cache_dir, memory "
+                                          "and step budgets), without starting Taichi")
     val.add_argument("scene", type=Path, nargs="+")
     return p
 
@@ -87,7 +87,7 @@ def _stdout_to_stderr(quiet: bool):
 
 def _validate(paths: list[Path]) -> int:
     from taichi_sph.errors import SceneError
-    from taichi_sph.app import budget
+    from taichi_sph.app import budget, ownership
     from taichi_sph.app.scene import load_scene
 
     status = 0
@@ -95,6 +95,7 @@ def _validate(paths: list[Path]) -> int:
         try:
             scene = load_scene(path)
             est = budget.check_scene(scene)
+            ownership.check_cache_dirs(scene, ownership.protected_paths(scene))
         except SceneError as exc:
             print(f"{path}: invalid\n{capped(exc)}", file=sys.stderr)
             status = 2
@@ -124,7 +125,8 @@ def _run(args) -> int:
     try:
         scene = load_scene(args.scene)
     except SceneError as exc:
-        print(f"error: {args.scene}: {capped(exc)}", file=sys.stderr)
+        text = str(exc) if str(exc).startswith(str(args.scene)) else f"{args.scene}: {exc}"
+        print(f"error: {capped(text)}", file=sys.stderr)
         return 2
     with _stdout_to_stderr(args.quiet):
         from taichi_sph.app.runner import run_scene

@@ -153,7 +153,12 @@ class RunFolder:
                 k += 1
                 old = self.dest.with_name(self.dest.name + f".old{os.getpid()}.{k}")
             os.replace(self.dest, old)
-        os.replace(self.staging, self.dest)
+        try:
+            os.replace(self.staging, self.dest)
+        except OSError:
+            if old is not None:   # put the earlier output back where it was
+                os.replace(old, self.dest)
+            raise
         if old is not None:
             ownership.remove(old, self.protected)
         return self.dest

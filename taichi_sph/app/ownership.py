@@ -90,7 +90,8 @@ def describe(path: Path, limit: int = 4) -> str:
     except OSError as exc:
         return f"a folder that cannot be listed ({exc.strerror})"
     shown = ", ".join(names[:limit]) + (", ..." if len(names) > limit else "")
-    return f"a folder with {len(names)} entries that are not a run's outputs ({shown})"
+    return f"a folder with {len(names)} {'entry' if len(names) == 1 else 'entries'} that are not a run's outputs " \
+           f"({shown})"
 
 
 def protected_paths(scene=None) -> list[tuple[Path, str]]:
@@ -151,10 +152,14 @@ def target_lock(dest: str | Path) -> Iterator[Path]:
     """Hold an exclusive lock for the run into ``dest`` (its staging folder and the rename); a second run into
     the same target refuses at once (OutputError). The lock file is removed when the run ends."""
     dest = _abs(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
     path = lock_path(dest)
-    while True:
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise OutputError(f"--out (or the folder of name:) {dest}: cannot write there ({exc.strerror}: "
+                          f"{exc.filename or dest.parent})") from None
+    while True:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -169,6 +174,7 @@ def target_lock(dest: str | Path) -> Iterator[Path]:
         if same:
             break
         os.close(fd)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     content = os.pread(fd, 200, 0).decode(errors="replace")
     if content and not content.startswith(LOCK_HEADER):
         os.close(fd)
@@ -196,3 +202,12 @@ def check_cache_dir(path: Path, protected: list[tuple[Path, str]], force: bool =
         raise OutputError(f"relax.cache_dir {path} is not a cache folder of taichi_sph: it is "
                           f"{describe(path).replace('a run', 'the cache')}; choose another relax.cache_dir or "
                           "pass --force to write into it")
+
+
+def check_cache_dirs(scene, protected: list[tuple[Path, str]], force: bool = False) -> None:
+    """:func:`check_cache_dir` for the relax.cache_dir of every run of the scene that caches."""
+    from taichi_sph.app.scene import expand_sweep
+
+    subs = [sub for _, sub in expand_sweep(scene)] if scene.sweep else [scene]
+    for cache_dir in sorted({s.relax.cache_dir for s in subs if s.relax is not None and s.relax.cache}):
+        check_cache_dir(Path(cache_dir), protected, force)

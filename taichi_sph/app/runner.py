@@ -17,7 +17,7 @@ from taichi_sph.errors import RunError, SceneError
 from taichi_sph.app import budget, console, ownership
 from taichi_sph.app.output import RunFolder, describe_failure, write_failure, write_json
 from taichi_sph.app.report import write_report
-from taichi_sph.app.scene import Scene, expand_sweep, scene_hash
+from taichi_sph.app.scene import Scene, scene_hash
 from taichi_sph.app.stages import STAGES
 from taichi_sph.app.sweep import run_sweep
 
@@ -149,9 +149,7 @@ def check_outputs(scene: Scene, dest: Path, force: bool = False) -> list:
     protected = ownership.protected_paths(scene)
     ownership.check_replaceable(dest, "--out (or the folder of name:)", protected, force)
     ownership.check_replaceable(dest.with_name(dest.name + ".staging"), "the staging folder", protected, force)
-    subs = [sub for _, sub in expand_sweep(scene)] if scene.sweep else [scene]
-    for cache_dir in sorted({s.relax.cache_dir for s in subs if s.relax is not None and s.relax.cache}):
-        ownership.check_cache_dir(Path(cache_dir), protected, force)
+    ownership.check_cache_dirs(scene, protected, force)
     return protected
 
 

@@ -12,6 +12,7 @@ import difflib
 import hashlib
 import itertools
 import json
+import math
 import re
 from pathlib import Path
 from typing import Any, Literal, Optional, Union
@@ -94,6 +95,8 @@ class Scene(Section):
                 raise ValueError(f"cloud.domain: expected [[lo x {self.dim}], [hi x {self.dim}]], got {dom}")
             if any(hi <= lo for lo, hi in zip(*dom)):
                 raise ValueError(f"cloud.domain: every upper bound must exceed its lower bound, got {dom}")
+            if not math.isfinite(math.prod(hi - lo for lo, hi in zip(*dom))):
+                raise ValueError(f"cloud.domain: its size overflows a float, got {_short(dom)}")
         if self.advect is not None and self.dim != 2 and self.advect.velocity.name == "taylor_green":
             raise ValueError(f"advect.velocity.name: taylor_green is a 2D field (got dim: {self.dim}); "
                              "use a 3D field for dim: 3")
@@ -356,6 +359,8 @@ def read_yaml(text: str) -> Any:
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a YAML scene file (a relative cloud.path is read from the file's folder)."""
     path = Path(path)
+    if path.is_dir():
+        raise SceneError(f"{path}: a folder, not a scene file (expected a .yaml file)")
     if not path.is_file():
         raise SceneError(f"{path}: no such scene file")
     try:
