@@ -89,12 +89,14 @@ class Advection:
         return s["mean"], s["rms"], s["max"]
 
     def run(self, on_frame: Callable | None = None, advance: Callable | None = None,
-            snapshots: tuple = ()) -> AdvectResult:
+            snapshots: tuple = (), checkpoint: Callable | None = None, resume: dict | None = None) -> AdvectResult:
         """Integrate from t = 0 to t_end: ``on_frame(t, x_host)`` at frame times, ``advance(dt)`` for progress.
 
         Stokes samples every ``stokes_every`` and frames every ``frames_every`` (each at the first step
         end at or after its time, with its actual t), both also at t = 0 and t_end. ``snapshots``:
         times whose positions are kept on the host in ``result.snapshots`` {t_requested: (t, x)}.
+        ``checkpoint(t, step, state)`` after each accepted step, ``state()`` giving everything the run needs
+        to go on ({"arrays": ..., "meta": ...}); ``resume``: such a state, the run continues from it exactly.
         """
         cfg, c, state = self.config, self.cloud, self.state
         t_wall = time.perf_counter()
@@ -111,10 +113,18 @@ class Advection:
             if advance:
                 advance(dt)
             monitor.s_max = outputs(t, final)
+            if checkpoint is not None and not final:
+                checkpoint(t, step, lambda: self._state(control, outputs, res))
 
-        state.context = "t = 0"
-        monitor.s_max = outputs(0.0)
-        t = control.run(state, on_step)
+        if resume is None:
+            state.context = "t = 0"
+            monitor.s_max = outputs(0.0)
+            t = control.run(state, on_step)
+        else:
+            monitor.s_max = self._restore(resume, control, outputs, res)
+            if advance:
+                advance(control.cursor["t"])
+            t = control.run(state, on_step, start=control.cursor)
         res.steps, res.rejected, res.t_end = control.steps, control.rejected, float(t)
         res.stages_max, res.stages_total = control.stages_max, control.stages_total
         res.evaluations = state.evaluations
@@ -126,6 +136,41 @@ class Advection:
         c.rebuild()
         res.wall = time.perf_counter() - t_wall
         return res
+
+
+    def _state(self, control: Controller, outputs: "_Outputs", res: AdvectResult) -> dict:
+        """Everything the run needs to go on from this step end exactly (host copies)."""
+        st, sp = self.state, self.spectral
+        arrays = {"x": self.cloud.x.to_numpy(), "x0": st.x0.to_numpy(), "k": st.k.to_numpy(),
+                  **{f"spectral_{k}": v for k, v in sp.state_dict()["arrays"].items()}}
+        snaps = []
+        for i, (t_req, (t_got, x)) in enumerate(res.snapshots.items()):
+            arrays[f"snapshot_{i}"] = x
+            snaps.append([t_req, t_got])
+        meta = {"cursor": control.cursor, "control": control.counters(), "f0_valid": st.f0_valid,
+                "evaluations": st.evaluations, "stepper": self.stepper.state_dict(), "spectral": sp.state_dict()["meta"],
+                "dt_min": res.dt_min, "dt_max": res.dt_max, "sample_evaluations": res.sample_evaluations,
+                "series": res.series, "snapshots": snaps, "outputs": outputs.state_dict()}
+        return {"arrays": arrays, "meta": meta}
+
+    def _restore(self, saved: dict, control: Controller, outputs: "_Outputs", res: AdvectResult) -> float:
+        """Put the run back where :meth:`_state` found it; returns the outputs' s_max."""
+        a, m, st = saved["arrays"], saved["meta"], self.state
+        self.cloud.set_positions(a["x"])
+        st.x0.from_numpy(a["x0"])
+        st.k.from_numpy(a["k"])
+        st.f0_valid, st.evaluations = bool(m["f0_valid"]), int(m["evaluations"])
+        self.stepper.load_state_dict(m["stepper"])
+        self.spectral.load_state_dict({"arrays": {k[len("spectral_"):]: v for k, v in a.items()
+                                                  if k.startswith("spectral_")}, "meta": m["spectral"]})
+        control.cursor = dict(m["cursor"])
+        control.load_counters(m["control"])
+        res.dt_min, res.dt_max = float(m["dt_min"]), float(m["dt_max"])
+        res.sample_evaluations = int(m["sample_evaluations"])
+        res.series = {g: [list(row) for row in rows] for g, rows in m["series"].items()}
+        res.snapshots = {float(t_req): (float(t_got), a[f"snapshot_{i}"]) for i, (t_req, t_got) in
+                         enumerate(m["snapshots"])}
+        return outputs.load_state_dict(m["outputs"])
 
 
 class _Outputs:
@@ -141,6 +186,16 @@ class _Outputs:
         self.eps_t = 1e-9 * max(cfg.t_end, 1.0)
         self.frames_on = cfg.frames_every > 0 and on_frame is not None
         self.s_max = 0.0    # the largest sampled max|grad*1| of the ALE gradient (the monitor's jump bound)
+
+    def state_dict(self) -> dict:
+        return {"pending": self.pending, "next_sample": self.next_sample, "next_frame": self.next_frame,
+                "s_max": self.s_max}
+
+    def load_state_dict(self, d: dict) -> float:
+        self.pending = [float(v) for v in d["pending"]]
+        self.next_sample, self.next_frame = float(d["next_sample"]), float(d["next_frame"])
+        self.s_max = float(d["s_max"])
+        return self.s_max
 
     def __call__(self, t: float, final: bool = False) -> float:
         """Whatever is due at step end t (everything at the final one); returns s_max."""

@@ -81,6 +81,15 @@ class Controller:
         self.tol, self.t_end = config.tol, config.t_end
         self.reverse_at = config.velocity.reverse_at
         self.steps = self.rejected = self.stages_max = self.stages_total = 0
+        self.cursor: dict = {"segment": 0, "k": 0, "t": 0.0, "dt": plan.dt, "started": False}
+
+    def counters(self) -> dict:
+        return {"steps": self.steps, "rejected": self.rejected, "stages_max": self.stages_max,
+                "stages_total": self.stages_total}
+
+    def load_counters(self, d: dict) -> None:
+        self.steps, self.rejected = int(d["steps"]), int(d["rejected"])
+        self.stages_max, self.stages_total = int(d["stages_max"]), int(d["stages_total"])
 
     def _take(self, state, t: float, dt: float):
         report = self.stepper.step(state, t, dt)
@@ -89,25 +98,44 @@ class Controller:
             self.stages_total += report.stages
         return report
 
-    def run(self, state, on_step: Callable) -> float:
-        """Step from 0 to t_end; returns the final time."""
+    def run(self, state, on_step: Callable, start: Optional[dict] = None) -> float:
+        """Step from 0 (or from a checkpoint's ``start``, a former :attr:`cursor`) to t_end; returns the final time.
+
+        ``cursor`` says where the next step begins: {segment, k (fixed: steps done in it), t, dt (fixed: the
+        step the segment was cut with), started (its first step was taken)}, kept up before each ``on_step``.
+        """
         dt, t = self.plan.dt, 0.0
+        seg0 = 0
+        if start is not None:
+            seg0, dt, t = int(start["segment"]), float(start["dt"]), float(start["t"])
+            if not start["started"]:
+                start = None
         parts = segments(self.t_end, self.reverse_at)
-        for seg, (t0, t1) in enumerate(parts):
+        for seg in range(seg0, len(parts)):
+            t0, t1 = parts[seg]
             last_seg = seg == len(parts) - 1
             state.sign = self.rhs.sign(t0)
-            state.f0_valid = False   # the velocity changed sign: f at the segment's start is new
+            if start is None:
+                state.f0_valid = False   # the velocity changed sign: f at the segment's start is new
             if self.plan.fixed_step:
-                t, dt = self._fixed(state, t0, t1, dt, last_seg, on_step)
+                t, dt = self._fixed(state, seg, t0, t1, dt, last_seg, on_step, 0 if start is None else start["k"])
             else:
-                t, dt = self._adaptive(state, t0, t1, dt, last_seg, on_step)
+                t, dt = self._adaptive(state, seg, t if start is not None else t0, t1, dt, last_seg, on_step)
+            start = None
         return t
 
-    def _fixed(self, state, t0, t1, dt, last_seg, on_step):
+    def _mark(self, seg: int, done: bool, k: int, t: float, dt: float) -> None:
+        """The cursor after a step: the next segment's start once this one is done."""
+        if done:
+            self.cursor = {"segment": seg + 1, "k": 0, "t": t, "dt": dt, "started": False}
+        else:
+            self.cursor = {"segment": seg, "k": k, "t": t, "dt": dt, "started": True}
+
+    def _fixed(self, state, seg, t0, t1, dt, last_seg, on_step, k0=0):
         nsteps = max(1, math.ceil((t1 - t0) / dt - 1e-9))
         h_step = (t1 - t0) / nsteps
         t = t0
-        for k in range(nsteps):
+        for k in range(k0, nsteps):
             t = t0 + k * h_step
             t_next = t1 if k == nsteps - 1 else t0 + (k + 1) * h_step
             self.steps += 1
@@ -116,11 +144,13 @@ class Controller:
             if report.refused:
                 raise RunError(f"advect: {state.context}: {report.refused}")
             self.stepper.accept(state)
-            on_step(report, self.steps, t_next, t_next - t, last_seg and k == nsteps - 1)
+            done = k == nsteps - 1
+            self._mark(seg, done, k + 1, t_next, h_step if done else dt)
+            on_step(report, self.steps, t_next, t_next - t, last_seg and done)
             t = t_next
         return t, h_step
 
-    def _adaptive(self, state, t0, t1, dt, last_seg, on_step):
+    def _adaptive(self, state, seg, t0, t1, dt, last_seg, on_step):
         control, dx, t = self.stepper.control, self.rhs.cloud.dx, t0
         while t < t1:
             if self.steps + self.rejected >= MAX_STEPS:
@@ -150,7 +180,9 @@ class Controller:
                 continue
             self.steps += 1
             t_next = t1 if last else t + h_try
+            dt_next = dt_new if not last else max(dt, dt_new)
+            self._mark(seg, t_next >= t1, 0, t_next, dt_next)
             on_step(report, self.steps, t_next, h_try, last_seg and t_next >= t1)
             t = t_next
-            dt = dt_new if not last else max(dt, dt_new)
+            dt = dt_next
         return t, dt

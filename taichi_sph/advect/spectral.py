@@ -40,6 +40,18 @@ class SpectralRadius:
         self._rho = value
         self.rho_max = max(self.rho_max, value)
 
+    def state_dict(self) -> dict:
+        """The estimator's state for a checkpoint: the iterate (a warm start) and the estimates."""
+        return {"arrays": {"v": self.v.to_numpy()},
+                "meta": {"v_ready": self._v_ready, "rho": self._rho, "rho_max": self.rho_max,
+                         "evaluations": self.evaluations}}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.v.from_numpy(d["arrays"]["v"])
+        m = d["meta"]
+        self._v_ready, self._rho = bool(m["v_ready"]), float(m["rho"])
+        self.rho_max, self.evaluations = float(m["rho_max"]), int(m["evaluations"])
+
     def reset_max(self) -> None:
         self.rho_max = self._rho
 

@@ -151,6 +151,12 @@ class ExplicitRK:
             state.f0_valid = True         # slot 0 holds f(x0) whatever happens next (no stage writes it)
         return StepReport(error=float(err), checks=self.checks(state))
 
+    def state_dict(self) -> dict:
+        return {}   # the stage slots live in the state
+
+    def load_state_dict(self, d: dict) -> None:
+        pass
+
     def accept(self, state) -> None:
         if self.tab.fsal:
             _copy_slot(state.k, 0, self.tab.stages - 1)      # the last stage is f(x_{n+1})
@@ -258,6 +264,13 @@ class RKC:
         state.evaluations += 1
         err = _rkc_finish(c.x, state.x0, c.fixed, rhs.g, state.k, f0, fj, t + dt, sign, gamma, dt, p, field, use_g)
         return StepReport(error=float(err), checks=self.checks(state), stages=ns)
+
+    def state_dict(self) -> dict:
+        """Which slot holds F_0 and the steps since rho was re-estimated (for a checkpoint)."""
+        return {"f0": self._f0, "since": self._since}
+
+    def load_state_dict(self, d: dict) -> None:
+        self._f0, self._since = int(d["f0"]), int(d["since"])
 
     def accept(self, state) -> None:
         self._f0 = 1 - self._f0           # F(y_{n+1}) is the next step's F_0

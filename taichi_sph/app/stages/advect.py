@@ -74,9 +74,13 @@ def run(ctx, cfg) -> dict:
     ctx.log(f"advect: {cfg.integrator}, gamma {cfg.gamma:g}, rho {plan.rho:.4g}, dt {plan.dt:.4g} "
             f"({'fixed' if plan.fixed_step else 'first step'}; CFL {plan.dt_cfl:.3g}, bound {plan.dt_stable:.3g})")
 
+    from taichi_sph.app.checkpoint import Checkpoints
+
+    ck = Checkpoints(ctx.folder, "advect", cfg.checkpoint_every, ctx.metrics.get("scene_hash"), ctx.log)
+    saved = ck.load()
     want_frames = cfg.frames_every > 0 and (out.frames or out.gif)
-    gif_frames: list = []
-    frame_no = [0]
+    gif_frames: list = []   # after a resume: the frames from the checkpoint on
+    frame_no = [int(ck.extra.get("frame_no", 0))]
 
     def on_frame(t, x):
         title = f"t = {t:.2f}  gamma = {cfg.gamma:g}  ({cloud.arrays.n_interior} nodes, black: fixed)"
@@ -85,12 +89,14 @@ def run(ctx, cfg) -> dict:
         if out.gif:
             gif_frames.append(advect_frame(x, fixed, colour, None, title, limits, px=360))
         frame_no[0] += 1
+        ck.extra["frame_no"] = frame_no[0]
 
     ra = cfg.velocity.reverse_at
     mid = ra if ra is not None and 0 < ra < cfg.t_end else 0.5 * cfg.t_end   # the middle panel of advect.png
-    with ctx.progress(cfg.t_end, "advect") as advance:
+    with ctx.progress(cfg.t_end, "advect") as advance, ck.guard():
         res = adv.run(on_frame=on_frame if want_frames else None, advance=advance,
-                      snapshots=(mid,) if out.image else ())
+                      snapshots=(mid,) if out.image else (), checkpoint=ck, resume=saved)
+    ck.clear()
     x_final = cloud.positions()
 
     series = [row[:3] for row in res.series[cfg.gradient]]   # [t, mean, max] (docs/conventions.md §7)
@@ -126,6 +132,8 @@ def run(ctx, cfg) -> dict:
         result["stokes_time_average_by_gradient"] = avg
         result["stokes_series_by_gradient"] = {g: [row[:3] for row in s] for g, s in res.series.items()
                                                if g != cfg.gradient}
+    if cfg.checkpoint_every is not None or ck.resumed is not None:
+        result["checkpoints"] = ck.summary()
     if x_ref is not None:
         d = np.linalg.norm(x_final - x_ref, axis=1)[cloud.moving]
         result["position_error"] = float(d.max())
