@@ -6,7 +6,7 @@ anywhere else. No Taichi here: ``taichi-sph validate`` and the scene parser impo
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -39,9 +39,11 @@ class RuntimeConfig(Section):
 class CloudConfig(Section):
     layout: Literal["cartesian", "halton", "jittered", "random", "file"] = "halton"
     n: Optional[int] = Field(None, ge=1)            # interior nodes (cartesian: nearest full lattice); default 2500
-    boundary_layers: Union[Literal["auto"], int] = 2   # fixed lattice layers around the domain, or auto
-    domain: Optional[list[list[float]]] = None      # [[lo...], [hi...]]; default the unit box
-    path: Optional[str] = None                      # layout: file -> .npz with x, volume, fixed (domain optional)
+    boundary_layers: Union[Literal["auto"], int] = 2   # fixed layers around the domain, or auto
+    domain: Optional[Union[list[list[float]], dict[str, Any]]] = None   # [[lo...], [hi...]] or a mapping
+    #                                                 {disc: {...}}, {difference: [...]}, ... (docs/domains.md);
+    #                                                 default the unit box
+    path: Optional[str] = None                      # layout: file -> a cloud file (.npz, .csv, .vtu, .hdf5, ...)
     scramble: bool = True                           # halton: scrambled (seeded) or the plain sequence
     jitter: float = Field(0.5, ge=0.0, le=1.0)      # jittered: displacement amplitude, in lattice spacings
 
@@ -58,7 +60,7 @@ class CloudConfig(Section):
             if not self.path:
                 raise ValueError("cloud.path: required for layout: file (an .npz with x, volume, fixed); got none")
             for key in ("n", "boundary_layers"):
-                if key in self.model_fields_set:
+                if key in self.model_fields_set and not (key == "boundary_layers" and self.domain is not None):
                     raise ValueError(f"cloud.{key}: set by the file for layout: file (got {getattr(self, key)!r}); "
                                      "remove it")
         elif self.path is not None:
@@ -115,6 +117,8 @@ class VelocityConfig(Section):
     name: str = "taylor_green"                      # a field of taichi_sph.advect.velocity.FIELDS (checked at run start)
     amplitude: float = 1.0                          # U
     reverse_at: Optional[float] = Field(50.0, gt=0.0)   # the velocity changes sign after this time; null: never
+    centre: Optional[list[float]] = None            # solid_rotation, disc_stream: the centre (default: the domain's)
+    radius: Optional[float] = Field(None, gt=0.0)   # disc_stream: the disc's radius (default: the domain's)
 
 
 class ReferenceRunConfig(Section):
