@@ -40,6 +40,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", action="store_true", help=RESUME_HELP)
     run.add_argument("--force", action="store_true", help=FORCE_HELP)
     run.add_argument("--quiet", action="store_true", help="no progress output (and no Taichi banner)")
+    run.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                     help="for a sweep: send its runs to this dask.distributed scheduler (tcp://host:8786); "
+                          "implies sweep.executor: dask (docs/studies.md)")
     val = sub.add_parser("validate", help="static checks of a scene (keys, cloud file, name, relax.cache_dir, memory "
                                           "and step budgets), without starting Taichi")
     val.add_argument("scene", type=Path, nargs="+")
@@ -128,12 +131,16 @@ def _run(args) -> int:
         text = str(exc) if str(exc).startswith(str(args.scene)) else f"{args.scene}: {exc}"
         print(f"error: {capped(text)}", file=sys.stderr)
         return 2
+    if args.scheduler is not None and (not scene.sweep or scene.executor in ("serial", "processes")):
+        why = "the scene is not a sweep" if not scene.sweep else f"the scene says sweep.executor: {scene.executor}"
+        print(f"error: --scheduler sends the runs of a sweep to Dask, but {why}", file=sys.stderr)
+        return 2
     with _stdout_to_stderr(args.quiet):
         from taichi_sph.app.runner import run_scene
 
         try:
             metrics = run_scene(scene, out=args.out, arch=args.arch, precision=args.precision, resume=args.resume,
-                                quiet=args.quiet, force=args.force)
+                                quiet=args.quiet, force=args.force, scheduler=args.scheduler)
         except SceneError as exc:
             print(f"error: {capped(exc)}", file=sys.stderr)
             return 2

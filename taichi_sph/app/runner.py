@@ -154,13 +154,14 @@ def check_outputs(scene: Scene, dest: Path, force: bool = False) -> list:
 
 
 def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = None, precision: str | None = None,
-              resume: bool = False, quiet: bool = False, force: bool = False) -> dict:
+              resume: bool = False, quiet: bool = False, force: bool = False, scheduler: str | None = None) -> dict:
     """Run a scene (or a sweep) into ``out`` (default outputs/<name>/) and return its metrics.
 
     Raises SceneError (bad scene, cloud or output path, over budget: nothing computed, no staging folder
     left), RunError or another exception (failure during the run); in every case the previous contents of
     ``out`` are untouched. ``resume`` keeps the staging folder of an interrupted sweep and reuses each
-    finished run whose scene hash matches; ``force`` replaces an output path that is not a run folder.
+    finished run whose scene hash matches; ``force`` replaces an output path that is not a run folder;
+    ``scheduler``: a dask.distributed scheduler address for the runs of a sweep (taichi_sph.app.executors).
     """
     from taichi_sph import runtime
     from taichi_sph.studies.registry import check_study
@@ -192,18 +193,19 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
             info = {"versions": versions(), "arch": rt.arch, "precision": rt.precision}
             run = RunFolder(dest, protected, resume=resume, force=force,
                             scene_hash=scene_hash(scene, rt.arch, rt.precision))
-            return _run_into(scene, run, info, resume, quiet)
+            return _run_into(scene, run, info, resume, quiet, scheduler)
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
 
 
-def _run_into(scene: Scene, run: RunFolder, info: dict, resume: bool, quiet: bool) -> dict:
+def _run_into(scene: Scene, run: RunFolder, info: dict, resume: bool, quiet: bool,
+              scheduler: str | None = None) -> dict:
     """Run the scene into the staging folder and commit it; a refusal removes the staging folder it made."""
     metrics = None
     try:
         if scene.sweep:
-            metrics = run_sweep(scene, run.path, info, run_single, resume=resume, quiet=quiet)
+            metrics = run_sweep(scene, run.path, info, run_single, resume=resume, quiet=quiet, scheduler=scheduler)
         else:
             metrics = run_single(scene, run.path, info, quiet=quiet)
         write_report(run.path, metrics)

@@ -11,13 +11,16 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from taichi_sph.errors import SceneError
 from taichi_sph.studies.fits import fit_power_law
 from taichi_sph.app import console
+from taichi_sph.app.executors import map_tasks, plan
 from taichi_sph.app.output import describe_failure, write_failure, write_json
 from taichi_sph.app.report import write_report
 from taichi_sph.app.scene import FitConfig, Scene, expand_sweep, scene_hash
@@ -92,16 +95,79 @@ def _failure_record(done: Path, exc: BaseException) -> dict:
     return {"status": "failed", "error": error}
 
 
+@dataclass(frozen=True)
+class RunTask:
+    """One run of a sweep as sent to an executor (pickled): its resolved scene and the folder it writes."""
+
+    index: int
+    total: int
+    params: dict
+    scene: Scene
+    folder: Path          # the sweep's staging folder (shared filesystem)
+    info: dict
+    quiet: bool
+    run_one: Callable     # the runner's run_single (a module-level function: pickled by name)
+
+    @property
+    def run_dir(self) -> Path:
+        return self.folder / "runs" / f"{self.index:03d}"
+
+
+def run_task(task: RunTask) -> dict:
+    """Run one run of a sweep into runs/<index>/ (metrics.json, report.md), in whatever process executes it;
+    Taichi starts once per process (runtime.init returns at once when it already runs)."""
+    from taichi_sph import runtime
+
+    runtime.init(arch=task.info["arch"], precision=task.info["precision"], seed=task.scene.runtime.seed,
+                 quiet=task.quiet)
+    run_dir, params = task.run_dir, task.params
+    done = run_dir / "metrics.json"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    label = ", ".join(f"{k}={v}" for k, v in params.items())
+    console.log(task.scene.name, f"run {task.index + 1}/{task.total}: {label}", task.quiet)
+    try:
+        m = task.run_one(task.scene, run_dir, task.info, quiet=task.quiet)
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others (SceneError included)
+        m = _failure_record(done, exc)
+    m["params"], m["folder"] = params, str(run_dir.relative_to(task.folder))
+    try:
+        write_json(done, m)
+    except ValueError as exc:   # a non-finite result: that run failed, the sweep goes on
+        m = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "timings": m.get("timings"),
+             "params": params, "folder": m["folder"]}
+        write_json(done, m)
+    write_report(run_dir, m)
+    return m
+
+
+def executor_plan(scene: Scene, n_tasks: int, scheduler: str | None = None):
+    """Where the runs go: ``sweep.executor`` (default serial: a Taichi run already uses every core for its
+    kernels), dask when a scheduler address is given; SceneError for serial/processes with an address."""
+    if scheduler is not None and scene.executor in ("serial", "processes"):
+        raise SceneError(f"--scheduler {scheduler}: sends the runs to Dask, but the scene says "
+                         f"sweep.executor: {scene.executor}; use executor: dask or leave it out")
+    executor = "dask" if scheduler is not None else (scene.executor or "serial")
+    if executor == "dask":
+        try:
+            import dask.distributed  # noqa: F401
+        except ImportError:
+            raise SceneError("sweep.executor: dask needs the dask extra: pip install 'taichi_sph[dask]'") from None
+    return plan(executor, max(n_tasks, 1), scheduler)
+
+
 def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume: bool = False,
-              quiet: bool = False) -> dict:
+              quiet: bool = False, scheduler: str | None = None) -> dict:
     """Run every combination into folder/runs/<i>/ with ``run_one(scene, folder, info, quiet)`` (the runner's
-    run_single); a failed run is recorded and the others go on."""
+    run_single) on the scene's executor; a failed run is recorded and the others go on."""
     combos = list(expand_sweep(scene))
     runs, failures = [], []
     resumed: dict = {"reused": [], "recomputed": []}
     t0 = time.perf_counter()
+    executor_plan(scene, len(combos), scheduler)   # a refusal before any run
     try:
-        _run_all(scene, combos, folder, info, run_one, resume, quiet, runs, failures, resumed)
+        ex = _run_all(scene, combos, folder, info, run_one, resume, quiet, runs, failures, resumed, scheduler)
         if resume:
             metrics_resume = {"resume": resumed}
             for r in resumed["recomputed"]:
@@ -112,6 +178,9 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
                    "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
                    "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
                    "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs), **metrics_resume}
+        if ex.executor != "serial":
+            metrics["executor"] = {"executor": ex.executor, "workers": ex.workers, "threads": ex.threads,
+                                   "scheduler": ex.scheduler}
         if scene.study:
             from taichi_sph.studies.registry import run_study   # the studies pull in matplotlib: only when used
 
@@ -127,36 +196,41 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
 
 
 def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Callable, resume: bool, quiet: bool,
-             runs: list, failures: list, resumed: dict) -> None:
+             runs: list, failures: list, resumed: dict, scheduler: str | None = None):
     """The loop of :func:`run_sweep`: appends each run's metrics to ``runs`` (failures also to ``failures``;
-    with ``resume``, the finished runs reused and the ones recomputed, with the reason, to ``resumed``)."""
+    with ``resume``, the finished runs reused and the ones recomputed, with the reason, to ``resumed``), in the
+    order of the combinations whatever order they finish in; returns the executor plan."""
+    done_runs: dict[int, dict] = {}
+    tasks = []
     for index, (params, sub) in enumerate(combos):
-        run_dir = folder / "runs" / f"{index:03d}"
-        done = run_dir / "metrics.json"
+        task = RunTask(index, len(combos), params, sub, folder, info, quiet, run_one)
+        done = task.run_dir / "metrics.json"
         if resume and done.is_file():
             old, why = _reusable(done, sub, info)
             if why is None:
-                runs.append(old)
+                done_runs[index] = old
                 resumed["reused"].append(index)
                 continue
             resumed["recomputed"].append({"index": index, "params": params, "reason": why})
-        run_dir.mkdir(parents=True, exist_ok=True)
-        label = ", ".join(f"{k}={v}" for k, v in params.items())
-        console.log(scene.name, f"run {index + 1}/{len(combos)}: {label}", quiet)
-        try:
-            m = run_one(sub, run_dir, info, quiet=quiet)
-        except (KeyboardInterrupt, SystemExit):
-            raise
-        except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others (SceneError included)
-            m = _failure_record(done, exc)
-        m["params"], m["folder"] = params, str(run_dir.relative_to(folder))
-        try:
-            write_json(done, m)
-        except ValueError as exc:   # a non-finite result: that run failed, the sweep goes on
-            m = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "timings": m.get("timings"),
-                 "params": params, "folder": m["folder"]}
-            write_json(done, m)
-        write_report(run_dir, m)
-        runs.append(m)
-        if m["status"] != "ok":
-            failures.append({"index": index, "params": params, "error": m.get("error")})
+        tasks.append(task)
+    ex = executor_plan(scene, len(tasks), scheduler)
+    if ex.executor != "serial":
+        console.log(scene.name, f"{len(tasks)} runs on {ex.executor}: {ex.reason}", quiet)
+
+    def gather():
+        runs[:] = [done_runs[k] for k in sorted(done_runs)]
+        failures[:] = [{"index": k, "params": combos[k][0], "error": done_runs[k].get("error")}
+                       for k in sorted(done_runs) if done_runs[k].get("status") != "ok"]
+
+    try:
+        for k, m, error in map_tasks(run_task, tasks, ex, lambda msg: console.log(scene.name, msg)):
+            task = tasks[k]
+            if error is not None:   # the task itself failed (a worker died, a result that did not come back)
+                m = {"status": "failed", "error": f"{type(error).__name__}: {error}", "params": task.params,
+                     "folder": str(task.run_dir.relative_to(folder))}
+            done_runs[task.index] = m
+            if ex.executor != "serial":
+                console.log(scene.name, f"run {task.index + 1}/{len(combos)} {m['status']}", quiet)
+    finally:
+        gather()
+    return ex
