@@ -27,7 +27,7 @@ SCENE = {"name": "lost", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64"
          "cloud": {"layout": "halton", "n": 100, "boundary_layers": 2}, "stokes": {"gradients": ["class"]},
          "outputs": {"image": False, "plots": False}}
 
-# wraps the stokes stage: its SLOW_AT-th call writes MARKER (the staging folder) and file "partial.txt"
+# wraps the stokes stage: its SLOW_AT-th call writes MARKER (the staging folder) and file "partial.png"
 # into the run folder, then raises (RAISE set) or sleeps until a signal arrives
 DRIVER = r"""
 import os, sys, time
@@ -37,7 +37,7 @@ orig, calls = stokes.run, [0]
 def slow(ctx, cfg):
     calls[0] += 1
     if calls[0] == int(os.environ.get("SLOW_AT", "1")):
-        (ctx.folder / "partial.txt").write_text("written before the failure")
+        (ctx.folder / "partial.png").write_text("written before the failure")
         Path(os.environ["MARKER"]).write_text(str(ctx.folder))
         if os.environ.get("RAISE"):
             raise RuntimeError("boom from the stokes stage")
@@ -102,7 +102,7 @@ def test_exception_mid_run_keeps_earlier_output_and_records_the_failure(tmp_path
     import taichi_sph.app.stages.stokes as stokes
 
     def boom(ctx, cfg):
-        (ctx.folder / "partial.txt").write_text("written before the failure")
+        (ctx.folder / "partial.png").write_text("written before the failure")
         raise RuntimeError("boom from the stokes stage")
 
     monkeypatch.setattr(stokes, "run", boom)
@@ -113,7 +113,7 @@ def test_exception_mid_run_keeps_earlier_output_and_records_the_failure(tmp_path
     assert staged["status"] == "failed" and staged["error"] == "RuntimeError: boom from the stokes stage"
     assert staged["cloud"]["n_interior"] == 100 and "cloud" in staged["timings"]   # what finished
     assert "stokes" not in staged                                    # what did not
-    assert (tmp_path / "out.staging" / "partial.txt").is_file()     # files written before the failure are kept
+    assert (tmp_path / "out.staging" / "partial.png").is_file()     # files written before the failure are kept
 
 
 def test_a_non_finite_result_is_never_written(tmp_path, monkeypatch, capsys):
@@ -146,7 +146,7 @@ def test_signal_mid_run_keeps_earlier_output_and_records_the_failure(tmp_path, s
     staged = strict_json(tmp_path / "out.staging" / "metrics.json")
     assert staged["status"] == "failed" and staged["error"] == error
     assert staged["cloud"]["n_interior"] == 100                      # what finished
-    assert (tmp_path / "out.staging" / "partial.txt").is_file()
+    assert (tmp_path / "out.staging" / "partial.png").is_file()
 
 
 def test_sigkill_mid_run_leaves_earlier_output_intact(tmp_path):

@@ -72,7 +72,7 @@ def test_out_holding_user_files_is_refused_and_force_replaces_it(tmp_path, capsy
     out = user_folder(tmp_path / "mine")
     err = refused(capsys, ["run", str(scene), "--out", str(out), "--quiet"], tmp_path,
                   str(out), "not a run folder", "thesis.tex", "--force")
-    assert "a folder with 2 entries" in err
+    assert "a folder holding 2 entries that no run writes (data/, thesis.tex)" in err
     assert main(["run", str(scene), "--out", str(out), "--quiet", "--force"]) == 0
     assert json.loads((out / "metrics.json").read_text())["status"] == "ok" and not (out / "thesis.tex").exists()
     assert (out / ".taichi_sph-run").is_file()   # now a run folder: the next run replaces it without --force
@@ -80,7 +80,7 @@ def test_out_holding_user_files_is_refused_and_force_replaces_it(tmp_path, capsy
     assert not list(tmp_path.glob("mine.old*")) and not list(tmp_path.glob("*taichi_sph-lock"))
 
 
-@pytest.mark.parametrize("kind", ["file", "symlink", "legacy_with_extra"])
+@pytest.mark.parametrize("kind", ["file", "symlink", "legacy_with_extra", "marked_with_extra"])
 def test_out_that_is_a_file_a_link_or_a_mixed_folder_is_refused(tmp_path, capsys, kind):
     scene = write_scene(tmp_path, SCENE)
     out = tmp_path / "target"
@@ -91,9 +91,11 @@ def test_out_that_is_a_file_a_link_or_a_mixed_folder_is_refused(tmp_path, capsys
         outside = user_folder(tmp_path / "elsewhere")
         out.symlink_to(outside)
         needle = "a symbolic link to"
-    else:   # an old run folder into which the user put a file of their own
+    else:   # a run folder (old, or marked by this package) into which the user put a file of their own
         out.mkdir()
         (out / "metrics.json").write_text(json.dumps({"name": "old", "status": "ok"}))
+        if kind == "marked_with_extra":
+            (out / ".taichi_sph-run").write_text("{}")
         (out / "notes.txt").write_text("keep me")
         needle = "notes.txt"
     refused(capsys, ["run", str(scene), "--out", str(out), "--quiet"], tmp_path, str(out), needle)

@@ -1,7 +1,7 @@
 """Which paths a run may replace or remove (docs/conventions.md §5): its own run folders, nothing else.
 
-A run folder carries :data:`MARKER` (written when its staging folder is made, with the scene hash); a
-folder from before the marker counts as one if it holds a metrics.json and only what a run writes. Any
+A run folder carries :data:`MARKER` (written when its staging folder is made, with the scene hash) or,
+from before the marker, a run's metrics.json, and it holds only what a run writes. Any
 other existing path (a folder with other content, a regular file, a symlink) is refused unless the user
 passes --force; a path that contains the current folder, the home folder, the scene file or an input file
 of the scene is never removed, --force or not. One run at a time per target: :func:`target_lock`.
@@ -32,7 +32,8 @@ def _abs(path: str | Path) -> Path:
 
 
 def _is_tmp(name: str) -> bool:
-    return name.startswith(".tmp")   # taichi_sph.app.output.atomic_target's temporary names
+    # taichi_sph.app.output.atomic_target's temporary names, and CloudArrays.save's
+    return name.startswith(".tmp") or name.endswith(".tmp.npz")
 
 
 def _contains(outer: Path, inner: Path) -> bool:
@@ -43,42 +44,43 @@ def _contains(outer: Path, inner: Path) -> bool:
     return False
 
 
-def _legacy_run_folder(path: Path, nested: bool = False) -> bool:
-    """A folder written before the marker existed: a metrics.json of a run and only run outputs."""
+def _is_output(entry: Path, nested: bool) -> bool:
+    """Whether one entry of a run folder is something a run writes."""
+    if entry.is_symlink():
+        return False
+    if entry.is_dir():
+        if entry.name in IMAGE_DIRS:
+            return all(p.is_file() and not p.is_symlink() and (p.suffix == ".png" or _is_tmp(p.name))
+                       for p in entry.iterdir())
+        if entry.name == "runs" and not nested:   # a sweep's runs (an interrupted one may lack its metrics.json)
+            return all(p.is_dir() and not p.is_symlink() and _only_outputs(p, True) for p in entry.iterdir())
+        return False
+    return entry.name in RUN_FILES or entry.suffix == ".png" or _is_tmp(entry.name)
+
+
+def _only_outputs(path: Path, nested: bool = False) -> bool:
+    return all(_is_output(entry, nested) for entry in path.iterdir())
+
+
+def _has_run_metrics(path: Path) -> bool:
     try:
         metrics = json.loads((path / "metrics.json").read_text())
     except (OSError, ValueError, UnicodeDecodeError):
         return False
-    if not isinstance(metrics, dict) or "status" not in metrics:
-        return False
-    for entry in path.iterdir():
-        if entry.is_symlink():
-            return False
-        if entry.is_dir():
-            if entry.name in IMAGE_DIRS:
-                if not all(p.is_file() and not p.is_symlink() and (p.suffix == ".png" or _is_tmp(p.name))
-                           for p in entry.iterdir()):
-                    return False
-            elif entry.name == "runs" and not nested:
-                if not all(p.is_dir() and not p.is_symlink() and _legacy_run_folder(p, True) for p in entry.iterdir()):
-                    return False
-            else:
-                return False
-        elif not (entry.name in RUN_FILES or entry.suffix == ".png" or _is_tmp(entry.name)):
-            return False
-    return True
+    return isinstance(metrics, dict) and "status" in metrics
 
 
 def is_run_folder(path: str | Path) -> bool:
-    """A folder this package wrote: it carries the marker, or it is a legacy run folder."""
+    """A folder this package wrote: it carries the marker (or, from before the marker, a run's metrics.json)
+    and holds only what a run writes, so that a file the user added is never removed with it."""
     path = Path(path)
     if path.is_symlink() or not path.is_dir():
         return False
-    return (path / MARKER).is_file() or _legacy_run_folder(path)
+    return ((path / MARKER).is_file() or _has_run_metrics(path)) and _only_outputs(path)
 
 
 def describe(path: Path, limit: int = 4) -> str:
-    """What a path holds, in a few words: "a regular file (12 bytes)", "a folder with 3 entries: a, b/, ..."."""
+    """What a path holds, in a few words: "a regular file (12 bytes)", "a folder holding 2 entries that no run writes (a, b/)"."""
     if path.is_symlink():
         return f"a symbolic link to {os.readlink(path)}"
     if path.is_file():
@@ -86,11 +88,14 @@ def describe(path: Path, limit: int = 4) -> str:
     if not path.is_dir():
         return "something that is neither a file nor a folder"
     try:
-        names = sorted(p.name + ("/" if p.is_dir() else "") for p in path.iterdir())
+        entries = sorted(path.iterdir())
     except OSError as exc:
         return f"a folder that cannot be listed ({exc.strerror})"
-    shown = ", ".join(names[:limit]) + (", ..." if len(names) > limit else "")
-    return f"a folder with {len(names)} {'entry' if len(names) == 1 else 'entries'} that are not a run's outputs " \
+    foreign = [p.name + ("/" if p.is_dir() else "") for p in entries if not _is_output(p, False)]
+    if not foreign:
+        return f"a folder of {len(entries)} images or results without a run's metrics.json or {MARKER}"
+    shown = ", ".join(foreign[:limit]) + (", ..." if len(foreign) > limit else "")
+    return f"a folder holding {len(foreign)} {'entry' if len(foreign) == 1 else 'entries'} that no run writes " \
            f"({shown})"
 
 
@@ -197,11 +202,17 @@ def check_cache_dir(path: Path, protected: list[tuple[Path, str]], force: bool =
     path = _abs(path)
     if not os.path.lexists(path) or force:
         return
-    if path.is_symlink() or not path.is_dir() or any(
-            not (CACHE_ENTRY.fullmatch(p.name) or _is_tmp(p.name)) or not p.is_file() for p in path.iterdir()):
-        raise OutputError(f"relax.cache_dir {path} is not a cache folder of taichi_sph: it is "
-                          f"{describe(path).replace('a run', 'the cache')}; choose another relax.cache_dir or "
-                          "pass --force to write into it")
+    if path.is_symlink() or not path.is_dir():
+        what = describe(path)
+    else:
+        foreign = [p.name for p in sorted(path.iterdir())
+                   if not (p.is_file() and not p.is_symlink() and (CACHE_ENTRY.fullmatch(p.name) or _is_tmp(p.name)))]
+        if not foreign:
+            return
+        what = f"a folder holding {len(foreign)} {'entry' if len(foreign) == 1 else 'entries'} that are not " \
+               f"cached clouds ({', '.join(foreign[:4])}{', ...' if len(foreign) > 4 else ''})"
+    raise OutputError(f"relax.cache_dir {path} is not a cache folder of taichi_sph: it is {what}; choose another "
+                      "relax.cache_dir or pass --force to write into it")
 
 
 def check_cache_dirs(scene, protected: list[tuple[Path, str]], force: bool = False) -> None:
