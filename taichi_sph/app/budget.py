@@ -51,6 +51,7 @@ def size_of(scene) -> Size:
     """Node counts and neighbours per node of the scene's cloud, without building it."""
     import numpy as np
 
+    from taichi_sph.core.build import domain_box
     from taichi_sph.core.layouts import auto_layers, lattice
 
     c, d = scene.cloud, scene.dim
@@ -61,10 +62,10 @@ def size_of(scene) -> Size:
         n_total = check_cloud_file(c.path)
         neighbours = _ball(d, kappa * scene.kernel.h_factor)   # h = h_factor dx
         if scene.kernel.h is not None and c.domain is not None:
-            vol = float(np.prod(np.diff(np.asarray(c.domain, float), axis=0)))
+            vol = float(np.prod(np.diff(domain_box(c.domain, d), axis=0)))
             neighbours = _ball(d, kappa * scene.kernel.h) * n_total / vol
         return Size(d, n_total, n_total, neighbours)
-    dom = np.asarray(c.domain if c.domain is not None else [[0.0] * d, [1.0] * d], float)
+    dom = domain_box(c.domain, d)   # a non-box domain: its bounding box (an upper bound)
     n = c.n if c.n is not None else 2500
     m, dxa = lattice(dom, n)
     n_int = int(np.prod(m)) if c.layout == "cartesian" else n

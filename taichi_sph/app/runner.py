@@ -58,25 +58,12 @@ def versions() -> dict:
 
 
 def build_cloud(scene: Scene):
-    """The host cloud of a scene (generated or loaded); auto layers cover the support of every gradient used."""
-    from taichi_sph.core.kernels import SUPPORT
-    from taichi_sph.core.layouts import auto_layers, lattice, load_cloud, make_cloud
+    """The host cloud of a scene (generated in its domain or read from a file, taichi_sph.core.build)."""
+    from taichi_sph.core.build import build_cloud as build, refuse_without_walls
 
-    c = scene.cloud
-    domain = c.domain if c.domain is not None else [[0.0] * scene.dim, [1.0] * scene.dim]
-    if c.layout == "file":
-        return load_cloud(c.path, dim=scene.dim, domain=c.domain)
-    n = c.n if c.n is not None else 2500
-    layers = c.boundary_layers
-    if layers == "auto":
-        dom = np.asarray(domain, float)
-        m, dxa = lattice(dom, n)
-        n_int = int(np.prod(m)) if c.layout == "cartesian" else n
-        dx = float((np.prod(dom[1] - dom[0]) / n_int) ** (1.0 / scene.dim))
-        h = scene.kernel.h if scene.kernel.h is not None else scene.kernel.h_factor * dx
-        layers = auto_layers(SUPPORT[scene.kernel.name], h, float(dxa.max()), scene.gradients_used())
-    return make_cloud(c.layout, scene.dim, n, domain, layers=int(layers), seed=scene.runtime.seed,
-                      scramble=c.scramble, jitter=c.jitter)
+    arrays = build(scene.cloud, scene.dim, scene.kernel, scene.gradients_used(), scene.runtime.seed)
+    refuse_without_walls(arrays, scene.stages())
+    return arrays
 
 
 def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:

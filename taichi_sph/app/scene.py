@@ -89,7 +89,7 @@ class Scene(Section):
 
     @model_validator(mode="after")
     def _cross(self):
-        if self.cloud.domain is not None:
+        if self.cloud.domain is not None and not isinstance(self.cloud.domain, dict):   # mappings: parse_scene
             dom = self.cloud.domain
             if len(dom) != 2 or any(len(r) != self.dim for r in dom):
                 raise ValueError(f"cloud.domain: expected [[lo x {self.dim}], [hi x {self.dim}]], got {dom}")
@@ -202,7 +202,9 @@ def format_errors(exc: ValidationError, prefix: str = "") -> str:
 
 
 def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
-    """A relative cloud.path is read from the scene file's folder (else the current folder); it must exist."""
+    """A relative cloud.path (or mesh path of cloud.domain) is read from the scene file's folder (else the current
+    folder); it must exist."""
+    _resolve_mesh_paths(scene.cloud.domain, base)
     if scene.cloud.layout != "file" or not scene.cloud.path:
         return
     given = Path(scene.cloud.path).expanduser()
@@ -216,6 +218,21 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
 
 
+def _resolve_mesh_paths(spec: Any, base: Path | None) -> None:
+    """Make every relative ``mesh: {path: ...}`` in a domain mapping absolute, relative to the scene's folder."""
+    if isinstance(spec, list):
+        for part in spec:
+            _resolve_mesh_paths(part, base)
+    elif isinstance(spec, dict):
+        for kind, body in spec.items():
+            if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str) and base is not None:
+                given = Path(body["path"]).expanduser()
+                if not given.is_absolute() and (base / given).is_file():
+                    body["path"] = str(base / given)
+            elif kind in ("union", "intersection", "difference"):
+                _resolve_mesh_paths(body, base)
+
+
 CLOUD_FILE_FORM = "an .npz file with arrays x (N, 2 or 3), volume (N,) and fixed (N,)"
 
 
@@ -225,6 +242,14 @@ def check_cloud_file(path: Path, prefix: str = "") -> int:
 
     def refuse(why: str):
         raise SceneError(f"{prefix}cloud.path: cannot read {path} as a cloud: expected {CLOUD_FILE_FORM} ({why})")
+
+    if Path(path).suffix.lower() != ".npz" or _is_pysph_npz(path):   # other formats: taichi_sph.core.readers
+        from taichi_sph.core.readers import read_cloud
+
+        try:
+            return len(read_cloud(path).x)
+        except SceneError as exc:
+            raise SceneError(f"{prefix}{exc}") from None
 
     try:
         data = np.load(path, allow_pickle=False)
@@ -250,6 +275,18 @@ def check_cloud_file(path: Path, prefix: str = "") -> int:
     if shapes["volume"] != x[:1] or shapes["fixed"] != x[:1]:
         refuse(f"volume {shapes['volume']} and fixed {shapes['fixed']} do not match x {x}")
     return int(x[0])
+
+
+def _is_pysph_npz(path: Path) -> bool:
+    import zipfile
+
+    from taichi_sph.core.readers import PYSPH_KEYS
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            return PYSPH_KEYS <= {n.removesuffix(".npy") for n in z.namelist()}
+    except (zipfile.BadZipFile, OSError):
+        return False
 
 
 def _pop_executor(data: dict, prefix: str) -> str | None:
@@ -292,6 +329,13 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
     if scene.name is None:
         scene.name = name_from_file(name)
     _resolve_path(scene, base, prefix)
+    if isinstance(scene.cloud.domain, dict):
+        from taichi_sph.core.domains import domain_from_spec   # NumPy only: no Taichi
+
+        try:
+            domain_from_spec(scene.cloud.domain, scene.dim, grid=False)
+        except SceneError as exc:   # the message names the key (cloud.domain.disc.radius: ...)
+            raise SceneError(f"{prefix}{exc}") from None
     scene._base = base
     if scene.sweep:
         count = 1
@@ -441,6 +485,8 @@ def _check_sweep_key(key: str) -> None:
         ann = fields[p].annotation
         model = next((a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)),
                      None)
+        if parts[:i + 1] == ["cloud", "domain"]:   # a free-form mapping (e.g. cloud.domain.disc.radius): checked
+            break                                  # when each combination validates
         if i < len(parts) - 1 and model is None:
             raise SceneError(f"sweep.{key}: {'.'.join(parts[:i + 1])} has no sub-keys")
     if parts[0] in ("sweep", "fits", "name", "study", "outputs", "runtime"):

@@ -191,7 +191,7 @@ class Mesh(Domain):
     normal of the sample's face; between grid nodes phi is trilinear. ``cell`` is the grid spacing.
     """
 
-    def __init__(self, path, cell: float | None = None, samples: int = 100_000):
+    def __init__(self, path, cell: float | None = None, samples: int = 100_000, grid: bool = True):
         import trimesh
 
         self.path = str(path)
@@ -211,13 +211,15 @@ class Mesh(Domain):
         self.lo = lo - pad
         m = np.ceil((hi - lo + 2 * pad) / self.cell).astype(int) + 1
         axes = [self.lo[a] + np.arange(m[a]) * self.cell for a in range(3)]
+        self._hi = np.array([ax[-1] for ax in axes])
+        if not grid:          # validation: bounds and volume only, no signed distances
+            return
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         from scipy.spatial import cKDTree
         surface, face = trimesh.sample.sample_surface(mesh, samples, seed=0)
         dist, k = cKDTree(surface).query(grid)
         # sign from the normal of the face the nearest sample lies on (robust away from sharp concave edges)
         inside = np.einsum("nk,nk->n", grid - surface[k], mesh.face_normals[face[k]]) < 0
-        self._hi = np.array([ax[-1] for ax in axes])
         from scipy.interpolate import RegularGridInterpolator
         self._interp = RegularGridInterpolator(axes, np.where(inside, -dist, dist).reshape(tuple(m)))
 
@@ -272,8 +274,9 @@ def _positive(spec: dict, key: str, where: str) -> float:
     return float(v)
 
 
-def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
-    """A Domain from the scene's mapping (or the legacy box list [[lo...], [hi...]])."""
+def domain_from_spec(spec, dim: int, where: str = "cloud.domain", grid: bool = True) -> Domain:
+    """A Domain from the scene's mapping (or the legacy box list [[lo...], [hi...]]); ``grid=False`` (static
+    validation) reads a mesh's bounds and volume without sampling its signed distances."""
     if spec is None:
         return Box(np.zeros(dim), np.ones(dim))
     if isinstance(spec, (list, tuple)):
@@ -288,7 +291,7 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
     if kind in ("union", "intersection", "difference"):
         if not isinstance(body, list) or len(body) < 2:
             raise CloudError(f"{at}: expected a list of at least two domains")
-        return Csg(kind, [domain_from_spec(p, dim, f"{at}[{k}]") for k, p in enumerate(body)])
+        return Csg(kind, [domain_from_spec(p, dim, f"{at}[{k}]", grid) for k, p in enumerate(body)])
     if not isinstance(body, dict):
         raise CloudError(f"{at}: expected a mapping of its parameters")
     if kind == "box":
@@ -308,7 +311,7 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
             raise CloudError(f"{at}.path: expected the path of a closed surface mesh (.stl, .obj, .ply)")
         if not Path(path).is_file():
             raise CloudError(f"{at}.path: no such file {path!r}")
-        return Mesh(path, cell=body.get("cell"))
+        return Mesh(path, cell=body.get("cell"), grid=grid)
     if kind == "polygon":
         if dim != 2:
             raise CloudError(f"{at}: a polygon is 2D but the scene says dim: {dim}")

@@ -1,12 +1,15 @@
-"""Point-cloud layouts (docs/conventions.md §4), in NumPy: no Taichi needed.
+"""Point-cloud layouts (docs/conventions.md §4, docs/domains.md), in NumPy: no Taichi needed.
 
-Interior nodes fill the box domain; ``layers`` layers of the same lattice, extended on every
+Box domains: interior nodes fill the box; ``layers`` layers of the same lattice, extended on every
 side of the domain, are the fixed (boundary) nodes. All volumes are equal, V = prod(dx_a),
-so that the interior volumes sum to |domain| on a full lattice.
+so that the interior volumes sum to |domain| on a full lattice. Any other domain (a signed distance,
+:mod:`taichi_sph.core.domains`): interior nodes from :func:`~taichi_sph.core.domains.fill`, fixed layers
+on the level sets of :func:`~taichi_sph.core.domains.boundary_layers`, volumes |Omega| / n.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,11 +19,16 @@ import numpy as np
 from taichi_sph.errors import CloudError
 
 LAYOUTS = ("cartesian", "halton", "jittered", "random", "file")
+INSIDE_TOLERANCE = 1e-6   # a moving node with phi > this many dx is outside a non-box domain
 
 
 @dataclass
 class CloudArrays:
-    """A cloud on the host: positions x (N, d), volumes (N,), fixed flags (N,), its box domain (2, d)."""
+    """A cloud on the host: positions x (N, d), volumes (N,), fixed flags (N,), its box domain (2, d).
+
+    ``region``: the domain when it is not a box (a :class:`~taichi_sph.core.domains.Domain`; ``domain`` is
+    then its bounding box), else None.
+    """
 
     x: np.ndarray
     volume: np.ndarray
@@ -28,6 +36,7 @@ class CloudArrays:
     domain: np.ndarray
     layout: str = "file"
     meta: dict = field(default_factory=dict)
+    region: object = None
 
     @property
     def dim(self) -> int:
@@ -47,10 +56,13 @@ class CloudArrays:
         return float(np.mean(self.volume[~self.fixed]) ** (1.0 / self.dim))
 
     def save(self, path: str | Path) -> Path:
-        """Write an .npz that ``layout: file`` loads (x, volume, fixed, domain), atomically."""
+        """Write an .npz that ``layout: file`` loads (x, volume, fixed, domain[, domain_spec]), atomically.
+
+        ``domain_spec`` (a JSON string, non-box domains) is the scene mapping that rebuilds the region."""
         path = Path(path)
         tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, x=self.x, volume=self.volume, fixed=self.fixed, domain=self.domain)
+        extra = {} if self.region is None else {"domain_spec": np.array(json.dumps(self.region.describe()))}
+        np.savez(tmp, x=self.x, volume=self.volume, fixed=self.fixed, domain=self.domain, **extra)
         tmp.replace(path)
         return path
 
@@ -140,7 +152,13 @@ def load_cloud(path: str | Path, dim: int | None = None, domain=None) -> CloudAr
         dom = np.asarray(domain, dtype=np.float64).reshape(2, d)
     else:
         dom = np.array([np.zeros(d), np.ones(d)])
-    return CloudArrays(x=x, volume=volume, fixed=fixed, domain=dom, layout="file", meta={"path": str(path)})
+    region = None
+    if "domain_spec" in data.files:
+        from taichi_sph.core.domains import domain_from_spec
+
+        region = domain_from_spec(json.loads(str(data["domain_spec"])), d, where=f"{path}: domain_spec")
+    return CloudArrays(x=x, volume=volume, fixed=fixed, domain=dom, layout="file", meta={"path": str(path)},
+                       region=region)
 
 
 def auto_layers(support: float, h: float, dx: float, gradients: list[str]) -> int:
@@ -161,6 +179,8 @@ def check_cloud(c: CloudArrays) -> None:
         raise CloudError("cloud: no moving (interior) node")
     moving = ~c.fixed
     outside = moving & np.any((c.x < c.domain[0]) | (c.x > c.domain[1]), axis=1)
+    if c.region is not None:
+        outside |= moving & (c.region.phi(c.x) > INSIDE_TOLERANCE * c.dx)
     if outside.any():
         bad = int(np.flatnonzero(outside)[0])
         raise CloudError(f"cloud: moving node {bad} at {c.x[bad].tolist()} is outside the domain "

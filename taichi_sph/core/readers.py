@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import pickle
 import zipfile
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ class ImportedCloud:
     volume: np.ndarray | None = None
     fixed: np.ndarray | None = None
     domain: np.ndarray | None = None
+    spec: dict | None = None          # the domain's scene mapping (this package's files of non-box domains)
     format: str = ""
     notes: list[str] = field(default_factory=list)
 
@@ -100,11 +102,12 @@ def read_npz(path: Path) -> ImportedCloud:
                             "solver_data)", f"found {', '.join(sorted(keys)) or 'nothing'}")
     try:
         arrays = {k: np.lib.format.read_array(io.BytesIO(members[k]), allow_pickle=False)
-                  for k in OWN_KEYS | ({"domain"} & keys)}
+                  for k in OWN_KEYS | ({"domain", "domain_spec"} & keys)}
+        spec = json.loads(str(arrays["domain_spec"])) if "domain_spec" in arrays else None
     except ValueError as exc:
         raise _refuse(path, "numeric arrays x, volume, fixed", str(exc).split(";")[0][:80]) from None
     return ImportedCloud(x=arrays["x"], volume=arrays["volume"], fixed=arrays["fixed"],
-                         domain=arrays.get("domain"), format="npz")
+                         domain=arrays.get("domain"), spec=spec, format="npz")
 
 
 def _pysph_fluid(path: Path, particles: dict) -> tuple[str, dict]:

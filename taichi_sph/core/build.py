@@ -1,0 +1,154 @@
+"""A scene's host cloud (docs/domains.md): generated in any domain, or read from any cloud file. NumPy only.
+
+Box domains (the list form ``[[lo...], [hi...]]``, ``{box: ...}`` or none) go through
+:func:`~taichi_sph.core.layouts.make_cloud` unchanged. Any other domain: exactly ``n`` interior
+nodes (halton, random; the lattice count for cartesian, jittered), fixed layers on the level sets
+(k - 1/2) dx outside the boundary, V = |Omega| / n. A file (:func:`~taichi_sph.core.readers.read_cloud`)
+keeps its volumes and fixed flags; missing volumes are |Omega| / N (the domain given, else the
+bounding box), and with a domain and ``boundary_layers`` fixed layers are added around it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from taichi_sph.core.domains import Box, Domain, boundary_layers, domain_from_spec, fill
+from taichi_sph.core.layouts import CloudArrays, auto_layers, lattice, make_cloud, spatial_order
+from taichi_sph.errors import CloudError
+
+DEFAULT_N = 2500
+
+
+def scene_domain(spec, dim: int, grid: bool = True) -> Domain | None:
+    """The region of a ``cloud.domain`` mapping, or None for a box (list form, ``{box: ...}`` or no domain)."""
+    if spec is None or isinstance(spec, (list, tuple)):
+        return None
+    region = domain_from_spec(spec, dim, grid=grid)
+    return None if isinstance(region, Box) else region
+
+
+def domain_box(spec, dim: int) -> np.ndarray:
+    """The box (2, d) of a ``cloud.domain``: itself for the list form, the bounding box of a mapping."""
+    if spec is None:
+        return np.array([np.zeros(dim), np.ones(dim)])
+    if isinstance(spec, (list, tuple)):
+        return np.asarray(spec, float).reshape(2, dim)
+    return domain_from_spec(spec, dim, grid=False).bounds()
+
+
+def _layers(cfg, dx: float, kernel, gradients: list) -> int:
+    from taichi_sph.core.kernels import SUPPORT
+
+    if cfg.boundary_layers != "auto":
+        return int(cfg.boundary_layers)
+    h = kernel.h if kernel.h is not None else kernel.h_factor * dx
+    return auto_layers(SUPPORT[kernel.name], h, dx, gradients)
+
+
+def domain_cloud(region: Domain, cfg, n: int, kernel, gradients: list, seed: int) -> CloudArrays:
+    """Interior nodes filling ``region`` and fixed layers that follow its boundary; V = |Omega| / n_interior."""
+    rng = np.random.default_rng(seed)
+    interior, spacing = fill(region, cfg.layout, n, rng, scramble=cfg.scramble, seed=seed, jitter=cfg.jitter)
+    measure = region.measure()
+    dx = (measure / len(interior)) ** (1.0 / region.dim)
+    layers = _layers(cfg, dx, kernel, gradients)
+    boundary = boundary_layers(region, spacing, layers) if layers > 0 else np.zeros((0, region.dim))
+    return _assemble(interior, boundary, measure / len(interior), region, cfg.layout,
+                     {"layers": layers, "n_requested": n, "domain": region.describe()})
+
+
+def _assemble(interior, boundary, volume: float, region, layout: str, meta: dict, fixed_interior=None,
+              volumes=None) -> CloudArrays:
+    x = np.concatenate([interior, boundary])
+    fixed = np.concatenate([np.zeros(len(interior), bool) if fixed_interior is None else fixed_interior,
+                            np.ones(len(boundary), bool)])
+    vol = np.full(len(x), volume) if volumes is None else np.concatenate([volumes, np.full(len(boundary), volume)])
+    b = region.bounds() if region is not None else np.array([x.min(axis=0), x.max(axis=0)])
+    order = spatial_order(x, volume ** (1.0 / x.shape[1]))
+    return CloudArrays(x=x[order], volume=vol[order], fixed=fixed[order], domain=b, layout=layout, meta=meta,
+                       region=region if not isinstance(region, Box) else None)
+
+
+def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
+    """A cloud file of any format; volumes, fixed flags and layers completed as the module docstring says."""
+    from taichi_sph.core.readers import read_cloud
+
+    c = read_cloud(cfg.path, dim)
+    notes = list(c.notes)
+    n, d = c.x.shape
+    region = domain_from_spec(cfg.domain, d) if cfg.domain is not None else None
+    if region is None and c.spec is not None:
+        region = domain_from_spec(c.spec, d, where=f"{cfg.path}: domain_spec")
+    if region is None and c.domain is not None:
+        region = Box(c.domain[0], c.domain[1])
+    fixed = np.zeros(n, bool) if c.fixed is None else c.fixed
+    if c.fixed is None:
+        notes.append("no fixed flags in the file: every node moves")
+    n_moving = int(np.count_nonzero(~fixed))
+    if c.volume is None:
+        if region is not None:
+            measure, what = region.measure(), "|Omega|"
+        else:
+            measure, what = float(np.prod(c.x.max(axis=0) - c.x.min(axis=0))), "|bounding box|"
+        if not measure > 0 or n_moving == 0:
+            raise CloudError(f"cloud.path: {cfg.path}: cannot give the nodes volumes ({what} = {measure:g}, "
+                             f"{n_moving} moving nodes)")
+        volume = np.full(n, measure / n_moving)
+        notes.append(f"no volumes in the file: V = {what} / N = {measure / n_moving:.4g}")
+    else:
+        volume = np.asarray(c.volume, float)
+    meta = {"path": str(cfg.path), "format": c.format, "notes": notes}
+    add = "boundary_layers" in cfg.model_fields_set and cfg.domain is not None
+    if not add:
+        if region is not None:
+            b = region.bounds()
+        elif c.format == "npz":   # this package's own file without a domain: the unit box, as it always was
+            b = np.array([np.zeros(d), np.ones(d)])
+        else:
+            b = np.array([c.x.min(axis=0), c.x.max(axis=0)])
+        if c.domain is not None and (region is None or isinstance(region, Box)):
+            b = c.domain
+        meta["layers"] = None
+        return CloudArrays(x=c.x, volume=volume, fixed=fixed, domain=b, layout="file", meta=meta,
+                           region=region if not isinstance(region, Box) else None)
+    mean_v = float(np.mean(volume[~fixed])) if n_moving else float(np.mean(volume))
+    dx = mean_v ** (1.0 / d)
+    layers = _layers(cfg, dx, kernel, gradients)
+    boundary = boundary_layers(region, dx, layers) if layers > 0 else np.zeros((0, d))
+    meta.update(layers=layers, domain=region.describe())
+    notes.append(f"{len(boundary)} fixed nodes in {layers} layers added around {cfg.domain}"[:200])
+    return _assemble(c.x, boundary, mean_v, region, "file", meta, fixed_interior=fixed, volumes=volume)
+
+
+def build_cloud(cfg, dim: int, kernel, gradients: list, seed: int) -> CloudArrays:
+    """The host cloud of a scene's ``cloud`` section; auto layers cover the support of every gradient used."""
+    if cfg.layout == "file":
+        return file_cloud(cfg, dim, kernel, gradients)
+    n = cfg.n if cfg.n is not None else DEFAULT_N
+    region = scene_domain(cfg.domain, dim)
+    if region is not None:
+        return domain_cloud(region, cfg, n, kernel, gradients, seed)
+    domain = domain_box(cfg.domain, dim)
+    layers = cfg.boundary_layers
+    if layers == "auto":
+        from taichi_sph.core.kernels import SUPPORT
+
+        m, dxa = lattice(domain, n)
+        n_int = int(np.prod(m)) if cfg.layout == "cartesian" else n
+        dx = float((np.prod(domain[1] - domain[0]) / n_int) ** (1.0 / dim))
+        h = kernel.h if kernel.h is not None else kernel.h_factor * dx
+        layers = auto_layers(SUPPORT[kernel.name], h, float(dxa.max()), gradients)
+    return make_cloud(cfg.layout, dim, n, domain, layers=int(layers), seed=seed, scramble=cfg.scramble,
+                      jitter=cfg.jitter)
+
+
+def refuse_without_walls(arrays: CloudArrays, stages: list) -> None:
+    """A cloud without fixed nodes has no Dirichlet values and nothing that completes the supports: only the
+    Stokes diagnosis (and advection) can run on it."""
+    need = [s for s in ("relax", "diffusion") if s in stages]
+    if need and not arrays.fixed.any():
+        raise CloudError(f"cloud: no fixed nodes (the file has no 'fixed' flags and no layers were added), so "
+                         f"{' and '.join(need)} cannot run: their supports near the edge are incomplete and "
+                         "diffusion has no Dirichlet values. Give the file a 'fixed' column, or cloud.domain and "
+                         "cloud.boundary_layers to add layers around it; the stokes stage (or taichi-sph diagnose) "
+                         "runs without them")
