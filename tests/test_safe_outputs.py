@@ -242,14 +242,17 @@ def test_resume_recomputes_a_run_whose_scene_changed_and_says_so(tmp_path, monke
         return orig(ctx, cfg)
 
     monkeypatch.setattr(stokes, "run", fail_second)
-    data = dict(SCENE, name="sw", sweep={"kernel.h_factor": [1.2, 1.3]})
+    data = dict(SCENE, name="sw", sweep={"kernel.h_factor": [1.2, 1.3, 1.4]})
     scene = write_scene(tmp_path, data)
     out = tmp_path / "out"
     assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 1
     staging = tmp_path / "out.staging"
-    assert [r["status"] for r in json.loads((staging / "metrics.json").read_text())["runs"]] == ["ok", "failed"]
-    # cloud.n edited (not swept): the finished run 0 is recomputed, and report.md says why
-    write_scene(tmp_path, dict(data, cloud=dict(SCENE["cloud"], n=120)))
+    runs = json.loads((staging / "metrics.json").read_text())["runs"]
+    assert [r["status"] for r in runs] == ["ok", "failed", "ok"]
+    (staging / "runs" / "000" / "old.png").write_bytes(b"an image of the other scene")
+    # cloud.n edited (not swept) and one value fewer: the finished run 0 is recomputed (report.md says why),
+    # nothing of the other scene's runs is left
+    write_scene(tmp_path, dict(data, cloud=dict(SCENE["cloud"], n=120), sweep={"kernel.h_factor": [1.2, 1.3]}))
     calls.clear()
     failing[0] = False
     assert main(["run", str(scene), "--out", str(out), "--quiet", "--resume"]) == 0
@@ -259,6 +262,8 @@ def test_resume_recomputes_a_run_whose_scene_changed_and_says_so(tmp_path, monke
     assert "its scene differs" in m["resume"]["recomputed"][0]["reason"]
     assert all(r["cloud"]["n_interior"] == 120 for r in m["runs"])   # no run of the other scene mixed in
     assert "recomputed because" in (out / "report.md").read_text()
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["000", "001"]
+    assert not (out / "runs" / "000" / "old.png").exists()
 
 
 def test_help_says_what_resume_does(capsys):

@@ -23,7 +23,7 @@ MARKER = ".taichi_sph-run"
 LOCK_HEADER = "taichi_sph lock"
 RUN_FILES = {"metrics.json", "report.md", "fields.npz", "cloud.vtu", "relaxed_cloud.npz", "advect.gif",
              "diffusion_convergence.csv", MARKER}   # what a run writes at the top of its folder (and *.png)
-IMAGE_DIRS = {"plots", "frames"}                    # folders of images a run writes
+OUTPUT_DIRS = {"plots": ".png", "frames": ".png", "checkpoint": ".npz"}   # folders a run writes: file suffix
 FORCE_HINT = "choose another --out (or name:), move it away yourself, or pass --force to replace it"
 
 
@@ -49,8 +49,8 @@ def _is_output(entry: Path, nested: bool) -> bool:
     if entry.is_symlink():
         return False
     if entry.is_dir():
-        if entry.name in IMAGE_DIRS:
-            return all(p.is_file() and not p.is_symlink() and (p.suffix == ".png" or _is_tmp(p.name))
+        if entry.name in OUTPUT_DIRS:
+            return all(p.is_file() and not p.is_symlink() and (p.suffix == OUTPUT_DIRS[entry.name] or _is_tmp(p.name))
                        for p in entry.iterdir())
         if entry.name == "runs" and not nested:   # a sweep's runs (an interrupted one may lack its metrics.json)
             return all(p.is_dir() and not p.is_symlink() and _only_outputs(p, True) for p in entry.iterdir())

@@ -19,7 +19,7 @@ import numpy as np
 
 from taichi_sph.errors import SceneError
 from taichi_sph.studies.fits import fit_power_law
-from taichi_sph.app import console
+from taichi_sph.app import console, ownership
 from taichi_sph.app.executors import map_tasks, plan
 from taichi_sph.app.output import describe_failure, write_failure, write_json
 from taichi_sph.app.report import write_report
@@ -212,7 +212,13 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
                 resumed["reused"].append(index)
                 continue
             resumed["recomputed"].append({"index": index, "params": params, "reason": why})
+        if resume and task.run_dir.exists():   # no file of another scene's run may stay beside the new one
+            ownership.remove(task.run_dir, ownership.protected_paths())
         tasks.append(task)
+    if resume and (folder / "runs").is_dir():   # runs of a sweep that had more combinations
+        for stale in sorted(set((folder / "runs").iterdir()) - {t.run_dir for t in tasks} -
+                            {folder / "runs" / f"{i:03d}" for i in done_runs}):
+            ownership.remove(stale, ownership.protected_paths())
     ex = executor_plan(scene, len(tasks), scheduler)
     if ex.executor != "serial":
         console.log(scene.name, f"{len(tasks)} runs on {ex.executor}: {ex.reason}", quiet)
