@@ -22,6 +22,7 @@ from taichi_sph.core.kernels import spec
 from taichi_sph.core.layouts import CloudArrays, CloudError
 
 MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per node (expected) than this
+SDF_CELL = 0.25                   # cell of the device signed-distance grid of a non-box domain, in dx
 
 
 @ti.data_oriented
@@ -67,6 +68,17 @@ class Cloud:
         self._max_neighbours = 0
         self.lonely = 0
         self.version = 0   # bumped on every rebuild: operators cache per-configuration data on it
+        self._sdf = None
+
+    @property
+    def sdf(self):
+        """The non-box domain's signed distances on the device (:class:`~taichi_sph.core.sdf.SdfGrid`, cells of
+        SDF_CELL dx, sampled on first use), or None for a box: relaxation and advection keep nodes inside with it."""
+        if self._sdf is None and self.arrays.region is not None:
+            from taichi_sph.core.sdf import SdfGrid
+
+            self._sdf = SdfGrid.sample(self.arrays.region, SDF_CELL * self.dx)
+        return self._sdf
 
     def _initial_capacity(self) -> int:
         ball = math.pi * self.radius**2 if self.dim == 2 else 4.0 / 3.0 * math.pi * self.radius**3
@@ -152,4 +164,4 @@ class Cloud:
         """The cloud as it is now (current positions) on the host."""
         a = self.arrays
         return CloudArrays(x=self.positions(), volume=a.volume.copy(), fixed=a.fixed.copy(), domain=a.domain.copy(),
-                           layout=a.layout, meta=dict(a.meta))
+                           layout=a.layout, meta=dict(a.meta), region=a.region)

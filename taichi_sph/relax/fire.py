@@ -108,6 +108,8 @@ class Fire:
         vnew2 = vv + 2.0 * dt * power + dt * dt * ff
         ratio = math.sqrt(max(vnew2, 0.0) / ff) if ff > 0 else 0.0
         d2 = _fire_step(c.x, p.v, p.g, c.fixed, p.box, p.nl.x_build, dt, self.mix, ratio, back, self.cap, c.dim)
+        if c.sdf is not None:
+            d2 = p.keep_inside()[0]
         self.dt_prev = dt
         p.ensure_list(d2)
         self.red = red = p.evaluate()

@@ -14,11 +14,13 @@ import taichi as ti
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.device import copy, copy_moving, norm_stats, power_iteration, random_unit
 from taichi_sph.core.kernels import w
+from taichi_sph.core.sdf import phi_and_normal
 from taichi_sph.errors import RunError
 from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, gradient_id, table_b_matrices, \
     table_dual_gradient, table_functional
 from taichi_sph.relax.skin import SkinList
 
+WALL_MARGIN = 0.01       # non-box domains: moving nodes are kept at phi <= -WALL_MARGIN dx
 SKIN = 0.3              # default neighbour-list skin, in dx (CPU time at N = 1e4: 0.3 <= 0.6 < 1.0 << 0, docs/relax.md)
 
 
@@ -70,11 +72,37 @@ def _functional_change(x_old: ti.types.ndarray(), x: ti.types.ndarray(), volume:
     return total
 
 
+@ti.kernel
+def _keep_inside(x: ti.types.ndarray(), x_old: ti.types.ndarray(), g: ti.types.ndarray(), v: ti.types.ndarray(),
+                 volume: ti.types.ndarray(), fixed: ti.types.ndarray(), x_build: ti.types.ndarray(),
+                 values: ti.types.ndarray(), origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float,
+                 margin: float, out: ti.types.ndarray(), dim: ti.template()):
+    """The box clamp's analogue for a signed-distance domain: a moving node beyond phi = -margin goes back along
+    grad phi, and loses the outward part of its velocity; out = [max |x - x_build|^2, sum V_k g_k.(x_k - x_old_k)]."""
+    d2 = 0.0
+    lin = 0.0
+    for i in range(x.shape[0]):
+        if fixed[i] == 0:
+            p = x[i]
+            for _ in range(3):                                   # Newton on phi(p) = -margin along the normal
+                phi, nrm = phi_and_normal(p, values, origin, dims, inv_cell, dim)
+                if phi > -margin:
+                    p -= (phi + margin) * nrm
+                    vn = v[i].dot(nrm)
+                    if vn > 0:
+                        v[i] -= vn * nrm
+            x[i] = p
+            lin += volume[i] * g[i].dot(p - x_old[i])
+            ti.atomic_max(d2, (p - x_build[i]).norm_sqr())
+    out[0], out[1] = d2, lin
+
+
 class RelaxProblem:
     """Device buffers and evaluation of grad*1 for one relaxation of ``cloud`` (skin in length units).
 
     ``g`` holds grad*1 at ``cloud.x``; ``g_alt`` a trial point's; ``v`` FIRE's velocity; ``x_old`` the
-    point before the last step; ``box`` the domain [lo, hi] onto which moving nodes are clamped.
+    point before the last step; ``box`` the domain [lo, hi] onto which moving nodes are clamped (a non-box
+    domain: its bounding box, then :meth:`keep_inside` projects along the signed distance's gradient).
     """
 
     def __init__(self, cloud: Cloud, gradient: str, skin: float):
@@ -102,6 +130,14 @@ class RelaxProblem:
         self.evaluations = 0
         self.functionals = 0
         self.n_moving = int(cloud.arrays.n_interior)
+
+    def keep_inside(self) -> tuple[float, float]:
+        """Non-box domains: project the moving nodes inside (:func:`_keep_inside`); returns its two reductions."""
+        c, s = self.cloud, self.cloud.sdf
+        _keep_inside(c.x, self.x_old, self.g, self.v, c.volume, c.fixed, self.nl.x_build, s.values, s.origin, s.dims,
+                     1.0 / s.cell, WALL_MARGIN * c.dx, self.scalars, c.dim)
+        d2, lin = self.scalars.to_numpy()[:2].astype(np.float64)
+        return float(d2), float(lin)
 
     def ensure_list(self, d2: float) -> None:
         """Rebuild the neighbour list if some node moved more than skin/2 since its build."""
