@@ -67,19 +67,24 @@ def compute_fits(fits: list[FitConfig], runs: list[dict]) -> list[dict]:
     return out
 
 
+OTHER_SCENE = ("its scene differs", "it was written without a scene hash")   # reasons whose folder is emptied
+
+
 def _reusable(done: Path, sub: Scene, info: dict) -> tuple[dict | None, str | None]:
     """A finished run's metrics if its whole resolved scene has this run's hash, else (None, why not)."""
     try:
         old = json.loads(done.read_text())
     except (OSError, ValueError, UnicodeDecodeError):
         return None, "its metrics.json cannot be read"
-    if not isinstance(old, dict) or old.get("status") != "ok":
-        return None, "it had not finished"
+    if not isinstance(old, dict):
+        return None, "its metrics.json cannot be read"
     want = scene_hash(sub, info["arch"], info["precision"])
     if old.get("scene_hash") is None:
-        return None, "it was written without a scene hash"
+        return None, OTHER_SCENE[1]
     if old["scene_hash"] != want:
-        return None, f"its scene differs (hash {old['scene_hash']}, this scene {want})"
+        return None, f"{OTHER_SCENE[0]} (hash {old['scene_hash']}, this scene {want})"
+    if old.get("status") != "ok":   # same scene: its folder (a checkpoint) is kept for the new attempt
+        return None, "it had not finished"
     return old, None
 
 
@@ -212,8 +217,8 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
                 resumed["reused"].append(index)
                 continue
             resumed["recomputed"].append({"index": index, "params": params, "reason": why})
-        if resume and task.run_dir.exists():   # no file of another scene's run may stay beside the new one
-            ownership.remove(task.run_dir, ownership.protected_paths())
+            if why.startswith(OTHER_SCENE):   # no file of another scene's run may stay beside the new one
+                ownership.remove(task.run_dir, ownership.protected_paths())
         tasks.append(task)
     if resume and (folder / "runs").is_dir():   # runs of a sweep that had more combinations
         for stale in sorted(set((folder / "runs").iterdir()) - {t.run_dir for t in tasks} -
