@@ -74,6 +74,14 @@ class Descent:
         self._rejects_in_row = 0
         self._rises = 0
 
+    def state_dict(self) -> dict:
+        return {"alpha": self.alpha, "rejected": self.rejected, "rejects_in_row": self._rejects_in_row,
+                "rises": self._rises}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.alpha, self.rejected = float(d["alpha"]), int(d["rejected"])
+        self._rejects_in_row, self._rises = int(d["rejects_in_row"]), int(d["rises"])
+
     def step(self, it: int, stats: dict) -> Step:
         p, c = self.p, self.p.cloud
         has_v = p.has_functional

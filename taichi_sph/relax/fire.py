@@ -85,6 +85,15 @@ class Fire:
         self.start_value = self.dt / h     # history row 0
         self.rejected = 0
 
+    def state_dict(self) -> dict:
+        return {"dt": self.dt, "dt_prev": self.dt_prev, "mix": self.mix, "n_pos": self.n_pos,
+                "red": [float(v) for v in self.red], "rejected": self.rejected}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.dt, self.dt_prev, self.mix = float(d["dt"]), float(d["dt_prev"]), float(d["mix"])
+        self.n_pos, self.rejected = int(d["n_pos"]), int(d["rejected"])
+        self.red = np.asarray(d["red"], dtype=np.float64)
+
     def step(self, it: int, stats: dict) -> Step:
         p, c, red = self.p, self.p.cloud, self.red
         power = -red[3]

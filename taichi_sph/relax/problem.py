@@ -131,6 +131,25 @@ class RelaxProblem:
         self.functionals = 0
         self.n_moving = int(cloud.arrays.n_interior)
 
+    def state_dict(self) -> dict:
+        """Positions, the skin list's build positions, grad*1, FIRE's velocities and the counters (a checkpoint)."""
+        c, nl = self.cloud, self.nl
+        return {"arrays": {"x": c.x.to_numpy(), "x_build": nl.x_build.to_numpy(), "g": self.g.to_numpy(),
+                           "v": self.v.to_numpy()},
+                "meta": {"evaluations": self.evaluations, "functionals": self.functionals, "builds": nl.builds,
+                         "build_time": nl.time}}
+
+    def load_state_dict(self, d: dict) -> None:
+        """Back to a saved state: the skin list is rebuilt at its saved build positions (same pairs, same order)."""
+        c, nl, a, m = self.cloud, self.nl, d["arrays"], d["meta"]
+        c.x.from_numpy(a["x_build"])
+        nl.build()
+        c.x.from_numpy(a["x"])
+        self.g.from_numpy(a["g"])
+        self.v.from_numpy(a["v"])
+        self.evaluations, self.functionals = int(m["evaluations"]), int(m["functionals"])
+        nl.builds, nl.time = int(m["builds"]), float(m["build_time"])
+
     def keep_inside(self) -> tuple[float, float]:
         """Non-box domains: project the moving nodes inside (:func:`_keep_inside`); returns its two reductions."""
         c, s = self.cloud, self.cloud.sdf

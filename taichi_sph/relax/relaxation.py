@@ -60,7 +60,8 @@ class RelaxResult:
 
 def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
                 progress: Optional[Callable[[int, dict], None]] = None, stiffness_iterations: int = 20,
-                track_functional: bool = True, time_limit: Optional[float] = None) -> RelaxResult:
+                track_functional: bool = True, time_limit: Optional[float] = None,
+                checkpoint: Optional[Callable] = None, resume: Optional[dict] = None) -> RelaxResult:
     """Move the moving nodes of ``cloud`` until norm(|grad*_i 1|) <= config.threshold (section 2.6).
 
     Updates ``cloud.x`` in place (fixed nodes untouched) and rebuilds the cloud's neighbour list at the end.
@@ -68,7 +69,9 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     ``progress(iteration, stats)``: called every ``history_every`` iterations and at the end with the
     {mean, rms, max} of |grad*1|. ``track_functional``: record V (eq. 19, an extra evaluation per history row)
     for class/r0; False leaves None in the history (benchmarks). ``time_limit``: seconds after which the run
-    stops with converged False (checked once per iteration).
+    stops with converged False (checked once per iteration). ``checkpoint(it, it, state)`` after each
+    iteration, ``state()`` giving everything the loop needs to go on; ``resume``: such a state, the loop
+    continues from it exactly (the skin list rebuilt at its saved build positions).
     """
     if config.threshold is None:
         raise ValueError("relax.threshold: expected a finite number >= 0, got None "
@@ -90,9 +93,24 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
             fval = problem.functional() if problem.has_functional and track_functional else None
             history.append([it, stats["mean"], stats["rms"], stats["max"], fval, step_value])
 
+    def state() -> dict:
+        st = problem.state_dict()
+        st["meta"].update(it=it, stats=stats, initial=initial, history=history, method=method.state_dict(),
+                          best=rule.best, best_at=rule.best_at)
+        return st
+
     it, reason = 0, ""
-    converged = rule.converged(stats)
-    record(0, stats, method.start_value, force=True)
+    if resume is None:
+        converged = rule.converged(stats)
+        record(0, stats, method.start_value, force=True)
+    else:
+        m = resume["meta"]
+        problem.load_state_dict(resume)
+        method.load_state_dict(m["method"])
+        rule.best, rule.best_at = dict(m["best"]), int(m["best_at"])
+        it, stats, initial = int(m["it"]), dict(m["stats"]), dict(m["initial"])
+        history[:] = [list(row) for row in m["history"]]
+        converged = rule.converged(stats)
     while not converged and it < config.max_iterations:
         step = method.step(it, stats)
         if step.stalled:
@@ -106,6 +124,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         reason = "" if converged else rule.reason(it, stats)
         if reason:
             break
+        if checkpoint is not None and not converged and it < config.max_iterations:
+            checkpoint(it, it, state)
     record(it, stats, history[-1][5], force=True)
     if progress is not None:
         progress(it, stats)

@@ -22,7 +22,7 @@ from taichi_sph.errors import RunError
 CLOUD_FILE = "relaxed_cloud.npz"
 CACHE_VERSION = 2   # bump when the algorithm changes what a cached cloud would be
 # settings that do not change the relaxed cloud (left out of the cache key)
-_NOT_IN_KEY = ("history_every", "cache", "cache_dir")
+_NOT_IN_KEY = ("history_every", "cache", "cache_dir", "checkpoint_every")
 
 
 def cache_key(scene, cfg) -> str:
@@ -123,9 +123,14 @@ def run(ctx, cfg) -> dict:
         metrics = dict(metrics, cached=True, cache_file=str(cpath))
         history = metrics.get("history", [])
     else:
+        from taichi_sph.app.checkpoint import Checkpoints
+
+        ck = Checkpoints(ctx.folder, "relax", cfg.checkpoint_every, ctx.metrics.get("scene_hash"), ctx.log)
+        saved = ck.load()
         cpu0 = time.process_time()
-        with _progress(ctx, cfg) as report:
-            result = relax_cloud(cloud, ops, cfg, progress=report)
+        with _progress(ctx, cfg) as report, ck.guard():
+            result = relax_cloud(cloud, ops, cfg, progress=report, checkpoint=ck, resume=saved)
+        ck.clear()
         cpu = time.process_time() - cpu0
         ctx.log(f"relax: {result.message} ({result.gradient_evaluations} evaluations, {result.wall_time:.2f} s)")
         arrays = cloud.to_arrays()
@@ -142,6 +147,8 @@ def run(ctx, cfg) -> dict:
             "wall_time": result.wall_time, "cpu_time": cpu, "rebuild_time": result.rebuild_time,
             "history": history, "cached": False,
         }
+        if cfg.checkpoint_every is not None or ck.resumed is not None:
+            metrics["checkpoints"] = ck.summary()
         if cpath is not None:
             cpath.parent.mkdir(parents=True, exist_ok=True)
             arrays.save(cpath)
