@@ -2,8 +2,9 @@
 
 A stage's loop calls a :class:`Checkpoints` after each step with the step's time (advect) or iteration
 (relax) and a function giving the loop's whole state; every ``checkpoint_every`` it is written,
-atomically, to ``<staging>/checkpoint/<stage>.npz`` (arrays, and the scalars as JSON). ``--resume``
-keeps the staging folder, and the stage continues from the file when its scene hash matches. Inside
+atomically, to ``<staging>/checkpoint/<stage>.npz`` (arrays, and the scalars as JSON). ```--resume``
+keeps the staging folder, and the stage continues from the file when its scene hash matches (a finished
+relaxation keeps its end state until the whole run has finished: the runner calls :func:`clear_all`). Inside
 :meth:`Checkpoints.guard` a SIGTERM or SIGINT only raises a flag: the loop writes a checkpoint at the
 end of the step it is in and then the signal's own handler runs (the runner's exit 143 / 130).
 """
@@ -74,10 +75,11 @@ class Checkpoints:
             fh.flush()
             os.fsync(fh.fileno())
 
-    def __call__(self, at: float, step: int, state: Callable[[], dict]) -> None:
-        """After a step: save if one is due or a signal came, then let a deferred signal act."""
+    def __call__(self, at: float, step: int, state: Callable[[], dict], force: bool = False) -> None:
+        """After a step: save if one is due (or ``force``, with checkpoints on) or a signal came, then let a deferred
+        signal act."""
         eps = 1e-9 * max(abs(self.every or 1.0), 1.0)
-        if self._pending is not None or at >= self.next_at - eps:
+        if (force and self.every is not None) or self._pending is not None or at >= self.next_at - eps:
             self.save(at, step, state())
         if self._pending is not None:
             self._deliver()
@@ -122,3 +124,10 @@ class Checkpoints:
             handler(signum, None)
         elif handler != signal.SIG_IGN:
             raise KeyboardInterrupt("SIGTERM" if signum == signal.SIGTERM else "Ctrl-C")
+
+
+def clear_all(folder: Path) -> None:
+    """A run that finished keeps no checkpoints (they are not results)."""
+    import shutil
+
+    shutil.rmtree(Path(folder) / "checkpoint", ignore_errors=True)

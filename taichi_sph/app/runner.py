@@ -15,6 +15,7 @@ import numpy as np
 from taichi_sph import __version__
 from taichi_sph.errors import RunError, SceneError
 from taichi_sph.app import budget, console, ownership
+from taichi_sph.app.checkpoint import clear_all
 from taichi_sph.app.output import RunFolder, describe_failure, write_failure, write_json
 from taichi_sph.app.report import write_report
 from taichi_sph.app.scene import Scene, scene_hash
@@ -119,6 +120,7 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
             from taichi_sph.app.output import write_vtk
 
             write_vtk(folder, ctx.cloud.positions(), ctx.cloud.arrays.fixed, ctx.cloud.arrays.volume)
+        clear_all(folder)   # checkpoints (taichi_sph.app.checkpoint) are not results
         metrics["timings"]["total"] = time.perf_counter() - t_total
         metrics["status"] = "ok"
         return metrics

@@ -69,9 +69,9 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     ``progress(iteration, stats)``: called every ``history_every`` iterations and at the end with the
     {mean, rms, max} of |grad*1|. ``track_functional``: record V (eq. 19, an extra evaluation per history row)
     for class/r0; False leaves None in the history (benchmarks). ``time_limit``: seconds after which the run
-    stops with converged False (checked once per iteration). ``checkpoint(it, it, state)`` after each
-    iteration, ``state()`` giving everything the loop needs to go on; ``resume``: such a state, the loop
-    continues from it exactly (the skin list rebuilt at its saved build positions).
+    stops with converged False (checked once per iteration). ``checkpoint(it, it, state, force=False)`` after
+    each iteration (and forced at the end), ``state()`` giving everything the loop needs to go on; ``resume``:
+    such a state, the loop continues from it exactly (the skin list rebuilt at its saved build positions).
     """
     if config.threshold is None:
         raise ValueError("relax.threshold: expected a finite number >= 0, got None "
@@ -96,10 +96,10 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     def state() -> dict:
         st = problem.state_dict()
         st["meta"].update(it=it, stats=stats, initial=initial, history=history, method=method.state_dict(),
-                          best=rule.best, best_at=rule.best_at)
+                          best=rule.best, best_at=rule.best_at, finished=finished, reason=reason)
         return st
 
-    it, reason = 0, ""
+    it, reason, finished = 0, "", False
     if resume is None:
         converged = rule.converged(stats)
         record(0, stats, method.start_value, force=True)
@@ -111,7 +111,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         it, stats, initial = int(m["it"]), dict(m["stats"]), dict(m["initial"])
         history[:] = [list(row) for row in m["history"]]
         converged = rule.converged(stats)
-    while not converged and it < config.max_iterations:
+        finished, reason = bool(m["finished"]), str(m["reason"])
+    while not finished and not converged and it < config.max_iterations:
         step = method.step(it, stats)
         if step.stalled:
             reason = f"stagnated at iteration {it}: {step.stalled}; {rule.where(stats)}"
@@ -127,6 +128,9 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         if checkpoint is not None and not converged and it < config.max_iterations:
             checkpoint(it, it, state)
     record(it, stats, history[-1][5], force=True)
+    if checkpoint is not None and not finished:   # the end state: a resumed run need not relax again
+        finished = True
+        checkpoint(it, it, state, force=True)
     if progress is not None:
         progress(it, stats)
     try:

@@ -130,7 +130,6 @@ def run(ctx, cfg) -> dict:
         cpu0 = time.process_time()
         with _progress(ctx, cfg) as report, ck.guard():
             result = relax_cloud(cloud, ops, cfg, progress=report, checkpoint=ck, resume=saved)
-        ck.clear()
         cpu = time.process_time() - cpu0
         ctx.log(f"relax: {result.message} ({result.gradient_evaluations} evaluations, {result.wall_time:.2f} s)")
         arrays = cloud.to_arrays()
