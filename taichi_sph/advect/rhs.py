@@ -13,18 +13,56 @@ import taichi as ti
 
 from taichi_sph.advect import velocity as vel
 from taichi_sph.config import AdvectConfig
+from taichi_sph.core.sdf import phi_and_normal
 from taichi_sph.errors import CloudError, RunError
 
 
 @ti.func
-def f_node(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template(), use_g: ti.template()):
+def box_wall(xi, f, p: ti.template()):
+    """A node outside the domain box (p[N_PARAMS:] = lo, hi) keeps only the components of f that point back in."""
+    for a in ti.static(range(xi.n)):
+        if xi[a] < p[vel.N_PARAMS + a]:
+            f[a] = ti.max(f[a], 0.0)
+        elif xi[a] > p[vel.N_PARAMS + xi.n + a]:
+            f[a] = ti.min(f[a], 0.0)
+    return f
+
+
+def sdf_wall(grid, real, np_real):
+    """The wall rule of a signed-distance domain: :func:`box_wall` on its bounding box, and a node outside
+    (phi > 0) keeps no component of f along the outward normal grad phi (the grid is copied into fields that
+    the returned ``@ti.func`` reads)."""
+    values = ti.field(real, shape=grid.shape)
+    values.from_numpy(grid.values.to_numpy())
+    origin = ti.field(real, shape=grid.dim)
+    origin.from_numpy(grid.lo.astype(np_real))
+    dims = ti.field(ti.i32, shape=grid.dim)
+    dims.from_numpy(np.asarray(grid.shape, np.int32))
+    inv_cell, dim = 1.0 / grid.cell, grid.dim
+
+    @ti.func
+    def wall(xi, f, p: ti.template()):
+        f = box_wall(xi, f, p)
+        phi, nrm = phi_and_normal(xi, values, origin, dims, inv_cell, dim)
+        if phi > 0:
+            fn = f.dot(nrm)
+            if fn > 0:
+                f -= fn * nrm
+        return f
+
+    return wall
+
+
+@ti.func
+def f_node(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template(), use_g: ti.template(),
+           wall: ti.template()):
     """f_i = sign v(x_i, t) - gamma grad*_i 1 for a moving node (eq. 23-24), 0 for a fixed one.
 
-    Walls (the domain box, p[N_PARAMS:] = lo, hi): v is evaluated at x_i clamped to the box, and a node
-    outside the box keeps only the components of f that point back in. Inside the box this is eq. 23-24
-    unchanged; a node that the ALE term pushed past a wall meets the wall's velocity (zero normal
-    component) instead of the Taylor-Green mirror cell beyond it, and cannot drift out through the gaps
-    of the fixed layers.
+    Walls: v is evaluated at x_i clamped to the domain box, and ``wall`` (:func:`box_wall`, or
+    :func:`sdf_wall` for a non-box domain) removes what points out of the domain for a node outside it.
+    Inside the domain this is eq. 23-24 unchanged; a node that the ALE term pushed past a wall meets the
+    wall's velocity (zero normal component) instead of the field's continuation beyond it, and cannot drift
+    out through the gaps of the fixed layers.
     """
     pv = ti.Vector([p[a] for a in ti.static(range(vel.N_PARAMS))])
     xc = xi
@@ -33,11 +71,7 @@ def f_node(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template
     f = sign * field(xc, t, pv)
     if ti.static(use_g):
         f -= gamma * gi
-    for a in ti.static(range(xi.n)):
-        if xi[a] < p[vel.N_PARAMS + a]:
-            f[a] = ti.max(f[a], 0.0)
-        elif xi[a] > p[vel.N_PARAMS + xi.n + a]:
-            f[a] = ti.min(f[a], 0.0)
+    f = wall(xi, f, p)
     if fixed_i != 0:
         f *= 0.0
     return f
@@ -45,10 +79,11 @@ def f_node(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template
 
 @ti.kernel
 def _rhs(x: ti.types.ndarray(), fixed: ti.types.ndarray(), g: ti.types.ndarray(), out: ti.types.ndarray(),
-         t: float, sign: float, gamma: float, p: ti.types.ndarray(), field: ti.template(), use_g: ti.template()):
+         t: float, sign: float, gamma: float, p: ti.types.ndarray(), field: ti.template(), use_g: ti.template(),
+         wall: ti.template()):
     """out_i = f_i(x) (eq. 23-24)."""
     for i in range(x.shape[0]):
-        out[i] = f_node(x[i], fixed[i], g[i], t, sign, gamma, p, field, use_g)
+        out[i] = f_node(x[i], fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
 
 
 class RightHandSide:
@@ -62,14 +97,15 @@ class RightHandSide:
         self.use_g = config.gamma > 0
         self.g = ti.ndarray(ti.types.vector(cloud.dim, cloud.ti_real), shape=cloud.n)   # grad*1 at cloud.x
         dom = cloud.arrays.domain
-        params = np.concatenate([[config.velocity.amplitude], np.zeros(vel.N_PARAMS - 1), dom[0], dom[1]])
+        params = np.concatenate([[config.velocity.amplitude], vel.field_params(config.velocity, dom), dom[0], dom[1]])
         self.p = ti.ndarray(cloud.ti_real, shape=len(params))
         self.p.from_numpy(params.astype(cloud.real))
+        self.wall = box_wall if cloud.sdf is None else sdf_wall(cloud.sdf, cloud.ti_real, cloud.real)
 
     @property
     def kernel_args(self) -> tuple:
-        """(gamma, p, field, use_g): the arguments every stage kernel passes on to :func:`f_node`."""
-        return self.gamma, self.p, self.field.func, self.use_g
+        """(gamma, p, field, use_g, wall): the arguments every stage kernel passes on to :func:`f_node`."""
+        return self.gamma, self.p, self.field.func, self.use_g, self.wall
 
     def max_speed(self) -> float:
         """sup |v| of the velocity field (before the ALE term)."""

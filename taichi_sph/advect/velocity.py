@@ -1,8 +1,9 @@
 """Prescribed velocity fields v(x, t) for node advection (paper eq. 22-23), as Taichi functions.
 
 A field is a ``@ti.func`` ``f(x, t, p)`` returning a vector of the cloud's dimension, where ``p`` is a
-4-vector of parameters (``p[0]`` the amplitude U, ``p[1:]`` free for the field). Register one in a few
-lines::
+4-vector of parameters: ``p[0]`` the amplitude U, ``p[1:1+d]`` the centre (``advect.velocity.centre``,
+default the centre of the domain's box) and in 2D ``p[3]`` the radius (``advect.velocity.radius``, default
+half the box's smallest side; :func:`field_params`). Register one in a few lines::
 
     @register("shear", dims=(2,), max_speed=lambda amplitude: amplitude)
     @ti.func
@@ -12,13 +13,15 @@ lines::
 The right-hand side (``taichi_sph.advect.rhs``) multiplies v by -1 after ``reverse_at`` (the time reversal of the
 paper's figures 10-16); fields themselves need not know about it. Coordinates are physical: the
 fields below have zero normal velocity on the walls of the unit box (and of any box with integer
-corners).
+corners), except ``solid_rotation`` (tangent to every circle about the centre: a disc, an annulus) and
+``disc_stream`` (zero on the circle of the given centre and radius).
 """
 
 import math
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
 import taichi as ti
 
 PI = math.pi
@@ -61,6 +64,17 @@ def get(name: str, dim: int) -> VelocityField:
     return field
 
 
+def field_params(config, box: np.ndarray) -> np.ndarray:
+    """p[1:] of a velocity section: the centre (default the box's) and, in 2D, the radius (default half the
+    box's smallest side); ValueError naming the key for a centre of the wrong length."""
+    d = box.shape[1]
+    centre = np.asarray(config.centre if config.centre is not None else 0.5 * (box[0] + box[1]), float)
+    if centre.shape != (d,):
+        raise ValueError(f"advect.velocity.centre: expected {d} numbers, got {config.centre!r}")
+    radius = config.radius if config.radius is not None else 0.5 * float(np.min(box[1] - box[0]))
+    return np.concatenate([centre, [radius] if d == 2 else []])
+
+
 @register("taylor_green", dims=(2,), max_speed=lambda amplitude: abs(amplitude))
 @ti.func
 def taylor_green(x, t, p):
@@ -97,3 +111,26 @@ def deformation_3d(x, t, p):
 def rotation(x, t, p):
     """Rigid rotation about (0.5, 0.5) with angular speed U: v = U (-(y - 1/2), x - 1/2) (an exact-return check)."""
     return p[0] * ti.Vector([-(x[1] - 0.5), x[0] - 0.5])
+
+
+@register("solid_rotation", dims=(2,), max_speed=lambda amplitude: abs(amplitude))
+@ti.func
+def solid_rotation(x, t, p):
+    """Solid-body rotation about c = (p[1], p[2]) with speed U at the radius R = p[3]: v = U/R (-(y - c_y), x - c_x).
+
+    Tangent to every circle about c: zero normal velocity on the walls of a disc or an annulus centred there.
+    """
+    return p[0] / p[3] * ti.Vector([-(x[1] - p[2]), x[0] - p[1]])
+
+
+@register("disc_stream", dims=(2,), max_speed=lambda amplitude: 4.0 / 3.0 * abs(amplitude))
+@ti.func
+def disc_stream(x, t, p):
+    """v = (d psi/dy, -d psi/dx) of the stream function psi = U y' q^2, q = 1 - |x'|^2/R^2, x' = x - c.
+
+    Divergence-free and zero (both components) on the circle |x'| = R (c = p[1:3], R = p[3]): a dipole that
+    shears a disc; |v| <= 4U/3 inside it.
+    """
+    xx, yy, r2 = x[0] - p[1], x[1] - p[2], p[3] * p[3]
+    q = 1.0 - (xx * xx + yy * yy) / r2
+    return p[0] * q * ti.Vector([q - 4.0 * yy * yy / r2, 4.0 * xx * yy / r2])
