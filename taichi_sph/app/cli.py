@@ -43,6 +43,20 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--scheduler", default=None, metavar="ADDRESS",
                      help="for a sweep: send its runs to this dask.distributed scheduler (tcp://host:8786); "
                           "implies sweep.executor: dask (docs/studies.md)")
+    dia = sub.add_parser("diagnose", help="the Stokes default of any cloud file (.npz, .csv/.txt/.xyz, .vtu/.vtk/.ply, "
+                                          "PySPH .hdf5/.npz): table, metrics.json, map PNG, cloud.vtu")
+    dia.add_argument("file", type=Path)
+    dia.add_argument("--kernel", choices=["wendland_c2", "cubic_spline", "quintic_spline"], default="wendland_c2")
+    size = dia.add_mutually_exclusive_group()
+    size.add_argument("--h-factor", type=float, default=None, help="h = F dx, dx = (mean V)^(1/d) (default 1.2)")
+    size.add_argument("--h", type=float, default=None, help="an absolute smoothing length")
+    dia.add_argument("--gradient", default="class,r0,r1", help="comma-separated gradients (class, r0, r1)")
+    dia.add_argument("--out", type=Path, default=None, help="the run folder (default outputs/diagnose_<stem>)")
+    for flag in ("--arch", "--precision"):
+        dia.add_argument(flag, default=None, choices=["auto", "cpu", "cuda", "vulkan"] if flag == "--arch"
+                         else ["f32", "f64"])
+    dia.add_argument("--force", action="store_true", help=FORCE_HELP)
+    dia.add_argument("--quiet", action="store_true", help="no Taichi banner")
     val = sub.add_parser("validate", help="static checks of a scene (keys, cloud file, name, relax.cache_dir, memory "
                                           "and step budgets), without starting Taichi")
     val.add_argument("scene", type=Path, nargs="+")
@@ -114,11 +128,38 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "validate":
             return _validate(args.scene)
+        if args.command == "diagnose":
+            return _diagnose(args)
         return _run(args)
     except KeyboardInterrupt as exc:   # before or after the run proper (the run reports its own)
         sigterm = bool(exc.args) and exc.args[0] == "SIGTERM"
         print(f"interrupted ({'SIGTERM' if sigterm else 'Ctrl-C'})", file=sys.stderr)
         return 143 if sigterm else 130
+
+
+def _diagnose(args) -> int:
+    from taichi_sph.errors import SceneError
+
+    gradients = tuple(g.strip() for g in args.gradient.split(",") if g.strip())
+    bad = [g for g in gradients if g not in ("class", "r0", "r1")]
+    if bad or not gradients or any(v is not None and not v > 0 for v in (args.h_factor, args.h)):
+        print(f"error: --gradient expects class, r0, r1 (got {args.gradient!r}); --h and --h-factor a positive "
+              "number", file=sys.stderr)
+        return 2
+    with _stdout_to_stderr(args.quiet):
+        from taichi_sph.app import diagnose
+
+        try:
+            metrics = diagnose.run(args.file, args.out, args.kernel, args.h_factor, args.h, gradients, args.arch,
+                                   args.precision, args.force, args.quiet)
+        except SceneError as exc:
+            print(f"error: {capped(exc)}", file=sys.stderr)
+            return 2
+    for note in metrics["notes"]:
+        print(f"note: {note}")
+    print(diagnose.format_table(metrics))
+    print(f"-> {metrics['folder']}")
+    return 0
 
 
 def _run(args) -> int:

@@ -9,6 +9,7 @@ those whose neighbours within EDGE_RADIUS dx lie on one side: the mean offset to
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -86,3 +87,126 @@ def prepare(path, dim: int | None, support_radius_factor: float, h_factor: float
     else:
         near = np.zeros(n, bool)
     return Diagnosis(arrays=arrays, near_edge=near, notes=notes)
+
+
+# --------------------------------------------------------------------------------------------- the command
+
+MID_SLICE_DX = 0.5   # 3D maps show the nodes within this many dx of the slice planes
+
+
+def _stats(s: np.ndarray) -> dict:
+    if len(s) == 0:
+        return {"mean": None, "rms": None, "max": None, "n": 0}
+    return {"mean": float(s.mean()), "rms": float(np.sqrt(np.mean(s * s))), "max": float(s.max()), "n": int(len(s))}
+
+
+def _dimension(path) -> int:
+    """The file's dimension: 3 columns whose z is all zero are a 2D cloud."""
+    c = read_cloud(path)
+    return 2 if c.x.shape[1] == 2 or not np.any(c.x[:, 2]) else 3
+
+
+def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None = None, h: float | None = None,
+             gradients: tuple = ("class", "r0", "r1")) -> dict:
+    """Stokes default of every gradient over all moving nodes and over the interior (not near_edge); writes
+    folder/metrics.json, stokes_map.png (2D; slices z = mid, y = mid in 3D) and cloud.vtu. Taichi must be
+    initialised."""
+    from taichi_sph.app.output import write_json, write_vtk
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.core.kernels import SUPPORT
+    from taichi_sph.core.layouts import check_cloud
+    from taichi_sph.operators.gradients import Operators
+
+    d = prepare(path, _dimension(path), SUPPORT[kernel], h_factor, h)
+    a = d.arrays
+    check_cloud(a)
+    cloud = Cloud(a, kernel=kernel, h=h, h_factor=h_factor or 1.2)
+    cloud.rebuild()
+    ops = Operators(cloud)
+    moving = ~a.fixed
+    interior = moving & ~d.near_edge
+    result, norms = {}, {}
+    for g in gradients:
+        s = np.linalg.norm(ops.stokes_default(g), axis=1)   # SingularBError (exit 2) names a node without a B^-1
+        norms[f"stokes_{g}"] = s
+        result[g] = {"all": _stats(s[moving]), "interior": _stats(s[interior])}
+    metrics = {"name": f"diagnose {Path(path).name}", "status": "ok", "file": str(path), "format": a.meta["format"],
+               "notes": d.notes, "cloud": {"dim": cloud.dim, "n_total": cloud.n, "n_moving": int(moving.sum()),
+                                           "n_fixed": int(a.fixed.sum()), "n_near_edge": int(d.near_edge.sum()),
+                                           "dx": cloud.dx, "h": cloud.h, "kernel": kernel},
+               "stokes": result}
+    folder = Path(folder)
+    write_json(folder / "metrics.json", metrics)
+    write_vtk(folder, a.x, a.fixed, a.volume, extra=dict(norms, near_edge=d.near_edge.astype(np.int8)))
+    _plot(a, d.near_edge, norms, result, folder / "stokes_map.png", Path(path).name, cloud.dx)
+    return metrics
+
+
+def _plot(a: CloudArrays, near: np.ndarray, norms: dict, result: dict, out: Path, name: str, dx: float) -> None:
+    from taichi_sph.viz.render import plot_cloud_panels
+
+    grey = a.fixed | near
+    title = f"{name}: |grad*1| (grey x: fixed or within one support of the edge)"
+    if a.dim == 2:
+        panels = [(f"{k[7:]}: interior mean {result[k[7:]]['interior']['mean'] or 0:.3g}", v, "|grad*1|")
+                  for k, v in norms.items()]
+        plot_cloud_panels(a.x, grey, panels, out, suptitle=title)
+        return
+    import matplotlib.pyplot as plt
+
+    from taichi_sph.viz.render import draw_cloud, save_figure
+
+    mid = 0.5 * (a.x.min(axis=0) + a.x.max(axis=0))
+    fig, axes = plt.subplots(2, len(norms), figsize=(5.2 * len(norms), 9.0), squeeze=False)
+    for row, (axis, keep) in enumerate(((2, [0, 1]), (1, [0, 2]))):   # slices z = mid and y = mid
+        sl = np.abs(a.x[:, axis] - mid[axis]) <= MID_SLICE_DX * dx
+        for ax, (k, v) in zip(axes[row], norms.items()):
+            draw_cloud(ax, fig, a.x[sl][:, keep], grey[sl], v[sl], f"{k[7:]}: slice {'xyz'[axis]} = {mid[axis]:.3g}",
+                       label="|grad*1|")
+            ax.set_ylabel("xyz"[keep[1]])
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, out)
+
+
+def format_table(metrics: dict) -> str:
+    """The Stokes default per gradient as a text table (all moving nodes, and the interior apart)."""
+    rows = [f"{'gradient':<9} {'nodes':<9} {'n':>8} {'mean':>11} {'rms':>11} {'max':>11}"]
+    for g, parts in metrics["stokes"].items():
+        for which, s in parts.items():
+            vals = " ".join(f"{s[k]:>11.4g}" if s[k] is not None else f"{'-':>11}" for k in ("mean", "rms", "max"))
+            rows.append(f"{g:<9} {which:<9} {s['n']:>8} {vals}")
+    return "\n".join(rows)
+
+
+def run(path, out=None, kernel: str = "wendland_c2", h_factor: float | None = None, h: float | None = None,
+        gradients: tuple = ("class", "r0", "r1"), arch: str | None = None, precision: str | None = None,
+        force: bool = False, quiet: bool = False) -> dict:
+    """``taichi-sph diagnose``: :func:`diagnose` into a run folder (default outputs/diagnose_<stem>/), under the
+    ownership rules of ``run`` (a staging folder committed at the end; the cloud file is never replaced)."""
+    import os
+
+    from taichi_sph import runtime
+    from taichi_sph.app import ownership
+    from taichi_sph.app.output import RunFolder
+    from taichi_sph.errors import SceneError
+
+    path = Path(path)
+    if not path.is_file():
+        raise CloudError(f"diagnose: no such file {str(path)!r}")
+    dest = Path(os.path.abspath(out if out is not None else Path("outputs") / f"diagnose_{path.stem}"))
+    protected = ownership.protected_paths() + [(Path(os.path.abspath(path)), "the cloud file")]
+    with ownership.target_lock(dest):
+        folder = RunFolder(dest, protected, force=force)
+        try:
+            try:
+                runtime.init(arch=arch or "auto", precision=precision or "f64", seed=0, quiet=quiet)
+            except (RuntimeError, ValueError) as exc:
+                raise SceneError(f"--arch: {exc}") from None
+            metrics = diagnose(path, folder.path, kernel, h_factor, h, gradients)
+        except SceneError:
+            folder.discard()
+            raise
+        folder.commit()
+    metrics["folder"] = str(dest)
+    return metrics

@@ -174,8 +174,10 @@ def save_fields(folder: str | Path, **arrays: np.ndarray) -> Path:
     return path
 
 
-def write_vtk(folder: str | Path, x: np.ndarray, fixed: np.ndarray, volume: np.ndarray) -> Path:
-    """``folder/cloud.vtu`` (meshio, vertex cells): positions, fixed, volume and every per-node array of fields.npz."""
+def write_vtk(folder: str | Path, x: np.ndarray, fixed: np.ndarray, volume: np.ndarray,
+              extra: dict | None = None) -> Path:
+    """``folder/cloud.vtu`` (meshio, vertex cells): positions, fixed, volume, every per-node array of fields.npz
+    and those of ``extra`` (which win over fields.npz: they belong to the final positions)."""
     import meshio
 
     folder = Path(folder)
@@ -188,6 +190,7 @@ def write_vtk(folder: str | Path, x: np.ndarray, fixed: np.ndarray, volume: np.n
                 a = saved[k]
                 if k != "x" and a.shape[:1] == (n,):
                     data[k] = a.astype(np.int8) if a.dtype == bool else a   # VTK has no boolean arrays
+    data.update(extra or {})
     points = np.zeros((n, 3))
     points[:, : x.shape[1]] = x
     mesh = meshio.Mesh(points, [("vertex", np.arange(n).reshape(-1, 1))], point_data=data)

@@ -88,6 +88,21 @@ def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
     return ctx
 
 
+def final_stokes(ctx) -> dict:
+    """|grad*_i 1| per node at the final positions (after advection too) of every gradient the scene uses, for
+    cloud.vtu; a gradient that cannot be evaluated there (a singular B^-1 after advection) is left out."""
+    from taichi_sph.operators.gradients import SingularBError
+
+    ctx.cloud.rebuild(require_neighbours=False)
+    out = {}
+    for g in ctx.scene.gradients_used() or ["class"]:
+        try:
+            out[f"stokes_{g}"] = np.linalg.norm(ctx.ops.stokes_default(g), axis=1)
+        except SingularBError:
+            continue
+    return out
+
+
 def _cloud_metrics(cloud) -> dict:
     a = cloud.arrays
     return {"dim": cloud.dim, "n_total": cloud.n, "n_interior": a.n_interior, "dx": cloud.dx, "h": cloud.h,
@@ -119,7 +134,8 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
         if scene.outputs.vtk:
             from taichi_sph.app.output import write_vtk
 
-            write_vtk(folder, ctx.cloud.positions(), ctx.cloud.arrays.fixed, ctx.cloud.arrays.volume)
+            write_vtk(folder, ctx.cloud.positions(), ctx.cloud.arrays.fixed, ctx.cloud.arrays.volume,
+                      extra=final_stokes(ctx))
         clear_all(folder)   # checkpoints (taichi_sph.app.checkpoint) are not results
         metrics["timings"]["total"] = time.perf_counter() - t_total
         metrics["status"] = "ok"
