@@ -41,10 +41,10 @@ def run(name: str, tmp_path: Path, capsys, *args: str) -> tuple[int, str, dict |
 
 
 def refused(name: str, tmp_path: Path, capsys) -> str:
-    """A scene refused before any stage computes: exit 2, no output folder; returns the message."""
+    """A scene refused before any stage computes: exit 2, no output folder, no staging folder; returns the message."""
     rc, err, metrics = run(name, tmp_path, capsys)
     assert rc == 2, err
-    assert metrics is None and not (tmp_path / name).exists()
+    assert metrics is None and not (tmp_path / name).exists() and not (tmp_path / f"{name}.staging").exists()
     assert "Traceback" not in err
     return err
 
