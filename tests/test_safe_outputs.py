@@ -138,6 +138,8 @@ def test_staging_cache_and_old_names_follow_the_same_rule(tmp_path, capsys):
     user_folder(tmp_path / "o.staging")
     refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path,
             "the staging folder", "o.staging", "thesis.tex")
+    refused(capsys, ["run", str(scene), "--out", str(tmp_path / "x.staging"), "--quiet"], tmp_path,
+            "is the staging folder of x")
     cache = user_folder(tmp_path / "cache")
     relax = write_scene(tmp_path, dict(SCENE, relax={"threshold": 1.0, "cache": True, "cache_dir": str(cache)}),
                         "relax.yaml")

@@ -17,6 +17,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from taichi_sph.errors import OutputError
+
 
 def _plain(obj: Any):
     if isinstance(obj, (np.floating,)):
@@ -118,6 +120,9 @@ class RunFolder:
         self.dest = Path(os.path.abspath(dest))
         self.staging = self.dest.with_name(self.dest.name + ".staging")
         self.protected = protected
+        if self.dest.name.endswith(".staging"):   # another target's staging folder: its run holds that lock
+            raise OutputError(f"--out {self.dest} is the staging folder of {self.dest.name.removesuffix('.staging')}; "
+                              "choose another --out")
         ownership.check_replaceable(self.dest, "--out (or the folder of name:)", protected, force)
         ownership.check_replaceable(self.staging, "the staging folder", protected, force)
         self.created = not os.path.lexists(self.staging)
