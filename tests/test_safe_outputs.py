@@ -278,11 +278,13 @@ def test_help_says_what_resume_does(capsys):
 # ------------------------------------------------------------------ budgets before work
 
 
-@pytest.mark.parametrize("change, needles", ids=["n_1e9", "memory_limit", "dt_1e-9", "max_steps"], argvalues=[
+@pytest.mark.parametrize("change, needles", ids=["n_1e9", "memory_limit", "dt_1e-9", "max_steps", "tiny_domain", "steps_overflow"], argvalues=[
     ({"cloud": {"layout": "halton", "n": 1_000_000_000}}, ["cloud.n", "GiB", "available"]),
     ({"runtime": {"arch": "cpu", "memory_limit": 0.001}}, ["runtime.memory_limit 0.001 GiB", "cloud.n"]),
     ({"advect": {"dt": 1e-9, "t_end": 100.0}}, ["advect.dt", "1e+11 steps", "advect.max_steps"]),
     ({"advect": {"dt": 0.01, "t_end": 1.0, "max_steps": 10}}, ["advect.max_steps 10"]),
+    ({"cloud": {"domain": [[0, 0], [1e-200, 1e-200]]}}, ["cloud.domain: its volume must be a positive float"]),
+    ({"advect": {"dt": 1e-300, "t_end": 1e308}}, ["advect.dt", "inf steps"]),
 ])
 def test_budgets_are_refused_before_work_by_run_and_validate(tmp_path, capsys, change, needles):
     scene = write_scene(tmp_path, dict(SCENE, **change))

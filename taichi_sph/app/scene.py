@@ -29,6 +29,7 @@ from taichi_sph.config import (  # noqa: F401 (re-exported)
 
 
 MAX_NAME = 100
+MIN_ASPECT = 1e-6   # shortest side of cloud.domain relative to its longest (beyond it the lattice overflows)
 _PLAIN = re.compile(r"[A-Za-z0-9_.-]+")
 
 
@@ -95,8 +96,10 @@ class Scene(Section):
                 raise ValueError(f"cloud.domain: expected [[lo x {self.dim}], [hi x {self.dim}]], got {dom}")
             if any(hi <= lo for lo, hi in zip(*dom)):
                 raise ValueError(f"cloud.domain: every upper bound must exceed its lower bound, got {dom}")
-            if not math.isfinite(math.prod(hi - lo for lo, hi in zip(*dom))):
-                raise ValueError(f"cloud.domain: its size overflows a float, got {_short(dom)}")
+            sides = [hi - lo for lo, hi in zip(*dom)]
+            if not 0.0 < math.prod(sides) < math.inf or min(sides) < MIN_ASPECT * max(sides):
+                raise ValueError(f"cloud.domain: its volume must be a positive float and no side shorter than "
+                                 f"{MIN_ASPECT:g} of the longest, got {_short(dom)}")
         if self.advect is not None and self.dim != 2 and self.advect.velocity.name == "taylor_green":
             raise ValueError(f"advect.velocity.name: taylor_green is a 2D field (got dim: {self.dim}); "
                              "use a 3D field for dim: 3")
