@@ -1,0 +1,168 @@
+"""Non-box domains through the pipeline: clouds, the patch identities on a disc, relaxation and advection walls,
+file clouds, scene keys and the diagnose command (docs/domains.md)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from taichi_sph.app.scene import expand_sweep, parse_scene
+from taichi_sph.core.build import build_cloud
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.domains import Ball
+from taichi_sph.core.layouts import check_cloud, load_cloud
+from taichi_sph.errors import CloudError, SceneError
+from taichi_sph.operators.gradients import Operators
+
+DISC = {"disc": {"centre": [0.5, 0.5], "radius": 0.5}}
+ROUND_OFF = 1e-11
+
+
+def _scene(cloud, **stages):
+    return parse_scene({"cloud": cloud, **stages})
+
+
+def _arrays(scene):
+    return build_cloud(scene.cloud, scene.dim, scene.kernel, scene.gradients_used(), scene.runtime.seed)
+
+
+@pytest.fixture(scope="module")
+def disc():
+    scene = _scene({"layout": "halton", "n": 400, "boundary_layers": "auto", "domain": DISC},
+                   diffusion={"gradient": "r1"})
+    arrays = _arrays(scene)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    return arrays, cloud, Operators(cloud)
+
+
+def test_disc_cloud_exact_count_inside_and_covered(disc):
+    arrays, cloud, _ = disc
+    ball = Ball([0.5, 0.5], 0.5)
+    check_cloud(arrays)
+    assert arrays.n_interior == 400 and np.all(ball.phi(arrays.x[~arrays.fixed]) < 0)
+    np.testing.assert_allclose(arrays.volume[~arrays.fixed].sum(), math.pi / 4, rtol=1e-12)
+    # auto layers for r1: twice the support beyond the circle is covered by fixed nodes within about dx
+    reach = 2 * cloud.radius
+    rng = np.random.default_rng(0)
+    r = 0.5 + rng.uniform(0, reach - cloud.dx, 2000)
+    t = rng.uniform(0, 2 * np.pi, 2000)
+    probe = np.column_stack([0.5 + r * np.cos(t), 0.5 + r * np.sin(t)])
+    dist, _ = cKDTree(arrays.x[arrays.fixed]).query(probe)
+    assert dist.max() < 0.9 * cloud.dx
+
+
+def test_linear_identities_on_a_disc(disc):
+    """(K u)_i = -V_i a.grad^R1*_i 1 for the weak R1 Laplacian; the strong R1 Laplacian annihilates linear u."""
+    from taichi_sph.diffusion import laplacians as D
+    from taichi_sph.diffusion import solutions as U
+
+    arrays, cloud, ops = disc
+    u = U.solution("linear", 2).u(cloud.positions())
+    a = U.LINEAR_SLOPE[:2]
+    res = (D.laplacian_matrix(ops, "weak", "r1") @ u)[cloud.moving]
+    oracle = -(arrays.volume[:, None] * ops.stokes_default("r1"))[cloud.moving] @ a
+    assert np.abs(oracle).max() > 1e-3
+    assert np.abs(res - oracle).max() <= ROUND_OFF * np.abs(oracle).max()
+    k = D.strong_matrix(ops, "r1")
+    assert np.abs((k @ u)[cloud.moving]).max() <= 1e-12 * abs(k).max()
+
+
+def test_relaxation_keeps_nodes_in_the_disc_and_the_file_reloads_it(tmp_path):
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.relax import relax_cloud
+
+    scene = _scene({"layout": "random", "n": 300, "boundary_layers": 2, "domain": DISC})
+    arrays = _arrays(scene)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    ops = Operators(cloud)
+    before = ops.stokes_stats("class")
+    result = relax_cloud(cloud, ops, RelaxConfig(threshold=0.0, max_iterations=150, method="fire"))
+    after = cloud.to_arrays()
+    ball = Ball([0.5, 0.5], 0.5)
+    assert ball.phi(after.x[~after.fixed]).max() < 0          # projected back along the SDF, not clamped to a box
+    assert result.final["mean"] < 0.2 * before["mean"]
+    back = load_cloud(after.save(tmp_path / "relaxed.npz"))
+    assert back.region.describe() == ball.describe()          # the file carries its domain
+    check_cloud(back)
+
+
+def test_advection_wall_removes_the_outward_velocity(disc):
+    from dataclasses import replace
+
+    import taichi as ti
+
+    from taichi_sph.advect.rhs import RightHandSide
+    from taichi_sph.config import AdvectConfig
+
+    arrays, _, _ = disc
+    centre = np.array([0.5, 0.5])
+    moving = np.flatnonzero(~arrays.fixed)
+    out_k, in_k = moving[:40], moving[40:]
+    moved = arrays.x.copy()
+    radial = (moved[out_k] - centre) / np.linalg.norm(moved[out_k] - centre, axis=1, keepdims=True)
+    moved[out_k] = centre + 0.52 * radial                       # pushed just outside the circle
+    cloud = Cloud(replace(arrays, x=moved))
+    cloud.rebuild(require_neighbours=False)
+    out = ti.ndarray(ti.types.vector(2, ti.f64), shape=cloud.n)
+    _, normal = cloud.sdf.evaluate(cloud.x)                     # the device grid's outward normals
+    for name in ("taylor_green", "solid_rotation", "disc_stream"):
+        rhs = RightHandSide(cloud, Operators(cloud), AdvectConfig(velocity={"name": name}))
+        rhs.evaluate(out, 0.0, 1.0, "test")
+        f = out.to_numpy()
+        assert np.all(np.einsum("nk,nk->n", f[out_k], normal[out_k]) <= 1e-12)   # nothing points out of the disc
+        assert np.abs(f[out_k]).max() > 0
+        if name == "solid_rotation":                                       # tangent to every circle about c
+            assert np.abs(np.einsum("nk,nk->n", f[in_k], moved[in_k] - centre)).max() <= 1e-14
+
+
+def test_domain_keys_validate_and_sweep(tmp_path):
+    with pytest.raises(SceneError, match=r"cloud.domain.disc.radius: expected a positive number"):
+        _scene({"domain": {"disc": {"centre": [0.5, 0.5], "radius": 0}}})
+    with pytest.raises(SceneError, match=r"cloud.domain.mesh.path: no such file"):
+        parse_scene({"dim": 3, "cloud": {"domain": {"mesh": {"path": "none.stl"}}}}, base=tmp_path)
+    scene = parse_scene({"cloud": {"domain": DISC}, "stokes": {}, "sweep": {"cloud.domain.disc.radius": [0.3, 0.4]}})
+    radii = [s.cloud.domain["disc"]["radius"] for _, s in expand_sweep(scene)]
+    assert radii == [0.3, 0.4]
+
+
+def _csv(path, x, fixed=None):
+    head = "x,y" + (",fixed" if fixed is not None else "")
+    rows = [f"{float(p[0])!r},{float(p[1])!r}" + (f",{int(f)}" if fixed is not None else "")
+            for p, f in zip(x, fixed if fixed is not None else [None] * len(x))]
+    path.write_text(head + "\n" + "\n".join(rows))
+    return path
+
+
+def test_file_clouds_volumes_layers_and_refusals(tmp_path, disc):
+    from taichi_sph.app.runner import build_cloud as runner_build
+
+    arrays, _, _ = disc
+    path = _csv(tmp_path / "c.csv", arrays.x[~arrays.fixed])
+    bare = _scene({"layout": "file", "path": str(path)}, stokes={})
+    a = _arrays(bare)
+    assert not a.fixed.any() and any("bounding box" in n for n in a.meta["notes"])
+    with pytest.raises(CloudError, match="no fixed nodes .* relax and diffusion cannot run"):
+        runner_build(_scene({"layout": "file", "path": str(path)}, relax={}, diffusion={}))
+    walled = _scene({"layout": "file", "path": str(path), "domain": DISC, "boundary_layers": 2}, diffusion={})
+    b = runner_build(walled)
+    assert b.n_interior == 400 and b.fixed.sum() > 0 and b.meta["layers"] == 2
+    np.testing.assert_allclose(b.volume, math.pi / 4 / 400, rtol=1e-12)   # V = |Omega| / N with the domain given
+
+
+def test_diagnose_command(tmp_path, disc, capsys):
+    from taichi_sph.app.cli import main
+
+    arrays, _, _ = disc
+    path = _csv(tmp_path / "c.csv", arrays.x, arrays.fixed)
+    out = tmp_path / "diag"
+    assert main(["diagnose", str(path), "--out", str(out), "--gradient", "class,r1", "--quiet"]) == 0
+    table = capsys.readouterr().out
+    assert "class" in table and "interior" in table
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m["stokes"]) == {"class", "r1"} and m["cloud"]["n_fixed"] == int(arrays.fixed.sum())
+    assert (out / "stokes_map.png").is_file() and (out / "cloud.vtu").is_file()
+    assert main(["diagnose", str(path), "--out", str(tmp_path), "--quiet"]) == 2   # not a run folder: refused
