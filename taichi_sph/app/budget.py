@@ -102,6 +102,8 @@ def _diffusion(scene, cfg, s: Size) -> dict:
 
 def _advect(scene, cfg, s: Size) -> dict:
     out = {"advect": s.n_total * s.dim * 8 * 16}
+    samples = cfg.t_end / cfg.stokes_every + 1   # rows [t, mean, max, rms] of Python floats, per gradient
+    out["stokes samples"] = samples * (1 + len(cfg.stokes_gradients)) * 4 * 40
     if cfg.frames_every > 0 and scene.outputs.gif:
         frames = math.floor(cfg.t_end / cfg.frames_every) + 1
         out["frames"] = frames * 360 * 360 * 4   # the GIF's frames are kept in memory until it is written
@@ -113,6 +115,7 @@ TERM_KEYS = {
     "nodes": ("cloud.n", "use fewer nodes"),
     "neighbour table": ("kernel.h_factor (or kernel.h)", "use a smaller smoothing length or fewer nodes"),
     "frames": ("advect.frames_every", "keep fewer frames (a larger frames_every) or turn outputs.gif off"),
+    "stokes samples": ("advect.stokes_every", "sample the Stokes default less often (a larger stokes_every)"),
 }
 STAGE_TERMS = {"relax": _relax, "stokes": _stokes, "diffusion": _diffusion, "advect": _advect}
 
