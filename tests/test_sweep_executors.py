@@ -1,0 +1,72 @@
+"""Sweeps on the executors: serial and Dask (a LocalCluster of 2 worker processes) give the same gathered
+runs, fits and failures; a bad cloud in one run fails that run only, reported with its index; --resume skips
+the finished runs of a Dask sweep; --scheduler is refused with serial/processes (docs/studies.md)."""
+
+import json
+
+import pytest
+
+from taichi_sph.app.cli import main
+from taichi_sph.app.scene import load_scene
+from taichi_sph.errors import RunError
+
+SCENE = """
+name: sw
+cloud: {{layout: halton, n: 200}}
+stokes: {{gradients: [class, r1]}}
+sweep:
+  executor: {executor}
+  cloud.n: [200, 400]
+  kernel.h_factor: [1.2, 0.2]   # h_factor 0.2: nodes without neighbours, a bad cloud
+fits:
+  - {{name: order, y: stokes.class.mean, x: cloud.h}}
+outputs: {{image: false, plots: false}}
+"""
+VOLATILE = ("time", "wall", "timings", "folder", "host")   # timings, host names and paths differ by design
+
+
+def _strip(obj):
+    if isinstance(obj, dict):
+        return {k: _strip(v) for k, v in obj.items() if not any(w in k for w in VOLATILE)}
+    if isinstance(obj, list):
+        return [_strip(v) for v in obj]
+    return obj
+
+
+def _sweep(tmp_path, executor: str, out: str, resume: bool = False) -> dict:
+    from taichi_sph.app.runner import run_scene
+
+    path = tmp_path / f"{executor}.yaml"
+    path.write_text(SCENE.format(executor=executor))
+    with pytest.raises(RunError, match="2 of 4 runs failed"):
+        run_scene(load_scene(path), out=tmp_path / out, arch="cpu", quiet=True, resume=resume)
+    return json.loads((tmp_path / f"{out}.staging" / "metrics.json").read_text())
+
+
+def test_serial_and_dask_gather_the_same(tmp_path, monkeypatch):
+    pytest.importorskip("dask.distributed")
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    serial = _sweep(tmp_path, "serial", "s")
+    dask = _sweep(tmp_path, "dask", "d")
+    assert dask["executor"]["executor"] == "dask" and dask["executor"]["workers"] == 2
+    assert _strip(serial["runs"]) == _strip(dask["runs"])
+    assert serial["fits"] == dask["fits"] and len(serial["fits"]) == 1
+    assert serial["failures"] == dask["failures"]
+    assert [f["index"] for f in dask["failures"]] == [1, 3]
+    assert all("no neighbour" in f["error"] for f in dask["failures"])
+    assert [r["status"] for r in dask["runs"]] == ["ok", "failed", "ok", "failed"]
+    for k in (0, 2):   # the good runs finished, each in its own folder
+        assert json.loads((tmp_path / "d.staging" / "runs" / f"{k:03d}" / "metrics.json").read_text())["status"] == "ok"
+    again = _sweep(tmp_path, "serial", "d", resume=True)   # finished runs are reused before any executor starts
+    assert again["resume"]["reused"] == [0, 2]
+    assert [r["index"] for r in again["resume"]["recomputed"]] == [1, 3]
+    assert _strip(again["runs"]) == _strip(dask["runs"])
+
+
+def test_scheduler_refused_with_serial_or_processes(tmp_path, capsys):
+    for executor in ("serial", "processes"):
+        path = tmp_path / f"{executor}.yaml"
+        path.write_text(SCENE.format(executor=executor))
+        assert main(["run", str(path), "--scheduler", "tcp://127.0.0.1:1", "--out", str(tmp_path / "o")]) == 2
+        assert f"sweep.executor: {executor}" in capsys.readouterr().err
+    assert not (tmp_path / "o.staging").exists()
