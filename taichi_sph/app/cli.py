@@ -19,7 +19,8 @@ MAX_LINE = 300
 
 RESUME_HELP = ("for a sweep: keep DIR.staging of an interrupted run and reuse each finished run whose whole "
                "resolved scene (cloud file contents, arch and precision included) hashes the same; every other run "
-               "is recomputed and report.md says why. A single run always starts over (no checkpoints inside a run)")
+               "is recomputed and report.md says why. An interrupted run (single or in a sweep) goes on from its last "
+               "checkpoint (relax.checkpoint_every, advect.checkpoint_every; docs/studies.md)")
 FORCE_HELP = ("replace --out even if it is not a run folder of taichi_sph (a folder with other files, a file, a "
               "symlink); never a folder that contains the current folder, the home folder, the scene file or its "
               "input files")
