@@ -272,7 +272,7 @@ def test_help_says_what_resume_does(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert "hashes the same" in text and "single run always starts over" in text and "--force" in text
+    assert "hashes the same" in text and "last checkpoint" in text and "--force" in text
 
 
 # ------------------------------------------------------------------ budgets before work
