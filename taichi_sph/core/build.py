@@ -5,7 +5,8 @@ Box domains (the list form ``[[lo...], [hi...]]``, ``{box: ...}`` or none) go th
 nodes (halton, random; the lattice count for cartesian, jittered), fixed layers on the level sets
 (k - 1/2) dx outside the boundary, V = |Omega| / n. A file (:func:`~taichi_sph.core.readers.read_cloud`)
 keeps its volumes and fixed flags; missing volumes are |Omega| / N (the domain given, else the
-bounding box), and with a domain and ``boundary_layers`` fixed layers are added around it.
+bounding box), and with a domain and ``boundary_layers`` fixed layers are added around it. Fixed layers are
+those of :func:`~taichi_sph.core.domains.boundary_layers`, evened along their level sets (:func:`even_layers`).
 """
 
 from __future__ import annotations
@@ -36,6 +37,47 @@ def domain_box(spec, dim: int) -> np.ndarray:
     return domain_from_spec(spec, dim, grid=False).bounds()
 
 
+EVEN_ITERATIONS = 40   # tangential smoothing steps of the fixed layers (see :func:`even_layers`)
+EVEN_REACH = 1.5       # ... between nodes of one layer closer than this many dx
+EVEN_STEP = 0.1        # ... each step moves a node by this fraction of its repulsion
+
+
+def even_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
+    """Fixed nodes of :func:`~taichi_sph.core.domains.boundary_layers` spread evenly along their level sets:
+    a short repulsion between nodes of one layer, its normal part removed, each step projected back onto the
+    layer's level set (k - 1/2) dx. The greedy thinning leaves gaps and pairs along a layer; evened layers
+    let the relaxed Stokes default near a curved wall reach that of the middle (docs/domains.md)."""
+    from scipy.spatial import cKDTree
+
+    if len(p) == 0:
+        return p
+    target = (np.ceil(region.phi(p) / dx - 1e-9) - 0.5) * dx
+    layer = np.rint(target / dx + 0.5).astype(np.int64)
+    reach = EVEN_REACH * dx
+    for _ in range(EVEN_ITERATIONS):
+        pairs = cKDTree(p).query_pairs(reach, output_type="ndarray")
+        pairs = pairs[layer[pairs[:, 0]] == layer[pairs[:, 1]]] if len(pairs) else pairs.reshape(0, 2)
+        d = p[pairs[:, 0]] - p[pairs[:, 1]]
+        r = np.linalg.norm(d, axis=1)
+        f = d * ((reach - r) / np.maximum(r, 1e-300))[:, None]
+        force = np.zeros_like(p)
+        np.add.at(force, pairs[:, 0], f)
+        np.add.at(force, pairs[:, 1], -f)
+        n = region.normal(p)
+        force -= np.sum(force * n, axis=1, keepdims=True) * n
+        p = p + EVEN_STEP * force
+        for _ in range(2):
+            p = p - (region.phi(p) - target)[:, None] * region.normal(p)
+    return p
+
+
+def fixed_layers(region: Domain, dx: float, layers: int) -> np.ndarray:
+    """``layers`` fixed layers outside ``region`` on its level sets, evened (:func:`even_layers`)."""
+    if layers <= 0:
+        return np.zeros((0, region.dim))
+    return even_layers(region, boundary_layers(region, dx, layers), dx)
+
+
 def _layers(cfg, dx: float, kernel, gradients: list) -> int:
     from taichi_sph.core.kernels import SUPPORT
 
@@ -52,7 +94,7 @@ def domain_cloud(region: Domain, cfg, n: int, kernel, gradients: list, seed: int
     measure = region.measure()
     dx = (measure / len(interior)) ** (1.0 / region.dim)
     layers = _layers(cfg, dx, kernel, gradients)
-    boundary = boundary_layers(region, spacing, layers) if layers > 0 else np.zeros((0, region.dim))
+    boundary = fixed_layers(region, spacing, layers)
     return _assemble(interior, boundary, measure / len(interior), region, cfg.layout,
                      {"layers": layers, "n_requested": n, "domain": region.describe()})
 
@@ -114,7 +156,7 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     mean_v = float(np.mean(volume[~fixed])) if n_moving else float(np.mean(volume))
     dx = mean_v ** (1.0 / d)
     layers = _layers(cfg, dx, kernel, gradients)
-    boundary = boundary_layers(region, dx, layers) if layers > 0 else np.zeros((0, d))
+    boundary = fixed_layers(region, dx, layers)
     meta.update(layers=layers, domain=region.describe())
     notes.append(f"{len(boundary)} fixed nodes in {layers} layers added around {cfg.domain}"[:200])
     return _assemble(c.x, boundary, mean_v, region, "file", meta, fixed_interior=fixed, volumes=volume)

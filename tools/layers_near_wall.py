@@ -1,0 +1,76 @@
+"""Fixed layers around a curved wall: level-set layers (core.domains.boundary_layers), the same evened along
+their level sets (core.build.fixed_layers, what clouds use) and a staircase of lattice cells (the nodes of the
+lattice of spacing dx with 0 < phi <= L dx, as a box's layers would be cut).
+
+For a disc of n Halton nodes (auto layers for r1), relaxes each cloud with the same settings and prints the
+Stokes default (class, r1) over the nodes within 2 dx of the wall and over the middle (phi < -0.2), before and
+after. docs/domains.md quotes the output. Usage: python tools/layers_near_wall.py [n] [iterations]
+"""
+
+import sys
+
+import numpy as np
+
+from taichi_sph import runtime
+from taichi_sph.config import RelaxConfig
+from taichi_sph.core.build import fixed_layers
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.domains import Ball, boundary_layers, fill
+from taichi_sph.core.kernels import SUPPORT
+from taichi_sph.core.layouts import CloudArrays, auto_layers, spatial_order
+from taichi_sph.operators.gradients import Operators
+from taichi_sph.relax import relax_cloud
+
+
+def staircase(domain, dx, layers):
+    b = domain.bounds()
+    pad = (layers + 1) * dx
+    m = np.ceil((b[1] - b[0] + 2 * pad) / dx).astype(np.int64)
+    axes = [b[0][a] - pad + (np.arange(m[a]) + 0.5) * dx for a in range(domain.dim)]
+    p = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, domain.dim)
+    phi = domain.phi(p)
+    return p[(phi > 0) & (phi <= layers * dx)]
+
+
+def stats(ops, cloud, masks):
+    out = {}
+    for g in ("class", "r1"):
+        s = np.linalg.norm(ops.stokes_default(g), axis=1)
+        out[g] = {k: (float(s[m].mean()), float(s[m].max())) for k, m in masks.items()}
+    return out
+
+
+def main(n=3000, iterations=2000):
+    runtime.init(arch="cpu", precision="f64")
+    disc = Ball([0.5, 0.5], 0.5)
+    interior, dx = fill(disc, "halton", n, np.random.default_rng(0))
+    layers = auto_layers(SUPPORT["wendland_c2"], 1.2 * dx, dx, ["r1"])
+    for name, boundary in (("level sets", boundary_layers(disc, dx, layers)),
+                           ("level sets, evened", fixed_layers(disc, dx, layers)),
+                           ("staircase", staircase(disc, dx, layers))):
+        x = np.concatenate([interior, boundary])
+        fixed = np.concatenate([np.zeros(len(interior), bool), np.ones(len(boundary), bool)])
+        order = spatial_order(x, dx)
+        a = CloudArrays(x=x[order], volume=np.full(len(x), disc.measure() / n), fixed=fixed[order],
+                        domain=disc.bounds(), layout="halton", region=disc)
+        cloud = Cloud(a)
+        cloud.rebuild()
+        ops = Operators(cloud)
+        before = stats(ops, cloud, _masks(disc, cloud, dx))
+        relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=0.0, method="fire",
+                                            max_iterations=iterations))
+        after = stats(ops, cloud, _masks(disc, cloud, dx))
+        print(f"{name}: {len(boundary)} fixed nodes in {layers} layers")
+        for when, st in (("before", before), ("after", after)):
+            for g, parts in st.items():
+                print(f"  {when:6s} {g:5s} " + "  ".join(f"{k}: mean {v[0]:.3g} max {v[1]:.3g}" for k, v in parts.items()))
+
+
+def _masks(disc, cloud, dx):
+    phi = disc.phi(cloud.positions())
+    moving = cloud.moving
+    return {"wall (phi > -2 dx)": moving & (phi > -2 * dx), "middle (phi < -0.2)": moving & (phi < -0.2)}
+
+
+if __name__ == "__main__":
+    main(*(int(v) for v in sys.argv[1:3]))
