@@ -108,6 +108,20 @@ def phi_and_normal(p, values: ti.template(), origin: ti.template(), dims: ti.tem
     return phi, grad / ti.max(grad.norm(), 1e-300)
 
 
+@ti.func
+def pull_inside(p, values: ti.template(), origin: ti.template(), dims: ti.template(), inv_cell, margin,
+                dim: ti.template()):
+    """p moved along the normal onto phi = -margin if it lies beyond (Newton, 3 steps), and the last normal used
+    (zero if p was inside)."""
+    nrm = p * 0.0
+    for _ in range(3):
+        phi, n = phi_and_normal(p, values, origin, dims, inv_cell, dim)
+        if phi > -margin:
+            p -= (phi + margin) * n
+            nrm = n
+    return p, nrm
+
+
 @ti.kernel
 def _project(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.ndarray(),
              origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float, margin: float,
@@ -115,11 +129,7 @@ def _project(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.
     moved = 0
     for i in range(x.shape[0]):
         if fixed[i] == 0:
-            p = x[i]
-            for _ in range(3):                                   # Newton on phi(p) = -margin along the normal
-                phi, nrm = phi_and_normal(p, values, origin, dims, inv_cell, dim)
-                if phi > -margin:
-                    p -= (phi + margin) * nrm
+            p, _ = pull_inside(x[i], values, origin, dims, inv_cell, margin, dim)
             if (p - x[i]).norm_sqr() > 0:
                 moved += 1
             x[i] = p

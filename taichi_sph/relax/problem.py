@@ -14,7 +14,7 @@ import taichi as ti
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.device import copy, copy_moving, norm_stats, power_iteration, random_unit
 from taichi_sph.core.kernels import w
-from taichi_sph.core.sdf import phi_and_normal
+from taichi_sph.core.sdf import pull_inside
 from taichi_sph.errors import RunError
 from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, gradient_id, table_b_matrices, \
     table_dual_gradient, table_functional
@@ -83,14 +83,10 @@ def _keep_inside(x: ti.types.ndarray(), x_old: ti.types.ndarray(), g: ti.types.n
     lin = 0.0
     for i in range(x.shape[0]):
         if fixed[i] == 0:
-            p = x[i]
-            for _ in range(3):                                   # Newton on phi(p) = -margin along the normal
-                phi, nrm = phi_and_normal(p, values, origin, dims, inv_cell, dim)
-                if phi > -margin:
-                    p -= (phi + margin) * nrm
-                    vn = v[i].dot(nrm)
-                    if vn > 0:
-                        v[i] -= vn * nrm
+            p, nrm = pull_inside(x[i], values, origin, dims, inv_cell, margin, dim)
+            vn = v[i].dot(nrm)
+            if vn > 0:
+                v[i] -= vn * nrm
             x[i] = p
             lin += volume[i] * g[i].dot(p - x_old[i])
             ti.atomic_max(d2, (p - x_build[i]).norm_sqr())
