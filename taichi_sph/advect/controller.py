@@ -16,7 +16,6 @@ from taichi_sph.config import AdvectConfig
 from taichi_sph.errors import RunError, StabilityError
 
 POWER_ITERATIONS = 30     # iterations of the first spectral-radius estimate
-MAX_STEPS = 50_000_000    # steps (accepted + rejected) before giving up with RunError
 
 
 @dataclass
@@ -79,17 +78,19 @@ class Controller:
     def __init__(self, stepper, rhs, plan: Plan, config: AdvectConfig):
         self.stepper, self.rhs, self.plan = stepper, rhs, plan
         self.tol, self.t_end = config.tol, config.t_end
+        self.max_steps = config.max_steps   # accepted + rejected steps before giving up with RunError
         self.reverse_at = config.velocity.reverse_at
         self.steps = self.rejected = self.stages_max = self.stages_total = 0
         self.cursor: dict = {"segment": 0, "k": 0, "t": 0.0, "dt": plan.dt, "started": False}
 
+    COUNTERS = ("steps", "rejected", "stages_max", "stages_total")   # what a checkpoint keeps besides the cursor
+
     def counters(self) -> dict:
-        return {"steps": self.steps, "rejected": self.rejected, "stages_max": self.stages_max,
-                "stages_total": self.stages_total}
+        return {name: getattr(self, name) for name in self.COUNTERS}
 
     def load_counters(self, d: dict) -> None:
-        self.steps, self.rejected = int(d["steps"]), int(d["rejected"])
-        self.stages_max, self.stages_total = int(d["stages_max"]), int(d["stages_total"])
+        for name in self.COUNTERS:
+            setattr(self, name, int(d[name]))
 
     def _take(self, state, t: float, dt: float):
         report = self.stepper.step(state, t, dt)
@@ -153,8 +154,9 @@ class Controller:
     def _adaptive(self, state, seg, t0, t1, dt, last_seg, on_step):
         control, dx, t = self.stepper.control, self.rhs.cloud.dx, t0
         while t < t1:
-            if self.steps + self.rejected >= MAX_STEPS:
-                raise RunError(f"advect: {MAX_STEPS} steps reached at t = {t:.6g} (dt = {dt:.3g})")
+            if self.steps + self.rejected >= self.max_steps:
+                raise RunError(f"advect: advect.max_steps {self.max_steps} steps reached at t = {t:.6g} "
+                               f"(dt = {dt:.3g})")
             last = t + dt >= t1 - 1e-12 * max(1.0, abs(t1))
             h_try = t1 - t if last else dt
             state.context = f"step {self.steps + 1}, t = {t:.6g}"
