@@ -292,6 +292,18 @@ def test_budgets_are_refused_before_work_by_run_and_validate(tmp_path, capsys, c
     refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path, *needles)
 
 
+def test_dt_auto_beyond_max_steps_is_refused_and_adaptive_runs_stop_at_it(tmp_path, capsys):
+    advect = {"t_end": 1.0, "max_steps": 3, "gamma": 0.1, "stokes_every": 0.5, "frames_every": 0.0}
+    scene = write_scene(tmp_path, dict(SCENE, advect=advect), "fixed.yaml")
+    refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path,
+            "advect.dt: auto chose dt", "steps to advect.t_end 1, more than advect.max_steps 3")
+    scene = write_scene(tmp_path, dict(SCENE, advect=dict(advect, integrator="dopri5")), "adaptive.yaml")
+    assert main(["run", str(scene), "--out", str(tmp_path / "a")]) == 1   # the controller stops at max_steps
+    err = capsys.readouterr().err
+    assert "advect.dt auto (dopri5, adaptive): about" in err and "(advect.max_steps 3)" in err, err
+    assert "advect.max_steps 3 steps reached" in err, err
+
+
 def test_budget_kernel_supports_match_the_kernel_table():
     from taichi_sph.app.budget import SUPPORT
     from taichi_sph.core.kernels import SUPPORT as KERNEL_SUPPORT

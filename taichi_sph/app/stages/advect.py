@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from taichi_sph.errors import RunError, SceneError
+from taichi_sph.errors import BudgetError, RunError, SceneError
 
 
 def _advection(ctx, cfg):
@@ -19,11 +19,42 @@ def _advection(ctx, cfg):
         raise SceneError(str(exc)) from None
 
 
+def _reference(ctx, cfg):
+    """The reference run's Advection, planned (dt auto with a fixed step: a tenth of the planned step)."""
+    r = cfg.reference
+    ref = _advection(ctx, cfg.model_copy(update={
+        "integrator": r.integrator, "tol": r.tol, "dt": r.dt, "stability_check": True, "stokes_gradients": [],
+        "stokes_every": cfg.t_end, "frames_every": 0.0}))
+    plan = ref.make_plan()
+    if r.dt == "auto" and plan.fixed_step:
+        ref.make_plan(dt=plan.dt / 10.0)
+    return ref
+
+
+def _check_steps(ctx, cfg, key: str, integrator: str, plan) -> None:
+    """dt auto: a fixed step with more steps to t_end than advect.max_steps is refused (BudgetError); adaptive
+    steps are estimated from the first step (a fixed dt given in the scene is checked by app.budget)."""
+    steps = cfg.t_end / plan.dt
+    if not plan.fixed_step:
+        ctx.log(f"advect: {key} auto ({integrator}, adaptive): about {steps:.3g} steps from the first step "
+                f"{plan.dt:.3g} (advect.max_steps {cfg.max_steps:.3g})")
+    elif not steps <= cfg.max_steps:
+        raise BudgetError(f"{key}: auto chose dt = {plan.dt:.4g} for {integrator} (CFL {plan.dt_cfl:.3g}, stability "
+                          f"bound {plan.dt_stable:.3g}), which takes {steps:.3g} steps to advect.t_end "
+                          f"{cfg.t_end:g}, more than advect.max_steps {cfg.max_steps:.3g}; use integrator: rkc "
+                          "(stabilised) or dopri5 (adaptive), a smaller advect.t_end, or raise advect.max_steps")
+
+
 def check(ctx, cfg) -> None:
-    """Before any stage computes: the field exists, and a fixed dt is within the stability bound (StabilityError)."""
+    """Before any stage computes: the field exists, a fixed dt is within the stability bound (StabilityError),
+    and dt auto's fixed step reaches t_end within advect.max_steps (BudgetError)."""
     adv = _advection(ctx, cfg)
-    if cfg.dt != "auto" and cfg.stability_check:
+    if cfg.dt == "auto":
+        _check_steps(ctx, cfg, "advect.dt", cfg.integrator, adv.make_plan())
+    elif cfg.stability_check:
         adv.make_plan()   # estimates rho on the initial cloud; raises StabilityError naming the bound
+    if cfg.reference is not None and cfg.reference.dt == "auto":
+        _check_steps(ctx, cfg, "advect.reference.dt", cfg.reference.integrator, _reference(ctx, cfg).plan)
 
 
 def time_average(series: list, t_end: float, window=(0.1, 0.9)) -> float:
@@ -53,12 +84,7 @@ def run(ctx, cfg) -> dict:
     if cfg.reference is not None:
         # the reference run first, from the same initial cloud; the main run then leaves the cloud as its result
         r = cfg.reference
-        ref = _advection(ctx, cfg.model_copy(update={
-            "integrator": r.integrator, "tol": r.tol, "dt": r.dt, "stability_check": True, "stokes_gradients": [],
-            "stokes_every": cfg.t_end, "frames_every": 0.0}))
-        plan = ref.make_plan()
-        if r.dt == "auto" and plan.fixed_step:
-            ref.make_plan(dt=plan.dt / 10.0)
+        ref = _reference(ctx, cfg)
         ctx.log(f"advect: reference run ({r.integrator}, dt {ref.plan.dt:.3g})")
         with ctx.progress(cfg.t_end, "advect reference") as advance:
             rres = ref.run(advance=advance)
