@@ -145,7 +145,7 @@ def test_file_clouds_volumes_layers_and_refusals(tmp_path, disc):
     bare = _scene({"layout": "file", "path": str(path)}, stokes={})
     a = _arrays(bare)
     assert not a.fixed.any() and any("bounding box" in n for n in a.meta["notes"])
-    with pytest.raises(CloudError, match="no fixed nodes .* relax and diffusion cannot run"):
+    with pytest.raises(CloudError, match="no fixed nodes .*: relax and diffusion cannot run"):
         runner_build(_scene({"layout": "file", "path": str(path)}, relax={}, diffusion={}))
     walled = _scene({"layout": "file", "path": str(path), "domain": DISC, "boundary_layers": 2}, diffusion={})
     b = runner_build(walled)

@@ -107,7 +107,8 @@ def _cloud_metrics(cloud) -> dict:
     a = cloud.arrays
     return {"dim": cloud.dim, "n_total": cloud.n, "n_interior": a.n_interior, "dx": cloud.dx, "h": cloud.h,
             "kernel": cloud.kernel, "layout": a.layout, "boundary_layers": a.meta.get("layers"),
-            "max_neighbours": cloud.max_neighbours}
+            "max_neighbours": cloud.max_neighbours,
+            **{k: a.meta[k] for k in ("domain", "n_requested", "notes") if a.meta.get(k)}}   # non-box / file clouds
 
 
 def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = False) -> dict:

@@ -189,8 +189,7 @@ def refuse_without_walls(arrays: CloudArrays, stages: list) -> None:
     Stokes diagnosis (and advection) can run on it."""
     need = [s for s in ("relax", "diffusion") if s in stages]
     if need and not arrays.fixed.any():
-        raise CloudError(f"cloud: no fixed nodes (the file has no 'fixed' flags and no layers were added), so "
-                         f"{' and '.join(need)} cannot run: their supports near the edge are incomplete and "
-                         "diffusion has no Dirichlet values. Give the file a 'fixed' column, or cloud.domain and "
-                         "cloud.boundary_layers to add layers around it; the stokes stage (or taichi-sph diagnose) "
-                         "runs without them")
+        raise CloudError(f"cloud: no fixed nodes (no 'fixed' flags in the file, no layers added): {' and '.join(need)} "
+                         "cannot run (incomplete supports at the edge, no Dirichlet values); give the file a 'fixed' "
+                         "column, or cloud.domain and cloud.boundary_layers; stokes and taichi-sph diagnose run "
+                         "without them")
