@@ -82,6 +82,8 @@ def map_tasks(task: Callable, items: Iterable, p: ExecutorPlan, log: Callable[[s
             except BaseException:
                 for fut in futures:
                     fut.cancel()
+                for child in multiprocessing.active_children():   # the runs in progress checkpoint and stop
+                    child.terminate()
                 raise
         return
     yield from _map_dask(task, items, p, log)
