@@ -56,20 +56,14 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """The one atomic writer: yields a temporary name beside ``path`` to write (by hand or by a library:
     savefig, imageio, np.savez, meshio); on success it is renamed into place, on failure removed."""
     path = Path(path)
-    tmp = atomic_target(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp{os.getpid()}.{path.name}")   # app.ownership skips ".tmp*" names
     try:
         yield tmp
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
-
-
-def atomic_target(path: str | Path) -> Path:
-    """The temporary name :func:`atomic_path` writes through (kept for callers that rename it themselves)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return path.with_name(f".tmp{os.getpid()}.{path.name}")
 
 
 def write_atomic(path: Path, data: bytes | str) -> Path:
