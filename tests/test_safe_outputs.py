@@ -304,6 +304,15 @@ def test_dt_auto_beyond_max_steps_is_refused_and_adaptive_runs_stop_at_it(tmp_pa
     assert "advect.max_steps 3 steps reached" in err, err
 
 
+def test_the_package_own_long_refusals_are_not_cut():
+    from taichi_sph.app.cli import capped
+
+    # the stability refusal (~380 characters on one line) ends with the remedy
+    text = "advect.dt: 0.05 is beyond the stability bound " + "x" * 300 + " or integrator: rkc / dopri5 (adaptive)"
+    assert capped(text) == text
+    assert len(capped("y" * 5000)) < 800
+
+
 def test_budget_kernel_supports_match_the_kernel_table():
     from taichi_sph.app.budget import SUPPORT
     from taichi_sph.core.kernels import SUPPORT as KERNEL_SUPPORT
