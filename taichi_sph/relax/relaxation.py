@@ -5,7 +5,8 @@
 :class:`~taichi_sph.relax.problem.RelaxProblem`, stopped by a
 :class:`~taichi_sph.relax.stopping.StoppingRule`; it records the history and reports progress.
 A new method is one module with a class (``min_skin``, ``__init__(problem, config, lam, red)``,
-``step(it, stats) -> Step``, ``step_value``, ``start_value``, ``rejected``) and one entry in
+``step(it, stats) -> Step``, ``step_value``, ``start_value``, ``rejected``, and ``state_dict()`` /
+``load_state_dict(d)`` with the JSON-able state of its own that a checkpoint keeps) and one entry in
 :data:`METHODS` (and in ``RelaxConfig.method``).
 
 ``step: auto`` estimates the stiffness lambda of the Jacobian of grad*1 with respect to the
