@@ -1,9 +1,10 @@
 """Compare the metrics.json files of two trees of run folders (e.g. before and after a refactor).
 
-    python tools/compare_metrics.py BEFORE_DIR AFTER_DIR [--rtol 1e-12]
+    python tools/compare_metrics.py BEFORE_DIR AFTER_DIR [--rtol 1e-12] [--atol 0]
 
 Every metrics.json under BEFORE_DIR is matched with the one at the same relative path under AFTER_DIR;
-numbers are compared exactly and then with the relative tolerance. Status per file and per scene (the
+numbers are compared exactly and then with the relative tolerance (or, with --atol, an absolute one: a
+residual of 1e-14 is round-off whatever its relative change). Status per file and per scene (the
 top-level folder): bitwise, round-off (max rel, all within rtol) or DIFFERS; the exit status is 1 when a
 number differs beyond rtol, a key of BEFORE is missing AFTER, or a file is missing.
 
@@ -61,7 +62,7 @@ def walk(a, b, where: str, out: list, rtol: float) -> None:
         if a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)):
             return
         rel = abs(a - b) / max(abs(a), abs(b), 1e-300)
-        out.append((where, f"{a!r} vs {b!r}", rel))
+        out.append((where, f"{a!r} vs {b!r}", rel, abs(a - b)))
     elif a != b:
         if isinstance(a, str) and isinstance(b, str) and ("/" in a or "\\" in a):
             return   # a path
@@ -94,6 +95,7 @@ def main(argv=None) -> int:
     p.add_argument("before", type=Path)
     p.add_argument("after", type=Path)
     p.add_argument("--rtol", type=float, default=1e-12)
+    p.add_argument("--atol", type=float, default=0.0)
     args = p.parse_args(argv)
     rc_a, rc_b = _exit_codes(args.before), _exit_codes(args.after)
     bad, scenes = 0, {}
@@ -122,9 +124,11 @@ def main(argv=None) -> int:
         walk(json.loads(fa.read_text()), json.loads(fb.read_text()), "", diffs, args.rtol)
         new = [d[0] for d in diffs if d[2] == "new"]
         diffs = [d for d in diffs if d[2] != "new"]
-        worst = max((d[2] for d in diffs if d[2] is not None), default=0.0)
-        hard = [d for d in diffs if d[2] is None or d[2] > args.rtol]
-        status = "bitwise" if not diffs else (f"round-off (max rel {worst:.1e})" if not hard else "DIFFERS")
+        tiny = [d for d in diffs if d[2] is not None and d[3] <= args.atol]   # within atol: not in max rel
+        worst = max((d[2] for d in diffs if d[2] is not None and d not in tiny), default=0.0)
+        hard = [d for d in diffs if d[2] is None or (d[2] > args.rtol and d not in tiny)]
+        status = "bitwise" if not diffs else (f"round-off (max rel {worst:.1e}" + (
+            f"; {len(tiny)} within atol)" if tiny else ")") if not hard else "DIFFERS")
         print(f"{rel}: {status}" + (f"; new keys: {', '.join(k.lstrip('.') for k in new)}" if new else ""))
         for d in hard[:8]:
             print(f"    {d[0]}: {d[1]}" + (f" (rel {d[2]:.1e})" if d[2] is not None else ""))
