@@ -102,8 +102,9 @@ class DiffusionConfig(Section):
     #                                                 (strong: 1e5), else AMG-preconditioned CG (or GMRES: strong)
     tol: float = Field(1e-10, gt=0.0, lt=1.0)       # relative residual of the iterative solvers
     maxiter: int = Field(2000, ge=1)                # iteration cap of the iterative solvers (not converged: reported)
-    preconditioner: Literal["amg", "amg64", "none"] = "amg"   # one V-cycle of smoothed-aggregation AMG (pyamg) per
-    #                                                 iteration, hierarchy in float32 (amg64: float64)
+    preconditioner: Literal["amg", "amg64", "amg_parity", "none"] = "amg"   # one V-cycle of smoothed-aggregation
+    #                                                 AMG (pyamg) per iteration, hierarchy in float32 (amg64: float64;
+    #                                                 amg_parity: on the constant and the lattice parity modes)
 
     @model_validator(mode="after")
     def _solver(self):

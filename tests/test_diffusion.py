@@ -216,6 +216,36 @@ def test_amg_cg_agrees_with_direct(weak_900):
     assert bound < 1e-4                      # and the bound itself is tight enough to mean something
 
 
+def test_parity_modes_are_even_and_constant_first():
+    x = np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1], [0.1, 0.1], [0.2, 0.1]]) + 0.3
+    modes = S.parity_modes(x, 0.1)
+    assert modes.shape == (5, 4)
+    assert np.array_equal(modes[:, 0], np.ones(5))
+    assert np.array_equal(modes[:, 3], modes[:, 1] * modes[:, 2])
+    assert np.array_equal(modes[:, 1], [1, -1, 1, -1, 1]) and np.array_equal(modes[:, 2], [1, 1, -1, -1, -1])
+
+
+def test_amg_parity_same_solution_fewer_iterations_on_a_lattice():
+    """On the Cartesian lattice the parity candidates capture K's near-null modes: the same solution to the
+    tolerance in fewer CG iterations than the constant-vector hierarchy (both deterministic)."""
+    cloud, ops = _cloud("cartesian", 2500)
+    sol = U.solution("trig", 2)
+    x = cloud.positions()
+    system = D.weak_system(ops, "r1", sol.source(x), sol.u(x))
+    k, b = system.matrix, system.rhs
+    coords = (x[system.interior], cloud.dx)
+    x_amg, info_amg = S.solve(k, b, "cg", tol=1e-10, symmetric=True, preconditioner="amg")
+    x_par, info_par = S.solve(k, b, "cg", tol=1e-10, symmetric=True, preconditioner="amg_parity", coordinates=coords)
+    x_again, info_again = S.solve(k, b, "cg", tol=1e-10, symmetric=True, preconditioner="amg_parity",
+                                  coordinates=coords)
+    assert info_amg["converged"] and info_par["converged"]
+    assert info_par["iterations"] < 0.75 * info_amg["iterations"]
+    assert np.linalg.norm(x_par - x_amg) / np.linalg.norm(x_amg) < 1e-6
+    assert np.array_equal(x_par, x_again) and info_par["iterations"] == info_again["iterations"]
+    with pytest.raises(ValueError, match="coordinates"):
+        S.solve(k, b, "cg", symmetric=True, preconditioner="amg_parity")
+
+
 @pytest.fixture(scope="module")
 def strong_relaxed():
     """The strong R1 system on 400 Halton nodes relaxed to max |grad^R1*1| <= 0.5 (all eigenvalues in Re > 0)."""

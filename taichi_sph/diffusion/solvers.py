@@ -15,6 +15,9 @@ default power-iteration estimate of the spectral radius cost 3/4 of the set-up o
 3-7 fewer iterations in 30-38), the hierarchy stored in float32 (half the memory traffic of a cycle; CG, its
 residuals and its stopping test stay in float64; ``amg64`` keeps the hierarchy in float64), and the cycle
 run by :class:`VCycle` without the two extra fine residuals of pyamg's ``aspreconditioner``.
+``amg_parity`` builds the same hierarchy on the near-null space of the weak Laplacian on a lattice: the
+constant and the 2^d - 1 parity modes of :func:`parity_modes` (they have a vanishing collocated gradient,
+so K barely sees them and smoothing cannot reduce them); it needs the unknowns' ``coordinates``.
 
 A solver that does not converge never raises: ``info`` says ``converged: False`` with the residual it
 reached. ``info`` = {method, preconditioner, iterations, residual (relative, ||b - A x|| / ||b||,
@@ -32,7 +35,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 METHODS = ("auto", "direct", "cg", "gmres", "bicgstab")
-PRECONDITIONERS = ("amg", "amg64", "none")
+PRECONDITIONERS = ("amg", "amg64", "amg_parity", "none")
 DIRECT_LIMIT = 100_000          # auto: a direct factorisation up to this many unknowns (non-symmetric) ...
 DIRECT_LIMIT_SPD = 25_000       # ... (symmetric positive definite) ...
 DIRECT_NNZ_LIMIT = 8_000_000    # ... and nonzeros (2D weak R1 at 1e5: 6.3e6, LU 13 s, 2.4 GB; 3D fills far more)
@@ -95,9 +98,24 @@ class VCycle:
         return x.astype(np.float64, copy=False)
 
 
-def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32):
+def parity_modes(x: np.ndarray, spacing: float) -> np.ndarray:
+    """(n, 2^d): the constant and the products of (-1)^(m_a), m = round((x - min x) / spacing) the lattice indices.
+
+    On a lattice these modes are even about every node, so every collocated gradient of them vanishes away
+    from the boundary (docs/diffusion.md); on other clouds they are mere extra candidates.
+    """
+    m = np.rint((x - x.min(axis=0)) / spacing).astype(np.int64)
+    sign = 1.0 - 2.0 * (m % 2)                                   # (-1)^(m_a), (n, d)
+    modes = [np.ones(len(x))]
+    for a in range(x.shape[1]):
+        modes += [mode * sign[:, a] for mode in modes]
+    return np.column_stack(modes)
+
+
+def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32, candidates: np.ndarray | None = None):
     """Smoothed-aggregation AMG (pyamg) set up on ``a`` stored in ``dtype``: (VCycle, hierarchy).
 
+    ``candidates`` (n, m): the near-null space the aggregates interpolate (None: the constant vector).
     Sorts the column indices of ``a`` in place if they are not (the same matrix).
     """
     import pyamg
@@ -108,7 +126,7 @@ def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32):
         a.sort_indices()
     ml = pyamg.smoothed_aggregation_solver(
         sp.csr_matrix(a, dtype=dtype), symmetry="hermitian" if symmetric else "nonsymmetric",
-        improve_candidates=None, smooth=("jacobi", {"weighting": "local"}))
+        B=None if candidates is None else np.ascontiguousarray(candidates, dtype=dtype), improve_candidates=None, smooth=("jacobi", {"weighting": "local"}))
     return VCycle(ml, dtype), ml
 
 
@@ -181,18 +199,24 @@ def direct(a: sp.spmatrix, b: np.ndarray, symmetric: bool = False) -> tuple[np.n
 
 
 def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10, symmetric: bool = True,
-           maxiter: int = MAX_ITERATIONS, preconditioner: str = "amg", x0: np.ndarray | None = None
-           ) -> tuple[np.ndarray, dict]:
-    """CG, GMRES(50) or BiCGStab to a relative residual ``tol``, AMG-preconditioned (or ``preconditioner: none``)."""
+           maxiter: int = MAX_ITERATIONS, preconditioner: str = "amg", x0: np.ndarray | None = None,
+           coordinates: tuple[np.ndarray, float] | None = None) -> tuple[np.ndarray, dict]:
+    """CG, GMRES(50) or BiCGStab to a relative residual ``tol``, AMG-preconditioned (or ``preconditioner: none``).
+
+    ``coordinates`` = (positions of the unknowns (n, d), lattice spacing): needed by ``amg_parity``.
+    """
     if preconditioner not in PRECONDITIONERS:
         raise ValueError(f"preconditioner: expected one of {', '.join(PRECONDITIONERS)}, got {preconditioner!r}")
+    if preconditioner == "amg_parity" and coordinates is None:
+        raise ValueError("preconditioner: amg_parity needs the coordinates of the unknowns")
     t0 = time.perf_counter()
     info: dict = {"method": method, "preconditioner": preconditioner, "note": None}
     m = None
     if preconditioner != "none":
         try:
             dtype = np.float64 if preconditioner == "amg64" else np.float32
-            m, ml = amg_preconditioner(a, symmetric and method == "cg", dtype)
+            candidates = parity_modes(*coordinates) if preconditioner == "amg_parity" else None
+            m, ml = amg_preconditioner(a, symmetric and method == "cg", dtype, candidates)
             info["amg_levels"] = len(ml.levels)
             info["amg_operator_complexity"] = float(ml.operator_complexity())
         except Exception as exc:  # noqa: BLE001 - a failed set-up falls back to no preconditioner, and says so
@@ -241,9 +265,11 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
 
 
 def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-10, symmetric: bool | None = None,
-          maxiter: int = MAX_ITERATIONS, preconditioner: str = "amg", x0: np.ndarray | None = None
-          ) -> tuple[np.ndarray, dict]:
-    """Solve a x = b with one of METHODS; ``symmetric`` defaults to a check of a against its transpose."""
+          maxiter: int = MAX_ITERATIONS, preconditioner: str = "amg", x0: np.ndarray | None = None,
+          coordinates: tuple[np.ndarray, float] | None = None) -> tuple[np.ndarray, dict]:
+    """Solve a x = b with one of METHODS; ``symmetric`` defaults to a check of a against its transpose.
+
+    ``coordinates``: (positions of the unknowns, spacing), for ``preconditioner: amg_parity``."""
     if method not in METHODS:
         raise ValueError(f"diffusion.solver: expected one of {', '.join(METHODS)}, got {method!r}")
     if symmetric is None:
@@ -254,7 +280,7 @@ def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-1
     if chosen == "direct":
         x, info = direct(a, b, symmetric)
     else:
-        x, info = krylov(a, b, chosen, tol, symmetric, maxiter, preconditioner, x0)
+        x, info = krylov(a, b, chosen, tol, symmetric, maxiter, preconditioner, x0, coordinates)
     info["requested"] = method
     return x, info
 
