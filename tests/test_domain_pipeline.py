@@ -3,6 +3,7 @@ file clouds, scene keys and the diagnose command (docs/domains.md)."""
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,6 +152,68 @@ def test_file_clouds_volumes_layers_and_refusals(tmp_path, disc):
     b = runner_build(walled)
     assert b.n_interior == 400 and b.fixed.sum() > 0 and b.meta["layers"] == 2
     np.testing.assert_allclose(b.volume, math.pi / 4 / 400, rtol=1e-12)   # V = |Omega| / N with the domain given
+
+
+def test_validate_refuses_relax_and_diffusion_on_a_file_cloud_without_fixed_flags(tmp_path, disc, capsys):
+    from taichi_sph.app.cli import main
+
+    arrays, _, _ = disc
+    path = _csv(tmp_path / "c.csv", arrays.x[~arrays.fixed])
+    flagged = _csv(tmp_path / "f.csv", arrays.x, arrays.fixed)
+    scenes = {"bare": {"cloud": {"layout": "file", "path": str(path)}, "relax": {}},
+              "stokes": {"cloud": {"layout": "file", "path": str(path)}, "stokes": {}},
+              "layers": {"cloud": {"layout": "file", "path": str(path), "domain": DISC, "boundary_layers": 2},
+                         "diffusion": {}},
+              "flags": {"cloud": {"layout": "file", "path": str(flagged)}, "diffusion": {}},
+              "sweep": {"cloud": {"layout": "file", "path": str(flagged)}, "diffusion": {},
+                        "sweep": {"cloud.path": [str(flagged), str(path)]}}}
+    for name, data in scenes.items():
+        (tmp_path / f"{name}.yaml").write_text(json.dumps(data))
+    capsys.readouterr()
+    assert main(["validate", str(tmp_path / "bare.yaml")]) == 2
+    with pytest.raises(CloudError) as run:   # the run's own refusal: validate prints the same message
+        _run_build(parse_scene(scenes["bare"]))
+    assert str(run.value) in capsys.readouterr().err
+    for name in ("stokes", "layers", "flags"):
+        assert main(["validate", str(tmp_path / f"{name}.yaml")]) == 0, name
+    assert main(["validate", str(tmp_path / "sweep.yaml")]) == 2
+    assert f"sweep[cloud.path={path}]: cloud: no fixed nodes" in capsys.readouterr().err
+
+
+def _run_build(scene):
+    from taichi_sph.app.runner import build_cloud as runner_build
+
+    return runner_build(scene)
+
+
+def test_scene_hash_and_relax_cache_key_read_the_mesh_contents(tmp_path):
+    import shutil
+
+    import trimesh
+
+    from taichi_sph.app.scene import scene_hash
+    from taichi_sph.app.stages.relax import cache_key
+
+    src = Path(__file__).resolve().parents[1] / "scenes" / "meshes" / "capsule.stl"
+    a, b = tmp_path / "a.stl", tmp_path / "b.stl"
+    shutil.copy(src, a)
+    shutil.copy(src, b)
+
+    def scene(mesh):
+        return parse_scene({"dim": 3, "cloud": {"domain": {"difference": [{"mesh": {"path": str(mesh)}},
+                                                                         {"sphere": {"centre": [0, 0, 0], "radius": 0.1}}]}},
+                            "relax": {}})
+
+    def keys(s):
+        return scene_hash(s, "cpu", "f64"), cache_key(s, s.relax)
+
+    before = keys(scene(a))
+    assert keys(scene(b)) == before   # the same contents under another name
+    mesh = trimesh.load_mesh(a)
+    mesh.apply_scale(1.1)
+    mesh.export(a)
+    after = keys(scene(a))
+    assert after[0] != before[0] and after[1] != before[1]
 
 
 def test_diagnose_command(tmp_path, disc, capsys):

@@ -113,6 +113,7 @@ def _validate(paths: list[Path]) -> int:
         try:
             scene = load_scene(path)
             est = budget.check_scene(scene)
+            _check_walls(scene)
             ownership.check_cache_dirs(scene, ownership.protected_paths(scene))
         except SceneError as exc:
             print(f"{path}: invalid\n{capped(exc)}", file=sys.stderr)
@@ -121,6 +122,18 @@ def _validate(paths: list[Path]) -> int:
         print(f"{path}: ok ({scene.name}: stages {', '.join(scene.stages()) or 'cloud only'}"
               f"{', sweep' if scene.sweep else ''}; memory {est.summary()})")
     return status
+
+
+def _check_walls(scene) -> None:
+    """The run's refusal of relax/diffusion on a cloud without fixed nodes, for every run of the scene."""
+    from taichi_sph.app.scene import expand_sweep
+    from taichi_sph.core.build import check_walls
+
+    if not scene.sweep:
+        return check_walls(scene.cloud, scene.dim, scene.stages())
+    for params, sub in expand_sweep(scene):
+        label = ", ".join(f"{k}={v}" for k, v in params.items())
+        check_walls(sub.cloud, sub.dim, sub.stages(), f"sweep[{label}]: ")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -438,9 +438,11 @@ NOT_IN_HASH = ("name", "relax.cache", "relax.cache_dir", "runtime.memory_limit",
 
 
 def scene_hash(scene: Scene, arch: str, precision: str) -> str:
-    """A hash of everything that decides a run's results: the whole resolved scene, the cloud file's contents
-    (not its name), the arch and precision the run actually uses and the package version."""
+    """A hash of everything that decides a run's results: the whole resolved scene, the contents of the cloud file
+    and of every mesh of cloud.domain (not their names), the arch and precision the run actually uses and the
+    package version."""
     from taichi_sph import __version__
+    from taichi_sph.core.domains import content_spec
 
     data = scene.model_dump(mode="json")
     for key in NOT_IN_HASH:
@@ -453,6 +455,8 @@ def scene_hash(scene: Scene, arch: str, precision: str) -> str:
     data["runtime"].update(arch=arch, precision=precision)
     if scene.cloud.layout == "file":
         data["cloud"]["path"] = "sha256:" + hashlib.sha256(Path(scene.cloud.path).read_bytes()).hexdigest()
+    if data["cloud"].get("domain") is not None:   # a mesh's contents, not its path
+        data["cloud"]["domain"] = content_spec(data["cloud"]["domain"])
     data["taichi_sph"] = __version__
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:20]
 

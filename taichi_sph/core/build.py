@@ -184,12 +184,33 @@ def build_cloud(cfg, dim: int, kernel, gradients: list, seed: int) -> CloudArray
                       jitter=cfg.jitter)
 
 
+WALL_STAGES = ("relax", "diffusion")   # stages that need fixed nodes (Dirichlet values, complete supports)
+
+
 def refuse_without_walls(arrays: CloudArrays, stages: list) -> None:
     """A cloud without fixed nodes has no Dirichlet values and nothing that completes the supports: only the
     Stokes diagnosis (and advection) can run on it."""
-    need = [s for s in ("relax", "diffusion") if s in stages]
-    if need and not arrays.fixed.any():
-        raise CloudError(f"cloud: no fixed nodes (no 'fixed' flags in the file, no layers added): {' and '.join(need)} "
-                         "cannot run (incomplete supports at the edge, no Dirichlet values); give the file a 'fixed' "
-                         "column, or cloud.domain and cloud.boundary_layers; stokes and taichi-sph diagnose run "
-                         "without them")
+    _refuse_walls(bool(arrays.fixed.any()), stages)
+
+
+def check_walls(cfg, dim: int, stages: list, prefix: str = "") -> None:
+    """:func:`refuse_without_walls` from the scene alone (``validate``): the layers the scene adds, else a file
+    cloud's own fixed flags, read with :func:`~taichi_sph.core.readers.read_cloud` (NumPy, no layers built)."""
+    if not any(s in stages for s in WALL_STAGES):
+        return
+    walls = cfg.boundary_layers != 0   # auto is at least one layer
+    if cfg.layout == "file" and not ("boundary_layers" in cfg.model_fields_set and cfg.domain is not None and walls):
+        from taichi_sph.core.readers import read_cloud
+
+        fixed = read_cloud(cfg.path, dim).fixed
+        walls = fixed is not None and bool(np.any(fixed))
+    _refuse_walls(walls, stages, prefix)
+
+
+def _refuse_walls(has_fixed: bool, stages: list, prefix: str = "") -> None:
+    need = [s for s in WALL_STAGES if s in stages]
+    if need and not has_fixed:
+        raise CloudError(f"{prefix}cloud: no fixed nodes (no 'fixed' flags in the file, no layers added): "
+                         f"{' and '.join(need)} cannot run (incomplete supports at the edge, no Dirichlet values); "
+                         "give the file a 'fixed' column, or cloud.domain and cloud.boundary_layers; stokes and "
+                         "taichi-sph diagnose run without them")

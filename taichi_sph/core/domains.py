@@ -326,6 +326,23 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", grid: bool = T
                      "intersection, difference")
 
 
+def content_spec(spec):
+    """A copy of a ``cloud.domain`` mapping with each mesh's path replaced by ``sha256:`` of the file's bytes: what
+    the scene hash and the relax cache key read, so that an edited mesh is a different domain, a renamed one not."""
+    if isinstance(spec, list):
+        return [content_spec(part) for part in spec]
+    if not isinstance(spec, dict):
+        return spec
+    out = {}
+    for kind, body in spec.items():
+        if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str):
+            import hashlib
+
+            body = dict(body, path="sha256:" + hashlib.sha256(Path(body["path"]).read_bytes()).hexdigest())
+        out[kind] = content_spec(body) if kind in ("union", "intersection", "difference") else body
+    return out
+
+
 # --------------------------------------------------------------------------------------------- clouds in a domain
 
 def fill(domain: Domain, layout: str, n: int, rng: np.random.Generator, scramble: bool = True, seed: int = 0,

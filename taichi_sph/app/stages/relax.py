@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from taichi_sph.core.domains import content_spec
 from taichi_sph.errors import RunError
 
 CLOUD_FILE = "relaxed_cloud.npz"
@@ -27,10 +28,12 @@ _NOT_IN_KEY = ("history_every", "cache", "cache_dir", "checkpoint_every")
 
 def cache_key(scene, cfg) -> str:
     """A hash of everything that determines the relaxed cloud: dim, cloud, kernel, seed, precision, relax settings."""
+    cloud = scene.cloud.model_dump(mode="json")
+    cloud["domain"] = content_spec(cloud["domain"])   # a mesh's contents, not its name
     spec = {
         "version": CACHE_VERSION,
         "dim": scene.dim,
-        "cloud": scene.cloud.model_dump(mode="json"),
+        "cloud": cloud,
         "kernel": scene.kernel.model_dump(mode="json"),
         "seed": scene.runtime.seed,
         "precision": scene.runtime.precision,
