@@ -64,8 +64,9 @@ def difference(d: ti.types.ndarray(), g1: ti.types.ndarray(), g0: ti.types.ndarr
 
 
 @ti.kernel
-def norm_sums(g: ti.types.ndarray(), fixed: ti.types.ndarray()) -> ti.types.vector(4, float):
-    """[sum |g_i|, sum |g_i|^2, max |g_i|, non-finite count] over the moving nodes."""
+def norm_sums(g: ti.types.ndarray(), fixed: ti.types.ndarray()) -> (float, float, float, float):
+    """(sum |g_i|, sum |g_i|^2, max |g_i|, non-finite count) over the moving nodes (a tuple of ``float``: the
+    precision of ti.init; a ti.types.vector(4, float) built at import, before ti.init, would be f32)."""
     total, sq, mx, bad = 0.0, 0.0, 0.0, 0.0
     for i in range(g.shape[0]):
         if fixed[i] == 0:
@@ -76,7 +77,7 @@ def norm_sums(g: ti.types.ndarray(), fixed: ti.types.ndarray()) -> ti.types.vect
                 ti.atomic_max(mx, s)
             else:
                 bad += 1.0
-    return ti.Vector([total, sq, mx, bad])
+    return total, sq, mx, bad
 
 
 def norm_stats(total: float, squares: float, largest: float, n_moving: int) -> dict:
