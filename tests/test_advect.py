@@ -1,6 +1,7 @@
 """Advection with the ALE correction (paper eq. 22-24): reversibility, order, stiffness, checks, outputs."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -80,7 +81,7 @@ def _field_values(name, pts):
     x.from_numpy(pts)
     out = ti.ndarray(ti.types.vector(dim, ti.f64), shape=len(pts))
     p = ti.ndarray(ti.f64, shape=vel.N_PARAMS)
-    p.from_numpy(np.array([1.3, 0, 0, 0], float))
+    p.from_numpy(np.array([1.3] + [0] * (vel.N_PARAMS - 1), float))
     _eval_field(x, out, p, vel.get(name, dim).func)
     return out.to_numpy()
 
@@ -104,6 +105,28 @@ def test_fields_are_divergence_free_with_zero_normal_velocity_on_the_walls(name,
             assert np.abs(_field_values(name, q)[:, a]).max() < 1e-12
     speed = np.linalg.norm(_field_values(name, rng.random((2000, dim))), axis=1).max()
     assert speed <= vel.get(name, dim).max_speed(1.3) + 1e-12
+
+
+def test_solid_rotation_in_3d_is_tangent_to_the_sphere():
+    # about the z axis through c: v . (x - c) = 0 on every sphere about c, speed U at the radius R of the axis
+    c, radius = np.array([0.5, 0.4, 0.6]), 0.3
+    rng = np.random.default_rng(2)
+    n = rng.normal(size=(500, 3))
+    on_sphere = c + radius * n / np.linalg.norm(n, axis=1, keepdims=True)
+    x = ti.ndarray(ti.types.vector(3, ti.f64), shape=len(on_sphere))
+    x.from_numpy(on_sphere)
+    out = ti.ndarray(ti.types.vector(3, ti.f64), shape=len(on_sphere))
+    p = ti.ndarray(ti.f64, shape=vel.N_PARAMS)
+    p.from_numpy(np.concatenate([[1.3], vel.field_params(SimpleNamespace(centre=list(c), radius=radius),
+                                                         np.array([np.zeros(3), np.ones(3)]))]))
+    field = vel.get("solid_rotation", 3)
+    _eval_field(x, out, p, field.func)
+    v = out.to_numpy()
+    assert np.abs(np.einsum("nk,nk->n", v, on_sphere - c)).max() < 1e-14   # no normal component on the sphere
+    assert np.abs(v[:, 2]).max() == 0.0
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.3 / radius * np.linalg.norm((on_sphere - c)[:, :2], axis=1),
+                               rtol=1e-12)
+    assert np.linalg.norm(v, axis=1).max() <= field.max_speed(1.3) + 1e-12
 
 
 def test_registry_takes_a_new_field_in_a_few_lines():

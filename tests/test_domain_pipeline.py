@@ -130,6 +130,24 @@ def test_domain_keys_validate_and_sweep(tmp_path):
     assert radii == [0.3, 0.4]
 
 
+def test_advection_escape_check_reads_the_signed_distance():
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from taichi_sph.advect.monitor import StepChecks
+
+    ring = {"difference": [DISC, {"disc": {"centre": [0.5, 0.5], "radius": 0.2}}]}
+    arrays = _arrays(_scene({"layout": "halton", "n": 300, "boundary_layers": 2, "domain": ring}, stokes={}))
+    k = np.flatnonzero(~arrays.fixed)[[3, 7, 11]]
+    x = arrays.x.copy()
+    x[k] = [[0.5, 0.5], [0.45, 0.5], [0.5, 0.55]]   # in the hole: inside the bounding box, ~0.2 outside the ring
+    for moved, count in ((arrays.x, 0), (x, 3)):
+        cloud = Cloud(replace(arrays, x=moved))
+        cloud.rebuild(require_neighbours=False)
+        checks = StepChecks(cloud)(SimpleNamespace(cloud=cloud, x0=cloud.x))
+        assert checks[3] == count and (count == 0 or checks[4] == k.min())
+
+
 def _csv(path, x, fixed=None):
     head = "x,y" + (",fixed" if fixed is not None else "")
     rows = [f"{float(p[0])!r},{float(p[1])!r}" + (f",{int(f)}" if fixed is not None else "")
@@ -200,8 +218,8 @@ def test_scene_hash_and_relax_cache_key_read_the_mesh_contents(tmp_path):
     shutil.copy(src, b)
 
     def scene(mesh):
-        return parse_scene({"dim": 3, "cloud": {"domain": {"difference": [{"mesh": {"path": str(mesh)}},
-                                                                         {"sphere": {"centre": [0, 0, 0], "radius": 0.1}}]}},
+        hole = {"sphere": {"centre": [0, 0, 0], "radius": 0.1}}
+        return parse_scene({"dim": 3, "cloud": {"domain": {"difference": [{"mesh": {"path": str(mesh)}}, hole]}},
                             "relax": {}})
 
     def keys(s):

@@ -1,7 +1,8 @@
 """Blow-up policing of an advection: every accepted step is checked; a run that goes unstable stops with RunError.
 
 A step is a blow-up if a moving node's position is not finite, if it left the domain by more than
-ESCAPE_MARGIN dx, or if it jumped farther than any stable step moves it (MAX_JUMP h beyond
+ESCAPE_MARGIN dx (its box, or phi > ESCAPE_MARGIN dx for a non-box domain: a node in a hole or beyond a
+curved wall inside the bounding box counts), or if it jumped farther than any stable step moves it (MAX_JUMP h beyond
 dt (max|v| + gamma max|grad*1|)). For the fixed-stage methods (rk4, dopri5) with the ALE term the
 spectral radius is re-estimated every 4 SPECTRAL_EVERY steps: a fixed step with dt rho > beta is
 an amplified mode even when it saturates before anything overflows.
@@ -52,10 +53,14 @@ class StepChecks:
         self._lo.from_numpy((dom[0] - margin).astype(cloud.real))
         self._hi = ti.ndarray(cloud.ti_real, shape=cloud.dim)
         self._hi.from_numpy((dom[1] + margin).astype(cloud.real))
+        self._sdf, self._margin = cloud.sdf, margin
 
     def __call__(self, state) -> np.ndarray:
         c = state.cloud
-        return _step_checks(c.x, state.x0, c.fixed, self._lo, self._hi, c.dim).to_numpy()
+        checks = _step_checks(c.x, state.x0, c.fixed, self._lo, self._hi, c.dim).to_numpy()
+        if self._sdf is not None:   # the signed distance is tighter than the bounding box
+            checks[3:] = self._sdf.beyond(c.x, c.fixed, self._margin)
+        return checks
 
 
 class Monitor:

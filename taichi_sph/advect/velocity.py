@@ -1,9 +1,9 @@
 """Prescribed velocity fields v(x, t) for node advection (paper eq. 22-23), as Taichi functions.
 
 A field is a ``@ti.func`` ``f(x, t, p)`` returning a vector of the cloud's dimension, where ``p`` is a
-4-vector of parameters: ``p[0]`` the amplitude U, ``p[1:1+d]`` the centre (``advect.velocity.centre``,
-default the centre of the domain's box) and in 2D ``p[3]`` the radius (``advect.velocity.radius``, default
-half the box's smallest side; :func:`field_params`). Register one in a few lines::
+5-vector of parameters: ``p[0]`` the amplitude U, ``p[1:1+d]`` the centre (``advect.velocity.centre``,
+default the centre of the domain's box) and ``p[1+d]`` the radius (``advect.velocity.radius``, default
+half the box's smallest side; :func:`field_params`; in 2D ``p[4]`` is unused). Register one in a few lines::
 
     @register("shear", dims=(2,), max_speed=lambda amplitude: amplitude)
     @ti.func
@@ -13,8 +13,9 @@ half the box's smallest side; :func:`field_params`). Register one in a few lines
 The right-hand side (``taichi_sph.advect.rhs``) multiplies v by -1 after ``reverse_at`` (the time reversal of the
 paper's figures 10-16); fields themselves need not know about it. Coordinates are physical: the
 fields below have zero normal velocity on the walls of the unit box (and of any box with integer
-corners), except ``solid_rotation`` (tangent to every circle about the centre: a disc, an annulus) and
-``disc_stream`` (zero on the circle of the given centre and radius).
+corners), except ``solid_rotation`` (tangent to every circle about the centre: a disc, an annulus; in 3D
+to every sphere about it and every surface of revolution about the z axis through it: a ball, a capsule
+along z) and ``disc_stream`` (zero on the circle of the given centre and radius).
 """
 
 import math
@@ -25,7 +26,7 @@ import numpy as np
 import taichi as ti
 
 PI = math.pi
-N_PARAMS = 4   # length of the parameter vector p handed to every field
+N_PARAMS = 5   # length of the parameter vector p handed to every field
 
 
 @dataclass(frozen=True)
@@ -65,14 +66,14 @@ def get(name: str, dim: int) -> VelocityField:
 
 
 def field_params(config, box: np.ndarray) -> np.ndarray:
-    """p[1:] of a velocity section: the centre (default the box's) and, in 2D, the radius (default half the
-    box's smallest side); ValueError naming the key for a centre of the wrong length."""
+    """p[1:] of a velocity section: the centre (default the box's) and the radius (default half the box's
+    smallest side), zero-padded to N_PARAMS - 1; ValueError naming the key for a centre of the wrong length."""
     d = box.shape[1]
     centre = np.asarray(config.centre if config.centre is not None else 0.5 * (box[0] + box[1]), float)
     if centre.shape != (d,):
         raise ValueError(f"advect.velocity.centre: expected {d} numbers, got {config.centre!r}")
     radius = config.radius if config.radius is not None else 0.5 * float(np.min(box[1] - box[0]))
-    return np.concatenate([centre, [radius] if d == 2 else []])
+    return np.concatenate([centre, [radius], np.zeros(N_PARAMS - 2 - d)])
 
 
 @register("taylor_green", dims=(2,), max_speed=lambda amplitude: abs(amplitude))
@@ -113,14 +114,21 @@ def rotation(x, t, p):
     return p[0] * ti.Vector([-(x[1] - 0.5), x[0] - 0.5])
 
 
-@register("solid_rotation", dims=(2,), max_speed=lambda amplitude: abs(amplitude))
+@register("solid_rotation", dims=(2, 3), max_speed=lambda amplitude: abs(amplitude))
 @ti.func
 def solid_rotation(x, t, p):
-    """Solid-body rotation about c = (p[1], p[2]) with speed U at the radius R = p[3]: v = U/R (-(y - c_y), x - c_x).
+    """Solid-body rotation about c = p[1:1+d], speed U at the radius R = p[1+d]: v = U/R (-(y - c_y), x - c_x[, 0]).
 
-    Tangent to every circle about c: zero normal velocity on the walls of a disc or an annulus centred there.
+    Tangent to every circle about c: zero normal velocity on the walls of a disc or an annulus centred there;
+    in 3D the axis is z through c, so v is tangent to every sphere about c (v . (x - c) = 0) and to every
+    surface of revolution about that axis. |v| <= U within the radius R of the axis.
     """
-    return p[0] / p[3] * ti.Vector([-(x[1] - p[2]), x[0] - p[1]])
+    v = x * 0.0
+    if ti.static(x.n == 2):
+        v = p[0] / p[3] * ti.Vector([-(x[1] - p[2]), x[0] - p[1]])
+    else:
+        v = p[0] / p[4] * ti.Vector([-(x[1] - p[2]), x[0] - p[1], 0.0])
+    return v
 
 
 @register("disc_stream", dims=(2,), max_speed=lambda amplitude: 4.0 / 3.0 * abs(amplitude))

@@ -1,9 +1,10 @@
 """Signed distances on the device: any domain sampled once onto a grid, read by (bi/tri)linear interpolation.
 
 Relaxation keeps moving nodes inside with :func:`keep_inside` (projection along grad phi onto
-phi = -margin), advection's wall rule takes the normal from :func:`phi_and_normal`; no Python call
-per node per iteration. The grid covers the domain's bounds plus a few cells; beyond it phi grows
-with the distance to the grid (an upper bound, so a node there is always moved back).
+phi = -margin), advection's wall rule takes the normal from :func:`phi_and_normal` and its escape check
+counts the nodes beyond a margin (:meth:`SdfGrid.beyond`); no Python call per node per iteration. The
+grid covers the domain's bounds plus a few cells; beyond it phi grows with the distance to the grid (an
+upper bound, so a node there is always moved back).
 """
 
 
@@ -58,6 +59,10 @@ class SdfGrid:
     def project_inside(self, x, fixed, margin: float) -> int:
         """Move every moving node with phi > -margin back onto phi = -margin; returns how many were moved."""
         return int(_project(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, self.dim))
+
+    def beyond(self, x, fixed, margin: float) -> np.ndarray:
+        """[how many moving nodes have phi > margin, the first of them (1e30 if none)], on the device."""
+        return _beyond(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, self.dim).to_numpy()
 
     def evaluate(self, x) -> np.ndarray:
         """(phi, normal) at the device positions x, on the host: (N,), (N, d)."""
@@ -134,6 +139,20 @@ def _project(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.
                 moved += 1
             x[i] = p
     return moved
+
+
+@ti.kernel
+def _beyond(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.ndarray(),
+            origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float, margin: float,
+            dim: ti.template()) -> ti.types.vector(2, float):
+    count, first = 0.0, 1e30
+    for i in range(x.shape[0]):
+        if fixed[i] == 0:
+            phi, _ = phi_and_normal(x[i], values, origin, dims, inv_cell, dim)
+            if phi > margin:
+                count += 1.0
+                ti.atomic_min(first, ti.cast(i, float))
+    return ti.Vector([count, first])
 
 
 @ti.kernel
