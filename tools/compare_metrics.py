@@ -12,6 +12,8 @@ Keys left out (at any depth): the IGNORED names (timings, versions, folder, path
 wall, wall_time, time, seconds, cpu_time, elapsed, run_time, relax_time, solve_time, assembly_time,
 setup_time), any name ending in _time, _seconds, _s, _path, _dir or _folder, and any name starting with
 time or wall_ (wall_plan: timings). Strings holding a "/" or "\\" (paths) are not compared.
+With --partial, the runs of a sweep still running AFTER are read from its staging folder
+(NAME.staging/runs/<i>/metrics.json) and its unfinished runs are skipped.
 Keys only AFTER (e.g. new scene defaults such as runtime.memory_limit, or scene_hash) are listed as new
 keys and do not count as differences.
 
@@ -96,6 +98,8 @@ def main(argv=None) -> int:
     p.add_argument("after", type=Path)
     p.add_argument("--rtol", type=float, default=1e-12)
     p.add_argument("--atol", type=float, default=0.0)
+    p.add_argument("--partial", action="store_true",
+                   help="a sweep still running AFTER: compare the runs finished in its staging folder, skip the rest")
     args = p.parse_args(argv)
     rc_a, rc_b = _exit_codes(args.before), _exit_codes(args.after)
     bad, scenes = 0, {}
@@ -113,6 +117,10 @@ def main(argv=None) -> int:
         rel = fa.relative_to(args.before)
         fb = args.after / rel
         name = rel.parts[0].removesuffix(".staging")
+        if not fb.exists() and args.partial and len(rel.parts) > 2:   # a sweep still running: its finished runs
+            fb = args.after / (rel.parts[0] + ".staging") / Path(*rel.parts[1:])
+            if not fb.exists():
+                continue
         if not fb.exists() and rel.parts[0].endswith(".staging") and rc_a.get(name) == 2 == rc_b.get(name):
             continue   # a refusal's staging folder: its log is compared below
         if not fb.exists():
@@ -124,11 +132,12 @@ def main(argv=None) -> int:
         walk(json.loads(fa.read_text()), json.loads(fb.read_text()), "", diffs, args.rtol)
         new = [d[0] for d in diffs if d[2] == "new"]
         diffs = [d for d in diffs if d[2] != "new"]
-        tiny = [d for d in diffs if d[2] is not None and d[3] <= args.atol]   # within atol: not in max rel
+        # beyond rtol but within atol (a residual of 1e-14): not a difference, and left out of max rel
+        tiny = [d for d in diffs if d[2] is not None and d[2] > args.rtol and d[3] <= args.atol]
         worst = max((d[2] for d in diffs if d[2] is not None and d not in tiny), default=0.0)
         hard = [d for d in diffs if d[2] is None or (d[2] > args.rtol and d not in tiny)]
         status = "bitwise" if not diffs else (f"round-off (max rel {worst:.1e}" + (
-            f"; {len(tiny)} within atol)" if tiny else ")") if not hard else "DIFFERS")
+            f"; {len(tiny)} more only within atol)" if tiny else ")") if not hard else "DIFFERS")
         print(f"{rel}: {status}" + (f"; new keys: {', '.join(k.lstrip('.') for k in new)}" if new else ""))
         for d in hard[:8]:
             print(f"    {d[0]}: {d[1]}" + (f" (rel {d[2]:.1e})" if d[2] is not None else ""))
