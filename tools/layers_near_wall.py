@@ -4,7 +4,10 @@ lattice of spacing dx with 0 < phi <= L dx, as a box's layers would be cut).
 
 For a disc of n Halton nodes (auto layers for r1), relaxes each cloud with the same settings and prints the
 Stokes default (class, r1) over the nodes within 2 dx of the wall and over the middle (phi < -0.2), before and
-after. docs/domains.md quotes the output. Usage: python tools/layers_near_wall.py [n] [iterations]
+after. With ``r1`` first, relaxes each cloud with R1 itself (FIRE, max-norm threshold 1, as
+scenes/disc_convergence.yaml) and prints the iterations it took, or that it did not converge within
+``iterations``. docs/domains.md quotes the output, with the command next to the numbers. Usage:
+python tools/layers_near_wall.py [r1] [n] [iterations]
 """
 
 import sys
@@ -40,7 +43,7 @@ def stats(ops, cloud, masks):
     return out
 
 
-def main(n=3000, iterations=2000):
+def main(n=3000, iterations=2000, r1=False):
     runtime.init(arch="cpu", precision="f64")
     disc = Ball([0.5, 0.5], 0.5)
     interior, dx = fill(disc, "halton", n, np.random.default_rng(0))
@@ -56,6 +59,12 @@ def main(n=3000, iterations=2000):
         cloud = Cloud(a)
         cloud.rebuild()
         ops = Operators(cloud)
+        if r1:
+            res = relax_cloud(cloud, ops, RelaxConfig(gradient="r1", threshold=1.0, norm="max", method="fire",
+                                                      max_iterations=iterations))
+            print(f"{name}: {len(boundary)} fixed nodes in {layers} layers; R1 relaxation to max |grad^R1* 1| < 1: "
+                  + (f"{res.iterations} iterations" if res.converged else f"not converged in {res.iterations}"))
+            continue
         before = stats(ops, cloud, _masks(disc, cloud, dx))
         relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=0.0, method="fire",
                                             max_iterations=iterations))
@@ -73,4 +82,5 @@ def _masks(disc, cloud, dx):
 
 
 if __name__ == "__main__":
-    main(*(int(v) for v in sys.argv[1:3]))
+    r1 = sys.argv[1:2] == ["r1"]
+    main(*(int(v) for v in sys.argv[1 + r1:3 + r1]), r1=r1)
