@@ -216,6 +216,26 @@ def test_amg_cg_agrees_with_direct(weak_900):
     assert bound < 1e-4                      # and the bound itself is tight enough to mean something
 
 
+@pytest.mark.parametrize("layout, laplacian", [("cartesian", "weak"), ("halton", "weak"), ("halton", "strong")])
+def test_amg_hierarchy_equals_pyamg_default_strength(layout, laplacian):
+    """amg_preconditioner passes A as its own strength matrix: the hierarchy equals pyamg's default
+    (symmetric strength, theta = 0) entry for entry, level by level."""
+    import pyamg
+
+    cloud, ops = _cloud(layout, 900)
+    x = cloud.positions()
+    system = D.assemble(ops, laplacian, "r1", np.ones(cloud.n), np.sin(x[:, 0]))
+    k = system.matrix
+    _, ml = S.amg_preconditioner(k, system.symmetric, np.float32)
+    ref = pyamg.smoothed_aggregation_solver(sp.csr_matrix(k, dtype=np.float32),
+                                            symmetry="hermitian" if system.symmetric else "nonsymmetric",
+                                            improve_candidates=None, smooth=("jacobi", {"weighting": "local"}))
+    assert len(ml.levels) == len(ref.levels) > 1
+    for ours, theirs in zip(ml.levels, ref.levels):
+        assert ours.A.shape == theirs.A.shape and np.array_equal(ours.A.indices, theirs.A.indices)
+        assert np.array_equal(ours.A.data, theirs.A.data)
+
+
 def test_parity_modes_are_even_and_constant_first():
     x = np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1], [0.1, 0.1], [0.2, 0.1]]) + 0.3
     modes = S.parity_modes(x, 0.1)

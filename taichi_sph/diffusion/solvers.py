@@ -124,8 +124,12 @@ def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32, candid
     if not a.has_sorted_indices:
         # the float32 copy shares the index arrays with ``a``: pyamg's in-place sort would scramble ``a``
         a.sort_indices()
+    # at pyamg's default theta = 0 every stored entry is a strong connection, so A itself is the strength
+    # matrix (the same aggregates and hierarchy, tested equal) without the two scaled copies of A
+    # symmetric_strength_of_connection makes; an explicit zero would not be, so then the default runs
+    strength = None if np.all(a.data != 0) else "symmetric"
     ml = pyamg.smoothed_aggregation_solver(
-        sp.csr_matrix(a, dtype=dtype), symmetry="hermitian" if symmetric else "nonsymmetric",
+        sp.csr_matrix(a, dtype=dtype), symmetry="hermitian" if symmetric else "nonsymmetric", strength=strength,
         B=None if candidates is None else np.ascontiguousarray(candidates, dtype=dtype), improve_candidates=None, smooth=("jacobi", {"weighting": "local"}))
     return VCycle(ml, dtype), ml
 
