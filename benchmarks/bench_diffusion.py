@@ -2,6 +2,10 @@
 
     python benchmarks/bench_diffusion.py                       # N = 1e4, 1e5, 1e6 (2D, jittered lattice clouds)
     python benchmarks/bench_diffusion.py --sizes 1e4,1e5 --markdown out.md
+    python benchmarks/bench_diffusion.py --sizes 4e4 --layout cartesian --preconditioners amg,amg_parity
+
+Each row gives the phases: cloud (binning, B), assembly [A table, pattern of K_II, values and lift],
+AMG set-up and CG iterations (with their count).
 
 Every measurement runs in its own process (peak RSS is that process's high-water mark, Taichi's runtime
 included). Both pipelines solve the same problem on the same cloud (jittered n = m^2 lattice, two fixed
@@ -35,10 +39,10 @@ from harness import since as _since
 TOL = 1e-8
 
 
-def _cloud(n: int):
+def _cloud(n: int, layout: str = "jittered"):
     from taichi_sph.core.layouts import make_cloud
 
-    return make_cloud("jittered", 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=0)
+    return make_cloud(layout, 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=0)
 
 
 def _problem(x):
@@ -48,7 +52,7 @@ def _problem(x):
     return sol, sol.u(x), sol.source(x)
 
 
-def run_ours(n: int, solver: str) -> dict:
+def run_ours(n: int, solver: str, layout: str = "jittered", preconditioner: str = "amg") -> dict:
     from taichi_sph import runtime
 
     runtime.init("cpu", "f64")
@@ -65,9 +69,10 @@ def run_ours(n: int, solver: str) -> dict:
     weak_system(wops, "r1", np.zeros(warm.n), np.zeros(warm.n))
     warmup = _since(t)
 
-    out = {"pipeline": "ours", "n": n, "solver": solver, "warmup": warmup[0]}
+    out = {"pipeline": "ours", "n": n, "solver": solver, "warmup": warmup[0], "layout": layout,
+           "preconditioner": preconditioner}
     t = _clock()
-    arrays = _cloud(n)
+    arrays = _cloud(n, layout)
     cloud = Cloud(arrays)
     cloud.rebuild()
     ops = Operators(cloud)
@@ -79,7 +84,8 @@ def run_ours(n: int, solver: str) -> dict:
     out["assemble"], out["assemble_cpu"] = _since(t)
     out["parts"] = system.times
     t = _clock()
-    u, info = solve(system.matrix, system.rhs, solver, tol=TOL, symmetric=True)
+    u, info = solve(system.matrix, system.rhs, solver, tol=TOL, symmetric=True, preconditioner=preconditioner,
+                    coordinates=(arrays.x[system.interior], arrays.dx))
     out["solve"], out["solve_cpu"] = _since(t)
     out["setup"], out["iterate"] = info["setup_time"], info["solve_time"]
     out.update(iterations=info["iterations"], residual=info["residual"], converged=info["converged"],
@@ -88,7 +94,7 @@ def run_ours(n: int, solver: str) -> dict:
     return out
 
 
-def run_baseline(n: int) -> dict:
+def run_baseline(n: int, layout: str = "jittered") -> dict:
     """The plain pipeline (no Taichi): reference pairs and B, NumPy coefficients, SciPy products, pyamg defaults."""
     import pyamg
     import scipy.sparse as sp
@@ -96,9 +102,9 @@ def run_baseline(n: int) -> dict:
     from taichi_sph import reference
     from taichi_sph.diffusion.solutions import errors
 
-    out = {"pipeline": "baseline", "n": n, "solver": "cg"}
+    out = {"pipeline": "baseline", "n": n, "solver": "cg", "layout": layout}
     t = _clock()
-    arrays = _cloud(n)
+    arrays = _cloud(n, layout)
     x, vol, fixed = arrays.x, arrays.volume, arrays.fixed
     nn, d = x.shape
     pairs = reference.Pairs(x, vol, "wendland_c2", 1.2 * arrays.dx)   # each unordered pair once, with gradW(r)
@@ -158,8 +164,8 @@ def run_baseline(n: int) -> dict:
 
 
 def child(argv) -> None:
-    kind, n = argv[0], int(float(argv[1]))
-    out = run_ours(n, argv[2]) if kind == "ours" else run_baseline(n)
+    kind, n, layout = argv[0], int(float(argv[1])), argv[3]
+    out = run_ours(n, argv[2], layout, argv[4]) if kind == "ours" else run_baseline(n, layout)
     out["total"] = out["cloud"] + out["assemble"] + out["solve"]      # the pipeline's work, imports excluded
     out["total_cpu"] = out["cloud_cpu"] + out["assemble_cpu"] + out["solve_cpu"]
     out["peak_rss_gb"] = peak_rss_mib() / 1024.0
@@ -167,9 +173,10 @@ def child(argv) -> None:
     emit_result(out)
 
 
-def measure(kind: str, n: int, solver: str = "cg", timeout: float = 3600) -> dict:
+def measure(kind: str, n: int, solver: str = "cg", layout: str = "jittered", preconditioner: str = "amg",
+            timeout: float = 3600) -> dict:
     """One pipeline at one size in its own process (its peak RSS is its own)."""
-    res = run_case(__file__, ["--child", kind, str(n), solver], timeout=timeout)
+    res = run_case(__file__, ["--child", kind, str(n), solver, layout, preconditioner], timeout=timeout)
     if "failed" in res:
         return {"pipeline": kind, "n": n, "solver": solver, "failed": res["failed"]}
     return res
@@ -180,14 +187,18 @@ def _f(v, spec):
 
 
 def table(results: list[dict]) -> str:
-    header = ["N", "pipeline", "solver", "cloud (s)", "assemble (s)", "AMG setup / LU (s)", "iterate (s)", "iterations",
+    header = ["N", "pipeline", "solver", "cloud (s)", "assemble (s) [A table / pattern / values]", "AMG setup / LU (s)", "iterate (s)", "iterations",
               "total wall (s)", "total CPU (s)", "peak RSS (GB)", "rel. residual", "L2 error", "nnz/row", "load"]
     rows = []
     for r in results:
         if "failed" in r:
             rows.append([r["n"], r["pipeline"], r["solver"], f"failed: {r['failed']}"])
             continue
-        rows.append([r["n"], r["pipeline"], r["solver"], f"{r['cloud']:.2f}", f"{r['assemble']:.2f}",
+        parts = r.get("parts")
+        assemble = f"{r['assemble']:.2f}" + ("" if not parts else " [" + " / ".join(
+            f"{parts[k]:.2f}" for k in ("coefficients", "pattern", "values")) + "]")
+        solver = r["solver"] + (f" ({r['preconditioner']})" if r["pipeline"] == "ours" and r["solver"] == "cg" else "")
+        rows.append([r["n"], r["pipeline"], solver, f"{r['cloud']:.2f}", assemble,
                      f"{r['setup']:.2f}", f"{r['iterate']:.2f}", r["iterations"], f"{r['total']:.1f}",
                      f"{r['total_cpu']:.1f}", f"{r['peak_rss_gb']:.2f}", f"{r['residual']:.1e}", f"{r['error_l2']:.3e}",
                      f"{r['nnz_per_row']:.1f}", f"{r['load']:.1f}"])
@@ -216,20 +227,24 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", default="1e4,1e5,1e6", help="interior nodes (rounded to a square lattice m^2)")
     ap.add_argument("--direct-limit", type=float, default=1e5, help="also run the direct solver up to this N")
     ap.add_argument("--skip-baseline", action="store_true")
+    ap.add_argument("--layout", default="jittered", choices=["jittered", "cartesian", "halton"],
+                    help="the cloud (halton: N is used as given)")
+    ap.add_argument("--preconditioners", default="amg", help="comma-separated, each a row of ours (cg)")
     ap.add_argument("--markdown", help="also write the tables to this file")
     args = ap.parse_args(argv)
     before = machine()
     results = []
     for size in args.sizes.split(","):
         m = int(round(np.sqrt(float(size))))
-        n = m * m                        # a full lattice: the jittered sites are all used once
-        runs = [("ours", "cg")] + ([("ours", "direct")] if n <= args.direct_limit else [])
-        runs += [] if args.skip_baseline else [("baseline", "cg")]
-        for kind, solver in runs:
-            r = measure(kind, n, solver)
+        n = m * m if args.layout != "halton" else int(float(size))   # a full lattice: every site used once
+        runs = [("ours", "cg", p) for p in args.preconditioners.split(",")]
+        runs += [("ours", "direct", "amg")] if n <= args.direct_limit else []
+        runs += [] if args.skip_baseline else [("baseline", "cg", "-")]
+        for kind, solver, preconditioner in runs:
+            r = measure(kind, n, solver, args.layout, preconditioner)
             results.append(r)
-            print(json.dumps({k: v for k, v in r.items() if k != "parts"}), flush=True)
-    text = "## weak R1 diffusion, 2D jittered cloud, relative residual 1e-8\n\n" + machine_line(before, machine()) + \
+            print(json.dumps(r), flush=True)
+    text = f"## weak R1 diffusion, 2D {args.layout} cloud, relative residual 1e-8\n\n" + machine_line(before, machine()) + \
         "\n\n" + table(results) + "\n\n" + ratios(results) + "\n"
     print(text)
     if args.markdown:
