@@ -26,10 +26,11 @@ from taichi_sph.errors import CloudError, RunError
 from taichi_sph.operators.gradients import Operators
 from taichi_sph.relax.descent import Descent
 from taichi_sph.relax.fire import Fire
+from taichi_sph.relax.newton import Newton
 from taichi_sph.relax.problem import SKIN, RelaxProblem
 from taichi_sph.relax.stopping import StoppingRule
 
-METHODS = {"descent": Descent, "fire": Fire}
+METHODS = {"descent": Descent, "fire": Fire, "newton": Newton}
 
 
 @dataclass
