@@ -1,4 +1,4 @@
-"""The one defaults tree: every scene section as a typed pydantic model with its defaults (docs/scenes.md).
+"""The one defaults tree: every scene section as a typed pydantic model with its defaults (docs/conventions.md §6).
 
 Methods take their section (``RelaxConfig``, ``AdvectConfig``, ...) as it is; no default is declared
 anywhere else. No Taichi here: ``taichi-sph validate`` and the scene parser import this module alone.

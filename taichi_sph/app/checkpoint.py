@@ -21,7 +21,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from taichi_sph.app.output import atomic_path
+from taichi_sph.files import atomic_path
 
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
 META = "__meta__"

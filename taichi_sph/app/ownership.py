@@ -32,7 +32,7 @@ def _abs(path: str | Path) -> Path:
 
 
 def _is_tmp(name: str) -> bool:
-    # taichi_sph.app.output.atomic_path's temporary names, and CloudArrays.save's
+    # taichi_sph.files.atomic_path's temporary names, and CloudArrays.save's
     return name.startswith(".tmp") or name.endswith(".tmp.npz")
 
 

@@ -1,8 +1,8 @@
 """Point-cloud layouts (docs/conventions.md §4, docs/domains.md), in NumPy: no Taichi needed.
 
 Box domains: interior nodes fill the box; ``layers`` layers of the same lattice, extended on every
-side of the domain, are the fixed (boundary) nodes. All volumes are equal, V = prod(dx_a),
-so that the interior volumes sum to |domain| on a full lattice. Any other domain (a signed distance,
+side of the domain, are the fixed (boundary) nodes. All volumes are equal, V = |domain| / n_interior,
+so that the interior volumes sum to |domain| for every layout (prod(dx_a) on a full lattice). Any other domain (a signed distance,
 :mod:`taichi_sph.core.domains`): interior nodes from :func:`~taichi_sph.core.domains.fill`, fixed layers
 on the level sets of :func:`~taichi_sph.core.domains.boundary_layers`, volumes |Omega| / n.
 """

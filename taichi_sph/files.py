@@ -1,0 +1,32 @@
+"""Atomic files: the one writer every layer uses (app outputs, images, checkpoints); no Taichi, no NumPy."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+from typing import Iterator
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """The one atomic writer: yields a temporary name beside ``path`` to write (by hand or by a library:
+    savefig, imageio, np.savez, meshio); on success it is renamed into place, on failure removed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp{os.getpid()}.{path.name}")   # app.ownership skips ".tmp*" names
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_atomic(path: Path, data: bytes | str) -> Path:
+    """Write bytes or text through :func:`atomic_path` (flushed to disk before the rename)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data.encode() if isinstance(data, str) else data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    return Path(path)
