@@ -142,7 +142,7 @@ def remove(path: Path, protected: list[tuple[Path, str]]) -> None:
 def write_marker(folder: Path, scene_hash: str | None) -> None:
     """Mark ``folder`` as a run folder of this package (the scene hash says which scene made it)."""
     from taichi_sph import __version__
-    from taichi_sph.app.output import write_atomic
+    from taichi_sph.files import write_atomic
 
     write_atomic(folder / MARKER, json.dumps({"package": "taichi_sph", "version": __version__,
                                               "scene_hash": scene_hash}) + "\n")
