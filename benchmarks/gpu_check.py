@@ -141,14 +141,20 @@ def main(argv: list[str] | None = None) -> int:
     only = set(args.only.split(","))
     rows = []
     t0 = time.perf_counter()
+
+    def done(new: list[list]) -> None:      # each row as it comes: a run cut short by its timeout keeps them
+        for r in new:
+            print(f"{time.perf_counter() - t0:6.1f} s  " + " | ".join(str(v) for v in r), flush=True)
+        rows.extend(new)
+
     if "stokes" in only:
-        rows += stokes_rows(args.scale, args.repeat)
+        done(stokes_rows(args.scale, args.repeat))
     if "relax" in only:
-        rows.append(relax_row(args.scale))
+        done([relax_row(args.scale)])
     if "diffusion" in only:
-        rows.append(diffusion_row(args.scale, min(args.repeat, 3)))
+        done([diffusion_row(args.scale, min(args.repeat, 3))])
     if "advect" in only:
-        rows.append(advect_row(args.scale, args.repeat))
+        done([advect_row(args.scale, args.repeat)])
     print(f"\ntaichi_sph on arch {rt.arch}, {rt.precision}; best of {args.repeat} after a warm-up call; "
           f"{time.perf_counter() - t0:.0f} s in all")
     print(machine_line(before, machine()))
