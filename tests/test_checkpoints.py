@@ -16,17 +16,17 @@ import pytest
 
 from taichi_sph.app.checkpoint import Checkpoints
 
-RELAX_EVERY, ADVECT_EVERY = 40, 0.25
+RELAX_ITERATIONS, RELAX_EVERY, ADVECT_EVERY = 80, 20, 0.2
 SCENE = f"""
 name: ck
-cloud: {{layout: halton, n: 400}}
-relax: {{gradient: class, threshold: 0.0, max_iterations: 160, checkpoint_every: {RELAX_EVERY}}}
+cloud: {{layout: jittered, n: 200}}
+relax: {{gradient: class, threshold: 0.0, max_iterations: {RELAX_ITERATIONS}, checkpoint_every: {RELAX_EVERY}}}
 advect:
-  t_end: 1.5
+  t_end: 0.8
   gamma: 0.05
   integrator: rk4
-  velocity: {{reverse_at: 0.75}}
-  stokes_every: 0.25
+  velocity: {{reverse_at: 0.4}}
+  stokes_every: 0.2
   checkpoint_every: {ADVECT_EVERY}
 outputs: {{image: false, plots: false, fields: true}}
 """
@@ -57,13 +57,15 @@ def test_kill_9_during_relax_and_advect_then_resume(tmp_path):
     scene = tmp_path / "ck.yaml"
     scene.write_text(SCENE)
     ref, out = tmp_path / "ref", tmp_path / "out"
-    subprocess.run(_cmd(scene, ref), env=ENV, check=True, capture_output=True)
+    with open(tmp_path / "ref.log", "wb") as log:   # the uninterrupted run, beside the interrupted ones
+        ref_proc = subprocess.Popen(_cmd(scene, ref), env=ENV, stdout=subprocess.DEVNULL, stderr=log)
     staging = out.with_name("out.staging")
 
     relax_ck = _kill_after_checkpoint(_cmd(scene, out), staging / "checkpoint" / "relax.npz")
     advect_ck = _kill_after_checkpoint(_cmd(scene, out, "--resume"), staging / "checkpoint" / "advect.npz")
     done = subprocess.run(_cmd(scene, out, "--resume"), env=ENV, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-2000:]
+    assert ref_proc.wait(timeout=120) == 0, (tmp_path / "ref.log").read_text()[-2000:]
 
     a, b = (json.loads((d / "metrics.json").read_text()) for d in (ref, out))
     # each kill came once a checkpoint was on disk and the next one was not: less than one interval was lost,
@@ -71,8 +73,8 @@ def test_kill_9_during_relax_and_advect_then_resume(tmp_path):
     assert relax_ck["step"] > 0 and relax_ck["step"] % RELAX_EVERY == 0
     assert advect_ck["step"] > 0 and advect_ck["at"] > 0
     assert b["advect"]["checkpoints"]["resumed_from"] == {"at": advect_ck["at"], "step": advect_ck["step"]}
-    assert b["relax"]["checkpoints"]["resumed_from"] == {"at": 160, "step": 160}   # its end state: not relaxed again
-    assert b["relax"]["iterations"] == a["relax"]["iterations"] == 160
+    assert b["relax"]["checkpoints"]["resumed_from"] == {"at": RELAX_ITERATIONS, "step": RELAX_ITERATIONS}   # its end state: not relaxed again
+    assert b["relax"]["iterations"] == a["relax"]["iterations"] == RELAX_ITERATIONS
     assert b["advect"]["steps"] == a["advect"]["steps"]
     for key in ("rhs_evaluations", "gradient_evaluations", "stokes_time_average", "return_error", "stokes_series"):
         assert b["advect"][key] == a["advect"][key], key

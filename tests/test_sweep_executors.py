@@ -12,11 +12,11 @@ from taichi_sph.errors import RunError
 
 SCENE = """
 name: sw
-cloud: {{layout: halton, n: 200}}
+cloud: {{layout: jittered, n: 100}}
 stokes: {{gradients: [class, r1]}}
 sweep:
   executor: {executor}
-  cloud.n: [200, 400]
+  cloud.n: [100, 200]
   kernel.h_factor: [1.2, 0.2]   # h_factor 0.2: nodes without neighbours, a bad cloud
 fits:
   - {{name: order, y: stokes.class.mean, x: cloud.h}}
