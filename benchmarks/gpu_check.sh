@@ -7,7 +7,8 @@
 #   benchmarks/gpu_check.sh --arch cpu --scale 0.001 --repeat 2    # a CPU dry run of the same path
 #
 # Wheels (Python 3.12, manylinux x86-64), fetched once where pip has a network (see docs/benchmarks.md):
-#   taichi 1.7.4, pyamg, pydantic, pydantic-core, annotated-types, typing-inspection, dill.
+#   taichi 1.7.4, pyamg, pydantic, pydantic-core, annotated-types, typing-inspection, dill; then
+#   benchmarks/slim_wheel.py drops taichi's C API from its wheel (41 MB of wheels in all instead of 61).
 # Everything else taichi_sph imports on this path (numpy, scipy, pyyaml, rich, colorama, matplotlib) the
 # device image already has. GPU_CHECK_SITE overrides the install folder (default /tmp/site);
 # GPU_CHECK_NO_INSTALL=1 skips the install (the packages are already importable, e.g. the CPU dry run here).
