@@ -8,7 +8,8 @@
         ``taichi-sph run scenes/gamma_sweep.yaml --out OUT --resume`` reuses them (by scene hash, as any
         finished run) and computes only the rest; a run whose scene differs from today's only by keys added
         since with a null value gets today's hash (``scene_hash_as_run`` keeps the old one), any other
-        difference (or another package version) leaves it to be recomputed;
+        difference (or another package version) leaves it to be recomputed; the runs already finished in
+        OUT.staging are re-stamped the same way (e.g. after scene_hash stopped hashing null-valued keys);
     python tools/collect_gamma_sweep.py fits
         prints the fits of the committed runs alone.
 """
@@ -117,8 +118,18 @@ def seed(out: Path) -> int:
         write_json(dst, m)
         shutil.rmtree(dst.parent / "checkpoint", ignore_errors=True)   # the run is done: no half of it to go on from
         n += 1
+    restamped = 0
+    for dst in sorted(staging.glob("runs/*/metrics.json")):   # finished in the staging folder under an older hash rule
+        m = _ok(dst)
+        if m is None or not dst.parent.name.isdigit() or int(dst.parent.name) >= len(subs):
+            continue
+        new = restamp(m, subs[int(dst.parent.name)])
+        if new is not None and new is not m:
+            write_json(dst, new)
+            restamped += 1
     print(f"{n} committed runs seeded into {staging}" + (f"; {skipped} made with another scene or version "
-                                                          "(recomputed)" if skipped else ""))
+                                                          "(recomputed)" if skipped else "") +
+          (f"; {restamped} finished runs there given today's scene hash" if restamped else ""))
     return n
 
 

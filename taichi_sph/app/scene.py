@@ -437,10 +437,20 @@ NOT_IN_HASH = ("name", "relax.cache", "relax.cache_dir", "runtime.memory_limit",
                "relax.checkpoint_every", "advect.checkpoint_every")
 
 
+def _drop_nulls(data: Any) -> Any:
+    """``data`` without its null-valued mapping keys, at every depth (list items keep their places)."""
+    if isinstance(data, dict):
+        return {k: _drop_nulls(v) for k, v in data.items() if v is not None}
+    if isinstance(data, list):
+        return [_drop_nulls(v) for v in data]
+    return data
+
+
 def scene_hash(scene: Scene, arch: str, precision: str) -> str:
     """A hash of everything that decides a run's results: the whole resolved scene, the contents of the cloud file
     and of every mesh of cloud.domain (not their names), the arch and precision the run actually uses and the
-    package version."""
+    package version. Null-valued keys are left out: a key added later with a null default (the old behaviour)
+    keeps the hashes of the runs made before it."""
     from taichi_sph import __version__
     from taichi_sph.core.domains import content_spec
 
@@ -458,7 +468,7 @@ def scene_hash(scene: Scene, arch: str, precision: str) -> str:
     if data["cloud"].get("domain") is not None:   # a mesh's contents, not its path
         data["cloud"]["domain"] = content_spec(data["cloud"]["domain"])
     data["taichi_sph"] = __version__
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:20]
+    return hashlib.sha256(json.dumps(_drop_nulls(data), sort_keys=True).encode()).hexdigest()[:20]
 
 
 def raw_of(scene: Scene) -> dict:
