@@ -200,7 +200,7 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="threshold"):
         relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=None))
     with pytest.raises(ValueError, match="method"):
-        relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=1.0, method="newton"))
+        relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=1.0, method="simplex"))
     with pytest.raises(ValueError, match="gradient"):
         relax_cloud(cloud, ops, RelaxConfig(gradient="r2", threshold=1.0))
     with pytest.raises(ValueError, match="step"):
