@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 
 from taichi_sph.app.scene import Scene, expand_sweep, load_scene, parse_scene, scene_hash
-from taichi_sph.app.sweep import _reusable
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,5 +39,6 @@ def test_committed_gamma_runs_are_reused(tmp_path):
     for src in committed:
         done = tmp_path / "out.staging" / "runs" / src.parent.name / "metrics.json"
         m = json.loads(done.read_text())
-        old, why = _reusable(done, subs[int(src.parent.name)], {"arch": m["arch"], "precision": m["precision"]})
-        assert why is None and old["advect"] == json.loads(src.read_text())["advect"]
+        # what --resume checks (taichi_sph.app.sweep): a finished run under this run's scene hash
+        assert m["status"] == "ok" and m["scene_hash"] == scene_hash(subs[int(src.parent.name)], m["arch"], m["precision"])
+        assert m["advect"] == json.loads(src.read_text())["advect"]
