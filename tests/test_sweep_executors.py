@@ -3,6 +3,7 @@ runs, fits and failures; a bad cloud in one run fails that run only, reported wi
 the finished runs of a Dask sweep; --scheduler is refused with serial/processes (docs/studies.md)."""
 
 import json
+import os
 
 import pytest
 
@@ -46,6 +47,7 @@ def _sweep(tmp_path, executor: str, out: str, resume: bool = False) -> dict:
 def test_serial_and_dask_gather_the_same(tmp_path, monkeypatch):
     pytest.importorskip("dask.distributed")
     monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)   # 2 workers on any machine
     serial = _sweep(tmp_path, "serial", "s")
     dask = _sweep(tmp_path, "dask", "d")
     assert dask["executor"]["executor"] == "dask" and dask["executor"]["workers"] == 2
