@@ -10,7 +10,7 @@ number differs beyond rtol, a key of BEFORE is missing AFTER, or a file is missi
 
 Keys left out (at any depth): the IGNORED names (timings, versions, folder, path, paths, host, hostname,
 wall, wall_time, time, seconds, cpu_time, elapsed, run_time, relax_time, solve_time, assembly_time,
-setup_time), any name ending in _time, _seconds, _s, _path, _dir or _folder, and any name starting with
+setup_time, markdown: a study's report text, whose tables have timing columns), any name ending in _time, _seconds, _s, _path, _dir or _folder, and any name starting with
 time or wall_ (wall_plan: timings). Strings holding a "/" or "\\" (paths) are not compared.
 With --partial, the runs of a sweep still running AFTER are read from its staging folder
 (NAME.staging/runs/<i>/metrics.json) and its unfinished runs are skipped.
@@ -33,7 +33,8 @@ import sys
 from pathlib import Path
 
 IGNORED = {"timings", "versions", "folder", "path", "paths", "host", "hostname", "wall_time", "time", "seconds",
-           "cpu_time", "elapsed", "wall", "run_time", "relax_time", "solve_time", "assembly_time", "setup_time"}
+           "cpu_time", "elapsed", "wall", "run_time", "relax_time", "solve_time", "assembly_time", "setup_time",
+           "markdown"}   # markdown: a study's report text, its tables carry timing columns
 
 
 def _ignored(key: str) -> bool:
