@@ -20,8 +20,9 @@ MONITOR_EVERY = 100       # accepted steps between the rk4/dopri5 spectral check
 
 @ti.kernel
 def _step_checks(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.ndarray(), lo: ti.types.ndarray(),
-                 hi: ti.types.ndarray(), dim: ti.template()) -> ti.types.vector(5, float):
-    """[max |x - x0| over finite moving nodes, non-finite nodes, first one, nodes outside [lo, hi], first one]."""
+                 hi: ti.types.ndarray(), dim: ti.template()) -> (float, float, float, float, float):
+    """(max |x - x0| over finite moving nodes, non-finite nodes, first one, nodes outside [lo, hi], first one), in
+    the precision of ti.init (a ti.types.vector return type would be built at import, in f32)."""
     disp, nbad, fbad, nout, fout = 0.0, 0.0, 1e30, 0.0, 1e30
     for i in range(x.shape[0]):
         if fixed[i] == 0:
@@ -41,7 +42,7 @@ def _step_checks(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.
                 if outside:
                     nout += 1.0
                     ti.atomic_min(fout, ti.cast(i, float))
-    return ti.Vector([disp, nbad, fbad, nout, fout])
+    return disp, nbad, fbad, nout, fout
 
 
 class StepChecks:
@@ -57,7 +58,7 @@ class StepChecks:
 
     def __call__(self, state) -> np.ndarray:
         c = state.cloud
-        checks = _step_checks(c.x, state.x0, c.fixed, self._lo, self._hi, c.dim).to_numpy()
+        checks = np.array(_step_checks(c.x, state.x0, c.fixed, self._lo, self._hi, c.dim))
         if self._sdf is not None:   # the signed distance is tighter than the bounding box
             checks[3:] = self._sdf.beyond(c.x, c.fixed, self._margin)
         return checks

@@ -62,7 +62,7 @@ class SdfGrid:
 
     def beyond(self, x, fixed, margin: float) -> np.ndarray:
         """[how many moving nodes have phi > margin, the first of them (1e30 if none)], on the device."""
-        return _beyond(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, self.dim).to_numpy()
+        return np.array(_beyond(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, self.dim))
 
     def evaluate(self, x) -> np.ndarray:
         """(phi, normal) at the device positions x, on the host: (N,), (N, d)."""
@@ -144,7 +144,8 @@ def _project(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.
 @ti.kernel
 def _beyond(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.ndarray(),
             origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float, margin: float,
-            dim: ti.template()) -> ti.types.vector(2, float):
+            dim: ti.template()) -> (float, float):
+    # a tuple of float (the precision of ti.init), not a vector type built at import in f32
     count, first = 0.0, 1e30
     for i in range(x.shape[0]):
         if fixed[i] == 0:
@@ -152,7 +153,7 @@ def _beyond(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.n
             if phi > margin:
                 count += 1.0
                 ti.atomic_min(first, ti.cast(i, float))
-    return ti.Vector([count, first])
+    return count, first
 
 
 @ti.kernel
