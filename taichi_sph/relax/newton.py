@@ -133,6 +133,8 @@ def jacobian(problem: RelaxProblem) -> tuple[sp.csr_matrix, sp.csr_matrix]:
 class Newton:
     """Inexact Newton-Krylov with an AMG(|J|) preconditioner, a max_move trust radius and backtracking on the RMS."""
 
+    uses_stiffness = False   # step: auto needs no power iteration (see relaxation.relax_cloud)
+
     @staticmethod
     def min_skin(config: RelaxConfig) -> float:
         """No extra skin: every trial point is evaluated on a list that ensure_list keeps valid."""

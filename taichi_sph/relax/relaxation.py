@@ -85,7 +85,9 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     red = problem.evaluate()
     problem.check(red, 0)
     stats = initial = problem.stats(red)
-    lam = problem.step_stiffness(stiffness_iterations) if config.step == "auto" else None
+    # the power iteration only serves methods whose step length comes from it (Newton steps carry their own)
+    lam = (problem.step_stiffness(stiffness_iterations)
+           if config.step == "auto" and getattr(method_class, "uses_stiffness", True) else None)
     method = method_class(problem, config, lam, red)
     rule = StoppingRule(config, initial, time_limit, t_start)
     history: list = []
