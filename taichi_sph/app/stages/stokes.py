@@ -7,7 +7,6 @@ import numpy as np
 from taichi_sph.errors import RunError
 from taichi_sph.operators.gradients import stokes_stats
 from taichi_sph.app.output import save_fields
-from taichi_sph.viz.render import plot_cloud_panels
 
 
 def run(ctx, cfg) -> dict:
@@ -26,6 +25,8 @@ def run(ctx, cfg) -> dict:
     if ctx.outputs.image:
         panels = [(f"{g}: mean {out[g]['mean']:.3g}, max {out[g]['max']:.3g}", fields[f"stokes_{g}"], "|grad*1|")
                   for g in cfg.gradients]
+        from taichi_sph.viz.render import plot_cloud_panels   # matplotlib only when an image is asked for
+
         plot_cloud_panels(x, cloud.arrays.fixed, panels, ctx.folder / "stokes.png",
                           suptitle=f"{ctx.scene.name}: Stokes default |grad*1| ({cloud.arrays.n_interior} moving nodes, grey x: fixed)")
     if ctx.outputs.fields:
