@@ -56,3 +56,15 @@ def test_save_and_load_round_trip(tmp_path):
     d = load_cloud(path)
     assert np.array_equal(c.x, d.x) and np.array_equal(c.volume, d.volume) and np.array_equal(c.fixed, d.fixed)
     assert np.array_equal(c.domain, d.domain) and d.dx == pytest.approx(c.dx)
+
+
+def test_jittered_sites_are_distinct_when_the_nearest_lattice_is_short():
+    """n = 2550 rounds to a 50 x 50 lattice (2500 sites): the sites come from a refined lattice, never twice."""
+    from scipy.spatial import cKDTree
+
+    c = make_cloud("jittered", 2, 2550, [[0, 0], [1, 1]], layers=2, seed=0, jitter=0.35)
+    x = c.x[~c.fixed]
+    assert len(x) == 2550
+    d, _ = cKDTree(x).query(x, k=2)
+    # distinct sites at spacing >= 1/51 moved by at most 0.35/2 of it each way: at least 0.65 of a site apart
+    assert d[:, 1].min() > 0.6 * c.dx

@@ -101,10 +101,16 @@ def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int
     elif layout == "random":
         interior = lo + rng.random((n, dim)) * lengths
     elif layout == "jittered":
-        # n lattice sites drawn from the nearest lattice, each moved by up to jitter*dx/2 per axis
-        sites, _ = lattice_nodes(domain, m, dxa)
-        pick = rng.choice(len(sites), size=n, replace=len(sites) < n)
-        interior = sites[pick] + (rng.random((n, dim)) - 0.5) * jitter * dxa
+        # n distinct lattice sites, each moved by up to jitter*dx/2 per axis: from the nearest lattice, or, when
+        # it has fewer than n sites, from one refined an axis at a time until it has enough (a site drawn twice
+        # would give two nodes closer than the jitter)
+        mj = m.copy()
+        while int(np.prod(mj)) < n:
+            mj[int(np.argmax(lengths / mj))] += 1
+        dxj = lengths / mj
+        sites, _ = lattice_nodes(domain, mj, dxj)
+        pick = rng.choice(len(sites), size=n, replace=False)
+        interior = sites[pick] + (rng.random((n, dim)) - 0.5) * jitter * dxj
         interior = np.clip(interior, domain[0], domain[1])
     else:
         raise CloudError(f"cloud.layout: expected one of {', '.join(LAYOUTS[:-1])} for a generated cloud, got {layout!r}")
