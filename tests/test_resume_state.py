@@ -1,0 +1,60 @@
+"""A run continued from its own checkpoint state ends bitwise where the uninterrupted run ends: the adaptive
+integrators (dopri5, rkc) and FIRE, in process (tests/test_checkpoints.py kills real processes for rk4 and
+descent)."""
+
+import copy
+
+import numpy as np
+import pytest
+
+from taichi_sph.advect.advection import Advection
+from taichi_sph.config import AdvectConfig, RelaxConfig
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.layouts import make_cloud
+from taichi_sph.operators import Operators
+from taichi_sph.relax import relax_cloud
+
+
+def _fresh(layout):
+    c = Cloud(make_cloud(layout, 2, 400, [[0, 0], [1, 1]], layers=2, seed=0), kernel="wendland_c2", h_factor=1.2)
+    c.rebuild()
+    return c, Operators(c)
+
+
+@pytest.mark.parametrize("integrator", ["dopri5", "rkc"])
+def test_adaptive_advection_resumes_bitwise(integrator):
+    cfg = AdvectConfig(t_end=0.6, gamma=0.05, integrator=integrator, dt="auto", tol=1e-6, frames_every=0.0,
+                       velocity={"name": "taylor_green", "reverse_at": 0.3})
+    c, ops = _fresh("cartesian")
+    full = Advection(c, ops, cfg).run()
+    saved = {}
+
+    def checkpoint(t, step, state):
+        if step >= 10 and not saved:
+            saved["state"], saved["t"] = copy.deepcopy(state()), t
+
+    c2, ops2 = _fresh("cartesian")
+    Advection(c2, ops2, cfg).run(checkpoint=checkpoint)
+    assert 0 < saved["t"] < cfg.t_end
+    c3, ops3 = _fresh("cartesian")
+    resumed = Advection(c3, ops3, cfg).run(resume=saved["state"])
+    np.testing.assert_array_equal(c3.positions(), c.positions())
+    assert resumed.steps == full.steps
+
+
+def test_fire_resumes_bitwise():
+    cfg = RelaxConfig(gradient="class", threshold=0.05, method="fire", max_iterations=400)
+    c, ops = _fresh("halton")
+    full = relax_cloud(c, ops, cfg)
+    saved = {}
+
+    def checkpoint(at, step, state, force=False):
+        if step == 40 and not saved:
+            saved["state"] = copy.deepcopy(state())
+
+    c2, ops2 = _fresh("halton")
+    relax_cloud(c2, ops2, cfg.model_copy(update={"max_iterations": 41}), checkpoint=checkpoint)
+    c3, ops3 = _fresh("halton")
+    resumed = relax_cloud(c3, ops3, cfg, resume=saved["state"])
+    assert full.converged and resumed.iterations == full.iterations > 40
+    np.testing.assert_array_equal(c3.positions(), c.positions())
