@@ -72,3 +72,28 @@ def test_scheduler_refused_with_serial_or_processes(tmp_path, capsys):
         assert main(["run", str(path), "--scheduler", "tcp://127.0.0.1:1", "--out", str(tmp_path / "o")]) == 2
         assert f"sweep.executor: {executor}" in capsys.readouterr().err
     assert not (tmp_path / "o.staging").exists()
+
+
+def test_executor_override_from_the_command_line(tmp_path):
+    """``run --executor`` places a sweep's runs (not in the scene hash); refused (exit 2) for a single run and
+    together with --scheduler unless it is dask."""
+    from taichi_sph.app.cli import main as cli_main
+    from taichi_sph.app.scene import parse_scene, scene_hash
+    from taichi_sph.app.sweep import executor_plan
+
+    data = {"name": "s", "cloud": {"layout": "jittered", "n": 100}, "stokes": {"gradients": ["class"]},
+            "sweep": {"cloud.n": [100, 144]}}
+    scene = parse_scene(data)
+    before = scene_hash(scene, "cpu", "f64")
+    scene.use_executor("processes")
+    assert executor_plan(scene, 2).executor == "processes" and scene_hash(scene, "cpu", "f64") == before
+    single = tmp_path / "single.yaml"
+    single.write_text("name: single\ncloud: {layout: jittered, n: 100}\nstokes: {gradients: [class]}\n")
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text("name: sw\ncloud: {layout: jittered, n: 100}\nstokes: {gradients: [class]}\n"
+                     "sweep: {cloud.n: [100, 144]}\n")
+    out = tmp_path / "out"
+    assert cli_main(["run", str(single), "--executor", "processes", "--out", str(out), "--quiet"]) == 2
+    assert cli_main(["run", str(sweep), "--executor", "serial", "--scheduler", "tcp://127.0.0.1:1",
+                     "--out", str(out), "--quiet"]) == 2
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["single.yaml", "sweep.yaml"]

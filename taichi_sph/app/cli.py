@@ -44,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--scheduler", default=None, metavar="ADDRESS",
                      help="for a sweep: send its runs to this dask.distributed scheduler (tcp://host:8786); "
                           "implies sweep.executor: dask (docs/studies.md)")
+    run.add_argument("--executor", choices=["serial", "processes", "dask"], default=None,
+                     help="for a sweep: where its runs execute, overriding the scene's sweep.executor")
     dia = sub.add_parser("diagnose", help="the Stokes default of any cloud file (.npz, .csv/.txt/.xyz, .vtu/.vtk/.ply, "
                                           "PySPH .hdf5/.npz): table, metrics.json, map PNG, cloud.vtu")
     dia.add_argument("file", type=Path)
@@ -186,6 +188,12 @@ def _run(args) -> int:
         text = str(exc) if str(exc).startswith(str(args.scene)) else f"{args.scene}: {exc}"
         print(f"error: {capped(text)}", file=sys.stderr)
         return 2
+    if args.executor is not None:
+        if not scene.sweep:
+            print(f"error: --executor {args.executor}: places the runs of a sweep, but the scene is not a sweep",
+                  file=sys.stderr)
+            return 2
+        scene.use_executor(args.executor)
     if args.scheduler is not None and (not scene.sweep or scene.executor in ("serial", "processes")):
         why = "the scene is not a sweep" if not scene.sweep else f"the scene says sweep.executor: {scene.executor}"
         print(f"error: --scheduler sends the runs of a sweep to Dask, but {why}", file=sys.stderr)

@@ -80,6 +80,15 @@ class Scene(Section):
         """``sweep.executor``: where the runs of a sweep execute (taichi_sph.app.executors); None: not set."""
         return self._executor
 
+    def use_executor(self, executor: str) -> None:
+        """Override ``sweep.executor`` (``run --executor``): where the runs execute, not what they compute, so it
+        stays out of the scene hash."""
+        from taichi_sph.app.executors import EXECUTORS
+
+        if executor not in EXECUTORS:
+            raise SceneError(f"--executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
+        self._executor = executor
+
     @field_validator("name")
     @classmethod
     def _plain_name(cls, v):
