@@ -70,18 +70,7 @@ def restamp(m: dict, sub) -> dict | None:
     to the scene since it ran (the package version must be the same); None otherwise (it is recomputed).
     ``scene_hash_as_run`` keeps the hash it was written with."""
     from taichi_sph import __version__
-    from taichi_sph.app.scene import NOT_IN_HASH, scene_hash
-
-    def hashed(dump):   # the keys that do not change results (checkpoint_every, ...) do not count
-        dump = json.loads(json.dumps(dump))
-        for key in NOT_IN_HASH:
-            *parents, last = key.split(".")
-            node = dump
-            for part in parents:
-                node = node.get(part) if isinstance(node, dict) else None
-            if isinstance(node, dict):
-                node.pop(last, None)
-        return dump
+    from taichi_sph.app.scene import scene_hash, without_unhashed as hashed   # keys that change no result left out
 
     if m.get("versions", {}).get("taichi_sph") != __version__ or not isinstance(m.get("scene"), dict) or \
             not _same_up_to_new_nulls(hashed(m["scene"]), hashed(sub.model_dump(mode="json"))):

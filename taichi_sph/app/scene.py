@@ -455,6 +455,19 @@ def _drop_nulls(data: Any) -> Any:
     return data
 
 
+def without_unhashed(dump: dict) -> dict:
+    """A copy of a scene's JSON dump without the keys of NOT_IN_HASH (those that do not change results)."""
+    data = json.loads(json.dumps(dump))
+    for key in NOT_IN_HASH:
+        *parents, last = key.split(".")
+        node = data
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return data
+
+
 def scene_hash(scene: Scene, arch: str, precision: str) -> str:
     """A hash of everything that decides a run's results: the whole resolved scene, the contents of the cloud file
     and of every mesh of cloud.domain (not their names), the arch and precision the run actually uses and the
@@ -463,14 +476,7 @@ def scene_hash(scene: Scene, arch: str, precision: str) -> str:
     from taichi_sph import __version__
     from taichi_sph.core.domains import content_spec
 
-    data = scene.model_dump(mode="json")
-    for key in NOT_IN_HASH:
-        *parents, last = key.split(".")
-        node = data
-        for part in parents:
-            node = node.get(part) if isinstance(node, dict) else None
-        if isinstance(node, dict):
-            node.pop(last, None)
+    data = without_unhashed(scene.model_dump(mode="json"))
     data["runtime"].update(arch=arch, precision=precision)
     if scene.cloud.layout == "file":
         data["cloud"]["path"] = "sha256:" + hashlib.sha256(Path(scene.cloud.path).read_bytes()).hexdigest()
