@@ -46,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
                           "implies sweep.executor: dask (docs/studies.md)")
     run.add_argument("--executor", choices=["serial", "processes", "dask"], default=None,
                      help="for a sweep: where its runs execute, overriding the scene's sweep.executor")
+    run.add_argument("--runs", default=None, metavar="INDICES",
+                     help="for a sweep: compute only these runs (indices of runs/<index>/, e.g. 0-5,12); the others "
+                          "are reused where finished (with --resume) and listed as skipped otherwise")
     dia = sub.add_parser("diagnose", help="the Stokes default of any cloud file (.npz, .csv/.txt/.xyz, .vtu/.vtk/.ply, "
                                           "PySPH .hdf5/.npz): table, metrics.json, map PNG, cloud.vtu")
     dia.add_argument("file", type=Path)
@@ -203,7 +206,7 @@ def _run(args) -> int:
 
         try:
             metrics = run_scene(scene, out=args.out, arch=args.arch, precision=args.precision, resume=args.resume,
-                                quiet=args.quiet, force=args.force, scheduler=args.scheduler)
+                                quiet=args.quiet, force=args.force, scheduler=args.scheduler, runs=args.runs)
         except SceneError as exc:
             print(f"error: {capped(exc)}", file=sys.stderr)
             return 2

@@ -70,6 +70,9 @@ def report_markdown(m: dict) -> str:
         if res["recomputed"]:
             lines += _table(["index", "params", "recomputed because"],
                             [[r["index"], r["params"], r["reason"]] for r in res["recomputed"]])
+    if m.get("skipped"):
+        lines += ["## not computed", "", f"{len(m['skipped'])} runs left out by --runs and not finished: "
+                  + ", ".join(str(i) for i in m["skipped"]), ""]
     if m.get("failures"):
         lines += ["## failures", ""] + _table(["index", "params", "error"],
                                              [[f["index"], f["params"], f["error"]] for f in m["failures"]])

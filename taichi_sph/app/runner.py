@@ -20,7 +20,7 @@ from taichi_sph.app.output import RunFolder, describe_failure, write_failure, wr
 from taichi_sph.app.report import write_report
 from taichi_sph.app.scene import Scene, scene_hash
 from taichi_sph.app.stages import STAGES
-from taichi_sph.app.sweep import run_sweep
+from taichi_sph.app.sweep import Selection, parse_runs, run_sweep
 
 
 class Interrupted(KeyboardInterrupt):
@@ -160,19 +160,28 @@ def check_outputs(scene: Scene, dest: Path, force: bool = False) -> list:
 
 
 def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = None, precision: str | None = None,
-              resume: bool = False, quiet: bool = False, force: bool = False, scheduler: str | None = None) -> dict:
+              resume: bool = False, quiet: bool = False, force: bool = False, scheduler: str | None = None,
+              runs: str | None = None) -> dict:
     """Run a scene (or a sweep) into ``out`` (default outputs/<name>/) and return its metrics.
 
     Raises SceneError (bad scene, cloud or output path, over budget: nothing computed, no staging folder
     left), RunError or another exception (failure during the run); in every case the previous contents of
     ``out`` are untouched. ``resume`` keeps the staging folder of an interrupted sweep and reuses each
     finished run whose scene hash matches; ``force`` replaces an output path that is not a run folder;
-    ``scheduler``: a dask.distributed scheduler address for the runs of a sweep (taichi_sph.app.executors).
+    ``scheduler``: a dask.distributed scheduler address for the runs of a sweep (taichi_sph.app.executors);
+    ``runs``: the run indices of a sweep to compute (``0-5,12``; the others are reused when finished, else
+    skipped); with ``resume`` the finished runs of a committed ``out`` are reused too (docs/studies.md).
     """
+    from taichi_sph.app.scene import expand_sweep
     from taichi_sph import runtime
     from taichi_sph.studies.registry import check_study
 
     dest = Path(out) if out is not None else Path("outputs") / scene.name
+    only = None
+    if runs is not None:
+        if not scene.sweep:
+            raise SceneError(f"--runs {runs}: picks runs of a sweep, but the scene is not a sweep")
+        only = frozenset(parse_runs(runs, len(list(expand_sweep(scene)))))
     if scene.study:   # an unknown study is a bad scene: refuse it now, not after every run of the sweep
         check_study(scene.study)
     estimate = budget.check_scene(scene)
@@ -199,19 +208,21 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
             info = {"versions": versions(), "arch": rt.arch, "precision": rt.precision}
             run = RunFolder(dest, protected, resume=resume, force=force,
                             scene_hash=scene_hash(scene, rt.arch, rt.precision))
-            return _run_into(scene, run, info, resume, quiet, scheduler)
+            previous = run.dest if resume and (run.dest / "metrics.json").is_file() else None
+            return _run_into(scene, run, info, resume, quiet, scheduler, Selection(only, previous))
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
 
 
 def _run_into(scene: Scene, run: RunFolder, info: dict, resume: bool, quiet: bool,
-              scheduler: str | None = None) -> dict:
+              scheduler: str | None = None, select: Selection = Selection()) -> dict:
     """Run the scene into the staging folder and commit it; a refusal removes the staging folder it made."""
     metrics = None
     try:
         if scene.sweep:
-            metrics = run_sweep(scene, run.path, info, run_single, resume=resume, quiet=quiet, scheduler=scheduler)
+            metrics = run_sweep(scene, run.path, info, run_single, resume=resume, quiet=quiet, scheduler=scheduler,
+                                select=select)
         else:
             metrics = run_single(scene, run.path, info, quiet=quiet)
         write_report(run.path, metrics)

@@ -10,6 +10,7 @@ and metrics.json / report.md say which and why.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,6 +66,22 @@ def compute_fits(fits: list[FitConfig], runs: list[dict]) -> list[dict]:
                         "value": exps[0] if len(exps) == 1 else exps, "intercept": c,
                         "data": {"x": xs.tolist(), "y": ys.tolist()}})
     return out
+
+
+def parse_runs(spec: str, total: int) -> set[int]:
+    """``--runs 0-5,12``: the run indices (the names of runs/<index>/) a sweep computes; SceneError if bad."""
+    picked: set[int] = set()
+    for part in spec.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        try:
+            a, b = int(lo), int(hi) if sep else int(lo)
+        except ValueError:
+            raise SceneError(f"--runs {spec!r}: expected run indices and ranges such as 0-5,12 "
+                             f"(the sweep has runs 0-{total - 1})") from None
+        if not 0 <= a <= b < total:
+            raise SceneError(f"--runs {spec!r}: {part.strip()!r} is outside the sweep's runs 0-{total - 1}")
+        picked.update(range(a, b + 1))
+    return picked
 
 
 OTHER_SCENE = ("its scene differs", "it was written without a scene hash")   # reasons whose folder is emptied
@@ -162,23 +179,38 @@ def executor_plan(scene: Scene, n_tasks: int, scheduler: str | None = None):
     return plan(executor, max(n_tasks, 1), scheduler)
 
 
+@dataclass(frozen=True)
+class Selection:
+    """Which runs a sweep computes (``--runs``; None: all) and the committed sweep folder whose finished runs
+    ``--resume`` also reuses (None: only the staging folder's)."""
+
+    only: frozenset[int] | None = None
+    previous: Path | None = None
+
+
 def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume: bool = False,
-              quiet: bool = False, scheduler: str | None = None) -> dict:
-    """Run every combination into folder/runs/<i>/ with ``run_one(scene, folder, info, quiet)`` (the runner's
-    run_single) on the scene's executor; a failed run is recorded and the others go on."""
+              quiet: bool = False, scheduler: str | None = None, select: Selection = Selection()) -> dict:
+    """Run every combination (or those of ``select.only``) into folder/runs/<i>/ with ``run_one(scene, folder,
+    info, quiet)`` (the runner's run_single) on the scene's executor; a failed run is recorded and the others go
+    on; a run not selected and not finished is listed under ``skipped``."""
     combos = list(expand_sweep(scene))
     runs, failures = [], []
-    resumed: dict = {"reused": [], "recomputed": []}
+    resumed: dict = {"reused": [], "recomputed": [], "skipped": []}
     t0 = time.perf_counter()
     executor_plan(scene, len(combos), scheduler)   # a refusal before any run
     try:
-        ex = _run_all(scene, combos, folder, info, run_one, resume, quiet, runs, failures, resumed, scheduler)
+        ex = _run_all(scene, combos, folder, info, run_one, resume, quiet, runs, failures, resumed, scheduler,
+                      select)
+        metrics_resume = {}
         if resume:
-            metrics_resume = {"resume": resumed}
+            metrics_resume["resume"] = {k: resumed[k] for k in ("reused", "recomputed")}
             for r in resumed["recomputed"]:
                 console.log(scene.name, f"resume: run {r['index'] + 1} recomputed: {r['reason']}", quiet)
-        else:
-            metrics_resume = {}
+        if select.only is not None:
+            metrics_resume["skipped"] = resumed["skipped"]
+            if resumed["skipped"]:
+                console.log(scene.name, f"--runs: {len(resumed['skipped'])} of {len(combos)} runs not computed "
+                            "(resume with --runs to add them)", quiet)
         metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
                    "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
                    "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
@@ -200,29 +232,55 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
     return metrics
 
 
+def _from_previous(task: RunTask, previous: Path | None) -> dict | None:
+    """A finished run of the committed sweep folder with this run's scene hash, copied into the staging folder."""
+    if previous is None:
+        return None
+    src = previous / "runs" / task.run_dir.name
+    if not (src / "metrics.json").is_file():
+        return None
+    old, why = _reusable(src / "metrics.json", task.scene, task.info)
+    if why is not None:
+        return None
+    if task.run_dir.exists():
+        ownership.remove(task.run_dir, ownership.protected_paths())
+    shutil.copytree(src, task.run_dir, symlinks=True)
+    return old
+
+
 def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Callable, resume: bool, quiet: bool,
-             runs: list, failures: list, resumed: dict, scheduler: str | None = None):
+             runs: list, failures: list, resumed: dict, scheduler: str | None = None, select: Selection = Selection()):
     """The loop of :func:`run_sweep`: appends each run's metrics to ``runs`` (failures also to ``failures``;
-    with ``resume``, the finished runs reused and the ones recomputed, with the reason, to ``resumed``), in the
-    order of the combinations whatever order they finish in; returns the executor plan."""
+    with ``resume``, the finished runs reused (from the staging folder, else from ``select.previous``) and the
+    ones recomputed, with the reason, to ``resumed``; the runs left out by ``select.only`` to its ``skipped``),
+    in the order of the combinations whatever order they finish in; returns the executor plan."""
     done_runs: dict[int, dict] = {}
     tasks = []
     for index, (params, sub) in enumerate(combos):
         task = RunTask(index, len(combos), params, sub, folder, info, quiet, run_one)
         done = task.run_dir / "metrics.json"
+        why = None
         if resume and done.is_file():
             old, why = _reusable(done, sub, info)
             if why is None:
                 done_runs[index] = old
                 resumed["reused"].append(index)
                 continue
-            resumed["recomputed"].append({"index": index, "params": params, "reason": why})
             if why.startswith(OTHER_SCENE):   # no file of another scene's run may stay beside the new one
                 ownership.remove(task.run_dir, ownership.protected_paths())
+        if resume and (old := _from_previous(task, select.previous)) is not None:
+            done_runs[index] = old
+            resumed["reused"].append(index)
+            continue
+        if select.only is not None and index not in select.only:
+            resumed["skipped"].append(index)   # its folder (a checkpoint of this scene) stays for a later --runs
+            continue
+        if why is not None:
+            resumed["recomputed"].append({"index": index, "params": params, "reason": why})
         tasks.append(task)
     if resume and (folder / "runs").is_dir():   # runs of a sweep that had more combinations
-        for stale in sorted(set((folder / "runs").iterdir()) - {t.run_dir for t in tasks} -
-                            {folder / "runs" / f"{i:03d}" for i in done_runs}):
+        keep = {t.run_dir for t in tasks} | {folder / "runs" / f"{i:03d}" for i in [*done_runs, *resumed["skipped"]]}
+        for stale in sorted(set((folder / "runs").iterdir()) - keep):
             ownership.remove(stale, ownership.protected_paths())
     ex = executor_plan(scene, len(tasks), scheduler)
     if ex.executor != "serial":

@@ -1,0 +1,72 @@
+"""``run --runs`` computes only the named runs of a sweep (the others listed as skipped, the fits over what
+finished), and ``--resume`` then reuses the finished runs of the committed folder as well as of the staging
+folder, computing only the rest (docs/studies.md)."""
+
+import json
+
+import pytest
+
+from taichi_sph.app.cli import main
+
+SCENE = """
+name: sel
+cloud: {layout: jittered, n: 100}
+stokes: {gradients: [class]}
+sweep:
+  executor: serial
+  cloud.n: [100, 200, 400]
+fits:
+  - {name: order, y: stokes.class.mean, x: cloud.h}
+outputs: {image: false, plots: false}
+"""
+
+
+def _metrics(folder):
+    return json.loads((folder / "metrics.json").read_text())
+
+
+def test_runs_then_resume_adds_the_rest(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE)
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--runs", "0,2"]) == 0
+    part = _metrics(out)
+    assert part["skipped"] == [1]
+    assert [r["params"]["cloud.n"] for r in part["runs"]] == [100, 400]
+    assert not (out / "runs" / "001").exists()
+    assert len(part["fits"][0]["data"]["y"]) == 2   # a fit over the finished runs only
+    assert "left out by --runs" in (out / "report.md").read_text()
+    stamp = (out / "runs" / "000" / "metrics.json").read_bytes()
+
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]) == 0
+    full = _metrics(out)
+    assert full["resume"]["reused"] == [0, 2] and full["resume"]["recomputed"] == []
+    assert "skipped" not in full
+    assert [r["params"]["cloud.n"] for r in full["runs"]] == [100, 200, 400]
+    assert (out / "runs" / "000" / "metrics.json").read_bytes() == stamp   # reused, not recomputed
+    assert full["runs"][0]["stokes"] == part["runs"][0]["stokes"]
+    assert len(full["fits"][0]["data"]["y"]) == 3
+
+    plain = tmp_path / "plain"   # the same sweep in one go gives the same results
+    assert main(["run", str(scene), "--out", str(plain), "--arch", "cpu", "--quiet"]) == 0
+    assert [r["stokes"] for r in _metrics(plain)["runs"]] == [r["stokes"] for r in full["runs"]]
+
+
+@pytest.mark.parametrize("spec, says", [("0-9", "outside the sweep's runs 0-2"), ("a", "expected run indices"),
+                                        ("2-1", "outside"), ("-1", "expected run indices")])
+def test_bad_runs_refused(tmp_path, capsys, spec, says):
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE)
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", f"--runs={spec}"]) == 2
+    err = capsys.readouterr().err
+    assert "--runs" in err and says in err
+    assert (out / "keep.txt").read_text() == "mine" and not (tmp_path / "o.staging").exists()
+
+
+def test_runs_refused_for_a_single_run(tmp_path, capsys):
+    scene = tmp_path / "one.yaml"
+    scene.write_text("name: one\ncloud: {layout: jittered, n: 100}\nstokes: {}\n")
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--runs", "0"]) == 2
+    assert "not a sweep" in capsys.readouterr().err
