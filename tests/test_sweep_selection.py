@@ -70,3 +70,25 @@ def test_runs_refused_for_a_single_run(tmp_path, capsys):
     scene.write_text("name: one\ncloud: {layout: jittered, n: 100}\nstokes: {}\n")
     assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--runs", "0"]) == 2
     assert "not a sweep" in capsys.readouterr().err
+
+
+def test_resume_carries_an_unfinished_runs_checkpoint(tmp_path, monkeypatch):
+    """A run left unfinished in a committed sweep (skipped by --runs, its checkpoint kept) is carried into the
+    new staging folder by --resume, so it goes on from its checkpoint instead of starting over."""
+    from taichi_sph.app import sweep
+    from taichi_sph.app.scene import expand_sweep, load_scene
+
+    path = tmp_path / "sel.yaml"
+    path.write_text(SCENE)
+    combos = list(expand_sweep(load_scene(path)))
+    prev, staging = tmp_path / "o", tmp_path / "o.staging"
+    ck = prev / "runs" / "001" / "checkpoint"
+    ck.mkdir(parents=True)
+    (ck / "advect.npz").write_bytes(b"state")
+    info = {"arch": "x64", "precision": "f64"}
+    task = sweep.RunTask(1, 3, combos[1][0], combos[1][1], staging, info, True, None)
+    assert sweep._from_previous(task, prev) is None   # not finished: not reused ...
+    assert (staging / "runs" / "001" / "checkpoint" / "advect.npz").read_bytes() == b"state"   # ... but carried
+    (staging / "runs" / "001" / "checkpoint" / "advect.npz").write_bytes(b"newer")
+    sweep._from_previous(task, prev)   # what the staging folder already holds of a run is never overwritten
+    assert (staging / "runs" / "001" / "checkpoint" / "advect.npz").read_bytes() == b"newer"

@@ -233,19 +233,22 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
 
 
 def _from_previous(task: RunTask, previous: Path | None) -> dict | None:
-    """A finished run of the committed sweep folder with this run's scene hash, copied into the staging folder."""
-    if previous is None:
+    """Carry a run of the committed sweep folder into the staging folder: a finished one with this run's scene
+    hash (returned: reused), or an unfinished one's checkpoint where the staging folder has nothing of that run
+    (the run goes on from it; its stages check the checkpoint's scene hash). None unless reused."""
+    src = previous / "runs" / task.run_dir.name if previous is not None else None
+    if src is None or not src.is_dir():
         return None
-    src = previous / "runs" / task.run_dir.name
-    if not (src / "metrics.json").is_file():
-        return None
-    old, why = _reusable(src / "metrics.json", task.scene, task.info)
-    if why is not None:
-        return None
-    if task.run_dir.exists():
-        ownership.remove(task.run_dir, ownership.protected_paths())
-    shutil.copytree(src, task.run_dir, symlinks=True)
-    return old
+    done = src / "metrics.json"
+    old, why = _reusable(done, task.scene, task.info) if done.is_file() else (None, "it had not finished")
+    if why is None:
+        if task.run_dir.exists():
+            ownership.remove(task.run_dir, ownership.protected_paths())
+        shutil.copytree(src, task.run_dir, symlinks=True)
+        return old
+    if why == "it had not finished" and (src / "checkpoint").is_dir() and not task.run_dir.exists():
+        shutil.copytree(src, task.run_dir, symlinks=True)
+    return None
 
 
 def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Callable, resume: bool, quiet: bool,
