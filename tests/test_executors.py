@@ -37,3 +37,20 @@ def test_serial_and_processes(executor):
 def test_dask_local_cluster():
     pytest.importorskip("dask.distributed")
     assert _collect(plan("dask", len(ITEMS), cores=2)) == EXPECTED
+
+
+def test_an_interrupted_worker_starts_no_queued_task(tmp_path):
+    """After a run in a worker is stopped by a signal (KeyboardInterrupt there: SIGINT, or SIGTERM through the
+    run's own handler), the tasks the pool had already queued to that worker do not start: a stopping sweep
+    does not begin new runs."""
+    import functools
+    import operator
+    import signal
+    from pathlib import Path
+
+    items = [functools.partial(signal.raise_signal, signal.SIGINT)] + \
+        [functools.partial(Path.touch, tmp_path / f"ran{k}") for k in range(3)]
+    out = {k: error for k, _, error in map_tasks(operator.call, items, plan("processes", 1, cores=1))}
+    assert isinstance(out[0], KeyboardInterrupt)
+    assert all(isinstance(out[k], RuntimeError) and "not started" in str(out[k]) for k in (1, 2, 3))
+    assert not list(tmp_path.iterdir())

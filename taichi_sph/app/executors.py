@@ -47,8 +47,24 @@ def plan(executor: str | None, n_tasks: int, scheduler: str | None = None, cores
                         reason=f"{workers} workers x {threads} Taichi threads on {cores} cores")
 
 
+_INTERRUPTED = False   # in a worker process: a run there was stopped by SIGTERM/SIGINT
+
+
 def _init_worker(threads: int) -> None:
     os.environ["TI_CPU_MAX_NUM_THREADS"] = str(threads)
+
+
+def _run_in_worker(task: Callable, item: Any):
+    """A task in a process-pool worker; once one was interrupted (the sweep is stopping), the tasks the pool had
+    already queued to this worker do not start (the pool cannot cancel those)."""
+    global _INTERRUPTED
+    if _INTERRUPTED:
+        raise RuntimeError("not started: the sweep was interrupted")
+    try:
+        return task(item)
+    except KeyboardInterrupt:
+        _INTERRUPTED = True
+        raise
 
 
 def _call(task: Callable, item: Any, threads: int):
@@ -74,14 +90,13 @@ def map_tasks(task: Callable, items: Iterable, p: ExecutorPlan, log: Callable[[s
         ctx = multiprocessing.get_context("spawn")   # a fresh interpreter per worker: no inherited Taichi state
         with cf.ProcessPoolExecutor(max_workers=p.workers, mp_context=ctx, initializer=_init_worker,
                                     initargs=(p.threads,)) as pool:
-            futures = {pool.submit(task, item): k for k, item in enumerate(items)}
+            futures = {pool.submit(_run_in_worker, task, item): k for k, item in enumerate(items)}
             try:
                 for fut in cf.as_completed(futures):
                     exc = fut.exception()
                     yield futures[fut], (None if exc else fut.result()), exc
             except BaseException:
-                for fut in futures:
-                    fut.cancel()
+                pool.shutdown(wait=False, cancel_futures=True)
                 for child in multiprocessing.active_children():   # the runs in progress checkpoint and stop
                     child.terminate()
                 raise
