@@ -20,6 +20,7 @@ advect:
   frames_every: 0.0
   stokes_every: 0.5
   stokes_gradients: [r1]
+  checkpoint_every: 5.0  # time units; not in the scene hash: --resume goes on from the last one
 sweep:
   advect.gamma: [0.3, 0.1, 0.03, 0.01, 0.003, 0.001, 0.0]
   cloud.n: [400, 900, 2500, 4900, 10000, 22500]
