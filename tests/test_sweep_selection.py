@@ -87,8 +87,27 @@ def test_resume_carries_an_unfinished_runs_checkpoint(tmp_path, monkeypatch):
     (ck / "advect.npz").write_bytes(b"state")
     info = {"arch": "x64", "precision": "f64"}
     task = sweep.RunTask(1, 3, combos[1][0], combos[1][1], staging, info, True, None)
-    assert sweep._from_previous(task, prev) is None   # not finished: not reused ...
+    assert sweep._from_previous(task, prev, {}) is None   # not finished: not reused ...
     assert (staging / "runs" / "001" / "checkpoint" / "advect.npz").read_bytes() == b"state"   # ... but carried
     (staging / "runs" / "001" / "checkpoint" / "advect.npz").write_bytes(b"newer")
-    sweep._from_previous(task, prev)   # what the staging folder already holds of a run is never overwritten
+    sweep._from_previous(task, prev, {})   # what the staging folder already holds of a run is never overwritten
     assert (staging / "runs" / "001" / "checkpoint" / "advect.npz").read_bytes() == b"newer"
+
+
+def test_a_grown_sweep_reuses_its_runs_by_scene_hash(tmp_path, monkeypatch):
+    """A value added to a sweep's list moves the indices; --resume over the committed folder finds each
+    finished run by its scene hash, wherever it was, and computes only the new combination."""
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE.replace("[100, 200, 400]", "[100, 400]"))
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet"]) == 0
+    before = _metrics(out)
+    scene.write_text(SCENE)
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]) == 0
+    after = _metrics(out)
+    assert after["resume"]["reused"] == [0, 2]
+    assert [r["params"]["cloud.n"] for r in after["runs"]] == [100, 200, 400]
+    assert after["runs"][2]["stokes"] == before["runs"][1]["stokes"]
+    assert after["runs"][2]["timings"] == before["runs"][1]["timings"]   # reused: the first computation's
+    assert after["runs"][2]["folder"] == "runs/002"
+    assert json.loads((out / "runs" / "002" / "metrics.json").read_text())["folder"] == "runs/002"

@@ -232,22 +232,39 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
     return metrics
 
 
-def _from_previous(task: RunTask, previous: Path | None) -> dict | None:
+def finished_by_hash(previous: Path | None) -> dict[str, Path]:
+    """scene hash -> folder of each finished run of a committed sweep folder (runs are found by what they
+    computed, not by index: values added to a sweep's lists move the indices)."""
+    found: dict[str, Path] = {}
+    for done in sorted(previous.glob("runs/*/metrics.json")) if previous is not None else []:
+        try:
+            m = json.loads(done.read_text())
+        except (OSError, ValueError, UnicodeDecodeError):
+            continue
+        if isinstance(m, dict) and m.get("status") == "ok" and isinstance(m.get("scene_hash"), str):
+            found.setdefault(m["scene_hash"], done.parent)
+    return found
+
+
+def _from_previous(task: RunTask, previous: Path | None, by_hash: dict[str, Path]) -> dict | None:
     """Carry a run of the committed sweep folder into the staging folder: a finished one with this run's scene
-    hash (returned: reused), or an unfinished one's checkpoint where the staging folder has nothing of that run
-    (the run goes on from it; its stages check the checkpoint's scene hash). None unless reused."""
-    src = previous / "runs" / task.run_dir.name if previous is not None else None
-    if src is None or not src.is_dir():
-        return None
-    done = src / "metrics.json"
-    old, why = _reusable(done, task.scene, task.info) if done.is_file() else (None, "it had not finished")
-    if why is None:
-        if task.run_dir.exists():
-            ownership.remove(task.run_dir, ownership.protected_paths())
-        shutil.copytree(src, task.run_dir, symlinks=True)
-        return old
-    if why == "it had not finished" and (src / "checkpoint").is_dir() and not task.run_dir.exists():
-        shutil.copytree(src, task.run_dir, symlinks=True)
+    hash, wherever it is (returned: reused), or the checkpoint of an unfinished run of the same index where the
+    staging folder has nothing of that run (the run goes on from it if its stages accept the checkpoint's scene
+    hash). None unless reused."""
+    src = by_hash.get(scene_hash(task.scene, task.info["arch"], task.info["precision"]))
+    if src is not None:
+        old, why = _reusable(src / "metrics.json", task.scene, task.info)
+        if why is None:
+            if task.run_dir.exists():
+                ownership.remove(task.run_dir, ownership.protected_paths())
+            shutil.copytree(src, task.run_dir, symlinks=True)
+            if src.name != task.run_dir.name:   # found under another index: it now lives in this run's folder
+                old["folder"] = str(task.run_dir.relative_to(task.folder))
+                write_json(task.run_dir / "metrics.json", old)
+            return old
+    same = previous / "runs" / task.run_dir.name if previous is not None else None
+    if same is not None and (same / "checkpoint").is_dir() and not task.run_dir.exists():
+        shutil.copytree(same, task.run_dir, symlinks=True)
     return None
 
 
@@ -259,6 +276,7 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
     in the order of the combinations whatever order they finish in; returns the executor plan."""
     done_runs: dict[int, dict] = {}
     tasks = []
+    by_hash = finished_by_hash(select.previous) if resume else {}
     for index, (params, sub) in enumerate(combos):
         task = RunTask(index, len(combos), params, sub, folder, info, quiet, run_one)
         done = task.run_dir / "metrics.json"
@@ -271,7 +289,7 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
                 continue
             if why.startswith(OTHER_SCENE):   # no file of another scene's run may stay beside the new one
                 ownership.remove(task.run_dir, ownership.protected_paths())
-        if resume and (old := _from_previous(task, select.previous)) is not None:
+        if resume and (old := _from_previous(task, select.previous, by_hash)) is not None:
             done_runs[index] = old
             resumed["reused"].append(index)
             continue
