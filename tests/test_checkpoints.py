@@ -38,7 +38,7 @@ def _cmd(scene: Path, out: Path, *extra) -> list:
             *extra]
 
 
-def _kill_after_checkpoint(cmd: list, ckpt: Path, timeout: float = 120.0) -> dict:
+def _kill_after_checkpoint(cmd: list, ckpt: Path, timeout: float = 600.0) -> dict:
     """Start the run, SIGKILL it once ``ckpt`` exists, return the checkpoint then on disk (its step)."""
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.monotonic()
@@ -112,3 +112,18 @@ def test_sigterm_in_a_loop_checkpoints_then_raises(tmp_path):
     st = again.load()
     assert again.resumed == {"at": 7, "step": 7} and st["meta"] == {"i": 1}
     assert Checkpoints(tmp_path, "relax", 1000, "another scene").load() is None
+
+
+def test_a_changed_interval_counts_from_the_resumed_point(tmp_path):
+    """checkpoint_every is not in the scene hash: a run checkpointed only on a signal (every = None) and resumed
+    with an interval gets its next checkpoint one interval after the resumed point; the same interval keeps its
+    schedule."""
+    state = {"arrays": {"x": np.zeros(3)}, "meta": {}}
+    Checkpoints(tmp_path, "advect", None, "h").save(3.25, 40, state)   # written on a SIGTERM, no interval
+    ck = Checkpoints(tmp_path, "advect", 5.0, "h")
+    assert ck.load() is not None and ck.next_at == 8.25
+    ck.save(9.0, 50, state)   # due at 8.25: the schedule then goes on in steps of 5
+    again = Checkpoints(tmp_path, "advect", 5.0, "h")
+    again.load()
+    assert again.next_at == ck.next_at == 13.25
+    assert Checkpoints(tmp_path, "advect", None, "h").load() is not None

@@ -55,7 +55,11 @@ class Checkpoints:
         if meta.get("scene_hash") != self.scene_hash:
             self.log(f"{self.stage}: checkpoint of another scene (hash {meta.get('scene_hash')}); starting over")
             return None
-        self.next_at, self.saved = float(meta["next_at"]), int(meta["saved"])
+        self.saved = int(meta["saved"])
+        if "every" in meta and meta["every"] == self.every:   # the same schedule goes on
+            self.next_at = float(meta["next_at"])
+        else:   # the interval is not in the scene hash: a new one counts from the point resumed at
+            self.next_at = float(meta["at"]) + self.every if self.every is not None else float("inf")
         self.resumed = {"at": meta["at"], "step": meta["step"]}
         self.extra = dict(meta.get("extra", {}))
         self.log(f"{self.stage}: resuming from the checkpoint at {meta['at']:.6g} (step {meta['step']})")
@@ -69,7 +73,7 @@ class Checkpoints:
                 self.next_at += self.every
         self.saved += 1
         meta = {"scene_hash": self.scene_hash, "stage": self.stage, "at": at, "step": step, "next_at": self.next_at,
-                "saved": self.saved, "extra": self.extra, "state": state["meta"]}
+                "every": self.every, "saved": self.saved, "extra": self.extra, "state": state["meta"]}
         with atomic_path(self.path) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **{META: np.array(json.dumps(meta))}, **state["arrays"])
             fh.flush()
