@@ -12,6 +12,8 @@ change). Timing, machine line and tables: benchmarks/harness.py.
 
     python benchmarks/bench_relax.py [--sizes 1e3 1e4 1e5] [--gradients class r0 r1] [--budget 900] [--arch cpu]
         [--json results.json]
+    python benchmarks/bench_relax.py --sizes 1e3 4e3 1.6e4 6.4e4 --gradients class --methods fire active --skip-evals
+        (FIRE against FIRE on an active set, relax.method: active: equivalent evaluations, wall and CPU time)
 """
 
 import argparse
@@ -92,6 +94,8 @@ def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: i
            "evaluations": res.gradient_evaluations, "wall": res.wall_time, "converged": res.converged,
            "message": res.message, "initial_max": res.initial["max"], "rebuilds": res.rebuilds,
            "rebuild_time": res.rebuild_time, "stiffness": res.stiffness, "step": res.step,
+           "equivalent": res.equivalent_evaluations, "cpu": float(cpu[-1]), "final_max": res.final["max"],
+           "global_checks": res.details.get("global_checks"),
            "time_per_iteration": res.wall_time / max(res.iterations, 1),
            "cpu_per_iteration": float(cpu[-1]) / max(res.iterations, 1), "crossings": {}}
     for thr in THRESHOLDS:
@@ -185,11 +189,38 @@ def table(results: list[dict], fits: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def active_table(results: list[dict]) -> str:
+    """FIRE against FIRE on an active set, to the smaller threshold: evaluations, their work, time; growth with N."""
+    keyed = {(r["n"], r["gradient"], r["method"]): r for r in results}
+    rows, fits = [], []
+    for g in ("class", "r0", "r1"):
+        for n in sorted({r["n"] for r in results}):
+            f, a = keyed.get((n, g, "fire")), keyed.get((n, g, "active"))
+            if a is None:
+                continue
+            fe = f"{f['evaluations']}" if f else "-"
+            rows.append([f"{n:.0e}", g, fe, f"{f['wall']:.3g}" if f else "-", f"{f['cpu']:.3g}" if f else "-",
+                         f"{f['rebuilds']}" if f else "-", a["iterations"], a["evaluations"], f"{a['equivalent']:.0f}",
+                         a["global_checks"], f"{a['wall']:.3g}", f"{a['cpu']:.3g}", a["rebuilds"],
+                         f"{f['cpu'] / a['cpu']:.1f}" if f else "-", "yes" if a["converged"] else "no"])
+        for m, key in (("fire", "evaluations"), ("active", "equivalent"), ("active", "cpu"), ("fire", "cpu")):
+            pts = sorted((r["n"], r[key]) for r in results if r["gradient"] == g and r["method"] == m and r["converged"])
+            if len(pts) >= 2:
+                b = np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]
+                fits.append([g, m, key, f"{b:.2f}", ", ".join(f"{p[0]:.0e}" for p in pts)])
+    head = ["N", "gradient", "FIRE evals", "FIRE wall s", "FIRE cpu s", "FIRE rebuilds", "active it.", "active evals",
+            "active equiv. evals", "global checks", "active wall s", "active cpu s", "active rebuilds",
+            "cpu FIRE / active", "converged"]
+    return "\n".join([markdown_table(head, rows), "", "Growth with N (least-squares exponent b of cost ~ N^b, to the "
+                      "smaller threshold):", "", markdown_table(["gradient", "method", "cost", "b", "sizes"], fits)])
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", nargs="+", type=float, default=[1e3, 1e4, 1e5])
     ap.add_argument("--gradients", nargs="+", default=["class", "r0", "r1"])
-    ap.add_argument("--methods", nargs="+", default=["descent", "fire"])
+    ap.add_argument("--methods", nargs="+", default=["descent", "fire"], help="descent fire newton active")
+    ap.add_argument("--skip-evals", action="store_true", help="no per-evaluation cost table")
     ap.add_argument("--budget", type=float, default=900.0, help="seconds a descent run may take before its cap")
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--json", default=None, help="write the results here")
@@ -202,6 +233,8 @@ def main(argv=None) -> None:
         for r in saved["results"]:   # redo the extrapolation with the current rules
             r["crossings"] = {k: c for k, c in r["crossings"].items() if c["measured"]}
         print(table(saved["results"], extrapolate(saved["results"])))
+        if any(r["method"] == "active" for r in saved["results"]):
+            print("\n" + active_table(saved["results"]))
         return
 
     from taichi_sph import runtime
@@ -218,7 +251,7 @@ def main(argv=None) -> None:
     print(markdown_header(["N", "ours class", "ours r1", "skin-list build", "NumPy class (tree + sums)",
                            "NumPy / ours (class, wall)", "agreement"]))
     evals = {}
-    for n in args.sizes:
+    for n in ([] if args.skip_evals else args.sizes):
         n = int(n)
         e = time_evaluations(n, reps=max(5, int(2e5 / n)))
         evals[n] = e
@@ -243,7 +276,12 @@ def main(argv=None) -> None:
                 print(f"N={n:.0e} {g} {m}: {r['iterations']} it, {r['evaluations']} evals, {r['wall']:.1f} s, "
                       f"{r['message']} ({time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f})", flush=True)
     fits = extrapolate(results)
-    print("\n" + table(results, fits))
+    if "active" in args.methods:
+        print("\nFIRE vs FIRE on an active set (relax.method: active), to max-norm 0.3 ('equiv. evals': the work of "
+              "the evaluations in full evaluations, sum of nodes evaluated / N):\n")
+        print(active_table(results))
+    if {"descent", "fire"} & set(args.methods):
+        print("\n" + table(results, fits))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"evaluations": {str(k): v for k, v in evals.items()}, "results": results, "fits": fits}, fh,

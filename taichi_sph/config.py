@@ -79,7 +79,8 @@ class RelaxConfig(Section):
     threshold: Optional[float] = Field(1.0, ge=0.0)   # stop when norm(|grad*1|) <= threshold; null skips the stage
     norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
     max_iterations: int = Field(20000, ge=0)
-    method: Literal["descent", "fire", "newton"] = "descent"  # the paper's descent, FIRE, or Newton-Krylov
+    method: Literal["descent", "fire", "newton", "active"] = "descent"  # the paper's descent, FIRE, Newton-Krylov,
+    #                                                 or FIRE on an active set (norm: max only)
     step: AutoOrPositive = "auto"                   # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
     history_every: int = Field(1, ge=1)             # record the history every this many iterations (and the last)
     max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx
@@ -88,6 +89,16 @@ class RelaxConfig(Section):
     cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
     cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the cwd)
     checkpoint_every: Optional[int] = Field(None, ge=1)   # iterations between checkpoints (--resume); null: none
+    active_fraction: float = Field(1.0, gt=0.0, le=1.0)   # active: nodes with |grad*1| > this x threshold move ...
+    active_rings: int = Field(1, ge=0, le=8)        # ... with this many rings of skin-list neighbours around them
+    active_every: int = Field(50, ge=1)             # active: iterations between global checks (all nodes, new set)
+
+    @model_validator(mode="after")
+    def _active(self):
+        if self.method == "active" and self.norm != "max":
+            raise ValueError(f"relax.norm: method active needs norm: max (its active set is the nodes above a "
+                             f"fraction of the threshold), got {self.norm!r}")
+        return self
 
 
 class StokesConfig(Section):

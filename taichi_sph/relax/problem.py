@@ -124,6 +124,7 @@ class RelaxProblem:
         self.nl = SkinList(cloud, skin)
         self.nl.build()
         self.evaluations = 0
+        self.equivalent = 0.0     # work in full evaluations: a subset evaluation counts its share of the nodes
         self.functionals = 0
         self.n_moving = int(cloud.arrays.n_interior)
 
@@ -132,7 +133,7 @@ class RelaxProblem:
         c, nl = self.cloud, self.nl
         return {"arrays": {"x": c.x.to_numpy(), "x_build": nl.x_build.to_numpy(), "g": self.g.to_numpy(),
                            "v": self.v.to_numpy()},
-                "meta": {"evaluations": self.evaluations, "functionals": self.functionals, "builds": nl.builds,
+                "meta": {"evaluations": self.evaluations, "equivalent": self.equivalent, "functionals": self.functionals, "builds": nl.builds,
                          "build_time": nl.time}}
 
     def load_state_dict(self, d: dict) -> None:
@@ -144,6 +145,7 @@ class RelaxProblem:
         self.g.from_numpy(a["g"])
         self.v.from_numpy(a["v"])
         self.evaluations, self.functionals = int(m["evaluations"]), int(m["functionals"])
+        self.equivalent = float(m.get("equivalent", self.evaluations))
         nl.builds, nl.time = int(m["builds"]), float(m["build_time"])
 
     def keep_inside(self) -> tuple[float, float]:
@@ -170,6 +172,7 @@ class RelaxProblem:
         table_dual_gradient(self._one, c.x, c.volume, nl.nbr, nl.nbr_count, self.b, out, c.h, c.sigma, self.gid,
                             c.kid, c.dim, True)
         self.evaluations += 1
+        self.equivalent += 1.0
         _reduce(out, c.x, self.v, c.fixed, self.bad, self.scalars, c.dim)
         return self.scalars.to_numpy().astype(np.float64)
 

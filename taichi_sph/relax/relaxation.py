@@ -24,13 +24,14 @@ from taichi_sph.config import RelaxConfig
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.errors import CloudError, RunError
 from taichi_sph.operators.gradients import Operators
+from taichi_sph.relax.active import Active
 from taichi_sph.relax.descent import Descent
 from taichi_sph.relax.fire import Fire
 from taichi_sph.relax.newton import Newton
 from taichi_sph.relax.problem import SKIN, RelaxProblem
 from taichi_sph.relax.stopping import StoppingRule
 
-METHODS = {"descent": Descent, "fire": Fire, "newton": Newton}
+METHODS = {"descent": Descent, "fire": Fire, "newton": Newton, "active": Active}
 
 
 @dataclass
@@ -55,6 +56,8 @@ class RelaxResult:
     rebuilds: int = 0               # neighbour-list builds
     wall_time: float = 0.0          # seconds inside relax_cloud
     rebuild_time: float = 0.0       # seconds of it spent building neighbour lists
+    equivalent_evaluations: float = 0.0   # the evaluations' work in full evaluations (sum of nodes evaluated / N)
+    details: dict = field(default_factory=dict)   # a method's own diagnostics (active: checks, drift, set sizes)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -147,4 +150,5 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         gradient=config.gradient, method=config.method, norm=config.norm, threshold=float(config.threshold),
         step=method.step_value, stiffness=None if lam is None else lam * cloud.h ** 2, rejected=method.rejected,
         functional_evaluations=problem.functionals, rebuilds=problem.nl.builds, rebuild_time=problem.nl.time,
+        equivalent_evaluations=problem.equivalent, details=getattr(method, "details", dict)(),
         wall_time=time.perf_counter() - t_start)

@@ -1,0 +1,463 @@
+"""FIRE on an active set (docs/relax.md, "active"): only the nodes still far from the threshold move.
+
+The late error of a relaxation is localised: when max |grad*1| is 1-3x the threshold, well under 10 % of the
+moving nodes exceed it (docs/relax.md, "Where the error is late in a run"). Every ``active_every`` iterations
+(a *global check*) grad*1 is evaluated on every node and the active set A is chosen: the moving nodes with
+|grad*_i 1| > ``active_fraction`` x threshold, dilated by ``active_rings`` rings of skin-list neighbours. In
+between, FIRE 2.0 (:mod:`~taichi_sph.relax.fire`, its parameters and its restart rule) runs on A alone, every
+other node frozen like a fixed node, and grad*1 is evaluated only on E, the nodes whose grad*1 a move of A can
+change: A and its skin-list neighbours (for r1 one ring more, since B_j of eq. 9 enters grad*_k 1 of eq. 10).
+
+Invariant: at every iteration ``problem.g`` equals grad*1 at the current positions on every node up to
+summation order (a node outside E has no moving neighbour, so its sum is the one last evaluated), hence the
+statistics and the stopping rule are those of the whole cloud: the sums over the frozen nodes outside E are
+kept from the last selection, those over E are recomputed. The step that reaches the threshold is confirmed
+by a global evaluation. Sums are taken over fixed blocks, each serially, then added in block order on the
+host: the results are bitwise reproducible (no atomics in sums).
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from taichi_sph.config import RelaxConfig
+from taichi_sph.core.device import copy, norm_stats
+from taichi_sph.core.kernels import grad_w
+from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1
+from taichi_sph.relax.fire import FIRE_ALPHA_START, FIRE_DT_MIN, FIRE_F_ALPHA, FIRE_F_DEC, FIRE_F_INC, \
+    FIRE_N_DELAY, Fire
+from taichi_sph.relax.problem import RelaxProblem
+from taichi_sph.relax.step import Step
+
+BLOCK = 1024            # nodes per serial partial sum (fixed: the sums do not depend on the thread count)
+RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation: O(N) scans)
+FROZEN, RING, ACTIVE, NEW = 0, 1, 2, 3   # mark of a node: outside E, in E but frozen, in A, just reached
+
+
+@ti.kernel
+def _seed(g: ti.types.ndarray(), fixed: ti.types.ndarray(), mark: ti.types.ndarray(), level: float):
+    """mark_i = ACTIVE for a moving node with |grad*_i 1| > level, FROZEN otherwise."""
+    for i in range(mark.shape[0]):
+        mark[i] = FROZEN
+        if fixed[i] == 0 and g[i].norm() > level:
+            mark[i] = ACTIVE
+
+
+@ti.kernel
+def _spread(ids: ti.types.ndarray(), n_ids: int, nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(),
+            fixed: ti.types.ndarray(), mark: ti.types.ndarray(), old: int, new: int, moving_only: int):
+    """One ring: a skin-list neighbour marked ``old`` of a listed node becomes ``new`` (the same value from every
+    writer, so the order of the writes does not matter)."""
+    for k in range(n_ids):
+        i = ids[k]
+        for q in range(nbr_count[i]):
+            j = nbr[i, q]
+            if mark[j] == old and (moving_only == 0 or fixed[j] == 0):
+                mark[j] = new
+
+
+@ti.kernel
+def _compact(mark: ti.types.ndarray(), lo: int, hi: int, ids: ti.types.ndarray(), new: int) -> int:
+    """ids = the nodes with lo <= mark <= hi in increasing order (serial: deterministic); a NEW mark becomes
+    ``new``; returns how many."""
+    n = 0
+    ti.loop_config(serialize=True)
+    for i in range(mark.shape[0]):
+        if mark[i] == NEW:
+            mark[i] = new
+        if lo <= mark[i] <= hi:
+            ids[n] = i
+            n += 1
+    return n
+
+
+@ti.kernel
+def _grow(e_g: ti.types.ndarray(), n_g: int, act: ti.types.ndarray(), n_act: int, g: ti.types.ndarray(),
+          fixed: ti.types.ndarray(), mark: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(),
+          level: float, rings: int, out: ti.types.ndarray()):
+    """class/r0: the frozen nodes of E above ``level`` join A with ``rings`` rings, and E grows around them, in
+    one serial pass over E and the new nodes (O(|E|), deterministic order); out = [|A|, |E|, sum |g|, sum |g|^2
+    of the nodes that left the frozen set]."""
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        na, ng, s1, s2 = n_act, n_g, 0.0, 0.0
+        for k in range(n_g):
+            i = e_g[k]
+            if mark[i] == RING and g[i].norm() > level:
+                mark[i] = ACTIVE
+                act[na] = i
+                na += 1
+        lo = n_act
+        for _r in range(rings):
+            hi = na
+            for k in range(lo, hi):
+                i = act[k]
+                for q in range(nbr_count[i]):
+                    j = nbr[i, q]
+                    if fixed[j] == 0 and mark[j] != ACTIVE:
+                        if mark[j] == FROZEN:   # it joins E: its kept value leaves the frozen sums
+                            e_g[ng] = j
+                            ng += 1
+                            s1 += g[j].norm()
+                            s2 += g[j].norm_sqr()
+                        mark[j] = ACTIVE
+                        act[na] = j
+                        na += 1
+            lo = hi
+        for k in range(n_act, na):
+            i = act[k]
+            for q in range(nbr_count[i]):
+                j = nbr[i, q]
+                if fixed[j] == 0 and mark[j] == FROZEN:
+                    mark[j] = RING
+                    e_g[ng] = j
+                    ng += 1
+                    s1 += g[j].norm()
+                    s2 += g[j].norm_sqr()
+        out[0], out[1], out[2], out[3] = float(na), float(ng), s1, s2
+
+
+@ti.kernel
+def _b_on(ids: ti.types.ndarray(), n_ids: int, x: ti.types.ndarray(), volume: ti.types.ndarray(),
+          nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), b: ti.types.ndarray(), bad: ti.types.ndarray(),
+          h: float, sig: float, tol: float, kid: ti.template(), dim: ti.template()):
+    """B_i of eq. 9 on the listed nodes (the sums of gradients.table_b_matrices, the same guard)."""
+    for k in range(n_ids):
+        i = ids[k]
+        xi = x[i]
+        m = ti.Matrix.zero(float, dim, dim)
+        for q in range(nbr_count[i]):
+            j = nbr[i, q]
+            r = x[j] - xi
+            m -= volume[j] * grad_w(kid, dim, r, h, sig).outer_product(r)
+        scale = (m.norm() / ti.sqrt(float(dim))) ** dim
+        det = m.determinant()
+        if ti.abs(det) > tol * scale and scale > 0:
+            b[i] = m.inverse()
+        else:
+            b[i] = ti.Matrix.zero(float, dim, dim)
+            ti.atomic_add(bad[0], 1)
+            ti.atomic_min(bad[1], i)
+
+
+@ti.kernel
+def _dual_one_on(ids: ti.types.ndarray(), n_ids: int, x: ti.types.ndarray(), volume: ti.types.ndarray(),
+                 nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), b: ti.types.ndarray(),
+                 out: ti.types.ndarray(), h: float, sig: float, gid: ti.template(), kid: ti.template(),
+                 dim: ti.template()):
+    """grad*_i 1 (eq. 5, 7, 10 with g = 1) on the listed nodes, summed in skin-list order like
+    gradients.table_dual_gradient."""
+    for k in range(n_ids):
+        i = ids[k]
+        xi = x[i]
+        acc = ti.Vector.zero(float, dim)
+        for q in range(nbr_count[i]):
+            j = nbr[i, q]
+            gw = grad_w(kid, dim, x[j] - xi, h, sig)
+            if ti.static(gid == CLASS):
+                acc -= volume[j] * gw
+            elif ti.static(gid == R0):
+                acc -= volume[j] * 2.0 * gw
+            else:
+                acc -= volume[j] * ((b[i] + b[j]) @ gw)
+        out[i] = acc
+
+
+@ti.kernel
+def _block_sums(ids: ti.types.ndarray(), n_ids: int, use_ids: int, lo: int, hi: int, g: ti.types.ndarray(),
+                x: ti.types.ndarray(), v: ti.types.ndarray(), fixed: ti.types.ndarray(), mark: ti.types.ndarray(),
+                part: ti.types.ndarray()):
+    """Per block of BLOCK nodes (the listed ones, or all with lo <= mark <= hi), summed serially:
+    part[b] = [sum |g|, sum |g|^2, max |g|, then over A: sum g.v, sum |v|^2, sum |g|^2, first non-finite node,
+    max |g| over the frozen nodes of E]."""
+    n = mark.shape[0]
+    if use_ids:
+        n = n_ids
+    for blk in range((n + BLOCK - 1) // BLOCK):
+        s1, s2, smax, gv, vv, ff, first, rmax = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1e30, 0.0
+        for k in range(blk * BLOCK, ti.min(n, blk * BLOCK + BLOCK)):
+            i = k
+            if use_ids:
+                i = ids[k]
+            if fixed[i] == 0 and (use_ids or lo <= mark[i] <= hi):
+                gi = g[i]
+                q = gi.norm_sqr()
+                if not (q < 1e300 and x[i].norm_sqr() < 1e300):   # NaN or inf
+                    first = ti.min(first, float(i))
+                else:
+                    s = ti.sqrt(q)
+                    s1 += s
+                    s2 += q
+                    smax = ti.max(smax, s)
+                    if mark[i] == ACTIVE:
+                        gv += gi.dot(v[i])
+                        vv += v[i].norm_sqr()
+                        ff += q
+                    elif mark[i] == RING:
+                        rmax = ti.max(rmax, s)
+        part[blk, 0], part[blk, 1], part[blk, 2], part[blk, 3] = s1, s2, smax, gv
+        part[blk, 4], part[blk, 5], part[blk, 6], part[blk, 7] = vv, ff, first, rmax
+
+
+@ti.kernel
+def _fire_step_on(ids: ti.types.ndarray(), n_ids: int, x: ti.types.ndarray(), v: ti.types.ndarray(),
+                  g: ti.types.ndarray(), box: ti.types.ndarray(), x_build: ti.types.ndarray(), dt: float, mix: float,
+                  ratio: float, back: float, max_move: float, dim: ti.template()) -> float:
+    """fire._fire_step on the listed (active) nodes only; returns their max |x - x_build|^2."""
+    d2 = 0.0
+    for k in range(n_ids):
+        i = ids[k]
+        vi = v[i]
+        p = x[i]
+        if back > 0:
+            p -= back * vi
+            vi = ti.Vector.zero(float, dim)
+        f = -g[i]
+        vi += dt * f
+        vi = (1.0 - mix) * vi + (mix * ratio) * f
+        s = dt * vi.norm()
+        if s > max_move:
+            vi *= max_move / s
+        p += dt * vi
+        for a in ti.static(range(dim)):
+            if p[a] < box[0, a]:
+                p[a] = box[0, a]
+                vi[a] = ti.max(vi[a], 0.0)
+            elif p[a] > box[1, a]:
+                p[a] = box[1, a]
+                vi[a] = ti.min(vi[a], 0.0)
+        x[i] = p
+        v[i] = vi
+        ti.atomic_max(d2, (p - x_build[i]).norm_sqr())
+    return d2
+
+
+@ti.kernel
+def _freeze(mark: ti.types.ndarray(), v: ti.types.ndarray(), dim: ti.template()):
+    """v_i = 0 off the active set (a frozen node has no velocity)."""
+    for i in range(mark.shape[0]):
+        if mark[i] != ACTIVE:
+            v[i] = ti.Vector.zero(float, dim)
+
+
+@ti.kernel
+def _unmark_ring(mark: ti.types.ndarray()):
+    """Every mark but ACTIVE back to FROZEN."""
+    for i in range(mark.shape[0]):
+        if mark[i] != ACTIVE:
+            mark[i] = FROZEN
+
+
+@ti.kernel
+def _mark_sets(act: ti.types.ndarray(), n_act: int, e_g: ti.types.ndarray(), n_g: int, mark: ti.types.ndarray()):
+    """mark = ACTIVE on A, RING on the rest of E, FROZEN elsewhere (a checkpoint's sets)."""
+    for i in range(mark.shape[0]):
+        mark[i] = FROZEN
+    for k in range(n_g):
+        mark[e_g[k]] = RING
+    for k in range(n_act):
+        mark[act[k]] = ACTIVE
+
+
+@ti.kernel
+def _drift(a: ti.types.ndarray(), b: ti.types.ndarray(), fixed: ti.types.ndarray(), mark: ti.types.ndarray()) -> float:
+    """max over the moving nodes outside E of |a_i - b_i| (their kept grad*1 against a new evaluation)."""
+    d = 0.0
+    for i in range(a.shape[0]):
+        if fixed[i] == 0 and mark[i] == FROZEN:
+            ti.atomic_max(d, (a[i] - b[i]).norm())
+    return d
+
+
+class Active(Fire):
+    """FIRE 2.0 on the active set; a global check every ``active_every`` iterations and at the threshold."""
+
+    def __init__(self, problem: RelaxProblem, config: RelaxConfig, lam, red: np.ndarray):
+        super().__init__(problem, config, lam, red)
+        c, n = problem.cloud, problem.cloud.n
+        self.threshold = float(config.threshold)   # of the max norm (RelaxConfig refuses another with active)
+        self.level = config.active_fraction * float(config.threshold)
+        self.rings, self.every = config.active_rings, config.active_every
+        self.mark = ti.ndarray(ti.i32, shape=n)
+        self.act = ti.ndarray(ti.i32, shape=n)     # A, in increasing node order
+        self.e_b = ti.ndarray(ti.i32, shape=n)     # r1: the nodes whose B changes (A and its neighbours, fixed too)
+        self.e_g = ti.ndarray(ti.i32, shape=n)     # E: the nodes whose grad*1 changes
+        self.part = ti.ndarray(c.ti_real, shape=((n + BLOCK - 1) // BLOCK, 8))
+        self.n_act = self.n_b = self.n_g = 0
+        self.grown = ti.ndarray(c.ti_real, shape=4)
+        self.added = 0                             # incremental growths of A between global checks
+        self.frozen = np.zeros(3)                  # sum |g|, sum |g|^2, max |g| over the moving nodes outside E
+        self.last_check = 0                        # iteration of the last global check
+        self.checks = 1                            # global evaluations (the initial one included)
+        self.drift = 0.0                           # largest |g kept - g re-evaluated| seen at a global check
+        self.active_sizes = []                     # [iteration, |A|, |E|] at each selection
+        self.builds_seen = problem.nl.builds
+        self._select(0)
+        self.red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), 0)   # |F|^2 over A, not the cloud
+
+    # -- the sets
+
+    def _select(self, it: int) -> None:
+        """A from the current (exact) grad*1, then E; FIRE's velocity is zeroed off A."""
+        p, c = self.p, self.p.cloud
+        _seed(p.g, c.fixed, self.mark, self.level)
+        self.n_act = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
+        for _ in range(self.rings):
+            _spread(self.act, self.n_act, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, 1)
+            self.n_act = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
+        _freeze(self.mark, p.v, c.dim)
+        self._surround()
+        self.active_sizes.append([it, self.n_act, self.n_g])
+
+    def _surround(self) -> None:
+        """E (and r1's B set) from A on the current skin list; the frozen sums outside E."""
+        p, c = self.p, self.p.cloud
+        _unmark_ring(self.mark)
+        _spread(self.act, self.n_act, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, int(p.gid != R1))
+        self.n_b = _compact(self.mark, RING, ACTIVE, self.e_b, RING)
+        if p.gid == R1:   # B_j of a neighbour of A changes, and with it grad*_k 1 of j's neighbours k
+            _spread(self.e_b, self.n_b, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, 0)
+        self.n_g = _compact(self.mark, RING, ACTIVE, self.e_g, RING)
+        part = self._sums(self.e_g, 0, FROZEN, FROZEN, False)
+        self.frozen = np.array([part[:, 0].sum(), part[:, 1].sum(), part[:, 2].max(initial=0.0)])
+        self.builds_seen = p.nl.builds
+
+    def _add(self, it: int) -> None:
+        """The frozen nodes of E above the level join A (class/r0: :func:`_grow`, O(|E|); r1: a new selection)."""
+        p, c = self.p, self.p.cloud
+        if p.gid == R1:
+            self._select(it)
+            return
+        _grow(self.e_g, self.n_g, self.act, self.n_act, p.g, c.fixed, self.mark, p.nl.nbr, p.nl.nbr_count,
+              self.level, self.rings, self.grown)
+        na, ng, s1, s2 = self.grown.to_numpy().astype(np.float64)
+        self.n_act, self.n_g = int(na), int(ng)
+        # the frozen max is kept: it bounds the nodes still frozen, all <= level (exact again at a global check)
+        self.frozen = np.array([self.frozen[0] - s1, self.frozen[1] - s2, self.frozen[2]])
+        self.added += 1
+
+    def _sums(self, ids, n_ids: int, lo: int, hi: int, use_ids: bool) -> np.ndarray:
+        """The block partial sums of :func:`_block_sums` (host array, one row per block used)."""
+        p, c = self.p, self.p.cloud
+        _block_sums(ids, n_ids, int(use_ids), lo, hi, p.g, c.x, p.v, c.fixed, self.mark, self.part)
+        n = n_ids if use_ids else c.n
+        return self.part.to_numpy()[:(n + BLOCK - 1) // BLOCK].astype(np.float64)
+
+    # -- evaluations
+
+    def _evaluate_subset(self, it: int) -> np.ndarray:
+        """grad*1 on E only; the reductions [s1, s2, max, g.v, |v|^2, |g|^2 over A, first bad] of the whole cloud."""
+        p, c, nl = self.p, self.p.cloud, self.p.nl
+        if p.gid == R1:
+            p.bad.from_numpy(np.array([0, c.n], dtype=np.int32))
+            _b_on(self.e_b, self.n_b, c.x, c.volume, nl.nbr, nl.nbr_count, p.b, p.bad, c.h, c.sigma, B_TOLERANCE,
+                  c.kid, c.dim)
+            p.equivalent += 0.5 * (self.n_b + self.n_g) / c.n
+        else:
+            p.equivalent += self.n_g / c.n
+        _dual_one_on(self.e_g, self.n_g, c.x, c.volume, nl.nbr, nl.nbr_count, p.b, p.g, c.h, c.sigma, p.gid,
+                     c.kid, c.dim)
+        p.evaluations += 1
+        part = self._sums(self.e_g, self.n_g, 0, 0, True)
+        return self._combine(part, it)
+
+    def _combine(self, part: np.ndarray, it: int) -> np.ndarray:
+        """Totals of E's partial sums and the frozen ones; raises RunError on a non-finite value (problem.check)."""
+        p = self.p
+        first = part[:, 6].min(initial=1e30)
+        bad = p.bad.to_numpy() if p.gid == R1 else np.zeros(2)
+        red = np.array([part[:, 0].sum() + self.frozen[0], part[:, 1].sum() + self.frozen[1],
+                        max(part[:, 2].max(initial=0.0), self.frozen[2]), part[:, 3].sum(), part[:, 4].sum(),
+                        first, float(bad[0]), float(bad[1]), part[:, 5].sum(), part[:, 7].max(initial=0.0)])
+        p.check(red, it)
+        return red
+
+    def _global_check(self, it: int) -> np.ndarray:
+        """grad*1 on every node (the drift of the kept values recorded), a new A and E, the reductions."""
+        p = self.p
+        p.evaluate(p.g_alt)
+        p.check(p.scalars.to_numpy().astype(np.float64), it)
+        self.drift = max(self.drift, float(_drift(p.g_alt, p.g, p.cloud.fixed, self.mark)))
+        copy(p.g, p.g_alt)
+        self.checks += 1
+        self.last_check = it
+        self._select(it)
+        return self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it)
+
+    # -- the method
+
+    def details(self) -> dict:
+        """Global checks, the largest drift of a kept grad*1 (summation order after a rebuild), [it, |A|, |E|]."""
+        return {"global_checks": self.checks, "growths": self.added, "drift": self.drift,
+                "active_sizes": self.active_sizes}
+
+    def state_dict(self) -> dict:
+        d = super().state_dict()
+        d.update(active=self.act.to_numpy()[:self.n_act].tolist(), evaluated=self.e_g.to_numpy()[:self.n_g].tolist(),
+                 frozen=self.frozen.tolist(), last_check=self.last_check, checks=self.checks, added=self.added,
+                 drift=self.drift, active_sizes=self.active_sizes)
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        super().load_state_dict(d)
+        p, c = self.p, self.p.cloud
+        for name, key in (("act", "active"), ("e_g", "evaluated")):   # the lists in their saved order
+            ids = np.asarray(d[key], dtype=np.int32)
+            buf = np.zeros(c.n, dtype=np.int32)
+            buf[:len(ids)] = ids
+            getattr(self, name).from_numpy(buf)
+        self.n_act, self.n_g = len(d["active"]), len(d["evaluated"])
+        _mark_sets(self.act, self.n_act, self.e_g, self.n_g, self.mark)
+        if p.gid == R1:
+            self._surround()   # sorted lists, the frozen sums of kept values: as the run had them
+        self.frozen = np.asarray(d["frozen"], dtype=np.float64)
+        self.builds_seen = p.nl.builds
+        self.last_check, self.checks, self.drift = int(d["last_check"]), int(d["checks"]), float(d["drift"])
+        self.added = int(d["added"])
+        self.active_sizes = [list(r) for r in d["active_sizes"]]
+
+    def step(self, it: int, stats: dict) -> Step:
+        p, c, red = self.p, self.p.cloud, self.red
+        power = -red[3]
+        vv, ff = red[4], red[8]   # |F|^2 over A
+        back = 0.0
+        if it > 0 and power > 0:
+            self.n_pos += 1
+            if self.n_pos > FIRE_N_DELAY:
+                self.dt = min(self.dt * FIRE_F_INC, self.dt_max)
+                self.mix *= FIRE_F_ALPHA
+        elif it > 0:
+            self.n_pos = 0
+            if it >= FIRE_N_DELAY:
+                self.dt = max(self.dt * FIRE_F_DEC, FIRE_DT_MIN * self.dt_max)
+            self.mix = FIRE_ALPHA_START
+            back = 0.5 * self.dt_prev
+            self.rejected += 1
+            vv, power = 0.0, 0.0
+        dt = self.dt
+        vnew2 = vv + 2.0 * dt * power + dt * dt * ff
+        ratio = math.sqrt(max(vnew2, 0.0) / ff) if ff > 0 else 0.0
+        d2 = _fire_step_on(self.act, self.n_act, c.x, p.v, p.g, p.box, p.nl.x_build, dt, self.mix, ratio, back,
+                           self.cap, c.dim)
+        if c.sdf is not None:
+            d2 = p.keep_inside()[0]
+        self.dt_prev = dt
+        p.ensure_list(d2)
+        if p.nl.builds != self.builds_seen:   # new neighbours of A: E grows with them
+            self._surround()
+        if it + 1 - self.last_check >= self.every:
+            red = self._global_check(it + 1)
+        elif (it + 1 - self.last_check) % RESELECT == 0:   # A shrinks too: from the kept (exact) grad*1
+            self._evaluate_subset(it + 1)
+            self._select(it + 1)
+            red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it + 1)
+        else:
+            red = self._evaluate_subset(it + 1)
+            if red[2] <= self.threshold:   # confirm the threshold on the whole cloud
+                red = self._global_check(it + 1)
+            elif red[9] > self.level:      # a frozen neighbour of A rose above the level: it must move too
+                self._add(it + 1)
+                red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it + 1)
+        self.red = red
+        return Step(p.stats(red), dt / c.h)
