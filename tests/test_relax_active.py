@@ -1,0 +1,117 @@
+"""FIRE on an active set (taichi_sph/relax/active.py): the threshold on the whole cloud, its invariants, reproducibility."""
+
+import copy
+
+import numpy as np
+import pydantic
+import pytest
+
+from taichi_sph import reference
+from taichi_sph.config import RelaxConfig
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.layouts import make_cloud
+from taichi_sph.operators.gradients import Operators
+from taichi_sph.relax import SKIN, RelaxProblem, relax_cloud
+from taichi_sph.relax.active import ACTIVE, Active
+
+
+def _setup(n=1500, seed=0):
+    arrays = make_cloud("halton", 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=seed)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    return arrays, cloud, Operators(cloud)
+
+
+def _stokes(cloud, arrays, gradient):
+    """|grad*_i 1| of the moving nodes by the independent NumPy reference, at the cloud's current positions."""
+    s = reference.stokes_default(cloud.x.to_numpy(), arrays.volume, gradient, "wendland_c2", cloud.h)
+    return np.linalg.norm(s, axis=1)[~arrays.fixed]
+
+
+@pytest.mark.parametrize("gradient, threshold", [("class", 0.3), ("r1", 1.0)])
+def test_reaches_the_threshold_on_the_whole_cloud_like_fire(gradient, threshold):
+    """Converged by the NumPy reference on every moving node, the reported max is that max, FIRE reaches the same
+    threshold from the same cloud; frozen nodes existed (some evaluations covered part of the cloud only)."""
+    arrays, cloud, ops = _setup()
+    x0 = cloud.x.to_numpy()
+    res = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=threshold, method="active",
+                                              max_iterations=2000), track_functional=False)
+    assert res.converged, res.message
+    s = _stokes(cloud, arrays, gradient)
+    assert s.max() <= threshold * (1 + 1e-12)
+    assert abs(res.final["max"] - s.max()) <= 1e-10 * s.max()
+    assert res.equivalent_evaluations < res.gradient_evaluations     # some evaluations were partial
+    assert res.details["drift"] <= 1e-12 * res.initial["max"]         # kept values = re-evaluated ones
+    out = cloud.x.to_numpy()
+    assert np.array_equal(out[arrays.fixed].view(np.int64), x0[arrays.fixed].view(np.int64))   # bit for bit
+    arrays2, cloud2, ops2 = _setup()
+    fire = relax_cloud(cloud2, ops2, RelaxConfig(gradient=gradient, threshold=threshold, method="fire",
+                                                 max_iterations=2000), track_functional=False)
+    assert fire.converged and fire.final["max"] <= threshold and res.final["max"] <= threshold
+
+
+def test_only_the_active_set_moves_and_kept_values_are_exact():
+    """At every step only the nodes in A at its start move (frozen and fixed ones bit for bit), and the kept grad*1
+    on every moving node, hence the statistics the stopping rule sees, equal the NumPy reference at the new point."""
+    arrays, cloud, _ = _setup(n=800)
+    config = RelaxConfig(gradient="class", threshold=0.3, method="active", active_every=15)
+    p = RelaxProblem(cloud, "class", SKIN * cloud.dx)
+    red = p.evaluate()
+    stats = p.stats(red)
+    m = Active(p, config, p.step_stiffness(), red)
+    moving = ~arrays.fixed
+    frozen_steps = 0
+    for it in range(150):
+        x_before, active_before = cloud.x.to_numpy(), m.mark.to_numpy() == ACTIVE
+        stats = m.step(it, stats).stats
+        x_after = cloud.x.to_numpy()
+        still = ~active_before
+        assert np.array_equal(x_after[still].view(np.int64), x_before[still].view(np.int64)), it
+        frozen_steps += int((still & moving).any())
+        ref = reference.stokes_default(x_after, arrays.volume, "class", "wendland_c2", cloud.h)
+        kept = p.g.to_numpy()
+        scale = np.abs(ref).max()
+        assert np.abs(kept[moving] - ref[moving]).max() <= 1e-11 * scale, it
+        assert abs(stats["max"] - np.linalg.norm(ref[moving], axis=1).max()) <= 1e-11 * scale, it
+        if stats["max"] <= 0.3:
+            break
+    assert stats["max"] <= 0.3
+    assert frozen_steps > 5          # the invariant was exercised on steps with frozen moving nodes
+
+
+def test_bitwise_reproducible_and_resumable():
+    """Two runs give the same positions and history bit for bit; a run resumed from its state at iteration 25 ends
+    where the uninterrupted run ends."""
+    config = RelaxConfig(gradient="class", threshold=0.3, method="active", active_every=20)
+    saved = {}
+
+    def checkpoint(it, _, state, force=False):
+        if it == 25:
+            saved["state"] = copy.deepcopy(state())
+
+    outs = []
+    for k in range(2):
+        arrays, cloud, ops = _setup(n=1200, seed=3)
+        res = relax_cloud(cloud, ops, config, checkpoint=checkpoint if k == 0 else None)
+        outs.append((cloud.x.to_numpy(), res))
+    (xa, ra), (xb, rb) = outs
+    assert ra.converged and ra.iterations > 25
+    assert np.array_equal(xa.view(np.int64), xb.view(np.int64))
+    assert ra.history == rb.history and ra.equivalent_evaluations == rb.equivalent_evaluations
+    arrays, cloud, ops = _setup(n=1200, seed=3)
+    rc = relax_cloud(cloud, ops, config, resume=saved["state"])
+    assert np.array_equal(cloud.x.to_numpy().view(np.int64), xa.view(np.int64))
+    assert rc.iterations == ra.iterations and rc.history == ra.history
+
+
+@pytest.mark.parametrize("key, value", [("active_fraction", 0.0), ("active_fraction", 1.5), ("active_rings", -1),
+                                        ("active_rings", 9), ("active_every", 0)])
+def test_bad_values_refused_naming_the_key(key, value):
+    with pytest.raises(pydantic.ValidationError, match=key):
+        RelaxConfig(method="active", **{key: value})
+
+
+def test_active_needs_the_max_norm():
+    with pytest.raises(pydantic.ValidationError, match="relax.norm"):
+        RelaxConfig(method="active", norm="rms")
+    assert RelaxConfig(method="fire", norm="rms").norm == "rms"
