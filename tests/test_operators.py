@@ -254,3 +254,24 @@ def test_cell_walk_matches_neighbour_table(dim, cells_per_radius):
     assert np.abs(b_walk - b_table).max() < 1e-11 * np.abs(b_table).max()
     p = reference.Pairs(x, arrays.volume, cloud.kernel, cloud.h)
     assert np.abs(ops.stokes_default("r1") - reference.dual_one(p, "r1")).max() < 1e-10 * scale
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_row_padding_is_masked(dim):
+    """The walks run each row to a multiple of ROW_BLOCK candidates; the extra ones are masked, not merely far:
+    on a grid of 4 cells of R per axis, a row that ends at the grid's edge runs on into the next row's nodes,
+    some within R (and counted by that row)."""
+    from taichi_sph.core.grid import ROW_BLOCK
+
+    arrays = make_cloud("halton", dim, 4**dim, [[0.0] * dim, [1.0] * dim], layers=1, seed=3)
+    cloud = Cloud(arrays, h=0.5)                    # R = 1 against the cloud's extent of 1.25
+    cloud.rebuild()
+    assert list(cloud.grid.dims) == [4] * dim
+    n = cloud.n
+    assert not cloud.grid.xs.to_numpy()[:, n:].any() and not cloud.grid.vs.to_numpy()[n:].any()
+    assert cloud.grid.xs.shape == (dim, n + ROW_BLOCK)
+    ops = Operators(cloud)
+    p = reference.Pairs(arrays.x, arrays.volume, cloud.kernel, cloud.h)
+    scale = np.abs(reference.dual_one(p, "class")).max() + 1.0 / cloud.h
+    for name in GRADIENTS:
+        assert np.abs(ops.stokes_default(name) - reference.dual_one(p, name)).max() < 1e-12 * scale, name

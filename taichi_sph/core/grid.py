@@ -23,6 +23,9 @@ from taichi_sph.errors import RunError
 
 MAX_NEIGHBOUR_BYTES = 4 * 2**30   # refuse a neighbour table bigger than this (h so large it is O(N^2))
 SLACK = 1e-3   # cells: the row-skip test is widened by this much so that rounding never drops a node within R
+# the walks run each row's loop to a multiple of ROW_BLOCK candidates (the extra ones masked): LLVM's vector body
+# takes 8 f64 at a time (4 lanes, interleave 2) and rows of ~17 nodes (2D) or ~7 (3D) left a scalar tail
+ROW_BLOCK = 8
 
 # glo: the grid's lower corner, gn: cells per axis (entries beyond the dimension unused)
 GridParams = ti.types.struct(glo=ti.types.vector(3, ti.f64), gn=ti.types.vector(3, ti.i32), inv_cell=ti.f64,
@@ -97,10 +100,29 @@ def row(ro: ti.template(), c, p, n, inside, r2c, dim: ti.template(), reach: ti.t
     hi = c[0] + reach
     if inside and dt2 >= r2c + SLACK:                      # the row lies beyond R (a clamped node scans all rows)
         hi = lo - 1
-    # cutting the row further to the ball's chord makes the loops shorter than LLVM's vector width times its
-    # interleave (16): measured slower, in 2D and 3D, than the whole 2 reach + 1 cells
+    # cutting the row further to the ball's chord makes the loops shorter than LLVM's vector body (8 f64):
+    # measured slower, in 2D and 3D, than the whole 2 reach + 1 cells
     base = line * n[0]
     return base + lo, base + hi
+
+
+@ti.func
+def row_range(ro: ti.template(), c, p, n, inside, r2c, cell_start: ti.template(), dim: ti.template(),
+              reach: ti.template()):
+    """(k0, k1, k_end) of row ro in cell order: its nodes are k0 <= k < k1; k_end rounds k1 - k0 up to ROW_BLOCK.
+
+    A walk loops over k0 <= k < k_end and weighs candidate k by :func:`mask`: the sorted arrays hold ROW_BLOCK
+    zero entries beyond the last node, so every k read is valid.
+    """
+    first, last = row(ro, c, p, n, inside, r2c, dim, reach)
+    k0, k1 = cell_start[first], cell_start[last + 1]
+    return k0, k1, k0 + (k1 - k0 + ROW_BLOCK - 1) // ROW_BLOCK * ROW_BLOCK
+
+
+@ti.func
+def mask(k, k1, value):
+    """value for a candidate of the row (k < k1), zero for the padding of :func:`row_range`."""
+    return ti.select(k < k1, value, 0.0 * value)
 
 
 @ti.kernel
@@ -212,8 +234,8 @@ class CellGrid:
     """A cell grid over a cloud's bounding box (domain included) for a search radius R, and the sorted copy.
 
     Arrays (Taichi ndarrays, allocated once): ``cell_of`` (N,), ``cell_count`` (cells,), ``cell_start``
-    (cells + 1,), ``sorted`` (N,) node ids in cell order, ``xs`` (d, N) and ``vs`` (N,) positions and volumes
-    in cell order, ``rank`` (N,) the position of each node in cell order. ``params`` is the :data:`GridParams`
+    (cells + 1,), ``sorted`` (N,) node ids in cell order, ``xs`` (d, N + ROW_BLOCK) and ``vs`` (N + ROW_BLOCK,)
+    positions and volumes in cell order (zero beyond N), ``rank`` (N,) the position of each node in cell order. ``params`` is the :data:`GridParams`
     of the kernels. Everything is valid for the positions of the last :meth:`bin`.
     """
 
@@ -242,8 +264,10 @@ class CellGrid:
         self.cell_count = ti.ndarray(ti.i32, shape=ncells)
         self.cell_start = ti.ndarray(ti.i32, shape=ncells + 1)
         self.sorted = ti.ndarray(ti.i32, shape=n)
-        self.xs = ti.ndarray(ti_real, shape=(dim, n))
-        self.vs = ti.ndarray(ti_real, shape=n)
+        self.xs = ti.ndarray(ti_real, shape=(dim, n + ROW_BLOCK))     # padding for row_range
+        self.vs = ti.ndarray(ti_real, shape=n + ROW_BLOCK)
+        self.xs.fill(0)
+        self.vs.fill(0)
         self.rank = ti.ndarray(ti.i32, shape=n)
         self._stats = ti.ndarray(ti.i32, shape=3)
 
@@ -310,5 +334,5 @@ class SkinList:
         self.time += time.perf_counter() - t0
 
 
-__all__ = ["CellGrid", "GridParams", "MAX_NEIGHBOUR_BYTES", "SkinList", "centre", "origin", "row",
-           "sorted_point"]
+__all__ = ["CellGrid", "GridParams", "MAX_NEIGHBOUR_BYTES", "ROW_BLOCK", "SkinList", "centre", "mask", "origin",
+           "row", "row_range", "sorted_point"]

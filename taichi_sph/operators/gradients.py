@@ -19,7 +19,7 @@ import scipy.sparse as sp
 import taichi as ti
 
 from taichi_sph.core.cloud import Cloud
-from taichi_sph.core.grid import GridParams, centre, origin, row, sorted_point
+from taichi_sph.core.grid import ROW_BLOCK, GridParams, centre, mask, origin, row_range, sorted_point
 from taichi_sph.core.kernels import grad_w, shape_dq_over_q, w
 from taichi_sph.core.layouts import CloudError
 
@@ -184,10 +184,10 @@ def _dual_one_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.type
         xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         acc = ti.Vector.zero(float, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            first, last = row(ro, c, p, n, inside, r2c, dim, reach)
-            for k in range(cell_start[first], cell_start[last + 1]):
+            k0, k1, k_end = row_range(ro, c, p, n, inside, r2c, cell_start, dim, reach)
+            for k in range(k0, k_end):
                 r = sorted_point(xs, k, dim) - xi
-                acc += (vs[k] * shape_dq_over_q(kid, r.norm() * inv_h)) * r
+                acc += (mask(k, k1, vs[k]) * shape_dq_over_q(kid, r.norm() * inv_h)) * r
         out[i] = scale * acc
 
 
@@ -201,10 +201,10 @@ def _b_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarr
         xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         m = ti.Matrix.zero(float, dim, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            first, last = row(ro, c, p, n, inside, r2c, dim, reach)
-            for k in range(cell_start[first], cell_start[last + 1]):
+            k0, k1, k_end = row_range(ro, c, p, n, inside, r2c, cell_start, dim, reach)
+            for k in range(k0, k_end):
                 r = sorted_point(xs, k, dim) - xi
-                m += (vs[k] * shape_dq_over_q(kid, r.norm() * inv_h)) * r.outer_product(r)
+                m += (mask(k, k1, vs[k]) * shape_dq_over_q(kid, r.norm() * inv_h)) * r.outer_product(r)
         _guarded_inverse(scale * m, tol, b, bad, i, dim)
 
 
@@ -229,10 +229,10 @@ def _dual_one_r1_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.t
         s1 = ti.Vector.zero(float, dim)
         s2 = ti.Vector.zero(float, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            first, last = row(ro, c, p, n, inside, r2c, dim, reach)
-            for k in range(cell_start[first], cell_start[last + 1]):
+            k0, k1, k_end = row_range(ro, c, p, n, inside, r2c, cell_start, dim, reach)
+            for k in range(k0, k_end):
                 r = sorted_point(xs, k, dim) - xi
-                gr = (vs[k] * shape_dq_over_q(kid, r.norm() * inv_h)) * r
+                gr = (mask(k, k1, vs[k]) * shape_dq_over_q(kid, r.norm() * inv_h)) * r
                 s1 += gr
                 for a, e in ti.static(ti.ndrange(dim, dim)):
                     s2[a] += bs[a * dim + e, k] * gr[e]
@@ -312,7 +312,8 @@ class Operators:
         if gid == R1:
             b = self.b_matrices()
             if self._bs is None:
-                self._bs = ti.ndarray(c.ti_real, shape=(c.dim * c.dim, c.n))
+                self._bs = ti.ndarray(c.ti_real, shape=(c.dim * c.dim, c.n + ROW_BLOCK))   # padded as xs
+                self._bs.fill(0)
             if self._bs_version != c.version:
                 _gather_b(b, gr.sorted, self._bs, c.dim)
                 self._bs_version = c.version
