@@ -11,7 +11,16 @@ f64. It is written as .npz and the same arrays go to all three codes:
 - taichi_sph: Cloud.rebuild() + Operators.dual_one("class") (public API, CPU, Taichi's default threads);
 - NumPy: taichi_sph.reference.stokes_default (cKDTree pairs, vectorised pair terms, bincount), one thread;
 - PySPH: benchmarks/bench_pysph.py run by the python of PySPH's own venv (numpy < 2): LinkedListNNPS.update()
-  + the same pair sum as a PySPH Equation, OpenMP with --threads threads; its result comes back as .npz.
+  + the same pair sum as a PySPH Equation, OpenMP with --threads threads; its result comes back as .npz. Its
+  process stays up between rounds with OMP_WAIT_POLICY=passive (--omp-wait-policy): its threads sleep, rather
+  than spin, when idle and between parallel regions, so they take no core from the other codes or from each other.
+
+Sharing: with Linux's autogroup scheduling (/proc/sys/kernel/sched_autogroup_enabled = 1) every session is one
+scheduling group and nice only orders processes within their group, so a nice-19 job started from another
+session still takes its fair share, half the machine against one busy group. The three codes run in this
+script's group: a one-thread code (NumPy) loses nothing to such a job while a two-thread one is held to about
+one core. The script prints the autogroup setting, the cores other processes kept busy during the run and each
+code's cores used (process CPU / wall, medians), so that the wall-clock ratios can be read against them.
 
 First every code computes grad*1 once (warm-up: Taichi's and PySPH's compilation happen here) and the three
 results are compared, relative to the largest |grad*1| of the NumPy result; if one differs by more than
@@ -43,6 +52,38 @@ DEFAULT_PYSPH_PYTHON = "/work/.pysph-venv/bin/python"
 KERNEL, H_FACTOR, JITTER, LAYERS = "cubic_spline", 1.2, 0.35, 3
 
 
+def busy_ticks() -> int:
+    """Clock ticks all CPUs spent busy since boot (/proc/stat: user, nice, system, irq, softirq, steal)."""
+    with open("/proc/stat") as f:
+        v = [int(t) for t in f.readline().split()[1:]]
+    return v[0] + v[1] + v[2] + v[5] + v[6] + v[7]
+
+
+def own_seconds() -> float:
+    """CPU seconds of this process and of its children that were waited for (PySPH's, once closed)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def sharing(start: tuple, end: tuple) -> str:
+    """The autogroup setting and the cores that processes other than this script's kept busy between two
+    (wall, busy ticks, own seconds) samples."""
+    try:
+        autogroup = {"1": "on", "0": "off"}[Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip()]
+    except (OSError, KeyError):
+        autogroup = "unknown"
+    wall = end[0] - start[0]
+    others = (end[1] - start[1]) / os.sysconf("SC_CLK_TCK") - (end[2] - start[2])
+    return (f"scheduler autogroup {autogroup}; other processes kept {max(others, 0.0) / wall:.2f} of "
+            f"{os.cpu_count()} cores busy on average during the run")
+
+
+def sample() -> tuple:
+    import time
+
+    return time.perf_counter(), busy_ticks(), own_seconds()
+
+
 def relative_difference(a: np.ndarray, ref: np.ndarray) -> float:
     """max |a - ref| / max |ref| over all nodes and components."""
     return float(np.abs(a - ref).max() / np.abs(ref).max())
@@ -64,11 +105,14 @@ def make_target_cloud(n: int):
 class PySPH:
     """bench_pysph.py in PySPH's venv, kept running: its result comes back as .npz, its timings on request."""
 
-    def __init__(self, python: str, cloud: Path, h: float, threads: int, workdir: Path):
+    def __init__(self, python: str, cloud: Path, h: float, threads: int, workdir: Path, wait_policy: str = ""):
         out = workdir / f"pysph_{cloud.stem}.npz"
         self.cmd = [python, str(PYSPH_SCRIPT), "--cloud", str(cloud), "--h", repr(h), "--out", str(out)]
-        self.proc = subprocess.Popen(self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                                     env=dict(os.environ, OMP_NUM_THREADS=str(threads)))
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        env.pop("OMP_WAIT_POLICY", None)
+        if wait_policy:
+            env["OMP_WAIT_POLICY"] = wait_policy
+        self.proc = subprocess.Popen(self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
         self.info = self._reply()
         with np.load(out) as data:
             self.dual_one = data["dual_one"]
@@ -115,7 +159,7 @@ def run_size(n: int, args, workdir: Path) -> dict:
     g_ref = reference.dual_one(pairs, "class")
     res["pairs"] = len(pairs.i)
     del pairs
-    peer = PySPH(args.pysph_python, path, h, args.threads, workdir)
+    peer = PySPH(args.pysph_python, path, h, args.threads, workdir, args.omp_wait_policy)
     try:
         res["pysph_first"] = peer.info["first"]
         res["pysph_threads"], res["pysph_version"], res["pysph_numpy"] = (
@@ -144,11 +188,17 @@ def run_size(n: int, args, workdir: Path) -> dict:
     return res
 
 
+def cores(t: Timing) -> float:
+    """Median process CPU over median wall of a code's runs: the cores it kept busy."""
+    return sorted(t.cpu)[len(t.cpu) // 2] / t.median
+
+
 def table(results: list[dict]) -> str:
     """The markdown table, one row per size; ratios are of the best times."""
     header = ["N interior", "N total", "pairs in support", "taichi_sph ms (rebuild + ∇\\*1)", "of which rebuild",
               "PySPH ms (update + sum)", "of which update", "NumPy ms", "PySPH / taichi_sph, wall (CPU)",
-              "NumPy / taichi_sph, wall (CPU)", "CPU ms taichi_sph / PySPH / NumPy", "first call ms taichi_sph / PySPH",
+              "NumPy / taichi_sph, wall (CPU)", "CPU ms taichi_sph / PySPH / NumPy",
+              "cores used taichi_sph / PySPH / NumPy", "first call ms taichi_sph / PySPH",
               "max rel. diff vs NumPy: taichi_sph, PySPH"]
     rows = []
     for r in results:
@@ -160,6 +210,7 @@ def table(results: list[dict]) -> str:
         rows.append([f"{r['n']:,}", f"{r['n_total']:,}", f"{r['pairs']:,}", t["ours"].ms(), t["ours_rebuild"].ms(),
                      t["pysph"].ms(), t["pysph_update"].ms(), t["numpy"].ms(), ratio("pysph"), ratio("numpy"),
                      " / ".join(f"{1e3 * t[k].best_cpu:.0f}" for k in ("ours", "pysph", "numpy")),
+                     " / ".join(f"{cores(t[k]):.2f}" for k in ("ours", "pysph", "numpy")),
                      f"{1e3 * r['ours_first']:.0f} / {1e3 * r['pysph_first']:.0f}",
                      f"{r['diff']['taichi_sph']:.1e}, {r['diff']['pysph']:.1e}"])
     return markdown_table(header, rows)
@@ -171,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="rounds per size; each times every code (NumPy once)")
     ap.add_argument("--repeat", type=int, default=5, help="timed runs of taichi_sph and of PySPH per round")
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="OpenMP threads of PySPH")
+    ap.add_argument("--omp-wait-policy", default="passive",
+                    help="OMP_WAIT_POLICY of PySPH's process ('' leaves libgomp's default: spin a while, then sleep)")
     ap.add_argument("--pysph-python", default=DEFAULT_PYSPH_PYTHON, help="python of the venv of build_pysph.sh")
     ap.add_argument("--tolerance", type=float, default=1e-12, help="largest relative difference accepted")
     ap.add_argument("--workdir", type=Path, help="where the .npz clouds and results go (default: a temporary folder)")
@@ -185,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(ROOT))
     from taichi_sph import runtime
 
-    start, when = machine(), dt.datetime.now(dt.timezone.utc)
+    start, when, shared0 = machine(), dt.datetime.now(dt.timezone.utc), sample()
     rt = runtime.init(arch="cpu", precision="f64")
     with tempfile.TemporaryDirectory(prefix="bench_peer_") as tmp:
         workdir = args.workdir or Path(tmp)
@@ -194,20 +247,21 @@ def main(argv: list[str] | None = None) -> int:
         for n in sizes:
             results.append(run_size(n, args, workdir))
             print(f"  done N = {results[-1]['n']}", file=sys.stderr, flush=True)
-    end = machine()
+    end, shared = machine(), sharing(shared0, sample())
     r0 = results[0]
     command = shlex.join(["python", "benchmarks/bench_peer.py", *(sys.argv[1:] if argv is None else argv)])
     print(table(results))
     print(f"\n2D jittered lattice (jitter {JITTER} dx, {LAYERS} fixed layers), {KERNEL}, h = {H_FACTOR} dx, "
           f"{rt.precision}, arch {rt.arch}; best of {args.rounds * args.repeat} runs [median] (NumPy: of "
           f"{args.rounds}) in {args.rounds} interleaved rounds; CPU = process CPU time of all threads. "
-          f"PySPH {r0['pysph_version']} (numpy {r0['pysph_numpy']}, OpenMP, {r0['pysph_threads']} threads).")
+          f"PySPH {r0['pysph_version']} (numpy {r0['pysph_numpy']}, OpenMP, {r0['pysph_threads']} threads, "
+          f"OMP_WAIT_POLICY={args.omp_wait_policy or 'unset'}); {shared}.")
     print(f"{machine_line(start, end)}; {when:%Y-%m-%d %H:%M} UTC. Command: `{command}`")
     if args.json:
         for r in results:
             r["timings"] = {k: dataclasses.asdict(v) for k, v in r["timings"].items()}
-        args.json.write_text(json.dumps({"machine": {"start": start, "end": end}, "date": when.isoformat(),
-                                         "command": command, "results": results}, indent=1))
+        args.json.write_text(json.dumps({"machine": {"start": start, "end": end}, "sharing": shared,
+                                         "date": when.isoformat(), "command": command, "results": results}, indent=1))
     return 0
 
 
