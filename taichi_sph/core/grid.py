@@ -235,8 +235,8 @@ class CellGrid:
 
     Arrays (Taichi ndarrays, allocated once): ``cell_of`` (N,), ``cell_count`` (cells,), ``cell_start``
     (cells + 1,), ``sorted`` (N,) node ids in cell order, ``xs`` (d, N + ROW_BLOCK) and ``vs`` (N + ROW_BLOCK,)
-    positions and volumes in cell order (zero beyond N), ``rank`` (N,) the position of each node in cell order. ``params`` is the :data:`GridParams`
-    of the kernels. Everything is valid for the positions of the last :meth:`bin`.
+    positions and volumes in cell order (zero beyond N), ``rank`` (N,) the position of each node in cell order.
+    ``params`` is the :data:`GridParams` of the kernels. Everything is valid for the positions of the last :meth:`bin`.
     """
 
     def __init__(self, x: np.ndarray, domain: np.ndarray, radius: float, ti_real, cells_per_radius: int = 1):
