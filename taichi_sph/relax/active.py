@@ -323,7 +323,7 @@ class Active(Fire):
         self.frozen = np.array([part[:, 0].sum(), part[:, 1].sum(), part[:, 2].max(initial=0.0)])
         self.builds_seen = p.nl.builds
 
-    def _add(self, it: int) -> None:
+    def _add(self, it: int, largest: float) -> None:
         """The frozen nodes of E above the level join A (class/r0: :func:`_grow`, O(|E|); r1: a new selection)."""
         p, c = self.p, self.p.cloud
         if p.gid == R1:
@@ -333,8 +333,10 @@ class Active(Fire):
               self.level, self.rings, self.grown)
         na, ng, s1, s2 = self.grown.to_numpy().astype(np.float64)
         self.n_act, self.n_g = int(na), int(ng)
-        # the frozen max is kept: it bounds the nodes still frozen, all <= level (exact again at a global check)
         self.frozen = np.array([self.frozen[0] - s1, self.frozen[1] - s2, self.frozen[2]])
+        if self.frozen[2] >= largest:   # the kept frozen max may have left the frozen set: recount (O(N), rare)
+            part = self._sums(self.e_g, 0, FROZEN, FROZEN, False)
+            self.frozen = np.array([part[:, 0].sum(), part[:, 1].sum(), part[:, 2].max(initial=0.0)])
         self.added += 1
 
     def _sums(self, ids, n_ids: int, lo: int, hi: int, use_ids: bool) -> np.ndarray:
@@ -376,8 +378,8 @@ class Active(Fire):
     def _global_check(self, it: int) -> np.ndarray:
         """grad*1 on every node (the drift of the kept values recorded), a new A and E, the reductions."""
         p = self.p
-        p.evaluate(p.g_alt)
-        p.check(p.scalars.to_numpy().astype(np.float64), it)
+        full = p.evaluate(p.g_alt)
+        p.check(full, it)
         self.drift = max(self.drift, float(_drift(p.g_alt, p.g, p.cloud.fixed, self.mark)))
         copy(p.g, p.g_alt)
         self.checks += 1
@@ -448,16 +450,15 @@ class Active(Fire):
             self._surround()
         if it + 1 - self.last_check >= self.every:
             red = self._global_check(it + 1)
-        elif (it + 1 - self.last_check) % RESELECT == 0:   # A shrinks too: from the kept (exact) grad*1
-            self._evaluate_subset(it + 1)
-            self._select(it + 1)
-            red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it + 1)
         else:
             red = self._evaluate_subset(it + 1)
+            if (it + 1 - self.last_check) % RESELECT == 0:   # A shrinks too: from the kept (exact) grad*1
+                self._select(it + 1)
+                red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it + 1)
+            elif red[9] > self.level:      # a frozen neighbour of A rose above the level: it must move too
+                self._add(it + 1, float(red[2]))
+                red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it + 1)
             if red[2] <= self.threshold:   # confirm the threshold on the whole cloud
                 red = self._global_check(it + 1)
-            elif red[9] > self.level:      # a frozen neighbour of A rose above the level: it must move too
-                self._add(it + 1)
-                red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it + 1)
         self.red = red
         return Step(p.stats(red), dt / c.h)
