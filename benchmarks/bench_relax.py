@@ -199,7 +199,7 @@ def active_table(results: list[dict]) -> str:
             if a is None:
                 continue
             fe = f"{f['evaluations']}" if f else "-"
-            rows.append([f"{n:.0e}", g, fe, f"{f['wall']:.3g}" if f else "-", f"{f['cpu']:.3g}" if f else "-",
+            rows.append([f"{n:.2g}", g, fe, f"{f['wall']:.3g}" if f else "-", f"{f['cpu']:.3g}" if f else "-",
                          f"{f['rebuilds']}" if f else "-", a["iterations"], a["evaluations"], f"{a['equivalent']:.0f}",
                          a["global_checks"], f"{a['wall']:.3g}", f"{a['cpu']:.3g}", a["rebuilds"],
                          f"{f['cpu'] / a['cpu']:.1f}" if f else "-", "yes" if a["converged"] else "no"])
@@ -207,7 +207,7 @@ def active_table(results: list[dict]) -> str:
             pts = sorted((r["n"], r[key]) for r in results if r["gradient"] == g and r["method"] == m and r["converged"])
             if len(pts) >= 2:
                 b = np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]
-                fits.append([g, m, key, f"{b:.2f}", ", ".join(f"{p[0]:.0e}" for p in pts)])
+                fits.append([g, m, key, f"{b:.2f}", ", ".join(f"{p[0]:.2g}" for p in pts)])
     head = ["N", "gradient", "FIRE evals", "FIRE wall s", "FIRE cpu s", "FIRE rebuilds", "active it.", "active evals",
             "active equiv. evals", "global checks", "active wall s", "active cpu s", "active rebuilds",
             "cpu FIRE / active", "converged"]
