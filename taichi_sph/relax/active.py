@@ -280,7 +280,7 @@ class Active(Fire):
         self.level = config.active_fraction * float(config.threshold)
         self.rings, self.every = config.active_rings, config.active_every
         self.mark = ti.ndarray(ti.i32, shape=n)
-        self.act = ti.ndarray(ti.i32, shape=n)     # A, in increasing node order
+        self.act = ti.ndarray(ti.i32, shape=n)     # A: increasing node order after a selection, growths appended
         self.e_b = ti.ndarray(ti.i32, shape=n)     # r1: the nodes whose B changes (A and its neighbours, fixed too)
         self.e_g = ti.ndarray(ti.i32, shape=n)     # E: the nodes whose grad*1 changes
         self.part = ti.ndarray(c.ti_real, shape=((n + BLOCK - 1) // BLOCK, 8))

@@ -1,7 +1,8 @@
 """Compatibility relaxation (paper section 2.6): move the moving nodes until |grad*_i 1| is small.
 
 :func:`relax_cloud` is one loop over a method's ``step`` (:data:`METHODS`: ``descent`` in
-:mod:`~taichi_sph.relax.descent`, ``fire`` in :mod:`~taichi_sph.relax.fire`) on a
+:mod:`~taichi_sph.relax.descent`, ``fire`` in :mod:`~taichi_sph.relax.fire`, ``newton`` in
+:mod:`~taichi_sph.relax.newton`, ``active`` (FIRE on an active set) in :mod:`~taichi_sph.relax.active`) on a
 :class:`~taichi_sph.relax.problem.RelaxProblem`, stopped by a
 :class:`~taichi_sph.relax.stopping.StoppingRule`; it records the history and reports progress.
 A new method is one module with a class (``min_skin``, ``__init__(problem, config, lam, red)``,
