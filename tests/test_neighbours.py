@@ -177,3 +177,22 @@ def test_skin_list_holds_every_pair_within_r_plus_skin(dim):
         assert ours == tree, f"{len(ours - tree)} extra, {len(tree - ours)} missing pairs"
         assert np.array_equal(skin.x_build.to_numpy(), cloud.x.to_numpy())
     assert skin.builds == 2 and skin.nbr.shape[1] > capacity
+
+
+def test_lonely_count_and_first_node_against_kdtree():
+    """The no-neighbour check (walked in cell order) counts the nodes without a neighbour within R and names the
+    smallest id among them, as a brute-force cKDTree count does."""
+    rng = np.random.default_rng(5)
+    base = make_cloud("halton", 2, 400, [[0.0, 0.0], [1.0, 1.0]], layers=1)
+    far = rng.random((6, 2)) * 0.2 + np.array([[3.0, 3.0]]) + 0.5 * np.arange(6)[:, None]   # 6 isolated nodes
+    x = base.x.copy()
+    at = np.sort(rng.choice(len(x), size=6, replace=False))
+    x = np.insert(x, at, far, axis=0)
+    arrays = CloudArrays(x=x, volume=np.full(len(x), base.volume[0]), fixed=np.zeros(len(x), bool),
+                         domain=base.domain, layout="file")
+    cloud = Cloud(arrays)
+    cloud.rebuild(require_neighbours=False)
+    counts = np.array([len(v) - 1 for v in cKDTree(x).query_ball_point(x, cloud.radius * (1 - 1e-9))])
+    alone = np.flatnonzero(counts == 0)
+    assert cloud.lonely == len(alone) == 6
+    assert cloud.grid.lonely(cloud.x) == (6, int(alone[0]))

@@ -126,19 +126,20 @@ def mask(k, k1, value):
 
 
 @ti.kernel
-def _bin(x: ti.types.ndarray(), grid: GridParams, cell_of: ti.types.ndarray(), cell_count: ti.types.ndarray(),
-         dim: ti.template()):
+def _bin(x: ti.types.ndarray(), grid: GridParams, cell_of: ti.types.ndarray(), dim: ti.template()):
     for i in range(x.shape[0]):
         g, n = origin(grid, dim)
-        c = _linear(_cell_of(x[i], g, ti.cast(grid.inv_cell, float), n, dim), n, dim)
-        cell_of[i] = c
-        ti.atomic_add(cell_count[c], 1)
+        cell_of[i] = _linear(_cell_of(x[i], g, ti.cast(grid.inv_cell, float), n, dim), n, dim)
 
 
 @ti.kernel
 def _scan_scatter(cell_count: ti.types.ndarray(), cell_start: ti.types.ndarray(), cell_of: ti.types.ndarray(),
                   sorted_ids: ti.types.ndarray()):
-    # serial on purpose: a deterministic order within each cell makes sums reproducible bit for bit
+    # serial on purpose: a deterministic order within each cell makes sums reproducible bit for bit; the count
+    # is here too, as plain increments cost less than the parallel atomic ones (measured)
+    ti.loop_config(serialize=True)
+    for i in range(cell_of.shape[0]):
+        cell_count[cell_of[i]] += 1
     ti.loop_config(serialize=True)
     for c in range(cell_count.shape[0]):
         cell_start[c + 1] = cell_start[c] + cell_count[c]
@@ -168,14 +169,14 @@ def _lonely(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.
             reach: ti.template()):
     """stats[1] += nodes with no j != i, |x_j - x_i| < R; stats[2] = min such node.
 
-    The nodes just before and after i in cell order (same or next cell) are tried first; only a node
-    that has neither within R walks its rows, and stops at the first neighbour.
+    Walks the nodes in cell order (contiguous reads). The nodes just before and after in cell order (same or next
+    cell) are tried first; only a node that has neither within R walks its rows, and stops at the first neighbour.
     """
     last_k = x.shape[0] - 1
     r2, r2c = ti.cast(grid.r2, float), ti.cast(grid.r2c, float)
-    for i in range(x.shape[0]):
-        xi = x[i]
-        k0 = rank[i]
+    for k0 in range(x.shape[0]):
+        i = sorted_ids[k0]
+        xi = sorted_point(xs, k0, dim)
         before = sorted_point(xs, ti.max(k0 - 1, 0), dim) - xi
         after = sorted_point(xs, ti.min(k0 + 1, last_k), dim) - xi
         found = (k0 > 0 and before.norm_sqr() < r2) or (k0 < last_k and after.norm_sqr() < r2)
@@ -275,7 +276,7 @@ class CellGrid:
         """Bin the positions x into the cells, sort them into cell order and copy x and volume in that order."""
         self.cell_count.fill(0)
         self.cell_start.fill(0)
-        _bin(x, self.params, self.cell_of, self.cell_count, self.dim)
+        _bin(x, self.params, self.cell_of, self.dim)
         _scan_scatter(self.cell_count, self.cell_start, self.cell_of, self.sorted)
         _gather_sorted(x, volume, self.sorted, self.xs, self.vs, self.rank, self.dim)
 
