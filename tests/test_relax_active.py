@@ -115,3 +115,23 @@ def test_active_needs_the_max_norm():
     with pytest.raises(pydantic.ValidationError, match="relax.norm"):
         RelaxConfig(method="active", norm="rms")
     assert RelaxConfig(method="fire", norm="rms").norm == "rms"
+
+
+def test_the_run_reports_the_work_in_full_evaluations(tmp_path):
+    """metrics.json of a relaxing scene: FIRE's equivalent evaluations equal its evaluations (every one is
+    full); active's are fewer than its evaluations and it reports its global checks."""
+    import json
+
+    from taichi_sph.app.cli import main
+
+    scene = tmp_path / "a.yaml"
+    scene.write_text("name: a\ncloud: {layout: halton, n: 1500, boundary_layers: 2}\n"
+                     "relax: {gradient: class, threshold: 0.3, norm: max}\n"
+                     "sweep: {executor: serial, relax.method: [fire, active]}\noutputs: {image: false, plots: false}\n")
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--arch", "cpu", "--quiet"]) == 0
+    fire, active = (json.loads((tmp_path / "o" / "runs" / f"00{k}" / "metrics.json").read_text())["relax"]
+                    for k in (0, 1))
+    assert fire["equivalent_evaluations"] == fire["gradient_evaluations"] and "details" not in fire
+    assert active["equivalent_evaluations"] < active["gradient_evaluations"]
+    assert active["details"]["global_checks"] >= 1
+    assert fire["final"]["max"] <= 0.3 and active["final"]["max"] <= 0.3

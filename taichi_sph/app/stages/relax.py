@@ -142,6 +142,7 @@ def run(ctx, cfg) -> dict:
         metrics = {
             "gradient": cfg.gradient, "method": cfg.method, "norm": cfg.norm, "threshold": cfg.threshold,
             "iterations": result.iterations, "gradient_evaluations": result.gradient_evaluations,
+            "equivalent_evaluations": result.equivalent_evaluations,
             "converged": result.converged, "message": result.message,
             "initial": result.initial, "final": result.final,
             "step": result.step, "stiffness": result.stiffness, "rejected": result.rejected,
@@ -149,6 +150,8 @@ def run(ctx, cfg) -> dict:
             "wall_time": result.wall_time, "cpu_time": cpu, "rebuild_time": result.rebuild_time,
             "history": history, "cached": False,
         }
+        if result.details:   # a method's own diagnostics (active: global checks, set sizes)
+            metrics["details"] = result.details
         if cfg.checkpoint_every is not None or ck.resumed is not None:
             metrics["checkpoints"] = ck.summary()
         if cpath is not None:
