@@ -26,7 +26,7 @@ from taichi_sph.core.device import copy, norm_stats
 from taichi_sph.core.kernels import grad_w
 from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1
 from taichi_sph.relax.fire import FIRE_ALPHA_START, FIRE_DT_MIN, FIRE_F_ALPHA, FIRE_F_DEC, FIRE_F_INC, \
-    FIRE_N_DELAY, Fire
+    FIRE_N_DELAY, Fire, fire_node
 from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.step import Step
 
@@ -204,32 +204,10 @@ def _block_sums(ids: ti.types.ndarray(), n_ids: int, use_ids: int, lo: int, hi: 
 def _fire_step_on(ids: ti.types.ndarray(), n_ids: int, x: ti.types.ndarray(), v: ti.types.ndarray(),
                   g: ti.types.ndarray(), box: ti.types.ndarray(), x_build: ti.types.ndarray(), dt: float, mix: float,
                   ratio: float, back: float, max_move: float, dim: ti.template()) -> float:
-    """fire._fire_step on the listed (active) nodes only; returns their max |x - x_build|^2."""
+    """FIRE's step (fire.fire_node) on the listed (active) nodes only; returns their max |x - x_build|^2."""
     d2 = 0.0
     for k in range(n_ids):
-        i = ids[k]
-        vi = v[i]
-        p = x[i]
-        if back > 0:
-            p -= back * vi
-            vi = ti.Vector.zero(float, dim)
-        f = -g[i]
-        vi += dt * f
-        vi = (1.0 - mix) * vi + (mix * ratio) * f
-        s = dt * vi.norm()
-        if s > max_move:
-            vi *= max_move / s
-        p += dt * vi
-        for a in ti.static(range(dim)):
-            if p[a] < box[0, a]:
-                p[a] = box[0, a]
-                vi[a] = ti.max(vi[a], 0.0)
-            elif p[a] > box[1, a]:
-                p[a] = box[1, a]
-                vi[a] = ti.min(vi[a], 0.0)
-        x[i] = p
-        v[i] = vi
-        ti.atomic_max(d2, (p - x_build[i]).norm_sqr())
+        ti.atomic_max(d2, fire_node(ids[k], x, v, g, box, x_build, dt, mix, ratio, back, max_move, dim))
     return d2
 
 

@@ -26,6 +26,34 @@ FIRE_DT_MIN = 0.02      # dt_min / dt_max
 FIRE_DT_MAX = 1.4       # dt_max sqrt(lambda_max): fewest iterations on Halton clouds (0.7, 1.0, 1.9 were slower)
 
 
+@ti.func
+def fire_node(i, x: ti.template(), v: ti.template(), g: ti.template(), box: ti.template(), x_build: ti.template(),
+              dt, mix, ratio, back, max_move, dim: ti.template()):
+    """FIRE's update of node i (restart, force, mixing, move cut, box clamp); returns |x_i - x_build_i|^2."""
+    vi = v[i]
+    p = x[i]
+    if back > 0:
+        p -= back * vi
+        vi = ti.Vector.zero(float, dim)
+    f = -g[i]
+    vi += dt * f
+    vi = (1.0 - mix) * vi + (mix * ratio) * f
+    s = dt * vi.norm()
+    if s > max_move:
+        vi *= max_move / s
+    p += dt * vi
+    for a in ti.static(range(dim)):
+        if p[a] < box[0, a]:
+            p[a] = box[0, a]
+            vi[a] = ti.max(vi[a], 0.0)
+        elif p[a] > box[1, a]:
+            p[a] = box[1, a]
+            vi[a] = ti.min(vi[a], 0.0)
+    x[i] = p
+    v[i] = vi
+    return (p - x_build[i]).norm_sqr()
+
+
 @ti.kernel
 def _fire_step(x: ti.types.ndarray(), v: ti.types.ndarray(), g: ti.types.ndarray(), fixed: ti.types.ndarray(),
                box: ti.types.ndarray(), x_build: ti.types.ndarray(), dt: float, mix: float, ratio: float,
@@ -38,28 +66,7 @@ def _fire_step(x: ti.types.ndarray(), v: ti.types.ndarray(), g: ti.types.ndarray
     d2 = 0.0
     for i in range(x.shape[0]):
         if fixed[i] == 0:
-            vi = v[i]
-            p = x[i]
-            if back > 0:
-                p -= back * vi
-                vi = ti.Vector.zero(float, dim)
-            f = -g[i]
-            vi += dt * f
-            vi = (1.0 - mix) * vi + (mix * ratio) * f
-            s = dt * vi.norm()
-            if s > max_move:
-                vi *= max_move / s
-            p += dt * vi
-            for a in ti.static(range(dim)):
-                if p[a] < box[0, a]:
-                    p[a] = box[0, a]
-                    vi[a] = ti.max(vi[a], 0.0)
-                elif p[a] > box[1, a]:
-                    p[a] = box[1, a]
-                    vi[a] = ti.min(vi[a], 0.0)
-            x[i] = p
-            v[i] = vi
-            ti.atomic_max(d2, (p - x_build[i]).norm_sqr())
+            ti.atomic_max(d2, fire_node(i, x, v, g, box, x_build, dt, mix, ratio, back, max_move, dim))
     return d2
 
 
