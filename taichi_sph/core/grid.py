@@ -24,7 +24,7 @@ from taichi_sph.errors import RunError
 MAX_NEIGHBOUR_BYTES = 4 * 2**30   # refuse a neighbour table bigger than this (h so large it is O(N^2))
 SLACK = 1e-3   # cells: the row-skip test is widened by this much so that rounding never drops a node within R
 # the walks run each row's loop to a multiple of ROW_BLOCK candidates (the extra ones masked): LLVM's vector body
-# takes 8 f64 at a time (4 lanes, interleave 2) and rows of ~17 nodes (2D) or ~7 (3D) left a scalar tail
+# takes 8 f64 at a time (4 lanes, interleave 2) and left each row's remainder to scalar code
 ROW_BLOCK = 8
 
 # glo: the grid's lower corner, gn: cells per axis (entries beyond the dimension unused)
