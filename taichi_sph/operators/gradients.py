@@ -44,7 +44,7 @@ def gradient_id(name: str) -> int:
 
 
 @ti.func
-def _guarded_inverse(m, tol, b: ti.template(), bad: ti.template(), i, dim: ti.template()):
+def guarded_inverse(m, tol, b: ti.template(), bad: ti.template(), i, dim: ti.template()):
     """b[i] = m^-1 unless |det m| <= tol (||m||_F/sqrt(d))^d; then b[i] = 0 and node i is counted in bad."""
     scale = (m.norm() / ti.sqrt(float(dim))) ** dim
     det = m.determinant()
@@ -68,7 +68,7 @@ def table_b_matrices(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.
             j = nbr[i, k]
             r = x[j] - xi
             m -= volume[j] * grad_w(kid, dim, r, h, sig).outer_product(r)
-        _guarded_inverse(m, tol, b, bad, i, dim)
+        guarded_inverse(m, tol, b, bad, i, dim)
 
 
 @ti.kernel
@@ -205,7 +205,7 @@ def _b_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarr
             for k in range(k0, k_end):
                 r = sorted_point(xs, k, dim) - xi
                 m += (mask(k, k1, vs[k]) * shape_dq_over_q(kid, r.norm() * inv_h)) * r.outer_product(r)
-        _guarded_inverse(scale * m, tol, b, bad, i, dim)
+        guarded_inverse(scale * m, tol, b, bad, i, dim)
 
 
 @ti.kernel

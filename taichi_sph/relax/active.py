@@ -16,17 +16,14 @@ by a global evaluation. Sums are taken over fixed blocks, each serially, then ad
 host: the results are bitwise reproducible (no atomics in sums).
 """
 
-import math
-
 import numpy as np
 import taichi as ti
 
 from taichi_sph.config import RelaxConfig
-from taichi_sph.core.device import copy, norm_stats
+from taichi_sph.core.device import copy
 from taichi_sph.core.kernels import grad_w
-from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1
-from taichi_sph.relax.fire import FIRE_ALPHA_START, FIRE_DT_MIN, FIRE_F_ALPHA, FIRE_F_DEC, FIRE_F_INC, \
-    FIRE_N_DELAY, Fire, fire_node
+from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, guarded_inverse
+from taichi_sph.relax.fire import Fire, fire_node
 from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.step import Step
 
@@ -131,14 +128,7 @@ def _b_on(ids: ti.types.ndarray(), n_ids: int, x: ti.types.ndarray(), volume: ti
             j = nbr[i, q]
             r = x[j] - xi
             m -= volume[j] * grad_w(kid, dim, r, h, sig).outer_product(r)
-        scale = (m.norm() / ti.sqrt(float(dim))) ** dim
-        det = m.determinant()
-        if ti.abs(det) > tol * scale and scale > 0:
-            b[i] = m.inverse()
-        else:
-            b[i] = ti.Matrix.zero(float, dim, dim)
-            ti.atomic_add(bad[0], 1)
-            ti.atomic_min(bad[1], i)
+        guarded_inverse(m, tol, b, bad, i, dim)
 
 
 @ti.kernel
@@ -401,23 +391,8 @@ class Active(Fire):
         p, c, red = self.p, self.p.cloud, self.red
         power = -red[3]
         vv, ff = red[4], red[8]   # |F|^2 over A
-        back = 0.0
-        if it > 0 and power > 0:
-            self.n_pos += 1
-            if self.n_pos > FIRE_N_DELAY:
-                self.dt = min(self.dt * FIRE_F_INC, self.dt_max)
-                self.mix *= FIRE_F_ALPHA
-        elif it > 0:
-            self.n_pos = 0
-            if it >= FIRE_N_DELAY:
-                self.dt = max(self.dt * FIRE_F_DEC, FIRE_DT_MIN * self.dt_max)
-            self.mix = FIRE_ALPHA_START
-            back = 0.5 * self.dt_prev
-            self.rejected += 1
-            vv, power = 0.0, 0.0
+        back, ratio = self.control(it, power, vv, ff)
         dt = self.dt
-        vnew2 = vv + 2.0 * dt * power + dt * dt * ff
-        ratio = math.sqrt(max(vnew2, 0.0) / ff) if ff > 0 else 0.0
         d2 = _fire_step_on(self.act, self.n_act, c.x, p.v, p.g, p.box, p.nl.x_build, dt, self.mix, ratio, back,
                            self.cap, c.dim)
         if c.sdf is not None:

@@ -101,10 +101,9 @@ class Fire:
         self.n_pos, self.rejected = int(d["n_pos"]), int(d["rejected"])
         self.red = np.asarray(d["red"], dtype=np.float64)
 
-    def step(self, it: int, stats: dict) -> Step:
-        p, c, red = self.p, self.p.cloud, self.red
-        power = -red[3]
-        vv, ff = red[4], red[1]
+    def control(self, it: int, power: float, vv: float, ff: float) -> tuple[float, float]:
+        """FIRE 2.0's step control from the power P = F.v, |v|^2 and |F|^2 of the last state: dt and the mixing
+        grow after N_delay steps with P > 0, a restart when P <= 0; returns (the step back, |v + dt F| / |F|)."""
         back = 0.0
         if it > 0 and power > 0:
             self.n_pos += 1
@@ -123,6 +122,14 @@ class Fire:
         # |v + dt F|^2 from the reductions: the global ratio |v|/|F| of the mixing step
         vnew2 = vv + 2.0 * dt * power + dt * dt * ff
         ratio = math.sqrt(max(vnew2, 0.0) / ff) if ff > 0 else 0.0
+        return back, ratio
+
+    def step(self, it: int, stats: dict) -> Step:
+        p, c, red = self.p, self.p.cloud, self.red
+        power = -red[3]
+        vv, ff = red[4], red[1]
+        back, ratio = self.control(it, power, vv, ff)
+        dt = self.dt
         d2 = _fire_step(c.x, p.v, p.g, c.fixed, p.box, p.nl.x_build, dt, self.mix, ratio, back, self.cap, c.dim)
         if c.sdf is not None:
             d2 = p.keep_inside()[0]

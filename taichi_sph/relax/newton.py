@@ -23,8 +23,8 @@ import scipy.sparse.linalg as spla
 import taichi as ti
 
 from taichi_sph.config import RelaxConfig
-from taichi_sph.core.device import copy, copy_moving, difference, perturb
-from taichi_sph.core.kernels import grad_w, shape_dq_over_q
+from taichi_sph.core.device import copy, copy_moving, perturb
+from taichi_sph.core.kernels import shape_dq_over_q
 from taichi_sph.operators.gradients import CLASS, R0
 from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.step import Step
