@@ -40,15 +40,14 @@ def test_dask_local_cluster():
 
 
 def test_an_interrupted_worker_starts_no_queued_task(tmp_path):
-    """After a run in a worker is stopped by a signal (KeyboardInterrupt there: SIGINT, or SIGTERM through the
-    run's own handler), the tasks the pool had already queued to that worker do not start: a stopping sweep
-    does not begin new runs."""
+    """After a run in a worker is stopped by a signal (a KeyboardInterrupt there: the run's own SIGTERM handler
+    raises one, as Ctrl-C does; raised directly here, since SIGINT may be ignored where the tests run), the
+    tasks the pool had already queued to that worker do not start: a stopping sweep begins no new runs."""
     import functools
     import operator
-    import signal
     from pathlib import Path
 
-    items = [functools.partial(signal.raise_signal, signal.SIGINT)] + \
+    items = [functools.partial(exec, "raise KeyboardInterrupt('SIGTERM')")] + \
         [functools.partial(Path.touch, tmp_path / f"ran{k}") for k in range(3)]
     out = {k: error for k, _, error in map_tasks(operator.call, items, plan("processes", 1, cores=1))}
     assert isinstance(out[0], KeyboardInterrupt)
