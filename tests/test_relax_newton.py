@@ -76,3 +76,13 @@ def test_lattice_stagnates_not_converged():
     assert "stagnated" in res.message
     x = cloud.x.to_numpy()
     assert np.array_equal(x, arrays.x)
+
+
+def test_bitwise_reproducible():
+    """Two runs give the same positions bit for bit (the AMG hierarchy has no random spectral estimate in it)."""
+    out = []
+    for _ in range(2):
+        arrays, cloud, ops = _setup(n=1000)
+        relax_cloud(cloud, ops, RelaxConfig(threshold=1.0, method="newton", max_iterations=50))
+        out.append(cloud.x.to_numpy())
+    assert np.array_equal(out[0], out[1])

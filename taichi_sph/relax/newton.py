@@ -193,8 +193,9 @@ class Newton:
         dm = sp.diags(self.vol)
         a_spd = (dm @ am).tocsr()
         b_modes = np.kron(np.ones((len(self.moving), 1)), np.eye(p.cloud.dim))
+        # local Jacobi weights: pyamg's default estimates a spectral radius from an unseeded random vector
         ml = pyamg.smoothed_aggregation_solver(a_spd.tobsr(blocksize=(p.cloud.dim,) * 2), B=b_modes, max_coarse=500,
-                                           coarse_solver="splu")
+                                           coarse_solver="splu", smooth=("jacobi", {"weighting": "local"}))
         vcycle = ml.aspreconditioner(cycle="V")
         count = [0]
 
