@@ -111,3 +111,19 @@ def test_a_grown_sweep_reuses_its_runs_by_scene_hash(tmp_path, monkeypatch):
     assert after["runs"][2]["timings"] == before["runs"][1]["timings"]   # reused: the first computation's
     assert after["runs"][2]["folder"] == "runs/002"
     assert json.loads((out / "runs" / "002" / "metrics.json").read_text())["folder"] == "runs/002"
+
+
+def test_a_run_is_copied_whole_or_not_at_all(tmp_path):
+    """A finished run carried from the committed folder appears under its name only once copied whole; a
+    half copy left by an interrupted resume (runs/<i>.part) is replaced, never taken for the run."""
+    from taichi_sph.app import sweep
+
+    src, dst = tmp_path / "o" / "runs" / "001", tmp_path / "o.staging" / "runs" / "001"
+    (src / "plots").mkdir(parents=True)
+    (src / "metrics.json").write_text('{"status": "ok"}')
+    (src / "plots" / "a.png").write_bytes(b"png")
+    half = dst.with_name("001.part")
+    half.mkdir(parents=True)
+    (half / "metrics.json").write_text('{"status": "ok"}')   # an interrupted copy: no plots
+    sweep._copy_run(src, dst)
+    assert (dst / "plots" / "a.png").read_bytes() == b"png" and not half.exists()

@@ -10,6 +10,7 @@ and metrics.json / report.md say which and why.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -257,15 +258,24 @@ def _from_previous(task: RunTask, previous: Path | None, by_hash: dict[str, Path
         if why is None:
             if task.run_dir.exists():
                 ownership.remove(task.run_dir, ownership.protected_paths())
-            shutil.copytree(src, task.run_dir, symlinks=True)
+            _copy_run(src, task.run_dir)
             if src.name != task.run_dir.name:   # found under another index: it now lives in this run's folder
                 old["folder"] = str(task.run_dir.relative_to(task.folder))
                 write_json(task.run_dir / "metrics.json", old)
             return old
     same = previous / "runs" / task.run_dir.name if previous is not None else None
     if same is not None and (same / "checkpoint").is_dir() and not task.run_dir.exists():
-        shutil.copytree(same, task.run_dir, symlinks=True)
+        _copy_run(same, task.run_dir)
     return None
+
+
+def _copy_run(src: Path, dst: Path) -> None:
+    """Copy a run folder whole or not at all (a Ctrl-C midway leaves no half run that looks finished)."""
+    part = dst.with_name(dst.name + ".part")
+    if part.exists():
+        ownership.remove(part, ownership.protected_paths())
+    shutil.copytree(src, part, symlinks=True)
+    os.replace(part, dst)
 
 
 def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Callable, resume: bool, quiet: bool,

@@ -56,19 +56,26 @@ def guarded_inverse(m, tol, b: ti.template(), bad: ti.template(), i, dim: ti.tem
         ti.atomic_min(bad[1], i)
 
 
+@ti.func
+def table_b_matrix(i, x: ti.template(), volume: ti.template(), nbr: ti.template(), nbr_count: ti.template(),
+                   b: ti.template(), bad: ti.template(), h, sig, tol, kid: ti.template(), dim: ti.template()):
+    """B_i of eq. 9 from node i's neighbour-table row, guarded (guarded_inverse)."""
+    xi = x[i]
+    m = ti.Matrix.zero(float, dim, dim)
+    for k in range(nbr_count[i]):
+        j = nbr[i, k]
+        r = x[j] - xi
+        m -= volume[j] * grad_w(kid, dim, r, h, sig).outer_product(r)
+    guarded_inverse(m, tol, b, bad, i, dim)
+
+
 @ti.kernel
 def table_b_matrices(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: ti.types.ndarray(),
                 nbr_count: ti.types.ndarray(), b: ti.types.ndarray(), bad: ti.types.ndarray(),
                 h: float, sig: float, tol: float, kid: ti.template(), dim: ti.template()):
     """B_i = (-sum_j V_j gradW(x_j - x_i) (x) (x_j - x_i))^-1 (eq. 9), guarded: bad = [count, first node]."""
     for i in range(x.shape[0]):
-        xi = x[i]
-        m = ti.Matrix.zero(float, dim, dim)
-        for k in range(nbr_count[i]):
-            j = nbr[i, k]
-            r = x[j] - xi
-            m -= volume[j] * grad_w(kid, dim, r, h, sig).outer_product(r)
-        guarded_inverse(m, tol, b, bad, i, dim)
+        table_b_matrix(i, x, volume, nbr, nbr_count, b, bad, h, sig, tol, kid, dim)
 
 
 @ti.kernel

@@ -22,7 +22,7 @@ import taichi as ti
 from taichi_sph.config import RelaxConfig
 from taichi_sph.core.device import copy
 from taichi_sph.core.kernels import grad_w
-from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, guarded_inverse
+from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, table_b_matrix
 from taichi_sph.relax.fire import Fire, fire_node
 from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.step import Step
@@ -121,14 +121,7 @@ def _b_on(ids: ti.types.ndarray(), n_ids: int, x: ti.types.ndarray(), volume: ti
           h: float, sig: float, tol: float, kid: ti.template(), dim: ti.template()):
     """B_i of eq. 9 on the listed nodes (the sums of gradients.table_b_matrices, the same guard)."""
     for k in range(n_ids):
-        i = ids[k]
-        xi = x[i]
-        m = ti.Matrix.zero(float, dim, dim)
-        for q in range(nbr_count[i]):
-            j = nbr[i, q]
-            r = x[j] - xi
-            m -= volume[j] * grad_w(kid, dim, r, h, sig).outer_product(r)
-        guarded_inverse(m, tol, b, bad, i, dim)
+        table_b_matrix(ids[k], x, volume, nbr, nbr_count, b, bad, h, sig, tol, kid, dim)
 
 
 @ti.kernel
