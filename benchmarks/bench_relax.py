@@ -14,11 +14,17 @@ change). Timing, machine line and tables: benchmarks/harness.py.
         [--json results.json]
     python benchmarks/bench_relax.py --sizes 1e3 4e3 1.6e4 6.4e4 --gradients class --methods fire active --skip-evals
         (FIRE against FIRE on an active set, relax.method: active: equivalent evaluations, wall and CPU time)
+    python benchmarks/bench_relax.py --dim 3 --sizes 1e4 1e5 --methods fire active --skip-evals --isolate
+        (3D Halton clouds in the unit cube; --isolate: each case in a process of its own, its peak memory reported)
+    python benchmarks/bench_relax.py --from-json a.json b.json   (merge partial runs and print their tables)
 """
 
 import argparse
 import json
 import os
+import resource
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -64,7 +70,7 @@ def time_evaluations(n: int, reps: int) -> dict:
     return out
 
 
-def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: int) -> dict:
+def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: int, dim: int = 2) -> dict:
     """One relaxation to the smallest threshold; the time and evaluation count at each threshold crossing."""
     from taichi_sph.config import RelaxConfig
     from taichi_sph.core.cloud import Cloud
@@ -72,7 +78,7 @@ def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: i
     from taichi_sph.operators import Operators
     from taichi_sph.relax import relax_cloud
 
-    arrays = make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2)
+    arrays = make_cloud("halton", dim, n, [[0] * dim, [1] * dim], layers=2)
     cloud = Cloud(arrays)
     cloud.rebuild()
     ops = Operators(cloud)
@@ -90,12 +96,14 @@ def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: i
     its = np.array([s[0] for s in stamps])
     overhead = res.gradient_evaluations - res.iterations        # initial evaluation + stiffness estimate
     hist = np.array([[row[0], row[3]] for row in res.history])
-    out = {"n": n, "gradient": gradient, "method": method, "iterations": res.iterations,
+    out = {"n": n, "dim": dim, "gradient": gradient, "method": method, "iterations": res.iterations,
            "evaluations": res.gradient_evaluations, "wall": res.wall_time, "converged": res.converged,
            "message": res.message, "initial_max": res.initial["max"], "rebuilds": res.rebuilds,
            "rebuild_time": res.rebuild_time, "stiffness": res.stiffness, "step": res.step,
            "equivalent": res.equivalent_evaluations, "cpu": float(cpu[-1]), "final_max": res.final["max"],
            "global_checks": res.details.get("global_checks"),
+           "linear_iterations": res.details.get("linear_iterations"),
+           "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
            "time_per_iteration": res.wall_time / max(res.iterations, 1),
            "cpu_per_iteration": float(cpu[-1]) / max(res.iterations, 1), "crossings": {}}
     for thr in THRESHOLDS:
@@ -189,6 +197,11 @@ def table(results: list[dict], fits: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _gb(r) -> str:
+    """Peak resident memory of a case's process (meaningful per case with --isolate)."""
+    return f"{r['peak_rss_gb']:.2f}" if r and r.get("peak_rss_gb") is not None else "-"
+
+
 def active_table(results: list[dict]) -> str:
     """FIRE against FIRE on an active set, to the smaller threshold: evaluations, their work, time; growth with N."""
     keyed = {(r["n"], r["gradient"], r["method"]): r for r in results}
@@ -202,7 +215,8 @@ def active_table(results: list[dict]) -> str:
             rows.append([f"{n:.2g}", g, fe, f"{f['wall']:.3g}" if f else "-", f"{f['cpu']:.3g}" if f else "-",
                          f"{f['rebuilds']}" if f else "-", a["iterations"], a["evaluations"], f"{a['equivalent']:.0f}",
                          a["global_checks"], f"{a['wall']:.3g}", f"{a['cpu']:.3g}", a["rebuilds"],
-                         f"{f['cpu'] / a['cpu']:.1f}" if f else "-", "yes" if a["converged"] else "no"])
+                         f"{f['cpu'] / a['cpu']:.1f}" if f else "-", "yes" if a["converged"] else "no",
+                         _gb(f), _gb(a)])
         for m, key in (("fire", "evaluations"), ("active", "equivalent"), ("active", "cpu"), ("fire", "cpu")):
             pts = sorted((r["n"], r[key]) for r in results if r["gradient"] == g and r["method"] == m and r["converged"])
             if len(pts) >= 2:
@@ -210,9 +224,30 @@ def active_table(results: list[dict]) -> str:
                 fits.append([g, m, key, f"{b:.2f}", ", ".join(f"{p[0]:.2g}" for p in pts)])
     head = ["N", "gradient", "FIRE evals", "FIRE wall s", "FIRE cpu s", "FIRE rebuilds", "active it.", "active evals",
             "active equiv. evals", "global checks", "active wall s", "active cpu s", "active rebuilds",
-            "cpu FIRE / active", "converged"]
+            "cpu FIRE / active", "converged", "FIRE peak GB", "active peak GB"]
     return "\n".join([markdown_table(head, rows), "", "Growth with N (least-squares exponent b of cost ~ N^b, to the "
                       "smaller threshold):", "", markdown_table(["gradient", "method", "cost", "b", "sizes"], fits)])
+
+
+def merged(paths: list[str]) -> list[dict]:
+    """The results of several --json files, one per (dim, N, gradient, method): a later file's case wins."""
+    out: dict[tuple, dict] = {}
+    for path in paths:
+        with open(path) as fh:
+            for r in json.load(fh)["results"]:
+                out[(r.get("dim", 2), r["n"], r["gradient"], r["method"])] = r
+    return list(out.values())
+
+
+def isolated(n: int, gradient: str, method: str, budget: float, args) -> dict:
+    """One case in a fresh process (so that its peak resident memory is its own): this script with --case."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--case", f"{n}:{gradient}:{method}:{budget}",
+           "--dim", str(args.dim), "--arch", args.arch]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    lines = [ln for ln in done.stdout.splitlines() if ln.startswith("CASE ")]
+    if done.returncode != 0 or not lines:
+        raise RuntimeError(f"case {n}:{gradient}:{method} failed (exit {done.returncode}): {done.stderr[-2000:]}")
+    return json.loads(lines[-1][5:])
 
 
 def main(argv=None) -> None:
@@ -225,25 +260,41 @@ def main(argv=None) -> None:
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--evals-only", action="store_true", help="only the per-evaluation cost table")
-    ap.add_argument("--from-json", default=None, help="only print the tables of a results file written by --json")
+    ap.add_argument("--from-json", nargs="+", default=None,
+                    help="only print the tables of results files written by --json (several: merged, a later file's "
+                         "case replacing an earlier one's)")
+    ap.add_argument("--dim", type=int, choices=(2, 3), default=2, help="Halton clouds in the unit square or cube")
+    ap.add_argument("--isolate", action="store_true",
+                    help="each (N, gradient, method) in a process of its own: its peak memory is that case's")
+    ap.add_argument("--case", default=None, help=argparse.SUPPRESS)   # N:gradient:method:budget, one isolated case
     args = ap.parse_args(argv)
     if args.from_json:
-        with open(args.from_json) as fh:
-            saved = json.load(fh)
-        for r in saved["results"]:   # redo the extrapolation with the current rules
+        results = merged(args.from_json)
+        for r in results:   # redo the extrapolation with the current rules
             r["crossings"] = {k: c for k, c in r["crossings"].items() if c["measured"]}
-        print(table(saved["results"], extrapolate(saved["results"])))
-        if any(r["method"] == "active" for r in saved["results"]):
-            print("\n" + active_table(saved["results"]))
+        for dim in sorted({r.get("dim", 2) for r in results}):
+            rs = [r for r in results if r.get("dim", 2) == dim]
+            print(f"\n{dim}D:\n")
+            print(table(rs, extrapolate(rs)))
+            if any(r["method"] == "active" for r in rs):
+                print("\n" + active_table(rs))
+        return
+    if args.case:
+        from taichi_sph import runtime
+
+        n, g, m, budget = args.case.split(":")
+        runtime.init(arch=args.arch, precision="f64")
+        run_one(100, g, m, 60.0, 200, args.dim)      # compile first, as in one process
+        print("CASE " + json.dumps(run_one(int(n), g, m, float(budget), 10**7, args.dim)))
         return
 
     from taichi_sph import runtime
 
     rt = runtime.init(arch=args.arch, precision="f64")
-    print(f"arch {rt.arch}, f64; {machine_line(machine())}")
-    for g in args.gradients:      # compile every kernel before timing
+    print(f"arch {rt.arch}, f64, {args.dim}D; {machine_line(machine())}")
+    for g in ([] if args.isolate else args.gradients):      # compile every kernel before timing
         for m in args.methods:
-            run_one(100, g, m, 60.0, 200)
+            run_one(100, g, m, 60.0, 200, args.dim)
     print("wall times under the load average shown; cpu = process CPU time (both threads), less sensitive to it")
 
     print("\nCost of one grad*1 evaluation, best of several calls, ms of wall time (process CPU time, both threads),")
@@ -251,7 +302,7 @@ def main(argv=None) -> None:
     print(markdown_header(["N", "ours class", "ours r1", "skin-list build", "NumPy class (tree + sums)",
                            "NumPy / ours (class, wall)", "agreement"]))
     evals = {}
-    for n in ([] if args.skip_evals else args.sizes):
+    for n in ([] if args.skip_evals or args.dim != 2 else args.sizes):
         n = int(n)
         e = time_evaluations(n, reps=max(5, int(2e5 / n)))
         evals[n] = e
@@ -271,9 +322,10 @@ def main(argv=None) -> None:
             for m in args.methods:
                 budget = args.budget if m == "descent" else 20 * args.budget   # FIRE is never capped in practice
                 t0 = time.perf_counter()
-                r = run_one(n, g, m, budget, 10**7)
+                r = isolated(n, g, m, budget, args) if args.isolate else run_one(n, g, m, budget, 10**7, args.dim)
                 results.append(r)
-                print(f"N={n:.0e} {g} {m}: {r['iterations']} it, {r['evaluations']} evals, {r['wall']:.1f} s, "
+                print(f"N={n:.0e} {args.dim}D {g} {m}: {r['iterations']} it, {r['evaluations']} evals, "
+                      f"{r['equivalent']:.0f} equiv., {r['wall']:.1f} s, peak {r['peak_rss_gb']:.2f} GB, "
                       f"{r['message']} ({time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f})", flush=True)
     fits = extrapolate(results)
     if "active" in args.methods:

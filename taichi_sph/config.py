@@ -79,8 +79,9 @@ class RelaxConfig(Section):
     threshold: Optional[float] = Field(1.0, ge=0.0)   # stop when norm(|grad*1|) <= threshold; null skips the stage
     norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
     max_iterations: int = Field(20000, ge=0)
-    method: Literal["descent", "fire", "newton", "active"] = "descent"  # the paper's descent, FIRE, Newton-Krylov,
-    #                                                 or FIRE on an active set (norm: max only)
+    method: Literal["auto", "descent", "fire", "newton", "active"] = "auto"   # auto: active from 8000 moving nodes
+    #                                                 (norm max), else fire; descent: the paper's; newton: Newton-
+    #                                                 Krylov; active: FIRE on an active set (norm: max only)
     step: AutoOrPositive = "auto"                   # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
     history_every: int = Field(1, ge=1)             # record the history every this many iterations (and the last)
     max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx
@@ -89,7 +90,8 @@ class RelaxConfig(Section):
     cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
     cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the cwd)
     checkpoint_every: Optional[int] = Field(None, ge=1)   # iterations between checkpoints (--resume); null: none
-    active_fraction: float = Field(1.0, gt=0.0, le=1.0)   # active: nodes with |grad*1| > this x threshold move ...
+    active_fraction: Optional[float] = Field(None, gt=0.0, le=1.0)   # active: nodes with |grad*1| > this x
+    #                                                 threshold move (null: 1 for class/r0, 0.25 for r1) ...
     active_rings: int = Field(1, ge=0, le=8)        # ... with this many rings of skin-list neighbours around them
     active_every: int = Field(50, ge=1)             # active: iterations between global checks (all nodes, new set)
 

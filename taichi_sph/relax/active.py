@@ -30,6 +30,9 @@ from taichi_sph.relax.step import Step
 BLOCK = 1024            # nodes per serial partial sum (fixed: the sums do not depend on the thread count)
 RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation: O(N) scans)
 FROZEN, RING, ACTIVE, NEW = 0, 1, 2, 3   # mark of a node: outside E, in E but frozen, in A, just reached
+# active_fraction: null. The weak R1 error follows the mean R1 defect, which a set above the threshold itself leaves
+# 2x FIRE's at max 1; class's does not (docs/relax.md, "Quality of the clouds")
+FRACTION = {"class": 1.0, "r0": 1.0, "r1": 0.25}
 
 
 @ti.kernel
@@ -238,7 +241,8 @@ class Active(Fire):
         super().__init__(problem, config, lam, red)
         c, n = problem.cloud, problem.cloud.n
         self.threshold = float(config.threshold)   # of the max norm (RelaxConfig refuses another with active)
-        self.level = config.active_fraction * float(config.threshold)
+        fraction = FRACTION[config.gradient] if config.active_fraction is None else config.active_fraction
+        self.level = fraction * float(config.threshold)
         self.rings, self.every = config.active_rings, config.active_every
         self.mark = ti.ndarray(ti.i32, shape=n)
         self.act = ti.ndarray(ti.i32, shape=n)     # A: increasing node order after a selection, growths appended

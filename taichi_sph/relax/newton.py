@@ -157,6 +157,10 @@ class Newton:
     def state_dict(self) -> dict:
         return {"rejected": self.rejected, "linear_iterations": self.linear_iterations, "setups": self.setups}
 
+    def details(self) -> dict:
+        """metrics.json ``relax.details``: the raw Krylov iterations and the set-ups behind the evaluations."""
+        return self.state_dict()
+
     def load_state_dict(self, d: dict) -> None:
         self.rejected, self.linear_iterations = int(d["rejected"]), int(d["linear_iterations"])
         self.setups = int(d["setups"])

@@ -33,6 +33,20 @@ from taichi_sph.relax.problem import SKIN, RelaxProblem
 from taichi_sph.relax.stopping import StoppingRule
 
 METHODS = {"descent": Descent, "fire": Fire, "newton": Newton, "active": Active}
+# method: auto takes FIRE on an active set from this many moving nodes on: FIRE was faster at 4e3, active from
+# 1.6e4 (docs/relax.md, "method: auto"); the geometric mean of the two sizes
+AUTO_ACTIVE_MIN = 8000
+
+
+def choose_method(config: RelaxConfig, n_moving: int) -> str:
+    """The method ``relax.method: auto`` runs for a cloud of ``n_moving`` moving nodes (docs/relax.md, "auto"):
+    ``active`` for norm max, a positive threshold and at least AUTO_ACTIVE_MIN moving nodes, else ``fire``;
+    a named method is returned as it is."""
+    if config.method != "auto":
+        return config.method
+    if config.norm == "max" and config.threshold and n_moving >= AUTO_ACTIVE_MIN:
+        return "active"
+    return "fire"
 
 
 @dataclass
@@ -83,7 +97,10 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         raise ValueError("relax.threshold: expected a finite number >= 0, got None "
                          "(threshold null skips the stage: do not call relax_cloud)")
     t_start = time.perf_counter()
-    method_class = METHODS[config.method]
+    chosen = choose_method(config, int(cloud.arrays.n_interior))
+    if chosen != config.method:
+        config = config.model_copy(update={"method": chosen})
+    method_class = METHODS[chosen]
     skin_dx = max(SKIN, 2.0 * config.max_move) if config.skin is None else float(config.skin)
     problem = RelaxProblem(cloud, config.gradient, max(skin_dx, method_class.min_skin(config)) * cloud.dx)
     red = problem.evaluate()

@@ -12,10 +12,12 @@ from typing import Callable
 from taichi_sph.errors import SceneError
 from taichi_sph.studies.advect import gamma_sweep
 from taichi_sph.studies.diffusion import diffusion_convergence
+from taichi_sph.studies.relax_methods import relax_methods
 
 STUDIES: dict[str, Callable] = {
     "diffusion_convergence": diffusion_convergence,   # paper figures 7-9
     "gamma_sweep": gamma_sweep,                       # paper figures 18-20
+    "relax_methods": relax_methods,                   # figures 7-9 per relax method, each against FIRE
 }
 
 

@@ -140,7 +140,8 @@ def run(ctx, cfg) -> dict:
         arrays.save(out_file)
         history = result.history
         metrics = {
-            "gradient": cfg.gradient, "method": cfg.method, "norm": cfg.norm, "threshold": cfg.threshold,
+            "gradient": cfg.gradient, "method": result.method, "method_requested": cfg.method,
+            "norm": cfg.norm, "threshold": cfg.threshold,
             "iterations": result.iterations, "gradient_evaluations": result.gradient_evaluations,
             "equivalent_evaluations": result.equivalent_evaluations,
             "converged": result.converged, "message": result.message,
@@ -172,10 +173,10 @@ def run(ctx, cfg) -> dict:
                              f"{name}: before relaxation, |grad^{cfg.gradient}* 1| mean {ini['mean']:.3g}, "
                              f"max {ini['max']:.3g}")
             plot_relax_cloud(cloud.positions(), fixed, after, ctx.folder / "relax_after.png",
-                             f"{name}: relaxed ({cfg.method}, {metrics['iterations']} it.), "
+                             f"{name}: relaxed ({metrics['method']}, {metrics['iterations']} it.), "
                              f"|grad^{cfg.gradient}* 1| mean {fin['mean']:.3g}, max {fin['max']:.3g}")
         if ctx.outputs.plots and history:
             (ctx.folder / "plots").mkdir(exist_ok=True)
             plot_relax_history(history, ctx.folder / "plots" / "relax_history.png",
-                               f"{name}: {cfg.gradient}, {cfg.method}", threshold=cfg.threshold, norm=cfg.norm)
+                               f"{name}: {cfg.gradient}, {metrics['method']}", threshold=cfg.threshold, norm=cfg.norm)
     return metrics

@@ -1,0 +1,107 @@
+"""relax.method: auto (the default): which method it runs, that it runs exactly that method, what metrics.json says;
+and the study relax_methods (each method's diffusion error against FIRE's)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from taichi_sph.config import RelaxConfig
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.layouts import make_cloud
+from taichi_sph.operators.gradients import Operators
+from taichi_sph.relax import relax_cloud
+from taichi_sph.relax.relaxation import AUTO_ACTIVE_MIN, choose_method
+from taichi_sph.studies.relax_methods import compare
+
+
+def test_auto_is_the_default():
+    assert RelaxConfig().method == "auto"
+
+
+@pytest.mark.parametrize("settings, n, expected", [
+    ({}, AUTO_ACTIVE_MIN, "active"),
+    ({}, AUTO_ACTIVE_MIN - 1, "fire"),
+    ({"norm": "rms"}, 10 * AUTO_ACTIVE_MIN, "fire"),        # the active set needs a max-norm threshold
+    ({"threshold": 0.0}, 10 * AUTO_ACTIVE_MIN, "fire"),     # no node is ever below a zero threshold
+    ({"method": "descent"}, 10 * AUTO_ACTIVE_MIN, "descent"),
+    ({"method": "active"}, 10, "active"),
+])
+def test_choose_method(settings, n, expected):
+    assert choose_method(RelaxConfig(**settings), n) == expected
+
+
+def _relax(method, n=900, gradient="class"):
+    arrays = make_cloud("halton", 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    res = relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient=gradient, threshold=0.5, method=method),
+                      track_functional=False)
+    return res, cloud.x.to_numpy()
+
+
+def test_auto_runs_the_method_it_reports_bit_for_bit():
+    """A small cloud: auto reports fire, and its positions, counts and history are those of method: fire."""
+    auto, x_auto = _relax("auto")
+    fire, x_fire = _relax("fire")
+    assert auto.method == "fire" and auto.converged
+    assert np.array_equal(x_auto, x_fire)
+    assert (auto.iterations, auto.gradient_evaluations, auto.history) == (fire.iterations, fire.gradient_evaluations,
+                                                                           fire.history)
+
+
+def test_metrics_name_the_method_that_ran(tmp_path):
+    from taichi_sph.app.cli import main
+
+    scene = tmp_path / "a.yaml"
+    scene.write_text("name: a\ncloud: {layout: halton, n: 400, boundary_layers: 2}\n"
+                     "relax: {gradient: class, threshold: 1.0}\noutputs: {image: false, plots: false}\n")
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--arch", "cpu", "--quiet"]) == 0
+    relax = json.loads((tmp_path / "o" / "metrics.json").read_text())["relax"]
+    assert (relax["method"], relax["method_requested"]) == ("fire", "auto")
+    assert relax["final"]["max"] <= 1.0
+
+
+def _rows(method, factor, order, ns=(400, 1600, 6400), threshold=0.5):
+    """Synthetic convergence rows: error_l2 = factor * dx^order."""
+    rows = []
+    for n in ns:
+        dx = 1.0 / math.sqrt(n)
+        rows.append({"laplacian": "weak", "gradient": "r1", "threshold": threshold, "n": n, "dx": dx,
+                     "error_l2": factor * dx ** order, "relax_time": 1.0, "method": method})
+    return rows
+
+
+def test_compare_gives_the_error_ratio_and_the_order_difference():
+    """error = 1.2 dx^2.3 against dx^2 on the same N: ratios 1.2 dx^0.3, geometric mean 1.2 (gmean dx)^0.3,
+    orders 2.3 and 2.0."""
+    (e,) = compare({"fire": _rows("fire", 1.0, 2.0), "active": _rows("active", 1.2, 2.3)})
+    dxs = [1.0 / math.sqrt(n) for n in (400, 1600, 6400)]
+    gm_dx = math.exp(sum(map(math.log, dxs)) / 3)
+    assert (e["method"], e["reference"], e["n"]) == ("active", "fire", [400, 1600, 6400])
+    assert e["error_ratio_gmean"] == pytest.approx(1.2 * gm_dx ** 0.3, rel=1e-12)
+    assert e["order"] == pytest.approx(2.3, abs=1e-12) and e["order_reference"] == pytest.approx(2.0, abs=1e-12)
+    assert e["order_difference"] == pytest.approx(0.3, abs=1e-12)
+    assert e["within"] is False
+
+
+def test_compare_accepts_equal_results_and_pairs_only_common_sizes():
+    (e,) = compare({"fire": _rows("fire", 1.0, 2.0), "active": _rows("active", 1.05, 2.0, ns=(400, 1600))})
+    assert e["n"] == [400, 1600] and e["error_ratio_gmean"] == pytest.approx(1.05, rel=1e-12)
+    assert e["order_difference"] == pytest.approx(0.0, abs=1e-12) and e["within"] is True
+
+
+@pytest.mark.parametrize("gradient, fraction", [("class", 1.0), ("r1", 0.25)])
+def test_the_default_active_fraction_is_the_gradients(gradient, fraction):
+    """active_fraction: null runs the documented per-gradient fraction, bit for bit; another fraction differs."""
+    runs = {}
+    for f in (None, fraction, 0.6):
+        arrays = make_cloud("halton", 2, 900, [[0.0, 0.0], [1.0, 1.0]], layers=2)
+        cloud = Cloud(arrays)
+        cloud.rebuild()
+        relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient=gradient, threshold=0.5, method="active",
+                                                         active_fraction=f), track_functional=False)
+        runs[f] = cloud.x.to_numpy()
+    assert np.array_equal(runs[None], runs[fraction])
+    assert not np.array_equal(runs[None], runs[0.6])
