@@ -266,7 +266,7 @@ def test_row_padding_is_masked(dim):
     arrays = make_cloud("halton", dim, 4**dim, [[0.0] * dim, [1.0] * dim], layers=1, seed=3)
     cloud = Cloud(arrays, h=0.5)                    # R = 1 against the cloud's extent of 1.25
     cloud.rebuild()
-    assert list(cloud.grid.dims) == [4] * dim
+    assert list(cloud.grid.dims[1:]) == [4] * (dim - 1)           # transverse cells of R (x cells are finer)
     n = cloud.n
     assert not cloud.grid.xs.to_numpy()[:, n:].any() and not cloud.grid.vs.to_numpy()[n:].any()
     assert cloud.grid.xs.shape == (dim, n + ROW_BLOCK)

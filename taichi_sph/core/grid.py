@@ -5,10 +5,11 @@ After binning, the positions and volumes are copied in cell order into structure
 xs[a, k], vs[k] (k = position in the cell order). The cells of one row (same transverse cell
 coordinates, consecutive x cells) are then one contiguous range of k, so a node visits its
 (2 reach + 1)^(d-1) rows as as many unit-stride loops: loops that LLVM vectorises, with no neighbour
-table written (rows entirely beyond R are skipped).
+table written (rows entirely beyond R are skipped). Cells are x_split times finer along x than across, so
+that a row spans (2 + 1/x_split) R around the node's x cell instead of 3 R: fewer candidates, rows as many.
 
-Kernels take the grid's scalars as one :data:`GridParams` struct (origin, cells per axis, 1/cell, (R/cell)^2,
-R^2) next to its arrays. The struct's reals are f64 and are cast to the working precision inside the kernels,
+Kernels take the grid's scalars as one :data:`GridParams` struct (origin, cells per axis, 1/cell per axis,
+the reach in x cells, (R/cell)^2, R^2) next to its arrays. The struct's reals are f64 and are cast to the working precision inside the kernels,
 so that one struct type serves both precisions (the cast rounds as the launch of a ``float`` argument does).
 """
 
@@ -27,9 +28,15 @@ SLACK = 1e-3   # cells: the row-skip test is widened by this much so that roundi
 # takes 8 f64 at a time (4 lanes, interleave 2) and left each row's remainder to scalar code
 ROW_BLOCK = 8
 
-# glo: the grid's lower corner, gn: cells per axis (entries beyond the dimension unused)
-GridParams = ti.types.struct(glo=ti.types.vector(3, ti.f64), gn=ti.types.vector(3, ti.i32), inv_cell=ti.f64,
-                             r2c=ti.f64, r2=ti.f64)
+# cells are X_SPLIT times finer along x than across (CellGrid's default): a row then spans 2 X_SPLIT + 1 x cells,
+# (2 + 1/X_SPLIT) R instead of 3 R
+X_SPLIT = 4
+
+# glo: the grid's lower corner, gn: cells per axis (entries beyond the dimension unused), inv_cell: 1/cell per axis,
+# x_reach: the reach in x cells (the transverse reach is the kernels' template argument), r2c: (R / cell)^2 with the
+# transverse cell
+GridParams = ti.types.struct(glo=ti.types.vector(3, ti.f64), gn=ti.types.vector(3, ti.i32),
+                             inv_cell=ti.types.vector(3, ti.f64), x_reach=ti.i32, r2c=ti.f64, r2=ti.f64)
 
 
 @ti.func
@@ -41,17 +48,24 @@ def origin(grid, dim: ti.template()):
 
 
 @ti.func
+def cell_units(grid, xi, dim: ti.template()):
+    """Point xi in cell units of each axis (its cell is the floor), with the grid's cells per axis."""
+    g, n = origin(grid, dim)
+    return (xi - g) * ti.Vector([ti.cast(grid.inv_cell[a], float) for a in ti.static(range(dim))]), n
+
+
+@ti.func
 def sorted_point(xs: ti.template(), k, dim: ti.template()):
     """Position of the k-th node in cell order."""
     return ti.Vector([xs[a, k] for a in ti.static(range(dim))])
 
 
 @ti.func
-def _cell_of(p, glo, inv_cell, gn, dim: ti.template()):
-    """Integer cell coordinates of point p, clamped to the grid."""
+def _cell_of(p, gn, dim: ti.template()):
+    """Integer cell coordinates of point p (in cell units), clamped to the grid."""
     c = ti.Vector.zero(ti.i32, dim)
     for a in ti.static(range(dim)):
-        c[a] = ti.min(ti.max(ti.cast(ti.floor((p[a] - glo[a]) * inv_cell), ti.i32), 0), gn[a] - 1)
+        c[a] = ti.min(ti.max(ti.cast(ti.floor(p[a]), ti.i32), 0), gn[a] - 1)
     return c
 
 
@@ -64,8 +78,9 @@ def _linear(c, gn, dim: ti.template()):
 
 
 @ti.func
-def centre(p, n, dim: ti.template(), reach: ti.template()):
-    """Cell of a point p given in cell units, clamped to [reach, n - 1 - reach]; and whether it was inside that range.
+def centre(p, n, x_reach, dim: ti.template(), reach: ti.template()):
+    """Cell of a point p given in cell units, clamped to [reach, n - 1 - reach] (x_reach along x); and whether it
+    was inside that range.
 
     Clamping contracts distances, so a node within R of p is always within reach cells of the clamped cell.
     """
@@ -73,16 +88,20 @@ def centre(p, n, dim: ti.template(), reach: ti.template()):
     inside = True
     for a in ti.static(range(dim)):
         f = ti.cast(ti.floor(p[a]), ti.i32)
-        c[a] = ti.min(ti.max(f, reach), n[a] - 1 - reach)
+        ra = reach
+        if ti.static(a == 0):
+            ra = x_reach
+        c[a] = ti.min(ti.max(f, ra), n[a] - 1 - ra)
         if c[a] != f:
             inside = False
     return c, inside
 
 
 @ti.func
-def row(ro: ti.template(), c, p, n, inside, r2c, dim: ti.template(), reach: ti.template()):
-    """Linear indices (first, last) of the 2 reach + 1 cells of transverse row number ro around cell c; first > last
-    when the row lies entirely beyond R of p (p in cell units, r2c = (R / cell)^2)."""
+def row(ro: ti.template(), c, p, n, inside, grid, dim: ti.template(), reach: ti.template()):
+    """Linear indices (first, last) of the 2 x_reach + 1 cells of transverse row number ro around cell c; first > last
+    when the row lies entirely beyond R of p (p in cell units)."""
+    r2c = ti.cast(grid.r2c, float)
     w = ti.static(2 * reach + 1)
     dt2 = 0.0 * p[0]
     line = 0
@@ -96,25 +115,26 @@ def row(ro: ti.template(), c, p, n, inside, r2c, dim: ti.template(), reach: ti.t
         elif ti.static(o < 0):
             d = p[a] - (ca + 1)
             dt2 += d * d
-    lo = c[0] - reach
-    hi = c[0] + reach
+    lo = c[0] - grid.x_reach
+    hi = c[0] + grid.x_reach
     if inside and dt2 >= r2c + SLACK:                      # the row lies beyond R (a clamped node scans all rows)
         hi = lo - 1
-    # cutting the row further to the ball's chord makes the loops shorter than LLVM's vector body (8 f64):
-    # measured slower, in 2D and 3D, than the whole 2 reach + 1 cells
+    # the bounds depend on the cell only, not on the node: cutting each node's row to its chord (as many x cells
+    # as sqrt(R^2 - dt^2) needs) visits fewer candidates but was measured slower (the loops' trip counts vary
+    # from node to node, so their exits are mispredicted); finer x cells cut the rows at the cell's level
     base = line * n[0]
     return base + lo, base + hi
 
 
 @ti.func
-def row_range(ro: ti.template(), c, p, n, inside, r2c, cell_start: ti.template(), dim: ti.template(),
+def row_range(ro: ti.template(), c, p, n, inside, grid, cell_start: ti.template(), dim: ti.template(),
               reach: ti.template()):
     """(k0, k1, k_end) of row ro in cell order: its nodes are k0 <= k < k1; k_end rounds k1 - k0 up to ROW_BLOCK.
 
     A walk loops over k0 <= k < k_end and weighs candidate k by :func:`mask`: the sorted arrays hold ROW_BLOCK
     zero entries beyond the last node, so every k read is valid.
     """
-    first, last = row(ro, c, p, n, inside, r2c, dim, reach)
+    first, last = row(ro, c, p, n, inside, grid, dim, reach)
     k0, k1 = cell_start[first], cell_start[last + 1]
     return k0, k1, k0 + (k1 - k0 + ROW_BLOCK - 1) // ROW_BLOCK * ROW_BLOCK
 
@@ -128,8 +148,8 @@ def mask(k, k1, value):
 @ti.kernel
 def _bin(x: ti.types.ndarray(), grid: GridParams, cell_of: ti.types.ndarray(), dim: ti.template()):
     for i in range(x.shape[0]):
-        g, n = origin(grid, dim)
-        cell_of[i] = _linear(_cell_of(x[i], g, ti.cast(grid.inv_cell, float), n, dim), n, dim)
+        p, n = cell_units(grid, x[i], dim)
+        cell_of[i] = _linear(_cell_of(p, n, dim), n, dim)
 
 
 @ti.kernel
@@ -173,19 +193,18 @@ def _lonely(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.
     cell) are tried first; only a node that has neither within R walks its rows, and stops at the first neighbour.
     """
     last_k = x.shape[0] - 1
-    r2, r2c = ti.cast(grid.r2, float), ti.cast(grid.r2c, float)
+    r2 = ti.cast(grid.r2, float)
     for k0 in range(x.shape[0]):
         i = sorted_ids[k0]
         xi = sorted_point(xs, k0, dim)
         before = sorted_point(xs, ti.max(k0 - 1, 0), dim) - xi
         after = sorted_point(xs, ti.min(k0 + 1, last_k), dim) - xi
         found = (k0 > 0 and before.norm_sqr() < r2) or (k0 < last_k and after.norm_sqr() < r2)
-        g, n = origin(grid, dim)
-        p = (xi - g) * ti.cast(grid.inv_cell, float)
-        c, inside = centre(p, n, dim, reach)
+        p, n = cell_units(grid, xi, dim)
+        c, inside = centre(p, n, grid.x_reach, dim, reach)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
             if not found:
-                first, last = row(ro, c, p, n, inside, r2c, dim, reach)
+                first, last = row(ro, c, p, n, inside, grid, dim, reach)
                 for k in range(cell_start[first], cell_start[last + 1]):
                     r = sorted_point(xs, k, dim) - xi
                     if r.norm_sqr() < r2 and sorted_ids[k] != i:
@@ -206,15 +225,14 @@ def _search_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.t
     to mispredict. A count equal to or above K therefore means the table must grow.
     """
     last = nbr.shape[1] - 1
-    r2, r2c = ti.cast(grid.r2, float), ti.cast(grid.r2c, float)
+    r2 = ti.cast(grid.r2, float)
     for i in range(x.shape[0]):
-        g, n = origin(grid, dim)
         xi = x[i]
-        p = (xi - g) * ti.cast(grid.inv_cell, float)
-        c, inside = centre(p, n, dim, reach)
+        p, n = cell_units(grid, xi, dim)
+        c, inside = centre(p, n, grid.x_reach, dim, reach)
         cnt = 0
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            first, end = row(ro, c, p, n, inside, r2c, dim, reach)
+            first, end = row(ro, c, p, n, inside, grid, dim, reach)
             for k in range(cell_start[first], cell_start[end + 1]):
                 j = sorted_ids[k]
                 r = sorted_point(xs, k, dim) - xi
@@ -238,9 +256,12 @@ class CellGrid:
     (cells + 1,), ``sorted`` (N,) node ids in cell order, ``xs`` (d, N + ROW_BLOCK) and ``vs`` (N + ROW_BLOCK,)
     positions and volumes in cell order (zero beyond N), ``rank`` (N,) the position of each node in cell order.
     ``params`` is the :data:`GridParams` of the kernels. Everything is valid for the positions of the last :meth:`bin`.
+    ``cell`` and ``reach`` are the transverse cell and reach; along x the cells are ``x_split`` times finer and the
+    reach is ``x_reach`` of them (x_split = 1: cubic cells, as the skin list uses).
     """
 
-    def __init__(self, x: np.ndarray, domain: np.ndarray, radius: float, ti_real, cells_per_radius: int = 1):
+    def __init__(self, x: np.ndarray, domain: np.ndarray, radius: float, ti_real, cells_per_radius: int = 1,
+                 x_split: int = X_SPLIT):
         n, dim = x.shape
         real = np.float64 if ti_real == ti.f64 else np.float32
         self.n, self.dim, self.radius = n, dim, float(radius)
@@ -250,16 +271,22 @@ class CellGrid:
         extent = hi - lo + 2 * cell
         # a grid finer than the nodes would cost memory for nothing: coarsen it (still correct, cells >= R/reach)
         max_cells = max(8 * n, 1 << 16)
-        cell = max(cell, float((np.prod(extent) / max_cells) ** (1.0 / dim)))
-        self.cell = cell
+        cell = max(cell, float((np.prod(extent) * x_split / max_cells) ** (1.0 / dim)))
+        self.cell, self.x_split = cell, int(x_split)
         self.reach = max(1, math.ceil(self.radius / cell - 1e-12))
-        self.dims = np.maximum(2 * self.reach + 1, np.ceil(extent / cell).astype(np.int32))   # room for a clamped block
+        sizes = np.full(dim, cell)
+        sizes[0] = cell / self.x_split                                      # x cells x_split times finer
+        self.x_reach = max(1, math.ceil(self.radius / sizes[0] - 1e-12))
+        reaches = np.full(dim, self.reach)
+        reaches[0] = self.x_reach
+        self.dims = np.maximum(2 * reaches + 1, np.ceil(extent / sizes).astype(np.int32))   # room for a clamped block
         self.glo = (lo - cell).astype(real)
-        self.r2c = float((self.radius / cell) ** 2)                       # R^2 in cell units
-        glo3, gn3 = np.zeros(3), np.ones(3, np.int64)
-        glo3[:dim], gn3[:dim] = self.glo, self.dims
+        self.r2c = float((self.radius / cell) ** 2)                       # R^2 in (transverse) cell units
+        glo3, gn3, inv3 = np.zeros(3), np.ones(3, np.int64), np.ones(3)
+        glo3[:dim], gn3[:dim], inv3[:dim] = self.glo, self.dims, 1.0 / sizes
         self.params = GridParams(glo=ti.Vector([float(v) for v in glo3]), gn=ti.Vector([int(v) for v in gn3]),
-                                 inv_cell=1.0 / cell, r2c=self.r2c, r2=self.radius**2)
+                                 inv_cell=ti.Vector([float(v) for v in inv3]), x_reach=self.x_reach, r2c=self.r2c,
+                                 r2=self.radius**2)
         ncells = int(np.prod(self.dims.astype(np.int64)))
         self.cell_of = ti.ndarray(ti.i32, shape=n)
         self.cell_count = ti.ndarray(ti.i32, shape=ncells)
@@ -311,7 +338,7 @@ class SkinList:
         self.radius = cloud.radius + self.skin
         n, dim = cloud.n, cloud.dim
         # cells >= R + skin, so one ring of cells holds every neighbour
-        self.grid = CellGrid(cloud.arrays.x, cloud.arrays.domain, self.radius, cloud.ti_real)
+        self.grid = CellGrid(cloud.arrays.x, cloud.arrays.domain, self.radius, cloud.ti_real, x_split=1)
         grow = (self.radius / cloud.radius) ** dim
         self.nbr = ti.ndarray(ti.i32, shape=(n, int(cloud.capacity * grow) + 4))
         self.nbr_count = ti.ndarray(ti.i32, shape=n)
@@ -335,5 +362,5 @@ class SkinList:
         self.time += time.perf_counter() - t0
 
 
-__all__ = ["CellGrid", "GridParams", "MAX_NEIGHBOUR_BYTES", "ROW_BLOCK", "SkinList", "centre", "mask", "origin",
-           "row", "row_range", "sorted_point"]
+__all__ = ["CellGrid", "GridParams", "MAX_NEIGHBOUR_BYTES", "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre",
+           "mask", "origin", "row", "row_range", "sorted_point"]

@@ -19,7 +19,7 @@ import scipy.sparse as sp
 import taichi as ti
 
 from taichi_sph.core.cloud import Cloud
-from taichi_sph.core.grid import ROW_BLOCK, GridParams, centre, mask, origin, row_range, sorted_point
+from taichi_sph.core.grid import ROW_BLOCK, GridParams, cell_units, centre, mask, row_range, sorted_point
 from taichi_sph.core.kernels import grad_w, shape_dq_over_q, w
 from taichi_sph.core.layouts import CloudError
 
@@ -174,10 +174,9 @@ def table_coefficients(x: ti.types.ndarray(), volume: ti.types.ndarray(), nbr: t
 @ti.func
 def _walk_start(grid, xs: ti.template(), rank: ti.template(), i, dim: ti.template(), reach: ti.template()):
     """Node i at the positions of the last rebuild, in world and cell units, and its centre cell."""
-    g, n = origin(grid, dim)
     xi = sorted_point(xs, rank[i], dim)
-    p = (xi - g) * ti.cast(grid.inv_cell, float)
-    c, inside = centre(p, n, dim, reach)
+    p, n = cell_units(grid, xi, dim)
+    c, inside = centre(p, n, grid.x_reach, dim, reach)
     return xi, p, n, c, inside
 
 
@@ -186,12 +185,11 @@ def _dual_one_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.type
                    cell_start: ti.types.ndarray(), grid: GridParams, inv_h: float, scale: float,
                    out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(), reach: ti.template()):
     """grad*_i 1 = scale * sum_j V_j g(q_ij) (x_j - x_i), scale = -c sigma/h^(d+2) (c = 1 class, eq. 5; 2 r0, eq. 7)."""
-    r2c = ti.cast(grid.r2c, float)
     for i in range(rank.shape[0]):
         xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         acc = ti.Vector.zero(float, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            k0, k1, k_end = row_range(ro, c, p, n, inside, r2c, cell_start, dim, reach)
+            k0, k1, k_end = row_range(ro, c, p, n, inside, grid, cell_start, dim, reach)
             for k in range(k0, k_end):
                 r = sorted_point(xs, k, dim) - xi
                 acc += (mask(k, k1, vs[k]) * shape_dq_over_q(kid, r.norm() * inv_h)) * r
@@ -203,12 +201,11 @@ def _b_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarr
             grid: GridParams, inv_h: float, scale: float, b: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float,
             kid: ti.template(), dim: ti.template(), reach: ti.template()):
     """B_i of eq. 9 from the cell rows (scale = -sigma/h^(d+2)), guarded as in :func:`b_matrices`."""
-    r2c = ti.cast(grid.r2c, float)
     for i in range(rank.shape[0]):
         xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         m = ti.Matrix.zero(float, dim, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            k0, k1, k_end = row_range(ro, c, p, n, inside, r2c, cell_start, dim, reach)
+            k0, k1, k_end = row_range(ro, c, p, n, inside, grid, cell_start, dim, reach)
             for k in range(k0, k_end):
                 r = sorted_point(xs, k, dim) - xi
                 m += (mask(k, k1, vs[k]) * shape_dq_over_q(kid, r.norm() * inv_h)) * r.outer_product(r)
@@ -230,13 +227,12 @@ def _dual_one_r1_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.t
                       inv_h: float, scale: float, out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(),
                       reach: ti.template()):
     """grad^R1*_i 1 = -sum_j V_j (B_i + B_j) gradW (eq. 10) = scale (B_i sum_j V_j g r + sum_j V_j B_j g r)."""
-    r2c = ti.cast(grid.r2c, float)
     for i in range(rank.shape[0]):
         xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         s1 = ti.Vector.zero(float, dim)
         s2 = ti.Vector.zero(float, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            k0, k1, k_end = row_range(ro, c, p, n, inside, r2c, cell_start, dim, reach)
+            k0, k1, k_end = row_range(ro, c, p, n, inside, grid, cell_start, dim, reach)
             for k in range(k0, k_end):
                 r = sorted_point(xs, k, dim) - xi
                 gr = (mask(k, k1, vs[k]) * shape_dq_over_q(kid, r.norm() * inv_h)) * r
