@@ -25,6 +25,8 @@ from taichi_sph.core.layouts import CloudError
 
 GRADIENTS = ("class", "r0", "r1")
 CLASS, R0, R1 = 0, 1, 2
+# the (a, c), a <= c, entries of a symmetric d x d matrix, in the order of its packed rows
+UPPER = {d: [(a, c) for a in range(d) for c in range(a, d)] for d in (2, 3)}
 B_TOLERANCE = 1e-8   # |det B^-1| below this times its scale (||B^-1||_F/sqrt(d))^d is called singular
 
 
@@ -198,48 +200,55 @@ def _dual_one_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.type
 
 @ti.kernel
 def _b_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(), cell_start: ti.types.ndarray(),
-            grid: GridParams, inv_h: float, scale: float, b: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float,
-            kid: ti.template(), dim: ti.template(), reach: ti.template()):
-    """B_i of eq. 9 from the cell rows (scale = -sigma/h^(d+2)), guarded as in :func:`b_matrices`."""
+            grid: GridParams, inv_h: float, scale: float, b: ti.types.ndarray(), vbs: ti.types.ndarray(),
+            s1: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float, kid: ti.template(), dim: ti.template(),
+            reach: ti.template()):
+    """B_i of eq. 9 from the cell rows (scale = -sigma/h^(d+2)), guarded as in :func:`b_matrices`; in the same walk
+    s1_i = sum_j V_j g r (the first sum of eq. 10) and V_i B_i packed in cell order (vbs, its symmetric half)."""
     for i in range(rank.shape[0]):
         xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
-        m = ti.Matrix.zero(float, dim, dim)
-        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            k0, k1, k_end = row_range(ro, c, p, n, inside, grid, cell_start, dim, reach)
-            for k in range(k0, k_end):
-                r = sorted_point(xs, k, dim) - xi
-                m += (mask(k, k1, vs[k]) * shape_dq_over_q(kid, r.norm() * inv_h)) * r.outer_product(r)
-        guarded_inverse(scale * m, tol, b, bad, i, dim)
-
-
-@ti.kernel
-def _gather_b(b: ti.types.ndarray(), sorted_ids: ti.types.ndarray(), bs: ti.types.ndarray(), dim: ti.template()):
-    """bs[a d + c, k] = B_{sorted[k]}[a, c]: the R1 matrices in cell order (SoA)."""
-    for k in range(sorted_ids.shape[0]):
-        m = b[sorted_ids[k]]
-        for a, c in ti.static(ti.ndrange(dim, dim)):
-            bs[a * dim + c, k] = m[a, c]
-
-
-@ti.kernel
-def _dual_one_r1_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
-                      cell_start: ti.types.ndarray(), grid: GridParams, bs: ti.types.ndarray(), b: ti.types.ndarray(),
-                      inv_h: float, scale: float, out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(),
-                      reach: ti.template()):
-    """grad^R1*_i 1 = -sum_j V_j (B_i + B_j) gradW (eq. 10) = scale (B_i sum_j V_j g r + sum_j V_j B_j g r)."""
-    for i in range(rank.shape[0]):
-        xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
-        s1 = ti.Vector.zero(float, dim)
-        s2 = ti.Vector.zero(float, dim)
+        m = ti.Vector.zero(float, dim * (dim + 1) // 2)          # B^-1 is symmetric: its upper half
+        s = ti.Vector.zero(float, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
             k0, k1, k_end = row_range(ro, c, p, n, inside, grid, cell_start, dim, reach)
             for k in range(k0, k_end):
                 r = sorted_point(xs, k, dim) - xi
                 gr = (mask(k, k1, vs[k]) * shape_dq_over_q(kid, r.norm() * inv_h)) * r
-                s1 += gr
-                for a, e in ti.static(ti.ndrange(dim, dim)):
-                    s2[a] += bs[a * dim + e, k] * gr[e]
-        out[i] = scale * (b[i] @ s1 + s2)
+                s += gr
+                for u, ac in ti.static(enumerate(UPPER[dim])):
+                    m[u] += gr[ac[0]] * r[ac[1]]
+        full = ti.Matrix.zero(float, dim, dim)
+        for u, ac in ti.static(enumerate(UPPER[dim])):
+            full[ac[0], ac[1]] = scale * m[u]
+            full[ac[1], ac[0]] = scale * m[u]
+        guarded_inverse(full, tol, b, bad, i, dim)
+        k = rank[i]
+        bi, vk = b[i], vs[k]
+        for u, ac in ti.static(enumerate(UPPER[dim])):
+            vbs[u, k] = vk * bi[ac[0], ac[1]]
+        s1[i] = s
+
+
+@ti.kernel
+def _dual_one_r1_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), cell_start: ti.types.ndarray(),
+                      grid: GridParams, vbs: ti.types.ndarray(), b: ti.types.ndarray(), s1: ti.types.ndarray(),
+                      inv_h: float, scale: float, out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(),
+                      reach: ti.template()):
+    """grad^R1*_i 1 = -sum_j V_j (B_i + B_j) gradW (eq. 10) = scale (B_i s1_i + sum_j (V_j B_j) g r), s1 and V_j B_j
+    (symmetric, packed) from :func:`_b_rows`."""
+    for i in range(rank.shape[0]):
+        xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
+        s2 = ti.Vector.zero(float, dim)
+        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+            k0, k1, k_end = row_range(ro, c, p, n, inside, grid, cell_start, dim, reach)
+            for k in range(k0, k_end):
+                r = sorted_point(xs, k, dim) - xi
+                gr = mask(k, k1, shape_dq_over_q(kid, r.norm() * inv_h)) * r
+                for u, ac in ti.static(enumerate(UPPER[dim])):
+                    s2[ac[0]] += vbs[u, k] * gr[ac[1]]
+                    if ti.static(ac[0] != ac[1]):
+                        s2[ac[1]] += vbs[u, k] * gr[ac[0]]
+        out[i] = scale * (b[i] @ s1[i] + s2)
 
 
 def row_offsets(cloud: Cloud) -> np.ndarray:
@@ -271,8 +280,8 @@ class Operators:
         self._b_version = -1
         self._dummy_b = ti.ndarray(ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real), shape=1)
         self._bad = ti.ndarray(ti.i32, shape=2)
-        self._bs = None        # B in cell order (SoA), for grad^R1* 1 from the cell rows
-        self._bs_version = -1
+        self._vbs = None       # V_j B_j in cell order (packed symmetric half, SoA) and s1 of eq. 10, by _b_rows
+        self._s1 = None
 
     def _common(self):
         c = self.cloud
@@ -283,11 +292,14 @@ class Operators:
         c = self.cloud
         if self._b is None:
             self._b = ti.ndarray(ti.types.matrix(c.dim, c.dim, c.ti_real), shape=c.n)
+            self._vbs = ti.ndarray(c.ti_real, shape=(c.dim * (c.dim + 1) // 2, c.n + ROW_BLOCK))   # padded as xs
+            self._vbs.fill(0)
+            self._s1 = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=c.n)
         if self._b_version != c.version:
             self._bad.from_numpy(np.array([0, c.n], np.int32))
             gr = c.grid
             _b_rows(gr.rank, gr.xs, gr.vs, gr.cell_start, gr.params, 1.0 / c.h, -c.sigma / c.h ** (c.dim + 2),
-                    self._b, self._bad, self.b_tolerance, c.kid, c.dim, c.reach)
+                    self._b, self._vbs, self._s1, self._bad, self.b_tolerance, c.kid, c.dim, c.reach)
             count, first = (int(v) for v in self._bad.to_numpy())
             if count:
                 kind = "fixed" if c.arrays.fixed[first] else "moving"
@@ -311,18 +323,13 @@ class Operators:
         out = self.out if out is None else out
         scale = -c.sigma / c.h ** (c.dim + 2)
         gr = c.grid
-        walk = (gr.rank, gr.xs, gr.vs, gr.cell_start, gr.params)
         if gid == R1:
             b = self.b_matrices()
-            if self._bs is None:
-                self._bs = ti.ndarray(c.ti_real, shape=(c.dim * c.dim, c.n + ROW_BLOCK))   # padded as xs
-                self._bs.fill(0)
-            if self._bs_version != c.version:
-                _gather_b(b, gr.sorted, self._bs, c.dim)
-                self._bs_version = c.version
-            _dual_one_r1_rows(*walk, self._bs, b, 1.0 / c.h, scale, out, c.kid, c.dim, c.reach)
+            _dual_one_r1_rows(gr.rank, gr.xs, gr.cell_start, gr.params, self._vbs, b, self._s1, 1.0 / c.h, scale, out,
+                              c.kid, c.dim, c.reach)
         else:
-            _dual_one_rows(*walk, 1.0 / c.h, scale * (2.0 if gid == R0 else 1.0), out, c.kid, c.dim, c.reach)
+            _dual_one_rows(gr.rank, gr.xs, gr.vs, gr.cell_start, gr.params, 1.0 / c.h, scale * (2.0 if gid == R0 else 1.0),
+                           out, c.kid, c.dim, c.reach)
         return out
 
     def stokes_default(self, gradient: str) -> np.ndarray:
