@@ -105,3 +105,27 @@ def test_the_default_active_fraction_is_the_gradients(gradient, fraction):
         runs[f] = cloud.x.to_numpy()
     assert np.array_equal(runs[None], runs[fraction])
     assert not np.array_equal(runs[None], runs[0.6])
+
+
+def test_the_relax_methods_study_end_to_end_and_resumable(tmp_path):
+    """A small sweep of the study: its comparison pairs active with FIRE on the same clouds (the error ratio is the
+    ratio of the two runs' errors), its files are counted as run outputs: --resume over the finished folder
+    reuses every run and succeeds."""
+    from taichi_sph.app.cli import main
+
+    scene = tmp_path / "m.yaml"
+    scene.write_text("name: m\ncloud: {layout: halton, n: 400, boundary_layers: 2}\n"
+                     "relax: {gradient: r1, threshold: 1.0}\ndiffusion: {gradient: r1}\n"
+                     "sweep: {relax.method: [fire, active], cloud.n: [300, 600]}\nstudy: relax_methods\n"
+                     "outputs: {image: false, plots: true}\n")
+    out = tmp_path / "o"
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    (e,) = metrics["study"]["comparison"]
+    runs = {(r["params"]["relax.method"], r["params"]["cloud.n"]): r for r in metrics["runs"]}
+    errs = {k: json.loads((out / r["folder"] / "metrics.json").read_text())["diffusion"]["error_l2"]
+            for k, r in runs.items()}
+    ratios = [errs[("active", n)] / errs[("fire", n)] for n in (300, 600)]
+    assert e["error_ratio_gmean"] == pytest.approx(math.sqrt(ratios[0] * ratios[1]), rel=1e-12)
+    assert (out / "relax_methods.csv").is_file() and (out / "plots" / "active_diffusion_error_dx_weak_r1.png").is_file()
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]) == 0

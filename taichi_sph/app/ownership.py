@@ -18,11 +18,12 @@ from pathlib import Path
 from typing import Iterator
 
 from taichi_sph.errors import OutputError
+from taichi_sph.studies.registry import OUTPUT_FILES
 
 MARKER = ".taichi_sph-run"
 LOCK_HEADER = "taichi_sph lock"
 RUN_FILES = {"metrics.json", "report.md", "fields.npz", "cloud.vtu", "relaxed_cloud.npz", "advect.gif",
-             "diffusion_convergence.csv", MARKER}   # what a run writes at the top of its folder (and *.png)
+             MARKER} | OUTPUT_FILES   # what a run (or a sweep's study) writes at the top of its folder (and *.png)
 OUTPUT_DIRS = {"plots": ".png", "frames": ".png", "checkpoint": ".npz"}   # folders a run writes: file suffix
 FORCE_HINT = "choose another --out (or name:), move it away yourself, or pass --force to replace it"
 

@@ -26,6 +26,7 @@ import numpy as np
 from taichi_sph.studies.fits import fit_order
 from taichi_sph.studies.runs import finished
 
+CSV_NAME = "diffusion_convergence.csv"   # the study's table, at the top of the sweep folder
 PAPER_ORDERS = {("weak", "r1", 1.0): 2.03, ("weak", "r1", 0.5): 2.08, ("weak", "r1", 0.3): 2.10}
 FIGURE = {"class": 7, "r0": 8, "r1": 9}          # the paper's figure for each gradient (weak Laplacian)
 COLUMNS = ["laplacian", "gradient", "threshold", "n", "dx", "stokes_max", "stokes_mean", "error_l2", "error_max",
@@ -135,18 +136,19 @@ def markdown(rows: list[dict], orders: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_csv(rows: list[dict], path: Path) -> Path:
+def write_csv(rows: list[dict], path: Path, columns: list[str] = COLUMNS) -> Path:
     path = Path(path)
     with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
+        w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in COLUMNS})
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in columns})
     return path
 
 
-def plots(rows: list[dict], orders: list[dict], folder: Path) -> list[str]:
-    """Error against dx per (Laplacian, gradient), one curve per threshold; the work-precision plot."""
+def plots(rows: list[dict], orders: list[dict], folder: Path, prefix: str = "", title: str = "") -> list[str]:
+    """Error against dx per (Laplacian, gradient), one curve per threshold; the work-precision plot (file names
+    and titles prefixed by ``prefix`` and ``title``)."""
     from taichi_sph.viz.render import plot_convergence, plot_work_precision
 
     folder = Path(folder)
@@ -164,14 +166,14 @@ def plots(rows: list[dict], orders: list[dict], folder: Path) -> list[str]:
         fig = f"figure {FIGURE[grad]}: " if lap == "weak" and grad in FIGURE else ""
         what = f"{lap} Laplacian, {grad} gradient" if lap != "fatehi_manzari" else \
             f"Fatehi-Manzari Laplacian on clouds relaxed with {grad}"
-        path = folder / f"diffusion_error_dx_{lap}_{grad}.png"
-        plot_convergence(curves, path, "dx", "relative L2 error", f"{fig}{what}", orders=labels)
+        path = folder / f"{prefix}diffusion_error_dx_{lap}_{grad}.png"
+        plot_convergence(curves, path, "dx", "relative L2 error", f"{title}{fig}{what}", orders=labels)
         files.append(path.name)
     series = {}
     for key in sorted({_key(r) for r in rows}, key=lambda k: (k[0] != "weak", k[1], k[2] is not None, -(k[2] or 0))):
         rs = sorted((r for r in rows if _key(r) == key), key=lambda r: r["n"])
         series[key] = ([r["total_time"] for r in rs], [r["error_l2"] for r in rs])
-    path = folder / "diffusion_work_precision.png"
+    path = folder / f"{prefix}diffusion_work_precision.png"
     plot_work_precision(series, path, thresholds=_sort_thresholds({k[2] for k in series}))
     files.append(path.name)
     return files
@@ -196,7 +198,7 @@ def diffusion_study(runs: list[dict], folder: str | Path, plots_on: bool = True)
         out["markdown"] = "## diffusion convergence\n\nno finished run with a diffusion result\n"
         return out
     folder.mkdir(parents=True, exist_ok=True)
-    out["files"].append(write_csv(rows, folder / "diffusion_convergence.csv").name)
+    out["files"].append(write_csv(rows, folder / CSV_NAME).name)
     if plots_on:
         out["files"] += ["plots/" + f for f in plots(rows, orders, folder / "plots")]
     out["markdown"] = markdown(rows, orders)

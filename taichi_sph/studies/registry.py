@@ -11,6 +11,7 @@ from typing import Callable
 
 from taichi_sph.errors import SceneError
 from taichi_sph.studies.advect import gamma_sweep
+from taichi_sph.studies import diffusion, relax_methods as methods
 from taichi_sph.studies.diffusion import diffusion_convergence
 from taichi_sph.studies.relax_methods import relax_methods
 
@@ -19,6 +20,10 @@ STUDIES: dict[str, Callable] = {
     "gamma_sweep": gamma_sweep,                       # paper figures 18-20
     "relax_methods": relax_methods,                   # figures 7-9 per relax method, each against FIRE
 }
+
+# the files a study writes at the top of a sweep folder besides report.md and plots/*.png (app/ownership.py counts
+# them as run outputs, so that a folder holding them is replaced or resumed like any run folder)
+OUTPUT_FILES = frozenset({diffusion.CSV_NAME, methods.CSV_NAME})
 
 
 def check_study(name: str) -> None:

@@ -9,7 +9,8 @@ absent) it reports, over the cloud sizes both methods reached,
   10 % is the acceptance criterion of the relax stage),
 - the fitted orders of both and their difference (within +-0.15),
 
-and remakes figures 7-9 from each method's clouds (plots/<method>/diffusion_error_dx_<laplacian>_<gradient>.png).
+and remakes figures 7-9 from each method's clouds (plots/<method>_diffusion_error_dx_<laplacian>_<gradient>.png);
+the rows of every run are in relax_methods.csv.
 No Taichi here.
 """
 
@@ -18,9 +19,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from taichi_sph.studies.diffusion import orders_of, plots, rows_of, write_csv
+from taichi_sph.studies.diffusion import COLUMNS, orders_of, plots, rows_of, write_csv
 from taichi_sph.studies.fits import fit_order
 
+CSV_NAME = "relax_methods.csv"   # the rows of every method, at the top of the sweep folder
 REFERENCE = "fire"
 ERROR_RATIO_TOLERANCE = 0.10     # geometric-mean error ratio within 1 +- this
 ORDER_TOLERANCE = 0.15           # fitted orders within +- this
@@ -110,9 +112,11 @@ def relax_methods(scene, runs: list[dict], folder: Path) -> dict:
         out["markdown"] = "## relaxation methods\n\nno finished run with a relaxed cloud and a diffusion result\n"
         return out
     folder.mkdir(parents=True, exist_ok=True)
+    out["files"].append(write_csv([r for m in sorted(by) for r in by[m]], folder / CSV_NAME,
+                                  ["method"] + COLUMNS).name)
     for m, rows in sorted(by.items()):
-        out["files"].append(write_csv(rows, folder / f"relax_methods_{m}.csv").name)
         if scene is None or scene.outputs.plots:
-            out["files"] += [f"plots/{m}/" + f for f in plots(rows, orders[m], folder / "plots" / m)]
+            out["files"] += ["plots/" + f for f in plots(rows, orders[m], folder / "plots", prefix=f"{m}_",
+                                                         title=f"relax {m}: ")]
     out["markdown"] = markdown(comparison, orders)
     return out
