@@ -79,9 +79,9 @@ class RelaxConfig(Section):
     threshold: Optional[float] = Field(1.0, ge=0.0)   # stop when norm(|grad*1|) <= threshold; null skips the stage
     norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
     max_iterations: int = Field(20000, ge=0)
-    method: Literal["auto", "descent", "fire", "newton", "active"] = "auto"   # auto: active from 8000 moving nodes
-    #                                                 (norm max), else fire; descent: the paper's; newton: Newton-
-    #                                                 Krylov; active: FIRE on an active set (norm: max only)
+    method: Literal["auto", "descent", "fire", "newton", "active"] = "auto"   # auto: active on large clouds (norm
+    #                                                 max; relax.relaxation.AUTO_ACTIVE_MIN), else fire; descent: the
+    #                                                 paper's; newton: Newton-Krylov; active: FIRE on an active set
     step: AutoOrPositive = "auto"                   # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
     history_every: int = Field(1, ge=1)             # record the history every this many iterations (and the last)
     max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx

@@ -20,16 +20,21 @@ def test_auto_is_the_default():
     assert RelaxConfig().method == "auto"
 
 
-@pytest.mark.parametrize("settings, n, expected", [
-    ({}, AUTO_ACTIVE_MIN, "active"),
-    ({}, AUTO_ACTIVE_MIN - 1, "fire"),
-    ({"norm": "rms"}, 10 * AUTO_ACTIVE_MIN, "fire"),        # the active set needs a max-norm threshold
-    ({"threshold": 0.0}, 10 * AUTO_ACTIVE_MIN, "fire"),     # no node is ever below a zero threshold
-    ({"method": "descent"}, 10 * AUTO_ACTIVE_MIN, "descent"),
-    ({"method": "active"}, 10, "active"),
+@pytest.mark.parametrize("settings, n, dim, expected", [
+    ({}, AUTO_ACTIVE_MIN[2]["class"], 2, "active"),
+    ({}, AUTO_ACTIVE_MIN[2]["class"] - 1, 2, "fire"),
+    ({"gradient": "r1"}, AUTO_ACTIVE_MIN[2]["r1"] - 1, 2, "fire"),
+    ({"gradient": "r1"}, AUTO_ACTIVE_MIN[2]["r1"], 2, "active"),
+    ({}, AUTO_ACTIVE_MIN[3]["class"] - 1, 3, "fire"),
+    ({}, AUTO_ACTIVE_MIN[3]["class"], 3, "active"),
+    ({"gradient": "r1"}, 10**7, 3, "fire"),                    # never faster than FIRE there
+    ({"norm": "rms"}, 10**7, 2, "fire"),                        # the active set needs a max-norm threshold
+    ({"threshold": 0.0}, 10**7, 2, "fire"),                     # no node is ever below a zero threshold
+    ({"method": "descent"}, 10**7, 2, "descent"),
+    ({"method": "active"}, 10, 2, "active"),
 ])
-def test_choose_method(settings, n, expected):
-    assert choose_method(RelaxConfig(**settings), n) == expected
+def test_choose_method(settings, n, dim, expected):
+    assert choose_method(RelaxConfig(**settings), n, dim) == expected
 
 
 def _relax(method, n=900, gradient="class"):

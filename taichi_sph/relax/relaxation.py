@@ -33,18 +33,19 @@ from taichi_sph.relax.problem import SKIN, RelaxProblem
 from taichi_sph.relax.stopping import StoppingRule
 
 METHODS = {"descent": Descent, "fire": Fire, "newton": Newton, "active": Active}
-# method: auto takes FIRE on an active set from this many moving nodes on: FIRE was faster at 4e3, active from
-# 1.6e4 (docs/relax.md, "method: auto"); the geometric mean of the two sizes
-AUTO_ACTIVE_MIN = 8000
+# method: auto runs FIRE on an active set from this many moving nodes on (None: never), per dimension and gradient:
+# where active took less CPU than FIRE in bench_relax (docs/relax.md, "auto"); r0 as class (its dual is twice class's)
+AUTO_ACTIVE_MIN = {2: {"class": 8000, "r0": 8000, "r1": 20000}, 3: {"class": 40000, "r0": 40000, "r1": None}}
 
 
-def choose_method(config: RelaxConfig, n_moving: int) -> str:
+def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2) -> str:
     """The method ``relax.method: auto`` runs for a cloud of ``n_moving`` moving nodes (docs/relax.md, "auto"):
-    ``active`` for norm max, a positive threshold and at least AUTO_ACTIVE_MIN moving nodes, else ``fire``;
-    a named method is returned as it is."""
+    ``active`` for a positive max-norm threshold and at least AUTO_ACTIVE_MIN moving nodes, else ``fire``; a named
+    method is returned as it is."""
     if config.method != "auto":
         return config.method
-    if config.norm == "max" and config.threshold and n_moving >= AUTO_ACTIVE_MIN:
+    least = AUTO_ACTIVE_MIN[dim][config.gradient]
+    if config.norm == "max" and config.threshold and least is not None and n_moving >= least:
         return "active"
     return "fire"
 
@@ -97,7 +98,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         raise ValueError("relax.threshold: expected a finite number >= 0, got None "
                          "(threshold null skips the stage: do not call relax_cloud)")
     t_start = time.perf_counter()
-    chosen = choose_method(config, int(cloud.arrays.n_interior))
+    chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim)
     if chosen != config.method:
         config = config.model_copy(update={"method": chosen})
     method_class = METHODS[chosen]
