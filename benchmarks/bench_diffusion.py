@@ -84,8 +84,10 @@ def run_ours(n: int, solver: str, layout: str = "jittered", preconditioner: str 
     out["assemble"], out["assemble_cpu"] = _since(t)
     out["parts"] = system.times
     t = _clock()
-    u, info = solve(system.matrix, system.rhs, solver, tol=TOL, symmetric=True, preconditioner=preconditioner,
-                    coordinates=(arrays.x[system.interior], arrays.dx))
+    name, _, backend = preconditioner.partition(":")
+    u, info = solve(system.matrix, system.rhs, solver, tol=TOL, symmetric=True, preconditioner=name,
+                    coordinates=(arrays.x[system.interior], arrays.dx), backend=backend or "auto")
+    out["backend"] = info.get("backend")
     out["solve"], out["solve_cpu"] = _since(t)
     out["setup"], out["iterate"] = info["setup_time"], info["solve_time"]
     out.update(iterations=info["iterations"], residual=info["residual"], converged=info["converged"],

@@ -36,6 +36,7 @@ import scipy.sparse.linalg as spla
 
 METHODS = ("auto", "direct", "cg", "gmres", "bicgstab")
 PRECONDITIONERS = ("amg", "amg64", "amg_parity", "none")
+BACKENDS = ("auto", "taichi", "pyamg")
 DIRECT_LIMIT = 100_000          # auto: a direct factorisation up to this many unknowns (non-symmetric) ...
 DIRECT_LIMIT_SPD = 25_000       # ... (symmetric positive definite) ...
 DIRECT_NNZ_LIMIT = 8_000_000    # ... and nonzeros (2D weak R1 at 1e5: 6.3e6, LU 13 s, 2.4 GB; 3D fills far more)
@@ -134,6 +135,18 @@ def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32, candid
     return VCycle(ml, dtype), ml
 
 
+def fine_amg_preconditioner(a: sp.spmatrix, dtype=np.float32, candidates: np.ndarray | None = None):
+    """Smoothed-aggregation AMG with the fine level in Taichi (:mod:`.amg`) for a symmetric ``a``: (cycle, pyamg
+    hierarchy of the coarse operator). Needs Taichi initialised on the CPU; sorts ``a``'s indices in place."""
+    from taichi_sph.diffusion import amg
+
+    a = a if sp.isspmatrix_csr(a) or isinstance(a, sp.csr_array) else sp.csr_matrix(a)
+    if not a.has_sorted_indices:
+        a.sort_indices()
+    fine, ml = amg.hierarchy(a, dtype, candidates)
+    return amg.FineCycle(fine, VCycle(ml, dtype)), ml
+
+
 def pcg(a, b: np.ndarray, x0: np.ndarray | None = None, tol: float = 1e-10, maxiter: int = MAX_ITERATIONS, M=None,
         callback=None, residuals: list | None = None) -> tuple[np.ndarray, int]:
     """Preconditioned CG in pyamg's convention (``pyamg.krylov.cg``): (x, info).
@@ -204,25 +217,43 @@ def direct(a: sp.spmatrix, b: np.ndarray, symmetric: bool = False) -> tuple[np.n
 
 def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10, symmetric: bool = True,
            maxiter: int = MAX_ITERATIONS, preconditioner: str = "amg", x0: np.ndarray | None = None,
-           coordinates: tuple[np.ndarray, float] | None = None) -> tuple[np.ndarray, dict]:
+           coordinates: tuple[np.ndarray, float] | None = None, backend: str = "auto") -> tuple[np.ndarray, dict]:
     """CG, GMRES(50) or BiCGStab to a relative residual ``tol``, AMG-preconditioned (or ``preconditioner: none``).
 
     ``coordinates`` = (positions of the unknowns (n, d), lattice spacing): needed by ``amg_parity``.
+    ``backend``: ``taichi`` (CG only: the products of CG and the fine AMG level in Taichi, :mod:`.amg`),
+    ``pyamg`` (SciPy products, pyamg's hierarchy and smoother) or ``auto`` (taichi for CG when Taichi runs on
+    the CPU, else pyamg).
     """
     if preconditioner not in PRECONDITIONERS:
         raise ValueError(f"preconditioner: expected one of {', '.join(PRECONDITIONERS)}, got {preconditioner!r}")
     if preconditioner == "amg_parity" and coordinates is None:
         raise ValueError("preconditioner: amg_parity needs the coordinates of the unknowns")
+    backend = choose_backend(backend, method, symmetric)
     t0 = time.perf_counter()
-    info: dict = {"method": method, "preconditioner": preconditioner, "note": None}
+    info: dict = {"method": method, "preconditioner": preconditioner, "backend": backend, "note": None}
     m = None
+    if backend == "taichi":
+        from taichi_sph.diffusion.sparse import Csr
+
+        a = a if sp.isspmatrix_csr(a) or isinstance(a, sp.csr_array) else sp.csr_matrix(a)
+        if not a.has_sorted_indices:
+            a.sort_indices()
+        product = Csr.of(a, np.float64)
+    else:
+        product = a
     if preconditioner != "none":
         try:
             dtype = np.float64 if preconditioner == "amg64" else np.float32
             candidates = parity_modes(*coordinates) if preconditioner == "amg_parity" else None
-            m, ml = amg_preconditioner(a, symmetric and method == "cg", dtype, candidates)
-            info["amg_levels"] = len(ml.levels)
-            info["amg_operator_complexity"] = float(ml.operator_complexity())
+            if backend == "taichi":
+                m, ml = fine_amg_preconditioner(a, dtype, candidates)
+                info["amg_levels"] = len(ml.levels) + 1
+                info["amg_operator_complexity"] = 1.0 + sum(lvl.A.nnz for lvl in ml.levels) / a.nnz
+            else:
+                m, ml = amg_preconditioner(a, symmetric and method == "cg", dtype, candidates)
+                info["amg_levels"] = len(ml.levels)
+                info["amg_operator_complexity"] = float(ml.operator_complexity())
         except Exception as exc:  # noqa: BLE001 - a failed set-up falls back to no preconditioner, and says so
             m = None
             info["preconditioner"] = "none"
@@ -239,7 +270,7 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
         warnings.simplefilter("ignore")
         try:
             if method == "cg":
-                x, code = pcg(a, b, x0=x0, tol=tol, maxiter=maxiter, M=m, callback=callback)
+                x, code = pcg(product, b, x0=x0, tol=tol, maxiter=maxiter, M=m, callback=callback)
                 if code < 0:
                     x = np.zeros(len(b))
                     info["note"] = (f"cg broke down at iteration {count[0] + 1}: p.Ap <= 0, the matrix or "
@@ -257,7 +288,7 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
             x, code = np.zeros(len(b)), -1
             info["note"] = f"{method} broke down: {exc}"
     t2 = time.perf_counter()
-    res = relative_residual(a, x, b) if np.all(np.isfinite(x)) else math.inf
+    res = relative_residual(product, x, b) if np.all(np.isfinite(x)) else math.inf
     converged = code == 0 and math.isfinite(res) and res <= ACCURACY_SLACK * tol
     if code > 0 and info["note"] is None:
         info["note"] = f"{method} did not converge in {count[0]} iterations (relative residual {res:.3g})"
@@ -268,12 +299,30 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
     return x, info
 
 
+def choose_backend(backend: str, method: str, symmetric: bool) -> str:
+    """The backend ``auto`` stands for: taichi for CG on a symmetric matrix when Taichi runs on the CPU."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "taichi" and not (method == "cg" and symmetric):
+        raise ValueError("backend: taichi runs CG on a symmetric matrix only")
+    if backend != "auto":
+        return backend
+    from taichi_sph import runtime
+
+    try:
+        arch = runtime.current().arch
+    except RuntimeError:           # Taichi not initialised: SciPy and pyamg need nothing of it
+        return "pyamg"
+    return "taichi" if arch == "cpu" and method == "cg" and symmetric else "pyamg"
+
+
 def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-10, symmetric: bool | None = None,
           maxiter: int = MAX_ITERATIONS, preconditioner: str = "amg", x0: np.ndarray | None = None,
-          coordinates: tuple[np.ndarray, float] | None = None) -> tuple[np.ndarray, dict]:
+          coordinates: tuple[np.ndarray, float] | None = None, backend: str = "auto") -> tuple[np.ndarray, dict]:
     """Solve a x = b with one of METHODS; ``symmetric`` defaults to a check of a against its transpose.
 
-    ``coordinates``: (positions of the unknowns, spacing), for ``preconditioner: amg_parity``."""
+    ``coordinates``: (positions of the unknowns, spacing), for ``preconditioner: amg_parity``; ``backend``:
+    of the Krylov solvers (:func:`krylov`)."""
     if method not in METHODS:
         raise ValueError(f"diffusion.solver: expected one of {', '.join(METHODS)}, got {method!r}")
     if symmetric is None:
@@ -284,7 +333,7 @@ def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-1
     if chosen == "direct":
         x, info = direct(a, b, symmetric)
     else:
-        x, info = krylov(a, b, chosen, tol, symmetric, maxiter, preconditioner, x0, coordinates)
+        x, info = krylov(a, b, chosen, tol, symmetric, maxiter, preconditioner, x0, coordinates, backend)
     info["requested"] = method
     return x, info
 

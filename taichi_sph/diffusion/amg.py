@@ -1,0 +1,85 @@
+"""Smoothed-aggregation AMG whose fine level runs in Taichi (:mod:`.sparse`); pyamg below it.
+
+The fine level holds almost all of the hierarchy's work on the weak Laplacian (operator complexity about
+1.004: its coarse level has ~1/80 of the unknowns), so it is built and cycled here: pyamg's standard
+aggregation on A itself (the strength matrix at theta = 0), the tentative prolongator of the candidates,
+P = (I - omega D_l1^-1 A) T with pyamg's local Jacobi weights (D_l1 = sum_j |a_ij|, omega = 4/3) and
+A_c = P^T A P; then pyamg's :func:`smoothed_aggregation_solver` on A_c with the same settings. The fine
+level's smoother is the hybrid symmetric Gauss-Seidel of :class:`.sparse.GaussSeidel` (pre and post), its
+products row-parallel: the cycle is deterministic and independent of the thread count.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from taichi_sph.diffusion.sparse import Csr, GaussSeidel
+
+OMEGA = 4.0 / 3.0       # pyamg's default Jacobi prolongator damping
+
+
+@dataclass
+class FineLevel:
+    """The fine level: A (float32 or float64 copy of the operator), its smoother, P (n, m) and R = P^T (m, n)."""
+
+    a: Csr
+    smoother: GaussSeidel
+    p: Csr
+    r: Csr
+
+
+def _prolongator(a: sp.csr_matrix, a_csr: Csr, candidates: np.ndarray):
+    """(T-smoothed P, coarse candidates) from pyamg's standard aggregation of A and its tentative prolongator."""
+    from pyamg.aggregation import fit_candidates, standard_aggregation
+
+    agg, _ = standard_aggregation(a)
+    t, coarse_b = fit_candidates(agg, candidates)
+    t = sp.csr_matrix(t)
+    at = sp.csr_matrix(a @ t)
+    weight = (OMEGA / a_csr.abs_row_sums()).astype(a.dtype)
+    p = (t - sp.diags(weight) @ at).tocsr()
+    p.sort_indices()
+    return p, coarse_b
+
+
+def hierarchy(a: sp.csr_matrix, dtype=np.float32, candidates: np.ndarray | None = None):
+    """(FineLevel, pyamg MultilevelSolver of the coarse operator) for the symmetric matrix ``a`` stored in ``dtype``.
+
+    ``a`` must have sorted indices and a stored diagonal; ``candidates`` (n, k): the near-null space (None:
+    the constant).
+    """
+    import pyamg
+
+    a_f = sp.csr_matrix((a.data.astype(dtype), a.indices, a.indptr), shape=a.shape)   # shares the index arrays
+    a_csr = Csr.of(a_f)
+    cand = np.ones((a.shape[0], 1), dtype) if candidates is None else np.ascontiguousarray(candidates, dtype)
+    p, coarse_b = _prolongator(a_f, a_csr, cand)
+    r = p.T.tocsr()
+    coarse = (r @ (a_f @ p)).tocsr()
+    coarse.sort_indices()
+    ml = pyamg.smoothed_aggregation_solver(coarse, B=coarse_b, symmetry="hermitian", strength=None,
+                                           improve_candidates=None, smooth=("jacobi", {"weighting": "local"}))
+    fine = FineLevel(a_csr, GaussSeidel.on(a_csr), Csr.of(p), Csr.of(r))
+    return fine, ml
+
+
+class FineCycle:
+    """One V-cycle r -> M^-1 r: hybrid symmetric Gauss-Seidel, the fine residual, R, ``coarse`` (a callable
+    b_c -> x_c, e.g. solvers.VCycle of the coarse hierarchy), P, hybrid symmetric Gauss-Seidel."""
+
+    def __init__(self, fine: FineLevel, coarse):
+        self.fine, self.coarse = fine, coarse
+        self.dtype = fine.a.dtype
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        fine, gs = self.fine, self.fine.smoother
+        b = np.ascontiguousarray(r, dtype=self.dtype)
+        x = gs.from_zero(b)
+        gs.sweep(x, b, backward=True)
+        coarse_b = fine.r.matvec(fine.a.residual(x, b))
+        coarse_x = np.ascontiguousarray(self.coarse(coarse_b), dtype=self.dtype)
+        fine.p.add_matvec(coarse_x, x)
+        gs.sweep(x, b, backward=False)
+        gs.sweep(x, b, backward=True)
+        return x.astype(np.float64, copy=False)

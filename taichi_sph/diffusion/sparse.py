@@ -1,0 +1,231 @@
+"""CSR products and Gauss-Seidel sweeps in Taichi, row-parallel and deterministic (the fine level of AMG-CG).
+
+Every row is summed serially in its stored order and written by one thread, so a product is the same bit
+for bit from run to run and whatever the number of threads. The Gauss-Seidel sweeps run over fixed chunks
+of consecutive rows (:func:`chunk_rows`): within a chunk the rows are updated one after the other and read
+the chunk's new values; across chunks they read the values of the previous sweep (``x_old``), so a sweep
+does not depend on which thread ran which chunk (hybrid Gauss-Seidel, Baker, Falgout, Kolev and Yang 2011).
+
+The arrays are NumPy (the CPU backend reads them in place); sums are accumulated in float64 whatever the
+storage precision of the matrix and the vectors.
+"""
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import taichi as ti
+
+CHUNK_ROWS = 16384     # least rows of a Gauss-Seidel chunk (fixed by the matrix, never by the thread count) ...
+CHUNK_BANDS = 8        # ... and least bandwidths: thinner chunks cut more couplings (2048 rows at 1e5
+#                        unknowns, 5 bandwidths: 34 CG iterations against 28; 512 rows: no convergence)
+_TI = {np.dtype(np.float32): ti.f32, np.dtype(np.float64): ti.f64}
+
+
+@ti.func
+def _dot_row(lo, hi, indices: ti.template(), data: ti.template(), x: ti.template()):
+    """sum_{p in [lo, hi)} a_p x_{j_p} in float64, in slot order."""
+    acc = ti.cast(0.0, ti.f64)
+    for p in range(lo, hi):
+        acc += ti.cast(data[p], ti.f64) * ti.cast(x[indices[p]], ti.f64)
+    return acc
+
+
+@ti.kernel
+def _matvec(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.types.ndarray(),
+            x: ti.types.ndarray(), y: ti.types.ndarray(), beta: ti.f64, sign: ti.f64, out: ti.template()):
+    """y = beta y + sign A x, row by row (y's old value is not read when beta = 0)."""
+    for r in range(y.shape[0]):
+        acc = sign * _dot_row(indptr[r], indptr[r + 1], indices, data, x)
+        if beta != 0.0:
+            acc += beta * ti.cast(y[r], ti.f64)
+        y[r] = ti.cast(acc, out)
+
+
+@ti.kernel
+def _residual(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.types.ndarray(),
+              x: ti.types.ndarray(), b: ti.types.ndarray(), res: ti.types.ndarray(), out: ti.template()):
+    """res = b - A x, row by row."""
+    for r in range(b.shape[0]):
+        res[r] = ti.cast(ti.cast(b[r], ti.f64) - _dot_row(indptr[r], indptr[r + 1], indices, data, x), out)
+
+
+@ti.kernel
+def _gauss_seidel(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.types.ndarray(),
+                  seg: ti.types.ndarray(), div: ti.types.ndarray(), x: ti.types.ndarray(),
+                  x_old: ti.types.ndarray(), b: ti.types.ndarray(), chunks: ti.types.ndarray(), backward: ti.template(),
+                  from_zero: ti.template(), out: ti.template()):
+    """One hybrid Gauss-Seidel sweep x_r += (b_r - sum_j a_rj x_j) / div_r, forward or backward in each chunk.
+
+    ``seg[r]`` = (first slot with a column in r's chunk, the diagonal's slot, first slot past the chunk). In a
+    forward sweep the columns before the chunk and after r hold the previous sweep's values (x_old), those
+    of the chunk before r the new ones (x); backward, the other way round. ``from_zero`` (forward, x = 0):
+    only the chunk's columns before r are nonzero. ``div_r`` = a_rr + sum_{j outside r's chunk} |a_rj| (the
+    l1 variant, convergent whatever the coupling between chunks) or a_rr.
+    """
+    ti.loop_config(block_dim=1)
+    for ch in range(chunks.shape[0] - 1):
+        lo, hi = chunks[ch], chunks[ch + 1]
+        for t in range(hi - lo):
+            r = lo + t
+            if ti.static(backward):
+                r = hi - 1 - t
+            first, d, last = seg[r, 0], seg[r, 1], seg[r, 2]
+            acc = ti.cast(b[r], ti.f64)
+            if ti.static(from_zero):
+                acc -= _dot_row(first, d, indices, data, x)
+            elif ti.static(backward):
+                acc -= _dot_row(indptr[r], d, indices, data, x_old)
+                acc -= _dot_row(d + 1, last, indices, data, x)
+                acc -= _dot_row(last, indptr[r + 1], indices, data, x_old)
+            else:
+                acc -= _dot_row(indptr[r], first, indices, data, x_old)
+                acc -= _dot_row(first, d, indices, data, x)
+                acc -= _dot_row(d + 1, indptr[r + 1], indices, data, x_old)
+            dr = ti.cast(div[r], ti.f64)
+            if ti.static(not from_zero):       # x_r += (b - A x)_r / div_r: the l1 weight acts on x_r's old value
+                acc += (dr - ti.cast(data[d], ti.f64)) * ti.cast(x_old[r], ti.f64)
+            x[r] = ti.cast(acc / dr, out)
+
+
+@ti.kernel
+def _segments(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.types.ndarray(),
+              chunks: ti.types.ndarray(), seg: ti.types.ndarray(), div: ti.types.ndarray(), l1: ti.i32,
+              out: ti.template()) -> ti.i32:
+    """seg and div of :func:`_gauss_seidel` per row (columns sorted); returns the number of rows without a diagonal."""
+    missing = 0
+    ti.loop_config(block_dim=1)
+    for ch in range(chunks.shape[0] - 1):
+        lo, hi = chunks[ch], chunks[ch + 1]
+        for r in range(lo, hi):
+            end = indptr[r + 1]
+            first, d, last = end, -1, end
+            off = ti.cast(0.0, ti.f64)
+            for p in range(indptr[r], end):
+                j = indices[p]
+                if j >= lo and first == end:
+                    first = p
+                if j == r:
+                    d = p
+                if j >= hi and last == end:
+                    last = p
+                if j < lo or j >= hi:
+                    off += ti.abs(ti.cast(data[p], ti.f64))
+            seg[r, 0], seg[r, 1], seg[r, 2] = first, d, last
+            if d < 0:
+                missing += 1
+            else:
+                div[r] = ti.cast(ti.cast(data[d], ti.f64) + l1 * off, out)
+    return missing
+
+
+@ti.kernel
+def _abs_row_sums(indptr: ti.types.ndarray(), data: ti.types.ndarray(), sums: ti.types.ndarray(), out: ti.template()):
+    """out_r = sum_j |a_rj| (the Gershgorin weight of the local Jacobi prolongator smoothing)."""
+    for r in range(sums.shape[0]):
+        acc = ti.cast(0.0, ti.f64)
+        for p in range(indptr[r], indptr[r + 1]):
+            acc += ti.abs(ti.cast(data[p], ti.f64))
+        sums[r] = ti.cast(acc, out)
+
+
+def bandwidth(a: "Csr") -> int:
+    """max |i - j| over the stored entries (columns sorted)."""
+    rows = np.flatnonzero(np.diff(a.indptr))
+    if len(rows) == 0:
+        return 0
+    first, last = a.indices[a.indptr[rows]], a.indices[a.indptr[rows + 1] - 1]
+    return int(max((rows - first).max(), (last - rows).max(), 0))
+
+
+def chunk_rows(n: int, rows: int = CHUNK_ROWS) -> np.ndarray:
+    """Boundaries (m + 1,) of consecutive chunks of ``rows`` rows (the last one shorter)."""
+    return np.append(np.arange(0, n, rows), n).astype(np.int32)
+
+
+@dataclass
+class Csr:
+    """A CSR matrix for the kernels above: indptr (n + 1,) and indices (nnz,) int32, data (nnz,), shape (n, m)."""
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    shape: tuple
+
+    @classmethod
+    def of(cls, a, dtype=None) -> "Csr":
+        """The arrays of the SciPy matrix ``a``, shared where the types already match (no copy of an int32 CSR)."""
+        a = a if a.format == "csr" else a.tocsr()
+        dtype = a.dtype if dtype is None else np.dtype(dtype)
+        return cls(np.ascontiguousarray(a.indptr, np.int32), np.ascontiguousarray(a.indices, np.int32),
+                   np.ascontiguousarray(a.data, dtype), tuple(a.shape))
+
+    @property
+    def dtype(self):
+        return self.data.dtype
+
+    def matvec(self, x: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """A x (into ``out`` if given, else a new vector of x's dtype)."""
+        y = np.empty(self.shape[0], x.dtype) if out is None else out
+        _matvec(self.indptr, self.indices, self.data, x, y, 0.0, 1.0, _TI[y.dtype])
+        return y
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        return self.matvec(np.ascontiguousarray(x))
+
+    def add_matvec(self, x: np.ndarray, y: np.ndarray) -> None:
+        """y += A x in place."""
+        _matvec(self.indptr, self.indices, self.data, x, y, 1.0, 1.0, _TI[y.dtype])
+
+    def residual(self, x: np.ndarray, b: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """b - A x."""
+        r = np.empty_like(b) if out is None else out
+        _residual(self.indptr, self.indices, self.data, x, b, r, _TI[r.dtype])
+        return r
+
+    def abs_row_sums(self) -> np.ndarray:
+        """sum_j |a_ij| per row, in the matrix's dtype."""
+        out = np.empty(self.shape[0], self.data.dtype)
+        _abs_row_sums(self.indptr, self.data, out, _TI[out.dtype])
+        return out
+
+
+@dataclass
+class GaussSeidel:
+    """Hybrid Gauss-Seidel on a square :class:`Csr` with sorted columns, over fixed row chunks."""
+
+    a: Csr
+    seg: np.ndarray        # (n, 3) int32, see _gauss_seidel
+    div: np.ndarray        # (n,) the divisor of each row (its diagonal, l1: plus its off-chunk |a_rj|)
+    chunks: np.ndarray     # (m + 1,) chunk boundaries
+    x_old: np.ndarray      # (n,) the previous sweep's values (work vector)
+
+    @classmethod
+    def on(cls, a: Csr, rows: Optional[int] = None, l1: bool = False) -> "GaussSeidel":
+        """Chunks of ``rows`` rows (default: CHUNK_ROWS or CHUNK_BANDS bandwidths, the larger); ``l1``: the l1
+        divisors (always convergent, but they damp the rows near the chunk borders: more CG iterations on the
+        weak Laplacian). Raises ValueError if a row has no stored diagonal entry (a sweep divides by it)."""
+        n = a.shape[0]
+        rows = max(CHUNK_ROWS, CHUNK_BANDS * bandwidth(a)) if rows is None else rows
+        chunks = chunk_rows(n, rows)
+        seg = np.empty((n, 3), np.int32)
+        div = np.empty(n, a.dtype)
+        missing = _segments(a.indptr, a.indices, a.data, chunks, seg, div, int(l1), _TI[a.dtype])
+        if missing:
+            raise ValueError(f"Gauss-Seidel: {missing} rows without a stored diagonal entry")
+        return cls(a, seg, div, chunks, np.zeros(n, a.dtype))
+
+    def sweep(self, x: np.ndarray, b: np.ndarray, backward: bool) -> None:
+        """One forward or backward sweep on x in place."""
+        np.copyto(self.x_old, x)
+        a = self.a
+        _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, backward,
+                      False, _TI[x.dtype])
+
+    def from_zero(self, b: np.ndarray) -> np.ndarray:
+        """The forward sweep from x = 0, as a new vector (reads only the chunk's columns below the diagonal)."""
+        x = np.zeros_like(b)
+        a = self.a
+        _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, False, True,
+                      _TI[x.dtype])
+        return x

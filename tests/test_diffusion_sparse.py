@@ -1,0 +1,136 @@
+"""The Taichi CSR kernels and the AMG fine level (taichi_sph.diffusion.sparse, .amg) against SciPy and pyamg:
+products to round-off, Gauss-Seidel sweeps equal to pyamg's, the same hierarchy, the same CG solution, and
+results bitwise equal from run to run and whatever the thread count."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.layouts import make_cloud
+from taichi_sph.diffusion import amg, laplacians as D, solutions as U, solvers as S, sparse as T
+from taichi_sph.operators.gradients import Operators
+
+
+def _weak(n=2500, layout="halton", seed=3):
+    arrays = make_cloud(layout, 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=seed)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    sol = U.solution("trig", 2)
+    x = cloud.positions()
+    return D.weak_system(Operators(cloud), "r1", sol.source(x), sol.u(x))
+
+
+@pytest.fixture(scope="module")
+def weak():
+    return _weak()
+
+
+def test_products_match_scipy_and_repeat_bitwise(weak):
+    k = weak.matrix
+    a = T.Csr.of(k)
+    assert a.data is k.data or np.shares_memory(a.data, k.data)          # no copy of an int32 float64 CSR
+    v = np.random.default_rng(0).standard_normal(k.shape[0])
+    ref = k @ v
+    scale = np.abs(k).sum(axis=1).A1 * np.abs(v).max()
+    assert np.all(np.abs(a @ v - ref) <= 1e-14 * scale)
+    assert np.array_equal(a @ v, a @ v)
+    y = np.ones_like(v)
+    a.add_matvec(v, y)
+    assert np.all(np.abs(y - (1.0 + ref)) <= 1e-14 * (scale + 1.0))
+    assert np.all(np.abs(a.residual(v, ref)) <= 1e-14 * scale)
+    a32 = T.Csr.of(k, np.float32)                                     # float32 storage, float64 sums
+    k32 = sp.csr_matrix(k, dtype=np.float32).astype(np.float64)
+    assert np.all(np.abs(a32 @ v - k32 @ v) <= 1e-14 * scale)
+    assert np.allclose(a.abs_row_sums(), np.abs(k).sum(axis=1).A1, rtol=1e-14, atol=0)
+
+
+def test_gauss_seidel_one_chunk_equals_pyamg(weak):
+    """With one chunk the hybrid sweep is Gauss-Seidel: pyamg's forward and backward sweeps to float32 round-off;
+    from_zero equals a forward sweep from x = 0; several chunks stay deterministic."""
+    from pyamg.relaxation.relaxation import gauss_seidel
+
+    k32 = sp.csr_matrix(weak.matrix, dtype=np.float32)
+    a = T.Csr.of(k32)
+    n = k32.shape[0]
+    b = np.random.default_rng(1).standard_normal(n).astype(np.float32)
+    gs = T.GaussSeidel.on(a, rows=n)
+    x = gs.from_zero(b)
+    x_ref = np.zeros(n, np.float32)
+    gauss_seidel(k32, x_ref, b, iterations=1, sweep="forward")
+    assert np.abs(x - x_ref).max() <= 1e-5 * np.abs(x_ref).max()
+    x_sweep = np.zeros(n, np.float32)
+    gs.sweep(x_sweep, b, backward=False)
+    assert np.abs(x_sweep - x).max() <= 1e-6 * np.abs(x).max()
+    gs.sweep(x, b, backward=True)
+    gauss_seidel(k32, x_ref, b, iterations=1, sweep="backward")
+    assert np.abs(x - x_ref).max() <= 1e-5 * np.abs(x_ref).max()
+    hybrid = T.GaussSeidel.on(a, rows=512)
+    assert len(hybrid.chunks) > 3
+    assert np.array_equal(hybrid.from_zero(b), hybrid.from_zero(b))
+
+
+def test_hierarchy_equals_pyamg(weak):
+    """The fine level's P and the coarse operator equal pyamg's (same settings) to float32 round-off."""
+    k = weak.matrix
+    _, ref = S.amg_preconditioner(k, True, np.float32)
+    fine, coarse = amg.hierarchy(k, np.float32)
+    p = sp.csr_matrix((fine.p.data, fine.p.indices, fine.p.indptr), shape=fine.p.shape)
+    p_ref = ref.levels[0].P
+    assert p.shape == p_ref.shape and abs(p - p_ref).max() <= 1e-6 * abs(p_ref).max()
+    a_c = ref.levels[1].A
+    assert abs(coarse.levels[0].A - a_c).max() <= 1e-5 * abs(a_c).max()
+    assert len(coarse.levels) == len(ref.levels) - 1
+
+
+def test_cycle_is_symmetric_positive(weak):
+    m, _ = S.fine_amg_preconditioner(weak.matrix)
+    rng = np.random.default_rng(2)
+    u, w = rng.standard_normal((2, weak.matrix.shape[0]))
+    assert abs(u @ m(w) - w @ m(u)) <= 1e-5 * abs(u @ m(w)) and u @ m(u) > 0
+
+
+def test_taichi_cg_same_solution_as_pyamg_and_bitwise_repeatable(weak):
+    k, b = weak.matrix, weak.rhs
+    x_ref, info_ref = S.solve(k, b, "cg", tol=1e-10, symmetric=True, backend="pyamg")
+    x, info = S.solve(k, b, "cg", tol=1e-10, symmetric=True)
+    x_again, _ = S.solve(k, b, "cg", tol=1e-10, symmetric=True, backend="taichi")
+    assert info["backend"] == "taichi" and info_ref["backend"] == "pyamg"
+    assert info["converged"] and info_ref["converged"] and abs(info["iterations"] - info_ref["iterations"]) <= 3
+    assert np.linalg.norm(x - x_ref) <= 1e-7 * np.linalg.norm(x_ref)
+    assert np.array_equal(x, x_again)
+    with pytest.raises(ValueError, match="symmetric"):
+        S.solve(k, b, "gmres", symmetric=False, backend="taichi")
+
+
+_ONE_THREAD = """
+import json, sys
+import numpy as np
+import taichi as ti
+from taichi_sph import runtime
+runtime.init("cpu", "f64")
+ti.reset()
+ti.init(arch=ti.cpu, default_fp=ti.f64, default_ip=ti.i32, cpu_max_num_threads=1, log_level="error")
+sys.path.insert(0, sys.argv[1])
+from test_diffusion_sparse import _weak
+from taichi_sph.diffusion import solvers as S
+system = _weak(1600, "jittered", 0)
+x, info = S.solve(system.matrix, system.rhs, "cg", tol=1e-10, symmetric=True, backend="taichi")
+print(json.dumps([x.tobytes().hex(), info["iterations"]]))
+"""
+
+
+def test_solve_independent_of_the_thread_count(tmp_path):
+    """The same bits with one thread (a fresh process) as with the session's threads: no order varies."""
+    from pathlib import Path
+
+    system = _weak(1600, "jittered", 0)
+    x, info = S.solve(system.matrix, system.rhs, "cg", tol=1e-10, symmetric=True, backend="taichi")
+    out = subprocess.run([sys.executable, "-c", _ONE_THREAD, str(Path(__file__).parent)], capture_output=True,
+                         text=True, timeout=300, check=True)
+    bits, iterations = json.loads(out.stdout.strip().splitlines()[-1])
+    assert iterations == info["iterations"] and bits == x.tobytes().hex()
