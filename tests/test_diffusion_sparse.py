@@ -100,7 +100,8 @@ def test_taichi_cg_same_solution_as_pyamg_and_bitwise_repeatable(weak):
     x, info = S.solve(k, b, "cg", tol=1e-10, symmetric=True)
     x_again, _ = S.solve(k, b, "cg", tol=1e-10, symmetric=True, backend="taichi")
     assert info["backend"] == "taichi" and info_ref["backend"] == "pyamg"
-    assert info["converged"] and info_ref["converged"] and abs(info["iterations"] - info_ref["iterations"]) <= 3
+    assert info["converged"] and info_ref["converged"]
+    assert info["iterations"] <= 1.6 * info_ref["iterations"]         # one sweep before and after: more, cheaper
     assert np.linalg.norm(x - x_ref) <= 1e-7 * np.linalg.norm(x_ref)
     assert np.array_equal(x, x_again)
     with pytest.raises(ValueError, match="symmetric"):
@@ -134,3 +135,16 @@ def test_solve_independent_of_the_thread_count(tmp_path):
                          text=True, timeout=300, check=True)
     bits, iterations = json.loads(out.stdout.strip().splitlines()[-1])
     assert iterations == info["iterations"] and bits == x.tobytes().hex()
+
+
+@pytest.mark.parametrize("l1", [False, True])
+def test_residual_after_a_sweep_equals_the_full_residual(weak, l1):
+    k32 = sp.csr_matrix(weak.matrix, dtype=np.float32)
+    a = T.Csr.of(k32)
+    b = np.random.default_rng(4).standard_normal(k32.shape[0]).astype(np.float32)
+    gs = T.GaussSeidel.on(a, rows=700, l1=l1)
+    x = gs.from_zero(b)
+    scale = np.abs(b).max()
+    assert np.abs(gs.residual_after(x, from_zero=True) - a.residual(x, b)).max() <= 1e-5 * scale
+    gs.sweep(x, b, backward=True)
+    assert np.abs(gs.residual_after(x, from_zero=False) - a.residual(x, b)).max() <= 1e-5 * scale

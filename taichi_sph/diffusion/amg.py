@@ -17,6 +17,7 @@ import scipy.sparse as sp
 from taichi_sph.diffusion.sparse import Csr, GaussSeidel
 
 OMEGA = 4.0 / 3.0       # pyamg's default Jacobi prolongator damping
+SWEEPS = ("symmetric", "single")
 
 
 @dataclass
@@ -65,21 +66,32 @@ def hierarchy(a: sp.csr_matrix, dtype=np.float32, candidates: np.ndarray | None 
 
 
 class FineCycle:
-    """One V-cycle r -> M^-1 r: hybrid symmetric Gauss-Seidel, the fine residual, R, ``coarse`` (a callable
-    b_c -> x_c, e.g. solvers.VCycle of the coarse hierarchy), P, hybrid symmetric Gauss-Seidel."""
+    """One V-cycle r -> M^-1 r: pre-smoothing, R of the fine residual, ``coarse`` (a callable b_c -> x_c, e.g.
+    solvers.VCycle of the coarse hierarchy), P, post-smoothing.
 
-    def __init__(self, fine: FineLevel, coarse):
-        self.fine, self.coarse = fine, coarse
+    ``sweeps``: ``symmetric`` (forward and backward hybrid Gauss-Seidel before and after, as pyamg's default) or
+    ``single`` (forward before, backward after: still a symmetric cycle, half the sweeps, more CG iterations).
+    The residual after pre-smoothing comes from the last sweep's own equation (:meth:`.GaussSeidel.residual_after`).
+    """
+
+    def __init__(self, fine: FineLevel, coarse, sweeps: str = "symmetric"):
+        if sweeps not in SWEEPS:
+            raise ValueError(f"sweeps: expected one of {', '.join(SWEEPS)}, got {sweeps!r}")
+        self.fine, self.coarse, self.sweeps = fine, coarse, sweeps
         self.dtype = fine.a.dtype
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         fine, gs = self.fine, self.fine.smoother
         b = np.ascontiguousarray(r, dtype=self.dtype)
         x = gs.from_zero(b)
-        gs.sweep(x, b, backward=True)
-        coarse_b = fine.r.matvec(fine.a.residual(x, b))
-        coarse_x = np.ascontiguousarray(self.coarse(coarse_b), dtype=self.dtype)
+        if self.sweeps == "symmetric":
+            gs.sweep(x, b, backward=True)
+            res = gs.residual_after(x, from_zero=False)
+        else:
+            res = gs.residual_after(x, from_zero=True)
+        coarse_x = np.ascontiguousarray(self.coarse(fine.r.matvec(res)), dtype=self.dtype)
         fine.p.add_matvec(coarse_x, x)
-        gs.sweep(x, b, backward=False)
+        if self.sweeps == "symmetric":
+            gs.sweep(x, b, backward=False)
         gs.sweep(x, b, backward=True)
         return x.astype(np.float64, copy=False)

@@ -135,16 +135,19 @@ def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32, candid
     return VCycle(ml, dtype), ml
 
 
-def fine_amg_preconditioner(a: sp.spmatrix, dtype=np.float32, candidates: np.ndarray | None = None):
+def fine_amg_preconditioner(a: sp.spmatrix, dtype=np.float32, candidates: np.ndarray | None = None,
+                            sweeps: str = "single"):
     """Smoothed-aggregation AMG with the fine level in Taichi (:mod:`.amg`) for a symmetric ``a``: (cycle, pyamg
-    hierarchy of the coarse operator). Needs Taichi initialised on the CPU; sorts ``a``'s indices in place."""
+    hierarchy of the coarse operator). ``sweeps``: of :class:`.amg.FineCycle` (``single``: one forward hybrid
+    Gauss-Seidel sweep before the coarse correction, one backward after; more iterations than ``symmetric``,
+    less work in all on the weak Laplacian). Needs Taichi initialised on the CPU; sorts ``a``'s indices in place."""
     from taichi_sph.diffusion import amg
 
     a = a if sp.isspmatrix_csr(a) or isinstance(a, sp.csr_array) else sp.csr_matrix(a)
     if not a.has_sorted_indices:
         a.sort_indices()
     fine, ml = amg.hierarchy(a, dtype, candidates)
-    return amg.FineCycle(fine, VCycle(ml, dtype)), ml
+    return amg.FineCycle(fine, VCycle(ml, dtype), sweeps), ml
 
 
 def pcg(a, b: np.ndarray, x0: np.ndarray | None = None, tol: float = 1e-10, maxiter: int = MAX_ITERATIONS, M=None,

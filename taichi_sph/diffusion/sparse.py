@@ -89,6 +89,36 @@ def _gauss_seidel(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data:
 
 
 @ti.kernel
+def _sweep_residual(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.types.ndarray(),
+                    seg: ti.types.ndarray(), div: ti.types.ndarray(), x: ti.types.ndarray(),
+                    x_old: ti.types.ndarray(), res: ti.types.ndarray(), from_zero: ti.template(),
+                    out: ti.template()):
+    """res = b - A x right after a sweep, from the entries the sweep read old values at (about half the row).
+
+    After the forward sweep from zero (x_old unused): res_r = (div_r - a_rr) x_r - sum over the columns before
+    r's chunk and after r of a_rj x_j. After a backward sweep from x_old: res_r = (div_r - a_rr) dx_r - sum over
+    the columns before r and past r's chunk of a_rj dx_j, dx = x - x_old (the sweep's own equation, subtracted).
+    """
+    for r in range(res.shape[0]):
+        first, d, last = seg[r, 0], seg[r, 1], seg[r, 2]
+        extra = ti.cast(div[r], ti.f64) - ti.cast(data[d], ti.f64)
+        acc = ti.cast(0.0, ti.f64)
+        if ti.static(from_zero):
+            acc = extra * ti.cast(x[r], ti.f64)
+            acc -= _dot_row(indptr[r], first, indices, data, x)
+            acc -= _dot_row(d + 1, indptr[r + 1], indices, data, x)
+        else:
+            acc = extra * (ti.cast(x[r], ti.f64) - ti.cast(x_old[r], ti.f64))
+            for p in range(indptr[r], d):
+                j = indices[p]
+                acc -= ti.cast(data[p], ti.f64) * (ti.cast(x[j], ti.f64) - ti.cast(x_old[j], ti.f64))
+            for p in range(last, indptr[r + 1]):
+                j = indices[p]
+                acc -= ti.cast(data[p], ti.f64) * (ti.cast(x[j], ti.f64) - ti.cast(x_old[j], ti.f64))
+        res[r] = ti.cast(acc, out)
+
+
+@ti.kernel
 def _segments(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.types.ndarray(),
               chunks: ti.types.ndarray(), seg: ti.types.ndarray(), div: ti.types.ndarray(), l1: ti.i32,
               out: ti.template()) -> ti.i32:
@@ -229,3 +259,9 @@ class GaussSeidel:
         _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, False, True,
                       _TI[x.dtype])
         return x
+
+    def residual_after(self, x: np.ndarray, from_zero: bool) -> np.ndarray:
+        """b - A x right after :meth:`from_zero` (``from_zero``) or a backward :meth:`sweep` gave x (half a pass)."""
+        a, res = self.a, np.empty_like(x)
+        _sweep_residual(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, res, from_zero, _TI[x.dtype])
+        return res
