@@ -257,6 +257,31 @@ def test_cell_walk_matches_neighbour_table(dim, cells_per_radius):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+def test_x_split_cells_change_only_the_order(dim):
+    """Cells split along x (grid.X_SPLIT, the cloud's default) walk the same pairs as cubic cells (x_split = 1, as
+    the skin list keeps): grad*1 and B agree to round-off, the neighbour table holds the same sets."""
+    from taichi_sph.core.grid import X_SPLIT, CellGrid
+
+    arrays = make_cloud("halton", dim, 400 if dim == 2 else 600, [[0.0] * dim, [1.0] * dim], layers=2, seed=5)
+    results = {}
+    for split in (1, 2, X_SPLIT):
+        cloud = Cloud(arrays)
+        cloud.grid = CellGrid(arrays.x, arrays.domain, cloud.radius, cloud.ti_real, x_split=split)
+        assert cloud.grid.dims[0] >= split * (cloud.grid.dims[1] - 2) and cloud.grid.x_reach == split
+        cloud.rebuild()
+        ops = Operators(cloud)
+        count, nbr = cloud.neighbour_lists()
+        sets = [frozenset(nbr[i, :count[i]]) for i in range(cloud.n)]
+        results[split] = ({g: ops.stokes_default(g) for g in GRADIENTS}, ops.b_matrices().to_numpy(), sets)
+    (d1, b1, s1) = results[1]
+    for split, (d, b, sets) in results.items():
+        assert sets == s1, split
+        for g in GRADIENTS:
+            assert np.abs(d[g] - d1[g]).max() < 1e-13 * np.abs(d1[g]).max(), (split, g)
+        assert np.abs(b - b1).max() < 1e-13 * np.abs(b1).max(), split
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 def test_row_padding_is_masked(dim):
     """The walks run each row to a multiple of ROW_BLOCK candidates; the extra ones are masked, not merely far:
     on a grid of 4 cells of R per axis, a row that ends at the grid's edge runs on into the next row's nodes,
