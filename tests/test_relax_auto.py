@@ -134,3 +134,53 @@ def test_the_relax_methods_study_end_to_end_and_resumable(tmp_path):
     assert e["error_ratio_gmean"] == pytest.approx(math.sqrt(ratios[0] * ratios[1]), rel=1e-12)
     assert (out / "relax_methods.csv").is_file() and (out / "plots" / "active_diffusion_error_dx_weak_r1.png").is_file()
     assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]) == 0
+
+
+def test_active_in_3d_reaches_the_threshold_by_the_reference_and_keeps_fixed_nodes():
+    from taichi_sph import reference
+
+    arrays = make_cloud("halton", 3, 1500, [[0.0] * 3, [1.0] * 3], layers=2)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    x0 = cloud.x.to_numpy()
+    for gradient in ("class", "r1"):
+        res = relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient=gradient, threshold=0.5, method="active"),
+                          track_functional=False)
+        x = cloud.x.to_numpy()
+        s = np.linalg.norm(reference.stokes_default(x, arrays.volume, gradient, "wendland_c2", cloud.h), axis=1)
+        assert res.converged and s[~arrays.fixed].max() <= 0.5
+        assert res.final["max"] == pytest.approx(s[~arrays.fixed].max(), rel=1e-10)
+        assert np.array_equal(x[arrays.fixed], x0[arrays.fixed])
+        assert np.all((x[~arrays.fixed] >= 0.0) & (x[~arrays.fixed] <= 1.0))   # moving nodes in the box
+
+
+def test_active_keeps_nodes_in_a_disc_by_its_projection():
+    """A non-box domain: every moving node stays inside the disc (the SDF projection, not the box clamp)."""
+    from taichi_sph.app.scene import parse_scene
+    from taichi_sph.core.build import build_cloud
+    from taichi_sph.core.domains import Ball
+
+    scene = parse_scene({"cloud": {"layout": "random", "n": 300, "boundary_layers": 2,
+                                   "domain": {"disc": {"centre": [0.5, 0.5], "radius": 0.5}}}})
+    arrays = build_cloud(scene.cloud, scene.dim, scene.kernel, scene.gradients_used(), scene.runtime.seed)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    ops = Operators(cloud)
+    before = ops.stokes_stats("class")
+    x0 = cloud.x.to_numpy()
+    res = relax_cloud(cloud, ops, RelaxConfig(threshold=0.5, max_iterations=300, method="active"))
+    x = cloud.x.to_numpy()
+    assert Ball([0.5, 0.5], 0.5).phi(x[~arrays.fixed]).max() < 0
+    assert np.array_equal(x[arrays.fixed], x0[arrays.fixed])
+    assert res.final["max"] < 0.5 * before["max"]
+
+
+def test_active_with_a_step_far_too_large_stops_finite():
+    """dt_max = 1e6 h: FIRE's rules (restart, max_move) keep every node finite; the run ends with a message."""
+    arrays = make_cloud("halton", 2, 400, [[0.0, 0.0], [1.0, 1.0]], layers=2)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    res = relax_cloud(cloud, Operators(cloud), RelaxConfig(threshold=1.0, method="active", step=1e6, max_move=0.5,
+                                                           max_iterations=2000, patience=50), track_functional=False)
+    assert np.all(np.isfinite(cloud.x.to_numpy())) and all(np.isfinite(v) for v in res.final.values())
+    assert res.converged or (res.message.startswith("stagnated") and res.iterations < 2000)
