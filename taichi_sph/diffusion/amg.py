@@ -5,8 +5,8 @@ The fine level holds almost all of the hierarchy's work on the weak Laplacian (o
 aggregation on A itself (the strength matrix at theta = 0), the tentative prolongator of the candidates,
 P = (I - omega D_l1^-1 A) T with pyamg's local Jacobi weights (D_l1 = sum_j |a_ij|, omega = 4/3) and
 A_c = P^T A P; then pyamg's :func:`smoothed_aggregation_solver` on A_c with the same settings. The fine
-level's smoother is the hybrid symmetric Gauss-Seidel of :class:`.sparse.GaussSeidel` (pre and post), its
-products row-parallel: the cycle is deterministic and independent of the thread count.
+level's smoother is the Gauss-Seidel of :class:`.sparse.GaussSeidel` (one chunk: serial), its other products
+row-parallel: the cycle is deterministic and independent of the thread count.
 """
 
 from dataclasses import dataclass
@@ -69,7 +69,7 @@ class FineCycle:
     """One V-cycle r -> M^-1 r: pre-smoothing, R of the fine residual, ``coarse`` (a callable b_c -> x_c, e.g.
     solvers.VCycle of the coarse hierarchy), P, post-smoothing.
 
-    ``sweeps``: ``symmetric`` (forward and backward hybrid Gauss-Seidel before and after, as pyamg's default) or
+    ``sweeps``: ``symmetric`` (forward and backward Gauss-Seidel before and after, as pyamg's default) or
     ``single`` (forward before, backward after: still a symmetric cycle, half the sweeps, more CG iterations).
     The residual after pre-smoothing comes from the last sweep's own equation (:meth:`.GaussSeidel.residual_after`).
     """

@@ -138,7 +138,7 @@ def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32, candid
 def fine_amg_preconditioner(a: sp.spmatrix, dtype=np.float32, candidates: np.ndarray | None = None,
                             sweeps: str = "single"):
     """Smoothed-aggregation AMG with the fine level in Taichi (:mod:`.amg`) for a symmetric ``a``: (cycle, pyamg
-    hierarchy of the coarse operator). ``sweeps``: of :class:`.amg.FineCycle` (``single``: one forward hybrid
+    hierarchy of the coarse operator). ``sweeps``: of :class:`.amg.FineCycle` (``single``: one forward
     Gauss-Seidel sweep before the coarse correction, one backward after; more iterations than ``symmetric``,
     less work in all on the weak Laplacian). Needs Taichi initialised on the CPU; sorts ``a``'s indices in place."""
     from taichi_sph.diffusion import amg

@@ -1,10 +1,11 @@
-"""CSR products and Gauss-Seidel sweeps in Taichi, row-parallel and deterministic (the fine level of AMG-CG).
+"""CSR products and Gauss-Seidel sweeps in Taichi, deterministic (the fine level of AMG-CG).
 
 Every row is summed serially in its stored order and written by one thread, so a product is the same bit
-for bit from run to run and whatever the number of threads. The Gauss-Seidel sweeps run over fixed chunks
-of consecutive rows (:func:`chunk_rows`): within a chunk the rows are updated one after the other and read
-the chunk's new values; across chunks they read the values of the previous sweep (``x_old``), so a sweep
-does not depend on which thread ran which chunk (hybrid Gauss-Seidel, Baker, Falgout, Kolev and Yang 2011).
+for bit from run to run and whatever the number of threads; the products run row-parallel. The Gauss-Seidel
+sweeps run over chunks of consecutive rows fixed by the caller (:func:`chunk_rows`; one chunk by default):
+within a chunk the rows are updated one after the other and read the chunk's new values; across chunks they
+read the values of the previous sweep (``x_old``), so a sweep does not depend on which thread ran which
+chunk (hybrid Gauss-Seidel, Baker, Falgout, Kolev and Yang 2011).
 
 The arrays are NumPy (the CPU backend reads them in place); sums are accumulated in float64 whatever the
 storage precision of the matrix and the vectors.
@@ -16,9 +17,6 @@ from typing import Optional
 import numpy as np
 import taichi as ti
 
-CHUNK_ROWS = 16384     # least rows of a Gauss-Seidel chunk (fixed by the matrix, never by the thread count) ...
-CHUNK_BANDS = 8        # ... and least bandwidths: thinner chunks cut more couplings (2048 rows at 1e5
-#                        unknowns, 5 bandwidths: 34 CG iterations against 28; 512 rows: no convergence)
 _TI = {np.dtype(np.float32): ti.f32, np.dtype(np.float64): ti.f64}
 
 
@@ -159,16 +157,7 @@ def _abs_row_sums(indptr: ti.types.ndarray(), data: ti.types.ndarray(), sums: ti
         sums[r] = ti.cast(acc, out)
 
 
-def bandwidth(a: "Csr") -> int:
-    """max |i - j| over the stored entries (columns sorted)."""
-    rows = np.flatnonzero(np.diff(a.indptr))
-    if len(rows) == 0:
-        return 0
-    first, last = a.indices[a.indptr[rows]], a.indices[a.indptr[rows + 1] - 1]
-    return int(max((rows - first).max(), (last - rows).max(), 0))
-
-
-def chunk_rows(n: int, rows: int = CHUNK_ROWS) -> np.ndarray:
+def chunk_rows(n: int, rows: int) -> np.ndarray:
     """Boundaries (m + 1,) of consecutive chunks of ``rows`` rows (the last one shorter)."""
     return np.append(np.arange(0, n, rows), n).astype(np.int32)
 
@@ -232,11 +221,11 @@ class GaussSeidel:
 
     @classmethod
     def on(cls, a: Csr, rows: Optional[int] = None, l1: bool = False) -> "GaussSeidel":
-        """Chunks of ``rows`` rows (default: CHUNK_ROWS or CHUNK_BANDS bandwidths, the larger); ``l1``: the l1
-        divisors (always convergent, but they damp the rows near the chunk borders: more CG iterations on the
-        weak Laplacian). Raises ValueError if a row has no stored diagonal entry (a sweep divides by it)."""
+        """Chunks of ``rows`` rows (None: one chunk, plain Gauss-Seidel on one thread; docs/diffusion.md: on the
+        weak Laplacian every chunk border costs CG iterations); ``l1``: the l1 divisors (convergent whatever the
+        chunks, but they damp the rows near the borders). Raises ValueError if a row has no stored diagonal."""
         n = a.shape[0]
-        rows = max(CHUNK_ROWS, CHUNK_BANDS * bandwidth(a)) if rows is None else rows
+        rows = max(n, 1) if rows is None else rows
         chunks = chunk_rows(n, rows)
         seg = np.empty((n, 3), np.int32)
         div = np.empty(n, a.dtype)
