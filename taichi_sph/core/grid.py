@@ -120,8 +120,8 @@ def row(ro: ti.template(), c, p, n, inside, grid, dim: ti.template(), reach: ti.
     if inside and dt2 >= r2c + SLACK:                      # the row lies beyond R (a clamped node scans all rows)
         hi = lo - 1
     # the bounds depend on the cell only, not on the node: cutting each node's row to its chord (as many x cells
-    # as sqrt(R^2 - dt^2) needs) visits fewer candidates but was measured slower (the loops' trip counts vary
-    # from node to node, so their exits are mispredicted); finer x cells cut the rows at the cell's level
+    # as sqrt(R^2 - dt^2) needs) visits fewer candidates but was measured slower, with or without its square root
+    # (the loops' trip counts then change from node to node); the finer x cells cut the rows at the cell's level
     base = line * n[0]
     return base + lo, base + hi
 
