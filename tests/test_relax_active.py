@@ -104,6 +104,42 @@ def test_bitwise_reproducible_and_resumable():
     assert rc.iterations == ra.iterations and rc.history == ra.history
 
 
+@pytest.mark.parametrize("dim, n", [(2, 1500), (3, 1200)])
+def test_partial_rebuild_gives_the_full_rebuilds_table(dim, n):
+    """After some nodes of a ball moved (some across cells, some near others), the partial rebuild's rows are a full
+    rebuild's entry for entry, hold every node within R + skin (cKDTree), and its build positions are x."""
+    from scipy.spatial import cKDTree
+
+    from taichi_sph.relax.rebuild import PartialRebuild
+
+    arrays = make_cloud("halton", dim, n, [[0.0] * dim, [1.0] * dim], layers=2, seed=1)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    p = RelaxProblem(cloud, "class", SKIN * cloud.dx)
+    part = PartialRebuild(p.nl)
+    rng = np.random.default_rng(0)
+    for rnd in range(3):
+        x = cloud.x.to_numpy()
+        moving = np.flatnonzero(~arrays.fixed)
+        near = moving[np.linalg.norm(x[moving] - rng.uniform(0.2, 0.8, dim), axis=1) < 0.1]   # like an active set
+        pick = rng.choice(near, size=len(near) // 2, replace=False)
+        x[pick] += rng.uniform(-1.0, 1.0, size=(len(pick), dim)) * cloud.dx * (0.3 + rnd)
+        x[pick] = np.clip(x[pick], 0.0, 1.0)
+        cloud.x.from_numpy(x)
+        part.build()
+        assert part.partial == rnd + 1
+        rows, counts = p.nl.nbr.to_numpy(), p.nl.nbr_count.to_numpy()
+        assert np.array_equal(p.nl.x_build.to_numpy().view(np.int64), x.view(np.int64))
+        p.nl.build()
+        full, full_counts = p.nl.nbr.to_numpy(), p.nl.nbr_count.to_numpy()
+        assert np.array_equal(counts, full_counts)
+        k = np.arange(rows.shape[1])[None, :] < counts[:, None]
+        assert np.array_equal(rows[k], full[k])
+        pairs = cKDTree(x).query_pairs(p.nl.radius * (1 - 1e-12), output_type="ndarray")
+        want = np.bincount(pairs.ravel(), minlength=len(x))
+        assert np.all(counts >= want)
+
+
 @pytest.mark.parametrize("key, value", [("active_fraction", 0.0), ("active_fraction", 1.5), ("active_rings", -1),
                                         ("active_rings", 9), ("active_every", 0)])
 def test_bad_values_refused_naming_the_key(key, value):

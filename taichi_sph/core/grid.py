@@ -215,30 +215,38 @@ def _lonely(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.
             ti.atomic_min(stats[2], i)
 
 
-@ti.kernel
-def _search_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.ndarray(),
-                 cell_start: ti.types.ndarray(), grid: GridParams, nbr: ti.types.ndarray(),
-                 nbr_count: ti.types.ndarray(), dim: ti.template(), reach: ti.template()):
-    """Fill nbr[i, :] with every j != i, |x_j - x_i| < R, in cell order (deterministic); counts may exceed the capacity.
+@ti.func
+def search_row(i, x: ti.template(), xs: ti.template(), sorted_ids: ti.template(), cell_start: ti.template(), grid,
+               nbr: ti.template(), nbr_count: ti.template(), dim: ti.template(), reach: ti.template()):
+    """Fill nbr[i, :] with every j != i, |x_j - x_i| < R, in cell order (deterministic); the count may exceed the
+    capacity.
 
     The write is unconditional (to slot min(count, K - 1)) and the count advances only on a hit: no branch
     to mispredict. A count equal to or above K therefore means the table must grow.
     """
     last = nbr.shape[1] - 1
     r2 = ti.cast(grid.r2, float)
+    xi = x[i]
+    p, n = cell_units(grid, xi, dim)
+    c, inside = centre(p, n, grid.x_reach, dim, reach)
+    cnt = 0
+    for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+        first, end = row(ro, c, p, n, inside, grid, dim, reach)
+        for k in range(cell_start[first], cell_start[end + 1]):
+            j = sorted_ids[k]
+            r = sorted_point(xs, k, dim) - xi
+            nbr[i, ti.min(cnt, last)] = j
+            cnt += ti.select((r.norm_sqr() < r2) & (j != i), 1, 0)
+    nbr_count[i] = cnt
+
+
+@ti.kernel
+def _search_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.ndarray(),
+                 cell_start: ti.types.ndarray(), grid: GridParams, nbr: ti.types.ndarray(),
+                 nbr_count: ti.types.ndarray(), dim: ti.template(), reach: ti.template()):
+    """:func:`search_row` on every node."""
     for i in range(x.shape[0]):
-        xi = x[i]
-        p, n = cell_units(grid, xi, dim)
-        c, inside = centre(p, n, grid.x_reach, dim, reach)
-        cnt = 0
-        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
-            first, end = row(ro, c, p, n, inside, grid, dim, reach)
-            for k in range(cell_start[first], cell_start[end + 1]):
-                j = sorted_ids[k]
-                r = sorted_point(xs, k, dim) - xi
-                nbr[i, ti.min(cnt, last)] = j
-                cnt += ti.select((r.norm_sqr() < r2) & (j != i), 1, 0)
-        nbr_count[i] = cnt
+        search_row(i, x, xs, sorted_ids, cell_start, grid, nbr, nbr_count, dim, reach)
 
 
 @ti.kernel
@@ -363,4 +371,4 @@ class SkinList:
 
 
 __all__ = ["CellGrid", "GridParams", "MAX_NEIGHBOUR_BYTES", "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre",
-           "mask", "origin", "row", "row_range", "sorted_point"]
+           "mask", "origin", "row", "row_range", "search_row", "sorted_point"]

@@ -395,7 +395,7 @@ class Active(Fire):
         if c.sdf is not None:
             d2 = p.keep_inside()[0]
         self.dt_prev = dt
-        p.ensure_list(d2)
+        p.ensure_list(d2, partial=True)
         if p.nl.builds != self.builds_seen:   # new neighbours of A: E grows with them
             self._surround()
         if it + 1 - self.last_check >= self.every:

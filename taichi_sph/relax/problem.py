@@ -18,6 +18,7 @@ from taichi_sph.core.sdf import pull_inside
 from taichi_sph.errors import RunError
 from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, gradient_id, table_b_matrices, \
     table_dual_gradient, table_functional
+from taichi_sph.relax.rebuild import PartialRebuild
 from taichi_sph.relax.skin import SkinList
 
 WALL_MARGIN = 0.01       # non-box domains: moving nodes are kept at phi <= -WALL_MARGIN dx
@@ -123,6 +124,7 @@ class RelaxProblem:
         _reset_flags(self.bad, n)
         self.nl = SkinList(cloud, skin)
         self.nl.build()
+        self.rebuild = None       # the partial rebuild's scratch arrays, once a method asks for one
         self.evaluations = 0
         self.equivalent = 0.0     # work in full evaluations: a subset evaluation counts its share of the nodes
         self.functionals = 0
@@ -156,10 +158,16 @@ class RelaxProblem:
         d2, lin = self.scalars.to_numpy()[:2].astype(np.float64)
         return float(d2), float(lin)
 
-    def ensure_list(self, d2: float) -> None:
-        """Rebuild the neighbour list if some node moved more than skin/2 since its build."""
+    def ensure_list(self, d2: float, partial: bool = False) -> None:
+        """Rebuild the neighbour list if some node moved more than skin/2 since its build (``partial``: only the
+        rows that can have changed, :mod:`~taichi_sph.relax.rebuild`; the same table)."""
         if d2 > (0.5 * self.nl.skin) ** 2:
-            self.nl.build()
+            if not partial:
+                self.nl.build()
+                return
+            if self.rebuild is None:
+                self.rebuild = PartialRebuild(self.nl)
+            self.rebuild.build()
 
     def evaluate(self, out=None) -> np.ndarray:
         """grad*_i 1 into ``out`` (default self.g) and the reductions (host vector of 8, see _reduce)."""
