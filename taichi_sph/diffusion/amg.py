@@ -74,7 +74,7 @@ class FineCycle:
     The residual after pre-smoothing comes from the last sweep's own equation (:meth:`.GaussSeidel.residual_after`).
     """
 
-    def __init__(self, fine: FineLevel, coarse, sweeps: str = "symmetric"):
+    def __init__(self, fine: FineLevel, coarse, sweeps: str = "single"):
         if sweeps not in SWEEPS:
             raise ValueError(f"sweeps: expected one of {', '.join(SWEEPS)}, got {sweeps!r}")
         self.fine, self.coarse, self.sweeps = fine, coarse, sweeps
