@@ -76,6 +76,7 @@ def _a_ki(i, k, nbr: ti.template(), nbr_count: ti.template(), a_off: ti.template
         for m in range(nbr_count[k]):
             if nbr[k, m] == i:
                 slot = a_off[k] + m
+                break
     return slot
 
 
