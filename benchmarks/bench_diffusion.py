@@ -3,6 +3,10 @@
     python benchmarks/bench_diffusion.py                       # N = 1e4, 1e5, 1e6 (2D, jittered lattice clouds)
     python benchmarks/bench_diffusion.py --sizes 1e4,1e5 --markdown out.md
     python benchmarks/bench_diffusion.py --sizes 4e4 --layout cartesian --preconditioners amg,amg_parity
+    python benchmarks/bench_diffusion.py --sizes 1e6 --preconditioners amg:pyamg,amg --direct-limit 0 --skip-baseline
+
+A preconditioner ``name:backend`` picks the solvers' backend (``amg:pyamg``: pyamg's hierarchy and smoother with
+SciPy products; plain ``amg``: ``auto``, the Taichi fine level on the CPU).
 
 Each row gives the phases: cloud (binning, B), assembly [A table, pattern of K_II, values and lift],
 AMG set-up and CG iterations (with their count).
@@ -14,7 +18,7 @@ relative L2 error (equal to a few digits: the same K up to round-off).
 
 ours      Cloud + Taichi cell list, B (eq. 9), A table and K_II with the Dirichlet lift assembled in Taichi
           (taichi_sph.diffusion.laplacians.weak_system), then taichi_sph.diffusion.solvers: AMG-CG (smoothed aggregation, local
-          prolongator weights) or SuperLU (SPD mode) up to --direct-limit unknowns.
+          prolongator weights; the fine level in Taichi) or SuperLU (SPD mode) up to --direct-limit unknowns.
 baseline  cKDTree pairs and B (eq. 9) from taichi_sph.reference -> NumPy A (COO -> CSR) -> K = sum_a A_a^T V^-1 A_a
           (SciPy) -> K[I][:, I], lift K[I][:, B] g -> pyamg smoothed_aggregation_solver (defaults) -> pyamg CG.
 
