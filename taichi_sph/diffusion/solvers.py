@@ -1,4 +1,4 @@
-"""Linear solvers for the diffusion systems: plain functions (matrix, rhs) -> (x, info); no Taichi.
+"""Linear solvers for the diffusion systems: plain functions (matrix, rhs) -> (x, info).
 
 ``direct``    SuperLU (scipy.sparse.linalg.splu; SPD: minimum degree on A + A^T without pivoting);
 ``cg``        preconditioned conjugate gradients (:func:`pcg`, in pyamg's ``krylov.cg`` convention) for the symmetric
@@ -15,13 +15,17 @@ default power-iteration estimate of the spectral radius cost 3/4 of the set-up o
 3-7 fewer iterations in 30-38), the hierarchy stored in float32 (half the memory traffic of a cycle; CG, its
 residuals and its stopping test stay in float64; ``amg64`` keeps the hierarchy in float64), and the cycle
 run by :class:`VCycle` without the two extra fine residuals of pyamg's ``aspreconditioner``.
+With ``backend: taichi`` (the default for CG when Taichi runs on the CPU) CG's products and the fine level
+of the hierarchy run in Taichi (:mod:`.amg`, :mod:`.sparse`): one forward Gauss-Seidel sweep before the
+coarse correction and one backward after, pyamg's hierarchy below the fine level; deterministic and
+independent of the thread count.
 ``amg_parity`` builds the same hierarchy on the near-null space of the weak Laplacian on a lattice: the
 constant and the 2^d - 1 parity modes of :func:`parity_modes` (they have a vanishing collocated gradient,
 so K barely sees them and smoothing cannot reduce them); it needs the unknowns' ``coordinates``.
 
 A solver that does not converge never raises: ``info`` says ``converged: False`` with the residual it
 reached. ``info`` = {method, preconditioner, iterations, residual (relative, ||b - A x|| / ||b||,
-recomputed in float64), converged, time, setup_time, solve_time, note}.
+recomputed in float64), converged, time, setup_time, solve_time, note} (Krylov: and backend).
 """
 
 from __future__ import annotations
@@ -99,6 +103,14 @@ class VCycle:
         return x.astype(np.float64, copy=False)
 
 
+def sorted_csr(a: sp.spmatrix) -> sp.spmatrix:
+    """``a`` as CSR with sorted column indices (sorted in place when ``a`` already is a CSR matrix)."""
+    a = a if sp.isspmatrix_csr(a) or isinstance(a, sp.csr_array) else sp.csr_matrix(a)
+    if not a.has_sorted_indices:
+        a.sort_indices()
+    return a
+
+
 def parity_modes(x: np.ndarray, spacing: float) -> np.ndarray:
     """(n, 2^d): the constant and the products of (-1)^(m_a), m = round((x - min x) / spacing) the lattice indices.
 
@@ -121,10 +133,8 @@ def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32, candid
     """
     import pyamg
 
-    a = a if sp.isspmatrix_csr(a) or isinstance(a, sp.csr_array) else sp.csr_matrix(a)
-    if not a.has_sorted_indices:
-        # the float32 copy shares the index arrays with ``a``: pyamg's in-place sort would scramble ``a``
-        a.sort_indices()
+    # the float32 copy shares the index arrays with ``a``: pyamg's in-place sort would scramble an unsorted ``a``
+    a = sorted_csr(a)
     # at pyamg's default theta = 0 every stored entry is a strong connection, so A itself is the strength
     # matrix (the same aggregates and hierarchy, tested equal) without the two scaled copies of A
     # symmetric_strength_of_connection makes; an explicit zero would not be, so then the default runs
@@ -143,9 +153,7 @@ def fine_amg_preconditioner(a: sp.spmatrix, dtype=np.float32, candidates: np.nda
     less work in all on the weak Laplacian). Needs Taichi initialised on the CPU; sorts ``a``'s indices in place."""
     from taichi_sph.diffusion import amg
 
-    a = a if sp.isspmatrix_csr(a) or isinstance(a, sp.csr_array) else sp.csr_matrix(a)
-    if not a.has_sorted_indices:
-        a.sort_indices()
+    a = sorted_csr(a)
     fine, ml = amg.hierarchy(a, dtype, candidates)
     return amg.FineCycle(fine, VCycle(ml, dtype), sweeps), ml
 
@@ -239,9 +247,7 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
     if backend == "taichi":
         from taichi_sph.diffusion.sparse import Csr
 
-        a = a if sp.isspmatrix_csr(a) or isinstance(a, sp.csr_array) else sp.csr_matrix(a)
-        if not a.has_sorted_indices:
-            a.sort_indices()
+        a = sorted_csr(a)
         product = Csr.of(a, np.float64)
     else:
         product = a
