@@ -52,7 +52,7 @@ def hierarchy(a: sp.csr_matrix, dtype=np.float32, candidates: np.ndarray | None 
     """
     import pyamg
 
-    a_f = sp.csr_matrix((a.data.astype(dtype), a.indices, a.indptr), shape=a.shape)   # shares the index arrays
+    a_f = sp.csr_matrix((a.data.astype(dtype, copy=False), a.indices, a.indptr), shape=a.shape)   # shares the index arrays
     a_csr = Csr.of(a_f)
     cand = np.ones((a.shape[0], 1), dtype) if candidates is None else np.ascontiguousarray(candidates, dtype)
     p, coarse_b = _prolongator(a_f, a_csr, cand)
