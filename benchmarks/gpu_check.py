@@ -22,6 +22,7 @@ from harness import machine, machine_line, markdown_table, measure
 STOKES = [(2, 1_000_000), (2, 10_000_000), (3, 1_000_000)]
 RELAX, DIFFUSION, ADVECT = 1_000_000, 1_000_000, 1_000_000
 RELAX_ITERATIONS = 20
+RELAX_AUTO, RELAX_AUTO_LIMIT = 1_000_000, 90.0   # relax.method auto (active here) to max-norm 0.3, capped in seconds
 
 
 def _n(n: int, scale: float) -> int:
@@ -53,27 +54,35 @@ def stokes_rows(scale: float, repeat: int) -> list[list]:
     return rows
 
 
-def relax_row(scale: float) -> list:
+def relax_rows(scale: float) -> list:
+    """FIRE's cost per iteration (a fixed count), and relax.method auto to max-norm 0.3 (class; capped in time)."""
     from taichi_sph.config import RelaxConfig
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.layouts import make_cloud
     from taichi_sph.operators import Operators
     from taichi_sph.relax import relax_cloud
 
-    def run(n: int, iterations: int) -> tuple[float, int]:
+    def run(n: int, time_limit=None, **settings):
         cloud = Cloud(make_cloud("halton", 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=0))
         cloud.rebuild()
         ops = Operators(cloud)
-        config = RelaxConfig(gradient="class", threshold=0.0, max_iterations=iterations, history_every=iterations)
+        config = RelaxConfig(gradient="class", **settings)
         t0 = time.perf_counter()
-        res = relax_cloud(cloud, ops, config, track_functional=False)
-        return time.perf_counter() - t0, res.gradient_evaluations
+        res = relax_cloud(cloud, ops, config, track_functional=False, time_limit=time_limit)
+        return time.perf_counter() - t0, res
 
-    run(400, 2)                                           # warm-up: compiles the relaxation kernels
+    for method in ("fire", "active"):                     # warm-up: compiles the relaxation kernels
+        run(400, method=method, threshold=0.3, max_iterations=5)
     n = _n(RELAX, scale)
-    t, evals = run(n, RELAX_ITERATIONS)
-    return [f"relax descent, class, {RELAX_ITERATIONS} iterations (2D Halton)", f"{n:,}", f"{1e3 * t:.1f}",
-            f"{evals} evaluations"]
+    t, res = run(n, method="fire", threshold=0.0, max_iterations=RELAX_ITERATIONS, history_every=RELAX_ITERATIONS)
+    rows = [[f"relax fire, class, {RELAX_ITERATIONS} iterations (2D Halton)", f"{n:,}", f"{1e3 * t:.1f}",
+             f"{res.gradient_evaluations} evaluations"]]
+    n = _n(RELAX_AUTO, scale)
+    t, res = run(n, RELAX_AUTO_LIMIT, threshold=0.3, history_every=100)
+    rows.append([f"relax auto ({res.method}), class, to max-norm 0.3 (2D Halton)", f"{n:,}", f"{1e3 * t:.1f}",
+                 f"{res.iterations} it., {res.equivalent_evaluations:.0f} equiv. evals, "
+                 + ("converged" if res.converged else f"stopped at max {res.final['max']:.3g}")])
+    return rows
 
 
 def diffusion_row(scale: float, repeat: int) -> list:
@@ -150,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     if "stokes" in only:
         done(stokes_rows(args.scale, args.repeat))
     if "relax" in only:
-        done([relax_row(args.scale)])
+        done(relax_rows(args.scale))
     if "diffusion" in only:
         done([diffusion_row(args.scale, min(args.repeat, 3))])
     if "advect" in only:
