@@ -79,10 +79,11 @@ def test_only_the_active_set_moves_and_kept_values_are_exact():
     assert frozen_steps > 5          # the invariant was exercised on steps with frozen moving nodes
 
 
-def test_bitwise_reproducible_and_resumable():
+@pytest.mark.parametrize("gradient, threshold", [("class", 0.3), ("r1", 0.5)])
+def test_bitwise_reproducible_and_resumable(gradient, threshold):
     """Two runs give the same positions and history bit for bit; a run resumed from its state at iteration 25 ends
     where the uninterrupted run ends."""
-    config = RelaxConfig(gradient="class", threshold=0.3, method="active", active_every=20)
+    config = RelaxConfig(gradient=gradient, threshold=threshold, method="active", active_every=20)
     saved = {}
 
     def checkpoint(it, _, state, force=False):
@@ -102,6 +103,29 @@ def test_bitwise_reproducible_and_resumable():
     rc = relax_cloud(cloud, ops, config, resume=saved["state"])
     assert np.array_equal(cloud.x.to_numpy().view(np.int64), xa.view(np.int64))
     assert rc.iterations == ra.iterations and rc.history == ra.history
+
+
+@pytest.mark.parametrize("gradient, threshold", [("class", 0.3), ("r1", 1.0)])
+def test_selections_from_the_previous_set_are_those_from_all_nodes(monkeypatch, gradient, threshold):
+    """New sets walked from the previous E alone (active.SUBSET = 1) move the nodes bit for bit as the O(N)
+    selections (SUBSET = 0): the same sets in the same order; the mean and RMS (frozen sums updated, not
+    recounted) agree to round-off, the max exactly."""
+    from taichi_sph.relax import active
+
+    runs = []
+    for subset in (0.0, 1.0):
+        monkeypatch.setattr(active, "SUBSET", subset)
+        arrays, cloud, ops = _setup(n=1200, seed=2)
+        res = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=threshold, method="active",
+                                                  max_iterations=2000), track_functional=False)
+        runs.append((cloud.x.to_numpy(), res))
+    (xa, ra), (xb, rb) = runs
+    assert ra.converged and rb.converged and ra.iterations == rb.iterations
+    assert np.array_equal(xa.view(np.int64), xb.view(np.int64))
+    assert ra.details["active_sizes"] == rb.details["active_sizes"]
+    ha, hb = np.asarray(ra.history, dtype=float), np.asarray(rb.history, dtype=float)
+    assert np.array_equal(ha[:, 3], hb[:, 3])
+    assert np.allclose(ha, hb, rtol=1e-12, atol=0, equal_nan=True)
 
 
 @pytest.mark.parametrize("dim, n", [(2, 1500), (3, 1200)])

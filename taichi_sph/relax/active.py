@@ -29,7 +29,9 @@ from taichi_sph.relax.step import Step
 
 BLOCK = 1024            # nodes per serial partial sum (fixed: the sums do not depend on the thread count)
 RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation: O(N) scans)
-FROZEN, RING, ACTIVE, NEW = 0, 1, 2, 3   # mark of a node: outside E, in E but frozen, in A, just reached
+FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in E but frozen, in A, just reached,
+#                                                  in the previous E (within _resurround only)
+SUBSET = 0.125          # |E| / N below which a new selection walks the previous E only (O(|E|), not O(N))
 # active_fraction: null. The weak R1 error follows the mean R1 defect, which a set above the threshold itself leaves
 # 2x FIRE's at max 1; class's does not (docs/relax.md, "Quality of the clouds")
 FRACTION = {"class": 1.0, "r0": 1.0, "r1": 0.25}
@@ -116,6 +118,99 @@ def _grow(e_g: ti.types.ndarray(), n_g: int, act: ti.types.ndarray(), n_act: int
                     s1 += g[j].norm()
                     s2 += g[j].norm_sqr()
         out[0], out[1], out[2], out[3] = float(na), float(ng), s1, s2
+
+
+@ti.func
+def _join(j, mark: ti.template(), fixed: ti.template(), g: ti.template(), to, r1, ids: ti.template(), n, s1, s2):
+    """Node j, still unmarked (FROZEN or OLD), becomes ``to`` and is appended to ids; a moving node that was
+    outside the previous E adds to the sums of the nodes leaving the frozen set."""
+    if (mark[j] == FROZEN or mark[j] == OLD) and (fixed[j] == 0 or r1):
+        if mark[j] == FROZEN and fixed[j] == 0:
+            s1 += g[j].norm()
+            s2 += g[j].norm_sqr()
+        mark[j] = to
+        ids[n] = j
+        n += 1
+    return n, s1, s2
+
+
+@ti.kernel
+def _resurround(old: ti.types.ndarray(), n_old: int, act: ti.types.ndarray(), n_act: int, e_b: ti.types.ndarray(),
+                e_g: ti.types.ndarray(), g: ti.types.ndarray(), v: ti.types.ndarray(), fixed: ti.types.ndarray(),
+                mark: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), level: float,
+                rings: int, reseed: int, r1: int, out: ti.types.ndarray(), dim: ti.template()):
+    """The sets of :meth:`Active._select` (``reseed``) or :meth:`Active._surround` from the previous E alone, which
+    holds every moving node above the level (outside E no value changed since it was at most the level), in one
+    serial pass over the old and new sets (O(|E|), deterministic; the lists unsorted); v = 0 off the new A.
+    out = [|A|, |B set|, |E|, sum |g|, sum |g|^2 of the nodes entering E, the same of those leaving, their max]."""
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        for k in range(n_old):
+            i = old[k]
+            if reseed or mark[i] != ACTIVE:
+                mark[i] = OLD
+        na, s1, s2 = n_act, 0.0, 0.0
+        if reseed:
+            na = 0
+            for k in range(n_old):
+                i = old[k]
+                if fixed[i] == 0 and g[i].norm() > level:
+                    mark[i] = ACTIVE
+                    act[na] = i
+                    na += 1
+            lo = 0
+            for _r in range(rings):
+                hi = na
+                for k in range(lo, hi):
+                    i = act[k]
+                    for q in range(nbr_count[i]):
+                        na, s1, s2 = _join(nbr[i, q], mark, fixed, g, ACTIVE, 0, act, na, s1, s2)
+                lo = hi
+        for k in range(na):
+            e_b[k] = act[k]
+        nb = na
+        for k in range(na):
+            i = act[k]
+            for q in range(nbr_count[i]):
+                nb, s1, s2 = _join(nbr[i, q], mark, fixed, g, RING, r1, e_b, nb, s1, s2)
+        for k in range(nb):
+            e_g[k] = e_b[k]
+        ng = nb
+        if r1:   # B_j of a neighbour of A changes, and with it grad*_k 1 of j's neighbours k
+            for k in range(nb):
+                i = e_b[k]
+                for q in range(nbr_count[i]):
+                    ng, s1, s2 = _join(nbr[i, q], mark, fixed, g, RING, 1, e_g, ng, s1, s2)
+        l1, l2, lmax = 0.0, 0.0, 0.0
+        for k in range(n_old):
+            i = old[k]
+            if mark[i] == OLD:
+                mark[i] = FROZEN
+                if fixed[i] == 0:
+                    l1 += g[i].norm()
+                    l2 += g[i].norm_sqr()
+                    lmax = ti.max(lmax, g[i].norm())
+            if mark[i] != ACTIVE:
+                v[i] = ti.Vector.zero(float, dim)
+        out[0], out[1], out[2], out[3], out[4] = float(na), float(nb), float(ng), s1, s2
+        out[5], out[6], out[7] = l1, l2, lmax
+
+
+@ti.kernel
+def _copy_prefix(src: ti.types.ndarray(), dst: ti.types.ndarray(), n: int):
+    """dst[:n] = src[:n]."""
+    for k in range(n):
+        dst[k] = src[k]
+
+
+def _sort_prefix(ids, n: int) -> None:
+    """ids[:n] in increasing order (through the host: O(n) transfers, not O(N))."""
+    if n == 0:
+        return
+    buf = ti.ndarray(ti.i32, shape=n)
+    _copy_prefix(ids, buf, n)
+    buf.from_numpy(np.sort(buf.to_numpy()))
+    _copy_prefix(buf, ids, n)
 
 
 @ti.kernel
@@ -250,7 +345,8 @@ class Active(Fire):
         self.e_g = ti.ndarray(ti.i32, shape=n)     # E: the nodes whose grad*1 changes
         self.part = ti.ndarray(c.ti_real, shape=((n + BLOCK - 1) // BLOCK, 8))
         self.n_act = self.n_b = self.n_g = 0
-        self.grown = ti.ndarray(c.ti_real, shape=4)
+        self.grown = ti.ndarray(c.ti_real, shape=8)
+        self.old_e = ti.ndarray(ti.i32, shape=n)   # the previous E while the sets are walked from it
         self.added = 0                             # incremental growths of A between global checks
         self.frozen = np.zeros(3)                  # sum |g|, sum |g|^2, max |g| over the moving nodes outside E
         self.last_check = 0                        # iteration of the last global check
@@ -258,26 +354,53 @@ class Active(Fire):
         self.drift = 0.0                           # largest |g kept - g re-evaluated| seen at a global check
         self.active_sizes = []                     # [iteration, |A|, |E|] at each selection
         self.builds_seen = problem.nl.builds
-        self._select(0)
+        self._select(0, everywhere=True)
         self.red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), 0)   # |F|^2 over A, not the cloud
 
     # -- the sets
 
-    def _select(self, it: int) -> None:
-        """A from the current (exact) grad*1, then E; FIRE's velocity is zeroed off A."""
+    def _select(self, it: int, everywhere: bool = False) -> None:
+        """A from the current (exact) grad*1, then E; FIRE's velocity is zeroed off A (``everywhere``: from all N
+        nodes, as after a global evaluation; otherwise from the previous E when it is small)."""
         p, c = self.p, self.p.cloud
+        if not everywhere and self._resurround(True):
+            self.active_sizes.append([it, self.n_act, self.n_g])
+            return
         _seed(p.g, c.fixed, self.mark, self.level)
         self.n_act = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
         for _ in range(self.rings):
             _spread(self.act, self.n_act, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, 1)
             self.n_act = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
         _freeze(self.mark, p.v, c.dim)
-        self._surround()
+        self._surround(everywhere=True)
         self.active_sizes.append([it, self.n_act, self.n_g])
 
-    def _surround(self) -> None:
-        """E (and r1's B set) from A on the current skin list; the frozen sums outside E."""
+    def _resurround(self, reseed: bool) -> bool:
+        """:func:`_resurround` when E is small (the lists then sorted as the O(N) compactions give them, the frozen
+        sums updated by the nodes leaving and entering E, the frozen max kept an upper bound); False otherwise."""
         p, c = self.p, self.p.cloud
+        if self.n_g > SUBSET * c.n:
+            return False
+        _copy_prefix(self.e_g, self.old_e, self.n_g)
+        _resurround(self.old_e, self.n_g, self.act, self.n_act, self.e_b, self.e_g, p.g, p.v, c.fixed, self.mark,
+                    p.nl.nbr, p.nl.nbr_count, self.level, self.rings, int(reseed), int(p.gid == R1), self.grown,
+                    c.dim)
+        na, nb, ng, s1, s2, l1, l2, lmax = self.grown.to_numpy().astype(np.float64)
+        self.n_act, self.n_b, self.n_g = int(na), int(nb), int(ng)
+        if reseed:
+            _sort_prefix(self.act, self.n_act)
+        _sort_prefix(self.e_b, self.n_b)
+        _sort_prefix(self.e_g, self.n_g)
+        self.frozen = np.array([self.frozen[0] - s1 + l1, self.frozen[1] - s2 + l2, max(self.frozen[2], lmax)])
+        self.builds_seen = p.nl.builds
+        return True
+
+    def _surround(self, everywhere: bool = False) -> None:
+        """E (and r1's B set) from A on the current skin list; the frozen sums outside E (``everywhere``: by O(N)
+        passes, as after a selection from all nodes)."""
+        p, c = self.p, self.p.cloud
+        if not everywhere and self._resurround(False):
+            return
         _unmark_ring(self.mark)
         _spread(self.act, self.n_act, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, int(p.gid != R1))
         self.n_b = _compact(self.mark, RING, ACTIVE, self.e_b, RING)
@@ -296,7 +419,7 @@ class Active(Fire):
             return
         _grow(self.e_g, self.n_g, self.act, self.n_act, p.g, c.fixed, self.mark, p.nl.nbr, p.nl.nbr_count,
               self.level, self.rings, self.grown)
-        na, ng, s1, s2 = self.grown.to_numpy().astype(np.float64)
+        na, ng, s1, s2 = self.grown.to_numpy()[:4].astype(np.float64)
         self.n_act, self.n_g = int(na), int(ng)
         self.frozen = np.array([self.frozen[0] - s1, self.frozen[1] - s2, self.frozen[2]])
         if self.frozen[2] >= largest:   # the kept frozen max may have left the frozen set: recount (O(N), rare)
@@ -349,7 +472,7 @@ class Active(Fire):
         copy(p.g, p.g_alt)
         self.checks += 1
         self.last_check = it
-        self._select(it)
+        self._select(it, everywhere=True)
         return self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it)
 
     # -- the method
