@@ -14,6 +14,10 @@ statistics and the stopping rule are those of the whole cloud: the sums over the
 kept from the last selection, those over E are recomputed. The step that reaches the threshold is confirmed
 by a global evaluation. Sums are taken over fixed blocks, each serially, then added in block order on the
 host: the results are bitwise reproducible (no atomics in sums).
+
+Late in a run (E small) the skin list is rebuilt only where A moved (:mod:`~taichi_sph.relax.rebuild`) and a new
+selection walks the previous E alone, which holds every moving node above the level: the same table and the same
+sets as the O(N) passes give, so the same positions; only the frozen sums are updated rather than recounted.
 """
 
 import numpy as np
@@ -28,7 +32,7 @@ from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.step import Step
 
 BLOCK = 1024            # nodes per serial partial sum (fixed: the sums do not depend on the thread count)
-RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation: O(N) scans)
+RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation)
 FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in E but frozen, in A, just reached,
 #                                                  in the previous E (within _resurround only)
 SUBSET = 0.125          # |E| / N below which a new selection walks the previous E only (O(|E|), not O(N))
