@@ -112,6 +112,28 @@ def test_fast_weak_system_matches_scipy_product(dim, n, gradient):
     assert np.abs(fast.rhs - b).max() <= 1e-13 * np.abs(b).max()
 
 
+def test_fast_weak_system_wide_windows():
+    """Rows read out of bitmaps wider than one summary word (4096 columns): canonical CSR, equal to the SciPy
+    product to round-off, and bitwise the same for any split of the rows into chunks."""
+    cloud, ops = _cloud("halton", 6400, 2)
+    x = cloud.positions()
+    s, g = np.sin(3 * x[:, 0]), np.cos(x.sum(axis=1))
+    one = D.weak_system(ops, "r1", s, g, max_chunks=1)
+    assert one.matrix.shape[0] > 4096
+    many = D.weak_system(ops, "r1", s, g, max_chunks=7)
+    for name in ("data", "indices", "indptr"):
+        assert np.array_equal(getattr(one.matrix, name), getattr(many.matrix, name))
+    assert np.array_equal(one.rhs, many.rhs)
+    k = one.matrix
+    rows = np.repeat(np.arange(k.shape[0]), np.diff(k.indptr))
+    assert np.all((np.diff(k.indices) > 0) | (np.diff(rows) > 0))       # strictly increasing within each row
+    ref, b, _ = D.dirichlet(D.weak_matrix(ops, "r1"), cloud.arrays.fixed, cloud.arrays.volume * s, g,
+                            interior=one.interior)
+    assert k.nnz == ref.nnz
+    assert abs(k - ref).max() <= 1e-13 * abs(ref).max()
+    assert np.abs(one.rhs - b).max() <= 1e-13 * np.abs(b).max()
+
+
 def test_dirichlet_elimination_matches_dense(halton):
     """dirichlet() against the dense block formula K_II, rhs_I - K_IB g_B."""
     cloud, ops = halton

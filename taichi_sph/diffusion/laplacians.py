@@ -15,9 +15,10 @@ strong (eq. 13)  (-Δ)_ij = -sum_k A_ik.A_kj / (V_i V_k)  (not symmetric)  (-Δ)
 The weak system, the one used at large N (about 56-72 nonzeros per row in 2D with Wendland C2 and
 h = 1.2 dx), is assembled by :func:`weak_system` without forming the full K: it is Gustavson's
 sparse product run on the coefficient table of the neighbour lists (k in {i} + N(i), j in {k} + N(k)),
-row by row within chunks of consecutive rows that run in parallel, each with its own marker window;
-the fixed columns go straight into the right-hand side. The unknowns are numbered in cell order, so
-that each row's columns lie in a narrow band; each row is sorted at the end (canonical CSR).
+row by row within chunks of consecutive rows that run in parallel, each with its own window over its
+columns (a dense accumulator and a two-level bitmap of the columns seen in the current row); the fixed
+columns go straight into the right-hand side. The unknowns are numbered in cell order, so that each
+row's columns lie in a narrow band; each row is read out of its bitmap in column order (canonical CSR).
 :func:`weak_matrix` is the plain SciPy product, kept as the reference the fast path is tested against.
 
 The Laplacians are a registry, :data:`LAPLACIANS` (name -> :class:`Laplacian`): adding one is a function that
@@ -83,11 +84,13 @@ def _a_ki(i, k, nbr: ti.template(), nbr_count: ti.template(), a_off: ti.template
 @ti.kernel
 def _weak_tables(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), a_vals: ti.types.ndarray(),
                  a_off: ti.types.ndarray(), unknown: ti.types.ndarray(), g: ti.types.ndarray(),
-                 col: ti.types.ndarray(), lift: ti.types.ndarray()):
-    """Per coefficient A_kj: the unknown number of j (-1: fixed); per node k: lift_k = sum_{j fixed} A_kj g_j."""
+                 col: ti.types.ndarray(), lift: ti.types.ndarray(), span: ti.types.ndarray(), gid: ti.template()):
+    """Per coefficient A_kj: the unknown number of j (-1: fixed); per node k: lift_k = sum_{j fixed} A_kj g_j and
+    the smallest and largest unknown of row k (j in N(k), then k itself unless the gradient is the class one)."""
     for k in range(nbr_count.shape[0]):
         base, cnt = a_off[k], nbr_count[k]
         acc = a_vals[base] * 0.0
+        c_lo, c_hi = 1 << 30, -1
         for m in range(cnt + 1):
             j = k
             if m < cnt:
@@ -96,68 +99,114 @@ def _weak_tables(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), a_vals:
             col[base + m] = uj
             if uj < 0:
                 acc += a_vals[base + m] * g[j]        # the class gradient's A_kk is zero
+            elif base + m < _row_end(k, a_off, gid):
+                c_lo = ti.min(c_lo, uj)
+                c_hi = ti.max(c_hi, uj)
         lift[k] = acc
+        span[k, 0], span[k, 1] = c_lo, c_hi
 
 
 @ti.kernel
-def _weak_window(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), a_off: ti.types.ndarray(),
-                 col: ti.types.ndarray(), node: ti.types.ndarray(), lo: ti.types.ndarray(), hi: ti.types.ndarray(),
-                 gid: ti.template()):
-    """Smallest and largest column of each interior row of K (j in {k} + N(k), k in {i} + N(i); class: no diagonal)."""
+def _weak_window(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), span: ti.types.ndarray(),
+                 node: ti.types.ndarray(), lo: ti.types.ndarray(), hi: ti.types.ndarray(), gid: ti.template()):
+    """Smallest and largest column of each interior row of K: the extremes of the rows k in {i} + N(i)."""
     for r in range(node.shape[0]):
         i = node[r]
         c_lo, c_hi = r, r
         for kk in range(_first_term(gid), nbr_count[i]):
             k = _term(i, kk, nbr)
-            for t in range(a_off[k], _row_end(k, a_off, gid)):
-                uj = col[t]
-                if uj >= 0:
-                    c_lo = ti.min(c_lo, uj)
-                    c_hi = ti.max(c_hi, uj)
+            c_lo = ti.min(c_lo, span[k, 0])
+            c_hi = ti.max(c_hi, span[k, 1])
         lo[r], hi[r] = c_lo, c_hi
+
+
+@ti.func
+def _lowest_bit(word):
+    """Index of the lowest set bit of a nonzero u64 word."""
+    return 63 - ti.cast(ti.math.clz(word & (~word + ti.u64(1))), ti.i32)
+
+
+@ti.func
+def _see(bits: ti.template(), summary: ti.template(), wb, sb, b):
+    """Set bit b of the row's bitmap (and its word's summary bit); whether it was clear (column new to the row)."""
+    q = b >> 6
+    bit = ti.u64(1) << ti.u64(b & 63)
+    word = bits[wb + q]
+    if word == 0:
+        s = sb + (q >> 6)
+        summary[s] = summary[s] | (ti.u64(1) << ti.u64(q & 63))
+    bits[wb + q] = word | bit
+    return (word & bit) == 0
+
+
+@ti.func
+def _read_row(bits: ti.template(), summary: ti.template(), wb, sb, b_lo, b_hi, c0, acc_pool: ti.template(), base,
+              indices: ti.template(), data: ti.template(), p, end, fill: ti.template()):
+    """Number of columns in the row's bitmap (bits b_lo..b_hi), clearing it; with fill, also write them in
+    increasing order from position p on (below end) with their accumulated values (else those arrays are unused)."""
+    n = 0
+    for sw in range(b_lo >> 12, (b_hi >> 12) + 1):
+        s_word = summary[sb + sw]
+        summary[sb + sw] = ti.u64(0)
+        while s_word != 0:
+            q = sw * 64 + _lowest_bit(s_word)
+            s_word &= s_word - ti.u64(1)
+            word = bits[wb + q]
+            bits[wb + q] = ti.u64(0)
+            if ti.static(fill):
+                while word != 0:
+                    b = q * 64 + _lowest_bit(word)
+                    word &= word - ti.u64(1)
+                    if p + n < end:
+                        indices[p + n] = b + c0
+                        data[p + n] = acc_pool[base + b]
+                    n += 1
+            else:
+                n += ti.cast(ti.math.popcnt(word), ti.i32)
+    return n
 
 
 @ti.kernel
 def _weak_count(nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), a_off: ti.types.ndarray(),
                 col: ti.types.ndarray(), node: ti.types.ndarray(), chunk_rows: ti.types.ndarray(),
-                pool_off: ti.types.ndarray(), col_lo: ti.types.ndarray(), mark: ti.types.ndarray(),
-                counts: ti.types.ndarray(), gid: ti.template()):
-    """Number of distinct columns of each interior row of K (Gustavson's symbolic pass; one marker window per chunk)."""
+                window: ti.types.ndarray(), lo: ti.types.ndarray(), hi: ti.types.ndarray(),
+                bits: ti.types.ndarray(), summary: ti.types.ndarray(), counts: ti.types.ndarray(),
+                gid: ti.template()):
+    """Number of distinct columns of each interior row of K (Gustavson's symbolic pass): the population of the
+    row's bitmap over the chunk's column window, cleared after each row (window: see _weak_fill)."""
     for ch in range(chunk_rows.shape[0] - 1):
-        base, lo = pool_off[ch], col_lo[ch]
-        for r in range(chunk_rows[ch], chunk_rows[ch + 1]):   # serial within a chunk: rows in increasing order
+        c0, wb, sb = window[ch, 0], window[ch, 2], window[ch, 3]
+        for r in range(chunk_rows[ch], chunk_rows[ch + 1]):   # serial within a chunk: the bitmap is the row's
             i = node[r]
-            cnt = 0
             for kk in range(_first_term(gid), nbr_count[i]):
                 k = _term(i, kk, nbr)
                 for t in range(a_off[k], _row_end(k, a_off, gid)):
                     uj = col[t]
                     if uj >= 0:
-                        w = base + uj - lo
-                        if mark[w] != r:
-                            mark[w] = r
-                            cnt += 1
-            counts[r] = cnt
+                        _see(bits, summary, wb, sb, uj - c0)
+            counts[r] = _read_row(bits, summary, wb, sb, lo[r] - c0, hi[r] - c0, c0, counts, 0, counts, counts,
+                                  0, 0, False)
 
 
 @ti.kernel
 def _weak_fill(volume: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(),
                a_vals: ti.types.ndarray(), a_off: ti.types.ndarray(), col: ti.types.ndarray(),
                lift: ti.types.ndarray(), node: ti.types.ndarray(), s: ti.types.ndarray(),
-               chunk_rows: ti.types.ndarray(), pool_off: ti.types.ndarray(), col_lo: ti.types.ndarray(),
-               mark: ti.types.ndarray(), indptr: ti.types.ndarray(), indices: ti.types.ndarray(),
+               chunk_rows: ti.types.ndarray(), window: ti.types.ndarray(), lo: ti.types.ndarray(),
+               hi: ti.types.ndarray(), acc_pool: ti.types.ndarray(), bits: ti.types.ndarray(),
+               summary: ti.types.ndarray(), indptr: ti.types.ndarray(), indices: ti.types.ndarray(),
                data: ti.types.ndarray(), rhs: ti.types.ndarray(), bad: ti.types.ndarray(), gid: ti.template()):
     """K_ij = sum_k A_ki.A_kj / V_k (eq. 16) into CSR rows of I, and rhs_i = V_i s_i - sum_k A_ki.lift_k / V_k.
 
-    Gustavson's numeric pass: mark[] holds the slot of each column seen in the current row (slots of
-    earlier rows of the chunk are below the row's first slot, so no reset is needed); then the row is sorted.
+    Gustavson's numeric pass with a dense accumulator over the chunk's column window and a two-level
+    bitmap of the columns seen in the current row (one bit per column, one summary bit per word): the
+    row is read out of the bitmap in increasing column order (canonical CSR, no sort), clearing it.
+    window[ch] = (first column, accumulator offset, bitmap word offset, summary word offset).
     """
     for ch in range(chunk_rows.shape[0] - 1):
-        base, lo = pool_off[ch], col_lo[ch]
-        for r in range(chunk_rows[ch], chunk_rows[ch + 1]):
+        c0, base, wb, sb = window[ch, 0], window[ch, 1], window[ch, 2], window[ch, 3]
+        for r in range(chunk_rows[ch], chunk_rows[ch + 1]):   # serial within a chunk: the bitmap is the row's
             i = node[r]
-            first = indptr[r]
-            cnt = 0
             acc = 0.0
             for kk in range(_first_term(gid), nbr_count[i]):
                 k = _term(i, kk, nbr)
@@ -171,28 +220,15 @@ def _weak_fill(volume: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: t
                         uj = col[t]
                         if uj >= 0:
                             c = w.dot(a_vals[t])
-                            m = base + uj - lo
-                            pos = mark[m]
-                            if pos < first:            # first time column uj appears in this row
-                                pos = first + cnt
-                                mark[m] = pos
-                                indices[pos] = uj
-                                data[pos] = c
-                                cnt += 1
-                            else:
-                                data[pos] = data[pos] + c
-            if cnt != indptr[r + 1] - first:
-                ti.atomic_add(bad[1], 1)
+                            b = uj - c0
+                            fresh = _see(bits, summary, wb, sb, b)
+                            acc_pool[base + b] = ti.select(fresh, c, acc_pool[base + b] + c)
             rhs[r] = volume[i] * s[i] + acc
-            for p in range(first + 1, first + cnt):    # insertion sort of the row by column (canonical CSR)
-                key, val = indices[p], data[p]
-                q = p - 1
-                while q >= first and indices[q] > key:
-                    indices[q + 1] = indices[q]
-                    data[q + 1] = data[q]
-                    q -= 1
-                indices[q + 1] = key
-                data[q + 1] = val
+            p, end = indptr[r], indptr[r + 1]
+            p += _read_row(bits, summary, wb, sb, lo[r] - c0, hi[r] - c0, c0, acc_pool, base, indices, data,
+                           p, end, True)
+            if p != end:
+                ti.atomic_add(bad[1], 1)
 
 
 @ti.kernel
@@ -320,7 +356,8 @@ def cell_order(xh: np.ndarray, cell: float) -> np.ndarray:
 
 
 def _chunks(lo: np.ndarray, hi: np.ndarray, max_chunks: int, pool_limit: int):
-    """Split the rows into consecutive chunks; each gets a marker window over its columns [min lo, max hi]."""
+    """Split the rows into consecutive chunks, each with a window over its columns [min lo, max hi]: its row
+    range, window[ch] = (first column, accumulator, bitmap word and summary word offsets), and the pool sizes."""
     n = len(lo)
     chunks = max(1, min(max_chunks, n // 64))
     while True:
@@ -328,13 +365,16 @@ def _chunks(lo: np.ndarray, hi: np.ndarray, max_chunks: int, pool_limit: int):
         rows = np.unique(rows)
         col_lo = np.minimum.reduceat(lo, rows[:-1])
         col_hi = np.maximum.reduceat(hi, rows[:-1])
-        width = col_hi - col_lo + 1
+        width = (col_hi - col_lo + 1).astype(np.int64)
         if chunks == 1 or width.sum() <= pool_limit:
             break
         chunks = max(1, chunks // 2)
-    pool_off = np.zeros(len(width) + 1, np.int64)
-    np.cumsum(width, out=pool_off[1:])
-    return rows.astype(np.int32), pool_off, col_lo.astype(np.int32)
+    words = (width >> 6) + 1
+    sizes = np.stack([width, words, (words >> 6) + 1])
+    offsets = np.zeros((3, len(width) + 1), np.int64)
+    np.cumsum(sizes, axis=1, out=offsets[:, 1:])
+    window = np.stack([col_lo, *offsets[:, :-1]], axis=1).astype(np.int32)
+    return rows.astype(np.int32), window, [int(v) for v in offsets[:, -1]]
 
 
 def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max_chunks: int | None = None
@@ -343,7 +383,7 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
 
     ``s`` (N,) is the source at the nodes (used on the interior ones), ``g`` (N,) the Dirichlet values
     (used on the fixed ones). Unknowns are numbered in cell order (``System.interior``); the rows are
-    split into chunks that run in parallel, each one row after the other with its own marker window
+    split into chunks that run in parallel, each one row after the other with its own column window
     (Gustavson's sparse product, on the coefficient table of the neighbour lists).
     """
     from taichi_sph import runtime
@@ -364,17 +404,19 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
     unknown[interior] = np.arange(n_i, dtype=np.int32)
     col = ti.ndarray(ti.i32, shape=a_vals.shape[0])
     lift = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=c.n)
-    _weak_tables(c.nbr, c.nbr_count, a_vals, a_off, unknown, np.ascontiguousarray(g, dtype=c.real), col, lift)
+    span = np.empty((c.n, 2), np.int32)
+    _weak_tables(c.nbr, c.nbr_count, a_vals, a_off, unknown, np.ascontiguousarray(g, dtype=c.real), col, lift,
+                 span, gid)
     lo, hi = np.empty(n_i, np.int32), np.empty(n_i, np.int32)
-    _weak_window(c.nbr, c.nbr_count, a_off, col, interior, lo, hi, gid)
+    _weak_window(c.nbr, c.nbr_count, span, interior, lo, hi, gid)
+    del span
     if max_chunks is None:
         max_chunks = 256 if runtime.current().arch == "cpu" else 16384
-    chunk_rows, pool_off, col_lo = _chunks(lo, hi, max_chunks, pool_limit=max(4 * n_i, 1 << 22))
-    del lo, hi
-    pool_off = pool_off.astype(np.int32)
-    mark = np.full(int(pool_off[-1]), -1, np.int32)
+    chunk_rows, window, pool = _chunks(lo, hi, max_chunks, pool_limit=max(4 * n_i, 1 << 22))
+    bits = np.zeros(pool[1], np.uint64)
+    summary = np.zeros(pool[2], np.uint64)
     counts = np.empty(n_i, np.int32)
-    _weak_count(c.nbr, c.nbr_count, a_off, col, interior, chunk_rows, pool_off, col_lo, mark, counts, gid)
+    _weak_count(c.nbr, c.nbr_count, a_off, col, interior, chunk_rows, window, lo, hi, bits, summary, counts, gid)
     indptr = np.zeros(n_i + 1, np.int64)
     np.cumsum(counts, out=indptr[1:])
     del counts
@@ -385,20 +427,20 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
     times["pattern"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    mark.fill(-1)
+    acc_pool = np.empty(pool[0], c.real)
     indices = np.empty(nnz, np.int32)
     data = np.empty(nnz, c.real)
     rhs = np.empty(n_i, c.real)
     bad = np.zeros(2, np.int32)
     _weak_fill(c.volume, c.nbr, c.nbr_count, a_vals, a_off, col, lift, interior,
-               np.ascontiguousarray(s, dtype=c.real), chunk_rows, pool_off, col_lo, mark, indptr, indices, data,
-               rhs, bad, gid)
+               np.ascontiguousarray(s, dtype=c.real), chunk_rows, window, lo, hi, acc_pool, bits, summary, indptr,
+               indices, data, rhs, bad, gid)
     ti.sync()
     if bad.any():
         raise RuntimeError(f"weak_system: inconsistent neighbour list ({bad[0]} one-sided pairs, "
                            f"{bad[1]} rows whose pattern changed); rebuild the cloud's neighbour list")
     k = sp.csr_matrix((data.astype(np.float64, copy=False), indices, indptr), shape=(n_i, n_i))
-    k.has_sorted_indices = True          # rows sorted in _weak_fill, no duplicates
+    k.has_sorted_indices = True          # rows read out of the bitmap in column order, no duplicates
     times["values"] = time.perf_counter() - t0
     return System(matrix=k, rhs=rhs.astype(np.float64, copy=False), interior=interior.astype(np.int64),
                   symmetric=True, laplacian="weak", gradient=gradient, times=times)
