@@ -410,9 +410,9 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
     lo, hi = np.empty(n_i, np.int32), np.empty(n_i, np.int32)
     _weak_window(c.nbr, c.nbr_count, span, interior, lo, hi, gid)
     del span
-    if max_chunks is None:
-        max_chunks = 256 if runtime.current().arch == "cpu" else 16384
-    chunk_rows, window, pool = _chunks(lo, hi, max_chunks, pool_limit=max(4 * n_i, 1 << 22))
+    if max_chunks is None:       # Taichi's CPU threads take a range-for in blocks of 512: 512 chunks run on one
+        max_chunks = 2048 if runtime.current().arch == "cpu" else 16384
+    chunk_rows, window, pool = _chunks(lo, hi, max_chunks, pool_limit=max(24 * n_i, 1 << 24))
     bits = np.zeros(pool[1], np.uint64)
     summary = np.zeros(pool[2], np.uint64)
     counts = np.empty(n_i, np.int32)
