@@ -410,7 +410,7 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
     lo, hi = np.empty(n_i, np.int32), np.empty(n_i, np.int32)
     _weak_window(c.nbr, c.nbr_count, span, interior, lo, hi, gid)
     del span
-    if max_chunks is None:       # Taichi's CPU threads take a range-for in blocks of 512: 512 chunks run on one
+    if max_chunks is None:       # Taichi's CPU threads take a range-for in blocks of 512 iterations: 4 blocks
         max_chunks = 2048 if runtime.current().arch == "cpu" else 16384
     chunk_rows, window, pool = _chunks(lo, hi, max_chunks, pool_limit=max(24 * n_i, 1 << 24))
     bits = np.zeros(pool[1], np.uint64)
