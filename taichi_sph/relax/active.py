@@ -208,12 +208,12 @@ def _copy_prefix(src: ti.types.ndarray(), dst: ti.types.ndarray(), n: int):
 
 
 def _sort_prefix(ids, n: int) -> None:
-    """ids[:n] in increasing order (through the host: O(n) transfers, not O(N))."""
+    """ids[:n] in increasing order (through a host array of n entries: O(n), no device array allocated)."""
     if n == 0:
         return
-    buf = ti.ndarray(ti.i32, shape=n)
+    buf = np.empty(n, dtype=np.int32)
     _copy_prefix(ids, buf, n)
-    buf.from_numpy(np.sort(buf.to_numpy()))
+    buf.sort()
     _copy_prefix(buf, ids, n)
 
 
