@@ -74,6 +74,30 @@ def test_gauss_seidel_one_chunk_equals_pyamg(weak):
     assert np.array_equal(hybrid.from_zero(b), hybrid.from_zero(b))
 
 
+@pytest.mark.parametrize("chunks", [2, 3])
+def test_hybrid_sweep_is_gauss_seidel_per_chunk(weak, chunks):
+    """From x = 0 the hybrid forward sweep is Gauss-Seidel on each chunk's diagonal block (pyamg's, to float32
+    round-off), whichever thread ran which piece: with 3 chunks Taichi's two blocks of the sweep's loop split the
+    middle chunk, whose second half waits for its first (a race would leave zeros in it); the same bits twice."""
+    from pyamg.relaxation.relaxation import gauss_seidel
+
+    k32 = sp.csr_matrix(weak.matrix, dtype=np.float32)
+    n = k32.shape[0]
+    b = np.random.default_rng(5).standard_normal(n).astype(np.float32)
+    gs = T.GaussSeidel.on(T.Csr.of(k32), rows=-(-n // chunks))
+    assert len(gs.chunks) == chunks + 1
+    x = gs.from_zero(b)
+    for lo, hi in zip(gs.chunks[:-1], gs.chunks[1:]):
+        ref = np.zeros(hi - lo, np.float32)
+        gauss_seidel(sp.csr_matrix(k32[lo:hi, lo:hi]), ref, b[lo:hi], iterations=1, sweep="forward")
+        assert np.abs(x[lo:hi] - ref).max() <= 1e-5 * np.abs(ref).max()
+    assert np.array_equal(x, gs.from_zero(b))
+    y, y_again = x.copy(), x.copy()
+    gs.sweep(y, b, backward=True)
+    gs.sweep(y_again, b, backward=True)
+    assert np.array_equal(y, y_again)
+
+
 def test_hierarchy_equals_pyamg(weak):
     """The fine level's P and the coarse operator equal pyamg's (same settings) to float32 round-off."""
     k = weak.matrix

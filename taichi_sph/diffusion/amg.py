@@ -5,8 +5,8 @@ The fine level holds almost all of the hierarchy's work on the weak Laplacian (o
 aggregation on A itself (the strength matrix at theta = 0), the tentative prolongator of the candidates,
 P = (I - omega D_l1^-1 A) T with pyamg's local Jacobi weights (D_l1 = sum_j |a_ij|, omega = 4/3) and
 A_c = P^T A P; then pyamg's :func:`smoothed_aggregation_solver` on A_c with the same settings. The fine
-level's smoother is the Gauss-Seidel of :class:`.sparse.GaussSeidel` (one chunk: serial), its other products
-row-parallel: the cycle is deterministic and independent of the thread count.
+level's smoother is the hybrid Gauss-Seidel of :class:`.sparse.GaussSeidel` over SMOOTHER_CHUNKS chunks of rows
+(in parallel), its other products row-parallel: the cycle is deterministic and independent of the thread count.
 """
 
 from dataclasses import dataclass
@@ -18,6 +18,9 @@ from taichi_sph.diffusion.sparse import Csr, GaussSeidel
 
 OMEGA = 4.0 / 3.0       # pyamg's default Jacobi prolongator damping
 SWEEPS = ("symmetric", "single")
+# two chunks: both cores of the reference machine sweep, at no cost in CG iterations on the weak Laplacian
+# (docs/diffusion.md, "Solvers"); fixed, so that the bits do not depend on the machine's thread count
+SMOOTHER_CHUNKS = 2
 
 
 @dataclass
@@ -61,7 +64,8 @@ def hierarchy(a: sp.csr_matrix, dtype=np.float32, candidates: np.ndarray | None 
     coarse.sort_indices()
     ml = pyamg.smoothed_aggregation_solver(coarse, B=coarse_b, symmetry="hermitian", strength=None,
                                            improve_candidates=None, smooth=("jacobi", {"weighting": "local"}))
-    fine = FineLevel(a_csr, GaussSeidel.on(a_csr), Csr.of(p), Csr.of(r))
+    smoother = GaussSeidel.on(a_csr, rows=max(1, -(-a.shape[0] // SMOOTHER_CHUNKS)))
+    fine = FineLevel(a_csr, smoother, Csr.of(p), Csr.of(r))
     return fine, ml
 
 

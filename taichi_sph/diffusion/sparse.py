@@ -7,6 +7,12 @@ within a chunk the rows are updated one after the other and read the chunk's new
 read the values of the previous sweep (``x_old``), so a sweep does not depend on which thread ran which
 chunk (hybrid Gauss-Seidel, Baker, Falgout, Kolev and Yang 2011).
 
+A sweep is one range-for over PIECES consecutive pieces of each chunk. Taichi's CPU backend (1.7) gives each
+of its T threads one contiguous block of max(512, ceil(m / T)) of a loop's m iterations, run in order, so with
+PIECES = 512 a chunk's pieces run on one thread one after the other and the chunks run in parallel (a loop of
+fewer than 1024 iterations would run on one thread). Each piece still waits for its chunk's previous piece
+(a counter per chunk): under any other split of the loop the sweep stays the same, only slower.
+
 The arrays are NumPy (the CPU backend reads them in place); sums are accumulated in float64 whatever the
 storage precision of the matrix and the vectors.
 """
@@ -18,6 +24,7 @@ import numpy as np
 import taichi as ti
 
 _TI = {np.dtype(np.float32): ti.f32, np.dtype(np.float64): ti.f64}
+PIECES = 512     # pieces per chunk in a sweep's loop (module docstring)
 
 
 @ti.func
@@ -51,23 +58,28 @@ def _residual(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.
 @ti.kernel
 def _gauss_seidel(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.types.ndarray(),
                   seg: ti.types.ndarray(), div: ti.types.ndarray(), x: ti.types.ndarray(),
-                  x_old: ti.types.ndarray(), b: ti.types.ndarray(), chunks: ti.types.ndarray(), backward: ti.template(),
-                  from_zero: ti.template(), out: ti.template()):
+                  x_old: ti.types.ndarray(), b: ti.types.ndarray(), chunks: ti.types.ndarray(),
+                  done: ti.types.ndarray(), backward: ti.template(), from_zero: ti.template(), out: ti.template()):
     """One hybrid Gauss-Seidel sweep x_r += (b_r - sum_j a_rj x_j) / div_r, forward or backward in each chunk.
 
     ``seg[r]`` = (first slot with a column in r's chunk, the diagonal's slot, first slot past the chunk). In a
     forward sweep the columns before the chunk and after r hold the previous sweep's values (x_old), those
     of the chunk before r the new ones (x); backward, the other way round. ``from_zero`` (forward, x = 0):
     only the chunk's columns before r are nonzero. ``div_r`` = a_rr + sum_{j outside r's chunk} |a_rj| (the
-    l1 variant, convergent whatever the coupling between chunks) or a_rr.
+    l1 variant, convergent whatever the coupling between chunks) or a_rr. ``done`` (chunks,) zeros: the pieces
+    of each chunk finished (module docstring).
     """
-    ti.loop_config(block_dim=1)
-    for ch in range(chunks.shape[0] - 1):
+    for piece in range((chunks.shape[0] - 1) * PIECES):
+        ch, k = piece // PIECES, piece % PIECES
+        while ti.atomic_add(done[ch], 0) < k:      # the chunk's previous piece (already done on one thread)
+            pass
         lo, hi = chunks[ch], chunks[ch + 1]
-        for t in range(hi - lo):
-            r = lo + t
-            if ti.static(backward):
-                r = hi - 1 - t
+        m = ti.cast(hi - lo, ti.i64)
+        start, stop = ti.cast(m * k // PIECES, ti.i32), ti.cast(m * (k + 1) // PIECES, ti.i32)
+        for t in range(stop - start):
+            r = lo + start + t
+            if ti.static(backward):                # piece k: the k-th from the chunk's end, rows descending
+                r = hi - 1 - start - t
             first, d, last = seg[r, 0], seg[r, 1], seg[r, 2]
             acc = ti.cast(b[r], ti.f64)
             if ti.static(from_zero):
@@ -84,6 +96,7 @@ def _gauss_seidel(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data:
             if ti.static(not from_zero):       # x_r += (b - A x)_r / div_r: the l1 weight acts on x_r's old value
                 acc += (dr - ti.cast(data[d], ti.f64)) * ti.cast(x_old[r], ti.f64)
             x[r] = ti.cast(acc / dr, out)
+        ti.atomic_add(done[ch], 1)
 
 
 @ti.kernel
@@ -218,6 +231,7 @@ class GaussSeidel:
     div: np.ndarray        # (n,) the divisor of each row (its diagonal, l1: plus its off-chunk |a_rj|)
     chunks: np.ndarray     # (m + 1,) chunk boundaries
     x_old: np.ndarray      # (n,) the previous sweep's values (work vector)
+    done: np.ndarray       # (chunks,) int32: pieces finished per chunk in the running sweep (work vector)
 
     @classmethod
     def on(cls, a: Csr, rows: Optional[int] = None, l1: bool = False) -> "GaussSeidel":
@@ -232,21 +246,23 @@ class GaussSeidel:
         missing = _segments(a.indptr, a.indices, a.data, chunks, seg, div, int(l1), _TI[a.dtype])
         if missing:
             raise ValueError(f"Gauss-Seidel: {missing} rows without a stored diagonal entry")
-        return cls(a, seg, div, chunks, np.zeros(n, a.dtype))
+        return cls(a, seg, div, chunks, np.zeros(n, a.dtype), np.zeros(len(chunks) - 1, np.int32))
 
     def sweep(self, x: np.ndarray, b: np.ndarray, backward: bool) -> None:
         """One forward or backward sweep on x in place."""
         np.copyto(self.x_old, x)
+        self.done.fill(0)
         a = self.a
-        _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, backward,
-                      False, _TI[x.dtype])
+        _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, self.done,
+                      backward, False, _TI[x.dtype])
 
     def from_zero(self, b: np.ndarray) -> np.ndarray:
         """The forward sweep from x = 0, as a new vector (reads only the chunk's columns below the diagonal)."""
         x = np.zeros_like(b)
+        self.done.fill(0)
         a = self.a
-        _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, False, True,
-                      _TI[x.dtype])
+        _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, self.done,
+                      False, True, _TI[x.dtype])
         return x
 
     def residual_after(self, x: np.ndarray, from_zero: bool) -> np.ndarray:
