@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from taichi_sph.diffusion.sparse import Csr, GaussSeidel
+from taichi_sph.diffusion.sparse import Csr, GaussSeidel, cast
 
 OMEGA = 4.0 / 3.0       # pyamg's default Jacobi prolongator damping
 SWEEPS = ("symmetric", "single")
@@ -55,7 +55,7 @@ def hierarchy(a: sp.csr_matrix, dtype=np.float32, candidates: np.ndarray | None 
     """
     import pyamg
 
-    a_f = sp.csr_matrix((a.data.astype(dtype, copy=False), a.indices, a.indptr), shape=a.shape)   # shares the index arrays
+    a_f = sp.csr_matrix((cast(a.data, dtype), a.indices, a.indptr), shape=a.shape)   # shares the index arrays
     a_csr = Csr.of(a_f)
     cand = np.ones((a.shape[0], 1), dtype) if candidates is None else np.ascontiguousarray(candidates, dtype)
     p, coarse_b = _prolongator(a_f, a_csr, cand)
@@ -83,19 +83,23 @@ class FineCycle:
             raise ValueError(f"sweeps: expected one of {', '.join(SWEEPS)}, got {sweeps!r}")
         self.fine, self.coarse, self.sweeps = fine, coarse, sweeps
         self.dtype = fine.a.dtype
+        n = fine.a.shape[0]
+        # work vectors of the cycle, allocated once (fresh N-sized arrays each cycle cost page faults)
+        self._b, self._x, self._res = (np.empty(n, self.dtype) for _ in range(3))
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         fine, gs = self.fine, self.fine.smoother
-        b = np.ascontiguousarray(r, dtype=self.dtype)
-        x = gs.from_zero(b)
+        b, x, res = self._b, self._x, self._res
+        np.copyto(b, r, casting="same_kind")
+        gs.from_zero(b, out=x)
         if self.sweeps == "symmetric":
             gs.sweep(x, b, backward=True)
-            res = gs.residual_after(x, from_zero=False)
+            gs.residual_after(x, from_zero=False, out=res)
         else:
-            res = gs.residual_after(x, from_zero=True)
+            gs.residual_after(x, from_zero=True, out=res)
         coarse_x = np.ascontiguousarray(self.coarse(fine.r.matvec(res)), dtype=self.dtype)
         fine.p.add_matvec(coarse_x, x)
         if self.sweeps == "symmetric":
             gs.sweep(x, b, backward=False)
         gs.sweep(x, b, backward=True)
-        return x.astype(np.float64, copy=False)
+        return x.astype(np.float64)

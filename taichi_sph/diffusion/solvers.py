@@ -179,14 +179,19 @@ def pcg(a, b: np.ndarray, x0: np.ndarray | None = None, tol: float = 1e-10, maxi
     z = M(r) if M is not None else r.copy()
     p = z.copy()
     rz = _dot(r, z)
+    q, step = np.empty_like(b), np.empty_like(b)          # work vectors: no N-sized temporaries per iteration
+    into = a.matvec if hasattr(a, "add_matvec") else None  # sparse.Csr writes A p into q
     for _ in range(maxiter):
-        q = a @ p
+        if into is not None:
+            into(p, out=q)
+        else:
+            q = a @ p
         pq = _dot(p, q)
         if not (pq > 0 and math.isfinite(pq)):
             return x, -1
         alpha = rz / pq
-        x += alpha * p
-        r -= alpha * q
+        x += np.multiply(p, alpha, out=step)
+        r -= np.multiply(q, alpha, out=step)
         norm_r = math.sqrt(_dot(r, r))
         if residuals is not None:
             residuals.append(norm_r)

@@ -131,33 +131,50 @@ def _sweep_residual(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), dat
 
 @ti.kernel
 def _segments(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.types.ndarray(),
-              chunks: ti.types.ndarray(), seg: ti.types.ndarray(), div: ti.types.ndarray(), l1: ti.i32,
+              chunks: ti.types.ndarray(), rows: ti.i32, seg: ti.types.ndarray(), div: ti.types.ndarray(), l1: ti.i32,
               out: ti.template()) -> ti.i32:
-    """seg and div of :func:`_gauss_seidel` per row (columns sorted); returns the number of rows without a diagonal."""
+    """seg and div of :func:`_gauss_seidel` per row (columns sorted; row r in chunk r // rows, as
+    :func:`chunk_rows` cuts them); returns the number of rows without a diagonal."""
     missing = 0
-    ti.loop_config(block_dim=1)
-    for ch in range(chunks.shape[0] - 1):
+    for r in range(seg.shape[0]):
+        ch = r // rows
         lo, hi = chunks[ch], chunks[ch + 1]
-        for r in range(lo, hi):
-            end = indptr[r + 1]
-            first, d, last = end, -1, end
-            off = ti.cast(0.0, ti.f64)
-            for p in range(indptr[r], end):
-                j = indices[p]
-                if j >= lo and first == end:
-                    first = p
-                if j == r:
-                    d = p
-                if j >= hi and last == end:
-                    last = p
-                if j < lo or j >= hi:
-                    off += ti.abs(ti.cast(data[p], ti.f64))
-            seg[r, 0], seg[r, 1], seg[r, 2] = first, d, last
-            if d < 0:
-                missing += 1
-            else:
-                div[r] = ti.cast(ti.cast(data[d], ti.f64) + l1 * off, out)
+        end = indptr[r + 1]
+        first, d, last = end, -1, end
+        off = ti.cast(0.0, ti.f64)
+        for p in range(indptr[r], end):
+            j = indices[p]
+            if j >= lo and first == end:
+                first = p
+            if j == r:
+                d = p
+            if j >= hi and last == end:
+                last = p
+            if j < lo or j >= hi:
+                off += ti.abs(ti.cast(data[p], ti.f64))
+        seg[r, 0], seg[r, 1], seg[r, 2] = first, d, last
+        if d < 0:
+            missing += 1
+        else:
+            div[r] = ti.cast(ti.cast(data[d], ti.f64) + l1 * off, out)
     return missing
+
+
+@ti.kernel
+def _cast(src: ti.types.ndarray(), dst: ti.types.ndarray(), out: ti.template()):
+    for p in range(src.shape[0]):
+        dst[p] = ti.cast(src[p], out)
+
+
+def cast(values: np.ndarray, dtype) -> np.ndarray:
+    """``values.astype(dtype)`` (``values`` itself if it already is), converted by a parallel loop: the first
+    writes to a fresh array of 10^8 entries are mostly page faults, which two threads take in half the time."""
+    dtype = np.dtype(dtype)
+    if values.dtype == dtype:
+        return values
+    dst = np.empty(values.shape, dtype)
+    _cast(np.ascontiguousarray(values), dst, _TI[dtype])
+    return dst
 
 
 @ti.kernel
@@ -243,7 +260,7 @@ class GaussSeidel:
         chunks = chunk_rows(n, rows)
         seg = np.empty((n, 3), np.int32)
         div = np.empty(n, a.dtype)
-        missing = _segments(a.indptr, a.indices, a.data, chunks, seg, div, int(l1), _TI[a.dtype])
+        missing = _segments(a.indptr, a.indices, a.data, chunks, rows, seg, div, int(l1), _TI[a.dtype])
         if missing:
             raise ValueError(f"Gauss-Seidel: {missing} rows without a stored diagonal entry")
         return cls(a, seg, div, chunks, np.zeros(n, a.dtype), np.zeros(len(chunks) - 1, np.int32))
@@ -256,17 +273,19 @@ class GaussSeidel:
         _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, self.done,
                       backward, False, _TI[x.dtype])
 
-    def from_zero(self, b: np.ndarray) -> np.ndarray:
-        """The forward sweep from x = 0, as a new vector (reads only the chunk's columns below the diagonal)."""
-        x = np.zeros_like(b)
+    def from_zero(self, b: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """The forward sweep from x = 0 (reads only the chunk's columns below the diagonal), into ``out`` if
+        given (overwritten), else a new vector."""
+        x = np.zeros_like(b) if out is None else out
         self.done.fill(0)
         a = self.a
         _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, self.done,
                       False, True, _TI[x.dtype])
         return x
 
-    def residual_after(self, x: np.ndarray, from_zero: bool) -> np.ndarray:
-        """b - A x right after :meth:`from_zero` (``from_zero``) or a backward :meth:`sweep` gave x (half a pass)."""
-        a, res = self.a, np.empty_like(x)
+    def residual_after(self, x: np.ndarray, from_zero: bool, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """b - A x right after :meth:`from_zero` (``from_zero``) or a backward :meth:`sweep` gave x (half a pass),
+        into ``out`` if given."""
+        a, res = self.a, (np.empty_like(x) if out is None else out)
         _sweep_residual(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, res, from_zero, _TI[x.dtype])
         return res
