@@ -49,6 +49,12 @@ def test_products_match_scipy_and_repeat_bitwise(weak):
     assert np.allclose(a.abs_row_sums(), np.abs(k).sum(axis=1).A1, rtol=1e-14, atol=0)
 
 
+def test_cast_equals_numpy_astype():
+    v = np.random.default_rng(6).standard_normal(10_000) * 1e3
+    assert np.array_equal(T.cast(v, np.float32), v.astype(np.float32))
+    assert T.cast(v, np.float64) is v
+
+
 def test_gauss_seidel_one_chunk_equals_pyamg(weak):
     """With one chunk the hybrid sweep is Gauss-Seidel: pyamg's forward and backward sweeps to float32 round-off;
     from_zero equals a forward sweep from x = 0; several chunks stay deterministic."""
