@@ -184,3 +184,25 @@ def test_active_with_a_step_far_too_large_stops_finite():
                                                            max_iterations=2000, patience=50), track_functional=False)
     assert np.all(np.isfinite(cloud.x.to_numpy())) and all(np.isfinite(v) for v in res.final.values())
     assert res.converged or (res.message.startswith("stagnated") and res.iterations < 2000)
+
+
+@pytest.mark.parametrize("gradient", ["class", "r1"])
+def test_r1_step_auto_has_a_floor(monkeypatch, gradient):
+    """step: auto gives dt_max = FIRE_DT_MAX / sqrt(lambda); for r1 never below R1_DT_FLOOR h (a stiffness estimate
+    as large as a 10^6-node cloud's would otherwise shrink it): here lambda is made 100 times the estimate."""
+    from taichi_sph.relax import fire
+    from taichi_sph.relax.problem import RelaxProblem
+
+    estimate = RelaxProblem.step_stiffness
+    monkeypatch.setattr(RelaxProblem, "step_stiffness", lambda self, it=20: 100.0 * estimate(self, it))
+    arrays = make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    res = relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient=gradient, threshold=1.0, method="fire",
+                                                           max_iterations=5), track_functional=False)
+    lam = res.stiffness / cloud.h ** 2
+    expected = fire.FIRE_DT_MAX / math.sqrt(lam) / cloud.h
+    if gradient == "r1":
+        assert expected < fire.R1_DT_FLOOR and res.step == pytest.approx(fire.R1_DT_FLOOR, rel=1e-12)
+    else:
+        assert res.step == pytest.approx(expected, rel=1e-12)

@@ -3,7 +3,7 @@
 Damped inertial dynamics x'' = -grad*1 with semi-implicit Euler, velocity mixing towards the force,
 an adaptive time step and a restart (half step back, velocity zeroed) whenever the power P = F.v
 turns negative. It only uses the force, so it serves all three gradients; each node's move per step
-is cut to ``max_move`` dx. ``step: auto``: dt_max = FIRE_DT_MAX / sqrt(lambda_max).
+is cut to ``max_move`` dx. ``step: auto``: dt_max = FIRE_DT_MAX / sqrt(lambda_max) (r1: at least R1_DT_FLOOR h).
 """
 
 import math
@@ -12,6 +12,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_sph.config import RelaxConfig
+from taichi_sph.operators.gradients import R1
 from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.step import Step
 
@@ -24,6 +25,10 @@ FIRE_F_ALPHA = 0.99
 FIRE_DT_START = 0.3     # dt_0 / dt_max
 FIRE_DT_MIN = 0.02      # dt_min / dt_max
 FIRE_DT_MAX = 1.4       # dt_max sqrt(lambda_max): fewest iterations on Halton clouds (0.7, 1.0, 1.9 were slower)
+# r1, step auto: dt_max >= this times h. Its estimated lambda_max grows with N (an extreme over the cloud: dt_max/h
+# 0.46 / 0.33 / 0.30 at 1e4 / 1e5 / 1e6 nodes) while the fewest evaluations came at 0.45-0.5 h at 1e4 and 1e5
+# (docs/relax.md, "The step of r1")
+R1_DT_FLOOR = 0.45
 
 
 @ti.func
@@ -80,7 +85,12 @@ class Fire:
     def __init__(self, problem: RelaxProblem, config: RelaxConfig, lam, red: np.ndarray):
         self.p = problem
         h = problem.cloud.h
-        self.dt_max = (float(config.step) * h) if config.step != "auto" else FIRE_DT_MAX / math.sqrt(lam)
+        if config.step != "auto":
+            self.dt_max = float(config.step) * h
+        else:
+            self.dt_max = FIRE_DT_MAX / math.sqrt(lam)
+            if problem.gid == R1:
+                self.dt_max = max(self.dt_max, R1_DT_FLOOR * h)
         self.dt = FIRE_DT_START * self.dt_max
         self.dt_min = FIRE_DT_MIN * self.dt_max
         self.dt_prev = self.dt
