@@ -195,24 +195,25 @@ def _lonely(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.
     last_k = x.shape[0] - 1
     r2 = ti.cast(grid.r2, float)
     for k0 in range(x.shape[0]):
-        i = sorted_ids[k0]
         xi = sorted_point(xs, k0, dim)
         before = sorted_point(xs, ti.max(k0 - 1, 0), dim) - xi
         after = sorted_point(xs, ti.min(k0 + 1, last_k), dim) - xi
         found = (k0 > 0 and before.norm_sqr() < r2) or (k0 < last_k and after.norm_sqr() < r2)
-        p, n = cell_units(grid, xi, dim)
-        c, inside = centre(p, n, grid.x_reach, dim, reach)
-        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+        if not found:                      # rare: the cell and the rows only for the nodes the check missed
+            i = sorted_ids[k0]
+            p, n = cell_units(grid, xi, dim)
+            c, inside = centre(p, n, grid.x_reach, dim, reach)
+            for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+                if not found:
+                    first, last = row(ro, c, p, n, inside, grid, dim, reach)
+                    for k in range(cell_start[first], cell_start[last + 1]):
+                        r = sorted_point(xs, k, dim) - xi
+                        if r.norm_sqr() < r2 and sorted_ids[k] != i:
+                            found = True
+                            break
             if not found:
-                first, last = row(ro, c, p, n, inside, grid, dim, reach)
-                for k in range(cell_start[first], cell_start[last + 1]):
-                    r = sorted_point(xs, k, dim) - xi
-                    if r.norm_sqr() < r2 and sorted_ids[k] != i:
-                        found = True
-                        break
-        if not found:
-            ti.atomic_add(stats[1], 1)
-            ti.atomic_min(stats[2], i)
+                ti.atomic_add(stats[1], 1)
+                ti.atomic_min(stats[2], i)
 
 
 @ti.func
