@@ -104,6 +104,30 @@ def test_hybrid_sweep_is_gauss_seidel_per_chunk(weak, chunks):
     assert np.array_equal(y, y_again)
 
 
+_NO_WAIT = """
+import sys
+import numpy as np
+import scipy.sparse as sp
+from taichi_sph import runtime
+runtime.init("cpu", "f64")
+from taichi_sph.diffusion import sparse as T
+T.SPIN_LIMIT = 0              # before the sweep kernel compiles: every wait gives up at once
+k = sp.diags([-1.0, 2.5, -1.0], [-1, 0, 1], shape=(5000, 5000), format="csr")
+gs = T.GaussSeidel.on(T.Csr.of(k), rows=2500)
+try:
+    gs.from_zero(np.ones(5000))
+except RuntimeError as exc:
+    print("REFUSED", exc)
+"""
+
+
+def test_a_sweep_that_cannot_wait_fails_instead_of_hanging():
+    """A piece that gives up waiting for its chunk's previous one (a scheduler this module does not expect) makes
+    the sweep raise, naming the fix, rather than spin forever or return a wrong sweep silently."""
+    out = subprocess.run([sys.executable, "-c", _NO_WAIT], capture_output=True, text=True, timeout=300, check=True)
+    assert "REFUSED" in out.stdout and "one chunk" in out.stdout
+
+
 def test_hierarchy_equals_pyamg(weak):
     """The fine level's P and the coarse operator equal pyamg's (same settings) to float32 round-off."""
     k = weak.matrix

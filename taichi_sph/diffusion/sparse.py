@@ -25,6 +25,7 @@ import taichi as ti
 
 _TI = {np.dtype(np.float32): ti.f32, np.dtype(np.float64): ti.f64}
 PIECES = 512     # pieces per chunk in a sweep's loop (module docstring)
+SPIN_LIMIT = 1 << 36   # polls of a piece waiting for its chunk's previous one before the sweep is failed (minutes)
 
 
 @ti.func
@@ -71,8 +72,11 @@ def _gauss_seidel(indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data:
     """
     for piece in range((chunks.shape[0] - 1) * PIECES):
         ch, k = piece // PIECES, piece % PIECES
-        while ti.atomic_add(done[ch], 0) < k:      # the chunk's previous piece (already done on one thread)
-            pass
+        spins, limit = ti.cast(0, ti.i64), ti.i64(SPIN_LIMIT)
+        while ti.atomic_add(done[ch], 0) < k and spins < limit:   # the chunk's previous piece (normally done)
+            spins += 1
+        if spins >= limit:                         # never seen: a scheduler that would deadlock; flagged, not hung
+            ti.atomic_add(done[chunks.shape[0] - 1], 1)
         lo, hi = chunks[ch], chunks[ch + 1]
         m = ti.cast(hi - lo, ti.i64)
         start, stop = ti.cast(m * k // PIECES, ti.i32), ti.cast(m * (k + 1) // PIECES, ti.i32)
@@ -248,7 +252,7 @@ class GaussSeidel:
     div: np.ndarray        # (n,) the divisor of each row (its diagonal, l1: plus its off-chunk |a_rj|)
     chunks: np.ndarray     # (m + 1,) chunk boundaries
     x_old: np.ndarray      # (n,) the previous sweep's values (work vector)
-    done: np.ndarray       # (chunks,) int32: pieces finished per chunk in the running sweep (work vector)
+    done: np.ndarray       # (chunks + 1,) int32: pieces finished per chunk in the running sweep, stalls
 
     @classmethod
     def on(cls, a: Csr, rows: Optional[int] = None, l1: bool = False) -> "GaussSeidel":
@@ -263,7 +267,7 @@ class GaussSeidel:
         missing = _segments(a.indptr, a.indices, a.data, chunks, rows, seg, div, int(l1), _TI[a.dtype])
         if missing:
             raise ValueError(f"Gauss-Seidel: {missing} rows without a stored diagonal entry")
-        return cls(a, seg, div, chunks, np.zeros(n, a.dtype), np.zeros(len(chunks) - 1, np.int32))
+        return cls(a, seg, div, chunks, np.zeros(n, a.dtype), np.zeros(len(chunks), np.int32))
 
     def sweep(self, x: np.ndarray, b: np.ndarray, backward: bool) -> None:
         """One forward or backward sweep on x in place."""
@@ -272,6 +276,7 @@ class GaussSeidel:
         a = self.a
         _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, self.done,
                       backward, False, _TI[x.dtype])
+        self._check()
 
     def from_zero(self, b: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
         """The forward sweep from x = 0 (reads only the chunk's columns below the diagonal), into ``out`` if
@@ -281,7 +286,14 @@ class GaussSeidel:
         a = self.a
         _gauss_seidel(a.indptr, a.indices, a.data, self.seg, self.div, x, self.x_old, b, self.chunks, self.done,
                       False, True, _TI[x.dtype])
+        self._check()
         return x
+
+    def _check(self) -> None:
+        if self.done[-1]:
+            raise RuntimeError(f"Gauss-Seidel: {int(self.done[-1])} pieces of a sweep gave up waiting for the previous "
+                               "piece of their chunk (this Taichi version schedules the sweep's loop differently; "
+                               "use one chunk: GaussSeidel.on(a, rows=None))")
 
     def residual_after(self, x: np.ndarray, from_zero: bool, out: Optional[np.ndarray] = None) -> np.ndarray:
         """b - A x right after :meth:`from_zero` (``from_zero``) or a backward :meth:`sweep` gave x (half a pass),
