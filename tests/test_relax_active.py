@@ -12,7 +12,7 @@ from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.layouts import make_cloud
 from taichi_sph.operators.gradients import Operators
 from taichi_sph.relax import SKIN, RelaxProblem, relax_cloud
-from taichi_sph.relax.active import ACTIVE, FROZEN, RING, Active
+from taichi_sph.relax.active import ACTIVE, Active
 
 
 def _setup(n=1500, seed=0):
@@ -195,71 +195,3 @@ def test_the_run_reports_the_work_in_full_evaluations(tmp_path):
     assert active["equivalent_evaluations"] < active["gradient_evaluations"]
     assert active["details"]["global_checks"] >= 1
     assert fire["final"]["max"] <= 0.3 and active["final"]["max"] <= 0.3
-
-
-def _neighbours(rows, counts, ids):
-    """The skin-list neighbours of the listed nodes (a boolean mask over the nodes)."""
-    out = np.zeros(len(counts), dtype=bool)
-    for i in ids:
-        out[rows[i, :counts[i]]] = True
-    return out
-
-
-@pytest.mark.parametrize("rings", [1, 2])
-def test_r1_growths_keep_the_invariant_and_give_a_fresh_selections_sets(rings):
-    """r1's incremental growth (active._grow_r1): at every step the kept grad*1 equals the NumPy reference and only
-    the nodes of A move; after each growth A is the old A and the frozen nodes of E above the level with ``rings``
-    rings of moving neighbours, the B set is A and all its neighbours, E the B set and all its neighbours (each list
-    in node order), the marks and the frozen sums those of these sets, v = 0 off A."""
-    arrays, cloud, _ = _setup(n=1500)
-    config = RelaxConfig(gradient="r1", threshold=0.3, method="active", active_rings=rings, active_fraction=1.0)
-    p = RelaxProblem(cloud, "r1", SKIN * cloud.dx)
-    red = p.evaluate()
-    stats = p.stats(red)
-    m = Active(p, config, p.step_stiffness(), red)
-    moving = ~arrays.fixed
-    checked = []
-    grow = m._add
-
-    def add(it, largest):
-        mark0, act0 = m.mark.to_numpy(), m.act.to_numpy()[:m.n_act]
-        g = np.linalg.norm(p.g.to_numpy(), axis=1)
-        grow(it, largest)
-        rows, counts = p.nl.nbr.to_numpy(), p.nl.nbr_count.to_numpy()
-        in_a = np.zeros(len(counts), dtype=bool)
-        in_a[act0] = True
-        front = np.flatnonzero((mark0 == RING) & moving & (g > m.level))   # frozen, in E
-        in_a[front] = True
-        for _ in range(rings):
-            front = np.flatnonzero(_neighbours(rows, counts, front) & moving & ~in_a)
-            in_a[front] = True
-        in_b = in_a | _neighbours(rows, counts, np.flatnonzero(in_a))
-        in_e = in_b | _neighbours(rows, counts, np.flatnonzero(in_b))
-        act, e_b, e_g = (a.to_numpy()[:n] for a, n in ((m.act, m.n_act), (m.e_b, m.n_b), (m.e_g, m.n_g)))
-        for ids, want in ((act, in_a), (e_b, in_b), (e_g, in_e)):   # in node order, as a selection lists them
-            assert np.array_equal(ids, np.flatnonzero(want))
-        mark = m.mark.to_numpy()
-        assert np.array_equal(mark, np.where(in_a, ACTIVE, np.where(in_e, RING, FROZEN)))
-        out = moving & ~in_e
-        assert abs(m.frozen[0] - g[out].sum()) <= 1e-12 * g[moving].sum()   # updated, not recounted: round-off
-        assert abs(m.frozen[1] - (g[out] ** 2).sum()) <= 1e-12 * (g[moving] ** 2).sum()
-        assert m.frozen[2] >= g[out].max(initial=0.0)
-        assert not p.v.to_numpy()[~in_a].any()
-        checked.append(it)
-
-    m._add = add
-    for it in range(400):
-        x_before, active_before = cloud.x.to_numpy(), m.mark.to_numpy() == ACTIVE
-        stats = m.step(it, stats).stats
-        x_after = cloud.x.to_numpy()
-        assert np.array_equal(x_after[~active_before].view(np.int64), x_before[~active_before].view(np.int64)), it
-        ref = reference.stokes_default(x_after, arrays.volume, "r1", "wendland_c2", cloud.h)
-        kept = p.g.to_numpy()
-        scale = np.abs(ref).max()
-        assert np.abs(kept[moving] - ref[moving]).max() <= 1e-11 * scale, it
-        assert abs(stats["max"] - np.linalg.norm(ref[moving], axis=1).max()) <= 1e-11 * scale, it
-        if stats["max"] <= 0.3:
-            break
-    assert stats["max"] <= 0.3
-    assert len(checked) >= 10 and m.details()["growths"] == len(checked)
-    assert min(m.active_sizes[1:], key=lambda r: r[2])[2] < 0.5 * cloud.n   # E was a part of the cloud

@@ -33,9 +33,8 @@ from taichi_sph.relax.step import Step
 
 BLOCK = 1024            # nodes per serial partial sum (fixed: the sums do not depend on the thread count)
 RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation)
-FROZEN, RING, ACTIVE, NEW, OLD, IN_B = 0, 1, 2, 3, 4, 5   # mark of a node: outside E, in E but frozen, in A, just
-#                                     reached, in the previous E (within _resurround only), in r1's B set but frozen
-#                                     (within _grow_r1 only: outside it such a node is RING)
+FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in E but frozen, in A, just reached,
+#                                                  in the previous E (within _resurround only)
 SUBSET = 0.125          # |E| / N below which a new selection walks the previous E only (O(|E|), not O(N))
 # active_fraction: null. The weak R1 error follows the mean R1 defect, which a set above the threshold itself leaves
 # 2x FIRE's at max 1; class's does not (docs/relax.md, "Quality of the clouds")
@@ -123,77 +122,6 @@ def _grow(e_g: ti.types.ndarray(), n_g: int, act: ti.types.ndarray(), n_act: int
                     s1 += g[j].norm()
                     s2 += g[j].norm_sqr()
         out[0], out[1], out[2], out[3] = float(na), float(ng), s1, s2
-
-
-@ti.kernel
-def _grow_r1(e_b: ti.types.ndarray(), n_b: int, e_g: ti.types.ndarray(), n_g: int, act: ti.types.ndarray(),
-             n_act: int, g: ti.types.ndarray(), fixed: ti.types.ndarray(), mark: ti.types.ndarray(),
-             nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), level: float, rings: int,
-             out: ti.types.ndarray()):
-    """r1: the moving frozen nodes of E above ``level`` join A with ``rings`` rings of moving neighbours, the B set
-    grows by their neighbours (fixed ones too) and E by the neighbours of the new B nodes, in one serial pass over
-    the B set, E and the new nodes (O(|E|), deterministic order); the B set's frozen nodes are marked IN_B while
-    it runs, RING again at its end. out = [|A|, |B set|, |E|, sum |g|, sum |g|^2 of the nodes that left the
-    frozen set]."""
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        for k in range(n_b):
-            i = e_b[k]
-            if mark[i] == RING:
-                mark[i] = IN_B
-        na, nb, ng, s1, s2 = n_act, n_b, n_g, 0.0, 0.0
-        for k in range(n_g):
-            i = e_g[k]
-            if (mark[i] == RING or mark[i] == IN_B) and fixed[i] == 0 and g[i].norm() > level:
-                if mark[i] == RING:   # in E, not yet in the B set
-                    e_b[nb] = i
-                    nb += 1
-                mark[i] = ACTIVE
-                act[na] = i
-                na += 1
-        lo = n_act
-        for _r in range(rings):
-            hi = na
-            for k in range(lo, hi):
-                i = act[k]
-                for q in range(nbr_count[i]):
-                    j = nbr[i, q]
-                    if fixed[j] == 0 and mark[j] != ACTIVE:
-                        if mark[j] == FROZEN:   # it joins E: its kept value leaves the frozen sums
-                            e_g[ng] = j
-                            ng += 1
-                            s1 += g[j].norm()
-                            s2 += g[j].norm_sqr()
-                        if mark[j] != IN_B:
-                            e_b[nb] = j
-                            nb += 1
-                        mark[j] = ACTIVE
-                        act[na] = j
-                        na += 1
-            lo = hi
-        for k in range(n_act, na):   # B_j changes on the neighbours j of the new A nodes
-            i = act[k]
-            for q in range(nbr_count[i]):
-                j = nbr[i, q]
-                if mark[j] == FROZEN or mark[j] == RING:
-                    if mark[j] == FROZEN:
-                        e_g[ng] = j
-                        ng += 1
-                        if fixed[j] == 0:
-                            s1 += g[j].norm()
-                            s2 += g[j].norm_sqr()
-                    mark[j] = IN_B
-                    e_b[nb] = j
-                    nb += 1
-        for k in range(n_b, nb):     # and with it grad*_l 1 of the neighbours l of the new B nodes
-            i = e_b[k]
-            for q in range(nbr_count[i]):
-                ng, s1, s2 = _join(nbr[i, q], mark, fixed, g, RING, 1, e_g, ng, s1, s2)
-        for k in range(nb):
-            i = e_b[k]
-            if mark[i] == IN_B:
-                mark[i] = RING
-        out[0], out[1], out[2], out[3], out[4] = float(na), float(nb), float(ng), s1, s2
 
 
 @ti.func
@@ -488,20 +416,14 @@ class Active(Fire):
         self.builds_seen = p.nl.builds
 
     def _add(self, it: int, largest: float) -> None:
-        """The frozen nodes of E above the level join A with their rings, E (and r1's B set) growing around them:
-        :func:`_grow` (class/r0) or :func:`_grow_r1`, O(|E|)."""
+        """The frozen nodes of E above the level join A (class/r0: :func:`_grow`, O(|E|); r1: a new selection)."""
         p, c = self.p, self.p.cloud
         if p.gid == R1:
-            _grow_r1(self.e_b, self.n_b, self.e_g, self.n_g, self.act, self.n_act, p.g, c.fixed, self.mark, p.nl.nbr,
-                     p.nl.nbr_count, self.level, self.rings, self.grown)
-            na, nb, ng, s1, s2 = self.grown.to_numpy()[:5].astype(np.float64)
-            self.n_act, self.n_b, self.n_g = int(na), int(nb), int(ng)
-            for ids, n in ((self.act, self.n_act), (self.e_b, self.n_b), (self.e_g, self.n_g)):
-                _sort_prefix(ids, n)   # node order, as a selection gives them (memory locality; a resume's order)
-        else:
-            _grow(self.e_g, self.n_g, self.act, self.n_act, p.g, c.fixed, self.mark, p.nl.nbr, p.nl.nbr_count,
-                  self.level, self.rings, self.grown)
-            na, ng, s1, s2 = self.grown.to_numpy()[:4].astype(np.float64)
+            self._select(it)
+            return
+        _grow(self.e_g, self.n_g, self.act, self.n_act, p.g, c.fixed, self.mark, p.nl.nbr, p.nl.nbr_count,
+              self.level, self.rings, self.grown)
+        na, ng, s1, s2 = self.grown.to_numpy()[:4].astype(np.float64)
         self.n_act, self.n_g = int(na), int(ng)
         self.frozen = np.array([self.frozen[0] - s1, self.frozen[1] - s2, self.frozen[2]])
         if self.frozen[2] >= largest:   # the kept frozen max may have left the frozen set: recount (O(N), rare)
