@@ -202,3 +202,21 @@ def test_residual_after_a_sweep_equals_the_full_residual(weak, l1):
     assert np.abs(gs.residual_after(x, from_zero=True) - a.residual(x, b)).max() <= 1e-5 * scale
     gs.sweep(x, b, backward=True)
     assert np.abs(gs.residual_after(x, from_zero=False) - a.residual(x, b)).max() <= 1e-5 * scale
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 3])
+def test_tiny_systems_sweep_and_solve(n):
+    """The fine level's two chunks degenerate gracefully: no rows, one row (one chunk), a chunk of one row."""
+    k = sp.csr_matrix((0, 0)) if n == 0 else sp.csr_matrix(2.5 * sp.eye(n) - sp.eye(n, k=1) - sp.eye(n, k=-1))
+    k.sort_indices()
+    gs = T.GaussSeidel.on(T.Csr.of(k), rows=max(1, -(-n // amg.SMOOTHER_CHUNKS)))
+    b = np.ones(n)
+    x = gs.from_zero(b)
+    ref = np.zeros(n)
+    for r in range(n):                       # forward Gauss-Seidel from zero within each chunk, by hand
+        lo = gs.chunks[np.searchsorted(gs.chunks, r, side="right") - 1]
+        ref[r] = (b[r] - sum(k[r, j] * ref[j] for j in range(lo, r))) / k[r, r]
+    assert np.allclose(x, ref, rtol=1e-14, atol=0)
+    if n:
+        u, info = S.solve(k, b, "cg", tol=1e-10, symmetric=True, backend="taichi")
+        assert info["converged"] and np.abs(k @ u - b).max() <= 1e-9
