@@ -35,8 +35,12 @@ def stokes(arrays, scene: dict, gradient: str) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path, help="the --out folder of a run of scenes/relax_halton_2500.yaml")
-    ap.add_argument("--image", type=Path, default=OUT)
+    ap.add_argument("--image", type=Path, default=OUT,
+                    help="where to write (default: the repository's figure; any other existing file is refused)")
     args = ap.parse_args(argv)
+    if args.image.exists() and args.image.resolve() != OUT.resolve():
+        print(f"figures_1_4: --image {args.image} already exists; refusing to overwrite it", file=sys.stderr)
+        return 2
 
     from taichi_sph import runtime
     from taichi_sph.core.layouts import load_cloud
@@ -63,7 +67,11 @@ def main(argv: list[str] | None = None) -> int:
 
     path, scene = runs["class"]
     c = scene["cloud"]
-    initial = make_cloud(c["layout"], scene["dim"], c["n"], load_cloud(path).domain, layers=c["boundary_layers"],
+    relaxed = load_cloud(path)
+    if c.get("layout") != "halton" or c.get("n") != int((~relaxed.fixed).sum()):
+        print(f"figures_1_4: {args.out} is not a run of scenes/relax_halton_2500.yaml (cloud {c})", file=sys.stderr)
+        return 2
+    initial = make_cloud(c["layout"], scene["dim"], c["n"], relaxed.domain, layers=c["boundary_layers"],
                          seed=scene["runtime"]["seed"])
     panels = [(initial, "class", f"Halton, {c['n']} nodes: |grad^class* 1|")]
     panels += [(load_cloud(runs[g][0]), g, f"relaxed for {g} (FIRE)") for g in ("class", "r0", "r1")]

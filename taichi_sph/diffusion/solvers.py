@@ -180,7 +180,8 @@ def pcg(a, b: np.ndarray, x0: np.ndarray | None = None, tol: float = 1e-10, maxi
     p = z.copy()
     rz = _dot(r, z)
     q, step = np.empty_like(b), np.empty_like(b)          # work vectors: no N-sized temporaries per iteration
-    into = a.matvec if hasattr(a, "add_matvec") else None  # sparse.Csr writes A p into q
+    # sparse.Csr (duck-typed: this module imports Taichi's kernels only for the taichi backend) writes A p into q
+    into = a.matvec if hasattr(a, "add_matvec") else None
     for _ in range(maxiter):
         if into is not None:
             into(p, out=q)

@@ -256,9 +256,9 @@ class GaussSeidel:
 
     @classmethod
     def on(cls, a: Csr, rows: Optional[int] = None, l1: bool = False) -> "GaussSeidel":
-        """Chunks of ``rows`` rows (None: one chunk, plain Gauss-Seidel on one thread; docs/diffusion.md: on the
-        weak Laplacian every chunk border costs CG iterations); ``l1``: the l1 divisors (convergent whatever the
-        chunks, but they damp the rows near the borders). Raises ValueError if a row has no stored diagonal."""
+        """Chunks of ``rows`` rows, swept in parallel (None: one chunk, plain Gauss-Seidel on one thread; a chunk
+        border can cost CG iterations, docs/diffusion.md); ``l1``: the l1 divisors (convergent whatever the chunks,
+        but they damp the rows near the borders). Raises ValueError if a row has no stored diagonal."""
         n = a.shape[0]
         rows = max(n, 1) if rows is None else rows
         chunks = chunk_rows(n, rows)

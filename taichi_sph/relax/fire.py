@@ -25,9 +25,8 @@ FIRE_F_ALPHA = 0.99
 FIRE_DT_START = 0.3     # dt_0 / dt_max
 FIRE_DT_MIN = 0.02      # dt_min / dt_max
 FIRE_DT_MAX = 1.4       # dt_max sqrt(lambda_max): fewest iterations on Halton clouds (0.7, 1.0, 1.9 were slower)
-# r1, step auto: dt_max >= this times h. Its estimated lambda_max grows with N (an extreme over the cloud: dt_max/h
-# 0.46 / 0.33 / 0.30 at 1e4 / 1e5 / 1e6 nodes) while the fewest evaluations came at 0.45-0.5 h at 1e4 and 1e5
-# (docs/relax.md, "The step of r1")
+# r1, step auto: dt_max >= this times h, because r1's estimated lambda_max is an extreme over the nodes that grows
+# with N while the best step does not (docs/relax.md, "The step of r1")
 R1_DT_FLOOR = 0.45
 
 
