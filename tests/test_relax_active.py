@@ -79,6 +79,26 @@ def test_only_the_active_set_moves_and_kept_values_are_exact():
     assert frozen_steps > 5          # the invariant was exercised on steps with frozen moving nodes
 
 
+@pytest.mark.parametrize("gradient", ["class", "r1"])
+def test_while_most_of_the_cloud_is_above_the_level_active_is_fire(gradient):
+    """A raw Halton cloud has every moving node above the level: the sets are the whole cloud (active.WHOLE: A = E =
+    the moving nodes, no rings), so the first steps are FIRE's up to summation order, and kept grad*1 is exact."""
+    runs = []
+    for method in ("active", "fire"):
+        arrays, cloud, ops = _setup(n=900, seed=4)
+        res = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=0.3, method=method,
+                                                  max_iterations=8), track_functional=False)
+        runs.append((cloud.x.to_numpy(), res))
+    (xa, ra), (xf, rf) = runs
+    moving = ~arrays.fixed
+    assert ra.details["active_sizes"][0][1:] == [int(moving.sum())] * 2
+    assert ra.iterations == rf.iterations == 8
+    assert np.abs(xa - xf).max() <= 1e-12 * cloud.dx
+    assert np.abs(xa - arrays.x)[moving].max() > 0.1 * cloud.dx          # the nodes did move
+    ref = np.linalg.norm(reference.stokes_default(xa, arrays.volume, gradient, "wendland_c2", cloud.h), axis=1)
+    assert abs(ra.final["max"] - ref[moving].max()) <= 1e-11 * ref[moving].max()
+
+
 @pytest.mark.parametrize("gradient, threshold", [("class", 0.3), ("r1", 0.5)])
 def test_bitwise_reproducible_and_resumable(gradient, threshold):
     """Two runs give the same positions and history bit for bit; a run resumed from its state at iteration 25 ends

@@ -36,6 +36,8 @@ RESELECT = 10           # iterations between selections of A from the kept grad*
 FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in E but frozen, in A, just reached,
 #                                                  in the previous E (within _resurround only)
 SUBSET = 0.125          # |E| / N below which a new selection walks the previous E only (O(|E|), not O(N))
+WHOLE = 0.5             # a selection above this share of the moving nodes takes them all: A = E = the moving nodes,
+#                         r1's B set every node, no rings spread (docs/relax.md, "active")
 # active_fraction: null. The weak R1 error follows the mean R1 defect, which a set above the threshold itself leaves
 # 2x FIRE's at max 1; class's does not (docs/relax.md, "Quality of the clouds")
 FRACTION = {"class": 1.0, "r0": 1.0, "r1": 0.25}
@@ -201,6 +203,35 @@ def _resurround(old: ti.types.ndarray(), n_old: int, act: ti.types.ndarray(), n_
 
 
 @ti.kernel
+def _count_above(ids: ti.types.ndarray(), n_ids: int, g: ti.types.ndarray(), fixed: ti.types.ndarray(),
+                 level: float) -> int:
+    """How many listed moving nodes have |grad*_i 1| > level."""
+    n = 0
+    for k in range(n_ids):
+        i = ids[k]
+        if fixed[i] == 0 and g[i].norm() > level:
+            n += 1
+    return n
+
+
+@ti.kernel
+def _whole(fixed: ti.types.ndarray(), mark: ti.types.ndarray(), act: ti.types.ndarray(), e_b: ti.types.ndarray(),
+           e_g: ti.types.ndarray()) -> int:
+    """The sets of the whole cloud: A = E = the moving nodes (increasing order), r1's B set every node; returns |A|."""
+    n = 0
+    ti.loop_config(serialize=True)
+    for i in range(mark.shape[0]):
+        e_b[i] = i
+        mark[i] = FROZEN
+        if fixed[i] == 0:
+            mark[i] = ACTIVE
+            act[n] = i
+            e_g[n] = i
+            n += 1
+    return n
+
+
+@ti.kernel
 def _copy_prefix(src: ti.types.ndarray(), dst: ti.types.ndarray(), n: int):
     """dst[:n] = src[:n]."""
     for k in range(n):
@@ -357,6 +388,7 @@ class Active(Fire):
         self.checks = 1                            # global evaluations (the initial one included)
         self.drift = 0.0                           # largest |g kept - g re-evaluated| seen at a global check
         self.active_sizes = []                     # [iteration, |A|, |E|] at each selection
+        self.whole = False                         # A is every moving node, E every node (WHOLE)
         self.builds_seen = problem.nl.builds
         self._select(0, everywhere=True)
         self.red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), 0)   # |F|^2 over A, not the cloud
@@ -367,17 +399,32 @@ class Active(Fire):
         """A from the current (exact) grad*1, then E; FIRE's velocity is zeroed off A (``everywhere``: from all N
         nodes, as after a global evaluation; otherwise from the previous E when it is small)."""
         p, c = self.p, self.p.cloud
-        if not everywhere and self._resurround(True):
-            self.active_sizes.append([it, self.n_act, self.n_g])
-            return
-        _seed(p.g, c.fixed, self.mark, self.level)
-        self.n_act = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
-        for _ in range(self.rings):
-            _spread(self.act, self.n_act, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, 1)
-            self.n_act = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
-        _freeze(self.mark, p.v, c.dim)
-        self._surround(everywhere=True)
+        small = not everywhere and self.n_g <= SUBSET * c.n   # every node above the level is in E
+        if small:
+            above = int(_count_above(self.e_g, self.n_g, p.g, c.fixed, self.level))
+        else:
+            _seed(p.g, c.fixed, self.mark, self.level)
+            self.n_act = above = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
+        self.whole = above > WHOLE * p.n_moving
+        if self.whole:   # most of the cloud moves: its sets are the whole cloud, without the O(N |A| K) rings
+            self._take_whole()
+        elif small:
+            self._resurround(True)
+        else:
+            for _ in range(self.rings):
+                _spread(self.act, self.n_act, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, 1)
+                self.n_act = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
+            _freeze(self.mark, p.v, c.dim)
+            self._surround(everywhere=True)
         self.active_sizes.append([it, self.n_act, self.n_g])
+
+    def _take_whole(self) -> None:
+        """A = E = every moving node (velocities kept: a frozen node's is zero), r1's B set every node."""
+        p, c = self.p, self.p.cloud
+        self.n_act = self.n_g = _whole(c.fixed, self.mark, self.act, self.e_b, self.e_g)
+        self.n_b = c.n
+        self.frozen = np.zeros(3)
+        self.builds_seen = p.nl.builds
 
     def _resurround(self, reseed: bool) -> bool:
         """:func:`_resurround` when E is small (the lists then sorted as the O(N) compactions give them, the frozen
@@ -403,6 +450,9 @@ class Active(Fire):
         """E (and r1's B set) from A on the current skin list; the frozen sums outside E (``everywhere``: by O(N)
         passes, as after a selection from all nodes)."""
         p, c = self.p, self.p.cloud
+        if self.whole:   # E is every node whatever the list
+            self.builds_seen = p.nl.builds
+            return
         if not everywhere and self._resurround(False):
             return
         _unmark_ring(self.mark)
@@ -490,7 +540,7 @@ class Active(Fire):
         d = super().state_dict()
         d.update(active=self.act.to_numpy()[:self.n_act].tolist(), evaluated=self.e_g.to_numpy()[:self.n_g].tolist(),
                  frozen=self.frozen.tolist(), last_check=self.last_check, checks=self.checks, added=self.added,
-                 drift=self.drift, active_sizes=self.active_sizes)
+                 drift=self.drift, active_sizes=self.active_sizes, whole=self.whole)
         return d
 
     def load_state_dict(self, d: dict) -> None:
@@ -502,9 +552,13 @@ class Active(Fire):
             buf[:len(ids)] = ids
             getattr(self, name).from_numpy(buf)
         self.n_act, self.n_g = len(d["active"]), len(d["evaluated"])
-        _mark_sets(self.act, self.n_act, self.e_g, self.n_g, self.mark)
-        if p.gid == R1:
-            self._surround()   # sorted lists, the frozen sums of kept values: as the run had them
+        self.whole = bool(d.get("whole", False))
+        if self.whole:
+            self._take_whole()
+        else:
+            _mark_sets(self.act, self.n_act, self.e_g, self.n_g, self.mark)
+            if p.gid == R1:
+                self._surround()   # sorted lists, the frozen sums of kept values: as the run had them
         self.frozen = np.asarray(d["frozen"], dtype=np.float64)
         self.builds_seen = p.nl.builds
         self.last_check, self.checks, self.drift = int(d["last_check"]), int(d["checks"]), float(d["drift"])
