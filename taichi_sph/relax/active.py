@@ -388,7 +388,7 @@ class Active(Fire):
         self.checks = 1                            # global evaluations (the initial one included)
         self.drift = 0.0                           # largest |g kept - g re-evaluated| seen at a global check
         self.active_sizes = []                     # [iteration, |A|, |E|] at each selection
-        self.whole = False                         # A is every moving node, E every node (WHOLE)
+        self.whole = False                         # A = E = every moving node (WHOLE)
         self.builds_seen = problem.nl.builds
         self._select(0, everywhere=True)
         self.red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), 0)   # |F|^2 over A, not the cloud
@@ -450,7 +450,7 @@ class Active(Fire):
         """E (and r1's B set) from A on the current skin list; the frozen sums outside E (``everywhere``: by O(N)
         passes, as after a selection from all nodes)."""
         p, c = self.p, self.p.cloud
-        if self.whole:   # E is every node whatever the list
+        if self.whole:   # E is every moving node whatever the list
             self.builds_seen = p.nl.builds
             return
         if not everywhere and self._resurround(False):
