@@ -101,14 +101,18 @@ def test_while_most_of_the_cloud_is_above_the_level_active_is_fire(gradient):
 
 @pytest.mark.parametrize("gradient, threshold", [("class", 0.3), ("r1", 0.5)])
 def test_bitwise_reproducible_and_resumable(gradient, threshold):
-    """Two runs give the same positions and history bit for bit; a run resumed from its state at iteration 25 ends
-    where the uninterrupted run ends."""
+    """Two runs give the same positions and history bit for bit; a run resumed from its state at iteration 25 (the
+    sets still the whole cloud) or at the first later iteration whose sets are not, ends where the uninterrupted
+    run ends."""
     config = RelaxConfig(gradient=gradient, threshold=threshold, method="active", active_every=20)
     saved = {}
 
     def checkpoint(it, _, state, force=False):
-        if it == 25:
-            saved["state"] = copy.deepcopy(state())
+        if it >= 25:
+            st = state()
+            whole = st["meta"]["method"]["whole"]
+            if whole not in saved:
+                saved[whole] = copy.deepcopy(st)
 
     outs = []
     for k in range(2):
@@ -119,10 +123,13 @@ def test_bitwise_reproducible_and_resumable(gradient, threshold):
     assert ra.converged and ra.iterations > 25
     assert np.array_equal(xa.view(np.int64), xb.view(np.int64))
     assert ra.history == rb.history and ra.equivalent_evaluations == rb.equivalent_evaluations
-    arrays, cloud, ops = _setup(n=1200, seed=3)
-    rc = relax_cloud(cloud, ops, config, resume=saved["state"])
-    assert np.array_equal(cloud.x.to_numpy().view(np.int64), xa.view(np.int64))
-    assert rc.iterations == ra.iterations and rc.history == ra.history
+    assert set(saved) == {True, False}
+    assert saved[True]["meta"]["it"] == 25 < saved[False]["meta"]["it"]
+    for state in saved.values():
+        arrays, cloud, ops = _setup(n=1200, seed=3)
+        rc = relax_cloud(cloud, ops, config, resume=state)
+        assert np.array_equal(cloud.x.to_numpy().view(np.int64), xa.view(np.int64))
+        assert rc.iterations == ra.iterations and rc.history == ra.history
 
 
 @pytest.mark.parametrize("gradient, threshold", [("class", 0.3), ("r1", 1.0)])
