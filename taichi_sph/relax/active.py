@@ -32,6 +32,8 @@ from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.step import Step
 
 BLOCK = 1024            # nodes per serial partial sum (fixed: the sums do not depend on the thread count)
+SPREAD = 1024           # iterations of the loop over blocks: Taichi's CPU threads each take at least 512 consecutive
+#                         ones (diffusion/sparse.py), so a loop over fewer than 1024 blocks would run on one thread
 RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation)
 FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in E but frozen, in A, just reached,
 #                                                  in the previous E (within _resurround only)
@@ -290,30 +292,32 @@ def _block_sums(ids: ti.types.ndarray(), n_ids: int, use_ids: int, lo: int, hi: 
     n = mark.shape[0]
     if use_ids:
         n = n_ids
-    for blk in range((n + BLOCK - 1) // BLOCK):
-        s1, s2, smax, gv, vv, ff, first, rmax = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1e30, 0.0
-        for k in range(blk * BLOCK, ti.min(n, blk * BLOCK + BLOCK)):
-            i = k
-            if use_ids:
-                i = ids[k]
-            if fixed[i] == 0 and (use_ids or lo <= mark[i] <= hi):
-                gi = g[i]
-                q = gi.norm_sqr()
-                if not (q < 1e300 and x[i].norm_sqr() < 1e300):   # NaN or inf
-                    first = ti.min(first, float(i))
-                else:
-                    s = ti.sqrt(q)
-                    s1 += s
-                    s2 += q
-                    smax = ti.max(smax, s)
-                    if mark[i] == ACTIVE:
-                        gv += gi.dot(v[i])
-                        vv += v[i].norm_sqr()
-                        ff += q
-                    elif mark[i] == RING:
-                        rmax = ti.max(rmax, s)
-        part[blk, 0], part[blk, 1], part[blk, 2], part[blk, 3] = s1, s2, smax, gv
-        part[blk, 4], part[blk, 5], part[blk, 6], part[blk, 7] = vv, ff, first, rmax
+    n_blocks = (n + BLOCK - 1) // BLOCK
+    for t in range(SPREAD):
+        for blk in range(t * n_blocks // SPREAD, (t + 1) * n_blocks // SPREAD):
+            s1, s2, smax, gv, vv, ff, first, rmax = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1e30, 0.0
+            for k in range(blk * BLOCK, ti.min(n, blk * BLOCK + BLOCK)):
+                i = k
+                if use_ids:
+                    i = ids[k]
+                if fixed[i] == 0 and (use_ids or lo <= mark[i] <= hi):
+                    gi = g[i]
+                    q = gi.norm_sqr()
+                    if not (q < 1e300 and x[i].norm_sqr() < 1e300):   # NaN or inf
+                        first = ti.min(first, float(i))
+                    else:
+                        s = ti.sqrt(q)
+                        s1 += s
+                        s2 += q
+                        smax = ti.max(smax, s)
+                        if mark[i] == ACTIVE:
+                            gv += gi.dot(v[i])
+                            vv += v[i].norm_sqr()
+                            ff += q
+                        elif mark[i] == RING:
+                            rmax = ti.max(rmax, s)
+            part[blk, 0], part[blk, 1], part[blk, 2], part[blk, 3] = s1, s2, smax, gv
+            part[blk, 4], part[blk, 5], part[blk, 6], part[blk, 7] = vv, ff, first, rmax
 
 
 @ti.kernel

@@ -28,6 +28,16 @@ def _moved(x: ti.types.ndarray(), x_build: ti.types.ndarray(), flag: ti.types.nd
 
 
 @ti.kernel
+def _count_moved(x: ti.types.ndarray(), x_build: ti.types.ndarray()) -> ti.i32:
+    """How many nodes have x != x_build (a reduction: cheaper than :func:`_moved`'s shared counter when most moved)."""
+    n = 0
+    for i in range(x.shape[0]):
+        if (x[i] != x_build[i]).any():
+            n += 1
+    return n
+
+
+@ti.kernel
 def _mark_rows(moved: ti.types.ndarray(), n_moved: int, nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(),
                flag: ti.types.ndarray(), ids: ti.types.ndarray(), count: ti.types.ndarray()):
     """Append to ids the unflagged skin-list neighbours of the moved nodes (each once: an atomic test-and-set)."""
@@ -87,12 +97,14 @@ class PartialRebuild:
         """Rebuild nl: the rows that can have changed when few nodes moved, the whole table otherwise."""
         nl, c = self.nl, self.nl.cloud
         t0 = time.perf_counter()
+        limit = FULL_FRACTION * c.n
+        if _count_moved(c.x, nl.x_build) > limit:   # most moved (a whole-cloud phase): no lists, no flags
+            self._full(t0)
+            return
         self.count.fill(0)
         _moved(c.x, nl.x_build, self.flag, self.ids, self.count)
         n_moved = self._count()
-        limit = FULL_FRACTION * c.n
-        if n_moved <= limit:
-            _mark_rows(self.ids, n_moved, nl.nbr, nl.nbr_count, self.flag, self.ids, self.count)   # old rows
+        _mark_rows(self.ids, n_moved, nl.nbr, nl.nbr_count, self.flag, self.ids, self.count)   # old rows
         n_old = self._count()
         if n_old > limit:
             _settle(self.ids, n_old, 0, c.x, nl.x_build, self.flag)
