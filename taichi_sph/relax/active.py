@@ -37,7 +37,8 @@ SPREAD = 1024           # iterations of the loop over blocks: Taichi's CPU threa
 RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation)
 FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in E but frozen, in A, just reached,
 #                                                  in the previous E (within _resurround only)
-SUBSET = 0.125          # |E| / N below which a new selection walks the previous E only (O(|E|), not O(N))
+SUBSET = 0.5            # |E| / N up to which a new selection walks the previous E only (serial O(|E|), not O(N);
+#                         the crossing measured at 3e5 r1, docs/relax.md "Exact speedups")
 WHOLE = 0.5             # a selection above this share of the moving nodes takes them all: A = E = the moving nodes,
 #                         r1's B set every node, no rings spread (docs/relax.md, "active")
 # active_fraction: null. The weak R1 error follows the mean R1 defect, which a set above the threshold itself leaves
