@@ -196,3 +196,19 @@ def test_lonely_count_and_first_node_against_kdtree():
     alone = np.flatnonzero(counts == 0)
     assert cloud.lonely == len(alone) == 6
     assert cloud.grid.lonely(cloud.x) == (6, int(alone[0]))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_table_fill_in_blocks_is_masked_and_in_cell_order(dim):
+    """search_row reads each row in blocks of ROW_BLOCK candidates: on a grid of 4 cells of R per axis a row's
+    last block runs on into the next row's nodes, some within R. They must not be listed (no node twice, the
+    cKDTree pairs exactly), and each list keeps the cell order of the sorted arrays (strictly increasing rank)."""
+    arrays = make_cloud("halton", dim, 4**dim, [[0.0] * dim, [1.0] * dim], layers=1, seed=3)
+    cloud = Cloud(arrays, h=0.5)                    # R = 1 against the cloud's extent of 1.25
+    cloud.rebuild()
+    assert list(cloud.grid.dims[1:]) == [4] * (dim - 1)
+    assert_exact(cloud)
+    count, nbr = cloud.neighbour_lists()
+    rank = cloud.grid.rank.to_numpy()
+    assert all((np.diff(rank[nbr[i, :count[i]]]) > 0).all() for i in range(cloud.n))
+    assert (count > 0).all()

@@ -37,8 +37,8 @@ SPREAD = 1024           # iterations of the loop over blocks: Taichi's CPU threa
 RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation)
 FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in E but frozen, in A, just reached,
 #                                                  in the previous E (within _resurround only)
-SUBSET = 0.5            # |E| / N up to which a new selection walks the previous E only (serial O(|E|), not O(N);
-#                         the crossing measured at 3e5 r1, docs/relax.md "Exact speedups")
+SUBSET = 0.5            # a new selection walks the previous E only (serial, O(|E|)) up to |E| = SUBSET N and at most
+SUBSET_NODES = 125_000  # this many nodes; above, it scans all nodes on both threads (docs/relax.md, "Exact speedups")
 WHOLE = 0.5             # a selection above this share of the moving nodes takes them all: A = E = the moving nodes,
 #                         r1's B set every node, no rings spread (docs/relax.md, "active")
 # active_fraction: null. The weak R1 error follows the mean R1 defect, which a set above the threshold itself leaves
@@ -404,7 +404,7 @@ class Active(Fire):
         """A from the current (exact) grad*1, then E; FIRE's velocity is zeroed off A (``everywhere``: from all N
         nodes, as after a global evaluation; otherwise from the previous E when it is small)."""
         p, c = self.p, self.p.cloud
-        small = not everywhere and self.n_g <= SUBSET * c.n   # every node above the level is in E
+        small = not everywhere and self._walk_previous()   # every node above the level is in E
         if small:
             above = int(_count_above(self.e_g, self.n_g, p.g, c.fixed, self.level))
         else:
@@ -423,6 +423,10 @@ class Active(Fire):
             self._surround(everywhere=True)
         self.active_sizes.append([it, self.n_act, self.n_g])
 
+    def _walk_previous(self) -> bool:
+        """Whether new sets are walked from the previous E (small enough) rather than from all nodes."""
+        return self.n_g <= min(SUBSET * self.p.cloud.n, SUBSET_NODES)
+
     def _take_whole(self) -> None:
         """A = E = every moving node (velocities kept: a frozen node's is zero), r1's B set every node."""
         p, c = self.p, self.p.cloud
@@ -435,7 +439,7 @@ class Active(Fire):
         """:func:`_resurround` when E is small (the lists then sorted as the O(N) compactions give them, the frozen
         sums updated by the nodes leaving and entering E, the frozen max kept an upper bound); False otherwise."""
         p, c = self.p, self.p.cloud
-        if self.n_g > SUBSET * c.n:
+        if not self._walk_previous():
             return False
         _copy_prefix(self.e_g, self.old_e, self.n_g)
         _resurround(self.old_e, self.n_g, self.act, self.n_act, self.e_b, self.e_g, p.g, p.v, c.fixed, self.mark,
