@@ -13,6 +13,10 @@ from typing import Callable
 import numpy as np
 import taichi as ti
 
+# Taichi 1.7's CPU backend gives each of its T threads one contiguous block of max(CPU_MIN_BLOCK, ceil(m / T)) of a
+# range-for's m iterations, run in order: a loop of fewer than 2 CPU_MIN_BLOCK iterations runs on one thread
+CPU_MIN_BLOCK = 512
+
 
 @ti.kernel
 def copy(dst: ti.types.ndarray(), src: ti.types.ndarray()):

@@ -23,8 +23,10 @@ from typing import Optional
 import numpy as np
 import taichi as ti
 
+from taichi_sph.core.device import CPU_MIN_BLOCK
+
 _TI = {np.dtype(np.float32): ti.f32, np.dtype(np.float64): ti.f64}
-PIECES = 512     # pieces per chunk in a sweep's loop (module docstring)
+PIECES = CPU_MIN_BLOCK     # pieces per chunk in a sweep's loop (module docstring)
 SPIN_LIMIT = 1 << 36   # polls of a piece waiting for its chunk's previous one before the sweep is failed (minutes)
 
 

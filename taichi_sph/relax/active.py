@@ -24,7 +24,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_sph.config import RelaxConfig
-from taichi_sph.core.device import copy
+from taichi_sph.core.device import CPU_MIN_BLOCK, copy
 from taichi_sph.core.kernels import grad_w
 from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, table_b_matrix
 from taichi_sph.relax.fire import Fire, fire_node
@@ -32,8 +32,7 @@ from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.step import Step
 
 BLOCK = 1024            # nodes per serial partial sum (fixed: the sums do not depend on the thread count)
-SPREAD = 1024           # iterations of the loop over blocks: Taichi's CPU threads each take at least 512 consecutive
-#                         ones (diffusion/sparse.py), so a loop over fewer than 1024 blocks would run on one thread
+SPREAD = 2 * CPU_MIN_BLOCK   # iterations of the loop over blocks, so that both CPU threads get some (core/device.py)
 RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation)
 FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in E but frozen, in A, just reached,
 #                                                  in the previous E (within _resurround only)

@@ -17,12 +17,18 @@ from taichi_sph.core.grid import GridParams, search_row
 FULL_FRACTION = 0.5     # rows to search (a fraction of N) above which a full build is cheaper
 
 
+@ti.func
+def _has_moved(x: ti.template(), x_build: ti.template(), i):
+    """Whether node i is away from where the list was built."""
+    return (x[i] != x_build[i]).any()
+
+
 @ti.kernel
 def _moved(x: ti.types.ndarray(), x_build: ti.types.ndarray(), flag: ti.types.ndarray(), ids: ti.types.ndarray(),
            count: ti.types.ndarray()):
     """ids[:count] = the nodes with x != x_build (any order: each row is searched on its own), flagged."""
     for i in range(x.shape[0]):
-        if (x[i] != x_build[i]).any():
+        if _has_moved(x, x_build, i):
             flag[i] = 1
             ids[ti.atomic_add(count[0], 1)] = i
 
@@ -32,7 +38,7 @@ def _count_moved(x: ti.types.ndarray(), x_build: ti.types.ndarray()) -> ti.i32:
     """How many nodes have x != x_build (a reduction: cheaper than :func:`_moved`'s shared counter when most moved)."""
     n = 0
     for i in range(x.shape[0]):
-        if (x[i] != x_build[i]).any():
+        if _has_moved(x, x_build, i):
             n += 1
     return n
 
