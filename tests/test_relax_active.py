@@ -50,12 +50,15 @@ def test_reaches_the_threshold_on_the_whole_cloud_like_fire(gradient, threshold)
     assert fire.converged and fire.final["max"] <= threshold and res.final["max"] <= threshold
 
 
-def test_only_the_active_set_moves_and_kept_values_are_exact():
+@pytest.mark.parametrize("gradient, threshold, n", [("class", 0.3, 800), ("r1", 0.3, 2500)])
+def test_only_the_active_set_moves_and_kept_values_are_exact(gradient, threshold, n):
     """At every step only the nodes in A at its start move (frozen and fixed ones bit for bit), and the kept grad*1
-    on every moving node, hence the statistics the stopping rule sees, equal the NumPy reference at the new point."""
-    arrays, cloud, _ = _setup(n=800)
-    config = RelaxConfig(gradient="class", threshold=0.3, method="active", active_every=15)
-    p = RelaxProblem(cloud, "class", SKIN * cloud.dx)
+    on every moving node, hence the statistics the stopping rule sees, equal the NumPy reference at the new point;
+    A grew between selections (class) or was re-selected (r1, its B set and E with it: a node missed there would keep
+    a stale value)."""
+    arrays, cloud, _ = _setup(n=n)
+    config = RelaxConfig(gradient=gradient, threshold=threshold, method="active", active_every=15)
+    p = RelaxProblem(cloud, gradient, SKIN * cloud.dx)
     red = p.evaluate()
     stats = p.stats(red)
     m = Active(p, config, p.step_stiffness(), red)
@@ -68,15 +71,19 @@ def test_only_the_active_set_moves_and_kept_values_are_exact():
         still = ~active_before
         assert np.array_equal(x_after[still].view(np.int64), x_before[still].view(np.int64)), it
         frozen_steps += int((still & moving).any())
-        ref = reference.stokes_default(x_after, arrays.volume, "class", "wendland_c2", cloud.h)
+        ref = reference.stokes_default(x_after, arrays.volume, gradient, "wendland_c2", cloud.h)
         kept = p.g.to_numpy()
         scale = np.abs(ref).max()
         assert np.abs(kept[moving] - ref[moving]).max() <= 1e-11 * scale, it
         assert abs(stats["max"] - np.linalg.norm(ref[moving], axis=1).max()) <= 1e-11 * scale, it
-        if stats["max"] <= 0.3:
+        if stats["max"] <= threshold:
             break
-    assert stats["max"] <= 0.3
+    assert stats["max"] <= threshold
     assert frozen_steps > 5          # the invariant was exercised on steps with frozen moving nodes
+    if gradient == "class":
+        assert m.added > 0                       # ... on growths of A
+    else:
+        assert len(m.active_sizes) > m.checks    # ... on selections between global checks
 
 
 @pytest.mark.parametrize("gradient", ["class", "r1"])
