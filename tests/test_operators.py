@@ -300,3 +300,52 @@ def test_row_padding_is_masked(dim):
     scale = np.abs(reference.dual_one(p, "class")).max() + 1.0 / cloud.h
     for name in GRADIENTS:
         assert np.abs(ops.stokes_default(name) - reference.dual_one(p, name)).max() < 1e-12 * scale, name
+
+
+@pytest.mark.parametrize("gradient", GRADIENTS)
+@pytest.mark.parametrize("dim", [2, 3])
+def test_cell_walk_over_a_list_is_the_whole_walk_on_it(dim, gradient):
+    """A walk over listed nodes (relax's subsets) gives those nodes' values of the whole walk bit for bit and leaves
+    the others untouched; r1's B walk over a list, after the nodes moved and the cloud was rebinned, leaves the
+    unlisted B_i as they were and packs every node's V_i B_i into the new cell order as the whole walk does."""
+    import taichi as ti
+
+    from taichi_sph.operators.gradients import CellWalk, gradient_id
+
+    cloud, _ = build("halton", dim, 600 if dim == 2 else 500, seed=1)
+    gid = gradient_id(gradient)
+    b = ti.ndarray(ti.types.matrix(dim, dim, cloud.ti_real), shape=cloud.n)
+    bad = ti.ndarray(ti.i32, shape=2)
+    walk = CellWalk(cloud, gid, b, bad)
+    ids_host = np.sort(np.random.default_rng(0).choice(cloud.n, cloud.n // 3, replace=False)).astype(np.int32)
+    ids = ti.ndarray(ti.i32, shape=cloud.n)
+    ids.from_numpy(np.concatenate([ids_host, np.zeros(cloud.n - len(ids_host), np.int32)]))
+    vec = ti.types.vector(dim, cloud.ti_real)
+    full, part = ti.ndarray(vec, shape=cloud.n), ti.ndarray(vec, shape=cloud.n)
+    if gid == 2:
+        walk.b_matrices()
+    walk.dual_one(full)
+    part.from_numpy(np.full((cloud.n, dim), 7.0))
+    walk.dual_one(part, ids, len(ids_host))
+    f, p = full.to_numpy(), part.to_numpy()
+    assert np.array_equal(p[ids_host].view(np.int64), f[ids_host].view(np.int64))
+    rest = np.setdiff1d(np.arange(cloud.n), ids_host)
+    assert np.all(p[rest] == 7.0)
+    if gid == 2:   # move the listed nodes a little, rebin: listed B walk against the whole one
+        b_old = b.to_numpy()
+        x = cloud.x.to_numpy()
+        x[ids_host] += 0.05 * cloud.dx * np.random.default_rng(1).standard_normal((len(ids_host), dim))
+        cloud.x.from_numpy(x)
+        cloud.rebuild(require_neighbours=False)
+        walk.b_matrices(ids, len(ids_host))
+        b_part, vbs_part = b.to_numpy(), walk.vbs.to_numpy()
+        assert np.array_equal(b_part[rest].view(np.int64), b_old[rest].view(np.int64))
+        walk.b_matrices()
+        b_full, vbs_full = b.to_numpy(), walk.vbs.to_numpy()
+        assert np.array_equal(b_part[ids_host].view(np.int64), b_full[ids_host].view(np.int64))
+        # every node's packed V_i B_i (the unlisted ones from their kept B) where the whole walk puts it
+        rank = cloud.grid.rank.to_numpy()
+        vol = cloud.volume.to_numpy()
+        for u, (a, c) in enumerate([(a, c) for a in range(dim) for c in range(a, dim)]):
+            assert np.array_equal(vbs_part[u, rank], vol * b_part[:, a, c])
+            assert np.array_equal(vbs_part[u, rank[ids_host]], vbs_full[u, rank[ids_host]])

@@ -172,7 +172,10 @@ def test_stagnation_stops_with_a_message():
 
 
 def test_skin_list_is_exact_until_nodes_move_half_the_skin():
-    """Neighbours within R + skin: after moves of up to skin/2 with no rebuild, grad*1 equals that of an exact list."""
+    """Neighbours within R + skin: after moves of up to skin/2 with no rebuild, grad*1 summed over the skin list's
+    rows (as active's small subsets are) equals that of an exact list."""
+    from taichi_sph.operators.gradients import B_TOLERANCE, R1, table_b_matrices, table_dual_gradient
+
     arrays = _halton()
     dx = arrays.dx
     rng = np.random.default_rng(3)
@@ -184,7 +187,10 @@ def test_skin_list_is_exact_until_nodes_move_half_the_skin():
         cloud, ops = _setup(arrays)
         st = RelaxProblem(cloud, "r1", skin * dx)   # list built at the original positions
         cloud.x.from_numpy(moved)
-        st.evaluate()
+        nl, c = st.nl, cloud
+        table_b_matrices(c.x, c.volume, nl.nbr, nl.nbr_count, st.b, st.bad, c.h, c.sigma, B_TOLERANCE, c.kid, c.dim)
+        table_dual_gradient(st.g, c.x, c.volume, nl.nbr, nl.nbr_count, st.b, st.g, c.h, c.sigma, R1, c.kid, c.dim,
+                            True)
         stale = st.g.to_numpy()
         cloud.rebuild()
         exact = ops.stokes_default("r1")

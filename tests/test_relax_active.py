@@ -50,18 +50,39 @@ def test_reaches_the_threshold_on_the_whole_cloud_like_fire(gradient, threshold)
     assert fire.converged and fire.final["max"] <= threshold and res.final["max"] <= threshold
 
 
-@pytest.mark.parametrize("gradient, threshold, n", [("class", 0.3, 800), ("r1", 0.3, 2500)])
-def test_only_the_active_set_moves_and_kept_values_are_exact(gradient, threshold, n):
+@pytest.mark.parametrize("gradient, threshold, n, share", [("class", 0.3, 800, 0.5), ("class", 0.3, 800, 0.0),
+                                                            ("r1", 0.3, 2500, 0.975), ("r1", 0.3, 2500, 0.0),
+                                                            ("r1", 0.3, 2500, 2.0)])
+def test_only_the_active_set_moves_and_kept_values_are_exact(monkeypatch, gradient, threshold, n, share):
     """At every step only the nodes in A at its start move (frozen and fixed ones bit for bit), and the kept grad*1
     on every moving node, hence the statistics the stopping rule sees, equal the NumPy reference at the new point;
     A grew between selections (class) or was re-selected (r1, its B set and E with it: a node missed there would keep
-    a stale value)."""
+    a stale value). E evaluated by the cell walk (share 0), on the skin list (share 2) or by either as its size
+    says (class 0.5, r1 0.975: both used, r1's kept B and s1 handed from one to the other, both ways)."""
+    from taichi_sph.relax import active
+
+    monkeypatch.setattr(active, "WALK_SHARE", {gradient: share})
+    used = {"walk": 0, "table": 0}
+    table = active._dual_one_on
+
+    def counted(*a):
+        used["table"] += 1
+        return table(*a)
+
+    monkeypatch.setattr(active, "_dual_one_on", counted)
     arrays, cloud, _ = _setup(n=n)
     config = RelaxConfig(gradient=gradient, threshold=threshold, method="active", active_every=15)
     p = RelaxProblem(cloud, gradient, SKIN * cloud.dx)
     red = p.evaluate()
     stats = p.stats(red)
     m = Active(p, config, p.step_stiffness(), red)
+    walk_dual = p.walk.dual_one
+
+    def walked(out, ids=None, n_ids=0):
+        used["walk"] += ids is not None
+        return walk_dual(out, ids, n_ids)
+
+    p.walk.dual_one = walked
     moving = ~arrays.fixed
     frozen_steps = 0
     for it in range(150):
@@ -84,6 +105,8 @@ def test_only_the_active_set_moves_and_kept_values_are_exact(gradient, threshold
         assert m.added > 0                       # ... on growths of A
     else:
         assert len(m.active_sizes) > m.checks    # ... on selections between global checks
+    assert used["walk"] > 0 if share != 2.0 else used["walk"] == 0
+    assert used["table"] > 0 if share != 0.0 else used["table"] == 0
 
 
 @pytest.mark.parametrize("gradient", ["class", "r1"])

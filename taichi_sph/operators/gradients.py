@@ -182,12 +182,23 @@ def _walk_start(grid, xs: ti.template(), rank: ti.template(), i, dim: ti.templat
     return xi, p, n, c, inside
 
 
+@ti.func
+def _walked(k, ids: ti.template(), listed: ti.template()):
+    """The k-th node a walk visits: node k, or ids[k] when it walks a list."""
+    i = k
+    if ti.static(listed):
+        i = ids[k]
+    return i
+
+
 @ti.kernel
 def _dual_one_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(),
                    cell_start: ti.types.ndarray(), grid: GridParams, inv_h: float, scale: float,
-                   out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(), reach: ti.template()):
+                   out: ti.types.ndarray(), ids: ti.types.ndarray(), n_ids: int, kid: ti.template(),
+                   dim: ti.template(), reach: ti.template(), listed: ti.template()):
     """grad*_i 1 = scale * sum_j V_j g(q_ij) (x_j - x_i), scale = -c sigma/h^(d+2) (c = 1 class, eq. 5; 2 r0, eq. 7)."""
-    for i in range(rank.shape[0]):
+    for kk in range(n_ids):
+        i = _walked(kk, ids, listed)
         xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         acc = ti.Vector.zero(float, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
@@ -201,11 +212,12 @@ def _dual_one_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.type
 @ti.kernel
 def _b_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarray(), cell_start: ti.types.ndarray(),
             grid: GridParams, inv_h: float, scale: float, b: ti.types.ndarray(), vbs: ti.types.ndarray(),
-            s1: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float, kid: ti.template(), dim: ti.template(),
-            reach: ti.template()):
+            s1: ti.types.ndarray(), bad: ti.types.ndarray(), tol: float, ids: ti.types.ndarray(), n_ids: int,
+            kid: ti.template(), dim: ti.template(), reach: ti.template(), listed: ti.template()):
     """B_i of eq. 9 from the cell rows (scale = -sigma/h^(d+2)), guarded as in :func:`b_matrices`; in the same walk
     s1_i = sum_j V_j g r (the first sum of eq. 10) and V_i B_i packed in cell order (vbs, its symmetric half)."""
-    for i in range(rank.shape[0]):
+    for kk in range(n_ids):
+        i = _walked(kk, ids, listed)
         xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         m = ti.Vector.zero(float, dim * (dim + 1) // 2)          # B^-1 is symmetric: its upper half
         s = ti.Vector.zero(float, dim)
@@ -232,11 +244,12 @@ def _b_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), vs: ti.types.ndarr
 @ti.kernel
 def _dual_one_r1_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), cell_start: ti.types.ndarray(),
                       grid: GridParams, vbs: ti.types.ndarray(), b: ti.types.ndarray(), s1: ti.types.ndarray(),
-                      inv_h: float, scale: float, out: ti.types.ndarray(), kid: ti.template(), dim: ti.template(),
-                      reach: ti.template()):
+                      inv_h: float, scale: float, out: ti.types.ndarray(), ids: ti.types.ndarray(), n_ids: int,
+                      kid: ti.template(), dim: ti.template(), reach: ti.template(), listed: ti.template()):
     """grad^R1*_i 1 = -sum_j V_j (B_i + B_j) gradW (eq. 10) = scale (B_i s1_i + sum_j (V_j B_j) g r), s1 and V_j B_j
     (symmetric, packed) from :func:`_b_rows`."""
-    for i in range(rank.shape[0]):
+    for kk in range(n_ids):
+        i = _walked(kk, ids, listed)
         xi, p, n, c, inside = _walk_start(grid, xs, rank, i, dim, reach)
         s2 = ti.Vector.zero(float, dim)
         for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
@@ -249,6 +262,62 @@ def _dual_one_r1_rows(rank: ti.types.ndarray(), xs: ti.types.ndarray(), cell_sta
                     if ti.static(ac[0] != ac[1]):
                         s2[ac[1]] += vbs[u, k] * gr[ac[0]]
         out[i] = scale * (b[i] @ s1[i] + s2)
+
+
+@ti.kernel
+def _pack_vb(rank: ti.types.ndarray(), vs: ti.types.ndarray(), b: ti.types.ndarray(), vbs: ti.types.ndarray(),
+             dim: ti.template()):
+    """V_i B_i of every node (B in node order) into the cell order of the last rebuild, as :func:`_b_rows` writes it."""
+    for i in range(rank.shape[0]):
+        k = rank[i]
+        bi, vk = b[i], vs[k]
+        for u, ac in ti.static(enumerate(UPPER[dim])):
+            vbs[u, k] = vk * bi[ac[0], ac[1]]
+
+
+class CellWalk:
+    """grad*_i 1 by the cell-row walk of the last :meth:`Cloud.rebuild`, on every node or on a list of them.
+
+    r1 keeps B_i (eq. 9) in node order in ``b`` (its guard's flags in ``bad``) and s1_i of eq. 10 between walks: a
+    walk of B over a list leaves the other nodes' values as they were (exact where none of their neighbours moved)
+    and packs every node's V_i B_i into the new cell order for the dual walk.
+    """
+
+    def __init__(self, cloud: Cloud, gid: int, b, bad, tol: float = B_TOLERANCE):
+        c = cloud
+        self.cloud, self.gid, self.b, self.bad, self.tol = c, gid, b, bad, tol
+        self.none = ti.ndarray(ti.i32, shape=1)   # the ids of a walk over every node (not read)
+        self.vbs = self.s1 = None
+        if gid == R1:   # V_j B_j in cell order (packed symmetric half, SoA, padded as xs) and s1 of eq. 10
+            self.vbs = ti.ndarray(c.ti_real, shape=(c.dim * (c.dim + 1) // 2, c.n + ROW_BLOCK))
+            self.vbs.fill(0)
+            self.s1 = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=c.n)
+
+    def _list(self, ids, n_ids: int):
+        return (self.none, self.cloud.n, False) if ids is None else (ids, n_ids, True)
+
+    def b_matrices(self, ids=None, n_ids: int = 0) -> None:
+        """r1: B_i and s1_i on every node or on ids[:n_ids] (guarded: bad = [count, first node]), then V_j B_j of
+        every node in cell order."""
+        c, gr = self.cloud, self.cloud.grid
+        ids, n, listed = self._list(ids, n_ids)
+        _b_rows(gr.rank, gr.xs, gr.vs, gr.cell_start, gr.params, 1.0 / c.h, -c.sigma / c.h ** (c.dim + 2), self.b,
+                self.vbs, self.s1, self.bad, self.tol, ids, n, c.kid, c.dim, c.reach, listed)
+        if listed:
+            _pack_vb(gr.rank, gr.vs, self.b, self.vbs, c.dim)
+
+    def dual_one(self, out, ids=None, n_ids: int = 0):
+        """grad*_i 1 into ``out`` on every node or on ids[:n_ids] (r1: after :meth:`b_matrices` on this rebuild)."""
+        c, gr = self.cloud, self.cloud.grid
+        ids, n, listed = self._list(ids, n_ids)
+        scale = -c.sigma / c.h ** (c.dim + 2)
+        if self.gid == R1:
+            _dual_one_r1_rows(gr.rank, gr.xs, gr.cell_start, gr.params, self.vbs, self.b, self.s1, 1.0 / c.h, scale,
+                              out, ids, n, c.kid, c.dim, c.reach, listed)
+        else:
+            _dual_one_rows(gr.rank, gr.xs, gr.vs, gr.cell_start, gr.params, 1.0 / c.h,
+                           scale * (2.0 if self.gid == R0 else 1.0), out, ids, n, c.kid, c.dim, c.reach, listed)
+        return out
 
 
 def row_offsets(cloud: Cloud) -> np.ndarray:
@@ -280,8 +349,7 @@ class Operators:
         self._b_version = -1
         self._dummy_b = ti.ndarray(ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real), shape=1)
         self._bad = ti.ndarray(ti.i32, shape=2)
-        self._vbs = None       # V_j B_j in cell order (packed symmetric half, SoA) and s1 of eq. 10, by _b_rows
-        self._s1 = None
+        self._walks = {}       # gradient id -> its CellWalk (r1's holds the B matrices), made on first use
 
     def _common(self):
         c = self.cloud
@@ -292,14 +360,9 @@ class Operators:
         c = self.cloud
         if self._b is None:
             self._b = ti.ndarray(ti.types.matrix(c.dim, c.dim, c.ti_real), shape=c.n)
-            self._vbs = ti.ndarray(c.ti_real, shape=(c.dim * (c.dim + 1) // 2, c.n + ROW_BLOCK))   # padded as xs
-            self._vbs.fill(0)
-            self._s1 = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=c.n)
         if self._b_version != c.version:
             self._bad.from_numpy(np.array([0, c.n], np.int32))
-            gr = c.grid
-            _b_rows(gr.rank, gr.xs, gr.vs, gr.cell_start, gr.params, 1.0 / c.h, -c.sigma / c.h ** (c.dim + 2),
-                    self._b, self._vbs, self._s1, self._bad, self.b_tolerance, c.kid, c.dim, c.reach)
+            self._walk(R1).b_matrices()
             count, first = (int(v) for v in self._bad.to_numpy())
             if count:
                 kind = "fixed" if c.arrays.fixed[first] else "moving"
@@ -319,18 +382,17 @@ class Operators:
 
         Walks the cell list of the last :meth:`Cloud.rebuild` (no neighbour table), at the positions it binned.
         """
-        gid, c = gradient_id(gradient), self.cloud
+        gid = gradient_id(gradient)
         out = self.out if out is None else out
-        scale = -c.sigma / c.h ** (c.dim + 2)
-        gr = c.grid
         if gid == R1:
-            b = self.b_matrices()
-            _dual_one_r1_rows(gr.rank, gr.xs, gr.cell_start, gr.params, self._vbs, b, self._s1, 1.0 / c.h, scale, out,
-                              c.kid, c.dim, c.reach)
-        else:
-            _dual_one_rows(gr.rank, gr.xs, gr.vs, gr.cell_start, gr.params, 1.0 / c.h, scale * (2.0 if gid == R0 else 1.0),
-                           out, c.kid, c.dim, c.reach)
-        return out
+            self.b_matrices()
+        return self._walk(gid).dual_one(out)
+
+    def _walk(self, gid: int) -> CellWalk:
+        if gid not in self._walks:
+            b = self._b if gid == R1 else self._dummy_b
+            self._walks[gid] = CellWalk(self.cloud, gid, b, self._bad, self.b_tolerance)
+        return self._walks[gid]
 
     def stokes_default(self, gradient: str) -> np.ndarray:
         """grad*_i 1 (N, d) on the host; its norm over moving nodes is the Stokes default."""

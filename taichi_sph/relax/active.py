@@ -15,6 +15,8 @@ kept from the last selection, those over E are recomputed. The step that reaches
 by a global evaluation. Sums are taken over fixed blocks, each serially, then added in block order on the
 host: the results are bitwise reproducible (no atomics in sums).
 
+E is evaluated by the cell walk when large, on the skin list when small (WALK_SHARE); while the sets are the whole
+cloud the skin list is not rebuilt (nothing reads it), the next selection that is not the whole cloud rebuilds it.
 Late in a run (E small) the skin list is rebuilt only where A moved (:mod:`~taichi_sph.relax.rebuild`) and a new
 selection walks the previous E alone, which holds every moving node above the level: the same table and the same
 sets as the O(N) passes give, so the same positions; only the frozen sums are updated rather than recounted.
@@ -36,6 +38,7 @@ SPREAD = 2 * CPU_MIN_BLOCK   # iterations of the loop over blocks, so that both 
 RESELECT = 10           # iterations between selections of A from the kept grad*1 (no evaluation)
 FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in E but frozen, in A, just reached,
 #                                                  in the previous E (within _resurround only)
+NONE = -1               # no mark: _spread passes over no listed node
 SUBSET = 0.5            # a new selection walks the previous E only (serial, O(|E|)) up to |E| = SUBSET N and at most
 SUBSET_NODES = 125_000  # this many nodes; above, it scans all nodes on both threads (docs/relax.md, "Exact speedups")
 WHOLE = 0.5             # a selection above this share of the moving nodes takes them all: A = E = the moving nodes,
@@ -43,6 +46,9 @@ WHOLE = 0.5             # a selection above this share of the moving nodes takes
 # active_fraction: null. The weak R1 error follows the mean R1 defect, which a set above the threshold itself leaves
 # 2x FIRE's at max 1; class's does not (docs/relax.md, "Quality of the clouds")
 FRACTION = {"class": 1.0, "r0": 1.0, "r1": 0.25}
+# an E of at least this share of the nodes is evaluated by the cell walk (a rebin and the walk of E), a smaller one
+# on the skin list: the break-even of the two at 10^5-10^6 nodes (docs/relax.md, "Evaluations by the cell walk")
+WALK_SHARE = {"class": 0.3, "r0": 0.3, "r1": 0.15}
 
 
 @ti.kernel
@@ -56,29 +62,68 @@ def _seed(g: ti.types.ndarray(), fixed: ti.types.ndarray(), mark: ti.types.ndarr
 
 @ti.kernel
 def _spread(ids: ti.types.ndarray(), n_ids: int, nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(),
-            fixed: ti.types.ndarray(), mark: ti.types.ndarray(), old: int, new: int, moving_only: int):
+            fixed: ti.types.ndarray(), mark: ti.types.ndarray(), old: int, new: int, moving_only: int, inner: int):
     """One ring: a skin-list neighbour marked ``old`` of a listed node becomes ``new`` (the same value from every
-    writer, so the order of the writes does not matter)."""
+    writer, so the order of the writes does not matter); listed nodes marked ``inner`` (whose neighbours are all
+    listed already) are passed over."""
     for k in range(n_ids):
         i = ids[k]
-        for q in range(nbr_count[i]):
-            j = nbr[i, q]
-            if mark[j] == old and (moving_only == 0 or fixed[j] == 0):
-                mark[j] = new
+        if mark[i] != inner:
+            for q in range(nbr_count[i]):
+                j = nbr[i, q]
+                if mark[j] == old and (moving_only == 0 or fixed[j] == 0):
+                    mark[j] = new
 
 
 @ti.kernel
-def _compact(mark: ti.types.ndarray(), lo: int, hi: int, ids: ti.types.ndarray(), new: int) -> int:
-    """ids = the nodes with lo <= mark <= hi in increasing order (serial: deterministic); a NEW mark becomes
-    ``new``; returns how many."""
-    n = 0
+def _count_blocks(mark: ti.types.ndarray(), lo: int, hi: int, new: int, counts: ti.types.ndarray()):
+    """Per block of BLOCK nodes: a NEW mark becomes ``new``; counts[b] = how many have lo <= mark <= hi."""
+    n = mark.shape[0]
+    n_blocks = (n + BLOCK - 1) // BLOCK
+    for t in range(SPREAD):
+        for blk in range(t * n_blocks // SPREAD, (t + 1) * n_blocks // SPREAD):
+            c = 0
+            for i in range(blk * BLOCK, ti.min(n, blk * BLOCK + BLOCK)):
+                if mark[i] == NEW:
+                    mark[i] = new
+                if lo <= mark[i] <= hi:
+                    c += 1
+            counts[blk] = c
+
+
+@ti.kernel
+def _scan(counts: ti.types.ndarray(), n_blocks: int) -> int:
+    """counts[:n_blocks] -> their exclusive prefix sums (serial: one entry a block); returns the total."""
+    total = 0
     ti.loop_config(serialize=True)
-    for i in range(mark.shape[0]):
-        if mark[i] == NEW:
-            mark[i] = new
-        if lo <= mark[i] <= hi:
-            ids[n] = i
-            n += 1
+    for b in range(n_blocks):
+        c = counts[b]
+        counts[b] = total
+        total += c
+    return total
+
+
+@ti.kernel
+def _write_blocks(mark: ti.types.ndarray(), lo: int, hi: int, start: ti.types.ndarray(), ids: ti.types.ndarray()):
+    """Each block's nodes with lo <= mark <= hi, in increasing order, from ids[start[b]] on."""
+    n = mark.shape[0]
+    n_blocks = (n + BLOCK - 1) // BLOCK
+    for t in range(SPREAD):
+        for blk in range(t * n_blocks // SPREAD, (t + 1) * n_blocks // SPREAD):
+            k = start[blk]
+            for i in range(blk * BLOCK, ti.min(n, blk * BLOCK + BLOCK)):
+                if lo <= mark[i] <= hi:
+                    ids[k] = i
+                    k += 1
+
+
+def _compact(mark, lo: int, hi: int, ids, new: int, counts) -> int:
+    """ids = the nodes with lo <= mark <= hi in increasing order (blocks counted and written on both threads, their
+    offsets scanned in order: the list is the same whatever the threads); a NEW mark becomes ``new``; returns how
+    many. ``counts``: an int32 ndarray of one entry a block."""
+    _count_blocks(mark, lo, hi, new, counts)
+    n = int(_scan(counts, (mark.shape[0] + BLOCK - 1) // BLOCK))
+    _write_blocks(mark, lo, hi, counts, ids)
     return n
 
 
@@ -185,7 +230,7 @@ def _resurround(old: ti.types.ndarray(), n_old: int, act: ti.types.ndarray(), n_
             e_g[k] = e_b[k]
         ng = nb
         if r1:   # B_j of a neighbour of A changes, and with it grad*_k 1 of j's neighbours k
-            for k in range(nb):
+            for k in range(na, nb):   # A's neighbours are all in the B set already
                 i = e_b[k]
                 for q in range(nbr_count[i]):
                     ng, s1, s2 = _join(nbr[i, q], mark, fixed, g, RING, 1, e_g, ng, s1, s2)
@@ -383,6 +428,7 @@ class Active(Fire):
         self.e_b = ti.ndarray(ti.i32, shape=n)     # r1: the nodes whose B changes (A and its neighbours, fixed too)
         self.e_g = ti.ndarray(ti.i32, shape=n)     # E: the nodes whose grad*1 changes
         self.part = ti.ndarray(c.ti_real, shape=((n + BLOCK - 1) // BLOCK, 8))
+        self.blocks = ti.ndarray(ti.i32, shape=(n + BLOCK - 1) // BLOCK)   # per-block counts of _compact
         self.n_act = self.n_b = self.n_g = 0
         self.grown = ti.ndarray(c.ti_real, shape=8)
         self.old_e = ti.ndarray(ti.i32, shape=n)   # the previous E while the sets are walked from it
@@ -394,6 +440,7 @@ class Active(Fire):
         self.active_sizes = []                     # [iteration, |A|, |E|] at each selection
         self.whole = False                         # A = E = every moving node (WHOLE)
         self.builds_seen = problem.nl.builds
+        self.kept = True                           # r1: B and s1 current on every node (problem.evaluate's)
         self._select(0, everywhere=True)
         self.red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), 0)   # |F|^2 over A, not the cloud
 
@@ -408,16 +455,17 @@ class Active(Fire):
             above = int(_count_above(self.e_g, self.n_g, p.g, c.fixed, self.level))
         else:
             _seed(p.g, c.fixed, self.mark, self.level)
-            self.n_act = above = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
+            self.n_act = above = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE, self.blocks)
         self.whole = above > WHOLE * p.n_moving
         if self.whole:   # most of the cloud moves: its sets are the whole cloud, without the O(N |A| K) rings
             self._take_whole()
         elif small:
             self._resurround(True)
         else:
+            nl = p.neighbours()
             for _ in range(self.rings):
-                _spread(self.act, self.n_act, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, 1)
-                self.n_act = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE)
+                _spread(self.act, self.n_act, nl.nbr, nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, 1, NONE)
+                self.n_act = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE, self.blocks)
             _freeze(self.mark, p.v, c.dim)
             self._surround(everywhere=True)
         self.active_sizes.append([it, self.n_act, self.n_g])
@@ -440,9 +488,10 @@ class Active(Fire):
         p, c = self.p, self.p.cloud
         if not self._walk_previous():
             return False
+        nl = p.neighbours()
         _copy_prefix(self.e_g, self.old_e, self.n_g)
         _resurround(self.old_e, self.n_g, self.act, self.n_act, self.e_b, self.e_g, p.g, p.v, c.fixed, self.mark,
-                    p.nl.nbr, p.nl.nbr_count, self.level, self.rings, int(reseed), int(p.gid == R1), self.grown,
+                    nl.nbr, nl.nbr_count, self.level, self.rings, int(reseed), int(p.gid == R1), self.grown,
                     c.dim)
         na, nb, ng, s1, s2, l1, l2, lmax = self.grown.to_numpy().astype(np.float64)
         self.n_act, self.n_b, self.n_g = int(na), int(nb), int(ng)
@@ -463,12 +512,14 @@ class Active(Fire):
             return
         if not everywhere and self._resurround(False):
             return
+        nl = p.neighbours()
         _unmark_ring(self.mark)
-        _spread(self.act, self.n_act, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, int(p.gid != R1))
-        self.n_b = _compact(self.mark, RING, ACTIVE, self.e_b, RING)
+        _spread(self.act, self.n_act, nl.nbr, nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, int(p.gid != R1), NONE)
+        self.n_b = _compact(self.mark, RING, ACTIVE, self.e_b, RING, self.blocks)
         if p.gid == R1:   # B_j of a neighbour of A changes, and with it grad*_k 1 of j's neighbours k
-            _spread(self.e_b, self.n_b, p.nl.nbr, p.nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, 0)
-        self.n_g = _compact(self.mark, RING, ACTIVE, self.e_g, RING)
+            # A's neighbours (fixed ones too) are all in the B set already: spread from its ring alone
+            _spread(self.e_b, self.n_b, nl.nbr, nl.nbr_count, c.fixed, self.mark, FROZEN, NEW, 0, ACTIVE)
+        self.n_g = _compact(self.mark, RING, ACTIVE, self.e_g, RING, self.blocks)
         part = self._sums(self.e_g, 0, FROZEN, FROZEN, False)
         self.frozen = np.array([part[:, 0].sum(), part[:, 1].sum(), part[:, 2].max(initial=0.0)])
         self.builds_seen = p.nl.builds
@@ -479,7 +530,8 @@ class Active(Fire):
         if p.gid == R1:
             self._select(it)
             return
-        _grow(self.e_g, self.n_g, self.act, self.n_act, p.g, c.fixed, self.mark, p.nl.nbr, p.nl.nbr_count,
+        nl = p.neighbours()
+        _grow(self.e_g, self.n_g, self.act, self.n_act, p.g, c.fixed, self.mark, nl.nbr, nl.nbr_count,
               self.level, self.rings, self.grown)
         na, ng, s1, s2 = self.grown.to_numpy()[:4].astype(np.float64)
         self.n_act, self.n_g = int(na), int(ng)
@@ -499,17 +551,38 @@ class Active(Fire):
     # -- evaluations
 
     def _evaluate_subset(self, it: int) -> np.ndarray:
-        """grad*1 on E only; the reductions [s1, s2, max, g.v, |v|^2, |g|^2 over A, first bad] of the whole cloud."""
-        p, c, nl = self.p, self.p.cloud, self.p.nl
-        if p.gid == R1:
+        """grad*1 on E only; the reductions [s1, s2, max, g.v, |v|^2, |g|^2 over A, first bad] of the whole cloud.
+
+        A large E is walked by cells (a rebin, then the walk over the listed nodes), a small one on the skin list
+        (WALK_SHARE); r1's B set and s1 are walked on the B set when the others' are current, on every node
+        otherwise."""
+        p, c = self.p, self.p.cloud
+        r1 = p.gid == R1
+        if r1:
             p.bad.from_numpy(np.array([0, c.n], dtype=np.int32))
-            _b_on(self.e_b, self.n_b, c.x, c.volume, nl.nbr, nl.nbr_count, p.b, p.bad, c.h, c.sigma, B_TOLERANCE,
-                  c.kid, c.dim)
-            p.equivalent += 0.5 * (self.n_b + self.n_g) / c.n
+        if self.n_g >= WALK_SHARE[p.gradient] * c.n:
+            c.rebuild(require_neighbours=False)
+            if r1:
+                if self.kept:
+                    p.walk.b_matrices(self.e_b, self.n_b)
+                else:
+                    p.walk.b_matrices()
+                    self.kept = True
+                p.equivalent += 0.5 * (self.n_b + self.n_g) / c.n
+            else:
+                p.equivalent += self.n_g / c.n
+            p.walk.dual_one(p.g, self.e_g, self.n_g)
         else:
-            p.equivalent += self.n_g / c.n
-        _dual_one_on(self.e_g, self.n_g, c.x, c.volume, nl.nbr, nl.nbr_count, p.b, p.g, c.h, c.sigma, p.gid,
-                     c.kid, c.dim)
+            nl = p.neighbours()
+            if r1:
+                _b_on(self.e_b, self.n_b, c.x, c.volume, nl.nbr, nl.nbr_count, p.b, p.bad, c.h, c.sigma, B_TOLERANCE,
+                      c.kid, c.dim)
+                self.kept = False   # s1 of eq. 10 was not updated on the B set
+                p.equivalent += 0.5 * (self.n_b + self.n_g) / c.n
+            else:
+                p.equivalent += self.n_g / c.n
+            _dual_one_on(self.e_g, self.n_g, c.x, c.volume, nl.nbr, nl.nbr_count, p.b, p.g, c.h, c.sigma, p.gid,
+                         c.kid, c.dim)
         p.evaluations += 1
         part = self._sums(self.e_g, self.n_g, 0, 0, True)
         return self._combine(part, it)
@@ -529,6 +602,7 @@ class Active(Fire):
         """grad*1 on every node (the drift of the kept values recorded), a new A and E, the reductions."""
         p = self.p
         full = p.evaluate(p.g_alt)
+        self.kept = True
         p.check(full, it)
         self.drift = max(self.drift, float(_drift(p.g_alt, p.g, p.cloud.fixed, self.mark)))
         copy(p.g, p.g_alt)
@@ -548,7 +622,7 @@ class Active(Fire):
         d = super().state_dict()
         d.update(active=self.act.to_numpy()[:self.n_act].tolist(), evaluated=self.e_g.to_numpy()[:self.n_g].tolist(),
                  frozen=self.frozen.tolist(), last_check=self.last_check, checks=self.checks, added=self.added,
-                 drift=self.drift, active_sizes=self.active_sizes, whole=self.whole)
+                 drift=self.drift, active_sizes=self.active_sizes, whole=self.whole, kept=self.kept)
         return d
 
     def load_state_dict(self, d: dict) -> None:
@@ -561,6 +635,7 @@ class Active(Fire):
             getattr(self, name).from_numpy(buf)
         self.n_act, self.n_g = len(d["active"]), len(d["evaluated"])
         self.whole = bool(d.get("whole", False))
+        self.kept = bool(d.get("kept", False))
         if self.whole:
             self._take_whole()
         else:
@@ -585,6 +660,8 @@ class Active(Fire):
             d2 = p.keep_inside()[0]
         self.dt_prev = dt
         p.ensure_list(d2, partial=True)
+        if not self.whole:   # E holds A's skin-list neighbours: the list must be current (the whole cloud needs none)
+            p.neighbours()
         if p.nl.builds != self.builds_seen:   # new neighbours of A: E grows with them
             self._surround()
         if it + 1 - self.last_check >= self.every:

@@ -98,7 +98,7 @@ def _trial(x: ti.types.ndarray(), x0: ti.types.ndarray(), d: ti.types.ndarray(),
 
 def jacobian(problem: RelaxProblem) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """(J, |J|) of grad^CLASS*1 over the moving coordinates (node-major, dim per node) as SciPy CSR, float64."""
-    c, nl = problem.cloud, problem.nl
+    c, nl = problem.cloud, problem.neighbours()
     fixed = c.arrays.fixed
     counts = nl.nbr_count.to_numpy().astype(np.int64)
     counts[fixed] = 0

@@ -1,9 +1,10 @@
-"""The relaxation problem (section 2.6): grad*_i 1 of the moving nodes on a skin list, its norms, V and checks.
+"""The relaxation problem (section 2.6): grad*_i 1 of the moving nodes, its norms, V and checks.
 
-A :class:`RelaxProblem` holds the device buffers of one relaxation and evaluates grad*1 on the
-skin list (radius R + skin, rebuilt only when a node has moved more than skin/2; kernel sums over
-the extra pairs add exact zeros). The methods (``descent``, ``fire``) move ``cloud.x`` and call
-back here; nothing in this module knows which method runs.
+A :class:`RelaxProblem` holds the device buffers of one relaxation. It evaluates grad*1 on every node by the
+cell-row walk of a fresh rebin (:class:`~taichi_sph.operators.gradients.CellWalk`), and keeps a skin list (radius
+R + skin, rebuilt only when a node has moved more than skin/2; kernel sums over the extra pairs add exact zeros)
+for V, the active sets and the evaluations of small subsets. The methods (``descent``, ``fire``) move ``cloud.x``
+and call back here; nothing in this module knows which method runs.
 """
 
 import math
@@ -16,8 +17,7 @@ from taichi_sph.core.device import copy, copy_moving, norm_stats, power_iteratio
 from taichi_sph.core.kernels import w
 from taichi_sph.core.sdf import pull_inside
 from taichi_sph.errors import RunError
-from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, gradient_id, table_b_matrices, \
-    table_dual_gradient, table_functional
+from taichi_sph.operators.gradients import CLASS, R0, R1, CellWalk, gradient_id, table_functional
 from taichi_sph.relax.rebuild import PartialRebuild
 from taichi_sph.relax.skin import SkinList
 
@@ -117,14 +117,16 @@ class RelaxProblem:
         copy(self.x_old, cloud.x)   # fixed entries are read by the V change and never written again
         self.box = ti.ndarray(cloud.ti_real, shape=(2, cloud.dim))
         self.box.from_numpy(cloud.arrays.domain.astype(cloud.real))
-        self._one = ti.ndarray(cloud.ti_real, shape=1)
         self.b = ti.ndarray(ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real), shape=n if self.gid == R1 else 1)
         self.scalars = ti.ndarray(cloud.ti_real, shape=8)
         self.bad = ti.ndarray(ti.i32, shape=2)
         _reset_flags(self.bad, n)
+        self.walk = CellWalk(cloud, self.gid, self.b, self.bad)   # r1: B_i and s1_i of the last walk, node order
         self.nl = SkinList(cloud, skin)
         self.nl.build()
         self.rebuild = None       # the partial rebuild's scratch arrays, once a method asks for one
+        self.pending = False      # a rebuild of the skin list that its next use makes (ensure_list, neighbours)
+        self.pending_partial = False
         self.evaluations = 0
         self.equivalent = 0.0     # work in full evaluations: a subset evaluation counts its share of the nodes
         self.functionals = 0
@@ -133,10 +135,12 @@ class RelaxProblem:
     def state_dict(self) -> dict:
         """Positions, the skin list's build positions, grad*1, FIRE's velocities and the counters (a checkpoint)."""
         c, nl = self.cloud, self.nl
-        return {"arrays": {"x": c.x.to_numpy(), "x_build": nl.x_build.to_numpy(), "g": self.g.to_numpy(),
-                           "v": self.v.to_numpy()},
+        arrays = {"x": c.x.to_numpy(), "x_build": nl.x_build.to_numpy(), "g": self.g.to_numpy(), "v": self.v.to_numpy()}
+        if self.gid == R1:   # the kept B_i and s1_i (active evaluates them on a subset only)
+            arrays.update(b=self.b.to_numpy(), s1=self.walk.s1.to_numpy())
+        return {"arrays": arrays,
                 "meta": {"evaluations": self.evaluations, "equivalent": self.equivalent, "functionals": self.functionals, "builds": nl.builds,
-                         "build_time": nl.time}}
+                         "build_time": nl.time, "pending": [self.pending, self.pending_partial]}}
 
     def load_state_dict(self, d: dict) -> None:
         """Back to a saved state: the skin list is rebuilt at its saved build positions (same pairs, same order)."""
@@ -146,9 +150,13 @@ class RelaxProblem:
         c.x.from_numpy(a["x"])
         self.g.from_numpy(a["g"])
         self.v.from_numpy(a["v"])
+        if self.gid == R1 and "b" in a:
+            self.b.from_numpy(a["b"])
+            self.walk.s1.from_numpy(a["s1"])
         self.evaluations, self.functionals = int(m["evaluations"]), int(m["functionals"])
         self.equivalent = float(m.get("equivalent", self.evaluations))
         nl.builds, nl.time = int(m["builds"]), float(m["build_time"])
+        self.pending, self.pending_partial = (bool(v) for v in m.get("pending", (False, False)))
 
     def keep_inside(self) -> tuple[float, float]:
         """Non-box domains: project the moving nodes inside (:func:`_keep_inside`); returns its two reductions."""
@@ -159,26 +167,38 @@ class RelaxProblem:
         return float(d2), float(lin)
 
     def ensure_list(self, d2: float, partial: bool = False) -> None:
-        """Rebuild the neighbour list if some node moved more than skin/2 since its build (``partial``: only the
-        rows that can have changed, :mod:`~taichi_sph.relax.rebuild`; the same table)."""
+        """Note that the skin list needs a rebuild when some node moved more than skin/2 since its build; the
+        build waits for the list's next use (:meth:`neighbours`): the evaluations of every node walk the cells."""
         if d2 > (0.5 * self.nl.skin) ** 2:
-            if not partial:
+            self.pending = True
+            self.pending_partial = partial
+
+    def neighbours(self) -> SkinList:
+        """The skin list, valid at the current positions: a pending rebuild is made first (partial: only the rows
+        that can have changed, :mod:`~taichi_sph.relax.rebuild`; the same table)."""
+        if self.pending:
+            self.pending = False
+            if not self.pending_partial:
                 self.nl.build()
-                return
-            if self.rebuild is None:
-                self.rebuild = PartialRebuild(self.nl)
-            self.rebuild.build()
+            else:
+                if self.rebuild is None:
+                    self.rebuild = PartialRebuild(self.nl)
+                self.rebuild.build()
+        return self.nl
 
     def evaluate(self, out=None) -> np.ndarray:
-        """grad*_i 1 into ``out`` (default self.g) and the reductions (host vector of 8, see _reduce)."""
-        c, nl = self.cloud, self.nl
+        """grad*_i 1 into ``out`` (default self.g) and the reductions (host vector of 8, see _reduce).
+
+        Every node's sum is taken by the cell-row walk of a fresh rebin (cheaper than the skin list's rows from
+        10^4-10^5 nodes on: docs/relax.md, "Evaluations by the cell walk"); r1's B and s1 are then current on every
+        node."""
+        c = self.cloud
         out = self.g if out is None else out
+        c.rebuild(require_neighbours=False)
         if self.gid == R1:
             _reset_flags(self.bad, c.n)
-            table_b_matrices(c.x, c.volume, nl.nbr, nl.nbr_count, self.b, self.bad, c.h, c.sigma, B_TOLERANCE,
-                             c.kid, c.dim)
-        table_dual_gradient(self._one, c.x, c.volume, nl.nbr, nl.nbr_count, self.b, out, c.h, c.sigma, self.gid,
-                            c.kid, c.dim, True)
+            self.walk.b_matrices()
+        self.walk.dual_one(out)
         self.evaluations += 1
         self.equivalent += 1.0
         _reduce(out, c.x, self.v, c.fixed, self.bad, self.scalars, c.dim)
@@ -202,28 +222,32 @@ class RelaxProblem:
 
     def functional(self) -> float:
         """V of eq. 19 at cloud.x."""
-        c, nl = self.cloud, self.nl
+        c, nl = self.cloud, self.neighbours()
         self.functionals += 1
         return float(table_functional(c.x, c.volume, nl.nbr, nl.nbr_count, c.h, c.sigma, c.kid, c.dim))
 
     def functional_change(self) -> float:
         """V(cloud.x) - V(x_old)."""
-        c, nl = self.cloud, self.nl
+        c, nl = self.cloud, self.neighbours()
         self.functionals += 1
         return float(_functional_change(self.x_old, c.x, c.volume, nl.nbr, nl.nbr_count, c.h, c.sigma, c.kid, c.dim))
 
     def stiffness(self, iterations: int = 20, seed: int = 0) -> float:
         """lambda_max of d(grad*1)/dx (power iteration on finite differences about x, self.g = grad*1(x) given).
 
-        Leaves x and self.g as they were (x restored bit for bit)."""
+        Leaves x, self.g and r1's B and s1 as they were (x restored bit for bit)."""
         c = self.cloud
         x0 = self.x_old
         copy(x0, c.x)
         self.v.from_numpy(random_unit(c.n, c.dim, ~c.arrays.fixed, seed, c.real))
         eps = (1e-7 if c.real == np.float64 else 3e-3) * c.h * math.sqrt(self.n_moving)   # |eps d_i| ~ 1e-7 h
+        kept = (self.b.to_numpy(), self.walk.s1.to_numpy()) if self.gid == R1 else None
         est = power_iteration(c.x, x0, self.v, self.g_alt, self.g, c.fixed, eps, lambda: self.evaluate(self.g_alt),
                               iterations, divide=False)
         copy_moving(c.x, x0, c.fixed)
+        if kept is not None:   # r1's B and s1 of x, not of the last trial point (active keeps them)
+            self.b.from_numpy(kept[0])
+            self.walk.s1.from_numpy(kept[1])
         self.v.fill(0)
         return est.largest
 
