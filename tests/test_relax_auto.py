@@ -25,9 +25,9 @@ def test_auto_is_the_default():
     ({}, AUTO_ACTIVE_MIN[2]["class"] - 1, 2, "fire"),
     ({"gradient": "r1"}, AUTO_ACTIVE_MIN[2]["r1"] - 1, 2, "fire"),
     ({"gradient": "r1"}, AUTO_ACTIVE_MIN[2]["r1"], 2, "active"),
-    ({}, AUTO_ACTIVE_MIN[3]["class"] - 1, 3, "fire"),
-    ({}, AUTO_ACTIVE_MIN[3]["class"], 3, "active"),
-    ({"gradient": "r1"}, 10**7, 3, "fire"),                    # never faster than FIRE there
+    ({}, 10**7, 3, "fire"),                                     # in 3D FIRE is the faster for every gradient
+    ({"gradient": "r0"}, 10**7, 3, "fire"),
+    ({"gradient": "r1"}, 10**7, 3, "fire"),
     ({"norm": "rms"}, 10**7, 2, "fire"),                        # the active set needs a max-norm threshold
     ({"threshold": 0.0}, 10**7, 2, "fire"),                     # no node is ever below a zero threshold
     ({"method": "descent"}, 10**7, 2, "descent"),

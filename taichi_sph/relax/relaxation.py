@@ -35,7 +35,7 @@ from taichi_sph.relax.stopping import StoppingRule
 METHODS = {"descent": Descent, "fire": Fire, "newton": Newton, "active": Active}
 # method: auto runs FIRE on an active set from this many moving nodes on (None: never), per dimension and gradient:
 # where active took less CPU than FIRE in bench_relax (docs/relax.md, "auto"); r0 as class (its dual is twice class's)
-AUTO_ACTIVE_MIN = {2: {"class": 8000, "r0": 8000, "r1": 20000}, 3: {"class": 40000, "r0": 40000, "r1": None}}
+AUTO_ACTIVE_MIN = {2: {"class": 8000, "r0": 8000, "r1": 20000}, 3: {"class": None, "r0": None, "r1": None}}
 
 
 def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2) -> str:
