@@ -75,13 +75,20 @@ def _spread(ids: ti.types.ndarray(), n_ids: int, nbr: ti.types.ndarray(), nbr_co
                     mark[j] = new
 
 
+@ti.func
+def _share(t, n_blocks):
+    """The blocks [lo, hi) that iteration t of a loop over SPREAD iterations sums (each block whole, in order)."""
+    return t * n_blocks // SPREAD, (t + 1) * n_blocks // SPREAD
+
+
 @ti.kernel
 def _count_blocks(mark: ti.types.ndarray(), lo: int, hi: int, new: int, counts: ti.types.ndarray()):
     """Per block of BLOCK nodes: a NEW mark becomes ``new``; counts[b] = how many have lo <= mark <= hi."""
     n = mark.shape[0]
     n_blocks = (n + BLOCK - 1) // BLOCK
     for t in range(SPREAD):
-        for blk in range(t * n_blocks // SPREAD, (t + 1) * n_blocks // SPREAD):
+        lo_b, hi_b = _share(t, n_blocks)
+        for blk in range(lo_b, hi_b):
             c = 0
             for i in range(blk * BLOCK, ti.min(n, blk * BLOCK + BLOCK)):
                 if mark[i] == NEW:
@@ -109,7 +116,8 @@ def _write_blocks(mark: ti.types.ndarray(), lo: int, hi: int, start: ti.types.nd
     n = mark.shape[0]
     n_blocks = (n + BLOCK - 1) // BLOCK
     for t in range(SPREAD):
-        for blk in range(t * n_blocks // SPREAD, (t + 1) * n_blocks // SPREAD):
+        lo_b, hi_b = _share(t, n_blocks)
+        for blk in range(lo_b, hi_b):
             k = start[blk]
             for i in range(blk * BLOCK, ti.min(n, blk * BLOCK + BLOCK)):
                 if lo <= mark[i] <= hi:
@@ -339,7 +347,8 @@ def _block_sums(ids: ti.types.ndarray(), n_ids: int, use_ids: int, lo: int, hi: 
         n = n_ids
     n_blocks = (n + BLOCK - 1) // BLOCK
     for t in range(SPREAD):
-        for blk in range(t * n_blocks // SPREAD, (t + 1) * n_blocks // SPREAD):
+        lo_b, hi_b = _share(t, n_blocks)
+        for blk in range(lo_b, hi_b):
             s1, s2, smax, gv, vv, ff, first, rmax = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1e30, 0.0
             for k in range(blk * BLOCK, ti.min(n, blk * BLOCK + BLOCK)):
                 i = k
@@ -560,6 +569,7 @@ class Active(Fire):
         r1 = p.gid == R1
         if r1:
             p.bad.from_numpy(np.array([0, c.n], dtype=np.int32))
+        p.equivalent += (0.5 * (self.n_b + self.n_g) if r1 else self.n_g) / c.n
         if self.n_g >= WALK_SHARE[p.gradient] * c.n:
             c.rebuild(require_neighbours=False)
             if r1:
@@ -568,9 +578,6 @@ class Active(Fire):
                 else:
                     p.walk.b_matrices()
                     self.kept = True
-                p.equivalent += 0.5 * (self.n_b + self.n_g) / c.n
-            else:
-                p.equivalent += self.n_g / c.n
             p.walk.dual_one(p.g, self.e_g, self.n_g)
         else:
             nl = p.neighbours()
@@ -578,9 +585,6 @@ class Active(Fire):
                 _b_on(self.e_b, self.n_b, c.x, c.volume, nl.nbr, nl.nbr_count, p.b, p.bad, c.h, c.sigma, B_TOLERANCE,
                       c.kid, c.dim)
                 self.kept = False   # s1 of eq. 10 was not updated on the B set
-                p.equivalent += 0.5 * (self.n_b + self.n_g) / c.n
-            else:
-                p.equivalent += self.n_g / c.n
             _dual_one_on(self.e_g, self.n_g, c.x, c.volume, nl.nbr, nl.nbr_count, p.b, p.g, c.h, c.sigma, p.gid,
                          c.kid, c.dim)
         p.evaluations += 1
