@@ -252,3 +252,33 @@ def test_the_run_reports_the_work_in_full_evaluations(tmp_path):
     assert active["equivalent_evaluations"] < active["gradient_evaluations"]
     assert active["details"]["global_checks"] >= 1
     assert fire["final"]["max"] <= 0.3 and active["final"]["max"] <= 0.3
+
+
+def test_a_checkpoint_without_the_r1_matrices_resumes_with_current_ones():
+    """An r1 state saved before B and s1 were part of it (the arrays dropped) resumes with B at the resumed
+    positions: the kept grad*1 stays the NumPy reference's at every later step."""
+    config = RelaxConfig(gradient="r1", threshold=0.3, method="active", active_every=1000)
+    saved = {}
+
+    def checkpoint(it, _, state, force=False):   # sets not the whole cloud, B and s1 kept from earlier walks
+        st = state()
+        if it >= 40 and not saved and not st["meta"]["method"]["whole"] and st["meta"]["method"]["kept"]:
+            saved.update(copy.deepcopy(st))
+
+    arrays, cloud, ops = _setup(n=1500, seed=5)
+    relax_cloud(cloud, ops, config, checkpoint=checkpoint)
+    assert saved
+    del saved["arrays"]["b"], saved["arrays"]["s1"]
+    arrays, cloud, _ = _setup(n=1500, seed=5)
+    p = RelaxProblem(cloud, "r1", SKIN * cloud.dx)
+    red = p.evaluate()
+    m = Active(p, config, p.step_stiffness(), red)
+    p.load_state_dict(saved)
+    m.load_state_dict(saved["meta"]["method"])
+    stats = dict(saved["meta"]["stats"])
+    moving = ~arrays.fixed
+    start = int(saved["meta"]["it"])
+    for it in range(start, start + 30):
+        stats = m.step(it, stats).stats
+        ref = reference.stokes_default(cloud.x.to_numpy(), arrays.volume, "r1", "wendland_c2", cloud.h)
+        assert np.abs(p.g.to_numpy()[moving] - ref[moving]).max() <= 1e-11 * np.abs(ref).max(), it

@@ -153,6 +153,10 @@ class RelaxProblem:
         if self.gid == R1 and "b" in a:
             self.b.from_numpy(a["b"])
             self.walk.s1.from_numpy(a["s1"])
+        elif self.gid == R1:   # a checkpoint from before B and s1 were saved: both at the resumed positions
+            c.rebuild(require_neighbours=False)
+            _reset_flags(self.bad, c.n)
+            self.walk.b_matrices()
         self.evaluations, self.functionals = int(m["evaluations"]), int(m["functionals"])
         self.equivalent = float(m.get("equivalent", self.evaluations))
         nl.builds, nl.time = int(m["builds"]), float(m["build_time"])
