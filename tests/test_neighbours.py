@@ -119,6 +119,9 @@ def test_too_small_h_names_the_lonely_node():
     assert "(1 such nodes)" in str(err.value) and "h is too small" in str(err.value)
     cloud2.rebuild(require_neighbours=False)                # the check can be skipped explicitly
     assert cloud2.lonely == 1
+    cloud2.rebuild(require_neighbours=False, count_lonely=False)   # and the count too (relax's rebins)
+    assert cloud2.lonely is None
+    assert cloud2.grid.lonely(cloud2.x) == (1, lonely)      # the rebin itself is the same
 
 
 def test_too_large_h_refused():

@@ -115,13 +115,18 @@ class Cloud:
         self._ensure_table()
         return self._max_neighbours
 
-    def rebuild(self, require_neighbours: bool = True) -> None:
+    def rebuild(self, require_neighbours: bool = True, count_lonely: bool = True) -> None:
         """Rebin the nodes into the cell list (O(N)) and check that every node has a neighbour.
 
+        ``require_neighbours=False`` only counts the nodes without one (:attr:`lonely`); ``count_lonely=False`` skips
+        that pass too (:attr:`lonely` is then None), for callers that rebin every step and read no count (relax).
         The neighbour table is rebuilt lazily, on the next access to :attr:`nbr` / :attr:`nbr_count`.
         """
         self.grid.bin(self.x, self.volume)
         self.version += 1
+        if not (require_neighbours or count_lonely):
+            self.lonely = None
+            return
         lonely, first = self.grid.lonely(self.x)
         self.lonely = lonely
         if require_neighbours and lonely:

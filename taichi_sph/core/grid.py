@@ -277,7 +277,7 @@ class CellGrid:
     positions and volumes in cell order (zero beyond N), ``rank`` (N,) the position of each node in cell order.
     ``params`` is the :data:`GridParams` of the kernels. Everything is valid for the positions of the last :meth:`bin`.
     ``cell`` and ``reach`` are the transverse cell and reach; along x the cells are ``x_split`` times finer and the
-    reach is ``x_reach`` of them (x_split = 1: cubic cells, as the skin list uses).
+    reach is ``x_reach`` of them (x_split = 1: cubic cells).
     """
 
     def __init__(self, x: np.ndarray, domain: np.ndarray, radius: float, ti_real, cells_per_radius: int = 1,
@@ -357,8 +357,9 @@ class SkinList:
         self.cloud, self.skin = cloud, float(skin)
         self.radius = cloud.radius + self.skin
         n, dim = cloud.n, cloud.dim
-        # cells >= R + skin, so one ring of cells holds every neighbour
-        self.grid = CellGrid(cloud.arrays.x, cloud.arrays.domain, self.radius, cloud.ti_real, x_split=1)
+        # cells >= R + skin across (one ring of them holds every neighbour), X_SPLIT times finer along x as the
+        # cloud's: 0.75-0.85x the build time of cubic cells at 10^5-10^6 (docs/relax.md, "The skin list's cells")
+        self.grid = CellGrid(cloud.arrays.x, cloud.arrays.domain, self.radius, cloud.ti_real)
         grow = (self.radius / cloud.radius) ** dim
         self.nbr = ti.ndarray(ti.i32, shape=(n, int(cloud.capacity * grow) + 4))
         self.nbr_count = ti.ndarray(ti.i32, shape=n)

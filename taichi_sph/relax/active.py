@@ -571,7 +571,7 @@ class Active(Fire):
             p.bad.from_numpy(np.array([0, c.n], dtype=np.int32))
         p.equivalent += (0.5 * (self.n_b + self.n_g) if r1 else self.n_g) / c.n
         if self.n_g >= WALK_SHARE[p.gradient] * c.n:
-            c.rebuild(require_neighbours=False)
+            c.rebuild(require_neighbours=False, count_lonely=False)
             if r1:
                 if self.kept:
                     p.walk.b_matrices(self.e_b, self.n_b)

@@ -154,7 +154,7 @@ class RelaxProblem:
             self.b.from_numpy(a["b"])
             self.walk.s1.from_numpy(a["s1"])
         elif self.gid == R1:   # a checkpoint from before B and s1 were saved: both at the resumed positions
-            c.rebuild(require_neighbours=False)
+            c.rebuild(require_neighbours=False, count_lonely=False)
             _reset_flags(self.bad, c.n)
             self.walk.b_matrices()
         self.evaluations, self.functionals = int(m["evaluations"]), int(m["functionals"])
@@ -198,7 +198,7 @@ class RelaxProblem:
         node."""
         c = self.cloud
         out = self.g if out is None else out
-        c.rebuild(require_neighbours=False)
+        c.rebuild(require_neighbours=False, count_lonely=False)
         if self.gid == R1:
             _reset_flags(self.bad, c.n)
             self.walk.b_matrices()
