@@ -63,26 +63,39 @@ def test_only_the_active_set_moves_and_kept_values_are_exact(monkeypatch, gradie
 
     monkeypatch.setattr(active, "WALK_SHARE", {gradient: share})
     used = {"walk": 0, "table": 0}
-    table = active._dual_one_on
+    nodes = {"b": 0, "dual": 0}   # the nodes each kernel sums, against the run's count of its work
+    table, table_b = active._dual_one_on, active._b_on
 
     def counted(*a):
         used["table"] += 1
+        nodes["dual"] += a[1]
         return table(*a)
 
+    def counted_b(*a):
+        nodes["b"] += a[1]
+        return table_b(*a)
+
     monkeypatch.setattr(active, "_dual_one_on", counted)
+    monkeypatch.setattr(active, "_b_on", counted_b)
     arrays, cloud, _ = _setup(n=n)
     config = RelaxConfig(gradient=gradient, threshold=threshold, method="active", active_every=15)
     p = RelaxProblem(cloud, gradient, SKIN * cloud.dx)
     red = p.evaluate()
     stats = p.stats(red)
     m = Active(p, config, p.step_stiffness(), red)
-    walk_dual = p.walk.dual_one
+    walk_dual, walk_b = p.walk.dual_one, p.walk.b_matrices
+    equivalent0 = p.equivalent
 
     def walked(out, ids=None, n_ids=0):
         used["walk"] += ids is not None
+        nodes["dual"] += cloud.n if ids is None else n_ids
         return walk_dual(out, ids, n_ids)
 
-    p.walk.dual_one = walked
+    def walked_b(ids=None, n_ids=0):
+        nodes["b"] += cloud.n if ids is None else n_ids
+        return walk_b(ids, n_ids)
+
+    p.walk.dual_one, p.walk.b_matrices = walked, walked_b
     moving = ~arrays.fixed
     frozen_steps = 0
     for it in range(150):
@@ -107,6 +120,9 @@ def test_only_the_active_set_moves_and_kept_values_are_exact(monkeypatch, gradie
         assert len(m.active_sizes) > m.checks    # ... on selections between global checks
     assert used["walk"] > 0 if share != 2.0 else used["walk"] == 0
     assert used["table"] > 0 if share != 0.0 else used["table"] == 0
+    # the equivalent evaluations are the nodes summed (r1: B and the dual, each half an evaluation's work) over N
+    work = 0.5 * (nodes["b"] + nodes["dual"]) if gradient == "r1" else nodes["dual"]
+    assert p.equivalent - equivalent0 == pytest.approx(work / cloud.n, rel=1e-12)
 
 
 @pytest.mark.parametrize("gradient", ["class", "r1"])
