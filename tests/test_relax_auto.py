@@ -97,19 +97,21 @@ def test_compare_accepts_equal_results_and_pairs_only_common_sizes():
     assert e["order_difference"] == pytest.approx(0.0, abs=1e-12) and e["within"] is True
 
 
-@pytest.mark.parametrize("gradient, fraction", [("class", 1.0), ("r1", 0.25)])
-def test_the_default_active_fraction_is_the_gradients(gradient, fraction):
-    """active_fraction: null runs the documented per-gradient fraction, bit for bit; another fraction differs."""
+@pytest.mark.parametrize("gradient, fraction, rings, n", [("class", 1.0, 1, 900), ("r1", 0.2, 0, 2500)])
+def test_the_default_active_fraction_and_rings_are_the_gradients(gradient, fraction, rings, n):
+    """active_fraction and active_rings: null run the documented per-gradient values, bit for bit; others differ
+    (r1 on a cloud whose sets are not the whole cloud throughout, where rings change them)."""
     runs = {}
-    for f in (None, fraction, 0.6):
-        arrays = make_cloud("halton", 2, 900, [[0.0, 0.0], [1.0, 1.0]], layers=2)
+    for f, r in ((None, None), (fraction, rings), (0.6, None), (None, rings + 1)):
+        arrays = make_cloud("halton", 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2)
         cloud = Cloud(arrays)
         cloud.rebuild()
         relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient=gradient, threshold=0.5, method="active",
-                                                         active_fraction=f), track_functional=False)
-        runs[f] = cloud.x.to_numpy()
-    assert np.array_equal(runs[None], runs[fraction])
-    assert not np.array_equal(runs[None], runs[0.6])
+                                                         active_fraction=f, active_rings=r), track_functional=False)
+        runs[f, r] = cloud.x.to_numpy()
+    assert np.array_equal(runs[None, None], runs[fraction, rings])
+    assert not np.array_equal(runs[None, None], runs[0.6, None])
+    assert not np.array_equal(runs[None, None], runs[None, rings + 1])
 
 
 def test_the_relax_methods_study_end_to_end_and_resumable(tmp_path):

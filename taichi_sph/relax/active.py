@@ -43,9 +43,11 @@ SUBSET = 0.5            # a new selection walks the previous E only (serial, O(|
 SUBSET_NODES = 125_000  # this many nodes; above, it scans all nodes on both threads (docs/relax.md, "Exact speedups")
 WHOLE = 0.5             # a selection above this share of the moving nodes takes them all: A = E = the moving nodes,
 #                         r1's B set every node, no rings spread (docs/relax.md, "active")
-# active_fraction: null. The weak R1 error follows the mean R1 defect, which a set above the threshold itself leaves
-# 2x FIRE's at max 1; class's does not (docs/relax.md, "Quality of the clouds")
-FRACTION = {"class": 1.0, "r0": 1.0, "r1": 0.25}
+# active_fraction and active_rings: null. The weak R1 error follows the mean R1 defect, which a set above the threshold
+# itself leaves 2x FIRE's at max 1; class's does not. r1's low level seeds most of the cloud, so its rings only
+# widen A: none (docs/relax.md, "Quality of the clouds", "r1's sets without rings")
+FRACTION = {"class": 1.0, "r0": 1.0, "r1": 0.2}
+RINGS = {"class": 1, "r0": 1, "r1": 0}
 # an E of at least this share of the nodes is evaluated by the cell walk (a rebin and the walk of E), a smaller one
 # on the skin list: the break-even of the two at 10^5-10^6 nodes (docs/relax.md, "Evaluations by the cell walk")
 WALK_SHARE = {"class": 0.3, "r0": 0.3, "r1": 0.15}
@@ -431,7 +433,8 @@ class Active(Fire):
         self.threshold = float(config.threshold)   # of the max norm (RelaxConfig refuses another with active)
         fraction = FRACTION[config.gradient] if config.active_fraction is None else config.active_fraction
         self.level = fraction * float(config.threshold)
-        self.rings, self.every = config.active_rings, config.active_every
+        self.rings = RINGS[config.gradient] if config.active_rings is None else config.active_rings
+        self.every = config.active_every
         self.mark = ti.ndarray(ti.i32, shape=n)
         self.act = ti.ndarray(ti.i32, shape=n)     # A: increasing node order after a selection, growths appended
         self.e_b = ti.ndarray(ti.i32, shape=n)     # r1: the nodes whose B changes (A and its neighbours, fixed too)
