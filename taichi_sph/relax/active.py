@@ -571,12 +571,12 @@ class Active(Fire):
         p, c = self.p, self.p.cloud
         r1 = p.gid == R1
         if r1:
-            p.bad.from_numpy(np.array([0, c.n], dtype=np.int32))
+            p.reset_bad()
         walk = self.n_g >= WALK_SHARE[p.gradient] * c.n
         n_b = c.n if walk and not self.kept else self.n_b     # a walk after a skin-list one takes B everywhere
         p.equivalent += (0.5 * (n_b + self.n_g) if r1 else self.n_g) / c.n
         if walk:
-            c.rebuild(require_neighbours=False, count_lonely=False)
+            p.rebin()
             if r1:
                 if self.kept:
                     p.walk.b_matrices(self.e_b, self.n_b)

@@ -154,8 +154,8 @@ class RelaxProblem:
             self.b.from_numpy(a["b"])
             self.walk.s1.from_numpy(a["s1"])
         elif self.gid == R1:   # a checkpoint from before B and s1 were saved: both at the resumed positions
-            c.rebuild(require_neighbours=False, count_lonely=False)
-            _reset_flags(self.bad, c.n)
+            self.rebin()
+            self.reset_bad()
             self.walk.b_matrices()
         self.evaluations, self.functionals = int(m["evaluations"]), int(m["functionals"])
         self.equivalent = float(m.get("equivalent", self.evaluations))
@@ -169,6 +169,14 @@ class RelaxProblem:
                      1.0 / s.cell, WALL_MARGIN * c.dx, self.scalars, c.dim)
         d2, lin = self.scalars.to_numpy()[:2].astype(np.float64)
         return float(d2), float(lin)
+
+    def rebin(self) -> None:
+        """Rebin the cloud for the cell walk at the current positions (no lonely count: nothing here reads it)."""
+        self.cloud.rebuild(require_neighbours=False, count_lonely=False)
+
+    def reset_bad(self) -> None:
+        """r1's guard flags of B (bad = [count, first node]) back to none before a B evaluation."""
+        _reset_flags(self.bad, self.cloud.n)
 
     def ensure_list(self, d2: float, partial: bool = False) -> None:
         """Note that the skin list needs a rebuild when some node moved more than skin/2 since its build; the
@@ -198,9 +206,9 @@ class RelaxProblem:
         node."""
         c = self.cloud
         out = self.g if out is None else out
-        c.rebuild(require_neighbours=False, count_lonely=False)
+        self.rebin()
         if self.gid == R1:
-            _reset_flags(self.bad, c.n)
+            self.reset_bad()
             self.walk.b_matrices()
         self.walk.dual_one(out)
         self.evaluations += 1
