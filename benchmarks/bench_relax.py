@@ -16,6 +16,8 @@ change). Timing, machine line and tables: benchmarks/harness.py.
         (FIRE against FIRE on an active set, relax.method: active: equivalent evaluations, wall and CPU time)
     python benchmarks/bench_relax.py --dim 3 --sizes 1e4 1e5 --methods fire active --skip-evals --isolate
         (3D Halton clouds in the unit cube; --isolate: each case in a process of its own, its peak memory reported)
+    python benchmarks/bench_relax.py --sizes 1e5 --gradients class r1 --methods fire active --skip-evals --isolate
+        --seeds 0 1 2   (each case on three scramblings of the Halton sequence: the spread of the counts)
     python benchmarks/bench_relax.py --from-json a.json b.json   (merge partial runs and print their tables)
 """
 
@@ -70,15 +72,17 @@ def time_evaluations(n: int, reps: int) -> dict:
     return out
 
 
-def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: int, dim: int = 2) -> dict:
-    """One relaxation to the smallest threshold; the time and evaluation count at each threshold crossing."""
+def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: int, dim: int = 2,
+            seed: int = 0) -> dict:
+    """One relaxation to the smallest threshold; the time and evaluation count at each threshold crossing (the
+    Halton sequence scrambled by ``seed``)."""
     from taichi_sph.config import RelaxConfig
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.layouts import make_cloud
     from taichi_sph.operators import Operators
     from taichi_sph.relax import relax_cloud
 
-    arrays = make_cloud("halton", dim, n, [[0] * dim, [1] * dim], layers=2)
+    arrays = make_cloud("halton", dim, n, [[0] * dim, [1] * dim], layers=2, seed=seed)
     cloud = Cloud(arrays)
     cloud.rebuild()
     ops = Operators(cloud)
@@ -96,7 +100,7 @@ def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: i
     its = np.array([s[0] for s in stamps])
     overhead = res.gradient_evaluations - res.iterations        # initial evaluation + stiffness estimate
     hist = np.array([[row[0], row[3]] for row in res.history])
-    out = {"n": n, "dim": dim, "gradient": gradient, "method": method, "iterations": res.iterations,
+    out = {"n": n, "dim": dim, "seed": seed, "gradient": gradient, "method": method, "iterations": res.iterations,
            "evaluations": res.gradient_evaluations, "wall": res.wall_time, "converged": res.converged,
            "message": res.message, "initial_max": res.initial["max"], "rebuilds": res.rebuilds,
            "rebuild_time": res.rebuild_time, "stiffness": res.stiffness, "step": res.step,
@@ -120,48 +124,54 @@ def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: i
 def extrapolate(results: list[dict]) -> list[dict]:
     """Fill capped crossings from the growth exponent of the measured ones (same gradient, method, threshold)."""
     fits = []
-    for g in sorted({r["gradient"] for r in results}):
-        for m in sorted({r["method"] for r in results}):
-            rows = sorted([r for r in results if r["gradient"] == g and r["method"] == m], key=lambda r: r["n"])
-            for thr in map(str, THRESHOLDS):
-                meas = [(r["n"], r["crossings"][thr]["evaluations"]) for r in rows
-                        if thr in r["crossings"] and r["crossings"][thr]["measured"]]
-                if len(meas) >= 2:
-                    ns, ev = np.log([p[0] for p in meas]), np.log([p[1] for p in meas])
-                    b, a = np.polyfit(ns, ev, 1)
-                    fits.append({"gradient": g, "method": m, "threshold": float(thr), "exponent": float(b),
-                                 "sizes": [p[0] for p in meas]})
-                else:
-                    b = None
-                for r in rows:
-                    if thr in r["crossings"]:
-                        continue
-                    if "stagnated" in r["message"]:   # it stopped making progress: no count to extrapolate
-                        r["crossings"][thr] = {"iterations": r["iterations"], "evaluations": r["evaluations"],
-                                               "wall": r["wall"], "cpu": r["cpu_per_iteration"] * r["iterations"],
-                                               "measured": False, "stalled": True}
-                        continue
-                    if b is None or not meas:
-                        continue
-                    n0, e0 = meas[-1]
-                    est = e0 * (r["n"] / n0) ** b
-                    # it ran this far without reaching the threshold: then the count is only known to exceed that
-                    bound = est <= r["evaluations"]
-                    est = max(est, r["evaluations"])
-                    r["crossings"][thr] = {"iterations": int(est), "evaluations": int(est),
-                                           "wall": float(est * r["time_per_iteration"]),
-                                           "cpu": float(est * r["cpu_per_iteration"]),
-                                           "measured": False, "lower_bound": bool(bound),
-                                           "from": f"N^{b:.2f} fitted on N = {[p[0] for p in meas]}"}
+    for g, m, seed in sorted({(r["gradient"], r["method"], r.get("seed", 0)) for r in results}):
+        rows = sorted([r for r in results if r["gradient"] == g and r["method"] == m and r.get("seed", 0) == seed],
+                      key=lambda r: r["n"])
+        for thr in map(str, THRESHOLDS):
+            meas = [(r["n"], r["crossings"][thr]["evaluations"]) for r in rows
+                    if thr in r["crossings"] and r["crossings"][thr]["measured"]]
+            if len(meas) >= 2:
+                ns, ev = np.log([p[0] for p in meas]), np.log([p[1] for p in meas])
+                b, a = np.polyfit(ns, ev, 1)
+                fits.append({"gradient": g, "method": m, "seed": seed, "threshold": float(thr),
+                             "exponent": float(b), "sizes": [p[0] for p in meas]})
+            else:
+                b = None
+            for r in rows:
+                if thr in r["crossings"]:
+                    continue
+                if "stagnated" in r["message"]:   # it stopped making progress: no count to extrapolate
+                    r["crossings"][thr] = {"iterations": r["iterations"], "evaluations": r["evaluations"],
+                                           "wall": r["wall"], "cpu": r["cpu_per_iteration"] * r["iterations"],
+                                           "measured": False, "stalled": True}
+                    continue
+                if b is None or not meas:
+                    continue
+                n0, e0 = meas[-1]
+                est = e0 * (r["n"] / n0) ** b
+                # it ran this far without reaching the threshold: then the count is only known to exceed that
+                bound = est <= r["evaluations"]
+                est = max(est, r["evaluations"])
+                r["crossings"][thr] = {"iterations": int(est), "evaluations": int(est),
+                                       "wall": float(est * r["time_per_iteration"]),
+                                       "cpu": float(est * r["cpu_per_iteration"]),
+                                       "measured": False, "lower_bound": bool(bound),
+                                       "from": f"N^{b:.2f} fitted on N = {[p[0] for p in meas]}"}
     return fits
+
+
+def _seeds(results: list[dict]) -> list[int]:
+    """The scrambling seeds of the results, in order (a seed column is shown when there are several)."""
+    return sorted({r.get("seed", 0) for r in results})
 
 
 def table(results: list[dict], fits: list[dict]) -> str:
     rows = []
-    keyed = {(r["n"], r["gradient"], r["method"]): r for r in results}
-    for n in sorted({r["n"] for r in results}):
+    keyed = {(r["n"], r["gradient"], r["method"], r.get("seed", 0)): r for r in results}
+    seeds = _seeds(results)
+    for n, seed in sorted({(r["n"], r.get("seed", 0)) for r in results}):
         for g in ("class", "r0", "r1"):
-            d, f = keyed.get((n, g, "descent")), keyed.get((n, g, "fire"))
+            d, f = keyed.get((n, g, "descent", seed)), keyed.get((n, g, "fire", seed))
             if d is None and f is None:
                 continue
             for thr in map(str, THRESHOLDS):
@@ -181,19 +191,23 @@ def table(results: list[dict], fits: list[dict]) -> str:
                 gt = ">" if cd and (cd.get("lower_bound") or cd.get("stalled")) else ""
                 er = f"{gt}{cd['evaluations'] / cf['evaluations']:.1f}" if cd and cf else "-"
                 cr = f"{gt}{cd['cpu'] / cf['cpu']:.1f}" if cd and cf else "-"
-                rows.append([f"{n:.0e}", g, thr, de, dw, dc, fe, fw, fc, er, cr])
-    lines = [markdown_table(["N", "gradient", "max-norm threshold", "descent evals", "descent wall s", "descent cpu s",
-                             "FIRE evals", "FIRE wall s", "FIRE cpu s", "evals ratio", "cpu ratio"], rows)]
+                rows.append([f"{n:.0e}"] + ([seed] if len(seeds) > 1 else []) + [g, thr, de, dw, dc, fe, fw, fc, er, cr])
+    lines = [markdown_table(["N"] + (["seed"] if len(seeds) > 1 else []) + [
+        "gradient", "max-norm threshold", "descent evals", "descent wall s", "descent cpu s", "FIRE evals",
+        "FIRE wall s", "FIRE cpu s", "evals ratio", "cpu ratio"], rows)]
     stopped = [r for r in results if not r["converged"]]
     if stopped:
         lines += ["", "Runs that stopped short of the smaller threshold (~: extrapolated from the growth with N; "
                   ">: the extrapolation is below what the run already took, so only a lower bound is known; "
                   "stalled: the run stopped improving, see its message):", ""]
-        lines += [f"- N = {r['n']:.0e}, {r['gradient']}, {r['method']}: {r['message']}" for r in stopped]
+        lines += [f"- N = {r['n']:.0e}, {r['gradient']}, {r['method']}, seed {r.get('seed', 0)}: {r['message']}"
+                  for r in stopped]
     lines += ["", "Growth of the evaluation count with N (least-squares exponent of evals ~ N^b):", "",
-              markdown_table(["gradient", "method", "threshold", "b", "sizes fitted"],
-                             [[f["gradient"], f["method"], f["threshold"], f"{f['exponent']:.2f}",
-                               ", ".join(f"{s:.0e}" for s in f["sizes"])] for f in fits])]
+              markdown_table(["gradient", "method"] + (["seed"] if len(seeds) > 1 else []) + ["threshold", "b",
+                                                                                              "sizes fitted"],
+                             [[f["gradient"], f["method"]] + ([f.get("seed", 0)] if len(seeds) > 1 else [])
+                              + [f["threshold"], f"{f['exponent']:.2f}", ", ".join(f"{s:.0e}" for s in f["sizes"])]
+                              for f in fits])]
     return "\n".join(lines)
 
 
@@ -204,15 +218,16 @@ def _gb(r) -> str:
 
 def active_table(results: list[dict]) -> str:
     """FIRE against FIRE on an active set, to the smaller threshold: evaluations, their work, time; growth with N."""
-    keyed = {(r["n"], r["gradient"], r["method"]): r for r in results}
+    keyed = {(r["n"], r["gradient"], r["method"], r.get("seed", 0)): r for r in results}
+    seeds = _seeds(results)
     rows, fits = [], []
     for g in ("class", "r0", "r1"):
-        for n in sorted({r["n"] for r in results}):
-            f, a = keyed.get((n, g, "fire")), keyed.get((n, g, "active"))
+        for n, seed in sorted({(r["n"], r.get("seed", 0)) for r in results}):
+            f, a = keyed.get((n, g, "fire", seed)), keyed.get((n, g, "active", seed))
             if a is None:
                 continue
             fe = f"{f['evaluations']}" if f else "-"
-            rows.append([f"{n:.2g}", g, fe, f"{f['wall']:.3g}" if f else "-", f"{f['cpu']:.3g}" if f else "-",
+            rows.append([f"{n:.2g}"] + ([seed] if len(seeds) > 1 else []) + [g, fe, f"{f['wall']:.3g}" if f else "-", f"{f['cpu']:.3g}" if f else "-",
                          f"{f['rebuilds']}" if f else "-", a["iterations"], a["evaluations"], f"{a['equivalent']:.0f}",
                          a["global_checks"], f"{a['wall']:.3g}", f"{a['cpu']:.3g}", a["rebuilds"],
                          f"{f['cpu'] / a['cpu']:.1f}" if f else "-", "yes" if a["converged"] else "no",
@@ -222,7 +237,7 @@ def active_table(results: list[dict]) -> str:
             if len(pts) >= 2:
                 b = np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]
                 fits.append([g, m, key, f"{b:.2f}", ", ".join(f"{p[0]:.2g}" for p in pts)])
-    head = ["N", "gradient", "FIRE evals", "FIRE wall s", "FIRE cpu s", "FIRE rebuilds", "active it.", "active evals",
+    head = ["N"] + (["seed"] if len(seeds) > 1 else []) + ["gradient", "FIRE evals", "FIRE wall s", "FIRE cpu s", "FIRE rebuilds", "active it.", "active evals",
             "active equiv. evals", "global checks", "active wall s", "active cpu s", "active rebuilds",
             "cpu FIRE / active", "converged", "FIRE peak GB", "active peak GB"]
     return "\n".join([markdown_table(head, rows), "", "Growth with N (least-squares exponent b of cost ~ N^b, to the "
@@ -235,13 +250,13 @@ def merged(paths: list[str]) -> list[dict]:
     for path in paths:
         with open(path) as fh:
             for r in json.load(fh)["results"]:
-                out[(r.get("dim", 2), r["n"], r["gradient"], r["method"])] = r
+                out[(r.get("dim", 2), r["n"], r["gradient"], r["method"], r.get("seed", 0))] = r
     return list(out.values())
 
 
-def isolated(n: int, gradient: str, method: str, budget: float, args) -> dict:
+def isolated(n: int, gradient: str, method: str, budget: float, args, seed: int = 0) -> dict:
     """One case in a fresh process (so that its peak resident memory is its own): this script with --case."""
-    cmd = [sys.executable, os.path.abspath(__file__), "--case", f"{n}:{gradient}:{method}:{budget}",
+    cmd = [sys.executable, os.path.abspath(__file__), "--case", f"{n}:{gradient}:{method}:{budget}:{seed}",
            "--dim", str(args.dim), "--arch", args.arch]
     done = subprocess.run(cmd, capture_output=True, text=True, check=False)
     lines = [ln for ln in done.stdout.splitlines() if ln.startswith("CASE ")]
@@ -266,7 +281,9 @@ def main(argv=None) -> None:
     ap.add_argument("--dim", type=int, choices=(2, 3), default=2, help="Halton clouds in the unit square or cube")
     ap.add_argument("--isolate", action="store_true",
                     help="each (N, gradient, method) in a process of its own: its peak memory is that case's")
-    ap.add_argument("--case", default=None, help=argparse.SUPPRESS)   # N:gradient:method:budget, one isolated case
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0],
+                    help="scrambling seeds of the Halton clouds: each case on each (a seed column when several)")
+    ap.add_argument("--case", default=None, help=argparse.SUPPRESS)   # N:gradient:method:budget:seed, one case
     args = ap.parse_args(argv)
     if args.from_json:
         results = merged(args.from_json)
@@ -282,10 +299,10 @@ def main(argv=None) -> None:
     if args.case:
         from taichi_sph import runtime
 
-        n, g, m, budget = args.case.split(":")
+        n, g, m, budget, seed = args.case.split(":")
         runtime.init(arch=args.arch, precision="f64")
         run_one(100, g, m, 60.0, 200, args.dim)      # compile first, as in one process
-        print("CASE " + json.dumps(run_one(int(n), g, m, float(budget), 10**7, args.dim)))
+        print("CASE " + json.dumps(run_one(int(n), g, m, float(budget), 10**7, args.dim, int(seed))))
         return
 
     from taichi_sph import runtime
@@ -316,15 +333,15 @@ def main(argv=None) -> None:
         return
 
     results = []
-    for n in args.sizes:
-        n = int(n)
+    for n, seed in ((int(n), seed) for n in args.sizes for seed in args.seeds):
         for g in args.gradients:
             for m in args.methods:
                 budget = args.budget if m == "descent" else 20 * args.budget   # FIRE is never capped in practice
                 t0 = time.perf_counter()
-                r = isolated(n, g, m, budget, args) if args.isolate else run_one(n, g, m, budget, 10**7, args.dim)
+                r = (isolated(n, g, m, budget, args, seed) if args.isolate
+                     else run_one(n, g, m, budget, 10**7, args.dim, seed))
                 results.append(r)
-                print(f"N={n:.0e} {args.dim}D {g} {m}: {r['iterations']} it, {r['evaluations']} evals, "
+                print(f"N={n:.0e} {args.dim}D seed {seed} {g} {m}: {r['iterations']} it, {r['evaluations']} evals, "
                       f"{r['equivalent']:.0f} equiv., {r['wall']:.1f} s, peak {r['peak_rss_gb']:.2f} GB, "
                       f"{r['message']} ({time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f})", flush=True)
     fits = extrapolate(results)
