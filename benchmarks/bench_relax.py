@@ -191,7 +191,8 @@ def table(results: list[dict], fits: list[dict]) -> str:
                 gt = ">" if cd and (cd.get("lower_bound") or cd.get("stalled")) else ""
                 er = f"{gt}{cd['evaluations'] / cf['evaluations']:.1f}" if cd and cf else "-"
                 cr = f"{gt}{cd['cpu'] / cf['cpu']:.1f}" if cd and cf else "-"
-                rows.append([f"{n:.0e}"] + ([seed] if len(seeds) > 1 else []) + [g, thr, de, dw, dc, fe, fw, fc, er, cr])
+                lead = [f"{n:.0e}"] + ([seed] if len(seeds) > 1 else [])
+                rows.append(lead + [g, thr, de, dw, dc, fe, fw, fc, er, cr])
     lines = [markdown_table(["N"] + (["seed"] if len(seeds) > 1 else []) + [
         "gradient", "max-norm threshold", "descent evals", "descent wall s", "descent cpu s", "FIRE evals",
         "FIRE wall s", "FIRE cpu s", "evals ratio", "cpu ratio"], rows)]
@@ -227,19 +228,23 @@ def active_table(results: list[dict]) -> str:
             if a is None:
                 continue
             fe = f"{f['evaluations']}" if f else "-"
-            rows.append([f"{n:.2g}"] + ([seed] if len(seeds) > 1 else []) + [g, fe, f"{f['wall']:.3g}" if f else "-", f"{f['cpu']:.3g}" if f else "-",
-                         f"{f['rebuilds']}" if f else "-", a["iterations"], a["evaluations"], f"{a['equivalent']:.0f}",
-                         a["global_checks"], f"{a['wall']:.3g}", f"{a['cpu']:.3g}", a["rebuilds"],
-                         f"{f['cpu'] / a['cpu']:.1f}" if f else "-", "yes" if a["converged"] else "no",
-                         _gb(f), _gb(a)])
+            lead = [f"{n:.2g}"] + ([seed] if len(seeds) > 1 else [])
+            rows.append(lead + [
+                g, fe, f"{f['wall']:.3g}" if f else "-", f"{f['cpu']:.3g}" if f else "-",
+                f"{f['rebuilds']}" if f else "-", a["iterations"], a["evaluations"], f"{a['equivalent']:.0f}",
+                a["global_checks"], f"{a['wall']:.3g}", f"{a['cpu']:.3g}", a["rebuilds"],
+                f"{f['evaluations'] / a['equivalent']:.1f}" if f else "-", f"{f['wall'] / a['wall']:.1f}" if f else "-",
+                f"{f['cpu'] / a['cpu']:.1f}" if f else "-", "yes" if a["converged"] else "no", _gb(f), _gb(a)])
         for m, key in (("fire", "evaluations"), ("active", "equivalent"), ("active", "cpu"), ("fire", "cpu")):
             pts = sorted((r["n"], r[key]) for r in results if r["gradient"] == g and r["method"] == m and r["converged"])
             if len(pts) >= 2:
                 b = np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]
                 fits.append([g, m, key, f"{b:.2f}", ", ".join(f"{p[0]:.2g}" for p in pts)])
-    head = ["N"] + (["seed"] if len(seeds) > 1 else []) + ["gradient", "FIRE evals", "FIRE wall s", "FIRE cpu s", "FIRE rebuilds", "active it.", "active evals",
+    head = ["N"] + (["seed"] if len(seeds) > 1 else []) + [
+            "gradient", "FIRE evals", "FIRE wall s", "FIRE cpu s", "FIRE rebuilds", "active it.", "active evals",
             "active equiv. evals", "global checks", "active wall s", "active cpu s", "active rebuilds",
-            "cpu FIRE / active", "converged", "FIRE peak GB", "active peak GB"]
+            "work FIRE / active", "wall FIRE / active", "cpu FIRE / active", "converged", "FIRE peak GB",
+            "active peak GB"]
     return "\n".join([markdown_table(head, rows), "", "Growth with N (least-squares exponent b of cost ~ N^b, to the "
                       "smaller threshold):", "", markdown_table(["gradient", "method", "cost", "b", "sizes"], fits)])
 

@@ -172,8 +172,9 @@ def oracle(n, gradient, method, seed, arrays, x1, xe, d, dx, left) -> str:
         sd[~moving] = 0.0
         rows.append([f"+ S_{width}(d)", stats(x1 + sd), relaxed(n, gradient, method, seed, FINAL, x1 + sd)[2]])
         rows.append([f"+ d - S_{width}(d)", stats(x1 + d - sd), ""])
-    return (f"\nOracle ({gradient}, seed {seed}): max / mean of |grad*1| {WALL} dx or more from the walls, and "
-            f"{method}'s iterations to {FINAL} from rest\n\n" + markdown_table(["cloud", "max / mean", "iterations to 0.3"], rows))
+    head = f"\nOracle ({gradient}, seed {seed}): max / mean of |grad*1| {WALL} dx or more from the walls, and " \
+           f"{method}'s iterations to {FINAL} from rest\n\n"
+    return head + markdown_table(["cloud", "max / mean", "iterations to 0.3"], rows)
 
 
 if __name__ == "__main__":
