@@ -222,10 +222,9 @@ def search_row(i, x: ti.template(), xs: ti.template(), sorted_ids: ti.template()
     """Fill nbr[i, :] with every j != i, |x_j - x_i| < R, in cell order (deterministic); the count may exceed the
     capacity.
 
-    Candidates go in blocks of ROW_BLOCK (the padding of the sorted arrays makes every read valid): the block's
-    distances first, with no store between them, so that they vectorise; then, if any is a hit, its writes, each
-    to slot min(count, K - 1) for a hit and to the scratch slot K - 1 otherwise, the count advancing on a hit:
-    no branch per candidate to mispredict. A count equal to or above K therefore means the table must grow.
+    A hit is written to slot min(count, K - 1), so a count equal to or above K means the table must grow. One
+    branch a candidate: the hits of a row cluster in its middle cells, so the branch predicts well, and a miss
+    costs no store (docs/benchmarks.md, "The table fill with a branch").
     """
     last = nbr.shape[1] - 1
     r2 = ti.cast(grid.r2, float)
@@ -235,20 +234,12 @@ def search_row(i, x: ti.template(), xs: ti.template(), sorted_ids: ti.template()
     cnt = 0
     for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
         first, end = row(ro, c, p, n, inside, grid, dim, reach)
-        k0, k1 = cell_start[first], cell_start[end + 1]
-        for blk in range((k1 - k0 + ROW_BLOCK - 1) // ROW_BLOCK):
-            kb = k0 + blk * ROW_BLOCK
-            hit = ti.Vector.zero(ti.i32, ROW_BLOCK)
-            ids = ti.Vector.zero(ti.i32, ROW_BLOCK)
-            for t in ti.static(range(ROW_BLOCK)):
-                k = kb + t
-                ids[t] = sorted_ids[ti.min(k, k1 - 1)]
-                r = sorted_point(xs, k, dim) - xi
-                hit[t] = ti.select((r.norm_sqr() < r2) & (k < k1) & (ids[t] != i), 1, 0)
-            if hit.sum() > 0:
-                for t in ti.static(range(ROW_BLOCK)):
-                    nbr[i, ti.select(hit[t] == 1, ti.min(cnt, last), last)] = ids[t]
-                    cnt += hit[t]
+        for k in range(cell_start[first], cell_start[end + 1]):
+            r = sorted_point(xs, k, dim) - xi
+            j = sorted_ids[k]
+            if r.norm_sqr() < r2 and j != i:
+                nbr[i, ti.min(cnt, last)] = j
+                cnt += 1
     nbr_count[i] = cnt
 
 
