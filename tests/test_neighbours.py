@@ -215,3 +215,56 @@ def test_table_fill_in_blocks_is_masked_and_in_cell_order(dim):
     rank = cloud.grid.rank.to_numpy()
     assert all((np.diff(rank[nbr[i, :count[i]]]) > 0).all() for i in range(cloud.n))
     assert (count > 0).all()
+
+
+@pytest.mark.parametrize("dim, cluster", [(2, False), (3, False), (2, True)])
+def test_fill_styles_give_the_same_table(dim, cluster):
+    """The two fill styles (blocks of predicated stores, a branch a candidate) give the same counts and the same
+    entries in the same order, the cloud's own table, also when the table must grow (8 columns to start; a dense
+    cluster of 300 nodes in one support)."""
+    import taichi as ti
+
+    from taichi_sph.core import grid
+
+    arrays = make_cloud("halton", dim, 3000 if dim == 2 else 2000, [[0.0] * dim, [1.0] * dim], layers=2, seed=4)
+    if cluster:
+        probe = Cloud(arrays)
+        x = np.concatenate([arrays.x, 0.5 + np.random.default_rng(7).uniform(-0.15, 0.15, (300, dim)) * probe.radius])
+        arrays = CloudArrays(x=x, volume=np.full(len(x), arrays.volume[0]),
+                             fixed=np.concatenate([arrays.fixed, np.zeros(300, bool)]), domain=arrays.domain)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    tables = {}
+    for name, style in grid.FILL_STYLES.items():
+        nbr, count = ti.ndarray(ti.i32, shape=(cloud.n, 8)), ti.ndarray(ti.i32, shape=cloud.n)
+        nbr, most = cloud.grid.fill_table(cloud.x, nbr, count, AssertionError, style=style)
+        c, t = count.to_numpy(), nbr.to_numpy()
+        tables[name] = (most, c.tolist(), [t[i, :c[i]].tolist() for i in range(cloud.n)])
+    assert tables["blocks"] == tables["branch"]
+    count, nbr = cloud.neighbour_lists()
+    assert tables["branch"][0] == cloud.max_neighbours >= (300 if cluster else 9)
+    assert tables["branch"][1] == count.tolist()
+    assert tables["branch"][2] == [nbr[i, :count[i]].tolist() for i in range(cloud.n)]
+    assert_exact(cloud)
+
+
+def test_fill_trial_chooses_once_per_dimension(monkeypatch):
+    """From FILL_TRIAL_MIN nodes the first fill times both styles and keeps one for its dimension; below, the
+    blocks; the choice is the style every later fill of that dimension uses."""
+    from taichi_sph.core import grid
+
+    monkeypatch.setattr(grid, "_fill_choice", {})
+    small = Cloud(make_cloud("halton", 2, 500, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=0))
+    small.rebuild()
+    small.neighbour_lists()
+    assert grid._fill_choice == {} and small.grid.style == grid.BLOCKS
+    monkeypatch.setattr(grid, "FILL_TRIAL_MIN", 400)
+    calls = []
+    trial = grid.CellGrid.fill_trial
+    monkeypatch.setattr(grid.CellGrid, "fill_trial", lambda self, *a: calls.append(self.dim) or trial(self, *a))
+    for _ in range(2):
+        cloud = Cloud(make_cloud("halton", 2, 500, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=0))
+        cloud.rebuild()
+        cloud.neighbour_lists()
+    assert calls == [2] and grid._fill_choice[2] in grid.FILL_STYLES.values()
+    assert cloud.grid.style == grid._fill_choice[2] and 3 not in grid._fill_choice

@@ -201,13 +201,18 @@ def test_selections_from_the_previous_set_are_those_from_all_nodes(monkeypatch, 
     assert np.allclose(ha, hb, rtol=1e-12, atol=0, equal_nan=True)
 
 
+@pytest.mark.parametrize("style", ["blocks", "branch"])
 @pytest.mark.parametrize("dim, n", [(2, 1500), (3, 1200)])
-def test_partial_rebuild_gives_the_full_rebuilds_table(dim, n):
+def test_partial_rebuild_gives_the_full_rebuilds_table(dim, n, style, monkeypatch):
     """After some nodes of a ball moved (some across cells, some near others), the partial rebuild's rows are a full
-    rebuild's entry for entry, hold every node within R + skin (cKDTree), and its build positions are x."""
+    rebuild's entry for entry, hold every node within R + skin (cKDTree), and its build positions are x; with
+    either fill style."""
     from scipy.spatial import cKDTree
 
+    from taichi_sph.core import grid
     from taichi_sph.relax.rebuild import PartialRebuild
+
+    monkeypatch.setattr(grid, "_fill_choice", {dim: grid.FILL_STYLES[style]})
 
     arrays = make_cloud("halton", dim, n, [[0.0] * dim, [1.0] * dim], layers=2, seed=1)
     cloud = Cloud(arrays)

@@ -28,6 +28,14 @@ SLACK = 1e-3   # cells: the row-skip test is widened by this much so that roundi
 # takes 8 f64 at a time (4 lanes, interleave 2) and left each row's remainder to scalar code
 ROW_BLOCK = 8
 
+# the two styles of the table fill (search_row), the same table entry for entry: on one CPU the blocks were 1.4x
+# faster, on another the branch 1.7-2.4x, so the first fill of FILL_TRIAL_MIN nodes or more in a process times
+# both and keeps the faster for that dimension (docs/benchmarks.md, "The table fill: blocks or a branch")
+BLOCKS, BRANCH = 0, 1
+FILL_STYLES = {"blocks": BLOCKS, "branch": BRANCH}
+FILL_TRIAL_MIN = 50_000
+_fill_choice: dict[int, int] = {}     # dimension -> the style the trial chose in this process
+
 # cells are X_SPLIT times finer along x than across (CellGrid's default): a row then spans 2 X_SPLIT + 1 x cells,
 # (2 + 1/X_SPLIT) R instead of 3 R
 X_SPLIT = 4
@@ -218,13 +226,17 @@ def _lonely(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.
 
 @ti.func
 def search_row(i, x: ti.template(), xs: ti.template(), sorted_ids: ti.template(), cell_start: ti.template(), grid,
-               nbr: ti.template(), nbr_count: ti.template(), dim: ti.template(), reach: ti.template()):
+               nbr: ti.template(), nbr_count: ti.template(), dim: ti.template(), reach: ti.template(),
+               style: ti.template()):
     """Fill nbr[i, :] with every j != i, |x_j - x_i| < R, in cell order (deterministic); the count may exceed the
     capacity.
 
-    A hit is written to slot min(count, K - 1), so a count equal to or above K means the table must grow. One
-    branch a candidate: the hits of a row cluster in its middle cells, so the branch predicts well, and a miss
-    costs no store (docs/benchmarks.md, "The table fill with a branch").
+    A hit is written to slot min(count, K - 1), so a count equal to or above K means the table must grow. Two
+    styles give the same table entry for entry (:data:`FILL_STYLES`; which is faster depends on the CPU,
+    docs/benchmarks.md "The table fill: blocks or a branch"): BLOCKS takes candidates ROW_BLOCK at a time (the
+    padding of the sorted arrays makes every read valid), their distances first so that they vectorise, then, if
+    any is a hit, one predicated store each (a miss to the scratch slot K - 1); BRANCH stores a hit behind one
+    branch a candidate, and a miss costs no store.
     """
     last = nbr.shape[1] - 1
     r2 = ti.cast(grid.r2, float)
@@ -234,22 +246,38 @@ def search_row(i, x: ti.template(), xs: ti.template(), sorted_ids: ti.template()
     cnt = 0
     for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
         first, end = row(ro, c, p, n, inside, grid, dim, reach)
-        for k in range(cell_start[first], cell_start[end + 1]):
-            r = sorted_point(xs, k, dim) - xi
-            j = sorted_ids[k]
-            if r.norm_sqr() < r2 and j != i:
-                nbr[i, ti.min(cnt, last)] = j
-                cnt += 1
+        k0, k1 = cell_start[first], cell_start[end + 1]
+        if ti.static(style == BLOCKS):
+            for blk in range((k1 - k0 + ROW_BLOCK - 1) // ROW_BLOCK):
+                kb = k0 + blk * ROW_BLOCK
+                hit = ti.Vector.zero(ti.i32, ROW_BLOCK)
+                ids = ti.Vector.zero(ti.i32, ROW_BLOCK)
+                for t in ti.static(range(ROW_BLOCK)):
+                    k = kb + t
+                    ids[t] = sorted_ids[ti.min(k, k1 - 1)]
+                    r = sorted_point(xs, k, dim) - xi
+                    hit[t] = ti.select((r.norm_sqr() < r2) & (k < k1) & (ids[t] != i), 1, 0)
+                if hit.sum() > 0:
+                    for t in ti.static(range(ROW_BLOCK)):
+                        nbr[i, ti.select(hit[t] == 1, ti.min(cnt, last), last)] = ids[t]
+                        cnt += hit[t]
+        else:
+            for k in range(k0, k1):
+                r = sorted_point(xs, k, dim) - xi
+                j = sorted_ids[k]
+                if r.norm_sqr() < r2 and j != i:
+                    nbr[i, ti.min(cnt, last)] = j
+                    cnt += 1
     nbr_count[i] = cnt
 
 
 @ti.kernel
 def _search_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.ndarray(),
                  cell_start: ti.types.ndarray(), grid: GridParams, nbr: ti.types.ndarray(),
-                 nbr_count: ti.types.ndarray(), dim: ti.template(), reach: ti.template()):
+                 nbr_count: ti.types.ndarray(), dim: ti.template(), reach: ti.template(), style: ti.template()):
     """:func:`search_row` on every node."""
     for i in range(x.shape[0]):
-        search_row(i, x, xs, sorted_ids, cell_start, grid, nbr, nbr_count, dim, reach)
+        search_row(i, x, xs, sorted_ids, cell_start, grid, nbr, nbr_count, dim, reach, style)
 
 
 @ti.kernel
@@ -325,20 +353,46 @@ class CellGrid:
         _, count, first = (int(v) for v in self._stats.to_numpy())
         return count, first
 
-    def fill_table(self, x, nbr, nbr_count, overflow) -> tuple:
+    @property
+    def style(self) -> int:
+        """The fill style of this dimension: the one the process's trial chose, BLOCKS before any trial."""
+        return _fill_choice.get(self.dim, BLOCKS)
+
+    def fill_table(self, x, nbr, nbr_count, overflow, style: int | None = None) -> tuple:
         """Fill the neighbour table nbr (N, K) / nbr_count (N,) within R, growing nbr until no node overflows it.
 
         ``overflow(most)`` returns the exception to raise when a table of ``most`` columns would exceed
-        MAX_NEIGHBOUR_BYTES. Returns (the table, possibly reallocated; the largest count).
+        MAX_NEIGHBOUR_BYTES. ``style`` (a value of :data:`FILL_STYLES`) forces a fill; by default the first fill of
+        FILL_TRIAL_MIN nodes or more in a process chooses one by :meth:`fill_trial`. Returns (the table, possibly
+        reallocated; the largest count).
         """
         while True:
-            _search_rows(x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim, self.reach)
+            if style is None and self.dim not in _fill_choice and self.n >= FILL_TRIAL_MIN:
+                _fill_choice[self.dim] = self.fill_trial(x, nbr, nbr_count)
+            _search_rows(x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim, self.reach,
+                         self.style if style is None else style)
             most = int(_max_count(nbr_count))
             if most < nbr.shape[1]:        # the last column is the scratch slot of the branch-free writes
                 return nbr, most
             if (most + 1) * self.n * 4 > MAX_NEIGHBOUR_BYTES:
                 raise overflow(most)
             nbr = ti.ndarray(ti.i32, shape=(self.n, int(most * 1.25) + 4))
+
+    def fill_trial(self, x, nbr, nbr_count, rounds: int = 2) -> int:
+        """The faster fill style on this table: each style once to compile, then the best of ``rounds`` timed."""
+        best = {}
+        for style in FILL_STYLES.values():
+            _search_rows(x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim, self.reach,
+                         style)
+        for _ in range(rounds):
+            for style in FILL_STYLES.values():
+                ti.sync()
+                t0 = time.perf_counter()
+                _search_rows(x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim,
+                             self.reach, style)
+                ti.sync()
+                best[style] = min(best.get(style, math.inf), time.perf_counter() - t0)
+        return min(best, key=best.get)
 
 
 class SkinList:
@@ -374,5 +428,5 @@ class SkinList:
         self.time += time.perf_counter() - t0
 
 
-__all__ = ["CellGrid", "GridParams", "MAX_NEIGHBOUR_BYTES", "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre",
+__all__ = ["BLOCKS", "BRANCH", "CellGrid", "FILL_STYLES", "FILL_TRIAL_MIN", "GridParams", "MAX_NEIGHBOUR_BYTES", "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre",
            "mask", "origin", "row", "row_range", "search_row", "sorted_point"]

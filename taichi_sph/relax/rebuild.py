@@ -59,12 +59,12 @@ def _mark_rows(moved: ti.types.ndarray(), n_moved: int, nbr: ti.types.ndarray(),
 def _search_rows_on(ids: ti.types.ndarray(), lo: int, hi: int, x: ti.types.ndarray(), xs: ti.types.ndarray(),
                     sorted_ids: ti.types.ndarray(), cell_start: ti.types.ndarray(), grid: GridParams,
                     nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), dim: ti.template(),
-                    reach: ti.template()) -> ti.i32:
+                    reach: ti.template(), style: ti.template()) -> ti.i32:
     """grid.search_row on the nodes ids[lo:hi]; returns their largest count."""
     most = 0
     for k in range(lo, hi):
         i = ids[k]
-        search_row(i, x, xs, sorted_ids, cell_start, grid, nbr, nbr_count, dim, reach)
+        search_row(i, x, xs, sorted_ids, cell_start, grid, nbr, nbr_count, dim, reach, style)
         ti.atomic_max(most, nbr_count[i])
     return most
 
@@ -119,12 +119,12 @@ class PartialRebuild:
         g = nl.grid
         g.bin(c.x, c.volume)
         most = _search_rows_on(self.ids, 0, n_moved, c.x, g.xs, g.sorted, g.cell_start, g.params, nl.nbr,
-                               nl.nbr_count, g.dim, g.reach)
+                               nl.nbr_count, g.dim, g.reach, g.style)
         if most < nl.nbr.shape[1]:
             _mark_rows(self.ids, n_moved, nl.nbr, nl.nbr_count, self.flag, self.ids, self.count)   # new rows
             n_all = self._count()
             most = max(most, _search_rows_on(self.ids, n_moved, n_all, c.x, g.xs, g.sorted, g.cell_start,
-                                             g.params, nl.nbr, nl.nbr_count, g.dim, g.reach))
+                                             g.params, nl.nbr, nl.nbr_count, g.dim, g.reach, g.style))
         else:
             n_all = self._count()
         _settle(self.ids, n_all, n_moved, c.x, nl.x_build, self.flag)
