@@ -35,6 +35,7 @@ def run_size(dim: int, n: int, arch: str, precision: str, repeat: int, baseline_
     arrays = make_cloud("halton", dim, n, [[0.0] * dim, [1.0] * dim], layers=2, seed=0)
     rt = runtime.init(arch=arch, precision=precision)
     from taichi_sph.core.cloud import Cloud
+    from taichi_sph.core.grid import fill_name
     from taichi_sph.operators import Operators
 
     cloud = Cloud(arrays, kernel="wendland_c2", h_factor=1.2)
@@ -71,7 +72,8 @@ def run_size(dim: int, n: int, arch: str, precision: str, repeat: int, baseline_
     return {"dim": dim, "n": n, "n_total": cloud.n, "arch": rt.arch, "precision": rt.precision,
             "rebuild": rebuild.wall, "op": {g: t.wall for g, t in op.items()}, "cpu": cpu,
             "baseline": {g: t.wall for g, t in base.items()}, "baseline_cpu": {g: t.cpu for g, t in base.items()},
-            "warm": warm, "table": table.wall, "max_neighbours": cloud.max_neighbours, "diff": diff,
+            "warm": warm, "table": table.wall, "fill": fill_name(cloud.grid.style),
+            "max_neighbours": cloud.max_neighbours, "diff": diff,
             "stokes": defaults, "peak_ours_mib": peak_ours, "peak_all_mib": peak_rss_mib()}
 
 
@@ -98,8 +100,9 @@ def stokes_table(results: list[dict]) -> str:
 
 
 def neighbour_table(results: list[dict]) -> str:
-    return markdown_table(["dim", "N total", "max neighbours", "table ms"],
-                          [[f"{r['dim']}D", r["n_total"], r["max_neighbours"], _t(r["table"]).ms()] for r in results])
+    return markdown_table(["dim", "N total", "max neighbours", "fill style (trial)", "table ms"],
+                          [[f"{r['dim']}D", r["n_total"], r["max_neighbours"], r.get("fill", ""), _t(r["table"]).ms()]
+                           for r in results])
 
 
 def parse_sizes(text: str) -> list[tuple[int, int]]:

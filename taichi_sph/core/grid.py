@@ -28,13 +28,18 @@ SLACK = 1e-3   # cells: the row-skip test is widened by this much so that roundi
 # takes 8 f64 at a time (4 lanes, interleave 2) and left each row's remainder to scalar code
 ROW_BLOCK = 8
 
-# the two styles of the table fill (search_row), the same table entry for entry: on one CPU the blocks were 1.4x
-# faster, on another the branch 1.7-2.4x, so the first fill of FILL_TRIAL_MIN nodes or more in a process times
-# both and keeps the faster for that dimension (docs/benchmarks.md, "The table fill: blocks or a branch")
+# the two styles of the table fill (search_row), the same table entry for entry: which is faster depends on the CPU,
+# so the first fill of FILL_TRIAL_MIN nodes or more in a process times both and keeps the faster for its dimension
+# (docs/benchmarks.md, "The table fill: blocks or a branch")
 BLOCKS, BRANCH = 0, 1
 FILL_STYLES = {"blocks": BLOCKS, "branch": BRANCH}
 FILL_TRIAL_MIN = 50_000
 _fill_choice: dict[int, int] = {}     # dimension -> the style the trial chose in this process
+
+
+def fill_name(style: int) -> str:
+    """The name of a fill style (a value of FILL_STYLES)."""
+    return next(name for name, value in FILL_STYLES.items() if value == style)
 
 # cells are X_SPLIT times finer along x than across (CellGrid's default): a row then spans 2 X_SPLIT + 1 x cells,
 # (2 + 1/X_SPLIT) R instead of 3 R
@@ -378,7 +383,7 @@ class CellGrid:
                 raise overflow(most)
             nbr = ti.ndarray(ti.i32, shape=(self.n, int(most * 1.25) + 4))
 
-    def fill_trial(self, x, nbr, nbr_count, rounds: int = 2) -> int:
+    def fill_trial(self, x, nbr, nbr_count, rounds: int = 3) -> int:
         """The faster fill style on this table: each style once to compile, then the best of ``rounds`` timed."""
         best = {}
         for style in FILL_STYLES.values():
@@ -428,5 +433,6 @@ class SkinList:
         self.time += time.perf_counter() - t0
 
 
-__all__ = ["BLOCKS", "BRANCH", "CellGrid", "FILL_STYLES", "FILL_TRIAL_MIN", "GridParams", "MAX_NEIGHBOUR_BYTES", "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre",
-           "mask", "origin", "row", "row_range", "search_row", "sorted_point"]
+__all__ = ["BLOCKS", "BRANCH", "CellGrid", "FILL_STYLES", "FILL_TRIAL_MIN", "GridParams", "MAX_NEIGHBOUR_BYTES",
+           "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre", "fill_name", "mask", "origin", "row", "row_range",
+           "search_row", "sorted_point"]
