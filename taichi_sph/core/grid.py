@@ -34,6 +34,7 @@ ROW_BLOCK = 8
 BLOCKS, BRANCH = 0, 1
 FILL_STYLES = {"blocks": BLOCKS, "branch": BRANCH}
 FILL_TRIAL_MIN = 50_000
+FILL_TRIAL_ROWS = 50_000   # the rows the trial fills: a few ms each in 2D, tens of ms in 3D
 _fill_choice: dict[int, int] = {}     # dimension -> the style the trial chose in this process
 
 
@@ -277,11 +278,11 @@ def search_row(i, x: ti.template(), xs: ti.template(), sorted_ids: ti.template()
 
 
 @ti.kernel
-def _search_rows(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.ndarray(),
+def _search_rows(rows: int, x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.ndarray(),
                  cell_start: ti.types.ndarray(), grid: GridParams, nbr: ti.types.ndarray(),
                  nbr_count: ti.types.ndarray(), dim: ti.template(), reach: ti.template(), style: ti.template()):
-    """:func:`search_row` on every node."""
-    for i in range(x.shape[0]):
+    """:func:`search_row` on the nodes 0 <= i < rows."""
+    for i in range(rows):
         search_row(i, x, xs, sorted_ids, cell_start, grid, nbr, nbr_count, dim, reach, style)
 
 
@@ -374,8 +375,8 @@ class CellGrid:
         while True:
             if style is None and self.dim not in _fill_choice and self.n >= FILL_TRIAL_MIN:
                 _fill_choice[self.dim] = self.fill_trial(x, nbr, nbr_count)
-            _search_rows(x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim, self.reach,
-                         self.style if style is None else style)
+            _search_rows(self.n, x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim,
+                         self.reach, self.style if style is None else style)
             most = int(_max_count(nbr_count))
             if most < nbr.shape[1]:        # the last column is the scratch slot of the branch-free writes
                 return nbr, most
@@ -384,16 +385,18 @@ class CellGrid:
             nbr = ti.ndarray(ti.i32, shape=(self.n, int(most * 1.25) + 4))
 
     def fill_trial(self, x, nbr, nbr_count, rounds: int = 3) -> int:
-        """The faster fill style on this table: each style once to compile, then the best of ``rounds`` timed."""
+        """The faster fill style on the first FILL_TRIAL_ROWS rows of this table: each style once to compile, then
+        the best of ``rounds`` timed."""
+        rows = min(self.n, FILL_TRIAL_ROWS)
         best = {}
         for style in FILL_STYLES.values():
-            _search_rows(x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim, self.reach,
-                         style)
+            _search_rows(rows, x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim,
+                         self.reach, style)
         for _ in range(rounds):
             for style in FILL_STYLES.values():
                 ti.sync()
                 t0 = time.perf_counter()
-                _search_rows(x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim,
+                _search_rows(rows, x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim,
                              self.reach, style)
                 ti.sync()
                 best[style] = min(best.get(style, math.inf), time.perf_counter() - t0)
@@ -433,6 +436,6 @@ class SkinList:
         self.time += time.perf_counter() - t0
 
 
-__all__ = ["BLOCKS", "BRANCH", "CellGrid", "FILL_STYLES", "FILL_TRIAL_MIN", "GridParams", "MAX_NEIGHBOUR_BYTES",
-           "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre", "fill_name", "mask", "origin", "row", "row_range",
-           "search_row", "sorted_point"]
+__all__ = ["BLOCKS", "BRANCH", "CellGrid", "FILL_STYLES", "FILL_TRIAL_MIN", "FILL_TRIAL_ROWS", "GridParams",
+           "MAX_NEIGHBOUR_BYTES", "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre", "fill_name", "mask",
+           "origin", "row", "row_range", "search_row", "sorted_point"]
