@@ -34,6 +34,10 @@ import numpy as np
 from harness import clock, machine, machine_line, markdown_header, markdown_row, markdown_table, measure, since
 
 THRESHOLDS = (1.0, 0.3)
+# before timing, each method relaxes a cloud this large (to max-norm 0.3, at most 2000 iterations) so that the
+# timed run compiles no kernel of its own: active's partial paths (the partial rebuild, the sets' upkeep) need
+# sets smaller than the cloud, which 100 nodes never give (0.5 s of JIT at 10^5 otherwise)
+WARM_UP = {2: 6000, 3: 8000}
 
 
 def _best_of(fn, reps: int) -> tuple[float, float]:
@@ -306,7 +310,7 @@ def main(argv=None) -> None:
 
         n, g, m, budget, seed = args.case.split(":")
         runtime.init(arch=args.arch, precision="f64")
-        run_one(100, g, m, 60.0, 200, args.dim)      # compile first, as in one process
+        run_one(WARM_UP[args.dim], g, m, 60.0, 2000, args.dim)      # compile first
         print("CASE " + json.dumps(run_one(int(n), g, m, float(budget), 10**7, args.dim, int(seed))))
         return
 
@@ -316,7 +320,7 @@ def main(argv=None) -> None:
     print(f"arch {rt.arch}, f64, {args.dim}D; {machine_line(machine())}")
     for g in ([] if args.isolate else args.gradients):      # compile every kernel before timing
         for m in args.methods:
-            run_one(100, g, m, 60.0, 200, args.dim)
+            run_one(WARM_UP[args.dim], g, m, 60.0, 2000, args.dim)
     print("wall times under the load average shown; cpu = process CPU time (both threads), less sensitive to it")
 
     print("\nCost of one grad*1 evaluation, best of several calls, ms of wall time (process CPU time, both threads),")
