@@ -41,8 +41,10 @@ FROZEN, RING, ACTIVE, NEW, OLD = 0, 1, 2, 3, 4   # mark of a node: outside E, in
 NONE = -1               # no mark: _spread passes over no listed node
 SUBSET = 0.5            # a new selection walks the previous E only (serial, O(|E|)) up to |E| = SUBSET N and at most
 SUBSET_NODES = 125_000  # this many nodes; above, it scans all nodes on both threads (docs/relax.md, "Exact speedups")
-WHOLE = 0.5             # a selection above this share of the moving nodes takes them all: A = E = the moving nodes,
-#                         r1's B set every node, no rings spread (docs/relax.md, "active")
+# a selection above this share of the moving nodes takes them all: A = E = the moving nodes, r1's B set every node,
+# no rings spread. For class and r0 the whole cloud until few nodes are left costs less than sets with their skin list
+# and upkeep (docs/relax.md, "active", "The whole cloud for longer"); for r1 the times were mixed
+WHOLE = {"class": 0.05, "r0": 0.05, "r1": 0.5}
 # active_fraction and active_rings: null. The weak R1 error follows the mean R1 defect, which a set above the threshold
 # itself leaves 2x FIRE's at max 1; class's does not. r1's low level seeds most of the cloud, so its rings only
 # widen A: none (docs/relax.md, "Quality of the clouds", "r1's sets without rings")
@@ -468,7 +470,7 @@ class Active(Fire):
         else:
             _seed(p.g, c.fixed, self.mark, self.level)
             self.n_act = above = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE, self.blocks)
-        self.whole = above > WHOLE * p.n_moving
+        self.whole = above > WHOLE[p.gradient] * p.n_moving
         if self.whole:   # most of the cloud moves: its sets are the whole cloud, without the O(N |A| K) rings
             self._take_whole()
         elif small:
