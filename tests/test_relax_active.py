@@ -145,6 +145,24 @@ def test_while_most_of_the_cloud_is_above_the_level_active_is_fire(gradient):
     assert abs(ra.final["max"] - ref[moving].max()) <= 1e-11 * ref[moving].max()
 
 
+def test_whole_cloud_share_is_per_gradient(monkeypatch):
+    """active.WHOLE is read for the run's gradient: another gradient's share leaves a class run bit for bit as it
+    was, class's own share changes it (5 % by default for class and r0, half for r1)."""
+    from taichi_sph.relax import active
+
+    assert active.WHOLE == {"class": 0.05, "r0": 0.05, "r1": 0.5}
+    runs = []
+    for whole in ({"class": 0.05, "r0": 0.05, "r1": 0.5}, {"class": 0.05, "r0": 0.9, "r1": 0.0},
+                  {"class": 0.5, "r0": 0.05, "r1": 0.5}):
+        monkeypatch.setattr(active, "WHOLE", whole)
+        arrays, cloud, ops = _setup(n=2500, seed=1)
+        res = relax_cloud(cloud, ops, RelaxConfig(gradient="class", threshold=0.3, method="active"),
+                          track_functional=False)
+        runs.append((cloud.x.to_numpy(), res.details["active_sizes"]))
+    assert np.array_equal(runs[0][0].view(np.int64), runs[1][0].view(np.int64)) and runs[0][1] == runs[1][1]
+    assert runs[0][1] != runs[2][1] and not np.array_equal(runs[0][0], runs[2][0])
+
+
 @pytest.mark.parametrize("gradient, threshold", [("class", 0.3), ("r1", 0.5)])
 def test_bitwise_reproducible_and_resumable(gradient, threshold):
     """Two runs give the same positions and history bit for bit; a run resumed from its state at iteration 25 (the
