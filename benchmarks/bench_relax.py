@@ -36,7 +36,7 @@ from harness import clock, machine, machine_line, markdown_header, markdown_row,
 THRESHOLDS = (1.0, 0.3)
 # before timing, each method relaxes a cloud this large (to max-norm 0.3, at most 2000 iterations) so that the
 # timed run compiles no kernel of its own: active's partial paths (the partial rebuild, the sets' upkeep) need
-# sets smaller than the cloud, which 100 nodes never give (0.5 s of JIT at 10^5 otherwise)
+# sets smaller than the cloud, which 100 nodes never give (docs/relax.md, "The benchmark's warm-up")
 WARM_UP = {2: 6000, 3: 8000}
 
 

@@ -101,7 +101,7 @@ def stokes_table(results: list[dict]) -> str:
 
 def neighbour_table(results: list[dict]) -> str:
     return markdown_table(["dim", "N total", "max neighbours", "fill style (trial)", "table ms"],
-                          [[f"{r['dim']}D", r["n_total"], r["max_neighbours"], r.get("fill", ""), _t(r["table"]).ms()]
+                          [[f"{r['dim']}D", r["n_total"], r["max_neighbours"], r["fill"], _t(r["table"]).ms()]
                            for r in results])
 
 

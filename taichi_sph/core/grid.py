@@ -34,7 +34,7 @@ ROW_BLOCK = 8
 BLOCKS, BRANCH = 0, 1
 FILL_STYLES = {"blocks": BLOCKS, "branch": BRANCH}
 FILL_TRIAL_MIN = 50_000
-FILL_TRIAL_ROWS = 50_000   # the rows the trial fills: a few ms each in 2D, tens of ms in 3D
+FILL_TRIAL_ROWS = 250_000  # the rows the trial fills: enough that the table leaves the cache, as a large one does
 _fill_choice: dict[int, int] = {}     # dimension -> the style the trial chose in this process
 
 
@@ -372,11 +372,11 @@ class CellGrid:
         FILL_TRIAL_MIN nodes or more in a process chooses one by :meth:`fill_trial`. Returns (the table, possibly
         reallocated; the largest count).
         """
+        if style is None and self.dim not in _fill_choice and self.n >= FILL_TRIAL_MIN:
+            _fill_choice[self.dim] = self.fill_trial(x, nbr, nbr_count)
+        style = self.style if style is None else style
         while True:
-            if style is None and self.dim not in _fill_choice and self.n >= FILL_TRIAL_MIN:
-                _fill_choice[self.dim] = self.fill_trial(x, nbr, nbr_count)
-            _search_rows(self.n, x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim,
-                         self.reach, self.style if style is None else style)
+            self._fill_rows(self.n, x, nbr, nbr_count, style)
             most = int(_max_count(nbr_count))
             if most < nbr.shape[1]:        # the last column is the scratch slot of the branch-free writes
                 return nbr, most
@@ -390,17 +390,20 @@ class CellGrid:
         rows = min(self.n, FILL_TRIAL_ROWS)
         best = {}
         for style in FILL_STYLES.values():
-            _search_rows(rows, x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim,
-                         self.reach, style)
+            self._fill_rows(rows, x, nbr, nbr_count, style)
         for _ in range(rounds):
             for style in FILL_STYLES.values():
                 ti.sync()
                 t0 = time.perf_counter()
-                _search_rows(rows, x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim,
-                             self.reach, style)
+                self._fill_rows(rows, x, nbr, nbr_count, style)
                 ti.sync()
                 best[style] = min(best.get(style, math.inf), time.perf_counter() - t0)
         return min(best, key=best.get)
+
+    def _fill_rows(self, rows: int, x, nbr, nbr_count, style: int) -> None:
+        """:func:`search_row` of the given style on the nodes 0 <= i < rows."""
+        _search_rows(rows, x, self.xs, self.sorted, self.cell_start, self.params, nbr, nbr_count, self.dim,
+                     self.reach, style)
 
 
 class SkinList:
