@@ -53,6 +53,7 @@ RINGS = {"class": 1, "r0": 1, "r1": 0}
 # an E of at least this share of the nodes is evaluated by the cell walk (a rebin and the walk of E), a smaller one
 # on the skin list: the break-even of the two at 10^5-10^6 nodes (docs/relax.md, "Evaluations by the cell walk")
 WALK_SHARE = {"class": 0.3, "r0": 0.3, "r1": 0.15}
+RADIX_BITS = 11         # the digits of the sort of the sets walked from the previous E (2^11 counts a pass)
 
 
 @ti.kernel
@@ -199,17 +200,47 @@ def _join(j, mark: ti.template(), fixed: ti.template(), g: ti.template(), to, r1
     return n, s1, s2
 
 
+@ti.func
+def _sort_ids(ids: ti.template(), n, tmp: ti.template(), counts: ti.template()):
+    """ids[:n] (distinct node ids) in increasing order: a serial LSD radix sort, RADIX_BITS a digit (tmp[:n] and
+    counts[:2^RADIX_BITS] scratch)."""
+    size = ti.static(1 << RADIX_BITS)
+    top = ids.shape[0] - 1          # the largest id there can be
+    shift = 0
+    while n > 1 and (top >> shift) > 0:
+        for d in range(size):
+            counts[d] = 0
+        for k in range(n):
+            counts[(ids[k] >> shift) & (size - 1)] += 1
+        total = 0
+        for d in range(size):
+            c = counts[d]
+            counts[d] = total
+            total += c
+        for k in range(n):
+            d = (ids[k] >> shift) & (size - 1)
+            tmp[counts[d]] = ids[k]
+            counts[d] += 1
+        for k in range(n):
+            ids[k] = tmp[k]
+        shift += RADIX_BITS
+
+
 @ti.kernel
 def _resurround(old: ti.types.ndarray(), n_old: int, act: ti.types.ndarray(), n_act: int, e_b: ti.types.ndarray(),
                 e_g: ti.types.ndarray(), g: ti.types.ndarray(), v: ti.types.ndarray(), fixed: ti.types.ndarray(),
                 mark: ti.types.ndarray(), nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), level: float,
-                rings: int, reseed: int, r1: int, out: ti.types.ndarray(), dim: ti.template()):
-    """The sets of :meth:`Active._select` (``reseed``) or :meth:`Active._surround` from the previous E alone, which
-    holds every moving node above the level (outside E no value changed since it was at most the level), in one
-    serial pass over the old and new sets (O(|E|), deterministic; the lists unsorted); v = 0 off the new A.
+                rings: int, reseed: int, r1: int, out: ti.types.ndarray(), counts: ti.types.ndarray(),
+                dim: ti.template()):
+    """The sets of :meth:`Active._select` (``reseed``) or :meth:`Active._surround` from the previous E = e_g[:n_old]
+    alone, which holds every moving node above the level (outside E no value changed since it was at most the level),
+    in one serial pass over the old and new sets (O(|E|), deterministic), the lists then sorted as the O(N)
+    compactions give them (``old`` and ``counts`` scratch); v = 0 off the new A.
     out = [|A|, |B set|, |E|, sum |g|, sum |g|^2 of the nodes entering E, the same of those leaving, their max]."""
     ti.loop_config(serialize=True)
     for _ in range(1):
+        for k in range(n_old):
+            old[k] = e_g[k]
         for k in range(n_old):
             i = old[k]
             if reseed or mark[i] != ACTIVE:
@@ -257,6 +288,10 @@ def _resurround(old: ti.types.ndarray(), n_old: int, act: ti.types.ndarray(), n_
                     lmax = ti.max(lmax, g[i].norm())
             if mark[i] != ACTIVE:
                 v[i] = ti.Vector.zero(float, dim)
+        if reseed:
+            _sort_ids(act, na, old, counts)
+        _sort_ids(e_b, nb, old, counts)
+        _sort_ids(e_g, ng, old, counts)
         out[0], out[1], out[2], out[3], out[4] = float(na), float(nb), float(ng), s1, s2
         out[5], out[6], out[7] = l1, l2, lmax
 
@@ -288,23 +323,6 @@ def _whole(fixed: ti.types.ndarray(), mark: ti.types.ndarray(), act: ti.types.nd
             e_g[n] = i
             n += 1
     return n
-
-
-@ti.kernel
-def _copy_prefix(src: ti.types.ndarray(), dst: ti.types.ndarray(), n: int):
-    """dst[:n] = src[:n]."""
-    for k in range(n):
-        dst[k] = src[k]
-
-
-def _sort_prefix(ids, n: int) -> None:
-    """ids[:n] in increasing order (through a host array of n entries: O(n), no device array allocated)."""
-    if n == 0:
-        return
-    buf = np.empty(n, dtype=np.int32)
-    _copy_prefix(ids, buf, n)
-    buf.sort()
-    _copy_prefix(buf, ids, n)
 
 
 @ti.kernel
@@ -342,10 +360,11 @@ def _dual_one_on(ids: ti.types.ndarray(), n_ids: int, x: ti.types.ndarray(), vol
 @ti.kernel
 def _block_sums(ids: ti.types.ndarray(), n_ids: int, use_ids: int, lo: int, hi: int, g: ti.types.ndarray(),
                 x: ti.types.ndarray(), v: ti.types.ndarray(), fixed: ti.types.ndarray(), mark: ti.types.ndarray(),
-                part: ti.types.ndarray()):
+                part: ti.types.ndarray(), bad: ti.types.ndarray(), flags: ti.types.ndarray()):
     """Per block of BLOCK nodes (the listed ones, or all with lo <= mark <= hi), summed serially:
     part[b] = [sum |g|, sum |g|^2, max |g|, then over A: sum g.v, sum |v|^2, sum |g|^2, first non-finite node,
-    max |g| over the frozen nodes of E]."""
+    max |g| over the frozen nodes of E]; flags = r1's guard flags (bad) read in the same launch."""
+    flags[0], flags[1] = bad[0], bad[1]
     n = mark.shape[0]
     if use_ids:
         n = n_ids
@@ -441,11 +460,15 @@ class Active(Fire):
         self.act = ti.ndarray(ti.i32, shape=n)     # A: increasing node order after a selection, growths appended
         self.e_b = ti.ndarray(ti.i32, shape=n)     # r1: the nodes whose B changes (A and its neighbours, fixed too)
         self.e_g = ti.ndarray(ti.i32, shape=n)     # E: the nodes whose grad*1 changes
-        self.part = ti.ndarray(c.ti_real, shape=((n + BLOCK - 1) // BLOCK, 8))
+        # small results the host reads every iteration: numpy arrays that the kernels write (a launch is cheaper than
+        # an ndarray's to_numpy; docs/relax.md, "The host's share")
+        self.part = np.zeros(((n + BLOCK - 1) // BLOCK, 8), dtype=c.real)
+        self.flags = np.zeros(2, dtype=np.int32)   # r1's guard flags at the last _sums
         self.blocks = ti.ndarray(ti.i32, shape=(n + BLOCK - 1) // BLOCK)   # per-block counts of _compact
         self.n_act = self.n_b = self.n_g = 0
-        self.grown = ti.ndarray(c.ti_real, shape=8)
+        self.grown = np.zeros(8, dtype=c.real)
         self.old_e = ti.ndarray(ti.i32, shape=n)   # the previous E while the sets are walked from it
+        self.radix = ti.ndarray(ti.i32, shape=1 << RADIX_BITS)   # the counts of _sort_ids
         self.added = 0                             # incremental growths of A between global checks
         self.frozen = np.zeros(3)                  # sum |g|, sum |g|^2, max |g| over the moving nodes outside E
         self.last_check = 0                        # iteration of the last global check
@@ -497,22 +520,17 @@ class Active(Fire):
         self.builds_seen = p.nl.builds
 
     def _resurround(self, reseed: bool) -> bool:
-        """:func:`_resurround` when E is small (the lists then sorted as the O(N) compactions give them, the frozen
-        sums updated by the nodes leaving and entering E, the frozen max kept an upper bound); False otherwise."""
+        """:func:`_resurround` when E is small (the frozen sums updated by the nodes leaving and entering E, the frozen
+        max kept an upper bound); False otherwise."""
         p, c = self.p, self.p.cloud
         if not self._walk_previous():
             return False
         nl = p.neighbours()
-        _copy_prefix(self.e_g, self.old_e, self.n_g)
         _resurround(self.old_e, self.n_g, self.act, self.n_act, self.e_b, self.e_g, p.g, p.v, c.fixed, self.mark,
                     nl.nbr, nl.nbr_count, self.level, self.rings, int(reseed), int(p.gid == R1), self.grown,
-                    c.dim)
-        na, nb, ng, s1, s2, l1, l2, lmax = self.grown.to_numpy().astype(np.float64)
+                    self.radix, c.dim)
+        na, nb, ng, s1, s2, l1, l2, lmax = self.grown.astype(np.float64)
         self.n_act, self.n_b, self.n_g = int(na), int(nb), int(ng)
-        if reseed:
-            _sort_prefix(self.act, self.n_act)
-        _sort_prefix(self.e_b, self.n_b)
-        _sort_prefix(self.e_g, self.n_g)
         self.frozen = np.array([self.frozen[0] - s1 + l1, self.frozen[1] - s2 + l2, max(self.frozen[2], lmax)])
         self.builds_seen = p.nl.builds
         return True
@@ -547,7 +565,7 @@ class Active(Fire):
         nl = p.neighbours()
         _grow(self.e_g, self.n_g, self.act, self.n_act, p.g, c.fixed, self.mark, nl.nbr, nl.nbr_count,
               self.level, self.rings, self.grown)
-        na, ng, s1, s2 = self.grown.to_numpy()[:4].astype(np.float64)
+        na, ng, s1, s2 = self.grown[:4].astype(np.float64)
         self.n_act, self.n_g = int(na), int(ng)
         self.frozen = np.array([self.frozen[0] - s1, self.frozen[1] - s2, self.frozen[2]])
         if self.frozen[2] >= largest:   # the kept frozen max may have left the frozen set: recount (O(N), rare)
@@ -558,9 +576,9 @@ class Active(Fire):
     def _sums(self, ids, n_ids: int, lo: int, hi: int, use_ids: bool) -> np.ndarray:
         """The block partial sums of :func:`_block_sums` (host array, one row per block used)."""
         p, c = self.p, self.p.cloud
-        _block_sums(ids, n_ids, int(use_ids), lo, hi, p.g, c.x, p.v, c.fixed, self.mark, self.part)
+        _block_sums(ids, n_ids, int(use_ids), lo, hi, p.g, c.x, p.v, c.fixed, self.mark, self.part, p.bad, self.flags)
         n = n_ids if use_ids else c.n
-        return self.part.to_numpy()[:(n + BLOCK - 1) // BLOCK].astype(np.float64)
+        return self.part[:(n + BLOCK - 1) // BLOCK].astype(np.float64)
 
     # -- evaluations
 
@@ -602,7 +620,7 @@ class Active(Fire):
         """Totals of E's partial sums and the frozen ones; raises RunError on a non-finite value (problem.check)."""
         p = self.p
         first = part[:, 6].min(initial=1e30)
-        bad = p.bad.to_numpy() if p.gid == R1 else np.zeros(2)
+        bad = self.flags if p.gid == R1 else np.zeros(2)
         red = np.array([part[:, 0].sum() + self.frozen[0], part[:, 1].sum() + self.frozen[1],
                         max(part[:, 2].max(initial=0.0), self.frozen[2]), part[:, 3].sum(), part[:, 4].sum(),
                         first, float(bad[0]), float(bad[1]), part[:, 5].sum(), part[:, 7].max(initial=0.0)])

@@ -91,7 +91,7 @@ class Descent:
             if tau * gmax > self.cap:
                 tau = self.cap / gmax
             _descent_step(c.x, p.x_old, p.g, c.fixed, c.volume, p.box, p.nl.x_build, tau, p.scalars, c.dim)
-            d2, lin = p.scalars.to_numpy()[:2].astype(np.float64)
+            d2, lin = p.scalars[:2].astype(np.float64)
             if c.sdf is not None:
                 d2, lin = p.keep_inside()
             p.ensure_list(float(d2))

@@ -25,8 +25,9 @@ WALL_MARGIN = 0.01       # non-box domains: moving nodes are kept at phi <= -WAL
 SKIN = 0.3              # default neighbour-list skin, in dx (CPU time at N = 1e4: 0.3 <= 0.6 < 1.0 << 0, docs/relax.md)
 
 
-# Kernels that give several scalars write them into a small ndarray of the runtime's real type (a vector
-# return type would be fixed at import, before ti.init chooses the precision).
+# Kernels that give several scalars write them into a small numpy array of the runtime's real type (a vector
+# return type would be fixed at import, before ti.init chooses the precision; a numpy argument costs the host less
+# than an ndarray's to_numpy: docs/relax.md, "The host's share").
 
 
 @ti.kernel
@@ -118,7 +119,7 @@ class RelaxProblem:
         self.box = ti.ndarray(cloud.ti_real, shape=(2, cloud.dim))
         self.box.from_numpy(cloud.arrays.domain.astype(cloud.real))
         self.b = ti.ndarray(ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real), shape=n if self.gid == R1 else 1)
-        self.scalars = ti.ndarray(cloud.ti_real, shape=8)
+        self.scalars = np.zeros(8, dtype=cloud.real)
         self.bad = ti.ndarray(ti.i32, shape=2)
         _reset_flags(self.bad, n)
         self.walk = CellWalk(cloud, self.gid, self.b, self.bad)   # r1: B_i and s1_i of the last walk, node order
@@ -167,7 +168,7 @@ class RelaxProblem:
         c, s = self.cloud, self.cloud.sdf
         _keep_inside(c.x, self.x_old, self.g, self.v, c.volume, c.fixed, self.nl.x_build, s.values, s.origin, s.dims,
                      1.0 / s.cell, WALL_MARGIN * c.dx, self.scalars, c.dim)
-        d2, lin = self.scalars.to_numpy()[:2].astype(np.float64)
+        d2, lin = self.scalars[:2].astype(np.float64)
         return float(d2), float(lin)
 
     def rebin(self) -> None:
@@ -214,7 +215,7 @@ class RelaxProblem:
         self.evaluations += 1
         self.equivalent += 1.0
         _reduce(out, c.x, self.v, c.fixed, self.bad, self.scalars, c.dim)
-        return self.scalars.to_numpy().astype(np.float64)
+        return self.scalars.astype(np.float64)
 
     def stats(self, red: np.ndarray) -> dict:
         """{mean, rms, max} of |grad*_i 1| over the moving nodes from a reduction of :meth:`evaluate`."""
