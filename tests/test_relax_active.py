@@ -321,3 +321,33 @@ def test_a_checkpoint_without_the_r1_matrices_resumes_with_current_ones():
         stats = m.step(it, stats).stats
         ref = reference.stokes_default(cloud.x.to_numpy(), arrays.volume, "r1", "wendland_c2", cloud.h)
         assert np.abs(p.g.to_numpy()[moving] - ref[moving]).max() <= 1e-11 * np.abs(ref).max(), it
+
+
+@pytest.mark.parametrize("size", [5000, 1 << 23])
+def test_set_lists_are_sorted_like_numpy(size):
+    """active._sort_ids (the radix sort of the sets walked from the previous E) against numpy's sort: distinct ids
+    below ``size`` (one pass of 11-bit digits for 5000, three for 2^23), prefixes of 0, 1, 2 and many entries, the
+    entries beyond the prefix untouched."""
+    import taichi as ti
+
+    from taichi_sph.relax import active
+
+    @ti.kernel
+    def sort(ids: ti.types.ndarray(), n: int, tmp: ti.types.ndarray(), counts: ti.types.ndarray()):
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            active._sort_ids(ids, n, tmp, counts)
+
+    rng = np.random.default_rng(3)
+    counts = ti.ndarray(ti.i32, shape=1 << active.RADIX_BITS)
+    tmp = ti.ndarray(ti.i32, shape=size)
+    for n in (0, 1, 2, 3000):
+        values = np.full(size, -7, dtype=np.int32)
+        values[:n] = rng.choice(size, n, replace=False)
+        values[n:n + 5] = [9, 3, 1, 4, 1][:max(0, min(5, size - n))]
+        ids = ti.ndarray(ti.i32, shape=size)
+        ids.from_numpy(values)
+        sort(ids, n, tmp, counts)
+        out = ids.to_numpy()
+        assert np.array_equal(out[:n], np.sort(values[:n]))
+        assert np.array_equal(out[n:], values[n:])
