@@ -18,6 +18,9 @@ change). Timing, machine line and tables: benchmarks/harness.py.
         (3D Halton clouds in the unit cube; --isolate: each case in a process of its own, its peak memory reported)
     python benchmarks/bench_relax.py --sizes 1e5 --gradients class r1 --methods fire active --skip-evals --isolate
         --seeds 0 1 2   (each case on three scramblings of the Halton sequence: the spread of the counts)
+    python benchmarks/bench_relax.py --sizes 1e5 --gradients class r1 --methods fire active --skip-evals --isolate
+        --rounds 3   (each gradient's methods in turn, three times, the order reversed each round: the best and the
+        median wall, ratios of the bests; a machine whose speed drifts moves both methods alike)
     python benchmarks/bench_relax.py --from-json a.json b.json   (merge partial runs and print their tables)
 """
 
@@ -164,6 +167,26 @@ def extrapolate(results: list[dict]) -> list[dict]:
     return fits
 
 
+def best_run(runs: list[dict]) -> dict:
+    """The run of least wall time among repeats of one case (its CPU time the least of theirs), with every repeat's
+    wall and CPU time (``walls``, ``cpus``); the counts of a case do not depend on the repeat, and a repeat that
+    differs is refused."""
+    keys = ("iterations", "evaluations", "equivalent", "converged")
+    if any(tuple(r[k] for k in keys) != tuple(runs[0][k] for k in keys) for r in runs):
+        raise RuntimeError(f"repeats of {runs[0]['n']}:{runs[0]['gradient']}:{runs[0]['method']} differ: "
+                           + "; ".join(str([r[k] for k in keys]) for r in runs))
+    best = dict(min(runs, key=lambda r: r["wall"]))
+    best["walls"], best["cpus"] = [r["wall"] for r in runs], [r["cpu"] for r in runs]
+    best["cpu"] = min(best["cpus"])
+    return best
+
+
+def _time(r: dict, key: str) -> str:
+    """A run's wall or CPU seconds: the best of its repeats, their median in brackets when there are several."""
+    many = r.get(key + "s", [])
+    return f"{r[key]:.3g}" + (f" [{np.median(many):.3g}]" if len(many) > 1 else "")
+
+
 def _seeds(results: list[dict]) -> list[int]:
     """The scrambling seeds of the results, in order (a seed column is shown when there are several)."""
     return sorted({r.get("seed", 0) for r in results})
@@ -234,9 +257,9 @@ def active_table(results: list[dict]) -> str:
             fe = f"{f['evaluations']}" if f else "-"
             lead = [f"{n:.2g}"] + ([seed] if len(seeds) > 1 else [])
             rows.append(lead + [
-                g, fe, f"{f['wall']:.3g}" if f else "-", f"{f['cpu']:.3g}" if f else "-",
+                g, fe, _time(f, "wall") if f else "-", _time(f, "cpu") if f else "-",
                 f"{f['rebuilds']}" if f else "-", a["iterations"], a["evaluations"], f"{a['equivalent']:.0f}",
-                a["global_checks"], f"{a['wall']:.3g}", f"{a['cpu']:.3g}", a["rebuilds"],
+                a["global_checks"], _time(a, "wall"), _time(a, "cpu"), a["rebuilds"],
                 f"{f['evaluations'] / a['equivalent']:.1f}" if f else "-", f"{f['wall'] / a['wall']:.1f}" if f else "-",
                 f"{f['cpu'] / a['cpu']:.1f}" if f else "-", "yes" if a["converged"] else "no", _gb(f), _gb(a)])
         for m, key in (("fire", "evaluations"), ("active", "equivalent"), ("active", "cpu"), ("fire", "cpu")):
@@ -292,6 +315,9 @@ def main(argv=None) -> None:
                     help="each (N, gradient, method) in a process of its own: its peak memory is that case's")
     ap.add_argument("--seeds", nargs="+", type=int, default=[0],
                     help="scrambling seeds of the Halton clouds: each case on each (a seed column when several)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="run each gradient's methods in turn this many times, the order reversed every round; the "
+                         "tables give the best wall and CPU time [median] and the ratios of the bests")
     ap.add_argument("--case", default=None, help=argparse.SUPPRESS)   # N:gradient:method:budget:seed, one case
     args = ap.parse_args(argv)
     if args.from_json:
@@ -341,18 +367,25 @@ def main(argv=None) -> None:
     if args.evals_only:
         return
 
+    if args.rounds < 1:
+        ap.error(f"--rounds must be at least 1 (got {args.rounds})")
     results = []
     for n, seed in ((int(n), seed) for n in args.sizes for seed in args.seeds):
         for g in args.gradients:
-            for m in args.methods:
-                budget = args.budget if m == "descent" else 20 * args.budget   # FIRE is never capped in practice
-                t0 = time.perf_counter()
-                r = (isolated(n, g, m, budget, args, seed) if args.isolate
-                     else run_one(n, g, m, budget, 10**7, args.dim, seed))
-                results.append(r)
-                print(f"N={n:.0e} {args.dim}D seed {seed} {g} {m}: {r['iterations']} it, {r['evaluations']} evals, "
-                      f"{r['equivalent']:.0f} equiv., {r['wall']:.1f} s, peak {r['peak_rss_gb']:.2f} GB, "
-                      f"{r['message']} ({time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f})", flush=True)
+            runs: dict[str, list[dict]] = {m: [] for m in args.methods}
+            for k in range(args.rounds):
+                for m in (args.methods if k % 2 == 0 else args.methods[::-1]):
+                    budget = args.budget if m == "descent" else 20 * args.budget   # FIRE is never capped in practice
+                    t0 = time.perf_counter()
+                    r = (isolated(n, g, m, budget, args, seed) if args.isolate
+                         else run_one(n, g, m, budget, 10**7, args.dim, seed))
+                    runs[m].append(r)
+                    print(f"N={n:.0e} {args.dim}D seed {seed} {g} {m}"
+                          + (f" round {k + 1}" if args.rounds > 1 else "")
+                          + f": {r['iterations']} it, {r['evaluations']} evals, {r['equivalent']:.0f} equiv., "
+                          f"{r['wall']:.1f} s, peak {r['peak_rss_gb']:.2f} GB, {r['message']} "
+                          f"({time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f})", flush=True)
+            results += [best_run(runs[m]) for m in args.methods]
     fits = extrapolate(results)
     if "active" in args.methods:
         print("\nFIRE vs FIRE on an active set (relax.method: active), to max-norm 0.3 ('equiv. evals': the work of "
