@@ -169,15 +169,20 @@ def extrapolate(results: list[dict]) -> list[dict]:
 
 def best_run(runs: list[dict]) -> dict:
     """The run of least wall time among repeats of one case (its CPU time the least of theirs), with every repeat's
-    wall and CPU time (``walls``, ``cpus``); the counts of a case do not depend on the repeat, and a repeat that
-    differs is refused."""
-    keys = ("iterations", "evaluations", "equivalent", "converged")
-    if any(tuple(r[k] for k in keys) != tuple(runs[0][k] for k in keys) for r in runs):
+    wall and CPU time (``walls``, ``cpus``). The counts of a converged case do not depend on the repeat, and
+    converged repeats that differ are refused; where a repeat stopped at the time budget (descent's cap) the counts
+    depend on the machine's speed, and the repeat that got furthest is kept."""
+    keys = ("iterations", "evaluations", "equivalent")
+    if not all(r["converged"] for r in runs):
+        best = dict(max(runs, key=lambda r: r["iterations"]))
+    elif any(tuple(r[k] for k in keys) != tuple(runs[0][k] for k in keys) for r in runs):
         raise RuntimeError(f"repeats of {runs[0]['n']}:{runs[0]['gradient']}:{runs[0]['method']} differ: "
                            + "; ".join(str([r[k] for k in keys]) for r in runs))
-    best = dict(min(runs, key=lambda r: r["wall"]))
+    else:
+        best = dict(min(runs, key=lambda r: r["wall"]))
     best["walls"], best["cpus"] = [r["wall"] for r in runs], [r["cpu"] for r in runs]
-    best["cpu"] = min(best["cpus"])
+    if best["converged"]:
+        best["cpu"] = min(best["cpus"])
     return best
 
 

@@ -1,4 +1,5 @@
-"""benchmarks/bench_relax.py's repeats (--rounds): the best run, every repeat's times, repeats that disagree refused."""
+"""benchmarks/bench_relax.py's repeats (--rounds): the best run, every repeat's times, converged repeats that
+disagree refused, capped ones kept at the furthest."""
 
 import sys
 from pathlib import Path
@@ -9,9 +10,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_relax  # noqa: E402
 
 
-def _run(wall, cpu, iterations=542, tag=""):
+def _run(wall, cpu, iterations=542, tag="", converged=True):
     return {"n": 100000, "gradient": "class", "method": "active", "iterations": iterations, "evaluations": 564,
-            "equivalent": 383.0, "converged": True, "wall": wall, "cpu": cpu, "tag": tag}
+            "equivalent": 383.0, "converged": converged, "wall": wall, "cpu": cpu, "tag": tag}
 
 
 def test_best_run_keeps_the_least_wall_and_every_repeat():
@@ -26,3 +27,10 @@ def test_best_run_keeps_the_least_wall_and_every_repeat():
 def test_repeats_with_other_counts_are_refused():
     with pytest.raises(RuntimeError, match="differ"):
         bench_relax.best_run([_run(7.3, 9.9), _run(6.6, 10.2, iterations=543)])
+
+
+def test_capped_repeats_keep_the_one_that_got_furthest():
+    """A run stopped by the time budget has machine-dependent counts: no refusal, the furthest repeat kept."""
+    best = bench_relax.best_run([_run(900.0, 1500.0, iterations=9000, converged=False, tag="a"),
+                                 _run(900.0, 1450.0, iterations=9500, converged=False, tag="b")])
+    assert best["tag"] == "b" and best["iterations"] == 9500 and best["walls"] == [900.0, 900.0]
