@@ -325,6 +325,8 @@ def main(argv=None) -> None:
                          "tables give the best wall and CPU time [median] and the ratios of the bests")
     ap.add_argument("--case", default=None, help=argparse.SUPPRESS)   # N:gradient:method:budget:seed, one case
     args = ap.parse_args(argv)
+    if args.rounds < 1:
+        ap.error(f"--rounds must be at least 1 (got {args.rounds})")
     if args.from_json:
         results = merged(args.from_json)
         for r in results:   # redo the extrapolation with the current rules
@@ -372,8 +374,6 @@ def main(argv=None) -> None:
     if args.evals_only:
         return
 
-    if args.rounds < 1:
-        ap.error(f"--rounds must be at least 1 (got {args.rounds})")
     results = []
     for n, seed in ((int(n), seed) for n in args.sizes for seed in args.seeds):
         for g in args.gradients:
