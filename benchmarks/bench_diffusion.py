@@ -33,11 +33,11 @@ import argparse
 import json
 import os
 import sys
-from pathlib import Path
 
 import numpy as np
 
-from harness import clock as _clock, emit_result, machine, machine_line, markdown_table, peak_rss_mib, run_case
+from harness import (clock as _clock, emit_result, machine, machine_line, markdown_table, output_file, peak_rss_mib,
+                     run_case, write_results)
 from harness import since as _since
 
 TOL = 1e-8
@@ -238,6 +238,7 @@ def main(argv=None) -> int:
     ap.add_argument("--preconditioners", default="amg", help="comma-separated, each a row of ours (cg)")
     ap.add_argument("--markdown", help="also write the tables to this file")
     args = ap.parse_args(argv)
+    md_path = output_file(ap, "--markdown", args.markdown, "bench_diffusion")
     before = machine()
     results = []
     for size in args.sizes.split(","):
@@ -253,8 +254,8 @@ def main(argv=None) -> int:
     text = f"## weak R1 diffusion, 2D {args.layout} cloud, relative residual 1e-8\n\n" + machine_line(before, machine()) + \
         "\n\n" + table(results) + "\n\n" + ratios(results) + "\n"
     print(text)
-    if args.markdown:
-        Path(args.markdown).write_text(text)
+    if md_path:
+        write_results(md_path, "bench_diffusion", text)
     return 0
 
 

@@ -45,7 +45,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from harness import ROOT, Timing, machine, machine_line, markdown_table, measure
+from harness import (ROOT, Timing, machine, machine_line, markdown_table, measure, output_file, output_folder,
+                     write_results)
 
 PYSPH_SCRIPT = Path(__file__).resolve().with_name("bench_pysph.py")
 DEFAULT_PYSPH_PYTHON = "/work/.pysph-venv/bin/python"
@@ -139,6 +140,9 @@ class PySPH:
         self.proc.wait()
 
 
+WORKDIR_FILES = ("cloud_*.npz", "pysph_cloud_*.npz")   # all that bench_peer writes into --workdir
+
+
 def run_size(n: int, args, workdir: Path) -> dict:
     """One size: the three results, their agreement, then (if they agree) the interleaved timings."""
     from taichi_sph import reference
@@ -226,9 +230,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="OMP_WAIT_POLICY of PySPH's process ('' leaves libgomp's default: spin a while, then sleep)")
     ap.add_argument("--pysph-python", default=DEFAULT_PYSPH_PYTHON, help="python of the venv of build_pysph.sh")
     ap.add_argument("--tolerance", type=float, default=1e-12, help="largest relative difference accepted")
-    ap.add_argument("--workdir", type=Path, help="where the .npz clouds and results go (default: a temporary folder)")
-    ap.add_argument("--json", type=Path, help="also write the raw results here")
+    ap.add_argument("--workdir", type=Path, help="where the .npz clouds and results go (default: a temporary folder; "
+                                                 "an absent, empty or earlier --workdir)")
+    ap.add_argument("--json", type=Path, help="also write the raw results here (a new file, or one an earlier run of "
+                                              "bench_peer wrote)")
     args = ap.parse_args(argv)
+    json_path = output_file(ap, "--json", args.json, "bench_peer")
+    if args.workdir is not None:
+        output_folder(ap, "--workdir", args.workdir, WORKDIR_FILES)
     sizes = [int(float(s)) for s in args.sizes.split(",")]
     if min(args.rounds, args.repeat, args.threads) < 1 or any(n < 4 for n in sizes):
         raise SystemExit("--rounds, --repeat and --threads must be at least 1, sizes at least 4")
@@ -257,11 +266,11 @@ def main(argv: list[str] | None = None) -> int:
           f"PySPH {r0['pysph_version']} (numpy {r0['pysph_numpy']}, OpenMP, {r0['pysph_threads']} threads, "
           f"OMP_WAIT_POLICY={args.omp_wait_policy or 'unset'}); {shared}.")
     print(f"{machine_line(start, end)}; {when:%Y-%m-%d %H:%M} UTC. Command: `{command}`")
-    if args.json:
+    if json_path:
         for r in results:
             r["timings"] = {k: dataclasses.asdict(v) for k, v in r["timings"].items()}
-        args.json.write_text(json.dumps({"machine": {"start": start, "end": end}, "sharing": shared,
-                                         "date": when.isoformat(), "command": command, "results": results}, indent=1))
+        write_results(json_path, "bench_peer", {"machine": {"start": start, "end": end}, "sharing": shared,
+                                                "date": when.isoformat(), "command": command, "results": results})
     return 0
 
 

@@ -11,7 +11,7 @@ baseline taichi_sph.reference.stokes_default (cKDTree pairs + vectorised sums, r
 change). Timing, machine line and tables: benchmarks/harness.py.
 
     python benchmarks/bench_relax.py [--sizes 1e3 1e4 1e5] [--gradients class r0 r1] [--budget 900] [--arch cpu]
-        [--json results.json]
+        [--json results.json]   (rewritten after every case: an interrupted run keeps the cases it finished)
     python benchmarks/bench_relax.py --sizes 1e3 4e3 1.6e4 6.4e4 --gradients class --methods fire active --skip-evals
         (FIRE against FIRE on an active set, relax.method: active: equivalent evaluations, wall and CPU time)
     python benchmarks/bench_relax.py --dim 3 --sizes 1e4 1e5 --methods fire active --skip-evals --isolate
@@ -34,7 +34,8 @@ import time
 
 import numpy as np
 
-from harness import clock, machine, machine_line, markdown_header, markdown_row, markdown_table, measure, since
+from harness import (clock, machine, machine_line, markdown_header, markdown_row, markdown_table, measure,
+                     output_file, since, write_results)
 
 THRESHOLDS = (1.0, 0.3)
 # before timing, each method relaxes a cloud this large (to max-norm 0.3, at most 2000 iterations) so that the
@@ -281,6 +282,9 @@ def active_table(results: list[dict]) -> str:
                       "smaller threshold):", "", markdown_table(["gradient", "method", "cost", "b", "sizes"], fits)])
 
 
+BENCHMARK = "bench_relax"
+
+
 def merged(paths: list[str]) -> list[dict]:
     """The results of several --json files, one per (dim, N, gradient, method): a later file's case wins."""
     out: dict[tuple, dict] = {}
@@ -310,7 +314,8 @@ def main(argv=None) -> None:
     ap.add_argument("--skip-evals", action="store_true", help="no per-evaluation cost table")
     ap.add_argument("--budget", type=float, default=900.0, help="seconds a descent run may take before its cap")
     ap.add_argument("--arch", default="cpu")
-    ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--json", default=None, help="write the results here (after every case; a new file, or one an "
+                                                 "earlier run of bench_relax wrote)")
     ap.add_argument("--evals-only", action="store_true", help="only the per-evaluation cost table")
     ap.add_argument("--from-json", nargs="+", default=None,
                     help="only print the tables of results files written by --json (several: merged, a later file's "
@@ -327,6 +332,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if args.rounds < 1:
         ap.error(f"--rounds must be at least 1 (got {args.rounds})")
+    json_path = None if args.case else output_file(ap, "--json", args.json, BENCHMARK)
     if args.from_json:
         results = merged(args.from_json)
         for r in results:   # redo the extrapolation with the current rules
@@ -375,9 +381,17 @@ def main(argv=None) -> None:
         return
 
     results = []
+
+    def save(fits=None):
+        if json_path:
+            write_results(json_path, BENCHMARK, {"evaluations": {str(k): v for k, v in evals.items()},
+                                                 "results": results + [best_run(r) for r in runs.values() if r],
+                                                 "fits": fits, "complete": fits is not None})
+
+    runs: dict[str, list[dict]] = {}
     for n, seed in ((int(n), seed) for n in args.sizes for seed in args.seeds):
         for g in args.gradients:
-            runs: dict[str, list[dict]] = {m: [] for m in args.methods}
+            runs = {m: [] for m in args.methods}
             for k in range(args.rounds):
                 for m in (args.methods if k % 2 == 0 else args.methods[::-1]):
                     budget = args.budget if m == "descent" else 20 * args.budget   # FIRE is never capped in practice
@@ -390,7 +404,9 @@ def main(argv=None) -> None:
                           + f": {r['iterations']} it, {r['evaluations']} evals, {r['equivalent']:.0f} equiv., "
                           f"{r['wall']:.1f} s, peak {r['peak_rss_gb']:.2f} GB, {r['message']} "
                           f"({time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f})", flush=True)
+                    save()
             results += [best_run(runs[m]) for m in args.methods]
+            runs = {}
     fits = extrapolate(results)
     if "active" in args.methods:
         print("\nFIRE vs FIRE on an active set (relax.method: active), to max-norm 0.3 ('equiv. evals': the work of "
@@ -398,10 +414,7 @@ def main(argv=None) -> None:
         print(active_table(results))
     if {"descent", "fire"} & set(args.methods):
         print("\n" + table(results, fits))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"evaluations": {str(k): v for k, v in evals.items()}, "results": results, "fits": fits}, fh,
-                      indent=1)
+    save(fits)
 
 
 if __name__ == "__main__":

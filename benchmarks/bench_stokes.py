@@ -15,11 +15,11 @@ Times are the best of --repeat runs (median in brackets); peak memory is the pro
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from harness import Timing, emit_result, machine, machine_line, markdown_table, measure, peak_rss_mib, run_case
+from harness import (Timing, emit_result, machine, machine_line, markdown_table, measure, output_file, peak_rss_mib,
+                     run_case, write_results)
 
 GRADIENTS = ("class", "r0", "r1")
 
@@ -124,9 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=7, help="timed runs of ours per size (best and median shown)")
     ap.add_argument("--baseline-repeat", type=int, default=3, help="timed runs of the NumPy baseline per gradient")
     ap.add_argument("--gradients", default=",".join(GRADIENTS))
-    ap.add_argument("--json", type=Path, help="also write the raw results here")
+    ap.add_argument("--json", type=Path, help="also write the raw results here (a new file, or one an earlier run of "
+                                              "bench_stokes wrote)")
     ap.add_argument("--case", help=argparse.SUPPRESS)          # internal: run one size and print JSON
     args = ap.parse_args(argv)
+    json_path = output_file(ap, "--json", args.json, "bench_stokes")
     gradients = [g.strip() for g in args.gradients.split(",")]
     if any(g not in GRADIENTS for g in gradients):
         raise SystemExit(f"--gradients: expected some of {', '.join(GRADIENTS)}, got {args.gradients!r}")
@@ -160,8 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     print("\nneighbour table (N, K), built on first use after a rebuild by gradient / dual_gradient / "
           "coefficient_matrices (grad*1 does not need it):\n")
     print(neighbour_table(results))
-    if args.json:
-        args.json.write_text(json.dumps({"machine": before, "machine_after": after, "results": results}, indent=1))
+    if json_path:
+        write_results(json_path, "bench_stokes", {"machine": before, "machine_after": after, "results": results})
     return 0
 
 

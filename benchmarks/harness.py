@@ -22,6 +22,7 @@ from typing import Callable, Optional
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULT = "RESULT "          # the line prefix a case process prints its JSON result after
+WRITTEN_BY = "written_by"   # the key naming the benchmark in every results file it writes (output_file)
 
 
 @dataclass
@@ -129,6 +130,69 @@ def markdown_header(header: list[str], align: Optional[list[str]] = None) -> str
 def markdown_table(header: list[str], rows: list[list], align: Optional[list[str]] = None) -> str:
     """A markdown table; ``align`` is one '---' / '---:' per column (default left)."""
     return "\n".join([markdown_header(header, align)] + [markdown_row(r) for r in rows])
+
+
+def written_by(path: Path) -> str | None:
+    """The benchmark that wrote the results file ``path`` (the marker line of a text file, the ``written_by`` key of
+    a JSON one: :func:`write_results`), or None for any other file."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError):
+        return None
+    first, prefix = text.split("\n", 1)[0], f"<!-- {WRITTEN_BY} "
+    if first.startswith(prefix) and first.endswith(" -->"):
+        return first[len(prefix):-len(" -->")]
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return None
+    return data.get(WRITTEN_BY) if isinstance(data, dict) else None
+
+
+def output_file(ap, option: str, path: str | Path | None, benchmark: str) -> Path | None:
+    """Check a results-file option before anything runs (docs/benchmarks.md, "Results files"): the path may be
+    absent (its folder must exist) or a results file an earlier run of the same benchmark wrote; a directory, a
+    symlink or any other file is refused with ``ap.error`` (exit 2), untouched."""
+    if path is None:
+        return None
+    path = Path(path)
+    if path.is_symlink():
+        ap.error(f"{option}: {path} is a symlink; give the path of a new results file")
+    if path.is_dir():
+        ap.error(f"{option}: {path} is a directory; give the path of a results file")
+    if not path.parent.is_dir():
+        ap.error(f"{option}: the folder {path.parent} does not exist")
+    if path.exists() and written_by(path) != benchmark:
+        ap.error(f"{option}: {path} exists and is not a results file of {benchmark} (it would be overwritten); "
+                 "choose another path or remove it")
+    return path
+
+
+def output_folder(ap, option: str, path: str | Path, patterns: tuple[str, ...]) -> Path:
+    """Check an output-folder option before anything runs: the folder may be absent, empty, or hold only files
+    whose names match ``patterns`` (those the benchmark writes there, which a run replaces); anything else is
+    refused with ``ap.error`` (exit 2), untouched."""
+    path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        ap.error(f"{option}: {path} is not a folder")
+    if path.is_dir():
+        other = sorted(p.name for p in path.iterdir() if not p.is_file() or not any(p.match(pat) for pat in patterns))
+        if other:
+            ap.error(f"{option}: {path} holds files this benchmark does not write ({', '.join(other[:4])}"
+                     f"{', ...' if len(other) > 4 else ''}); give an absent or empty folder")
+    return path
+
+
+def write_results(path: Path, benchmark: str, data: dict | str) -> None:
+    """Write a results file checked by :func:`output_file`, atomically and marked as ``benchmark``'s: a dict as
+    JSON (with a ``written_by`` key), text as markdown (with a first marker line)."""
+    from taichi_sph.files import write_atomic
+
+    if isinstance(data, dict):
+        text = json.dumps({WRITTEN_BY: benchmark, **data}, indent=1)
+    else:
+        text = f"<!-- {WRITTEN_BY} {benchmark} -->\n{data}"
+    write_atomic(path, text)
 
 
 def emit_result(result: dict) -> None:

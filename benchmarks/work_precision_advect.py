@@ -18,12 +18,12 @@ line and tables: benchmarks/harness.py.
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
 
-from harness import clock, machine, machine_line, markdown_table, since
+from harness import clock, machine, machine_line, markdown_table, output_folder, since, write_results
+
+OUT_FILES = ("work_precision.png", "work_precision_wall.png", "return_error.png", "results.json", "table.md")  # all it writes
 
 
 def build(n, layout="cartesian"):
@@ -67,7 +67,7 @@ def main(argv=None):
     ap.add_argument("--out", default="outputs/work_precision")
     ap.add_argument("--arch", default="cpu")
     args = ap.parse_args(argv)
-    out = Path(args.out)
+    out = output_folder(ap, "--out", args.out, OUT_FILES)
     out.mkdir(parents=True, exist_ok=True)
 
     from taichi_sph import runtime
@@ -200,8 +200,8 @@ def main(argv=None):
                                    f"{r['level']:.4f}", f"{r['level_max']:.3f}"] for r in results["levels"]],
                                  align=["---", "---"] + ["---:"] * 5)]
     lines += ["", machine_line(before, machine())]
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    (out / "table.md").write_text("\n".join(lines) + "\n")
+    write_results(out / "results.json", "work_precision_advect", results)
+    write_results(out / "table.md", "work_precision_advect", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
