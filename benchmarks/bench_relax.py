@@ -21,6 +21,8 @@ change). Timing, machine line and tables: benchmarks/harness.py.
     python benchmarks/bench_relax.py --sizes 1e5 --gradients class r1 --methods fire active --skip-evals --isolate
         --rounds 3   (each gradient's methods in turn, three times, the order reversed each round: the best and the
         median wall, ratios of the bests; a machine whose speed drifts moves both methods alike)
+    python benchmarks/bench_relax.py --sizes 1e5 --gradients r1 --methods fire active prelude --skip-evals --isolate
+        (prelude: r1 after a class relaxation to the same threshold, both on the active set: relax.prelude: class)
     python benchmarks/bench_relax.py --from-json a.json b.json   (merge partial runs and print their tables)
 """
 
@@ -100,8 +102,11 @@ def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: i
     def progress(iteration, stats):
         stamps.append((iteration, *since(start)))
 
-    config = RelaxConfig(gradient=gradient, threshold=min(THRESHOLDS), method=method, history_every=1,
-                         max_iterations=max_iterations)
+    # "prelude": r1 relaxed after class to the same threshold, both on the active set (relax.prelude: class); every
+    # other method without one, as named
+    prelude = "class" if method == "prelude" else "none"
+    config = RelaxConfig(gradient=gradient, threshold=min(THRESHOLDS), history_every=1, max_iterations=max_iterations,
+                         method="active" if method == "prelude" else method, prelude=prelude)
     res = relax_cloud(cloud, ops, config, progress=progress, track_functional=False, time_limit=budget)
     wall = np.array([s[1] for s in stamps])
     cpu = np.array([s[2] for s in stamps])
@@ -250,34 +255,41 @@ def _gb(r) -> str:
     return f"{r['peak_rss_gb']:.2f}" if r and r.get("peak_rss_gb") is not None else "-"
 
 
+SET_METHODS = ("active", "prelude")   # FIRE on an active set; the same for r1 after its class prelude
+
+
 def active_table(results: list[dict]) -> str:
-    """FIRE against FIRE on an active set, to the smaller threshold: evaluations, their work, time; growth with N."""
+    """FIRE against FIRE on an active set (and r1's class prelude then active: method "prelude"), to the smaller
+    threshold: evaluations, their work, time; growth with N."""
     keyed = {(r["n"], r["gradient"], r["method"], r.get("seed", 0)): r for r in results}
     seeds = _seeds(results)
     rows, fits = [], []
     for g in ("class", "r0", "r1"):
         for n, seed in sorted({(r["n"], r.get("seed", 0)) for r in results}):
-            f, a = keyed.get((n, g, "fire", seed)), keyed.get((n, g, "active", seed))
-            if a is None:
-                continue
-            fe = f"{f['evaluations']}" if f else "-"
-            lead = [f"{n:.2g}"] + ([seed] if len(seeds) > 1 else [])
-            rows.append(lead + [
-                g, fe, _time(f, "wall") if f else "-", _time(f, "cpu") if f else "-",
-                f"{f['rebuilds']}" if f else "-", a["iterations"], a["evaluations"], f"{a['equivalent']:.0f}",
-                a["global_checks"], _time(a, "wall"), _time(a, "cpu"), a["rebuilds"],
-                f"{f['evaluations'] / a['equivalent']:.1f}" if f else "-", f"{f['wall'] / a['wall']:.1f}" if f else "-",
-                f"{f['cpu'] / a['cpu']:.1f}" if f else "-", "yes" if a["converged"] else "no", _gb(f), _gb(a)])
-        for m, key in (("fire", "evaluations"), ("active", "equivalent"), ("active", "cpu"), ("fire", "cpu")):
+            f = keyed.get((n, g, "fire", seed))
+            for m in SET_METHODS:
+                a = keyed.get((n, g, m, seed))
+                if a is None:
+                    continue
+                fe = f"{f['evaluations']}" if f else "-"
+                lead = [f"{n:.2g}"] + ([seed] if len(seeds) > 1 else [])
+                rows.append(lead + [
+                    g, m, fe, _time(f, "wall") if f else "-", _time(f, "cpu") if f else "-",
+                    f"{f['rebuilds']}" if f else "-", a["iterations"], a["evaluations"], f"{a['equivalent']:.0f}",
+                    a["global_checks"], _time(a, "wall"), _time(a, "cpu"), a["rebuilds"],
+                    f"{f['evaluations'] / a['equivalent']:.1f}" if f else "-",
+                    f"{f['wall'] / a['wall']:.1f}" if f else "-", f"{f['cpu'] / a['cpu']:.1f}" if f else "-",
+                    "yes" if a["converged"] else "no", _gb(f), _gb(a)])
+        for m, key in (("fire", "evaluations"), ("active", "equivalent"), ("active", "cpu"), ("fire", "cpu"),
+                       ("prelude", "cpu")):
             pts = sorted((r["n"], r[key]) for r in results if r["gradient"] == g and r["method"] == m and r["converged"])
             if len(pts) >= 2:
                 b = np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]
                 fits.append([g, m, key, f"{b:.2f}", ", ".join(f"{p[0]:.2g}" for p in pts)])
     head = ["N"] + (["seed"] if len(seeds) > 1 else []) + [
-            "gradient", "FIRE evals", "FIRE wall s", "FIRE cpu s", "FIRE rebuilds", "active it.", "active evals",
-            "active equiv. evals", "global checks", "active wall s", "active cpu s", "active rebuilds",
-            "work FIRE / active", "wall FIRE / active", "cpu FIRE / active", "converged", "FIRE peak GB",
-            "active peak GB"]
+            "gradient", "method", "FIRE evals", "FIRE wall s", "FIRE cpu s", "FIRE rebuilds", "it.", "evals",
+            "equiv. evals", "global checks", "wall s", "cpu s", "rebuilds", "work FIRE / method",
+            "wall FIRE / method", "cpu FIRE / method", "converged", "FIRE peak GB", "peak GB"]
     return "\n".join([markdown_table(head, rows), "", "Growth with N (least-squares exponent b of cost ~ N^b, to the "
                       "smaller threshold):", "", markdown_table(["gradient", "method", "cost", "b", "sizes"], fits)])
 
@@ -310,7 +322,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", nargs="+", type=float, default=[1e3, 1e4, 1e5])
     ap.add_argument("--gradients", nargs="+", default=["class", "r0", "r1"])
-    ap.add_argument("--methods", nargs="+", default=["descent", "fire"], help="descent fire newton active")
+    ap.add_argument("--methods", nargs="+", default=["descent", "fire"],
+                    help="descent fire newton active prelude (r1: class first, then active)")
     ap.add_argument("--skip-evals", action="store_true", help="no per-evaluation cost table")
     ap.add_argument("--budget", type=float, default=900.0, help="seconds a descent run may take before its cap")
     ap.add_argument("--arch", default="cpu")
@@ -341,7 +354,7 @@ def main(argv=None) -> None:
             rs = [r for r in results if r.get("dim", 2) == dim]
             print(f"\n{dim}D:\n")
             print(table(rs, extrapolate(rs)))
-            if any(r["method"] == "active" for r in rs):
+            if any(r["method"] in SET_METHODS for r in rs):
                 print("\n" + active_table(rs))
         return
     if args.case:
@@ -358,7 +371,7 @@ def main(argv=None) -> None:
     rt = runtime.init(arch=args.arch, precision="f64")
     print(f"arch {rt.arch}, f64, {args.dim}D; {machine_line(machine())}")
     for g in ([] if args.isolate else args.gradients):      # compile every kernel before timing
-        for m in args.methods:
+        for m in (m for m in args.methods if m != "prelude" or g == "r1"):
             run_one(WARM_UP[args.dim], g, m, 60.0, 2000, args.dim)
     print("wall times under the load average shown; cpu = process CPU time (both threads), less sensitive to it")
 
@@ -391,9 +404,10 @@ def main(argv=None) -> None:
     runs: dict[str, list[dict]] = {}
     for n, seed in ((int(n), seed) for n in args.sizes for seed in args.seeds):
         for g in args.gradients:
-            runs = {m: [] for m in args.methods}
+            methods = [m for m in args.methods if m != "prelude" or g == "r1"]   # the prelude is r1's
+            runs = {m: [] for m in methods}
             for k in range(args.rounds):
-                for m in (args.methods if k % 2 == 0 else args.methods[::-1]):
+                for m in (methods if k % 2 == 0 else methods[::-1]):
                     budget = args.budget if m == "descent" else 20 * args.budget   # FIRE is never capped in practice
                     t0 = time.perf_counter()
                     r = (isolated(n, g, m, budget, args, seed) if args.isolate
@@ -405,12 +419,13 @@ def main(argv=None) -> None:
                           f"{r['wall']:.1f} s, peak {r['peak_rss_gb']:.2f} GB, {r['message']} "
                           f"({time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f})", flush=True)
                     save()
-            results += [best_run(runs[m]) for m in args.methods]
+            results += [best_run(runs[m]) for m in methods]
             runs = {}
     fits = extrapolate(results)
-    if "active" in args.methods:
-        print("\nFIRE vs FIRE on an active set (relax.method: active), to max-norm 0.3 ('equiv. evals': the work of "
-              "the evaluations in full evaluations, sum of nodes evaluated / N):\n")
+    if set(SET_METHODS) & set(args.methods):
+        print("\nFIRE vs FIRE on an active set (relax.method: active; prelude: r1 after class, both on the active set), "
+              "to max-norm 0.3 ('equiv. evals': the work of the evaluations in full evaluations, sum of nodes evaluated "
+              "/ N; the prelude's class evaluations counted as evaluations):\n")
         print(active_table(results))
     if {"descent", "fire"} & set(args.methods):
         print("\n" + table(results, fits))

@@ -50,6 +50,16 @@ def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2) -> str:
     return "fire"
 
 
+def choose_prelude(config: RelaxConfig, method: str) -> Optional[str]:
+    """The gradient relaxed first (docs/relax.md, "The class prelude of r1"): ``class`` for r1 when ``prelude`` is
+    class, or auto and ``method: auto`` runs ``method`` = active; None otherwise."""
+    if config.gradient != "r1" or config.prelude == "none":
+        return None
+    if config.prelude == "class" or (config.method == "auto" and method == "active"):
+        return "class"
+    return None
+
+
 @dataclass
 class RelaxResult:
     """Outcome of :func:`relax_cloud` (the keys of docs/conventions.md §7 ``relax``, plus diagnostics)."""
@@ -93,12 +103,71 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     stops with converged False (checked once per iteration). ``checkpoint(it, it, state, force=False)`` after
     each iteration (and forced at the end), ``state()`` giving everything the loop needs to go on; ``resume``:
     such a state, the loop continues from it exactly (the skin list rebuilt at its saved build positions).
+
+    With a prelude (:func:`choose_prelude`) class is relaxed to the same threshold first, by the same method, then
+    r1 from there: the result is r1's, its ``initial`` the r1 statistics before the prelude, its history that row
+    and then r1's rows at iterations counted on from the prelude's; ``details["prelude"]`` has the prelude's
+    numbers. A checkpoint names its stage, so a resumed run goes on in the stage it was in.
     """
     if config.threshold is None:
         raise ValueError("relax.threshold: expected a finite number >= 0, got None "
                          "(threshold null skips the stage: do not call relax_cloud)")
     t_start = time.perf_counter()
     chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim)
+    prelude = choose_prelude(config, chosen)
+    stage = None if resume is None else resume["meta"].get("stage")
+    if prelude is None or (resume is not None and stage is None):   # no prelude (or a checkpoint from before them)
+        return _relax_stage(cloud, ops, config, chosen, progress, stiffness_iterations, track_functional, time_limit,
+                            checkpoint, resume, t_start)
+    if stage == "main":
+        before = dict(resume["meta"]["prelude"])
+    else:
+        before = {"initial": ops.stokes_stats(config.gradient)} if resume is None else dict(resume["meta"]["prelude"])
+
+        def tag_prelude(at, step, state, force=False):
+            checkpoint(at, step, lambda: _tagged(state(), "prelude", before), force)
+
+        pre = _relax_stage(cloud, ops, config.model_copy(update={"gradient": prelude}), chosen, progress,
+                           stiffness_iterations, track_functional, time_limit, checkpoint and tag_prelude,
+                           resume if stage == "prelude" else None, t_start)
+        before = dict(before, gradient=prelude, iterations=pre.iterations, converged=pre.converged,
+                      message=pre.message, final=pre.final, gradient_evaluations=pre.gradient_evaluations,
+                      equivalent_evaluations=pre.equivalent_evaluations, rebuilds=pre.rebuilds,
+                      wall_time=pre.wall_time, rejected=pre.rejected)
+    offset = int(before["iterations"])
+
+    def tag_main(at, step, state, force=False):
+        checkpoint(offset + at, offset + step, lambda: _tagged(state(), "main", before), force)
+
+    def shifted(it, stats):
+        progress(offset + it, stats)
+
+    result = _relax_stage(cloud, ops, config, chosen, progress and shifted, stiffness_iterations, track_functional,
+                          None if time_limit is None else time_limit - (time.perf_counter() - t_start),
+                          checkpoint and tag_main, resume if stage == "main" else None, time.perf_counter())
+    result.history = [[0, before["initial"]["mean"], before["initial"]["rms"], before["initial"]["max"], None,
+                       result.history[0][5] if result.history else None]] + \
+        [[offset + row[0], *row[1:]] for row in result.history]
+    result.initial = before["initial"]
+    result.iterations += offset
+    result.gradient_evaluations += int(before["gradient_evaluations"])
+    result.equivalent_evaluations += float(before["equivalent_evaluations"])
+    result.rebuilds += int(before["rebuilds"])
+    result.wall_time = time.perf_counter() - t_start
+    result.details = dict(result.details, prelude={k: v for k, v in before.items() if k != "initial"})
+    return result
+
+
+def _tagged(state: dict, stage: str, prelude: dict) -> dict:
+    """A checkpoint state with its stage and the prelude's numbers so far (relax_cloud)."""
+    state["meta"].update(stage=stage, prelude=prelude)
+    return state
+
+
+def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, progress, stiffness_iterations: int,
+                 track_functional: bool, time_limit: Optional[float], checkpoint, resume, t_start: float
+                 ) -> RelaxResult:
+    """One gradient's relaxation by the method ``chosen`` (:func:`relax_cloud`'s loop)."""
     if chosen != config.method:
         config = config.model_copy(update={"method": chosen})
     method_class = METHODS[chosen]
