@@ -149,6 +149,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
                        result.history[0][5] if result.history else None]] + \
         [[offset + row[0], *row[1:]] for row in result.history]
     result.initial = before["initial"]
+    result.message = f"{result.message} ({config.gradient}; after the {prelude} prelude's {offset} iterations)"
     result.iterations += offset
     result.gradient_evaluations += int(before["gradient_evaluations"])
     result.equivalent_evaluations += float(before["equivalent_evaluations"])
