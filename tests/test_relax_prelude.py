@@ -86,3 +86,12 @@ def test_a_run_resumed_in_either_stage_ends_bitwise(stage):
     np.testing.assert_array_equal(c3.positions(), c.positions())
     assert resumed.iterations == full.iterations and resumed.history == full.history
     assert resumed.details["prelude"]["iterations"] == full.details["prelude"]["iterations"]
+
+
+def test_max_iterations_counts_both_stages():
+    c, ops = _fresh()
+    full = relax_cloud(c, ops, CONFIG)
+    cap = full.details["prelude"]["iterations"] + 3
+    c2, ops2 = _fresh()
+    capped = relax_cloud(c2, ops2, CONFIG.model_copy(update={"max_iterations": cap}))
+    assert capped.iterations == cap and not capped.converged and "max_iterations" in capped.message

@@ -107,7 +107,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     With a prelude (:func:`choose_prelude`) class is relaxed to the same threshold first, by the same method, then
     r1 from there: the result is r1's, its ``initial`` the r1 statistics before the prelude, its history that row
     and then r1's rows at iterations counted on from the prelude's; ``details["prelude"]`` has the prelude's
-    numbers. A checkpoint names its stage, so a resumed run goes on in the stage it was in.
+    numbers; ``max_iterations`` counts both stages. A checkpoint names its stage, so a resumed run goes on in the
+    stage it was in.
     """
     if config.threshold is None:
         raise ValueError("relax.threshold: expected a finite number >= 0, got None "
@@ -142,7 +143,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     def shifted(it, stats):
         progress(offset + it, stats)
 
-    result = _relax_stage(cloud, ops, config, chosen, progress and shifted, stiffness_iterations, track_functional,
+    main = config.model_copy(update={"max_iterations": max(config.max_iterations - offset, 0)})   # both stages count
+    result = _relax_stage(cloud, ops, main, chosen, progress and shifted, stiffness_iterations, track_functional,
                           None if time_limit is None else time_limit - (time.perf_counter() - t_start),
                           checkpoint and tag_main, resume if stage == "main" else None, time.perf_counter())
     result.history = [[0, before["initial"]["mean"], before["initial"]["rms"], before["initial"]["max"], None,
