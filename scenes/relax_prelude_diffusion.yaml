@@ -3,7 +3,7 @@
 # relaxed to the paper's thresholds 1, 0.5, 0.3 by FIRE and by class then r1 on the active set (relax.prelude: class,
 # what relax.method: auto runs for r1 from 20 000 moving nodes). The study relax_methods reports the geometric mean
 # over N of the error ratio (active with the prelude / FIRE) and both fitted orders per threshold.
-# 42 runs, about 5 minutes on two cores. docs/relax.md ("The class prelude of r1") reports the numbers.
+# 42 runs, about 2 minutes on two cores. docs/relax.md ("The class prelude of r1") reports the numbers.
 name: relax_prelude_diffusion
 dim: 2
 runtime: {arch: auto, precision: f64, seed: 0}
