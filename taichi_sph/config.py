@@ -95,15 +95,15 @@ class RelaxConfig(Section):
     active_rings: Optional[int] = Field(None, ge=0, le=8)   # ... with this many rings of skin-list neighbours
     #                                                 around them (null: 1 for class/r0, 0 for r1)
     active_every: int = Field(50, ge=1)             # active: iterations between global checks (all nodes, new set)
-    prelude: Literal["auto", "none", "class"] = "auto"   # r1: relax class to the same threshold first (cheaper
-    #                                                 iterations, most of the disorder); auto: where method auto runs
-    #                                                 active (relax.relaxation.choose_prelude)
+    prelude: Literal["none", "class"] = "none"      # r1: relax class to the same threshold first (1.4x faster on
+    #                                                 the active set, but a weak R1 error up to 1.7x FIRE's at 9e4
+    #                                                 nodes: opt-in; docs/relax.md, "The class prelude of r1")
 
     @model_validator(mode="after")
     def _active(self):
         if self.prelude == "class" and self.gradient != "r1":
             raise ValueError(f"relax.prelude: class relaxes class before r1; with gradient {self.gradient!r} use "
-                             "none or auto")
+                             "none")
         if self.method == "active" and self.norm != "max":
             raise ValueError(f"relax.norm: method active needs norm: max (its active set is the nodes above a "
                              f"fraction of the threshold), got {self.norm!r}")

@@ -114,6 +114,19 @@ def test_the_default_active_fraction_and_rings_are_the_gradients(gradient, fract
     assert not np.array_equal(runs[None, None], runs[None, rings + 1])
 
 
+def test_r1s_default_level_is_capped():
+    """r1's default level is 0.2 x threshold up to active.LEVEL_MAX (0.1): at threshold 1 the default runs as
+    active_fraction 0.1, bit for bit, and not as 0.2."""
+    runs = {}
+    for f in (None, 0.1, 0.2):   # 4900 nodes: the smallest Halton cloud whose sets are not the whole cloud at the end
+        cloud = Cloud(make_cloud("halton", 2, 4900, [[0.0, 0.0], [1.0, 1.0]], layers=2))
+        cloud.rebuild()
+        relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient="r1", threshold=1.0, method="active",
+                                                         active_fraction=f), track_functional=False)
+        runs[f] = cloud.x.to_numpy()
+    assert np.array_equal(runs[None], runs[0.1]) and not np.array_equal(runs[None], runs[0.2])
+
+
 def test_the_relax_methods_study_end_to_end_and_resumable(tmp_path):
     """A small sweep of the study: its comparison pairs active with FIRE on the same clouds (the error ratio is the
     ratio of the two runs' errors), its files are counted as run outputs: --resume over the finished folder

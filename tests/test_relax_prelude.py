@@ -1,6 +1,6 @@
 """r1's class prelude (docs/relax.md, "The class prelude of r1"): class relaxed to the same threshold first, then r1
-from there; when auto runs it, what the result reports, and a resumed run in either stage ending bitwise where the
-uninterrupted one ends."""
+from there (opt-in, relax.prelude: class); what the result reports, and a resumed run in either stage ending bitwise
+where the uninterrupted one ends."""
 
 import copy
 
@@ -25,17 +25,16 @@ def _fresh():
     return c, Operators(c)
 
 
-@pytest.mark.parametrize("settings, method, expected", [
-    ({"method": "auto"}, "active", "class"),          # auto's active on a large 2D cloud: the prelude
-    ({"method": "auto"}, "fire", None),               # auto's FIRE (small or 3D clouds): none
-    ({"method": "active"}, "active", None),           # a named method runs as named
-    ({"method": "fire", "prelude": "class"}, "fire", "class"),
-    ({"method": "auto", "prelude": "none"}, "active", None),
-    ({"method": "auto", "gradient": "class"}, "active", None),
+@pytest.mark.parametrize("settings, expected", [
+    ({"method": "auto"}, None),                       # opt-in: auto never adds it (its clouds lose accuracy at 9e4)
+    ({"method": "active"}, None),
+    ({"method": "fire", "prelude": "class"}, "class"),
+    ({"method": "auto", "prelude": "class"}, "class"),
+    ({"method": "auto", "prelude": "none"}, None),
 ])
-def test_when_the_prelude_runs(settings, method, expected):
+def test_when_the_prelude_runs(settings, expected):
     config = RelaxConfig(**{"gradient": "r1", "threshold": 0.3, **settings})
-    assert choose_prelude(config, method) == expected
+    assert choose_prelude(config) == expected
 
 
 def test_a_prelude_of_class_needs_r1():

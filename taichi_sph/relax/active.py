@@ -49,6 +49,9 @@ WHOLE = {"class": 0.05, "r0": 0.05, "r1": 0.5}
 # itself leaves 2x FIRE's at max 1; class's does not. r1's low level seeds most of the cloud, so its rings only
 # widen A: none (docs/relax.md, "Quality of the clouds", "r1's sets without rings")
 FRACTION = {"class": 1.0, "r0": 1.0, "r1": 0.2}
+# ... and r1's level at most LEVEL_MAX: at threshold 1 a level of 0.2 left the weak R1 error 1.15-1.50x FIRE's from
+# 22 500 nodes on, 0.1 gives 0.99-1.08x (docs/relax.md, "r1's level at threshold 1")
+LEVEL_MAX = {"class": float("inf"), "r0": float("inf"), "r1": 0.1}
 RINGS = {"class": 1, "r0": 1, "r1": 0}
 # an E of at least this share of the nodes is evaluated by the cell walk (a rebin and the walk of E), a smaller one
 # on the skin list: the break-even of the two at 10^5-10^6 nodes (docs/relax.md, "Evaluations by the cell walk")
@@ -452,8 +455,10 @@ class Active(Fire):
         super().__init__(problem, config, lam, red)
         c, n = problem.cloud, problem.cloud.n
         self.threshold = float(config.threshold)   # of the max norm (RelaxConfig refuses another with active)
-        fraction = FRACTION[config.gradient] if config.active_fraction is None else config.active_fraction
-        self.level = fraction * float(config.threshold)
+        if config.active_fraction is None:
+            self.level = min(FRACTION[config.gradient] * float(config.threshold), LEVEL_MAX[config.gradient])
+        else:
+            self.level = config.active_fraction * float(config.threshold)
         self.rings = RINGS[config.gradient] if config.active_rings is None else config.active_rings
         self.every = config.active_every
         self.mark = ti.ndarray(ti.i32, shape=n)

@@ -50,14 +50,10 @@ def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2) -> str:
     return "fire"
 
 
-def choose_prelude(config: RelaxConfig, method: str) -> Optional[str]:
-    """The gradient relaxed first (docs/relax.md, "The class prelude of r1"): ``class`` for r1 when ``prelude`` is
-    class, or auto and ``method: auto`` runs ``method`` = active; None otherwise."""
-    if config.gradient != "r1" or config.prelude == "none":
-        return None
-    if config.prelude == "class" or (config.method == "auto" and method == "active"):
-        return "class"
-    return None
+def choose_prelude(config: RelaxConfig) -> Optional[str]:
+    """The gradient relaxed first (docs/relax.md, "The class prelude of r1"): ``class`` for r1 with
+    ``prelude: class``, None otherwise."""
+    return "class" if config.gradient == "r1" and config.prelude == "class" else None
 
 
 @dataclass
@@ -115,7 +111,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
                          "(threshold null skips the stage: do not call relax_cloud)")
     t_start = time.perf_counter()
     chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim)
-    prelude = choose_prelude(config, chosen)
+    prelude = choose_prelude(config)
     stage = None if resume is None else resume["meta"].get("stage")
     if prelude is None or (resume is not None and stage is None):   # no prelude (or a checkpoint from before them)
         return _relax_stage(cloud, ops, config, chosen, progress, stiffness_iterations, track_functional, time_limit,
