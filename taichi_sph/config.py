@@ -91,7 +91,8 @@ class RelaxConfig(Section):
     cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the cwd)
     checkpoint_every: Optional[int] = Field(None, ge=1)   # iterations between checkpoints (--resume); null: none
     active_fraction: Optional[float] = Field(None, gt=0.0, le=1.0)   # active: nodes with |grad*1| > this x
-    #                                                 threshold move (null: 1 for class/r0, 0.2 for r1) ...
+    #                                                 threshold move (null: 1 for class/r0, 0.2 for r1, whose
+    #                                                 level is at most 0.1: relax.active.LEVEL_MAX) ...
     active_rings: Optional[int] = Field(None, ge=0, le=8)   # ... with this many rings of skin-list neighbours
     #                                                 around them (null: 1 for class/r0, 0 for r1)
     active_every: int = Field(50, ge=1)             # active: iterations between global checks (all nodes, new set)
