@@ -297,6 +297,11 @@ def active_table(results: list[dict]) -> str:
 BENCHMARK = "bench_relax"
 
 
+def methods_for(gradient: str, methods: list[str]) -> list[str]:
+    """The methods of --methods that apply to a gradient (the prelude is r1's)."""
+    return [m for m in methods if m != "prelude" or gradient == "r1"]
+
+
 def merged(paths: list[str]) -> list[dict]:
     """The results of several --json files, one per (dim, N, gradient, method): a later file's case wins."""
     out: dict[tuple, dict] = {}
@@ -371,7 +376,7 @@ def main(argv=None) -> None:
     rt = runtime.init(arch=args.arch, precision="f64")
     print(f"arch {rt.arch}, f64, {args.dim}D; {machine_line(machine())}")
     for g in ([] if args.isolate else args.gradients):      # compile every kernel before timing
-        for m in (m for m in args.methods if m != "prelude" or g == "r1"):
+        for m in methods_for(g, args.methods):
             run_one(WARM_UP[args.dim], g, m, 60.0, 2000, args.dim)
     print("wall times under the load average shown; cpu = process CPU time (both threads), less sensitive to it")
 
@@ -404,7 +409,7 @@ def main(argv=None) -> None:
     runs: dict[str, list[dict]] = {}
     for n, seed in ((int(n), seed) for n in args.sizes for seed in args.seeds):
         for g in args.gradients:
-            methods = [m for m in args.methods if m != "prelude" or g == "r1"]   # the prelude is r1's
+            methods = methods_for(g, args.methods)
             runs = {m: [] for m in methods}
             for k in range(args.rounds):
                 for m in (methods if k % 2 == 0 else methods[::-1]):

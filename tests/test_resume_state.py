@@ -58,3 +58,33 @@ def test_fire_resumes_bitwise():
     resumed = relax_cloud(c3, ops3, cfg, resume=saved["state"])
     assert full.converged and resumed.iterations == full.iterations > 40
     np.testing.assert_array_equal(c3.positions(), c.positions())
+
+
+@pytest.mark.parametrize("method", ["fire", "descent"])
+def test_a_resumed_run_keeps_the_stiffness_estimate(monkeypatch, method):
+    """The step of step: auto comes from the stiffness estimated at the start; a resumed run takes it from the
+    checkpoint (an estimate at the resumed positions would give FIRE another dt_max, descent another alpha, and the
+    runs would part once the step reaches its cap: seen on 4e4-node r1 runs)."""
+    from taichi_sph.relax.problem import RelaxProblem
+
+    cfg = RelaxConfig(gradient="class", threshold=0.05, method=method, max_iterations=400)
+    c, ops = _fresh("halton")
+    full = relax_cloud(c, ops, cfg)
+    saved = {}
+
+    def checkpoint(at, step, state, force=False):
+        if step == 20 and not saved:
+            saved["state"] = copy.deepcopy(state())
+
+    c2, ops2 = _fresh("halton")
+    relax_cloud(c2, ops2, cfg, checkpoint=checkpoint)
+
+    def no_estimate(self, iterations):
+        raise AssertionError("a resumed run estimated the stiffness again")
+
+    monkeypatch.setattr(RelaxProblem, "step_stiffness", no_estimate)
+    c3, ops3 = _fresh("halton")
+    resumed = relax_cloud(c3, ops3, cfg, resume=saved["state"])
+    assert resumed.stiffness == full.stiffness and resumed.step == full.step
+    assert resumed.iterations == full.iterations and resumed.gradient_evaluations == full.gradient_evaluations
+    np.testing.assert_array_equal(c3.positions(), c.positions())

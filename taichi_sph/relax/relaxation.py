@@ -116,11 +116,9 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     if prelude is None or (resume is not None and stage is None):   # no prelude (or a checkpoint from before them)
         return _relax_stage(cloud, ops, config, chosen, progress, stiffness_iterations, track_functional, time_limit,
                             checkpoint, resume, t_start)
-    if stage == "main":
-        before = dict(resume["meta"]["prelude"])
-    else:
-        before = {"initial": ops.stokes_stats(config.gradient)} if resume is None else dict(resume["meta"]["prelude"])
-
+    # r1's statistics before the prelude (and, once it has run, its numbers): from the checkpoint when resumed
+    before = {"initial": ops.stokes_stats(config.gradient)} if resume is None else dict(resume["meta"]["prelude"])
+    if stage != "main":
         def tag_prelude(at, step, state, force=False):
             checkpoint(at, step, lambda: _tagged(state(), "prelude", before), force)
 
@@ -175,9 +173,12 @@ def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str,
     red = problem.evaluate()
     problem.check(red, 0)
     stats = initial = problem.stats(red)
-    # the power iteration only serves methods whose step length comes from it (Newton steps carry their own)
-    lam = (problem.step_stiffness(stiffness_iterations)
-           if config.step == "auto" and getattr(method_class, "uses_stiffness", True) else None)
+    # the power iteration only serves methods whose step length comes from it (Newton steps carry their own); a
+    # resumed run takes the estimate of the run it continues (one made at its positions would give other steps)
+    lam = None
+    if config.step == "auto" and getattr(method_class, "uses_stiffness", True):
+        saved = None if resume is None else resume["meta"].get("stiffness")
+        lam = float(saved) if saved is not None else problem.step_stiffness(stiffness_iterations)
     method = method_class(problem, config, lam, red)
     rule = StoppingRule(config, initial, time_limit, t_start)
     history: list = []
@@ -190,7 +191,7 @@ def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str,
     def state() -> dict:
         st = problem.state_dict()
         st["meta"].update(it=it, stats=stats, initial=initial, history=history, method=method.state_dict(),
-                          best=rule.best, best_at=rule.best_at, finished=finished, reason=reason)
+                          best=rule.best, best_at=rule.best_at, finished=finished, reason=reason, stiffness=lam)
         return st
 
     it, reason, finished = 0, "", False
