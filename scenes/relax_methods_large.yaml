@@ -1,6 +1,6 @@
 # The study of scenes/relax_methods_diffusion.yaml on larger clouds (22 500, 40 000, 90 000 nodes), where the active
 # set is far from the whole cloud: FIRE against FIRE on an active set for each gradient at thresholds 1, 0.5, 0.3,
-# the weak R1/class/r0 error of each against FIRE's. 54 runs, about 10 minutes on two cores. docs/relax.md
+# the weak R1/class/r0 error of each against FIRE's. 54 runs, about 10-15 minutes on two cores. docs/relax.md
 # ("r1's level at threshold 1") reports the numbers.
 name: relax_methods_large
 dim: 2
