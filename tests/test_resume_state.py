@@ -42,20 +42,26 @@ def test_adaptive_advection_resumes_bitwise(integrator):
     assert resumed.steps == full.steps
 
 
+def _relax_state_at(cfg, at: int) -> dict:
+    """The checkpoint state a relaxation of the halton cloud saves at iteration ``at`` (the run stopped after it)."""
+    saved = {}
+
+    def checkpoint(it, step, state, force=False):
+        if step == at and not saved:
+            saved["state"] = copy.deepcopy(state())
+
+    c, ops = _fresh("halton")
+    relax_cloud(c, ops, cfg.model_copy(update={"max_iterations": at + 1}), checkpoint=checkpoint)
+    return saved["state"]
+
+
 def test_fire_resumes_bitwise():
     cfg = RelaxConfig(gradient="class", threshold=0.05, method="fire", max_iterations=400)
     c, ops = _fresh("halton")
     full = relax_cloud(c, ops, cfg)
-    saved = {}
-
-    def checkpoint(at, step, state, force=False):
-        if step == 40 and not saved:
-            saved["state"] = copy.deepcopy(state())
-
-    c2, ops2 = _fresh("halton")
-    relax_cloud(c2, ops2, cfg.model_copy(update={"max_iterations": 41}), checkpoint=checkpoint)
+    state = _relax_state_at(cfg, 40)
     c3, ops3 = _fresh("halton")
-    resumed = relax_cloud(c3, ops3, cfg, resume=saved["state"])
+    resumed = relax_cloud(c3, ops3, cfg, resume=state)
     assert full.converged and resumed.iterations == full.iterations > 40
     np.testing.assert_array_equal(c3.positions(), c.positions())
 
@@ -70,21 +76,14 @@ def test_a_resumed_run_keeps_the_stiffness_estimate(monkeypatch, method):
     cfg = RelaxConfig(gradient="class", threshold=0.05, method=method, max_iterations=400)
     c, ops = _fresh("halton")
     full = relax_cloud(c, ops, cfg)
-    saved = {}
-
-    def checkpoint(at, step, state, force=False):
-        if step == 20 and not saved:
-            saved["state"] = copy.deepcopy(state())
-
-    c2, ops2 = _fresh("halton")
-    relax_cloud(c2, ops2, cfg, checkpoint=checkpoint)
+    state = _relax_state_at(cfg, 20)
 
     def no_estimate(self, iterations):
         raise AssertionError("a resumed run estimated the stiffness again")
 
     monkeypatch.setattr(RelaxProblem, "step_stiffness", no_estimate)
     c3, ops3 = _fresh("halton")
-    resumed = relax_cloud(c3, ops3, cfg, resume=saved["state"])
+    resumed = relax_cloud(c3, ops3, cfg, resume=state)
     assert resumed.stiffness == full.stiffness and resumed.step == full.step
     assert resumed.iterations == full.iterations and resumed.gradient_evaluations == full.gradient_evaluations
     np.testing.assert_array_equal(c3.positions(), c.positions())
