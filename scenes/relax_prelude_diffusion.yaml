@@ -1,7 +1,7 @@
 # Does r1's class prelude change the diffusion result? The r1 clouds of figures 7-9 (as in
 # scenes/relax_methods_diffusion.yaml: Halton, two fixed layers, the weak Laplacian of eq. 16, u* = sin(πx) sin(πy))
 # relaxed to the paper's thresholds 1, 0.5, 0.3 by FIRE and by class then r1 on the active set (relax.prelude: class,
-# what relax.method: auto runs for r1 from 20 000 moving nodes). The study relax_methods reports the geometric mean
+# opt-in: auto does not add it). The study relax_methods reports the geometric mean
 # over N of the error ratio (active with the prelude / FIRE) and both fitted orders per threshold.
 # 42 runs, about 2 minutes on two cores. docs/relax.md ("The class prelude of r1") reports the numbers.
 name: relax_prelude_diffusion
