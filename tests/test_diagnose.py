@@ -29,3 +29,14 @@ def test_edge_nodes_of_a_disc():
     rad = np.linalg.norm(pts, axis=1)
     assert np.all(rad[e] > 1 - 4 * dx)                   # flagged nodes lie at the rim
     assert np.mean(e[rad > 1 - 0.3 * dx]) > 0.9          # and the rim is flagged
+
+
+@pytest.mark.filterwarnings("error")   # a bad volume must be named before any spacing is computed from it
+def test_a_negative_volume_is_named_before_anything_is_computed(tmp_path):
+    from taichi_sph.errors import CloudError
+
+    path = tmp_path / "c.npz"
+    x = np.random.default_rng(0).random((50, 2))
+    np.savez(path, x=x, volume=np.full(50, -0.02), fixed=np.zeros(50, bool))
+    with pytest.raises(CloudError, match=r"node 0 has volume -0.02, expected a positive finite volume"):
+        prepare(path, 2, support_radius_factor=2.0, h_factor=1.2, h=None)

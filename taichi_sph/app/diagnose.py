@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_sph.core.layouts import CloudArrays
+from taichi_sph.core.layouts import CloudArrays, check_cloud
 from taichi_sph.core.readers import ImportedCloud, read_cloud
 from taichi_sph.errors import CloudError
 
@@ -74,6 +74,7 @@ def prepare(path, dim: int | None, support_radius_factor: float, h_factor: float
         fixed = c.fixed
     arrays = CloudArrays(x=c.x, volume=volume, fixed=fixed, domain=domain, layout="file",
                          meta={"path": str(path), "format": c.format})
+    check_cloud(arrays)   # finite positions and positive volumes before dx is taken from them
     dx = arrays.dx
     hh = h if h is not None else (h_factor or 1.2) * dx
     if c.fixed is None:
@@ -114,12 +115,10 @@ def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None =
     from taichi_sph.app.output import write_json, write_vtk
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.kernels import SUPPORT
-    from taichi_sph.core.layouts import check_cloud
     from taichi_sph.operators.gradients import Operators
 
     d = prepare(path, _dimension(path), SUPPORT[kernel], h_factor, h)
     a = d.arrays
-    check_cloud(a)
     cloud = Cloud(a, kernel=kernel, h=h, h_factor=h_factor or 1.2)
     cloud.rebuild()
     ops = Operators(cloud)
