@@ -245,5 +245,8 @@ def test_diagnose_command(tmp_path, disc, capsys):
     assert "class" in table and "interior" in table
     m = json.loads((out / "metrics.json").read_text())
     assert set(m["stokes"]) == {"class", "r1"} and m["cloud"]["n_fixed"] == int(arrays.fixed.sum())
+    for g in ("class", "r1"):   # the smooth part is at most the RMS of the same nodes (a block mean's norm)
+        for part in ("all", "interior"):
+            assert 0 < m["stokes"][g][part]["smooth"] <= m["stokes"][g][part]["rms"]
     assert (out / "stokes_map.png").is_file() and (out / "cloud.vtu").is_file()
     assert main(["diagnose", str(path), "--out", str(tmp_path), "--quiet"]) == 2   # not a run folder: refused

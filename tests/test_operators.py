@@ -349,3 +349,54 @@ def test_cell_walk_over_a_list_is_the_whole_walk_on_it(dim, gradient):
         for u, (a, c) in enumerate([(a, c) for a in range(dim) for c in range(a, dim)]):
             assert np.array_equal(vbs_part[u, rank], vol * b_part[:, a, c])
             assert np.array_equal(vbs_part[u, rank[ids_host]], vbs_full[u, rank[ids_host]])
+
+
+# ---- the smooth part of the Stokes default (docs/conventions.md §2, "Smooth part")
+
+def test_smooth_part_of_a_constant_field_is_its_norm_and_of_a_blockwise_zero_mean_field_zero():
+    from taichi_sph.operators.gradients import smooth_part
+
+    for dim in (2, 3):
+        m = 16 if dim == 2 else 8                     # lattice nodes per axis: 2 per block and axis in 3D, 2 in 2D
+        axes = [(np.arange(m) + 0.5) / m] * dim
+        x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
+        moving = np.ones(len(x), bool)
+        box = [[0.0] * dim, [1.0] * dim]
+        c = np.arange(1.0, dim + 1.0)
+        assert smooth_part(np.tile(c, (len(x), 1)), x, moving, box, blocks=m // 2) == pytest.approx(np.linalg.norm(c), rel=1e-14)
+        sign = (-1.0) ** np.sum(np.rint(x * m - 0.5).astype(int), axis=1)    # a checkerboard: zero on every 2^d block
+        assert smooth_part(sign[:, None] * c, x, moving, box, blocks=m // 2) == pytest.approx(0.0, abs=1e-15)
+        # the nodes that do not move are left out, also of the counts
+        moving[: len(x) // 2] = False
+        g = np.tile(c, (len(x), 1))
+        g[~moving] = 1e6
+        assert smooth_part(g, x, moving, box, blocks=m // 2) == pytest.approx(np.linalg.norm(c), rel=1e-14)
+
+
+def test_a_smooth_displacement_gives_a_smooth_defect_a_random_one_does_not():
+    """class* 1 = grad rho: a long-wave compression of a lattice changes rho smoothly, a node-scale jitter does not."""
+    from taichi_sph.operators.gradients import smooth_part, stokes_stats
+
+    base = make_cloud("cartesian", 2, 48 * 48, UNIT, layers=3)
+    moving = ~base.fixed
+    dx = 1.0 / 48
+    xm = base.x[moving]
+    ratios = {}
+    for kind in ("smooth", "random"):
+        x = base.x.copy()
+        if kind == "smooth":
+            d = 0.15 * dx * np.stack([np.sin(np.pi * xm[:, 0]) * np.sin(2 * np.pi * xm[:, 1]),
+                                      np.sin(2 * np.pi * xm[:, 0]) * np.sin(np.pi * xm[:, 1])], axis=1)
+        else:
+            d = 0.15 * dx * (2 * np.random.default_rng(1).random(xm.shape) - 1)
+        x[moving] = xm + d
+        cloud = Cloud(CloudArrays(x=x, volume=base.volume, fixed=base.fixed, domain=base.domain, layout="file"))
+        cloud.rebuild()
+        ops = Operators(cloud)
+        st = ops.stokes_stats("class")
+        g = ops.stokes_default("class")
+        assert st["smooth"] == pytest.approx(smooth_part(g, x, moving, base.domain), rel=1e-14)
+        assert st["smooth"] <= st["rms"]              # a block mean's norm is at most the RMS of its norms
+        assert stokes_stats(g, moving)["rms"] == st["rms"] and "smooth" not in stokes_stats(g, moving)
+        ratios[kind] = st["smooth"] / st["rms"]
+    assert ratios["smooth"] > 0.5 and ratios["random"] < 0.2

@@ -65,8 +65,13 @@ def test_stage_reaches_threshold_and_saved_cloud_agrees(gradient, tmp_path):
     cloud, ops = _setup(again)
     stats = ops.stokes_stats(gradient)
     # a fresh neighbour list sums in another order: agreement to rounding (~1e-15 relative), 1e-10 to spare
-    for key in ("mean", "rms", "max"):
+    for key in ("mean", "rms", "max", "smooth"):
         assert stats[key] == pytest.approx(metrics["final"][key], rel=1e-10)
+    # the smooth part (docs/conventions.md §2) of the raw cloud's defect, recomputed, and its bound by the RMS
+    raw = build_cloud(scene)
+    _, raw_ops = _setup(raw)
+    assert metrics["initial"]["smooth"] == pytest.approx(raw_ops.stokes_stats(gradient)["smooth"], rel=1e-10)
+    assert metrics["initial"]["smooth"] <= metrics["initial"]["rms"] and metrics["final"]["smooth"] <= metrics["final"]["rms"]
 
 
 CARTESIAN_CASES = [("class", 2), ("r0", 2), ("r1", "auto")]

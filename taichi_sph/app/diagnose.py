@@ -115,7 +115,7 @@ def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None =
     from taichi_sph.app.output import write_json, write_vtk
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.kernels import SUPPORT
-    from taichi_sph.operators.gradients import Operators
+    from taichi_sph.operators.gradients import Operators, smooth_part
 
     d = prepare(path, _dimension(path), SUPPORT[kernel], h_factor, h)
     a = d.arrays
@@ -126,9 +126,12 @@ def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None =
     interior = moving & ~d.near_edge
     result, norms = {}, {}
     for g in gradients:
-        s = np.linalg.norm(ops.stokes_default(g), axis=1)   # SingularBError (exit 2) names a node without a B^-1
+        vec = ops.stokes_default(g)   # SingularBError (exit 2) names a node without a B^-1
+        s = np.linalg.norm(vec, axis=1)
         norms[f"stokes_{g}"] = s
-        result[g] = {"all": _stats(s[moving]), "interior": _stats(s[interior])}
+        result[g] = {"all": dict(_stats(s[moving]), smooth=smooth_part(vec, a.x, moving, a.domain)),
+                     "interior": dict(_stats(s[interior]),
+                                      smooth=smooth_part(vec, a.x, interior, a.domain) if interior.any() else None)}
     metrics = {"name": f"diagnose {Path(path).name}", "status": "ok", "file": str(path), "format": a.meta["format"],
                "notes": d.notes, "cloud": {"dim": cloud.dim, "n_total": cloud.n, "n_moving": int(moving.sum()),
                                            "n_fixed": int(a.fixed.sum()), "n_near_edge": int(d.near_edge.sum()),

@@ -28,6 +28,7 @@ CLASS, R0, R1 = 0, 1, 2
 # the (a, c), a <= c, entries of a symmetric d x d matrix, in the order of its packed rows
 UPPER = {d: [(a, c) for a in range(d) for c in range(a, d)] for d in (2, 3)}
 B_TOLERANCE = 1e-8   # |det B^-1| below this times its scale (||B^-1||_F/sqrt(d))^d is called singular
+SMOOTH_BLOCKS = 8    # blocks per axis of the smooth part of the Stokes default (8 x 8 in 2D; docs/conventions.md §2)
 
 
 class SingularBError(CloudError):
@@ -330,10 +331,28 @@ def row_offsets(cloud: Cloud) -> np.ndarray:
     return offsets
 
 
-def stokes_stats(dual_one: np.ndarray, moving: np.ndarray) -> dict:
-    """Mean, RMS and max of s_i = |grad*_i 1| over the moving nodes (docs/conventions.md §2)."""
-    s = np.linalg.norm(np.asarray(dual_one, dtype=np.float64)[moving], axis=1)
-    return {"mean": float(s.mean()), "rms": float(np.sqrt(np.mean(s * s))), "max": float(s.max())}
+def stokes_stats(dual_one: np.ndarray, moving: np.ndarray, x: np.ndarray | None = None, box=None) -> dict:
+    """Mean, RMS and max of s_i = |grad*_i 1| over the moving nodes (docs/conventions.md §2); with the positions
+    and the domain's box, its smooth part too (:func:`smooth_part`)."""
+    g = np.asarray(dual_one, dtype=np.float64)
+    s = np.linalg.norm(g[moving], axis=1)
+    out = {"mean": float(s.mean()), "rms": float(np.sqrt(np.mean(s * s))), "max": float(s.max())}
+    if x is not None:
+        out["smooth"] = smooth_part(g, x, moving, box)
+    return out
+
+
+def smooth_part(dual_one: np.ndarray, x: np.ndarray, moving: np.ndarray, box, blocks: int = SMOOTH_BLOCKS) -> float:
+    """RMS over the moving nodes of the mean of grad*_i 1 in each of blocks^d equal blocks of the box [lo, hi]: the part
+    of the Stokes default that does not average out (docs/conventions.md §2, "Smooth part")."""
+    g, x, box = (np.asarray(a, dtype=np.float64) for a in (dual_one, x, box))
+    lo, hi = box[0], box[1]
+    cell = np.clip(((x[moving] - lo) / (hi - lo) * blocks).astype(np.int64), 0, blocks - 1)
+    key = np.ravel_multi_index(cell.T, (blocks,) * x.shape[1])
+    count = np.bincount(key, minlength=blocks ** x.shape[1])
+    means = np.stack([np.bincount(key, weights=g[moving, a], minlength=count.size) for a in range(x.shape[1])], axis=1)
+    means /= np.maximum(count, 1)[:, None]
+    return float(np.sqrt(np.sum(count * np.sum(means * means, axis=1)) / count.sum()))
 
 
 class Operators:
@@ -399,8 +418,9 @@ class Operators:
         return self.dual_one(gradient).to_numpy().astype(np.float64)
 
     def stokes_stats(self, gradient: str) -> dict:
-        """Mean/RMS/max Stokes default over the moving nodes."""
-        return stokes_stats(self.stokes_default(gradient), self.cloud.moving)
+        """Mean/RMS/max Stokes default over the moving nodes, and its smooth part."""
+        c = self.cloud
+        return stokes_stats(self.stokes_default(gradient), c.moving, c.positions(), c.arrays.domain)
 
     def gradient(self, gradient: str, f: np.ndarray) -> np.ndarray:
         """Primal gradient (eq. 5, 6, 8) of a nodal field f (N,), returned as (N, d)."""

@@ -29,8 +29,8 @@ from taichi_sph.studies.runs import finished
 CSV_NAME = "diffusion_convergence.csv"   # the study's table, at the top of the sweep folder
 PAPER_ORDERS = {("weak", "r1", 1.0): 2.03, ("weak", "r1", 0.5): 2.08, ("weak", "r1", 0.3): 2.10}
 FIGURE = {"class": 7, "r0": 8, "r1": 9}          # the paper's figure for each gradient (weak Laplacian)
-COLUMNS = ["laplacian", "gradient", "threshold", "n", "dx", "stokes_max", "stokes_mean", "error_l2", "error_max",
-           "relax_time", "assemble_time", "solve_time", "total_time", "solver", "iterations", "converged",
+COLUMNS = ["laplacian", "gradient", "threshold", "n", "dx", "stokes_max", "stokes_mean", "stokes_smooth", "error_l2",
+           "error_max", "relax_time", "assemble_time", "solve_time", "total_time", "solver", "iterations", "converged",
            "relax_iterations", "folder"]
 
 
@@ -54,7 +54,8 @@ def rows_of(runs: list[dict]) -> list[dict]:
                "relax_gradient": relax.get("gradient"), "threshold": _threshold(run),
                "n": int(run["cloud"]["n_interior"]), "dx": float(run["cloud"]["dx"]),
                "stokes_gradient": d.get("stokes_gradient"), "stokes_max": stokes.get("max"),
-               "stokes_mean": stokes.get("mean"), "error_l2": float(d["error_l2"]), "error_max": float(d["error_max"]),
+               "stokes_mean": stokes.get("mean"), "stokes_smooth": stokes.get("smooth"),
+               "error_l2": float(d["error_l2"]), "error_max": float(d["error_max"]),
                "relax_time": relax_time, "assemble_time": float(times.get("assemble", 0.0)),
                "solve_time": float(times.get("solve", 0.0)), "solver": d.get("solver"),
                "iterations": d.get("iterations"), "converged": d.get("converged"),
@@ -122,14 +123,14 @@ def markdown(rows: list[dict], orders: list[dict]) -> str:
     for e in orders:
         lines.append(f"| {e['laplacian']} | {e['gradient']} | {_fmt(e['threshold'])} | {e['points']} | "
                      f"{e['order_l2']:.2f} | {e['order_max']:.2f} | {_fmt(e['paper'], '.2f')} |")
-    lines += ["", "| Laplacian | gradient | threshold | N | dx | Stokes max | Stokes mean | error L2 | error max | "
-              "relax (s) | assemble (s) | solve (s) | solver | it. |", "|---" * 14 + "|"]
+    lines += ["", "| Laplacian | gradient | threshold | N | dx | Stokes max | Stokes mean | Stokes smooth | error L2 | "
+              "error max | relax (s) | assemble (s) | solve (s) | solver | it. |", "|---" * 15 + "|"]
     order = {g: k for k, g in enumerate(("class", "r0", "r1"))}
     ths = _sort_thresholds({r["threshold"] for r in rows})
     for r in sorted(rows, key=lambda r: (r["laplacian"] != "weak", order.get(_key(r)[1], 9),
                                          ths.index(r["threshold"]), r["n"])):
         lines.append(f"| {r['laplacian']} | {_key(r)[1]} | {_fmt(r['threshold'])} | {r['n']} | {r['dx']:.4g} | "
-                     f"{_fmt(r['stokes_max'])} | {_fmt(r['stokes_mean'])} | {r['error_l2']:.3e} | "
+                     f"{_fmt(r['stokes_max'])} | {_fmt(r['stokes_mean'])} | {_fmt(r['stokes_smooth'])} | {r['error_l2']:.3e} | "
                      f"{r['error_max']:.3e} | {r['relax_time']:.2f} | {r['assemble_time']:.2f} | "
                      f"{r['solve_time']:.2f} | {r['solver']}{'' if r['converged'] else ' (not converged)'} | "
                      f"{_fmt(r['iterations'])} |")

@@ -130,6 +130,7 @@ def run(ctx, cfg) -> dict:
 
         ck = Checkpoints(ctx.folder, "relax", cfg.checkpoint_every, ctx.metrics.get("scene_hash"), ctx.log)
         saved = ck.load()
+        smooth_before = ops.stokes_stats(cfg.gradient)["smooth"]   # of the cloud as the scene made it
         cpu0 = time.process_time()
         with _progress(ctx, cfg) as report, ck.guard():
             result = relax_cloud(cloud, ops, cfg, progress=report, checkpoint=ck, resume=saved)
@@ -145,7 +146,8 @@ def run(ctx, cfg) -> dict:
             "iterations": result.iterations, "gradient_evaluations": result.gradient_evaluations,
             "equivalent_evaluations": result.equivalent_evaluations,
             "converged": result.converged, "message": result.message,
-            "initial": result.initial, "final": result.final,
+            "initial": dict(result.initial, smooth=smooth_before),
+            "final": dict(result.final, smooth=ops.stokes_stats(cfg.gradient)["smooth"]),
             "step": result.step, "stiffness": result.stiffness, "rejected": result.rejected,
             "functional_evaluations": result.functional_evaluations, "rebuilds": result.rebuilds,
             "wall_time": result.wall_time, "cpu_time": cpu, "rebuild_time": result.rebuild_time,

@@ -13,13 +13,13 @@ def run(ctx, cfg) -> dict:
     """Mean/RMS/max Stokes default (docs/conventions.md §2) of each requested gradient; images when outputs.image."""
     cloud, ops = ctx.cloud, ctx.ops
     out, fields = {}, {}
-    x = cloud.positions() if (ctx.outputs.image or ctx.outputs.fields) else None
+    x = cloud.positions()
     for g in cfg.gradients:
         vec = ops.stokes_default(g)
         if not np.all(np.isfinite(vec)):
             bad = int(np.flatnonzero(~np.all(np.isfinite(vec), axis=1))[0])
             raise RunError(f"stokes: grad*1 ({g}) is not finite at node {bad}")
-        out[g] = stokes_stats(vec, cloud.moving)
+        out[g] = stokes_stats(vec, cloud.moving, x, cloud.arrays.domain)
         norm = np.linalg.norm(vec, axis=1)
         fields[f"stokes_{g}"] = norm
     if ctx.outputs.image:
