@@ -173,10 +173,11 @@ def _plot(a: CloudArrays, near: np.ndarray, norms: dict, result: dict, out: Path
 
 def format_table(metrics: dict) -> str:
     """The Stokes default per gradient as a text table (all moving nodes, and the interior apart)."""
-    rows = [f"{'gradient':<9} {'nodes':<9} {'n':>8} {'mean':>11} {'rms':>11} {'max':>11}"]
+    rows = [f"{'gradient':<9} {'nodes':<9} {'n':>8} {'mean':>11} {'rms':>11} {'max':>11} {'smooth':>11}"]
     for g, parts in metrics["stokes"].items():
         for which, s in parts.items():
-            vals = " ".join(f"{s[k]:>11.4g}" if s[k] is not None else f"{'-':>11}" for k in ("mean", "rms", "max"))
+            vals = " ".join(f"{s[k]:>11.4g}" if s.get(k) is not None else f"{'-':>11}"
+                            for k in ("mean", "rms", "max", "smooth"))
             rows.append(f"{g:<9} {which:<9} {s['n']:>8} {vals}")
     return "\n".join(rows)
 
