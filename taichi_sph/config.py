@@ -97,8 +97,9 @@ class RelaxConfig(Section):
     #                                                 around them (null: 1 for class/r0, 0 for r1)
     active_every: int = Field(50, ge=1)             # active: iterations between global checks (all nodes, new set)
     prelude: Literal["none", "class"] = "none"      # r1: relax class to the same threshold first (1.4x faster on
-    #                                                 the active set, but a weak R1 error up to 1.7x FIRE's at 9e4
-    #                                                 nodes: opt-in; docs/relax.md, "The class prelude of r1")
+    #                                                 the active set; then the smooth correction from 3e4 nodes;
+    #                                                 opt-in: docs/relax.md, "The class prelude of r1", "The smooth
+    #                                                 correction")
 
     @model_validator(mode="after")
     def _active(self):

@@ -21,15 +21,18 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Optional
 
+import numpy as np
+
 from taichi_sph.config import RelaxConfig
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.errors import CloudError, RunError
-from taichi_sph.operators.gradients import Operators
+from taichi_sph.operators.gradients import Operators, smooth_part
 from taichi_sph.relax.active import Active
 from taichi_sph.relax.descent import Descent
 from taichi_sph.relax.fire import Fire
 from taichi_sph.relax.newton import Newton
 from taichi_sph.relax.problem import SKIN, RelaxProblem
+from taichi_sph.relax.smooth import MIN_PER_AXIS, MODES, applies, smooth_correction
 from taichi_sph.relax.stopping import StoppingRule
 
 METHODS = {"descent": Descent, "fire": Fire, "newton": Newton, "active": Active}
@@ -137,34 +140,98 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     def shifted(it, stats):
         progress(offset + it, stats)
 
-    main = config.model_copy(update={"max_iterations": max(config.max_iterations - offset, 0)})   # both stages count
-    result = _relax_stage(cloud, ops, main, chosen, progress and shifted, stiffness_iterations, track_functional,
-                          None if time_limit is None else time_limit - (time.perf_counter() - t_start),
-                          checkpoint and tag_main, resume if stage == "main" else None, time.perf_counter())
-    result.history = [[0, before["initial"]["mean"], before["initial"]["rms"], before["initial"]["max"], None,
-                       result.history[0][5] if result.history else None]] + \
-        [[offset + row[0], *row[1:]] for row in result.history]
-    result.initial = before["initial"]
-    result.message = f"{result.message} ({config.gradient}; after the {prelude} prelude's {offset} iterations)"
-    result.iterations += offset
-    result.gradient_evaluations += int(before["gradient_evaluations"])
-    result.equivalent_evaluations += float(before["equivalent_evaluations"])
-    result.rebuilds += int(before["rebuilds"])
+    if stage == "smooth":   # resumed after the correction: the main stage's result from the checkpoint
+        result = RelaxResult(**resume["meta"]["main"])
+    else:
+        main = config.model_copy(update={"max_iterations": max(config.max_iterations - offset, 0)})   # stages count
+        result = _relax_stage(cloud, ops, main, chosen, progress and shifted, stiffness_iterations, track_functional,
+                              None if time_limit is None else time_limit - (time.perf_counter() - t_start),
+                              checkpoint and tag_main, resume if stage == "main" else None, time.perf_counter())
+        result.history = [[0, before["initial"]["mean"], before["initial"]["rms"], before["initial"]["max"], None,
+                           result.history[0][5] if result.history else None]] + \
+            [[offset + row[0], *row[1:]] for row in result.history]
+        result.initial = before["initial"]
+        result.message = f"{result.message} ({config.gradient}; after the {prelude} prelude's {offset} iterations)"
+        result.iterations += offset
+        result.gradient_evaluations += int(before["gradient_evaluations"])
+        result.equivalent_evaluations += float(before["equivalent_evaluations"])
+        result.rebuilds += int(before["rebuilds"])
+        result.details = dict(result.details, prelude={k: v for k, v in before.items() if k != "initial"})
+    if result.converged:
+        result = _smooth_stage(cloud, ops, config, chosen, result, before, progress, stiffness_iterations,
+                               track_functional, time_limit, checkpoint, resume if stage == "smooth" else None, t_start)
     result.wall_time = time.perf_counter() - t_start
-    result.details = dict(result.details, prelude={k: v for k, v in before.items() if k != "initial"})
     return result
 
 
-def _tagged(state: dict, stage: str, prelude: dict) -> dict:
-    """A checkpoint state with its stage and the prelude's numbers so far (relax_cloud)."""
-    state["meta"].update(stage=stage, prelude=prelude)
+def _smooth_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, done: RelaxResult, before: dict,
+                  progress, stiffness_iterations: int, track_functional: bool, time_limit: Optional[float], checkpoint,
+                  resume, t_start: float) -> RelaxResult:
+    """After the prelude and r1: the smooth correction (:mod:`~taichi_sph.relax.smooth`; box domains), then r1 again
+    from the corrected cloud, with the stiffness of the main stage, until the threshold holds again."""
+    c = cloud
+    if c.arrays.region is not None:   # the modes are those of a box (docs/relax.md, "The smooth correction")
+        done.details = dict(done.details, smooth={"applied": False, "reason": "not a box domain"})
+        return done
+    if not applies(int(c.arrays.n_interior), c.dim):
+        done.details = dict(done.details, smooth={"applied": False, "reason": f"fewer than {MIN_PER_AXIS:.0f}^{c.dim} "
+                                                  f"moving nodes"})
+        return done
+    moving, box = c.moving, c.arrays.domain
+    if resume is None:
+        x, g = c.positions(), ops.stokes_default(config.gradient)
+        info = {"applied": True, "modes": MODES, "smooth_before": smooth_part(g, x, moving, box)}
+        delta = smooth_correction(x, g, c.arrays.volume, moving, box)
+        biggest = float(np.sqrt((delta * delta).sum(axis=1).max()))
+        if biggest > config.max_move * c.dx:   # max_move holds for this move too (its direction kept)
+            delta *= config.max_move * c.dx / biggest
+        x[moving] = np.clip(x[moving] + delta, box[0], box[1])
+        c.set_positions(x)
+        info["displacement"] = min(biggest, config.max_move * c.dx) / c.dx
+    else:
+        info = dict(resume["meta"]["smooth"])
+    offset = done.iterations
+    kept = done.to_dict()
+
+    def tag(at, step, state, force=False):
+        checkpoint(offset + at, offset + step, lambda: _tagged(state(), "smooth", before, main=kept, smooth=info),
+                   force)
+
+    def shifted(it, stats):
+        progress(offset + it, stats)
+
+    rest = config.model_copy(update={"max_iterations": max(config.max_iterations - offset, 0)})
+    touch = _relax_stage(cloud, ops, rest, chosen, progress and shifted, stiffness_iterations, track_functional,
+                         None if time_limit is None else time_limit - (time.perf_counter() - t_start),
+                         checkpoint and tag, resume, time.perf_counter(),
+                         stiffness=None if done.stiffness is None else done.stiffness / c.h ** 2)
+    info.update(smooth_after=smooth_part(ops.stokes_default(config.gradient), c.positions(), moving, box),
+                corrected=touch.initial, iterations=touch.iterations,
+                gradient_evaluations=touch.gradient_evaluations)
+    done.history = done.history + [[offset + row[0], *row[1:]] for row in touch.history[1:]]
+    done.iterations += touch.iterations
+    done.gradient_evaluations += touch.gradient_evaluations
+    done.equivalent_evaluations += touch.equivalent_evaluations
+    done.rebuilds += touch.rebuilds
+    done.converged, done.final = touch.converged, touch.final
+    done.message = f"{touch.message} ({config.gradient}; after the class prelude's " \
+                   f"{int(before['iterations'])} iterations, r1's {offset - int(before['iterations'])} and the " \
+                   f"smooth correction)"
+    done.details = dict(done.details, smooth=info)
+    return done
+
+
+def _tagged(state: dict, stage: str, prelude: dict, **more) -> dict:
+    """A checkpoint state with its stage and the earlier stages' numbers so far (relax_cloud)."""
+    state["meta"].update(stage=stage, prelude=prelude, **more)
     return state
 
 
 def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, progress, stiffness_iterations: int,
-                 track_functional: bool, time_limit: Optional[float], checkpoint, resume, t_start: float
-                 ) -> RelaxResult:
-    """One gradient's relaxation by the method ``chosen`` (:func:`relax_cloud`'s loop)."""
+                 track_functional: bool, time_limit: Optional[float], checkpoint, resume, t_start: float,
+                 stiffness: Optional[float] = None) -> RelaxResult:
+    """One gradient's relaxation by the method ``chosen`` (:func:`relax_cloud`'s loop); ``stiffness``: λ of an earlier
+    stage on the same cloud, used instead of a new estimate."""
     if chosen != config.method:
         config = config.model_copy(update={"method": chosen})
     method_class = METHODS[chosen]
@@ -177,7 +244,7 @@ def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str,
     # resumed run takes the estimate of the run it continues (one made at its positions would give other steps)
     lam = None
     if config.step == "auto" and getattr(method_class, "uses_stiffness", True):
-        saved = None if resume is None else resume["meta"].get("stiffness")
+        saved = stiffness if resume is None else resume["meta"].get("stiffness")
         lam = float(saved) if saved is not None else problem.step_stiffness(stiffness_iterations)
     method = method_class(problem, config, lam, red)
     rule = StoppingRule(config, initial, time_limit, t_start)
