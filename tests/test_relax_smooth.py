@@ -2,6 +2,7 @@
 linear response it relies on, and the contracts of the stage (threshold, fixed nodes, max_move, resume)."""
 
 import copy
+import json
 
 import numpy as np
 import pytest
@@ -120,17 +121,20 @@ def test_a_run_resumed_in_the_smooth_stage_ends_bitwise(corrected, small_clouds_
 
     def checkpoint(it, step, state, force=False):
         st = state()
-        if st["meta"].get("stage") == "smooth" and not saved:
-            saved["state"] = copy.deepcopy(st)
+        if st["meta"].get("stage") == "smooth" and not saved:   # through JSON, as the run folder's checkpoint file
+            saved["state"] = {"arrays": copy.deepcopy(st["arrays"]), "meta": json.loads(json.dumps(st["meta"]))}
 
     c2, ops2 = _fresh()
     relax_cloud(c2, ops2, CONFIG, checkpoint=checkpoint)
     assert saved, "no checkpoint of the smooth stage"
     c3, ops3 = _fresh()
-    resumed = relax_cloud(c3, ops3, CONFIG, resume=saved["state"])
+    stages = set()
+    resumed = relax_cloud(c3, ops3, CONFIG, resume=saved["state"],
+                          checkpoint=lambda it, step, state, force=False: stages.add(state()["meta"]["stage"]))
     np.testing.assert_array_equal(c3.positions(), c.positions())
     assert resumed.iterations == full.iterations and resumed.history == full.history
     assert resumed.details["smooth"] == full.details["smooth"]
+    assert stages <= {"smooth"}                                            # the earlier stages are not run again
 
 
 def test_no_correction_without_the_prelude_or_on_a_non_box_domain(small_clouds_corrected):

@@ -121,7 +121,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
                             checkpoint, resume, t_start)
     # r1's statistics before the prelude (and, once it has run, its numbers): from the checkpoint when resumed
     before = {"initial": ops.stokes_stats(config.gradient)} if resume is None else dict(resume["meta"]["prelude"])
-    if stage != "main":
+    if stage not in ("main", "smooth"):   # a resumed later stage does not run the prelude again
         def tag_prelude(at, step, state, force=False):
             checkpoint(at, step, lambda: _tagged(state(), "prelude", before), force)
 
