@@ -363,7 +363,8 @@ def test_smooth_part_of_a_constant_field_is_its_norm_and_of_a_blockwise_zero_mea
         moving = np.ones(len(x), bool)
         box = [[0.0] * dim, [1.0] * dim]
         c = np.arange(1.0, dim + 1.0)
-        assert smooth_part(np.tile(c, (len(x), 1)), x, moving, box, blocks=m // 2) == pytest.approx(np.linalg.norm(c), rel=1e-14)
+        constant = np.tile(c, (len(x), 1))
+        assert smooth_part(constant, x, moving, box, blocks=m // 2) == pytest.approx(np.linalg.norm(c), rel=1e-14)
         sign = (-1.0) ** np.sum(np.rint(x * m - 0.5).astype(int), axis=1)    # a checkerboard: zero on every 2^d block
         assert smooth_part(sign[:, None] * c, x, moving, box, blocks=m // 2) == pytest.approx(0.0, abs=1e-15)
         # the nodes that do not move are left out, also of the counts

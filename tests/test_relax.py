@@ -71,7 +71,8 @@ def test_stage_reaches_threshold_and_saved_cloud_agrees(gradient, tmp_path):
     raw = build_cloud(scene)
     _, raw_ops = _setup(raw)
     assert metrics["initial"]["smooth"] == pytest.approx(raw_ops.stokes_stats(gradient)["smooth"], rel=1e-10)
-    assert metrics["initial"]["smooth"] <= metrics["initial"]["rms"] and metrics["final"]["smooth"] <= metrics["final"]["rms"]
+    for when in ("initial", "final"):
+        assert metrics[when]["smooth"] <= metrics[when]["rms"]
 
 
 CARTESIAN_CASES = [("class", 2), ("r0", 2), ("r1", "auto")]

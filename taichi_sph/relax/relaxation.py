@@ -121,7 +121,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
                             checkpoint, resume, t_start)
     # r1's statistics before the prelude (and, once it has run, its numbers): from the checkpoint when resumed
     before = {"initial": ops.stokes_stats(config.gradient)} if resume is None else dict(resume["meta"]["prelude"])
-    if stage not in ("main", "smooth"):   # a resumed later stage does not run the prelude again
+    if stage not in ("main", "smooth"):
         def tag_prelude(at, step, state, force=False):
             checkpoint(at, step, lambda: _tagged(state(), "prelude", before), force)
 
@@ -133,35 +133,49 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
                       equivalent_evaluations=pre.equivalent_evaluations, rebuilds=pre.rebuilds,
                       wall_time=pre.wall_time, rejected=pre.rejected)
     offset = int(before["iterations"])
-
-    def tag_main(at, step, state, force=False):
-        checkpoint(offset + at, offset + step, lambda: _tagged(state(), "main", before), force)
-
-    def shifted(it, stats):
-        progress(offset + it, stats)
-
     if stage == "smooth":   # resumed after the correction: the main stage's result from the checkpoint
         result = RelaxResult(**resume["meta"]["main"])
     else:
-        main = config.model_copy(update={"max_iterations": max(config.max_iterations - offset, 0)})   # stages count
-        result = _relax_stage(cloud, ops, main, chosen, progress and shifted, stiffness_iterations, track_functional,
-                              None if time_limit is None else time_limit - (time.perf_counter() - t_start),
-                              checkpoint and tag_main, resume if stage == "main" else None, time.perf_counter())
+        result = _next_stage(cloud, ops, config, chosen, progress, stiffness_iterations, track_functional, time_limit,
+                             t_start, checkpoint, lambda st: _tagged(st, "main", before),
+                             resume if stage == "main" else None, offset)
         result.history = [[0, before["initial"]["mean"], before["initial"]["rms"], before["initial"]["max"], None,
                            result.history[0][5] if result.history else None]] + \
             [[offset + row[0], *row[1:]] for row in result.history]
         result.initial = before["initial"]
         result.message = f"{result.message} ({config.gradient}; after the {prelude} prelude's {offset} iterations)"
-        result.iterations += offset
-        result.gradient_evaluations += int(before["gradient_evaluations"])
-        result.equivalent_evaluations += float(before["equivalent_evaluations"])
-        result.rebuilds += int(before["rebuilds"])
+        _add_counts(result, before)
         result.details = dict(result.details, prelude={k: v for k, v in before.items() if k != "initial"})
     if result.converged:
         result = _smooth_stage(cloud, ops, config, chosen, result, before, progress, stiffness_iterations,
                                track_functional, time_limit, checkpoint, resume if stage == "smooth" else None, t_start)
     result.wall_time = time.perf_counter() - t_start
     return result
+
+
+def _next_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, progress, stiffness_iterations: int,
+                track_functional: bool, time_limit: Optional[float], t_start: float, checkpoint, tag_state, resume,
+                offset: int, stiffness: Optional[float] = None) -> RelaxResult:
+    """A stage after ``offset`` iterations of earlier ones: its iterations counted on in progress and checkpoints
+    (tagged by ``tag_state(state)``), max_iterations and the time limit shared with the earlier stages."""
+    def tag(at, step, state, force=False):
+        checkpoint(offset + at, offset + step, lambda: tag_state(state()), force)
+
+    def shifted(it, stats):
+        progress(offset + it, stats)
+
+    rest = config.model_copy(update={"max_iterations": max(config.max_iterations - offset, 0)})
+    return _relax_stage(cloud, ops, rest, chosen, progress and shifted, stiffness_iterations, track_functional,
+                        None if time_limit is None else time_limit - (time.perf_counter() - t_start),
+                        checkpoint and tag, resume, time.perf_counter(), stiffness)
+
+
+def _add_counts(result: RelaxResult, other: dict) -> None:
+    """Another stage's iterations, evaluations and rebuilds added to ``result``."""
+    result.iterations += int(other["iterations"])
+    result.gradient_evaluations += int(other["gradient_evaluations"])
+    result.equivalent_evaluations += float(other["equivalent_evaluations"])
+    result.rebuilds += int(other["rebuilds"])
 
 
 def _smooth_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, done: RelaxResult, before: dict,
@@ -174,8 +188,8 @@ def _smooth_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str
         done.details = dict(done.details, smooth={"applied": False, "reason": "not a box domain"})
         return done
     if not applies(int(c.arrays.n_interior), c.dim):
-        done.details = dict(done.details, smooth={"applied": False, "reason": f"fewer than {MIN_PER_AXIS:.0f}^{c.dim} "
-                                                  f"moving nodes"})
+        reason = f"fewer than {MIN_PER_AXIS:.0f}^{c.dim} moving nodes"
+        done.details = dict(done.details, smooth={"applied": False, "reason": reason})
         return done
     moving, box = c.moving, c.arrays.domain
     if resume is None:
@@ -192,27 +206,14 @@ def _smooth_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str
         info = dict(resume["meta"]["smooth"])
     offset = done.iterations
     kept = done.to_dict()
-
-    def tag(at, step, state, force=False):
-        checkpoint(offset + at, offset + step, lambda: _tagged(state(), "smooth", before, main=kept, smooth=info),
-                   force)
-
-    def shifted(it, stats):
-        progress(offset + it, stats)
-
-    rest = config.model_copy(update={"max_iterations": max(config.max_iterations - offset, 0)})
-    touch = _relax_stage(cloud, ops, rest, chosen, progress and shifted, stiffness_iterations, track_functional,
-                         None if time_limit is None else time_limit - (time.perf_counter() - t_start),
-                         checkpoint and tag, resume, time.perf_counter(),
-                         stiffness=None if done.stiffness is None else done.stiffness / c.h ** 2)
+    touch = _next_stage(cloud, ops, config, chosen, progress, stiffness_iterations, track_functional, time_limit,
+                        t_start, checkpoint, lambda st: _tagged(st, "smooth", before, main=kept, smooth=info), resume,
+                        offset, stiffness=None if done.stiffness is None else done.stiffness / c.h ** 2)
     info.update(smooth_after=smooth_part(ops.stokes_default(config.gradient), c.positions(), moving, box),
                 corrected=touch.initial, iterations=touch.iterations,
                 gradient_evaluations=touch.gradient_evaluations)
     done.history = done.history + [[offset + row[0], *row[1:]] for row in touch.history[1:]]
-    done.iterations += touch.iterations
-    done.gradient_evaluations += touch.gradient_evaluations
-    done.equivalent_evaluations += touch.equivalent_evaluations
-    done.rebuilds += touch.rebuilds
+    _add_counts(done, vars(touch))
     done.converged, done.final = touch.converged, touch.final
     done.message = f"{touch.message} ({config.gradient}; after the class prelude's " \
                    f"{int(before['iterations'])} iterations, r1's {offset - int(before['iterations'])} and the " \

@@ -37,7 +37,8 @@ def smooth_correction(x: np.ndarray, dual_one: np.ndarray, volume: np.ndarray, m
     k = np.arange(modes + 1)
     cos = [np.cos(np.pi * np.outer(u[:, a], k)) for a in range(dim)]          # (n, modes + 1) per axis
     sin = [np.sin(np.pi * np.outer(u[:, a], k)) for a in range(dim)]
-    waves = np.meshgrid(*[np.pi * k / length[a] for a in range(dim)], indexing="ij")   # ∂/∂x_a of mode k: k_a π / L_a
+    # the factor of ∂/∂x_a of mode k: k_a π / L_a
+    waves = np.meshgrid(*[np.pi * k / length[a] for a in range(dim)], indexing="ij")
     k2 = sum(q * q for q in waves)
     half = np.meshgrid(*[np.where(k > 0, 0.5, 1.0)] * dim, indexing="ij")
     norm = k2 * np.prod(length) * np.prod(half, axis=0)                         # ||∇φ_k||² over the box

@@ -130,7 +130,8 @@ def markdown(rows: list[dict], orders: list[dict]) -> str:
     for r in sorted(rows, key=lambda r: (r["laplacian"] != "weak", order.get(_key(r)[1], 9),
                                          ths.index(r["threshold"]), r["n"])):
         lines.append(f"| {r['laplacian']} | {_key(r)[1]} | {_fmt(r['threshold'])} | {r['n']} | {r['dx']:.4g} | "
-                     f"{_fmt(r['stokes_max'])} | {_fmt(r['stokes_mean'])} | {_fmt(r['stokes_smooth'])} | {r['error_l2']:.3e} | "
+                     f"{_fmt(r['stokes_max'])} | {_fmt(r['stokes_mean'])} | {_fmt(r['stokes_smooth'])} | "
+                     f"{r['error_l2']:.3e} | "
                      f"{r['error_max']:.3e} | {r['relax_time']:.2f} | {r['assemble_time']:.2f} | "
                      f"{r['solve_time']:.2f} | {r['solver']}{'' if r['converged'] else ' (not converged)'} | "
                      f"{_fmt(r['iterations'])} |")
