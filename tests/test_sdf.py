@@ -8,7 +8,7 @@ import taichi as ti
 
 from taichi_sph import runtime
 from taichi_sph.core.domains import Ball, domain_from_spec
-from taichi_sph.core.sdf import SdfGrid
+from taichi_sph.core.sdf import SdfGrid, lipschitz
 
 
 def _device(x):
@@ -60,3 +60,56 @@ def test_projection_onto_the_margin():
     z = _device(np.array([[0.5, 0.65]]))
     grid.project_inside(z, ti.ndarray(ti.i32, shape=1), margin)
     assert math.hypot(*(z.to_numpy()[0] - 0.5)) == pytest.approx(0.2 + margin, abs=2e-5)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_lipschitz_bound_holds_for_the_interpolant(dim):
+    """|phi(a) - phi(b)| <= L |a - b| for the interpolated phi, pairs inside and beyond the grid; L = sqrt(d) for a
+    sampled distance function (each axis slope at most 1)."""
+    runtime.current()
+    plate = domain_from_spec({"difference": [{"box": {"min": [0] * dim, "max": [1] * dim}},
+                                             {"disc" if dim == 2 else "sphere": {"centre": [0.5] * dim, "radius": 0.2}}]}, dim)
+    grid = SdfGrid.sample(plate, 0.02)
+    assert grid.lipschitz == pytest.approx(math.sqrt(dim), rel=1e-12)
+    rng = np.random.default_rng(2)
+    a = rng.uniform(-0.3, 1.3, (4000, dim))
+    b = a + rng.normal(0, 0.03, a.shape)
+    pa, _ = grid.evaluate(_device(a))
+    pb, _ = grid.evaluate(_device(b))
+    ratio = np.abs(pa - pb) / np.linalg.norm(a - b, axis=1)
+    assert ratio.max() <= grid.lipschitz * (1 + 1e-9)
+    assert ratio.max() > 0.9          # the bound is not loose: nearly attained along the normal
+    steep = np.array([[0.0, 0.0], [0.0, 3.0]])   # slopes 3 along both axes: the bound follows them
+    assert lipschitz(steep, 1.0) == pytest.approx(math.hypot(3.0, 3.0))
+
+
+def test_lazy_projection_is_the_full_one():
+    """RelaxProblem.keep_inside skips the nodes its Lipschitz bound proves inside: after each of many random moves
+    the positions equal, bit for bit, those of projecting every moving node (SdfGrid.project_inside)."""
+    from taichi_sph.app.scene import parse_scene
+    from taichi_sph.core.build import build_cloud
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.relax.problem import WALL_MARGIN, RelaxProblem
+
+    scene = parse_scene({"cloud": {"layout": "halton", "n": 2000, "boundary_layers": 2,
+                                   "domain": {"difference": [{"box": {"min": [0, 0], "max": [1, 1]}},
+                                                             {"disc": {"centre": [0.5, 0.5], "radius": 0.2}}]}}})
+    arrays = build_cloud(scene.cloud, scene.dim, scene.kernel, scene.gradients_used(), scene.runtime.seed)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    prob = RelaxProblem(cloud, "class", 0.3 * cloud.dx)
+    ref = _device(cloud.x.to_numpy())
+    fixed = ti.ndarray(ti.i32, shape=cloud.n)
+    fixed.from_numpy(arrays.fixed.astype(np.int32))
+    rng = np.random.default_rng(3)
+    moved = 0
+    for step in range(40):   # small moves (most nodes skipped), now and then a large one (most evaluated)
+        scale = 0.5 if step % 10 == 9 else 0.02
+        x = cloud.x.to_numpy()
+        dx = np.where(arrays.fixed[:, None], 0.0, rng.normal(0, scale * cloud.dx, x.shape))
+        cloud.x.from_numpy(x + dx)
+        ref.from_numpy(x + dx)
+        prob.keep_inside()
+        moved += cloud.sdf.project_inside(ref, fixed, WALL_MARGIN * cloud.dx)
+        np.testing.assert_array_equal(cloud.x.to_numpy(), ref.to_numpy())
+    assert moved > 100   # the walls were met

@@ -31,6 +31,8 @@ class SdfGrid:
     origin: object          # ti.ndarray (d,) of lo
     dims: object            # ti.ndarray (d,) int32 of m
     dim: int
+    lipschitz: float = 1.0  # a bound on |grad phi| of the interpolant, beyond the grid too (:func:`lipschitz`)
+    round_off: float = 0.0  # a bound on the rounding error of one interpolated phi
 
     @classmethod
     def sample(cls, domain: Domain, cell: float):
@@ -54,7 +56,10 @@ class SdfGrid:
         origin.from_numpy(lo.astype(rt.real))
         dims = ti.ndarray(ti.i32, shape=d)
         dims.from_numpy(m.astype(np.int32))
-        return cls(lo=lo, cell=float(cell), shape=tuple(int(v) for v in m), values=arr, origin=origin, dims=dims, dim=d)
+        stored = values.astype(rt.real)
+        round_off = 64 * float(np.finfo(rt.real).eps) * float(np.abs(stored).max())
+        return cls(lo=lo, cell=float(cell), shape=tuple(int(v) for v in m), values=arr, origin=origin, dims=dims, dim=d,
+                   lipschitz=lipschitz(stored, cell), round_off=round_off)
 
     def project_inside(self, x, fixed, margin: float) -> int:
         """Move every moving node with phi > -margin back onto phi = -margin; returns how many were moved."""
@@ -71,6 +76,15 @@ class SdfGrid:
         _evaluate(x, self.values, self.origin, self.dims, 1.0 / self.cell, out, self.dim)
         a = out.to_numpy()
         return a[:, 0], a[:, 1:]
+
+
+def lipschitz(values: np.ndarray, cell: float) -> float:
+    """|grad phi| <= sqrt(sum_a L_a^2) for the multilinear interpolant of ``values``: its derivative along axis a is
+    a convex combination of the grid's differences along a, at most L_a = max |dv| / cell; beyond the grid phi
+    grows by the distance to it (slope 1 per axis), hence L_a >= 1."""
+    slopes = [max(float(np.abs(np.diff(values, axis=a)).max(initial=0.0)) / cell, 1.0) for a in range(values.ndim)]
+    return float(np.sqrt(np.sum(np.square(slopes))))
+
 
 
 @ti.func
@@ -116,15 +130,19 @@ def phi_and_normal(p, values: ti.template(), origin: ti.template(), dims: ti.tem
 @ti.func
 def pull_inside(p, values: ti.template(), origin: ti.template(), dims: ti.template(), inv_cell, margin,
                 dim: ti.template()):
-    """p moved along the normal onto phi = -margin if it lies beyond (Newton, 3 steps), and the last normal used
-    (zero if p was inside)."""
+    """p moved along the normal onto phi = -margin if it lies beyond (Newton, at most 3 steps), the last normal used
+    (zero if p was inside) and phi at the p given."""
     nrm = p * 0.0
-    for _ in range(3):
+    first = 0.0
+    for k in range(3):
         phi, n = phi_and_normal(p, values, origin, dims, inv_cell, dim)
-        if phi > -margin:
-            p -= (phi + margin) * n
-            nrm = n
-    return p, nrm
+        if k == 0:
+            first = phi
+        if phi <= -margin:   # inside: the later steps would change nothing
+            break
+        p -= (phi + margin) * n
+        nrm = n
+    return p, nrm, first
 
 
 @ti.kernel
@@ -134,7 +152,7 @@ def _project(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.
     moved = 0
     for i in range(x.shape[0]):
         if fixed[i] == 0:
-            p, _ = pull_inside(x[i], values, origin, dims, inv_cell, margin, dim)
+            p, _, _ = pull_inside(x[i], values, origin, dims, inv_cell, margin, dim)
             if (p - x[i]).norm_sqr() > 0:
                 moved += 1
             x[i] = p

@@ -690,8 +690,8 @@ class Active(Fire):
         dt = self.dt
         d2 = _fire_step_on(self.act, self.n_act, c.x, p.v, p.g, p.box, p.nl.x_build, dt, self.mix, ratio, back,
                            self.cap, c.dim)
-        if c.sdf is not None:
-            d2 = p.keep_inside()[0]
+        if c.sdf is not None:   # only A moved (every node at the start: a node may begin within the margin)
+            d2 = p.keep_inside(*((self.act, self.n_act) if it > 0 else ()))[0]
         self.dt_prev = dt
         p.ensure_list(d2, partial=True)
         if not self.whole:   # E holds A's skin-list neighbours: the list must be current (the whole cloud needs none)

@@ -77,19 +77,33 @@ def _functional_change(x_old: ti.types.ndarray(), x: ti.types.ndarray(), volume:
 @ti.kernel
 def _keep_inside(x: ti.types.ndarray(), x_old: ti.types.ndarray(), g: ti.types.ndarray(), v: ti.types.ndarray(),
                  volume: ti.types.ndarray(), fixed: ti.types.ndarray(), x_build: ti.types.ndarray(),
-                 values: ti.types.ndarray(), origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float,
-                 margin: float, out: ti.types.ndarray(), dim: ti.template()):
+                 x_ref: ti.types.ndarray(), slack: ti.types.ndarray(), values: ti.types.ndarray(),
+                 origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float, margin: float, lip: float,
+                 tol: float, out: ti.types.ndarray(), ids: ti.types.ndarray(), n_ids: int, listed: ti.template(),
+                 dim: ti.template()):
     """The box clamp's analogue for a signed-distance domain: a moving node beyond phi = -margin goes back along
-    grad phi, and loses the outward part of its velocity; out = [max |x - x_build|^2, sum V_k g_k.(x_k - x_old_k)]."""
+    grad phi, and loses the outward part of its velocity; out = [max |x - x_build|^2, sum V_k g_k.(x_k - x_old_k)]
+    over the nodes (``listed``: ids[:n_ids]). phi is ``lip``-Lipschitz, so a node within slack_i / lip of x_ref_i,
+    where phi was last evaluated (slack_i = -phi - margin there; ``tol`` its rounding), is inside and is not evaluated
+    again (docs/domains.md, "Keeping nodes inside")."""
     d2 = 0.0
     lin = 0.0
-    for i in range(x.shape[0]):
+    for kk in range(n_ids):
+        i = kk
+        if ti.static(listed):
+            i = ids[kk]
         if fixed[i] == 0:
-            p, nrm = pull_inside(x[i], values, origin, dims, inv_cell, margin, dim)
-            vn = v[i].dot(nrm)
-            if vn > 0:
-                v[i] -= vn * nrm
-            x[i] = p
+            p = x[i]
+            if lip * (p - x_ref[i]).norm() + tol >= slack[i]:
+                p, nrm, phi = pull_inside(p, values, origin, dims, inv_cell, margin, dim)
+                vn = v[i].dot(nrm)
+                if vn > 0:
+                    v[i] -= vn * nrm
+                x[i] = p
+                x_ref[i] = p
+                slack[i] = -1.0   # moved onto the margin: evaluated at the next call
+                if nrm.norm_sqr() == 0:
+                    slack[i] = -phi - margin
             lin += volume[i] * g[i].dot(p - x_old[i])
             ti.atomic_max(d2, (p - x_build[i]).norm_sqr())
     out[0], out[1] = d2, lin
@@ -126,6 +140,7 @@ class RelaxProblem:
         self.nl = SkinList(cloud, skin)
         self.nl.build()
         self.rebuild = None       # the partial rebuild's scratch arrays, once a method asks for one
+        self.x_ref = self.slack = None   # non-box domains: where phi was last evaluated, and its margin there
         self.pending = False      # a rebuild of the skin list that its next use makes (ensure_list, neighbours)
         self.pending_partial = False
         self.evaluations = 0
@@ -163,11 +178,19 @@ class RelaxProblem:
         nl.builds, nl.time = int(m["builds"]), float(m["build_time"])
         self.pending, self.pending_partial = (bool(v) for v in m.get("pending", (False, False)))
 
-    def keep_inside(self) -> tuple[float, float]:
-        """Non-box domains: project the moving nodes inside (:func:`_keep_inside`); returns its two reductions."""
+    def keep_inside(self, ids=None, n_ids: int = 0) -> tuple[float, float]:
+        """Non-box domains: project the moving nodes (or ids[:n_ids]) inside (:func:`_keep_inside`); returns its two
+        reductions."""
         c, s = self.cloud, self.cloud.sdf
-        _keep_inside(c.x, self.x_old, self.g, self.v, c.volume, c.fixed, self.nl.x_build, s.values, s.origin, s.dims,
-                     1.0 / s.cell, WALL_MARGIN * c.dx, self.scalars, c.dim)
+        if self.x_ref is None:   # phi not evaluated yet: every node is evaluated at the first call
+            self.x_ref = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=c.n)
+            self.x_ref.fill(0)
+            self.slack = ti.ndarray(c.ti_real, shape=c.n)
+            self.slack.fill(-1)
+        listed = ids is not None
+        _keep_inside(c.x, self.x_old, self.g, self.v, c.volume, c.fixed, self.nl.x_build, self.x_ref, self.slack,
+                     s.values, s.origin, s.dims, 1.0 / s.cell, WALL_MARGIN * c.dx, s.lipschitz,
+                     s.round_off, self.scalars, ids if listed else self.bad, n_ids if listed else c.n, listed, c.dim)
         d2, lin = self.scalars[:2].astype(np.float64)
         return float(d2), float(lin)
 
