@@ -118,6 +118,24 @@ def test_advection_wall_removes_the_outward_velocity(disc):
         assert np.abs(f[out_k]).max() > 0
         if name == "solid_rotation":                                       # tangent to every circle about c
             assert np.abs(np.einsum("nk,nk->n", f[in_k], moved[in_k] - centre)).max() <= 1e-14
+    # the rule keeps each node's last phi and skips the nodes it proves inside: with nodes recorded inside now
+    # outside and the reverse, the same f bit for bit as a right-hand side with no records, and nothing points out
+    rhs = RightHandSide(cloud, Operators(cloud), AdvectConfig(velocity={"name": "taylor_green"}))
+    rhs.evaluate(out, 0.0, 1.0, "test")                          # records phi at every node
+    later = moved.copy()
+    now_out, back_in = in_k[:60], out_k
+    radial = (later[now_out] - centre) / np.linalg.norm(later[now_out] - centre, axis=1, keepdims=True)
+    later[now_out] = centre + 0.51 * radial
+    toward = (later[back_in] - centre) / np.linalg.norm(later[back_in] - centre, axis=1, keepdims=True)
+    later[back_in] = centre + 0.3 * toward
+    cloud.x.from_numpy(later)
+    rhs.evaluate(out, 0.0, 1.0, "test")
+    f = out.to_numpy()
+    fresh = RightHandSide(cloud, Operators(cloud), AdvectConfig(velocity={"name": "taylor_green"}))
+    fresh.evaluate(out, 0.0, 1.0, "test")
+    np.testing.assert_array_equal(f, out.to_numpy())
+    _, normal = cloud.sdf.evaluate(cloud.x)
+    assert np.all(np.einsum("nk,nk->n", f[now_out], normal[now_out]) <= 1e-12)
 
 
 def test_domain_keys_validate_and_sweep(tmp_path):

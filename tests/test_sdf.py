@@ -113,3 +113,24 @@ def test_lazy_projection_is_the_full_one():
         moved += cloud.sdf.project_inside(ref, fixed, WALL_MARGIN * cloud.dx)
         np.testing.assert_array_equal(cloud.x.to_numpy(), ref.to_numpy())
     assert moved > 100   # the walls were met
+
+
+def test_escape_count_with_kept_records():
+    """SdfGrid.beyond skips the nodes its records prove inside: after moves in and out, its count and first node
+    are those of evaluating every node."""
+    runtime.current()
+    ball = Ball(np.array([0.5, 0.5]), 0.4)
+    grid = SdfGrid.sample(ball, 0.01)
+    rng = np.random.default_rng(4)
+    x = rng.uniform(0.0, 1.0, (3000, 2))
+    xd = _device(x)
+    fixed = ti.ndarray(ti.i32, shape=len(x))
+    fixed.fill(0)
+    margin = 0.02
+    for step in range(6):
+        count, first = grid.beyond(xd, fixed, margin)
+        phi, _ = grid.evaluate(xd)
+        out = np.flatnonzero(phi > margin)
+        assert count == len(out) and first == (out[0] if len(out) else 1e30)
+        x = x + rng.normal(0, 0.003 if step % 2 else 0.1, x.shape)
+        xd.from_numpy(x)

@@ -13,13 +13,14 @@ import taichi as ti
 
 from taichi_sph.advect import velocity as vel
 from taichi_sph.config import AdvectConfig
-from taichi_sph.core.sdf import phi_and_normal
+from taichi_sph.core.sdf import UNKNOWN, may_exceed, phi_and_normal, record
 from taichi_sph.errors import CloudError, RunError
 
 
 @ti.func
-def box_wall(xi, f, p: ti.template()):
-    """A node outside the domain box (p[N_PARAMS:] = lo, hi) keeps only the components of f that point back in."""
+def box_wall(i, xi, f, p: ti.template()):
+    """A node outside the domain box (p[N_PARAMS:] = lo, hi) keeps only the components of f that point back in
+    (node i at xi)."""
     for a in ti.static(range(xi.n)):
         if xi[a] < p[vel.N_PARAMS + a]:
             f[a] = ti.max(f[a], 0.0)
@@ -28,35 +29,41 @@ def box_wall(xi, f, p: ti.template()):
     return f
 
 
-def sdf_wall(grid, real, np_real):
+def sdf_wall(grid, n: int, real, np_real):
     """The wall rule of a signed-distance domain: :func:`box_wall` on its bounding box, and a node outside
-    (phi > 0) keeps no component of f along the outward normal grad phi (the grid is copied into fields that
-    the returned ``@ti.func`` reads)."""
+    (phi > 0) keeps no component of f along the outward normal grad phi. The grid, and each of the n nodes'
+    record of phi (sdf.may_exceed: a node whose record proves it inside is not evaluated), are copied into fields
+    that the returned ``@ti.func`` reads (a closure reads fields, not ndarrays)."""
     values = ti.field(real, shape=grid.shape)
     values.from_numpy(grid.values.to_numpy())
     origin = ti.field(real, shape=grid.dim)
     origin.from_numpy(grid.lo.astype(np_real))
     dims = ti.field(ti.i32, shape=grid.dim)
     dims.from_numpy(np.asarray(grid.shape, np.int32))
-    inv_cell, dim = 1.0 / grid.cell, grid.dim
+    x_ref = ti.Vector.field(grid.dim, real, shape=n)
+    phi_ref = ti.field(real, shape=n)
+    phi_ref.fill(UNKNOWN)
+    inv_cell, dim, lip, tol = 1.0 / grid.cell, grid.dim, grid.lipschitz, grid.round_off
 
     @ti.func
-    def wall(xi, f, p: ti.template()):
-        f = box_wall(xi, f, p)
-        phi, nrm = phi_and_normal(xi, values, origin, dims, inv_cell, dim)
-        if phi > 0:
-            fn = f.dot(nrm)
-            if fn > 0:
-                f -= fn * nrm
+    def wall(i, xi, f, p: ti.template()):
+        f = box_wall(i, xi, f, p)
+        if may_exceed(i, xi, 0.0, x_ref, phi_ref, lip):
+            phi, nrm = phi_and_normal(xi, values, origin, dims, inv_cell, dim)
+            record(i, xi, phi, tol, x_ref, phi_ref)
+            if phi > 0:
+                fn = f.dot(nrm)
+                if fn > 0:
+                    f -= fn * nrm
         return f
 
     return wall
 
 
 @ti.func
-def f_node(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template(), use_g: ti.template(),
+def f_node(i, xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template(), use_g: ti.template(),
            wall: ti.template()):
-    """f_i = sign v(x_i, t) - gamma grad*_i 1 for a moving node (eq. 23-24), 0 for a fixed one.
+    """f_i = sign v(x_i, t) - gamma grad*_i 1 for a moving node i at xi (eq. 23-24), 0 for a fixed one.
 
     Walls: v is evaluated at x_i clamped to the domain box, and ``wall`` (:func:`box_wall`, or
     :func:`sdf_wall` for a non-box domain) removes what points out of the domain for a node outside it.
@@ -71,7 +78,7 @@ def f_node(xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template
     f = sign * field(xc, t, pv)
     if ti.static(use_g):
         f -= gamma * gi
-    f = wall(xi, f, p)
+    f = wall(i, xi, f, p)
     if fixed_i != 0:
         f *= 0.0
     return f
@@ -83,7 +90,7 @@ def _rhs(x: ti.types.ndarray(), fixed: ti.types.ndarray(), g: ti.types.ndarray()
          wall: ti.template()):
     """out_i = f_i(x) (eq. 23-24)."""
     for i in range(x.shape[0]):
-        out[i] = f_node(x[i], fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
+        out[i] = f_node(i, x[i], fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
 
 
 class RightHandSide:
@@ -100,7 +107,7 @@ class RightHandSide:
         params = np.concatenate([[config.velocity.amplitude], vel.field_params(config.velocity, dom), dom[0], dom[1]])
         self.p = ti.ndarray(cloud.ti_real, shape=len(params))
         self.p.from_numpy(params.astype(cloud.real))
-        self.wall = box_wall if cloud.sdf is None else sdf_wall(cloud.sdf, cloud.ti_real, cloud.real)
+        self.wall = box_wall if cloud.sdf is None else sdf_wall(cloud.sdf, cloud.n, cloud.ti_real, cloud.real)
 
     @property
     def kernel_args(self) -> tuple:

@@ -55,7 +55,7 @@ def _stage_point(x: ti.template(), x0: ti.template(), fixed: ti.template(), g: t
     if ti.static(first):
         x0[i] = xi
     if ti.static(evaluate):
-        k[slot, i] = f_node(xi, fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
+        k[slot, i] = f_node(i, xi, fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
     return xi
 
 
@@ -90,7 +90,7 @@ def _rk_finish(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.nd
     err = 0.0
     for i in range(x.shape[0]):
         xi = x[i]
-        k[slot, i] = f_node(xi, fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
+        k[slot, i] = f_node(i, xi, fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
         if fixed[i] == 0:
             acc = 0.0 * xi
             est = 0.0 * xi
@@ -198,7 +198,7 @@ def _rkc_finish(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.n
     err = 0.0
     for i in range(x.shape[0]):
         y = x[i]
-        f = f_node(y, fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
+        f = f_node(i, y, fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
         k[fj, i] = f
         if fixed[i] == 0:
             ti.atomic_max(err, (0.8 * (x0[i] - y) + 0.4 * dt * (k[f0, i] + f)).norm())

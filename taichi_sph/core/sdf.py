@@ -4,11 +4,13 @@ Relaxation keeps moving nodes inside with :func:`keep_inside` (projection along 
 phi = -margin), advection's wall rule takes the normal from :func:`phi_and_normal` and its escape check
 counts the nodes beyond a margin (:meth:`SdfGrid.beyond`); no Python call per node per iteration. The
 grid covers the domain's bounds plus a few cells; beyond it phi grows with the distance to the grid (an
-upper bound, so a node there is always moved back).
+upper bound, so a node there is always moved back). The interpolant is ``lipschitz``-Lipschitz, so each node's
+last evaluated phi bounds phi near it (:func:`may_exceed`): nodes far from the wall are not evaluated at all
+(docs/domains.md, "Keeping nodes inside").
 """
 
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import taichi as ti
@@ -18,6 +20,7 @@ from taichi_sph.core.domains import Domain
 
 PAD_CELLS = 4          # cells of grid beyond the domain's bounds on every side
 MAX_GRID_NODES = 2**25  # a finer grid is coarsened to this many nodes (memory: 8 bytes a node in f64)
+UNKNOWN = 1e30         # the recorded phi of a node not evaluated since it moved: no bound holds
 
 
 @dataclass
@@ -33,6 +36,7 @@ class SdfGrid:
     dim: int
     lipschitz: float = 1.0  # a bound on |grad phi| of the interpolant, beyond the grid too (:func:`lipschitz`)
     round_off: float = 0.0  # a bound on the rounding error of one interpolated phi
+    _bounds: tuple = field(default=None, repr=False)   # (x_ref, phi_ref) of :meth:`bounds`
 
     @classmethod
     def sample(cls, domain: Domain, cell: float):
@@ -61,13 +65,29 @@ class SdfGrid:
         return cls(lo=lo, cell=float(cell), shape=tuple(int(v) for v in m), values=arr, origin=origin, dims=dims, dim=d,
                    lipschitz=lipschitz(stored, cell), round_off=round_off)
 
+    def bounds(self, n: int) -> tuple:
+        """(x_ref (n, d), phi_ref (n,)) ndarrays: node i's phi was at most phi_ref_i at x_ref_i (UNKNOWN until a
+        kernel records one; :func:`may_exceed`). A fact about phi alone, so any kernel of a cloud of n nodes may
+        read and record it."""
+        if self._bounds is None or self._bounds[1].shape[0] != n:
+            rt = runtime.current()
+            real = ti.f64 if rt.precision == "f64" else ti.f32
+            x_ref = ti.ndarray(ti.types.vector(self.dim, real), shape=n)
+            x_ref.fill(0)
+            phi_ref = ti.ndarray(real, shape=n)
+            phi_ref.fill(UNKNOWN)
+            self._bounds = (x_ref, phi_ref)
+        return self._bounds
+
     def project_inside(self, x, fixed, margin: float) -> int:
         """Move every moving node with phi > -margin back onto phi = -margin; returns how many were moved."""
         return int(_project(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, self.dim))
 
     def beyond(self, x, fixed, margin: float) -> np.ndarray:
         """[how many moving nodes have phi > margin, the first of them (1e30 if none)], on the device."""
-        return np.array(_beyond(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, self.dim))
+        x_ref, phi_ref = self.bounds(x.shape[0])
+        return np.array(_beyond(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, x_ref,
+                                phi_ref, self.lipschitz, self.round_off, self.dim))
 
     def evaluate(self, x) -> np.ndarray:
         """(phi, normal) at the device positions x, on the host: (N,), (N, d)."""
@@ -128,6 +148,20 @@ def phi_and_normal(p, values: ti.template(), origin: ti.template(), dims: ti.tem
 
 
 @ti.func
+def may_exceed(i, p, level, x_ref: ti.template(), phi_ref: ti.template(), lip):
+    """False when phi(p) <= level is proven by node i's record: phi(p) <= phi_ref_i + lip |p - x_ref_i|."""
+    return phi_ref[i] + lip * (p - x_ref[i]).norm() > level
+
+
+@ti.func
+def record(i, p, phi, tol, x_ref: ti.template(), phi_ref: ti.template()):
+    """Node i's phi at p, plus ``tol`` for the rounding of the interpolation (a bound, as :func:`may_exceed` reads
+    it)."""
+    x_ref[i] = p
+    phi_ref[i] = phi + tol
+
+
+@ti.func
 def pull_inside(p, values: ti.template(), origin: ti.template(), dims: ti.template(), inv_cell, margin,
                 dim: ti.template()):
     """p moved along the normal onto phi = -margin if it lies beyond (Newton, at most 3 steps), the last normal used
@@ -162,12 +196,14 @@ def _project(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.
 @ti.kernel
 def _beyond(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.ndarray(),
             origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float, margin: float,
+            x_ref: ti.types.ndarray(), phi_ref: ti.types.ndarray(), lip: float, tol: float,
             dim: ti.template()) -> (float, float):
     # a tuple of float (the precision of ti.init), not a vector type built at import in f32
     count, first = 0.0, 1e30
     for i in range(x.shape[0]):
-        if fixed[i] == 0:
+        if fixed[i] == 0 and may_exceed(i, x[i], margin, x_ref, phi_ref, lip):
             phi, _ = phi_and_normal(x[i], values, origin, dims, inv_cell, dim)
+            record(i, x[i], phi, tol, x_ref, phi_ref)
             if phi > margin:
                 count += 1.0
                 ti.atomic_min(first, ti.cast(i, float))

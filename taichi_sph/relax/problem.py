@@ -15,7 +15,7 @@ import taichi as ti
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.device import copy, copy_moving, norm_stats, power_iteration, random_unit
 from taichi_sph.core.kernels import w
-from taichi_sph.core.sdf import pull_inside
+from taichi_sph.core.sdf import UNKNOWN, may_exceed, pull_inside, record
 from taichi_sph.errors import RunError
 from taichi_sph.operators.gradients import CLASS, R0, R1, CellWalk, gradient_id, table_functional
 from taichi_sph.relax.rebuild import PartialRebuild
@@ -77,15 +77,14 @@ def _functional_change(x_old: ti.types.ndarray(), x: ti.types.ndarray(), volume:
 @ti.kernel
 def _keep_inside(x: ti.types.ndarray(), x_old: ti.types.ndarray(), g: ti.types.ndarray(), v: ti.types.ndarray(),
                  volume: ti.types.ndarray(), fixed: ti.types.ndarray(), x_build: ti.types.ndarray(),
-                 x_ref: ti.types.ndarray(), slack: ti.types.ndarray(), values: ti.types.ndarray(),
-                 origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float, margin: float, lip: float,
-                 tol: float, out: ti.types.ndarray(), ids: ti.types.ndarray(), n_ids: int, listed: ti.template(),
+                 values: ti.types.ndarray(), origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float,
+                 margin: float, x_ref: ti.types.ndarray(), phi_ref: ti.types.ndarray(), lip: float, tol: float,
+                 out: ti.types.ndarray(), ids: ti.types.ndarray(), n_ids: int, listed: ti.template(),
                  dim: ti.template()):
     """The box clamp's analogue for a signed-distance domain: a moving node beyond phi = -margin goes back along
     grad phi, and loses the outward part of its velocity; out = [max |x - x_build|^2, sum V_k g_k.(x_k - x_old_k)]
-    over the nodes (``listed``: ids[:n_ids]). phi is ``lip``-Lipschitz, so a node within slack_i / lip of x_ref_i,
-    where phi was last evaluated (slack_i = -phi - margin there; ``tol`` its rounding), is inside and is not evaluated
-    again (docs/domains.md, "Keeping nodes inside")."""
+    over the nodes (``listed``: ids[:n_ids]). A node whose record proves it inside (sdf.may_exceed) is not
+    evaluated: the same positions as evaluating it (docs/domains.md, "Keeping nodes inside")."""
     d2 = 0.0
     lin = 0.0
     for kk in range(n_ids):
@@ -94,16 +93,15 @@ def _keep_inside(x: ti.types.ndarray(), x_old: ti.types.ndarray(), g: ti.types.n
             i = ids[kk]
         if fixed[i] == 0:
             p = x[i]
-            if lip * (p - x_ref[i]).norm() + tol >= slack[i]:
+            if may_exceed(i, p, -margin, x_ref, phi_ref, lip):
                 p, nrm, phi = pull_inside(p, values, origin, dims, inv_cell, margin, dim)
                 vn = v[i].dot(nrm)
                 if vn > 0:
                     v[i] -= vn * nrm
                 x[i] = p
-                x_ref[i] = p
-                slack[i] = -1.0   # moved onto the margin: evaluated at the next call
-                if nrm.norm_sqr() == 0:
-                    slack[i] = -phi - margin
+                record(i, p, phi, tol, x_ref, phi_ref)
+                if nrm.norm_sqr() > 0:   # moved: phi at p is not known
+                    phi_ref[i] = UNKNOWN
             lin += volume[i] * g[i].dot(p - x_old[i])
             ti.atomic_max(d2, (p - x_build[i]).norm_sqr())
     out[0], out[1] = d2, lin
@@ -140,7 +138,6 @@ class RelaxProblem:
         self.nl = SkinList(cloud, skin)
         self.nl.build()
         self.rebuild = None       # the partial rebuild's scratch arrays, once a method asks for one
-        self.x_ref = self.slack = None   # non-box domains: where phi was last evaluated, and its margin there
         self.pending = False      # a rebuild of the skin list that its next use makes (ensure_list, neighbours)
         self.pending_partial = False
         self.evaluations = 0
@@ -182,15 +179,11 @@ class RelaxProblem:
         """Non-box domains: project the moving nodes (or ids[:n_ids]) inside (:func:`_keep_inside`); returns its two
         reductions."""
         c, s = self.cloud, self.cloud.sdf
-        if self.x_ref is None:   # phi not evaluated yet: every node is evaluated at the first call
-            self.x_ref = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=c.n)
-            self.x_ref.fill(0)
-            self.slack = ti.ndarray(c.ti_real, shape=c.n)
-            self.slack.fill(-1)
+        x_ref, phi_ref = s.bounds(c.n)
         listed = ids is not None
-        _keep_inside(c.x, self.x_old, self.g, self.v, c.volume, c.fixed, self.nl.x_build, self.x_ref, self.slack,
-                     s.values, s.origin, s.dims, 1.0 / s.cell, WALL_MARGIN * c.dx, s.lipschitz,
-                     s.round_off, self.scalars, ids if listed else self.bad, n_ids if listed else c.n, listed, c.dim)
+        _keep_inside(c.x, self.x_old, self.g, self.v, c.volume, c.fixed, self.nl.x_build, s.values, s.origin, s.dims,
+                     1.0 / s.cell, WALL_MARGIN * c.dx, x_ref, phi_ref, s.lipschitz, s.round_off, self.scalars,
+                     ids if listed else self.bad, n_ids if listed else c.n, listed, c.dim)
         d2, lin = self.scalars[:2].astype(np.float64)
         return float(d2), float(lin)
 
