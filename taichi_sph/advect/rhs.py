@@ -7,6 +7,7 @@ the steppers then combine f into their stages inside their own kernels through :
 """
 
 import math
+import weakref
 
 import numpy as np
 import taichi as ti
@@ -27,6 +28,20 @@ def box_wall(i, xi, f, p: ti.template()):
         elif xi[a] > p[vel.N_PARAMS + xi.n + a]:
             f[a] = ti.min(f[a], 0.0)
     return f
+
+
+# a cloud's wall rule, made once: each new @ti.func would compile every stage kernel again (a scene makes its
+# Advection two or three times: the checks, the run, a reference run)
+_WALLS = weakref.WeakKeyDictionary()
+
+
+def wall_of(cloud):
+    """:func:`box_wall` for a box domain, else the cloud's :func:`sdf_wall` (one per cloud)."""
+    if cloud.sdf is None:
+        return box_wall
+    if cloud not in _WALLS:
+        _WALLS[cloud] = sdf_wall(cloud.sdf, cloud.n, cloud.ti_real, cloud.real)
+    return _WALLS[cloud]
 
 
 def sdf_wall(grid, n: int, real, np_real):
@@ -107,7 +122,7 @@ class RightHandSide:
         params = np.concatenate([[config.velocity.amplitude], vel.field_params(config.velocity, dom), dom[0], dom[1]])
         self.p = ti.ndarray(cloud.ti_real, shape=len(params))
         self.p.from_numpy(params.astype(cloud.real))
-        self.wall = box_wall if cloud.sdf is None else sdf_wall(cloud.sdf, cloud.n, cloud.ti_real, cloud.real)
+        self.wall = wall_of(cloud)
 
     @property
     def kernel_args(self) -> tuple:
