@@ -1,6 +1,8 @@
 """The Taichi cell-list neighbour search (core/grid.py, cloud.py) against cKDTree: after moves, clustered clouds,
 refusals, the skin list."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -268,3 +270,28 @@ def test_fill_trial_chooses_once_per_dimension(monkeypatch):
         cloud.neighbour_lists()
     assert calls == [2] and grid._fill_choice[2] in grid.FILL_STYLES.values()
     assert cloud.grid.style == grid._fill_choice[2] and 3 not in grid._fill_choice
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_parallel_cell_sort_is_the_serial_one(dim):
+    """The GPU's cell sort (atomic counts and scatter, each cell's ids then sorted) gives the serial sort's order and
+    cell starts, hence the same grad*1 bit for bit; run here on the CPU, also on a clustered cloud (full cells)."""
+    from taichi_sph.operators import Operators
+
+    rng = np.random.default_rng(5)
+    arrays = make_cloud("halton", dim, 20000 if dim == 2 else 8000, [[0] * dim, [1] * dim], layers=2)
+    x = arrays.x.copy()
+    x[:500] = 0.3 + 1e-3 * rng.random((500, dim))      # a cluster: hundreds of nodes in one cell
+    clustered = replace(arrays, x=x)
+    for a in (arrays, clustered):
+        out = []
+        for parallel in (False, True):
+            cloud = Cloud(a)
+            cloud.grid.parallel_sort = parallel
+            cloud.rebuild(require_neighbours=False, count_lonely=False)
+            g = cloud.grid
+            out.append((g.sorted.to_numpy(), g.cell_start.to_numpy(), g.xs.to_numpy(),
+                        Operators(cloud).dual_one("class").to_numpy()))
+        for serial, parallel in zip(*out):
+            np.testing.assert_array_equal(serial, parallel)
+    assert np.diff(out[1][1]).max() > 100   # the cluster filled one cell

@@ -35,6 +35,8 @@ def test_auto_is_the_default():
 ])
 def test_choose_method(settings, n, dim, expected):
     assert choose_method(RelaxConfig(**settings), n, dim) == expected
+    if expected == "active" and "method" not in settings:   # on a GPU auto runs FIRE (active's upkeep is serial)
+        assert choose_method(RelaxConfig(**settings), n, dim, "cuda") == "fire"
 
 
 def _relax(method, n=900, gradient="class"):

@@ -19,6 +19,7 @@ import time
 import numpy as np
 import taichi as ti
 
+from taichi_sph import runtime
 from taichi_sph.core.device import copy
 from taichi_sph.errors import RunError
 
@@ -45,6 +46,7 @@ def fill_name(style: int) -> str:
 # cells are X_SPLIT times finer along x than across (CellGrid's default): a row then spans 2 X_SPLIT + 1 x cells,
 # (2 + 1/X_SPLIT) R instead of 3 R
 X_SPLIT = 4
+SCAN_BLOCK = 1024   # cells a thread scans in the parallel sort of the cells (:func:`_sort_parallel`)
 
 # glo: the grid's lower corner, gn: cells per axis (entries beyond the dimension unused), inv_cell: 1/cell per axis,
 # x_reach: the reach in x cells (the transverse reach is the kernels' template argument), r2c: (R / cell)^2 with the
@@ -183,6 +185,51 @@ def _scan_scatter(cell_count: ti.types.ndarray(), cell_start: ti.types.ndarray()
         c = cell_of[i]
         sorted_ids[cell_count[c]] = i
         cell_count[c] += 1
+
+
+@ti.kernel
+def _sort_parallel(cell_count: ti.types.ndarray(), cell_start: ti.types.ndarray(), cell_of: ti.types.ndarray(),
+                   sorted_ids: ti.types.ndarray(), block_sum: ti.types.ndarray()):
+    """:func:`_scan_scatter`'s result, sorted_ids and cell_start identical, by parallel passes for a GPU: atomic
+    counts, a scan over blocks of SCAN_BLOCK cells, an atomic scatter (any order within a cell), then each cell's
+    ids sorted by an insertion sort (a cell holds a few nodes), which restores the serial order."""
+    ncells = cell_count.shape[0]
+    nb = block_sum.shape[0]
+    for i in range(cell_of.shape[0]):
+        ti.atomic_add(cell_count[cell_of[i]], 1)
+    for b in range(nb):
+        s = 0
+        for c in range(b * SCAN_BLOCK, ti.min((b + 1) * SCAN_BLOCK, ncells)):
+            s += cell_count[c]
+        block_sum[b] = s
+    ti.loop_config(serialize=True)
+    for _ in range(1):   # the blocks' offsets: ncells / SCAN_BLOCK of them
+        run = 0
+        for b in range(nb):
+            t = block_sum[b]
+            block_sum[b] = run
+            run += t
+        cell_start[ncells] = run
+    for b in range(nb):
+        run = block_sum[b]
+        for c in range(b * SCAN_BLOCK, ti.min((b + 1) * SCAN_BLOCK, ncells)):
+            cell_start[c] = run
+            run += cell_count[c]
+            cell_count[c] = cell_start[c]          # reused as the write cursor
+    n = cell_of.shape[0]
+    for r in range(n):   # in decreasing ids, so that the sort below has work on a CPU too (tested there)
+        i = n - 1 - r
+        k = ti.atomic_add(cell_count[cell_of[i]], 1)
+        sorted_ids[k] = i
+    for c in range(ncells):
+        lo, hi = cell_start[c], cell_start[c + 1]
+        for a in range(lo + 1, hi):
+            v = sorted_ids[a]
+            b = a - 1
+            while b >= lo and sorted_ids[b] > v:
+                sorted_ids[b + 1] = sorted_ids[b]
+                b -= 1
+            sorted_ids[b + 1] = v
 
 
 @ti.kernel
@@ -343,13 +390,20 @@ class CellGrid:
         self.vs.fill(0)
         self.rank = ti.ndarray(ti.i32, shape=n)
         self._stats = ti.ndarray(ti.i32, shape=3)
+        self.parallel_sort = runtime.current().arch != "cpu"
+        self._block_sum = ti.ndarray(ti.i32, shape=-(-ncells // SCAN_BLOCK))
 
     def bin(self, x, volume) -> None:
-        """Bin the positions x into the cells, sort them into cell order and copy x and volume in that order."""
+        """Bin the positions x into the cells, sort them into cell order and copy x and volume in that order (the
+        sort serial on a CPU, where it is the faster, parallel on a GPU: the same order; docs/benchmarks.md, "The cell
+        sort on a GPU")."""
         self.cell_count.fill(0)
         self.cell_start.fill(0)
         _bin(x, self.params, self.cell_of, self.dim)
-        _scan_scatter(self.cell_count, self.cell_start, self.cell_of, self.sorted)
+        if self.parallel_sort:
+            _sort_parallel(self.cell_count, self.cell_start, self.cell_of, self.sorted, self._block_sum)
+        else:
+            _scan_scatter(self.cell_count, self.cell_start, self.cell_of, self.sorted)
         _gather_sorted(x, volume, self.sorted, self.xs, self.vs, self.rank, self.dim)
 
     def lonely(self, x) -> tuple[int, int]:

@@ -23,6 +23,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from taichi_sph import runtime
 from taichi_sph.config import RelaxConfig
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.errors import CloudError, RunError
@@ -41,14 +42,14 @@ METHODS = {"descent": Descent, "fire": Fire, "newton": Newton, "active": Active}
 AUTO_ACTIVE_MIN = {2: {"class": 8000, "r0": 8000, "r1": 20000}, 3: {"class": None, "r0": None, "r1": None}}
 
 
-def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2) -> str:
+def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = "cpu") -> str:
     """The method ``relax.method: auto`` runs for a cloud of ``n_moving`` moving nodes (docs/relax.md, "auto"):
-    ``active`` for a positive max-norm threshold and at least AUTO_ACTIVE_MIN moving nodes, else ``fire``; a named
-    method is returned as it is."""
+    ``active`` for a positive max-norm threshold and at least AUTO_ACTIVE_MIN moving nodes on a CPU, else ``fire``
+    (on a GPU active's set upkeep runs serially, on one thread); a named method is returned as it is."""
     if config.method != "auto":
         return config.method
     least = AUTO_ACTIVE_MIN[dim][config.gradient]
-    if config.norm == "max" and config.threshold and least is not None and n_moving >= least:
+    if arch == "cpu" and config.norm == "max" and config.threshold and least is not None and n_moving >= least:
         return "active"
     return "fire"
 
@@ -113,7 +114,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         raise ValueError("relax.threshold: expected a finite number >= 0, got None "
                          "(threshold null skips the stage: do not call relax_cloud)")
     t_start = time.perf_counter()
-    chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim)
+    chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch)
     prelude = choose_prelude(config)
     stage = None if resume is None else resume["meta"].get("stage")
     if prelude is None or (resume is not None and stage is None):   # no prelude (or a checkpoint from before them)
