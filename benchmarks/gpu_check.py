@@ -22,7 +22,7 @@ from harness import machine, machine_line, markdown_table, measure
 STOKES = [(2, 1_000_000), (2, 10_000_000), (3, 1_000_000)]
 RELAX, DIFFUSION, ADVECT = 1_000_000, 1_000_000, 1_000_000
 RELAX_ITERATIONS = 20
-RELAX_AUTO, RELAX_AUTO_LIMIT = 1_000_000, 90.0   # relax.method auto (active here) to max-norm 0.3, capped in seconds
+RELAX_AUTO, RELAX_AUTO_LIMIT = 1_000_000, 90.0   # relax.method auto (FIRE on a GPU) to max-norm 0.3, capped in seconds
 
 
 def _n(n: int, scale: float) -> int:
