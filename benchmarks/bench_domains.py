@@ -1,4 +1,4 @@
-"""What a non-box domain costs: relaxation and advection on the unit square and on the disc inscribed in it, in turn.
+"""What a non-box domain costs: relaxation and advection on the unit square (cube) and the disc (ball) inscribed in it.
 
 The same scene keys for both (Halton, two fixed layers, Wendland C2, h = 1.2 dx; the disc's fixed layers follow its
 circle, docs/domains.md), N interior nodes each (the disc's dx is smaller: its area is pi/4). Relaxation: class,
@@ -7,7 +7,9 @@ about the centre with gamma = 0.05 (RK4 at its automatic step, ``--steps`` steps
 order reversed every round; the table gives the best of the rounds and the ratio disc / box. A disc's extra work is
 keeping nodes inside (docs/domains.md, "Keeping nodes inside"); its evaluations of grad*1 are those of a box.
 
-    python benchmarks/bench_domains.py [--sizes 1e4 1e5] [--rounds 2] [--steps 40] [--methods auto fire]
+    python benchmarks/bench_domains.py [--sizes 1e4 1e5] [--rounds 2] [--steps 40] [--methods auto fire] [--dim 3]
+
+In 3D the unit cube against the ball of radius 1/2 (auto: FIRE in 3D).
 """
 
 from __future__ import annotations
@@ -16,11 +18,11 @@ import argparse
 
 from harness import clock, machine, machine_line, markdown_table, since
 
-DISC = {"disc": {"centre": [0.5, 0.5], "radius": 0.5}}
+ROUND = {2: {"disc": {"centre": [0.5, 0.5], "radius": 0.5}}, 3: {"sphere": {"centre": [0.5, 0.5, 0.5], "radius": 0.5}}}
 
 
-def make_cloud(n: int, domain):
-    """The scene's cloud (``domain`` None: the unit square) on the device."""
+def make_cloud(n: int, domain, dim: int = 2):
+    """The scene's cloud (``domain`` None: the unit square or cube) on the device."""
     from taichi_sph.app.scene import parse_scene
     from taichi_sph.core.build import build_cloud
     from taichi_sph.core.cloud import Cloud
@@ -28,19 +30,19 @@ def make_cloud(n: int, domain):
     spec = {"layout": "halton", "n": n, "boundary_layers": 2}
     if domain is not None:
         spec["domain"] = domain
-    scene = parse_scene({"cloud": spec})
+    scene = parse_scene({"dim": dim, "cloud": spec})
     cloud = Cloud(build_cloud(scene.cloud, scene.dim, scene.kernel, scene.gradients_used(), scene.runtime.seed))
     cloud.rebuild()
     return cloud
 
 
-def relax(n: int, domain, method: str) -> dict:
+def relax(n: int, domain, method: str, dim: int = 2) -> dict:
     """Class to max-norm 0.3: wall and CPU seconds, iterations, equivalent evaluations."""
     from taichi_sph.config import RelaxConfig
     from taichi_sph.operators import Operators
     from taichi_sph.relax import relax_cloud
 
-    cloud = make_cloud(n, domain)
+    cloud = make_cloud(n, domain, dim)
     start = clock()
     res = relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient="class", threshold=0.3, method=method,
                                                            max_iterations=100_000), track_functional=False)
@@ -77,6 +79,7 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--methods", nargs="+", default=["auto"], help="relax.method of the relaxations")
     ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--dim", type=int, choices=(2, 3), default=2)
     args = ap.parse_args(argv)
     if args.rounds < 1 or args.steps < 1:
         ap.error(f"--rounds and --steps must be at least 1 (got {args.rounds}, {args.steps})")
@@ -85,37 +88,40 @@ def main(argv=None) -> None:
 
     rt = runtime.init(args.arch, "f64", quiet=True)
     before = machine()
-    print(f"arch {rt.arch}, f64, 2D")
+    print(f"arch {rt.arch}, f64, {args.dim}D")
+    dim, rounded = args.dim, ROUND[args.dim]
+    name = "disc" if dim == 2 else "ball"
     for m in args.methods:           # compile every kernel before timing
-        for domain in (None, DISC):
-            relax(6000, domain, m)
+        for domain in (None, rounded):
+            relax(6000, domain, m, dim)
     rows = []
     for n in (int(v) for v in args.sizes):
         clouds = {}
-        for label, domain in (("box", None), ("disc", DISC)):   # one cloud each for the advection, compiled here
-            cloud = make_cloud(n, domain)
+        for label, domain in (("box", None), (name, rounded)):   # one cloud each for the advection, compiled here
+            cloud = make_cloud(n, domain, dim)
             clouds[label] = (cloud, cloud.x.to_numpy())
             advect(*clouds[label], 1)
-        cases = [(f"relax, {m}", lambda label, m=m: relax(n, None if label == "box" else DISC, m))
+        cases = [(f"relax, {m}", lambda label, m=m: relax(n, None if label == "box" else rounded, m, dim))
                  for m in args.methods]
         cases.append(("advect, a step", lambda label: advect(*clouds[label], args.steps)))
-        for name, fn in cases:
+        for work, fn in cases:
             best = {}
             for k in range(args.rounds):
-                for label in (("box", "disc") if k % 2 == 0 else ("disc", "box")):
+                for label in (("box", name) if k % 2 == 0 else (name, "box")):
                     r = fn(label)
                     if label not in best or r["wall"] < best[label]["wall"]:
                         best[label] = r
-            b, d = best["box"], best["disc"]
-            unit = 1e3 if name.startswith("advect") else 1.0
+            b, d = best["box"], best[name]
+            unit = 1e3 if work.startswith("advect") else 1.0
             detail = (lambda r: f"{r['iterations']} it, {r['equivalent']:.0f} equiv." if "iterations" in r
                       else f"{r['steps']} steps")
-            rows.append([n, name, f"{b['nodes']} / {d['nodes']}", f"{unit * b['wall']:.2f} [{unit * b['cpu']:.2f}]",
+            rows.append([n, work, f"{b['nodes']} / {d['nodes']}", f"{unit * b['wall']:.2f} [{unit * b['cpu']:.2f}]",
                          f"{unit * d['wall']:.2f} [{unit * d['cpu']:.2f}]", f"{d['wall'] / b['wall']:.2f}",
                          f"{detail(b)} / {detail(d)}"])
-            print(f"N={n:.0e} {name}: box {b['wall']:.3f}, disc {d['wall']:.3f}", flush=True)
+            print(f"N={n:.0e} {work}: box {b['wall']:.3f}, {name} {d['wall']:.3f}", flush=True)
     print(f"\nBest of {args.rounds} rounds; relax in s, advect in ms a step; wall [process CPU]")
-    print(markdown_table(["N", "work", "nodes box / disc", "box", "disc", "disc / box", "counts box / disc"], rows))
+    print(markdown_table(["N", "work", f"nodes box / {name}", "box", name, f"{name} / box", f"counts box / {name}"],
+                         rows))
     print(machine_line(before, machine()))
 
 
