@@ -106,7 +106,6 @@ def lipschitz(values: np.ndarray, cell: float) -> float:
     return float(np.sqrt(np.sum(np.square(slopes))))
 
 
-
 @ti.func
 def phi_and_normal(p, values: ti.template(), origin: ti.template(), dims: ti.template(), inv_cell,
                    dim: ti.template()):
