@@ -67,8 +67,8 @@ def test_lipschitz_bound_holds_for_the_interpolant(dim):
     """|phi(a) - phi(b)| <= L |a - b| for the interpolated phi, pairs inside and beyond the grid; L = sqrt(d) for a
     sampled distance function (each axis slope at most 1)."""
     runtime.current()
-    plate = domain_from_spec({"difference": [{"box": {"min": [0] * dim, "max": [1] * dim}},
-                                             {"disc" if dim == 2 else "sphere": {"centre": [0.5] * dim, "radius": 0.2}}]}, dim)
+    hole = {"disc" if dim == 2 else "sphere": {"centre": [0.5] * dim, "radius": 0.2}}
+    plate = domain_from_spec({"difference": [{"box": {"min": [0] * dim, "max": [1] * dim}}, hole]}, dim)
     grid = SdfGrid.sample(plate, 0.02)
     assert grid.lipschitz == pytest.approx(math.sqrt(dim), rel=1e-12)
     rng = np.random.default_rng(2)
