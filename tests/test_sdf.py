@@ -83,17 +83,20 @@ def test_lipschitz_bound_holds_for_the_interpolant(dim):
     assert lipschitz(steep, 1.0) == pytest.approx(math.hypot(3.0, 3.0))
 
 
-def test_lazy_projection_is_the_full_one():
+@pytest.mark.parametrize("offset", [0.0, 1e4])
+def test_lazy_projection_is_the_full_one(offset):
     """RelaxProblem.keep_inside skips the nodes its Lipschitz bound proves inside: after each of many random moves
-    the positions equal, bit for bit, those of projecting every moving node (SdfGrid.project_inside)."""
+    the positions equal, bit for bit, those of projecting every moving node (SdfGrid.project_inside); also far from
+    the origin, where the position's rounding dominates that of the interpolation."""
     from taichi_sph.app.scene import parse_scene
     from taichi_sph.core.build import build_cloud
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.relax.problem import WALL_MARGIN, RelaxProblem
 
     scene = parse_scene({"cloud": {"layout": "halton", "n": 2000, "boundary_layers": 2,
-                                   "domain": {"difference": [{"box": {"min": [0, 0], "max": [1, 1]}},
-                                                             {"disc": {"centre": [0.5, 0.5], "radius": 0.2}}]}}})
+                                   "domain": {"difference": [
+                                       {"box": {"min": [offset, offset], "max": [offset + 1, offset + 1]}},
+                                       {"disc": {"centre": [offset + 0.5, offset + 0.5], "radius": 0.2}}]}}})
     arrays = build_cloud(scene.cloud, scene.dim, scene.kernel, scene.gradients_used(), scene.runtime.seed)
     cloud = Cloud(arrays)
     cloud.rebuild()

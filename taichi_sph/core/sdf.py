@@ -35,7 +35,7 @@ class SdfGrid:
     dims: object            # ti.ndarray (d,) int32 of m
     dim: int
     lipschitz: float = 1.0  # a bound on |grad phi| of the interpolant, beyond the grid too (:func:`lipschitz`)
-    round_off: float = 0.0  # a bound on the rounding error of one interpolated phi
+    round_off: float = 0.0  # a bound on the rounding error of one interpolated phi (values and position)
     _bounds: tuple = field(default=None, repr=False)   # (x_ref, phi_ref) of :meth:`bounds`
 
     @classmethod
@@ -61,9 +61,13 @@ class SdfGrid:
         dims = ti.ndarray(ti.i32, shape=d)
         dims.from_numpy(m.astype(np.int32))
         stored = values.astype(rt.real)
-        round_off = 64 * float(np.finfo(rt.real).eps) * float(np.abs(stored).max())
+        lip = lipschitz(stored, cell)
+        # one interpolation rounds the values' sums and the position in cells (p - lo) / cell, whose error moves phi
+        # by up to lip times the grid's extent times eps
+        extent = float(np.max(m - 1)) * cell
+        round_off = 64 * float(np.finfo(rt.real).eps) * (float(np.abs(stored).max()) + lip * extent)
         return cls(lo=lo, cell=float(cell), shape=tuple(int(v) for v in m), values=arr, origin=origin, dims=dims, dim=d,
-                   lipschitz=lipschitz(stored, cell), round_off=round_off)
+                   lipschitz=lip, round_off=round_off)
 
     def bounds(self, n: int) -> tuple:
         """(x_ref (n, d), phi_ref (n,)) ndarrays: node i's phi was at most phi_ref_i at x_ref_i (UNKNOWN until a
