@@ -77,12 +77,15 @@ def main(argv=None) -> None:
     ap.add_argument("--sizes", nargs="+", type=float, default=[1e4, 1e5])
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--steps", type=int, default=40)
-    ap.add_argument("--methods", nargs="+", default=["auto"], help="relax.method of the relaxations")
+    ap.add_argument("--methods", nargs="+", default=["auto"], choices=["auto", "fire", "active", "descent", "newton"],
+                    help="relax.method of the relaxations")
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--dim", type=int, choices=(2, 3), default=2)
     args = ap.parse_args(argv)
     if args.rounds < 1 or args.steps < 1:
         ap.error(f"--rounds and --steps must be at least 1 (got {args.rounds}, {args.steps})")
+    if min(args.sizes) < 100:
+        ap.error(f"--sizes: expected interior node counts of at least 100 (got {min(args.sizes):g})")
 
     from taichi_sph import runtime
 
