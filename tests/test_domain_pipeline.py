@@ -91,6 +91,23 @@ def test_relaxation_keeps_nodes_in_the_disc_and_the_file_reloads_it(tmp_path):
     check_cloud(back)
 
 
+@pytest.mark.slow
+def test_r1_relaxation_reaches_the_threshold_at_a_curved_wall():
+    """R1 to max-norm 0.3 on a disc of 10^4 Halton nodes (auto layers: five): with the layers only evened
+    (neighbours 0.75-1.35 dx apart) FIRE stagnated at max 1.46 after 4877 iterations; with resampled layers
+    it takes 464 (docs/domains.md, "R1 at curved walls")."""
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.relax import relax_cloud
+
+    scene = _scene({"layout": "halton", "n": 10000, "boundary_layers": "auto", "domain": DISC},
+                   relax={"gradient": "r1"})
+    cloud = Cloud(_arrays(scene))
+    cloud.rebuild()
+    result = relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient="r1", threshold=0.3, method="fire",
+                                                              max_iterations=1500), track_functional=False)
+    assert result.converged and result.final["max"] <= 0.3
+
+
 def test_advection_wall_removes_the_outward_velocity(disc):
     from dataclasses import replace
 

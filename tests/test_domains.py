@@ -127,3 +127,113 @@ def test_mesh_domain_matches_the_capsule(tmp_path):
         domain_from_spec({"mesh": {"path": str(bad)}}, 3)
     with pytest.raises(CloudError, match="no such file"):
         domain_from_spec({"mesh": {"path": str(tmp_path / "none.stl")}}, 3)
+
+
+def _layer_of(region, p, dx):
+    return np.rint(np.ceil(region.phi(p) / dx - 1e-9)).astype(int)
+
+
+def test_resampled_layers_are_even_on_a_disc():
+    """Each layer of a disc: round(2 pi r_k / dx) nodes on its circle, all chords equal (the repulsion leaves
+    0.75-1.35 dx and about 4 % too few nodes)."""
+    from taichi_sph.core.build import fixed_layers
+
+    disc = Ball([0.5, 0.5], 0.5)
+    dx = math.sqrt(disc.measure() / 10000)
+    p = fixed_layers(disc, dx, 5)
+    k = _layer_of(disc, p, dx)
+    for layer in range(1, 6):
+        q = p[k == layer] - 0.5
+        r_k = 0.5 + (layer - 0.5) * dx
+        np.testing.assert_allclose(np.hypot(q[:, 0], q[:, 1]), r_k, rtol=1e-12)
+        assert len(q) == round(2 * math.pi * r_k / dx)
+        a = np.sort(np.arctan2(q[:, 1], q[:, 0]))
+        gaps = np.diff(np.r_[a, a[0] + 2 * math.pi])
+        np.testing.assert_allclose(gaps, 2 * math.pi / len(q), rtol=1e-6)
+
+
+@pytest.mark.parametrize("spec", [
+    {"difference": [{"disc": {"centre": [0.5, 0.5], "radius": 0.5}}, {"disc": {"centre": [0.6, 0.5], "radius": 0.15}}]},
+    {"polygon": {"vertices": [[0, 0], [1, 0.1], [0.2, 0.9]]}},
+    {"union": [{"disc": {"centre": [0.3, 0.5], "radius": 0.25}}, {"disc": {"centre": [0.7, 0.5], "radius": 0.25}}]},
+])
+def test_resampled_layers_follow_corners_holes_and_kinks(spec):
+    """Convex corners (layer 1 is an arc of radius dx/2), a hole (two curves a layer) and the concave kinks of
+    a union: every layer's nodes on its level set, neighbours along it dx apart within 2 % for 95 % of the
+    nodes (a curve of length l has round(l / dx) of them) and within 10 % next to a kink (the level set's
+    projection bends the chords there)."""
+    from taichi_sph.core.build import fixed_layers
+
+    region = domain_from_spec(spec, 2)
+    dx = math.sqrt(region.measure() / 4000)
+    p = fixed_layers(region, dx, 4)
+    k = _layer_of(region, p, dx)
+    np.testing.assert_allclose(region.phi(p), (k - 0.5) * dx, atol=1e-9 * dx)
+    for layer in range(1, 5):
+        q = p[k == layer]
+        near = cKDTree(q).query(q, k=3)[0][:, 1:]
+        assert near.min() > 0.9 * dx and near.max() < 1.1 * dx, (layer, near.min() / dx, near.max() / dx)
+        assert np.mean(np.abs(near / dx - 1) < 0.02) > 0.95
+
+
+def test_lattice_rows_along_straight_edges_stay():
+    """An L whose edges lie on lattice lines: its layers are lattice rows already (the repulsion moves only
+    the nodes near its corners) and are kept as they are; the plate's hole is resampled, its box is not."""
+    from taichi_sph.core.build import even_layers, fixed_layers
+
+    for spec, kept in (({"polygon": {"vertices": [[0, 0], [1, 0], [1, 0.5], [0.5, 0.5], [0.5, 1], [0, 1]]}}, 5),
+                       ({"difference": [{"box": {"min": [0, 0], "max": [1, 1]}},
+                                        {"disc": {"centre": [0.5, 0.5], "radius": 0.2}}]}, 0)):
+        region = domain_from_spec(spec, 2)
+        dx = math.sqrt(region.measure() / 10000)
+        evened = even_layers(region, boundary_layers(region, dx, 5), dx)
+        p = fixed_layers(region, dx, 5)
+        k, k0 = _layer_of(region, p, dx), _layer_of(region, evened, dx)
+        same = [layer for layer in range(1, 6) if np.array_equal(p[k == layer], evened[k0 == layer])]
+        assert len(same) == kept
+        if not kept:   # the outer curve of each layer kept node for node, the hole's resampled
+            outer = lambda a: a[np.abs(a - 0.5).max(axis=1) > 0.45]
+            for layer in range(1, 6):
+                np.testing.assert_array_equal(np.sort(outer(p[k == layer]), axis=0),
+                                              np.sort(outer(evened[k0 == layer]), axis=0))
+
+
+def test_layers_that_cannot_be_followed_stay_evened():
+    """Two discs 1.5 dx apart: the layers of the gap touch themselves; those keep the repulsion's nodes, and no
+    two fixed nodes come closer than dx/2."""
+    from taichi_sph.core.build import even_layers, fixed_layers, resample_layers
+
+    region = domain_from_spec({"union": [{"disc": {"centre": [0.25, 0.5], "radius": 0.24}},
+                                         {"disc": {"centre": [0.75, 0.5], "radius": 0.24}}]}, 2)
+    dx = math.sqrt(region.measure() / 2000)
+    evened = even_layers(region, boundary_layers(region, dx, 5), dx)
+    p = resample_layers(region, evened, dx)
+    np.testing.assert_array_equal(p, fixed_layers(region, dx, 5))
+    k, k0 = _layer_of(region, p, dx), _layer_of(region, evened, dx)
+    kept = [layer for layer in range(1, 6) if np.array_equal(p[k == layer], evened[k0 == layer])]
+    assert 1 in kept and len(kept) < 5      # layer 1 is two circles dx/2 apart in the gap; the outer ones merge
+    assert cKDTree(p).query(p, k=2)[0][:, 1].min() > dx / 2
+
+
+def test_cycle_order_matches_a_walk():
+    """The list ranking of the cycles of a permutation against following it node by node."""
+    from taichi_sph.core.build import _cycle_order
+
+    rng = np.random.default_rng(3)
+    succ = np.empty(500, np.int64)
+    perm = rng.permutation(500)
+    cuts = np.sort(rng.choice(np.arange(1, 500), 7, replace=False))
+    for cyc in np.split(perm, cuts):          # eight cycles of random lengths
+        succ[cyc] = np.roll(cyc, -1)
+    walked = []
+    seen = np.zeros(500, bool)
+    for start in range(500):
+        if not seen[start]:
+            c, i = [], start
+            while not seen[i]:
+                seen[i] = True
+                c.append(i)
+                i = succ[i]
+            walked.append(c)
+    got = _cycle_order(succ)
+    assert sorted(map(tuple, walked)) == sorted(tuple(c.tolist()) for c in got)

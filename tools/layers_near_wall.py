@@ -1,13 +1,14 @@
 """Fixed layers around a curved wall: level-set layers (core.domains.boundary_layers), the same evened along
-their level sets (core.build.fixed_layers, what clouds use) and a staircase of lattice cells (the nodes of the
-lattice of spacing dx with 0 < phi <= L dx, as a box's layers would be cut).
+their level sets (core.build.even_layers), the evened ones resampled at equal arc length (core.build.fixed_layers,
+what clouds use) and a staircase of lattice cells (the nodes of the lattice of spacing dx with 0 < phi <= L dx,
+as a box's layers would be cut).
 
 For a disc of n Halton nodes (auto layers for r1), relaxes each cloud with the same settings and prints the
 Stokes default (class, r1) over the nodes within 2 dx of the wall and over the middle (phi < -0.2), before and
-after. With ``r1`` first, relaxes each cloud with R1 itself (FIRE, max-norm threshold 1, as
-scenes/disc_convergence.yaml) and prints the iterations it took, or that it did not converge within
+after. With ``r1`` first, relaxes each cloud with R1 itself (FIRE, max-norm ``threshold``, 1 as
+scenes/disc_convergence.yaml by default) and prints the iterations it took, or that it did not converge within
 ``iterations``. docs/domains.md quotes the output, with the command next to the numbers. Usage:
-python tools/layers_near_wall.py [r1] [n] [iterations]
+python tools/layers_near_wall.py [r1] [n] [iterations] [threshold]
 """
 
 import sys
@@ -16,7 +17,7 @@ import numpy as np
 
 from taichi_sph import runtime
 from taichi_sph.config import RelaxConfig
-from taichi_sph.core.build import fixed_layers
+from taichi_sph.core.build import even_layers, fixed_layers
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.domains import Ball, boundary_layers, fill
 from taichi_sph.core.kernels import SUPPORT
@@ -43,13 +44,15 @@ def stats(ops, cloud, masks):
     return out
 
 
-def main(n=3000, iterations=2000, r1=False):
+def main(n=3000, iterations=2000, threshold=1.0, r1=False):
     runtime.init(arch="cpu", precision="f64")
     disc = Ball([0.5, 0.5], 0.5)
     interior, dx = fill(disc, "halton", n, np.random.default_rng(0))
     layers = auto_layers(SUPPORT["wendland_c2"], 1.2 * dx, dx, ["r1"])
-    for name, boundary in (("level sets", boundary_layers(disc, dx, layers)),
-                           ("level sets, evened", fixed_layers(disc, dx, layers)),
+    level_sets = boundary_layers(disc, dx, layers)
+    for name, boundary in (("level sets", level_sets),
+                           ("level sets, evened", even_layers(disc, level_sets, dx)),
+                           ("level sets, evened and resampled", fixed_layers(disc, dx, layers)),
                            ("staircase", staircase(disc, dx, layers))):
         x = np.concatenate([interior, boundary])
         fixed = np.concatenate([np.zeros(len(interior), bool), np.ones(len(boundary), bool)])
@@ -60,9 +63,9 @@ def main(n=3000, iterations=2000, r1=False):
         cloud.rebuild()
         ops = Operators(cloud)
         if r1:
-            res = relax_cloud(cloud, ops, RelaxConfig(gradient="r1", threshold=1.0, norm="max", method="fire",
+            res = relax_cloud(cloud, ops, RelaxConfig(gradient="r1", threshold=threshold, norm="max", method="fire",
                                                       max_iterations=iterations))
-            print(f"{name}: {len(boundary)} fixed nodes in {layers} layers; R1 relaxation to max |grad^R1* 1| < 1: "
+            print(f"{name}: {len(boundary)} fixed nodes in {layers} layers; R1 relaxation to max |grad^R1* 1| < {threshold:g}: "
                   + (f"{res.iterations} iterations" if res.converged else f"not converged in {res.iterations}"))
             continue
         before = stats(ops, cloud, _masks(disc, cloud, dx))
@@ -83,4 +86,5 @@ def _masks(disc, cloud, dx):
 
 if __name__ == "__main__":
     r1 = sys.argv[1:2] == ["r1"]
-    main(*(int(v) for v in sys.argv[1 + r1:3 + r1]), r1=r1)
+    args = sys.argv[1 + r1:]
+    main(*(int(v) for v in args[:2]), *(float(v) for v in args[2:3]), r1=r1)

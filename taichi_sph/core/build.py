@@ -6,7 +6,8 @@ nodes (halton, random; the lattice count for cartesian, jittered), fixed layers 
 (k - 1/2) dx outside the boundary, V = |Omega| / n. A file (:func:`~taichi_sph.core.readers.read_cloud`)
 keeps its volumes and fixed flags; missing volumes are |Omega| / N (the domain given, else the
 bounding box), and with a domain and ``boundary_layers`` fixed layers are added around it. Fixed layers are
-those of :func:`~taichi_sph.core.domains.boundary_layers`, evened along their level sets (:func:`even_layers`).
+those of :func:`~taichi_sph.core.domains.boundary_layers`, evened along their level sets (:func:`even_layers`)
+and in 2D resampled at equal arc length (:func:`resample_layers`).
 """
 
 from __future__ import annotations
@@ -71,11 +72,110 @@ def even_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
     return p
 
 
+RESAMPLE_ROUNDS = 3    # arc-length resamplings of a 2D layer curve (see :func:`resample_layers`)
+RESAMPLE_REACH = 3.0   # ... a node's successor along its curve is within this many dx
+RESAMPLE_CHORD = 1.5   # ... a layer is kept evened if a resampled chord is longer than this many dx,
+RESAMPLE_COUNT = 0.15  # ... or its node count changed by more than this fraction
+RESAMPLE_EVEN = 0.01   # ... a curve stays as it is when its chords are dx within this fraction
+RESAMPLE_KEEP = 0.75   # ... for this share of them (lattice rows along straight edges aligned with the lattice)
+
+
+def _successors(region: Domain, q: np.ndarray, dx: float) -> np.ndarray | None:
+    """The next node along the curve through each node of one 2D layer (counter-clockwise about the outward
+    normal): the nearest one ahead along the sum of both nodes' tangents (around a convex corner the next node
+    of layer 1 is 57 degrees off the tangent); None unless that is a permutation."""
+    from scipy.spatial import cKDTree
+
+    k = min(len(q), 9)
+    dist, nb = cKDTree(q).query(q, k=k, distance_upper_bound=RESAMPLE_REACH * dx)
+    n = region.normal(q)
+    t = np.stack([-n[:, 1], n[:, 0]], axis=1)
+    found = nb < len(q)
+    j = np.where(found, nb, 0)
+    ahead = np.einsum("ikd,ikd->ik", q[j] - q[:, None, :], t[:, None, :] + t[j])   # both tangents: at a kink
+    ok = found & (ahead > 0)                                                         # one is one-sided
+    if not ok.any(axis=1).all():
+        return None
+    succ = nb[np.arange(len(q)), np.argmin(np.where(ok, dist, np.inf), axis=1)]
+    return succ if np.bincount(succ, minlength=len(q)).max() == 1 else None
+
+
+def _cycle_order(succ: np.ndarray) -> list[np.ndarray]:
+    """The cycles of the permutation ``succ``, each in its order from its lowest index (list ranking)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    m = len(succ)
+    _, label = connected_components(coo_matrix((np.ones(m), (np.arange(m), succ)), shape=(m, m)), directed=False)
+    _, start = np.unique(label, return_index=True)
+    nxt = succ.copy()
+    nxt[np.argsort(succ)[start]] = -1          # the predecessor of each start ends its list
+    left = (nxt >= 0).astype(np.int64)         # steps to the end of the list, by pointer jumping
+    while (nxt >= 0).any():
+        on = nxt >= 0
+        left_new, nxt_new = left.copy(), nxt.copy()
+        left_new[on] += left[nxt[on]]
+        nxt_new[on] = nxt[nxt[on]]
+        left, nxt = left_new, nxt_new
+    order = np.lexsort((-left, label))
+    return np.split(order, np.cumsum(np.bincount(label))[:-1])
+
+
+def _resample_curve(region: Domain, c: np.ndarray, level: float, dx: float) -> np.ndarray:
+    """A closed curve of nodes ``c`` (in order) replaced by round(L / dx) nodes at equal arc length of its
+    polygon, from its first node, projected onto the level set; repeated as the projection moves them. A curve
+    that is already even (lattice rows along straight edges aligned with the lattice) stays as it is."""
+    if np.mean(np.abs(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1) / dx - 1) < RESAMPLE_EVEN) >= RESAMPLE_KEEP:
+        return c
+    m = None
+    for _ in range(RESAMPLE_ROUNDS):
+        loop = np.vstack([c, c[:1]])
+        s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(loop, axis=0), axis=1))]
+        m = m or max(3, int(round(s[-1] / dx)))
+        at = np.arange(m) * (s[-1] / m)
+        c = np.stack([np.interp(at, s, loop[:, a]) for a in range(2)], axis=1)
+        for _ in range(2):
+            c = c - (region.phi(c) - level)[:, None] * region.normal(c)
+    return c
+
+
+def resample_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
+    """2D fixed layers with exactly even spacing: each closed curve of a layer's nodes, found by
+    :func:`_successors`, resampled at equal arc length (:func:`_resample_curve`). The repulsion of
+    :func:`even_layers` leaves gaps of 0.75-1.35 dx and about 4 % too few nodes on a disc, after which an R1
+    relaxation to 0.3 stagnates (docs/domains.md, "Fixed layers"). A layer whose curves cannot be followed
+    (a level set that touches itself) keeps its evened nodes, as does one where the resampling went wrong: a
+    chord above 1.5 dx, two nodes closer than dx/2, or the count changed by more than 15 %."""
+    from scipy.spatial import cKDTree
+
+    if len(p) == 0 or region.dim != 2:
+        return p
+    layer = np.rint(np.ceil(region.phi(p) / dx - 1e-9)).astype(np.int64)
+    out = []
+    for k in np.unique(layer):
+        q = p[layer == k]
+        succ = _successors(region, q, dx) if len(q) >= 3 else None
+        new = None
+        if succ is not None:
+            cycles = _cycle_order(succ)
+            curves = [_resample_curve(region, q[c], (k - 0.5) * dx, dx) for c in cycles]
+            new = None if all(len(a) == len(c) and np.array_equal(a, q[c]) for a, c in zip(curves, cycles)) \
+                else np.concatenate(curves)
+        if new is not None:
+            chord = max(np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1).max() for c in curves)
+            near = cKDTree(new).query(new, k=2)[0][:, 1].min() if len(new) > 1 else 0.0
+            if chord > RESAMPLE_CHORD * dx or near < dx / 2 or abs(len(new) - len(q)) > RESAMPLE_COUNT * len(q):
+                new = None
+        out.append(q if new is None else new)
+    return np.concatenate(out)
+
+
 def fixed_layers(region: Domain, dx: float, layers: int) -> np.ndarray:
-    """``layers`` fixed layers outside ``region`` on its level sets, evened (:func:`even_layers`)."""
+    """``layers`` fixed layers outside ``region`` on its level sets, evened (:func:`even_layers`), in 2D
+    resampled at equal arc length (:func:`resample_layers`)."""
     if layers <= 0:
         return np.zeros((0, region.dim))
-    return even_layers(region, boundary_layers(region, dx, layers), dx)
+    return resample_layers(region, even_layers(region, boundary_layers(region, dx, layers), dx), dx)
 
 
 def _layers(cfg, dx: float, kernel, gradients: list) -> int:
