@@ -86,36 +86,41 @@ def test_lipschitz_bound_holds_for_the_interpolant(dim):
 @pytest.mark.parametrize("offset", [0.0, 1e4])
 def test_lazy_projection_is_the_full_one(offset):
     """RelaxProblem.keep_inside skips the nodes its Lipschitz bound proves inside: after each of many random moves
-    the positions equal, bit for bit, those of projecting every moving node (SdfGrid.project_inside); also far from
-    the origin, where the position's rounding dominates that of the interpolation."""
+    the positions equal, bit for bit, those of the same kernel with every record forgotten (every moving node
+    evaluated); also far from the origin, where the position's rounding dominates that of the interpolation. (Not
+    against SdfGrid.project_inside: another kernel, whose arithmetic LLVM may contract differently by an ulp.)"""
     from taichi_sph.app.scene import parse_scene
     from taichi_sph.core.build import build_cloud
     from taichi_sph.core.cloud import Cloud
-    from taichi_sph.relax.problem import WALL_MARGIN, RelaxProblem
+    from taichi_sph.core.sdf import UNKNOWN
+    from taichi_sph.relax.problem import RelaxProblem
 
     scene = parse_scene({"cloud": {"layout": "halton", "n": 2000, "boundary_layers": 2,
                                    "domain": {"difference": [
                                        {"box": {"min": [offset, offset], "max": [offset + 1, offset + 1]}},
                                        {"disc": {"centre": [offset + 0.5, offset + 0.5], "radius": 0.2}}]}}})
     arrays = build_cloud(scene.cloud, scene.dim, scene.kernel, scene.gradients_used(), scene.runtime.seed)
-    cloud = Cloud(arrays)
+    cloud, ref = Cloud(arrays), Cloud(arrays)
     cloud.rebuild()
-    prob = RelaxProblem(cloud, "class", 0.3 * cloud.dx)
-    ref = _device(cloud.x.to_numpy())
-    fixed = ti.ndarray(ti.i32, shape=cloud.n)
-    fixed.from_numpy(arrays.fixed.astype(np.int32))
+    ref.rebuild()
+    prob, prob_ref = RelaxProblem(cloud, "class", 0.3 * cloud.dx), RelaxProblem(ref, "class", 0.3 * cloud.dx)
+    forget = ref.sdf.bounds(ref.n)[1]
     rng = np.random.default_rng(3)
-    moved = 0
+    moved = skipped = 0
     for step in range(40):   # small moves (most nodes skipped), now and then a large one (most evaluated)
         scale = 0.5 if step % 10 == 9 else 0.02
         x = cloud.x.to_numpy()
         dx = np.where(arrays.fixed[:, None], 0.0, rng.normal(0, scale * cloud.dx, x.shape))
         cloud.x.from_numpy(x + dx)
-        ref.from_numpy(x + dx)
+        ref.x.from_numpy(x + dx)
+        skipped += np.count_nonzero(cloud.sdf.bounds(cloud.n)[1].to_numpy()[~arrays.fixed] < 0)
         prob.keep_inside()
-        moved += cloud.sdf.project_inside(ref, fixed, WALL_MARGIN * cloud.dx)
-        np.testing.assert_array_equal(cloud.x.to_numpy(), ref.to_numpy())
+        forget.fill(UNKNOWN)
+        prob_ref.keep_inside()
+        moved += np.count_nonzero(np.any(ref.x.to_numpy() != x + dx, axis=1))
+        np.testing.assert_array_equal(cloud.x.to_numpy(), ref.x.to_numpy())
     assert moved > 100   # the walls were met
+    assert skipped > 20 * arrays.n_interior   # ... and most nodes had a record inside: the lazy path skipped
 
 
 def test_escape_count_with_kept_records():
