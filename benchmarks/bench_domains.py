@@ -53,7 +53,7 @@ def relax(n: int, domain, method: str, dim: int = 2) -> dict:
 
 def advect(cloud, x0, steps: int) -> dict:
     """``steps`` RK4 steps of the solid rotation with the ALE term from the positions x0: seconds a step (wall, CPU).
-    The cloud is reused (its wall rule is compiled once per cloud: advect/rhs.py, ``wall_of``)."""
+    The cloud is reused (its wall rule's grid and records are kernel arguments: advect/rhs.py, ``sdf_wall``)."""
     from taichi_sph.advect.advection import Advection
     from taichi_sph.config import AdvectConfig
     from taichi_sph.operators import Operators

@@ -115,6 +115,7 @@ def test_advection_wall_removes_the_outward_velocity(disc):
 
     from taichi_sph.advect.rhs import RightHandSide
     from taichi_sph.config import AdvectConfig
+    from taichi_sph.core.sdf import UNKNOWN
 
     arrays, _, _ = disc
     centre = np.array([0.5, 0.5])
@@ -148,6 +149,7 @@ def test_advection_wall_removes_the_outward_velocity(disc):
     cloud.x.from_numpy(later)
     rhs.evaluate(out, 0.0, 1.0, "test")
     f = out.to_numpy()
+    cloud.sdf.bounds(cloud.n)[1].fill(UNKNOWN)                  # the cloud's records (shared) forgotten
     fresh = RightHandSide(cloud, Operators(cloud), AdvectConfig(velocity={"name": "taylor_green"}))
     fresh.evaluate(out, 0.0, 1.0, "test")
     np.testing.assert_array_equal(f, out.to_numpy())

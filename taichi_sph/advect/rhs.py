@@ -7,19 +7,22 @@ the steppers then combine f into their stages inside their own kernels through :
 """
 
 import math
-import weakref
 
 import numpy as np
 import taichi as ti
 
 from taichi_sph.advect import velocity as vel
 from taichi_sph.config import AdvectConfig
-from taichi_sph.core.sdf import UNKNOWN, may_exceed, phi_and_normal, record
+from taichi_sph.core.sdf import may_exceed, phi_and_normal, record
 from taichi_sph.errors import CloudError, RunError
 
 
+SDF_PARAMS = 3   # p[N_PARAMS + 2 d:] of a signed-distance domain: 1 / cell, Lipschitz bound, round-off of phi
+
+
 @ti.func
-def box_wall(i, xi, f, p: ti.template()):
+def box_wall(i, xi, f, p: ti.template(), phi: ti.template(), origin: ti.template(), x_ref: ti.template(),
+             phi_ref: ti.template()):
     """A node outside the domain box (p[N_PARAMS:] = lo, hi) keeps only the components of f that point back in
     (node i at xi)."""
     for a in ti.static(range(xi.n)):
@@ -30,53 +33,28 @@ def box_wall(i, xi, f, p: ti.template()):
     return f
 
 
-# a cloud's wall rule, made once: each new @ti.func would compile every stage kernel again (a scene makes its
-# Advection two or three times: the checks, the run, a reference run)
-_WALLS = weakref.WeakKeyDictionary()
-
-
-def wall_of(cloud):
-    """:func:`box_wall` for a box domain, else the cloud's :func:`sdf_wall` (one per cloud)."""
-    if cloud.sdf is None:
-        return box_wall
-    if cloud not in _WALLS:
-        _WALLS[cloud] = sdf_wall(cloud.sdf, cloud.n, cloud.ti_real, cloud.real)
-    return _WALLS[cloud]
-
-
-def sdf_wall(grid, n: int, real, np_real):
-    """The wall rule of a signed-distance domain: :func:`box_wall` on its bounding box, and a node outside
-    (phi > 0) keeps no component of f along the outward normal grad phi. The grid, and each of the n nodes'
-    record of phi (sdf.may_exceed: a node whose record proves it inside is not evaluated), are copied into fields
-    that the returned ``@ti.func`` reads (a closure reads fields, not ndarrays)."""
-    values = ti.field(real, shape=grid.shape)
-    values.from_numpy(grid.values.to_numpy())
-    origin = ti.field(real, shape=grid.dim)
-    origin.from_numpy(grid.lo.astype(np_real))
-    dims = ti.field(ti.i32, shape=grid.dim)
-    dims.from_numpy(np.asarray(grid.shape, np.int32))
-    x_ref = ti.Vector.field(grid.dim, real, shape=n)
-    phi_ref = ti.field(real, shape=n)
-    phi_ref.fill(UNKNOWN)
-    inv_cell, dim, lip, tol = 1.0 / grid.cell, grid.dim, grid.lipschitz, grid.round_off
-
-    @ti.func
-    def wall(i, xi, f, p: ti.template()):
-        f = box_wall(i, xi, f, p)
-        if may_exceed(i, xi, 0.0, x_ref, phi_ref, lip):
-            phi, nrm = phi_and_normal(xi, values, origin, dims, inv_cell, dim)
-            record(i, xi, phi, tol, x_ref, phi_ref)
-            if phi > 0:
-                fn = f.dot(nrm)
-                if fn > 0:
-                    f -= fn * nrm
-        return f
-
-    return wall
+@ti.func
+def sdf_wall(i, xi, f, p: ti.template(), phi: ti.template(), origin: ti.template(), x_ref: ti.template(),
+             phi_ref: ti.template()):
+    """The wall rule of a signed-distance domain (grid values ``phi`` from ``origin``; core/sdf.py): :func:`box_wall`
+    on its bounding box, and a node outside (phi > 0) keeps no component of f along the outward normal grad phi.
+    phi is read only where node i's record (x_ref, phi_ref: the cloud's, shared with the relaxation's projection
+    and the escape check) cannot prove it inside."""
+    f = box_wall(i, xi, f, p, phi, origin, x_ref, phi_ref)
+    base = vel.N_PARAMS + 2 * xi.n
+    if may_exceed(i, xi, 0.0, x_ref, phi_ref, p[base + 1]):
+        value, nrm = phi_and_normal(xi, phi, origin, phi.shape, p[base], xi.n)
+        record(i, xi, value, p[base + 2], x_ref, phi_ref)
+        if value > 0:
+            fn = f.dot(nrm)
+            if fn > 0:
+                f -= fn * nrm
+    return f
 
 
 @ti.func
-def f_node(i, xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.template(), use_g: ti.template(),
+def f_node(i, xi, fixed_i, gi, t, sign, gamma, p: ti.template(), phi: ti.template(), origin: ti.template(),
+           x_ref: ti.template(), phi_ref: ti.template(), field: ti.template(), use_g: ti.template(),
            wall: ti.template()):
     """f_i = sign v(x_i, t) - gamma grad*_i 1 for a moving node i at xi (eq. 23-24), 0 for a fixed one.
 
@@ -93,7 +71,7 @@ def f_node(i, xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.templ
     f = sign * field(xc, t, pv)
     if ti.static(use_g):
         f -= gamma * gi
-    f = wall(i, xi, f, p)
+    f = wall(i, xi, f, p, phi, origin, x_ref, phi_ref)
     if fixed_i != 0:
         f *= 0.0
     return f
@@ -101,11 +79,12 @@ def f_node(i, xi, fixed_i, gi, t, sign, gamma, p: ti.template(), field: ti.templ
 
 @ti.kernel
 def _rhs(x: ti.types.ndarray(), fixed: ti.types.ndarray(), g: ti.types.ndarray(), out: ti.types.ndarray(),
-         t: float, sign: float, gamma: float, p: ti.types.ndarray(), field: ti.template(), use_g: ti.template(),
-         wall: ti.template()):
+         t: float, sign: float, gamma: float, p: ti.types.ndarray(), phi: ti.types.ndarray(),
+         origin: ti.types.ndarray(), x_ref: ti.types.ndarray(), phi_ref: ti.types.ndarray(), field: ti.template(),
+         use_g: ti.template(), wall: ti.template()):
     """out_i = f_i(x) (eq. 23-24)."""
     for i in range(x.shape[0]):
-        out[i] = f_node(i, x[i], fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
+        out[i] = f_node(i, x[i], fixed[i], g[i], t, sign, gamma, p, phi, origin, x_ref, phi_ref, field, use_g, wall)
 
 
 class RightHandSide:
@@ -119,15 +98,29 @@ class RightHandSide:
         self.use_g = config.gamma > 0
         self.g = ti.ndarray(ti.types.vector(cloud.dim, cloud.ti_real), shape=cloud.n)   # grad*1 at cloud.x
         dom = cloud.arrays.domain
-        params = np.concatenate([[config.velocity.amplitude], vel.field_params(config.velocity, dom), dom[0], dom[1]])
+        params = [[config.velocity.amplitude], vel.field_params(config.velocity, dom), dom[0], dom[1]]
+        grid = cloud.sdf
+        if grid is None:          # the box: the grid and records are not read (one-element placeholders)
+            self.wall = box_wall
+            self.phi = ti.ndarray(cloud.ti_real, shape=(1,) * cloud.dim)
+            self.origin = ti.ndarray(cloud.ti_real, shape=cloud.dim)
+            self.x_ref = ti.ndarray(ti.types.vector(cloud.dim, cloud.ti_real), shape=1)
+            self.phi_ref = ti.ndarray(cloud.ti_real, shape=1)
+        else:                     # kernel arguments, not a closure: the kernels compile once, not once per cloud
+            self.wall = sdf_wall
+            self.phi, self.origin = grid.values, grid.origin
+            self.x_ref, self.phi_ref = grid.bounds(cloud.n)
+            params.append([1.0 / grid.cell, grid.lipschitz, grid.round_off])
+        params = np.concatenate(params)
         self.p = ti.ndarray(cloud.ti_real, shape=len(params))
         self.p.from_numpy(params.astype(cloud.real))
-        self.wall = wall_of(cloud)
 
     @property
     def kernel_args(self) -> tuple:
-        """(gamma, p, field, use_g, wall): the arguments every stage kernel passes on to :func:`f_node`."""
-        return self.gamma, self.p, self.field.func, self.use_g, self.wall
+        """(gamma, p, phi, origin, x_ref, phi_ref, field, use_g, wall): the arguments every stage kernel passes on
+        to :func:`f_node`, in that order."""
+        return (self.gamma, self.p, self.phi, self.origin, self.x_ref, self.phi_ref, self.field.func, self.use_g,
+                self.wall)
 
     def max_speed(self) -> float:
         """sup |v| of the velocity field (before the ALE term)."""

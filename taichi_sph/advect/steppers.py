@@ -47,15 +47,16 @@ class StepReport:
 
 @ti.func
 def _stage_point(x: ti.template(), x0: ti.template(), fixed: ti.template(), g: ti.template(), k: ti.template(), slot,
-                 i, t, sign, gamma, p: ti.template(), field: ti.template(), use_g: ti.template(),
-                 wall: ti.template(),
-                 evaluate: ti.template(), first: ti.template()):
+                 i, t, sign, gamma, p: ti.template(), phi: ti.template(), origin: ti.template(),
+                 x_ref: ti.template(), phi_ref: ti.template(), field: ti.template(), use_g: ti.template(),
+                 wall: ti.template(), evaluate: ti.template(), first: ti.template()):
     """x_i at a stage: x0_i <- x_i first (``first``), and k[slot, i] = f_i(x) (``evaluate``)."""
     xi = x[i]
     if ti.static(first):
         x0[i] = xi
     if ti.static(evaluate):
-        k[slot, i] = f_node(i, xi, fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
+        k[slot, i] = f_node(i, xi, fixed[i], g[i], t, sign, gamma, p, phi, origin, x_ref, phi_ref, field, use_g,
+                            wall)
     return xi
 
 
@@ -64,15 +65,17 @@ def _stage_point(x: ti.template(), x0: ti.template(), fixed: ti.template(), g: t
 
 @ti.kernel
 def _rk_stage(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.ndarray(), g: ti.types.ndarray(),
-              k: ti.types.ndarray(), a: ti.types.ndarray(), slot: ti.i32, t: float, sign: float, gamma: float,
-              dt: float, p: ti.types.ndarray(), field: ti.template(), use_g: ti.template(), wall: ti.template(),
-              evaluate: ti.template(), first: ti.template()):
+              k: ti.types.ndarray(), a: ti.types.ndarray(), slot: ti.i32, t: float, sign: float, dt: float,
+              gamma: float, p: ti.types.ndarray(), phi: ti.types.ndarray(), origin: ti.types.ndarray(),
+              x_ref: ti.types.ndarray(), phi_ref: ti.types.ndarray(), field: ti.template(), use_g: ti.template(),
+              wall: ti.template(), evaluate: ti.template(), first: ti.template()):
     """Runge-Kutta stage `slot` at x, then x <- x0 + dt sum_{j <= slot} A[slot + 1, j] k_j (the next stage's point).
 
     ``evaluate``: compute k[slot] = f(x) (False when FSAL already holds it); ``first``: x0 <- x first.
     """
     for i in range(x.shape[0]):
-        xi = _stage_point(x, x0, fixed, g, k, slot, i, t, sign, gamma, p, field, use_g, wall, evaluate, first)
+        xi = _stage_point(x, x0, fixed, g, k, slot, i, t, sign, gamma, p, phi, origin, x_ref, phi_ref, field, use_g,
+                          wall, evaluate, first)
         if fixed[i] == 0:
             acc = 0.0 * xi
             for j in range(slot + 1):
@@ -83,14 +86,16 @@ def _rk_stage(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.nda
 @ti.kernel
 def _rk_finish(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.ndarray(), g: ti.types.ndarray(),
                k: ti.types.ndarray(), b: ti.types.ndarray(), e: ti.types.ndarray(), slot: ti.i32, t: float,
-               sign: float, gamma: float, dt: float, p: ti.types.ndarray(), field: ti.template(),
-               use_g: ti.template(), wall: ti.template(), want_error: ti.template()) -> float:
+               sign: float, dt: float, gamma: float, p: ti.types.ndarray(), phi: ti.types.ndarray(),
+               origin: ti.types.ndarray(), x_ref: ti.types.ndarray(), phi_ref: ti.types.ndarray(),
+               field: ti.template(), use_g: ti.template(), wall: ti.template(), want_error: ti.template()) -> float:
     """Last stage k[slot] = f(x), then x <- x0 + dt sum_j b_j k_j; returns max |dt sum_j e_j k_j| (the local
     error, e = b - b_hat)."""
     err = 0.0
     for i in range(x.shape[0]):
         xi = x[i]
-        k[slot, i] = f_node(i, xi, fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
+        k[slot, i] = f_node(i, xi, fixed[i], g[i], t, sign, gamma, p, phi, origin, x_ref, phi_ref, field, use_g,
+                            wall)
         if fixed[i] == 0:
             acc = 0.0 * xi
             est = 0.0 * xi
@@ -135,19 +140,18 @@ class ExplicitRK:
     def step(self, state, t: float, dt: float) -> StepReport:
         """One explicit Runge-Kutta step from state.x."""
         tab, rhs, c = self.tab, self.rhs, self.rhs.cloud
-        gamma, p, field, use_g, wall = rhs.kernel_args
         last = tab.stages - 1
         for st in range(last):
             evaluate = not (st == 0 and tab.fsal and state.f0_valid)
             if evaluate:
                 rhs.prepare_point(state.context)
                 state.evaluations += 1
-            _rk_stage(c.x, state.x0, c.fixed, rhs.g, state.k, self._a, st, t + tab.c[st] * dt, state.sign, gamma,
-                      dt, p, field, use_g, wall, evaluate, st == 0)
+            _rk_stage(c.x, state.x0, c.fixed, rhs.g, state.k, self._a, st, t + tab.c[st] * dt, state.sign, dt,
+                      *rhs.kernel_args, evaluate, st == 0)
         rhs.prepare_point(state.context)
         state.evaluations += 1
         err = _rk_finish(c.x, state.x0, c.fixed, rhs.g, state.k, self._b, self._e, last, t + tab.c[last] * dt,
-                         state.sign, gamma, dt, p, field, use_g, wall, self.embedded)
+                         state.sign, dt, *rhs.kernel_args, self.embedded)
         if tab.fsal:
             state.f0_valid = True         # slot 0 holds f(x0) whatever happens next (no stage writes it)
         return StepReport(error=float(err), checks=self.checks(state))
@@ -172,15 +176,17 @@ class ExplicitRK:
 @ti.kernel
 def _rkc_stage(x: ti.types.ndarray(), x0: ti.types.ndarray(), y2: ti.types.ndarray(), fixed: ti.types.ndarray(),
                g: ti.types.ndarray(), k: ti.types.ndarray(), f0: ti.i32, fj: ti.i32, t: float, sign: float,
-               gamma: float, c0: float, c1: float, c2: float, d0: float, d1: float, p: ti.types.ndarray(),
-               field: ti.template(), use_g: ti.template(), wall: ti.template(), evaluate: ti.template(),
-               first: ti.template()):
+               c0: float, c1: float, c2: float, d0: float, d1: float, gamma: float, p: ti.types.ndarray(),
+               phi: ti.types.ndarray(), origin: ti.types.ndarray(), x_ref: ti.types.ndarray(),
+               phi_ref: ti.types.ndarray(), field: ti.template(), use_g: ti.template(), wall: ti.template(),
+               evaluate: ti.template(), first: ti.template()):
     """RKC stage: k[fj] = F(Y_{j-1}) (Y_{j-1} = x), then Y_j = c0 Y_0 + c1 Y_{j-1} + c2 Y_{j-2} + d0 F_0 + d1 F(Y_{j-1}).
 
     x <- Y_j and y2 <- Y_{j-1} (y2 held Y_{j-2}). ``first``: x0 <- x and, with ``evaluate``, F_0 into k[f0].
     """
     for i in range(x.shape[0]):
-        yj1 = _stage_point(x, x0, fixed, g, k, fj, i, t, sign, gamma, p, field, use_g, wall, evaluate, first)
+        yj1 = _stage_point(x, x0, fixed, g, k, fj, i, t, sign, gamma, p, phi, origin, x_ref, phi_ref, field, use_g,
+                           wall, evaluate, first)
         if fixed[i] == 0:
             yj2 = y2[i]
             if ti.static(first):
@@ -191,14 +197,16 @@ def _rkc_stage(x: ti.types.ndarray(), x0: ti.types.ndarray(), y2: ti.types.ndarr
 
 @ti.kernel
 def _rkc_finish(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.ndarray(), g: ti.types.ndarray(),
-                k: ti.types.ndarray(), f0: ti.i32, fj: ti.i32, t: float, sign: float, gamma: float, dt: float,
-                p: ti.types.ndarray(), field: ti.template(), use_g: ti.template(), wall: ti.template()) -> float:
+                k: ti.types.ndarray(), f0: ti.i32, fj: ti.i32, t: float, sign: float, dt: float, gamma: float,
+                p: ti.types.ndarray(), phi: ti.types.ndarray(), origin: ti.types.ndarray(),
+                x_ref: ti.types.ndarray(), phi_ref: ti.types.ndarray(), field: ti.template(), use_g: ti.template(),
+                wall: ti.template()) -> float:
     """k[fj] = F(y_{n+1}) (y_{n+1} = x); returns RKC's error estimate
     max_i |0.8 (y_n - y_{n+1}) + 0.4 dt (F(y_n) + F(y_{n+1}))|."""
     err = 0.0
     for i in range(x.shape[0]):
         y = x[i]
-        f = f_node(i, y, fixed[i], g[i], t, sign, gamma, p, field, use_g, wall)
+        f = f_node(i, y, fixed[i], g[i], t, sign, gamma, p, phi, origin, x_ref, phi_ref, field, use_g, wall)
         k[fj, i] = f
         if fixed[i] == 0:
             ti.atomic_max(err, (0.8 * (x0[i] - y) + 0.4 * dt * (k[f0, i] + f)).norm())
@@ -246,27 +254,24 @@ class RKC:
                               dt_limit=0.9 * itg.rkc_max_step(rho_m))
         co = _rkc_coefficients(ns)
         f0, fj = self._f0, 1 - self._f0
-        gamma, p, field, use_g, wall = rhs.kernel_args
         sign = state.sign
         # Y_1 = Y_0 + mu_t_1 dt F_0 (F_0 evaluated here unless the last step left it)
         evaluate = not state.f0_valid
         if evaluate:
             rhs.prepare_point(state.context)
             state.evaluations += 1
-        _rkc_stage(c.x, state.x0, self._y2, c.fixed, rhs.g, state.k, f0, f0, t, sign, gamma, 1.0, 0.0, 0.0,
-                   co.mu_t[1] * dt, 0.0, p, field, use_g, wall, evaluate, True)
+        _rkc_stage(c.x, state.x0, self._y2, c.fixed, rhs.g, state.k, f0, f0, t, sign, 1.0, 0.0, 0.0,
+                   co.mu_t[1] * dt, 0.0, *rhs.kernel_args, evaluate, True)
         state.f0_valid = True
         for j in range(2, ns + 1):
             rhs.prepare_point(state.context)
             state.evaluations += 1
             mu, nu = co.mu[j], co.nu[j]
-            _rkc_stage(c.x, state.x0, self._y2, c.fixed, rhs.g, state.k, f0, fj, t + co.c[j - 1] * dt, sign, gamma,
-                       1.0 - mu - nu, mu, nu, co.gamma_t[j] * dt, co.mu_t[j] * dt, p, field, use_g, wall, True,
-                       False)
+            _rkc_stage(c.x, state.x0, self._y2, c.fixed, rhs.g, state.k, f0, fj, t + co.c[j - 1] * dt, sign,
+                       1.0 - mu - nu, mu, nu, co.gamma_t[j] * dt, co.mu_t[j] * dt, *rhs.kernel_args, True, False)
         rhs.prepare_point(state.context)
         state.evaluations += 1
-        err = _rkc_finish(c.x, state.x0, c.fixed, rhs.g, state.k, f0, fj, t + dt, sign, gamma, dt, p, field, use_g,
-                          wall)
+        err = _rkc_finish(c.x, state.x0, c.fixed, rhs.g, state.k, f0, fj, t + dt, sign, dt, *rhs.kernel_args)
         return StepReport(error=float(err), checks=self.checks(state), stages=ns)
 
     def state_dict(self) -> dict:
