@@ -75,7 +75,7 @@ def even_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
 RESAMPLE_ROUNDS = 3    # arc-length resamplings of a 2D layer curve (see :func:`resample_layers`)
 RESAMPLE_REACH = 3.0   # ... a node's successor along its curve is within this many dx
 RESAMPLE_CHORD = 1.5   # ... a layer is kept evened if a resampled chord is longer than this many dx,
-RESAMPLE_COUNT = 0.15  # ... or its node count changed by more than this fraction
+RESAMPLE_COUNT = 0.3   # ... or its node count changed by more than this fraction (thinning leaves up to 13 % short)
 RESAMPLE_EVEN = 0.01   # ... a curve stays as it is when its chords are dx within this fraction
 RESAMPLE_KEEP = 0.75   # ... for this share of them (lattice rows along straight edges aligned with the lattice)
 
@@ -145,7 +145,7 @@ def resample_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
     :func:`even_layers` leaves gaps of 0.75-1.35 dx and about 4 % too few nodes on a disc, after which an R1
     relaxation to 0.3 stagnates (docs/domains.md, "Fixed layers"). A layer whose curves cannot be followed
     (a level set that touches itself) keeps its evened nodes, as does one where the resampling went wrong: a
-    chord above 1.5 dx, two nodes closer than dx/2, or the count changed by more than 15 %."""
+    chord above 1.5 dx, two nodes closer than dx/2, or the count changed by more than 30 %."""
     from scipy.spatial import cKDTree
 
     if len(p) == 0 or region.dim != 2:
