@@ -156,6 +156,7 @@ def test_resampled_layers_are_even_on_a_disc():
     {"difference": [{"disc": {"centre": [0.5, 0.5], "radius": 0.5}}, {"disc": {"centre": [0.6, 0.5], "radius": 0.15}}]},
     {"polygon": {"vertices": [[0, 0], [1, 0.1], [0.2, 0.9]]}},
     {"union": [{"disc": {"centre": [0.3, 0.5], "radius": 0.25}}, {"disc": {"centre": [0.7, 0.5], "radius": 0.25}}]},
+    {"polygon": {"vertices": [[0, 0], [0.866, 0.5], [0.841, 0.543], [-0.025, 0.043]]}},   # 30 degrees, 13 % short
 ])
 def test_resampled_layers_follow_corners_holes_and_kinks(spec):
     """Convex corners (layer 1 is an arc of radius dx/2), a hole (two curves a layer) and the concave kinks of
