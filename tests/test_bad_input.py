@@ -51,6 +51,9 @@ CASES = [
     ({"cloud": {"jitter": 2}}, "cloud.jitter: Input should be less than or equal to 1 (got 2)"),
     ({"cloud": {"domain": [[0, 0], [1]]}}, "cloud.domain: expected [[lo x 2], [hi x 2]], got [[0.0, 0.0], [1.0]]"),
     ({"cloud": {"domain": [[0, 0], [0, 1]]}}, "cloud.domain: every upper bound must exceed its lower bound"),
+    ({"cloud": {"domain": {"polygon": {"vertices": [[0, 0], [3, 2], [3, 0], [0, 1]]}}}},
+     "cloud.domain.polygon.vertices: expected a simple polygon, its vertices in order; this one is not "
+     "(Self-intersection[1 0.666666666666667])"),
     ({"cloud": 5}, "cloud: Input should be a valid dictionary or instance of CloudConfig (got 5)"),
     ({"dim": 4}, "dim: Input should be 2 or 3 (got 4)"),
     ({"kernel": {"name": "gauss"}},

@@ -38,6 +38,44 @@ def test_polygon_sdf_matches_box():
     np.testing.assert_allclose(tri.phi(np.array([[1.0, 1.0], [0.5, 0.5]])), [0.0, -0.5])
 
 
+def _polygon_phi_brute_force(vertices, x):
+    """Every edge's distance and the even-odd rule, in NumPy: the reference for the GEOS-backed Polygon."""
+    v = np.asarray(vertices, float)
+    w = np.roll(v, -1, axis=0)
+    e = w - v
+    d = x[:, None, :] - v[None]
+    t = np.clip(np.einsum("nmk,mk->nm", d, e) / np.einsum("mk,mk->m", e, e), 0.0, 1.0)
+    dist = np.linalg.norm(d - t[..., None] * e[None], axis=2).min(axis=1)
+    y, vy, wy = x[:, 1:2], v[None, :, 1], w[None, :, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = v[None, :, 0] + (y - vy) * (w[None, :, 0] - v[None, :, 0]) / (wy - vy)
+    inside = np.count_nonzero(((vy > y) != (wy > y)) & (x[:, 0:1] < xc), axis=1) % 2 == 1
+    return np.where(inside, -dist, dist)
+
+
+def test_polygon_phi_and_normal_against_brute_force():
+    """A concave 24-point star and a 400-gon: phi equals every edge's distance with the even-odd sign, and the
+    normal equals central differences of that reference away from the medial axis (where phi has a kink)."""
+    a = np.arange(48) * np.pi / 24
+    star = np.c_[0.5 + np.where(np.arange(48) % 2, 0.3, 0.45) * np.cos(a), 0.5 + np.where(np.arange(48) % 2, 0.3, 0.45)
+                 * np.sin(a)]
+    b = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    ellipse = np.c_[0.5 + 0.5 * np.cos(b), 0.5 + 0.3 * np.sin(b)]
+    x = np.random.default_rng(4).uniform(-0.2, 1.2, (3000, 2))
+    for vertices in (star, ellipse, ellipse[::-1]):
+        poly = Polygon(vertices)
+        ref = _polygon_phi_brute_force(vertices, x)
+        np.testing.assert_allclose(poly.phi(x), ref, rtol=0, atol=1e-14)
+        eps = 1e-7
+        g = np.stack([(_polygon_phi_brute_force(vertices, x + e) - _polygon_phi_brute_force(vertices, x - e)) / (2 * eps)
+                      for e in (np.array([eps, 0.0]), np.array([0.0, eps]))], axis=1)
+        smooth = np.abs(np.linalg.norm(g, axis=1) - 1) < 1e-6          # not on the medial axis
+        assert smooth.mean() > 0.95
+        np.testing.assert_allclose(poly.normal(x)[smooth], g[smooth], atol=1e-6)
+    on = np.array([[0.5 + 0.5 * np.cos(b[3]), 0.5 + 0.3 * np.sin(b[3])]])   # a vertex: central differences
+    assert np.linalg.norm(Polygon(ellipse).normal(on), axis=1) == pytest.approx(1.0)
+
+
 def test_csg_difference_plate_with_hole():
     plate = domain_from_spec({"difference": [{"box": {"min": [0, 0], "max": [1, 1]}},
                                              {"disc": {"centre": [0.5, 0.5], "radius": 0.2}}]}, 2)
@@ -59,6 +97,7 @@ def test_csg_difference_plate_with_hole():
     ({"torus": {}}, "unknown domain 'torus'"),
     ({"union": [{"disc": {"centre": [0, 0], "radius": 1}}]}, "at least two"),
     ({"polygon": {"vertices": [[0, 0], [1, 1], [2, 2]]}}, "zero area"),
+    ({"polygon": {"vertices": [[0, 0], [3, 2], [3, 0], [0, 1]]}}, r"simple polygon.*Self-intersection\[1 0.66"),
 ])
 def test_bad_specs(spec, match):
     with pytest.raises(CloudError, match=match):

@@ -8,6 +8,7 @@ or ``{difference: [{box: {min: [0, 0], max: [1, 1]}}, {disc: {centre: [0.5, 0.5]
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,7 +119,9 @@ class Ball(Domain):
 
 @dataclass
 class Polygon(Domain):
-    """A simple polygon (2D), vertices in order (either orientation)."""
+    """A simple polygon (2D), vertices in order (either orientation). Distances, containment and nearest points
+    come from GEOS through shapely: O(vertices) a point in C, 10x NumPy's broadcast over the edges at 400
+    vertices (docs/domains.md, "Polygons with many vertices")."""
 
     vertices: np.ndarray
 
@@ -126,20 +129,36 @@ class Polygon(Domain):
         self.vertices = np.asarray(self.vertices, float)
         self.dim = 2
 
+    @functools.cached_property
+    def _shape(self):
+        import shapely
+
+        shape = shapely.Polygon(self.vertices)
+        shapely.prepare(shape)
+        return shape
+
     def phi(self, x):
-        x = np.asarray(x, float)
-        v, w = self.vertices, np.roll(self.vertices, -1, axis=0)
-        e = w - v                                                 # (m, 2) edges
-        d = x[:, None, :] - v[None]                               # (N, m, 2)
-        t = np.clip(np.einsum("nmk,mk->nm", d, e) / np.einsum("mk,mk->m", e, e), 0.0, 1.0)
-        dist = np.linalg.norm(d - t[..., None] * e[None], axis=2).min(axis=1)
-        # even-odd rule: a ray towards +x crosses the edges an odd number of times from inside
-        y, vy, wy = x[:, 1:2], v[None, :, 1], w[None, :, 1]
-        crosses = (vy > y) != (wy > y)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xc = v[None, :, 0] + (y - vy) * (w[None, :, 0] - v[None, :, 0]) / (wy - vy)
-        inside = np.count_nonzero(crosses & (x[:, 0:1] < xc), axis=1) % 2 == 1
-        return np.where(inside, -dist, dist)
+        import shapely
+
+        x = np.asarray(x, float).reshape(-1, 2)
+        dist = shapely.distance(self._shape.exterior, shapely.points(x))
+        return np.where(shapely.contains_xy(self._shape, x[:, 0], x[:, 1]), -dist, dist)
+
+    def normal(self, x, eps=None):
+        """grad phi = sign(phi) (x - c) / |x - c|, c the nearest point of the boundary; central differences where
+        x is on it (within 1e-9 of the polygon's size)."""
+        import shapely
+
+        x = np.asarray(x, float).reshape(-1, 2)
+        c = shapely.get_coordinates(shapely.shortest_line(self._shape.exterior, shapely.points(x)))[0::2]
+        d = x - c
+        r = np.linalg.norm(d, axis=1)
+        inside = shapely.contains_xy(self._shape, x[:, 0], x[:, 1])
+        n = np.where(inside[:, None], -d, d) / np.maximum(r, 1e-300)[:, None]
+        on = r <= 1e-9 * float(np.max(self.bounds()[1] - self.bounds()[0]))
+        if on.any():
+            n[on] = Domain.normal(self, x[on], eps)
+        return n
 
     def bounds(self):
         return np.array([self.vertices.min(axis=0), self.vertices.max(axis=0)])
@@ -321,6 +340,12 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", grid: bool = T
         poly = Polygon(v)
         if poly.exact_measure() <= 0:
             raise CloudError(f"{at}.vertices: the polygon has zero area")
+        if not poly._shape.is_valid:
+            import shapely
+
+            raise CloudError(f"{at}.vertices: expected a simple polygon, its vertices in order; this one is not "
+                             f"({shapely.is_valid_reason(poly._shape)}): split it into simple ones and combine "
+                             "them with union or difference")
         return poly
     raise CloudError(f"{where}: unknown domain {kind!r}; expected box, disc, sphere, polygon, mesh, union, "
                      "intersection, difference")
