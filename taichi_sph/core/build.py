@@ -43,6 +43,11 @@ EVEN_REACH = 1.5       # ... between nodes of one layer closer than this many dx
 EVEN_STEP = 0.1        # ... each step moves a node by this fraction of its repulsion
 
 
+def layer_of(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
+    """The layer k = ceil(phi / dx) of each fixed node, whose level set is phi = (k - 1/2) dx."""
+    return np.ceil(region.phi(p) / dx - 1e-9).astype(np.int64)
+
+
 def even_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
     """Fixed nodes of :func:`~taichi_sph.core.domains.boundary_layers` spread evenly along their level sets:
     a short repulsion between nodes of one layer, its normal part removed, each step projected back onto the
@@ -52,8 +57,8 @@ def even_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
 
     if len(p) == 0:
         return p
-    target = (np.ceil(region.phi(p) / dx - 1e-9) - 0.5) * dx
-    layer = np.rint(target / dx + 0.5).astype(np.int64)
+    layer = layer_of(region, p, dx)
+    target = (layer - 0.5) * dx
     reach = EVEN_REACH * dx
     for _ in range(EVEN_ITERATIONS):
         pairs = cKDTree(p).query_pairs(reach, output_type="ndarray")
@@ -150,7 +155,7 @@ def resample_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
 
     if len(p) == 0 or region.dim != 2:
         return p
-    layer = np.rint(np.ceil(region.phi(p) / dx - 1e-9)).astype(np.int64)
+    layer = layer_of(region, p, dx)
     out = []
     for k in np.unique(layer):
         q = p[layer == k]
