@@ -67,8 +67,9 @@ def test_polygon_phi_and_normal_against_brute_force():
         ref = _polygon_phi_brute_force(vertices, x)
         np.testing.assert_allclose(poly.phi(x), ref, rtol=0, atol=1e-14)
         eps = 1e-7
-        g = np.stack([(_polygon_phi_brute_force(vertices, x + e) - _polygon_phi_brute_force(vertices, x - e)) / (2 * eps)
-                      for e in (np.array([eps, 0.0]), np.array([0.0, eps]))], axis=1)
+        ref_phi = lambda y: _polygon_phi_brute_force(vertices, y)
+        steps = (np.array([eps, 0.0]), np.array([0.0, eps]))
+        g = np.stack([(ref_phi(x + e) - ref_phi(x - e)) / (2 * eps) for e in steps], axis=1)
         smooth = np.abs(np.linalg.norm(g, axis=1) - 1) < 1e-6          # not on the medial axis
         assert smooth.mean() > 0.95
         np.testing.assert_allclose(poly.normal(x)[smooth], g[smooth], atol=1e-6)

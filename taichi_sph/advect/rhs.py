@@ -17,9 +17,6 @@ from taichi_sph.core.sdf import may_exceed, phi_and_normal, record
 from taichi_sph.errors import CloudError, RunError
 
 
-SDF_PARAMS = 3   # p[N_PARAMS + 2 d:] of a signed-distance domain: 1 / cell, Lipschitz bound, round-off of phi
-
-
 @ti.func
 def box_wall(i, xi, f, p: ti.template(), phi: ti.template(), origin: ti.template(), x_ref: ti.template(),
              phi_ref: ti.template()):
@@ -110,7 +107,7 @@ class RightHandSide:
             self.wall = sdf_wall
             self.phi, self.origin = grid.values, grid.origin
             self.x_ref, self.phi_ref = grid.bounds(cloud.n)
-            params.append([1.0 / grid.cell, grid.lipschitz, grid.round_off])
+            params.append([1.0 / grid.cell, grid.lipschitz, grid.round_off])   # p[N_PARAMS + 2 d:], as sdf_wall reads
         params = np.concatenate(params)
         self.p = ti.ndarray(cloud.ti_real, shape=len(params))
         self.p.from_numpy(params.astype(cloud.real))
