@@ -73,6 +73,10 @@ def test_polygon_phi_and_normal_against_brute_force():
         smooth = np.abs(np.linalg.norm(g, axis=1) - 1) < 1e-6          # not on the medial axis
         assert smooth.mean() > 0.95
         np.testing.assert_allclose(poly.normal(x)[smooth], g[smooth], atol=1e-6)
+        phi, normal = poly.phi_and_normal(x)                           # one search for both
+        np.testing.assert_allclose(phi, ref, rtol=0, atol=1e-14)
+        np.testing.assert_array_equal(normal, poly.normal(x))
+        np.testing.assert_array_equal(poly.inside(x), ref < 0)
     on = np.array([[0.5 + 0.5 * np.cos(b[3]), 0.5 + 0.3 * np.sin(b[3])]])   # a vertex: central differences
     assert np.linalg.norm(Polygon(ellipse).normal(on), axis=1) == pytest.approx(1.0)
 

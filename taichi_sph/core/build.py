@@ -73,7 +73,8 @@ def even_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
         force -= np.sum(force * n, axis=1, keepdims=True) * n
         p = p + EVEN_STEP * force
         for _ in range(2):
-            p = p - (region.phi(p) - target)[:, None] * region.normal(p)
+            phi, n = region.phi_and_normal(p)
+            p = p - (phi - target)[:, None] * n
     return p
 
 
@@ -140,7 +141,8 @@ def _resample_curve(region: Domain, c: np.ndarray, level: float, dx: float) -> n
         at = np.arange(m) * (s[-1] / m)
         c = np.stack([np.interp(at, s, loop[:, a]) for a in range(2)], axis=1)
         for _ in range(2):
-            c = c - (region.phi(c) - level)[:, None] * region.normal(c)
+            phi, n = region.phi_and_normal(c)
+            c = c - (phi - level)[:, None] * n
     return c
 
 

@@ -53,6 +53,14 @@ class Domain:
             g[:, a] = (self.phi(x + e) - self.phi(x - e)) / (2 * eps)
         return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
 
+    def inside(self, x: np.ndarray) -> np.ndarray:
+        """phi < 0 (N,): the points strictly inside."""
+        return self.phi(x) < 0
+
+    def phi_and_normal(self, x: np.ndarray, eps: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(phi, grad phi) at x: :meth:`phi` and :meth:`normal`, or one evaluation where a subclass has both."""
+        return self.phi(x), self.normal(x, eps)
+
     def project_inside(self, x: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Points moved along -grad phi onto phi = -margin where they lie beyond it (the box clamp's analogue)."""
         x = np.array(x, float)
@@ -144,9 +152,15 @@ class Polygon(Domain):
         dist = shapely.distance(self._shape.exterior, shapely.points(x))
         return np.where(shapely.contains_xy(self._shape, x[:, 0], x[:, 1]), -dist, dist)
 
-    def normal(self, x, eps=None):
-        """grad phi = sign(phi) (x - c) / |x - c|, c the nearest point of the boundary; central differences where
-        x is on it (within 1e-9 of the polygon's size)."""
+    def inside(self, x):
+        import shapely
+
+        x = np.asarray(x, float).reshape(-1, 2)
+        return shapely.contains_xy(self._shape, x[:, 0], x[:, 1])
+
+    def phi_and_normal(self, x, eps=None):
+        """phi = -+|x - c| and grad phi = sign(phi) (x - c) / |x - c| from one search for the nearest point c of
+        the boundary; central differences for the normal where x is on it (within 1e-9 of the polygon's size)."""
         import shapely
 
         x = np.asarray(x, float).reshape(-1, 2)
@@ -158,7 +172,10 @@ class Polygon(Domain):
         on = r <= 1e-9 * float(np.max(self.bounds()[1] - self.bounds()[0]))
         if on.any():
             n[on] = Domain.normal(self, x[on], eps)
-        return n
+        return np.where(inside, -r, r), n
+
+    def normal(self, x, eps=None):
+        return self.phi_and_normal(x, eps)[1]
 
     def bounds(self):
         return np.array([self.vertices.min(axis=0), self.vertices.max(axis=0)])
@@ -386,14 +403,14 @@ def fill(domain: Domain, layout: str, n: int, rng: np.random.Generator, scramble
             batch = max(1024, 2 * (n - total))
             u = sampler.random(batch) if layout == "halton" else rng.random((batch, d))
             p = b[0] + u * (b[1] - b[0])
-            p = p[domain.phi(p) < 0]
+            p = p[domain.inside(p)]
             out.append(p)
             total += len(p)
         return np.concatenate(out)[:n], dx
     m = np.maximum(1, np.rint((b[1] - b[0]) / dx)).astype(np.int64)
     axes = [b[0][a] + (np.arange(-1, m[a] + 1) + 0.5) * dx for a in range(d)]
     p = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
-    p = p[domain.phi(p) < 0]
+    p = p[domain.inside(p)]
     if layout == "jittered":
         p = domain.project_inside(p + (rng.random(p.shape) - 0.5) * jitter * dx, margin=1e-9 * dx)
     elif layout != "cartesian":
@@ -418,7 +435,8 @@ def boundary_layers(domain: Domain, dx: float, layers: int) -> np.ndarray:
     k = np.ceil(phi / dx)
     target = (k - 0.5) * dx
     for _ in range(3):
-        p = p - (domain.phi(p) - target)[:, None] * domain.normal(p)
+        phi_p, n = domain.phi_and_normal(p)
+        p = p - (phi_p - target)[:, None] * n
     keep = np.ones(len(p), bool)
     tree = cKDTree(p)
     pairs = tree.query_pairs(0.6 * dx, output_type="ndarray")
