@@ -40,7 +40,7 @@ def sdf_wall(i, xi, f, p: ti.template(), phi: ti.template(), origin: ti.template
     f = box_wall(i, xi, f, p, phi, origin, x_ref, phi_ref)
     base = vel.N_PARAMS + 2 * xi.n
     if may_exceed(i, xi, 0.0, x_ref, phi_ref, p[base + 1]):
-        value, nrm = phi_and_normal(xi, phi, origin, phi.shape, p[base], xi.n)
+        value, nrm = phi_and_normal(xi, phi, origin, p[base], xi.n)
         record(i, xi, value, p[base + 2], x_ref, phi_ref)
         if value > 0:
             fn = f.dot(nrm)

@@ -32,7 +32,6 @@ class SdfGrid:
     shape: tuple
     values: object          # ti.ndarray (m_0, ..., m_{d-1})
     origin: object          # ti.ndarray (d,) of lo
-    dims: object            # ti.ndarray (d,) int32 of m
     dim: int
     lipschitz: float = 1.0  # a bound on |grad phi| of the interpolant, beyond the grid too (:func:`lipschitz`)
     round_off: float = 0.0  # a bound on the rounding error of one interpolated phi (values and position)
@@ -58,15 +57,13 @@ class SdfGrid:
         arr.from_numpy(values.astype(rt.real))
         origin = ti.ndarray(real, shape=d)
         origin.from_numpy(lo.astype(rt.real))
-        dims = ti.ndarray(ti.i32, shape=d)
-        dims.from_numpy(m.astype(np.int32))
         stored = values.astype(rt.real)
         lip = lipschitz(stored, cell)
         # one interpolation rounds the values' sums and the position in cells (p - lo) / cell, whose error moves phi
         # by up to lip times the grid's extent times eps
         extent = float(np.max(m - 1)) * cell
         round_off = 64 * float(np.finfo(rt.real).eps) * (float(np.abs(stored).max()) + lip * extent)
-        return cls(lo=lo, cell=float(cell), shape=tuple(int(v) for v in m), values=arr, origin=origin, dims=dims, dim=d,
+        return cls(lo=lo, cell=float(cell), shape=tuple(int(v) for v in m), values=arr, origin=origin, dim=d,
                    lipschitz=lip, round_off=round_off)
 
     def bounds(self, n: int) -> tuple:
@@ -85,19 +82,19 @@ class SdfGrid:
 
     def project_inside(self, x, fixed, margin: float) -> int:
         """Move every moving node with phi > -margin back onto phi = -margin; returns how many were moved."""
-        return int(_project(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, self.dim))
+        return int(_project(x, fixed, self.values, self.origin, 1.0 / self.cell, margin, self.dim))
 
     def beyond(self, x, fixed, margin: float) -> np.ndarray:
         """[how many moving nodes have phi > margin, the first of them (1e30 if none)], on the device."""
         x_ref, phi_ref = self.bounds(x.shape[0])
-        return np.array(_beyond(x, fixed, self.values, self.origin, self.dims, 1.0 / self.cell, margin, x_ref,
+        return np.array(_beyond(x, fixed, self.values, self.origin, 1.0 / self.cell, margin, x_ref,
                                 phi_ref, self.lipschitz, self.round_off, self.dim))
 
     def evaluate(self, x) -> np.ndarray:
         """(phi, normal) at the device positions x, on the host: (N,), (N, d)."""
         n = x.shape[0]
         out = ti.ndarray(ti.f64, shape=(n, self.dim + 1))
-        _evaluate(x, self.values, self.origin, self.dims, 1.0 / self.cell, out, self.dim)
+        _evaluate(x, self.values, self.origin, 1.0 / self.cell, out, self.dim)
         a = out.to_numpy()
         return a[:, 0], a[:, 1:]
 
@@ -111,9 +108,10 @@ def lipschitz(values: np.ndarray, cell: float) -> float:
 
 
 @ti.func
-def phi_and_normal(p, values: ti.template(), origin: ti.template(), dims: ti.template(), inv_cell,
-                   dim: ti.template()):
-    """phi at p by multilinear interpolation, and its normalised gradient (the outward normal)."""
+def phi_and_normal(p, values: ti.template(), origin: ti.template(), inv_cell, dim: ti.template()):
+    """phi at p by multilinear interpolation, and its normalised gradient (the outward normal); the grid's nodes
+    per axis are the shape of ``values``."""
+    dims = values.shape
     u = ti.Vector.zero(float, dim)
     k = ti.Vector.zero(ti.i32, dim)
     q = p * 0.0
@@ -165,14 +163,13 @@ def record(i, p, phi, tol, x_ref: ti.template(), phi_ref: ti.template()):
 
 
 @ti.func
-def pull_inside(p, values: ti.template(), origin: ti.template(), dims: ti.template(), inv_cell, margin,
-                dim: ti.template()):
+def pull_inside(p, values: ti.template(), origin: ti.template(), inv_cell, margin, dim: ti.template()):
     """p moved along the normal onto phi = -margin if it lies beyond (Newton, at most 3 steps), the last normal used
     (zero if p was inside) and phi at the p given."""
     nrm = p * 0.0
     first = 0.0
     for k in range(3):
-        phi, n = phi_and_normal(p, values, origin, dims, inv_cell, dim)
+        phi, n = phi_and_normal(p, values, origin, inv_cell, dim)
         if k == 0:
             first = phi
         if phi <= -margin:   # inside: the later steps would change nothing
@@ -184,12 +181,12 @@ def pull_inside(p, values: ti.template(), origin: ti.template(), dims: ti.templa
 
 @ti.kernel
 def _project(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.ndarray(),
-             origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float, margin: float,
+             origin: ti.types.ndarray(), inv_cell: float, margin: float,
              dim: ti.template()) -> ti.i32:
     moved = 0
     for i in range(x.shape[0]):
         if fixed[i] == 0:
-            p, _, _ = pull_inside(x[i], values, origin, dims, inv_cell, margin, dim)
+            p, _, _ = pull_inside(x[i], values, origin, inv_cell, margin, dim)
             if (p - x[i]).norm_sqr() > 0:
                 moved += 1
             x[i] = p
@@ -198,14 +195,14 @@ def _project(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.
 
 @ti.kernel
 def _beyond(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.ndarray(),
-            origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float, margin: float,
+            origin: ti.types.ndarray(), inv_cell: float, margin: float,
             x_ref: ti.types.ndarray(), phi_ref: ti.types.ndarray(), lip: float, tol: float,
             dim: ti.template()) -> (float, float):
     # a tuple of float (the precision of ti.init), not a vector type built at import in f32
     count, first = 0.0, 1e30
     for i in range(x.shape[0]):
         if fixed[i] == 0 and may_exceed(i, x[i], margin, x_ref, phi_ref, lip):
-            phi, _ = phi_and_normal(x[i], values, origin, dims, inv_cell, dim)
+            phi, _ = phi_and_normal(x[i], values, origin, inv_cell, dim)
             record(i, x[i], phi, tol, x_ref, phi_ref)
             if phi > margin:
                 count += 1.0
@@ -215,9 +212,9 @@ def _beyond(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.n
 
 @ti.kernel
 def _evaluate(x: ti.types.ndarray(), values: ti.types.ndarray(), origin: ti.types.ndarray(),
-              dims: ti.types.ndarray(), inv_cell: float, out: ti.types.ndarray(), dim: ti.template()):
+              inv_cell: float, out: ti.types.ndarray(), dim: ti.template()):
     for i in range(x.shape[0]):
-        phi, nrm = phi_and_normal(x[i], values, origin, dims, inv_cell, dim)
+        phi, nrm = phi_and_normal(x[i], values, origin, inv_cell, dim)
         out[i, 0] = phi
         for a in ti.static(range(dim)):
             out[i, a + 1] = nrm[a]

@@ -77,7 +77,7 @@ def _functional_change(x_old: ti.types.ndarray(), x: ti.types.ndarray(), volume:
 @ti.kernel
 def _keep_inside(x: ti.types.ndarray(), x_old: ti.types.ndarray(), g: ti.types.ndarray(), v: ti.types.ndarray(),
                  volume: ti.types.ndarray(), fixed: ti.types.ndarray(), x_build: ti.types.ndarray(),
-                 values: ti.types.ndarray(), origin: ti.types.ndarray(), dims: ti.types.ndarray(), inv_cell: float,
+                 values: ti.types.ndarray(), origin: ti.types.ndarray(), inv_cell: float,
                  margin: float, x_ref: ti.types.ndarray(), phi_ref: ti.types.ndarray(), lip: float, tol: float,
                  out: ti.types.ndarray(), ids: ti.types.ndarray(), n_ids: int, listed: ti.template(),
                  dim: ti.template()):
@@ -94,7 +94,7 @@ def _keep_inside(x: ti.types.ndarray(), x_old: ti.types.ndarray(), g: ti.types.n
         if fixed[i] == 0:
             p = x[i]
             if may_exceed(i, p, -margin, x_ref, phi_ref, lip):
-                p, nrm, phi = pull_inside(p, values, origin, dims, inv_cell, margin, dim)
+                p, nrm, phi = pull_inside(p, values, origin, inv_cell, margin, dim)
                 vn = v[i].dot(nrm)
                 if vn > 0:
                     v[i] -= vn * nrm
@@ -181,7 +181,7 @@ class RelaxProblem:
         c, s = self.cloud, self.cloud.sdf
         x_ref, phi_ref = s.bounds(c.n)
         listed = ids is not None
-        _keep_inside(c.x, self.x_old, self.g, self.v, c.volume, c.fixed, self.nl.x_build, s.values, s.origin, s.dims,
+        _keep_inside(c.x, self.x_old, self.g, self.v, c.volume, c.fixed, self.nl.x_build, s.values, s.origin,
                      1.0 / s.cell, WALL_MARGIN * c.dx, x_ref, phi_ref, s.lipschitz, s.round_off, self.scalars,
                      ids if listed else self.bad, n_ids if listed else c.n, listed, c.dim)
         d2, lin = self.scalars[:2].astype(np.float64)
