@@ -86,6 +86,11 @@ RESAMPLE_EVEN = 0.01   # ... a curve stays as it is when its chords are dx withi
 RESAMPLE_KEEP = 0.75   # ... for this share of them (lattice rows along straight edges aligned with the lattice)
 
 
+def _chords(c: np.ndarray) -> np.ndarray:
+    """|c_{i+1} - c_i| around the closed curve of nodes c (in order)."""
+    return np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
+
+
 def _successors(region: Domain, q: np.ndarray, dx: float) -> np.ndarray | None:
     """The next node along the curve through each node of one 2D layer (counter-clockwise about the outward
     normal): the nearest one ahead along the sum of both nodes' tangents (around a convex corner the next node
@@ -131,7 +136,7 @@ def _resample_curve(region: Domain, c: np.ndarray, level: float, dx: float) -> n
     """A closed curve of nodes ``c`` (in order) replaced by round(L / dx) nodes at equal arc length of its
     polygon, from its first node, projected onto the level set; repeated as the projection moves them. A curve
     that is already even (lattice rows along straight edges aligned with the lattice) stays as it is."""
-    if np.mean(np.abs(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1) / dx - 1) < RESAMPLE_EVEN) >= RESAMPLE_KEEP:
+    if np.mean(np.abs(_chords(c) / dx - 1) < RESAMPLE_EVEN) >= RESAMPLE_KEEP:
         return c
     m = None
     for _ in range(RESAMPLE_ROUNDS):
@@ -169,7 +174,7 @@ def resample_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
             new = None if all(len(a) == len(c) and np.array_equal(a, q[c]) for a, c in zip(curves, cycles)) \
                 else np.concatenate(curves)
         if new is not None:
-            chord = max(np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1).max() for c in curves)
+            chord = max(_chords(c).max() for c in curves)
             near = cKDTree(new).query(new, k=2)[0][:, 1].min() if len(new) > 1 else 0.0
             if chord > RESAMPLE_CHORD * dx or near < dx / 2 or abs(len(new) - len(q)) > RESAMPLE_COUNT * len(q):
                 new = None
