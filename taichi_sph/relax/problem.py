@@ -183,7 +183,7 @@ class RelaxProblem:
         listed = ids is not None
         _keep_inside(c.x, self.x_old, self.g, self.v, c.volume, c.fixed, self.nl.x_build, s.values, s.origin,
                      1.0 / s.cell, WALL_MARGIN * c.dx, x_ref, phi_ref, s.lipschitz, s.round_off, self.scalars,
-                     ids if listed else self.bad, n_ids if listed else c.n, listed, c.dim)
+                     ids if listed else self.walk.none, n_ids if listed else c.n, listed, c.dim)
         d2, lin = self.scalars[:2].astype(np.float64)
         return float(d2), float(lin)
 
