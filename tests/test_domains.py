@@ -101,7 +101,10 @@ def test_csg_difference_plate_with_hole():
     ({"sphere": {"centre": [0, 0], "radius": 1}}, "sphere is 3D"),
     ({"torus": {}}, "unknown domain 'torus'"),
     ({"union": [{"disc": {"centre": [0, 0], "radius": 1}}]}, "at least two"),
-    ({"polygon": {"vertices": [[0, 0], [1, 1], [2, 2]]}}, "zero area"),
+    ({"polygon": {"vertices": [[0, 0], [1, 1], [2, 2]]}}, r"area is 0; expected a positive finite area"),
+    ({"polygon": {"vertices": [[0, 0], [1e308, 0], [0, 1e308]]}}, r"area is inf; expected a positive finite area"),
+    ({"polygon": {"vertices": [[0, 0], [1, "x"], [0, 1]]}}, r"finite numbers \(got \[\[0, 0\], \[1, 'x'\]"),
+    ({"polygon": {"vertices": "abc"}}, r"at least 3 points \[x, y\] of finite numbers \(got 'abc'\)"),
     ({"polygon": {"vertices": [[0, 0], [3, 2], [3, 0], [0, 1]]}}, r"simple polygon.*Self-intersection\[1 0.66"),
 ])
 def test_bad_specs(spec, match):

@@ -182,7 +182,8 @@ class Polygon(Domain):
 
     def exact_measure(self):
         x, y = self.vertices[:, 0], self.vertices[:, 1]
-        return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0)
+        with np.errstate(over="ignore", invalid="ignore"):   # huge vertices: inf, refused by domain_from_spec
+            return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0)
 
     def describe(self):
         return {"polygon": {"vertices": self.vertices.tolist()}}
@@ -351,12 +352,17 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", grid: bool = T
     if kind == "polygon":
         if dim != 2:
             raise CloudError(f"{at}: a polygon is 2D but the scene says dim: {dim}")
-        v = np.asarray(body.get("vertices", []), float)
+        try:
+            v = np.asarray(body.get("vertices", []), float)
+        except (TypeError, ValueError):
+            v = np.zeros((0, 2))   # not numbers: refused below
         if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3 or not np.all(np.isfinite(v)):
-            raise CloudError(f"{at}.vertices: expected at least 3 points [x, y]")
+            raise CloudError(f"{at}.vertices: expected at least 3 points [x, y] of finite numbers "
+                             f"(got {body.get('vertices')!r:.120})")
         poly = Polygon(v)
-        if poly.exact_measure() <= 0:
-            raise CloudError(f"{at}.vertices: the polygon has zero area")
+        area = poly.exact_measure()
+        if not area > 0 or not math.isfinite(area):
+            raise CloudError(f"{at}.vertices: the polygon's area is {area:g}; expected a positive finite area")
         if not poly._shape.is_valid:
             import shapely
 
