@@ -97,6 +97,7 @@ def test_csg_difference_plate_with_hole():
 
 @pytest.mark.parametrize("spec,match", [
     ({"disc": {"centre": [0.5], "radius": 1}}, "centre: expected 2 finite numbers"),
+    ({"disc": {"centre": ["a", 0], "radius": 1}}, r"centre: expected 2 finite numbers, got \['a', 0\]"),
     ({"disc": {"centre": [0, 0], "radius": -1}}, "radius: expected a positive number"),
     ({"sphere": {"centre": [0, 0], "radius": 1}}, "sphere is 3D"),
     ({"torus": {}}, "unknown domain 'torus'"),

@@ -298,7 +298,10 @@ def quadrature_measure(domain: Domain, cells: int | None = None) -> float:
 def _vec(spec: dict, key: str, where: str, dim: int) -> np.ndarray:
     if key not in spec:
         raise CloudError(f"{where}.{key}: required")
-    v = np.asarray(spec[key], float)
+    try:
+        v = np.asarray(spec[key], float)
+    except (TypeError, ValueError):
+        v = np.zeros(0)   # not numbers: refused below
     if v.shape != (dim,) or not np.all(np.isfinite(v)):
         raise CloudError(f"{where}.{key}: expected {dim} finite numbers, got {spec[key]!r}")
     return v
