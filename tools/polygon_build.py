@@ -7,7 +7,7 @@ come from the same command with ``PYTHONPATH`` on a worktree of an earlier commi
     python tools/polygon_build.py V N
 """
 
-import sys
+import argparse
 import time
 
 import numpy as np
@@ -34,4 +34,10 @@ def main(v: int, n: int) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]), int(float(sys.argv[2])))
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("vertices", type=int, help="vertices of the outline (at least 3)")
+    ap.add_argument("n", type=float, help="interior nodes (at least 100)")
+    args = ap.parse_args()
+    if args.vertices < 3 or args.n < 100:
+        ap.error(f"expected at least 3 vertices and 100 nodes (got {args.vertices}, {args.n:g})")
+    main(args.vertices, int(args.n))
