@@ -81,6 +81,71 @@ def test_polygon_phi_and_normal_against_brute_force():
     assert np.linalg.norm(Polygon(ellipse).normal(on), axis=1) == pytest.approx(1.0)
 
 
+def _test_polygons():
+    """A concave 24-point star, a 400-gon, a square whose bottom side is 500 edges, a 2000-gon (vertices, name)."""
+    a = np.arange(48) * np.pi / 24
+    r = np.where(np.arange(48) % 2, 0.3, 0.45)
+    b = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    c = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
+    return [(np.c_[0.5 + r * np.cos(a), 0.5 + r * np.sin(a)], "star"),
+            (np.c_[0.5 + 0.5 * np.cos(b), 0.5 + 0.3 * np.sin(b)], "ellipse"),
+            (np.r_[np.c_[np.linspace(0, 1, 500, endpoint=False), np.zeros(500)], [[1, 0], [1, 1], [0, 1]]], "square"),
+            (np.c_[0.5 + 0.4 * np.cos(c), 0.5 + 0.4 * np.sin(c)], "circle")]
+
+
+def test_ring_nearest_points_against_geos():
+    """Ring (a k-d tree of the pieces' midpoints) against GEOS: the distance and a nearest point exact, the band's
+    certificate never clips a point nearer than the band, and what the certificates leave open (the centre of the
+    2000-gon, where every piece is as near) goes to GEOS."""
+    import shapely
+
+    from taichi_sph.core.domains import Ring
+
+    rng = np.random.default_rng(5)
+    for vertices, name in _test_polygons():
+        ring = shapely.LinearRing(vertices)
+        x = np.r_[rng.uniform(-0.2, 1.2, (4000, 2)), vertices, 0.5 * (vertices + np.roll(vertices, -1, axis=0)),
+                  0.5 + rng.uniform(-1e-3, 1e-3, (20, 2))]
+        ref = shapely.distance(ring, shapely.points(x))
+        dist, near, open_ = Ring(vertices).nearest(x)
+        done = ~open_
+        np.testing.assert_allclose(dist[done], ref[done], rtol=0, atol=1e-15, err_msg=name)
+        np.testing.assert_allclose(np.linalg.norm(x - near, axis=1)[done], dist[done], rtol=0, atol=1e-15)
+        assert shapely.distance(ring, shapely.points(near[done])).max() < 1e-15
+        assert open_[:-20].mean() < 0.01                                  # the certificates decide almost all
+        if name == "circle":
+            assert open_[-20:].all()
+        band = 0.05
+        d2, n2, o2 = Ring(vertices).nearest(x, band)
+        assert not o2[ref >= band + 1e-12].any()                          # a far point is never left open
+        near_band = ~o2 & (ref < band - 1e-12)
+        np.testing.assert_allclose(d2[near_band], ref[near_band], rtol=0, atol=1e-15)
+        assert np.all(d2[ref >= band + 1e-12] == band) and np.isnan(n2[ref >= band + 1e-12]).all()
+        poly = Polygon(vertices)                                          # the open points through GEOS
+        np.testing.assert_allclose(np.abs(poly.phi_and_normal(x)[0]), ref, rtol=0, atol=1e-15)
+
+
+def test_phi_clip_is_phi_clipped():
+    """phi_clip(x, lo, hi) = clip(phi(x), lo, hi) for polygons (the ring's band) and CSG with polygon parts, where a
+    difference clips the parts it subtracts to [-hi, -lo]; inside and outside (the parts' own tests combined) are
+    phi < 0 and phi > 0, on the boundaries too."""
+    rng = np.random.default_rng(6)
+    x = rng.uniform(-0.2, 1.2, (4000, 2))
+    polys = {name: Polygon(v) for v, name in _test_polygons()}
+    hole = Polygon(0.5 + 0.5 * (polys["ellipse"].vertices - 0.5))
+    shapes = [*polys.values(), Csg("difference", [Box([0, 0], [1, 1]), hole]),
+              Csg("union", [polys["star"], Ball([0.9, 0.9], 0.2)]),
+              Csg("intersection", [polys["ellipse"], Csg("difference", [polys["square"], Ball([0.5, 0.5], 0.1)])])]
+    on = np.r_[hole.vertices, polys["star"].vertices, [[0.9, 0.7], [0.5, 0.4]]]   # on boundaries: phi = 0
+    for shape in shapes:
+        phi = shape.phi(x)
+        y = np.r_[x, on]
+        np.testing.assert_array_equal(shape.inside(y), shape.phi(y) < 0)
+        np.testing.assert_array_equal(shape.outside(y), shape.phi(y) > 0)
+        for lo, hi in ((-math.inf, 0.05), (-0.03, math.inf), (-0.02, 0.02), (-0.1, 0.01), (-math.inf, math.inf)):
+            np.testing.assert_allclose(shape.phi_clip(x, lo, hi), np.clip(phi, lo, hi), rtol=0, atol=1e-15)
+
+
 def test_csg_difference_plate_with_hole():
     plate = domain_from_spec({"difference": [{"box": {"min": [0, 0], "max": [1, 1]}},
                                              {"disc": {"centre": [0.5, 0.5], "radius": 0.2}}]}, 2)

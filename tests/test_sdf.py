@@ -8,7 +8,7 @@ import taichi as ti
 
 from taichi_sph import runtime
 from taichi_sph.core.domains import Ball, domain_from_spec
-from taichi_sph.core.sdf import SdfGrid, lipschitz
+from taichi_sph.core.sdf import BAND_CELLS, SdfGrid, lipschitz
 
 
 def _device(x):
@@ -26,13 +26,16 @@ def test_interpolated_phi_and_normal(dim):
     rng = np.random.default_rng(0)
     x = rng.uniform(-0.2, 1.2, (2000, dim))            # some points beyond the grid too
     phi, nrm = grid.evaluate(_device(x))
-    exact = ball.phi(x)
+    band = BAND_CELLS * cell
+    exact = np.maximum(ball.phi(x), -band)              # the grid holds phi clipped to the band inside
     r = x - 0.5
     inside_grid = np.all((x >= grid.lo) & (x <= grid.lo + (np.array(grid.shape) - 1) * cell), axis=1)
     # linear interpolation of a function with curvature 1/|r|: error <= cell^2 / (8 |r|) away from the centre
     far = np.linalg.norm(r, axis=1) > 0.1
     assert np.abs(phi - exact)[inside_grid & far].max() < cell**2 / (8 * 0.1) * dim
     assert np.all(phi[~inside_grid] >= exact[~inside_grid] - 1e-9)   # an upper bound beyond the grid
+    deep, _ = grid.evaluate(_device(0.5 + rng.uniform(-0.03, 0.03, (50, dim))))   # phi < -band - 2 cells
+    np.testing.assert_allclose(deep, -band, rtol=0, atol=1e-12)
     unit = r / np.linalg.norm(r, axis=1, keepdims=True)
     assert np.min(np.sum(nrm[inside_grid & far] * unit[inside_grid & far], axis=1)) > 0.99
 

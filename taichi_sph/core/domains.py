@@ -57,6 +57,16 @@ class Domain:
         """phi < 0 (N,): the points strictly inside."""
         return self.phi(x) < 0
 
+    def outside(self, x: np.ndarray) -> np.ndarray:
+        """phi > 0 (N,): the points strictly outside (neither inside nor on the boundary)."""
+        return self.phi(x) > 0
+
+    def phi_clip(self, x: np.ndarray, lo: float = -math.inf, hi: float = math.inf) -> np.ndarray:
+        """phi clipped to [lo, hi] (lo <= 0 <= hi): exact between, so its sign, its zero set and the level sets in
+        between are phi's; what the fixed layers and the device grid need, and cheaper than :meth:`phi` for a
+        polygon, whose far points it need not measure."""
+        return np.clip(self.phi(x), lo, hi)
+
     def phi_and_normal(self, x: np.ndarray, eps: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(phi, grad phi) at x: :meth:`phi` and :meth:`normal`, or one evaluation where a subclass has both."""
         return self.phi(x), self.normal(x, eps)
@@ -125,11 +135,96 @@ class Ball(Domain):
         return {("disc" if self.dim == 2 else "sphere"): {"centre": self.centre.tolist(), "radius": self.radius}}
 
 
+RING_ROUNDS = (16, 64, 256)   # pieces of a polygon's ring a point's nearest-point search takes, round by round
+RING_CHUNK = 1 << 16          # ... points at a time (host memory: 16 bytes a point and piece)
+RING_MAX_PIECES = 200_000     # long edges are cut into pieces no longer than the median edge, up to this many
+RING_MIN_VERTICES = 100       # a polygon with fewer vertices measures distances by GEOS alone (faster there)
+
+
+class Ring:
+    """The nearest point of a closed polyline, exact, from a k-d tree of the midpoints of its pieces (edges cut no
+    longer than the median edge, ``half`` the largest half-length; docs/domains.md, "Polygons with many vertices").
+
+    A piece whose midpoint is at distance m from x is at least m - half from it. So after the k nearest midpoints of x,
+    the k-th at distance m_k, the closest of those k pieces, at distance d, is the nearest point of the ring when
+    d <= m_k - half, and no point of the ring is nearer than min(d, m_k - half). A point certified neither way after
+    the last of :data:`RING_ROUNDS` is left to the caller (``open``)."""
+
+    def __init__(self, vertices: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        a = np.asarray(vertices, float)
+        b = np.roll(a, -1, axis=0)
+        length = np.linalg.norm(b - a, axis=1)
+        cap = max(float(np.median(length)), float(length.sum()) / RING_MAX_PIECES)
+        n = np.maximum(1, np.ceil(length / cap)).astype(np.int64)
+        edge = np.repeat(np.arange(len(a)), n)
+        j = np.arange(len(edge)) - np.repeat(np.cumsum(n) - n, n)
+        d = (b - a)[edge]
+        start = a[edge] + (j / n[edge])[:, None] * d
+        end = np.where((j + 1 == n[edge])[:, None], b[edge], a[edge] + ((j + 1) / n[edge])[:, None] * d)
+        ab = end - start
+        ab2 = np.einsum("kd,kd->k", ab, ab)
+        self.ax, self.ay, self.bx, self.by = start[:, 0], start[:, 1], ab[:, 0], ab[:, 1]
+        self.inv2 = np.divide(1.0, ab2, out=np.zeros_like(ab2), where=ab2 > 0)   # a piece of length 0: its start
+        self.half = 0.5 * float(np.sqrt(ab2.max()))
+        self.size = len(start)
+        self.tree = cKDTree(start + 0.5 * ab)
+
+    def _closest(self, x: np.ndarray, idx: np.ndarray):
+        """Distances (m, k) from the points x (m, 2) to pieces idx (m, k), and the closest points' coordinates."""
+        ax, ay, bx, by = self.ax[idx], self.ay[idx], self.bx[idx], self.by[idx]
+        px, py = x[:, :1] - ax, x[:, 1:] - ay
+        t = np.clip((px * bx + py * by) * self.inv2[idx], 0.0, 1.0)
+        cx, cy = ax + t * bx, ay + t * by
+        return np.hypot(x[:, :1] - cx, x[:, 1:] - cy), cx, cy
+
+    def nearest(self, x: np.ndarray, band: float = math.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(distance (m,), nearest point (m, 2), open (m,) bool): exact where the distance is below ``band`` (a number
+        or one a point); where the ring is certified at least band away, distance = band and the point is NaN; open:
+        neither certified."""
+        x = np.asarray(x, float).reshape(-1, 2)
+        band = np.broadcast_to(np.asarray(band, float), len(x))
+        dist, near = band.copy(), np.full(x.shape, np.nan)
+        todo = np.ones(len(x), bool)
+        for lo in range(0, len(x), RING_CHUNK):
+            part = np.arange(lo, min(lo + RING_CHUNK, len(x)))
+            part = part[band[part] > 0]                       # a band of 0: nothing to measure
+            todo[lo:lo + RING_CHUNK] &= band[lo:lo + RING_CHUNK] > 0
+            if not len(part):
+                continue
+            top = float(band[part].max())
+            if top < math.inf:                                # far points need one midpoint: m_1 - half >= band
+                m1, _ = self.tree.query(x[part], k=1, distance_upper_bound=top + self.half)   # inf beyond: pruned
+                far = m1 - self.half >= band[part]
+                todo[part[far]] = False
+                part = part[~far]
+            for k in RING_ROUNDS:
+                if not len(part):
+                    break
+                k = min(k, self.size)
+                mid, idx = self.tree.query(x[part], k=k)
+                mid, idx = mid.reshape(len(part), k), idx.reshape(len(part), k)
+                d, cx, cy = self._closest(x[part], idx)
+                best = np.argmin(d, axis=1)
+                rows = np.arange(len(part))
+                d_best = d[rows, best]
+                bound = np.inf if k == self.size else mid[:, -1] - self.half   # beyond the k nearest pieces
+                exact = (d_best <= bound) & (d_best < band[part])
+                far = np.minimum(d_best, bound) >= band[part]
+                dist[part[exact]] = d_best[exact]
+                near[part[exact]] = np.column_stack([cx[rows, best], cy[rows, best]])[exact]
+                todo[part[exact | far]] = False
+                part = part[~(exact | far)]
+        return dist, near, todo
+
+
 @dataclass
 class Polygon(Domain):
-    """A simple polygon (2D), vertices in order (either orientation). Distances, containment and nearest points
-    come from GEOS through shapely: O(vertices) a point in C, 10x NumPy's broadcast over the edges at 400
-    vertices (docs/domains.md, "Polygons with many vertices")."""
+    """A simple polygon (2D), vertices in order (either orientation). Containment from GEOS through shapely;
+    distances and nearest points from :class:`Ring` (exact; GEOS for the few points it leaves open), which takes
+    O(log vertices) a point near the boundary where GEOS takes O(vertices), or from GEOS alone below
+    :data:`RING_MIN_VERTICES` vertices (docs/domains.md, "Polygons with many vertices")."""
 
     vertices: np.ndarray
 
@@ -145,12 +240,44 @@ class Polygon(Domain):
         shapely.prepare(shape)
         return shape
 
-    def phi(self, x):
+    @functools.cached_property
+    def _ring(self) -> Ring | None:
+        return Ring(self.vertices) if len(self.vertices) >= RING_MIN_VERTICES else None
+
+    def _nearest(self, x, band=math.inf, points=True):
+        """(distance, nearest point or None) of points x (m, 2) to the boundary: exact below band, else band (point
+        NaN); GEOS for the points the ring leaves open (medial points of a ring with many pieces), or for all."""
         import shapely
 
+        if self._ring is None:
+            dist, near, open_ = np.empty(len(x)), np.full(x.shape, np.nan), np.ones(len(x), bool)
+        else:
+            dist, near, open_ = self._ring.nearest(x, band)
+        if open_.any():
+            pts = shapely.points(x[open_])
+            if points:
+                near[open_] = shapely.get_coordinates(shapely.shortest_line(self._shape.exterior, pts))[0::2]
+                dist[open_] = np.linalg.norm(x[open_] - near[open_], axis=1)
+            else:
+                dist[open_] = shapely.distance(self._shape.exterior, pts)
+            band = np.broadcast_to(np.asarray(band, float), len(x))
+            clipped = open_ & (dist >= band)
+            dist[clipped], near[clipped] = band[clipped], np.nan
+        return dist, (near if points else None)
+
+    def phi(self, x):
+        return self.phi_clip(x)
+
+    def phi_clip(self, x, lo=-math.inf, hi=math.inf):
         x = np.asarray(x, float).reshape(-1, 2)
-        dist = shapely.distance(self._shape.exterior, shapely.points(x))
-        return np.where(shapely.contains_xy(self._shape, x[:, 0], x[:, 1]), -dist, dist)
+        lo, hi = (np.broadcast_to(np.asarray(v, float), len(x)) for v in (lo, hi))
+        inside = self.inside(x)
+        near = np.minimum(-lo, hi)
+        dist, _ = self._nearest(x, near, points=False)
+        longer = (dist >= near) & np.where(inside, -lo > hi, hi > -lo)   # the side with the wider band
+        if longer.any():
+            dist[longer], _ = self._nearest(x[longer], np.maximum(-lo, hi)[longer], points=False)
+        return np.where(inside, -np.minimum(dist, -lo), np.minimum(dist, hi))
 
     def inside(self, x):
         import shapely
@@ -158,16 +285,19 @@ class Polygon(Domain):
         x = np.asarray(x, float).reshape(-1, 2)
         return shapely.contains_xy(self._shape, x[:, 0], x[:, 1])
 
-    def phi_and_normal(self, x, eps=None):
-        """phi = -+|x - c| and grad phi = sign(phi) (x - c) / |x - c| from one search for the nearest point c of
-        the boundary; central differences for the normal where x is on it (within 1e-9 of the polygon's size)."""
+    def outside(self, x):
         import shapely
 
         x = np.asarray(x, float).reshape(-1, 2)
-        c = shapely.get_coordinates(shapely.shortest_line(self._shape.exterior, shapely.points(x)))[0::2]
+        return ~shapely.intersects_xy(self._shape, x[:, 0], x[:, 1])
+
+    def phi_and_normal(self, x, eps=None):
+        """phi = -+|x - c| and grad phi = sign(phi) (x - c) / |x - c| from one search for the nearest point c of
+        the boundary; central differences for the normal where x is on it (within 1e-9 of the polygon's size)."""
+        x = np.asarray(x, float).reshape(-1, 2)
+        r, c = self._nearest(x)
+        inside = self.inside(x)
         d = x - c
-        r = np.linalg.norm(d, axis=1)
-        inside = shapely.contains_xy(self._shape, x[:, 0], x[:, 1])
         n = np.where(inside[:, None], -d, d) / np.maximum(r, 1e-300)[:, None]
         on = r <= 1e-9 * float(np.max(self.bounds()[1] - self.bounds()[0]))
         if on.any():
@@ -202,12 +332,38 @@ class Csg(Domain):
             raise CloudError(f"cloud.domain.{self.op}: parts of different dimensions")
 
     def phi(self, x):
-        values = np.stack([p.phi(x) for p in self.parts])
+        return self.phi_clip(x)
+
+    def phi_clip(self, x, lo=-math.inf, hi=math.inf):
+        """The parts' phi clipped and combined, part by part: a later part is needed only where it can change the
+        value v so far, so it is clipped there too (union: above max(v, 0); intersection: below min(v, 0); a
+        subtracted part, whose -phi enters: above max(-v, 0)). Clipping commutes with min and max, and
+        clip(-a, lo, hi) = -clip(a, -hi, -lo): the result is clip(phi, lo, hi), exact; a polygon part far from
+        where it matters costs one k-d query a point."""
+        v = self.parts[0].phi_clip(x, lo, hi)
+        for part in self.parts[1:]:
+            if self.op == "union":
+                v = np.minimum(v, part.phi_clip(x, lo, np.minimum(hi, np.maximum(v, 0.0))))
+            elif self.op == "intersection":
+                v = np.maximum(v, part.phi_clip(x, np.maximum(lo, np.minimum(v, 0.0)), hi))
+            else:
+                v = np.maximum(v, -part.phi_clip(x, -hi, np.minimum(-lo, np.maximum(-v, 0.0))))
+        return v
+
+    def inside(self, x):
+        """phi < 0 from the parts' own tests: min < 0 (union), max < 0 (intersection), phi_0 < 0 < phi_k (difference)."""
         if self.op == "union":
-            return values.min(axis=0)
+            return np.any([p.inside(x) for p in self.parts], axis=0)
         if self.op == "intersection":
-            return values.max(axis=0)
-        return np.maximum(values[0], (-values[1:]).max(axis=0))
+            return np.all([p.inside(x) for p in self.parts], axis=0)
+        return self.parts[0].inside(x) & np.all([p.outside(x) for p in self.parts[1:]], axis=0)
+
+    def outside(self, x):
+        if self.op == "union":
+            return np.all([p.outside(x) for p in self.parts], axis=0)
+        if self.op == "intersection":
+            return np.any([p.outside(x) for p in self.parts], axis=0)
+        return self.parts[0].outside(x) | np.any([p.inside(x) for p in self.parts[1:]], axis=0)
 
     def bounds(self):
         b = np.stack([p.bounds() for p in self.parts])
@@ -289,7 +445,7 @@ def quadrature_measure(domain: Domain, cells: int | None = None) -> float:
     inside = 0.0
     for first in axes[0]:
         pts = np.column_stack([np.full(len(rest), first), rest])
-        inside += float(np.sum(np.clip(0.5 - domain.phi(pts) / cell, 0.0, 1.0)))
+        inside += float(np.sum(np.clip(0.5 - domain.phi_clip(pts, -cell, cell) / cell, 0.0, 1.0)))
     return inside * float(np.prod(h))
 
 
@@ -438,7 +594,7 @@ def boundary_layers(domain: Domain, dx: float, layers: int) -> np.ndarray:
     m = np.ceil((b[1] - b[0] + 2 * pad) / dx).astype(np.int64)
     axes = [b[0][a] - pad + (np.arange(m[a]) + 0.5) * dx for a in range(d)]
     p = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
-    phi = domain.phi(p)
+    phi = domain.phi_clip(p, -dx, pad)
     band = (phi > 0) & (phi <= layers * dx)
     p, phi = p[band], phi[band]
     k = np.ceil(phi / dx)

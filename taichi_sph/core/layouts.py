@@ -186,7 +186,7 @@ def check_cloud(c: CloudArrays) -> None:
     moving = ~c.fixed
     outside = moving & np.any((c.x < c.domain[0]) | (c.x > c.domain[1]), axis=1)
     if c.region is not None:
-        outside |= moving & (c.region.phi(c.x) > INSIDE_TOLERANCE * c.dx)
+        outside |= moving & (c.region.phi_clip(c.x, -c.dx, c.dx) > INSIDE_TOLERANCE * c.dx)
     if outside.any():
         bad = int(np.flatnonzero(outside)[0])
         raise CloudError(f"cloud: moving node {bad} at {c.x[bad].tolist()} is outside the domain "

@@ -3,8 +3,9 @@
 Relaxation keeps moving nodes inside with :func:`keep_inside` (projection along grad phi onto
 phi = -margin), advection's wall rule takes the normal from :func:`phi_and_normal` and its escape check
 counts the nodes beyond a margin (:meth:`SdfGrid.beyond`); no Python call per node per iteration. The
-grid covers the domain's bounds plus a few cells; beyond it phi grows with the distance to the grid (an
-upper bound, so a node there is always moved back). The interpolant is ``lipschitz``-Lipschitz, so each node's
+grid covers the domain's bounds plus a few cells and holds max(phi, -BAND_CELLS cells), which is all that is read
+(docs/domains.md, "Polygons with many vertices"); beyond it phi grows with the distance to the grid (an upper
+bound, so a node there is always moved back). The interpolant is ``lipschitz``-Lipschitz, so each node's
 last evaluated phi bounds phi near it (:func:`may_exceed`): nodes far from the wall are not evaluated at all
 (docs/domains.md, "Keeping nodes inside").
 """
@@ -21,6 +22,7 @@ from taichi_sph.core.domains import Domain
 PAD_CELLS = 4          # cells of grid beyond the domain's bounds on every side
 MAX_GRID_NODES = 2**25  # a finer grid is coarsened to this many nodes (memory: 8 bytes a node in f64)
 UNKNOWN = 1e30         # the recorded phi of a node not evaluated since it moved: no bound holds
+BAND_CELLS = 32        # the grid holds max(phi, -this many cells) (Domain.phi_clip): exact near the wall
 
 
 @dataclass
@@ -39,7 +41,8 @@ class SdfGrid:
 
     @classmethod
     def sample(cls, domain: Domain, cell: float):
-        """Evaluate phi (NumPy) once on the grid and copy it to the device."""
+        """Evaluate phi (NumPy) once on the grid, inside no lower than -:data:`BAND_CELLS` cells (the projection
+        reads phi near the wall and outside only), and copy it to the device."""
         rt = runtime.current()
         b = domain.bounds()
         d = domain.dim
@@ -51,7 +54,8 @@ class SdfGrid:
         values = np.empty(tuple(m))
         for k, first in enumerate(axes[0]):                # in slabs: bounded host memory
             rest = np.stack(np.meshgrid(*axes[1:], indexing="ij"), axis=-1).reshape(-1, d - 1)
-            values[k] = domain.phi(np.column_stack([np.full(len(rest), first), rest])).reshape(tuple(m[1:]))
+            points = np.column_stack([np.full(len(rest), first), rest])
+            values[k] = domain.phi_clip(points, -BAND_CELLS * cell).reshape(tuple(m[1:]))
         real = ti.f64 if rt.precision == "f64" else ti.f32
         arr = ti.ndarray(real, shape=tuple(int(v) for v in m))
         arr.from_numpy(values.astype(rt.real))
