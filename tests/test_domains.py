@@ -82,21 +82,23 @@ def test_polygon_phi_and_normal_against_brute_force():
 
 
 def _test_polygons():
-    """A concave 24-point star, a 400-gon, a square whose bottom side is 500 edges, a 2000-gon (vertices, name)."""
+    """A concave 24-point star, a 400-gon, a square whose bottom side is 500 edges, a 20 000-gon and a 400-gon with
+    every vertex twice (vertices, name)."""
     a = np.arange(48) * np.pi / 24
     r = np.where(np.arange(48) % 2, 0.3, 0.45)
     b = np.linspace(0, 2 * np.pi, 400, endpoint=False)
-    c = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
+    c = np.linspace(0, 2 * np.pi, 20_000, endpoint=False)
     return [(np.c_[0.5 + r * np.cos(a), 0.5 + r * np.sin(a)], "star"),
             (np.c_[0.5 + 0.5 * np.cos(b), 0.5 + 0.3 * np.sin(b)], "ellipse"),
             (np.r_[np.c_[np.linspace(0, 1, 500, endpoint=False), np.zeros(500)], [[1, 0], [1, 1], [0, 1]]], "square"),
-            (np.c_[0.5 + 0.4 * np.cos(c), 0.5 + 0.4 * np.sin(c)], "circle")]
+            (np.c_[0.5 + 0.4 * np.cos(c), 0.5 + 0.4 * np.sin(c)], "circle"),
+            (np.repeat(np.c_[0.5 + 0.45 * np.cos(b), 0.5 + 0.35 * np.sin(b)], 2, axis=0), "doubled")]   # 0-length edges
 
 
 def test_ring_nearest_points_against_geos():
     """Ring (a k-d tree of the pieces' midpoints) against GEOS: the distance and a nearest point exact, the band's
     certificate never clips a point nearer than the band, and what the certificates leave open (the centre of the
-    2000-gon, where every piece is as near) goes to GEOS."""
+    20 000-gon, where every piece is about as near) goes to GEOS."""
     import shapely
 
     from taichi_sph.core.domains import Ring
@@ -104,8 +106,9 @@ def test_ring_nearest_points_against_geos():
     rng = np.random.default_rng(5)
     for vertices, name in _test_polygons():
         ring = shapely.LinearRing(vertices)
-        x = np.r_[rng.uniform(-0.2, 1.2, (4000, 2)), vertices, 0.5 * (vertices + np.roll(vertices, -1, axis=0)),
-                  0.5 + rng.uniform(-1e-3, 1e-3, (20, 2))]
+        every = max(1, len(vertices) // 400)
+        x = np.r_[rng.uniform(-0.2, 1.2, (4000, 2)), vertices[::every],
+                  (0.5 * (vertices + np.roll(vertices, -1, axis=0)))[::every], 0.5 + rng.uniform(-1e-3, 1e-3, (20, 2))]
         ref = shapely.distance(ring, shapely.points(x))
         dist, near, open_ = Ring(vertices).nearest(x)
         done = ~open_
@@ -131,7 +134,7 @@ def test_phi_clip_is_phi_clipped():
     phi < 0 and phi > 0, on the boundaries too."""
     rng = np.random.default_rng(6)
     x = rng.uniform(-0.2, 1.2, (4000, 2))
-    polys = {name: Polygon(v) for v, name in _test_polygons()}
+    polys = {name: Polygon(v) for v, name in _test_polygons() if name != "circle"}   # the ring test covers it
     hole = Polygon(0.5 + 0.5 * (polys["ellipse"].vertices - 0.5))
     shapes = [*polys.values(), Csg("difference", [Box([0, 0], [1, 1]), hole]),
               Csg("union", [polys["star"], Ball([0.9, 0.9], 0.2)]),

@@ -135,8 +135,9 @@ class Ball(Domain):
         return {("disc" if self.dim == 2 else "sphere"): {"centre": self.centre.tolist(), "radius": self.radius}}
 
 
-RING_ROUNDS = (16, 64, 256)   # pieces of a polygon's ring a point's nearest-point search takes, round by round
-RING_CHUNK = 1 << 16          # ... points at a time (host memory: 16 bytes a point and piece)
+RING_ROUNDS = (16, 64, 256, 1024)   # pieces of a polygon's ring a point's nearest-point search takes, round by round
+RING_CHUNK = 1 << 16          # ... points at a time
+RING_PAIRS = 1 << 21          # ... and at most this many (point, piece) pairs at a time (host memory: ~40 bytes a pair)
 RING_MAX_PIECES = 200_000     # long edges are cut into pieces no longer than the median edge, up to this many
 RING_MIN_VERTICES = 100       # a polygon with fewer vertices measures distances by GEOS alone (faster there)
 
@@ -200,23 +201,30 @@ class Ring:
                 todo[part[far]] = False
                 part = part[~far]
             for k in RING_ROUNDS:
-                if not len(part):
-                    break
                 k = min(k, self.size)
-                mid, idx = self.tree.query(x[part], k=k)
-                mid, idx = mid.reshape(len(part), k), idx.reshape(len(part), k)
-                d, cx, cy = self._closest(x[part], idx)
-                best = np.argmin(d, axis=1)
-                rows = np.arange(len(part))
-                d_best = d[rows, best]
-                bound = np.inf if k == self.size else mid[:, -1] - self.half   # beyond the k nearest pieces
-                exact = (d_best <= bound) & (d_best < band[part])
-                far = np.minimum(d_best, bound) >= band[part]
-                dist[part[exact]] = d_best[exact]
-                near[part[exact]] = np.column_stack([cx[rows, best], cy[rows, best]])[exact]
-                todo[part[exact | far]] = False
-                part = part[~(exact | far)]
+                left = []
+                for sub in np.array_split(part, -(-len(part) * k // RING_PAIRS)) if len(part) else []:
+                    left.append(self._round(x, sub, k, band, dist, near, todo))
+                part = np.concatenate(left) if left else part
+                if not len(part) or k == self.size:
+                    break
         return dist, near, todo
+
+    def _round(self, x, part, k, band, dist, near, todo):
+        """One round of :meth:`nearest` on the points ``part`` with the k nearest pieces; returns those still open."""
+        mid, idx = self.tree.query(x[part], k=k)
+        mid, idx = mid.reshape(len(part), k), idx.reshape(len(part), k)
+        d, cx, cy = self._closest(x[part], idx)
+        best = np.argmin(d, axis=1)
+        rows = np.arange(len(part))
+        d_best = d[rows, best]
+        bound = np.inf if k == self.size else mid[:, -1] - self.half   # beyond the k nearest pieces
+        exact = (d_best <= bound) & (d_best < band[part])
+        far = np.minimum(d_best, bound) >= band[part]
+        dist[part[exact]] = d_best[exact]
+        near[part[exact]] = np.column_stack([cx[rows, best], cy[rows, best]])[exact]
+        todo[part[exact | far]] = False
+        return part[~(exact | far)]
 
 
 @dataclass
