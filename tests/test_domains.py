@@ -33,6 +33,9 @@ def test_polygon_sdf_matches_box():
     box = Box([0, 0], [1, 1])
     x = np.random.default_rng(0).uniform(-0.5, 1.5, (500, 2))
     np.testing.assert_allclose(sq.phi(x), box.phi(x), atol=1e-14)
+    closed = Polygon([[0, 0], [1, 0], [1, 0], [1, 1], [0, 1], [0, 0]])   # a repeated vertex, the ring closed
+    np.testing.assert_array_equal(closed.vertices, [[1, 0], [1, 1], [0, 1], [0, 0]])
+    np.testing.assert_allclose(closed.phi(x), box.phi(x), atol=1e-14)
     tri = Polygon([[0, 0], [2, 0], [0, 2]])
     assert tri.measure() == pytest.approx(2.0)
     np.testing.assert_allclose(tri.phi(np.array([[1.0, 1.0], [0.5, 0.5]])), [0.0, -0.5])
@@ -139,10 +142,12 @@ def test_phi_clip_is_phi_clipped():
     shapes = [*polys.values(), Csg("difference", [Box([0, 0], [1, 1]), hole]),
               Csg("union", [polys["star"], Ball([0.9, 0.9], 0.2)]),
               Csg("intersection", [polys["ellipse"], Csg("difference", [polys["square"], Ball([0.5, 0.5], 0.1)])])]
-    on = np.r_[hole.vertices, polys["star"].vertices, [[0.9, 0.7], [0.5, 0.4]]]   # on boundaries: phi = 0
-    for shape in shapes:
+    # points on each shape's boundary, exactly: its own vertices (phi = 0 there, neither inside nor outside)
+    on = [v.vertices for v in polys.values()] + [hole.vertices, np.r_[polys["star"].vertices, [[0.9, 0.7]]],
+                                                  polys["ellipse"].vertices]
+    for shape, y in zip(shapes, on):
         phi = shape.phi(x)
-        y = np.r_[x, on]
+        y = np.r_[x, y]
         np.testing.assert_array_equal(shape.inside(y), shape.phi(y) < 0)
         np.testing.assert_array_equal(shape.outside(y), shape.phi(y) > 0)
         for lo, hi in ((-math.inf, 0.05), (-0.03, math.inf), (-0.02, 0.02), (-0.1, 0.01), (-math.inf, math.inf)):

@@ -237,7 +237,10 @@ class Polygon(Domain):
     vertices: np.ndarray
 
     def __post_init__(self):
-        self.vertices = np.asarray(self.vertices, float)
+        v = np.asarray(self.vertices, float)
+        if v.ndim == 2 and len(v):        # a vertex repeated next to itself (a closed ring's last one, say) is dropped
+            v = v[np.any(v != np.roll(v, 1, axis=0), axis=1)]
+        self.vertices = v
         self.dim = 2
 
     @functools.cached_property
