@@ -1,8 +1,9 @@
 """Domains as signed distance functions (docs/domains.md): primitives, CSG, their measure, filling and fixed layers.
 
 ``phi(x) < 0`` inside, ``> 0`` outside, ``|phi|`` the distance to the boundary (exact for the primitives;
-for CSG the usual min/max combination, exact away from the creases). NumPy only: a domain is built
-once per cloud from the scene's ``cloud.domain`` mapping, e.g. ``{disc: {centre: [0.5, 0.5], radius: 0.5}}``
+for CSG the usual min/max combination, exact away from the creases). On the host (NumPy; polygons with
+shapely and SciPy's k-d tree, meshes with trimesh): a domain is built once per cloud from the scene's
+``cloud.domain`` mapping, e.g. ``{disc: {centre: [0.5, 0.5], radius: 0.5}}``
 or ``{difference: [{box: {min: [0, 0], max: [1, 1]}}, {disc: {centre: [0.5, 0.5], radius: 0.2}}]}``.
 """
 
@@ -62,9 +63,9 @@ class Domain:
         return self.phi(x) > 0
 
     def phi_clip(self, x: np.ndarray, lo: float = -math.inf, hi: float = math.inf) -> np.ndarray:
-        """phi clipped to [lo, hi] (lo <= 0 <= hi): exact between, so its sign, its zero set and the level sets in
-        between are phi's; what the fixed layers and the device grid need, and cheaper than :meth:`phi` for a
-        polygon, whose far points it need not measure."""
+        """phi clipped to [lo, hi] (lo <= 0 <= hi, numbers or one a point): exact between, so its sign, its zero set
+        and the level sets in between are phi's; what the fixed layers and the device grid need, and cheaper than
+        :meth:`phi` for a polygon, whose far points it need not measure."""
         return np.clip(self.phi(x), lo, hi)
 
     def phi_and_normal(self, x: np.ndarray, eps: float | None = None) -> tuple[np.ndarray, np.ndarray]:
