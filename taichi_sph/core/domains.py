@@ -140,7 +140,7 @@ RING_ROUNDS = (16, 64, 256, 1024)   # pieces of a polygon's ring a point's neare
 RING_CHUNK = 1 << 16          # ... points at a time
 RING_PAIRS = 1 << 21          # ... and at most this many (point, piece) pairs at a time (host memory: ~40 bytes a pair)
 RING_MAX_PIECES = 200_000     # long edges are cut into pieces no longer than the median edge, up to this many
-RING_MIN_VERTICES = 100       # a polygon with fewer vertices measures distances by GEOS alone (faster there)
+RING_MIN_VERTICES = 200       # a polygon with fewer vertices measures distances by GEOS alone (benchmarks/bench_polygon.py)
 
 
 class Ring:
@@ -284,11 +284,14 @@ class Polygon(Domain):
         x = np.asarray(x, float).reshape(-1, 2)
         lo, hi = (np.broadcast_to(np.asarray(v, float), len(x)) for v in (lo, hi))
         inside = self.inside(x)
-        near = np.minimum(-lo, hi)
-        dist, _ = self._nearest(x, near, points=False)
-        longer = (dist >= near) & np.where(inside, -lo > hi, hi > -lo)   # the side with the wider band
-        if longer.any():
-            dist[longer], _ = self._nearest(x[longer], np.maximum(-lo, hi)[longer], points=False)
+        if self._ring is None:                                       # GEOS: the exact distance costs the same
+            dist, _ = self._nearest(x, points=False)
+        else:
+            near = np.minimum(-lo, hi)
+            dist, _ = self._nearest(x, near, points=False)
+            longer = (dist >= near) & np.where(inside, -lo > hi, hi > -lo)   # the side with the wider band
+            if longer.any():
+                dist[longer], _ = self._nearest(x[longer], np.maximum(-lo, hi)[longer], points=False)
         return np.where(inside, -np.minimum(dist, -lo), np.minimum(dist, hi))
 
     def inside(self, x):
