@@ -154,6 +154,24 @@ def test_phi_clip_is_phi_clipped():
             np.testing.assert_allclose(shape.phi_clip(x, lo, hi), np.clip(phi, lo, hi), rtol=0, atol=1e-15)
 
 
+def test_host_projection_moves_the_outside_points_only():
+    """Domain.project_inside (the jittered fill's): points beyond phi = -margin land on it, the others stay put, for
+    a disc, a polygon of the ring and a plate with a polygon hole."""
+    rng = np.random.default_rng(7)
+    x = rng.uniform(-0.2, 1.2, (3000, 2))
+    t = np.linspace(0, 2 * np.pi, 300, endpoint=False)
+    ring = Polygon(np.c_[0.5 + 0.45 * np.cos(t), 0.5 + 0.3 * np.sin(t)])
+    hole = Polygon(np.c_[0.5 + 0.2 * np.cos(t), 0.5 + 0.1 * np.sin(t)])
+    # four Newton steps: exact for the disc and the polygon, within 1e-8 beyond the box's corners (the CSG creases)
+    for shape, tol in ((Ball([0.5, 0.5], 0.4), 1e-15), (ring, 1e-15), (Csg("difference", [Box([0, 0], [1, 1]), hole]),
+                                                                        1e-8)):
+        margin = 1e-3
+        y = shape.project_inside(x, margin)
+        out = shape.phi(x) > -margin
+        np.testing.assert_array_equal(y[~out], x[~out])
+        np.testing.assert_allclose(shape.phi(y[out]), -margin, rtol=0, atol=tol)
+
+
 def test_csg_difference_plate_with_hole():
     plate = domain_from_spec({"difference": [{"box": {"min": [0, 0], "max": [1, 1]}},
                                              {"disc": {"centre": [0.5, 0.5], "radius": 0.2}}]}, 2)

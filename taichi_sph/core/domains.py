@@ -76,7 +76,7 @@ class Domain:
         """Points moved along -grad phi onto phi = -margin where they lie beyond it (the box clamp's analogue)."""
         x = np.array(x, float)
         for _ in range(4):   # a few Newton steps: exact in one for the primitives, close for CSG creases
-            d = self.phi(x) + margin
+            d = self.phi_clip(x, -2.0 * margin) + margin     # deeper inside than the margin: nothing to do
             out = d > 0
             if not out.any():
                 break
