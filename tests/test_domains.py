@@ -131,6 +131,22 @@ def test_ring_nearest_points_against_geos():
         np.testing.assert_allclose(np.abs(poly.phi_and_normal(x)[0]), ref, rtol=0, atol=1e-15)
 
 
+def test_ring_results_do_not_depend_on_its_chunks(monkeypatch):
+    """The ring's search in chunks of 100 points and 64 point-piece pairs (every round split) gives what one chunk
+    gives, bit for bit, bands given a point included."""
+    from taichi_sph.core import domains
+
+    vertices = _test_polygons()[1][0]
+    x = np.random.default_rng(8).uniform(-0.2, 1.2, (1500, 2))
+    band = np.random.default_rng(9).uniform(0.0, 0.1, len(x))
+    whole = [domains.Ring(vertices).nearest(x, b) for b in (math.inf, 0.03, band)]
+    monkeypatch.setattr(domains, "RING_CHUNK", 100)
+    monkeypatch.setattr(domains, "RING_PAIRS", 64)
+    for b, ref in zip((math.inf, 0.03, band), whole):
+        for got, want in zip(domains.Ring(vertices).nearest(x, b), ref):
+            np.testing.assert_array_equal(got, want)
+
+
 def test_phi_clip_is_phi_clipped():
     """phi_clip(x, lo, hi) = clip(phi(x), lo, hi) for polygons (the ring's band) and CSG with polygon parts, where a
     difference clips the parts it subtracts to [-hi, -lo]; inside and outside (the parts' own tests combined) are
