@@ -8,14 +8,20 @@ come from the same command with ``PYTHONPATH`` on a worktree of an earlier commi
 """
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from harness import machine, machine_line  # noqa: E402  (the benchmarks' machine and load line)
 
 
 def main(v: int, n: int) -> None:
     from taichi_sph import runtime
 
+    before = machine()
     runtime.init("cpu", "f64", quiet=True)
     from taichi_sph.app.scene import parse_scene
     from taichi_sph.core.build import build_cloud
@@ -31,6 +37,7 @@ def main(v: int, n: int) -> None:
     Cloud(arrays).sdf
     print(f"{v} vertices, N = {n}: host cloud {built - start:.1f} s, device grid of phi "
           f"{time.perf_counter() - built:.1f} s, {int(arrays.fixed.sum())} fixed nodes")
+    print(machine_line(before, machine()))
 
 
 if __name__ == "__main__":
