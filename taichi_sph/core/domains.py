@@ -191,8 +191,9 @@ class Ring:
         todo = np.ones(len(x), bool)
         for lo in range(0, len(x), RING_CHUNK):
             part = np.arange(lo, min(lo + RING_CHUNK, len(x)))
-            part = part[band[part] > 0]                       # a band of 0: nothing to measure
-            todo[lo:lo + RING_CHUNK] &= band[lo:lo + RING_CHUNK] > 0
+            measured = band[part] > 0                         # a band of 0: nothing to measure
+            todo[part[~measured]] = False
+            part = part[measured]
             if not len(part):
                 continue
             top = float(band[part].max())
