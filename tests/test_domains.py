@@ -1,9 +1,11 @@
 """Signed distances of primitives and CSG against analytic values, measures, filling and boundary layers."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial import cKDTree
 
 from taichi_sph.core.domains import Ball, Box, Csg, Polygon, boundary_layers, domain_from_spec, fill, \
@@ -255,33 +257,139 @@ def test_boundary_layers_follow_and_cover():
         assert 0.8 < count * dx / perimeter < 1.5
 
 
-def test_mesh_domain_matches_the_capsule(tmp_path):
-    pytest.importorskip("trimesh")
-    from pathlib import Path
+CAPSULE = Path(__file__).resolve().parents[1] / "scenes" / "meshes" / "capsule.stl"
 
+
+def _brute_distance(mesh, p):
+    """The distance from each point to the nearest of all the mesh's triangles (trimesh's exact point-triangle
+    projection, every triangle tried): the oracle of the mesh domain's distance."""
+    tri = mesh.triangles
+    out = np.empty(len(p))
+    for k, q in enumerate(p):
+        out[k] = np.linalg.norm(trimesh.triangles.closest_point(tri, np.repeat(q[None], len(tri), 0)) - q, axis=1).min()
+    return out
+
+
+def _capsule_phi(p):
+    z = np.clip(p[:, 2] - 0.5, -0.25, 0.25)
+    return np.sqrt((p[:, 0] - 0.5) ** 2 + (p[:, 1] - 0.5) ** 2 + (p[:, 2] - 0.5 - z) ** 2) - 0.25
+
+
+def _near_surface(rng, n):
+    """Points of the capsule's padded box and points within 1e-14..1e-2 of its surface."""
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    centre = np.array([0.5, 0.5, 0.5]) + np.column_stack([np.zeros((n, 2)), rng.uniform(-0.25, 0.25, n)])
+    on = centre + u * 0.25
+    off = rng.choice([-1.0, 1.0], n) * np.logspace(-14, -2, n)
+    box = rng.uniform(0.1, 0.9, (n, 3))
+    return np.vstack([box, on + off[:, None] * u])
+
+
+def test_mesh_domain_distance_is_exact():
+    """phi of the capsule's mesh: its magnitude that of the nearest triangle (all tried), within the faceting
+    (2.2e-3) of the capsule's own distance, its sign the capsule's wherever the facets cannot change it."""
     from taichi_sph.core.domains import Mesh
 
-    stl = Path(__file__).resolve().parents[1] / "scenes" / "meshes" / "capsule.stl"
-    m = domain_from_spec({"mesh": {"path": str(stl), "cell": 1 / 32}}, 3)
+    m = domain_from_spec({"mesh": {"path": str(CAPSULE)}}, 3)
     assert isinstance(m, Mesh)
-    rng = np.random.default_rng(0)
-    b = m.bounds()
-    p = b[0] + rng.random((4000, 3)) * (b[1] - b[0])
-    z = np.clip(p[:, 2] - 0.5, -0.25, 0.25)
-    exact = np.sqrt((p[:, 0] - 0.5) ** 2 + (p[:, 1] - 0.5) ** 2 + (p[:, 2] - 0.5 - z) ** 2) - 0.25
-    err = np.abs(m.phi(p) - exact)
-    assert err.max() < 0.015                        # faceting (~0.002) plus trilinear interpolation on cells of 1/32
-    assert np.all(np.sign(m.phi(p)) == np.sign(exact)) or np.all(np.abs(exact[np.sign(m.phi(p)) != np.sign(exact)])
-                                                                 < err.max())
+    tm = trimesh.load_mesh(CAPSULE)
+    p = _near_surface(np.random.default_rng(0), 300)
+    phi = m.phi(p)
+    np.testing.assert_allclose(np.abs(phi), _brute_distance(tm, p), rtol=1e-12, atol=1e-15)
+    exact = _capsule_phi(p)
+    assert np.abs(phi - exact).max() < 3e-3
+    clear = np.abs(exact) > 3e-3
+    assert np.all(np.sign(phi[clear]) == np.sign(exact[clear]))
     capsule = math.pi * 0.25**2 * 0.5 + 4 / 3 * math.pi * 0.25**3
     assert m.measure() == pytest.approx(capsule, rel=0.02)     # the faceted surface encloses slightly less
+    np.testing.assert_array_equal(m.bounds(), tm.bounds)
+
+
+def test_mesh_domain_clip_inside_and_normals():
+    """phi_clip = clip(phi) (the bounded search and the winding number beyond it); inside / outside are phi < 0
+    / phi > 0, the mesh's own vertices neither; the normal is grad phi (central differences) and unit."""
+    m = domain_from_spec({"mesh": {"path": str(CAPSULE)}}, 3)
+    rng = np.random.default_rng(1)
+    p = np.vstack([_near_surface(rng, 2000), m.vertices])
+    phi = m.phi(p)
+    for lo, hi in [(-0.05, 0.05), (-0.02, math.inf), (-math.inf, 0.03), (-0.3, 0.01), (-1e-3, 1e-3), (0.0, 0.0)]:
+        np.testing.assert_array_equal(m.phi_clip(p, lo, hi), np.clip(phi, lo, hi))
+    np.testing.assert_array_equal(m.inside(p), phi < 0)
+    np.testing.assert_array_equal(m.outside(p), phi > 0)
+    k = len(p) - len(m.vertices)
+    assert not m.inside(p[k:]).any() and not m.outside(p[k:]).any()
+    q = p[(np.abs(phi) > 1e-3) & (np.abs(phi) < 0.1)]
+    value, n = m.phi_and_normal(q)
+    np.testing.assert_array_equal(value, m.phi(q))
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-14)
+    eps = 1e-7
+    fd = np.stack([(m.phi(q + eps * e) - m.phi(q - eps * e)) / (2 * eps) for e in np.eye(3)], axis=1)
+    assert np.percentile(np.abs(n - fd).max(axis=1), 99) < 1e-6    # a few points sit on a ridge of phi
+    small = p[::5][:500]       # fewer points than half the triangles: the prebuilt tree, the winding number's sign
+    assert 2 * len(small) < len(m.faces) < len(p)
+    for a, b in zip(m.phi_and_normal(small), m.phi_and_normal(np.vstack([small, p]))):
+        np.testing.assert_array_equal(a, b[:len(small)])
+    on = m.vertices[:50]
+    value, n = m.phi_and_normal(on)
+    assert np.all(value == 0) and np.all(np.einsum("nd,nd->n", n, on - 0.5) > 0)   # outward on the surface
+
+
+def _l_prism(height=0.5, flip=False):
+    """A closed L-shaped prism (the L of [0,1]^2 minus [0.4,1]^2, z in [0, height]): a concave edge at x = y = 0.4."""
+    xy = np.array([[0, 0], [1, 0], [1, 0.4], [0.4, 0.4], [0.4, 1], [0, 1]], float)
+    v = np.vstack([np.column_stack([xy, np.zeros(6)]), np.column_stack([xy, np.full(6, height)])])
+    fan = [(3, 4, 5), (3, 5, 0), (3, 0, 1), (3, 1, 2)]         # the L is star-shaped about its reflex vertex 3
+    faces = [(a, c, b) for a, b, c in fan] + [(a + 6, b + 6, c + 6) for a, b, c in fan]
+    for i in range(6):
+        j = (i + 1) % 6
+        faces += [(i, j, j + 6), (i, j + 6, i + 6)]
+    f = np.array(faces)
+    return trimesh.Trimesh(vertices=v, faces=f[:, ::-1] if flip else f, process=True)
+
+
+def test_mesh_domain_concave_edge(tmp_path):
+    """Near the L prism's concave edge the sign is containment in the L (shapely) and the height range, the
+    magnitude the nearest triangle's; the same surface with its triangles reversed is the same domain."""
+    import shapely
+
+    prism = _l_prism()
+    assert prism.is_watertight and prism.volume == pytest.approx(0.5 * 0.64)
+    prism.export(tmp_path / "l.stl")
+    _l_prism(flip=True).export(tmp_path / "l_flipped.stl")
+    m = domain_from_spec({"mesh": {"path": str(tmp_path / "l.stl")}}, 3)
+    rng = np.random.default_rng(2)
+    p = np.column_stack([0.4 + rng.normal(0, 0.02, 400) * np.logspace(-10, 0, 400), 0.4 + rng.normal(0, 0.02, 400),
+                         rng.uniform(-0.05, 0.55, 400)])
+    phi = m.phi(p)
+    stored = trimesh.load_mesh(tmp_path / "l.stl")      # STL holds f32 vertices: 0.4 is 0.4 + 6e-9
+    np.testing.assert_allclose(np.abs(phi), _brute_distance(stored, p), rtol=1e-12, atol=1e-15)
+    L = shapely.Polygon([[0, 0], [1, 0], [1, 0.4], [0.4, 0.4], [0.4, 1], [0, 1]])
+    inside = shapely.contains_xy(L, p[:, 0], p[:, 1]) & (p[:, 2] > 0) & (p[:, 2] < 0.5)
+    clear = np.abs(phi) > 1e-7
+    np.testing.assert_array_equal((phi < 0)[clear], inside[clear])
+    flipped = domain_from_spec({"mesh": {"path": str(tmp_path / "l_flipped.stl")}}, 3)
+    np.testing.assert_array_equal(flipped.phi(p), phi)
+    assert flipped.measure() == pytest.approx(0.32)
+
+
+def test_mesh_domain_refusals(tmp_path):
     bad = tmp_path / "open.stl"
-    import trimesh
     trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0]], faces=[[0, 1, 2]]).export(bad)
     with pytest.raises(CloudError, match="not a closed surface"):
         domain_from_spec({"mesh": {"path": str(bad)}}, 3)
     with pytest.raises(CloudError, match="no such file"):
         domain_from_spec({"mesh": {"path": str(tmp_path / "none.stl")}}, 3)
+    with pytest.raises(CloudError, match=r"cloud.domain.mesh.cell: unknown key \(a mesh's distance is exact"):
+        domain_from_spec({"mesh": {"path": str(CAPSULE), "cell": 0.01}}, 3)
+    with pytest.raises(CloudError, match=r"cloud.domain.disc.raduis: unknown key; did you mean cloud.domain.disc.rad"):
+        domain_from_spec({"disc": {"centre": [0, 0], "raduis": 1}}, 2)
+    with pytest.raises(CloudError, match=r"cloud.domain.union\[1\].box.zzz: unknown key; known keys: min, max"):
+        domain_from_spec({"union": [{"disc": {"centre": [0, 0], "radius": 1}}, {"box": {"min": [0, 0], "zzz": 1}}]}, 2)
+    text = tmp_path / "text.stl"
+    text.write_text("not a mesh")
+    with pytest.raises(CloudError, match="cloud.domain.mesh.path"):
+        domain_from_spec({"mesh": {"path": str(text)}}, 3)
 
 
 def _layer_of(region, p, dx):
@@ -393,3 +501,18 @@ def test_cycle_order_matches_a_walk():
             walked.append(c)
     got = _cycle_order(succ)
     assert sorted(map(tuple, walked)) == sorted(tuple(c.tolist()) for c in got)
+
+
+def test_mesh_domain_on_a_grid(tmp_path):
+    """The device grid's samples of a mesh (one winding number a region beyond the band) are phi_clip's at
+    every node, for the capsule and the L prism, and for a grid too coarse for the regions (the plain path)."""
+    _l_prism().export(tmp_path / "l.stl")
+    for path in (CAPSULE, tmp_path / "l.stl"):
+        m = domain_from_spec({"mesh": {"path": str(path)}}, 3)
+        b = m.bounds()
+        for cell, lo in [(0.02, -0.1), (0.05, -0.01)]:
+            axes = [np.arange(b[0][a] - 0.1, b[1][a] + 0.1, cell) for a in range(3)]
+            grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+            values = m.phi_on_grid(axes, lo)
+            np.testing.assert_array_equal(values.ravel(), m.phi_clip(grid, lo))
+            np.testing.assert_array_equal(values.ravel(), np.maximum(m.phi(grid), lo))

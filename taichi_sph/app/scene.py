@@ -345,7 +345,7 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
         from taichi_sph.core.domains import domain_from_spec   # NumPy only: no Taichi
 
         try:
-            domain_from_spec(scene.cloud.domain, scene.dim, grid=False)
+            domain_from_spec(scene.cloud.domain, scene.dim)
         except SceneError as exc:   # the message names the key (cloud.domain.disc.radius: ...)
             raise SceneError(f"{prefix}{exc}") from None
     scene._base = base

@@ -21,11 +21,11 @@ from taichi_sph.errors import CloudError
 DEFAULT_N = 2500
 
 
-def scene_domain(spec, dim: int, grid: bool = True) -> Domain | None:
+def scene_domain(spec, dim: int) -> Domain | None:
     """The region of a ``cloud.domain`` mapping, or None for a box (list form, ``{box: ...}`` or no domain)."""
     if spec is None or isinstance(spec, (list, tuple)):
         return None
-    region = domain_from_spec(spec, dim, grid=grid)
+    region = domain_from_spec(spec, dim)
     return None if isinstance(region, Box) else region
 
 
@@ -35,7 +35,7 @@ def domain_box(spec, dim: int) -> np.ndarray:
         return np.array([np.zeros(dim), np.ones(dim)])
     if isinstance(spec, (list, tuple)):
         return np.asarray(spec, float).reshape(2, dim)
-    return domain_from_spec(spec, dim, grid=False).bounds()
+    return domain_from_spec(spec, dim).bounds()
 
 
 EVEN_ITERATIONS = 40   # tangential smoothing steps of the fixed layers (see :func:`even_layers`)

@@ -2,7 +2,7 @@
 
 ``phi(x) < 0`` inside, ``> 0`` outside, ``|phi|`` the distance to the boundary (exact for the primitives;
 for CSG the usual min/max combination, exact away from the creases). On the host (NumPy; polygons with
-shapely and SciPy's k-d tree, meshes with trimesh): a domain is built once per cloud from the scene's
+shapely and SciPy's k-d tree, meshes with trimesh and libigl): a domain is built once per cloud from the scene's
 ``cloud.domain`` mapping, e.g. ``{disc: {centre: [0.5, 0.5], radius: 0.5}}``
 or ``{difference: [{box: {min: [0, 0], max: [1, 1]}}, {disc: {centre: [0.5, 0.5], radius: 0.2}}]}``.
 """
@@ -19,6 +19,9 @@ import numpy as np
 from taichi_sph.errors import CloudError
 
 QUADRATURE_CELLS = {2: 2048, 3: 192}   # midpoint cells per axis of the bounding box for |Omega| of CSG shapes
+MESH_CHUNK = 2**20   # points a libigl call takes: bounded memory (about 100 bytes a point), few tree builds
+GRID_POINTS = 2**20  # grid points evaluated at a time by Domain.phi_on_grid
+MESH_SIGN_BAND = 1e-4  # x the mesh's size: nearer than this its sign is the pseudonormal's, not the winding number's
 
 
 class Domain:
@@ -71,6 +74,11 @@ class Domain:
     def phi_and_normal(self, x: np.ndarray, eps: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(phi, grad phi) at x: :meth:`phi` and :meth:`normal`, or one evaluation where a subclass has both."""
         return self.phi(x), self.normal(x, eps)
+
+    def phi_on_grid(self, axes: list, lo: float) -> np.ndarray:
+        """:meth:`phi_clip` (x, lo) at the nodes of the grid with these coordinates per axis, an array of their
+        shape."""
+        return on_grid(axes, lambda points: self.phi_clip(points, lo))
 
     def project_inside(self, x: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Points moved along -grad phi onto phi = -margin where they lie beyond it (the box clamp's analogue)."""
@@ -394,13 +402,12 @@ class Csg(Domain):
 
 
 class Mesh(Domain):
-    """A closed triangulated surface (3D, e.g. an STL read by trimesh), sampled once onto a grid of signed distances.
+    """A closed, consistently oriented triangulated surface (3D: STL, OBJ, PLY read by trimesh), turned outward on
+    reading. phi is exact (docs/domains.md, "Mesh domains"): the distance to the nearest triangle (libigl's AABB
+    tree), signed by the pseudonormal there, or where no nearest point is sought by the winding number (the same
+    sign beyond MESH_SIGN_BAND of the surface)."""
 
-    The distance is that to the nearest of dense surface samples, its sign that of the offset along the
-    normal of the sample's face; between grid nodes phi is trilinear. ``cell`` is the grid spacing.
-    """
-
-    def __init__(self, path, cell: float | None = None, samples: int = 100_000, grid: bool = True):
+    def __init__(self, path):
         import trimesh
 
         self.path = str(path)
@@ -408,44 +415,169 @@ class Mesh(Domain):
             mesh = trimesh.load_mesh(self.path, force="mesh")
         except Exception as exc:  # noqa: BLE001 - trimesh raises many types for unreadable files
             raise CloudError(f"cloud.domain.mesh.path: cannot read {self.path} as a surface mesh ({exc})"[:300]) from None
-        if not mesh.is_watertight:
+        if len(mesh.faces) == 0 or not mesh.is_watertight:
             raise CloudError(f"cloud.domain.mesh.path: {self.path} is not a closed surface (not watertight)")
+        if not mesh.is_winding_consistent:
+            raise CloudError(f"cloud.domain.mesh.path: the triangles of {self.path} are not consistently oriented")
+        volume = float(mesh.volume)
+        if not volume != 0 or not math.isfinite(volume):
+            raise CloudError(f"cloud.domain.mesh.path: {self.path} encloses a volume of {volume:g}; expected a "
+                             "positive finite volume")
+        faces = np.asarray(mesh.faces, np.int64)
         self.dim = 3
-        self.tri = np.asarray(mesh.triangles, float)
-        self._volume = float(abs(mesh.volume))
-        lo, hi = mesh.bounds
-        size = float(np.max(hi - lo))
-        self.cell = cell or size / 64
-        pad = 4 * self.cell
-        self.lo = lo - pad
-        m = np.ceil((hi - lo + 2 * pad) / self.cell).astype(int) + 1
-        axes = [self.lo[a] + np.arange(m[a]) * self.cell for a in range(3)]
-        self._hi = np.array([ax[-1] for ax in axes])
-        if not grid:          # validation: bounds and volume only, no signed distances
-            return
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        from scipy.spatial import cKDTree
-        surface, face = trimesh.sample.sample_surface(mesh, samples, seed=0)
-        dist, k = cKDTree(surface).query(grid)
-        # sign from the normal of the face the nearest sample lies on (robust away from sharp concave edges)
-        inside = np.einsum("nk,nk->n", grid - surface[k], mesh.face_normals[face[k]]) < 0
-        from scipy.interpolate import RegularGridInterpolator
-        self._interp = RegularGridInterpolator(axes, np.where(inside, -dist, dist).reshape(tuple(m)))
+        self.vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(faces if volume > 0 else faces[:, ::-1])   # outward: winding 1 inside
+        self._volume = abs(volume)
+        self._box = np.asarray(mesh.bounds, float)
+        size = float(np.max(self._box[1] - self._box[0]))
+        self._touch = 1e-12 * size   # this near the surface a point is on it for the normal (no direction to it)
+        # the fast winding number sums in f32: its sign is the pseudonormal's beyond this distance, not nearer
+        self._near = MESH_SIGN_BAND * size
+
+    @functools.cached_property
+    def _winding(self):
+        import igl
+
+        bvh = igl.FastWindingNumberBVH()
+        bvh.init(self.vertices, self.faces)
+        return bvh
+
+    @functools.cached_property
+    def _tree(self):
+        import igl
+
+        tree = igl.AABB()
+        tree.init(self.vertices, self.faces)
+        return tree
+
+    def _chunks(self, x):
+        x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
+        return x, [slice(k, k + MESH_CHUNK) for k in range(0, len(x), MESH_CHUNK)]
+
+    def _sign(self, x):
+        """-1 inside (winding number > 1/2), +1 elsewhere."""
+        return np.where(self._winding.winding_number(x) > 0.5, -1.0, 1.0)
+
+    def _closest(self, x):
+        """(phi, closest points, closest faces). A call of at least half as many points as triangles is libigl's
+        signed distance (its own tree, the pseudonormal's sign); a smaller one, whose tree would cost more than
+        its queries (benchmarks/bench_mesh.py), reads the prebuilt tree, its sign the winding number's (the
+        pseudonormal's within MESH_SIGN_BAND of the surface, where the two can differ)."""
+        import igl
+
+        x, parts = self._chunks(x)
+        phi, c, f = np.empty(len(x)), np.empty_like(x), np.empty(len(x), np.int64)
+        if 2 * len(x) >= len(self.faces):
+            for s in parts:
+                phi[s], f[s], c[s], _ = igl.signed_distance(x[s], self.vertices, self.faces,
+                                                            igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+            return phi, c, f
+        d2, f, c = self._tree.squared_distance(self.vertices, self.faces, x)
+        phi = self._sign(x) * np.sqrt(d2)
+        near = np.abs(phi) <= self._near
+        if near.any():
+            phi[near] = self._banded(x[near], self._near)
+        return phi, c, f
+
+    def _banded(self, x, band):
+        """phi where |phi| <= ``band`` (libigl's bounded search: far points cost little; the sign that of the
+        pseudonormal at the closest point, which is the winding number's), NaN elsewhere."""
+        import igl
+
+        x, parts = self._chunks(x)
+        out = np.empty(len(x))
+        for s in parts:
+            out[s] = igl.signed_distance(x[s], self.vertices, self.faces, igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
+                                         -band, band)[0]
+        return out
 
     def phi(self, x):
-        x = np.asarray(x, float)
-        inside_grid = np.clip(x, self.lo, self._hi)
-        # beyond the grid: the distance to the grid's box added to its value there (an upper bound, positive)
-        return self._interp(inside_grid) + np.linalg.norm(x - inside_grid, axis=1)
+        return self._closest(x)[0]
+
+    def phi_clip(self, x, lo=-math.inf, hi=math.inf):
+        x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
+        finite = [abs(v) for v in (lo, hi) if math.isfinite(v)]
+        if not finite:
+            return self.phi(x)
+        phi = self._banded(x, max(max(finite), self._near))
+        far = np.isnan(phi)
+        if far.any():
+            phi[far] = self._beyond(x[far], self._sign(x[far]), lo, hi)
+        return np.clip(phi, lo, hi)
+
+    def _beyond(self, x, sign, lo, hi):
+        """phi clipped to [lo, hi] at points beyond a band, given their sign: the bound on that side, or phi
+        where that side is unbounded."""
+        out = np.where(sign < 0, lo, hi)
+        exact = np.isinf(out)
+        if exact.any():
+            out[exact] = self.phi(x[exact])
+        return out
+
+    def phi_on_grid(self, axes, lo):
+        """The bounded search at every node, then one winding number for each connected region of nodes beyond
+        the band: two neighbouring nodes both farther from the surface than their spacing lie on one side."""
+        from scipy import ndimage
+
+        band = max(-lo, self._near)
+        if not max(float(np.max(np.diff(a), initial=0.0)) for a in axes) < band:
+            return super().phi_on_grid(axes, lo)
+        values = on_grid(axes, lambda points: self._banded(points, band))
+        label, count = ndimage.label(np.isnan(values))
+        if count:
+            flat = label.ravel()
+            at = np.flatnonzero(flat)
+            first = np.empty(count + 1, np.int64)
+            first[flat[at[::-1]]] = at[::-1]                                  # each region's first node
+            node = np.column_stack([a[k] for a, k in zip(axes, np.unravel_index(first[1:], label.shape))])
+            outside = np.r_[False, self._sign(node) > 0][label]
+            values[(label > 0) & ~outside] = lo
+            k = np.nonzero(outside)
+            values[k] = self.phi(np.column_stack([a[i] for a, i in zip(axes, k)]))
+        return np.maximum(values, lo)
+
+    def inside(self, x):
+        return self.phi_clip(x, -self._near, self._near) < 0
+
+    def outside(self, x):
+        return self.phi_clip(x, -self._near, self._near) > 0
+
+    def phi_and_normal(self, x, eps=None):
+        """phi and its gradient (x - c) / phi from the closest point c; on the surface, the closest face's normal."""
+        x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
+        phi, c, f = self._closest(x)
+        on = np.abs(phi) <= self._touch
+        n = (x - c) / np.where(on, 1.0, phi)[:, None]
+        if on.any():
+            a, b, e = (self.vertices[self.faces[f[on], k]] for k in range(3))
+            n[on] = np.cross(b - a, e - a)
+        return phi, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+    def normal(self, x, eps=None):
+        return self.phi_and_normal(x, eps)[1]
 
     def bounds(self):
-        return np.array([self.lo + 4 * self.cell, self._hi - 4 * self.cell])
+        return self._box.copy()
 
     def exact_measure(self):
         return self._volume
 
     def describe(self):
         return {"mesh": {"path": self.path}}
+
+
+def on_grid(axes: list, f) -> np.ndarray:
+    """f(points) at the nodes of the grid with these coordinates per axis, as an array of the grid's shape:
+    GRID_POINTS points at a time, in slabs of the first axis (bounded host memory)."""
+    shape = tuple(len(a) for a in axes)
+    values = np.empty(shape)
+    rest = np.stack(np.meshgrid(*axes[1:], indexing="ij"), axis=-1).reshape(-1, len(axes) - 1)
+    per = max(1, GRID_POINTS // len(rest))
+    for k in range(0, shape[0], per):
+        first = np.repeat(axes[0][k:k + per], len(rest))
+        values[k:k + per] = f(np.column_stack([first, np.tile(rest, (len(first) // len(rest), 1))])).reshape(
+            (-1, *shape[1:]))
+    return values
 
 
 def quadrature_measure(domain: Domain, cells: int | None = None) -> float:
@@ -486,9 +618,12 @@ def _positive(spec: dict, key: str, where: str) -> float:
     return float(v)
 
 
-def domain_from_spec(spec, dim: int, where: str = "cloud.domain", grid: bool = True) -> Domain:
-    """A Domain from the scene's mapping (or the legacy box list [[lo...], [hi...]]); ``grid=False`` (static
-    validation) reads a mesh's bounds and volume without sampling its signed distances."""
+DOMAIN_KEYS = {"box": ("min", "max"), "disc": ("centre", "radius"), "sphere": ("centre", "radius"),
+               "polygon": ("vertices",), "mesh": ("path",)}   # a primitive's parameters: any other key is refused
+
+
+def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
+    """A Domain from the scene's mapping (or the legacy box list [[lo...], [hi...]])."""
     if spec is None:
         return Box(np.zeros(dim), np.ones(dim))
     if isinstance(spec, (list, tuple)):
@@ -503,9 +638,18 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", grid: bool = T
     if kind in ("union", "intersection", "difference"):
         if not isinstance(body, list) or len(body) < 2:
             raise CloudError(f"{at}: expected a list of at least two domains")
-        return Csg(kind, [domain_from_spec(p, dim, f"{at}[{k}]", grid) for k, p in enumerate(body)])
+        return Csg(kind, [domain_from_spec(p, dim, f"{at}[{k}]") for k, p in enumerate(body)])
     if not isinstance(body, dict):
         raise CloudError(f"{at}: expected a mapping of its parameters")
+    unknown = sorted(set(map(str, body)) - set(DOMAIN_KEYS.get(kind, body)))
+    if unknown:   # worded as the scene's own unknown keys (app/scene.py)
+        import difflib
+
+        near = difflib.get_close_matches(unknown[0], DOMAIN_KEYS[kind], n=1, cutoff=0.5)
+        hint = (f"; did you mean {at}.{near[0]}?" if near else f"; known keys: {', '.join(DOMAIN_KEYS[kind])}")
+        if kind == "mesh" and unknown[0] == "cell":
+            hint = " (a mesh's distance is exact now: there is no grid to size); remove it"
+        raise CloudError(f"{at}.{unknown[0]}: unknown key{hint}")
     if kind == "box":
         lo, hi = _vec(body, "min", at, dim), _vec(body, "max", at, dim)
         if not np.all(hi > lo):
@@ -523,7 +667,7 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", grid: bool = T
             raise CloudError(f"{at}.path: expected the path of a closed surface mesh (.stl, .obj, .ply)")
         if not Path(path).is_file():
             raise CloudError(f"{at}.path: no such file {path!r}")
-        return Mesh(path, cell=body.get("cell"), grid=grid)
+        return Mesh(path)
     if kind == "polygon":
         if dim != 2:
             raise CloudError(f"{at}: a polygon is 2D but the scene says dim: {dim}")

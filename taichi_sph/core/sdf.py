@@ -51,11 +51,7 @@ class SdfGrid:
         lo = b[0] - PAD_CELLS * cell
         m = np.ceil((b[1] + PAD_CELLS * cell - lo) / cell).astype(np.int64) + 1
         axes = [lo[a] + np.arange(m[a]) * cell for a in range(d)]
-        values = np.empty(tuple(m))
-        for k, first in enumerate(axes[0]):                # in slabs: bounded host memory
-            rest = np.stack(np.meshgrid(*axes[1:], indexing="ij"), axis=-1).reshape(-1, d - 1)
-            points = np.column_stack([np.full(len(rest), first), rest])
-            values[k] = domain.phi_clip(points, -BAND_CELLS * cell).reshape(tuple(m[1:]))
+        values = domain.phi_on_grid(axes, -BAND_CELLS * cell)
         real = ti.f64 if rt.precision == "f64" else ti.f32
         arr = ti.ndarray(real, shape=tuple(int(v) for v in m))
         arr.from_numpy(values.astype(rt.real))

@@ -21,7 +21,7 @@ from taichi_sph.core.domains import content_spec
 from taichi_sph.errors import RunError
 
 CLOUD_FILE = "relaxed_cloud.npz"
-CACHE_VERSION = 8   # bump when the algorithm changes what a cached cloud would be (8: the prelude's smooth correction)
+CACHE_VERSION = 9   # bump when the algorithm changes what a cached cloud would be (9: a mesh's exact distance)
 # settings that do not change the relaxed cloud (left out of the cache key)
 _NOT_IN_KEY = ("history_every", "cache", "cache_dir", "checkpoint_every")
 
