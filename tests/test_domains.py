@@ -504,15 +504,27 @@ def test_cycle_order_matches_a_walk():
 
 
 def test_mesh_domain_on_a_grid(tmp_path):
-    """The device grid's samples of a mesh (one winding number a region beyond the band) are phi_clip's at
-    every node, for the capsule and the L prism, and for a grid too coarse for the regions (the plain path)."""
+    """The device grid's samples of a mesh (one winding number a region beyond the band) are max(phi, lo) at every
+    node up to the band outside; beyond it an upper bound of phi within a cell's diagonal; on a grid too coarse for
+    the regions (the plain path) max(phi, lo) everywhere."""
+    from taichi_sph.core.sdf import lipschitz
+
     _l_prism().export(tmp_path / "l.stl")
     for path in (CAPSULE, tmp_path / "l.stl"):
         m = domain_from_spec({"mesh": {"path": str(path)}}, 3)
         b = m.bounds()
         for cell, lo in [(0.02, -0.1), (0.05, -0.01)]:
-            axes = [np.arange(b[0][a] - 0.1, b[1][a] + 0.1, cell) for a in range(3)]
+            axes = [b[0][a] - 0.2 + cell * np.arange(int(np.ceil((b[1][a] - b[0][a] + 0.4) / cell))) for a in range(3)]
             grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-            values = m.phi_on_grid(axes, lo)
-            np.testing.assert_array_equal(values.ravel(), m.phi_clip(grid, lo))
-            np.testing.assert_array_equal(values.ravel(), np.maximum(m.phi(grid), lo))
+            values = m.phi_on_grid(axes, lo).ravel()
+            phi = m.phi(grid)
+            exact = phi < -lo
+            if cell < -lo:
+                assert (~exact).sum() > 100
+                np.testing.assert_array_equal(values[exact], np.maximum(phi, lo)[exact])
+                assert np.all(values[~exact] >= phi[~exact]) and np.all(values[~exact] > -lo)
+                assert np.all(values[~exact] <= phi[~exact] + math.sqrt(3) * cell)
+                # a slope of at most 2 per axis where the bound meets the band (its nodes within a cell of it)
+                assert lipschitz(values.reshape(tuple(len(a) for a in axes)), cell) <= 2 * math.sqrt(3) * (1 + 1e-12)
+            else:
+                np.testing.assert_array_equal(values, m.phi_clip(grid, lo))

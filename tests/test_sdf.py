@@ -30,14 +30,16 @@ def test_interpolated_phi_and_normal(dim):
     exact = np.maximum(ball.phi(x), -band)              # the grid holds phi clipped to the band inside
     r = x - 0.5
     inside_grid = np.all((x >= grid.lo) & (x <= grid.lo + (np.array(grid.shape) - 1) * cell), axis=1)
-    # linear interpolation of a function with curvature 1/|r|: error <= cell^2 / (8 |r|) away from the centre
-    far = np.linalg.norm(r, axis=1) > 0.1
+    # linear interpolation of a function with curvature 1/|r|: error <= cell^2 / (8 |r|) away from the centre and
+    # from the clip's kink at phi = -band
+    far = (np.linalg.norm(r, axis=1) > 0.1) & (np.abs(ball.phi(x) + band) > 2 * cell)
     assert np.abs(phi - exact)[inside_grid & far].max() < cell**2 / (8 * 0.1) * dim
     assert np.all(phi[~inside_grid] >= exact[~inside_grid] - 1e-9)   # an upper bound beyond the grid
     deep, _ = grid.evaluate(_device(0.5 + rng.uniform(-0.03, 0.03, (50, dim))))   # phi < -band - 2 cells
     np.testing.assert_allclose(deep, -band, rtol=0, atol=1e-12)
     unit = r / np.linalg.norm(r, axis=1, keepdims=True)
-    assert np.min(np.sum(nrm[inside_grid & far] * unit[inside_grid & far], axis=1)) > 0.99
+    sloped = inside_grid & far & (ball.phi(x) > -band)     # deeper, the clipped grid is flat: no normal
+    assert np.min(np.sum(nrm[sloped] * unit[sloped], axis=1)) > 0.99
 
 
 def test_projection_onto_the_margin():

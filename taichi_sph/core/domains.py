@@ -76,8 +76,9 @@ class Domain:
         return self.phi(x), self.normal(x, eps)
 
     def phi_on_grid(self, axes: list, lo: float) -> np.ndarray:
-        """:meth:`phi_clip` (x, lo) at the nodes of the grid with these coordinates per axis, an array of their
-        shape."""
+        """:meth:`phi_clip` (x, lo) at the nodes of the grid with these coordinates per axis (uniform), an array of
+        their shape. A subclass may store, where phi > -lo, an upper bound of phi within a cell's diagonal of it (Mesh
+        does): the device grid reads only the sign and the slope there, and its Lipschitz bound from the values."""
         return on_grid(axes, lambda points: self.phi_clip(points, lo))
 
     def project_inside(self, x: np.ndarray, margin: float = 0.0) -> np.ndarray:
@@ -515,12 +516,16 @@ class Mesh(Domain):
         return out
 
     def phi_on_grid(self, axes, lo):
-        """The bounded search at every node, then one winding number for each connected region of nodes beyond
-        the band: two neighbouring nodes both farther from the surface than their spacing lie on one side."""
+        """The bounded search (band -lo) at every node; then the nodes beyond the band form regions of one sign
+        each (two neighbouring nodes both farther from the surface than their spacing lie on one side), signed by
+        one winding number a region. Inside: lo. Outside: the band plus the distance to the nearest node within it
+        (a Euclidean distance transform), an upper bound of phi within a cell's diagonal, its slope at most 2 per
+        axis where it meets the band: the projection reads the slope there, and the exact search costs most."""
         from scipy import ndimage
 
         band = max(-lo, self._near)
-        if not max(float(np.max(np.diff(a), initial=0.0)) for a in axes) < band:
+        spacing = [float(np.max(np.diff(a), initial=0.0)) for a in axes]
+        if not max(spacing) < band:
             return super().phi_on_grid(axes, lo)
         values = on_grid(axes, lambda points: self._banded(points, band))
         label, count = ndimage.label(np.isnan(values))
@@ -532,8 +537,8 @@ class Mesh(Domain):
             node = np.column_stack([a[k] for a, k in zip(axes, np.unravel_index(first[1:], label.shape))])
             outside = np.r_[False, self._sign(node) > 0][label]
             values[(label > 0) & ~outside] = lo
-            k = np.nonzero(outside)
-            values[k] = self.phi(np.column_stack([a[i] for a, i in zip(axes, k)]))
+            if outside.any():
+                values[outside] = band + ndimage.distance_transform_edt(outside, sampling=spacing)[outside]
         return np.maximum(values, lo)
 
     def inside(self, x):

@@ -4,8 +4,9 @@ Relaxation keeps moving nodes inside with :func:`keep_inside` (projection along 
 phi = -margin), advection's wall rule takes the normal from :func:`phi_and_normal` and its escape check
 counts the nodes beyond a margin (:meth:`SdfGrid.beyond`); no Python call per node per iteration. The
 grid covers the domain's bounds plus a few cells and holds max(phi, -BAND_CELLS cells), which is all that is read
-(docs/domains.md, "Polygons with many vertices"); beyond it phi grows with the distance to the grid (an upper
-bound, so a node there is always moved back). The interpolant is ``lipschitz``-Lipschitz, so each node's
+(docs/domains.md, "Polygons with many vertices"; a mesh stores an upper bound of phi beyond the band outside,
+:meth:`Domain.phi_on_grid`); beyond the grid phi grows with the distance to it (an upper bound, so a node there is
+always moved back). The interpolant is ``lipschitz``-Lipschitz, so each node's
 last evaluated phi bounds phi near it (:func:`may_exceed`): nodes far from the wall are not evaluated at all
 (docs/domains.md, "Keeping nodes inside").
 """
@@ -22,7 +23,7 @@ from taichi_sph.core.domains import Domain
 PAD_CELLS = 4          # cells of grid beyond the domain's bounds on every side
 MAX_GRID_NODES = 2**25  # a finer grid is coarsened to this many nodes (memory: 8 bytes a node in f64)
 UNKNOWN = 1e30         # the recorded phi of a node not evaluated since it moved: no bound holds
-BAND_CELLS = 32        # the grid holds max(phi, -this many cells) (Domain.phi_clip): exact near the wall
+BAND_CELLS = 8         # the grid holds max(phi, -this many cells), 2 dx (Domain.phi_on_grid): above ESCAPE_MARGIN
 
 
 @dataclass
