@@ -528,3 +528,21 @@ def test_mesh_domain_on_a_grid(tmp_path):
                 assert lipschitz(values.reshape(tuple(len(a) for a in axes)), cell) <= 2 * math.sqrt(3) * (1 + 1e-12)
             else:
                 np.testing.assert_array_equal(values, m.phi_clip(grid, lo))
+
+
+def test_csg_with_a_mesh_part():
+    """A box with a capsule-shaped cavity (difference with a mesh part): phi_clip, inside and the device grid's
+    samples are those of max(phi_box, -phi_mesh), part by part."""
+    spec = {"difference": [{"box": {"min": [0, 0, 0], "max": [1, 1, 1]}}, {"mesh": {"path": str(CAPSULE)}}]}
+    shape = domain_from_spec(spec, 3)
+    box, mesh = Box(np.zeros(3), np.ones(3)), domain_from_spec(spec["difference"][1], 3)
+    p = np.vstack([_near_surface(np.random.default_rng(3), 1500), np.random.default_rng(4).uniform(-0.1, 1.1, (2000, 3))])
+    phi = np.maximum(box.phi(p), -mesh.phi(p))
+    np.testing.assert_array_equal(shape.phi(p), phi)
+    for lo, hi in [(-0.05, 0.05), (-0.02, math.inf), (-math.inf, 0.03)]:
+        np.testing.assert_array_equal(shape.phi_clip(p, lo, hi), np.clip(phi, lo, hi))
+    np.testing.assert_array_equal(shape.inside(p), phi < 0)
+    axes = [np.linspace(-0.1, 1.1, 25)] * 3
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    np.testing.assert_array_equal(shape.phi_on_grid(axes, -0.1).ravel(),
+                                  np.maximum(np.maximum(box.phi(grid), -mesh.phi(grid)), -0.1))

@@ -496,24 +496,23 @@ class Mesh(Domain):
         return self._closest(x)[0]
 
     def phi_clip(self, x, lo=-math.inf, hi=math.inf):
+        """One bounded search, its band the widest any point asks (bounds per point, as Csg passes them); the
+        points beyond it get the bound of their side (the winding number's sign), or phi on an unbounded side."""
         x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
-        finite = [abs(v) for v in (lo, hi) if math.isfinite(v)]
-        if not finite:
-            return self.phi(x)
-        phi = self._banded(x, max(max(finite), self._near))
+        lo, hi = (np.broadcast_to(np.asarray(v, np.float64), len(x)) for v in (lo, hi))
+        bounded = np.isfinite(lo) | np.isfinite(hi)
+        phi = np.full(len(x), np.nan)
+        if bounded.any():
+            width = np.maximum(np.where(np.isfinite(lo), -lo, 0.0), np.where(np.isfinite(hi), hi, 0.0))[bounded]
+            phi[bounded] = self._banded(x[bounded], max(float(width.max()), self._near))
         far = np.isnan(phi)
         if far.any():
-            phi[far] = self._beyond(x[far], self._sign(x[far]), lo, hi)
+            side = np.where(self._sign(x[far]) < 0, lo[far], hi[far])
+            exact = np.isinf(side)
+            if exact.any():
+                side[exact] = self.phi(x[far][exact])
+            phi[far] = side
         return np.clip(phi, lo, hi)
-
-    def _beyond(self, x, sign, lo, hi):
-        """phi clipped to [lo, hi] at points beyond a band, given their sign: the bound on that side, or phi
-        where that side is unbounded."""
-        out = np.where(sign < 0, lo, hi)
-        exact = np.isinf(out)
-        if exact.any():
-            out[exact] = self.phi(x[exact])
-        return out
 
     def phi_on_grid(self, axes, lo):
         """The bounded search (band -lo) at every node; then the nodes beyond the band form regions of one sign
