@@ -368,6 +368,10 @@ def test_mesh_domain_concave_edge(tmp_path):
     inside = shapely.contains_xy(L, p[:, 0], p[:, 1]) & (p[:, 2] > 0) & (p[:, 2] < 0.5)
     clear = np.abs(phi) > 1e-7
     np.testing.assert_array_equal((phi < 0)[clear], inside[clear])
+    box = rng.uniform(-0.2, 1.2, (20000, 3))        # the voxel table's signs, and the winding number's between
+    inside = shapely.contains_xy(L, box[:, 0], box[:, 1]) & (box[:, 2] > 0) & (box[:, 2] < 0.5)
+    np.testing.assert_array_equal(m.inside(box), inside)
+    np.testing.assert_array_equal(m.outside(box), ~inside)
     flipped = domain_from_spec({"mesh": {"path": str(tmp_path / "l_flipped.stl")}}, 3)
     np.testing.assert_array_equal(flipped.phi(p), phi)
     assert flipped.measure() == pytest.approx(0.32)

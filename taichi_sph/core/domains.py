@@ -22,6 +22,7 @@ QUADRATURE_CELLS = {2: 2048, 3: 192}   # midpoint cells per axis of the bounding
 MESH_CHUNK = 2**20   # points a libigl call takes: bounded memory (about 100 bytes a point), few tree builds
 GRID_POINTS = 2**20  # grid points evaluated at a time by Domain.phi_on_grid
 MESH_SIGN_BAND = 1e-4  # x the mesh's size: nearer than this its sign is the pseudonormal's, not the winding number's
+MESH_VOXELS = 64       # voxels along a mesh's longest side for its table of signs (Mesh._voxels)
 
 
 class Domain:
@@ -356,6 +357,12 @@ class Csg(Domain):
         if any(p.dim != self.dim for p in self.parts):
             raise CloudError(f"cloud.domain.{self.op}: parts of different dimensions")
 
+    def measure(self):
+        """The quadrature of :class:`Domain`, once per domain (a cloud's build asks three times)."""
+        if "_measure" not in self.__dict__:
+            self._measure = quadrature_measure(self)
+        return self._measure
+
     def phi(self, x):
         return self.phi_clip(x)
 
@@ -455,9 +462,34 @@ class Mesh(Domain):
         x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
         return x, [slice(k, k + MESH_CHUNK) for k in range(0, len(x), MESH_CHUNK)]
 
+    @functools.cached_property
+    def _voxels(self):
+        """(lower corner, voxel size, the sign of each voxel of a MESH_VOXELS grid over the box: -1 or +1 where the
+        whole voxel lies on one side, 0 where the surface may cross it). A voxel's centre farther from the surface
+        than the voxel's half-diagonal gives the voxel its sign (phi is 1-Lipschitz)."""
+        size = float(np.max(self._box[1] - self._box[0])) / MESH_VOXELS
+        m = np.maximum(np.ceil((self._box[1] - self._box[0]) / size).astype(np.int64), 1)
+        lo = self._box[0]
+        axes = [lo[a] + (np.arange(m[a]) + 0.5) * size for a in range(3)]
+        reach = 0.5 * math.sqrt(3.0) * size * (1 + 1e-9)
+        near = ~np.isnan(on_grid(axes, lambda c: self._banded(c, reach)))
+        centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)[~near]
+        table = np.zeros(tuple(m), np.int8)
+        table[~near] = np.where(self._winding.winding_number(centres) > 0.5, -1, 1)
+        return lo, size, table
+
     def _sign(self, x):
-        """-1 inside (winding number > 1/2), +1 elsewhere."""
-        return np.where(self._winding.winding_number(x) > 0.5, -1.0, 1.0)
+        """-1 inside (winding number > 1/2), +1 elsewhere: by the voxel table where a voxel lies on one side
+        (outside the box: +1), the winding number in the voxels the surface may cross."""
+        lo, size, table = self._voxels
+        k = np.floor((x - lo) / size).astype(np.int64)
+        box = np.all((k >= 0) & (k < table.shape), axis=1)
+        sign = np.ones(len(x))
+        sign[box] = table[tuple(k[box].T)]
+        open_ = sign == 0
+        if open_.any():
+            sign[open_] = np.where(self._winding.winding_number(x[open_]) > 0.5, -1.0, 1.0)
+        return sign
 
     def _closest(self, x):
         """(phi, closest points, closest faces). A call of at least half as many points as triangles is libigl's
