@@ -10,8 +10,9 @@ call against the library calls that give the same values:
 - near: ``phi_and_normal`` at points within 0.02 of the surface (the fixed layers' projections), against
   ``igl.signed_distance`` (pseudonormal, unbounded) and ``trimesh.proximity.signed_distance``;
 - box: ``phi`` at points uniform over the bounding box padded by 0.1, against ``igl.signed_distance``;
-- grid: ``phi_on_grid(axes, -0.05)`` on a grid of about G^3 nodes over that box (the device grid's call),
-  against ``igl.signed_distance`` at the grid's nodes, clipped.
+- grid: ``phi_on_grid(axes, -0.05)`` on a grid of G^3 nodes over that box (the device grid's call), against
+  ``igl.signed_distance`` at the grid's nodes, clipped; beyond 0.05 outside the package holds an upper bound within
+  a cell's diagonal of phi, which is checked instead.
 
 Before timing, the package and libigl must agree to 1e-14 (phi) and 1e-9 (normals); trimesh's largest
 difference is printed, not required (its candidate search misses the nearest triangle at some points). Rounds
@@ -88,9 +89,13 @@ def main(argv: list[str] | None = None) -> int:
             axes = [np.linspace(lo[a], hi[a], args.grid) for a in range(3)]
             nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
             ours_n, ref_n = m.phi_and_normal(near), igl_phi_and_normal(near)
+            grid, exact = m.phi_on_grid(axes, -BAND).ravel(), igl_phi(nodes)
+            band = exact < BAND       # beyond the band outside the grid holds an upper bound within a cell's diagonal
+            cell = max(float(a[1] - a[0]) for a in axes)
+            bound_ok = np.all((grid[~band] >= exact[~band]) & (grid[~band] <= exact[~band] + np.sqrt(3) * cell))
             agree = [np.abs(ours_n[0] - ref_n[0]).max(), np.abs(ours_n[1] - ref_n[1]).max(),
                      np.abs(m.phi(box) - igl_phi(box)).max(),
-                     np.abs(m.phi_on_grid(axes, -BAND).ravel() - np.maximum(igl_phi(nodes), -BAND)).max()]
+                     np.abs(grid[band] - np.maximum(exact, -BAND)[band]).max() if bound_ok else np.inf]
             off = np.abs(-trimesh.proximity.signed_distance(tm, near[:2000]) - ref_n[0][:2000]).max()
             if max(agree[0], agree[2], agree[3]) > 1e-14 or agree[1] > 1e-9:
                 print(f"{path.name}: the package and libigl disagree ({agree}); nothing timed", file=sys.stderr)
