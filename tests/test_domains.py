@@ -390,6 +390,13 @@ def test_mesh_domain_refusals(tmp_path):
         domain_from_spec({"disc": {"centre": [0, 0], "raduis": 1}}, 2)
     with pytest.raises(CloudError, match=r"cloud.domain.union\[1\].box.zzz: unknown key; known keys: min, max"):
         domain_from_spec({"union": [{"disc": {"centre": [0, 0], "radius": 1}}, {"box": {"min": [0, 0], "zzz": 1}}]}, 2)
+    a = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    b = a.copy()
+    a.apply_translation([0.4, 0.5, 0.5])
+    b.apply_translation([0.6, 0.5, 0.5])
+    trimesh.util.concatenate([a, b]).export(tmp_path / "two.ply")     # closed, oriented, but overlapping
+    with pytest.raises(CloudError, match=r"encloses a region more than once \(winding number 2 at .*union or diff"):
+        domain_from_spec({"mesh": {"path": str(tmp_path / "two.ply")}}, 3)
     text = tmp_path / "text.stl"
     text.write_text("not a mesh")
     with pytest.raises(CloudError, match="cloud.domain.mesh.path"):
@@ -550,3 +557,23 @@ def test_csg_with_a_mesh_part():
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     np.testing.assert_array_equal(shape.phi_on_grid(axes, -0.1).ravel(),
                                   np.maximum(np.maximum(box.phi(grid), -mesh.phi(grid)), -0.1))
+
+
+def test_mesh_domain_hollow_shell(tmp_path):
+    """A sphere with a spherical cavity in one file (the inner surface facing inward): the domain between them, its
+    volume and phi those of the shell."""
+    outer = trimesh.creation.icosphere(subdivisions=4, radius=0.4)
+    inner = trimesh.creation.icosphere(subdivisions=4, radius=0.2)
+    inner.invert()
+    shell = trimesh.util.concatenate([outer, inner])
+    shell.apply_translation([0.5, 0.5, 0.5])
+    shell.export(tmp_path / "shell.ply")
+    m = domain_from_spec({"mesh": {"path": str(tmp_path / "shell.ply")}}, 3)
+    assert m.measure() == pytest.approx(shell.volume) and shell.volume == pytest.approx(4 / 3 * math.pi * (0.4**3 - 0.2**3),
+                                                                                      rel=0.02)
+    p = np.random.default_rng(5).uniform(0, 1, (5000, 3))
+    r = np.linalg.norm(p - 0.5, axis=1)
+    exact = np.maximum(r - 0.4, 0.2 - r)
+    clear = np.abs(exact) > 0.01                      # beyond the faceting
+    np.testing.assert_array_equal(m.inside(p)[clear], (exact < 0)[clear])
+    assert np.abs(m.phi(p) - exact).max() < 0.01

@@ -441,6 +441,7 @@ class Mesh(Domain):
         self._touch = 1e-12 * size   # this near the surface a point is on it for the normal (no direction to it)
         # the fast winding number sums in f32: its sign is the pseudonormal's beyond this distance, not nearer
         self._near = MESH_SIGN_BAND * size
+        self._voxels   # noqa: B018 - built now: it refuses overlapping bodies before any run starts
 
     @functools.cached_property
     def _winding(self):
@@ -474,8 +475,14 @@ class Mesh(Domain):
         reach = 0.5 * math.sqrt(3.0) * size * (1 + 1e-9)
         near = ~np.isnan(on_grid(axes, lambda c: self._banded(c, reach)))
         centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)[~near]
+        w = self._winding.winding_number(centres)
+        twice = (w > 1.5) | (w < -0.5)
+        if twice.any():   # overlapping or nested bodies: the nearest triangle may then lie inside the domain
+            raise CloudError(f"cloud.domain.mesh.path: {self.path} encloses a region more than once (winding number "
+                             f"{w[twice][0]:.0f} at {np.round(centres[twice][0], 6).tolist()}): overlapping or nested "
+                             "bodies; give each body its own mesh and combine them with union or difference")
         table = np.zeros(tuple(m), np.int8)
-        table[~near] = np.where(self._winding.winding_number(centres) > 0.5, -1, 1)
+        table[~near] = np.where(w > 0.5, -1, 1)
         return lo, size, table
 
     def _sign(self, x):
