@@ -44,7 +44,7 @@ def meshes(faces: list[int], folder: Path) -> list[Path]:
         sub = max(0, int(round(np.log(f / 20) / np.log(4))))        # an icosphere has 20 * 4^s triangles
         sphere = trimesh.creation.icosphere(subdivisions=sub, radius=0.4)
         sphere.apply_translation([0.5, 0.5, 0.5])
-        path = folder / f"icosphere_{len(sphere.faces)}.ply"      # PLY keeps f64 vertices
+        path = folder / f"icosphere_{len(sphere.faces)}.ply"      # f32 vertices, as an STL holds
         sphere.export(path)
         out.append(path)
     return out

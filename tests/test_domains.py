@@ -577,3 +577,24 @@ def test_mesh_domain_hollow_shell(tmp_path):
     clear = np.abs(exact) > 0.01                      # beyond the faceting
     np.testing.assert_array_equal(m.inside(p)[clear], (exact < 0)[clear])
     assert np.abs(m.phi(p) - exact).max() < 0.01
+
+
+@pytest.mark.parametrize("scale", [1e-8, 1e8])
+def test_mesh_domain_at_any_scale(tmp_path, scale):
+    """The L prism scaled by 1e-8 or 1e8 (its vertices joined to 10 digits of its size, not trimesh's absolute
+    1e-8): phi(s x) = s phi(x); a vertex that is not a finite number is refused."""
+    _l_prism().export(tmp_path / "l.ply")
+    big = _l_prism()
+    big.apply_scale(scale)
+    big.export(tmp_path / "scaled.ply")
+    m = domain_from_spec({"mesh": {"path": str(tmp_path / "l.ply")}}, 3)
+    s = domain_from_spec({"mesh": {"path": str(tmp_path / "scaled.ply")}}, 3)
+    x = np.random.default_rng(6).uniform(-0.2, 1.2, (3000, 3))
+    # both files hold f32 vertices, rounded at their own scale: 0.4 is 0.4 (1 + 1.5e-8) in one, other digits in the other
+    np.testing.assert_allclose(s.phi(scale * x), scale * m.phi(x), rtol=1e-6, atol=1e-7 * scale)
+    assert s.measure() == pytest.approx(scale**3 * 0.32)
+    v = _l_prism().vertices.copy()
+    v[3, 0] = np.nan
+    trimesh.Trimesh(v, _l_prism().faces, process=False).export(tmp_path / "nan.ply")
+    with pytest.raises(CloudError, match="vertices that are not finite numbers"):
+        domain_from_spec({"mesh": {"path": str(tmp_path / "nan.ply")}}, 3)

@@ -420,9 +420,14 @@ class Mesh(Domain):
 
         self.path = str(path)
         try:
-            mesh = trimesh.load_mesh(self.path, force="mesh")
+            mesh = trimesh.load_mesh(self.path, force="mesh", process=False)
         except Exception as exc:  # noqa: BLE001 - trimesh raises many types for unreadable files
             raise CloudError(f"cloud.domain.mesh.path: cannot read {self.path} as a surface mesh ({exc})"[:300]) from None
+        if len(mesh.vertices) and not np.all(np.isfinite(mesh.vertices)):
+            raise CloudError(f"cloud.domain.mesh.path: {self.path} has vertices that are not finite numbers")
+        extent = float(np.ptp(mesh.vertices, axis=0).max()) if len(mesh.vertices) else 0.0
+        if extent > 0:   # a triangle soup (STL) is joined at equal vertices: to 10 digits of its size, any scale
+            mesh.merge_vertices(digits_vertex=int(np.floor(-np.log10(extent))) + 10)
         if len(mesh.faces) == 0 or not mesh.is_watertight:
             raise CloudError(f"cloud.domain.mesh.path: {self.path} is not a closed surface (not watertight)")
         if not mesh.is_winding_consistent:
