@@ -103,7 +103,7 @@ def _test_polygons():
 def test_ring_nearest_points_against_geos():
     """Ring (a k-d tree of the pieces' midpoints) against GEOS: the distance and a nearest point exact, the band's
     certificate never clips a point nearer than the band, and what the certificates leave open (the centre of the
-    20 000-gon, where every piece is about as near) goes to GEOS."""
+    20 000-gon, where every piece is about as near, and its far points) the pieces' R-tree settles exactly."""
     import shapely
 
     from taichi_sph.core.domains import Ring
@@ -120,16 +120,21 @@ def test_ring_nearest_points_against_geos():
         np.testing.assert_allclose(dist[done], ref[done], rtol=0, atol=1e-15, err_msg=name)
         np.testing.assert_allclose(np.linalg.norm(x - near, axis=1)[done], dist[done], rtol=0, atol=1e-15)
         assert shapely.distance(ring, shapely.points(near[done])).max() < 1e-15
-        assert open_[:-20].mean() < 0.01                                  # the certificates decide almost all
-        if name == "circle":
+        if name != "circle":                              # a fine ring's far points need more than 64 pieces
+            assert open_[:-20].mean() < 0.05
+        else:
             assert open_[-20:].all()
+        ring_ = Ring(vertices)
+        d_open, n_open = ring_.settle(x[open_])           # the R-tree of the pieces settles the rest, exactly
+        np.testing.assert_allclose(d_open, ref[open_], rtol=0, atol=1e-15, err_msg=name)
+        np.testing.assert_allclose(np.linalg.norm(x[open_] - n_open, axis=1), d_open, rtol=0, atol=1e-15)
         band = 0.05
         d2, n2, o2 = Ring(vertices).nearest(x, band)
         assert not o2[ref >= band + 1e-12].any()                          # a far point is never left open
         near_band = ~o2 & (ref < band - 1e-12)
         np.testing.assert_allclose(d2[near_band], ref[near_band], rtol=0, atol=1e-15)
         assert np.all(d2[ref >= band + 1e-12] == band) and np.isnan(n2[ref >= band + 1e-12]).all()
-        poly = Polygon(vertices)                                          # the open points through GEOS
+        poly = Polygon(vertices)                                          # the open points through the R-tree
         np.testing.assert_allclose(np.abs(poly.phi_and_normal(x)[0]), ref, rtol=0, atol=1e-15)
 
 

@@ -146,7 +146,7 @@ class Ball(Domain):
         return {("disc" if self.dim == 2 else "sphere"): {"centre": self.centre.tolist(), "radius": self.radius}}
 
 
-RING_ROUNDS = (16, 64, 256, 1024)   # pieces of a polygon's ring a point's nearest-point search takes, round by round
+RING_ROUNDS = (16, 64)   # pieces of a polygon's ring a point's nearest-point search takes, round by round
 RING_CHUNK = 1 << 16          # ... points at a time
 RING_PAIRS = 1 << 21          # ... and at most this many (point, piece) pairs at a time (host memory: ~40 bytes a pair)
 RING_MAX_PIECES = 200_000     # long edges are cut into pieces no longer than the median edge, up to this many
@@ -182,6 +182,24 @@ class Ring:
         self.half = 0.5 * float(np.sqrt(ab2.max()))
         self.size = len(start)
         self.tree = cKDTree(start + 0.5 * ab)
+
+    @functools.cached_property
+    def _rtree(self):
+        import shapely
+
+        start = np.c_[self.ax, self.ay]
+        return shapely.STRtree(shapely.linestrings(np.stack([start, start + np.c_[self.bx, self.by]], axis=1)))
+
+    def settle(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, nearest point), exact, for the points :meth:`nearest` leaves open: the nearest piece from
+        GEOS's R-tree of the pieces (STRtree), whose bounding boxes prune the far pieces that the midpoints'
+        certificate cannot (O(log pieces) a point where GEOS's whole ring takes O(vertices))."""
+        import shapely
+
+        x = np.asarray(x, float).reshape(-1, 2)
+        idx = self._rtree.query_nearest(shapely.points(x), all_matches=False)[1]
+        d, cx, cy = self._closest(x, idx[:, None])
+        return d[:, 0], np.c_[cx[:, 0], cy[:, 0]]
 
     def _closest(self, x: np.ndarray, idx: np.ndarray):
         """Distances (m, k) from the points x (m, 2) to pieces idx (m, k), and the closest points' coordinates."""
@@ -242,7 +260,7 @@ class Ring:
 @dataclass
 class Polygon(Domain):
     """A simple polygon (2D), vertices in order (either orientation). Containment from GEOS through shapely;
-    distances and nearest points from :class:`Ring` (exact; GEOS for the few points it leaves open), which takes
+    distances and nearest points from :class:`Ring` (exact; its R-tree for the points it leaves open), which takes
     O(log vertices) a point near the boundary where GEOS takes O(vertices), or from GEOS alone below
     :data:`RING_MIN_VERTICES` vertices (docs/domains.md, "Polygons with many vertices")."""
 
@@ -269,7 +287,7 @@ class Polygon(Domain):
 
     def _nearest(self, x, band=math.inf, points=True):
         """(distance, nearest point or None) of points x (m, 2) to the boundary: exact below band, else band (point
-        NaN); GEOS for the points the ring leaves open (medial points of a ring with many pieces), or for all."""
+        NaN); the ring's R-tree for the points its rounds leave open (:meth:`Ring.settle`), or GEOS for all."""
         import shapely
 
         if self._ring is None:
@@ -277,12 +295,14 @@ class Polygon(Domain):
         else:
             dist, near, open_ = self._ring.nearest(x, band)
         if open_.any():
-            pts = shapely.points(x[open_])
-            if points:
+            if self._ring is not None:
+                dist[open_], near[open_] = self._ring.settle(x[open_])
+            elif points:
+                pts = shapely.points(x[open_])
                 near[open_] = shapely.get_coordinates(shapely.shortest_line(self._shape.exterior, pts))[0::2]
                 dist[open_] = np.linalg.norm(x[open_] - near[open_], axis=1)
             else:
-                dist[open_] = shapely.distance(self._shape.exterior, pts)
+                dist[open_] = shapely.distance(self._shape.exterior, shapely.points(x[open_]))
             band = np.broadcast_to(np.asarray(band, float), len(x))
             clipped = open_ & (dist >= band)
             dist[clipped], near[clipped] = band[clipped], np.nan
