@@ -154,6 +154,26 @@ def test_ring_results_do_not_depend_on_its_chunks(monkeypatch):
             np.testing.assert_array_equal(got, want)
 
 
+def test_polygon_through_the_r_tree_alone(monkeypatch):
+    """With every point with no band sent to the pieces' R-tree (RING_RTREE_PIECES = 0, as a long ring does), a
+    polygon's phi and nearest points are GEOS's, and a band's values those of the rounds."""
+    import shapely
+
+    from taichi_sph.core import domains
+
+    rng = np.random.default_rng(10)
+    for vertices, name in _test_polygons():
+        x = np.r_[rng.uniform(-0.2, 1.2, (2000, 2)), vertices[:: max(1, len(vertices) // 200)]]
+        ref = shapely.distance(shapely.LinearRing(vertices), shapely.points(x))
+        rounds = Polygon(vertices).phi_clip(x, -0.05, 0.05)
+        monkeypatch.setattr(domains, "RING_RTREE_PIECES", 0)
+        poly = Polygon(vertices)
+        phi, n = poly.phi_and_normal(x)
+        np.testing.assert_allclose(np.abs(phi), ref, rtol=0, atol=1e-15, err_msg=name)
+        np.testing.assert_array_equal(poly.phi_clip(x, -0.05, 0.05), rounds)
+        monkeypatch.undo()
+
+
 def test_phi_clip_is_phi_clipped():
     """phi_clip(x, lo, hi) = clip(phi(x), lo, hi) for polygons (the ring's band) and CSG with polygon parts, where a
     difference clips the parts it subtracts to [-hi, -lo]; inside and outside (the parts' own tests combined) are

@@ -151,6 +151,7 @@ RING_CHUNK = 1 << 16          # ... points at a time
 RING_PAIRS = 1 << 21          # ... and at most this many (point, piece) pairs at a time (host memory: ~40 bytes a pair)
 RING_MAX_PIECES = 200_000     # long edges are cut into pieces no longer than the median edge, up to this many
 RING_MIN_VERTICES = 200       # a polygon with fewer vertices measures distances by GEOS alone (benchmarks/bench_polygon.py)
+RING_RTREE_PIECES = 40_000    # from this many pieces, points with no band go to the pieces' R-tree without rounds
 
 
 class Ring:
@@ -224,6 +225,10 @@ class Ring:
             part = part[measured]
             if not len(part):
                 continue
+            if self.size >= RING_RTREE_PIECES:                # unbounded points of a long ring: the R-tree's
+                part = part[np.isfinite(band[part])]          # (settle), which the rounds would reach anyway
+                if not len(part):
+                    continue
             top = float(band[part].max())
             if top < math.inf:                                # far points need one midpoint: m_1 - half >= band
                 m1, _ = self.tree.query(x[part], k=1, distance_upper_bound=top + self.half)   # inf beyond: pruned
