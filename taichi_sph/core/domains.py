@@ -469,7 +469,8 @@ class Mesh(Domain):
         self._box = np.asarray(mesh.bounds, float)
         size = float(np.max(self._box[1] - self._box[0]))
         self._touch = 1e-12 * size   # this near the surface a point is on it for the normal (no direction to it)
-        # the fast winding number sums in f32: its sign is the pseudonormal's beyond this distance, not nearer
+        # the fast winding number fails within ~1e-8 of the surface (as if summed in f32): its sign is the
+        # pseudonormal's beyond this distance (measured down to 1e-6), not nearer
         self._near = MESH_SIGN_BAND * size
         self._voxels   # noqa: B018 - built now: it refuses overlapping bodies before any run starts
 
