@@ -161,7 +161,8 @@ class Ring:
     A piece whose midpoint is at distance m from x is at least m - half from it. So after the k nearest midpoints of x,
     the k-th at distance m_k, the closest of those k pieces, at distance d, is the nearest point of the ring when
     d <= m_k - half, and no point of the ring is nearer than min(d, m_k - half). A point certified neither way after
-    the last of :data:`RING_ROUNDS` is left to the caller (``open``)."""
+    the last of :data:`RING_ROUNDS`, or with no band on a ring of :data:`RING_RTREE_PIECES` pieces or more, is left
+    open for :meth:`settle`."""
 
     def __init__(self, vertices: np.ndarray):
         from scipy.spatial import cKDTree
@@ -662,13 +663,9 @@ def quadrature_measure(domain: Domain, cells: int | None = None) -> float:
     m = cells or QUADRATURE_CELLS[d]
     h = (b[1] - b[0]) / m
     axes = [b[0][a] + (np.arange(m) + 0.5) * h[a] for a in range(d)]
-    rest = np.stack(np.meshgrid(*axes[1:], indexing="ij"), axis=-1).reshape(-1, d - 1)
     cell = float(np.prod(h)) ** (1.0 / d)
-    inside = 0.0
-    for first in axes[0]:
-        pts = np.column_stack([np.full(len(rest), first), rest])
-        inside += float(np.sum(np.clip(0.5 - domain.phi_clip(pts, -cell, cell) / cell, 0.0, 1.0)))
-    return inside * float(np.prod(h))
+    fraction = np.clip(0.5 - on_grid(axes, lambda points: domain.phi_clip(points, -cell, cell)) / cell, 0.0, 1.0)
+    return sum(float(np.sum(slab)) for slab in fraction) * float(np.prod(h))   # slab by slab, as summed before
 
 
 # --------------------------------------------------------------------------------------------- scene mapping
