@@ -165,6 +165,20 @@ def test_file_layout_refuses_n_and_boundary_layers(tmp_path):
             parse_scene({"cloud": {"layout": "file", "path": str(tmp_path / "c.npz"), key: value}})
 
 
+@pytest.mark.parametrize("name", ["c.npz", "c.csv"])
+def test_validate_refuses_non_finite_positions(tmp_path, capsys, name):
+    """validate reads the cloud file's positions: a NaN is refused (exit 2, the node named) before any run."""
+    x = np.array([[0.1, 0.2], [np.nan, 0.3], [0.5, 0.5]])
+    if name == "c.npz":
+        np.savez(tmp_path / name, x=x, volume=np.ones(3), fixed=np.zeros(3, bool))
+    else:
+        np.savetxt(tmp_path / name, x, delimiter=",", header="x,y", comments="")
+    path = write(tmp_path, {"cloud": {"layout": "file", "path": name}})
+    assert main(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "node 1" in err and "non-finite position [nan, 0.3]" in err, err
+
+
 @pytest.mark.parametrize("path", SHIPPED, ids=[str(p.relative_to(ROOT)) for p in SHIPPED])
 def test_every_shipped_scene_validates(path):
     scene = load_scene(path)   # raises SceneError naming the key if a shipped scene rots

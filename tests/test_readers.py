@@ -137,6 +137,15 @@ def test_malformed_files(tmp_path, name, content, match):
     assert "pickle" not in str(e.value).replace(str(path), "") and str(path) in str(e.value)
 
 
+@pytest.mark.parametrize("content", ["x,y\n0.1,0.2\nnan,0.3\n0.5,0.5\n", "x,y\n0.1,0.2\n0.2,inf\n0.5,0.5\n"])
+def test_non_finite_positions_refused_before_volumes(tmp_path, content):
+    """A NaN or inf position is named by node (file order), not reported as a NaN bounding box later."""
+    path = tmp_path / "c.csv"
+    path.write_text(content)
+    with pytest.raises(CloudError, match=r"node 1 \(0-based, in file order\) has a non-finite position"):
+        read_cloud(path)
+
+
 def test_wrong_keys_and_extension(tmp_path):
     np.savez(tmp_path / "a.npz", positions=np.zeros((3, 2)))
     with pytest.raises(CloudError, match="found positions"):

@@ -280,6 +280,10 @@ def check_cloud_file(path: Path, prefix: str = "") -> int:
                 refuse(f"array {key!r} cannot be read as numbers")
             if a.dtype.kind not in "biuf":
                 refuse(f"array {key!r} holds {a.dtype} values, not numbers")
+            if key == "x" and a.ndim == 2 and not np.all(np.isfinite(a)):
+                bad = int(np.flatnonzero(~np.all(np.isfinite(a), axis=1))[0])
+                raise SceneError(f"{prefix}cloud.path: {path}: node {bad} has a non-finite position {a[bad].tolist()}; "
+                                 "expected finite numbers")
             shapes[key] = a.shape
     x = shapes["x"]
     if len(x) != 2 or x[1] not in (2, 3) or x[0] < 1:

@@ -285,6 +285,11 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
         v = getattr(c, key)
         if v is not None and np.shape(v) != (n,):
             raise _refuse(path, f"{key} of shape ({n},)", f"got {np.shape(v)}")
+    finite = np.all(np.isfinite(x), axis=1)
+    if not finite.all():   # before any volume or bounding box is computed from the positions
+        bad = int(np.flatnonzero(~finite)[0])
+        raise CloudError(f"cloud.path: {path}: node {bad} (0-based, in file order) has a non-finite position "
+                         f"{x[bad].tolist()} ({int(np.count_nonzero(~finite))} such nodes); expected finite numbers")
     c.x = x
     if c.fixed is not None:
         c.fixed = np.asarray(c.fixed).astype(bool)
