@@ -1,4 +1,5 @@
-"""Atomic files: the one writer every layer uses (app outputs, images, checkpoints); no Taichi, no NumPy."""
+"""Files: the one atomic writer every layer uses (app outputs, images, checkpoints), and the one wording of an input
+path that is not a file; no Taichi, no NumPy."""
 
 from __future__ import annotations
 
@@ -30,3 +31,14 @@ def write_atomic(path: Path, data: bytes | str) -> Path:
         fh.flush()
         os.fsync(fh.fileno())
     return Path(path)
+
+
+def not_a_file(path: str | Path) -> str | None:
+    """None when ``path`` is a file to read; else what it is instead, for an error message ("no such file 'p'",
+    "'p' is a folder, not a file")."""
+    path = Path(path)
+    if path.is_file():
+        return None
+    if path.is_dir():
+        return f"{str(path)!r} is a folder, not a file"
+    return f"no such file {str(path)!r}"

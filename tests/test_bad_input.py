@@ -165,6 +165,19 @@ def test_file_layout_refuses_n_and_boundary_layers(tmp_path):
             parse_scene({"cloud": {"layout": "file", "path": str(tmp_path / "c.npz"), key: value}})
 
 
+@pytest.mark.parametrize("cloud, line", [
+    ({"layout": "file", "path": "sub"}, "cloud.path: 'SUB' is a folder, not a file (got 'sub')"),
+    ({"layout": "halton", "n": 100, "domain": {"mesh": {"path": "sub"}}},
+     "cloud.domain.mesh.path: 'SUB' is a folder, not a file"),
+])
+def test_a_folder_given_as_a_file_is_named_as_a_folder(tmp_path, capsys, cloud, line):
+    (tmp_path / "sub").mkdir()
+    path = write(tmp_path, {"dim": 3, "cloud": cloud})
+    assert main(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert line.replace("SUB", str(tmp_path / "sub")) in err, err
+
+
 @pytest.mark.parametrize("name", ["c.npz", "c.csv"])
 def test_validate_refuses_non_finite_positions(tmp_path, capsys, name):
     """validate reads the cloud file's positions: a NaN is refused (exit 2, the node named) before any run."""

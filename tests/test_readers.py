@@ -155,6 +155,8 @@ def test_wrong_keys_and_extension(tmp_path):
         read_cloud(tmp_path / "a.obj")
     with pytest.raises(CloudError, match="no such file"):
         read_cloud(tmp_path / "missing.csv")
+    with pytest.raises(CloudError, match="is a folder, not a file"):
+        read_cloud(tmp_path)
 
 
 def test_dim_mismatch(tmp_path):

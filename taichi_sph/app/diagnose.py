@@ -16,6 +16,7 @@ import numpy as np
 from taichi_sph.core.layouts import CloudArrays, check_cloud
 from taichi_sph.core.readers import ImportedCloud, read_cloud
 from taichi_sph.errors import CloudError
+from taichi_sph.files import not_a_file
 
 EDGE_RADIUS = 4.0    # neighbours within this many dx decide whether a node is on the cloud's edge
 EDGE_OFFSET = 0.9    # ... it is when their mean offset exceeds this many dx (a half disc of radius 4 dx: 1.7)
@@ -195,8 +196,8 @@ def run(path, out=None, kernel: str = "wendland_c2", h_factor: float | None = No
     from taichi_sph.errors import SceneError
 
     path = Path(path)
-    if not path.is_file():
-        raise CloudError(f"diagnose: no such file {str(path)!r}")
+    if (why := not_a_file(path)) is not None:
+        raise CloudError(f"diagnose: {why}")
     dest = Path(os.path.abspath(out if out is not None else Path("outputs") / f"diagnose_{path.stem}"))
     protected = ownership.protected_paths() + [(Path(os.path.abspath(path)), "the cloud file")]
     with ownership.target_lock(dest):

@@ -21,6 +21,7 @@ import yaml
 from pydantic import BaseModel, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from taichi_sph.errors import SceneError
+from taichi_sph.files import not_a_file
 
 from taichi_sph.config import (  # noqa: F401 (re-exported)
     Gradient, STAGES, Section, RuntimeConfig, CloudConfig, KernelConfig, RelaxConfig, StokesConfig,
@@ -226,7 +227,10 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
             scene.cloud.path = str(c)
             check_cloud_file(c, prefix)
             return
-    where = " or ".join(str(c.parent) for c in candidates)
+    folder = next((c for c in candidates if c.is_dir()), None)
+    if folder is not None:
+        raise SceneError(f"{prefix}cloud.path: {not_a_file(folder)} (got {scene.cloud.path!r})")
+    where = " or ".join(dict.fromkeys(str(c.parent) for c in candidates))
     raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
 
 
@@ -239,7 +243,7 @@ def _resolve_mesh_paths(spec: Any, base: Path | None) -> None:
         for kind, body in spec.items():
             if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str) and base is not None:
                 given = Path(body["path"]).expanduser()
-                if not given.is_absolute() and (base / given).is_file():
+                if not given.is_absolute() and (base / given).exists():
                     body["path"] = str(base / given)
             elif kind in ("union", "intersection", "difference"):
                 _resolve_mesh_paths(body, base)

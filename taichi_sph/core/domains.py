@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from taichi_sph.errors import CloudError
+from taichi_sph.files import not_a_file
 
 QUADRATURE_CELLS = {2: 2048, 3: 192}   # midpoint cells per axis of the bounding box for |Omega| of CSG shapes
 MESH_CHUNK = 2**20   # points a libigl call takes: bounded memory (about 100 bytes a point), few tree builds
@@ -736,8 +737,8 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
         path = body.get("path")
         if not isinstance(path, str) or not path:
             raise CloudError(f"{at}.path: expected the path of a closed surface mesh (.stl, .obj, .ply)")
-        if not Path(path).is_file():
-            raise CloudError(f"{at}.path: no such file {path!r}")
+        if (why := not_a_file(path)) is not None:
+            raise CloudError(f"{at}.path: {why}")
         return Mesh(path)
     if kind == "polygon":
         if dim != 2:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from taichi_sph.errors import CloudError
+from taichi_sph.files import not_a_file
 
 LAYOUTS = ("cartesian", "halton", "jittered", "random", "file")
 INSIDE_TOLERANCE = 1e-6   # a moving node with phi > this many dx is outside a non-box domain
@@ -133,8 +134,8 @@ def spatial_order(x: np.ndarray, spacing: float) -> np.ndarray:
 def load_cloud(path: str | Path, dim: int | None = None, domain=None) -> CloudArrays:
     """Read an .npz with x (N, d), volume (N,), fixed (N,) bool and optionally domain (2, d)."""
     path = Path(path)
-    if not path.is_file():
-        raise CloudError(f"cloud.path: no such file {str(path)!r}")
+    if (why := not_a_file(path)) is not None:
+        raise CloudError(f"cloud.path: {why}")
     try:
         data = np.load(path)
         x = np.asarray(data["x"], dtype=np.float64)

@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 
 from taichi_sph.errors import CloudError
+from taichi_sph.files import not_a_file
 
 TRUE_WORDS = {"true", "t", "yes", "y"}
 FALSE_WORDS = {"false", "f", "no", "n"}
@@ -264,8 +265,8 @@ READERS: dict[str, Callable[[Path], ImportedCloud]] = {
 def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
     """Read any supported cloud file (by extension) and check its shapes; a zero z column is dropped for dim 2."""
     path = Path(path)
-    if not path.is_file():
-        raise CloudError(f"cloud.path: no such file {str(path)!r}")
+    if (why := not_a_file(path)) is not None:
+        raise CloudError(f"cloud.path: {why}")
     reader = READERS.get(path.suffix.lower())
     if reader is None:
         raise CloudError(f"cloud.path: {path.name}: expected one of the extensions {', '.join(sorted(READERS))}")
