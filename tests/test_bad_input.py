@@ -82,7 +82,11 @@ CASES = [
     ({"dim": 3, "advect": {}}, "advect.velocity.name: taylor_green is a 2D field (got dim: 3)"),
     # sweeps: keys must exist, values must be lists, every combination must validate
     ({"sweep": {"cloud.nn": [1, 2]}}, "sweep.cloud.nn: no such scene key; did you mean cloud.n?"),
-    ({"sweep": {"cloud.n": 5}}, "sweep.cloud.n: Input should be a valid list (got 5)"),
+    ({"sweep": {"cloud.n": 5}}, "sweep.cloud.n: expected a non-empty list of values (got 5)"),
+    ({"sweep": {"cloud.n": []}}, "sweep.cloud.n: expected a non-empty list of values (got [])"),
+    ({"sweep": {"workers": 2}}, "sweep.workers: no such scene key; did you mean stokes? (a swept key is a scene key "
+                                "such as cloud.n; sweep's one reserved key is executor)"),
+    ({"sweep": {"cloud.nn": 5}}, "sweep.cloud.nn: no such scene key; did you mean cloud.n?"),
     ({"sweep": {"cloud.n": [10, -1]}}, "sweep[cloud.n=-1]: cloud.n: Input should be greater than or equal to 1 (got -1)"),
     ({"sweep": {"cloud.n.x": [1]}}, "sweep.cloud.n.x: cloud.n has no sub-keys"),
     ({"sweep": {"outputs.image": [True]}}, "sweep.outputs.image: outputs cannot be swept"),

@@ -341,6 +341,13 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
         if stage in data and data[stage] is None:
             data[stage] = {}
     executor = _pop_executor(data, prefix)
+    sweep = data.get("sweep")
+    if isinstance(sweep, dict):   # a scalar where a list of values is swept: say so, and check its key first
+        scalars = {k: v for k, v in sweep.items() if not isinstance(v, list)}
+        try:
+            sweep_axes(scalars)
+        except SceneError as exc:
+            raise SceneError(f"{prefix}{exc}") from None
     try:
         scene = Scene.model_validate(data, strict=True)
     except ValidationError as exc:
@@ -521,7 +528,10 @@ def _check_sweep_key(key: str) -> None:
         if p not in fields:
             near = difflib.get_close_matches(p, list(fields), n=1, cutoff=0.5)
             where = ".".join(parts[:i] + [near[0]]) if near else None
-            raise SceneError(f"sweep.{key}: no such scene key" + (f"; did you mean {where}?" if where else ""))
+            hint = f"; did you mean {where}?" if where else ""
+            if len(parts) == 1:   # e.g. sweep.workers: an option of the sweep, which has only one
+                hint += " (a swept key is a scene key such as cloud.n; sweep's one reserved key is executor)"
+            raise SceneError(f"sweep.{key}: no such scene key{hint}")
         ann = fields[p].annotation
         model = next((a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)),
                      None)
@@ -541,7 +551,7 @@ def sweep_axes(sweep: dict[str, list]) -> list[tuple[list[str], list[tuple]]]:
         for k in keys:
             _check_sweep_key(k)
         if not isinstance(values, list) or not values:
-            raise SceneError(f"sweep.{key}: expected a non-empty list of values")
+            raise SceneError(f"sweep.{key}: expected a non-empty list of values (got {_short(values)})")
         rows = []
         for v in values:
             if len(keys) > 1:
