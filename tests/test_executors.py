@@ -39,6 +39,24 @@ def test_dask_local_cluster():
     assert _collect(plan("dask", len(ITEMS), cores=2)) == EXPECTED
 
 
+def _sigint_disposition(_item):
+    import signal
+
+    return signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+
+
+def test_dask_workers_ignore_ctrl_c_and_this_process_keeps_its_handler():
+    """Ctrl-C reaches the whole process group: the LocalCluster's workers ignore it (no traceback from each), while
+    this process keeps its own handler, which stops the sweep and closes the cluster."""
+    pytest.importorskip("dask.distributed")
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    results = [r for _, r, e in map_tasks(_sigint_disposition, [0, 1], plan("dask", 2, cores=2))]
+    assert results == [True, True]
+    assert signal.getsignal(signal.SIGINT) is before
+
+
 def test_an_interrupted_worker_starts_no_queued_task(tmp_path):
     """After a run in a worker is stopped by a signal (a KeyboardInterrupt there: the run's own SIGTERM handler
     raises one, as Ctrl-C does; raised directly here, since SIGINT may be ignored where the tests run), the

@@ -11,6 +11,8 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
+import signal
+import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
@@ -111,8 +113,16 @@ def _map_dask(task, items, p: ExecutorPlan, log):
         raise RuntimeError("sweep.executor: dask needs the dask extra: pip install 'taichi_sph[dask]'") from None
     cluster = None
     if p.scheduler is None:
-        cluster = LocalCluster(n_workers=p.workers, threads_per_worker=1, processes=True, dashboard_address=":0",
-                               env={"TI_CPU_MAX_NUM_THREADS": str(p.threads)})
+        # Ctrl-C reaches the terminal's whole process group: the worker processes, started while SIGINT is ignored
+        # here, inherit that and stay quiet; this process stops them by closing the cluster (docs/studies.md)
+        main = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            cluster = LocalCluster(n_workers=p.workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                   env={"TI_CPU_MAX_NUM_THREADS": str(p.threads)})
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, old)
         client = Client(cluster)
     else:
         client = Client(p.scheduler, timeout="20s")
