@@ -420,8 +420,20 @@ def test_mesh_domain_refusals(tmp_path):
     a.apply_translation([0.4, 0.5, 0.5])
     b.apply_translation([0.6, 0.5, 0.5])
     trimesh.util.concatenate([a, b]).export(tmp_path / "two.ply")     # closed, oriented, but overlapping
-    with pytest.raises(CloudError, match=r"encloses a region more than once \(winding number 2 at .*union or diff"):
+    with pytest.raises(CloudError, match=r"intersects itself \(triangles \d+ and \d+ cross, the first near .*union or"):
         domain_from_spec({"mesh": {"path": str(tmp_path / "two.ply")}}, 3)
+    inner = a.copy()
+    inner.apply_scale(0.5)                                            # inside a, the same orientation: no crossing
+    inner.apply_translation(0.5 * np.asarray(a.centroid))
+    trimesh.util.concatenate([a, inner]).export(tmp_path / "nested.ply")
+    with pytest.raises(CloudError, match=r"encloses a region more than once \(winding number 2 at .*union or diff"):
+        domain_from_spec({"mesh": {"path": str(tmp_path / "nested.ply")}}, 3)
+    spike = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    v = spike.vertices.copy()
+    v[np.argmax(v[:, 2])] = [0.0, 0.0, -0.4]                         # the top vertex pushed out through the bottom
+    trimesh.Trimesh(v, spike.faces, process=False).export(tmp_path / "spike.stl")
+    with pytest.raises(CloudError, match=r"spike.stl intersects itself \(triangles \d+ and \d+ cross"):
+        domain_from_spec({"mesh": {"path": str(tmp_path / "spike.stl")}}, 3)
     text = tmp_path / "text.stl"
     text.write_text("not a mesh")
     with pytest.raises(CloudError, match="cloud.domain.mesh.path"):

@@ -436,6 +436,16 @@ class Csg(Domain):
         return {self.op: [p.describe() for p in self.parts]}
 
 
+def _self_intersection(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """A pair of faces that cross each other (shared edges and vertices do not count), or an empty (0, 2) array:
+    CGAL's exact predicates, through libigl (its first pair only)."""
+    from igl.copyleft.cgal import remesh_self_intersections
+
+    out = remesh_self_intersections(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64),
+                                    detect_only=True, first_only=True)
+    return np.asarray(out[2], np.int64).reshape(-1, 2)
+
+
 class Mesh(Domain):
     """A closed, consistently oriented triangulated surface (3D: STL, OBJ, PLY read by trimesh), turned outward on
     reading. phi is exact (docs/domains.md, "Mesh domains"): the distance to the nearest triangle (libigl's AABB
@@ -464,6 +474,13 @@ class Mesh(Domain):
             raise CloudError(f"cloud.domain.mesh.path: {self.path} encloses a volume of {volume:g}; expected a "
                              "positive finite volume")
         faces = np.asarray(mesh.faces, np.int64)
+        crossing = _self_intersection(mesh.vertices, faces)
+        if len(crossing):   # the pseudonormal and the winding number are exact only for a surface that does not
+            i, j = (int(k) for k in crossing[0])                    # cross itself
+            where = np.round(mesh.vertices[faces[i]].mean(axis=0), 6).tolist()
+            raise CloudError(f"cloud.domain.mesh.path: {self.path} intersects itself (triangles {i} and {j} cross, the "
+                             f"first near {where}); expected a surface that does not cross itself (repair it, or give "
+                             "each body its own mesh and combine them with union or difference)")
         self.dim = 3
         self.vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces if volume > 0 else faces[:, ::-1])   # outward: winding 1 inside
