@@ -290,7 +290,7 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
     if not finite.all():   # before any volume or bounding box is computed from the positions
         bad = int(np.flatnonzero(~finite)[0])
         raise CloudError(f"cloud.path: {path}: node {bad} (0-based, in file order) has a non-finite position "
-                         f"{x[bad].tolist()} ({int(np.count_nonzero(~finite))} such nodes); expected finite numbers")
+                         f"{x[bad].tolist()} (non-finite: {int(np.count_nonzero(~finite))} of {n} nodes); expected finite numbers")
     c.x = x
     if c.fixed is not None:
         c.fixed = np.asarray(c.fixed).astype(bool)
