@@ -256,6 +256,8 @@ def check_cloud_file(path: Path, prefix: str = "") -> int:
     """Refuse a cloud file that is not an .npz of numeric x, volume, fixed with matching shapes; returns N."""
     import numpy as np
 
+    from taichi_sph.core.layouts import first_non_finite
+
     def refuse(why: str):
         raise SceneError(f"{prefix}cloud.path: cannot read {path} as a cloud: expected {CLOUD_FILE_FORM} ({why})")
 
@@ -284,8 +286,7 @@ def check_cloud_file(path: Path, prefix: str = "") -> int:
                 refuse(f"array {key!r} cannot be read as numbers")
             if a.dtype.kind not in "biuf":
                 refuse(f"array {key!r} holds {a.dtype} values, not numbers")
-            if key == "x" and a.ndim == 2 and not np.all(np.isfinite(a)):
-                bad = int(np.flatnonzero(~np.all(np.isfinite(a), axis=1))[0])
+            if key == "x" and a.ndim == 2 and (bad := first_non_finite(a)) is not None:
                 raise SceneError(f"{prefix}cloud.path: {path}: node {bad} has a non-finite position {a[bad].tolist()}; "
                                  "expected finite numbers")
             shapes[key] = a.shape

@@ -174,10 +174,15 @@ def auto_layers(support: float, h: float, dx: float, gradients: list[str]) -> in
     return max(1, math.ceil(reach / dx - 0.5))
 
 
+def first_non_finite(x: np.ndarray) -> int | None:
+    """The first node (row of x) with a NaN or infinite coordinate, or None."""
+    bad = np.flatnonzero(~np.all(np.isfinite(x), axis=1))
+    return int(bad[0]) if len(bad) else None
+
+
 def check_cloud(c: CloudArrays) -> None:
     """Checks that need the cloud itself: finite values, positive volumes, moving nodes inside the domain, duplicates."""
-    if not np.all(np.isfinite(c.x)):
-        bad = int(np.flatnonzero(~np.all(np.isfinite(c.x), axis=1))[0])
+    if (bad := first_non_finite(c.x)) is not None:
         raise CloudError(f"cloud: node {bad} has a non-finite position {c.x[bad].tolist()}")
     if not np.all(c.volume > 0) or not np.all(np.isfinite(c.volume)):
         bad = int(np.flatnonzero(~(c.volume > 0) | ~np.isfinite(c.volume))[0])

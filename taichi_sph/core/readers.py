@@ -21,6 +21,7 @@ from typing import Callable
 
 import numpy as np
 
+from taichi_sph.core.layouts import first_non_finite
 from taichi_sph.errors import CloudError
 from taichi_sph.files import not_a_file
 
@@ -286,11 +287,10 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
         v = getattr(c, key)
         if v is not None and np.shape(v) != (n,):
             raise _refuse(path, f"{key} of shape ({n},)", f"got {np.shape(v)}")
-    finite = np.all(np.isfinite(x), axis=1)
-    if not finite.all():   # before any volume or bounding box is computed from the positions
-        bad = int(np.flatnonzero(~finite)[0])
+    if (bad := first_non_finite(x)) is not None:   # before any volume or bounding box is computed from x
+        count = int(np.count_nonzero(~np.all(np.isfinite(x), axis=1)))
         raise CloudError(f"cloud.path: {path}: node {bad} (0-based, in file order) has a non-finite position "
-                         f"{x[bad].tolist()} (non-finite: {int(np.count_nonzero(~finite))} of {n} nodes); expected finite numbers")
+                         f"{x[bad].tolist()} (non-finite: {count} of {n} nodes); expected finite numbers")
     c.x = x
     if c.fixed is not None:
         c.fixed = np.asarray(c.fixed).astype(bool)
