@@ -1,9 +1,10 @@
-"""Files: the one atomic writer every layer uses (app outputs, images, checkpoints), and the one wording of an input
-path that is not a file; no Taichi, no NumPy."""
+"""Files: the one atomic writer every layer uses (app outputs, images, checkpoints), the one wording of an input
+path that is not a file, and the one hash of a file's contents; no Taichi, no NumPy."""
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 from pathlib import Path
 from typing import Iterator
@@ -31,6 +32,16 @@ def write_atomic(path: Path, data: bytes | str) -> Path:
         fh.flush()
         os.fsync(fh.fileno())
     return Path(path)
+
+
+def sha256_of(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes (hex): what the scene hash, the relax cache key and the mesh cache read, so
+    that an edited input is a new one and a renamed one is not."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def not_a_file(path: str | Path) -> str | None:

@@ -440,6 +440,31 @@ def test_mesh_domain_refusals(tmp_path):
         domain_from_spec({"mesh": {"path": str(text)}}, 3)
 
 
+def test_mesh_domain_checked_once_per_contents(tmp_path, monkeypatch):
+    """The same bytes at the same path are read and checked once per process (validate, the run and each sweep case
+    build the domain again); an edited file is checked again, and a refused one is never remembered as good."""
+    from taichi_sph.core import domains
+
+    calls = []
+    real = domains._self_intersection
+    monkeypatch.setattr(domains, "_self_intersection", lambda v, f: calls.append(len(f)) or real(v, f))
+    path = tmp_path / "l.stl"
+    _l_prism().export(path)
+    spec = {"mesh": {"path": str(path)}}
+    first = domain_from_spec(spec, 3)
+    assert domain_from_spec(spec, 3) is first and len(calls) == 1
+    _l_prism(height=0.7).export(path)              # edited in place: new bytes, the same name
+    second = domain_from_spec(spec, 3)
+    assert second is not first and len(calls) == 2
+    assert second.bounds()[1][2] == pytest.approx(0.7) and first.bounds()[1][2] == pytest.approx(0.5)
+    trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0]], faces=[[0, 1, 2]]).export(path)
+    for _ in range(2):
+        with pytest.raises(CloudError, match="not a closed surface"):
+            domain_from_spec(spec, 3)
+    _l_prism().export(path)                        # mended: the first contents again
+    assert domain_from_spec(spec, 3) is first and len(calls) == 2
+
+
 def _layer_of(region, p, dx):
     return np.rint(np.ceil(region.phi(p) / dx - 1e-9)).astype(int)
 

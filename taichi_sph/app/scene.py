@@ -21,7 +21,7 @@ import yaml
 from pydantic import BaseModel, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from taichi_sph.errors import SceneError
-from taichi_sph.files import not_a_file
+from taichi_sph.files import not_a_file, sha256_of
 
 from taichi_sph.config import (  # noqa: F401 (re-exported)
     Gradient, STAGES, Section, RuntimeConfig, CloudConfig, KernelConfig, RelaxConfig, StokesConfig,
@@ -495,7 +495,7 @@ def scene_hash(scene: Scene, arch: str, precision: str) -> str:
     data = without_unhashed(scene.model_dump(mode="json"))
     data["runtime"].update(arch=arch, precision=precision)
     if scene.cloud.layout == "file":
-        data["cloud"]["path"] = "sha256:" + hashlib.sha256(Path(scene.cloud.path).read_bytes()).hexdigest()
+        data["cloud"]["path"] = "sha256:" + sha256_of(scene.cloud.path)
     if data["cloud"].get("domain") is not None:   # a mesh's contents, not its path
         data["cloud"]["domain"] = content_spec(data["cloud"]["domain"])
     data["taichi_sph"] = __version__

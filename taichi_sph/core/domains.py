@@ -12,18 +12,20 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from pathlib import Path
+import os
 
 import numpy as np
 
 from taichi_sph.errors import CloudError
-from taichi_sph.files import not_a_file
+from taichi_sph.files import not_a_file, sha256_of
 
 QUADRATURE_CELLS = {2: 2048, 3: 192}   # midpoint cells per axis of the bounding box for |Omega| of CSG shapes
 MESH_CHUNK = 2**20   # points a libigl call takes: bounded memory (about 100 bytes a point), few tree builds
 GRID_POINTS = 2**20  # grid points evaluated at a time by Domain.phi_on_grid
 MESH_SIGN_BAND = 1e-4  # x the mesh's size: nearer than this its sign is the pseudonormal's, not the winding number's
 MESH_VOXELS = 64       # voxels along a mesh's longest side for its table of signs (Mesh._voxels)
+MESH_CACHE = 4         # checked meshes a process keeps (by path and contents): validate, the run and each case of a
+                       # sweep build the domain again, and a large surface's checks take seconds (docs/domains.md)
 
 
 class Domain:
@@ -756,7 +758,7 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
             raise CloudError(f"{at}.path: expected the path of a closed surface mesh (.stl, .obj, .ply)")
         if (why := not_a_file(path)) is not None:
             raise CloudError(f"{at}.path: {why}")
-        return Mesh(path)
+        return _checked_mesh(path, os.path.abspath(path), sha256_of(path))
     if kind == "polygon":
         if dim != 2:
             raise CloudError(f"{at}: a polygon is 2D but the scene says dim: {dim}")
@@ -782,6 +784,13 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
                      "intersection, difference")
 
 
+@functools.lru_cache(maxsize=MESH_CACHE)
+def _checked_mesh(path: str, where: str, digest: str) -> Mesh:
+    """The Mesh of the file ``path`` (``where`` in full) whose bytes have SHA-256 ``digest``, read and checked once
+    per process; a refused one is not kept (lru_cache keeps no exception): it is checked, and refused, again."""
+    return Mesh(path)
+
+
 def content_spec(spec):
     """A copy of a ``cloud.domain`` mapping with each mesh's path replaced by ``sha256:`` of the file's bytes: what
     the scene hash and the relax cache key read, so that an edited mesh is a different domain, a renamed one not."""
@@ -792,9 +801,7 @@ def content_spec(spec):
     out = {}
     for kind, body in spec.items():
         if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str):
-            import hashlib
-
-            body = dict(body, path="sha256:" + hashlib.sha256(Path(body["path"]).read_bytes()).hexdigest())
+            body = dict(body, path="sha256:" + sha256_of(body["path"]))
         out[kind] = content_spec(body) if kind in ("union", "intersection", "difference") else body
     return out
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from taichi_sph.core.domains import content_spec
 from taichi_sph.errors import RunError
+from taichi_sph.files import sha256_of
 
 CLOUD_FILE = "relaxed_cloud.npz"
 CACHE_VERSION = 9   # bump when the algorithm changes what a cached cloud would be (9: a mesh's exact distance)
@@ -40,7 +41,7 @@ def cache_key(scene, cfg) -> str:
         "relax": {k: v for k, v in cfg.model_dump(mode="json").items() if k not in _NOT_IN_KEY},
     }
     if scene.cloud.layout == "file":   # the file's content, not its name
-        spec["cloud_file_sha256"] = hashlib.sha256(Path(scene.cloud.path).read_bytes()).hexdigest()
+        spec["cloud_file_sha256"] = sha256_of(scene.cloud.path)
     text = json.dumps(spec, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
