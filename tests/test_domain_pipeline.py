@@ -10,10 +10,10 @@ import pytest
 from scipy.spatial import cKDTree
 
 from taichi_sph.app.scene import expand_sweep, parse_scene
-from taichi_sph.core.build import build_cloud
+from taichi_sph.core.build import build_cloud, load_cloud
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.domains import Ball
-from taichi_sph.core.layouts import check_cloud, load_cloud
+from taichi_sph.core.layouts import check_cloud
 from taichi_sph.errors import CloudError, SceneError
 from taichi_sph.operators.gradients import Operators
 

@@ -20,7 +20,8 @@ from taichi_sph import reference
 from taichi_sph.app.cli import main
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.errors import CloudError
-from taichi_sph.core.layouts import CloudArrays, check_cloud, load_cloud, make_cloud
+from taichi_sph.core.build import load_cloud
+from taichi_sph.core.layouts import CloudArrays, check_cloud, make_cloud
 from taichi_sph.operators.gradients import Operators, SingularBError
 
 ROOT = Path(__file__).resolve().parents[1]

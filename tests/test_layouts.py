@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from taichi_sph.core.layouts import auto_layers, load_cloud, make_cloud
+from taichi_sph.core.build import load_cloud
+from taichi_sph.core.layouts import auto_layers, make_cloud
 
 DOMAINS = {2: [[0.0, 0.0], [2.0, 1.0]], 3: [[0.0, 0.0, 0.0], [1.0, 1.0, 0.5]]}
 

@@ -148,7 +148,7 @@ def test_non_finite_positions_refused_before_volumes(tmp_path, content):
 
 def test_wrong_keys_and_extension(tmp_path):
     np.savez(tmp_path / "a.npz", positions=np.zeros((3, 2)))
-    with pytest.raises(CloudError, match="found positions"):
+    with pytest.raises(CloudError, match="lacks array .x.; it has positions"):
         read_cloud(tmp_path / "a.npz")
     (tmp_path / "a.obj").write_text("v 0 0 0")
     with pytest.raises(CloudError, match="expected one of the extensions"):
@@ -164,3 +164,22 @@ def test_dim_mismatch(tmp_path):
     path.write_text("x,y,z\n0,0,1\n1,1,0.5\n")
     with pytest.raises(CloudError, match="3D positions .* dim: 2"):
         read_cloud(path, dim=2)
+
+
+@pytest.mark.parametrize("key, value, dtype", [
+    ("x", np.array([["a", "b"], ["c", "d"], ["e", "f"]]), "<U1"),
+    ("x", np.full((3, 2), 0.5 + 1j), "complex128"),         # not silently cut to its real part
+    ("volume", np.array(["0.1", "0.1", "0.1"]), "<U3"),
+    ("fixed", np.array(["no", "no", "yes"]), "<U3"),
+])
+def test_arrays_of_what_are_not_numbers_are_refused(tmp_path, capsys, key, value, dtype):
+    from taichi_sph.app.cli import main
+
+    arrays = dict(x=np.array([[0.1, 0.2], [0.5, 0.5], [0.8, 0.3]]), volume=np.full(3, 0.1), fixed=np.zeros(3, bool))
+    arrays[key] = value
+    np.savez(tmp_path / "c.npz", **arrays)
+    why = rf"array '{key}' holds {dtype} values, not numbers"
+    with pytest.raises(CloudError, match=why):
+        read_cloud(tmp_path / "c.npz")
+    assert main(["diagnose", str(tmp_path / "c.npz")]) == 2     # before: a ValueError traceback
+    assert why.replace("\\", "") in capsys.readouterr().err

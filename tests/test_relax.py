@@ -9,7 +9,8 @@ import pytest
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.errors import RunError
 from taichi_sph.core.kernels import SUPPORT
-from taichi_sph.core.layouts import CloudArrays, auto_layers, load_cloud, make_cloud
+from taichi_sph.core.build import load_cloud
+from taichi_sph.core.layouts import CloudArrays, auto_layers, make_cloud
 from taichi_sph.operators.gradients import Operators
 from taichi_sph.config import RelaxConfig
 from taichi_sph.relax import RelaxProblem, relax_cloud

@@ -249,65 +249,15 @@ def _resolve_mesh_paths(spec: Any, base: Path | None) -> None:
                 _resolve_mesh_paths(body, base)
 
 
-CLOUD_FILE_FORM = "an .npz file with arrays x (N, 2 or 3), volume (N,) and fixed (N,)"
-
-
 def check_cloud_file(path: Path, prefix: str = "") -> int:
-    """Refuse a cloud file that is not an .npz of numeric x, volume, fixed with matching shapes; returns N."""
-    import numpy as np
-
-    from taichi_sph.core.layouts import first_non_finite
-
-    def refuse(why: str):
-        raise SceneError(f"{prefix}cloud.path: cannot read {path} as a cloud: expected {CLOUD_FILE_FORM} ({why})")
-
-    if Path(path).suffix.lower() != ".npz" or _is_pysph_npz(path):   # other formats: taichi_sph.core.readers
-        from taichi_sph.core.readers import read_cloud
-
-        try:
-            return len(read_cloud(path).x)
-        except SceneError as exc:
-            raise SceneError(f"{prefix}{exc}") from None
+    """Refuse a cloud file that :func:`~taichi_sph.core.readers.read_cloud` refuses (this package's .npz must hold
+    numeric x, volume, fixed of matching shapes); returns N."""
+    from taichi_sph.core.readers import read_cloud
 
     try:
-        data = np.load(path, allow_pickle=False)
-    except Exception:  # noqa: BLE001 - numpy's own text talks about pickles; the user needs the expected form
-        refuse("it is not an .npz archive")
-    if not hasattr(data, "files"):
-        refuse("it holds a single array")
-    with data:
-        shapes = {}
-        for key in ("x", "volume", "fixed"):
-            if key not in data.files:
-                refuse(f"it lacks array {key!r}; it has {', '.join(data.files[:8]) or 'none'}")
-            try:
-                a = data[key]
-            except Exception:  # noqa: BLE001 - an object or corrupt member
-                refuse(f"array {key!r} cannot be read as numbers")
-            if a.dtype.kind not in "biuf":
-                refuse(f"array {key!r} holds {a.dtype} values, not numbers")
-            if key == "x" and a.ndim == 2 and (bad := first_non_finite(a)) is not None:
-                raise SceneError(f"{prefix}cloud.path: {path}: node {bad} has a non-finite position {a[bad].tolist()}; "
-                                 "expected finite numbers")
-            shapes[key] = a.shape
-    x = shapes["x"]
-    if len(x) != 2 or x[1] not in (2, 3) or x[0] < 1:
-        refuse(f"x has shape {x}")
-    if shapes["volume"] != x[:1] or shapes["fixed"] != x[:1]:
-        refuse(f"volume {shapes['volume']} and fixed {shapes['fixed']} do not match x {x}")
-    return int(x[0])
-
-
-def _is_pysph_npz(path: Path) -> bool:
-    import zipfile
-
-    from taichi_sph.core.readers import PYSPH_KEYS
-
-    try:
-        with zipfile.ZipFile(path) as z:
-            return PYSPH_KEYS <= {n.removesuffix(".npy") for n in z.namelist()}
-    except (zipfile.BadZipFile, OSError):
-        return False
+        return len(read_cloud(path).x)
+    except SceneError as exc:
+        raise SceneError(f"{prefix}{exc}") from None
 
 
 def _pop_executor(data: dict, prefix: str) -> str | None:

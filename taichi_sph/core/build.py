@@ -223,6 +223,14 @@ def _assemble(interior, boundary, volume: float, region, layout: str, meta: dict
                        region=region if not isinstance(region, Box) else None)
 
 
+def load_cloud(path, dim: int | None = None) -> CloudArrays:
+    """A cloud file as it is, nothing added (this package's .npz of :meth:`CloudArrays.save` back, its domain and
+    domain_spec with it): :func:`file_cloud` without a scene's domain."""
+    from taichi_sph.config import CloudConfig
+
+    return file_cloud(CloudConfig(layout="file", path=str(path)), dim, None, [])
+
+
 def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     """A cloud file of any format; volumes, fixed flags and layers completed as the module docstring says."""
     from taichi_sph.core.readers import read_cloud

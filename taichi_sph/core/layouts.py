@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from taichi_sph.errors import CloudError
-from taichi_sph.files import not_a_file
 
 LAYOUTS = ("cartesian", "halton", "jittered", "random", "file")
 INSIDE_TOLERANCE = 1e-6   # a moving node with phi > this many dx is outside a non-box domain
@@ -129,43 +128,6 @@ def spatial_order(x: np.ndarray, spacing: float) -> np.ndarray:
     """A permutation that sorts nodes by cells of 2*spacing (row-major): neighbours end up close in memory."""
     cell = np.floor((x - x.min(axis=0)) / (2.0 * spacing)).astype(np.int64)
     return np.lexsort(tuple(cell[:, a] for a in range(x.shape[1])))
-
-
-def load_cloud(path: str | Path, dim: int | None = None, domain=None) -> CloudArrays:
-    """Read an .npz with x (N, d), volume (N,), fixed (N,) bool and optionally domain (2, d)."""
-    path = Path(path)
-    if (why := not_a_file(path)) is not None:
-        raise CloudError(f"cloud.path: {why}")
-    try:
-        data = np.load(path)
-        x = np.asarray(data["x"], dtype=np.float64)
-        volume = np.asarray(data["volume"], dtype=np.float64)
-        fixed = np.asarray(data["fixed"]).astype(bool)
-        file_domain = data["domain"] if "domain" in data.files else None
-    except KeyError as exc:
-        raise CloudError(f"cloud.path: {path} lacks array {exc.args[0]!r} (expected x, volume, fixed)") from None
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
-        raise CloudError(f"cloud.path: cannot read {path} as .npz ({exc})") from None
-    if x.ndim != 2 or x.shape[1] not in (2, 3):
-        raise CloudError(f"cloud.path: x must have shape (N, 2) or (N, 3), got {x.shape}")
-    if dim is not None and x.shape[1] != dim:
-        raise CloudError(f"cloud.path: x has {x.shape[1]} columns but the scene says dim: {dim}")
-    if volume.shape != (len(x),) or fixed.shape != (len(x),):
-        raise CloudError(f"cloud.path: volume and fixed must have shape ({len(x)},), got {volume.shape} and {fixed.shape}")
-    d = x.shape[1]
-    if file_domain is not None:
-        dom = np.asarray(file_domain, dtype=np.float64).reshape(2, d)
-    elif domain is not None:
-        dom = np.asarray(domain, dtype=np.float64).reshape(2, d)
-    else:
-        dom = np.array([np.zeros(d), np.ones(d)])
-    region = None
-    if "domain_spec" in data.files:
-        from taichi_sph.core.domains import domain_from_spec
-
-        region = domain_from_spec(json.loads(str(data["domain_spec"])), d, where=f"{path}: domain_spec")
-    return CloudArrays(x=x, volume=volume, fixed=fixed, domain=dom, layout="file", meta={"path": str(path)},
-                       region=region)
 
 
 def auto_layers(support: float, h: float, dx: float, gradients: list[str]) -> int:

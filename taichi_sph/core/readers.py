@@ -29,6 +29,9 @@ TRUE_WORDS = {"true", "t", "yes", "y"}
 FALSE_WORDS = {"false", "f", "no", "n"}
 PYSPH_KEYS = {"version", "particles", "solver_data"}   # what PySPH's NumpyOutput writes (version 2)
 OWN_KEYS = {"x", "volume", "fixed"}                    # what CloudArrays.save writes (plus domain)
+NPZ_FORM = ("an .npz file with arrays x (N, 2 or 3), volume (N,) and fixed (N,) (np.savez; this package's), or a "
+            "PySPH dump (version, particles, solver_data)")
+NUMERIC_KINDS = "biuf"                                 # NumPy dtype kinds read as numbers: bool, ints, floats
 
 
 @dataclass
@@ -95,19 +98,26 @@ def read_npz(path: Path) -> ImportedCloud:
     try:
         members = _npz_members(path)
     except (zipfile.BadZipFile, OSError) as exc:
-        raise _refuse(path, "an .npz archive", str(exc)) from None
+        with open(path, "rb") as fh:
+            single = fh.read(6) == b"\x93NUMPY"
+        raise _refuse(path, NPZ_FORM, "it holds a single array (np.save)" if single else
+                      f"it is not an .npz archive: {exc}") from None
     keys = set(members)
     if PYSPH_KEYS <= keys:
         return _read_pysph_npz(path, members)
     if not OWN_KEYS <= keys:
-        raise _refuse(path, "arrays x, volume, fixed (this package's .npz) or a PySPH dump (version, particles, "
-                            "solver_data)", f"found {', '.join(sorted(keys)) or 'nothing'}")
+        lacks = sorted(OWN_KEYS - keys, key=["x", "volume", "fixed"].index)[0]
+        raise _refuse(path, NPZ_FORM, f"it lacks array {lacks!r}; it has {', '.join(sorted(keys)) or 'none'}")
+    arrays = {}
+    for k in sorted(OWN_KEYS | ({"domain", "domain_spec"} & keys)):
+        try:
+            arrays[k] = np.lib.format.read_array(io.BytesIO(members[k]), allow_pickle=False)
+        except ValueError:   # an object array (it would need unpickling) or a corrupt member
+            raise _refuse(path, NPZ_FORM, f"array {k!r} cannot be read as numbers") from None
     try:
-        arrays = {k: np.lib.format.read_array(io.BytesIO(members[k]), allow_pickle=False)
-                  for k in OWN_KEYS | ({"domain", "domain_spec"} & keys)}
         spec = json.loads(str(arrays["domain_spec"])) if "domain_spec" in arrays else None
     except ValueError as exc:
-        raise _refuse(path, "numeric arrays x, volume, fixed", str(exc).split(";")[0][:80]) from None
+        raise _refuse(path, "a domain_spec of JSON text", str(exc)[:80]) from None
     return ImportedCloud(x=arrays["x"], volume=arrays["volume"], fixed=arrays["fixed"],
                          domain=arrays.get("domain"), spec=spec, format="npz")
 
@@ -272,9 +282,15 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
     if reader is None:
         raise CloudError(f"cloud.path: {path.name}: expected one of the extensions {', '.join(sorted(READERS))}")
     c = reader(path)
+    npz = path.suffix.lower() == ".npz"
+    for key in ("x", "volume", "fixed"):   # strings or complex numbers: refused, not converted or truncated
+        v = getattr(c, key)
+        if v is not None and np.asarray(v).dtype.kind not in NUMERIC_KINDS:
+            raise _refuse(path, NPZ_FORM if npz else f"numbers in {key}",
+                          f"array {key!r} holds {np.asarray(v).dtype} values, not numbers")
     x = np.asarray(c.x, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] not in (2, 3) or len(x) == 0:
-        raise _refuse(path, "positions of shape (N, 2) or (N, 3)", f"got {x.shape}")
+        raise _refuse(path, NPZ_FORM if npz else "positions of shape (N, 2) or (N, 3)", f"x has shape {x.shape}")
     if dim == 2 and x.shape[1] == 3:
         if np.any(x[:, 2] != 0.0):
             raise CloudError(f"cloud.path: {path} holds 3D positions (z not zero) but the scene says dim: 2")
@@ -286,7 +302,8 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
     for key in ("volume", "fixed"):
         v = getattr(c, key)
         if v is not None and np.shape(v) != (n,):
-            raise _refuse(path, f"{key} of shape ({n},)", f"got {np.shape(v)}")
+            raise _refuse(path, NPZ_FORM if npz else f"{key} of shape ({n},)",
+                          f"{key} has shape {np.shape(v)}, x {x.shape}")
     if (bad := first_non_finite(x)) is not None:   # before any volume or bounding box is computed from x
         count = int(np.count_nonzero(~np.all(np.isfinite(x), axis=1)))
         raise CloudError(f"cloud.path: {path}: node {bad} (0-based, in file order) has a non-finite position "

@@ -60,7 +60,7 @@ def _load_cached(path: Path, cloud):
     meta = path.with_suffix(".json")
     if not (path.is_file() and meta.is_file()):
         return None
-    from taichi_sph.core.layouts import load_cloud
+    from taichi_sph.core.build import load_cloud
 
     try:
         arrays = load_cloud(path)
