@@ -171,6 +171,7 @@ def test_dim_mismatch(tmp_path):
     ("x", np.full((3, 2), 0.5 + 1j), "complex128"),         # not silently cut to its real part
     ("volume", np.array(["0.1", "0.1", "0.1"]), "<U3"),
     ("fixed", np.array(["no", "no", "yes"]), "<U3"),
+    ("x", np.array([[True, False], [False, True], [True, True]]), "bool"),
 ])
 def test_arrays_of_what_are_not_numbers_are_refused(tmp_path, capsys, key, value, dtype):
     from taichi_sph.app.cli import main
@@ -183,3 +184,14 @@ def test_arrays_of_what_are_not_numbers_are_refused(tmp_path, capsys, key, value
         read_cloud(tmp_path / "c.npz")
     assert main(["diagnose", str(tmp_path / "c.npz")]) == 2     # before: a ValueError traceback
     assert why.replace("\\", "") in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, first", [([0, 1, 2], "node 2 has 2; 1 of 3 nodes"), ([0.5, 0, 1], "node 0 has 0.5")])
+def test_fixed_flags_other_than_0_and_1_are_refused(tmp_path, flags, first):
+    np.savez(tmp_path / "c.npz", x=np.array([[0.1, 0.2], [0.5, 0.5], [0.8, 0.3]]), volume=np.full(3, 0.1),
+             fixed=np.array(flags))
+    with pytest.raises(CloudError, match=rf"expected fixed flags of 0/1 or true/false \({first}"):
+        read_cloud(tmp_path / "c.npz")
+    np.savez(tmp_path / "ok.npz", x=np.array([[0.1, 0.2], [0.5, 0.5], [0.8, 0.3]]), volume=np.full(3, 0.1),
+             fixed=np.array([0, 1, 0]))
+    assert read_cloud(tmp_path / "ok.npz").fixed.tolist() == [False, True, False]

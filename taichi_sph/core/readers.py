@@ -31,7 +31,7 @@ PYSPH_KEYS = {"version", "particles", "solver_data"}   # what PySPH's NumpyOutpu
 OWN_KEYS = {"x", "volume", "fixed"}                    # what CloudArrays.save writes (plus domain)
 NPZ_FORM = ("an .npz file with arrays x (N, 2 or 3), volume (N,) and fixed (N,) (np.savez; this package's), or a "
             "PySPH dump (version, particles, solver_data)")
-NUMERIC_KINDS = "biuf"                                 # NumPy dtype kinds read as numbers: bool, ints, floats
+NUMERIC_KINDS = {"x": "iuf", "volume": "iuf", "fixed": "biuf"}   # NumPy dtype kinds read as numbers
 
 
 @dataclass
@@ -285,7 +285,7 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
     npz = path.suffix.lower() == ".npz"
     for key in ("x", "volume", "fixed"):   # strings or complex numbers: refused, not converted or truncated
         v = getattr(c, key)
-        if v is not None and np.asarray(v).dtype.kind not in NUMERIC_KINDS:
+        if v is not None and np.asarray(v).dtype.kind not in NUMERIC_KINDS[key]:
             raise _refuse(path, NPZ_FORM if npz else f"numbers in {key}",
                           f"array {key!r} holds {np.asarray(v).dtype} values, not numbers")
     x = np.asarray(c.x, dtype=np.float64)
@@ -310,7 +310,12 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
                          f"{x[bad].tolist()} (non-finite: {count} of {n} nodes); expected finite numbers")
     c.x = x
     if c.fixed is not None:
-        c.fixed = np.asarray(c.fixed).astype(bool)
+        flags = np.asarray(c.fixed)
+        odd = np.flatnonzero((flags != 0) & (flags != 1))
+        if len(odd):   # a 2 or 0.5 is no flag: casting it to bool would fix the node without saying so
+            raise _refuse(path, "fixed flags of 0/1 or true/false", f"node {odd[0]} has {flags[odd[0]].item()!r}; "
+                                                                     f"{len(odd)} of {n} nodes")
+        c.fixed = flags.astype(bool)
     if c.domain is not None:
         c.domain = np.asarray(c.domain, dtype=np.float64).reshape(2, x.shape[1])
     return c
