@@ -40,3 +40,18 @@ def test_a_negative_volume_is_named_before_anything_is_computed(tmp_path):
     np.savez(path, x=x, volume=np.full(50, -0.02), fixed=np.zeros(50, bool))
     with pytest.raises(CloudError, match=r"node 0 has volume -0.02, expected a positive finite volume"):
         prepare(path, 2, support_radius_factor=2.0, h_factor=1.2, h=None)
+
+
+@pytest.mark.parametrize("flags, why", [
+    (["--h", "-1"], "--h: expected a positive finite number (got -1)"),
+    (["--h", "inf"], "--h: expected a positive finite number (got inf)"),
+    (["--h-factor", "nan"], "--h-factor: expected a positive finite number (got nan)"),
+    (["--gradient", "class,r2"], "--gradient: expected comma-separated gradients of class, r0, r1 (got 'class,r2')"),
+])
+def test_diagnose_names_the_flag_it_refuses(tmp_path, capsys, flags, why):
+    from taichi_sph.app.cli import main
+
+    np.savez(tmp_path / "c.npz", x=np.array([[0.1, 0.2], [0.5, 0.5], [0.8, 0.3]]), volume=np.full(3, 0.1),
+             fixed=np.zeros(3, bool))
+    assert main(["diagnose", str(tmp_path / "c.npz"), "--out", str(tmp_path / "d"), *flags]) == 2
+    assert capsys.readouterr().err.strip() == f"error: {why}" and not (tmp_path / "d").exists()

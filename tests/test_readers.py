@@ -195,3 +195,4 @@ def test_fixed_flags_other_than_0_and_1_are_refused(tmp_path, flags, first):
     np.savez(tmp_path / "ok.npz", x=np.array([[0.1, 0.2], [0.5, 0.5], [0.8, 0.3]]), volume=np.full(3, 0.1),
              fixed=np.array([0, 1, 0]))
     assert read_cloud(tmp_path / "ok.npz").fixed.tolist() == [False, True, False]
+

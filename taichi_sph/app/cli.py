@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import sys
 from pathlib import Path
@@ -160,10 +161,12 @@ def _diagnose(args) -> int:
     from taichi_sph.errors import SceneError
 
     gradients = tuple(g.strip() for g in args.gradient.split(",") if g.strip())
-    bad = [g for g in gradients if g not in ("class", "r0", "r1")]
-    if bad or not gradients or any(v is not None and not v > 0 for v in (args.h_factor, args.h)):
-        print(f"error: --gradient expects class, r0, r1 (got {args.gradient!r}); --h and --h-factor a positive "
-              "number", file=sys.stderr)
+    why = [f"{flag}: expected a positive finite number (got {v:g})" for flag, v in
+           (("--h-factor", args.h_factor), ("--h", args.h)) if v is not None and not 0 < v < math.inf]
+    if not gradients or set(gradients) - {"class", "r0", "r1"}:
+        why.append(f"--gradient: expected comma-separated gradients of class, r0, r1 (got {args.gradient!r})")
+    if why:
+        print(f"error: {why[0]}", file=sys.stderr)
         return 2
     with _stdout_to_stderr(args.quiet):
         from taichi_sph.app import diagnose
