@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
 import os
+from dataclasses import dataclass
 
 import numpy as np
 
