@@ -46,10 +46,14 @@ def sha256_of(path: str | Path) -> str:
 
 def not_a_file(path: str | Path) -> str | None:
     """None when ``path`` is a file to read; else what it is instead, for an error message ("no such file 'p'",
-    "'p' is a folder, not a file")."""
+    "'p' is a folder, not a file", a device, a pipe, a dangling link)."""
     path = Path(path)
     if path.is_file():
         return None
     if path.is_dir():
         return f"{str(path)!r} is a folder, not a file"
+    if path.exists():   # reading a pipe would wait for a writer, a device like /dev/zero never end
+        return f"{str(path)!r} is not a regular file (a device, a pipe or a socket)"
+    if path.is_symlink():
+        return f"{str(path)!r} is a link to nothing (no such file {os.readlink(path)!r})"
     return f"no such file {str(path)!r}"

@@ -182,6 +182,29 @@ def test_a_folder_given_as_a_file_is_named_as_a_folder(tmp_path, capsys, cloud, 
     assert line.replace("SUB", str(tmp_path / "sub")) in err, err
 
 
+@pytest.mark.parametrize("kind", ["pipe", "dead link"])
+def test_a_pipe_or_a_dead_link_is_named_and_never_read(tmp_path, capsys, kind):
+    """A named pipe would block the read until a writer comes; a link to nothing is no 'missing file'."""
+    import os
+
+    for name in ("c.npz", "m.stl", "s.yaml"):
+        if kind == "pipe":
+            os.mkfifo(tmp_path / name)
+        else:
+            os.symlink(tmp_path / "gone" / name, tmp_path / name)
+    what = "is not a regular file (a device, a pipe or a socket)" if kind == "pipe" else "is a link to nothing"
+    for cloud, key in (({"layout": "file", "path": "c.npz"}, "cloud.path"),
+                       ({"layout": "halton", "n": 100, "domain": {"mesh": {"path": "m.stl"}}}, "cloud.domain.mesh.path")):
+        path = write(tmp_path, {"dim": 3, "cloud": cloud})
+        assert main(["validate", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert f"{key}: '" in err and what in err, err
+    assert main(["validate", str(tmp_path / "s.yaml")]) == 2
+    assert what in capsys.readouterr().err
+    assert main(["diagnose", str(tmp_path / "c.npz"), "--out", str(tmp_path / "d")]) == 2
+    assert what in capsys.readouterr().err and not (tmp_path / "d").exists()
+
+
 @pytest.mark.parametrize("name", ["c.npz", "c.csv"])
 def test_validate_refuses_non_finite_positions(tmp_path, capsys, name):
     """validate reads the cloud file's positions: a NaN is refused (exit 2, the node named) before any run."""

@@ -227,9 +227,9 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
             scene.cloud.path = str(c)
             check_cloud_file(c, prefix)
             return
-    folder = next((c for c in candidates if c.is_dir()), None)
-    if folder is not None:
-        raise SceneError(f"{prefix}cloud.path: {not_a_file(folder)} (got {scene.cloud.path!r})")
+    other = next((c for c in candidates if c.exists() or c.is_symlink()), None)   # a folder, a pipe, a dead link
+    if other is not None:
+        raise SceneError(f"{prefix}cloud.path: {not_a_file(other)} (got {scene.cloud.path!r})")
     where = " or ".join(dict.fromkeys(str(c.parent) for c in candidates))
     raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
 
@@ -243,7 +243,7 @@ def _resolve_mesh_paths(spec: Any, base: Path | None) -> None:
         for kind, body in spec.items():
             if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str) and base is not None:
                 given = Path(body["path"]).expanduser()
-                if not given.is_absolute() and (base / given).exists():
+                if not given.is_absolute() and ((base / given).exists() or (base / given).is_symlink()):
                     body["path"] = str(base / given)
             elif kind in ("union", "intersection", "difference"):
                 _resolve_mesh_paths(body, base)
@@ -383,6 +383,8 @@ def load_scene(path: str | Path) -> Scene:
     path = Path(path)
     if path.is_dir():
         raise SceneError(f"{path}: a folder, not a scene file (expected a .yaml file)")
+    if not path.is_file() and (path.exists() or path.is_symlink()):   # a pipe, a device, a dead link
+        raise SceneError(f"{path}: {not_a_file(path)}; expected a scene file (.yaml)")
     if not path.is_file():
         raise SceneError(f"{path}: no such scene file")
     try:
