@@ -117,6 +117,31 @@ def test_cwd_its_parents_and_home_are_never_replaced_even_with_force(tmp_path, c
             "the home folder")
 
 
+def test_a_pipe_or_a_device_as_out_is_never_replaced(tmp_path, capsys):
+    """--out /dev/null --force removed the device and put a run folder in its place (as root)."""
+    pipe = tmp_path / "pipe"
+    os.mkfifo(pipe)
+    scene = write_scene(tmp_path, SCENE)
+    for argv in (["run", str(scene)], ["diagnose", str(tmp_path / "c.csv")]):
+        (tmp_path / "c.csv").write_text("x,y\n0.2,0.3\n0.6,0.5\n0.4,0.8\n")
+        refused(capsys, [*argv, "--out", str(pipe), "--quiet", "--force"], tmp_path,
+                "is a device, a pipe or a socket", "never replaces it, --force or not")
+        assert pipe.is_fifo()
+
+
+@pytest.mark.parametrize("path, what", [("/dev/null", "a device, a pipe or a socket"), ("/proc", "a mount point"),
+                                        ("/etc", "(a folder at the top of the file system|a mount point)")])
+def test_devices_mount_points_and_top_folders_are_never_replaced(path, what):
+    """Checked only (check_replaceable removes nothing): a failure here cannot touch the system's files."""
+    from taichi_sph.app import ownership
+    from taichi_sph.errors import OutputError
+
+    if not os.path.lexists(path) or (path == "/proc" and not os.path.ismount(path)):
+        pytest.skip(f"{path} is not here")
+    with pytest.raises(OutputError, match=f"{path} is {what}.*never replaces it, --force or not"):
+        ownership.check_replaceable(path, "--out", [], force=True)
+
+
 def test_a_folder_holding_the_scene_or_its_cloud_file_is_never_replaced(tmp_path, capsys):
     from taichi_sph.core.layouts import make_cloud
 

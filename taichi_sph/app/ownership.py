@@ -14,6 +14,7 @@ import fcntl
 import json
 import os
 import re
+import stat
 from pathlib import Path
 from typing import Iterator
 
@@ -112,9 +113,21 @@ def protected_paths(scene=None) -> list[tuple[Path, str]]:
     return out
 
 
+def _never_replaced(path: Path) -> str | None:
+    """What ``path`` is if no run may replace it: a device, a pipe or a socket (--out /dev/null --force would delete
+    the device) or a mount point (/dev, /proc; a run folder is renamed into place, which a mount point refuses)."""
+    mode = os.lstat(path).st_mode
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode) or stat.S_ISLNK(mode)):
+        return "a device, a pipe or a socket, not a file or folder"
+    if stat.S_ISDIR(mode) and os.path.ismount(path):
+        return "a mount point"
+    return None
+
+
 def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, str]], force: bool = False) -> None:
     """Refuse (OutputError) to replace or remove ``path`` unless it is absent, an empty folder or a run folder;
-    --force overrides, except for a path that contains a protected one."""
+    --force overrides, except for a path that contains a protected one, a device, pipe, socket or mount point, and
+    a folder at the top of the file system."""
     path = _abs(path)
     if not os.path.lexists(path):
         return
@@ -123,8 +136,16 @@ def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, s
             holds = "is" if inner == path or os.path.realpath(inner) == os.path.realpath(path) else "contains"
             raise OutputError(f"{what} {path} {holds} {why} ({inner}); taichi_sph never replaces it, --force or "
                               "not: choose another --out (or name:)")
+    never = _never_replaced(path)
+    if never is not None:
+        raise OutputError(f"{what} {path} is {never}; taichi_sph never replaces it, --force or not: choose another "
+                          "--out (or name:)")
     if not path.is_symlink() and path.is_dir() and (not any(path.iterdir()) or is_run_folder(path)):
         return
+    if not path.is_symlink() and path.parent == Path(os.path.abspath(os.sep)):   # /etc, /usr, /tmp: not with --force
+        raise OutputError(f"{what} {path} is a folder at the top of the file system that is not a run folder of "
+                          f"taichi_sph: it is {describe(path)}; taichi_sph never replaces it, --force or not: "
+                          "choose another --out (or name:)")
     if not force:
         raise OutputError(f"{what} {path} is not a run folder of taichi_sph: it is {describe(path)}; {FORCE_HINT}")
 
