@@ -411,3 +411,17 @@ def test_version():
 
     res = subprocess.run(["taichi-sph", "--version"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stdout.strip() == f"taichi-sph {__version__}"
+
+
+def test_a_full_disk_is_named_as_such(tmp_path, capsys, monkeypatch):
+    import errno
+
+    from taichi_sph.app import runner
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(runner, "run_scene", full)
+    assert main(["run", str(write_scene(tmp_path, SCENE)), "--out", str(tmp_path / "o"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and "the disk of --out is full: free space there" in err

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import math
 import os
 import sys
@@ -219,8 +220,11 @@ def _run(args) -> int:
                   "the staging folder holds what finished", file=sys.stderr)
             return 143 if sigterm else 130
         except Exception as exc:  # noqa: BLE001 - any failure during the run: exit 1 with the reason
-            print(f"error during the run: {capped(f'{type(exc).__name__}: {exc}')}\n(the earlier output is untouched; "
-                  "metrics.json in the staging folder records what finished)", file=sys.stderr)
+            full = isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+            print(f"error during the run: {capped(f'{type(exc).__name__}: {exc}')}\n("
+                  f"{'the disk of --out is full: free space there or choose another --out; ' if full else ''}"
+                  "the earlier output is untouched; metrics.json in the staging folder records what finished)",
+                  file=sys.stderr)
             return 1
     print(f"{scene.name}: {metrics['status']} in {metrics['timings'].get('total', 0):.2f} s -> {metrics['folder']}")
     return 0
