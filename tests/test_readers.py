@@ -196,3 +196,18 @@ def test_fixed_flags_other_than_0_and_1_are_refused(tmp_path, flags, first):
              fixed=np.array([0, 1, 0]))
     assert read_cloud(tmp_path / "ok.npz").fixed.tolist() == [False, True, False]
 
+
+
+def test_a_damaged_compressed_npz_is_refused_not_a_zlib_traceback(tmp_path, capsys):
+    from taichi_sph.app.cli import main
+
+    rng = np.random.default_rng(0)
+    np.savez_compressed(tmp_path / "c.npz", x=rng.random((1000, 2)), volume=np.full(1000, 1e-3),
+                        fixed=np.zeros(1000, bool))
+    raw = bytearray((tmp_path / "c.npz").read_bytes())
+    raw[200:260] = bytes(60)                      # inside the first member's deflated data
+    (tmp_path / "c.npz").write_bytes(bytes(raw))
+    with pytest.raises(CloudError, match=r"it is a damaged \.npz archive: Error -3 while decompressing"):
+        read_cloud(tmp_path / "c.npz")
+    assert main(["diagnose", str(tmp_path / "c.npz"), "--out", str(tmp_path / "d")]) == 2   # before: zlib.error
+    assert "damaged .npz archive" in capsys.readouterr().err

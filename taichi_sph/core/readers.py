@@ -15,6 +15,7 @@ import io
 import json
 import pickle
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -88,30 +89,41 @@ def _npy_object(raw: bytes):
     return value
 
 
-def _npz_members(path: Path) -> dict[str, bytes]:
-    with zipfile.ZipFile(path) as z:
-        return {name[:-4] if name.endswith(".npy") else name: z.read(name) for name in z.namelist()}
+def _npz_members(z: zipfile.ZipFile) -> dict[str, str]:
+    """Each member's array name (its name less .npy) -> its name in the archive."""
+    return {name[:-4] if name.endswith(".npy") else name: name for name in z.namelist()}
 
 
 def read_npz(path: Path) -> ImportedCloud:
     """The package's own .npz (x, volume, fixed[, domain]) or a PySPH dump (version, particles, solver_data)."""
     try:
-        members = _npz_members(path)
+        z = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:
         with open(path, "rb") as fh:
             single = fh.read(6) == b"\x93NUMPY"
         raise _refuse(path, NPZ_FORM, "it holds a single array (np.save)" if single else
                       f"it is not an .npz archive: {exc}") from None
+    try:
+        with z:
+            return _read_npz(path, z)
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:   # a member cut short or corrupted
+        raise _refuse(path, NPZ_FORM, f"it is a damaged .npz archive: {str(exc)[:100]}") from None
+
+
+def _read_npz(path: Path, z: zipfile.ZipFile) -> ImportedCloud:
+    """:func:`read_npz` on the open archive: each array read from its member's stream (one copy in memory)."""
+    members = _npz_members(z)
     keys = set(members)
     if PYSPH_KEYS <= keys:
-        return _read_pysph_npz(path, members)
+        return _read_pysph_npz(path, z.read(members["particles"]))
     if not OWN_KEYS <= keys:
         lacks = sorted(OWN_KEYS - keys, key=["x", "volume", "fixed"].index)[0]
         raise _refuse(path, NPZ_FORM, f"it lacks array {lacks!r}; it has {', '.join(sorted(keys)) or 'none'}")
     arrays = {}
     for k in sorted(OWN_KEYS | ({"domain", "domain_spec"} & keys)):
         try:
-            arrays[k] = np.lib.format.read_array(io.BytesIO(members[k]), allow_pickle=False)
+            with z.open(members[k]) as fh:
+                arrays[k] = np.lib.format.read_array(fh, allow_pickle=False)
         except ValueError:   # an object array (it would need unpickling) or a corrupt member
             raise _refuse(path, NPZ_FORM, f"array {k!r} cannot be read as numbers") from None
     try:
@@ -147,9 +159,9 @@ def _from_pysph_props(path: Path, props: dict, fmt: str, name: str) -> ImportedC
     return ImportedCloud(x=x, volume=volume, format=f"pysph-{fmt}", notes=notes)
 
 
-def _read_pysph_npz(path: Path, members: dict[str, bytes]) -> ImportedCloud:
+def _read_pysph_npz(path: Path, raw: bytes) -> ImportedCloud:
     try:
-        particles = _npz_object_dict(members["particles"])
+        particles = _npz_object_dict(raw)
     except (pickle.UnpicklingError, ValueError, EOFError, TypeError, AttributeError) as exc:
         raise _refuse(path, "a PySPH dump holding only dictionaries, lists, strings, numbers and arrays",
                       str(exc)[:100]) from None
