@@ -1,6 +1,7 @@
 """Clouds from other codes: every format gives back the same arrays, bad files are refused with CloudError."""
 
 import pickle
+import re
 
 import meshio
 import numpy as np
@@ -98,6 +99,25 @@ def test_pysph_hdf5(tmp_path, cloud):
     got = read_cloud(path, dim=2)
     assert got.format == "pysph-hdf5"
     _same_cloud(cloud, got, with_flags=False)
+
+
+
+@pytest.mark.parametrize("key, value, why", [
+    ("y", np.array([b"a"] * 3), "'y' holds |S1 values of shape (3,), x (3,)"),
+    ("y", np.zeros(2), "'y' holds float64 values of shape (2,), x (3,)"),
+    ("rho", np.array([b"a"] * 3), "'rho' holds |S1 values"),
+])
+def test_pysph_hdf5_of_strings_or_short_columns_is_refused(tmp_path, key, value, why):
+    h5py = pytest.importorskip("h5py")
+    path = tmp_path / "fluid_0.hdf5"
+    props = {"x": np.array([0.1, 0.5, 0.9]), "y": np.array([0.2, 0.4, 0.6]), "m": np.ones(3), "rho": np.ones(3)}
+    props[key] = value
+    with h5py.File(path, "w") as f:
+        arr = f.create_group("particles").create_group("fluid").create_group("arrays")
+        for k, v in props.items():
+            arr.create_dataset(k, data=v)
+    with pytest.raises(CloudError, match=re.escape(why)):   # before: a ValueError traceback from NumPy
+        read_cloud(path)
 
 
 class _Evil:

@@ -149,12 +149,17 @@ def _from_pysph_props(path: Path, props: dict, fmt: str, name: str) -> ImportedC
     for key in ("x", "y"):
         if key not in props:
             raise _refuse(path, "PySPH properties x, y[, z, m, rho]", f"array {name!r} lacks {key!r}")
-    cols = [np.asarray(props[k], dtype=np.float64) for k in ("x", "y", "z") if k in props]
+    arrays = {k: np.asarray(props[k]) for k in ("x", "y", "z", "m", "rho") if k in props}
+    for k, a in arrays.items():   # strings, or columns of other lengths: refused before any conversion
+        if a.dtype.kind not in NUMERIC_KINDS["x"] or a.ndim != 1 or a.shape != arrays["x"].shape:
+            raise _refuse(path, "PySPH properties x, y[, z, m, rho]: numbers, one per particle",
+                          f"array {name!r}: {k!r} holds {a.dtype} values of shape {a.shape}, x {arrays['x'].shape}")
+    cols = [arrays[k].astype(np.float64) for k in ("x", "y", "z") if k in arrays]
     x = np.stack(cols, axis=1)
     notes = [f"PySPH {fmt}: particle array {name!r}, {len(x)} particles"]
     volume = None
     if "m" in props and "rho" in props:
-        volume = np.asarray(props["m"], dtype=np.float64) / np.asarray(props["rho"], dtype=np.float64)
+        volume = arrays["m"].astype(np.float64) / arrays["rho"].astype(np.float64)
         notes.append("volumes V = m / rho")
     return ImportedCloud(x=x, volume=volume, format=f"pysph-{fmt}", notes=notes)
 
