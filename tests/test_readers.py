@@ -231,3 +231,21 @@ def test_a_damaged_compressed_npz_is_refused_not_a_zlib_traceback(tmp_path, caps
         read_cloud(tmp_path / "c.npz")
     assert main(["diagnose", str(tmp_path / "c.npz"), "--out", str(tmp_path / "d")]) == 2   # before: zlib.error
     assert "damaged .npz archive" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("form", ["bom", "semicolons", "savetxt", "comments"])
+def test_text_as_spreadsheets_and_numpy_write_it(tmp_path, form):
+    """A UTF-8 byte-order mark, ';' with decimal commas, np.savetxt's '# x,y' header, comment lines before it."""
+    x = np.random.default_rng(3).random((40, 2))
+    path = tmp_path / "c.csv"
+    lines = [f"{float(a)!r},{float(b)!r}" for a, b in x]
+    if form == "bom":
+        path.write_text("x,y\n" + "\n".join(lines) + "\n", encoding="utf-8-sig")
+    elif form == "semicolons":
+        path.write_text("x;y\n" + "\n".join(f"{float(a)!r};{float(b)!r}".replace(".", ",") for a, b in x) + "\n")
+    elif form == "savetxt":
+        np.savetxt(path, x, delimiter=",", header="x,y", fmt="%.17g")
+    else:
+        path.write_text("# made by hand\n# two columns\nx,y\n" + "\n".join(lines) + "\n")
+    got = read_cloud(path)
+    assert np.array_equal(got.x, x)

@@ -208,8 +208,20 @@ def read_hdf5(path: Path) -> ImportedCloud:
 
 # --------------------------------------------------------------------------------------------- text
 
-def _split(line: str) -> list[str]:
-    return [t for t in (line.split(",") if "," in line else line.split()) if t.strip() != ""]
+def _separator(line: str) -> str | None:
+    """The header's separator, used for every line: a comma, else a semicolon (what spreadsheets write where the
+    decimal mark is a comma), else whitespace (None)."""
+    return "," if "," in line else ";" if ";" in line else None
+
+
+def _split(line: str, sep: str | None) -> list[str]:
+    fields = [t for t in line.split(sep) if t.strip() != ""]
+    return [t.replace(",", ".") for t in fields] if sep == ";" else fields   # 0,25;0,5 is 0.25 and 0.5
+
+
+def _header(line: str) -> list[str]:
+    line = line.lstrip().lstrip("#")
+    return [h.strip().lower() for h in _split(line, _separator(line))]
 
 
 def _flags(path: Path, column: np.ndarray) -> np.ndarray:
@@ -228,20 +240,24 @@ def _flags(path: Path, column: np.ndarray) -> np.ndarray:
 
 
 def read_text(path: Path) -> ImportedCloud:
-    """Columns named by a header line (``x, y[, z][, volume][, fixed]``, '#' optional), comma or whitespace separated."""
+    """Columns named by a header line (``x, y[, z][, volume][, fixed]``, '#' optional, after any comment lines),
+    comma, semicolon or whitespace separated."""
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")   # a spreadsheet's UTF-8 starts with a byte-order mark
     except (OSError, UnicodeDecodeError) as exc:
         raise _refuse(path, "a text file with a header line naming the columns", str(exc)[:80]) from None
     lines = [ln for ln in text.splitlines() if ln.strip()]
     if not lines:
         raise _refuse(path, "a header line naming the columns (x, y[, z][, volume][, fixed])", "the file is empty")
-    header = [h.strip().lower() for h in _split(lines[0].lstrip().lstrip("#"))]
+    while len(lines) > 1 and lines[0].lstrip().startswith("#") and not {"x", "y"} <= set(_header(lines[0])):
+        lines = lines[1:]   # comment lines before the header
+    header = _header(lines[0])
     known = {"x", "y", "z", "volume", "fixed"}
     if not {"x", "y"} <= set(header) or not set(header) <= known | {""} or len(set(header)) != len(header):
         raise _refuse(path, "a header line naming the columns x, y[, z][, volume][, fixed]",
                       f"found {', '.join(header)[:80]}")
-    rows = [_split(ln) for ln in lines[1:] if not ln.lstrip().startswith("#")]
+    sep = _separator(lines[0].lstrip().lstrip("#"))
+    rows = [_split(ln, sep) for ln in lines[1:] if not ln.lstrip().startswith("#")]
     bad = next((k for k, r in enumerate(rows) if len(r) != len(header)), None)
     if bad is not None:
         raise _refuse(path, f"{len(header)} values on every line", f"data line {bad + 1} has {len(rows[bad])}")
