@@ -465,6 +465,30 @@ def test_mesh_domain_checked_once_per_contents(tmp_path, monkeypatch):
     assert domain_from_spec(spec, 3) is first and len(calls) == 2
 
 
+def test_csg_measure_once_per_shape(tmp_path, monkeypatch):
+    """The quadrature runs once per shape in a process (0.9 s for a plate with a hole, 3.7 s for a box less a mesh):
+    the same mapping built again reuses it, another shape or an edited mesh does not."""
+    from taichi_sph.core import domains
+
+    calls = []
+    real = domains.quadrature_measure
+    monkeypatch.setattr(domains, "_MEASURES", {})
+    monkeypatch.setattr(domains, "quadrature_measure", lambda d, cells=None: calls.append(d) or real(d, 256 if d.dim == 2 else 48))
+    plate = {"difference": [{"box": {"min": [0, 0], "max": [1, 1]}}, {"disc": {"centre": [0.5, 0.5], "radius": 0.2}}]}
+    first = domain_from_spec(plate, 2).measure()
+    assert domain_from_spec(plate, 2).measure() == first and len(calls) == 1
+    assert first == pytest.approx(1 - math.pi * 0.04, rel=1e-4)
+    other = {"difference": [plate["difference"][0], {"disc": {"centre": [0.5, 0.5], "radius": 0.3}}]}
+    assert domain_from_spec(other, 2).measure() == pytest.approx(1 - math.pi * 0.09, rel=1e-4) and len(calls) == 2
+    path = tmp_path / "l.stl"
+    _l_prism().export(path)
+    cut = {"difference": [{"box": {"min": [-1, -1, -1], "max": [2, 2, 2]}}, {"mesh": {"path": str(path)}}]}
+    assert domain_from_spec(cut, 3).measure() == pytest.approx(27 - 0.64 * 0.5, abs=0.02) and len(calls) == 3
+    domain_from_spec(cut, 3).measure()
+    _l_prism(height=0.7).export(path)               # the same mapping, another surface
+    assert domain_from_spec(cut, 3).measure() == pytest.approx(27 - 0.64 * 0.7, abs=0.02) and len(calls) == 4
+
+
 def _layer_of(region, p, dx):
     return np.rint(np.ceil(region.phi(p) / dx - 1e-9)).astype(int)
 

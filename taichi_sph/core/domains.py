@@ -24,6 +24,7 @@ MESH_CHUNK = 2**20   # points a libigl call takes: bounded memory (about 100 byt
 GRID_POINTS = 2**20  # grid points evaluated at a time by Domain.phi_on_grid
 MESH_SIGN_BAND = 1e-4  # x the mesh's size: nearer than this its sign is the pseudonormal's, not the winding number's
 MESH_VOXELS = 64       # voxels along a mesh's longest side for its table of signs (Mesh._voxels)
+MEASURE_CACHE = 64     # CSG measures a process keeps (Csg.measure), by the shape's mapping
 MESH_CACHE = 4         # checked meshes a process keeps (by path and contents): validate, the run and each case of a
                        # sweep build the domain again, and a large surface's checks take seconds (docs/domains.md)
 
@@ -374,6 +375,9 @@ class Polygon(Domain):
         return {"polygon": {"vertices": self.vertices.tolist()}}
 
 
+_MEASURES: dict[str, float] = {}   # Csg.measure's quadratures, by shape
+
+
 @dataclass
 class Csg(Domain):
     """union (min phi), intersection (max phi) or difference (first minus the rest: max(phi_0, -phi_k))."""
@@ -387,10 +391,17 @@ class Csg(Domain):
             raise CloudError(f"cloud.domain.{self.op}: parts of different dimensions")
 
     def measure(self):
-        """The quadrature of :class:`Domain`, once per domain (a cloud's build asks three times)."""
-        if "_measure" not in self.__dict__:
-            self._measure = quadrature_measure(self)
-        return self._measure
+        """The quadrature of :class:`Domain`, once per process for each shape (a cloud's build asks three times, and
+        validate, the run and each case of a sweep build the domain again): kept by the shape's scene mapping, each
+        mesh by its contents (:func:`content_spec`)."""
+        import json
+
+        key = json.dumps([self.dim, content_spec(self.describe())], sort_keys=True)
+        if key not in _MEASURES:
+            while len(_MEASURES) >= MEASURE_CACHE:
+                _MEASURES.pop(next(iter(_MEASURES)))   # the oldest
+            _MEASURES[key] = quadrature_measure(self)
+        return _MEASURES[key]
 
     def phi(self, x):
         return self.phi_clip(x)
