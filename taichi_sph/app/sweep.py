@@ -79,6 +79,9 @@ def parse_runs(spec: str, total: int) -> set[int]:
         except ValueError:
             raise SceneError(f"--runs {spec!r}: expected run indices and ranges such as 0-5,12 "
                              f"(the sweep has runs 0-{total - 1})") from None
+        if 0 <= b < a < total:
+            raise SceneError(f"--runs {spec!r}: {part.strip()!r} ends before it starts; expected a range low-high "
+                             f"such as {b}-{a}")
         if not 0 <= a <= b < total:
             raise SceneError(f"--runs {spec!r}: {part.strip()!r} is outside the sweep's runs 0-{total - 1}")
         picked.update(range(a, b + 1))
