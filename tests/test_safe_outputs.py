@@ -129,6 +129,19 @@ def test_a_pipe_or_a_device_as_out_is_never_replaced(tmp_path, capsys):
         assert pipe.is_fifo()
 
 
+def test_force_never_removes_a_folder_holding_a_mount_point(tmp_path, capsys, monkeypatch):
+    """rmtree crosses mount points: --force over a folder with a network drive mounted inside emptied the drive."""
+    out = tmp_path / "work"
+    (out / "drive" / "inner").mkdir(parents=True)
+    (out / "drive" / "inner" / "precious.txt").write_text("theirs")
+    real = os.path.ismount
+    monkeypatch.setattr(os.path, "ismount", lambda p: str(p) == str(out / "drive") or real(p))
+    scene = write_scene(tmp_path, SCENE)
+    refused(capsys, ["run", str(scene), "--out", str(out), "--quiet", "--force"], tmp_path,
+            f"holds a mount point ({out / 'drive'})", "never replaces it, --force or not")
+    assert (out / "drive" / "inner" / "precious.txt").read_text() == "theirs"
+
+
 @pytest.mark.parametrize("path, what", [("/dev/null", "a device, a pipe or a socket"), ("/proc", "a mount point"),
                                         ("/etc", "(a folder at the top of the file system|a mount point)")])
 def test_devices_mount_points_and_top_folders_are_never_replaced(path, what):

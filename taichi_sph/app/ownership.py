@@ -124,10 +124,21 @@ def _never_replaced(path: Path) -> str | None:
     return None
 
 
+def _mount_below(path: Path) -> Path | None:
+    """The first mount point inside the folder ``path`` (links not followed), or None."""
+    if path.is_symlink() or not path.is_dir():
+        return None
+    for root, dirs, _files in os.walk(path):
+        for d in dirs:
+            if os.path.ismount(os.path.join(root, d)):
+                return Path(root) / d
+    return None
+
+
 def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, str]], force: bool = False) -> None:
     """Refuse (OutputError) to replace or remove ``path`` unless it is absent, an empty folder or a run folder;
-    --force overrides, except for a path that contains a protected one, a device, pipe, socket or mount point, and
-    a folder at the top of the file system."""
+    --force overrides, except for a path that contains a protected one, a device, pipe, socket or mount point, a
+    folder at the top of the file system and a folder that holds a mount point."""
     path = _abs(path)
     if not os.path.lexists(path):
         return
@@ -148,6 +159,10 @@ def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, s
                           "choose another --out (or name:)")
     if not force:
         raise OutputError(f"{what} {path} is not a run folder of taichi_sph: it is {describe(path)}; {FORCE_HINT}")
+    mounted = _mount_below(path)
+    if mounted is not None:   # removing the folder would empty another file system (a network drive, a bind mount)
+        raise OutputError(f"{what} {path} holds a mount point ({mounted}); taichi_sph never replaces it, --force or "
+                          "not: choose another --out (or name:)")
 
 
 def remove(path: Path, protected: list[tuple[Path, str]]) -> None:
