@@ -151,14 +151,13 @@ def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, s
     if never is not None:
         raise OutputError(f"{what} {path} is {never}; taichi_sph never replaces it, --force or not: choose another "
                           "--out (or name:)")
-    if not path.is_symlink() and path.is_dir() and (not any(path.iterdir()) or is_run_folder(path)):
-        return
-    if not path.is_symlink() and path.parent == Path(os.path.abspath(os.sep)):   # /etc, /usr, /tmp: not with --force
-        raise OutputError(f"{what} {path} is a folder at the top of the file system that is not a run folder of "
-                          f"taichi_sph: it is {describe(path)}; taichi_sph never replaces it, --force or not: "
-                          "choose another --out (or name:)")
-    if not force:
-        raise OutputError(f"{what} {path} is not a run folder of taichi_sph: it is {describe(path)}; {FORCE_HINT}")
+    if path.is_symlink() or not path.is_dir() or (any(path.iterdir()) and not is_run_folder(path)):
+        if not path.is_symlink() and path.parent == Path(os.path.abspath(os.sep)):   # /etc, /usr, /tmp
+            raise OutputError(f"{what} {path} is a folder at the top of the file system that is not a run folder of "
+                              f"taichi_sph: it is {describe(path)}; taichi_sph never replaces it, --force or not: "
+                              "choose another --out (or name:)")
+        if not force:
+            raise OutputError(f"{what} {path} is not a run folder of taichi_sph: it is {describe(path)}; {FORCE_HINT}")
     mounted = _mount_below(path)
     if mounted is not None:   # removing the folder would empty another file system (a network drive, a bind mount)
         raise OutputError(f"{what} {path} holds a mount point ({mounted}); taichi_sph never replaces it, --force or "
