@@ -249,8 +249,9 @@ def read_text(path: Path) -> ImportedCloud:
     lines = [ln for ln in text.splitlines() if ln.strip()]
     if not lines:
         raise _refuse(path, "a header line naming the columns (x, y[, z][, volume][, fixed])", "the file is empty")
-    while len(lines) > 1 and lines[0].lstrip().startswith("#") and not {"x", "y"} <= set(_header(lines[0])):
-        lines = lines[1:]   # comment lines before the header
+    start = next((k for k, ln in enumerate(lines) if not ln.lstrip().startswith("#") or {"x", "y"} <= set(_header(ln))),
+                 0)
+    lines = lines[start:]   # comment lines before the header left out
     header = _header(lines[0])
     known = {"x", "y", "z", "volume", "fixed"}
     if not {"x", "y"} <= set(header) or not set(header) <= known | {""} or len(set(header)) != len(header):
