@@ -24,10 +24,46 @@ def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
     return path
 
 
+RASTER_NODES = 200_000   # moving nodes above which a panel is an image of pixels, not a scatter (docs/conventions.md §6)
+RASTER_PIXELS = 480      # that image's pixels along its longer side
+
+
+def pixel_extremes(x: np.ndarray, values: np.ndarray, shape: tuple[int, int], extent) -> np.ndarray:
+    """An image (rows y, columns x) of the points (x, y) binned on ``shape`` pixels over ``extent`` (x0, x1, y0,
+    y1): in each pixel the value of largest magnitude among its points (the max for |grad*1|; either sign kept
+    for a signed error), NaN where no point falls."""
+    nx, ny = shape
+    ix = np.clip(((x[:, 0] - extent[0]) / (extent[1] - extent[0]) * nx).astype(np.int64), 0, nx - 1)
+    iy = np.clip(((x[:, 1] - extent[2]) / (extent[3] - extent[2]) * ny).astype(np.int64), 0, ny - 1)
+    pixel = iy * nx + ix
+    order = np.lexsort((np.abs(values), pixel))          # by pixel, the largest magnitude last
+    last = np.r_[pixel[order][1:] != pixel[order][:-1], True]
+    img = np.full(nx * ny, np.nan)
+    img[pixel[order][last]] = values[order][last]
+    return img.reshape(ny, nx)
+
+
+def _raster(ax, x: np.ndarray, values: np.ndarray | None, cmap, vmin, vmax):
+    """:func:`pixel_extremes` of the moving nodes drawn as an image (a scatter of 10^6 points takes about 15 s a
+    panel in Agg and overdraws its pixels anyway)."""
+    lo, hi = x[:, :2].min(axis=0), x[:, :2].max(axis=0)
+    span = np.maximum(hi - lo, 1e-300)
+    nx, ny = (np.maximum(1, np.round(RASTER_PIXELS * span / span.max())).astype(int))
+    extent = (lo[0], lo[0] + span[0], lo[1], lo[1] + span[1])
+    if values is None:
+        img = np.where(np.isnan(pixel_extremes(x, np.ones(len(x)), (nx, ny), extent)), np.nan, 0.0)
+        cmap, vmin, vmax = matplotlib.colors.ListedColormap(["tab:blue"]), 0.0, 1.0
+    else:
+        img = pixel_extremes(x, np.asarray(values, float), (nx, ny), extent)
+    return ax.imshow(img, origin="lower", extent=extent, cmap=cmap, vmin=vmin, vmax=vmax, interpolation="nearest",
+                     aspect="equal")
+
+
 def draw_cloud(ax, fig, x: np.ndarray, fixed: np.ndarray, values: np.ndarray | None, title: str = "",
                label: str = "", cmap: str = "viridis", vmin: float | None = None, vmax: float | None = None,
                size: float | None = None) -> None:
-    """Scatter the moving nodes coloured by ``values`` (one per node) and the fixed nodes as grey crosses.
+    """Scatter the moving nodes coloured by ``values`` (one per node) and the fixed nodes as grey crosses; above
+    RASTER_NODES moving nodes an image of :func:`pixel_extremes` instead of the scatter.
 
     3D clouds are drawn as their (x, y) projection.
     """
@@ -36,7 +72,11 @@ def draw_cloud(ax, fig, x: np.ndarray, fixed: np.ndarray, values: np.ndarray | N
     moving = ~fixed
     s = size if size is not None else max(0.5, min(30.0, 12000.0 / max(len(x), 1)))
     ax.scatter(x[fixed, 0], x[fixed, 1], s=s * 0.8, c="0.6", marker="x", linewidths=0.6)
-    if values is None:
+    if np.count_nonzero(moving) > RASTER_NODES:
+        im = _raster(ax, x[moving], None if values is None else np.asarray(values)[moving], cmap, vmin, vmax)
+        if values is not None:
+            fig.colorbar(im, ax=ax, label=label, shrink=0.8)
+    elif values is None:
         ax.scatter(x[moving, 0], x[moving, 1], s=s, c="tab:blue")
     else:
         sc = ax.scatter(x[moving, 0], x[moving, 1], s=s, c=np.asarray(values)[moving], cmap=cmap, vmin=vmin, vmax=vmax)
