@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from taichi_sph.core.domains import Ball, Box, Csg, Polygon, boundary_layers, domain_from_spec, fill, \
+from taichi_sph.core.domains import Ball, Box, Csg, Domain, Polygon, boundary_layers, domain_from_spec, fill, \
     quadrature_measure
 from taichi_sph.errors import CloudError
 
@@ -227,6 +227,33 @@ def test_csg_difference_plate_with_hole():
     np.testing.assert_allclose(i.phi(np.array([[0.75, 0.0]])), [-0.25])
     lens = 2 * (math.acos(0.75) - 0.75 * math.sqrt(1 - 0.75**2))   # two circular segments
     assert i.measure() == pytest.approx(lens, rel=1e-4)
+
+
+@pytest.mark.parametrize("op", ["union", "intersection", "difference"])
+def test_csg_normal_is_its_owning_part_s_own(op):
+    """grad phi of a combination from the part that gives phi there (a polygon's exact normal, reversed where it is
+    subtracted), one evaluation per part: against the parts' analytic normals and central differences of phi."""
+    square = Polygon(np.array([[0.3, 0.3], [0.9, 0.3], [0.9, 0.9], [0.3, 0.9]]))
+    disc = Ball(np.array([0.35, 0.4]), 0.3)
+    csg = Csg(op, [disc, square])
+    rng = np.random.default_rng(4)
+    x = rng.random((4000, 2)) * 1.4 - 0.2
+    phi, n = csg.phi_and_normal(x)
+    np.testing.assert_array_equal(phi, csg.phi(x))
+    pd, ps = disc.phi(x), square.phi(x)
+    sq = -ps if op == "difference" else ps
+    by_square = {"union": ps < pd, "intersection": ps > pd, "difference": -ps > pd}[op]
+    gap = np.abs(pd - sq) > 1e-3                       # away from the crease where both give phi
+    centre = (x - disc.centre) / np.linalg.norm(x - disc.centre, axis=1, keepdims=True)
+    owned_by_disc = ~by_square & gap & (np.linalg.norm(x - disc.centre, axis=1) > 1e-3)
+    np.testing.assert_allclose(n[owned_by_disc], centre[owned_by_disc], atol=1e-8)
+    exact = square.phi_and_normal(x)[1] * (-1.0 if op == "difference" else 1.0)
+    np.testing.assert_array_equal(n[by_square & gap], exact[by_square & gap])
+    smooth = gap & (ps > 1e-3) | gap & (ps < -1e-3)   # off the square's own corners' diagonals central differences hold
+    diff = Domain.normal(csg, x[smooth])
+    corner = np.abs(np.abs(x[smooth] - 0.6).max(axis=1) - np.abs(x[smooth] - 0.6).min(axis=1)) < 1e-3
+    np.testing.assert_allclose(n[smooth][~corner], diff[~corner], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
 
 
 @pytest.mark.parametrize("spec,match", [

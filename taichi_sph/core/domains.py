@@ -412,15 +412,44 @@ class Csg(Domain):
         subtracted part, whose -phi enters: above max(-v, 0)). Clipping commutes with min and max, and
         clip(-a, lo, hi) = -clip(a, -hi, -lo): the result is clip(phi, lo, hi), exact; a polygon part far from
         where it matters costs one k-d query a point."""
+        return self._combine(x, lo, hi)[0]
+
+    def _combine(self, x, lo=-math.inf, hi=math.inf):
+        """(:meth:`phi_clip`, the index of the part that gives each value; the first part's on a tie)."""
         v = self.parts[0].phi_clip(x, lo, hi)
-        for part in self.parts[1:]:
+        owner = np.zeros(len(v), np.int64)
+        for k, part in enumerate(self.parts[1:], start=1):
             if self.op == "union":
-                v = np.minimum(v, part.phi_clip(x, lo, np.minimum(hi, np.maximum(v, 0.0))))
+                p = part.phi_clip(x, lo, np.minimum(hi, np.maximum(v, 0.0)))
+                take = p < v
             elif self.op == "intersection":
-                v = np.maximum(v, part.phi_clip(x, np.maximum(lo, np.minimum(v, 0.0)), hi))
+                p = part.phi_clip(x, np.maximum(lo, np.minimum(v, 0.0)), hi)
+                take = p > v
             else:
-                v = np.maximum(v, -part.phi_clip(x, -hi, np.minimum(-lo, np.maximum(-v, 0.0))))
-        return v
+                p = -part.phi_clip(x, -hi, np.minimum(-lo, np.maximum(-v, 0.0)))
+                take = p > v
+            v = np.where(take, p, v)
+            owner[take] = k
+        return v, owner
+
+    def phi_and_normal(self, x, eps=None):
+        """(phi, grad phi): the normal of the part that gives phi at each point (reversed for a subtracted part),
+        from that part's own :meth:`phi_and_normal` (a polygon's or a mesh's exact one, central differences of a
+        primitive's phi with this domain's eps), called on the points it owns only. At a crease, where two parts
+        give the same value, the first part's normal. Central differences of the combination cost 2d + 1
+        evaluations of every part."""
+        x = np.asarray(x, float).reshape(-1, self.dim)
+        eps = eps or 1e-6 * float(np.max(self.bounds()[1] - self.bounds()[0]))
+        v, owner = self._combine(x)
+        n = np.empty_like(x)
+        for k, part in enumerate(self.parts):
+            mine = owner == k
+            if mine.any():
+                n[mine] = part.phi_and_normal(x[mine], eps)[1] * (-1.0 if self.op == "difference" and k else 1.0)
+        return v, n
+
+    def normal(self, x, eps=None):
+        return self.phi_and_normal(x, eps)[1]
 
     def inside(self, x):
         """phi < 0 from the parts' own tests: min < 0 (union), max < 0 (intersection), phi_0 < 0 < phi_k (difference)."""
