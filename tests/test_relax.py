@@ -245,6 +245,31 @@ def test_cache_reuses_relaxed_cloud(tmp_path):
     assert np.array_equal(xa, xb)
 
 
+def test_a_cache_that_cannot_be_written_costs_the_cache_not_the_run(tmp_path, monkeypatch):
+    import errno
+
+    from taichi_sph.app import output
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    data = {"name": "c", "dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 400},
+            "relax": {"gradient": "class", "threshold": 0.5, "method": "fire", "cache": True,
+                      "cache_dir": str(tmp_path / "cache")},
+            "outputs": {"image": False, "plots": False}}
+    real = output.write_json
+
+    def full(path, data):   # the cache's json on a full disk; the run's own files are written
+        if "cache" in str(path):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, data)
+
+    monkeypatch.setattr(output, "write_json", full)
+    metrics = run_scene(parse_scene(data), out=tmp_path / "a", quiet=True)
+    assert metrics["status"] == "ok" and "cache_file" not in metrics["relax"]
+    assert "No space left on device" in metrics["relax"]["cache_error"]
+    assert (tmp_path / "a" / "relaxed_cloud.npz").is_file()
+
+
 @pytest.mark.slow
 def test_halton_2500_scene_three_orders_of_magnitude(tmp_path):
     """The issue's 'done': every gradient and method of scenes/relax_halton_2500.yaml cuts the mean norm 1000-fold."""

@@ -159,10 +159,15 @@ def run(ctx, cfg) -> dict:
         if cfg.checkpoint_every is not None or ck.resumed is not None:
             metrics["checkpoints"] = ck.summary()
         if cpath is not None:
-            cpath.parent.mkdir(parents=True, exist_ok=True)
-            arrays.save(cpath)
-            write_json(cpath.with_suffix(".json"), metrics)
-            metrics["cache_file"] = str(cpath)
+            try:
+                cpath.parent.mkdir(parents=True, exist_ok=True)
+                arrays.save(cpath)
+                write_json(cpath.with_suffix(".json"), metrics)
+                metrics["cache_file"] = str(cpath)
+            except OSError as exc:   # a full or unwritable cache folder costs the cache, not the run
+                metrics["cache_error"] = f"{type(exc).__name__}: {exc}"[:300]
+                ctx.log(f"relax: the relaxed cloud was not cached in {cpath.parent} ({metrics['cache_error']}); "
+                        "the run goes on without it")
     metrics["cloud_file"] = CLOUD_FILE
 
     if want_image or ctx.outputs.plots:
