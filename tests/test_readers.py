@@ -249,3 +249,27 @@ def test_text_as_spreadsheets_and_numpy_write_it(tmp_path, form):
         path.write_text("# made by hand\n# two columns\nx,y\n" + "\n".join(lines) + "\n")
     got = read_cloud(path)
     assert np.array_equal(got.x, x)
+
+
+def test_a_cloud_file_is_read_once_while_it_stays_the_same(tmp_path, monkeypatch):
+    """validate, the budget and every case of a sweep ask for N: a 20-case sweep over a 10^7-node file took 53 s."""
+    import os
+
+    from taichi_sph.app.scene import check_cloud_file
+    from taichi_sph.core import readers
+    from taichi_sph.errors import SceneError
+
+    calls = []
+    real = readers.read_cloud
+    monkeypatch.setattr(readers, "read_cloud", lambda path, dim=None: calls.append(path) or real(path, dim))
+    path = tmp_path / "c.npz"
+    np.savez(path, x=np.random.default_rng(0).random((7, 2)), volume=np.full(7, 0.1), fixed=np.zeros(7, bool))
+    assert check_cloud_file(path) == 7 and check_cloud_file(path) == 7 and len(calls) == 1
+    np.savez(path, x=np.random.default_rng(0).random((9, 2)), volume=np.full(9, 0.1), fixed=np.zeros(9, bool))
+    os.utime(path, ns=(1, 1))                     # another size, another time: read again
+    assert check_cloud_file(path) == 9 and len(calls) == 2
+    np.savez(path, x=np.zeros((9, 2)) + 1j, volume=np.full(9, 0.1), fixed=np.zeros(9, bool))
+    for _ in range(2):                            # a refusal is never kept
+        with pytest.raises(SceneError, match="holds complex128 values"):
+            check_cloud_file(path)
+    assert len(calls) == 4

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import copy
 import difflib
+import functools
 import hashlib
 import itertools
 import json
 import math
+import os
 import re
 from pathlib import Path
 from typing import Any, Literal, Optional, Union
@@ -251,13 +253,26 @@ def _resolve_mesh_paths(spec: Any, base: Path | None) -> None:
 
 def check_cloud_file(path: Path, prefix: str = "") -> int:
     """Refuse a cloud file that :func:`~taichi_sph.core.readers.read_cloud` refuses (this package's .npz must hold
-    numeric x, volume, fixed of matching shapes); returns N."""
+    numeric x, volume, fixed of matching shapes); returns N. Read once per process while the file's size and
+    modification time stay (validation, the budget and every case of a sweep ask again)."""
     from taichi_sph.core.readers import read_cloud
 
     try:
-        return len(read_cloud(path).x)
+        if not os.path.isfile(path):
+            return len(read_cloud(path).x)   # refused, named as what it is
+        st = os.stat(path)
+        return _cloud_file_nodes(str(path), os.path.abspath(path), st.st_mtime_ns, st.st_size)
     except SceneError as exc:
         raise SceneError(f"{prefix}{exc}") from None
+
+
+@functools.lru_cache(maxsize=8)
+def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int) -> int:
+    """N of the cloud file ``path`` (``where`` in full; its modification time and size in the key); a refusal is
+    not kept (lru_cache keeps no exception)."""
+    from taichi_sph.core.readers import read_cloud
+
+    return len(read_cloud(path).x)
 
 
 def _pop_executor(data: dict, prefix: str) -> str | None:
