@@ -24,6 +24,8 @@ change). Timing, machine line and tables: benchmarks/harness.py.
     python benchmarks/bench_relax.py --sizes 1e5 --gradients r1 --methods fire active prelude --skip-evals --isolate
         (prelude: r1 after a class relaxation to the same threshold, both on the active set: relax.prelude: class)
     python benchmarks/bench_relax.py --from-json a.json b.json   (merge partial runs and print their tables)
+    python benchmarks/bench_relax.py --dim 3 --sizes 1e6 --gradients r1 --methods fire --skip-evals --isolate
+        --progress 60   (a line on stderr every minute of the run: a run stopped by a timeout tells how far it came)
 """
 
 import argparse
@@ -83,9 +85,10 @@ def time_evaluations(n: int, reps: int) -> dict:
 
 
 def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: int, dim: int = 2,
-            seed: int = 0) -> dict:
+            seed: int = 0, report_every: float = 0.0) -> dict:
     """One relaxation to the smallest threshold; the time and evaluation count at each threshold crossing (the
-    Halton sequence scrambled by ``seed``)."""
+    Halton sequence scrambled by ``seed``); with ``report_every`` > 0 a line on stderr that often (seconds), so
+    that a run stopped by a timeout still tells how far it came."""
     from taichi_sph.config import RelaxConfig
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.layouts import make_cloud
@@ -99,8 +102,14 @@ def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: i
     stamps = [(0, 0.0, 0.0)]
     start = clock()
 
+    last = [0.0]
+
     def progress(iteration, stats):
         stamps.append((iteration, *since(start)))
+        if report_every > 0 and stamps[-1][1] - last[0] >= report_every:
+            last[0] = stamps[-1][1]
+            print(f"  {dim}D N={n:.0e} {gradient} {method}: iteration {iteration}, max {stats['max']:.4g}, "
+                  f"{stamps[-1][1]:.0f} s wall, {stamps[-1][2]:.0f} s cpu", file=sys.stderr, flush=True)
 
     # "prelude": r1 relaxed after class to the same threshold, both on the active set (relax.prelude: class); every
     # other method without one, as named
@@ -315,11 +324,14 @@ def merged(paths: list[str]) -> list[dict]:
 def isolated(n: int, gradient: str, method: str, budget: float, args, seed: int = 0) -> dict:
     """One case in a fresh process (so that its peak resident memory is its own): this script with --case."""
     cmd = [sys.executable, os.path.abspath(__file__), "--case", f"{n}:{gradient}:{method}:{budget}:{seed}",
-           "--dim", str(args.dim), "--arch", args.arch]
-    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+           "--dim", str(args.dim), "--arch", args.arch, "--progress", str(args.progress)]
+    # with --progress the case's lines go straight to this stderr (its error text is then there too)
+    done = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=None if args.progress > 0 else subprocess.PIPE,
+                          text=True, check=False)
     lines = [ln for ln in done.stdout.splitlines() if ln.startswith("CASE ")]
     if done.returncode != 0 or not lines:
-        raise RuntimeError(f"case {n}:{gradient}:{method} failed (exit {done.returncode}): {done.stderr[-2000:]}")
+        raise RuntimeError(f"case {n}:{gradient}:{method} failed (exit {done.returncode}): "
+                           f"{(done.stderr or '(its stderr is above)')[-2000:]}")
     return json.loads(lines[-1][5:])
 
 
@@ -346,6 +358,9 @@ def main(argv=None) -> None:
     ap.add_argument("--rounds", type=int, default=1,
                     help="run each gradient's methods in turn this many times, the order reversed every round; the "
                          "tables give the best wall and CPU time [median] and the ratios of the bests")
+    ap.add_argument("--progress", type=float, default=0.0, metavar="SECONDS",
+                    help="a line on stderr every SECONDS of a run (iteration, max, times): a run stopped by a timeout "
+                         "still tells how far it came")
     ap.add_argument("--case", default=None, help=argparse.SUPPRESS)   # N:gradient:method:budget:seed, one case
     args = ap.parse_args(argv)
     if args.rounds < 1:
@@ -368,7 +383,7 @@ def main(argv=None) -> None:
         n, g, m, budget, seed = args.case.split(":")
         runtime.init(arch=args.arch, precision="f64")
         run_one(WARM_UP[args.dim], g, m, 60.0, 2000, args.dim)      # compile first
-        print("CASE " + json.dumps(run_one(int(n), g, m, float(budget), 10**7, args.dim, int(seed))))
+        print("CASE " + json.dumps(run_one(int(n), g, m, float(budget), 10**7, args.dim, int(seed), args.progress)))
         return
 
     from taichi_sph import runtime
@@ -416,7 +431,7 @@ def main(argv=None) -> None:
                     budget = args.budget if m == "descent" else 20 * args.budget   # FIRE is never capped in practice
                     t0 = time.perf_counter()
                     r = (isolated(n, g, m, budget, args, seed) if args.isolate
-                         else run_one(n, g, m, budget, 10**7, args.dim, seed))
+                         else run_one(n, g, m, budget, 10**7, args.dim, seed, args.progress))
                     runs[m].append(r)
                     print(f"N={n:.0e} {args.dim}D seed {seed} {g} {m}"
                           + (f" round {k + 1}" if args.rounds > 1 else "")

@@ -91,7 +91,7 @@ def test_bench_relax_keeps_every_finished_case(tmp_path, monkeypatch):
     path = tmp_path / "r.json"
     calls = []
 
-    def run_one(n, g, m, budget, cap, dim, seed=0):
+    def run_one(n, g, m, budget, cap, dim, seed=0, report_every=0.0):
         calls.append(m)
         if len(calls) == 3:                                        # the first case after the two warm-ups
             return {"n": n, "gradient": g, "method": m, "iterations": 10, "evaluations": 10, "equivalent": 10.0,
