@@ -27,6 +27,7 @@ RUN_FILES = {"metrics.json", "report.md", "fields.npz", "cloud.vtu", "relaxed_cl
              MARKER} | OUTPUT_FILES   # what a run (or a sweep's study) writes at the top of its folder (and *.png)
 OUTPUT_DIRS = {"plots": ".png", "frames": ".png", "checkpoint": ".npz"}   # folders a run writes: file suffix
 FORCE_HINT = "choose another --out (or name:), move it away yourself, or pass --force to replace it"
+NEVER = "taichi_sph never replaces it, --force or not: choose another --out (or name:)"   # the never-rule's refusals
 
 
 def _abs(path: str | Path) -> Path:
@@ -145,23 +146,19 @@ def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, s
     for inner, why in protected:
         if _contains(path, inner):
             holds = "is" if inner == path or os.path.realpath(inner) == os.path.realpath(path) else "contains"
-            raise OutputError(f"{what} {path} {holds} {why} ({inner}); taichi_sph never replaces it, --force or "
-                              "not: choose another --out (or name:)")
+            raise OutputError(f"{what} {path} {holds} {why} ({inner}); {NEVER}")
     never = _never_replaced(path)
     if never is not None:
-        raise OutputError(f"{what} {path} is {never}; taichi_sph never replaces it, --force or not: choose another "
-                          "--out (or name:)")
+        raise OutputError(f"{what} {path} is {never}; {NEVER}")
     if path.is_symlink() or not path.is_dir() or (any(path.iterdir()) and not is_run_folder(path)):
         if not path.is_symlink() and path.parent == Path(os.path.abspath(os.sep)):   # /etc, /usr, /tmp
             raise OutputError(f"{what} {path} is a folder at the top of the file system that is not a run folder of "
-                              f"taichi_sph: it is {describe(path)}; taichi_sph never replaces it, --force or not: "
-                              "choose another --out (or name:)")
+                              f"taichi_sph: it is {describe(path)}; {NEVER}")
         if not force:
             raise OutputError(f"{what} {path} is not a run folder of taichi_sph: it is {describe(path)}; {FORCE_HINT}")
     mounted = _mount_below(path)
     if mounted is not None:   # removing the folder would empty another file system (a network drive, a bind mount)
-        raise OutputError(f"{what} {path} holds a mount point ({mounted}); taichi_sph never replaces it, --force or "
-                          "not: choose another --out (or name:)")
+        raise OutputError(f"{what} {path} holds a mount point ({mounted}); {NEVER}")
 
 
 def remove(path: Path, protected: list[tuple[Path, str]]) -> None:

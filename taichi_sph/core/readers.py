@@ -249,8 +249,8 @@ def read_text(path: Path) -> ImportedCloud:
     lines = [ln for ln in text.splitlines() if ln.strip()]
     if not lines:
         raise _refuse(path, "a header line naming the columns (x, y[, z][, volume][, fixed])", "the file is empty")
-    start = next((k for k, ln in enumerate(lines) if not ln.lstrip().startswith("#") or {"x", "y"} <= set(_header(ln))),
-                 0)
+    names = ({"x", "y"} <= set(_header(ln)) for ln in lines)
+    start = next((k for k, (ln, named) in enumerate(zip(lines, names)) if named or not ln.lstrip().startswith("#")), 0)
     lines = lines[start:]   # comment lines before the header left out
     header = _header(lines[0])
     known = {"x", "y", "z", "volume", "fixed"}
@@ -318,10 +318,10 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
     c = reader(path)
     npz = path.suffix.lower() == ".npz"
     for key in ("x", "volume", "fixed"):   # strings or complex numbers: refused, not converted or truncated
-        v = getattr(c, key)
-        if v is not None and np.asarray(v).dtype.kind not in NUMERIC_KINDS[key]:
+        dtype = None if getattr(c, key) is None else np.asarray(getattr(c, key)).dtype
+        if dtype is not None and dtype.kind not in NUMERIC_KINDS[key]:
             raise _refuse(path, NPZ_FORM if npz else f"numbers in {key}",
-                          f"array {key!r} holds {np.asarray(v).dtype} values, not numbers")
+                          f"array {key!r} holds {dtype} values, not numbers")
     x = np.asarray(c.x, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] not in (2, 3) or len(x) == 0:
         raise _refuse(path, NPZ_FORM if npz else "positions of shape (N, 2) or (N, 3)", f"x has shape {x.shape}")

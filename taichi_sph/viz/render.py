@@ -24,7 +24,7 @@ def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
     return path
 
 
-RASTER_NODES = 200_000   # moving nodes above which a panel is an image of pixels, not a scatter (docs/conventions.md §6)
+RASTER_NODES = 200_000   # moving nodes above which a panel is an image of pixels (docs/conventions.md §6)
 RASTER_PIXELS = 480      # that image's pixels along its longer side
 
 
@@ -44,8 +44,8 @@ def pixel_extremes(x: np.ndarray, values: np.ndarray, shape: tuple[int, int], ex
 
 
 def _raster(ax, x: np.ndarray, values: np.ndarray | None, cmap, vmin, vmax):
-    """:func:`pixel_extremes` of the moving nodes drawn as an image (a scatter of 10^6 points takes about 15 s a
-    panel in Agg and overdraws its pixels anyway)."""
+    """:func:`pixel_extremes` of the moving nodes drawn as an image: a scatter of that many points overdraws its
+    pixels anyway, and Agg draws it slowly (docs/conventions.md §6)."""
     lo, hi = x[:, :2].min(axis=0), x[:, :2].max(axis=0)
     span = np.maximum(hi - lo, 1e-300)
     nx, ny = (np.maximum(1, np.round(RASTER_PIXELS * span / span.max())).astype(int))
