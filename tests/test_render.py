@@ -1,4 +1,5 @@
-"""Images of large clouds: each pixel holds the value of largest magnitude among its nodes."""
+"""Images of large clouds: each pixel holds the value of largest magnitude among its nodes (an advection frame: their
+mean)."""
 
 import numpy as np
 import pytest
@@ -19,6 +20,58 @@ def test_pixel_extremes_against_a_loop_over_the_pixels():
             assert img[j, i] == v[inside][np.argmax(np.abs(v[inside]))]   # the sign of the extreme kept
     empty = render.pixel_extremes(np.array([[0.1, 0.1]]), np.array([3.0]), (2, 2), (0.0, 1.0, 0.0, 1.0))
     assert empty[0, 0] == 3.0 and np.isnan(empty).sum() == 3
+
+
+def test_pixel_means_against_a_loop_over_the_pixels():
+    rng = np.random.default_rng(2)
+    x = rng.random((3000, 2)) * [1.0, 3.0] - [0.5, 0.0]
+    v = rng.random(3000)
+    img = render.pixel_means(x, v, (2, 6), (-0.5, 0.5, 0.0, 3.0))
+    assert img.shape == (6, 2)
+    for j in range(6):
+        for i in range(2):
+            inside = (x[:, 0] >= i * 0.5 - 0.5) & (x[:, 0] < i * 0.5) & (x[:, 1] >= j * 0.5) & (x[:, 1] < (j + 1) * 0.5)
+            assert img[j, i] == pytest.approx(v[inside].mean(), rel=1e-12)
+    empty = render.pixel_means(np.array([[0.9, 0.9]]), np.array([0.25]), (2, 2), (0.0, 1.0, 0.0, 1.0))
+    assert empty[1, 1] == 0.25 and np.isnan(empty).sum() == 3
+
+
+def test_fill_holes_fills_a_lonely_empty_pixel_and_keeps_an_empty_region():
+    img = np.arange(36, dtype=float).reshape(6, 6)
+    img[2, 2] = np.nan                          # a hole: all 8 neighbours filled
+    img[:, 5] = np.nan                          # the outside: an empty column (its pixels see 3 or 5 filled ones)
+    img[0, 4] = np.nan                          # a corner pixel next to it: 3 of its 5 neighbours filled
+    out = render.fill_holes(img)
+    assert out[2, 2] == pytest.approx(np.mean([7, 8, 9, 13, 15, 19, 20, 21]))
+    assert np.isnan(out[:, 5]).all() and np.isnan(out[0, 4])
+    keep = ~np.isnan(img)
+    assert (out[keep] == img[keep]).all()
+
+
+def test_a_large_advection_frame_is_the_image_of_its_pixel_means(monkeypatch):
+    monkeypatch.setattr(render, "RASTER_NODES", 1000)
+    rng = np.random.default_rng(3)
+    x = rng.random((4000, 2))
+    fixed = np.zeros(4000, bool)
+    fixed[:50] = True
+    colour = x[:, 1].copy()                   # the initial y: each pixel row's mean is near its height
+    fig = render._frame_figure(x, fixed, colour, "", [[0, 0], [1, 1]], 200)
+    (ax,) = fig.axes
+    (image,) = ax.images
+    data = np.asarray(image.get_array(), float)
+    y = x[~fixed, 1]
+    edges = y.min() + (y.max() - y.min()) * np.arange(data.shape[0] + 1) / data.shape[0]   # the image's pixel rows
+    filled = ~np.isnan(data)
+    low, high = np.broadcast_to(edges[:-1, None], data.shape), np.broadcast_to(edges[1:, None], data.shape)
+    assert (data[filled] >= low[filled] - 1e-12).all() and (data[filled] <= high[filled] + 1e-12).all()
+    assert 0.0 < data[filled].min() and data[filled].max() < 1.0       # means, not extremes of the colour map's ends
+    assert len(ax.collections) == 1           # the fixed nodes are a scatter, above the image
+    monkeypatch.setattr(render, "RASTER_NODES", 10_000)
+    small = render._frame_figure(x, fixed, colour, "", [[0, 0], [1, 1]], 200)
+    assert not small.axes[0].images and len(small.axes[0].collections) == 2
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    plt.close(small)
 
 
 @pytest.mark.parametrize("values", [None, "field"])

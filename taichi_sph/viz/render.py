@@ -28,14 +28,20 @@ RASTER_NODES = 200_000   # moving nodes above which a panel is an image of pixel
 RASTER_PIXELS = 480      # that image's pixels along its longer side
 
 
+def _pixels(x: np.ndarray, shape: tuple[int, int], extent) -> np.ndarray:
+    """The flat index (row y, column x) of the pixel of each point (x, y) on ``shape`` pixels over ``extent``."""
+    nx, ny = shape
+    ix = np.clip(((x[:, 0] - extent[0]) / (extent[1] - extent[0]) * nx).astype(np.int64), 0, nx - 1)
+    iy = np.clip(((x[:, 1] - extent[2]) / (extent[3] - extent[2]) * ny).astype(np.int64), 0, ny - 1)
+    return iy * nx + ix
+
+
 def pixel_extremes(x: np.ndarray, values: np.ndarray, shape: tuple[int, int], extent) -> np.ndarray:
     """An image (rows y, columns x) of the points (x, y) binned on ``shape`` pixels over ``extent`` (x0, x1, y0,
     y1): in each pixel the value of largest magnitude among its points (the max for |grad*1|; either sign kept
     for a signed error), NaN where no point falls."""
     nx, ny = shape
-    ix = np.clip(((x[:, 0] - extent[0]) / (extent[1] - extent[0]) * nx).astype(np.int64), 0, nx - 1)
-    iy = np.clip(((x[:, 1] - extent[2]) / (extent[3] - extent[2]) * ny).astype(np.int64), 0, ny - 1)
-    pixel = iy * nx + ix
+    pixel = _pixels(x, shape, extent)
     order = np.lexsort((np.abs(values), pixel))          # by pixel, the largest magnitude last
     last = np.r_[pixel[order][1:] != pixel[order][:-1], True]
     img = np.full(nx * ny, np.nan)
@@ -43,18 +49,46 @@ def pixel_extremes(x: np.ndarray, values: np.ndarray, shape: tuple[int, int], ex
     return img.reshape(ny, nx)
 
 
-def _raster(ax, x: np.ndarray, values: np.ndarray | None, cmap, vmin, vmax):
-    """:func:`pixel_extremes` of the moving nodes drawn as an image: a scatter of that many points overdraws its
-    pixels anyway, and Agg draws it slowly (docs/conventions.md §6)."""
+def pixel_means(x: np.ndarray, values: np.ndarray, shape: tuple[int, int], extent) -> np.ndarray:
+    """As :func:`pixel_extremes`, but each pixel holds the mean of its points' values (a material colour such as
+    the initial y of an advection frame, where an extreme would favour one end of the colour map)."""
+    nx, ny = shape
+    pixel = _pixels(x, shape, extent)
+    count = np.bincount(pixel, minlength=nx * ny)
+    total = np.bincount(pixel, weights=values, minlength=nx * ny)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / count, np.nan).reshape(ny, nx)
+
+
+def fill_holes(img: np.ndarray, least: int = 5) -> np.ndarray:
+    """``img`` with each empty (NaN) pixel that has at least ``least`` of its 8 neighbours filled set to their mean:
+    the pixels that no node of a dense cloud happens to fall in, while the outside of the cloud (at most 3 filled
+    neighbours along a straight edge) stays empty."""
+    filled = ~np.isnan(img)
+    value = np.pad(np.where(filled, img, 0.0), 1)
+    count = np.pad(filled.astype(np.int64), 1)
+    ny, nx = img.shape
+    shifts = [(dy, dx) for dy in range(3) for dx in range(3) if (dy, dx) != (1, 1)]
+    total = sum(value[dy:dy + ny, dx:dx + nx] for dy, dx in shifts)
+    near = sum(count[dy:dy + ny, dx:dx + nx] for dy, dx in shifts)
+    hole = ~filled & (near >= least)
+    out = img.copy()
+    out[hole] = total[hole] / near[hole]
+    return out
+
+
+def _raster(ax, x: np.ndarray, values: np.ndarray | None, cmap, vmin, vmax, reduce=pixel_extremes):
+    """``reduce`` (:func:`pixel_extremes` or :func:`pixel_means`) of the moving nodes drawn as an image: a scatter
+    of that many points overdraws its pixels anyway, and Agg draws it slowly (docs/conventions.md §6)."""
     lo, hi = x[:, :2].min(axis=0), x[:, :2].max(axis=0)
     span = np.maximum(hi - lo, 1e-300)
     nx, ny = (np.maximum(1, np.round(RASTER_PIXELS * span / span.max())).astype(int))
     extent = (lo[0], lo[0] + span[0], lo[1], lo[1] + span[1])
     if values is None:
-        img = np.where(np.isnan(pixel_extremes(x, np.ones(len(x)), (nx, ny), extent)), np.nan, 0.0)
+        img = np.where(np.isnan(reduce(x, np.ones(len(x)), (nx, ny), extent)), np.nan, 0.0)
         cmap, vmin, vmax = matplotlib.colors.ListedColormap(["tab:blue"]), 0.0, 1.0
     else:
-        img = pixel_extremes(x, np.asarray(values, float), (nx, ny), extent)
+        img = reduce(x, np.asarray(values, float), (nx, ny), extent)
     return ax.imshow(img, origin="lower", extent=extent, cmap=cmap, vmin=vmin, vmax=vmax, interpolation="nearest",
                      aspect="equal")
 
@@ -136,10 +170,17 @@ def plot_lines(series: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Pat
 
 
 def _draw_frame(ax, x: np.ndarray, fixed: np.ndarray, colour: np.ndarray, s: float, limits) -> None:
-    """Moving nodes coloured by ``colour`` in [0, 1] (jet), fixed nodes as black squares, box limits, equal axes."""
-    ax.scatter(x[fixed, 0], x[fixed, 1], s=s * 0.7, c="black", marker="s", linewidths=0)
-    ax.scatter(x[~fixed, 0], x[~fixed, 1], s=s, c=np.asarray(colour)[~fixed], cmap="jet", vmin=0.0, vmax=1.0,
-               linewidths=0)
+    """Moving nodes coloured by ``colour`` in [0, 1] (jet), fixed nodes as black squares, box limits, equal axes;
+    above RASTER_NODES moving nodes an image of their :func:`pixel_means` (:func:`fill_holes`) instead of their
+    scatter."""
+    moving = ~fixed
+    ax.scatter(x[fixed, 0], x[fixed, 1], s=s * 0.7, c="black", marker="s", linewidths=0)   # above an image (its zorder)
+    if np.count_nonzero(moving) > RASTER_NODES:
+        _raster(ax, x[moving], np.asarray(colour)[moving], "jet", 0.0, 1.0,
+                reduce=lambda *a: fill_holes(pixel_means(*a)))
+    else:
+        ax.scatter(x[moving, 0], x[moving, 1], s=s, c=np.asarray(colour)[moving], cmap="jet", vmin=0.0, vmax=1.0,
+                   linewidths=0)
     if limits is not None:
         ax.set_xlim(limits[0][0], limits[1][0])
         ax.set_ylim(limits[0][1], limits[1][1])
