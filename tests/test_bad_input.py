@@ -337,3 +337,32 @@ def test_exponent_floats_are_numbers(tmp_path):
     assert scene.relax.step == 1e6 and scene.kernel.h == 1e-3 and scene.advect.t_end == 25.0
     with pytest.raises(SceneError, match=r"cloud.n: Input should be a valid integer \(got 1000.0\)"):
         load_scene(write(tmp_path, "cloud: {n: 1e3}\n", "n.yaml"))
+
+
+def test_repeated_node_against_numpy_unique():
+    from taichi_sph.core.readers import repeated_node
+
+    rng = np.random.default_rng(5)
+    for _ in range(300):   # small integer grids: many repeats, -0.0 beside 0.0
+        n, d = int(rng.integers(1, 50)), int(rng.integers(2, 4))
+        x = rng.integers(-2, 3, (n, d)).astype(float)
+        x[x == 0] = rng.choice([0.0, -0.0], int((x == 0).sum()))
+        _, first, inverse = np.unique(x + 0.0, axis=0, return_index=True, return_inverse=True)
+        repeat = np.flatnonzero(first[inverse.ravel()] != np.arange(n))
+        expected = None if not len(repeat) else (int(first[inverse.ravel()[repeat[0]]]), int(repeat[0]), len(repeat))
+        assert repeated_node(x) == expected
+    assert repeated_node(rng.random((10_000, 2))) is None
+    assert repeated_node(np.array([[0.0, 1.0], [-0.0, 1.0]])) == (0, 1, 1)
+
+
+def test_a_cloud_file_with_repeated_nodes_is_refused_by_validate(tmp_path, capsys):
+    x = np.random.default_rng(0).random((50, 2)) * 0.8 + 0.1
+    x = np.vstack([x, x[[3, 3, 9]]])          # node 3 three times, node 9 twice
+    path = tmp_path / "dup.csv"
+    np.savetxt(path, x, delimiter=",", header="x,y", comments="")
+    scene = tmp_path / "s.yaml"
+    scene.write_text("cloud: {layout: file, path: dup.csv, domain: [[0, 0], [1, 1]], boundary_layers: 2}\n"
+                     "stokes: {gradients: [class]}\n")
+    assert main(["validate", str(scene)]) == 2
+    err = capsys.readouterr().err
+    assert f"node 50 (0-based, in file order) coincides with node 3 at {x[3].tolist()} (3 of 53 nodes" in err

@@ -80,7 +80,7 @@ def test_committed_clouds_are_reproduced_by_make_clouds(tmp_path):
 def test_duplicate_nodes_are_refused_naming_both(tmp_path, capsys):
     err = refused("duplicates", tmp_path, capsys)
     x = np.load(EXTREME / "clouds" / "duplicates.npz")["x"]
-    assert f"cloud: nodes 7 and 196 coincide at {x[7].tolist()} (1 duplicate pairs)" in err
+    assert f"node 196 (0-based, in file order) coincides with node 7 at {x[7].tolist()} (1 of 197 nodes" in err
     # a near-duplicate (1e-12 dx apart) is the same zero-distance problem; so is a pair of fixed nodes
     base = make_clouds.base()
     for i in (7, int(np.flatnonzero(base.fixed)[0])):

@@ -410,10 +410,11 @@ def test_unreadable_cloud_files_are_refused_as_clouds(tmp_path, capsys, content,
 
 
 def test_a_cloud_refused_after_taichi_started_leaves_no_staging_folder(tmp_path, capsys):
-    x = np.array([[0.5, 0.5], [0.5, 0.5], [0.2, 0.2]])   # two coincident nodes
+    # two nodes 1e-13 apart: the file is read (its rows differ), the cloud's own check refuses them after Taichi began
+    x = np.array([[0.5, 0.5], [0.5, 0.5 + 1e-13], [0.2, 0.2]])
     np.savez(tmp_path / "dup.npz", x=x, volume=np.full(3, 0.1), fixed=np.zeros(3, bool))
     scene = write_scene(tmp_path, dict(SCENE, cloud={"layout": "file", "path": "dup.npz"}))
-    refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path, "error:")
+    refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path, "error:", "coincide at")
 
 
 # ------------------------------------------------------------------ conventions

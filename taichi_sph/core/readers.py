@@ -307,6 +307,27 @@ READERS: dict[str, Callable[[Path], ImportedCloud]] = {
 }
 
 
+def repeated_node(x: np.ndarray) -> tuple[int, int, int] | None:
+    """(i, j, count): the first node j, in file order, equal to an earlier node i, and how many nodes repeat an
+    earlier one; None when all rows of the finite positions x differ. Rows are hashed and only those sharing a hash
+    compared (np.unique): about 10x quicker than np.unique over all rows at 10^6-10^7 nodes (docs/bad_input.md)."""
+    bits = np.ascontiguousarray(x + 0.0).view(np.uint64)     # + 0.0: -0.0 and 0.0 are the same position
+    h = np.zeros(len(x), np.uint64)
+    for a in range(bits.shape[1]):
+        h = (h ^ bits[:, a]) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(a + 1)   # wraps mod 2^64
+    order = np.argsort(h, kind="stable")
+    same = h[order][1:] == h[order][:-1]
+    shared = np.sort(order[np.r_[same, False] | np.r_[False, same]])
+    if not len(shared):
+        return None
+    _, first, inverse = np.unique(x[shared] + 0.0, axis=0, return_index=True, return_inverse=True)
+    repeat = np.flatnonzero(first[inverse.ravel()] != np.arange(len(shared)))
+    if not len(repeat):
+        return None
+    k = repeat[0]
+    return int(shared[first[inverse.ravel()[k]]]), int(shared[k]), len(repeat)
+
+
 def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
     """Read any supported cloud file (by extension) and check its shapes; a zero z column is dropped for dim 2."""
     path = Path(path)
@@ -342,6 +363,11 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
         count = int(np.count_nonzero(~np.all(np.isfinite(x), axis=1)))
         raise CloudError(f"cloud.path: {path}: node {bad} (0-based, in file order) has a non-finite position "
                          f"{x[bad].tolist()} (non-finite: {count} of {n} nodes); expected finite numbers")
+    if (pair := repeated_node(x)) is not None:   # shared vertices of an exported mesh, a cloud written twice
+        i, j, count = pair
+        raise CloudError(f"cloud.path: {path}: node {j} (0-based, in file order) coincides with node {i} at "
+                         f"{x[j].tolist()} ({count} of {n} nodes repeat an earlier one); remove the duplicates: "
+                         "kernel gradients and eq. 17 are undefined at zero distance")
     c.x = x
     if c.fixed is not None:
         flags = np.asarray(c.fixed)
