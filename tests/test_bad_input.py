@@ -22,6 +22,8 @@ from taichi_sph.app.scene import MAX_SWEEP_RUNS, load_scene, parse_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "scenes").rglob("*.yaml"))
+REFUSED = [ROOT / "scenes" / "extreme" / "duplicates.yaml"]   # shipped to be refused by validate too (its cloud file)
+VALID = [p for p in SHIPPED if p not in REFUSED]
 
 
 def write(tmp_path, data, name="scene.yaml"):
@@ -219,10 +221,16 @@ def test_validate_refuses_non_finite_positions(tmp_path, capsys, name):
     assert "node 1" in err and "non-finite position [nan, 0.3]" in err, err
 
 
-@pytest.mark.parametrize("path", SHIPPED, ids=[str(p.relative_to(ROOT)) for p in SHIPPED])
+@pytest.mark.parametrize("path", VALID, ids=[str(p.relative_to(ROOT)) for p in VALID])
 def test_every_shipped_scene_validates(path):
     scene = load_scene(path)   # raises SceneError naming the key if a shipped scene rots
     assert scene.name
+
+
+@pytest.mark.parametrize("path", REFUSED, ids=[str(p.relative_to(ROOT)) for p in REFUSED])
+def test_the_shipped_scenes_made_to_be_refused_are_refused_by_validate(path):
+    with pytest.raises(SceneError, match="coincides with node"):
+        load_scene(path)
 
 
 def test_validate_never_imports_taichi():
@@ -235,7 +243,7 @@ def test_validate_never_imports_taichi():
                          text=True, timeout=120, cwd=ROOT)
     assert res.returncode == 2, res.stderr   # 2: the missing file; no AssertionError from the import check
     assert "AssertionError" not in res.stderr and "Traceback" not in res.stderr
-    assert res.stdout.count(": ok (") == len(SHIPPED)
+    assert res.stdout.count(": ok (") == len(VALID)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -366,3 +374,11 @@ def test_a_cloud_file_with_repeated_nodes_is_refused_by_validate(tmp_path, capsy
     assert main(["validate", str(scene)]) == 2
     err = capsys.readouterr().err
     assert f"node 50 (0-based, in file order) coincides with node 3 at {x[3].tolist()} (3 of 53 nodes" in err
+
+
+@pytest.mark.parametrize("key", [0, True, None])
+def test_a_sweep_key_that_is_not_a_string_is_named(key):
+    # found by the property-based test: `sweep: {0: null}` raised AttributeError (int has no split)
+    with pytest.raises(SceneError, match="sweep"):
+        parse_scene({"dim": 2, "cloud": {"layout": "halton", "n": 100}, "stokes": {"gradients": ["class"]},
+                     "sweep": {key: None}})

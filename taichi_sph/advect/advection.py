@@ -147,8 +147,9 @@ class Advection:
         for i, (t_req, (t_got, x)) in enumerate(res.snapshots.items()):
             arrays[f"snapshot_{i}"] = x
             snaps.append([t_req, t_got])
-        meta = {"cursor": control.cursor, "control": control.counters(), "f0_valid": st.f0_valid,
-                "evaluations": st.evaluations, "stepper": self.stepper.state_dict(), "spectral": sp.state_dict()["meta"],
+        # x and x0 in device coordinates, with their offset
+        meta = {"offset": self.cloud.offset.tolist(), "cursor": control.cursor, "control": control.counters(),
+                "f0_valid": st.f0_valid, "evaluations": st.evaluations, "stepper": self.stepper.state_dict(), "spectral": sp.state_dict()["meta"],
                 "dt_min": res.dt_min, "dt_max": res.dt_max, "sample_evaluations": res.sample_evaluations,
                 "series": res.series, "snapshots": snaps, "outputs": outputs.state_dict()}
         return {"arrays": arrays, "meta": meta}
@@ -156,8 +157,10 @@ class Advection:
     def _restore(self, saved: dict, control: Controller, outputs: "_Outputs", res: AdvectResult) -> float:
         """Put the run back where :meth:`_state` found it; returns the outputs' s_max."""
         a, m, st = saved["arrays"], saved["meta"], self.state
-        self.cloud.set_positions(a["x"])
-        st.x0.from_numpy(a["x0"])
+        c = self.cloud
+        c.x.from_numpy(c.rebase(a["x"], m.get("offset")))
+        c.rebuild()
+        st.x0.from_numpy(c.rebase(a["x0"], m.get("offset")))
         st.k.from_numpy(a["k"])
         st.f0_valid, st.evaluations = bool(m["f0_valid"]), int(m["evaluations"])
         self.stepper.load_state_dict(m["stepper"])

@@ -49,7 +49,7 @@ class StepChecks:
     """The checks of a step's end point (cloud.x against the step's start state.x0), on the device."""
 
     def __init__(self, cloud):
-        dom, margin = cloud.arrays.domain, ESCAPE_MARGIN * cloud.dx
+        dom, margin = cloud.box, ESCAPE_MARGIN * cloud.dx
         self._lo = ti.ndarray(cloud.ti_real, shape=cloud.dim)
         self._lo.from_numpy((dom[0] - margin).astype(cloud.real))
         self._hi = ti.ndarray(cloud.ti_real, shape=cloud.dim)
@@ -83,7 +83,7 @@ class Monitor:
                            f"({int(nbad)} such nodes); {hint}")
         if nout:
             i = int(fout)
-            raise RunError(f"advect: blow-up at {where}: moving node {i} at {c.x.to_numpy()[i].tolist()} left the "
+            raise RunError(f"advect: blow-up at {where}: moving node {i} at {c.positions()[i].tolist()} left the "
                            f"domain by more than {ESCAPE_MARGIN:g} dx ({int(nout)} such nodes); {hint}")
         limit = dt * (self.rhs.max_speed() + self.rhs.gamma * self.s_max) + MAX_JUMP * c.h
         if disp > limit:

@@ -38,7 +38,7 @@ def sdf_wall(i, xi, f, p: ti.template(), phi: ti.template(), origin: ti.template
     phi is read only where node i's record (x_ref, phi_ref: the cloud's, shared with the relaxation's projection
     and the escape check) cannot prove it inside."""
     f = box_wall(i, xi, f, p, phi, origin, x_ref, phi_ref)
-    base = vel.N_PARAMS + 2 * xi.n
+    base = vel.N_PARAMS + 3 * xi.n
     if may_exceed(i, xi, 0.0, x_ref, phi_ref, p[base + 1]):
         value, nrm = phi_and_normal(xi, phi, origin, p[base], xi.n)
         record(i, xi, value, p[base + 2], x_ref, phi_ref)
@@ -63,8 +63,8 @@ def f_node(i, xi, fixed_i, gi, t, sign, gamma, p: ti.template(), phi: ti.templat
     """
     pv = ti.Vector([p[a] for a in ti.static(range(vel.N_PARAMS))])
     xc = xi
-    for a in ti.static(range(xi.n)):
-        xc[a] = ti.min(ti.max(xi[a], p[vel.N_PARAMS + a]), p[vel.N_PARAMS + xi.n + a])
+    for a in ti.static(range(xi.n)):   # clamped to the box, back in the cloud's coordinates (the field's)
+        xc[a] = ti.min(ti.max(xi[a], p[vel.N_PARAMS + a]), p[vel.N_PARAMS + xi.n + a]) + p[vel.N_PARAMS + 2 * xi.n + a]
     f = sign * field(xc, t, pv)
     if ti.static(use_g):
         f -= gamma * gi
@@ -94,8 +94,9 @@ class RightHandSide:
         self.field = vel.get(config.velocity.name, cloud.dim)
         self.use_g = config.gamma > 0
         self.g = ti.ndarray(ti.types.vector(cloud.dim, cloud.ti_real), shape=cloud.n)   # grad*1 at cloud.x
-        dom = cloud.arrays.domain
-        params = [[config.velocity.amplitude], vel.field_params(config.velocity, dom), dom[0], dom[1]]
+        # p = [U, the field's parameters, the box in device coordinates (lo, hi), Cloud.offset[, the grid's]]
+        params = [[config.velocity.amplitude], vel.field_params(config.velocity, cloud.arrays.domain), cloud.box[0],
+                  cloud.box[1], cloud.offset]
         grid = cloud.sdf
         if grid is None:          # the box: the grid and records are not read (one-element placeholders)
             self.wall = box_wall
@@ -107,7 +108,7 @@ class RightHandSide:
             self.wall = sdf_wall
             self.phi, self.origin = grid.values, grid.origin
             self.x_ref, self.phi_ref = grid.bounds(cloud.n)
-            params.append([1.0 / grid.cell, grid.lipschitz, grid.round_off])   # p[N_PARAMS + 2 d:], as sdf_wall reads
+            params.append([1.0 / grid.cell, grid.lipschitz, grid.round_off])   # p[N_PARAMS + 3 d:], as sdf_wall reads
         params = np.concatenate(params)
         self.p = ti.ndarray(cloud.ti_real, shape=len(params))
         self.p.from_numpy(params.astype(cloud.real))

@@ -515,6 +515,8 @@ def sweep_axes(sweep: dict[str, list]) -> list[tuple[list[str], list[tuple]]]:
     """[(keys, values as tuples)] for each sweep entry; a comma-joined key zips its keys."""
     axes = []
     for key, values in sweep.items():
+        if not isinstance(key, str):   # YAML reads `0:` or `true:` as a number or a bool
+            raise SceneError(f"sweep: expected dotted keys such as cloud.n, got the key {_short(key)}")
         keys = [k.strip() for k in key.split(",")]
         for k in keys:
             _check_sweep_key(k)

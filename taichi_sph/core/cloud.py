@@ -25,13 +25,28 @@ MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per n
 SDF_CELL = 0.25                   # cell of the device signed-distance grid of a non-box domain, in dx
 
 
+FAR = 8.0                         # an axis is offset when its nodes lie at least this many spans from 0
+
+
+def device_offset(x: np.ndarray) -> np.ndarray:
+    """The offset o (d,) of the device positions x - o (docs/conventions.md §4, "Device coordinates"): per axis the
+    smallest coordinate when every node lies within a factor 2 of it, on one side of 0, at least FAR spans from 0
+    (then x - o and (x - o) + o are exact in f64 by Sterbenz's lemma), else 0."""
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    span = hi - lo
+    pos = (lo > 0) & (hi <= 2 * lo) & (lo >= FAR * span)
+    neg = (hi < 0) & (lo >= 2 * hi) & (-hi >= FAR * span)
+    return np.where(pos, lo, np.where(neg, hi, 0.0))
+
+
 @ti.data_oriented
 class Cloud:
     """Nodes of one cloud on the device, with its kernel, smoothing length h and neighbour list.
 
-    Arrays (Taichi ndarrays): ``x`` (N, d) positions, ``volume`` (N,), ``fixed`` (N,) int32 (1 = fixed),
+    Arrays (Taichi ndarrays): ``x`` (N, d) positions less ``offset`` (:func:`device_offset`: zero unless the cloud
+    lies far from the origin; :meth:`positions` adds it back), ``volume`` (N,), ``fixed`` (N,) int32 (1 = fixed),
     ``nbr`` (N, K) int32 and ``nbr_count`` (N,) int32 after :meth:`rebuild`; ``grid``, the cell grid of the
-    support R (its sorted copy is that of the last rebuild).
+    support R (its sorted copy is that of the last rebuild); ``box``, the domain box in device coordinates.
     """
 
     def __init__(self, arrays: CloudArrays, kernel: str = "wendland_c2", h: float | None = None,
@@ -52,14 +67,16 @@ class Cloud:
         self.radius = k.support * self.h
         self.ti_real = ti.f64 if rt.precision == "f64" else ti.f32
         vec = ti.types.vector(self.dim, self.ti_real)
+        self.offset = device_offset(arrays.x)
+        self.box = arrays.domain - self.offset
         self.x = ti.ndarray(vec, shape=self.n)
-        self.x.from_numpy(arrays.x.astype(self.real))
+        self.x.from_numpy(self.to_device(arrays.x))
         self.volume = ti.ndarray(self.ti_real, shape=self.n)
         self.volume.from_numpy(arrays.volume.astype(self.real))
         self.fixed = ti.ndarray(ti.i32, shape=self.n)
         self.fixed.from_numpy(arrays.fixed.astype(np.int32))
         self.moving = ~arrays.fixed
-        self.grid = CellGrid(arrays.x, arrays.domain, self.radius, self.ti_real, cells_per_radius)
+        self.grid = CellGrid(arrays.x - self.offset, self.box, self.radius, self.ti_real, cells_per_radius)
         self.cell, self.reach = self.grid.cell, self.grid.reach
         self._capacity0 = self._initial_capacity()          # refuses an O(N^2) h before anything is allocated
         self._nbr_count = None                              # the (N, K) table is built on first use after a
@@ -77,7 +94,7 @@ class Cloud:
         if self._sdf is None and self.arrays.region is not None:
             from taichi_sph.core.sdf import SdfGrid
 
-            self._sdf = SdfGrid.sample(self.arrays.region, SDF_CELL * self.dx)
+            self._sdf = SdfGrid.sample(self.arrays.region, SDF_CELL * self.dx, self.offset)
         return self._sdf
 
     def _initial_capacity(self) -> int:
@@ -153,12 +170,26 @@ class Cloud:
         self._table_version = self.version
 
     def positions(self) -> np.ndarray:
-        """Positions (N, d) as a NumPy array (a copy)."""
-        return self.x.to_numpy().astype(np.float64)
+        """Positions (N, d) as a NumPy array (a copy), in the cloud's own coordinates."""
+        return self.to_host(self.x.to_numpy())
+
+    def to_device(self, x: np.ndarray) -> np.ndarray:
+        """Positions in the cloud's coordinates as device coordinates (less ``offset``) of the device precision."""
+        return (np.asarray(x, dtype=np.float64) - self.offset).astype(self.real)
+
+    def to_host(self, x: np.ndarray) -> np.ndarray:
+        """Device coordinates (an array read from the device) back in the cloud's own, float64."""
+        return np.asarray(x, dtype=np.float64) + self.offset
+
+    def rebase(self, x: np.ndarray, offset) -> np.ndarray:
+        """Device coordinates saved with another cloud's ``offset`` (a checkpoint's; None: zero) in this cloud's,
+        unchanged (bit for bit) when the offsets agree."""
+        saved = np.zeros(self.dim) if offset is None else np.asarray(offset, dtype=np.float64)
+        return x if np.array_equal(saved, self.offset) else self.to_device(np.asarray(x, np.float64) + saved)
 
     def set_positions(self, x: np.ndarray) -> None:
         """Replace all positions (host to device) and rebuild the neighbour list."""
-        self.x.from_numpy(np.asarray(x, dtype=self.real))
+        self.x.from_numpy(self.to_device(x))
         self.rebuild()
 
     def neighbour_lists(self) -> tuple[np.ndarray, np.ndarray]:

@@ -41,9 +41,10 @@ class SdfGrid:
     _bounds: tuple = field(default=None, repr=False)   # (x_ref, phi_ref) of :meth:`bounds`
 
     @classmethod
-    def sample(cls, domain: Domain, cell: float):
+    def sample(cls, domain: Domain, cell: float, offset=None):
         """Evaluate phi (NumPy) once on the grid, inside no lower than -:data:`BAND_CELLS` cells (the projection
-        reads phi near the wall and outside only), and copy it to the device."""
+        reads phi near the wall and outside only), and copy it to the device; ``offset``: that of the device
+        positions it is read at (Cloud.offset), subtracted from the device's ``origin``."""
         rt = runtime.current()
         b = domain.bounds()
         d = domain.dim
@@ -57,12 +58,13 @@ class SdfGrid:
         arr = ti.ndarray(real, shape=tuple(int(v) for v in m))
         arr.from_numpy(values.astype(rt.real))
         origin = ti.ndarray(real, shape=d)
-        origin.from_numpy(lo.astype(rt.real))
+        local = lo - (0.0 if offset is None else np.asarray(offset, float))
+        origin.from_numpy(local.astype(rt.real))
         stored = values.astype(rt.real)
         lip = lipschitz(stored, cell)
         # one interpolation rounds the values' sums and the position in cells (p - lo) / cell, whose error moves phi
-        # by up to lip times the grid's extent times eps
-        extent = float(np.max(m - 1)) * cell
+        # by up to lip times eps times the larger of the grid's extent and its largest device coordinate
+        extent = max(float(np.max(m - 1)) * cell, float(np.max(np.maximum(np.abs(local), np.abs(local + (m - 1) * cell)))))
         round_off = 64 * float(np.finfo(rt.real).eps) * (float(np.abs(stored).max()) + lip * extent)
         return cls(lo=lo, cell=float(cell), shape=tuple(int(v) for v in m), values=arr, origin=origin, dim=d,
                    lipschitz=lip, round_off=round_off)

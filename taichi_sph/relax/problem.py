@@ -129,7 +129,7 @@ class RelaxProblem:
         self.x_old = ti.ndarray(vec, shape=n)
         copy(self.x_old, cloud.x)   # fixed entries are read by the V change and never written again
         self.box = ti.ndarray(cloud.ti_real, shape=(2, cloud.dim))
-        self.box.from_numpy(cloud.arrays.domain.astype(cloud.real))
+        self.box.from_numpy(cloud.box.astype(cloud.real))
         self.b = ti.ndarray(ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real), shape=n if self.gid == R1 else 1)
         self.scalars = np.zeros(8, dtype=cloud.real)
         self.bad = ti.ndarray(ti.i32, shape=2)
@@ -151,16 +151,16 @@ class RelaxProblem:
         arrays = {"x": c.x.to_numpy(), "x_build": nl.x_build.to_numpy(), "g": self.g.to_numpy(), "v": self.v.to_numpy()}
         if self.gid == R1:   # the kept B_i and s1_i (active evaluates them on a subset only)
             arrays.update(b=self.b.to_numpy(), s1=self.walk.s1.to_numpy())
-        return {"arrays": arrays,
-                "meta": {"evaluations": self.evaluations, "equivalent": self.equivalent, "functionals": self.functionals, "builds": nl.builds,
+        return {"arrays": arrays,   # positions in device coordinates, with their offset
+                "meta": {"offset": c.offset.tolist(), "evaluations": self.evaluations, "equivalent": self.equivalent, "functionals": self.functionals, "builds": nl.builds,
                          "build_time": nl.time, "pending": [self.pending, self.pending_partial]}}
 
     def load_state_dict(self, d: dict) -> None:
         """Back to a saved state: the skin list is rebuilt at its saved build positions (same pairs, same order)."""
         c, nl, a, m = self.cloud, self.nl, d["arrays"], d["meta"]
-        c.x.from_numpy(a["x_build"])
+        c.x.from_numpy(c.rebase(a["x_build"], m.get("offset")))
         nl.build()
-        c.x.from_numpy(a["x"])
+        c.x.from_numpy(c.rebase(a["x"], m.get("offset")))
         self.g.from_numpy(a["g"])
         self.v.from_numpy(a["v"])
         if self.gid == R1 and "b" in a:
@@ -241,7 +241,7 @@ class RelaxProblem:
         """Raise RunError naming the iteration and node on a non-finite value or a singular R1 matrix."""
         if red[5] < 1e29:
             node = int(red[5])
-            x = self.cloud.x.to_numpy()[node].tolist()
+            x = self.cloud.positions()[node].tolist()
             raise RunError(f"relax: non-finite value at iteration {iteration}, node {node} (x = {x}, "
                            f"grad*1 = {self.g.to_numpy()[node].tolist()})")
         if self.gid == R1 and red[6] > 0:
