@@ -149,7 +149,8 @@ class Advection:
             snaps.append([t_req, t_got])
         # x and x0 in device coordinates, with their offset
         meta = {"offset": self.cloud.offset.tolist(), "cursor": control.cursor, "control": control.counters(),
-                "f0_valid": st.f0_valid, "evaluations": st.evaluations, "stepper": self.stepper.state_dict(), "spectral": sp.state_dict()["meta"],
+                "f0_valid": st.f0_valid, "evaluations": st.evaluations, "stepper": self.stepper.state_dict(),
+                "spectral": sp.state_dict()["meta"],
                 "dt_min": res.dt_min, "dt_max": res.dt_max, "sample_evaluations": res.sample_evaluations,
                 "series": res.series, "snapshots": snaps, "outputs": outputs.state_dict()}
         return {"arrays": arrays, "meta": meta}

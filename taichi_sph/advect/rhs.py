@@ -63,8 +63,9 @@ def f_node(i, xi, fixed_i, gi, t, sign, gamma, p: ti.template(), phi: ti.templat
     """
     pv = ti.Vector([p[a] for a in ti.static(range(vel.N_PARAMS))])
     xc = xi
-    for a in ti.static(range(xi.n)):   # clamped to the box, back in the cloud's coordinates (the field's)
-        xc[a] = ti.min(ti.max(xi[a], p[vel.N_PARAMS + a]), p[vel.N_PARAMS + xi.n + a]) + p[vel.N_PARAMS + 2 * xi.n + a]
+    for a in ti.static(range(xi.n)):   # clamped to the box, then in the cloud's coordinates (the field's)
+        lo, hi, offset = p[vel.N_PARAMS + a], p[vel.N_PARAMS + xi.n + a], p[vel.N_PARAMS + 2 * xi.n + a]
+        xc[a] = ti.min(ti.max(xi[a], lo), hi) + offset
     f = sign * field(xc, t, pv)
     if ti.static(use_g):
         f -= gamma * gi

@@ -30,8 +30,8 @@ FAR = 8.0                         # an axis is offset when its nodes lie at leas
 
 def device_offset(x: np.ndarray) -> np.ndarray:
     """The offset o (d,) of the device positions x - o (docs/conventions.md §4, "Device coordinates"): per axis the
-    smallest coordinate when every node lies within a factor 2 of it, on one side of 0, at least FAR spans from 0
-    (then x - o and (x - o) + o are exact in f64 by Sterbenz's lemma), else 0."""
+    node coordinate nearest to 0 when every node lies within a factor 2 of it, on one side of 0, at least FAR spans
+    from 0 (then x - o and (x - o) + o are exact in f64 by Sterbenz's lemma), else 0."""
     lo, hi = x.min(axis=0), x.max(axis=0)
     span = hi - lo
     pos = (lo > 0) & (hi <= 2 * lo) & (lo >= FAR * span)
@@ -76,7 +76,7 @@ class Cloud:
         self.fixed = ti.ndarray(ti.i32, shape=self.n)
         self.fixed.from_numpy(arrays.fixed.astype(np.int32))
         self.moving = ~arrays.fixed
-        self.grid = CellGrid(arrays.x - self.offset, self.box, self.radius, self.ti_real, cells_per_radius)
+        self.grid = CellGrid(self.initial_device(), self.box, self.radius, self.ti_real, cells_per_radius)
         self.cell, self.reach = self.grid.cell, self.grid.reach
         self._capacity0 = self._initial_capacity()          # refuses an O(N^2) h before anything is allocated
         self._nbr_count = None                              # the (N, K) table is built on first use after a
@@ -176,6 +176,10 @@ class Cloud:
     def to_device(self, x: np.ndarray) -> np.ndarray:
         """Positions in the cloud's coordinates as device coordinates (less ``offset``) of the device precision."""
         return (np.asarray(x, dtype=np.float64) - self.offset).astype(self.real)
+
+    def initial_device(self) -> np.ndarray:
+        """The positions the cloud was made with, in device coordinates (float64; no copy when the offset is 0)."""
+        return self.arrays.x - self.offset if self.offset.any() else self.arrays.x
 
     def to_host(self, x: np.ndarray) -> np.ndarray:
         """Device coordinates (an array read from the device) back in the cloud's own, float64."""

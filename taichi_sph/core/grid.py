@@ -469,7 +469,7 @@ class SkinList:
         n, dim = cloud.n, cloud.dim
         # cells >= R + skin across (one ring of them holds every neighbour), X_SPLIT times finer along x as the
         # cloud's: rows of 2.25 (R + skin) instead of 3 (docs/relax.md, "The skin list's cells")
-        self.grid = CellGrid(cloud.arrays.x - cloud.offset, cloud.box, self.radius, cloud.ti_real)
+        self.grid = CellGrid(cloud.initial_device(), cloud.box, self.radius, cloud.ti_real)
         grow = (self.radius / cloud.radius) ** dim
         self.nbr = ti.ndarray(ti.i32, shape=(n, int(cloud.capacity * grow) + 4))
         self.nbr_count = ti.ndarray(ti.i32, shape=n)

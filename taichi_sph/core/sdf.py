@@ -64,7 +64,8 @@ class SdfGrid:
         lip = lipschitz(stored, cell)
         # one interpolation rounds the values' sums and the position in cells (p - lo) / cell, whose error moves phi
         # by up to lip times eps times the larger of the grid's extent and its largest device coordinate
-        extent = max(float(np.max(m - 1)) * cell, float(np.max(np.maximum(np.abs(local), np.abs(local + (m - 1) * cell)))))
+        largest = float(np.max(np.maximum(np.abs(local), np.abs(local + (m - 1) * cell))))
+        extent = max(float(np.max(m - 1)) * cell, largest)
         round_off = 64 * float(np.finfo(rt.real).eps) * (float(np.abs(stored).max()) + lip * extent)
         return cls(lo=lo, cell=float(cell), shape=tuple(int(v) for v in m), values=arr, origin=origin, dim=d,
                    lipschitz=lip, round_off=round_off)

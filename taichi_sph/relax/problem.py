@@ -152,7 +152,8 @@ class RelaxProblem:
         if self.gid == R1:   # the kept B_i and s1_i (active evaluates them on a subset only)
             arrays.update(b=self.b.to_numpy(), s1=self.walk.s1.to_numpy())
         return {"arrays": arrays,   # positions in device coordinates, with their offset
-                "meta": {"offset": c.offset.tolist(), "evaluations": self.evaluations, "equivalent": self.equivalent, "functionals": self.functionals, "builds": nl.builds,
+                "meta": {"offset": c.offset.tolist(), "evaluations": self.evaluations, "equivalent": self.equivalent,
+                         "functionals": self.functionals, "builds": nl.builds,
                          "build_time": nl.time, "pending": [self.pending, self.pending_partial]}}
 
     def load_state_dict(self, d: dict) -> None:
