@@ -288,3 +288,19 @@ def test_halton_2500_scene_three_orders_of_magnitude(tmp_path):
         assert r["initial"]["mean"] / r["final"]["mean"] >= 1000.0, run["params"]
         # the relaxed gradient's Stokes default reported by the stokes stage is the relax stage's final one
         assert run["stokes"][r["gradient"]]["mean"] == pytest.approx(r["final"]["mean"], rel=1e-10)
+
+
+def test_a_cache_hit_far_from_the_origin_gives_the_later_stages_the_same_cloud(tmp_path):
+    # the device holds x - offset there; the run that relaxes goes on from the positions it wrote, as a hit does
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    data = {"name": "c", "dim": 2, "runtime": {"arch": "cpu"},
+            "cloud": {"layout": "halton", "n": 400, "domain": [[1e4, 1e4], [1e4 + 1, 1e4 + 1]]},
+            "relax": {"gradient": "r1", "threshold": 0.5, "method": "fire", "cache": True,
+                      "cache_dir": str(tmp_path / "cache")},
+            "stokes": {"gradients": ["r1"]}, "outputs": {"image": False, "plots": False}}
+    first = run_scene(parse_scene(data), out=tmp_path / "a", quiet=True)
+    second = run_scene(parse_scene(data), out=tmp_path / "b", quiet=True)
+    assert not first["relax"]["cached"] and second["relax"]["cached"]
+    assert second["stokes"] == first["stokes"]

@@ -140,6 +140,8 @@ def run(ctx, cfg) -> dict:
         arrays = cloud.to_arrays()
         arrays.meta = dict(arrays.meta, relaxed=cfg.gradient)
         arrays.save(out_file)
+        if cloud.offset.any():   # go on from the positions saved, rounded to the cloud's coordinates: as a cache hit
+            cloud.set_positions(arrays.x)   # does (docs/conventions.md §4, "Device coordinates")
         history = result.history
         metrics = {
             "gradient": cfg.gradient, "method": result.method, "method_requested": cfg.method,
