@@ -186,6 +186,17 @@ def test_dim_mismatch(tmp_path):
         read_cloud(path, dim=2)
 
 
+def test_dim_auto_drops_a_zero_z_column_only(tmp_path):
+    from taichi_sph.core.readers import AUTO
+
+    flat, deep = tmp_path / "flat.csv", tmp_path / "deep.csv"
+    flat.write_text("x,y,z\n0,0,0\n1,1,0\n")
+    deep.write_text("x,y,z\n0,0,1\n1,1,0.5\n")
+    a, b = read_cloud(flat, dim=AUTO), read_cloud(deep, dim=AUTO)
+    assert a.x.shape == (2, 2) and "z column of zeros dropped (dim: 2)" in a.notes
+    assert b.x.shape == (2, 3) and np.array_equal(b.x[:, 2], [1.0, 0.5])
+
+
 @pytest.mark.parametrize("key, value, dtype", [
     ("x", np.array([["a", "b"], ["c", "d"], ["e", "f"]]), "<U1"),
     ("x", np.full((3, 2), 0.5 + 1j), "complex128"),         # not silently cut to its real part

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from taichi_sph.core.layouts import CloudArrays, check_cloud
-from taichi_sph.core.readers import ImportedCloud, read_cloud
+from taichi_sph.core.readers import AUTO, ImportedCloud, read_cloud
 from taichi_sph.errors import CloudError
 from taichi_sph.files import not_a_file
 
@@ -102,23 +102,24 @@ def _stats(s: np.ndarray) -> dict:
     return {"mean": float(s.mean()), "rms": float(np.sqrt(np.mean(s * s))), "max": float(s.max()), "n": int(len(s))}
 
 
-def _dimension(path) -> int:
-    """The file's dimension: 3 columns whose z is all zero are a 2D cloud."""
-    c = read_cloud(path)
-    return 2 if c.x.shape[1] == 2 or not np.any(c.x[:, 2]) else 3
+def _support(kernel: str) -> float:
+    """The kernel's kappa (R = kappa h)."""
+    from taichi_sph.core.kernels import SUPPORT
+
+    return SUPPORT[kernel]
 
 
 def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None = None, h: float | None = None,
-             gradients: tuple = ("class", "r0", "r1")) -> dict:
+             gradients: tuple = ("class", "r0", "r1"), prepared: Diagnosis | None = None) -> dict:
     """Stokes default of every gradient over all moving nodes and over the interior (not near_edge); writes
     folder/metrics.json, stokes_map.png (2D; slices z = mid, y = mid in 3D) and cloud.vtu. Taichi must be
-    initialised."""
+    initialised; ``prepared``: :func:`prepare`'s result for these settings, when the file was read already (a
+    file whose z column is all zero is a 2D cloud)."""
     from taichi_sph.app.output import write_json, write_vtk
     from taichi_sph.core.cloud import Cloud
-    from taichi_sph.core.kernels import SUPPORT
     from taichi_sph.operators.gradients import Operators, smooth_part
 
-    d = prepare(path, _dimension(path), SUPPORT[kernel], h_factor, h)
+    d = prepared if prepared is not None else prepare(path, AUTO, _support(kernel), h_factor, h)
     a = d.arrays
     cloud = Cloud(a, kernel=kernel, h=h, h_factor=h_factor or 1.2)
     cloud.rebuild()
@@ -203,11 +204,12 @@ def run(path, out=None, kernel: str = "wendland_c2", h_factor: float | None = No
     with ownership.target_lock(dest):
         folder = RunFolder(dest, protected, force=force)
         try:
+            prepared = prepare(path, AUTO, _support(kernel), h_factor, h)   # a bad file refused before Taichi starts
             try:
                 runtime.init(arch=arch or "auto", precision=precision or "f64", seed=0, quiet=quiet)
             except (RuntimeError, ValueError) as exc:
                 raise SceneError(f"--arch: {exc}") from None
-            metrics = diagnose(path, folder.path, kernel, h_factor, h, gradients)
+            metrics = diagnose(path, folder.path, kernel, h_factor, h, gradients, prepared)
         except SceneError:
             folder.discard()
             raise

@@ -328,8 +328,12 @@ def repeated_node(x: np.ndarray) -> tuple[int, int, int] | None:
     return int(shared[first[inverse.ravel()[k]]]), int(shared[k]), len(repeat)
 
 
-def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
-    """Read any supported cloud file (by extension) and check its shapes; a zero z column is dropped for dim 2."""
+AUTO = "auto"   # read_cloud's dim for "2 if the z column is all zero, else as the file has it" (diagnose)
+
+
+def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
+    """Read any supported cloud file (by extension) and check its shapes; a zero z column is dropped for dim 2 (and
+    for dim AUTO, which keeps a z column that is not all zero)."""
     path = Path(path)
     if (why := not_a_file(path)) is not None:
         raise CloudError(f"cloud.path: {why}")
@@ -346,12 +350,14 @@ def read_cloud(path: str | Path, dim: int | None = None) -> ImportedCloud:
     x = np.asarray(c.x, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] not in (2, 3) or len(x) == 0:
         raise _refuse(path, NPZ_FORM if npz else "positions of shape (N, 2) or (N, 3)", f"x has shape {x.shape}")
-    if dim == 2 and x.shape[1] == 3:
+    if dim in (2, AUTO) and x.shape[1] == 3:
         if np.any(x[:, 2] != 0.0):
-            raise CloudError(f"cloud.path: {path} holds 3D positions (z not zero) but the scene says dim: 2")
-        x = x[:, :2]
-        c.notes.append("z column of zeros dropped (dim: 2)")
-    if dim is not None and x.shape[1] != dim:
+            if dim == 2:
+                raise CloudError(f"cloud.path: {path} holds 3D positions (z not zero) but the scene says dim: 2")
+        else:
+            x = x[:, :2]
+            c.notes.append("z column of zeros dropped (dim: 2)")
+    if dim not in (None, AUTO) and x.shape[1] != dim:
         raise CloudError(f"cloud.path: {path} holds {x.shape[1]}D positions but the scene says dim: {dim}")
     n = len(x)
     for key in ("volume", "fixed"):
