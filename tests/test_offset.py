@@ -100,3 +100,28 @@ def test_advection_in_a_far_box_is_the_near_one_translated(tmp_path, capsys):
     idx = matched(near["x_initial"], far["x_initial"] - FAR)
     moved = np.abs(near["x"] - near["x_initial"]).max()
     assert moved > 0.01 and np.abs(far["x"][idx] - FAR - near["x"]).max() < 1e-9
+
+
+def test_rounding_is_eps_times_the_largest_device_coordinate_over_dx():
+    for lo, scale in ((0.0, None), (FAR, None)):
+        arrays = make_cloud("halton", 2, 900, [[lo, lo], [lo + 1, lo + 1]], layers=2, seed=0)
+        c = Cloud(arrays)
+        largest = max(np.abs(arrays.x - c.offset).max(), np.abs(c.box).max())
+        assert c.rounding == pytest.approx(np.finfo(np.float64).eps * largest / c.dx, rel=1e-12)
+        assert largest < 1.2                       # far from the origin too: the offset keeps it near the spacing
+
+
+def test_a_run_whose_positions_round_coarsely_says_so(tmp_path, capsys, monkeypatch):
+    import taichi_sph.core.cloud as cloud_module
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    data = {"name": "w", "cloud": {"layout": "halton", "n": 400}, "stokes": {"gradients": ["class"]},
+            "outputs": {"image": False, "plots": False}}
+    quiet = run_scene(parse_scene(data), out=tmp_path / "a", quiet=False)
+    assert "rounded by up to" not in capsys.readouterr().err
+    assert quiet["cloud"]["rounding_dx"] < 1e-12 and quiet["cloud"]["offset"] == [0.0, 0.0]
+    monkeypatch.setattr(cloud_module, "ROUNDING_WARN", 0.0)   # any rounding is reported
+    run_scene(parse_scene(data), out=tmp_path / "b", quiet=False)
+    err = capsys.readouterr().err
+    assert "warning: in f64 a device position is rounded by up to" in err and "too large for f64" in err

@@ -69,7 +69,8 @@ def build_cloud(scene: Scene):
 
 def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
     """Build the cloud on the device and make every check that needs it, before any stage computes (exit 2)."""
-    from taichi_sph.core.cloud import Cloud
+    from taichi_sph import runtime
+    from taichi_sph.core.cloud import ROUNDING_WARN, Cloud
     from taichi_sph.core.layouts import check_cloud
     from taichi_sph.operators.gradients import Operators
 
@@ -79,6 +80,12 @@ def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
     cloud.rebuild()
     ops = Operators(cloud)
     ctx = RunContext(scene=scene, cloud=cloud, ops=ops, folder=folder, quiet=quiet)
+    if cloud.rounding > ROUNDING_WARN:   # f32 on a long domain or a huge cloud: say what it costs
+        precision = runtime.current().precision
+        advice = "use --precision f64" if precision == "f32" else "the coordinates are too large for f64"
+        ctx.log(f"warning: in {precision} a device position is rounded by up to {cloud.rounding:.2g} dx, so the "
+                f"Stokes default cannot be relaxed much below about {cloud.rounding / cloud.dx:.2g}; {advice} "
+                f"(docs/conventions.md §4)")
     if "r1" in scene.gradients_used():
         ops.b_matrices()   # a singular B is a bad cloud: refuse it now (SingularBError names the node)
     for name in scene.stages():
@@ -107,7 +114,7 @@ def _cloud_metrics(cloud) -> dict:
     a = cloud.arrays
     return {"dim": cloud.dim, "n_total": cloud.n, "n_interior": a.n_interior, "dx": cloud.dx, "h": cloud.h,
             "kernel": cloud.kernel, "layout": a.layout, "boundary_layers": a.meta.get("layers"),
-            "max_neighbours": cloud.max_neighbours,
+            "max_neighbours": cloud.max_neighbours, "offset": cloud.offset.tolist(), "rounding_dx": cloud.rounding,
             **{k: a.meta[k] for k in ("domain", "n_requested", "notes") if a.meta.get(k)}}   # non-box / file clouds
 
 

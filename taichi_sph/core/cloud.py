@@ -26,6 +26,7 @@ SDF_CELL = 0.25                   # cell of the device signed-distance grid of a
 
 
 FAR = 8.0                         # an axis is offset when its nodes lie at least this many spans from 0
+ROUNDING_WARN = 1e-3              # a device position rounded by more than this many dx is reported (runner)
 
 
 def device_offset(x: np.ndarray) -> np.ndarray:
@@ -172,6 +173,14 @@ class Cloud:
     def positions(self) -> np.ndarray:
         """Positions (N, d) as a NumPy array (a copy), in the cloud's own coordinates."""
         return self.to_host(self.x.to_numpy())
+
+    @property
+    def rounding(self) -> float:
+        """The rounding of a device position in dx: eps of the precision times the largest device coordinate over dx
+        (its Stokes default cannot be relaxed much below about rounding / dx; docs/conventions.md §4)."""
+        scale = float(np.max(np.abs(self.box)))   # the nodes inside it; fixed layers a few dx beyond
+        scale = max(scale, float(np.max(np.abs(self.initial_device()))))
+        return float(np.finfo(self.real).eps) * scale / self.dx
 
     def to_device(self, x: np.ndarray) -> np.ndarray:
         """Positions in the cloud's coordinates as device coordinates (less ``offset``) of the device precision."""
