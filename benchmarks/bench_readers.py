@@ -17,15 +17,6 @@ import numpy as np
 from harness import ROOT, Timing, machine, machine_line, markdown_table, measure
 
 
-def by_numpy(x: np.ndarray) -> tuple[int, int, int] | None:
-    """The same answer as repeated_node from np.unique over all rows."""
-    _, first, inverse = np.unique(x + 0.0, axis=0, return_index=True, return_inverse=True)
-    repeat = np.flatnonzero(first[inverse.ravel()] != np.arange(len(x)))
-    if not len(repeat):
-        return None
-    return int(first[inverse.ravel()[repeat[0]]]), int(repeat[0]), len(repeat)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=float, nargs="+", default=[1e6, 1e7], help="nodes")
@@ -35,14 +26,14 @@ def main(argv: list[str] | None = None) -> int:
     if min(args.sizes) < 10 or args.rounds < 1:
         ap.error("--sizes at least 10, --rounds at least 1")
     sys.path.insert(0, str(ROOT))
-    from taichi_sph.core.readers import repeated_node
+    from taichi_sph.core.readers import repeated_node, repeated_row
 
     start = machine()
     rows = []
     for n in (int(s) for s in args.sizes):
         x = np.random.default_rng(0).random((n, args.dim))
         x[-1] = x[5]
-        ours, ref = repeated_node(x), by_numpy(x)
+        ours, ref = repeated_node(x), repeated_row(x)   # np.unique over all rows
         if ours != ref or ours != (5, n - 1, 1):
             print(f"N = {n}: the package gives {ours}, NumPy {ref}, expected (5, {n - 1}, 1); nothing timed",
                   file=sys.stderr)
@@ -50,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         t_ours, t_ref = Timing(), Timing()
         for _ in range(args.rounds):
             measure(lambda: repeated_node(x), 1, sync=False, timing=t_ours)
-            measure(lambda: by_numpy(x), 1, sync=False, timing=t_ref)
+            measure(lambda: repeated_row(x), 1, sync=False, timing=t_ref)
         rows.append([f"{n:.0e}", f"{t_ours.best:.2f}", f"{t_ref.best:.2f}", f"{t_ref.best / t_ours.best:.1f}"])
         print(f"  done N = {n}", file=sys.stderr, flush=True)
     end = machine()

@@ -80,11 +80,12 @@ def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
     cloud.rebuild()
     ops = Operators(cloud)
     ctx = RunContext(scene=scene, cloud=cloud, ops=ops, folder=folder, quiet=quiet)
-    if cloud.rounding > ROUNDING_WARN:   # f32 on a long domain or a huge cloud: say what it costs
+    rounding = cloud.rounding
+    if rounding > ROUNDING_WARN:   # f32 on a long domain or a huge cloud: say what it costs
         precision = runtime.current().precision
         advice = "use --precision f64" if precision == "f32" else "the coordinates are too large for f64"
-        ctx.log(f"warning: in {precision} a device position is rounded by up to {cloud.rounding:.2g} dx, so the "
-                f"Stokes default cannot be relaxed much below about {cloud.rounding / cloud.dx:.2g}; {advice} "
+        ctx.log(f"warning: in {precision} a device position is rounded by up to {rounding:.2g} dx, so the "
+                f"Stokes default cannot be relaxed much below about {rounding / cloud.dx:.2g}; {advice} "
                 f"(docs/conventions.md §4)")
     if "r1" in scene.gradients_used():
         ops.b_matrices()   # a singular B is a bad cloud: refuse it now (SingularBError names the node)

@@ -316,16 +316,22 @@ def repeated_node(x: np.ndarray) -> tuple[int, int, int] | None:
     for a in range(bits.shape[1]):
         h = (h ^ bits[:, a]) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(a + 1)   # wraps mod 2^64
     order = np.argsort(h, kind="stable")
-    same = h[order][1:] == h[order][:-1]
+    sorted_h = h[order]
+    same = sorted_h[1:] == sorted_h[:-1]
     shared = np.sort(order[np.r_[same, False] | np.r_[False, same]])
-    if not len(shared):
-        return None
-    _, first, inverse = np.unique(x[shared] + 0.0, axis=0, return_index=True, return_inverse=True)
-    repeat = np.flatnonzero(first[inverse.ravel()] != np.arange(len(shared)))
+    return repeated_row(x, shared) if len(shared) else None
+
+
+def repeated_row(x: np.ndarray, rows: np.ndarray | None = None) -> tuple[int, int, int] | None:
+    """:func:`repeated_node` by np.unique over the listed rows (increasing; default all of them)."""
+    rows = np.arange(len(x)) if rows is None else rows
+    _, first, inverse = np.unique(x[rows] + 0.0, axis=0, return_index=True, return_inverse=True)
+    earlier = first[inverse.ravel()]
+    repeat = np.flatnonzero(earlier != np.arange(len(rows)))
     if not len(repeat):
         return None
     k = repeat[0]
-    return int(shared[first[inverse.ravel()[k]]]), int(shared[k]), len(repeat)
+    return int(rows[earlier[k]]), int(rows[k]), len(repeat)
 
 
 AUTO = "auto"   # read_cloud's dim for "2 if the z column is all zero, else as the file has it" (diagnose)

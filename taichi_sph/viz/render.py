@@ -64,13 +64,13 @@ def fill_holes(img: np.ndarray, least: int = 5) -> np.ndarray:
     """``img`` with each empty (NaN) pixel that has at least ``least`` of its 8 neighbours filled set to their mean:
     the pixels that no node of a dense cloud happens to fall in, while the outside of the cloud (at most 3 filled
     neighbours along a straight edge) stays empty."""
+    from scipy.ndimage import convolve
+
+    ring = np.ones((3, 3))
+    ring[1, 1] = 0.0
     filled = ~np.isnan(img)
-    value = np.pad(np.where(filled, img, 0.0), 1)
-    count = np.pad(filled.astype(np.int64), 1)
-    ny, nx = img.shape
-    shifts = [(dy, dx) for dy in range(3) for dx in range(3) if (dy, dx) != (1, 1)]
-    total = sum(value[dy:dy + ny, dx:dx + nx] for dy, dx in shifts)
-    near = sum(count[dy:dy + ny, dx:dx + nx] for dy, dx in shifts)
+    total = convolve(np.where(filled, img, 0.0), ring, mode="constant")
+    near = np.rint(convolve(filled.astype(float), ring, mode="constant"))
     hole = ~filled & (near >= least)
     out = img.copy()
     out[hole] = total[hole] / near[hole]
