@@ -91,6 +91,22 @@ def test_duplicate_nodes_are_refused_naming_both(tmp_path, capsys):
             check_cloud(c)
 
 
+def test_nodes_that_float64_rounded_together_are_named_as_such(tmp_path):
+    # 400 distinct nodes of the unit square at 1e15 (f64 resolves 0.125 there) are written as repeats; at 1e9 a real
+    # repeat gets no such hint (1.2e-7 is 2e-6 of the spacing 0.05)
+    from taichi_sph.core.readers import read_cloud
+    u = np.random.default_rng(0).random((400, 2))
+    for far, hinted in ((1e15, True), (1e9, False)):
+        x = u + far
+        x[5] = x[4]
+        path = tmp_path / f"far{far:.0e}.csv"
+        np.savetxt(path, x, delimiter=",", header="x,y", comments="")
+        with pytest.raises(CloudError, match="coincides with node") as info:
+            read_cloud(path, 2)
+        assert ("where float64 resolves only 0.125, 2.5 of the mean node spacing 0.05" in str(info.value)) == hinted
+        assert ("float64 resolves" in str(info.value)) == hinted
+
+
 def test_node_with_no_neighbour_is_refused_naming_it(tmp_path, capsys):
     err = refused("lonely", tmp_path, capsys)
     assert ("cloud: node 0 at [0.5, 0.5] has no neighbour within the support R = 0.24 (1 such nodes): "

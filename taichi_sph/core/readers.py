@@ -334,6 +334,20 @@ def repeated_row(x: np.ndarray, rows: np.ndarray | None = None) -> tuple[int, in
     return int(rows[earlier[k]]), int(rows[k]), len(repeat)
 
 
+def coarse_hint(x: np.ndarray) -> str:
+    """A hint for repeated nodes that float64 itself made equal: the coordinates so large that their resolution is
+    over 1e-3 of the mean node spacing (a survey or a mesh far from its origin, written as absolute numbers)."""
+    size = float(np.max(np.abs(x)))
+    extent = np.ptp(x, axis=0)
+    spacing = float(np.prod(extent[extent > 0]) / len(x)) ** (1.0 / max(1, np.count_nonzero(extent > 0)))
+    ulp = float(np.spacing(size))
+    if not size or ulp <= 1e-3 * spacing:
+        return ""
+    return (f"; the coordinates reach {size:.3g}, where float64 resolves only {ulp:.3g}, {ulp / spacing:.2g} of the "
+            f"mean node spacing {spacing:.3g}: distinct nodes may have been rounded together when the file was "
+            "written; write them relative to a point of the cloud instead")
+
+
 AUTO = "auto"   # read_cloud's dim for "2 if the z column is all zero, else as the file has it" (diagnose)
 
 
@@ -379,7 +393,7 @@ def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
         i, j, count = pair
         raise CloudError(f"cloud.path: {path}: node {j} (0-based, in file order) coincides with node {i} at "
                          f"{x[j].tolist()} ({count} of {n} nodes repeat an earlier one); remove the duplicates: "
-                         "kernel gradients and eq. 17 are undefined at zero distance")
+                         f"kernel gradients and eq. 17 are undefined at zero distance{coarse_hint(x)}")
     c.x = x
     if c.fixed is not None:
         flags = np.asarray(c.fixed)
