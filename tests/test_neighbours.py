@@ -295,3 +295,21 @@ def test_parallel_cell_sort_is_the_serial_one(dim):
         for serial, parallel in zip(*out):
             np.testing.assert_array_equal(serial, parallel)
     assert np.diff(out[1][1]).max() > 100   # the cluster filled one cell
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_max_neighbours_without_a_table_is_the_kdtree_count(dim):
+    """A run that needs no table (the Stokes default walks the cells) counts its metrics' max_neighbours by a walk,
+    without building the table (3.5 s and 120 MB at 10^6 nodes): cKDTree's count, on a cloud with a dense cluster."""
+    arrays = make_cloud("halton", dim, 3000 if dim == 2 else 2000, [[0.0] * dim, [1.0] * dim], layers=2, seed=4)
+    probe = Cloud(arrays)
+    x = np.concatenate([arrays.x, 0.5 + np.random.default_rng(7).uniform(-0.15, 0.15, (300, dim)) * probe.radius])
+    cloud = Cloud(CloudArrays(x=x, volume=np.full(len(x), arrays.volume[0]),
+                              fixed=np.concatenate([arrays.fixed, np.zeros(300, bool)]), domain=arrays.domain))
+    cloud.rebuild()
+    tree = cKDTree(cloud.positions())
+    counts = np.array([len(r) for r in tree.query_ball_point(cloud.positions(), cloud.radius * (1 - 1e-9))]) - 1
+    most = cloud.max_neighbours
+    assert cloud._table_version != cloud.version          # no table was filled for it
+    assert most == counts.max() >= 300
+    assert cloud.neighbour_lists()[0].max() == most == cloud.max_neighbours   # and the table agrees

@@ -284,3 +284,45 @@ def test_a_cloud_file_is_read_once_while_it_stays_the_same(tmp_path, monkeypatch
         with pytest.raises(SceneError, match="holds complex128 values"):
             check_cloud_file(path)
     assert len(calls) == 4
+
+
+def test_the_last_file_is_read_once_and_each_caller_gets_its_own_arrays(tmp_path, monkeypatch):
+    """A run's validation (N, its fixed flags) and its build read a 10^6-node CSV once, not three times (4.5 s
+    each before)."""
+    import os
+
+    from taichi_sph.core import readers
+
+    calls = []
+    real = readers.READERS[".csv"]
+    monkeypatch.setitem(readers.READERS, ".csv", lambda p: calls.append(p) or real(p))
+    x = np.random.default_rng(5).random((30, 2))
+    path = tmp_path / "c.csv"
+    path.write_text("x,y,fixed\n" + "\n".join(f"{a!r},{b!r},{int(a < 0.2)}" for a, b in x.tolist()) + "\n")
+    first = read_cloud(path, 2)
+    first.x[0] = -1.0
+    first.fixed[:] = True
+    second = read_cloud(str(path), 2)
+    assert len(calls) == 1 and np.array_equal(second.x, x) and np.array_equal(second.fixed, x[:, 0] < 0.2)
+    path.write_text("x,y\n" + "\n".join(f"{a!r},{b!r}" for a, b in x[:20].tolist()) + "\n")
+    os.utime(path, ns=(1, 1))                      # rewritten: read again
+    assert len(read_cloud(path, 2).x) == 20 and len(calls) == 2
+
+
+@pytest.mark.parametrize("sep", [",", ", ", ";", " ", "\t", "  "])
+def test_text_numbers_as_python_reads_them(tmp_path, sep):
+    """The C parser of the fast path against float() of each field, in every notation np.savetxt, repr and people
+    write; lines it cannot read (an empty field, a word) go by the line-by-line path to the same numbers."""
+    rng = np.random.default_rng(7)
+    v = np.concatenate([rng.random(50), -rng.random(20) * 1e-7, rng.random(20) * 1e12, [0.0, -0.0, 1.0, 5e-324]])
+    forms = [repr, lambda a: f"{a:.17g}", lambda a: f"{a:.6e}", lambda a: f"{a:+.3f}", lambda a: f"{a:E}"]
+    rows = [[forms[k % len(forms)](float(v[k])), forms[(k + 2) % len(forms)](float(v[-k - 1]))] for k in range(len(v))]
+    dec = (lambda t: t.replace(".", ",")) if sep == ";" else (lambda t: t)
+    text = "x" + sep + "y\n" + "\n".join(sep.join(dec(t) for t in r) for r in rows) + "\n"
+    want = np.array([[float(t) for t in r] for r in rows])
+    for extra in ("", "# a comment line\n", "0.5" + sep + sep + "0.25\n"):   # the last: an empty field
+        path = tmp_path / f"c{len(extra)}.csv"
+        path.write_text(text + extra)
+        got = read_cloud(path, 2).x
+        expect = np.vstack([want, [[0.5, 0.25]]]) if sep + sep in extra else want
+        assert np.array_equal(got, expect) and np.array_equal(np.signbit(got), np.signbit(expect))

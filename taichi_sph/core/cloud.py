@@ -129,9 +129,12 @@ class Cloud:
 
     @property
     def max_neighbours(self) -> int:
-        """Largest neighbour count of the current positions."""
-        self._ensure_table()
-        return self._max_neighbours
+        """Largest neighbour count of the current positions: the table's when it is current, else counted by a walk
+        of the cells (no table is built for it)."""
+        if self._table_version == self.version or self.version == 0:
+            self._ensure_table()
+            return self._max_neighbours
+        return self.grid.most_neighbours(self.x)
 
     def rebuild(self, require_neighbours: bool = True, count_lonely: bool = True) -> None:
         """Rebin the nodes into the cell list (O(N)) and check that every node has a neighbour.

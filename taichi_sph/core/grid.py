@@ -277,6 +277,24 @@ def _lonely(x: ti.types.ndarray(), xs: ti.types.ndarray(), sorted_ids: ti.types.
                 ti.atomic_min(stats[2], i)
 
 
+@ti.kernel
+def _most_neighbours(x: ti.types.ndarray(), xs: ti.types.ndarray(), cell_start: ti.types.ndarray(), grid: GridParams,
+                     stats: ti.types.ndarray(), dim: ti.template(), reach: ti.template()):
+    """stats[0] = the largest number of j != i with |x_j - x_i| < R: the walk of :func:`search_row` in cell order,
+    counting, not storing (the node itself, at distance 0, is subtracted: repeated nodes are refused before)."""
+    r2 = ti.cast(grid.r2, float)
+    for k0 in range(x.shape[0]):
+        xi = sorted_point(xs, k0, dim)
+        p, n = cell_units(grid, xi, dim)
+        c, inside = centre(p, n, grid.x_reach, dim, reach)
+        cnt = -1
+        for ro in ti.static(range((2 * reach + 1) ** (dim - 1))):
+            first, last = row(ro, c, p, n, inside, grid, dim, reach)
+            for k in range(cell_start[first], cell_start[last + 1]):
+                cnt += ti.select((sorted_point(xs, k, dim) - xi).norm_sqr() < r2, 1, 0)
+        ti.atomic_max(stats[0], cnt)
+
+
 @ti.func
 def search_row(i, x: ti.template(), xs: ti.template(), sorted_ids: ti.template(), cell_start: ti.template(), grid,
                nbr: ti.template(), nbr_count: ti.template(), dim: ti.template(), reach: ti.template(),
@@ -405,6 +423,12 @@ class CellGrid:
         else:
             _scan_scatter(self.cell_count, self.cell_start, self.cell_of, self.sorted)
         _gather_sorted(x, volume, self.sorted, self.xs, self.vs, self.rank, self.dim)
+
+    def most_neighbours(self, x) -> int:
+        """The largest neighbour count within R, without a table (metrics of runs that need none)."""
+        self._stats.from_numpy(np.array([0, 0, self.n], np.int32))
+        _most_neighbours(x, self.xs, self.cell_start, self.params, self._stats, self.dim, self.reach)
+        return int(self._stats.to_numpy()[0])
 
     def lonely(self, x) -> tuple[int, int]:
         """(number of nodes with no other node within R, the first of them or N)."""

@@ -11,12 +11,14 @@ file that cannot be read raises CloudError "cannot read PATH as a cloud: expecte
 from __future__ import annotations
 
 import contextlib
+import copy
+import functools
 import io
 import json
 import pickle
 import zipfile
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -258,7 +260,12 @@ def read_text(path: Path) -> ImportedCloud:
         raise _refuse(path, "a header line naming the columns x, y[, z][, volume][, fixed]",
                       f"found {', '.join(header)[:80]}")
     sep = _separator(lines[0].lstrip().lstrip("#"))
-    rows = [_split(ln, sep) for ln in lines[1:] if not ln.lstrip().startswith("#")]
+    data = lines[1:]
+    if any("#" in ln for ln in data):
+        data = [ln for ln in data if not ln.lstrip().startswith("#")]
+    if (fast := _numeric_table(data, sep, header)) is not None:
+        return fast
+    rows = [_split(ln, sep) for ln in data]
     bad = next((k for k, r in enumerate(rows) if len(r) != len(header)), None)
     if bad is not None:
         raise _refuse(path, f"{len(header)} values on every line", f"data line {bad + 1} has {len(rows[bad])}")
@@ -273,6 +280,29 @@ def read_text(path: Path) -> ImportedCloud:
         raise _refuse(path, "numbers in the x, y, z and volume columns", str(exc)[:80]) from None
     fixed = _flags(path, col["fixed"]) if "fixed" in col else None
     return ImportedCloud(x=x, volume=volume, fixed=fixed, format="text")
+
+
+def _numeric_table(data: list[str], sep: str | None, header: list[str]) -> ImportedCloud | None:
+    """The data lines of :func:`read_text` by np.loadtxt's C parser when every field is a number and every line has
+    one per column (10^6 lines: 1.3 s against 6.8 s line by line, docs/domains.md); None otherwise, and the line-by-
+    line path reads them, naming the line or value it refuses."""
+    if not data:
+        return None
+    if sep == ";":
+        data = [ln.replace(",", ".") for ln in data]
+    try:
+        table = np.loadtxt(data, delimiter=sep, dtype=np.float64, ndmin=2, comments=None)
+    except ValueError:
+        return None
+    if table.shape != (len(data), len(header)):
+        return None
+    col = {name: table[:, k] for k, name in enumerate(header)}
+    fixed = col.get("fixed")
+    if fixed is not None and not np.all((fixed == 0) | (fixed == 1)):
+        return None
+    x = np.ascontiguousarray(np.stack([col[a] for a in ("x", "y", "z") if a in col], axis=1))
+    volume = np.ascontiguousarray(col["volume"]) if "volume" in col else None
+    return ImportedCloud(x=x, volume=volume, fixed=None if fixed is None else fixed == 1, format="text")
 
 
 # --------------------------------------------------------------------------------------------- meshio
@@ -353,10 +383,35 @@ AUTO = "auto"   # read_cloud's dim for "2 if the z column is all zero, else as t
 
 def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
     """Read any supported cloud file (by extension) and check its shapes; a zero z column is dropped for dim 2 (and
-    for dim AUTO, which keeps a z column that is not all zero)."""
+    for dim AUTO, which keeps a z column that is not all zero). The last file read is remembered while its size and
+    times stay, so a run's validation and its build read it once; each call gets its own arrays."""
     path = Path(path)
     if (why := not_a_file(path)) is not None:
         raise CloudError(f"cloud.path: {why}")
+    st = path.stat()
+    c = _read_cloud_once(str(path), str(path.resolve()), (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns,
+                                                            st.st_ctime_ns))
+    c = replace(c, **{k: getattr(c, k).copy() for k in ("x", "volume", "fixed", "domain")
+                      if getattr(c, k) is not None}, notes=list(c.notes),
+                spec=None if c.spec is None else copy.deepcopy(c.spec))
+    if dim in (2, AUTO) and c.x.shape[1] == 3:
+        if np.any(c.x[:, 2] != 0.0):
+            if dim == 2:
+                raise CloudError(f"cloud.path: {path} holds 3D positions (z not zero) but the scene says dim: 2")
+        else:
+            c.x = np.ascontiguousarray(c.x[:, :2])
+            c.domain = None if c.domain is None else np.ascontiguousarray(c.domain[:, :2])
+            c.notes.append("z column of zeros dropped (dim: 2)")
+    if dim not in (None, AUTO) and c.x.shape[1] != dim:
+        raise CloudError(f"cloud.path: {path} holds {c.x.shape[1]}D positions but the scene says dim: {dim}")
+    return c
+
+
+@functools.lru_cache(maxsize=1)
+def _read_cloud_once(given: str, where: str, stamp: tuple) -> ImportedCloud:
+    """The file ``given`` read and checked as it is, whatever the dimension asked (``where`` resolved, ``stamp`` its
+    device, inode, size and times: the key); a refusal is not kept (lru_cache keeps no exception)."""
+    path = Path(given)
     reader = READERS.get(path.suffix.lower())
     if reader is None:
         raise CloudError(f"cloud.path: {path.name}: expected one of the extensions {', '.join(sorted(READERS))}")
@@ -370,15 +425,6 @@ def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
     x = np.asarray(c.x, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] not in (2, 3) or len(x) == 0:
         raise _refuse(path, NPZ_FORM if npz else "positions of shape (N, 2) or (N, 3)", f"x has shape {x.shape}")
-    if dim in (2, AUTO) and x.shape[1] == 3:
-        if np.any(x[:, 2] != 0.0):
-            if dim == 2:
-                raise CloudError(f"cloud.path: {path} holds 3D positions (z not zero) but the scene says dim: 2")
-        else:
-            x = x[:, :2]
-            c.notes.append("z column of zeros dropped (dim: 2)")
-    if dim not in (None, AUTO) and x.shape[1] != dim:
-        raise CloudError(f"cloud.path: {path} holds {x.shape[1]}D positions but the scene says dim: {dim}")
     n = len(x)
     for key in ("volume", "fixed"):
         v = getattr(c, key)
