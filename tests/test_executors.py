@@ -57,6 +57,34 @@ def test_dask_workers_ignore_ctrl_c_and_this_process_keeps_its_handler():
     assert signal.getsignal(signal.SIGINT) is before
 
 
+def test_a_ctrl_c_while_the_local_cluster_starts_stops_the_sweep_once_it_is_up(tmp_path, monkeypatch):
+    """A Ctrl-C during the 2-5 s of the cluster's start is held, then the cluster is closed and the interrupt raised:
+    no run starts (it was lost before: the start ignored SIGINT)."""
+    pytest.importorskip("dask.distributed")
+    import functools
+    import os
+    import signal
+    from pathlib import Path
+
+    import dask.distributed
+
+    real = dask.distributed.LocalCluster
+
+    def interrupted_start(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)   # delivered while the cluster starts
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(dask.distributed, "LocalCluster", interrupted_start)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)   # as in a terminal, whatever runs the tests
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            list(map_tasks(functools.partial(Path.touch, tmp_path / "ran"), [0], plan("dask", 2, cores=2)))
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
+    assert not (tmp_path / "ran").exists()
+
+
 def test_an_interrupted_worker_starts_no_queued_task(tmp_path):
     """After a run in a worker is stopped by a signal (a KeyboardInterrupt there: the run's own SIGTERM handler
     raises one, as Ctrl-C does; raised directly here, since SIGINT may be ignored where the tests run), the

@@ -9,7 +9,9 @@ set before Taichi starts in it) and initialises Taichi once, on its first task.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import signal
 import threading
@@ -108,36 +110,62 @@ def map_tasks(task: Callable, items: Iterable, p: ExecutorPlan, log: Callable[[s
 
 def _map_dask(task, items, p: ExecutorPlan, log):
     try:
-        from dask.distributed import Client, LocalCluster, as_completed
+        import dask
+        from dask.distributed import Client, as_completed
     except ImportError:
         raise RuntimeError("sweep.executor: dask needs the dask extra: pip install 'taichi_sph[dask]'") from None
     cluster = None
-    if p.scheduler is None:
-        # Ctrl-C reaches the terminal's whole process group: the worker processes, started while SIGINT is ignored
-        # here, inherit that and stay quiet; this process stops them by closing the cluster (docs/studies.md)
-        main = threading.current_thread() is threading.main_thread()
-        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
+        if p.scheduler is None:
+            cluster, client = _local_cluster(p)
+        else:
+            client = Client(p.scheduler, timeout="20s")
         try:
-            cluster = LocalCluster(n_workers=p.workers, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                   env={"TI_CPU_MAX_NUM_THREADS": str(p.threads)})
+            if log is not None and client.dashboard_link:
+                log(f"dask dashboard: {client.dashboard_link}")
+            futures = {client.submit(_call, task, item, p.threads, pure=False, key=f"run-{k}"): k
+                       for k, item in enumerate(items)}
+            for fut in as_completed(list(futures)):
+                k = futures[fut]
+                if fut.status == "error":
+                    yield k, None, fut.exception()
+                else:
+                    yield k, fut.result(), None
         finally:
-            if main:
-                signal.signal(signal.SIGINT, old)
-        client = Client(cluster)
-    else:
-        client = Client(p.scheduler, timeout="20s")
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+
+def _local_cluster(p: ExecutorPlan):
+    """A LocalCluster of p.workers processes that ignore SIGINT, a Ctrl-C while it starts acted on once it is up.
+
+    A terminal's Ctrl-C reaches every process of its group. The workers are forked by multiprocessing's fork server,
+    started here with SIGINT ignored, which its children inherit; this process holds a Ctrl-C during the start and
+    then closes the cluster and raises it (docs/studies.md, "Signals"): cut short, Dask's start would leave workers
+    starting, and a close that waits for them (10 s and asyncio tracebacks, measured).
+    """
+    from dask.distributed import Client, LocalCluster
+    from distributed.utils import get_mp_context
+
+    get_mp_context()   # Dask's modules preloaded into the fork server, before it starts
+    held: list[int] = []
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.getsignal(signal.SIGINT) if main else None
+    if main:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            multiprocessing.forkserver.ensure_running()
+        finally:
+            signal.signal(signal.SIGINT, old if old in (signal.SIG_IGN, signal.SIG_DFL, None)
+                          else lambda signum, _frame: held.append(signum))
     try:
-        if log is not None and client.dashboard_link:
-            log(f"dask dashboard: {client.dashboard_link}")
-        futures = {client.submit(_call, task, item, p.threads, pure=False, key=f"run-{k}"): k
-                   for k, item in enumerate(items)}
-        for fut in as_completed(list(futures)):
-            k = futures[fut]
-            if fut.status == "error":
-                yield k, None, fut.exception()
-            else:
-                yield k, fut.result(), None
+        cluster = LocalCluster(n_workers=p.workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               env={"TI_CPU_MAX_NUM_THREADS": str(p.threads)})
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        if main:
+            signal.signal(signal.SIGINT, old)
+    if held:
+        cluster.close()
+        old(signal.SIGINT, None)   # the default handler raises KeyboardInterrupt
+    return cluster, Client(cluster)
