@@ -307,6 +307,10 @@ def test_the_last_file_is_read_once_and_each_caller_gets_its_own_arrays(tmp_path
     path.write_text("x,y\n" + "\n".join(f"{a!r},{b!r}" for a, b in x[:20].tolist()) + "\n")
     os.utime(path, ns=(1, 1))                      # rewritten: read again
     assert len(read_cloud(path, 2).x) == 20 and len(calls) == 2
+    stamp = os.stat(path)                          # rewritten with as many bytes and the same times: read again too
+    path.write_text(path.read_text().replace(repr(float(x[3, 0])), repr(float(x[3, 0]))[:-1] + "0"))
+    os.utime(path, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    assert os.stat(path).st_size == stamp.st_size and read_cloud(path, 2).x[3, 0] != x[3, 0] and len(calls) == 3
 
 
 @pytest.mark.parametrize("sep", [",", ", ", ";", " ", "\t", "  "])

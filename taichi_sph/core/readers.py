@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
+import hashlib
 import io
 import json
 import pickle
@@ -384,13 +385,11 @@ AUTO = "auto"   # read_cloud's dim for "2 if the z column is all zero, else as t
 def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
     """Read any supported cloud file (by extension) and check its shapes; a zero z column is dropped for dim 2 (and
     for dim AUTO, which keeps a z column that is not all zero). The last file read is remembered while its size and
-    times stay, so a run's validation and its build read it once; each call gets its own arrays."""
+    bytes stay, so a run's validation and its build parse it once; each call gets its own arrays."""
     path = Path(path)
     if (why := not_a_file(path)) is not None:
         raise CloudError(f"cloud.path: {why}")
-    st = path.stat()
-    c = _read_cloud_once(str(path), str(path.resolve()), (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns,
-                                                            st.st_ctime_ns))
+    c = _read_cloud_once(str(path), str(path.resolve()), _digest(path))
     c = replace(c, **{k: getattr(c, k).copy() for k in ("x", "volume", "fixed", "domain")
                       if getattr(c, k) is not None}, notes=list(c.notes),
                 spec=None if c.spec is None else copy.deepcopy(c.spec))
@@ -407,10 +406,23 @@ def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
     return c
 
 
+def _digest(path: Path) -> str:
+    """BLAKE2b of the file's bytes (40 ms for a 10^6-node CSV): a file's times change only every few ms, too coarse a
+    key for a file rewritten with as many bytes."""
+    h = hashlib.blake2b(digest_size=20)
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+    except OSError as exc:
+        raise _refuse(path, "a readable file", str(exc)[:80]) from None
+    return h.hexdigest()
+
+
 @functools.lru_cache(maxsize=1)
-def _read_cloud_once(given: str, where: str, stamp: tuple) -> ImportedCloud:
-    """The file ``given`` read and checked as it is, whatever the dimension asked (``where`` resolved, ``stamp`` its
-    device, inode, size and times: the key); a refusal is not kept (lru_cache keeps no exception)."""
+def _read_cloud_once(given: str, where: str, digest: str) -> ImportedCloud:
+    """The file ``given`` read and checked as it is, whatever the dimension asked (``where`` resolved and ``digest``
+    of its bytes: the key); a refusal is not kept (lru_cache keeps no exception)."""
     path = Path(given)
     reader = READERS.get(path.suffix.lower())
     if reader is None:
