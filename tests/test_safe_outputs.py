@@ -171,6 +171,35 @@ def test_a_folder_holding_the_scene_or_its_cloud_file_is_never_replaced(tmp_path
             "an input file of the scene (cloud.path)")
 
 
+def test_every_swept_cloud_file_and_every_mesh_is_an_input_no_run_replaces(tmp_path, capsys):
+    """A hostile user's finds: a swept cloud.path inside --out (the earlier run's relaxed_cloud.npz, without --force),
+    and a mesh of cloud.domain inside --out or as --out (with --force), were deleted with the folder."""
+    import shutil
+
+    from taichi_sph.core.layouts import make_cloud
+
+    prev = tmp_path / "prev"
+    prev.mkdir()
+    (prev / "metrics.json").write_text(json.dumps({"name": "old", "status": "ok"}))
+    make_cloud("halton", 2, 100, [[0, 0], [1, 1]], layers=2, seed=1).save(prev / "relaxed_cloud.npz")
+    make_cloud("halton", 2, 100, [[0, 0], [1, 1]], layers=2, seed=2).save(tmp_path / "a.npz")
+    swept = write_scene(tmp_path, dict(SCENE, cloud={"layout": "file", "path": str(tmp_path / "a.npz")},
+                                       sweep={"cloud.path": [str(tmp_path / "a.npz"), str(prev / "relaxed_cloud.npz")]}),
+                        "swept.yaml")
+    refused(capsys, ["run", str(swept), "--out", str(prev), "--quiet"], tmp_path,
+            "contains an input file of the scene (cloud.path)", "relaxed_cloud.npz", "never")
+    meshes = tmp_path / "mdata"
+    meshes.mkdir()
+    shutil.copy(Path(__file__).parents[1] / "scenes" / "meshes" / "capsule.stl", meshes / "capsule.stl")
+    mesh = {"difference": [{"box": {"min": [-1, -1, -1], "max": [1, 1, 1]}},
+                           {"mesh": {"path": str(meshes / "capsule.stl")}}]}
+    scene = write_scene(tmp_path, dict(SCENE, dim=3, cloud={"n": 500, "domain": mesh}), "mesh.yaml")
+    refused(capsys, ["run", str(scene), "--out", str(meshes), "--quiet", "--force"], tmp_path,
+            "contains an input file of the scene (a mesh of cloud.domain)", "capsule.stl")
+    refused(capsys, ["run", str(scene), "--out", str(meshes / "capsule.stl"), "--quiet", "--force"], tmp_path,
+            "is an input file of the scene (a mesh of cloud.domain)")
+
+
 def test_staging_cache_and_old_names_follow_the_same_rule(tmp_path, capsys):
     scene = write_scene(tmp_path, SCENE)
     user_folder(tmp_path / "o.staging")

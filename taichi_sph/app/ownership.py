@@ -109,9 +109,24 @@ def protected_paths(scene=None) -> list[tuple[Path, str]]:
     if scene is not None:
         if scene.source is not None:
             out.append((_abs(scene.source), "the scene file"))
-        if scene.cloud.path:
-            out.append((_abs(scene.cloud.path), "an input file of the scene (cloud.path)"))
+        out += input_files(scene)
     return out
+
+
+def input_files(scene) -> list[tuple[Path, str]]:
+    """The files every run of the scene reads, each sweep value's included: cloud.path and the meshes of
+    cloud.domain."""
+    from taichi_sph.app.scene import expand_sweep
+    from taichi_sph.core.domains import mesh_paths
+
+    subs = [scene] + ([sub for _, sub in expand_sweep(scene)] if scene.sweep else [])
+    out: dict[Path, str] = {}
+    for sub in subs:
+        if sub.cloud.path:
+            out.setdefault(_abs(sub.cloud.path), "an input file of the scene (cloud.path)")
+        for mesh in mesh_paths(sub.cloud.domain):
+            out.setdefault(_abs(mesh), "an input file of the scene (a mesh of cloud.domain)")
+    return list(out.items())
 
 
 def _never_replaced(path: Path) -> str | None:

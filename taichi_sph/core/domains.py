@@ -831,6 +831,21 @@ def _checked_mesh(path: str, where: str, digest: str) -> Mesh:
     return Mesh(path)
 
 
+def mesh_paths(spec) -> list[str]:
+    """The path of every mesh in a ``cloud.domain`` mapping, nested ones included (inputs no run may remove)."""
+    if isinstance(spec, list):
+        return [p for part in spec for p in mesh_paths(part)]
+    if not isinstance(spec, dict):
+        return []
+    out = []
+    for kind, body in spec.items():
+        if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str):
+            out.append(body["path"])
+        elif kind in ("union", "intersection", "difference"):
+            out += mesh_paths(body)
+    return out
+
+
 def content_spec(spec):
     """A copy of a ``cloud.domain`` mapping with each mesh's path replaced by ``sha256:`` of the file's bytes: what
     the scene hash and the relax cache key read, so that an edited mesh is a different domain, a renamed one not."""
