@@ -268,6 +268,11 @@ def test_csg_normal_is_its_owning_part_s_own(op):
     ({"polygon": {"vertices": [[0, 0], [1, "x"], [0, 1]]}}, r"finite numbers \(got \[\[0, 0\], \[1, 'x'\]"),
     ({"polygon": {"vertices": "abc"}}, r"at least 3 points \[x, y\] of finite numbers \(got 'abc'\)"),
     ({"polygon": {"vertices": [[0, 0], [3, 2], [3, 0], [0, 1]]}}, r"simple polygon.*Self-intersection\[1 0.66"),
+    # empty combinations: the run's sampling of the first looped forever, the second was "about nan GiB"
+    ({"difference": [{"disc": {"centre": [0, 0], "radius": 1}}, {"disc": {"centre": [0, 0], "radius": 2}}]},
+     r"cloud.domain.difference: the domain is empty \(\|Omega\| = 0 by quadrature"),
+    ({"intersection": [{"disc": {"centre": [0, 0], "radius": 1}}, {"disc": {"centre": [5, 0], "radius": 1}}]},
+     r"cloud.domain.intersection: the domain is empty .*expected parts that overlap"),
 ])
 def test_bad_specs(spec, match):
     with pytest.raises(CloudError, match=match):

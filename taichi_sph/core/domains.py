@@ -753,8 +753,9 @@ DOMAIN_KEYS = {"box": ("min", "max"), "disc": ("centre", "radius"), "sphere": ("
                "polygon": ("vertices",), "mesh": ("path",)}   # a primitive's parameters: any other key is refused
 
 
-def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
-    """A Domain from the scene's mapping (or the legacy box list [[lo...], [hi...]])."""
+def domain_from_spec(spec, dim: int, where: str = "cloud.domain", top: bool = True) -> Domain:
+    """A Domain from the scene's mapping (or the legacy box list [[lo...], [hi...]]); a combination (``top``: not a
+    part of another) must enclose a region: CloudError if its bounds or quadrature measure say it is empty."""
     if spec is None:
         return Box(np.zeros(dim), np.ones(dim))
     if isinstance(spec, (list, tuple)):
@@ -769,7 +770,15 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain") -> Domain:
     if kind in ("union", "intersection", "difference"):
         if not isinstance(body, list) or len(body) < 2:
             raise CloudError(f"{at}: expected a list of at least two domains")
-        return Csg(kind, [domain_from_spec(p, dim, f"{at}[{k}]") for k, p in enumerate(body)])
+        region = Csg(kind, [domain_from_spec(p, dim, f"{at}[{k}]", top=False) for k, p in enumerate(body)])
+        if top:
+            b = region.bounds()
+            measure = region.measure() if np.all(np.isfinite(b)) and np.all(b[1] > b[0]) else 0.0
+            if not (math.isfinite(measure) and measure > 0):
+                raise CloudError(f"{at}: the domain is empty (|Omega| = {measure:g} by quadrature over its bounding "
+                                 f"box {np.round(b, 12).tolist()}): its parts leave no region; expected parts that "
+                                 f"{'overlap' if kind == 'intersection' else 'leave part of the first one'}")
+        return region
     if not isinstance(body, dict):
         raise CloudError(f"{at}: expected a mapping of its parameters")
     unknown = sorted(set(map(str, body)) - set(DOMAIN_KEYS.get(kind, body)))
@@ -875,7 +884,12 @@ def fill(domain: Domain, layout: str, n: int, rng: np.random.Generator, scramble
         if layout == "halton":
             from scipy.stats import qmc
             sampler = qmc.Halton(d=d, scramble=scramble, seed=seed)
+        tries = 0
         while total < n:
+            tries += 1
+            if total == 0 and tries > 64:   # a region the quadrature saw but no sample hits: never loop forever
+                raise CloudError(f"cloud.domain: no {layout} point of 64 batches fell inside the domain; it is too "
+                                 "thin for its bounding box")
             batch = max(1024, 2 * (n - total))
             u = sampler.random(batch) if layout == "halton" else rng.random((batch, d))
             p = b[0] + u * (b[1] - b[0])
