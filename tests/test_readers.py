@@ -330,3 +330,41 @@ def test_text_numbers_as_python_reads_them(tmp_path, sep):
         got = read_cloud(path, 2).x
         expect = np.vstack([want, [[0.5, 0.25]]]) if sep + sep in extra else want
         assert np.array_equal(got, expect) and np.array_equal(np.signbit(got), np.signbit(expect))
+
+
+@pytest.mark.parametrize("layout, why", [
+    ("particles_dataset", "found particles ('particles' is not a group)"),
+    ("arrays_dataset", "particles/fluid/arrays is missing or not a group"),
+    ("x_group", "particles/fluid/arrays/x is a group, not a dataset"),
+])
+def test_pysph_hdf5_of_another_layout_is_refused(tmp_path, layout, why):
+    """A hostile user's HDF5 files: an IndexError or AttributeError traceback from h5py before."""
+    h5py = pytest.importorskip("h5py")
+    path = tmp_path / "odd.hdf5"
+    with h5py.File(path, "w") as f:
+        if layout == "particles_dataset":
+            f.create_dataset("particles", data=np.zeros(3))
+        elif layout == "arrays_dataset":
+            f.create_group("particles").create_group("fluid").create_dataset("arrays", data=np.zeros(3))
+        else:
+            arr = f.create_group("particles").create_group("fluid").create_group("arrays")
+            arr.create_group("x")
+            arr.create_dataset("y", data=np.zeros(3))
+    with pytest.raises(CloudError, match=re.escape(why)):
+        read_cloud(path)
+
+
+@pytest.mark.parametrize("domain, why", [
+    (np.array([0.0, 1.0, 2.0]), "domain has shape (3,), x 2 columns"),
+    (np.zeros((2, 3)), "domain has shape (2, 3), x 2 columns"),
+    (np.array([["a", "b"], ["c", "d"]]), "domain holds <U1 values, not numbers"),
+    (np.array([[0.0, 0.0], [np.nan, 1.0]]), "domain is [[0.0, 0.0], [nan, 1.0]]"),
+    (np.array([[1.0, 1.0], [0.0, 0.0]]), "domain is [[1.0, 1.0], [0.0, 0.0]]"),
+])
+def test_an_npz_domain_that_is_no_box_is_refused(tmp_path, cloud, domain, why):
+    """Before: a reshape ValueError traceback; a NaN box accepted, diagnose's smooth part then computed on it (r1
+    4.158 against 5.166 without the box) and a run failing late at cloud.rounding_dx."""
+    path = tmp_path / "c.npz"
+    np.savez(path, x=cloud.x, volume=cloud.volume, fixed=cloud.fixed, domain=domain)
+    with pytest.raises(CloudError, match=re.escape(why)):
+        read_cloud(path, 2)

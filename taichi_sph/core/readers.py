@@ -197,12 +197,19 @@ def read_hdf5(path: Path) -> ImportedCloud:
         raise _refuse(path, "an HDF5 file, which needs h5py (pip install h5py)") from None
     try:
         with h5py.File(path, "r") as f:
-            if "particles" not in f:
-                raise _refuse(path, "a PySPH HDF5 dump (group 'particles')", f"found {', '.join(f.keys()) or 'nothing'}")
-            groups = {k: f["particles"][k] for k in f["particles"]}
+            form = "a PySPH HDF5 dump (groups particles/<name>/arrays of datasets)"
+            if not isinstance(f.get("particles"), h5py.Group):
+                raise _refuse(path, form, f"found {', '.join(f.keys()) or 'nothing'}"
+                              + (" ('particles' is not a group)" if "particles" in f else ""))
+            groups = {k: g for k, g in f["particles"].items() if isinstance(g, h5py.Group)}
+            if not groups:
+                raise _refuse(path, form, "'particles' holds no group")
             name, grp = _pysph_fluid(path, groups)
-            if "arrays" not in grp:
-                raise _refuse(path, "a PySPH HDF5 dump (particles/<name>/arrays)")
+            if not isinstance(grp.get("arrays"), h5py.Group):
+                raise _refuse(path, form, f"particles/{name}/arrays is missing or not a group")
+            odd = [k for k, v in grp["arrays"].items() if not isinstance(v, h5py.Dataset)]
+            if odd:
+                raise _refuse(path, form, f"particles/{name}/arrays/{odd[0]} is a group, not a dataset")
             props = {k: np.asarray(v) for k, v in grp["arrays"].items() if v.shape and v.shape[0] > 0}
     except OSError as exc:
         raise _refuse(path, "an HDF5 file", str(exc)[:100]) from None
@@ -461,5 +468,19 @@ def _read_cloud_once(given: str, where: str, digest: str) -> ImportedCloud:
                                                                      f"{len(odd)} of {n} nodes")
         c.fixed = flags.astype(bool)
     if c.domain is not None:
-        c.domain = np.asarray(c.domain, dtype=np.float64).reshape(2, x.shape[1])
+        c.domain = _box_of(path, c.domain, x.shape[1])
     return c
+
+
+def _box_of(path: Path, domain, dim: int) -> np.ndarray:
+    """An .npz's domain array as the box (2, d) [[lo...], [hi...]] of finite numbers with hi > lo, or CloudError."""
+    d = np.asarray(domain)
+    expected = f"a domain array [[lo...], [hi...]] of shape (2, {dim}), finite, hi > lo"
+    if d.dtype.kind not in "iuf":
+        raise _refuse(path, expected, f"domain holds {d.dtype} values, not numbers")
+    if d.shape != (2, dim):
+        raise _refuse(path, expected, f"domain has shape {d.shape}, x {dim} columns")
+    d = d.astype(np.float64)
+    if not np.all(np.isfinite(d)) or not np.all(d[1] > d[0]):
+        raise _refuse(path, expected, f"domain is {d.tolist()}")
+    return d
