@@ -119,7 +119,16 @@ def _cloud_metrics(cloud) -> dict:
             **{k: a.meta[k] for k in ("domain", "n_requested", "notes") if a.meta.get(k)}}   # non-box / file clouds
 
 
-def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = False) -> dict:
+@dataclass
+class Prepared:
+    """A context made by :func:`prepare` before the run's folder exists (a refusal then touches no folder)."""
+
+    ctx: RunContext
+    seconds: float
+
+
+def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = False,
+               prepared: Prepared | None = None) -> dict:
     """Run one (non-sweep) scene into ``folder``; returns its metrics (status ok) or raises."""
     metrics: dict[str, Any] = {"name": scene.name, "status": "running", "error": None, **runtime_info,
                                "scene": scene.model_dump(mode="json"),
@@ -128,7 +137,11 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
     t_total = time.perf_counter()
     try:
         t0 = time.perf_counter()
-        ctx = prepare(scene, folder, quiet)
+        if prepared is None:
+            ctx = prepare(scene, folder, quiet)
+        else:
+            ctx, t0 = prepared.ctx, t0 - prepared.seconds
+            ctx.folder = folder
         metrics["timings"]["cloud"] = time.perf_counter() - t0
         metrics["cloud"] = _cloud_metrics(ctx.cloud)
         ctx.metrics = metrics
@@ -214,17 +227,22 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
             except (RuntimeError, ValueError) as exc:   # an arch this machine lacks is a bad argument: exit 2
                 raise SceneError(f"runtime.arch (or --arch): {exc}") from None
             info = {"versions": versions(), "arch": rt.arch, "precision": rt.precision}
+            prepared = None
+            if not scene.sweep:   # the cloud's checks first: a refusal leaves an earlier staging folder as it was
+                t0 = time.perf_counter()
+                prepared = Prepared(prepare(scene, Path(os.devnull), quiet), 0.0)
+                prepared.seconds = time.perf_counter() - t0
             run = RunFolder(dest, protected, resume=resume, force=force,
                             scene_hash=scene_hash(scene, rt.arch, rt.precision))
             previous = run.dest if resume and (run.dest / "metrics.json").is_file() else None
-            return _run_into(scene, run, info, resume, quiet, scheduler, Selection(only, previous))
+            return _run_into(scene, run, info, resume, quiet, scheduler, Selection(only, previous), prepared)
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
 
 
 def _run_into(scene: Scene, run: RunFolder, info: dict, resume: bool, quiet: bool,
-              scheduler: str | None = None, select: Selection = Selection()) -> dict:
+              scheduler: str | None = None, select: Selection = Selection(), prepared: Prepared | None = None) -> dict:
     """Run the scene into the staging folder and commit it; a refusal removes the staging folder it made."""
     metrics = None
     try:
@@ -232,7 +250,7 @@ def _run_into(scene: Scene, run: RunFolder, info: dict, resume: bool, quiet: boo
             metrics = run_sweep(scene, run.path, info, run_single, resume=resume, quiet=quiet, scheduler=scheduler,
                                 select=select)
         else:
-            metrics = run_single(scene, run.path, info, quiet=quiet)
+            metrics = run_single(scene, run.path, info, quiet=quiet, prepared=prepared)
         write_report(run.path, metrics)
         write_json(run.path / "metrics.json", metrics)
         if metrics["status"] != "ok":
