@@ -32,6 +32,15 @@ def test_product_and_zipped_keys():
     ({"cloud.n": []}, "sweep.cloud.n: expected a non-empty list"),
     ({"relax.gradient,diffusion.gradient": [["class"]]}, "each value must be a list of 2 values"),
     ({"cloud.n": [100, -1]}, "cloud.n=-1]: cloud.n: Input should be greater than or equal to 1"),
+    # a hostile user's finds: a key swept twice lost one of its values without a word (0.3 here, 0.1 in the zip);
+    # a swept section replaced all of it, a relax's other keys back to their defaults
+    ({"relax.threshold": [0.3], "relax.threshold,cloud.n": [[0.1, 400]]},
+     "sweep.relax.threshold,cloud.n: relax.threshold is swept here and in sweep.relax.threshold"),
+    ({"relax.threshold,relax.threshold": [[0.1, 0.2]]}, "relax.threshold is swept twice in it"),
+    ({"cloud.domain": [{"disc": {"centre": [0, 0], "radius": 1}}], "cloud.domain.disc.radius": [1, 2]},
+     "cloud.domain.disc.radius is swept here and in sweep.cloud.domain (as cloud.domain)"),
+    ({"relax": [{"threshold": 0.1}]}, "sweep.relax: relax is a section, and a swept mapping would replace all of it"),
+    ({"kernel": [{"h_factor": 1.5}]}, "sweep its keys instead, such as kernel.name"),
 ])
 def test_bad_sweeps_are_refused_naming_the_key(sweep, needle):
     with pytest.raises(SceneError) as err:

@@ -509,17 +509,27 @@ def _check_sweep_key(key: str) -> None:
             raise SceneError(f"sweep.{key}: {'.'.join(parts[:i + 1])} has no sub-keys")
     if parts[0] in ("sweep", "fits", "name", "study", "outputs", "runtime"):
         raise SceneError(f"sweep.{key}: {parts[0]} cannot be swept")
+    if model is not None and parts[:2] != ["cloud", "domain"]:   # a value would replace the whole section
+        first = next(iter(model.model_fields))
+        raise SceneError(f"sweep.{key}: {key} is a section, and a swept mapping would replace all of it (its other "
+                         f"keys back to their defaults); sweep its keys instead, such as {key}.{first}")
 
 
 def sweep_axes(sweep: dict[str, list]) -> list[tuple[list[str], list[tuple]]]:
     """[(keys, values as tuples)] for each sweep entry; a comma-joined key zips its keys."""
-    axes = []
+    axes, seen = [], {}
     for key, values in sweep.items():
         if not isinstance(key, str):   # YAML reads `0:` or `true:` as a number or a bool
             raise SceneError(f"sweep: expected dotted keys such as cloud.n, got the key {_short(key)}")
         keys = [k.strip() for k in key.split(",")]
         for k in keys:
             _check_sweep_key(k)
+            for other, entry in seen.items():   # one value would silently win over the other
+                if other == k or other.startswith(k + ".") or k.startswith(other + "."):
+                    where = "twice in it" if entry == key else f"here and in sweep.{entry}"
+                    raise SceneError(f"sweep.{key}: {k} is swept {where}" + ("" if other == k else f" (as {other})")
+                                     + "; sweep each key once (zip keys that change together: \"a,b\": [[...], ...])")
+            seen[k] = key
         if not isinstance(values, list) or not values:
             raise SceneError(f"sweep.{key}: expected a non-empty list of values (got {_short(values)})")
         rows = []
