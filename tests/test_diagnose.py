@@ -55,3 +55,30 @@ def test_diagnose_names_the_flag_it_refuses(tmp_path, capsys, flags, why):
              fixed=np.zeros(3, bool))
     assert main(["diagnose", str(tmp_path / "c.npz"), "--out", str(tmp_path / "d"), *flags]) == 2
     assert capsys.readouterr().err.strip() == f"error: {why}" and not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("signal_name, status", [("SIGTERM", 143), ("Ctrl-C", 130)])
+def test_an_interrupted_diagnose_leaves_no_staging_folder_or_lock(tmp_path, capsys, monkeypatch, signal_name, status):
+    """A hostile user's find: SIGTERM killed diagnose without a word, leaving a staging folder whose metrics.json
+    said ok and a stale lock; SIGTERM now raises as in `run`, and an interrupted diagnose (nothing to resume)
+    removes what it made."""
+    import json
+    import signal
+
+    from taichi_sph.app import diagnose
+    from taichi_sph.app.cli import main
+
+    path = tmp_path / "c.npz"
+    make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=1).save(path)
+
+    def interrupted(path, folder, *args):
+        (folder / "metrics.json").write_text(json.dumps({"status": "ok"}))   # written before the commit
+        if signal_name == "SIGTERM":
+            assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL   # the handler that raises
+            signal.raise_signal(signal.SIGTERM)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(diagnose, "diagnose", interrupted)
+    assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == status
+    assert f"interrupted ({signal_name})" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz"]   # no d, d.staging, lock

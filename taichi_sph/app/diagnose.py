@@ -194,6 +194,7 @@ def run(path, out=None, kernel: str = "wendland_c2", h_factor: float | None = No
     from taichi_sph import runtime
     from taichi_sph.app import ownership
     from taichi_sph.app.output import RunFolder
+    from taichi_sph.app.runner import terminate_raises
     from taichi_sph.errors import SceneError
 
     path = Path(path)
@@ -201,7 +202,7 @@ def run(path, out=None, kernel: str = "wendland_c2", h_factor: float | None = No
         raise CloudError(f"diagnose: {why}")
     dest = Path(os.path.abspath(out if out is not None else Path("outputs") / f"diagnose_{path.stem}"))
     protected = ownership.protected_paths() + [(Path(os.path.abspath(path)), "the cloud file")]
-    with ownership.target_lock(dest):
+    with terminate_raises(), ownership.target_lock(dest):
         folder = RunFolder(dest, protected, force=force)
         try:
             prepared = prepare(path, AUTO, _support(kernel), h_factor, h)   # a bad file refused before Taichi starts
@@ -210,9 +211,12 @@ def run(path, out=None, kernel: str = "wendland_c2", h_factor: float | None = No
             except (RuntimeError, ValueError) as exc:
                 raise SceneError(f"--arch: {exc}") from None
             metrics = diagnose(path, folder.path, kernel, h_factor, h, gradients, prepared)
+            folder.commit()
         except SceneError:
             folder.discard()
             raise
-        folder.commit()
+        except BaseException:   # SIGTERM, Ctrl-C, a failure: nothing to resume, so no staging folder that looks whole
+            folder.discard()
+            raise
     metrics["folder"] = str(dest)
     return metrics

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import signal
@@ -25,6 +26,24 @@ from taichi_sph.app.sweep import Selection, parse_runs, run_sweep
 
 class Interrupted(KeyboardInterrupt):
     """SIGTERM, turned into an exception so that a run can record its failure."""
+
+
+@contextlib.contextmanager
+def terminate_raises():
+    """SIGTERM raises :class:`Interrupted` in this thread while inside (the main thread only: elsewhere no handler
+    can be set, and Ctrl-C still works)."""
+    def on_term(signum, frame):
+        raise Interrupted("SIGTERM")
+
+    try:
+        old = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:
+        old = None
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
 
 
 @dataclass
@@ -208,37 +227,24 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     estimate = budget.check_scene(scene)
     console.log(scene.name, f"memory estimate {estimate.summary()}", quiet)
     check_outputs(scene, Path(os.path.abspath(dest)), force)
-    old_handler = signal.getsignal(signal.SIGTERM)
-
-    def on_term(signum, frame):
-        raise Interrupted("SIGTERM")
-
-    try:
-        signal.signal(signal.SIGTERM, on_term)
-    except ValueError:   # not the main thread: no handler, Ctrl-C still works
-        old_handler = None
-    try:
-        with ownership.target_lock(dest):
-            protected = check_outputs(scene, Path(os.path.abspath(dest)), force)   # again, under the lock
-            rt_cfg = scene.runtime
-            try:
-                rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision,
-                                  seed=rt_cfg.seed, quiet=quiet)
-            except (RuntimeError, ValueError) as exc:   # an arch this machine lacks is a bad argument: exit 2
-                raise SceneError(f"runtime.arch (or --arch): {exc}") from None
-            info = {"versions": versions(), "arch": rt.arch, "precision": rt.precision}
-            prepared = None
-            if not scene.sweep:   # the cloud's checks first: a refusal leaves an earlier staging folder as it was
-                t0 = time.perf_counter()
-                prepared = Prepared(prepare(scene, Path(os.devnull), quiet), 0.0)
-                prepared.seconds = time.perf_counter() - t0
-            run = RunFolder(dest, protected, resume=resume, force=force,
-                            scene_hash=scene_hash(scene, rt.arch, rt.precision))
-            previous = run.dest if resume and (run.dest / "metrics.json").is_file() else None
-            return _run_into(scene, run, info, resume, quiet, scheduler, Selection(only, previous), prepared)
-    finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGTERM, old_handler)
+    with terminate_raises(), ownership.target_lock(dest):
+        protected = check_outputs(scene, Path(os.path.abspath(dest)), force)   # again, under the lock
+        rt_cfg = scene.runtime
+        try:
+            rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision,
+                              seed=rt_cfg.seed, quiet=quiet)
+        except (RuntimeError, ValueError) as exc:   # an arch this machine lacks is a bad argument: exit 2
+            raise SceneError(f"runtime.arch (or --arch): {exc}") from None
+        info = {"versions": versions(), "arch": rt.arch, "precision": rt.precision}
+        prepared = None
+        if not scene.sweep:   # the cloud's checks first: a refusal leaves an earlier staging folder as it was
+            t0 = time.perf_counter()
+            prepared = Prepared(prepare(scene, Path(os.devnull), quiet), 0.0)
+            prepared.seconds = time.perf_counter() - t0
+        run = RunFolder(dest, protected, resume=resume, force=force,
+                        scene_hash=scene_hash(scene, rt.arch, rt.precision))
+        previous = run.dest if resume and (run.dest / "metrics.json").is_file() else None
+        return _run_into(scene, run, info, resume, quiet, scheduler, Selection(only, previous), prepared)
 
 
 def _run_into(scene: Scene, run: RunFolder, info: dict, resume: bool, quiet: bool,
