@@ -74,6 +74,26 @@ def test_scheduler_refused_with_serial_or_processes(tmp_path, capsys):
     assert not (tmp_path / "o.staging").exists()
 
 
+@pytest.mark.parametrize("address, why", [
+    ("nonsense", "missing port number in address 'nonsense'"),
+    ("", "missing port number in address ''"),
+    ("http://127.0.0.1:8786", "unknown address scheme 'http'"),
+])
+def test_a_scheduler_address_dask_cannot_parse_is_refused_before_any_folder(tmp_path, capsys, address, why):
+    """A hostile user's find: exit 1 ('error during the run: ValueError ...') and a staging folder left; now exit 2,
+    naming --scheduler, and an earlier staging folder kept as it was."""
+    pytest.importorskip("dask.distributed")
+    path = tmp_path / "d.yaml"
+    path.write_text(SCENE.format(executor="dask"))
+    earlier = tmp_path / "o.staging"
+    earlier.mkdir()
+    (earlier / "metrics.json").write_text('{"name": "x", "status": "failed"}')
+    assert main(["run", str(path), "--scheduler", address, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert f"--scheduler {address!r}: {why}" in err and "tcp://127.0.0.1:8786" in err
+    assert sorted(p.name for p in earlier.iterdir()) == ["metrics.json"] and not (tmp_path / "o").exists()
+
+
 def test_executor_override_from_the_command_line(tmp_path):
     """``run --executor`` places a sweep's runs (not in the scene hash); refused (exit 2) for a single run and
     together with --scheduler unless it is dask."""

@@ -21,7 +21,7 @@ from taichi_sph.app.output import RunFolder, describe_failure, write_failure, wr
 from taichi_sph.app.report import write_report
 from taichi_sph.app.scene import Scene, scene_hash
 from taichi_sph.app.stages import STAGES
-from taichi_sph.app.sweep import Selection, parse_runs, run_sweep
+from taichi_sph.app.sweep import Selection, executor_plan, parse_runs, run_sweep
 
 
 class Interrupted(KeyboardInterrupt):
@@ -226,6 +226,8 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
         check_study(scene.study)
     estimate = budget.check_scene(scene)
     console.log(scene.name, f"memory estimate {estimate.summary()}", quiet)
+    if scene.sweep:   # a bad --scheduler or executor is refused before any folder is touched
+        executor_plan(scene, len(list(expand_sweep(scene))), scheduler)
     check_outputs(scene, Path(os.path.abspath(dest)), force)
     with terminate_raises(), ownership.target_lock(dest):
         protected = check_outputs(scene, Path(os.path.abspath(dest)), force)   # again, under the lock

@@ -180,7 +180,26 @@ def executor_plan(scene: Scene, n_tasks: int, scheduler: str | None = None):
             import dask.distributed  # noqa: F401
         except ImportError:
             raise SceneError("sweep.executor: dask needs the dask extra: pip install 'taichi_sph[dask]'") from None
+    if scheduler is not None:
+        check_scheduler(scheduler)
     return plan(executor, max(n_tasks, 1), scheduler)
+
+
+def check_scheduler(address: str) -> None:
+    """Refuse (SceneError, exit 2) a --scheduler that Dask cannot parse (no port, an unknown scheme such as http://),
+    before any folder is made; an address nobody answers at fails when the run connects (exit 1, after 20 s)."""
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+    from distributed.comm.registry import get_backend
+
+    try:
+        scheme, location = parse_address(address)
+        get_backend(scheme)
+        if scheme in ("tcp", "tls", "ws", "wss"):
+            parse_host_port(location)
+    except ValueError as exc:
+        raise SceneError(f"--scheduler {address!r}: {exc}; expected a Dask scheduler address such as "
+                         "tcp://127.0.0.1:8786") from None
 
 
 @dataclass(frozen=True)
