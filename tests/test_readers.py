@@ -368,3 +368,19 @@ def test_an_npz_domain_that_is_no_box_is_refused(tmp_path, cloud, domain, why):
     np.savez(path, x=cloud.x, volume=cloud.volume, fixed=cloud.fixed, domain=domain)
     with pytest.raises(CloudError, match=re.escape(why)):
         read_cloud(path, 2)
+
+
+def test_validate_checks_the_file_s_dimension_against_the_scene_s(tmp_path, capsys):
+    """A hostile user's find: `validate` said ok for a 3D file in a dim: 2 scene (and a 2D file in dim: 3), which
+    `run` then refused."""
+    from taichi_sph.app.cli import main
+
+    for dim, cols, why in ((2, 3, "holds 3D positions (z not zero) but the scene says dim: 2"),
+                           (3, 2, "holds 2D positions but the scene says dim: 3")):
+        path = tmp_path / f"c{cols}.npz"
+        np.savez(path, x=np.random.default_rng(cols).random((50, cols)), volume=np.full(50, 0.02),
+                 fixed=np.zeros(50, bool))
+        scene = tmp_path / f"s{dim}.yaml"
+        scene.write_text(f"name: s\ndim: {dim}\ncloud: {{layout: file, path: {path}}}\nstokes: {{}}\n")
+        assert main(["validate", str(scene)]) == 2
+        assert why in capsys.readouterr().err

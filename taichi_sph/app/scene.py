@@ -227,7 +227,7 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     for c in candidates:
         if c.is_file():
             scene.cloud.path = str(c)
-            check_cloud_file(c, prefix)
+            check_cloud_file(c, prefix, scene.dim)
             return
     other = next((c for c in candidates if c.exists() or c.is_symlink()), None)   # a folder, a pipe, a dead link
     if other is not None:
@@ -251,7 +251,7 @@ def _resolve_mesh_paths(spec: Any, base: Path | None) -> None:
                 _resolve_mesh_paths(body, base)
 
 
-def check_cloud_file(path: Path, prefix: str = "") -> int:
+def check_cloud_file(path: Path, prefix: str = "", dim: int | None = None) -> int:
     """Refuse a cloud file that :func:`~taichi_sph.core.readers.read_cloud` refuses (this package's .npz must hold
     numeric x, volume, fixed of matching shapes); returns N. Read once per process while the file's size and
     modification time stay (validation, the budget and every case of a sweep ask again)."""
@@ -259,20 +259,20 @@ def check_cloud_file(path: Path, prefix: str = "") -> int:
 
     try:
         if not os.path.isfile(path):
-            return len(read_cloud(path).x)   # refused, named as what it is
+            return len(read_cloud(path, dim).x)   # refused, named as what it is
         st = os.stat(path)
-        return _cloud_file_nodes(str(path), os.path.abspath(path), st.st_mtime_ns, st.st_size)
+        return _cloud_file_nodes(str(path), os.path.abspath(path), st.st_mtime_ns, st.st_size, dim)
     except SceneError as exc:
         raise SceneError(f"{prefix}{exc}") from None
 
 
 @functools.lru_cache(maxsize=8)
-def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int) -> int:
-    """N of the cloud file ``path`` (``where`` in full; its modification time and size in the key); a refusal is
-    not kept (lru_cache keeps no exception)."""
+def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int, dim: int | None) -> int:
+    """N of the cloud file ``path`` read for ``dim`` (its dimension checked against the scene's; ``where`` in full,
+    its modification time and size in the key); a refusal is not kept (lru_cache keeps no exception)."""
     from taichi_sph.core.readers import read_cloud
 
-    return len(read_cloud(path).x)
+    return len(read_cloud(path, dim).x)
 
 
 def _pop_executor(data: dict, prefix: str) -> str | None:
