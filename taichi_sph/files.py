@@ -4,8 +4,10 @@ path that is not a file, and the one hash of a file's contents; no Taichi, no Nu
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import os
+import stat
 from pathlib import Path
 from typing import Iterator
 
@@ -46,14 +48,23 @@ def sha256_of(path: str | Path) -> str:
 
 def not_a_file(path: str | Path) -> str | None:
     """None when ``path`` is a file to read; else what it is instead, for an error message ("no such file 'p'",
-    "'p' is a folder, not a file", a device, a pipe, a dangling link)."""
+    "'p' is a folder, not a file", a device, a pipe, a dangling link, a loop of links, a name too long)."""
     path = Path(path)
-    if path.is_file():
+    shown = repr(str(path)) if len(str(path)) <= 200 else f"{str(path)[:100]!r}... ({len(str(path))} characters)"
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return f"{shown} is a link in a loop (its links lead back to themselves)"
+        if exc.errno == errno.ENAMETOOLONG:
+            return f"{shown} is a name too long for the file system (each part at most 255 bytes)"
+        if os.path.islink(path):
+            return f"{shown} is a link to nothing (no such file {os.readlink(path)!r})"
+        if exc.errno in (errno.ENOENT, errno.ENOTDIR):
+            return f"no such file {shown}"
+        return f"{shown} cannot be read ({exc.strerror})"
+    if stat.S_ISREG(mode):
         return None
-    if path.is_dir():
-        return f"{str(path)!r} is a folder, not a file"
-    if path.exists():   # reading a pipe would wait for a writer, a device like /dev/zero never end
-        return f"{str(path)!r} is not a regular file (a device, a pipe or a socket)"
-    if path.is_symlink():
-        return f"{str(path)!r} is a link to nothing (no such file {os.readlink(path)!r})"
-    return f"no such file {str(path)!r}"
+    if stat.S_ISDIR(mode):
+        return f"{shown} is a folder, not a file"
+    return f"{shown} is not a regular file (a device, a pipe or a socket)"   # a pipe waits, /dev/zero never ends

@@ -184,26 +184,33 @@ def test_a_folder_given_as_a_file_is_named_as_a_folder(tmp_path, capsys, cloud, 
     assert line.replace("SUB", str(tmp_path / "sub")) in err, err
 
 
-@pytest.mark.parametrize("kind", ["pipe", "dead link"])
+@pytest.mark.parametrize("kind", ["pipe", "dead link", "loop", "long"])
 def test_a_pipe_or_a_dead_link_is_named_and_never_read(tmp_path, capsys, kind):
-    """A named pipe would block the read until a writer comes; a link to nothing is no 'missing file'."""
+    """A named pipe would block the read until a writer comes; a link to nothing is no 'missing file'; a loop of
+    links was called a dead link, and a name over 255 bytes was an OSError traceback (a hostile user's finds)."""
     import os
 
-    for name in ("c.npz", "m.stl", "s.yaml"):
+    names = {k: ("x" * 300 + k if kind == "long" else k) for k in ("c.npz", "m.stl", "s.yaml")}
+    for name in names.values():
         if kind == "pipe":
             os.mkfifo(tmp_path / name)
-        else:
+        elif kind == "dead link":
             os.symlink(tmp_path / "gone" / name, tmp_path / name)
-    what = "is not a regular file (a device, a pipe or a socket)" if kind == "pipe" else "is a link to nothing"
-    for cloud, key in (({"layout": "file", "path": "c.npz"}, "cloud.path"),
-                       ({"layout": "halton", "n": 100, "domain": {"mesh": {"path": "m.stl"}}}, "cloud.domain.mesh.path")):
+        elif kind == "loop":
+            os.symlink(tmp_path / f"{name}.2", tmp_path / name)
+            os.symlink(tmp_path / name, tmp_path / f"{name}.2")
+    what = {"pipe": "is not a regular file (a device, a pipe or a socket)", "dead link": "is a link to nothing",
+            "loop": "is a link in a loop", "long": "is a name too long for the file system"}[kind]
+    for cloud, key in (({"layout": "file", "path": names["c.npz"]}, "cloud.path"),
+                       ({"layout": "halton", "n": 100, "domain": {"mesh": {"path": names["m.stl"]}}},
+                        "cloud.domain.mesh.path")):
         path = write(tmp_path, {"dim": 3, "cloud": cloud})
         assert main(["validate", str(path)]) == 2
         err = capsys.readouterr().err
         assert f"{key}: '" in err and what in err, err
-    assert main(["validate", str(tmp_path / "s.yaml")]) == 2
+    assert main(["validate", str(tmp_path / names["s.yaml"])]) == 2
     assert what in capsys.readouterr().err
-    assert main(["diagnose", str(tmp_path / "c.npz"), "--out", str(tmp_path / "d")]) == 2
+    assert main(["diagnose", str(tmp_path / names["c.npz"]), "--out", str(tmp_path / "d")]) == 2
     assert what in capsys.readouterr().err and not (tmp_path / "d").exists()
 
 

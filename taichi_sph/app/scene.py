@@ -225,13 +225,14 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     given = Path(scene.cloud.path).expanduser()
     candidates = [given] if given.is_absolute() else ([base / given] if base is not None else []) + [given]
     for c in candidates:
-        if c.is_file():
+        if not_a_file(c) is None:
             scene.cloud.path = str(c)
             check_cloud_file(c, prefix, scene.dim)
             return
-    other = next((c for c in candidates if c.exists() or c.is_symlink()), None)   # a folder, a pipe, a dead link
-    if other is not None:
-        raise SceneError(f"{prefix}cloud.path: {not_a_file(other)} (got {scene.cloud.path!r})")
+    other = next((c for c in candidates if not (not_a_file(c) or "").startswith("no such file")), None)
+    if other is not None:   # a folder, a pipe, a dead link, a loop, a name too long
+        given = scene.cloud.path if len(scene.cloud.path) <= 200 else f"{scene.cloud.path[:100]}..."
+        raise SceneError(f"{prefix}cloud.path: {not_a_file(other)} (got {given!r})")
     where = " or ".join(dict.fromkeys(str(c.parent) for c in candidates))
     raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
 
@@ -245,7 +246,7 @@ def _resolve_mesh_paths(spec: Any, base: Path | None) -> None:
         for kind, body in spec.items():
             if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str) and base is not None:
                 given = Path(body["path"]).expanduser()
-                if not given.is_absolute() and ((base / given).exists() or (base / given).is_symlink()):
+                if not given.is_absolute() and os.path.lexists(base / given):
                     body["path"] = str(base / given)
             elif kind in ("union", "intersection", "difference"):
                 _resolve_mesh_paths(body, base)
@@ -396,12 +397,14 @@ def read_yaml(text: str) -> Any:
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a YAML scene file (a relative cloud.path is read from the file's folder)."""
     path = Path(path)
-    if path.is_dir():
-        raise SceneError(f"{path}: a folder, not a scene file (expected a .yaml file)")
-    if not path.is_file() and (path.exists() or path.is_symlink()):   # a pipe, a device, a dead link
-        raise SceneError(f"{path}: {not_a_file(path)}; expected a scene file (.yaml)")
-    if not path.is_file():
-        raise SceneError(f"{path}: no such scene file")
+    why = not_a_file(path)
+    shown = str(path) if len(str(path)) <= 200 else f"{str(path)[:100]}..."
+    if why is not None and why.endswith("is a folder, not a file"):
+        raise SceneError(f"{shown}: a folder, not a scene file (expected a .yaml file)")
+    if why is not None and why.startswith("no such file"):
+        raise SceneError(f"{shown}: no such scene file")
+    if why is not None:   # a pipe, a device, a dead link, a loop of links, a name too long
+        raise SceneError(f"{shown}: {why}; expected a scene file (.yaml)")
     try:
         data = read_yaml(path.read_text())
     except yaml.YAMLError as exc:
