@@ -82,3 +82,18 @@ def test_an_interrupted_diagnose_leaves_no_staging_folder_or_lock(tmp_path, caps
     assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == status
     assert f"interrupted ({signal_name})" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz"]   # no d, d.staging, lock
+
+
+@pytest.mark.parametrize("flag, value, key", [("--h", "1e300", "kernel.h = 1e+300"),
+                                             ("--h-factor", "1e308", "kernel.h_factor = 1e+308")])
+def test_a_smoothing_length_beyond_any_table_is_refused_not_an_overflow(tmp_path, capsys, flag, value, key):
+    """A hostile user's find: `diagnose --h 1e300` squared the support radius and failed with an OverflowError
+    traceback (exit 1) before the check that refuses an O(N^2) table."""
+    from taichi_sph.app.cli import main
+
+    path = tmp_path / "c.npz"
+    make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=1).save(path)
+    assert main(["diagnose", str(path), flag, value, "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert f"{key}" in err and "gives more than 1e100 neighbours per node" in err and "beyond any memory" in err
+    assert not (tmp_path / "d").exists()

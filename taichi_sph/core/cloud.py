@@ -77,9 +77,9 @@ class Cloud:
         self.fixed = ti.ndarray(ti.i32, shape=self.n)
         self.fixed.from_numpy(arrays.fixed.astype(np.int32))
         self.moving = ~arrays.fixed
+        self._capacity0 = self._initial_capacity()          # refuses an O(N^2) h before anything is allocated
         self.grid = CellGrid(self.initial_device(), self.box, self.radius, self.ti_real, cells_per_radius)
         self.cell, self.reach = self.grid.cell, self.grid.reach
-        self._capacity0 = self._initial_capacity()          # refuses an O(N^2) h before anything is allocated
         self._nbr_count = None                              # the (N, K) table is built on first use after a
         self._nbr = None                                    # rebuild (see :attr:`nbr`)
         self._table_version = -1
@@ -99,14 +99,17 @@ class Cloud:
         return self._sdf
 
     def _initial_capacity(self) -> int:
-        ball = math.pi * self.radius**2 if self.dim == 2 else 4.0 / 3.0 * math.pi * self.radius**3
-        expected = ball / self.dx**self.dim   # neighbours per node on a uniform cloud (refused before allocation)
+        ratio = self.radius / self.dx   # a huge h (1e300) must be refused here, not overflow a square
+        ball = (math.pi * ratio**2 if self.dim == 2 else 4.0 / 3.0 * math.pi * ratio**3) if ratio < 1e50 else math.inf
+        expected = ball   # neighbours per node on a uniform cloud (refused before allocation)
         need = expected * self.n * 4
         if need > MAX_NEIGHBOUR_BYTES or expected > MAX_NEIGHBOURS:
+            many, size = (f"about {expected:.0f}", f"{need / 2**30:.2g} GiB") if expected < 1e100 else (
+                "more than 1e100", "beyond any memory")
             raise CloudError(
-                f"{self._h_key}: support R = {self.radius:.4g} gives about {expected:.0f} neighbours per node "
+                f"{self._h_key}: support R = {self.radius:.4g} gives {many} neighbours per node "
                 f"(expected at most {MAX_NEIGHBOURS}); the neighbour table of {self.n} nodes would be O(N^2) "
-                f"({need / 2**30:.2g} GiB); use a smaller kernel.h or kernel.h_factor")
+                f"({size}); use a smaller kernel.h or kernel.h_factor")
         return max(8, int(1.5 * expected) + 8)
 
     @property
