@@ -488,3 +488,26 @@ def test_stage_refuses_an_unknown_velocity_field_with_exit_2(tmp_path, capsys):
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "advect.velocity.name" in err and "taylor_green" in err
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "rkc", "dopri5"])
+def test_a_still_field_leaves_every_node_where_it_was(tmp_path, integrator):
+    """A hostile user's find: `velocity: {amplitude: 0}` (gamma 0) failed mid-run with a ZeroDivisionError (rho = 0
+    made the stability bound 1/0). With no velocity nothing moves (bit for bit but for rkc's round-off), and the CFL
+    step and the stability bound are recorded as no bound (None)."""
+    import json
+
+    import yaml
+
+    from taichi_sph.app.cli import main
+
+    scene = tmp_path / "still.yaml"
+    scene.write_text(yaml.safe_dump({"name": "still", "runtime": {"arch": "cpu", "precision": "f64"},
+                                     "cloud": {"n": 400}, "outputs": {"image": False, "vtk": True},
+                                     "advect": {"velocity": {"amplitude": 0}, "t_end": 0.5,
+                                                "integrator": integrator}}))
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())["advect"]
+    assert m["dt_cfl"] is None and m["dt_stable"] is None and m["steps"] >= 1
+    # rk4 and dopri5 add dt * 0; rkc's stages are affine combinations of earlier ones: round-off only
+    assert m["return_error"] == 0.0 if integrator != "rkc" else m["return_error"] < 1e-12

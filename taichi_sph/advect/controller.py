@@ -39,7 +39,7 @@ def make_plan(config: AdvectConfig, rhs, spectral, stepper, dt: Optional[float] 
     vmax = rhs.max_speed()
     dt_cfl = config.cfl * c.h / vmax if vmax > 0 else math.inf
     beta = stepper.beta
-    dt_stable = beta / (RHO_MARGIN * rho)
+    dt_stable = beta / (RHO_MARGIN * rho) if rho > 0 else math.inf   # a still field (amplitude 0, gamma 0)
     if dt is None and config.dt != "auto":
         dt = float(config.dt)
     # a stabilised stepper takes any step: a given dt is its fixed step; an embedded pair adapts from its first

@@ -45,6 +45,57 @@ def _check_steps(ctx, cfg, key: str, integrator: str, plan) -> None:
                           "(stabilised) or dopri5 (adaptive), a smaller advect.t_end, or raise advect.max_steps")
 
 
+def _checkpoint_problem(adv, cfg, arrays: dict, meta: dict) -> str | None:
+    """What is wrong with an advect checkpoint for this run (None: nothing; ``Checkpoints.load``): its arrays' shapes
+    and dtypes, and the keys and numbers of its state (those ``Advection._restore`` reads)."""
+    from taichi_sph.advect.controller import Controller
+    from taichi_sph.app.checkpoint import array_problem, meta_problem
+
+    c = adv.cloud
+
+    def layout(nd) -> tuple:   # the shape of a Taichi ndarray's to_numpy()
+        return tuple(nd.shape) + tuple(getattr(nd, "element_shape", ()) or ())
+
+    for name, nd in (("x", c.x), ("x0", adv.state.x0), ("k", adv.state.k), ("spectral_v", adv.spectral.v)):
+        problem = array_problem(arrays, name, layout(nd), c.real)
+        if problem is not None:
+            return problem
+    state = meta["state"]
+    spec = {"offset?": list, "cursor": {"segment": int, "k": int, "t": float, "dt": float, "started": bool},
+            "control": {name: int for name in Controller.COUNTERS}, "f0_valid": bool, "evaluations": int,
+            "stepper": dict, "spectral": {"v_ready": bool, "rho": float, "rho_max": float, "evaluations": int},
+            "dt_min": float, "dt_max": float, "sample_evaluations": int, "series": dict, "snapshots": list,
+            "outputs": {"pending": list, "next_sample": float, "next_frame": float, "s_max": float}}
+    problem = meta_problem(state, spec, "state") or meta_problem(meta.get("extra", {}), {"frame_no?": int}, "extra")
+    if problem is not None:
+        return problem
+
+    def numbers(value, n: int | None, where: str) -> str | None:   # a list of (n) finite numbers
+        if not isinstance(value, list) or (n is not None and len(value) != n) or \
+                any(meta_problem(v, float, where) for v in value):
+            return f"{where} is not a list of {n or 'some'} finite numbers"
+        return None
+
+    if "offset" in state and (problem := numbers(state["offset"], c.dim, "state.offset")):
+        return problem
+    if problem := numbers(state["outputs"]["pending"], None, "state.outputs.pending"):
+        return problem
+    grads = [cfg.gradient] + [g for g in cfg.stokes_gradients if g != cfg.gradient]
+    for g in grads:
+        rows = state["series"].get(g)
+        if not isinstance(rows, list):
+            return f"state.series lacks the gradient {g!r}"
+        for i, row in enumerate(rows):
+            if problem := numbers(row, 4, f"state.series.{g}[{i}]"):
+                return problem
+    for i, entry in enumerate(state["snapshots"]):
+        problem = numbers(entry, 2, f"state.snapshots[{i}]") or \
+            array_problem(arrays, f"snapshot_{i}", (c.n, c.dim), np.float64)
+        if problem is not None:
+            return problem
+    return None
+
+
 def check(ctx, cfg) -> None:
     """Before any stage computes: the field exists, a fixed dt is within the stability bound (StabilityError),
     and dt auto's fixed step reaches t_end within advect.max_steps (BudgetError)."""
@@ -103,7 +154,8 @@ def run(ctx, cfg) -> dict:
     from taichi_sph.app.checkpoint import Checkpoints
 
     ck = Checkpoints(ctx.folder, "advect", cfg.checkpoint_every, ctx.metrics.get("scene_hash"), ctx.log)
-    saved = ck.load()
+    x_device = cloud.x.to_numpy()   # where the stage begins, should a checkpoint fail to restore
+    saved = ck.load(check=lambda arrays, meta: _checkpoint_problem(adv, cfg, arrays, meta))
     want_frames = cfg.frames_every > 0 and (out.frames or out.gif)
     gif_frames: list = []   # after a resume: the frames from the checkpoint on
     frame_no = [int(ck.extra.get("frame_no", 0))]
@@ -119,9 +171,20 @@ def run(ctx, cfg) -> dict:
 
     ra = cfg.velocity.reverse_at
     mid = ra if ra is not None and 0 < ra < cfg.t_end else 0.5 * cfg.t_end   # the middle panel of advect.png
+
+    def start_over() -> None:   # a checkpoint that did not restore: the stage from its start, as if none was found
+        nonlocal adv, plan
+        cloud.x.from_numpy(x_device)
+        cloud.rebuild()
+        adv = _advection(ctx, cfg)
+        plan = adv.make_plan()
+        frame_no[0] = 0
+        gif_frames.clear()
+
     with ctx.progress(cfg.t_end, "advect") as advance, ck.guard():
-        res = adv.run(on_frame=on_frame if want_frames else None, advance=advance,
-                      snapshots=(mid,) if out.image else (), checkpoint=ck, resume=saved)
+        res = ck.resume(lambda resume: adv.run(on_frame=on_frame if want_frames else None, advance=ck.watch(advance),
+                                               snapshots=(mid,) if out.image else (), checkpoint=ck, resume=resume),
+                        saved, start_over)
     ck.clear()
     x_final = cloud.positions()
 
@@ -137,7 +200,8 @@ def run(ctx, cfg) -> dict:
         "velocity": cfg.velocity.name, "amplitude": cfg.velocity.amplitude, "reverse_at": cfg.velocity.reverse_at,
         "dt": plan.dt if plan.fixed_step else (cfg.t_end / max(res.steps, 1)),
         "dt_fixed": plan.fixed_step, "dt_min": res.dt_min, "dt_max": res.dt_max,
-        "dt_cfl": plan.dt_cfl, "dt_stable": plan.dt_stable if math.isfinite(plan.dt_stable) else None,
+        "dt_cfl": plan.dt_cfl if math.isfinite(plan.dt_cfl) else None,   # None: no bound (a still field)
+        "dt_stable": plan.dt_stable if math.isfinite(plan.dt_stable) else None,
         "rho_initial": res.rho_initial, "rho_max": res.rho_max,
         "rho_h2_over_gamma": res.rho_initial * cloud.h**2 / cfg.gamma if cfg.gamma > 0 else None,
         "steps": res.steps, "rejected": res.rejected,
@@ -158,7 +222,7 @@ def run(ctx, cfg) -> dict:
         result["stokes_time_average_by_gradient"] = avg
         result["stokes_series_by_gradient"] = {g: [row[:3] for row in s] for g, s in res.series.items()
                                                if g != cfg.gradient}
-    if cfg.checkpoint_every is not None or ck.resumed is not None:
+    if cfg.checkpoint_every is not None or ck.resumed is not None or ck.discarded is not None:
         result["checkpoints"] = ck.summary()
     if x_ref is not None:
         d = np.linalg.norm(x_final - x_ref, axis=1)[cloud.moving]
