@@ -89,3 +89,23 @@ def test_sweep_run_end_to_end(tmp_path):
     # on Halton clouds the class Stokes default grows as dx shrinks (worst case O(1/h), paper §2.4)
     (fit,) = m["fits"]
     assert fit["value"] < -0.5
+
+
+def test_a_fit_that_cannot_be_made_is_said_and_its_key_named():
+    """A hostile user's find: a fit whose y or x path is in no run's metrics gave "fits": [] and status ok, without
+    a word; now each such fit is listed under fits_not_made with the nearest path."""
+    from taichi_sph.app.sweep import unmade_fits
+
+    runs = [{"status": "ok", "params": {"cloud.n": n}, "cloud": {"h": 1.2 / n ** 0.5},
+             "stokes": {"class": {"mean": 3.0 / n ** 0.5}}} for n in (100, 400, 1600)]
+    fits = [FitConfig(name="typo", y="stokes.class.mena", x="cloud.h"),
+            FitConfig(name="nox", y="stokes.class.mean", x="nope.x"),
+            FitConfig(name="good", y="stokes.class.mean", x="cloud.h"),
+            FitConfig(name="flat", y="stokes.class.mean", x="cloud.h", by=["cloud.n"])]
+    made = compute_fits(fits, runs)
+    assert [f["what"] for f in made] == ["good"] and made[0]["value"] == pytest.approx(1.0)
+    assert unmade_fits(fits, runs, made) == [
+        {"what": "typo", "why": "y: stokes.class.mena is in no run's metrics; did you mean stokes.class.mean?"},
+        {"what": "nox", "why": "x: nope.x is in no run's metrics"},
+        {"what": "flat", "why": "fewer than 2 finished runs with positive values of stokes.class.mean and cloud.h "
+                                "that vary, in every group of ['cloud.n']"}]

@@ -80,6 +80,8 @@ def report_markdown(m: dict) -> str:
         lines += ["## fits", ""] + _table(["what", "y", "x", "by", "value", "points"],
                                          [[f["what"], f["y"], f["x"], f["by"], f["value"], len(f["data"]["y"])]
                                           for f in m["fits"]])
+    if m.get("fits_not_made"):
+        lines += ["## fits not made", ""] + _table(["what", "why"], [[f["what"], f["why"]] for f in m["fits_not_made"]])
     if isinstance(m.get("study"), dict) and m["study"].get("markdown"):
         lines += [m["study"]["markdown"], ""]
     return "\n".join(lines) + "\n"

@@ -69,6 +69,42 @@ def compute_fits(fits: list[FitConfig], runs: list[dict]) -> list[dict]:
     return out
 
 
+def unmade_fits(fits: list[FitConfig], runs: list[dict], made: list[dict]) -> list[dict]:
+    """[{what, why}] for each fit of the scene that :func:`compute_fits` could not make: a y or x path in no run's
+    metrics (a misspelt key: the nearest one named), or too few runs with positive values that vary."""
+    import difflib
+
+    ok = [r for r in runs if r.get("status") == "ok"]
+    paths = sorted({p for r in ok for p in _dotted(r)} | {k for r in ok for k in r.get("params", {})})
+    out = []
+    for fit in fits:
+        if any(f["what"] == fit.name for f in made):
+            continue
+        xkeys = [fit.x] if isinstance(fit.x, str) else list(fit.x)
+        absent = [(which, k) for which, k in [("y", fit.y)] + [("x", k) for k in xkeys] + [("by", b) for b in fit.by]
+                  if ok and all(lookup(r, r.get("params", {}), k) is None for r in ok)]
+        if absent:
+            which, k = absent[0]
+            near = difflib.get_close_matches(k, paths, n=1, cutoff=0.6)
+            why = f"{which}: {k} is in no run's metrics" + (f"; did you mean {near[0]}?" if near else "")
+        else:
+            why = (f"fewer than {len(xkeys) + 1} finished runs with positive values of {fit.y} and "
+                   f"{', '.join(xkeys)} that vary, in every group of {fit.by or 'the sweep'}")
+        out.append({"what": fit.name, "why": why})
+    return out
+
+
+def _dotted(node: dict, prefix: str = "") -> list[str]:
+    """Every dotted path to a number in a run's metrics."""
+    out = []
+    for k, v in node.items():
+        if isinstance(v, dict):
+            out += _dotted(v, f"{prefix}{k}.")
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            out.append(f"{prefix}{k}")
+    return out
+
+
 def parse_runs(spec: str, total: int) -> set[int]:
     """``--runs 0-5,12``: the run indices (the names of runs/<index>/) a sweep computes; SceneError if bad."""
     picked: set[int] = set()
@@ -238,6 +274,10 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
                    "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
                    "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
                    "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs), **metrics_resume}
+        if unmade := unmade_fits(scene.fits, runs, metrics["fits"]):
+            metrics["fits_not_made"] = unmade
+            for f in unmade:
+                console.log(scene.name, f"warning: fit {f['what']} not made: {f['why']}", quiet)
         if ex.executor != "serial":
             metrics["executor"] = {"executor": ex.executor, "workers": ex.workers, "threads": ex.threads,
                                    "scheduler": ex.scheduler}
