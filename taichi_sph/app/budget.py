@@ -18,6 +18,8 @@ from taichi_sph.errors import BudgetError
 SUPPORT = {"wendland_c2": 2.0, "cubic_spline": 2.0, "quintic_spline": 3.0}
 BASE_BYTES = 0.5 * 2**30   # Python, NumPy, Taichi and its compiled kernels
 GIB = 2**30
+MAX_NODES = 10**15    # interior nodes beyond any machine (about a petabyte at 1 kB a node): refused before counting
+MAX_H_RATIO = 1e6     # h beyond this many dx: a node's neighbours are more than can be counted or stored
 
 
 @dataclass(frozen=True)
@@ -47,12 +49,29 @@ def _ball(dim: int, r: float) -> float:
     return math.pi * r * r if dim == 2 else 4.0 / 3.0 * math.pi * r**3
 
 
-def size_of(scene) -> Size:
-    """Node counts and neighbours per node of the scene's cloud, without building it."""
+def _check_h(scene, dx: float | None, prefix: str = "") -> None:
+    """Refuse h more than MAX_H_RATIO node spacings (dx None: a file cloud without a domain, h_factor alone)."""
+    k = scene.kernel
+    if dx is None or k.h is None:
+        h, ratio, key = (k.h_factor * dx if dx is not None else None), k.h_factor, "kernel.h_factor"
+    else:
+        h, ratio, key = k.h, k.h / dx, "kernel.h"
+    if ratio <= MAX_H_RATIO:
+        return
+    times = f"{ratio:.3g} times" if math.isfinite(ratio) else "more than 1e308 times"
+    what = f"h = {h:.3g} is {times} the node spacing dx = {dx:.3g}" if dx is not None else \
+        f"h = {ratio:.3g} dx"
+    raise BudgetError(f"{prefix}{key}: {what}, more than {MAX_H_RATIO:g}: each node would have more neighbours "
+                      "than can be counted or stored; expected h of a few dx (kernel.h_factor about 1 to 3)")
+
+
+def size_of(scene, prefix: str = "") -> Size:
+    """Node counts and neighbours per node of the scene's cloud, without building it; refuses a domain float64
+    cannot carry (:func:`~taichi_sph.core.layouts.check_scale`) and h beyond MAX_H_RATIO dx first."""
     import numpy as np
 
     from taichi_sph.core.build import domain_box
-    from taichi_sph.core.layouts import auto_layers, lattice
+    from taichi_sph.core.layouts import auto_layers, check_scale, lattice
 
     c, d = scene.cloud, scene.dim
     kappa = SUPPORT[scene.kernel.name]
@@ -60,22 +79,29 @@ def size_of(scene) -> Size:
         from taichi_sph.app.scene import check_cloud_file
 
         n_total = check_cloud_file(c.path)
+        dx = check_scale(domain_box(c.domain, d), n_total, f"{prefix}cloud.domain") if c.domain is not None else None
+        _check_h(scene, dx, prefix)
         neighbours = _ball(d, kappa * scene.kernel.h_factor)   # h = h_factor dx
-        if scene.kernel.h is not None and c.domain is not None:
-            vol = float(np.prod(np.diff(domain_box(c.domain, d), axis=0)))
-            neighbours = _ball(d, kappa * scene.kernel.h) * n_total / vol
+        if scene.kernel.h is not None and dx is not None:
+            neighbours = _ball(d, kappa * scene.kernel.h / dx)   # h / dx: the volume's product may underflow
         return Size(d, n_total, n_total, neighbours)
-    dom = domain_box(c.domain, d)   # a non-box domain: its bounding box (an upper bound)
     n = c.n if c.n is not None else 2500
+    if n > MAX_NODES:
+        shown = f"{float(n):.3g}" if n < 10**300 else f"10^{len(str(n)) - 1}"
+        raise BudgetError(f"{prefix}cloud.n: {shown} interior nodes are more than {MAX_NODES:.0e}, beyond the memory "
+                          "of any machine (about 1 kB a node); use fewer nodes")
+    dom = domain_box(c.domain, d)   # a non-box domain: its bounding box (an upper bound)
+    check_scale(dom, n, f"{prefix}cloud.domain")
     m, dxa = lattice(dom, n)
-    n_int = int(np.prod(m)) if c.layout == "cartesian" else n
+    n_int = math.prod(int(v) for v in m) if c.layout == "cartesian" else n   # Python ints: no int64 wrap
     dx = float((np.prod(dom[1] - dom[0]) / n_int) ** (1.0 / d))
+    _check_h(scene, dx, prefix)
     h = scene.kernel.h if scene.kernel.h is not None else scene.kernel.h_factor * dx
     layers = c.boundary_layers
     if layers == "auto":
         layers = auto_layers(kappa, h, float(dxa.max()), scene.gradients_used())
-    n_total = n_int + int(np.prod(m + 2 * layers) - np.prod(m))
-    return Size(d, n_int, n_total, _ball(d, kappa * h) / dx**d)
+    n_total = n_int + math.prod(int(v) + 2 * layers for v in m) - math.prod(int(v) for v in m)
+    return Size(d, n_int, n_total, _ball(d, kappa * h / dx))
 
 
 def _cloud(scene, s: Size) -> dict:
@@ -105,7 +131,8 @@ def _advect(scene, cfg, s: Size) -> dict:
     samples = cfg.t_end / cfg.stokes_every + 1   # rows [t, mean, max, rms] of Python floats, per gradient
     out["stokes samples"] = samples * (1 + len(cfg.stokes_gradients)) * 4 * 40
     if cfg.frames_every > 0 and scene.outputs.gif:
-        frames = math.floor(cfg.t_end / cfg.frames_every) + 1
+        ratio = cfg.t_end / cfg.frames_every   # may overflow to inf: refused by check_memory
+        frames = float(math.floor(ratio) + 1) if math.isfinite(ratio) else math.inf   # a float: may overflow too
         out["frames"] = frames * 360 * 360 * 4   # the GIF's frames are kept in memory until it is written
     return out
 
@@ -120,9 +147,9 @@ TERM_KEYS = {
 STAGE_TERMS = {"relax": _relax, "stokes": _stokes, "diffusion": _diffusion, "advect": _advect}
 
 
-def estimate(scene) -> Estimate:
+def estimate(scene, prefix: str = "") -> Estimate:
     """The memory estimate of one (non-sweep) scene."""
-    s = size_of(scene)
+    s = size_of(scene, prefix)
     est = Estimate(_cloud(scene, s))
     for name in scene.stages():
         est.terms.update(STAGE_TERMS[name](scene, getattr(scene, name), s))
@@ -164,13 +191,18 @@ def check_steps(scene, prefix: str = "") -> None:
 
 def check_memory(scene, prefix: str = "", available: float | None = None) -> Estimate:
     """Refuse a scene whose estimate exceeds runtime.memory_limit (GiB) or the available memory."""
-    est = estimate(scene)
+    est = estimate(scene, prefix)
     limit = scene.runtime.memory_limit
     budget = limit * GIB if limit is not None else (available if available is not None else available_bytes())
-    if not est.total <= budget:   # nan (an overflowing size) is over budget too
+    if not math.isfinite(est.total):   # a term that overflows (frames or samples to t_end): name it, not "inf GiB"
+        term = next((k for k, v in est.terms.items() if not math.isfinite(v)), max(est.terms, key=est.terms.get))
+        key, fix = TERM_KEYS.get(term, TERM_KEYS["nodes"])
+        raise BudgetError(f"{prefix}{key}: the {term} of the run are more than float64 can count (its memory "
+                          f"estimate overflows); {fix}")
+    if not est.total <= budget:
         what = f"runtime.memory_limit {limit:g} GiB" if limit is not None else \
             f"the {budget / GIB:.3g} GiB this machine has available (runtime.memory_limit sets a budget)"
-        term = max(est.terms, key=lambda k: est.terms[k] if math.isfinite(est.terms[k]) else math.inf)
+        term = max(est.terms, key=lambda k: est.terms[k])
         key, fix = TERM_KEYS.get(term, TERM_KEYS["nodes"])
         raise BudgetError(f"{prefix}{key}: the run needs {est.summary()} for {size_of(scene).n_total} nodes, more than "
                           f"{what}; {fix}")

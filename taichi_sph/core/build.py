@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from taichi_sph.core.domains import Box, Domain, boundary_layers, domain_from_spec, fill
-from taichi_sph.core.layouts import CloudArrays, auto_layers, lattice, make_cloud, spatial_order
+from taichi_sph.core.layouts import CloudArrays, auto_layers, check_scale, lattice, make_cloud, spatial_order
 from taichi_sph.errors import CloudError
 
 DEFAULT_N = 2500
@@ -289,8 +289,10 @@ def build_cloud(cfg, dim: int, kernel, gradients: list, seed: int) -> CloudArray
     n = cfg.n if cfg.n is not None else DEFAULT_N
     region = scene_domain(cfg.domain, dim)
     if region is not None:
+        check_scale(region.bounds(), n)   # as validate's budget does: before the sampling rounds nodes together
         return domain_cloud(region, cfg, n, kernel, gradients, seed)
     domain = domain_box(cfg.domain, dim)
+    check_scale(domain, n)   # before the lattice's products overflow
     layers = cfg.boundary_layers
     if layers == "auto":
         from taichi_sph.core.kernels import SUPPORT

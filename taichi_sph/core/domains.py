@@ -773,11 +773,17 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", top: bool = Tr
         region = Csg(kind, [domain_from_spec(p, dim, f"{at}[{k}]", top=False) for k, p in enumerate(body)])
         if top:
             b = region.bounds()
-            measure = region.measure() if np.all(np.isfinite(b)) and np.all(b[1] > b[0]) else 0.0
-            if not (math.isfinite(measure) and measure > 0):
+            with np.errstate(all="ignore"):   # a box beyond float64's range: named below, not warned about
+                measure = region.measure() if np.all(np.isfinite(b)) and np.all(b[1] > b[0]) else 0.0
+            if not math.isfinite(measure):
+                raise CloudError(f"{at}: float64 cannot measure the domain (|Omega| = {measure:g} over its bounding "
+                                 f"box {b.tolist()}); expected a domain at most 1e30 across (give its lengths in "
+                                 "other units)")
+            if not measure > 0:
+                expected = {"intersection": "parts that overlap", "union": "parts that enclose a region",
+                            "difference": "a first part that the others do not cover"}[kind]
                 raise CloudError(f"{at}: the domain is empty (|Omega| = {measure:g} by quadrature over its bounding "
-                                 f"box {np.round(b, 12).tolist()}): its parts leave no region; expected parts that "
-                                 f"{'overlap' if kind == 'intersection' else 'leave part of the first one'}")
+                                 f"box {np.round(b, 12).tolist()}): its parts leave no region; expected {expected}")
         return region
     if not isinstance(body, dict):
         raise CloudError(f"{at}: expected a mapping of its parameters")

@@ -20,6 +20,15 @@ from taichi_sph.errors import CloudError
 
 LAYOUTS = ("cartesian", "halton", "jittered", "random", "file")
 INSIDE_TOLERANCE = 1e-6   # a moving node with phi > this many dx is outside a non-box domain
+# the scales float64 carries (docs/bad_input.md): the kernels take h^(d+2) (h^5 in 3D), volumes are dx^d and
+# the error norms V e^2; all stay normal floats at both bounds in 2D and 3D (past 1e-50 and 1e50 a 3D diffusion
+# run's norms underflow or overflow). Where the nodes lie, float64 must resolve RESOLUTION dx, the level at which
+# the run warns that rounding bounds the relaxation (core.cloud.ROUNDING_WARN; a survey in UTM metres at 1 mm
+# spacing rounds 1e-6 dx); coarser, generated nodes round onto each other
+MIN_SPACING = 1e-30
+MAX_EXTENT = 1e30
+RESOLUTION = 1e-3
+EPS = float(np.finfo(np.float64).eps)
 
 
 @dataclass
@@ -67,6 +76,45 @@ class CloudArrays:
         return path
 
 
+def _shown(box) -> str:
+    """A box as a short list (6 digits), for messages."""
+    return "[" + ", ".join("[" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in np.asarray(box, float)) + "]"
+
+
+def resolution_message(where: str, reach: float, dx: float, what: str) -> str:
+    """Why nodes that far from the origin cannot be told apart: float64's step eps |x| against dx."""
+    spacing = f"{dx:.3g}" if dx > 0 else "0 (the domain's width is lost to rounding)"
+    near = f", at most {RESOLUTION * dx / EPS:.2g} from it" if dx > 0 else ""
+    return (f"{where}: {what} lies {reach:.3g} from the origin, where float64 resolves only steps of "
+            f"{EPS * reach:.2g} (eps |x|), more than {RESOLUTION:g} of the node spacing dx = {spacing}: the nodes' "
+            f"positions would round onto each other; expected coordinates nearer the origin{near} (shift them)")
+
+
+def check_scale(box, n: int, where: str = "cloud.domain") -> float:
+    """Refuse a domain float64 cannot carry: its extent, its distance from the origin against the node spacing
+    dx = (|box| / n)^(1/d), or dx itself; returns dx."""
+    box = np.asarray(box, dtype=np.float64)
+    lengths = box[1] - box[0]
+    extent = float(np.max(lengths))
+    if not (np.all(np.isfinite(box)) and extent <= MAX_EXTENT):
+        span = f"spans {extent:.3g}" if math.isfinite(extent) else "overflows float64"
+        raise CloudError(f"{where}: its bounding box {_shown(box)} {span}; expected a domain at most {MAX_EXTENT:g} "
+                         "across: float64 cannot hold the kernels' powers h^(d+2) and the volumes of a larger one "
+                         "(give its lengths in other units)")
+    with np.errstate(divide="ignore"):   # in logs: the product of the sides may underflow; a side lost to rounding is 0
+        log_dx = (float(np.sum(np.log(np.maximum(lengths, 0.0)))) - math.log(n)) / len(lengths)
+    dx = math.exp(log_dx)
+    reach = float(np.max(np.abs(box)))
+    if EPS * reach > RESOLUTION * dx:
+        raise CloudError(resolution_message(where, reach, dx, f"its bounding box {_shown(box)} ({n} nodes)"))
+    if dx < MIN_SPACING:
+        raise CloudError(f"{where}: its node spacing dx = (|box| / n)^(1/d) would be about {dx:.3g} ({n} nodes in "
+                         f"the bounding box {_shown(box)}), less than {MIN_SPACING:g}: float64 cannot hold the "
+                         "kernels' powers h^(d+2) of such a cloud; expected a larger domain (give its lengths in "
+                         "other units) or fewer nodes")
+    return dx
+
+
 def lattice(domain: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Cells per axis m_a = round(L_a/dx) and their sizes dx_a = L_a/m_a, with dx = (|domain|/n)^(1/d)."""
     lengths = domain[1] - domain[0]
@@ -89,6 +137,7 @@ def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int
     domain = np.asarray(domain, dtype=np.float64).reshape(2, dim)
     if n < 1:
         raise CloudError(f"cloud.n: expected a positive number of interior nodes, got {n}")
+    check_scale(domain, n)
     m, dxa = lattice(domain, n)
     rng = np.random.default_rng(seed)
     lo, lengths = domain[0], domain[1] - domain[0]
@@ -165,5 +214,9 @@ def check_cloud(c: CloudArrays) -> None:
     pairs = cKDTree(c.x).query_pairs(tol, output_type="ndarray")
     if len(pairs):
         i, j = (int(v) for v in pairs[0])
+        reach = float(np.max(np.abs(c.x)))
+        if c.layout != "file" and EPS * reach > RESOLUTION * c.dx:   # generated: rounding made them coincide
+            raise CloudError(f"{resolution_message('cloud.domain', reach, c.dx, 'the cloud')} (nodes {i} and {j} "
+                             f"coincide at {c.x[i].tolist()}, {len(pairs)} such pairs)")
         raise CloudError(f"cloud: nodes {i} and {j} coincide at {c.x[i].tolist()} ({len(pairs)} duplicate pairs); "
                          "remove duplicates: kernel gradients and eq. 17 are undefined at zero distance")

@@ -1,0 +1,142 @@
+"""Extreme scales: a domain too small, too large or too far from the origin for float64, h far beyond the node
+spacing, a budget that overflows. Each is refused with exit 2 by ``validate`` and by ``run`` before anything is
+computed, the message naming the key and the numbers; never a traceback, exit 1, or "nan GiB" / "inf GiB"
+(docs/bad_input.md)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from taichi_sph.app.cli import main
+from taichi_sph.errors import CloudError
+
+SPACING = "cloud.domain: its node spacing dx = (|box| / n)^(1/d) would be about"
+
+
+def write(tmp_path, data, name="scene.yaml"):
+    path = Path(tmp_path) / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def refused(capsys, argv) -> str:
+    """The refusal of ``taichi-sph ARGV``: exit 2 and no traceback; returns stderr."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "error during the run" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("dim, domain, line", [
+    (2, {"disc": {"centre": [0, 0], "radius": 1e-200}},
+     f"{SPACING} 2e-201 (100 nodes in the bounding box [[-1e-200, -1e-200], [1e-200, 1e-200]]), less than 1e-30"),
+    (3, {"sphere": {"centre": [0, 0, 0], "radius": 1e-120}},
+     f"{SPACING} 4.31e-121 (100 nodes in the bounding box [[-1e-120, -1e-120, -1e-120], [1e-120, 1e-120, 1e-120]]), "
+     "less than 1e-30"),
+    (2, {"disc": {"centre": [1e20, 0], "radius": 1}},
+     "cloud.domain: its bounding box [[1e+20, -1], [1e+20, 1]] (100 nodes) lies 1e+20 from the origin, where float64 "
+     "resolves only steps of 2.2e+04 (eps |x|), more than 0.001 of the node spacing dx = 0 (the domain's width is "
+     "lost to rounding)"),
+], ids=["disc 1e-200", "sphere 1e-120", "disc at 1e20"])
+def test_validate_refuses_a_tiny_or_far_domain_instead_of_dividing_by_zero(tmp_path, capsys, dim, domain, line):
+    path = write(tmp_path, {"dim": dim, "cloud": {"n": 100, "domain": domain}})
+    err = refused(capsys, ["validate", str(path)])
+    assert f"{path}: invalid\n{line}" in err, err
+    assert "RuntimeWarning" not in err and "ZeroDivisionError" not in err
+
+
+def test_a_multi_file_validate_reports_each_file_past_a_tiny_domain(tmp_path, capsys):
+    tiny = write(tmp_path, {"cloud": {"n": 100, "domain": {"disc": {"centre": [0, 0], "radius": 1e-200}}}}, "a.yaml")
+    good = write(tmp_path, {"cloud": {"n": 100}}, "b.yaml")
+    far = write(tmp_path, {"cloud": {"n": 100, "domain": {"disc": {"centre": [1e20, 0], "radius": 1}}}}, "c.yaml")
+    assert main(["validate", str(tiny), str(good), str(far)]) == 2
+    out, err = capsys.readouterr()
+    assert f"{good}: ok (b: stages cloud only" in out
+    assert f"{tiny}: invalid\n{SPACING}" in err and f"{far}: invalid\ncloud.domain: its bounding box" in err
+
+
+@pytest.mark.parametrize("domain, line", [
+    ([[0, 0], [1e-150, 1e-150]], f"{SPACING} 1e-151 (100 nodes in the bounding box [[0, 0], [1e-150, 1e-150]]), "
+                                 "less than 1e-30: float64 cannot hold the kernels' powers h^(d+2)"),
+    ([[-1e150, -1e150], [1e150, 1e150]],
+     "cloud.domain: its bounding box [[-1e+150, -1e+150], [1e+150, 1e+150]] spans 2e+150; expected a domain at most "
+     "1e+30 across"),
+    ({"disc": {"centre": [1e16, 0], "radius": 1}},
+     "cloud.domain: its bounding box [[1e+16, -1], [1e+16, 1]] (100 nodes) lies 1e+16 from the origin, where float64 "
+     "resolves only steps of 2.2 (eps |x|)"),
+], ids=["box 1e-150", "box 1e150", "disc at 1e16"])
+def test_run_refuses_an_extreme_box_before_computing(tmp_path, capsys, domain, line):
+    """These passed validate and then failed mid-run (ZeroDivisionError, OverflowError: exit 1)."""
+    path = write(tmp_path, {"cloud": {"n": 100, "domain": domain}, "stokes": {}})
+    assert line in refused(capsys, ["validate", str(path)])
+    out = tmp_path / "out"
+    err = refused(capsys, ["run", str(path), "--out", str(out), "--quiet"])
+    assert f"error: {line}" in err, err
+    assert not out.exists() and not Path(f"{out}.staging").exists()
+
+
+@pytest.mark.parametrize("data, line", [
+    ({"cloud": {"n": 100, "domain": {"disc": {"centre": [0, 0], "radius": 1e200}}}},
+     "cloud.domain: its bounding box [[-1e+200, -1e+200], [1e+200, 1e+200]] spans 2e+200; expected a domain at most "
+     "1e+30 across"),
+    ({"cloud": {"n": 100}, "kernel": {"h_factor": 1e300}},
+     "kernel.h_factor: h = 1e+299 is 1e+300 times the node spacing dx = 0.1, more than 1e+06: each node would have "
+     "more neighbours than can be counted or stored; expected h of a few dx"),
+    ({"cloud": {"n": 100}, "kernel": {"h": 1e300}}, "kernel.h: h = 1e+300 is 1e+301 times the node spacing dx = 0.1"),
+    ({"cloud": {"n": 100, "boundary_layers": "auto"}, "kernel": {"h_factor": 1e300}},   # was an OverflowError
+     "kernel.h_factor: h = 1e+299 is 1e+300 times the node spacing dx = 0.1"),
+    ({"dim": 3, "cloud": {"n": 10**60, "layout": "cartesian"}},   # was "about nan GiB for 64 nodes"
+     "cloud.n: 1e+60 interior nodes are more than 1e+15, beyond the memory of any machine"),
+    ({"advect": {"t_end": 1e300, "frames_every": 1e-300}, "outputs": {"gif": True}},   # was an OverflowError
+     "advect.frames_every: the frames of the run are more than float64 can count (its memory estimate overflows); "
+     "keep fewer frames"),
+], ids=["disc 1e200", "h_factor 1e300", "h 1e300", "auto layers", "n 1e60", "frames"])
+def test_a_budget_that_overflows_names_its_cause_not_nan_or_inf_gib(tmp_path, capsys, data, line):
+    err = refused(capsys, ["validate", str(write(tmp_path, data))])
+    assert line in err, err
+    assert "nan GiB" not in err and "inf GiB" not in err
+
+
+def test_a_far_disc_names_float64_resolution_not_duplicates(tmp_path, capsys):
+    """A generated disc at 1e14 was refused as "nodes coincide ... remove duplicates" though no node was given."""
+    path = write(tmp_path, {"cloud": {"n": 100, "domain": {"disc": {"centre": [1e14, 0], "radius": 1}}},
+                            "stokes": {}})
+    line = ("cloud.domain: its bounding box [[1e+14, -1], [1e+14, 1]] (100 nodes) lies 1e+14 from the origin, where "
+            "float64 resolves only steps of 0.022 (eps |x|), more than 0.001 of the node spacing dx = 0.2: the nodes' "
+            "positions would round onto each other; expected coordinates nearer the origin, at most 9e+11 from it")
+    for argv in (["validate", str(path)], ["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]):
+        err = refused(capsys, argv)
+        assert line in err and "duplicate" not in err, err
+
+
+def test_the_cloud_builders_refuse_a_far_domain_too():
+    """Without validate (the Python API): the builders and check_cloud name the resolution as well."""
+    from taichi_sph.config import CloudConfig, KernelConfig
+    from taichi_sph.core.build import build_cloud
+    from taichi_sph.core.layouts import CloudArrays, check_cloud, make_cloud
+
+    cfg = CloudConfig(n=100, domain={"disc": {"centre": [1e14, 0], "radius": 1}})
+    with pytest.raises(CloudError, match=r"^cloud.domain: its bounding box .* lies 1e\+14 from the origin"):
+        build_cloud(cfg, 2, KernelConfig(), ["class"], 0)
+    with pytest.raises(CloudError, match=r"^cloud.domain: its node spacing dx .* about 1e-151"):
+        make_cloud("halton", 2, 100, [[0, 0], [1e-150, 1e-150]])
+    x = np.array([[1e14, 0.0], [1e14, 0.0], [1e14 + 0.5, 0.0]])   # generated nodes rounded onto each other
+    c = CloudArrays(x=x, volume=np.full(3, 0.01), fixed=np.zeros(3, bool), domain=np.array([[1e14 - 1, -1],
+                    [1e14 + 1, 1]]), layout="halton")
+    with pytest.raises(CloudError, match=r"^cloud.domain: the cloud lies 1e\+14 from the origin, where float64 "
+                                         r"resolves only steps of 0.022 .* \(nodes 0 and 1 coincide at"):
+        check_cloud(c)
+
+
+@pytest.mark.parametrize("dim, domain", [
+    (2, [[0, 0], [4e-29, 4e-29]]), (3, [[0, 0, 0], [2e-29, 2e-29, 2e-29]]),
+    (2, [[-5e29, -5e29], [5e29, 5e29]]), (3, [[0, 0, 0], [1e30, 1e30, 1e30]]),
+    (2, {"disc": {"centre": [1e8, 0], "radius": 1}}),
+], ids=["2D dx 2e-30", "3D dx 2e-30", "2D 1e30", "3D 1e30", "disc at 1e8"])
+def test_scales_inside_the_limits_still_validate(tmp_path, capsys, dim, domain):
+    """The limits (dx >= 1e-30, extent <= 1e30, eps |x| <= 1e-6 dx) leave these, which run (docs/bad_input.md)."""
+    path = write(tmp_path, {"dim": dim, "cloud": {"n": 1000 if dim == 3 else 400, "domain": domain}, "stokes": {}})
+    assert main(["validate", str(path)]) == 0, capsys.readouterr().err
+    assert f"{path}: ok" in capsys.readouterr().out
