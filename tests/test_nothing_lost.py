@@ -236,3 +236,22 @@ def test_a_failing_study_keeps_the_runs_and_records_the_failure(tmp_path, monkey
     m = strict_json(tmp_path / "out.staging" / "metrics.json")
     assert m["status"] == "failed" and m["error"] == "RuntimeError: study exploded after the runs"
     assert [r["status"] for r in m["runs"]] == ["ok", "ok"]
+
+
+def test_a_second_sigterm_while_the_first_unwinds_is_ignored():
+    """A hostile user's find: `timeout -s TERM` signals the process, then its group, and the second SIGTERM,
+    arriving while the failure record was being written, lost it (3 of 8 tries on a sweep). The first SIGTERM
+    raises; another one before the context ends is ignored; the earlier handler is back afterwards."""
+    from taichi_sph.app.runner import Interrupted, terminate_raises
+
+    before = signal.getsignal(signal.SIGTERM)
+    recorded = []
+    with pytest.raises(Interrupted):
+        with terminate_raises():
+            try:
+                signal.raise_signal(signal.SIGTERM)
+            except Interrupted:
+                signal.raise_signal(signal.SIGTERM)   # the group's copy, while the record is written
+                recorded.append("the failure record")
+                raise
+    assert recorded == ["the failure record"] and signal.getsignal(signal.SIGTERM) is before

@@ -31,9 +31,14 @@ class Interrupted(KeyboardInterrupt):
 @contextlib.contextmanager
 def terminate_raises():
     """SIGTERM raises :class:`Interrupted` in this thread while inside (the main thread only: elsewhere no handler
-    can be set, and Ctrl-C still works)."""
+    can be set, and Ctrl-C still works); a second SIGTERM is ignored while the first one unwinds, so that the failure
+    record gets written (`timeout` and schedulers signal the process, then its group)."""
+    fired = []
+
     def on_term(signum, frame):
-        raise Interrupted("SIGTERM")
+        if not fired:
+            fired.append(signum)
+            raise Interrupted("SIGTERM")
 
     try:
         old = signal.signal(signal.SIGTERM, on_term)
