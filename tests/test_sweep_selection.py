@@ -128,3 +128,15 @@ def test_a_run_is_copied_whole_or_not_at_all(tmp_path):
     (half / "metrics.json").write_text('{"status": "ok"}')   # an interrupted copy: no plots
     sweep._copy_run(src, dst)
     assert (dst / "plots" / "a.png").read_bytes() == b"png" and not half.exists()
+
+
+def test_resume_reuses_the_finished_runs_of_a_folder_that_lost_its_metrics(tmp_path, monkeypatch):
+    """A hostile user's find: with DIR/metrics.json deleted, --resume recomputed every run although each
+    runs/*/metrics.json was intact (for the gamma-h study, hours)."""
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE)
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet"]) == 0
+    (out / "metrics.json").unlink()
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]) == 0
+    assert _metrics(out)["resume"] == {"reused": [0, 1, 2], "recomputed": []}

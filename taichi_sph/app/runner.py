@@ -250,7 +250,9 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
             prepared.seconds = time.perf_counter() - t0
         run = RunFolder(dest, protected, resume=resume, force=force,
                         scene_hash=scene_hash(scene, rt.arch, rt.precision))
-        previous = run.dest if resume and (run.dest / "metrics.json").is_file() else None
+        # a committed sweep's finished runs count even if its own metrics.json was lost (they are found by hash)
+        previous = run.dest if resume and ((run.dest / "metrics.json").is_file() or (run.dest / "runs").is_dir()) \
+            else None
         return _run_into(scene, run, info, resume, quiet, scheduler, Selection(only, previous), prepared)
 
 
