@@ -107,6 +107,18 @@ def test_nodes_that_float64_rounded_together_are_named_as_such(tmp_path):
         assert ("float64 resolves" in str(info.value)) == hinted
 
 
+def test_volumes_larger_than_the_cloud_are_named_not_called_duplicates():
+    """A hostile user's find: volumes of 1e300 in a file made dx = 1e150, and every pair of nodes 0.05 apart was
+    refused as coinciding within 1e-9 dx (79800 duplicate pairs)."""
+    base = make_clouds.base()
+    c = CloudArrays(x=base.x, volume=np.full(len(base.x), 1e300), fixed=base.fixed, domain=base.domain,
+                    layout="file")
+    with pytest.raises(CloudError, match=r"cloud: the volumes \(mean 1e\+300 over the \d+ moving nodes\) give a node "
+                                         r"spacing \(mean V\)\^\(1/d\) = 1e\+150, more than the whole cloud spans"):
+        check_cloud(c)
+    check_cloud(base)   # the same nodes with their own volumes pass
+
+
 def test_node_with_no_neighbour_is_refused_naming_it(tmp_path, capsys):
     err = refused("lonely", tmp_path, capsys)
     assert ("cloud: node 0 at [0.5, 0.5] has no neighbour within the support R = 0.24 (1 such nodes): "
