@@ -125,8 +125,8 @@ def test_the_cloud_builders_refuse_a_far_domain_too():
     x = np.array([[1e14, 0.0], [1e14, 0.0], [1e14 + 0.5, 0.0]])   # generated nodes rounded onto each other
     c = CloudArrays(x=x, volume=np.full(3, 0.01), fixed=np.zeros(3, bool), domain=np.array([[1e14 - 1, -1],
                     [1e14 + 1, 1]]), layout="halton")
-    with pytest.raises(CloudError, match=r"^cloud.domain: the cloud lies 1e\+14 from the origin, where float64 "
-                                         r"resolves only steps of 0.022 .* \(nodes 0 and 1 coincide at"):
+    with pytest.raises(CloudError, match=r"^cloud: its bounding box .* lies 1e\+14 from the origin, where float64 "
+                                         r"resolves only steps of 0.022"):   # check_cloud checks any cloud's scale
         check_cloud(c)
 
 
@@ -136,7 +136,29 @@ def test_the_cloud_builders_refuse_a_far_domain_too():
     (2, {"disc": {"centre": [1e8, 0], "radius": 1}}),
 ], ids=["2D dx 2e-30", "3D dx 2e-30", "2D 1e30", "3D 1e30", "disc at 1e8"])
 def test_scales_inside_the_limits_still_validate(tmp_path, capsys, dim, domain):
-    """The limits (dx >= 1e-30, extent <= 1e30, eps |x| <= 1e-6 dx) leave these, which run (docs/bad_input.md)."""
+    """The limits (dx >= 1e-30, extent <= 1e30, eps |x| <= 1e-3 dx) leave these, which run (docs/bad_input.md)."""
     path = write(tmp_path, {"dim": dim, "cloud": {"n": 1000 if dim == 3 else 400, "domain": domain}, "stokes": {}})
     assert main(["validate", str(path)]) == 0, capsys.readouterr().err
     assert f"{path}: ok" in capsys.readouterr().out
+
+
+def test_a_file_cloud_of_tiny_coordinates_is_named_by_its_spacing(tmp_path, capsys):
+    """A hostile user's find: `diagnose` of a lattice at 1e-160 said `kernel.h: expected a positive smoothing
+    length, got 0.0`, though no --h was given; check_cloud now checks the scale of any cloud."""
+    g = np.linspace(0.025, 0.975, 20)
+    x = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2) * 1e-160
+    path = tmp_path / "tiny.csv"
+    np.savetxt(path, x, delimiter=",", header="x,y", comments="")
+    assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert "cloud: its node spacing dx = (|box| / n)^(1/d) would be about 4.75e-162" in err and "kernel.h" not in err
+
+
+def test_a_file_cloud_on_a_line_is_named_flat_not_far(tmp_path, capsys):
+    """Collinear file nodes have a bounding box of zero width: named as a line, not as coordinates lost to rounding
+    (the scale check's first wording of it)."""
+    x = np.stack([np.linspace(0, 1, 50), np.full(50, 0.5)], axis=1)
+    path = tmp_path / "line.csv"
+    np.savetxt(path, x, delimiter=",", header="x,y", comments="")
+    assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == 2
+    assert "has no extent along y: the nodes lie on a line; expected a 2D cloud" in capsys.readouterr().err

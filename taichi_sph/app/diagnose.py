@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_sph.core.layouts import CloudArrays, check_cloud
+from taichi_sph.core.layouts import CloudArrays, check_cloud, check_scale
 from taichi_sph.core.readers import AUTO, ImportedCloud, read_cloud
 from taichi_sph.errors import CloudError
 from taichi_sph.files import not_a_file
@@ -60,6 +60,7 @@ def prepare(path, dim: int | None, support_radius_factor: float, h_factor: float
     n, d = c.x.shape
     lo, hi = c.x.min(axis=0), c.x.max(axis=0)
     domain = c.domain if c.domain is not None else np.array([lo, hi])
+    check_scale(domain, n, "cloud")   # before a volume |box| / N underflows (to 0 once Taichi flushes denormals)
     if c.volume is None:
         box = float(np.prod(hi - lo))
         if not box > 0:

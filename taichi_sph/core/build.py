@@ -247,6 +247,8 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     if c.fixed is None:
         notes.append("no fixed flags in the file: every node moves")
     n_moving = int(np.count_nonzero(~fixed))
+    if region is None and n > 1:   # before a volume |box| / N underflows (to 0 once Taichi flushes denormals)
+        check_scale(np.array([c.x.min(axis=0), c.x.max(axis=0)]), max(n_moving, 1), "cloud")
     if c.volume is None:
         if region is not None:
             measure, what = region.measure(), "|Omega|"

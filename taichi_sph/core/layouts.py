@@ -105,6 +105,10 @@ def check_scale(box, n: int, where: str = "cloud.domain") -> float:
         log_dx = (float(np.sum(np.log(np.maximum(lengths, 0.0)))) - math.log(n)) / len(lengths)
     dx = math.exp(log_dx)
     reach = float(np.max(np.abs(box)))
+    flat = np.flatnonzero(~(lengths > 0))
+    if len(flat) and extent > 0 and EPS * reach <= RESOLUTION * extent:   # not lost to rounding: really flat
+        raise CloudError(f"{where}: its bounding box {_shown(box)} has no extent along {'xyz'[flat[0]]}: the nodes "
+                         f"lie on a {'line' if len(lengths) == 2 else 'plane'}; expected a {len(lengths)}D cloud")
     if EPS * reach > RESOLUTION * dx:
         raise CloudError(resolution_message(where, reach, dx, f"its bounding box {_shown(box)} ({n} nodes)"))
     if dx < MIN_SPACING:
@@ -195,6 +199,7 @@ def check_cloud(c: CloudArrays) -> None:
     """Checks that need the cloud itself: finite values, positive volumes, moving nodes inside the domain, duplicates."""
     if (bad := first_non_finite(c.x)) is not None:
         raise CloudError(f"cloud: node {bad} has a non-finite position {c.x[bad].tolist()}")
+    check_scale(c.domain, max(c.n_interior, 1), "cloud")   # a file's cloud too: coordinates of 1e-160, 1e40
     if not np.all(c.volume > 0) or not np.all(np.isfinite(c.volume)):
         bad = int(np.flatnonzero(~(c.volume > 0) | ~np.isfinite(c.volume))[0])
         raise CloudError(f"cloud: node {bad} has volume {c.volume[bad]}, expected a positive finite volume")
