@@ -41,6 +41,9 @@ def test_product_and_zipped_keys():
      "cloud.domain.disc.radius is swept here and in sweep.cloud.domain (as cloud.domain)"),
     ({"relax": [{"threshold": 0.1}]}, "sweep.relax: relax is a section, and a swept mapping would replace all of it"),
     ({"kernel": [{"h_factor": 1.5}]}, "sweep its keys instead, such as kernel.name"),
+    ({None: [1]}, "sweep: expected dotted keys such as cloud.n, got the key None"),   # was "sweep.None.[key]"
+    ({5: [1]}, "sweep: expected dotted keys such as cloud.n, got the key 5"),
+    ({"relax.threshold,": [[0.1]]}, "sweep.relax.threshold,: an empty key between commas"),   # was "sweep.: no ..."
 ])
 def test_bad_sweeps_are_refused_naming_the_key(sweep, needle):
     with pytest.raises(SceneError) as err:

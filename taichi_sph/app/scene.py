@@ -281,6 +281,9 @@ def _pop_executor(data: dict, prefix: str) -> str | None:
     from taichi_sph.app.executors import EXECUTORS
 
     sweep = data.get("sweep")
+    odd = next((k for k in sweep if not isinstance(k, str)), None) if isinstance(sweep, dict) else None
+    if odd is not None or (isinstance(sweep, dict) and None in sweep):   # YAML reads `~:` or `5:` as None or 5
+        raise SceneError(f"{prefix}sweep: expected dotted keys such as cloud.n, got the key {_short(odd)}")
     if not isinstance(sweep, dict) or "executor" not in sweep:
         return None
     sweep = dict(sweep)
@@ -417,7 +420,7 @@ def load_scene(path: str | Path) -> Scene:
         raise SceneError(f"{path}: the scene file is empty; expected a mapping of sections (write {{}} for the "
                          "default scene, e.g. stokes: {} to run a stage)")
     if _count_values(data) > MAX_VALUES:
-        raise SceneError(f"{path}: more than {MAX_VALUES} values (YAML aliases expanded); not a scene")
+        raise SceneError(f"{path}: more than {MAX_VALUES} values (YAML aliases, if any, expanded); not a scene")
     try:
         scene = parse_scene(data, name=path.stem, base=path.parent)
     except RecursionError:
@@ -526,6 +529,9 @@ def sweep_axes(sweep: dict[str, list]) -> list[tuple[list[str], list[tuple]]]:
             raise SceneError(f"sweep: expected dotted keys such as cloud.n, got the key {_short(key)}")
         keys = [k.strip() for k in key.split(",")]
         for k in keys:
+            if not k:
+                raise SceneError(f"sweep.{key}: an empty key between commas (a stray comma?); expected dotted keys "
+                                 "such as cloud.n, or \"a,b\" to zip two")
             _check_sweep_key(k)
             for other, entry in seen.items():   # one value would silently win over the other
                 if other == k or other.startswith(k + ".") or k.startswith(other + "."):
