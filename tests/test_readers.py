@@ -384,3 +384,20 @@ def test_validate_checks_the_file_s_dimension_against_the_scene_s(tmp_path, caps
         scene.write_text(f"name: s\ndim: {dim}\ncloud: {{layout: file, path: {path}}}\nstokes: {{}}\n")
         assert main(["validate", str(scene)]) == 2
         assert why in capsys.readouterr().err
+
+
+def test_a_pysph_density_of_zero_is_named_not_an_infinite_volume(tmp_path, capsys):
+    """A hostile user's find: rho = 0 printed NumPy's divide-by-zero warning, then `node 0 has volume inf`."""
+    import warnings
+
+    h5py = pytest.importorskip("h5py")
+    path = tmp_path / "fluid_0.hdf5"
+    with h5py.File(path, "w") as f:
+        arr = f.create_group("particles").create_group("fluid").create_group("arrays")
+        for k, v in {"x": [0.1, 0.5, 0.9], "y": [0.2, 0.4, 0.6], "m": [1.0, 1.0, 1.0], "rho": [1.0, 0.0, 1.0]}.items():
+            arr.create_dataset(k, data=np.array(v))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")   # no RuntimeWarning on the way
+        with pytest.raises(CloudError, match=re.escape("expected a positive finite density rho for V = m / rho "
+                                                       "(particle 1 has rho = 0)")):
+            read_cloud(path)

@@ -162,7 +162,12 @@ def _from_pysph_props(path: Path, props: dict, fmt: str, name: str) -> ImportedC
     notes = [f"PySPH {fmt}: particle array {name!r}, {len(x)} particles"]
     volume = None
     if "m" in props and "rho" in props:
-        volume = arrays["m"].astype(np.float64) / arrays["rho"].astype(np.float64)
+        rho = arrays["rho"].astype(np.float64)
+        if not np.all(rho > 0) or not np.all(np.isfinite(rho)):   # named here, not as an infinite volume later
+            bad = int(np.flatnonzero(~(rho > 0) | ~np.isfinite(rho))[0])
+            raise _refuse(path, "a positive finite density rho for V = m / rho", f"particle {bad} has rho = "
+                          f"{rho[bad]:g}")
+        volume = arrays["m"].astype(np.float64) / rho
         notes.append("volumes V = m / rho")
     return ImportedCloud(x=x, volume=volume, format=f"pysph-{fmt}", notes=notes)
 
