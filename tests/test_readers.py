@@ -401,3 +401,17 @@ def test_a_pysph_density_of_zero_is_named_not_an_infinite_volume(tmp_path, capsy
         with pytest.raises(CloudError, match=re.escape("expected a positive finite density rho for V = m / rho "
                                                        "(particle 1 has rho = 0)")):
             read_cloud(path)
+
+
+def test_a_file_of_fixed_nodes_only_is_named_as_such(tmp_path, capsys):
+    """A hostile user's find: `run` said `cannot give the nodes volumes (|bounding box| = 0.9025, 0 moving nodes)`."""
+    from taichi_sph.app.cli import main
+
+    g = np.linspace(0.025, 0.975, 20)
+    path = tmp_path / "fixed.csv"
+    x = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    np.savetxt(path, np.c_[x, np.ones(len(x))], delimiter=",", header="x,y,fixed", comments="")
+    scene = tmp_path / "s.yaml"
+    scene.write_text(f"name: s\ncloud: {{layout: file, path: {path}}}\nstokes: {{}}\n")
+    assert main(["run", str(scene), "--out", str(tmp_path / "o")]) == 2
+    assert "every one of its 400 nodes is fixed: no moving node to compute on" in capsys.readouterr().err

@@ -247,6 +247,9 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     if c.fixed is None:
         notes.append("no fixed flags in the file: every node moves")
     n_moving = int(np.count_nonzero(~fixed))
+    if n_moving == 0:   # added layers are fixed too
+        raise CloudError(f"cloud.path: {cfg.path}: every one of its {n} nodes is fixed: no moving node to compute "
+                         "on; expected some nodes with fixed = 0 (or no fixed column: every node then moves)")
     if region is None and n > 1:   # before a volume |box| / N underflows (to 0 once Taichi flushes denormals)
         check_scale(np.array([c.x.min(axis=0), c.x.max(axis=0)]), max(n_moving, 1), "cloud")
     if c.volume is None:
