@@ -246,8 +246,8 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
         prepared = None
         if not scene.sweep:   # the cloud's checks first: a refusal leaves an earlier staging folder as it was
             t0 = time.perf_counter()
-            prepared = Prepared(prepare(scene, Path(os.devnull), quiet), 0.0)
-            prepared.seconds = time.perf_counter() - t0
+            ctx = prepare(scene, Path(os.devnull), quiet)   # the folder is set once it exists
+            prepared = Prepared(ctx, time.perf_counter() - t0)
         run = RunFolder(dest, protected, resume=resume, force=force,
                         scene_hash=scene_hash(scene, rt.arch, rt.precision))
         # a committed sweep's finished runs count even if its own metrics.json was lost (they are found by hash)
