@@ -127,3 +127,179 @@ def test_a_changed_interval_counts_from_the_resumed_point(tmp_path):
     again.load()
     assert again.next_at == ck.next_at == 13.25
     assert Checkpoints(tmp_path, "advect", None, "h").load() is not None
+
+
+# A damaged checkpoint (docs/studies.md): every kind of damage is a one-line note naming the file and the problem,
+# then the stage starts over, and the run ends exactly where an uninterrupted one ends.
+
+DAMAGED = {
+    "name": "dmg",
+    "cloud": {"layout": "jittered", "n": 200},
+    "relax": {"gradient": "class", "threshold": 0.0, "max_iterations": 30, "checkpoint_every": 10},
+    "advect": {"t_end": 0.4, "gamma": 0.05, "integrator": "rk4", "velocity": {"reverse_at": 0.2},
+               "stokes_every": 0.1, "checkpoint_every": 0.1},
+    "outputs": {"image": False, "plots": False, "fields": True},
+}
+TIMINGS = ("wall", "wall_plan", "wall_time", "cpu_time", "rebuild_time", "checkpoints")
+
+
+@pytest.fixture(scope="module")
+def stopped(tmp_path_factory):
+    """An uninterrupted run, and the staging folder of the same run stopped in its advection (a KeyboardInterrupt
+    after the checkpoint at t = 0.2, as a signal would): relax.npz holds the finished relaxation, advect.npz t = 0.2."""
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    base = tmp_path_factory.mktemp("damaged")
+    ref = run_scene(parse_scene(DAMAGED), out=base / "ref", quiet=True)
+    save = Checkpoints.save
+
+    def save_then_stop(self, at, step, state):
+        save(self, at, step, state)
+        if self.stage == "advect" and at >= 0.2:
+            raise KeyboardInterrupt("SIGTERM")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Checkpoints, "save", save_then_stop)
+        with pytest.raises(KeyboardInterrupt):
+            run_scene(parse_scene(DAMAGED), out=base / "stopped", quiet=True)
+    staging = base / "stopped.staging"
+    assert {p.name for p in (staging / "checkpoint").iterdir()} == {"relax.npz", "advect.npz"}
+    return base, ref, staging
+
+
+def _damage(path: Path, kind: str) -> None:
+    """Rewrite the checkpoint with numpy, its __meta__ (and so its scene hash) kept, damaged as ``kind`` says."""
+    with np.load(path) as z:
+        d = {k: z[k] for k in z.files}
+    meta = json.loads(str(d["__meta__"]))
+    state, g = meta["state"], "k" if "k" in d else "g"
+    if kind == "saved removed":
+        del meta["saved"]
+    elif kind == "state emptied":
+        meta["state"] = {}
+    elif kind == "x cut":
+        d["x"] = d["x"][:100]
+    elif kind == "x float32":
+        d["x"] = d["x"].astype(np.float32)
+    elif kind == "x removed":
+        del d["x"]
+    elif kind == "nan position":
+        d["x"][5, 0] = np.nan
+    elif kind == "inf state":
+        d[g].reshape(-1)[3] = np.inf
+    elif kind == "nan in meta":
+        (state["cursor"] if "cursor" in state else state["stats"])["max" if "stats" in state else "t"] = float("nan")
+    elif kind == "nested key removed":
+        del (state["cursor"] if "cursor" in state else state["stats"])["max" if "stats" in state else "t"]
+    elif kind == "wrong type":
+        state["evaluations"] = "many"
+    elif kind == "moved a little":   # finite, right shape: only the checksum tells
+        d["x"][7, 1] += 1e-3
+    elif kind == "method emptied, no checksum":   # passes the checks; the restore fails (KeyError)
+        state["method"] = {}
+        del d["__digest__"]
+    d["__meta__"] = np.array(json.dumps(meta))
+    np.savez(path, **d)
+
+
+NOTES = {
+    "saved removed": "damaged: __meta__ lacks 'saved'",
+    "state emptied": "damaged: state lacks",
+    "x cut": "damaged: the array x has shape (100, 2), expected (",
+    "x float32": "damaged: the array x holds float32, expected float64",
+    "x removed": "damaged: it lacks the array x",
+    "nan position": "damaged: the array x holds 1 non-finite value (the first at (5, 0): nan)",
+    "inf state": "non-finite value",
+    "nan in meta": "is NaN, expected a finite number",
+    "nested key removed": "lacks",
+    "wrong type": "damaged: state.evaluations is \"many\", expected an integer",
+    "moved a little": "damaged: its contents no longer match the checksum written with them",
+    "method emptied, no checksum": "cannot be restored (KeyError: ",
+}
+CASES = [("advect", kind) for kind in NOTES if kind != "method emptied, no checksum"] + \
+    [("relax", kind) for kind in ("saved removed", "state emptied", "x cut", "nan position", "inf state",
+                                  "nested key removed", "moved a little", "method emptied, no checksum")]
+
+
+@pytest.mark.parametrize("stage, kind", CASES)
+def test_a_damaged_checkpoint_is_noted_and_the_stage_starts_over(stopped, tmp_path, capsys, stage, kind):
+    import shutil
+
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    base, ref, staging = stopped
+    out = tmp_path / "out"
+    shutil.copytree(staging, out.with_name("out.staging"))
+    _damage(out.with_name("out.staging") / "checkpoint" / f"{stage}.npz", kind)
+    capsys.readouterr()
+    got = run_scene(parse_scene(DAMAGED), out=out, resume=True)
+    err = capsys.readouterr().err
+    notes = [line for line in err.splitlines() if f"checkpoint {stage}.npz" in line]
+    assert len(notes) == 1 and notes[0].startswith(f"[dmg] {stage}: checkpoint {stage}.npz ") and \
+        notes[0].endswith("; starting over") and NOTES[kind] in notes[0], err[-3000:]
+    assert got[stage]["checkpoints"]["resumed_from"] is None   # started over
+    assert NOTES[kind] in got[stage]["checkpoints"]["discarded"]
+    other = {"advect": "relax", "relax": "advect"}[stage]
+    assert got[other]["checkpoints"]["resumed_from"] is not None   # the sound one was used
+    for name in ("relax", "advect"):
+        assert {k: v for k, v in got[name].items() if k not in TIMINGS} == \
+            {k: v for k, v in ref[name].items() if k not in TIMINGS}, name
+    xa, xb = (np.load(d / "fields.npz")["x"] for d in (base / "ref", out))
+    assert np.array_equal(xa, xb)
+
+
+def test_a_checkpoint_that_does_not_restore_is_a_fresh_start_and_a_later_failure_is_not(tmp_path):
+    """Checkpoints.resume: an exception before the loop's first report (the restore) starts over from reset(); one
+    after it is the stage's own failure; a KeyboardInterrupt is never swallowed."""
+    notes = []
+    ck = Checkpoints(tmp_path, "advect", 1.0, "h", notes.append)
+    ck.save(2.0, 20, {"arrays": {"x": np.zeros(3)}, "meta": {}})
+    saved = ck.load()
+    assert saved is not None and ck.resumed == {"at": 2.0, "step": 20}
+    calls, resets = [], []
+
+    def go(resume):
+        calls.append(resume)
+        if resume is not None:
+            raise KeyError("cursor")   # as a restore reading a key the file lacks
+        ck.watch(None)()
+        return "fresh"
+
+    assert ck.resume(go, saved, lambda: resets.append(1)) == "fresh"
+    assert calls == [saved, None] and resets == [1]
+    assert notes[-1] == "advect: checkpoint advect.npz cannot be restored (KeyError: 'cursor'); starting over"
+    assert ck.resumed is None and ck.saved == 0 and ck.next_at == 1.0
+    assert ck.summary()["discarded"] == "cannot be restored (KeyError: 'cursor')"
+
+    def fails_later(resume):
+        ck(3.0, 30, lambda: {"arrays": {}, "meta": {}})   # the first step reported: restored
+        raise RuntimeError("a genuine failure")
+
+    with pytest.raises(RuntimeError, match="genuine"):
+        ck.resume(fails_later, ck.load(), lambda: resets.append(2))
+    with pytest.raises(KeyboardInterrupt):
+        ck.resume(lambda resume: (_ for _ in ()).throw(KeyboardInterrupt()), ck.load(), lambda: resets.append(3))
+    assert resets == [1]
+
+
+@pytest.mark.parametrize("content, note", [
+    (b"", "unreadable (BadZipFile)"),   # a checkpoint cut short
+    (None, "damaged: it has no __meta__"),
+    ("[1, 2]", "damaged: its __meta__ is list, not a mapping"),
+])
+def test_an_unreadable_checkpoint_is_noted(tmp_path, content, note):
+    path = tmp_path / "checkpoint" / "relax.npz"
+    path.parent.mkdir()
+    if isinstance(content, bytes):
+        Checkpoints(tmp_path, "relax", 10, "h").save(10, 10, {"arrays": {"x": np.zeros(300)}, "meta": {}})
+        path.write_bytes(path.read_bytes()[:-100])
+    elif content is None:
+        np.savez(path, x=np.zeros(3))
+    else:
+        np.savez(path, __meta__=np.array(content))
+    notes = []
+    ck = Checkpoints(tmp_path, "relax", 10, "h", notes.append)
+    assert ck.load() is None and ck.resumed is None
+    assert notes == [f"relax: checkpoint relax.npz {note}; starting over"]

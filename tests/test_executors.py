@@ -99,3 +99,48 @@ def test_an_interrupted_worker_starts_no_queued_task(tmp_path):
     assert isinstance(out[0], KeyboardInterrupt)
     assert all(isinstance(out[k], RuntimeError) and "not started" in str(out[k]) for k in (1, 2, 3))
     assert not list(tmp_path.iterdir())
+
+
+def _fragile(item):
+    """A task for the dead-worker tests (a plain function: pickled by name into the spawned workers): ``once`` kills
+    its worker (SIGKILL) the first time it runs, ``exits`` ends its worker with os._exit(1) the first time, ``always``
+    kills it every time, ``ok`` sleeps a little, so that it is in progress when another breaks the pool."""
+    import os
+    import signal
+    import time
+    from pathlib import Path
+
+    kind, marker = item
+    first = not Path(marker).exists()
+    Path(marker).touch()
+    time.sleep(0.3)
+    if kind == "always" or (kind == "once" and first):
+        os.kill(os.getpid(), signal.SIGKILL)
+    if kind == "exits" and first:
+        os._exit(1)
+    time.sleep(0.2)
+    return kind, os.getpid()
+
+
+@pytest.mark.parametrize("kinds", [["ok", "once", "ok", "ok"], ["exits", "ok", "always", "ok", "ok"]])
+def test_a_dead_worker_costs_its_pool_not_the_other_tasks(tmp_path, kinds):
+    """kill -9 of a worker breaks the whole pool (every unfinished task gets BrokenProcessPool, the healthy ones in
+    progress included): the unfinished tasks go on in a fresh pool; a task whose worker dies in a second pool too
+    fails with WorkerDied, and the others still finish."""
+    from taichi_sph.app.executors import WorkerDied
+
+    items = [(kind, str(tmp_path / f"ran{k}")) for k, kind in enumerate(kinds)]
+    logs = []
+    out = {k: (result, error) for k, result, error in map_tasks(_fragile, items, plan("processes", len(items), cores=2),
+                                                                logs.append)}
+    assert sorted(out) == list(range(len(kinds)))
+    for k, kind in enumerate(kinds):
+        result, error = out[k]
+        if kind == "always":
+            assert isinstance(error, WorkerDied) and result is None
+            assert str(error).startswith("its worker process died (killed by SIGKILL) while it ran")
+        else:
+            assert error is None and result[0] == kind, (k, error)
+    assert logs and all("a worker process died" in m and "a fresh one goes on" in m for m in logs)
+    assert any("killed by SIGKILL" in m for m in logs)
+    assert ("exits" not in kinds) or any("exit status 1" in m for m in logs)

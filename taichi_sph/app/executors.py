@@ -1,7 +1,9 @@
 """Where the runs of a sweep execute: in this process, in a pool of processes, or on Dask (docs/studies.md).
 
 :func:`map_tasks` runs ``task(item)`` for every item and yields ``(index, result, error)`` as tasks
-finish, whatever the executor; a task that raises is yielded with its error and the others go on.
+finish, whatever the executor; a task that raises is yielded with its error and the others go on. With
+``processes``, a worker process that dies breaks its pool: the unfinished tasks go on in a fresh one, and a task
+whose worker dies in two pools is yielded with a :class:`WorkerDied` error.
 Each worker process gets its share of the cores for Taichi's threads (``TI_CPU_MAX_NUM_THREADS``,
 set before Taichi starts in it) and initialises Taichi once, on its first task.
 """
@@ -15,6 +17,7 @@ import multiprocessing.forkserver
 import os
 import signal
 import threading
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
@@ -52,23 +55,41 @@ def plan(executor: str | None, n_tasks: int, scheduler: str | None = None, cores
 
 
 _INTERRUPTED = False   # in a worker process: a run there was stopped by SIGTERM/SIGINT
+_REPORTS = None        # in a worker process: where it says which task it starts and ends (a pipe to map_tasks)
 
 
-def _init_worker(threads: int) -> None:
+class WorkerDied(RuntimeError):
+    """A task whose worker process died while it ran, in two process pools one after the other."""
+
+
+def _init_worker(threads: int, reports=None) -> None:
+    global _REPORTS
     os.environ["TI_CPU_MAX_NUM_THREADS"] = str(threads)
+    _REPORTS = reports
 
 
-def _run_in_worker(task: Callable, item: Any):
+def _report(*words) -> None:
+    """One short message to map_tasks: a single write on a pipe (atomic, no lock a killed worker could hold)."""
+    if _REPORTS is not None:
+        with contextlib.suppress(OSError):
+            _REPORTS.send_bytes(" ".join(map(str, words)).encode())
+
+
+def _run_in_worker(task: Callable, item: Any, k: int | None = None):
     """A task in a process-pool worker; once one was interrupted (the sweep is stopping), the tasks the pool had
-    already queued to this worker do not start (the pool cannot cancel those)."""
+    already queued to this worker do not start (the pool cannot cancel those). Says when task ``k`` starts and
+    when it ends, however it ends (a start without an end: the worker died while it ran)."""
     global _INTERRUPTED
     if _INTERRUPTED:
         raise RuntimeError("not started: the sweep was interrupted")
+    _report("start", k, os.getpid())
     try:
         return task(item)
     except KeyboardInterrupt:
         _INTERRUPTED = True
         raise
+    finally:
+        _report("end", k)
 
 
 def _call(task: Callable, item: Any, threads: int):
@@ -91,21 +112,99 @@ def map_tasks(task: Callable, items: Iterable, p: ExecutorPlan, log: Callable[[s
                 yield k, None, exc
         return
     if p.executor == "processes":
-        ctx = multiprocessing.get_context("spawn")   # a fresh interpreter per worker: no inherited Taichi state
-        with cf.ProcessPoolExecutor(max_workers=p.workers, mp_context=ctx, initializer=_init_worker,
-                                    initargs=(p.threads,)) as pool:
-            futures = {pool.submit(_run_in_worker, task, item): k for k, item in enumerate(items)}
-            try:
-                for fut in cf.as_completed(futures):
-                    exc = fut.exception()
-                    yield futures[fut], (None if exc else fut.result()), exc
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
-                for child in multiprocessing.active_children():   # the runs in progress checkpoint and stop
-                    child.terminate()
-                raise
+        yield from _map_processes(task, items, p, log)
         return
     yield from _map_dask(task, items, p, log)
+
+
+def _map_processes(task, items: list, p: ExecutorPlan, log):
+    """:func:`map_tasks` on a pool of spawned processes that outlives a dead worker.
+
+    A worker that dies (SIGKILL, out of memory, a crash) breaks the whole pool: every task not finished gets
+    BrokenProcessPool, the runs in progress on the other workers included (the pool sends them SIGTERM: they write a
+    checkpoint and stop). The tasks not finished then go on in a fresh pool (a run from its checkpoint); the one
+    whose worker died, known by the start it reported without an end, counts a strike, and a task that breaks a
+    second pool is yielded with a :class:`WorkerDied` error while the others go on.
+    """
+    ctx = multiprocessing.get_context("spawn")   # a fresh interpreter per worker: no inherited Taichi state
+    todo = list(range(len(items)))   # the tasks not finished, in order
+    strikes: dict[int, int] = {}     # pool breaks in which a task's worker died while it ran
+    idle_breaks = 0                  # breaks in a row with no task to blame (a worker died at its start?)
+    while todo:
+        reader, writer = ctx.Pipe(duplex=False)
+        running: dict[int, int] = {}   # task -> pid of its worker: started, not ended
+        broken: BaseException | None = None
+        try:
+            with cf.ProcessPoolExecutor(max_workers=max(1, min(p.workers, len(todo))), mp_context=ctx,
+                                        initializer=_init_worker, initargs=(p.threads, writer)) as pool:
+                try:
+                    futures = {pool.submit(_run_in_worker, task, items[k], k): k for k in todo}
+                    for fut in cf.as_completed(futures):
+                        k, exc = futures[fut], fut.exception()
+                        _read_reports(reader, running)
+                        if isinstance(exc, BrokenProcessPool):
+                            broken = exc   # the pool is lost: what became of each task is decided below
+                            continue
+                        todo.remove(k)
+                        yield k, (None if exc else fut.result()), exc
+                except BaseException:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for child in multiprocessing.active_children():   # the runs in progress checkpoint and stop
+                        child.terminate()
+                    raise
+                workers = dict(getattr(pool, "_processes", None) or {})   # pid -> Process (exit codes once joined)
+            if broken is None:
+                return
+            _read_reports(reader, running)
+        finally:
+            reader.close()
+            writer.close()
+        died = {k: _exit_status(workers.get(pid)) for k, pid in running.items() if k in todo}
+        # a worker the pool itself stopped (SIGTERM) is not the one that broke it, when the exit status tells
+        blamed = {k: how for k, how in died.items() if how != "killed by SIGTERM"} or died
+        if not blamed:
+            idle_breaks += 1
+            if idle_breaks >= 2:
+                for k in list(todo):
+                    todo.remove(k)
+                    yield k, None, WorkerDied(f"not run: the process pool broke twice with no task running "
+                                              f"(a worker process died as it started?): {broken}")
+                return
+        else:
+            idle_breaks = 0
+        for k, how in blamed.items():
+            strikes[k] = strikes.get(k, 0) + 1
+            if strikes[k] >= 2:
+                todo.remove(k)
+                yield k, None, WorkerDied(f"its worker process died ({how}) while it ran, in two process pools one "
+                                          "after the other (out of memory, or a crash?)")
+        if log is not None and todo:
+            hows = ", ".join(sorted(set(blamed.values()))) or "with no task running"
+            log(f"a worker process died ({hows}): the process pool is lost; a fresh one goes on with the {len(todo)} "
+                "unfinished task(s)")
+
+
+def _read_reports(reader, running: dict) -> None:
+    """The workers' start and end messages so far (_run_in_worker) into ``running`` (task -> pid)."""
+    with contextlib.suppress(OSError, EOFError):
+        while reader.poll():
+            words = reader.recv_bytes().decode().split()
+            if words[0] == "start":
+                running[int(words[1])] = int(words[2])
+            elif words[0] == "end":
+                running.pop(int(words[1]), None)
+
+
+def _exit_status(process) -> str:
+    """How a worker process ended, in words (after it was joined)."""
+    code = getattr(process, "exitcode", None)
+    if code is None:
+        return "its exit status unknown"
+    if code < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-code).name}"
+        return f"killed by signal {-code}"
+    return f"exit status {code}"
 
 
 def _map_dask(task, items, p: ExecutorPlan, log):

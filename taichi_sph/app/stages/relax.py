@@ -74,6 +74,39 @@ def _load_cached(path: Path, cloud):
     return arrays, metrics
 
 
+def _checkpoint_problem(cloud, arrays: dict, meta: dict) -> str | None:
+    """What is wrong with a relax checkpoint for this cloud (None: nothing; ``Checkpoints.load``): its arrays' shapes
+    and dtypes, and the keys and numbers of its state (those ``relax_cloud`` reads on resuming)."""
+    from taichi_sph.app.checkpoint import array_problem, meta_problem
+
+    n, d = cloud.n, cloud.dim
+    for name, shape, required in (("x", (n, d), True), ("x_build", (n, d), True), ("g", (n, d), True),
+                                  ("v", (n, d), True), ("b", (n, d, d), False), ("s1", (n, d), False)):
+        problem = array_problem(arrays, name, shape, cloud.real, required)
+        if problem is not None:
+            return problem
+    norms = {"mean": float, "rms": float, "max": float}
+    spec = {"offset?": list, "evaluations": int, "equivalent?": float, "functionals": int, "builds": int,
+            "build_time": float, "pending?": list, "it": int, "stats": norms, "initial": norms, "history": list,
+            "method": dict, "best": norms, "best_at": int, "finished": bool, "reason": str,
+            "stiffness?": (float, None), "stage?": ("prelude", "main", "smooth")}
+    state = meta["state"]
+    problem = meta_problem(state, spec, "state")
+    if problem is None and "stage" in state:   # a stage after a prelude: the earlier stages' numbers
+        more = {"prelude": {"initial": norms}}
+        if state["stage"] != "prelude":
+            more["prelude"].update(iterations=int, gradient_evaluations=int, equivalent_evaluations=float,
+                                   rebuilds=int)
+        if state["stage"] == "smooth":
+            more.update(main=dict, smooth=dict)
+        problem = meta_problem(state, more, "state")
+    offset = state.get("offset", [0.0] * d)
+    if problem is None and (not isinstance(offset, list) or len(offset) != d or
+                            any(meta_problem(v, float, "") for v in offset)):
+        problem = f"state.offset is not a list of {d} finite numbers"
+    return problem
+
+
 def _stokes_norms(ops, gradient: str) -> np.ndarray:
     vec = ops.stokes_default(gradient)
     return np.linalg.norm(vec, axis=1)
@@ -130,11 +163,18 @@ def run(ctx, cfg) -> dict:
         from taichi_sph.app.checkpoint import Checkpoints
 
         ck = Checkpoints(ctx.folder, "relax", cfg.checkpoint_every, ctx.metrics.get("scene_hash"), ctx.log)
-        saved = ck.load()
+        x_device = cloud.x.to_numpy()   # where the stage begins, should a checkpoint fail to restore
+        saved = ck.load(check=lambda arrays, meta: _checkpoint_problem(cloud, arrays, meta))
         smooth_before = ops.stokes_stats(cfg.gradient)["smooth"]   # of the cloud as the scene made it
         cpu0 = time.process_time()
+
+        def start_over() -> None:   # a checkpoint that did not restore: the stage from its start
+            cloud.x.from_numpy(x_device)
+            cloud.rebuild()
+
         with _progress(ctx, cfg) as report, ck.guard():
-            result = relax_cloud(cloud, ops, cfg, progress=report, checkpoint=ck, resume=saved)
+            result = ck.resume(lambda resume: relax_cloud(cloud, ops, cfg, progress=ck.watch(report), checkpoint=ck,
+                                                          resume=resume), saved, start_over)
         cpu = time.process_time() - cpu0
         ctx.log(f"relax: {result.message} ({result.gradient_evaluations} evaluations, {result.wall_time:.2f} s)")
         arrays = cloud.to_arrays()
@@ -158,7 +198,7 @@ def run(ctx, cfg) -> dict:
         }
         if result.details:   # a method's own diagnostics (active: global checks, set sizes)
             metrics["details"] = result.details
-        if cfg.checkpoint_every is not None or ck.resumed is not None:
+        if cfg.checkpoint_every is not None or ck.resumed is not None or ck.discarded is not None:
             metrics["checkpoints"] = ck.summary()
         if cpath is not None:
             try:
