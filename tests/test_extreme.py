@@ -114,7 +114,8 @@ def test_volumes_larger_than_the_cloud_are_named_not_called_duplicates():
     c = CloudArrays(x=base.x, volume=np.full(len(base.x), 1e300), fixed=base.fixed, domain=base.domain,
                     layout="file")
     with pytest.raises(CloudError, match=r"cloud: the volumes \(mean 1e\+300 over the \d+ moving nodes\) give a node "
-                                         r"spacing \(mean V\)\^\(1/d\) = 1e\+150, more than the whole cloud spans"):
+                                         r"spacing \(mean V\)\^\(1/d\) = 1e\+150, more than ten times what the "
+                                         r"whole cloud spans"):
         check_cloud(c)
     check_cloud(base)   # the same nodes with their own volumes pass
 

@@ -207,11 +207,11 @@ def check_cloud(c: CloudArrays) -> None:
         raise CloudError("cloud: no moving (interior) node")
     moving = ~c.fixed
     span = float(np.max(np.ptp(c.x, axis=0)))
-    if len(c.x) > 1 and c.dx > span:   # file volumes in other units: every pair would "coincide" within 1e-9 dx
+    if len(c.x) > 1 and c.dx > 10 * span:   # volumes in other units: every pair would "coincide" within 1e-9 dx
         box = float(np.prod(np.maximum(np.ptp(c.x, axis=0), span * 1e-12)))
         raise CloudError(f"cloud: the volumes (mean {float(np.mean(c.volume[moving])):.3g} over the {c.n_interior} "
-                         f"moving nodes) give a node spacing (mean V)^(1/d) = {c.dx:.3g}, more than the whole cloud "
-                         f"spans ({span:.3g}); expected volumes of about |bounding box| / N = {box / len(c.x):.3g} (or "
+                         f"moving nodes) give a node spacing (mean V)^(1/d) = {c.dx:.3g}, more than ten times what the "
+                         f"whole cloud spans ({span:.3g}); expected volumes of about |bounding box| / N = {box / len(c.x):.3g} (or "
                          "none in the file: they are then |Omega| / N)")
     outside = moving & np.any((c.x < c.domain[0]) | (c.x > c.domain[1]), axis=1)
     if c.region is not None:
