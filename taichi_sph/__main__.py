@@ -1,5 +1,5 @@
 import sys
 
-from taichi_sph.app.cli import main
+from taichi_sph.app.cli import console_main
 
-sys.exit(main())
+sys.exit(console_main())

@@ -255,3 +255,18 @@ def test_a_second_sigterm_while_the_first_unwinds_is_ignored():
                 recorded.append("the failure record")
                 raise
     assert recorded == ["the failure record"] and signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_signal_after_the_ok_line_leaves_the_status_ok(tmp_path):
+    """A hostile user's find: a Ctrl-C just after `ok in ... ->` (while Taichi shuts down, about a second) gave exit
+    130 for a committed run. The console script ignores SIGINT and SIGTERM once the folder is in place."""
+    scene = write_scene(tmp_path, SCENE)
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_sph", "run", str(scene), "--out", str(tmp_path / "o")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    for line in proc.stdout:
+        if " ok in " in line:
+            proc.send_signal(signal.SIGINT)
+            proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=120) == 0, proc.stderr.read()
+    assert strict_json(tmp_path / "o" / "metrics.json")["status"] == "ok"

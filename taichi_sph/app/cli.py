@@ -13,7 +13,9 @@ import contextlib
 import errno
 import math
 import os
+import signal
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 MAX_MESSAGE = 800   # a refusal is cut to this many characters (adversarial scenes make long ones)
@@ -143,22 +145,23 @@ def _check_walls(scene) -> None:
         check_walls(sub.cloud, sub.dim, sub.stages(), f"sweep[{label}]: ")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the console script; returns the exit status."""
+def main(argv: list[str] | None = None, console: bool = False) -> int:
+    """Entry point of the console script; returns the exit status. ``console``: once a run or diagnosis has
+    committed its folder, SIGINT and SIGTERM are ignored to the end of the process (:func:`console_main`)."""
     args = _parser().parse_args(argv)
     try:
         if args.command == "validate":
             return _validate(args.scene)
         if args.command == "diagnose":
-            return _diagnose(args)
-        return _run(args)
+            return _finished(_diagnose(args), console)
+        return _finished(_run(args), console)
     except KeyboardInterrupt as exc:   # before or after the run proper (the run reports its own)
         sigterm = bool(exc.args) and exc.args[0] == "SIGTERM"
         print(f"interrupted ({'SIGTERM' if sigterm else 'Ctrl-C'})", file=sys.stderr)
         return 143 if sigterm else 130
 
 
-def _diagnose(args) -> int:
+def _diagnose(args) -> "int | Committed":
     from taichi_sph.errors import SceneError
 
     gradients = tuple(g.strip() for g in args.gradient.split(",") if g.strip())
@@ -178,14 +181,11 @@ def _diagnose(args) -> int:
         except SceneError as exc:
             print(f"error: {capped(exc)}", file=sys.stderr)
             return 2
-    for note in metrics["notes"]:
-        print(f"note: {note}")
-    print(diagnose.format_table(metrics))
-    print(f"-> {metrics['folder']}")
-    return 0
+    return Committed(tuple(f"note: {note}" for note in metrics["notes"]) + (diagnose.format_table(metrics),
+                                                                             f"-> {metrics['folder']}"))
 
 
-def _run(args) -> int:
+def _run(args) -> "int | Committed":
     from taichi_sph.errors import SceneError
     from taichi_sph.app.scene import load_scene
 
@@ -226,9 +226,38 @@ def _run(args) -> int:
                   "the earlier output is untouched; metrics.json in the staging folder records what finished)",
                   file=sys.stderr)
             return 1
-    print(f"{scene.name}: {metrics['status']} in {metrics['timings'].get('total', 0):.2f} s -> {metrics['folder']}")
-    return 0
+    return Committed((f"{scene.name}: {metrics['status']} in {metrics['timings'].get('total', 0):.2f} s -> "
+                      f"{metrics['folder']}",))
+
+
+def console_main() -> int:
+    """The console script: :func:`main` with ``console``."""
+    return main(console=True)
+
+
+def _finished(status, console: bool) -> int:
+    """The status of a run or diagnosis, its output committed when ``status`` is a :class:`Committed`: a signal
+    from then on (the report, the interpreter's and Taichi's shutdown, a second or so) is ignored in the console,
+    where it would turn an ok run's status into 130/143."""
+    if console and isinstance(status, Committed):
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
+    if isinstance(status, Committed):
+        status.report()
+        return 0
+    return status
+
+
+@dataclass(frozen=True)
+class Committed:
+    """A run or diagnosis whose folder is in place, and what it prints."""
+
+    lines: tuple[str, ...]
+
+    def report(self) -> None:
+        for line in self.lines:
+            print(line)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console_main())
