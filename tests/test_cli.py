@@ -85,3 +85,18 @@ def test_vtk_output_holds_the_cloud_and_its_fields(tmp_path):
     assert np.array_equal(mesh.points[:, :2], fields["x"])
     assert np.array_equal(mesh.point_data["stokes_r1"], fields["stokes_r1"])
     assert mesh.point_data["fixed"].sum() == fields["fixed"].sum() > 0
+
+
+def test_output_into_a_pipe_closed_early_ends_quietly():
+    """A hostile user's find: `taichi-sph validate scenes/*.yaml | head -1` ended in a BrokenPipeError traceback,
+    exit 1. It now stops quietly with 141 (128 + SIGPIPE), as tools do."""
+    import glob
+    from pathlib import Path
+
+    scenes = sorted(glob.glob(str(Path(__file__).parents[1] / "scenes" / "*.yaml")))
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_sph", "validate", *scenes], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.readline()
+    proc.stdout.close()   # `head -1` has what it wants
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err

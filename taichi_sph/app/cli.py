@@ -231,8 +231,15 @@ def _run(args) -> "int | Committed":
 
 
 def console_main() -> int:
-    """The console script: :func:`main` with ``console``."""
-    return main(console=True)
+    """The console script: :func:`main` with ``console``; output piped into a reader that stops early (``| head``)
+    ends the output quietly, as for other command-line tools."""
+    try:
+        status = main(console=True)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # Python's final flush must not fail again
+        return 141   # 128 + SIGPIPE, what a shell reports for a tool stopped by a closed pipe
+    return status
 
 
 def _finished(status, console: bool) -> int:
