@@ -100,3 +100,13 @@ def test_output_into_a_pipe_closed_early_ends_quietly():
     proc.stdout.close()   # `head -1` has what it wants
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err
+
+
+def test_the_total_time_holds_every_phase(tmp_path):
+    """A hostile user's find: with the cloud's checks moved before the folder, timings.total (and `ok in X s`) left
+    them out: 2.14 s against cloud 1.74 + stokes 1.81."""
+    scene = tmp_path / "t.yaml"
+    scene.write_text("name: t\ncloud: {n: 400}\nstokes: {gradients: [class]}\noutputs: {image: false}\n")
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    t = json.loads((tmp_path / "o" / "metrics.json").read_text())["timings"]
+    assert t["total"] >= t["cloud"] + t["stokes"] > 0

@@ -97,3 +97,23 @@ def test_a_smoothing_length_beyond_any_table_is_refused_not_an_overflow(tmp_path
     err = capsys.readouterr().err
     assert f"{key}" in err and "gives more than 1e100 neighbours per node" in err and "beyond any memory" in err
     assert not (tmp_path / "d").exists()
+
+
+def test_diagnose_reads_the_package_s_npz_without_a_domain_as_run_does(tmp_path):
+    """A hostile user's find: for this package's .npz without a domain array, `run` takes the unit box (docs/
+    conventions.md §4) but `diagnose` took the nodes' bounding box, so the smooth part differed (0.0018 / 0.0023)."""
+    import json
+
+    from taichi_sph.app.cli import main
+
+    c = make_cloud("halton", 2, 900, [[0.1, 0.1], [0.9, 0.9]], layers=2, seed=1)
+    np.savez(tmp_path / "own.npz", x=c.x, volume=c.volume, fixed=c.fixed)
+    scene = tmp_path / "own.yaml"
+    scene.write_text(f"name: own\ncloud: {{layout: file, path: {tmp_path / 'own.npz'}}}\n"
+                     "stokes: {gradients: [class]}\noutputs: {image: false}\n")
+    assert main(["run", str(scene), "--out", str(tmp_path / "r"), "--quiet"]) == 0
+    assert main(["diagnose", str(tmp_path / "own.npz"), "--gradient", "class", "--out", str(tmp_path / "d"),
+                 "--quiet"]) == 0
+    ran = json.loads((tmp_path / "r" / "metrics.json").read_text())["stokes"]["class"]
+    seen = json.loads((tmp_path / "d" / "metrics.json").read_text())["stokes"]["class"]["all"]
+    assert seen["smooth"] == ran["smooth"] and seen["max"] == ran["max"]

@@ -60,6 +60,8 @@ def prepare(path, dim: int | None, support_radius_factor: float, h_factor: float
     n, d = c.x.shape
     lo, hi = c.x.min(axis=0), c.x.max(axis=0)
     domain = c.domain if c.domain is not None else np.array([lo, hi])
+    if c.domain is None and c.format == "npz" and lo.min() >= 0 and hi.max() <= 1:   # as a run reads it: the unit box
+        domain = np.array([np.zeros(d), np.ones(d)])
     check_scale(domain, n, "cloud")   # before a volume |box| / N underflows (to 0 once Taichi flushes denormals)
     if c.volume is None:
         box = float(np.prod(hi - lo))

@@ -158,7 +158,7 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
                                "scene": scene.model_dump(mode="json"),
                                "scene_hash": scene_hash(scene, runtime_info["arch"], runtime_info["precision"]),
                                "timings": {}}
-    t_total = time.perf_counter()
+    t_total = time.perf_counter() - (prepared.seconds if prepared is not None else 0.0)   # the total includes it
     try:
         t0 = time.perf_counter()
         if prepared is None:
