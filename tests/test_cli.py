@@ -110,3 +110,12 @@ def test_the_total_time_holds_every_phase(tmp_path):
     assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 0
     t = json.loads((tmp_path / "o" / "metrics.json").read_text())["timings"]
     assert t["total"] >= t["cloud"] + t["stokes"] > 0
+
+
+def test_validate_refuses_an_unknown_study(tmp_path, capsys):
+    """A hostile user's find: `validate` said ok for `study: nosuch`, which `run` refused."""
+    scene = tmp_path / "s.yaml"
+    scene.write_text("name: s\ncloud: {n: 100}\nstudy: nosuch\nsweep: {cloud.n: [100, 200]}\n")
+    assert main(["validate", str(scene)]) == 2
+    assert "study: unknown study 'nosuch'; known: diffusion_convergence, gamma_sweep, relax_methods" in \
+        capsys.readouterr().err
