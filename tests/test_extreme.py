@@ -300,7 +300,7 @@ def test_f32_against_f64_on_the_same_scene(tmp_path, capsys):
     moving = ~f64["fixed"].astype(bool)
     for g in GRADIENTS:
         rel = abs(m32["stokes"][g]["mean"] - m64["stokes"][g]["mean"]) / m64["stokes"][g]["mean"]
-        assert 0 < rel < 1e-5            # measured 0.5-1.1e-7: f32 round-off, averaged over 2500 nodes
+        assert 0 < rel < 1e-5            # measured 0.9-1.6e-7: f32 round-off, averaged over 2500 nodes
         per_node = np.abs(f32[f"stokes_{g}"] - f64[f"stokes_{g}"])[moving].max() / m64["stokes"][g]["mean"]
         assert 1e-8 < per_node < 1e-3    # measured ~9e-6 of the mean (|grad*1| sums ~100 terms of size ~1/h)
 
