@@ -117,3 +117,14 @@ def test_diagnose_reads_the_package_s_npz_without_a_domain_as_run_does(tmp_path)
     ran = json.loads((tmp_path / "r" / "metrics.json").read_text())["stokes"]["class"]
     seen = json.loads((tmp_path / "d" / "metrics.json").read_text())["stokes"]["class"]["all"]
     assert seen["smooth"] == ran["smooth"] and seen["max"] == ran["max"]
+
+
+def test_diagnose_names_no_scene_key_it_does_not_have(tmp_path, capsys):
+    """A hostile user's find: diagnose's refusals began `cloud.path: ...`, a key of scenes, not of diagnose."""
+    from taichi_sph.app.cli import main
+
+    path = tmp_path / "bad.csv"
+    path.write_text("x,y\n1,abc\n")
+    assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: cannot read {path} as a cloud: expected numbers") and "cloud.path" not in err

@@ -181,8 +181,8 @@ def _diagnose(args) -> "int | Committed":
         try:
             metrics = diagnose.run(args.file, args.out, args.kernel, args.h_factor, args.h, gradients, args.arch,
                                    args.precision, args.force, args.quiet)
-        except SceneError as exc:
-            print(f"error: {capped(exc)}", file=sys.stderr)
+        except SceneError as exc:   # the reader's words name a scene key diagnose does not have
+            print(f"error: {capped(str(exc).removeprefix('cloud.path: '))}", file=sys.stderr)
             return 2
     return Committed(tuple(f"note: {note}" for note in metrics["notes"]) + (diagnose.format_table(metrics),
                                                                              f"-> {metrics['folder']}"))
