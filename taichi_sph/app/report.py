@@ -26,8 +26,8 @@ def _table(header: list[str], rows: list[list]) -> list[str]:
 def _section(name: str, data: dict) -> list[str]:
     lines = [f"## {name}", ""]
     if name == "stokes":
-        return lines + _table(["gradient", "mean", "rms", "max"],
-                              [[g, s["mean"], s["rms"], s["max"]] for g, s in data.items()])
+        return lines + _table(["gradient", "mean", "rms", "max", "smooth"],
+                              [[g, s["mean"], s["rms"], s["max"], s.get("smooth")] for g, s in data.items()])
     scalars = [[k, v] for k, v in data.items() if not (isinstance(v, list) and len(v) > 8)]
     return lines + _table(["key", "value"], scalars)
 
