@@ -511,3 +511,21 @@ def test_a_still_field_leaves_every_node_where_it_was(tmp_path, integrator):
     assert m["dt_cfl"] is None and m["dt_stable"] is None and m["steps"] >= 1
     # rk4 and dopri5 add dt * 0; rkc's stages are affine combinations of earlier ones: round-off only
     assert m["return_error"] == 0.0 if integrator != "rkc" else m["return_error"] < 1e-12
+
+
+def test_cloud_vtu_after_advection_at_gamma_0_holds_the_reported_gradient(tmp_path):
+    """A hostile user's find: at gamma = 0 metrics.json reports the class series (advect.gradient), but cloud.vtu
+    had only the stokes_gradients' fields."""
+    import meshio
+    import yaml
+
+    from taichi_sph.app.cli import main
+
+    scene = tmp_path / "tg.yaml"
+    scene.write_text(yaml.safe_dump({"name": "tg", "cloud": {"layout": "cartesian", "n": 400},
+                                     "advect": {"velocity": {"name": "taylor_green"}, "t_end": 0.1, "gamma": 0.0,
+                                                "stokes_gradients": ["r1"]},
+                                     "outputs": {"image": False, "vtk": True}}))
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    data = meshio.read(tmp_path / "o" / "cloud.vtu").point_data
+    assert {"stokes_class", "stokes_r1"} <= set(data) and np.all(np.isfinite(data["stokes_class"]))

@@ -127,7 +127,8 @@ def final_stokes(ctx) -> dict:
 
     ctx.cloud.rebuild(require_neighbours=False)
     out = {}
-    for g in ctx.scene.gradients_used() or ["class"]:
+    ale = [ctx.scene.advect.gradient] if ctx.scene.advect is not None else []   # its series is reported at gamma 0 too
+    for g in dict.fromkeys(ctx.scene.gradients_used() + ale) or ["class"]:
         try:
             out[f"stokes_{g}"] = np.linalg.norm(ctx.ops.stokes_default(g), axis=1)
         except SingularBError:
