@@ -88,6 +88,7 @@ def test_relaxation_keeps_nodes_in_the_disc_and_the_file_reloads_it(tmp_path):
     assert result.final["mean"] < 0.2 * before["mean"]
     back = load_cloud(after.save(tmp_path / "relaxed.npz"))
     assert back.region.describe() == ball.describe()          # the file carries its domain
+    assert back.meta["domain"] == ball.describe()             # and says so in metrics.json's cloud.domain
     check_cloud(back)
 
 

@@ -276,6 +276,8 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
         if c.domain is not None and (region is None or isinstance(region, Box)):
             b = c.domain
         meta["layers"] = None
+        if region is not None:   # the file's own domain (or the scene's): metrics.json's cloud.domain
+            meta["domain"] = region.describe()
         return CloudArrays(x=c.x, volume=volume, fixed=fixed, domain=b, layout="file", meta=meta,
                            region=region if not isinstance(region, Box) else None)
     mean_v = float(np.mean(volume[~fixed])) if n_moving else float(np.mean(volume))
