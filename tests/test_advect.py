@@ -529,3 +529,19 @@ def test_cloud_vtu_after_advection_at_gamma_0_holds_the_reported_gradient(tmp_pa
     assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 0
     data = meshio.read(tmp_path / "o" / "cloud.vtu").point_data
     assert {"stokes_class", "stokes_r1"} <= set(data) and np.all(np.isfinite(data["stokes_class"]))
+
+
+def test_the_stability_refusal_at_gamma_0_names_the_velocity_field(tmp_path, capsys):
+    """A hostile user's find: at gamma 0 the refusal printed rho h^2 / 1e-300 gamma/h^2, a number of 300 digits."""
+    import yaml
+
+    from taichi_sph.app.cli import main
+
+    scene = tmp_path / "s.yaml"
+    scene.write_text(yaml.safe_dump({"name": "s", "cloud": {"layout": "cartesian", "n": 400},
+                                     "advect": {"velocity": {"name": "taylor_green", "reverse_at": 1.0},
+                                                "t_end": 2.0, "gamma": 0.0, "dt": 1.0},
+                                     "outputs": {"image": False}}))
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "(the velocity field: gamma 0) was estimated" in err and "gamma/h^2" not in err and len(err) < 600

@@ -508,3 +508,18 @@ def test_study_orders_table_and_plots(tmp_path):
     assert (tmp_path / "plots" / "diffusion_error_dx_weak_r1.png").is_file()
     assert (tmp_path / "plots" / "diffusion_work_precision.png").is_file()
     json.dumps(out)                                                          # JSON-clean for metrics.json
+
+
+def test_gmres_stops_at_maxiter_and_a_breakdown_is_noted():
+    """A hostile user's finds: GMRES's maxiter counted restart cycles of 50 (maxiter 1 and 2 both ran 50
+    iterations), and a BiCGStab breakdown (tol 1e-300) was reported converged: False with no note."""
+    rng = np.random.default_rng(0)
+    n = 400
+    a = sp.random(n, n, density=0.02, random_state=1, format="csr") + sp.identity(n) * 4.0   # non-symmetric
+    b = rng.random(n)
+    for cap in (1, 2, 7):
+        _, info = S.krylov(a, b, "gmres", tol=1e-14, symmetric=False, maxiter=cap, preconditioner="none")
+        assert info["iterations"] == cap and not info["converged"]
+        assert f"did not converge in {cap} iterations" in info["note"]
+    _, info = S.krylov(a, b, "bicgstab", tol=1e-300, symmetric=False, preconditioner="none")
+    assert not info["converged"] and info["note"] is not None

@@ -53,7 +53,9 @@ def make_plan(config: AdvectConfig, rhs, spectral, stepper, dt: Optional[float] 
                 if stepper.stabilised else f"{name} is stable for dt <= {beta:.4g}/rho on the negative real axis")
         raise StabilityError(
             f"advect.dt: {dt:.4g} is beyond the stability bound dt <= {dt_stable:.4g} of {name}: "
-            f"{what}, and rho = {rho:.4g} (~ {rho * c.h**2 / max(config.gamma, 1e-300):.2f} gamma/h^2) was estimated "
+            f"{what}, and rho = {rho:.4g}"
+            f"{f' (~ {rho * c.h**2 / config.gamma:.2f} gamma/h^2)' if config.gamma > 0 else ' (the velocity field: gamma 0)'}"
+            " was estimated "
             f"on the initial cloud by power iteration, times {RHO_MARGIN} for its growth as the cloud is "
             f"advected. Use dt <= {dt_stable:.4g}, dt: auto, or integrator: rkc (stabilised) / dopri5 (adaptive)")
     if not math.isfinite(dt) or dt <= 0:

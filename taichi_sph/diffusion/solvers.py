@@ -294,8 +294,9 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
             elif method == "bicgstab":
                 x, code = spla.bicgstab(a, b, x0=x0, rtol=tol, atol=0.0, maxiter=maxiter, M=op, callback=callback)
             elif method == "gmres":
-                x, code = spla.gmres(a, b, x0=x0, rtol=tol, atol=0.0, restart=GMRES_RESTART,
-                                     maxiter=max(1, math.ceil(maxiter / GMRES_RESTART)), M=op, callback=callback,
+                restart = max(1, min(GMRES_RESTART, maxiter))   # maxiter 1 is one iteration, not a cycle of 50
+                x, code = spla.gmres(a, b, x0=x0, rtol=tol, atol=0.0, restart=restart,
+                                     maxiter=max(1, math.ceil(maxiter / restart)), M=op, callback=callback,
                                      callback_type="pr_norm")
             else:
                 raise ValueError(f"method: expected cg, gmres or bicgstab, got {method!r}")
@@ -309,6 +310,9 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
         info["note"] = f"{method} did not converge in {count[0]} iterations (relative residual {res:.3g})"
     elif code == 0 and not converged and info["note"] is None:
         info["note"] = f"{method} stopped on its recursive residual but the true one is {res:.3g}"
+    elif code < 0 and info["note"] is None:   # SciPy's breakdown (e.g. a tolerance below round-off)
+        info["note"] = (f"{method} broke down after {count[0]} iterations (SciPy info {code}; relative residual "
+                        f"{res:.3g})")
     info.update(iterations=count[0], residual=res, converged=bool(converged), setup_time=t1 - t0,
                 solve_time=t2 - t1, time=t2 - t0)
     return x, info
