@@ -545,3 +545,22 @@ def test_the_stability_refusal_at_gamma_0_names_the_velocity_field(tmp_path, cap
     assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "(the velocity field: gamma 0) was estimated" in err and "gamma/h^2" not in err and len(err) < 600
+
+
+def test_a_reversal_never_met_and_a_gif_without_frames_are_said(tmp_path, capsys):
+    """A hostile user's finds: `reverse_at` at or after t_end ran with no reversal and no word (return_error is then
+    a displacement), and `gif: true` with `frames_every: 0` wrote no GIF without a word."""
+    import yaml
+
+    from taichi_sph.app.cli import main
+
+    scene = tmp_path / "s.yaml"
+    scene.write_text(yaml.safe_dump({"name": "s", "cloud": {"layout": "cartesian", "n": 400},
+                                     "advect": {"velocity": {"name": "taylor_green", "reverse_at": 5.0},
+                                                "t_end": 0.1, "frames_every": 0.0},
+                                     "outputs": {"image": False, "gif": True}}))
+    assert main(["run", str(scene), "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: advect.velocity.reverse_at 5 is at or after t_end 0.1: the field is never reversed" in err
+    assert "warning: outputs.gif is on but advect.frames_every is 0 (no frames): no advect.gif is written" in err
+    assert not (tmp_path / "o" / "advect.gif").exists()
