@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
-import hashlib
 import io
 import json
 import pickle
@@ -27,7 +26,7 @@ import numpy as np
 
 from taichi_sph.core.layouts import first_non_finite
 from taichi_sph.errors import CloudError
-from taichi_sph.files import not_a_file
+from taichi_sph.files import not_a_file, sha256_of
 
 TRUE_WORDS = {"true", "t", "yes", "y"}
 FALSE_WORDS = {"false", "f", "no", "n"}
@@ -401,7 +400,11 @@ def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
     path = Path(path)
     if (why := not_a_file(path)) is not None:
         raise CloudError(f"cloud.path: {why}")
-    c = _read_cloud_once(str(path), str(path.resolve()), _digest(path))
+    try:   # the project's one hash of a file's bytes: file times change only every few ms, too coarse a key
+        digest = sha256_of(path)
+    except OSError as exc:
+        raise _refuse(path, "a readable file", str(exc)[:80]) from None
+    c = _read_cloud_once(str(path), str(path.resolve()), digest)
     c = replace(c, **{k: getattr(c, k).copy() for k in ("x", "volume", "fixed", "domain")
                       if getattr(c, k) is not None}, notes=list(c.notes),
                 spec=None if c.spec is None else copy.deepcopy(c.spec))
@@ -417,19 +420,6 @@ def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
     if dim not in (None, AUTO) and c.x.shape[1] != dim:
         raise CloudError(f"cloud.path: {path} holds {c.x.shape[1]}D positions but the scene says dim: {dim}")
     return c
-
-
-def _digest(path: Path) -> str:
-    """BLAKE2b of the file's bytes (40 ms for a 10^6-node CSV): a file's times change only every few ms, too coarse a
-    key for a file rewritten with as many bytes."""
-    h = hashlib.blake2b(digest_size=20)
-    try:
-        with open(path, "rb") as f:
-            while chunk := f.read(1 << 20):
-                h.update(chunk)
-    except OSError as exc:
-        raise _refuse(path, "a readable file", str(exc)[:80]) from None
-    return h.hexdigest()
 
 
 @functools.lru_cache(maxsize=1)
