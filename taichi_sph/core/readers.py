@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from taichi_sph.core.layouts import first_non_finite
+from taichi_sph.core.layouts import RESOLUTION, first_non_finite
 from taichi_sph.errors import CloudError
 from taichi_sph.files import not_a_file, sha256_of
 
@@ -377,13 +377,14 @@ def repeated_row(x: np.ndarray, rows: np.ndarray | None = None) -> tuple[int, in
 
 
 def coarse_hint(x: np.ndarray) -> str:
-    """A hint for repeated nodes that float64 itself made equal: the coordinates so large that their resolution is
-    over 1e-3 of the mean node spacing (a survey or a mesh far from its origin, written as absolute numbers)."""
+    """A hint for repeated nodes that float64 itself made equal: coordinates so large that their resolution is over
+    RESOLUTION (the limit of layouts.check_scale) of the mean node spacing (a survey or a mesh written as absolute
+    numbers far from its origin)."""
     size = float(np.max(np.abs(x)))
     extent = np.ptp(x, axis=0)
     spacing = float(np.prod(extent[extent > 0]) / len(x)) ** (1.0 / max(1, np.count_nonzero(extent > 0)))
     ulp = float(np.spacing(size))
-    if not size or ulp <= 1e-3 * spacing:
+    if not size or ulp <= RESOLUTION * spacing:
         return ""
     return (f"; the coordinates reach {size:.3g}, where float64 resolves only {ulp:.3g}, {ulp / spacing:.2g} of the "
             f"mean node spacing {spacing:.3g}: distinct nodes may have been rounded together when the file was "
