@@ -564,3 +564,20 @@ def test_a_reversal_never_met_and_a_gif_without_frames_are_said(tmp_path, capsys
     assert "warning: advect.velocity.reverse_at 5 is at or after t_end 0.1: the field is never reversed" in err
     assert "warning: outputs.gif is on but advect.frames_every is 0 (no frames): no advect.gif is written" in err
     assert not (tmp_path / "o" / "advect.gif").exists()
+
+
+@pytest.mark.parametrize("t_end, dt, want", [(0.001, 0.015, 0.001), (0.1, 0.03, 0.025)])
+def test_stage_reports_the_step_taken(tmp_path, t_end, dt, want):
+    """metrics.json's dt is the fixed step taken: t_end / ceil(t_end / dt), not the planned dt (a run shorter
+    than one step reported the step it never took)."""
+    import json
+
+    from taichi_sph.app.cli import main
+
+    advect = {"velocity": {"name": "taylor_green"}, "t_end": t_end, "dt": dt, "gamma": 0.0}
+    path = _scene(tmp_path, advect, {"image": False, "plots": False, "frames": False, "gif": False})
+    out = tmp_path / "run"
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())["advect"]
+    assert m["dt_fixed"] and m["steps"] == round(t_end / want)
+    assert m["dt"] == pytest.approx(want, rel=1e-12)

@@ -203,7 +203,8 @@ def run(ctx, cfg) -> dict:
     result.update({
         "integrator": cfg.integrator, "gamma": cfg.gamma, "gradient": cfg.gradient,
         "velocity": cfg.velocity.name, "amplitude": cfg.velocity.amplitude, "reverse_at": cfg.velocity.reverse_at,
-        "dt": plan.dt if plan.fixed_step else (cfg.t_end / max(res.steps, 1)),
+        # fixed: the step taken, each segment cut evenly (at most the planned dt); adaptive: the mean step
+        "dt": res.dt_max if plan.fixed_step else (cfg.t_end / max(res.steps, 1)),
         "dt_fixed": plan.fixed_step, "dt_min": res.dt_min, "dt_max": res.dt_max,
         "dt_cfl": plan.dt_cfl if math.isfinite(plan.dt_cfl) else None,   # None: no bound (a still field)
         "dt_stable": plan.dt_stable if math.isfinite(plan.dt_stable) else None,
