@@ -37,7 +37,7 @@ class RuntimeConfig(Section):
 
 
 class CloudConfig(Section):
-    layout: Literal["cartesian", "halton", "jittered", "random", "file"] = "halton"
+    layout: Literal["cartesian", "halton", "jittered", "random", "file"] = "halton"   # how the nodes are made (file: read)
     n: Optional[int] = Field(None, ge=1)            # interior nodes (cartesian: nearest full lattice); default 2500
     boundary_layers: Union[Literal["auto"], int] = 2   # fixed layers around the domain, or auto
     domain: Optional[Union[list[list[float]], dict[str, Any]]] = None   # [[lo...], [hi...]] or a mapping
@@ -69,7 +69,7 @@ class CloudConfig(Section):
 
 
 class KernelConfig(Section):
-    name: Literal["wendland_c2", "cubic_spline", "quintic_spline"] = "wendland_c2"
+    name: Literal["wendland_c2", "cubic_spline", "quintic_spline"] = "wendland_c2"   # the kernel W of every sum
     h_factor: float = Field(1.2, gt=0.0)            # h = h_factor * dx, dx = (|domain| / n_interior)^(1/d)
     h: Optional[float] = Field(None, gt=0.0)        # an absolute smoothing length (overrides h_factor)
 
@@ -78,7 +78,7 @@ class RelaxConfig(Section):
     gradient: Gradient = "class"                    # whose dual grad*1 is driven down
     threshold: Optional[float] = Field(1.0, ge=0.0)   # stop when norm(|grad*1|) <= threshold; null skips the stage
     norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
-    max_iterations: int = Field(20000, ge=0)
+    max_iterations: int = Field(20000, ge=0)        # stop (converged: false) after this many accepted steps
     method: Literal["auto", "descent", "fire", "newton", "active"] = "auto"   # auto: active on large clouds (norm
     #                                                 max; relax.relaxation.AUTO_ACTIVE_MIN), else fire; descent: the
     #                                                 paper's; newton: Newton-Krylov; active: FIRE on an active set
@@ -113,7 +113,7 @@ class RelaxConfig(Section):
 
 
 class StokesConfig(Section):
-    gradients: list[Gradient] = Field(default_factory=lambda: ["class", "r0", "r1"], min_length=1)
+    gradients: list[Gradient] = Field(default_factory=lambda: ["class", "r0", "r1"], min_length=1)   # reported
 
 
 class DiffusionConfig(Section):
@@ -151,8 +151,8 @@ class ReferenceRunConfig(Section):
 
 
 class AdvectConfig(Section):
-    velocity: VelocityConfig = Field(default_factory=VelocityConfig)
-    t_end: float = Field(100.0, gt=0.0)
+    velocity: VelocityConfig = Field(default_factory=VelocityConfig)   # the prescribed velocity field v(x, t)
+    t_end: float = Field(100.0, gt=0.0)             # the final time
     gamma: float = Field(0.0, ge=0.0)               # ALE coefficient of eq. 24
     gradient: Gradient = "class"                    # the dual gradient in c = gamma grad*1
     integrator: Literal["rk4", "dopri5", "rkc"] = "rk4"   # rk4 fixed step; dopri5 adaptive 5(4); rkc stabilised (stiff)

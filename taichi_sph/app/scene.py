@@ -50,18 +50,18 @@ def name_from_file(stem: str) -> str:
 
 class Scene(Section):
     name: Optional[str] = None                      # output folder name (default: the file's stem)
-    dim: Literal[2, 3] = 2
-    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
-    cloud: CloudConfig = Field(default_factory=CloudConfig)
-    kernel: KernelConfig = Field(default_factory=KernelConfig)
-    relax: Optional[RelaxConfig] = None
-    stokes: Optional[StokesConfig] = None
-    diffusion: Optional[DiffusionConfig] = None
-    advect: Optional[AdvectConfig] = None
+    dim: Literal[2, 3] = 2                          # the space dimension
+    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)   # where and in what precision Taichi runs
+    cloud: CloudConfig = Field(default_factory=CloudConfig)   # the nodes: generated in a domain or read
+    kernel: KernelConfig = Field(default_factory=KernelConfig)   # the kernel and the smoothing length h
+    relax: Optional[RelaxConfig] = None             # stage: move the nodes until grad*1 is small (section 2.6)
+    stokes: Optional[StokesConfig] = None           # stage: the Stokes default grad*1 of each gradient
+    diffusion: Optional[DiffusionConfig] = None     # stage: a manufactured Poisson problem and its error
+    advect: Optional[AdvectConfig] = None           # stage: Lagrangian advection with the ALE velocity (eq. 24)
     sweep: Optional[dict[str, list[Any]]] = None    # dotted key (or comma-joined zipped keys) -> values
-    fits: list[FitConfig] = Field(default_factory=list)
+    fits: list[FitConfig] = Field(default_factory=list)   # power laws fitted to a sweep's gathered metrics
     study: Optional[str] = None                     # a post-processing of the sweep (taichi_sph.studies.registry)
-    outputs: OutputsConfig = Field(default_factory=OutputsConfig)
+    outputs: OutputsConfig = Field(default_factory=OutputsConfig)   # which files a run writes
     # where the scene came from (set by parse_scene / load_scene; not scene keys)
     _raw: Optional[dict] = PrivateAttr(None)     # the mapping as read (sweeps expand it, the scene echo)
     _path: Optional[Path] = PrivateAttr(None)    # the scene file
