@@ -162,3 +162,53 @@ def test_a_file_cloud_on_a_line_is_named_flat_not_far(tmp_path, capsys):
     np.savetxt(path, x, delimiter=",", header="x,y", comments="")
     assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == 2
     assert "has no extent along y: the nodes lie on a line; expected a 2D cloud" in capsys.readouterr().err
+
+
+F32 = "is too {} for runtime.precision f32: the kernels' powers 1/h^{} would be"
+
+
+@pytest.mark.parametrize("dim, side, which", [(2, 5e-8, "small"), (2, 7e9, "large"), (3, 1e-6, "small"),
+                                              (3, 1e8, "large")])
+def test_f32_refuses_an_h_whose_kernel_powers_float32_cannot_hold(tmp_path, capsys, dim, side, which):
+    """An f32 run of a box of side 1e-12 said "B^-1 of eq. 9 is singular" and one of 1e-20 "no neighbour within the
+    support" (1/h^(d+2) overflowed or flushed to 0); both are in float64's range. Now validate and run name h and
+    the range, before any folder is made."""
+    n = 400 if dim == 2 else 1000
+    path = write(tmp_path, {"dim": dim, "runtime": {"precision": "f32", "arch": "cpu"},
+                            "cloud": {"n": n, "domain": [[0] * dim, [side] * dim]}, "stokes": {"gradients": ["r1"]}})
+    err = refused(capsys, ["validate", str(path)])
+    assert F32.format(which, dim + 2) in err and "or runtime.precision f64" in err
+    assert f"kernel.h_factor: h = {1.2 * side / n ** (1 / dim):.3g}" in err
+    out = tmp_path / "out"
+    err = refused(capsys, ["run", str(path), "--out", str(out)])
+    assert F32.format(which, dim + 2) in err and not out.exists()
+    # the same box in f64 is inside its limits
+    path.write_text(path.read_text().replace("f32", "f64"))
+    assert main(["validate", str(path)]) == 0, capsys.readouterr().err
+
+
+def test_f32_range_at_its_edges():
+    """The range is 1e34^(-1/(d+2)) <= h <= 1e34^(1/(d+2)); a run just inside gives finite r1 sums (measured:
+    2D box sides 6.7e-8 and 5e9 ran relax, stokes and diffusion in f32)."""
+    from taichi_sph.core.layouts import check_precision, f32_h_range
+
+    lo, hi = f32_h_range(2)
+    assert lo == pytest.approx(10 ** -8.5) and hi == pytest.approx(10 ** 8.5)
+    assert f32_h_range(3) == pytest.approx((10 ** -6.8, 10 ** 6.8))
+    check_precision(lo * 1.01, 2, "f32", "kernel.h")
+    check_precision(1e-100, 2, "f64", "kernel.h")       # f64's range is check_scale's
+    with pytest.raises(CloudError, match=r"^kernel.h: h = 3e-09 is too small for runtime.precision f32"):
+        check_precision(3e-9, 2, "f32", "kernel.h")
+
+
+def test_f32_run_just_inside_the_range_gives_finite_r1(tmp_path):
+    """A box of side 1e-7 (h = 6e-9 in 2D, inside [3.2e-9, 3.2e8]) runs r1 in f32 with a finite Stokes default."""
+    import json
+
+    path = write(tmp_path, {"runtime": {"precision": "f32", "arch": "cpu"}, "cloud": {"n": 400,
+                            "domain": [[0, 0], [1e-7, 1e-7]]}, "stokes": {"gradients": ["class", "r1"]},
+                            "outputs": {"image": False, "plots": False}})
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())["stokes"]
+    # the Stokes default scales as 1/dx: the values times dx are those of the unit box's cloud (round-off in f32)
+    assert all(np.isfinite(m[g]["max"]) and 0 < m[g]["max"] * 5e-9 < 100 for g in ("class", "r1"))

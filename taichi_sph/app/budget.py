@@ -50,13 +50,18 @@ def _ball(dim: int, r: float) -> float:
 
 
 def _check_h(scene, dx: float | None, prefix: str = "") -> None:
-    """Refuse h more than MAX_H_RATIO node spacings (dx None: a file cloud without a domain, h_factor alone)."""
+    """Refuse h more than MAX_H_RATIO node spacings, or beyond float32's range in an f32 run (dx None: a file cloud
+    without a domain, h_factor alone)."""
+    from taichi_sph.core.layouts import check_precision
+
     k = scene.kernel
     if dx is None or k.h is None:
         h, ratio, key = (k.h_factor * dx if dx is not None else None), k.h_factor, "kernel.h_factor"
     else:
         h, ratio, key = k.h, k.h / dx, "kernel.h"
     if ratio <= MAX_H_RATIO:
+        if h is not None:
+            check_precision(h, scene.dim, scene.runtime.precision, key)
         return
     times = f"{ratio:.3g} times" if math.isfinite(ratio) else "more than 1e308 times"
     what = f"h = {h:.3g} is {times} the node spacing dx = {dx:.3g}" if dx is not None else \

@@ -19,7 +19,7 @@ import taichi as ti
 from taichi_sph import runtime
 from taichi_sph.core.grid import MAX_NEIGHBOUR_BYTES, CellGrid
 from taichi_sph.core.kernels import spec
-from taichi_sph.core.layouts import CloudArrays, CloudError
+from taichi_sph.core.layouts import CloudArrays, CloudError, check_precision
 
 MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per node (expected) than this
 SDF_CELL = 0.25                   # cell of the device signed-distance grid of a non-box domain, in dx
@@ -64,6 +64,7 @@ class Cloud:
         self._h_key = f"kernel.h = {h:g}" if h is not None else f"kernel.h_factor = {h_factor:g}, h = {self.h:.4g}"
         if not (self.h > 0 and math.isfinite(self.h)):
             raise CloudError(f"kernel.h: expected a positive smoothing length, got {self.h}")
+        check_precision(self.h, self.dim, rt.precision, self._h_key.split(" = ")[0])
         self.sigma = k.sigma[self.dim]
         self.radius = k.support * self.h
         self.ti_real = ti.f64 if rt.precision == "f64" else ti.f32

@@ -90,6 +90,29 @@ def resolution_message(where: str, reach: float, dx: float, what: str) -> str:
             f"positions would round onto each other; expected coordinates nearer the origin{near} (shift them)")
 
 
+# float32 runs: the kernel gradients are sigma / h^(d+2) g(q) r (core/kernels.py); h^(d+2) within [1/F32_POWER,
+# F32_POWER] leaves sigma g(q) four decades inside float32's 1.2e-38 to 3.4e38
+F32_POWER = 1e34
+
+
+def f32_h_range(dim: int) -> tuple[float, float]:
+    """The smoothing lengths a float32 run can carry in ``dim`` dimensions (docs/bad_input.md, scales)."""
+    return F32_POWER ** (-1.0 / (dim + 2)), F32_POWER ** (1.0 / (dim + 2))
+
+
+def check_precision(h: float, dim: int, precision: str, key: str) -> None:
+    """Refuse an h whose kernel powers float32 cannot hold (f64's range is checked by :func:`check_scale`)."""
+    if precision != "f32":
+        return
+    lo, hi = f32_h_range(dim)
+    if lo <= h <= hi:
+        return
+    raise CloudError(f"{key}: h = {h:.3g} is too {'small' if h < lo else 'large'} for runtime.precision f32: the "
+                     f"kernels' powers 1/h^{dim + 2} would be {h ** -(dim + 2.0):.3g}, and float32 holds 1.2e-38 "
+                     f"to 3.4e38; expected {lo:.2g} <= h <= {hi:.2g} in {dim}D (give the domain's lengths in other "
+                     "units) or runtime.precision f64")
+
+
 def check_scale(box, n: int, where: str = "cloud.domain") -> float:
     """Refuse a domain float64 cannot carry: its extent, its distance from the origin against the node spacing
     dx = (|box| / n)^(1/d), or dx itself; returns dx."""
