@@ -35,13 +35,17 @@ def halton():
 # ------------------------------------------------------------------------------------------ solutions
 
 
+@pytest.mark.parametrize("box", [None, "far"])
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("name", U.SOLUTIONS)
-def test_source_is_minus_laplacian(name, dim):
-    """s = -Δu* and the gradient, against central differences (step 1e-3: truncation ~1e-6 |u''''|, tol 1e-4)."""
-    sol = U.solution(name, dim)
-    x = np.random.default_rng(1).random((50, dim)) * 1.4 - 0.2     # also outside the unit box (boundary layers)
-    e = 1e-3
+def test_source_is_minus_laplacian(name, dim, box):
+    """s = -Δu* and the gradient, against central differences (step 1e-3 of the box: truncation ~1e-6 |u''''|,
+    tol 1e-4), on the unit box and on a box of other sides, far from the origin."""
+    lo, side = (np.zeros(dim), np.ones(dim)) if box is None else (np.array([40.0, -7.0, 3.0][:dim]),
+                                                                   np.array([2.0, 0.5, 4.0][:dim]))
+    sol = U.solution(name, dim, None if box is None else [lo, lo + side])
+    x = lo + (np.random.default_rng(1).random((50, dim)) * 1.4 - 0.2) * side   # also outside the box (layers)
+    e = 1e-3 * side.min()
     lap = np.zeros(len(x))
     grad = np.zeros_like(x)
     for a in range(dim):
@@ -53,6 +57,44 @@ def test_source_is_minus_laplacian(name, dim):
     scale = 1.0 + np.abs(sol.source(x)).max()
     assert np.abs(-lap - sol.source(x)).max() <= 1e-4 * scale
     assert np.abs(grad - sol.gradient(x)).max() <= 1e-4 * (1.0 + np.abs(grad).max())
+
+
+def test_solutions_live_in_the_domain_box():
+    """u*(lo + xi L) is the unit box's u*(xi): trig vanishes on the box's sides and keeps half a period across
+    each (a domain of side 1000 got sin(pi x) sin(pi y), 500 periods unresolved: relative errors of 4e5)."""
+    xi = np.random.default_rng(2).random((200, 2))
+    lo, side = np.array([1e3, -5.0]), np.array([1e3, 1e3])
+    for name in U.SOLUTIONS:
+        unit, far = U.solution(name, 2), U.solution(name, 2, [lo, lo + side])
+        np.testing.assert_allclose(far.u(lo + xi * side), unit.u(xi), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(far.source(lo + xi * side), unit.source(xi) / 1e6, rtol=1e-12, atol=1e-18)
+    edge = np.array([[1e3, 0.0], [1.5e3, -5.0], [2e3, 100.0], [1.3e3, 995.0]])
+    assert np.abs(U.solution("trig", 2, [lo, lo + side]).u(edge)).max() < 1e-12
+    with pytest.raises(ValueError, match="expected a box with positive sides"):
+        U.solution("trig", 2, [[0, 0], [1, 0]])
+
+
+def test_diffusion_error_does_not_depend_on_the_domain_size(tmp_path):
+    """The same lattice scaled by 1000 and moved: the relative errors of the weak R1 diffusion are the unit box's
+    (the Laplacian and the source both scale as 1/L^2), where they were 4e5 with the solution in absolute x."""
+    import json
+
+    import yaml
+
+    from taichi_sph.app.cli import main
+
+    errs = []
+    for k, dom in enumerate(([[0, 0], [1, 1]], [[1e3, -500.0], [2e3, 500.0]])):
+        path = tmp_path / f"s{k}.yaml"
+        path.write_text(yaml.safe_dump({"runtime": {"arch": "cpu"},
+                                        "cloud": {"layout": "cartesian", "n": 400, "domain": dom},
+                                        "diffusion": {"solution": "trig"},
+                                        "outputs": {"image": False, "plots": False}}))
+        assert main(["run", str(path), "--out", str(tmp_path / f"o{k}"), "--quiet"]) == 0
+        errs.append(json.loads((tmp_path / f"o{k}" / "metrics.json").read_text())["diffusion"])
+    assert errs[0]["error_l2"] < 0.5
+    assert errs[1]["error_l2"] == pytest.approx(errs[0]["error_l2"], rel=1e-6)
+    assert errs[1]["error_max"] == pytest.approx(errs[0]["error_max"], rel=1e-6)
 
 
 def test_errors_and_fit_order():

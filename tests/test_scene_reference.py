@@ -1,4 +1,4 @@
-"""docs/scene_reference.md is what tools/scene_reference.py writes from the models: every key, its default, a meaning."""
+"""docs/scene_reference.md is what tools/scene_reference.py writes from the models: each key, default, meaning."""
 import importlib.util
 from pathlib import Path
 

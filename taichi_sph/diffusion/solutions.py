@@ -3,14 +3,16 @@ docs/conventions.md §3).
 
 NumPy only. Each solution is an exact field u*(x) with its source s = -Δu* in closed form; the
 Dirichlet values are g = u* at the fixed nodes. They are defined on all of R^d, so they also hold
-on the boundary layers outside the domain.
+on the boundary layers outside the domain. They are written in the domain's box coordinates
+ξ_a = (x_a - lo_a) / L_a (lo, L: the corner and the sides of the domain's bounding box; the unit box,
+ξ = x, by default), so that a domain of any size or place sees the same field:
 
 =========  ====================================================  =====================
-name       u*(x)                                                  s = -Δu*
+name       u*(ξ)                                                  s = -Δu*
 =========  ====================================================  =====================
-linear     1 + x + 2y (+ 3z)                                       0 (the patch test)
-quadratic  1 + x² + 2y² (+ 3z²) + xy                               -(2 + 4 (+ 6))
-trig       sin(πx) sin(πy) (sin(πz))                               d π² u*
+linear     1 + ξ + 2η (+ 3ζ)                                       0 (the patch test)
+quadratic  1 + ξ² + 2η² (+ 3ζ²) + ξη                               -(2/L_x² + 4/L_y² (+ 6/L_z²))
+trig       sin(πξ) sin(πη) (sin(πζ))                               Σ_a (π/L_a)² u*
 =========  ====================================================  =====================
 """
 
@@ -36,50 +38,60 @@ class Solution:
     gradient: Callable[[np.ndarray], np.ndarray]   # ∇u* (N, d), for checks
 
 
-def _linear(dim: int) -> Solution:
-    a = LINEAR_SLOPE[:dim]
-    return Solution("linear", dim, u=lambda x: 1.0 + x @ a, source=lambda x: np.zeros(len(x)),
-                    gradient=lambda x: np.broadcast_to(a, x.shape).copy())
+def _linear(lo: np.ndarray, side: np.ndarray) -> Solution:
+    a = LINEAR_SLOPE[:len(lo)]
+    return Solution("linear", len(lo), u=lambda x: 1.0 + ((x - lo) / side) @ a, source=lambda x: np.zeros(len(x)),
+                    gradient=lambda x: np.broadcast_to(a / side, x.shape).copy())
 
 
-def _quadratic(dim: int) -> Solution:
-    c = np.arange(1.0, dim + 1.0)          # 1 + sum_k c_k x_k^2 + x y
+def _quadratic(lo: np.ndarray, side: np.ndarray) -> Solution:
+    c = np.arange(1.0, len(lo) + 1.0)          # 1 + sum_k c_k xi_k^2 + xi eta
 
     def u(x):
-        return 1.0 + (x * x) @ c + x[:, 0] * x[:, 1]
+        xi = (x - lo) / side
+        return 1.0 + (xi * xi) @ c + xi[:, 0] * xi[:, 1]
 
     def grad(x):
-        g = 2.0 * c * x
-        g[:, 0] += x[:, 1]
-        g[:, 1] += x[:, 0]
-        return g
+        xi = (x - lo) / side
+        g = 2.0 * c * xi
+        g[:, 0] += xi[:, 1]
+        g[:, 1] += xi[:, 0]
+        return g / side
 
-    lap = 2.0 * c.sum()
-    return Solution("quadratic", dim, u=u, source=lambda x: np.full(len(x), -lap), gradient=grad)
+    lap = float(np.sum(2.0 * c / side**2))
+    return Solution("quadratic", len(lo), u=u, source=lambda x: np.full(len(x), -lap), gradient=grad)
 
 
-def _trig(dim: int) -> Solution:
+def _trig(lo: np.ndarray, side: np.ndarray) -> Solution:
+    k = np.pi / side                            # the wavenumbers: half a period across each side
+
     def u(x):
-        return np.prod(np.sin(np.pi * x), axis=1)
+        return np.prod(np.sin(k * (x - lo)), axis=1)
 
     def grad(x):
-        s, c = np.sin(np.pi * x), np.cos(np.pi * x)
+        s, c = np.sin(k * (x - lo)), np.cos(k * (x - lo))
         g = np.empty_like(x)
-        for a in range(dim):
-            g[:, a] = np.pi * c[:, a] * np.prod(np.delete(s, a, axis=1), axis=1)
+        for a in range(len(lo)):
+            g[:, a] = k[a] * c[:, a] * np.prod(np.delete(s, a, axis=1), axis=1)
         return g
 
-    return Solution("trig", dim, u=u, source=lambda x: dim * np.pi**2 * u(x), gradient=grad)
+    k2 = float(np.sum(k * k))
+    return Solution("trig", len(lo), u=u, source=lambda x: k2 * u(x), gradient=grad)
 
 
-def solution(name: str, dim: int) -> Solution:
-    """The manufactured solution ``name`` in ``dim`` dimensions (2 or 3)."""
+def solution(name: str, dim: int, box=None) -> Solution:
+    """The manufactured solution ``name`` in ``dim`` dimensions (2 or 3), in the coordinates of ``box``
+    ([[lo...], [hi...]], the domain's bounding box; None: the unit box)."""
     if dim not in (2, 3):
         raise ValueError(f"dim: expected 2 or 3, got {dim}")
     makers = {"linear": _linear, "quadratic": _quadratic, "trig": _trig}
     if name not in makers:
         raise ValueError(f"diffusion.solution: expected one of {', '.join(SOLUTIONS)}, got {name!r}")
-    return makers[name](dim)
+    box = np.array([[0.0] * dim, [1.0] * dim]) if box is None else np.asarray(box, dtype=np.float64).reshape(2, dim)
+    side = box[1] - box[0]
+    if not (np.all(np.isfinite(box)) and np.all(side > 0)):
+        raise ValueError(f"diffusion.solution: expected a box with positive sides, got {box.tolist()}")
+    return makers[name](box[0], side)
 
 
 def errors(u: np.ndarray, u_exact: np.ndarray, volume: np.ndarray, interior: np.ndarray) -> dict:

@@ -37,7 +37,7 @@ def run(ctx, cfg) -> dict:
     arrays = cloud.arrays
     x = cloud.positions()
     fixed = arrays.fixed
-    exact = solution(cfg.solution, cloud.dim)
+    exact = solution(cfg.solution, cloud.dim, arrays.domain)   # in the domain's box coordinates (§3)
     u_exact, source = exact.u(x), exact.source(x)
 
     t0 = time.perf_counter()
