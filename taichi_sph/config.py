@@ -77,6 +77,7 @@ class KernelConfig(Section):
 class RelaxConfig(Section):
     gradient: Gradient = "class"                    # whose dual grad*1 is driven down
     threshold: Optional[float] = Field(1.0, ge=0.0)   # stop when norm(|grad*1|) <= threshold; null skips the stage
+    #                                                 (absolute, in 1/length: the paper's levels are the unit square's)
     norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
     max_iterations: int = Field(20000, ge=0)        # stop (converged: false) after this many accepted steps
     method: Literal["auto", "descent", "fire", "newton", "active"] = "auto"   # auto: active on large clouds (norm

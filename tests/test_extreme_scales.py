@@ -212,3 +212,28 @@ def test_f32_run_just_inside_the_range_gives_finite_r1(tmp_path):
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())["stokes"]
     # the Stokes default scales as 1/dx: the values times dx are those of the unit box's cloud (round-off in f32)
     assert all(np.isfinite(m[g]["max"]) and 0 < m[g]["max"] * 5e-9 < 100 for g in ("class", "r1"))
+
+
+@pytest.mark.parametrize("side, warned", [(1e3, True), (1.0, False), (1e-3, True)])
+def test_relax_warns_that_its_threshold_is_absolute_on_a_domain_far_from_unit_size(tmp_path, capsys, side, warned):
+    """grad*1 scales as 1/L on clouds of one shape: a box of side 1000 starts below the unit square's levels (max
+    about 0.1 on the raw cloud here: 'converged' at iteration 0 without a word), one of side 1e-3 far above."""
+    import json
+
+    path = write(tmp_path, {"runtime": {"arch": "cpu"}, "cloud": {"n": 200, "domain": [[0, 0], [side, side]]},
+                            "relax": {"threshold": 1.0, "max_iterations": 5}, "outputs": {"image": False,
+                                                                                            "plots": False}})
+    assert main(["run", str(path), "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    line = (f"warning: relax.threshold 1 is absolute (grad*1 has units 1/length): this domain is L = {side:.3g} "
+            f"across, where it means {side:.3g} on the unit square")
+    assert (line in err) == warned, err
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())["relax"]
+    # the premise: the raw cloud's max is the unit box's over L (the same Halton nodes, scaled), the unit box's from
+    # the NumPy reference
+    from taichi_sph.core.layouts import make_cloud
+    from taichi_sph.reference import stokes_default
+
+    c = make_cloud("halton", 2, 200, [[0, 0], [1, 1]], layers=2)
+    unit = np.linalg.norm(stokes_default(c.x, c.volume, "class", h=1.2 * c.dx)[~c.fixed], axis=1).max()
+    assert m["initial"]["max"] * side == pytest.approx(unit, rel=1e-6)

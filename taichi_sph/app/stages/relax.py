@@ -141,6 +141,12 @@ def run(ctx, cfg) -> dict:
     if cfg.threshold is None:
         raise RunError("relax: threshold is null; the stage should have been skipped")
     fixed = cloud.arrays.fixed
+    box = np.asarray(cloud.arrays.domain, dtype=np.float64)
+    size = float(np.exp(np.mean(np.log(box[1] - box[0]))))   # |box|^(1/d): the domain's length
+    if not 0.1 <= size <= 10:   # the threshold is absolute: grad*1 scales as 1/L on clouds of one shape
+        ctx.log(f"warning: relax.threshold {cfg.threshold:g} is absolute (grad*1 has units 1/length): this domain is "
+                f"L = {size:.3g} across, where it means {cfg.threshold * size:.3g} on the unit square of the paper's "
+                "levels; for a level t there, give relax.threshold = t / L")
     want_image = ctx.outputs.image
     before = None
     if want_image:
