@@ -140,3 +140,66 @@ def test_resume_reuses_the_finished_runs_of_a_folder_that_lost_its_metrics(tmp_p
     (out / "metrics.json").unlink()
     assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]) == 0
     assert _metrics(out)["resume"] == {"reused": [0, 1, 2], "recomputed": []}
+
+
+def test_resume_of_an_interrupted_sweep_keeps_finished_runs_whose_index_moved(tmp_path, monkeypatch, capsys):
+    """A hostile user's find: a sweep left in staging (some runs failed), its list then grown at the front and
+    resumed. The finished n = 200 run sat in runs/000 of the staging folder, was deleted at index 0 ("its scene
+    differs") and computed again as run 1. Now it is found by its hash and moved, not recomputed."""
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE.replace("cloud.n: [100, 200, 400]", "cloud.n: [200, 400]\n  kernel.h_factor: [1.2, 0.4]"))
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet"]) == 1   # h 0.4 dx: no neighbours
+    staging = out.with_name("o.staging")
+    stamp = (staging / "runs" / "000" / "metrics.json").read_text()
+    assert json.loads(stamp)["params"] == {"cloud.n": 200, "kernel.h_factor": 1.2}
+    scene.write_text(SCENE.replace("cloud.n: [100, 200, 400]", "cloud.n: [100, 200, 400]\n  kernel.h_factor: [1.2]"))
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]) == 0
+    m = _metrics(out)
+    assert m["resume"]["reused"] == [1, 2] and m["resume"]["recomputed"] == []
+    moved = json.loads((out / "runs" / "001" / "metrics.json").read_text())
+    assert moved["stokes"] == json.loads(stamp)["stokes"] and moved["timings"] == json.loads(stamp)["timings"]
+    assert moved["folder"] == "runs/001"
+    assert not (out / "runs.held").exists() and not list(out.glob("runs.*"))   # no held run left
+
+
+def test_runs_without_resume_keeps_the_finished_runs_it_leaves_out(tmp_path, monkeypatch):
+    """`--runs 0` on a finished sweep without --resume: the docs say a run left out keeps what its folder holds,
+    but runs 1 and 2 were deleted with the old folder (no copy). Now they are kept (listed under `kept`); the run
+    named is computed again."""
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE)
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet"]) == 0
+    before = {i: (out / "runs" / f"{i:03d}" / "metrics.json").read_text() for i in range(3)}
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--runs", "0"]) == 0
+    m = _metrics(out)
+    assert m["kept"] == [1, 2] and m["skipped"] == [] and len(m["runs"]) == 3
+    for i in (1, 2):
+        assert (out / "runs" / f"{i:03d}" / "metrics.json").read_text() == before[i]
+    again = json.loads((out / "runs" / "000" / "metrics.json").read_text())
+    assert again["timings"] != json.loads(before[0])["timings"]   # computed again
+    assert len(m["fits"][0]["data"]["y"]) == 3
+
+
+def test_reused_runs_take_the_params_of_the_grown_sweep(tmp_path, monkeypatch):
+    """A sweep over n, grown with --resume by a second key whose first value is the default: the reused runs kept
+    params without kernel.h_factor, so the fit `by: [kernel.h_factor]` made a group None of the old runs and lost
+    the group 1.2's new point. Now every run has the sweep's params and the groups are those of a sweep run in
+    one go."""
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE.replace("cloud.n: [100, 200, 400]", "cloud.n: [100, 200]"))
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet"]) == 0
+    grown = SCENE.replace("cloud.n: [100, 200, 400]", "cloud.n: [100, 200, 400]\n  kernel.h_factor: [1.2, 1.5]")
+    grown = grown.replace("x: cloud.h}", "x: cloud.h, by: [kernel.h_factor]}")
+    scene.write_text(grown)
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]) == 0
+    m = _metrics(out)
+    assert m["resume"]["reused"] == [0, 2]
+    assert all(set(r["params"]) == {"cloud.n", "kernel.h_factor"} for r in m["runs"])
+    assert json.loads((out / "runs" / "000" / "metrics.json").read_text())["params"] == \
+        {"cloud.n": 100, "kernel.h_factor": 1.2}
+    groups = {f["by"]["kernel.h_factor"]: len(f["data"]["y"]) for f in m["fits"]}
+    assert groups == {1.2: 3, 1.5: 3}
+    assert "| folder | cloud.n | kernel.h_factor |" in (out / "report.md").read_text()

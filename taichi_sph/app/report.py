@@ -47,7 +47,7 @@ def report_markdown(m: dict) -> str:
         if isinstance(m.get(stage), dict):
             lines += _section(stage, m[stage])
     if m.get("runs"):
-        keys = list(m["runs"][0].get("params", {}))
+        keys = list(dict.fromkeys(k for r in m["runs"] for k in r.get("params", {})))   # every run's, in order
         rows = []
         for r in m["runs"]:
             res = []
@@ -59,7 +59,7 @@ def report_markdown(m: dict) -> str:
                 res.append(f"error_l2 {r['diffusion']['error_l2']:.3g}")
             if r.get("advect"):
                 res.append(f"stokes avg {r['advect'].get('stokes_time_average', float('nan')):.3g}")
-            rows.append([r.get("folder")] + [r["params"].get(k) for k in keys] +
+            rows.append([r.get("folder")] + [r.get("params", {}).get(k) for k in keys] +
                         [r.get("status"), "; ".join(res) or r.get("error") or "",
                          (r.get("timings") or {}).get("total", "")])
         lines += ["## runs", ""] + _table(["folder"] + keys + ["status", "results", "time (s)"], rows)

@@ -252,8 +252,9 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
         run = RunFolder(dest, protected, resume=resume, force=force,
                         scene_hash=scene_hash(scene, rt.arch, rt.precision))
         # a committed sweep's finished runs count even if its own metrics.json was lost (they are found by hash)
-        previous = run.dest if resume and ((run.dest / "metrics.json").is_file() or (run.dest / "runs").is_dir()) \
-            else None
+        # (--runs without --resume: for the runs left out, which keep what they had)
+        previous = run.dest if (resume or only is not None) and ((run.dest / "metrics.json").is_file()
+                                                                  or (run.dest / "runs").is_dir()) else None
         return _run_into(scene, run, info, resume, quiet, scheduler, Selection(only, previous), prepared)
 
 

@@ -254,7 +254,7 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
     on; a run not selected and not finished is listed under ``skipped``."""
     combos = list(expand_sweep(scene))
     runs, failures = [], []
-    resumed: dict = {"reused": [], "recomputed": [], "skipped": []}
+    resumed: dict = {"reused": [], "recomputed": [], "skipped": [], "kept": []}
     t0 = time.perf_counter()
     executor_plan(scene, len(combos), scheduler)   # a refusal before any run
     try:
@@ -267,6 +267,11 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
                 console.log(scene.name, f"resume: run {r['index'] + 1} recomputed: {r['reason']}", quiet)
         if select.only is not None:
             metrics_resume["skipped"] = resumed["skipped"]
+            if not resume:
+                metrics_resume["kept"] = resumed["kept"]
+                if resumed["kept"]:
+                    console.log(scene.name, f"--runs: {len(resumed['kept'])} runs left out kept from {select.previous}"
+                                " (finished, the same scene)", quiet)
             if resumed["skipped"]:
                 console.log(scene.name, f"--runs: {len(resumed['skipped'])} of {len(combos)} runs not computed "
                             "(resume with --runs to add them)", quiet)
@@ -321,14 +326,45 @@ def _from_previous(task: RunTask, previous: Path | None, by_hash: dict[str, Path
             if task.run_dir.exists():
                 ownership.remove(task.run_dir, ownership.protected_paths())
             _copy_run(src, task.run_dir)
-            if src.name != task.run_dir.name:   # found under another index: it now lives in this run's folder
-                old["folder"] = str(task.run_dir.relative_to(task.folder))
-                write_json(task.run_dir / "metrics.json", old)
-            return old
+            return _adopt(task, old)
     same = previous / "runs" / task.run_dir.name if previous is not None else None
     if same is not None and (same / "checkpoint").is_dir() and not task.run_dir.exists():
         _copy_run(same, task.run_dir)
     return None
+
+
+HELD = "runs.held"   # a staging folder's finished runs on their way to another index (named by scene hash)
+
+
+def _hold_moved_runs(folder: Path, wanted: list[str]) -> dict[str, Path]:
+    """Move each finished run of the staging folder whose scene another index now has (values added to or
+    removed from a sweep's lists move the indices) to folder/runs.held/<hash>, where :func:`_from_previous` finds
+    it by hash; returns hash -> held folder, those of an interrupted earlier resume included."""
+    held = folder / HELD
+    for index_dir in sorted((folder / "runs").glob("[0-9]*")) if (folder / "runs").is_dir() else []:
+        try:
+            m = json.loads((index_dir / "metrics.json").read_text())
+            h = m.get("scene_hash") if isinstance(m, dict) and m.get("status") == "ok" else None
+        except (OSError, ValueError, UnicodeDecodeError):
+            continue
+        index = int(index_dir.name) if index_dir.name.isdigit() else -1
+        if not isinstance(h, str) or h not in wanted or (0 <= index < len(wanted) and wanted[index] == h):
+            continue
+        held.mkdir(exist_ok=True)
+        if (held / h).exists():   # the same scene twice: one copy is enough
+            ownership.remove(index_dir, ownership.protected_paths())
+        else:
+            os.replace(index_dir, held / h)
+    return {p.name: p for p in sorted(held.iterdir()) if (p / "metrics.json").is_file()} if held.is_dir() else {}
+
+
+def _adopt(task: RunTask, old: dict) -> dict:
+    """A reused run's metrics as this sweep names it: its params (a key swept now, at the value the run had as
+    its default, was not in them) and its folder (it may come from another index); rewritten if they changed."""
+    new = dict(old, params=task.params, folder=str(task.run_dir.relative_to(task.folder)))
+    if new != old:
+        write_json(task.run_dir / "metrics.json", new)
+    return new
 
 
 def _copy_run(src: Path, dst: Path) -> None:
@@ -348,7 +384,11 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
     in the order of the combinations whatever order they finish in; returns the executor plan."""
     done_runs: dict[int, dict] = {}
     tasks = []
-    by_hash = finished_by_hash(select.previous) if resume else {}
+    keep_left_out = select.only is not None   # --runs: a run left out keeps its finished result (docs/studies.md)
+    by_hash = finished_by_hash(select.previous) if resume or keep_left_out else {}
+    if resume:   # the staging folder's finished runs are found by hash too, before any index is emptied
+        by_hash = {**by_hash, **_hold_moved_runs(folder, [scene_hash(sub, info["arch"], info["precision"])
+                                                          for _, sub in combos])}
     for index, (params, sub) in enumerate(combos):
         task = RunTask(index, len(combos), params, sub, folder, info, quiet, run_one)
         done = task.run_dir / "metrics.json"
@@ -356,7 +396,7 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
         if resume and done.is_file():
             old, why = _reusable(done, sub, info)
             if why is None:
-                done_runs[index] = old
+                done_runs[index] = _adopt(task, old)
                 resumed["reused"].append(index)
                 continue
             if why.startswith(OTHER_SCENE):   # no file of another scene's run may stay beside the new one
@@ -366,6 +406,10 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
             resumed["reused"].append(index)
             continue
         if select.only is not None and index not in select.only:
+            if not resume and (old := _from_previous(task, select.previous, by_hash)) is not None:
+                done_runs[index] = old   # finished in DIR with this scene: kept, not dropped with the old DIR
+                resumed["kept"].append(index)
+                continue
             resumed["skipped"].append(index)   # its folder (a checkpoint of this scene) stays for a later --runs
             continue
         if why is not None:
@@ -375,6 +419,8 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
         keep = {t.run_dir for t in tasks} | {folder / "runs" / f"{i:03d}" for i in [*done_runs, *resumed["skipped"]]}
         for stale in sorted(set((folder / "runs").iterdir()) - keep):
             ownership.remove(stale, ownership.protected_paths())
+    if (folder / HELD).exists():   # every held run is now in its new index's folder (or no combination wants it)
+        ownership.remove(folder / HELD, ownership.protected_paths())
     ex = executor_plan(scene, len(tasks), scheduler)
     if ex.executor != "serial":
         console.log(scene.name, f"{len(tasks)} runs on {ex.executor}: {ex.reason}", quiet)
