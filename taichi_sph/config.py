@@ -193,5 +193,6 @@ class OutputsConfig(Section):
 class FitConfig(Section):
     name: str                                       # what is fitted, e.g. "order"
     y: str                                          # dotted path in each run's metrics, e.g. diffusion.error_l2
-    x: Union[str, list[str]]                        # one or several dotted paths (log y = sum_k a_k log x_k + c)
+    x: Union[str, Annotated[list[str], Field(min_length=1)]]   # one or several dotted paths (log y = sum_k a_k
+    #                                                 log x_k + c)
     by: list[str] = Field(default_factory=list)     # sweep keys that split the runs into groups

@@ -69,8 +69,9 @@ def test_compute_fits_groups_and_skips_unusable_runs():
     runs.append({"status": "failed", "params": {"diffusion.gradient": "r1"}})
     runs.append({"status": "ok", "params": {"diffusion.gradient": "r1"}, "cloud": {"dx": 0.01},
                  "diffusion": {"error_l2": 0.0}})   # log of 0: skipped, not -inf
-    fits = compute_fits([FitConfig(name="order", y="diffusion.error_l2", x="cloud.dx", by=["diffusion.gradient"])],
-                        runs)
+    fits, not_made = compute_fits([FitConfig(name="order", y="diffusion.error_l2", x="cloud.dx",
+                                             by=["diffusion.gradient"])], runs)
+    assert not_made == []
     got = {f["by"]["diffusion.gradient"]: f["value"] for f in fits}
     assert got == pytest.approx({"class": 1.0, "r1": 2.0}, abs=1e-10)
     assert all(len(f["data"]["y"]) == 3 for f in fits)
@@ -97,18 +98,64 @@ def test_sweep_run_end_to_end(tmp_path):
 def test_a_fit_that_cannot_be_made_is_said_and_its_key_named():
     """A hostile user's find: a fit whose y or x path is in no run's metrics gave "fits": [] and status ok, without
     a word; now each such fit is listed under fits_not_made with the nearest path."""
-    from taichi_sph.app.sweep import unmade_fits
-
     runs = [{"status": "ok", "params": {"cloud.n": n}, "cloud": {"h": 1.2 / n ** 0.5},
              "stokes": {"class": {"mean": 3.0 / n ** 0.5}}} for n in (100, 400, 1600)]
     fits = [FitConfig(name="typo", y="stokes.class.mena", x="cloud.h"),
             FitConfig(name="nox", y="stokes.class.mean", x="nope.x"),
             FitConfig(name="good", y="stokes.class.mean", x="cloud.h"),
             FitConfig(name="flat", y="stokes.class.mean", x="cloud.h", by=["cloud.n"])]
-    made = compute_fits(fits, runs)
+    made, not_made = compute_fits(fits, runs)
     assert [f["what"] for f in made] == ["good"] and made[0]["value"] == pytest.approx(1.0)
-    assert unmade_fits(fits, runs, made) == [
+    one = "1 finished run with positive values of stokes.class.mean and cloud.h in the group cloud.n = {}; expected " \
+        "at least 2"
+    assert not_made == [
         {"what": "typo", "why": "y: stokes.class.mena is in no run's metrics; did you mean stokes.class.mean?"},
-        {"what": "nox", "why": "x: nope.x is in no run's metrics"},
-        {"what": "flat", "why": "fewer than 2 finished runs with positive values of stokes.class.mean and cloud.h "
-                                "that vary, in every group of ['cloud.n']"}]
+        {"what": "nox", "why": "x: nope.x is in no run's metrics"}] + [
+        {"what": "flat", "by": {"cloud.n": n}, "why": one.format(n)} for n in (100, 400, 1600)]
+
+
+def test_fits_the_data_do_not_determine_are_said_not_made():
+    """A hostile user's finds: x keys collinear in log (h = 1.2 dx) gave least squares' minimum-norm exponents
+    [-0.51, -0.37] as if measured; a name as y or x stopped the sweep with a TypeError after its runs; a misspelt
+    by made one group None; a group of one run vanished. Each is now a fits_not_made entry with its reason."""
+    runs = [{"status": "ok", "params": {"cloud.n": n, "kernel.name": k}, "cloud": {"h": 1.2 / n ** 0.5,
+             "dx": 1 / n ** 0.5, "layout": "halton"}, "stokes": {"class": {"mean": 3.0 / n ** 0.5}}}
+            for n, k in ((100, "w"), (400, "w"), (1600, "w"), (400, "c"))]
+    fits = [FitConfig(name="both", y="stokes.class.mean", x=["cloud.h", "cloud.dx"]),
+            FitConfig(name="name", y="cloud.layout", x="cloud.h"),
+            FitConfig(name="namex", y="stokes.class.mean", x="kernel.name"),
+            FitConfig(name="typo", y="stokes.class.mean", x="cloud.h", by=["kernel.nmae"]),
+            FitConfig(name="per", y="stokes.class.mean", x="cloud.h", by=["kernel.name"])]
+    made, not_made = compute_fits(fits, runs)
+    assert [(f["what"], f["by"]) for f in made] == [("per", {"kernel.name": "w"})]
+    assert made[0]["value"] == pytest.approx(1.0)   # mean = 2.5 h
+    why = {(f["what"], json.dumps(f.get("by"))): f["why"] for f in not_made}
+    assert why == {
+        ("both", "null"): "x: cloud.h, cloud.dx: the x values are collinear in log (or too few): only a combination "
+                          "of the exponents is determined",
+        ("name", "null"): 'y: cloud.layout is not a number (got "halton"); a power law needs positive numbers (a key '
+                          "of names can split the runs: by)",
+        ("namex", "null"): 'x: kernel.name is not a number (got "w"); a power law needs positive numbers (a key of '
+                           "names can split the runs: by)",
+        ("typo", "null"): "by: kernel.nmae is in no run's metrics; did you mean kernel.name?",
+        ("per", '{"kernel.name": "c"}'): "1 finished run with positive values of stokes.class.mean and cloud.h in "
+                                         "the group kernel.name = c; expected at least 2"}
+    with pytest.raises(ValueError, match="collinear in log"):
+        fit_power_law(np.array([[1.0, 2.0, 4.0], [2.0, 4.0, 8.0]]), np.array([1.0, 2.0, 3.0]))
+
+
+@pytest.mark.parametrize("sweep, fits, says", [
+    ({"cloud.n": [200, 200.0, 400]}, [], "sweep.cloud.n: 200.0 is listed twice (value 2 of 3)"),
+    ({"cloud.n,kernel.h_factor": [[200, 2], [200, 2.0]]}, [], "sweep.cloud.n,kernel.h_factor: [200, 2.0] is listed "
+                                                               "twice"),
+    ({"cloud.n": [200, 400]}, [{"name": "f", "y": "a", "x": "b"}, {"name": "f", "y": "a", "x": "c"}],
+     "fits[1].name: 'f' is the name of fits[0] too"),
+    ({"cloud.n": [200, 400]}, [{"name": "f", "y": "a", "x": []}], "fits[0].x: List should have at least 1 item"),
+])
+def test_repeated_sweep_values_and_fit_names_refused(tmp_path, capsys, sweep, fits, says):
+    """A value listed twice ran the same scene twice and weighed twice in every fit (2 and 2.0 were two groups);
+    two fits of one name hid the second's failure; `x: []` made a 'fit' of an intercept alone."""
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump({"cloud": {"n": 100}, "stokes": {}, "sweep": sweep, "fits": fits}))
+    assert main(["validate", str(path)]) == 2
+    assert says in capsys.readouterr().err

@@ -134,7 +134,10 @@ def fits() -> None:
         a = m["advect"]
         print(f"  {m['folder']}: gamma {a['gamma']:<6g} N {m['cloud']['n_interior']:<6d} s {a['stokes_time_average']:.4g} "
               f"wall {m['timings']['total']:.0f} s")
-    for f in compute_fits(scene.fits, runs):
+    made, not_made = compute_fits(scene.fits, runs)
+    for f in not_made:
+        print(f"  {f['what']}: not made: {f['why']}")
+    for f in made:
         by = ", ".join(f"{k}={v}" for k, v in f["by"].items())
         value = f["value"] if isinstance(f["value"], list) else [f["value"]]
         exps = ", ".join(f"{x} ^ {v:.3f}" for x, v in zip(f["x"], value))

@@ -81,7 +81,9 @@ def report_markdown(m: dict) -> str:
                                          [[f["what"], f["y"], f["x"], f["by"], f["value"], len(f["data"]["y"])]
                                           for f in m["fits"]])
     if m.get("fits_not_made"):
-        lines += ["## fits not made", ""] + _table(["what", "why"], [[f["what"], f["why"]] for f in m["fits_not_made"]])
+        lines += ["## fits not made", ""] + _table(["what", "group", "why"], [
+            [f["what"], ", ".join(f"{k} {v}" for k, v in (f.get("by") or {}).items()), f["why"]]
+            for f in m["fits_not_made"]])
     if isinstance(m.get("study"), dict) and m["study"].get("markdown"):
         lines += [m["study"]["markdown"], ""]
     return "\n".join(lines) + "\n"

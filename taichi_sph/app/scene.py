@@ -117,6 +117,11 @@ class Scene(Section):
                              "use a 3D field for dim: 3")
         if not self.sweep and self.fits:
             raise ValueError(f"fits: need a sweep (got {len(self.fits)} fits and no sweep)")
+        names = [f.name for f in self.fits]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                raise ValueError(f"fits[{i}].name: {name!r} is the name of fits[{names.index(name)}] too; expected "
+                                 "distinct names (metrics.json and report.md tell the fits apart by them)")
         return self
 
     def stages(self) -> list[str]:
@@ -549,8 +554,28 @@ def sweep_axes(sweep: dict[str, list]) -> list[tuple[list[str], list[tuple]]]:
                 rows.append(tuple(v))
             else:
                 rows.append((v,))
+        for i, row in enumerate(rows):   # the same run twice: counted twice by every fit (2 and 2.0 alike)
+            if any(_same(row, other) for other in rows[:i]):
+                raise SceneError(f"sweep.{key}: {_short(list(row) if len(keys) > 1 else row[0])} is listed twice "
+                                 f"(value {i + 1} of {len(rows)}); expected distinct values: a repeated run gives the "
+                                 "same result and weighs twice in the fits")
         axes.append((keys, rows))
     return axes
+
+
+def _same(a, b) -> bool:
+    """Two sweep values that resolve to the same scene: equal, numbers compared by value (2 and 2.0)."""
+    def norm(v):
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return float(v) if abs(v) < 1e300 else v
+        if isinstance(v, (list, tuple)):
+            return [norm(x) for x in v]
+        return {k: norm(x) for k, x in v.items()} if isinstance(v, dict) else v
+
+    try:
+        return json.dumps(norm(a), sort_keys=True) == json.dumps(norm(b), sort_keys=True)
+    except (TypeError, ValueError):
+        return a == b
 
 
 def expand_sweep(scene: Scene, raw: dict | None = None):

@@ -40,58 +40,69 @@ def lookup(metrics: dict, params: dict, path: str):
     return node
 
 
-def compute_fits(fits: list[FitConfig], runs: list[dict]) -> list[dict]:
-    """Every fit of the scene, one per group of its ``by`` keys (runs with missing or non-positive values skipped)."""
-    out = []
-    for fit in fits:
-        xkeys = [fit.x] if isinstance(fit.x, str) else list(fit.x)
-        groups: dict[tuple, list] = {}
-        for run in runs:
-            if run.get("status") != "ok":
-                continue
-            key = tuple((b, json.dumps(lookup(run, run["params"], b))) for b in fit.by)
-            xv = [lookup(run, run["params"], k) for k in xkeys]
-            yv = lookup(run, run["params"], fit.y)
-            if yv is None or any(v is None for v in xv) or yv <= 0 or any(v <= 0 for v in xv):
-                continue
-            groups.setdefault(key, []).append((xv, yv))
-        for key, rows in groups.items():
-            if len(rows) < len(xkeys) + 1:
-                continue
-            xs = np.array([r[0] for r in rows]).T
-            ys = np.array([r[1] for r in rows])
-            if np.any(np.ptp(xs, axis=1) == 0):
-                continue
-            exps, c = fit_power_law(xs, ys)
-            out.append({"what": fit.name, "y": fit.y, "x": xkeys, "by": {b: json.loads(v) for b, v in key},
-                        "value": exps[0] if len(exps) == 1 else exps, "intercept": c,
-                        "data": {"x": xs.tolist(), "y": ys.tolist()}})
-    return out
+def _real(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def unmade_fits(fits: list[FitConfig], runs: list[dict], made: list[dict]) -> list[dict]:
-    """[{what, why}] for each fit of the scene that :func:`compute_fits` could not make: a y or x path in no run's
-    metrics (a misspelt key: the nearest one named), or too few runs with positive values that vary."""
+def compute_fits(fits: list[FitConfig], runs: list[dict]) -> tuple[list[dict], list[dict]]:
+    """(made, not made) for every fit of the scene: a power law per group of its ``by`` keys over the finished runs
+    with positive values (others skipped), and a reason for each fit or group that could not be made (docs/
+    conventions.md §6, ``fits_not_made``): a y, x or by path in no run's metrics (the nearest one named), a value
+    that is not a number, too few runs, x that does not vary, or x values collinear in log."""
     import difflib
 
     ok = [r for r in runs if r.get("status") == "ok"]
     paths = sorted({p for r in ok for p in _dotted(r)} | {k for r in ok for k in r.get("params", {})})
-    out = []
+    made, not_made = [], []
     for fit in fits:
-        if any(f["what"] == fit.name for f in made):
-            continue
         xkeys = [fit.x] if isinstance(fit.x, str) else list(fit.x)
-        absent = [(which, k) for which, k in [("y", fit.y)] + [("x", k) for k in xkeys] + [("by", b) for b in fit.by]
+        values = [("y", fit.y)] + [("x", k) for k in xkeys]
+        absent = [(which, k) for which, k in values + [("by", b) for b in fit.by]
                   if ok and all(lookup(r, r.get("params", {}), k) is None for r in ok)]
         if absent:
             which, k = absent[0]
             near = difflib.get_close_matches(k, paths, n=1, cutoff=0.6)
-            why = f"{which}: {k} is in no run's metrics" + (f"; did you mean {near[0]}?" if near else "")
-        else:
-            why = (f"fewer than {len(xkeys) + 1} finished runs with positive values of {fit.y} and "
-                   f"{', '.join(xkeys)} that vary, in every group of {fit.by or 'the sweep'}")
-        out.append({"what": fit.name, "why": why})
-    return out
+            not_made.append({"what": fit.name, "why": f"{which}: {k} is in no run's metrics"
+                             + (f"; did you mean {near[0]}?" if near else "")})
+            continue
+        odd = [(which, k, v) for which, k in values for r in ok
+               if (v := lookup(r, r.get("params", {}), k)) is not None and not _real(v)]
+        if odd:
+            which, k, v = odd[0]
+            not_made.append({"what": fit.name, "why": f"{which}: {k} is not a number (got {json.dumps(v)[:60]}); a "
+                             "power law needs positive numbers (a key of names can split the runs: by)"})
+            continue
+        groups: dict[tuple, list] = {}
+        for run in ok:
+            key = tuple((b, json.dumps(lookup(run, run["params"], b))) for b in fit.by)
+            xv = [lookup(run, run["params"], k) for k in xkeys]
+            yv = lookup(run, run["params"], fit.y)
+            rows = groups.setdefault(key, [])
+            if yv is None or any(v is None for v in xv) or yv <= 0 or any(v <= 0 for v in xv):
+                continue
+            rows.append((xv, yv))
+        for key, rows in groups.items():
+            by = {b: json.loads(v) for b, v in key}
+            where = f" in the group {', '.join(f'{b} = {v}' for b, v in by.items())}" if by else ""
+            xs = np.array([r[0] for r in rows], dtype=float).T.reshape(len(xkeys), len(rows))
+            ys = np.array([r[1] for r in rows], dtype=float)
+            if len(rows) < len(xkeys) + 1:
+                why = (f"{len(rows)} finished run{'s' if len(rows) != 1 else ''} with positive values of {fit.y} and "
+                       f"{', '.join(xkeys)}{where}; expected at least {len(xkeys) + 1}")
+            elif np.any(np.ptp(xs, axis=1) == 0):
+                why = f"{xkeys[int(np.flatnonzero(np.ptp(xs, axis=1) == 0)[0])]} does not vary{where}"
+            else:
+                try:
+                    exps, c = fit_power_law(xs, ys)
+                except ValueError as exc:   # collinear in log: only a combination of the exponents is known
+                    why = f"x: {', '.join(xkeys)}: {exc}{where}"
+                else:
+                    made.append({"what": fit.name, "y": fit.y, "x": xkeys, "by": by,
+                                 "value": exps[0] if len(exps) == 1 else exps, "intercept": c,
+                                 "data": {"x": xs.tolist(), "y": ys.tolist()}})
+                    continue
+            not_made.append({"what": fit.name, **({"by": by} if by else {}), "why": why})
+    return made, not_made
 
 
 def _dotted(node: dict, prefix: str = "") -> list[str]:
@@ -278,8 +289,9 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
         metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
                    "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
                    "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
-                   "runs": runs, "failures": failures, "fits": compute_fits(scene.fits, runs), **metrics_resume}
-        if unmade := unmade_fits(scene.fits, runs, metrics["fits"]):
+                   "runs": runs, "failures": failures, **metrics_resume}
+        metrics["fits"], unmade = compute_fits(scene.fits, runs)
+        if unmade:
             metrics["fits_not_made"] = unmade
             for f in unmade:
                 console.log(scene.name, f"warning: fit {f['what']} not made: {f['why']}", quiet)

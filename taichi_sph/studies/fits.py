@@ -6,9 +6,14 @@ import numpy as np
 
 
 def fit_power_law(xs: np.ndarray, y: np.ndarray) -> tuple[list[float], float]:
-    """Least squares of log y = sum_k a_k log x_k + c; xs is (k, n), y is (n,); returns (exponents a, c)."""
+    """Least squares of log y = sum_k a_k log x_k + c; xs is (k, n), y is (n,); returns (exponents a, c).
+    ValueError where the data do not determine every exponent (log x collinear, with the constant)."""
     xs = np.atleast_2d(np.asarray(xs, float))
     design = np.column_stack([np.log(xs.T), np.ones(xs.shape[1])])
+    sv = np.linalg.svd(design, compute_uv=False)
+    if len(sv) < design.shape[1] or sv[-1] <= 1e-9 * sv[0]:   # lstsq would return one of many exponent sets
+        raise ValueError("the x values are collinear in log (or too few): only a combination of the exponents is "
+                         "determined")
     coef, *_ = np.linalg.lstsq(design, np.log(np.asarray(y, float)), rcond=None)
     return [float(a) for a in coef[:-1]], float(coef[-1])
 
