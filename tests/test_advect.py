@@ -581,3 +581,67 @@ def test_stage_reports_the_step_taken(tmp_path, t_end, dt, want):
     m = json.loads((out / "metrics.json").read_text())["advect"]
     assert m["dt_fixed"] and m["steps"] == round(t_end / want)
     assert m["dt"] == pytest.approx(want, rel=1e-12)
+
+
+def _gamma_study(tmp_path, sweep, **advect):
+    import json
+
+    import yaml
+
+    from taichi_sph.app.cli import main
+
+    data = yaml.safe_load(open("scenes/gamma_sweep.yaml"))
+    data["advect"].update({"t_end": 0.4, "velocity": {"name": "taylor_green", "reverse_at": 0.2},
+                           "stokes_every": 0.1, "tol": 1e-2, "stokes_gradients": [], **advect})
+    data["sweep"] = sweep
+    data["fits"] = []
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    rc = main(["run", str(path), "--out", str(out), "--quiet"])
+    return rc, (json.loads((out / "metrics.json").read_text()) if rc == 0 else None), out
+
+
+def test_gamma_study_without_a_positive_gamma_draws_what_it_can(tmp_path):
+    """A hostile user's find: every gamma 0 left figure 20 with no point, and its log axis stopped the sweep after
+    its runs (exit 1, nothing committed). Now figure 18 is drawn, figure 20 is said not drawn, and the label is the
+    ALE gradient's (r0 here), where every label said class."""
+    rc, m, out = _gamma_study(tmp_path, {"advect.gamma": [0.0], "cloud.n": [64, 144]}, gradient="r0")
+    assert rc == 0
+    assert (out / "plots" / "fig18_stokes_vs_h.png").is_file()
+    assert not (out / "plots" / "fig20_stokes_vs_gamma.png").exists()
+    assert m["study"]["not_drawn"] == ["fig20_stokes_vs_gamma.png (no run with gamma > 0)"]
+    md = (out / "report.md").read_text()
+    assert "time-averaged mean Stokes default (r0):" in md and "(class)" not in md
+
+
+def test_gamma_study_with_gamma_tied_to_h_fits_nothing_it_cannot_determine(tmp_path):
+    """gamma zipped with N so that gamma h^-2 is constant: log gamma and log h are collinear, and the study reported
+    gamma^-0.747 h^0.907 (least squares' minimum-norm answer) beside the paper's exponents. Now: not fitted."""
+    rc, m, out = _gamma_study(tmp_path, {"advect.gamma,cloud.n": [[10 / n, n] for n in (64, 144, 256, 576)]})
+    assert rc == 0
+    assert "stokes" not in m["study"]["fits"]
+    assert "collinear in log" in m["study"]["fits"]["not_made"]["stokes"]
+    assert "- stokes: not fitted: the x values are collinear in log" in (out / "report.md").read_text()
+
+
+@pytest.mark.parametrize("study, sweep, differ", [
+    ("gamma_sweep", {"advect.gamma": [0.1], "cloud.n": [64], "advect.integrator": ["rkc", "rk4"]},
+     "advect.integrator (rkc / rk4)"),
+    ("diffusion_convergence", {"cloud.n": [100], "kernel.name": ["wendland_c2", "quintic_spline"]},
+     "kernel.name (wendland_c2 / quintic_spline)"),
+])
+def test_a_study_refuses_runs_it_cannot_tell_apart(tmp_path, capsys, study, sweep, differ):
+    """The gamma table kept one run per (gamma, N) and hid the other integrator's; the diffusion study fitted one
+    order over two kernels (0.38, where each kernel's was 0.23 and 0.53). Now validate refuses such a sweep."""
+    import yaml
+
+    from taichi_sph.app.cli import main
+
+    data = {"cloud": {"n": 100}, "sweep": sweep, "study": study,
+            "advect" if study == "gamma_sweep" else "diffusion": {}}
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"study: {study} keeps one run per" in err and f"runs 0 and 1 share" in err and differ in err

@@ -123,7 +123,7 @@ def _validate(paths: list[Path]) -> int:
         try:
             scene = load_scene(path)
             if scene.study:   # known by name without Taichi; a velocity field's name is checked at run start
-                check_study(scene.study)
+                check_study(scene.study, scene)
             est = budget.check_scene(scene)
             _check_walls(scene)
             ownership.check_cache_dirs(scene, ownership.protected_paths(scene))

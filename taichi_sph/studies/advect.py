@@ -33,7 +33,10 @@ def _fit(rows, key):
     if len(use) < 4 or len({r["gamma"] for r in use}) < 2 or len({r["h"] for r in use}) < 2:
         return None
     xs = np.array([[r["gamma"] for r in use], [r["h"] for r in use]])
-    (a, b), c = fit_power_law(xs, np.array([r[key] for r in use]))
+    try:
+        (a, b), c = fit_power_law(xs, np.array([r[key] for r in use]))
+    except ValueError as exc:   # gamma and h collinear in log (gamma ~ h^2 along the sweep): not determined
+        return {"not_made": str(exc)}
     pred = c + a * np.log(xs[0]) + b * np.log(xs[1])
     resid = np.log([r[key] for r in use]) - pred
     return {"a_gamma": a, "b_h": b, "log_c": c, "points": len(use), "rms_log_residual": float(np.sqrt(np.mean(resid**2)))}
@@ -61,40 +64,53 @@ def gamma_sweep(scene, runs: list[dict], folder: Path) -> dict:
         return out
     for key, name in (("s", "stokes"), ("speed", "ale_speed"), ("s_r1", "stokes_r1")):
         fit = _fit(rows, key)
-        if fit:
+        if fit and "not_made" in fit:
+            out["fits"].setdefault("not_made", {})[name] = fit["not_made"]
+        elif fit:
             out["fits"][name] = fit
     by_gamma_h = _family_fits(rows, "s", "gamma", "h")
     by_n_gamma = _family_fits([r for r in rows if r["gamma"] > 0], "s", "n", "gamma")
     out["fits"]["stokes_vs_h_by_gamma"] = {str(g): e for g, (e, _) in by_gamma_h.items()}
     out["fits"]["stokes_vs_gamma_by_n"] = {str(n): e for n, (e, _) in by_n_gamma.items()}
     plots = folder / "plots"
+    g = scene.advect.gradient if scene.advect is not None else "class"   # the ALE gradient: one for the whole sweep
+    sym = f"|grad^{g.upper()}* 1|"
+    out["not_drawn"] = []
     if scene.outputs.plots:
         fam = {f"gamma = {g:g}": ([r["h"] for r in rows if r["gamma"] == g], [r["s"] for r in rows if r["gamma"] == g])
                for g in sorted({r["gamma"] for r in rows}, reverse=True)}
-        plot_loglog_families(fam, plots / "fig18_stokes_vs_h.png", "h", "time-averaged mean |grad^CLASS* 1|",
+        _drawn(out, plot_loglog_families(fam, plots / "fig18_stokes_vs_h.png", "h", f"time-averaged mean {sym}",
                              "figure 18: averaged Stokes default against h",
-                             fits={f"gamma = {g:g}": v for g, v in by_gamma_h.items()})
+                             fits={f"gamma = {g:g}": v for g, v in by_gamma_h.items()}), "fig18_stokes_vs_h.png")
         if any(r["s_r1"] for r in rows):
             fam = {f"gamma = {g:g}": ([r["h"] for r in rows if r["gamma"] == g and r["s_r1"]],
                                       [r["s_r1"] for r in rows if r["gamma"] == g and r["s_r1"]])
                    for g in sorted({r["gamma"] for r in rows}, reverse=True)}
-            plot_loglog_families(fam, plots / "fig19_r1_stokes_vs_h.png", "h", "time-averaged mean |grad^R1* 1|",
-                                 "figure 19: R1 defect while advecting with the class ALE term")
+            _drawn(out, plot_loglog_families(fam, plots / "fig19_r1_stokes_vs_h.png", "h",
+                                             "time-averaged mean |grad^R1* 1|",
+                                             f"figure 19: R1 defect while advecting with the {g} ALE term"),
+                   "fig19_r1_stokes_vs_h.png")
         fam = {f"N = {n}": ([r["gamma"] for r in rows if r["n"] == n and r["gamma"] > 0],
                             [r["s"] for r in rows if r["n"] == n and r["gamma"] > 0])
                for n in sorted({r["n"] for r in rows})}
-        plot_loglog_families(fam, plots / "fig20_stokes_vs_gamma.png", "gamma", "time-averaged mean |grad^CLASS* 1|",
-                             "figure 20: averaged Stokes default against gamma",
-                             fits={f"N = {n}": v for n, v in by_n_gamma.items()})
-    out["markdown"] = _markdown(rows, out["fits"])
+        _drawn(out, plot_loglog_families(fam, plots / "fig20_stokes_vs_gamma.png", "gamma",
+                                         f"time-averaged mean {sym}", "figure 20: averaged Stokes default against gamma",
+                                         fits={f"N = {n}": v for n, v in by_n_gamma.items()}),
+               "fig20_stokes_vs_gamma.png (no run with gamma > 0)")
+    out["markdown"] = _markdown(rows, out["fits"], g, out["not_drawn"])
     return out
 
 
-def _markdown(rows, fits) -> str:
+def _drawn(out: dict, path, name: str) -> None:
+    if path is None:
+        out["not_drawn"].append(name)
+
+
+def _markdown(rows, fits, gradient: str = "class", not_drawn=()) -> str:
     gammas = sorted({r["gamma"] for r in rows}, reverse=True)
     ns = sorted({r["n"] for r in rows})
     cell = {(r["gamma"], r["n"]): r for r in rows}
-    lines = ["## gamma sweep (figures 18-20)", "", "time-averaged mean Stokes default (class):", "",
+    lines = ["## gamma sweep (figures 18-20)", "", f"time-averaged mean Stokes default ({gradient}):", "",
              "| gamma \\ N | " + " | ".join(str(n) for n in ns) + " |", "|---" * (len(ns) + 1) + "|"]
     for g in gammas:
         lines.append(f"| {g:g} | " + " | ".join(f"{cell[(g, n)]['s']:.3g}" if (g, n) in cell else "-" for n in ns)
@@ -105,4 +121,8 @@ def _markdown(rows, fits) -> str:
         if f:
             lines.append(f"- {name}: gamma^{f['a_gamma']:.3f} h^{f['b_h']:.3f} ({f['points']} runs, rms log residual "
                          f"{f['rms_log_residual']:.3f}); paper: {paper}")
+        elif name in fits.get("not_made", {}):
+            lines.append(f"- {name}: not fitted: {fits['not_made'][name]}")
+    if not_drawn:
+        lines.append(f"- not drawn (no point a log axis can show): {', '.join(not_drawn)}")
     return "\n".join(lines) + "\n"

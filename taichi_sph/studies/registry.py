@@ -26,10 +26,46 @@ STUDIES: dict[str, Callable] = {
 OUTPUT_FILES = frozenset({diffusion.CSV_NAME, methods.CSV_NAME})
 
 
-def check_study(name: str) -> None:
-    """Refuse an unknown study name (SceneError, exit 2) before any run of the sweep computes."""
+def _relax_threshold(s):
+    return s.relax.threshold if s.relax is not None else None
+
+
+# what each study tells runs apart by (its tables, plots and fits hold one run per cell): the keys, and the cell of
+# a resolved run scene
+CELLS: dict[str, tuple[tuple[str, ...], Callable]] = {
+    "diffusion_convergence": (("diffusion.laplacian", "diffusion.gradient", "relax.threshold", "cloud.n"),
+                              lambda s: (s.diffusion.laplacian, s.diffusion.gradient, _relax_threshold(s), s.cloud.n)),
+    "gamma_sweep": (("advect.gamma", "cloud.n"), lambda s: (s.advect.gamma, s.cloud.n)),
+    "relax_methods": (("relax.method", "diffusion.laplacian", "diffusion.gradient", "relax.threshold", "cloud.n"),
+                      lambda s: (s.relax.method if s.relax is not None else None, s.diffusion.laplacian,
+                                 s.diffusion.gradient, _relax_threshold(s), s.cloud.n)),
+}
+
+
+def check_study(name: str, scene=None) -> None:
+    """Refuse an unknown study name, or a sweep two of whose runs the study cannot tell apart (they would share a
+    cell of its table: one hidden, or both mixed in one fit), with SceneError (exit 2) before any run computes."""
     if name not in STUDIES:
         raise SceneError(f"study: unknown study {name!r}; known: {', '.join(sorted(STUDIES))}")
+    if scene is None or not scene.sweep:
+        return
+    from taichi_sph.app.scene import expand_sweep
+
+    keys, cell_of = CELLS[name]
+    seen: dict = {}
+    for index, (params, sub) in enumerate(expand_sweep(scene)):
+        need = "diffusion" if name != "gamma_sweep" else "advect"
+        if getattr(sub, need) is None:
+            raise SceneError(f"study: {name} reads each run's {need} stage, and the scene has no {need} section")
+        cell = cell_of(sub)
+        if cell in seen:
+            first, before = seen[cell]
+            differ = [k for k in params if params[k] != before.get(k)]
+            what = ", ".join(f"{k} ({before.get(k)} / {params[k]})" for k in differ)
+            raise SceneError(f"study: {name} keeps one run per {', '.join(keys)}; runs {first} and {index} share "
+                             f"{', '.join(f'{k} {v}' for k, v in zip(keys, cell))} and differ in {what}, which it "
+                             "would mix or hide; give each value its own scene (or zip it with one of those keys)")
+        seen[cell] = (index, params)
 
 
 def run_study(name: str, scene, runs: list[dict], folder: Path) -> dict:

@@ -259,12 +259,21 @@ def plot_stokes_series(series: dict[str, np.ndarray], path: str | Path, title: s
 
 
 def plot_loglog_families(families: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, xlabel: str,
-                         ylabel: str, title: str = "", fits: dict[str, tuple[float, float]] | None = None) -> Path:
+                         ylabel: str, title: str = "", fits: dict[str, tuple[float, float]] | None = None
+                         ) -> Path | None:
     """Log-log curves, one per family {label: (x, y)}, with optional fitted lines {label: (exponent, log c)}
-    (figures 18-20: averaged Stokes default against h per gamma, or against gamma per N)."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.6))
-    for k, (label, (xs, ys)) in enumerate(families.items()):
+    (figures 18-20: averaged Stokes default against h per gamma, or against gamma per N); points a log axis cannot
+    show are left out, and with none left no figure is drawn (None)."""
+    shown = {}
+    for label, (xs, ys) in families.items():
         xs, ys = np.asarray(xs, float), np.asarray(ys, float)
+        keep = np.isfinite(xs) & np.isfinite(ys) & (xs > 0) & (ys > 0)
+        if keep.any():
+            shown[label] = (xs[keep], ys[keep])
+    if not shown:
+        return None
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    for k, (label, (xs, ys)) in enumerate(shown.items()):
         order = np.argsort(xs)
         ax.plot(xs[order], ys[order], "o-", color=f"C{k % 10}", ms=4, label=label)
         if fits and label in fits:
