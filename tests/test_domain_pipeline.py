@@ -288,3 +288,56 @@ def test_diagnose_command(tmp_path, disc, capsys):
             assert 0 < m["stokes"][g][part]["smooth"] <= m["stokes"][g][part]["rms"]
     assert (out / "stokes_map.png").is_file() and (out / "cloud.vtu").is_file()
     assert main(["diagnose", str(path), "--out", str(tmp_path), "--quiet"]) == 2   # not a run folder: refused
+
+
+def test_a_relaxed_cloud_reloads_into_its_own_mesh_from_any_folder(tmp_path, monkeypatch):
+    """A hostile user's find: relaxed_cloud.npz stored a relative mesh path (as the scene gave it, run from the
+    scene's folder), so a reload from another folder was refused, or, with another mesh of that name there, ran in
+    the wrong domain. Now the stored path is absolute, and a relative one of an older file is read beside it."""
+    import shutil
+
+    import trimesh
+    import yaml
+
+    from taichi_sph.app.cli import main
+
+    src = Path(__file__).resolve().parents[1] / "scenes" / "meshes" / "capsule.stl"
+    a, b = tmp_path / "a", tmp_path / "b"
+    (a / "meshes").mkdir(parents=True)
+    (b / "meshes").mkdir(parents=True)
+    shutil.copy(src, a / "meshes" / "capsule.stl")
+    trimesh.creation.icosphere(subdivisions=2, radius=0.3).export(b / "meshes" / "capsule.stl")   # a decoy
+    (a / "cap.yaml").write_text(yaml.safe_dump({"dim": 3, "runtime": {"arch": "cpu"}, "cloud": {
+        "n": 300, "domain": {"mesh": {"path": "meshes/capsule.stl"}}}, "relax": {"max_iterations": 2},
+        "outputs": {"image": False, "plots": False}}))
+    monkeypatch.chdir(a)
+    assert main(["run", "cap.yaml", "--out", "../out_a", "--quiet"]) == 0
+    relaxed = tmp_path / "out_a" / "relaxed_cloud.npz"
+    with np.load(relaxed) as f:
+        spec = json.loads(str(f["domain_spec"]))
+    assert spec == {"mesh": {"path": str(a / "meshes" / "capsule.stl")}}
+    monkeypatch.chdir(b)
+    (b / "reload.yaml").write_text(yaml.safe_dump({"dim": 3, "runtime": {"arch": "cpu"}, "cloud": {
+        "layout": "file", "path": "../out_a/relaxed_cloud.npz"},
+        "stokes": {"gradients": ["class"]}, "outputs": {"image": False, "plots": False}}))
+    assert main(["run", "reload.yaml", "--out", "../out_b", "--quiet"]) == 0
+    m = json.loads((tmp_path / "out_b" / "metrics.json").read_text())
+    assert m["cloud"]["domain"] == {"mesh": {"path": str(a / "meshes" / "capsule.stl")}}
+    # an older file with a relative path: read beside the file, not in the current folder (where the decoy is)
+    old = np.load(relaxed)
+    data = {k: old[k] for k in old.files}
+    data["domain_spec"] = np.array(json.dumps({"mesh": {"path": "meshes/capsule.stl"}}))
+    np.savez(a / "old.npz", **data)
+    from taichi_sph.app.scene import load_scene
+
+    scene = load_scene(_write(b / "old.yaml", {"dim": 3, "cloud": {"layout": "file", "path": str(a / "old.npz")},
+                                               "stokes": {}}))
+    arrays = _arrays(scene)
+    assert arrays.region.describe() == {"mesh": {"path": str(a / "meshes" / "capsule.stl")}}
+
+
+def _write(path, data):
+    import yaml
+
+    path.write_text(yaml.safe_dump(data))
+    return path

@@ -224,7 +224,9 @@ def format_errors(exc: ValidationError, prefix: str = "") -> str:
 def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     """A relative cloud.path (or mesh path of cloud.domain) is read from the scene file's folder (else the current
     folder); it must exist."""
-    _resolve_mesh_paths(scene.cloud.domain, base)
+    from taichi_sph.core.domains import resolve_mesh_paths   # NumPy only: no Taichi
+
+    resolve_mesh_paths(scene.cloud.domain, base)
     if scene.cloud.layout != "file" or not scene.cloud.path:
         return
     given = Path(scene.cloud.path).expanduser()
@@ -240,21 +242,6 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
         raise SceneError(f"{prefix}cloud.path: {not_a_file(other)} (got {given!r})")
     where = " or ".join(dict.fromkeys(str(c.parent) for c in candidates))
     raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
-
-
-def _resolve_mesh_paths(spec: Any, base: Path | None) -> None:
-    """Make every relative ``mesh: {path: ...}`` in a domain mapping absolute, relative to the scene's folder."""
-    if isinstance(spec, list):
-        for part in spec:
-            _resolve_mesh_paths(part, base)
-    elif isinstance(spec, dict):
-        for kind, body in spec.items():
-            if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str) and base is not None:
-                given = Path(body["path"]).expanduser()
-                if not given.is_absolute() and os.path.lexists(base / given):
-                    body["path"] = str(base / given)
-            elif kind in ("union", "intersection", "difference"):
-                _resolve_mesh_paths(body, base)
 
 
 def check_cloud_file(path: Path, prefix: str = "", dim: int | None = None) -> int:

@@ -753,6 +753,23 @@ DOMAIN_KEYS = {"box": ("min", "max"), "disc": ("centre", "radius"), "sphere": ("
                "polygon": ("vertices",), "mesh": ("path",)}   # a primitive's parameters: any other key is refused
 
 
+def resolve_mesh_paths(spec, base) -> None:
+    """Make every relative ``mesh: {path: ...}`` of a domain mapping absolute where it names a file under ``base``
+    (the scene's folder, or a cloud file's for the domain it stores), in place; a path found nowhere stays as given,
+    for the message that names it."""
+    if isinstance(spec, list):
+        for part in spec:
+            resolve_mesh_paths(part, base)
+    elif isinstance(spec, dict):
+        for kind, body in spec.items():
+            if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str) and base is not None:
+                given = os.path.expanduser(body["path"])
+                if not os.path.isabs(given) and os.path.lexists(os.path.join(base, given)):
+                    body["path"] = os.path.abspath(os.path.join(base, given))
+            elif kind in ("union", "intersection", "difference"):
+                resolve_mesh_paths(body, base)
+
+
 def domain_from_spec(spec, dim: int, where: str = "cloud.domain", top: bool = True) -> Domain:
     """A Domain from the scene's mapping (or the legacy box list [[lo...], [hi...]]); a combination (``top``: not a
     part of another) must enclose a region: CloudError if its bounds or quadrature measure say it is empty."""
