@@ -341,3 +341,19 @@ def _write(path, data):
 
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+def test_a_file_node_outside_its_domain_is_named_in_file_order(tmp_path):
+    """A hostile user's find: such a node was named by its index after the added layers and the spatial reordering
+    (node 3205 of a 1500-row file) and the domain by its bounding box, which contained the node. Now the index is
+    the file's and the domain is the mapping given."""
+    rng = np.random.default_rng(3)
+    r, t = 0.45 * np.sqrt(rng.random(200)), 2 * np.pi * rng.random(200)
+    x = np.stack([0.5 + r * np.cos(t), 0.5 + r * np.sin(t)], axis=1)
+    x[57] = [0.9, 0.9]   # inside the disc's bounding box, outside the disc
+    path = tmp_path / "c.csv"
+    np.savetxt(path, x, delimiter=",", header="x,y", comments="")
+    scene = _scene({"layout": "file", "path": str(path), "domain": DISC, "boundary_layers": 2}, stokes={})
+    with pytest.raises(CloudError, match=r"moving node 57 \(0-based, in file order\) at \[0.9, 0.9\] is outside the "
+                                         r'domain \{"disc": \{"centre": \[0.5, 0.5\], "radius": 0.5\}\} \(1 such'):
+        _arrays(scene)

@@ -13,12 +13,14 @@ and in 2D resampled at equal arc length (:func:`resample_layers`).
 from __future__ import annotations
 
 import copy
+import json
 import os
 
 import numpy as np
 
 from taichi_sph.core.domains import Box, Domain, boundary_layers, domain_from_spec, fill, resolve_mesh_paths
-from taichi_sph.core.layouts import CloudArrays, auto_layers, check_scale, lattice, make_cloud, spatial_order
+from taichi_sph.core.layouts import (INSIDE_TOLERANCE, CloudArrays, auto_layers, check_scale, lattice, make_cloud,
+                                     spatial_order)
 from taichi_sph.errors import CloudError
 
 DEFAULT_N = 2500
@@ -269,6 +271,15 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
         notes.append(f"no volumes in the file: V = {what} / N = {measure / n_moving:.4g}")
     else:
         volume = np.asarray(c.volume, float)
+    if region is not None:   # named here, in the file's order and by its domain, before layers and reordering
+        dx = float(np.mean(volume[~fixed])) ** (1.0 / d)
+        out = ~fixed & (region.phi_clip(c.x, -dx, dx) > INSIDE_TOLERANCE * dx)
+        if out.any():
+            bad = int(np.flatnonzero(out)[0])
+            raise CloudError(f"cloud.path: {cfg.path}: moving node {bad} (0-based, in file order) at "
+                             f"{c.x[bad].tolist()} is outside the domain {_shown(region.describe())} "
+                             f"({int(out.sum())} such nodes); expected the moving nodes inside it (or fixed: 1 for "
+                             "those outside)")
     meta = {"path": str(cfg.path), "format": c.format, "notes": notes}
     add = "boundary_layers" in cfg.model_fields_set and cfg.domain is not None
     if not add:
@@ -292,6 +303,11 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     meta.update(layers=layers, domain=region.describe())
     notes.append(f"{len(boundary)} fixed nodes in {layers} layers added around {cfg.domain}"[:200])
     return _assemble(c.x, boundary, mean_v, region, "file", meta, fixed_interior=fixed, volumes=volume)
+
+
+def _shown(spec) -> str:
+    text = json.dumps(spec)
+    return text if len(text) <= 200 else text[:200] + "..."
 
 
 def build_cloud(cfg, dim: int, kernel, gradients: list, seed: int) -> CloudArrays:
