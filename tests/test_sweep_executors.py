@@ -117,3 +117,19 @@ def test_executor_override_from_the_command_line(tmp_path):
     assert cli_main(["run", str(sweep), "--executor", "serial", "--scheduler", "tcp://127.0.0.1:1",
                      "--out", str(out), "--quiet"]) == 2
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["single.yaml", "sweep.yaml"]
+
+
+def test_quiet_processes_sweep_prints_nothing_and_a_reused_one_starts_no_worker(tmp_path, capfd):
+    """A hostile user's finds: under --quiet each worker still printed "[Taichi] Starting on arch=x64"; a --resume
+    that reused every run said "0 runs on processes: 1 workers x 2 Taichi threads" and recorded them."""
+    path = tmp_path / "q.yaml"
+    path.write_text(SCENE.format(executor="processes").replace("[1.2, 0.2]", "[1.2]"))
+    out = tmp_path / "o"
+    argv = ["run", str(path), "--out", str(out), "--arch", "cpu", "--quiet"]
+    assert main(argv) == 0
+    captured = capfd.readouterr()
+    assert captured.err == "" and "[Taichi]" not in captured.out, captured
+    assert main(argv + ["--resume"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["resume"]["reused"] == [0, 1]
+    assert m["executor"]["workers"] == 0 and m["executor"]["threads"] == 0

@@ -9,6 +9,9 @@ and metrics.json / report.md say which and why.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import io
 import json
 import os
 import shutil
@@ -191,8 +194,10 @@ def run_task(task: RunTask) -> dict:
     Taichi starts once per process (runtime.init returns at once when it already runs)."""
     from taichi_sph import runtime
 
-    runtime.init(arch=task.info["arch"], precision=task.info["precision"], seed=task.scene.runtime.seed,
-                 quiet=task.quiet)
+    with contextlib.redirect_stdout(io.StringIO()) if task.quiet else contextlib.nullcontext():
+        # a worker's own start prints "[Taichi] Starting on arch" (the CLI's --quiet sink is the parent's)
+        runtime.init(arch=task.info["arch"], precision=task.info["precision"], seed=task.scene.runtime.seed,
+                     quiet=task.quiet)
     run_dir, params = task.run_dir, task.params
     done = run_dir / "metrics.json"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -219,8 +224,8 @@ def executor_plan(scene: Scene, n_tasks: int, scheduler: str | None = None):
     """Where the runs go: ``sweep.executor`` (default serial: a Taichi run already uses every core for its
     kernels), dask when a scheduler address is given; SceneError for serial/processes with an address."""
     if scheduler is not None and scene.executor in ("serial", "processes"):
-        raise SceneError(f"--scheduler {scheduler}: sends the runs to Dask, but the scene says "
-                         f"sweep.executor: {scene.executor}; use executor: dask or leave it out")
+        raise SceneError(f"--scheduler {scheduler}: sends the runs to Dask, but the executor is {scene.executor} "
+                         "(--executor, or the scene's sweep.executor); use dask or leave it out")
     executor = "dask" if scheduler is not None else (scene.executor or "serial")
     if executor == "dask":
         try:
@@ -434,7 +439,9 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
     if (folder / HELD).exists():   # every held run is now in its new index's folder (or no combination wants it)
         ownership.remove(folder / HELD, ownership.protected_paths())
     ex = executor_plan(scene, len(tasks), scheduler)
-    if ex.executor != "serial":
+    if not tasks:   # every run reused (or left out): no worker starts, and metrics.json says so
+        ex = dataclasses.replace(ex, workers=0, threads=0, reason="no run to compute")
+    elif ex.executor != "serial":
         console.log(scene.name, f"{len(tasks)} runs on {ex.executor}: {ex.reason}", quiet)
 
     def gather():
@@ -443,7 +450,7 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
                        for k in sorted(done_runs) if done_runs[k].get("status") != "ok"]
 
     try:
-        for k, m, error in map_tasks(run_task, tasks, ex, lambda msg: console.log(scene.name, msg)):
+        for k, m, error in map_tasks(run_task, tasks, ex, lambda msg: console.log(scene.name, msg, quiet)):
             task = tasks[k]
             if error is not None:   # the task itself failed (a worker died, a result that did not come back)
                 m = {"status": "failed", "error": f"{type(error).__name__}: {error}", "params": task.params,
