@@ -220,7 +220,9 @@ def test_interrupted_sweep_records_finished_runs_and_resume_reuses_them(tmp_path
     assert not staging.exists()
 
 
-def test_a_failing_study_keeps_the_runs_and_records_the_failure(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("runs", [None, "0"])
+def test_a_failing_study_keeps_the_runs_and_records_the_failure(tmp_path, monkeypatch, capsys, runs):
+    """With --runs 0 too, where the record said "at run 2/2" though run 2 was never asked for."""
     from taichi_sph.studies import registry as studies
 
     def broken(scene, runs, folder):
@@ -230,12 +232,13 @@ def test_a_failing_study_keeps_the_runs_and_records_the_failure(tmp_path, monkey
     out = tmp_path / "out"
     before = earlier_output(out)
     scene = dict(sweep_scene(2), study="broken_for_test")
-    assert main(["run", str(write_scene(tmp_path, scene)), "--out", str(out), "--quiet"]) == 1
+    argv = ["run", str(write_scene(tmp_path, scene)), "--out", str(out), "--quiet"] + (["--runs", runs] if runs else [])
+    assert main(argv) == 1
     assert "study exploded" in capsys.readouterr().err
     assert snapshot(out) == before
     m = strict_json(tmp_path / "out.staging" / "metrics.json")
     assert m["status"] == "failed" and m["error"] == "RuntimeError: study exploded after the runs"
-    assert [r["status"] for r in m["runs"]] == ["ok", "ok"]
+    assert [r["status"] for r in m["runs"]] == (["ok", "ok"] if runs is None else ["ok"])
 
 
 def test_a_second_sigterm_while_the_first_unwinds_is_ignored():

@@ -273,9 +273,11 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
     resumed: dict = {"reused": [], "recomputed": [], "skipped": [], "kept": []}
     t0 = time.perf_counter()
     executor_plan(scene, len(combos), scheduler)   # a refusal before any run
+    ran = False
     try:
         ex = _run_all(scene, combos, folder, info, run_one, resume, quiet, runs, failures, resumed, scheduler,
                       select)
+        ran = True   # what fails from here (the fits, the study) fails after the runs
         metrics_resume = {}
         if resume:
             metrics_resume["resume"] = {k: resumed[k] for k in ("reused", "recomputed")}
@@ -308,7 +310,7 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
 
             metrics["study"] = run_study(scene.study, scene, runs, folder)
     except BaseException as exc:   # Ctrl-C, SIGTERM, a failing study: the staging folder says so, lists what finished
-        where = f" at run {len(runs) + 1}/{len(combos)}" if len(runs) < len(combos) else " after the runs"
+        where = " after the runs" if ran else f" at run {len(runs) + 1}/{len(combos)}"
         write_failure(folder / "metrics.json", {
             "name": scene.name, "status": "failed", "error": f"{describe_failure(exc)}{where}",
             **info, "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},

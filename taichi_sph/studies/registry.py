@@ -47,7 +47,7 @@ def check_study(name: str, scene=None) -> None:
     cell of its table: one hidden, or both mixed in one fit), with SceneError (exit 2) before any run computes."""
     if name not in STUDIES:
         raise SceneError(f"study: unknown study {name!r}; known: {', '.join(sorted(STUDIES))}")
-    if scene is None or not scene.sweep:
+    if scene is None or not scene.sweep or name not in CELLS:   # a study without cells takes any sweep
         return
     from taichi_sph.app.scene import expand_sweep
 
