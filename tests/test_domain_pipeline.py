@@ -334,6 +334,9 @@ def test_a_relaxed_cloud_reloads_into_its_own_mesh_from_any_folder(tmp_path, mon
                                                "stokes": {}}))
     arrays = _arrays(scene)
     assert arrays.region.describe() == {"mesh": {"path": str(a / "meshes" / "capsule.stl")}}
+    # the mesh gone: validate refuses the reload, as run does (it said ok)
+    (a / "meshes" / "capsule.stl").rename(a / "moved.stl")
+    assert main(["validate", "reload.yaml"]) == 2
 
 
 def _write(path, data):

@@ -244,6 +244,25 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
 
 
+def _check_stored_domain(path: str, dim: int, prefix: str) -> None:
+    """The domain a cloud file stores (this package's relaxed_cloud.npz) is checked as the run will build it: its
+    meshes found (beside the file, for a relative path), so that validate refuses what run would."""
+    import copy
+
+    from taichi_sph.core.domains import domain_from_spec, resolve_mesh_paths
+    from taichi_sph.core.readers import read_cloud
+
+    spec = getattr(read_cloud(path, dim), "spec", None)
+    if spec is None:
+        return
+    spec = copy.deepcopy(spec)
+    resolve_mesh_paths(spec, os.path.dirname(os.path.abspath(path)))
+    try:
+        domain_from_spec(spec, dim, where=f"{path}: domain_spec")
+    except SceneError as exc:
+        raise SceneError(f"{prefix}cloud.path: {exc}") from None
+
+
 def check_cloud_file(path: Path, prefix: str = "", dim: int | None = None) -> int:
     """Refuse a cloud file that :func:`~taichi_sph.core.readers.read_cloud` refuses (this package's .npz must hold
     numeric x, volume, fixed of matching shapes); returns N. Read once per process while the file's size and
@@ -325,6 +344,8 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
             domain_from_spec(scene.cloud.domain, scene.dim)
         except SceneError as exc:   # the message names the key (cloud.domain.disc.radius: ...)
             raise SceneError(f"{prefix}{exc}") from None
+    elif scene.cloud.layout == "file" and scene.cloud.domain is None and scene.cloud.path:
+        _check_stored_domain(scene.cloud.path, scene.dim, prefix)
     scene._base = base
     if scene.sweep:
         count = 1
