@@ -116,14 +116,14 @@ def _validate(paths: list[Path]) -> int:
     from taichi_sph.errors import SceneError
     from taichi_sph.app import budget, ownership
     from taichi_sph.studies.registry import check_study
-    from taichi_sph.app.scene import load_scene
+    from taichi_sph.app.scene import expand_sweep, load_scene
 
     status = 0
     for path in paths:
         try:
             scene = load_scene(path)
             if scene.study:   # known by name without Taichi; a velocity field's name is checked at run start
-                check_study(scene.study, scene)
+                check_study(scene.study, expand_sweep(scene) if scene.sweep else ())
             est = budget.check_scene(scene)
             _check_walls(scene)
             ownership.check_cache_dirs(scene, ownership.protected_paths(scene))

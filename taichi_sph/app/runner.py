@@ -229,7 +229,7 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
             raise SceneError(f"--runs {runs}: picks runs of a sweep, but the scene is not a sweep")
         only = frozenset(parse_runs(runs, len(list(expand_sweep(scene)))))
     if scene.study:   # an unknown study is a bad scene: refuse it now, not after every run of the sweep
-        check_study(scene.study, scene)
+        check_study(scene.study, expand_sweep(scene) if scene.sweep else ())
     estimate = budget.check_scene(scene)
     console.log(scene.name, f"memory estimate {estimate.summary()}", quiet)
     if scene.sweep:   # a bad --scheduler or executor is refused before any folder is touched

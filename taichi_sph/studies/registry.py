@@ -42,18 +42,17 @@ CELLS: dict[str, tuple[tuple[str, ...], Callable]] = {
 }
 
 
-def check_study(name: str, scene=None) -> None:
+def check_study(name: str, combos=()) -> None:
     """Refuse an unknown study name, or a sweep two of whose runs the study cannot tell apart (they would share a
-    cell of its table: one hidden, or both mixed in one fit), with SceneError (exit 2) before any run computes."""
+    cell of its table: one hidden, or both mixed in one fit), with SceneError (exit 2) before any run computes;
+    ``combos``: the sweep's (params, resolved scene) pairs (app.scene.expand_sweep)."""
     if name not in STUDIES:
         raise SceneError(f"study: unknown study {name!r}; known: {', '.join(sorted(STUDIES))}")
-    if scene is None or not scene.sweep or name not in CELLS:   # a study without cells takes any sweep
+    if name not in CELLS:   # a study without cells takes any sweep
         return
-    from taichi_sph.app.scene import expand_sweep
-
     keys, cell_of = CELLS[name]
     seen: dict = {}
-    for index, (params, sub) in enumerate(expand_sweep(scene)):
+    for index, (params, sub) in enumerate(combos):
         need = "diffusion" if name != "gamma_sweep" else "advect"
         if getattr(sub, need) is None:
             raise SceneError(f"study: {name} reads each run's {need} stage, and the scene has no {need} section")
