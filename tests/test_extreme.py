@@ -128,7 +128,8 @@ def test_node_with_no_neighbour_is_refused_naming_it(tmp_path, capsys):
 
 def test_moving_node_outside_the_domain_is_refused_naming_it(tmp_path, capsys):
     err = refused("outside", tmp_path, capsys)
-    assert "cloud: moving node 3 at [1.5, 0.5] is outside the domain [[0.0, 0.0], [1.0, 1.0]] (1 such nodes)" in err
+    assert ('outside.npz: moving node 3 (0-based, in file order) at [1.5, 0.5] is outside the domain {"box": {"min": '
+            '[0.0, 0.0], "max": [1.0, 1.0]}} (1 such nodes)') in err
     # fixed nodes outside the domain are normal (boundary layers): the base cloud passes
     check_cloud(make_clouds.base())
 
