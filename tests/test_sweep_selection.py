@@ -203,3 +203,28 @@ def test_reused_runs_take_the_params_of_the_grown_sweep(tmp_path, monkeypatch):
     groups = {f["by"]["kernel.h_factor"]: len(f["data"]["y"]) for f in m["fits"]}
     assert groups == {1.2: 3, 1.5: 3}
     assert "| folder | cloud.n | kernel.h_factor |" in (out / "report.md").read_text()
+
+
+def test_a_value_removed_from_a_sweep_keeps_its_finished_run_until_it_comes_back(tmp_path, monkeypatch):
+    """Outputs never destroy user data: a --resume with a shortened list deleted the finished runs of the values
+    left out (with the old folder). They are now kept in runs.held/<hash>, and reused when the value returns."""
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE)
+    run = ["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]
+    assert main(run[:-1]) == 0
+    first = (out / "runs" / "002" / "metrics.json").read_text()
+    scene.write_text(SCENE.replace("cloud.n: [100, 200, 400]", "cloud.n: [100, 200]"))
+    assert main(run) == 0
+    m = _metrics(out)
+    assert m["resume"]["reused"] == [0, 1] and len(m["resume"]["held"]) == 1 and len(m["runs"]) == 2
+    h = m["resume"]["held"][0]
+    assert json.loads((out / "runs.held" / h / "metrics.json").read_text())["stokes"] == json.loads(first)["stokes"]
+    assert not (out / "runs" / "002").exists()
+    scene.write_text(SCENE)
+    assert main(run) == 0
+    m = _metrics(out)
+    assert m["resume"] == {"reused": [0, 1, 2], "recomputed": []}
+    again = json.loads((out / "runs" / "002" / "metrics.json").read_text())
+    assert again["timings"] == json.loads(first)["timings"] and again["folder"] == "runs/002"
+    assert not (out / "runs.held").exists()

@@ -26,6 +26,7 @@ LOCK_HEADER = "taichi_sph lock"
 RUN_FILES = {"metrics.json", "report.md", "fields.npz", "cloud.vtu", "relaxed_cloud.npz", "advect.gif",
              MARKER} | OUTPUT_FILES   # what a run (or a sweep's study) writes at the top of its folder (and *.png)
 OUTPUT_DIRS = {"plots": ".png", "frames": ".png", "checkpoint": ".npz"}   # folders a run writes: file suffix
+SWEEP_DIRS = ("runs", "runs.held")   # a sweep's run folders: by index, and those of values no longer swept
 FORCE_HINT = "choose another --out (or name:), move it away yourself, or pass --force to replace it"
 NEVER = "taichi_sph never replaces it, --force or not: choose another --out (or name:)"   # the never-rule's refusals
 
@@ -55,7 +56,7 @@ def _is_output(entry: Path, nested: bool) -> bool:
         if entry.name in OUTPUT_DIRS:
             return all(p.is_file() and not p.is_symlink() and (p.suffix == OUTPUT_DIRS[entry.name] or _is_tmp(p.name))
                        for p in entry.iterdir())
-        if entry.name == "runs" and not nested:   # a sweep's runs (an interrupted one may lack its metrics.json)
+        if entry.name in SWEEP_DIRS and not nested:   # a sweep's runs (an interrupted one may lack its metrics.json)
             return all(p.is_dir() and not p.is_symlink() and _only_outputs(p, True) for p in entry.iterdir())
         return False
     return entry.name in RUN_FILES or entry.suffix == ".png" or _is_tmp(entry.name)

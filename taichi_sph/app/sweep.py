@@ -270,7 +270,7 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
     on; a run not selected and not finished is listed under ``skipped``."""
     combos = list(expand_sweep(scene))
     runs, failures = [], []
-    resumed: dict = {"reused": [], "recomputed": [], "skipped": [], "kept": []}
+    resumed: dict = {"reused": [], "recomputed": [], "skipped": [], "kept": [], "held": []}
     t0 = time.perf_counter()
     executor_plan(scene, len(combos), scheduler)   # a refusal before any run
     ran = False
@@ -281,6 +281,10 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
         metrics_resume = {}
         if resume:
             metrics_resume["resume"] = {k: resumed[k] for k in ("reused", "recomputed")}
+            if resumed["held"]:
+                metrics_resume["resume"]["held"] = resumed["held"]
+                console.log(scene.name, f"resume: {len(resumed['held'])} finished runs of values no longer swept "
+                            f"kept in {HELD}/", quiet)
             for r in resumed["recomputed"]:
                 console.log(scene.name, f"resume: run {r['index'] + 1} recomputed: {r['reason']}", quiet)
         if select.only is not None:
@@ -320,10 +324,11 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
 
 
 def finished_by_hash(previous: Path | None) -> dict[str, Path]:
-    """scene hash -> folder of each finished run of a committed sweep folder (runs are found by what they
-    computed, not by index: values added to a sweep's lists move the indices)."""
+    """scene hash -> folder of each finished run of a sweep folder, those it keeps in runs.held/ included (runs
+    are found by what they computed, not by index: values added to a sweep's lists move the indices)."""
     found: dict[str, Path] = {}
-    for done in sorted(previous.glob("runs/*/metrics.json")) if previous is not None else []:
+    for done in sorted([*previous.glob("runs/*/metrics.json"), *previous.glob(f"{HELD}/*/metrics.json")])\
+            if previous is not None else []:
         try:
             m = json.loads(done.read_text())
         except (OSError, ValueError, UnicodeDecodeError):
@@ -352,29 +357,47 @@ def _from_previous(task: RunTask, previous: Path | None, by_hash: dict[str, Path
     return None
 
 
-HELD = "runs.held"   # a staging folder's finished runs on their way to another index (named by scene hash)
+HELD = ownership.SWEEP_DIRS[1]   # finished runs of a sweep folder that no index holds now (named by scene hash)
 
 
-def _hold_moved_runs(folder: Path, wanted: list[str]) -> dict[str, Path]:
-    """Move each finished run of the staging folder whose scene another index now has (values added to or
-    removed from a sweep's lists move the indices) to folder/runs.held/<hash>, where :func:`_from_previous` finds
-    it by hash; returns hash -> held folder, those of an interrupted earlier resume included."""
+def _hold_runs(folder: Path, wanted: list[str], previous: Path | None) -> dict[str, Path]:
+    """Keep every finished run that is not at its index in the new sweep in folder/runs.held/<hash>: a staging
+    run is moved there, a committed one (of ``previous``, whose folder the commit replaces) copied; a run of a
+    value no longer swept is thereby kept for the day it comes back (docs/studies.md). Returns hash -> held
+    folder, for :func:`_from_previous` to find runs whose index moved."""
     held = folder / HELD
     for index_dir in sorted((folder / "runs").glob("[0-9]*")) if (folder / "runs").is_dir() else []:
-        try:
-            m = json.loads((index_dir / "metrics.json").read_text())
-            h = m.get("scene_hash") if isinstance(m, dict) and m.get("status") == "ok" else None
-        except (OSError, ValueError, UnicodeDecodeError):
-            continue
+        h = _finished_hash(index_dir)
         index = int(index_dir.name) if index_dir.name.isdigit() else -1
-        if not isinstance(h, str) or h not in wanted or (0 <= index < len(wanted) and wanted[index] == h):
+        if h is None or (0 <= index < len(wanted) and wanted[index] == h):
             continue
         held.mkdir(exist_ok=True)
         if (held / h).exists():   # the same scene twice: one copy is enough
             ownership.remove(index_dir, ownership.protected_paths())
         else:
             os.replace(index_dir, held / h)
+    if previous is not None and previous.resolve() != folder.resolve():
+        for h, src in finished_by_hash(previous).items():
+            at = _index_of(src)
+            if not (held / h).exists() and not (at is not None and at < len(wanted) and wanted[at] == h
+                                                   and _finished_hash(folder / "runs" / src.name) == h):
+                held.mkdir(exist_ok=True)
+                _copy_run(src, held / h)
     return {p.name: p for p in sorted(held.iterdir()) if (p / "metrics.json").is_file()} if held.is_dir() else {}
+
+
+def _finished_hash(run_dir: Path) -> str | None:
+    """The scene hash of a finished run's folder, else None."""
+    try:
+        m = json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    h = m.get("scene_hash") if isinstance(m, dict) and m.get("status") == "ok" else None
+    return h if isinstance(h, str) else None
+
+
+def _index_of(run_dir: Path) -> int | None:
+    return int(run_dir.name) if run_dir.parent.name == "runs" and run_dir.name.isdigit() else None
 
 
 def _adopt(task: RunTask, old: dict) -> dict:
@@ -405,9 +428,9 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
     tasks = []
     keep_left_out = select.only is not None   # --runs: a run left out keeps its finished result (docs/studies.md)
     by_hash = finished_by_hash(select.previous) if resume or keep_left_out else {}
-    if resume:   # the staging folder's finished runs are found by hash too, before any index is emptied
-        by_hash = {**by_hash, **_hold_moved_runs(folder, [scene_hash(sub, info["arch"], info["precision"])
-                                                          for _, sub in combos])}
+    if resume:   # finished runs found by hash wherever they are, before any index is emptied; none is lost
+        by_hash = {**by_hash, **_hold_runs(folder, [scene_hash(sub, info["arch"], info["precision"])
+                                                    for _, sub in combos], select.previous)}
     for index, (params, sub) in enumerate(combos):
         task = RunTask(index, len(combos), params, sub, folder, info, quiet, run_one)
         done = task.run_dir / "metrics.json"
@@ -438,8 +461,15 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
         keep = {t.run_dir for t in tasks} | {folder / "runs" / f"{i:03d}" for i in [*done_runs, *resumed["skipped"]]}
         for stale in sorted(set((folder / "runs").iterdir()) - keep):
             ownership.remove(stale, ownership.protected_paths())
-    if (folder / HELD).exists():   # every held run is now in its new index's folder (or no combination wants it)
-        ownership.remove(folder / HELD, ownership.protected_paths())
+    held = folder / HELD
+    if held.is_dir():   # a held run now at an index is there twice: the index keeps it
+        for index in done_runs:
+            h = _finished_hash(folder / "runs" / f"{index:03d}")
+            if h is not None and (held / h).exists():
+                ownership.remove(held / h, ownership.protected_paths())
+        resumed["held"] = sorted(p.name for p in held.iterdir())
+        if not resumed["held"]:
+            held.rmdir()
     ex = executor_plan(scene, len(tasks), scheduler)
     if not tasks:   # every run reused (or left out): no worker starts, and metrics.json says so
         ex = dataclasses.replace(ex, workers=0, threads=0, reason="no run to compute")
