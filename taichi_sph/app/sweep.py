@@ -360,18 +360,21 @@ def _from_previous(task: RunTask, previous: Path | None, by_hash: dict[str, Path
 HELD = ownership.SWEEP_DIRS[1]   # finished runs of a sweep folder that no index holds now (named by scene hash)
 
 
-def _hold_runs(folder: Path, wanted: list[str], previous: Path | None) -> dict[str, Path]:
+def _hold_runs(folder: Path, wanted: list[str], previous: Path | None) -> tuple[dict[str, Path], dict[int, str]]:
     """Keep every finished run that is not at its index in the new sweep in folder/runs.held/<hash>: a staging
     run is moved there, a committed one (of ``previous``, whose folder the commit replaces) copied; a run of a
     value no longer swept is thereby kept for the day it comes back (docs/studies.md). Returns hash -> held
-    folder, for :func:`_from_previous` to find runs whose index moved."""
+    folder, for :func:`_from_previous` to find runs whose index moved, and index -> hash of the staging runs
+    moved away from an index (for the reason it is recomputed)."""
     held = folder / HELD
+    moved: dict[int, str] = {}
     for index_dir in sorted((folder / "runs").glob("[0-9]*")) if (folder / "runs").is_dir() else []:
         h = _finished_hash(index_dir)
         index = int(index_dir.name) if index_dir.name.isdigit() else -1
         if h is None or (0 <= index < len(wanted) and wanted[index] == h):
             continue
         held.mkdir(exist_ok=True)
+        moved[index] = h
         if (held / h).exists():   # the same scene twice: one copy is enough
             ownership.remove(index_dir, ownership.protected_paths())
         else:
@@ -383,7 +386,8 @@ def _hold_runs(folder: Path, wanted: list[str], previous: Path | None) -> dict[s
                                                    and _finished_hash(folder / "runs" / src.name) == h):
                 held.mkdir(exist_ok=True)
                 _copy_run(src, held / h)
-    return {p.name: p for p in sorted(held.iterdir()) if (p / "metrics.json").is_file()} if held.is_dir() else {}
+    found = {p.name: p for p in sorted(held.iterdir()) if (p / "metrics.json").is_file()} if held.is_dir() else {}
+    return found, moved
 
 
 def _finished_hash(run_dir: Path) -> str | None:
@@ -428,13 +432,18 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
     tasks = []
     keep_left_out = select.only is not None   # --runs: a run left out keeps its finished result (docs/studies.md)
     by_hash = finished_by_hash(select.previous) if resume or keep_left_out else {}
+    wanted = [scene_hash(sub, info["arch"], info["precision"]) for _, sub in combos] if resume else []
+    moved: dict[int, str] = {}
     if resume:   # finished runs found by hash wherever they are, before any index is emptied; none is lost
-        by_hash = {**by_hash, **_hold_runs(folder, [scene_hash(sub, info["arch"], info["precision"])
-                                                    for _, sub in combos], select.previous)}
+        found, moved = _hold_runs(folder, wanted, select.previous)
+        by_hash = {**by_hash, **found}
     for index, (params, sub) in enumerate(combos):
         task = RunTask(index, len(combos), params, sub, folder, info, quiet, run_one)
         done = task.run_dir / "metrics.json"
         why = None
+        if index in moved and moved[index] not in wanted:   # its finished run, of a scene no index has: held
+            why = (f"{OTHER_SCENE[0]} (hash {moved[index]}, this scene {wanted[index]}; the finished run is kept in "
+                   f"{HELD}/{moved[index]})")
         if resume and done.is_file():
             old, why = _reusable(done, sub, info)
             if why is None:
