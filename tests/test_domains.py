@@ -229,6 +229,84 @@ def test_csg_difference_plate_with_hole():
     assert i.measure() == pytest.approx(lens, rel=1e-4)
 
 
+def _uniform_quadrature(domain, cells):
+    """The midpoint sum over every cell of quadrature_measure's grid: the reference its adaptive blocks must equal."""
+    from taichi_sph.core.domains import on_grid
+
+    b = domain.bounds()
+    extent = b[1] - b[0]
+    n = np.maximum(1, np.rint(extent / (np.prod(extent) ** (1 / domain.dim) / cells))).astype(int)
+    h = extent / n
+    axes = [b[0][a] + (np.arange(n[a]) + 0.5) * h[a] for a in range(domain.dim)]
+    phi = on_grid(axes, lambda p: domain.phi(p))
+    return float(np.sum(np.clip(0.5 - phi / h.min(), 0.0, 1.0))) * float(np.prod(h))
+
+
+def test_adaptive_quadrature_is_the_uniform_sum(tmp_path):
+    """The blocks counted whole hold cells of fraction 0 or 1 only: the adaptive measure is the uniform grid's sum,
+    for square and elongated boxes, 2D and 3D, with a mesh part, while evaluating phi at a few of the cells."""
+    from taichi_sph.core import domains
+
+    _l_prism().export(tmp_path / "l.stl")
+    shapes = [({"difference": [{"box": {"min": [0, 0], "max": [1, 1]}}, {"disc": {"centre": [0.5, 0.5], "radius": 0.2}}]},
+               2, 256),
+              ({"difference": [{"box": {"min": [0, 0], "max": [3, 1]}}, {"disc": {"centre": [1.3, 0.4], "radius": 0.3}}]},
+               2, 256),
+              ({"union": [{"disc": {"centre": [0, 0], "radius": 0.4}}, {"disc": {"centre": [0.5, 0.1], "radius": 0.3}}]},
+               2, 128),
+              ({"difference": [{"box": {"min": [0, 0, 0], "max": [2, 1, 1]}},
+                               {"sphere": {"centre": [0.7, 0.5, 0.5], "radius": 0.3}}]}, 3, 32),
+              ({"difference": [{"box": {"min": [-0.1, -0.1, -0.1], "max": [1.1, 1.1, 0.6]}},
+                               {"mesh": {"path": str(tmp_path / "l.stl")}}]}, 3, 48)]
+    for spec, dim, cells in shapes:
+        shape = domain_from_spec(spec, dim)
+        counted = []
+        real = shape.phi_clip
+        shape.phi_clip = lambda x, lo=-math.inf, hi=math.inf: counted.append(len(x)) or real(x, lo, hi)
+        uniform = _uniform_quadrature(shape, cells)
+        counted.clear()
+        assert quadrature_measure(shape, cells) == pytest.approx(uniform, rel=1e-13, abs=0)
+        assert sum(counted) < 0.6 * cells**dim
+    # the repository's plate with a hole: its measure as before the blocks (2026-12-24), to round-off
+    plate = domain_from_spec(shapes[0][0], 2)
+    assert quadrature_measure(plate) == pytest.approx(0.8743367489533652, rel=1e-14)
+    assert domains.QUADRATURE_CELLS == {2: 2048, 3: 192}
+
+
+def test_csg_measure_at_any_aspect_ratio():
+    """|Omega| of CSG shapes in elongated boxes against their analytic measures: near cubic cells whose ramp is as
+    wide as their shortest side, and a union's parts apart measured each over its own box (before 2026-12-24 one
+    width over elongated cells: -0.53 %, +13.7 %, +71 %)."""
+    ball = 4 / 3 * math.pi * 0.3**3
+    pipe = domain_from_spec({"difference": [{"box": {"min": [0, 0, 0], "max": [8, 1, 1]}},
+                                            {"sphere": {"centre": [4, 0.5, 0.5], "radius": 0.3}}]}, 3)
+    assert quadrature_measure(pipe, 96) == pytest.approx(8 - ball, rel=5e-5)
+    balls = {"union": [{"sphere": {"centre": [0, 0, 0], "radius": 0.05}}, {"sphere": {"centre": [10, 0, 0], "radius": 0.05}}]}
+    assert domain_from_spec(balls, 3).measure() == pytest.approx(2 * 4 / 3 * math.pi * 0.05**3, rel=1e-14)
+    discs = {"union": [{"disc": {"centre": [0, 0], "radius": 0.05}}, {"disc": {"centre": [100, 0], "radius": 0.05}},
+                       {"disc": {"centre": [100.04, 0], "radius": 0.05}}]}        # the last two overlap: one group
+    lens = 2 * 0.05**2 * (math.acos(0.4) - 0.4 * math.sqrt(1 - 0.4**2))
+    assert domain_from_spec(discs, 2).measure() == pytest.approx(3 * math.pi * 0.05**2 - lens, rel=1e-5)
+    strip = {"union": [{"box": {"min": [0, 0], "max": [1, 1]}}, {"box": {"min": [0.5, 0], "max": [1000, 0.001]}}]}
+    assert domain_from_spec(strip, 2).measure() == pytest.approx(1 + 999.5 * 0.001, rel=5e-4)
+
+
+def test_csg_of_meshes_is_measured_near_their_surfaces(tmp_path):
+    """A union of two copies of a mesh is the mesh: its quadrature against the exact volume, with phi evaluated at
+    fewer than 10^6 points (before 2026-12-24 at all 192^3 cells, each mesh: 26 s for the capsule)."""
+    from taichi_sph.core.domains import Mesh
+
+    _l_prism().export(tmp_path / "l.stl")
+    counted = []
+    real = Mesh.phi_clip
+    mesh = {"mesh": {"path": str(tmp_path / "l.stl")}}
+    shape = domain_from_spec({"intersection": [mesh, mesh]}, 3)
+    for part in shape.parts:
+        part.phi_clip = lambda x, lo=-math.inf, hi=math.inf, part=part: counted.append(len(x)) or real(part, x, lo, hi)
+    assert quadrature_measure(shape) == pytest.approx(0.5 * 0.64, rel=2e-5)
+    assert 0 < sum(counted) < 1e6
+
+
 @pytest.mark.parametrize("op", ["union", "intersection", "difference"])
 def test_csg_normal_is_its_owning_part_s_own(op):
     """grad phi of a combination from the part that gives phi there (a polygon's exact normal, reversed where it is
@@ -470,6 +548,53 @@ def test_mesh_domain_refusals(tmp_path):
     text.write_text("not a mesh")
     with pytest.raises(CloudError, match="cloud.domain.mesh.path"):
         domain_from_spec({"mesh": {"path": str(text)}}, 3)
+
+
+def test_mesh_files_without_triangles(tmp_path):
+    """trimesh reads an empty, garbled, truncated or facet-less file as an empty mesh: each is named for what it is
+    (before 2026-12-24 all were 'not a closed surface (not watertight)')."""
+    binary = trimesh.load(CAPSULE).export(file_type="stl")
+    files = {"empty.stl": (b"", r"empty.stl is an empty file \(0 bytes\); expected a closed surface mesh"),
+             "garbage.stl": (b"hello world\nnot an stl\n", r"cannot read as STL \(neither ASCII, which begins with "
+                             r"'solid', nor binary: 23 bytes, fewer than a binary STL's 84-byte header\)"),
+             "noise.stl": (bytes(range(256)), r"cannot read as STL \(not ASCII, .* header says \d+ triangles"),
+             "solid0.stl": (b"solid x\nendsolid x\n", r"has no triangles \(an ASCII STL with no facet\)"),
+             "zero.stl": (bytes(84), r"has no triangles \(a binary STL of 0 facets\)"),
+             "trunc.stl": (binary[:30000], r"header says 1152 triangles, which take 84 \+ 50 x 1152 = 57684 bytes, and "
+                           r"the file has 30000: truncated\?\)")}
+    for name, (data, match) in files.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(CloudError, match="cloud.domain.mesh.path: .*" + match):
+            domain_from_spec({"mesh": {"path": str(tmp_path / name)}}, 3)
+    trimesh.PointCloud(np.random.default_rng(0).random((100, 3))).export(tmp_path / "points.ply")
+    with pytest.raises(CloudError, match=r"points.ply has no triangles: a point cloud is not a surface \(100 points\)"):
+        domain_from_spec({"mesh": {"path": str(tmp_path / "points.ply")}}, 3)
+
+
+_SLIVER_CUBE = ([[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1], [0.5, 0, 1]],
+                [[1, 3, 0], [4, 1, 0], [0, 3, 2], [2, 4, 0], [5, 1, 4], [3, 7, 2], [6, 4, 2], [2, 7, 6], [6, 5, 4],
+                 [7, 5, 6], [1, 8, 3], [8, 5, 7], [8, 7, 3], [5, 8, 1]])   # the top has a vertex mid-edge, closed by
+                                                                           # the zero-area triangle 13
+
+
+def test_mesh_with_a_zero_area_sliver(tmp_path):
+    """A T-junction closed by a zero-area triangle (as STL exporters do) is mended: the sliver dropped and the
+    triangle across its long edge split at its middle vertex, the same cube (before 2026-12-24 refused: 'intersects
+    itself (triangles 10 and 4 cross'); a sliver with no single triangle across its long edge is named."""
+    v, f = _SLIVER_CUBE
+    trimesh.Trimesh(v, f, process=False).export(tmp_path / "sliver.stl")
+    cube = domain_from_spec({"mesh": {"path": str(tmp_path / "sliver.stl")}}, 3)
+    assert cube.measure() == pytest.approx(1.0, rel=1e-14) and len(cube.faces) == 14
+    p = np.random.default_rng(5).uniform(-0.3, 1.3, (2000, 3))
+    p[:500, 2] = 1.0 + np.random.default_rng(6).uniform(-0.05, 0.05, 500)   # near the mended top
+    np.testing.assert_allclose(cube.phi(p), Box(np.zeros(3), np.ones(3)).phi(p), atol=1e-14)
+    loose = trimesh.creation.box(bounds=[[0, 0, 0], [1, 1, 1]])
+    stray = trimesh.Trimesh(np.vstack([loose.vertices, [[2, 0, 0], [3, 0, 0], [4, 0, 0]]]),
+                            np.vstack([loose.faces, [[8, 9, 10]]]), process=False)
+    stray.export(tmp_path / "stray.stl")
+    with pytest.raises(CloudError, match=r"triangle 12 \(0-based, in file order\) of .*stray.stl has zero area and no "
+                                         r"single triangle across its long edge"):
+        domain_from_spec({"mesh": {"path": str(tmp_path / "stray.stl")}}, 3)
 
 
 def test_mesh_domain_checked_once_per_contents(tmp_path, monkeypatch):

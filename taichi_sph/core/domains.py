@@ -19,7 +19,8 @@ import numpy as np
 from taichi_sph.errors import CloudError
 from taichi_sph.files import not_a_file, sha256_of
 
-QUADRATURE_CELLS = {2: 2048, 3: 192}   # midpoint cells per axis of the bounding box for |Omega| of CSG shapes
+QUADRATURE_CELLS = {2: 2048, 3: 192}   # |box|^(1/d) / the side of the (near cubic) midpoint cells for |Omega| of CSG
+QUADRATURE_BLOCKS = 16                 # blocks of cells along the longest side where the adaptive quadrature starts
 MESH_CHUNK = 2**20   # points a libigl call takes: bounded memory (about 100 bytes a point), few tree builds
 GRID_POINTS = 2**20  # grid points evaluated at a time by Domain.phi_on_grid
 MESH_SIGN_BAND = 1e-4  # x the mesh's size: nearer than this its sign is the pseudonormal's, not the winding number's
@@ -27,6 +28,7 @@ MESH_VOXELS = 64       # voxels along a mesh's longest side for its table of sig
 MEASURE_CACHE = 64     # CSG measures a process keeps (Csg.measure), by the shape's mapping
 MESH_CACHE = 4         # checked meshes a process keeps (by path and contents): validate, the run and each case of a
                        # sweep build the domain again, and a large surface's checks take seconds (docs/domains.md)
+MESH_SLIVER = 1e-9     # x the mesh's size: a triangle thinner than this has zero area (Mesh drops or mends it)
 
 
 class Domain:
@@ -400,8 +402,25 @@ class Csg(Domain):
         if key not in _MEASURES:
             while len(_MEASURES) >= MEASURE_CACHE:
                 _MEASURES.pop(next(iter(_MEASURES)))   # the oldest
-            _MEASURES[key] = quadrature_measure(self)
+            groups = self._apart()
+            _MEASURES[key] = (quadrature_measure(self) if len(groups) == 1 else
+                              sum(g[0].measure() if len(g) == 1 else quadrature_measure(Csg("union", g)) for g in groups))
         return _MEASURES[key]
+
+    def _apart(self) -> list:
+        """A union's parts in groups whose bounding boxes meet no other group's (one group for another op): the groups
+        are disjoint, so |Omega| is the sum of theirs, each measured over its own box (exactly for a part alone with
+        a closed form), where one quadrature over the union's box spends its cells between them."""
+        if self.op != "union":
+            return [self.parts]
+        boxes = [p.bounds() for p in self.parts]
+        group = list(range(len(self.parts)))
+        for i in range(len(boxes)):
+            for j in range(i):
+                if np.all(boxes[i][0] <= boxes[j][1]) and np.all(boxes[j][0] <= boxes[i][1]):
+                    old, new = group[i], group[j]
+                    group = [new if g == old else g for g in group]
+        return [[p for p, g in zip(self.parts, group) if g == k] for k in sorted(set(group))]
 
     def phi(self, x):
         return self.phi_clip(x)
@@ -478,6 +497,79 @@ class Csg(Domain):
         return {self.op: [p.describe() for p in self.parts]}
 
 
+def _no_triangles(path: str) -> str:
+    """Why a file trimesh read gave no triangles (trimesh returns an empty mesh where it cannot read one)."""
+    size = os.path.getsize(path)
+    if size == 0:
+        return "is an empty file (0 bytes)"
+    if path.lower().endswith(".stl"):
+        with open(path, "rb") as f:
+            data = f.read()
+        if data.lstrip()[:5].lower() == b"solid":
+            if b"facet" not in data:
+                return "has no triangles (an ASCII STL with no facet)"
+            return "cannot read as STL (an ASCII STL whose facets trimesh cannot parse)"
+        if size < 84:
+            return (f"cannot read as STL (neither ASCII, which begins with 'solid', nor binary: {size} bytes, fewer than "
+                    "a binary STL's 84-byte header)")
+        count = int(np.frombuffer(data[80:84], "<u4")[0])
+        if size == 84 + 50 * count:
+            return "has no triangles (a binary STL of 0 facets)"
+        return (f"cannot read as STL (not ASCII, which begins with 'solid'; as binary its header says {count} triangles, "
+                f"which take 84 + 50 x {count} = {84 + 50 * count} bytes, and the file has {size}"
+                f"{': truncated?' if size < 84 + 50 * count else ''})")
+    import trimesh
+
+    try:
+        points = len(trimesh.load(path, process=False).vertices)
+    except Exception:  # noqa: BLE001 - only for the message
+        points = 0
+    return f"has no triangles: a point cloud is not a surface ({points} points)" if points else "has no triangles"
+
+
+def _mend_slivers(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, list]:
+    """(faces without zero-area triangles, each one's index in the file, the file's slivers left). A sliver is a
+    triangle thinner than MESH_SLIVER of the mesh's size. One with a repeated vertex is dropped. One whose third
+    vertex lies on its long edge (an STL exporter's closing of a T-junction) is dropped and the one triangle across
+    that edge split at that vertex, in its own orientation: the same surface without the T-junction, which the
+    checks would otherwise see as two triangles crossing. A sliver whose long edge has no single triangle across it
+    is left."""
+    size = float(np.max(np.ptp(vertices, axis=0)))
+
+    def thin(f):
+        t = vertices[f]
+        edges = np.roll(t, -1, axis=1) - t                                    # edge k: vertex k to k + 1
+        length = np.linalg.norm(edges, axis=2)
+        twice_area = np.linalg.norm(np.cross(edges[:, 0], edges[:, 2]), axis=1)
+        return twice_area <= MESH_SLIVER * size * length.max(axis=1), np.argmax(length, axis=1)
+
+    faces = np.asarray(faces, np.int64)
+    slim, longest = thin(faces)
+    origin, alive = np.arange(len(faces)), np.ones(len(faces), bool)
+    queue, left, most = list(np.flatnonzero(slim)), [], 3 * len(faces) + 8
+    while queue and len(faces) < most:                                       # never feeds on its own output for long
+        k = queue.pop(0)
+        a, b, v = (faces[k][(longest[k] + r) % 3] for r in range(3))
+        alive[k] = False
+        if len({a, b, v}) < 3:
+            continue
+        across = np.flatnonzero(alive & np.any(faces == a, axis=1) & np.any(faces == b, axis=1))
+        if len(across) != 1:
+            alive[k] = True
+            left.append(k)
+            continue
+        n = faces[across[0]]
+        r = int(np.flatnonzero((n != a) & (n != b))[0])
+        p, q, u = n[(r + 1) % 3], n[(r + 2) % 3], n[r]                       # the triangle is (p, q, u) in order
+        new = np.array([[p, v, u], [v, q, u]])
+        alive[across[0]] = False
+        extra_slim, extra_longest = thin(new)
+        queue += [len(faces) + i for i in np.flatnonzero(extra_slim)]
+        faces, origin = np.vstack([faces, new]), np.r_[origin, origin[across], origin[across]]
+        alive, longest = np.r_[alive, True, True], np.r_[longest, extra_longest]
+    return faces[alive], origin[alive], [int(origin[k]) for k in left + queue if alive[k]]
+
+
 def _self_intersection(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """A pair of faces that cross each other (shared edges and vertices do not count), or an empty (0, 2) array:
     CGAL's exact predicates, through libigl (its first pair only)."""
@@ -507,6 +599,16 @@ class Mesh(Domain):
         extent = float(np.ptp(mesh.vertices, axis=0).max()) if len(mesh.vertices) else 0.0
         if extent > 0:   # a triangle soup (STL) is joined at equal vertices: to 10 digits of its size, any scale
             mesh.merge_vertices(digits_vertex=int(np.floor(-np.log10(extent))) + 10)
+        if len(mesh.faces) == 0:
+            raise CloudError(f"cloud.domain.mesh.path: {self.path} {_no_triangles(self.path)}; expected a closed "
+                             "surface mesh (.stl, .obj, .ply)")
+        faces, origin, slivers = _mend_slivers(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64))
+        if slivers:
+            raise CloudError(f"cloud.domain.mesh.path: triangle {slivers[0]} (0-based, in file order) of {self.path} "
+                             "has zero area and no single triangle across its long edge to mend it by; expected "
+                             "triangles of positive area")
+        if not np.array_equal(faces, mesh.faces):   # slivers dropped or mended: the checks see the surface without them
+            mesh = trimesh.Trimesh(mesh.vertices, faces, process=False)
         if len(mesh.faces) == 0 or not mesh.is_watertight:
             raise CloudError(f"cloud.domain.mesh.path: {self.path} is not a closed surface (not watertight)")
         if not mesh.is_winding_consistent:
@@ -520,6 +622,7 @@ class Mesh(Domain):
         if len(crossing):   # the pseudonormal and the winding number are exact only for a surface that does not
             i, j = (int(k) for k in crossing[0])                    # cross itself
             where = np.round(mesh.vertices[faces[i]].mean(axis=0), 6).tolist()
+            i, j = int(origin[i]), int(origin[j])                   # as numbered in the file
             raise CloudError(f"cloud.domain.mesh.path: {self.path} intersects itself (triangles {i} and {j} cross, the "
                              f"first near {where}); expected a surface that does not cross itself (repair it, or give "
                              "each body its own mesh and combine them with union or difference)")
@@ -716,16 +819,44 @@ def on_grid(axes: list, f) -> np.ndarray:
 
 
 def quadrature_measure(domain: Domain, cells: int | None = None) -> float:
-    """|Omega| by cells of the bounding box, each counted by its inside fraction clip(1/2 - phi/h, 0, 1)
-    (linear across the cell: second order for smooth boundaries), in slabs to bound memory."""
+    """|Omega| by the midpoint rule on cells of the bounding box, each counted by its inside fraction
+    clip(1/2 - phi/w, 0, 1), linear across the cell: second order for smooth boundaries. The cells are as near cubic
+    as the box allows, about |box|^(1/d) / cells (QUADRATURE_CELLS) a side, and w is their shortest side: the ramp's
+    width must be the cell's extent along the normal, which makes it exact for the box's own walls and nearly so for
+    any plane along an axis (an isotropic width over elongated cells is not). Adaptive, with the uniform grid's sum:
+    a block of 2^k cells a side whose centre is farther from the boundary than its half-diagonal is counted whole
+    (phi is 1-Lipschitz: each of its cells has the fraction 0 or 1), the others split, so phi is evaluated near
+    the boundary only (docs/domains.md, "The measure of a CSG domain")."""
     b = domain.bounds()
     d = domain.dim
     m = cells or QUADRATURE_CELLS[d]
-    h = (b[1] - b[0]) / m
-    axes = [b[0][a] + (np.arange(m) + 0.5) * h[a] for a in range(d)]
-    cell = float(np.prod(h)) ** (1.0 / d)
-    fraction = np.clip(0.5 - on_grid(axes, lambda points: domain.phi_clip(points, -cell, cell)) / cell, 0.0, 1.0)
-    return sum(float(np.sum(slab)) for slab in fraction) * float(np.prod(h))   # slab by slab, as summed before
+    extent = b[1] - b[0]
+    n = np.maximum(1, np.rint(extent / (float(np.prod(extent)) ** (1.0 / d) / m))).astype(np.int64)   # cells per axis
+    h = extent / n
+    w = float(h.min())
+    size = 1 << max(0, int(np.log2(n.max() / QUADRATURE_BLOCKS)))            # cells a side of the first blocks
+    corner = np.stack(np.meshgrid(*[np.arange(0, v, size) for v in n], indexing="ij"), axis=-1).reshape(-1, d)
+    whole, fractions, band = 0, 0.0, None
+    half = 0.5 * float(np.linalg.norm(h))                                    # a cell's half-diagonal
+    while len(corner):
+        # a block whose centre is this far from the boundary holds cells of fraction 0 or 1 only (|phi| >= w/2 at
+        # each cell's centre); a block refined from one nearer than its parent's threshold is within band of the
+        # boundary, so phi_clip need not sign any point beyond its band (a mesh's costliest step)
+        threshold = (size - 1) * half + 0.5 * w
+        band = threshold if band is None else band + size * half
+        centres = b[0] + (corner + 0.5 * size) * h
+        phi = np.concatenate([domain.phi_clip(centres[s:s + GRID_POINTS], -band, band)
+                              for s in range(0, len(centres), GRID_POINTS)])
+        if size == 1:
+            fractions = float(np.sum(np.clip(0.5 - phi / w, 0.0, 1.0)))
+            break
+        whole += int(np.count_nonzero(phi <= -threshold)) * size**d
+        band = threshold
+        size //= 2
+        step = np.stack(np.meshgrid(*[[0, size]] * d, indexing="ij"), axis=-1).reshape(-1, d)
+        corner = (corner[np.abs(phi) < threshold][:, None, :] + step).reshape(-1, d)
+        corner = corner[np.all(corner < n, axis=1)]                          # beyond the box: outside
+    return (whole + fractions) * float(np.prod(h))
 
 
 # --------------------------------------------------------------------------------------------- scene mapping
