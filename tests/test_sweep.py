@@ -140,6 +140,8 @@ def test_fits_the_data_do_not_determine_are_said_not_made():
         ("typo", "null"): "by: kernel.nmae is in no run's metrics; did you mean kernel.name?",
         ("per", '{"kernel.name": "c"}'): "1 finished run with positive values of stokes.class.mean and cloud.h in "
                                          "the group kernel.name = c; expected at least 2"}
+    assert compute_fits(fits[:1], [dict(r, status="failed") for r in runs]) == \
+        ([], [{"what": "both", "why": "no run of the sweep finished"}])
     with pytest.raises(ValueError, match="collinear in log"):
         fit_power_law(np.array([[1.0, 2.0, 4.0], [2.0, 4.0, 8.0]]), np.array([1.0, 2.0, 3.0]))
 

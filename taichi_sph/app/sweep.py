@@ -58,10 +58,13 @@ def compute_fits(fits: list[FitConfig], runs: list[dict]) -> tuple[list[dict], l
     paths = sorted({p for r in ok for p in _dotted(r)} | {k for r in ok for k in r.get("params", {})})
     made, not_made = [], []
     for fit in fits:
+        if not ok:
+            not_made.append({"what": fit.name, "why": "no run of the sweep finished"})
+            continue
         xkeys = [fit.x] if isinstance(fit.x, str) else list(fit.x)
         values = [("y", fit.y)] + [("x", k) for k in xkeys]
         absent = [(which, k) for which, k in values + [("by", b) for b in fit.by]
-                  if ok and all(lookup(r, r.get("params", {}), k) is None for r in ok)]
+                  if all(lookup(r, r.get("params", {}), k) is None for r in ok)]
         if absent:
             which, k = absent[0]
             near = difflib.get_close_matches(k, paths, n=1, cutoff=0.6)
