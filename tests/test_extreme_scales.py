@@ -237,3 +237,13 @@ def test_relax_warns_that_its_threshold_is_absolute_on_a_domain_far_from_unit_si
     c = make_cloud("halton", 2, 200, [[0, 0], [1, 1]], layers=2)
     unit = np.linalg.norm(stokes_default(c.x, c.volume, "class", h=1.2 * c.dx)[~c.fixed], axis=1).max()
     assert m["initial"]["max"] * side == pytest.approx(unit, rel=1e-6)
+
+
+@pytest.mark.parametrize("kernel, says", [
+    ({"h": 1e-300}, "kernel.h: h = 1e-300 is 1e-299 times the node spacing"),
+    ({"h_factor": 0.001}, "kernel.h_factor: h = 0.0001 is 0.001 times the node")])
+def test_an_h_far_below_the_spacing_is_refused_by_validate(tmp_path, capsys, kernel, says):
+    """validate said ok for kernel.h 5e-324 or 1e-300 (run then refused every node as without a neighbour)."""
+    path = write(tmp_path, {"cloud": {"n": 100}, "kernel": kernel, "stokes": {}})
+    err = refused(capsys, ["validate", str(path)])
+    assert says in err and "nearly every node would be alone in its support" in err

@@ -20,6 +20,7 @@ BASE_BYTES = 0.5 * 2**30   # Python, NumPy, Taichi and its compiled kernels
 GIB = 2**30
 MAX_NODES = 10**15    # interior nodes beyond any machine (about a petabyte at 1 kB a node): refused before counting
 MAX_H_RATIO = 1e6     # h beyond this many dx: a node's neighbours are more than can be counted or stored
+MIN_H_RATIO = 0.01    # h below this many dx: nearly every node is alone in its support (run refuses them all)
 
 
 @dataclass(frozen=True)
@@ -50,8 +51,8 @@ def _ball(dim: int, r: float) -> float:
 
 
 def _check_h(scene, dx: float | None, prefix: str = "") -> None:
-    """Refuse h more than MAX_H_RATIO node spacings, or beyond float32's range in an f32 run (dx None: a file cloud
-    without a domain, h_factor alone)."""
+    """Refuse h more than MAX_H_RATIO or less than MIN_H_RATIO node spacings, or beyond float32's range in an f32 run
+    (dx None: a file cloud without a domain, h_factor alone)."""
     from taichi_sph.core.layouts import check_precision
 
     k = scene.kernel
@@ -59,6 +60,11 @@ def _check_h(scene, dx: float | None, prefix: str = "") -> None:
         h, ratio, key = (k.h_factor * dx if dx is not None else None), k.h_factor, "kernel.h_factor"
     else:
         h, ratio, key = k.h, k.h / dx, "kernel.h"
+    if ratio < MIN_H_RATIO:
+        what = f"h = {h:.3g} is {ratio:.3g} times the node spacing dx = {dx:.3g}" if dx is not None else \
+            f"h = {ratio:.3g} dx"
+        raise BudgetError(f"{prefix}{key}: {what}, less than {MIN_H_RATIO:g}: nearly every node would be alone in its "
+                          "support; expected h of a few dx (kernel.h_factor about 1 to 3)")
     if ratio <= MAX_H_RATIO:
         if h is not None:
             check_precision(h, scene.dim, scene.runtime.precision, key)
