@@ -153,6 +153,9 @@ def test_fits_the_data_do_not_determine_are_said_not_made():
     ({"cloud.n": [200, 400]}, [{"name": "f", "y": "a", "x": "b"}, {"name": "f", "y": "a", "x": "c"}],
      "fits[1].name: 'f' is the name of fits[0] too"),
     ({"cloud.n": [200, 400]}, [{"name": "f", "y": "a", "x": []}], "fits[0].x: List should have at least 1 item"),
+    ({"cloud.n,kernel.name": [[200, "wendland_c2"], [400, "cubic_spline"]]},
+     [{"name": "f", "y": "stokes.class.mean", "x": ["cloud.n", "kernel.name"]}],
+     "fits[0].x: kernel.name is swept over values that are not numbers (such as 'wendland_c2')"),
 ])
 def test_repeated_sweep_values_and_fit_names_refused(tmp_path, capsys, sweep, fits, says):
     """A value listed twice ran the same scene twice and weighed twice in every fit (2 and 2.0 were two groups);

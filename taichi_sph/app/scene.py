@@ -117,6 +117,19 @@ class Scene(Section):
                              "use a 3D field for dim: 3")
         if not self.sweep and self.fits:
             raise ValueError(f"fits: need a sweep (got {len(self.fits)} fits and no sweep)")
+        swept = {}
+        for key, values in (self.sweep or {}).items():   # the values of each swept key (zipped keys: by column)
+            keys = [k.strip() for k in str(key).split(",")]
+            for j, k in enumerate(keys):
+                swept[k] = [v[j] if len(keys) > 1 and isinstance(v, (list, tuple)) and len(v) == len(keys) else v
+                            for v in (values if isinstance(values, list) else [])]
+        for i, fit in enumerate(self.fits):
+            for which, k in [("y", fit.y)] + [("x", x) for x in ([fit.x] if isinstance(fit.x, str) else fit.x)]:
+                odd = [v for v in swept.get(k, []) if not (isinstance(v, (int, float)) and not isinstance(v, bool))]
+                if odd:
+                    raise ValueError(f"fits[{i}].{which}: {k} is swept over values that are not numbers (such as "
+                                     f"{_short(odd[0])}); a power law needs positive numbers (a key of names can "
+                                     "split the runs: by)")
         names = [f.name for f in self.fits]
         for i, name in enumerate(names):
             if name in names[:i]:
