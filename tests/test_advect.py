@@ -645,3 +645,38 @@ def test_a_study_refuses_runs_it_cannot_tell_apart(tmp_path, capsys, study, swee
     assert main(["validate", str(path)]) == 2
     err = capsys.readouterr().err
     assert f"study: {study} keeps one run per" in err and f"runs 0 and 1 share" in err and differ in err
+
+
+def test_f32_rkc_with_a_tol_below_the_rounding_is_refused_before_it_runs(tmp_path, capsys):
+    """A hostile user's find: f32 with rkc and the default tol (1e-6 dx) passed validate and failed at t = 0 ("the
+    step size collapsed to 6.29e-13"): rkc's estimate is a difference of positions, round-off below about 3e-6 dx
+    here. Now refused before any stage computes, naming the key and the floor; f64 takes the same scene."""
+    from taichi_sph.app.cli import main
+
+    advect = {"velocity": {"name": "taylor_green", "reverse_at": 0.05}, "t_end": 0.1, "gamma": 0.05,
+              "integrator": "rkc", "stokes_every": 0.05}
+    path = _scene(tmp_path, advect, {"image": False, "plots": False}, n=2500)
+    path.write_text(path.read_text().replace("precision: f64", "precision: f32"))
+    out = tmp_path / "run"
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "advect.tol: 1e-06 dx is below what rkc's error estimate resolves in f32: positions are rounded by up " \
+           "to" in err and "expected advect.tol >= 3" in err
+    assert not out.exists() and not out.with_name("run.staging").exists()
+    path.write_text(path.read_text().replace("precision: f32", "precision: f64"))
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
+
+
+def test_an_advection_run_twice_measures_each_run_from_its_own_start():
+    """A hostile user's find: a second run() of one Advection measured return_error from the first run's start
+    (22.4 dx for 13.8) and counted both runs' evaluations. Each run now starts from the cloud as it is."""
+    from taichi_sph.advect.advection import Advection
+
+    cloud, ops = lattice(100, layout="halton")
+    adv = Advection(cloud, ops, settings(gamma=0.0, t_end=0.2, reverse_at=None, stokes_every=0.1, dt=0.01))
+    first = adv.run()
+    start = cloud.positions()
+    second = adv.run()
+    moved = np.linalg.norm(cloud.positions() - start, axis=1)[cloud.moving].max()
+    assert second.return_error == pytest.approx(moved, rel=1e-12, abs=1e-15)
+    assert second.evaluations == first.evaluations and second.steps == first.steps == 20

@@ -303,3 +303,26 @@ def test_an_unreadable_checkpoint_is_noted(tmp_path, content, note):
     ck = Checkpoints(tmp_path, "relax", 10, "h", notes.append)
     assert ck.load() is None and ck.resumed is None
     assert notes == [f"relax: checkpoint relax.npz {note}; starting over"]
+
+
+def test_a_signal_while_the_advection_writes_its_outputs_keeps_its_checkpoint(tmp_path):
+    """A hostile user's find: the advect stage deleted its checkpoint as soon as its loop ended, so a SIGTERM
+    while it wrote its outputs (the GIF) lost the whole advection, and --resume started again from t = 0. Now the
+    checkpoint stays until the run has finished, and the resume goes on from the last one (t = 0.3 of 0.4)."""
+    import taichi_sph.app.stages.advect as stage
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    scene = {k: v for k, v in DAMAGED.items() if k != "relax"}
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt("SIGTERM")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(stage, "time_average", stop)   # the first thing the stage does after its loop
+        with pytest.raises(KeyboardInterrupt):
+            run_scene(parse_scene(scene), out=tmp_path / "o", quiet=True)
+    assert (tmp_path / "o.staging" / "checkpoint" / "advect.npz").is_file()
+    m = run_scene(parse_scene(scene), out=tmp_path / "o", resume=True, quiet=True)
+    assert m["advect"]["checkpoints"]["resumed_from"]["at"] == pytest.approx(0.3)
+    assert not (tmp_path / "o" / "checkpoint").exists()

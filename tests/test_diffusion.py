@@ -565,3 +565,29 @@ def test_gmres_stops_at_maxiter_and_a_breakdown_is_noted():
         assert f"did not converge in {cap} iterations" in info["note"]
     _, info = S.krylov(a, b, "bicgstab", tol=1e-300, symmetric=False, preconditioner="none")
     assert not info["converged"] and info["note"] is not None
+
+
+def test_assemble_refuses_arrays_that_are_not_one_value_per_node(halton):
+    """A hostile user's find: a g of 10 values for 400 nodes was read past its end by the kernel (a rhs of NaN, or
+    of the parent array's values for a slice); the source likewise. Now a ValueError names the array."""
+    from taichi_sph.diffusion import laplacians
+
+    cloud, ops = halton
+    sol = U.solution("trig", 2)
+    x = cloud.positions()
+    for name, s, g in (("g", sol.source(x), sol.u(x)[:10]), ("s", sol.source(x)[:10].copy(), sol.u(x))):
+        for lap in ("weak", "strong"):
+            with pytest.raises(ValueError, match=rf"^{name}: expected one value per node, shape \({cloud.n},\)"):
+                laplacians.assemble(ops, lap, "r1", s, g)
+
+
+def test_a_solver_tolerance_outside_0_1_is_refused():
+    """tol = 0 ran CG into round-off until p.Ap <= 0, then reported u = 0 after 0 iterations."""
+    from scipy import sparse
+
+    from taichi_sph.diffusion.solvers import solve
+
+    a = sparse.diags([2.0] * 5).tocsr()
+    for tol in (0.0, 1.0, -1e-3):
+        with pytest.raises(ValueError, match="diffusion.tol: expected a relative residual between 0 and 1"):
+            solve(a, np.ones(5), "cg", tol=tol)

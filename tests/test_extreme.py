@@ -136,8 +136,8 @@ def test_moving_node_outside_the_domain_is_refused_naming_it(tmp_path, capsys):
 
 def test_h_so_small_that_no_node_has_a_neighbour(tmp_path, capsys):
     err = refused("tiny_h", tmp_path, capsys)
-    assert "has no neighbour within the support R = 2e-06 (196 such nodes)" in err   # all 100 + 96 nodes
-    assert "(kernel.h = 1e-06)" in err
+    assert "has no neighbour within the support R = 0.004 (196 such nodes)" in err   # all 100 + 96 nodes
+    assert "(kernel.h = 0.002)" in err
 
 
 def test_h_so_large_the_search_is_quadratic_is_refused_before_allocating(tmp_path):

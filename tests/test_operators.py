@@ -4,6 +4,8 @@ Round-off scale: a gradient at a node is a sum of ~20-60 terms of size V |gradW|
 ~1e-15/dx; tolerances below are 1e-10 or 1e-11 times the natural scale, far below any O(1) modelling error.
 """
 
+import re
+
 import numpy as np
 import pytest
 
@@ -401,3 +403,98 @@ def test_a_smooth_displacement_gives_a_smooth_defect_a_random_one_does_not():
         assert stokes_stats(g, moving)["rms"] == st["rms"] and "smooth" not in stokes_stats(g, moving)
         ratios[kind] = st["smooth"] / st["rms"]
     assert ratios["smooth"] > 0.5 and ratios["random"] < 0.2
+
+
+# ---------------------------------------------------------------- the Python API, as a script uses it
+
+
+def test_integer_fixed_flags_are_flags():
+    """A hostile user's find: 0/1 int64 flags made ~fixed -1/-2, so n_interior was N and stokes_stats averaged over
+    the wrong nodes (mean 15.59 for 9.48). CloudArrays makes them booleans; the statistics are the boolean cloud's."""
+    from taichi_sph.core.layouts import CloudArrays
+
+    base = make_cloud("cartesian", 2, 900, UNIT, layers=2)
+    ints = CloudArrays(x=base.x, volume=base.volume, fixed=base.fixed.astype(np.int64), domain=base.domain)
+    assert ints.fixed.dtype == bool and ints.n_interior == base.n_interior == 900
+    a, b = Cloud(base), Cloud(ints)
+    a.rebuild()
+    b.rebuild()
+    assert Operators(b).stokes_stats("class") == Operators(a).stokes_stats("class")
+    assert b.moving.dtype == bool and int(b.moving.sum()) == 900
+
+
+@pytest.mark.parametrize("change, says", [
+    (dict(fixed=np.zeros(10, bool)), "fixed: expected flags of shape (1156,) for 1156 nodes in 2D, got shape (10,)"),
+    (dict(volume=np.ones(3)), "volume: expected numbers of shape (1156,)"),
+    (dict(x=np.zeros((1156, 4))), "x: expected positions as numbers of shape (N, 2) or (N, 3), got shape (1156, 4)"),
+    (dict(fixed=np.full(1156, 2)), "fixed: expected flags 0 or 1 (or booleans), got values such as 2"),
+    (dict(domain=np.array([[1.0, 1.0], [0.0, 0.0]])), "domain: expected [[lo...], [hi...]] with no hi below its lo"),
+])
+def test_arrays_of_the_wrong_shape_are_named(change, says):
+    """A fixed array too short was an IndexError, x of 4 columns a KeyError: 4."""
+    from taichi_sph.core.layouts import CloudArrays
+    from taichi_sph.errors import CloudError
+
+    base = make_cloud("cartesian", 2, 900, UNIT, layers=2)
+    fields = dict(x=base.x, volume=base.volume, fixed=base.fixed, domain=base.domain) | change
+    with pytest.raises(CloudError, match=re.escape(says)):
+        CloudArrays(**fields)
+
+
+@pytest.mark.parametrize("change, says", [
+    ("all fixed", "cloud: no moving (interior) node"), ("negative volume", "cloud: node 0 has volume -"),
+    ("nan position", "cloud: node 5 has a non-finite position [nan, nan]")])
+def test_a_cloud_of_bad_values_is_refused_for_what_it_is(change, says):
+    """These were all "kernel.h: expected a positive smoothing length, got nan", or "no neighbour ... h is too
+    small" (a NaN position): Cloud now makes the O(N) checks of check_values first."""
+    from taichi_sph.errors import CloudError
+
+    a = make_cloud("cartesian", 2, 900, UNIT, layers=2)
+    if change == "all fixed":
+        a.fixed[:] = True
+    elif change == "negative volume":
+        a.volume[0] = -a.volume[0]
+    else:
+        a.x[5] = np.nan
+    with pytest.raises(CloudError, match=re.escape(says)):
+        Cloud(a)
+
+
+@pytest.mark.parametrize("args, says", [
+    (("halton", 2, 1.5, UNIT), "cloud.n: expected a positive whole number of interior nodes, got 1.5"),
+    (("halton", 4, 100, [[0] * 4, [1] * 4]), "dim: expected 2 or 3, got 4"),
+    (("halton", 2, 100, [[1, 1], [0, 0]]), "cloud.domain: expected [[lo x 2], [hi x 2]] with every hi above its lo"),
+])
+def test_make_cloud_refuses_what_it_cannot_make(args, says):
+    from taichi_sph.errors import CloudError
+
+    with pytest.raises(CloudError, match=re.escape(says)):
+        make_cloud(*args)
+    with pytest.raises(CloudError, match="cloud.boundary_layers: expected a whole number >= 0, got -1"):
+        make_cloud("halton", 2, 100, UNIT, layers=-1)
+
+
+def test_operators_of_a_cloud_never_searched_search_it():
+    """Operators made before the first rebuild gave zeros (stokes_stats, gradients), a diagonal matrix and a
+    'singular' B at every node. They now rebuild the cloud first: the same numbers as after a rebuild."""
+    arrays = make_cloud("halton", 2, 400, UNIT, layers=2)
+    fresh = Cloud(arrays)
+    early = Operators(fresh).stokes_stats("r1")
+    cloud, ops = build("halton", 2, 400)
+    assert early == ops.stokes_stats("r1") and early["mean"] > 1.0
+
+
+def test_a_cloud_kept_across_a_new_runtime_says_so():
+    """After runtime.init with another precision (Taichi reset, its arrays freed), the old cloud failed with
+    'argument not found' or read garbage; now a RuntimeError says what happened."""
+    from taichi_sph import runtime
+
+    cloud, ops = build("halton", 2, 100)
+    prec = runtime.current().precision
+    try:
+        runtime.init("cpu", "f32" if prec == "f64" else "f64")
+        for call in (cloud.positions, cloud.rebuild, lambda: ops.stokes_stats("class")):
+            with pytest.raises(RuntimeError, match=r"Taichi has been initialised again since"):
+                call()
+    finally:
+        runtime.init("cpu", prec)

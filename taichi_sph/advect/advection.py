@@ -60,6 +60,7 @@ class Advection:
         self.stepper = STEPPERS[config.integrator](self.rhs, self.spectral, StepChecks(cloud))
         self.state = AdvectState(cloud, self.stepper.slots)
         self.plan: Optional[Plan] = None
+        self._plan_used = False
 
     @property
     def rho(self) -> float:
@@ -72,6 +73,7 @@ class Advection:
     def make_plan(self, dt: Optional[float] = None) -> Plan:
         """Estimate rho and choose dt (``dt``: this step instead of config.dt, e.g. a reference run's)."""
         self.plan = make_plan(self.config, self.rhs, self.spectral, self.stepper, dt, self.state.context)
+        self._plan_used = False
         return self.plan
 
     def stokes_sample(self, gradient: str) -> tuple[float, float, float]:
@@ -100,7 +102,9 @@ class Advection:
         """
         cfg, c, state = self.config, self.cloud, self.state
         t_wall = time.perf_counter()
-        plan = self.plan or self.make_plan()
+        if self.plan is None or self._plan_used:   # a plan serves one run: it was made for the cloud it began with
+            self.make_plan()
+        plan, self._plan_used = self.plan, True
         self.spectral.reset_max()
         res = AdvectResult(rho_initial=plan.rho)
         outputs = _Outputs(self, res, on_frame, snapshots)
@@ -117,6 +121,7 @@ class Advection:
                 checkpoint(t, step, lambda: self._state(control, outputs, res))
 
         if resume is None:
+            state.restart()
             state.context = "t = 0"
             monitor.s_max = outputs(0.0)
             t = control.run(state, on_step)

@@ -25,6 +25,11 @@ class AdvectState:
         self.context = "start"
         self.evaluations = 0    # right-hand sides taken by the stepper
 
+    def restart(self) -> None:
+        """A run from t = 0 at the cloud's present positions (an Advection may run again)."""
+        copy(self.x_start, self.cloud.x)
+        self.sign, self.f0_valid, self.context, self.evaluations = 1.0, False, "start", 0
+
     @property
     def x(self):
         return self.cloud.x

@@ -13,7 +13,7 @@ half the box's smallest side; :func:`field_params`; in 2D ``p[4]`` is unused). R
 The right-hand side (``taichi_sph.advect.rhs``) multiplies v by -1 after ``reverse_at`` (the time reversal of the
 paper's figures 10-16); fields themselves need not know about it. Coordinates are physical: the
 fields below have zero normal velocity on the walls of the unit box (and of any box with integer
-corners), except ``solid_rotation`` (tangent to every circle about the centre: a disc, an annulus; in 3D
+corners), except ``rotation`` (its corners turn out of the box), ``solid_rotation`` (tangent to every circle about the centre: a disc, an annulus; in 3D
 to every sphere about it and every surface of revolution about the z axis through it: a ball, a capsule
 along z) and ``disc_stream`` (zero on the circle of the given centre and radius).
 """
@@ -110,7 +110,9 @@ def deformation_3d(x, t, p):
 @register("rotation", dims=(2,), max_speed=lambda amplitude: abs(amplitude) * math.sqrt(0.5))
 @ti.func
 def rotation(x, t, p):
-    """Rigid rotation about (0.5, 0.5) with angular speed U: v = U (-(y - 1/2), x - 1/2) (an exact-return check)."""
+    """Rigid rotation about (0.5, 0.5) with angular speed U: v = U (-(y - 1/2), x - 1/2). Not tangent to the box's
+    walls: the corners turn out of it and the wall rule stops them, so it returns exactly only inside the inscribed
+    disc (reversed at t = 1 in the unit box: 6.3 dx; solid_rotation in a disc domain returns)."""
     return p[0] * ti.Vector([-(x[1] - 0.5), x[0] - 0.5])
 
 

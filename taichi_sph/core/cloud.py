@@ -19,7 +19,7 @@ import taichi as ti
 from taichi_sph import runtime
 from taichi_sph.core.grid import MAX_NEIGHBOUR_BYTES, CellGrid
 from taichi_sph.core.kernels import spec
-from taichi_sph.core.layouts import CloudArrays, CloudError, check_precision
+from taichi_sph.core.layouts import CloudArrays, CloudError, check_precision, check_values
 
 MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per node (expected) than this
 SDF_CELL = 0.25                   # cell of the device signed-distance grid of a non-box domain, in dx
@@ -52,7 +52,8 @@ class Cloud:
 
     def __init__(self, arrays: CloudArrays, kernel: str = "wendland_c2", h: float | None = None,
                  h_factor: float = 1.2, cells_per_radius: int = 1):
-        rt = runtime.current()
+        rt = self._runtime = runtime.current()
+        check_values(arrays)   # the O(N) checks: a Python caller's arrays too, before dx and h are taken from them
         self.real = rt.real
         self.arrays = arrays
         self.dim, self.n = arrays.dim, arrays.n_total
@@ -77,7 +78,7 @@ class Cloud:
         self.volume.from_numpy(arrays.volume.astype(self.real))
         self.fixed = ti.ndarray(ti.i32, shape=self.n)
         self.fixed.from_numpy(arrays.fixed.astype(np.int32))
-        self.moving = ~arrays.fixed
+        self.moving = ~arrays.fixed   # boolean: CloudArrays makes the flags so
         self._capacity0 = self._initial_capacity()          # refuses an O(N^2) h before anything is allocated
         self.grid = CellGrid(self.initial_device(), self.box, self.radius, self.ti_real, cells_per_radius)
         self.cell, self.reach = self.grid.cell, self.grid.reach
@@ -147,6 +148,7 @@ class Cloud:
         that pass too (:attr:`lonely` is then None), for callers that rebin every step and read no count (relax).
         The neighbour table is rebuilt lazily, on the next access to :attr:`nbr` / :attr:`nbr_count`.
         """
+        self.check_runtime()
         self.grid.bin(self.x, self.volume)
         self.version += 1
         if not (require_neighbours or count_lonely):
@@ -179,7 +181,15 @@ class Cloud:
 
     def positions(self) -> np.ndarray:
         """Positions (N, d) as a NumPy array (a copy), in the cloud's own coordinates."""
+        self.check_runtime()
         return self.to_host(self.x.to_numpy())
+
+    def check_runtime(self) -> None:
+        """RuntimeError if Taichi was initialised again since this cloud was made (its arrays are then gone)."""
+        if runtime.current() is not self._runtime:
+            raise RuntimeError(f"this cloud was made under runtime.init({self._runtime.arch}, "
+                               f"{self._runtime.precision}); Taichi has been initialised again since, which frees its "
+                               "arrays: make the Cloud (and its Operators) again")
 
     @property
     def rounding(self) -> float:

@@ -47,6 +47,30 @@ class CloudArrays:
     meta: dict = field(default_factory=dict)
     region: object = None
 
+    def __post_init__(self):
+        """Shapes and types checked and made what every user of the arrays assumes (float64, boolean flags):
+        integer 0/1 flags would make ``~fixed`` -1/-2, and a short array would be read past its end on the device."""
+        x = np.asarray(self.x)
+        if x.ndim != 2 or x.shape[1] not in (2, 3) or not np.issubdtype(x.dtype, np.number):
+            raise CloudError(f"x: expected positions as numbers of shape (N, 2) or (N, 3), got shape {x.shape} "
+                             f"({x.dtype})")
+        n, d = x.shape
+        volume, fixed = np.asarray(self.volume), np.asarray(self.fixed)
+        domain = np.asarray(self.domain)
+        for name, a, shape in (("volume", volume, (n,)), ("fixed", fixed, (n,)), ("domain", domain, (2, d))):
+            if a.shape != shape or not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
+                raise CloudError(f"{name}: expected {'numbers' if name != 'fixed' else 'flags'} of shape {shape} "
+                                 f"for {n} nodes in {d}D, got shape {a.shape} ({a.dtype})")
+        if fixed.dtype != bool:
+            if not np.all((fixed == 0) | (fixed == 1)):
+                raise CloudError(f"fixed: expected flags 0 or 1 (or booleans), got values such as "
+                                 f"{fixed[(fixed != 0) & (fixed != 1)][0]}")
+            fixed = fixed.astype(bool)
+        if not np.all(domain[1] >= domain[0]):   # a flat box (hi = lo) is named by check_scale, as a line or plane
+            raise CloudError(f"domain: expected [[lo...], [hi...]] with no hi below its lo, got {domain.tolist()}")
+        self.x, self.volume = x.astype(np.float64, copy=False), volume.astype(np.float64, copy=False)
+        self.fixed, self.domain = fixed, domain.astype(np.float64, copy=False)
+
     @property
     def dim(self) -> int:
         return self.x.shape[1]
@@ -161,9 +185,16 @@ def lattice_nodes(domain: np.ndarray, m: np.ndarray, dxa: np.ndarray, layers: in
 def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int = 0,
                scramble: bool = True, jitter: float = 0.5) -> CloudArrays:
     """Generate a cloud of n interior nodes (cartesian: the nearest full lattice) plus fixed layers."""
-    domain = np.asarray(domain, dtype=np.float64).reshape(2, dim)
-    if n < 1:
-        raise CloudError(f"cloud.n: expected a positive number of interior nodes, got {n}")
+    if dim not in (2, 3):
+        raise CloudError(f"dim: expected 2 or 3, got {dim!r}")
+    domain = np.asarray(domain, dtype=np.float64)
+    if domain.shape != (2, dim) or not np.all(domain[1] > domain[0]):
+        raise CloudError(f"cloud.domain: expected [[lo x {dim}], [hi x {dim}]] with every hi above its lo, got "
+                         f"{domain.tolist()}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise CloudError(f"cloud.n: expected a positive whole number of interior nodes, got {n!r}")
+    if isinstance(layers, bool) or not isinstance(layers, (int, np.integer)) or layers < 0:
+        raise CloudError(f"cloud.boundary_layers: expected a whole number >= 0, got {layers!r}")
     check_scale(domain, n)
     m, dxa = lattice(domain, n)
     rng = np.random.default_rng(seed)
@@ -218,8 +249,10 @@ def first_non_finite(x: np.ndarray) -> int | None:
     return int(bad[0]) if len(bad) else None
 
 
-def check_cloud(c: CloudArrays) -> None:
-    """Checks that need the cloud itself: finite values, positive volumes, moving nodes inside the domain, duplicates."""
+def check_values(c: CloudArrays) -> None:
+    """The O(N) checks of a cloud's values (Cloud makes them for any arrays): finite positions, its scale,
+    positive finite volumes, a moving node. (Moving nodes outside the domain are a scene's error, check_cloud's: an
+    advected cloud may hold some.)"""
     if (bad := first_non_finite(c.x)) is not None:
         raise CloudError(f"cloud: node {bad} has a non-finite position {c.x[bad].tolist()}")
     check_scale(c.domain, max(c.n_interior, 1), "cloud")   # a file's cloud too: coordinates of 1e-160, 1e40
@@ -228,6 +261,19 @@ def check_cloud(c: CloudArrays) -> None:
         raise CloudError(f"cloud: node {bad} has volume {c.volume[bad]}, expected a positive finite volume")
     if c.n_interior == 0:
         raise CloudError("cloud: no moving (interior) node")
+
+
+def _refuse_outside(c: CloudArrays, outside: np.ndarray) -> None:
+    if outside.any():
+        bad = int(np.flatnonzero(outside)[0])
+        raise CloudError(f"cloud: moving node {bad} at {c.x[bad].tolist()} is outside the domain "
+                         f"{c.domain.tolist()} ({int(outside.sum())} such nodes)")
+
+
+def check_cloud(c: CloudArrays) -> None:
+    """Checks that need the cloud itself: :func:`check_values`, volumes in the positions' units, moving nodes inside
+    the domain, duplicates."""
+    check_values(c)
     moving = ~c.fixed
     span = float(np.max(np.ptp(c.x, axis=0)))
     if len(c.x) > 1 and c.dx > 10 * span:   # volumes in other units: every pair would "coincide" within 1e-9 dx
@@ -239,10 +285,7 @@ def check_cloud(c: CloudArrays) -> None:
     outside = moving & np.any((c.x < c.domain[0]) | (c.x > c.domain[1]), axis=1)
     if c.region is not None:
         outside |= moving & (c.region.phi_clip(c.x, -c.dx, c.dx) > INSIDE_TOLERANCE * c.dx)
-    if outside.any():
-        bad = int(np.flatnonzero(outside)[0])
-        raise CloudError(f"cloud: moving node {bad} at {c.x[bad].tolist()} is outside the domain "
-                         f"{c.domain.tolist()} ({int(outside.sum())} such nodes)")
+    _refuse_outside(c, outside)
     from scipy.spatial import cKDTree
 
     tol = 1e-9 * c.dx

@@ -377,6 +377,13 @@ def _chunks(lo: np.ndarray, hi: np.ndarray, max_chunks: int, pool_limit: int):
     return rows.astype(np.int32), window, [int(v) for v in offsets[:, -1]]
 
 
+def _per_node(ops: Operators, **arrays) -> None:
+    """ValueError unless each array holds one value per node: the kernels read N of them, past a shorter one's end."""
+    for name, a in arrays.items():
+        if np.shape(a) != (ops.cloud.n,):
+            raise ValueError(f"{name}: expected one value per node, shape ({ops.cloud.n},); got shape {np.shape(a)}")
+
+
 def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max_chunks: int | None = None
                 ) -> System:
     """K_II u_I = V_I s_I - K_IB g_B for the weak Laplacian (eq. 16), assembled in Taichi without forming K.
@@ -388,6 +395,7 @@ def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max
     """
     from taichi_sph import runtime
 
+    _per_node(ops, s=s, g=g)
     times = {}
     t0 = time.perf_counter()
     c, gid = ops.cloud, gradient_id(gradient)
@@ -476,6 +484,7 @@ def assemble(ops: Operators, laplacian: str, gradient: str, s: np.ndarray, g: np
     """The Dirichlet system of a registered Laplacian for source s (N,) and boundary values g (N,)
     (docs/conventions.md §3)."""
     entry = _entry(laplacian)
+    _per_node(ops, s=s, g=g)
     if entry.system is not None:
         return entry.system(ops, gradient, s, g)
     t0 = time.perf_counter()

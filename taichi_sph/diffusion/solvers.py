@@ -344,6 +344,8 @@ def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-1
     of the Krylov solvers (:func:`krylov`)."""
     if method not in METHODS:
         raise ValueError(f"diffusion.solver: expected one of {', '.join(METHODS)}, got {method!r}")
+    if not 0 < tol < 1:   # tol 0 ran CG into round-off until p.Ap <= 0, then gave u = 0 (the scene refuses it too)
+        raise ValueError(f"diffusion.tol: expected a relative residual between 0 and 1, got {tol!r}")
     if symmetric is None:
         symmetric = is_symmetric(a)
     chosen = choose(a.shape[0], symmetric, method, a.nnz)

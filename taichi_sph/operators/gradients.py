@@ -359,6 +359,8 @@ class Operators:
     """The gradients of one cloud; the R1 matrices are computed only when an R1 operator is asked for."""
 
     def __init__(self, cloud: Cloud, b_tolerance: float = B_TOLERANCE):
+        if cloud.version == 0:   # never searched: every sum would see no neighbour (zeros, a "singular" B)
+            cloud.rebuild()
         self.cloud = cloud
         self.b_tolerance = b_tolerance
         vec = ti.types.vector(cloud.dim, cloud.ti_real)
@@ -408,6 +410,7 @@ class Operators:
         return self._walk(gid).dual_one(out)
 
     def _walk(self, gid: int) -> CellWalk:
+        self.cloud.check_runtime()
         if gid not in self._walks:
             b = self._b if gid == R1 else self._dummy_b
             self._walks[gid] = CellWalk(self.cloud, gid, b, self._bad, self.b_tolerance)

@@ -96,10 +96,31 @@ def _checkpoint_problem(adv, cfg, arrays: dict, meta: dict) -> str | None:
     return None
 
 
+TOL_ROUNDING = 5.0    # rkc's tol must be this many times the positions' rounding (in dx): its estimate is a
+#                      difference of positions, round-off below that (f32: the step collapsed at t = 0)
+
+
+def _check_tol(ctx, key: str, integrator: str, tol: float) -> None:
+    """An adaptive rkc whose tol (in dx) its error estimate cannot resolve in this precision is refused."""
+    floor = TOL_ROUNDING * ctx.cloud.rounding
+    if integrator == "rkc" and tol < floor:
+        from taichi_sph import runtime
+
+        raise SceneError(f"{key}: {tol:g} dx is below what rkc's error estimate resolves in "
+                         f"{runtime.current().precision}: positions are rounded by up to {ctx.cloud.rounding:.2g} "
+                         f"dx, and the estimate (a difference of positions) is round-off there; expected {key} >= "
+                         f"{floor:.2g}, integrator dopri5, or runtime.precision f64")
+
+
 def check(ctx, cfg) -> None:
     """Before any stage computes: the field exists, a fixed dt is within the stability bound (StabilityError),
-    and dt auto's fixed step reaches t_end within advect.max_steps (BudgetError)."""
+    dt auto's fixed step reaches t_end within advect.max_steps (BudgetError), and an adaptive rkc's tol is above
+    the positions' rounding (SceneError)."""
     adv = _advection(ctx, cfg)
+    if cfg.dt == "auto":
+        _check_tol(ctx, "advect.tol", cfg.integrator, cfg.tol)
+    if cfg.reference is not None and cfg.reference.dt == "auto":
+        _check_tol(ctx, "advect.reference.tol", cfg.reference.integrator, cfg.reference.tol)
     if cfg.dt == "auto":
         _check_steps(ctx, cfg, "advect.dt", cfg.integrator, adv.make_plan())
     elif cfg.stability_check:
@@ -190,7 +211,8 @@ def run(ctx, cfg) -> dict:
         res = ck.resume(lambda resume: adv.run(on_frame=on_frame if want_frames else None, advance=ck.watch(advance),
                                                snapshots=(mid,) if out.image else (), checkpoint=ck, resume=resume),
                         saved, start_over)
-    ck.clear()
+    # the checkpoint stays until the run has finished (runner.clear_all): a signal while the outputs are written
+    # must not cost the integration
     x_final = cloud.positions()
 
     series = [row[:3] for row in res.series[cfg.gradient]]   # [t, mean, max] (docs/conventions.md §7)
