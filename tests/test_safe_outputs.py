@@ -202,8 +202,8 @@ def test_every_swept_cloud_file_and_every_mesh_is_an_input_no_run_replaces(tmp_p
 
 @pytest.mark.parametrize("resume", [False, True])
 def test_a_refused_run_leaves_an_interrupted_run_s_staging_folder_as_it_was(tmp_path, capsys, resume):
-    """A hostile user's find: after an interrupted run, a run refused for its cloud (h too small; exit 2) removed the
-    staging folder and its checkpoint (with --resume it rewrote its metrics.json and marker), so the corrected scene
+    """A hostile user's find: after an interrupted run, a run refused for its cloud (h of 0.05 dx: no neighbour;
+    exit 2) removed the staging folder and its checkpoint (with --resume it rewrote its metrics.json and marker), so the corrected scene
     had nothing to go on from. The cloud's checks now come before the folder is touched."""
     from taichi_sph.app import ownership
 
@@ -213,7 +213,7 @@ def test_a_refused_run_leaves_an_interrupted_run_s_staging_folder_as_it_was(tmp_
     (staging / "metrics.json").write_text(json.dumps({"name": "safe", "status": "failed",
                                                       "error": "interrupted (Ctrl-C)"}))
     (staging / "checkpoint" / "advect.npz").write_bytes(b"the state of an interrupted run")
-    bad = write_scene(tmp_path, dict(SCENE, kernel={"h": 1e-6}))
+    bad = write_scene(tmp_path, dict(SCENE, kernel={"h_factor": 0.05}))
     refused(capsys, ["run", str(bad), "--out", str(tmp_path / "o"), "--quiet"] + (["--resume"] if resume else []),
             tmp_path, "has no neighbour within the support")
 
