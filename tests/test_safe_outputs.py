@@ -203,8 +203,8 @@ def test_every_swept_cloud_file_and_every_mesh_is_an_input_no_run_replaces(tmp_p
 @pytest.mark.parametrize("resume", [False, True])
 def test_a_refused_run_leaves_an_interrupted_run_s_staging_folder_as_it_was(tmp_path, capsys, resume):
     """A hostile user's find: after an interrupted run, a run refused for its cloud (h of 0.05 dx: no neighbour;
-    exit 2) removed the staging folder and its checkpoint (with --resume it rewrote its metrics.json and marker), so the corrected scene
-    had nothing to go on from. The cloud's checks now come before the folder is touched."""
+    exit 2) removed the staging folder and its checkpoint (with --resume it rewrote its metrics.json and marker),
+    so the corrected scene had nothing to go on from. The cloud's checks now come before the folder is touched."""
     from taichi_sph.app import ownership
 
     staging = tmp_path / "o.staging"
