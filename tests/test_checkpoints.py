@@ -326,3 +326,33 @@ def test_a_signal_while_the_advection_writes_its_outputs_keeps_its_checkpoint(tm
     m = run_scene(parse_scene(scene), out=tmp_path / "o", resume=True, quiet=True)
     assert m["advect"]["checkpoints"]["resumed_from"]["at"] == pytest.approx(0.3)
     assert not (tmp_path / "o" / "checkpoint").exists()
+
+
+def test_a_resumed_advection_keeps_its_finished_reference_run(tmp_path, capsys):
+    """A hostile user's find: every --resume computed the reference run again before going on (22.5 of 27 s
+    there). Its end is now kept as a checkpoint of its own; the resumed run ends as an uninterrupted one."""
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    scene = {k: v for k, v in DAMAGED.items() if k != "relax"}
+    scene["advect"] = dict(scene["advect"], reference={"dt": 0.004})
+    whole = run_scene(parse_scene(scene), out=tmp_path / "whole", quiet=True)
+    save = Checkpoints.save
+
+    def save_then_stop(self, at, step, state):
+        save(self, at, step, state)
+        if self.stage == "advect" and at >= 0.2:
+            raise KeyboardInterrupt("SIGTERM")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Checkpoints, "save", save_then_stop)
+        with pytest.raises(KeyboardInterrupt):
+            run_scene(parse_scene(scene), out=tmp_path / "o", quiet=True)
+    kept = tmp_path / "o.staging" / "checkpoint" / "advect_reference.npz"
+    assert kept.is_file()
+    capsys.readouterr()
+    m = run_scene(parse_scene(scene), out=tmp_path / "o", resume=True, quiet=False)
+    err = capsys.readouterr().err
+    assert "advect_reference: resuming from the checkpoint" in err and "advect: reference run (" not in err
+    assert m["advect"]["position_error"] == whole["advect"]["position_error"]
+    assert m["advect"]["reference"]["steps"] == whole["advect"]["reference"]["steps"] == 100

@@ -154,16 +154,25 @@ def run(ctx, cfg) -> dict:
     result: dict = {}
     x_ref, ref_info = None, None
     if cfg.reference is not None:
-        # the reference run first, from the same initial cloud; the main run then leaves the cloud as its result
+        # the reference run first, from the same initial cloud; the main run then leaves the cloud as its result.
+        # Its end is kept as a checkpoint of its own: a resumed run does not compute it again
+        from taichi_sph.app.checkpoint import Checkpoints, array_problem
+
         r = cfg.reference
-        ref = _reference(ctx, cfg)
-        ctx.log(f"advect: reference run ({r.integrator}, dt {ref.plan.dt:.3g})")
-        with ctx.progress(cfg.t_end, "advect reference") as advance:
-            rres = ref.run(advance=advance)
-        x_ref = cloud.positions()
-        ref_info = {"integrator": r.integrator, "dt": ref.plan.dt if ref.plan.fixed_step else None, "tol": r.tol,
-                    "steps": rres.steps, "wall": rres.wall}
-        cloud.set_positions(x_initial)
+        kept = Checkpoints(ctx.folder, "advect_reference", None, ctx.metrics.get("scene_hash"), ctx.log)
+        done = kept.load(check=lambda arrays, meta: array_problem(arrays, "x", x_initial.shape, np.float64))
+        if done is not None:
+            x_ref, ref_info = done["arrays"]["x"], dict(done["meta"])
+        else:
+            ref = _reference(ctx, cfg)
+            ctx.log(f"advect: reference run ({r.integrator}, dt {ref.plan.dt:.3g})")
+            with ctx.progress(cfg.t_end, "advect reference") as advance:
+                rres = ref.run(advance=advance)
+            x_ref = cloud.positions()
+            ref_info = {"integrator": r.integrator, "dt": ref.plan.dt if ref.plan.fixed_step else None,
+                        "tol": r.tol, "steps": rres.steps, "wall": rres.wall}
+            kept.save(cfg.t_end, rres.steps, {"arrays": {"x": x_ref}, "meta": ref_info})
+            cloud.set_positions(x_initial)
 
     adv = _advection(ctx, cfg)
     t0 = time.perf_counter()
