@@ -247,3 +247,24 @@ def test_an_h_far_below_the_spacing_is_refused_by_validate(tmp_path, capsys, ker
     path = write(tmp_path, {"cloud": {"n": 100}, "kernel": kernel, "stokes": {}})
     err = refused(capsys, ["validate", str(path)])
     assert says in err and "nearly every node would be alone in its support" in err
+
+
+def test_a_direct_solve_is_budgeted_with_its_factorisation(tmp_path, capsys):
+    """A hostile user's find: solver direct at 1e5 2D nodes was estimated at 0.92 GiB and used 2.3 GB (SuperLU's
+    fill); at 1e6 it was estimated at 4.7 GiB and killed past 12 GB. The estimate now holds the factorisation
+    (nnz x 1.6 log2 N x 12 bytes in 2D), refused under a budget, naming diffusion.solver; cg is not charged it."""
+    from taichi_sph.app import budget
+    from taichi_sph.app.scene import load_scene
+
+    data = {"cloud": {"n": 100000}, "diffusion": {"solver": "direct"}, "runtime": {"memory_limit": 2.0}}
+    path = write(tmp_path, data)
+    err = refused(capsys, ["validate", str(path)])
+    assert "diffusion.solver: the run needs about 3.1 GiB" in err and "direct factorisation 2.2 GiB" in err
+    assert "use solver: cg (gmres for the strong Laplacian) at this size" in err
+    data["diffusion"]["solver"] = "cg"
+    terms = budget.estimate(load_scene(write(tmp_path, data))).terms
+    assert "direct factorisation" not in terms and terms["sparse matrices"] > 0
+    data["diffusion"]["solver"] = "auto"   # auto: direct up to 25000 SPD unknowns only
+    assert "direct factorisation" not in budget.estimate(load_scene(write(tmp_path, data))).terms
+    data["cloud"]["n"] = 20000
+    assert "direct factorisation" in budget.estimate(load_scene(write(tmp_path, data))).terms

@@ -130,11 +130,25 @@ def _stokes(scene, cfg, s: Size) -> dict:
     return {"stokes": s.n_total * s.dim * 8 * 4 * len(cfg.gradients)}
 
 
+# SuperLU's factors hold about this many times the matrix's nonzeros, times log2(N) in 2D and N^(1/3) in 3D (nested
+# dissection's fill; fitted to measured peaks, docs/bad_input.md "Budgets"): 2D 1e5 1.9 GB, 3D 1e4 0.6 GB
+DIRECT_FILL = {2: 1.6, 3: 0.5}
+DIRECT_FILL_UNSYMMETRIC = 1.8   # ... and this many times more for the strong Laplacian's LU (2D 1e5: 4.3 GB in all)
+
+
 def _diffusion(scene, cfg, s: Size) -> dict:
-    # nonzeros per row: the weak Laplacian couples neighbours of neighbours (radius 2R); 48 bytes per nonzero
-    # cover assembly, the CSR copies, the Dirichlet elimination and the AMG hierarchy
-    per_row = s.neighbours * (2**s.dim if cfg.laplacian == "weak" else 1) + 1
-    return {"sparse matrices": s.n_interior * per_row * 48}
+    # nonzeros per row: the weak and strong Laplacians couple neighbours of neighbours (radius 2R); 48 bytes per
+    # nonzero cover assembly, the CSR copies, the Dirichlet elimination and the AMG hierarchy
+    from taichi_sph.diffusion.solvers import choose
+
+    per_row = s.neighbours * (2**s.dim if cfg.laplacian != "fatehi_manzari" else 1) + 1
+    nnz = s.n_interior * per_row
+    out = {"sparse matrices": nnz * 48}
+    if choose(s.n_interior, cfg.laplacian != "strong", cfg.solver, int(min(nnz, 2**62))) == "direct":
+        growth = math.log2(max(s.n_interior, 2)) if s.dim == 2 else s.n_interior ** (1.0 / 3.0)
+        fill = DIRECT_FILL[s.dim] * growth * (DIRECT_FILL_UNSYMMETRIC if cfg.laplacian == "strong" else 1.0)
+        out["direct factorisation"] = nnz * fill * 12   # a value and an index per entry
+    return out
 
 
 def _advect(scene, cfg, s: Size) -> dict:
@@ -151,6 +165,7 @@ def _advect(scene, cfg, s: Size) -> dict:
 # the key that drives each term, and what to do about it (the refusal names the largest term's key)
 TERM_KEYS = {
     "nodes": ("cloud.n", "use fewer nodes"),
+    "direct factorisation": ("diffusion.solver", "use solver: cg (gmres for the strong Laplacian) at this size"),
     "neighbour table": ("kernel.h_factor (or kernel.h)", "use a smaller smoothing length or fewer nodes"),
     "frames": ("advect.frames_every", "keep fewer frames (a larger frames_every) or turn outputs.gif off"),
     "stokes samples": ("advect.stokes_every", "sample the Stokes default less often (a larger stokes_every)"),
