@@ -575,28 +575,31 @@ def sweep_axes(sweep: dict[str, list]) -> list[tuple[list[str], list[tuple]]]:
                 rows.append(tuple(v))
             else:
                 rows.append((v,))
+        seen_rows: set = set()
         for i, row in enumerate(rows):   # the same run twice: counted twice by every fit (2 and 2.0 alike)
-            if any(_same(row, other) for other in rows[:i]):
+            text = _value_key(row)
+            if text in seen_rows:
                 raise SceneError(f"sweep.{key}: {_short(list(row) if len(keys) > 1 else row[0])} is listed twice "
                                  f"(value {i + 1} of {len(rows)}); expected distinct values: a repeated run gives the "
                                  "same result and weighs twice in the fits")
+            seen_rows.add(text)
         axes.append((keys, rows))
     return axes
 
 
-def _same(a, b) -> bool:
-    """Two sweep values that resolve to the same scene: equal, numbers compared by value (2 and 2.0)."""
+def _value_key(v) -> str:
+    """A sweep value as text, numbers by value (2 and 2.0 alike): equal keys resolve to the same scene."""
     def norm(v):
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             return float(v) if abs(v) < 1e300 else v
         if isinstance(v, (list, tuple)):
             return [norm(x) for x in v]
-        return {k: norm(x) for k, x in v.items()} if isinstance(v, dict) else v
+        return {str(k): norm(x) for k, x in v.items()} if isinstance(v, dict) else v
 
     try:
-        return json.dumps(norm(a), sort_keys=True) == json.dumps(norm(b), sort_keys=True)
+        return json.dumps(norm(v), sort_keys=True)
     except (TypeError, ValueError):
-        return a == b
+        return repr(v)
 
 
 def expand_sweep(scene: Scene, raw: dict | None = None):
