@@ -304,3 +304,23 @@ def test_a_cache_hit_far_from_the_origin_gives_the_later_stages_the_same_cloud(t
     second = run_scene(parse_scene(data), out=tmp_path / "b", quiet=True)
     assert not first["relax"]["cached"] and second["relax"]["cached"]
     assert second["stokes"] == first["stokes"]
+
+
+def test_a_relaxation_into_a_log_says_how_far_it_is(tmp_path, capsys, monkeypatch):
+    """A hostile user's find: with stderr not a terminal (a batch job's log) a 1e6-node relaxation printed nothing
+    for minutes (rich's status line is a terminal's only). It now writes a line every RELAX_LOG_EVERY seconds."""
+    import yaml
+
+    import taichi_sph.app.stages.relax as stage
+    from taichi_sph.app.cli import main
+
+    monkeypatch.setattr(stage, "RELAX_LOG_EVERY", 0.0)
+    path = tmp_path / "r.yaml"
+    path.write_text(yaml.safe_dump({"runtime": {"arch": "cpu"}, "cloud": {"n": 300},
+                                    "relax": {"threshold": 0.5, "method": "fire"},
+                                    "outputs": {"image": False, "plots": False}}))
+    assert main(["run", str(path), "--out", str(tmp_path / "o")]) == 0
+    lines = [l for l in capsys.readouterr().err.splitlines() if "relax: iteration" in l]
+    assert len(lines) >= 5 and "max" in lines[0] and "(threshold 0.5)" in lines[0]
+    maxima = [float(l.split(": max ")[1].split()[0]) for l in lines]
+    assert maxima[-1] < maxima[0]

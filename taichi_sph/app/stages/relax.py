@@ -12,6 +12,7 @@ import contextlib
 import hashlib
 import json
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -112,11 +113,26 @@ def _stokes_norms(ops, gradient: str) -> np.ndarray:
     return np.linalg.norm(vec, axis=1)
 
 
+RELAX_LOG_EVERY = 10.0   # seconds between the relaxation's lines in a log (stderr not a terminal)
+
+
 @contextlib.contextmanager
 def _progress(ctx, cfg):
-    """A rich status line on stderr: iterations and the chosen norm of the Stokes default against the threshold."""
+    """A rich status line on stderr: iterations and the chosen norm of the Stokes default against the threshold;
+    into a log (stderr not a terminal), that line every RELAX_LOG_EVERY seconds."""
     if ctx.quiet:
         yield None
+        return
+    if not sys.stderr.isatty():   # a batch job's log: a long relaxation must not look hung
+        t0, last = time.perf_counter(), [time.perf_counter()]
+
+        def line(it: int, stats: dict) -> None:
+            now = time.perf_counter()
+            if now - last[0] >= RELAX_LOG_EVERY:
+                last[0] = now
+                ctx.log(f"relax: iteration {it}: {cfg.norm} {stats[cfg.norm]:.4g} (threshold {cfg.threshold:.4g}), "
+                        f"{now - t0:.0f} s")
+        yield line
         return
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
