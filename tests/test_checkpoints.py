@@ -143,6 +143,25 @@ DAMAGED = {
 TIMINGS = ("wall", "wall_plan", "wall_time", "cpu_time", "rebuild_time", "checkpoints")
 
 
+def stop_in_advection(scene: dict, out: Path, at: float = 0.2) -> None:
+    """Run ``scene`` into ``out`` and stop it (a KeyboardInterrupt, as a signal would) after its advection's
+    checkpoint at ``at``: the staging folder holds what it had then."""
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    save = Checkpoints.save
+
+    def save_then_stop(self, t, step, state):
+        save(self, t, step, state)
+        if self.stage == "advect" and t >= at:
+            raise KeyboardInterrupt("SIGTERM")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Checkpoints, "save", save_then_stop)
+        with pytest.raises(KeyboardInterrupt):
+            run_scene(parse_scene(scene), out=out, quiet=True)
+
+
 @pytest.fixture(scope="module")
 def stopped(tmp_path_factory):
     """An uninterrupted run, and the staging folder of the same run stopped in its advection (a KeyboardInterrupt
@@ -152,17 +171,7 @@ def stopped(tmp_path_factory):
 
     base = tmp_path_factory.mktemp("damaged")
     ref = run_scene(parse_scene(DAMAGED), out=base / "ref", quiet=True)
-    save = Checkpoints.save
-
-    def save_then_stop(self, at, step, state):
-        save(self, at, step, state)
-        if self.stage == "advect" and at >= 0.2:
-            raise KeyboardInterrupt("SIGTERM")
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(Checkpoints, "save", save_then_stop)
-        with pytest.raises(KeyboardInterrupt):
-            run_scene(parse_scene(DAMAGED), out=base / "stopped", quiet=True)
+    stop_in_advection(DAMAGED, base / "stopped")
     staging = base / "stopped.staging"
     assert {p.name for p in (staging / "checkpoint").iterdir()} == {"relax.npz", "advect.npz"}
     return base, ref, staging
@@ -337,17 +346,7 @@ def test_a_resumed_advection_keeps_its_finished_reference_run(tmp_path, capsys):
     scene = {k: v for k, v in DAMAGED.items() if k != "relax"}
     scene["advect"] = dict(scene["advect"], reference={"dt": 0.004})
     whole = run_scene(parse_scene(scene), out=tmp_path / "whole", quiet=True)
-    save = Checkpoints.save
-
-    def save_then_stop(self, at, step, state):
-        save(self, at, step, state)
-        if self.stage == "advect" and at >= 0.2:
-            raise KeyboardInterrupt("SIGTERM")
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(Checkpoints, "save", save_then_stop)
-        with pytest.raises(KeyboardInterrupt):
-            run_scene(parse_scene(scene), out=tmp_path / "o", quiet=True)
+    stop_in_advection(scene, tmp_path / "o")
     kept = tmp_path / "o.staging" / "checkpoint" / "advect_reference.npz"
     assert kept.is_file()
     capsys.readouterr()
