@@ -497,27 +497,34 @@ class Csg(Domain):
         return {self.op: [p.describe() for p in self.parts]}
 
 
-def _no_triangles(path: str) -> str:
-    """Why a file trimesh read gave no triangles (trimesh returns an empty mesh where it cannot read one)."""
+def _stl_problem(path: str) -> str | None:
+    """Why a .stl file cannot hold a surface (empty, too short, truncated, no facet), from its bytes alone, or None.
+    Read before trimesh, whose own reading of such bytes depends on optional packages (charset_normalizer)."""
     size = os.path.getsize(path)
     if size == 0:
         return "is an empty file (0 bytes)"
-    if path.lower().endswith(".stl"):
+    with open(path, "rb") as f:
+        head = f.read(84)
+    if head.lstrip()[:5].lower() == b"solid":
         with open(path, "rb") as f:
-            data = f.read()
-        if data.lstrip()[:5].lower() == b"solid":
-            if b"facet" not in data:
-                return "has no triangles (an ASCII STL with no facet)"
-            return "cannot read as STL (an ASCII STL whose facets trimesh cannot parse)"
-        if size < 84:
-            return (f"cannot read as STL (neither ASCII, which begins with 'solid', nor binary: {size} bytes, fewer than "
-                    "a binary STL's 84-byte header)")
-        count = int(np.frombuffer(data[80:84], "<u4")[0])
-        if size == 84 + 50 * count:
-            return "has no triangles (a binary STL of 0 facets)"
-        return (f"cannot read as STL (not ASCII, which begins with 'solid'; as binary its header says {count} triangles, "
-                f"which take 84 + 50 x {count} = {84 + 50 * count} bytes, and the file has {size}"
-                f"{': truncated?' if size < 84 + 50 * count else ''})")
+            return None if b"facet" in f.read() else "has no triangles (an ASCII STL with no facet)"
+    if size < 84:
+        return (f"cannot read as STL (neither ASCII, which begins with 'solid', nor binary: {size} bytes, fewer than "
+                "a binary STL's 84-byte header)")
+    count = int(np.frombuffer(head[80:84], "<u4")[0])
+    if size == 84 + 50 * count:
+        return "has no triangles (a binary STL of 0 facets)" if count == 0 else None
+    return (f"cannot read as STL (not ASCII, which begins with 'solid'; as binary its header says {count} triangles, "
+            f"which take 84 + 50 x {count} = {84 + 50 * count} bytes, and the file has {size}"
+            f"{': truncated?' if size < 84 + 50 * count else ''})")
+
+
+def _no_triangles(path: str) -> str:
+    """Why a file trimesh read gave no triangles (trimesh returns an empty mesh where it cannot read one)."""
+    if os.path.getsize(path) == 0:
+        return "is an empty file (0 bytes)"
+    if path.lower().endswith(".stl"):
+        return _stl_problem(path) or "cannot read as STL (an ASCII STL whose facets trimesh cannot parse)"
     import trimesh
 
     try:
@@ -590,6 +597,9 @@ class Mesh(Domain):
         import trimesh
 
         self.path = str(path)
+        if self.path.lower().endswith(".stl") and os.path.isfile(self.path) and (why := _stl_problem(self.path)):
+            raise CloudError(f"cloud.domain.mesh.path: {self.path} {why}; expected a closed surface mesh (.stl, .obj, "
+                             ".ply)")
         try:
             mesh = trimesh.load_mesh(self.path, force="mesh", process=False)
         except Exception as exc:  # noqa: BLE001 - trimesh raises many types for unreadable files
