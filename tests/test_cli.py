@@ -119,3 +119,22 @@ def test_validate_refuses_an_unknown_study(tmp_path, capsys):
     assert main(["validate", str(scene)]) == 2
     assert "study: unknown study 'nosuch'; known: diffusion_convergence, gamma_sweep, relax_methods" in \
         capsys.readouterr().err
+
+
+def test_progress_in_a_log_says_the_time_left(capsys, monkeypatch):
+    """A hostile user's find: a 1e6-node advection of about 11 days passed validate, and its log said nothing until
+    10 % (a day in). Into a log the progress is now a line every 10 % and at least every LOG_EVERY seconds, with
+    the time left at the pace so far."""
+    from taichi_sph.app import console
+
+    monkeypatch.setattr(console, "LOG_EVERY", 0.0)
+    clock = iter(float(t) for t in range(1000))
+    monkeypatch.setattr(console.time, "perf_counter", lambda: next(clock))
+    with console.progress("s", 100.0, "advect") as advance:   # the clock ticks 1 s a call
+        for _ in range(3):
+            advance(1.0)
+    lines = capsys.readouterr().err.splitlines()
+    assert lines == ["[s] advect: 1% (1.0 s, about 99 s left)", "[s] advect: 2% (2.0 s, about 98 s left)",
+                     "[s] advect: 3% (3.0 s, about 97 s left)"]   # 1 s a percent: 100 - k s left
+    assert console._duration(11 * 86400) == "11 days" and console._duration(3.1 * 3600) == "3.1 h"
+    assert console._duration(600) == "10 min" and console._duration(45) == "45 s"
