@@ -117,19 +117,6 @@ class Scene(Section):
                              "use a 3D field for dim: 3")
         if not self.sweep and self.fits:
             raise ValueError(f"fits: need a sweep (got {len(self.fits)} fits and no sweep)")
-        swept = {}
-        for key, values in (self.sweep or {}).items():   # the values of each swept key (zipped keys: by column)
-            keys = [k.strip() for k in str(key).split(",")]
-            for j, k in enumerate(keys):
-                swept[k] = [v[j] if len(keys) > 1 and isinstance(v, (list, tuple)) and len(v) == len(keys) else v
-                            for v in (values if isinstance(values, list) else [])]
-        for i, fit in enumerate(self.fits):
-            for which, k in [("y", fit.y)] + [("x", x) for x in ([fit.x] if isinstance(fit.x, str) else fit.x)]:
-                odd = [v for v in swept.get(k, []) if not (isinstance(v, (int, float)) and not isinstance(v, bool))]
-                if odd:
-                    raise ValueError(f"fits[{i}].{which}: {k} is swept over values that are not numbers (such as "
-                                     f"{_short(odd[0])}); a power law needs positive numbers (a key of names can "
-                                     "split the runs: by)")
         names = [f.name for f in self.fits]
         for i, name in enumerate(names):
             if name in names[:i]:
@@ -361,9 +348,10 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
         _check_stored_domain(scene.cloud.path, scene.dim, prefix)
     scene._base = base
     if scene.sweep:
-        count = 1
-        for keys, rows in sweep_axes(scene.sweep):
+        count, axes = 1, sweep_axes(scene.sweep)
+        for keys, rows in axes:
             count *= len(rows)
+        _check_fits_over(scene.fits, axes, prefix)
         if count > MAX_SWEEP_RUNS:
             raise SceneError(f"sweep: {count} combinations (got {len(scene.sweep)} keys); "
                              f"expected at most {MAX_SWEEP_RUNS} runs")
@@ -585,6 +573,24 @@ def sweep_axes(sweep: dict[str, list]) -> list[tuple[list[str], list[tuple]]]:
             seen_rows.add(text)
         axes.append((keys, rows))
     return axes
+
+
+def real_number(v) -> bool:
+    """A number a fit can take (bools are not: YAML's true is 1 to Python)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_fits_over(fits, axes, prefix: str = "") -> None:
+    """A fit whose x or y is a key swept over values that are not numbers is refused before any run (a power law
+    needs positive numbers)."""
+    swept = {k: [row[j] for row in rows] for keys, rows in axes for j, k in enumerate(keys)}
+    for i, fit in enumerate(fits):
+        for which, k in [("y", fit.y)] + [("x", x) for x in ([fit.x] if isinstance(fit.x, str) else fit.x)]:
+            odd = [v for v in swept.get(k, []) if not real_number(v)]
+            if odd:
+                raise SceneError(f"{prefix}fits[{i}].{which}: {k} is swept over values that are not numbers (such as "
+                                 f"{_short(odd[0])}); a power law needs positive numbers (a key of names can split "
+                                 "the runs: by)")
 
 
 def _value_key(v) -> str:

@@ -28,7 +28,7 @@ from taichi_sph.app import console, ownership
 from taichi_sph.app.executors import map_tasks, plan
 from taichi_sph.app.output import describe_failure, write_failure, write_json
 from taichi_sph.app.report import write_report
-from taichi_sph.app.scene import FitConfig, Scene, expand_sweep, scene_hash
+from taichi_sph.app.scene import FitConfig, Scene, expand_sweep, real_number, scene_hash
 
 
 def lookup(metrics: dict, params: dict, path: str):
@@ -41,10 +41,6 @@ def lookup(metrics: dict, params: dict, path: str):
             return None
         node = node[part]
     return node
-
-
-def _real(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def compute_fits(fits: list[FitConfig], runs: list[dict]) -> tuple[list[dict], list[dict]]:
@@ -72,7 +68,7 @@ def compute_fits(fits: list[FitConfig], runs: list[dict]) -> tuple[list[dict], l
                              + (f"; did you mean {near[0]}?" if near else "")})
             continue
         odd = [(which, k, v) for which, k in values for r in ok
-               if (v := lookup(r, r.get("params", {}), k)) is not None and not _real(v)]
+               if (v := lookup(r, r.get("params", {}), k)) is not None and not real_number(v)]
         if odd:
             which, k, v = odd[0]
             not_made.append({"what": fit.name, "why": f"{which}: {k} is not a number (got {json.dumps(v)[:60]}); a "
@@ -117,7 +113,7 @@ def _dotted(node: dict, prefix: str = "") -> list[str]:
     for k, v in node.items():
         if isinstance(v, dict):
             out += _dotted(v, f"{prefix}{k}.")
-        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+        elif real_number(v):
             out.append(f"{prefix}{k}")
     return out
 

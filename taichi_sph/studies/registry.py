@@ -30,13 +30,14 @@ def _relax_threshold(s):
     return s.relax.threshold if s.relax is not None else None
 
 
-# what each study tells runs apart by (its tables, plots and fits hold one run per cell): the keys, and the cell of
-# a resolved run scene
-CELLS: dict[str, tuple[tuple[str, ...], Callable]] = {
-    "diffusion_convergence": (("diffusion.laplacian", "diffusion.gradient", "relax.threshold", "cloud.n"),
+# what each study reads and tells runs apart by (its tables, plots and fits hold one run per cell): the stage it
+# reads, the keys, and the cell of a resolved run scene
+CELLS: dict[str, tuple[str, tuple[str, ...], Callable]] = {
+    "diffusion_convergence": ("diffusion", ("diffusion.laplacian", "diffusion.gradient", "relax.threshold", "cloud.n"),
                               lambda s: (s.diffusion.laplacian, s.diffusion.gradient, _relax_threshold(s), s.cloud.n)),
-    "gamma_sweep": (("advect.gamma", "cloud.n"), lambda s: (s.advect.gamma, s.cloud.n)),
-    "relax_methods": (("relax.method", "diffusion.laplacian", "diffusion.gradient", "relax.threshold", "cloud.n"),
+    "gamma_sweep": ("advect", ("advect.gamma", "cloud.n"), lambda s: (s.advect.gamma, s.cloud.n)),
+    "relax_methods": ("diffusion", ("relax.method", "diffusion.laplacian", "diffusion.gradient", "relax.threshold",
+                                    "cloud.n"),
                       lambda s: (s.relax.method if s.relax is not None else None, s.diffusion.laplacian,
                                  s.diffusion.gradient, _relax_threshold(s), s.cloud.n)),
 }
@@ -50,10 +51,9 @@ def check_study(name: str, combos=()) -> None:
         raise SceneError(f"study: unknown study {name!r}; known: {', '.join(sorted(STUDIES))}")
     if name not in CELLS:   # a study without cells takes any sweep
         return
-    keys, cell_of = CELLS[name]
+    need, keys, cell_of = CELLS[name]
     seen: dict = {}
     for index, (params, sub) in enumerate(combos):
-        need = "diffusion" if name != "gamma_sweep" else "advect"
         if getattr(sub, need) is None:
             raise SceneError(f"study: {name} reads each run's {need} stage, and the scene has no {need} section")
         cell = cell_of(sub)
