@@ -3,6 +3,7 @@ finished), and ``--resume`` then reuses the finished runs of the committed folde
 folder, computing only the rest (docs/studies.md)."""
 
 import json
+import shutil
 
 import pytest
 
@@ -228,3 +229,30 @@ def test_a_value_removed_from_a_sweep_keeps_its_finished_run_until_it_comes_back
     again = json.loads((out / "runs" / "002" / "metrics.json").read_text())
     assert again["timings"] == json.loads(first)["timings"] and again["folder"] == "runs/002"
     assert not (out / "runs.held").exists()
+
+
+def test_a_held_copy_cut_short_is_never_taken_for_a_finished_run(tmp_path, monkeypatch):
+    """A Ctrl-C while a finished run is copied into runs.held/ leaves <hash>.part, whose metrics.json may already
+    say ok while its other files are missing. It was found by its hash and reused when the value came back."""
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE)
+    run = ["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]
+    assert main(run[:-1]) == 0
+    scene.write_text(SCENE.replace("cloud.n: [100, 200, 400]", "cloud.n: [100, 200]"))
+    assert main(run) == 0
+    h = _metrics(out)["resume"]["held"][0]
+    whole = out / "runs.held" / h
+    cut = whole.with_name(h + ".part")
+    whole.rename(cut)
+    kept = [p for p in cut.iterdir() if p.name != "metrics.json"]
+    assert kept   # the run wrote more than its metrics
+    for p in kept:
+        p.unlink() if p.is_file() else shutil.rmtree(p)
+    scene.write_text(SCENE)
+    assert main(run) == 0
+    m = _metrics(out)
+    assert m["resume"]["reused"] == [0, 1] and [r["index"] for r in m["resume"]["recomputed"]] == []
+    assert sorted(p.name for p in (out / "runs" / "002").iterdir()) == sorted(
+        p.name for p in (out / "runs" / "001").iterdir())
+    assert not list(out.glob("runs.held*"))

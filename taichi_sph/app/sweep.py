@@ -328,6 +328,8 @@ def finished_by_hash(previous: Path | None) -> dict[str, Path]:
     found: dict[str, Path] = {}
     for done in sorted([*previous.glob("runs/*/metrics.json"), *previous.glob(f"{HELD}/*/metrics.json")])\
             if previous is not None else []:
+        if done.parent.name.endswith(PART):   # a copy that a Ctrl-C cut short: its metrics may say ok
+            continue
         try:
             m = json.loads(done.read_text())
         except (OSError, ValueError, UnicodeDecodeError):
@@ -357,6 +359,7 @@ def _from_previous(task: RunTask, previous: Path | None, by_hash: dict[str, Path
 
 
 HELD = ownership.SWEEP_DIRS[1]   # finished runs of a sweep folder that no index holds now (named by scene hash)
+PART = ".part"                   # a run folder being copied (:func:`_copy_run`); never a finished run
 
 
 def _hold_runs(folder: Path, wanted: list[str], previous: Path | None) -> tuple[dict[str, Path], dict[int, str]]:
@@ -385,6 +388,8 @@ def _hold_runs(folder: Path, wanted: list[str], previous: Path | None) -> tuple[
                                                    and _finished_hash(folder / "runs" / src.name) == h):
                 held.mkdir(exist_ok=True)
                 _copy_run(src, held / h)
+    for part in sorted(held.glob(f"*{PART}")) if held.is_dir() else []:   # copies cut short by an interruption
+        ownership.remove(part, ownership.protected_paths())
     found = {p.name: p for p in sorted(held.iterdir()) if (p / "metrics.json").is_file()} if held.is_dir() else {}
     return found, moved
 
@@ -414,7 +419,7 @@ def _adopt(task: RunTask, old: dict) -> dict:
 
 def _copy_run(src: Path, dst: Path) -> None:
     """Copy a run folder whole or not at all (a Ctrl-C midway leaves no half run that looks finished)."""
-    part = dst.with_name(dst.name + ".part")
+    part = dst.with_name(dst.name + PART)
     if part.exists():
         ownership.remove(part, ownership.protected_paths())
     shutil.copytree(src, part, symlinks=True)
