@@ -143,9 +143,10 @@ DAMAGED = {
 TIMINGS = ("wall", "wall_plan", "wall_time", "cpu_time", "rebuild_time", "checkpoints")
 
 
-def stop_in_advection(scene: dict, out: Path, at: float = 0.2) -> None:
-    """Run ``scene`` into ``out`` and stop it (a KeyboardInterrupt, as a signal would) after its advection's
-    checkpoint at ``at``: the staging folder holds what it had then."""
+def stop_in_advection(scene: dict, out: Path, at: float = 0.2, stage: str = "advect") -> None:
+    """Run ``scene`` into ``out`` and stop it (a KeyboardInterrupt, as a signal would) after the checkpoint at ``at``
+    of its advection (``stage``: advect_reference_run, of its reference run): the staging folder holds what it had
+    then."""
     from taichi_sph.app.runner import run_scene
     from taichi_sph.app.scene import parse_scene
 
@@ -153,7 +154,7 @@ def stop_in_advection(scene: dict, out: Path, at: float = 0.2) -> None:
 
     def save_then_stop(self, t, step, state):
         save(self, t, step, state)
-        if self.stage == "advect" and t >= at:
+        if self.stage == stage and t >= at:
             raise KeyboardInterrupt("SIGTERM")
 
     with pytest.MonkeyPatch.context() as mp:
@@ -355,3 +356,24 @@ def test_a_resumed_advection_keeps_its_finished_reference_run(tmp_path, capsys):
     assert "advect_reference: resuming from the checkpoint" in err and "advect: reference run (" not in err
     assert m["advect"]["position_error"] == whole["advect"]["position_error"]
     assert m["advect"]["reference"]["steps"] == whole["advect"]["reference"]["steps"] == 100
+
+
+def test_an_interrupted_reference_run_goes_on_from_its_checkpoint(tmp_path, capsys):
+    """The reference run of an advection checkpoints as the main run does: a SIGTERM in it lost it whole (a tight
+    dopri5 reference can be most of a run's time). The resumed run ends as an uninterrupted one."""
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    scene = {k: v for k, v in DAMAGED.items() if k != "relax"}
+    scene["advect"] = dict(scene["advect"], reference={"dt": 0.004})
+    whole = run_scene(parse_scene(scene), out=tmp_path / "whole", quiet=True)
+    stop_in_advection(scene, tmp_path / "o", at=0.2, stage="advect_reference_run")
+    going = tmp_path / "o.staging" / "checkpoint" / "advect_reference_run.npz"
+    assert going.is_file() and not going.with_name("advect_reference.npz").exists()
+    capsys.readouterr()
+    m = run_scene(parse_scene(scene), out=tmp_path / "o", resume=True, quiet=False)
+    err = capsys.readouterr().err
+    assert "advect_reference_run: resuming from the checkpoint at 0.2" in err
+    assert m["advect"]["position_error"] == whole["advect"]["position_error"]
+    assert m["advect"]["reference"]["steps"] == whole["advect"]["reference"]["steps"] == 100
+    assert not (tmp_path / "o" / "checkpoint").exists()

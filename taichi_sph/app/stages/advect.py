@@ -165,13 +165,25 @@ def run(ctx, cfg) -> dict:
             x_ref, ref_info = done["arrays"]["x"], dict(done["meta"])
         else:
             ref = _reference(ctx, cfg)
+            # while it runs, it checkpoints as the main run does (advect.checkpoint_every, and on a signal)
+            going = Checkpoints(ctx.folder, "advect_reference_run", cfg.checkpoint_every, ctx.metrics.get("scene_hash"),
+                                ctx.log)
+            saved = going.load(check=lambda arrays, meta: _checkpoint_problem(ref, ref.config, arrays, meta))
+
+            def start_over_reference() -> None:   # its checkpoint did not restore: from the initial cloud
+                nonlocal ref
+                cloud.set_positions(x_initial)
+                ref = _reference(ctx, cfg)
+
             ctx.log(f"advect: reference run ({r.integrator}, dt {ref.plan.dt:.3g})")
-            with ctx.progress(cfg.t_end, "advect reference") as advance:
-                rres = ref.run(advance=advance)
+            with ctx.progress(cfg.t_end, "advect reference") as advance, going.guard():
+                rres = going.resume(lambda resume: ref.run(advance=going.watch(advance), checkpoint=going,
+                                                           resume=resume), saved, start_over_reference)
             x_ref = cloud.positions()
             ref_info = {"integrator": r.integrator, "dt": ref.plan.dt if ref.plan.fixed_step else None,
                         "tol": r.tol, "steps": rres.steps, "wall": rres.wall}
             kept.save(cfg.t_end, rres.steps, {"arrays": {"x": x_ref}, "meta": ref_info})
+            going.clear()
             cloud.set_positions(x_initial)
 
     adv = _advection(ctx, cfg)
