@@ -48,63 +48,80 @@ def compute_fits(fits: list[FitConfig], runs: list[dict]) -> tuple[list[dict], l
     with positive values (others skipped), and a reason for each fit or group that could not be made (docs/
     conventions.md §6, ``fits_not_made``): a y, x or by path in no run's metrics (the nearest one named), a value
     that is not a number, too few runs, x that does not vary, or x values collinear in log."""
-    import difflib
-
     ok = [r for r in runs if r.get("status") == "ok"]
-    paths = sorted({p for r in ok for p in _dotted(r)} | {k for r in ok for k in r.get("params", {})})
     made, not_made = [], []
     for fit in fits:
-        if not ok:
-            not_made.append({"what": fit.name, "why": "no run of the sweep finished"})
+        why = _unusable(fit, ok)
+        if why is not None:
+            not_made.append({"what": fit.name, "why": why})
             continue
-        xkeys = [fit.x] if isinstance(fit.x, str) else list(fit.x)
-        values = [("y", fit.y)] + [("x", k) for k in xkeys]
-        absent = [(which, k) for which, k in values + [("by", b) for b in fit.by]
-                  if all(lookup(r, r.get("params", {}), k) is None for r in ok)]
-        if absent:
-            which, k = absent[0]
-            near = difflib.get_close_matches(k, paths, n=1, cutoff=0.6)
-            not_made.append({"what": fit.name, "why": f"{which}: {k} is in no run's metrics"
-                             + (f"; did you mean {near[0]}?" if near else "")})
-            continue
-        odd = [(which, k, v) for which, k in values for r in ok
-               if (v := lookup(r, r.get("params", {}), k)) is not None and not real_number(v)]
-        if odd:
-            which, k, v = odd[0]
-            not_made.append({"what": fit.name, "why": f"{which}: {k} is not a number (got {json.dumps(v)[:60]}); a "
-                             "power law needs positive numbers (a key of names can split the runs: by)"})
-            continue
-        groups: dict[tuple, list] = {}
-        for run in ok:
-            key = tuple((b, json.dumps(lookup(run, run["params"], b))) for b in fit.by)
-            xv = [lookup(run, run["params"], k) for k in xkeys]
-            yv = lookup(run, run["params"], fit.y)
-            rows = groups.setdefault(key, [])
-            if yv is None or any(v is None for v in xv) or yv <= 0 or any(v <= 0 for v in xv):
-                continue
-            rows.append((xv, yv))
-        for key, rows in groups.items():
-            by = {b: json.loads(v) for b, v in key}
-            where = f" in the group {', '.join(f'{b} = {v}' for b, v in by.items())}" if by else ""
-            xs = np.array([r[0] for r in rows], dtype=float).T.reshape(len(xkeys), len(rows))
-            ys = np.array([r[1] for r in rows], dtype=float)
-            if len(rows) < len(xkeys) + 1:
-                why = (f"{len(rows)} finished run{'s' if len(rows) != 1 else ''} with positive values of {fit.y} and "
-                       f"{', '.join(xkeys)}{where}; expected at least {len(xkeys) + 1}")
-            elif np.any(np.ptp(xs, axis=1) == 0):
-                why = f"{xkeys[int(np.flatnonzero(np.ptp(xs, axis=1) == 0)[0])]} does not vary{where}"
-            else:
-                try:
-                    exps, c = fit_power_law(xs, ys)
-                except ValueError as exc:   # collinear in log: only a combination of the exponents is known
-                    why = f"x: {', '.join(xkeys)}: {exc}{where}"
-                else:
-                    made.append({"what": fit.name, "y": fit.y, "x": xkeys, "by": by,
-                                 "value": exps[0] if len(exps) == 1 else exps, "intercept": c,
-                                 "data": {"x": xs.tolist(), "y": ys.tolist()}})
-                    continue
-            not_made.append({"what": fit.name, **({"by": by} if by else {}), "why": why})
+        for by, rows in _groups(fit, ok):
+            entry = _fit_group(fit, by, rows)
+            (made if "value" in entry else not_made).append(entry)
     return made, not_made
+
+
+def _xkeys(fit: FitConfig) -> list[str]:
+    return [fit.x] if isinstance(fit.x, str) else list(fit.x)
+
+
+def _unusable(fit: FitConfig, ok: list[dict]) -> str | None:
+    """Why no group of ``fit`` can be made over the finished runs ``ok`` (None: groups can be tried)."""
+    import difflib
+
+    if not ok:
+        return "no run of the sweep finished"
+    values = [("y", fit.y)] + [("x", k) for k in _xkeys(fit)]
+    absent = [(which, k) for which, k in values + [("by", b) for b in fit.by]
+              if all(lookup(r, r.get("params", {}), k) is None for r in ok)]
+    if absent:
+        which, k = absent[0]
+        paths = sorted({p for r in ok for p in _dotted(r)} | {k for r in ok for k in r.get("params", {})})
+        near = difflib.get_close_matches(k, paths, n=1, cutoff=0.6)
+        return f"{which}: {k} is in no run's metrics" + (f"; did you mean {near[0]}?" if near else "")
+    odd = [(which, k, v) for which, k in values for r in ok
+           if (v := lookup(r, r.get("params", {}), k)) is not None and not real_number(v)]
+    if odd:
+        which, k, v = odd[0]
+        return (f"{which}: {k} is not a number (got {json.dumps(v)[:60]}); a power law needs positive numbers (a key "
+                "of names can split the runs: by)")
+    return None
+
+
+def _groups(fit: FitConfig, ok: list[dict]) -> list[tuple[dict, list]]:
+    """(the ``by`` keys' values, the (x values, y) of its runs with positive values) for each group of ``fit``, in the
+    order of its first run (a group whose runs have none is kept, empty: it is reported)."""
+    groups: dict[tuple, list] = {}
+    for run in ok:
+        key = tuple((b, json.dumps(lookup(run, run["params"], b))) for b in fit.by)   # values may be lists
+        rows = groups.setdefault(key, [])
+        xv = [lookup(run, run["params"], k) for k in _xkeys(fit)]
+        yv = lookup(run, run["params"], fit.y)
+        if yv is not None and all(v is not None for v in xv) and yv > 0 and all(v > 0 for v in xv):
+            rows.append((xv, yv))
+    return [({b: json.loads(v) for b, v in key}, rows) for key, rows in groups.items()]
+
+
+def _fit_group(fit: FitConfig, by: dict, rows: list) -> dict:
+    """The fit of one group (an entry of ``fits``, with ``value``), or why it cannot be made (of ``fits_not_made``)."""
+    xkeys = _xkeys(fit)
+    where = f" in the group {', '.join(f'{b} = {v}' for b, v in by.items())}" if by else ""
+    xs = np.array([r[0] for r in rows], dtype=float).T.reshape(len(xkeys), len(rows))
+    ys = np.array([r[1] for r in rows], dtype=float)
+    if len(rows) < len(xkeys) + 1:
+        why = (f"{len(rows)} finished run{'s' if len(rows) != 1 else ''} with positive values of {fit.y} and "
+               f"{', '.join(xkeys)}{where}; expected at least {len(xkeys) + 1}")
+    elif np.any(np.ptp(xs, axis=1) == 0):
+        why = f"{xkeys[int(np.flatnonzero(np.ptp(xs, axis=1) == 0)[0])]} does not vary{where}"
+    else:
+        try:
+            exps, c = fit_power_law(xs, ys)
+        except ValueError as exc:   # collinear in log: only a combination of the exponents is known
+            why = f"x: {', '.join(xkeys)}: {exc}{where}"
+        else:
+            return {"what": fit.name, "y": fit.y, "x": xkeys, "by": by, "value": exps[0] if len(exps) == 1 else exps,
+                    "intercept": c, "data": {"x": xs.tolist(), "y": ys.tolist()}}
+    return {"what": fit.name, **({"by": by} if by else {}), "why": why}
 
 
 def _dotted(node: dict, prefix: str = "") -> list[str]:
