@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, Optional, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 Gradient = Literal["class", "r0", "r1"]
 
@@ -19,6 +19,13 @@ def _auto_or_positive(v):
     return v
 
 
+def _whole(v):
+    if isinstance(v, float) and v.is_integer():   # 1e5, 2.0: YAML floats that are integers (inf and nan are not)
+        return int(v)
+    return v
+
+
+Count = Annotated[int, BeforeValidator(_whole)]   # an integer key; 1e5 is 100000, 2500.5 and true are refused
 AutoOrPositive = Annotated[Union[Literal["auto"], float], AfterValidator(_auto_or_positive)]   # a step: auto or > 0
 STAGES = ("relax", "stokes", "diffusion", "advect")   # the order in which present stages run
 
@@ -31,15 +38,15 @@ class Section(BaseModel):
 class RuntimeConfig(Section):
     arch: Literal["auto", "cpu", "cuda", "vulkan"] = "auto"   # auto: a GPU if there is one, else the CPU
     precision: Literal["f32", "f64"] = "f64"                  # real type of every Taichi array
-    seed: int = Field(0, ge=0, le=2**31 - 1)                  # seeds cloud generation and Taichi's RNG (an int32)
+    seed: Count = Field(0, ge=0, le=2**31 - 1)                # seeds cloud generation and Taichi's RNG (an int32)
     memory_limit: Optional[float] = Field(None, gt=0.0)       # GiB a run may use (estimated before it starts);
     #                                                           null: the memory the machine has available
 
 
 class CloudConfig(Section):
     layout: Literal["cartesian", "halton", "jittered", "random", "file"] = "halton"   # how the nodes are made (file: read)
-    n: Optional[int] = Field(None, ge=1)            # interior nodes (cartesian: nearest full lattice); default 2500
-    boundary_layers: Union[Literal["auto"], int] = 2   # fixed layers around the domain, or auto
+    n: Optional[Count] = Field(None, ge=1)          # interior nodes (cartesian: nearest full lattice); default 2500
+    boundary_layers: Union[Literal["auto"], Count] = 2   # fixed layers around the domain, or auto
     domain: Optional[Union[list[list[float]], dict[str, Any]]] = None   # [[lo...], [hi...]] or a mapping
     #                                                 {disc: {...}}, {difference: [...]}, ... (docs/domains.md);
     #                                                 default the unit box
@@ -79,24 +86,24 @@ class RelaxConfig(Section):
     threshold: Optional[float] = Field(1.0, ge=0.0)   # stop when norm(|grad*1|) <= threshold; null skips the stage
     #                                                 (absolute, in 1/length: the paper's levels are the unit square's)
     norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
-    max_iterations: int = Field(20000, ge=0)        # stop (converged: false) after this many accepted steps
+    max_iterations: Count = Field(20000, ge=0)      # stop (converged: false) after this many accepted steps
     method: Literal["auto", "descent", "fire", "newton", "active"] = "auto"   # auto: active on large clouds (norm
     #                                                 max; relax.relaxation.AUTO_ACTIVE_MIN), else fire; descent: the
     #                                                 paper's; newton: Newton-Krylov; active: FIRE on an active set
     step: AutoOrPositive = "auto"                   # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
-    history_every: int = Field(1, ge=1)             # record the history every this many iterations (and the last)
+    history_every: Count = Field(1, ge=1)           # record the history every this many iterations (and the last)
     max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx
     skin: Optional[float] = Field(None, ge=0.0)     # neighbour-list skin in dx (null: max(0.3, 2 max_move); 0: none)
-    patience: int = Field(2000, ge=1)               # stop after max(patience, iterations/4) iterations, no 1% gain
+    patience: Count = Field(2000, ge=1)             # stop after max(patience, iterations/4) iterations, no 1% gain
     cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
     cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the cwd)
-    checkpoint_every: Optional[int] = Field(None, ge=1)   # iterations between checkpoints (--resume); null: none
+    checkpoint_every: Optional[Count] = Field(None, ge=1)  # iterations between checkpoints (--resume); null: none
     active_fraction: Optional[float] = Field(None, gt=0.0, le=1.0)   # active: nodes with |grad*1| > this x
     #                                                 threshold move (null: 1 for class/r0, 0.2 for r1, whose
     #                                                 level is at most 0.1: relax.active.LEVEL_MAX) ...
-    active_rings: Optional[int] = Field(None, ge=0, le=8)   # ... with this many rings of skin-list neighbours
+    active_rings: Optional[Count] = Field(None, ge=0, le=8)  # ... with this many rings of skin-list neighbours
     #                                                 around them (null: 1 for class/r0, 0 for r1)
-    active_every: int = Field(50, ge=1)             # active: iterations between global checks (all nodes, new set)
+    active_every: Count = Field(50, ge=1)           # active: iterations between global checks (all nodes, new set)
     prelude: Literal["none", "class"] = "none"      # r1: relax class to the same threshold first (1.4x faster on
     #                                                 the active set; then the smooth correction from 3e4 nodes;
     #                                                 opt-in: docs/relax.md, "The class prelude of r1", "The smooth
@@ -124,7 +131,7 @@ class DiffusionConfig(Section):
     solver: Literal["auto", "direct", "cg", "gmres", "bicgstab"] = "auto"   # auto: direct up to 25000 unknowns
     #                                                 (strong: 1e5), else AMG-preconditioned CG (or GMRES: strong)
     tol: float = Field(1e-10, gt=0.0, lt=1.0)       # relative residual of the iterative solvers
-    maxiter: int = Field(2000, ge=1)                # iteration cap of the iterative solvers (not converged: reported)
+    maxiter: Count = Field(2000, ge=1)              # iteration cap of the iterative solvers (not converged: reported)
     preconditioner: Literal["amg", "amg64", "amg_parity", "none"] = "amg"   # one V-cycle of smoothed-aggregation
     #                                                 AMG (pyamg) per iteration, hierarchy in float32 (amg64: float64;
     #                                                 amg_parity: on the constant and the lattice parity modes)
@@ -168,7 +175,7 @@ class AdvectConfig(Section):
     average_window: list[float] = Field(default_factory=lambda: [0.1, 0.9], min_length=2, max_length=2)
     #                                                 stokes_time_average over t in [a, b] * t_end
     gif_fps: float = Field(12.0, gt=0.0)            # frames per second of the GIF
-    max_steps: int = Field(50_000_000, ge=1)        # steps (accepted + rejected) before giving up; a fixed dt with
+    max_steps: Count = Field(50_000_000, ge=1)      # steps (accepted + rejected) before giving up; a fixed dt with
     #                                                 more than this many steps to t_end is refused before the run
     reference: Optional[ReferenceRunConfig] = None  # a small-step run of the same cloud: position_error at t_end
     checkpoint_every: Optional[float] = Field(None, gt=0.0)   # time between checkpoints (--resume); null: none

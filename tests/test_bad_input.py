@@ -350,8 +350,11 @@ def test_exponent_floats_are_numbers(tmp_path):
     path = write(tmp_path, "relax: {step: 1e6}\nkernel: {h: 1.0e-3}\nadvect: {t_end: 2.5E1}\n")
     scene = load_scene(path)
     assert scene.relax.step == 1e6 and scene.kernel.h == 1e-3 and scene.advect.t_end == 25.0
-    with pytest.raises(SceneError, match=r"cloud.n: Input should be a valid integer \(got 1000.0\)"):
-        load_scene(write(tmp_path, "cloud: {n: 1e3}\n", "n.yaml"))
+    # an integer key takes a whole float (refused until 2026-12-24, though nobody writes 10⁵ nodes as 100000)
+    scene = load_scene(write(tmp_path, "cloud: {n: 1e3}\nrelax: {max_iterations: 2.0e4}\n", "n.yaml"))
+    assert scene.cloud.n == 1000 and type(scene.cloud.n) is int and type(scene.relax.max_iterations) is int
+    with pytest.raises(SceneError, match=r"cloud.n: Input should be a valid integer \(got 1000.5\)"):
+        load_scene(write(tmp_path, "cloud: {n: 1.0005e3}\n", "m.yaml"))
 
 
 def test_repeated_node_against_numpy_unique():
