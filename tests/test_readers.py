@@ -2,6 +2,7 @@
 
 import pickle
 import re
+from pathlib import Path
 
 import meshio
 import numpy as np
@@ -415,3 +416,42 @@ def test_a_file_of_fixed_nodes_only_is_named_as_such(tmp_path, capsys):
     scene.write_text(f"name: s\ncloud: {{layout: file, path: {path}}}\nstokes: {{}}\n")
     assert main(["run", str(scene), "--out", str(tmp_path / "o")]) == 2
     assert "every one of its 400 nodes is fixed: no moving node to compute on" in capsys.readouterr().err
+
+
+def test_a_paraview_csv_reads_its_points_and_names_the_columns_left_out(tmp_path):
+    """ParaView's "Save Data" CSV: quoted names, the positions as Points:0-2 after the point data. Every column but
+    x, y, z, volume and fixed used to be refused, so no such file could be read without editing it."""
+    x = np.random.default_rng(4).random((30, 2))
+    path = tmp_path / "pv.csv"
+    rows = [f"1000,0.1,{float(a)!r},{float(b)!r},0" for a, b in x]
+    path.write_text('"rho","velocity:0","Points:0","Points:1","Points:2"\n' + "\n".join(rows) + "\n")
+    got = read_cloud(path, 2)
+    assert np.array_equal(got.x, x) and got.volume is None and got.fixed is None
+    assert "2 columns not read: rho, velocity:0 (read: x, y, z)" in got.notes
+
+
+@pytest.mark.parametrize("header, says", [
+    ("x,y,volumes", "found a column volumes; did you mean volume?"),
+    ("x,y,is_fixed", "found a column is_fixed; did you mean fixed?"),
+    ("x,y,Points:0", "each once (found x, y, points:0)"),
+])
+def test_a_misspelt_or_repeated_column_is_refused(tmp_path, header, says):
+    """A column left out would be replaced without a word (volumes from the domain, every node moving)."""
+    path = tmp_path / "c.csv"
+    path.write_text(header + "\n0.1,0.2,1\n0.5,0.6,0\n")
+    with pytest.raises(CloudError) as err:
+        read_cloud(path, 2)
+    assert says in str(err.value)
+
+
+def test_a_run_says_which_columns_it_did_not_read(tmp_path, capsys, monkeypatch):
+    from taichi_sph.app.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    x = np.random.default_rng(5).random((300, 2))
+    Path("pv.csv").write_text('"rho","Points:0","Points:1"\n' + "\n".join(f"1000,{float(a)!r},{float(b)!r}"
+                                                                          for a, b in x) + "\n")
+    Path("pv.yaml").write_text("cloud: {layout: file, path: pv.csv, domain: [[0, 0], [1, 1]]}\nstokes: {}\n"
+                               "outputs: {image: false, plots: false}\n")
+    assert main(["run", "pv.yaml", "--out", "o", "--arch", "cpu"]) == 0
+    assert "[pv] cloud: 1 column not read: rho (read: x, y)" in capsys.readouterr().err

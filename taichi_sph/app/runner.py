@@ -104,6 +104,8 @@ def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
     cloud.rebuild()
     ops = Operators(cloud)
     ctx = RunContext(scene=scene, cloud=cloud, ops=ops, folder=folder, quiet=quiet)
+    for note in arrays.meta.get("notes", []):   # what the cloud's reading assumed (metrics.json keeps them too)
+        ctx.log(f"cloud: {note}")
     rounding = cloud.rounding
     if rounding > ROUNDING_WARN:   # f32 on a long domain or a huge cloud: say what it costs
         precision = runtime.current().precision

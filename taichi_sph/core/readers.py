@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import difflib
 import functools
 import io
 import json
@@ -233,9 +234,19 @@ def _split(line: str, sep: str | None) -> list[str]:
     return [t.replace(",", ".") for t in fields] if sep == ";" else fields   # 0,25;0,5 is 0.25 and 0.5
 
 
-def _header(line: str) -> list[str]:
+POSITION_ALIASES = {"points:0": "x", "points:1": "y", "points:2": "z"}   # ParaView's CSV export of point data
+COLUMNS = ("x", "y", "z", "volume", "fixed")   # the columns read; any other is left out, with a note
+
+
+def _names(line: str) -> list[str]:
+    """The column names of a header line as written, lower case and unquoted."""
     line = line.lstrip().lstrip("#")
-    return [h.strip().lower() for h in _split(line, _separator(line))]
+    return [h.strip().strip("\"'").strip().lower() for h in _split(line, _separator(line))]
+
+
+def _header(line: str) -> list[str]:
+    """The columns of a header line: :func:`_names`, ParaView's Points:k read as x, y, z."""
+    return [POSITION_ALIASES.get(h, h) for h in _names(line)]
 
 
 def _flags(path: Path, column: np.ndarray) -> np.ndarray:
@@ -267,10 +278,25 @@ def read_text(path: Path) -> ImportedCloud:
     start = next((k for k, (ln, named) in enumerate(zip(lines, names)) if named or not ln.lstrip().startswith("#")), 0)
     lines = lines[start:]   # comment lines before the header left out
     header = _header(lines[0])
-    known = {"x", "y", "z", "volume", "fixed"}
-    if not {"x", "y"} <= set(header) or not set(header) <= known | {""} or len(set(header)) != len(header):
-        raise _refuse(path, "a header line naming the columns x, y[, z][, volume][, fixed]",
-                      f"found {', '.join(header)[:80]}")
+    named = [h for h in header if h in COLUMNS]
+    if not {"x", "y"} <= set(header) or len(set(named)) != len(named):
+        raise _refuse(path, "a header line naming the columns x, y[, z][, volume][, fixed] (or ParaView's Points:0, "
+                      "Points:1[, Points:2]), each once", f"found {', '.join(_names(lines[0]))[:80]}")
+    left = [h for h in header if h not in COLUMNS]
+    for h in left:   # a misspelt column is refused, not left out: its values would be silently replaced
+        near = difflib.get_close_matches(h, [c for c in COLUMNS if c not in named], n=1, cutoff=0.75)
+        if near:
+            raise _refuse(path, "columns named x, y[, z][, volume][, fixed] (any other is not read)",
+                          f"found a column {h}; did you mean {near[0]}?")
+    cloud = _text_columns(path, lines, header)
+    if left:
+        cloud.notes.append(f"{len(left)} column{'s' if len(left) > 1 else ''} not read: "
+                           f"{', '.join(left[:8])}{', ...' if len(left) > 8 else ''} (read: {', '.join(named)})")
+    return cloud
+
+
+def _text_columns(path: Path, lines: list[str], header: list[str]) -> ImportedCloud:
+    """The data lines after the header of :func:`read_text`, its columns named by ``header``."""
     sep = _separator(lines[0].lstrip().lstrip("#"))
     data = lines[1:]
     if any("#" in ln for ln in data):
@@ -284,7 +310,7 @@ def read_text(path: Path) -> ImportedCloud:
     if not rows:
         raise _refuse(path, "at least one data line after the header")
     table = np.array(rows, dtype=str)
-    col = {name: table[:, k] for k, name in enumerate(header)}
+    col = {name: table[:, k] for k, name in enumerate(header) if name in COLUMNS}
     try:
         x = np.stack([col[a].astype(np.float64) for a in ("x", "y", "z") if a in col], axis=1)
         volume = col["volume"].astype(np.float64) if "volume" in col else None
@@ -308,7 +334,7 @@ def _numeric_table(data: list[str], sep: str | None, header: list[str]) -> Impor
         return None
     if table.shape != (len(data), len(header)):
         return None
-    col = {name: table[:, k] for k, name in enumerate(header)}
+    col = {name: table[:, k] for k, name in enumerate(header) if name in COLUMNS}
     fixed = col.get("fixed")
     if fixed is not None and not np.all((fixed == 0) | (fixed == 1)):
         return None
