@@ -455,3 +455,11 @@ def test_a_run_says_which_columns_it_did_not_read(tmp_path, capsys, monkeypatch)
                                "outputs: {image: false, plots: false}\n")
     assert main(["run", "pv.yaml", "--out", "o", "--arch", "cpu"]) == 0
     assert "[pv] cloud: 1 column not read: rho (read: x, y)" in capsys.readouterr().err
+
+
+def test_a_paraview_polydata_file_is_refused_with_what_to_save_instead(tmp_path):
+    path = tmp_path / "points.vtp"
+    path.write_text('<VTKFile type="PolyData"></VTKFile>\n')
+    with pytest.raises(CloudError, match=r"expected one of the extensions .*\(a VTK PolyData file: meshio has no "
+                                         r"reader for it; in ParaView, save the points as \.vtu or \.csv\)"):
+        read_cloud(path)

@@ -375,6 +375,13 @@ READERS: dict[str, Callable[[Path], ImportedCloud]] = {
 }
 
 
+# formats users have that no reader here takes, and what to write instead
+OTHER_FORMATS = {".vtp": "a VTK PolyData file: meshio has no reader for it; in ParaView, save the points as .vtu or .csv",
+                 ".pvtu": "a parallel VTK file: in ParaView, merge the pieces (Merge Blocks) and save as .vtu",
+                 ".vtm": "a VTK multiblock file: in ParaView, merge its blocks (Merge Blocks) and save as .vtu",
+                 ".xlsx": "a spreadsheet: save it as .csv"}
+
+
 def repeated_node(x: np.ndarray) -> tuple[int, int, int] | None:
     """(i, j, count): the first node j, in file order, equal to an earlier node i, and how many nodes repeat an
     earlier one; None when all rows of the finite positions x differ. Rows are hashed and only those sharing a hash
@@ -456,7 +463,9 @@ def _read_cloud_once(given: str, where: str, digest: str) -> ImportedCloud:
     path = Path(given)
     reader = READERS.get(path.suffix.lower())
     if reader is None:
-        raise CloudError(f"cloud.path: {path.name}: expected one of the extensions {', '.join(sorted(READERS))}")
+        hint = OTHER_FORMATS.get(path.suffix.lower(), "")
+        raise CloudError(f"cloud.path: {path.name}: expected one of the extensions {', '.join(sorted(READERS))}"
+                         + (f" ({hint})" if hint else ""))
     c = reader(path)
     npz = path.suffix.lower() == ".npz"
     for key in ("x", "volume", "fixed"):   # strings or complex numbers: refused, not converted or truncated
