@@ -463,3 +463,16 @@ def test_a_paraview_polydata_file_is_refused_with_what_to_save_instead(tmp_path)
     with pytest.raises(CloudError, match=r"expected one of the extensions .*\(a VTK PolyData file: meshio has no "
                                          r"reader for it; in ParaView, save the points as \.vtu or \.csv\)"):
         read_cloud(path)
+
+
+def test_vtu_point_data_are_read_as_text_columns_are(tmp_path):
+    """Volume is volume (ParaView writes names as the code gave them), another array is named in the notes, a near
+    miss is refused (before: Volume and volumes alike were left out without a word, the volumes recomputed)."""
+    x = np.c_[np.random.default_rng(6).random((20, 2)), np.zeros(20)]
+    cells = [("vertex", np.arange(20)[:, None])]
+    meshio.write(tmp_path / "a.vtu", meshio.Mesh(x, cells, point_data={"Volume": np.full(20, 0.05), "rho": np.ones(20)}))
+    got = read_cloud(tmp_path / "a.vtu", 2)
+    assert np.array_equal(got.volume, np.full(20, 0.05)) and "1 point data array not read: rho (read: volume)" in got.notes
+    meshio.write(tmp_path / "b.vtu", meshio.Mesh(x, cells, point_data={"volumes": np.ones(20)}))
+    with pytest.raises(CloudError, match="found a point data array volumes; did you mean volume"):
+        read_cloud(tmp_path / "b.vtu", 2)

@@ -282,17 +282,25 @@ def read_text(path: Path) -> ImportedCloud:
     if not {"x", "y"} <= set(header) or len(set(named)) != len(named):
         raise _refuse(path, "a header line naming the columns x, y[, z][, volume][, fixed] (or ParaView's Points:0, "
                       "Points:1[, Points:2]), each once", f"found {', '.join(_names(lines[0]))[:80]}")
-    left = [h for h in header if h not in COLUMNS]
-    for h in left:   # a misspelt column is refused, not left out: its values would be silently replaced
-        near = difflib.get_close_matches(h, [c for c in COLUMNS if c not in named], n=1, cutoff=0.75)
-        if near:
-            raise _refuse(path, "columns named x, y[, z][, volume][, fixed] (any other is not read)",
-                          f"found a column {h}; did you mean {near[0]}?")
+    note = _left_out(path, header, COLUMNS, "column", "columns named x, y[, z][, volume][, fixed]")
     cloud = _text_columns(path, lines, header)
-    if left:
-        cloud.notes.append(f"{len(left)} column{'s' if len(left) > 1 else ''} not read: "
-                           f"{', '.join(left[:8])}{', ...' if len(left) > 8 else ''} (read: {', '.join(named)})")
+    cloud.notes += note
     return cloud
+
+
+def _left_out(path: Path, names: list[str], read: tuple, what: str, expected: str) -> list[str]:
+    """The note naming the ``names`` not in ``read`` (none: []). A near miss of a name of ``read`` that is absent
+    (volumes, is_fixed) is refused instead: left out, its values would be replaced without a word."""
+    given = [n for n in names if n in read]
+    left = [n for n in names if n not in read]
+    for n in left:
+        near = difflib.get_close_matches(n, [r for r in read if r not in given], n=1, cutoff=0.75)
+        if near:
+            raise _refuse(path, f"{expected} (any other is not read)", f"found a {what} {n}; did you mean {near[0]}?")
+    if not left:
+        return []
+    return [f"{len(left)} {what}{'s' if len(left) > 1 else ''} not read: {', '.join(left[:8])}"
+            f"{', ...' if len(left) > 8 else ''} (read: {', '.join(given) or 'the points'})"]
 
 
 def _text_columns(path: Path, lines: list[str], header: list[str]) -> ImportedCloud:
@@ -359,14 +367,18 @@ def read_meshio(path: Path) -> ImportedCloud:
     x = np.asarray(mesh.points, dtype=np.float64)
     if x.ndim != 2 or len(x) == 0:
         raise _refuse(path, "points", "the file has none")
-    data = mesh.point_data
+    names = [k.strip().lower() for k in mesh.point_data]   # as text columns: Volume is volume
+    if len(set(names)) != len(names):
+        raise _refuse(path, "point data named once each, whatever the case", f"found {', '.join(mesh.point_data)[:80]}")
+    note = _left_out(path, names, ("volume", "fixed"), "point data array", "point data named volume and fixed")
+    data = dict(zip(names, mesh.point_data.values()))
     volume = np.asarray(data["volume"], dtype=np.float64).reshape(-1) if "volume" in data else None
     fixed = np.asarray(data["fixed"]).reshape(-1) if "fixed" in data else None
     if fixed is not None:
         if not np.all((fixed == 0) | (fixed == 1)):
             raise _refuse(path, "point data 'fixed' of 0/1")
         fixed = fixed.astype(bool)
-    return ImportedCloud(x=x, volume=volume, fixed=fixed, format=path.suffix.lstrip("."))
+    return ImportedCloud(x=x, volume=volume, fixed=fixed, format=path.suffix.lstrip("."), notes=note)
 
 
 READERS: dict[str, Callable[[Path], ImportedCloud]] = {
