@@ -470,9 +470,10 @@ def test_vtu_point_data_are_read_as_text_columns_are(tmp_path):
     miss is refused (before: Volume and volumes alike were left out without a word, the volumes recomputed)."""
     x = np.c_[np.random.default_rng(6).random((20, 2)), np.zeros(20)]
     cells = [("vertex", np.arange(20)[:, None])]
-    meshio.write(tmp_path / "a.vtu", meshio.Mesh(x, cells, point_data={"Volume": np.full(20, 0.05), "rho": np.ones(20)}))
+    data = {"Volume": np.full(20, 0.05), "rho": np.ones(20)}
+    meshio.write(tmp_path / "a.vtu", meshio.Mesh(x, cells, point_data=data))
     got = read_cloud(tmp_path / "a.vtu", 2)
-    assert np.array_equal(got.volume, np.full(20, 0.05)) and "1 point data array not read: rho (read: volume)" in got.notes
+    assert np.array_equal(got.volume, data["Volume"]) and "1 point data array not read: rho (read: volume)" in got.notes
     meshio.write(tmp_path / "b.vtu", meshio.Mesh(x, cells, point_data={"volumes": np.ones(20)}))
     with pytest.raises(CloudError, match="found a point data array volumes; did you mean volume"):
         read_cloud(tmp_path / "b.vtu", 2)

@@ -388,7 +388,8 @@ READERS: dict[str, Callable[[Path], ImportedCloud]] = {
 
 
 # formats users have that no reader here takes, and what to write instead
-OTHER_FORMATS = {".vtp": "a VTK PolyData file: meshio has no reader for it; in ParaView, save the points as .vtu or .csv",
+OTHER_FORMATS = {".vtp": "a VTK PolyData file: meshio has no reader for it; in ParaView, save the points as .vtu or "
+                         ".csv",
                  ".pvtu": "a parallel VTK file: in ParaView, merge the pieces (Merge Blocks) and save as .vtu",
                  ".vtm": "a VTK multiblock file: in ParaView, merge its blocks (Merge Blocks) and save as .vtu",
                  ".xlsx": "a spreadsheet: save it as .csv"}
