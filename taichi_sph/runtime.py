@@ -45,7 +45,8 @@ def init(arch: str = "auto", precision: str = "f64", seed: int = 0, verbose: boo
 
     fp = ti.f64 if precision == "f64" else ti.f32
     backends = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}
-    if arch == "auto":
+    if arch == "auto":   # a machine without a GPU is not worth a warning ("libcuda.so lib not found")
+        ti.set_logging_level(ti.INFO if verbose else ti.ERROR)
         got = next((name for name in ("cuda", "vulkan") if is_arch_supported(backends[name])), "cpu")
     elif arch != "cpu" and not is_arch_supported(backends[arch]):
         raise RuntimeError(f"arch {arch!r} is not available on this machine (use --arch cpu or auto)")
