@@ -477,3 +477,27 @@ def test_vtu_point_data_are_read_as_text_columns_are(tmp_path):
     meshio.write(tmp_path / "b.vtu", meshio.Mesh(x, cells, point_data={"volumes": np.ones(20)}))
     with pytest.raises(CloudError, match="found a point data array volumes; did you mean volume"):
         read_cloud(tmp_path / "b.vtu", 2)
+
+
+@pytest.mark.parametrize("fmt", ["csv", "vtu"])
+def test_volumes_from_mass_and_density_as_for_pysph_dumps(tmp_path, fmt):
+    """An SPH code's output (mass and density, no volume) gives V = m / rho, as PySPH's dumps do; a density of 0 is
+    named. Before 2026-12-24 both columns were refused (csv) or left out (vtu), the volumes taken from the domain."""
+    rng = np.random.default_rng(7)
+    x, m, rho = rng.random((25, 2)), rng.uniform(1, 2, 25), rng.uniform(900, 1100, 25)
+    path = tmp_path / f"c.{fmt}"
+
+    def write(rho):
+        if fmt == "csv":
+            path.write_text("x,y,Mass,Density\n" + "\n".join(f"{float(a)!r},{float(b)!r},{float(c)!r},{float(d)!r}"
+                                                             for (a, b), c, d in zip(x, m, rho)) + "\n")
+        else:
+            meshio.write(path, meshio.Mesh(np.c_[x, np.zeros(25)], [("vertex", np.arange(25)[:, None])],
+                                           point_data={"mass": m, "rho": rho}))
+
+    write(rho)
+    got = read_cloud(path, 2)
+    assert np.allclose(got.volume, m / rho, rtol=1e-15, atol=0) and "volumes V = m / rho" in got.notes
+    write(np.where(np.arange(25) == 3, 0.0, rho))
+    with pytest.raises(CloudError, match=r"a positive finite density rho for V = m / rho \((node|point) 3 has rho = 0\)"):
+        read_cloud(path, 2)

@@ -162,12 +162,7 @@ def _from_pysph_props(path: Path, props: dict, fmt: str, name: str) -> ImportedC
     notes = [f"PySPH {fmt}: particle array {name!r}, {len(x)} particles"]
     volume = None
     if "m" in props and "rho" in props:
-        rho = arrays["rho"].astype(np.float64)
-        if not np.all(rho > 0) or not np.all(np.isfinite(rho)):   # named here, not as an infinite volume later
-            bad = int(np.flatnonzero(~(rho > 0) | ~np.isfinite(rho))[0])
-            raise _refuse(path, "a positive finite density rho for V = m / rho", f"particle {bad} has rho = "
-                          f"{rho[bad]:g}")
-        volume = arrays["m"].astype(np.float64) / rho
+        volume = _mass_volume(path, arrays["m"], arrays["rho"], "particle")
         notes.append("volumes V = m / rho")
     return ImportedCloud(x=x, volume=volume, format=f"pysph-{fmt}", notes=notes)
 
@@ -234,8 +229,10 @@ def _split(line: str, sep: str | None) -> list[str]:
     return [t.replace(",", ".") for t in fields] if sep == ";" else fields   # 0,25;0,5 is 0.25 and 0.5
 
 
-POSITION_ALIASES = {"points:0": "x", "points:1": "y", "points:2": "z"}   # ParaView's CSV export of point data
+# other names of the columns read: ParaView's CSV export of point data, and SPH codes' mass and density
+ALIASES = {"points:0": "x", "points:1": "y", "points:2": "z", "mass": "m", "density": "rho"}
 COLUMNS = ("x", "y", "z", "volume", "fixed")   # the columns read; any other is left out, with a note
+MASS = ("m", "rho")   # ... and these two, for V = m / rho, in a file without volumes
 
 
 def _names(line: str) -> list[str]:
@@ -245,8 +242,8 @@ def _names(line: str) -> list[str]:
 
 
 def _header(line: str) -> list[str]:
-    """The columns of a header line: :func:`_names`, ParaView's Points:k read as x, y, z."""
-    return [POSITION_ALIASES.get(h, h) for h in _names(line)]
+    """The columns of a header line: :func:`_names`, read through :data:`ALIASES`."""
+    return [ALIASES.get(h, h) for h in _names(line)]
 
 
 def _flags(path: Path, column: np.ndarray) -> np.ndarray:
@@ -264,9 +261,30 @@ def _flags(path: Path, column: np.ndarray) -> np.ndarray:
     return out
 
 
+def _mass_volume(path: Path, m: np.ndarray, rho: np.ndarray, what: str) -> np.ndarray:
+    """V = m / rho (a file without volumes: PySPH's dumps, SPH codes' outputs); a density that is not positive and
+    finite is named here, not as an infinite volume later."""
+    rho = np.asarray(rho, dtype=np.float64)
+    if not np.all(rho > 0) or not np.all(np.isfinite(rho)):
+        bad = int(np.flatnonzero(~(rho > 0) | ~np.isfinite(rho))[0])
+        raise _refuse(path, "a positive finite density rho for V = m / rho", f"{what} {bad} has rho = {rho[bad]:g}")
+    return np.asarray(m, dtype=np.float64) / rho
+
+
+def _cloud_of(path: Path, col: dict, fmt: str, notes: list[str]) -> ImportedCloud:
+    """The cloud of the columns read (x, y[, z], volume, fixed, m, rho: arrays): V = m / rho without volume."""
+    x = np.ascontiguousarray(np.stack([col[a] for a in ("x", "y", "z") if a in col], axis=1))
+    volume = col.get("volume")
+    if volume is None and "m" in col and "rho" in col:
+        volume = _mass_volume(path, col["m"], col["rho"], "node")
+        notes = notes + ["volumes V = m / rho"]
+    volume = None if volume is None else np.ascontiguousarray(volume, dtype=np.float64)
+    return ImportedCloud(x=x, volume=volume, fixed=col.get("fixed"), format=fmt, notes=notes)
+
+
 def read_text(path: Path) -> ImportedCloud:
-    """Columns named by a header line (``x, y[, z][, volume][, fixed]``, '#' optional, after any comment lines),
-    comma, semicolon or whitespace separated."""
+    """Columns named by a header line (``x, y[, z][, volume][, fixed]``, or ``m`` and ``rho`` for the volumes; '#'
+    optional, after any comment lines), comma, semicolon or whitespace separated."""
     try:
         text = path.read_text(encoding="utf-8-sig")   # a spreadsheet's UTF-8 starts with a byte-order mark
     except (OSError, UnicodeDecodeError) as exc:
@@ -282,10 +300,9 @@ def read_text(path: Path) -> ImportedCloud:
     if not {"x", "y"} <= set(header) or len(set(named)) != len(named):
         raise _refuse(path, "a header line naming the columns x, y[, z][, volume][, fixed] (or ParaView's Points:0, "
                       "Points:1[, Points:2]), each once", f"found {', '.join(_names(lines[0]))[:80]}")
-    note = _left_out(path, header, COLUMNS, "column", "columns named x, y[, z][, volume][, fixed]")
-    cloud = _text_columns(path, lines, header)
-    cloud.notes += note
-    return cloud
+    read = COLUMNS + (MASS if set(MASS) <= set(header) and "volume" not in header else ())
+    note = _left_out(path, header, read, "column", "columns named x, y[, z][, volume][, fixed]")
+    return _cloud_of(path, _text_columns(path, lines, header, read), "text", note)
 
 
 def _left_out(path: Path, names: list[str], read: tuple, what: str, expected: str) -> list[str]:
@@ -303,13 +320,14 @@ def _left_out(path: Path, names: list[str], read: tuple, what: str, expected: st
             f"{', ...' if len(left) > 8 else ''} (read: {', '.join(given) or 'the points'})"]
 
 
-def _text_columns(path: Path, lines: list[str], header: list[str]) -> ImportedCloud:
-    """The data lines after the header of :func:`read_text`, its columns named by ``header``."""
+def _text_columns(path: Path, lines: list[str], header: list[str], read: tuple) -> dict[str, np.ndarray]:
+    """The columns ``read`` of the data lines after the header of :func:`read_text`: floats, and fixed as
+    booleans."""
     sep = _separator(lines[0].lstrip().lstrip("#"))
     data = lines[1:]
     if any("#" in ln for ln in data):
         data = [ln for ln in data if not ln.lstrip().startswith("#")]
-    if (fast := _numeric_table(data, sep, header)) is not None:
+    if (fast := _numeric_table(data, sep, header, read)) is not None:
         return fast
     rows = [_split(ln, sep) for ln in data]
     bad = next((k for k, r in enumerate(rows) if len(r) != len(header)), None)
@@ -318,18 +336,18 @@ def _text_columns(path: Path, lines: list[str], header: list[str]) -> ImportedCl
     if not rows:
         raise _refuse(path, "at least one data line after the header")
     table = np.array(rows, dtype=str)
-    col = {name: table[:, k] for k, name in enumerate(header) if name in COLUMNS}
+    col = {name: table[:, k] for k, name in enumerate(header) if name in read}
     try:
-        x = np.stack([col[a].astype(np.float64) for a in ("x", "y", "z") if a in col], axis=1)
-        volume = col["volume"].astype(np.float64) if "volume" in col else None
+        out = {name: v.astype(np.float64) for name, v in col.items() if name != "fixed"}
     except ValueError as exc:
-        raise _refuse(path, "numbers in the x, y, z and volume columns", str(exc)[:80]) from None
-    fixed = _flags(path, col["fixed"]) if "fixed" in col else None
-    return ImportedCloud(x=x, volume=volume, fixed=fixed, format="text")
+        raise _refuse(path, "numbers in the x, y, z, volume, m and rho columns", str(exc)[:80]) from None
+    if "fixed" in col:
+        out["fixed"] = _flags(path, col["fixed"])
+    return out
 
 
-def _numeric_table(data: list[str], sep: str | None, header: list[str]) -> ImportedCloud | None:
-    """The data lines of :func:`read_text` by np.loadtxt's C parser when every field is a number and every line has
+def _numeric_table(data: list[str], sep: str | None, header: list[str], read: tuple) -> dict[str, np.ndarray] | None:
+    """The columns of :func:`_text_columns` by np.loadtxt's C parser when every field is a number and every line has
     one per column (10^6 lines: 1.3 s against 6.8 s line by line, docs/domains.md); None otherwise, and the line-by-
     line path reads them, naming the line or value it refuses."""
     if not data:
@@ -342,19 +360,20 @@ def _numeric_table(data: list[str], sep: str | None, header: list[str]) -> Impor
         return None
     if table.shape != (len(data), len(header)):
         return None
-    col = {name: table[:, k] for k, name in enumerate(header) if name in COLUMNS}
+    col = {name: table[:, k] for k, name in enumerate(header) if name in read}
     fixed = col.get("fixed")
-    if fixed is not None and not np.all((fixed == 0) | (fixed == 1)):
-        return None
-    x = np.ascontiguousarray(np.stack([col[a] for a in ("x", "y", "z") if a in col], axis=1))
-    volume = np.ascontiguousarray(col["volume"]) if "volume" in col else None
-    return ImportedCloud(x=x, volume=volume, fixed=None if fixed is None else fixed == 1, format="text")
+    if fixed is not None:
+        if not np.all((fixed == 0) | (fixed == 1)):
+            return None
+        col["fixed"] = fixed == 1
+    return col
 
 
 # --------------------------------------------------------------------------------------------- meshio
 
 def read_meshio(path: Path) -> ImportedCloud:
-    """The points of a .vtu/.vtk/.ply file (meshio), with point data 'volume' and 'fixed' when present."""
+    """The points of a .vtu/.vtk/.ply file (meshio), with point data 'volume' (or 'm' and 'rho') and 'fixed' when
+    present."""
     import meshio
 
     said = io.StringIO()
@@ -367,12 +386,16 @@ def read_meshio(path: Path) -> ImportedCloud:
     x = np.asarray(mesh.points, dtype=np.float64)
     if x.ndim != 2 or len(x) == 0:
         raise _refuse(path, "points", "the file has none")
-    names = [k.strip().lower() for k in mesh.point_data]   # as text columns: Volume is volume
+    names = [ALIASES.get(n, n) for n in (k.strip().lower() for k in mesh.point_data)]   # as text columns are
     if len(set(names)) != len(names):
         raise _refuse(path, "point data named once each, whatever the case", f"found {', '.join(mesh.point_data)[:80]}")
-    note = _left_out(path, names, ("volume", "fixed"), "point data array", "point data named volume and fixed")
+    read = ("volume", "fixed") + (MASS if set(MASS) <= set(names) and "volume" not in names else ())
+    note = _left_out(path, names, read, "point data array", "point data named volume and fixed")
     data = dict(zip(names, mesh.point_data.values()))
     volume = np.asarray(data["volume"], dtype=np.float64).reshape(-1) if "volume" in data else None
+    if "m" in read:
+        volume = _mass_volume(path, np.reshape(data["m"], -1), np.reshape(data["rho"], -1), "point")
+        note.append("volumes V = m / rho")
     fixed = np.asarray(data["fixed"]).reshape(-1) if "fixed" in data else None
     if fixed is not None:
         if not np.all((fixed == 0) | (fixed == 1)):
