@@ -16,8 +16,10 @@ from taichi_sph.errors import BudgetError
 
 # kappa (R = kappa h) of each kernel, as in taichi_sph.core.kernels (which needs Taichi; a test keeps them equal)
 SUPPORT = {"wendland_c2": 2.0, "cubic_spline": 2.0, "quintic_spline": 3.0}
-BASE_BYTES = 0.5 * 2**30   # Python, NumPy, Taichi and its compiled kernels
 GIB = 2**30
+# Python, NumPy, Taichi: fitted to measured peaks (docs/bad_input.md "Budgets"): 0.19-0.20 GiB for a cloud alone at 1e4
+BASE_BYTES = 0.25 * GIB
+STAGE_BYTES = 0.05 * GIB   # a stage's compiled kernels and imports: peaks 0.03-0.07 GiB above its per-node fit at 1e5
 MAX_NODES = 10**15    # interior nodes beyond any machine (about a petabyte at 1 kB a node): refused before counting
 MAX_H_RATIO = 1e6     # h beyond this many dx: a node's neighbours are more than can be counted or stored
 MIN_H_RATIO = 0.01    # h below this many dx: nearly every node is alone in its support (run refuses them all)
@@ -115,35 +117,62 @@ def size_of(scene, prefix: str = "") -> Size:
     return Size(d, n_int, n_total, _ball(d, kappa * h / dx))
 
 
+# bytes per node of the cloud's arrays, fitted to measured peaks with the table (2D: 180 B a node between 1e5 and 1e6)
+NODE_BYTES_PER_DIM, NODE_BYTES = 16, 32
+
+
 def _cloud(scene, s: Size) -> dict:
     k = 1.5 * s.neighbours + 8   # columns of the neighbour table (taichi_sph.core.cloud)
     table = s.n_total * k * 4 * (2 if "r1" in scene.gradients_used() else 1)
-    return {"nodes": s.n_total * (40 * s.dim * 8 + 64), "neighbour table": table}
+    return {"nodes": s.n_total * (NODE_BYTES_PER_DIM * s.dim + NODE_BYTES), "neighbour table": table}
+
+
+# relax: the skin list (int32, 1.5 x its expected neighbours + 8 columns) and RELAX_ARRAYS float64 vectors a node,
+# times RELAX_SCALE, plus r1's B matrices (RELAX_R1_MATRICES dim x dim float64 a node); fitted to measured peaks
+# (docs/bad_input.md "Budgets"): 2D 460 B a node above the cloud alone (class), 620 (r1), 3D 940 (class)
+RELAX_ARRAYS, RELAX_SCALE, RELAX_R1_MATRICES = 12, 1.5, 6
 
 
 def _relax(scene, cfg, s: Size) -> dict:
     skin = 1.0 + (cfg.skin if cfg.skin is not None else max(0.3, 2 * cfg.max_move)) / SUPPORT[scene.kernel.name]
-    return {"relax": s.n_total * (1.5 * s.neighbours * skin**s.dim + 8) * 4 + s.n_total * s.dim * 8 * 12}
+    per_node = RELAX_SCALE * ((1.5 * s.neighbours * skin**s.dim + 8) * 4 + s.dim * 8 * RELAX_ARRAYS)
+    if cfg.gradient == "r1":
+        per_node += RELAX_R1_MATRICES * s.dim * s.dim * 8
+    return {"relax": STAGE_BYTES + s.n_total * per_node}
+
+
+# stokes: this many float64 vectors a node and gradient, fitted to measured peaks (docs/bad_input.md "Budgets"):
+# class, r0 and r1 together 110 B a node above the cloud alone in 2D, 390 in 3D
+STOKES_ARRAYS = 1
 
 
 def _stokes(scene, cfg, s: Size) -> dict:
-    return {"stokes": s.n_total * s.dim * 8 * 4 * len(cfg.gradients)}
+    return {"stokes": STAGE_BYTES + s.n_total * s.dim * 8 * STOKES_ARRAYS * len(cfg.gradients)}
 
 
 # SuperLU's factors hold about this many times the matrix's nonzeros, times log2(N) in 2D and N^(1/3) in 3D (nested
-# dissection's fill; fitted to measured peaks, docs/bad_input.md "Budgets"): 2D 1e5 1.9 GB, 3D 1e4 0.6 GB
-DIRECT_FILL = {2: 1.6, 3: 0.5}
-DIRECT_FILL_UNSYMMETRIC = 1.8   # ... and this many times more for the strong Laplacian's LU (2D 1e5: 4.3 GB in all)
+# dissection's fill; fitted to measured peaks, docs/bad_input.md "Budgets"): 2D 1e5 2.27 GiB in all, 3D 1e4 0.955
+DIRECT_FILL = {2: 1.6, 3: 0.65}   # (3D 0.5 until the other terms were refitted: the total fell below the 3D peak)
+DIRECT_FILL_UNSYMMETRIC = 1.95   # ... and this many times more for the strong Laplacian's LU (2D 1e5: 4.28 GiB in all)
+
+
+# the sparse matrices: bytes a row (vectors, the AMG hierarchy's coarse levels) and a nonzero (CSR copies, assembly)
+# per dimension and Laplacian; fitted to measured peaks (docs/bad_input.md "Budgets"): above the cloud alone, 2D 1e6
+# weak 1.7 kB a row, fatehi_manzari 1.2 kB, strong 3.8 kB; 3D 1e5 weak 8.9 kB, 3D 1e4 strong 27 kB
+SPARSE_ROW_BYTES = 1270
+SPARSE_NNZ_BYTES = {2: {"weak": 7.6, "fatehi_manzari": 7.6, "strong": 42},
+                    3: {"weak": 19, "fatehi_manzari": 19, "strong": 63}}
 
 
 def _diffusion(scene, cfg, s: Size) -> dict:
-    # nonzeros per row: the weak and strong Laplacians couple neighbours of neighbours (radius 2R); 48 bytes per
-    # nonzero cover assembly, the CSR copies, the Dirichlet elimination and the AMG hierarchy
+    # nonzeros per row: the weak and strong Laplacians couple neighbours of neighbours (radius 2R); the bytes per
+    # row and per nonzero cover assembly, the CSR copies, the Dirichlet elimination and the AMG hierarchy
     from taichi_sph.diffusion.solvers import choose
 
     per_row = s.neighbours * (2**s.dim if cfg.laplacian != "fatehi_manzari" else 1) + 1
     nnz = s.n_interior * per_row
-    out = {"sparse matrices": nnz * 48}
+    out = {"sparse matrices": STAGE_BYTES + s.n_interior * SPARSE_ROW_BYTES
+           + nnz * SPARSE_NNZ_BYTES[s.dim][cfg.laplacian]}
     if choose(s.n_interior, cfg.laplacian != "strong", cfg.solver, int(min(nnz, 2**62))) == "direct":
         growth = math.log2(max(s.n_interior, 2)) if s.dim == 2 else s.n_interior ** (1.0 / 3.0)
         fill = DIRECT_FILL[s.dim] * growth * (DIRECT_FILL_UNSYMMETRIC if cfg.laplacian == "strong" else 1.0)
@@ -151,8 +180,13 @@ def _diffusion(scene, cfg, s: Size) -> dict:
     return out
 
 
+# advect: rk4's stages, the ALE velocity and the rebuilt cloud, this many float64 vectors a node; fitted to measured
+# peaks (docs/bad_input.md "Budgets"): 2D 390 B a node above the cloud alone
+ADVECT_ARRAYS = 30
+
+
 def _advect(scene, cfg, s: Size) -> dict:
-    out = {"advect": s.n_total * s.dim * 8 * 16}
+    out = {"advect": STAGE_BYTES + s.n_total * s.dim * 8 * ADVECT_ARRAYS}
     samples = cfg.t_end / cfg.stokes_every + 1   # rows [t, mean, max, rms] of Python floats, per gradient
     out["stokes samples"] = samples * (1 + len(cfg.stokes_gradients)) * 4 * 40
     if cfg.frames_every > 0 and scene.outputs.gif:
@@ -162,14 +196,41 @@ def _advect(scene, cfg, s: Size) -> dict:
     return out
 
 
-# the key that drives each term, and what to do about it (the refusal names the largest term's key)
+# the key that drives each term, and what to do about it (the refusal names the largest term's key; term_key)
 TERM_KEYS = {
     "nodes": ("cloud.n", "use fewer nodes"),
     "direct factorisation": ("diffusion.solver", "use solver: cg (gmres for the strong Laplacian) at this size"),
     "neighbour table": ("kernel.h_factor (or kernel.h)", "use a smaller smoothing length or fewer nodes"),
     "frames": ("advect.frames_every", "keep fewer frames (a larger frames_every) or turn outputs.gif off"),
     "stokes samples": ("advect.stokes_every", "sample the Stokes default less often (a larger stokes_every)"),
+    "sparse matrices": ("cloud.n", "use fewer nodes or a smaller kernel.h_factor: the diffusion stage's sparse "
+                        "matrices grow with the nodes times their neighbours"),
+    "relax": ("cloud.n", "use fewer nodes: the relax stage's skin list and step arrays grow with them (a smaller "
+              "relax.skin shrinks the list)"),
+    "stokes": ("cloud.n", "use fewer nodes"),
+    "advect": ("cloud.n", "use fewer nodes: the advection's stepper arrays grow with them"),
 }
+
+
+TYPICAL_H = 3.0   # h up to this many dx is a usual smoothing length: a table that large asks for fewer nodes
+
+
+def term_key(scene, term: str, s: Size) -> tuple[str, str]:
+    """(key, fix) of the refusal whose largest term is ``term``: the key a user changes to shrink it."""
+    key, fix = TERM_KEYS.get(term, TERM_KEYS["nodes"])
+    if term == "neighbour table" and s.neighbours <= _ball(s.dim, SUPPORT[scene.kernel.name] * TYPICAL_H):
+        key, fix = "cloud.n", "use fewer nodes (the neighbour table holds each node's neighbours)"
+    if term == "sparse matrices" and scene.diffusion is not None and scene.diffusion.laplacian != "fatehi_manzari":
+        fm = _diffusion(scene, scene.diffusion.model_copy(update={"laplacian": "fatehi_manzari"}), s)
+        ratio = _diffusion(scene, scene.diffusion, s)[term] / fm[term]
+        fix += (f" (of neighbours: the {scene.diffusion.laplacian} Laplacian couples nodes 2R apart; laplacian: "
+                f"fatehi_manzari couples only neighbours, its matrices about {ratio:.2g} times smaller)")
+    if term == "stokes" and scene.stokes is not None and len(scene.stokes.gradients) > 1:
+        key, fix = "stokes.gradients", (f"report fewer gradients in one run (each of the {len(scene.stokes.gradients)} "
+                                        "holds its own arrays: one run per gradient) or use fewer nodes")
+    return key, fix
+
+
 STAGE_TERMS = {"relax": _relax, "stokes": _stokes, "diffusion": _diffusion, "advect": _advect}
 
 
@@ -222,14 +283,14 @@ def check_memory(scene, prefix: str = "", available: float | None = None) -> Est
     budget = limit * GIB if limit is not None else (available if available is not None else available_bytes())
     if not math.isfinite(est.total):   # a term that overflows (frames or samples to t_end): name it, not "inf GiB"
         term = next((k for k, v in est.terms.items() if not math.isfinite(v)), max(est.terms, key=est.terms.get))
-        key, fix = TERM_KEYS.get(term, TERM_KEYS["nodes"])
+        key, fix = term_key(scene, term, size_of(scene, prefix))
         raise BudgetError(f"{prefix}{key}: the {term} of the run are more than float64 can count (its memory "
                           f"estimate overflows); {fix}")
     if not est.total <= budget:
         what = f"runtime.memory_limit {limit:g} GiB" if limit is not None else \
             f"the {budget / GIB:.3g} GiB this machine has available (runtime.memory_limit sets a budget)"
         term = max(est.terms, key=lambda k: est.terms[k])
-        key, fix = TERM_KEYS.get(term, TERM_KEYS["nodes"])
+        key, fix = term_key(scene, term, size_of(scene, prefix))
         raise BudgetError(f"{prefix}{key}: the run needs {est.summary()} for {size_of(scene).n_total} nodes, more than "
                           f"{what}; {fix}")
     return est

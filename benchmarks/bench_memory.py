@@ -1,0 +1,130 @@
+"""Peak memory of whole runs against the budget's estimate (taichi_sph.app.budget), one process per case.
+
+    python benchmarks/bench_memory.py                              # the cases of docs/bad_input.md, "Budgets"
+    python benchmarks/bench_memory.py --cases cloud,diffusion_cg --sizes 2:1e5,3:1e4
+    python benchmarks/bench_memory.py --list                       # the case names
+
+Each case writes a scene (a Halton cloud of N interior nodes, two fixed layers, Wendland C2, h = 1.2 dx, CPU, f64,
+outputs at their defaults unless the case says) and runs ``python -m taichi_sph run SCENE --out DIR`` as a child
+process; the peak is the child's ru_maxrss (os.wait4: that process alone, Taichi's allocations included). The
+estimate is ``budget.estimate(scene).total``, computed here without Taichi. A ratio estimate / peak below 1 is an
+estimate that is not an upper bound; the budget aims at 1 to 1.5 on uniform clouds. Cases run one at a time (a
+peak is only that process's if nothing else is heavy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from harness import ROOT, machine, machine_line, markdown_header, markdown_row
+
+GIB = 2**30
+ADVECT = {"t_end": 0.003, "frames_every": 0.001, "stokes_every": 0.001}   # rk4, dt auto: a few steps
+# each case: the scene's sections beyond the cloud (short runs: memory peaks early)
+CASES = {
+    "cloud": {},
+    "relax_class": {"relax": {"gradient": "class", "threshold": 1e-9, "max_iterations": 20}},
+    "relax_r1": {"relax": {"gradient": "r1", "threshold": 1e-9, "max_iterations": 20}},
+    "relax_fire": {"relax": {"gradient": "class", "method": "fire", "threshold": 1e-9, "max_iterations": 20}},
+    "stokes": {"stokes": {"gradients": ["class", "r0", "r1"]}},
+    "diffusion_cg": {"diffusion": {"solver": "cg", "maxiter": 50}},
+    "diffusion_auto": {"diffusion": {"maxiter": 50}},
+    "diffusion_direct": {"diffusion": {"solver": "direct"}},
+    "diffusion_strong_direct": {"diffusion": {"laplacian": "strong", "solver": "direct"}},
+    "diffusion_strong": {"diffusion": {"laplacian": "strong", "solver": "gmres", "maxiter": 50}},
+    "diffusion_fm": {"diffusion": {"laplacian": "fatehi_manzari", "solver": "cg", "maxiter": 50}},
+    "advect": {"advect": ADVECT,
+               "outputs": {"gif": False}},
+    "advect_gif": {"advect": ADVECT,
+                   "outputs": {"gif": True}},
+    "all": {"relax": {"gradient": "class", "threshold": 1e-9, "max_iterations": 20},
+            "stokes": {"gradients": ["class", "r0", "r1"]}, "diffusion": {"solver": "cg", "maxiter": 50},
+            "advect": {"t_end": 0.02, "dt": 0.005, "frames_every": 0.01, "stokes_every": 0.01}},
+}
+ENV = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+DEFAULT_SIZES = "2:1e5,2:3e5,2:1e6,3:1e4,3:1e5"
+
+
+def scene(name: str, dim: int, n: int) -> dict:
+    data = {"name": f"mem_{name}_{dim}d_{n}", "dim": dim, "runtime": {"arch": "cpu", "precision": "f64", "seed": 0},
+            "cloud": {"layout": "halton", "n": n, "boundary_layers": 2},
+            "kernel": {"name": "wendland_c2", "h_factor": 1.2}}
+    for key, value in CASES[name].items():
+        data[key] = {**data.get(key, {}), **value}
+    if "advect" in data and dim == 3:
+        data["advect"]["velocity"] = {"name": "taylor_green_3d"}
+    return data
+
+
+def run_one(name: str, dim: int, n: int, work: Path, timeout: float) -> dict:
+    """One case in a child process: its peak RSS, its wall time, the estimate and its terms."""
+    import yaml
+
+    from taichi_sph.app import budget
+    from taichi_sph.app.scene import load_scene
+
+    path = work / f"{name}_{dim}d_{n}.yaml"
+    path.write_text(yaml.safe_dump(scene(name, dim, n)))
+    est = budget.estimate(load_scene(path))
+    out = work / f"out_{name}_{dim}d_{n}"
+    t0 = time.perf_counter()
+    with open(work / f"{name}_{dim}d_{n}.log", "w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "taichi_sph", "run", str(path), "--out", str(out), "--force"],
+                                stdout=log, stderr=subprocess.STDOUT, cwd=work, env=ENV)
+        timer = threading.Timer(timeout, proc.kill)   # wait4 reaps the child itself (Popen.wait would first)
+        timer.start()
+        _, status, usage = os.wait4(proc.pid, 0)
+        timer.cancel()
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    wall = time.perf_counter() - t0
+    rc = proc.returncode
+    log = (work / f"{name}_{dim}d_{n}.log").read_text()
+    nnz = re.findall(r"([0-9.]+) nonzeros per row", log)   # the diffusion stage's matrix, as the run logs it
+    return {"case": name, "dim": dim, "n": n, "rc": rc, "wall_s": round(wall, 1), "peak": usage.ru_maxrss * 1024,
+            "estimate": est.total, "nonzeros_per_row": float(nnz[0]) if nnz else None,
+            "terms": {k: round(v / GIB, 3) for k, v in est.terms.items()}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cases", default=",".join(CASES), help="comma-separated case names (--list)")
+    ap.add_argument("--sizes", default=DEFAULT_SIZES, help="comma-separated dim:N, e.g. 2:1e5,3:1e4")
+    ap.add_argument("--timeout", type=float, default=600.0, help="seconds per case")
+    ap.add_argument("--json", help="append each result as a JSON line to this file")
+    ap.add_argument("--list", action="store_true", help="print the case names and exit")
+    args = ap.parse_args()
+    if args.list:
+        print("\n".join(CASES))
+        return
+    cases = args.cases.split(",")
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        ap.error(f"--cases: unknown {', '.join(unknown)} (known: {', '.join(CASES)})")
+    sizes = [(int(s.split(":")[0]), int(float(s.split(":")[1]))) for s in args.sizes.split(",")]
+    before = machine()
+    print(markdown_header(["case", "dim", "N", "peak GiB", "estimate GiB", "estimate / peak", "wall s", "exit"],
+                          ["---", "---:", "---:", "---:", "---:", "---:", "---:", "---:"]), flush=True)
+    with tempfile.TemporaryDirectory(prefix="bench_memory_") as tmp:
+        for dim, n in sizes:
+            for name in cases:
+                r = run_one(name, dim, n, Path(tmp), args.timeout)
+                print(markdown_row([name, dim, f"{n:.0e}", f"{r['peak'] / GIB:.2f}", f"{r['estimate'] / GIB:.2f}",
+                                    f"{r['estimate'] / r['peak']:.2f}", r["wall_s"], r["rc"]]), flush=True)
+                if args.json:
+                    with open(args.json, "a") as fh:
+                        fh.write(json.dumps(r) + "\n")
+    print(machine_line(before, machine()))
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    main()

@@ -1,0 +1,136 @@
+"""The memory budget against measured peaks (taichi_sph.app.budget; docs/bad_input.md, "Budgets").
+
+The peaks below are independent reference numbers: the ru_maxrss of whole ``taichi-sph run`` processes, measured by
+``python benchmarks/bench_memory.py`` (AMD EPYC, 2 cores, taichi on the CPU, f64; Halton clouds with two fixed
+layers, Wendland C2, h = 1.2 dx, outputs at their defaults). The estimate must stay an upper bound of each, and
+within 1.5 times it: a hostile-user round found estimates 1.5-3.5 times the peaks, so that runtime.memory_limit
+refused runs that fit (2D 1e6 cg: 1.95 GiB used, 4.7 GiB estimated). No test here runs a stage.
+"""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from taichi_sph.app import budget
+from taichi_sph.app.cli import main
+from taichi_sph.app.scene import load_scene
+
+ADVECT = {"t_end": 0.003, "frames_every": 0.001, "stokes_every": 0.001}
+RELAX = {"gradient": "class", "threshold": 1e-9, "max_iterations": 20}
+STAGES = {
+    "cloud": {},
+    "relax_class": {"relax": RELAX},
+    "relax_r1": {"relax": dict(RELAX, gradient="r1")},
+    "relax_fire": {"relax": dict(RELAX, method="fire")},
+    "stokes": {"stokes": {"gradients": ["class", "r0", "r1"]}},
+    "diffusion_cg": {"diffusion": {"solver": "cg", "maxiter": 50}},
+    "diffusion_strong": {"diffusion": {"laplacian": "strong", "solver": "gmres", "maxiter": 50}},
+    "diffusion_fm": {"diffusion": {"laplacian": "fatehi_manzari", "solver": "cg", "maxiter": 50}},
+    "diffusion_direct": {"diffusion": {"solver": "direct"}},
+    "diffusion_strong_direct": {"diffusion": {"laplacian": "strong", "solver": "direct"}},
+    "advect": {"advect": ADVECT},
+    "advect_gif": {"advect": ADVECT, "outputs": {"gif": True}},
+    "all": {"relax": RELAX, "stokes": {"gradients": ["class", "r0", "r1"]},
+            "diffusion": {"solver": "cg", "maxiter": 50}, "advect": ADVECT},
+}
+# (stage, dim, interior nodes, measured peak GiB): benchmarks/bench_memory.py, 2026-12-24
+MEASURED = [
+    ("cloud", 2, 10**5, 0.203), ("cloud", 2, 10**6, 0.357), ("cloud", 3, 10**4, 0.201), ("cloud", 3, 10**5, 0.216),
+    ("relax_class", 2, 10**5, 0.301), ("relax_class", 2, 10**6, 0.840), ("relax_class", 3, 10**5, 0.378),
+    ("relax_r1", 2, 3 * 10**5, 0.444), ("relax_r1", 2, 10**6, 0.994), ("relax_r1", 3, 10**4, 0.269),
+    ("relax_r1", 3, 10**5, 0.419),
+    ("relax_fire", 2, 10**6, 0.854),
+    ("stokes", 2, 10**5, 0.276), ("stokes", 2, 10**6, 0.516), ("stokes", 3, 10**5, 0.304),
+    ("diffusion_cg", 2, 10**5, 0.398), ("diffusion_cg", 2, 10**6, 1.947), ("diffusion_cg", 3, 10**4, 0.321),
+    ("diffusion_cg", 3, 10**5, 1.103),
+    ("diffusion_strong", 2, 3 * 10**5, 1.322), ("diffusion_strong", 2, 10**6, 3.907),
+    ("diffusion_strong", 3, 10**4, 0.467),
+    ("diffusion_fm", 2, 10**5, 0.326), ("diffusion_fm", 2, 10**6, 1.492), ("diffusion_fm", 3, 10**4, 0.270),
+    ("diffusion_direct", 2, 10**5, 2.274), ("diffusion_direct", 3, 10**4, 0.955),
+    ("diffusion_strong_direct", 2, 10**5, 4.281),
+    ("advect", 2, 10**5, 0.309), ("advect", 2, 10**6, 0.795), ("advect_gif", 2, 10**6, 0.799),
+    ("advect", 3, 10**5, 0.355),
+    ("all", 2, 10**5, 0.538), ("all", 2, 10**6, 2.562),
+]
+
+
+def scene_data(stage: str, dim: int, n: int, **runtime) -> dict:
+    data = {"dim": dim, "runtime": {"arch": "cpu", "precision": "f64", "seed": 0, **runtime},
+            "cloud": {"layout": "halton", "n": n, "boundary_layers": 2},
+            "kernel": {"name": "wendland_c2", "h_factor": 1.2}, **STAGES[stage]}
+    if "advect" in data and dim == 3:
+        data["advect"] = dict(data["advect"], velocity={"name": "taylor_green_3d"})
+    return data
+
+
+def write(tmp_path, data, name="scene.yaml") -> Path:
+    path = Path(tmp_path) / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.mark.parametrize("stage, dim, n, peak", MEASURED, ids=[f"{s}-{d}d-{n:.0e}" for s, d, n, _ in MEASURED])
+def test_the_estimate_is_an_upper_bound_within_1_5_times_the_measured_peak(tmp_path, stage, dim, n, peak):
+    est = budget.estimate(load_scene(write(tmp_path, scene_data(stage, dim, n)))).total / budget.GIB
+    assert peak * 1.05 <= est <= peak * 1.5, f"{stage} {dim}D {n}: estimate {est:.3f} GiB, measured {peak} GiB"
+
+
+def test_a_scene_that_fits_is_not_refused_and_one_that_does_not_is(tmp_path, capsys):
+    """The hostile user's case: 2D 1e6 weak Laplacian with cg peaked at 1.95 GiB, estimated at 4.7 GiB and refused
+    under runtime.memory_limit 3. It fits: validate says ok. Under 1.5 GiB it does not, and the refusal names
+    cloud.n (the sparse matrices' driver) with what to change."""
+    data = scene_data("diffusion_cg", 2, 10**6, memory_limit=3.0)
+    assert main(["validate", str(write(tmp_path, data))]) == 0
+    out = capsys.readouterr().out
+    assert ": ok" in out and "sparse matrices" in out, out
+    data["runtime"]["memory_limit"] = 1.5
+    assert main(["validate", str(write(tmp_path, data))]) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith("cloud.n: the run needs about 2.3 GiB"), err
+    assert "sparse matrices 1.8 GiB" in err and "more than runtime.memory_limit 1.5 GiB" in err
+    assert "use fewer nodes or a smaller kernel.h_factor" in err and "laplacian: fatehi_manzari" in err
+
+
+@pytest.mark.parametrize("data, term, key, fix", [
+    ({"cloud": {"n": 10**8}}, "neighbour table", "cloud.n", "use fewer nodes (the neighbour table"),
+    ({"kernel": {"h": 10}}, "neighbour table", "kernel.h_factor (or kernel.h)", "use a smaller smoothing length"),
+    ({"cloud": {"n": 10**7}, "diffusion": {"solver": "cg"}}, "sparse matrices", "cloud.n",
+     "couples only neighbours, its matrices about 1.3 times smaller"),
+    ({"cloud": {"n": 10**7}, "diffusion": {"laplacian": "fatehi_manzari"}}, "sparse matrices", "cloud.n",
+     "use fewer nodes or a smaller kernel.h_factor: the diffusion stage's sparse matrices grow"),
+    ({"cloud": {"n": 10**6}, "diffusion": {"solver": "direct"}}, "direct factorisation", "diffusion.solver",
+     "use solver: cg"),
+    ({"cloud": {"n": 10**7}, "relax": {"gradient": "r1"}}, "relax", "cloud.n", "relax.skin"),
+    ({"cloud": {"n": 10**7}, "advect": {"t_end": 1.0}}, "advect", "cloud.n", "the advection's stepper arrays"),
+    ({"advect": {"t_end": 1.0, "frames_every": 1e-6}, "outputs": {"gif": True}}, "frames", "advect.frames_every",
+     "keep fewer frames"),
+    ({"advect": {"t_end": 100.0, "stokes_every": 1e-9}}, "stokes samples", "advect.stokes_every",
+     "sample the Stokes default less often"),
+], ids=["nodes", "h", "sparse-weak", "sparse-fm", "direct", "relax", "advect", "frames", "samples"])
+def test_the_refusal_names_the_key_of_its_largest_term(tmp_path, capsys, data, term, key, fix):
+    data = {"dim": 2, "runtime": {"arch": "cpu", "memory_limit": 0.3}, **data}
+    path = write(tmp_path, data)
+    terms = budget.estimate(load_scene(path)).terms
+    assert max(terms, key=terms.get) == term, terms
+    assert main(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"\n{key}: the run needs about" in "\n" + err and fix in err, err
+    assert "Traceback" not in err
+
+
+def test_a_stokes_term_names_the_gradients_when_it_reports_several(tmp_path):
+    """The Stokes default's arrays are rarely the largest term (the neighbour table is larger); when they are, the
+    key is stokes.gradients if there are several (one run per gradient divides them), else cloud.n."""
+    scene = load_scene(write(tmp_path, {"dim": 2, "stokes": {"gradients": ["class", "r0", "r1"]}}))
+    s = budget.size_of(scene)
+    key, fix = budget.term_key(scene, "stokes", s)
+    assert key == "stokes.gradients" and "each of the 3 holds its own arrays" in fix
+    scene = load_scene(write(tmp_path, {"dim": 2, "stokes": {"gradients": ["r1"]}}))
+    assert budget.term_key(scene, "stokes", s) == ("cloud.n", "use fewer nodes")
+
+
+def test_every_stage_term_has_a_key():
+    """A new stage's term falls back to cloud.n silently: each term a stage returns has its entry."""
+    assert {"nodes", "neighbour table", "relax", "stokes", "sparse matrices", "direct factorisation", "advect",
+            "stokes samples", "frames"} <= set(budget.TERM_KEYS)
