@@ -259,7 +259,7 @@ def test_a_direct_solve_is_budgeted_with_its_factorisation(tmp_path, capsys):
     data = {"cloud": {"n": 100000}, "diffusion": {"solver": "direct"}, "runtime": {"memory_limit": 2.0}}
     path = write(tmp_path, data)
     err = refused(capsys, ["validate", str(path)])
-    assert "diffusion.solver: the run needs about 3.1 GiB" in err and "direct factorisation 2.2 GiB" in err
+    assert "diffusion.solver: the run needs about 2.7 GiB" in err and "direct factorisation 2.2 GiB" in err
     assert "use solver: cg (gmres for the strong Laplacian) at this size" in err
     data["diffusion"]["solver"] = "cg"
     terms = budget.estimate(load_scene(write(tmp_path, data))).terms
