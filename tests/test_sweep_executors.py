@@ -133,3 +133,26 @@ def test_quiet_processes_sweep_prints_nothing_and_a_reused_one_starts_no_worker(
     m = json.loads((out / "metrics.json").read_text())
     assert m["resume"]["reused"] == [0, 1]
     assert m["executor"]["workers"] == 0 and m["executor"]["threads"] == 0
+
+
+def test_a_scheduler_s_workers_keep_their_own_threads(tmp_path, monkeypatch):
+    """With --scheduler the workers are other machines: metrics.json said workers 2, threads 1 (this machine's plan),
+    and every run was held to that many Taichi threads on nodes of 16 cores unless their environment said otherwise."""
+    pytest.importorskip("dask.distributed")
+    from dask.distributed import LocalCluster
+
+    from taichi_sph.app import executors
+    from taichi_sph.app.runner import run_scene
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    p = executors.plan(None, 4, scheduler="tcp://head:8786")
+    assert (p.executor, p.workers, p.threads) == ("dask", None, None)
+    monkeypatch.delenv("TI_CPU_MAX_NUM_THREADS", raising=False)
+    assert executors._call(lambda item: os.environ.get("TI_CPU_MAX_NUM_THREADS"), 0, None) is None
+    path = tmp_path / "sw.yaml"
+    path.write_text(SCENE.format(executor="dask").replace("kernel.h_factor: [1.2, 0.2]", "kernel.h_factor: [1.2]"))
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0",
+                      env={"TI_CPU_MAX_NUM_THREADS": "1"}) as cluster:
+        m = run_scene(load_scene(path), out=tmp_path / "o", arch="cpu", quiet=True, scheduler=cluster.scheduler_address)
+    assert m["executor"] == {"executor": "dask", "workers": None, "threads": None, "scheduler": cluster.scheduler_address}
+    assert [r["status"] for r in m["runs"]] == ["ok", "ok"]

@@ -256,3 +256,23 @@ def test_a_held_copy_cut_short_is_never_taken_for_a_finished_run(tmp_path, monke
     assert sorted(p.name for p in (out / "runs" / "002").iterdir()) == sorted(
         p.name for p in (out / "runs" / "001").iterdir())
     assert not list(out.glob("runs.held*"))
+
+
+def test_resume_of_a_finished_sweep_says_why_each_edited_run_is_recomputed(tmp_path, monkeypatch, capsys):
+    """A hostile reader's find: after an edit of the scene, --resume of a committed sweep recomputed every run with
+    resume.recomputed empty and no word why (the docs promise the reason, as for an interrupted sweep)."""
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE)
+    run = ["run", str(scene), "--out", str(out), "--arch", "cpu", "--resume"]
+    assert main(run[:-1] + ["--quiet"]) == 0
+    old = [json.loads((out / "runs" / f"00{i}" / "metrics.json").read_text())["scene_hash"] for i in range(3)]
+    scene.write_text(SCENE.replace("gradients: [class]", "gradients: [class, r0]"))
+    capsys.readouterr()
+    assert main(run) == 0
+    m, err = _metrics(out), capsys.readouterr().err
+    assert isinstance(m["scene_hash"], str) and m["scene_hash"] not in old   # the sweep's own (conventions §7)
+    assert m["resume"]["reused"] == [] and [r["index"] for r in m["resume"]["recomputed"]] == [0, 1, 2]
+    for r, h in zip(m["resume"]["recomputed"], old):
+        assert r["reason"].startswith(f"its scene differs (hash {h}, this scene ")
+        assert f"run {r['index'] + 1} recomputed: its scene differs (hash {h}" in err

@@ -29,8 +29,8 @@ class ExecutorPlan:
     """How a sweep runs: the executor, its worker count and the Taichi threads of each worker."""
 
     executor: str
-    workers: int
-    threads: int
+    workers: int | None   # None: the workers of a scheduler given (its own count)
+    threads: int | None   # None: a scheduler's worker sets its own (TI_CPU_MAX_NUM_THREADS there, else its cores)
     scheduler: str | None = None   # a dask.distributed scheduler address; None: a LocalCluster of our own
     reason: str = ""
 
@@ -40,8 +40,9 @@ def plan(executor: str | None, n_tasks: int, scheduler: str | None = None, cores
     (a single run then keeps every core for its own kernels)."""
     if cores is None:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    if scheduler is not None:
-        executor = "dask"
+    if scheduler is not None:   # its workers are on other machines: neither their count nor their cores are ours
+        return ExecutorPlan("dask", None, None, scheduler,
+                            reason=f"the workers of the scheduler {scheduler}, each with the Taichi threads it sets")
     if executor is None:
         if cores < 2 or n_tasks < 2:
             return ExecutorPlan("serial", 1, cores, reason="one core or one run: the run keeps every core")
@@ -92,9 +93,11 @@ def _run_in_worker(task: Callable, item: Any, k: int | None = None):
         _report("end", k)
 
 
-def _call(task: Callable, item: Any, threads: int):
-    """Run one task in a worker (the thread limit is set before the task first starts Taichi there)."""
-    os.environ.setdefault("TI_CPU_MAX_NUM_THREADS", str(threads))
+def _call(task: Callable, item: Any, threads: int | None):
+    """Run one task in a worker (the thread limit, unless the worker's own, is set before the task first starts
+    Taichi there)."""
+    if threads is not None:
+        os.environ.setdefault("TI_CPU_MAX_NUM_THREADS", str(threads))
     return task(item)
 
 
@@ -219,6 +222,8 @@ def _map_dask(task, items, p: ExecutorPlan, log):
             cluster, client = _local_cluster(p)
         else:
             client = Client(p.scheduler, timeout="20s")
+            if log is not None:
+                log(f"dask scheduler {p.scheduler}: {len(client.scheduler_info().get('workers', {}))} workers now")
         try:
             if log is not None and client.dashboard_link:
                 log(f"dask dashboard: {client.dashboard_link}")

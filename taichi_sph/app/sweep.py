@@ -285,6 +285,7 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
     info, quiet)`` (the runner's run_single) on the scene's executor; a failed run is recorded and the others go
     on; a run not selected and not finished is listed under ``skipped``."""
     combos = list(expand_sweep(scene))
+    whole_hash = scene_hash(scene, info["arch"], info["precision"])   # of the sweep's scene; each run has its own
     runs, failures = [], []
     resumed: dict = {"reused": [], "recomputed": [], "skipped": [], "kept": [], "held": []}
     t0 = time.perf_counter()
@@ -315,8 +316,8 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
                             "(resume with --runs to add them)", quiet)
         metrics = {"name": scene.name, "status": "ok" if not failures else "failed",
                    "error": None if not failures else f"{len(failures)} of {len(combos)} runs failed", **info,
-                   "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
-                   "runs": runs, "failures": failures, **metrics_resume}
+                   "scene": scene.model_dump(mode="json"), "scene_hash": whole_hash,
+                   "timings": {"total": time.perf_counter() - t0}, "runs": runs, "failures": failures, **metrics_resume}
         metrics["fits"], unmade = compute_fits(scene.fits, runs)
         if unmade:
             metrics["fits_not_made"] = unmade
@@ -333,8 +334,8 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
         where = " after the runs" if ran else f" at run {len(runs) + 1}/{len(combos)}"
         write_failure(folder / "metrics.json", {
             "name": scene.name, "status": "failed", "error": f"{describe_failure(exc)}{where}",
-            **info, "scene": scene.model_dump(mode="json"), "timings": {"total": time.perf_counter() - t0},
-            "runs": runs, "failures": failures})
+            **info, "scene": scene.model_dump(mode="json"), "scene_hash": whole_hash,
+            "timings": {"total": time.perf_counter() - t0}, "runs": runs, "failures": failures})
         raise
     return metrics
 
@@ -405,6 +406,8 @@ def _hold_runs(folder: Path, wanted: list[str], previous: Path | None) -> tuple[
                                                    and _finished_hash(folder / "runs" / src.name) == h):
                 held.mkdir(exist_ok=True)
                 _copy_run(src, held / h)
+            if at is not None and at < len(wanted) and wanted[at] != h:   # the committed run of an index whose
+                moved.setdefault(at, h)                                     # scene changed: why it is recomputed
     for part in sorted(held.glob(f"*{PART}")) if held.is_dir() else []:   # copies cut short by an interruption
         ownership.remove(part, ownership.protected_paths())
     found = {p.name: p for p in sorted(held.iterdir()) if (p / "metrics.json").is_file()} if held.is_dir() else {}

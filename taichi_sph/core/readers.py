@@ -481,8 +481,8 @@ def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
     if dim in (2, AUTO) and c.x.shape[1] == 3:
         if np.any(c.x[:, 2] != 0.0):
             if dim == 2:
-                raise CloudError(f"cloud.path: {path} holds 3D positions (z not zero) but the scene says dim: 2 (the "
-                                 "default when dim is not given); set dim: 3 for a 3D cloud")
+                raise CloudError(f"cloud.path: {path} holds 3D positions (z not zero) but the scene says dim: 2 (also "
+                                 "the default when dim is not given); set dim: 3 for a 3D cloud")
         else:
             c.x = np.ascontiguousarray(c.x[:, :2])
             c.domain = None if c.domain is None else np.ascontiguousarray(c.domain[:, :2])
