@@ -2,7 +2,7 @@
 # solution u* = sin(πx) sin(πy), Dirichlet values u* on the two fixed layers, weak R1 Laplacian
 # (eq. 16) on a 2500-node Halton cloud relaxed until max |grad^R1* 1| <= 0.5 (section 2.6).
 # Writes diffusion.png (solution and signed error) and fields.npz (u, u*, error, source).
-# Relative L2 error 1.0e-2 (max 2.5e-2); with relax.threshold: null (the raw Halton cloud, max|grad^R1*1|
+# Relative L2 error 8.8e-3 (max 2.8e-2; 2026-12-24); with relax.threshold: null (the raw Halton cloud, max|grad^R1*1|
 # = 125) it is 0.96: poor compatibility, no accuracy (docs/diffusion.md).
 name: diffusion_trig
 dim: 2

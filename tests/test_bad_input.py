@@ -392,3 +392,17 @@ def test_a_sweep_key_that_is_not_a_string_is_named(key):
     with pytest.raises(SceneError, match="sweep"):
         parse_scene({"dim": 2, "cloud": {"layout": "halton", "n": 100}, "stokes": {"gradients": ["class"]},
                      "sweep": {key: None}})
+
+
+def test_a_union_given_a_list_reports_the_list_branch_alone(tmp_path):
+    """fits[0].x is a name or a list of names: `x: []` printed 'Input should be a valid string' first, a line about
+    the branch the user did not write."""
+    path = write(tmp_path, "cloud: {n: 100}\nstokes: {}\nsweep: {cloud.n: [100, 200]}\n"
+                           "fits: [{name: f, y: stokes.class.mean, x: []}]\n")
+    with pytest.raises(SceneError) as err:
+        load_scene(path)
+    assert str(err.value) == "fits[0].x: List should have at least 1 item after validation, not 0 (got [])"
+    with pytest.raises(SceneError) as err:   # a scalar of the wrong type still names both branches
+        load_scene(write(tmp_path, "cloud: {n: 100}\nstokes: {}\nsweep: {cloud.n: [100, 200]}\n"
+                                   "fits: [{name: f, y: stokes.class.mean, x: 3}]\n", "g.yaml"))
+    assert "fits[0].x: Input should be a valid string or a valid list (got 3)" == str(err.value)

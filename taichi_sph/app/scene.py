@@ -186,6 +186,11 @@ def _dotted(loc: tuple) -> str:
     return out
 
 
+def _type_mismatch(err: dict) -> bool:
+    """An error of a scalar branch that only says the input is not of its type (string_type, int_type, ...)."""
+    return err["type"] in ("string_type", "int_type", "float_type", "bool_type", "literal_error")
+
+
 def format_errors(exc: ValidationError, prefix: str = "") -> str:
     """One line per problem: the dotted key, what was given, what was expected."""
     grouped: dict[str, list[dict]] = {}
@@ -211,6 +216,10 @@ def format_errors(exc: ValidationError, prefix: str = "") -> str:
             continue
         grouped.setdefault(key, []).append(dict(err, msg=msg))
     for key, errs in grouped.items():
+        # a union of a scalar and a list or mapping, given the list or mapping: only that branch's problem
+        shaped = [e for e in errs if not _type_mismatch(e)]
+        if len(shaped) < len(errs) and shaped and isinstance(errs[0].get("input"), (list, dict)):
+            errs = shaped
         msgs = list(dict.fromkeys(e["msg"] for e in errs))
         if len(msgs) > 1 and all(m.startswith("Input should be ") for m in msgs):   # the branches of a union
             msgs = ["Input should be " + " or ".join(m.removeprefix("Input should be ") for m in msgs)]
