@@ -55,6 +55,7 @@ def test_runs_then_resume_adds_the_rest(tmp_path, monkeypatch, capsys):
 
 @pytest.mark.parametrize("spec, says", [("0-9", "outside the sweep's runs 0-2"), ("a", "expected run indices"),
                                         ("2-1", "'2-1' ends before it starts; expected a range low-high such as 1-2"),
+                                        ("3-1", "'3-1' ends before it starts"),   # its end past the runs too
                                         ("-1", "expected run indices")])
 def test_bad_runs_refused(tmp_path, capsys, spec, says):
     scene, out = tmp_path / "sel.yaml", tmp_path / "o"

@@ -21,7 +21,7 @@ from pathlib import Path
 MAX_MESSAGE = 800   # a refusal is cut to this many characters (adversarial scenes make long ones)
 MAX_LINE = 600      # each line to this many (the package's own longest refusal, the stability bound, is ~380)
 
-RESUME_HELP = ("for a sweep: keep DIR.staging of an interrupted run and reuse each finished run whose whole "
+RESUME_HELP = ("keep DIR.staging of an interrupted run; for a sweep, reuse each finished run whose whole "
                "resolved scene (cloud file contents, arch and precision included) hashes the same; every other run "
                "is recomputed and report.md says why. An interrupted run (single or in a sweep) goes on from its last "
                "checkpoint (relax.checkpoint_every, advect.checkpoint_every; docs/studies.md)")

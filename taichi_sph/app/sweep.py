@@ -145,7 +145,7 @@ def parse_runs(spec: str, total: int) -> set[int]:
         except ValueError:
             raise SceneError(f"--runs {spec!r}: expected run indices and ranges such as 0-5,12 "
                              f"(the sweep has runs 0-{total - 1})") from None
-        if 0 <= b < a < total:
+        if 0 <= b < a:
             raise SceneError(f"--runs {spec!r}: {part.strip()!r} ends before it starts; expected a range low-high "
                              f"such as {b}-{a}")
         if not 0 <= a <= b < total:
