@@ -156,3 +156,49 @@ def test_a_scheduler_s_workers_keep_their_own_threads(tmp_path, monkeypatch):
         m = run_scene(load_scene(path), out=tmp_path / "o", arch="cpu", quiet=True, scheduler=cluster.scheduler_address)
     assert m["executor"] == {"executor": "dask", "workers": None, "threads": None, "scheduler": cluster.scheduler_address}
     assert [r["status"] for r in m["runs"]] == ["ok", "ok"]
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as fh:
+                    if int(fh.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(entry))
+            except (OSError, ValueError, IndexError):
+                continue
+    return out
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc (Linux)")
+def test_the_workers_of_a_killed_sweep_stop(tmp_path):
+    """SIGKILL of a processes sweep's own process (the out-of-memory killer): its workers ran on, their runs to the
+    end, with the pool's resource tracker (a hostile user's find: alive 49 s later). They now end within seconds."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = tmp_path / "sw.yaml"
+    path.write_text("cloud: {layout: halton, n: 400}\nrelax: {gradient: class, threshold: 0.0, max_iterations: "
+                    "10000000, patience: 10000000}\nsweep: {executor: processes, cloud.n: [400, 410]}\n"
+                    "outputs: {image: false, plots: false}\n")
+    env = dict(os.environ, TI_CPU_MAX_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_sph", "run", str(path), "--out", str(tmp_path / "o"),
+                             "--arch", "cpu", "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    staging = tmp_path / "o.staging" / "runs"
+    t0 = time.monotonic()
+    while not (staging / "000").is_dir() or not (staging / "001").is_dir():   # both runs started, in two workers
+        assert proc.poll() is None and time.monotonic() - t0 < 120
+        time.sleep(0.1)
+    time.sleep(1.0)
+    workers = _children(proc.pid)
+    assert len(workers) >= 2   # two workers and the resource tracker
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    t0 = time.monotonic()
+    while (alive := [p for p in workers if os.path.exists(f"/proc/{p}") and
+                     open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"]) and time.monotonic() - t0 < 20:
+        time.sleep(0.2)
+    assert not alive, f"{len(alive)} of the {len(workers)} child processes still run 20 s after the sweep was killed"

@@ -16,6 +16,7 @@ import multiprocessing
 import multiprocessing.forkserver
 import os
 import signal
+import sys
 import threading
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -57,16 +58,34 @@ def plan(executor: str | None, n_tasks: int, scheduler: str | None = None, cores
 
 _INTERRUPTED = False   # in a worker process: a run there was stopped by SIGTERM/SIGINT
 _REPORTS = None        # in a worker process: where it says which task it starts and ends (a pipe to map_tasks)
+_PARENT = None         # in a worker process: the pid of the sweep's process that started it
 
 
 class WorkerDied(RuntimeError):
     """A task whose worker process died while it ran, in two process pools one after the other."""
 
 
+PR_SET_PDEATHSIG = 1   # prctl(2): the signal a process gets when its parent dies (Linux)
+
+
+def _die_with_parent() -> None:
+    """A worker ends when the sweep's process dies (SIGKILL, the out-of-memory killer): left alone it ran its run to
+    the end, its pool's resource tracker with it (a hostile user's find: alive 49 s after the kill)."""
+    import ctypes
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 def _init_worker(threads: int, reports=None) -> None:
-    global _REPORTS
+    global _REPORTS, _PARENT
     os.environ["TI_CPU_MAX_NUM_THREADS"] = str(threads)
     _REPORTS = reports
+    if sys.platform.startswith("linux"):
+        _PARENT = os.getppid()
+        _die_with_parent()
+        if os.getppid() != _PARENT:   # it died before the request
+            os._exit(128 + signal.SIGTERM)
 
 
 def _report(*words) -> None:
@@ -88,6 +107,8 @@ def _run_in_worker(task: Callable, item: Any, k: int | None = None):
         return task(item)
     except KeyboardInterrupt:
         _INTERRUPTED = True
+        if _PARENT is not None and os.getppid() != _PARENT:   # the sweep's process died (_die_with_parent): the run
+            os._exit(128 + signal.SIGTERM)                     # has its checkpoint, and no pool is left to serve
         raise
     finally:
         _report("end", k)
