@@ -77,7 +77,7 @@ def test_out_holding_user_files_is_refused_and_force_replaces_it(tmp_path, capsy
     assert json.loads((out / "metrics.json").read_text())["status"] == "ok" and not (out / "thesis.tex").exists()
     assert (out / ".taichi_sph-run").is_file()   # now a run folder: the next run replaces it without --force
     assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
-    assert not list(tmp_path.glob("mine.old*")) and not list(tmp_path.glob("*taichi_sph-lock"))
+    assert not list(tmp_path.glob(".mine.taichi_sph-old*")) and not list(tmp_path.glob("*taichi_sph-lock"))
 
 
 @pytest.mark.parametrize("kind", ["file", "symlink", "legacy_with_extra", "marked_with_extra"])
@@ -230,13 +230,17 @@ def test_staging_cache_and_old_names_follow_the_same_rule(tmp_path, capsys):
                         "relax.yaml")
     refused(capsys, ["run", str(relax), "--out", str(tmp_path / "p"), "--quiet"], tmp_path,
             "relax.cache_dir", "not a cache folder")
-    # DIR.old<pid> (the name the old run folder is renamed to) already taken: it is left alone
+    # .DIR.taichi_sph-old<pid> (the name the old run folder is renamed to) already taken: it is left alone, and so
+    # is a user's backup DIR.old3 (a name the recovery of a killed commit must never take for its own)
     out = tmp_path / "q"
     assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
-    taken = user_folder(tmp_path / f"q.old{os.getpid()}")
-    before = tree(taken)
+    taken = user_folder(tmp_path / f".q.taichi_sph-old{os.getpid()}")
+    backup = tmp_path / "q.old3"
+    import shutil
+    shutil.copytree(out, backup)
+    before, kept = tree(taken), tree(backup)
     assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
-    assert tree(taken) == before and not list(tmp_path.glob("q.old*.*"))
+    assert tree(taken) == before and tree(backup) == kept and not list(tmp_path.glob(".q.taichi_sph-old*.*"))
 
 
 @pytest.mark.parametrize("name", ["../x", "/tmp/abs", "", ".", "..", "a/b", "sp ace", "x" * 101])
@@ -486,3 +490,120 @@ def test_a_full_disk_is_named_as_such(tmp_path, capsys, monkeypatch):
     assert main(["run", str(write_scene(tmp_path, SCENE)), "--out", str(tmp_path / "o"), "--quiet"]) == 1
     err = capsys.readouterr().err
     assert "No space left on device" in err and "the disk of --out is full: free space there" in err
+
+
+# ------------------------------------------------------------------ nested targets and the commit (a hostile round)
+
+
+def test_an_out_inside_a_run_folder_is_refused(tmp_path, capsys):
+    """Runs into DIR and DIR/sub at once: DIR's commit deleted DIR/sub, a finished sweep, or the staging folder of
+    a sweep still running (which then committed without its first run, exit 0)."""
+    scene = write_scene(tmp_path, SCENE)
+    out = tmp_path / "X"
+    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
+    refused(capsys, ["run", str(scene), "--out", str(out / "sub"), "--quiet"], tmp_path,
+            f"--out {out / 'sub'} is inside the run folder {out}", "--force writes there anyway")
+    staging = tmp_path / "Y.staging"   # an interrupted run's staging folder holds a marker too
+    staging.mkdir()
+    (staging / ".taichi_sph-run").write_text("{}")
+    refused(capsys, ["run", str(scene), "--out", str(staging / "runs" / "sub"), "--quiet"], tmp_path,
+            f"is inside the run folder {staging}")
+
+
+def test_a_commit_refuses_an_out_that_changed_during_the_run(tmp_path):
+    """The target checked at the start may be something else at the commit (another run's output, a user's
+    folder): the commit refuses with RunError and the results stay in the staging folder."""
+    from taichi_sph.app.output import RunFolder
+    from taichi_sph.errors import RunError
+
+    run = RunFolder(tmp_path / "o", [])
+    (run.path / "metrics.json").write_text('{"status": "ok"}')
+    user_folder(tmp_path / "o")   # appears while the run computes
+    before = tree(tmp_path / "o")
+    with pytest.raises(RunError, match="it changed during the run; the results stay in"):
+        run.commit()
+    assert tree(tmp_path / "o") == before and (run.path / "metrics.json").is_file()
+
+
+def test_a_commit_refuses_a_staging_folder_that_was_removed_during_the_run(tmp_path):
+    """rm -rf of the staging folder during a run: its next writes made the folder again and the run committed
+    what they wrote as ok, exit 0."""
+    import shutil
+
+    from taichi_sph.app.output import RunFolder
+    from taichi_sph.errors import RunError
+
+    run = RunFolder(tmp_path / "o", [])
+    shutil.rmtree(run.path)
+    (run.path / "plots").mkdir(parents=True)   # a later write remakes the folder
+    with pytest.raises(RunError, match="lost its marker .taichi_sph-run during the run"):
+        run.commit()
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_commit_leaves_no_temporary_file_of_a_killed_writer(tmp_path):
+    """A SIGKILL while a file was written left .tmp<pid>.name in the staging folder; --resume carried it into DIR."""
+    from taichi_sph.app.output import RunFolder
+
+    run = RunFolder(tmp_path / "o", [])
+    (run.path / "plots").mkdir()
+    (run.path / "plots" / ".tmp99999.relax_after.png").write_bytes(b"")
+    (run.path / ".tmp99999.metrics.json").write_text("{")
+    (run.path / "metrics.json").write_text('{"status": "ok"}')
+    run.commit()
+    assert sorted(p.name for p in (tmp_path / "o").rglob("*")) == [".taichi_sph-run", "metrics.json", "plots"]
+
+
+def test_signals_wait_for_a_commit(tmp_path, monkeypatch):
+    """SIGTERM between the commit's two renames left DIR missing (the earlier one in DIR.old<pid>) with exit 143, and
+    'the earlier output folder is untouched'. The commit now ends first; the signal is dropped, the run is done."""
+    from taichi_sph.app import output
+    from taichi_sph.app.output import RunFolder
+
+    out = tmp_path / "o"
+    first = RunFolder(out, [])
+    (first.path / "metrics.json").write_text('{"status": "ok", "run": 1}')
+    first.commit()
+    run = RunFolder(out, [])
+    (run.path / "metrics.json").write_text('{"status": "ok", "run": 2}')
+    real = os.replace
+
+    def replace_then_signal(a, b):
+        real(a, b)
+        os.kill(os.getpid(), signal.SIGTERM)   # after DIR moved away, before the staging folder moves in
+
+    def raise_on_term(signum, frame):
+        raise KeyboardInterrupt("SIGTERM")
+
+    old = signal.signal(signal.SIGTERM, raise_on_term)
+    try:
+        monkeypatch.setattr(output.os, "replace", replace_then_signal)
+        assert run.commit() == out
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert json.loads((out / "metrics.json").read_text())["run"] == 2 and not list(tmp_path.glob(".o.*"))
+
+
+@pytest.mark.parametrize("killed", ["between the renames", "while removing the old folder"])
+def test_a_commit_killed_midway_is_finished_by_the_next_run(tmp_path, capsys, killed):
+    """SIGKILL in a commit left DIR missing and the earlier DIR in DIR.old<pid> for good (between the renames), or a
+    full copy of it there (while removing it). The next run into DIR puts it back or removes it."""
+    scene = write_scene(tmp_path, SCENE)
+    out = tmp_path / "o"
+    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
+    before = tree(out)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()   # a pid no process has now
+    old = tmp_path / f".o.taichi_sph-old{dead}"
+    if killed == "between the renames":
+        out.rename(old)
+        bad = write_scene(tmp_path, dict(SCENE, kernel={"h_factor": 0.05}), "bad.yaml")   # refused at its cloud
+        assert main(["run", str(bad), "--out", str(out)]) == 2
+        assert tree(out) == before and not old.exists()
+        assert f"put back from .o.taichi_sph-old{dead}" in capsys.readouterr().err
+    else:
+        import shutil
+
+        shutil.copytree(out, old)
+        assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
+        assert not old.exists()

@@ -8,15 +8,18 @@ renamed, so no reader ever sees a truncated file.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import signal
+import threading
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from taichi_sph.errors import OutputError
+from taichi_sph.errors import OutputError, RunError
 from taichi_sph.files import atomic_path, write_atomic  # noqa: F401 (the one atomic writer, re-exported)
 
 
@@ -93,6 +96,8 @@ class RunFolder:
         if self.dest.name.endswith(".staging"):   # another target's staging folder: its run holds that lock
             raise OutputError(f"--out {self.dest} is the staging folder of {self.dest.name.removesuffix('.staging')}; "
                               "choose another --out")
+        ownership.check_outside_runs(self.dest, force)
+        self.force = force
         ownership.check_replaceable(self.dest, "--out (or the folder of name:)", protected, force)
         ownership.check_replaceable(self.staging, "the staging folder", protected, force)
         self.created = not os.path.lexists(self.staging)
@@ -117,16 +122,34 @@ class RunFolder:
             ownership.remove(self.staging, self.protected)
 
     def commit(self) -> Path:
-        """Move the finished staging folder over the destination (the old one is removed only afterwards)."""
+        """Move the finished staging folder over the destination (the old one is removed only afterwards); SIGTERM
+        and Ctrl-C wait until it is done. RunError, the results kept in the staging folder, if the staging folder
+        was removed during the run or the destination became a folder that is not a run folder (another run's
+        output, a user's files)."""
+        from taichi_sph.app import ownership
+
+        if not (self.staging / ownership.MARKER).is_file():   # removed (rm -rf) and remade by the run's writes
+            raise RunError(f"the staging folder {self.staging} lost its marker {ownership.MARKER} during the run (was "
+                           "it removed?): what it holds may be incomplete, so it does not replace --out; run again")
+        try:
+            ownership.check_replaceable(self.dest, "--out", self.protected, self.force)
+        except OutputError as exc:
+            raise RunError(f"{exc} (it changed during the run; the results stay in {self.staging}: move what "
+                           "--out holds now away and commit them with --resume)") from None
+        ownership.remove_temporaries(self.staging)
+        with held_signals():
+            return self._replace()
+
+    def _replace(self) -> Path:
         from taichi_sph.app import ownership
 
         old = None
         if os.path.lexists(self.dest):
-            old = self.dest.with_name(self.dest.name + f".old{os.getpid()}")
+            old = ownership.old_path(self.dest)
             k = 0
             while os.path.lexists(old):   # never over something that is already there
                 k += 1
-                old = self.dest.with_name(self.dest.name + f".old{os.getpid()}.{k}")
+                old = ownership.old_path(self.dest, k)
             os.replace(self.dest, old)
         try:
             os.replace(self.staging, self.dest)
@@ -137,6 +160,23 @@ class RunFolder:
         if old is not None:
             ownership.remove(old, self.protected)
         return self.dest
+
+
+@contextlib.contextmanager
+def held_signals():
+    """SIGTERM and SIGINT wait until the block is done (main thread only), then are dropped: what the block does
+    (a commit's renames) is then whole, and the run has finished."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    for s in old:
+        signal.signal(s, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
 
 
 def save_fields(folder: str | Path, **arrays: np.ndarray) -> Path:

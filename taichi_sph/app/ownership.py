@@ -14,6 +14,7 @@ import fcntl
 import json
 import os
 import re
+import shutil
 import stat
 from pathlib import Path
 from typing import Iterator
@@ -179,13 +180,69 @@ def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, s
 
 def remove(path: Path, protected: list[tuple[Path, str]]) -> None:
     """Remove what :func:`check_replaceable` allowed (a link is unlinked, never followed)."""
-    import shutil
-
     check_replaceable(path, "refusing to remove", protected, force=True)   # the never-rule, once more
     if path.is_symlink() or not path.is_dir():
         path.unlink(missing_ok=True)
     else:
         shutil.rmtree(path)
+
+
+def check_outside_runs(dest: str | Path, force: bool = False) -> None:
+    """Refuse (OutputError) an output inside a run folder (or staging folder) of this package: a run into that
+    folder replaces it and deletes the output with it, even while the output's run goes on."""
+    dest = _abs(dest)
+    outer = next((p for p in dest.parents if (p / MARKER).is_file()), None)
+    if outer is not None and not force:
+        raise OutputError(f"--out {dest} is inside the run folder {outer}: a run into {outer.name} replaces that "
+                          "folder and deletes everything in it; choose an --out outside it (--force writes there "
+                          "anyway)")
+
+
+def remove_temporaries(folder: Path) -> None:
+    """Remove the temporary files a killed writer left in ``folder`` (:func:`taichi_sph.files.atomic_path`'s names):
+    they are never results, and a resumed run would carry them into the committed folder."""
+    for root, _dirs, files in os.walk(folder):
+        for name in files:
+            if _is_tmp(name):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(os.path.join(root, name))
+
+
+OLD = re.compile(r"\.(.+)\.taichi_sph-old(\d+)(\.\d+)?")   # .DIR.taichi_sph-old<pid>[.k] (:func:`old_path`)
+
+
+def old_path(dest: Path, k: int = 0) -> Path:
+    """Where a commit moves the earlier DIR while the staging folder takes its place: a name no user gives a folder
+    (as the lock's), so that :func:`recover_commit` never takes a backup such as DIR.old3 for one."""
+    return dest.with_name(f".{dest.name}.taichi_sph-old{os.getpid()}" + (f".{k}" if k else ""))
+
+
+def recover_commit(dest: Path, log=None) -> None:
+    """Finish what a commit killed midway left (call under the target's lock): the earlier run folder, moved to
+    :func:`old_path` by a process that is gone, is put back if DIR is missing (killed between the two renames), else
+    removed (killed while removing it)."""
+    dest = _abs(dest)
+    if not dest.parent.is_dir():
+        return
+    olds = sorted(p for p in dest.parent.iterdir() if (m := OLD.fullmatch(p.name)) and m.group(1) == dest.name
+                  and not _alive(int(m.group(2))) and is_run_folder(p))
+    for old in olds:
+        if not os.path.lexists(dest):
+            os.replace(old, dest)
+            if log is not None:
+                log(f"{dest}: put back from {old.name}, where a run killed while it replaced the folder left it")
+        else:
+            shutil.rmtree(old)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def write_marker(folder: Path, scene_hash: str | None) -> None:
@@ -202,9 +259,10 @@ def lock_path(dest: Path) -> Path:
 
 
 @contextlib.contextmanager
-def target_lock(dest: str | Path) -> Iterator[Path]:
+def target_lock(dest: str | Path, log=None) -> Iterator[Path]:
     """Hold an exclusive lock for the run into ``dest`` (its staging folder and the rename); a second run into
-    the same target refuses at once (OutputError). The lock file is removed when the run ends."""
+    the same target refuses at once (OutputError). A commit killed midway is finished first (:func:`recover_commit`).
+    The lock file is removed when the run ends."""
     dest = _abs(dest)
     path = lock_path(dest)
     try:
@@ -236,6 +294,7 @@ def target_lock(dest: str | Path) -> Iterator[Path]:
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{LOCK_HEADER}: pid {os.getpid()}\n".encode(), 0)
     try:
+        recover_commit(dest, log)
         yield path
     finally:
         with contextlib.suppress(OSError):

@@ -201,6 +201,7 @@ def check_outputs(scene: Scene, dest: Path, force: bool = False) -> list:
     """Every path the run will replace or write must be its own (taichi_sph.app.ownership): DIR, DIR.staging
     and relax.cache_dir of each run; returns the protected paths (OutputError otherwise, exit 2)."""
     protected = ownership.protected_paths(scene)
+    ownership.check_outside_runs(dest, force)
     ownership.check_replaceable(dest, "--out (or the folder of name:)", protected, force)
     ownership.check_replaceable(dest.with_name(dest.name + ".staging"), "the staging folder", protected, force)
     ownership.check_cache_dirs(scene, protected, force)
@@ -237,7 +238,7 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     if scene.sweep:   # a bad --scheduler or executor is refused before any folder is touched
         executor_plan(scene, len(list(expand_sweep(scene))), scheduler)
     check_outputs(scene, Path(os.path.abspath(dest)), force)
-    with terminate_raises(), ownership.target_lock(dest):
+    with terminate_raises(), ownership.target_lock(dest, lambda msg: console.log(scene.name, msg, quiet)):
         protected = check_outputs(scene, Path(os.path.abspath(dest)), force)   # again, under the lock
         rt_cfg = scene.runtime
         try:
