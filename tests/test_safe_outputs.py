@@ -607,3 +607,30 @@ def test_a_commit_killed_midway_is_finished_by_the_next_run(tmp_path, capsys, ki
         shutil.copytree(out, old)
         assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
         assert not old.exists()
+
+
+def test_a_write_that_fails_names_its_file(tmp_path):
+    """ulimit -f: 'OSError: [Errno 27] File too large', no file named (a library's write raises without one)."""
+    import errno
+
+    from taichi_sph.files import atomic_path
+
+    with pytest.raises(OSError) as err, atomic_path(tmp_path / "stokes.png"):
+        raise OSError(errno.EFBIG, "File too large")
+    assert err.value.errno == errno.EFBIG and err.value.filename == str(tmp_path / "stokes.png")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_lock_that_cannot_be_written_is_not_left_behind(tmp_path, monkeypatch):
+    """A full disk: the lock's pid line failed to write, and the empty lock file stayed (before any run)."""
+    import errno
+
+    from taichi_sph.app import ownership
+
+    def full(fd, data, offset):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(ownership.os, "pwrite", full)
+    with pytest.raises(OSError, match="No space left"), ownership.target_lock(tmp_path / "o"):
+        pass
+    assert not list(tmp_path.glob("*taichi_sph-lock"))

@@ -220,17 +220,28 @@ def _run(args) -> "int | Committed":
         except KeyboardInterrupt as exc:
             sigterm = bool(exc.args) and exc.args[0] == "SIGTERM"
             print(f"interrupted ({'SIGTERM' if sigterm else 'Ctrl-C'}): the earlier output folder is untouched; "
-                  "the staging folder holds what finished", file=sys.stderr)
+                  f"{_what_is_kept(scene, args.out, 'the staging folder holds what finished')}", file=sys.stderr)
             return 143 if sigterm else 130
         except Exception as exc:  # noqa: BLE001 - any failure during the run: exit 1 with the reason
             full = isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
             print(f"error during the run: {capped(f'{type(exc).__name__}: {exc}')}\n("
                   f"{'the disk of --out is full: free space there or choose another --out; ' if full else ''}"
-                  "the earlier output is untouched; metrics.json in the staging folder records what finished)",
+                  "the earlier output is untouched; "
+                  f"{_what_is_kept(scene, args.out, 'metrics.json in the staging folder records what finished')})",
                   file=sys.stderr)
             return 1
     return Committed((f"{scene.name}: {metrics['status']} in {metrics['timings'].get('total', 0):.2f} s -> "
                       f"{metrics['folder']}",))
+
+
+def _what_is_kept(scene, out, kept: str) -> str:
+    """``kept`` if the run's staging folder has its metrics.json, else that the run wrote none (it failed first)."""
+    dest = Path(out) if out is not None else Path("outputs") / scene.name
+    staging = dest.with_name(dest.name + ".staging")
+    with contextlib.suppress(OSError):
+        if (staging / "metrics.json").is_file():
+            return kept
+    return "the run left no staging folder with a record (it stopped before writing one)"
 
 
 def console_main() -> int:

@@ -291,9 +291,9 @@ def target_lock(dest: str | Path, log=None) -> Iterator[Path]:
     if content and not content.startswith(LOCK_HEADER):
         os.close(fd)
         raise OutputError(f"{path} exists and is not a lock of taichi_sph (it is {describe(path)}); move it away")
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{LOCK_HEADER}: pid {os.getpid()}\n".encode(), 0)
     try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{LOCK_HEADER}: pid {os.getpid()}\n".encode(), 0)   # ENOSPC on a full disk: no lock left
         recover_commit(dest, log)
         yield path
     finally:
