@@ -46,6 +46,8 @@ CASES = {
                "outputs": {"gif": False}},
     "advect_gif": {"advect": ADVECT,
                    "outputs": {"gif": True}},
+    "advect_dopri5": {"advect": dict(ADVECT, t_end=0.001, integrator="dopri5", gamma=0.05)},
+    "advect_rkc": {"advect": dict(ADVECT, integrator="rkc", gamma=0.05)},
     "all": {"relax": {"gradient": "class", "threshold": 1e-9, "max_iterations": 20},
             "stokes": {"gradients": ["class", "r0", "r1"]}, "diffusion": {"solver": "cg", "maxiter": 50},
             "advect": {"t_end": 0.02, "dt": 0.005, "frames_every": 0.01, "stokes_every": 0.01}},

@@ -31,6 +31,8 @@ STAGES = {
     "diffusion_strong_direct": {"diffusion": {"laplacian": "strong", "solver": "direct"}},
     "advect": {"advect": ADVECT},
     "advect_gif": {"advect": ADVECT, "outputs": {"gif": True}},
+    "advect_dopri5": {"advect": dict(ADVECT, t_end=0.001, integrator="dopri5", gamma=0.05)},
+    "advect_rkc": {"advect": dict(ADVECT, integrator="rkc", gamma=0.05)},
     "all": {"relax": RELAX, "stokes": {"gradients": ["class", "r0", "r1"]},
             "diffusion": {"solver": "cg", "maxiter": 50}, "advect": ADVECT},
 }
@@ -51,6 +53,8 @@ MEASURED = [
     ("diffusion_strong_direct", 2, 10**5, 4.281),
     ("advect", 2, 10**5, 0.309), ("advect", 2, 10**6, 0.795), ("advect_gif", 2, 10**6, 0.799),
     ("advect", 3, 10**5, 0.355),
+    # taichi-sph run of the case's scene under /usr/bin/time -v, 2026-12-24 (dopri5's 7 stages: 103 B a node more)
+    ("advect_dopri5", 2, 3 * 10**5, 0.460), ("advect_dopri5", 2, 10**6, 0.889), ("advect_rkc", 2, 3 * 10**5, 0.421),
     ("all", 2, 10**5, 0.538), ("all", 2, 10**6, 2.562),
 ]
 

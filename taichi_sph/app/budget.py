@@ -180,13 +180,15 @@ def _diffusion(scene, cfg, s: Size) -> dict:
     return out
 
 
-# advect: rk4's stages, the ALE velocity and the rebuilt cloud, this many float64 vectors a node; fitted to measured
-# peaks (docs/bad_input.md "Budgets"): 2D 390 B a node above the cloud alone
-ADVECT_ARRAYS = 30
+# advect: the stepper's stages, the ALE velocity and the rebuilt cloud, this many float64 vectors a node; fitted to
+# measured peaks (docs/bad_input.md "Budgets"): rk4 2D 390 B a node above the cloud alone; dopri5 (7 stages) 103 B a
+# node more at 1e6 (0.889 GiB against rk4's 0.793), rkc 3e5 below rk4
+ADVECT_ARRAYS = {"rk4": 30, "rkc": 30, "dopri5": 37}
 
 
 def _advect(scene, cfg, s: Size) -> dict:
-    out = {"advect": STAGE_BYTES + s.n_total * s.dim * 8 * ADVECT_ARRAYS}
+    steppers = [cfg.integrator] + ([cfg.reference.integrator] if cfg.reference is not None else [])   # one at a time
+    out = {"advect": STAGE_BYTES + s.n_total * s.dim * 8 * max(ADVECT_ARRAYS[k] for k in steppers)}
     samples = cfg.t_end / cfg.stokes_every + 1   # rows [t, mean, max, rms] of Python floats, per gradient
     out["stokes samples"] = samples * (1 + len(cfg.stokes_gradients)) * 4 * 40
     if cfg.frames_every > 0 and scene.outputs.gif:
