@@ -634,3 +634,21 @@ def test_a_lock_that_cannot_be_written_is_not_left_behind(tmp_path, monkeypatch)
     with pytest.raises(OSError, match="No space left"), ownership.target_lock(tmp_path / "o"):
         pass
     assert not list(tmp_path.glob("*taichi_sph-lock"))
+
+
+def test_a_staging_folder_that_cannot_be_written_is_refused_as_an_output_path(tmp_path, capsys, monkeypatch):
+    """An immutable or read-only staging folder left by an interrupted run: --resume failed with exit 1 and a
+    PermissionError traceback line (conventions §5: an output path that cannot be written is exit 2)."""
+    import errno
+
+    from taichi_sph.app import ownership
+
+    def denied(folder, scene_hash):
+        raise PermissionError(errno.EPERM, "Operation not permitted", str(folder / ".tmp1.x"))
+
+    monkeypatch.setattr(ownership, "write_marker", denied)
+    scene = write_scene(tmp_path, SCENE)
+    err = refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path,
+                  f"the staging folder {tmp_path / 'o.staging'}: cannot write there (Operation not permitted",
+                  "make it writable or choose another --out")
+    assert "Traceback" not in err

@@ -107,8 +107,15 @@ class RunFolder:
         elif not self.created and (self.staging.is_symlink() or not self.staging.is_dir()):
             ownership.remove(self.staging, protected)   # --resume --force over a file: start afresh
             self.created = True
-        self.staging.mkdir(parents=True, exist_ok=True)
-        ownership.write_marker(self.staging, scene_hash)
+        try:
+            self.staging.mkdir(parents=True, exist_ok=True)
+            ownership.write_marker(self.staging, scene_hash)
+        except OSError as exc:   # read-only, immutable, a full disk: an output path that cannot be written (exit 2)
+            if self.created:
+                with contextlib.suppress(OSError):
+                    self.staging.rmdir()   # the empty folder this run made: a refusal leaves nothing behind
+            raise OutputError(f"the staging folder {self.staging}: cannot write there ({exc.strerror}: "
+                              f"{exc.filename or self.staging}); make it writable or choose another --out") from None
 
     @property
     def path(self) -> Path:
