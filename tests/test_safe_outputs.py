@@ -369,7 +369,8 @@ def test_help_says_what_resume_does(capsys):
 
 @pytest.mark.parametrize("change, needles", ids=["n_1e9", "memory_limit", "dt_1e-9", "max_steps", "tiny_domain", "steps_overflow"], argvalues=[
     ({"cloud": {"layout": "halton", "n": 1_000_000_000}}, ["cloud.n", "GiB", "available"]),
-    ({"runtime": {"arch": "cpu", "memory_limit": 0.001}}, ["runtime.memory_limit 0.001 GiB", "cloud.n"]),
+    ({"runtime": {"arch": "cpu", "memory_limit": 0.001}}, ["runtime.memory_limit: 0.001 GiB is less than Python, "
+                                                           "NumPy and Taichi take before the first node (about 0.3 GiB"]),
     ({"advect": {"dt": 1e-9, "t_end": 100.0}}, ["advect.dt", "1e+11 steps", "advect.max_steps"]),
     ({"advect": {"dt": 0.01, "t_end": 1.0, "max_steps": 10}}, ["advect.max_steps 10"]),
     ({"cloud": {"domain": [[0, 0], [1e-200, 1e-200]]}}, ["cloud.domain: its volume must be a positive float"]),

@@ -288,6 +288,10 @@ def check_memory(scene, prefix: str = "", available: float | None = None) -> Est
         key, fix = term_key(scene, term, size_of(scene, prefix))
         raise BudgetError(f"{prefix}{key}: the {term} of the run are more than float64 can count (its memory "
                           f"estimate overflows); {fix}")
+    if limit is not None and not BASE_BYTES + STAGE_BYTES * len(scene.stages()) <= budget:   # no size fits under it
+        raise BudgetError(f"{prefix}runtime.memory_limit: {limit:g} GiB is less than Python, NumPy and Taichi take "
+                          f"before the first node (about {(BASE_BYTES + STAGE_BYTES * len(scene.stages())) / GIB:.2g} "
+                          "GiB with this scene's stages); expected a limit of at least that plus the cloud's share")
     if not est.total <= budget:
         what = f"runtime.memory_limit {limit:g} GiB" if limit is not None else \
             f"the {budget / GIB:.3g} GiB this machine has available (runtime.memory_limit sets a budget)"
