@@ -232,7 +232,7 @@ def recover_commit(dest: Path, log=None) -> None:
             if log is not None:
                 log(f"{dest}: put back from {old.name}, where a run killed while it replaced the folder left it")
         else:
-            shutil.rmtree(old)
+            remove(old, protected_paths())   # the never-rules once more (the current folder inside it, a mount)
 
 
 def _alive(pid: int) -> bool:
