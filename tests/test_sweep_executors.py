@@ -171,8 +171,30 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        kids = _children(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+def _running(pids: list[int]) -> list[int]:
+    alive = []
+    for p in pids:
+        try:
+            with open(f"/proc/{p}/stat") as fh:
+                if fh.read().rsplit(")", 1)[1].split()[0] != "Z":
+                    alive.append(p)
+        except (OSError, IndexError):
+            continue
+    return alive
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc (Linux)")
-def test_the_workers_of_a_killed_sweep_stop(tmp_path):
+@pytest.mark.parametrize("executor", ["processes", "dask"])
+def test_the_workers_of_a_killed_sweep_stop(tmp_path, executor):
     """SIGKILL of a processes sweep's own process (the out-of-memory killer): its workers ran on, their runs to the
     end, with the pool's resource tracker (a hostile user's find: alive 49 s later). They now end within seconds."""
     import signal
@@ -181,8 +203,10 @@ def test_the_workers_of_a_killed_sweep_stop(tmp_path):
     import time
 
     path = tmp_path / "sw.yaml"
+    if executor == "dask":
+        pytest.importorskip("dask.distributed")
     path.write_text("cloud: {layout: halton, n: 400}\nrelax: {gradient: class, threshold: 0.0, max_iterations: "
-                    "10000000, patience: 10000000}\nsweep: {executor: processes, cloud.n: [400, 410]}\n"
+                    f"10000000, patience: 10000000}}\nsweep: {{executor: {executor}, cloud.n: [400, 410]}}\n"
                     "outputs: {image: false, plots: false}\n")
     env = dict(os.environ, TI_CPU_MAX_NUM_THREADS="1")
     proc = subprocess.Popen([sys.executable, "-m", "taichi_sph", "run", str(path), "--out", str(tmp_path / "o"),
@@ -193,12 +217,11 @@ def test_the_workers_of_a_killed_sweep_stop(tmp_path):
         assert proc.poll() is None and time.monotonic() - t0 < 120
         time.sleep(0.1)
     time.sleep(1.0)
-    workers = _children(proc.pid)
-    assert len(workers) >= 2   # two workers and the resource tracker
+    workers = _descendants(proc.pid)
+    assert len(workers) >= 2   # two workers (with their nannies or the pool's resource tracker)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     t0 = time.monotonic()
-    while (alive := [p for p in workers if os.path.exists(f"/proc/{p}") and
-                     open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"]) and time.monotonic() - t0 < 20:
+    while (alive := _running(workers)) and time.monotonic() - t0 < 30:
         time.sleep(0.2)
-    assert not alive, f"{len(alive)} of the {len(workers)} child processes still run 20 s after the sweep was killed"
+    assert not alive, f"{len(alive)} of the {len(workers)} processes still run 30 s after the sweep was killed"
