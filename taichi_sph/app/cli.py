@@ -236,7 +236,9 @@ def _run(args) -> "int | Committed":
 
 def _what_is_kept(scene, out, kept: str) -> str:
     """``kept`` if the run's staging folder has its metrics.json, else that the run wrote none (it failed first)."""
-    dest = Path(out) if out is not None else Path("outputs") / scene.name
+    from taichi_sph.app.runner import destination
+
+    dest = destination(scene, out)
     staging = dest.with_name(dest.name + ".staging")
     with contextlib.suppress(OSError):
         if (staging / "metrics.json").is_file():

@@ -77,14 +77,14 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def _init_worker(threads: int, reports=None) -> None:
+def _init_worker(threads: int, reports=None, parent: int | None = None) -> None:
     global _REPORTS, _PARENT
     os.environ["TI_CPU_MAX_NUM_THREADS"] = str(threads)
     _REPORTS = reports
-    if sys.platform.startswith("linux"):
-        _PARENT = os.getppid()
+    if sys.platform.startswith("linux") and parent is not None:
+        _PARENT = parent
         _die_with_parent()
-        if os.getppid() != _PARENT:   # it died before the request
+        if os.getppid() != parent:   # the sweep's process died before the request: no signal will come
             os._exit(128 + signal.SIGTERM)
 
 
@@ -160,7 +160,7 @@ def _map_processes(task, items: list, p: ExecutorPlan, log):
         broken: BaseException | None = None
         try:
             with cf.ProcessPoolExecutor(max_workers=max(1, min(p.workers, len(todo))), mp_context=ctx,
-                                        initializer=_init_worker, initargs=(p.threads, writer)) as pool:
+                                        initializer=_init_worker, initargs=(p.threads, writer, os.getpid())) as pool:
                 try:
                     futures = {pool.submit(_run_in_worker, task, items[k], k): k for k in todo}
                     for fut in cf.as_completed(futures):

@@ -208,6 +208,11 @@ def check_outputs(scene: Scene, dest: Path, force: bool = False) -> list:
     return protected
 
 
+def destination(scene: Scene, out: str | Path | None) -> Path:
+    """The folder a run of ``scene`` writes: ``out``, else outputs/<name>/."""
+    return Path(out) if out is not None else Path("outputs") / scene.name
+
+
 def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = None, precision: str | None = None,
               resume: bool = False, quiet: bool = False, force: bool = False, scheduler: str | None = None,
               runs: str | None = None) -> dict:
@@ -225,7 +230,7 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     from taichi_sph import runtime
     from taichi_sph.studies.registry import check_study
 
-    dest = Path(out) if out is not None else Path("outputs") / scene.name
+    dest = destination(scene, out)
     only = None
     if runs is not None:
         if not scene.sweep:
