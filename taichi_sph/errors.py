@@ -17,6 +17,11 @@ class RunError(RuntimeError):
     """A failure while a stage computes: divergence, non-finite values, a solver that broke down (exit 1)."""
 
 
+class StagingLost(RunError):
+    """The run's staging folder was removed while it ran (its marker is gone): the run stops, nothing is committed
+    (exit 1)."""
+
+
 class OutputError(SceneError):
     """A path the package would replace or remove but does not own (not a run folder, the current folder, an
     input of the scene), or a target another run is writing: refused before anything is written (exit 2)."""

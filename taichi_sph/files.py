@@ -15,9 +15,11 @@ from typing import Iterator
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """The one atomic writer: yields a temporary name beside ``path`` to write (by hand or by a library:
-    savefig, imageio, np.savez, meshio); on success it is renamed into place, on failure removed."""
+    savefig, imageio, np.savez, meshio); on success it is renamed into place, on failure removed. It makes the
+    file's own folder when missing, not the folders above it: a run whose folder was removed under it must not
+    make it, and the user's folders above it, again."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(exist_ok=True)
     tmp = path.with_name(f".tmp{os.getpid()}.{path.name}")   # app.ownership skips ".tmp*" names
     try:
         yield tmp

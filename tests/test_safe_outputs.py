@@ -537,9 +537,63 @@ def test_a_commit_refuses_a_staging_folder_that_was_removed_during_the_run(tmp_p
     run = RunFolder(tmp_path / "o", [])
     shutil.rmtree(run.path)
     (run.path / "plots").mkdir(parents=True)   # a later write remakes the folder
-    with pytest.raises(RunError, match="lost its marker .taichi_sph-run during the run"):
+    with pytest.raises(RunError, match=r"was removed during the run \(its marker .taichi_sph-run is gone\): the run "
+                                         "stops before its commit"):
         run.commit()
     assert not (tmp_path / "o").exists()
+
+
+def test_the_atomic_writer_does_not_make_the_folders_above_its_file_again(tmp_path):
+    """A run whose folder was removed (rm -rf of the current folder of a relative --out) made it, and the user's
+    folders above it, again with its next write."""
+    from taichi_sph.files import write_atomic
+
+    write_atomic(tmp_path / "run" / "a.json", "{}")   # the file's own folder is made
+    with pytest.raises(FileNotFoundError):
+        write_atomic(tmp_path / "gone" / "run" / "a.json", "{}")
+    assert not (tmp_path / "gone").exists()
+
+
+def _run_while_removing(tmp_path, scene_text: str, wait_for: str):
+    """Run a scene with a relative --out from a folder of its own and remove that folder once ``wait_for`` is in the
+    log: (exit status, stderr)."""
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "s.yaml").write_text(scene_text)
+    log = tmp_path / "log"
+    with open(log, "w") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "taichi_sph", "run", "s.yaml", "--out", "out"], cwd=work,
+                                stdout=subprocess.DEVNULL, stderr=fh)
+        deadline = time.time() + 120
+        while wait_for not in log.read_text() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        shutil.rmtree(work)
+        rc = proc.wait(timeout=300)
+    return rc, log.read_text()
+
+
+@pytest.mark.parametrize("sweep", [False, True])
+def test_a_run_whose_folder_is_removed_stops_and_makes_nothing_again(tmp_path, sweep):
+    """The current folder of a relative --out removed during a run: the run went on, its writes made the folder
+    (and the user's folder above it) again, a sweep ran every remaining run into it, and the message said "the run
+    left no staging folder with a record". Now the run stops with StagingLost (exit 1) and makes nothing again."""
+    grid = "sweep: {relax.threshold: [0.5, 0.4, 0.3]}\n" if sweep else ""
+    text = ("name: gone\ncloud: {layout: halton, n: 3000}\n"
+            "relax: {gradient: class, threshold: 0.3, method: descent, max_iterations: 1500}\n"
+            "stokes: {gradients: [class]}\n" + grid)
+    rc, err = _run_while_removing(tmp_path, text, "stage relax")
+    assert rc == 1, err
+    assert "StagingLost: " in err and "was removed during the run" in err, err
+    assert "left no staging folder" not in err
+    if sweep:
+        assert "the run stops after run 1 of 3" in err and "run 2/3" not in err, err
+        assert "run 1/3 failed: FileNotFoundError" in err, err
+    assert not (tmp_path / "work").exists()
 
 
 def test_a_commit_leaves_no_temporary_file_of_a_killed_writer(tmp_path):

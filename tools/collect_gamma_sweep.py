@@ -104,6 +104,7 @@ def seed(out: Path) -> int:
         if m is None:
             skipped += 1
             continue
+        dst.parent.mkdir(parents=True, exist_ok=True)   # write_json makes the file's own folder only
         write_json(dst, m)
         shutil.rmtree(dst.parent / "checkpoint", ignore_errors=True)   # the run is done: no half of it to go on from
         n += 1

@@ -189,7 +189,7 @@ def _diagnose(args) -> "int | Committed":
 
 
 def _run(args) -> "int | Committed":
-    from taichi_sph.errors import SceneError
+    from taichi_sph.errors import SceneError, StagingLost
     from taichi_sph.app.scene import load_scene
 
     try:
@@ -209,8 +209,9 @@ def _run(args) -> "int | Committed":
         print(f"error: --scheduler sends the runs of a sweep to Dask, but {why}", file=sys.stderr)
         return 2
     with _stdout_to_stderr(args.quiet):
-        from taichi_sph.app.runner import run_scene
+        from taichi_sph.app.runner import destination, run_scene
 
+        staging = _staging_of(destination(scene, args.out))   # now: the current folder may be removed during the run
         try:
             metrics = run_scene(scene, out=args.out, arch=args.arch, precision=args.precision, resume=args.resume,
                                 quiet=args.quiet, force=args.force, scheduler=args.scheduler, runs=args.runs)
@@ -220,28 +221,33 @@ def _run(args) -> "int | Committed":
         except KeyboardInterrupt as exc:
             sigterm = bool(exc.args) and exc.args[0] == "SIGTERM"
             print(f"interrupted ({'SIGTERM' if sigterm else 'Ctrl-C'}): the earlier output folder is untouched; "
-                  f"{_what_is_kept(scene, args.out, 'the staging folder holds what finished')}", file=sys.stderr)
+                  f"{_what_is_kept(staging, 'the staging folder holds what finished')}", file=sys.stderr)
             return 143 if sigterm else 130
         except Exception as exc:  # noqa: BLE001 - any failure during the run: exit 1 with the reason
             full = isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
             print(f"error during the run: {capped(f'{type(exc).__name__}: {exc}')}\n("
                   f"{'the disk of --out is full: free space there or choose another --out; ' if full else ''}"
-                  "the earlier output is untouched; "
-                  f"{_what_is_kept(scene, args.out, 'metrics.json in the staging folder records what finished')})",
+                  "the earlier output is untouched" + ("" if isinstance(exc, StagingLost) else "; " + _what_is_kept(
+                      staging, 'metrics.json in the staging folder records what finished')) + ")",
                   file=sys.stderr)
             return 1
     return Committed((f"{scene.name}: {metrics['status']} in {metrics['timings'].get('total', 0):.2f} s -> "
                       f"{metrics['folder']}",))
 
 
-def _what_is_kept(scene, out, kept: str) -> str:
-    """``kept`` if the run's staging folder has its metrics.json, else that the run wrote none (it failed first)."""
-    from taichi_sph.app.runner import destination
+def _staging_of(dest: Path) -> Path | None:
+    """The absolute staging folder of ``dest`` (None if the current folder is already gone, or for ``/``, which the
+    run refuses)."""
+    with contextlib.suppress(OSError, ValueError):
+        dest = Path(os.path.abspath(dest))
+        return dest.with_name(dest.name + ".staging")
+    return None
 
-    dest = destination(scene, out)
-    staging = dest.with_name(dest.name + ".staging")
+
+def _what_is_kept(staging: Path | None, kept: str) -> str:
+    """``kept`` if the run's staging folder has its metrics.json, else that the run wrote none (it failed first)."""
     with contextlib.suppress(OSError):
-        if (staging / "metrics.json").is_file():
+        if staging is not None and (staging / "metrics.json").is_file():
             return kept
     return "the run left no staging folder with a record (it stopped before writing one)"
 

@@ -135,9 +135,7 @@ class RunFolder:
         output, a user's files)."""
         from taichi_sph.app import ownership
 
-        if not (self.staging / ownership.MARKER).is_file():   # removed (rm -rf) and remade by the run's writes
-            raise RunError(f"the staging folder {self.staging} lost its marker {ownership.MARKER} during the run (was "
-                           "it removed?): what it holds may be incomplete, so it does not replace --out; run again")
+        ownership.check_staging(self.staging, "before its commit: what the folder holds may be incomplete")
         try:
             ownership.check_replaceable(self.dest, "--out", self.protected, self.force)
         except OutputError as exc:

@@ -19,7 +19,7 @@ import stat
 from pathlib import Path
 from typing import Iterator
 
-from taichi_sph.errors import OutputError
+from taichi_sph.errors import OutputError, StagingLost
 from taichi_sph.studies.registry import OUTPUT_FILES
 
 MARKER = ".taichi_sph-run"
@@ -252,6 +252,14 @@ def write_marker(folder: Path, scene_hash: str | None) -> None:
 
     write_atomic(folder / MARKER, json.dumps({"package": "taichi_sph", "version": __version__,
                                               "scene_hash": scene_hash}) + "\n")
+
+
+def check_staging(folder: Path, when: str) -> None:
+    """StagingLost (exit 1) if the staging folder ``folder`` lost its marker: removed (``rm -rf``, or the current
+    folder of a relative --out), perhaps made again by a write; ``when`` says where the run stops."""
+    if not (folder / MARKER).is_file():
+        raise StagingLost(f"the staging folder {folder} was removed during the run (its marker {MARKER} is gone): "
+                          f"the run stops {when}; nothing replaces --out, run again")
 
 
 def lock_path(dest: Path) -> Path:

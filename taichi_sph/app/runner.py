@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from taichi_sph import __version__
-from taichi_sph.errors import RunError, SceneError
+from taichi_sph.errors import RunError, SceneError, StagingLost
 from taichi_sph.app import budget, console, ownership
 from taichi_sph.app.checkpoint import clear_all
 from taichi_sph.app.output import RunFolder, describe_failure, write_failure, write_json
@@ -173,6 +173,7 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
         metrics["cloud"] = _cloud_metrics(ctx.cloud)
         ctx.metrics = metrics
         for name in scene.stages():
+            _check_folder(folder, f"before its stage {name}")
             ctx.log(f"stage {name}")
             t0 = time.perf_counter()
             try:
@@ -193,8 +194,21 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
         metrics["status"] = "failed"
         metrics["error"] = describe_failure(exc)
         metrics["timings"]["total"] = time.perf_counter() - t_total
+        if not folder.is_dir():   # removed under the run: no record to write, and the write's error is not the cause
+            if isinstance(exc, OSError):
+                raise StagingLost(f"the run's folder {folder} was removed during the run: it stopped at "
+                                  f"{type(exc).__name__}: {exc}; nothing replaces --out, run again") from exc
+            raise
         write_failure(folder / "metrics.json", metrics)
         raise
+
+
+def _check_folder(folder: Path, when: str) -> None:
+    """StagingLost if the run's folder is gone (a sweep's run folder lies in the staging folder, which has the
+    marker: taichi_sph.app.ownership.check_staging)."""
+    if not folder.is_dir():
+        raise StagingLost(f"the run's folder {folder} was removed during the run: the run stops {when}; nothing "
+                          "replaces --out, run again")
 
 
 def check_outputs(scene: Scene, dest: Path, force: bool = False) -> list:

@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from taichi_sph.errors import SceneError
+from taichi_sph.errors import SceneError, StagingLost
 from taichi_sph.studies.fits import fit_power_law
 from taichi_sph.app import console, ownership
 from taichi_sph.app.executors import map_tasks, plan
@@ -216,7 +216,8 @@ def run_task(task: RunTask) -> dict:
                      quiet=task.quiet)
     run_dir, params = task.run_dir, task.params
     done = run_dir / "metrics.json"
-    run_dir.mkdir(parents=True, exist_ok=True)
+    (task.folder / "runs").mkdir(exist_ok=True)   # not parents: a staging folder removed is not made again
+    run_dir.mkdir(exist_ok=True)
     label = ", ".join(f"{k}={v}" for k, v in params.items())
     console.log(task.scene.name, f"run {task.index + 1}/{task.total}: {label}", task.quiet)
     try:
@@ -332,6 +333,8 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
             metrics["study"] = run_study(scene.study, scene, runs, folder)
     except BaseException as exc:   # Ctrl-C, SIGTERM, a failing study: the staging folder says so, lists what finished
         where = " after the runs" if ran else f" at run {len(runs) + 1}/{len(combos)}"
+        if isinstance(exc, StagingLost):   # no folder to write the record into
+            raise
         write_failure(folder / "metrics.json", {
             "name": scene.name, "status": "failed", "error": f"{describe_failure(exc)}{where}",
             **info, "scene": scene.model_dump(mode="json"), "scene_hash": whole_hash,
@@ -521,8 +524,11 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
                 m = {"status": "failed", "error": f"{type(error).__name__}: {error}", "params": task.params,
                      "folder": str(task.run_dir.relative_to(folder))}
             done_runs[task.index] = m
-            if ex.executor != "serial":
+            if m["status"] != "ok":
+                console.log(scene.name, f"run {task.index + 1}/{len(combos)} failed: {m.get('error')}", quiet)
+            elif ex.executor != "serial":
                 console.log(scene.name, f"run {task.index + 1}/{len(combos)} {m['status']}", quiet)
+            ownership.check_staging(folder, f"after run {task.index + 1} of {len(combos)}")
     finally:
         gather()
     return ex
