@@ -577,6 +577,20 @@ def _run_while_removing(tmp_path, scene_text: str, wait_for: str):
     return rc, log.read_text()
 
 
+def test_a_command_from_a_removed_current_folder_is_refused(tmp_path):
+    """From a current folder already removed, a run (even with an absolute --out) failed at exit 1 with a bare
+    "FileNotFoundError: [Errno 2] No such file or directory"."""
+    gone = tmp_path / "gone"
+    script = ("import os, sys; os.chdir(sys.argv[1]); os.rmdir(sys.argv[1]); from taichi_sph.app.cli import main; "
+              "sys.exit(main(sys.argv[2:]))")
+    for args in (["run", str(Path(__file__).parents[1] / "scenes" / "relax_halton_2500.yaml"), "--out", str(tmp_path / "o")], ["validate", "x.yaml"]):
+        gone.mkdir()
+        proc = subprocess.run([sys.executable, "-c", script, str(gone), *args], capture_output=True, text=True)
+        assert proc.returncode == 2, proc.stderr
+        assert "error: the current folder was removed: change to a folder that exists" in proc.stderr
+    assert not (tmp_path / "o").exists() and not (tmp_path / "o.staging").exists()
+
+
 @pytest.mark.parametrize("sweep", [False, True])
 def test_a_run_whose_folder_is_removed_stops_and_makes_nothing_again(tmp_path, sweep):
     """The current folder of a relative --out removed during a run: the run went on, its writes made the folder

@@ -153,6 +153,11 @@ def main(argv: list[str] | None = None, console: bool = False) -> int:
     committed its folder, SIGINT and SIGTERM are ignored to the end of the process (:func:`console_main`)."""
     args = _parser().parse_args(argv)
     try:
+        os.getcwd()
+    except FileNotFoundError:   # every relative path, and the checks that never replace the current folder, need it
+        print("error: the current folder was removed: change to a folder that exists", file=sys.stderr)
+        return 2
+    try:
         if args.command == "validate":
             return _validate(args.scene)
         if args.command == "diagnose":
