@@ -368,6 +368,33 @@ def test_strong_on_raw_halton_is_indefinite_and_reported(halton):
     assert np.all(np.isfinite(u))
 
 
+def test_a_diverging_amg_cycle_is_not_used_and_the_solve_stays_finite():
+    """On a raw Halton cloud the strong R1 matrix is far from diagonal dominance: the V-cycle's Gauss-Seidel
+    multiplies a random vector by 1e15-1e34, and AMG-GMRES ended in inf (3D 1e5 and 2D 1e4 scenes failed with
+    "the gmres solve gave a non-finite value"). The solve now drops the cycle, says so, and reports its stall."""
+    cloud = Cloud(make_cloud("halton", 2, 2000, [[0, 0], [1, 1]], layers=2, seed=0))
+    cloud.rebuild()
+    ops = Operators(cloud)
+    sol = U.solution("trig", 2)
+    x = cloud.positions()
+    system = D.assemble(ops, "strong", "r1", sol.source(x), sol.u(x))
+    m, _ = S.amg_preconditioner(system.matrix, False)
+    assert not S.cycle_growth(system.matrix, m, system.matrix.shape[0]) <= S.CYCLE_GROWTH_LIMIT
+    u, info = S.solve(system.matrix, system.rhs, "gmres", tol=1e-10, symmetric=False, maxiter=100)
+    assert np.all(np.isfinite(u)) and info["converged"] is False
+    assert info["preconditioner"] == "none" and info["note"].startswith("the AMG V-cycle diverges on this matrix")
+    assert "gmres did not converge in 100 iterations" in info["note"]
+
+
+def test_a_working_amg_cycle_is_kept(strong_relaxed):
+    """On the relaxed cloud the same check keeps AMG (|A M r| / |r| near 1) and GMRES converges with it."""
+    system = strong_relaxed
+    m, _ = S.amg_preconditioner(system.matrix, False)
+    assert 0.1 < S.cycle_growth(system.matrix, m, system.matrix.shape[0]) < 10
+    _, info = S.solve(system.matrix, system.rhs, "gmres", tol=1e-10, symmetric=False)
+    assert info["converged"] and info["preconditioner"] == "amg" and info["note"] is None
+
+
 def test_auto_picks_by_size_and_symmetry():
     assert S.choose(1000, True, nnz=70_000) == "direct"
     assert S.choose(S.DIRECT_LIMIT_SPD + 1, True) == "cg"

@@ -161,7 +161,7 @@ DIRECT_FILL_UNSYMMETRIC = 1.95   # ... and this many times more for the strong L
 # weak 1.7 kB a row, fatehi_manzari 1.2 kB, strong 3.8 kB; 3D 1e5 weak 8.9 kB, 3D 1e4 strong 27 kB
 SPARSE_ROW_BYTES = 1270
 SPARSE_NNZ_BYTES = {2: {"weak": 7.6, "fatehi_manzari": 7.6, "strong": 42},
-                    3: {"weak": 19, "fatehi_manzari": 19, "strong": 63}}
+                    3: {"weak": 19, "fatehi_manzari": 30, "strong": 63}}
 
 
 def _diffusion(scene, cfg, s: Size) -> dict:

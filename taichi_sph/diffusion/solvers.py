@@ -47,6 +47,7 @@ DIRECT_NNZ_LIMIT = 8_000_000    # ... and nonzeros (2D weak R1 at 1e5: 6.3e6, LU
 MAX_ITERATIONS = 2000           # default iteration cap of the Krylov solvers
 GMRES_RESTART = 50
 ACCURACY_SLACK = 100.0          # an iterative solve is called converged if its true residual is below slack * tol
+CYCLE_GROWTH_LIMIT = 1e4        # a V-cycle M with |A M r| / |r| above this on a random r diverges: not used
 
 
 def relative_residual(a, x: np.ndarray, b: np.ndarray) -> float:
@@ -123,6 +124,19 @@ def parity_modes(x: np.ndarray, spacing: float) -> np.ndarray:
     for a in range(x.shape[1]):
         modes += [mode * sign[:, a] for mode in modes]
     return np.column_stack(modes)
+
+
+def cycle_growth(a, m, n: int) -> float:
+    """|A M r| / |r| for a random r (seed 0): about 1 for a preconditioner M of A, huge or not finite for a V-cycle
+    whose smoother diverges."""
+    r = np.random.default_rng(0).standard_normal(n)
+    with np.errstate(all="ignore"):
+        z = np.asarray(m(r), np.float64)
+        if not np.all(np.isfinite(z)):
+            return math.inf
+        az = a @ z
+    growth = math.sqrt(_dot(az, az) / _dot(r, r))
+    return growth if math.isfinite(growth) else math.inf
 
 
 def amg_preconditioner(a: sp.spmatrix, symmetric: bool, dtype=np.float32, candidates: np.ndarray | None = None):
@@ -249,7 +263,7 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
     backend = choose_backend(backend, method, symmetric)
     t0 = time.perf_counter()
     info: dict = {"method": method, "preconditioner": preconditioner, "backend": backend, "note": None}
-    m = None
+    m, fallback = None, None
     if backend == "taichi":
         from taichi_sph.diffusion.sparse import Csr
 
@@ -271,8 +285,15 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
                 info["amg_operator_complexity"] = float(ml.operator_complexity())
         except Exception as exc:  # noqa: BLE001 - a failed set-up falls back to no preconditioner, and says so
             m = None
+            fallback = f"AMG set-up failed ({type(exc).__name__}: {exc}); unpreconditioned"
+        if m is not None and not (growth := cycle_growth(product, m, len(b))) <= CYCLE_GROWTH_LIMIT:
+            # Gauss-Seidel on rows far from diagonal dominance (the strong Laplacian of an unrelaxed cloud,
+            # docs/diffusion.md "Solvers"): each cycle multiplies the error, and the Krylov solve ends in inf
+            m = None
+            fallback = (f"the AMG V-cycle diverges on this matrix (|A M r| / |r| = {growth:.2g} on a random r); "
+                        "unpreconditioned")
+        if m is None:
             info["preconditioner"] = "none"
-            info["note"] = f"AMG set-up failed ({type(exc).__name__}: {exc}); unpreconditioned"
     t1 = time.perf_counter()
     count = [0]
 
@@ -313,6 +334,8 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
     elif code < 0 and info["note"] is None:   # SciPy's breakdown (e.g. a tolerance below round-off)
         info["note"] = (f"{method} broke down after {count[0]} iterations (SciPy info {code}; relative residual "
                         f"{res:.3g})")
+    if fallback is not None:
+        info["note"] = fallback + (f"; {info['note']}" if info["note"] else "")
     info.update(iterations=count[0], residual=res, converged=bool(converged), setup_time=t1 - t0,
                 solve_time=t2 - t1, time=t2 - t0)
     return x, info
