@@ -220,3 +220,44 @@ def test_tiny_systems_sweep_and_solve(n):
     if n:
         u, info = S.solve(k, b, "cg", tol=1e-10, symmetric=True, backend="taichi")
         assert info["converged"] and np.abs(k @ u - b).max() <= 1e-9
+
+
+def _weak_nd(dim, n, layout="halton"):
+    cloud = Cloud(make_cloud(layout, dim, n, [[0.0] * dim, [1.0] * dim], layers=2, seed=0))
+    cloud.rebuild()
+    sol = U.solution("trig", dim)
+    x = cloud.positions()
+    return D.assemble(Operators(cloud), "weak", "r1", sol.source(x), sol.u(x))
+
+
+def test_border_share_counts_the_rows_that_read_another_chunk(weak):
+    a = T.Csr.of(weak.matrix)
+    n = a.shape[0]
+    gs = T.GaussSeidel.on(a, rows=-(-n // 2))
+    k = weak.matrix.tocsr()
+    rows = np.repeat(np.arange(n), np.diff(k.indptr))
+    cross = (rows < -(-n // 2)) != (k.indices < -(-n // 2))
+    assert gs.border_share == pytest.approx(len(np.unique(rows[cross])) / n, abs=0)
+    assert 0 < gs.border_share < 1 and T.GaussSeidel.on(a).border_share == 0.0
+
+
+def test_the_taichi_fine_level_converges_in_3d():
+    """3D weak R1 on 1e4 raw Halton nodes: two plain chunks left CG at 583 iterations (600 not converged at 3e4
+    and 1e5), against pyamg's 18; 41 % of the rows read the other chunk there, so the fine level takes one chunk."""
+    system = _weak_nd(3, 10_000)
+    assert T.GaussSeidel.on(T.Csr.of(system.matrix), rows=-(-system.matrix.shape[0] // 2)).border_share > amg.BORDER_LIMIT
+    _, ours = S.solve(system.matrix, system.rhs, "cg", tol=1e-8, maxiter=300, symmetric=True, backend="taichi")
+    _, ref = S.solve(system.matrix, system.rhs, "cg", tol=1e-8, maxiter=300, symmetric=True, backend="pyamg")
+    assert ours["converged"] and ref["converged"]
+    assert ours["iterations"] <= 2 * ref["iterations"], (ours["iterations"], ref["iterations"])
+
+
+def test_two_chunks_cost_few_iterations_on_a_raw_halton_system(monkeypatch):
+    """2D raw Halton 4e4: one chunk 37 CG iterations, two plain chunks 58 (104 for 39 at 1e5); with the l1
+    divisors on the border rows two chunks stay within 1.3 times one chunk's count."""
+    system = _weak_nd(2, 40_000)
+    _, two = S.solve(system.matrix, system.rhs, "cg", tol=1e-8, maxiter=300, symmetric=True, backend="taichi")
+    monkeypatch.setattr(amg, "SMOOTHER_CHUNKS", 1)
+    _, one = S.solve(system.matrix, system.rhs, "cg", tol=1e-8, maxiter=300, symmetric=True, backend="taichi")
+    assert two["converged"] and one["converged"]
+    assert two["iterations"] <= 1.3 * one["iterations"], (two["iterations"], one["iterations"])

@@ -6,7 +6,9 @@ aggregation on A itself (the strength matrix at theta = 0), the tentative prolon
 P = (I - omega D_l1^-1 A) T with pyamg's local Jacobi weights (D_l1 = sum_j |a_ij|, omega = 4/3) and
 A_c = P^T A P; then pyamg's :func:`smoothed_aggregation_solver` on A_c with the same settings. The fine
 level's smoother is the hybrid Gauss-Seidel of :class:`.sparse.GaussSeidel` over SMOOTHER_CHUNKS chunks of rows
-(in parallel), its other products row-parallel: the cycle is deterministic and independent of the thread count.
+(in parallel, with the l1 divisors on the rows that read another chunk) or one chunk where those rows are more than
+BORDER_LIMIT of all (:func:`smoother`); its other products row-parallel: the cycle is deterministic and independent
+of the thread count.
 """
 
 from dataclasses import dataclass
@@ -18,9 +20,12 @@ from taichi_sph.diffusion.sparse import Csr, GaussSeidel, cast
 
 OMEGA = 4.0 / 3.0       # pyamg's default Jacobi prolongator damping
 SWEEPS = ("symmetric", "single")
-# two chunks: both cores of the reference machine sweep, at no cost in CG iterations on the weak Laplacian
-# (docs/diffusion.md, "Solvers"); fixed, so that the bits do not depend on the machine's thread count
+# two chunks: both cores of the reference machine sweep; fixed, so that the bits do not depend on the machine's
+# thread count. Their border rows take the l1 divisors (plain ones left CG at 600 iterations in 3D and took 104
+# for 39 on a raw 2D Halton 1e5 system), and above BORDER_LIMIT border rows one chunk is faster (3D below ~1e5
+# nodes; docs/diffusion.md, "The smoother on two cores")
 SMOOTHER_CHUNKS = 2
+BORDER_LIMIT = 0.2
 
 
 @dataclass
@@ -64,9 +69,15 @@ def hierarchy(a: sp.csr_matrix, dtype=np.float32, candidates: np.ndarray | None 
     coarse.sort_indices()
     ml = pyamg.smoothed_aggregation_solver(coarse, B=coarse_b, symmetry="hermitian", strength=None,
                                            improve_candidates=None, smooth=("jacobi", {"weighting": "local"}))
-    smoother = GaussSeidel.on(a_csr, rows=max(1, -(-a.shape[0] // SMOOTHER_CHUNKS)))
-    fine = FineLevel(a_csr, smoother, Csr.of(p), Csr.of(r))
+    fine = FineLevel(a_csr, smoother(a_csr), Csr.of(p), Csr.of(r))
     return fine, ml
+
+
+def smoother(a: Csr) -> GaussSeidel:
+    """The fine level's Gauss-Seidel: SMOOTHER_CHUNKS chunks with l1 divisors on their border rows, or one chunk
+    where the border rows are more than BORDER_LIMIT of all."""
+    gs = GaussSeidel.on(a, rows=max(1, -(-a.shape[0] // SMOOTHER_CHUNKS)), l1=True)
+    return gs if gs.border_share <= BORDER_LIMIT else GaussSeidel.on(a)
 
 
 class FineCycle:

@@ -271,6 +271,17 @@ class GaussSeidel:
             raise ValueError(f"Gauss-Seidel: {missing} rows without a stored diagonal entry")
         return cls(a, seg, div, chunks, np.zeros(n, a.dtype), np.zeros(len(chunks), np.int32))
 
+    @property
+    def border_share(self) -> float:
+        """The share of rows with entries in another chunk (0 for one chunk): the rows that read the previous
+        sweep's values."""
+        ip = self.a.indptr
+        n = len(ip) - 1
+        if n == 0:
+            return 0.0
+        border = (self.seg[:, 0] > ip[:-1]) | (self.seg[:, 2] < ip[1:])
+        return float(np.count_nonzero(border)) / n
+
     def sweep(self, x: np.ndarray, b: np.ndarray, backward: bool) -> None:
         """One forward or backward sweep on x in place."""
         np.copyto(self.x_old, x)
