@@ -124,7 +124,7 @@ def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None =
 
     d = prepared if prepared is not None else prepare(path, AUTO, _support(kernel), h_factor, h)
     a = d.arrays
-    cloud = Cloud(a, kernel=kernel, h=h, h_factor=h_factor or 1.2)
+    cloud = Cloud(a, kernel=kernel, h=h, h_factor=h_factor or 1.2, checked=True)
     cloud.rebuild()
     ops = Operators(cloud)
     moving = ~a.fixed

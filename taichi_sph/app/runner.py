@@ -100,7 +100,7 @@ def prepare(scene: Scene, folder: Path, quiet: bool = False) -> RunContext:
 
     arrays = build_cloud(scene)
     check_cloud(arrays)
-    cloud = Cloud(arrays, kernel=scene.kernel.name, h=scene.kernel.h, h_factor=scene.kernel.h_factor)
+    cloud = Cloud(arrays, kernel=scene.kernel.name, h=scene.kernel.h, h_factor=scene.kernel.h_factor, checked=True)
     cloud.rebuild()
     ops = Operators(cloud)
     ctx = RunContext(scene=scene, cloud=cloud, ops=ops, folder=folder, quiet=quiet)

@@ -19,7 +19,7 @@ import taichi as ti
 from taichi_sph import runtime
 from taichi_sph.core.grid import MAX_NEIGHBOUR_BYTES, CellGrid
 from taichi_sph.core.kernels import spec
-from taichi_sph.core.layouts import CloudArrays, CloudError, check_precision, check_values
+from taichi_sph.core.layouts import CloudArrays, CloudError, check_duplicates, check_precision, check_values
 
 MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per node (expected) than this
 SDF_CELL = 0.25                   # cell of the device signed-distance grid of a non-box domain, in dx
@@ -51,9 +51,21 @@ class Cloud:
     """
 
     def __init__(self, arrays: CloudArrays, kernel: str = "wendland_c2", h: float | None = None,
-                 h_factor: float = 1.2, cells_per_radius: int = 1):
+                 h_factor: float = 1.2, cells_per_radius: int = 1, checked: bool = False):
         rt = self._runtime = runtime.current()
+        if not isinstance(arrays, CloudArrays):
+            raise CloudError(f"Cloud: expected the CloudArrays of make_cloud or read_cloud, got {type(arrays).__name__}")
+        for key, v in (("kernel.h", h), ("kernel.h_factor", h_factor)):
+            if (v is not None or key == "kernel.h_factor") and (
+                    isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))):
+                raise CloudError(f"{key}: expected a number, got {v!r}")
+        if isinstance(cells_per_radius, bool) or not isinstance(cells_per_radius, (int, np.integer)) \
+                or cells_per_radius < 1:
+            raise CloudError(f"cells_per_radius: expected a whole number of cells per support radius >= 1, got "
+                             f"{cells_per_radius!r}")
         check_values(arrays)   # the O(N) checks: a Python caller's arrays too, before dx and h are taken from them
+        if not checked:   # duplicates gave non-finite Fatehi-Manzari entries; the runner and diagnose checked them
+            check_duplicates(arrays)
         self.real = rt.real
         self.arrays = arrays
         self.dim, self.n = arrays.dim, arrays.n_total
@@ -163,6 +175,7 @@ class Cloud:
 
     def _ensure_table(self) -> None:
         """Fill the neighbour table for the current cell list, growing it until no node overflows."""
+        self.check_runtime()
         if self._table_version == self.version:
             return
         if self._nbr is None:
@@ -219,6 +232,11 @@ class Cloud:
 
     def set_positions(self, x: np.ndarray) -> None:
         """Replace all positions (host to device) and rebuild the neighbour list."""
+        self.check_runtime()
+        x = np.asarray(x)
+        if x.shape != (self.n, self.dim) or x.dtype.kind not in "fiu" or not np.all(np.isfinite(x)):
+            what = f"shape {x.shape}" if x.shape != (self.n, self.dim) else "non-finite or non-real values"
+            raise CloudError(f"positions: expected finite real ({self.n}, {self.dim}) positions, got {what}")
         self.x.from_numpy(self.to_device(x))
         self.rebuild()
 

@@ -286,6 +286,12 @@ def check_cloud(c: CloudArrays) -> None:
     if c.region is not None:
         outside |= moving & (c.region.phi_clip(c.x, -c.dx, c.dx) > INSIDE_TOLERANCE * c.dx)
     _refuse_outside(c, outside)
+    check_duplicates(c)
+
+
+def check_duplicates(c: CloudArrays) -> None:
+    """CloudError if two nodes lie within 1e-9 dx of each other (kernel gradients and eq. 17 are undefined at zero
+    distance)."""
     from scipy.spatial import cKDTree
 
     tol = 1e-9 * c.dx

@@ -378,10 +378,20 @@ def _chunks(lo: np.ndarray, hi: np.ndarray, max_chunks: int, pool_limit: int):
 
 
 def _per_node(ops: Operators, **arrays) -> None:
-    """ValueError unless each array holds one value per node: the kernels read N of them, past a shorter one's end."""
+    """ValueError unless each array holds one finite real value per node (the kernels read N of them, past a
+    shorter one's end; a NaN source gave u all NaN with no note) and the cloud has fixed nodes (without them the
+    Dirichlet problem has no boundary: its matrix is singular)."""
     for name, a in arrays.items():
         if np.shape(a) != (ops.cloud.n,):
             raise ValueError(f"{name}: expected one value per node, shape ({ops.cloud.n},); got shape {np.shape(a)}")
+        a = np.asarray(a)
+        if a.dtype.kind not in "fiub" or not np.all(np.isfinite(a)):
+            what = "complex values" if a.dtype.kind == "c" else "non-finite values" if a.dtype.kind in "fiub" else \
+                f"values of type {a.dtype}"
+            raise ValueError(f"{name}: expected finite real values at the nodes, got {what}")
+    if not np.any(ops.cloud.arrays.fixed):
+        raise ValueError("cloud: has no fixed nodes, so the Dirichlet problem has no boundary and its matrix is "
+                         "singular; give the cloud boundary layers (make_cloud(..., layers=2)) or fixed nodes")
 
 
 def weak_system(ops: Operators, gradient: str, s: np.ndarray, g: np.ndarray, max_chunks: int | None = None
@@ -484,6 +494,7 @@ def assemble(ops: Operators, laplacian: str, gradient: str, s: np.ndarray, g: np
     """The Dirichlet system of a registered Laplacian for source s (N,) and boundary values g (N,)
     (docs/conventions.md §3)."""
     entry = _entry(laplacian)
+    gradient_id(gradient)   # ValueError naming it, also for fatehi_manzari, which uses none
     _per_node(ops, s=s, g=g)
     if entry.system is not None:
         return entry.system(ops, gradient, s, g)

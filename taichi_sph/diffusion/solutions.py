@@ -100,6 +100,16 @@ def errors(u: np.ndarray, u_exact: np.ndarray, volume: np.ndarray, interior: np.
     ``interior`` is a boolean mask or an index array; the max norm is max|u-u*| / max|u*| (absolute
     if u* vanishes there). Returns {l2, max, l2_abs, max_abs}.
     """
+    n = np.shape(u)[0] if np.ndim(u) == 1 else -1
+    if n < 0 or np.shape(u_exact) != (n,) or np.shape(volume) != (n,):
+        raise ValueError(f"errors: expected u, u_exact and volume of one value per node each, got shapes "
+                         f"{np.shape(u)}, {np.shape(u_exact)}, {np.shape(volume)}")
+    interior = np.asarray(interior)
+    if interior.dtype.kind in "iu" and len(interior) == n > 2 and np.isin(interior, (0, 1)).all():
+        raise ValueError("interior: an integer array of 0 and 1, one per node, would be read as indices; pass a "
+                         "boolean mask (interior.astype(bool)) or the indices themselves")
+    if interior.dtype == bool and interior.shape != (n,):
+        raise ValueError(f"interior: a boolean mask needs one flag per node, shape ({n},); got {interior.shape}")
     e = np.asarray(u, float)[interior] - np.asarray(u_exact, float)[interior]
     ue = np.asarray(u_exact, float)[interior]
     v = np.asarray(volume, float)[interior]

@@ -131,7 +131,10 @@ def cycle_growth(a, m, n: int) -> float:
     whose smoother diverges."""
     r = np.random.default_rng(0).standard_normal(n)
     with np.errstate(all="ignore"):
-        z = np.asarray(m(r), np.float64)
+        try:
+            z = np.asarray(m(r), np.float64)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):   # e.g. the coarse pinv of a non-finite level
+            return math.inf
         if not np.all(np.isfinite(z)):
             return math.inf
         az = a @ z
@@ -367,8 +370,14 @@ def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-1
     of the Krylov solvers (:func:`krylov`)."""
     if method not in METHODS:
         raise ValueError(f"diffusion.solver: expected one of {', '.join(METHODS)}, got {method!r}")
-    if not 0 < tol < 1:   # tol 0 ran CG into round-off until p.Ap <= 0, then gave u = 0 (the scene refuses it too)
+    # tol 0 ran CG into round-off until p.Ap <= 0, then gave u = 0 (the scene refuses it too)
+    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not 0 < tol < 1:
         raise ValueError(f"diffusion.tol: expected a relative residual between 0 and 1, got {tol!r}")
+    if isinstance(maxiter, bool) or not isinstance(maxiter, (int, np.integer)) or maxiter < 1:
+        raise ValueError(f"diffusion.maxiter: expected a whole number of iterations >= 1, got {maxiter!r}")
+    a, b, x0 = _checked(a, b, x0)
+    if symmetric is not None and not isinstance(symmetric, (bool, np.bool_)):
+        raise ValueError(f"symmetric: expected True, False or None (checked), got {symmetric!r}")
     if symmetric is None:
         symmetric = is_symmetric(a)
     chosen = choose(a.shape[0], symmetric, method, a.nnz)
@@ -380,6 +389,37 @@ def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-1
         x, info = krylov(a, b, chosen, tol, symmetric, maxiter, preconditioner, x0, coordinates, backend)
     info["requested"] = method
     return x, info
+
+
+def _checked(a, b, x0):
+    """(a as CSR, b and x0 as float64 vectors) of a square sparse system with finite entries; ValueError naming the
+    argument otherwise (a wrong-length x0 made the Taichi product read past its end; NaN in a gave SciPy's bare
+    "array must not contain infs or NaNs")."""
+    if not sp.issparse(a):
+        raise ValueError(f"a: expected a SciPy sparse matrix (scipy.sparse.csr_matrix), got {type(a).__name__}")
+    if a.ndim != 2 or a.shape[0] != a.shape[1] or a.shape[0] == 0:
+        raise ValueError(f"a: expected a square matrix with at least one row, got shape {a.shape}")
+    a = sp.csr_matrix(a)
+    if a.dtype.kind not in "fiu" or not np.all(np.isfinite(a.data)):
+        bad = "complex" if a.dtype.kind == "c" else "non-finite"
+        raise ValueError(f"a: expected finite real entries, got {bad} ones (a NaN or inf in the matrix: a cloud with "
+                         "duplicate nodes, or an operator of a singular B)")
+    if a.dtype.kind in "iu":
+        a = a.astype(np.float64)
+    n = a.shape[0]
+    out = []
+    for name, v in (("b", b), ("x0", x0)):
+        if v is None:
+            out.append(None)
+            continue
+        v = np.asarray(v)
+        if v.shape != (n,):
+            raise ValueError(f"{name}: expected a vector of the matrix's {n} rows, got shape {v.shape}")
+        if v.dtype.kind not in "fiu" or not np.all(np.isfinite(v)):
+            raise ValueError(f"{name}: expected finite real values, got {'complex' if v.dtype.kind == 'c' else 'NaN or inf'}"
+                             " ones")
+        out.append(v.astype(np.float64, copy=False))
+    return a, out[0], out[1]
 
 
 def is_symmetric(a: sp.spmatrix, rtol: float = 1e-12) -> bool:

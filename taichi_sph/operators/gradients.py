@@ -359,6 +359,13 @@ class Operators:
     """The gradients of one cloud; the R1 matrices are computed only when an R1 operator is asked for."""
 
     def __init__(self, cloud: Cloud, b_tolerance: float = B_TOLERANCE):
+        if not isinstance(cloud, Cloud):
+            raise TypeError(f"Operators: expected a Cloud (Cloud(make_cloud(...))), got {type(cloud).__name__}")
+        cloud.check_runtime()
+        if isinstance(b_tolerance, bool) or not isinstance(b_tolerance, (int, float, np.floating)) \
+                or not 0 <= b_tolerance < 1:
+            raise ValueError(f"b_tolerance: expected a number in [0, 1), the |det B^-1| relative to its scale below which B is "
+                             f"called singular, got {b_tolerance!r}")
         if cloud.version == 0:   # never searched: every sum would see no neighbour (zeros, a "singular" B)
             cloud.rebuild()
         self.cloud = cloud
@@ -379,6 +386,7 @@ class Operators:
     def b_matrices(self):
         """The R1 matrices B_i (eq. 9) at the positions of the last rebuild (device ndarray (N, d, d))."""
         c = self.cloud
+        c.check_runtime()
         if self._b is None:
             self._b = ti.ndarray(ti.types.matrix(c.dim, c.dim, c.ti_real), shape=c.n)
         if self._b_version != c.version:
@@ -402,6 +410,8 @@ class Operators:
         """grad*_i 1 for every node into a device ndarray (N, d): the Stokes default vectors (no host copy).
 
         Walks the cell list of the last :meth:`Cloud.rebuild` (no neighbour table), at the positions it binned.
+        Without ``out`` the result is the operators' own buffer, which their next call (any gradient) overwrites:
+        keep it with ``.to_numpy()`` or pass ``out``.
         """
         gid = gradient_id(gradient)
         out = self.out if out is None else out
@@ -428,7 +438,7 @@ class Operators:
     def gradient(self, gradient: str, f: np.ndarray) -> np.ndarray:
         """Primal gradient (eq. 5, 6, 8) of a nodal field f (N,), returned as (N, d)."""
         gid, c = gradient_id(gradient), self.cloud
-        self._scalar.from_numpy(np.asarray(f, dtype=c.real))
+        self._scalar.from_numpy(self._field("f", f))
         table_gradient(self._scalar, *self._common(), self._b_or_dummy(gid), self.out, c.h, c.sigma, gid, c.kid,
                        c.dim)
         return self.out.to_numpy().astype(np.float64)
@@ -436,10 +446,20 @@ class Operators:
     def dual_gradient(self, gradient: str, g: np.ndarray) -> np.ndarray:
         """Dual gradient (eq. 5, 7, 10) of a nodal field g (N,), returned as (N, d)."""
         gid, c = gradient_id(gradient), self.cloud
-        self._scalar.from_numpy(np.asarray(g, dtype=c.real))
+        self._scalar.from_numpy(self._field("g", g))
         table_dual_gradient(self._scalar, *self._common(), self._b_or_dummy(gid), self.out, c.h, c.sigma, gid,
                             c.kid, c.dim, False)
         return self.out.to_numpy().astype(np.float64)
+
+    def _field(self, name: str, f) -> np.ndarray:
+        """A nodal field (N,) of real numbers in the cloud's precision; ValueError naming it otherwise."""
+        c = self.cloud
+        c.check_runtime()
+        f = np.asarray(f)
+        if f.shape != (c.n,) or f.dtype.kind not in "fiub":
+            raise ValueError(f"{name}: expected a real field of one value per node, shape ({c.n},); got shape "
+                             f"{f.shape} ({f.dtype})")
+        return f.astype(c.real, copy=False)
 
     def functional(self) -> float:
         """The functional V of eq. 19."""

@@ -1,0 +1,179 @@
+"""The Python API's refusals of bad input (docs/bad_input.md, "From Python"): each call below gave a bare NumPy,
+SciPy or Taichi traceback, read past an array's end, or returned wrong numbers without a word, before 2026-12-25
+(a hostile round of the library API). Each now raises the package's error naming the argument."""
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.layouts import CloudArrays, CloudError, make_cloud
+from taichi_sph.diffusion import laplacians as D, solutions as U, solvers as S
+from taichi_sph.operators.gradients import Operators
+
+
+@pytest.fixture(scope="module")
+def small():
+    cloud = Cloud(make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=0))
+    cloud.rebuild()
+    return cloud, Operators(cloud)
+
+
+def test_duplicate_nodes_are_refused_by_the_cloud():
+    """Accepted from Python (the scene's check ran only in the runner): the Fatehi-Manzari matrix then held NaN
+    and the solve stopped in pyamg with "array must not contain infs or NaNs"."""
+    a = make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=0)
+    m = np.flatnonzero(~a.fixed)
+    a.x[m[6]] = a.x[m[5]]
+    with pytest.raises(CloudError, match=r"cloud: nodes \d+ and \d+ coincide at .* \(1 duplicate pairs\)"):
+        Cloud(a)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"h": "0.1"}, r"kernel.h: expected a number, got '0.1'"),              # was: Unknown format code 'g'
+    ({"h_factor": None}, r"kernel.h_factor: expected a number, got None"),
+    ({"cells_per_radius": 0}, r"cells_per_radius: expected a whole number .* got 0"),   # was: ZeroDivisionError
+    ({"cells_per_radius": -1}, r"cells_per_radius: expected a whole number .* got -1"),  # was: accepted
+])
+def test_cloud_arguments_are_checked(kwargs, match):
+    with pytest.raises(CloudError, match=match):
+        Cloud(make_cloud("halton", 2, 100, [[0, 0], [1, 1]], layers=1), **kwargs)
+
+
+def test_wrong_objects_are_named():
+    a = make_cloud("halton", 2, 100, [[0, 0], [1, 1]], layers=1)
+    with pytest.raises(CloudError, match="Cloud: expected the CloudArrays of make_cloud or read_cloud, got ndarray"):
+        Cloud(a.x)
+    with pytest.raises(TypeError, match="Operators: expected a Cloud .* got CloudArrays"):
+        Operators(a)
+    cloud = Cloud(a)
+    with pytest.raises(ValueError, match="b_tolerance: expected a number in"):
+        Operators(cloud, b_tolerance=float("nan"))   # was: a SingularBError blaming collinear neighbours
+
+
+def test_fields_and_positions_of_the_wrong_shape_are_refused(small):
+    """Taichi's "Mismatch shape" before; a NaN row of set_positions was called "no neighbour ... h too small"."""
+    cloud, ops = small
+    with pytest.raises(ValueError, match=rf"f: expected a real field of one value per node, shape \({cloud.n},\)"):
+        ops.gradient("r1", np.ones(cloud.n - 1))
+    with pytest.raises(ValueError, match=r"g: expected a real field .* got shape \(\d+, 2\)"):
+        ops.dual_gradient("class", np.ones((cloud.n, 2)))
+    x = cloud.positions()
+    with pytest.raises(CloudError, match=r"positions: expected finite real .* got shape \(10, 2\)"):
+        cloud.set_positions(x[:10])
+    x[3] = np.nan
+    with pytest.raises(CloudError, match="positions: expected finite real .* non-finite"):
+        cloud.set_positions(x)
+    assert np.all(np.isfinite(cloud.positions()))   # refused before the write
+
+
+def _system(n=400, layers=2):
+    cloud = Cloud(make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=layers, seed=0))
+    cloud.rebuild()
+    sol = U.solution("trig", 2)
+    return cloud, Operators(cloud), sol
+
+
+def test_assemble_refuses_non_finite_values_and_a_cloud_without_fixed_nodes(small):
+    """A NaN source gave u all NaN with no note; no fixed nodes gave a singular system solved to an error of 1e15
+    (direct: converged false, note None); an unknown gradient was accepted for fatehi_manzari."""
+    cloud, ops = small
+    x = cloud.positions()
+    sol = U.solution("trig", 2)
+    s = sol.source(x)
+    s[7] = np.nan
+    with pytest.raises(ValueError, match="s: expected finite real values at the nodes, got non-finite values"):
+        D.assemble(ops, "weak", "r1", s, sol.u(x))
+    with pytest.raises(ValueError, match="gradient: expected one of class, r0, r1, got 'nonsense'"):
+        D.assemble(ops, "fatehi_manzari", "nonsense", sol.source(x), sol.u(x))
+    free, free_ops, _ = _system(layers=0)
+    xf = free.positions()
+    with pytest.raises(ValueError, match="cloud: has no fixed nodes, so the Dirichlet problem has no boundary"):
+        D.assemble(free_ops, "weak", "r1", sol.source(xf), sol.u(xf))
+
+
+@pytest.fixture(scope="module")
+def tridiagonal():
+    n = 3000
+    a = sp.diags([-np.ones(n - 1), 2.5 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1]).tocsr()
+    return a, np.ones(n)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"x0": np.zeros(3)}, r"x0: expected a vector of the matrix's 3000 rows, got shape \(3,\)"),   # read past its end
+    ({"maxiter": 0}, "diffusion.maxiter: expected a whole number of iterations >= 1, got 0"),   # "recursive residual"
+    ({"maxiter": 2.5}, "diffusion.maxiter: expected a whole number of iterations >= 1, got 2.5"),   # TypeError
+    ({"tol": "1e-8"}, "diffusion.tol: expected a relative residual between 0 and 1, got '1e-8'"),   # TypeError
+    ({"symmetric": "no"}, "symmetric: expected True, False or None"),   # was read as True
+])
+@pytest.mark.parametrize("backend", ["taichi", "pyamg"])
+def test_solve_refuses_bad_arguments(tridiagonal, kwargs, match, backend):
+    a, b = tridiagonal
+    with pytest.raises(ValueError, match=match):
+        S.solve(a, b, "cg", backend=backend, **{"symmetric": True, **kwargs})
+
+
+def test_solve_refuses_bad_systems(tridiagonal):
+    a, b = tridiagonal
+    bad = a.copy()
+    bad.data[5] = np.nan   # was: SciPy's bare "array must not contain infs or NaNs"
+    with pytest.raises(ValueError, match="a: expected finite real entries, got non-finite ones"):
+        S.solve(bad, b, "cg", symmetric=True)
+    with pytest.raises(ValueError, match="a: expected a SciPy sparse matrix .* got ndarray"):
+        S.solve(a[:5, :5].toarray(), b[:5])
+    with pytest.raises(ValueError, match=r"a: expected a square matrix .* got shape \(3000, 2999\)"):
+        S.solve(a[:, :-1], b, "cg", symmetric=True)   # was: 2000 iterations, "residual 1e3"
+    with pytest.raises(ValueError, match=r"b: expected a vector of the matrix's 3000 rows, got shape \(5,\)"):
+        S.solve(a, b[:5])
+    ai = (2 * a).astype(np.int64)   # 5 and -2: an integer matrix is solved as floats
+    x, info = S.solve(ai, b, "cg", symmetric=True)
+    assert info["converged"] and np.abs(ai @ x - b).max() < 1e-8
+
+
+def test_an_integer_0_1_mask_is_not_read_as_indices():
+    """errors(..., interior=np.array([1, 1, 0, 0, 0])) took nodes 1, 1, 0, 0, 0: l2_abs 1.414 where the mask's
+    is 1.0."""
+    u, ue, v = np.array([1.0, 2, 3, 4, 5]), np.ones(5), np.ones(5)
+    with pytest.raises(ValueError, match=r"interior: an integer array of 0 and 1, one per node"):
+        U.errors(u, ue, v, np.array([1, 1, 0, 0, 0]))
+    assert U.errors(u, ue, v, np.array([True, True, False, False, False]))["l2_abs"] == pytest.approx(1.0)
+    assert U.errors(u, ue, v, np.array([0, 1]))["l2_abs"] == pytest.approx(1.0)   # indices
+    with pytest.raises(ValueError, match="errors: expected u, u_exact and volume of one value per node"):
+        U.errors(u, ue[:3], v, np.array([0, 1]))
+
+
+def test_every_call_on_a_cloud_after_taichi_is_initialised_again_names_it():
+    """docs/bad_input.md said so; only stokes_stats, positions and rebuild did: ops.gradient read a size from
+    freed memory ("Mismatch shape: (-621687584,)"), functional and the matrices gave "argument not found"."""
+    script = textwrap.dedent("""
+        import numpy as np
+        from taichi_sph import runtime
+        runtime.init("cpu", "f64", quiet=True)
+        from taichi_sph.core.cloud import Cloud
+        from taichi_sph.core.layouts import make_cloud
+        from taichi_sph.diffusion import laplacians as D
+        from taichi_sph.operators.gradients import Operators
+        c = Cloud(make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2)); c.rebuild(); ops = Operators(c)
+        runtime.init("cpu", "f32", quiet=True)
+        calls = {"gradient": lambda: ops.gradient("r1", np.ones(c.n)),
+                 "dual_gradient": lambda: ops.dual_gradient("class", np.ones(c.n)),
+                 "functional": ops.functional, "b_matrices": ops.b_matrices,
+                 "coefficient_matrices": lambda: ops.coefficient_matrices("class"),
+                 "fatehi_manzari": lambda: D.fatehi_manzari_matrix(c),
+                 "neighbour_lists": c.neighbour_lists, "Operators": lambda: Operators(c),
+                 "set_positions": lambda: c.set_positions(np.zeros((c.n, 2)))}
+        for name, call in calls.items():
+            try:
+                call()
+                print(name, "accepted")
+            except RuntimeError as exc:
+                print(name, "initialised again" in str(exc))
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    lines = [line for line in out.stdout.splitlines() if not line.startswith("[Taichi]")]
+    assert lines and all(line.endswith(" True") for line in lines), out.stdout + out.stderr
+    assert len(lines) == 9
