@@ -401,6 +401,10 @@ def test_auto_picks_by_size_and_symmetry():
     assert S.choose(S.DIRECT_LIMIT_SPD + 1, False) == "direct"
     assert S.choose(S.DIRECT_LIMIT + 1, False) == "gmres"
     assert S.choose(50_000, True, nnz=S.DIRECT_NNZ_LIMIT + 1) == "cg"      # 3D-like fill: no LU
+    # 3D: LU up to DIRECT_LIMIT_3D unknowns only (3D weak 1e4: LU 9.4 s against AMG-CG 0.54 s, auto took LU)
+    assert S.choose(S.DIRECT_LIMIT_3D, True, nnz=700_000, dim=3) == "direct"
+    assert S.choose(10_000, True, nnz=2_700_000, dim=3) == "cg" and S.choose(10_000, False, dim=3) == "gmres"
+    assert S.choose(10_000, True, nnz=2_700_000, dim=2) == "direct"
     with pytest.raises(ValueError, match="symmetric"):
         S.solve(sp.csr_matrix(np.array([[2.0, 1.0], [0.0, 2.0]])), np.ones(2), "cg", symmetric=False)
 

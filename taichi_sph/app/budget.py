@@ -173,7 +173,7 @@ def _diffusion(scene, cfg, s: Size) -> dict:
     nnz = s.n_interior * per_row
     out = {"sparse matrices": STAGE_BYTES + s.n_interior * SPARSE_ROW_BYTES
            + nnz * SPARSE_NNZ_BYTES[s.dim][cfg.laplacian]}
-    if choose(s.n_interior, cfg.laplacian != "strong", cfg.solver, int(min(nnz, 2**62))) == "direct":
+    if choose(s.n_interior, cfg.laplacian != "strong", cfg.solver, int(min(nnz, 2**62)), s.dim) == "direct":
         growth = math.log2(max(s.n_interior, 2)) if s.dim == 2 else s.n_interior ** (1.0 / 3.0)
         fill = DIRECT_FILL[s.dim] * growth * (DIRECT_FILL_UNSYMMETRIC if cfg.laplacian == "strong" else 1.0)
         out["direct factorisation"] = nnz * fill * 12   # a value and an index per entry

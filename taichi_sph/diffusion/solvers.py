@@ -44,6 +44,7 @@ BACKENDS = ("auto", "taichi", "pyamg")
 DIRECT_LIMIT = 100_000          # auto: a direct factorisation up to this many unknowns (non-symmetric) ...
 DIRECT_LIMIT_SPD = 25_000       # ... (symmetric positive definite) ...
 DIRECT_NNZ_LIMIT = 8_000_000    # ... and nonzeros (2D weak R1 at 1e5: 6.3e6, LU 13 s, 2.4 GB; 3D fills far more)
+DIRECT_LIMIT_3D = 3_000         # ... in 3D, either symmetry (3D weak 1e4: LU 9.4 s, AMG-CG 0.54 s; at 3e3 even)
 MAX_ITERATIONS = 2000           # default iteration cap of the Krylov solvers
 GMRES_RESTART = 50
 ACCURACY_SLACK = 100.0          # an iterative solve is called converged if its true residual is below slack * tol
@@ -57,11 +58,12 @@ def relative_residual(a, x: np.ndarray, b: np.ndarray) -> float:
     return nr / nb if nb > 0 else nr
 
 
-def choose(n: int, symmetric: bool, method: str = "auto", nnz: int = 0) -> str:
-    """The method ``auto`` stands for at this size (unknowns, nonzeros) and symmetry."""
+def choose(n: int, symmetric: bool, method: str = "auto", nnz: int = 0, dim: int = 2) -> str:
+    """The method ``auto`` stands for at this size (unknowns, nonzeros), symmetry and dimension of the cloud."""
     if method != "auto":
         return method
-    if n <= (DIRECT_LIMIT_SPD if symmetric else DIRECT_LIMIT) and nnz <= DIRECT_NNZ_LIMIT:
+    limit = DIRECT_LIMIT_3D if dim == 3 else DIRECT_LIMIT_SPD if symmetric else DIRECT_LIMIT
+    if n <= limit and nnz <= DIRECT_NNZ_LIMIT:
         return "direct"
     return "cg" if symmetric else "gmres"
 
@@ -363,11 +365,12 @@ def choose_backend(backend: str, method: str, symmetric: bool) -> str:
 
 def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-10, symmetric: bool | None = None,
           maxiter: int = MAX_ITERATIONS, preconditioner: str = "amg", x0: np.ndarray | None = None,
-          coordinates: tuple[np.ndarray, float] | None = None, backend: str = "auto") -> tuple[np.ndarray, dict]:
+          coordinates: tuple[np.ndarray, float] | None = None, backend: str = "auto", dim: int = 2
+          ) -> tuple[np.ndarray, dict]:
     """Solve a x = b with one of METHODS; ``symmetric`` defaults to a check of a against its transpose.
 
     ``coordinates``: (positions of the unknowns, spacing), for ``preconditioner: amg_parity``; ``backend``:
-    of the Krylov solvers (:func:`krylov`)."""
+    of the Krylov solvers (:func:`krylov`); ``dim``: the cloud's, for ``auto`` (:func:`choose`)."""
     if method not in METHODS:
         raise ValueError(f"diffusion.solver: expected one of {', '.join(METHODS)}, got {method!r}")
     # tol 0 ran CG into round-off until p.Ap <= 0, then gave u = 0 (the scene refuses it too)
@@ -380,7 +383,7 @@ def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-1
         raise ValueError(f"symmetric: expected True, False or None (checked), got {symmetric!r}")
     if symmetric is None:
         symmetric = is_symmetric(a)
-    chosen = choose(a.shape[0], symmetric, method, a.nnz)
+    chosen = choose(a.shape[0], symmetric, method, a.nnz, dim)
     if chosen == "cg" and not symmetric:
         raise ValueError("diffusion.solver: cg needs a symmetric matrix; use gmres, bicgstab or direct")
     if chosen == "direct":

@@ -54,7 +54,7 @@ def run(ctx, cfg) -> dict:
             f"{k.nnz / max(k.shape[0], 1):.1f} nonzeros per row, assembled in {t_assemble:.2f} s")
 
     u_i, info = solve(k, system.rhs, cfg.solver, tol=cfg.tol, symmetric=system.symmetric, maxiter=cfg.maxiter,
-                      preconditioner=cfg.preconditioner, coordinates=(x[system.interior], cloud.dx))
+                      preconditioner=cfg.preconditioner, coordinates=(x[system.interior], cloud.dx), dim=cloud.dim)
     if not np.all(np.isfinite(u_i)):
         raise RunError(f"diffusion: the {info['method']} solve gave a non-finite value at node "
                        f"{int(system.interior[_first_bad(u_i)])} ({info.get('note') or 'diverged'})")
