@@ -26,7 +26,9 @@ _current: Runtime | None = None
 
 def init(arch: str = "auto", precision: str = "f64", seed: int = 0, verbose: bool = False,
          quiet: bool = False) -> Runtime:
-    """Initialise Taichi once; a later call with other settings resets it (old fields become invalid).
+    """Initialise Taichi once; a later call with another arch or precision resets it (old fields become invalid),
+    one with the same returns the runtime as it is (``seed`` seeds Taichi's ti.random, which no kernel of the
+    package uses: the clouds' randomness is NumPy's, seeded by the scene).
 
     ``auto`` tries CUDA, then Vulkan, and falls back to the CPU; the arch obtained is returned.
     """

@@ -177,3 +177,15 @@ def test_every_call_on_a_cloud_after_taichi_is_initialised_again_names_it():
     lines = [line for line in out.stdout.splitlines() if not line.startswith("[Taichi]")]
     assert lines and all(line.endswith(" True") for line in lines), out.stdout + out.stderr
     assert len(lines) == 9
+
+
+def test_complex_positions_and_a_jitter_beyond_a_cell_are_refused():
+    """Complex positions lost their imaginary part with only a ComplexWarning; jitter -3 and 5 were accepted."""
+    a = make_cloud("halton", 2, 100, [[0, 0], [1, 1]], layers=1)
+    with pytest.raises(CloudError, match=r"x: expected positions as real numbers .* \(complex128\)"):
+        CloudArrays(x=a.x.astype(complex), volume=a.volume, fixed=a.fixed, domain=a.domain)
+    with pytest.raises(CloudError, match=r"volume: expected numbers"):
+        CloudArrays(x=a.x, volume=a.volume.astype(complex), fixed=a.fixed, domain=a.domain)
+    for jitter in (-3, 5, float("nan")):
+        with pytest.raises(CloudError, match=r"cloud.jitter: expected a number between 0 and 1"):
+            make_cloud("jittered", 2, 100, [[0, 0], [1, 1]], jitter=jitter)

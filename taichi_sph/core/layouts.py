@@ -51,14 +51,14 @@ class CloudArrays:
         """Shapes and types checked and made what every user of the arrays assumes (float64, boolean flags):
         integer 0/1 flags would make ``~fixed`` -1/-2, and a short array would be read past its end on the device."""
         x = np.asarray(self.x)
-        if x.ndim != 2 or x.shape[1] not in (2, 3) or not np.issubdtype(x.dtype, np.number):
-            raise CloudError(f"x: expected positions as numbers of shape (N, 2) or (N, 3), got shape {x.shape} "
-                             f"({x.dtype})")
+        if x.ndim != 2 or x.shape[1] not in (2, 3) or x.dtype.kind not in "fiu":   # complex: the imaginary part
+            raise CloudError(f"x: expected positions as real numbers of shape (N, 2) or (N, 3), got shape {x.shape} "
+                             f"({x.dtype})")                                        # would be dropped
         n, d = x.shape
         volume, fixed = np.asarray(self.volume), np.asarray(self.fixed)
         domain = np.asarray(self.domain)
         for name, a, shape in (("volume", volume, (n,)), ("fixed", fixed, (n,)), ("domain", domain, (2, d))):
-            if a.shape != shape or not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
+            if a.shape != shape or not (a.dtype.kind in "fiu" or a.dtype == bool):
                 raise CloudError(f"{name}: expected {'numbers' if name != 'fixed' else 'flags'} of shape {shape} "
                                  f"for {n} nodes in {d}D, got shape {a.shape} ({a.dtype})")
         if fixed.dtype != bool:
@@ -195,6 +195,8 @@ def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int
         raise CloudError(f"cloud.n: expected a positive whole number of interior nodes, got {n!r}")
     if isinstance(layers, bool) or not isinstance(layers, (int, np.integer)) or layers < 0:
         raise CloudError(f"cloud.boundary_layers: expected a whole number >= 0, got {layers!r}")
+    if isinstance(jitter, bool) or not isinstance(jitter, (int, float, np.integer, np.floating)) or not 0 <= jitter <= 1:
+        raise CloudError(f"cloud.jitter: expected a number between 0 and 1 (of a lattice cell), got {jitter!r}")
     check_scale(domain, n)
     m, dxa = lattice(domain, n)
     rng = np.random.default_rng(seed)
