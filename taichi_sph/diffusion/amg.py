@@ -21,9 +21,9 @@ from taichi_sph.diffusion.sparse import Csr, GaussSeidel, cast
 OMEGA = 4.0 / 3.0       # pyamg's default Jacobi prolongator damping
 SWEEPS = ("symmetric", "single")
 # two chunks: both cores of the reference machine sweep; fixed, so that the bits do not depend on the machine's
-# thread count. Their border rows take the l1 divisors (plain ones left CG at 600 iterations in 3D and took 104
-# for 39 on a raw 2D Halton 1e5 system), and above BORDER_LIMIT border rows one chunk is faster (3D below ~1e5
-# nodes; docs/diffusion.md, "The smoother on two cores")
+# thread count. Their border rows take the l1 divisors (with plain ones the hybrid sweep need not converge: it
+# stalled CG on 3D systems), and above BORDER_LIMIT border rows one chunk is faster (docs/diffusion.md, "The
+# smoother on two cores")
 SMOOTHER_CHUNKS = 2
 BORDER_LIMIT = 0.2
 
