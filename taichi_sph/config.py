@@ -32,7 +32,8 @@ STAGES = ("relax", "stokes", "diffusion", "advect")   # the order in which prese
 
 class Section(BaseModel):
     # allow_inf_nan=False: inf/nan are refused for every float key (a NaN must never enter a run)
-    model_config = ConfigDict(extra="forbid", validate_default=True, allow_inf_nan=False)
+    # validate_assignment: a Python caller's cfg.threshold = -5 is checked as the constructor checks it
+    model_config = ConfigDict(extra="forbid", validate_default=True, allow_inf_nan=False, validate_assignment=True)
 
 
 class RuntimeConfig(Section):
@@ -93,7 +94,8 @@ class RelaxConfig(Section):
     step: AutoOrPositive = "auto"                   # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
     history_every: Count = Field(1, ge=1)           # record the history every this many iterations (and the last)
     max_move: float = Field(0.1, gt=0.0, le=0.5)    # largest move of a node in one step, in units of dx
-    skin: Optional[float] = Field(None, ge=0.0)     # neighbour-list skin in dx (null: max(0.3, 2 max_move); 0: none)
+    skin: Optional[float] = Field(None, ge=0.0, le=10.0)   # neighbour-list skin in dx (null: max(0.3, 2 max_move);
+    #                                                 0: none; at most 10: the list grows like (1 + skin / support)^d)
     patience: Count = Field(2000, ge=1)             # stop after max(patience, iterations/4) iterations, no 1% gain
     cache: bool = False                             # reuse a relaxed cloud of the same cloud + relax settings (sweeps)
     cache_dir: str = "outputs/.cache"               # where cached relaxed clouds live (relative to the cwd)

@@ -189,3 +189,92 @@ def test_complex_positions_and_a_jitter_beyond_a_cell_are_refused():
     for jitter in (-3, 5, float("nan")):
         with pytest.raises(CloudError, match=r"cloud.jitter: expected a number between 0 and 1"):
             make_cloud("jittered", 2, 100, [[0, 0], [1, 1]], jitter=jitter)
+
+
+def _pair(n):
+    cloud = Cloud(make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2, seed=0))
+    cloud.rebuild()
+    return cloud, Operators(cloud)
+
+
+def test_relax_cloud_checks_its_arguments_before_it_moves_a_node():
+    """Another cloud's Operators were used without a word (a prelude reported that cloud's initial max, 124.8 for
+    63.4); a dict config or progress=5 gave AttributeError / TypeError, the latter after the first iteration."""
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.relax import relax_cloud
+
+    cloud, ops = _pair(400)
+    other, other_ops = _pair(900)
+    x0 = cloud.positions()
+    cfg = RelaxConfig(threshold=1.0, method="fire")
+    cases = [((cloud, other_ops, cfg), {}, ValueError, "ops: the Operators of another cloud"),
+             ((cloud, None, cfg), {}, TypeError, "ops: expected the cloud's Operators"),
+             ((cloud.arrays, ops, cfg), {}, TypeError, "cloud: expected a Cloud"),
+             ((cloud, ops, {"threshold": 1}), {}, TypeError, "config: expected a RelaxConfig"),
+             ((cloud, ops, cfg), {"progress": 5}, TypeError, "progress: expected a callable"),
+             ((cloud, ops, cfg), {"stiffness_iterations": 0}, ValueError, "stiffness_iterations: expected a whole"),
+             ((cloud, ops, cfg), {"time_limit": float("nan")}, ValueError, "time_limit: expected a positive finite"),
+             ((cloud, ops, cfg), {"track_functional": "no"}, TypeError, "track_functional: expected True or False")]
+    for args, kwargs, kind, match in cases:
+        with pytest.raises(kind, match=match):
+            relax_cloud(*args, **kwargs)
+    assert np.array_equal(cloud.positions(), x0)
+
+
+def test_relax_refuses_a_moving_node_outside_the_domain_and_set_positions_undoes_a_refusal():
+    """A moving node at x = -0.01 was clamped onto the box in the first iteration, a move of 0.85 dx against
+    max_move 0.1; a set_positions refused by rebuild (no neighbour) left the bad position in the cloud."""
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.relax import relax_cloud
+
+    cloud, ops = _pair(400)
+    x = cloud.positions()
+    first = int(np.flatnonzero(cloud.moving)[0])
+    y = x.copy()
+    y[first] = [-0.01, 0.5]
+    cloud.set_positions(y)
+    with pytest.raises(CloudError, match=rf"moving node {first} at \[-0.01, 0.5\] is outside the domain"):
+        relax_cloud(cloud, Operators(cloud), RelaxConfig(threshold=1.0, method="fire"))
+    y[first] = [-0.5, 0.5]   # far from every node
+    with pytest.raises(CloudError, match="no neighbour"):
+        cloud.set_positions(y)
+    assert np.array_equal(cloud.positions()[first], [-0.01, 0.5])
+
+
+def test_a_config_changed_after_it_was_made_is_checked():
+    from pydantic import ValidationError
+
+    from taichi_sph.config import AdvectConfig, RelaxConfig
+
+    cfg = RelaxConfig(threshold=1.0)
+    with pytest.raises(ValidationError, match="threshold"):
+        cfg.threshold = -5           # ran 4280 iterations to a meaningless stagnation
+    with pytest.raises(ValidationError, match="method"):
+        cfg.method = "bogus"         # a bare KeyError at the relaxation
+    with pytest.raises(ValidationError, match="skin"):
+        RelaxConfig(skin=1e6)        # Taichi: "(1156, 6076418055594) is not a valid shape for ndarray"
+    with pytest.raises(ValidationError, match="t_end"):
+        AdvectConfig().t_end = -1    # "blow-up at step 1, t = -1"
+
+
+def test_advection_checks_its_arguments_and_its_step_and_sample_counts():
+    """Another cloud's Operators were accepted; dt 1e-9 (and a tiny stokes_every, by a loop of 1e11 additions) ran
+    for hours where the scene refuses more than advect.max_steps."""
+    from taichi_sph.advect.advection import Advection, _next_time
+    from taichi_sph.config import AdvectConfig
+    from taichi_sph.errors import BudgetError
+
+    cloud, ops = _pair(400)
+    _, other_ops = _pair(900)
+    with pytest.raises(ValueError, match="ops: the Operators of another cloud"):
+        Advection(cloud, other_ops, AdvectConfig(t_end=0.2))
+    with pytest.raises(TypeError, match="config: expected an AdvectConfig"):
+        Advection(cloud, ops, {"t_end": 1})
+    x0 = cloud.positions()
+    with pytest.raises(BudgetError, match=r"advect.dt: dt = 1e-09 for rk4 .* more than advect.max_steps"):
+        Advection(cloud, ops, AdvectConfig(t_end=1.0, dt=1e-9)).run()
+    with pytest.raises(BudgetError, match=r"advect.stokes_every: 1e-12 gives 5e\+11 samples"):
+        Advection(cloud, ops, AdvectConfig(t_end=0.5, stokes_every=1e-12)).run()
+    assert np.array_equal(cloud.positions(), x0)
+    assert _next_time(0.3, 0.1, 0.5) == 0.3 and _next_time(0.0, 1.2, 0.5) == 1.5
+    assert _next_time(0.0, 1e6, 1e-12) > 1e6   # one step, not 1e18 additions

@@ -426,7 +426,7 @@ def test_integer_fixed_flags_are_flags():
 @pytest.mark.parametrize("change, says", [
     (dict(fixed=np.zeros(10, bool)), "fixed: expected flags of shape (1156,) for 1156 nodes in 2D, got shape (10,)"),
     (dict(volume=np.ones(3)), "volume: expected numbers of shape (1156,)"),
-    (dict(x=np.zeros((1156, 4))), "x: expected positions as numbers of shape (N, 2) or (N, 3), got shape (1156, 4)"),
+    (dict(x=np.zeros((1156, 4))), "x: expected positions as real numbers of shape (N, 2) or (N, 3), got shape (1156, 4)"),
     (dict(fixed=np.full(1156, 2)), "fixed: expected flags 0 or 1 (or booleans), got values such as 2"),
     (dict(domain=np.array([[1.0, 1.0], [0.0, 0.0]])), "domain: expected [[lo...], [hi...]] with no hi below its lo"),
 ])

@@ -22,7 +22,8 @@ from taichi_sph.advect.state import AdvectState
 from taichi_sph.advect.steppers import STEPPERS
 from taichi_sph.config import AdvectConfig
 from taichi_sph.core.device import max_distance, norm_stats, norm_sums
-from taichi_sph.errors import CloudError, RunError
+from taichi_sph.errors import BudgetError, CloudError, RunError
+from taichi_sph.operators.gradients import check_pair
 
 __all__ = ["RHO_MARGIN", "Advection", "AdvectResult", "Plan"]
 
@@ -47,6 +48,31 @@ class AdvectResult:
     wall: float = 0.0
 
 
+def check_steps(cfg: AdvectConfig, key: str, integrator: str, plan: Plan, log: Callable | None = None,
+                auto: bool = True) -> None:
+    """A fixed step with more steps to t_end than advect.max_steps is refused (BudgetError); adaptive steps are
+    estimated from the first step and logged (a fixed dt given in a scene is checked earlier by app.budget)."""
+    steps = cfg.t_end / plan.dt
+    if not plan.fixed_step:
+        if log is not None:
+            log(f"advect: {key} auto ({integrator}, adaptive): about {steps:.3g} steps from the first step "
+                f"{plan.dt:.3g} (advect.max_steps {cfg.max_steps:.3g})")
+    elif not steps <= cfg.max_steps:
+        raise BudgetError(f"{key}: {'auto chose dt' if auto else 'dt'} = {plan.dt:.4g} for {integrator} (CFL {plan.dt_cfl:.3g}, stability "
+                          f"bound {plan.dt_stable:.3g}), which takes {steps:.3g} steps to advect.t_end "
+                          f"{cfg.t_end:g}, more than advect.max_steps {cfg.max_steps:.3g}; use integrator: rkc "
+                          "(stabilised) or dopri5 (adaptive), a smaller advect.t_end, or raise advect.max_steps")
+
+
+
+def _next_time(due: float, now: float, every: float) -> float:
+    """The first of due, due + every, due + 2 every, ... after now (a loop of additions took 1e11 steps for a tiny
+    every, and never ended below the round-off of t)."""
+    if due > now:
+        return due
+    return max(due + (math.floor((now - due) / every) + 1) * every, math.nextafter(now, math.inf))
+
+
 class Advection:
     """One advection of ``cloud`` as the scene's ``advect`` section ``config`` says; arrays allocated once.
 
@@ -54,6 +80,9 @@ class Advection:
     """
 
     def __init__(self, cloud, ops, config: AdvectConfig, seed: int = 0):
+        check_pair(cloud, ops)
+        if not isinstance(config, AdvectConfig):
+            raise TypeError(f"config: expected an AdvectConfig (taichi_sph.config), got {type(config).__name__}")
         self.cloud, self.ops, self.config = cloud, ops, config
         self.rhs = RightHandSide(cloud, ops, config)   # ValueError for an unknown field or dimension
         self.spectral = SpectralRadius(self.rhs, seed)
@@ -105,6 +134,11 @@ class Advection:
         if self.plan is None or self._plan_used:   # a plan serves one run: it was made for the cloud it began with
             self.make_plan()
         plan, self._plan_used = self.plan, True
+        check_steps(cfg, "advect.dt", cfg.integrator, plan, auto=cfg.dt == "auto")   # a Python caller's: 1e-9 ran for hours
+        for key, every in (("advect.stokes_every", cfg.stokes_every), ("advect.frames_every", cfg.frames_every)):
+            if every > 0 and not cfg.t_end / every <= cfg.max_steps:
+                raise BudgetError(f"{key}: {every:g} gives {cfg.t_end / every:.3g} samples to advect.t_end {cfg.t_end:g}, "
+                                  f"more than advect.max_steps {cfg.max_steps:.3g}; use a larger {key.split('.')[1]}")
         self.spectral.reset_max()
         res = AdvectResult(rho_initial=plan.rho)
         outputs = _Outputs(self, res, on_frame, snapshots)
@@ -218,10 +252,8 @@ class _Outputs:
                 if g == cfg.gradient:
                     self.s_max = max(self.s_max, mx)
             res.sample_evaluations += len(self.grads)
-            while self.next_sample <= t + eps_t:
-                self.next_sample += cfg.stokes_every
+            self.next_sample = _next_time(self.next_sample, t + eps_t, cfg.stokes_every)
         if self.frames_on and (t >= self.next_frame - eps_t or final):
             self.on_frame(t, adv.cloud.positions())
-            while self.next_frame <= t + eps_t:
-                self.next_frame += cfg.frames_every
+            self.next_frame = _next_time(self.next_frame, t + eps_t, cfg.frames_every)
         return self.s_max

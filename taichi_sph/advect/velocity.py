@@ -112,7 +112,8 @@ def deformation_3d(x, t, p):
 def rotation(x, t, p):
     """Rigid rotation about (0.5, 0.5) with angular speed U: v = U (-(y - 1/2), x - 1/2). Not tangent to the box's
     walls: the corners turn out of it and the wall rule stops them, so it returns exactly only inside the inscribed
-    disc (reversed at t = 1 in the unit box: 6.3 dx; solid_rotation in a disc domain returns)."""
+    disc (reversed at t = 1 in the unit box the return error is several dx and grows with N: 7.0 dx at 900 nodes,
+    11.6 dx at 2500, rk4, dt auto; solid_rotation in a disc domain returns)."""
     return p[0] * ti.Vector([-(x[1] - 0.5), x[0] - 0.5])
 
 

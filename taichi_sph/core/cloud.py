@@ -237,8 +237,14 @@ class Cloud:
         if x.shape != (self.n, self.dim) or x.dtype.kind not in "fiu" or not np.all(np.isfinite(x)):
             what = f"shape {x.shape}" if x.shape != (self.n, self.dim) else "non-finite or non-real values"
             raise CloudError(f"positions: expected finite real ({self.n}, {self.dim}) positions, got {what}")
+        old = self.x.to_numpy()
         self.x.from_numpy(self.to_device(x))
-        self.rebuild()
+        try:
+            self.rebuild()
+        except CloudError:   # refused (a node with no neighbour): the cloud stays as it was
+            self.x.from_numpy(old)
+            self.rebuild()
+            raise
 
     def neighbour_lists(self) -> tuple[np.ndarray, np.ndarray]:
         """(nbr_count (N,), nbr (N, K)) on the host, for tests and export."""

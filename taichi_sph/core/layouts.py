@@ -284,11 +284,18 @@ def check_cloud(c: CloudArrays) -> None:
                          f"moving nodes) give a node spacing (mean V)^(1/d) = {c.dx:.3g}, more than ten times what the "
                          f"whole cloud spans ({span:.3g}); expected volumes of about |bounding box| / N = {box / len(c.x):.3g} (or "
                          "none in the file: they are then |Omega| / N)")
+    check_inside(c)
+    check_duplicates(c)
+
+
+def check_inside(c: CloudArrays) -> None:
+    """CloudError if a moving node lies outside the domain (its box, or its region's signed distance beyond
+    INSIDE_TOLERANCE dx)."""
+    moving = ~c.fixed
     outside = moving & np.any((c.x < c.domain[0]) | (c.x > c.domain[1]), axis=1)
     if c.region is not None:
         outside |= moving & (c.region.phi_clip(c.x, -c.dx, c.dx) > INSIDE_TOLERANCE * c.dx)
     _refuse_outside(c, outside)
-    check_duplicates(c)
 
 
 def check_duplicates(c: CloudArrays) -> None:

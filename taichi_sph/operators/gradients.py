@@ -39,6 +39,18 @@ class SingularBError(CloudError):
         self.node = node
 
 
+def check_pair(cloud, ops) -> None:
+    """TypeError unless ``cloud`` is a Cloud and ``ops`` an Operators, ValueError unless ``ops`` is that cloud's
+    (another cloud's operators gave its numbers for this one)."""
+    if not isinstance(cloud, Cloud):
+        raise TypeError(f"cloud: expected a Cloud (Cloud(make_cloud(...))), got {type(cloud).__name__}")
+    if not isinstance(ops, Operators):
+        raise TypeError(f"ops: expected the cloud's Operators (Operators(cloud)), got {type(ops).__name__}")
+    if ops.cloud is not cloud:
+        raise ValueError(f"ops: the Operators of another cloud ({ops.cloud.n} nodes; this one has {cloud.n}): pass "
+                         "Operators(cloud)")
+
+
 def gradient_id(name: str) -> int:
     """Compile-time id of a gradient name."""
     if name not in GRADIENTS:

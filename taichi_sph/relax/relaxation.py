@@ -17,6 +17,7 @@ domain by projection: after each step a moving node's coordinates are clamped on
 the fixed nodes are never written.
 """
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Optional
@@ -26,8 +27,9 @@ import numpy as np
 from taichi_sph import runtime
 from taichi_sph.config import RelaxConfig
 from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.layouts import check_inside
 from taichi_sph.errors import CloudError, RunError
-from taichi_sph.operators.gradients import Operators, smooth_part
+from taichi_sph.operators.gradients import Operators, check_pair, smooth_part
 from taichi_sph.relax.active import Active
 from taichi_sph.relax.descent import Descent
 from taichi_sph.relax.fire import Fire
@@ -110,9 +112,23 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     numbers; ``max_iterations`` counts both stages. A checkpoint names its stage, so a resumed run goes on in the
     stage it was in.
     """
+    check_pair(cloud, ops)
+    if not isinstance(config, RelaxConfig):
+        raise TypeError(f"config: expected a RelaxConfig (taichi_sph.config), got {type(config).__name__}")
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress: expected a callable progress(iteration, stats) or None, got {progress!r}")
+    if isinstance(stiffness_iterations, bool) or not isinstance(stiffness_iterations, int) or stiffness_iterations < 1:
+        raise ValueError(f"stiffness_iterations: expected a whole number >= 1 of power iterations, got "
+                         f"{stiffness_iterations!r}")
+    if not isinstance(track_functional, bool):
+        raise TypeError(f"track_functional: expected True or False, got {track_functional!r}")
+    if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, (int, float))
+                                   or not 0 < time_limit < math.inf):
+        raise ValueError(f"time_limit: expected a positive finite number of seconds or None, got {time_limit!r}")
     if config.threshold is None:
         raise ValueError("relax.threshold: expected a finite number >= 0, got None "
                          "(threshold null skips the stage: do not call relax_cloud)")
+    check_inside(cloud.to_arrays())   # a clamp would move such a node further than max_move
     t_start = time.perf_counter()
     chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch)
     prelude = choose_prelude(config)

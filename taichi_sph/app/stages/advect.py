@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from taichi_sph.errors import BudgetError, RunError, SceneError
+from taichi_sph.errors import RunError, SceneError
 
 
 def _advection(ctx, cfg):
@@ -29,20 +29,6 @@ def _reference(ctx, cfg):
     if r.dt == "auto" and plan.fixed_step:
         ref.make_plan(dt=plan.dt / 10.0)
     return ref
-
-
-def _check_steps(ctx, cfg, key: str, integrator: str, plan) -> None:
-    """dt auto: a fixed step with more steps to t_end than advect.max_steps is refused (BudgetError); adaptive
-    steps are estimated from the first step (a fixed dt given in the scene is checked by app.budget)."""
-    steps = cfg.t_end / plan.dt
-    if not plan.fixed_step:
-        ctx.log(f"advect: {key} auto ({integrator}, adaptive): about {steps:.3g} steps from the first step "
-                f"{plan.dt:.3g} (advect.max_steps {cfg.max_steps:.3g})")
-    elif not steps <= cfg.max_steps:
-        raise BudgetError(f"{key}: auto chose dt = {plan.dt:.4g} for {integrator} (CFL {plan.dt_cfl:.3g}, stability "
-                          f"bound {plan.dt_stable:.3g}), which takes {steps:.3g} steps to advect.t_end "
-                          f"{cfg.t_end:g}, more than advect.max_steps {cfg.max_steps:.3g}; use integrator: rkc "
-                          "(stabilised) or dopri5 (adaptive), a smaller advect.t_end, or raise advect.max_steps")
 
 
 def _checkpoint_problem(adv, cfg, arrays: dict, meta: dict) -> str | None:
@@ -116,17 +102,19 @@ def check(ctx, cfg) -> None:
     """Before any stage computes: the field exists, a fixed dt is within the stability bound (StabilityError),
     dt auto's fixed step reaches t_end within advect.max_steps (BudgetError), and an adaptive rkc's tol is above
     the positions' rounding (SceneError)."""
+    from taichi_sph.advect.advection import check_steps
+
     adv = _advection(ctx, cfg)
     if cfg.dt == "auto":
         _check_tol(ctx, "advect.tol", cfg.integrator, cfg.tol)
     if cfg.reference is not None and cfg.reference.dt == "auto":
         _check_tol(ctx, "advect.reference.tol", cfg.reference.integrator, cfg.reference.tol)
     if cfg.dt == "auto":
-        _check_steps(ctx, cfg, "advect.dt", cfg.integrator, adv.make_plan())
+        check_steps(cfg, "advect.dt", cfg.integrator, adv.make_plan(), ctx.log)
     elif cfg.stability_check:
         adv.make_plan()   # estimates rho on the initial cloud; raises StabilityError naming the bound
     if cfg.reference is not None and cfg.reference.dt == "auto":
-        _check_steps(ctx, cfg, "advect.reference.dt", cfg.reference.integrator, _reference(ctx, cfg).plan)
+        check_steps(cfg, "advect.reference.dt", cfg.reference.integrator, _reference(ctx, cfg).plan, ctx.log)
 
 
 def time_average(series: list, t_end: float, window=(0.1, 0.9)) -> float:
