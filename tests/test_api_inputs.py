@@ -278,3 +278,16 @@ def test_advection_checks_its_arguments_and_its_step_and_sample_counts():
     assert np.array_equal(cloud.positions(), x0)
     assert _next_time(0.3, 0.1, 0.5) == 0.3 and _next_time(0.0, 1.2, 0.5) == 1.5
     assert _next_time(0.0, 1e6, 1e-12) > 1e6   # one step, not 1e18 additions
+
+
+def test_threshold_zero_stops_at_round_off():
+    """FIRE with threshold 0 ran its 20000 iterations at max ~7e-14: round-off kept making "1 % gains", so the
+    stagnation rule never fired. It now stops once max |grad*1| h is at descent's round-off level (1e-10 in f64)."""
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.relax import relax_cloud
+    from taichi_sph.relax.descent import ROUNDOFF
+
+    cloud, ops = _pair(400)
+    r = relax_cloud(cloud, ops, RelaxConfig(threshold=0, method="fire", max_iterations=20000))
+    assert not r.converged and r.message.startswith("round-off: max = ") and r.iterations < 5000
+    assert r.final["max"] <= ROUNDOFF[True] / cloud.h

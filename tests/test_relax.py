@@ -82,7 +82,8 @@ CARTESIAN_CASES = [("class", 2), ("r0", 2), ("r1", "auto")]
 @pytest.mark.parametrize("method", ["descent", "fire"])
 @pytest.mark.parametrize("gradient,layers", CARTESIAN_CASES)
 def test_cartesian_cloud_is_a_fixed_point(gradient, layers, method):
-    """A lattice is compatible: with threshold 0 and 30 iterations every node moves by round-off only."""
+    """A lattice is compatible: with threshold 0 the run stops at round-off (max |grad*1| h <= 1e-10) within its 30
+    iterations, every node having moved by round-off only."""
     n = 400
     dx = 1.0 / 20
     if layers == "auto":
@@ -91,7 +92,7 @@ def test_cartesian_cloud_is_a_fixed_point(gradient, layers, method):
     cloud, ops = _setup(arrays)
     x0 = cloud.positions()
     res = relax_cloud(cloud, ops, RelaxConfig(gradient=gradient, threshold=0.0, method=method, max_iterations=30))
-    assert res.iterations == 30 and not res.converged and "max_iterations" in res.message
+    assert res.iterations <= 30 and not res.converged and res.message.startswith("round-off: max = ")
     # grad*1 on the lattice is ~1e-13 (rounding of ~20 terms of size 1/h ~ 17): moves are ~1e-15 dx;
     # 1e-11 dx is far below any real motion (a Halton node moves ~0.1-1 dx)
     assert np.abs(cloud.positions() - x0).max() <= 1e-11 * dx

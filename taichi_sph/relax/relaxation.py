@@ -31,7 +31,7 @@ from taichi_sph.core.layouts import check_inside
 from taichi_sph.errors import CloudError, RunError
 from taichi_sph.operators.gradients import Operators, check_pair, smooth_part
 from taichi_sph.relax.active import Active
-from taichi_sph.relax.descent import Descent
+from taichi_sph.relax.descent import ROUNDOFF, Descent
 from taichi_sph.relax.fire import Fire
 from taichi_sph.relax.newton import Newton
 from taichi_sph.relax.problem import SKIN, RelaxProblem
@@ -265,7 +265,7 @@ def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str,
         saved = stiffness if resume is None else resume["meta"].get("stiffness")
         lam = float(saved) if saved is not None else problem.step_stiffness(stiffness_iterations)
     method = method_class(problem, config, lam, red)
-    rule = StoppingRule(config, initial, time_limit, t_start)
+    rule = StoppingRule(config, initial, time_limit, t_start, floor=ROUNDOFF[cloud.real == np.float64] / cloud.h)
     history: list = []
 
     def record(it, stats, step_value, force=False):

@@ -16,7 +16,8 @@ class StoppingRule:
     """
 
     def __init__(self, config: RelaxConfig, initial: dict, time_limit: Optional[float] = None,
-                 t_start: Optional[float] = None):
+                 t_start: Optional[float] = None, floor: float = 0.0):
+        self.floor = floor   # a max at or below it is round-off: the precision resolves no smaller Stokes default
         self.norm, self.threshold = config.norm, float(config.threshold)
         self.patience, self.max_iterations = config.patience, config.max_iterations
         self.time_limit = time_limit
@@ -36,6 +37,9 @@ class StoppingRule:
             if stats[key] < 0.99 * self.best[key]:
                 self.best[key] = stats[key]
                 self.best_at = it
+        if stats["max"] <= self.floor:   # threshold 0: round-off keeps making "1 % gains", stagnation never comes
+            return (f"round-off: max = {stats['max']:.3g} is at the level the precision resolves ({self.floor:.3g}); "
+                    f"{self.where(stats)}")
         if it - self.best_at >= max(self.patience, it // 4):
             return (f"stagnated: no 1% improvement of the mean, RMS or max Stokes default in "
                     f"{it - self.best_at} iterations; {self.where(stats)}")
