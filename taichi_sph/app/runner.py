@@ -196,8 +196,7 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
         metrics["timings"]["total"] = time.perf_counter() - t_total
         if not folder.is_dir():   # removed under the run: no record to write, and the write's error is not the cause
             if isinstance(exc, OSError):
-                raise StagingLost(f"the run's folder {folder} was removed during the run: it stopped at "
-                                  f"{type(exc).__name__}: {exc}; nothing replaces --out, run again") from exc
+                raise _folder_lost(folder, f"at {type(exc).__name__}: {exc}") from exc
             raise
         write_failure(folder / "metrics.json", metrics)
         raise
@@ -207,8 +206,12 @@ def _check_folder(folder: Path, when: str) -> None:
     """StagingLost if the run's folder is gone (a sweep's run folder lies in the staging folder, which has the
     marker: taichi_sph.app.ownership.check_staging)."""
     if not folder.is_dir():
-        raise StagingLost(f"the run's folder {folder} was removed during the run: the run stops {when}; nothing "
-                          "replaces --out, run again")
+        raise _folder_lost(folder, when)
+
+
+def _folder_lost(folder: Path, where: str) -> StagingLost:
+    return StagingLost(f"the run's folder {folder} was removed during the run: the run stops {where}; nothing "
+                       "replaces --out, run again")
 
 
 def check_outputs(scene: Scene, dest: Path, force: bool = False) -> list:
