@@ -48,7 +48,7 @@ class AdvectResult:
     wall: float = 0.0
 
 
-def check_steps(cfg: AdvectConfig, key: str, integrator: str, plan: Plan, log: Callable | None = None,
+def check_plan_steps(cfg: AdvectConfig, key: str, integrator: str, plan: Plan, log: Callable | None = None,
                 auto: bool = True) -> None:
     """A fixed step with more steps to t_end than advect.max_steps is refused (BudgetError); adaptive steps are
     estimated from the first step and logged (a fixed dt given in a scene is checked earlier by app.budget)."""
@@ -134,7 +134,7 @@ class Advection:
         if self.plan is None or self._plan_used:   # a plan serves one run: it was made for the cloud it began with
             self.make_plan()
         plan, self._plan_used = self.plan, True
-        check_steps(cfg, "advect.dt", cfg.integrator, plan, auto=cfg.dt == "auto")   # a Python caller's: 1e-9 ran for hours
+        check_plan_steps(cfg, "advect.dt", cfg.integrator, plan, auto=cfg.dt == "auto")   # a Python caller's: 1e-9 ran for hours
         for key, every in (("advect.stokes_every", cfg.stokes_every), ("advect.frames_every", cfg.frames_every)):
             if every > 0 and not cfg.t_end / every <= cfg.max_steps:
                 raise BudgetError(f"{key}: {every:g} gives {cfg.t_end / every:.3g} samples to advect.t_end {cfg.t_end:g}, "

@@ -102,7 +102,7 @@ def check(ctx, cfg) -> None:
     """Before any stage computes: the field exists, a fixed dt is within the stability bound (StabilityError),
     dt auto's fixed step reaches t_end within advect.max_steps (BudgetError), and an adaptive rkc's tol is above
     the positions' rounding (SceneError)."""
-    from taichi_sph.advect.advection import check_steps
+    from taichi_sph.advect.advection import check_plan_steps
 
     adv = _advection(ctx, cfg)
     if cfg.dt == "auto":
@@ -110,11 +110,11 @@ def check(ctx, cfg) -> None:
     if cfg.reference is not None and cfg.reference.dt == "auto":
         _check_tol(ctx, "advect.reference.tol", cfg.reference.integrator, cfg.reference.tol)
     if cfg.dt == "auto":
-        check_steps(cfg, "advect.dt", cfg.integrator, adv.make_plan(), ctx.log)
+        check_plan_steps(cfg, "advect.dt", cfg.integrator, adv.make_plan(), ctx.log)
     elif cfg.stability_check:
         adv.make_plan()   # estimates rho on the initial cloud; raises StabilityError naming the bound
     if cfg.reference is not None and cfg.reference.dt == "auto":
-        check_steps(cfg, "advect.reference.dt", cfg.reference.integrator, _reference(ctx, cfg).plan, ctx.log)
+        check_plan_steps(cfg, "advect.reference.dt", cfg.reference.integrator, _reference(ctx, cfg).plan, ctx.log)
 
 
 def time_average(series: list, t_end: float, window=(0.1, 0.9)) -> float:
