@@ -155,7 +155,7 @@ def test_empty_file_is_refused_and_braces_are_the_default_scene(tmp_path, capsys
 def test_relative_cloud_path_is_read_from_the_scene_folder(tmp_path, monkeypatch):
     sub = tmp_path / "scenes"
     sub.mkdir()
-    np.savez(sub / "c.npz", x=np.zeros((1, 2)), volume=np.ones(1), fixed=np.zeros(1, bool))
+    np.savez(sub / "c.npz", x=np.eye(3, 2), volume=np.ones(3), fixed=np.zeros(3, bool))
     path = write(sub, {"cloud": {"layout": "file", "path": "c.npz"}})
     monkeypatch.chdir(tmp_path)   # the current folder does not hold c.npz: the scene's folder does
     assert Path(load_scene(path).cloud.path) == sub / "c.npz"
@@ -165,7 +165,7 @@ def test_relative_cloud_path_is_read_from_the_scene_folder(tmp_path, monkeypatch
 
 
 def test_file_layout_refuses_n_and_boundary_layers(tmp_path):
-    np.savez(tmp_path / "c.npz", x=np.zeros((1, 2)), volume=np.ones(1), fixed=np.zeros(1, bool))
+    np.savez(tmp_path / "c.npz", x=np.eye(3, 2), volume=np.ones(3), fixed=np.zeros(3, bool))
     for key, value in (("n", 100), ("boundary_layers", 2)):
         with pytest.raises(SceneError, match=rf"cloud.{key}: set by the file for layout: file \(got {value}\)"):
             parse_scene({"cloud": {"layout": "file", "path": str(tmp_path / "c.npz"), key: value}})

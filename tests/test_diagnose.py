@@ -84,8 +84,8 @@ def test_an_interrupted_diagnose_leaves_no_staging_folder_or_lock(tmp_path, caps
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz"]   # no d, d.staging, lock
 
 
-@pytest.mark.parametrize("flag, value, key", [("--h", "1e300", "kernel.h = 1e+300"),
-                                             ("--h-factor", "1e308", "kernel.h_factor = 1e+308")])
+@pytest.mark.parametrize("flag, value, key", [("--h", "1e300", "--h = 1e+300"),
+                                             ("--h-factor", "1e308", "--h-factor = 1e+308")])
 def test_a_smoothing_length_beyond_any_table_is_refused_not_an_overflow(tmp_path, capsys, flag, value, key):
     """A hostile user's find: `diagnose --h 1e300` squared the support radius and failed with an OverflowError
     traceback (exit 1) before the check that refuses an O(N^2) table."""
@@ -94,8 +94,9 @@ def test_a_smoothing_length_beyond_any_table_is_refused_not_an_overflow(tmp_path
     path = tmp_path / "c.npz"
     make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=1).save(path)
     assert main(["diagnose", str(path), flag, value, "--out", str(tmp_path / "d")]) == 2
-    err = capsys.readouterr().err
+    err = capsys.readouterr().err   # in diagnose's words: its options, not the scene's kernel.h
     assert f"{key}" in err and "gives more than 1e100 neighbours per node" in err and "beyond any memory" in err
+    assert "kernel." not in err and "a smaller --h or --h-factor" in err
     assert not (tmp_path / "d").exists()
 
 
@@ -128,3 +129,112 @@ def test_diagnose_names_no_scene_key_it_does_not_have(tmp_path, capsys):
     assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: cannot read {path} as a cloud: expected numbers") and "cloud.path" not in err
+
+
+# ------------------------------------------------------------------ a hostile user's round (2026-12-25)
+
+
+def _lattice_csv(path, flags: bool):
+    g = (np.arange(40) + 0.5) / 40
+    x = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    path.write_text(("x,y,fixed\n" if flags else "x,y\n")
+                    + "\n".join(f"{float(a)!r},{float(b)!r}" + (",0" if flags else "") for a, b in x))
+    return x
+
+
+def test_a_fixed_column_of_zeros_is_no_flags_and_the_edge_is_still_reported_apart(tmp_path):
+    """A fixed column with no fixed node switched the edge detection off: the interior then held the edge (mean 1.8
+    on a lattice where the interior's is 1e-13)."""
+    _lattice_csv(tmp_path / "flags.csv", True)
+    _lattice_csv(tmp_path / "plain.csv", False)
+    a = prepare(tmp_path / "flags.csv", 2, support_radius_factor=2.0, h_factor=1.2, h=None)
+    b = prepare(tmp_path / "plain.csv", 2, support_radius_factor=2.0, h_factor=1.2, h=None)
+    assert a.near_edge.sum() > 400 and np.array_equal(a.near_edge, b.near_edge)
+    assert any("a fixed column with no fixed node" in n for n in a.notes)
+
+
+def test_edge_nodes_by_chunks_match_a_dense_distance_matrix(monkeypatch):
+    """edge_nodes searches EDGE_CHUNK nodes at a time (8 kB a node in 3D at once before); the mean offsets are
+    those of a dense distance matrix."""
+    from taichi_sph.app import diagnose
+
+    rng = np.random.default_rng(3)
+    for n, d in ((1500, 2), (1200, 3)):
+        x = rng.random((n, d))
+        dx = (1 / n) ** (1 / d)
+        diff = x[None, :, :] - x[:, None, :]
+        near = np.linalg.norm(diff, axis=2) <= diagnose.EDGE_RADIUS * dx
+        np.fill_diagonal(near, False)
+        count = near.sum(1)
+        mean = np.linalg.norm((diff * near[:, :, None]).sum(1), axis=1) / np.maximum(count, 1)
+        expected = (mean > diagnose.EDGE_OFFSET * dx) | (count == 0)
+        monkeypatch.setattr(diagnose, "EDGE_CHUNK", 333)   # several chunks, the last one short
+        assert expected.sum() > 50 and np.array_equal(edge_nodes(x, dx), expected)
+
+
+def _small_npz(path):
+    make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=1).save(path)
+    return path
+
+
+@pytest.mark.parametrize("name", ["price_$5_to_$10.npz", "ok\udcfe.npz"])
+def test_a_file_name_that_is_no_plain_title_is_drawn_as_written(tmp_path, capsys, name):
+    """A '$' pair in the file's name was read as mathtext, a byte that is not UTF-8 could not be drawn: both a bare
+    traceback after the whole computation, and no output kept."""
+    from taichi_sph.app.cli import main
+
+    path = _small_npz(tmp_path / "c.npz").rename(tmp_path / name)
+    assert main(["diagnose", str(path), "--gradient", "class", "--out", str(tmp_path / "d")]) == 0
+    assert (tmp_path / "d" / "stokes_map.png").stat().st_size > 10_000
+
+
+def test_a_failure_while_diagnosing_is_named_exit_1_not_a_traceback(tmp_path, capsys, monkeypatch):
+    from taichi_sph.app import diagnose
+    from taichi_sph.app.cli import main
+
+    path = _small_npz(tmp_path / "c.npz")
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the disk said no")
+
+    monkeypatch.setattr(diagnose, "diagnose", broken)
+    assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == 1
+    err = capsys.readouterr().err
+    assert "error during the diagnosis: RuntimeError: the disk said no" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz"]
+
+
+@pytest.mark.parametrize("out", ["/", "//", "/."])
+def test_out_of_the_root_folder_is_refused_by_name(tmp_path, capsys, out):
+    from taichi_sph.app.cli import main
+
+    path = _small_npz(tmp_path / "c.npz")
+    assert main(["diagnose", str(path), "--out", out, "--force"]) == 2
+    err = capsys.readouterr().err
+    assert "error: --out /" in err and "contains the current folder" in err and "(or name:)" not in err
+
+
+def test_a_refused_diagnosis_makes_no_folder(tmp_path, capsys, monkeypatch):
+    """The lock's folder was made before the file was read: a refusal left deep/a/b (and outputs/) behind."""
+    from taichi_sph.app.cli import main
+
+    (tmp_path / "empty.csv").write_text("")
+    monkeypatch.chdir(tmp_path)
+    assert main(["diagnose", "empty.csv", "--out", "deep/a/b/c"]) == 2
+    assert main(["diagnose", "empty.csv"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.csv"]
+    (tmp_path / "deep").mkdir()   # a folder that was there stays, empty as it was
+    assert main(["diagnose", "empty.csv", "--out", "deep/a/b/c"]) == 2
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["deep", "empty.csv"]
+
+
+def test_an_r1_refusal_names_diagnose_s_options(tmp_path, capsys):
+    from taichi_sph.app.cli import main
+
+    x = np.random.default_rng(0).random((300, 2))
+    x[:, 1] = np.round(x[:, 1] * 4) / 4 + 1e-3 * x[:, 0]   # rows of nodes: many B matrices nearly singular
+    path = tmp_path / "rows.csv"
+    path.write_text("x,y\n" + "\n".join(f"{float(a)!r},{float(b)!r}" for a, b in x))
+    assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert "singular" in err and "--gradient class,r0" in err and "boundary layers" not in err

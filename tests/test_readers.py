@@ -191,11 +191,11 @@ def test_dim_auto_drops_a_zero_z_column_only(tmp_path):
     from taichi_sph.core.readers import AUTO
 
     flat, deep = tmp_path / "flat.csv", tmp_path / "deep.csv"
-    flat.write_text("x,y,z\n0,0,0\n1,1,0\n")
-    deep.write_text("x,y,z\n0,0,1\n1,1,0.5\n")
+    flat.write_text("x,y,z\n0,0,0\n1,1,0\n0,1,0\n")
+    deep.write_text("x,y,z\n0,0,1\n1,1,0.5\n0,1,0\n1,0,0\n")
     a, b = read_cloud(flat, dim=AUTO), read_cloud(deep, dim=AUTO)
-    assert a.x.shape == (2, 2) and "z column of zeros dropped (dim: 2)" in a.notes
-    assert b.x.shape == (2, 3) and np.array_equal(b.x[:, 2], [1.0, 0.5])
+    assert a.x.shape == (3, 2) and "z column of zeros dropped (dim: 2)" in a.notes
+    assert b.x.shape == (4, 3) and np.array_equal(b.x[:, 2], [1.0, 0.5, 0.0, 0.0])
 
 
 @pytest.mark.parametrize("key, value, dtype", [
@@ -501,3 +501,85 @@ def test_volumes_from_mass_and_density_as_for_pysph_dumps(tmp_path, fmt):
     write(np.where(np.arange(25) == 3, 0.0, rho))
     with pytest.raises(CloudError, match=r"a positive finite density rho for V = m / rho \((node|point) 3 has rho = 0\)"):
         read_cloud(path, 2)
+
+
+# ------------------------------------------------------------------ a hostile user's round (2026-12-25)
+
+
+@pytest.mark.parametrize("dim, thin, shape", [(2, 0.0, "line"), (2, 1e-9, "line"), (3, 1e-9, "plane")])
+def test_a_cloud_on_a_line_or_plane_not_along_an_axis_is_refused(tmp_path, dim, thin, shape):
+    """Nodes on a diagonal line were accepted and reported as a perfect cloud (class interior 1.4e-14): every axis
+    had an extent, and only a flat bounding box was refused."""
+    rng = np.random.default_rng(0)
+    t = rng.random((500, dim - 1))
+    x = np.c_[t, t.sum(1) / (dim - 1) + thin * rng.random(500)] if dim == 2 else \
+        np.c_[t, 0.3 * t[:, 0] + 0.2 * t[:, 1] + thin * rng.random(500)]
+    path = tmp_path / "c.csv"
+    path.write_text(("x,y\n" if dim == 2 else "x,y,z\n") + "\n".join(",".join(map(repr, map(float, p))) for p in x))
+    with pytest.raises(CloudError, match=rf"the nodes lie on a {shape} .*expected a {dim}D cloud"):
+        read_cloud(path, dim=dim)
+    x[:, -1] += 1e-3 * rng.random(500)   # a thin cloud, not a flat one: read
+    path.write_text(("x,y\n" if dim == 2 else "x,y,z\n") + "\n".join(",".join(map(repr, map(float, p))) for p in x))
+    assert read_cloud(path, dim=dim).x.shape == (500, dim)
+
+
+def test_one_node_is_named_as_such(tmp_path):
+    """Before: 'lies 0.5 from the origin ... dx = 0 (the domain's width is lost to rounding) ... shift them'."""
+    path = tmp_path / "c.csv"
+    path.write_text("x,y\n0.5,0.5\n")
+    with pytest.raises(CloudError, match=r"expected a cloud of more than one node \(the file holds one\)"):
+        read_cloud(path)
+
+
+def test_a_flag_that_is_no_number_is_named_with_its_line(tmp_path):
+    path = tmp_path / "c.csv"
+    path.write_text("x,y,fixed\n0,0,0\n1,0,maybe\n0,1,1\n")
+    with pytest.raises(CloudError, match=r"a 'fixed' column of 0/1 or true/false \(data line 2 has 'maybe'\)"):
+        read_cloud(path)
+
+
+def test_an_underscore_in_a_number_is_refused_as_the_fast_path_refuses_it(tmp_path):
+    """'1_0' was read as 10 by Python's float on the line-by-line path (another line sent the file there)."""
+    path = tmp_path / "c.csv"
+    path.write_text("x,y,fixed\n0,0,no\n1_0,0,0\n0,1,1\n")
+    with pytest.raises(CloudError, match=r"numbers in the x column \(data line 2 has '1_0'\)"):
+        read_cloud(path)
+
+
+def test_vtu_of_no_points_and_point_data_of_two_columns(tmp_path):
+    x = np.random.default_rng(0).random((20, 3))
+    cells = [("vertex", np.arange(20)[:, None])]
+    meshio.write(tmp_path / "two.vtu", meshio.Mesh(x, cells, point_data={"fixed": np.zeros((20, 2))}))
+    with pytest.raises(CloudError, match=r"point data 'fixed' of one value a point \(it has shape \(20, 2\), 20 "):
+        read_cloud(tmp_path / "two.vtu", dim=3)
+    meshio.write(tmp_path / "none.vtu", meshio.Mesh(np.zeros((0, 3)), []))
+    with pytest.raises(CloudError, match=r"expected points \(the file has none\)"):   # meshio: need at least one array
+        read_cloud(tmp_path / "none.vtu")
+
+
+def test_pysph_hdf5_of_empty_positions_and_of_two_particle_arrays(tmp_path, cloud):
+    h5py = pytest.importorskip("h5py")
+
+    def dump(path, groups):
+        with h5py.File(path, "w") as f:
+            for name, props in groups.items():
+                arr = f.create_group(f"particles/{name}/arrays")
+                for k, v in props.items():
+                    arr.create_dataset(k, data=v)
+
+    dump(tmp_path / "empty.hdf5", {"fluid": {"x": np.zeros(0), "y": np.zeros(0)}})
+    with pytest.raises(CloudError, match=r"'x' holds no particles \(shape \(0,\)\)"):   # before: lacks 'x'
+        read_cloud(tmp_path / "empty.hdf5")
+    wall = {"x": np.array([-0.1, 1.1]), "y": np.array([-0.1, 1.1])}
+    dump(tmp_path / "two.hdf5", {"fluid": _pysph_arrays(cloud), "wall": wall})
+    got = read_cloud(tmp_path / "two.hdf5", dim=2)   # the wall was dropped without a word
+    assert len(got.x) == len(cloud.x) and "particle array not read: wall (read: 'fluid')" in got.notes
+
+
+def test_pysph_npz_of_two_particle_arrays_says_which_it_read(tmp_path, cloud):
+    arrays = _pysph_arrays(cloud)
+    particles = {name: {"arrays": a, "properties": {}, "constants": {}, "output_property_arrays": []}
+                 for name, a in (("fluid", arrays), ("wall", arrays), ("probe", arrays))}
+    path = tmp_path / "fluid_100.npz"
+    np.savez(path, version=2, particles=particles, solver_data={"t": 0.5})
+    assert "particle arrays not read: probe, wall (read: 'fluid')" in read_cloud(path, dim=2).notes

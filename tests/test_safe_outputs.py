@@ -31,7 +31,8 @@ def write_scene(folder: Path, data, name: str = "scene.yaml") -> Path:
 
 
 def tree(folder: Path) -> dict:
-    """Every file and link under folder: relative path -> bytes (or the link's target)."""
+    """Every file, link and folder under folder: relative path -> bytes (the link's target; "folder"), so that a
+    refusal that leaves an empty folder behind shows too."""
     out = {}
     for p in sorted(folder.rglob("*")):
         rel = str(p.relative_to(folder))
@@ -39,6 +40,8 @@ def tree(folder: Path) -> dict:
             out[rel] = ("link", os.readlink(p))
         elif p.is_file():
             out[rel] = p.read_bytes()
+        elif p.is_dir():
+            out[rel] = "folder"
     return out
 
 
@@ -463,8 +466,8 @@ def test_unreadable_cloud_files_are_refused_as_clouds(tmp_path, capsys, content,
 
 def test_a_cloud_refused_after_taichi_started_leaves_no_staging_folder(tmp_path, capsys):
     # two nodes 1e-13 apart: the file is read (its rows differ), the cloud's own check refuses them after Taichi began
-    x = np.array([[0.5, 0.5], [0.5, 0.5 + 1e-13], [0.2, 0.2]])
-    np.savez(tmp_path / "dup.npz", x=x, volume=np.full(3, 0.1), fixed=np.zeros(3, bool))
+    x = np.array([[0.5, 0.5], [0.5, 0.5 + 1e-13], [0.2, 0.2], [0.8, 0.2]])   # not on a line (readers.check_span)
+    np.savez(tmp_path / "dup.npz", x=x, volume=np.full(4, 0.1), fixed=np.zeros(4, bool))
     scene = write_scene(tmp_path, dict(SCENE, cloud={"layout": "file", "path": "dup.npz"}))
     refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path, "error:", "coincide at")
 
@@ -721,3 +724,16 @@ def test_a_staging_folder_that_cannot_be_written_is_refused_as_an_output_path(tm
                   f"the staging folder {tmp_path / 'o.staging'}: cannot write there (Operation not permitted",
                   "make it writable or choose another --out")
     assert "Traceback" not in err
+
+
+def test_a_refused_run_leaves_no_folder_it_made_for_its_output(tmp_path, capsys, monkeypatch):
+    """The lock's folder was made, with its parents, before the scene's cloud was read: a refused run left zz/
+    behind (a hostile user's find, 2026-12-25); a folder that was there before stays."""
+    x = np.array([[0.5, 0.5], [0.5, 0.5 + 1e-13], [0.2, 0.2], [0.8, 0.2]])   # refused under the lock
+    np.savez(tmp_path / "dup.npz", x=x, volume=np.full(4, 0.1), fixed=np.zeros(4, bool))
+    scene = write_scene(tmp_path, dict(SCENE, cloud={"layout": "file", "path": "dup.npz"}))
+    monkeypatch.chdir(tmp_path)
+    refused(capsys, ["run", str(scene), "--out", "zz/yy/xx", "--quiet"], tmp_path, "coincide at")
+    refused(capsys, ["run", str(scene), "--quiet"], tmp_path, "coincide at")   # no outputs/ left
+    (tmp_path / "zz").mkdir()
+    refused(capsys, ["run", str(scene), "--out", "zz/yy/xx", "--quiet"], tmp_path, "coincide at")

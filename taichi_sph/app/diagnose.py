@@ -31,22 +31,28 @@ class Diagnosis:
     notes: list
 
 
+EDGE_CHUNK = 8192    # nodes whose pairs the edge search holds at once (about 270 a node in 3D: 50 MB)
+
+
 def edge_nodes(x: np.ndarray, dx: float) -> np.ndarray:
-    """Nodes on the cloud's edge: the mean offset to their neighbours within EDGE_RADIUS dx is large."""
+    """Nodes on the cloud's edge: the mean offset to their neighbours within EDGE_RADIUS dx is large. Searched
+    EDGE_CHUNK nodes at a time, so memory does not grow with the pairs of the whole cloud (8 kB a node in 3D)."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(x)
     r = EDGE_RADIUS * dx
-    pairs = tree.query_pairs(r, output_type="ndarray")
     n, d = x.shape
-    offset = np.zeros((n, d))
-    count = np.zeros(n)
-    if len(pairs):
-        diff = x[pairs[:, 1]] - x[pairs[:, 0]]
-        np.add.at(offset, pairs[:, 0], diff)
-        np.add.at(offset, pairs[:, 1], -diff)
-        np.add.at(count, pairs.ravel(), 1)
-    mean = np.linalg.norm(offset, axis=1) / np.maximum(count, 1)
+    mean = np.zeros(n)
+    count = np.zeros(n, np.int64)
+    for lo in range(0, n, EDGE_CHUNK):
+        part = x[lo:lo + EDGE_CHUNK]
+        m = len(part)
+        pairs = cKDTree(part).sparse_distance_matrix(tree, r, output_type="ndarray")   # i in part, j in x
+        i, j = pairs["i"], pairs["j"]
+        count[lo:lo + m] = np.bincount(i, minlength=m) - 1   # less the node itself (distance 0)
+        offset = np.stack([np.bincount(i, weights=x[j, a], minlength=m) for a in range(d)], axis=1)
+        offset -= (count[lo:lo + m] + 1)[:, None] * part    # sum over neighbours of x_j - x_i
+        mean[lo:lo + m] = np.linalg.norm(offset, axis=1) / np.maximum(count[lo:lo + m], 1)
     return (mean > EDGE_OFFSET * dx) | (count == 0)
 
 
@@ -71,9 +77,11 @@ def prepare(path, dim: int | None, support_radius_factor: float, h_factor: float
         notes.append(f"no volumes in the file: V = |bounding box| / N = {box / n:.4g}")
     else:
         volume = np.asarray(c.volume, float)
-    if c.fixed is None:
+    flagged = c.fixed is not None and bool(c.fixed.any())   # a column of zeros says no more than none
+    if not flagged:
         fixed = np.zeros(n, bool)
-        notes.append("no fixed flags: every node moves; nodes within one support of the cloud's edge reported apart")
+        notes.append(("no fixed flags" if c.fixed is None else "a fixed column with no fixed node")
+                     + ": every node moves; nodes within one support of the cloud's edge reported apart")
     else:
         fixed = c.fixed
     arrays = CloudArrays(x=c.x, volume=volume, fixed=fixed, domain=domain, layout="file",
@@ -81,7 +89,7 @@ def prepare(path, dim: int | None, support_radius_factor: float, h_factor: float
     check_cloud(arrays)   # finite positions and positive volumes before dx is taken from them
     dx = arrays.dx
     hh = h if h is not None else (h_factor or 1.2) * dx
-    if c.fixed is None:
+    if not flagged:
         from scipy.spatial import cKDTree
 
         edge = edge_nodes(c.x, dx)
@@ -150,10 +158,10 @@ def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None =
 
 
 def _plot(a: CloudArrays, near: np.ndarray, norms: dict, result: dict, out: Path, name: str, dx: float) -> None:
-    from taichi_sph.viz.render import plot_cloud_panels
+    from taichi_sph.viz.render import plain, plot_cloud_panels
 
     grey = a.fixed | near
-    title = f"{name}: |grad*1| (grey x: fixed or within one support of the edge)"
+    title = f"{plain(name)}: |grad*1| (grey x: fixed or within one support of the edge)"
     if a.dim == 2:
         panels = [(f"{k[7:]}: interior mean {result[k[7:]]['interior']['mean'] or 0:.3g}", v, "|grad*1|")
                   for k, v in norms.items()]
@@ -205,6 +213,7 @@ def run(path, out=None, kernel: str = "wendland_c2", h_factor: float | None = No
         raise CloudError(f"diagnose: {why}")
     dest = Path(os.path.abspath(out if out is not None else Path("outputs") / f"diagnose_{path.stem}"))
     protected = ownership.protected_paths() + [(Path(os.path.abspath(path)), "the cloud file")]
+    ownership.check_target(dest, protected, force)   # before the lock: --out / is refused by name
     with terminate_raises(), ownership.target_lock(dest):
         folder = RunFolder(dest, protected, force=force)
         try:

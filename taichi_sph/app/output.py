@@ -96,10 +96,8 @@ class RunFolder:
         if self.dest.name.endswith(".staging"):   # another target's staging folder: its run holds that lock
             raise OutputError(f"--out {self.dest} is the staging folder of {self.dest.name.removesuffix('.staging')}; "
                               "choose another --out")
-        ownership.check_outside_runs(self.dest, force)
         self.force = force
-        ownership.check_replaceable(self.dest, "--out (or the folder of name:)", protected, force)
-        ownership.check_replaceable(self.staging, "the staging folder", protected, force)
+        ownership.check_target(self.dest, protected, force)
         self.created = not os.path.lexists(self.staging)
         if not self.created and not resume:
             ownership.remove(self.staging, protected)

@@ -198,6 +198,16 @@ def check_outside_runs(dest: str | Path, force: bool = False) -> None:
                           "anyway)")
 
 
+def check_target(dest: str | Path, protected: list[tuple[Path, str]], force: bool = False,
+                 what: str = "--out (or the folder of name:)") -> None:
+    """Refuse (OutputError) a target ``dest`` that a run may not write: inside a run folder, or a DIR or DIR.staging
+    it may not replace (before the lock is taken, so that ``/`` is refused by name, and again under it)."""
+    dest = _abs(dest)
+    check_outside_runs(dest, force)
+    check_replaceable(dest, what, protected, force)
+    check_replaceable(dest.with_name(dest.name + ".staging"), "the staging folder", protected, force)
+
+
 def remove_temporaries(folder: Path) -> None:
     """Remove the temporary files a killed writer left in ``folder`` (:func:`taichi_sph.files.atomic_path`'s names):
     they are never results, and a resumed run would carry them into the committed folder."""
@@ -273,12 +283,24 @@ def target_lock(dest: str | Path, log=None) -> Iterator[Path]:
     The lock file is removed when the run ends."""
     dest = _abs(dest)
     path = lock_path(dest)
-    try:
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as exc:
-        raise OutputError(f"--out (or the folder of name:) {dest}: cannot write there ({exc.strerror}: "
-                          f"{exc.filename or dest.parent})") from None
+    made = []   # the folders above dest this run makes, deepest first: removed again if it leaves no output
+    p = dest.parent
+    while not os.path.lexists(p) and p != p.parent:
+        made.append(p)
+        p = p.parent
+    for attempt in range(3):   # another refused run may remove a folder it made between our mkdir and open
+        try:
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            break
+        except FileNotFoundError:
+            if attempt == 2:
+                raise OutputError(f"--out (or the folder of name:) {dest}: its folder {dest.parent} was removed "
+                                  "while this run made it; run again") from None
+        except OSError as exc:
+            _remove_made(made, dest)
+            raise OutputError(f"--out (or the folder of name:) {dest}: cannot write there ({exc.strerror}: "
+                              f"{exc.filename or dest.parent})") from None
     while True:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -308,6 +330,19 @@ def target_lock(dest: str | Path, log=None) -> Iterator[Path]:
         with contextlib.suppress(OSError):
             os.unlink(path)   # while still holding the lock: a waiter re-checks the inode (above)
         os.close(fd)
+        _remove_made(made, dest)
+
+
+def _remove_made(made: list[Path], dest: Path) -> None:
+    """Remove the folders :func:`target_lock` made above ``dest`` (deepest first) when the run left nothing in them:
+    a refused run leaves no trace; a folder another run writes into is not empty and stays."""
+    if os.path.lexists(dest):
+        return
+    for p in made:
+        try:
+            os.rmdir(p)
+        except OSError:
+            return
 
 
 CACHE_ENTRY = re.compile(r"relax-[0-9a-f]+\.(npz|json)(\.tmp\.npz)?")   # taichi_sph.app.stages.relax.cache_path

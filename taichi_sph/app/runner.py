@@ -218,9 +218,7 @@ def check_outputs(scene: Scene, dest: Path, force: bool = False) -> list:
     """Every path the run will replace or write must be its own (taichi_sph.app.ownership): DIR, DIR.staging
     and relax.cache_dir of each run; returns the protected paths (OutputError otherwise, exit 2)."""
     protected = ownership.protected_paths(scene)
-    ownership.check_outside_runs(dest, force)
-    ownership.check_replaceable(dest, "--out (or the folder of name:)", protected, force)
-    ownership.check_replaceable(dest.with_name(dest.name + ".staging"), "the staging folder", protected, force)
+    ownership.check_target(dest, protected, force)
     ownership.check_cache_dirs(scene, protected, force)
     return protected
 

@@ -148,6 +148,13 @@ def _pysph_fluid(path: Path, particles: dict) -> tuple[str, dict]:
     return name, particles[name]
 
 
+def _others_note(particles: dict, name: str) -> list[str]:
+    """The note naming the particle arrays besides ``name`` that are not read (a solid wall, a probe)."""
+    others = sorted(k for k in particles if k != name)
+    return [f"particle array{'s' if len(others) > 1 else ''} not read: {', '.join(others)} (read: {name!r})"] \
+        if others else []
+
+
 def _from_pysph_props(path: Path, props: dict, fmt: str, name: str) -> ImportedCloud:
     for key in ("x", "y"):
         if key not in props:
@@ -177,7 +184,9 @@ def _read_pysph_npz(path: Path, raw: bytes) -> ImportedCloud:
     arrays = info.get("arrays") if isinstance(info, dict) else None
     if not isinstance(arrays, dict):
         raise _refuse(path, "a PySPH version-2 dump (particles[name]['arrays'])")
-    return _from_pysph_props(path, arrays, "npz", name)
+    c = _from_pysph_props(path, arrays, "npz", name)
+    c.notes += _others_note(particles, name)
+    return c
 
 
 def _npz_object_dict(raw: bytes) -> dict:
@@ -210,10 +219,19 @@ def read_hdf5(path: Path) -> ImportedCloud:
             odd = [k for k, v in grp["arrays"].items() if not isinstance(v, h5py.Dataset)]
             if odd:
                 raise _refuse(path, form, f"particles/{name}/arrays/{odd[0]} is a group, not a dataset")
-            props = {k: np.asarray(v) for k, v in grp["arrays"].items() if v.shape and v.shape[0] > 0}
+            # PySPH writes properties it has no values for as empty datasets: left out, except the positions
+            empty = {k: v.shape for k, v in grp["arrays"].items() if not (v.shape and v.shape[0] > 0)}
+            for key in ("x", "y"):
+                if key in empty:
+                    raise _refuse(path, "PySPH properties x, y[, z, m, rho]: numbers, one per particle",
+                                  f"array {name!r}: {key!r} holds no particles (shape {empty[key]})")
+            props = {k: np.asarray(v) for k, v in grp["arrays"].items() if k not in empty}
+            others = _others_note(groups, name)
     except OSError as exc:
         raise _refuse(path, "an HDF5 file", str(exc)[:100]) from None
-    return _from_pysph_props(path, props, "hdf5", name)
+    c = _from_pysph_props(path, props, "hdf5", name)
+    c.notes += others
+    return c
 
 
 # --------------------------------------------------------------------------------------------- text
@@ -254,11 +272,21 @@ def _flags(path: Path, column: np.ndarray) -> np.ndarray:
     try:
         num = low[~words].astype(np.float64)
     except ValueError:
-        raise _refuse(path, "a 'fixed' column of 0/1 or true/false") from None
+        bad = next(k for k in np.flatnonzero(~words) if not _is_number(low[k]))
+        raise _refuse(path, "a 'fixed' column of 0/1 or true/false",
+                      f"data line {bad + 1} has {str(column[bad]).strip()[:40]!r}") from None
     if not np.all((num == 0) | (num == 1)):
         raise _refuse(path, "a 'fixed' column of 0/1 or true/false", f"found {num[(num != 0) & (num != 1)][0]:g}")
     out[~words] = num == 1
     return out
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _mass_volume(path: Path, m: np.ndarray, rho: np.ndarray, what: str) -> np.ndarray:
@@ -337,6 +365,9 @@ def _text_columns(path: Path, lines: list[str], header: list[str], read: tuple) 
         raise _refuse(path, "at least one data line after the header")
     table = np.array(rows, dtype=str)
     col = {name: table[:, k] for k, name in enumerate(header) if name in read}
+    for name, v in col.items():   # Python's float reads 1_0 as 10, np.loadtxt (the fast path) refuses it
+        if len(odd := np.flatnonzero(np.char.find(v, "_") >= 0)):
+            raise _refuse(path, f"numbers in the {name} column", f"data line {odd[0] + 1} has {v[odd[0]].strip()!r}")
     try:
         out = {name: v.astype(np.float64) for name, v in col.items() if name != "fixed"}
     except ValueError as exc:
@@ -381,6 +412,8 @@ def read_meshio(path: Path) -> ImportedCloud:
         with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
             mesh = meshio.read(path)
     except (Exception, SystemExit) as exc:  # noqa: BLE001 - meshio raises many types (and exits) on a bad file
+        if "need at least one array to concatenate" in str(exc):   # meshio's words for a file of no points
+            raise _refuse(path, "points", "the file has none") from None
         raise _refuse(path, f"a {path.suffix} file meshio can read", (str(exc) if str(exc) not in ("", "1")
                                                                       else said.getvalue().strip())[:100]) from None
     x = np.asarray(mesh.points, dtype=np.float64)
@@ -392,6 +425,10 @@ def read_meshio(path: Path) -> ImportedCloud:
     read = ("volume", "fixed") + (MASS if set(MASS) <= set(names) and "volume" not in names else ())
     note = _left_out(path, names, read, "point data array", "point data named volume and fixed")
     data = dict(zip(names, mesh.point_data.values()))
+    for key, v in data.items():   # one value a point ((N,) or (N, 1)), before any reshape hides a second column
+        if key in read and np.shape(v) not in ((len(x),), (len(x), 1)):
+            raise _refuse(path, f"point data {key!r} of one value a point", f"it has shape {np.shape(v)}, "
+                          f"{len(x)} points")
     volume = np.asarray(data["volume"], dtype=np.float64).reshape(-1) if "volume" in data else None
     if "m" in read:
         volume = _mass_volume(path, np.reshape(data["m"], -1), np.reshape(data["rho"], -1), "point")
@@ -489,6 +526,7 @@ def read_cloud(path: str | Path, dim: int | str | None = None) -> ImportedCloud:
             c.notes.append("z column of zeros dropped (dim: 2)")
     if dim not in (None, AUTO) and c.x.shape[1] != dim:
         raise CloudError(f"cloud.path: {path} holds {c.x.shape[1]}D positions but the scene says dim: {dim}")
+    check_span(path, c.x)
     return c
 
 
@@ -513,6 +551,8 @@ def _read_cloud_once(given: str, where: str, digest: str) -> ImportedCloud:
     if x.ndim != 2 or x.shape[1] not in (2, 3) or len(x) == 0:
         raise _refuse(path, NPZ_FORM if npz else "positions of shape (N, 2) or (N, 3)", f"x has shape {x.shape}")
     n = len(x)
+    if n < 2:
+        raise _refuse(path, "a cloud of more than one node", "the file holds one")
     for key in ("volume", "fixed"):
         v = getattr(c, key)
         if v is not None and np.shape(v) != (n,):
@@ -538,6 +578,24 @@ def _read_cloud_once(given: str, where: str, digest: str) -> ImportedCloud:
     if c.domain is not None:
         c.domain = _box_of(path, c.domain, x.shape[1])
     return c
+
+
+FLAT = 1e-6   # a cloud thinner than this across, against its extent along it, lies on a line or plane (as a domain)
+
+
+def check_span(path: Path, x: np.ndarray) -> None:
+    """CloudError if the nodes lie on a line or plane that is not along an axis (a diagonal line: every axis has an
+    extent, and layouts.check_scale, which refuses a flat bounding box, lets it through): the smallest principal
+    spread is below FLAT times the largest. The volumes and kernel sums of such a cloud are not d-dimensional."""
+    if not np.all(np.ptp(x, axis=0) > 0):
+        return   # a flat bounding box: check_scale names its axis (or the rounding that lost it)
+    centred = x - x.mean(axis=0)
+    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(centred.T @ centred), 0.0))   # ascending
+    if not spread[0] > FLAT * spread[-1]:
+        d = x.shape[1]
+        raise CloudError(f"cloud.path: {path}: the nodes lie on a {'line' if d == 2 or spread[1] <= FLAT * spread[-1] else 'plane'} "
+                         f"(their spread across it is {spread[0] / spread[-1]:.2g} of their spread along it, less "
+                         f"than {FLAT:g}); expected a {d}D cloud")
 
 
 def _box_of(path: Path, domain, dim: int) -> np.ndarray:

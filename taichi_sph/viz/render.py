@@ -24,6 +24,12 @@ def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
     return path
 
 
+def plain(text: str) -> str:
+    """A user's words (a file name) for a title, shown as written: a ``$`` is not read as mathtext, and a byte
+    that is not UTF-8 (a surrogate of os.fsdecode) is shown as U+FFFD, which the font can draw."""
+    return text.encode("utf-8", "surrogateescape").decode("utf-8", "replace").replace("$", r"\$")
+
+
 RASTER_NODES = 200_000   # moving nodes above which a panel is an image of pixels (docs/conventions.md §6)
 RASTER_PIXELS = 480      # that image's pixels along its longer side
 
