@@ -238,3 +238,18 @@ def test_an_r1_refusal_names_diagnose_s_options(tmp_path, capsys):
     assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err
     assert "singular" in err and "--gradient class,r0" in err and "boundary layers" not in err
+
+
+def test_a_diagnosis_beyond_the_memory_is_refused_before_it_starts(tmp_path, capsys, monkeypatch):
+    from taichi_sph.app import budget
+    from taichi_sph.app.cli import main
+
+    # the estimate against the peaks measured with /usr/bin/time (docs/bad_input.md): an upper estimate, within 1.5x
+    for n, dim, peak in ((10**6, 2, 548e6), (2 * 10**5, 3, 323e6)):
+        assert peak <= budget.check_diagnose(n, dim, "c", available=1e12) <= 1.5 * peak
+    path = _small_npz(tmp_path / "c.npz")
+    monkeypatch.setattr(budget, "available_bytes", lambda: 0.2 * budget.GIB)
+    assert main(["diagnose", str(path), "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert "c.npz: diagnosing its 576 nodes needs about 0.25 GiB, more than the 0.2 GiB" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz"]

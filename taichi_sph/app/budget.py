@@ -302,6 +302,22 @@ def check_memory(scene, prefix: str = "", available: float | None = None) -> Est
     return est
 
 
+# diagnose: bytes a node above BASE_BYTES, all three gradients, fitted to measured peaks (docs/bad_input.md,
+# "diagnose of a 3D file"): 2D 10^6 nodes 548 MB in all, 3D 2e5 323 MB; the reading of the file counted apart
+DIAGNOSE_BYTES = 450
+
+
+def check_diagnose(n: int, dim: int, what: str, available: float | None = None) -> float:
+    """Refuse (BudgetError) a diagnosis of ``n`` nodes whose estimate exceeds the available memory; returns it."""
+    need = BASE_BYTES + n * DIAGNOSE_BYTES * (1.0 if dim == 2 else 1.2)
+    budget = available if available is not None else available_bytes()
+    if not need <= budget:
+        raise BudgetError(f"{what}: diagnosing its {n} nodes needs about {need / GIB:.3g} GiB, more than the "
+                          f"{budget / GIB:.3g} GiB this machine has available; diagnose a part of the cloud (a box "
+                          "of it) or use a machine with more memory")
+    return need
+
+
 def check_scene(scene) -> Estimate:
     """The static budget checks of a scene (each run of a sweep); returns the largest estimate."""
     from taichi_sph.app.scene import expand_sweep

@@ -61,9 +61,12 @@ def prepare(path, dim: int | None, support_radius_factor: float, h_factor: float
 
     ``support_radius_factor`` is the kernel's kappa (R = kappa h).
     """
+    from taichi_sph.app.budget import check_diagnose
+
     c: ImportedCloud = read_cloud(path, dim)
     notes = list(c.notes)
     n, d = c.x.shape
+    check_diagnose(n, d, str(path))   # before the edge search and Taichi's arrays
     lo, hi = c.x.min(axis=0), c.x.max(axis=0)
     domain = c.domain if c.domain is not None else np.array([lo, hi])
     if c.domain is None and c.format == "npz" and lo.min() >= 0 and hi.max() <= 1:   # as a run reads it: the unit box
