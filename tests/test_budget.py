@@ -102,7 +102,12 @@ def test_a_scene_that_fits_is_not_refused_and_one_that_does_not_is(tmp_path, cap
 
 @pytest.mark.parametrize("data, term, key, fix", [
     ({"cloud": {"n": 10**8}}, "neighbour table", "cloud.n", "use fewer nodes (the neighbour table"),
-    ({"kernel": {"h": 10}}, "neighbour table", "kernel.h_factor (or kernel.h)", "use a smaller smoothing length"),
+    ({"kernel": {"h": 10}}, "neighbour table", "kernel.h", "use a smaller smoothing length"),
+    ({"kernel": {"h_factor": 40}}, "neighbour table", "kernel.h_factor", "use a smaller smoothing length"),
+    # the disc of a hostile user's scene: relax the largest term, named cloud.n before 2026-12-25
+    ({"kernel": {"h": 10}, "cloud": {"n": 3000, "boundary_layers": "auto",
+                                     "domain": {"disc": {"centre": [0.5, 0.5], "radius": 0.5}}},
+      "relax": {"gradient": "class"}}, "relax", "kernel.h", "use a smaller smoothing length"),
     ({"cloud": {"n": 10**7}, "diffusion": {"solver": "cg"}}, "sparse matrices", "cloud.n",
      "couples only neighbours, its matrices about 1.3 times smaller"),
     ({"cloud": {"n": 10**7}, "diffusion": {"laplacian": "fatehi_manzari"}}, "sparse matrices", "cloud.n",
@@ -115,7 +120,7 @@ def test_a_scene_that_fits_is_not_refused_and_one_that_does_not_is(tmp_path, cap
      "keep fewer frames"),
     ({"advect": {"t_end": 100.0, "stokes_every": 1e-9}}, "stokes samples", "advect.stokes_every",
      "sample the Stokes default less often"),
-], ids=["nodes", "h", "sparse-weak", "sparse-fm", "direct", "relax", "advect", "frames", "samples"])
+], ids=["nodes", "h", "h_factor", "h-relax", "sparse-weak", "sparse-fm", "direct", "relax", "advect", "frames", "samples"])
 def test_the_refusal_names_the_key_of_its_largest_term(tmp_path, capsys, data, term, key, fix):
     data = {"dim": 2, "runtime": {"arch": "cpu", "memory_limit": 0.3}, **data}
     path = write(tmp_path, data)

@@ -202,7 +202,7 @@ def _advect(scene, cfg, s: Size) -> dict:
 TERM_KEYS = {
     "nodes": ("cloud.n", "use fewer nodes"),
     "direct factorisation": ("diffusion.solver", "use solver: cg (gmres for the strong Laplacian) at this size"),
-    "neighbour table": ("kernel.h_factor (or kernel.h)", "use a smaller smoothing length or fewer nodes"),
+    "neighbour table": ("kernel.h_factor", "use a smaller smoothing length (h of a few dx) or fewer nodes"),
     "frames": ("advect.frames_every", "keep fewer frames (a larger frames_every) or turn outputs.gif off"),
     "stokes samples": ("advect.stokes_every", "sample the Stokes default less often (a larger stokes_every)"),
     "sparse matrices": ("cloud.n", "use fewer nodes or a smaller kernel.h_factor: the diffusion stage's sparse "
@@ -220,8 +220,14 @@ TYPICAL_H = 3.0   # h up to this many dx is a usual smoothing length: a table th
 def term_key(scene, term: str, s: Size) -> tuple[str, str]:
     """(key, fix) of the refusal whose largest term is ``term``: the key a user changes to shrink it."""
     key, fix = TERM_KEYS.get(term, TERM_KEYS["nodes"])
-    if term == "neighbour table" and s.neighbours <= _ball(s.dim, SUPPORT[scene.kernel.name] * TYPICAL_H):
+    wide = s.neighbours > _ball(s.dim, SUPPORT[scene.kernel.name] * TYPICAL_H)
+    if term == "neighbour table" and not wide:
         key, fix = "cloud.n", "use fewer nodes (the neighbour table holds each node's neighbours)"
+    elif wide and term in ("neighbour table", "relax", "sparse matrices", "nodes", "stokes", "advect"):
+        # an h of many dx: every per-node term grows with its neighbours (and auto layers with h), not with n
+        key, fix = TERM_KEYS["neighbour table"]
+    if key == TERM_KEYS["neighbour table"][0]:
+        key = "kernel.h" if scene.kernel.h is not None else "kernel.h_factor"
     if term == "sparse matrices" and scene.diffusion is not None and scene.diffusion.laplacian != "fatehi_manzari":
         fm = _diffusion(scene, scene.diffusion.model_copy(update={"laplacian": "fatehi_manzari"}), s)
         ratio = _diffusion(scene, scene.diffusion, s)[term] / fm[term]
