@@ -561,7 +561,15 @@ def test_mesh_files_without_triangles(tmp_path):
              "solid0.stl": (b"solid x\nendsolid x\n", r"has no triangles \(an ASCII STL with no facet\)"),
              "zero.stl": (bytes(84), r"has no triangles \(a binary STL of 0 facets\)"),
              "trunc.stl": (binary[:30000], r"header says 1152 triangles, which take 84 \+ 50 x 1152 = 57684 bytes, and "
-                           r"the file has 30000: truncated\?\)")}
+                           r"the file has 30000: truncated\?\)"),
+             # before 2026-12-25: "(Not a ply file!)", "('x')" and a bare AxisError traceback
+             "empty.ply": (b"", r"empty.ply is an empty file \(0 bytes\); expected a closed surface mesh"),
+             "garbage.ply": (b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n0 0\n",
+                             r"cannot read as PLY \(its header gives the vertices no properties; expected x, y and z"),
+             "text.ply": (b"hello\n", r"cannot read as PLY \(it does not begin with 'ply'"),
+             "open.ply": (b"ply\nformat ascii 1.0\nelement vertex 3\n", r"no 'end_header' line closes its header"),
+             "flat2d.obj": (b"v 0 0\nv 1 0\nv 0 1\nv 1 1\nf 1 2 3\nf 2 4 3\n",
+                            r"flat2d.obj has 2D vertices \(4 of them\); expected a closed 3D surface")}
     for name, (data, match) in files.items():
         (tmp_path / name).write_bytes(data)
         with pytest.raises(CloudError, match="cloud.domain.mesh.path: .*" + match):

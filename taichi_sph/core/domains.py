@@ -519,6 +519,31 @@ def _stl_problem(path: str) -> str | None:
             f"{': truncated?' if size < 84 + 50 * count else ''})")
 
 
+def _ply_problem(path: str) -> str | None:
+    """Why a .ply file cannot hold a surface, from its header alone (empty, not PLY, no end of header, no vertex
+    element with x, y, z), or None; trimesh's own errors for these say 'Not a ply file!' or only a missing key."""
+    if os.path.getsize(path) == 0:
+        return "is an empty file (0 bytes)"
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if not head.startswith(b"ply"):
+        return "cannot read as PLY (it does not begin with 'ply', the first line of every PLY file)"
+    end = head.find(b"end_header")
+    if end < 0:
+        return "cannot read as PLY (no 'end_header' line closes its header in the first 64 KiB)"
+    element, vertex = None, set()
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        words = line.split()
+        if words[:1] == ["element"]:
+            element = words[1] if len(words) > 1 else None
+        elif words[:1] == ["property"] and element == "vertex" and len(words) >= 3:
+            vertex.add(words[-1])
+    if not {"x", "y", "z"} <= vertex:
+        given = f"the properties {', '.join(sorted(vertex))}" if vertex else "no properties"
+        return f"cannot read as PLY (its header gives the vertices {given}; expected x, y and z)"
+    return None
+
+
 def _no_triangles(path: str) -> str:
     """Why a file trimesh read gave no triangles (trimesh returns an empty mesh where it cannot read one)."""
     if os.path.getsize(path) == 0:
@@ -597,13 +622,21 @@ class Mesh(Domain):
         import trimesh
 
         self.path = str(path)
-        if self.path.lower().endswith(".stl") and os.path.isfile(self.path) and (why := _stl_problem(self.path)):
+        problem = {".stl": _stl_problem, ".ply": _ply_problem}.get(os.path.splitext(self.path)[1].lower())
+        if problem is not None and os.path.isfile(self.path) and (why := problem(self.path)):
             raise CloudError(f"cloud.domain.mesh.path: {self.path} {why}; expected a closed surface mesh (.stl, .obj, "
                              ".ply)")
         try:
             mesh = trimesh.load_mesh(self.path, force="mesh", process=False)
         except Exception as exc:  # noqa: BLE001 - trimesh raises many types for unreadable files
-            raise CloudError(f"cloud.domain.mesh.path: cannot read {self.path} as a surface mesh ({exc})"[:300]) from None
+            raise CloudError(f"cloud.domain.mesh.path: cannot read {self.path} as a surface mesh "
+                             f"({type(exc).__name__}: {exc}); expected a closed surface mesh (.stl, .obj, .ply)"[:300]
+                             ) from None
+        shape = np.shape(mesh.vertices)
+        if len(shape) != 2 or (shape[0] and shape[1] != 3):   # an OBJ's 'v x y': every later check assumes 3D
+            raise CloudError(f"cloud.domain.mesh.path: {self.path} has {shape[1] if len(shape) == 2 else '?'}D "
+                             f"vertices ({shape[0] if shape else 0} of them); expected a closed 3D surface (x, y, z "
+                             "per vertex)")
         if len(mesh.vertices) and not np.all(np.isfinite(mesh.vertices)):
             raise CloudError(f"cloud.domain.mesh.path: {self.path} has vertices that are not finite numbers")
         extent = float(np.ptp(mesh.vertices, axis=0).max()) if len(mesh.vertices) else 0.0
