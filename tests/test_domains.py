@@ -849,3 +849,32 @@ def test_mesh_domain_at_any_scale(tmp_path, scale):
     trimesh.Trimesh(v, _l_prism().faces, process=False).export(tmp_path / "nan.ply")
     with pytest.raises(CloudError, match="vertices that are not finite numbers"):
         domain_from_spec({"mesh": {"path": str(tmp_path / "nan.ply")}}, 3)
+
+
+def test_mesh_domain_below_1e19_once_taichi_has_started(tmp_path):
+    """A box mesh of side 1e-20 (dx ~1e-21, above the 1e-30 limit) after runtime.init, which sets flush-to-zero for
+    the process: libigl's winding number summed in f32 gave 0 at its centre, so no point was inside (before
+    2026-12-25); libigl now reads the mesh centred and of size 1, and the cloud is the unit one's scaled."""
+    from taichi_sph import runtime
+    from taichi_sph.core.domains import boundary_layers, fill
+
+    runtime.current()                                  # the session's Taichi: denormals flushed to zero
+    s = 1e-20
+    for name, scale in (("unit.stl", 1.0), ("tiny.stl", s)):
+        box = trimesh.creation.box(extents=[1, 1, 1])
+        box.apply_translation([0.5, 0.5, 0.5])
+        box.apply_scale(scale)
+        box.export(tmp_path / name)
+    unit = domain_from_spec({"mesh": {"path": str(tmp_path / "unit.stl")}}, 3)
+    tiny = domain_from_spec({"mesh": {"path": str(tmp_path / "tiny.stl")}}, 3)
+    x = np.random.default_rng(3).uniform(-0.2, 1.2, (2000, 3))
+    np.testing.assert_allclose(tiny.phi(s * x) / s, unit.phi(x), rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(tiny.inside(s * x), unit.inside(x))
+    axes = [np.linspace(-0.2, 1.2, 15)] * 3
+    np.testing.assert_allclose(tiny.phi_on_grid([a * s for a in axes], -0.1 * s) / s, unit.phi_on_grid(axes, -0.1),
+                               rtol=1e-6, atol=1e-7)
+    a, dx_a = fill(unit, "halton", 300, np.random.default_rng(0))
+    b, dx_b = fill(tiny, "halton", 300, np.random.default_rng(0))
+    assert dx_b / s == pytest.approx(dx_a, rel=1e-6)    # the STL's f32 vertices round at their own scale
+    np.testing.assert_allclose(b / s, a, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(boundary_layers(tiny, dx_b, 1) / s, boundary_layers(unit, dx_a, 1), rtol=0, atol=1e-6)

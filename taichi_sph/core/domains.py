@@ -675,6 +675,11 @@ class Mesh(Domain):
         self._volume = abs(volume)
         self._box = np.asarray(mesh.bounds, float)
         size = float(np.max(self._box[1] - self._box[0]))
+        # libigl sees the mesh centred and of size 1 (_local): its fast winding number sums small powers of the
+        # coordinates in f32, which vanish at a size of 1e-20 once Taichi has set flush-to-zero for the process; the
+        # sign and the winding number do not change under translation and scaling, distances scale by size
+        self._centre, self._size = 0.5 * (self._box[0] + self._box[1]), size
+        self._unit = self._local(self.vertices)
         self._touch = 1e-12 * size   # this near the surface a point is on it for the normal (no direction to it)
         # the fast winding number fails within ~1e-8 of the surface (as if summed in f32): its sign is the
         # pseudonormal's beyond this distance (measured down to 1e-6), not nearer
@@ -686,7 +691,7 @@ class Mesh(Domain):
         import igl
 
         bvh = igl.FastWindingNumberBVH()
-        bvh.init(self.vertices, self.faces)
+        bvh.init(self._unit, self.faces)
         return bvh
 
     @functools.cached_property
@@ -694,11 +699,15 @@ class Mesh(Domain):
         import igl
 
         tree = igl.AABB()
-        tree.init(self.vertices, self.faces)
+        tree.init(self._unit, self.faces)
         return tree
 
+    def _local(self, x):
+        """Points in the coordinates libigl reads: (x - centre) / size, the mesh within [-1/2, 1/2]^3."""
+        return np.ascontiguousarray((np.asarray(x, np.float64).reshape(-1, 3) - self._centre) / self._size)
+
     def _chunks(self, x):
-        x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
+        x = self._local(x)
         return x, [slice(k, k + MESH_CHUNK) for k in range(0, len(x), MESH_CHUNK)]
 
     @functools.cached_property
@@ -713,7 +722,7 @@ class Mesh(Domain):
         reach = 0.5 * math.sqrt(3.0) * size * (1 + 1e-9)
         near = ~np.isnan(on_grid(axes, lambda c: self._banded(c, reach)))
         centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)[~near]
-        w = self._winding.winding_number(centres)
+        w = self._winding.winding_number(self._local(centres))
         twice = (w > 1.5) | (w < -0.5)
         if twice.any():   # overlapping or nested bodies: the nearest triangle may then lie inside the domain
             raise CloudError(f"cloud.domain.mesh.path: {self.path} encloses a region more than once (winding number "
@@ -733,7 +742,7 @@ class Mesh(Domain):
         sign[box] = table[tuple(k[box].T)]
         open_ = sign == 0
         if open_.any():
-            sign[open_] = np.where(self._winding.winding_number(x[open_]) > 0.5, -1.0, 1.0)
+            sign[open_] = np.where(self._winding.winding_number(self._local(x[open_])) > 0.5, -1.0, 1.0)
         return sign
 
     def _closest(self, x):
@@ -743,31 +752,33 @@ class Mesh(Domain):
         pseudonormal's within MESH_SIGN_BAND of the surface, where the two can differ)."""
         import igl
 
-        x, parts = self._chunks(x)
+        x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
+        u, parts = self._chunks(x)
         phi, c, f = np.empty(len(x)), np.empty_like(x), np.empty(len(x), np.int64)
         if 2 * len(x) >= len(self.faces):
             for s in parts:
-                phi[s], f[s], c[s], _ = igl.signed_distance(x[s], self.vertices, self.faces,
+                phi[s], f[s], c[s], _ = igl.signed_distance(u[s], self._unit, self.faces,
                                                             igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
-            return phi, c, f
-        d2, f, c = self._tree.squared_distance(self.vertices, self.faces, x)
-        phi = self._sign(x) * np.sqrt(d2)
+            return phi * self._size, self._centre + c * self._size, f
+        d2, f, c = self._tree.squared_distance(self._unit, self.faces, u)
+        phi = self._sign(x) * np.sqrt(d2) * self._size
         near = np.abs(phi) <= self._near
         if near.any():
             phi[near] = self._banded(x[near], self._near)
-        return phi, c, f
+        return phi, self._centre + c * self._size, f
 
     def _banded(self, x, band):
         """phi where |phi| <= ``band`` (libigl's bounded search: far points cost little; the sign that of the
         pseudonormal at the closest point, which is the winding number's), NaN elsewhere."""
         import igl
 
-        x, parts = self._chunks(x)
-        out = np.empty(len(x))
+        u, parts = self._chunks(x)
+        out = np.empty(len(u))
+        reach = band / self._size
         for s in parts:
-            out[s] = igl.signed_distance(x[s], self.vertices, self.faces, igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
-                                         -band, band)[0]
-        return out
+            out[s] = igl.signed_distance(u[s], self._unit, self.faces, igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
+                                         -reach, reach)[0]
+        return out * self._size
 
     def phi(self, x):
         return self._closest(x)[0]
@@ -830,7 +841,7 @@ class Mesh(Domain):
         on = np.abs(phi) <= self._touch
         n = (x - c) / np.where(on, 1.0, phi)[:, None]
         if on.any():
-            a, b, e = (self.vertices[self.faces[f[on], k]] for k in range(3))
+            a, b, e = (self._unit[self.faces[f[on], k]] for k in range(3))
             n[on] = np.cross(b - a, e - a)
         return phi, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
