@@ -406,3 +406,8 @@ def test_a_union_given_a_list_reports_the_list_branch_alone(tmp_path):
         load_scene(write(tmp_path, "cloud: {n: 100}\nstokes: {}\nsweep: {cloud.n: [100, 200]}\n"
                                    "fits: [{name: f, y: stokes.class.mean, x: 3}]\n", "g.yaml"))
     assert "fits[0].x: Input should be a valid string or a valid list (got 3)" == str(err.value)
+
+
+def test_an_empty_sweep_is_refused_not_run_as_a_single_run(tmp_path):
+    with pytest.raises(SceneError, match=r"sweep: empty; a sweep needs a swept key"):
+        load_scene(write(tmp_path, {"stokes": {}, "sweep": {}}))

@@ -94,3 +94,16 @@ def test_a_large_cloud_is_drawn_as_its_pixels(tmp_path, monkeypatch, values):
         assert np.nanmax(data) == pytest.approx(v[~fixed].max()) and np.nanmin(data) < 0.05
     assert len(ax.collections) == 1           # the fixed nodes are still a scatter, above the image
     plt.close(fig)
+
+
+@pytest.mark.filterwarnings("error")
+def test_a_plot_of_one_point_has_a_range_around_it():
+    """A study of one run (--runs 0) warned 'Attempting to set identical low and high xlims' through --quiet."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    ax.plot([0.05], [0.1], "o")
+    render._axes(ax, "dx", "error", "")
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert x0 < 0.05 < x1 and y0 < 0.1 < y1 and x1 / x0 == pytest.approx(4.0)
+    plt.close(fig)

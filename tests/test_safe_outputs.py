@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
+from taichi_sph.app import ownership
 from taichi_sph.app.cli import main
 
 SCENE = {"name": "safe", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64", "seed": 1},
@@ -737,3 +738,45 @@ def test_a_refused_run_leaves_no_folder_it_made_for_its_output(tmp_path, capsys,
     refused(capsys, ["run", str(scene), "--quiet"], tmp_path, "coincide at")   # no outputs/ left
     (tmp_path / "zz").mkdir()
     refused(capsys, ["run", str(scene), "--out", "zz/yy/xx", "--quiet"], tmp_path, "coincide at")
+
+
+def test_an_out_name_too_long_for_the_lock_is_named_as_such(tmp_path, capsys):
+    """A 240-byte name (a file name holds 255) failed as 'cannot write there (File name too long: .../.ccc...)', the
+    lock's name being 17 bytes longer."""
+    scene = write_scene(tmp_path, SCENE)
+    refused(capsys, ["run", str(scene), "--out", str(tmp_path / ("c" * 240)), "--quiet"], tmp_path,
+            "its name is 240 bytes long, more than 229")
+
+
+def test_resume_into_the_staging_folder_of_another_kind_of_run_starts_afresh(tmp_path, capsys):
+    """--resume of a single run into a sweep's staging folder committed the sweep's runs/ beside it, and a sweep
+    resumed into a single run's committed its checkpoint/ (a hostile user's find, 2026-12-25)."""
+    single = write_scene(tmp_path, SCENE)
+    sweep = write_scene(tmp_path, dict(SCENE, sweep={"cloud.n": [100, 144]}), "sweep.yaml")
+    staging = tmp_path / "o.staging"
+    staging.mkdir()
+    ownership.write_marker(staging, "somehash")
+    (staging / "runs" / "000").mkdir(parents=True)
+    (staging / "runs" / "000" / "metrics.json").write_text('{"status": "ok", "scene_hash": "x"}')
+    assert main(["run", str(single), "--out", str(tmp_path / "o"), "--resume", "--quiet"]) == 0
+    assert not (tmp_path / "o" / "runs").exists() and (tmp_path / "o" / "metrics.json").is_file()
+    staging.mkdir()
+    ownership.write_marker(staging, "somehash")
+    (staging / "checkpoint").mkdir()
+    (staging / "checkpoint" / "advect.npz").write_bytes(b"not this sweep's")
+    assert main(["run", str(sweep), "--out", str(tmp_path / "o"), "--resume", "--quiet"]) == 0
+    assert not (tmp_path / "o" / "checkpoint").exists() and len(list((tmp_path / "o" / "runs").iterdir())) == 2
+
+
+def test_a_sweep_stopped_before_its_record_says_what_its_staging_folder_holds(tmp_path):
+    """On a full disk a sweep's message said 'the run left no staging folder with a record' where two finished runs
+    were there for --resume."""
+    from taichi_sph.app.cli import _what_is_kept
+
+    staging = tmp_path / "o.staging"
+    for k in range(2):
+        (staging / "runs" / f"{k:03d}").mkdir(parents=True)
+        (staging / "runs" / f"{k:03d}" / "metrics.json").write_text('{"status": "ok"}')
+    assert _what_is_kept(staging, "kept") == (f"the staging folder {staging} holds the records of 2 runs, which "
+                                              "--resume reuses where they finished")
+    assert _what_is_kept(tmp_path / "none.staging", "kept").startswith("the run left no staging folder")

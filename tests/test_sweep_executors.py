@@ -77,7 +77,12 @@ def test_scheduler_refused_with_serial_or_processes(tmp_path, capsys):
 @pytest.mark.parametrize("address, why", [
     ("nonsense", "missing port number in address 'nonsense'"),
     ("", "missing port number in address ''"),
-    ("http://127.0.0.1:8786", "unknown address scheme 'http'"),
+    ("http://127.0.0.1:8786", "the scheme http:// is not one taichi_sph sends runs over"),
+    # a hostile user's finds of 2026-12-25: past the check, exit 1 after 20 s or a ValueError/TypeError, a staging
+    # folder left
+    ("tcp://127.0.0.1:99999", "port 99999 is not a TCP port (1 to 65535)"),
+    ("inproc://x", "the scheme inproc:// is not one taichi_sph sends runs over"),
+    ("ucx://127.0.0.1:8786", "the scheme ucx:// is not one taichi_sph sends runs over"),
 ])
 def test_a_scheduler_address_dask_cannot_parse_is_refused_before_any_folder(tmp_path, capsys, address, why):
     """A hostile user's find: exit 1 ('error during the run: ValueError ...') and a staging folder left; now exit 2,
@@ -94,7 +99,7 @@ def test_a_scheduler_address_dask_cannot_parse_is_refused_before_any_folder(tmp_
     assert sorted(p.name for p in earlier.iterdir()) == ["metrics.json"] and not (tmp_path / "o").exists()
 
 
-def test_executor_override_from_the_command_line(tmp_path):
+def test_executor_override_from_the_command_line(tmp_path, capsys):
     """``run --executor`` places a sweep's runs (not in the scene hash); refused (exit 2) for a single run and
     together with --scheduler unless it is dask."""
     from taichi_sph.app.cli import main as cli_main
@@ -117,6 +122,9 @@ def test_executor_override_from_the_command_line(tmp_path):
     assert cli_main(["run", str(sweep), "--executor", "serial", "--scheduler", "tcp://127.0.0.1:1",
                      "--out", str(out), "--quiet"]) == 2
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["single.yaml", "sweep.yaml"]
+    # the flag said serial, not the scene (the message blamed sweep.executor before 2026-12-25)
+    assert "--scheduler sends the runs of a sweep to Dask, but --executor serial says otherwise" in \
+        capsys.readouterr().err
 
 
 def test_quiet_processes_sweep_prints_nothing_and_a_reused_one_starts_no_worker(tmp_path, capfd):
@@ -225,3 +233,92 @@ def test_the_workers_of_a_killed_sweep_stop(tmp_path, executor):
     while (alive := _running(workers)) and time.monotonic() - t0 < 30:
         time.sleep(0.2)
     assert not alive, f"{len(alive)} of the {len(workers)} processes still run 30 s after the sweep was killed"
+
+
+def test_two_sweeps_on_one_scheduler_never_share_a_task(monkeypatch):
+    """Dask takes equal keys for one task: two sweeps at once on one scheduler submitted run-0, run-1, ... both, and
+    the second got the first's results (exit 0, another scene's runs committed; a hostile user's find, 2026-12-25)."""
+    pytest.importorskip("dask.distributed")
+    import dask.distributed
+
+    from taichi_sph.app import executors
+
+    keys = []
+
+    class Future:
+        status = "finished"
+
+        def result(self):
+            return "r"
+
+    class FakeClient:
+        dashboard_link = None
+
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def scheduler_info(self):
+            return {"workers": {}}
+
+        def submit(self, fn, *args, key=None, **kwargs):
+            keys.append(key)
+            return Future()
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(dask.distributed, "Client", FakeClient)
+    monkeypatch.setattr(dask.distributed, "as_completed", lambda futures: futures)
+    p = executors.ExecutorPlan("dask", None, None, "tcp://head:8786")
+    first = list(executors._map_dask(str, [0, 1, 2], p, None))
+    second = list(executors._map_dask(str, [0, 1, 2], p, None))
+    assert [k for k, _, _ in first] == [k for k, _, _ in second] == [0, 1, 2]
+    assert len(set(keys)) == 6
+
+
+def test_a_result_whose_folder_holds_no_record_is_not_adopted(tmp_path, monkeypatch):
+    """A result that came back for a run whose folder has no metrics.json (another sweep's) fails that run."""
+    from taichi_sph.app import sweep
+    from taichi_sph.app.runner import run_scene
+
+    def foreign(task, tasks, ex, log):
+        for k, t in enumerate(tasks):
+            yield k, {"status": "ok", "params": t.params, "folder": "runs/999"}, None
+
+    monkeypatch.setattr(sweep, "map_tasks", foreign)
+    path = tmp_path / "sw.yaml"
+    path.write_text(SCENE.format(executor="serial").replace("kernel.h_factor: [1.2, 0.2]", "kernel.h_factor: [1.2]"))
+    with pytest.raises(RunError, match="2 of 2 runs failed"):
+        run_scene(load_scene(path), out=tmp_path / "o", arch="cpu", quiet=True)
+    m = json.loads((tmp_path / "o.staging" / "metrics.json").read_text())
+    assert all("holds no metrics.json: not this sweep's run" in f["error"] for f in m["failures"])
+
+
+def test_a_dask_worker_reads_relative_paths_as_the_caller_meant_them(tmp_path, monkeypatch):
+    """A worker runs in its own current folder: a relative cloud.path (a scene run as ../sub/f.yaml) and
+    relax.cache_dir were read and written there (FileNotFoundError: '../sub/c.npz'; a cache where the ownership
+    check had not looked). The tasks carry absolute paths."""
+    from taichi_sph.app import sweep
+    from taichi_sph.core.layouts import make_cloud
+
+    sub, elsewhere = tmp_path / "sub", tmp_path / "elsewhere"
+    sub.mkdir()
+    elsewhere.mkdir()
+    make_cloud("halton", 2, 100, [[0, 0], [1, 1]], layers=2, seed=1).save(sub / "c.npz")
+    (sub / "f.yaml").write_text("cloud: {layout: file, path: c.npz}\nrelax: {gradient: class, cache: true, "
+                                "cache_dir: zz_cache}\nsweep: {kernel.h_factor: [1.2, 1.3]}\n")
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    sent = []
+
+    def record(task, tasks, ex, log):
+        sent.extend(tasks)
+        return iter(())
+
+    monkeypatch.setattr(sweep, "map_tasks", record)
+    from taichi_sph.app.runner import run_scene
+
+    run_scene(load_scene("../sub/f.yaml"), out=tmp_path / "o", arch="cpu", quiet=True)   # the tasks as sent
+    assert len(sent) == 2
+    for t in sent:
+        assert t.scene.cloud.path == str(sub / "c.npz")
+        assert t.scene.relax.cache_dir == str(elsewhere / "zz_cache")

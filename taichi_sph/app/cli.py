@@ -229,7 +229,8 @@ def _run(args) -> "int | Committed":
             return 2
         scene.use_executor(args.executor)
     if args.scheduler is not None and (not scene.sweep or scene.executor in ("serial", "processes")):
-        why = "the scene is not a sweep" if not scene.sweep else f"the scene says sweep.executor: {scene.executor}"
+        why = "the scene is not a sweep" if not scene.sweep else f"--executor {args.executor} says otherwise" \
+            if args.executor is not None else f"the scene says sweep.executor: {scene.executor}"
         print(f"error: --scheduler sends the runs of a sweep to Dask, but {why}", file=sys.stderr)
         return 2
     with _stdout_to_stderr(args.quiet):
@@ -269,10 +270,15 @@ def _staging_of(dest: Path) -> Path | None:
 
 
 def _what_is_kept(staging: Path | None, kept: str) -> str:
-    """``kept`` if the run's staging folder has its metrics.json, else that the run wrote none (it failed first)."""
+    """``kept`` if the run's staging folder has its metrics.json, what a sweep's finished runs there are, else that the
+    run wrote none (it failed first)."""
     with contextlib.suppress(OSError):
         if staging is not None and (staging / "metrics.json").is_file():
             return kept
+        runs = sorted(staging.glob("runs/*/metrics.json")) if staging is not None else []
+        if runs:   # a sweep stopped before its own record (a full disk): its runs' records are there for --resume
+            return (f"the staging folder {staging} holds the records of {len(runs)} runs, which --resume reuses where "
+                    "they finished")
     return "the run left no staging folder with a record (it stopped before writing one)"
 
 

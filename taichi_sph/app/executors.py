@@ -18,6 +18,7 @@ import os
 import signal
 import sys
 import threading
+import uuid
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
@@ -248,7 +249,10 @@ def _map_dask(task, items, p: ExecutorPlan, log):
         try:
             if log is not None and client.dashboard_link:
                 log(f"dask dashboard: {client.dashboard_link}")
-            futures = {client.submit(_call, task, item, p.threads, pure=False, key=f"run-{k}"): k
+            # keys unique to this call: Dask takes equal keys for one task, so two sweeps on one scheduler got
+            # each other's results
+            token = uuid.uuid4().hex
+            futures = {client.submit(_call, task, item, p.threads, pure=False, key=f"taichi-sph-run-{k}-{token}"): k
                        for k, item in enumerate(items)}
             for fut in as_completed(list(futures)):
                 k = futures[fut]

@@ -198,14 +198,34 @@ def check_outside_runs(dest: str | Path, force: bool = False) -> None:
                           "anyway)")
 
 
+NAME_ROOM = len(".") + len(".taichi_sph-old") + 7 + len(".99")   # old_path's additions: a 7-digit pid, a count
+MAX_NAME = 255 - NAME_ROOM   # bytes of --out's own name (lock_path adds 17, the staging folder 8)
+
+
 def check_target(dest: str | Path, protected: list[tuple[Path, str]], force: bool = False,
                  what: str = "--out (or the folder of name:)") -> None:
     """Refuse (OutputError) a target ``dest`` that a run may not write: inside a run folder, or a DIR or DIR.staging
     it may not replace (before the lock is taken, so that ``/`` is refused by name, and again under it)."""
     dest = _abs(dest)
+    size = len(os.fsencode(dest.name))
+    if size > MAX_NAME:
+        raise OutputError(f"{what} {dest}: its name is {size} bytes long, more than {MAX_NAME}: the run's lock, staging "
+                          f"and old-folder names add up to {NAME_ROOM} bytes to it, and a file name holds at most 255; "
+                          "choose a shorter --out")
     check_outside_runs(dest, force)
     check_replaceable(dest, what, protected, force)
     check_replaceable(dest.with_name(dest.name + ".staging"), "the staging folder", protected, force)
+
+
+def staging_kind(folder: Path) -> str | None:
+    """What an existing staging folder holds: "sweep" (runs/ or runs.held/), "single run" (anything else besides its
+    marker), or None (absent, or nothing yet)."""
+    if not folder.is_dir() or folder.is_symlink():
+        return None
+    names = {p.name for p in folder.iterdir()} - {MARKER}
+    if names & set(SWEEP_DIRS):
+        return "sweep"
+    return "single run" if names else None
 
 
 def remove_temporaries(folder: Path) -> None:

@@ -272,6 +272,21 @@ def _check_stored_domain(path: str, dim: int, prefix: str) -> None:
         raise SceneError(f"{prefix}cloud.path: {exc}") from None
 
 
+def absolute_paths(scene: Scene) -> Scene:
+    """A copy of ``scene`` whose files (cloud.path, relax.cache_dir, the meshes of cloud.domain) are named by absolute
+    paths of this process's current folder: a Dask worker runs in its own (it read ../c.npz there, and wrote its
+    cache where the ownership check had not looked)."""
+    from taichi_sph.core.domains import resolve_mesh_paths
+
+    out = scene.model_copy(deep=True)
+    if out.cloud.path:
+        out.cloud.path = os.path.abspath(os.path.expanduser(out.cloud.path))
+    if out.relax is not None:
+        out.relax.cache_dir = os.path.abspath(os.path.expanduser(out.relax.cache_dir))
+    resolve_mesh_paths(out.cloud.domain, os.getcwd())
+    return out
+
+
 def check_cloud_file(path: Path, prefix: str = "", dim: int | None = None) -> int:
     """Refuse a cloud file that :func:`~taichi_sph.core.readers.read_cloud` refuses (this package's .npz must hold
     numeric x, volume, fixed of matching shapes); returns N. Read once per process while the file's size and
@@ -304,6 +319,9 @@ def _pop_executor(data: dict, prefix: str) -> str | None:
     odd = next((k for k in sweep if not isinstance(k, str)), None) if isinstance(sweep, dict) else None
     if odd is not None or (isinstance(sweep, dict) and None in sweep):   # YAML reads `~:` or `5:` as None or 5
         raise SceneError(f"{prefix}sweep: expected dotted keys such as cloud.n, got the key {_short(odd)}")
+    if isinstance(sweep, dict) and not sweep:   # read as a single run before: a sweep the user meant is lost
+        raise SceneError(f"{prefix}sweep: empty; a sweep needs a swept key (such as cloud.n: [100, 400]); "
+                         "leave the key out for a single run")
     if not isinstance(sweep, dict) or "executor" not in sweep:
         return None
     sweep = dict(sweep)

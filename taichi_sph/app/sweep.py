@@ -28,7 +28,7 @@ from taichi_sph.app import console, ownership
 from taichi_sph.app.executors import map_tasks, plan
 from taichi_sph.app.output import describe_failure, write_failure, write_json
 from taichi_sph.app.report import write_report
-from taichi_sph.app.scene import FitConfig, Scene, expand_sweep, real_number, scene_hash
+from taichi_sph.app.scene import FitConfig, Scene, absolute_paths, expand_sweep, real_number, scene_hash
 
 
 def lookup(metrics: dict, params: dict, path: str):
@@ -254,6 +254,9 @@ def executor_plan(scene: Scene, n_tasks: int, scheduler: str | None = None):
     return plan(executor, max(n_tasks, 1), scheduler)
 
 
+NETWORK_SCHEMES = ("tcp", "tls", "ws", "wss")   # Dask's comms that reach a scheduler of another process
+
+
 def check_scheduler(address: str) -> None:
     """Refuse (SceneError, exit 2) a --scheduler that Dask cannot parse (no port, an unknown scheme such as http://),
     before any folder is made; an address nobody answers at fails when the run connects (exit 1, after 20 s)."""
@@ -261,14 +264,17 @@ def check_scheduler(address: str) -> None:
     from distributed.comm.addressing import parse_host_port
     from distributed.comm.registry import get_backend
 
+    expected = "expected a Dask scheduler address such as tcp://127.0.0.1:8786 (tcp, tls, ws or wss)"
     try:
         scheme, location = parse_address(address)
+        if scheme not in NETWORK_SCHEMES:   # inproc: this process only; ucx: failed late without ucx-py
+            raise ValueError(f"the scheme {scheme}:// is not one taichi_sph sends runs over")
         get_backend(scheme)
-        if scheme in ("tcp", "tls", "ws", "wss"):
-            parse_host_port(location)
+        host, port = parse_host_port(location)
+        if not 0 < int(port) < 65536:
+            raise ValueError(f"port {port} is not a TCP port (1 to 65535)")
     except ValueError as exc:
-        raise SceneError(f"--scheduler {address!r}: {exc}; expected a Dask scheduler address such as "
-                         "tcp://127.0.0.1:8786") from None
+        raise SceneError(f"--scheduler {address!r}: {exc}; {expected}") from None
 
 
 @dataclass(frozen=True)
@@ -465,7 +471,7 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
         found, moved = _hold_runs(folder, wanted, select.previous)
         by_hash = {**by_hash, **found}
     for index, (params, sub) in enumerate(combos):
-        task = RunTask(index, len(combos), params, sub, folder, info, quiet, run_one)
+        task = RunTask(index, len(combos), params, absolute_paths(sub), folder, info, quiet, run_one)
         done = task.run_dir / "metrics.json"
         why = None
         if index in moved and moved[index] not in wanted:   # its finished run, of a scene no index has: held
@@ -520,6 +526,9 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
     try:
         for k, m, error in map_tasks(run_task, tasks, ex, lambda msg: console.log(scene.name, msg, quiet)):
             task = tasks[k]
+            if error is None and m.get("status") == "ok" and not (task.run_dir / "metrics.json").is_file():
+                error = RuntimeError(f"its result came back, but {task.run_dir} holds no metrics.json: not this "
+                                     "sweep's run")   # a result that belongs to another folder is never adopted
             if error is not None:   # the task itself failed (a worker died, a result that did not come back)
                 m = {"status": "failed", "error": f"{type(error).__name__}: {error}", "params": task.params,
                      "folder": str(task.run_dir.relative_to(folder))}

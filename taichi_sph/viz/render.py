@@ -151,6 +151,9 @@ def plot_cloud_panels(x: np.ndarray, fixed: np.ndarray, panels: list[tuple[str, 
 
 def _axes(ax, xlabel: str, ylabel: str, title: str, logx: bool = True, logy: bool = True) -> None:
     """Scales, labels, title and grid of a line plot."""
+    for (lo, hi), log, set_lim in ((ax.dataLim.intervalx, logx, ax.set_xlim), (ax.dataLim.intervaly, logy, ax.set_ylim)):
+        if np.isfinite(lo) and lo == hi:   # one point (a study of one run): a range around it, not a singular one
+            set_lim(*((lo / 2, lo * 2) if log and lo > 0 else (lo - 0.5, lo + 0.5)))
     ax.set_xscale("log" if logx else "linear")
     ax.set_yscale("log" if logy else "linear")
     ax.set_xlabel(xlabel)
