@@ -878,3 +878,55 @@ def test_mesh_domain_below_1e19_once_taichi_has_started(tmp_path):
     assert dx_b / s == pytest.approx(dx_a, rel=1e-6)    # the STL's f32 vertices round at their own scale
     np.testing.assert_allclose(b / s, a, rtol=0, atol=1e-6)
     np.testing.assert_allclose(boundary_layers(tiny, dx_b, 1) / s, boundary_layers(unit, dx_a, 1), rtol=0, atol=1e-6)
+
+
+def test_fill_and_layers_of_parts_far_apart_cost_what_their_nodes_do(monkeypatch):
+    """Two discs of radius 0.05 ten apart fill 1.6e-4 of their bounding box: each is sampled in its own box and the
+    layers' lattice is built near the boundary only, so the points evaluated follow n (before 2026-12-25 fill drew
+    n / 1.6e-4 samples and the layers a lattice of the whole box: 1.3e6 points for n = 200, 3.5 GB and a hang at
+    larger n)."""
+    seen = [0]
+    phi, inside = Ball.phi, Ball.inside
+    monkeypatch.setattr(Ball, "phi", lambda self, x: (seen.__setitem__(0, seen[0] + len(x)), phi(self, x))[1])
+    monkeypatch.setattr(Ball, "inside", lambda self, x: (seen.__setitem__(0, seen[0] + len(x)), inside(self, x))[1])
+    far = Csg("union", [Ball([0.0, 0.0], 0.05), Ball([10.0, 10.0], 0.05)])
+    for layout in ("halton", "random", "cartesian"):
+        seen[0] = 0
+        x, dx = fill(far, layout, 200, np.random.default_rng(0))
+        assert abs(len(x) - 200) <= (0 if layout != "cartesian" else 20) and np.all(far.phi(x) < 0)
+        assert abs(np.sum(x[:, 0] > 5) - 100) <= 10                  # each disc its half of n
+        assert seen[0] < 20_000, layout
+    seen[0] = 0
+    layers = boundary_layers(far, dx, 2)
+    assert seen[0] < 60 * len(layers)
+    assert np.all((far.phi(layers) > 0) & (far.phi(layers) < 2 * dx))
+
+
+@pytest.mark.parametrize("spec", [{"difference": [{"box": {"min": [0, 0], "max": [1, 0.7]}},
+                                                  {"disc": {"centre": [0.4, 0.3], "radius": 0.2}}]},
+                                  {"polygon": {"vertices": [[0, 0], [1, 0], [1, 1], [0.5, 0.4], [0, 1]]}}])
+def test_near_lattice_is_the_full_lattice_s_band(spec):
+    """The blocks' lattice keeps every point of the band lo < phi <= hi that the full meshgrid has, in its order."""
+    from taichi_sph.core.domains import _near_lattice
+
+    region = domain_from_spec(spec, 2)
+    b, dx = region.bounds(), 0.0137
+    m = np.ceil((b[1] - b[0] + 0.1) / dx).astype(np.int64)          # no power of two: blocks cut at the edge
+    base = b[0] - 0.05
+    axes = [base[a] + (np.arange(m[a]) + 0.5) * dx for a in range(2)]
+    full = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
+    for lo, hi in ((0.0, 3 * dx), (-math.inf, 0.0)):
+        phi = region.phi(full)
+        want = full[(phi > lo) & (phi <= hi)]
+        got = _near_lattice(region, base, np.zeros(2, np.int64), m, dx, lo, hi)
+        got = got[(region.phi(got) > lo) & (region.phi(got) <= hi)]
+        np.testing.assert_array_equal(got, want)
+        assert len(_near_lattice(region, base, np.zeros(2, np.int64), m, dx, lo, hi)) < 0.8 * len(full) or hi <= 0
+
+
+def test_fill_refuses_a_domain_that_fills_almost_none_of_its_box():
+    """A sliver triangle fills 1e-6 of its box: 500 nodes would take 5e8 samples; refused at once by name."""
+    sliver = domain_from_spec({"polygon": {"vertices": [[0, 0], [1, 1], [1, 1 - 2e-6]]}}, 2)
+    with pytest.raises(CloudError, match=r"cloud.domain: the domain fills 1e-06 of its bounding box .* about 5e\+08 "
+                                         r"samples, more than 1e\+08"):
+        fill(sliver, "halton", 500, np.random.default_rng(0))
