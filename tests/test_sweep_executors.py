@@ -322,3 +322,45 @@ def test_a_dask_worker_reads_relative_paths_as_the_caller_meant_them(tmp_path, m
     for t in sent:
         assert t.scene.cloud.path == str(sub / "c.npz")
         assert t.scene.relax.cache_dir == str(elsewhere / "zz_cache")
+
+
+def test_a_checkpoint_follows_its_run_when_a_list_edit_moves_its_index(tmp_path, monkeypatch):
+    """An unfinished run's checkpoint was deleted when a value added to a list moved its index: the run started again
+    from t = 0 (a hostile user's find, 2026-12-25). It is held by its scene hash, as finished runs are, and moved
+    back to the index that wants it."""
+    from taichi_sph import runtime
+    from taichi_sph.app import sweep
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import expand_sweep, scene_hash
+
+    base = "name: mv\ncloud: {layout: jittered, n: 100}\nstokes: {gradients: [class]}\noutputs: {image: false}\n"
+    first, edited = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    first.write_text(base + "sweep: {cloud.n: [100, 144, 196]}\n")
+    edited.write_text(base + "sweep: {cloud.n: [64, 100, 144, 196]}\n")
+    seen = {}
+
+    def fake(task, tasks, ex, log):   # records whether each run starts from a checkpoint, and finishes it
+        for k, t in enumerate(tasks):
+            seen[t.index] = (t.run_dir / "checkpoint" / "advect.npz").is_file()
+            t.run_dir.mkdir(parents=True, exist_ok=True)
+            m = {"status": "ok", "params": t.params, "folder": str(t.run_dir.relative_to(t.folder)),
+                 "scene_hash": scene_hash(t.scene, t.info["arch"], t.info["precision"])}
+            (t.run_dir / "metrics.json").write_text(json.dumps(m))
+            yield k, m, None
+
+    monkeypatch.setattr(sweep, "map_tasks", fake)
+    run_scene(load_scene(first), out=tmp_path / "o", arch="cpu", quiet=True, runs="0-1")   # 196 left out
+    rt = runtime.current()
+    h196 = scene_hash(list(expand_sweep(load_scene(first)))[2][1], rt.arch, rt.precision)
+    run = tmp_path / "o.staging" / "runs" / "002"   # as a SIGTERM leaves it: a failure record and a checkpoint
+    (tmp_path / "o").rename(tmp_path / "o.staging")
+    (run / "checkpoint").mkdir(parents=True)
+    (run / "checkpoint" / "advect.npz").write_bytes(b"t = 0.4 of 1")
+    (run / "metrics.json").write_text(json.dumps({"status": "failed", "scene_hash": h196, "error": "interrupted"}))
+    run_scene(load_scene(edited), out=tmp_path / "o", arch="cpu", quiet=True, resume=True, runs="0")
+    assert (tmp_path / "o" / "runs" / "003" / "checkpoint" / "advect.npz").is_file()   # at its new index, left out
+    (tmp_path / "o").rename(tmp_path / "o.staging")
+    seen.clear()
+    run_scene(load_scene(edited), out=tmp_path / "o", arch="cpu", quiet=True, resume=True, runs="3")
+    assert seen == {3: True}   # n = 196, now at index 3, went on from its checkpoint
+    assert not (tmp_path / "o" / "runs.held").exists()

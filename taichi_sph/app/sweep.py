@@ -398,12 +398,14 @@ def _hold_runs(folder: Path, wanted: list[str], previous: Path | None) -> tuple[
     held = folder / HELD
     moved: dict[int, str] = {}
     for index_dir in sorted((folder / "runs").glob("[0-9]*")) if (folder / "runs").is_dir() else []:
-        h = _finished_hash(index_dir)
+        h = _finished_hash(index_dir) or _unfinished_hash(index_dir)   # a checkpoint is held as a result is
         index = int(index_dir.name) if index_dir.name.isdigit() else -1
         if h is None or (0 <= index < len(wanted) and wanted[index] == h):
             continue
         held.mkdir(exist_ok=True)
         moved[index] = h
+        if (held / h).exists() and _unfinished_hash(held / h) == h and _finished_hash(index_dir) == h:
+            ownership.remove(held / h, ownership.protected_paths())   # a finished run over a checkpoint of its scene
         if (held / h).exists():   # the same scene twice: one copy is enough
             ownership.remove(index_dir, ownership.protected_paths())
         else:
@@ -431,6 +433,30 @@ def _finished_hash(run_dir: Path) -> str | None:
         return None
     h = m.get("scene_hash") if isinstance(m, dict) and m.get("status") == "ok" else None
     return h if isinstance(h, str) else None
+
+
+def _unfinished_hash(run_dir: Path) -> str | None:
+    """The scene hash of an unfinished run's folder that holds a checkpoint (its failure record names the hash), else
+    None: its computed time is kept with it when a list edit moves its index (:func:`_hold_runs`)."""
+    if not (run_dir / "checkpoint").is_dir():
+        return None
+    try:
+        m = json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    h = m.get("scene_hash") if isinstance(m, dict) and m.get("status") != "ok" else None
+    return h if isinstance(h, str) else None
+
+
+def _resume_held(held: Path, run_dir: Path, want: str) -> bool:
+    """Move the held unfinished run of hash ``want`` (its checkpoint) to ``run_dir``, where nothing of it is; whether
+    one was moved (the run then goes on from its checkpoint, where the stages accept it)."""
+    src = held / want
+    if run_dir.exists() or not src.is_dir() or _unfinished_hash(src) != want:
+        return False
+    run_dir.parent.mkdir(exist_ok=True)
+    os.replace(src, run_dir)
+    return True
 
 
 def _index_of(run_dir: Path) -> int | None:
@@ -475,7 +501,7 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
         done = task.run_dir / "metrics.json"
         why = None
         if index in moved and moved[index] not in wanted:   # its finished run, of a scene no index has: held
-            why = (f"{OTHER_SCENE[0]} (hash {moved[index]}, this scene {wanted[index]}; the finished run is kept in "
+            why = (f"{OTHER_SCENE[0]} (hash {moved[index]}, this scene {wanted[index]}; its run is kept in "
                    f"{HELD}/{moved[index]})")
         if resume and done.is_file():
             old, why = _reusable(done, sub, info)
@@ -489,6 +515,9 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
             done_runs[index] = old
             resumed["reused"].append(index)
             continue
+        if resume and _resume_held(folder / HELD, task.run_dir, wanted[index]):
+            console.log(scene.name, f"run {index + 1}/{len(combos)}: its checkpoint, held from another index, "
+                        "moved back", quiet)
         if select.only is not None and index not in select.only:
             if not resume and (old := _from_previous(task, select.previous, by_hash)) is not None:
                 done_runs[index] = old   # finished in DIR with this scene: kept, not dropped with the old DIR
