@@ -523,26 +523,17 @@ def test_a_cloud_on_a_line_or_plane_not_along_an_axis_is_refused(tmp_path, dim, 
     assert read_cloud(path, dim=dim).x.shape == (500, dim)
 
 
-def test_one_node_is_named_as_such(tmp_path):
-    """Before: 'lies 0.5 from the origin ... dx = 0 (the domain's width is lost to rounding) ... shift them'."""
+@pytest.mark.parametrize("text, says", [
+    # before: 'lies 0.5 from the origin ... dx = 0 (the domain's width is lost to rounding) ... shift them'
+    ("x,y\n0.5,0.5\n", r"expected a cloud of more than one node \(the file holds one\)"),
+    ("x,y,fixed\n0,0,0\n1,0,maybe\n0,1,1\n", r"a 'fixed' column of 0/1 or true/false \(data line 2 has 'maybe'\)"),
+    # '1_0' was read as 10 by Python's float on the line-by-line path (another line sent the file there)
+    ("x,y,fixed\n0,0,no\n1_0,0,0\n0,1,1\n", r"numbers in the x column \(data line 2 has '1_0'\)"),
+], ids=["one-node", "flag", "underscore"])
+def test_a_text_file_s_refusal_names_what_it_found(tmp_path, text, says):
     path = tmp_path / "c.csv"
-    path.write_text("x,y\n0.5,0.5\n")
-    with pytest.raises(CloudError, match=r"expected a cloud of more than one node \(the file holds one\)"):
-        read_cloud(path)
-
-
-def test_a_flag_that_is_no_number_is_named_with_its_line(tmp_path):
-    path = tmp_path / "c.csv"
-    path.write_text("x,y,fixed\n0,0,0\n1,0,maybe\n0,1,1\n")
-    with pytest.raises(CloudError, match=r"a 'fixed' column of 0/1 or true/false \(data line 2 has 'maybe'\)"):
-        read_cloud(path)
-
-
-def test_an_underscore_in_a_number_is_refused_as_the_fast_path_refuses_it(tmp_path):
-    """'1_0' was read as 10 by Python's float on the line-by-line path (another line sent the file there)."""
-    path = tmp_path / "c.csv"
-    path.write_text("x,y,fixed\n0,0,no\n1_0,0,0\n0,1,1\n")
-    with pytest.raises(CloudError, match=r"numbers in the x column \(data line 2 has '1_0'\)"):
+    path.write_text(text)
+    with pytest.raises(CloudError, match=says):
         read_cloud(path)
 
 
