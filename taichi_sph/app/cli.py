@@ -263,9 +263,10 @@ def _run(args) -> "int | Committed":
 def _staging_of(dest: Path) -> Path | None:
     """The absolute staging folder of ``dest`` (None if the current folder is already gone, or for ``/``, which the
     run refuses)."""
+    from taichi_sph.app.ownership import staging_path
+
     with contextlib.suppress(OSError, ValueError):
-        dest = Path(os.path.abspath(dest))
-        return dest.with_name(dest.name + ".staging")
+        return staging_path(dest)
     return None
 
 

@@ -91,7 +91,7 @@ class RunFolder:
         from taichi_sph.app import ownership
 
         self.dest = Path(os.path.abspath(dest))
-        self.staging = self.dest.with_name(self.dest.name + ".staging")
+        self.staging = ownership.staging_path(self.dest)
         self.protected = protected
         if self.dest.name.endswith(".staging"):   # another target's staging folder: its run holds that lock
             raise OutputError(f"--out {self.dest} is the staging folder of {self.dest.name.removesuffix('.staging')}; "

@@ -202,6 +202,12 @@ NAME_ROOM = len(".") + len(".taichi_sph-old") + 7 + len(".99")   # old_path's ad
 MAX_NAME = 255 - NAME_ROOM   # bytes of --out's own name (lock_path adds 17, the staging folder 8)
 
 
+def staging_path(dest: Path) -> Path:
+    """The staging folder DIR.staging of the target DIR (absolute): where a run writes until its commit."""
+    dest = _abs(dest)
+    return dest.with_name(dest.name + ".staging")
+
+
 def check_target(dest: str | Path, protected: list[tuple[Path, str]], force: bool = False,
                  what: str = "--out (or the folder of name:)") -> None:
     """Refuse (OutputError) a target ``dest`` that a run may not write: inside a run folder, or a DIR or DIR.staging
@@ -214,7 +220,7 @@ def check_target(dest: str | Path, protected: list[tuple[Path, str]], force: boo
                           "choose a shorter --out")
     check_outside_runs(dest, force)
     check_replaceable(dest, what, protected, force)
-    check_replaceable(dest.with_name(dest.name + ".staging"), "the staging folder", protected, force)
+    check_replaceable(staging_path(dest), "the staging folder", protected, force)
 
 
 def staging_kind(folder: Path) -> str | None:

@@ -272,13 +272,13 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
             t0 = time.perf_counter()
             ctx = prepare(scene, Path(os.devnull), quiet)   # the folder is set once it exists
             prepared = Prepared(ctx, time.perf_counter() - t0)
-        staging = Path(os.path.abspath(dest)).with_name(Path(os.path.abspath(dest)).name + ".staging")
-        other = ownership.staging_kind(staging) if resume else None
-        if other is not None and other != ("sweep" if scene.sweep else "single run"):   # nothing of it is this run's
-            console.log(scene.name, f"--resume: the staging folder {staging} holds a {other}'s outputs, not this "
-                        f"{'sweep' if scene.sweep else 'single run'}'s: starting afresh", quiet)
-        run = RunFolder(dest, protected, resume=resume and other in (None, "sweep" if scene.sweep else "single run"),
-                        force=force, scene_hash=scene_hash(scene, rt.arch, rt.precision))
+        kind = "sweep" if scene.sweep else "single run"
+        other = ownership.staging_kind(ownership.staging_path(dest)) if resume else None
+        if other not in (None, kind):   # nothing of another kind of run's staging folder is this run's
+            console.log(scene.name, f"--resume: the staging folder {ownership.staging_path(dest)} holds a {other}'s "
+                        f"outputs, not this {kind}'s: starting afresh", quiet)
+        run = RunFolder(dest, protected, resume=resume and other in (None, kind), force=force,
+                        scene_hash=scene_hash(scene, rt.arch, rt.precision))
         # a committed sweep's finished runs count even if its own metrics.json was lost (they are found by hash)
         # (--runs without --resume: for the runs left out, which keep what they had)
         previous = run.dest if (resume or only is not None) and ((run.dest / "metrics.json").is_file()
