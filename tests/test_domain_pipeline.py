@@ -360,3 +360,19 @@ def test_a_file_node_outside_its_domain_is_named_in_file_order(tmp_path):
     with pytest.raises(CloudError, match=r"moving node 57 \(0-based, in file order\) at \[0.9, 0.9\] is outside the "
                                          r'domain \{"disc": \{"centre": \[0.5, 0.5\], "radius": 0.5\}\} \(1 such'):
         _arrays(scene)
+
+
+@pytest.mark.parametrize("inner,n,refused", [(0.4999, 500, True), (0.3, 500, False), (0.49, 4000, False)])
+def test_a_domain_thinner_than_a_node_spacing_is_refused(inner, n, refused):
+    """An annulus 1e-4 wide (0.05 dx half-width at 500 nodes) is refused naming cloud.domain and cloud.n: before
+    2026-12-25 it was built, and relaxation left 133 of its 500 moving nodes outside (the grid of phi, of cells dx/4,
+    cannot resolve it). An annulus 0.01 wide with dx = 0.0025 (half-width 2 dx) is built, as is a wide one."""
+    domain = {"difference": [DISC, {"disc": {"centre": [0.5, 0.5], "radius": inner}}]}
+    scene = _scene({"layout": "halton", "n": n, "boundary_layers": 1, "domain": domain})
+    if refused:
+        with pytest.raises(CloudError, match=r"cloud.domain: the domain is too thin for cloud.n = 500: its largest "
+                                             r"inscribed half-width max\(-phi\) is about 5e-05 \(0.0\d+ dx\), less than "
+                                             r"dx/2 .* more nodes \(about cloud.n >= "):
+            _arrays(scene)
+    else:
+        assert _arrays(scene).n_interior == n

@@ -24,6 +24,13 @@ from taichi_sph.core.layouts import (INSIDE_TOLERANCE, CloudArrays, auto_layers,
 from taichi_sph.errors import CloudError
 
 DEFAULT_N = 2500
+# A domain's largest inscribed half-width max(-phi) must be at least this many dx: the cloud is then at least one
+# node spacing across, and the device's grid of phi (cells of core.cloud.SDF_CELL = dx/4, multilinear between its
+# nodes) has two cells from each wall to the middle, so its interpolant is negative inside along every grid line
+# across; thinner, the grid's phi is positive across the whole domain and the projection moves nodes outside it
+MIN_HALF_WIDTH = 0.5
+THIN_CELL = 0.25        # the lattice (in dx) on which check_thickness looks for a point that deep: the grid's cell
+THIN_PROBE = 4096       # interior nodes check_thickness reads first (most lie deeper than dx/2 in any thick domain)
 
 
 def scene_domain(spec, dim: int) -> Domain | None:
@@ -208,12 +215,44 @@ def domain_cloud(region: Domain, cfg, n: int, kernel, gradients: list, seed: int
     """Interior nodes filling ``region`` and fixed layers that follow its boundary; V = |Omega| / n_interior."""
     rng = np.random.default_rng(seed)
     interior, spacing = fill(region, cfg.layout, n, rng, scramble=cfg.scramble, seed=seed, jitter=cfg.jitter)
+    check_thickness(region, interior, spacing, n)
     measure = region.measure()
     dx = (measure / len(interior)) ** (1.0 / region.dim)
     layers = _layers(cfg, dx, kernel, gradients)
     boundary = fixed_layers(region, spacing, layers)
     return _assemble(interior, boundary, measure / len(interior), region, cfg.layout,
                      {"layers": layers, "n_requested": n, "domain": region.describe()})
+
+
+def check_thickness(region: Domain, interior: np.ndarray, dx: float, n: int) -> None:
+    """Refuse a domain whose largest inscribed half-width max(-phi) is below MIN_HALF_WIDTH dx. Some of the first
+    THIN_PROBE nodes deep enough prove it thick; else a point that deep is sought on a lattice of THIN_CELL dx
+    (blocks far from that depth are skipped, so a thin domain costs about its nodes): the deepest point lies within
+    a cell's half-diagonal r of a lattice point, so none within r of the depth proves the domain thinner."""
+    from taichi_sph.core.domains import _near_lattice
+
+    need = MIN_HALF_WIDTH * dx
+    probe = interior[np.linspace(0, len(interior) - 1, min(len(interior), THIN_PROBE)).astype(np.int64)]
+    depth = float(np.max(-region.phi_clip(probe, -need, need), initial=0.0))
+    if depth >= need:
+        return
+    d, b = region.dim, region.bounds()
+    cell = THIN_CELL * dx
+    r = 0.5 * np.sqrt(d) * cell
+    count = np.ceil((b[1] - b[0]) / cell).astype(np.int64) + 1
+    p = _near_lattice(region, b[0], np.zeros(d, np.int64), count, cell, -np.inf, -(need - r))
+    if len(p):
+        deep = -region.phi_clip(p, -need, need)
+        if float(deep.max()) >= need - r:
+            return
+        depth = max(depth, float(deep.max()))
+    depth = max(depth, float(np.max(-region.phi_clip(interior, -need, need), initial=0.0)))
+    more = n * (dx / (2 * max(depth, 1e-300 * dx))) ** d
+    raise CloudError(f"cloud.domain: the domain is too thin for cloud.n = {n}: its largest inscribed half-width "
+                     f"max(-phi) is about {depth:.3g} ({depth / dx:.2g} dx), less than dx/2 = {need:.3g} for the node "
+                     f"spacing dx = {dx:.3g}; an SPH cloud needs at least one node spacing across the domain (and the "
+                     "device's grid of phi, of cells dx/4, two cells from each wall to the middle); expected a "
+                     f"thicker domain, or more nodes (about cloud.n >= {more:.2g} makes dx small enough)")
 
 
 def _assemble(interior, boundary, volume: float, region, layout: str, meta: dict, fixed_interior=None,
