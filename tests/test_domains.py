@@ -346,6 +346,11 @@ def test_csg_normal_is_its_owning_part_s_own(op):
     ({"polygon": {"vertices": [[0, 0], [1, "x"], [0, 1]]}}, r"finite numbers \(got \[\[0, 0\], \[1, 'x'\]"),
     ({"polygon": {"vertices": "abc"}}, r"at least 3 points \[x, y\] of finite numbers \(got 'abc'\)"),
     ({"polygon": {"vertices": [[0, 0], [3, 2], [3, 0], [0, 1]]}}, r"simple polygon.*Self-intersection\[1 0.66"),
+    # before 2026-12-25: "the polygon's area is 0" (the lobes cancel), and a list that left out mesh
+    ({"polygon": {"vertices": [[0, 0], [1, 1], [1, 0], [0, 1]]}}, r"simple polygon.*Self-intersection\[0.5 0.5"),
+    ({"disc": {"centre": [0, 0], "radius": 1}, "box": {"min": [0, 0], "max": [1, 1]}},
+     r"cloud.domain: expected a mapping of exactly one key, one of box, disc, sphere, polygon, mesh, union, "
+     r"intersection, difference \(got the keys disc, box\)"),
     # empty combinations: the run's sampling of the first looped forever, the second was "about nan GiB"
     ({"difference": [{"disc": {"centre": [0, 0], "radius": 1}}, {"disc": {"centre": [0, 0], "radius": 2}}]},
      r"cloud.domain.difference: the domain is empty \(\|Omega\| = 0 by quadrature"),

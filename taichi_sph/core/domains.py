@@ -968,7 +968,9 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", top: bool = Tr
             raise CloudError(f"{where}: expected [[lo...], [hi...]] with hi > lo in {dim}D, got {spec!r}")
         return Box(b[0], b[1])
     if not isinstance(spec, dict) or len(spec) != 1:
-        raise CloudError(f"{where}: expected one of box, disc, sphere, polygon, union, intersection, difference")
+        got = f"got the keys {', '.join(map(str, spec))}" if isinstance(spec, dict) and spec else f"got {spec!r:.80}"
+        raise CloudError(f"{where}: expected a mapping of exactly one key, one of box, disc, sphere, polygon, mesh, "
+                         f"union, intersection, difference ({got})")
     (kind, body), = spec.items()
     at = f"{where}.{kind}"
     if kind in ("union", "intersection", "difference"):
@@ -1028,13 +1030,14 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", top: bool = Tr
         if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3 or not np.all(np.isfinite(v)):
             raise CloudError(f"{at}.vertices: expected at least 3 points [x, y] of finite numbers "
                              f"(got {body.get('vertices')!r:.120})")
+        import shapely
+
         poly = Polygon(v)
         area = poly.exact_measure()
-        if not area > 0 or not math.isfinite(area):
+        crossing = math.isfinite(area) and not poly._shape.is_valid and shapely.area(shapely.make_valid(poly._shape)) > 0
+        if not crossing and (not area > 0 or not math.isfinite(area)):   # a bow-tie's lobes cancel in the shoelace
             raise CloudError(f"{at}.vertices: the polygon's area is {area:g}; expected a positive finite area")
         if not poly._shape.is_valid:
-            import shapely
-
             raise CloudError(f"{at}.vertices: expected a simple polygon, its vertices in order; this one is not "
                              f"({shapely.is_valid_reason(poly._shape)}): split it into simple ones and combine "
                              "them with union or difference")
