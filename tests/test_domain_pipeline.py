@@ -367,12 +367,33 @@ def test_a_domain_thinner_than_a_node_spacing_is_refused(inner, n, refused):
     """An annulus 1e-4 wide (0.05 dx half-width at 500 nodes) is refused naming cloud.domain and cloud.n: before
     2026-12-25 it was built, and relaxation left 133 of its 500 moving nodes outside (the grid of phi, of cells dx/4,
     cannot resolve it). An annulus 0.01 wide with dx = 0.0025 (half-width 2 dx) is built, as is a wide one."""
+    from taichi_sph.core.build import check_thickness
+    from taichi_sph.core.domains import domain_from_spec, fill
+
     domain = {"difference": [DISC, {"disc": {"centre": [0.5, 0.5], "radius": inner}}]}
-    scene = _scene({"layout": "halton", "n": n, "boundary_layers": 1, "domain": domain})
+    says = (r"cloud.domain: the domain is too thin for cloud.n = 500: its largest inscribed half-width max\(-phi\) is "
+            r"about 5e-05 \(0.0\d+ dx\), less than dx/2 .* more nodes \(about cloud.n >= ")
     if refused:
-        with pytest.raises(CloudError, match=r"cloud.domain: the domain is too thin for cloud.n = 500: its largest "
-                                             r"inscribed half-width max\(-phi\) is about 5e-05 \(0.0\d+ dx\), less than "
-                                             r"dx/2 .* more nodes \(about cloud.n >= "):
-            _arrays(scene)
+        with pytest.raises(SceneError, match=says):   # validate (app.scene), before any node is placed
+            _scene({"layout": "halton", "n": n, "boundary_layers": 1, "domain": domain})
+        region = domain_from_spec(domain, 2)
+        interior, dx = fill(region, "halton", n, np.random.default_rng(0))
+        with pytest.raises(CloudError, match=says):   # and where the run builds the cloud
+            check_thickness(region, interior, dx, n)
     else:
-        assert _arrays(scene).n_interior == n
+        assert _arrays(_scene({"layout": "halton", "n": n, "boundary_layers": 1, "domain": domain})).n_interior == n
+
+
+def test_validate_refuses_a_cloud_file_outside_its_domain_as_run_does(tmp_path):
+    """validate read the file and said ok; run refused its moving nodes outside the domain given for it, or stored
+    in it (a relaxed_cloud.npz whose nodes had left a thin mesh: a hostile user's find, 2026-12-25)."""
+    from taichi_sph.app.scene import load_scene
+    from taichi_sph.core.domains import fill
+
+    x, dx = fill(Ball([0.5, 0.5], 0.5), "halton", 400, np.random.default_rng(0))
+    x[7] = [0.95, 0.95]   # outside the disc, not fixed
+    np.savez(tmp_path / "c.npz", x=x, volume=np.full(400, dx * dx), fixed=np.zeros(400, bool))
+    (tmp_path / "s.yaml").write_text(f"cloud: {{layout: file, path: c.npz, domain: {json.dumps(DISC)}}}\nstokes: {{}}\n")
+    with pytest.raises(SceneError, match=r"moving node 7 \(0-based, in file order\) at \[0.95, 0.95\] is outside the "
+                                         r'domain \{"disc"'):
+        load_scene(tmp_path / "s.yaml")

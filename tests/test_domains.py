@@ -912,7 +912,7 @@ def test_fill_and_layers_of_parts_far_apart_cost_what_their_nodes_do(monkeypatch
                                   {"polygon": {"vertices": [[0, 0], [1, 0], [1, 1], [0.5, 0.4], [0, 1]]}}])
 def test_near_lattice_is_the_full_lattice_s_band(spec):
     """The blocks' lattice keeps every point of the band lo < phi <= hi that the full meshgrid has, in its order."""
-    from taichi_sph.core.domains import _near_lattice
+    from taichi_sph.core.domains import near_lattice
 
     region = domain_from_spec(spec, 2)
     b, dx = region.bounds(), 0.0137
@@ -923,10 +923,10 @@ def test_near_lattice_is_the_full_lattice_s_band(spec):
     for lo, hi in ((0.0, 3 * dx), (-math.inf, 0.0)):
         phi = region.phi(full)
         want = full[(phi > lo) & (phi <= hi)]
-        got = _near_lattice(region, base, np.zeros(2, np.int64), m, dx, lo, hi)
+        got = near_lattice(region, base, np.zeros(2, np.int64), m, dx, lo, hi)
         got = got[(region.phi(got) > lo) & (region.phi(got) <= hi)]
         np.testing.assert_array_equal(got, want)
-        assert len(_near_lattice(region, base, np.zeros(2, np.int64), m, dx, lo, hi)) < 0.8 * len(full) or hi <= 0
+        assert len(near_lattice(region, base, np.zeros(2, np.int64), m, dx, lo, hi)) < 0.8 * len(full) or hi <= 0
 
 
 def test_fill_refuses_a_domain_that_fills_almost_none_of_its_box():

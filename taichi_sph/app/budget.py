@@ -83,7 +83,7 @@ def size_of(scene, prefix: str = "") -> Size:
     cannot carry (:func:`~taichi_sph.core.layouts.check_scale`) and h beyond MAX_H_RATIO dx first."""
     import numpy as np
 
-    from taichi_sph.core.build import domain_box
+    from taichi_sph.core.build import DEFAULT_N, domain_box
     from taichi_sph.core.layouts import auto_layers, check_scale, lattice
 
     c, d = scene.cloud, scene.dim
@@ -98,7 +98,7 @@ def size_of(scene, prefix: str = "") -> Size:
         if scene.kernel.h is not None and dx is not None:
             neighbours = _ball(d, kappa * scene.kernel.h / dx)   # h / dx: the volume's product may underflow
         return Size(d, n_total, n_total, neighbours)
-    n = c.n if c.n is not None else 2500
+    n = c.n if c.n is not None else DEFAULT_N
     if n > MAX_NODES:
         shown = f"{float(n):.3g}" if n < 10**300 else f"10^{len(str(n)) - 1}"
         raise BudgetError(f"{prefix}cloud.n: {shown} interior nodes are more than {MAX_NODES:.0e}, beyond the memory "

@@ -253,6 +253,23 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
 
 
+def _check_fits(scene: Scene, region) -> None:
+    """What the run checks of the cloud in its domain, as validate can without placing nodes: a domain too thin for
+    cloud.n; a cloud file's moving nodes outside the domain given for it."""
+    from taichi_sph.core.build import DEFAULT_N, check_moving_inside, check_thin
+
+    c = scene.cloud
+    if c.layout != "file":
+        check_thin(region, c.n if c.n is not None else DEFAULT_N)
+        return
+    from taichi_sph.core.readers import read_cloud
+
+    f = read_cloud(c.path, scene.dim)   # read once per process (readers.read_cloud remembers the last file)
+    if f.volume is not None:   # without volumes the run gives them |Omega| / N: inside is then checked by the run
+        fixed = f.fixed if f.fixed is not None else (f.x[:, 0] != f.x[:, 0])   # no flags: every node moves
+        check_moving_inside(c.path, f.x, f.volume, fixed, region)
+
+
 def _check_stored_domain(path: str, dim: int, prefix: str) -> None:
     """The domain a cloud file stores (this package's relaxed_cloud.npz) is checked as the run will build it: its
     meshes found (beside the file, for a relative path), so that validate refuses what run would."""
@@ -261,15 +278,22 @@ def _check_stored_domain(path: str, dim: int, prefix: str) -> None:
     from taichi_sph.core.domains import domain_from_spec, resolve_mesh_paths
     from taichi_sph.core.readers import read_cloud
 
-    spec = getattr(read_cloud(path, dim), "spec", None)
-    if spec is None:
+    from taichi_sph.core.build import check_moving_inside
+
+    f = read_cloud(path, dim)
+    if f.spec is None:
         return
-    spec = copy.deepcopy(spec)
+    spec = copy.deepcopy(f.spec)
     resolve_mesh_paths(spec, os.path.dirname(os.path.abspath(path)))
     try:
-        domain_from_spec(spec, dim, where=f"{path}: domain_spec")
+        region = domain_from_spec(spec, dim, where=f"{path}: domain_spec")
     except SceneError as exc:
         raise SceneError(f"{prefix}cloud.path: {exc}") from None
+    if f.volume is not None and f.fixed is not None:   # this package's file: both stored
+        try:
+            check_moving_inside(path, f.x, f.volume, f.fixed, region)
+        except SceneError as exc:
+            raise SceneError(f"{prefix}{exc}") from None
 
 
 def absolute_paths(scene: Scene) -> Scene:
@@ -368,7 +392,7 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
         from taichi_sph.core.domains import domain_from_spec   # NumPy only: no Taichi
 
         try:
-            domain_from_spec(scene.cloud.domain, scene.dim)
+            _check_fits(scene, domain_from_spec(scene.cloud.domain, scene.dim))
         except SceneError as exc:   # the message names the key (cloud.domain.disc.radius: ...)
             raise SceneError(f"{prefix}{exc}") from None
     elif scene.cloud.layout == "file" and scene.cloud.domain is None and scene.cloud.path:

@@ -229,7 +229,7 @@ def check_thickness(region: Domain, interior: np.ndarray, dx: float, n: int) -> 
     THIN_PROBE nodes deep enough prove it thick; else a point that deep is sought on a lattice of THIN_CELL dx
     (blocks far from that depth are skipped, so a thin domain costs about its nodes): the deepest point lies within
     a cell's half-diagonal r of a lattice point, so none within r of the depth proves the domain thinner."""
-    from taichi_sph.core.domains import _near_lattice
+    from taichi_sph.core.domains import near_lattice
 
     need = MIN_HALF_WIDTH * dx
     probe = interior[np.linspace(0, len(interior) - 1, min(len(interior), THIN_PROBE)).astype(np.int64)]
@@ -240,7 +240,7 @@ def check_thickness(region: Domain, interior: np.ndarray, dx: float, n: int) -> 
     cell = THIN_CELL * dx
     r = 0.5 * np.sqrt(d) * cell
     count = np.ceil((b[1] - b[0]) / cell).astype(np.int64) + 1
-    p = _near_lattice(region, b[0], np.zeros(d, np.int64), count, cell, -np.inf, -(need - r))
+    p = near_lattice(region, b[0], np.zeros(d, np.int64), count, cell, -np.inf, -(need - r))
     if len(p):
         deep = -region.phi_clip(p, -need, need)
         if float(deep.max()) >= need - r:
@@ -253,6 +253,28 @@ def check_thickness(region: Domain, interior: np.ndarray, dx: float, n: int) -> 
                      f"spacing dx = {dx:.3g}; an SPH cloud needs at least one node spacing across the domain (and the "
                      "device's grid of phi, of cells dx/4, two cells from each wall to the middle); expected a "
                      f"thicker domain, or more nodes (about cloud.n >= {more:.2g} makes dx small enough)")
+
+
+def check_thin(region: Domain, n: int) -> None:
+    """:func:`check_thickness` before any node is placed (``validate``): THIN_PROBE points of the bounding box's
+    Halton sequence inside the domain stand for the interior nodes."""
+    from scipy.stats import qmc
+
+    d, b = region.dim, region.bounds()
+    p = b[0] + (b[1] - b[0]) * qmc.Halton(d, seed=0).random(THIN_PROBE)
+    check_thickness(region, p[region.inside(p)], (region.measure() / n) ** (1.0 / d), n)
+
+
+def check_moving_inside(path, x: np.ndarray, volume: np.ndarray, fixed: np.ndarray, region: Domain) -> None:
+    """CloudError naming the first moving node of a cloud file outside its domain, in the file's order (before
+    layers and reordering), beyond INSIDE_TOLERANCE dx."""
+    dx = float(np.mean(volume[~fixed])) ** (1.0 / x.shape[1])
+    out = ~fixed & (region.phi_clip(x, -dx, dx) > INSIDE_TOLERANCE * dx)
+    if out.any():
+        bad = int(np.flatnonzero(out)[0])
+        raise CloudError(f"cloud.path: {path}: moving node {bad} (0-based, in file order) at {x[bad].tolist()} is "
+                         f"outside the domain {_shown(region.describe())} ({int(out.sum())} such nodes); expected the "
+                         "moving nodes inside it (or fixed: 1 for those outside)")
 
 
 def _assemble(interior, boundary, volume: float, region, layout: str, meta: dict, fixed_interior=None,
@@ -311,14 +333,7 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     else:
         volume = np.asarray(c.volume, float)
     if region is not None:   # named here, in the file's order and by its domain, before layers and reordering
-        dx = float(np.mean(volume[~fixed])) ** (1.0 / d)
-        out = ~fixed & (region.phi_clip(c.x, -dx, dx) > INSIDE_TOLERANCE * dx)
-        if out.any():
-            bad = int(np.flatnonzero(out)[0])
-            raise CloudError(f"cloud.path: {cfg.path}: moving node {bad} (0-based, in file order) at "
-                             f"{c.x[bad].tolist()} is outside the domain {_shown(region.describe())} "
-                             f"({int(out.sum())} such nodes); expected the moving nodes inside it (or fixed: 1 for "
-                             "those outside)")
+        check_moving_inside(cfg.path, c.x, volume, fixed, region)
     meta = {"path": str(cfg.path), "format": c.format, "notes": notes}
     add = "boundary_layers" in cfg.model_fields_set and cfg.domain is not None
     if not add:

@@ -30,7 +30,7 @@ MESH_CACHE = 4         # checked meshes a process keeps (by path and contents): 
                        # sweep build the domain again, and a large surface's checks take seconds (docs/domains.md)
 MESH_SLIVER = 1e-9     # x the mesh's size: a triangle thinner than this has zero area (Mesh drops or mends it)
 FILL_SAMPLES = 10**8   # halton/random samples fill may draw (n / the share of its boxes the domain fills): ~1 min
-LATTICE_BLOCK = 4      # lattice cells a side of the finest blocks that _near_lattice tests against phi
+LATTICE_BLOCK = 4      # lattice cells a side of the finest blocks that near_lattice tests against phi
 
 
 class Domain:
@@ -1085,7 +1085,7 @@ def content_spec(spec):
 
 # --------------------------------------------------------------------------------------------- clouds in a domain
 
-def _near_lattice(domain: Domain, base: np.ndarray, first: np.ndarray, count: np.ndarray, dx: float, lo: float,
+def near_lattice(domain: Domain, base: np.ndarray, first: np.ndarray, count: np.ndarray, dx: float, lo: float,
                   hi: float) -> np.ndarray:
     """The lattice points base + (k + 1/2) dx, first <= k < first + count per axis, of the blocks that may hold a
     point with lo < phi <= hi, in row-major order of k (as a full meshgrid gives them). phi is 1-Lipschitz (CSG's
@@ -1128,7 +1128,7 @@ def fill(domain: Domain, layout: str, n: int, rng: np.random.Generator, scramble
          jitter: float = 0.5) -> tuple[np.ndarray, float]:
     """Interior nodes and the spacing dx = (|Omega|/n)^(1/d): exactly n for halton/random (each separate part of a
     union sampled in its own box, with its share of n), the lattice's count (nearest to n) for cartesian/jittered
-    (the lattice built near the domain only, :func:`_near_lattice`)."""
+    (the lattice built near the domain only, :func:`near_lattice`)."""
     d = domain.dim
     b = domain.bounds()
     measure = domain.measure()
@@ -1152,7 +1152,7 @@ def fill(domain: Domain, layout: str, n: int, rng: np.random.Generator, scramble
     if layout not in ("cartesian", "jittered"):
         raise CloudError(f"cloud.layout: expected cartesian, halton, jittered or random, got {layout!r}")
     m = np.maximum(1, np.rint((b[1] - b[0]) / dx)).astype(np.int64)
-    p = _near_lattice(domain, b[0], np.full(d, -1), m + 2, dx, -math.inf, 0.0)
+    p = near_lattice(domain, b[0], np.full(d, -1), m + 2, dx, -math.inf, 0.0)
     p = p[domain.inside(p)]
     if layout == "jittered":
         p = domain.project_inside(p + (rng.random(p.shape) - 0.5) * jitter * dx, margin=1e-9 * dx)
@@ -1191,7 +1191,7 @@ def boundary_layers(domain: Domain, dx: float, layers: int) -> np.ndarray:
     b = domain.bounds()
     pad = (layers + 1) * dx
     m = np.ceil((b[1] - b[0] + 2 * pad) / dx).astype(np.int64)
-    p = _near_lattice(domain, b[0] - pad, np.zeros(d, np.int64), m, dx, 0.0, layers * dx)
+    p = near_lattice(domain, b[0] - pad, np.zeros(d, np.int64), m, dx, 0.0, layers * dx)
     phi = domain.phi_clip(p, -dx, pad)
     band = (phi > 0) & (phi <= layers * dx)
     p, phi = p[band], phi[band]
