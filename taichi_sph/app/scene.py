@@ -253,21 +253,39 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     raise SceneError(f"{prefix}cloud.path: no such file (got {scene.cloud.path!r}; looked in {where})")
 
 
-def _check_fits(scene: Scene, region) -> None:
+def _check_fits(scene: Scene) -> None:
     """What the run checks of the cloud in its domain, as validate can without placing nodes: a domain too thin for
-    cloud.n; a cloud file's moving nodes outside the domain given for it."""
-    from taichi_sph.core.build import DEFAULT_N, check_moving_inside, check_thin
+    cloud.n; a cloud file's moving nodes outside the domain given for it. Once per process for each domain, n and
+    file (every combination of a sweep asks again)."""
+    from taichi_sph.core.build import DEFAULT_N
 
     c = scene.cloud
+    spec = json.dumps(c.domain, sort_keys=True)
     if c.layout != "file":
-        check_thin(region, c.n if c.n is not None else DEFAULT_N)
-        return
+        _thin_checked(spec, scene.dim, c.n if c.n is not None else DEFAULT_N)
+    else:
+        st = os.stat(c.path)
+        _inside_checked(spec, scene.dim, os.path.abspath(c.path), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=64)
+def _thin_checked(spec: str, dim: int, n: int) -> None:
+    from taichi_sph.core.build import check_thin
+    from taichi_sph.core.domains import domain_from_spec
+
+    check_thin(domain_from_spec(json.loads(spec), dim), n)
+
+
+@functools.lru_cache(maxsize=8)
+def _inside_checked(spec: str, dim: int, path: str, mtime_ns: int, size: int) -> None:
+    from taichi_sph.core.build import check_moving_inside
+    from taichi_sph.core.domains import domain_from_spec
     from taichi_sph.core.readers import read_cloud
 
-    f = read_cloud(c.path, scene.dim)   # read once per process (readers.read_cloud remembers the last file)
+    f = read_cloud(path, dim)   # read once per process (readers.read_cloud remembers the last file)
     if f.volume is not None:   # without volumes the run gives them |Omega| / N: inside is then checked by the run
         fixed = f.fixed if f.fixed is not None else (f.x[:, 0] != f.x[:, 0])   # no flags: every node moves
-        check_moving_inside(c.path, f.x, f.volume, fixed, region)
+        check_moving_inside(path, f.x, f.volume, fixed, domain_from_spec(json.loads(spec), dim))
 
 
 def _check_stored_domain(path: str, dim: int, prefix: str) -> None:
@@ -392,7 +410,8 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
         from taichi_sph.core.domains import domain_from_spec   # NumPy only: no Taichi
 
         try:
-            _check_fits(scene, domain_from_spec(scene.cloud.domain, scene.dim))
+            domain_from_spec(scene.cloud.domain, scene.dim)
+            _check_fits(scene)
         except SceneError as exc:   # the message names the key (cloud.domain.disc.radius: ...)
             raise SceneError(f"{prefix}{exc}") from None
     elif scene.cloud.layout == "file" and scene.cloud.domain is None and scene.cloud.path:
