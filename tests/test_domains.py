@@ -356,6 +356,10 @@ def test_csg_normal_is_its_owning_part_s_own(op):
      r"cloud.domain.difference: the domain is empty \(\|Omega\| = 0 by quadrature"),
     ({"intersection": [{"disc": {"centre": [0, 0], "radius": 1}}, {"disc": {"centre": [5, 0], "radius": 1}}]},
      r"cloud.domain.intersection: the domain is empty .*expected parts that overlap"),
+    # a disc minus the same disc: phi = |phi_disc| >= 0, zero on the circle, which the ramp counted half inside
+    # (|Omega| = 3.8e-4 of 0.785; validate said ok and the run's sampling found no point, "too thin")
+    ({"difference": [{"disc": {"centre": [0.5, 0.5], "radius": 0.5}}, {"disc": {"centre": [0.5, 0.5], "radius": 0.5}}]},
+     r"cloud.domain.difference: the domain is empty \(\|Omega\| = 0 by quadrature"),
 ])
 def test_bad_specs(spec, match):
     with pytest.raises(CloudError, match=match):

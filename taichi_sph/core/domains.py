@@ -874,6 +874,17 @@ def on_grid(axes: list, f) -> np.ndarray:
     return values
 
 
+def _inside_a_corner(domain: Domain, lows: np.ndarray, h: np.ndarray) -> bool:
+    """Whether phi < 0 at a corner of any of the cells with these lower corners (cells of sides h)."""
+    d = domain.dim
+    step = np.stack(np.meshgrid(*[[0.0, 1.0]] * d, indexing="ij"), axis=-1).reshape(-1, d) * h
+    chunk = max(1, GRID_POINTS // len(step))
+    for s in range(0, len(lows), chunk):
+        if np.any(domain.phi((lows[s:s + chunk][:, None, :] + step).reshape(-1, d)) < 0):
+            return True
+    return False
+
+
 def quadrature_measure(domain: Domain, cells: int | None = None) -> float:
     """|Omega| by the midpoint rule on cells of the bounding box, each counted by its inside fraction
     clip(1/2 - phi/w, 0, 1), linear across the cell: second order for smooth boundaries. The cells are as near cubic
@@ -904,6 +915,8 @@ def quadrature_measure(domain: Domain, cells: int | None = None) -> float:
         phi = np.concatenate([domain.phi_clip(centres[s:s + GRID_POINTS], -band, band)
                               for s in range(0, len(centres), GRID_POINTS)])
         if size == 1:
+            if whole == 0 and not np.any(phi < 0) and not _inside_a_corner(domain, b[0] + corner * h, h):
+                return 0.0   # phi >= 0 at every cell's centre and corner: no inside (a disc minus the same disc)
             fractions = float(np.sum(np.clip(0.5 - phi / w, 0.0, 1.0)))
             break
         whole += int(np.count_nonzero(phi <= -threshold)) * size**d
