@@ -344,7 +344,8 @@ def test_csg_normal_is_its_owning_part_s_own(op):
     ({"polygon": {"vertices": [[0, 0], [1, 1], [2, 2]]}}, r"area is 0; expected a positive finite area"),
     ({"polygon": {"vertices": [[0, 0], [1e308, 0], [0, 1e308]]}}, r"area is inf; expected a positive finite area"),
     ({"polygon": {"vertices": [[0, 0], [1, "x"], [0, 1]]}}, r"finite numbers \(got \[\[0, 0\], \[1, 'x'\]"),
-    ({"polygon": {"vertices": "abc"}}, r"at least 3 points \[x, y\] of finite numbers \(got 'abc'\)"),
+    ({"polygon": {"vertices": "abc"}}, r"vertices: no such file 'abc' \(a string names a file of vertices, .npy or "
+                                       r"text x, y; expected that, or at least 3 points \[x, y\] of finite numbers\)"),
     ({"polygon": {"vertices": [[0, 0], [3, 2], [3, 0], [0, 1]]}}, r"simple polygon.*Self-intersection\[1 0.66"),
     # before 2026-12-25: "the polygon's area is 0" (the lobes cancel), and a list that left out mesh
     ({"polygon": {"vertices": [[0, 0], [1, 1], [1, 0], [0, 1]]}}, r"simple polygon.*Self-intersection\[0.5 0.5"),
@@ -939,3 +940,32 @@ def test_fill_refuses_a_domain_that_fills_almost_none_of_its_box():
     with pytest.raises(CloudError, match=r"cloud.domain: the domain fills 1e-06 of its bounding box .* about 5e\+08 "
                                          r"samples, more than 1e\+08"):
         fill(sliver, "halton", 500, np.random.default_rng(0))
+
+
+def test_a_polygon_reads_its_vertices_from_a_file(tmp_path):
+    """A polygon of more than about 33 000 vertices could not be written in a scene (more than 100 000 values) and the
+    message did not say why (a hostile user's find, 2026-12-25): `vertices: FILE` reads .npy or text x, y."""
+    from taichi_sph.core.domains import content_spec, domain_files, resolve_domain_paths
+
+    t = np.linspace(0, 2 * np.pi, 500, endpoint=False)
+    v = np.c_[0.5 + 0.4 * np.cos(t), 0.5 + 0.3 * np.sin(t)]
+    np.save(tmp_path / "o.npy", v)
+    np.savetxt(tmp_path / "o.csv", v, delimiter=",", header="x,y", comments="")
+    np.savetxt(tmp_path / "o.txt", v)
+    inline = domain_from_spec({"polygon": {"vertices": v.tolist()}}, 2)
+    p = np.random.default_rng(0).random((200, 2))
+    for name in ("o.npy", "o.csv", "o.txt"):
+        spec = {"difference": [{"box": {"min": [0, 0], "max": [1, 1]}}, {"polygon": {"vertices": name}}]}
+        resolve_domain_paths(spec, str(tmp_path))   # as the scene's folder
+        assert domain_files(spec) == [("polygon", str(tmp_path / name))]
+        hole = domain_from_spec(spec["difference"][1], 2)
+        assert np.array_equal(hole.phi(p), inline.phi(p))
+        assert content_spec(spec)["difference"][1]["polygon"]["vertices"].startswith("sha256:")
+    (tmp_path / "bad.csv").write_text("x,y\n0,0\n1,oops\n")
+    with pytest.raises(CloudError, match=r"cloud.domain.polygon.vertices: cannot read .*bad.csv as vertices"):
+        domain_from_spec({"polygon": {"vertices": str(tmp_path / "bad.csv")}}, 2)
+    np.save(tmp_path / "three.npy", np.zeros((4, 3)))
+    with pytest.raises(CloudError, match=r"holds an array of float64 of shape \(4, 3\); expected \(N, 2\)"):
+        domain_from_spec({"polygon": {"vertices": str(tmp_path / "three.npy")}}, 2)
+    with pytest.raises(CloudError, match=r"cloud.domain.polygon.vertices: no such file"):
+        domain_from_spec({"polygon": {"vertices": str(tmp_path / "missing.csv")}}, 2)

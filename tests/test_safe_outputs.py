@@ -780,3 +780,13 @@ def test_a_sweep_stopped_before_its_record_says_what_its_staging_folder_holds(tm
     assert _what_is_kept(staging, "kept") == (f"the staging folder {staging} holds the records of 2 runs, which "
                                               "--resume reuses where they finished")
     assert _what_is_kept(tmp_path / "none.staging", "kept").startswith("the run left no staging folder")
+
+
+def test_a_polygon_s_vertices_file_is_an_input_no_run_removes(tmp_path, capsys):
+    t = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    (tmp_path / "o").mkdir()
+    np.savetxt(tmp_path / "o" / "outline.csv", np.c_[0.5 + 0.4 * np.cos(t), 0.5 + 0.4 * np.sin(t)], delimiter=",")
+    scene = write_scene(tmp_path, dict(SCENE, cloud={"layout": "halton", "n": 200,
+                                                     "domain": {"polygon": {"vertices": "o/outline.csv"}}}))
+    refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--force", "--quiet"], tmp_path,
+            "contains an input file of the scene (a polygon's vertices file of cloud.domain)")

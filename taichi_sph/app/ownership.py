@@ -116,18 +116,19 @@ def protected_paths(scene=None) -> list[tuple[Path, str]]:
 
 
 def input_files(scene) -> list[tuple[Path, str]]:
-    """The files every run of the scene reads, each sweep value's included: cloud.path and the meshes of
-    cloud.domain."""
+    """The files every run of the scene reads, each sweep value's included: cloud.path and the files of cloud.domain
+    (meshes, polygons' vertices)."""
     from taichi_sph.app.scene import expand_sweep
-    from taichi_sph.core.domains import mesh_paths
+    from taichi_sph.core.domains import domain_files
 
     subs = [scene] + ([sub for _, sub in expand_sweep(scene)] if scene.sweep else [])
     out: dict[Path, str] = {}
     for sub in subs:
         if sub.cloud.path:
             out.setdefault(_abs(sub.cloud.path), "an input file of the scene (cloud.path)")
-        for mesh in mesh_paths(sub.cloud.domain):
-            out.setdefault(_abs(mesh), "an input file of the scene (a mesh of cloud.domain)")
+        for kind, path in domain_files(sub.cloud.domain):
+            what = "a mesh" if kind == "mesh" else "a polygon's vertices file"
+            out.setdefault(_abs(path), f"an input file of the scene ({what} of cloud.domain)")
     return list(out.items())
 
 

@@ -233,9 +233,9 @@ def format_errors(exc: ValidationError, prefix: str = "") -> str:
 def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     """A relative cloud.path (or mesh path of cloud.domain) is read from the scene file's folder (else the current
     folder); it must exist."""
-    from taichi_sph.core.domains import resolve_mesh_paths   # NumPy only: no Taichi
+    from taichi_sph.core.domains import resolve_domain_paths   # NumPy only: no Taichi
 
-    resolve_mesh_paths(scene.cloud.domain, base)
+    resolve_domain_paths(scene.cloud.domain, base)
     if scene.cloud.layout != "file" or not scene.cloud.path:
         return
     given = Path(scene.cloud.path).expanduser()
@@ -293,7 +293,7 @@ def _check_stored_domain(path: str, dim: int, prefix: str) -> None:
     meshes found (beside the file, for a relative path), so that validate refuses what run would."""
     import copy
 
-    from taichi_sph.core.domains import domain_from_spec, resolve_mesh_paths
+    from taichi_sph.core.domains import domain_from_spec, resolve_domain_paths
     from taichi_sph.core.readers import read_cloud
 
     from taichi_sph.core.build import check_moving_inside
@@ -302,7 +302,7 @@ def _check_stored_domain(path: str, dim: int, prefix: str) -> None:
     if f.spec is None:
         return
     spec = copy.deepcopy(f.spec)
-    resolve_mesh_paths(spec, os.path.dirname(os.path.abspath(path)))
+    resolve_domain_paths(spec, os.path.dirname(os.path.abspath(path)))
     try:
         region = domain_from_spec(spec, dim, where=f"{path}: domain_spec")
     except SceneError as exc:
@@ -318,14 +318,14 @@ def absolute_paths(scene: Scene) -> Scene:
     """A copy of ``scene`` whose files (cloud.path, relax.cache_dir, the meshes of cloud.domain) are named by absolute
     paths of this process's current folder: a Dask worker runs in its own (it read ../c.npz there, and wrote its
     cache where the ownership check had not looked)."""
-    from taichi_sph.core.domains import resolve_mesh_paths
+    from taichi_sph.core.domains import resolve_domain_paths
 
     out = scene.model_copy(deep=True)
     if out.cloud.path:
         out.cloud.path = os.path.abspath(os.path.expanduser(out.cloud.path))
     if out.relax is not None:
         out.relax.cache_dir = os.path.abspath(os.path.expanduser(out.relax.cache_dir))
-    resolve_mesh_paths(out.cloud.domain, os.getcwd())
+    resolve_domain_paths(out.cloud.domain, os.getcwd())
     return out
 
 
@@ -504,7 +504,8 @@ def load_scene(path: str | Path) -> Scene:
         raise SceneError(f"{path}: the scene file is empty; expected a mapping of sections (write {{}} for the "
                          "default scene, e.g. stokes: {} to run a stage)")
     if _count_values(data) > MAX_VALUES:
-        raise SceneError(f"{path}: more than {MAX_VALUES} values (YAML aliases, if any, expanded); not a scene")
+        raise SceneError(f"{path}: more than {MAX_VALUES} values (YAML aliases, if any, expanded); not a scene (a "
+                         "polygon of many vertices reads them from a file: polygon: {vertices: outline.csv})")
     try:
         scene = parse_scene(data, name=path.stem, base=path.parent)
     except RecursionError:

@@ -18,7 +18,7 @@ import os
 
 import numpy as np
 
-from taichi_sph.core.domains import Box, Domain, boundary_layers, domain_from_spec, fill, resolve_mesh_paths
+from taichi_sph.core.domains import Box, Domain, boundary_layers, domain_from_spec, fill, resolve_domain_paths
 from taichi_sph.core.layouts import (INSIDE_TOLERANCE, CloudArrays, auto_layers, check_scale, lattice, make_cloud,
                                      spatial_order)
 from taichi_sph.errors import CloudError
@@ -307,7 +307,7 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     region = domain_from_spec(cfg.domain, d) if cfg.domain is not None else None
     if region is None and c.spec is not None:   # a mesh path stored relative: read beside the file first
         spec = copy.deepcopy(c.spec)   # the reader's memory keeps the file's own
-        resolve_mesh_paths(spec, os.path.dirname(os.path.abspath(cfg.path)))
+        resolve_domain_paths(spec, os.path.dirname(os.path.abspath(cfg.path)))
         region = domain_from_spec(spec, d, where=f"{cfg.path}: domain_spec")
     if region is None and c.domain is not None:
         region = Box(c.domain[0], c.domain[1])

@@ -953,21 +953,52 @@ DOMAIN_KEYS = {"box": ("min", "max"), "disc": ("centre", "radius"), "sphere": ("
                "polygon": ("vertices",), "mesh": ("path",)}   # a primitive's parameters: any other key is refused
 
 
-def resolve_mesh_paths(spec, base) -> None:
-    """Make every relative ``mesh: {path: ...}`` of a domain mapping absolute where it names a file under ``base``
-    (the scene's folder, or a cloud file's for the domain it stores), in place; a path found nowhere stays as given,
-    for the message that names it."""
+FILE_KEYS = {"mesh": "path", "polygon": "vertices"}   # a primitive's key that may name a file (polygon: a string)
+
+
+def resolve_domain_paths(spec, base) -> None:
+    """Make every relative file of a domain mapping (``mesh: {path: ...}``, ``polygon: {vertices: FILE}``) absolute
+    where it names a file under ``base`` (the scene's folder, or a cloud file's for the domain it stores), in place; a
+    path found nowhere stays as given, for the message that names it."""
     if isinstance(spec, list):
         for part in spec:
-            resolve_mesh_paths(part, base)
+            resolve_domain_paths(part, base)
     elif isinstance(spec, dict):
         for kind, body in spec.items():
-            if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str) and base is not None:
-                given = os.path.expanduser(body["path"])
+            key = FILE_KEYS.get(kind)
+            if key is not None and isinstance(body, dict) and isinstance(body.get(key), str) and base is not None:
+                given = os.path.expanduser(body[key])
                 if not os.path.isabs(given) and os.path.lexists(os.path.join(base, given)):
-                    body["path"] = os.path.abspath(os.path.join(base, given))
+                    body[key] = os.path.abspath(os.path.join(base, given))
             elif kind in ("union", "intersection", "difference"):
-                resolve_mesh_paths(body, base)
+                resolve_domain_paths(body, base)
+
+
+def read_vertices(path: str, at: str) -> np.ndarray:
+    """A polygon's vertices from a file: ``.npy`` (an (N, 2) array) or text of two columns x, y (comma or whitespace
+    separated, one header line allowed), for outlines too long for a scene (docs/domains.md)."""
+    if (why := not_a_file(path)) is not None:
+        raise CloudError(f"{at}.vertices: {why} (a string names a file of vertices, .npy or text x, y; expected that, "
+                         "or at least 3 points [x, y] of finite numbers)")
+    try:
+        if path.lower().endswith(".npy"):
+            v = np.load(path, allow_pickle=False)
+        else:
+            with open(path, encoding="utf-8-sig") as fh:
+                lines = [ln for ln in fh.read().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+            sep = "," if lines and "," in lines[0] else None
+            try:
+                float(lines[0].split(sep)[0]) if lines else None
+            except ValueError:
+                lines = lines[1:]   # a header line (x, y)
+            v = np.loadtxt(lines, delimiter=sep, ndmin=2) if lines else np.zeros((0, 2))
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        raise CloudError(f"{at}.vertices: cannot read {path} as vertices ({str(exc)[:100]}); expected a .npy array "
+                         "(N, 2) or text of two columns x, y") from None
+    if v.dtype.kind not in "iuf" or v.ndim != 2 or v.shape[1] != 2:
+        raise CloudError(f"{at}.vertices: {path} holds an array of {v.dtype} of shape {v.shape}; expected (N, 2) "
+                         "numbers x, y")
+    return v.astype(np.float64)
 
 
 def domain_from_spec(spec, dim: int, where: str = "cloud.domain", top: bool = True) -> Domain:
@@ -1036,10 +1067,13 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", top: bool = Tr
     if kind == "polygon":
         if dim != 2:
             raise CloudError(f"{at}: a polygon is 2D but the scene says dim: {dim}")
+        given = body.get("vertices", [])
         try:
-            v = np.asarray(body.get("vertices", []), float)
+            v = np.asarray(given, float) if not isinstance(given, str) else None
         except (TypeError, ValueError):
             v = np.zeros((0, 2))   # not numbers: refused below
+        if v is None:
+            v = read_vertices(given, at)
         if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3 or not np.all(np.isfinite(v)):
             raise CloudError(f"{at}.vertices: expected at least 3 points [x, y] of finite numbers "
                              f"(got {body.get('vertices')!r:.120})")
@@ -1066,32 +1100,36 @@ def _checked_mesh(path: str, where: str, digest: str) -> Mesh:
     return Mesh(path)
 
 
-def mesh_paths(spec) -> list[str]:
-    """The path of every mesh in a ``cloud.domain`` mapping, nested ones included (inputs no run may remove)."""
+def domain_files(spec) -> list[tuple[str, str]]:
+    """(kind, path) of every file in a ``cloud.domain`` mapping (meshes, polygons' vertices files), nested ones
+    included (inputs no run may remove)."""
     if isinstance(spec, list):
-        return [p for part in spec for p in mesh_paths(part)]
+        return [p for part in spec for p in domain_files(part)]
     if not isinstance(spec, dict):
         return []
     out = []
     for kind, body in spec.items():
-        if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str):
-            out.append(body["path"])
+        key = FILE_KEYS.get(kind)
+        if key is not None and isinstance(body, dict) and isinstance(body.get(key), str):
+            out.append((kind, body[key]))
         elif kind in ("union", "intersection", "difference"):
-            out += mesh_paths(body)
+            out += domain_files(body)
     return out
 
 
 def content_spec(spec):
-    """A copy of a ``cloud.domain`` mapping with each mesh's path replaced by ``sha256:`` of the file's bytes: what
-    the scene hash and the relax cache key read, so that an edited mesh is a different domain, a renamed one not."""
+    """A copy of a ``cloud.domain`` mapping with each file (a mesh's path, a polygon's vertices file) replaced by
+    ``sha256:`` of its bytes: what the scene hash and the relax cache key read, so that an edited mesh is a different
+    domain, a renamed one not."""
     if isinstance(spec, list):
         return [content_spec(part) for part in spec]
     if not isinstance(spec, dict):
         return spec
     out = {}
     for kind, body in spec.items():
-        if kind == "mesh" and isinstance(body, dict) and isinstance(body.get("path"), str):
-            body = dict(body, path="sha256:" + sha256_of(body["path"]))
+        key = FILE_KEYS.get(kind)
+        if key is not None and isinstance(body, dict) and isinstance(body.get(key), str):
+            body = dict(body, **{key: "sha256:" + sha256_of(body[key])})
         out[kind] = content_spec(body) if kind in ("union", "intersection", "difference") else body
     return out
 
