@@ -73,7 +73,7 @@ def test_run_refuses_an_extreme_box_before_computing(tmp_path, capsys, domain, l
     assert line in refused(capsys, ["validate", str(path)])
     out = tmp_path / "out"
     err = refused(capsys, ["run", str(path), "--out", str(out), "--quiet"])
-    assert f"error: {line}" in err, err
+    assert err.startswith("error: ") and line in err, err   # a disc: at load_scene, after the scene's path
     assert not out.exists() and not Path(f"{out}.staging").exists()
 
 

@@ -261,6 +261,7 @@ def check_thin(region: Domain, n: int) -> None:
     from scipy.stats import qmc
 
     d, b = region.dim, region.bounds()
+    check_scale(b, n, "cloud.domain")   # a box float64 cannot carry, named as the budget names it
     p = b[0] + (b[1] - b[0]) * qmc.Halton(d, seed=0).random(THIN_PROBE)
     check_thickness(region, p[region.inside(p)], (region.measure() / n) ** (1.0 / d), n)
 

@@ -590,6 +590,7 @@ def check_span(path: Path, x: np.ndarray) -> None:
     if not np.all(np.ptp(x, axis=0) > 0):
         return   # a flat bounding box: check_scale names its axis (or the rounding that lost it)
     centred = x - x.mean(axis=0)
+    centred /= np.max(np.abs(centred))   # of size 1: the products of coordinates of 1e-162 underflow
     spread = np.sqrt(np.maximum(np.linalg.eigvalsh(centred.T @ centred), 0.0))   # ascending
     if not spread[0] > FLAT * spread[-1]:
         d = x.shape[1]
