@@ -256,8 +256,10 @@ def test_two_chunks_cost_few_iterations_on_a_raw_halton_system(monkeypatch):
     """2D raw Halton 4e4: one chunk 37 CG iterations, two plain chunks 58 (104 for 39 at 1e5); with the l1
     divisors on the border rows two chunks stay within 1.3 times one chunk's count."""
     system = _weak_nd(2, 40_000)
-    _, two = S.solve(system.matrix, system.rhs, "cg", tol=1e-8, maxiter=300, symmetric=True, backend="taichi")
-    monkeypatch.setattr(amg, "SMOOTHER_CHUNKS", 1)
+    assert amg.smoother(T.Csr.of(system.matrix)).border_share == 0.0   # below CHUNK_ROWS: one chunk
     _, one = S.solve(system.matrix, system.rhs, "cg", tol=1e-8, maxiter=300, symmetric=True, backend="taichi")
+    monkeypatch.setattr(amg, "CHUNK_ROWS", 0)   # two chunks, as from 5e5 rows
+    assert amg.smoother(T.Csr.of(system.matrix)).border_share > 0.0
+    _, two = S.solve(system.matrix, system.rhs, "cg", tol=1e-8, maxiter=300, symmetric=True, backend="taichi")
     assert two["converged"] and one["converged"]
     assert two["iterations"] <= 1.3 * one["iterations"], (two["iterations"], one["iterations"])

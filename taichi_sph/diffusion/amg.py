@@ -26,6 +26,8 @@ SWEEPS = ("symmetric", "single")
 # smoother on two cores")
 SMOOTHER_CHUNKS = 2
 BORDER_LIMIT = 0.2
+CHUNK_ROWS = 500_000   # fewer rows: one chunk, whose plain sweep takes fewer CG iterations than the l1 borders cost
+#                        and sweeps as fast as two below it (docs/diffusion.md, "The smoother on two cores")
 
 
 @dataclass
@@ -74,8 +76,10 @@ def hierarchy(a: sp.csr_matrix, dtype=np.float32, candidates: np.ndarray | None 
 
 
 def smoother(a: Csr) -> GaussSeidel:
-    """The fine level's Gauss-Seidel: SMOOTHER_CHUNKS chunks with l1 divisors on their border rows, or one chunk
-    where the border rows are more than BORDER_LIMIT of all."""
+    """The fine level's Gauss-Seidel: SMOOTHER_CHUNKS chunks with l1 divisors on their border rows from CHUNK_ROWS
+    rows on, or one chunk (fewer rows, or border rows more than BORDER_LIMIT of all)."""
+    if a.shape[0] < CHUNK_ROWS:
+        return GaussSeidel.on(a)
     gs = GaussSeidel.on(a, rows=max(1, -(-a.shape[0] // SMOOTHER_CHUNKS)), l1=True)
     return gs if gs.border_share <= BORDER_LIMIT else GaussSeidel.on(a)
 
