@@ -377,3 +377,26 @@ def test_an_interrupted_reference_run_goes_on_from_its_checkpoint(tmp_path, caps
     assert m["advect"]["position_error"] == whole["advect"]["position_error"]
     assert m["advect"]["reference"]["steps"] == whole["advect"]["reference"]["steps"] == 100
     assert not (tmp_path / "o" / "checkpoint").exists()
+
+
+def test_a_tiny_interval_moves_the_next_checkpoint_past_now_at_once(tmp_path):
+    """checkpoint_every 1e-12 to t = 1 advanced the next time by 1e12 additions (about 1e10 turns under a signal's
+    deferral: SIGTERM could not stop it; a hostile user's find, 2026-12-25)."""
+    ck = Checkpoints(tmp_path, "advect", 1e-12, "hash")
+    ck.save(1.0, 10, {"meta": {}, "arrays": {"x": np.zeros(3)}})
+    assert 1.0 < ck.next_at <= 1.0 + 2e-9   # past at and its tolerance (1e-9), as the loop put it
+    ck.save(5.0, 20, {"meta": {}, "arrays": {"x": np.zeros(3)}})
+    assert 5.0 < ck.next_at <= 5.0 + 2e-9
+    ck = Checkpoints(tmp_path, "advect", 0.3, "hash")
+    ck.save(1.0, 10, {"meta": {}, "arrays": {"x": np.zeros(3)}})
+    assert ck.next_at == pytest.approx(1.2)   # the next multiple of every after at, as the loop gave
+
+
+def test_more_checkpoints_than_steps_are_refused_by_name(tmp_path):
+    from taichi_sph.app.budget import check_steps
+    from taichi_sph.app.scene import parse_scene
+    from taichi_sph.errors import BudgetError
+
+    scene = parse_scene({"advect": {"t_end": 1.0, "checkpoint_every": 1e-12}})
+    with pytest.raises(BudgetError, match=r"advect.checkpoint_every: 1e-12 writes 1e\+12 checkpoints"):
+        check_steps(scene)

@@ -267,10 +267,16 @@ def available_bytes() -> float:
 
 
 def check_steps(scene, prefix: str = "") -> None:
-    """A fixed dt (rk4, rkc; also of the reference run) with more steps to t_end than advect.max_steps is refused."""
+    """A fixed dt (rk4, rkc; also of the reference run) with more steps to t_end than advect.max_steps is refused, and
+    so are more checkpoints than that."""
     a = scene.advect
     if a is None:
         return
+    if a.checkpoint_every is not None and not a.t_end / a.checkpoint_every <= a.max_steps:
+        raise BudgetError(f"{prefix}advect.checkpoint_every: {a.checkpoint_every:g} writes "
+                          f"{a.t_end / a.checkpoint_every:.3g} checkpoints to advect.t_end {a.t_end:g}, more than "
+                          f"advect.max_steps {a.max_steps:.3g} steps can take; expected a checkpoint every few "
+                          "minutes of the run (a larger checkpoint_every)")
     runs = [("advect.dt", a.integrator, a.dt)]
     if a.reference is not None:
         runs.append(("advect.reference.dt", a.reference.integrator, a.reference.dt))

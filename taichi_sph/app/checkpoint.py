@@ -147,8 +147,9 @@ class Checkpoints:
         """Write the state atomically (a reader or a SIGKILL never sees half a checkpoint)."""
         if self.every is not None:
             eps = 1e-9 * max(abs(self.every), 1.0)
-            while self.next_at <= at + eps:
-                self.next_at += self.every
+            if self.next_at <= at + eps:   # the next multiple past at, computed: a loop of 1e10 additions never ended
+                self.next_at += (math.floor((at + eps - self.next_at) / self.every) + 1) * self.every
+                self.next_at = max(self.next_at, math.nextafter(at, math.inf))
         self.saved += 1
         meta = {"scene_hash": self.scene_hash, "stage": self.stage, "at": at, "step": step, "next_at": self.next_at,
                 "every": self.every, "saved": self.saved, "extra": self.extra, "state": state["meta"]}
