@@ -246,6 +246,28 @@ def test_cache_reuses_relaxed_cloud(tmp_path):
     assert np.array_equal(xa, xb)
 
 
+@pytest.mark.parametrize("record", ["[]", "{}", "null", '{"converged": true, "iterations": -3, "final": {"mean": 0, '
+                                    '"rms": 0, "max": 1e9}}', "lie"])
+def test_a_damaged_cache_record_is_relaxed_again(tmp_path, record):
+    """A cache .json of [] or {} was trusted (metrics without iterations or final values, exit 0), null ended in a
+    TypeError, and edited values were reported as fact (a hostile user's find, 2026-12-25)."""
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+    from taichi_sph.app.stages.relax import cache_path
+
+    data = {"name": "c", "dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 400},
+            "relax": {"gradient": "class", "threshold": 0.5, "method": "fire", "cache": True,
+                      "cache_dir": str(tmp_path / "cache")},
+            "outputs": {"image": False, "plots": False}}
+    first = run_scene(parse_scene(data), out=tmp_path / "a", quiet=True)["relax"]
+    meta = cache_path(parse_scene(data), parse_scene(data).relax).with_suffix(".json")
+    if record == "lie":   # a well-formed record whose max is not the cloud's
+        record = json.dumps(dict(json.loads(meta.read_text()), final=dict(first["final"], max=first["final"]["max"] / 2)))
+    meta.write_text(record)
+    second = run_scene(parse_scene(data), out=tmp_path / "b", quiet=True)["relax"]
+    assert not second["cached"] and second["final"] == first["final"] and second["iterations"] == first["iterations"]
+
+
 def test_a_cache_that_cannot_be_written_costs_the_cache_not_the_run(tmp_path, monkeypatch):
     import errno
 

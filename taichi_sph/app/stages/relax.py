@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import shutil
 import sys
 import time
@@ -56,6 +57,9 @@ def cache_path(scene, cfg, root: str | Path | None = None) -> Path:
     return root / f"relax-{cache_key(scene, cfg)}.npz"
 
 
+CACHE_RTOL = 1e-9   # a cached cloud's max |grad*1| recomputed against its record: the same sums, round-off apart
+
+
 def _load_cached(path: Path, cloud):
     """The cached positions and metrics if they fit this cloud (same size, same fixed nodes), else None."""
     meta = path.with_suffix(".json")
@@ -63,10 +67,16 @@ def _load_cached(path: Path, cloud):
         return None
     from taichi_sph.core.build import load_cloud
 
+    from taichi_sph.app.checkpoint import meta_problem
+
     try:
         arrays = load_cloud(path)
         metrics = json.loads(meta.read_text())
     except Exception:  # noqa: BLE001 - an unreadable cache entry is recomputed, not fatal
+        return None
+    norms = {"mean": float, "rms": float, "max": float}
+    if meta_problem(metrics, {"iterations": int, "converged": bool, "final": norms}, "cache") is not None \
+            or metrics["iterations"] < 0 or min(metrics["final"].values()) < 0:   # [], {}, null: a damaged record
         return None
     ref = cloud.arrays
     if arrays.x.shape != ref.x.shape or not np.array_equal(arrays.fixed, ref.fixed) or \
@@ -177,7 +187,15 @@ def run(ctx, cfg) -> dict:
     if cached is not None:
         arrays, metrics = cached
         ctx.log(f"relax: reusing the cached relaxed cloud {cpath}")
+        x0 = cloud.positions()
         cloud.set_positions(arrays.x)
+        found = ops.stokes_stats(cfg.gradient)["max"]
+        if not math.isclose(found, metrics["final"]["max"], rel_tol=CACHE_RTOL, abs_tol=CACHE_RTOL):
+            ctx.log(f"relax: the cached cloud {cpath} has max {found:.6g}, its record says "
+                    f"{metrics['final']['max']:.6g}: relaxing again")
+            cloud.set_positions(x0)
+            cached = None
+    if cached is not None:
         shutil.copyfile(cpath, out_file)
         metrics = dict(metrics, cached=True, cache_file=str(cpath))
         history = metrics.get("history", [])
