@@ -44,6 +44,9 @@ class RuntimeConfig(Section):
     #                                                           null: the memory the machine has available
 
 
+MIN_TOL = 1e-15   # a relative residual below float64's round-off: CG ran into p.Ap <= 0 and gave no solution
+
+
 class CloudConfig(Section):
     layout: Literal["cartesian", "halton", "jittered", "random", "file"] = "halton"   # how the nodes are made (file: read)
     n: Optional[Count] = Field(None, ge=1)          # interior nodes (cartesian: nearest full lattice); default 2500
@@ -132,7 +135,7 @@ class DiffusionConfig(Section):
     solution: Literal["linear", "quadratic", "trig"] = "trig"         # manufactured u* (taichi_sph.diffusion.solutions)
     solver: Literal["auto", "direct", "cg", "gmres", "bicgstab"] = "auto"   # auto: direct up to 25000 unknowns
     #                                                 (strong: 1e5), else AMG-preconditioned CG (or GMRES: strong)
-    tol: float = Field(1e-10, gt=0.0, lt=1.0)       # relative residual of the iterative solvers
+    tol: float = Field(1e-10, ge=MIN_TOL, lt=1.0)   # relative residual of the iterative solvers
     maxiter: Count = Field(2000, ge=1)              # iteration cap of the iterative solvers (not converged: reported)
     preconditioner: Literal["amg", "amg64", "amg_parity", "none"] = "amg"   # one V-cycle of smoothed-aggregation
     #                                                 AMG (pyamg) per iteration, hierarchy in float32 (amg64: float64;

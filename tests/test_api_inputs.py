@@ -107,7 +107,7 @@ def tridiagonal():
     ({"x0": np.zeros(3)}, r"x0: expected a vector of the matrix's 3000 rows, got shape \(3,\)"),   # read past its end
     ({"maxiter": 0}, "diffusion.maxiter: expected a whole number of iterations >= 1, got 0"),   # "recursive residual"
     ({"maxiter": 2.5}, "diffusion.maxiter: expected a whole number of iterations >= 1, got 2.5"),   # TypeError
-    ({"tol": "1e-8"}, "diffusion.tol: expected a relative residual between 0 and 1, got '1e-8'"),   # TypeError
+    ({"tol": "1e-8"}, r"diffusion.tol: expected a relative residual from 1e-15 \(float64's round-off\) to 1, got '1e-8'"),
     ({"symmetric": "no"}, "symmetric: expected True, False or None"),   # was read as True
 ])
 @pytest.mark.parametrize("backend", ["taichi", "pyamg"])

@@ -620,5 +620,5 @@ def test_a_solver_tolerance_outside_0_1_is_refused():
 
     a = sparse.diags([2.0] * 5).tocsr()
     for tol in (0.0, 1.0, -1e-3):
-        with pytest.raises(ValueError, match="diffusion.tol: expected a relative residual between 0 and 1"):
+        with pytest.raises(ValueError, match=r"diffusion.tol: expected a relative residual from 1e-15 \(float64's"):
             solve(a, np.ones(5), "cg", tol=tol)

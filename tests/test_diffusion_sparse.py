@@ -263,3 +263,14 @@ def test_two_chunks_cost_few_iterations_on_a_raw_halton_system(monkeypatch):
     _, two = S.solve(system.matrix, system.rhs, "cg", tol=1e-8, maxiter=300, symmetric=True, backend="taichi")
     assert two["converged"] and one["converged"]
     assert two["iterations"] <= 1.3 * one["iterations"], (two["iterations"], one["iterations"])
+
+
+def test_a_cg_breakdown_keeps_its_last_iterate_and_a_tolerance_below_round_off_is_refused():
+    """tol 1e-300 ran CG into round-off until p.Ap <= 0 at iteration 309, and the solve then returned u = 0 (error 1.0)
+    blaming the matrix; maxiter 1 did better (a hostile user's find, 2026-12-25)."""
+    system = _weak_nd(2, 2500)
+    x, info = S.krylov(system.matrix, system.rhs, "cg", tol=1e-300, maxiter=2000, backend="taichi")
+    assert not info["converged"] and "broke down" in info["note"] and info["iterations"] > 10
+    assert np.any(x != 0) and info["residual"] < 1e-12   # the iterate round-off stopped at, not zeros
+    with pytest.raises(ValueError, match=r"diffusion.tol: expected a relative residual from 1e-15"):
+        S.solve(system.matrix, system.rhs, "cg", tol=1e-300, symmetric=True)

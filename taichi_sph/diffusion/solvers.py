@@ -38,6 +38,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from taichi_sph.config import MIN_TOL
+
 METHODS = ("auto", "direct", "cg", "gmres", "bicgstab")
 PRECONDITIONERS = ("amg", "amg64", "amg_parity", "none")
 BACKENDS = ("auto", "taichi", "pyamg")
@@ -312,11 +314,11 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
         try:
             if method == "cg":
                 x, code = pcg(product, b, x0=x0, tol=tol, maxiter=maxiter, M=m, callback=callback)
-                if code < 0:
-                    x = np.zeros(len(b))
+                if code < 0:   # its last iterate is kept where finite: the residual below says what it is worth
+                    if not np.all(np.isfinite(x)):
+                        x, count[0] = np.zeros(len(b)), 0
                     info["note"] = (f"cg broke down at iteration {count[0] + 1}: p.Ap <= 0, the matrix or "
-                                    f"preconditioner is not SPD")
-                    count[0] = 0
+                                    f"preconditioner is not SPD (or round-off ended the descent)")
             elif method == "bicgstab":
                 x, code = spla.bicgstab(a, b, x0=x0, rtol=tol, atol=0.0, maxiter=maxiter, M=op, callback=callback)
             elif method == "gmres":
@@ -374,8 +376,9 @@ def solve(a: sp.spmatrix, b: np.ndarray, method: str = "auto", tol: float = 1e-1
     if method not in METHODS:
         raise ValueError(f"diffusion.solver: expected one of {', '.join(METHODS)}, got {method!r}")
     # tol 0 ran CG into round-off until p.Ap <= 0, then gave u = 0 (the scene refuses it too)
-    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not 0 < tol < 1:
-        raise ValueError(f"diffusion.tol: expected a relative residual between 0 and 1, got {tol!r}")
+    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not MIN_TOL <= tol < 1:
+        raise ValueError(f"diffusion.tol: expected a relative residual from {MIN_TOL:g} (float64's round-off) to 1, "
+                         f"got {tol!r}")
     if isinstance(maxiter, bool) or not isinstance(maxiter, (int, np.integer)) or maxiter < 1:
         raise ValueError(f"diffusion.maxiter: expected a whole number of iterations >= 1, got {maxiter!r}")
     a, b, x0 = _checked(a, b, x0)
