@@ -184,6 +184,9 @@ def _diffusion(scene, cfg, s: Size) -> dict:
 # measured peaks (docs/bad_input.md "Budgets"): rk4 2D 390 B a node above the cloud alone; dopri5 (7 stages) 103 B a
 # node more at 1e6 (0.889 GiB against rk4's 0.793), rkc 3e5 below rk4
 ADVECT_ARRAYS = {"rk4": 30, "rkc": 30, "dopri5": 37}
+# a GIF frame kept in memory (360 x 360 RGBA) and the copies imageio makes when it writes them: 601 frames peaked
+# at 1.0 GB, 0.7 GB above the run without them (docs/bad_input.md "Budgets")
+FRAME_BYTES = 3 * 360 * 360 * 4
 
 
 def _advect(scene, cfg, s: Size) -> dict:
@@ -194,7 +197,7 @@ def _advect(scene, cfg, s: Size) -> dict:
     if cfg.frames_every > 0 and scene.outputs.gif:
         ratio = cfg.t_end / cfg.frames_every   # may overflow to inf: refused by check_memory
         frames = float(math.floor(ratio) + 1) if math.isfinite(ratio) else math.inf   # a float: may overflow too
-        out["frames"] = frames * 360 * 360 * 4   # the GIF's frames are kept in memory until it is written
+        out["frames"] = frames * FRAME_BYTES   # the GIF's frames are kept in memory until it is written
     return out
 
 

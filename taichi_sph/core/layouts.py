@@ -92,11 +92,12 @@ class CloudArrays:
         """Write an .npz that ``layout: file`` loads (x, volume, fixed, domain[, domain_spec]), atomically.
 
         ``domain_spec`` (a JSON string, non-box domains) is the scene mapping that rebuilds the region."""
+        from taichi_sph.files import atomic_path
+
         path = Path(path)
-        tmp = path.with_name(path.name + ".tmp.npz")
         extra = {} if self.region is None else {"domain_spec": np.array(json.dumps(self.region.describe()))}
-        np.savez(tmp, x=self.x, volume=self.volume, fixed=self.fixed, domain=self.domain, **extra)
-        tmp.replace(path)
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:   # a name of this process: two saving one cache entry
+            np.savez(fh, x=self.x, volume=self.volume, fixed=self.fixed, domain=self.domain, **extra)   # collided
         return path
 
 
