@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from taichi_sph import runtime
-    from taichi_sph.core.layouts import load_cloud
+    from taichi_sph.core.build import load_cloud
 
     runtime.init("cpu", "f64", quiet=True)
     runs = {}
