@@ -80,3 +80,21 @@ def test_no_import_cycle():
     for node in list(graph):
         if node not in state:
             visit(node, [])
+
+
+def test_every_import_of_the_package_names_what_it_has():
+    """Every `from taichi_sph.X import Y` in the package, tools/ and benchmarks/, inside functions too, names a module
+    and an attribute that exist: tools/figures_1_4.py imported load_cloud from core.layouts, where it no longer was,
+    and failed only when run (found 2026-12-25)."""
+    import importlib
+    import importlib.util
+
+    root = Path(__file__).resolve().parent.parent
+    missing = []
+    for path in sorted([*root.glob("taichi_sph/**/*.py"), *root.glob("tools/*.py"), *root.glob("benchmarks/*.py")]):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("taichi_sph"):
+                module = importlib.import_module(node.module)
+                missing += [f"{path.relative_to(root)}:{node.lineno}: {node.module}.{a.name}" for a in node.names
+                            if not hasattr(module, a.name) and importlib.util.find_spec(f"{node.module}.{a.name}") is None]
+    assert not missing, missing
