@@ -680,3 +680,18 @@ def test_an_advection_run_twice_measures_each_run_from_its_own_start():
     moved = np.linalg.norm(cloud.positions() - start, axis=1)[cloud.moving].max()
     assert second.return_error == pytest.approx(moved, rel=1e-12, abs=1e-15)
     assert second.evaluations == first.evaluations and second.steps == first.steps == 20
+
+
+def test_a_short_first_segment_does_not_set_the_step_of_the_rest(tmp_path):
+    """With a fixed step, reverse_at 0.001 cut the first segment in one step of 0.001 and the controller took that
+    as the step of the second: 1000 steps where the plan's dt needs 68 (reverse_at 1e-300 then never ended; a hostile
+    user's find, 2026-12-25)."""
+    import math
+
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    data = {"name": "rev", "dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "cartesian", "n": 400},
+            "advect": {"t_end": 1.0, "velocity": {"reverse_at": 0.001}}, "outputs": {"image": False, "plots": False}}
+    a = run_scene(parse_scene(data), out=tmp_path / "o", quiet=True)["advect"]
+    assert a["steps"] == 1 + math.ceil((1.0 - 0.001) / a["dt"] - 1e-9)

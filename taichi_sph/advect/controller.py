@@ -148,10 +148,10 @@ class Controller:
                 raise RunError(f"advect: {state.context}: {report.refused}")
             self.stepper.accept(state)
             done = k == nsteps - 1
-            self._mark(seg, done, k + 1, t_next, h_step if done else dt)
+            self._mark(seg, done, k + 1, t_next, dt)
             on_step(report, self.steps, t_next, t_next - t, last_seg and done)
             t = t_next
-        return t, h_step
+        return t, dt   # the plan's step for the next segment: a short one (reverse_at 1e-3) set it for the rest
 
     def _adaptive(self, state, seg, t0, t1, dt, last_seg, on_step):
         control, dx, t = self.stepper.control, self.rhs.cloud.dx, t0
