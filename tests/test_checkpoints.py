@@ -400,3 +400,27 @@ def test_more_checkpoints_than_steps_are_refused_by_name(tmp_path):
     scene = parse_scene({"advect": {"t_end": 1.0, "checkpoint_every": 1e-12}})
     with pytest.raises(BudgetError, match=r"advect.checkpoint_every: 1e-12 writes 1e\+12 checkpoints"):
         check_steps(scene)
+
+
+def test_a_finished_relaxation_keeps_its_end_state_without_checkpoint_every(tmp_path):
+    """Without relax.checkpoint_every the end state was not saved (the forced save asked for checkpoints on), and a
+    run stopped in its advection relaxed again on --resume, against the docs (a hostile user's find, 2026-12-25)."""
+    import taichi_sph.app.stages.advect as stage
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    scene = dict(DAMAGED, relax={k: v for k, v in DAMAGED["relax"].items() if k != "checkpoint_every"},
+                 advect={k: v for k, v in DAMAGED["advect"].items() if k != "checkpoint_every"})
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt("SIGTERM")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(stage, "time_average", stop)
+        with pytest.raises(KeyboardInterrupt):
+            run_scene(parse_scene(scene), out=tmp_path / "o", quiet=True)
+    assert (tmp_path / "o.staging" / "checkpoint" / "relax.npz").is_file()
+    m = run_scene(parse_scene(scene), out=tmp_path / "o", resume=True, quiet=True)
+    ref = run_scene(parse_scene(scene), out=tmp_path / "ref", quiet=True)
+    assert m["relax"]["checkpoints"]["resumed_from"]["at"] == ref["relax"]["iterations"]   # not relaxed again
+    assert m["relax"]["final"] == ref["relax"]["final"] and not (tmp_path / "o" / "checkpoint").exists()

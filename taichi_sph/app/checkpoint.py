@@ -161,11 +161,11 @@ class Checkpoints:
             os.fsync(fh.fileno())
 
     def __call__(self, at: float, step: int, state: Callable[[], dict], force: bool = False) -> None:
-        """After a step: save if one is due (or ``force``, with checkpoints on) or a signal came, then let a deferred
-        signal act."""
+        """After a step: save if one is due, or ``force`` (a finished stage's end state, checkpoints on or not), or a
+        signal came; then let a deferred signal act."""
         self._restored = True
         eps = 1e-9 * max(abs(self.every or 1.0), 1.0)
-        if (force and self.every is not None) or self._pending is not None or at >= self.next_at - eps:
+        if force or self._pending is not None or at >= self.next_at - eps:   # force: a stage's end state, always
             self.save(at, step, state())
         if self._pending is not None:
             self._deliver()
