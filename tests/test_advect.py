@@ -695,3 +695,16 @@ def test_a_short_first_segment_does_not_set_the_step_of_the_rest(tmp_path):
             "advect": {"t_end": 1.0, "velocity": {"reverse_at": 0.001}}, "outputs": {"image": False, "plots": False}}
     a = run_scene(parse_scene(data), out=tmp_path / "o", quiet=True)["advect"]
     assert a["steps"] == 1 + math.ceil((1.0 - 0.001) / a["dt"] - 1e-9)
+
+
+def test_dopri5_held_by_its_stability_bound_beyond_max_steps_is_refused(tmp_path, capsys):
+    """dopri5 with gamma 1e6 passed validate and stepped for weeks (t = 3.2e-5 after 140 s), where rk4 was refused
+    (a hostile user's find, 2026-12-25): an explicit pair adapts, but stability bounds its step by beta / rho."""
+    from taichi_sph.app.cli import main
+
+    path = tmp_path / "s.yaml"
+    path.write_text("cloud: {layout: cartesian, n: 400}\nadvect: {gamma: 1.0e+6, integrator: dopri5, t_end: 1.0}\n"
+                    "outputs: {image: false, plots: false}\n")
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "dopri5 (adaptive) is held by its stability bound" in err and "more than advect.max_steps" in err

@@ -53,6 +53,14 @@ def check_plan_steps(cfg: AdvectConfig, key: str, integrator: str, plan: Plan, l
     """A fixed step with more steps to t_end than advect.max_steps is refused (BudgetError); adaptive steps are
     estimated from the first step and logged (a fixed dt given in a scene is checked earlier by app.budget)."""
     steps = cfg.t_end / plan.dt
+    if not plan.fixed_step and integrator == "dopri5":   # explicit: however it adapts, stability bounds its step
+        least = cfg.t_end / (plan.dt_stable * RHO_MARGIN)   # dt <= beta / rho with rho as estimated, no margin
+        if not least <= cfg.max_steps:
+            raise BudgetError(f"{key}: {integrator} (adaptive) is held by its stability bound dt <= "
+                              f"{plan.dt_stable * RHO_MARGIN:.3g} (rho = {plan.rho:.4g}): at least {least:.3g} steps "
+                              f"to advect.t_end {cfg.t_end:g}, more than advect.max_steps {cfg.max_steps:.3g}; use "
+                              "integrator: rkc (stabilised), a smaller advect.gamma or t_end, or raise "
+                              "advect.max_steps")
     if not plan.fixed_step:
         if log is not None:
             log(f"advect: {key} auto ({integrator}, adaptive): about {steps:.3g} steps from the first step "
