@@ -424,3 +424,32 @@ def test_a_finished_relaxation_keeps_its_end_state_without_checkpoint_every(tmp_
     ref = run_scene(parse_scene(scene), out=tmp_path / "ref", quiet=True)
     assert m["relax"]["checkpoints"]["resumed_from"]["at"] == ref["relax"]["iterations"]   # not relaxed again
     assert m["relax"]["final"] == ref["relax"]["final"] and not (tmp_path / "o" / "checkpoint").exists()
+
+
+def test_a_resume_with_an_edited_scene_keeps_none_of_the_old_outputs(tmp_path):
+    """--resume after an edit (another scene hash) dropped the stale checkpoints but committed the old scene's frames
+    and its fields.npz arrays (stokes_r1) beside the new run's (a hostile user's find, 2026-12-25)."""
+    import taichi_sph.app.stages.advect as stage
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    old = dict(DAMAGED, relax=None, stokes={"gradients": ["class", "r1"]},
+               advect=dict(DAMAGED["advect"], frames_every=0.05),
+               outputs=dict(DAMAGED["outputs"], frames=True))
+    old = {k: v for k, v in old.items() if v is not None}
+    new = dict(old, stokes={"gradients": ["class"]}, advect=dict(old["advect"], frames_every=0.2))
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt("SIGTERM")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(stage, "time_average", stop)
+        with pytest.raises(KeyboardInterrupt):
+            run_scene(parse_scene(old), out=tmp_path / "o", quiet=True)
+    assert len(list((tmp_path / "o.staging" / "frames").iterdir())) > 3
+    run_scene(parse_scene(new), out=tmp_path / "o", resume=True, quiet=True)
+    run_scene(parse_scene(new), out=tmp_path / "ref", quiet=True)
+    assert sorted(p.name for p in (tmp_path / "o" / "frames").iterdir()) == \
+        sorted(p.name for p in (tmp_path / "ref" / "frames").iterdir())
+    with np.load(tmp_path / "o" / "fields.npz") as a, np.load(tmp_path / "ref" / "fields.npz") as b:
+        assert sorted(a.files) == sorted(b.files) and "stokes_r1" not in a.files

@@ -391,7 +391,9 @@ def test_dt_auto_beyond_max_steps_is_refused_and_adaptive_runs_stop_at_it(tmp_pa
     scene = write_scene(tmp_path, dict(SCENE, advect=advect), "fixed.yaml")
     refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"], tmp_path,
             "advect.dt: auto chose dt", "steps to advect.t_end 1, more than advect.max_steps 3")
-    scene = write_scene(tmp_path, dict(SCENE, advect=dict(advect, integrator="dopri5")), "adaptive.yaml")
+    # gamma 0: dopri5's stability bound asks for fewer than 3 steps (it is refused when it asks for more), its error
+    # control for more
+    scene = write_scene(tmp_path, dict(SCENE, advect=dict(advect, integrator="dopri5", gamma=0.0)), "adaptive.yaml")
     assert main(["run", str(scene), "--out", str(tmp_path / "a")]) == 1   # the controller stops at max_steps
     err = capsys.readouterr().err
     assert "advect.dt auto (dopri5, adaptive): about" in err and "(advect.max_steps 3)" in err, err

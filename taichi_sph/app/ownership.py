@@ -282,6 +282,15 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def marker_hash(folder: Path) -> str | None:
+    """The scene hash of the run that made ``folder`` (its :data:`MARKER`), or None (none, unreadable, older)."""
+    try:
+        h = json.loads((folder / MARKER).read_text()).get("scene_hash")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return h if isinstance(h, str) else None
+
+
 def write_marker(folder: Path, scene_hash: str | None) -> None:
     """Mark ``folder`` as a run folder of this package (the scene hash says which scene made it)."""
     from taichi_sph import __version__

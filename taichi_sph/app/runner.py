@@ -272,13 +272,19 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
             t0 = time.perf_counter()
             ctx = prepare(scene, Path(os.devnull), quiet)   # the folder is set once it exists
             prepared = Prepared(ctx, time.perf_counter() - t0)
-        kind = "sweep" if scene.sweep else "single run"
-        other = ownership.staging_kind(ownership.staging_path(dest)) if resume else None
+        kind, staging = "sweep" if scene.sweep else "single run", ownership.staging_path(dest)
+        this = scene_hash(scene, rt.arch, rt.precision)
+        other = ownership.staging_kind(staging) if resume else None
+        why = None
         if other not in (None, kind):   # nothing of another kind of run's staging folder is this run's
-            console.log(scene.name, f"--resume: the staging folder {ownership.staging_path(dest)} holds a {other}'s "
-                        f"outputs, not this {kind}'s: starting afresh", quiet)
-        run = RunFolder(dest, protected, resume=resume and other in (None, kind), force=force,
-                        scene_hash=scene_hash(scene, rt.arch, rt.precision))
+            why = f"holds a {other}'s outputs, not this {kind}'s"
+        elif other == "single run" and ownership.marker_hash(staging) not in (None, this):
+            # another scene's single run: its checkpoints are refused by their hash, and its frames, fields and
+            # images would stay beside this run's in the committed folder
+            why = f"holds the outputs of another scene (hash {ownership.marker_hash(staging)}, this one {this})"
+        if why is not None:
+            console.log(scene.name, f"--resume: the staging folder {staging} {why}: starting afresh", quiet)
+        run = RunFolder(dest, protected, resume=resume and why is None, force=force, scene_hash=this)
         # a committed sweep's finished runs count even if its own metrics.json was lost (they are found by hash)
         # (--runs without --resume: for the runs left out, which keep what they had)
         previous = run.dest if (resume or only is not None) and ((run.dest / "metrics.json").is_file()
