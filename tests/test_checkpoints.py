@@ -318,7 +318,7 @@ def test_an_unreadable_checkpoint_is_noted(tmp_path, content, note):
 def test_a_signal_while_the_advection_writes_its_outputs_keeps_its_checkpoint(tmp_path):
     """A hostile user's find: the advect stage deleted its checkpoint as soon as its loop ended, so a SIGTERM
     while it wrote its outputs (the GIF) lost the whole advection, and --resume started again from t = 0. Now the
-    checkpoint stays until the run has finished, and the resume goes on from the last one (t = 0.3 of 0.4)."""
+    checkpoint stays until the run has finished, and holds the end state: the resume takes no step again."""
     import taichi_sph.app.stages.advect as stage
     from taichi_sph.app.runner import run_scene
     from taichi_sph.app.scene import parse_scene
@@ -334,7 +334,10 @@ def test_a_signal_while_the_advection_writes_its_outputs_keeps_its_checkpoint(tm
             run_scene(parse_scene(scene), out=tmp_path / "o", quiet=True)
     assert (tmp_path / "o.staging" / "checkpoint" / "advect.npz").is_file()
     m = run_scene(parse_scene(scene), out=tmp_path / "o", resume=True, quiet=True)
-    assert m["advect"]["checkpoints"]["resumed_from"]["at"] == pytest.approx(0.3)
+    ref = run_scene(parse_scene(scene), out=tmp_path / "ref", quiet=True)
+    # from its end state (t_end 0.4; until 2026-12-25 from the last checkpoint before it, 0.3): no step again
+    assert m["advect"]["checkpoints"]["resumed_from"]["at"] == pytest.approx(0.4)
+    assert m["advect"]["steps"] == ref["advect"]["steps"] and m["advect"]["return_error"] == ref["advect"]["return_error"]
     assert not (tmp_path / "o" / "checkpoint").exists()
 
 

@@ -47,7 +47,7 @@ def test_adaptive_advection_resumes_bitwise(integrator, lo):
     full = Advection(c, ops, cfg).run()
     saved = {}
 
-    def checkpoint(t, step, state):
+    def checkpoint(t, step, state, force=False):
         if step >= 10 and not saved:
             saved["state"], saved["t"] = copy.deepcopy(state()), t
 

@@ -134,8 +134,9 @@ class Advection:
         Stokes samples every ``stokes_every`` and frames every ``frames_every`` (each at the first step
         end at or after its time, with its actual t), both also at t = 0 and t_end. ``snapshots``:
         times whose positions are kept on the host in ``result.snapshots`` {t_requested: (t, x)}.
-        ``checkpoint(t, step, state)`` after each accepted step, ``state()`` giving everything the run needs
-        to go on ({"arrays": ..., "meta": ...}); ``resume``: such a state, the run continues from it exactly.
+        ``checkpoint(t, step, state, force=False)`` after each accepted step (``force`` at the last: its end
+        state, as ``relax_cloud`` passes it), ``state()`` giving everything the run needs to go on ({"arrays": ...,
+        "meta": ...}); ``resume``: such a state, the run continues from it exactly.
         """
         cfg, c, state = self.config, self.cloud, self.state
         t_wall = time.perf_counter()
@@ -159,8 +160,8 @@ class Advection:
             if advance:
                 advance(dt)
             monitor.s_max = outputs(t, final)
-            if checkpoint is not None and not final:
-                checkpoint(t, step, lambda: self._state(control, outputs, res))
+            if checkpoint is not None:   # the end state too: a signal while the outputs are written costs no steps
+                checkpoint(t, step, lambda: self._state(control, outputs, res), force=final)
 
         if resume is None:
             state.restart()
