@@ -143,6 +143,22 @@ DAMAGED = {
 TIMINGS = ("wall", "wall_plan", "wall_time", "cpu_time", "rebuild_time", "checkpoints")
 
 
+def stop_after_the_advection_loop(scene: dict, out: Path) -> None:
+    """Run ``scene`` into ``out`` and stop it (a KeyboardInterrupt, as a signal would) as its advect stage begins
+    writing its outputs (``time_average``, the first thing the stage does after its loop)."""
+    import taichi_sph.app.stages.advect as stage
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt("SIGTERM")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(stage, "time_average", stop)
+        with pytest.raises(KeyboardInterrupt):
+            run_scene(parse_scene(scene), out=out, quiet=True)
+
+
 def stop_in_advection(scene: dict, out: Path, at: float = 0.2, stage: str = "advect") -> None:
     """Run ``scene`` into ``out`` and stop it (a KeyboardInterrupt, as a signal would) after the checkpoint at ``at``
     of its advection (``stage``: advect_reference_run, of its reference run): the staging folder holds what it had
@@ -319,19 +335,12 @@ def test_a_signal_while_the_advection_writes_its_outputs_keeps_its_checkpoint(tm
     """A hostile user's find: the advect stage deleted its checkpoint as soon as its loop ended, so a SIGTERM
     while it wrote its outputs (the GIF) lost the whole advection, and --resume started again from t = 0. Now the
     checkpoint stays until the run has finished, and holds the end state: the resume takes no step again."""
-    import taichi_sph.app.stages.advect as stage
     from taichi_sph.app.runner import run_scene
     from taichi_sph.app.scene import parse_scene
 
     scene = {k: v for k, v in DAMAGED.items() if k != "relax"}
 
-    def stop(*a, **k):
-        raise KeyboardInterrupt("SIGTERM")
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(stage, "time_average", stop)   # the first thing the stage does after its loop
-        with pytest.raises(KeyboardInterrupt):
-            run_scene(parse_scene(scene), out=tmp_path / "o", quiet=True)
+    stop_after_the_advection_loop(scene, tmp_path / "o")
     assert (tmp_path / "o.staging" / "checkpoint" / "advect.npz").is_file()
     m = run_scene(parse_scene(scene), out=tmp_path / "o", resume=True, quiet=True)
     ref = run_scene(parse_scene(scene), out=tmp_path / "ref", quiet=True)
@@ -408,20 +417,12 @@ def test_more_checkpoints_than_steps_are_refused_by_name(tmp_path):
 def test_a_finished_relaxation_keeps_its_end_state_without_checkpoint_every(tmp_path):
     """Without relax.checkpoint_every the end state was not saved (the forced save asked for checkpoints on), and a
     run stopped in its advection relaxed again on --resume, against the docs (a hostile user's find, 2026-12-25)."""
-    import taichi_sph.app.stages.advect as stage
     from taichi_sph.app.runner import run_scene
     from taichi_sph.app.scene import parse_scene
 
     scene = dict(DAMAGED, relax={k: v for k, v in DAMAGED["relax"].items() if k != "checkpoint_every"},
                  advect={k: v for k, v in DAMAGED["advect"].items() if k != "checkpoint_every"})
-
-    def stop(*a, **k):
-        raise KeyboardInterrupt("SIGTERM")
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(stage, "time_average", stop)
-        with pytest.raises(KeyboardInterrupt):
-            run_scene(parse_scene(scene), out=tmp_path / "o", quiet=True)
+    stop_after_the_advection_loop(scene, tmp_path / "o")
     assert (tmp_path / "o.staging" / "checkpoint" / "relax.npz").is_file()
     m = run_scene(parse_scene(scene), out=tmp_path / "o", resume=True, quiet=True)
     ref = run_scene(parse_scene(scene), out=tmp_path / "ref", quiet=True)
@@ -432,7 +433,6 @@ def test_a_finished_relaxation_keeps_its_end_state_without_checkpoint_every(tmp_
 def test_a_resume_with_an_edited_scene_keeps_none_of_the_old_outputs(tmp_path):
     """--resume after an edit (another scene hash) dropped the stale checkpoints but committed the old scene's frames
     and its fields.npz arrays (stokes_r1) beside the new run's (a hostile user's find, 2026-12-25)."""
-    import taichi_sph.app.stages.advect as stage
     from taichi_sph.app.runner import run_scene
     from taichi_sph.app.scene import parse_scene
 
@@ -442,13 +442,7 @@ def test_a_resume_with_an_edited_scene_keeps_none_of_the_old_outputs(tmp_path):
     old = {k: v for k, v in old.items() if v is not None}
     new = dict(old, stokes={"gradients": ["class"]}, advect=dict(old["advect"], frames_every=0.2))
 
-    def stop(*a, **k):
-        raise KeyboardInterrupt("SIGTERM")
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(stage, "time_average", stop)
-        with pytest.raises(KeyboardInterrupt):
-            run_scene(parse_scene(old), out=tmp_path / "o", quiet=True)
+    stop_after_the_advection_loop(old, tmp_path / "o")
     assert len(list((tmp_path / "o.staging" / "frames").iterdir())) > 3
     run_scene(parse_scene(new), out=tmp_path / "o", resume=True, quiet=True)
     run_scene(parse_scene(new), out=tmp_path / "ref", quiet=True)
