@@ -347,3 +347,17 @@ def test_a_relaxation_into_a_log_says_how_far_it_is(tmp_path, capsys, monkeypatc
     assert len(lines) >= 5 and "max" in lines[0] and "(threshold 0.5)" in lines[0]
     maxima = [float(l.split(": max ")[1].split()[0]) for l in lines]
     assert maxima[-1] < maxima[0]
+
+
+def test_a_divergence_under_a_given_step_names_relax_step():
+    """relax.step 1e300 failed at iteration 1 with 'non-finite value', naming no key (a hostile user's find)."""
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.errors import RunError
+    from taichi_sph.operators import Operators
+    from taichi_sph.relax.relaxation import relax_cloud
+
+    cloud = Cloud(make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=0))
+    cloud.rebuild()
+    with pytest.raises(RunError, match=r"non-finite value at iteration 1.*; relax.step = 1e\+300 was given"):
+        relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient="class", method="fire", step=1e300, threshold=0.1))

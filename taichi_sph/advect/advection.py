@@ -66,10 +66,13 @@ def check_plan_steps(cfg: AdvectConfig, key: str, integrator: str, plan: Plan, l
             log(f"advect: {key} auto ({integrator}, adaptive): about {steps:.3g} steps from the first step "
                 f"{plan.dt:.3g} (advect.max_steps {cfg.max_steps:.3g})")
     elif not steps <= cfg.max_steps:
+        # where the CFL step binds, another integrator takes as many steps: only the stability bound is theirs
+        fix = "use integrator: rkc (stabilised) or dopri5 (adaptive), " if plan.dt_stable < plan.dt_cfl else \
+            "the CFL step binds (advect.cfl), not stability: use "
         raise BudgetError(f"{key}: {'auto chose dt' if auto else 'dt'} = {plan.dt:.4g} for {integrator} (CFL {plan.dt_cfl:.3g}, stability "
                           f"bound {plan.dt_stable:.3g}), which takes {steps:.3g} steps to advect.t_end "
-                          f"{cfg.t_end:g}, more than advect.max_steps {cfg.max_steps:.3g}; use integrator: rkc "
-                          "(stabilised) or dopri5 (adaptive), a smaller advect.t_end, or raise advect.max_steps")
+                          f"{cfg.t_end:g}, more than advect.max_steps {cfg.max_steps:.3g}; {fix}a smaller advect.t_end, "
+                          "or raise advect.max_steps")
 
 
 

@@ -245,9 +245,21 @@ def _tagged(state: dict, stage: str, prelude: dict, **more) -> dict:
     return state
 
 
-def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, progress, stiffness_iterations: int,
-                 track_functional: bool, time_limit: Optional[float], checkpoint, resume, t_start: float,
-                 stiffness: Optional[float] = None) -> RelaxResult:
+def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, *args, **kwargs) -> RelaxResult:
+    """:func:`_relax_loop`; a divergence under a step the scene gave names relax.step (1e300 failed at iteration 1
+    naming no key)."""
+    try:
+        return _relax_loop(cloud, ops, config, *args, **kwargs)
+    except RunError as exc:
+        if config.step == "auto" or "non-finite value" not in str(exc):
+            raise
+        raise RunError(f"{exc}; relax.step = {config.step:g} was given, and a step beyond the stable one diverges "
+                       "(step: auto estimates it from the stiffness)") from None
+
+
+def _relax_loop(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, progress, stiffness_iterations: int,
+                track_functional: bool, time_limit: Optional[float], checkpoint, resume, t_start: float,
+                stiffness: Optional[float] = None) -> RelaxResult:
     """One gradient's relaxation by the method ``chosen`` (:func:`relax_cloud`'s loop); ``stiffness``: λ of an earlier
     stage on the same cloud, used instead of a new estimate."""
     if chosen != config.method:
