@@ -278,13 +278,15 @@ def _thin_checked(spec: str, dim: int, n: int) -> None:
 
 @functools.lru_cache(maxsize=8)
 def _inside_checked(spec: str, dim: int, path: str, mtime_ns: int, size: int) -> None:
+    import numpy as np
+
     from taichi_sph.core.build import check_moving_inside
     from taichi_sph.core.domains import domain_from_spec
     from taichi_sph.core.readers import read_cloud
 
     f = read_cloud(path, dim)   # read once per process (readers.read_cloud remembers the last file)
     if f.volume is not None:   # without volumes the run gives them |Omega| / N: inside is then checked by the run
-        fixed = f.fixed if f.fixed is not None else (f.x[:, 0] != f.x[:, 0])   # no flags: every node moves
+        fixed = f.fixed if f.fixed is not None else np.zeros(len(f.x), bool)   # no flags: every node moves
         check_moving_inside(path, f.x, f.volume, fixed, domain_from_spec(json.loads(spec), dim))
 
 
@@ -296,22 +298,20 @@ def _check_stored_domain(path: str, dim: int, prefix: str) -> None:
     from taichi_sph.core.domains import domain_from_spec, resolve_domain_paths
     from taichi_sph.core.readers import read_cloud
 
-    from taichi_sph.core.build import check_moving_inside
-
-    f = read_cloud(path, dim)
-    if f.spec is None:
+    spec = getattr(read_cloud(path, dim), "spec", None)
+    if spec is None:
         return
-    spec = copy.deepcopy(f.spec)
+    spec = copy.deepcopy(spec)
     resolve_domain_paths(spec, os.path.dirname(os.path.abspath(path)))
     try:
-        region = domain_from_spec(spec, dim, where=f"{path}: domain_spec")
+        domain_from_spec(spec, dim, where=f"{path}: domain_spec")
     except SceneError as exc:
         raise SceneError(f"{prefix}cloud.path: {exc}") from None
-    if f.volume is not None and f.fixed is not None:   # this package's file: both stored
-        try:
-            check_moving_inside(path, f.x, f.volume, f.fixed, region)
-        except SceneError as exc:
-            raise SceneError(f"{prefix}{exc}") from None
+    st = os.stat(path)
+    try:
+        _inside_checked(json.dumps(spec, sort_keys=True), dim, os.path.abspath(path), st.st_mtime_ns, st.st_size)
+    except SceneError as exc:
+        raise SceneError(f"{prefix}{exc}") from None
 
 
 def absolute_paths(scene: Scene) -> Scene:

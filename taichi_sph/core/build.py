@@ -19,7 +19,7 @@ import os
 import numpy as np
 
 from taichi_sph.core.domains import Box, Domain, boundary_layers, domain_from_spec, fill, resolve_domain_paths
-from taichi_sph.core.layouts import (INSIDE_TOLERANCE, CloudArrays, auto_layers, check_scale, lattice, make_cloud,
+from taichi_sph.core.layouts import (CloudArrays, auto_layers, check_scale, lattice, make_cloud, outside_region,
                                      spatial_order)
 from taichi_sph.errors import CloudError
 
@@ -268,9 +268,8 @@ def check_thin(region: Domain, n: int) -> None:
 
 def check_moving_inside(path, x: np.ndarray, volume: np.ndarray, fixed: np.ndarray, region: Domain) -> None:
     """CloudError naming the first moving node of a cloud file outside its domain, in the file's order (before
-    layers and reordering), beyond INSIDE_TOLERANCE dx."""
-    dx = float(np.mean(volume[~fixed])) ** (1.0 / x.shape[1])
-    out = ~fixed & (region.phi_clip(x, -dx, dx) > INSIDE_TOLERANCE * dx)
+    layers and reordering), beyond layouts.INSIDE_TOLERANCE dx."""
+    out = outside_region(region, x, ~fixed, float(np.mean(volume[~fixed])) ** (1.0 / x.shape[1]))
     if out.any():
         bad = int(np.flatnonzero(out)[0])
         raise CloudError(f"cloud.path: {path}: moving node {bad} (0-based, in file order) at {x[bad].tolist()} is "

@@ -295,8 +295,14 @@ def check_inside(c: CloudArrays) -> None:
     moving = ~c.fixed
     outside = moving & np.any((c.x < c.domain[0]) | (c.x > c.domain[1]), axis=1)
     if c.region is not None:
-        outside |= moving & (c.region.phi_clip(c.x, -c.dx, c.dx) > INSIDE_TOLERANCE * c.dx)
+        outside |= outside_region(c.region, c.x, moving, c.dx)
     _refuse_outside(c, outside)
+
+
+def outside_region(region, x: np.ndarray, moving: np.ndarray, dx: float) -> np.ndarray:
+    """The moving nodes whose signed distance to ``region`` is beyond INSIDE_TOLERANCE dx (the one test of both the
+    cloud's check and a cloud file's, core.build.check_moving_inside)."""
+    return moving & (region.phi_clip(x, -dx, dx) > INSIDE_TOLERANCE * dx)
 
 
 def check_duplicates(c: CloudArrays) -> None:
