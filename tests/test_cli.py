@@ -87,6 +87,41 @@ def test_vtk_output_holds_the_cloud_and_its_fields(tmp_path):
     assert mesh.point_data["fixed"].sum() == fields["fixed"].sum() > 0
 
 
+def test_fields_of_an_advected_run_name_the_positions_they_were_computed_at(tmp_path):
+    """A review's find: after an advection, fields.npz's x is the final positions while stokes_class beside it was
+    computed before the advection, and cloud.vtu placed it on the final positions. Now the earlier arrays belong to
+    x_initial (docs/conventions.md §8): cloud_initial.vtu holds them there, cloud.vtu the final Stokes default."""
+    import meshio
+
+    out = tmp_path / "adv"
+    scene = dict(SCENE, stokes={"gradients": ["class"]}, outputs={"image": False, "plots": False, "fields": True,
+                                                                  "vtk": True},
+                 advect={"t_end": 0.3, "gamma": 0.0, "integrator": "rk4", "velocity": {"name": "taylor_green"}})
+    assert main(["run", str(write_scene(tmp_path, scene)), "--out", str(out), "--quiet"]) == 0
+    fields = np.load(out / "fields.npz")
+    x0, x1 = fields["x_initial"], fields["x"]
+    assert np.abs(x1 - x0).max() > 0.01   # the nodes moved
+
+    def stokes_at(x):   # |grad*1| (class) recomputed independently of the run at positions x
+        arrays = make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=3)
+        arrays.x[:] = x
+        ops = Operators(Cloud(arrays))
+        ops.cloud.rebuild()
+        return np.linalg.norm(ops.stokes_default("class"), axis=1)
+
+    before, after = stokes_at(x0), stokes_at(x1)
+    assert np.abs(after - before).max() > 0.1 * before.max()   # a mix-up would show
+    np.testing.assert_allclose(fields["stokes_class"], before, rtol=1e-10, atol=1e-12)
+    initial = meshio.read(out / "cloud_initial.vtu")
+    assert np.array_equal(initial.points[:, :2], x0)
+    np.testing.assert_allclose(initial.point_data["stokes_class"], before, rtol=1e-10, atol=1e-12)
+    final = meshio.read(out / "cloud.vtu")
+    assert np.array_equal(final.points[:, :2], x1)
+    np.testing.assert_allclose(final.point_data["stokes_class"], after, rtol=1e-10, atol=1e-12)
+    assert np.array_equal(final.point_data["displacement"][:, :2], x1 - x0)
+    assert not final.point_data["displacement"][:, 2].any()
+
+
 def test_output_into_a_pipe_closed_early_ends_quietly():
     """A hostile user's find: `taichi-sph validate scenes/*.yaml | head -1` ended in a BrokenPipeError traceback,
     exit 1. It now stops quietly with 141 (128 + SIGPIPE), as tools do."""

@@ -194,25 +194,39 @@ def save_fields(folder: str | Path, **arrays: np.ndarray) -> Path:
 
 def write_vtk(folder: str | Path, x: np.ndarray, fixed: np.ndarray, volume: np.ndarray,
               extra: dict | None = None) -> Path:
-    """``folder/cloud.vtu`` (meshio, vertex cells): positions, fixed, volume, every per-node array of fields.npz
-    and those of ``extra`` (which win over fields.npz: they belong to the final positions)."""
-    import meshio
-
+    """``folder/cloud.vtu`` (meshio, vertex cells): the final positions, fixed, volume, fields.npz's per-node arrays
+    computed there and those of ``extra`` (the final positions' own: they win). After an advection (fields.npz holds
+    ``x_initial``) the earlier stages' arrays go to ``cloud_initial.vtu`` at ``x_initial`` instead, and cloud.vtu
+    gets the ``displacement`` (docs/conventions.md §7)."""
     folder = Path(folder)
     n = len(x)
-    data = {"fixed": np.asarray(fixed, np.int8), "volume": np.asarray(volume, np.float64)}
-    fields = folder / "fields.npz"
+    base = {"fixed": np.asarray(fixed, np.int8), "volume": np.asarray(volume, np.float64)}
+    saved, fields = {}, folder / "fields.npz"
     if fields.is_file():
-        with np.load(fields) as saved:
-            for k in saved.files:
-                a = saved[k]
-                if k != "x" and a.shape[:1] == (n,):
-                    data[k] = a.astype(np.int8) if a.dtype == bool else a   # VTK has no boolean arrays
-    data.update(extra or {})
+        with np.load(fields) as npz:
+            saved = {k: npz[k] for k in npz.files}
+    per_node = {k: (a.astype(np.int8) if a.dtype == bool else a)   # VTK has no boolean arrays
+                for k, a in saved.items() if k not in POSITION_KEYS and a.shape[:1] == (n,)}
+    start = saved.get("x_initial")
+    if start is not None and start.shape == x.shape:
+        if set(per_node) - set(base):
+            _vtu(folder / "cloud_initial.vtu", start, {**per_node, **base})
+        per_node = {"displacement": np.asarray(x, np.float64) - start}
+    return _vtu(folder / "cloud.vtu", x, {**per_node, **base, **(extra or {})})
+
+
+POSITION_KEYS = ("x", "x_initial")   # fields.npz's positions: every other per-node array belongs to one of them
+
+
+def _vtu(path: Path, x: np.ndarray, data: dict) -> Path:
+    import meshio
+
+    n = len(x)
     points = np.zeros((n, 3))
     points[:, : x.shape[1]] = x
+    data = {k: (np.pad(a, ((0, 0), (0, 3 - a.shape[1]))) if a.ndim == 2 and a.shape[1] < 3 else a)
+            for k, a in data.items()}   # ParaView reads 3-component vectors
     mesh = meshio.Mesh(points, [("vertex", np.arange(n).reshape(-1, 1))], point_data=data)
-    path = folder / "cloud.vtu"
     with atomic_path(path) as tmp:
         meshio.write(tmp, mesh, file_format="vtu")
     return path
