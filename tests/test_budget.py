@@ -147,3 +147,71 @@ def test_every_stage_term_has_a_key():
     """A new stage's term falls back to cloud.n silently: each term a stage returns has its entry."""
     assert {"nodes", "neighbour table", "relax", "stokes", "sparse matrices", "direct factorisation", "advect",
             "stokes samples", "frames"} <= set(budget.TERM_KEYS)
+
+
+def _icosphere(path: Path, subdivisions: int, file_type: str | None = None) -> Path:
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.5)
+    mesh.apply_translation([0.5, 0.5, 0.5])
+    mesh.export(path, file_type=file_type)
+    return path
+
+
+# (icosphere subdivisions, measured peak GiB): `taichi-sph run` of 2000 Halton nodes in the sphere, stokes (class),
+# under /usr/bin/time, 2026-12-25 (docs/bad_input.md "Budgets"); the same run in the unit box peaked at 0.207
+MESH_PEAKS = [(5, 0.248), (6, 0.293)]
+
+
+@pytest.mark.parametrize("subdivisions, peak", MESH_PEAKS)
+def test_a_mesh_domain_is_in_the_estimate(tmp_path, subdivisions, peak):
+    """A hostile user's find: a 1.31-million-triangle mesh peaked at 1.56 GB against an estimate of 0.32 GiB, which
+    left the mesh out. Larger meshes (3.3e5 and 1.3e6 triangles: 0.520 and 1.433 GiB) are in docs/bad_input.md."""
+    mesh = _icosphere(tmp_path / "sphere.stl", subdivisions)
+    data = scene_data("stokes", 3, 2000)
+    data["stokes"] = {"gradients": ["class"]}
+    data["cloud"]["domain"] = {"mesh": {"path": str(mesh)}}
+    terms = budget.estimate(load_scene(write(tmp_path, data))).terms
+    assert terms["domain mesh"] == 20 * 4**subdivisions * budget.MESH_FACE_BYTES
+    est = budget.estimate(load_scene(write(tmp_path, data))).total / budget.GIB
+    assert peak * 1.05 <= est <= peak * 1.55, (est, peak)
+
+
+def test_a_mesh_too_large_for_the_budget_is_refused_before_it_is_read(tmp_path, capsys, monkeypatch):
+    import trimesh
+
+    mesh = _icosphere(tmp_path / "sphere.stl", 6)   # 81 920 triangles: about 0.33 GiB with the base
+    data = {"dim": 3, "runtime": {"arch": "cpu", "memory_limit": 0.3}, "cloud": {"n": 2000, "domain":
+                                                                                 {"mesh": {"path": str(mesh)}}}}
+
+    def no_reading(*args, **kwargs):
+        raise AssertionError("the mesh was read")
+
+    monkeypatch.setattr(trimesh, "load_mesh", no_reading)
+    assert main(["validate", str(write(tmp_path, data))]) == 2
+    err = capsys.readouterr().err
+    assert ("cloud.domain.mesh.path: reading and checking its 81920 triangles needs about 0.33 GiB, more than "
+            "runtime.memory_limit 0.3 GiB; use a mesh of fewer triangles") in err, err
+
+
+def test_the_triangles_of_a_mesh_file_are_counted_as_trimesh_reads_them(tmp_path):
+    import trimesh
+
+    from taichi_sph.core.domains import mesh_faces
+
+    files = [_icosphere(tmp_path / "a.stl", 3), _icosphere(tmp_path / "b.stl", 3, "stl_ascii"),
+             _icosphere(tmp_path / "c.obj", 3), _icosphere(tmp_path / "d.ply", 3),
+             _icosphere(tmp_path / "e.ply", 2, "ply"), _icosphere(tmp_path / "f.off", 2)]
+    quads = tmp_path / "cube.obj"   # 6 quads, one pentagon-free: trimesh cuts each into 2 triangles
+    corners = [(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)]
+    sides = [(1, 3, 4, 2), (5, 6, 8, 7), (1, 2, 6, 5), (3, 7, 8, 4), (1, 5, 7, 3), (2, 4, 8, 6)]
+    quads.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners) +
+                     "".join("f " + " ".join(f"{i}//{i}" for i in s) + "\n" for s in sides))
+    for path in files + [quads]:
+        expected = len(trimesh.load_mesh(path, force="mesh", process=False).faces)
+        got = mesh_faces(str(path))
+        if path.suffix == ".off":   # another format: its size at 16 bytes a triangle, an upper bound here
+            assert got >= expected, (path, got, expected)
+        else:
+            assert got == expected, (path, got, expected)
+    assert mesh_faces(str(tmp_path / "missing.stl")) == 0

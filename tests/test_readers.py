@@ -267,8 +267,8 @@ def test_a_cloud_file_is_read_once_while_it_stays_the_same(tmp_path, monkeypatch
     """validate, the budget and every case of a sweep ask for N: a 20-case sweep over a 10^7-node file took 53 s."""
     import os
 
-    from taichi_sph.app.scene import check_cloud_file
     from taichi_sph.core import readers
+    from taichi_sph.core.readers import check_cloud_file
     from taichi_sph.errors import SceneError
 
     calls = []

@@ -89,7 +89,7 @@ def size_of(scene, prefix: str = "") -> Size:
     c, d = scene.cloud, scene.dim
     kappa = SUPPORT[scene.kernel.name]
     if c.layout == "file":
-        from taichi_sph.app.scene import check_cloud_file
+        from taichi_sph.core.readers import check_cloud_file
 
         n_total = check_cloud_file(c.path)
         dx = check_scale(domain_box(c.domain, d), n_total, f"{prefix}cloud.domain") if c.domain is not None else None
@@ -214,6 +214,8 @@ TERM_KEYS = {
               "relax.skin shrinks the list)"),
     "stokes": ("cloud.n", "use fewer nodes"),
     "advect": ("cloud.n", "use fewer nodes: the advection's stepper arrays grow with them"),
+    "domain mesh": ("cloud.domain.mesh.path", "use a mesh of fewer triangles (decimate it: a node spacing or two "
+                    "per triangle edge is enough, e.g. trimesh's simplify_quadric_decimation)"),
 }
 
 
@@ -249,6 +251,9 @@ def estimate(scene, prefix: str = "") -> Estimate:
     """The memory estimate of one (non-sweep) scene."""
     s = size_of(scene, prefix)
     est = Estimate(_cloud(scene, s))
+    faces = mesh_faces(scene)
+    if faces:
+        est.terms["domain mesh"] = faces * MESH_FACE_BYTES
     for name in scene.stages():
         est.terms.update(STAGE_TERMS[name](scene, getattr(scene, name), s))
     return est
@@ -333,17 +338,44 @@ def check_diagnose(n: int, dim: int, what: str, available: float | None = None) 
     return need
 
 
-def check_scene(scene) -> Estimate:
-    """The static budget checks of a scene (each run of a sweep); returns the largest estimate."""
-    from taichi_sph.app.scene import expand_sweep
-
+def check_scene(scene, runs=()) -> Estimate:
+    """The static budget checks of a scene, or of each run of a sweep (``runs``: its (params, Scene) pairs,
+    ``scene.expand_sweep``); returns the largest estimate."""
     if not scene.sweep:
         check_steps(scene)
         return check_memory(scene)
     worst, available = Estimate(), available_bytes()
-    for params, sub in expand_sweep(scene):
+    for params, sub in runs:
         label = ", ".join(f"{k}={v}" for k, v in params.items())
         check_steps(sub, f"sweep[{label}]: ")
         est = check_memory(sub, f"sweep[{label}]: ", available)
         worst = est if est.total > worst.total else worst
     return worst
+
+
+# a mesh domain: bytes a triangle while it is read and checked (trimesh, CGAL's self-intersection test, libigl's
+# trees) and kept; fitted to measured peaks (docs/bad_input.md "Budgets"): a 3D run of 2000 nodes in icospheres of
+# 2e4 to 1.3e6 triangles peaked at about 1000 B a triangle above the run in a box
+MESH_FACE_BYTES = 1100
+
+
+def mesh_faces(scene) -> int:
+    """Triangles of every mesh of ``cloud.domain``, counted from the files (core.domains.mesh_faces)."""
+    from taichi_sph.core.domains import domain_files, mesh_faces as faces_of
+
+    return sum(faces_of(path) for kind, path in domain_files(scene.cloud.domain) if kind == "mesh")
+
+
+def check_meshes(scene, prefix: str = "", available: float | None = None) -> None:
+    """Refuse, before any mesh of ``cloud.domain`` is read, meshes whose reading would exceed runtime.memory_limit
+    or the available memory (the rest of the run is checked by check_memory, once they have been checked)."""
+    faces = mesh_faces(scene)
+    need = BASE_BYTES + faces * MESH_FACE_BYTES
+    limit = scene.runtime.memory_limit
+    budget = limit * GIB if limit is not None else (available if available is not None else available_bytes())
+    if faces and not need <= budget:
+        what = f"runtime.memory_limit {limit:g} GiB" if limit is not None else \
+            f"the {budget / GIB:.3g} GiB this machine has available (runtime.memory_limit sets a budget)"
+        key, fix = TERM_KEYS["domain mesh"]
+        raise BudgetError(f"{prefix}{key}: reading and checking its {faces} triangles needs about {need / GIB:.2g} "
+                          f"GiB, more than {what}; {fix}")

@@ -124,7 +124,7 @@ def _validate(paths: list[Path]) -> int:
             scene = load_scene(path)
             if scene.study:   # known by name without Taichi; a velocity field's name is checked at run start
                 check_study(scene.study, expand_sweep(scene) if scene.sweep else ())
-            est = budget.check_scene(scene)
+            est = budget.check_scene(scene, expand_sweep(scene) if scene.sweep else ())
             _check_walls(scene)
             ownership.check_cache_dirs(scene, ownership.protected_paths(scene))
         except SceneError as exc:

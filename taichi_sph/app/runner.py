@@ -253,7 +253,7 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
         only = frozenset(parse_runs(runs, len(list(expand_sweep(scene)))))
     if scene.study:   # an unknown study is a bad scene: refuse it now, not after every run of the sweep
         check_study(scene.study, expand_sweep(scene) if scene.sweep else ())
-    estimate = budget.check_scene(scene)
+    estimate = budget.check_scene(scene, expand_sweep(scene) if scene.sweep else ())
     console.log(scene.name, f"memory estimate {estimate.summary()}", quiet)
     if scene.sweep:   # a bad --scheduler or executor is refused before any folder is touched
         executor_plan(scene, len(list(expand_sweep(scene))), scheduler)

@@ -243,6 +243,8 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     for c in candidates:
         if not_a_file(c) is None:
             scene.cloud.path = str(c)
+            from taichi_sph.core.readers import check_cloud_file
+
             check_cloud_file(c, prefix, scene.dim)
             return
     other = next((c for c in candidates if not (not_a_file(c) or "").startswith("no such file")), None)
@@ -329,30 +331,6 @@ def absolute_paths(scene: Scene) -> Scene:
     return out
 
 
-def check_cloud_file(path: Path, prefix: str = "", dim: int | None = None) -> int:
-    """Refuse a cloud file that :func:`~taichi_sph.core.readers.read_cloud` refuses (this package's .npz must hold
-    numeric x, volume, fixed of matching shapes); returns N. Read once per process while the file's size and
-    modification time stay (validation, the budget and every case of a sweep ask again)."""
-    from taichi_sph.core.readers import read_cloud
-
-    try:
-        if not os.path.isfile(path):
-            return len(read_cloud(path, dim).x)   # refused, named as what it is
-        st = os.stat(path)
-        return _cloud_file_nodes(str(path), os.path.abspath(path), st.st_mtime_ns, st.st_size, dim)
-    except SceneError as exc:
-        raise SceneError(f"{prefix}{exc}") from None
-
-
-@functools.lru_cache(maxsize=8)
-def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int, dim: int | None) -> int:
-    """N of the cloud file ``path`` read for ``dim`` (its dimension checked against the scene's; ``where`` in full,
-    its modification time and size in the key); a refusal is not kept (lru_cache keeps no exception)."""
-    from taichi_sph.core.readers import read_cloud
-
-    return len(read_cloud(path, dim).x)
-
-
 def _pop_executor(data: dict, prefix: str) -> str | None:
     """Take the reserved scalar ``sweep.executor`` out of ``data`` (a copy of its sweep mapping); None if absent."""
     from taichi_sph.app.executors import EXECUTORS
@@ -407,9 +385,11 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
         scene.name = name_from_file(name)
     _resolve_path(scene, base, prefix)
     if isinstance(scene.cloud.domain, dict):
+        from taichi_sph.app.budget import check_meshes
         from taichi_sph.core.domains import domain_from_spec   # NumPy only: no Taichi
 
         try:
+            check_meshes(scene)   # before they are read
             domain_from_spec(scene.cloud.domain, scene.dim)
             _check_fits(scene)
         except SceneError as exc:   # the message names the key (cloud.domain.disc.radius: ...)

@@ -28,6 +28,7 @@ MESH_VOXELS = 64       # voxels along a mesh's longest side for its table of sig
 MEASURE_CACHE = 64     # CSG measures a process keeps (Csg.measure), by the shape's mapping
 MESH_CACHE = 4         # checked meshes a process keeps (by path and contents): validate, the run and each case of a
                        # sweep build the domain again, and a large surface's checks take seconds (docs/domains.md)
+MESH_FILE_BYTES = 16    # bytes a triangle takes at least in a mesh file with shared vertices (OFF 32, glTF 18-24)
 MESH_SLIVER = 1e-9     # x the mesh's size: a triangle thinner than this has zero area (Mesh drops or mends it)
 FILL_SAMPLES = 10**8   # halton/random samples fill may draw (n / the share of its boxes the domain fills): ~1 min
 LATTICE_BLOCK = 4      # lattice cells a side of the finest blocks that near_lattice tests against phi
@@ -559,6 +560,52 @@ def _no_triangles(path: str) -> str:
     except Exception:  # noqa: BLE001 - only for the message
         points = 0
     return f"has no triangles: a point cloud is not a surface ({points} points)" if points else "has no triangles"
+
+
+def mesh_faces(path: str) -> int:
+    """The triangles a mesh file holds, counted from its bytes without reading the mesh (for the memory budget): a
+    binary STL's header, a PLY's ``element face`` line, an ASCII STL's facets, an OBJ's ``f`` lines (a polygon of k
+    vertices counted as k - 2 triangles); another format by its size at MESH_FILE_BYTES a triangle. Once per
+    process for each file, size and modification time; a file that cannot be read counts 0 (refused elsewhere)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return 0
+    return _faces_of(os.path.abspath(path), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=16)
+def _faces_of(path: str, size: int, mtime_ns: int) -> int:
+    suffix = os.path.splitext(path)[1].lower()
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+            if suffix == ".stl" and head.lstrip()[:5].lower() != b"solid" and size >= 84:
+                return int(np.frombuffer(head[80:84], "<u4")[0])
+            if suffix == ".ply" and head.startswith(b"ply"):
+                for line in head[:head.find(b"end_header")].splitlines():
+                    words = line.split()
+                    if words[:2] == [b"element", b"face"] and len(words) > 2 and words[2].isdigit():
+                        return int(words[2])
+            if suffix not in (".stl", ".obj"):
+                return size // MESH_FILE_BYTES
+            f.seek(0)
+            count, tail = 0, b""
+            while chunk := f.read(1 << 24):
+                whole, _, tail = (tail + chunk).rpartition(b"\n")
+                count += _lines_faces(whole, suffix)
+            return count + _lines_faces(tail, suffix)
+    except OSError:
+        return 0
+
+
+def _lines_faces(text: bytes, suffix: str) -> int:
+    """Triangles in whole lines of an ASCII STL (its facets) or an OBJ (k - 2 for an ``f`` line of k vertices)."""
+    if suffix == ".stl":
+        return text.lower().count(b"endfacet")
+    if not text.startswith(b"f ") and b"\nf " not in text:
+        return 0
+    return sum(max(len(line.split()) - 3, 0) for line in text.split(b"\n") if line.startswith(b"f "))
 
 
 def _mend_slivers(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, list]:

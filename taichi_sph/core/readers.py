@@ -16,6 +16,7 @@ import difflib
 import functools
 import io
 import json
+import os
 import pickle
 import zipfile
 import zlib
@@ -26,7 +27,7 @@ from typing import Callable
 import numpy as np
 
 from taichi_sph.core.layouts import RESOLUTION, first_non_finite
-from taichi_sph.errors import CloudError
+from taichi_sph.errors import CloudError, SceneError
 from taichi_sph.files import not_a_file, sha256_of
 
 TRUE_WORDS = {"true", "t", "yes", "y"}
@@ -611,3 +612,23 @@ def _box_of(path: Path, domain, dim: int) -> np.ndarray:
     if not np.all(np.isfinite(d)) or not np.all(d[1] > d[0]):
         raise _refuse(path, expected, f"domain is {d.tolist()}")
     return d
+
+
+def check_cloud_file(path: str | Path, prefix: str = "", dim: int | None = None) -> int:
+    """Refuse a cloud file that :func:`read_cloud` refuses (this package's .npz must hold numeric x, volume, fixed of
+    matching shapes); returns N. Read once per process while the file's size and modification time stay
+    (validation, the budget and every case of a sweep ask again); ``prefix`` goes before the message."""
+    try:
+        if not os.path.isfile(path):
+            return len(read_cloud(path, dim).x)   # refused, named as what it is
+        st = os.stat(path)
+        return _cloud_file_nodes(str(path), os.path.abspath(path), st.st_mtime_ns, st.st_size, dim)
+    except SceneError as exc:
+        raise SceneError(f"{prefix}{exc}") from None
+
+
+@functools.lru_cache(maxsize=8)
+def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int, dim: int | None) -> int:
+    """N of the cloud file ``path`` read for ``dim`` (its dimension checked against the scene's; ``where`` in full,
+    its modification time and size in the key); a refusal is not kept (lru_cache keeps no exception)."""
+    return len(read_cloud(path, dim).x)
