@@ -141,6 +141,12 @@ class DiffusionConfig(Section):
     #                                                 AMG (pyamg) per iteration, hierarchy in float32 (amg64: float64;
     #                                                 amg_parity: on the constant and the lattice parity modes)
 
+    @property
+    def stokes_gradient(self) -> str:
+        """The gradient whose dual grad*1 is this Laplacian's patch-test residual (docs/conventions.md §3): its own,
+        r0 for Fatehi-Manzari (-V a.grad^R0*1)."""
+        return "r0" if self.laplacian == "fatehi_manzari" else self.gradient
+
     @model_validator(mode="after")
     def _solver(self):
         if self.laplacian == "strong" and self.solver == "cg":

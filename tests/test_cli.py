@@ -14,6 +14,7 @@ from taichi_sph.core.layouts import make_cloud
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.operators.gradients import Operators
 
+EXTREME_CLOUDS = __import__("pathlib").Path(__file__).parents[1] / "scenes" / "extreme" / "clouds"
 SCENE = {"name": "small", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64", "seed": 3},
          "cloud": {"layout": "halton", "n": 400, "boundary_layers": 2},
          "kernel": {"name": "wendland_c2", "h_factor": 1.2}, "stokes": {"gradients": ["class", "r0", "r1"]},
@@ -120,6 +121,70 @@ def test_fields_of_an_advected_run_name_the_positions_they_were_computed_at(tmp_
     np.testing.assert_allclose(final.point_data["stokes_class"], after, rtol=1e-10, atol=1e-12)
     assert np.array_equal(final.point_data["displacement"][:, :2], x1 - x0)
     assert not final.point_data["displacement"][:, 2].any()
+    # without outputs.fields (a hostile user's find: the displacement was taken from fields.npz only)
+    scene["outputs"] = dict(scene["outputs"], fields=False)
+    assert main(["run", str(write_scene(tmp_path, scene)), "--out", str(tmp_path / "nf"), "--quiet"]) == 0
+    alone = meshio.read(tmp_path / "nf" / "cloud.vtu")
+    assert np.array_equal(alone.points, final.points)
+    assert np.array_equal(alone.point_data["displacement"], final.point_data["displacement"])
+    assert not (tmp_path / "nf" / "cloud_initial.vtu").exists() and not (tmp_path / "nf" / "fields.npz").exists()
+
+
+def test_the_advection_gradient_gets_its_layers_and_its_b_check_at_gamma_0(tmp_path, capsys):
+    """A hostile user's find: the advect stage samples advect.gradient's Stokes series at gamma 0 too, but the scene
+    left it out of the gradients it uses at gamma 0. r1 on a Cartesian lattice got 2 layers, not r1's 5: its series
+    began at mean 0.115 where a lattice's is round-off, and the time average was twice the true one. On a collinear
+    cloud the run failed at t = 0 (exit 1) where a singular B is refused before any stage (exit 2)."""
+    scene = {"name": "g0", "dim": 2, "runtime": {"arch": "cpu"},
+             "cloud": {"layout": "cartesian", "n": 900, "boundary_layers": "auto"},
+             "advect": {"t_end": 0.1, "gamma": 0.0, "gradient": "r1", "velocity": {"reverse_at": None},
+                        "stokes_every": 0.05}, "outputs": {"image": False, "plots": False}}
+    out = tmp_path / "g0"
+    assert main(["run", str(write_scene(tmp_path, scene)), "--out", str(out), "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["cloud"]["boundary_layers"] == 5
+    assert m["advect"]["stokes_series"][0][1] < 1e-12   # t = 0: the lattice, r1's support inside the layers
+    collinear = dict(scene, cloud={"layout": "file", "path": str(EXTREME_CLOUDS / "collinear.npz")})
+    out = tmp_path / "col"
+    assert main(["run", str(write_scene(tmp_path, collinear)), "--out", str(out), "--quiet"]) == 2
+    assert "r1: the matrix B^-1 of eq. 9 is singular" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "col.staging").exists()
+
+
+def test_the_fatehi_manzari_laplacian_does_not_depend_on_diffusion_gradient(tmp_path):
+    """A hostile user's find: diffusion.gradient only labels the Fatehi-Manzari Laplacian (docs/conventions.md §3),
+    yet r1 there gave the cloud r1's 5 layers and B matrices: another cloud and another error (0.034516 against
+    0.035040 for class). Its patch test is r0's, which is what the scene now uses."""
+    base = {"dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 900, "boundary_layers": "auto"},
+            "outputs": {"image": False, "plots": False}}
+    got = []
+    for g in ("r1", "class"):
+        scene = dict(base, name=g, diffusion={"laplacian": "fatehi_manzari", "gradient": g})
+        out = tmp_path / g
+        assert main(["run", str(write_scene(tmp_path, scene, f"{g}.yaml")), "--out", str(out), "--quiet"]) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        got.append((m["cloud"]["boundary_layers"], m["diffusion"]["error_l2"], m["diffusion"]["stokes"]))
+    assert got[0] == got[1]
+
+
+def test_a_relaxation_alone_writes_the_fields_it_was_asked_for(tmp_path):
+    """A hostile user's find: a relax-only scene with outputs.fields wrote no fields.npz (docs/conventions.md §8)."""
+    from taichi_sph.core.build import load_cloud
+
+    scene = {"name": "r", "dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 400},
+             "relax": {"gradient": "class", "threshold": 0.5, "method": "fire"},
+             "outputs": {"image": False, "plots": False, "fields": True}}
+    out = tmp_path / "r"
+    assert main(["run", str(write_scene(tmp_path, scene)), "--out", str(out), "--quiet"]) == 0
+    fields = np.load(out / "fields.npz")
+    relaxed = load_cloud(out / "relaxed_cloud.npz")
+    assert np.array_equal(fields["x"], relaxed.x) and np.array_equal(fields["fixed"], relaxed.fixed)
+    ops = Operators(Cloud(relaxed))
+    ops.cloud.rebuild()
+    np.testing.assert_allclose(fields["stokes_class"], np.linalg.norm(ops.stokes_default("class"), axis=1),
+                               rtol=1e-10, atol=1e-12)
+    m = json.loads((out / "metrics.json").read_text())
+    assert fields["stokes_class"][~relaxed.fixed].max() == pytest.approx(m["relax"]["final"]["max"], rel=1e-10)
 
 
 def test_output_into_a_pipe_closed_early_ends_quietly():

@@ -384,6 +384,35 @@ def test_a_domain_thinner_than_a_node_spacing_is_refused(inner, n, refused):
         assert _arrays(_scene({"layout": "halton", "n": n, "boundary_layers": 1, "domain": domain})).n_interior == n
 
 
+@pytest.mark.parametrize("inner,refused", [(0.4999, True), (0.45, False)])
+def test_a_cloud_file_in_a_domain_thinner_than_its_spacing_is_refused(tmp_path, inner, refused):
+    """A review's find: a generated cloud in a thin domain was refused, a cloud file given the same domain was not
+    checked. 500 moving nodes on the mid-line of the annulus, V = |Omega| / 500: 1e-4 wide, a half-width of 0.06 dx,
+    refused by validate and by the run, naming the file; 0.05 wide (1.6 dx) accepted."""
+    from taichi_sph.app.scene import load_scene
+
+    domain = {"difference": [DISC, {"disc": {"centre": [0.5, 0.5], "radius": inner}}]}
+    t = np.linspace(0, 2 * np.pi, 500, endpoint=False)
+    r = 0.5 * (0.5 + inner)
+    x = np.stack([0.5 + r * np.cos(t), 0.5 + r * np.sin(t)], axis=1)
+    np.savez(tmp_path / "c.npz", x=x, volume=np.full(500, np.pi * (0.25 - inner**2) / 500), fixed=np.zeros(500, bool))
+    (tmp_path / "s.yaml").write_text(f"cloud: {{layout: file, path: c.npz, domain: {json.dumps(domain)}, "
+                                     "boundary_layers: 1}\nstokes: {}\n")
+    says = (r"cloud.domain: the domain is too thin for the 500 moving nodes of cloud.path .*c.npz: its largest "
+            r"inscribed half-width max\(-phi\) is about 5e-05 \(0.06\d* dx\).* a finer cloud \(about ")
+    if not refused:
+        scene = load_scene(tmp_path / "s.yaml")
+        assert _arrays(scene).n_interior == 500
+        return
+    with pytest.raises(SceneError, match=says):   # validate
+        load_scene(tmp_path / "s.yaml")
+    from taichi_sph.config import CloudConfig, KernelConfig
+
+    cfg = CloudConfig(layout="file", path=str(tmp_path / "c.npz"), domain=domain, boundary_layers=1)
+    with pytest.raises(CloudError, match=says):   # the run's build of the cloud
+        build_cloud(cfg, 2, KernelConfig(), ["class"], 0)
+
+
 def test_validate_refuses_a_cloud_file_outside_its_domain_as_run_does(tmp_path):
     """validate read the file and said ok; run refused its moving nodes outside the domain given for it, or stored
     in it (a relaxed_cloud.npz whose nodes had left a thin mesh: a hostile user's find, 2026-12-25)."""

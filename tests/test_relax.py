@@ -361,3 +361,50 @@ def test_a_divergence_under_a_given_step_names_relax_step():
     cloud.rebuild()
     with pytest.raises(RunError, match=r"non-finite value at iteration 1.*; relax.step = 1e\+300 was given"):
         relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient="class", method="fire", step=1e300, threshold=0.1))
+
+
+def test_the_cache_keeps_each_precision_and_reuses_it(tmp_path):
+    """A hostile user's find: --precision f32 was left out of the cache key (the scene's f64 was read), so an f32
+    run took the f64 entry, refused it and overwrote it; an f32 entry was never reused (its fixed nodes, rounded to
+    f32 on the device, were compared with the file's, and its max with a tolerance for f64 sums)."""
+    import json
+    import subprocess
+    import sys
+
+    import yaml
+
+    data = {"name": "c", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64"}, "cloud": {"layout": "halton", "n": 400},
+            "relax": {"gradient": "class", "threshold": 0.5, "method": "fire", "cache": True,
+                      "cache_dir": str(tmp_path / "cache")}, "outputs": {"image": False, "plots": False}}
+    scene = tmp_path / "s.yaml"
+    scene.write_text(yaml.safe_dump(data))
+    got = []
+    for k, precision in enumerate(["f32", "f64", "f32", "f64"]):
+        out = tmp_path / f"o{k}"
+        subprocess.run([sys.executable, "-m", "taichi_sph", "run", str(scene), "--out", str(out), "--quiet",
+                        "--precision", precision], check=True, timeout=300)
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["precision"] == precision
+        got.append((m["relax"]["cached"], m["relax"]["final"]["max"]))
+    assert [c for c, _ in got] == [False, False, True, True]
+    assert got[2][1] == got[0][1] and got[3][1] == got[1][1] and got[0][1] != got[1][1]
+    assert len(list((tmp_path / "cache").glob("relax-*.npz"))) == 2
+
+
+def test_a_relaxation_at_an_offset_reports_the_cloud_it_saves_and_is_reused(tmp_path):
+    """A hostile user's find: with the domain at 1e6, relax.final was measured before the positions were rounded to
+    the saved cloud's, so its max (0.25113693963) was not the saved cloud's (0.25113692919, as the stokes stage and
+    diagnose said), and the cache, which checks that max, was never reused."""
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    data = {"name": "c", "dim": 2, "runtime": {"arch": "cpu"},
+            "cloud": {"layout": "halton", "n": 900, "boundary_layers": 2, "domain": [[1e6, 1e6], [1e6 + 1, 1e6 + 1]]},
+            "relax": {"gradient": "class", "threshold": 0.3, "method": "fire", "cache": True,
+                      "cache_dir": str(tmp_path / "cache")},
+            "stokes": {"gradients": ["class"]}, "outputs": {"image": False, "plots": False}}
+    first = run_scene(parse_scene(data), out=tmp_path / "a", quiet=True)
+    assert not first["relax"]["cached"]
+    assert first["relax"]["final"]["max"] == first["stokes"]["class"]["max"]
+    second = run_scene(parse_scene(data), out=tmp_path / "b", quiet=True)
+    assert second["relax"]["cached"] and second["stokes"]["class"] == first["stokes"]["class"]

@@ -107,3 +107,21 @@ def test_a_plot_of_one_point_has_a_range_around_it():
     (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
     assert x0 < 0.05 < x1 and y0 < 0.1 < y1 and x1 / x0 == pytest.approx(4.0)
     plt.close(fig)
+
+
+@pytest.mark.parametrize("fps, delay_ms", [(12, 80), (2, 500), (0.5, 2000)])
+def test_a_gif_plays_at_its_frames_per_second(tmp_path, fps, delay_ms):
+    """A hostile user's find: every frame had delay 0 whatever advect.gif_fps said (imageio's duration is in
+    milliseconds, and 1/fps was given). A GIF stores hundredths of a second: 1000/12 ms is kept as 80."""
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (30, 40, 3), dtype=np.uint8) for _ in range(4)]
+    with Image.open(render.write_gif(frames, tmp_path / "a.gif", fps=fps)) as im:
+        assert im.n_frames == 4 and im.size == (40, 30) and im.info["loop"] == 0
+        delays = []
+        for k in range(im.n_frames):
+            im.seek(k)
+            delays.append(im.info["duration"])
+            assert np.array_equal(np.asarray(im.convert("RGB")).shape, frames[k].shape)
+    assert delays == [delay_ms] * 4

@@ -193,11 +193,11 @@ def save_fields(folder: str | Path, **arrays: np.ndarray) -> Path:
 
 
 def write_vtk(folder: str | Path, x: np.ndarray, fixed: np.ndarray, volume: np.ndarray,
-              extra: dict | None = None) -> Path:
+              extra: dict | None = None, start: np.ndarray | None = None) -> Path:
     """``folder/cloud.vtu`` (meshio, vertex cells): the final positions, fixed, volume, fields.npz's per-node arrays
-    computed there and those of ``extra`` (the final positions' own: they win). After an advection (fields.npz holds
-    ``x_initial``) the earlier stages' arrays go to ``cloud_initial.vtu`` at ``x_initial`` instead, and cloud.vtu
-    gets the ``displacement`` (docs/conventions.md §7)."""
+    computed there and those of ``extra`` (the final positions' own: they win). After an advection from ``start``
+    the earlier stages' arrays go to ``cloud_initial.vtu`` at ``start`` instead, and cloud.vtu gets the
+    ``displacement`` (docs/conventions.md §8)."""
     folder = Path(folder)
     n = len(x)
     base = {"fixed": np.asarray(fixed, np.int8), "volume": np.asarray(volume, np.float64)}
@@ -207,8 +207,7 @@ def write_vtk(folder: str | Path, x: np.ndarray, fixed: np.ndarray, volume: np.n
             saved = {k: npz[k] for k in npz.files}
     per_node = {k: (a.astype(np.int8) if a.dtype == bool else a)   # VTK has no boolean arrays
                 for k, a in saved.items() if k not in POSITION_KEYS and a.shape[:1] == (n,)}
-    start = saved.get("x_initial")
-    if start is not None and start.shape == x.shape:
+    if start is not None:
         if set(per_node) - set(base):
             _vtu(folder / "cloud_initial.vtu", start, {**per_node, **base})
         per_node = {"displacement": np.asarray(x, np.float64) - start}

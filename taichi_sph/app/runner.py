@@ -61,6 +61,7 @@ class RunContext:
     folder: Path
     metrics: dict = field(default_factory=dict)
     quiet: bool = False
+    start: Any = None   # the positions an advection started from (the earlier stages' fields belong to them)
 
     @property
     def outputs(self):
@@ -185,7 +186,7 @@ def run_single(scene: Scene, folder: Path, runtime_info: dict, quiet: bool = Fal
             from taichi_sph.app.output import write_vtk
 
             write_vtk(folder, ctx.cloud.positions(), ctx.cloud.arrays.fixed, ctx.cloud.arrays.volume,
-                      extra=final_stokes(ctx))
+                      extra=final_stokes(ctx), start=ctx.start)
         clear_all(folder)   # checkpoints (taichi_sph.app.checkpoint) are not results
         metrics["timings"]["total"] = time.perf_counter() - t_total
         metrics["status"] = "ok"

@@ -140,12 +140,10 @@ class Scene(Section):
             used.append(self.relax.gradient)
         if self.stokes is not None:
             used += self.stokes.gradients
-        if self.diffusion is not None:
-            used.append(self.diffusion.gradient)
-        if self.advect is not None and self.advect.gamma > 0:
-            used.append(self.advect.gradient)
-        if self.advect is not None:
-            used += self.advect.stokes_gradients
+        if self.diffusion is not None:   # Fatehi-Manzari's gradient only labels it: its patch test is r0's
+            used.append(self.diffusion.stokes_gradient)
+        if self.advect is not None:   # its Stokes series samples advect.gradient at gamma 0 too
+            used += [self.advect.gradient, *self.advect.stokes_gradients]
         return sorted(set(used))
 
 
@@ -282,14 +280,14 @@ def _thin_checked(spec: str, dim: int, n: int) -> None:
 def _inside_checked(spec: str, dim: int, path: str, mtime_ns: int, size: int) -> None:
     import numpy as np
 
-    from taichi_sph.core.build import check_moving_inside
+    from taichi_sph.core.build import check_file_in_domain
     from taichi_sph.core.domains import domain_from_spec
     from taichi_sph.core.readers import read_cloud
 
     f = read_cloud(path, dim)   # read once per process (readers.read_cloud remembers the last file)
-    if f.volume is not None:   # without volumes the run gives them |Omega| / N: inside is then checked by the run
+    if f.volume is not None:   # without volumes the run gives them |Omega| / N: these are then checked by the run
         fixed = f.fixed if f.fixed is not None else np.zeros(len(f.x), bool)   # no flags: every node moves
-        check_moving_inside(path, f.x, f.volume, fixed, domain_from_spec(json.loads(spec), dim))
+        check_file_in_domain(path, f.x, f.volume, fixed, domain_from_spec(json.loads(spec), dim))
 
 
 def _check_stored_domain(path: str, dim: int, prefix: str) -> None:

@@ -224,11 +224,12 @@ def domain_cloud(region: Domain, cfg, n: int, kernel, gradients: list, seed: int
                      {"layers": layers, "n_requested": n, "domain": region.describe()})
 
 
-def check_thickness(region: Domain, interior: np.ndarray, dx: float, n: int) -> None:
+def check_thickness(region: Domain, interior: np.ndarray, dx: float, n: int, path: str | None = None) -> None:
     """Refuse a domain whose largest inscribed half-width max(-phi) is below MIN_HALF_WIDTH dx. Some of the first
     THIN_PROBE nodes deep enough prove it thick; else a point that deep is sought on a lattice of THIN_CELL dx
     (blocks far from that depth are skipped, so a thin domain costs about its nodes): the deepest point lies within
-    a cell's half-diagonal r of a lattice point, so none within r of the depth proves the domain thinner."""
+    a cell's half-diagonal r of a lattice point, so none within r of the depth proves the domain thinner. ``path``:
+    the cloud file whose ``n`` moving nodes these are (cloud.n is then not the scene's to change)."""
     from taichi_sph.core.domains import near_lattice
 
     need = MIN_HALF_WIDTH * dx
@@ -248,11 +249,14 @@ def check_thickness(region: Domain, interior: np.ndarray, dx: float, n: int) -> 
         depth = max(depth, float(deep.max()))
     depth = max(depth, float(np.max(-region.phi_clip(interior, -need, need), initial=0.0)))
     more = n * (dx / (2 * max(depth, 1e-300 * dx))) ** d
-    raise CloudError(f"cloud.domain: the domain is too thin for cloud.n = {n}: its largest inscribed half-width "
+    whose = f"cloud.n = {n}" if path is None else f"the {n} moving nodes of cloud.path {path}"
+    finer = f"more nodes (about cloud.n >= {more:.2g} makes dx small enough)" if path is None else \
+        f"a finer cloud (about {more:.2g} moving nodes make dx small enough)"
+    raise CloudError(f"cloud.domain: the domain is too thin for {whose}: its largest inscribed half-width "
                      f"max(-phi) is about {depth:.3g} ({depth / dx:.2g} dx), less than dx/2 = {need:.3g} for the node "
                      f"spacing dx = {dx:.3g}; an SPH cloud needs at least one node spacing across the domain (and the "
                      "device's grid of phi, of cells dx/4, two cells from each wall to the middle); expected a "
-                     f"thicker domain, or more nodes (about cloud.n >= {more:.2g} makes dx small enough)")
+                     f"thicker domain, or {finer}")
 
 
 def check_thin(region: Domain, n: int) -> None:
@@ -275,6 +279,16 @@ def check_moving_inside(path, x: np.ndarray, volume: np.ndarray, fixed: np.ndarr
         raise CloudError(f"cloud.path: {path}: moving node {bad} (0-based, in file order) at {x[bad].tolist()} is "
                          f"outside the domain {_shown(region.describe())} ({int(out.sum())} such nodes); expected the "
                          "moving nodes inside it (or fixed: 1 for those outside)")
+
+
+def check_file_in_domain(path, x: np.ndarray, volume: np.ndarray, fixed: np.ndarray, region: Domain) -> None:
+    """A cloud file's moving nodes inside its domain (:func:`check_moving_inside`), and a domain not thinner than
+    their spacing (:func:`check_thickness`, as a generated cloud's) unless it is a box."""
+    check_moving_inside(path, x, volume, fixed, region)
+    moving = ~fixed
+    if not isinstance(region, Box) and moving.any():
+        check_thickness(region, x[moving], float(np.mean(volume[moving])) ** (1.0 / x.shape[1]),
+                        int(moving.sum()), str(path))
 
 
 def _assemble(interior, boundary, volume: float, region, layout: str, meta: dict, fixed_interior=None,
@@ -333,7 +347,7 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     else:
         volume = np.asarray(c.volume, float)
     if region is not None:   # named here, in the file's order and by its domain, before layers and reordering
-        check_moving_inside(cfg.path, c.x, volume, fixed, region)
+        check_file_in_domain(cfg.path, c.x, volume, fixed, region)
     meta = {"path": str(cfg.path), "format": c.format, "notes": notes}
     add = "boundary_layers" in cfg.model_fields_set and cfg.domain is not None
     if not add:

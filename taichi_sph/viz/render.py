@@ -226,12 +226,13 @@ def advect_frame(x: np.ndarray, fixed: np.ndarray, colour: np.ndarray, path: str
 
 
 def write_gif(frames: list[np.ndarray], path: str | Path, fps: float = 12.0) -> Path:
-    """An animated GIF (looping) of RGB frames, written atomically with imageio."""
-    import imageio.v2 as imageio
+    """An animated GIF (looping) of RGB frames at ``fps`` frames a second, written atomically with imageio's pillow
+    plugin (its ``duration`` is in milliseconds; a GIF stores hundredths of a second)."""
+    import imageio.v3 as iio
 
     path = Path(path)
     with atomic_path(path) as tmp:
-        imageio.mimsave(tmp, frames, format="GIF", duration=1.0 / fps, loop=0)
+        iio.imwrite(tmp, list(frames), plugin="pillow", extension=".gif", duration=1000.0 / fps, loop=0)
     return path
 
 

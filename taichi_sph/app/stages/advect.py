@@ -131,6 +131,7 @@ def run(ctx, cfg) -> dict:
 
     cloud, out = ctx.cloud, ctx.outputs
     x_initial = cloud.positions()
+    ctx.start = x_initial
     fixed = cloud.arrays.fixed
     colour = x_initial[:, 1].copy()
     dom = cloud.arrays.domain

@@ -18,11 +18,6 @@ from taichi_sph.errors import RunError
 MID_SLICE = 0.5   # 3D images show the nodes within dx/2 of the mid-plane z = (lo + hi)/2
 
 
-def compatibility_gradient(laplacian: str, gradient: str) -> str:
-    """The gradient whose dual grad*1 is the patch-test residual of this Laplacian (docs/conventions.md §3)."""
-    return "r0" if laplacian == "fatehi_manzari" else gradient
-
-
 def _first_bad(values: np.ndarray) -> int:
     return int(np.flatnonzero(~np.isfinite(values))[0])
 
@@ -64,7 +59,7 @@ def run(ctx, cfg) -> dict:
         ctx.log(f"diffusion: WARNING {info.get('note') or 'the solver did not converge'}")
     u = system.expand(u_i, u_exact)
     err = errors(u, u_exact, arrays.volume, ~fixed)
-    compat = compatibility_gradient(cfg.laplacian, cfg.gradient)
+    compat = cfg.stokes_gradient
     stokes = ops.stokes_stats(compat)
     ctx.log(f"diffusion: error L2 {err['l2']:.3e}, max {err['max']:.3e}; {info['method']} "
             f"{info['iterations']} iterations, residual {info['residual']:.2e}, {info['time']:.2f} s")

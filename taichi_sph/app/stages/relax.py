@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from taichi_sph import runtime
 from taichi_sph.core.domains import content_spec
 from taichi_sph.errors import RunError
 from taichi_sph.files import sha256_of
@@ -29,8 +30,9 @@ CACHE_VERSION = 9   # bump when the algorithm changes what a cached cloud would 
 _NOT_IN_KEY = ("history_every", "cache", "cache_dir", "checkpoint_every")
 
 
-def cache_key(scene, cfg) -> str:
-    """A hash of everything that determines the relaxed cloud: dim, cloud, kernel, seed, precision, relax settings."""
+def cache_key(scene, cfg, precision: str | None = None) -> str:
+    """A hash of everything that determines the relaxed cloud: dim, cloud, kernel, seed, precision (the run's, which
+    --precision may set; else the scene's), relax settings."""
     cloud = scene.cloud.model_dump(mode="json")
     cloud["domain"] = content_spec(cloud["domain"])   # a mesh's contents, not its name
     spec = {
@@ -39,7 +41,7 @@ def cache_key(scene, cfg) -> str:
         "cloud": cloud,
         "kernel": scene.kernel.model_dump(mode="json"),
         "seed": scene.runtime.seed,
-        "precision": scene.runtime.precision,
+        "precision": precision or scene.runtime.precision,
         "relax": {k: v for k, v in cfg.model_dump(mode="json").items() if k not in _NOT_IN_KEY},
     }
     if scene.cloud.layout == "file":   # the file's content, not its name
@@ -48,16 +50,17 @@ def cache_key(scene, cfg) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-def cache_path(scene, cfg, root: str | Path | None = None) -> Path:
+def cache_path(scene, cfg, root: str | Path | None = None, precision: str | None = None) -> Path:
     """Path of the cached relaxed cloud for this cloud + relax settings: <root>/relax-<hash>.npz (may not exist).
 
     The metrics of that relaxation sit beside it with the suffix .json.
     """
     root = Path(root if root is not None else cfg.cache_dir)
-    return root / f"relax-{cache_key(scene, cfg)}.npz"
+    return root / f"relax-{cache_key(scene, cfg, precision)}.npz"
 
 
-CACHE_RTOL = 1e-9   # a cached cloud's max |grad*1| recomputed against its record: the same sums, round-off apart
+# a cached cloud's max |grad*1| recomputed against its record: the same sums in another order, round-off apart
+CACHE_RTOL = {"f64": 1e-9, "f32": 1e-5}
 
 
 def _load_cached(path: Path, cloud):
@@ -80,7 +83,7 @@ def _load_cached(path: Path, cloud):
         return None
     ref = cloud.arrays
     if arrays.x.shape != ref.x.shape or not np.array_equal(arrays.fixed, ref.fixed) or \
-            not np.array_equal(arrays.x[ref.fixed], ref.x[ref.fixed]):
+            not np.array_equal(arrays.x[ref.fixed], cloud.positions()[ref.fixed]):   # as the device holds them (f32)
         return None
     return arrays, metrics
 
@@ -180,7 +183,7 @@ def run(ctx, cfg) -> dict:
         before = _stokes_norms(ops, cfg.gradient)
 
     cached = None
-    cpath = cache_path(ctx.scene, cfg) if cfg.cache else None
+    cpath = cache_path(ctx.scene, cfg, precision=runtime.current().precision) if cfg.cache else None
     if cpath is not None:
         cached = _load_cached(cpath, cloud)
     out_file = ctx.folder / CLOUD_FILE
@@ -190,7 +193,8 @@ def run(ctx, cfg) -> dict:
         x0 = cloud.positions()
         cloud.set_positions(arrays.x)
         found = ops.stokes_stats(cfg.gradient)["max"]
-        if not math.isclose(found, metrics["final"]["max"], rel_tol=CACHE_RTOL, abs_tol=CACHE_RTOL):
+        tol = CACHE_RTOL[runtime.current().precision]
+        if not math.isclose(found, metrics["final"]["max"], rel_tol=tol, abs_tol=tol):
             ctx.log(f"relax: the cached cloud {cpath} has max {found:.6g}, its record says "
                     f"{metrics['final']['max']:.6g}: relaxing again")
             cloud.set_positions(x0)
@@ -220,8 +224,10 @@ def run(ctx, cfg) -> dict:
         arrays = cloud.to_arrays()
         arrays.meta = dict(arrays.meta, relaxed=cfg.gradient)
         arrays.save(out_file)
+        final = dict(result.final, smooth=ops.stokes_stats(cfg.gradient)["smooth"])
         if cloud.offset.any():   # go on from the positions saved, rounded to the cloud's coordinates: as a cache hit
-            cloud.set_positions(arrays.x)   # does (docs/conventions.md §4, "Device coordinates")
+            cloud.set_positions(arrays.x)   # does (docs/conventions.md §4, "Device coordinates"); the final
+            final = dict(ops.stokes_stats(cfg.gradient))   # numbers are those of the positions saved
         history = result.history
         metrics = {
             "gradient": cfg.gradient, "method": result.method, "method_requested": cfg.method,
@@ -230,7 +236,7 @@ def run(ctx, cfg) -> dict:
             "equivalent_evaluations": result.equivalent_evaluations,
             "converged": result.converged, "message": result.message,
             "initial": dict(result.initial, smooth=smooth_before),
-            "final": dict(result.final, smooth=ops.stokes_stats(cfg.gradient)["smooth"]),
+            "final": final,
             "step": result.step, "stiffness": result.stiffness, "rejected": result.rejected,
             "functional_evaluations": result.functional_evaluations, "rebuilds": result.rebuilds,
             "wall_time": result.wall_time, "cpu_time": cpu, "rebuild_time": result.rebuild_time,
@@ -251,6 +257,11 @@ def run(ctx, cfg) -> dict:
                 ctx.log(f"relax: the relaxed cloud was not cached in {cpath.parent} ({metrics['cache_error']}); "
                         "the run goes on without it")
     metrics["cloud_file"] = CLOUD_FILE
+    if ctx.outputs.fields:   # the relaxed positions and their |grad*1| (later stages add theirs at the same x)
+        from taichi_sph.app.output import save_fields
+
+        save_fields(ctx.folder, x=cloud.positions(), fixed=fixed, volume=cloud.arrays.volume,
+                    **{f"stokes_{cfg.gradient}": _stokes_norms(ops, cfg.gradient)})
 
     if want_image or ctx.outputs.plots:
         from taichi_sph.viz.relax import plot_relax_cloud, plot_relax_history
