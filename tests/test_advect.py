@@ -564,6 +564,14 @@ def test_a_reversal_never_met_and_a_gif_without_frames_are_said(tmp_path, capsys
     assert "warning: advect.velocity.reverse_at 5 is at or after t_end 0.1: the field is never reversed" in err
     assert "warning: outputs.gif is on but advect.frames_every is 0 (no frames): no advect.gif is written" in err
     assert not (tmp_path / "o" / "advect.gif").exists()
+    # outputs.frames alone was silent (a hostile user's find, 2026-12-25)
+    data = yaml.safe_load(scene.read_text())
+    data["outputs"] = {"image": False, "frames": True}
+    scene.write_text(yaml.safe_dump(data))
+    assert main(["run", str(scene), "--out", str(tmp_path / "f")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: outputs.frames is on but advect.frames_every is 0 (no frames): no frames/ is written" in err
+    assert not (tmp_path / "f" / "frames").exists()
 
 
 @pytest.mark.parametrize("t_end, dt, want", [(0.001, 0.015, 0.001), (0.1, 0.03, 0.025)])

@@ -276,4 +276,4 @@ def test_resume_of_a_finished_sweep_says_why_each_edited_run_is_recomputed(tmp_p
     assert m["resume"]["reused"] == [] and [r["index"] for r in m["resume"]["recomputed"]] == [0, 1, 2]
     for r, h in zip(m["resume"]["recomputed"], old):
         assert r["reason"].startswith(f"its scene differs (hash {h}, this scene ")
-        assert f"run {r['index'] + 1} recomputed: its scene differs (hash {h}" in err
+        assert f"run {r['index']} (runs/{r['index']:03d}) recomputed: its scene differs (hash {h}" in err

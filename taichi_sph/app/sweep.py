@@ -307,10 +307,11 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
             metrics_resume["resume"] = {k: resumed[k] for k in ("reused", "recomputed")}
             if resumed["held"]:
                 metrics_resume["resume"]["held"] = resumed["held"]
-                console.log(scene.name, f"resume: {len(resumed['held'])} finished runs of values no longer swept "
-                            f"kept in {HELD}/", quiet)
+                console.log(scene.name, f"resume: {len(resumed['held'])} finished runs this sweep no longer asks for "
+                            f"(values no longer swept, or an earlier version of the scene) kept in {HELD}/", quiet)
             for r in resumed["recomputed"]:
-                console.log(scene.name, f"resume: run {r['index'] + 1} recomputed: {r['reason']}", quiet)
+                console.log(scene.name, f"resume: run {r['index']} (runs/{r['index']:03d}) recomputed: {r['reason']}",
+                            quiet)
         if select.only is not None:
             metrics_resume["skipped"] = resumed["skipped"]
             if not resume:

@@ -205,8 +205,11 @@ def run(ctx, cfg) -> dict:
     if ra is not None and ra >= cfg.t_end and "reverse_at" in cfg.velocity.model_fields_set:   # set, and never met
         ctx.log(f"warning: advect.velocity.reverse_at {ra:g} is at or after t_end {cfg.t_end:g}: the field is never "
                 "reversed, so return_error measures the displacement, not a return")
-    if out.gif and not cfg.frames_every > 0:
-        ctx.log("warning: outputs.gif is on but advect.frames_every is 0 (no frames): no advect.gif is written")
+    if (out.gif or out.frames) and not cfg.frames_every > 0:
+        asked = " and ".join(k for k, on in (("outputs.frames", out.frames), ("outputs.gif", out.gif)) if on)
+        written = " and ".join(k for k, on in (("frames/", out.frames), ("advect.gif", out.gif)) if on)
+        ctx.log(f"warning: {asked} {'are' if ' and ' in asked else 'is'} on but advect.frames_every is 0 (no "
+                f"frames): no {written} is written")
 
     def start_over() -> None:   # a checkpoint that did not restore: the stage from its start, as if none was found
         nonlocal adv, plan
