@@ -253,3 +253,31 @@ def test_a_diagnosis_beyond_the_memory_is_refused_before_it_starts(tmp_path, cap
     err = capsys.readouterr().err
     assert "c.npz: diagnosing its 576 nodes needs about 0.25 GiB, more than the 0.2 GiB" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz"]
+
+
+def test_a_relaxed_cloud_says_what_it_was_relaxed_for(tmp_path):
+    """A hostile user's find: a cloud relaxed at h = 1.5 dx to max 0.26 was reported by diagnose (h = 1.2 dx) at max
+    1.04 with no hint why: relaxed_cloud.npz did not record the kernel, h or gradient. It now does, and every reader
+    of the file (diagnose, a run's cloud notes) says so; a damaged record is no note."""
+    import json
+
+    import yaml
+
+    from taichi_sph.app.cli import main
+    from taichi_sph.core.readers import read_cloud, relaxed_note
+
+    scene = {"name": "r", "dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 400},
+             "kernel": {"h_factor": 1.5}, "relax": {"gradient": "class", "threshold": 0.5, "method": "fire"},
+             "outputs": {"image": False, "plots": False}}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(scene))
+    assert main(["run", str(tmp_path / "s.yaml"), "--out", str(tmp_path / "r"), "--quiet"]) == 0
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    relaxed = tmp_path / "r" / "relaxed_cloud.npz"
+    assert main(["diagnose", str(relaxed), "--out", str(tmp_path / "d")]) == 0
+    notes = json.loads((tmp_path / "d" / "metrics.json").read_text())["notes"]
+    h = m["cloud"]["h"]
+    want = (f"relaxed by taichi_sph for class with wendland_c2, h = {h:.6g} (1.5 dx), to max "
+            f"{m['relax']['final']['max']:.4g} (threshold 0.5)")
+    assert any(n.startswith(want) for n in notes), notes
+    assert read_cloud(relaxed).notes == [n for n in notes if n.startswith("relaxed by")]
+    assert relaxed_note(np.array("{not json")) == [] and relaxed_note(np.array('{"gradient": "class"}')) == []

@@ -89,13 +89,16 @@ class CloudArrays:
         return float(np.mean(self.volume[~self.fixed]) ** (1.0 / self.dim))
 
     def save(self, path: str | Path) -> Path:
-        """Write an .npz that ``layout: file`` loads (x, volume, fixed, domain[, domain_spec]), atomically.
+        """Write an .npz that ``layout: file`` loads (x, volume, fixed, domain[, domain_spec][, relaxed]), atomically.
 
-        ``domain_spec`` (a JSON string, non-box domains) is the scene mapping that rebuilds the region."""
+        ``domain_spec`` (a JSON string, non-box domains) is the scene mapping that rebuilds the region; ``relaxed``
+        (JSON, from ``meta["relaxed"]``) the gradient, kernel, h and level the relax stage reached.""" 
         from taichi_sph.files import atomic_path
 
         path = Path(path)
         extra = {} if self.region is None else {"domain_spec": np.array(json.dumps(self.region.describe()))}
+        if isinstance(self.meta.get("relaxed"), dict):   # what the cloud was relaxed for (readers.relaxed_note)
+            extra["relaxed"] = np.array(json.dumps(self.meta["relaxed"], sort_keys=True))
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:   # a name of this process: two saving one cache entry
             np.savez(fh, x=self.x, volume=self.volume, fixed=self.fixed, domain=self.domain, **extra)   # collided
         return path

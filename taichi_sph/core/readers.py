@@ -124,7 +124,7 @@ def _read_npz(path: Path, z: zipfile.ZipFile) -> ImportedCloud:
         lacks = sorted(OWN_KEYS - keys, key=["x", "volume", "fixed"].index)[0]
         raise _refuse(path, NPZ_FORM, f"it lacks array {lacks!r}; it has {', '.join(sorted(keys)) or 'none'}")
     arrays = {}
-    for k in sorted(OWN_KEYS | ({"domain", "domain_spec"} & keys)):
+    for k in sorted(OWN_KEYS | ({"domain", "domain_spec", "relaxed"} & keys)):
         try:
             with z.open(members[k]) as fh:
                 arrays[k] = np.lib.format.read_array(fh, allow_pickle=False)
@@ -135,7 +135,20 @@ def _read_npz(path: Path, z: zipfile.ZipFile) -> ImportedCloud:
     except ValueError as exc:
         raise _refuse(path, "a domain_spec of JSON text", str(exc)[:80]) from None
     return ImportedCloud(x=arrays["x"], volume=arrays["volume"], fixed=arrays["fixed"],
-                         domain=arrays.get("domain"), spec=spec, format="npz")
+                         domain=arrays.get("domain"), spec=spec, format="npz",
+                         notes=relaxed_note(arrays["relaxed"]) if "relaxed" in arrays else [])
+
+
+def relaxed_note(record: np.ndarray) -> list[str]:
+    """The note that says what this package relaxed a cloud for (the ``relaxed`` record of CloudArrays.save): its
+    Stokes default is small for that gradient, kernel and h, not for others; an unreadable record is no note."""
+    try:
+        r = json.loads(str(record))
+        return [f"relaxed by taichi_sph for {r['gradient']} with {r['kernel']}, h = {float(r['h']):.6g} "
+                f"({float(r['h_dx']):.4g} dx), to {r['norm']} {float(r['reached']):.4g} (threshold "
+                f"{float(r['threshold']):.4g}); its Stokes default is that small for these, not for another h"]
+    except (ValueError, KeyError, TypeError):
+        return []
 
 
 def _pysph_fluid(path: Path, particles: dict) -> tuple[str, dict]:

@@ -222,7 +222,9 @@ def run(ctx, cfg) -> dict:
         cpu = time.process_time() - cpu0
         ctx.log(f"relax: {result.message} ({result.gradient_evaluations} evaluations, {result.wall_time:.2f} s)")
         arrays = cloud.to_arrays()
-        arrays.meta = dict(arrays.meta, relaxed=cfg.gradient)
+        arrays.meta = dict(arrays.meta, relaxed={
+            "gradient": cfg.gradient, "kernel": cloud.kernel, "h": cloud.h, "h_dx": cloud.h / cloud.dx,
+            "norm": cfg.norm, "threshold": cfg.threshold, "reached": result.final[cfg.norm]})
         arrays.save(out_file)
         final = dict(result.final, smooth=ops.stokes_stats(cfg.gradient)["smooth"])
         if cloud.offset.any():   # go on from the positions saved, rounded to the cloud's coordinates: as a cache hit
