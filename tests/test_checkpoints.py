@@ -450,3 +450,35 @@ def test_a_resume_with_an_edited_scene_keeps_none_of_the_old_outputs(tmp_path):
         sorted(p.name for p in (tmp_path / "ref" / "frames").iterdir())
     with np.load(tmp_path / "o" / "fields.npz") as a, np.load(tmp_path / "ref" / "fields.npz") as b:
         assert sorted(a.files) == sorted(b.files) and "stokes_r1" not in a.files
+
+
+def test_a_resumed_advection_s_gif_has_every_frame(tmp_path):
+    """A hostile user's find (documented until 2026-12-25): the GIF of a run stopped in its advection and resumed
+    started at the checkpoint, 7 frames where the uninterrupted run had 11. The frames are now kept in checkpoint/
+    as they are drawn; the resumed GIF is the uninterrupted one, frame for frame. A damaged one: the GIF starts at
+    the checkpoint, with a note."""
+    import imageio.v3 as iio
+
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    scene = {"name": "gif", "cloud": {"layout": "cartesian", "n": 100},
+             "advect": {"t_end": 0.4, "gamma": 0.05, "integrator": "rk4", "velocity": {"reverse_at": 0.2},
+                        "stokes_every": 0.1, "checkpoint_every": 0.1, "frames_every": 0.04},
+             "outputs": {"image": False, "plots": False, "gif": True}}
+    run_scene(parse_scene(scene), out=tmp_path / "ref", quiet=True)
+    want = iio.imread(tmp_path / "ref" / "advect.gif", index=None)
+    assert len(want) == 11
+    stop_in_advection(scene, tmp_path / "out")
+    staging = tmp_path / "out.staging"
+    kept = sorted(p.name for p in (staging / "checkpoint").glob("gif_frame_*.npz"))
+    assert 5 <= len(kept) < 11
+    run_scene(parse_scene(scene), out=tmp_path / "out", resume=True, quiet=True)
+    got = iio.imread(tmp_path / "out" / "advect.gif", index=None)
+    assert got.shape == want.shape and np.array_equal(got, want)
+    assert not (tmp_path / "out" / "checkpoint").exists()
+
+    stop_in_advection(scene, tmp_path / "dmg")
+    (tmp_path / "dmg.staging" / "checkpoint" / "gif_frame_00002.npz").write_bytes(b"garbage")
+    run_scene(parse_scene(scene), out=tmp_path / "dmg", resume=True, quiet=True)
+    assert len(iio.imread(tmp_path / "dmg" / "advect.gif", index=None)) == 11 - len(kept)
