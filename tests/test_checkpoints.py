@@ -331,6 +331,28 @@ def test_an_unreadable_checkpoint_is_noted(tmp_path, content, note):
     assert notes == [f"relax: checkpoint relax.npz {note}; starting over"]
 
 
+def test_a_signal_the_process_ignores_writes_no_checkpoint(tmp_path):
+    """A review's find: a SIGINT that the process ignores (a background job's, SIG_IGN inherited) was taken by the
+    guard, which wrote a checkpoint and logged it, though the run went on. It is now left ignored."""
+    import os
+    import signal
+
+    notes, saved = [], []
+    ck = Checkpoints(tmp_path, "relax", 1000, "hash", notes.append)
+    old = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with ck.guard():
+            assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN   # not taken over
+            for it in range(1, 20):
+                if it == 7:
+                    os.kill(os.getpid(), signal.SIGINT)
+                ck(it, it, lambda: saved.append(it) or {"arrays": {"x": np.arange(3.0)}, "meta": {}})
+        assert saved == [] and notes == []
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def test_a_signal_while_the_advection_writes_its_outputs_keeps_its_checkpoint(tmp_path):
     """A hostile user's find: the advect stage deleted its checkpoint as soon as its loop ended, so a SIGTERM
     while it wrote its outputs (the GIF) lost the whole advection, and --resume started again from t = 0. Now the

@@ -189,13 +189,14 @@ class Checkpoints:
         if threading.current_thread() is not threading.main_thread():
             yield
             return
-        old = {s: signal.getsignal(s) for s in SIGNALS}
+        # a signal the process ignores (SIGINT of a background job) stays ignored: no checkpoint, no note
+        old = {s: h for s in SIGNALS if (h := signal.getsignal(s)) != signal.SIG_IGN}
 
         def defer(signum, frame):
             if self._pending is None:
                 self._pending = (signum, old[signum])
 
-        for s in SIGNALS:
+        for s in old:
             signal.signal(s, defer)
         try:
             yield
