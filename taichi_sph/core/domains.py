@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import stat
 from dataclasses import dataclass
 
 import numpy as np
@@ -570,6 +571,8 @@ def mesh_faces(path: str) -> int:
     try:
         st = os.stat(path)
     except OSError:
+        return 0
+    if not stat.S_ISREG(st.st_mode):   # a pipe would block the read (files.not_a_file names it)
         return 0
     return _faces_of(os.path.abspath(path), st.st_size, st.st_mtime_ns)
 
