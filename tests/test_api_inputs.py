@@ -291,3 +291,98 @@ def test_threshold_zero_stops_at_round_off():
     r = relax_cloud(cloud, ops, RelaxConfig(threshold=0, method="fire", max_iterations=20000))
     assert not r.converged and r.message.startswith("round-off: max = ") and r.iterations < 5000
     assert r.final["max"] <= ROUNDOFF[True] / cloud.h
+
+
+# A second hostile round of the library API (2026-12-25)
+
+def test_stokes_stats_refuses_a_mask_that_is_not_one_flag_a_node(small):
+    """An integer 0/1 mask was read as indices: mean 9.75, max 10.57 where the mask's are 6.63 and 15.73."""
+    from taichi_sph.operators.gradients import stokes_stats
+
+    cloud, ops = small
+    g = ops.stokes_default("class")
+    want = stokes_stats(g, cloud.moving)
+    s = np.linalg.norm(g[cloud.moving], axis=1)
+    assert want["mean"] == pytest.approx(s.mean(), rel=1e-14) and want["max"] == s.max()
+    for bad in (cloud.moving.astype(int), cloud.moving[:5]):
+        with pytest.raises(ValueError, match=r"moving: expected a boolean mask of shape \(\d+,\)"):
+            stokes_stats(g, bad)
+    with pytest.raises(ValueError, match="moving: the mask selects no node"):
+        stokes_stats(g, np.zeros(len(g), bool))
+    x = cloud.positions()   # the smooth part without a box: the positions' bounds
+    assert stokes_stats(g, cloud.moving, x)["smooth"] == \
+        stokes_stats(g, cloud.moving, x, np.array([x.min(axis=0), x.max(axis=0)]))["smooth"]
+
+
+def test_dual_one_checks_the_array_it_writes_into(small):
+    """A short ti.ndarray segfaulted (exit 139), a scalar one aborted in LLVM (134), an f32 one rounded silently."""
+    import taichi as ti
+
+    cloud, ops = small
+    for out in (ti.ndarray(ti.types.vector(2, ti.f64), shape=10), ti.ndarray(ti.f64, shape=cloud.n),
+                ti.ndarray(ti.types.vector(2, ti.f32), shape=cloud.n), np.zeros((cloud.n, 2))):
+        with pytest.raises(ValueError, match=rf"out: expected a Taichi vector ndarray of shape \({cloud.n},\), 2 "
+                                             "components, f64"):
+            ops.dual_one("class", out=out)
+    mine = ti.ndarray(ti.types.vector(2, ti.f64), shape=cloud.n)
+    assert np.array_equal(ops.dual_one("r1", out=mine).to_numpy(), ops.stokes_default("r1"))
+
+
+def test_set_positions_refuses_coincident_nodes(small):
+    """Cloud(arrays) refused them; set_positions took them, and the Fatehi-Manzari matrix then held 4 NaN."""
+    cloud, _ = small
+    x = cloud.positions()
+    m = np.flatnonzero(cloud.moving)
+    y = x.copy()
+    y[m[9]] = y[m[4]]
+    with pytest.raises(CloudError, match=r"nodes \d+ and \d+ coincide"):
+        cloud.set_positions(y)
+    assert np.array_equal(cloud.positions(), x)
+
+
+def test_an_advection_of_a_cloud_already_outside_its_domain_is_refused_up_front():
+    """It ran and stopped at step 1 with "blow-up ... left the domain by more than 1 dx; reduce dt, use dt: auto",
+    advice that could not help: the node was outside before the first step."""
+    from taichi_sph.advect.advection import Advection
+    from taichi_sph.config import AdvectConfig
+
+    cloud, ops = _pair(400)
+    y = cloud.positions()
+    first = int(np.flatnonzero(cloud.moving)[3])
+    y[first] = [1.07, 0.5]   # 1.4 dx beyond the wall, among the fixed layers
+    cloud.set_positions(y)
+    with pytest.raises(CloudError, match=rf"advect: moving node {first} at \[1.07, 0.5\] is more than 1 dx outside "
+                                         "the domain before the advection starts"):
+        Advection(cloud, Operators(cloud), AdvectConfig(t_end=0.1, gamma=0.0))
+
+
+def test_the_taichi_solver_backend_before_taichi_names_the_init():
+    code = textwrap.dedent("""
+        import numpy as np, scipy.sparse as sp
+        from taichi_sph.diffusion.solvers import solve
+        a = sp.diags([-np.ones(99), 2.5 * np.ones(100), -np.ones(99)], [-1, 0, 1]).tocsr()
+        try:
+            solve(a, np.ones(100), "cg", symmetric=True, backend="taichi")
+        except RuntimeError as exc:
+            print(exc)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "Taichi is not initialised: call taichi_sph.runtime.init" in out.stdout, out.stdout + out.stderr
+
+
+def test_the_prelude_s_message_names_the_cap_the_caller_gave():
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.relax import relax_cloud
+
+    cloud, ops = _pair(400)
+    res = relax_cloud(cloud, ops, RelaxConfig(gradient="r1", prelude="class", threshold=1e-6, max_iterations=7,
+                                              method="fire"))
+    assert res.iterations == 7 and not res.converged
+    assert res.message.startswith("max_iterations (7) reached"), res.message
+
+
+def test_a_negative_seed_and_h_factor_are_named():
+    with pytest.raises(CloudError, match=r"runtime.seed: expected a whole number >= 0 .* got -1"):
+        make_cloud("halton", 2, 100, [[0, 0], [1, 1]], seed=-1)
+    with pytest.raises(CloudError, match=r"kernel.h_factor: expected a positive smoothing length, got -1"):
+        Cloud(make_cloud("halton", 2, 100, [[0, 0], [1, 1]]), h_factor=-1)

@@ -95,9 +95,11 @@ class Advection:
         if not isinstance(config, AdvectConfig):
             raise TypeError(f"config: expected an AdvectConfig (taichi_sph.config), got {type(config).__name__}")
         self.cloud, self.ops, self.config = cloud, ops, config
+        checks = StepChecks(cloud)
+        checks.refuse_outside(cloud)
         self.rhs = RightHandSide(cloud, ops, config)   # ValueError for an unknown field or dimension
         self.spectral = SpectralRadius(self.rhs, seed)
-        self.stepper = STEPPERS[config.integrator](self.rhs, self.spectral, StepChecks(cloud))
+        self.stepper = STEPPERS[config.integrator](self.rhs, self.spectral, checks)
         self.state = AdvectState(cloud, self.stepper.slots)
         self.plan: Optional[Plan] = None
         self._plan_used = False

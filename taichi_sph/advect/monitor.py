@@ -11,7 +11,7 @@ an amplified mode even when it saturates before anything overflows.
 import numpy as np
 import taichi as ti
 
-from taichi_sph.errors import RunError
+from taichi_sph.errors import CloudError, RunError
 
 ESCAPE_MARGIN = 1.0       # a moving node farther than this many dx outside the domain is a blow-up
 MAX_JUMP = 1.0            # a step moving a node by more than this many h beyond dt (max|v| + gamma s_max) is one
@@ -57,11 +57,23 @@ class StepChecks:
         self._sdf, self._margin = cloud.sdf, margin
 
     def __call__(self, state) -> np.ndarray:
-        c = state.cloud
-        checks = np.array(_step_checks(c.x, state.x0, c.fixed, self._lo, self._hi, c.dim))
+        return self._checks(state.cloud, state.x0)
+
+    def _checks(self, c, x0) -> np.ndarray:
+        checks = np.array(_step_checks(c.x, x0, c.fixed, self._lo, self._hi, c.dim))
         if self._sdf is not None:   # the signed distance is tighter than the bounding box
             checks[3:] = self._sdf.beyond(c.x, c.fixed, self._margin)
         return checks
+
+    def refuse_outside(self, cloud) -> None:
+        """CloudError naming the first moving node already beyond the margin of the domain before an advection,
+        which its first step would take for a blow-up."""
+        nout, first = self._checks(cloud, cloud.x)[3:]
+        if nout:
+            i = int(first)
+            raise CloudError(f"advect: moving node {i} at {cloud.positions()[i].tolist()} is more than "
+                             f"{ESCAPE_MARGIN:g} dx outside the domain before the advection starts ({int(nout)} such "
+                             "nodes); expected the moving nodes inside it (relax_cloud refuses such a cloud too)")
 
 
 class Monitor:

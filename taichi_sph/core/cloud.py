@@ -11,6 +11,7 @@ cloud is never truncated.
 """
 
 
+import dataclasses
 import math
 
 import numpy as np
@@ -76,7 +77,9 @@ class Cloud:
         # how the scene set h, for messages that name the key
         self._h_key = f"kernel.h = {h:g}" if h is not None else f"kernel.h_factor = {h_factor:g}, h = {self.h:.4g}"
         if not (self.h > 0 and math.isfinite(self.h)):
-            raise CloudError(f"kernel.h: expected a positive smoothing length, got {self.h}")
+            key = "kernel.h" if h is not None else "kernel.h_factor"
+            raise CloudError(f"{key}: expected a positive smoothing length, got {h if h is not None else h_factor!r} "
+                             f"(h = {self.h:.4g})")
         check_precision(self.h, self.dim, rt.precision, self._h_key.split(" = ")[0])
         self.sigma = k.sigma[self.dim]
         self.radius = k.support * self.h
@@ -237,6 +240,7 @@ class Cloud:
         if x.shape != (self.n, self.dim) or x.dtype.kind not in "fiu" or not np.all(np.isfinite(x)):
             what = f"shape {x.shape}" if x.shape != (self.n, self.dim) else "non-finite or non-real values"
             raise CloudError(f"positions: expected finite real ({self.n}, {self.dim}) positions, got {what}")
+        check_duplicates(dataclasses.replace(self.arrays, x=np.asarray(x, np.float64)))   # eq. 17 is 0/0 there
         old = self.x.to_numpy()
         self.x.from_numpy(self.to_device(x))
         try:

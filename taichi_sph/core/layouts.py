@@ -201,6 +201,8 @@ def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int
         raise CloudError(f"cloud.boundary_layers: expected a whole number >= 0, got {layers!r}")
     if isinstance(jitter, bool) or not isinstance(jitter, (int, float, np.integer, np.floating)) or not 0 <= jitter <= 1:
         raise CloudError(f"cloud.jitter: expected a number between 0 and 1 (of a lattice cell), got {jitter!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise CloudError(f"runtime.seed: expected a whole number >= 0 (it seeds the cloud), got {seed!r}")
     check_scale(domain, n)
     m, dxa = lattice(domain, n)
     rng = np.random.default_rng(seed)

@@ -272,8 +272,10 @@ def krylov(a: sp.spmatrix, b: np.ndarray, method: str = "cg", tol: float = 1e-10
     info: dict = {"method": method, "preconditioner": preconditioner, "backend": backend, "note": None}
     m, fallback = None, None
     if backend == "taichi":
+        from taichi_sph import runtime
         from taichi_sph.diffusion.sparse import Csr
 
+        runtime.current()   # RuntimeError "Taichi is not initialised: call taichi_sph.runtime.init ..."
         a = sorted_csr(a)
         product = Csr.of(a, np.float64)
     else:

@@ -347,9 +347,17 @@ def stokes_stats(dual_one: np.ndarray, moving: np.ndarray, x: np.ndarray | None 
     """Mean, RMS and max of s_i = |grad*_i 1| over the moving nodes (docs/conventions.md §2); with the positions
     and the domain's box, its smooth part too (:func:`smooth_part`)."""
     g = np.asarray(dual_one, dtype=np.float64)
+    moving = np.asarray(moving)
+    if moving.dtype != bool or moving.shape != g.shape[:1]:   # 0/1 integers would index nodes 0 and 1
+        raise ValueError(f"moving: expected a boolean mask of shape ({len(g)},), True for the moving nodes "
+                         f"(cloud.moving); got {moving.dtype} of shape {moving.shape}")
+    if not moving.any():
+        raise ValueError("moving: the mask selects no node; the Stokes default is taken over the moving nodes")
     s = np.linalg.norm(g[moving], axis=1)
     out = {"mean": float(s.mean()), "rms": float(np.sqrt(np.mean(s * s))), "max": float(s.max())}
     if x is not None:
+        if box is None:   # the positions' own bounds
+            box = np.array([np.min(x, axis=0), np.max(x, axis=0)])
         out["smooth"] = smooth_part(g, x, moving, box)
     return out
 
@@ -426,10 +434,21 @@ class Operators:
         keep it with ``.to_numpy()`` or pass ``out``.
         """
         gid = gradient_id(gradient)
-        out = self.out if out is None else out
+        out = self.out if out is None else self._checked_out(out)
         if gid == R1:
             self.b_matrices()
         return self._walk(gid).dual_one(out)
+
+    def _checked_out(self, out):
+        """``out`` if it is a device vector ndarray (N,) of the cloud's dimension and precision, else ValueError."""
+        c = self.cloud
+        n = getattr(out, "n", None)
+        if not isinstance(out, ti.Ndarray) or tuple(out.shape) != (c.n,) or n != c.dim or out.dtype != c.ti_real:
+            what = (f"a {type(out).__name__} of shape {tuple(getattr(out, 'shape', ()))}, {n or 1} components, "
+                    f"{getattr(out, 'dtype', type(out).__name__)}")
+            raise ValueError(f"out: expected a Taichi vector ndarray of shape ({c.n},), {c.dim} components, "
+                             f"{c.ti_real} (ti.ndarray(ti.types.vector({c.dim}, {c.ti_real}), shape={c.n})); got {what}")
+        return out
 
     def _walk(self, gid: int) -> CellWalk:
         self.cloud.check_runtime()

@@ -117,7 +117,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         raise TypeError(f"config: expected a RelaxConfig (taichi_sph.config), got {type(config).__name__}")
     if progress is not None and not callable(progress):
         raise TypeError(f"progress: expected a callable progress(iteration, stats) or None, got {progress!r}")
-    if isinstance(stiffness_iterations, bool) or not isinstance(stiffness_iterations, int) or stiffness_iterations < 1:
+    if isinstance(stiffness_iterations, bool) or not isinstance(stiffness_iterations, (int, np.integer)) \
+            or stiffness_iterations < 1:
         raise ValueError(f"stiffness_iterations: expected a whole number >= 1 of power iterations, got "
                          f"{stiffness_iterations!r}")
     if not isinstance(track_functional, bool):
@@ -182,9 +183,13 @@ def _next_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, 
         progress(offset + it, stats)
 
     rest = config.model_copy(update={"max_iterations": max(config.max_iterations - offset, 0)})
-    return _relax_stage(cloud, ops, rest, chosen, progress and shifted, stiffness_iterations, track_functional,
-                        None if time_limit is None else time_limit - (time.perf_counter() - t_start),
-                        checkpoint and tag, resume, time.perf_counter(), stiffness)
+    result = _relax_stage(cloud, ops, rest, chosen, progress and shifted, stiffness_iterations, track_functional,
+                          None if time_limit is None else time_limit - (time.perf_counter() - t_start),
+                          checkpoint and tag, resume, time.perf_counter(), stiffness)
+    # the cap the caller gave (StoppingRule.final_message names the one this stage had: what the earlier ones left)
+    result.message = result.message.replace(f"max_iterations ({rest.max_iterations}) reached",
+                                            f"max_iterations ({config.max_iterations}) reached", 1)
+    return result
 
 
 def _add_counts(result: RelaxResult, other: dict) -> None:
