@@ -30,10 +30,27 @@ AutoOrPositive = Annotated[Union[Literal["auto"], float], AfterValidator(_auto_o
 STAGES = ("relax", "stokes", "diffusion", "advect")   # the order in which present stages run
 
 
+def _plain(v):
+    """A NumPy scalar as the Python number it holds, a tuple as a list: what strict validation takes."""
+    if type(v).__module__ == "numpy" and hasattr(v, "item") and getattr(v, "ndim", None) == 0:
+        return v.item()
+    return list(v) if isinstance(v, tuple) else v
+
+
 class Section(BaseModel):
     # allow_inf_nan=False: inf/nan are refused for every float key (a NaN must never enter a run)
     # validate_assignment: a Python caller's cfg.threshold = -5 is checked as the constructor checks it
-    model_config = ConfigDict(extra="forbid", validate_default=True, allow_inf_nan=False, validate_assignment=True)
+    # strict: a Python caller's True or "100" is refused as a scene's is (NumPy scalars and tuples are taken)
+    model_config = ConfigDict(extra="forbid", validate_default=True, allow_inf_nan=False, validate_assignment=True,
+                              strict=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _numpy_scalars(cls, data):
+        return {k: _plain(v) for k, v in data.items()} if isinstance(data, dict) else data
+
+    def __setattr__(self, name, value):
+        super().__setattr__(name, _plain(value))
 
 
 class RuntimeConfig(Section):

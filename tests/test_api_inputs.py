@@ -386,3 +386,32 @@ def test_a_negative_seed_and_h_factor_are_named():
         make_cloud("halton", 2, 100, [[0, 0], [1, 1]], seed=-1)
     with pytest.raises(CloudError, match=r"kernel.h_factor: expected a positive smoothing length, got -1"):
         Cloud(make_cloud("halton", 2, 100, [[0, 0], [1, 1]]), h_factor=-1)
+
+
+@pytest.mark.parametrize("make", [
+    lambda C: C.RelaxConfig(max_iterations=True), lambda C: C.RelaxConfig(max_iterations="100"),
+    lambda C: C.RelaxConfig(threshold=True), lambda C: C.RelaxConfig(threshold="0.5"),
+    lambda C: C.RelaxConfig(step=True), lambda C: C.CloudConfig(boundary_layers=True),
+    lambda C: C.AdvectConfig(t_end="2"), lambda C: setattr(C.RelaxConfig(), "max_iterations", False),
+])
+def test_python_configs_refuse_booleans_and_strings_as_a_scene_does(make):
+    """config.py said "2500.5 and true are refused", and docs/bad_input.md "a boolean is not a number, a quoted '5'
+    is not an integer": true of scene files only. From Python, RelaxConfig(max_iterations=True) was 1, "100" 100,
+    threshold=True 1.0 (a hostile user's find, 2026-12-25)."""
+    from pydantic import ValidationError
+
+    import taichi_sph.config as C
+
+    with pytest.raises(ValidationError):
+        make(C)
+
+
+def test_python_configs_take_numpy_scalars_and_tuples():
+    import taichi_sph.config as C
+
+    cfg = C.RelaxConfig(max_iterations=np.int64(5), threshold=np.float32(0.5))
+    assert cfg.max_iterations == 5 and type(cfg.max_iterations) is int and cfg.threshold == 0.5
+    cfg.max_iterations = np.int64(7)
+    assert type(cfg.max_iterations) is int
+    assert C.AdvectConfig(average_window=(0.2, 0.8)).average_window == [0.2, 0.8]
+    assert C.RelaxConfig(threshold=1, max_iterations=1e3).max_iterations == 1000
