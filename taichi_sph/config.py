@@ -221,8 +221,11 @@ class OutputsConfig(Section):
     plots: bool = True     # plots/*.png (histories, series, studies)
     frames: bool = False   # frames/*.png of an advection
     gif: bool = False      # an animated GIF of the frames
-    fields: bool = False   # fields.npz: positions and per-node results (after an advection the stages' arrays belong to x_initial; docs/conventions.md §8)
-    vtk: bool = False      # cloud.vtu (meshio): final positions, fixed flags, volumes, the Stokes default there and the saved per-node fields computed there; after an advection its displacement, and cloud_initial.vtu with the earlier fields (docs/conventions.md §8)
+    fields: bool = False   # fields.npz: positions and per-node results (after an advection the stages' arrays
+    #                        belong to x_initial; docs/conventions.md §8)
+    vtk: bool = False      # cloud.vtu (meshio): final positions, fixed flags, volumes, the Stokes default there
+    #                        and the saved per-node fields computed there; after an advection its displacement,
+    #                        and cloud_initial.vtu with the earlier fields (docs/conventions.md §8)
 
 
 class FitConfig(Section):

@@ -51,7 +51,8 @@ def init(arch: str = "auto", precision: str = "f64", seed: int = 0, verbose: boo
         ti.set_logging_level(ti.INFO if verbose else ti.ERROR)
         got = next((name for name in ("cuda", "vulkan") if is_arch_supported(backends[name])), "cpu")
     elif arch != "cpu" and not is_arch_supported(backends[arch]):
-        raise RuntimeError(f"arch {arch!r} is not available on this machine (use arch 'cpu' or 'auto'; on the command line --arch cpu or auto)")
+        raise RuntimeError(f"arch {arch!r} is not available on this machine (use arch 'cpu' or 'auto'; on the "
+                           "command line --arch cpu or auto)")
     else:
         got = arch
     ti.init(arch=backends[got], default_fp=fp, default_ip=ti.i32, random_seed=seed,

@@ -24,8 +24,8 @@ from taichi_sph.studies.registry import OUTPUT_FILES
 
 MARKER = ".taichi_sph-run"
 LOCK_HEADER = "taichi_sph lock"
-RUN_FILES = {"metrics.json", "report.md", "fields.npz", "cloud.vtu", "cloud_initial.vtu", "relaxed_cloud.npz", "advect.gif",
-             MARKER} | OUTPUT_FILES   # what a run (or a sweep's study) writes at the top of its folder (and *.png)
+RUN_FILES = {"metrics.json", "report.md", "fields.npz", "cloud.vtu", "cloud_initial.vtu", "relaxed_cloud.npz",
+             "advect.gif", MARKER} | OUTPUT_FILES   # what a run (or a sweep's study) writes at the top of its folder (and *.png)
 OUTPUT_DIRS = {"plots": ".png", "frames": ".png", "checkpoint": ".npz"}   # folders a run writes: file suffix
 SWEEP_DIRS = ("runs", "runs.held")   # a sweep's run folders: by index, and those of values no longer swept
 FORCE_HINT = "choose another --out (or name:), move it away yourself, or pass --force to replace it"
