@@ -60,6 +60,29 @@ def test_fit_recovers_known_exponents():
     assert c == pytest.approx(np.log(2.5), abs=1e-10)
 
 
+def test_nearly_collinear_x_are_not_fitted_and_a_fit_gives_its_standard_errors():
+    """A hostile user's find: gamma proportional to h^2 typed to 3 digits (0.3, 0.153, 0.075, 0.0383 against n =
+    100, 196, 400, 784) gave gamma^-22.809 h^44.668, reported as measured (standard errors about 43 and 87)."""
+    from taichi_sph.studies.fits import FIT_MIN_SEPARATION
+
+    h = 1.0 / np.sqrt([100, 196, 400, 784])
+    g = np.array([0.3, 0.153, 0.075, 0.0383])
+    s = np.array([0.11, 0.16, 0.25, 0.37])
+    with pytest.raises(ValueError, match="nearly collinear in log"):
+        fit_power_law(np.vstack([g, h]), s)
+    rng = np.random.default_rng(1)   # a grid is far from collinear, and noisy data give the noise's standard error
+    gg, hh = np.meshgrid([0.3, 0.1, 0.03, 0.01], h)
+    gg, hh = gg.ravel(), hh.ravel()
+    noise = rng.normal(0.0, 0.05, gg.size)
+    exps, c, err = fit_power_law(np.vstack([gg, hh]), 2.0 * gg**-0.65 * hh**0.35 * np.exp(noise), stderr=True)
+    design = np.column_stack([np.log(gg), np.log(hh), np.ones(gg.size)])   # the textbook formula, independently
+    resid = np.log(2.0 * gg**-0.65 * hh**0.35 * np.exp(noise)) - design @ np.array([*exps, c])
+    want = np.sqrt(np.diag(resid @ resid / (gg.size - 3) * np.linalg.inv(design.T @ design)))[:2]
+    assert err == pytest.approx(want, rel=1e-10) and abs(exps[0] + 0.65) < 4 * err[0]
+    assert fit_power_law(np.array([[1.0, 2.0]]), np.array([1.0, 2.0]), stderr=True)[2] is None   # no residual
+    assert 0 < FIT_MIN_SEPARATION < 0.1
+
+
 def test_compute_fits_groups_and_skips_unusable_runs():
     runs = []
     for grad, order in (("class", 1.0), ("r1", 2.0)):

@@ -115,12 +115,14 @@ def _fit_group(fit: FitConfig, by: dict, rows: list) -> dict:
         why = f"{xkeys[int(np.flatnonzero(np.ptp(xs, axis=1) == 0)[0])]} does not vary{where}"
     else:
         try:
-            exps, c = fit_power_law(xs, ys)
+            exps, c, err = fit_power_law(xs, ys, stderr=True)
         except ValueError as exc:   # collinear in log: only a combination of the exponents is known
             why = f"x: {', '.join(xkeys)}: {exc}{where}"
         else:
-            return {"what": fit.name, "y": fit.y, "x": xkeys, "by": by, "value": exps[0] if len(exps) == 1 else exps,
-                    "intercept": c, "data": {"x": xs.tolist(), "y": ys.tolist()}}
+            one = len(exps) == 1
+            return {"what": fit.name, "y": fit.y, "x": xkeys, "by": by, "value": exps[0] if one else exps,
+                    "stderr": err[0] if one and err else err, "intercept": c,
+                    "data": {"x": xs.tolist(), "y": ys.tolist()}}
     return {"what": fit.name, **({"by": by} if by else {}), "why": why}
 
 
