@@ -93,6 +93,26 @@ def test_compare_gives_the_error_ratio_and_the_order_difference():
     assert e["within"] is False
 
 
+def test_without_fire_the_reference_is_the_sweep_s_first_method_and_auto_is_its_own():
+    """A hostile user's finds: without fire the reference was the alphabetically first method (active before
+    descent, every ratio inverted against the docstring's "first method of the sweep"), and auto's runs were filed
+    under the method it picked, so that fire's cells held every N twice."""
+    from taichi_sph.studies.relax_methods import _by_method
+
+    (e,) = compare({"descent": _rows("descent", 1.0, 2.0), "active": _rows("active", 1.2, 2.0)})
+    assert (e["method"], e["reference"]) == ("active", "descent")
+    runs = []
+    for asked, ran in (("auto", "fire"), ("fire", "fire")):
+        for r in _rows(ran, 1.0, 2.0):
+            runs.append({"status": "ok", "params": {}, "cloud": {"n_interior": r["n"], "dx": r["dx"]},
+                         "relax": {"threshold": 0.5, "method": ran, "method_requested": asked, "gradient": "r1"},
+                         "diffusion": {"laplacian": "weak", "gradient": "r1", "error_l2": r["error_l2"],
+                                       "error_max": r["error_l2"]}})
+    by = _by_method(runs)
+    assert list(by) == ["auto", "fire"] and [len(v) for v in by.values()] == [3, 3]
+    assert {r["method_ran"] for r in by["auto"]} == {"fire"} and {r["method"] for r in by["auto"]} == {"auto"}
+
+
 def test_compare_accepts_equal_results_and_pairs_only_common_sizes():
     (e,) = compare({"fire": _rows("fire", 1.0, 2.0), "active": _rows("active", 1.05, 2.0, ns=(400, 1600))})
     assert e["n"] == [400, 1600] and e["error_ratio_gmean"] == pytest.approx(1.05, rel=1e-12)

@@ -29,14 +29,17 @@ ORDER_TOLERANCE = 0.15           # fitted orders within +- this
 
 
 def _by_method(runs: list[dict]) -> dict[str, list[dict]]:
-    """Rows of the convergence table per relax method that ran (the raw cloud, threshold null, is left out)."""
+    """Rows of the convergence table per relax method the scene asked for (``auto`` apart from the method it picked,
+    which each row keeps as ``method_ran``), in the order of the sweep's runs; the raw cloud (threshold null) is
+    left out."""
     out: dict[str, list[dict]] = {}
     for run in runs:
         relax = run.get("relax")
         if not isinstance(relax, dict) or relax.get("threshold") is None:
             continue
+        asked = str(relax.get("method_requested") or relax.get("method"))
         for row in rows_of([run]):
-            out.setdefault(str(relax.get("method")), []).append(dict(row, method=relax.get("method")))
+            out.setdefault(asked, []).append(dict(row, method=asked, method_ran=relax.get("method")))
     return out
 
 
@@ -45,7 +48,7 @@ def compare(rows_by_method: dict[str, list[dict]], reference: str | None = None)
     methods = sorted(rows_by_method)
     if not methods:
         return []
-    ref = reference or (REFERENCE if REFERENCE in rows_by_method else methods[0])
+    ref = reference or (REFERENCE if REFERENCE in rows_by_method else next(iter(rows_by_method)))   # the sweep's first
     index = {m: {(r["laplacian"], r["gradient"], r["threshold"], r["n"]): r for r in rows}
              for m, rows in rows_by_method.items()}
     out = []
@@ -113,7 +116,7 @@ def relax_methods(scene, runs: list[dict], folder: Path) -> dict:
         return out
     folder.mkdir(parents=True, exist_ok=True)
     out["files"].append(write_csv([r for m in sorted(by) for r in by[m]], folder / CSV_NAME,
-                                  ["method"] + COLUMNS).name)
+                                  ["method", "method_ran"] + COLUMNS).name)
     for m, rows in sorted(by.items()):
         if scene is None or scene.outputs.plots:
             out["files"] += ["plots/" + f for f in plots(rows, orders[m], folder / "plots", prefix=f"{m}_",
