@@ -1,6 +1,7 @@
 """Sweep expansion (product and zipped keys) and the power-law fits of gathered runs."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -187,3 +188,29 @@ def test_repeated_sweep_values_and_fit_names_refused(tmp_path, capsys, sweep, fi
     path.write_text(yaml.safe_dump({"cloud": {"n": 100}, "stokes": {}, "sweep": sweep, "fits": fits}))
     assert main(["validate", str(path)]) == 2
     assert says in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("data, says", [
+    ({"cloud": {"layout": "cartesian"}, "advect": {"t_end": 0.1}, "sweep": {"cloud.n": [100, 105, 400]}},
+     "sweep: runs 0 and 1 are the same run (cloud.n 100 / 105: a Cartesian cloud.n is rounded to the nearest full "
+     "lattice)"),
+    ({"kernel": {"h": 0.1}, "stokes": {}, "sweep": {"kernel.h_factor": [1.2, 1.5]}},
+     "sweep: runs 0 and 1 are the same run (kernel.h_factor 1.2 / 1.5: kernel.h_factor is unused while kernel.h is "
+     "set)"),
+])
+def test_a_sweep_whose_values_make_the_same_run_is_refused(data, says):
+    """A hostile user's finds: cartesian cloud.n 100 and 105 make one 10 x 10 lattice, and validate said ok; the
+    gamma study then said "9 runs" over 6 cells and fitted -0.558 where the distinct runs give -0.592, and a user fit
+    over the two gave an exponent of 4.6e-15. A kernel.h_factor swept under a set kernel.h changed nothing."""
+    with pytest.raises(SceneError, match=re.escape(says)):
+        parse_scene(data)
+
+
+def test_the_swept_values_are_the_scene_s_so_that_1e2_and_100_are_one_group():
+    """A hostile user's find: by: [cloud.n] split the runs of cloud.n 100 and 1e2 into two groups of one run each,
+    so that no fit was made (the params kept the YAML value 100.0)."""
+    scene = parse_scene({"stokes": {}, "sweep": {"cloud.n,kernel.h_factor": [[100, 1.2], [1e2, 1.5], [400, 1.2]]}})
+    params = [p for p, _ in expand_sweep(scene)]
+    assert params == [{"cloud.n": 100, "kernel.h_factor": 1.2}, {"cloud.n": 100, "kernel.h_factor": 1.5},
+                      {"cloud.n": 400, "kernel.h_factor": 1.2}]
+    assert all(type(p["cloud.n"]) is int for p in params)

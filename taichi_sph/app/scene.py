@@ -403,9 +403,42 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
         if count > MAX_SWEEP_RUNS:
             raise SceneError(f"sweep: {count} combinations (got {len(scene.sweep)} keys); "
                              f"expected at most {MAX_SWEEP_RUNS} runs")
-        for _ in expand_sweep(scene, data):   # every combination must validate too
-            pass
+        _check_distinct_runs(expand_sweep(scene, data), prefix)   # every combination must validate too
     return scene
+
+
+def _effective(sub: Scene) -> str:
+    """A combination's scene as its run sees it: a Cartesian box cloud by its lattice's node count (cloud.n 100 and
+    105 make one 10 x 10 lattice), kernel.h_factor left out while kernel.h is set (it is then unused)."""
+    d = sub.model_dump(mode="json")
+    d.pop("name", None)
+    c = sub.cloud
+    if c.layout == "cartesian" and not isinstance(c.domain, dict):
+        from taichi_sph.core.build import DEFAULT_N, domain_box
+        from taichi_sph.core.layouts import lattice
+
+        m, _ = lattice(domain_box(c.domain, sub.dim), c.n if c.n is not None else DEFAULT_N)
+        d["cloud"]["n"] = [int(v) for v in m]
+    if sub.kernel.h is not None:
+        d["kernel"].pop("h_factor", None)
+    return json.dumps(d, sort_keys=True)
+
+
+def _check_distinct_runs(combos, prefix: str = "") -> None:
+    """Refuse a sweep two of whose combinations make the same run (its result counted twice by every fit and
+    study), naming the keys and why they do not change it."""
+    seen: dict[str, tuple[int, dict]] = {}
+    for index, (params, sub) in enumerate(combos):
+        key = _effective(sub)
+        if key in seen:
+            first, before = seen[key]
+            differ = ", ".join(f"{k} {before.get(k)} / {params[k]}" for k in params if params[k] != before.get(k))
+            why = ("a Cartesian cloud.n is rounded to the nearest full lattice" if "cloud.n" in params and
+                   sub.cloud.layout == "cartesian" else "kernel.h_factor is unused while kernel.h is set"
+                   if "kernel.h_factor" in params and sub.kernel.h is not None else "they do not change the run")
+            raise SceneError(f"{prefix}sweep: runs {first} and {index} are the same run ({differ}: {why}); its result "
+                             "would weigh twice in every fit and study; expected values that make distinct runs")
+        seen[key] = (index, params)
 
 
 class SceneLoader(yaml.SafeLoader):
@@ -672,4 +705,18 @@ def expand_sweep(scene: Scene, raw: dict | None = None):
                 _set_dotted(data, k, v)
         data["name"] = scene.name
         label = ", ".join(f"{k}={v}" for k, v in params.items())
-        yield params, parse_scene(data, name=scene.name, prefix=f"sweep[{label}]: ", base=scene.base)
+        sub = parse_scene(data, name=scene.name, prefix=f"sweep[{label}]: ", base=scene.base)
+        yield _as_validated(params, sub), sub
+
+
+def _as_validated(params: dict, sub: Scene) -> dict:
+    """The swept values as the validated scene holds them (cloud.n: 1e2 is 100), so that fits group 100 and 1e2 as
+    one; a value the scene does not hold as it was given (a mapping's path) stays as given."""
+    dump = sub.model_dump(mode="json")
+    out = {}
+    for k, v in params.items():
+        node = dump
+        for part in k.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        out[k] = node if isinstance(v, (int, float)) and not isinstance(v, bool) and real_number(node) else v
+    return out
