@@ -633,6 +633,18 @@ def test_gamma_study_with_gamma_tied_to_h_fits_nothing_it_cannot_determine(tmp_p
     assert "- stokes: not fitted: the x values are collinear in log" in (out / "report.md").read_text()
 
 
+def test_gamma_study_says_why_a_fit_is_not_made():
+    """A hostile user's find: with kernel.h fixed (h constant) the study printed no fit line and no reason."""
+    from taichi_sph.studies.advect import _fit
+
+    rows = [{"gamma": g, "h": 0.05, "s": g ** -0.6} for g in (0.3, 0.1, 0.03, 0.01)]
+    assert _fit(rows, "s") == {"not_made": "h (cloud.n, kernel.h) does not vary over the runs with gamma > 0"}
+    assert _fit(rows[:3], "s") == {"not_made": "3 runs with gamma > 0 and a positive value; expected at least 4"}
+    assert _fit([dict(r, gamma=0.1, h=0.05 * (k + 1)) for k, r in enumerate(rows)], "s") == \
+        {"not_made": "advect.gamma does not vary over the runs with gamma > 0"}
+    assert _fit([dict(r, s_r1=None) for r in rows], "s_r1") is None   # not sampled: no line at all
+
+
 @pytest.mark.parametrize("study, sweep, differ", [
     ("gamma_sweep", {"advect.gamma": [0.1], "cloud.n": [64], "advect.integrator": ["rkc", "rk4"]},
      "advect.integrator (rkc / rk4)"),

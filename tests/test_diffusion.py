@@ -583,6 +583,35 @@ def test_study_orders_table_and_plots(tmp_path):
     json.dumps(out)                                                          # JSON-clean for metrics.json
 
 
+@pytest.mark.parametrize("relax, note", [
+    ({"converged": False}, "1 of 3 clouds stopped above the threshold (relax converged: false)"),
+    ({"norm": "mean"}, "relax.norm mean (the paper's thresholds are max-norm)"),
+    ({"gradient": "class"}, "relaxed with class, not r1"),
+])
+def test_the_study_says_where_its_clouds_are_not_what_their_label_says(tmp_path, relax, note):
+    """A hostile user's finds: a relaxation that stopped at max 0.656 (max_iterations) was labelled "Stokes <= 0.3"
+    with the paper's 2.10 beside its order; so were clouds relaxed to a mean-norm threshold or with class for an r1
+    Laplacian. Such a group now says why, and no paper order stands beside it."""
+    from taichi_sph.studies.diffusion import diffusion_study
+
+    runs = []
+    for k, n in enumerate((400, 1600, 6400)):
+        dx = n ** -0.5
+        r = {"gradient": "r1", "threshold": 0.3, "wall_time": 0.1, "iterations": 10, "norm": "max", "converged": True}
+        if k == 1 or "converged" not in relax:
+            r.update(relax)
+        runs.append({"status": "ok", "params": {"relax.threshold": 0.3, "cloud.n": n}, "folder": f"runs/{n}",
+                     "cloud": {"n_interior": n, "dx": dx, "h": 1.2 * dx}, "relax": r,
+                     "diffusion": {"laplacian": "weak", "gradient": "r1", "error_l2": 3 * dx**2, "error_max": 5 * dx**2,
+                                   "times": {"assemble": 0.01, "solve": 0.02}, "stokes": {"max": 0.2, "mean": 0.1},
+                                   "solver": "direct", "iterations": 0, "converged": True}})
+    (e,) = diffusion_study(runs, tmp_path)["orders"]
+    assert e["note"] == note and e["paper"] is None
+    clean = [dict(run, relax=dict(run["relax"], converged=True, norm="max", gradient="r1")) for run in runs]
+    (e,) = diffusion_study(clean, tmp_path / "clean")["orders"]
+    assert e["note"] is None and e["paper"] == 2.10
+
+
 def test_gmres_stops_at_maxiter_and_a_breakdown_is_noted():
     """A hostile user's finds: GMRES's maxiter counted restart cycles of 50 (maxiter 1 and 2 both ran 50
     iterations), and a BiCGStab breakdown (tol 1e-300) was reported converged: False with no note."""

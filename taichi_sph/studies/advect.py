@@ -30,8 +30,13 @@ def _rows(runs: list[dict]) -> list[dict]:
 def _fit(rows, key):
     """log y = a log gamma + b log h + c over the rows with gamma > 0 (the paper's fit)."""
     use = [r for r in rows if r["gamma"] > 0 and r.get(key) and r[key] > 0]
-    if len(use) < 4 or len({r["gamma"] for r in use}) < 2 or len({r["h"] for r in use}) < 2:
+    if not any(r.get(key) is not None for r in rows):   # not sampled (stokes_r1 without stokes_gradients: [r1])
         return None
+    if len(use) < 4:
+        return {"not_made": f"{len(use)} runs with gamma > 0 and a positive value; expected at least 4"}
+    for var, what in (("gamma", "advect.gamma"), ("h", "h (cloud.n, kernel.h)")):
+        if len({r[var] for r in use}) < 2:
+            return {"not_made": f"{what} does not vary over the runs with gamma > 0"}
     xs = np.array([[r["gamma"] for r in use], [r["h"] for r in use]])
     try:
         (a, b), c = fit_power_law(xs, np.array([r[key] for r in use]))

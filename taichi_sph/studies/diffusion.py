@@ -31,7 +31,7 @@ PAPER_ORDERS = {("weak", "r1", 1.0): 2.03, ("weak", "r1", 0.5): 2.08, ("weak", "
 FIGURE = {"class": 7, "r0": 8, "r1": 9}          # the paper's figure for each gradient (weak Laplacian)
 COLUMNS = ["laplacian", "gradient", "threshold", "n", "dx", "stokes_max", "stokes_mean", "stokes_smooth", "error_l2",
            "error_max", "relax_time", "assemble_time", "solve_time", "total_time", "solver", "iterations", "converged",
-           "relax_iterations", "folder"]
+           "relax_iterations", "relax_gradient", "relax_norm", "relax_converged", "folder"]
 
 
 def _threshold(run: dict):
@@ -60,6 +60,7 @@ def rows_of(runs: list[dict]) -> list[dict]:
                "solve_time": float(times.get("solve", 0.0)), "solver": d.get("solver"),
                "iterations": d.get("iterations"), "converged": d.get("converged"),
                "relax_iterations": relax.get("iterations"), "relax_cached": relax.get("cached"),
+               "relax_norm": relax.get("norm"), "relax_converged": relax.get("converged"),
                "folder": run.get("folder")}
         row["total_time"] = row["relax_time"] + row["assemble_time"] + row["solve_time"]
         rows.append(row)
@@ -81,6 +82,24 @@ def _label(threshold) -> str:
     return "raw cloud" if threshold is None else f"Stokes <= {threshold:g}"
 
 
+def _not_as_labelled(lap: str, grad: str, threshold, rows: list[dict]) -> str | None:
+    """Why a group's clouds are not what its label (and the paper's order beside it) says, or None: relaxations that
+    stopped above the threshold, another norm than the paper's max, a relax gradient other than the Laplacian's."""
+    if threshold is None:
+        return None
+    why = []
+    short = sum(r.get("relax_converged") is False for r in rows)
+    if short:
+        why.append(f"{short} of {len(rows)} clouds stopped above the threshold (relax converged: false)")
+    norms = sorted({r["relax_norm"] for r in rows if r.get("relax_norm") not in (None, "max")})
+    if norms:
+        why.append(f"relax.norm {', '.join(norms)} (the paper's thresholds are max-norm)")
+    other = sorted({r["relax_gradient"] for r in rows if r.get("relax_gradient") not in (None, grad)})
+    if other and lap != "fatehi_manzari":   # Fatehi-Manzari's gradient is the relaxed one (_key)
+        why.append(f"relaxed with {', '.join(other)}, not {grad}")
+    return "; ".join(why) or None
+
+
 def orders_of(rows: list[dict]) -> list[dict]:
     """Least-squares order of error_l2 (and error_max) against dx per (Laplacian, gradient, threshold)."""
     groups: dict[tuple, list] = {}
@@ -92,11 +111,12 @@ def orders_of(rows: list[dict]) -> list[dict]:
         dx = [r["dx"] for r in rs]
         if len({round(v, 12) for v in dx}) < 2:
             continue
+        note = _not_as_labelled(lap, grad, th, rs)
         entry = {"laplacian": lap, "gradient": grad, "threshold": th, "points": len(rs),
                  "order_l2": fit_order(dx, [r["error_l2"] for r in rs]),
                  "order_max": fit_order(dx, [r["error_max"] for r in rs]),
                  "dx": dx, "error_l2": [r["error_l2"] for r in rs],
-                 "paper": PAPER_ORDERS.get((lap, grad, th))}
+                 "paper": None if note else PAPER_ORDERS.get((lap, grad, th)), "note": note}
         out.append(entry)
     order = {g: k for k, g in enumerate(("class", "r0", "r1"))}
     ths = _sort_thresholds({e["threshold"] for e in out})
@@ -119,10 +139,12 @@ def markdown(rows: list[dict], orders: list[dict]) -> str:
     lines = ["## diffusion convergence (figures 7-9)", "",
              "Orders: least-squares slope of log(relative L2 error) against log(dx); the Fatehi-Manzari rows are "
              "on the clouds relaxed with the gradient named.", "",
-             "| Laplacian | gradient | threshold | runs | order (L2) | order (max) | paper |", "|---|---|---|---|---|---|---|"]
+             "| Laplacian | gradient | threshold | runs | order (L2) | order (max) | paper | not as labelled |",
+             "|---|---|---|---|---|---|---|---|"]
     for e in orders:
         lines.append(f"| {e['laplacian']} | {e['gradient']} | {_fmt(e['threshold'])} | {e['points']} | "
-                     f"{e['order_l2']:.2f} | {e['order_max']:.2f} | {_fmt(e['paper'], '.2f')} |")
+                     f"{e['order_l2']:.2f} | {e['order_max']:.2f} | {_fmt(e['paper'], '.2f')} | "
+                     f"{e.get('note') or ''} |")
     lines += ["", "| Laplacian | gradient | threshold | N | dx | Stokes max | Stokes mean | Stokes smooth | error L2 | "
               "error max | relax (s) | assemble (s) | solve (s) | solver | it. |", "|---" * 15 + "|"]
     order = {g: k for k, g in enumerate(("class", "r0", "r1"))}
@@ -157,14 +179,16 @@ def plots(rows: list[dict], orders: list[dict], folder: Path, prefix: str = "", 
     folder.mkdir(parents=True, exist_ok=True)
     files = []
     fit = {(e["laplacian"], e["gradient"], e["threshold"]): e["order_l2"] for e in orders}
+    flagged = {(e["laplacian"], e["gradient"], e["threshold"]) for e in orders if e.get("note")}
     pairs = sorted({(_key(r)[0], _key(r)[1]) for r in rows}, key=lambda p: (p[0] != "weak", p[1]))
     for lap, grad in pairs:
         sub = [r for r in rows if _key(r)[:2] == (lap, grad)]
         curves, labels = {}, {}
         for th in _sort_thresholds({r["threshold"] for r in sub}):
             rs = sorted((r for r in sub if r["threshold"] == th), key=lambda r: r["dx"])
-            curves[_label(th)] = ([r["dx"] for r in rs], [r["error_l2"] for r in rs])
-            labels[_label(th)] = fit.get((lap, grad, th))
+            label = _label(th) + (" (not as labelled: report.md)" if (lap, grad, th) in flagged else "")
+            curves[label] = ([r["dx"] for r in rs], [r["error_l2"] for r in rs])
+            labels[label] = fit.get((lap, grad, th))
         fig = f"figure {FIGURE[grad]}: " if lap == "weak" and grad in FIGURE else ""
         what = f"{lap} Laplacian, {grad} gradient" if lap != "fatehi_manzari" else \
             f"Fatehi-Manzari Laplacian on clouds relaxed with {grad}"
