@@ -415,3 +415,17 @@ def test_python_configs_take_numpy_scalars_and_tuples():
     assert type(cfg.max_iterations) is int
     assert C.AdvectConfig(average_window=(0.2, 0.8)).average_window == [0.2, 0.8]
     assert C.RelaxConfig(threshold=1, max_iterations=1e3).max_iterations == 1000
+
+
+def test_relax_cloud_refuses_a_cloud_without_fixed_nodes():
+    """A hostile user's find: make_cloud(layers=0) relaxed for 2077 (class) and 2928 (r1) iterations before
+    "stagnated", with no hint that the walls were missing; a scene's run refuses such a cloud at its start."""
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.relax import relax_cloud
+
+    cloud = Cloud(make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=0, seed=0))
+    cloud.rebuild()
+    x = cloud.positions()
+    with pytest.raises(CloudError, match="cloud: no fixed nodes .* relax cannot run"):
+        relax_cloud(cloud, Operators(cloud), RelaxConfig(threshold=1.0, method="fire"))
+    assert np.array_equal(cloud.positions(), x)

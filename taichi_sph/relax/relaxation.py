@@ -27,6 +27,7 @@ import numpy as np
 from taichi_sph import runtime
 from taichi_sph.config import RelaxConfig
 from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.build import refuse_without_walls
 from taichi_sph.core.layouts import check_inside
 from taichi_sph.errors import CloudError, RunError
 from taichi_sph.operators.gradients import Operators, check_pair, smooth_part
@@ -130,6 +131,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         raise ValueError("relax.threshold: expected a finite number >= 0, got None "
                          "(threshold null skips the stage: do not call relax_cloud)")
     check_inside(cloud.to_arrays())   # a clamp would move such a node further than max_move
+    refuse_without_walls(cloud.arrays, ["relax"])   # no fixed node: supports cut at the edge, it only stagnates
     t_start = time.perf_counter()
     chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch)
     prelude = choose_prelude(config)
