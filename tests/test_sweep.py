@@ -214,3 +214,17 @@ def test_the_swept_values_are_the_scene_s_so_that_1e2_and_100_are_one_group():
     assert params == [{"cloud.n": 100, "kernel.h_factor": 1.2}, {"cloud.n": 100, "kernel.h_factor": 1.5},
                       {"cloud.n": 400, "kernel.h_factor": 1.2}]
     assert all(type(p["cloud.n"]) is int for p in params)
+
+
+def test_a_fit_over_cloud_n_says_when_the_clouds_have_another_count():
+    """A hostile user's find: x: cloud.n is the requested n (200) where the Cartesian run has 196 nodes: the fit
+    (-0.2673 against -0.2678 with n_interior) gave no hint. It now says so, and names the key that fits the clouds."""
+    fit = FitConfig(name="f", y="stokes.class.mean", x="cloud.n")
+    runs = [{"status": "ok", "params": {"cloud.n": n}, "cloud": {"n_interior": m}, "stokes": {"class": {"mean": m ** -0.5}}}
+            for n, m in ((100, 100), (200, 196), (400, 400))]
+    (made,), _ = compute_fits([fit], runs)
+    assert made["note"].startswith("x cloud.n is the swept (requested) value; 1 runs have another n_interior "
+                                   "(cloud.n 200: 196 nodes)")
+    exact = [dict(r, cloud={"n_interior": r["params"]["cloud.n"]}) for r in runs]
+    (made,), _ = compute_fits([fit], exact)
+    assert "note" not in made

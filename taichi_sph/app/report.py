@@ -77,9 +77,9 @@ def report_markdown(m: dict) -> str:
         lines += ["## failures", ""] + _table(["index", "params", "error"],
                                              [[f["index"], f["params"], f["error"]] for f in m["failures"]])
     if m.get("fits"):
-        lines += ["## fits", ""] + _table(["what", "y", "x", "by", "value", "standard error", "points"],
+        lines += ["## fits", ""] + _table(["what", "y", "x", "by", "value", "standard error", "points", "note"],
                                          [[f["what"], f["y"], f["x"], f["by"], f["value"], f.get("stderr"),
-                                           len(f["data"]["y"])] for f in m["fits"]])
+                                           len(f["data"]["y"]), f.get("note") or ""] for f in m["fits"]])
     if m.get("fits_not_made"):
         lines += ["## fits not made", ""] + _table(["what", "group", "why"], [
             [f["what"], ", ".join(f"{k} {v}" for k, v in (f.get("by") or {}).items()), f["why"]]

@@ -55,8 +55,15 @@ def compute_fits(fits: list[FitConfig], runs: list[dict]) -> tuple[list[dict], l
         if why is not None:
             not_made.append({"what": fit.name, "why": why})
             continue
+        rounded = [r for r in ok if "cloud.n" in r.get("params", {}) and isinstance(r.get("cloud"), dict)
+                   and r["cloud"].get("n_interior") not in (None, r["params"]["cloud.n"])]
         for by, rows in _groups(fit, ok):
             entry = _fit_group(fit, by, rows)
+            if "value" in entry and "cloud.n" in _xkeys(fit) and rounded:   # the requested n, not the cloud's
+                r = rounded[0]
+                entry["note"] = (f"x cloud.n is the swept (requested) value; {len(rounded)} runs have another "
+                                 f"n_interior (cloud.n {r['params']['cloud.n']}: {r['cloud']['n_interior']} nodes); "
+                                 "x: cloud.n_interior or cloud.h fits the clouds' own")
             (made if "value" in entry else not_made).append(entry)
     return made, not_made
 
