@@ -421,7 +421,7 @@ def _effective(sub: Scene) -> str:
         d["cloud"]["n"] = [int(v) for v in m]
     if sub.kernel.h is not None:
         d["kernel"].pop("h_factor", None)
-    return json.dumps(d, sort_keys=True)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()   # a digest: a domain may be long
 
 
 def _check_distinct_runs(combos, prefix: str = "") -> None:
