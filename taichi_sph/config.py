@@ -172,6 +172,12 @@ class DiffusionConfig(Section):
         return self
 
 
+# the dimensions each velocity field is defined in (taichi_sph.advect.velocity registers the fields, with the same
+# dims: a test keeps them equal), for validate, which runs without Taichi
+VELOCITY_DIMS = {"taylor_green": (2,), "taylor_green_3d": (3,), "deformation_3d": (3,),
+                 "rotation": (2,), "solid_rotation": (2, 3), "disc_stream": (2,)}
+
+
 class VelocityConfig(Section):
     name: str = "taylor_green"                      # a field of taichi_sph.advect.velocity.FIELDS (checked at run start)
     amplitude: float = 1.0                          # U

@@ -429,3 +429,24 @@ def test_relax_cloud_refuses_a_cloud_without_fixed_nodes():
     with pytest.raises(CloudError, match="cloud: no fixed nodes .* relax cannot run"):
         relax_cloud(cloud, Operators(cloud), RelaxConfig(threshold=1.0, method="fire"))
     assert np.array_equal(cloud.positions(), x)
+
+
+def test_a_thin_box_for_a_non_lattice_cloud_and_too_many_3d_cells_are_refused():
+    """A hostile user's finds (3D round, 2026-12-25): a Halton plate 0.2 x 0.2 x 0.001 of 80 nodes ran, its fixed
+    nodes 7.8 times too heavy (V = dx^3 against lattice cells 0.008 x 0.008 x 0.001) and the class mean 28, where
+    the same plate as a mesh is refused as too thin; Cloud(3D, cells_per_radius=4) compiled for more than 500 s."""
+    box = [[0, 0, 0], [0.2, 0.2, 0.001]]
+    with pytest.raises(CloudError, match=r"cloud.domain: the box is too thin for cloud.n = 80 in a halton cloud: its "
+                                         r"smallest side 0.001 is less than the node spacing dx = 0.00794"):
+        make_cloud("halton", 3, 80, box)
+    assert make_cloud("cartesian", 3, 80, box).n_interior > 0   # a lattice one cell across
+    with pytest.raises(CloudError, match=r"cells_per_radius: 4 in 3D unrolls 81 cell rows"):
+        Cloud(make_cloud("halton", 3, 200, [[0, 0, 0], [1, 1, 1]]), cells_per_radius=4)
+
+
+def test_python_velocity_fields_are_known_without_taichi_as_the_registry_says():
+    """validate checks a field's dimension from config.VELOCITY_DIMS (no Taichi); it must be the registry's."""
+    from taichi_sph.advect.velocity import FIELDS
+    from taichi_sph.config import VELOCITY_DIMS
+
+    assert VELOCITY_DIMS == {name: f.dims for name, f in FIELDS.items()}

@@ -411,3 +411,25 @@ def test_a_union_given_a_list_reports_the_list_branch_alone(tmp_path):
 def test_an_empty_sweep_is_refused_not_run_as_a_single_run(tmp_path):
     with pytest.raises(SceneError, match=r"sweep: empty; a sweep needs a swept key"):
         load_scene(write(tmp_path, {"stokes": {}, "sweep": {}}))
+
+
+@pytest.mark.parametrize("data, says", [
+    ({"dim": 2, "advect": {"velocity": {"name": "taylor_green_3d"}}},
+     "advect.velocity.name: taylor_green_3d is a 3D field (got dim: 2); use one of disc_stream, rotation, "
+     "solid_rotation, taylor_green for dim: 2"),
+    ({"dim": 3, "advect": {"velocity": {"name": "solid_rotation", "centre": [0.5, 0.5]}}},
+     "advect.velocity.centre: expected 3 numbers for dim: 3, got [0.5, 0.5]"),
+    ({"dim": 3, "cloud": {"layout": "halton", "n": 80, "domain": [[0, 0, 0], [0.2, 0.2, 0.001]]}, "stokes": {}},
+     "cloud.domain: the box is too thin for cloud.n = 80 in a halton cloud"),
+    ({"dim": 3, "cloud": {"domain": {"box": [[0, 0], [1, 1]]}}, "stokes": {}},
+     "cloud.domain.box: expected a mapping of its parameters {box: {min: ..., max: ...}} (got [[0, 0], [1, 1]])"),
+])
+def test_validate_refuses_what_a_3d_run_refused_only_at_its_start(data, says):
+    """A hostile user's finds (3D round, 2026-12-25): validate said ok to these; run then refused them (or ran the
+    thin box with wrong volumes)."""
+    from taichi_sph.app.scene import parse_scene
+    from taichi_sph.errors import SceneError
+
+    with pytest.raises(SceneError) as err:
+        parse_scene(data)
+    assert says in str(err.value), str(err.value)

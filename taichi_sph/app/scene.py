@@ -27,7 +27,7 @@ from taichi_sph.files import not_a_file, sha256_of
 
 from taichi_sph.config import (  # noqa: F401 (re-exported)
     Gradient, STAGES, Section, RuntimeConfig, CloudConfig, KernelConfig, RelaxConfig, StokesConfig,
-    DiffusionConfig, VelocityConfig, ReferenceRunConfig, AdvectConfig, OutputsConfig, FitConfig,
+    DiffusionConfig, VelocityConfig, ReferenceRunConfig, AdvectConfig, OutputsConfig, FitConfig, VELOCITY_DIMS,
 )
 
 
@@ -112,9 +112,19 @@ class Scene(Section):
             if not 0.0 < math.prod(sides) < math.inf or min(sides) < MIN_ASPECT * max(sides):
                 raise ValueError(f"cloud.domain: its volume must be a positive float and no side shorter than "
                                  f"{MIN_ASPECT:g} of the longest, got {_short(dom)}")
-        if self.advect is not None and self.dim != 2 and self.advect.velocity.name == "taylor_green":
-            raise ValueError(f"advect.velocity.name: taylor_green is a 2D field (got dim: {self.dim}); "
-                             "use a 3D field for dim: 3")
+            if self.cloud.layout not in ("cartesian", "file"):   # as make_cloud refuses it
+                from taichi_sph.core.build import DEFAULT_N
+                from taichi_sph.core.layouts import check_box_thickness
+
+                check_box_thickness(dom, self.cloud.n if self.cloud.n is not None else DEFAULT_N, self.cloud.layout)
+        v = self.advect.velocity if self.advect is not None else None
+        if v is not None and v.name in VELOCITY_DIMS and self.dim not in VELOCITY_DIMS[v.name]:
+            others = sorted(k for k, dims in VELOCITY_DIMS.items() if self.dim in dims)
+            raise ValueError(f"advect.velocity.name: {v.name} is a {'/'.join(map(str, VELOCITY_DIMS[v.name]))}D "
+                             f"field (got dim: {self.dim}); use one of {', '.join(others)} for dim: {self.dim}")
+        if v is not None and v.centre is not None and len(v.centre) != self.dim:
+            raise ValueError(f"advect.velocity.centre: expected {self.dim} numbers for dim: {self.dim}, got "
+                             f"{_short(v.centre)}")
         if not self.sweep and self.fits:
             raise ValueError(f"fits: need a sweep (got {len(self.fits)} fits and no sweep)")
         names = [f.name for f in self.fits]

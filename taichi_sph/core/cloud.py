@@ -22,6 +22,8 @@ from taichi_sph.core.grid import MAX_NEIGHBOUR_BYTES, CellGrid
 from taichi_sph.core.kernels import spec
 from taichi_sph.core.layouts import CloudArrays, CloudError, check_duplicates, check_precision, check_values
 
+MAX_CELLS_PER_RADIUS_3D = 3   # 4 compiled for more than 500 s (a hostile user's find, 2026-12-25)
+
 MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per node (expected) than this
 SDF_CELL = 0.25                   # cell of the device signed-distance grid of a non-box domain, in dx
 
@@ -64,6 +66,11 @@ class Cloud:
                 or cells_per_radius < 1:
             raise CloudError(f"cells_per_radius: expected a whole number of cells per support radius >= 1, got "
                              f"{cells_per_radius!r}")
+        if arrays.dim == 3 and cells_per_radius > MAX_CELLS_PER_RADIUS_3D:   # kernels unroll (2 c + 1)^2 rows a cell
+            raise CloudError(f"cells_per_radius: {cells_per_radius} in 3D unrolls {(2 * cells_per_radius + 1) ** 2} "
+                             "cell rows in every kernel, which Taichi does not compile in minutes (4: no result in "
+                             f"500 s); expected 1 to {MAX_CELLS_PER_RADIUS_3D} in 3D (1 is the fastest, "
+                             "docs/benchmarks.md)")
         check_values(arrays)   # the O(N) checks: a Python caller's arrays too, before dx and h are taken from them
         if not checked:   # duplicates gave non-finite Fatehi-Manzari entries; the runner and diagnose checked them
             check_duplicates(arrays)

@@ -1086,7 +1086,11 @@ def domain_from_spec(spec, dim: int, where: str = "cloud.domain", top: bool = Tr
                                  f"box {np.round(b, 12).tolist()}): its parts leave no region; expected {expected}")
         return region
     if not isinstance(body, dict):
-        raise CloudError(f"{at}: expected a mapping of its parameters")
+        keys = DOMAIN_KEYS.get(kind)
+        form = f" {{{kind}: {{{', '.join(f'{k}: ...' for k in keys)}}}}}" if keys else ""
+        raise CloudError(f"{at}: expected a mapping of its parameters{form} (got {str(body)[:80]})"
+                         + (" (a box as a list is cloud.domain: [[lo...], [hi...]], without the key)"
+                            if kind == "box" and isinstance(body, list) else ""))
     unknown = sorted(set(map(str, body)) - set(DOMAIN_KEYS.get(kind, body)))
     if unknown:   # worded as the scene's own unknown keys (app/scene.py)
         import difflib

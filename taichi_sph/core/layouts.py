@@ -186,6 +186,25 @@ def lattice_nodes(domain: np.ndarray, m: np.ndarray, dxa: np.ndarray, layers: in
     return domain[0] + (k + 0.5) * dxa, inside
 
 
+def check_box_thickness(domain, n: int, layout: str) -> None:
+    """CloudError for a box thinner than the node spacing dx = (|box| / n)^(1/d) in a layout that is not a lattice:
+    its nodes get the volume dx^d while the fixed layers follow the lattice, of cells as thin as the box (a halton
+    plate 0.2 x 0.2 x 0.001 of 80 nodes: fixed nodes 7.8 times too heavy, class mean 28). A cartesian lattice takes
+    one cell across, of its own volume."""
+    if layout in ("cartesian", "file"):
+        return
+    domain = np.asarray(domain, dtype=np.float64)
+    sides = domain[1] - domain[0]
+    dx = float(np.prod(sides) / n) ** (1.0 / len(sides))
+    if float(sides.min()) < dx:
+        more = n * (dx / float(sides.min())) ** len(sides)
+        raise CloudError(f"cloud.domain: the box is too thin for cloud.n = {n} in a {layout} cloud: its smallest side "
+                         f"{float(sides.min()):.3g} is less than the node spacing dx = {dx:.3g} (the largest inscribed "
+                         f"half-width {0.5 * float(sides.min()):.3g} below dx/2, as a domain's is refused); expected a "
+                         f"thicker box, more nodes (about cloud.n >= {more:.2g}), or layout: cartesian (a lattice one "
+                         "cell across)")
+
+
 def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int = 0,
                scramble: bool = True, jitter: float = 0.5) -> CloudArrays:
     """Generate a cloud of n interior nodes (cartesian: the nearest full lattice) plus fixed layers."""
@@ -201,6 +220,7 @@ def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int
         raise CloudError(f"cloud.boundary_layers: expected a whole number >= 0, got {layers!r}")
     if isinstance(jitter, bool) or not isinstance(jitter, (int, float, np.integer, np.floating)) or not 0 <= jitter <= 1:
         raise CloudError(f"cloud.jitter: expected a number between 0 and 1 (of a lattice cell), got {jitter!r}")
+    check_box_thickness(domain, n, layout)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise CloudError(f"runtime.seed: expected a whole number >= 0 (it seeds the cloud), got {seed!r}")
     check_scale(domain, n)
