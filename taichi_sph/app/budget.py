@@ -322,8 +322,8 @@ def check_memory(scene, prefix: str = "", available: float | None = None) -> Est
     return est
 
 
-# diagnose: bytes a node above BASE_BYTES, all three gradients, fitted to measured peaks (docs/bad_input.md,
-# "diagnose of a 3D file"): 2D 10^6 nodes 548 MB in all, 3D 2e5 323 MB; the reading of the file counted apart
+# diagnose: bytes a node above BASE_BYTES, all three gradients, fitted to measured peaks (docs/bad_input.md, the
+# row "diagnose of a 3D file" of section 1): 2D 10^6 nodes 548 MB in all, 3D 2e5 323 MB; the file's reading apart
 DIAGNOSE_BYTES = 450
 
 

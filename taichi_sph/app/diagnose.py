@@ -1,4 +1,4 @@
-"""``taichi-sph diagnose FILE``: any cloud in, its Stokes default out (docs/domains.md, "Diagnosing a cloud").
+"""``taichi-sph diagnose FILE``: any cloud in, its Stokes default out (docs/domains.md, "`taichi-sph diagnose`").
 
 A file without fixed flags has no boundary layers, so the supports of the nodes near its edge are
 incomplete and their |grad*1| measures the edge, not the cloud. Such nodes (within one support R of a

@@ -5,7 +5,7 @@ Named ``study: relax_methods`` in a scene (taichi_sph.studies.registry): the swe
 threshold) and every method other than the reference (``fire``, or the first method of the sweep when fire is
 absent) it reports, over the cloud sizes both methods reached,
 
-- the geometric mean over N of error_l2(method) / error_l2(reference) (docs/relax.md, "method: auto": within
+- the geometric mean over N of error_l2(method) / error_l2(reference) (docs/relax.md, "Methods", **auto**: within
   10 % is the acceptance criterion of the relax stage),
 - the fitted orders of both and their difference (within +-0.15),
 
