@@ -504,3 +504,29 @@ def test_a_resumed_advection_s_gif_has_every_frame(tmp_path):
     (tmp_path / "dmg.staging" / "checkpoint" / "gif_frame_00002.npz").write_bytes(b"garbage")
     run_scene(parse_scene(scene), out=tmp_path / "dmg", resume=True, quiet=True)
     assert len(iio.imread(tmp_path / "dmg" / "advect.gif", index=None)) == 11 - len(kept)
+
+
+def test_a_resumed_stage_counts_the_time_of_its_earlier_attempts(tmp_path):
+    """A hostile user's find: a resumed relaxation's wall_time (and an advection's wall) covered only the last
+    attempt, and the studies plotted errors against that. The checkpoint now carries the stage's elapsed time; the
+    resumed stage reports its own plus that (checkpoints.earlier_wall)."""
+    import time
+
+    from taichi_sph.app.runner import run_scene
+    from taichi_sph.app.scene import parse_scene
+
+    ck = Checkpoints(tmp_path, "relax", 10, "h")
+    time.sleep(0.05)
+    ck.save(10, 10, {"arrays": {"x": np.arange(3.0)}, "meta": {}})
+    again = Checkpoints(tmp_path, "relax", 10, "h")
+    assert again.load() is not None and 0.05 <= again.earlier < 5
+    assert again.summary()["earlier_wall"] == again.earlier
+
+    stop_in_advection(DAMAGED, tmp_path / "out")
+    with np.load(tmp_path / "out.staging" / "checkpoint" / "advect.npz") as z:
+        elapsed = json.loads(str(z["__meta__"]))["elapsed"]
+    m = run_scene(parse_scene(DAMAGED), out=tmp_path / "out", resume=True, quiet=True)
+    assert m["advect"]["checkpoints"]["earlier_wall"] == elapsed > 0
+    assert m["advect"]["wall"] > elapsed
+    assert m["relax"]["checkpoints"]["earlier_wall"] > 0 and m["relax"]["wall_time"] >= \
+        m["relax"]["checkpoints"]["earlier_wall"]

@@ -22,6 +22,7 @@ import math
 import os
 import signal
 import threading
+import time
 import zlib
 from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
@@ -51,6 +52,8 @@ class Checkpoints:
         self.extra: dict = {}               # the stage's own scalars (e.g. the frame counter), saved alongside
         self._pending: tuple | None = None  # (signum, the handler it had) of a deferred signal
         self._restored = True               # False while resume() waits for the loop's first report
+        self.earlier = 0.0                  # wall seconds of the earlier attempts, to their last checkpoint
+        self._since = time.perf_counter()   # this attempt's start
 
     def load(self, check: Callable[[dict, dict], str | None] | None = None) -> dict | None:
         """The saved state ({"arrays", "meta"}) if a sound checkpoint of this scene exists, else None.
@@ -91,6 +94,7 @@ class Checkpoints:
             self.next_at = float(meta["at"]) + self.every if self.every is not None else float("inf")
         self.resumed = {"at": meta["at"], "step": meta["step"]}
         self.extra = dict(meta.get("extra", {}))
+        self.earlier = float(meta.get("elapsed", 0.0))
         self.log(f"{self.stage}: resuming from the checkpoint at {meta['at']:.6g} (step {meta['step']})")
         return {"arrays": arrays, "meta": meta["state"]}
 
@@ -99,7 +103,9 @@ class Checkpoints:
         if meta.get("stage", self.stage) != self.stage:
             return f"it is the {meta['stage']!r} stage's checkpoint"
         problem = meta_problem(meta, {"at": float, "step": int, "saved": int, "every?": (float, None),
-                                      "extra?": dict, "state": dict}, META)
+                                      "extra?": dict, "state": dict, "elapsed?": float}, META)
+        if problem is None and not meta.get("elapsed", 0.0) >= 0:
+            problem = f"its {META}.elapsed is {meta['elapsed']!r}, not a time >= 0"
         if problem is None and "every" in meta and meta["every"] == self.every:   # next_at is then read
             problem = meta_problem(meta, {"next_at": float if self.every is not None else (float, math.inf)}, META)
         if problem is None:
@@ -129,7 +135,7 @@ class Checkpoints:
                 raise
             what = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
             self._ignore(f"cannot be restored ({what[:300]})")
-        self.saved, self.resumed, self.extra = 0, None, {}
+        self.saved, self.resumed, self.extra, self.earlier = 0, None, {}, 0.0
         self.next_at = self.every if self.every is not None else float("inf")
         self._restored = True
         reset()
@@ -152,7 +158,8 @@ class Checkpoints:
                 self.next_at = max(self.next_at, math.nextafter(at, math.inf))
         self.saved += 1
         meta = {"scene_hash": self.scene_hash, "stage": self.stage, "at": at, "step": step, "next_at": self.next_at,
-                "every": self.every, "saved": self.saved, "extra": self.extra, "state": state["meta"]}
+                "every": self.every, "saved": self.saved, "extra": self.extra, "state": state["meta"],
+                "elapsed": self.earlier + (time.perf_counter() - self._since)}
         text = json.dumps(meta)
         arrays = {k: np.asarray(v) for k, v in state["arrays"].items()}
         with atomic_path(self.path) as tmp, open(tmp, "wb") as fh:
@@ -179,6 +186,8 @@ class Checkpoints:
 
     def summary(self) -> dict:
         out = {"every": self.every, "saved": self.saved, "resumed_from": self.resumed}
+        if self.resumed is not None:   # the stage's time includes theirs (wall_time, wall)
+            out["earlier_wall"] = self.earlier
         if self.discarded is not None:
             out["discarded"] = self.discarded
         return out

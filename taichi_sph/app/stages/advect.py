@@ -285,7 +285,7 @@ def run(ctx, cfg) -> dict:
         "spectral_evaluations": res.spectral_evaluations, "sample_evaluations": res.sample_evaluations,
         "rkc_stages_max": res.stages_max if cfg.integrator == "rkc" else None,
         "rkc_stages_mean": res.stages_total / max(res.steps + res.rejected, 1) if cfg.integrator == "rkc" else None,
-        "t_end": res.t_end, "wall": res.wall, "wall_plan": t_plan,
+        "t_end": res.t_end, "wall": res.wall + ck.earlier, "wall_plan": t_plan,   # a resumed run: its attempts
         "return_error": res.return_error, "return_error_dx": res.return_error / cloud.dx,
         "stokes_time_average": avg[cfg.gradient],
         "stokes_time_average_max": avg_max[cfg.gradient],

@@ -241,7 +241,7 @@ def run(ctx, cfg) -> dict:
             "final": final,
             "step": result.step, "stiffness": result.stiffness, "rejected": result.rejected,
             "functional_evaluations": result.functional_evaluations, "rebuilds": result.rebuilds,
-            "wall_time": result.wall_time, "cpu_time": cpu, "rebuild_time": result.rebuild_time,
+            "wall_time": result.wall_time + ck.earlier, "cpu_time": cpu, "rebuild_time": result.rebuild_time,
             "history": history, "cached": False,
         }
         if result.details:   # a method's own diagnostics (active: global checks, set sizes)
