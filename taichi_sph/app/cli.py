@@ -186,30 +186,15 @@ def _diagnose(args) -> "int | Committed":
         try:
             metrics = diagnose.run(args.file, args.out, args.kernel, args.h_factor, args.h, gradients, args.arch,
                                    args.precision, args.force, args.quiet)
-        except SceneError as exc:   # the reader's words name a scene key diagnose does not have
-            print(f"error: {capped(_diagnose_words(str(exc).removeprefix('cloud.path: ')))}", file=sys.stderr)
+        except SceneError as exc:   # the reader's messages begin with the scene key cloud.path, which diagnose lacks
+            print(f"error: {capped(str(exc).removeprefix('cloud.path: '))}", file=sys.stderr)
             return 2
         except Exception as exc:  # noqa: BLE001 - a failure while diagnosing: exit 1 with the reason, as run does
-            print(f"error during the diagnosis: {capped(_diagnose_words(f'{type(exc).__name__}: {exc}'))}\n(the "
+            print(f"error during the diagnosis: {capped(f'{type(exc).__name__}: {exc}')}\n(the "
                   "earlier output is untouched; nothing of this diagnosis was kept)", file=sys.stderr)
             return 1
     return Committed(tuple(f"note: {note}" for note in metrics["notes"]) + (diagnose.format_table(metrics),
                                                                              f"-> {metrics['folder']}"))
-
-
-# the scene's words in messages shared with run, and diagnose's options for them (longest first)
-DIAGNOSE_WORDS = (("a smaller kernel.h or kernel.h_factor", "a smaller --h or --h-factor"),
-                  ("kernel.h_factor", "--h-factor"), ("kernel.h", "--h"),
-                  ("--out (or the folder of name:)", "--out"), ("another --out (or name:)", "another --out"),
-                  ("Use a larger h, more boundary layers, or another gradient",
-                   "Use a larger --h-factor (or --h), or --gradient class,r0"))
-
-
-def _diagnose_words(text: str) -> str:
-    """A message of the shared code in diagnose's words: its options, not the scene keys it does not have."""
-    for scene_words, option in DIAGNOSE_WORDS:
-        text = text.replace(scene_words, option)
-    return text
 
 
 def _run(args) -> "int | Committed":

@@ -130,12 +130,14 @@ def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None =
     initialised; ``prepared``: :func:`prepare`'s result for these settings, when the file was read already (a
     file whose z column is all zero is a 2D cloud)."""
     from taichi_sph.app.output import write_json, write_vtk
-    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.core.cloud import Cloud, Keys
     from taichi_sph.operators.gradients import Operators, smooth_part
 
     d = prepared if prepared is not None else prepare(path, AUTO, _support(kernel), h_factor, h)
     a = d.arrays
-    cloud = Cloud(a, kernel=kernel, h=h, h_factor=h_factor or 1.2, checked=True)
+    keys = Keys(h="--h", h_factor="--h-factor",
+                singular_b="Use a larger --h-factor (or --h), or --gradient class,r0")   # its options' words
+    cloud = Cloud(a, kernel=kernel, h=h, h_factor=h_factor or 1.2, checked=True, keys=keys)
     cloud.rebuild()
     ops = Operators(cloud)
     moving = ~a.fixed
@@ -216,9 +218,10 @@ def run(path, out=None, kernel: str = "wendland_c2", h_factor: float | None = No
         raise CloudError(f"diagnose: {why}")
     dest = Path(os.path.abspath(out if out is not None else Path("outputs") / f"diagnose_{path.stem}"))
     protected = ownership.protected_paths() + [(Path(os.path.abspath(path)), "the cloud file")]
-    ownership.check_target(dest, protected, force)   # before the lock: --out / is refused by name
-    with terminate_raises(), ownership.target_lock(dest):
-        folder = RunFolder(dest, protected, force=force)
+    words = ownership.OutWords(out="--out", other="another --out")   # diagnose has no scene, so no name:
+    ownership.check_target(dest, protected, force, words)   # before the lock: --out / is refused by name
+    with terminate_raises(), ownership.target_lock(dest, words=words):
+        folder = RunFolder(dest, protected, force=force, words=words)
         try:
             prepared = prepare(path, AUTO, _support(kernel), h_factor, h)   # a bad file refused before Taichi starts
             try:

@@ -87,8 +87,10 @@ class RunFolder:
     """
 
     def __init__(self, dest: str | Path, protected: list, resume: bool = False, force: bool = False,
-                 scene_hash: str | None = None):
+                 scene_hash: str | None = None, words=None):
         from taichi_sph.app import ownership
+
+        self.words = words if words is not None else ownership.RUN_WORDS   # how the command names --out
 
         self.dest = Path(os.path.abspath(dest))
         self.staging = ownership.staging_path(self.dest)
@@ -97,7 +99,7 @@ class RunFolder:
             raise OutputError(f"--out {self.dest} is the staging folder of {self.dest.name.removesuffix('.staging')}; "
                               "choose another --out")
         self.force = force
-        ownership.check_target(self.dest, protected, force)
+        ownership.check_target(self.dest, protected, force, self.words)
         self.created = not os.path.lexists(self.staging)
         if not self.created and not resume:
             ownership.remove(self.staging, protected)
@@ -135,7 +137,7 @@ class RunFolder:
 
         ownership.check_staging(self.staging, "before its commit: what the folder holds may be incomplete")
         try:
-            ownership.check_replaceable(self.dest, "--out", self.protected, self.force)
+            ownership.check_replaceable(self.dest, "--out", self.protected, self.force, self.words)
         except OutputError as exc:
             raise RunError(f"{exc} (it changed during the run; the results stay in {self.staging}: move what "
                            "--out holds now away and commit them with --resume)") from None

@@ -16,6 +16,7 @@ import os
 import re
 import shutil
 import stat
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -28,8 +29,25 @@ RUN_FILES = {"metrics.json", "report.md", "fields.npz", "cloud.vtu", "cloud_init
              "advect.gif", MARKER} | OUTPUT_FILES   # what a run (or a sweep's study) writes at the top of its folder (and *.png)
 OUTPUT_DIRS = {"plots": ".png", "frames": ".png", "checkpoint": ".npz"}   # folders a run writes: file suffix
 SWEEP_DIRS = ("runs", "runs.held")   # a sweep's run folders: by index, and those of values no longer swept
-FORCE_HINT = "choose another --out (or name:), move it away yourself, or pass --force to replace it"
-NEVER = "taichi_sph never replaces it, --force or not: choose another --out (or name:)"   # the never-rule's refusals
+
+
+@dataclass(frozen=True)
+class OutWords:
+    """How a command names its output folder in messages: run's --out (or a scene's name:), diagnose's --out."""
+
+    out: str = "--out (or the folder of name:)"
+    other: str = "another --out (or name:)"
+
+    @property
+    def force_hint(self) -> str:
+        return f"choose {self.other}, move it away yourself, or pass --force to replace it"
+
+    @property
+    def never(self) -> str:   # the never-rule's refusals
+        return f"taichi_sph never replaces it, --force or not: choose {self.other}"
+
+
+RUN_WORDS = OutWords()
 
 
 def _abs(path: str | Path) -> Path:
@@ -154,7 +172,8 @@ def _mount_below(path: Path) -> Path | None:
     return None
 
 
-def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, str]], force: bool = False) -> None:
+def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, str]], force: bool = False,
+                      words: OutWords = RUN_WORDS) -> None:
     """Refuse (OutputError) to replace or remove ``path`` unless it is absent, an empty folder or a run folder;
     --force overrides, except for a path that contains a protected one, a device, pipe, socket or mount point, a
     folder at the top of the file system and a folder that holds a mount point."""
@@ -164,19 +183,19 @@ def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, s
     for inner, why in protected:
         if _contains(path, inner):
             holds = "is" if inner == path or os.path.realpath(inner) == os.path.realpath(path) else "contains"
-            raise OutputError(f"{what} {path} {holds} {why} ({inner}); {NEVER}")
+            raise OutputError(f"{what} {path} {holds} {why} ({inner}); {words.never}")
     never = _never_replaced(path)
     if never is not None:
-        raise OutputError(f"{what} {path} is {never}; {NEVER}")
+        raise OutputError(f"{what} {path} is {never}; {words.never}")
     if path.is_symlink() or not path.is_dir() or (any(path.iterdir()) and not is_run_folder(path)):
         if not path.is_symlink() and path.parent == Path(os.path.abspath(os.sep)):   # /etc, /usr, /tmp
             raise OutputError(f"{what} {path} is a folder at the top of the file system that is not a run folder of "
-                              f"taichi_sph: it is {describe(path)}; {NEVER}")
+                              f"taichi_sph: it is {describe(path)}; {words.never}")
         if not force:
-            raise OutputError(f"{what} {path} is not a run folder of taichi_sph: it is {describe(path)}; {FORCE_HINT}")
+            raise OutputError(f"{what} {path} is not a run folder of taichi_sph: it is {describe(path)}; {words.force_hint}")
     mounted = _mount_below(path)
     if mounted is not None:   # removing the folder would empty another file system (a network drive, a bind mount)
-        raise OutputError(f"{what} {path} holds a mount point ({mounted}); {NEVER}")
+        raise OutputError(f"{what} {path} holds a mount point ({mounted}); {words.never}")
 
 
 def remove(path: Path, protected: list[tuple[Path, str]]) -> None:
@@ -210,18 +229,18 @@ def staging_path(dest: Path) -> Path:
 
 
 def check_target(dest: str | Path, protected: list[tuple[Path, str]], force: bool = False,
-                 what: str = "--out (or the folder of name:)") -> None:
+                 words: OutWords = RUN_WORDS) -> None:
     """Refuse (OutputError) a target ``dest`` that a run may not write: inside a run folder, or a DIR or DIR.staging
     it may not replace (before the lock is taken, so that ``/`` is refused by name, and again under it)."""
-    dest = _abs(dest)
+    dest, what = _abs(dest), words.out
     size = len(os.fsencode(dest.name))
     if size > MAX_NAME:
         raise OutputError(f"{what} {dest}: its name is {size} bytes long, more than {MAX_NAME}: the run's lock, staging "
                           f"and old-folder names add up to {NAME_ROOM} bytes to it, and a file name holds at most 255; "
                           "choose a shorter --out")
     check_outside_runs(dest, force)
-    check_replaceable(dest, what, protected, force)
-    check_replaceable(staging_path(dest), "the staging folder", protected, force)
+    check_replaceable(dest, what, protected, force, words)
+    check_replaceable(staging_path(dest), "the staging folder", protected, force, words)
 
 
 def staging_kind(folder: Path) -> str | None:
@@ -313,7 +332,7 @@ def lock_path(dest: Path) -> Path:
 
 
 @contextlib.contextmanager
-def target_lock(dest: str | Path, log=None) -> Iterator[Path]:
+def target_lock(dest: str | Path, log=None, words: OutWords = RUN_WORDS) -> Iterator[Path]:
     """Hold an exclusive lock for the run into ``dest`` (its staging folder and the rename); a second run into
     the same target refuses at once (OutputError). A commit killed midway is finished first (:func:`recover_commit`).
     The lock file is removed when the run ends."""
@@ -331,11 +350,11 @@ def target_lock(dest: str | Path, log=None) -> Iterator[Path]:
             break
         except FileNotFoundError:
             if attempt == 2:
-                raise OutputError(f"--out (or the folder of name:) {dest}: its folder {dest.parent} was removed "
+                raise OutputError(f"{words.out} {dest}: its folder {dest.parent} was removed "
                                   "while this run made it; run again") from None
         except OSError as exc:
             _remove_made(made, dest)
-            raise OutputError(f"--out (or the folder of name:) {dest}: cannot write there ({exc.strerror}: "
+            raise OutputError(f"{words.out} {dest}: cannot write there ({exc.strerror}: "
                               f"{exc.filename or dest.parent})") from None
     while True:
         try:

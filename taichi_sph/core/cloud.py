@@ -13,6 +13,7 @@ cloud is never truncated.
 
 import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import taichi as ti
@@ -23,6 +24,19 @@ from taichi_sph.core.kernels import spec
 from taichi_sph.core.layouts import CloudArrays, CloudError, check_duplicates, check_precision, check_values
 
 MAX_CELLS_PER_RADIUS_3D = 3   # 4 compiled for more than 500 s (a hostile user's find, 2026-12-25)
+
+
+@dataclass(frozen=True)
+class Keys:
+    """How the caller sets h in its own words, for the messages of a cloud and its operators: a scene's keys, or a
+    command's options (taichi-sph diagnose: --h, --h-factor)."""
+
+    h: str = "kernel.h"
+    h_factor: str = "kernel.h_factor"
+    singular_b: str = "Use a larger h, more boundary layers, or another gradient"   # what to do for a singular B
+
+
+SCENE_KEYS = Keys()
 
 MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per node (expected) than this
 SDF_CELL = 0.25                   # cell of the device signed-distance grid of a non-box domain, in dx
@@ -54,12 +68,13 @@ class Cloud:
     """
 
     def __init__(self, arrays: CloudArrays, kernel: str = "wendland_c2", h: float | None = None,
-                 h_factor: float = 1.2, cells_per_radius: int = 1, checked: bool = False):
+                 h_factor: float = 1.2, cells_per_radius: int = 1, checked: bool = False, keys: Keys = SCENE_KEYS):
         rt = self._runtime = runtime.current()
         if not isinstance(arrays, CloudArrays):
             raise CloudError(f"Cloud: expected the CloudArrays of make_cloud or read_cloud, got {type(arrays).__name__}")
-        for key, v in (("kernel.h", h), ("kernel.h_factor", h_factor)):
-            if (v is not None or key == "kernel.h_factor") and (
+        self.keys = keys
+        for key, v in ((keys.h, h), (keys.h_factor, h_factor)):
+            if (v is not None or key == keys.h_factor) and (
                     isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))):
                 raise CloudError(f"{key}: expected a number, got {v!r}")
         if isinstance(cells_per_radius, bool) or not isinstance(cells_per_radius, (int, np.integer)) \
@@ -82,9 +97,9 @@ class Cloud:
         self.dx = arrays.dx
         self.h = float(h) if h is not None else h_factor * self.dx
         # how the scene set h, for messages that name the key
-        self._h_key = f"kernel.h = {h:g}" if h is not None else f"kernel.h_factor = {h_factor:g}, h = {self.h:.4g}"
+        self._h_key = f"{keys.h} = {h:g}" if h is not None else f"{keys.h_factor} = {h_factor:g}, h = {self.h:.4g}"
         if not (self.h > 0 and math.isfinite(self.h)):
-            key = "kernel.h" if h is not None else "kernel.h_factor"
+            key = keys.h if h is not None else keys.h_factor
             raise CloudError(f"{key}: expected a positive smoothing length, got {h if h is not None else h_factor!r} "
                              f"(h = {self.h:.4g})")
         check_precision(self.h, self.dim, rt.precision, self._h_key.split(" = ")[0])
@@ -133,7 +148,7 @@ class Cloud:
             raise CloudError(
                 f"{self._h_key}: support R = {self.radius:.4g} gives {many} neighbours per node "
                 f"(expected at most {MAX_NEIGHBOURS}); the neighbour table of {self.n} nodes would be O(N^2) "
-                f"({size}); use a smaller kernel.h or kernel.h_factor")
+                f"({size}); use a smaller {self.keys.h} or {self.keys.h_factor}")
         return max(8, int(1.5 * expected) + 8)
 
     @property
