@@ -281,3 +281,4 @@ def test_a_relaxed_cloud_says_what_it_was_relaxed_for(tmp_path):
     assert any(n.startswith(want) for n in notes), notes
     assert read_cloud(relaxed).notes == [n for n in notes if n.startswith("relaxed by")]
     assert relaxed_note(np.array("{not json")) == [] and relaxed_note(np.array('{"gradient": "class"}')) == []
+    assert relaxed_note(np.array("[1, 2]")) == []   # a file someone else wrote: not a mapping

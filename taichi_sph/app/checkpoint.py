@@ -33,6 +33,7 @@ from taichi_sph.files import atomic_path
 
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
 META = "__meta__"
+GIF_FRAME = "gif_frame_{:05d}.npz"   # an advection's GIF frames, beside its checkpoint until the run ends
 DIGEST = "__digest__"   # CRC-32 of __meta__ and every array, as written (a file edited since no longer matches it)
 T = TypeVar("T")
 
@@ -183,6 +184,33 @@ class Checkpoints:
             self.path.unlink()
         with contextlib.suppress(OSError):
             self.path.parent.rmdir()
+
+    def keep_frame(self, k: int, image: np.ndarray) -> None:
+        """GIF frame ``k`` beside the checkpoint (removed with it when the run has finished): a resumed run's GIF
+        then has every frame."""
+        path = self.path.parent / GIF_FRAME.format(k)
+        path.parent.mkdir(exist_ok=True)
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.savez_compressed(fh, image=image)
+
+    def kept_frames(self, count: int) -> list:
+        """The GIF frames 0 .. count-1 a stopped run kept, or none (with a note) if one is missing or damaged: the
+        GIF then starts at the checkpoint."""
+        frames = []
+        for k in range(count):
+            try:
+                with np.load(self.path.parent / GIF_FRAME.format(k)) as z:
+                    image = z["image"]
+            except (OSError, ValueError, KeyError) as exc:
+                self.log(f"{self.stage}: GIF frame {k} of the stopped run cannot be read ({type(exc).__name__}): the "
+                         f"GIF starts at the checkpoint (frame {count})")
+                return []
+            if image.dtype != np.uint8 or image.ndim != 3 or (frames and image.shape != frames[0].shape):
+                self.log(f"{self.stage}: GIF frame {k} of the stopped run is not an image of the others' size: the "
+                         f"GIF starts at the checkpoint (frame {count})")
+                return []
+            frames.append(image)
+        return frames
 
     def summary(self) -> dict:
         out = {"every": self.every, "saved": self.saved, "resumed_from": self.resumed}

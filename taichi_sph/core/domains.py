@@ -501,6 +501,11 @@ class Csg(Domain):
         return {self.op: [p.describe() for p in self.parts]}
 
 
+def _ascii_stl(head: bytes) -> bool:
+    """Whether an STL file whose first bytes are ``head`` is ASCII (it begins with 'solid'), else binary."""
+    return head.lstrip()[:5].lower() == b"solid"
+
+
 def _stl_problem(path: str) -> str | None:
     """Why a .stl file cannot hold a surface (empty, too short, truncated, no facet), from its bytes alone, or None.
     Read before trimesh, whose own reading of such bytes depends on optional packages (charset_normalizer)."""
@@ -509,7 +514,7 @@ def _stl_problem(path: str) -> str | None:
         return "is an empty file (0 bytes)"
     with open(path, "rb") as f:
         head = f.read(84)
-    if head.lstrip()[:5].lower() == b"solid":
+    if _ascii_stl(head):
         with open(path, "rb") as f:
             return None if b"facet" in f.read() else "has no triangles (an ASCII STL with no facet)"
     if size < 84:
@@ -583,7 +588,7 @@ def _faces_of(path: str, size: int, mtime_ns: int) -> int:
     try:
         with open(path, "rb") as f:
             head = f.read(1 << 16)
-            if suffix == ".stl" and head.lstrip()[:5].lower() != b"solid" and size >= 84:
+            if suffix == ".stl" and not _ascii_stl(head) and size >= 84:   # binary: its header's count
                 return int(np.frombuffer(head[80:84], "<u4")[0])
             if suffix == ".ply" and head.startswith(b"ply"):
                 for line in head[:head.find(b"end_header")].splitlines():

@@ -220,10 +220,10 @@ def make_cloud(layout: str, dim: int, n: int, domain, layers: int = 2, seed: int
         raise CloudError(f"cloud.boundary_layers: expected a whole number >= 0, got {layers!r}")
     if isinstance(jitter, bool) or not isinstance(jitter, (int, float, np.integer, np.floating)) or not 0 <= jitter <= 1:
         raise CloudError(f"cloud.jitter: expected a number between 0 and 1 (of a lattice cell), got {jitter!r}")
-    check_box_thickness(domain, n, layout)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise CloudError(f"runtime.seed: expected a whole number >= 0 (it seeds the cloud), got {seed!r}")
-    check_scale(domain, n)
+    check_scale(domain, n)   # first: the spacing below is then a float64 number
+    check_box_thickness(domain, n, layout)
     m, dxa = lattice(domain, n)
     rng = np.random.default_rng(seed)
     lo, lengths = domain[0], domain[1] - domain[0]

@@ -144,10 +144,11 @@ def relaxed_note(record: np.ndarray) -> list[str]:
     Stokes default is small for that gradient, kernel and h, not for others; an unreadable record is no note."""
     try:
         r = json.loads(str(record))
+        r = {k: (v[:40] if isinstance(v, str) else v) for k, v in r.items()}   # a file's words, bounded
         return [f"relaxed by taichi_sph for {r['gradient']} with {r['kernel']}, h = {float(r['h']):.6g} "
                 f"({float(r['h_dx']):.4g} dx), to {r['norm']} {float(r['reached']):.4g} (threshold "
                 f"{float(r['threshold']):.4g}); its Stokes default is that small for these, not for another h"]
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, AttributeError):   # not a mapping of those keys
         return []
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -126,39 +125,6 @@ def time_average(series: list, t_end: float, window=(0.1, 0.9)) -> float:
     return float(np.mean(np.interp(grid, d[:, 0], d[:, 1])))
 
 
-GIF_FRAME = "gif_frame_{:05d}.npz"   # in checkpoint/ until the run ends: a resumed run's GIF has every frame
-
-
-def keep_gif_frame(folder: Path, k: int, image: np.ndarray) -> None:
-    """GIF frame ``k`` into ``folder/checkpoint/`` (removed with the checkpoints when the run has finished)."""
-    from taichi_sph.files import atomic_path
-
-    path = Path(folder) / "checkpoint" / GIF_FRAME.format(k)
-    path.parent.mkdir(exist_ok=True)
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(fh, image=image)
-
-
-def kept_gif_frames(ctx, count: int) -> list:
-    """The GIF frames 0 .. count-1 a stopped run kept, or none (with a note) if one is missing or damaged: the GIF
-    then starts at the checkpoint."""
-    frames = []
-    for k in range(count):
-        try:
-            with np.load(Path(ctx.folder) / "checkpoint" / GIF_FRAME.format(k)) as z:
-                image = z["image"]
-        except (OSError, ValueError, KeyError) as exc:
-            ctx.log(f"advect: GIF frame {k} of the stopped run cannot be read ({type(exc).__name__}): the GIF starts "
-                    f"at the checkpoint (frame {count})")
-            return []
-        if image.dtype != np.uint8 or image.ndim != 3 or (frames and image.shape != frames[0].shape):
-            ctx.log(f"advect: GIF frame {k} of the stopped run is not an image of the others' size: the GIF starts "
-                    f"at the checkpoint (frame {count})")
-            return []
-        frames.append(image)
-    return frames
-
-
 def run(ctx, cfg) -> dict:
     """Advect the cloud; metrics as docs/conventions.md §7 ``advect``, frames/GIF/plots as the outputs ask."""
     from taichi_sph.viz.render import advect_frame, advect_strip, plot_stokes_series, write_gif
@@ -223,7 +189,7 @@ def run(ctx, cfg) -> dict:
     saved = ck.load(check=lambda arrays, meta: _checkpoint_problem(adv, cfg, arrays, meta))
     want_frames = cfg.frames_every > 0 and (out.frames or out.gif)
     frame_no = [int(ck.extra.get("frame_no", 0))]
-    gif_frames: list = kept_gif_frames(ctx, frame_no[0]) if out.gif else []   # a resumed run's, to the checkpoint
+    gif_frames: list = ck.kept_frames(frame_no[0]) if out.gif else []   # a resumed run's, to the checkpoint
 
     def on_frame(t, x):
         title = f"t = {t:.2f}  gamma = {cfg.gamma:g}  ({cloud.arrays.n_interior} nodes, black: fixed)"
@@ -231,7 +197,7 @@ def run(ctx, cfg) -> dict:
             advect_frame(x, fixed, colour, ctx.folder / "frames" / f"frame_{frame_no[0]:04d}.png", title, limits)
         if out.gif:
             gif_frames.append(advect_frame(x, fixed, colour, None, title, limits, px=360))
-            keep_gif_frame(ctx.folder, frame_no[0], gif_frames[-1])
+            ck.keep_frame(frame_no[0], gif_frames[-1])
         frame_no[0] += 1
         ck.extra["frame_no"] = frame_no[0]
 
