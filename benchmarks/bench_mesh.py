@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     import igl
     import trimesh
 
-    from taichi_sph.core.domains import Mesh
+    from taichi_sph.core.meshes import Mesh
 
     start = machine()
     rng = np.random.default_rng(0)

@@ -65,7 +65,8 @@ def time_evaluations(n: int, reps: int) -> dict:
     """Seconds per grad*1 evaluation: ours (skin list) and one skin-list build vs NumPy/cKDTree (class)."""
     from taichi_sph.core.cloud import Cloud
     from taichi_sph.core.layouts import make_cloud
-    from taichi_sph.relax import SKIN, RelaxProblem
+    from taichi_sph.config import RELAX_SKIN as SKIN
+    from taichi_sph.relax import RelaxProblem
 
     arrays = make_cloud("halton", 2, n, [[0, 0], [1, 1]], layers=2)
     cloud = Cloud(arrays)

@@ -61,6 +61,9 @@ class RuntimeConfig(Section):
     #                                                           null: the memory the machine has available
 
 
+DEFAULT_N = 2500   # interior nodes of a generated cloud whose cloud.n is null
+KERNEL_SUPPORT = {"wendland_c2": 2.0, "cubic_spline": 2.0, "quintic_spline": 3.0}   # kappa of each kernel: R = kappa h
+RELAX_SKIN = 0.3   # the smallest default neighbour-list skin, in dx (docs/relax.md, "On the device": its table)
 MIN_TOL = 1e-15   # a relative residual below float64's round-off: CG ran into p.Ap <= 0 and gave no solution
 
 
@@ -94,6 +97,11 @@ class CloudConfig(Section):
         elif self.path is not None:
             raise ValueError(f"cloud.path: only used with layout: file (got {self.path!r} with layout: {self.layout})")
         return self
+
+    @property
+    def n_interior(self) -> int:
+        """The interior nodes asked for: ``n``, or DEFAULT_N when it is null."""
+        return self.n if self.n is not None else DEFAULT_N
 
 
 class KernelConfig(Section):
@@ -140,6 +148,11 @@ class RelaxConfig(Section):
             raise ValueError(f"relax.norm: method active needs norm: max (its active set is the nodes above a "
                              f"fraction of the threshold), got {self.norm!r}")
         return self
+
+    @property
+    def skin_dx(self) -> float:
+        """The neighbour-list skin in dx: ``skin``, or max(RELAX_SKIN, 2 max_move) when it is null."""
+        return max(RELAX_SKIN, 2.0 * self.max_move) if self.skin is None else float(self.skin)
 
 
 class StokesConfig(Section):
@@ -220,6 +233,11 @@ class AdvectConfig(Section):
         if not 0.0 <= v[0] < v[1] <= 1.0:
             raise ValueError("expected [a, b] with 0 <= a < b <= 1 (fractions of t_end)")
         return v
+
+    @property
+    def sampled_gradients(self) -> list[str]:
+        """The gradients whose Stokes default the advection samples: ``gradient`` first, then ``stokes_gradients``."""
+        return [self.gradient] + [g for g in self.stokes_gradients if g != self.gradient]
 
 
 class OutputsConfig(Section):

@@ -197,7 +197,7 @@ def test_a_mesh_too_large_for_the_budget_is_refused_before_it_is_read(tmp_path, 
 def test_the_triangles_of_a_mesh_file_are_counted_as_trimesh_reads_them(tmp_path):
     import trimesh
 
-    from taichi_sph.core.domains import mesh_faces
+    from taichi_sph.core.meshes import mesh_faces
 
     files = [_icosphere(tmp_path / "a.stl", 3), _icosphere(tmp_path / "b.stl", 3, "stl_ascii"),
              _icosphere(tmp_path / "c.obj", 3), _icosphere(tmp_path / "d.ply", 3),

@@ -22,7 +22,8 @@ def test_near_edge_is_within_one_support_of_the_box(tmp_path, layout):
 
 
 def test_edge_nodes_of_a_disc():
-    from taichi_sph.core.domains import Ball, fill
+    from taichi_sph.core.domains import Ball
+    from taichi_sph.core.sampling import fill
 
     pts, dx = fill(Ball([0.0, 0.0], 1.0), "halton", 8000, np.random.default_rng(0))
     e = edge_nodes(pts, dx)

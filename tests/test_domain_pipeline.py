@@ -368,7 +368,8 @@ def test_a_domain_thinner_than_a_node_spacing_is_refused(inner, n, refused):
     2026-12-25 it was built, and relaxation left 133 of its 500 moving nodes outside (the grid of phi, of cells dx/4,
     cannot resolve it). An annulus 0.01 wide with dx = 0.0025 (half-width 2 dx) is built, as is a wide one."""
     from taichi_sph.core.build import check_thickness
-    from taichi_sph.core.domains import domain_from_spec, fill
+    from taichi_sph.core.domain_spec import domain_from_spec
+    from taichi_sph.core.sampling import fill
 
     domain = {"difference": [DISC, {"disc": {"centre": [0.5, 0.5], "radius": inner}}]}
     says = (r"cloud.domain: the domain is too thin for cloud.n = 500: its largest inscribed half-width max\(-phi\) is "
@@ -417,7 +418,7 @@ def test_validate_refuses_a_cloud_file_outside_its_domain_as_run_does(tmp_path):
     """validate read the file and said ok; run refused its moving nodes outside the domain given for it, or stored
     in it (a relaxed_cloud.npz whose nodes had left a thin mesh: a hostile user's find, 2026-12-25)."""
     from taichi_sph.app.scene import load_scene
-    from taichi_sph.core.domains import fill
+    from taichi_sph.core.sampling import fill
 
     x, dx = fill(Ball([0.5, 0.5], 0.5), "halton", 400, np.random.default_rng(0))
     x[7] = [0.95, 0.95]   # outside the disc, not fixed

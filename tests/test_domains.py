@@ -8,8 +8,9 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from taichi_sph.core.domains import Ball, Box, Csg, Domain, Polygon, boundary_layers, domain_from_spec, fill, \
-    quadrature_measure
+from taichi_sph.core.domain_spec import domain_from_spec
+from taichi_sph.core.domains import Ball, Box, Csg, Domain, Polygon, quadrature_measure
+from taichi_sph.core.sampling import boundary_layers, fill
 from taichi_sph.errors import CloudError
 
 
@@ -294,7 +295,7 @@ def test_csg_measure_at_any_aspect_ratio():
 def test_csg_of_meshes_is_measured_near_their_surfaces(tmp_path):
     """A union of two copies of a mesh is the mesh: its quadrature against the exact volume, with phi evaluated at
     fewer than 10^6 points (before 2026-12-24 at all 192^3 cells, each mesh: 26 s for the capsule)."""
-    from taichi_sph.core.domains import Mesh
+    from taichi_sph.core.meshes import Mesh
 
     _l_prism().export(tmp_path / "l.stl")
     counted = []
@@ -434,7 +435,7 @@ def _near_surface(rng, n):
 def test_mesh_domain_distance_is_exact():
     """phi of the capsule's mesh: its magnitude that of the nearest triangle (all tried), within the faceting
     (2.2e-3) of the capsule's own distance, its sign the capsule's wherever the facets cannot change it."""
-    from taichi_sph.core.domains import Mesh
+    from taichi_sph.core.meshes import Mesh
 
     m = domain_from_spec({"mesh": {"path": str(CAPSULE)}}, 3)
     assert isinstance(m, Mesh)
@@ -618,11 +619,11 @@ def test_mesh_with_a_zero_area_sliver(tmp_path):
 def test_mesh_domain_checked_once_per_contents(tmp_path, monkeypatch):
     """The same bytes at the same path are read and checked once per process (validate, the run and each sweep case
     build the domain again); an edited file is checked again, and a refused one is never remembered as good."""
-    from taichi_sph.core import domains
+    from taichi_sph.core import meshes
 
     calls = []
-    real = domains._self_intersection
-    monkeypatch.setattr(domains, "_self_intersection", lambda v, f: calls.append(len(f)) or real(v, f))
+    real = meshes._self_intersection
+    monkeypatch.setattr(meshes, "_self_intersection", lambda v, f: calls.append(len(f)) or real(v, f))
     path = tmp_path / "l.stl"
     _l_prism().export(path)
     spec = {"mesh": {"path": str(path)}}
@@ -866,7 +867,7 @@ def test_mesh_domain_below_1e19_once_taichi_has_started(tmp_path):
     the process: libigl's winding number summed in f32 gave 0 at its centre, so no point was inside (before
     2026-12-25); libigl now reads the mesh centred and of size 1, and the cloud is the unit one's scaled."""
     from taichi_sph import runtime
-    from taichi_sph.core.domains import boundary_layers, fill
+    from taichi_sph.core.sampling import boundary_layers, fill
 
     runtime.current()                                  # the session's Taichi: denormals flushed to zero
     s = 1e-20
@@ -917,7 +918,7 @@ def test_fill_and_layers_of_parts_far_apart_cost_what_their_nodes_do(monkeypatch
                                   {"polygon": {"vertices": [[0, 0], [1, 0], [1, 1], [0.5, 0.4], [0, 1]]}}])
 def test_near_lattice_is_the_full_lattice_s_band(spec):
     """The blocks' lattice keeps every point of the band lo < phi <= hi that the full meshgrid has, in its order."""
-    from taichi_sph.core.domains import near_lattice
+    from taichi_sph.core.sampling import near_lattice
 
     region = domain_from_spec(spec, 2)
     b, dx = region.bounds(), 0.0137
@@ -945,7 +946,7 @@ def test_fill_refuses_a_domain_that_fills_almost_none_of_its_box():
 def test_a_polygon_reads_its_vertices_from_a_file(tmp_path):
     """A polygon of more than about 33 000 vertices could not be written in a scene (more than 100 000 values) and the
     message did not say why (a hostile user's find, 2026-12-25): `vertices: FILE` reads .npy or text x, y."""
-    from taichi_sph.core.domains import content_spec, domain_files, resolve_domain_paths
+    from taichi_sph.core.spec_files import content_spec, domain_files, resolve_domain_paths
 
     t = np.linspace(0, 2 * np.pi, 500, endpoint=False)
     v = np.c_[0.5 + 0.4 * np.cos(t), 0.5 + 0.3 * np.sin(t)]

@@ -11,7 +11,8 @@ from taichi_sph.config import RelaxConfig
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.layouts import make_cloud
 from taichi_sph.operators.gradients import Operators
-from taichi_sph.relax import SKIN, RelaxProblem, relax_cloud
+from taichi_sph.config import RELAX_SKIN as SKIN
+from taichi_sph.relax import RelaxProblem, relax_cloud
 from taichi_sph.relax.active import ACTIVE, Active
 
 

@@ -409,10 +409,15 @@ def test_the_package_own_long_refusals_are_not_cut():
     assert len(capped("y" * 5000)) < 800
 
 
-def test_budget_kernel_supports_match_the_kernel_table():
-    from taichi_sph.app.budget import SUPPORT
-    from taichi_sph.core.kernels import SUPPORT as KERNEL_SUPPORT
+def test_kernel_names_are_the_kernel_table():
+    """The scene's kernel.name choices, the support table the budget reads and the kernels' table name the same
+    kernels."""
+    import typing
 
+    from taichi_sph.config import KERNEL_SUPPORT, KernelConfig
+    from taichi_sph.core.kernels import KERNELS, SUPPORT
+
+    assert set(typing.get_args(KernelConfig.model_fields["name"].annotation)) == set(KERNEL_SUPPORT) == set(KERNELS)
     assert SUPPORT == KERNEL_SUPPORT
 
 

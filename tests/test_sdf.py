@@ -7,7 +7,8 @@ import pytest
 import taichi as ti
 
 from taichi_sph import runtime
-from taichi_sph.core.domains import Ball, domain_from_spec
+from taichi_sph.core.domain_spec import domain_from_spec
+from taichi_sph.core.domains import Ball
 from taichi_sph.core.sdf import BAND_CELLS, SdfGrid, lipschitz
 
 

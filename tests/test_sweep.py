@@ -9,7 +9,8 @@ import yaml
 
 from taichi_sph.app.cli import main
 from taichi_sph.errors import SceneError
-from taichi_sph.app.scene import FitConfig, expand_sweep, parse_scene
+from taichi_sph.app.scene import expand_sweep, parse_scene
+from taichi_sph.config import FitConfig
 from taichi_sph.app.sweep import compute_fits
 from taichi_sph.studies.fits import fit_power_law
 

@@ -57,13 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"figures_1_4: {args.out} has no finished FIRE run for {', '.join(missing)}", file=sys.stderr)
         return 2
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from taichi_sph.core.layouts import make_cloud
-    from taichi_sph.viz.render import draw_cloud, save_figure
+    from taichi_sph.viz.relax import plot_relax_panels
 
     path, scene = runs["class"]
     c = scene["cloud"]
@@ -75,15 +70,13 @@ def main(argv: list[str] | None = None) -> int:
                          seed=scene["runtime"]["seed"])
     panels = [(initial, "class", f"Halton, {c['n']} nodes: |grad^class* 1|")]
     panels += [(load_cloud(runs[g][0]), g, f"relaxed for {g} (FIRE)") for g in ("class", "r0", "r1")]
-    fig, axes = plt.subplots(2, 2, figsize=(10.4, 9.6))
-    for ax, (arrays, gradient, title) in zip(axes.ravel(), panels):
+    drawn = []
+    for arrays, gradient, title in panels:
         s = stokes(arrays, scene, gradient)
         moving = s[~arrays.fixed]
-        draw_cloud(ax, fig, arrays.x, arrays.fixed, s, f"{title}: mean {moving.mean():.3g}, max {moving.max():.2g}",
-                   label="|grad*1|")
-    fig.suptitle("Figures 1-4: Stokes default before and after relaxation (grey x: fixed nodes)", fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, args.image)
+        drawn.append((arrays.x, arrays.fixed, s, f"{title}: mean {moving.mean():.3g}, max {moving.max():.2g}"))
+    plot_relax_panels(drawn, args.image, ncols=2,
+                      suptitle="Figures 1-4: Stokes default before and after relaxation (grey x: fixed nodes)")
     print(f"wrote {args.image}")
     return 0
 

@@ -1,4 +1,4 @@
-"""Fixed layers around a curved wall: level-set layers (core.domains.boundary_layers), the same evened along
+"""Fixed layers around a curved wall: level-set layers (core.sampling.boundary_layers), the same evened along
 their level sets (core.build.even_layers), the evened ones resampled at equal arc length (core.build.fixed_layers,
 what clouds use) and a staircase of lattice cells (the nodes of the lattice of spacing dx with 0 < phi <= L dx,
 as a box's layers would be cut).
@@ -19,9 +19,10 @@ from taichi_sph import runtime
 from taichi_sph.config import RelaxConfig
 from taichi_sph.core.build import even_layers, fixed_layers
 from taichi_sph.core.cloud import Cloud
-from taichi_sph.core.domains import Ball, boundary_layers, fill
+from taichi_sph.core.domains import Ball
 from taichi_sph.core.kernels import SUPPORT
 from taichi_sph.core.layouts import CloudArrays, auto_layers, spatial_order
+from taichi_sph.core.sampling import boundary_layers, fill
 from taichi_sph.operators.gradients import Operators
 from taichi_sph.relax import relax_cloud
 

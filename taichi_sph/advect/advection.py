@@ -236,7 +236,7 @@ class _Outputs:
     def __init__(self, adv: Advection, res: AdvectResult, on_frame, snapshots):
         cfg = adv.config
         self.adv, self.res, self.on_frame = adv, res, on_frame
-        self.grads = [cfg.gradient] + [g for g in cfg.stokes_gradients if g != cfg.gradient]
+        self.grads = cfg.sampled_gradients
         res.series = {g: [] for g in self.grads}
         self.pending = sorted(float(v) for v in snapshots)
         self.next_sample, self.next_frame = 0.0, 0.0

@@ -11,6 +11,7 @@ an amplified mode even when it saturates before anything overflows.
 import numpy as np
 import taichi as ti
 
+from taichi_sph.core.device import NONE_FOUND, is_finite
 from taichi_sph.errors import CloudError, RunError
 
 ESCAPE_MARGIN = 1.0       # a moving node farther than this many dx outside the domain is a blow-up
@@ -23,14 +24,14 @@ def _step_checks(x: ti.types.ndarray(), x0: ti.types.ndarray(), fixed: ti.types.
                  hi: ti.types.ndarray(), dim: ti.template()) -> (float, float, float, float, float):
     """(max |x - x0| over finite moving nodes, non-finite nodes, first one, nodes outside [lo, hi], first one), in
     the precision of ti.init (a ti.types.vector return type would be built at import, in f32)."""
-    disp, nbad, fbad, nout, fout = 0.0, 0.0, 1e30, 0.0, 1e30
+    disp, nbad, fbad, nout, fout = 0.0, 0.0, NONE_FOUND, 0.0, NONE_FOUND
     for i in range(x.shape[0]):
         if fixed[i] == 0:
             xi = x[i]
             finite = True
             outside = False
             for a in ti.static(range(dim)):
-                if not (ti.abs(xi[a]) < 1e300):   # false for NaN and inf
+                if not is_finite(xi[a]):
                     finite = False
                 if xi[a] < lo[a] or xi[a] > hi[a]:
                     outside = True

@@ -158,8 +158,3 @@ def rkc_stages(dt_rho: float, max_stages: int = RKC_MAX_STAGES) -> int:
 def rkc_max_step(rho: float, max_stages: int = RKC_MAX_STAGES) -> float:
     """The largest step RKC with at most max_stages stages is stable for at spectral radius rho."""
     return rkc_coefficients(max_stages).beta / rho if rho > 0 else math.inf
-
-
-def stability_bound(integrator: str, rho: float) -> float:
-    """Largest stable step dt <= beta / rho of a fixed-stage method (rk4, dopri5); inf when rho = 0."""
-    return BETA[integrator] / rho if rho > 0 else math.inf

@@ -12,10 +12,9 @@ import math
 import os
 from dataclasses import dataclass, field
 
+from taichi_sph.config import KERNEL_SUPPORT
 from taichi_sph.errors import BudgetError
 
-# kappa (R = kappa h) of each kernel, as in taichi_sph.core.kernels (which needs Taichi; a test keeps them equal)
-SUPPORT = {"wendland_c2": 2.0, "cubic_spline": 2.0, "quintic_spline": 3.0}
 GIB = 2**30
 # Python, NumPy, Taichi: fitted to measured peaks (docs/bad_input.md "Budgets"): 0.19-0.20 GiB for a cloud alone at 1e4
 BASE_BYTES = 0.25 * GIB
@@ -83,11 +82,11 @@ def size_of(scene, prefix: str = "") -> Size:
     cannot carry (:func:`~taichi_sph.core.layouts.check_scale`) and h beyond MAX_H_RATIO dx first."""
     import numpy as np
 
-    from taichi_sph.core.build import DEFAULT_N, domain_box
+    from taichi_sph.core.build import domain_box
     from taichi_sph.core.layouts import auto_layers, check_scale, lattice
 
     c, d = scene.cloud, scene.dim
-    kappa = SUPPORT[scene.kernel.name]
+    kappa = KERNEL_SUPPORT[scene.kernel.name]
     if c.layout == "file":
         from taichi_sph.core.readers import check_cloud_file
 
@@ -98,7 +97,7 @@ def size_of(scene, prefix: str = "") -> Size:
         if scene.kernel.h is not None and dx is not None:
             neighbours = _ball(d, kappa * scene.kernel.h / dx)   # h / dx: the volume's product may underflow
         return Size(d, n_total, n_total, neighbours)
-    n = c.n if c.n is not None else DEFAULT_N
+    n = c.n_interior
     if n > MAX_NODES:
         shown = f"{float(n):.3g}" if n < 10**300 else f"10^{len(str(n)) - 1}"
         raise BudgetError(f"{prefix}cloud.n: {shown} interior nodes are more than {MAX_NODES:.0e}, beyond the memory "
@@ -134,7 +133,7 @@ RELAX_ARRAYS, RELAX_SCALE, RELAX_R1_MATRICES = 12, 1.5, 6
 
 
 def _relax(scene, cfg, s: Size) -> dict:
-    skin = 1.0 + (cfg.skin if cfg.skin is not None else max(0.3, 2 * cfg.max_move)) / SUPPORT[scene.kernel.name]
+    skin = 1.0 + cfg.skin_dx / KERNEL_SUPPORT[scene.kernel.name]
     per_node = RELAX_SCALE * ((1.5 * s.neighbours * skin**s.dim + 8) * 4 + s.dim * 8 * RELAX_ARRAYS)
     if cfg.gradient == "r1":
         per_node += RELAX_R1_MATRICES * s.dim * s.dim * 8
@@ -152,7 +151,7 @@ def _stokes(scene, cfg, s: Size) -> dict:
 
 # SuperLU's factors hold about this many times the matrix's nonzeros, times log2(N) in 2D and N^(1/3) in 3D (nested
 # dissection's fill; fitted to measured peaks, docs/bad_input.md "Budgets"): 2D 1e5 2.27 GiB in all, 3D 1e4 0.955
-DIRECT_FILL = {2: 1.6, 3: 0.65}   # (3D 0.5 until the other terms were refitted: the total fell below the 3D peak)
+DIRECT_FILL = {2: 1.6, 3: 0.65}
 DIRECT_FILL_UNSYMMETRIC = 1.95   # ... and this many times more for the strong Laplacian's LU (2D 1e5: 4.28 GiB in all)
 
 
@@ -225,7 +224,7 @@ TYPICAL_H = 3.0   # h up to this many dx is a usual smoothing length: a table th
 def term_key(scene, term: str, s: Size) -> tuple[str, str]:
     """(key, fix) of the refusal whose largest term is ``term``: the key a user changes to shrink it."""
     key, fix = TERM_KEYS.get(term, TERM_KEYS["nodes"])
-    wide = s.neighbours > _ball(s.dim, SUPPORT[scene.kernel.name] * TYPICAL_H)
+    wide = s.neighbours > _ball(s.dim, KERNEL_SUPPORT[scene.kernel.name] * TYPICAL_H)
     if term == "neighbour table" and not wide:
         key, fix = "cloud.n", "use fewer nodes (the neighbour table holds each node's neighbours)"
     elif wide and term in ("neighbour table", "relax", "sparse matrices", "nodes", "stokes", "advect"):
@@ -360,8 +359,9 @@ MESH_FACE_BYTES = 1100
 
 
 def mesh_faces(scene) -> int:
-    """Triangles of every mesh of ``cloud.domain``, counted from the files (core.domains.mesh_faces)."""
-    from taichi_sph.core.domains import domain_files, mesh_faces as faces_of
+    """Triangles of every mesh of ``cloud.domain``, counted from the files (core.meshes.mesh_faces)."""
+    from taichi_sph.core.meshes import mesh_faces as faces_of
+    from taichi_sph.core.spec_files import domain_files
 
     return sum(faces_of(path) for kind, path in domain_files(scene.cloud.domain) if kind == "mesh")
 

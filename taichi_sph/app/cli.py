@@ -32,6 +32,9 @@ FORCE_HELP = ("replace --out even if it is not a run folder of taichi_sph (a fol
 
 def _parser() -> argparse.ArgumentParser:
     from taichi_sph import __version__
+    from taichi_sph.config import KERNEL_SUPPORT, KernelConfig, StokesConfig
+
+    kernel, stokes = KernelConfig(), StokesConfig()
 
     p = argparse.ArgumentParser(prog="taichi-sph", description="Meshless (SPH) clouds and operators on Taichi.")
     p.add_argument("--version", action="version", version=f"taichi-sph {__version__}")
@@ -56,11 +59,12 @@ def _parser() -> argparse.ArgumentParser:
     dia = sub.add_parser("diagnose", help="the Stokes default of any cloud file (.npz, .csv/.txt/.xyz, .vtu/.vtk/.ply, "
                                           "PySPH .hdf5/.npz): table, metrics.json, map PNG, cloud.vtu")
     dia.add_argument("file", type=Path)
-    dia.add_argument("--kernel", choices=["wendland_c2", "cubic_spline", "quintic_spline"], default="wendland_c2")
+    dia.add_argument("--kernel", choices=list(KERNEL_SUPPORT), default=kernel.name)
     size = dia.add_mutually_exclusive_group()
-    size.add_argument("--h-factor", type=float, default=None, help="h = F dx, dx = (mean V)^(1/d) (default 1.2)")
+    size.add_argument("--h-factor", type=float, default=None,
+                      help=f"h = F dx, dx = (mean V)^(1/d) (default {kernel.h_factor:g})")
     size.add_argument("--h", type=float, default=None, help="an absolute smoothing length")
-    dia.add_argument("--gradient", default="class,r0,r1", help="comma-separated gradients (class, r0, r1)")
+    dia.add_argument("--gradient", default=",".join(stokes.gradients), help="comma-separated gradients (class, r0, r1)")
     dia.add_argument("--out", type=Path, default=None, help="the run folder (default outputs/diagnose_<stem>)")
     for flag in ("--arch", "--precision"):
         dia.add_argument(flag, default=None, choices=["auto", "cpu", "cuda", "vulkan"] if flag == "--arch"

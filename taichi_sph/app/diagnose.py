@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from taichi_sph.config import KernelConfig, StokesConfig
 from taichi_sph.core.layouts import CloudArrays, check_cloud, check_scale
 from taichi_sph.core.readers import AUTO, ImportedCloud, read_cloud
 from taichi_sph.errors import CloudError
@@ -20,6 +21,8 @@ from taichi_sph.files import not_a_file
 
 EDGE_RADIUS = 4.0    # neighbours within this many dx decide whether a node is on the cloud's edge
 EDGE_OFFSET = 0.9    # ... it is when their mean offset exceeds this many dx (a half disc of radius 4 dx: 1.7)
+
+KERNEL, STOKES = KernelConfig(), StokesConfig()   # the scene's defaults, which diagnose's are
 
 
 @dataclass
@@ -91,7 +94,7 @@ def prepare(path, dim: int | None, support_radius_factor: float, h_factor: float
                          meta={"path": str(path), "format": c.format})
     check_cloud(arrays)   # finite positions and positive volumes before dx is taken from them
     dx = arrays.dx
-    hh = h if h is not None else (h_factor or 1.2) * dx
+    hh = h if h is not None else (h_factor or KERNEL.h_factor) * dx
     if not flagged:
         from scipy.spatial import cKDTree
 
@@ -111,9 +114,12 @@ MID_SLICE_DX = 0.5   # 3D maps show the nodes within this many dx of the slice p
 
 
 def _stats(s: np.ndarray) -> dict:
+    """:func:`norm_stats` of the values ``s`` and their count; None for none."""
+    from taichi_sph.core.device import norm_stats
+
     if len(s) == 0:
         return {"mean": None, "rms": None, "max": None, "n": 0}
-    return {"mean": float(s.mean()), "rms": float(np.sqrt(np.mean(s * s))), "max": float(s.max()), "n": int(len(s))}
+    return dict(norm_stats(s.sum(), np.dot(s, s), s.max(), len(s)), n=int(len(s)))
 
 
 def _support(kernel: str) -> float:
@@ -123,8 +129,8 @@ def _support(kernel: str) -> float:
     return SUPPORT[kernel]
 
 
-def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None = None, h: float | None = None,
-             gradients: tuple = ("class", "r0", "r1"), prepared: Diagnosis | None = None) -> dict:
+def diagnose(path, folder, kernel: str = KERNEL.name, h_factor: float | None = None, h: float | None = None,
+             gradients: tuple = tuple(STOKES.gradients), prepared: Diagnosis | None = None) -> dict:
     """Stokes default of every gradient over all moving nodes and over the interior (not near_edge); writes
     folder/metrics.json, stokes_map.png (2D; slices z = mid, y = mid in 3D) and cloud.vtu. Taichi must be
     initialised; ``prepared``: :func:`prepare`'s result for these settings, when the file was read already (a
@@ -137,7 +143,7 @@ def diagnose(path, folder, kernel: str = "wendland_c2", h_factor: float | None =
     a = d.arrays
     keys = Keys(h="--h", h_factor="--h-factor",
                 singular_b="Use a larger --h-factor (or --h), or --gradient class,r0")   # its options' words
-    cloud = Cloud(a, kernel=kernel, h=h, h_factor=h_factor or 1.2, checked=True, keys=keys)
+    cloud = Cloud(a, kernel=kernel, h=h, h_factor=h_factor or KERNEL.h_factor, checked=True, keys=keys)
     cloud.rebuild()
     ops = Operators(cloud)
     moving = ~a.fixed
@@ -200,8 +206,8 @@ def format_table(metrics: dict) -> str:
     return "\n".join(rows)
 
 
-def run(path, out=None, kernel: str = "wendland_c2", h_factor: float | None = None, h: float | None = None,
-        gradients: tuple = ("class", "r0", "r1"), arch: str | None = None, precision: str | None = None,
+def run(path, out=None, kernel: str = KERNEL.name, h_factor: float | None = None, h: float | None = None,
+        gradients: tuple = tuple(STOKES.gradients), arch: str | None = None, precision: str | None = None,
         force: bool = False, quiet: bool = False) -> dict:
     """``taichi-sph diagnose``: :func:`diagnose` into a run folder (default outputs/diagnose_<stem>/), under the
     ownership rules of ``run`` (a staging folder committed at the end; the cloud file is never replaced)."""

@@ -71,7 +71,7 @@ PR_SET_PDEATHSIG = 1   # prctl(2): the signal a process gets when its parent die
 
 def _die_with_parent() -> None:
     """A worker ends when the sweep's process dies (SIGKILL, the out-of-memory killer): left alone it ran its run to
-    the end, its pool's resource tracker with it (a hostile user's find: alive 49 s after the kill)."""
+    the end, its pool's resource tracker with it (docs/studies.md, "The sweep's own process killed")."""
     import ctypes
 
     with contextlib.suppress(OSError, AttributeError):

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from taichi_sph.errors import OutputError, RunError
-from taichi_sph.files import atomic_path, write_atomic  # noqa: F401 (the one atomic writer, re-exported)
+from taichi_sph.files import atomic_path, write_atomic
 
 
 def _plain(obj: Any):

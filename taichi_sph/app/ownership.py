@@ -137,7 +137,7 @@ def input_files(scene) -> list[tuple[Path, str]]:
     """The files every run of the scene reads, each sweep value's included: cloud.path and the files of cloud.domain
     (meshes, polygons' vertices)."""
     from taichi_sph.app.scene import expand_sweep
-    from taichi_sph.core.domains import domain_files
+    from taichi_sph.core.spec_files import domain_files
 
     subs = [scene] + ([sub for _, sub in expand_sweep(scene)] if scene.sweep else [])
     out: dict[Path, str] = {}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from taichi_sph.app.output import write_atomic
+from taichi_sph.files import write_atomic
 
 
 def _fmt(v) -> str:

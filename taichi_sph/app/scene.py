@@ -25,10 +25,8 @@ from pydantic import BaseModel, Field, PrivateAttr, ValidationError, field_valid
 from taichi_sph.errors import SceneError
 from taichi_sph.files import not_a_file, sha256_of
 
-from taichi_sph.config import (  # noqa: F401 (re-exported)
-    Gradient, STAGES, Section, RuntimeConfig, CloudConfig, KernelConfig, RelaxConfig, StokesConfig,
-    DiffusionConfig, VelocityConfig, ReferenceRunConfig, AdvectConfig, OutputsConfig, FitConfig, VELOCITY_DIMS,
-)
+from taichi_sph.config import (STAGES, VELOCITY_DIMS, AdvectConfig, CloudConfig, DiffusionConfig, FitConfig,
+                               KernelConfig, OutputsConfig, RelaxConfig, RuntimeConfig, Section, StokesConfig)
 
 
 MAX_NAME = 100
@@ -113,10 +111,9 @@ class Scene(Section):
                 raise ValueError(f"cloud.domain: its volume must be a positive float and no side shorter than "
                                  f"{MIN_ASPECT:g} of the longest, got {_short(dom)}")
             if self.cloud.layout not in ("cartesian", "file"):   # as make_cloud refuses it
-                from taichi_sph.core.build import DEFAULT_N
                 from taichi_sph.core.layouts import check_box_thickness
 
-                check_box_thickness(dom, self.cloud.n if self.cloud.n is not None else DEFAULT_N, self.cloud.layout)
+                check_box_thickness(dom, self.cloud.n_interior, self.cloud.layout)
         v = self.advect.velocity if self.advect is not None else None
         if v is not None and v.name in VELOCITY_DIMS and self.dim not in VELOCITY_DIMS[v.name]:
             others = sorted(k for k, dims in VELOCITY_DIMS.items() if self.dim in dims)
@@ -241,7 +238,7 @@ def format_errors(exc: ValidationError, prefix: str = "") -> str:
 def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
     """A relative cloud.path (or mesh path of cloud.domain) is read from the scene file's folder (else the current
     folder); it must exist."""
-    from taichi_sph.core.domains import resolve_domain_paths   # NumPy only: no Taichi
+    from taichi_sph.core.spec_files import resolve_domain_paths   # NumPy only: no Taichi
 
     resolve_domain_paths(scene.cloud.domain, base)
     if scene.cloud.layout != "file" or not scene.cloud.path:
@@ -267,12 +264,10 @@ def _check_fits(scene: Scene) -> None:
     """What the run checks of the cloud in its domain, as validate can without placing nodes: a domain too thin for
     cloud.n; a cloud file's moving nodes outside the domain given for it. Once per process for each domain, n and
     file (every combination of a sweep asks again)."""
-    from taichi_sph.core.build import DEFAULT_N
-
     c = scene.cloud
     spec = json.dumps(c.domain, sort_keys=True)
     if c.layout != "file":
-        _thin_checked(spec, scene.dim, c.n if c.n is not None else DEFAULT_N)
+        _thin_checked(spec, scene.dim, c.n_interior)
     else:
         st = os.stat(c.path)
         _inside_checked(spec, scene.dim, os.path.abspath(c.path), st.st_mtime_ns, st.st_size)
@@ -281,7 +276,7 @@ def _check_fits(scene: Scene) -> None:
 @functools.lru_cache(maxsize=64)
 def _thin_checked(spec: str, dim: int, n: int) -> None:
     from taichi_sph.core.build import check_thin
-    from taichi_sph.core.domains import domain_from_spec
+    from taichi_sph.core.domain_spec import domain_from_spec
 
     check_thin(domain_from_spec(json.loads(spec), dim), n)
 
@@ -291,7 +286,7 @@ def _inside_checked(spec: str, dim: int, path: str, mtime_ns: int, size: int) ->
     import numpy as np
 
     from taichi_sph.core.build import check_file_in_domain
-    from taichi_sph.core.domains import domain_from_spec
+    from taichi_sph.core.domain_spec import domain_from_spec
     from taichi_sph.core.readers import read_cloud
 
     f = read_cloud(path, dim)   # read once per process (readers.read_cloud remembers the last file)
@@ -305,7 +300,8 @@ def _check_stored_domain(path: str, dim: int, prefix: str) -> None:
     meshes found (beside the file, for a relative path), so that validate refuses what run would."""
     import copy
 
-    from taichi_sph.core.domains import domain_from_spec, resolve_domain_paths
+    from taichi_sph.core.domain_spec import domain_from_spec
+    from taichi_sph.core.spec_files import resolve_domain_paths
     from taichi_sph.core.readers import read_cloud
 
     spec = getattr(read_cloud(path, dim), "spec", None)
@@ -328,7 +324,7 @@ def absolute_paths(scene: Scene) -> Scene:
     """A copy of ``scene`` whose files (cloud.path, relax.cache_dir, the meshes of cloud.domain) are named by absolute
     paths of this process's current folder: a Dask worker runs in its own (it read ../c.npz there, and wrote its
     cache where the ownership check had not looked)."""
-    from taichi_sph.core.domains import resolve_domain_paths
+    from taichi_sph.core.spec_files import resolve_domain_paths
 
     out = scene.model_copy(deep=True)
     if out.cloud.path:
@@ -394,7 +390,7 @@ def parse_scene(data: Any, name: str = "scene", prefix: str = "", base: Path | N
     _resolve_path(scene, base, prefix)
     if isinstance(scene.cloud.domain, dict):
         from taichi_sph.app.budget import check_meshes
-        from taichi_sph.core.domains import domain_from_spec   # NumPy only: no Taichi
+        from taichi_sph.core.domain_spec import domain_from_spec   # NumPy only: no Taichi
 
         try:
             check_meshes(scene)   # before they are read
@@ -424,10 +420,10 @@ def _effective(sub: Scene) -> str:
     d.pop("name", None)
     c = sub.cloud
     if c.layout == "cartesian" and not isinstance(c.domain, dict):
-        from taichi_sph.core.build import DEFAULT_N, domain_box
+        from taichi_sph.core.build import domain_box
         from taichi_sph.core.layouts import lattice
 
-        m, _ = lattice(domain_box(c.domain, sub.dim), c.n if c.n is not None else DEFAULT_N)
+        m, _ = lattice(domain_box(c.domain, sub.dim), c.n_interior)
         d["cloud"]["n"] = [int(v) for v in m]
     if sub.kernel.h is not None:
         d["kernel"].pop("h_factor", None)
@@ -569,7 +565,7 @@ def scene_hash(scene: Scene, arch: str, precision: str) -> str:
     package version. Null-valued keys are left out: a key added later with a null default (the old behaviour)
     keeps the hashes of the runs made before it."""
     from taichi_sph import __version__
-    from taichi_sph.core.domains import content_spec
+    from taichi_sph.core.spec_files import content_spec
 
     data = without_unhashed(scene.model_dump(mode="json"))
     data["runtime"].update(arch=arch, precision=precision)

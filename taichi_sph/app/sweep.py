@@ -28,7 +28,8 @@ from taichi_sph.app import console, ownership
 from taichi_sph.app.executors import map_tasks, plan
 from taichi_sph.app.output import describe_failure, write_failure, write_json
 from taichi_sph.app.report import write_report
-from taichi_sph.app.scene import FitConfig, Scene, absolute_paths, expand_sweep, real_number, scene_hash
+from taichi_sph.config import FitConfig
+from taichi_sph.app.scene import Scene, absolute_paths, expand_sweep, real_number, scene_hash
 
 
 def lookup(metrics: dict, params: dict, path: str):

@@ -6,7 +6,7 @@ nodes (halton, random; the lattice count for cartesian, jittered), fixed layers 
 (k - 1/2) dx outside the boundary, V = |Omega| / n. A file (:func:`~taichi_sph.core.readers.read_cloud`)
 keeps its volumes and fixed flags; missing volumes are |Omega| / N (the domain given, else the
 bounding box), and with a domain and ``boundary_layers`` fixed layers are added around it. Fixed layers are
-those of :func:`~taichi_sph.core.domains.boundary_layers`, evened along their level sets (:func:`even_layers`)
+those of :func:`~taichi_sph.core.sampling.boundary_layers`, evened along their level sets (:func:`even_layers`)
 and in 2D resampled at equal arc length (:func:`resample_layers`).
 """
 
@@ -18,12 +18,14 @@ import os
 
 import numpy as np
 
-from taichi_sph.core.domains import Box, Domain, boundary_layers, domain_from_spec, fill, resolve_domain_paths
+from taichi_sph.core.domain_spec import domain_from_spec
+from taichi_sph.core.domains import Box, Domain
 from taichi_sph.core.layouts import (CloudArrays, auto_layers, check_scale, lattice, make_cloud, outside_region,
                                      spatial_order)
+from taichi_sph.core.sampling import boundary_layers, fill
+from taichi_sph.core.spec_files import resolve_domain_paths
 from taichi_sph.errors import CloudError
 
-DEFAULT_N = 2500
 # A domain's largest inscribed half-width max(-phi) must be at least this many dx: the cloud is then at least one
 # node spacing across, and the device's grid of phi (cells of core.cloud.SDF_CELL = dx/4, multilinear between its
 # nodes) has two cells from each wall to the middle, so its interpolant is negative inside along every grid line
@@ -61,7 +63,7 @@ def layer_of(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
 
 
 def even_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
-    """Fixed nodes of :func:`~taichi_sph.core.domains.boundary_layers` spread evenly along their level sets:
+    """Fixed nodes of :func:`~taichi_sph.core.sampling.boundary_layers` spread evenly along their level sets:
     a short repulsion between nodes of one layer, its normal part removed, each step projected back onto the
     layer's level set (k - 1/2) dx. The greedy thinning leaves gaps and pairs along a layer; evened layers
     let the relaxed Stokes default near a curved wall reach that of the middle (docs/domains.md)."""
@@ -230,7 +232,7 @@ def check_thickness(region: Domain, interior: np.ndarray, dx: float, n: int, pat
     (blocks far from that depth are skipped, so a thin domain costs about its nodes): the deepest point lies within
     a cell's half-diagonal r of a lattice point, so none within r of the depth proves the domain thinner. ``path``:
     the cloud file whose ``n`` moving nodes these are (cloud.n is then not the scene's to change)."""
-    from taichi_sph.core.domains import near_lattice
+    from taichi_sph.core.sampling import near_lattice
 
     need = MIN_HALF_WIDTH * dx
     probe = interior[np.linspace(0, len(interior) - 1, min(len(interior), THIN_PROBE)).astype(np.int64)]
@@ -382,7 +384,7 @@ def build_cloud(cfg, dim: int, kernel, gradients: list, seed: int) -> CloudArray
     """The host cloud of a scene's ``cloud`` section; auto layers cover the support of every gradient used."""
     if cfg.layout == "file":
         return file_cloud(cfg, dim, kernel, gradients)
-    n = cfg.n if cfg.n is not None else DEFAULT_N
+    n = cfg.n_interior
     region = scene_domain(cfg.domain, dim)
     if region is not None:
         check_scale(region.bounds(), n)   # as validate's budget does: before the sampling rounds nodes together

@@ -19,11 +19,12 @@ import numpy as np
 import taichi as ti
 
 from taichi_sph import runtime
+from taichi_sph.config import KernelConfig
 from taichi_sph.core.grid import MAX_NEIGHBOUR_BYTES, CellGrid
 from taichi_sph.core.kernels import spec
 from taichi_sph.core.layouts import CloudArrays, CloudError, check_duplicates, check_precision, check_values
 
-MAX_CELLS_PER_RADIUS_3D = 3   # 4 compiled for more than 500 s (a hostile user's find, 2026-12-25)
+MAX_CELLS_PER_RADIUS_3D = 3   # 4 compiles for minutes (docs/bad_input.md, cells_per_radius)
 
 
 @dataclass(frozen=True)
@@ -67,8 +68,8 @@ class Cloud:
     support R (its sorted copy is that of the last rebuild); ``box``, the domain box in device coordinates.
     """
 
-    def __init__(self, arrays: CloudArrays, kernel: str = "wendland_c2", h: float | None = None,
-                 h_factor: float = 1.2, cells_per_radius: int = 1, checked: bool = False, keys: Keys = SCENE_KEYS):
+    def __init__(self, arrays: CloudArrays, kernel: str = KernelConfig().name, h: float | None = None,
+                 h_factor: float = KernelConfig().h_factor, cells_per_radius: int = 1, checked: bool = False, keys: Keys = SCENE_KEYS):
         rt = self._runtime = runtime.current()
         if not isinstance(arrays, CloudArrays):
             raise CloudError(f"Cloud: expected the CloudArrays of make_cloud or read_cloud, got {type(arrays).__name__}")

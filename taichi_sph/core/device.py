@@ -16,6 +16,21 @@ import taichi as ti
 # Taichi 1.7's CPU backend gives each of its T threads one contiguous block of max(CPU_MIN_BLOCK, ceil(m / T)) of a
 # range-for's m iterations, run in order: a loop of fewer than 2 CPU_MIN_BLOCK iterations runs on one thread
 CPU_MIN_BLOCK = 512
+NONE_FOUND = 1e30   # a reduction's "first node" when no node is found: above any index, and float32 holds it
+
+
+@ti.func
+def clamp_to_box(p, box: ti.template(), dim: ti.template()):
+    """p with each coordinate a clamped onto [box[0, a], box[1, a]] (the box domain's projection)."""
+    for a in ti.static(range(dim)):
+        p[a] = ti.min(ti.max(p[a], box[0, a]), box[1, a])
+    return p
+
+
+@ti.func
+def is_finite(v):
+    """False for NaN and inf: a comparison that fast-math keeps (isnan may be folded away)."""
+    return ti.abs(v) < 1e300
 
 
 @ti.kernel
@@ -75,7 +90,7 @@ def norm_sums(g: ti.types.ndarray(), fixed: ti.types.ndarray()) -> (float, float
     for i in range(g.shape[0]):
         if fixed[i] == 0:
             s = g[i].norm()
-            if ti.abs(s) < 1e300:
+            if is_finite(s):
                 total += s
                 sq += s * s
                 ti.atomic_max(mx, s)

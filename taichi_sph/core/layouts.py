@@ -3,8 +3,8 @@
 Box domains: interior nodes fill the box; ``layers`` layers of the same lattice, extended on every
 side of the domain, are the fixed (boundary) nodes. All volumes are equal, V = |domain| / n_interior,
 so that the interior volumes sum to |domain| for every layout (prod(dx_a) on a full lattice). Any other domain (a signed distance,
-:mod:`taichi_sph.core.domains`): interior nodes from :func:`~taichi_sph.core.domains.fill`, fixed layers
-on the level sets of :func:`~taichi_sph.core.domains.boundary_layers`, volumes |Omega| / n.
+:mod:`taichi_sph.core.domains`): interior nodes from :func:`~taichi_sph.core.sampling.fill`, fixed layers
+on the level sets of :func:`~taichi_sph.core.sampling.boundary_layers`, volumes |Omega| / n.
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_sph import runtime
+from taichi_sph.core.device import NONE_FOUND
 from taichi_sph.core.domains import Domain
 
 PAD_CELLS = 4          # cells of grid beyond the domain's bounds on every side
@@ -89,7 +90,7 @@ class SdfGrid:
         return int(_project(x, fixed, self.values, self.origin, 1.0 / self.cell, margin, self.dim))
 
     def beyond(self, x, fixed, margin: float) -> np.ndarray:
-        """[how many moving nodes have phi > margin, the first of them (1e30 if none)], on the device."""
+        """[how many moving nodes have phi > margin, the first of them (NONE_FOUND if none)], on the device."""
         x_ref, phi_ref = self.bounds(x.shape[0])
         return np.array(_beyond(x, fixed, self.values, self.origin, 1.0 / self.cell, margin, x_ref,
                                 phi_ref, self.lipschitz, self.round_off, self.dim))
@@ -203,7 +204,7 @@ def _beyond(x: ti.types.ndarray(), fixed: ti.types.ndarray(), values: ti.types.n
             x_ref: ti.types.ndarray(), phi_ref: ti.types.ndarray(), lip: float, tol: float,
             dim: ti.template()) -> (float, float):
     # a tuple of float (the precision of ti.init), not a vector type built at import in f32
-    count, first = 0.0, 1e30
+    count, first = 0.0, NONE_FOUND
     for i in range(x.shape[0]):
         if fixed[i] == 0 and may_exceed(i, x[i], margin, x_ref, phi_ref, lip):
             phi, _ = phi_and_normal(x[i], values, origin, inv_cell, dim)

@@ -19,6 +19,7 @@ import scipy.sparse as sp
 import taichi as ti
 
 from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.device import norm_stats
 from taichi_sph.core.grid import ROW_BLOCK, GridParams, cell_units, centre, mask, row_range, sorted_point
 from taichi_sph.core.kernels import grad_w, shape_dq_over_q, w
 from taichi_sph.core.layouts import CloudError
@@ -112,31 +113,40 @@ def table_gradient(f: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.type
         out[i] = acc
 
 
+@ti.func
+def table_dual_row(i, g: ti.template(), x: ti.template(), volume: ti.template(), nbr: ti.template(),
+                   nbr_count: ti.template(), b: ti.template(), h, sig, gid: ti.template(), kid: ti.template(),
+                   dim: ti.template(), unit: ti.template()):
+    """grad*_i g of node i (eq. 5, 7, 10) over its table row; ``unit`` skips reading g (g = 1: the Stokes
+    default)."""
+    xi = x[i]
+    gi = 1.0
+    if ti.static(not unit):
+        gi = g[i]
+    acc = ti.Vector.zero(float, dim)
+    for k in range(nbr_count[i]):
+        j = nbr[i, k]
+        gj = 1.0
+        if ti.static(not unit):
+            gj = g[j]
+        gw = grad_w(kid, dim, x[j] - xi, h, sig)
+        if ti.static(gid == CLASS):
+            acc -= volume[j] * gj * gw
+        elif ti.static(gid == R0):
+            acc -= volume[j] * (gj + gi) * gw
+        else:
+            acc -= volume[j] * ((gi * b[i] + gj * b[j]) @ gw)
+    return acc
+
+
 @ti.kernel
 def table_dual_gradient(g: ti.types.ndarray(), x: ti.types.ndarray(), volume: ti.types.ndarray(),
                    nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), b: ti.types.ndarray(),
                    out: ti.types.ndarray(), h: float, sig: float, gid: ti.template(), kid: ti.template(),
                    dim: ti.template(), unit: ti.template()):
-    """Dual gradient grad*_i g (eq. 5, 7, 10); ``unit`` skips reading g (g = 1: the Stokes default)."""
+    """Dual gradient grad*_i g (eq. 5, 7, 10) of every node (:func:`table_dual_row`)."""
     for i in range(x.shape[0]):
-        xi = x[i]
-        gi = 1.0
-        if ti.static(not unit):
-            gi = g[i]
-        acc = ti.Vector.zero(float, dim)
-        for k in range(nbr_count[i]):
-            j = nbr[i, k]
-            gj = 1.0
-            if ti.static(not unit):
-                gj = g[j]
-            gw = grad_w(kid, dim, x[j] - xi, h, sig)
-            if ti.static(gid == CLASS):
-                acc -= volume[j] * gj * gw
-            elif ti.static(gid == R0):
-                acc -= volume[j] * (gj + gi) * gw
-            else:
-                acc -= volume[j] * ((gi * b[i] + gj * b[j]) @ gw)
-        out[i] = acc
+        out[i] = table_dual_row(i, g, x, volume, nbr, nbr_count, b, h, sig, gid, kid, dim, unit)
 
 
 @ti.kernel
@@ -354,7 +364,7 @@ def stokes_stats(dual_one: np.ndarray, moving: np.ndarray, x: np.ndarray | None 
     if not moving.any():
         raise ValueError("moving: the mask selects no node; the Stokes default is taken over the moving nodes")
     s = np.linalg.norm(g[moving], axis=1)
-    out = {"mean": float(s.mean()), "rms": float(np.sqrt(np.mean(s * s))), "max": float(s.max())}
+    out = norm_stats(s.sum(), np.dot(s, s), s.max(), len(s))
     if x is not None:
         if box is None:   # the positions' own bounds
             box = np.array([np.min(x, axis=0), np.max(x, axis=0)])
@@ -517,7 +527,3 @@ class Operators:
         rows, cols, vals, _, _ = self.coefficient_triplets(gradient)
         r, k, v = rows.to_numpy(), cols.to_numpy(), vals.to_numpy().astype(np.float64)
         return [sp.csr_matrix((v[:, a], (r, k)), shape=(c.n, c.n)) for a in range(c.dim)]
-
-
-# the names relax/ used before the kernels were public
-_b_matrices, _dual_gradient, _functional = table_b_matrices, table_dual_gradient, table_functional

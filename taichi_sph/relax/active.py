@@ -26,11 +26,10 @@ import numpy as np
 import taichi as ti
 
 from taichi_sph.config import RelaxConfig
-from taichi_sph.core.device import CPU_MIN_BLOCK, copy
-from taichi_sph.core.kernels import grad_w
-from taichi_sph.operators.gradients import B_TOLERANCE, CLASS, R0, R1, table_b_matrix
+from taichi_sph.core.device import CPU_MIN_BLOCK, NONE_FOUND, copy, is_finite
+from taichi_sph.operators.gradients import B_TOLERANCE, R1, table_b_matrix, table_dual_row
 from taichi_sph.relax.fire import Fire, fire_node
-from taichi_sph.relax.problem import RelaxProblem
+from taichi_sph.relax.problem import Red, RelaxProblem
 from taichi_sph.relax.step import Step
 
 BLOCK = 1024            # nodes per serial partial sum (fixed: the sums do not depend on the thread count)
@@ -342,22 +341,11 @@ def _dual_one_on(ids: ti.types.ndarray(), n_ids: int, x: ti.types.ndarray(), vol
                  nbr: ti.types.ndarray(), nbr_count: ti.types.ndarray(), b: ti.types.ndarray(),
                  out: ti.types.ndarray(), h: float, sig: float, gid: ti.template(), kid: ti.template(),
                  dim: ti.template()):
-    """grad*_i 1 (eq. 5, 7, 10 with g = 1) on the listed nodes, summed in skin-list order like
-    gradients.table_dual_gradient."""
+    """grad*_i 1 (eq. 5, 7, 10 with g = 1) on the listed nodes, summed in skin-list order
+    (gradients.table_dual_row)."""
     for k in range(n_ids):
         i = ids[k]
-        xi = x[i]
-        acc = ti.Vector.zero(float, dim)
-        for q in range(nbr_count[i]):
-            j = nbr[i, q]
-            gw = grad_w(kid, dim, x[j] - xi, h, sig)
-            if ti.static(gid == CLASS):
-                acc -= volume[j] * gw
-            elif ti.static(gid == R0):
-                acc -= volume[j] * 2.0 * gw
-            else:
-                acc -= volume[j] * ((b[i] + b[j]) @ gw)
-        out[i] = acc
+        out[i] = table_dual_row(i, out, x, volume, nbr, nbr_count, b, h, sig, gid, kid, dim, True)
 
 
 @ti.kernel
@@ -375,7 +363,7 @@ def _block_sums(ids: ti.types.ndarray(), n_ids: int, use_ids: int, lo: int, hi: 
     for t in range(SPREAD):
         lo_b, hi_b = _share(t, n_blocks)
         for blk in range(lo_b, hi_b):
-            s1, s2, smax, gv, vv, ff, first, rmax = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1e30, 0.0
+            s1, s2, smax, gv, vv, ff, first, rmax = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, NONE_FOUND, 0.0
             for k in range(blk * BLOCK, ti.min(n, blk * BLOCK + BLOCK)):
                 i = k
                 if use_ids:
@@ -383,7 +371,7 @@ def _block_sums(ids: ti.types.ndarray(), n_ids: int, use_ids: int, lo: int, hi: 
                 if fixed[i] == 0 and (use_ids or lo <= mark[i] <= hi):
                     gi = g[i]
                     q = gi.norm_sqr()
-                    if not (q < 1e300 and x[i].norm_sqr() < 1e300):   # NaN or inf
+                    if not (is_finite(q) and is_finite(x[i].norm_sqr())):
                         first = ti.min(first, float(i))
                     else:
                         s = ti.sqrt(q)
@@ -624,7 +612,7 @@ class Active(Fire):
     def _combine(self, part: np.ndarray, it: int) -> np.ndarray:
         """Totals of E's partial sums and the frozen ones; raises RunError on a non-finite value (problem.check)."""
         p = self.p
-        first = part[:, 6].min(initial=1e30)
+        first = part[:, 6].min(initial=NONE_FOUND)
         bad = self.flags if p.gid == R1 else np.zeros(2)
         red = np.array([part[:, 0].sum() + self.frozen[0], part[:, 1].sum() + self.frozen[1],
                         max(part[:, 2].max(initial=0.0), self.frozen[2]), part[:, 3].sum(), part[:, 4].sum(),
@@ -684,8 +672,8 @@ class Active(Fire):
 
     def step(self, it: int, stats: dict) -> Step:
         p, c, red = self.p, self.p.cloud, self.red
-        power = -red[3]
-        vv, ff = red[4], red[8]   # |F|^2 over A
+        power = -red[Red.GV]
+        vv, ff = red[Red.VV], red[Red.ACTIVE_SQUARES]
         back, ratio = self.control(it, power, vv, ff)
         dt = self.dt
         d2 = _fire_step_on(self.act, self.n_act, c.x, p.v, p.g, p.box, p.nl.x_build, dt, self.mix, ratio, back,
@@ -705,10 +693,10 @@ class Active(Fire):
             if (it + 1 - self.last_check) % RESELECT == 0:   # A shrinks too: from the kept (exact) grad*1
                 self._select(it + 1)
                 red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it + 1)
-            elif red[9] > self.level:      # a frozen neighbour of A rose above the level: it must move too
-                self._add(it + 1, float(red[2]))
+            elif red[Red.RISEN] > self.level:   # a frozen neighbour of A rose above the level: it must move too
+                self._add(it + 1, float(red[Red.MAX]))
                 red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it + 1)
-            if red[2] <= self.threshold:   # confirm the threshold on the whole cloud
+            if red[Red.MAX] <= self.threshold:   # confirm the threshold on the whole cloud
                 red = self._global_check(it + 1)
         self.red = red
         return Step(p.stats(red), dt / c.h)

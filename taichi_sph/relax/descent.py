@@ -17,7 +17,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_sph.config import RelaxConfig
-from taichi_sph.core.device import copy_moving
+from taichi_sph.core.device import clamp_to_box, copy_moving
 from taichi_sph.errors import RunError
 from taichi_sph.operators.gradients import CLASS
 from taichi_sph.relax.problem import RelaxProblem
@@ -25,13 +25,6 @@ from taichi_sph.relax.step import Step
 
 ARMIJO = 0.1            # descent on V: accept a step if dV <= ARMIJO * (first-order change of V)
 ROUNDOFF = {True: 1e-10, False: 1e-4}   # max |grad*1| h below which descent accepts any step (f64, f32)
-
-
-@ti.func
-def _clamp(p, box: ti.template(), dim: ti.template()):
-    for a in ti.static(range(dim)):
-        p[a] = ti.min(ti.max(p[a], box[0, a]), box[1, a])
-    return p
 
 
 @ti.kernel
@@ -47,7 +40,7 @@ def _descent_step(x: ti.types.ndarray(), x_old: ti.types.ndarray(), g: ti.types.
     for i in range(x.shape[0]):
         if fixed[i] == 0:
             x_old[i] = x[i]
-            p = _clamp(x[i] - tau * g[i], box, dim)
+            p = clamp_to_box(x[i] - tau * g[i], box, dim)
             lin += volume[i] * g[i].dot(p - x_old[i])
             x[i] = p
             ti.atomic_max(d2, (p - x_build[i]).norm_sqr())

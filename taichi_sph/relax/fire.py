@@ -13,7 +13,7 @@ import taichi as ti
 
 from taichi_sph.config import RelaxConfig
 from taichi_sph.operators.gradients import R1
-from taichi_sph.relax.problem import RelaxProblem
+from taichi_sph.relax.problem import Red, RelaxProblem
 from taichi_sph.relax.step import Step
 
 # FIRE 2.0 parameters (Guenole et al. 2020, table 1), dt scaled by 1/sqrt(lambda_max)
@@ -135,8 +135,8 @@ class Fire:
 
     def step(self, it: int, stats: dict) -> Step:
         p, c, red = self.p, self.p.cloud, self.red
-        power = -red[3]
-        vv, ff = red[4], red[1]
+        power = -red[Red.GV]
+        vv, ff = red[Red.VV], red[Red.SQUARES]
         back, ratio = self.control(it, power, vv, ff)
         dt = self.dt
         d2 = _fire_step(c.x, p.v, p.g, c.fixed, p.box, p.nl.x_build, dt, self.mix, ratio, back, self.cap, c.dim)

@@ -23,7 +23,7 @@ import scipy.sparse.linalg as spla
 import taichi as ti
 
 from taichi_sph.config import RelaxConfig
-from taichi_sph.core.device import copy, copy_moving, perturb
+from taichi_sph.core.device import clamp_to_box, copy, copy_moving, perturb
 from taichi_sph.core.kernels import shape_dq_over_q
 from taichi_sph.operators.gradients import CLASS, R0
 from taichi_sph.relax.problem import RelaxProblem
@@ -88,9 +88,7 @@ def _trial(x: ti.types.ndarray(), x0: ti.types.ndarray(), d: ti.types.ndarray(),
     d2 = 0.0
     for i in range(x.shape[0]):
         if fixed[i] == 0:
-            p = x0[i] + alpha * d[i]
-            for a in ti.static(range(dim)):
-                p[a] = ti.min(ti.max(p[a], box[0, a]), box[1, a])
+            p = clamp_to_box(x0[i] + alpha * d[i], box, dim)
             x[i] = p
             ti.atomic_max(d2, (p - x_build[i]).norm_sqr())
     return d2

@@ -8,12 +8,13 @@ and call back here; nothing in this module knows which method runs.
 """
 
 import math
+from enum import IntEnum
 
 import numpy as np
 import taichi as ti
 
 from taichi_sph.core.cloud import Cloud
-from taichi_sph.core.device import copy, copy_moving, norm_stats, power_iteration, random_unit
+from taichi_sph.core.device import NONE_FOUND, copy, copy_moving, is_finite, norm_stats, power_iteration, random_unit
 from taichi_sph.core.kernels import w
 from taichi_sph.core.sdf import UNKNOWN, may_exceed, pull_inside, record
 from taichi_sph.errors import RunError
@@ -22,7 +23,21 @@ from taichi_sph.relax.rebuild import PartialRebuild
 from taichi_sph.relax.skin import SkinList
 
 WALL_MARGIN = 0.01       # non-box domains: moving nodes are kept at phi <= -WALL_MARGIN dx
-SKIN = 0.3              # default neighbour-list skin, in dx (CPU time at N = 1e4: 0.3 <= 0.6 < 1.0 << 0, docs/relax.md)
+
+
+class Red(IntEnum):
+    """The slots of an evaluation's reduction array (:meth:`RelaxProblem.evaluate`; active appends the last two)."""
+
+    SUM = 0             # sum |grad*_i 1| over the moving nodes
+    SQUARES = 1         # sum |grad*_i 1|^2
+    MAX = 2             # max |grad*_i 1|
+    GV = 3              # sum grad*_i 1 . v_i (FIRE's power is -GV)
+    VV = 4              # sum |v_i|^2
+    FIRST_BAD = 5       # the first node with a non-finite grad*1 or x (NONE_FOUND: none)
+    SINGULAR = 6        # r1: nodes whose B matrix is singular ...
+    FIRST_SINGULAR = 7  # ... and the first of them
+    ACTIVE_SQUARES = 8  # active: sum |grad*_i 1|^2 over the active set
+    RISEN = 9           # active: the largest |grad*_i 1| of the frozen nodes around the set
 
 
 # Kernels that give several scalars write them into a small numpy array of the runtime's real type (a vector
@@ -35,12 +50,12 @@ def _reduce(g: ti.types.ndarray(), x: ti.types.ndarray(), v: ti.types.ndarray(),
             bad: ti.types.ndarray(), out: ti.types.ndarray(), dim: ti.template()):
     """out = [sum |g|, sum |g|^2, max |g|, sum g.v, sum |v|^2, first node with a non-finite g or x, #B singular,
     first] over the moving nodes (one pass: FIRE's power and mixing need g.v and |v|^2 of the same state)."""
-    s1, s2, smax, gv, vv, first = 0.0, 0.0, 0.0, 0.0, 0.0, 1e30
+    s1, s2, smax, gv, vv, first = 0.0, 0.0, 0.0, 0.0, 0.0, NONE_FOUND
     for i in range(g.shape[0]):
         if fixed[i] == 0:
             gi = g[i]
             q = gi.norm_sqr()
-            if not (q < 1e300 and x[i].norm_sqr() < 1e300):   # NaN or inf (a comparison that fast-math keeps)
+            if not (is_finite(q) and is_finite(x[i].norm_sqr())):
                 ti.atomic_min(first, float(i))
             else:
                 s = ti.sqrt(q)
@@ -236,19 +251,19 @@ class RelaxProblem:
 
     def stats(self, red: np.ndarray) -> dict:
         """{mean, rms, max} of |grad*_i 1| over the moving nodes from a reduction of :meth:`evaluate`."""
-        return norm_stats(red[0], red[1], red[2], self.n_moving)
+        return norm_stats(red[Red.SUM], red[Red.SQUARES], red[Red.MAX], self.n_moving)
 
     def check(self, red: np.ndarray, iteration: int) -> None:
         """Raise RunError naming the iteration and node on a non-finite value or a singular R1 matrix."""
-        if red[5] < 1e29:
-            node = int(red[5])
+        if red[Red.FIRST_BAD] < NONE_FOUND:
+            node = int(red[Red.FIRST_BAD])
             x = self.cloud.positions()[node].tolist()
             raise RunError(f"relax: non-finite value at iteration {iteration}, node {node} (x = {x}, "
                            f"grad*1 = {self.g.to_numpy()[node].tolist()})")
-        if self.gid == R1 and red[6] > 0:
-            node = int(red[7])
+        if self.gid == R1 and red[Red.SINGULAR] > 0:
+            node = int(red[Red.FIRST_SINGULAR])
             raise RunError(f"relax: the R1 matrix B^-1 (eq. 9) became singular at iteration {iteration}, node {node} "
-                           f"({int(red[6])} such nodes)")
+                           f"({int(red[Red.SINGULAR])} such nodes)")
 
     def functional(self) -> float:
         """V of eq. 19 at cloud.x."""

@@ -19,7 +19,7 @@ the fixed nodes are never written.
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Optional
 
 import numpy as np
@@ -35,7 +35,7 @@ from taichi_sph.relax.active import Active
 from taichi_sph.relax.descent import ROUNDOFF, Descent
 from taichi_sph.relax.fire import Fire
 from taichi_sph.relax.newton import Newton
-from taichi_sph.relax.problem import SKIN, RelaxProblem
+from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.smooth import MIN_PER_AXIS, MODES, applies, smooth_correction
 from taichi_sph.relax.stopping import StoppingRule
 
@@ -92,6 +92,19 @@ class RelaxResult:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class RunControl:
+    """What the caller asks of every stage beyond its section (:func:`relax_cloud`'s keywords): reports, limits,
+    checkpoints, and when the run started."""
+
+    progress: Optional[Callable[[int, dict], None]]
+    stiffness_iterations: int
+    track_functional: bool
+    time_limit: Optional[float]
+    checkpoint: Optional[Callable]
+    t_start: float
+
+
 def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
                 progress: Optional[Callable[[int, dict], None]] = None, stiffness_iterations: int = 20,
                 track_functional: bool = True, time_limit: Optional[float] = None,
@@ -133,21 +146,20 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     check_inside(cloud.to_arrays())   # a clamp would move such a node further than max_move
     refuse_without_walls(cloud.arrays, ["relax"])   # no fixed node: supports cut at the edge, it only stagnates
     t_start = time.perf_counter()
+    run = RunControl(progress, stiffness_iterations, track_functional, time_limit, checkpoint, t_start)
     chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch)
     prelude = choose_prelude(config)
     stage = None if resume is None else resume["meta"].get("stage")
     if prelude is None or (resume is not None and stage is None):   # no prelude (or a checkpoint from before them)
-        return _relax_stage(cloud, ops, config, chosen, progress, stiffness_iterations, track_functional, time_limit,
-                            checkpoint, resume, t_start)
+        return _relax_stage(cloud, ops, config, chosen, run, resume)
     # r1's statistics before the prelude (and, once it has run, its numbers): from the checkpoint when resumed
     before = {"initial": ops.stokes_stats(config.gradient)} if resume is None else dict(resume["meta"]["prelude"])
     if stage not in ("main", "smooth"):
         def tag_prelude(at, step, state, force=False):
             checkpoint(at, step, lambda: _tagged(state(), "prelude", before), force)
 
-        pre = _relax_stage(cloud, ops, config.model_copy(update={"gradient": prelude}), chosen, progress,
-                           stiffness_iterations, track_functional, time_limit, checkpoint and tag_prelude,
-                           resume if stage == "prelude" else None, t_start)
+        pre = _relax_stage(cloud, ops, config.model_copy(update={"gradient": prelude}), chosen,
+                           replace(run, checkpoint=checkpoint and tag_prelude), resume if stage == "prelude" else None)
         before = dict(before, gradient=prelude, iterations=pre.iterations, converged=pre.converged,
                       message=pre.message, final=pre.final, gradient_evaluations=pre.gradient_evaluations,
                       equivalent_evaluations=pre.equivalent_evaluations, rebuilds=pre.rebuilds,
@@ -156,8 +168,7 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     if stage == "smooth":   # resumed after the correction: the main stage's result from the checkpoint
         result = RelaxResult(**resume["meta"]["main"])
     else:
-        result = _next_stage(cloud, ops, config, chosen, progress, stiffness_iterations, track_functional, time_limit,
-                             t_start, checkpoint, lambda st: _tagged(st, "main", before),
+        result = _next_stage(cloud, ops, config, chosen, run, lambda st: _tagged(st, "main", before),
                              resume if stage == "main" else None, offset)
         result.history = [[0, before["initial"]["mean"], before["initial"]["rms"], before["initial"]["max"], None,
                            result.history[0][5] if result.history else None]] + \
@@ -167,27 +178,26 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
         _add_counts(result, before)
         result.details = dict(result.details, prelude={k: v for k, v in before.items() if k != "initial"})
     if result.converged:
-        result = _smooth_stage(cloud, ops, config, chosen, result, before, progress, stiffness_iterations,
-                               track_functional, time_limit, checkpoint, resume if stage == "smooth" else None, t_start)
+        result = _smooth_stage(cloud, ops, config, chosen, result, before, run, resume if stage == "smooth" else None)
     result.wall_time = time.perf_counter() - t_start
     return result
 
 
-def _next_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, progress, stiffness_iterations: int,
-                track_functional: bool, time_limit: Optional[float], t_start: float, checkpoint, tag_state, resume,
+def _next_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, run: RunControl, tag_state, resume,
                 offset: int, stiffness: Optional[float] = None) -> RelaxResult:
     """A stage after ``offset`` iterations of earlier ones: its iterations counted on in progress and checkpoints
     (tagged by ``tag_state(state)``), max_iterations and the time limit shared with the earlier stages."""
     def tag(at, step, state, force=False):
-        checkpoint(offset + at, offset + step, lambda: tag_state(state()), force)
+        run.checkpoint(offset + at, offset + step, lambda: tag_state(state()), force)
 
     def shifted(it, stats):
-        progress(offset + it, stats)
+        run.progress(offset + it, stats)
 
     rest = config.model_copy(update={"max_iterations": max(config.max_iterations - offset, 0)})
-    result = _relax_stage(cloud, ops, rest, chosen, progress and shifted, stiffness_iterations, track_functional,
-                          None if time_limit is None else time_limit - (time.perf_counter() - t_start),
-                          checkpoint and tag, resume, time.perf_counter(), stiffness)
+    left = None if run.time_limit is None else run.time_limit - (time.perf_counter() - run.t_start)
+    stage = replace(run, progress=run.progress and shifted, time_limit=left, checkpoint=run.checkpoint and tag,
+                    t_start=time.perf_counter())
+    result = _relax_stage(cloud, ops, rest, chosen, stage, resume, stiffness)
     # the cap the caller gave (StoppingRule.final_message names the one this stage had: what the earlier ones left)
     result.message = result.message.replace(f"max_iterations ({rest.max_iterations}) reached",
                                             f"max_iterations ({config.max_iterations}) reached", 1)
@@ -203,8 +213,7 @@ def _add_counts(result: RelaxResult, other: dict) -> None:
 
 
 def _smooth_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, done: RelaxResult, before: dict,
-                  progress, stiffness_iterations: int, track_functional: bool, time_limit: Optional[float], checkpoint,
-                  resume, t_start: float) -> RelaxResult:
+                  run: RunControl, resume) -> RelaxResult:
     """After the prelude and r1: the smooth correction (:mod:`~taichi_sph.relax.smooth`; box domains), then r1 again
     from the corrected cloud, with the stiffness of the main stage, until the threshold holds again."""
     c = cloud
@@ -230,9 +239,12 @@ def _smooth_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str
         info = dict(resume["meta"]["smooth"])
     offset = done.iterations
     kept = done.to_dict()
-    touch = _next_stage(cloud, ops, config, chosen, progress, stiffness_iterations, track_functional, time_limit,
-                        t_start, checkpoint, lambda st: _tagged(st, "smooth", before, main=kept, smooth=info), resume,
-                        offset, stiffness=None if done.stiffness is None else done.stiffness / c.h ** 2)
+
+    def tag(st):
+        return _tagged(st, "smooth", before, main=kept, smooth=info)
+
+    lam = None if done.stiffness is None else done.stiffness / c.h ** 2
+    touch = _next_stage(cloud, ops, config, chosen, run, tag, resume, offset, stiffness=lam)
     info.update(smooth_after=smooth_part(ops.stokes_default(config.gradient), c.positions(), moving, box),
                 corrected=touch.initial, iterations=touch.iterations,
                 gradient_evaluations=touch.gradient_evaluations)
@@ -253,8 +265,7 @@ def _tagged(state: dict, stage: str, prelude: dict, **more) -> dict:
 
 
 def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, *args, **kwargs) -> RelaxResult:
-    """:func:`_relax_loop`; a divergence under a step the scene gave names relax.step (1e300 failed at iteration 1
-    naming no key)."""
+    """:func:`_relax_loop`; a divergence under a step the scene gave names relax.step."""
     try:
         return _relax_loop(cloud, ops, config, *args, **kwargs)
     except RunError as exc:
@@ -264,15 +275,14 @@ def _relax_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, *args, **kwa
                        "(step: auto estimates it from the stiffness)") from None
 
 
-def _relax_loop(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, progress, stiffness_iterations: int,
-                track_functional: bool, time_limit: Optional[float], checkpoint, resume, t_start: float,
+def _relax_loop(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, run: RunControl, resume,
                 stiffness: Optional[float] = None) -> RelaxResult:
     """One gradient's relaxation by the method ``chosen`` (:func:`relax_cloud`'s loop); ``stiffness``: λ of an earlier
     stage on the same cloud, used instead of a new estimate."""
     if chosen != config.method:
         config = config.model_copy(update={"method": chosen})
     method_class = METHODS[chosen]
-    skin_dx = max(SKIN, 2.0 * config.max_move) if config.skin is None else float(config.skin)
+    skin_dx = config.skin_dx
     problem = RelaxProblem(cloud, config.gradient, max(skin_dx, method_class.min_skin(config)) * cloud.dx)
     red = problem.evaluate()
     problem.check(red, 0)
@@ -282,14 +292,15 @@ def _relax_loop(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, 
     lam = None
     if config.step == "auto" and getattr(method_class, "uses_stiffness", True):
         saved = stiffness if resume is None else resume["meta"].get("stiffness")
-        lam = float(saved) if saved is not None else problem.step_stiffness(stiffness_iterations)
+        lam = float(saved) if saved is not None else problem.step_stiffness(run.stiffness_iterations)
     method = method_class(problem, config, lam, red)
-    rule = StoppingRule(config, initial, time_limit, t_start, floor=ROUNDOFF[cloud.real == np.float64] / cloud.h)
+    floor = ROUNDOFF[cloud.real == np.float64] / cloud.h
+    rule = StoppingRule(config, initial, run.time_limit, run.t_start, floor=floor)
     history: list = []
 
     def record(it, stats, step_value, force=False):
         if (force or it % config.history_every == 0) and not (history and history[-1][0] == it):
-            fval = problem.functional() if problem.has_functional and track_functional else None
+            fval = problem.functional() if problem.has_functional and run.track_functional else None
             history.append([it, stats["mean"], stats["rms"], stats["max"], fval, step_value])
 
     def state() -> dict:
@@ -319,19 +330,19 @@ def _relax_loop(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, 
         it, stats = it + 1, step.stats
         converged = rule.converged(stats)
         record(it, stats, step.value, force=converged)
-        if progress is not None and it % config.history_every == 0:
-            progress(it, stats)
+        if run.progress is not None and it % config.history_every == 0:
+            run.progress(it, stats)
         reason = "" if converged else rule.reason(it, stats)
         if reason:
             break
-        if checkpoint is not None and not converged and it < config.max_iterations:
-            checkpoint(it, it, state)
+        if run.checkpoint is not None and not converged and it < config.max_iterations:
+            run.checkpoint(it, it, state)
     record(it, stats, history[-1][5], force=True)
-    if checkpoint is not None and not finished:   # the end state: a resumed run need not relax again
+    if run.checkpoint is not None and not finished:   # the end state: a resumed run need not relax again
         finished = True
-        checkpoint(it, it, state, force=True)
-    if progress is not None:
-        progress(it, stats)
+        run.checkpoint(it, it, state, force=True)
+    if run.progress is not None:
+        run.progress(it, stats)
     try:
         cloud.rebuild()
     except CloudError as exc:   # a relaxed cloud that the later stages cannot use is a failure of the run
@@ -343,4 +354,4 @@ def _relax_loop(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, 
         step=method.step_value, stiffness=None if lam is None else lam * cloud.h ** 2, rejected=method.rejected,
         functional_evaluations=problem.functionals, rebuilds=problem.nl.builds, rebuild_time=problem.nl.time,
         equivalent_evaluations=problem.equivalent, details=getattr(method, "details", dict)(),
-        wall_time=time.perf_counter() - t_start)
+        wall_time=time.perf_counter() - run.t_start)

@@ -127,15 +127,6 @@ def draw_cloud(ax, fig, x: np.ndarray, fixed: np.ndarray, values: np.ndarray | N
     ax.set_ylabel("y")
 
 
-def plot_cloud(x: np.ndarray, fixed: np.ndarray, values: np.ndarray | None, path: str | Path, title: str = "",
-               **style) -> Path:
-    """One cloud picture (see :func:`draw_cloud` for the style keywords)."""
-    fig, ax = plt.subplots(figsize=(6.4, 5.6))
-    draw_cloud(ax, fig, x, fixed, values, title, **style)
-    fig.tight_layout()
-    return save_figure(fig, path)
-
-
 def plot_cloud_panels(x: np.ndarray, fixed: np.ndarray, panels: list[tuple[str, np.ndarray, str]],
                       path: str | Path, suptitle: str = "") -> Path:
     """Several colourings of one cloud side by side: panels = [(title, values, colour-bar label), ...]."""

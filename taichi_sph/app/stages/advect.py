@@ -66,8 +66,7 @@ def _checkpoint_problem(adv, cfg, arrays: dict, meta: dict) -> str | None:
         return problem
     if problem := numbers(state["outputs"]["pending"], None, "state.outputs.pending"):
         return problem
-    grads = [cfg.gradient] + [g for g in cfg.stokes_gradients if g != cfg.gradient]
-    for g in grads:
+    for g in cfg.sampled_gradients:
         rows = state["series"].get(g)
         if not isinstance(rows, list):
             return f"state.series lacks the gradient {g!r}"
@@ -125,9 +124,112 @@ def time_average(series: list, t_end: float, window=(0.1, 0.9)) -> float:
     return float(np.mean(np.interp(grid, d[:, 0], d[:, 1])))
 
 
+def _reference_positions(ctx, cfg, x_initial: np.ndarray) -> tuple[np.ndarray, dict]:
+    """The reference run's end (advect.reference) from the same initial cloud, and its record; the cloud is left at
+    ``x_initial``. Its end is kept as a checkpoint of its own: a resumed run does not compute it again."""
+    from taichi_sph.app.checkpoint import Checkpoints, array_problem
+
+    cloud, r = ctx.cloud, cfg.reference
+    kept = Checkpoints(ctx.folder, "advect_reference", None, ctx.metrics.get("scene_hash"), ctx.log)
+    done = kept.load(check=lambda arrays, meta: array_problem(arrays, "x", x_initial.shape, np.float64))
+    if done is not None:
+        x_ref, ref_info = done["arrays"]["x"], dict(done["meta"])
+    else:
+        ref = _reference(ctx, cfg)
+        # while it runs, it checkpoints as the main run does (advect.checkpoint_every, and on a signal)
+        going = Checkpoints(ctx.folder, "advect_reference_run", cfg.checkpoint_every, ctx.metrics.get("scene_hash"),
+                            ctx.log)
+        saved = going.load(check=lambda arrays, meta: _checkpoint_problem(ref, ref.config, arrays, meta))
+
+        def start_over_reference() -> None:   # its checkpoint did not restore: from the initial cloud
+            nonlocal ref
+            cloud.set_positions(x_initial)
+            ref = _reference(ctx, cfg)
+
+        ctx.log(f"advect: reference run ({r.integrator}, dt {ref.plan.dt:.3g})")
+        with ctx.progress(cfg.t_end, "advect reference") as advance, going.guard():
+            rres = going.resume(lambda resume: ref.run(advance=going.watch(advance), checkpoint=going,
+                                                       resume=resume), saved, start_over_reference)
+        x_ref = cloud.positions()
+        ref_info = {"integrator": r.integrator, "dt": ref.plan.dt if ref.plan.fixed_step else None,
+                    "tol": r.tol, "steps": rres.steps, "wall": rres.wall}
+        kept.save(cfg.t_end, rres.steps, {"arrays": {"x": x_ref}, "meta": ref_info})
+        going.clear()
+        cloud.set_positions(x_initial)
+    return x_ref, ref_info
+
+
+def _metrics(cfg, res, plan, t_plan: float, earlier: float, cloud) -> dict:
+    """metrics.json ``advect`` of a finished advection (docs/conventions.md §7), but for its checkpoints and
+    reference: ``earlier``, the time of a resumed run's earlier attempts."""
+    series = [row[:3] for row in res.series[cfg.gradient]]   # [t, mean, max] (docs/conventions.md §7)
+    window = tuple(cfg.average_window)
+    avg = {g: time_average(s, cfg.t_end, window) for g, s in res.series.items()}
+    avg_rms = time_average([[row[0], row[3]] for row in res.series[cfg.gradient]], cfg.t_end, window)
+    avg_max = {g: float(np.mean([v[2] for v in s if window[0] * cfg.t_end <= v[0] <= window[1] * cfg.t_end]
+                                or [s[-1][2]])) for g, s in res.series.items()}
+    total_grad = (res.evaluations if cfg.gamma > 0 else 0) + res.spectral_evaluations + res.sample_evaluations
+    result = {
+        "integrator": cfg.integrator, "gamma": cfg.gamma, "gradient": cfg.gradient,
+        "velocity": cfg.velocity.name, "amplitude": cfg.velocity.amplitude, "reverse_at": cfg.velocity.reverse_at,
+        # fixed: the step taken, each segment cut evenly (at most the planned dt); adaptive: the mean step
+        "dt": res.dt_max if plan.fixed_step else (cfg.t_end / max(res.steps, 1)),
+        "dt_fixed": plan.fixed_step, "dt_min": res.dt_min, "dt_max": res.dt_max,
+        "dt_cfl": plan.dt_cfl if math.isfinite(plan.dt_cfl) else None,   # None: no bound (a still field)
+        "dt_stable": plan.dt_stable if math.isfinite(plan.dt_stable) else None,
+        "rho_initial": res.rho_initial, "rho_max": res.rho_max,
+        "rho_h2_over_gamma": res.rho_initial * cloud.h**2 / cfg.gamma if cfg.gamma > 0 else None,
+        "steps": res.steps, "rejected": res.rejected,
+        "rhs_evaluations": res.evaluations, "gradient_evaluations": total_grad,
+        "spectral_evaluations": res.spectral_evaluations, "sample_evaluations": res.sample_evaluations,
+        "rkc_stages_max": res.stages_max if cfg.integrator == "rkc" else None,
+        "rkc_stages_mean": res.stages_total / max(res.steps + res.rejected, 1) if cfg.integrator == "rkc" else None,
+        "t_end": res.t_end, "wall": res.wall + earlier, "wall_plan": t_plan,   # a resumed run: its attempts
+        "return_error": res.return_error, "return_error_dx": res.return_error / cloud.dx,
+        "stokes_time_average": avg[cfg.gradient],
+        "stokes_time_average_max": avg_max[cfg.gradient],
+        "stokes_time_average_rms": avg_rms,
+        "ale_speed_time_average": cfg.gamma * avg[cfg.gradient],
+        "average_window": [window[0] * cfg.t_end, window[1] * cfg.t_end],
+        "stokes_series": series,
+    }
+    if len(res.series) > 1:
+        result["stokes_time_average_by_gradient"] = avg
+        result["stokes_series_by_gradient"] = {g: [row[:3] for row in s] for g, s in res.series.items()
+                                               if g != cfg.gradient}
+    return result
+
+
+def _write_outputs(ctx, cfg, res, frames: list, x_initial: np.ndarray, x_final: np.ndarray, colour: np.ndarray,
+                   limits: list) -> None:
+    """advect.gif, plots/stokes_vs_time.png, advect.png and fields.npz, as the outputs section asks."""
+    from taichi_sph.viz.render import advect_strip, plot_stokes_series, write_gif
+
+    cloud, out, fixed = ctx.cloud, ctx.outputs, ctx.cloud.arrays.fixed
+    if out.gif and frames:
+        write_gif(frames, ctx.folder / "advect.gif", fps=cfg.gif_fps)
+    if out.plots:
+        title = (f"{ctx.scene.name}: Stokes default ({cfg.gradient}), gamma = {cfg.gamma:g}, "
+                 f"{cloud.arrays.n_interior} nodes")
+        plot_stokes_series(res.series, ctx.folder / "plots" / "stokes_vs_time.png", title,
+                           reverse_at=cfg.velocity.reverse_at)
+    if out.image:
+        panels = [("t = 0", x_initial)]
+        if res.snapshots:
+            t_mid, x_mid = next(iter(res.snapshots.values()))
+            panels.append((f"t = {t_mid:.3g}", x_mid))
+        panels.append((f"t = {res.t_end:.3g} (return error {res.return_error / cloud.dx:.2g} dx)", x_final))
+        advect_strip(panels, fixed, colour, ctx.folder / "advect.png", limits,
+                     f"{ctx.scene.name}: coloured by initial y, gamma = {cfg.gamma:g}")
+    if out.fields:
+        from taichi_sph.app.output import save_fields
+
+        save_fields(ctx.folder, x=x_final, x_initial=x_initial, fixed=fixed, volume=cloud.arrays.volume)
+
+
 def run(ctx, cfg) -> dict:
     """Advect the cloud; metrics as docs/conventions.md §7 ``advect``, frames/GIF/plots as the outputs ask."""
-    from taichi_sph.viz.render import advect_frame, advect_strip, plot_stokes_series, write_gif
+    from taichi_sph.viz.render import advect_frame
 
     cloud, out = ctx.cloud, ctx.outputs
     x_initial = cloud.positions()
@@ -140,40 +242,9 @@ def run(ctx, cfg) -> dict:
     limits = [(lo - pad)[:2], (hi + pad)[:2]]
     colour = (colour - dom[0][1]) / (dom[1][1] - dom[0][1])
 
-    result: dict = {}
     x_ref, ref_info = None, None
-    if cfg.reference is not None:
-        # the reference run first, from the same initial cloud; the main run then leaves the cloud as its result.
-        # Its end is kept as a checkpoint of its own: a resumed run does not compute it again
-        from taichi_sph.app.checkpoint import Checkpoints, array_problem
-
-        r = cfg.reference
-        kept = Checkpoints(ctx.folder, "advect_reference", None, ctx.metrics.get("scene_hash"), ctx.log)
-        done = kept.load(check=lambda arrays, meta: array_problem(arrays, "x", x_initial.shape, np.float64))
-        if done is not None:
-            x_ref, ref_info = done["arrays"]["x"], dict(done["meta"])
-        else:
-            ref = _reference(ctx, cfg)
-            # while it runs, it checkpoints as the main run does (advect.checkpoint_every, and on a signal)
-            going = Checkpoints(ctx.folder, "advect_reference_run", cfg.checkpoint_every, ctx.metrics.get("scene_hash"),
-                                ctx.log)
-            saved = going.load(check=lambda arrays, meta: _checkpoint_problem(ref, ref.config, arrays, meta))
-
-            def start_over_reference() -> None:   # its checkpoint did not restore: from the initial cloud
-                nonlocal ref
-                cloud.set_positions(x_initial)
-                ref = _reference(ctx, cfg)
-
-            ctx.log(f"advect: reference run ({r.integrator}, dt {ref.plan.dt:.3g})")
-            with ctx.progress(cfg.t_end, "advect reference") as advance, going.guard():
-                rres = going.resume(lambda resume: ref.run(advance=going.watch(advance), checkpoint=going,
-                                                           resume=resume), saved, start_over_reference)
-            x_ref = cloud.positions()
-            ref_info = {"integrator": r.integrator, "dt": ref.plan.dt if ref.plan.fixed_step else None,
-                        "tol": r.tol, "steps": rres.steps, "wall": rres.wall}
-            kept.save(cfg.t_end, rres.steps, {"arrays": {"x": x_ref}, "meta": ref_info})
-            going.clear()
-            cloud.set_positions(x_initial)
+    if cfg.reference is not None:   # first; the main run then leaves the cloud as its result
+        x_ref, ref_info = _reference_positions(ctx, cfg, x_initial)
 
     adv = _advection(ctx, cfg)
     t0 = time.perf_counter()
@@ -229,41 +300,7 @@ def run(ctx, cfg) -> dict:
     # must not cost the integration
     x_final = cloud.positions()
 
-    series = [row[:3] for row in res.series[cfg.gradient]]   # [t, mean, max] (docs/conventions.md §7)
-    window = tuple(cfg.average_window)
-    avg = {g: time_average(s, cfg.t_end, window) for g, s in res.series.items()}
-    avg_rms = time_average([[row[0], row[3]] for row in res.series[cfg.gradient]], cfg.t_end, window)
-    avg_max = {g: float(np.mean([v[2] for v in s if window[0] * cfg.t_end <= v[0] <= window[1] * cfg.t_end]
-                                or [s[-1][2]])) for g, s in res.series.items()}
-    total_grad = (res.evaluations if cfg.gamma > 0 else 0) + res.spectral_evaluations + res.sample_evaluations
-    result.update({
-        "integrator": cfg.integrator, "gamma": cfg.gamma, "gradient": cfg.gradient,
-        "velocity": cfg.velocity.name, "amplitude": cfg.velocity.amplitude, "reverse_at": cfg.velocity.reverse_at,
-        # fixed: the step taken, each segment cut evenly (at most the planned dt); adaptive: the mean step
-        "dt": res.dt_max if plan.fixed_step else (cfg.t_end / max(res.steps, 1)),
-        "dt_fixed": plan.fixed_step, "dt_min": res.dt_min, "dt_max": res.dt_max,
-        "dt_cfl": plan.dt_cfl if math.isfinite(plan.dt_cfl) else None,   # None: no bound (a still field)
-        "dt_stable": plan.dt_stable if math.isfinite(plan.dt_stable) else None,
-        "rho_initial": res.rho_initial, "rho_max": res.rho_max,
-        "rho_h2_over_gamma": res.rho_initial * cloud.h**2 / cfg.gamma if cfg.gamma > 0 else None,
-        "steps": res.steps, "rejected": res.rejected,
-        "rhs_evaluations": res.evaluations, "gradient_evaluations": total_grad,
-        "spectral_evaluations": res.spectral_evaluations, "sample_evaluations": res.sample_evaluations,
-        "rkc_stages_max": res.stages_max if cfg.integrator == "rkc" else None,
-        "rkc_stages_mean": res.stages_total / max(res.steps + res.rejected, 1) if cfg.integrator == "rkc" else None,
-        "t_end": res.t_end, "wall": res.wall + ck.earlier, "wall_plan": t_plan,   # a resumed run: its attempts
-        "return_error": res.return_error, "return_error_dx": res.return_error / cloud.dx,
-        "stokes_time_average": avg[cfg.gradient],
-        "stokes_time_average_max": avg_max[cfg.gradient],
-        "stokes_time_average_rms": avg_rms,
-        "ale_speed_time_average": cfg.gamma * avg[cfg.gradient],
-        "average_window": [window[0] * cfg.t_end, window[1] * cfg.t_end],
-        "stokes_series": series,
-    })
-    if len(res.series) > 1:
-        result["stokes_time_average_by_gradient"] = avg
-        result["stokes_series_by_gradient"] = {g: [row[:3] for row in s] for g, s in res.series.items()
-                                               if g != cfg.gradient}
+    result = _metrics(cfg, res, plan, t_plan, ck.earlier, cloud)
     if cfg.checkpoint_every is not None or ck.resumed is not None or ck.discarded is not None:
         result["checkpoints"] = ck.summary()
     if x_ref is not None:
@@ -276,23 +313,5 @@ def run(ctx, cfg) -> dict:
     if bad:
         raise RunError(f"advect: non-finite results {bad}")
 
-    if out.gif and gif_frames:
-        write_gif(gif_frames, ctx.folder / "advect.gif", fps=cfg.gif_fps)
-    if out.plots:
-        title = (f"{ctx.scene.name}: Stokes default ({cfg.gradient}), gamma = {cfg.gamma:g}, "
-                 f"{cloud.arrays.n_interior} nodes")
-        plot_stokes_series(res.series, ctx.folder / "plots" / "stokes_vs_time.png", title,
-                           reverse_at=cfg.velocity.reverse_at)
-    if out.image:
-        panels = [("t = 0", x_initial)]
-        if res.snapshots:
-            t_mid, x_mid = next(iter(res.snapshots.values()))
-            panels.append((f"t = {t_mid:.3g}", x_mid))
-        panels.append((f"t = {res.t_end:.3g} (return error {res.return_error / cloud.dx:.2g} dx)", x_final))
-        advect_strip(panels, fixed, colour, ctx.folder / "advect.png", limits,
-                     f"{ctx.scene.name}: coloured by initial y, gamma = {cfg.gamma:g}")
-    if out.fields:
-        from taichi_sph.app.output import save_fields
-
-        save_fields(ctx.folder, x=x_final, x_initial=x_initial, fixed=fixed, volume=cloud.arrays.volume)
+    _write_outputs(ctx, cfg, res, gif_frames, x_initial, x_final, colour, limits)
     return result

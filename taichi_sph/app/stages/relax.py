@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from taichi_sph import runtime
-from taichi_sph.core.domains import content_spec
+from taichi_sph.core.spec_files import content_spec
 from taichi_sph.errors import RunError
 from taichi_sph.files import sha256_of
 
 CLOUD_FILE = "relaxed_cloud.npz"
-CACHE_VERSION = 9   # bump when the algorithm changes what a cached cloud would be (9: a mesh's exact distance)
+CACHE_VERSION = 9   # bump when the algorithm changes what a cached cloud would be
 # settings that do not change the relaxed cloud (left out of the cache key)
 _NOT_IN_KEY = ("history_every", "cache", "cache_dir", "checkpoint_every")
 
