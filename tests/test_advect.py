@@ -728,3 +728,38 @@ def test_dopri5_held_by_its_stability_bound_beyond_max_steps_is_refused(tmp_path
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "dopri5 (adaptive) is held by its stability bound" in err and "more than advect.max_steps" in err
+
+
+@pytest.mark.parametrize("relax, starts", [(None, 1), ({"gradient": "class", "threshold": 5.0}, 2)],
+                         ids=["advect-only", "after-relax"])
+def test_the_stage_estimates_rho_once_unless_a_stage_moves_the_nodes_first(tmp_path, monkeypatch, relax, starts):
+    """A hostile user's profile (3D 10^6 nodes): the check before the stages and the run each estimated rho at
+    t = 0, 13 s each. The run now takes the check's plan when no stage moved the nodes since; after a relaxation
+    it plans again, on the relaxed cloud. The two give the same metrics (rho, dt) as a plan made at the run."""
+    import json
+
+    import yaml
+
+    from taichi_sph.advect.spectral import SpectralRadius
+    from taichi_sph.app.cli import main
+
+    calls = []
+    estimate = SpectralRadius.estimate
+
+    def counted(self, iterations, t=0.0, sign=1.0, context="start"):
+        calls.append(context)
+        return estimate(self, iterations, t, sign, context)
+
+    monkeypatch.setattr(SpectralRadius, "estimate", counted)
+    advect = {"velocity": {"name": "taylor_green", "reverse_at": 0.05}, "t_end": 0.1, "gamma": 0.02,
+              "frames_every": 0.0, "stokes_every": 0.05}
+    path = _scene(tmp_path, advect, {"image": False})
+    if relax is not None:
+        data = yaml.safe_load(path.read_text())
+        data["relax"] = relax
+        path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
+    assert calls.count("start") == starts, calls
+    m = json.loads((out / "metrics.json").read_text())["advect"]
+    assert m["rho_initial"] > 0 and m["dt"] > 0 and m["wall_plan"] > 0

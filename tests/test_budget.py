@@ -215,3 +215,42 @@ def test_the_triangles_of_a_mesh_file_are_counted_as_trimesh_reads_them(tmp_path
         else:
             assert got == expected, (path, got, expected)
     assert mesh_faces(str(tmp_path / "missing.stl")) == 0
+
+
+@pytest.mark.parametrize("stages, refused", [
+    ({"stokes": {"gradients": ["class"]}}, None),
+    ({"advect": {"t_end": 0.01}}, None),
+    ({"diffusion": {"solver": "cg"}}, "the diffusion stage's neighbour table"),
+    ({"relax": {"gradient": "class"}}, "the relax stage's neighbour table"),
+], ids=["stokes", "advect", "diffusion", "relax"])
+def test_a_neighbour_table_beyond_one_array_is_refused_by_validate_for_the_stages_that_build_one(
+        tmp_path, capsys, monkeypatch, stages, refused):
+    """The cap on one table (config.MAX_NEIGHBOUR_BYTES: 2^30 int32 entries) is known before the run: a stage that
+    builds a table larger is refused by validate, naming cloud.n, whatever the memory; one that walks the cells
+    (stokes, advect) is not. Before 2026-12-25 validate said ok and the run was refused after its cloud was built
+    (37 s at 1.4e7 nodes), for the stokes stage too. Here the cap is lowered to 1 MB (2500 nodes take about 0.3)."""
+    monkeypatch.setattr(budget, "MAX_NEIGHBOUR_BYTES", 2**20)
+    data = {"dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 10**4}, **stages}
+    code = main(["validate", str(write(tmp_path, data))])
+    err = capsys.readouterr().err
+    if refused is None:
+        assert code == 0, err
+        return
+    assert code == 2
+    assert err.splitlines()[-1].startswith(f"cloud.n: {refused} of 10816 nodes"), err   # with the two layers
+    assert "more than the 0.000976562 GiB one table can hold" in err and "whatever the memory" in err
+
+
+def test_a_cloud_file_too_large_names_cloud_path(tmp_path, capsys):
+    """A file cloud's size comes from the file: the refusal names cloud.path, not a cloud.n the scene has not."""
+    from taichi_sph.core.layouts import make_cloud
+
+    make_cloud("halton", 2, 40000, [[0, 0], [1, 1]], layers=2, seed=0).save(tmp_path / "c.npz")
+    data = {"dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "file", "path": str(tmp_path / "c.npz")},
+            "stokes": {"gradients": ["class"]}}
+    need = budget.estimate(load_scene(write(tmp_path, data))).total
+    data["runtime"]["memory_limit"] = (need - 2**20) / budget.GIB   # a MB short
+    assert main(["validate", str(write(tmp_path, data))]) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith("cloud.path: the run needs about"), err
+    assert "use a cloud file of fewer nodes" in err

@@ -75,12 +75,20 @@ def test_console_script_exit_codes(tmp_path):
     assert res.returncode == 2 and "kernel.name" in res.stderr
 
 
-def test_vtk_output_holds_the_cloud_and_its_fields(tmp_path):
+def test_vtk_output_holds_the_cloud_and_its_fields(tmp_path, monkeypatch):
+    """cloud.vtu holds the stokes stage's own values: each gradient's Stokes default is computed once (before
+    2026-12-25 cloud.vtu computed them again at the same positions: 2.8 s of 28 at 3D 10^6 nodes)."""
     import meshio
 
+    from taichi_sph.operators.gradients import Operators
+
+    calls = []
+    stokes_default = Operators.stokes_default
+    monkeypatch.setattr(Operators, "stokes_default", lambda self, g: calls.append(g) or stokes_default(self, g))
     out = tmp_path / "vtk"
     scene = dict(SCENE, outputs={"image": False, "fields": True, "vtk": True})
     assert main(["run", str(write_scene(tmp_path, scene)), "--out", str(out), "--quiet"]) == 0
+    assert sorted(calls) == sorted(set(calls)), calls
     mesh = meshio.read(out / "cloud.vtu")
     fields = np.load(out / "fields.npz")
     assert np.array_equal(mesh.points[:, :2], fields["x"])

@@ -313,3 +313,26 @@ def test_max_neighbours_without_a_table_is_the_kdtree_count(dim):
     assert cloud._table_version != cloud.version          # no table was filled for it
     assert most == counts.max() >= 300
     assert cloud.neighbour_lists()[0].max() == most == cloud.max_neighbours   # and the table agrees
+
+
+def test_a_table_too_large_for_one_array_is_refused_when_built_not_at_construction(monkeypatch):
+    """A hostile user's 14e6 nodes at h_factor 3 (113 neighbours, a 5.9 GiB table on a 23 GiB machine) were refused
+    as "O(N^2)" at construction, though the Stokes default builds no table. The cap (one array's int32 indices)
+    now holds where the table is built, and the Stokes default without a table equals the one with the cap off."""
+    import taichi_sph.core.cloud as cloud_module
+
+    arrays = make_cloud("halton", 2, 2500, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=5)
+    plain = Cloud(arrays)
+    plain.rebuild()
+    from taichi_sph.operators.gradients import Operators
+
+    expected = Operators(plain).stokes_default("class")
+    cap = plain.n * plain.capacity * 4 // 2   # half the table this cloud builds
+    monkeypatch.setattr(cloud_module, "MAX_NEIGHBOUR_BYTES", cap)
+    capped = Cloud(arrays)                    # no refusal: nothing is allocated yet
+    capped.rebuild(require_neighbours=False)
+    np.testing.assert_array_equal(Operators(capped).stokes_default("class"), expected)
+    with pytest.raises(CloudError, match=r"kernel.h_factor = 1.2, h = .*: the neighbour table of \d+ nodes .* more "
+                                         r"than the .* GiB one table can hold \(Taichi indexes") as exc:
+        capped.nbr
+    assert "O(N^2)" not in str(exc.value)

@@ -125,3 +125,23 @@ def test_a_gif_plays_at_its_frames_per_second(tmp_path, fps, delay_ms):
             delays.append(im.info["duration"])
             assert np.array_equal(np.asarray(im.convert("RGB")).shape, frames[k].shape)
     assert delays == [delay_ms] * 4
+
+
+def test_a_3d_cloud_shows_only_the_fixed_nodes_outside_its_moving_nodes_projection():
+    """A hostile user's 3D picture at 10^6 nodes: the fixed layers below and above the cloud projected a grid of
+    grey crosses over the whole (x, y) picture. Only the layers beside it are drawn now: on a 3D lattice box those
+    whose x or y lies outside the moving nodes' range."""
+    import matplotlib.pyplot as plt
+
+    from taichi_sph.core.layouts import make_cloud
+
+    a = make_cloud("cartesian", 3, 1000, [[0, 0, 0], [1, 1, 1]], layers=2)
+    fig, ax = plt.subplots()
+    render.draw_cloud(ax, fig, a.x, a.fixed, None)
+    crosses = ax.collections[0].get_offsets()
+    moving = a.x[~a.fixed, :2]
+    inside = np.all((crosses >= moving.min(axis=0)) & (crosses <= moving.max(axis=0)), axis=1)
+    beside = a.fixed & ((a.x[:, :2] < moving.min(axis=0)) | (a.x[:, :2] > moving.max(axis=0))).any(axis=1)
+    assert not inside.any() and len(crosses) == beside.sum() > 0
+    assert beside.sum() < a.fixed.sum()            # the layers below and above are left out
+    plt.close(fig)

@@ -12,7 +12,7 @@ import math
 import os
 from dataclasses import dataclass, field
 
-from taichi_sph.config import KERNEL_SUPPORT
+from taichi_sph.config import KERNEL_SUPPORT, MAX_NEIGHBOUR_BYTES
 from taichi_sph.errors import BudgetError
 
 GIB = 2**30
@@ -237,6 +237,8 @@ def term_key(scene, term: str, s: Size) -> tuple[str, str]:
         ratio = _diffusion(scene, scene.diffusion, s)[term] / fm[term]
         fix += (f" (of neighbours: the {scene.diffusion.laplacian} Laplacian couples nodes 2R apart; laplacian: "
                 f"fatehi_manzari couples only neighbours, its matrices about {ratio:.2g} times smaller)")
+    if key == "cloud.n" and scene.cloud.layout == "file":   # the file sets the nodes
+        key, fix = "cloud.path", fix.replace("use fewer nodes", "use a cloud file of fewer nodes", 1)
     if term == "stokes" and scene.stokes is not None and len(scene.stokes.gradients) > 1:
         key, fix = "stokes.gradients", (f"report fewer gradients in one run (each of the {len(scene.stokes.gradients)} "
                                         "holds its own arrays: one run per gradient) or use fewer nodes")
@@ -297,8 +299,30 @@ def check_steps(scene, prefix: str = "") -> None:
                               "advect.max_steps")
 
 
+def check_tables(scene, prefix: str = "") -> None:
+    """Refuse a neighbour table larger than MAX_NEIGHBOUR_BYTES, whatever the memory: the diffusion stage's (the
+    cloud's, 1.5 x its expected neighbours + 8 columns) and the relax stage's skin list (the same of the skin's
+    radius). A stokes or advect stage walks the cells and builds none."""
+    s = size_of(scene, prefix)
+    tables = []
+    if scene.diffusion is not None:
+        tables.append(("diffusion", 1.5 * s.neighbours + 8))
+    if scene.relax is not None and scene.relax.threshold is not None:
+        skin = 1.0 + scene.relax.skin_dx / KERNEL_SUPPORT[scene.kernel.name]
+        tables.append(("relax", 1.5 * s.neighbours * skin**s.dim + 8))
+    for stage, columns in tables:
+        need = s.n_total * columns * 4
+        if need > MAX_NEIGHBOUR_BYTES:
+            key, fix = term_key(scene, "neighbour table", s)
+            raise BudgetError(f"{prefix}{key}: the {stage} stage's neighbour table of {s.n_total} nodes (about "
+                              f"{columns:.0f} columns a node) would take {need / GIB:.2g} GiB, more than the "
+                              f"{MAX_NEIGHBOUR_BYTES / GIB:g} GiB one table can hold (Taichi indexes an array's "
+                              f"elements with 32-bit integers), whatever the memory; {fix}")
+
+
 def check_memory(scene, prefix: str = "", available: float | None = None) -> Estimate:
-    """Refuse a scene whose estimate exceeds runtime.memory_limit (GiB) or the available memory."""
+    """Refuse a scene whose estimate exceeds runtime.memory_limit (GiB) or the available memory, or one of whose
+    neighbour tables is too large for one array (:func:`check_tables`, after the memory)."""
     est = estimate(scene, prefix)
     limit = scene.runtime.memory_limit
     budget = limit * GIB if limit is not None else (available if available is not None else available_bytes())
@@ -318,6 +342,7 @@ def check_memory(scene, prefix: str = "", available: float | None = None) -> Est
         key, fix = term_key(scene, term, size_of(scene, prefix))
         raise BudgetError(f"{prefix}{key}: the run needs {est.summary()} for {size_of(scene).n_total} nodes, more than "
                           f"{what}; {fix}")
+    check_tables(scene, prefix)
     return est
 
 

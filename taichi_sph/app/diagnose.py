@@ -100,9 +100,10 @@ def prepare(path, dim: int | None, support_radius_factor: float, h_factor: float
 
         edge = edge_nodes(c.x, dx)
         near = np.zeros(n, bool)
-        if edge.any():
-            dist, _ = cKDTree(c.x[edge]).query(c.x)
-            near = dist < support_radius_factor * hh
+        if edge.any():   # bounded by R: an unbounded query seeks a nearest edge node for every far node
+            reach = support_radius_factor * hh
+            dist, _ = cKDTree(c.x[edge]).query(c.x, distance_upper_bound=reach)
+            near = dist < reach
     else:
         near = np.zeros(n, bool)
     return Diagnosis(arrays=arrays, near_edge=near, notes=notes)

@@ -62,6 +62,8 @@ class RunContext:
     metrics: dict = field(default_factory=dict)
     quiet: bool = False
     start: Any = None   # the positions an advection started from (the earlier stages' fields belong to them)
+    planned: Any = None   # the advect stage's check: (positions on the device, its planned Advection, plan seconds)
+    stokes: Any = None    # the stokes stage's |grad*_i 1| ({stokes_<g>: (N,)}) and the device positions they are at
 
     @property
     def outputs(self):
@@ -130,8 +132,14 @@ def final_stokes(ctx) -> dict:
 
     ctx.cloud.rebuild(require_neighbours=False)
     out = {}
+    known = {}
+    if ctx.stokes is not None and np.array_equal(ctx.stokes[0], ctx.cloud.x.to_numpy()):   # no node moved since
+        known = ctx.stokes[1]
     ale = [ctx.scene.advect.gradient] if ctx.scene.advect is not None else []   # its series is reported at gamma 0 too
     for g in dict.fromkeys(ctx.scene.gradients_used() + ale) or ["class"]:
+        if f"stokes_{g}" in known:
+            out[f"stokes_{g}"] = known[f"stokes_{g}"]
+            continue
         try:
             out[f"stokes_{g}"] = np.linalg.norm(ctx.ops.stokes_default(g), axis=1)
         except SingularBError:

@@ -19,8 +19,8 @@ import numpy as np
 import taichi as ti
 
 from taichi_sph import runtime
-from taichi_sph.config import KernelConfig
-from taichi_sph.core.grid import MAX_NEIGHBOUR_BYTES, CellGrid
+from taichi_sph.config import MAX_NEIGHBOUR_BYTES, KernelConfig
+from taichi_sph.core.grid import CellGrid
 from taichi_sph.core.kernels import spec
 from taichi_sph.core.layouts import CloudArrays, CloudError, check_duplicates, check_precision, check_values
 
@@ -142,8 +142,8 @@ class Cloud:
         ratio = self.radius / self.dx   # a huge h (1e300) must be refused here, not overflow a square
         ball = (math.pi * ratio**2 if self.dim == 2 else 4.0 / 3.0 * math.pi * ratio**3) if ratio < 1e50 else math.inf
         expected = ball   # neighbours per node on a uniform cloud (refused before allocation)
-        need = expected * self.n * 4
-        if need > MAX_NEIGHBOUR_BYTES or expected > MAX_NEIGHBOURS:
+        if expected > MAX_NEIGHBOURS:
+            need = expected * self.n * 4
             many, size = (f"about {expected:.0f}", f"{need / 2**30:.2g} GiB") if expected < 1e100 else (
                 "more than 1e100", "beyond any memory")
             raise CloudError(
@@ -205,6 +205,14 @@ class Cloud:
         if self._table_version == self.version:
             return
         if self._nbr is None:
+            need = self.n * self._capacity0 * 4
+            if need > MAX_NEIGHBOUR_BYTES:   # built only by the stages that need it: checked here, not at __init__
+                raise CloudError(
+                    f"{self._h_key}: the neighbour table of {self.n} nodes ({self._capacity0} columns for about "
+                    f"{(self._capacity0 - 8) / 1.5:.0f} neighbours a node) would take {need / 2**30:.2g} GiB, more "
+                    f"than the {MAX_NEIGHBOUR_BYTES / 2**30:g} GiB one table can hold (Taichi indexes an array's "
+                    f"elements with 32-bit integers); use fewer nodes or a smaller {self.keys.h} or "
+                    f"{self.keys.h_factor}")
             self._nbr_count = ti.ndarray(ti.i32, shape=self.n)
             self._nbr = ti.ndarray(ti.i32, shape=(self.n, self._capacity0))
             self._nbr_count.fill(0)

@@ -20,10 +20,10 @@ import numpy as np
 import taichi as ti
 
 from taichi_sph import runtime
+from taichi_sph.config import MAX_NEIGHBOUR_BYTES
 from taichi_sph.core.device import copy
 from taichi_sph.errors import RunError
 
-MAX_NEIGHBOUR_BYTES = 4 * 2**30   # refuse a neighbour table bigger than this (h so large it is O(N^2))
 SLACK = 1e-3   # cells: the row-skip test is widened by this much so that rounding never drops a node within R
 # the walks run each row's loop to a multiple of ROW_BLOCK candidates (the extra ones masked): LLVM's vector body
 # takes 8 f64 at a time (4 lanes, interleave 2) and left each row's remainder to scalar code
@@ -518,5 +518,5 @@ class SkinList:
 
 
 __all__ = ["BLOCKS", "BRANCH", "CellGrid", "FILL_STYLES", "FILL_TRIAL_MIN", "FILL_TRIAL_ROWS", "GridParams",
-           "MAX_NEIGHBOUR_BYTES", "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre", "fill_name", "mask",
+           "ROW_BLOCK", "SkinList", "X_SPLIT", "cell_units", "centre", "fill_name", "mask",
            "origin", "row", "row_range", "search_row", "sorted_point"]

@@ -105,13 +105,18 @@ def draw_cloud(ax, fig, x: np.ndarray, fixed: np.ndarray, values: np.ndarray | N
     """Scatter the moving nodes coloured by ``values`` (one per node) and the fixed nodes as grey crosses; above
     RASTER_NODES moving nodes an image of :func:`pixel_extremes` instead of the scatter.
 
-    3D clouds are drawn as their (x, y) projection.
+    3D clouds are drawn as their (x, y) projection, the fixed nodes only outside the moving nodes' (x, y) extent:
+    the layers below and above them project onto the whole picture.
     """
     x = np.asarray(x)
     fixed = np.asarray(fixed, bool)
     moving = ~fixed
     s = size if size is not None else max(0.5, min(30.0, 12000.0 / max(len(x), 1)))
-    ax.scatter(x[fixed, 0], x[fixed, 1], s=s * 0.8, c="0.6", marker="x", linewidths=0.6)
+    shown = fixed
+    if x.shape[1] == 3 and moving.any():
+        lo, hi = x[moving, :2].min(axis=0), x[moving, :2].max(axis=0)
+        shown = fixed & ((x[:, :2] < lo) | (x[:, :2] > hi)).any(axis=1)
+    ax.scatter(x[shown, 0], x[shown, 1], s=s * 0.8, c="0.6", marker="x", linewidths=0.6)
     if np.count_nonzero(moving) > RASTER_NODES:
         im = _raster(ax, x[moving], None if values is None else np.asarray(values)[moving], cmap, vmin, vmax)
         if values is not None:

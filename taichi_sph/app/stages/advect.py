@@ -108,10 +108,14 @@ def check(ctx, cfg) -> None:
         _check_tol(ctx, "advect.tol", cfg.integrator, cfg.tol)
     if cfg.reference is not None and cfg.reference.dt == "auto":
         _check_tol(ctx, "advect.reference.tol", cfg.reference.integrator, cfg.reference.tol)
+    t0 = time.perf_counter()
     if cfg.dt == "auto":
         check_plan_steps(cfg, "advect.dt", cfg.integrator, adv.make_plan(), ctx.log)
     elif cfg.stability_check:
         adv.make_plan()   # estimates rho on the initial cloud; raises StabilityError naming the bound
+    relaxes = ctx.scene.relax is not None and ctx.scene.relax.threshold is not None
+    if adv.plan is not None and not relaxes:   # no stage moves the nodes before the run: it takes this plan
+        ctx.planned = (ctx.cloud.x.to_numpy(), adv, time.perf_counter() - t0)
     if cfg.reference is not None and cfg.reference.dt == "auto":
         check_plan_steps(cfg, "advect.reference.dt", cfg.reference.integrator, _reference(ctx, cfg).plan, ctx.log)
 
@@ -218,13 +222,26 @@ def _write_outputs(ctx, cfg, res, frames: list, x_initial: np.ndarray, x_final: 
         if res.snapshots:
             t_mid, x_mid = next(iter(res.snapshots.values()))
             panels.append((f"t = {t_mid:.3g}", x_mid))
-        panels.append((f"t = {res.t_end:.3g} (return error {res.return_error / cloud.dx:.2g} dx)", x_final))
+        moved = "return error" if cfg.velocity.reverse_at is not None else "displacement"   # none without a return
+        panels.append((f"t = {res.t_end:.3g} ({moved} {res.return_error / cloud.dx:.2g} dx)", x_final))
         advect_strip(panels, fixed, colour, ctx.folder / "advect.png", limits,
                      f"{ctx.scene.name}: coloured by initial y, gamma = {cfg.gamma:g}")
     if out.fields:
         from taichi_sph.app.output import save_fields
 
         save_fields(ctx.folder, x=x_final, x_initial=x_initial, fixed=fixed, volume=cloud.arrays.volume)
+
+
+def planned_advection(ctx, cfg) -> tuple:
+    """(Advection, its plan, seconds the plan took): the check's when the nodes are where it planned them (its
+    estimate of rho, the stage's largest cost before the first step, is then not made twice), else a new one."""
+    planned, ctx.planned = ctx.planned, None
+    if planned is not None and np.array_equal(planned[0], ctx.cloud.x.to_numpy()):
+        return planned[1], planned[1].plan, planned[2]
+    adv = _advection(ctx, cfg)
+    t0 = time.perf_counter()
+    plan = adv.make_plan()
+    return adv, plan, time.perf_counter() - t0
 
 
 def run(ctx, cfg) -> dict:
@@ -246,12 +263,9 @@ def run(ctx, cfg) -> dict:
     if cfg.reference is not None:   # first; the main run then leaves the cloud as its result
         x_ref, ref_info = _reference_positions(ctx, cfg, x_initial)
 
-    adv = _advection(ctx, cfg)
-    t0 = time.perf_counter()
-    plan = adv.make_plan()
-    t_plan = time.perf_counter() - t0
+    adv, plan, t_plan = planned_advection(ctx, cfg)
     ctx.log(f"advect: {cfg.integrator}, gamma {cfg.gamma:g}, rho {plan.rho:.4g}, dt {plan.dt:.4g} "
-            f"({'fixed' if plan.fixed_step else 'first step'}; CFL {plan.dt_cfl:.3g}, bound {plan.dt_stable:.3g})")
+            f"({'fixed, each segment cut evenly to land on its end' if plan.fixed_step else 'first step'}; CFL {plan.dt_cfl:.3g}, bound {plan.dt_stable:.3g})")
 
     from taichi_sph.app.checkpoint import Checkpoints
 
@@ -263,7 +277,7 @@ def run(ctx, cfg) -> dict:
     gif_frames: list = ck.kept_frames(frame_no[0]) if out.gif else []   # a resumed run's, to the checkpoint
 
     def on_frame(t, x):
-        title = f"t = {t:.2f}  gamma = {cfg.gamma:g}  ({cloud.arrays.n_interior} nodes, black: fixed)"
+        title = f"t = {t:.4g}  gamma = {cfg.gamma:g}  ({cloud.arrays.n_interior} nodes, black: fixed)"
         if out.frames:
             advect_frame(x, fixed, colour, ctx.folder / "frames" / f"frame_{frame_no[0]:04d}.png", title, limits)
         if out.gif:

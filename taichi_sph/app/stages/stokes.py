@@ -31,4 +31,5 @@ def run(ctx, cfg) -> dict:
                           suptitle=f"{ctx.scene.name}: Stokes default |grad*1| ({cloud.arrays.n_interior} moving nodes, grey x: fixed)")
     if ctx.outputs.fields:
         save_fields(ctx.folder, x=x, fixed=cloud.arrays.fixed, volume=cloud.arrays.volume, **fields)
+    ctx.stokes = (cloud.x.to_numpy(), fields)   # cloud.vtu's, unless a later stage moves the nodes
     return out
