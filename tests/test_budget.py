@@ -254,3 +254,19 @@ def test_a_cloud_file_too_large_names_cloud_path(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.splitlines()[-1].startswith("cloud.path: the run needs about"), err
     assert "use a cloud file of fewer nodes" in err
+
+
+def test_a_cloud_file_counts_its_moving_nodes_as_the_diffusion_unknowns(tmp_path):
+    """A hostile user's 3D relaxed cloud of 1e5 moving nodes: the diffusion estimate took all 127 664 nodes as
+    unknowns (1.65 x its peak, against 1.25 x for the same cloud generated). The file's fixed nodes are not
+    unknowns: its sparse-matrix term is the generated cloud's."""
+    from taichi_sph.core.layouts import make_cloud
+
+    make_cloud("halton", 2, 40000, [[0, 0], [1, 1]], layers=2, seed=0).save(tmp_path / "c.npz")
+    diffusion = {"solver": "cg"}
+    read = {"dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "file", "path": str(tmp_path / "c.npz")},
+            "diffusion": diffusion}
+    made = {"dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 40000}, "diffusion": diffusion}
+    terms = [budget.estimate(load_scene(write(tmp_path, d, f"{k}.yaml"))).terms for k, d in (("r", read), ("m", made))]
+    assert terms[0]["sparse matrices"] == pytest.approx(terms[1]["sparse matrices"], rel=1e-9)
+    assert terms[0]["nodes"] == pytest.approx(terms[1]["nodes"], rel=1e-9)   # all nodes, fixed ones too

@@ -88,15 +88,15 @@ def size_of(scene, prefix: str = "") -> Size:
     c, d = scene.cloud, scene.dim
     kappa = KERNEL_SUPPORT[scene.kernel.name]
     if c.layout == "file":
-        from taichi_sph.core.readers import check_cloud_file
+        from taichi_sph.core.readers import cloud_file_counts
 
-        n_total = check_cloud_file(c.path)
+        n_total, n_moving = cloud_file_counts(c.path)
         dx = check_scale(domain_box(c.domain, d), n_total, f"{prefix}cloud.domain") if c.domain is not None else None
         _check_h(scene, dx, prefix)
         neighbours = _ball(d, kappa * scene.kernel.h_factor)   # h = h_factor dx
         if scene.kernel.h is not None and dx is not None:
             neighbours = _ball(d, kappa * scene.kernel.h / dx)   # h / dx: the volume's product may underflow
-        return Size(d, n_total, n_total, neighbours)
+        return Size(d, n_moving, n_total, neighbours)   # the diffusion's unknowns: the moving nodes
     n = c.n_interior
     if n > MAX_NODES:
         shown = f"{float(n):.3g}" if n < 10**300 else f"10^{len(str(n)) - 1}"

@@ -632,9 +632,15 @@ def check_cloud_file(path: str | Path, prefix: str = "", dim: int | None = None)
     """Refuse a cloud file that :func:`read_cloud` refuses (this package's .npz must hold numeric x, volume, fixed of
     matching shapes); returns N. Read once per process while the file's size and modification time stay
     (validation, the budget and every case of a sweep ask again); ``prefix`` goes before the message."""
+    return cloud_file_counts(path, prefix, dim)[0]
+
+
+def cloud_file_counts(path: str | Path, prefix: str = "", dim: int | None = None) -> tuple[int, int]:
+    """(N, the moving nodes: those the file does not flag fixed) of a cloud file, as :func:`check_cloud_file`
+    reads and refuses it."""
     try:
         if not os.path.isfile(path):
-            return len(read_cloud(path, dim).x)   # refused, named as what it is
+            read_cloud(path, dim)   # refused, named as what it is
         st = os.stat(path)
         return _cloud_file_nodes(str(path), os.path.abspath(path), st.st_mtime_ns, st.st_size, dim)
     except SceneError as exc:
@@ -642,7 +648,10 @@ def check_cloud_file(path: str | Path, prefix: str = "", dim: int | None = None)
 
 
 @functools.lru_cache(maxsize=8)
-def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int, dim: int | None) -> int:
-    """N of the cloud file ``path`` read for ``dim`` (its dimension checked against the scene's; ``where`` in full,
-    its modification time and size in the key); a refusal is not kept (lru_cache keeps no exception)."""
-    return len(read_cloud(path, dim).x)
+def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int, dim: int | None) -> tuple[int, int]:
+    """(N, moving nodes) of the cloud file ``path`` read for ``dim`` (its dimension checked against the scene's;
+    ``where`` in full, its modification time and size in the key); a refusal is not kept (lru_cache keeps no
+    exception)."""
+    c = read_cloud(path, dim)
+    n = len(c.x)
+    return n, n - (int(np.count_nonzero(c.fixed)) if c.fixed is not None else 0)
