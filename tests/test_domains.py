@@ -616,6 +616,31 @@ def test_mesh_with_a_zero_area_sliver(tmp_path):
         domain_from_spec({"mesh": {"path": str(tmp_path / "stray.stl")}}, 3)
 
 
+def test_a_mesh_with_many_t_junctions_is_mended_into_the_same_closed_surface():
+    """Hundreds of T-junctions, each closed by a zero-area triangle: the mended mesh is watertight and encloses the
+    original icosphere's volume, with one triangle more for each one split and one less for each sliver dropped.
+    (Each sliver searched every triangle before 2026-12-25: 4.7 s for 1000 in 83 920 triangles, quadratic.)"""
+    from taichi_sph.core.meshes import _mend_slivers
+
+    sphere = trimesh.creation.icosphere(4, radius=0.5)
+    v, f = [*sphere.vertices], sphere.faces.tolist()
+    rng, used, split = np.random.default_rng(0), set(), 0
+    for k in rng.permutation(len(f)):
+        a, b, c = f[k]
+        if split == 300 or used & {a, b, c}:
+            continue
+        used |= {a, b, c}
+        v.append((sphere.vertices[a] + sphere.vertices[b]) / 2)   # a vertex on the edge (a, b) ...
+        f[k] = [a, len(v) - 1, c]
+        f += [[len(v) - 1, b, c], [b, a, len(v) - 1]]              # ... and the exporter's sliver closing it
+        split += 1
+    faces, origin, left = _mend_slivers(np.array(v), np.array(f))
+    mended = trimesh.Trimesh(np.array(v), faces, process=False)
+    assert split == 300 and left == [] and len(faces) == len(f)
+    assert mended.is_watertight and mended.volume == pytest.approx(sphere.volume, rel=1e-12)
+    assert np.all(origin < len(f)) and len(np.unique(origin)) == len(faces) - split   # each split half's origin
+
+
 def test_mesh_domain_checked_once_per_contents(tmp_path, monkeypatch):
     """The same bytes at the same path are read and checked once per process (validate, the run and each sweep case
     build the domain again); an edited file is checked again, and a refused one is never remembered as good."""

@@ -4,6 +4,7 @@ signed distance exact from libigl; a mesh file's problems named from its bytes, 
 
 from __future__ import annotations
 
+import collections
 import functools
 import math
 import os
@@ -154,29 +155,56 @@ def _mend_slivers(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
 
     faces = np.asarray(faces, np.int64)
     slim, longest = thin(faces)
-    origin, alive = np.arange(len(faces)), np.ones(len(faces), bool)
-    queue, left, most = list(np.flatnonzero(slim)), [], 3 * len(faces) + 8
-    while queue and len(faces) < most:                                       # never feeds on its own output for long
-        k = queue.pop(0)
-        a, b, v = (faces[k][(longest[k] + r) % 3] for r in range(3))
+    count, most, nv = len(faces), 3 * len(faces) + 8, len(vertices)   # never feeds on its own output for long
+    # the faces at each edge (a, b), a < b, keyed a nv + b: the file's sorted once, the split halves in a dict
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    order = np.argsort(edges.min(axis=1) * nv + edges.max(axis=1), kind="stable")
+    keys, owner = (edges.min(axis=1) * nv + edges.max(axis=1))[order], np.repeat(np.arange(count), 3)[order]
+    added: dict[int, list[int]] = {}
+    rows = [faces]                                                           # the file's faces, then the halves
+    alive, origin = np.zeros(most + 2, bool), np.zeros(most + 2, np.int64)
+    alive[:count], origin[:count] = True, np.arange(count)
+    longest = np.concatenate([longest, np.zeros(most + 2 - count, np.int64)])
+    extra: list = []
+
+    def face(k):
+        return faces[k] if k < len(faces) else extra[k - len(faces)]
+
+    def at_edge(a, b) -> list:
+        key = min(a, b) * nv + max(a, b)
+        lo, hi = np.searchsorted(keys, key), np.searchsorted(keys, key, side="right")
+        return [f for f in [*owner[lo:hi].tolist(), *added.get(key, ())] if alive[f]]
+
+    queue, left = collections.deque(np.flatnonzero(slim).tolist()), []
+    while queue and count < most:
+        k = queue.popleft()
+        a, b, v = (int(face(k)[(longest[k] + r) % 3]) for r in range(3))
         alive[k] = False
         if len({a, b, v}) < 3:
             continue
-        across = np.flatnonzero(alive & np.any(faces == a, axis=1) & np.any(faces == b, axis=1))
+        across = at_edge(a, b)
         if len(across) != 1:
             alive[k] = True
             left.append(k)
             continue
-        n = faces[across[0]]
+        n = face(across[0])
         r = int(np.flatnonzero((n != a) & (n != b))[0])
-        p, q, u = n[(r + 1) % 3], n[(r + 2) % 3], n[r]                       # the triangle is (p, q, u) in order
+        p, q, u = (int(w) for w in (n[(r + 1) % 3], n[(r + 2) % 3], n[r]))   # the triangle is (p, q, u) in order
         new = np.array([[p, v, u], [v, q, u]])
         alive[across[0]] = False
         extra_slim, extra_longest = thin(new)
-        queue += [len(faces) + i for i in np.flatnonzero(extra_slim)]
-        faces, origin = np.vstack([faces, new]), np.r_[origin, origin[across], origin[across]]
-        alive, longest = np.r_[alive, True, True], np.r_[longest, extra_longest]
-    return faces[alive], origin[alive], [int(origin[k]) for k in left + queue if alive[k]]
+        for i, tri in enumerate(new):
+            for s, t in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+                added.setdefault(min(s, t) * nv + max(s, t), []).append(count + i)
+        queue.extend(count + i for i in np.flatnonzero(extra_slim))
+        extra.extend(new)
+        alive[count:count + 2], origin[count:count + 2] = True, origin[across[0]]
+        longest[count:count + 2] = extra_longest
+        count += 2
+    rows.append(np.asarray(extra, np.int64).reshape(-1, 3))
+    every = np.vstack(rows)
+    live = alive[:count]
+    return every[live], origin[:count][live], [int(origin[k]) for k in [*left, *queue] if alive[k]]
 
 
 def _self_intersection(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
