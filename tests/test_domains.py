@@ -995,3 +995,19 @@ def test_a_polygon_reads_its_vertices_from_a_file(tmp_path):
         domain_from_spec({"polygon": {"vertices": str(tmp_path / "three.npy")}}, 2)
     with pytest.raises(CloudError, match=r"cloud.domain.polygon.vertices: no such file"):
         domain_from_spec({"polygon": {"vertices": str(tmp_path / "missing.csv")}}, 2)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_box_and_ball_normals_in_closed_form_are_the_central_differences_of_phi(dim):
+    """Box and Ball give grad phi in closed form (the fixed layers' evening calls it 120 times: a 3D box's layers at
+    dx = 0.01 took 23 s with central differences, 2D phi evaluations a call); it is the central difference of their
+    own phi away from the ties (the box's medial set, the ball's centre), and phi is phi."""
+    from taichi_sph.core.domains import Domain
+
+    rng = np.random.default_rng(dim)
+    for domain in (Box(np.zeros(dim), np.array([1.0, 2.0, 0.5][:dim])), Ball(np.full(dim, 0.3), 0.7)):
+        x = rng.uniform(-1.0, 2.5, (5000, dim))
+        phi, n = domain.phi_and_normal(x)
+        np.testing.assert_array_equal(phi, domain.phi(x))
+        np.testing.assert_allclose(n, Domain.normal(domain, x), atol=1e-7)
+        np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, rtol=1e-14)

@@ -55,6 +55,7 @@ def domain_box(spec, dim: int) -> np.ndarray:
 EVEN_ITERATIONS = 40   # tangential smoothing steps of the fixed layers (see :func:`even_layers`)
 EVEN_REACH = 1.5       # ... between nodes of one layer closer than this many dx
 EVEN_STEP = 0.1        # ... each step moves a node by this fraction of its repulsion
+EVEN_SKIN = 0.3        # ... the pairs are sought within EVEN_REACH + this many dx, again once a node moved half of it
 
 
 def layer_of(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
@@ -73,16 +74,18 @@ def even_layers(region: Domain, p: np.ndarray, dx: float) -> np.ndarray:
         return p
     layer = layer_of(region, p, dx)
     target = (layer - 0.5) * dx
-    reach = EVEN_REACH * dx
+    reach, skin = EVEN_REACH * dx, EVEN_SKIN * dx
+    built, near = None, None
     for _ in range(EVEN_ITERATIONS):
-        pairs = cKDTree(p).query_pairs(reach, output_type="ndarray")
-        pairs = pairs[layer[pairs[:, 0]] == layer[pairs[:, 1]]] if len(pairs) else pairs.reshape(0, 2)
-        d = p[pairs[:, 0]] - p[pairs[:, 1]]
+        if built is None or np.max(np.sum((p - built) ** 2, axis=1)) > (0.5 * skin) ** 2:   # a Verlet list
+            built, near = p, cKDTree(p).query_pairs(reach + skin, output_type="ndarray").reshape(-1, 2)
+            near = near[layer[near[:, 0]] == layer[near[:, 1]]]
+        d = p[near[:, 0]] - p[near[:, 1]]
         r = np.linalg.norm(d, axis=1)
+        pairs, d, r = near[r < reach], d[r < reach], r[r < reach]
         f = d * ((reach - r) / np.maximum(r, 1e-300))[:, None]
-        force = np.zeros_like(p)
-        np.add.at(force, pairs[:, 0], f)
-        np.add.at(force, pairs[:, 1], -f)
+        force = np.stack([np.bincount(pairs[:, 0], f[:, a], len(p)) - np.bincount(pairs[:, 1], f[:, a], len(p))
+                          for a in range(p.shape[1])], axis=1)
         n = region.normal(p)
         force -= np.sum(force * n, axis=1, keepdims=True) * n
         p = p + EVEN_STEP * force

@@ -109,6 +109,26 @@ class Box(Domain):
         q = np.abs(np.asarray(x, float) - c) - half
         return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
 
+    def phi_and_normal(self, x, eps=None):
+        """(phi, grad phi) in closed form: outside, towards the nearest point of the box; inside, the nearest face's
+        normal (where faces tie, as at the centre, the first of them: phi has no gradient there)."""
+        x = np.asarray(x, float)
+        c, half = 0.5 * (self.lo + self.hi), 0.5 * (self.hi - self.lo)
+        side = np.where(x >= c, 1.0, -1.0)
+        q = np.abs(x - c) - half
+        out = np.maximum(q, 0.0)
+        far = np.linalg.norm(out, axis=1)
+        phi = far + np.minimum(q.max(axis=1), 0.0)
+        n = np.zeros_like(x)
+        beyond = far > 0
+        n[beyond] = out[beyond] / far[beyond, None]
+        within = np.flatnonzero(~beyond)
+        n[within, np.argmax(q[within], axis=1)] = 1.0
+        return phi, n * side
+
+    def normal(self, x, eps=None):
+        return self.phi_and_normal(x, eps)[1]
+
     def bounds(self):
         return np.array([self.lo, self.hi])
 
@@ -132,6 +152,15 @@ class Ball(Domain):
 
     def phi(self, x):
         return np.linalg.norm(np.asarray(x, float) - self.centre, axis=1) - self.radius
+
+    def phi_and_normal(self, x, eps=None):
+        """(phi, grad phi) in closed form: the radial direction (at the centre, none: phi has no gradient there)."""
+        r = np.asarray(x, float) - self.centre
+        length = np.linalg.norm(r, axis=1)
+        return length - self.radius, r / np.maximum(length, 1e-300)[:, None]
+
+    def normal(self, x, eps=None):
+        return self.phi_and_normal(x, eps)[1]
 
     def bounds(self):
         return np.array([self.centre - self.radius, self.centre + self.radius])
