@@ -72,7 +72,7 @@ def test_an_interrupted_diagnose_leaves_no_staging_folder_or_lock(tmp_path, caps
     path = tmp_path / "c.npz"
     make_cloud("halton", 2, 400, [[0, 0], [1, 1]], layers=2, seed=1).save(path)
 
-    def interrupted(path, folder, *args):
+    def interrupted(path, folder, *args, **kwargs):
         (folder / "metrics.json").write_text(json.dumps({"status": "ok"}))   # written before the commit
         if signal_name == "SIGTERM":
             assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL   # the handler that raises
@@ -283,3 +283,19 @@ def test_a_relaxed_cloud_says_what_it_was_relaxed_for(tmp_path):
     assert read_cloud(relaxed).notes == [n for n in notes if n.startswith("relaxed by")]
     assert relaxed_note(np.array("{not json")) == [] and relaxed_note(np.array('{"gradient": "class"}')) == []
     assert relaxed_note(np.array("[1, 2]")) == []   # a file someone else wrote: not a mapping
+
+
+def test_diagnose_writes_cloud_vtu_unless_told_not_to(tmp_path, capsys):
+    """cloud.vtu is 55-65 MB for 10^6 nodes, written by every diagnose: --no-vtk leaves it out, and the numbers of
+    metrics.json are the same either way."""
+    import json
+
+    from taichi_sph.app.cli import main
+
+    path = tmp_path / "c.npz"
+    make_cloud("halton", 2, 900, [[0, 0], [1, 1]], layers=2, seed=4).save(path)
+    assert main(["diagnose", str(path), "--out", str(tmp_path / "with"), "--quiet"]) == 0
+    assert main(["diagnose", str(path), "--out", str(tmp_path / "without"), "--no-vtk", "--quiet"]) == 0
+    assert (tmp_path / "with" / "cloud.vtu").is_file() and not (tmp_path / "without" / "cloud.vtu").exists()
+    stokes = [json.loads((tmp_path / d / "metrics.json").read_text())["stokes"] for d in ("with", "without")]
+    assert stokes[0] == stokes[1] and stokes[0]["class"]["all"]["max"] > 0

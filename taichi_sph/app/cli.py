@@ -70,6 +70,8 @@ def _parser() -> argparse.ArgumentParser:
         dia.add_argument(flag, default=None, choices=["auto", "cpu", "cuda", "vulkan"] if flag == "--arch"
                          else ["f32", "f64"])
     dia.add_argument("--force", action="store_true", help=FORCE_HELP)
+    dia.add_argument("--vtk", action=argparse.BooleanOptionalAction, default=True,
+                     help="write cloud.vtu (the cloud and its |grad*1|: 55-65 bytes a node; --no-vtk: none)")
     dia.add_argument("--quiet", action="store_true", help="no Taichi banner")
     val = sub.add_parser("validate", help="static checks of a scene (keys, cloud file, name, relax.cache_dir, memory "
                                           "and step budgets), without starting Taichi")
@@ -189,7 +191,7 @@ def _diagnose(args) -> "int | Committed":
 
         try:
             metrics = diagnose.run(args.file, args.out, args.kernel, args.h_factor, args.h, gradients, args.arch,
-                                   args.precision, args.force, args.quiet)
+                                   args.precision, args.force, args.quiet, vtk=args.vtk)
         except SceneError as exc:   # the reader's messages begin with the scene key cloud.path, which diagnose lacks
             print(f"error: {capped(str(exc).removeprefix('cloud.path: '))}", file=sys.stderr)
             return 2

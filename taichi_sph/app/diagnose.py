@@ -131,11 +131,11 @@ def _support(kernel: str) -> float:
 
 
 def diagnose(path, folder, kernel: str = KERNEL.name, h_factor: float | None = None, h: float | None = None,
-             gradients: tuple = tuple(STOKES.gradients), prepared: Diagnosis | None = None) -> dict:
+             gradients: tuple = tuple(STOKES.gradients), prepared: Diagnosis | None = None, vtk: bool = True) -> dict:
     """Stokes default of every gradient over all moving nodes and over the interior (not near_edge); writes
-    folder/metrics.json, stokes_map.png (2D; slices z = mid, y = mid in 3D) and cloud.vtu. Taichi must be
-    initialised; ``prepared``: :func:`prepare`'s result for these settings, when the file was read already (a
-    file whose z column is all zero is a 2D cloud)."""
+    folder/metrics.json, stokes_map.png (2D; slices z = mid, y = mid in 3D) and, with ``vtk``, cloud.vtu. Taichi
+    must be initialised; ``prepared``: :func:`prepare`'s result for these settings, when the file was read already
+    (a file whose z column is all zero is a 2D cloud)."""
     from taichi_sph.app.output import write_json, write_vtk
     from taichi_sph.core.cloud import Cloud, Keys
     from taichi_sph.operators.gradients import Operators, smooth_part
@@ -164,7 +164,8 @@ def diagnose(path, folder, kernel: str = KERNEL.name, h_factor: float | None = N
                "stokes": result}
     folder = Path(folder)
     write_json(folder / "metrics.json", metrics)
-    write_vtk(folder, a.x, a.fixed, a.volume, extra=dict(norms, near_edge=d.near_edge.astype(np.int8)))
+    if vtk:
+        write_vtk(folder, a.x, a.fixed, a.volume, extra=dict(norms, near_edge=d.near_edge.astype(np.int8)))
     _plot(a, d.near_edge, norms, result, folder / "stokes_map.png", Path(path).name, cloud.dx)
     return metrics
 
@@ -209,7 +210,7 @@ def format_table(metrics: dict) -> str:
 
 def run(path, out=None, kernel: str = KERNEL.name, h_factor: float | None = None, h: float | None = None,
         gradients: tuple = tuple(STOKES.gradients), arch: str | None = None, precision: str | None = None,
-        force: bool = False, quiet: bool = False) -> dict:
+        force: bool = False, quiet: bool = False, vtk: bool = True) -> dict:
     """``taichi-sph diagnose``: :func:`diagnose` into a run folder (default outputs/diagnose_<stem>/), under the
     ownership rules of ``run`` (a staging folder committed at the end; the cloud file is never replaced)."""
     import os
@@ -235,7 +236,7 @@ def run(path, out=None, kernel: str = KERNEL.name, h_factor: float | None = None
                 runtime.init(arch=arch or "auto", precision=precision or "f64", seed=0, quiet=quiet)
             except (RuntimeError, ValueError) as exc:
                 raise SceneError(f"--arch: {exc}") from None
-            metrics = diagnose(path, folder.path, kernel, h_factor, h, gradients, prepared)
+            metrics = diagnose(path, folder.path, kernel, h_factor, h, gradients, prepared, vtk=vtk)
             folder.commit()
         except SceneError:
             folder.discard()
