@@ -61,9 +61,16 @@ def test_a_large_advection_frame_is_the_image_of_its_pixel_means(monkeypatch):
     data = np.asarray(image.get_array(), float)
     y = x[~fixed, 1]
     edges = y.min() + (y.max() - y.min()) * np.arange(data.shape[0] + 1) / data.shape[0]   # the image's pixel rows
-    filled = ~np.isnan(data)
+    row = np.clip(((y - y.min()) / (y.max() - y.min()) * data.shape[0]).astype(int), 0, data.shape[0] - 1)
+    col = np.clip(((x[~fixed, 0] - x[~fixed, 0].min()) / np.ptp(x[~fixed, 0]) * data.shape[1]).astype(int), 0,
+                  data.shape[1] - 1)
+    held = np.zeros(data.shape, bool)
+    held[row, col] = True                     # the pixels a node falls in hold its row's colours; the others
+    filled = ~np.isnan(data)                  # (fill_holes) their neighbours', a row away at most
     low, high = np.broadcast_to(edges[:-1, None], data.shape), np.broadcast_to(edges[1:, None], data.shape)
-    assert (data[filled] >= low[filled] - 1e-12).all() and (data[filled] <= high[filled] + 1e-12).all()
+    assert (data[held] >= low[held] - 1e-12).all() and (data[held] <= high[held] + 1e-12).all()
+    step = edges[1] - edges[0]
+    assert (data[filled] >= low[filled] - step - 1e-12).all() and (data[filled] <= high[filled] + step + 1e-12).all()
     assert 0.0 < data[filled].min() and data[filled].max() < 1.0       # means, not extremes of the colour map's ends
     assert len(ax.collections) == 1           # the fixed nodes are a scatter, above the image
     monkeypatch.setattr(render, "RASTER_NODES", 10_000)
@@ -145,3 +152,18 @@ def test_a_3d_cloud_shows_only_the_fixed_nodes_outside_its_moving_nodes_projecti
     assert not inside.any() and len(crosses) == beside.sum() > 0
     assert beside.sum() < a.fixed.sum()            # the layers below and above are left out
     plt.close(fig)
+
+
+def test_a_3d_lattice_is_rastered_at_the_resolution_of_its_columns():
+    """A 3D lattice of m^3 nodes projects onto m^2 columns: at 480^2 pixels 96 % of a 100^3 frame was white (a
+    hostile user's 3D advection). The image is halved until half its pixels under the cloud hold a node: at most
+    m^2 / RASTER_FILL pixels, where twice the side would be more; a dense 2D cloud keeps RASTER_PIXELS."""
+    from taichi_sph.core.layouts import make_cloud
+
+    m = 60
+    x = make_cloud("cartesian", 3, m**3, [[0, 0, 0], [1, 1, 1]], layers=0).x
+    extent = (x[:, 0].min(), x[:, 0].max(), x[:, 1].min(), x[:, 1].max())
+    nx, ny = render.raster_shape(x, extent)
+    assert nx == ny and nx * ny <= m * m / render.RASTER_FILL < 4 * nx * ny
+    dense = np.random.default_rng(0).random((400_000, 2))
+    assert render.raster_shape(dense, (0, 1, 0, 1)) == (render.RASTER_PIXELS, render.RASTER_PIXELS)

@@ -31,7 +31,10 @@ def plain(text: str) -> str:
 
 
 RASTER_NODES = 200_000   # moving nodes above which a panel is an image of pixels (docs/conventions.md §6)
-RASTER_PIXELS = 480      # that image's pixels along its longer side
+RASTER_PIXELS = 480      # that image's pixels along its longer side, at most ...
+RASTER_FILL = 0.5        # ... halved until this share of the pixels under the cloud holds a node (a 3D lattice's
+#                          projection is columns dx apart: 100^3 nodes leave 96 % of 480^2 pixels empty)
+RASTER_BLOCK = 8         # "under the cloud": in a block of this many pixels a side that holds a node
 
 
 def _pixels(x: np.ndarray, shape: tuple[int, int], extent) -> np.ndarray:
@@ -83,13 +86,31 @@ def fill_holes(img: np.ndarray, least: int = 5) -> np.ndarray:
     return out
 
 
+def raster_shape(x: np.ndarray, extent, longest: int = RASTER_PIXELS) -> tuple[int, int]:
+    """Pixels (nx, ny) of the image of the points x over ``extent``: ``longest`` along the longer side, halved
+    until RASTER_FILL of the pixels under the cloud (those in a RASTER_BLOCK block that holds a point) hold one."""
+    span = np.array([extent[1] - extent[0], extent[3] - extent[2]])
+    while True:
+        nx, ny = (int(v) for v in np.maximum(1, np.round(longest * span / span.max())))
+        held = np.zeros(nx * ny, bool)
+        held[_pixels(x, (nx, ny), extent)] = True
+        held = held.reshape(ny, nx)
+        b = RASTER_BLOCK
+        blocks = np.add.reduceat(np.add.reduceat(held, np.arange(0, ny, b), axis=0), np.arange(0, nx, b), axis=1)
+        under = np.repeat(np.repeat(blocks > 0, b, axis=0), b, axis=1)[:ny, :nx]
+        if longest <= 2 * b or held.sum() >= RASTER_FILL * under.sum():
+            return nx, ny
+        longest //= 2
+
+
 def _raster(ax, x: np.ndarray, values: np.ndarray | None, cmap, vmin, vmax, reduce=pixel_extremes):
     """``reduce`` (:func:`pixel_extremes` or :func:`pixel_means`) of the moving nodes drawn as an image: a scatter
-    of that many points overdraws its pixels anyway, and Agg draws it slowly (docs/conventions.md §6)."""
+    of that many points overdraws its pixels anyway, and Agg draws it slowly (docs/conventions.md §6); of
+    :func:`raster_shape`'s pixels."""
     lo, hi = x[:, :2].min(axis=0), x[:, :2].max(axis=0)
     span = np.maximum(hi - lo, 1e-300)
-    nx, ny = (np.maximum(1, np.round(RASTER_PIXELS * span / span.max())).astype(int))
     extent = (lo[0], lo[0] + span[0], lo[1], lo[1] + span[1])
+    nx, ny = raster_shape(x, extent)
     if values is None:
         img = np.where(np.isnan(reduce(x, np.ones(len(x)), (nx, ny), extent)), np.nan, 0.0)
         cmap, vmin, vmax = matplotlib.colors.ListedColormap(["tab:blue"]), 0.0, 1.0
