@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from taichi_sph.core.build import load_cloud
-from taichi_sph.core.layouts import auto_layers, make_cloud
+from taichi_sph.core.layouts import auto_layers, lattice, make_cloud
 
 DOMAINS = {2: [[0.0, 0.0], [2.0, 1.0]], 3: [[0.0, 0.0, 0.0], [1.0, 1.0, 0.5]]}
 
@@ -69,3 +69,21 @@ def test_jittered_sites_are_distinct_when_the_nearest_lattice_is_short():
     d, _ = cKDTree(x).query(x, k=2)
     # distinct sites at spacing >= 1/51 moved by at most 0.35/2 of it each way: at least 0.65 of a site apart
     assert d[:, 1].min() > 0.6 * c.dx
+
+
+@pytest.mark.parametrize("domain, n, cells", [
+    ([[0, 0, 0], [1, 1, 1e-4]], 1000, [32, 32, 1]),      # dx over the plate: sqrt(1 / 1000)
+    ([[0, 0], [1, 1e-5]], 100, [100, 1]),
+    ([[0, 0, 0], [1, 1e-4, 1e-4]], 100, [100, 1, 1]),   # a rod: both thin axes one cell
+    ([[0, 0, 0], [1, 1, 0.01]], 3000, [67, 67, 1]),     # 0.01 is 0.67 dx: rounded to one cell, dx unchanged
+    ([[0, 0, 0], [1, 1, 0.1]], 3000, [31, 31, 3]),
+])
+def test_a_lattice_in_a_box_thinner_than_its_spacing_holds_about_n_nodes(domain, n, cells):
+    """A hostile user's Cartesian cloud in a 1 x 1 x 1e-4 slab: dx = (|box| / n)^(1/3) = 0.0046 made a 215 x 215 x 1
+    lattice of 46 225 nodes for n = 1000. An axis shorter than dx/2 takes one cell and dx is that of the others:
+    (1 / 1000)^(1/2), a 32 x 32 x 1 lattice."""
+    m, dxa = lattice(np.array(domain, float), n)
+    assert m.tolist() == cells
+    np.testing.assert_allclose(dxa * m, np.subtract(*np.array(domain, float)[::-1]))
+    cloud = make_cloud("cartesian", len(cells), n, domain, layers=1)
+    assert cloud.n_interior == int(np.prod(cells))

@@ -171,10 +171,17 @@ def check_scale(box, n: int, where: str = "cloud.domain") -> float:
 
 
 def lattice(domain: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Cells per axis m_a = round(L_a/dx) and their sizes dx_a = L_a/m_a, with dx = (|domain|/n)^(1/d)."""
+    """Cells per axis m_a = round(L_a/dx) and their sizes dx_a = L_a/m_a, with dx = (|domain|/n)^(1/d); an axis
+    shorter than dx/2 takes one cell, and dx is then that of the other axes alone (docs/conventions.md §1)."""
     lengths = domain[1] - domain[0]
-    dx = (np.prod(lengths) / n) ** (1.0 / len(lengths))
-    m = np.maximum(1, np.rint(lengths / dx)).astype(np.int64)
+    thin = np.zeros(len(lengths), bool)
+    while True:
+        dx = (np.prod(lengths[~thin]) / n) ** (1.0 / np.count_nonzero(~thin))
+        more = thin | (lengths < 0.5 * dx)
+        if more.all() or (more == thin).all():
+            break
+        thin = more
+    m = np.where(thin, 1, np.maximum(1, np.rint(lengths / dx))).astype(np.int64)
     return m, lengths / m
 
 
