@@ -641,6 +641,28 @@ def test_a_mesh_with_many_t_junctions_is_mended_into_the_same_closed_surface():
     assert np.all(origin < len(f)) and len(np.unique(origin)) == len(faces) - split   # each split half's origin
 
 
+@pytest.mark.parametrize("swapped", [False, True])
+def test_a_t_junction_of_two_vertices_closed_by_a_chain_of_slivers_is_mended_in_either_order(swapped):
+    """A hostile user's cube: the triangle across an edge split at 0.3 and 0.6 of it, the split closed by the chain of
+    slivers (a, p1, p2), (a, p2, b). In this file order the first sliver split the second's triangle across, and the
+    second, popped from the queue already split, came back to life and was refused; swapped, it was mended."""
+    from taichi_sph.core.meshes import _mend_slivers
+
+    box = trimesh.creation.box((1, 1, 1))
+    v, f = [list(p) for p in box.vertices], [list(t) for t in box.faces]
+    a, b = f[0][0], f[0][1]
+    k, d = next((k, t[(i + 2) % 3]) for k, t in enumerate(f) for i in range(3) if t[i] == b and t[(i + 1) % 3] == a)
+    p1, p2 = len(v), len(v) + 1
+    v += [list(0.7 * box.vertices[a] + 0.3 * box.vertices[b]), list(0.4 * box.vertices[a] + 0.6 * box.vertices[b])]
+    del f[k]
+    f += [[b, p2, d], [p2, p1, d], [p1, a, d]]
+    slivers = [[a, p1, p2], [a, p2, b]]
+    f += slivers[::-1] if swapped else slivers
+    faces, origin, left = _mend_slivers(np.array(v, float), np.array(f))
+    mended = trimesh.Trimesh(np.array(v, float), faces, process=False)
+    assert left == [] and mended.is_watertight and mended.volume == pytest.approx(1.0, rel=1e-14)
+
+
 def test_mesh_domain_checked_once_per_contents(tmp_path, monkeypatch):
     """The same bytes at the same path are read and checked once per process (validate, the run and each sweep case
     build the domain again); an edited file is checked again, and a refused one is never remembered as good."""
@@ -1011,3 +1033,6 @@ def test_box_and_ball_normals_in_closed_form_are_the_central_differences_of_phi(
         np.testing.assert_array_equal(phi, domain.phi(x))
         np.testing.assert_allclose(n, Domain.normal(domain, x), atol=1e-7)
         np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, rtol=1e-14)
+    ball = Ball(np.zeros(dim), 0.5)   # |r| of 1e-200 underflows when squared: the normal stays a unit vector
+    _, n = ball.phi_and_normal(np.array([[1e-200] + [0.0] * (dim - 1), [0.0] * dim]))
+    assert n[0].tolist() == [1.0] + [0.0] * (dim - 1) and n[1].tolist() == [0.0] * dim

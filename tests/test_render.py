@@ -156,14 +156,20 @@ def test_a_3d_cloud_shows_only_the_fixed_nodes_outside_its_moving_nodes_projecti
 
 def test_a_3d_lattice_is_rastered_at_the_resolution_of_its_columns():
     """A 3D lattice of m^3 nodes projects onto m^2 columns: at 480^2 pixels 96 % of a 100^3 frame was white (a
-    hostile user's 3D advection). The image is halved until half its pixels under the cloud hold a node: at most
-    m^2 / RASTER_FILL pixels, where twice the side would be more; a dense 2D cloud keeps RASTER_PIXELS."""
+    hostile user's 3D advection). The image is halved until its held pixels lie beside each other: here at most
+    2 m^2 pixels, where twice the side would be more. A dense 2D cloud, a thin annulus and a circle of points keep
+    RASTER_PIXELS (the first rule, half the pixels of 8 x 8 blocks held, drew a 0.01-wide annulus at 15^2)."""
     from taichi_sph.core.layouts import make_cloud
 
     m = 60
     x = make_cloud("cartesian", 3, m**3, [[0, 0, 0], [1, 1, 1]], layers=0).x
     extent = (x[:, 0].min(), x[:, 0].max(), x[:, 1].min(), x[:, 1].max())
     nx, ny = render.raster_shape(x, extent)
-    assert nx == ny and nx * ny <= m * m / render.RASTER_FILL < 4 * nx * ny
-    dense = np.random.default_rng(0).random((400_000, 2))
-    assert render.raster_shape(dense, (0, 1, 0, 1)) == (render.RASTER_PIXELS, render.RASTER_PIXELS)
+    assert nx == ny and nx * ny <= 2 * m * m < 4 * nx * ny
+    rng = np.random.default_rng(0)
+    full = (render.RASTER_PIXELS, render.RASTER_PIXELS)
+    assert render.raster_shape(rng.random((400_000, 2)), (0, 1, 0, 1)) == full
+    t = rng.uniform(0, 2 * np.pi, 300_000)
+    for width in (0.01, 0.0):   # a thin annulus, and points on a circle
+        r = np.sqrt(rng.uniform((0.5 - width) ** 2, 0.25, len(t)))
+        assert render.raster_shape(np.c_[r * np.cos(t), r * np.sin(t)], (-0.5, 0.5, -0.5, 0.5)) == full

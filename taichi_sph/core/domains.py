@@ -156,8 +156,10 @@ class Ball(Domain):
     def phi_and_normal(self, x, eps=None):
         """(phi, grad phi) in closed form: the radial direction (at the centre, none: phi has no gradient there)."""
         r = np.asarray(x, float) - self.centre
-        length = np.linalg.norm(r, axis=1)
-        return length - self.radius, r / np.maximum(length, 1e-300)[:, None]
+        big = np.max(np.abs(r), axis=1, keepdims=True)   # scaled first: |r| of 1e-200 would underflow to 0
+        u = r / np.where(big > 0, big, 1.0)
+        length = np.linalg.norm(u, axis=1)
+        return np.linalg.norm(r, axis=1) - self.radius, u / np.maximum(length, 1.0)[:, None]
 
     def normal(self, x, eps=None):
         return self.phi_and_normal(x, eps)[1]

@@ -178,6 +178,8 @@ def _mend_slivers(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     queue, left = collections.deque(np.flatnonzero(slim).tolist()), []
     while queue and count < most:
         k = queue.popleft()
+        if not alive[k]:   # split already, as the triangle across another sliver: its halves are queued if thin
+            continue
         a, b, v = (int(face(k)[(longest[k] + r) % 3]) for r in range(3))
         alive[k] = False
         if len({a, b, v}) < 3:

@@ -32,9 +32,9 @@ def plain(text: str) -> str:
 
 RASTER_NODES = 200_000   # moving nodes above which a panel is an image of pixels (docs/conventions.md §6)
 RASTER_PIXELS = 480      # that image's pixels along its longer side, at most ...
-RASTER_FILL = 0.5        # ... halved until this share of the pixels under the cloud holds a node (a 3D lattice's
-#                          projection is columns dx apart: 100^3 nodes leave 96 % of 480^2 pixels empty)
-RASTER_BLOCK = 8         # "under the cloud": in a block of this many pixels a side that holds a node
+RASTER_NEIGHBOURS = 1.5  # ... halved until a pixel that holds a node has this many such pixels of its 8 around it,
+#                          on average (a 3D lattice's projection is columns dx apart: 100^3 nodes leave 96 % of
+#                          480^2 pixels empty, none beside another; a curve or a thin band has two or more)
 
 
 def _pixels(x: np.ndarray, shape: tuple[int, int], extent) -> np.ndarray:
@@ -88,17 +88,19 @@ def fill_holes(img: np.ndarray, least: int = 5) -> np.ndarray:
 
 def raster_shape(x: np.ndarray, extent, longest: int = RASTER_PIXELS) -> tuple[int, int]:
     """Pixels (nx, ny) of the image of the points x over ``extent``: ``longest`` along the longer side, halved
-    until RASTER_FILL of the pixels under the cloud (those in a RASTER_BLOCK block that holds a point) hold one."""
+    until a pixel that holds a point has RASTER_NEIGHBOURS such pixels among its 8 neighbours, on average."""
+    from scipy.ndimage import convolve
+
     span = np.array([extent[1] - extent[0], extent[3] - extent[2]])
+    ring = np.ones((3, 3))
+    ring[1, 1] = 0.0
     while True:
         nx, ny = (int(v) for v in np.maximum(1, np.round(longest * span / span.max())))
         held = np.zeros(nx * ny, bool)
         held[_pixels(x, (nx, ny), extent)] = True
         held = held.reshape(ny, nx)
-        b = RASTER_BLOCK
-        blocks = np.add.reduceat(np.add.reduceat(held, np.arange(0, ny, b), axis=0), np.arange(0, nx, b), axis=1)
-        under = np.repeat(np.repeat(blocks > 0, b, axis=0), b, axis=1)[:ny, :nx]
-        if longest <= 2 * b or held.sum() >= RASTER_FILL * under.sum():
+        beside = convolve(held.astype(float), ring, mode="constant")[held]
+        if longest <= 16 or beside.mean() >= RASTER_NEIGHBOURS:
             return nx, ny
         longest //= 2
 
