@@ -63,6 +63,7 @@ class RuntimeConfig(Section):
 
 DEFAULT_N = 2500   # interior nodes of a generated cloud whose cloud.n is null
 KERNEL_SUPPORT = {"wendland_c2": 2.0, "cubic_spline": 2.0, "quintic_spline": 3.0}   # kappa of each kernel: R = kappa h
+MAX_NEIGHBOURS = 4096   # an h that gives more neighbours per node (expected) than this is refused: nearly O(N^2)
 MAX_NEIGHBOUR_BYTES = 4 * 2**30   # one neighbour table at most: 2^30 int32 entries, half of the 2^31 elements
 #                                   Taichi indexes in one array (docs/bad_input.md, section 2)
 RELAX_SKIN = 0.3   # the smallest default neighbour-list skin, in dx (docs/relax.md, "On the device": its table)

@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "scenes").rglob("*.yaml"))
 REFUSED = [ROOT / "scenes" / "extreme" / "duplicates.yaml"]   # shipped to be refused by validate too (its cloud file)
 VALID = [p for p in SHIPPED if p not in REFUSED]
+BUDGET_REFUSED = [ROOT / "scenes" / "extreme" / "huge_h.yaml"]   # valid keys; its h refused by validate's budget
 
 
 def write(tmp_path, data, name="scene.yaml"):
@@ -250,7 +251,8 @@ def test_validate_never_imports_taichi():
                          text=True, timeout=120, cwd=ROOT)
     assert res.returncode == 2, res.stderr   # 2: the missing file; no AssertionError from the import check
     assert "AssertionError" not in res.stderr and "Traceback" not in res.stderr
-    assert res.stdout.count(": ok (") == len(VALID)
+    assert res.stdout.count(": ok (") == len(VALID) - len(BUDGET_REFUSED)
+    assert "kernel.h_factor: the support R = 100 dx gives about 31416 neighbours" in res.stdout + res.stderr
 
 
 # ---------------------------------------------------------------------------------------------

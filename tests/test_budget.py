@@ -9,6 +9,7 @@ refused runs that fit (2D 1e6 cg: 1.95 GiB used, 4.7 GiB estimated). No test her
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -270,3 +271,45 @@ def test_a_cloud_file_counts_its_moving_nodes_as_the_diffusion_unknowns(tmp_path
     terms = [budget.estimate(load_scene(write(tmp_path, d, f"{k}.yaml"))).terms for k, d in (("r", read), ("m", made))]
     assert terms[0]["sparse matrices"] == pytest.approx(terms[1]["sparse matrices"], rel=1e-9)
     assert terms[0]["nodes"] == pytest.approx(terms[1]["nodes"], rel=1e-9)   # all nodes, fixed ones too
+
+
+@pytest.mark.parametrize("h_factor, skin", [(1.2, None), (0.9, 3.0), (2.0, 1.0)])
+def test_the_tables_the_budget_counts_are_the_ones_the_run_allocates(tmp_path, h_factor, skin):
+    """check_tables sized the skin list as (1 + skin / kappa)^d, as if R were kappa dx: a hostile user's 3D cloud at
+    h_factor 0.9 and skin 10 passed validate with 7923 columns where the skin list took 12 399 (5.4 GiB, over the
+    cap), and one at h_factor 3 was refused at 2072 columns where it took 1584. The budget's columns are now the
+    allocated ones (core.cloud.Cloud's table, core.grid.SkinList), within the rounding of their expected counts."""
+    from taichi_sph import runtime
+    from taichi_sph.core.build import build_cloud
+    from taichi_sph.core.cloud import Cloud
+    from taichi_sph.core.grid import SkinList
+
+    relax = {"gradient": "class", "method": "fire"} | ({"skin": skin} if skin is not None else {})
+    data = {"dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 4000},
+            "kernel": {"h_factor": h_factor}, "relax": relax, "diffusion": {}}
+    scene = load_scene(write(tmp_path, data))
+    columns = budget.table_columns(scene, budget.size_of(scene))
+    runtime.init("cpu", "f64", quiet=True)
+    cloud = Cloud(build_cloud(scene.cloud, 2, scene.kernel, ["class"], 0), h_factor=h_factor)
+    skin_list = SkinList(cloud, scene.relax.skin_dx * cloud.dx)
+    assert columns["diffusion"] == pytest.approx(cloud.capacity, rel=0.02)
+    assert columns["relax"] == pytest.approx(skin_list.nbr.shape[1], rel=0.02)
+
+
+def test_validate_refuses_an_h_of_too_many_neighbours_as_the_run_does(tmp_path, capsys):
+    """A stokes-only 3D scene at h_factor 5 (4189 expected neighbours) passed validate and was refused by the run's
+    Cloud; validate names kernel.h_factor now. A file cloud's kernel.h is measured against the file's own spacing:
+    without a domain it was taken as h_factor 1.2, and a 4.1 GiB table passed validate to fail the run (exit 1)."""
+    data = {"dim": 3, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 2000},
+            "kernel": {"h_factor": 5}, "stokes": {"gradients": ["class"]}}
+    assert main(["validate", str(write(tmp_path, data))]) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith("kernel.h_factor: the support R = 10 dx gives about 4189 neighbours"), err
+    from taichi_sph.core.layouts import make_cloud
+
+    cloud = make_cloud("halton", 3, 8000, [[0, 0, 0], [1, 1, 1]], layers=1, seed=0)   # dx 0.05
+    np.savez(tmp_path / "c.npz", x=cloud.x, volume=cloud.volume, fixed=cloud.fixed)   # no domain in the file
+    data = {"dim": 3, "runtime": {"arch": "cpu"}, "cloud": {"layout": "file", "path": str(tmp_path / "c.npz")},
+            "kernel": {"h": 0.5}, "stokes": {"gradients": ["class"]}}           # 10 dx: 33 510 neighbours
+    assert main(["validate", str(write(tmp_path, data))]) == 2
+    assert "kernel.h: the support R = 20 dx gives about" in capsys.readouterr().err

@@ -145,8 +145,8 @@ def test_h_so_large_the_search_is_quadratic_is_refused_before_allocating(tmp_pat
     res = subprocess.run([sys.executable, "-m", "taichi_sph", "run", str(EXTREME / "huge_h.yaml"), "--out",
                           str(tmp_path / "huge"), "--quiet"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 2, res.stderr
-    assert ("kernel.h_factor = 50, h = 0.25: support R = 0.5 gives about 31416 neighbours per node "
-            "(expected at most 4096); the neighbour table of 41616 nodes would be O(N^2) (4.9 GiB)") in res.stderr
+    assert ("kernel.h_factor: the support R = 100 dx gives about 31416 neighbours per node, more than 4096: the "
+            "neighbour search would be nearly O(N^2)") in res.stderr   # by the budget, before the cloud is built
     peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     assert peak_kib < 1.5 * 2**20, f"peak {peak_kib / 2**20:.2f} GiB"   # far below the table's 4.9 GiB
     assert not (tmp_path / "huge").exists()

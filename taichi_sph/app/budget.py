@@ -12,7 +12,7 @@ import math
 import os
 from dataclasses import dataclass, field
 
-from taichi_sph.config import KERNEL_SUPPORT, MAX_NEIGHBOUR_BYTES
+from taichi_sph.config import KERNEL_SUPPORT, MAX_NEIGHBOUR_BYTES, MAX_NEIGHBOURS
 from taichi_sph.errors import BudgetError
 
 GIB = 2**30
@@ -32,6 +32,7 @@ class Size:
     n_interior: int
     n_total: int
     neighbours: float   # expected neighbours per node (uniform cloud)
+    reach: float = 0.0  # the support R in node spacings dx
 
 
 @dataclass
@@ -90,13 +91,15 @@ def size_of(scene, prefix: str = "") -> Size:
     if c.layout == "file":
         from taichi_sph.core.readers import cloud_file_counts
 
-        n_total, n_moving = cloud_file_counts(c.path)
+        n_total, n_moving, spacing = cloud_file_counts(c.path)
         dx = check_scale(domain_box(c.domain, d), n_total, f"{prefix}cloud.domain") if c.domain is not None else None
+        if dx is None and math.isfinite(spacing) and spacing > 0:   # the file's own spacing, as the run takes it
+            dx = spacing
         _check_h(scene, dx, prefix)
-        neighbours = _ball(d, kappa * scene.kernel.h_factor)   # h = h_factor dx
+        reach = kappa * scene.kernel.h_factor   # R / dx, h = h_factor dx
         if scene.kernel.h is not None and dx is not None:
-            neighbours = _ball(d, kappa * scene.kernel.h / dx)   # h / dx: the volume's product may underflow
-        return Size(d, n_moving, n_total, neighbours)   # the diffusion's unknowns: the moving nodes
+            reach = kappa * scene.kernel.h / dx   # h / dx: the volume's product may underflow
+        return Size(d, n_moving, n_total, _ball(d, reach), reach)   # the diffusion's unknowns: the moving nodes
     n = c.n_interior
     if n > MAX_NODES:
         shown = f"{float(n):.3g}" if n < 10**300 else f"10^{len(str(n)) - 1}"
@@ -113,7 +116,7 @@ def size_of(scene, prefix: str = "") -> Size:
     if layers == "auto":
         layers = auto_layers(kappa, h, float(dxa.max()), scene.gradients_used())
     n_total = n_int + math.prod(int(v) + 2 * layers for v in m) - math.prod(int(v) for v in m)
-    return Size(d, n_int, n_total, _ball(d, kappa * h / dx))
+    return Size(d, n_int, n_total, _ball(d, kappa * h / dx), kappa * h / dx)
 
 
 # bytes per node of the cloud's arrays, fitted to measured peaks with the table (2D: 180 B a node between 1e5 and 1e6)
@@ -299,25 +302,40 @@ def check_steps(scene, prefix: str = "") -> None:
                               "advect.max_steps")
 
 
+def table_columns(scene, s: Size) -> dict:
+    """{stage: columns a node} of the neighbour tables the scene's stages build: diffusion the cloud's (1.5 x its
+    expected neighbours + 8, core.cloud), relax its skin list (those times ((R + skin) / R)^d, + 4, core.grid
+    .SkinList, of the skin the method takes: relax.skin_dx, at least 2 max_move for descent on class or r0)."""
+    columns = 1.5 * s.neighbours + 8
+    out = {"diffusion": columns} if scene.diffusion is not None else {}
+    r = scene.relax
+    if r is not None and r.threshold is not None:
+        skin = max(r.skin_dx, 2.0 * r.max_move if r.method == "descent" and r.gradient != "r1" else 0.0)
+        out["relax"] = columns * ((s.reach + skin) / s.reach) ** s.dim + 4
+    return out
+
+
 def check_tables(scene, prefix: str = "") -> None:
-    """Refuse a neighbour table larger than MAX_NEIGHBOUR_BYTES, whatever the memory: the diffusion stage's (the
-    cloud's, 1.5 x its expected neighbours + 8 columns) and the relax stage's skin list (the same of the skin's
-    radius). A stokes or advect stage walks the cells and builds none."""
+    """Refuse an h of more than MAX_NEIGHBOURS expected neighbours (as the cloud does), and a neighbour table larger
+    than MAX_NEIGHBOUR_BYTES, whatever the memory: the diffusion stage's (the cloud's, 1.5 x its expected neighbours
+    + 8 columns) and the relax stage's skin list (those columns times ((R + skin) / R)^d, + 4: core.grid.SkinList).
+    A stokes or advect stage walks the cells and builds none."""
     s = size_of(scene, prefix)
-    tables = []
-    if scene.diffusion is not None:
-        tables.append(("diffusion", 1.5 * s.neighbours + 8))
-    if scene.relax is not None and scene.relax.threshold is not None:
-        skin = 1.0 + scene.relax.skin_dx / KERNEL_SUPPORT[scene.kernel.name]
-        tables.append(("relax", 1.5 * s.neighbours * skin**s.dim + 8))
-    for stage, columns in tables:
+    if s.neighbours > MAX_NEIGHBOURS:
+        key = "kernel.h" if scene.kernel.h is not None else "kernel.h_factor"
+        raise BudgetError(f"{prefix}{key}: the support R = {s.reach:.3g} dx gives about {s.neighbours:.0f} neighbours "
+                          f"per node, more than {MAX_NEIGHBOURS}: the neighbour search would be nearly O(N^2); use a "
+                          "smaller smoothing length (h of a few dx)")
+    for stage, columns in table_columns(scene, s).items():
         need = s.n_total * columns * 4
         if need > MAX_NEIGHBOUR_BYTES:
             key, fix = term_key(scene, "neighbour table", s)
             raise BudgetError(f"{prefix}{key}: the {stage} stage's neighbour table of {s.n_total} nodes (about "
                               f"{columns:.0f} columns a node) would take {need / GIB:.2g} GiB, more than the "
                               f"{MAX_NEIGHBOUR_BYTES / GIB:g} GiB one table can hold (Taichi indexes an array's "
-                              f"elements with 32-bit integers), whatever the memory; {fix}")
+                              f"elements with 32-bit integers), whatever the memory; {fix}"
+                              + (" (or a smaller relax.skin: the list holds the neighbours within R + skin)"
+                                 if stage == "relax" else ""))
 
 
 def check_memory(scene, prefix: str = "", available: float | None = None) -> Estimate:

@@ -19,7 +19,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_sph import runtime
-from taichi_sph.config import MAX_NEIGHBOUR_BYTES, KernelConfig
+from taichi_sph.config import MAX_NEIGHBOUR_BYTES, MAX_NEIGHBOURS, KernelConfig
 from taichi_sph.core.grid import CellGrid
 from taichi_sph.core.kernels import spec
 from taichi_sph.core.layouts import CloudArrays, CloudError, check_duplicates, check_precision, check_values
@@ -39,7 +39,6 @@ class Keys:
 
 SCENE_KEYS = Keys()
 
-MAX_NEIGHBOURS = 4096             # refuse an h that gives more neighbours per node (expected) than this
 SDF_CELL = 0.25                   # cell of the device signed-distance grid of a non-box domain, in dx
 
 

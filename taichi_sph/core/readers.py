@@ -14,6 +14,7 @@ import contextlib
 import copy
 import difflib
 import functools
+import math
 import io
 import json
 import os
@@ -635,9 +636,9 @@ def check_cloud_file(path: str | Path, prefix: str = "", dim: int | None = None)
     return cloud_file_counts(path, prefix, dim)[0]
 
 
-def cloud_file_counts(path: str | Path, prefix: str = "", dim: int | None = None) -> tuple[int, int]:
-    """(N, the moving nodes: those the file does not flag fixed) of a cloud file, as :func:`check_cloud_file`
-    reads and refuses it."""
+def cloud_file_counts(path: str | Path, prefix: str = "", dim: int | None = None) -> tuple[int, int, float]:
+    """(N, the moving nodes: those the file does not flag fixed, their spacing (mean V)^(1/d) as the run takes it:
+    V = |bounding box| / N without volumes) of a cloud file, as :func:`check_cloud_file` reads and refuses it."""
     try:
         if not os.path.isfile(path):
             read_cloud(path, dim)   # refused, named as what it is
@@ -648,10 +649,15 @@ def cloud_file_counts(path: str | Path, prefix: str = "", dim: int | None = None
 
 
 @functools.lru_cache(maxsize=8)
-def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int, dim: int | None) -> tuple[int, int]:
-    """(N, moving nodes) of the cloud file ``path`` read for ``dim`` (its dimension checked against the scene's;
-    ``where`` in full, its modification time and size in the key); a refusal is not kept (lru_cache keeps no
-    exception)."""
+def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int, dim: int | None) -> tuple[int, int, float]:
+    """(N, moving nodes, their spacing) of the cloud file ``path`` read for ``dim`` (its dimension checked against
+    the scene's; ``where`` in full, its modification time and size in the key); a refusal is not kept (lru_cache
+    keeps no exception)."""
     c = read_cloud(path, dim)
-    n = len(c.x)
-    return n, n - (int(np.count_nonzero(c.fixed)) if c.fixed is not None else 0)
+    n, d = c.x.shape
+    moving = ~c.fixed if c.fixed is not None and c.fixed.any() else np.ones(n, bool)
+    if c.volume is not None and moving.any():
+        volume = float(np.mean(np.asarray(c.volume, float)[moving]))
+    else:
+        volume = float(np.prod(c.x.max(axis=0) - c.x.min(axis=0))) / max(n, 1) if n else 0.0
+    return n, int(np.count_nonzero(moving)), volume ** (1.0 / d) if volume > 0 else math.nan
