@@ -313,3 +313,17 @@ def test_validate_refuses_an_h_of_too_many_neighbours_as_the_run_does(tmp_path, 
             "kernel": {"h": 0.5}, "stokes": {"gradients": ["class"]}}           # 10 dx: 33 510 neighbours
     assert main(["validate", str(write(tmp_path, data))]) == 2
     assert "kernel.h: the support R = 20 dx gives about" in capsys.readouterr().err
+
+
+def test_a_cartesian_box_so_thin_its_support_misses_the_next_node_is_refused(tmp_path, capsys):
+    """A hostile user's 1 x 1 x 1e-4 slab of n = 1000 Cartesian nodes ran 'ok': h from dx = (|box| / n)^(1/3) = 0.0046
+    gave R = 0.011 across cells 0.031 wide, every node saw only its column, and the Stokes default was 5e-16 for no
+    reason a user could see. validate refuses it, naming the axis; a slab of three cells across runs."""
+    slab = {"dim": 3, "runtime": {"arch": "cpu"}, "stokes": {"gradients": ["class"]},
+            "cloud": {"layout": "cartesian", "n": 1000, "domain": [[0, 0, 0], [1, 1, 1e-4]]}}
+    assert main(["validate", str(write(tmp_path, slab))]) == 2
+    err = capsys.readouterr().err
+    assert "kernel.h_factor: the support R = 0.0111 does not reach the next node along axis x" in err, err
+    assert "[32, 32, 1] cells" in err
+    slab["cloud"].update(n=3000, domain=[[0, 0, 0], [1, 1, 0.1]])   # scenes/extreme/thin_slab.yaml: 31 x 31 x 3
+    assert main(["validate", str(write(tmp_path, slab))]) == 0

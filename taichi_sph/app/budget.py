@@ -112,6 +112,14 @@ def size_of(scene, prefix: str = "") -> Size:
     dx = float((np.prod(dom[1] - dom[0]) / n_int) ** (1.0 / d))
     _check_h(scene, dx, prefix)
     h = scene.kernel.h if scene.kernel.h is not None else scene.kernel.h_factor * dx
+    if c.layout == "cartesian" and kappa * h <= float(dxa.max()):
+        a = int(np.argmax(dxa))   # a box thinner than dx/2: one cell across it, the others wider than dx
+        key = "kernel.h" if scene.kernel.h is not None else "kernel.h_factor"
+        raise BudgetError(f"{prefix}{key}: the support R = {kappa * h:.3g} does not reach the next node along axis "
+                          f"{'xyz'[a]}: the lattice's cells there are {float(dxa[a]):.3g} wide ({list(map(int, m))} "
+                          f"cells; h is taken from dx = (|box| / n)^(1/d) = {dx:.3g}, which the thin box makes small), "
+                          "so every node would see only its neighbours across the box; expected a larger h, a thicker "
+                          "box, or fewer nodes")
     layers = c.boundary_layers
     if layers == "auto":
         layers = auto_layers(kappa, h, float(dxa.max()), scene.gradients_used())
