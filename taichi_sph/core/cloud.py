@@ -38,6 +38,7 @@ class Keys:
 
 
 SCENE_KEYS = Keys()
+KERNEL = KernelConfig()   # the scene's kernel defaults, which a Cloud's are
 
 SDF_CELL = 0.25                   # cell of the device signed-distance grid of a non-box domain, in dx
 
@@ -67,8 +68,9 @@ class Cloud:
     support R (its sorted copy is that of the last rebuild); ``box``, the domain box in device coordinates.
     """
 
-    def __init__(self, arrays: CloudArrays, kernel: str = KernelConfig().name, h: float | None = None,
-                 h_factor: float = KernelConfig().h_factor, cells_per_radius: int = 1, checked: bool = False, keys: Keys = SCENE_KEYS):
+    def __init__(self, arrays: CloudArrays, kernel: str = KERNEL.name, h: float | None = None,
+                 h_factor: float = KERNEL.h_factor, cells_per_radius: int = 1, checked: bool = False,
+                 keys: Keys = SCENE_KEYS):
         rt = self._runtime = runtime.current()
         if not isinstance(arrays, CloudArrays):
             raise CloudError(f"Cloud: expected the CloudArrays of make_cloud or read_cloud, got {type(arrays).__name__}")

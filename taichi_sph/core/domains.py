@@ -315,7 +315,8 @@ class Polygon(Domain):
 
         poly = cls(vertices)
         area = poly.exact_measure()
-        crossing = math.isfinite(area) and not poly._shape.is_valid and shapely.area(shapely.make_valid(poly._shape)) > 0
+        shape = poly._shape
+        crossing = math.isfinite(area) and not shape.is_valid and shapely.area(shapely.make_valid(shape)) > 0
         if not crossing and (not area > 0 or not math.isfinite(area)):   # a bow-tie's lobes cancel in the shoelace
             raise CloudError(f"{at}.vertices: the polygon's area is {area:g}; expected a positive finite area")
         if not poly._shape.is_valid:

@@ -29,10 +29,12 @@ class KernelSpec:
 
 
 KERNELS = {
-    "wendland_c2": KernelSpec(WENDLAND_C2, KERNEL_SUPPORT["wendland_c2"], {2: 7.0 / (4.0 * math.pi), 3: 21.0 / (16.0 * math.pi)}),
+    "wendland_c2": KernelSpec(WENDLAND_C2, KERNEL_SUPPORT["wendland_c2"],
+                              {2: 7.0 / (4.0 * math.pi), 3: 21.0 / (16.0 * math.pi)}),
     "cubic_spline": KernelSpec(CUBIC_SPLINE, KERNEL_SUPPORT["cubic_spline"], {2: 10.0 / (7.0 * math.pi), 3: 1.0 / math.pi}),
     # Morris (1996); the 3/(359 pi) of some books integrates to 1.003 in 3D
-    "quintic_spline": KernelSpec(QUINTIC_SPLINE, KERNEL_SUPPORT["quintic_spline"], {2: 7.0 / (478.0 * math.pi), 3: 1.0 / (120.0 * math.pi)}),
+    "quintic_spline": KernelSpec(QUINTIC_SPLINE, KERNEL_SUPPORT["quintic_spline"],
+                                 {2: 7.0 / (478.0 * math.pi), 3: 1.0 / (120.0 * math.pi)}),
 }
 KERNEL_IDS = {name: k.id for name, k in KERNELS.items()}
 SUPPORT = {name: k.support for name, k in KERNELS.items()}   # kappa: R = kappa h

@@ -14,9 +14,9 @@ import contextlib
 import copy
 import difflib
 import functools
-import math
 import io
 import json
+import math
 import os
 import pickle
 import zipfile

@@ -69,17 +69,18 @@ def pixel_means(x: np.ndarray, values: np.ndarray, shape: tuple[int, int], exten
         return np.where(count > 0, total / count, np.nan).reshape(ny, nx)
 
 
+RING = np.array([[1.0, 1.0, 1.0], [1.0, 0.0, 1.0], [1.0, 1.0, 1.0]])   # a pixel's 8 neighbours
+
+
 def fill_holes(img: np.ndarray, least: int = 5) -> np.ndarray:
     """``img`` with each empty (NaN) pixel that has at least ``least`` of its 8 neighbours filled set to their mean:
     the pixels that no node of a dense cloud happens to fall in, while the outside of the cloud (at most 3 filled
     neighbours along a straight edge) stays empty."""
     from scipy.ndimage import convolve
 
-    ring = np.ones((3, 3))
-    ring[1, 1] = 0.0
     filled = ~np.isnan(img)
-    total = convolve(np.where(filled, img, 0.0), ring, mode="constant")
-    near = np.rint(convolve(filled.astype(float), ring, mode="constant"))
+    total = convolve(np.where(filled, img, 0.0), RING, mode="constant")
+    near = np.rint(convolve(filled.astype(float), RING, mode="constant"))
     hole = ~filled & (near >= least)
     out = img.copy()
     out[hole] = total[hole] / near[hole]
@@ -92,14 +93,12 @@ def raster_shape(x: np.ndarray, extent, longest: int = RASTER_PIXELS) -> tuple[i
     from scipy.ndimage import convolve
 
     span = np.array([extent[1] - extent[0], extent[3] - extent[2]])
-    ring = np.ones((3, 3))
-    ring[1, 1] = 0.0
     while True:
         nx, ny = (int(v) for v in np.maximum(1, np.round(longest * span / span.max())))
         held = np.zeros(nx * ny, bool)
         held[_pixels(x, (nx, ny), extent)] = True
         held = held.reshape(ny, nx)
-        beside = convolve(held.astype(float), ring, mode="constant")[held]
+        beside = convolve(held.astype(float), RING, mode="constant")[held]
         if longest <= 16 or beside.mean() >= RASTER_NEIGHBOURS:
             return nx, ny
         longest //= 2

@@ -264,8 +264,9 @@ def run(ctx, cfg) -> dict:
         x_ref, ref_info = _reference_positions(ctx, cfg, x_initial)
 
     adv, plan, t_plan = planned_advection(ctx, cfg)
-    ctx.log(f"advect: {cfg.integrator}, gamma {cfg.gamma:g}, rho {plan.rho:.4g}, dt {plan.dt:.4g} "
-            f"({'fixed, each segment cut evenly to land on its end' if plan.fixed_step else 'first step'}; CFL {plan.dt_cfl:.3g}, bound {plan.dt_stable:.3g})")
+    step = "fixed, each segment cut evenly to land on its end" if plan.fixed_step else "first step"
+    ctx.log(f"advect: {cfg.integrator}, gamma {cfg.gamma:g}, rho {plan.rho:.4g}, dt {plan.dt:.4g} ({step}; CFL "
+            f"{plan.dt_cfl:.3g}, bound {plan.dt_stable:.3g})")
 
     from taichi_sph.app.checkpoint import Checkpoints
 
