@@ -10,6 +10,7 @@ benchmarks/gpu_check.sh stay well under the 64 MiB a device call carries (docs/b
 
 from __future__ import annotations
 
+import argparse
 import sys
 import zipfile
 from pathlib import Path
@@ -39,9 +40,11 @@ def slim(path: Path) -> tuple[int, int]:
 
 
 def main(argv: list[str]) -> int:
-    if not argv:
-        raise SystemExit(__doc__)
-    for name in argv:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("wheels", nargs="+", help="taichi wheels to rewrite in place")
+    for name in p.parse_args(argv).wheels:
+        if not Path(name).is_file():
+            p.error(f"{name}: no such wheel file")
         before, after = slim(Path(name))
         print(f"{name}: {before / 2**20:.1f} MiB -> {after / 2**20:.1f} MiB")
     return 0

@@ -98,3 +98,14 @@ def test_every_import_of_the_package_names_what_it_has():
                 missing += [f"{path.relative_to(root)}:{node.lineno}: {node.module}.{a.name}" for a in node.names
                             if not hasattr(module, a.name) and importlib.util.find_spec(f"{node.module}.{a.name}") is None]
     assert not missing, missing
+
+
+SCRIPTS = sorted(p for d in ("tools", "benchmarks") for p in (ROOT.parent / d).glob("*.py") if p.name != "harness.py")
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_script_parses_its_arguments_with_argparse(script):
+    """`--help` works and a wrong argument exits 2 with a usage line: each script builds an ArgumentParser."""
+    calls = {node.func.attr for node in ast.walk(ast.parse(script.read_text()))
+             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)}
+    assert "ArgumentParser" in calls and ("parse_args" in calls or "parse_known_args" in calls), script

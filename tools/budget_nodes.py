@@ -5,6 +5,7 @@ docs/domains.md quotes the output (it builds the clouds; Taichi is not started).
 python tools/budget_nodes.py [SCENE ...]  (default: the shipped disc, plate, annulus and capsule scenes)
 """
 
+import argparse
 import sys
 
 from taichi_sph.app.budget import size_of
@@ -25,4 +26,6 @@ def main(paths):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or SCENES)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenes", nargs="*", default=SCENES, help="scene files (default: %(default)s)")
+    main(p.parse_args(sys.argv[1:]).scenes)

@@ -11,6 +11,7 @@ scenes/disc_convergence.yaml by default) and prints the iterations it took, or t
 python tools/layers_near_wall.py [r1] [n] [iterations] [threshold]
 """
 
+import argparse
 import sys
 
 import numpy as np
@@ -85,7 +86,22 @@ def _masks(disc, cloud, dx):
     return {"wall (phi > -2 dx)": moving & (phi > -2 * dx), "middle (phi < -0.2)": moving & (phi < -0.2)}
 
 
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("words", nargs="*", metavar="[r1] [n] [iterations] [threshold]",
+                   help="r1 first: relax with R1 itself; n Halton nodes (3000), iterations (2000), threshold (1)")
+    words = p.parse_args(argv).words
+    r1 = words[:1] == ["r1"]
+    rest = words[r1:]
+    if len(rest) > 3:
+        p.error(f"at most n, iterations and threshold after r1; got {rest}")
+    try:
+        counts = [int(v) for v in rest[:2]]
+        thresholds = [float(v) for v in rest[2:3]]
+    except ValueError as e:
+        p.error(f"n and iterations are integers, threshold a number: {e}")
+    return dict(zip(("n", "iterations"), counts)) | dict(zip(("threshold",), thresholds)) | {"r1": r1}
+
+
 if __name__ == "__main__":
-    r1 = sys.argv[1:2] == ["r1"]
-    args = sys.argv[1 + r1:]
-    main(*(int(v) for v in args[:2]), *(float(v) for v in args[2:3]), r1=r1)
+    main(**parse(sys.argv[1:]))
