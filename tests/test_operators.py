@@ -216,6 +216,11 @@ def test_singular_b_names_the_node():
     with pytest.raises(SingularBError, match=rf"node {first} ") as err:
         ops.stokes_default("r1")
     assert err.value.node == first and "collinear" in str(err.value)
+    assert cloud._nbr is None   # the message counted the node's neighbours without building the table
+    assert f"{cloud.neighbour_count(first)} neighbours;" in str(err.value)
+    counts = cloud.nbr_count.to_numpy()
+    nodes = (0, 37, first, len(x) - 1)
+    assert [cloud.neighbour_count(i) for i in nodes] == [counts[i] for i in nodes]
     ops.stokes_default("class")                      # the other gradients do not need B
     with pytest.raises(ValueError, match=f"node {first}"):     # and the oracle agrees on which node
         reference.b_matrices(reference.Pairs(x, arrays.volume, "wendland_c2", cloud.h))

@@ -282,6 +282,12 @@ class Cloud:
             self.rebuild()
             raise
 
+    def neighbour_count(self, i: int) -> int:
+        """Neighbours j != i of node ``i`` within R at the current positions, counted on the host in O(N) without
+        building the table (for messages: a wide h's table may not fit)."""
+        x = self.x.to_numpy()
+        return int(np.count_nonzero(np.sum((x - x[i]) ** 2, axis=1) < self.radius**2)) - 1
+
     def neighbour_lists(self) -> tuple[np.ndarray, np.ndarray]:
         """(nbr_count (N,), nbr (N, K)) on the host, for tests and export."""
         return self.nbr_count.to_numpy(), self.nbr.to_numpy()

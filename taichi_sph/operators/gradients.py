@@ -427,7 +427,7 @@ class Operators:
                 kind = "fixed" if c.arrays.fixed[first] else "moving"
                 raise SingularBError(
                     f"r1: the matrix B^-1 of eq. 9 is singular or nearly so at {kind} node {first} "
-                    f"(x = {c.positions()[first].tolist()}, {int(c.nbr_count.to_numpy()[first])} neighbours; "
+                    f"(x = {c.positions()[first].tolist()}, {c.neighbour_count(first)} neighbours; "
                     f"{count} such nodes): its neighbours are collinear/coplanar or too few. {c.keys.singular_b}",
                     node=first)
             self._b_version = c.version
