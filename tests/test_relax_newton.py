@@ -8,7 +8,7 @@ from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.layouts import make_cloud
 from taichi_sph.operators.gradients import Operators
 from taichi_sph.relax import RelaxProblem, relax_cloud
-from taichi_sph.relax.newton import jacobian
+from taichi_sph.relax.newton import JacobianArrays, jacobian
 
 
 def _setup(layout="halton", n=300):
@@ -48,6 +48,26 @@ def test_jacobian_matches_finite_differences_and_is_symmetric():
     assert np.abs(da - da.T).max() <= 1e-12 * np.abs(da).max()
     assert np.linalg.eigvalsh(da).min() > 0
     assert np.linalg.eigvalsh(dj).min() < 0      # a Halton cloud is not at a minimum of V: J is indefinite
+
+
+def test_jacobian_arrays_kept_across_steps_give_the_same_matrices():
+    """Arrays reused after a move (stale blocks beyond the new count, a larger count that grows them) give the
+    matrices of arrays made for the call, entry for entry."""
+    arrays, cloud, _ = _setup()
+    p = RelaxProblem(cloud, "class", 0.3 * cloud.dx)
+    p.evaluate()
+    kept = JacobianArrays(cloud)
+    jacobian(p, kept)
+    kept.reserve(kept.capacity + 1)   # held blocks from this step, then a grown array
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        x = cloud.x.to_numpy()
+        x[~arrays.fixed] += 0.05 * cloud.dx * rng.standard_normal((int((~arrays.fixed).sum()), 2))
+        cloud.x.from_numpy(x)
+        p.ensure_list(float("inf"))   # a rebuild: the counts change
+        p.evaluate()
+        for a, b in zip(jacobian(p, kept), jacobian(p)):
+            assert (a != b).nnz == 0 and a.shape == b.shape
 
 
 @pytest.mark.parametrize("gradient, threshold", [("class", 0.3), ("r1", 1.0)])

@@ -94,34 +94,55 @@ def _trial(x: ti.types.ndarray(), x0: ti.types.ndarray(), d: ti.types.ndarray(),
     return d2
 
 
-def jacobian(problem: RelaxProblem) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-    """(J, |J|) of grad^CLASS*1 over the moving coordinates (node-major, dim per node) as SciPy CSR, float64."""
+class JacobianArrays:
+    """The device arrays of :func:`jacobian`, kept across Newton steps: the block arrays grow (by GROWTH) only when
+    a step's neighbour lists need more blocks than they hold, so a run allocates them a few times, not every step."""
+
+    GROWTH = 1.25
+
+    def __init__(self, cloud):
+        self.mat = ti.types.matrix(cloud.dim, cloud.dim, cloud.ti_real)
+        self.off = ti.ndarray(ti.i32, shape=cloud.n + 1)
+        self.blocks = self.absblocks = None
+        self.capacity = 0
+
+    def reserve(self, n_blocks: int) -> None:
+        if n_blocks > self.capacity:
+            self.capacity = max(n_blocks, int(self.GROWTH * self.capacity), 1)
+            self.blocks = ti.ndarray(self.mat, shape=self.capacity)
+            self.absblocks = ti.ndarray(self.mat, shape=self.capacity)
+
+
+def jacobian(problem: RelaxProblem, arrays: JacobianArrays | None = None) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """(J, |J|) of grad^CLASS*1 over the moving coordinates (node-major, dim per node) as SciPy CSR, float64
+    (``arrays``: the device arrays to fill, kept by the caller across steps; None: made for this call)."""
     c, nl = problem.cloud, problem.neighbours()
     fixed = c.arrays.fixed
     counts = nl.nbr_count.to_numpy().astype(np.int64)
     counts[fixed] = 0
     sizes = np.where(fixed, 0, counts + 1)
     offsets = np.concatenate([[0], np.cumsum(sizes)])
-    mat = ti.types.matrix(c.dim, c.dim, c.ti_real)
-    blocks, absblocks = ti.ndarray(mat, shape=max(int(offsets[-1]), 1)), ti.ndarray(mat, shape=max(int(offsets[-1]), 1))
-    off = ti.ndarray(ti.i32, shape=c.n + 1)
-    off.from_numpy(offsets.astype(np.int32))
-    _hessian_blocks(c.x, c.volume, nl.nbr, nl.nbr_count, c.fixed, off, blocks, absblocks, c.h, c.sigma, c.kid, c.dim)
+    total = int(offsets[-1])
+    arrays = arrays if arrays is not None else JacobianArrays(c)
+    arrays.reserve(total)
+    arrays.off.from_numpy(offsets.astype(np.int32))
+    _hessian_blocks(c.x, c.volume, nl.nbr, nl.nbr_count, c.fixed, arrays.off, arrays.blocks, arrays.absblocks, c.h,
+                    c.sigma, c.kid, c.dim)
     nbr = nl.nbr.to_numpy()
     moving = np.flatnonzero(~fixed)
     index = -np.ones(c.n, np.int64)
     index[moving] = np.arange(len(moving))
     # block (row node, column node) of every slot: the neighbours of each moving node, then itself
     row_node = np.repeat(np.arange(c.n), sizes)
-    slot = np.arange(int(offsets[-1])) - offsets[row_node]
+    slot = np.arange(total) - offsets[row_node]
     is_diag = slot == counts[row_node]
     col_node = np.where(is_diag, row_node, nbr[row_node, np.minimum(slot, nbr.shape[1] - 1)])
     keep = index[col_node] >= 0
     bi, bj = index[row_node[keep]], index[col_node[keep]]
     m, d = len(moving), c.dim
     out = []
-    for b in (blocks, absblocks):
-        vals = b.to_numpy().astype(np.float64)[keep]
+    for b in (arrays.blocks, arrays.absblocks):
+        vals = b.to_numpy()[:total].astype(np.float64)[keep]
         rows = (bi[:, None, None] * d + np.arange(d)[None, :, None]).repeat(d, axis=2)
         cols = (bj[:, None, None] * d + np.arange(d)[None, None, :]).repeat(d, axis=1)
         out.append(sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(m * d, m * d)))
@@ -146,6 +167,7 @@ class Newton:
         self.scale = 2.0 if problem.gid == R0 else 1.0     # grad^R0*1 = 2 grad^CLASS*1
         self.vol = np.repeat(c.arrays.volume[self.moving].astype(np.float64), c.dim)
         self.d = ti.ndarray(ti.types.vector(c.dim, c.ti_real), shape=c.n)
+        self.jacobian_arrays = JacobianArrays(c)
         self.step_value = config.max_move
         self.start_value = 0.0
         self.rejected = 0                 # halved trials
@@ -190,7 +212,7 @@ class Newton:
     def _direction(self, g0: np.ndarray):
         """Newton direction (inexact) and the preconditioned descent direction, both (m d,)."""
         p = self.p
-        jm, am = jacobian(p)
+        jm, am = jacobian(p, self.jacobian_arrays)
         self.setups += 1
         dm = sp.diags(self.vol)
         a_spd = (dm @ am).tocsr()
