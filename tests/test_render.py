@@ -173,3 +173,34 @@ def test_a_3d_lattice_is_rastered_at_the_resolution_of_its_columns():
     for width in (0.01, 0.0):   # a thin annulus, and points on a circle
         r = np.sqrt(rng.uniform((0.5 - width) ** 2, 0.25, len(t)))
         assert render.raster_shape(np.c_[r * np.cos(t), r * np.sin(t)], (-0.5, 0.5, -0.5, 0.5)) == full
+
+
+@pytest.mark.parametrize("raster", [False, True])
+def test_a_thin_cloud_is_drawn_with_its_short_axis_stretched(monkeypatch, raster):
+    """A 1000:1 box drawn to scale was a line, its y ticks printed over each other (a hostile user's picture). Beyond
+    MAX_ASPECT the short axis is stretched so that the picture is MAX_ASPECT to 1, and its label says by how much;
+    a raster counts its pixels on the stretched picture (a scatter and an image alike)."""
+    import matplotlib.pyplot as plt
+
+    if raster:
+        monkeypatch.setattr(render, "RASTER_NODES", 1000)
+    rng = np.random.default_rng(3)
+    x = rng.random((4000, 2)) * [100.0, 0.1]
+    ratio = np.ptp(x[:, 0]) / np.ptp(x[:, 1])
+    assert render.stretch_of(x) == (1, pytest.approx(ratio / render.MAX_ASPECT))
+    assert render.stretch_of(x[:, ::-1]) == (0, pytest.approx(ratio / render.MAX_ASPECT))
+    assert render.stretch_of(np.array([[0.0, 0.0], [8.0, 1.0]]))[1] == 1.0     # 8:1 or less: to scale
+    assert render.stretch_of(np.array([[0.0, 0.0], [16.0, 1.0]])) == (1, 2.0)
+    fig, ax = plt.subplots()
+    render.draw_cloud(ax, fig, x, np.zeros(len(x), bool), x[:, 0])
+    assert ax.get_box_aspect() == pytest.approx(1 / render.MAX_ASPECT)
+    factor = render.stretch_of(x)[1]
+    assert ax.get_ylabel() == f"y (stretched {factor:.3g}x)" and ax.get_xlabel() == "x"
+    if raster:
+        ny, nx = np.asarray(ax.images[0].get_array()).shape
+        assert nx / ny == pytest.approx(render.MAX_ASPECT, rel=0.1)   # to scale it was 1000 x 1 pixels
+    fig2, ax2 = plt.subplots()
+    render.draw_cloud(ax2, fig2, x[:, ::-1], np.zeros(len(x), bool), None)   # tall: x stretched
+    assert ax2.get_box_aspect() == pytest.approx(render.MAX_ASPECT) and ax2.get_xlabel().startswith("x (stretched")
+    plt.close(fig)
+    plt.close(fig2)

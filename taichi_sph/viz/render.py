@@ -69,6 +69,7 @@ def pixel_means(x: np.ndarray, values: np.ndarray, shape: tuple[int, int], exten
         return np.where(count > 0, total / count, np.nan).reshape(ny, nx)
 
 
+MAX_ASPECT = 8.0   # a cloud's picture wider (or taller) than this is drawn this wide, its short axis stretched
 RING = np.array([[1.0, 1.0, 1.0], [1.0, 0.0, 1.0], [1.0, 1.0, 1.0]])   # a pixel's 8 neighbours
 
 
@@ -104,21 +105,38 @@ def raster_shape(x: np.ndarray, extent, longest: int = RASTER_PIXELS) -> tuple[i
         longest //= 2
 
 
-def _raster(ax, x: np.ndarray, values: np.ndarray | None, cmap, vmin, vmax, reduce=pixel_extremes):
+def stretch_of(x: np.ndarray) -> tuple[int, float]:
+    """(axis, factor): the short axis of the points' (x, y) extent and how much a picture stretches it so that the
+    picture is at most MAX_ASPECT times wider than tall (or taller than wide); factor 1: drawn to scale."""
+    span = np.ptp(np.asarray(x)[:, :2], axis=0) if len(x) else np.ones(2)
+    short = int(np.argmin(span))
+    ratio = span[1 - short] / span[short] if span[short] > 0 else np.inf
+    return short, (float(ratio / MAX_ASPECT) if ratio > MAX_ASPECT else 1.0)
+
+
+def _raster(ax, x: np.ndarray, values: np.ndarray | None, cmap, vmin, vmax, reduce=pixel_extremes,
+            stretch: tuple[int, float] = (1, 1.0)):
     """``reduce`` (:func:`pixel_extremes` or :func:`pixel_means`) of the moving nodes drawn as an image: a scatter
     of that many points overdraws its pixels anyway, and Agg draws it slowly (docs/conventions.md §6); of
-    :func:`raster_shape`'s pixels."""
+    :func:`raster_shape`'s pixels, counted on the picture as drawn (``stretch``: :func:`stretch_of`)."""
     lo, hi = x[:, :2].min(axis=0), x[:, :2].max(axis=0)
     span = np.maximum(hi - lo, 1e-300)
     extent = (lo[0], lo[0] + span[0], lo[1], lo[1] + span[1])
-    nx, ny = raster_shape(x, extent)
+    axis, factor = stretch
+    if factor > 1.0:   # the pixels of the stretched picture: the short axis's coordinates times the factor
+        drawn = x[:, :2] * np.where(np.arange(2) == axis, factor, 1.0)
+        dlo = drawn.min(axis=0)
+        nx, ny = raster_shape(drawn, (dlo[0], dlo[0] + span[0] * (factor if axis == 0 else 1.0),
+                                      dlo[1], dlo[1] + span[1] * (factor if axis == 1 else 1.0)))
+    else:
+        nx, ny = raster_shape(x, extent)
     if values is None:
         img = np.where(np.isnan(reduce(x, np.ones(len(x)), (nx, ny), extent)), np.nan, 0.0)
         cmap, vmin, vmax = matplotlib.colors.ListedColormap(["tab:blue"]), 0.0, 1.0
     else:
         img = reduce(x, np.asarray(values, float), (nx, ny), extent)
     return ax.imshow(img, origin="lower", extent=extent, cmap=cmap, vmin=vmin, vmax=vmax, interpolation="nearest",
-                     aspect="equal")
+                     aspect="equal" if factor == 1.0 else "auto")
 
 
 def draw_cloud(ax, fig, x: np.ndarray, fixed: np.ndarray, values: np.ndarray | None, title: str = "",
@@ -139,8 +157,10 @@ def draw_cloud(ax, fig, x: np.ndarray, fixed: np.ndarray, values: np.ndarray | N
         lo, hi = x[moving, :2].min(axis=0), x[moving, :2].max(axis=0)
         shown = fixed & ((x[:, :2] < lo) | (x[:, :2] > hi)).any(axis=1)
     ax.scatter(x[shown, 0], x[shown, 1], s=s * 0.8, c="0.6", marker="x", linewidths=0.6)
+    stretch = stretch_of(x[moving] if moving.any() else x)
     if np.count_nonzero(moving) > RASTER_NODES:
-        im = _raster(ax, x[moving], None if values is None else np.asarray(values)[moving], cmap, vmin, vmax)
+        im = _raster(ax, x[moving], None if values is None else np.asarray(values)[moving], cmap, vmin, vmax,
+                     stretch=stretch)
         if values is not None:
             fig.colorbar(im, ax=ax, label=label, shrink=0.8)
     elif values is None:
@@ -148,10 +168,17 @@ def draw_cloud(ax, fig, x: np.ndarray, fixed: np.ndarray, values: np.ndarray | N
     else:
         sc = ax.scatter(x[moving, 0], x[moving, 1], s=s, c=np.asarray(values)[moving], cmap=cmap, vmin=vmin, vmax=vmax)
         fig.colorbar(sc, ax=ax, label=label, shrink=0.8)
-    ax.set_aspect("equal")
+    labels = ["x", "y"]
+    axis, factor = stretch
+    if factor > 1.0:   # a thin cloud drawn to scale is a line, its short axis's ticks printed over each other
+        ax.set_aspect("auto")
+        ax.set_box_aspect(1.0 / MAX_ASPECT if axis == 1 else MAX_ASPECT)
+        labels[axis] += f" (stretched {factor:.3g}x)"
+    else:
+        ax.set_aspect("equal")
     ax.set_title(title, fontsize=9)
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
 
 
 def plot_cloud_panels(x: np.ndarray, fixed: np.ndarray, panels: list[tuple[str, np.ndarray, str]],
