@@ -87,7 +87,8 @@ def _masks(disc, cloud, dx):
 
 
 def parse(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("words", nargs="*", metavar="[r1] [n] [iterations] [threshold]",
                    help="r1 first: relax with R1 itself; n Halton nodes (3000), iterations (2000), threshold (1)")
     words = p.parse_args(argv).words
