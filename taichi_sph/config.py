@@ -137,6 +137,10 @@ class RelaxConfig(Section):
     active_rings: Optional[Count] = Field(None, ge=0, le=8)  # ... with this many rings of skin-list neighbours
     #                                                 around them (null: 1 for class/r0, 0 for r1)
     active_every: Count = Field(50, ge=1)           # active: iterations between global checks (all nodes, new set)
+    start: Literal["given", "lattice"] = "given"    # lattice: the moving nodes placed one to one on the sites of one
+    #                                                 lattice of their density first (box domains, equal volumes; an
+    #                                                 iteration that moves them about a spacing, beyond max_move:
+    #                                                 docs/relax.md, "A lattice start"); given: relaxed as they are
     prelude: Literal["none", "class"] = "none"      # r1: relax class to the same threshold first (1.4x faster on
     #                                                 the active set; then the smooth correction from 3e4 nodes;
     #                                                 opt-in: docs/relax.md, "The class prelude of r1", "The smooth
@@ -147,6 +151,9 @@ class RelaxConfig(Section):
         if self.prelude == "class" and self.gradient != "r1":
             raise ValueError(f"relax.prelude: class relaxes class before r1; with gradient {self.gradient!r} use "
                              "none")
+        if self.start == "lattice" and self.prelude != "none":
+            raise ValueError("relax.prelude: the lattice start takes the place of a class prelude; with start: "
+                             "lattice use prelude: none")
         if self.method == "active" and self.norm != "max":
             raise ValueError(f"relax.norm: method active needs norm: max (its active set is the nodes above a "
                              f"fraction of the threshold), got {self.norm!r}")

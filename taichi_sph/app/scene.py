@@ -114,6 +114,11 @@ class Scene(Section):
                 from taichi_sph.core.layouts import check_box_thickness
 
                 check_box_thickness(dom, self.cloud.n_interior, self.cloud.layout)
+        dom = self.cloud.domain
+        if self.relax is not None and self.relax.start == "lattice" and isinstance(dom, dict) and set(dom) != {"box"}:
+            raise ValueError(f"relax.start: lattice fills a box with one lattice, and cloud.domain is "
+                             f"{'a ' + next(iter(dom)) if len(dom) == 1 else 'not a box'} "
+                             "(its sites would fall outside it); use start: given, or a box domain")
         v = self.advect.velocity if self.advect is not None else None
         if v is not None and v.name in VELOCITY_DIMS and self.dim not in VELOCITY_DIMS[v.name]:
             others = sorted(k for k, dims in VELOCITY_DIMS.items() if self.dim in dims)

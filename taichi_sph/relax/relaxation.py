@@ -34,6 +34,7 @@ from taichi_sph.operators.gradients import Operators, check_pair, smooth_part
 from taichi_sph.relax.active import Active
 from taichi_sph.relax.descent import ROUNDOFF, Descent
 from taichi_sph.relax.fire import Fire
+from taichi_sph.relax.lattice import place
 from taichi_sph.relax.newton import Newton
 from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.smooth import MIN_PER_AXIS, MODES, applies, smooth_correction
@@ -150,6 +151,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch)
     prelude = choose_prelude(config)
     stage = None if resume is None else resume["meta"].get("stage")
+    if config.start == "lattice":
+        return _lattice_start(cloud, ops, config, chosen, run, resume, stage)
     if prelude is None or (resume is not None and stage is None):   # no prelude (or a checkpoint from before them)
         return _relax_stage(cloud, ops, config, chosen, run, resume)
     # r1's statistics before the prelude (and, once it has run, its numbers): from the checkpoint when resumed
@@ -180,6 +183,34 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     if result.converged:
         result = _smooth_stage(cloud, ops, config, chosen, result, before, run, resume if stage == "smooth" else None)
     result.wall_time = time.perf_counter() - t_start
+    return result
+
+
+def _lattice_start(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, run: RunControl, resume,
+                   stage) -> RelaxResult:
+    """``start: lattice``: the moving nodes placed on one lattice (:mod:`~taichi_sph.relax.lattice`) as iteration 1,
+    then the relaxation from there; ``initial`` and the history's first row are the given cloud's,
+    ``details["start"]`` what the placement did and the statistics it left."""
+    if stage == "main":   # resumed after the placement: its numbers from the checkpoint
+        before = dict(resume["meta"]["prelude"])
+    else:
+        initial = ops.stokes_stats(config.gradient)
+        x, info = place(cloud.to_arrays())
+        cloud.set_positions(x)
+        info["placed"] = ops.stokes_stats(config.gradient)
+        before = {"initial": initial, "iterations": 1, "gradient_evaluations": 1, "equivalent_evaluations": 1.0,
+                  "rebuilds": 0, "start": info}
+    result = _next_stage(cloud, ops, config, chosen, run, lambda st: _tagged(st, "main", before),
+                         resume if stage == "main" else None, 1)
+    first = before["initial"]
+    result.history = [[0, first["mean"], first["rms"], first["max"], None,
+                       result.history[0][5] if result.history else None]] + \
+        [[1 + row[0], *row[1:]] for row in result.history]
+    result.initial = first
+    _add_counts(result, before)
+    result.message = f"{result.message}, after the lattice start (iteration 1 of {result.iterations})"
+    result.details = dict(result.details, start=before["start"])
+    result.wall_time = time.perf_counter() - run.t_start
     return result
 
 

@@ -1,0 +1,136 @@
+"""A lattice start (``relax.start: lattice``, docs/relax.md "A lattice start"): the moving nodes placed one to one
+on the sites of one lattice of their own density before the relaxation.
+
+A relaxation from a random cloud spends most of its iterations coarsening grains: the hexatic order grows slowly,
+and an absolute threshold needs larger grains on a larger cloud (docs/relax.md, "What bounds active at 10⁵"). A
+Bravais lattice has grad*_i 1 = 0 at every node whose support it fills (each neighbour x_j has its mirror 2 x_i -
+x_j, and grad W is odd), so a cloud placed on one lattice is one grain: what is left to relax are the rows next
+to the walls, where the lattice meets the fixed layers, and the sites removed there to match the count.
+
+The lattice is hexagonal in 2D and simple hexagonal in 3D (hexagonal planes stacked above each other), scaled
+along each axis to fill the box with ``m_x m_y (m_z)`` sites, the counts chosen closest above the number of moving
+nodes with each spacing within ASPECT_TOLERANCE of the ideal ratio; the extra sites are removed evenly from the
+first and last rows (planes in 3D). The assignment is a sorted transport: the nodes are ranked along the last
+axis and dealt to the rows (planes) in that order, each row's nodes ranked along the next axis, and so on. It is
+one to one, O(N log N), and moves a node about a spacing on a uniform cloud (the largest moves are the
+discrepancy of the ranks, a few spacings).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from taichi_sph.errors import CloudError
+
+ASPECT_TOLERANCE = 0.04   # each axis's spacing within 4 % of the ideal lattice's (the cloud's box sets them)
+SEARCH = 0.1              # the site counts searched: within 10 % of the ideal count along each axis
+MIN_PER_AXIS = 4          # fewer sites along an axis: no lattice (the walls' rows would be all of it)
+VOLUME_RTOL = 1e-9        # moving nodes' volumes equal to this: a uniform density, which one lattice has
+
+
+def ratios(dim: int) -> np.ndarray:
+    """Spacing along each axis over the spacing of a row (hexagonal: rows sqrt(3)/2 apart; 3D: planes a apart)."""
+    return np.array([1.0, math.sqrt(3.0) / 2.0] + [1.0] * (dim - 2))
+
+
+def why_not(arrays) -> str | None:
+    """Why the cloud cannot start from a lattice (None: it can): a non-box domain, unequal volumes of the moving
+    nodes, or too few of them."""
+    if arrays.region is not None:
+        return "the domain is not a box (the lattice fills the box: its sites would fall outside the domain)"
+    moving = ~arrays.fixed
+    v = arrays.volume[moving]
+    if len(v) and not np.ptp(v) <= VOLUME_RTOL * float(np.max(np.abs(v))):
+        return ("the moving nodes' volumes differ (one lattice has one density: a cloud of varying spacing would "
+                "lose it)")
+    if int(moving.sum()) < MIN_PER_AXIS ** arrays.x.shape[1]:
+        return f"fewer than {MIN_PER_AXIS}^{arrays.x.shape[1]} moving nodes"
+    return None
+
+
+def counts(n: int, extent: np.ndarray) -> tuple[int, ...]:
+    """Sites per axis (m_0, ..., m_{d-1}), product >= n and closest to it, each spacing extent_k / m_k within
+    ASPECT_TOLERANCE of the ideal lattice's ratio to the others."""
+    d = len(extent)
+    r = ratios(d)
+    a = float(np.prod(extent / r) / n) ** (1.0 / d)   # the row spacing of the ideal lattice of n sites
+    ideal = extent / (r * a)
+    best = None
+    ranges = [range(max(MIN_PER_AXIS, int(m * (1 - SEARCH))), int(m * (1 + SEARCH)) + 2) for m in ideal[:-1]]
+    for head in np.stack(np.meshgrid(*ranges, indexing="ij"), -1).reshape(-1, d - 1):
+        head = [int(v) for v in head]
+        last = -(-n // math.prod(head))
+        m = np.array(head + [last])
+        spacing = extent / m / r
+        off = float(np.max(np.abs(spacing / spacing.mean() - 1.0)))
+        if off <= ASPECT_TOLERANCE and last >= MIN_PER_AXIS:
+            key = (math.prod(head) * last - n, off)
+            if best is None or key < best[0]:
+                best = (key, tuple(int(v) for v in m))
+    if best is None:
+        raise CloudError(f"relax.start: lattice: no lattice of {n} sites fits the box {extent.tolist()} with "
+                         f"spacings within {ASPECT_TOLERANCE:.0%} of the hexagonal lattice's")
+    return best[1]
+
+
+def sites(n: int, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, tuple[int, ...], int]:
+    """The n sites in the box [lo, hi], the counts per axis and the number of sites removed from the first and last
+    rows (planes)."""
+    extent = np.asarray(hi, float) - np.asarray(lo, float)
+    d = len(extent)
+    m = counts(n, extent)
+    idx = np.stack(np.meshgrid(*[np.arange(k) for k in m], indexing="ij"), -1).reshape(-1, d).astype(float)
+    shift = np.zeros_like(idx)
+    shift[:, 0] = 0.5 * (idx[:, 1] % 2) - 0.25   # every other row half a site along x: hexagonal
+    pos = lo + (idx + 0.5 + shift) * (extent / np.array(m))
+    extra = len(pos) - n
+    if extra:
+        last = idx[:, d - 1]
+        drop = []
+        for layer, k in ((0, extra // 2), (m[-1] - 1, extra - extra // 2)):
+            ids = np.flatnonzero(last == layer)
+            if k:
+                drop.append(ids[np.linspace(0, len(ids) - 1, k + 2)[1:-1].round().astype(int)])
+        pos = np.delete(pos, np.concatenate(drop), axis=0)
+    return pos, m, extra
+
+
+def assign(x: np.ndarray, s: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """For each point of x, the index of its site in s (one to one, len(x) == len(s)): both ranked along ``axis``
+    (the last first), dealt in groups of the sites' layers along it, each group assigned along the next axis."""
+    axis = x.shape[1] - 1 if axis is None else axis
+    out = np.empty(len(x), np.int64)
+    order_x = np.argsort(x[:, axis], kind="stable")
+    if axis == 0:
+        out[order_x] = np.argsort(s[:, 0], kind="stable")
+        return out
+    layer = np.round(s[:, axis], 9)
+    order_s = np.lexsort((layer,))
+    _, sizes = np.unique(layer[order_s], return_counts=True)
+    start = 0
+    for size in sizes:
+        xi, si = order_x[start:start + size], order_s[start:start + size]
+        out[xi] = si[assign(x[xi], s[si], axis - 1)]
+        start += size
+    return out
+
+
+def place(arrays) -> tuple[np.ndarray, dict]:
+    """The positions of the cloud with its moving nodes on the lattice's sites (fixed nodes as they are, bit for bit)
+    and what the placement did: the counts per axis, the sites removed, the mean and largest move in dx."""
+    reason = why_not(arrays)
+    if reason is not None:
+        raise CloudError(f"relax.start: lattice needs a box domain and equal volumes of the moving nodes: {reason}; "
+                         "use start: given")
+    moving = ~arrays.fixed
+    x = arrays.x.copy()
+    lo, hi = arrays.domain[0], arrays.domain[1]
+    s, m, extra = sites(int(moving.sum()), lo, hi)
+    new = s[assign(x[moving], s)]
+    move = np.sqrt(((new - x[moving]) ** 2).sum(axis=1)) / arrays.dx
+    x[moving] = new
+    info = {"lattice": "hexagonal" if x.shape[1] == 2 else "simple hexagonal", "sites": list(m), "removed": int(extra),
+            "mean_move": float(move.mean()), "max_move": float(move.max())}
+    return x, info

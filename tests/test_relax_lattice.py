@@ -1,0 +1,148 @@
+"""The lattice start (taichi_sph/relax/lattice.py, relax.start: lattice; docs/relax.md "A lattice start"): its sites,
+its one-to-one assignment, the placed cloud's Stokes default, and the relax stage's contracts around it."""
+
+import copy
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from taichi_sph import reference
+from taichi_sph.app.cli import main
+from taichi_sph.config import RelaxConfig
+from taichi_sph.core.cloud import Cloud
+from taichi_sph.core.layouts import make_cloud
+from taichi_sph.errors import CloudError
+from taichi_sph.operators.gradients import Operators
+from taichi_sph.relax import lattice, relax_cloud
+
+CONFIG = RelaxConfig(gradient="class", threshold=0.3, method="fire", start="lattice", history_every=1)
+
+
+def _fresh(dim=2, n=3000, box=None):
+    box = box if box is not None else [[0.0] * dim, [1.0] * dim]
+    c = Cloud(make_cloud("halton", dim, n, box, layers=2, seed=0))
+    c.rebuild()
+    return c, Operators(c)
+
+
+@pytest.mark.parametrize("dim, n, box", [(2, 3000, [[0, 0], [1, 1]]), (2, 5001, [[-1, 0], [2, 0.5]]),
+                                         (3, 4000, [[0, 0, 0], [1, 1, 1]])])
+def test_sites_fill_the_box_one_per_node(dim, n, box):
+    lo, hi = np.array(box, float)
+    s, m, removed = lattice.sites(n, lo, hi)
+    assert len(s) == n == int(np.prod(m)) - removed and 0 <= removed < np.prod(m[:-1])   # less than one layer
+    assert np.all((s > lo) & (s < hi))
+    assert len(np.unique(np.round(s, 12), axis=0)) == n                                 # distinct sites
+    spacing = (hi - lo) / np.array(m) / lattice.ratios(dim)
+    assert np.max(np.abs(spacing / spacing.mean() - 1)) <= lattice.ASPECT_TOLERANCE
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_sorted_transport_of_a_shuffled_lattice_is_the_identity(dim):
+    """Nodes on the sites themselves, in any order, are each given their own site: the ranks deal every layer
+    (row, plane) its own nodes, and each row its nodes in order."""
+    s, _, _ = lattice.sites(2000, np.zeros(dim), np.ones(dim))
+    perm = np.random.default_rng(4).permutation(len(s))
+    got = lattice.assign(s[perm], s)
+    np.testing.assert_array_equal(got, perm)
+    x = np.random.default_rng(5).random((len(s), dim))
+    assert np.array_equal(np.sort(lattice.assign(x, s)), np.arange(len(s)))   # one to one on any cloud
+
+
+def test_placed_interior_nodes_have_no_stokes_default():
+    """A Bravais lattice's supports are centrosymmetric: grad*_i 1 = 0 at nodes whose support holds only lattice
+    sites (farther than R from the walls' rows), to round-off; checked with the independent NumPy reference."""
+    c, ops = _fresh(n=4000)
+    x, info = lattice.place(c.to_arrays())
+    g = reference.stokes_default(x, c.arrays.volume, "class", "wendland_c2", c.h)
+    moving = ~c.arrays.fixed
+    inner = moving & np.all((x > 2 * c.radius + 2 * c.dx) & (x < 1 - 2 * c.radius - 2 * c.dx), axis=1)
+    assert inner.sum() > 1000
+    assert np.abs(g[inner]).max() < 1e-9 / c.dx                  # round-off of a sum of O(1 / dx) terms
+    assert np.linalg.norm(g[moving], axis=1).max() > 1.0        # the rows at the walls are left to relax
+    np.testing.assert_array_equal(x[~moving], c.arrays.x[~moving])   # fixed nodes bit for bit
+    assert info["sites"][0] * info["sites"][1] - info["removed"] == moving.sum()
+    assert info["max_move"] < 10 and 0.5 < info["mean_move"] < 2   # about a spacing (in dx)
+
+
+def test_a_relaxation_from_the_lattice_keeps_the_stage_contracts():
+    c, ops = _fresh()
+    given = c.to_arrays()
+    initial = ops.stokes_stats("class")
+    res = relax_cloud(c, ops, CONFIG)
+    assert res.converged and res.final["max"] <= 0.3
+    x = c.positions()
+    np.testing.assert_array_equal(x[given.fixed], given.x[given.fixed])      # fixed nodes bit for bit
+    assert np.all((x[~given.fixed] >= 0) & (x[~given.fixed] <= 1))          # in the box
+    assert res.initial == initial and res.history[0][:4] == [0, initial["mean"], initial["rms"], initial["max"]]
+    placed = res.details["start"]["placed"]
+    assert res.history[1][0] == 1                                          # the placement: iteration 1
+    assert res.history[1][1:4] == pytest.approx([placed["mean"], placed["rms"], placed["max"]], rel=1e-12)
+    assert res.history[-1][0] == res.iterations
+    s = np.linalg.norm(reference.stokes_default(x, given.volume, "class", "wendland_c2", c.h), axis=1)
+    assert s[~given.fixed].max() == pytest.approx(res.final["max"], rel=1e-10)
+    c2, ops2 = _fresh()
+    alone = relax_cloud(c2, ops2, CONFIG.model_copy(update={"start": "given"}))
+    assert alone.converged and res.iterations < alone.iterations / 2   # 3000 nodes: 35 against 191
+
+
+def test_a_run_resumed_after_the_placement_ends_bitwise():
+    c, ops = _fresh()
+    full = relax_cloud(c, ops, CONFIG)
+    saved = {}
+
+    def checkpoint(it, step, state, force=False):
+        if step == 6 and not saved:
+            saved["state"] = copy.deepcopy(state())
+
+    c2, ops2 = _fresh()
+    relax_cloud(c2, ops2, CONFIG, checkpoint=checkpoint)
+    assert saved["state"]["meta"]["stage"] == "main"
+    c3, ops3 = _fresh()
+    state = saved["state"]
+    state["meta"] = json.loads(json.dumps(state["meta"]))   # as the checkpoint's file gives it back
+    resumed = relax_cloud(c3, ops3, CONFIG, resume=state)
+    np.testing.assert_array_equal(c3.positions(), c.positions())
+    assert resumed.iterations == full.iterations and resumed.history == full.history
+    assert resumed.details["start"] == full.details["start"]
+
+
+def test_max_iterations_counts_the_placement():
+    c, ops = _fresh()
+    capped = relax_cloud(c, ops, CONFIG.model_copy(update={"max_iterations": 4}))
+    assert capped.iterations == 4 and not capped.converged and "max_iterations (4) reached" in capped.message
+
+
+def test_a_cloud_the_lattice_cannot_hold_is_refused():
+    from taichi_sph.core.build import build_cloud
+    from taichi_sph.config import CloudConfig, KernelConfig
+
+    disc = build_cloud(CloudConfig(layout="halton", n=800, boundary_layers="auto",
+                                   domain={"disc": {"centre": [0.5, 0.5], "radius": 0.5}}),
+                       2, KernelConfig(), ["class"], 0)
+    with pytest.raises(CloudError, match=r"relax.start: lattice needs a box domain .* the domain is not a box"):
+        lattice.place(disc)
+    a = make_cloud("halton", 2, 800, [[0, 0], [1, 1]], layers=2, seed=0)
+    a.volume[np.flatnonzero(~a.fixed)[0]] *= 1.5
+    with pytest.raises(CloudError, match="volumes differ"):
+        lattice.place(a)
+    with pytest.raises(ValueError, match="relax.prelude: the lattice start takes the place of a class prelude"):
+        RelaxConfig(gradient="r1", start="lattice", prelude="class")
+
+
+def test_a_scene_runs_from_the_lattice_and_a_disc_is_refused(tmp_path, capsys):
+    scene = {"name": "lat", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64", "seed": 0},
+             "cloud": {"layout": "halton", "n": 1500, "boundary_layers": 2},
+             "relax": {"gradient": "class", "threshold": 0.3, "start": "lattice"},
+             "outputs": {"image": False, "plots": False}}
+    path = tmp_path / "lat.yaml"
+    path.write_text(yaml.safe_dump(scene))
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["relax"]["converged"] and m["relax"]["details"]["start"]["lattice"] == "hexagonal"
+    scene["cloud"]["domain"] = {"disc": {"centre": [0.5, 0.5], "radius": 0.5}}
+    path.write_text(yaml.safe_dump(scene))
+    assert main(["validate", str(path)]) == 2
+    assert "relax.start: lattice fills a box with one lattice, and cloud.domain is a disc" in capsys.readouterr().err
