@@ -4,8 +4,11 @@
     python benchmarks/bench_memory.py --cases cloud,diffusion_cg --sizes 2:1e5,3:1e4
     python benchmarks/bench_memory.py --list                       # the case names
     python benchmarks/bench_memory.py --cases mesh_box,mesh_ico5,mesh_ico6,mesh_ico7,mesh_ico8 --sizes 3:2e3
+    python benchmarks/bench_memory.py --cases cloud,stokes,advect --sizes 2:1e6 --h-factor 3   # a wide kernel
+    python benchmarks/bench_memory.py --cases cloud,stokes --sizes 2:1e6 --precision f32
 
-Each case writes a scene (a Halton cloud of N interior nodes, two fixed layers, Wendland C2, h = 1.2 dx, CPU, f64,
+Each case writes a scene (a Halton cloud of N interior nodes, two fixed layers, Wendland C2, h = 1.2 dx (--h-factor),
+CPU, f64 (--precision),
 outputs at their defaults unless the case says; a ``mesh_`` case puts the cloud in the unit box or, for
 ``mesh_icoK``, in ``trimesh.creation.icosphere(K, radius=0.5)`` centred in it, a binary STL written beside the
 scene, 3D only) and runs ``python -m taichi_sph run SCENE --out DIR`` as a child
@@ -73,10 +76,10 @@ def icosphere(work: Path, subdivisions: int) -> str:
     return path.name
 
 
-def scene(name: str, dim: int, n: int, work: Path) -> dict:
-    data = {"name": f"mem_{name}_{dim}d_{n}", "dim": dim, "runtime": {"arch": "cpu", "precision": "f64", "seed": 0},
+def scene(name: str, dim: int, n: int, work: Path, h_factor: float = 1.2, precision: str = "f64") -> dict:
+    data = {"name": f"mem_{name}_{dim}d_{n}", "dim": dim, "runtime": {"arch": "cpu", "precision": precision, "seed": 0},
             "cloud": {"layout": "halton", "n": n, "boundary_layers": 2},
-            "kernel": {"name": "wendland_c2", "h_factor": 1.2}}
+            "kernel": {"name": "wendland_c2", "h_factor": h_factor}}
     if name.startswith("mesh_ico"):
         data["cloud"]["domain"] = {"mesh": {"path": icosphere(work, int(name[len("mesh_ico"):]))}}
     for key, value in CASES[name].items():
@@ -96,12 +99,13 @@ def estimate(path: Path) -> dict:
     return json.loads(done.stdout.splitlines()[-1])
 
 
-def run_one(name: str, dim: int, n: int, work: Path, timeout: float) -> dict:
+def run_one(name: str, dim: int, n: int, work: Path, timeout: float, h_factor: float = 1.2,
+            precision: str = "f64") -> dict:
     """One case in a child process: its peak RSS, its wall time, the estimate and its terms."""
     import yaml
 
     path = work / f"{name}_{dim}d_{n}.yaml"
-    path.write_text(yaml.safe_dump(scene(name, dim, n, work)))
+    path.write_text(yaml.safe_dump(scene(name, dim, n, work, h_factor, precision)))
     est = estimate(path)
     out = work / f"out_{name}_{dim}d_{n}"
     t0 = time.perf_counter()
@@ -117,7 +121,8 @@ def run_one(name: str, dim: int, n: int, work: Path, timeout: float) -> dict:
     rc = proc.returncode
     log = (work / f"{name}_{dim}d_{n}.log").read_text()
     nnz = re.findall(r"([0-9.]+) nonzeros per row", log)   # the diffusion stage's matrix, as the run logs it
-    return {"case": name, "dim": dim, "n": n, "rc": rc, "wall_s": round(wall, 1), "peak": usage.ru_maxrss * 1024,
+    return {"case": name, "dim": dim, "n": n, "h_factor": h_factor, "precision": precision, "rc": rc,
+            "wall_s": round(wall, 1), "peak": usage.ru_maxrss * 1024,
             "estimate": est["total"], "nonzeros_per_row": float(nnz[0]) if nnz else None,
             "terms": {k: round(v / GIB, 3) for k, v in est["terms"].items()}}
 
@@ -127,6 +132,8 @@ def main() -> None:
     ap.add_argument("--cases", default=",".join(c for c in CASES if not c.startswith("mesh_")),
                     help="comma-separated case names (--list; the mesh_ cases only when named)")
     ap.add_argument("--sizes", default=DEFAULT_SIZES, help="comma-separated dim:N, e.g. 2:1e5,3:1e4")
+    ap.add_argument("--h-factor", type=float, default=1.2, help="kernel.h_factor of every case (h = this many dx)")
+    ap.add_argument("--precision", choices=["f64", "f32"], default="f64", help="runtime.precision of every case")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per case")
     ap.add_argument("--json", help="append each result as a JSON line to this file")
     ap.add_argument("--list", action="store_true", help="print the case names and exit")
@@ -147,7 +154,7 @@ def main() -> None:
             for name in cases:
                 if name.startswith("mesh_") and dim != 3:
                     continue
-                r = run_one(name, dim, n, Path(tmp), args.timeout)
+                r = run_one(name, dim, n, Path(tmp), args.timeout, args.h_factor, args.precision)
                 print(markdown_row([name, dim, f"{n:.0e}", f"{r['peak'] / GIB:.2f}", f"{r['estimate'] / GIB:.2f}",
                                     f"{r['estimate'] / r['peak']:.2f}", r["wall_s"], r["rc"]]), flush=True)
                 if args.json:

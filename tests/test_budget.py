@@ -2,9 +2,10 @@
 
 The peaks below are independent reference numbers: the ru_maxrss of whole ``taichi-sph run`` processes, measured by
 ``python benchmarks/bench_memory.py`` (AMD EPYC, 2 cores, taichi on the CPU, f64; Halton clouds with two fixed
-layers, Wendland C2, h = 1.2 dx, outputs at their defaults). The estimate must stay an upper bound of each, and
-within about 1.5 times it: a hostile-user round found estimates 1.5-3.5 times the peaks, so that runtime.memory_limit
-refused runs that fit (2D 1e6 cg: 1.95 GiB used, 4.7 GiB estimated). No test here runs a stage.
+layers, Wendland C2, h = 1.2 dx unless MEASURED_WIDE says, outputs at their defaults). The estimate must stay an
+upper bound of each, and within about 1.5 times it: a hostile-user round found estimates 1.5-3.5 times the peaks, so
+that runtime.memory_limit refused runs that fit (2D 1e6 cg: 1.95 GiB used, 4.7 GiB estimated), and another found a
+table-free run at h_factor 3 estimated at 4 times its peak. No test here runs a stage.
 """
 
 from pathlib import Path
@@ -63,10 +64,40 @@ MEASURED = [
 ]
 
 
-def scene_data(stage: str, dim: int, n: int, **runtime) -> dict:
-    data = {"dim": dim, "runtime": {"arch": "cpu", "precision": "f64", "seed": 0, **runtime},
+# (stage, dim, interior nodes, kernel.h_factor, runtime.precision, measured peak GiB): a wide kernel, where the cloud's
+# neighbour table is 178 columns in 2D and 1365 in 3D but only relax and diffusion build it, and f32 runs; measured
+# 2026-12-25 by `python benchmarks/bench_memory.py --cases CASES --sizes SIZES --h-factor 3` (resp. `--precision f32`)
+# with CASES cloud,stokes,advect,relax_class,relax_r1,diffusion_cg --sizes 2:1e5; cloud,stokes,advect 2:1e6,3:1e5;
+# relax_class,relax_r1 2:1e6,3:1e5; relax_class,relax_r1,diffusion_cg 3:1e4,3:3e4; diffusion_fm,diffusion_strong
+# 2:1e5,2:3e5; diffusion_cg 2:1e6; f32: cloud,stokes,advect,relax_class 2:1e6 (docs/bad_input.md "Budgets")
+# the peak GiB of test_a_run_that_builds_no_neighbour_table...'s scene, `taichi-sph run` under os.wait4, 2026-12-25
+# 13:08 UTC (73 s; 2.8 GiB under /usr/bin/time in the hostile user's run)
+PEAK14 = 3.01
+MEASURED_WIDE = [
+    ("cloud", 2, 10**5, 3, "f64", 0.205), ("stokes", 2, 10**5, 3, "f64", 0.276),
+    ("advect", 2, 10**5, 3, "f64", 0.294), ("relax_class", 2, 10**5, 3, "f64", 0.411),
+    ("relax_r1", 2, 10**5, 3, "f64", 0.434), ("diffusion_cg", 2, 10**5, 3, "f64", 1.183),
+    ("cloud", 2, 10**6, 3, "f64", 0.356), ("stokes", 2, 10**6, 3, "f64", 0.522),
+    ("advect", 2, 10**6, 3, "f64", 0.692), ("cloud", 3, 10**5, 3, "f64", 0.219),
+    ("stokes", 3, 10**5, 3, "f64", 0.306), ("advect", 3, 10**5, 3, "f64", 0.328),
+    ("relax_class", 2, 10**6, 3, "f64", 2.21), ("relax_r1", 2, 10**6, 3, "f64", 2.386),
+    ("relax_class", 3, 10**5, 3, "f64", 1.678), ("relax_r1", 3, 10**5, 3, "f64", 1.735),
+    ("relax_class", 3, 10**4, 3, "f64", 0.406), ("relax_r1", 3, 10**4, 3, "f64", 0.418),
+    ("diffusion_cg", 3, 10**4, 3, "f64", 1.107), ("relax_class", 3, 3 * 10**4, 3, "f64", 0.706),
+    ("relax_r1", 3, 3 * 10**4, 3, "f64", 0.73), ("diffusion_fm", 2, 10**5, 3, "f64", 0.84),
+    ("diffusion_strong", 2, 10**5, 3, "f64", 2.611), ("diffusion_cg", 3, 3 * 10**4, 3, "f64", 3.121),
+    ("diffusion_fm", 2, 3 * 10**5, 3, "f64", 2.129), ("diffusion_strong", 2, 3 * 10**5, 3, "f64", 7.479),
+    ("diffusion_cg", 2, 10**6, 3, "f64", 9.317), ("cloud", 2, 10**6, 1.2, "f32", 0.323),
+    ("stokes", 2, 10**6, 1.2, "f32", 0.456), ("advect", 2, 10**6, 1.2, "f32", 0.513),
+    ("relax_class", 2, 10**6, 1.2, "f32", 1.009),
+]
+CASES = [(s, d, n, 1.2, "f64", p) for s, d, n, p in MEASURED] + MEASURED_WIDE
+
+
+def scene_data(stage: str, dim: int, n: int, h_factor: float = 1.2, precision: str = "f64", **runtime) -> dict:
+    data = {"dim": dim, "runtime": {"arch": "cpu", "precision": precision, "seed": 0, **runtime},
             "cloud": {"layout": "halton", "n": n, "boundary_layers": 2},
-            "kernel": {"name": "wendland_c2", "h_factor": 1.2}, **STAGES[stage]}
+            "kernel": {"name": "wendland_c2", "h_factor": h_factor}, **STAGES[stage]}
     if "advect" in data and dim == 3:
         data["advect"] = dict(data["advect"], velocity={"name": "taylor_green_3d"})
     return data
@@ -78,11 +109,28 @@ def write(tmp_path, data, name="scene.yaml") -> Path:
     return path
 
 
-@pytest.mark.parametrize("stage, dim, n, peak", MEASURED, ids=[f"{s}-{d}d-{n:.0e}" for s, d, n, _ in MEASURED])
-def test_the_estimate_is_an_upper_bound_within_about_1_5_times_the_measured_peak(tmp_path, stage, dim, n, peak):
-    est = budget.estimate(load_scene(write(tmp_path, scene_data(stage, dim, n)))).total / budget.GIB
-    # 1.55: a 3D cloud alone at 3e5 (1.52x) counts the neighbour table that only relax and diffusion build
-    assert peak * 1.05 <= est <= peak * 1.55, f"{stage} {dim}D {n}: estimate {est:.3f} GiB, measured {peak} GiB"
+@pytest.mark.parametrize("stage, dim, n, h_factor, precision, peak", CASES,
+                         ids=[f"{s}-{d}d-{n:.0e}-h{h:g}-{p}" for s, d, n, h, p, _ in CASES])
+def test_the_estimate_is_an_upper_bound_within_about_1_5_times_the_measured_peak(tmp_path, stage, dim, n, h_factor,
+                                                                                 precision, peak):
+    scene = load_scene(write(tmp_path, scene_data(stage, dim, n, h_factor, precision)))
+    est = budget.estimate(scene).total / budget.GIB
+    assert peak * 1.05 <= est <= peak * 1.5, \
+        f"{stage} {dim}D {n} h_factor {h_factor} {precision}: estimate {est:.3f} GiB, measured {peak} GiB"
+
+
+def test_a_run_that_builds_no_neighbour_table_is_not_estimated_as_if_it_did(tmp_path):
+    """A hostile user's 2D cloud of 14e6 nodes at h_factor 3 with a stokes stage (class) alone: estimated at 11 GiB,
+    it peaked at 2.8-3.0 GiB (the stokes stage walks the cells: no neighbour table), so that a smaller machine's
+    validate refused a run that fits. Only the stages that build a table (relax, diffusion: budget.table_columns)
+    count it; the estimate is now 3.5 GiB."""
+    data = {"dim": 2, "runtime": {"arch": "cpu", "seed": 0}, "cloud": {"layout": "halton", "n": 14 * 10**6,
+            "boundary_layers": 2}, "kernel": {"name": "wendland_c2", "h_factor": 3}, "stokes": {"gradients": ["class"]}}
+    est = budget.estimate(load_scene(write(tmp_path, data)))
+    assert "neighbour table" not in est.terms, est.terms
+    assert PEAK14 * 1.05 <= est.total / budget.GIB <= PEAK14 * 1.5, est.summary()
+    data["diffusion"] = {"solver": "cg"}
+    assert "neighbour table" in budget.estimate(load_scene(write(tmp_path, data))).terms
 
 
 def test_a_scene_that_fits_is_not_refused_and_one_that_does_not_is(tmp_path, capsys):
@@ -97,20 +145,24 @@ def test_a_scene_that_fits_is_not_refused_and_one_that_does_not_is(tmp_path, cap
     assert main(["validate", str(write(tmp_path, data))]) == 2
     err = capsys.readouterr().err
     assert err.splitlines()[-1].startswith("cloud.n: the run needs about 2.3 GiB"), err
-    assert "sparse matrices 1.8 GiB" in err and "more than runtime.memory_limit 1.5 GiB" in err
+    assert "sparse matrices 1.7 GiB" in err and "more than runtime.memory_limit 1.5 GiB" in err
     assert "use fewer nodes or a smaller kernel.h_factor" in err and "laplacian: fatehi_manzari" in err
 
 
 @pytest.mark.parametrize("data, term, key, fix", [
-    ({"cloud": {"n": 10**8}}, "neighbour table", "cloud.n", "use fewer nodes (the neighbour table"),
-    ({"kernel": {"h": 10}}, "neighbour table", "kernel.h", "use a smaller smoothing length"),
-    ({"kernel": {"h_factor": 40}}, "neighbour table", "kernel.h_factor", "use a smaller smoothing length"),
+    # a cloud alone builds no neighbour table (2026-12-25): its nodes are the largest term, and at h = 10 or
+    # h_factor 40 it is refused by the neighbour cap (test_validate_refuses_an_h_of_too_many_neighbours...)
+    ({"cloud": {"n": 10**8}}, "nodes", "cloud.n", "use fewer nodes"),
+    ({"kernel": {"h": 10}, "relax": {"gradient": "class"}}, "relax", "kernel.h", "use a smaller smoothing length"),
+    # 400 unknowns each coupled to all the others: the table of 1.5 x 20 106 columns is the largest term
+    ({"kernel": {"h_factor": 40}, "diffusion": {"solver": "cg"}}, "neighbour table", "kernel.h_factor",
+     "use a smaller smoothing length"),
     # the disc of a hostile user's scene: relax the largest term, named cloud.n before 2026-12-25
     ({"kernel": {"h": 10}, "cloud": {"n": 3000, "boundary_layers": "auto",
                                      "domain": {"disc": {"centre": [0.5, 0.5], "radius": 0.5}}},
       "relax": {"gradient": "class"}}, "relax", "kernel.h", "use a smaller smoothing length"),
     ({"cloud": {"n": 10**7}, "diffusion": {"solver": "cg"}}, "sparse matrices", "cloud.n",
-     "couples only neighbours, its matrices about 1.3 times smaller"),
+     "couples only neighbours, its matrices about 1.5 times smaller"),
     ({"cloud": {"n": 10**7}, "diffusion": {"laplacian": "fatehi_manzari"}}, "sparse matrices", "cloud.n",
      "use fewer nodes or a smaller kernel.h_factor: the diffusion stage's sparse matrices grow"),
     ({"cloud": {"n": 10**6}, "diffusion": {"solver": "direct"}}, "direct factorisation", "diffusion.solver",
@@ -134,7 +186,7 @@ def test_the_refusal_names_the_key_of_its_largest_term(tmp_path, capsys, data, t
 
 
 def test_a_stokes_term_names_the_gradients_when_it_reports_several(tmp_path):
-    """The Stokes default's arrays are rarely the largest term (the neighbour table is larger); when they are, the
+    """The Stokes default's arrays are rarely the largest term (the nodes' are larger); when they are, the
     key is stokes.gradients if there are several (one run per gradient divides them), else cloud.n."""
     scene = load_scene(write(tmp_path, {"dim": 2, "stokes": {"gradients": ["class", "r0", "r1"]}}))
     s = budget.size_of(scene)
@@ -269,7 +321,9 @@ def test_a_cloud_file_counts_its_moving_nodes_as_the_diffusion_unknowns(tmp_path
             "diffusion": diffusion}
     made = {"dim": 2, "runtime": {"arch": "cpu"}, "cloud": {"layout": "halton", "n": 40000}, "diffusion": diffusion}
     terms = [budget.estimate(load_scene(write(tmp_path, d, f"{k}.yaml"))).terms for k, d in (("r", read), ("m", made))]
-    assert terms[0]["sparse matrices"] == pytest.approx(terms[1]["sparse matrices"], rel=1e-9)
+    # within the box's sides, which a file without a domain does not give (budget._pairs: 1% fewer pairs at 4e4)
+    assert terms[1]["sparse matrices"] <= terms[0]["sparse matrices"] == pytest.approx(terms[1]["sparse matrices"],
+                                                                                         rel=0.02)
     assert terms[0]["nodes"] == pytest.approx(terms[1]["nodes"], rel=1e-9)   # all nodes, fixed ones too
 
 

@@ -1,8 +1,9 @@
 """Budgets before work: the memory a scene will need and the steps a fixed dt will take, estimated from the
 scene alone (no Taichi, so ``validate`` runs the same checks) and refused with exit 2 when over budget.
 
-The estimate is a sum of terms: the cloud (nodes including boundary layers, the neighbour table, operator
-arrays) and one term per stage (:data:`STAGE_TERMS`; a new stage that allocates much adds its own). It is
+The estimate is a sum of terms: the cloud (nodes including boundary layers, operator arrays, and the cloud's
+neighbour table where a stage builds it: relax and diffusion, :func:`table_columns`) and one term per stage
+(:data:`STAGE_TERMS`; a new stage that allocates much adds its own). It is
 an upper estimate on uniform clouds: clustered clouds may need more, and the run checks again as it goes.
 """
 
@@ -33,6 +34,7 @@ class Size:
     n_total: int
     neighbours: float   # expected neighbours per node (uniform cloud)
     reach: float = 0.0  # the support R in node spacings dx
+    sides: tuple = ()   # the domain's (bounding) box sides in dx: none for a file cloud without a domain
 
 
 @dataclass
@@ -124,36 +126,52 @@ def size_of(scene, prefix: str = "") -> Size:
     if layers == "auto":
         layers = auto_layers(kappa, h, float(dxa.max()), scene.gradients_used())
     n_total = n_int + math.prod(int(v) + 2 * layers for v in m) - math.prod(int(v) for v in m)
-    return Size(d, n_int, n_total, _ball(d, kappa * h / dx), kappa * h / dx)
+    sides = tuple(float(v) for v in (dom[1] - dom[0]) / dx)
+    return Size(d, n_int, n_total, _ball(d, kappa * h / dx), kappa * h / dx, sides)
 
 
-# bytes per node of the cloud's arrays, fitted to measured peaks with the table (2D: 180 B a node between 1e5 and 1e6)
-NODE_BYTES_PER_DIM, NODE_BYTES = 16, 32
+# bytes per node of the cloud's arrays (positions, volumes, flags, the cell list's sorted copies: no neighbour
+# table), fitted to measured peaks of runs that build none (docs/bad_input.md "Budgets"): the cloud alone and stokes,
+# 2D 184 B a node (h = 1.2 and 3 dx alike), 3D 230; NODE_REALS_PER_DIM reals a dimension of them are floats that an
+# f32 run halves (2D 1e6 f32: 38 B a node less)
+NODE_BYTES_PER_DIM, NODE_BYTES, NODE_REALS_PER_DIM = 50, 110, 3
+R1_MATRICES = 2   # r1's B matrices and their walk's copy (prepare makes them for any stage that uses r1), d x d reals
+
+
+def real_bytes(scene) -> int:
+    """Bytes of one real of the device's arrays: 4 in an f32 run, else 8."""
+    return 4 if scene.runtime.precision == "f32" else 8
 
 
 def _cloud(scene, s: Size) -> dict:
-    k = 1.5 * s.neighbours + 8   # columns of the neighbour table (taichi_sph.core.cloud)
-    table = s.n_total * k * 4 * (2 if "r1" in scene.gradients_used() else 1)
-    return {"nodes": s.n_total * (NODE_BYTES_PER_DIM * s.dim + NODE_BYTES), "neighbour table": table}
+    real = real_bytes(scene)
+    per_node = NODE_BYTES_PER_DIM * s.dim + NODE_BYTES - NODE_REALS_PER_DIM * s.dim * (8 - real)
+    if "r1" in scene.gradients_used():
+        per_node += R1_MATRICES * s.dim * s.dim * real
+    out = {"nodes": s.n_total * per_node}
+    if table_columns(scene, s):   # the cloud's table (core.cloud.Cloud.nbr): built only by the stages that need it
+        out["neighbour table"] = s.n_total * cloud_columns(s) * 4
+    return out
 
 
-# relax: the skin list (int32, 1.5 x its expected neighbours + 8 columns) and RELAX_ARRAYS float64 vectors a node,
-# times RELAX_SCALE, plus r1's B matrices (RELAX_R1_MATRICES dim x dim float64 a node); fitted to measured peaks
-# (docs/bad_input.md "Budgets"): 2D 460 B a node above the cloud alone (class), 620 (r1), 3D 940 (class)
+# relax: the skin list (int32, table_columns' relax columns) and RELAX_ARRAYS float64 vectors a node, times
+# RELAX_SCALE, plus r1's B matrices (RELAX_R1_MATRICES dim x dim float64 a node); the cloud's own table is in _cloud
+# (the skin list is sized from it: core.grid.SkinList reads Cloud.capacity, which builds it); fitted to measured
+# peaks (docs/bad_input.md "Budgets"): 2D 460 B a node above the cloud alone (class), 620 (r1), 3D 940 (class) at
+# h = 1.2 dx; 2D 1e6 at h = 3 dx 1.85 GiB above it (class), 3D 1e5 1.46
 RELAX_ARRAYS, RELAX_SCALE, RELAX_R1_MATRICES = 12, 1.5, 6
 
 
 def _relax(scene, cfg, s: Size) -> dict:
-    skin = 1.0 + cfg.skin_dx / KERNEL_SUPPORT[scene.kernel.name]
-    per_node = RELAX_SCALE * ((1.5 * s.neighbours * skin**s.dim + 8) * 4 + s.dim * 8 * RELAX_ARRAYS)
+    per_node = RELAX_SCALE * (table_columns(scene, s)["relax"] * 4 + s.dim * 8 * RELAX_ARRAYS)
     if cfg.gradient == "r1":
         per_node += RELAX_R1_MATRICES * s.dim * s.dim * 8
     return {"relax": STAGE_BYTES + s.n_total * per_node}
 
 
-# stokes: this many float64 vectors a node and gradient, fitted to measured peaks (docs/bad_input.md "Budgets"):
-# class, r0 and r1 together 110 B a node above the cloud alone in 2D, 390 in 3D
-STOKES_ARRAYS = 1
+# stokes: this many float64 vectors a node and gradient (r1's B matrices are the cloud's), fitted to measured peaks
+# (docs/bad_input.md "Budgets"): class, r0 and r1 together 116 B a node above the cloud alone in 2D, 270-320 in 3D
+STOKES_ARRAYS = 2
 
 
 def _stokes(scene, cfg, s: Size) -> dict:
@@ -166,23 +184,42 @@ DIRECT_FILL = {2: 1.6, 3: 0.65}
 DIRECT_FILL_UNSYMMETRIC = 1.95   # ... and this many times more for the strong Laplacian's LU (2D 1e5: 4.28 GiB in all)
 
 
-# the sparse matrices: bytes a row (vectors, the AMG hierarchy's coarse levels) and a nonzero (CSR copies, assembly)
-# per dimension and Laplacian; fitted to measured peaks (docs/bad_input.md "Budgets"): above the cloud alone, 2D 1e6
-# weak 1.7 kB a row, fatehi_manzari 1.2 kB, strong 3.8 kB; 3D 1e5 weak 8.9 kB, 3D 1e4 strong 27 kB
-SPARSE_ROW_BYTES = 1270
-SPARSE_NNZ_BYTES = {2: {"weak": 7.6, "fatehi_manzari": 7.6, "strong": 42},
-                    3: {"weak": 19, "fatehi_manzari": 30, "strong": 63}}
+# the sparse matrices: bytes a row (vectors) and a nonzero (assembly, the CSR copies, the Dirichlet elimination and
+# the AMG hierarchy, whose coarse levels fill in with the stencil) per dimension and Laplacian; fitted to measured
+# peaks at h = 1.2 and 3 dx (docs/bad_input.md "Budgets"): above the cloud alone, weak 2D 1e5 at 3 dx 25 B a
+# nonzero (414 a row), 3D 1e4 at 3 dx 25 (3339 a row); fatehi_manzari 2D 3e5 at 3 dx 55; strong 2D 1e5 at 3 dx 58
+SPARSE_ROW_BYTES = 100
+SPARSE_NNZ_BYTES = {2: {"weak": 23, "fatehi_manzari": 58, "strong": 62},
+                    3: {"weak": 26, "fatehi_manzari": 54, "strong": 64}}
+
+
+def _pairs(s: Size, r: float) -> float:
+    """Expected nodes within r dx of an interior node, itself apart, on a uniform cloud of the box ``s.sides``: the
+    ball's volume less what lies beyond the box, the mean over the box of |B(x, r) ∩ box| (the integral of
+    prod_i (1 - |z_i| / L_i) over the ball); the whole ball where r exceeds a side or no box is known."""
+    if not s.sides or r >= min(s.sides):
+        return _ball(s.dim, r)
+    inv = [1.0 / side for side in s.sides]
+    if s.dim == 2:
+        return math.pi * r**2 - 4.0 / 3.0 * r**3 * sum(inv) + 0.5 * r**4 * inv[0] * inv[1]
+    pair = inv[0] * inv[1] + inv[0] * inv[2] + inv[1] * inv[2]
+    return (4.0 / 3.0 * math.pi * r**3 - math.pi / 2.0 * r**4 * sum(inv) + 8.0 / 15.0 * r**5 * pair
+            - r**6 / 6.0 * inv[0] * inv[1] * inv[2])
 
 
 def _diffusion(scene, cfg, s: Size) -> dict:
-    # nonzeros per row: the weak and strong Laplacians couple neighbours of neighbours (radius 2R); the bytes per
-    # row and per nonzero cover assembly, the CSR copies, the Dirichlet elimination and the AMG hierarchy
+    # nonzeros per row: the weak and strong Laplacians couple neighbours of neighbours (radius 2R), fewer near the
+    # box's sides (_pairs: 3D 1e4 at h = 3 dx has 3339 a row, not the ball's 7238); the bytes per row and per nonzero
+    # cover assembly, the CSR copies, the Dirichlet elimination and the AMG hierarchy
     from taichi_sph.diffusion.solvers import choose
 
-    per_row = s.neighbours * (2**s.dim if cfg.laplacian != "fatehi_manzari" else 1) + 1
+    wide = cfg.laplacian != "fatehi_manzari"
+    per_row = s.neighbours * (2**s.dim if wide else 1) + 1   # the uniform cloud's: the solver's choice and SuperLU
     nnz = s.n_interior * per_row
+    coupled = min(_pairs(s, s.reach * (2 if wide else 1)), s.neighbours * (2**s.dim if wide else 1))
+    stored = s.n_interior * (min(coupled, s.n_interior) + 1)
     out = {"sparse matrices": STAGE_BYTES + s.n_interior * SPARSE_ROW_BYTES
-           + nnz * SPARSE_NNZ_BYTES[s.dim][cfg.laplacian]}
+           + stored * SPARSE_NNZ_BYTES[s.dim][cfg.laplacian]}
     if choose(s.n_interior, cfg.laplacian != "strong", cfg.solver, int(min(nnz, 2**62)), s.dim) == "direct":
         growth = math.log2(max(s.n_interior, 2)) if s.dim == 2 else s.n_interior ** (1.0 / 3.0)
         fill = DIRECT_FILL[s.dim] * growth * (DIRECT_FILL_UNSYMMETRIC if cfg.laplacian == "strong" else 1.0)
@@ -190,9 +227,10 @@ def _diffusion(scene, cfg, s: Size) -> dict:
     return out
 
 
-# advect: the stepper's stages, the ALE velocity and the rebuilt cloud, this many float64 vectors a node; fitted to
-# measured peaks (docs/bad_input.md "Budgets"): rk4 2D 390 B a node above the cloud alone; dopri5 (7 stages) 103 B a
-# node more at 1e6 (0.889 GiB against rk4's 0.793), rkc 3e5 below rk4
+# advect: the stepper's stages, the ALE velocity and the rebuilt cloud, this many vectors of reals a node (an f32
+# run's at half: 2D 1e6 rk4 peaked at 0.513 GiB in f32, 0.795 in f64); fitted to measured peaks (docs/bad_input.md
+# "Budgets"): rk4 2D 390 B a node above the cloud alone; dopri5 (7 stages) 103 B a node more at 1e6 (0.889 GiB
+# against rk4's 0.793), rkc 3e5 below rk4
 ADVECT_ARRAYS = {"rk4": 30, "rkc": 30, "dopri5": 37}
 # a GIF frame kept in memory (360 x 360 RGBA) and the copies imageio makes when it writes them: 601 frames peaked
 # at 1.0 GB, 0.7 GB above the run without them (docs/bad_input.md "Budgets")
@@ -201,7 +239,8 @@ FRAME_BYTES = 3 * 360 * 360 * 4
 
 def _advect(scene, cfg, s: Size) -> dict:
     steppers = [cfg.integrator] + ([cfg.reference.integrator] if cfg.reference is not None else [])   # one at a time
-    out = {"advect": STAGE_BYTES + s.n_total * s.dim * 8 * max(ADVECT_ARRAYS[k] for k in steppers)}
+    real = real_bytes(scene)
+    out = {"advect": STAGE_BYTES + s.n_total * s.dim * real * max(ADVECT_ARRAYS[k] for k in steppers)}
     samples = cfg.t_end / cfg.stokes_every + 1   # rows [t, mean, max, rms] of Python floats, per gradient
     out["stokes samples"] = samples * (1 + len(cfg.stokes_gradients)) * 4 * 40
     if cfg.frames_every > 0 and scene.outputs.gif:
@@ -310,11 +349,16 @@ def check_steps(scene, prefix: str = "") -> None:
                               "advect.max_steps")
 
 
+def cloud_columns(s: Size) -> float:
+    """Columns a node of the cloud's neighbour table: 1.5 x its expected neighbours + 8 (core.cloud.Cloud)."""
+    return 1.5 * s.neighbours + 8
+
+
 def table_columns(scene, s: Size) -> dict:
     """{stage: columns a node} of the neighbour tables the scene's stages build: diffusion the cloud's (1.5 x its
     expected neighbours + 8, core.cloud), relax its skin list (those times ((R + skin) / R)^d, + 4, core.grid
     .SkinList, of the skin the method takes: relax.skin_dx, at least 2 max_move for descent on class or r0)."""
-    columns = 1.5 * s.neighbours + 8
+    columns = cloud_columns(s)
     out = {"diffusion": columns} if scene.diffusion is not None else {}
     r = scene.relax
     if r is not None and r.threshold is not None:
