@@ -797,3 +797,109 @@ def test_a_polygon_s_vertices_file_is_an_input_no_run_removes(tmp_path, capsys):
                                                      "domain": {"polygon": {"vertices": "o/outline.csv"}}}))
     refused(capsys, ["run", str(scene), "--out", str(tmp_path / "o"), "--force", "--quiet"], tmp_path,
             "contains an input file of the scene (a polygon's vertices file of cloud.domain)")
+
+
+# ------------------------------------------------------------------ a hostile user's round of 2026-12-25 (h53c)
+
+
+@pytest.mark.parametrize("where", ["a", "deep/a"])
+def test_a_folder_holding_a_live_run_is_never_replaced_even_with_force(tmp_path, capsys, where):
+    """`run --out P --force` while a sweep into P/a ran: P was replaced, the sweep's staging folder and its lock
+    deleted under it (StagingLost, its finished runs gone); without --force the refusal listed .a.taichi_sph-lock and
+    a.staging/ as "entries that no run writes". Now a target holding (at any depth) the lock of a live run is refused,
+    --force or not, naming that run's target; so is an --out inside the live run's folder or staging folder."""
+    scene = write_scene(tmp_path, SCENE)
+    par = tmp_path / "par"
+    live = par / where
+    live.parent.mkdir(parents=True)
+    with ownership.target_lock(live):   # the other run (its flock, as a second process holds it)
+        staging = ownership.staging_path(live)
+        (staging / "runs" / "000").mkdir(parents=True)
+        ownership.write_marker(staging, "0" * 16)
+        (staging / "runs" / "000" / "metrics.json").write_text('{"status": "ok"}')
+        before = tree(tmp_path)
+        for extra in ([], ["--force"]):
+            assert main(["run", str(scene), "--out", str(par), "--quiet", *extra]) == 2
+            err = capsys.readouterr().err
+            assert f"{par} holds {live}, which another run is writing now (taichi_sph lock: pid {os.getpid()}" in err
+            assert "--force or not" in err and "Traceback" not in err
+            assert tree(tmp_path) == before
+        for inside in (staging / "runs", live / "sub"):
+            assert main(["run", str(scene), "--out", str(inside), "--quiet", "--force"]) == 2
+            err = capsys.readouterr().err
+            assert f"is inside {inside.parent}, which another run is writing now" in err and "--force or not" in err
+            assert tree(tmp_path) == before
+    # once that run is over (its lock free), --force replaces the folder as before
+    assert main(["run", str(scene), "--out", str(par), "--quiet", "--force"]) == 0
+    assert (par / "metrics.json").is_file() and not staging.exists()
+
+
+def test_a_user_folder_whose_metrics_json_has_a_status_is_not_a_run_folder(tmp_path, capsys):
+    """A user's folder (their metrics.json with a "status" key, report.md, PNGs) was taken for a run folder from
+    before the marker and replaced without --force. Only a metrics.json as the package writes it (a name and a
+    status ok, failed or running) makes an unmarked folder a run folder now."""
+    scene = write_scene(tmp_path, SCENE)
+    mine = tmp_path / "uf"
+    (mine / "plots").mkdir(parents=True)
+    (mine / "metrics.json").write_text('{"status": "draft", "author": "me"}')
+    (mine / "report.md").write_text("# my thesis notes")
+    (mine / "figure_from_my_paper.png").write_bytes(b"\x89PNG mine")
+    (mine / "plots" / "fig2.png").write_bytes(b"\x89PNG mine too")
+    refused(capsys, ["run", str(scene), "--out", str(mine), "--quiet"], tmp_path, str(mine),
+            "not a run folder", "a metrics.json that taichi_sph did not write", "--force")
+    (mine / "metrics.json").write_text('{"name": "thesis", "status": 3}')   # a name, but no status of a run
+    refused(capsys, ["run", str(scene), "--out", str(mine), "--quiet"], tmp_path, "not a run folder")
+    old = tmp_path / "old"   # a run folder from before the marker (every version writes name and status)
+    (old / "plots").mkdir(parents=True)
+    (old / "metrics.json").write_text(json.dumps({"name": "old", "status": "failed", "error": "x"}))
+    (old / "plots" / "a.png").write_bytes(b"png")
+    assert main(["run", str(scene), "--out", str(old), "--quiet"]) == 0
+    assert json.loads((old / "metrics.json").read_text())["status"] == "ok"
+
+
+def _chattr(path: Path, flag: str) -> bool:
+    try:
+        return subprocess.run(["chattr", flag, str(path)], capture_output=True).returncode == 0
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("which", ["out", "staging"])
+def test_an_out_that_cannot_be_renamed_is_refused_before_the_run(tmp_path, capsys, which):
+    """An immutable --out (chattr +i: even root cannot rename it): the whole run computed, then exit 1 with a bare
+    PermissionError at the commit. Now exit 2 before anything is computed ("cannot write there"), as for a staging
+    folder that cannot be written; nothing is touched."""
+    scene = write_scene(tmp_path, SCENE)
+    out = tmp_path / "ro"
+    target = out if which == "out" else ownership.staging_path(out)
+    target.mkdir()
+    if which == "staging":
+        ownership.write_marker(target, "0" * 16)
+    if not _chattr(target, "+i"):
+        pytest.skip("chattr +i needs root and a file system that supports it")
+    try:
+        if os.access(target, os.W_OK):
+            pytest.skip("this file system does not report an immutable folder as read-only")
+        refused(capsys, ["run", str(scene), "--out", str(out), "--quiet"], tmp_path,
+                f"--out (or the folder of name:) {out}: cannot write there ({target} is read-only or immutable",
+                "make it writable or choose another --out")
+    finally:
+        _chattr(target, "-i")
+
+
+def test_dotdot_after_a_symbolic_link_is_read_as_the_os_reads_it(tmp_path, capsys, monkeypatch):
+    """`--out D/S/..` with S a link to the current folder was read lexically (os.path.abspath): the package wrote to
+    D where the shell means the current folder's parent, and with --force replaced D and the user's files in it."""
+    work = tmp_path / "real" / "work"
+    work.mkdir(parents=True)
+    scene = write_scene(work, SCENE)
+    monkeypatch.chdir(work)
+    d = user_folder(tmp_path / "D")
+    (d / "S").symlink_to(work)
+    refused(capsys, ["run", str(scene), "--out", f"{d}/S/..", "--quiet", "--force"], tmp_path,
+            f"--out (or the folder of name:) {tmp_path / 'real'} contains the current folder", "never")
+    before = tree(d)
+    assert main(["run", str(scene), "--out", f"{d}/S/../res", "--quiet"]) == 0
+    assert (tmp_path / "real" / "res" / "metrics.json").is_file() and tree(d) == before
+    assert ownership.absolute(f"{d}/S/../res") == tmp_path / "real" / "res"
+    assert ownership.absolute(f"{d}/T/../res") == d / "res"   # no link: as lexically

@@ -277,3 +277,29 @@ def test_resume_of_a_finished_sweep_says_why_each_edited_run_is_recomputed(tmp_p
     for r, h in zip(m["resume"]["recomputed"], old):
         assert r["reason"].startswith(f"its scene differs (hash {h}, this scene ")
         assert f"run {r['index']} (runs/{r['index']:03d}) recomputed: its scene differs (hash {h}" in err
+
+
+def test_runs_without_resume_after_an_edit_holds_the_finished_runs_it_leaves_out(tmp_path, monkeypatch, capsys):
+    """A hostile user's find: `--runs 0` without --resume after an edit of the scene (every run's hash changed)
+    committed a folder of run 0 alone: the other finished runs were deleted with the old folder, although the docs
+    say the runs left out keep their finished result. They are now held in runs.held/<hash> (as --resume holds
+    them), listed under `held` and logged with where they went."""
+    monkeypatch.setenv("TI_CPU_MAX_NUM_THREADS", "1")
+    scene, out = tmp_path / "sel.yaml", tmp_path / "o"
+    scene.write_text(SCENE)
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet"]) == 0
+    before = {json.loads((out / "runs" / f"{i:03d}" / "metrics.json").read_text())["scene_hash"]:
+              (out / "runs" / f"{i:03d}" / "metrics.json").read_text() for i in range(3)}
+    scene.write_text(SCENE.replace("gradients: [class]", "gradients: [class, r0]"))
+    capsys.readouterr()
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--runs", "0"]) == 0
+    m, err = _metrics(out), capsys.readouterr().err
+    assert m["skipped"] == [1, 2] and m["kept"] == [] and sorted(m["held"]) == sorted(before)
+    for h, text in before.items():   # every finished run of the old scene, byte for byte
+        assert (out / "runs.held" / h / "metrics.json").read_text() == text
+    assert f"--runs: 3 finished runs of {out} this sweep no longer asks for" in err
+    assert f"kept in {out / 'runs.held'}/" in err
+    # and --resume of the old scene reuses them all
+    scene.write_text(SCENE)
+    assert main(["run", str(scene), "--out", str(out), "--arch", "cpu", "--quiet", "--resume"]) == 0
+    assert _metrics(out)["resume"]["reused"] == [0, 1, 2]

@@ -224,7 +224,7 @@ def run(path, out=None, kernel: str = KERNEL.name, h_factor: float | None = None
     path = Path(path)
     if (why := not_a_file(path)) is not None:
         raise CloudError(f"diagnose: {why}")
-    dest = Path(os.path.abspath(out if out is not None else Path("outputs") / f"diagnose_{path.stem}"))
+    dest = ownership.absolute(out if out is not None else Path("outputs") / f"diagnose_{path.stem}")   # as run reads --out
     protected = ownership.protected_paths() + [(Path(os.path.abspath(path)), "the cloud file")]
     words = ownership.OutWords(out="--out", other="another --out")   # diagnose has no scene, so no name:
     ownership.check_target(dest, protected, force, words)   # before the lock: --out / is refused by name

@@ -92,7 +92,7 @@ class RunFolder:
 
         self.words = words if words is not None else ownership.RUN_WORDS   # how the command names --out
 
-        self.dest = Path(os.path.abspath(dest))
+        self.dest = ownership.absolute(dest)
         self.staging = ownership.staging_path(self.dest)
         self.protected = protected
         if self.dest.name.endswith(".staging"):   # another target's staging folder: its run holds that lock

@@ -1,7 +1,8 @@
 """Which paths a run may replace or remove (docs/conventions.md §5): its own run folders, nothing else.
 
 A run folder carries :data:`MARKER` (written when its staging folder is made, with the scene hash) or,
-from before the marker, a run's metrics.json, and it holds only what a run writes. Any
+from before the marker, a metrics.json as this package writes it (:func:`_has_run_metrics`), and it holds only
+what a run writes; a folder that holds a run writing now (its lock, :func:`held_lock`) is never replaced. Any
 other existing path (a folder with other content, a regular file, a symlink) is refused unless the user
 passes --force; a path that contains the current folder, the home folder, the scene file or an input file
 of the scene is never removed, --force or not. One run at a time per target: :func:`target_lock`.
@@ -51,7 +52,19 @@ RUN_WORDS = OutWords()
 
 
 def _abs(path: str | Path) -> Path:
-    return Path(os.path.abspath(os.path.expanduser(str(path))))
+    """``path`` made absolute as the OS reads it: ``..`` after a symbolic link goes up from where the link points
+    (``D/S/..`` with S a link to ``/work/x`` is ``/work``, not D, which os.path.abspath would say); a path without
+    ``..`` keeps its links (a link as --out is itself the target)."""
+    path = os.path.expanduser(str(path))
+    parts = Path(path).parts
+    if ".." in parts:
+        last = len(parts) - 1 - parts[::-1].index("..")
+        head = os.path.realpath(os.path.join(*parts[:last + 1]))   # resolves the links before each ..
+        path = os.path.join(head, *parts[last + 1:])
+    return Path(os.path.abspath(path))
+
+
+absolute = _abs   # for the runner, RunFolder and diagnose: one reading of --out everywhere
 
 
 def _is_tmp(name: str) -> bool:
@@ -85,12 +98,19 @@ def _only_outputs(path: Path, nested: bool = False) -> bool:
     return all(_is_output(entry, nested) for entry in path.iterdir())
 
 
+RUN_STATUSES = ("ok", "failed", "running")   # the statuses a run, a sweep or diagnose writes into its metrics.json
+
+
 def _has_run_metrics(path: Path) -> bool:
+    """Whether ``path`` holds a metrics.json as this package writes it (every run's, sweep's, diagnose's and failure
+    record's, of every version: a ``name`` and a ``status`` of :data:`RUN_STATUSES`); a user's metrics.json with a
+    "status" of its own does not make a folder a run folder."""
     try:
         metrics = json.loads((path / "metrics.json").read_text())
     except (OSError, ValueError, UnicodeDecodeError):
         return False
-    return isinstance(metrics, dict) and "status" in metrics
+    return (isinstance(metrics, dict) and isinstance(metrics.get("name"), str)
+            and metrics.get("status") in RUN_STATUSES)
 
 
 def is_run_folder(path: str | Path) -> bool:
@@ -116,7 +136,9 @@ def describe(path: Path, limit: int = 4) -> str:
         return f"a folder that cannot be listed ({exc.strerror})"
     foreign = [p.name + ("/" if p.is_dir() else "") for p in entries if not _is_output(p, False)]
     if not foreign:
-        return f"a folder of {len(entries)} images or results without a run's metrics.json or {MARKER}"
+        which = "with a metrics.json that taichi_sph did not write (no run's name and status)" \
+            if (path / "metrics.json").is_file() else "without a run's metrics.json"
+        return f"a folder of {len(entries)} images or results {which} or {MARKER}"
     shown = ", ".join(foreign[:limit]) + (", ..." if len(foreign) > limit else "")
     return f"a folder holding {len(foreign)} {'entry' if len(foreign) == 1 else 'entries'} that no run writes " \
            f"({shown})"
@@ -172,6 +194,46 @@ def _mount_below(path: Path) -> Path | None:
     return None
 
 
+LOCK_NAME = re.compile(r"\.(.+)\.taichi_sph-lock")   # :func:`lock_path`'s names
+
+
+def held_lock(path: Path) -> str | None:
+    """What holds the lock file ``path`` (its text, "taichi_sph lock: pid N") if a live run holds it, else None: the
+    flock that :func:`target_lock` takes, probed with a shared lock that is let go at once (a lock left by a killed
+    run is free)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return os.pread(fd, 200, 0).decode(errors="replace").strip() or "a taichi_sph run"
+        except OSError:
+            return None
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+def _live_lock_below(path: Path) -> tuple[Path, str] | None:
+    """(the lock file, its holder) of the first run that is writing now inside the folder ``path`` (its lock
+    ``.NAME.taichi_sph-lock`` lies there, at any depth; links not followed), or None."""
+    if path.is_symlink() or not path.is_dir():
+        return None
+    for root, _dirs, files in os.walk(path):
+        for name in files:
+            if LOCK_NAME.fullmatch(name):
+                holder = held_lock(Path(root) / name)
+                if holder is not None:
+                    return Path(root) / name, holder
+    return None
+
+
 def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, str]], force: bool = False,
                       words: OutWords = RUN_WORDS) -> None:
     """Refuse (OutputError) to replace or remove ``path`` unless it is absent, an empty folder or a run folder;
@@ -187,6 +249,13 @@ def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, s
     never = _never_replaced(path)
     if never is not None:
         raise OutputError(f"{what} {path} is {never}; {words.never}")
+    live = _live_lock_below(path)
+    if live is not None:   # replacing the folder would delete that run's staging folder and lock while it writes
+        lock, holder = live
+        target = lock.parent / LOCK_NAME.fullmatch(lock.name).group(1)
+        raise OutputError(f"{what} {path} holds {target}, which another run is writing now ({holder}; its lock "
+                          f"{lock.name}); taichi_sph never replaces it while that run goes on, --force or not: wait "
+                          f"for it to finish or choose {words.other}")
     if path.is_symlink() or not path.is_dir() or (any(path.iterdir()) and not is_run_folder(path)):
         if not path.is_symlink() and path.parent == Path(os.path.abspath(os.sep)):   # /etc, /usr, /tmp
             raise OutputError(f"{what} {path} is a folder at the top of the file system that is not a run folder of "
@@ -211,6 +280,14 @@ def check_outside_runs(dest: str | Path, force: bool = False) -> None:
     """Refuse (OutputError) an output inside a run folder (or staging folder) of this package: a run into that
     folder replaces it and deletes the output with it, even while the output's run goes on."""
     dest = _abs(dest)
+    for p in dest.parents:   # a live run's DIR or DIR.staging: it commits over (or writes into) the folder, --force or not
+        target = p.with_name(p.name.removesuffix(".staging")) if p.name.endswith(".staging") else p
+        holder = held_lock(lock_path(target)) if target.name else None
+        if holder is not None:
+            raise OutputError(f"--out {dest} is inside {p}, which another run is writing now ({holder}): its "
+                              f"commit would delete what this run writes there, or this run what it writes; "
+                              "taichi_sph never writes there while that run goes on, --force or not: wait for it to "
+                              "finish or choose another --out")
     outer = next((p for p in dest.parents if (p / MARKER).is_file()), None)
     if outer is not None and not force:
         raise OutputError(f"--out {dest} is inside the run folder {outer}: a run into {outer.name} replaces that "
@@ -241,6 +318,25 @@ def check_target(dest: str | Path, protected: list[tuple[Path, str]], force: boo
     check_outside_runs(dest, force)
     check_replaceable(dest, what, protected, force, words)
     check_replaceable(staging_path(dest), "the staging folder", protected, force, words)
+    check_writable(dest, words)
+
+
+def check_writable(dest: Path, words: OutWords = RUN_WORDS) -> None:
+    """Refuse (OutputError) a target whose commit would fail after the whole run: a folder ``dest.parent`` in which
+    the staging folder cannot be made and renamed, or a ``DIR`` (or ``DIR.staging``) that cannot be renamed or
+    emptied (read-only, or immutable: ``chattr +i``, which even root cannot rename). A folder that does not exist
+    yet is made by :func:`target_lock`, which reports its own failure."""
+    dest = _abs(dest)
+    parent = dest.parent
+    if os.path.isdir(parent) and not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"{words.out} {dest}: cannot write there (the folder {parent} is read-only or immutable: "
+                          f"the run makes {dest.name}.staging in it and renames it to {dest.name}); make it writable "
+                          f"or choose {words.other}")
+    for p in (dest, staging_path(dest)):
+        if not p.is_symlink() and p.is_dir() and not os.access(p, os.W_OK | os.X_OK):
+            raise OutputError(f"{words.out} {dest}: cannot write there ({p} is read-only or immutable: the run "
+                              "could not rename or empty it when it commits); make it writable or choose "
+                              f"{words.other}")
 
 
 def staging_kind(folder: Path) -> str | None:

@@ -266,9 +266,10 @@ def run_scene(scene: Scene, out: str | Path | None = None, arch: str | None = No
     console.log(scene.name, f"memory estimate {estimate.summary()}", quiet)
     if scene.sweep:   # a bad --scheduler or executor is refused before any folder is touched
         executor_plan(scene, len(list(expand_sweep(scene))), scheduler)
-    check_outputs(scene, Path(os.path.abspath(dest)), force)
+    dest = ownership.absolute(dest)   # as the OS reads it: D/link/.. is where the link points, up one
+    check_outputs(scene, dest, force)
     with terminate_raises(), ownership.target_lock(dest, lambda msg: console.log(scene.name, msg, quiet)):
-        protected = check_outputs(scene, Path(os.path.abspath(dest)), force)   # again, under the lock
+        protected = check_outputs(scene, dest, force)   # again, under the lock
         rt_cfg = scene.runtime
         try:
             rt = runtime.init(arch=arch or rt_cfg.arch, precision=precision or rt_cfg.precision,

@@ -329,6 +329,12 @@ def run_sweep(scene: Scene, folder: Path, info: dict, run_one: Callable, resume:
                 if resumed["kept"]:
                     console.log(scene.name, f"--runs: {len(resumed['kept'])} runs left out kept from {select.previous}"
                                 " (finished, the same scene)", quiet)
+                if resumed["held"]:
+                    metrics_resume["held"] = resumed["held"]
+                    console.log(scene.name, f"--runs: {len(resumed['held'])} finished runs of {select.previous} this "
+                                "sweep no longer asks for (an earlier version of the scene, or values no longer swept) "
+                                f"kept in {select.previous / HELD}/ (by scene hash; --resume reuses them when they "
+                                "come back)", quiet)
             if resumed["skipped"]:
                 console.log(scene.name, f"--runs: {len(resumed['skipped'])} of {len(combos)} runs not computed "
                             "(resume with --runs to add them)", quiet)
@@ -436,6 +442,17 @@ def _hold_runs(folder: Path, wanted: list[str], previous: Path | None) -> tuple[
     return found, moved
 
 
+def _hold_others(folder: Path, wanted: set[str], by_hash: dict[str, Path]) -> None:
+    """--runs without --resume: copy each finished run of the committed sweep (``by_hash``: its runs/ and runs.held/)
+    whose scene hash no combination of this sweep has (an earlier version of the scene, a value no longer swept)
+    into folder/runs.held/<hash>, as --resume does, so that the commit does not delete it with the old folder (docs/
+    studies.md); a run of a hash this sweep has is kept at its index, or computed again there."""
+    for h, src in sorted(by_hash.items()):
+        if h not in wanted and not (folder / HELD / h).exists():
+            (folder / HELD).mkdir(exist_ok=True)
+            _copy_run(src, folder / HELD / h)
+
+
 def _finished_hash(run_dir: Path) -> str | None:
     """The scene hash of a finished run's folder, else None."""
     try:
@@ -507,6 +524,8 @@ def _run_all(scene: Scene, combos: list, folder: Path, info: dict, run_one: Call
     if resume:   # finished runs found by hash wherever they are, before any index is emptied; none is lost
         found, moved = _hold_runs(folder, wanted, select.previous)
         by_hash = {**by_hash, **found}
+    elif keep_left_out:   # --runs without --resume: a finished run of DIR that no run of this sweep has is held too
+        _hold_others(folder, {scene_hash(sub, info["arch"], info["precision"]) for _, sub in combos}, by_hash)
     for index, (params, sub) in enumerate(combos):
         task = RunTask(index, len(combos), params, absolute_paths(sub), folder, info, quiet, run_one)
         done = task.run_dir / "metrics.json"
