@@ -41,6 +41,7 @@ CASES = {
     "relax_class": {"relax": {"gradient": "class", "threshold": 1e-9, "max_iterations": 20}},
     "relax_r1": {"relax": {"gradient": "r1", "threshold": 1e-9, "max_iterations": 20}},
     "relax_fire": {"relax": {"gradient": "class", "method": "fire", "threshold": 1e-9, "max_iterations": 20}},
+    "relax_lattice": {"relax": {"gradient": "class", "start": "lattice", "threshold": 1e-9, "max_iterations": 20}},
     "stokes": {"stokes": {"gradients": ["class", "r0", "r1"]}},
     "diffusion_cg": {"diffusion": {"solver": "cg", "maxiter": 50}},
     "diffusion_auto": {"diffusion": {"maxiter": 50}},

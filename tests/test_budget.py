@@ -25,6 +25,7 @@ STAGES = {
     "relax_class": {"relax": RELAX},
     "relax_r1": {"relax": dict(RELAX, gradient="r1")},
     "relax_fire": {"relax": dict(RELAX, method="fire")},
+    "relax_lattice": {"relax": dict(RELAX, start="lattice")},
     "stokes": {"stokes": {"gradients": ["class", "r0", "r1"]}},
     "diffusion_cg": {"diffusion": {"solver": "cg", "maxiter": 50}},
     "diffusion_strong": {"diffusion": {"laplacian": "strong", "solver": "gmres", "maxiter": 50}},
@@ -41,10 +42,6 @@ STAGES = {
 # (stage, dim, interior nodes, measured peak GiB): benchmarks/bench_memory.py, 2026-12-24
 MEASURED = [
     ("cloud", 2, 10**5, 0.203), ("cloud", 2, 10**6, 0.357), ("cloud", 3, 10**4, 0.201), ("cloud", 3, 10**5, 0.216),
-    ("relax_class", 2, 10**5, 0.301), ("relax_class", 2, 10**6, 0.840), ("relax_class", 3, 10**5, 0.378),
-    ("relax_r1", 2, 3 * 10**5, 0.444), ("relax_r1", 2, 10**6, 0.994), ("relax_r1", 3, 10**4, 0.269),
-    ("relax_r1", 3, 10**5, 0.419),
-    ("relax_fire", 2, 10**6, 0.854),
     ("stokes", 2, 10**5, 0.276), ("stokes", 2, 10**6, 0.516), ("stokes", 3, 10**5, 0.304),
     ("diffusion_cg", 2, 10**5, 0.398), ("diffusion_cg", 2, 10**6, 1.947), ("diffusion_cg", 3, 10**4, 0.321),
     ("diffusion_cg", 3, 10**5, 1.103),
@@ -57,10 +54,12 @@ MEASURED = [
     ("advect", 3, 10**5, 0.355),
     # taichi-sph run of the case's scene under /usr/bin/time -v, 2026-12-24 (dopri5's 7 stages: 103 B a node more)
     ("advect_dopri5", 2, 3 * 10**5, 0.460), ("advect_dopri5", 2, 10**6, 0.889), ("advect_rkc", 2, 3 * 10**5, 0.421),
-    ("all", 2, 10**5, 0.538), ("all", 2, 10**6, 2.562),
+    # all: `python benchmarks/bench_memory.py --cases all --sizes 2:1e5,2:1e6`, 2026-12-25 13:40 UTC (relax builds no
+    # cloud table since; 0.538 and 2.562 GiB on 2026-12-24)
+    ("all", 2, 10**5, 0.546), ("all", 2, 10**6, 2.703),
     # benchmarks/bench_memory.py, 2026-12-25 (3D 3e5; the 3D strong and Fatehi-Manzari Laplacians at 1e5)
     ("cloud", 3, 3 * 10**5, 0.265), ("stokes", 3, 3 * 10**5, 0.406), ("diffusion_cg", 3, 3 * 10**5, 2.624),
-    ("relax_fire", 3, 3 * 10**5, 0.681), ("diffusion_strong", 3, 10**5, 2.225), ("diffusion_fm", 3, 10**5, 0.593),
+    ("diffusion_strong", 3, 10**5, 2.225), ("diffusion_fm", 3, 10**5, 0.593),
 ]
 
 
@@ -75,23 +74,40 @@ MEASURED = [
 PEAK14 = 3.01
 MEASURED_WIDE = [
     ("cloud", 2, 10**5, 3, "f64", 0.205), ("stokes", 2, 10**5, 3, "f64", 0.276),
-    ("advect", 2, 10**5, 3, "f64", 0.294), ("relax_class", 2, 10**5, 3, "f64", 0.411),
-    ("relax_r1", 2, 10**5, 3, "f64", 0.434), ("diffusion_cg", 2, 10**5, 3, "f64", 1.183),
+    ("advect", 2, 10**5, 3, "f64", 0.294), ("diffusion_cg", 2, 10**5, 3, "f64", 1.183),
     ("cloud", 2, 10**6, 3, "f64", 0.356), ("stokes", 2, 10**6, 3, "f64", 0.522),
     ("advect", 2, 10**6, 3, "f64", 0.692), ("cloud", 3, 10**5, 3, "f64", 0.219),
     ("stokes", 3, 10**5, 3, "f64", 0.306), ("advect", 3, 10**5, 3, "f64", 0.328),
-    ("relax_class", 2, 10**6, 3, "f64", 2.21), ("relax_r1", 2, 10**6, 3, "f64", 2.386),
-    ("relax_class", 3, 10**5, 3, "f64", 1.678), ("relax_r1", 3, 10**5, 3, "f64", 1.735),
-    ("relax_class", 3, 10**4, 3, "f64", 0.406), ("relax_r1", 3, 10**4, 3, "f64", 0.418),
-    ("diffusion_cg", 3, 10**4, 3, "f64", 1.107), ("relax_class", 3, 3 * 10**4, 3, "f64", 0.706),
-    ("relax_r1", 3, 3 * 10**4, 3, "f64", 0.73), ("diffusion_fm", 2, 10**5, 3, "f64", 0.84),
+    ("diffusion_cg", 3, 10**4, 3, "f64", 1.107), ("diffusion_fm", 2, 10**5, 3, "f64", 0.84),
     ("diffusion_strong", 2, 10**5, 3, "f64", 2.611), ("diffusion_cg", 3, 3 * 10**4, 3, "f64", 3.121),
     ("diffusion_fm", 2, 3 * 10**5, 3, "f64", 2.129), ("diffusion_strong", 2, 3 * 10**5, 3, "f64", 7.479),
     ("diffusion_cg", 2, 10**6, 3, "f64", 9.317), ("cloud", 2, 10**6, 1.2, "f32", 0.323),
     ("stokes", 2, 10**6, 1.2, "f32", 0.456), ("advect", 2, 10**6, 1.2, "f32", 0.513),
-    ("relax_class", 2, 10**6, 1.2, "f32", 1.009),
+    ]
+# relax, after the skin list stopped building the cloud's table (core.grid.SkinList sized by Cloud.table_width),
+# which every relax peak above had held: `python benchmarks/bench_memory.py --cases relax_class,relax_r1,relax_fire
+# --sizes 2:1e5,2:3e5,2:1e6,3:1e4,3:1e5`, the same with `--cases relax_class,relax_r1 --sizes 2:1e5,2:1e6,3:1e4,3:3e4,
+# 3:1e5 --h-factor 3`, `--cases relax_class --sizes 2:1e6 --precision f32`, `--cases relax_fire --sizes 3:3e5` and
+# `--cases relax_lattice --sizes 2:1e5,2:1e6,3:1e5`, 2026-12-25 13:20-13:40 UTC, load 2-4 (docs/bad_input.md "Budgets")
+MEASURED_RELAX = [
+    ("relax_class", 2, 10**5, 1.2, "f64", 0.291), ("relax_r1", 2, 10**5, 1.2, "f64", 0.308),
+    ("relax_fire", 2, 10**5, 1.2, "f64", 0.288), ("relax_class", 2, 3 * 10**5, 1.2, "f64", 0.442),
+    ("relax_r1", 2, 3 * 10**5, 1.2, "f64", 0.498), ("relax_fire", 2, 3 * 10**5, 1.2, "f64", 0.365),
+    ("relax_class", 2, 10**6, 1.2, "f64", 0.98), ("relax_r1", 2, 10**6, 1.2, "f64", 1.159),
+    ("relax_fire", 2, 10**6, 1.2, "f64", 0.738), ("relax_class", 3, 10**4, 1.2, "f64", 0.263),
+    ("relax_r1", 3, 10**4, 1.2, "f64", 0.267), ("relax_fire", 3, 10**4, 1.2, "f64", 0.263),
+    ("relax_class", 3, 10**5, 1.2, "f64", 0.341), ("relax_r1", 3, 10**5, 1.2, "f64", 0.397),
+    ("relax_fire", 3, 10**5, 1.2, "f64", 0.341), ("relax_fire", 3, 3 * 10**5, 1.2, "f64", 0.571),
+    ("relax_class", 2, 10**5, 3, "f64", 0.343), ("relax_r1", 2, 10**5, 3, "f64", 0.365),
+    ("relax_class", 2, 10**6, 3, "f64", 1.54), ("relax_r1", 2, 10**6, 3, "f64", 1.719),
+    ("relax_class", 3, 10**4, 3, "f64", 0.329), ("relax_r1", 3, 10**4, 3, "f64", 0.338),
+    ("relax_class", 3, 3 * 10**4, 3, "f64", 0.496), ("relax_r1", 3, 3 * 10**4, 3, "f64", 0.51),
+    ("relax_class", 3, 10**5, 3, "f64", 1.028), ("relax_r1", 3, 10**5, 3, "f64", 1.085),
+    ("relax_class", 2, 10**6, 1.2, "f32", 0.861),
+    ("relax_lattice", 2, 10**5, 1.2, "f64", 0.297), ("relax_lattice", 2, 10**6, 1.2, "f64", 1.004),
+    ("relax_lattice", 3, 10**5, 1.2, "f64", 0.344),
 ]
-CASES = [(s, d, n, 1.2, "f64", p) for s, d, n, p in MEASURED] + MEASURED_WIDE
+CASES = [(s, d, n, 1.2, "f64", p) for s, d, n, p in MEASURED] + MEASURED_WIDE + MEASURED_RELAX
 
 
 def scene_data(stage: str, dim: int, n: int, h_factor: float = 1.2, precision: str = "f64", **runtime) -> dict:

@@ -336,3 +336,19 @@ def test_a_table_too_large_for_one_array_is_refused_when_built_not_at_constructi
                                          r"than the .* GiB one table can hold \(Taichi indexes") as exc:
         capped.nbr
     assert "O(N^2)" not in str(exc.value)
+
+
+def test_a_relaxation_builds_its_skin_list_without_the_clouds_table():
+    """The skin list is sized from Cloud.table_width, which does not build the cloud's (N, K) table: a relax stage
+    held both before (0.13 GiB of a 2D 10^6 run's peak), and only the Laplacians read the cloud's."""
+    from taichi_sph.config import RelaxConfig
+    from taichi_sph.operators.gradients import Operators
+    from taichi_sph.relax import relax_cloud
+
+    arrays = make_cloud("halton", 2, 2000, [[0.0, 0.0], [1.0, 1.0]], layers=2, seed=0)
+    cloud = Cloud(arrays)
+    cloud.rebuild()
+    width = cloud.table_width
+    relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient="class", threshold=0.3, method="fire"))
+    assert cloud._nbr is None
+    assert cloud.table_width == width == cloud.capacity   # the table built now has the width the list was sized by

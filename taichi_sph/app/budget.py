@@ -2,7 +2,7 @@
 scene alone (no Taichi, so ``validate`` runs the same checks) and refused with exit 2 when over budget.
 
 The estimate is a sum of terms: the cloud (nodes including boundary layers, operator arrays, and the cloud's
-neighbour table where a stage builds it: relax and diffusion, :func:`table_columns`) and one term per stage
+neighbour table where a stage builds it: diffusion, :func:`table_columns`; relax builds a skin list) and one term per stage
 (:data:`STAGE_TERMS`; a new stage that allocates much adds its own). It is
 an upper estimate on uniform clouds: clustered clouds may need more, and the run checks again as it goes.
 """
@@ -149,23 +149,30 @@ def _cloud(scene, s: Size) -> dict:
     if "r1" in scene.gradients_used():
         per_node += R1_MATRICES * s.dim * s.dim * real
     out = {"nodes": s.n_total * per_node}
-    if table_columns(scene, s):   # the cloud's table (core.cloud.Cloud.nbr): built only by the stages that need it
+    if "diffusion" in table_columns(scene, s):   # the cloud's table (core.cloud.Cloud.nbr): the Laplacians' only
         out["neighbour table"] = s.n_total * cloud_columns(s) * 4
     return out
 
 
 # relax: the skin list (int32, table_columns' relax columns) and RELAX_ARRAYS float64 vectors a node, times
-# RELAX_SCALE, plus r1's B matrices (RELAX_R1_MATRICES dim x dim float64 a node); the cloud's own table is in _cloud
-# (the skin list is sized from it: core.grid.SkinList reads Cloud.capacity, which builds it); fitted to measured
+# RELAX_SCALE, plus r1's B matrices (RELAX_R1_MATRICES dim x dim float64 a node); the cloud's own table is not
+# built (core.grid.SkinList is sized by Cloud.table_width); fitted to measured
 # peaks (docs/bad_input.md "Budgets"): 2D 460 B a node above the cloud alone (class), 620 (r1), 3D 940 (class) at
 # h = 1.2 dx; 2D 1e6 at h = 3 dx 1.85 GiB above it (class), 3D 1e5 1.46
 RELAX_ARRAYS, RELAX_SCALE, RELAX_R1_MATRICES = 12, 1.5, 6
+# ... and for FIRE on an active set (method active, and auto in 2D, which runs it from 8000 moving nodes: counted
+# for every size, a few MB below that) its sets, marks and partial rebuilds, bytes a node in f64: 2D 1e6 peaked 250 B
+# a node above FIRE (0.98 against 0.74 GiB, 2026-12-25), 3e5 the same; the lattice start's placement 0.02 GiB more at
+# 1e6; f32 0.86 GiB
+ACTIVE_BYTES = 320
 
 
 def _relax(scene, cfg, s: Size) -> dict:
     per_node = RELAX_SCALE * (table_columns(scene, s)["relax"] * 4 + s.dim * 8 * RELAX_ARRAYS)
     if cfg.gradient == "r1":
         per_node += RELAX_R1_MATRICES * s.dim * s.dim * 8
+    if cfg.method == "active" or (cfg.method == "auto" and s.dim == 2):
+        per_node += ACTIVE_BYTES * (1 + real_bytes(scene) / 8) / 2   # about half of them reals
     return {"relax": STAGE_BYTES + s.n_total * per_node}
 
 

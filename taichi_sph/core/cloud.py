@@ -154,6 +154,12 @@ class Cloud:
         return max(8, int(1.5 * expected) + 8)
 
     @property
+    def table_width(self) -> int:
+        """Columns of the neighbour table without building it: the table's once built, else the initial capacity
+        (1.5 x the expected neighbours + 8), which lists sized from the cloud's (core.grid.SkinList) start from."""
+        return self._nbr.shape[1] if self._nbr is not None else self._capacity0
+
+    @property
     def capacity(self) -> int:
         """Columns K of the neighbour table (builds the table if it is stale); the last one is scratch."""
         return self.nbr.shape[1]

@@ -495,7 +495,7 @@ class SkinList:
         # cloud's: rows of 2.25 (R + skin) instead of 3 (docs/relax.md, "The skin list's cells")
         self.grid = CellGrid(cloud.initial_device(), cloud.box, self.radius, cloud.ti_real)
         grow = (self.radius / cloud.radius) ** dim
-        self.nbr = ti.ndarray(ti.i32, shape=(n, int(cloud.capacity * grow) + 4))
+        self.nbr = ti.ndarray(ti.i32, shape=(n, int(cloud.table_width * grow) + 4))   # the cloud's own is not built
         self.nbr_count = ti.ndarray(ti.i32, shape=n)
         self.x_build = ti.ndarray(ti.types.vector(dim, cloud.ti_real), shape=n)
         self.builds = 0
