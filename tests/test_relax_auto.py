@@ -113,6 +113,27 @@ def test_without_fire_the_reference_is_the_sweep_s_first_method_and_auto_is_its_
     assert {r["method_ran"] for r in by["auto"]} == {"fire"} and {r["method"] for r in by["auto"]} == {"auto"}
 
 
+def test_runs_from_the_lattice_start_are_their_own_method_in_the_study():
+    """relax.start: lattice (the run's relax.details.start) is filed as <method>_lattice, compared with the method
+    from the given cloud: a sweep over relax.start alone compares the two starts."""
+    from taichi_sph.studies.relax_methods import LATTICE_SUFFIX, _by_method
+
+    runs = []
+    for start, scale in (("given", 1.0), ("lattice", 0.5)):
+        for r in _rows("fire", scale, 2.0):
+            relax = {"threshold": 0.3, "method": "fire", "gradient": "r1", "details": {}}
+            if start == "lattice":
+                relax["details"] = {"start": {"lattice": "hexagonal"}}
+            runs.append({"status": "ok", "params": {}, "cloud": {"n_interior": r["n"], "dx": r["dx"]}, "relax": relax,
+                         "diffusion": {"laplacian": "weak", "gradient": "r1", "error_l2": r["error_l2"],
+                                       "error_max": r["error_l2"]}})
+    by = _by_method(runs)
+    assert list(by) == ["fire", "fire" + LATTICE_SUFFIX]
+    (e,) = compare(by)
+    assert (e["method"], e["reference"]) == ("fire_lattice", "fire")
+    assert e["error_ratio_gmean"] == pytest.approx(0.5, rel=1e-12) and not e["within"]
+
+
 def test_compare_accepts_equal_results_and_pairs_only_common_sizes():
     (e,) = compare({"fire": _rows("fire", 1.0, 2.0), "active": _rows("active", 1.05, 2.0, ns=(400, 1600))})
     assert e["n"] == [400, 1600] and e["error_ratio_gmean"] == pytest.approx(1.05, rel=1e-12)

@@ -36,9 +36,10 @@ CELLS: dict[str, tuple[str, tuple[str, ...], Callable]] = {
     "diffusion_convergence": ("diffusion", ("diffusion.laplacian", "diffusion.gradient", "relax.threshold", "cloud.n"),
                               lambda s: (s.diffusion.laplacian, s.diffusion.gradient, _relax_threshold(s), s.cloud.n)),
     "gamma_sweep": ("advect", ("advect.gamma", "cloud.n"), lambda s: (s.advect.gamma, s.cloud.n)),
-    "relax_methods": ("diffusion", ("relax.method", "diffusion.laplacian", "diffusion.gradient", "relax.threshold",
-                                    "cloud.n"),
-                      lambda s: (s.relax.method if s.relax is not None else None, s.diffusion.laplacian,
+    "relax_methods": ("diffusion", ("relax.method", "relax.start", "diffusion.laplacian", "diffusion.gradient",
+                                    "relax.threshold", "cloud.n"),
+                      lambda s: (s.relax.method if s.relax is not None else None,
+                                 s.relax.start if s.relax is not None else None, s.diffusion.laplacian,
                                  s.diffusion.gradient, _relax_threshold(s), s.cloud.n)),
 }
 

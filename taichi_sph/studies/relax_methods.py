@@ -26,18 +26,21 @@ CSV_NAME = "relax_methods.csv"   # the rows of every method, at the top of the s
 REFERENCE = "fire"
 ERROR_RATIO_TOLERANCE = 0.10     # geometric-mean error ratio within 1 +- this
 ORDER_TOLERANCE = 0.15           # fitted orders within +- this
+LATTICE_SUFFIX = "_lattice"      # a method's runs from the lattice start (relax.start: lattice), apart from its own
 
 
 def _by_method(runs: list[dict]) -> dict[str, list[dict]]:
     """Rows of the convergence table per relax method the scene asked for (``auto`` apart from the method it picked,
-    which each row keeps as ``method_ran``), in the order of the sweep's runs; the raw cloud (threshold null) is
-    left out."""
+    which each row keeps as ``method_ran``; a method from the lattice start as ``<method>_lattice``), in the order
+    of the sweep's runs; the raw cloud (threshold null) is left out."""
     out: dict[str, list[dict]] = {}
     for run in runs:
         relax = run.get("relax")
         if not isinstance(relax, dict) or relax.get("threshold") is None:
             continue
         asked = str(relax.get("method_requested") or relax.get("method"))
+        if isinstance(relax.get("details"), dict) and "start" in relax["details"]:   # relax.start: lattice
+            asked += LATTICE_SUFFIX
         for row in rows_of([run]):
             out.setdefault(asked, []).append(dict(row, method=asked, method_ran=relax.get("method")))
     return out
