@@ -574,3 +574,71 @@ def test_pysph_npz_of_two_particle_arrays_says_which_it_read(tmp_path, cloud):
     path = tmp_path / "fluid_100.npz"
     np.savez(path, version=2, particles=particles, solver_data={"t": 0.5})
     assert "particle arrays not read: probe, wall (read: 'fluid')" in read_cloud(path, dim=2).notes
+
+
+# A hostile user's find (2026-12-25): `validate` passed these cloud files and `run` refused them (exit 2), some
+# only once Taichi had started; a file of coordinates ~1e300 also printed NumPy's `RuntimeWarning: overflow
+# encountered in reduce` first, and a unit square with one node at 1e7 was refused as lying "on a line". Both now
+# refuse them, before anything is computed, with the message of readers.check_contents (or check_span).
+_LATTICE = np.stack(np.meshgrid(*[np.linspace(0.025, 0.975, 20)] * 2), axis=-1).reshape(-1, 2)
+_BAD_FILES = {
+    "allfixed": (np.c_[_LATTICE, np.ones(400)], "x,y,fixed",
+                 "every one of its 400 nodes is fixed: no moving node to compute on; expected some nodes with "
+                 "fixed = 0 (or no fixed column: every node then moves)"),
+    "negvol": (np.c_[_LATTICE, np.full(400, -1e-3)], "x,y,volume",
+               "node 0 (0-based, in file order) has volume -0.001 (400 of 400 nodes); expected a positive finite "
+               "volume"),
+    "zerovol": (np.c_[_LATTICE, np.r_[np.full(7, 2e-3), 0.0, np.full(392, 2e-3)]], "x,y,volume",
+                "node 7 (0-based, in file order) has volume 0.0 (1 of 400 nodes); expected a positive finite volume"),
+    "nanvol": (np.c_[_LATTICE, np.full(400, np.nan)], "x,y,volume",
+               "node 0 (0-based, in file order) has volume nan (400 of 400 nodes); expected a positive finite volume"),
+    "huge": (_LATTICE * 1e300, "x,y",
+             "its bounding box [[2.5e+298, 2.5e+298], [9.75e+299, 9.75e+299]] spans 9.5e+299; expected a domain at "
+             "most 1e+30 across"),
+    "hugeoff": (_LATTICE + 1e12, "x,y",
+                "its bounding box [[1e+12, 1e+12], [1e+12, 1e+12]] (400 nodes) lies 1e+12 from the origin, where "
+                "float64 resolves only steps of 0.00022 (eps |x|), more than 0.001 of the node spacing dx = 0.0475"),
+    "tiny": (_LATTICE * 1e-300, "x,y",
+             "its node spacing dx = (|box| / n)^(1/d) would be about 4.75e-302 (400 nodes in the bounding box "
+             "[[2.5e-302, 2.5e-302], [9.75e-301, 9.75e-301]]), less than 1e-30"),
+    "outlier": (np.r_[_LATTICE, [[1e7, 1e7]]], "x,y",
+                "node 400 (0-based, in file order) at [10000000.0, 10000000.0] lies far from the others: 1.41e+07 "
+                "from the nearest, while the other 400 span 0.95; its bounding box gives a node spacing "
+                "(|box| / N)^(1/d) of 4.99e+05, against 0.0475 without it, and with it the nodes seem to lie on a "
+                "line; expected every node near the others (remove it, or correct its coordinates)"),
+}
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")   # no NumPy overflow warning on the way (huge)
+@pytest.mark.parametrize("name", sorted(_BAD_FILES))
+def test_validate_refuses_the_cloud_files_run_refuses_with_its_message(tmp_path, capsys, name):
+    from taichi_sph.app.cli import main
+    from taichi_sph.core.build import load_cloud
+
+    rows, header, why = _BAD_FILES[name]
+    path = tmp_path / f"{name}.csv"
+    np.savetxt(path, rows, delimiter=",", header=header, comments="")
+    scene = tmp_path / "s.yaml"
+    scene.write_text(f"name: s\ncloud: {{layout: file, path: {path}}}\nstokes: {{}}\noutputs: {{image: false}}\n")
+    said = f"cloud.path: {path}: {why}"
+    assert main(["validate", str(scene)]) == 2
+    assert said in capsys.readouterr().err
+    assert main(["run", str(scene), "--out", str(tmp_path / "o")]) == 2
+    assert said in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(CloudError) as got:   # the library's reader of a file cloud: the same check, not a copy
+        load_cloud(path, 2)
+    assert why in str(got.value)
+
+
+def test_a_huge_file_cloud_inside_a_given_domain_is_left_to_the_domain_checks(tmp_path):
+    """The bounding-box scale check is the run's only without a domain: with cloud.domain the nodes are checked
+    against it instead (readers.check_contents, region)."""
+    from taichi_sph.core.readers import check_cloud_file
+    from taichi_sph.errors import SceneError
+
+    path = tmp_path / "huge.csv"
+    np.savetxt(path, _LATTICE * 1e300, delimiter=",", header="x,y", comments="")
+    assert check_cloud_file(path, "", 2, domain=True) == 400
+    with pytest.raises(SceneError, match=r"spans 9.5e\+299; expected a domain at most 1e\+30 across"):
+        check_cloud_file(path, "", 2, domain=False)

@@ -255,7 +255,7 @@ def _resolve_path(scene: Scene, base: Path | None, prefix: str) -> None:
             scene.cloud.path = str(c)
             from taichi_sph.core.readers import check_cloud_file
 
-            check_cloud_file(c, prefix, scene.dim)
+            check_cloud_file(c, prefix, scene.dim, domain=scene.cloud.domain is not None)
             return
     other = next((c for c in candidates if not (not_a_file(c) or "").startswith("no such file")), None)
     if other is not None:   # a folder, a pipe, a dead link, a loop, a name too long

@@ -318,7 +318,7 @@ def load_cloud(path, dim: int | None = None) -> CloudArrays:
 
 def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     """A cloud file of any format; volumes, fixed flags and layers completed as the module docstring says."""
-    from taichi_sph.core.readers import read_cloud
+    from taichi_sph.core.readers import check_contents, read_cloud
 
     c = read_cloud(cfg.path, dim)
     notes = list(c.notes)
@@ -333,12 +333,7 @@ def file_cloud(cfg, dim: int, kernel, gradients: list) -> CloudArrays:
     fixed = np.zeros(n, bool) if c.fixed is None else c.fixed
     if c.fixed is None:
         notes.append("no fixed flags in the file: every node moves")
-    n_moving = int(np.count_nonzero(~fixed))
-    if n_moving == 0:   # added layers are fixed too
-        raise CloudError(f"cloud.path: {cfg.path}: every one of its {n} nodes is fixed: no moving node to compute "
-                         "on; expected some nodes with fixed = 0 (or no fixed column: every node then moves)")
-    if region is None and n > 1:   # before a volume |box| / N underflows (to 0 once Taichi flushes denormals)
-        check_scale(np.array([c.x.min(axis=0), c.x.max(axis=0)]), max(n_moving, 1), "cloud")
+    n_moving = check_contents(cfg.path, c, region is not None)   # validate's checks of the file, before any volume
     if c.volume is None:
         if region is not None:
             measure, what = region.measure(), "|Omega|"

@@ -145,7 +145,8 @@ def check_scale(box, n: int, where: str = "cloud.domain") -> float:
     """Refuse a domain float64 cannot carry: its extent, its distance from the origin against the node spacing
     dx = (|box| / n)^(1/d), or dx itself; returns dx."""
     box = np.asarray(box, dtype=np.float64)
-    lengths = box[1] - box[0]
+    with np.errstate(over="ignore"):   # sides of a box at +-1e308 overflow to inf: refused below, without a warning
+        lengths = box[1] - box[0]
     extent = float(np.max(lengths))
     if not (np.all(np.isfinite(box)) and extent <= MAX_EXTENT):
         span = f"spans {extent:.3g}" if math.isfinite(extent) else "overflows float64"
@@ -284,6 +285,13 @@ def first_non_finite(x: np.ndarray) -> int | None:
     return int(bad[0]) if len(bad) else None
 
 
+def bad_volumes(volume: np.ndarray) -> np.ndarray:
+    """The nodes whose volume is not a positive finite number (NaN, infinite, zero or negative), in order: the one
+    volume test of a cloud's check (:func:`check_values`) and a cloud file's (readers.check_contents)."""
+    volume = np.asarray(volume, dtype=np.float64)
+    return np.flatnonzero(~((volume > 0) & np.isfinite(volume)))
+
+
 def check_values(c: CloudArrays) -> None:
     """The O(N) checks of a cloud's values (Cloud makes them for any arrays): finite positions, its scale,
     positive finite volumes, a moving node. (Moving nodes outside the domain are a scene's error, check_cloud's: an
@@ -291,8 +299,8 @@ def check_values(c: CloudArrays) -> None:
     if (bad := first_non_finite(c.x)) is not None:
         raise CloudError(f"cloud: node {bad} has a non-finite position {c.x[bad].tolist()}")
     check_scale(c.domain, max(c.n_interior, 1), "cloud")   # a file's cloud too: coordinates of 1e-160, 1e40
-    if not np.all(c.volume > 0) or not np.all(np.isfinite(c.volume)):
-        bad = int(np.flatnonzero(~(c.volume > 0) | ~np.isfinite(c.volume))[0])
+    if len(bad := bad_volumes(c.volume)):
+        bad = int(bad[0])
         raise CloudError(f"cloud: node {bad} has volume {c.volume[bad]}, expected a positive finite volume")
     if c.n_interior == 0:
         raise CloudError("cloud: no moving (interior) node")

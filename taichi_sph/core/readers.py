@@ -27,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from taichi_sph.core.layouts import RESOLUTION, first_non_finite
+from taichi_sph.core.layouts import RESOLUTION, bad_volumes, check_scale, first_non_finite
 from taichi_sph.errors import CloudError, SceneError
 from taichi_sph.files import not_a_file, sha256_of
 
@@ -602,17 +602,63 @@ FLAT = 1e-6   # a cloud thinner than this across, against its extent along it, l
 def check_span(path: Path, x: np.ndarray) -> None:
     """CloudError if the nodes lie on a line or plane that is not along an axis (a diagonal line: every axis has an
     extent, and layouts.check_scale, which refuses a flat bounding box, lets it through): the smallest principal
-    spread is below FLAT times the largest. The volumes and kernel sums of such a cloud are not d-dimensional."""
-    if not np.all(np.ptp(x, axis=0) > 0):
-        return   # a flat bounding box: check_scale names its axis (or the rounding that lost it)
-    centred = x - x.mean(axis=0)
-    centred /= np.max(np.abs(centred))   # of size 1: the products of coordinates of 1e-162 underflow
-    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(centred.T @ centred), 0.0))   # ascending
+    spread is below FLAT times the largest. The volumes and kernel sums of such a cloud are not d-dimensional. A
+    cloud that is flat only because one node lies far from the others (a unit square and a node at 1e7) is named by
+    that node (:func:`far_node`)."""
+    with np.errstate(over="ignore"):   # coordinates of +-1e308: their extent is inf, still an extent
+        if not np.all(np.ptp(x, axis=0) > 0):
+            return   # a flat bounding box: check_scale names its axis (or the rounding that lost it)
+    scale = float(np.max(np.abs(x)))
+    y = x / scale   # of size 1: no sum or product of coordinates of 1e300 overflows, nor of 1e-162 underflows
+    spread = _spread(y)
     if not spread[0] > FLAT * spread[-1]:
         d = x.shape[1]
+        if (far := far_node(y)) is not None:
+            raise CloudError(far_message(path, x, far, scale, "line" if d == 2 else "line or plane"))
         raise CloudError(f"cloud.path: {path}: the nodes lie on a {'line' if d == 2 or spread[1] <= FLAT * spread[-1] else 'plane'} "
                          f"(their spread across it is {spread[0] / spread[-1]:.2g} of their spread along it, less "
                          f"than {FLAT:g}); expected a {d}D cloud")
+
+
+def _spread(y: np.ndarray) -> np.ndarray:
+    """The principal spreads (ascending) of the positions y (of size about 1)."""
+    centred = y - y.mean(axis=0)
+    centred /= np.max(np.abs(centred))   # of size 1: the products of coordinates of 1e-162 underflow
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(centred.T @ centred), 0.0))   # ascending
+
+
+def far_node(y: np.ndarray) -> int | None:
+    """The node farthest from the median of the positions y (of size about 1) when it alone makes the cloud look
+    flat: without it the others are a d-dimensional cloud (no axis without extent, no principal spread below FLAT
+    of the largest). None otherwise. O(N), on the path of a refusal only."""
+    if len(y) < 4:
+        return None
+    i = int(np.argmax(np.sum((y - np.median(y, axis=0)) ** 2, axis=1)))
+    rest = np.delete(y, i, axis=0)
+    if not np.all(np.ptp(rest, axis=0) > 0):
+        return None
+    spread = _spread(rest)
+    return i if spread[0] > FLAT * spread[-1] else None
+
+
+def _box_spacing(lengths: np.ndarray, n: int) -> float:
+    """(prod lengths / n)^(1/d), in logs (no product overflows or underflows)."""
+    with np.errstate(divide="ignore"):
+        return float(np.exp((np.sum(np.log(lengths)) - math.log(n)) / len(lengths)))
+
+
+def far_message(path: Path, x: np.ndarray, i: int, scale: float, flat: str) -> str:
+    """Node i far from the others: where it is, how far, and the spacing the bounding box it stretches implies."""
+    y = x / scale
+    others = np.delete(y, i, axis=0)
+    gap = float(np.sqrt(np.min(np.sum((others - y[i]) ** 2, axis=1)))) * scale
+    lengths, rest = np.ptp(y, axis=0) * scale, np.ptp(others, axis=0) * scale
+    n = len(x)
+    return (f"cloud.path: {path}: node {i} (0-based, in file order) at {x[i].tolist()} lies far from the others: "
+            f"{gap:.3g} from the nearest, while the other {n - 1} span {float(np.max(rest)):.3g}; its bounding box "
+            f"gives a node spacing (|box| / N)^(1/d) of {_box_spacing(lengths, n):.3g}, against "
+            f"{_box_spacing(rest, n - 1):.3g} without it, and with it the nodes seem to lie on a {flat}; expected "
+            "every node near the others (remove it, or correct its coordinates)")
 
 
 def _box_of(path: Path, domain, dim: int) -> np.ndarray:
@@ -629,35 +675,60 @@ def _box_of(path: Path, domain, dim: int) -> np.ndarray:
     return d
 
 
-def check_cloud_file(path: str | Path, prefix: str = "", dim: int | None = None) -> int:
-    """Refuse a cloud file that :func:`read_cloud` refuses (this package's .npz must hold numeric x, volume, fixed of
-    matching shapes); returns N. Read once per process while the file's size and modification time stay
-    (validation, the budget and every case of a sweep ask again); ``prefix`` goes before the message."""
-    return cloud_file_counts(path, prefix, dim)[0]
+def check_contents(path, c: ImportedCloud, region: bool | None) -> int:
+    """The checks of a cloud file's values that the run makes before computing anything: a moving node, a bounding
+    box float64 carries (layouts.check_scale; only without a domain, ``region`` False: None, not known, leaves it
+    to the run), positive finite volumes. core.build.file_cloud makes them, and validate through
+    :func:`check_cloud_file`: one source for both. Returns the moving nodes (those not flagged fixed)."""
+    n = len(c.x)
+    n_moving = n if c.fixed is None else int(np.count_nonzero(~c.fixed))
+    if n_moving == 0:   # layers added around a scene's domain are fixed too
+        raise CloudError(f"cloud.path: {path}: every one of its {n} nodes is fixed: no moving node to compute "
+                         "on; expected some nodes with fixed = 0 (or no fixed column: every node then moves)")
+    if region is False and c.domain is None and c.spec is None and n > 1:   # before a volume |box| / N underflows
+        check_scale(np.array([c.x.min(axis=0), c.x.max(axis=0)]), n_moving, f"cloud.path: {path}")
+    if c.volume is not None and len(bad := bad_volumes(c.volume)):
+        raise CloudError(f"cloud.path: {path}: node {int(bad[0])} (0-based, in file order) has volume "
+                         f"{float(np.asarray(c.volume, float)[bad[0]])!r} ({len(bad)} of {n} nodes); expected a "
+                         "positive finite volume")
+    return n_moving
 
 
-def cloud_file_counts(path: str | Path, prefix: str = "", dim: int | None = None) -> tuple[int, int, float]:
+def check_cloud_file(path: str | Path, prefix: str = "", dim: int | None = None, domain: bool | None = None) -> int:
+    """Refuse a cloud file that :func:`read_cloud` or :func:`check_contents` refuses (this package's .npz must hold
+    numeric x, volume, fixed of matching shapes); returns N. ``domain``: whether the scene gives cloud.domain (None:
+    not known). Read once per process while the file's size and modification time stay (validation, the budget and
+    every case of a sweep ask again); ``prefix`` goes before the message."""
+    return cloud_file_counts(path, prefix, dim, domain)[0]
+
+
+def cloud_file_counts(path: str | Path, prefix: str = "", dim: int | None = None,
+                      domain: bool | None = None) -> tuple[int, int, float]:
     """(N, the moving nodes: those the file does not flag fixed, their spacing (mean V)^(1/d) as the run takes it:
     V = |bounding box| / N without volumes) of a cloud file, as :func:`check_cloud_file` reads and refuses it."""
     try:
         if not os.path.isfile(path):
             read_cloud(path, dim)   # refused, named as what it is
         st = os.stat(path)
-        return _cloud_file_nodes(str(path), os.path.abspath(path), st.st_mtime_ns, st.st_size, dim)
+        return _cloud_file_nodes(str(path), os.path.abspath(path), st.st_mtime_ns, st.st_size, dim, domain)
     except SceneError as exc:
         raise SceneError(f"{prefix}{exc}") from None
 
 
 @functools.lru_cache(maxsize=8)
-def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int, dim: int | None) -> tuple[int, int, float]:
+def _cloud_file_nodes(path: str, where: str, mtime_ns: int, size: int, dim: int | None,
+                      region: bool | None = None) -> tuple[int, int, float]:
     """(N, moving nodes, their spacing) of the cloud file ``path`` read for ``dim`` (its dimension checked against
-    the scene's; ``where`` in full, its modification time and size in the key); a refusal is not kept (lru_cache
-    keeps no exception)."""
+    the scene's; ``where`` in full, its modification time and size in the key) and checked by
+    :func:`check_contents`; a refusal is not kept (lru_cache keeps no exception)."""
     c = read_cloud(path, dim)
+    n_moving = check_contents(path, c, region)
     n, d = c.x.shape
-    moving = ~c.fixed if c.fixed is not None and c.fixed.any() else np.ones(n, bool)
-    if c.volume is not None and moving.any():
-        volume = float(np.mean(np.asarray(c.volume, float)[moving]))
-    else:
-        volume = float(np.prod(c.x.max(axis=0) - c.x.min(axis=0))) / max(n, 1) if n else 0.0
-    return n, int(np.count_nonzero(moving)), volume ** (1.0 / d) if volume > 0 else math.nan
+    moving = ~c.fixed if c.fixed is not None else np.ones(n, bool)
+    if c.volume is not None:
+        with np.errstate(over="ignore"):   # volumes of 1e308: their mean is inf
+            volume = float(np.mean(np.asarray(c.volume, float)[moving]))
+        return n, n_moving, volume ** (1.0 / d)
+    with np.errstate(over="ignore"):   # sides of +-1e308: inf
+        lengths = c.x.max(axis=0) - c.x.min(axis=0)
+    return n, n_moving, _box_spacing(lengths, n) if np.all(lengths > 0) else math.nan
