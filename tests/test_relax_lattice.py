@@ -128,6 +128,10 @@ def test_a_cloud_the_lattice_cannot_hold_is_refused():
     a.volume[np.flatnonzero(~a.fixed)[0]] *= 1.5
     with pytest.raises(CloudError, match="volumes differ"):
         lattice.place(a)
+    a = make_cloud("halton", 2, 800, [[0, 0], [1, 1]], layers=2, seed=0)
+    a.volume[~a.fixed] *= 0.5   # equal, but the nodes would fill half the box
+    with pytest.raises(CloudError, match="volumes add up to 0.5, not the box's 1"):
+        lattice.place(a)
     with pytest.raises(ValueError, match="relax.prelude: the lattice start takes the place of a class prelude"):
         RelaxConfig(gradient="r1", start="lattice", prelude="class")
 

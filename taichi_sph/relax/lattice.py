@@ -28,6 +28,7 @@ ASPECT_TOLERANCE = 0.04   # each axis's spacing within 4 % of the ideal lattice'
 SEARCH = 0.1              # the site counts searched: within 10 % of the ideal count along each axis
 MIN_PER_AXIS = 4          # fewer sites along an axis: no lattice (the walls' rows would be all of it)
 VOLUME_RTOL = 1e-9        # moving nodes' volumes equal to this: a uniform density, which one lattice has
+FILL_RTOL = 0.01          # ... and adding up to the box's measure within this: the nodes fill the box
 
 
 def ratios(dim: int) -> np.ndarray:
@@ -37,7 +38,7 @@ def ratios(dim: int) -> np.ndarray:
 
 def why_not(arrays) -> str | None:
     """Why the cloud cannot start from a lattice (None: it can): a non-box domain, unequal volumes of the moving
-    nodes, or too few of them."""
+    nodes, too few of them, or volumes that do not add up to the box (nodes in a part of it)."""
     if arrays.region is not None:
         return "the domain is not a box (the lattice fills the box: its sites would fall outside the domain)"
     moving = ~arrays.fixed
@@ -47,6 +48,10 @@ def why_not(arrays) -> str | None:
                 "lose it)")
     if int(moving.sum()) < MIN_PER_AXIS ** arrays.x.shape[1]:
         return f"fewer than {MIN_PER_AXIS}^{arrays.x.shape[1]} moving nodes"
+    box = float(np.prod(arrays.domain[1] - arrays.domain[0]))
+    if not abs(float(v.sum()) - box) <= FILL_RTOL * box:
+        return (f"the moving nodes' volumes add up to {float(v.sum()):.4g}, not the box's {box:.4g} (the lattice "
+                "fills the box at their density)")
     return None
 
 
