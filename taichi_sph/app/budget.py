@@ -2,9 +2,9 @@
 scene alone (no Taichi, so ``validate`` runs the same checks) and refused with exit 2 when over budget.
 
 The estimate is a sum of terms: the cloud (nodes including boundary layers, operator arrays, and the cloud's
-neighbour table where a stage builds it: diffusion, :func:`table_columns`; relax builds a skin list) and one term per stage
-(:data:`STAGE_TERMS`; a new stage that allocates much adds its own). It is
-an upper estimate on uniform clouds: clustered clouds may need more, and the run checks again as it goes.
+neighbour table where a stage builds it: diffusion, :func:`table_columns`; relax builds a skin list) and one term
+per stage (:data:`STAGE_TERMS`; a new stage that allocates much adds its own). It is an upper estimate on
+uniform clouds: clustered clouds may need more, and the run checks again as it goes.
 """
 
 from __future__ import annotations
