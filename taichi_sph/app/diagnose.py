@@ -224,7 +224,8 @@ def run(path, out=None, kernel: str = KERNEL.name, h_factor: float | None = None
     path = Path(path)
     if (why := not_a_file(path)) is not None:
         raise CloudError(f"diagnose: {why}")
-    dest = ownership.absolute(out if out is not None else Path("outputs") / f"diagnose_{path.stem}")   # as run reads --out
+    # --out read as run reads it (ownership.absolute: D/link/.. as the OS reads it)
+    dest = ownership.absolute(out if out is not None else Path("outputs") / f"diagnose_{path.stem}")
     protected = ownership.protected_paths() + [(Path(os.path.abspath(path)), "the cloud file")]
     words = ownership.OutWords(out="--out", other="another --out")   # diagnose has no scene, so no name:
     ownership.check_target(dest, protected, force, words)   # before the lock: --out / is refused by name

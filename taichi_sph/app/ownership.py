@@ -280,7 +280,8 @@ def check_outside_runs(dest: str | Path, force: bool = False) -> None:
     """Refuse (OutputError) an output inside a run folder (or staging folder) of this package: a run into that
     folder replaces it and deletes the output with it, even while the output's run goes on."""
     dest = _abs(dest)
-    for p in dest.parents:   # a live run's DIR or DIR.staging: it commits over (or writes into) the folder, --force or not
+    # a live run's DIR or DIR.staging: it commits over (or writes into) the folder, --force or not
+    for p in dest.parents:
         target = p.with_name(p.name.removesuffix(".staging")) if p.name.endswith(".staging") else p
         holder = held_lock(lock_path(target)) if target.name else None
         if holder is not None:
