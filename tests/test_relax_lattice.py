@@ -136,6 +136,26 @@ def test_a_cloud_the_lattice_cannot_hold_is_refused():
         RelaxConfig(gradient="r1", start="lattice", prelude="class")
 
 
+def test_a_file_cloud_of_unequal_volumes_is_refused_before_the_run_computes(tmp_path, capsys):
+    a = make_cloud("halton", 2, 1500, [[0, 0], [1, 1]], layers=2, seed=0)
+    a.volume[np.flatnonzero(~a.fixed)[:5]] *= 1.3
+    a.save(tmp_path / "c.npz")
+    scene = {"name": "f", "dim": 2, "cloud": {"layout": "file", "path": "c.npz"},
+             "relax": {"gradient": "class", "threshold": 0.3, "start": "lattice"}}
+    (tmp_path / "f.yaml").write_text(yaml.safe_dump(scene))
+    assert main(["run", str(tmp_path / "f.yaml"), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert "relax.start: lattice needs a box domain and equal volumes" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("n", [16, 17, 50])
+def test_a_small_cloud_takes_the_least_distorted_lattice(n):
+    """Where no count of sites is within ASPECT_TOLERANCE (4 x 4 sites for 16 nodes), the least distorted lattice is
+    taken: one site per node, inside the box."""
+    s, m, removed = lattice.sites(n, np.zeros(2), np.ones(2))
+    assert len(s) == n and np.all((s > 0) & (s < 1)) and min(m) >= lattice.MIN_PER_AXIS
+
+
 def test_a_scene_runs_from_the_lattice_and_a_disc_is_refused(tmp_path, capsys):
     scene = {"name": "lat", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64", "seed": 0},
              "cloud": {"layout": "halton", "n": 1500, "boundary_layers": 2},

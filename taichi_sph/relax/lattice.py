@@ -9,11 +9,11 @@ to the walls, where the lattice meets the fixed layers, and the sites removed th
 
 The lattice is hexagonal in 2D and simple hexagonal in 3D (hexagonal planes stacked above each other), scaled
 along each axis to fill the box with ``m_x m_y (m_z)`` sites, the counts chosen closest above the number of moving
-nodes with each spacing within ASPECT_TOLERANCE of the ideal ratio; the extra sites are removed evenly from the
-first and last rows (planes in 3D). The assignment is a sorted transport: the nodes are ranked along the last
-axis and dealt to the rows (planes) in that order, each row's nodes ranked along the next axis, and so on. It is
-one to one, O(N log N), and moves a node about a spacing on a uniform cloud (the largest moves are the
-discrepancy of the ranks, a few spacings).
+nodes with each spacing within ASPECT_TOLERANCE of the ideal ratio (the least distorted lattice where none is, on
+small clouds); the extra sites are removed evenly from the first and last rows (planes in 3D). The assignment is a
+sorted transport: the nodes are ranked along the last axis and dealt to the rows (planes) in that order, each
+row's nodes ranked along the next axis, and so on. It is one to one, O(N log N), and moves a node about a spacing
+on a uniform cloud (the largest moves are the discrepancy of the ranks, a few spacings).
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ def why_not(arrays) -> str | None:
 
 def counts(n: int, extent: np.ndarray) -> tuple[int, ...]:
     """Sites per axis (m_0, ..., m_{d-1}), product >= n and closest to it, each spacing extent_k / m_k within
-    ASPECT_TOLERANCE of the ideal lattice's ratio to the others."""
+    ASPECT_TOLERANCE of the ideal lattice's ratio to the others; where no count is (a few sites along an axis), the
+    least distorted lattice."""
     d = len(extent)
     r = ratios(d)
     a = float(np.prod(extent / r) / n) ** (1.0 / d)   # the row spacing of the ideal lattice of n sites
@@ -70,13 +71,13 @@ def counts(n: int, extent: np.ndarray) -> tuple[int, ...]:
         m = np.array(head + [last])
         spacing = extent / m / r
         off = float(np.max(np.abs(spacing / spacing.mean() - 1.0)))
-        if off <= ASPECT_TOLERANCE and last >= MIN_PER_AXIS:
-            key = (math.prod(head) * last - n, off)
+        if last >= MIN_PER_AXIS:   # within the tolerance, the fewest extra sites; else the least distorted
+            key = (0, math.prod(head) * last - n, off) if off <= ASPECT_TOLERANCE else (1, off, 0)
             if best is None or key < best[0]:
                 best = (key, tuple(int(v) for v in m))
     if best is None:
-        raise CloudError(f"relax.start: lattice: no lattice of {n} sites fits the box {extent.tolist()} with "
-                         f"spacings within {ASPECT_TOLERANCE:.0%} of the hexagonal lattice's")
+        raise CloudError(f"relax.start: lattice: no lattice of {n} sites with {MIN_PER_AXIS} or more along each axis "
+                         f"fits the box {extent.tolist()}; use start: given")
     return best[1]
 
 
@@ -122,13 +123,19 @@ def assign(x: np.ndarray, s: np.ndarray, axis: int | None = None) -> np.ndarray:
     return out
 
 
+def refusal(arrays) -> str | None:
+    """The message that refuses a lattice start for this cloud (:func:`why_not`), or None."""
+    reason = why_not(arrays)
+    return None if reason is None else (f"relax.start: lattice needs a box domain and equal volumes of the moving "
+                                        f"nodes: {reason}; use start: given")
+
+
 def place(arrays) -> tuple[np.ndarray, dict]:
     """The positions of the cloud with its moving nodes on the lattice's sites (fixed nodes as they are, bit for bit)
     and what the placement did: the counts per axis, the sites removed, the mean and largest move in dx."""
-    reason = why_not(arrays)
+    reason = refusal(arrays)
     if reason is not None:
-        raise CloudError(f"relax.start: lattice needs a box domain and equal volumes of the moving nodes: {reason}; "
-                         "use start: given")
+        raise CloudError(reason)
     moving = ~arrays.fixed
     x = arrays.x.copy()
     lo, hi = arrays.domain[0], arrays.domain[1]

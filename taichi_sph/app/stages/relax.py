@@ -21,7 +21,7 @@ import numpy as np
 
 from taichi_sph import runtime
 from taichi_sph.core.spec_files import content_spec
-from taichi_sph.errors import RunError
+from taichi_sph.errors import CloudError, RunError
 from taichi_sph.files import sha256_of
 
 CLOUD_FILE = "relaxed_cloud.npz"
@@ -86,6 +86,18 @@ def _load_cached(path: Path, cloud):
             not np.array_equal(arrays.x[ref.fixed], cloud.positions()[ref.fixed]):   # as the device holds them (f32)
         return None
     return arrays, metrics
+
+
+def check(ctx, cfg) -> None:
+    """Before any stage computes: a lattice start (relax.start: lattice) the cloud can take (CloudError, exit 2: a
+    file cloud of unequal volumes, or nodes in a part of the box; validate refuses a non-box domain already)."""
+    if cfg.threshold is None or cfg.start != "lattice":
+        return
+    from taichi_sph.relax.lattice import refusal
+
+    reason = refusal(ctx.cloud.arrays)
+    if reason is not None:
+        raise CloudError(reason)
 
 
 def _checkpoint_problem(cloud, arrays: dict, meta: dict) -> str | None:
