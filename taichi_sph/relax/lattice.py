@@ -124,10 +124,17 @@ def assign(x: np.ndarray, s: np.ndarray, axis: int | None = None) -> np.ndarray:
 
 
 def refusal(arrays) -> str | None:
-    """The message that refuses a lattice start for this cloud (:func:`why_not`), or None."""
+    """The message that refuses a lattice start for this cloud (:func:`why_not`, or no site counts fit its box:
+    :func:`counts`), or None."""
     reason = why_not(arrays)
-    return None if reason is None else (f"relax.start: lattice needs a box domain and equal volumes of the moving "
-                                        f"nodes: {reason}; use start: given")
+    if reason is not None:
+        return (f"relax.start: lattice needs a box domain and equal volumes of the moving nodes: {reason}; use start: "
+                "given")
+    try:
+        counts(int((~arrays.fixed).sum()), arrays.domain[1] - arrays.domain[0])
+    except CloudError as exc:
+        return str(exc)
+    return None
 
 
 def place(arrays) -> tuple[np.ndarray, dict]:
