@@ -118,7 +118,14 @@ def test_too_small_h_names_the_lonely_node():
     cloud2 = Cloud(arrays2)
     with pytest.raises(CloudError, match=rf"node {lonely} ") as err:
         cloud2.rebuild()
-    assert "(1 such nodes)" in str(err.value) and "h is too small" in str(err.value)
+    assert "(1 such nodes)" in str(err.value) and "h is too small" in str(err.value)   # 0.95 away: 3.96 R
+    x3 = np.concatenate([base.x, [[0.5, 10.0]]])            # 8.95 away, 37 R: an isolated node, not a small h
+    cloud3 = Cloud(replace(arrays2, x=x3))
+    with pytest.raises(CloudError, match=rf"node {lonely} ") as err:
+        cloud3.rebuild()
+    gap = np.min(np.linalg.norm(base.x - [0.5, 10.0], axis=1))
+    assert f"it lies {gap:.4g} from its nearest other node, {gap / cloud3.radius:.3g} times R" in str(err.value)
+    assert "an isolated node, not too small an h" in str(err.value) and "h is too small" not in str(err.value)
     cloud2.rebuild(require_neighbours=False)                # the check can be skipped explicitly
     assert cloud2.lonely == 1
     cloud2.rebuild(require_neighbours=False, count_lonely=False)   # and the count too (relax's rebins)

@@ -58,6 +58,9 @@ def device_offset(x: np.ndarray) -> np.ndarray:
     return np.where(pos, lo, np.where(neg, hi, 0.0))
 
 
+ISOLATED = 4.0   # a node with no neighbour whose nearest other node lies beyond this many R is named isolated
+
+
 @ti.data_oriented
 class Cloud:
     """Nodes of one cloud on the device, with its kernel, smoothing length h and neighbour list.
@@ -202,9 +205,16 @@ class Cloud:
         lonely, first = self.grid.lonely(self.x)
         self.lonely = lonely
         if require_neighbours and lonely:
-            raise CloudError(f"cloud: node {first} at {self.positions()[first].tolist()} has no neighbour within the "
-                             f"support R = {self.radius:.4g} ({lonely} such nodes): h is too small for this cloud "
-                             f"({self._h_key}), or the node is isolated")
+            x = self.positions()
+            gap = float(np.sqrt(np.min(np.sum((np.delete(x, first, axis=0) - x[first]) ** 2, axis=1)))) \
+                if self.n > 1 else math.inf
+            where = f"cloud: node {first} at {x[first].tolist()} has no neighbour within the support R = " \
+                    f"{self.radius:.4g} ({lonely} such nodes)"
+            if gap > ISOLATED * self.radius:   # one far node: the message a small h would get misleads
+                raise CloudError(f"{where}: it lies {gap:.4g} from its nearest other node, {gap / self.radius:.3g} "
+                                 f"times R ({self._h_key}): an isolated node, not too small an h; expected every "
+                                 "node near the others (remove it, or correct its coordinates)")
+            raise CloudError(f"{where}: h is too small for this cloud ({self._h_key}), or the node is isolated")
 
     def _ensure_table(self) -> None:
         """Fill the neighbour table for the current cell list, growing it until no node overflows."""
