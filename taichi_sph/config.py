@@ -67,6 +67,7 @@ MAX_NEIGHBOURS = 4096   # an h that gives more neighbours per node (expected) th
 MAX_NEIGHBOUR_BYTES = 4 * 2**30   # one neighbour table at most: 2^30 int32 entries, half of the 2^31 elements
 #                                   Taichi indexes in one array (docs/bad_input.md, section 2)
 RELAX_SKIN = 0.3   # the smallest default neighbour-list skin, in dx (docs/relax.md, "On the device": its table)
+LATTICE_MIN_PER_AXIS = 4   # relax.start: lattice needs this many sites along each axis (relax.lattice)
 MIN_TOL = 1e-15   # a relative residual below float64's round-off: CG ran into p.Ap <= 0 and gave no solution
 
 

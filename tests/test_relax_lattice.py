@@ -3,6 +3,7 @@ its one-to-one assignment, the placed cloud's Stokes default, and the relax stag
 
 import copy
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -170,3 +171,43 @@ def test_a_scene_runs_from_the_lattice_and_a_disc_is_refused(tmp_path, capsys):
     path.write_text(yaml.safe_dump(scene))
     assert main(["validate", str(path)]) == 2
     assert "relax.start: lattice fills a box with one lattice, and cloud.domain is a disc" in capsys.readouterr().err
+
+
+def test_fixed_nodes_inside_the_box_are_refused():
+    """A file whose box is the bounding box of all its nodes (no cloud.domain, no volumes) has its fixed layers
+    inside: the sites would fall on them (a hostile user's run placed moving nodes 0 dx from fixed ones)."""
+    a = make_cloud("halton", 2, 900, [[0, 0], [1, 1]], layers=2, seed=0)
+    around = replace(a, domain=np.array([a.x.min(axis=0), a.x.max(axis=0)]))
+    with pytest.raises(CloudError, match=r"fixed nodes lie inside the box .* where the lattice's sites go"):
+        lattice.place(around)
+
+
+@pytest.mark.parametrize("layout, update", [("cartesian", {}), ("halton", {"max_iterations": 0})])
+def test_a_cloud_that_meets_the_threshold_or_may_not_move_is_kept(layout, update):
+    """A lattice (max 1e-13) or an already relaxed cloud is not placed again, nor any cloud under max_iterations 0:
+    the result is the given cloud, bit for bit, after 0 iterations."""
+    c = Cloud(make_cloud(layout, 2, 900, [[0, 0], [1, 1]], layers=2, seed=0))
+    c.rebuild()
+    ops = Operators(c)
+    x0 = c.positions()
+    res = relax_cloud(c, ops, CONFIG.model_copy(update=update))
+    np.testing.assert_array_equal(c.positions(), x0)
+    assert res.iterations == 0 and res.details["start"]["placed"] is False
+
+
+def test_the_transport_does_not_depend_on_the_box_s_scale():
+    """Rows are told apart relative to their span: a box of 1e-9 merged them at an absolute 1e-9 rounding."""
+    rng = np.random.default_rng(6)
+    x = rng.random((900, 2))
+    s, _, _ = lattice.sites(900, np.zeros(2), np.ones(2))
+    ref = lattice.assign(x, s)
+    for scale in (1e-9, 1e-12, 1e6):
+        np.testing.assert_array_equal(lattice.assign(x * scale, s * scale), ref)
+
+
+def test_validate_refuses_a_cloud_too_small_for_a_lattice(tmp_path, capsys):
+    scene = {"name": "s", "dim": 2, "cloud": {"layout": "halton", "n": 15},
+             "relax": {"gradient": "class", "threshold": 0.3, "start": "lattice"}}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(scene))
+    assert main(["validate", str(tmp_path / "s.yaml")]) == 2
+    assert "relax.start: lattice needs at least 4^2 moving nodes" in capsys.readouterr().err

@@ -25,8 +25,9 @@ from pydantic import BaseModel, Field, PrivateAttr, ValidationError, field_valid
 from taichi_sph.errors import SceneError
 from taichi_sph.files import not_a_file, sha256_of
 
-from taichi_sph.config import (STAGES, VELOCITY_DIMS, AdvectConfig, CloudConfig, DiffusionConfig, FitConfig,
-                               KernelConfig, OutputsConfig, RelaxConfig, RuntimeConfig, Section, StokesConfig)
+from taichi_sph.config import (LATTICE_MIN_PER_AXIS, STAGES, VELOCITY_DIMS, AdvectConfig, CloudConfig,
+                               DiffusionConfig, FitConfig, KernelConfig, OutputsConfig, RelaxConfig, RuntimeConfig,
+                               Section, StokesConfig)
 
 
 MAX_NAME = 100
@@ -119,6 +120,11 @@ class Scene(Section):
             raise ValueError(f"relax.start: lattice fills a box with one lattice, and cloud.domain is "
                              f"{'a ' + next(iter(dom)) if len(dom) == 1 else 'not a box'} "
                              "(its sites would fall outside it); use start: given, or a box domain")
+        if self.relax is not None and self.relax.start == "lattice" and self.cloud.layout != "file":
+            if self.cloud.n_interior < LATTICE_MIN_PER_AXIS ** self.dim:
+                raise ValueError(f"relax.start: lattice needs at least {LATTICE_MIN_PER_AXIS}^{self.dim} moving nodes "
+                                 f"(a lattice of {LATTICE_MIN_PER_AXIS} sites along each axis), got cloud.n = "
+                                 f"{self.cloud.n_interior}; use start: given")
         v = self.advect.velocity if self.advect is not None else None
         if v is not None and v.name in VELOCITY_DIMS and self.dim not in VELOCITY_DIMS[v.name]:
             others = sorted(k for k, dims in VELOCITY_DIMS.items() if self.dim in dims)

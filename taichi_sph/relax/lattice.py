@@ -22,11 +22,12 @@ import math
 
 import numpy as np
 
+from taichi_sph.config import LATTICE_MIN_PER_AXIS
 from taichi_sph.errors import CloudError
 
 ASPECT_TOLERANCE = 0.04   # each axis's spacing within 4 % of the ideal lattice's (the cloud's box sets them)
 SEARCH = 0.1              # the site counts searched: within 10 % of the ideal count along each axis
-MIN_PER_AXIS = 4          # fewer sites along an axis: no lattice (the walls' rows would be all of it)
+MIN_PER_AXIS = LATTICE_MIN_PER_AXIS   # fewer sites along an axis: no lattice (the walls' rows would be all of it)
 VOLUME_RTOL = 1e-9        # moving nodes' volumes equal to this: a uniform density, which one lattice has
 FILL_RTOL = 0.01          # ... and adding up to the box's measure within this: the nodes fill the box
 
@@ -48,7 +49,14 @@ def why_not(arrays) -> str | None:
                 "lose it)")
     if int(moving.sum()) < MIN_PER_AXIS ** arrays.x.shape[1]:
         return f"fewer than {MIN_PER_AXIS}^{arrays.x.shape[1]} moving nodes"
-    box = float(np.prod(arrays.domain[1] - arrays.domain[0]))
+    lo, hi = arrays.domain[0], arrays.domain[1]
+    inner = np.all((arrays.x[arrays.fixed] > lo) & (arrays.x[arrays.fixed] < hi), axis=1)
+    if inner.any():   # a file's box around its fixed layers: the sites would fall on them
+        first = int(np.flatnonzero(arrays.fixed)[np.argmax(inner)])
+        return (f"{int(inner.sum())} fixed nodes lie inside the box {np.asarray(arrays.domain).tolist()} (node "
+                f"{first} at {arrays.x[first].tolist()}), where the lattice's sites go (give the file's cloud.domain "
+                "as the box its moving nodes fill)")
+    box = float(np.prod(hi - lo))
     if not abs(float(v.sum()) - box) <= FILL_RTOL * box:
         return (f"the moving nodes' volumes add up to {float(v.sum()):.4g}, not the box's {box:.4g} (the lattice "
                 "fills the box at their density)")
@@ -71,8 +79,9 @@ def counts(n: int, extent: np.ndarray) -> tuple[int, ...]:
         m = np.array(head + [last])
         spacing = extent / m / r
         off = float(np.max(np.abs(spacing / spacing.mean() - 1.0)))
-        if last >= MIN_PER_AXIS:   # within the tolerance, the fewest extra sites; else the least distorted
-            key = (0, math.prod(head) * last - n, off) if off <= ASPECT_TOLERANCE else (1, off, 0)
+        extra = math.prod(head) * last - n
+        if last >= MIN_PER_AXIS:   # within the tolerance, the fewest extra sites; else the least distortion and loss
+            key = (0, extra, off) if off <= ASPECT_TOLERANCE else (1, off + extra / n, 0)
             if best is None or key < best[0]:
                 best = (key, tuple(int(v) for v in m))
     if best is None:
@@ -112,7 +121,8 @@ def assign(x: np.ndarray, s: np.ndarray, axis: int | None = None) -> np.ndarray:
     if axis == 0:
         out[order_x] = np.argsort(s[:, 0], kind="stable")
         return out
-    layer = np.round(s[:, axis], 9)
+    span = float(np.ptp(s[:, axis])) or 1.0
+    layer = np.round((s[:, axis] - s[:, axis].min()) / span, 9)   # relative: a box of 1e-9 keeps its rows apart
     order_s = np.lexsort((layer,))
     _, sizes = np.unique(layer[order_s], return_counts=True)
     start = 0

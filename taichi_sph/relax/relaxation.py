@@ -195,6 +195,12 @@ def _lattice_start(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: st
         before = dict(resume["meta"]["prelude"])
     else:
         initial = ops.stokes_stats(config.gradient)
+        if initial[config.norm] <= config.threshold or config.max_iterations == 0:
+            # a cloud that meets the threshold already (a relaxed file, a lattice) or no iteration allowed: kept
+            result = _relax_stage(cloud, ops, config, chosen, run, None)
+            result.details = dict(result.details, start={"placed": False, "reason": "the given cloud meets the "
+                                                        "threshold" if config.max_iterations else "max_iterations 0"})
+            return result
         x, info = place(cloud.to_arrays())
         cloud.set_positions(x)
         info["placed"] = ops.stokes_stats(config.gradient)
