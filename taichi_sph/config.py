@@ -121,7 +121,7 @@ class RelaxConfig(Section):
     norm: Literal["mean", "rms", "max"] = "max"     # which norm of the Stokes default the threshold refers to
     max_iterations: Count = Field(20000, ge=0)      # stop (converged: false) after this many accepted steps
     method: Literal["auto", "descent", "fire", "newton", "active"] = "auto"   # auto: active on large clouds (norm
-    #                                                 max; relax.relaxation.AUTO_ACTIVE_MIN), else fire; descent: the
+    #                                                 max; config.AUTO_ACTIVE_MIN), else fire; descent: the
     #                                                 paper's; newton: Newton-Krylov; active: FIRE on an active set
     step: AutoOrPositive = "auto"                   # descent: alpha of x -= alpha h^2 grad*1; fire: dt_max/h; or auto
     history_every: Count = Field(1, ge=1)           # record the history every this many iterations (and the last)
@@ -164,6 +164,23 @@ class RelaxConfig(Section):
     def skin_dx(self) -> float:
         """The neighbour-list skin in dx: ``skin``, or max(RELAX_SKIN, 2 max_move) when it is null."""
         return max(RELAX_SKIN, 2.0 * self.max_move) if self.skin is None else float(self.skin)
+
+
+# method: auto runs FIRE on an active set from this many moving nodes on (None: never), per dimension and gradient:
+# where active took less CPU than FIRE in bench_relax (docs/relax.md, "auto"); r0 as class (its dual is twice class's)
+AUTO_ACTIVE_MIN = {2: {"class": 8000, "r0": 8000, "r1": 20000}, 3: {"class": None, "r0": None, "r1": None}}
+
+
+def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = "cpu") -> str:
+    """The method ``relax.method: auto`` runs for a cloud of ``n_moving`` moving nodes (docs/relax.md, "auto"):
+    ``active`` for a positive max-norm threshold and at least AUTO_ACTIVE_MIN moving nodes on a CPU, else ``fire``
+    (on a GPU active's set upkeep runs serially, on one thread); a named method is returned as it is."""
+    if config.method != "auto":
+        return config.method
+    least = AUTO_ACTIVE_MIN[dim][config.gradient]
+    if arch == "cpu" and config.norm == "max" and config.threshold and least is not None and n_moving >= least:
+        return "active"
+    return "fire"
 
 
 class StokesConfig(Section):

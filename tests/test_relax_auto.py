@@ -7,12 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from taichi_sph.config import RelaxConfig
+from taichi_sph.config import AUTO_ACTIVE_MIN, RelaxConfig, choose_method
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.layouts import make_cloud
 from taichi_sph.operators.gradients import Operators
 from taichi_sph.relax import relax_cloud
-from taichi_sph.relax.relaxation import AUTO_ACTIVE_MIN, choose_method
 from taichi_sph.studies.relax_methods import compare
 
 

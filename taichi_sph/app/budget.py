@@ -13,7 +13,7 @@ import math
 import os
 from dataclasses import dataclass, field
 
-from taichi_sph.config import KERNEL_SUPPORT, MAX_NEIGHBOUR_BYTES, MAX_NEIGHBOURS
+from taichi_sph.config import KERNEL_SUPPORT, MAX_NEIGHBOUR_BYTES, MAX_NEIGHBOURS, choose_method
 from taichi_sph.errors import BudgetError
 
 GIB = 2**30
@@ -160,10 +160,9 @@ def _cloud(scene, s: Size) -> dict:
 # peaks (docs/bad_input.md "Budgets"): 2D 460 B a node above the cloud alone (class), 620 (r1), 3D 940 (class) at
 # h = 1.2 dx; 2D 1e6 at h = 3 dx 1.85 GiB above it (class), 3D 1e5 1.46
 RELAX_ARRAYS, RELAX_SCALE, RELAX_R1_MATRICES = 12, 1.5, 6
-# ... and for FIRE on an active set (method active, and auto in 2D, which runs it from 8000 moving nodes: counted
-# for every size, a few MB below that) its sets, marks and partial rebuilds, bytes a node in f64: 2D 1e6 peaked 250 B
-# a node above FIRE (0.98 against 0.74 GiB, 2026-12-25), 3e5 the same; the lattice start's placement 0.02 GiB more at
-# 1e6; f32 0.86 GiB
+# ... and for FIRE on an active set (method active, and auto where config.choose_method picks it) its sets, marks and
+# partial rebuilds, bytes a node in f64: 2D 1e6 peaked 250 B a node above FIRE (0.98 against 0.74 GiB, 2026-12-25),
+# 3e5 the same; the lattice start's placement 0.02 GiB more at 1e6; f32 0.86 GiB
 ACTIVE_BYTES = 320
 
 
@@ -171,7 +170,7 @@ def _relax(scene, cfg, s: Size) -> dict:
     per_node = RELAX_SCALE * (table_columns(scene, s)["relax"] * 4 + s.dim * 8 * RELAX_ARRAYS)
     if cfg.gradient == "r1":
         per_node += RELAX_R1_MATRICES * s.dim * s.dim * 8
-    if cfg.method == "active" or (cfg.method == "auto" and s.dim == 2):
+    if choose_method(cfg, s.n_interior, s.dim) == "active":   # as a CPU run chooses (a GPU's auto runs FIRE)
         per_node += ACTIVE_BYTES * (1 + real_bytes(scene) / 8) / 2   # about half of them reals
     return {"relax": STAGE_BYTES + s.n_total * per_node}
 

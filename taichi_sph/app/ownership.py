@@ -51,7 +51,7 @@ class OutWords:
 RUN_WORDS = OutWords()
 
 
-def _abs(path: str | Path) -> Path:
+def absolute(path: str | Path) -> Path:
     """``path`` made absolute as the OS reads it: ``..`` after a symbolic link goes up from where the link points
     (``D/S/..`` with S a link to ``/work/x`` is ``/work``, not D, which os.path.abspath would say); a path without
     ``..`` keeps its links (a link as --out is itself the target)."""
@@ -62,9 +62,6 @@ def _abs(path: str | Path) -> Path:
         head = os.path.realpath(os.path.join(*parts[:last + 1]))   # resolves the links before each ..
         path = os.path.join(head, *parts[last + 1:])
     return Path(os.path.abspath(path))
-
-
-absolute = _abs   # for the runner, RunFolder and diagnose: one reading of --out everywhere
 
 
 def _is_tmp(name: str) -> bool:
@@ -146,11 +143,11 @@ def describe(path: Path, limit: int = 4) -> str:
 
 def protected_paths(scene=None) -> list[tuple[Path, str]]:
     """What no run ever removes: the current folder, the home folder, /, the scene file and its input files."""
-    out = [(_abs(Path.cwd()), "the current folder"), (_abs(Path.home()), "the home folder"),
+    out = [(absolute(Path.cwd()), "the current folder"), (absolute(Path.home()), "the home folder"),
            (Path(os.path.abspath(os.sep)), "/")]
     if scene is not None:
         if scene.source is not None:
-            out.append((_abs(scene.source), "the scene file"))
+            out.append((absolute(scene.source), "the scene file"))
         out += input_files(scene)
     return out
 
@@ -165,10 +162,10 @@ def input_files(scene) -> list[tuple[Path, str]]:
     out: dict[Path, str] = {}
     for sub in subs:
         if sub.cloud.path:
-            out.setdefault(_abs(sub.cloud.path), "an input file of the scene (cloud.path)")
+            out.setdefault(absolute(sub.cloud.path), "an input file of the scene (cloud.path)")
         for kind, path in domain_files(sub.cloud.domain):
             what = "a mesh" if kind == "mesh" else "a polygon's vertices file"
-            out.setdefault(_abs(path), f"an input file of the scene ({what} of cloud.domain)")
+            out.setdefault(absolute(path), f"an input file of the scene ({what} of cloud.domain)")
     return list(out.items())
 
 
@@ -239,7 +236,7 @@ def check_replaceable(path: str | Path, what: str, protected: list[tuple[Path, s
     """Refuse (OutputError) to replace or remove ``path`` unless it is absent, an empty folder or a run folder;
     --force overrides, except for a path that contains a protected one, a device, pipe, socket or mount point, a
     folder at the top of the file system and a folder that holds a mount point."""
-    path = _abs(path)
+    path = absolute(path)
     if not os.path.lexists(path):
         return
     for inner, why in protected:
@@ -279,7 +276,7 @@ def remove(path: Path, protected: list[tuple[Path, str]]) -> None:
 def check_outside_runs(dest: str | Path, force: bool = False) -> None:
     """Refuse (OutputError) an output inside a run folder (or staging folder) of this package: a run into that
     folder replaces it and deletes the output with it, even while the output's run goes on."""
-    dest = _abs(dest)
+    dest = absolute(dest)
     # a live run's DIR or DIR.staging: it commits over (or writes into) the folder, --force or not
     for p in dest.parents:
         target = p.with_name(p.name.removesuffix(".staging")) if p.name.endswith(".staging") else p
@@ -302,7 +299,7 @@ MAX_NAME = 255 - NAME_ROOM   # bytes of --out's own name (lock_path adds 17, the
 
 def staging_path(dest: Path) -> Path:
     """The staging folder DIR.staging of the target DIR (absolute): where a run writes until its commit."""
-    dest = _abs(dest)
+    dest = absolute(dest)
     return dest.with_name(dest.name + ".staging")
 
 
@@ -310,7 +307,7 @@ def check_target(dest: str | Path, protected: list[tuple[Path, str]], force: boo
                  words: OutWords = RUN_WORDS) -> None:
     """Refuse (OutputError) a target ``dest`` that a run may not write: inside a run folder, or a DIR or DIR.staging
     it may not replace (before the lock is taken, so that ``/`` is refused by name, and again under it)."""
-    dest, what = _abs(dest), words.out
+    dest, what = absolute(dest), words.out
     size = len(os.fsencode(dest.name))
     if size > MAX_NAME:
         raise OutputError(f"{what} {dest}: its name is {size} bytes long, more than {MAX_NAME}: the run's lock, staging "
@@ -327,7 +324,7 @@ def check_writable(dest: Path, words: OutWords = RUN_WORDS) -> None:
     the staging folder cannot be made and renamed, or a ``DIR`` (or ``DIR.staging``) that cannot be renamed or
     emptied (read-only, or immutable: ``chattr +i``, which even root cannot rename). A folder that does not exist
     yet is made by :func:`target_lock`, which reports its own failure."""
-    dest = _abs(dest)
+    dest = absolute(dest)
     parent = dest.parent
     if os.path.isdir(parent) and not os.access(parent, os.W_OK | os.X_OK):
         raise OutputError(f"{words.out} {dest}: cannot write there (the folder {parent} is read-only or immutable: "
@@ -374,7 +371,7 @@ def recover_commit(dest: Path, log=None) -> None:
     """Finish what a commit killed midway left (call under the target's lock): the earlier run folder, moved to
     :func:`old_path` by a process that is gone, is put back if DIR is missing (killed between the two renames), else
     removed (killed while removing it)."""
-    dest = _abs(dest)
+    dest = absolute(dest)
     if not dest.parent.is_dir():
         return
     olds = sorted(p for p in dest.parent.iterdir() if (m := OLD.fullmatch(p.name)) and m.group(1) == dest.name
@@ -433,7 +430,7 @@ def target_lock(dest: str | Path, log=None, words: OutWords = RUN_WORDS) -> Iter
     """Hold an exclusive lock for the run into ``dest`` (its staging folder and the rename); a second run into
     the same target refuses at once (OutputError). A commit killed midway is finished first (:func:`recover_commit`).
     The lock file is removed when the run ends."""
-    dest = _abs(dest)
+    dest = absolute(dest)
     path = lock_path(dest)
     made = []   # the folders above dest this run makes, deepest first: removed again if it leaves no output
     p = dest.parent
@@ -502,7 +499,7 @@ CACHE_ENTRY = re.compile(r"relax-[0-9a-f]+\.(npz|json)(\.tmp\.npz)?")   # taichi
 
 def check_cache_dir(path: Path, protected: list[tuple[Path, str]], force: bool = False) -> None:
     """relax.cache_dir must be absent or a folder holding only cached relaxed clouds (unless --force)."""
-    path = _abs(path)
+    path = absolute(path)
     if not os.path.lexists(path) or force:
         return
     if path.is_symlink() or not path.is_dir():

@@ -116,11 +116,12 @@ class Scene(Section):
 
                 check_box_thickness(dom, self.cloud.n_interior, self.cloud.layout)
         dom = self.cloud.domain
-        if self.relax is not None and self.relax.start == "lattice" and isinstance(dom, dict) and set(dom) != {"box"}:
+        lattice = self.relax is not None and self.relax.start == "lattice"
+        if lattice and isinstance(dom, dict) and set(dom) != {"box"}:
             raise ValueError(f"relax.start: lattice fills a box with one lattice, and cloud.domain is "
                              f"{'a ' + next(iter(dom)) if len(dom) == 1 else 'not a box'} "
                              "(its sites would fall outside it); use start: given, or a box domain")
-        if self.relax is not None and self.relax.start == "lattice" and self.cloud.layout != "file":
+        if lattice and self.cloud.layout != "file":
             if self.cloud.n_interior < LATTICE_MIN_PER_AXIS ** self.dim:
                 raise ValueError(f"relax.start: lattice needs at least {LATTICE_MIN_PER_AXIS}^{self.dim} moving nodes "
                                  f"(a lattice of {LATTICE_MIN_PER_AXIS} sites along each axis), got cloud.n = "

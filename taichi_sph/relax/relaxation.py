@@ -25,7 +25,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from taichi_sph import runtime
-from taichi_sph.config import RelaxConfig
+from taichi_sph.config import RelaxConfig, choose_method
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.build import refuse_without_walls
 from taichi_sph.core.layouts import check_inside
@@ -41,23 +41,6 @@ from taichi_sph.relax.smooth import MIN_PER_AXIS, MODES, applies, smooth_correct
 from taichi_sph.relax.stopping import StoppingRule
 
 METHODS = {"descent": Descent, "fire": Fire, "newton": Newton, "active": Active}
-# method: auto runs FIRE on an active set from this many moving nodes on (None: never), per dimension and gradient:
-# where active took less CPU than FIRE in bench_relax (docs/relax.md, "auto"); r0 as class (its dual is twice class's)
-AUTO_ACTIVE_MIN = {2: {"class": 8000, "r0": 8000, "r1": 20000}, 3: {"class": None, "r0": None, "r1": None}}
-
-
-def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = "cpu") -> str:
-    """The method ``relax.method: auto`` runs for a cloud of ``n_moving`` moving nodes (docs/relax.md, "auto"):
-    ``active`` for a positive max-norm threshold and at least AUTO_ACTIVE_MIN moving nodes on a CPU, else ``fire``
-    (on a GPU active's set upkeep runs serially, on one thread); a named method is returned as it is."""
-    if config.method != "auto":
-        return config.method
-    least = AUTO_ACTIVE_MIN[dim][config.gradient]
-    if arch == "cpu" and config.norm == "max" and config.threshold and least is not None and n_moving >= least:
-        return "active"
-    return "fire"
-
-
 def choose_prelude(config: RelaxConfig) -> Optional[str]:
     """The gradient relaxed first (docs/relax.md, "The class prelude of r1"): ``class`` for r1 with
     ``prelude: class``, None otherwise."""
@@ -173,12 +156,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     else:
         result = _next_stage(cloud, ops, config, chosen, run, lambda st: _tagged(st, "main", before),
                              resume if stage == "main" else None, offset)
-        result.history = [[0, before["initial"]["mean"], before["initial"]["rms"], before["initial"]["max"], None,
-                           result.history[0][5] if result.history else None]] + \
-            [[offset + row[0], *row[1:]] for row in result.history]
-        result.initial = before["initial"]
+        _after_earlier(result, before, offset)
         result.message = f"{result.message} ({config.gradient}; after the {prelude} prelude's {offset} iterations)"
-        _add_counts(result, before)
         result.details = dict(result.details, prelude={k: v for k, v in before.items() if k != "initial"})
     if result.converged:
         result = _smooth_stage(cloud, ops, config, chosen, result, before, run, resume if stage == "smooth" else None)
@@ -190,32 +169,28 @@ def _lattice_start(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: st
                    stage) -> RelaxResult:
     """``start: lattice``: the moving nodes placed on one lattice (:mod:`~taichi_sph.relax.lattice`) as iteration 1,
     then the relaxation from there; ``initial`` and the history's first row are the given cloud's,
-    ``details["start"]`` what the placement did and the statistics it left."""
+    ``details["start"]`` what the placement did and the statistics it left (the stage's own initial ones)."""
     if stage == "main":   # resumed after the placement: its numbers from the checkpoint
         before = dict(resume["meta"]["prelude"])
     else:
         initial = ops.stokes_stats(config.gradient)
         if initial[config.norm] <= config.threshold or config.max_iterations == 0:
-            # a cloud that meets the threshold already (a relaxed file, a lattice) or no iteration allowed: kept
-            result = _relax_stage(cloud, ops, config, chosen, run, None)
+            # a cloud that meets the threshold already (a relaxed file, a lattice) or no iteration allowed: kept (a
+            # checkpoint of such a run has no stage, and goes on as the kept run)
+            result = _relax_stage(cloud, ops, config, chosen, run, resume)
             result.details = dict(result.details, start={"placed": False, "reason": "the given cloud meets the "
                                                         "threshold" if config.max_iterations else "max_iterations 0"})
             return result
         x, info = place(cloud.to_arrays())
         cloud.set_positions(x)
-        info["placed"] = ops.stokes_stats(config.gradient)
         before = {"initial": initial, "iterations": 1, "gradient_evaluations": 1, "equivalent_evaluations": 1.0,
                   "rebuilds": 0, "start": info}
     result = _next_stage(cloud, ops, config, chosen, run, lambda st: _tagged(st, "main", before),
                          resume if stage == "main" else None, 1)
-    first = before["initial"]
-    result.history = [[0, first["mean"], first["rms"], first["max"], None,
-                       result.history[0][5] if result.history else None]] + \
-        [[1 + row[0], *row[1:]] for row in result.history]
-    result.initial = first
-    _add_counts(result, before)
+    placed = dict(before["start"], placed=result.initial)   # the stage's initial statistics: the placed cloud's
+    _after_earlier(result, before, 1)
     result.message = f"{result.message}, after the lattice start (iteration 1 of {result.iterations})"
-    result.details = dict(result.details, start=before["start"])
+    result.details = dict(result.details, start=placed)
     result.wall_time = time.perf_counter() - run.t_start
     return result
 
@@ -239,6 +214,18 @@ def _next_stage(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: str, 
     result.message = result.message.replace(f"max_iterations ({rest.max_iterations}) reached",
                                             f"max_iterations ({config.max_iterations}) reached", 1)
     return result
+
+
+def _after_earlier(result: RelaxResult, before: dict, offset: int) -> None:
+    """A stage's ``result`` as the whole run's, after ``offset`` iterations of earlier stages (a prelude, the lattice
+    start) whose numbers are ``before``: the history starts with the given cloud's row, the stage's rows counted on,
+    ``initial`` is the given cloud's, and the earlier stages' counts are added."""
+    first = before["initial"]
+    result.history = [[0, first["mean"], first["rms"], first["max"], None,
+                       result.history[0][5] if result.history else None]] + \
+        [[offset + row[0], *row[1:]] for row in result.history]
+    result.initial = first
+    _add_counts(result, before)
 
 
 def _add_counts(result: RelaxResult, other: dict) -> None:

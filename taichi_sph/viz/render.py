@@ -123,13 +123,9 @@ def _raster(ax, x: np.ndarray, values: np.ndarray | None, cmap, vmin, vmax, redu
     span = np.maximum(hi - lo, 1e-300)
     extent = (lo[0], lo[0] + span[0], lo[1], lo[1] + span[1])
     axis, factor = stretch
-    if factor > 1.0:   # the pixels of the stretched picture: the short axis's coordinates times the factor
-        drawn = x[:, :2] * np.where(np.arange(2) == axis, factor, 1.0)
-        dlo = drawn.min(axis=0)
-        nx, ny = raster_shape(drawn, (dlo[0], dlo[0] + span[0] * (factor if axis == 0 else 1.0),
-                                      dlo[1], dlo[1] + span[1] * (factor if axis == 1 else 1.0)))
-    else:
-        nx, ny = raster_shape(x, extent)
+    scale = np.where(np.arange(2) == axis, factor, 1.0)   # the pixels of the picture as drawn: its short axis stretched
+    nx, ny = raster_shape(x[:, :2] * scale, (lo[0] * scale[0], (lo[0] + span[0]) * scale[0],
+                                             lo[1] * scale[1], (lo[1] + span[1]) * scale[1]))
     if values is None:
         img = np.where(np.isnan(reduce(x, np.ones(len(x)), (nx, ny), extent)), np.nan, 0.0)
         cmap, vmin, vmax = matplotlib.colors.ListedColormap(["tab:blue"]), 0.0, 1.0
