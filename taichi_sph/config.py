@@ -6,7 +6,7 @@ anywhere else. No Taichi here: ``taichi-sph validate`` and the scene parser impo
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import Annotated, Any, Callable, Literal, Optional, Union
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
@@ -138,10 +138,16 @@ class RelaxConfig(Section):
     active_rings: Optional[Count] = Field(None, ge=0, le=8)  # ... with this many rings of skin-list neighbours
     #                                                 around them (null: 1 for class/r0, 0 for r1)
     active_every: Count = Field(50, ge=1)           # active: iterations between global checks (all nodes, new set)
-    start: Literal["given", "lattice"] = "given"    # lattice: the moving nodes placed one to one on the sites of one
-    #                                                 lattice of their density first (box domains, equal volumes; an
-    #                                                 iteration that moves them about a spacing, beyond max_move:
-    #                                                 docs/relax.md, "A lattice start"); given: relaxed as they are
+    start: Literal["auto", "given", "lattice"] = "auto"   # lattice: the moving nodes beyond lattice_band of the walls
+    #                                                 placed one to one on the sites of one lattice of their density
+    #                                                 first (box domains, equal volumes; an iteration that moves them
+    #                                                 about a spacing, beyond max_move); given: relaxed as they are;
+    #                                                 auto: lattice under method auto where it can and pays
+    #                                                 (config.choose_start), else given (docs/relax.md, "A lattice
+    #                                                 start")
+    lattice_band: float = Field(2.0, ge=0.0, le=10.0)   # the lattice start keeps the nodes within this many kernel
+    #                                                 supports of the box's walls where they are (at most a quarter
+    #                                                 of the box; 0: all placed)
     prelude: Literal["none", "class"] = "none"      # r1: relax class to the same threshold first (1.4x faster on
     #                                                 the active set; then the smooth correction from 3e4 nodes;
     #                                                 opt-in: docs/relax.md, "The class prelude of r1", "The smooth
@@ -181,6 +187,25 @@ def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = 
     if arch == "cpu" and config.norm == "max" and config.threshold and least is not None and n_moving >= least:
         return "active"
     return "fire"
+
+
+# relax.start: auto places the cloud on a lattice (under method: auto, without a prelude) from this many moving nodes
+# on (None: never), per dimension: where the lattice start took less time than the given cloud in bench_relax and its
+# clouds gave FIRE's diffusion error (docs/relax.md, "A lattice start"); in 3D it gains nothing
+AUTO_LATTICE_MIN = {2: 10000, 3: None}
+
+
+def choose_start(config: RelaxConfig, n_moving: int, dim: int, can_place: Callable[[], bool]) -> str:
+    """The start ``relax.start: auto`` takes for a cloud of ``n_moving`` moving nodes (``can_place()``: the lattice
+    start would take it, relax.lattice.refusal; asked last): ``lattice`` under method auto, without a prelude, for a positive
+    threshold and at least AUTO_LATTICE_MIN moving nodes, else ``given``; a named start is returned as it is."""
+    if config.start != "auto":
+        return config.start
+    least = AUTO_LATTICE_MIN[dim]
+    if config.method == "auto" and config.prelude == "none" and config.threshold and least is not None \
+            and n_moving >= least and can_place():
+        return "lattice"
+    return "given"
 
 
 class StokesConfig(Section):

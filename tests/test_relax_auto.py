@@ -89,7 +89,10 @@ def test_compare_gives_the_error_ratio_and_the_order_difference():
     assert e["error_ratio_gmean"] == pytest.approx(1.2 * gm_dx ** 0.3, rel=1e-12)
     assert e["order"] == pytest.approx(2.3, abs=1e-12) and e["order_reference"] == pytest.approx(2.0, abs=1e-12)
     assert e["order_difference"] == pytest.approx(0.3, abs=1e-12)
-    assert e["within"] is False
+    assert e["within"] is False and e["no_worse"] is True   # 0.40 of the error at a higher order: no loss
+    for factor, order, no_worse in ((1.12, 2.0, False), (1.08, 2.0, True), (0.5, 1.8, False), (0.5, 1.9, True)):
+        (e,) = compare({"fire": _rows("fire", 1.0, 2.0), "m": _rows("m", factor, order)})
+        assert e["no_worse"] is no_worse, (factor, order)
 
 
 def test_without_fire_the_reference_is_the_sweep_s_first_method_and_auto_is_its_own():
@@ -118,19 +121,24 @@ def test_runs_from_the_lattice_start_are_their_own_method_in_the_study():
     from taichi_sph.studies.relax_methods import LATTICE_SUFFIX, _by_method
 
     runs = []
-    for start, scale in (("given", 1.0), ("lattice", 0.5)):
+    for start, scale in (("given", 1.0), ("lattice", 0.5), ("recorded", 0.5)):
         for r in _rows("fire", scale, 2.0):
             relax = {"threshold": 0.3, "method": "fire", "gradient": "r1", "details": {}}
-            if start == "lattice":
+            if start == "lattice":   # a record from before relax.start was written
                 relax["details"] = {"start": {"lattice": "hexagonal"}}
+            elif start == "recorded":   # as relax.start: auto records a lattice start it chose
+                relax.update(method="active", method_requested="auto", start="lattice", start_requested="auto",
+                             details={"start": {"lattice": "hexagonal"}})
+            else:
+                relax.update(start="given", start_requested="auto")
             runs.append({"status": "ok", "params": {}, "cloud": {"n_interior": r["n"], "dx": r["dx"]}, "relax": relax,
                          "diffusion": {"laplacian": "weak", "gradient": "r1", "error_l2": r["error_l2"],
                                        "error_max": r["error_l2"]}})
     by = _by_method(runs)
-    assert list(by) == ["fire", "fire" + LATTICE_SUFFIX]
-    (e,) = compare(by)
-    assert (e["method"], e["reference"]) == ("fire_lattice", "fire")
-    assert e["error_ratio_gmean"] == pytest.approx(0.5, rel=1e-12) and not e["within"]
+    assert list(by) == ["fire", "fire" + LATTICE_SUFFIX, "auto" + LATTICE_SUFFIX]
+    auto, e = compare(by)   # methods in sorted order
+    assert (e["method"], e["reference"]) == ("fire_lattice", "fire") and auto["method"] == "auto_lattice"
+    assert e["error_ratio_gmean"] == pytest.approx(0.5, rel=1e-12) and not e["within"] and e["no_worse"]
 
 
 def test_compare_accepts_equal_results_and_pairs_only_common_sizes():

@@ -86,7 +86,10 @@ def test_a_relaxation_from_the_lattice_keeps_the_stage_contracts():
     assert s[~given.fixed].max() == pytest.approx(res.final["max"], rel=1e-10)
     c2, ops2 = _fresh()
     alone = relax_cloud(c2, ops2, CONFIG.model_copy(update={"start": "given"}))
-    assert alone.converged and res.iterations < alone.iterations / 2   # 3000 nodes: 35 against 191
+    assert alone.converged and res.iterations < alone.iterations   # 3000 nodes: 61 against 85 (a third in the band)
+    c3, ops3 = _fresh()
+    whole = relax_cloud(c3, ops3, CONFIG.model_copy(update={"lattice_band": 0.0}))
+    assert whole.converged and whole.iterations < alone.iterations / 4   # all placed: 14
 
 
 def test_a_run_resumed_after_the_placement_ends_bitwise():
@@ -211,3 +214,74 @@ def test_validate_refuses_a_cloud_too_small_for_a_lattice(tmp_path, capsys):
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(scene))
     assert main(["validate", str(tmp_path / "s.yaml")]) == 2
     assert "relax.start: lattice needs at least 4^2 moving nodes" in capsys.readouterr().err
+
+
+def test_the_band_at_the_walls_keeps_its_nodes_and_the_inner_box_is_one_lattice():
+    """relax.lattice_band: the moving nodes within the band (per axis) keep their given positions bit for bit, the
+    others sit one to one on one lattice of the inner box, whose nodes farther than R from its edges have
+    grad*_i 1 = 0 to round-off (the NumPy reference)."""
+    c, ops = _fresh(n=6000)
+    a = c.to_arrays()
+    band = 2 * c.radius
+    x, info = lattice.place(a, band)
+    moving = ~a.fixed
+    inner = moving & np.all((a.x > band) & (a.x < 1 - band), axis=1)
+    np.testing.assert_array_equal(x[~inner], a.x[~inner])                  # fixed and band nodes bit for bit
+    assert info["band"] == [band, band] and info["band_nodes"] == int(moving.sum() - inner.sum()) > 0
+    s, m, removed = lattice.sites(int(inner.sum()), np.full(2, band), np.full(2, 1 - band))
+    assert list(m) == info["sites"] and removed == info["removed"]
+    np.testing.assert_array_equal(np.sort(x[inner], axis=0), np.sort(s, axis=0))   # on the inner box's sites
+    g = reference.stokes_default(x, a.volume, "class", "wendland_c2", c.h)
+    deep = inner & np.all((x > band + 2 * c.radius) & (x < 1 - band - 2 * c.radius), axis=1)
+    assert deep.sum() > 500 and np.abs(g[deep]).max() < 1e-9 / c.dx
+
+
+def test_the_band_is_at_most_a_quarter_of_the_box_and_dropped_where_the_inner_box_is_too_small():
+    c, _ = _fresh(n=3000, box=[[0, 0], [2, 1]])
+    x, info = lattice.place(c.to_arrays(), 10.0)            # wider than the box: a quarter of each side
+    assert info["band"] == [0.5, 0.25]
+    small = make_cloud("halton", 2, 40, [[0, 0], [1, 1]], layers=2, seed=0)
+    x, info = lattice.place(small, 0.2)                     # 40 nodes: too few in the middle for 4 x 4 sites
+    assert info["band"] == [0.0, 0.0] and info["band_nodes"] == 0
+    assert np.all((x[~small.fixed] > 0) & (x[~small.fixed] < 1))
+
+
+@pytest.mark.parametrize("update, n, can, expected", [
+    ({}, 10000, True, "lattice"), ({}, 9999, True, "given"), ({}, 10000, False, "given"),
+    ({"method": "fire"}, 10000, True, "given"), ({"gradient": "r1", "prelude": "class"}, 10000, True, "given"),
+    ({"threshold": 0.0}, 10000, True, "given"), ({"start": "lattice", "method": "fire"}, 10, False, "lattice"),
+    ({"start": "given"}, 10 ** 6, True, "given")])
+def test_auto_takes_the_lattice_start_under_method_auto_on_large_clouds_that_can_take_it(update, n, can, expected):
+    from taichi_sph.config import AUTO_LATTICE_MIN, choose_start
+
+    assert AUTO_LATTICE_MIN[2] == 10000 and AUTO_LATTICE_MIN[3] is None
+    asked = []
+    config = RelaxConfig(**{"gradient": "class", "threshold": 0.3, **update})
+    got = choose_start(config, n, 2, lambda: asked.append(1) or can)
+    assert got == expected
+    assert choose_start(config, n, 3, lambda: can) == ("lattice" if config.start == "lattice" else "given")
+    if n < AUTO_LATTICE_MIN[2] or config.start != "auto":
+        assert not asked                                    # the cloud is looked at only when the rest holds
+
+
+def test_an_auto_scene_records_the_start_it_chose(tmp_path, monkeypatch):
+    """metrics.json: relax.start is the start that ran, start_requested the scene's; a disc under auto relaxes the
+    given cloud where start: lattice is refused."""
+    from taichi_sph import config
+
+    monkeypatch.setitem(config.AUTO_LATTICE_MIN, 2, 1000)   # the rule at a test's size
+    scene = {"name": "auto", "dim": 2, "runtime": {"arch": "cpu", "precision": "f64", "seed": 0},
+             "cloud": {"layout": "halton", "n": 1500, "boundary_layers": 2},
+             "relax": {"gradient": "class", "threshold": 0.3},
+             "outputs": {"image": False, "plots": False}}
+    path = tmp_path / "auto.yaml"
+    for domain, start in ((None, "lattice"), ({"disc": {"centre": [0.5, 0.5], "radius": 0.5}}, "given")):
+        if domain is not None:
+            scene["cloud"]["domain"] = domain
+            scene["cloud"]["boundary_layers"] = "auto"
+        path.write_text(yaml.safe_dump(scene))
+        out = tmp_path / start
+        assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
+        relax = json.loads((out / "metrics.json").read_text())["relax"]
+        assert relax["converged"] and (relax["start"], relax["start_requested"]) == (start, "auto")
+        assert ("start" in relax.get("details", {})) == (start == "lattice")

@@ -4,11 +4,13 @@ on the sites of one lattice of their own density before the relaxation.
 A relaxation from a random cloud spends most of its iterations coarsening grains: the hexatic order grows slowly,
 and an absolute threshold needs larger grains on a larger cloud (docs/relax.md, "What bounds active at 10⁵"). A
 Bravais lattice has grad*_i 1 = 0 at every node whose support it fills (each neighbour x_j has its mirror 2 x_i -
-x_j, and grad W is odd), so a cloud placed on one lattice is one grain: what is left to relax are the rows next
-to the walls, where the lattice meets the fixed layers, and the sites removed there to match the count.
+x_j, and grad W is odd), so a cloud placed on one lattice is one grain. Where a lattice meets the fixed layers it
+leaves a coherent defect along the walls, which a Dirichlet problem's error follows (2.4 times FIRE's R1 error at
+threshold 1); so the nodes within a band at the walls (``relax.lattice_band`` kernel supports) keep their given
+positions and relax as a given cloud's do, and only the inner box is placed (docs/relax.md, "A lattice start").
 
 The lattice is hexagonal in 2D and simple hexagonal in 3D (hexagonal planes stacked above each other), scaled
-along each axis to fill the box with ``m_x m_y (m_z)`` sites, the counts chosen closest above the number of moving
+along each axis to fill the (inner) box with ``m_x m_y (m_z)`` sites, the counts chosen closest above the number of moving
 nodes with each spacing within ASPECT_TOLERANCE of the ideal ratio (the least distorted lattice where none is, on
 small clouds); the extra sites are removed evenly from the first and last rows (planes in 3D). The assignment is a
 sorted transport: the nodes are ranked along the last axis and dealt to the rows (planes) in that order, each
@@ -147,19 +149,38 @@ def refusal(arrays) -> str | None:
     return None
 
 
-def place(arrays) -> tuple[np.ndarray, dict]:
-    """The positions of the cloud with its moving nodes on the lattice's sites (fixed nodes as they are, bit for bit)
-    and what the placement did: the counts per axis, the sites removed, the mean and largest move in dx."""
+def band_width(arrays, band: float) -> np.ndarray:
+    """The width along each axis of the band at the walls whose nodes keep their given positions: ``band`` (a
+    length), at most a quarter of the box's extent along that axis (the lattice keeps the middle half at least)."""
+    extent = arrays.domain[1] - arrays.domain[0]
+    return np.minimum(float(band), 0.25 * extent)
+
+
+def place(arrays, band: float = 0.0) -> tuple[np.ndarray, dict]:
+    """The positions of the cloud with its moving nodes farther than ``band`` from the box's walls on the sites of
+    one lattice that fills the inner box at their number (fixed nodes and the band's nodes as they are, bit for
+    bit), and what the placement did: the counts per axis, the sites removed, the band's width and node count, and
+    the mean and largest move in dx. A band too thin for the inner box's lattice (fewer than MIN_PER_AXIS sites
+    along an axis) is dropped: the whole box is placed."""
     reason = refusal(arrays)
     if reason is not None:
         raise CloudError(reason)
     moving = ~arrays.fixed
     x = arrays.x.copy()
     lo, hi = arrays.domain[0], arrays.domain[1]
-    s, m, extra = sites(int(moving.sum()), lo, hi)
-    new = s[assign(x[moving], s)]
-    move = np.sqrt(((new - x[moving]) ** 2).sum(axis=1)) / arrays.dx
-    x[moving] = new
+    width = band_width(arrays, band)
+    inner = moving & np.all((x > lo + width) & (x < hi - width), axis=1)
+    try:
+        if inner.sum() < MIN_PER_AXIS ** x.shape[1]:
+            raise CloudError("too few nodes inside the band")
+        s, m, extra = sites(int(inner.sum()), lo + width, hi - width)
+    except CloudError:   # no lattice inside the band: the whole box's (the refusal above checked it)
+        width, inner = np.zeros_like(width), moving
+        s, m, extra = sites(int(inner.sum()), lo, hi)
+    new = s[assign(x[inner], s)]
+    move = np.sqrt(((new - x[inner]) ** 2).sum(axis=1)) / arrays.dx
+    x[inner] = new
     info = {"lattice": "hexagonal" if x.shape[1] == 2 else "simple hexagonal", "sites": list(m), "removed": int(extra),
+            "band": width.tolist(), "band_nodes": int(moving.sum() - inner.sum()),
             "mean_move": float(move.mean()), "max_move": float(move.max())}
     return x, info

@@ -25,7 +25,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from taichi_sph import runtime
-from taichi_sph.config import RelaxConfig, choose_method
+from taichi_sph.config import RelaxConfig, choose_method, choose_start
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.build import refuse_without_walls
 from taichi_sph.core.layouts import check_inside
@@ -34,7 +34,7 @@ from taichi_sph.operators.gradients import Operators, check_pair, smooth_part
 from taichi_sph.relax.active import Active
 from taichi_sph.relax.descent import ROUNDOFF, Descent
 from taichi_sph.relax.fire import Fire
-from taichi_sph.relax.lattice import place
+from taichi_sph.relax.lattice import place, refusal
 from taichi_sph.relax.newton import Newton
 from taichi_sph.relax.problem import RelaxProblem
 from taichi_sph.relax.smooth import MIN_PER_AXIS, MODES, applies, smooth_correction
@@ -71,6 +71,7 @@ class RelaxResult:
     rebuild_time: float = 0.0       # seconds of it spent building neighbour lists
     equivalent_evaluations: float = 0.0   # the evaluations' work in full evaluations (sum of nodes evaluated / N)
     details: dict = field(default_factory=dict)   # a method's own diagnostics (active: checks, drift, set sizes)
+    start: str = "given"            # the start that ran (relax.start, auto resolved): given or lattice
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -134,7 +135,8 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch)
     prelude = choose_prelude(config)
     stage = None if resume is None else resume["meta"].get("stage")
-    if config.start == "lattice":
+    if choose_start(config, int(cloud.arrays.n_interior), cloud.dim,
+                    lambda: refusal(cloud.arrays) is None) == "lattice":
         return _lattice_start(cloud, ops, config, chosen, run, resume, stage)
     if prelude is None or (resume is not None and stage is None):   # no prelude (or a checkpoint from before them)
         return _relax_stage(cloud, ops, config, chosen, run, resume)
@@ -180,8 +182,9 @@ def _lattice_start(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: st
             result = _relax_stage(cloud, ops, config, chosen, run, resume)
             result.details = dict(result.details, start={"placed": False, "reason": "the given cloud meets the "
                                                         "threshold" if config.max_iterations else "max_iterations 0"})
+            result.start = "lattice"
             return result
-        x, info = place(cloud.to_arrays())
+        x, info = place(cloud.to_arrays(), config.lattice_band * cloud.radius)
         cloud.set_positions(x)
         before = {"initial": initial, "iterations": 1, "gradient_evaluations": 1, "equivalent_evaluations": 1.0,
                   "rebuilds": 0, "start": info}
@@ -191,6 +194,7 @@ def _lattice_start(cloud: Cloud, ops: Operators, config: RelaxConfig, chosen: st
     _after_earlier(result, before, 1)
     result.message = f"{result.message}, after the lattice start (iteration 1 of {result.iterations})"
     result.details = dict(result.details, start=placed)
+    result.start = "lattice"
     result.wall_time = time.perf_counter() - run.t_start
     return result
 

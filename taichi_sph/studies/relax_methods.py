@@ -39,7 +39,8 @@ def _by_method(runs: list[dict]) -> dict[str, list[dict]]:
         if not isinstance(relax, dict) or relax.get("threshold") is None:
             continue
         asked = str(relax.get("method_requested") or relax.get("method"))
-        if isinstance(relax.get("details"), dict) and "start" in relax["details"]:   # relax.start: lattice
+        details = relax.get("details") if isinstance(relax.get("details"), dict) else {}
+        if relax.get("start", "lattice" if "start" in details else "given") == "lattice":   # records before "start"
             asked += LATTICE_SUFFIX
         for row in rows_of([run]):
             out.setdefault(asked, []).append(dict(row, method=asked, method_ran=relax.get("method")))
@@ -77,6 +78,9 @@ def compare(rows_by_method: dict[str, list[dict]], reference: str | None = None)
                 entry["order_difference"] = entry["order"] - entry["order_reference"]
             entry["within"] = bool(abs(gmean - 1.0) <= ERROR_RATIO_TOLERANCE
                                    and abs(entry.get("order_difference", 0.0)) <= ORDER_TOLERANCE)
+            # a smaller error or a higher order is no loss of quality: 'no worse' bounds the loss alone
+            entry["no_worse"] = bool(gmean <= 1.0 + ERROR_RATIO_TOLERANCE
+                                     and entry.get("order_difference", 0.0) >= -ORDER_TOLERANCE)
             out.append(entry)
     return out
 
@@ -85,14 +89,16 @@ def markdown(comparison: list[dict], orders: dict[str, list[dict]]) -> str:
     lines = ["## relaxation methods: the diffusion error on each method's clouds", "",
              f"Geometric mean over N of error_l2(method) / error_l2(reference), and the fitted orders (slope of log "
              f"error against log dx); 'within': ratio within 1 +- {ERROR_RATIO_TOLERANCE:g} and orders within "
-             f"+-{ORDER_TOLERANCE:g}.", "",
+             f"+-{ORDER_TOLERANCE:g}; 'no worse': ratio at most {1 + ERROR_RATIO_TOLERANCE:g} and order at least the "
+             f"reference's - {ORDER_TOLERANCE:g}.", "",
              "| Laplacian | gradient | threshold | method | reference | N | error ratio (gmean) | order | "
-             "order (reference) | difference | within |", "|---" * 11 + "|"]
+             "order (reference) | difference | within | no worse |", "|---" * 12 + "|"]
     for e in comparison:
         lines.append(f"| {e['laplacian']} | {e['gradient']} | {e['threshold']:g} | {e['method']} | {e['reference']} | "
                      f"{min(e['n'])}-{max(e['n'])} ({len(e['n'])}) | {e['error_ratio_gmean']:.3f} | "
                      f"{e.get('order', float('nan')):.2f} | {e.get('order_reference', float('nan')):.2f} | "
-                     f"{e.get('order_difference', float('nan')):+.2f} | {'yes' if e['within'] else 'NO'} |")
+                     f"{e.get('order_difference', float('nan')):+.2f} | {'yes' if e['within'] else 'NO'} | "
+                     f"{'yes' if e['no_worse'] else 'NO'} |")
     for m, es in sorted(orders.items()):
         lines += ["", f"Orders on the clouds relaxed by {m}:", "", "| Laplacian | gradient | threshold | runs | order (L2) |",
                   "|---|---|---|---|---|"]

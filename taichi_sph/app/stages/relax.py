@@ -91,7 +91,7 @@ def _load_cached(path: Path, cloud):
 def check(ctx, cfg) -> None:
     """Before any stage computes: a lattice start (relax.start: lattice) the cloud can take (CloudError, exit 2: a
     file cloud of unequal volumes, or nodes in a part of the box; validate refuses a non-box domain already)."""
-    if cfg.threshold is None or cfg.start != "lattice":
+    if cfg.threshold is None or cfg.start != "lattice":   # auto: the given cloud where the lattice cannot start
         return
     from taichi_sph.relax.lattice import refusal
 
@@ -245,6 +245,7 @@ def run(ctx, cfg) -> dict:
         history = result.history
         metrics = {
             "gradient": cfg.gradient, "method": result.method, "method_requested": cfg.method,
+            "start": result.start, "start_requested": cfg.start,
             "norm": cfg.norm, "threshold": cfg.threshold,
             "iterations": result.iterations, "gradient_evaluations": result.gradient_evaluations,
             "equivalent_evaluations": result.equivalent_evaluations,
