@@ -25,7 +25,7 @@ change). Timing, machine line and tables: benchmarks/harness.py.
         (prelude: r1 after a class relaxation to the same threshold, both on the active set: relax.prelude: class)
     python benchmarks/bench_relax.py --sizes 1e4 1e5 1e6 --gradients class r1 --methods fire lattice --skip-evals
         --isolate   (lattice: the lattice start, relax.start: lattice, then FIRE on an active set; lattice_fire:
-        then FIRE)
+        then FIRE; lattice_whole: as lattice with every moving node placed, relax.lattice_band: 0)
     python benchmarks/bench_relax.py --from-json a.json b.json   (merge partial runs and print their tables)
     python benchmarks/bench_relax.py --dim 3 --sizes 1e6 --gradients r1 --methods fire --skip-evals --isolate
         --progress 60   (a line on stderr every minute of the run: a run stopped by a timeout tells how far it came)
@@ -46,9 +46,10 @@ from harness import (clock, machine, machine_line, markdown_header, markdown_row
 
 THRESHOLDS = (1.0, 0.3)
 # "prelude": r1 relaxed after class to the same threshold, both on the active set (relax.prelude: class);
-# "lattice": FIRE on an active set after the lattice start (relax.start: lattice), "lattice_fire" FIRE after it
+# "lattice": FIRE on an active set after the lattice start (relax.start: lattice), "lattice_fire" FIRE after it,
+# "lattice_whole" as "lattice" with no band at the walls (relax.lattice_band: 0: the start's first version)
 PSEUDO = {"prelude": ("active", "class", "given"), "lattice": ("active", "none", "lattice"),
-          "lattice_fire": ("fire", "none", "lattice")}
+          "lattice_fire": ("fire", "none", "lattice"), "lattice_whole": ("active", "none", "lattice", 0.0)}
 # before timing, each method relaxes a cloud this large (to max-norm 0.3, at most 2000 iterations) so that the
 # timed run compiles no kernel of its own: active's partial paths (the partial rebuild, the sets' upkeep) need
 # sets smaller than the cloud, which 100 nodes never give (docs/relax.md, "The benchmark's warm-up")
@@ -121,9 +122,10 @@ def run_one(n: int, gradient: str, method: str, budget: float, max_iterations: i
 
     # the benchmark's own method names (PSEUDO): the relax method, prelude and start they stand for; every other
     # method as named, from the given cloud
-    relax_method, prelude, start_from = PSEUDO.get(method, (method, "none", "given"))
+    spec = PSEUDO.get(method, (method, "none", "given"))
+    band = {"lattice_band": spec[3]} if len(spec) > 3 else {}   # lattice_whole: no band at the walls
     config = RelaxConfig(gradient=gradient, threshold=min(THRESHOLDS), history_every=1, max_iterations=max_iterations,
-                         method=relax_method, prelude=prelude, start=start_from)
+                         method=spec[0], prelude=spec[1], start=spec[2], **band)
     res = relax_cloud(cloud, ops, config, progress=progress, track_functional=False, time_limit=budget)
     wall = np.array([s[1] for s in stamps])
     cpu = np.array([s[2] for s in stamps])
@@ -272,7 +274,7 @@ def _gb(r) -> str:
     return f"{r['peak_rss_gb']:.2f}" if r and r.get("peak_rss_gb") is not None else "-"
 
 
-SET_METHODS = ("active", "prelude", "lattice", "lattice_fire")   # compared with FIRE from the given cloud
+SET_METHODS = ("active", "prelude", "lattice", "lattice_fire", "lattice_whole")   # compared with FIRE from the given cloud
 
 
 def active_table(results: list[dict]) -> str:
@@ -299,7 +301,8 @@ def active_table(results: list[dict]) -> str:
                     "yes" if a["converged"] else "no", _gb(f), _gb(a)])
         for m, key in (("fire", "evaluations"), ("active", "equivalent"), ("active", "cpu"), ("fire", "cpu"),
                        ("prelude", "cpu"), ("lattice", "equivalent"), ("lattice", "cpu"), ("lattice", "wall"),
-                       ("lattice_fire", "evaluations"), ("lattice_fire", "cpu")):
+                       ("lattice_fire", "evaluations"), ("lattice_fire", "cpu"), ("lattice_whole", "equivalent"),
+                       ("lattice_whole", "wall")):
             pts = sorted((r["n"], r[key]) for r in results if r["gradient"] == g and r["method"] == m and r["converged"])
             if len(pts) >= 2:
                 b = np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]
@@ -350,7 +353,8 @@ def main(argv=None) -> None:
     ap.add_argument("--gradients", nargs="+", default=["class", "r0", "r1"])
     ap.add_argument("--methods", nargs="+", default=["descent", "fire"],
                     help="descent fire newton active prelude (r1: class first, then active) lattice (the lattice "
-                         "start, then active) lattice_fire (the lattice start, then FIRE)")
+                         "start, then active) lattice_fire (the lattice start, then FIRE) lattice_whole (lattice "
+                         "without the band at the walls)")
     ap.add_argument("--skip-evals", action="store_true", help="no per-evaluation cost table")
     ap.add_argument("--budget", type=float, default=900.0, help="seconds a descent run may take before its cap")
     ap.add_argument("--arch", default="cpu")

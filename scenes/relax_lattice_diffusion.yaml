@@ -1,7 +1,8 @@
 # Does the lattice start change the diffusion result? The clouds of figures 7-9 (scenes/diffusion_convergence.yaml:
 # Halton, two fixed layers, the weak Laplacian of eq. 16, u* = sin(πx) sin(πy)) relaxed by FIRE to the paper's
 # thresholds 1, 0.5, 0.3 from the given cloud and from the lattice start (relax.start: lattice: the moving nodes
-# placed one to one on one hexagonal lattice first), for each gradient. The study relax_methods reports the
+# beyond a band of two kernel supports at the walls placed one to one on one hexagonal lattice first; add
+# lattice_band: 0 to relax for the start without the band), for each gradient. The study relax_methods reports the
 # geometric mean over N of the error ratio (fire_lattice / fire) and both fitted orders per (gradient, threshold),
 # and remakes figures 7-9 from each start's clouds. 126 runs; docs/relax.md, "A lattice start", reports the numbers.
 name: relax_lattice_diffusion

@@ -175,15 +175,20 @@ class RelaxConfig(Section):
 # method: auto runs FIRE on an active set from this many moving nodes on (None: never), per dimension and gradient:
 # where active took less CPU than FIRE in bench_relax (docs/relax.md, "auto"); r0 as class (its dual is twice class's)
 AUTO_ACTIVE_MIN = {2: {"class": 8000, "r0": 8000, "r1": 20000}, 3: {"class": None, "r0": None, "r1": None}}
+# ... and after the lattice start (relax.start): r1 runs FIRE, whose whole-cloud steps anneal the walls' band and the
+# lattice's edge together (0.3-0.7x the given cloud's R1 diffusion error; on the active set 1.2-1.5x at 9e4 nodes,
+# growing with N: docs/relax.md, "A lattice start")
+AUTO_ACTIVE_MIN_LATTICE = {2: {"class": 8000, "r0": 8000, "r1": None}, 3: {"class": None, "r0": None, "r1": None}}
 
 
-def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = "cpu") -> str:
-    """The method ``relax.method: auto`` runs for a cloud of ``n_moving`` moving nodes (docs/relax.md, "auto"):
-    ``active`` for a positive max-norm threshold and at least AUTO_ACTIVE_MIN moving nodes on a CPU, else ``fire``
-    (on a GPU active's set upkeep runs serially, on one thread); a named method is returned as it is."""
+def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = "cpu", start: str = "given") -> str:
+    """The method ``relax.method: auto`` runs for a cloud of ``n_moving`` moving nodes from ``start`` (docs/relax.md,
+    "auto"): ``active`` for a positive max-norm threshold and at least AUTO_ACTIVE_MIN (after the lattice start
+    AUTO_ACTIVE_MIN_LATTICE) moving nodes on a CPU, else ``fire`` (on a GPU active's set upkeep runs serially, on one
+    thread); a named method is returned as it is."""
     if config.method != "auto":
         return config.method
-    least = AUTO_ACTIVE_MIN[dim][config.gradient]
+    least = (AUTO_ACTIVE_MIN_LATTICE if start == "lattice" else AUTO_ACTIVE_MIN)[dim][config.gradient]
     if arch == "cpu" and config.norm == "max" and config.threshold and least is not None and n_moving >= least:
         return "active"
     return "fire"

@@ -38,6 +38,16 @@ def test_choose_method(settings, n, dim, expected):
         assert choose_method(RelaxConfig(**settings), n, dim, "cuda") == "fire"
 
 
+@pytest.mark.parametrize("gradient, expected", [("class", "active"), ("r0", "active"), ("r1", "fire")])
+def test_after_the_lattice_start_auto_runs_fire_for_r1(gradient, expected):
+    """r1 from the lattice start: FIRE at every size (its whole-cloud steps anneal the band and the lattice's edge);
+    class and r0 as from the given cloud."""
+    config = RelaxConfig(gradient=gradient, threshold=0.3)
+    assert choose_method(config, 10 ** 7, 2, start="lattice") == expected
+    assert choose_method(config, 10 ** 7, 2, start="given") == "active"
+    assert choose_method(config.model_copy(update={"method": "active"}), 10 ** 7, 2, start="lattice") == "active"
+
+
 def _relax(method, n=900, gradient="class"):
     arrays = make_cloud("halton", 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2)
     cloud = Cloud(arrays)

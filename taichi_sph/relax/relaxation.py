@@ -132,11 +132,11 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     refuse_without_walls(cloud.arrays, ["relax"])   # no fixed node: supports cut at the edge, it only stagnates
     t_start = time.perf_counter()
     run = RunControl(progress, stiffness_iterations, track_functional, time_limit, checkpoint, t_start)
-    chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch)
+    start = choose_start(config, int(cloud.arrays.n_interior), cloud.dim, lambda: refusal(cloud.arrays) is None)
+    chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch, start)
     prelude = choose_prelude(config)
     stage = None if resume is None else resume["meta"].get("stage")
-    if choose_start(config, int(cloud.arrays.n_interior), cloud.dim,
-                    lambda: refusal(cloud.arrays) is None) == "lattice":
+    if start == "lattice":
         return _lattice_start(cloud, ops, config, chosen, run, resume, stage)
     if prelude is None or (resume is not None and stage is None):   # no prelude (or a checkpoint from before them)
         return _relax_stage(cloud, ops, config, chosen, run, resume)
