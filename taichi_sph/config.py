@@ -138,6 +138,9 @@ class RelaxConfig(Section):
     active_rings: Optional[Count] = Field(None, ge=0, le=8)  # ... with this many rings of skin-list neighbours
     #                                                 around them (null: 1 for class/r0, 0 for r1)
     active_every: Count = Field(50, ge=1)           # active: iterations between global checks (all nodes, new set)
+    active_whole_until: Optional[float] = Field(None, gt=0.0)   # active: the whole cloud moves while the max norm
+    #                                                 is above this (null: 1 for r1 after the lattice start,
+    #                                                 config.AUTO_WHOLE_UNTIL_LATTICE; else only the active set)
     start: Literal["auto", "given", "lattice"] = "auto"   # lattice: the moving nodes beyond lattice_band of the walls
     #                                                 placed one to one on the sites of one lattice of their density
     #                                                 first (box domains, equal volumes; an iteration that moves them
@@ -175,20 +178,19 @@ class RelaxConfig(Section):
 # method: auto runs FIRE on an active set from this many moving nodes on (None: never), per dimension and gradient:
 # where active took less CPU than FIRE in bench_relax (docs/relax.md, "auto"); r0 as class (its dual is twice class's)
 AUTO_ACTIVE_MIN = {2: {"class": 8000, "r0": 8000, "r1": 20000}, 3: {"class": None, "r0": None, "r1": None}}
-# ... and after the lattice start (relax.start): r1 runs FIRE, whose whole-cloud steps anneal the walls' band and the
-# lattice's edge together (0.3-0.7x the given cloud's R1 diffusion error; on the active set 1.2-1.5x at 9e4 nodes,
-# growing with N: docs/relax.md, "A lattice start")
-AUTO_ACTIVE_MIN_LATTICE = {2: {"class": 8000, "r0": 8000, "r1": None}, 3: {"class": None, "r0": None, "r1": None}}
+# active after the lattice start (relax.start) moves the whole cloud while the max norm is above this (per gradient;
+# relax.active_whole_until null): r1's sets alone left a coherent defect at the lattice's edge, whose diffusion error
+# grew to 1.2-1.3x FIRE's at 9e4 nodes; whole to max 1, 0.4-0.5x (docs/relax.md, "A lattice start")
+AUTO_WHOLE_UNTIL_LATTICE = {"class": None, "r0": None, "r1": 1.0}
 
 
-def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = "cpu", start: str = "given") -> str:
-    """The method ``relax.method: auto`` runs for a cloud of ``n_moving`` moving nodes from ``start`` (docs/relax.md,
-    "auto"): ``active`` for a positive max-norm threshold and at least AUTO_ACTIVE_MIN (after the lattice start
-    AUTO_ACTIVE_MIN_LATTICE) moving nodes on a CPU, else ``fire`` (on a GPU active's set upkeep runs serially, on one
-    thread); a named method is returned as it is."""
+def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = "cpu") -> str:
+    """The method ``relax.method: auto`` runs for a cloud of ``n_moving`` moving nodes (docs/relax.md, "auto"):
+    ``active`` for a positive max-norm threshold and at least AUTO_ACTIVE_MIN moving nodes on a CPU, else ``fire``
+    (on a GPU active's set upkeep runs serially, on one thread); a named method is returned as it is."""
     if config.method != "auto":
         return config.method
-    least = (AUTO_ACTIVE_MIN_LATTICE if start == "lattice" else AUTO_ACTIVE_MIN)[dim][config.gradient]
+    least = AUTO_ACTIVE_MIN[dim][config.gradient]
     if arch == "cpu" and config.norm == "max" and config.threshold and least is not None and n_moving >= least:
         return "active"
     return "fire"
@@ -198,6 +200,14 @@ def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = 
 # on (None: never), per dimension: where the lattice start took less time than the given cloud in bench_relax and its
 # clouds gave FIRE's diffusion error (docs/relax.md, "A lattice start"); in 3D it gains nothing
 AUTO_LATTICE_MIN = {2: 10000, 3: None}
+
+
+def whole_until(config: RelaxConfig, start: str) -> Optional[float]:
+    """``relax.active_whole_until`` as the run takes it: the scene's, or (null) AUTO_WHOLE_UNTIL_LATTICE after the
+    lattice start, else None."""
+    if config.active_whole_until is not None or start != "lattice":
+        return config.active_whole_until
+    return AUTO_WHOLE_UNTIL_LATTICE[config.gradient]
 
 
 def choose_start(config: RelaxConfig, n_moving: int, dim: int, can_place: Callable[[], bool]) -> str:

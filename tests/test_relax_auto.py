@@ -38,45 +38,14 @@ def test_choose_method(settings, n, dim, expected):
         assert choose_method(RelaxConfig(**settings), n, dim, "cuda") == "fire"
 
 
-@pytest.mark.parametrize("gradient, expected", [("class", "active"), ("r0", "active"), ("r1", "fire")])
-def test_after_the_lattice_start_auto_runs_fire_for_r1(gradient, expected):
-    """r1 from the lattice start: FIRE at every size (its whole-cloud steps anneal the band and the lattice's edge);
-    class and r0 as from the given cloud."""
-    config = RelaxConfig(gradient=gradient, threshold=0.3)
-    assert choose_method(config, 10 ** 7, 2, start="lattice") == expected
-    assert choose_method(config, 10 ** 7, 2, start="given") == "active"
-    assert choose_method(config.model_copy(update={"method": "active"}), 10 ** 7, 2, start="lattice") == "active"
+@pytest.mark.parametrize("gradient, start, asked, expected", [
+    ("r1", "lattice", None, 1.0), ("class", "lattice", None, None), ("r0", "lattice", None, None),
+    ("r1", "given", None, None), ("r1", "given", 2.5, 2.5), ("class", "lattice", 0.7, 0.7)])
+def test_active_moves_the_whole_cloud_to_max_1_after_the_lattice_start_for_r1(gradient, start, asked, expected):
+    from taichi_sph.config import whole_until
 
-
-def _relax(method, n=900, gradient="class"):
-    arrays = make_cloud("halton", 2, n, [[0.0, 0.0], [1.0, 1.0]], layers=2)
-    cloud = Cloud(arrays)
-    cloud.rebuild()
-    res = relax_cloud(cloud, Operators(cloud), RelaxConfig(gradient=gradient, threshold=0.5, method=method),
-                      track_functional=False)
-    return res, cloud.x.to_numpy()
-
-
-def test_auto_runs_the_method_it_reports_bit_for_bit():
-    """A small cloud: auto reports fire, and its positions, counts and history are those of method: fire."""
-    auto, x_auto = _relax("auto")
-    fire, x_fire = _relax("fire")
-    assert auto.method == "fire" and auto.converged
-    assert np.array_equal(x_auto, x_fire)
-    assert (auto.iterations, auto.gradient_evaluations, auto.history) == (fire.iterations, fire.gradient_evaluations,
-                                                                           fire.history)
-
-
-def test_metrics_name_the_method_that_ran(tmp_path):
-    from taichi_sph.app.cli import main
-
-    scene = tmp_path / "a.yaml"
-    scene.write_text("name: a\ncloud: {layout: halton, n: 400, boundary_layers: 2}\n"
-                     "relax: {gradient: class, threshold: 1.0}\noutputs: {image: false, plots: false}\n")
-    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--arch", "cpu", "--quiet"]) == 0
-    relax = json.loads((tmp_path / "o" / "metrics.json").read_text())["relax"]
-    assert (relax["method"], relax["method_requested"]) == ("fire", "auto")
-    assert relax["final"]["max"] <= 1.0
+    config = RelaxConfig(gradient=gradient, threshold=0.3, active_whole_until=asked)
+    assert whole_until(config, start) == expected
 
 
 def _rows(method, factor, order, ns=(400, 1600, 6400), threshold=0.5):

@@ -22,6 +22,8 @@ selection walks the previous E alone, which holds every moving node above the le
 sets as the O(N) passes give, so the same positions; only the frozen sums are updated rather than recounted.
 """
 
+import math
+
 import numpy as np
 import taichi as ti
 
@@ -449,6 +451,7 @@ class Active(Fire):
             self.level = config.active_fraction * float(config.threshold)
         self.rings = RINGS[config.gradient] if config.active_rings is None else config.active_rings
         self.every = config.active_every
+        self.whole_until = config.active_whole_until   # the whole cloud moves while the max is above this
         self.mark = ti.ndarray(ti.i32, shape=n)
         self.act = ti.ndarray(ti.i32, shape=n)     # A: increasing node order after a selection, growths appended
         self.e_b = ti.ndarray(ti.i32, shape=n)     # r1: the nodes whose B changes (A and its neighbours, fixed too)
@@ -471,14 +474,15 @@ class Active(Fire):
         self.whole = False                         # A = E = every moving node (WHOLE)
         self.builds_seen = problem.nl.builds
         self.kept = True                           # r1: B and s1 current on every node (problem.evaluate's)
-        self._select(0, everywhere=True)
+        self._select(0, everywhere=True, top=float(red[Red.MAX]))
         self.red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), 0)   # |F|^2 over A, not the cloud
 
     # -- the sets
 
-    def _select(self, it: int, everywhere: bool = False) -> None:
+    def _select(self, it: int, everywhere: bool = False, top: float = math.inf) -> None:
         """A from the current (exact) grad*1, then E; FIRE's velocity is zeroed off A (``everywhere``: from all N
-        nodes, as after a global evaluation; otherwise from the previous E when it is small)."""
+        nodes, as after a global evaluation; otherwise from the previous E when it is small). ``top``: the cloud's
+        max |grad*1|; above ``active_whole_until`` the sets are the whole cloud."""
         p, c = self.p, self.p.cloud
         small = not everywhere and self._walk_previous()   # every node above the level is in E
         if small:
@@ -486,7 +490,8 @@ class Active(Fire):
         else:
             _seed(p.g, c.fixed, self.mark, self.level)
             self.n_act = above = _compact(self.mark, ACTIVE, ACTIVE, self.act, ACTIVE, self.blocks)
-        self.whole = above > WHOLE[p.gradient] * p.n_moving
+        hold = self.whole_until is not None and top > self.whole_until
+        self.whole = hold or above > WHOLE[p.gradient] * p.n_moving
         if self.whole:   # most of the cloud moves: its sets are the whole cloud, without the O(N |A| K) rings
             self._take_whole()
         elif small:
@@ -553,7 +558,7 @@ class Active(Fire):
         """The frozen nodes of E above the level join A (class/r0: :func:`_grow`, O(|E|); r1: a new selection)."""
         p, c = self.p, self.p.cloud
         if p.gid == R1:
-            self._select(it)
+            self._select(it, top=largest)
             return
         nl = p.neighbours()
         _grow(self.e_g, self.n_g, self.act, self.n_act, p.g, c.fixed, self.mark, nl.nbr, nl.nbr_count,
@@ -630,7 +635,7 @@ class Active(Fire):
         copy(p.g, p.g_alt)
         self.checks += 1
         self.last_check = it
-        self._select(it, everywhere=True)
+        self._select(it, everywhere=True, top=float(full[Red.MAX]))
         return self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it)
 
     # -- the method
@@ -691,7 +696,7 @@ class Active(Fire):
         else:
             red = self._evaluate_subset(it + 1)
             if (it + 1 - self.last_check) % RESELECT == 0:   # A shrinks too: from the kept (exact) grad*1
-                self._select(it + 1)
+                self._select(it + 1, top=float(red[Red.MAX]))
                 red = self._combine(self._sums(self.e_g, self.n_g, 0, 0, True), it + 1)
             elif red[Red.RISEN] > self.level:   # a frozen neighbour of A rose above the level: it must move too
                 self._add(it + 1, float(red[Red.MAX]))

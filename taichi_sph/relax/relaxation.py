@@ -25,7 +25,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from taichi_sph import runtime
-from taichi_sph.config import RelaxConfig, choose_method, choose_start
+from taichi_sph.config import RelaxConfig, choose_method, choose_start, whole_until
 from taichi_sph.core.cloud import Cloud
 from taichi_sph.core.build import refuse_without_walls
 from taichi_sph.core.layouts import check_inside
@@ -133,7 +133,9 @@ def relax_cloud(cloud: Cloud, ops: Operators, config: RelaxConfig, *,
     t_start = time.perf_counter()
     run = RunControl(progress, stiffness_iterations, track_functional, time_limit, checkpoint, t_start)
     start = choose_start(config, int(cloud.arrays.n_interior), cloud.dim, lambda: refusal(cloud.arrays) is None)
-    chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch, start)
+    chosen = choose_method(config, int(cloud.arrays.n_interior), cloud.dim, runtime.current().arch)
+    if whole_until(config, start) != config.active_whole_until:   # the run's rule, resolved once (checkpoints too)
+        config = config.model_copy(update={"active_whole_until": whole_until(config, start)})
     prelude = choose_prelude(config)
     stage = None if resume is None else resume["meta"].get("stage")
     if start == "lattice":
