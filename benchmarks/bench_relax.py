@@ -274,7 +274,8 @@ def _gb(r) -> str:
     return f"{r['peak_rss_gb']:.2f}" if r and r.get("peak_rss_gb") is not None else "-"
 
 
-SET_METHODS = ("active", "prelude", "lattice", "lattice_fire", "lattice_whole")   # compared with FIRE from the given cloud
+# compared with FIRE from the given cloud
+SET_METHODS = ("active", "prelude", "lattice", "lattice_fire", "lattice_whole")
 
 
 def active_table(results: list[dict]) -> str:

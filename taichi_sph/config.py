@@ -212,8 +212,9 @@ def whole_until(config: RelaxConfig, start: str) -> Optional[float]:
 
 def choose_start(config: RelaxConfig, n_moving: int, dim: int, can_place: Callable[[], bool]) -> str:
     """The start ``relax.start: auto`` takes for a cloud of ``n_moving`` moving nodes (``can_place()``: the lattice
-    start would take it, relax.lattice.refusal; asked last): ``lattice`` under method auto, without a prelude, for a positive
-    threshold and at least AUTO_LATTICE_MIN moving nodes, else ``given``; a named start is returned as it is."""
+    start would take it, relax.lattice.refusal; asked last): ``lattice`` under method auto, without a prelude, for a
+    positive threshold and at least AUTO_LATTICE_MIN moving nodes, else ``given``; a named start is returned as it
+    is."""
     if config.start != "auto":
         return config.start
     least = AUTO_LATTICE_MIN[dim]

@@ -10,9 +10,9 @@ threshold 1); so the nodes within a band at the walls (``relax.lattice_band`` ke
 positions and relax as a given cloud's do, and only the inner box is placed (docs/relax.md, "A lattice start").
 
 The lattice is hexagonal in 2D and simple hexagonal in 3D (hexagonal planes stacked above each other), scaled
-along each axis to fill the (inner) box with ``m_x m_y (m_z)`` sites, the counts chosen closest above the number of moving
-nodes with each spacing within ASPECT_TOLERANCE of the ideal ratio (the least distorted lattice where none is, on
-small clouds); the extra sites are removed evenly from the first and last rows (planes in 3D). The assignment is a
+along each axis to fill the (inner) box with ``m_x m_y (m_z)`` sites, the counts chosen closest above the number of
+moving nodes there with each spacing within ASPECT_TOLERANCE of the ideal ratio (the least distorted lattice where
+none is, on small clouds); the extra sites are removed evenly from the first and last rows (planes in 3D). The assignment is a
 sorted transport: the nodes are ranked along the last axis and dealt to the rows (planes) in that order, each
 row's nodes ranked along the next axis, and so on. It is one to one, O(N log N), and moves a node about a spacing
 on a uniform cloud (the largest moves are the discrepancy of the ranks, a few spacings).
