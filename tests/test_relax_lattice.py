@@ -306,3 +306,26 @@ def test_after_the_lattice_start_r1_s_active_set_is_the_whole_cloud_until_max_1(
     assert any(n_a < n_moving for m, n_a in seen if m <= 1.0)      # sets once below it
     _, _, seen = sizes({"active_whole_until": 1e6})
     assert any(n_a < n_moving for m, n_a in seen if m > 1.0)       # without the rule: sets above 1 too
+
+
+def test_r1_on_the_active_set_after_the_lattice_start_resumes_bitwise():
+    """The whole-cloud rule (active_whole_until, resolved from the start) is the same on resuming: a checkpoint taken
+    while the whole cloud moves goes on to the same positions, bit for bit."""
+    config = CONFIG.model_copy(update={"gradient": "r1", "method": "active"})
+    c, ops = _fresh()
+    full = relax_cloud(c, ops, config)
+    saved = {}
+
+    def checkpoint(it, step, state, force=False):
+        if step == 8 and not saved:
+            saved["state"] = copy.deepcopy(state())
+
+    c2, ops2 = _fresh()
+    relax_cloud(c2, ops2, config, checkpoint=checkpoint)
+    state = saved["state"]
+    assert state["meta"]["stage"] == "main" and state["meta"]["method"]["whole"] is True   # the whole cloud moving
+    state["meta"] = json.loads(json.dumps(state["meta"]))
+    c3, ops3 = _fresh()
+    resumed = relax_cloud(c3, ops3, config, resume=state)
+    np.testing.assert_array_equal(c3.positions(), c.positions())
+    assert resumed.iterations == full.iterations and resumed.history == full.history
