@@ -139,7 +139,7 @@ class RelaxConfig(Section):
     #                                                 around them (null: 1 for class/r0, 0 for r1)
     active_every: Count = Field(50, ge=1)           # active: iterations between global checks (all nodes, new set)
     active_whole_until: Optional[float] = Field(None, gt=0.0)   # active: the whole cloud moves while the max norm
-    #                                                 is above this (null: 1 for r1 after the lattice start,
+    #                                                 is above this (null: 2 for r1 after the lattice start,
     #                                                 config.AUTO_WHOLE_UNTIL_LATTICE; else only the active set)
     start: Literal["auto", "given", "lattice"] = "auto"   # lattice: the moving nodes beyond lattice_band of the walls
     #                                                 placed one to one on the sites of one lattice of their density
@@ -180,8 +180,9 @@ class RelaxConfig(Section):
 AUTO_ACTIVE_MIN = {2: {"class": 8000, "r0": 8000, "r1": 20000}, 3: {"class": None, "r0": None, "r1": None}}
 # active after the lattice start (relax.start) moves the whole cloud while the max norm is above this (per gradient;
 # relax.active_whole_until null): r1's sets alone left a coherent defect at the lattice's edge, whose diffusion error
-# grew to 1.2-1.3x FIRE's at 9e4 nodes; whole to max 1, 0.4-0.5x (docs/relax.md, "A lattice start")
-AUTO_WHOLE_UNTIL_LATTICE = {"class": None, "r0": None, "r1": 1.0}
+# grew to 1.2-1.3x FIRE's at 9e4 nodes; whole to max 2, 0.4-0.5x (to max 1 as good and twice the cost at 1e6, to max
+# 5 1.1x: docs/relax.md, "A lattice start")
+AUTO_WHOLE_UNTIL_LATTICE = {"class": None, "r0": None, "r1": 2.0}
 
 
 def choose_method(config: RelaxConfig, n_moving: int, dim: int = 2, arch: str = "cpu") -> str:

@@ -39,9 +39,9 @@ def test_choose_method(settings, n, dim, expected):
 
 
 @pytest.mark.parametrize("gradient, start, asked, expected", [
-    ("r1", "lattice", None, 1.0), ("class", "lattice", None, None), ("r0", "lattice", None, None),
+    ("r1", "lattice", None, 2.0), ("class", "lattice", None, None), ("r0", "lattice", None, None),
     ("r1", "given", None, None), ("r1", "given", 2.5, 2.5), ("class", "lattice", 0.7, 0.7)])
-def test_active_moves_the_whole_cloud_to_max_1_after_the_lattice_start_for_r1(gradient, start, asked, expected):
+def test_active_moves_the_whole_cloud_to_max_2_after_the_lattice_start_for_r1(gradient, start, asked, expected):
     from taichi_sph.config import whole_until
 
     config = RelaxConfig(gradient=gradient, threshold=0.3, active_whole_until=asked)

@@ -287,11 +287,15 @@ def test_an_auto_scene_records_the_start_it_chose(tmp_path, monkeypatch):
         assert ("start" in relax.get("details", {})) == (start == "lattice")
 
 
-def test_after_the_lattice_start_r1_s_active_set_is_the_whole_cloud_until_max_1():
-    """relax.active_whole_until (null: 1 for r1 after the lattice start): every selection made while the cloud's max
-    is above it takes the whole cloud; a selection below it may take a set (active's own rule, a set here: few nodes
-    are above the level after the placement). With the rule off (a bound above any max) the first sets are not
-    the whole cloud."""
+def test_after_the_lattice_start_r1_s_active_set_is_the_whole_cloud_until_max_2():
+    """relax.active_whole_until (null: 2 for r1 after the lattice start, config.AUTO_WHOLE_UNTIL_LATTICE): every
+    selection made while the cloud's max is above it takes the whole cloud; a selection below it may take a set
+    (active's own rule, a set here: few nodes are above the level after the placement). With the rule off (a bound
+    above any max) the first sets are not the whole cloud."""
+    from taichi_sph.config import AUTO_WHOLE_UNTIL_LATTICE
+
+    bound = AUTO_WHOLE_UNTIL_LATTICE["r1"]
+
     def sizes(update):
         c, ops = _fresh(n=6000)
         res = relax_cloud(c, ops, CONFIG.model_copy(update={"gradient": "r1", "method": "active", **update}))
@@ -301,11 +305,11 @@ def test_after_the_lattice_start_r1_s_active_set_is_the_whole_cloud_until_max_1(
 
     res, n_moving, seen = sizes({})
     assert res.converged and res.final["max"] <= 0.3
-    above = [n_a for m, n_a in seen if m > 1.0]
-    assert above and all(n_a == n_moving for n_a in above)          # whole while the max was above 1
-    assert any(n_a < n_moving for m, n_a in seen if m <= 1.0)      # sets once below it
+    above = [n_a for m, n_a in seen if m > bound]
+    assert bound == 2.0 and above and all(n_a == n_moving for n_a in above)   # whole while the max was above 2
+    assert any(n_a < n_moving for m, n_a in seen if m <= bound)               # sets once below it
     _, _, seen = sizes({"active_whole_until": 1e6})
-    assert any(n_a < n_moving for m, n_a in seen if m > 1.0)       # without the rule: sets above 1 too
+    assert any(n_a < n_moving for m, n_a in seen if m > bound)                # without the rule: sets above 2 too
 
 
 def test_r1_on_the_active_set_after_the_lattice_start_resumes_bitwise():
