@@ -92,22 +92,28 @@ def test_a_relaxation_from_the_lattice_keeps_the_stage_contracts():
     assert whole.converged and whole.iterations < alone.iterations / 4   # all placed: 14
 
 
-def test_a_run_resumed_after_the_placement_ends_bitwise():
+@pytest.mark.parametrize("update, at", [({}, 6), ({"gradient": "r1", "method": "active"}, 8)])
+def test_a_run_resumed_after_the_placement_ends_bitwise(update, at):
+    """FIRE, and r1 on the active set taken while its whole cloud moves (active_whole_until, resolved from the start
+    again on resuming): the resumed run ends at the same positions, bit for bit."""
+    config = CONFIG.model_copy(update=update)
     c, ops = _fresh()
-    full = relax_cloud(c, ops, CONFIG)
+    full = relax_cloud(c, ops, config)
     saved = {}
 
     def checkpoint(it, step, state, force=False):
-        if step == 6 and not saved:
+        if step == at and not saved:
             saved["state"] = copy.deepcopy(state())
 
     c2, ops2 = _fresh()
-    relax_cloud(c2, ops2, CONFIG, checkpoint=checkpoint)
-    assert saved["state"]["meta"]["stage"] == "main"
-    c3, ops3 = _fresh()
+    relax_cloud(c2, ops2, config, checkpoint=checkpoint)
     state = saved["state"]
+    assert state["meta"]["stage"] == "main"
+    if update:
+        assert state["meta"]["method"]["whole"] is True   # taken while the whole cloud moves
+    c3, ops3 = _fresh()
     state["meta"] = json.loads(json.dumps(state["meta"]))   # as the checkpoint's file gives it back
-    resumed = relax_cloud(c3, ops3, CONFIG, resume=state)
+    resumed = relax_cloud(c3, ops3, config, resume=state)
     np.testing.assert_array_equal(c3.positions(), c.positions())
     assert resumed.iterations == full.iterations and resumed.history == full.history
     assert resumed.details["start"] == full.details["start"]
@@ -310,26 +316,3 @@ def test_after_the_lattice_start_r1_s_active_set_is_the_whole_cloud_until_max_2(
     assert any(n_a < n_moving for m, n_a in seen if m <= bound)               # sets once below it
     _, _, seen = sizes({"active_whole_until": 1e6})
     assert any(n_a < n_moving for m, n_a in seen if m > bound)                # without the rule: sets above 2 too
-
-
-def test_r1_on_the_active_set_after_the_lattice_start_resumes_bitwise():
-    """The whole-cloud rule (active_whole_until, resolved from the start) is the same on resuming: a checkpoint taken
-    while the whole cloud moves goes on to the same positions, bit for bit."""
-    config = CONFIG.model_copy(update={"gradient": "r1", "method": "active"})
-    c, ops = _fresh()
-    full = relax_cloud(c, ops, config)
-    saved = {}
-
-    def checkpoint(it, step, state, force=False):
-        if step == 8 and not saved:
-            saved["state"] = copy.deepcopy(state())
-
-    c2, ops2 = _fresh()
-    relax_cloud(c2, ops2, config, checkpoint=checkpoint)
-    state = saved["state"]
-    assert state["meta"]["stage"] == "main" and state["meta"]["method"]["whole"] is True   # the whole cloud moving
-    state["meta"] = json.loads(json.dumps(state["meta"]))
-    c3, ops3 = _fresh()
-    resumed = relax_cloud(c3, ops3, config, resume=state)
-    np.testing.assert_array_equal(c3.positions(), c.positions())
-    assert resumed.iterations == full.iterations and resumed.history == full.history
